@@ -1,0 +1,98 @@
+"""Cost terms: each against a direct computation on trajectories with known answers."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torch_mppi.costs import (BodyRateLimit, ConstantRisk, FlightVolume, GoalCost, ObstacleCost,
+                              ProgressCost, RiskCost, SpeedLimit, ThrustLimit, TiltLimit)
+from torch_mppi.trajectory import TrajectoryBatch
+from torch_mppi.world import Box, World
+
+F64 = torch.float64
+
+
+def line_batch(v=(1.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0), jerk=(0.0, 0.0, 0.0), K=101, horizon=5.0, start=(0.0, 0.0, 0.5)):
+    """Constant-velocity straight line (acc/jerk set independently: the terms read them as given)."""
+    t = torch.linspace(0, horizon, K, dtype=F64)
+    v = torch.tensor(v, dtype=F64)
+    pos = torch.tensor(start, dtype=F64) + t[:, None] * v
+    full = lambda x: torch.tensor(x, dtype=F64).expand(K, 3)[None]
+    return TrajectoryBatch(pos=pos[None], vel=full(v.tolist()), acc=full(acc), jerk=full(jerk), t=t)
+
+
+def test_goal_and_progress_match_closed_form():
+    b = line_batch()
+    goal = torch.tensor([5.0, 0.0, 0.5], dtype=F64)
+    assert float(GoalCost(2.0)(b, goal)) == pytest.approx(0.0, abs=1e-12)
+    # |x(t) - g| = 5 - t  ->  integral over [0, 5] = 12.5 (trapezoid is exact for linear)
+    assert float(ProgressCost(0.5)(b, goal)) == pytest.approx(0.5 * 12.5)
+    assert float(GoalCost(2.0)(b, torch.tensor([5.0, 3.0, 4.5], dtype=F64))) == pytest.approx(10.0)
+
+
+def test_limits_are_zero_inside_and_linear_outside():
+    g = torch.zeros(3, dtype=F64)
+    slow = line_batch(v=(1.0, 0, 0))
+    assert float(SpeedLimit(10.0, 2.0)(slow, g)) == 0.0
+    fast = line_batch(v=(3.0, 0, 0))
+    assert float(SpeedLimit(10.0, 2.0)(fast, g)) == pytest.approx(10.0 * 1.0 * 5.0)
+    hover = line_batch(v=(0, 0, 0))
+    assert float(ThrustLimit(1.0, 12.0)(hover, g)) == 0.0
+    assert float(TiltLimit(1.0, 0.5)(hover, g)) == 0.0
+    # lateral acceleration g*tan(60 deg): tilt 60 deg > 45 deg limit
+    a = 9.81 * math.tan(math.radians(60))
+    tilted = line_batch(v=(0, 0, 0), acc=(a, 0, 0))
+    f = math.hypot(a, 9.81)
+    expected = (math.cos(math.radians(45)) * f - 9.81) * 5.0
+    assert float(TiltLimit(1.0, math.radians(45))(tilted, g)) == pytest.approx(expected)
+    assert float(TiltLimit(1.0, math.radians(70))(tilted, g)) == 0.0
+    assert float(ThrustLimit(1.0, 12.0)(tilted, g)) == pytest.approx((f - 12.0) * 5.0)
+    # body rate ~ |j| / |a + g|: 30 m/s^3 over 9.81 m/s^2 = 3.06 rad/s
+    jerky = line_batch(v=(0, 0, 0), jerk=(30.0, 0, 0))
+    assert float(BodyRateLimit(1.0, 4.0)(jerky, g)) == 0.0
+    assert float(BodyRateLimit(1.0, 2.0)(jerky, g)) == pytest.approx((30.0 - 2.0 * 9.81) * 5.0)
+
+
+def test_flight_volume_penalises_metres_outside():
+    b = line_batch(v=(1.0, 0, 0), start=(0.0, 0.0, 0.5))  # x from 0 to 5
+    term = FlightVolume(1.0, ((-1, -1, 0), (3.0, 1, 1)), radius=0.0)
+    # outside for x > 3, i.e. t in [3, 5]: integral of (t - 3) = 2
+    assert float(term(b, None)) == pytest.approx(2.0, rel=1e-9)
+    inflated = FlightVolume(1.0, ((-1, -1, 0), (3.0, 1, 1)), radius=0.3)
+    assert float(inflated(b, None)) > 2.0
+
+
+def test_obstacle_indicator_counts_time_inside_inflated_obstacle():
+    world = World([Box(center=(2.5, 0.0, 0.5), size=(1.0, 1.0, 1.0))], bounds=((-1, -2, 0), (6, 2, 2)),
+                  esdf_resolution=0.02)
+    b = line_batch(v=(1.0, 0, 0), K=501, start=(0.0, 0.0, 0.5))
+    b = b.with_distance(world.signed_distance(b.pos))
+    # inside [2, 3] -> 1 s; inflated by 0.1 m -> 1.2 s
+    assert float(ObstacleCost(1.0, radius=0.0)(b, None)) == pytest.approx(1.0, abs=0.02)
+    assert float(ObstacleCost(1.0, radius=0.06, margin=0.04)(b, None)) == pytest.approx(1.2, abs=0.02)
+    with pytest.raises(ValueError, match="batch.distance"):
+        ObstacleCost(1.0, 0.06)(line_batch(), None)
+
+
+def test_risk_is_zero_far_away_and_grows_near_obstacles():
+    b = line_batch(v=(0.0, 0, 0), K=11)
+    d = torch.full((1, 11), 0.5, dtype=F64)
+    term = RiskCost(1.0, ConstantRisk(0.05), radius=0.06)
+    assert float(term(b.with_distance(d), None)) == 0.0
+    near = term.rho(b.with_distance(torch.full((1, 11), 0.08, dtype=F64)))
+    np.testing.assert_allclose(near.numpy(), 0.05 / 0.02 - 1.0)
+    # guard: clearance <= 0 gives a large finite risk, never inf/NaN or a negative ratio
+    touching = term.rho(b.with_distance(torch.full((1, 11), 0.03, dtype=F64)))
+    assert bool(torch.isfinite(touching).all()) and float(touching.min()) == pytest.approx(0.05 / 1e-3 - 1)
+
+
+def test_constant_risk_shape_and_validation():
+    b = TrajectoryBatch(*(torch.zeros(4, 5, 7, 3),) * 4, t=torch.linspace(0, 1, 7))
+    assert ConstantRisk(0.02)(b).shape == (4, 5)
+    with pytest.raises(ValueError, match="ConstantRisk.d"):
+        ConstantRisk(-1.0)
+    with pytest.raises(ValueError, match="weight"):
+        GoalCost(float("nan"))
+    with pytest.raises(ValueError, match="limit"):
+        SpeedLimit(1.0, 0.0)

@@ -1,0 +1,429 @@
+"""MPPI over waypoints (paper Eq. 15-17), batched in torch on the CPU.
+
+Each iteration perturbs the current waypoints ``R_k (P, 3)`` with ``N`` Gaussian samples
+``eps_i ~ N(0, diag(sigma)^2)``, builds all ``N`` min-jerk trajectories at the ``K`` cost sample
+times with *one* matrix product (the boundary-value map and the evaluation basis are folded into
+a precomputed ``(4K, P)`` matrix at construction), evaluates every cost term on the batch,
+and updates ``R_{k+1} = R_k + sum_i w_i eps_i`` with ``w_i ∝ exp(-(S_i - min S) / lambda)``
+(a softmax, numerically stable).  Sample 0 always has zero noise, so the cost of the current
+mean is part of every batch (``PlanResult.cost_history``).
+
+Everything that does not change during a ``plan()`` call -- the start-state contribution to
+the trajectories, the cost terms, the noise scale -- is resolved before the loop; the loop
+itself has no Python branches on data.
+
+Safety (the paper's Problem 1): the returned plan is checked *exactly* with python-fcl (the
+vehicle's collision sphere swept along the whole horizon, stopping segment included) and must
+end no farther from the goal than it started.  If the final mean fails, the lowest-cost sample
+seen over all iterations is tried; if both fail, the result is flagged ``feasible=False`` and
+holds the safer of the two (larger exact clearance) -- never NaN.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields, replace
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .costs import (
+    RunningCost,
+    TerminalCost,
+    BodyRateLimit,
+    ConstantRisk,
+    CostTerm,
+    FlightVolume,
+    GoalCost,
+    ObstacleCost,
+    ProgressCost,
+    RiskCost,
+    RiskEstimator,
+    SpeedLimit,
+    ThrustLimit,
+    TiltLimit,
+)
+from .trajectory import (GRAVITY, TrajectoryBatch, boundary_map, evaluate, min_jerk_coefficients, sample_basis,
+                         trapezoid_weights)
+from .world import World
+
+__all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner"]
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner parameters; symbols as in the paper.
+
+    Values the paper leaves open were chosen by measurement (``benchmarks/tune_planner.py``
+    and the README's "Parameters" section give the numbers).
+
+    Attributes:
+        P: waypoints per trajectory (segments).
+        T: duration of each segment [s]; the horizon is ``P*T``.
+        N: samples per MPPI iteration.
+        n_iter: MPPI iterations per ``plan()`` call.
+        sigma: standard deviation [m] of the waypoint perturbation per axis (x, y, z): the
+            paper's ``Sigma = diag(0.15, 0.15, 0.0)`` m. A zero axis is never perturbed.
+        temperature: ``lambda`` of the MPPI weights ``exp(-(S_i - min S)/lambda)``, in cost units.
+        K: cost sample times over the horizon (both ends included): dt = P*T/(K-1).
+        w_goal, w_progress, w_obstacle, w_risk, w_constraint: cost weights
+            (``w_constraint`` is shared by the speed, thrust, tilt, body-rate and volume terms).
+        v_max [m/s], thrust_max [m/s^2, mass-normalised], tilt_max [rad], body_rate_max [rad/s]:
+            flatness limits for a Crazyflie 2 (thrust-to-weight 2.25 -> 22 m/s^2 at full thrust;
+            we leave the controller 20 % authority).
+        vehicle_radius: the collision sphere [m] (Crazyflie 2 with props: 0.06 m).
+        obstacle_margin: extra inflation [m] of obstacles in the obstacle term (the ``inflate``
+            baseline sets it to the tracking-error bound at top speed).
+        check_dt: time step [s] of the exact python-fcl check of the returned plan.
+    """
+
+    P: int = 2
+    T: float = 2.5
+    N: int = 50
+    n_iter: int = 200
+    sigma: tuple[float, float, float] = (0.15, 0.15, 0.0)
+    temperature: float = 0.05
+    K: int = 51
+    w_goal: float = 1.0
+    w_progress: float = 0.3
+    w_obstacle: float = 1000.0
+    w_risk: float = 5.0
+    w_constraint: float = 100.0
+    v_max: float = 3.0
+    thrust_max: float = 17.5
+    tilt_max: float = 0.75
+    body_rate_max: float = 6.0
+    vehicle_radius: float = 0.06
+    obstacle_margin: float = 0.0
+    check_dt: float = 0.01
+
+    def __post_init__(self):
+        def need(cond: bool, name: str, what: str):
+            if not cond:
+                raise ValueError(f"PlannerConfig.{name} must be {what}, got {getattr(self, name)!r}")
+
+        for name in ("P", "N", "n_iter", "K"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, np.integer)) and not isinstance(v, bool), name, "an integer")
+        need(self.P >= 1, "P", ">= 1")
+        need(self.N >= 2, "N", ">= 2")
+        need(self.n_iter >= 1, "n_iter", ">= 1")
+        need(self.K >= 2, "K", ">= 2")
+        for name in ("T", "temperature", "v_max", "thrust_max", "tilt_max", "body_rate_max",
+                     "check_dt"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "positive and finite")
+        for name in ("w_goal", "w_progress", "w_obstacle", "w_risk", "w_constraint",
+                     "vehicle_radius", "obstacle_margin"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "finite and >= 0")
+        sigma = tuple(float(s) for s in self.sigma)
+        need(len(sigma) == 3 and all(math.isfinite(s) and s >= 0 for s in sigma) and any(sigma),
+             "sigma", "3 finite standard deviations >= 0, not all zero")
+        object.__setattr__(self, "sigma", sigma)
+
+    @classmethod
+    def paper(cls, **overrides) -> "PlannerConfig":
+        """The paper's setting: P=2, T=2.5 s, N=50, n_iter=200, Sigma=diag(0.15, 0.15, 0) m."""
+        return cls(**{**dict(P=2, T=2.5, N=50, n_iter=200, sigma=(0.15, 0.15, 0.0)), **overrides})
+
+    @property
+    def horizon(self) -> float:
+        return self.P * self.T
+
+
+@dataclass
+class PlanResult:
+    """What :meth:`MPPIPlanner.plan` returns (CPU tensors, the planner's dtype).
+
+    Attributes:
+        waypoints: ``(P, 3)`` the plan's waypoints ``R``.
+        coefficients: ``(P, 6, 3)`` min-jerk coefficients, usable with
+            :func:`torch_mppi.trajectory.evaluate` (segment duration ``T``).
+        feasible: the plan satisfies Problem 1 (exactly collision-free over the whole horizon
+            and ends no farther from the goal than it started).
+        collision_free, progress_ok: the two halves of ``feasible``.
+        cost: total cost of the plan; ``cost_terms`` its per-term breakdown (name -> float).
+        cost_history: ``(n_iter,)`` cost of the mean ``R_k`` at every iteration.
+        ess: effective sample size ``1 / sum w_i^2`` of the last iteration.
+        min_clearance: exact clearance [m] of the vehicle's collision sphere along the plan
+            (negative: penetration).
+        source: ``"mean"`` (the paper's ``R_{n_iter}``) or ``"best_sample"`` (the fallback).
+    """
+
+    waypoints: Tensor
+    coefficients: Tensor
+    T: float
+    feasible: bool
+    collision_free: bool
+    progress_ok: bool
+    cost: float
+    cost_terms: dict[str, float]
+    cost_history: Tensor
+    ess: float
+    iterations: int
+    wall_time_s: float
+    min_clearance: float
+    source: str
+    p0: Tensor
+    v0: Tensor
+    a0: Tensor
+    goal: Tensor
+
+    @property
+    def horizon(self) -> float:
+        return self.coefficients.shape[0] * self.T
+
+    def sample(self, t, derivatives: int = 3) -> tuple[Tensor, ...]:
+        """Evaluate the plan at times ``t (K,)`` in ``[0, P*T]``."""
+        return evaluate(self.coefficients, self.T, t, derivatives)
+
+    def state_at(self, t: float) -> tuple[Tensor, Tensor, Tensor]:
+        """Commanded (p, v, a) ``(3,)`` at time ``t`` (clamped to the horizon)."""
+        t = min(max(float(t), 0.0), self.horizon)
+        p, v, a = self.sample(torch.tensor([t], dtype=self.coefficients.dtype), derivatives=2)
+        return p[0], v[0], a[0]
+
+    def shifted(self, dt: float) -> Tensor:
+        """Warm start for the next plan made ``dt`` seconds later: this plan at times
+        ``dt + k*T`` (k = 1..P), clamped to its end point ``r_P``. ``(P, 3)``."""
+        P = self.coefficients.shape[0]
+        t = torch.clamp(float(dt) + self.T * torch.arange(1, P + 1, dtype=self.coefficients.dtype),
+                        max=self.horizon)
+        return self.sample(t, derivatives=0)[0]
+
+
+def _vec3(x, name: str, dtype) -> Tensor:
+    try:
+        t = torch.as_tensor(x, dtype=dtype).detach().cpu()
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"{name} must be a (3,) tensor or sequence of numbers, got {x!r}") from None
+    if t.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,), got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} must be finite, got {t.tolist()}")
+    return t
+
+
+class MPPIPlanner:
+    """Waypoint-space MPPI planner (paper Sec. IV-C).
+
+    Args:
+        world: obstacles and flight volume. Its ESDF is built here (once).
+        config: :class:`PlannerConfig` (weights, limits, sampling).
+        risk: a :class:`~torch_mppi.costs.RiskEstimator` (e.g. ``ConstantRisk(0.03)`` or a
+            checkpoint from ``risk_models.load``); ``None`` or ``w_risk = 0`` disables the risk
+            term (the paper's risk-agnostic baseline).
+        extra_terms: further :class:`~torch_mppi.costs.CostTerm` objects added to the cost.
+        dtype: planner dtype (float32 by default).
+    """
+
+    def __init__(self, world: World, config: PlannerConfig | None = None, risk: RiskEstimator | None = None,
+                 extra_terms: Sequence[CostTerm] = (), dtype=torch.float32):
+        if not isinstance(world, World):
+            raise TypeError(f"world must be a torch_mppi.world.World, got {type(world).__name__}")
+        config = PlannerConfig() if config is None else config
+        if not isinstance(config, PlannerConfig):
+            raise TypeError(f"config must be a PlannerConfig, got {type(config).__name__}")
+        if risk is not None and not callable(risk):
+            raise TypeError(f"risk must be a RiskEstimator (callable on a TrajectoryBatch), got {risk!r}")
+        self.world, self.config, self.risk, self.dtype = world, config, risk, dtype
+        c = config
+        self._esdf = world.esdf.to(dtype=dtype)
+        self._t = torch.linspace(0.0, c.horizon, c.K, dtype=torch.float64)
+        basis = sample_basis(c.P, c.T, self._t, 3, torch.float64)  # (4, K, 6P)
+        M = boundary_map(c.P, c.T, torch.float64)  # (6P, P+5)
+        A = (basis @ M).reshape(4 * c.K, c.P + 5)  # (4K, P+5): boundary values -> samples
+        # transposed maps for the component-major layout X (N, 3, 4K) = R^T (N, 3, P) @ A_wp^T
+        self._A_start_T = A[:, :3].T.to(dtype).contiguous()  # (3, 4K): p0, v0, a0 rows
+        self._A_wp_T = A[:, 3:3 + c.P].T.to(dtype).contiguous()  # (P, 4K): waypoints
+        # (v_end = a_end = 0, the stop of Sec. IV-D, so their columns never contribute)
+        self._t = self._t.to(dtype)
+        self._wq = trapezoid_weights(self._t)
+        self._gravity = torch.zeros(3, 4 * c.K, dtype=dtype)
+        self._gravity[2, 2 * c.K:3 * c.K] = GRAVITY
+        self._sigma = torch.tensor(c.sigma, dtype=dtype)
+        r = c.vehicle_radius
+        terms: list[CostTerm] = [
+            GoalCost(c.w_goal),
+            ProgressCost(c.w_progress),
+            SpeedLimit(c.w_constraint, c.v_max),
+            ThrustLimit(c.w_constraint, c.thrust_max),
+            TiltLimit(c.w_constraint, c.tilt_max),
+            BodyRateLimit(c.w_constraint, c.body_rate_max),
+            FlightVolume(c.w_constraint, world.bounds, r),
+            ObstacleCost(c.w_obstacle, r, c.obstacle_margin),
+        ]
+        if risk is not None and c.w_risk > 0:
+            terms.append(RiskCost(c.w_risk, risk, r))
+        terms.extend(extra_terms)
+        # zero-weight terms are dropped at construction: no work for them in the loop
+        self.terms: tuple[CostTerm, ...] = tuple(t for t in terms if t.weight > 0)
+        self._running = tuple(t for t in self.terms if isinstance(t, RunningCost))
+        self._terminal = tuple(t for t in self.terms if isinstance(t, TerminalCost))
+        self._other = tuple(t for t in self.terms if not isinstance(t, (RunningCost, TerminalCost)))
+        # all running integrals in one product: S_run = stack(integrands) (N, K*n) @ W (K*n,)
+        w_run = torch.tensor([t.weight for t in self._running], dtype=dtype)
+        self._W_run = (w_run[:, None] * self._wq[None, :]).reshape(-1)  # (n*K,)
+        self._w_terminal = torch.tensor([t.weight for t in self._terminal], dtype=dtype)
+        if not self._running:
+            raise ValueError("the planner needs at least one running cost term with a positive weight")
+
+    # ------------------------------------------------------------------ helpers
+    def trajectories(self, waypoints: Tensor, start: Tensor) -> TrajectoryBatch:
+        """Sample the trajectories of waypoint sets ``(N, P, 3)`` from start state ``start``
+        ``(3, 3)`` = rows (p0, v0, a0): one matrix product, plus the ESDF distance."""
+        return self._batch(self._start_term(start), waypoints)
+
+    def _start_term(self, start: Tensor) -> Tensor:
+        """Contribution ``(1, 3, 4K)`` of the start state, fixed during a plan() call."""
+        return (start.T @ self._A_start_T).unsqueeze(0)
+
+    def _batch(self, X0: Tensor, waypoints: Tensor) -> TrajectoryBatch:
+        X = torch.baddbmm(X0, waypoints.transpose(1, 2), self._A_wp_T.expand(waypoints.shape[0], -1, -1))
+        b = TrajectoryBatch.from_stacked(X, self._t, self._wq, self._gravity)
+        b.__dict__["distance"] = self._esdf(b.pos)
+        return b
+
+    def total_cost(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
+        """Total cost ``S (N,)`` of a batch: the MPPI hot path (one product for all running
+        terms, one for the terminal terms)."""
+        I = torch.stack([t.integrand(batch, goal) for t in self._running], dim=1)  # (N, n, K)
+        S = I.reshape(I.shape[0], -1) @ self._W_run
+        if self._terminal:
+            S = S + torch.stack([t.value(batch, goal) for t in self._terminal], dim=-1) @ self._w_terminal
+        for t in self._other:
+            S = S + t(batch, goal)
+        return S
+
+    def cost_breakdown(self, batch: TrajectoryBatch, goal: Tensor) -> dict[str, Tensor]:
+        """Per-term costs ``name -> (N,)`` of a batch (terms with equal names are summed)."""
+        out: dict[str, Tensor] = {}
+        for term in self.terms:
+            c = term(batch, goal)
+            out[term.name] = out[term.name] + c if term.name in out else c
+        return out
+
+    def _validate(self, p0, v0, a0, goal, warm_start):
+        dt = self.dtype
+        p0, v0, a0, goal = (_vec3(x, n, dt) for x, n in ((p0, "p0"), (v0, "v0"), (a0, "a0"), (goal, "goal")))
+        if float(self.world.signed_distance(p0.double())) < 0:
+            raise ValueError(f"p0 {p0.tolist()} lies inside an obstacle or outside the flight volume")
+        lo, hi = self.world.bounds
+        if any(g < l or g > h for g, l, h in zip(goal.tolist(), lo, hi)):
+            raise ValueError(f"goal {goal.tolist()} lies outside the flight volume {self.world.bounds}")
+        P = self.config.P
+        if warm_start is None:
+            frac = torch.arange(1, P + 1, dtype=dt).unsqueeze(-1) / P
+            R0 = p0 + frac * (goal - p0)
+        else:
+            if isinstance(warm_start, PlanResult):
+                warm_start = warm_start.waypoints
+            try:
+                R0 = torch.as_tensor(warm_start, dtype=dt).detach().cpu().clone()
+            except (TypeError, ValueError, RuntimeError):
+                raise TypeError(f"warm_start must be a (P, 3) tensor, a PlanResult or None, got {warm_start!r}") from None
+            if R0.shape != (P, 3):
+                raise ValueError(f"warm_start must have shape (P, 3) = ({P}, 3), got {tuple(R0.shape)}")
+            if not bool(torch.isfinite(R0).all()):
+                raise ValueError("warm_start must be finite")
+        return p0, v0, a0, goal, R0
+
+    # ------------------------------------------------------------------ main entry
+    @torch.inference_mode()
+    def plan(self, p0, v0, a0, goal, warm_start=None, seed: int | None = None,
+             generator: torch.Generator | None = None) -> PlanResult:
+        """Plan from state (p0, v0, a0) toward ``goal`` (all ``(3,)``).
+
+        Args:
+            warm_start: initial waypoints ``R_0 (P, 3)`` (e.g. along the next lap goals, or
+                ``previous.shifted(dt)``), a previous :class:`PlanResult` (its waypoints), or
+                ``None`` (evenly spaced on the straight line to the goal).
+            seed: seed of the sampling noise (a fresh ``torch.Generator``); or pass ``generator``.
+                With neither, seed 0 is used: ``plan`` is deterministic.
+        """
+        t_start = time.perf_counter()
+        c = self.config
+        p0, v0, a0, goal, R = self._validate(p0, v0, a0, goal, warm_start)
+        if generator is None:
+            generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        start = torch.stack([p0, v0, a0])  # (3, 3)
+        X0 = self._start_term(start)  # (1, 3, 4K)
+        sigma, lam, total_cost, make_batch = self._sigma, c.temperature, self.total_cost, self._batch
+        eps = torch.empty(c.N, c.P, 3, dtype=self.dtype)
+        hist = torch.empty(c.n_iter, dtype=self.dtype)
+        best_S = torch.empty(c.n_iter, dtype=self.dtype)
+        best_R = torch.empty(c.n_iter, c.P, 3, dtype=self.dtype)
+        w = torch.full((c.N,), 1.0 / c.N, dtype=self.dtype)
+        for k in range(c.n_iter):
+            torch.randn(c.N, c.P, 3, generator=generator, out=eps)
+            eps.mul_(sigma)
+            eps[0] = 0.0  # sample 0 is the current mean
+            samples = R + eps
+            S = total_cost(make_batch(X0, samples), goal)  # all N trajectories in one product
+            hist[k] = S[0]
+            s_min, i_min = S.min(dim=0)
+            best_S[k] = s_min
+            best_R[k] = samples[i_min]
+            w = torch.softmax(S * (-1.0 / lam), dim=0)
+            R = R + torch.tensordot(w, eps, dims=1)
+        ess = float(1.0 / (w * w).sum())
+        candidates = [("mean", R), ("best_sample", best_R[int(best_S.argmin())])]
+        return self._finish(candidates, start, goal, hist, ess, t_start)
+
+    def _finish(self, candidates, start, goal, hist, ess, t_start) -> PlanResult:
+        c = self.config
+        p0, v0, a0 = start
+        d0 = float((p0 - goal).norm())
+        checked = []
+        for source, R in candidates:
+            coeffs = min_jerk_coefficients(p0, v0, a0, R, c.T)
+            clearance, collision_free = self.exact_check(coeffs)
+            progress_ok = float((R[-1] - goal).norm()) <= d0 + 1e-6
+            checked.append((collision_free and progress_ok, clearance, source, R, coeffs, collision_free, progress_ok))
+            if collision_free and progress_ok:
+                break
+        feasible_any = [x for x in checked if x[0]]
+        chosen = feasible_any[0] if feasible_any else max(checked, key=lambda x: x[1])
+        feasible, clearance, source, R, coeffs, collision_free, progress_ok = chosen
+        batch = self.trajectories(R.unsqueeze(0), start)
+        terms = {k: float(v[0]) for k, v in self.cost_breakdown(batch, goal).items()}
+        return PlanResult(
+            waypoints=R, coefficients=coeffs, T=c.T, feasible=feasible, collision_free=collision_free,
+            progress_ok=progress_ok, cost=float(sum(terms.values())), cost_terms=terms,
+            cost_history=hist, ess=ess, iterations=c.n_iter,
+            wall_time_s=time.perf_counter() - t_start, min_clearance=clearance, source=source,
+            p0=p0, v0=v0, a0=a0, goal=goal)
+
+    def exact_check(self, coefficients: Tensor) -> tuple[float, bool]:
+        """Exact safety check of one trajectory ``(P, 6, 3)`` over its whole horizon.
+
+        The trajectory is sampled every ``check_dt`` (float64) and the vehicle's collision
+        sphere is swept along each chord as a capsule. Chords whose end points are farther from
+        everything than half their length plus the radius cannot touch anything (the distance
+        field is 1-Lipschitz); the rest go to python-fcl. The chord deviates from the spline by
+        at most ``a_max dt^2 / 8`` (0.02 mm at 17.5 m/s^2, dt = 0.01 s).
+
+        Returns:
+            ``(min_clearance, collision_free)``: the exact clearance [m] of the sphere at the
+            sample points (analytic signed distance) and the swept-capsule verdict.
+        """
+        c = self.config
+        n = max(2, int(math.ceil(c.horizon / c.check_dt)) + 1)
+        t = torch.linspace(0.0, c.horizon, n, dtype=torch.float64)
+        pos = evaluate(coefficients.double(), c.T, t, derivatives=0)[0]
+        d = self.world.signed_distance(pos, radius=c.vehicle_radius)
+        clearance = float(d.min())
+        half = (pos[1:] - pos[:-1]).norm(dim=-1) / 2
+        suspect = torch.minimum(d[1:], d[:-1]) <= half + 1e-9
+        if not bool(suspect.any()):
+            return clearance, True
+        idx = torch.nonzero(suspect).flatten().numpy()
+        p = pos.numpy()
+        hits = [bool(self.world.collides(p[i:i + 2], c.vehicle_radius, swept=True)[0]) for i in idx]
+        return clearance, not any(hits)
+
+    def __repr__(self) -> str:
+        return f"MPPIPlanner({self.world!r}, terms={[t.name for t in self.terms]})"
