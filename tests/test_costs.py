@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from torch_mppi.costs import (BodyRateLimit, ConstantRisk, FlightVolume, GoalCost, ObstacleCost,
-                              ProgressCost, RiskCost, SpeedLimit, ThrustLimit, TiltLimit)
+from torch_mppi.costs import (ConstantRisk, FlatnessConstraints, FlightVolume, GoalCost, ObstacleCost,
+                              ProgressCost, RiskCost)
 from torch_mppi.trajectory import TrajectoryBatch
 from torch_mppi.world import Box, World
 
@@ -29,29 +29,44 @@ def test_goal_and_progress_match_closed_form():
     # |x(t) - g| = 5 - t  ->  integral over [0, 5] = 12.5 (trapezoid is exact for linear)
     assert float(ProgressCost(0.5)(b, goal)) == pytest.approx(0.5 * 12.5)
     assert float(GoalCost(2.0)(b, torch.tensor([5.0, 3.0, 4.5], dtype=F64))) == pytest.approx(10.0)
+    assert GoalCost(1.0).key == ProgressCost(1.0).key  # one shared integrand in the planner
 
 
-def test_limits_are_zero_inside_and_linear_outside():
+def limits(weight=1.0, v_max=10.0, thrust_max=100.0, tilt_max=1.5, body_rate_max=100.0):
+    return FlatnessConstraints(weight, v_max, thrust_max, tilt_max, body_rate_max)
+
+
+def parts(term, batch):
+    """Integrated excess of each constraint, by name."""
+    v = term.violations(batch) @ batch.weights  # (1, 4)
+    return dict(zip(term.parts, v[0].tolist()))
+
+
+def test_flatness_limits_are_zero_inside_and_linear_outside():
     g = torch.zeros(3, dtype=F64)
-    slow = line_batch(v=(1.0, 0, 0))
-    assert float(SpeedLimit(10.0, 2.0)(slow, g)) == 0.0
-    fast = line_batch(v=(3.0, 0, 0))
-    assert float(SpeedLimit(10.0, 2.0)(fast, g)) == pytest.approx(10.0 * 1.0 * 5.0)
+    slow, fast = line_batch(v=(1.0, 0, 0)), line_batch(v=(3.0, 0, 0))
+    assert float(limits(10.0, v_max=2.0)(slow, g)) == 0.0
+    assert float(limits(10.0, v_max=2.0)(fast, g)) == pytest.approx(10.0 * 1.0 * 5.0)
     hover = line_batch(v=(0, 0, 0))
-    assert float(ThrustLimit(1.0, 12.0)(hover, g)) == 0.0
-    assert float(TiltLimit(1.0, 0.5)(hover, g)) == 0.0
-    # lateral acceleration g*tan(60 deg): tilt 60 deg > 45 deg limit
+    assert float(limits(thrust_max=12.0, tilt_max=0.5)(hover, g)) == 0.0
+    # lateral acceleration g tan(60 deg): tilt 60 deg
     a = 9.81 * math.tan(math.radians(60))
     tilted = line_batch(v=(0, 0, 0), acc=(a, 0, 0))
     f = math.hypot(a, 9.81)
-    expected = (math.cos(math.radians(45)) * f - 9.81) * 5.0
-    assert float(TiltLimit(1.0, math.radians(45))(tilted, g)) == pytest.approx(expected)
-    assert float(TiltLimit(1.0, math.radians(70))(tilted, g)) == 0.0
-    assert float(ThrustLimit(1.0, 12.0)(tilted, g)) == pytest.approx((f - 12.0) * 5.0)
+    p = parts(limits(thrust_max=12.0, tilt_max=math.radians(45)), tilted)
+    assert p["tilt"] == pytest.approx((math.cos(math.radians(45)) * f - 9.81) * 5.0)
+    assert p["thrust"] == pytest.approx((f - 12.0) * 5.0)
+    assert p["speed"] == 0.0 and p["body_rate"] == 0.0
+    assert parts(limits(tilt_max=math.radians(70)), tilted)["tilt"] == 0.0
+    # upside down (f_z < 0) is outside any tilt cone below 90 deg
+    inverted = line_batch(v=(0, 0, 0), acc=(0, 0, -15.0))
+    assert parts(limits(tilt_max=1.2), inverted)["tilt"] > 0
     # body rate ~ |j| / |a + g|: 30 m/s^3 over 9.81 m/s^2 = 3.06 rad/s
     jerky = line_batch(v=(0, 0, 0), jerk=(30.0, 0, 0))
-    assert float(BodyRateLimit(1.0, 4.0)(jerky, g)) == 0.0
-    assert float(BodyRateLimit(1.0, 2.0)(jerky, g)) == pytest.approx((30.0 - 2.0 * 9.81) * 5.0)
+    assert parts(limits(body_rate_max=4.0), jerky)["body_rate"] == 0.0
+    assert parts(limits(body_rate_max=2.0), jerky)["body_rate"] == pytest.approx((30.0 - 2.0 * 9.81) * 5.0)
+    total = limits(2.0, thrust_max=12.0, tilt_max=math.radians(45))(tilted, g)
+    assert float(total) == pytest.approx(2.0 * sum(parts(limits(thrust_max=12.0, tilt_max=math.radians(45)), tilted).values()))
 
 
 def test_flight_volume_penalises_metres_outside():
@@ -94,5 +109,7 @@ def test_constant_risk_shape_and_validation():
         ConstantRisk(-1.0)
     with pytest.raises(ValueError, match="weight"):
         GoalCost(float("nan"))
-    with pytest.raises(ValueError, match="limit"):
-        SpeedLimit(1.0, 0.0)
+    with pytest.raises(ValueError, match="v_max"):
+        limits(v_max=0.0)
+    with pytest.raises(ValueError, match="tilt_max"):
+        limits(tilt_max=4.0)

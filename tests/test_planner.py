@@ -56,7 +56,7 @@ def test_open_goal_straight_line(open_world):
     assert r.cost_history.shape == (200,) and bool(torch.isfinite(r.cost_history).all())
     assert float(r.cost_history[-1]) < float(r.cost_history[0])  # MPPI improved the plan
     assert 1.0 <= r.ess <= 50.0
-    assert set(r.cost_terms) >= {"goal", "progress", "obstacle", "speed", "thrust", "tilt", "body_rate", "bounds"}
+    assert set(r.cost_terms) == {"goal", "progress", "obstacle", "constraints"}
     assert r.cost == pytest.approx(sum(r.cost_terms.values()), rel=1e-6)
 
 

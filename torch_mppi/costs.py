@@ -1,15 +1,18 @@
 """Cost terms over a :class:`~torch_mppi.trajectory.TrajectoryBatch` (paper Eq. 10-14).
 
-Every term is a small callable with a ``name`` and a ``weight``; all read the same batch and
-return an ``(N,)`` cost (weight already applied), so the planner can sum them and report the
-per-term breakdown of the plan it returns (Nav2-style "critics").
+Every term is a small unit with a ``name`` and a ``weight``; all read the same batch and
+``term(batch, goal)`` returns an ``(N,)`` cost (weight applied), so a user can evaluate any of
+them alone and the planner reports the per-term breakdown of the plan it returns (Nav2-style
+"critics").  For speed, every term is written as ``weight * integrand (N, K) @ quadrature (K,)``:
+the planner stacks all integrands and integrates them with one product, and terms that share an
+integrand (same ``key``: the goal and progress terms both read ``||x(t) - x_g||``) compute it once.
 
 Integration rule
 ----------------
-Running costs ``integral_0^{PT} c(t) dt`` are evaluated with the trapezoid rule on the batch's
-sample times: ``c (N, K) @ batch.weights (K,)``.  The planner samples K equally spaced times
+Running costs ``integral_0^{PT} c(t) dt`` use the trapezoid rule on the batch's sample times,
+``c (N, K) @ batch.weights (K,)``.  The planner samples K equally spaced times
 ``t_k = k * P*T / (K-1)``, ``k = 0..K-1`` (both ends included; default K = 51, dt = 0.1 s over the
-paper's 5 s horizon).  Terminal costs read the last sample ``t = P*T``.
+paper's 5 s horizon).  Terminal costs put all their weight on the last sample, ``t = P*T``.
 
 Terms
 -----
@@ -18,15 +21,18 @@ Terms
   cost**: with the terminal term alone the first waypoint has no cost of its own, so MPPI
   random-walks it (a prototype wandered and never finished a lap).  Rewarding early progress
   pins r1 down and favours reaching the goal sooner.
-* Flatness constraints ``C_ct`` (Eq. 12; heavy penalties, zero inside the limits):
-  :class:`SpeedLimit` (``||v|| <= v_max``), :class:`ThrustLimit` (``||a + g e3|| <= a_max``: the
-  mass-normalised thrust the motors can give), :class:`TiltLimit` (angle between the thrust
-  direction ``a + g e3`` and ``e3``), :class:`BodyRateLimit` (``||j|| <= omega_max ||a + g e3||``,
-  since ``||j|| / ||a + g e3||`` bounds the roll/pitch rate by differential flatness) and
-  :class:`FlightVolume` (metres by which the vehicle's collision sphere leaves the flight
-  volume). Each penalty is zero inside its limit and linear in the excess (units in each class).
+* :class:`FlatnessConstraints` -- ``C_ct`` (Eq. 12): by differential flatness the commanded
+  thrust and attitude follow from the trajectory, so the speed limit (``||v|| <= v_max``), the
+  thrust limit (``||a + g e3|| <= thrust_max``, mass-normalised), the tilt limit (thrust direction
+  within ``tilt_max`` of vertical) and the body-rate limit (``||j|| <= omega_max ||a + g e3||``,
+  since ``||j|| / ||a + g e3||`` bounds the roll/pitch rate) are checked at every sample time.
+  Each penalty is zero inside its limit and linear in the excess; with a heavy weight.
+* :class:`FlightVolume` -- metres by which the collision sphere leaves the flight volume.  Not in
+  the planner's default cost: the volume's exterior is part of the world's distance field, so
+  the obstacle term already penalises leaving it (and the exact check rejects it).
 * :class:`ObstacleCost` -- ``w_obs integral 1[d(x(t)) < r_vehicle + margin] dt`` (Eq. 13), the
-  indicator of being inside an obstacle inflated by the vehicle radius (and an optional margin).
+  indicator of being inside an obstacle (or outside the flight volume) inflated by the vehicle
+  radius and an optional margin.
 * :class:`RiskCost` -- ``w_rho integral rho dt`` with ``rho = max(0, d_hat_H / d_obs - 1)``
   (Eq. 9, 14), ``d_obs(t) = d(x(t)) - r_vehicle`` the clearance of the vehicle's collision sphere
   to the nearest obstacle or flight-volume boundary, and ``d_hat_H (N,)`` from a
@@ -42,7 +48,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Hashable, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -53,18 +59,12 @@ __all__ = [
     "RiskEstimator",
     "ConstantRisk",
     "CostTerm",
-    "RunningCost",
-    "TerminalCost",
     "GoalCost",
     "ProgressCost",
-    "SpeedLimit",
-    "ThrustLimit",
-    "TiltLimit",
-    "BodyRateLimit",
+    "FlatnessConstraints",
     "FlightVolume",
     "ObstacleCost",
     "RiskCost",
-    "GRAVITY",
 ]
 
 
@@ -99,129 +99,121 @@ def _need_distance(batch: TrajectoryBatch, who: str) -> Tensor:
     return batch.distance
 
 
-class CostTerm(ABC):
-    """A weighted cost term. ``term(batch, goal) -> (N,)``; subclasses set ``name``.
+def _finite(x, name: str, positive: bool = False) -> float:
+    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and (x > 0 if positive else x >= 0)
+    if not ok:
+        raise ValueError(f"{name} must be finite and {'> 0' if positive else '>= 0'}, got {x!r}")
+    return float(x)
 
-    Running terms (:class:`RunningCost`) expose their unweighted ``integrand (N, K)`` so the
-    planner can integrate all of them with one product; terminal terms
-    (:class:`TerminalCost`) expose their unweighted ``value (N,)``.
+
+class CostTerm(ABC):
+    """A weighted cost term: ``weight * integrand (N, K) @ quadrature (K,)``.
+
+    Subclasses set ``name`` and implement :meth:`integrand`. Running costs integrate over the
+    horizon (``quadrature`` = the batch's trapezoid weights); terminal costs set
+    ``terminal = True`` and read the last sample only. Terms with equal :attr:`key` have equal
+    integrands, which the planner then computes once.
     """
 
     name = "term"
+    terminal = False
 
     def __init__(self, weight: float):
-        if not isinstance(weight, (int, float)) or not math.isfinite(weight) or weight < 0:
-            raise ValueError(f"{type(self).__name__}.weight must be finite and >= 0, got {weight!r}")
-        self.weight = float(weight)
-
-    @abstractmethod
-    def __call__(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
-        """Weighted cost ``(N,)`` of every trajectory in ``batch`` for goal ``(3,)``."""
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}(weight={self.weight:g})"
-
-
-class RunningCost(CostTerm):
-    """``weight * integral_0^{PT} integrand(t) dt`` (trapezoid rule on ``batch.weights``)."""
+        self.weight = _finite(weight, f"{type(self).__name__}.weight")
 
     @abstractmethod
     def integrand(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
         """Unweighted integrand ``(N, K)``."""
 
-    def __call__(self, batch, goal):
-        return (self.integrand(batch, goal) @ batch.weights) * self.weight
+    @property
+    def key(self) -> Hashable:
+        """Identifies the integrand: terms with equal keys compute the same ``integrand``."""
+        return id(self)
+
+    def quadrature(self, weights: Tensor) -> Tensor:
+        """Quadrature weights ``(K,)`` given the batch's trapezoid weights."""
+        if not self.terminal:
+            return weights
+        q = torch.zeros_like(weights)
+        q[-1] = 1.0
+        return q
+
+    def __call__(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
+        """Weighted cost ``(N,)`` of every trajectory in ``batch`` for goal ``(3,)``."""
+        return (self.integrand(batch, goal) @ self.quadrature(batch.weights)) * self.weight
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(weight={self.weight:g})"
 
 
-class TerminalCost(CostTerm):
-    """``weight * value(x(PT))``."""
-
-    @abstractmethod
-    def value(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
-        """Unweighted terminal value ``(N,)``."""
-
-    def __call__(self, batch, goal):
-        return self.value(batch, goal) * self.weight
-
-
-class GoalCost(TerminalCost):
-    """``w_g ||x(PT) - x_g||`` [m] (Eq. 11)."""
-
-    name = "goal"
-
-    def value(self, batch, goal):
-        return _norm3(batch.pos[..., -1, :] - goal)
-
-
-class ProgressCost(RunningCost):
-    """``w_p integral ||x(t) - x_g|| dt`` [m s] -- our addition, see the module docstring."""
-
-    name = "progress"
+class _GoalDistance(CostTerm):
+    key = "goal_distance"
 
     def integrand(self, batch, goal):
         return _norm3(batch.pos - goal)
 
 
-class _Limit(RunningCost):
-    """Penalty on a limited quantity: zero inside the limit, linear in the excess outside."""
+class GoalCost(_GoalDistance):
+    """``w_g ||x(PT) - x_g||`` [m] (Eq. 11)."""
 
-    def __init__(self, weight: float, limit: float):
+    name = "goal"
+    terminal = True
+
+
+class ProgressCost(_GoalDistance):
+    """``w_p integral ||x(t) - x_g|| dt`` [m s] -- our addition, see the module docstring."""
+
+    name = "progress"
+
+
+class FlatnessConstraints(CostTerm):
+    """``C_ct``: speed, thrust, tilt and body-rate limits from differential flatness.
+
+    The integrand is the sum of four excesses, each zero inside its limit:
+    ``max(0, ||v|| - v_max)`` [m/s] + ``max(0, ||f|| - thrust_max)`` [m/s^2] +
+    ``max(0, cos(tilt_max) ||f|| - f_z)`` [m/s^2] (the thrust direction outside the tilt cone;
+    correct for any sign of ``f_z``, no division or arccos) + ``max(0, ||j|| - omega_max ||f||)``
+    [m/s^3], with ``f = a + g e3``. All four are one linear map of ``batch.kinematics``.
+    """
+
+    name = "constraints"
+    parts = ("speed", "thrust", "tilt", "body_rate")
+
+    def __init__(self, weight: float, v_max: float, thrust_max: float, tilt_max: float, body_rate_max: float):
         super().__init__(weight)
-        if not isinstance(limit, (int, float)) or not math.isfinite(limit) or limit <= 0:
-            raise ValueError(f"{type(self).__name__}.limit must be positive and finite, got {limit!r}")
-        self.limit = float(limit)
+        self.v_max = _finite(v_max, "v_max", positive=True)
+        self.thrust_max = _finite(thrust_max, "thrust_max", positive=True)
+        self.tilt_max = _finite(tilt_max, "tilt_max", positive=True)
+        if self.tilt_max >= math.pi:
+            raise ValueError(f"tilt_max must be below pi rad, got {tilt_max!r}")
+        self.body_rate_max = _finite(body_rate_max, "body_rate_max", positive=True)
+        # rows: speed, thrust, tilt, body rate; columns: kinematics rows (speed, |f|, |j|, f_z)
+        cos = math.cos(self.tilt_max)
+        self._C = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, cos, 0, -1.0], [0, -self.body_rate_max, 1.0, 0]],
+                               dtype=torch.float64)
+        self._b = torch.tensor([[self.v_max], [self.thrust_max], [0.0], [0.0]], dtype=torch.float64)
+        self._cast: dict = {}
+
+    def _constants(self, like: Tensor):
+        k = (like.dtype, like.device)
+        if k not in self._cast:
+            self._cast[k] = (self._C.to(device=like.device, dtype=like.dtype), self._b.to(device=like.device, dtype=like.dtype))
+        return self._cast[k]
+
+    def violations(self, batch: TrajectoryBatch) -> Tensor:
+        """The four excesses ``(N, 4, K)`` in the order of :attr:`parts`."""
+        C, b = self._constants(batch.kinematics)
+        return torch.matmul(C, batch.kinematics).sub_(b).clamp_(min=0)
+
+    def integrand(self, batch, goal):
+        return self.violations(batch).sum(dim=-2)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(weight={self.weight:g}, limit={self.limit:g})"
+        return (f"FlatnessConstraints(weight={self.weight:g}, v_max={self.v_max:g}, thrust_max={self.thrust_max:g}, "
+                f"tilt_max={self.tilt_max:g}, body_rate_max={self.body_rate_max:g})")
 
 
-class SpeedLimit(_Limit):
-    """Excess speed ``max(0, ||v|| - v_max)`` [m/s]."""
-
-    name = "speed"
-
-    def integrand(self, batch, goal):
-        return (batch.speed - self.limit).clamp_(min=0)
-
-
-class ThrustLimit(_Limit):
-    """Excess mass-normalised thrust ``max(0, ||a + g e3|| - limit)`` [m/s^2]."""
-
-    name = "thrust"
-
-    def integrand(self, batch, goal):
-        return (batch.thrust_norm - self.limit).clamp_(min=0)
-
-
-class TiltLimit(_Limit):
-    """Tilt of the thrust direction beyond ``limit`` [rad] from vertical, measured as
-    ``max(0, cos(limit) ||f|| - f_z)`` [m/s^2] (``f = a + g e3``): zero inside the cone, growing
-    with the excess, and correct for any sign of ``f_z`` (no division, no arccos)."""
-
-    name = "tilt"
-
-    def __init__(self, weight: float, limit: float):
-        super().__init__(weight, limit)
-        if self.limit >= math.pi:
-            raise ValueError(f"TiltLimit.limit must be below pi rad, got {limit!r}")
-        self._cos = math.cos(self.limit)
-
-    def integrand(self, batch, goal):
-        return torch.sub(batch.thrust_norm * self._cos, batch.thrust[..., 2]).clamp_(min=0)
-
-
-class BodyRateLimit(_Limit):
-    """Body-rate limit ``omega_max`` [rad/s]. Differential flatness gives
-    ``|omega_xy| <= ||j|| / ||a + g e3||``; the penalty is ``max(0, ||j|| - omega_max ||f||)``
-    [m/s^3] (no division by a thrust that may vanish)."""
-
-    name = "body_rate"
-
-    def integrand(self, batch, goal):
-        return torch.add(batch.jerk_norm, batch.thrust_norm, alpha=-self.limit).clamp_(min=0)
-
-
-class FlightVolume(RunningCost):
+class FlightVolume(CostTerm):
     """Metres by which the vehicle's collision sphere leaves the flight volume (summed over axes)."""
 
     name = "bounds"
@@ -232,37 +224,28 @@ class FlightVolume(RunningCost):
         if radius < 0 or bool(((hi - lo) <= 2 * radius).any()):
             raise ValueError(f"FlightVolume radius must be >= 0 and fit inside the bounds, got {radius}")
         self._center, self._half = (lo + hi) / 2, (hi - lo) / 2 - radius
-        self._cast: dict = {}
-
-    def _constants(self, like: Tensor) -> tuple[Tensor, Tensor]:
-        key = (like.dtype, like.device)
-        if key not in self._cast:
-            self._cast[key] = (self._center.to(device=like.device, dtype=like.dtype),
-                               self._half.to(device=like.device, dtype=like.dtype))
-        return self._cast[key]
 
     def integrand(self, batch, goal):
-        c, h = self._constants(batch.pos)
+        c = self._center.to(device=batch.pos.device, dtype=batch.pos.dtype)
+        h = self._half.to(device=batch.pos.device, dtype=batch.pos.dtype)
         return (batch.pos - c).abs_().sub_(h).clamp_(min=0).sum(dim=-1)
 
 
-class ObstacleCost(RunningCost):
+class ObstacleCost(CostTerm):
     """Indicator of being inside an obstacle inflated by ``radius + margin`` (Eq. 13) [s]."""
 
     name = "obstacle"
 
     def __init__(self, weight: float, radius: float, margin: float = 0.0):
         super().__init__(weight)
-        if radius < 0 or margin < 0:
-            raise ValueError(f"ObstacleCost radius and margin must be >= 0, got {radius}, {margin}")
-        self.threshold = float(radius + margin)
+        self.threshold = _finite(radius, "ObstacleCost.radius") + _finite(margin, "ObstacleCost.margin")
 
     def integrand(self, batch, goal):
         d = _need_distance(batch, "ObstacleCost")
         return (d < self.threshold).to(d.dtype)
 
 
-class RiskCost(RunningCost):
+class RiskCost(CostTerm):
     """``w_rho integral max(0, d_hat_H / d_obs - 1) dt`` (Eq. 9, 14)."""
 
     name = "risk"
@@ -271,11 +254,9 @@ class RiskCost(RunningCost):
         super().__init__(weight)
         if not callable(estimator):
             raise TypeError(f"RiskCost.estimator must be a RiskEstimator (callable on a TrajectoryBatch), got {estimator!r}")
-        if not min_clearance > 0:
-            raise ValueError(f"RiskCost.min_clearance must be > 0, got {min_clearance}")
         self.estimator = estimator
-        self.radius = float(radius)
-        self.min_clearance = float(min_clearance)
+        self.radius = _finite(radius, "RiskCost.radius")
+        self.min_clearance = _finite(min_clearance, "RiskCost.min_clearance", positive=True)
 
     def rho(self, batch: TrajectoryBatch) -> Tensor:
         """The risk measure ``rho (N, K)``."""

@@ -29,22 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .costs import (
-    RunningCost,
-    TerminalCost,
-    BodyRateLimit,
-    ConstantRisk,
-    CostTerm,
-    FlightVolume,
-    GoalCost,
-    ObstacleCost,
-    ProgressCost,
-    RiskCost,
-    RiskEstimator,
-    SpeedLimit,
-    ThrustLimit,
-    TiltLimit,
-)
+from .costs import CostTerm, FlatnessConstraints, GoalCost, ObstacleCost, ProgressCost, RiskCost, RiskEstimator
 from .trajectory import (GRAVITY, TrajectoryBatch, boundary_map, evaluate, min_jerk_coefficients, sample_basis,
                          trapezoid_weights)
 from .world import World
@@ -249,27 +234,27 @@ class MPPIPlanner:
         terms: list[CostTerm] = [
             GoalCost(c.w_goal),
             ProgressCost(c.w_progress),
-            SpeedLimit(c.w_constraint, c.v_max),
-            ThrustLimit(c.w_constraint, c.thrust_max),
-            TiltLimit(c.w_constraint, c.tilt_max),
-            BodyRateLimit(c.w_constraint, c.body_rate_max),
-            FlightVolume(c.w_constraint, world.bounds, r),
+            FlatnessConstraints(c.w_constraint, c.v_max, c.thrust_max, c.tilt_max, c.body_rate_max),
             ObstacleCost(c.w_obstacle, r, c.obstacle_margin),
         ]
         if risk is not None and c.w_risk > 0:
             terms.append(RiskCost(c.w_risk, risk, r))
-        terms.extend(extra_terms)
+        for i, t in enumerate(extra_terms):
+            if not isinstance(t, CostTerm):
+                raise TypeError(f"extra_terms[{i}] must be a torch_mppi.costs.CostTerm, got {type(t).__name__}")
+            terms.append(t)
         # zero-weight terms are dropped at construction: no work for them in the loop
         self.terms: tuple[CostTerm, ...] = tuple(t for t in terms if t.weight > 0)
-        self._running = tuple(t for t in self.terms if isinstance(t, RunningCost))
-        self._terminal = tuple(t for t in self.terms if isinstance(t, TerminalCost))
-        self._other = tuple(t for t in self.terms if not isinstance(t, (RunningCost, TerminalCost)))
-        # all running integrals in one product: S_run = stack(integrands) (N, K*n) @ W (K*n,)
-        w_run = torch.tensor([t.weight for t in self._running], dtype=dtype)
-        self._W_run = (w_run[:, None] * self._wq[None, :]).reshape(-1)  # (n*K,)
-        self._w_terminal = torch.tensor([t.weight for t in self._terminal], dtype=dtype)
-        if not self._running:
-            raise ValueError("the planner needs at least one running cost term with a positive weight")
+        if not self.terms:
+            raise ValueError("the planner needs at least one cost term with a positive weight")
+        # terms sharing an integrand (equal key) are computed once; all integrals then come out
+        # of one product: S = stack(integrands) (N, n*K) @ W (n*K,)
+        groups: dict = {}
+        for t in self.terms:
+            w = t.weight * t.quadrature(self._wq)
+            groups[t.key] = (groups[t.key][0], groups[t.key][1] + w) if t.key in groups else (t, w)
+        self._integrands = tuple(t.integrand for t, _ in groups.values())
+        self._W = torch.stack([w for _, w in groups.values()]).reshape(-1).contiguous()
 
     # ------------------------------------------------------------------ helpers
     def trajectories(self, waypoints: Tensor, start: Tensor) -> TrajectoryBatch:
@@ -283,27 +268,22 @@ class MPPIPlanner:
 
     def _batch(self, X0: Tensor, waypoints: Tensor) -> TrajectoryBatch:
         X = torch.baddbmm(X0, waypoints.transpose(1, 2), self._A_wp_T.expand(waypoints.shape[0], -1, -1))
-        b = TrajectoryBatch.from_stacked(X, self._t, self._wq, self._gravity)
-        b.__dict__["distance"] = self._esdf(b.pos)
-        return b
+        K = self.config.K
+        return TrajectoryBatch.from_stacked(X, self._t, self._wq, self._gravity,
+                                            distance=self._esdf.component_major(X[:, :, :K]))
 
-    def total_cost(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
-        """Total cost ``S (N,)`` of a batch: the MPPI hot path (one product for all running
-        terms, one for the terminal terms)."""
-        I = torch.stack([t.integrand(batch, goal) for t in self._running], dim=1)  # (N, n, K)
-        S = I.reshape(I.shape[0], -1) @ self._W_run
-        if self._terminal:
-            S = S + torch.stack([t.value(batch, goal) for t in self._terminal], dim=-1) @ self._w_terminal
-        for t in self._other:
-            S = S + t(batch, goal)
-        return S
+    def total_cost(self, batch: TrajectoryBatch, goal: Tensor, out: Tensor | None = None) -> Tensor:
+        """Total cost ``S (N,)`` of a batch: the MPPI hot path (each distinct integrand once,
+        then one matrix-vector product for all the integrals)."""
+        I = torch.stack([f(batch, goal) for f in self._integrands], dim=1)  # (N, n, K)
+        return torch.mv(I.view(I.shape[0], -1), self._W, out=out)
 
     def cost_breakdown(self, batch: TrajectoryBatch, goal: Tensor) -> dict[str, Tensor]:
         """Per-term costs ``name -> (N,)`` of a batch (terms with equal names are summed)."""
         out: dict[str, Tensor] = {}
         for term in self.terms:
-            c = term(batch, goal)
-            out[term.name] = out[term.name] + c if term.name in out else c
+            cost = term(batch, goal)
+            out[term.name] = out[term.name] + cost if term.name in out else cost
         return out
 
     def _validate(self, p0, v0, a0, goal, warm_start):
@@ -351,26 +331,23 @@ class MPPIPlanner:
             generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         start = torch.stack([p0, v0, a0])  # (3, 3)
         X0 = self._start_term(start)  # (1, 3, 4K)
-        sigma, lam, total_cost, make_batch = self._sigma, c.temperature, self.total_cost, self._batch
-        eps = torch.empty(c.N, c.P, 3, dtype=self.dtype)
-        hist = torch.empty(c.n_iter, dtype=self.dtype)
-        best_S = torch.empty(c.n_iter, dtype=self.dtype)
-        best_R = torch.empty(c.n_iter, c.P, 3, dtype=self.dtype)
-        w = torch.full((c.N,), 1.0 / c.N, dtype=self.dtype)
+        # all the noise of this call at once; sample 0 of every iteration is the current mean
+        eps = torch.randn(c.n_iter, c.N, c.P, 3, generator=generator, dtype=self.dtype).mul_(self._sigma)
+        eps[:, 0] = 0.0
+        samples = torch.empty_like(eps)  # every sample evaluated, kept for the fallback
+        S = torch.empty(c.n_iter, c.N, dtype=self.dtype)
+        inv_lam = -1.0 / c.temperature
+        total_cost, make_batch, NP3 = self.total_cost, self._batch, c.P * 3
+        w = S[0]
         for k in range(c.n_iter):
-            torch.randn(c.N, c.P, 3, generator=generator, out=eps)
-            eps.mul_(sigma)
-            eps[0] = 0.0  # sample 0 is the current mean
-            samples = R + eps
-            S = total_cost(make_batch(X0, samples), goal)  # all N trajectories in one product
-            hist[k] = S[0]
-            s_min, i_min = S.min(dim=0)
-            best_S[k] = s_min
-            best_R[k] = samples[i_min]
-            w = torch.softmax(S * (-1.0 / lam), dim=0)
-            R = R + torch.tensordot(w, eps, dims=1)
+            torch.add(R, eps[k], out=samples[k])
+            total_cost(make_batch(X0, samples[k]), goal, out=S[k])  # all N trajectories at once
+            w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
+            R = R + (w @ eps[k].view(c.N, NP3)).view(c.P, 3)
+        hist = S[:, 0].clone()  # cost of the mean R_k at every iteration
         ess = float(1.0 / (w * w).sum())
-        candidates = [("mean", R), ("best_sample", best_R[int(best_S.argmin())])]
+        best = int(S.argmin())
+        candidates = [("mean", R), ("best_sample", samples.view(-1, c.P, 3)[best])]
         return self._finish(candidates, start, goal, hist, ess, t_start)
 
     def _finish(self, candidates, start, goal, hist, ess, t_start) -> PlanResult:
@@ -422,8 +399,8 @@ class MPPIPlanner:
             return clearance, True
         idx = torch.nonzero(suspect).flatten().numpy()
         p = pos.numpy()
-        hits = [bool(self.world.collides(p[i:i + 2], c.vehicle_radius, swept=True)[0]) for i in idx]
-        return clearance, not any(hits)
+        hits = self.world.collides_segments(p[idx], p[idx + 1], c.vehicle_radius)
+        return clearance, not bool(hits.any())
 
     def __repr__(self) -> str:
         return f"MPPIPlanner({self.world!r}, terms={[t.name for t in self.terms]})"

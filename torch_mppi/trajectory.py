@@ -246,9 +246,9 @@ class TrajectoryBatch:
         distance: optional ``(N, K)`` signed distance of ``pos`` to the world (obstacles and
             flight-volume boundary, negative inside), filled by the planner from its ESDF.
 
-    Derived quantities shared by several cost terms are computed once, on first use:
-    ``speed``, ``thrust`` (mass-normalised thrust vector ``a + g e3``), ``thrust_norm``,
-    ``jerk_norm`` (all ``(N, K)`` except ``thrust``).
+    Derived quantities shared by cost terms and risk estimators are computed once, on first use:
+    ``thrust`` (mass-normalised thrust vector ``a + g e3``, ``(N, K, 3)``), ``kinematics``
+    ``(N, 4, K)`` and its rows ``speed``, ``thrust_norm``, ``jerk_norm`` ``(N, K)``.
     """
 
     pos: Tensor
@@ -292,34 +292,45 @@ class TrajectoryBatch:
         ``+g`` in the z row of the acc block. The (N, K, 3) attributes are views of ``X``, and
         every derived norm comes out of one reduction over the component axis.
         """
-        K = t.shape[0]
-        F = X + gravity  # the acc block becomes the thrust vector a + g e3
-        norms = (F * F).sum(dim=1).sqrt_()  # (N, 4K): |p|, |v|, |a + g e3|, |j|
-        Xt, Ft = X.transpose(1, 2), F.transpose(1, 2)  # (N, 4K, 3) views
+        N, K = X.shape[0], t.shape[0]
+        F = X[:, :, K:] + gravity[:, K:]  # vel, thrust (= a + g e3), jerk blocks
+        norms = (F * F).sum(dim=1).sqrt_().view(N, 3, K)  # |v|, |a + g e3|, |j|
+        kin = torch.cat([norms, F[:, 2:3, K:2 * K]], dim=1)  # (N, 4, K)
+        Xt, Ft = X.transpose(1, 2), F.transpose(1, 2)  # (N, 4K, 3) / (N, 3K, 3) views
         b = object.__new__(cls)
         b.__dict__.update(
             pos=Xt[:, :K], vel=Xt[:, K:2 * K], acc=Xt[:, 2 * K:3 * K], jerk=Xt[:, 3 * K:], t=t,
-            weights=weights, distance=distance, speed=norms[:, K:2 * K], thrust=Ft[:, 2 * K:3 * K],
-            thrust_norm=norms[:, 2 * K:3 * K], jerk_norm=norms[:, 3 * K:])
+            weights=weights, distance=distance, kinematics=kin, thrust=Ft[:, K:2 * K])
         return b
 
     @functools.cached_property
-    def speed(self) -> Tensor:
-        return _norm3(self.vel)
-
-    @functools.cached_property
     def thrust(self) -> Tensor:
+        """Mass-normalised thrust vector ``a + g e3`` (..., K, 3)."""
         f = self.acc.clone()
         f[..., 2] += GRAVITY
         return f
 
     @functools.cached_property
-    def thrust_norm(self) -> Tensor:
-        return _norm3(self.thrust)
+    def kinematics(self) -> Tensor:
+        """``(..., 4, K)``: rows speed ``||v||``, thrust ``||a + g e3||``, jerk ``||j||`` and the
+        vertical thrust component ``a_z + g``: what the flatness constraints read."""
+        f = self.thrust
+        return torch.stack([_norm3(self.vel), _norm3(f), _norm3(self.jerk), f[..., 2]], dim=-2)
 
-    @functools.cached_property
+    @property
+    def speed(self) -> Tensor:
+        """``||v||`` (..., K)."""
+        return self.kinematics[..., 0, :]
+
+    @property
+    def thrust_norm(self) -> Tensor:
+        """``||a + g e3||`` (..., K)."""
+        return self.kinematics[..., 1, :]
+
+    @property
     def jerk_norm(self) -> Tensor:
-        return _norm3(self.jerk)
+        """``||j||`` (..., K)."""
+        return self.kinematics[..., 2, :]
 
     @property
     def horizon(self) -> float:

@@ -206,6 +206,18 @@ class ESDF:
         z0, z1 = self.z_range
         return torch.minimum(self.layer2d(p[:, :2]), torch.minimum(z - z0, z1 - z))
 
+    def component_major(self, pos: Tensor) -> Tensor:
+        """Fast path for the planner: ``pos (N, 3, K)`` (x, y, z rows) -> distance ``(N, K)``."""
+        N, _, K = pos.shape
+        g = torch.addcmul(self.layer2d._offset[:, None], pos[:, :2], self.layer2d._scale[:, None])
+        d = F.grid_sample(self.layer2d.grid, g.transpose(1, 2).reshape(1, N, K, 2), mode="bilinear",
+                          padding_mode="border", align_corners=True).view(N, K)
+        z0, z1 = self.z_range
+        d = torch.minimum(d, torch.sub(pos[:, 2], (z0 + z1) / 2).abs_().neg_().add_((z1 - z0) / 2))
+        if self.layer3d is not None:  # one Python test per call, no tensor work
+            d = torch.minimum(d, self.layer3d(pos.transpose(1, 2)))
+        return d
+
     def __call__(self, points: Tensor) -> Tensor:
         """Signed distance at ``points (..., 3)`` -> ``(...)``, in the grids' dtype."""
         p = points.reshape(-1, 3)
@@ -391,36 +403,51 @@ class World:
             Boolean array, True where the sphere (or capsule) touches an obstacle or leaves the
             flight volume.
         """
-        import fcl
-
         p = self._points_np(points)
         if radius < 0:
             raise ValueError(f"radius must be >= 0, got {radius}")
-        r = max(float(radius), 1e-9)
-        objs, manager = self._fcl_objects()
         if swept:
             if len(p) < 2:
                 raise ValueError("swept collision needs a polyline of at least 2 points")
-            out = self._outside_bounds(p[:-1], radius) | self._outside_bounds(p[1:], radius)
-            queries = []
-            for a, b in zip(p[:-1], p[1:]):
-                d = b - a
-                length = float(np.linalg.norm(d))
-                if length < 1e-12:
-                    queries.append(fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(a)))
-                    continue
-                queries.append(fcl.CollisionObject(fcl.Capsule(r, length),
-                                                   fcl.Transform(_rot_z_to(d / length), (a + b) / 2)))
-        else:
-            out = self._outside_bounds(p, radius)
-            queries = [fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(c)) for c in p]
+            return self.collides_segments(p[:-1], p[1:], radius)
+        import fcl
+
+        r = max(float(radius), 1e-9)
+        out = self._outside_bounds(p, radius)
+        return self._fcl_hits([fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(c)) for c in p], out)
+
+    def collides_segments(self, starts, ends, radius: float = 0.0) -> np.ndarray:
+        """Exact check of the capsules swept by a sphere of ``radius`` from ``starts (M, 3)`` to
+        ``ends (M, 3)``: True where one touches an obstacle or leaves the flight volume."""
+        import fcl
+
+        a, b = self._points_np(starts, "starts"), self._points_np(ends, "ends")
+        if a.shape != b.shape:
+            raise ValueError(f"starts and ends must have the same shape, got {a.shape} and {b.shape}")
+        if radius < 0:
+            raise ValueError(f"radius must be >= 0, got {radius}")
+        r = max(float(radius), 1e-9)
+        out = self._outside_bounds(a, radius) | self._outside_bounds(b, radius)
+        queries = []
+        for p, q in zip(a, b):
+            d = q - p
+            length = float(np.linalg.norm(d))
+            if length < 1e-12:
+                queries.append(fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(p)))
+            else:
+                queries.append(fcl.CollisionObject(fcl.Capsule(r, length), fcl.Transform(_rot_z_to(d / length), (p + q) / 2)))
+        return self._fcl_hits(queries, out)
+
+    def _fcl_hits(self, queries, out: np.ndarray) -> np.ndarray:
+        import fcl
+
+        objs, manager = self._fcl_objects()
         if objs:
             for i, q in enumerate(queries):
-                if out[i]:
-                    continue
-                data = fcl.CollisionData()
-                manager.collide(q, data, fcl.defaultCollisionCallback)
-                out[i] = data.result.is_collision
+                if not out[i]:
+                    data = fcl.CollisionData()
+                    manager.collide(q, data, fcl.defaultCollisionCallback)
+                    out[i] = data.result.is_collision
         return out
 
     def distance(self, points, radius: float = 0.0) -> np.ndarray:
