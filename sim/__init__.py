@@ -1,0 +1,15 @@
+"""MuJoCo quadrotor simulator: vehicles, Lee SE(3) controller, odometry noise, batched flight.
+
+Modules: :mod:`sim.vehicle` (parameters, MJCF), :mod:`sim.controller` (Lee controller, mixing),
+:mod:`sim.sensors` (odometry noise), :mod:`sim.fly` (``QuadrotorBatch``, ``fly``,
+``symmetric_hausdorff``). Parameters live in ``sim/params/*.toml``.
+"""
+from .vehicle import VehicleParams, load_vehicle
+from .controller import LeeGains, load_gains
+from .sensors import OdometryNoise
+from .fly import (CollisionEvent, FlightResult, QuadrotorBatch, Recording, ReferenceState, VehicleState,
+                  fly, symmetric_hausdorff)
+
+__all__ = ["VehicleParams", "load_vehicle", "LeeGains", "load_gains", "OdometryNoise", "QuadrotorBatch",
+           "VehicleState", "ReferenceState", "CollisionEvent", "Recording", "FlightResult", "fly",
+           "symmetric_hausdorff"]

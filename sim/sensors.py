@@ -1,0 +1,187 @@
+"""RotorS-like odometry noise: what the controller sees instead of the true state.
+
+Every ``divisor``-th control step (``divisor = control_rate / rate``) a measurement of the true
+state is taken (translational and rotational odometry are two streams with their own rate and
+delay, see :class:`OdometryNoise`), corrupted by zero-mean Gaussian noise -- position and velocity (world frame),
+attitude as a small-angle rotation ``q_meas = q (x) exp(delta/2)`` with ``delta`` a body-frame
+rotation vector, body rates (body frame) -- and published ``delay`` seconds later (rounded to
+control steps). Between publications the controller holds the last published measurement.
+All noise comes from one seeded ``numpy.random.Generator`` per vehicle batch.
+Quaternions are (w, x, y, z).
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from collections import deque
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from .controller import quat_to_rotmat
+from .vehicle import PARAMS_DIR
+
+__all__ = ["OdometryNoise", "Odometry", "quat_multiply"]
+
+
+@dataclass(frozen=True)
+class OdometryNoise:
+    """Odometry noise model; the defaults equal the ``[default]`` table of ``sim/params/noise.toml``.
+
+    Two measurement streams, each with its own divisor and delay: translational odometry
+    (position, velocity; e.g. motion capture at 100 Hz with 10 ms latency) and rotational
+    odometry (attitude, body rate; on a Crazyflie the onboard IMU-based estimator, available at
+    the control rate). :meth:`rotors` puts both on one stream as RotorS' odometry plugin does.
+
+    Attributes:
+        position [m], velocity [m/s], attitude [rad], body_rate [rad/s]: per-axis standard
+            deviations of the Gaussian noise.
+        rate: translational odometry rate [Hz]; must divide the control rate.
+        delay: translational measurement latency [s] (rounded to whole control steps).
+        attitude_rate: rotational odometry rate [Hz]; ``None``: every control step.
+        attitude_delay: rotational measurement latency [s].
+    """
+
+    position: float = 0.005
+    velocity: float = 0.02
+    attitude: float = 0.005
+    body_rate: float = 0.02
+    rate: float = 100.0
+    delay: float = 0.01
+    attitude_rate: float | None = None
+    attitude_delay: float = 0.0
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "attitude_rate" and v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"OdometryNoise.{f.name} must be a finite number >= 0, got {v!r}")
+        for name in ("rate", "attitude_rate"):
+            if getattr(self, name) is not None and getattr(self, name) <= 0:
+                raise ValueError(f"OdometryNoise.{name} must be positive, got {getattr(self, name)!r}")
+
+    @classmethod
+    def none(cls) -> "OdometryNoise":
+        """Perfect odometry: no noise, no delay, at every control step."""
+        return cls(0.0, 0.0, 0.0, 0.0, rate=1e12, delay=0.0, attitude_rate=None, attitude_delay=0.0)
+
+    @classmethod
+    def rotors(cls, position=0.005, velocity=0.02, attitude=0.005, body_rate=0.02, rate=100.0,
+               delay=0.0) -> "OdometryNoise":
+        """RotorS' structure: the whole odometry at one rate with one delay. Note that with the
+        default gains the attitude loop tolerates only ~5 ms of total odometry latency."""
+        return cls(position, velocity, attitude, body_rate, rate, delay, attitude_rate=rate, attitude_delay=delay)
+
+    @classmethod
+    def from_toml(cls, table: str = "default", path: Path | str | None = None) -> "OdometryNoise":
+        """Load a table of ``sim/params/noise.toml`` (or another file); ValueError names file/key."""
+        path = Path(path) if path is not None else PARAMS_DIR / "noise.toml"
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+        if table not in data:
+            raise ValueError(f"{path}: no table [{table}] (found {sorted(data)})")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data[table]) - known)
+        if unknown:
+            raise ValueError(f"{path}: unknown key(s) {unknown} in [{table}] (known: {sorted(known)})")
+        return cls(**data[table])
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (..., 4) quaternions in (w, x, y, z)."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+class _Stream:
+    """One measurement stream: every ``divisor``-th step, published ``delay_steps`` later."""
+
+    def __init__(self, rate: float | None, delay: float, control_rate: float, name: str):
+        ratio = 1.0 if rate is None or rate >= control_rate * (1 + 1e-9) and delay == 0 else control_rate / rate
+        self.divisor = int(round(ratio))
+        if self.divisor < 1 or abs(ratio - self.divisor) > 1e-6:
+            raise ValueError(f"noise.{name} must divide the control rate {control_rate:g} Hz, got {rate!r}")
+        self.delay_steps = int(round(delay * control_rate))
+        self.queue: deque = deque()
+
+    def push_pop(self, step: int, measure):
+        """Measure if due (``measure()`` -> value); return the newest due value or None."""
+        if step % self.divisor == 0:
+            if self.delay_steps == 0:
+                self.queue.clear()
+                return measure()
+            self.queue.append((step + self.delay_steps, measure()))
+        out = None
+        while self.queue and self.queue[0][0] <= step:
+            out = self.queue.popleft()[1]
+        return out
+
+
+class Odometry:
+    """Noisy, decimated, delayed odometry for B vehicles.
+
+    Args:
+        noise: the noise model (``None``: perfect odometry). B: number of vehicles.
+        control_rate: [Hz]. rng: seeded ``numpy.random.Generator``.
+
+    After :meth:`reset` / :meth:`update` the attributes ``pos, vel (B, 3)``, ``quat (B, 4)``,
+    ``R (B, 3, 3)`` (rotation of ``quat``) and ``omega (B, 3)`` hold the measurement the
+    controller sees.
+    """
+
+    def __init__(self, noise: OdometryNoise | None, B: int, control_rate: float, rng: np.random.Generator):
+        self.noise = noise if noise is not None else OdometryNoise.none()
+        if not isinstance(self.noise, OdometryNoise):
+            raise ValueError(f"noise must be an OdometryNoise or None, got {type(noise).__name__}")
+        n = self.noise
+        self.translation = _Stream(n.rate, n.delay, control_rate, "rate")
+        self.rotation = _Stream(n.attitude_rate, n.attitude_delay, control_rate, "attitude_rate")
+        self.perfect = (n.position == n.velocity == n.attitude == n.body_rate == 0.0
+                        and self.translation.divisor == self.rotation.divisor == 1
+                        and self.translation.delay_steps == self.rotation.delay_steps == 0)
+        self.B, self.rng = B, rng
+        self._sig_t = np.repeat([n.position, n.velocity], 3)
+        self._sig_r = np.repeat([n.attitude, n.body_rate], 3)
+
+    def _measure_translation(self, pos, vel):
+        e = self.rng.standard_normal((self.B, 6)) * self._sig_t
+        return pos + e[:, :3], vel + e[:, 3:]
+
+    def _measure_rotation(self, quat, omega):
+        e = self.rng.standard_normal((self.B, 6)) * self._sig_r
+        dq = np.empty((self.B, 4))
+        dq[:, 0] = 1.0
+        dq[:, 1:] = 0.5 * e[:, :3]
+        q = quat_multiply(quat, dq)
+        q /= np.sqrt((q * q).sum(1))[:, None]
+        return q, quat_to_rotmat(q), omega + e[:, 3:]
+
+    def reset(self, pos, vel, quat, omega) -> None:
+        """Forget pending measurements; publish one (noisy) measurement of the given state now."""
+        self.translation.queue.clear()
+        self.rotation.queue.clear()
+        if self.perfect:
+            self.pos, self.vel, self.quat, self.R, self.omega = pos, vel, quat, quat_to_rotmat(quat), omega
+        else:
+            self.pos, self.vel = self._measure_translation(pos, vel)
+            self.quat, self.R, self.omega = self._measure_rotation(quat, omega)
+
+    def update(self, step: int, pos, vel, quat, R, omega) -> None:
+        """Control step ``step`` with the true state ``pos, vel (B, 3)``, ``quat (B, 4)``,
+        ``R (B, 3, 3)``, ``omega (B, 3)``: measure if due, publish what is due."""
+        if self.perfect:
+            self.pos, self.vel, self.quat, self.R, self.omega = pos, vel, quat, R, omega
+            return
+        t = self.translation.push_pop(step, lambda: self._measure_translation(pos, vel))
+        if t is not None:
+            self.pos, self.vel = t
+        r = self.rotation.push_pop(step, lambda: self._measure_rotation(quat, omega))
+        if r is not None:
+            self.quat, self.R, self.omega = r

@@ -1,0 +1,181 @@
+"""Batched flight: accuracy, reproducibility, batching, divergence, collisions, Hausdorff."""
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.distance import directed_hausdorff
+
+from sim.fly import QuadrotorBatch, VehicleState, fly, random_min_jerk, symmetric_hausdorff
+from sim.sensors import OdometryNoise
+from sim.vehicle import load_vehicle
+from torch_mppi.trajectory import min_jerk_coefficients
+from torch_mppi.world import Box, World
+
+START = [0.0, 0.0, 1.0]
+
+
+def _hold(B, target):
+    c = np.zeros((B, 1, 6, 3))
+    c[:, 0, 0] = target
+    return c
+
+
+def _line(start, end, T):
+    s = torch.tensor([start], dtype=torch.float64)
+    z = torch.zeros(1, 3, dtype=torch.float64)
+    return min_jerk_coefficients(s, z, z, torch.tensor([[end]], dtype=torch.float64), T).numpy()
+
+
+def test_hover_without_noise_holds_within_1cm():
+    sim = QuadrotorBatch(3)
+    sim.reset([START, [1, 1, 0.5], [-1, 2, 2]], yaw=[0.0, 1.0, -2.0])
+    rec = sim.advance(3.0)
+    target = np.array([START, [1, 1, 0.5], [-1, 2, 2]])[:, None]
+    assert np.linalg.norm(rec.pos - target, axis=-1).max() < 0.01
+    assert rec.t[0] == pytest.approx(0.01) and rec.t[-1] == pytest.approx(3.0) and len(rec.t) == 300
+
+
+def test_hover_from_a_perturbed_state_recovers():
+    sim = QuadrotorBatch(1)
+    sim.reset([START])
+    st = sim.state
+    sim.set_state(type(st)(st.pos + [0.05, 0, 0], st.vel + [0, 0.3, 0], st.quat, st.omega + [1.0, 0, 0]))
+    sim.set_reference(_hold(1, START), 1.0)
+    rec = sim.advance(4.0)
+    assert np.linalg.norm(rec.pos[0, -1] - START) < 0.005
+
+
+def test_step_response():
+    """A 0.5 m step in x: settles within 2 cm in 3 s, overshoot below 20 %, stays level in y/z."""
+    sim = QuadrotorBatch(1)
+    sim.reset([START])
+    target = np.array(START) + [0.5, 0, 0]
+    sim.set_reference(_hold(1, target), 1.0)
+    rec = sim.advance(4.0)
+    x = rec.pos[0, :, 0]
+    assert x.max() - 0.5 < 0.1
+    assert np.abs(rec.pos[0, rec.t >= 3.0] - target).max() < 0.02
+    assert np.abs(rec.pos[0, :, 1]).max() < 1e-6 and np.abs(rec.pos[0, :, 2] - 1).max() < 0.02
+
+
+def test_tracking_without_noise_below_3cm_at_half_a_meter_per_second():
+    c = random_min_jerk(8, 0.5, seed=11, start=START)
+    res = fly(c, 2.5)
+    err = np.linalg.norm(res.flown_pos - res.commanded_pos, axis=-1)
+    assert err.max() < 0.03
+    assert err.max() > 1e-3  # drag is not modelled by the controller: some error must remain
+    assert res.t[-1] == pytest.approx(5.0) and res.flown_pos.shape == (8, 501, 3)
+    assert not res.diverged.any() and not res.collided.any()
+
+
+def test_noise_reproducible_under_seed():
+    c = random_min_jerk(4, 1.0, seed=2, start=START)
+    kw = dict(noise=OdometryNoise(), record_rate=50.0)
+    a, b, d = fly(c, 1.0, seed=5, **kw), fly(c, 1.0, seed=5, **kw), fly(c, 1.0, seed=6, **kw)
+    assert np.array_equal(a.flown_pos, b.flown_pos)
+    assert not np.allclose(a.flown_pos, d.flown_pos, atol=1e-4)
+
+
+def test_batched_flight_equals_one_by_one():
+    c = random_min_jerk(3, 1.5, seed=4, start=START)
+    batch = fly(c, 1.0)
+    for i in range(3):
+        single = fly(c[i:i + 1], 1.0)
+        assert np.abs(single.flown_pos[0] - batch.flown_pos[i]).max() < 1e-9
+        assert np.abs(single.flown_vel[0] - batch.flown_vel[i]).max() < 1e-9
+
+
+def test_reference_restarts_and_holds_end_point():
+    sim = QuadrotorBatch(1)
+    sim.reset([START])
+    sim.advance(0.5)
+    c = _line(START, [1.0, 0, 1.0], 1.0)
+    sim.set_reference(c, 1.0)
+    assert sim.reference.pos == pytest.approx(np.array([START]))
+    sim.advance(1.5)
+    ref = sim.reference
+    assert ref.pos == pytest.approx(np.array([[1.0, 0, 1.0]])) and np.abs(ref.vel).max() == 0.0
+    assert sim.time == pytest.approx(2.0)
+
+
+def test_speed_dependence_of_the_tracking_error():
+    """The paper's phenomenon with default noise: p95 Hausdorff at 2 m/s >= 2.5x that at 0.5 m/s
+    (B = 48 here to stay fast; benchmarks/sim.py --phenomenon measures it with B = 256)."""
+    p95 = {}
+    for v in (0.5, 2.0):
+        res = fly(random_min_jerk(48, v, seed=0, start=START), 2.5, noise=OdometryNoise(), seed=0,
+                  record_rate=50.0)
+        assert not res.diverged.any()
+        p95[v] = np.percentile(res.hausdorff(), 95)
+    assert p95[2.0] >= 2.5 * p95[0.5]
+    assert 0.003 < p95[0.5] < 0.03
+
+
+def test_divergence_is_flagged_and_outputs_stay_finite():
+    """Vehicle 0 starts tumbling at 60 rad/s (more than its torque can stop within 80 deg of
+    tilt); vehicle 1 hovers on, unaffected."""
+    c = _hold(2, START)
+    q = np.tile([1.0, 0, 0, 0], (2, 1))
+    start = VehicleState(np.array([START, START]), np.zeros((2, 3)), q, np.array([[60.0, 0, 0], [0, 0, 0]]))
+    res = fly(c, 1.0, initial_state=start)
+    assert res.diverged.tolist() == [True, False]
+    assert np.isfinite(res.flown_pos).all() and np.isfinite(res.flown_vel).all()
+    assert len(res.messages) == 1 and "vehicle 0" in res.messages[0] and "tilt" in res.messages[0]
+    assert np.linalg.norm(res.flown_pos[1] - START, axis=-1).max() < 1e-6
+    assert np.ptp(res.flown_pos[0, -20:], axis=0).max() == 0.0  # stopped: holds its last state
+
+
+def _wall_world():
+    return World([Box((1.0, 0.0, 1.0), (0.1, 1.0, 1.0), name="wall")], bounds=((-1, -1, 0), (3, 1, 2)))
+
+
+def test_ghost_obstacle_counts_one_event_and_passes_through():
+    c = _line(START, [2.0, 0, 1.0], 3.0)
+    res = fly(c, 3.0, world=_wall_world(), hold_time=0.5)
+    assert res.collided.tolist() == [True]
+    assert len(res.events) == 1
+    ev = res.events[0]
+    assert ev.obstacle == "wall" and ev.vehicle == 0
+    assert ev.position[0] == pytest.approx(1.0 - 0.05 - load_vehicle().collision_radius, abs=0.005)
+    assert res.flown_pos[0, -1, 0] == pytest.approx(2.0, abs=0.01)
+
+
+def test_physical_obstacle_stops_the_vehicle():
+    c = _line(START, [2.0, 0, 1.0], 3.0)
+    res = fly(c, 3.0, world=_wall_world(), physical=True, hold_time=0.5)
+    assert res.collided.tolist() == [True] and res.events[0].obstacle == "wall"
+    face = 1.0 - 0.05 - load_vehicle().collision_radius
+    assert res.flown_pos[0, :, 0].max() < face + 0.01
+    assert np.isfinite(res.flown_pos).all()
+
+
+def test_leaving_the_flight_volume_is_an_event():
+    world = World([], bounds=((-1, -1, 0), (3, 1, 2)))
+    res = fly(_line(START, [0, 0, 1.97], 2.0), 2.0, world=world)
+    assert [e.obstacle for e in res.events] == ["bounds"]
+
+
+def test_symmetric_hausdorff_matches_scipy():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(5, 40, 3)), rng.normal(size=(5, 25, 3))
+    expected = [max(directed_hausdorff(a[i], b[i])[0], directed_hausdorff(b[i], a[i])[0]) for i in range(5)]
+    assert symmetric_hausdorff(a, b) == pytest.approx(expected, rel=1e-12)
+    assert symmetric_hausdorff(torch.from_numpy(a), torch.from_numpy(a)) == pytest.approx(np.zeros(5))
+
+
+@pytest.mark.parametrize("call, name", [
+    (lambda: fly(np.zeros((2, 6, 3)), 1.0), "coefficients"),
+    (lambda: fly(np.zeros((1, 1, 6, 3)), -1.0), "T"),
+    (lambda: fly(np.full((1, 1, 6, 3), np.nan), 1.0), "coefficients"),
+    (lambda: QuadrotorBatch(0), "B"),
+    (lambda: QuadrotorBatch(1, record_rate=300.0), "record_rate"),
+    (lambda: QuadrotorBatch(2, site_motors=True), "site_motors"),
+    (lambda: QuadrotorBatch(1).advance(0.0013), "duration"),
+    (lambda: QuadrotorBatch(1).reset([[0, 0, np.nan]]), "position"),
+    (lambda: QuadrotorBatch(2).reset([[0, 0, 1.0]]), "position"),
+    (lambda: QuadrotorBatch(1).set_reference(np.zeros((2, 1, 6, 3)), 1.0), "coefficients"),
+    (lambda: symmetric_hausdorff(np.zeros((2, 3, 3)), np.zeros((3, 3, 3))), "b"),
+    (lambda: random_min_jerk(2, -1.0), "v_max"),
+])
+def test_bad_input_raises_value_error_naming_the_argument(call, name):
+    with pytest.raises(ValueError, match=name):
+        call()

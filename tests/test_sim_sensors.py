@@ -1,0 +1,57 @@
+"""Odometry noise: statistics, divisor and delay, seeding."""
+import numpy as np
+import pytest
+
+from sim.controller import quat_to_rotmat
+from sim.sensors import Odometry, OdometryNoise
+
+
+def _true_state(B):
+    q = np.tile([1.0, 0, 0, 0], (B, 1))
+    return np.zeros((B, 3)), np.zeros((B, 3)), q, quat_to_rotmat(q), np.zeros((B, 3))
+
+
+def test_defaults_match_toml_and_validation():
+    assert OdometryNoise.from_toml("default") == OdometryNoise()
+    with pytest.raises(ValueError, match="position"):
+        OdometryNoise(position=-0.01)
+    with pytest.raises(ValueError, match="rate"):
+        Odometry(OdometryNoise(rate=300.0), 1, 500.0, np.random.default_rng(0))
+
+
+def test_noise_statistics():
+    n = OdometryNoise(position=0.01, velocity=0.03, attitude=0.008, body_rate=0.05, rate=500.0, delay=0.0)
+    odo = Odometry(n, 20000, 500.0, np.random.default_rng(1))
+    pos, vel, q, R, w = _true_state(20000)
+    odo.update(0, pos, vel, q, R, w)
+    assert odo.pos.std(0) == pytest.approx([0.01] * 3, rel=0.03)
+    assert odo.vel.std(0) == pytest.approx([0.03] * 3, rel=0.03)
+    assert odo.omega.std(0) == pytest.approx([0.05] * 3, rel=0.03)
+    angle = 2 * odo.quat[:, 1:]  # small-angle rotation vector of the attitude error
+    assert angle.std(0) == pytest.approx([0.008] * 3, rel=0.03)
+    assert np.linalg.norm(odo.quat, axis=1) == pytest.approx(np.ones(20000))
+    assert odo.R == pytest.approx(quat_to_rotmat(odo.quat))
+
+
+def test_divisor_and_delay():
+    """100 Hz position stream at a 500 Hz control rate with 10 ms delay: the controller sees
+    the position measured 5 steps (10 ms) ago, refreshed every 5 steps."""
+    n = OdometryNoise(position=0.0, velocity=0.0, attitude=0.0, body_rate=0.0, rate=100.0, delay=0.01)
+    odo = Odometry(n, 1, 500.0, np.random.default_rng(0))
+    _, vel, q, R, w = _true_state(1)
+    odo.reset(np.zeros((1, 3)), vel, q, w)
+    seen = []
+    for k in range(1, 21):
+        odo.update(k, np.array([[float(k), 0, 0]]), vel, q, R, w)
+        seen.append(odo.pos[0, 0])
+    assert seen == [0, 0, 0, 0, 0, 0, 0, 0, 0, 5, 5, 5, 5, 5, 10, 10, 10, 10, 10, 15]
+
+
+def test_same_seed_same_noise():
+    draws = []
+    for seed in (3, 3, 4):
+        odo = Odometry(OdometryNoise(), 5, 500.0, np.random.default_rng(seed))
+        pos, vel, q, R, w = _true_state(5)
+        odo.reset(pos, vel, q, w)
+        draws.append(np.concatenate([odo.pos, odo.omega]))
+    assert np.array_equal(draws[0], draws[1]) and not np.allclose(draws[0], draws[2])
