@@ -1,0 +1,198 @@
+"""``risk-mppi``: the command line of the project.
+
+Subcommands::
+
+    risk-mppi demo        the main job: closed-loop laps of paper_sim, risk-aware vs risk-agnostic,
+                          on the shipped checkpoint (table + results.json + figures in results/demo)
+    risk-mppi evaluate    --course COURSE --laps N [--planners risk,no-risk,vmax-linear,inflate]
+                          [--seed S] [--replan-period 1.0] [--out DIR]
+    risk-mppi plan        one plan from a course's start toward its first goal, printed
+    risk-mppi collect     tracking-error data from the simulator (train.collect)
+    risk-mppi train       fit + calibrate the risk models, write checkpoints (train.risk)
+
+Errors in the input (unknown course or planner, malformed course file, bad numbers) end the
+program with exit code 2 and a one-line message, never a traceback (set ``RISK_MPPI_DEBUG=1``
+to see the traceback).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+import time
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump
+        raise _UsageError(f"{self.prog}: error: {message}")
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}")
+    return v
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {s!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {s!r}")
+    return v
+
+
+def _int(s: str) -> int:
+    try:
+        return int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+
+
+def _planner_list(s: str) -> list[str]:
+    from sim.evaluate import PLANNERS
+
+    names = [x.strip() for x in s.split(",") if x.strip()]
+    bad = [n for n in names if n not in PLANNERS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown planner {bad[0] if bad else s!r}; choose from {','.join(PLANNERS)}")
+    return names
+
+
+# ---------------------------------------------------------------------------- evaluate / demo
+def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
+    p.add_argument("--course", default="paper_sim", help="a name from sim/courses/ or a path to a course TOML")
+    p.add_argument("--laps", type=_positive_int, default=2 if demo else 5)
+    p.add_argument("--planners", type=_planner_list, default=["risk", "no-risk"],
+                   help="comma-separated: risk, no-risk, vmax-linear, inflate")
+    p.add_argument("--seed", type=_int, default=0)
+    p.add_argument("--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time")
+    p.add_argument("--out", default=None, help="output folder (default results/<course>, results/demo for demo)")
+    p.add_argument("--physical", action="store_true", help="real contacts instead of ghost obstacles")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--checkpoint-mlp", default=None, help="risk checkpoint for 'risk' (default: shipped)")
+    p.add_argument("--checkpoint-linear", default=None, help="checkpoint for 'vmax-linear'/'inflate'")
+
+
+def _run_evaluate(args, demo: bool = False) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from sim.closed_loop import ClosedLoopConfig
+    from sim.courses import load
+    from sim.evaluate import evaluate, format_table
+
+    torch.set_num_threads(1)  # small tensors: threads only add overhead
+    course = load(args.course)
+    out = Path(args.out) if args.out else Path("results") / ("demo" if demo else course.name)
+    ck = {k: v for k, v in (("mlp", args.checkpoint_mlp), ("vmax_linear", args.checkpoint_linear)) if v}
+    total = args.laps * len(args.planners)
+    bar = tqdm(total=total, desc=f"{course.name}", unit="lap", disable=args.no_progress)
+
+    def on_lap(name, lap):
+        bar.set_postfix_str(f"{name} lap {lap.lap + 1}: {lap.lap_time_s:.1f} s, {lap.collisions} coll.")
+        bar.update(1)
+
+    t0 = time.time()
+    report = evaluate(course, args.laps, args.planners, seed=args.seed, replan_period=args.replan_period, out=out,
+                      loop=ClosedLoopConfig(physical=args.physical), checkpoints=ck, figures=not args.no_figures,
+                      on_lap=on_lap)
+    bar.close()
+    print(f"\n{course.name}: {args.laps} laps per planner, seed {args.seed}, replan every {args.replan_period:g} s "
+          f"({time.time() - t0:.0f} s wall)\n")
+    print(format_table(report))
+    print(f"\nwrote {out / 'results.json'}" + ("" if args.no_figures else f" and figures in {out}/"))
+    return 0
+
+
+# ---------------------------------------------------------------------------- plan
+def _add_plan_args(p):
+    p.add_argument("--course", default="paper_sim")
+    p.add_argument("--seed", type=_int, default=0)
+    p.add_argument("--risk", choices=["none", "mlp", "vmax-linear"], default="none")
+
+
+def _run_plan(args) -> int:
+    import torch
+
+    from sim.courses import load
+    from sim.evaluate import make_planner
+
+    torch.set_num_threads(1)
+    course = load(args.course)
+    name = {"none": "no-risk", "mlp": "risk", "vmax-linear": "vmax-linear"}[args.risk]
+    planner = make_planner(name, course)
+    p0 = torch.tensor(course.start.position, dtype=torch.float32)
+    goals = torch.tensor(course.goals, dtype=torch.float32)
+    r = planner.plan(p0, torch.zeros(3), torch.zeros(3), goals[0], warm_start=goals[:planner.config.P], seed=args.seed)
+    print(f"course {course.name}: plan from {p0.tolist()} toward goal {goals[0].tolist()} ({name})")
+    for i, w in enumerate(r.waypoints.tolist()):
+        print(f"  r{i + 1} = [{w[0]:.3f}, {w[1]:.3f}, {w[2]:.3f}] m")
+    print(f"  feasible={r.feasible} (collision-free={r.collision_free}, progress={r.progress_ok}), "
+          f"min clearance {r.min_clearance:.3f} m")
+    print("  cost " + f"{r.cost:.3f} = " + " + ".join(f"{k} {v:.3f}" for k, v in r.cost_terms.items()))
+    print(f"  {r.iterations} iterations, ESS {r.ess:.1f}, {r.wall_time_s * 1e3:.0f} ms")
+    return 0
+
+
+# ---------------------------------------------------------------------------- delegated commands
+_DELEGATED = {"collect": "train.collect", "train": "train.risk"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="risk-mppi", description="Risk-aware waypoint MPPI for quadrotors: planner, simulator, risk models.")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _add_evaluate_args(sub.add_parser("demo", help="the main job: closed-loop demo on paper_sim (shipped checkpoint)"),
+                       demo=True)
+    _add_evaluate_args(sub.add_parser("evaluate", help="closed-loop laps of a course, several planners"))
+    _add_plan_args(sub.add_parser("plan", help="plan once from a course's start and print the plan"))
+    for name, module in _DELEGATED.items():
+        p = sub.add_parser(name, help=f"see python -m {module} --help")
+        try:
+            importlib.import_module(module).add_arguments(p)
+        except (ImportError, AttributeError) as e:  # pragma: no cover - partial checkout
+            p.set_defaults(_unavailable=f"{module} is not available ({e})")
+    return ap
+
+
+def main(argv=None) -> int:
+    try:
+        ap = build_parser()
+        args = ap.parse_args(argv)
+        if getattr(args, "_unavailable", None):
+            raise _UsageError(f"risk-mppi {args.command}: {args._unavailable}")
+        if args.command in ("demo", "evaluate"):
+            return _run_evaluate(args, demo=args.command == "demo")
+        if args.command == "plan":
+            return _run_plan(args)
+        return int(importlib.import_module(_DELEGATED[args.command]).run(args) or 0)
+    except _UsageError as e:
+        print(str(e), file=sys.stderr)
+        return EXIT_USAGE
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        if os.environ.get("RISK_MPPI_DEBUG"):
+            raise
+        msg = " ".join(str(e).split())
+        print(f"risk-mppi: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("risk-mppi: interrupted (finished results are on disk)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,176 @@
+"""Closed-loop evaluation: the paper's experiments (Sec. V, VI) as one function.
+
+:func:`evaluate` flies each planner on the same course with the same noise seed (paired runs),
+N laps each, and returns / writes the per-planner metrics (``results.json``), the time series
+(``series_<planner>.npz``) and the paper-like figures (:mod:`sim.plots`).
+
+Planners (``PLANNERS``):
+
+* ``risk`` -- the shipped MLP risk checkpoint in the cost (the paper's full approach, with our
+  learned, calibrated bound);
+* ``no-risk`` -- the same planner with ``w_rho = 0`` (the paper's baseline);
+* ``vmax-linear`` -- the paper's own risk model: a 95th-percentile line in ``v_max``;
+* ``inflate`` -- risk-agnostic, obstacles inflated by a constant margin equal to the tracking
+  error bound at top speed (the conservative baseline).
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from torch_mppi.planner import MPPIPlanner, PlannerConfig
+from torch_mppi.trajectory import TrajectoryBatch
+
+from .closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
+from .courses import Course
+
+__all__ = ["PLANNERS", "DEFAULT_CHECKPOINTS", "make_planner", "top_speed_bound", "evaluate", "write_json_atomic",
+           "format_table"]
+
+PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
+_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CHECKPOINTS = {"mlp": _ROOT / "checkpoints" / "crazyflie2_mlp",
+                       "vmax_linear": _ROOT / "checkpoints" / "crazyflie2_vmax_linear"}
+
+
+def top_speed_bound(estimator, config: PlannerConfig) -> float:
+    """The estimator's bound [m] for a straight, level flight at the planner's speed limit
+    ``config.v_max`` (constant velocity over the whole horizon): the margin of ``inflate``."""
+    K = config.K
+    t = torch.linspace(0.0, config.horizon, K)
+    v = torch.tensor([config.v_max, 0.0, 0.0])
+    pos = (t[:, None] * v)[None]
+    vel = v.expand(1, K, 3).clone()
+    zeros = torch.zeros(1, K, 3)
+    with torch.inference_mode():
+        return float(estimator(TrajectoryBatch(pos=pos, vel=vel, acc=zeros, jerk=zeros, t=t))[0])
+
+
+def _load_checkpoint(kind: str, checkpoints: dict):
+    import risk_models  # sim -> risk_models is an allowed dependency
+
+    path = Path(checkpoints[kind])
+    return risk_models.load(path)
+
+
+def make_planner(name: str, course: Course, config: PlannerConfig | None = None,
+                 checkpoints: dict | None = None) -> MPPIPlanner:
+    """Build one of :data:`PLANNERS` for ``course`` (weights from ``config``, default
+    :meth:`PlannerConfig.paper`)."""
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")
+    config = PlannerConfig.paper() if config is None else config
+    checkpoints = {**DEFAULT_CHECKPOINTS, **(checkpoints or {})}
+    if name == "no-risk":
+        return MPPIPlanner(course.world, replace(config, w_risk=0.0))
+    if name == "risk":
+        return MPPIPlanner(course.world, config, risk=_load_checkpoint("mlp", checkpoints))
+    linear = _load_checkpoint("vmax_linear", checkpoints)
+    if name == "vmax-linear":
+        return MPPIPlanner(course.world, config, risk=linear)
+    margin = top_speed_bound(linear, config)
+    return MPPIPlanner(course.world, replace(config, w_risk=0.0, obstacle_margin=margin))
+
+
+def write_json_atomic(path: Path, data) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
+        json.dump(data, f, indent=2, default=_json_default)
+    os.replace(f.name, path)
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def _save_series(path: Path, result: ClosedLoopResult) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ev = np.array([[e.time, *e.position] for e in result.events], dtype=float).reshape(-1, 4)
+    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".npz") as f:
+        np.savez_compressed(f, events=ev, **result.series)
+    os.replace(f.name, path)
+
+
+def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-risk"), seed: int = 0,
+             replan_period: float = 1.0, out: str | os.PathLike | None = None,
+             config: PlannerConfig | None = None, loop: ClosedLoopConfig | None = None,
+             checkpoints: dict | None = None, figures: bool = True,
+             on_lap: Callable[[str, object], None] | None = None) -> dict:
+    """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed``.
+
+    Returns ``{"course", "seed", "laps", "replan_period", "planners": {name: summary}}`` (the
+    ``results.json`` schema; see :meth:`ClosedLoopResult.summary`). With ``out`` it also writes
+    ``results.json``, ``series_<planner>.npz`` and the figures there; the JSON is rewritten
+    after every planner, so an interrupted run keeps what it finished.
+    """
+    names = list(dict.fromkeys(planners))
+    for n in names:
+        if n not in PLANNERS:
+            raise ValueError(f"unknown planner {n!r}; choose from {', '.join(PLANNERS)}")
+    if not names:
+        raise ValueError("planners must name at least one planner")
+    loop = replace(loop or ClosedLoopConfig(), laps=laps, replan_period=replan_period)
+    built = {n: make_planner(n, course, config, checkpoints) for n in names}  # fail early on checkpoints
+    report = {"course": course.name, "seed": int(seed), "laps": int(laps), "replan_period": float(replan_period),
+              "planners": {}}
+    results: dict[str, ClosedLoopResult] = {}
+    out = Path(out) if out is not None else None
+    for n in names:
+        cb = (lambda m, n=n: on_lap(n, m)) if on_lap is not None else None
+        r = run_closed_loop(course, built[n], loop, seed=seed, on_lap=cb)
+        results[n] = r
+        s = r.summary()
+        if n == "inflate":
+            s["obstacle_margin_m"] = built[n].config.obstacle_margin
+        s.update(_region_speeds(course, r))
+        report["planners"][n] = s
+        if out is not None:
+            _save_series(out / f"series_{n}.npz", r)
+            write_json_atomic(out / "results.json", report)
+    if out is not None and figures:
+        from .plots import plot_all
+
+        report["figures"] = [str(p) for p in plot_all(course, results, out)]
+        write_json_atomic(out / "results.json", report)
+    return report
+
+
+def _region_speeds(course: Course, r: ClosedLoopResult) -> dict:
+    """Mean true speed inside each named region of the course (e.g. corridor C of paper_sim)."""
+    out = {}
+    for reg in getattr(course, "regions", ()):
+        inside = reg.contains(r.series["pos"])
+        if inside.any():
+            out.setdefault("region_mean_speed", {})[reg.name] = float(np.linalg.norm(r.series["vel"][inside], axis=1).mean())
+    return out
+
+
+def format_table(report: dict) -> str:
+    """The per-planner table printed by ``risk-mppi evaluate``."""
+    head = ("planner", "laps", "coll.", "coll/lap", "lap time s", "mean v", "max v", "min clear. m",
+            "lat. med ms", "lat. p95 ms", "infeas.")
+    rows = []
+    for name, s in report["planners"].items():
+        lat = s["planner_latency_ms"]
+        f = lambda x, fmt: "-" if x is None else format(x, fmt)
+        rows.append((name, f"{s['laps_completed']}/{s['laps_flown']}", str(s["collisions"]),
+                     f(s["collisions_per_lap"], ".2f"), f(s["mean_lap_time_s"], ".2f"), f(s["mean_speed"], ".2f"),
+                     f(s["max_speed"], ".2f"), f(s["min_clearance_m"], ".3f"), f(lat["median"], ".0f"),
+                     f(lat["p95"], ".0f"), str(s["infeasible_plans"])))
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    line = lambda cells: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    return "\n".join([line(head), line(["-" * w for w in widths])] + [line(r) for r in rows])

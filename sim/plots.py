@@ -1,0 +1,96 @@
+"""Paper-like figures of closed-loop runs (matplotlib, headless-safe: no pyplot state).
+
+* ``trajectories.png`` -- top-down flown paths of all laps coloured by speed, collisions as red
+  dots, one panel per planner (the paper's Fig. 5a/b);
+* ``clearance.png`` -- distance from the vehicle's collision sphere to the nearest obstacle
+  against lap progress, per planner (Fig. 5c);
+* ``speed.png`` -- speed against lap progress, per planner.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .courses import Course, plot_course
+
+__all__ = ["plot_all", "plot_trajectories", "plot_vs_progress"]
+
+COLORS = {"risk": "tab:blue", "no-risk": "tab:orange", "vmax-linear": "tab:green", "inflate": "tab:purple"}
+
+
+def _figure(w: float, h: float):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(w, h), dpi=110, layout="constrained")
+
+
+def _save(fig, path: Path) -> Path:
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp)
+    tmp.replace(path)
+    return path
+
+
+def plot_trajectories(course: Course, results: dict, path: Path, v_max: float | None = None) -> Path:
+    from matplotlib.collections import LineCollection
+
+    n = len(results)
+    fig = _figure(4.6 * n + 0.8, 4.2)
+    axes = fig.subplots(1, n, squeeze=False)[0]
+    speeds = [np.linalg.norm(r.series["vel"], axis=1) for r in results.values()]
+    vmax = v_max or max([float(s.max()) for s in speeds if len(s)] + [1.0])
+    lc = None
+    for ax, (name, r), speed in zip(axes, results.items(), speeds):
+        plot_course(course, ax=ax, show_route=False, annotate=False)
+        pos, lap = r.series["pos"], r.series["lap"]
+        for k in np.unique(lap):
+            sel = lap == k
+            p = pos[sel, :2]
+            segs = np.stack([p[:-1], p[1:]], axis=1)
+            lc = LineCollection(segs, cmap="viridis", linewidths=1.0, alpha=0.85)
+            lc.set_array(speed[sel][:-1])
+            lc.set_clim(0.0, vmax)
+            ax.add_collection(lc)
+        if r.events:
+            ev = np.array([e.position for e in r.events])
+            ax.scatter(ev[:, 0], ev[:, 1], s=28, c="red", edgecolors="black", linewidths=0.5, zorder=5,
+                       label=f"{len(r.events)} collisions")
+            ax.legend(loc="upper right", fontsize=8)
+        done = sum(l.completed for l in r.laps)
+        ax.set_title(f"{name}: {done}/{len(r.laps)} laps, {len(r.events)} collisions", fontsize=10)
+    if lc is not None:
+        fig.colorbar(lc, ax=list(axes), label="speed [m/s]", shrink=0.85)
+    return _save(fig, path)
+
+
+def plot_vs_progress(results: dict, key: str, ylabel: str, path: Path, title: str) -> Path:
+    fig = _figure(7.5, 3.6)
+    ax = fig.subplots()
+    for name, r in results.items():
+        s = r.series
+        y = np.linalg.norm(s["vel"], axis=1) if key == "speed" else s[key]
+        color = COLORS.get(name)
+        for i, k in enumerate(np.unique(s["lap"])):
+            sel = s["lap"] == k
+            ax.plot(s["progress"][sel], y[sel], color=color, lw=0.7, alpha=0.6, label=name if i == 0 else None)
+    if key == "clearance":
+        ax.axhline(0.0, color="red", lw=0.8, ls="--", label="contact")
+        ax.set_ylim(bottom=min(-0.01, ax.get_ylim()[0]), top=min(ax.get_ylim()[1], 0.6))
+    ax.set_xlabel("lap progress")
+    ax.set_ylabel(ylabel)
+    ax.set_xlim(0, 1)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    return _save(fig, path)
+
+
+def plot_all(course: Course, results: dict, out: Path) -> list[Path]:
+    """Write the three figures into ``out``; returns their paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return [plot_trajectories(course, results, out / "trajectories.png"),
+            plot_vs_progress(results, "clearance", "clearance to nearest obstacle [m]", out / "clearance.png",
+                             f"{course.name}: clearance of the collision sphere vs progress"),
+            plot_vs_progress(results, "speed", "speed [m/s]", out / "speed.png", f"{course.name}: speed vs progress")]
