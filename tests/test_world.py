@@ -107,3 +107,12 @@ def test_nearest_obstacle_names():
 def test_bad_obstacles_raise(make, match):
     with pytest.raises((ValueError, TypeError), match=match):
         make()
+
+
+def test_component_major_fast_path_equals_generic_lookup():
+    """The planner's (N, 3, K) lookup gives the generic (..., 3) lookup, 3-D layer included."""
+    w = course_world(esdf_resolution=0.05)
+    rng = np.random.default_rng(2)
+    pts = torch.tensor(rng.uniform(BOUNDS[0], BOUNDS[1], size=(7, 13, 3)), dtype=torch.float32)
+    fast = w.esdf.component_major(pts.transpose(1, 2).contiguous())
+    torch.testing.assert_close(fast, w.esdf(pts), atol=1e-6, rtol=0)

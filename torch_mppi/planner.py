@@ -69,7 +69,7 @@ class PlannerConfig:
     N: int = 50
     n_iter: int = 200
     sigma: tuple[float, float, float] = (0.15, 0.15, 0.0)
-    temperature: float = 0.05
+    temperature: float = 0.02
     K: int = 51
     w_goal: float = 1.0
     w_progress: float = 0.3

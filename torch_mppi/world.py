@@ -215,7 +215,7 @@ class ESDF:
         z0, z1 = self.z_range
         d = torch.minimum(d, torch.sub(pos[:, 2], (z0 + z1) / 2).abs_().neg_().add_((z1 - z0) / 2))
         if self.layer3d is not None:  # one Python test per call, no tensor work
-            d = torch.minimum(d, self.layer3d(pos.transpose(1, 2)))
+            d = torch.minimum(d, self.layer3d(pos.transpose(1, 2)).view(N, K))
         return d
 
     def __call__(self, points: Tensor) -> Tensor:

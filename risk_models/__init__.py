@@ -1,0 +1,35 @@
+"""Tracking-error bound estimators behind one interface (``RiskEstimator``).
+
+``estimator(batch: TrajectoryBatch) -> d_hat_H (N,)`` [m]:
+
+* :class:`VmaxLinear` -- the paper's 95th-percentile line on the max speed;
+* :class:`MLPRisk` -- a small quantile MLP on full trajectory features (:mod:`.features`);
+* :class:`Calibrated` -- either one plus a split-conformal offset (:mod:`.conformal`).
+
+``risk_models.load("checkpoints/crazyflie2_mlp")`` returns a calibrated estimator;
+training helpers live in :mod:`risk_models.fit`.
+"""
+from __future__ import annotations
+
+try:  # the planner's Protocol (structural typing: any callable with this signature works)
+    from torch_mppi.costs import RiskEstimator
+except ImportError:  # pragma: no cover - the planner core predates costs.py
+    from typing import Protocol, runtime_checkable
+
+    from torch import Tensor
+
+    from torch_mppi.trajectory import TrajectoryBatch
+
+    @runtime_checkable
+    class RiskEstimator(Protocol):
+        def __call__(self, batch: TrajectoryBatch) -> Tensor: ...
+
+from .checkpoint import FORMAT_VERSION, load, read_metadata, save
+from .conformal import Calibrated, conformal_offset, conformal_rank
+from .features import FeatureSpec, dataset_features, feature_names, max_speed, trajectory_features
+from .linear import VmaxLinear
+from .mlp import MLPRisk, QuantileNet
+
+__all__ = ["RiskEstimator", "FeatureSpec", "trajectory_features", "dataset_features", "feature_names",
+           "max_speed", "VmaxLinear", "MLPRisk", "QuantileNet", "Calibrated", "conformal_offset",
+           "conformal_rank", "save", "load", "read_metadata", "FORMAT_VERSION"]

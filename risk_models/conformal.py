@@ -1,0 +1,92 @@
+"""One-sided split-conformal calibration of a tracking-error bound (finite-sample coverage).
+
+With scores ``s_i = d_H,i - bound_i`` on ``n`` calibration trajectories (exchangeable with the
+test ones), the offset ``q = s_(k)``, the ``k``-th smallest score with ``k = ceil((n+1)(1-alpha))``,
+gives ``P(d_H <= bound + q) >= 1 - alpha`` for a new trajectory (marginally, over the draw of
+the calibration set).  :class:`Calibrated` applies it: ``max(0, bound + q)`` (``d_H >= 0``, so
+the clamp never reduces coverage).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torch_mppi.trajectory import TrajectoryBatch
+
+__all__ = ["conformal_rank", "conformal_offset", "Calibrated"]
+
+
+def _vec(x, name: str) -> np.ndarray:
+    a = x.detach().cpu().double().numpy() if isinstance(x, Tensor) else np.asarray(x, dtype=np.float64)
+    if a.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite")
+    return a
+
+
+def conformal_rank(n: int, alpha: float = 0.05) -> int:
+    """``k = ceil((n + 1)(1 - alpha))``; raises ValueError when ``k > n`` (set too small)."""
+    if not 0.0 < float(alpha) < 1.0:
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha!r}")
+    k = math.ceil((n + 1) * (1.0 - alpha) - 1e-9)  # tolerance: (n+1)(1-alpha) integral in exact arithmetic
+    if k > n:
+        need = math.ceil((1.0 - alpha) / alpha - 1e-9)
+        raise ValueError(f"calibration set too small: n = {n} scores, alpha = {alpha} needs the k = {k}-th "
+                         f"smallest score; use at least n = {need} calibration trajectories")
+    return max(k, 1)
+
+
+def conformal_offset(d_h, bound, alpha: float = 0.05) -> float:
+    """Offset ``q`` [m] = ``k``-th smallest of ``d_h - bound`` (both ``(n,)``), see module doc."""
+    d, b = _vec(d_h, "d_h"), _vec(bound, "bound")
+    if d.shape != b.shape:
+        raise ValueError(f"d_h and bound must have the same shape, got {d.shape} and {b.shape}")
+    k = conformal_rank(d.shape[0], alpha)
+    return float(np.partition(d - b, k - 1)[k - 1])
+
+
+class Calibrated:
+    """``RiskEstimator``: ``max(0, estimator(batch) + offset)`` [m].
+
+    Args:
+        estimator: any ``RiskEstimator`` (``VmaxLinear``, ``MLPRisk``, ...).
+        offset: conformal offset [m] (may be negative when the raw bound over-covers).
+        alpha: the miscoverage level it was calibrated at (``None``: not calibrated).
+        n_calibration: size of the calibration set (for the record).
+    """
+
+    def __init__(self, estimator, offset: float, alpha: float | None = 0.05, n_calibration: int | None = None):
+        if not callable(estimator):
+            raise ValueError(f"estimator must be a RiskEstimator (callable on a TrajectoryBatch), got {estimator!r}")
+        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
+            raise ValueError(f"offset must be a finite number of metres, got {offset!r}")
+        if alpha is not None and not 0.0 < float(alpha) < 1.0:
+            raise ValueError(f"alpha must lie in (0, 1) or be None, got {alpha!r}")
+        self.estimator, self.offset = estimator, float(offset)
+        self.alpha = None if alpha is None else float(alpha)
+        self.n_calibration = n_calibration
+
+    @classmethod
+    def fit(cls, estimator, bound, d_h, alpha: float = 0.05) -> "Calibrated":
+        """Calibrate ``estimator`` from its raw bounds ``(n,)`` on the calibration split."""
+        return cls(estimator, conformal_offset(d_h, bound, alpha), alpha, int(np.asarray(_vec(d_h, "d_h")).shape[0]))
+
+    def apply(self, bound: Tensor) -> Tensor:
+        """Calibrated bound from raw bounds (any shape)."""
+        return (torch.as_tensor(bound) + self.offset).clamp_min(0.0)
+
+    def __call__(self, batch: TrajectoryBatch) -> Tensor:
+        """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m], in the batch's dtype."""
+        with torch.no_grad():
+            return (self.estimator(batch) + self.offset).clamp_min_(0.0)
+
+    @property
+    def kind(self) -> str:
+        return getattr(self.estimator, "kind", type(self.estimator).__name__)
+
+    def __repr__(self) -> str:
+        return f"Calibrated({self.estimator!r}, offset={self.offset:.4g}, alpha={self.alpha})"

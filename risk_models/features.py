@@ -1,0 +1,293 @@
+"""Trajectory -> feature tensors for the risk models (translation and yaw invariant).
+
+One function, :func:`trajectory_features`, turns a :class:`~torch_mppi.trajectory.TrajectoryBatch`
+``(N, K, 3)`` into features ``(N, F)``.  The planner calls it on every MPPI iteration and the
+training code calls it (through :func:`dataset_features`) on the collected trajectories, so both
+use exactly the same code.
+
+Feature spec (``FeatureSpec(n_grid=G, horizon=H)``, version ``risk_features/v1``):
+
+* **Frame.**  Gravity-aligned (z stays world z-up) and rotated about z to the initial heading,
+  so the features are invariant to translations and yaw rotations of the trajectory.  The heading
+  is the horizontal (xy) initial velocity ``v(0)`` when ``|v_xy(0)| >= 2 heading_speed``
+  (default 0.1 m/s); below ``heading_speed`` it is the horizontal mean velocity over the horizon,
+  i.e. the direction to the end point (the vehicle starts at rest), itself replaced by world x
+  below ``heading_mean_speed`` (0.02 m/s = 0.1 m over 5 s: a vertical or hovering trajectory,
+  whose horizontal features are ~0 anyway); between a threshold and twice it the two vectors are
+  blended linearly, so the heading is continuous in the trajectory.  The blend weights depend
+  on rotation-invariant lengths only, so the heading rotates with the trajectory and the
+  features are exactly yaw invariant, except in the world-x fallback region.
+
+* **Grid block** ``3 * (3G + 3)`` values: velocity, acceleration and jerk at ``G`` fixed times
+  ``linspace(0, H, G)`` obtained by linear interpolation of the batch's ``K`` samples (so the
+  features do not depend on ``K``; grid time 0 holds the initial velocity and acceleration),
+  followed by the horizon means of velocity, acceleration and jerk, ``(x(H) - x(0)) / H`` from
+  position, velocity and acceleration.  Order: all rotated-x components (vel grid, acc grid,
+  jerk grid, 3 means), then all rotated-y, then all z.
+
+* **Summaries** (6 values, from the batch's own ``K`` samples, so maxima are not smoothed by
+  the grid): ``v_max, a_max, j_max`` (max norms), ``a_perp_max = max |v x a| / sqrt(|v|^2 + eps^2)``
+  (the largest centripetal acceleration = curvature x speed^2, regularised at rest),
+  ``|v(0)|``, ``|a(0)|``.
+
+``F = 9 (G + 1) + 6`` (114 for the default ``G = 11``).  :func:`feature_names` lists them.
+
+The horizon means use the batch's own span ``t[-1] - t[0]`` (= ``H`` for the trained horizon).
+
+Performance: everything that depends only on ``t`` (gather rows and blend weights) is computed
+once per distinct ``t`` and cached (a one-entry identity fast path plus a content-keyed LRU);
+a call is one gather plus ~35 small elementwise / reduction ops, no GEMM, no reductions over
+the size-3 axis (slow on CPU).
+"""
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torch_mppi.trajectory import TrajectoryBatch
+
+__all__ = ["FeatureSpec", "FEATURE_VERSION", "trajectory_features", "feature_names",
+           "dataset_features", "max_speed"]
+
+FEATURE_VERSION = "risk_features/v1"
+_N_SUMMARY = 6
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """What :func:`trajectory_features` computes (stored in every checkpoint).
+
+    Attributes:
+        n_grid: number ``G >= 2`` of feature times ``linspace(0, horizon, G)``.
+        horizon: span [s] of the feature grid; the batch's ``t`` must cover ``[0, horizon]``.
+            The paper's trajectories: ``P * T = 2 * 2.5 = 5 s``.
+        heading_speed, heading_mean_speed: thresholds [m/s] of the heading choice (module doc).
+        eps_speed: regulariser [m/s] of the curvature summaries.
+        version: feature code version; a checkpoint with another version is refused.
+    """
+
+    n_grid: int = 11
+    horizon: float = 5.0
+    heading_speed: float = 0.05
+    heading_mean_speed: float = 0.02
+    eps_speed: float = 0.1
+    version: str = FEATURE_VERSION
+
+    def __post_init__(self):
+        if isinstance(self.n_grid, bool) or not isinstance(self.n_grid, (int, np.integer)) or self.n_grid < 2:
+            raise ValueError(f"FeatureSpec.n_grid must be an integer >= 2, got {self.n_grid!r}")
+        object.__setattr__(self, "n_grid", int(self.n_grid))
+        for name in ("horizon", "heading_speed", "heading_mean_speed", "eps_speed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"FeatureSpec.{name} must be a positive finite number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if self.version != FEATURE_VERSION:
+            raise ValueError(f"FeatureSpec.version must be {FEATURE_VERSION!r} (this code), got {self.version!r}")
+
+    @property
+    def n_features(self) -> int:
+        """``F = 9 (G + 1) + 6``."""
+        return 9 * (self.n_grid + 1) + _N_SUMMARY
+
+    def grid(self) -> np.ndarray:
+        """Feature times ``(G,)`` [s], float64."""
+        return np.linspace(0.0, self.horizon, self.n_grid)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FeatureSpec":
+        if not isinstance(d, dict):
+            raise ValueError(f"feature spec must be a JSON object, got {type(d).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"feature spec has unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+def feature_names(spec: FeatureSpec = FeatureSpec()) -> list[str]:
+    """Human-readable names of the ``F`` features, in order."""
+    rows = [f"{q}@{tg:.3g}s" for q in ("vel", "acc", "jerk") for tg in spec.grid()]
+    rows += ["vel@mean", "acc@mean", "jerk@mean"]
+    names = [f"{r}_{a}" for a in "xyz" for r in rows]
+    names += ["v_max", "a_max", "j_max", "a_perp_max", "speed0", "acc0"]
+    return names
+
+
+# --------------------------------------------------------------------------- cached constants
+class _Consts:
+    """Per-(spec, t, dtype, device) constants of the hot path (built once per distinct ``t``).
+
+    The hot path reads ``full (N, 4K, 3)``: ``[pos; vel; acc; jerk]`` stacked along time
+    (a free view of the planner's and ``TrajectoryBatch.from_coefficients``' memory layout).
+    ``Z = full[:, rows_a] * wa + full[:, rows_b] * wb`` gives, in one gather and two fused ops,
+    the ``3G`` interpolated rows (vel, acc, jerk on the grid) and the 3 horizon means
+    ``(x(end) - x(0)) / span`` of vel, acc, jerk (exact, from pos, vel, acc).
+    """
+
+    __slots__ = ("rows", "R", "wa", "wb", "head_rows", "inv_w", "minus1", "x_axis", "ones3", "K", "eps2")
+
+    def __init__(self, spec: FeatureSpec, t: Tensor):
+        t64 = t.detach().to("cpu", torch.float64).numpy()
+        K = t64.shape[0]
+        tol = 1e-6 * max(spec.horizon, 1.0)
+        if K < 2 or not np.all(np.diff(t64) > 0):
+            raise ValueError(f"batch.t must hold K >= 2 strictly increasing times, got {t64.tolist()[:8]}...")
+        if t64[0] > tol or t64[-1] < spec.horizon - tol:
+            raise ValueError(
+                f"batch.t covers [{t64[0]:g}, {t64[-1]:g}] s but the risk model's feature grid spans "
+                f"[0, {spec.horizon:g}] s (FeatureSpec.horizon); plan with the horizon the model was trained on")
+        G = spec.n_grid
+        tg = spec.grid()
+        j = np.clip(np.searchsorted(t64, tg, side="right") - 1, 0, K - 2)
+        lam = np.clip((tg - t64[j]) / (t64[j + 1] - t64[j]), 0.0, 1.0)
+        span = t64[-1] - t64[0]
+        rows_a, rows_b, wa, wb = [], [], [], []
+        for q in (1, 2, 3):  # vel, acc, jerk blocks
+            rows_a += list(q * K + j)
+            rows_b += list(q * K + j + 1)
+            wa += list(1.0 - lam)
+            wb += list(lam)
+        for q in (0, 1, 2):  # mean of the derivative of pos, vel, acc: (x(end) - x(0)) / span
+            rows_a.append(q * K)
+            rows_b.append(q * K + K - 1)
+            wa.append(-1.0 / span)
+            wb.append(1.0 / span)
+        dtype, device = t.dtype, t.device
+        self.K = K
+        self.eps2 = spec.eps_speed ** 2
+        self.R = len(rows_a)  # 3G + 3
+        with torch.inference_mode(False):  # plain tensors, usable in and outside inference mode
+            self.rows = torch.tensor(rows_a + rows_b, device=device)
+            self.wa = torch.tensor(wa, dtype=dtype, device=device).unsqueeze(-1)  # (R, 1)
+            self.wb = torch.tensor(wb, dtype=dtype, device=device).unsqueeze(-1)
+            # heading candidates, rows of Z: v(0) (row 0), mean velocity (row 3G)
+            self.head_rows = torch.tensor([0, 3 * G], device=device)
+            # gates: 0 below the threshold, 1 above threshold + ramp (linear in between)
+            lo = np.array([spec.heading_speed, spec.heading_mean_speed])
+            self.inv_w = torch.tensor(1.0 / lo, dtype=dtype, device=device)  # ramp width = threshold
+            self.minus1 = torch.tensor(-1.0, dtype=dtype, device=device)
+            self.x_axis = torch.tensor([1.0, 0.0], dtype=dtype, device=device)
+            self.ones3 = torch.ones(3, dtype=dtype, device=device)
+
+
+_CACHE: "OrderedDict[tuple, _Consts]" = OrderedDict()
+_CACHE_SIZE = 32
+_LAST: list = [None, None, -1, None]  # fast path: (spec, t, t._version, consts) of the last call
+
+
+def _consts(spec: FeatureSpec, t: Tensor) -> _Consts:
+    # fast path: the same (not in-place modified) t tensor as last call; inference tensors have
+    # no version counter, so they always take the (exact, ~2 us) content-keyed lookup
+    ver = None if t.is_inference() else t._version
+    last = _LAST
+    if ver is not None and t is last[1] and spec is last[0] and ver == last[2]:
+        return last[3]
+    key = (spec, t.dtype, t.device, tuple(t.tolist()))
+    c = _CACHE.get(key)
+    if c is None:
+        c = _Consts(spec, t)
+        _CACHE[key] = c
+        if len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    if ver is not None:
+        last[:] = [spec, t, ver, c]
+    return c
+
+
+def _stacked(batch: TrajectoryBatch) -> Tensor:
+    """``(N, 4K, 3)`` = ``[pos; vel; acc; jerk]`` along time.  A view when the four tensors are
+    consecutive blocks of one buffer (the planner's and ``from_coefficients``' layout), else a
+    copy."""
+    pos, vel, acc, jerk = batch.pos, batch.vel, batch.acc, batch.jerk
+    K = pos.shape[-2]
+    if pos.ndim == 3:
+        st = pos.stride()
+        step = 3 * K * pos.element_size()
+        p = pos.data_ptr()
+        if (st[1] == 3 and st[2] == 1 and vel.stride() == st and acc.stride() == st and jerk.stride() == st
+                and vel.data_ptr() == p + step and acc.data_ptr() == p + 2 * step
+                and jerk.data_ptr() == p + 3 * step):
+            return pos.as_strided((pos.shape[0], 4 * K, 3), st)
+    return torch.cat([x.reshape(-1, K, 3) for x in (pos, vel, acc, jerk)], 1)
+
+
+def trajectory_features(batch: TrajectoryBatch, spec: FeatureSpec = FeatureSpec()) -> Tensor:
+    """Features ``(..., F)`` of a batch ``(..., K, 3)``, in the batch's dtype (see module doc).
+
+    Plain tensor algebra, no state except the ``t`` cache.  Feature order: rotated-x of the
+    ``3G + 3`` grid/mean columns, then rotated-y, then z, then the 7 summaries
+    (:func:`feature_names` spells it out).
+
+    Raises:
+        ValueError: ``batch.t`` does not cover ``[0, spec.horizon]`` or is not increasing
+            (checked once per distinct ``t``).
+    """
+    c = _consts(spec, batch.t)
+    lead = batch.pos.shape[:-2]
+    K, R = c.K, c.R
+    full = _stacked(batch)  # (N, 4K, 3)
+    N = full.shape[0]
+    sel = full.index_select(1, c.rows)  # (N, 2R, 3)
+    Z = torch.addcmul(sel[:, :R] * c.wa, sel[:, R:], c.wb)  # (N, R, 3): grid rows + means
+    # heading (cos, sin): v(0)_xy, blended into the mean velocity (direction to the end point)
+    # below heading_speed, blended into world x below heading_mean_speed.  The blend weights are
+    # functions of rotation-invariant lengths, so the heading rotates with the trajectory.
+    H = Z[:, c.head_rows, :2]  # (N, 2, 2): xy of [v(0), v_mean]
+    gate = torch.addcmul(c.minus1, torch.linalg.vector_norm(H, dim=-1), c.inv_w).clamp_(0.0, 1.0)  # (N, 2)
+    h = torch.lerp(torch.lerp(c.x_axis, H[:, 1], gate[:, 1:]), H[:, 0], gate[:, :1])  # (N, 2)
+    h = h / torch.linalg.vector_norm(h, dim=-1, keepdim=True).clamp_min_(1e-12)
+    co, si = h[:, 0:1], h[:, 1:2]  # (N, 1)
+    zx, zy = Z[..., 0], Z[..., 1]  # (N, R)
+    xr = torch.addcmul(co * zx, si, zy)  # x' = c x + s y
+    yr = torch.addcmul(co * zy, si, zx, value=-1.0)  # y' = c y - s x
+    # summaries from the batch's own samples
+    b = full[:, K:]  # (N, 3K, 3): vel, acc, jerk
+    n2 = torch.matmul(b * b, c.ones3)  # (N, 3K): |v|^2, |a|^2, |j|^2
+    n2v = n2[:, :K]
+    va = torch.matmul(b[:, :K] * b[:, K:2 * K], c.ones3)  # (N, K): v . a
+    cross2 = torch.addcmul(n2v * n2[:, K:2 * K], va, va, value=-1.0)  # |v x a|^2
+    summ = torch.cat((n2.view(N, 3, K).amax(-1), (cross2 / (n2v + c.eps2)).amax(-1, keepdim=True),
+                      n2[:, 0:K + 1:K]), -1).clamp_(min=0.0).sqrt_()  # (N, 6)
+    feats = torch.cat((xr, yr, Z[..., 2], summ), -1)
+    return feats.reshape(*lead, spec.n_features)
+
+
+def max_speed(batch: TrajectoryBatch) -> Tensor:
+    """``v_max (...)``: the largest speed over the batch's samples (what ``VmaxLinear`` reads)."""
+    return torch.linalg.vector_norm(batch.vel, dim=-1).amax(dim=-1)
+
+
+def dataset_features(coefficients, T, t, spec: FeatureSpec = FeatureSpec(), chunk: int = 4096,
+                     dtype=torch.float32) -> Tensor:
+    """Features ``(M, F)`` of stored trajectories, through the planner's own code path.
+
+    Args:
+        coefficients: ``(M, P, 6, 3)`` min-jerk coefficients (the collected dataset's).
+        T: segment duration [s]; ``t (K,)``: sample times (the dataset's).
+        spec: the feature spec; ``chunk``: trajectories per batch (bounds memory).
+        dtype: dtype in which trajectories and features are computed (float32, as the planner).
+    """
+    coeffs = torch.as_tensor(np.asarray(coefficients) if not isinstance(coefficients, Tensor) else coefficients)
+    if coeffs.ndim != 4 or coeffs.shape[-2:] != (6, 3):
+        raise ValueError(f"coefficients must have shape (M, P, 6, 3), got {tuple(coeffs.shape)}")
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    coeffs = coeffs.to(dtype)
+    t = torch.as_tensor(np.asarray(t) if not isinstance(t, Tensor) else t, dtype=dtype)
+    out = []
+    with torch.no_grad():
+        for i in range(0, coeffs.shape[0], chunk):
+            batch = TrajectoryBatch.from_coefficients(coeffs[i:i + chunk], float(T), t)
+            out.append(trajectory_features(batch, spec))
+    if not out:
+        return torch.zeros(0, spec.n_features, dtype=dtype)
+    return torch.cat(out, 0)

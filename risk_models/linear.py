@@ -1,0 +1,65 @@
+"""The paper's baseline risk model: a 95th-percentile line of d_H against v_max (Sec. V).
+
+``d_hat_H = max(0, intercept + slope * v_max)``, with ``v_max`` the largest commanded speed over
+the batch's samples.  Fitted by exact linear-programming quantile regression
+(:func:`risk_models.fit.fit_vmax_linear`).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from torch_mppi.trajectory import TrajectoryBatch
+
+__all__ = ["VmaxLinear"]
+
+
+class VmaxLinear:
+    """``d_hat_H (N,) = max(0, intercept + slope * v_max)`` [m]; a ``RiskEstimator``.
+
+    Args:
+        intercept: [m]; slope: [m per m/s]; quantile: the pinball-loss level it was fitted at.
+    """
+
+    kind = "vmax_linear"
+
+    def __init__(self, intercept: float, slope: float, quantile: float = 0.95):
+        for name, v in (("intercept", intercept), ("slope", slope)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"VmaxLinear.{name} must be a finite number, got {v!r}")
+        if not 0.0 < float(quantile) < 1.0:
+            raise ValueError(f"VmaxLinear.quantile must lie in (0, 1), got {quantile!r}")
+        self.intercept, self.slope, self.quantile = float(intercept), float(slope), float(quantile)
+
+    def bound_from_vmax(self, v_max: Tensor) -> Tensor:
+        """Bound ``(...)`` [m] from max speeds ``v_max (...)`` [m/s] (training / plotting)."""
+        v = torch.as_tensor(v_max)
+        return (v * self.slope + self.intercept).clamp_min(0.0)
+
+    def __call__(self, batch: TrajectoryBatch) -> Tensor:
+        """``d_hat_H`` of shape ``batch.pos.shape[:-2]``, in the batch's dtype."""
+        with torch.no_grad():
+            v = batch.vel
+            v2 = torch.addcmul(torch.addcmul(v[..., 0] * v[..., 0], v[..., 1], v[..., 1]), v[..., 2], v[..., 2])
+            return (v2.amax(-1).sqrt_() * self.slope + self.intercept).clamp_min_(0.0)
+
+    # ---------------------------------------------------------------- checkpoint interface
+    def tensors(self) -> dict[str, Tensor]:
+        return {"coef": torch.tensor([self.intercept, self.slope], dtype=torch.float64)}
+
+    def config(self) -> dict:
+        return {"quantile": self.quantile}
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, Tensor], config: dict) -> "VmaxLinear":
+        coef = tensors["coef"]
+        return cls(float(coef[0]), float(coef[1]), float(config["quantile"]))
+
+    @staticmethod
+    def expected_shapes(config: dict) -> dict[str, tuple]:
+        return {"coef": (2,)}
+
+    def __repr__(self) -> str:
+        return f"VmaxLinear(intercept={self.intercept:.4g}, slope={self.slope:.4g}, quantile={self.quantile})"

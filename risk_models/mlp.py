@@ -1,0 +1,223 @@
+"""Neural quantile model of the tracking error on full trajectory features.
+
+* :class:`QuantileNet` (``nn.Module``, training): ``features (M, F) -> quantiles (M, Q)``.
+  Input normalisation ``(x - mean) / std`` inside, hidden ReLU layers (default 2 x 64), and
+  non-crossing, non-negative outputs ``q = scale * cumsum(softplus(z))`` for ascending quantile
+  levels ``taus`` (so ``q_1 <= q_2 <= ...`` and ``q >= 0``).
+* :class:`MLPRisk` (``RiskEstimator``, inference): the same function at one level (the largest,
+  by default 0.95), with normalisation and output scale folded into the weights at construction
+  so a planner call is ``features -> 3 matmuls``.  float32 weights, with a cached copy per
+  other dtype.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from torch_mppi.trajectory import TrajectoryBatch
+
+from .features import FeatureSpec, trajectory_features
+
+__all__ = ["QuantileNet", "MLPRisk"]
+
+
+def _check_taus(taus) -> tuple[float, ...]:
+    try:
+        taus = tuple(float(t) for t in taus)
+    except TypeError:
+        raise ValueError(f"quantiles must be a sequence of levels in (0, 1), got {taus!r}") from None
+    if not taus or any(not 0.0 < t < 1.0 for t in taus) or any(b <= a for a, b in zip(taus, taus[1:])):
+        raise ValueError(f"quantiles must be strictly increasing levels in (0, 1), got {taus!r}")
+    return taus
+
+
+class QuantileNet(nn.Module):
+    """``(M, F) -> (M, Q)`` non-crossing non-negative quantiles [m].
+
+    Args:
+        n_features: ``F``; hidden: hidden layer widths; taus: ascending quantile levels.
+        mean, std: input normalisation ``(F,)``; scale: output scale [m] (e.g. the training
+            targets' tau-quantile, so the network works with O(1) numbers).
+        generator: seeds the initialisation (Kaiming-uniform weights, zero biases; the output
+            bias starts at ``softplus^-1(1 / Q)`` so the initial top quantile equals ``scale``).
+    """
+
+    def __init__(self, n_features: int, hidden: Sequence[int] = (64, 64), taus: Sequence[float] = (0.95,),
+                 mean: Tensor | None = None, std: Tensor | None = None, scale: float = 1.0,
+                 generator: torch.Generator | None = None):
+        super().__init__()
+        if isinstance(n_features, bool) or not isinstance(n_features, int) or n_features < 1:
+            raise ValueError(f"n_features must be a positive integer, got {n_features!r}")
+        hidden = tuple(int(h) for h in hidden)
+        if not hidden or any(h < 1 for h in hidden):
+            raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden!r}")
+        self.taus = _check_taus(taus)
+        if not (math.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale must be a positive finite number of metres, got {scale!r}")
+        self.hidden = hidden
+        self.register_buffer("mean", torch.zeros(n_features) if mean is None else torch.as_tensor(mean, dtype=torch.float32).clone())
+        self.register_buffer("std", torch.ones(n_features) if std is None else torch.as_tensor(std, dtype=torch.float32).clone())
+        self.register_buffer("scale", torch.tensor(float(scale)))
+        if self.mean.shape != (n_features,) or self.std.shape != (n_features,):
+            raise ValueError(f"mean and std must have shape ({n_features},)")
+        if not bool((self.std > 0).all()):
+            raise ValueError("std must be > 0 everywhere")
+        dims = (n_features,) + hidden + (len(self.taus),)
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        with torch.no_grad():
+            for i, lin in enumerate(self.layers):
+                nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5), generator=generator)
+                lin.bias.zero_()
+            last = self.layers[-1]
+            last.weight.mul_(0.1)
+            q = len(self.taus)
+            last.bias.fill_(math.log(math.expm1(1.0 / q)))
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = (x - self.mean) / self.std
+        for lin in self.layers[:-1]:
+            h = torch.relu(lin(h))
+        return self.scale * torch.cumsum(nn.functional.softplus(self.layers[-1](h)), dim=-1)
+
+
+class MLPRisk:
+    """``RiskEstimator``: the tau-quantile of ``d_H`` [m] from :func:`trajectory_features`.
+
+    Build with :meth:`from_net` (after training) or :meth:`from_tensors` (checkpoint).
+
+    Args:
+        spec: the feature spec the net was trained on.
+        weights, biases: the net's layers (``(out, in)``, ``(out,)``), un-normalised.
+        mean, std: input normalisation ``(F,)``; scale: output scale [m].
+        taus: the net's quantile levels; level: the one this estimator returns (default: the
+            largest).
+    """
+
+    kind = "mlp"
+
+    def __init__(self, spec: FeatureSpec, weights: Sequence[Tensor], biases: Sequence[Tensor], mean: Tensor,
+                 std: Tensor, scale: float, taus: Sequence[float] = (0.95,), level: float | None = None):
+        self.spec = spec
+        self.taus = _check_taus(taus)
+        self.level = self.taus[-1] if level is None else float(level)
+        if self.level not in self.taus:
+            raise ValueError(f"level {self.level} is not one of the net's quantiles {self.taus}")
+        self._j = self.taus.index(self.level)
+        f32 = torch.float32
+        self.weights = [torch.as_tensor(w, dtype=f32).detach().clone() for w in weights]
+        self.biases = [torch.as_tensor(b, dtype=f32).detach().clone() for b in biases]
+        self.mean = torch.as_tensor(mean, dtype=f32).detach().clone()
+        self.std = torch.as_tensor(std, dtype=f32).detach().clone()
+        self.scale = float(scale)
+        F = spec.n_features
+        shapes = self.expected_shapes(self.config())
+        for name, t in self.tensors().items():
+            if tuple(t.shape) != shapes[name]:
+                raise ValueError(f"MLPRisk tensor {name} has shape {tuple(t.shape)}, expected {shapes[name]} "
+                                 f"(F = {F} features, hidden {self.hidden}, {len(self.taus)} quantiles)")
+        # fold normalisation into the first layer and the output scale into the last one, in
+        # float64: h1 = W1 ((x - m) / s) + b1 = (W1 / s) x + (b1 - (W1 / s) m);
+        # scale * softplus(z) = softplus(scale * z, beta = 1 / scale)
+        W = [w.double() for w in self.weights]
+        B = [b.double() for b in self.biases]
+        W0 = W[0] / self.std.double()
+        B[0] = B[0] - W0 @ self.mean.double()
+        W[0] = W0
+        j = self._j
+        W[-1] = W[-1][: j + 1] * self.scale
+        B[-1] = B[-1][: j + 1] * self.scale
+        self._folded64 = [(w.t().contiguous(), b) for w, b in zip(W, B)]
+        self._by_dtype: dict = {}
+
+    @property
+    def hidden(self) -> tuple[int, ...]:
+        return tuple(w.shape[0] for w in self.weights[:-1])
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_net(cls, net: QuantileNet, spec: FeatureSpec, level: float | None = None) -> "MLPRisk":
+        return cls(spec, [l.weight for l in net.layers], [l.bias for l in net.layers], net.mean, net.std,
+                   float(net.scale), net.taus, level)
+
+    def to_net(self) -> QuantileNet:
+        """A trainable :class:`QuantileNet` with these weights (e.g. for fine-tuning)."""
+        net = QuantileNet(self.spec.n_features, self.hidden, self.taus, self.mean, self.std, self.scale)
+        with torch.no_grad():
+            for lin, w, b in zip(net.layers, self.weights, self.biases):
+                lin.weight.copy_(w)
+                lin.bias.copy_(b)
+        return net
+
+    # ---------------------------------------------------------------- inference
+    def _params(self, dtype, device):
+        key = (dtype, device)
+        p = self._by_dtype.get(key)
+        if p is None:
+            with torch.inference_mode(False):
+                p = [(w.to(dtype=dtype, device=device), b.to(dtype=dtype, device=device)) for w, b in self._folded64]
+            self._by_dtype[key] = p
+        return p
+
+    def predict_features(self, x: Tensor) -> Tensor:
+        """Bound ``(...)`` [m] from features ``(..., F)`` (same dtype out)."""
+        with torch.no_grad():
+            lead = x.shape[:-1]
+            h = x.reshape(-1, x.shape[-1])
+            p = self._params(h.dtype, h.device)
+            for w, b in p[:-1]:
+                h = torch.addmm(b, h, w).relu_()
+            w, b = p[-1]
+            out = torch.nn.functional.softplus(torch.addmm(b, h, w), beta=1.0 / self.scale)
+            out = out[:, 0] if self._j == 0 else out.sum(-1)
+            return out.reshape(lead)
+
+    def __call__(self, batch: TrajectoryBatch) -> Tensor:
+        """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m], in the batch's dtype."""
+        with torch.no_grad():
+            return self.predict_features(trajectory_features(batch, self.spec))
+
+    # ---------------------------------------------------------------- checkpoint interface
+    def tensors(self) -> dict[str, Tensor]:
+        out = {}
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            out[f"layers.{i}.weight"] = w
+            out[f"layers.{i}.bias"] = b
+        return out
+
+    def config(self) -> dict:
+        return {"hidden": list(self.hidden), "quantiles": list(self.taus), "level": self.level,
+                "n_features": self.spec.n_features, "feature_spec": self.spec.to_dict(),
+                "normalisation": {"mean": [float(v) for v in self.mean.tolist()],
+                                  "std": [float(v) for v in self.std.tolist()],
+                                  "output_scale": self.scale}}
+
+    @staticmethod
+    def expected_shapes(config: dict) -> dict[str, tuple]:
+        dims = [int(config["n_features"])] + [int(h) for h in config["hidden"]] + [len(config["quantiles"])]
+        out = {}
+        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+            out[f"layers.{i}.weight"] = (b, a)
+            out[f"layers.{i}.bias"] = (b,)
+        return out
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, Tensor], config: dict) -> "MLPRisk":
+        spec = FeatureSpec.from_dict(config["feature_spec"])
+        if spec.n_features != int(config["n_features"]):
+            raise ValueError(f"n_features {config['n_features']} does not match the feature spec ({spec.n_features})")
+        n = len(config["hidden"]) + 1
+        norm = config["normalisation"]
+        F = spec.n_features
+        mean = torch.tensor(norm["mean"], dtype=torch.float32)
+        std = torch.tensor(norm["std"], dtype=torch.float32)
+        if mean.shape != (F,) or std.shape != (F,):
+            raise ValueError(f"normalisation mean/std must have {F} entries, got {tuple(mean.shape)}, {tuple(std.shape)}")
+        return cls(spec, [tensors[f"layers.{i}.weight"] for i in range(n)],
+                   [tensors[f"layers.{i}.bias"] for i in range(n)], mean, std, float(norm["output_scale"]),
+                   config["quantiles"], config["level"])
+
+    def __repr__(self) -> str:
+        return f"MLPRisk(F={self.spec.n_features}, hidden={self.hidden}, quantiles={self.taus}, level={self.level})"

@@ -1,0 +1,430 @@
+"""risk_models: features, VmaxLinear, MLPRisk, conformal calibration, checkpoints, training.
+
+All data are synthetic with known quantiles; the simulator is not needed.
+"""
+from __future__ import annotations
+
+import json
+import hashlib
+import math
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+import risk_models
+from risk_models import Calibrated, FeatureSpec, MLPRisk, VmaxLinear, conformal_offset, trajectory_features
+from risk_models.checkpoint import load, save
+from risk_models.conformal import conformal_rank
+from risk_models.features import dataset_features, feature_names
+from risk_models.fit import (dataset_hash, evaluate_bound, fit_mlp, fit_vmax_linear, pinball_loss, predict,
+                             split_by_group)
+from risk_models.mlp import QuantileNet
+from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients
+
+T = 2.5
+T_SAMPLES = torch.linspace(0.0, 5.0, 51)
+
+
+def random_coefficients(M: int, seed: int, dtype=torch.float64) -> torch.Tensor:
+    """Random 2-waypoint min-jerk trajectories (M, 2, 6, 3) with speeds up to ~3 m/s."""
+    g = torch.Generator().manual_seed(seed)
+    p0 = torch.randn(M, 3, generator=g, dtype=dtype)
+    v0 = torch.randn(M, 3, generator=g, dtype=dtype) * 0.5
+    a0 = torch.randn(M, 3, generator=g, dtype=dtype) * 0.5
+    u = torch.nn.functional.normalize(torch.randn(M, 3, generator=g, dtype=dtype), dim=-1)
+    dist = torch.rand(M, 1, generator=g, dtype=dtype) * 5.0
+    w1 = p0 + u * dist * 0.5 + torch.randn(M, 3, generator=g, dtype=dtype) * 0.3
+    w2 = p0 + u * dist
+    return min_jerk_coefficients(p0, v0, a0, torch.stack([w1, w2], -2), T)
+
+
+def synthetic_dh(coeffs: torch.Tensor, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """d_H = 0.01 + 0.005 v_max^2 + sigma |eps|, sigma = 0.002 + 0.08 f^6, f = vertical fraction
+    of the displacement: the spread depends on more than v_max (large for steep climbs/descents
+    only), so a v_max line must be loose everywhere.  Returns (d_h, v_max, true q95)."""
+    b = TrajectoryBatch.from_coefficients(coeffs, T, T_SAMPLES.to(coeffs.dtype))
+    vmax = b.vel.norm(dim=-1).amax(-1).numpy()
+    disp = (b.pos[:, -1] - b.pos[:, 0]).numpy()
+    vfrac = np.abs(disp[:, 2]) / (np.linalg.norm(disp, axis=-1) + 1e-9)
+    sigma = 0.002 + 0.08 * vfrac ** 6
+    eps = np.abs(np.random.default_rng(seed).standard_normal(vmax.shape[0]))
+    base = 0.01 + 0.005 * vmax ** 2
+    q95 = base + sigma * 1.959964  # half-normal 95 % quantile = Phi^-1(0.975)
+    return base + sigma * eps, vmax, q95
+
+
+def batch_of(coeffs: torch.Tensor, t=T_SAMPLES) -> TrajectoryBatch:
+    return TrajectoryBatch.from_coefficients(coeffs, T, t.to(coeffs.dtype))
+
+
+@pytest.fixture(scope="module")
+def data():
+    M = 4000
+    C = random_coefficients(M, seed=1)
+    d, v, q = synthetic_dh(C, seed=2)
+    groups = np.arange(M) // 20
+    tr, ca, te = split_by_group(groups, (0.6, 0.2, 0.2), seed=0)
+    return dict(C=C, d=d, v=v, q=q, groups=groups, tr=tr, ca=ca, te=te)
+
+
+@pytest.fixture(scope="module")
+def trained(data):
+    X = dataset_features(data["C"][data["tr"]], T, T_SAMPLES)
+    mlp, hist = fit_mlp(X, data["d"][data["tr"]], groups=data["groups"][data["tr"]], seed=0, max_epochs=150,
+                        patience=20)
+    lin = fit_vmax_linear(data["v"][data["tr"]], data["d"][data["tr"]], 0.95)
+    return mlp, lin, hist
+
+
+@pytest.fixture(scope="module")
+def small_mlp():
+    """An untrained, seeded MLPRisk with non-trivial normalisation (for interface tests)."""
+    spec = FeatureSpec()
+    X = dataset_features(random_coefficients(256, seed=5), T, T_SAMPLES)
+    net = QuantileNet(spec.n_features, (16, 16), (0.5, 0.95), X.mean(0), X.std(0).clamp_min(1e-3), 0.05,
+                      generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        for lin in net.layers:
+            lin.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(4))
+    return MLPRisk.from_net(net, spec)
+
+
+# ------------------------------------------------------------------ pinball loss, conformal
+def test_pinball_minimiser_is_the_quantile():
+    y = torch.from_numpy(np.random.default_rng(0).exponential(1.0, 20001))
+    grid = torch.linspace(2.0, 4.0, 401, dtype=torch.float64)
+    losses = torch.stack([pinball_loss(torch.full_like(y, c), y, 0.95) for c in grid])
+    best = float(grid[losses.argmin()])
+    assert abs(best - math.log(20.0)) < 0.05  # exponential(1) 95 % quantile = ln 20
+    # value at a point: tau * r for r >= 0, (tau - 1) r for r < 0
+    assert float(pinball_loss(torch.tensor([0.0, 2.0]), torch.tensor([1.0, 1.0]), 0.9)) == pytest.approx((0.9 + 0.1) / 2)
+    q = pinball_loss(torch.zeros(2, 2), torch.ones(2), [0.5, 0.9])
+    assert float(q) == pytest.approx(0.5 + 0.9)
+    with pytest.raises(ValueError, match="tau"):
+        pinball_loss(torch.zeros(3), torch.zeros(3), 1.0)
+
+
+def test_conformal_offset_is_the_kth_score():
+    scores = np.random.default_rng(1).permutation(np.arange(1, 100, dtype=float))  # 1..99, n = 99
+    # k = ceil(100 * 0.95) = 95 -> 95th smallest score = 95
+    assert conformal_rank(99, 0.05) == 95
+    assert conformal_offset(scores, np.zeros(99), 0.05) == 95.0
+    assert conformal_offset(scores + 2.0, np.full(99, 2.0), 0.05) == 95.0
+    assert conformal_rank(19, 0.05) == 19  # smallest valid set for alpha = 0.05
+    with pytest.raises(ValueError, match="calibration set too small"):
+        conformal_offset(np.zeros(18), np.zeros(18), 0.05)
+    with pytest.raises(ValueError, match="same shape"):
+        conformal_offset(np.zeros(30), np.zeros(31), 0.05)
+
+
+def test_conformal_coverage_on_held_out_data():
+    """Miscalibrated bound (too tight), n = 199 calibration points, many resplits: the average
+    coverage is >= 1 - alpha within binomial tolerance, and each split's is close to it."""
+    rng = np.random.default_rng(7)
+    alpha, n_cal, n_test, reps = 0.05, 199, 2000, 300
+    covs = []
+    for _ in range(reps):
+        x = rng.uniform(0, 3, n_cal + n_test)
+        d = 0.02 + 0.03 * x * rng.exponential(1.0, x.shape)  # true q95 = 0.02 + 0.03 x ln 20
+        bound = 0.02 + 0.03 * x  # the mean: badly under-covering (~63 %)
+        off = conformal_offset(d[:n_cal], bound[:n_cal], alpha)
+        covs.append(np.mean(d[n_cal:] <= np.maximum(bound[n_cal:] + off, 0)))
+    covs = np.array(covs)
+    # E[coverage] = k / (n + 1) = 190 / 200 = 0.95 exactly; sd of the mean over reps ~ 0.015 / sqrt(300)
+    assert covs.mean() >= 1 - alpha - 3 * 0.0153 / math.sqrt(reps)
+    assert covs.mean() <= 0.95 + 0.01
+    assert np.mean(covs < 0.90) < 0.02
+
+
+def test_calibrated_wrapper_clamps_and_keeps_dtype(data):
+    lin = VmaxLinear(0.01, 0.02)
+    b = batch_of(data["C"][:10])
+    cal = Calibrated(lin, -1.0)
+    out = cal(b)
+    assert out.dtype == torch.float64 and out.shape == (10,) and bool((out == 0).all())
+    cal2 = Calibrated(lin, 0.005)
+    assert torch.allclose(cal2(b), lin(b) + 0.005)
+    assert isinstance(cal2, risk_models.RiskEstimator)
+    with pytest.raises(ValueError, match="offset"):
+        Calibrated(lin, float("nan"))
+
+
+# ------------------------------------------------------------------ VmaxLinear
+def test_vmax_linear_recovers_known_quantile_line():
+    rng = np.random.default_rng(3)
+    v = rng.uniform(0, 3, 3000)
+    d = 0.02 + 0.05 * v + rng.normal(0, 0.01, v.shape)  # q95 = 0.02 + 0.01 * 1.645 + 0.05 v
+    lin = fit_vmax_linear(v, d, 0.95)
+    assert lin.slope == pytest.approx(0.05, abs=0.003)
+    assert lin.intercept == pytest.approx(0.02 + 0.01 * 1.6449, abs=0.003)
+    below = np.mean(d <= lin.bound_from_vmax(torch.from_numpy(v)).numpy())
+    assert abs(below - 0.95) < 0.002  # LP optimum: ~tau of the points on or below the line
+    with pytest.raises(ValueError, match="v_max"):
+        fit_vmax_linear(v[:10], d[:11])
+
+
+def test_vmax_linear_reads_max_speed(data):
+    b = batch_of(data["C"][:64])
+    lin = VmaxLinear(0.01, 0.02)
+    vmax = b.vel.norm(dim=-1).amax(-1)
+    assert torch.allclose(lin(b), 0.01 + 0.02 * vmax)
+    assert lin(batch_of(data["C"][:8].float())).dtype == torch.float32
+
+
+# ------------------------------------------------------------------ features
+def test_feature_shape_names_and_k_independence(data):
+    spec = FeatureSpec()
+    C = data["C"][:64]
+    f51 = trajectory_features(batch_of(C), spec)
+    f26 = trajectory_features(batch_of(C, torch.linspace(0, 5, 26)), spec)
+    assert f51.shape == f26.shape == (64, spec.n_features) == (64, len(feature_names(spec)))
+    # different K: same features up to interpolation error (min-jerk curves are smooth)
+    scale = f51.abs().amax(0) + 1e-3
+    assert float(((f51 - f26).abs() / scale).amax()) < 0.25
+    assert float(((f51 - f26).abs() / scale).mean()) < 0.02
+    names = feature_names(spec)
+    vmax_i, v0_i = names.index("v_max"), names.index("speed0")
+    b = batch_of(C)
+    assert torch.allclose(f51[:, vmax_i], b.vel.norm(dim=-1).amax(-1))
+    assert torch.allclose(f51[:, v0_i], b.vel[:, 0].norm(dim=-1))
+    # heading frame: initial velocity along +x'
+    vx0, vy0 = names.index("vel@0s_x"), names.index("vel@0s_y")
+    moving = b.vel[:, 0, :2].norm(dim=-1) > 0.1
+    assert bool((f51[moving, vy0].abs() < 1e-9).all()) and bool((f51[moving, vx0] > 0).all())
+
+
+def test_feature_copy_path_equals_view_path(data):
+    b = batch_of(data["C"][:16])
+    b2 = TrajectoryBatch(b.pos.clone(), b.vel.clone(), b.acc.clone(), b.jerk.clone(), b.t)
+    assert torch.equal(trajectory_features(b), trajectory_features(b2))
+
+
+def test_estimators_under_inference_mode_and_reused_t(small_mlp, data):
+    """The planner calls under torch.inference_mode with one t tensor; t may also be an
+    inference tensor (no version counter) or modified in place between calls."""
+    C = data["C"][:8].float()
+    ref = small_mlp(batch_of(C))
+    with torch.inference_mode():
+        t_inf = torch.linspace(0.0, 5.0, 51)
+        for _ in range(2):
+            assert torch.allclose(small_mlp(TrajectoryBatch.from_coefficients(C, T, t_inf)), ref)
+    t = torch.linspace(0.0, 5.0, 51)
+    b = TrajectoryBatch.from_coefficients(C, T, t)
+    small_mlp(b)
+    out = small_mlp(b)  # fast path
+    assert torch.allclose(out, ref)
+    out.add_(1.0)  # outputs are ordinary tensors the caller may modify
+
+
+def test_features_reject_short_horizon(data):
+    b = batch_of(data["C"][:4], torch.linspace(0, 4, 41))
+    with pytest.raises(ValueError, match="horizon"):
+        trajectory_features(b)
+
+
+def _rotz(th: float) -> torch.Tensor:
+    c, s = math.cos(th), math.sin(th)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(yaw=st.floats(-math.pi, math.pi), shift=st.lists(st.floats(-20, 20), min_size=3, max_size=3),
+       v0=st.lists(st.floats(-3, 3), min_size=3, max_size=3), a0=st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+       wp=st.lists(st.floats(-5, 5), min_size=6, max_size=6))
+def test_translation_and_yaw_invariance(small_mlp, yaw, shift, v0, a0, wp):
+    v0, a0 = torch.tensor(v0, dtype=torch.float64), torch.tensor(a0, dtype=torch.float64)
+    wp = torch.tensor(wp, dtype=torch.float64).view(2, 3)
+    hv = float(v0[:2].norm())
+    hm = float((wp[1, :2]).norm()) / 5.0
+    # away from the heading blend's edges (where the heading is exactly rotation-equivariant
+    # anyway, but rounding could straddle the clamp) and from the fallback region
+    assume(abs(hv - 0.05) > 1e-6 and abs(hv - 0.1) > 1e-6 and (hv > 0.1 or hm > 0.04 + 1e-6))
+    p0 = torch.zeros(3, dtype=torch.float64)
+    C1 = min_jerk_coefficients(p0, v0, a0, wp, T)
+    R, d = _rotz(yaw), torch.tensor(shift, dtype=torch.float64)
+    C2 = min_jerk_coefficients(p0 @ R.T + d, v0 @ R.T, a0 @ R.T, wp @ R.T + d, T)
+    f1, f2 = trajectory_features(batch_of(C1[None])), trajectory_features(batch_of(C2[None]))
+    assert torch.allclose(f1, f2, atol=1e-7 * (1 + float(f1.abs().max())))
+    y1, y2 = small_mlp(batch_of(C1[None])), small_mlp(batch_of(C2[None]))
+    assert torch.allclose(y1, y2, rtol=1e-6, atol=1e-9)
+
+
+def test_heading_at_rest_uses_the_end_point():
+    p0 = torch.zeros(3, dtype=torch.float64)
+    wp = torch.tensor([[1.0, 1.0, 0.0], [2.0, 2.0, 0.5]], dtype=torch.float64)
+    C = min_jerk_coefficients(p0, torch.zeros(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64), wp, T)
+    f = trajectory_features(batch_of(C[None]))[0]
+    names = feature_names()
+    assert float(f[names.index("vel@mean_y")]) == pytest.approx(0.0, abs=1e-12)
+    assert float(f[names.index("vel@mean_x")]) == pytest.approx(math.hypot(2, 2) / 5.0)
+
+
+# ------------------------------------------------------------------ MLP
+def test_mlp_batched_equals_per_sample_and_dtype(small_mlp, data):
+    C = data["C"][:20].float()
+    b = batch_of(C)
+    out = small_mlp(b)
+    assert out.shape == (20,) and out.dtype == torch.float32 and bool((out >= 0).all())
+    single = torch.stack([small_mlp(batch_of(C[i:i + 1]))[0] for i in range(20)])
+    assert torch.allclose(out, single, rtol=1e-5, atol=1e-7)
+    # leading batch shape (2, 10)
+    b2 = TrajectoryBatch(b.pos.view(2, 10, 51, 3), b.vel.view(2, 10, 51, 3), b.acc.view(2, 10, 51, 3),
+                         b.jerk.view(2, 10, 51, 3), b.t)
+    assert torch.allclose(small_mlp(b2).reshape(20), out, rtol=1e-5, atol=1e-7)
+    assert small_mlp(batch_of(C.double())).dtype == torch.float64
+
+
+def test_mlp_matches_its_training_net(small_mlp, data):
+    X = dataset_features(data["C"][:50], T, T_SAMPLES)
+    net = small_mlp.to_net()
+    with torch.no_grad():
+        q = net(X)
+    assert bool((q[:, 1] >= q[:, 0]).all())  # non-crossing
+    assert torch.allclose(small_mlp.predict_features(X), q[:, 1], rtol=1e-4, atol=1e-6)
+
+
+def test_mlp_learns_heteroscedastic_target_tighter_than_linear(data, trained):
+    mlp, lin, hist = trained
+    ca, te, C, d = data["ca"], data["te"], data["C"], data["d"]
+    res = {}
+    for name, est in (("mlp", mlp), ("lin", lin)):
+        cal = Calibrated.fit(est, predict(est, C[ca], T, T_SAMPLES), d[ca], 0.05)
+        res[name] = evaluate_bound(predict(cal, C[te], T, T_SAMPLES), d[te])
+    n = res["mlp"]["n"]
+    tol = 3 * math.sqrt(0.05 * 0.95 / n) + 0.01  # calibration-set spread + binomial test spread
+    for name in res:
+        assert res[name]["coverage"] >= 0.95 - tol, res
+    assert res["mlp"]["mean_bound"] < 0.75 * res["lin"]["mean_bound"], res
+    # tracks the true 95 % quantile function (2400 training samples: a rough but clear fit)
+    raw = predict(mlp, C[te], T, T_SAMPLES)
+    assert np.corrcoef(raw, data["q"][te])[0, 1] > 0.75
+    assert np.median(np.abs(raw - data["q"][te]) / data["q"][te]) < 0.4
+    assert hist["best_epoch"] >= 0 and len(hist["val_loss"]) == hist["epochs"]
+
+
+def test_training_is_deterministic(data):
+    X = dataset_features(data["C"][:600], T, T_SAMPLES)
+    d = data["d"][:600]
+    kw = dict(hidden=(16, 16), max_epochs=4, patience=2, seed=11)
+    m1, h1 = fit_mlp(X, d, **kw)
+    m2, h2 = fit_mlp(X, d, **kw)
+    m3, _ = fit_mlp(X, d, **{**kw, "seed": 12})
+    assert h1["val_loss"] == h2["val_loss"]
+    for k, v in m1.tensors().items():
+        assert torch.equal(v, m2.tensors()[k])
+    assert not torch.equal(m1.tensors()["layers.0.weight"], m3.tensors()["layers.0.weight"])
+
+
+def test_split_by_group_keeps_groups_whole():
+    groups = np.repeat(np.arange(50), 40)
+    parts = split_by_group(groups, (0.6, 0.2, 0.2), seed=3)
+    assert sum(p.size for p in parts) == groups.size
+    sets = [set(groups[p]) for p in parts]
+    assert not (sets[0] & sets[1] or sets[0] & sets[2] or sets[1] & sets[2])
+    assert [abs(p.size / groups.size - f) < 0.03 for p, f in zip(parts, (0.6, 0.2, 0.2))] == [True] * 3
+    assert all(np.array_equal(a, b) for a, b in zip(parts, split_by_group(groups, (0.6, 0.2, 0.2), seed=3)))
+    with pytest.raises(ValueError, match="too few"):
+        split_by_group(np.zeros(10), (0.5, 0.5))
+    with pytest.raises(ValueError, match="fractions"):
+        split_by_group(groups, (0.6, 0.6))
+
+
+def test_evaluate_bound_and_hash():
+    m = evaluate_bound(np.array([1.0, 2.0, 3.0, 4.0]), np.array([0.5, 2.5, 3.0, 1.0]))
+    assert m["coverage"] == 0.75 and m["false_safe_rate"] == 0.25 and m["mean_bound"] == 2.5
+    assert m["tightness"] == pytest.approx(2.5 / 1.75)
+    a = {"x": np.arange(3), "y": np.ones(2)}
+    assert dataset_hash(a) == dataset_hash(dict(reversed(a.items())))
+    assert dataset_hash(a) != dataset_hash({"x": np.arange(3), "y": np.zeros(2)})
+
+
+# ------------------------------------------------------------------ checkpoints
+def test_save_load_round_trip(tmp_path, small_mlp, data):
+    b = batch_of(data["C"][:32].float())
+    for est in (small_mlp, VmaxLinear(0.012, 0.034)):
+        cal = Calibrated(est, 0.0031, 0.05, 200)
+        base = tmp_path / est.kind
+        st_path, js_path = save(base, cal, {"dataset_hash": "sha256:abc", "metrics": {"coverage": 0.95},
+                                            "vehicle": "crazyflie2"})
+        assert st_path.name == f"{est.kind}.safetensors" and js_path.name == f"{est.kind}.json"
+        for p in (base, str(js_path), st_path):
+            loaded = load(p)
+            assert isinstance(loaded, Calibrated) and loaded.offset == 0.0031 and loaded.alpha == 0.05
+            assert torch.equal(loaded(b), cal(b))
+        doc = json.loads(js_path.read_text())
+        assert doc["kind"] == est.kind and doc["vehicle"] == "crazyflie2" and doc["format_version"] == 1
+        assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_risk_models_load_is_exported(tmp_path, small_mlp):
+    save(tmp_path / "crazyflie2_mlp", Calibrated(small_mlp, 0.01), {})
+    assert isinstance(risk_models.load(str(tmp_path / "crazyflie2_mlp")), Calibrated)
+
+
+class _Exploit:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_tampered_pickle_checkpoint_executes_nothing(tmp_path, small_mlp):
+    base = tmp_path / "ckpt"
+    st_path, js_path = save(base, Calibrated(small_mlp, 0.01), {})
+    marker = tmp_path / "PWNED"
+    payload = pickle.dumps(_Exploit(str(marker)))
+    # 1) a pickle renamed to the tensor file
+    st_path.write_bytes(payload)
+    with pytest.raises(ValueError, match="ckpt.safetensors"):
+        load(base)
+    # 2) ... with the hash "fixed" in the JSON, so the safetensors parser sees it
+    doc = json.loads(js_path.read_text())
+    doc["safetensors_sha256"] = hashlib.sha256(payload).hexdigest()
+    js_path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="ckpt.safetensors"):
+        load(base)
+    # 3) a torch.save (pickle zip) file in its place
+    torch.save({"layers.0.weight": _Exploit(str(marker))}, st_path)
+    doc["safetensors_sha256"] = hashlib.sha256(st_path.read_bytes()).hexdigest()
+    js_path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="ckpt.safetensors"):
+        load(base)
+    # 4) a pickle renamed to the JSON
+    js_path.write_bytes(payload)
+    with pytest.raises(ValueError, match="ckpt.json"):
+        load(base)
+    assert not marker.exists()
+
+
+def test_wrong_version_missing_file_and_shape_mismatch(tmp_path, small_mlp):
+    base = tmp_path / "m"
+    st_path, js_path = save(base, Calibrated(small_mlp, 0.01), {})
+    doc = json.loads(js_path.read_text())
+    js_path.write_text(json.dumps({**doc, "format_version": 99}))
+    with pytest.raises(ValueError, match=r"m\.json.*format_version"):
+        load(base)
+    # shape mismatch: a consistent pair whose tensors do not fit the declared architecture
+    from safetensors.torch import save_file
+    t = small_mlp.tensors()
+    t["layers.0.weight"] = torch.zeros(16, 7)
+    save_file(t, str(st_path))
+    doc["safetensors_sha256"] = hashlib.sha256(st_path.read_bytes()).hexdigest()
+    js_path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"m\.safetensors.*shapes"):
+        load(base)
+    # corrupt bytes
+    st_path.write_bytes(st_path.read_bytes()[:-10])
+    with pytest.raises(ValueError, match=r"m\.safetensors"):
+        load(base)
+    st_path.unlink()
+    with pytest.raises(ValueError, match=r"m\.safetensors.*not exist"):
+        load(base)
+    with pytest.raises(ValueError, match=r"nothere\.json.*not exist"):
+        load(tmp_path / "nothere")
+    with pytest.raises(ValueError, match="reserved"):
+        save(tmp_path / "x", small_mlp, {"kind": "mlp"})
