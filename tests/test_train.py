@@ -1,0 +1,86 @@
+"""train/risk.py end to end on a small synthetic dataset: checkpoints, metrics, figure, reload."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import risk_models
+from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients
+from train.risk import train
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """1200 random 2-waypoint trajectories; d_H grows with v_max (plus noise) as in the simulator."""
+    rng = np.random.default_rng(0)
+    M = 1200
+    p0 = np.zeros((M, 3))
+    v0 = rng.normal(0, 0.5, (M, 3)) * [1, 1, 0.2]
+    wps = np.cumsum(rng.normal(0, 1.2, (M, 2, 3)) * [1, 1, 0.2], axis=1)
+    c = min_jerk_coefficients(torch.tensor(p0), torch.tensor(v0), torch.zeros(M, 3, dtype=torch.float64),
+                              torch.tensor(wps), 2.5)
+    t = torch.linspace(0, 5, 101, dtype=torch.float64)
+    b = TrajectoryBatch.from_coefficients(c, 2.5, t)
+    v_max = b.speed.max(dim=1).values.numpy()
+    d_h = 0.004 + 0.012 * v_max + np.abs(rng.normal(0, 0.002 + 0.002 * v_max))
+    path = tmp_path_factory.mktemp("data") / "synthetic.npz"
+    np.savez(path, coefficients=c.numpy(), T=np.array(2.5), t=t.numpy(), v_max=v_max, d_hausdorff=d_h,
+             group=np.arange(M) // 20, metadata=np.array(json.dumps({"vehicle": "testcopter", "seed": 0})))
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ckpt")
+    return out, train(dataset, out, seed=0, resplits=3, max_epochs=60, progress=False)
+
+
+def test_writes_checkpoints_metrics_and_figure(trained):
+    out, m = trained
+    for name in ("testcopter_mlp", "testcopter_vmax_linear"):
+        assert (out / f"{name}.safetensors").is_file() and (out / f"{name}.json").is_file()
+    assert (out / "testcopter_dh_vs_vmax.png").stat().st_size > 10_000
+    on_disk = json.loads((out / "testcopter_metrics.json").read_text())
+    assert on_disk["models"].keys() == {"mlp", "vmax_linear"}
+    assert sum(on_disk["split"].values()) == 1200
+    for k in ("coverage", "mean_bound", "tightness", "pinball", "false_safe_rate", "conformal_offset_m"):
+        assert k in on_disk["models"]["mlp"]
+    # split-conformal: held-out coverage near 1 - alpha (binomial tolerance on 240 samples)
+    for name in ("mlp", "vmax_linear"):
+        assert on_disk["models"][name]["coverage"] >= 0.9
+        assert on_disk["models"][name]["coverage"] + on_disk["models"][name]["false_safe_rate"] == pytest.approx(1.0)
+        assert len(on_disk["models"][name]["coverage_resplits"]["values"]) == 3
+
+
+def test_checkpoints_reload_and_match_the_reported_bound(trained, dataset):
+    out, m = trained
+    mlp = risk_models.load(out / "testcopter_mlp")
+    lin = risk_models.load(out / "testcopter_vmax_linear")
+    meta = risk_models.read_metadata(out / "testcopter_mlp")
+    assert meta["dataset_hash"] == m["dataset_hash"] and meta["alpha"] == 0.05
+    z = np.load(dataset, allow_pickle=False)
+    c = torch.tensor(z["coefficients"][:64], dtype=torch.float32)
+    b = TrajectoryBatch.from_coefficients(c, 2.5, torch.linspace(0, 5, 51))
+    d_mlp, d_lin = mlp(b), lin(b)
+    assert d_mlp.shape == (64,) and bool((d_mlp >= 0).all())
+    # the linear bound is the fitted line plus the conformal offset
+    v = b.speed.max(dim=1).values
+    expected = lin.estimator.intercept + lin.estimator.slope * v + lin.offset
+    torch.testing.assert_close(d_lin, expected.clamp_min(0), atol=1e-6, rtol=1e-5)
+
+
+def test_same_seed_same_metrics(dataset, tmp_path, trained):
+    _, m = trained
+    again = train(dataset, tmp_path, seed=0, resplits=3, max_epochs=60, progress=False)
+    assert again["models"]["mlp"]["mean_bound"] == m["models"]["mlp"]["mean_bound"]
+    assert again["models"]["vmax_linear"]["conformal_offset_m"] == m["models"]["vmax_linear"]["conformal_offset_m"]
+
+
+def test_bad_dataset_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="dataset not found"):
+        train(tmp_path / "missing.npz", tmp_path)
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, coefficients=np.zeros((10, 2, 6, 3)))
+    with pytest.raises(ValueError, match="missing arrays"):
+        train(bad, tmp_path)

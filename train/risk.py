@@ -1,0 +1,204 @@
+"""Train and calibrate the risk models; write the checkpoints, a metrics JSON and a figure.
+
+``risk-mppi train --data data/crazyflie2.npz --out checkpoints --seed 0``
+(or ``python -m train.risk ...``):
+
+1. loads a dataset written by ``risk-mppi collect`` (``np.load(allow_pickle=False)``);
+2. builds features exactly as the planner will see them: each stored trajectory is sampled at
+   the planner's cost times (``PlannerConfig.paper()``: K = 51 over 5 s) into a
+   ``TrajectoryBatch`` and passed through :func:`risk_models.features.trajectory_features`;
+   ``v_max`` for the linear model is the max speed over the same samples;
+3. splits by seed ``group`` into train / calibration / test (60/20/20, whole groups);
+4. fits :class:`~risk_models.VmaxLinear` (exact 95th-percentile LP, the paper's baseline) and
+   :class:`~risk_models.MLPRisk` (pinball loss at tau = 0.95, early stopping on a validation part
+   of the training split), calibrates both with one-sided split conformal (alpha = 0.05) on the
+   calibration split, and reports held-out test metrics;
+5. repeats the calibration/test split ``--resplits`` times (training split fixed) to report the
+   spread of the coverage;
+6. writes ``OUT/<vehicle>_mlp``, ``OUT/<vehicle>_vmax_linear`` (safetensors + JSON),
+   ``OUT/<vehicle>_metrics.json`` and ``OUT/<vehicle>_dh_vs_vmax.png`` (the paper's Fig. 3b).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from risk_models import Calibrated, FeatureSpec, save
+from risk_models.features import dataset_features, max_speed
+from risk_models.fit import dataset_hash, evaluate_bound, fit_mlp, fit_vmax_linear, split_by_group
+from torch_mppi.planner import PlannerConfig
+from torch_mppi.trajectory import TrajectoryBatch
+
+__all__ = ["train", "add_arguments", "run", "main"]
+
+REQUIRED = ("coefficients", "T", "d_hausdorff", "group")
+
+
+def load_dataset(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: dataset not found (make one with `risk-mppi collect`)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (ValueError, OSError) as e:
+        raise ValueError(f"{path}: not a readable .npz dataset ({e})") from None
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise ValueError(f"{path}: missing arrays {missing}")
+    M = len(data["d_hausdorff"])
+    if data["coefficients"].shape[0] != M or data["group"].shape != (M,) or M < 50:
+        raise ValueError(f"{path}: inconsistent or too small dataset (M = {M})")
+    return data
+
+
+def _vmax_over(coeffs: np.ndarray, T: float, t: torch.Tensor, chunk: int = 4096) -> np.ndarray:
+    c = torch.as_tensor(coeffs, dtype=torch.float32)
+    out = [max_speed(TrajectoryBatch.from_coefficients(c[i:i + chunk], T, t)).double() for i in range(0, len(c), chunk)]
+    return torch.cat(out).numpy()
+
+
+def _fig(path: Path, v_test, d_test, b_lin, b_mlp, title: str) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.2, 4.2), dpi=110, layout="constrained")
+    ax = fig.subplots()
+    ax.scatter(v_test, d_test * 100, s=3, c="0.55", alpha=0.5, label="measured $d_H$ (test split)")
+    order = np.argsort(v_test)
+    ax.plot(v_test[order], b_lin[order] * 100, color="tab:green", lw=2, label="VmaxLinear bound (calibrated)")
+    ax.scatter(v_test, b_mlp * 100, s=3, c="tab:blue", alpha=0.35, label="MLP bound (calibrated)")
+    ax.set_xlabel("max commanded speed $v_{max}$ [m/s]")
+    ax.set_ylabel("Hausdorff distance [cm]")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, markerscale=3)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp)
+    tmp.replace(path)
+
+
+def train(data_path, out="checkpoints", seed: int = 0, alpha: float = 0.05, resplits: int = 5,
+          vehicle: str | None = None, max_epochs: int = 300, patience: int = 30, progress: bool = True) -> dict:
+    """Fit, calibrate and evaluate both models; write checkpoints, metrics and the figure.
+    Returns the metrics dict (also written to ``OUT/<vehicle>_metrics.json``)."""
+    t0 = time.time()
+    data = load_dataset(data_path)
+    meta = json.loads(str(data["metadata"])) if "metadata" in data else {}
+    vehicle = vehicle or meta.get("vehicle", "crazyflie2")
+    if isinstance(vehicle, dict):
+        vehicle = vehicle.get("name", "crazyflie2")
+    T = float(data["T"])
+    cfg = PlannerConfig.paper()
+    if abs(T - cfg.T) > 1e-9:
+        raise ValueError(f"{data_path}: trajectories have T = {T} s, the planner uses T = {cfg.T} s")
+    t = torch.linspace(0.0, cfg.horizon, cfg.K)
+    coeffs, d_h, group = data["coefficients"], data["d_hausdorff"].astype(np.float64), data["group"]
+    spec = FeatureSpec(horizon=cfg.horizon)
+    log = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
+    log(f"features for {len(d_h)} trajectories ...")
+    X = dataset_features(coeffs, T, t, spec)
+    v = _vmax_over(coeffs, T, t)
+    tr, cal, te = split_by_group(group, (0.6, 0.2, 0.2), seed)
+    log(f"split by group: train {len(tr)}, calibration {len(cal)}, test {len(te)}")
+    linear = fit_vmax_linear(v[tr], d_h[tr], tau=0.95)
+    log(f"VmaxLinear: d_H = {linear.intercept * 100:.3f} cm + {linear.slope * 100:.3f} cm/(m/s) * v_max")
+    mlp, hist = fit_mlp(X[tr], d_h[tr], spec=spec, groups=group[tr], seed=seed, max_epochs=max_epochs, patience=patience)
+    log(f"MLP: best epoch {hist['best_epoch']} of {hist['epochs']}, validation pinball {hist['best_val_loss']:.4f}")
+    with torch.no_grad():
+        raw_mlp = mlp.predict_features(torch.as_tensor(X, dtype=torch.float32)).double().numpy()
+    raw_lin = linear.bound_from_vmax(torch.as_tensor(v)).double().numpy()
+
+    def calibrate_eval(idx_cal, idx_te):
+        out = {}
+        for name, est, raw in (("mlp", mlp, raw_mlp), ("vmax_linear", linear, raw_lin)):
+            c = Calibrated.fit(est, raw[idx_cal], d_h[idx_cal], alpha)
+            out[name] = (c, evaluate_bound(np.maximum(raw[idx_te] + c.offset, 0.0), d_h[idx_te]))
+        return out
+
+    main = calibrate_eval(cal, te)
+    held = np.concatenate([cal, te])
+    groups_held = np.unique(group[held])
+    spread = {"mlp": [], "vmax_linear": []}
+    for r in range(resplits):
+        rng = np.random.default_rng(seed + 1 + r)
+        g_cal = set(rng.permutation(groups_held)[: len(groups_held) // 2].tolist())
+        in_cal = np.isin(group[held], list(g_cal))
+        res = calibrate_eval(held[in_cal], held[~in_cal])
+        for k in spread:
+            spread[k].append(res[k][1])
+    metrics = {"dataset": str(data_path), "dataset_hash": dataset_hash({k: data[k] for k in REQUIRED}),
+               "n_trajectories": int(len(d_h)), "split": {"train": len(tr), "calibration": len(cal), "test": len(te)},
+               "seed": int(seed), "alpha": alpha, "quantile": 0.95, "vehicle": vehicle,
+               "feature_spec": spec.to_dict(), "planner_sample_times": {"K": cfg.K, "horizon_s": cfg.horizon},
+               "mlp_training": {k: hist[k] for k in ("best_epoch", "epochs", "best_val_loss")},
+               "models": {}}
+    for name in ("mlp", "vmax_linear"):
+        c, m = main[name]
+        covs = [x["coverage"] for x in spread[name]]
+        metrics["models"][name] = {**m, "conformal_offset_m": c.offset,
+                                   "coverage_resplits": {"mean": float(np.mean(covs)), "std": float(np.std(covs)),
+                                                         "min": float(np.min(covs)), "values": covs},
+                                   "mean_bound_resplits": float(np.mean([x["mean_bound"] for x in spread[name]]))}
+    ratio = metrics["models"]["mlp"]["mean_bound"] / metrics["models"]["vmax_linear"]["mean_bound"]
+    metrics["mlp_over_linear_mean_bound"] = ratio
+    metrics["targets"] = {"coverage_ge_0.95": {k: metrics["models"][k]["coverage"] >= 0.95 for k in metrics["models"]},
+                          "mlp_at_least_25pct_tighter": ratio <= 0.75}
+    metrics["command"] = f"risk-mppi train --data {data_path} --out {out} --seed {seed}"
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    common = {"dataset_hash": metrics["dataset_hash"], "vehicle": vehicle, "seed": int(seed),
+              "collection": {k: meta.get(k) for k in ("seed", "schema_version", "code_version") if k in meta}}
+    for name in ("mlp", "vmax_linear"):
+        save(out / f"{vehicle}_{name}", main[name][0], {**common, "metrics": metrics["models"][name]})
+    _fig(out / f"{vehicle}_dh_vs_vmax.png", v[te], d_h[te], np.maximum(raw_lin[te] + main["vmax_linear"][0].offset, 0),
+         np.maximum(raw_mlp[te] + main["mlp"][0].offset, 0),
+         f"{vehicle}: tracking error vs max speed (test split, n = {len(te)})")
+    metrics["wall_time_s"] = time.time() - t0
+    from sim.evaluate import write_json_atomic
+
+    write_json_atomic(out / f"{vehicle}_metrics.json", metrics)
+    for name in ("mlp", "vmax_linear"):
+        m = metrics["models"][name]
+        log(f"{name:12s} test coverage {m['coverage']:.3f} (resplits {m['coverage_resplits']['mean']:.3f} "
+            f"± {m['coverage_resplits']['std']:.3f}), mean bound {m['mean_bound'] * 100:.2f} cm, "
+            f"bound/d_H {m['tightness']:.2f}, false-safe {m['false_safe_rate']:.3f}")
+    log(f"MLP mean bound = {ratio:.2f} x VmaxLinear's; wrote {out}/{vehicle}_{{mlp,vmax_linear}}.* and metrics")
+    return metrics
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="dataset from `risk-mppi collect` (.npz)")
+    p.add_argument("--out", default="checkpoints", help="folder for the checkpoints and metrics")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--alpha", type=float, default=0.05, help="conformal miscoverage level")
+    p.add_argument("--resplits", type=int, default=5, help="calibration/test resplits for the coverage spread")
+    p.add_argument("--max-epochs", type=int, default=300)
+    p.add_argument("--vehicle", default=None, help="name prefix of the checkpoints (default: from the dataset)")
+
+
+def run(args) -> int:
+    if not 0 < args.alpha < 1:
+        raise ValueError(f"--alpha must lie in (0, 1), got {args.alpha}")
+    if args.resplits < 0 or args.max_epochs < 1:
+        raise ValueError("--resplits must be >= 0 and --max-epochs >= 1")
+    train(args.data, args.out, seed=args.seed, alpha=args.alpha, resplits=args.resplits, vehicle=args.vehicle,
+          max_epochs=args.max_epochs)
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m train.risk", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(ap)
+    return run(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
