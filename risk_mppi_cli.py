@@ -82,6 +82,7 @@ def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time")
     p.add_argument("--out", default=None, help="output folder (default results/<course>, results/demo for demo)")
     p.add_argument("--physical", action="store_true", help="real contacts instead of ghost obstacles")
+    p.add_argument("--workers", type=_positive_int, default=1, help="fly the planners in parallel processes")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--checkpoint-mlp", default=None, help="risk checkpoint for 'risk' (default: shipped)")
@@ -110,7 +111,8 @@ def _run_evaluate(args, demo: bool = False) -> int:
     t0 = time.time()
     report = evaluate(course, args.laps, args.planners, seed=args.seed, replan_period=args.replan_period, out=out,
                       loop=ClosedLoopConfig(physical=args.physical), checkpoints=ck, figures=not args.no_figures,
-                      on_lap=on_lap)
+                      workers=args.workers, on_lap=on_lap,
+                      on_run=(lambda name, r: bar.update(len(r.laps))) if args.workers > 1 else None)
     bar.close()
     print(f"\n{course.name}: {args.laps} laps per planner, seed {args.seed}, replan every {args.replan_period:g} s "
           f"({time.time() - t0:.0f} s wall)\n")

@@ -32,7 +32,7 @@ from .closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
 from .courses import Course
 
 __all__ = ["PLANNERS", "DEFAULT_CHECKPOINTS", "make_planner", "top_speed_bound", "evaluate", "write_json_atomic",
-           "format_table"]
+           "format_table", "save_series", "region_speeds"]
 
 PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
 _ROOT = Path(__file__).resolve().parents[1]
@@ -97,7 +97,8 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
-def _save_series(path: Path, result: ClosedLoopResult) -> None:
+def save_series(path: Path, result: ClosedLoopResult) -> None:
+    """The run's time series and collision events as ``.npz`` (atomic)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     ev = np.array([[e.time, *e.position] for e in result.events], dtype=float).reshape(-1, 4)
     with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".npz") as f:
@@ -105,17 +106,27 @@ def _save_series(path: Path, result: ClosedLoopResult) -> None:
     os.replace(f.name, path)
 
 
+def _run_one(course: Course, name: str, config, checkpoints, loop: ClosedLoopConfig, seed: int, on_lap=None):
+    """Build one planner and fly it (also the worker-process entry point)."""
+    torch.set_num_threads(1)
+    planner = make_planner(name, course, config, checkpoints)
+    return name, run_closed_loop(course, planner, loop, seed=seed, on_lap=on_lap), planner.config.obstacle_margin
+
+
 def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-risk"), seed: int = 0,
              replan_period: float = 1.0, out: str | os.PathLike | None = None,
              config: PlannerConfig | None = None, loop: ClosedLoopConfig | None = None,
-             checkpoints: dict | None = None, figures: bool = True,
-             on_lap: Callable[[str, object], None] | None = None) -> dict:
-    """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed``.
+             checkpoints: dict | None = None, figures: bool = True, workers: int = 1,
+             on_lap: Callable[[str, object], None] | None = None,
+             on_run: Callable[[str, ClosedLoopResult], None] | None = None) -> dict:
+    """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed`` (paired runs).
 
     Returns ``{"course", "seed", "laps", "replan_period", "planners": {name: summary}}`` (the
     ``results.json`` schema; see :meth:`ClosedLoopResult.summary`). With ``out`` it also writes
     ``results.json``, ``series_<planner>.npz`` and the figures there; the JSON is rewritten
-    after every planner, so an interrupted run keeps what it finished.
+    after every planner, so an interrupted run keeps what it finished. ``workers > 1`` flies
+    the planners in parallel processes (same results: every run is seeded); ``on_lap`` is then
+    not called, ``on_run`` is called per finished planner in both cases.
     """
     names = list(dict.fromkeys(planners))
     for n in names:
@@ -123,33 +134,51 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
             raise ValueError(f"unknown planner {n!r}; choose from {', '.join(PLANNERS)}")
     if not names:
         raise ValueError("planners must name at least one planner")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     loop = replace(loop or ClosedLoopConfig(), laps=laps, replan_period=replan_period)
-    built = {n: make_planner(n, course, config, checkpoints) for n in names}  # fail early on checkpoints
+    for n in names:  # fail early on a missing or broken checkpoint, before any flight
+        make_planner(n, course, config, checkpoints)
     report = {"course": course.name, "seed": int(seed), "laps": int(laps), "replan_period": float(replan_period),
               "planners": {}}
     results: dict[str, ClosedLoopResult] = {}
     out = Path(out) if out is not None else None
-    for n in names:
-        cb = (lambda m, n=n: on_lap(n, m)) if on_lap is not None else None
-        r = run_closed_loop(course, built[n], loop, seed=seed, on_lap=cb)
-        results[n] = r
+
+    def finish(name, r, margin):
+        results[name] = r
         s = r.summary()
-        if n == "inflate":
-            s["obstacle_margin_m"] = built[n].config.obstacle_margin
-        s.update(_region_speeds(course, r))
-        report["planners"][n] = s
+        if name == "inflate":
+            s["obstacle_margin_m"] = margin
+        s.update(region_speeds(course, r))
+        report["planners"][name] = s
         if out is not None:
-            _save_series(out / f"series_{n}.npz", r)
+            save_series(out / f"series_{name}.npz", r)
             write_json_atomic(out / "results.json", report)
+        if on_run is not None:
+            on_run(name, r)
+
+    if workers == 1:
+        for n in names:
+            cb = (lambda m, n=n: on_lap(n, m)) if on_lap is not None else None
+            finish(*_run_one(course, n, config, checkpoints, loop, seed, cb))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(workers, len(names)), mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_run_one, course, n, config, checkpoints, loop, seed) for n in names]
+            for f in futures:
+                finish(*f.result())
+    report["planners"] = {n: report["planners"][n] for n in names}
     if out is not None and figures:
         from .plots import plot_all
 
-        report["figures"] = [str(p) for p in plot_all(course, results, out)]
+        report["figures"] = [str(p) for p in plot_all(course, {n: results[n] for n in names}, out)]
         write_json_atomic(out / "results.json", report)
     return report
 
 
-def _region_speeds(course: Course, r: ClosedLoopResult) -> dict:
+def region_speeds(course: Course, r: ClosedLoopResult) -> dict:
     """Mean true speed inside each named region of the course (e.g. corridor C of paper_sim)."""
     out = {}
     for reg in getattr(course, "regions", ()):

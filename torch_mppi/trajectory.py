@@ -201,8 +201,13 @@ def min_jerk_coefficients(p0, v0, a0, waypoints, T, v_end=None, a_end=None) -> T
     a0 = _as_float(a0, "a0", dtype, device)
     v_end = torch.zeros_like(p0) if v_end is None else _as_float(v_end, "v_end", dtype, device)
     a_end = torch.zeros_like(p0) if a_end is None else _as_float(a_end, "a_end", dtype, device)
-    batch = torch.broadcast_shapes(p0.shape[:-1], v0.shape[:-1], a0.shape[:-1], wp.shape[:-2],
-                                   v_end.shape[:-1], a_end.shape[:-1])
+    # numpy's shape arithmetic: torch.broadcast_shapes imports sympy (~1 s) on first use
+    try:
+        batch = tuple(np.broadcast_shapes(p0.shape[:-1], v0.shape[:-1], a0.shape[:-1], wp.shape[:-2],
+                                          v_end.shape[:-1], a_end.shape[:-1]))
+    except ValueError:
+        raise ValueError(f"the batch shapes of p0 {tuple(p0.shape)}, v0 {tuple(v0.shape)}, a0 {tuple(a0.shape)}, "
+                         f"waypoints {tuple(wp.shape)}, v_end and a_end do not broadcast") from None
     def expand1(x: Tensor) -> Tensor:
         return x.expand(*batch, 3).unsqueeze(-2)
     b = torch.cat([expand1(p0), expand1(v0), expand1(a0), wp.expand(*batch, P, 3),

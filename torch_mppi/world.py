@@ -469,6 +469,11 @@ class World:
                 out[i] = min(out[i], d - (radius - r))
         return out
 
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_fcl"] = None  # python-fcl objects do not pickle; rebuilt on first use
+        return state
+
     def __repr__(self) -> str:
         return f"World({len(self.obstacles)} obstacles, bounds={self.bounds})"
 
