@@ -11,18 +11,7 @@ training helpers live in :mod:`risk_models.fit`.
 """
 from __future__ import annotations
 
-try:  # the planner's Protocol (structural typing: any callable with this signature works)
-    from torch_mppi.costs import RiskEstimator
-except ImportError:  # pragma: no cover - the planner core predates costs.py
-    from typing import Protocol, runtime_checkable
-
-    from torch import Tensor
-
-    from torch_mppi.trajectory import TrajectoryBatch
-
-    @runtime_checkable
-    class RiskEstimator(Protocol):
-        def __call__(self, batch: TrajectoryBatch) -> Tensor: ...
+from torch_mppi.costs import RiskEstimator  # the planner's Protocol (structural typing)
 
 from .checkpoint import FORMAT_VERSION, load, read_metadata, save
 from .conformal import Calibrated, conformal_offset, conformal_rank

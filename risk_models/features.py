@@ -205,18 +205,18 @@ def _consts(spec: FeatureSpec, t: Tensor) -> _Consts:
 
 def _stacked(batch: TrajectoryBatch) -> Tensor:
     """``(N, 4K, 3)`` = ``[pos; vel; acc; jerk]`` along time.  A view when the four tensors are
-    consecutive blocks of one buffer (the planner's and ``from_coefficients``' layout), else a
-    copy."""
+    consecutive blocks of one buffer with equal strides (``TrajectoryBatch.from_coefficients``'
+    contiguous layout and the planner's component-major one), else a copy."""
     pos, vel, acc, jerk = batch.pos, batch.vel, batch.acc, batch.jerk
     K = pos.shape[-2]
     if pos.ndim == 3:
         st = pos.stride()
-        step = 3 * K * pos.element_size()
+        step = K * st[1] * pos.element_size()
         p = pos.data_ptr()
-        if (st[1] == 3 and st[2] == 1 and vel.stride() == st and acc.stride() == st and jerk.stride() == st
+        if (vel.stride() == st and acc.stride() == st and jerk.stride() == st
                 and vel.data_ptr() == p + step and acc.data_ptr() == p + 2 * step
                 and jerk.data_ptr() == p + 3 * step):
-            return pos.as_strided((pos.shape[0], 4 * K, 3), st)
+            return pos.as_strided((pos.shape[0], 4 * K, 3), st).contiguous()  # one copy at most
     return torch.cat([x.reshape(-1, K, 3) for x in (pos, vel, acc, jerk)], 1)
 
 
