@@ -27,7 +27,7 @@ from sim.fly import QuadrotorBatch, fly, random_min_jerk  # noqa: E402
 from sim.sensors import OdometryNoise  # noqa: E402
 
 
-def throughput(B: int, seconds: float, noise, repeats: int = 3) -> dict:
+def throughput(B: int, seconds: float, noise, repeats: int = 5) -> dict:
     sim = QuadrotorBatch(B, noise=noise, seed=0)
     c = random_min_jerk(B, 1.0, T=2.5, seed=B, start=(0.0, 0.0, 1.0))
     sim.reset(c[:, 0, 0])
@@ -39,11 +39,13 @@ def throughput(B: int, seconds: float, noise, repeats: int = 3) -> dict:
         sim.advance(seconds)
         walls.append(time.perf_counter() - t0)
     wall = float(np.median(walls))
+    load = os.getloadavg()[0]
     physics_steps = round(seconds * sim.params.physics_rate)
     return {"B": B, "simulated_s": seconds, "wall_s_median": wall,
             "vehicle_steps_per_s": physics_steps * B / wall,
             "control_steps_per_s": round(seconds * sim.params.control_rate) / wall,
-            "real_time_factor_per_vehicle": seconds / wall}
+            "real_time_factor_per_vehicle": seconds / wall, "repeats": repeats,
+            "wall_s_min": float(min(walls)), "load_average_1min": load}
 
 
 def phenomenon(B: int = 256, seeds=(0, 1, 2)) -> list[dict]:
@@ -65,13 +67,14 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="benchmarks/results/sim.json")
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 512, 2048])
     ap.add_argument("--seconds", type=float, default=0.5, help="simulated seconds per timing")
+    ap.add_argument("--repeats", type=int, default=5, help="timed repeats per size (median reported)")
     ap.add_argument("--no-noise", action="store_true", help="perfect odometry")
     ap.add_argument("--phenomenon", action="store_true", help="also measure the p95 Hausdorff ratio")
     args = ap.parse_args(argv)
     noise = None if args.no_noise else OdometryNoise()
     rows = []
     for B in args.sizes:
-        rows.append(throughput(B, args.seconds, noise))
+        rows.append(throughput(B, args.seconds, noise, args.repeats))
         print(json.dumps(rows[-1]), flush=True)
     result = {"benchmark": "sim", "noise": "none" if noise is None else "default",
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),

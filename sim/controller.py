@@ -27,7 +27,7 @@ import numpy as np
 from .vehicle import GRAVITY, VehicleParams, read_table
 
 __all__ = ["LeeGains", "load_gains", "hat", "quat_to_rotmat", "flat_feedforward", "lee_control", "mix",
-           "LeeController"]
+           "LeeController", "LeeKernel", "flat_feedforward_cm"]
 
 
 @dataclass(frozen=True)
@@ -166,6 +166,63 @@ def flat_feedforward(acc, jerk, snap, yaw) -> tuple[np.ndarray, np.ndarray]:
     return W, dW
 
 
+def _dot_cm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot product of component-major vectors (3, ...)."""
+    out = a[0] * b[0]
+    out += a[1] * b[1]
+    out += a[2] * b[2]
+    return out
+
+
+def _normalize_d2_cm(v, vd, vdd):
+    """:func:`_normalize_d2` for component-major vectors (3, ...)."""
+    n = np.sqrt(_dot_cm(v, v))
+    u = v / n
+    n1 = _dot_cm(u, vd)
+    ud = vd - u * n1
+    ud /= n
+    n2 = _dot_cm(ud, vd)
+    n2 += _dot_cm(u, vdd)
+    udd = vdd - 2.0 * ud * n1
+    udd -= u * n2
+    udd /= n
+    return u, ud, udd
+
+
+def _cross_c_cm(a, c, s):
+    """a x (c, s, 0) for component-major a (3, ...)."""
+    out = np.empty(a.shape)
+    np.multiply(a[2], -s, out=out[0])
+    np.multiply(a[2], c, out=out[1])
+    np.subtract(a[0] * s, a[1] * c, out=out[2])
+    return out
+
+
+def flat_feedforward_cm(acc, jerk, snap, c, s) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`flat_feedforward` on component-major arrays: ``acc, jerk, snap (3, ...)`` and the
+    heading as ``c = cos(yaw), s = sin(yaw)`` broadcastable to ``(...)``; returns ``W, dW (3, ...)``.
+    The same operations in the same order, so it agrees with :func:`flat_feedforward` to rounding."""
+    t = np.array(acc, dtype=float, copy=True)
+    t[2] += GRAVITY
+    z, zd, zdd = _normalize_d2_cm(t, jerk, snap)
+    y, yd, ydd = _normalize_d2_cm(_cross_c_cm(z, c, s), _cross_c_cm(zd, c, s), _cross_c_cm(zdd, c, s))
+    x = _cross_cm(y, z)
+    xd = _cross_cm(yd, z)
+    xd += _cross_cm(y, zd)
+    xdd = _cross_cm(ydd, z)
+    xdd += 2.0 * _cross_cm(yd, zd)
+    xdd += _cross_cm(y, zdd)
+    W = np.empty(t.shape)
+    dW = np.empty(t.shape)
+    np.negative(_dot_cm(zd, y), out=W[0])
+    W[1] = _dot_cm(zd, x)
+    W[2] = _dot_cm(xd, y)
+    np.negative(_dot_cm(zdd, y) + _dot_cm(zd, yd), out=dW[0])
+    np.add(_dot_cm(zdd, x), _dot_cm(zd, xd), out=dW[1])
+    np.add(_dot_cm(xdd, y), _dot_cm(xd, yd), out=dW[2])
+    return W, dW
+
+
 def _cross_cm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product of component-major vectors (3, B)."""
     out = np.empty(a.shape)
@@ -255,3 +312,92 @@ class LeeController:
         f, M = lee_control(self.gains, self.params.mass, self.params.inertia, pos, vel, R, omega,
                            ref_pos, ref_vel, ref_acc, b1c, omega_d, domega_d)
         return mix(f, M, self.allocation_inv, self.fmax)
+
+
+class LeeKernel:
+    """:func:`lee_control` + :func:`mix` for the simulator's hot path, with the per-step work cut
+    to ~55 numpy operations on component-major arrays (no transposes, no per-call constants).
+
+    The reference enters as two per-step arrays prepared for a whole chunk of steps at once by
+    :meth:`prepare`: ``A = m (a_d + g e3) + kx p_d + kv v_d`` (so ``F_d = A - kx p - kv v``) and
+    ``Wdd = [W_d, dW_d]``. :meth:`commands` then needs only the measurement. Same equations as
+    :func:`lee_control`, so the result agrees with it to rounding (tested).
+    """
+
+    _P1, _P2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+    _ER_A, _ER_B = np.array([5, 6, 1]), np.array([7, 2, 3])  # eR = (Et12-Et21, Et20-Et02, Et01-Et10)/2
+
+    def __init__(self, params: VehicleParams, gains: LeeGains, B: int):
+        self.B, self.mass = B, float(params.mass)
+        col = lambda x: np.asarray(x, dtype=float)[:, None]
+        self.kx, self.kv, self.J = col(gains.kx), col(gains.kv), col(params.inertia)
+        self.half_kR, self.kW = 0.5 * col(gains.kR), col(gains.kOmega)
+        self.allocation_inv = np.linalg.inv(params.allocation)
+        self.fmax = float(params.max_motor_thrust)
+        self._Rd = np.empty((3, 3, B))  # Rd[k, j] = component k of b_j
+        self._Q = np.empty((3, 3, B))   # columns J W, W_c, dW_c
+        self._w = np.empty((4, B))      # f, M
+        self.set_heading(np.zeros(B))
+
+    def set_heading(self, yaw: np.ndarray) -> None:
+        """Commanded heading ``yaw (B,)`` [rad] (b1c = (cos, sin, 0))."""
+        self._c, self._s = np.cos(yaw), np.sin(yaw)
+        self._ms = -self._s
+        self._csz = np.stack([self._c, self._s, np.zeros_like(self._c)])
+
+    def prepare(self, ref_pos, ref_vel, ref_acc, omega_d, domega_d):
+        """Per-step reference terms for a chunk of n steps from component-major inputs
+        ``(3, n, B)`` -> ``A (n, 3, B)``, ``Wdd (n, 3, 2, B)`` (both contiguous)."""
+        A = self.mass * ref_acc
+        A += self.kx[:, :, None] * ref_pos
+        A += self.kv[:, :, None] * ref_vel
+        A[2] += self.mass * GRAVITY
+        Wdd = np.empty((ref_pos.shape[1], 3, 2, self.B))
+        Wdd[:, :, 0] = omega_d.transpose(1, 0, 2)
+        Wdd[:, :, 1] = domega_d.transpose(1, 0, 2)
+        return np.ascontiguousarray(A.transpose(1, 0, 2)), Wdd
+
+    def commands(self, p, v, R, W, A, Wdd) -> np.ndarray:
+        """Saturated motor thrusts ``(4, B)`` [N] (a reused buffer) from the measurement
+        ``p, v, W (3, B)``, ``R (3, 3, B)`` and one step's ``A (3, B)``, ``Wdd (3, 2, B)``."""
+        sqrt, mul = np.sqrt, np.multiply
+        F = A - self.kx * p
+        F -= self.kv * v
+        w, Rd, Q = self._w, self._Rd, self._Q
+        (F * R[:, 2]).sum(0, out=w[0])  # f = F . R e3
+        b3 = np.divide(F, sqrt((F * F).sum(0)), out=Rd[:, 2])
+        b2 = Rd[:, 1]  # b3 x (c, s, 0)
+        mul(b3[2], self._ms, out=b2[0])
+        mul(b3[2], self._c, out=b2[1])
+        np.subtract(b3[0] * self._s, b3[1] * self._c, out=b2[2])
+        n2 = sqrt((b2 * b2).sum(0))
+        b2 /= n2
+        # b1 = b2 x b3 = (c - b3 (b3 . c)) / |b3 x c|
+        b1 = np.subtract(self._csz, b3 * (b3[0] * self._c + b3[1] * self._s), out=Rd[:, 0])
+        b1 /= n2
+        # Et = R^T Rd: Et[i, j] = sum_k R[k, i] Rd[k, j]
+        Et = R[0][:, None] * Rd[0]
+        Et += R[1][:, None] * Rd[1]
+        Et += R[2][:, None] * Rd[2]
+        Etf = Et.reshape(9, -1)
+        eR = Etf[self._ER_A] - Etf[self._ER_B]
+        # [W_c, dW_c] = Et [W_d, dW_d]
+        WcdWc = Q[:, 1:]
+        mul(Et[:, 0, None], Wdd[0], out=WcdWc)
+        WcdWc += Et[:, 1, None] * Wdd[1]
+        WcdWc += Et[:, 2, None] * Wdd[2]
+        mul(self.J, W, out=Q[:, 0])
+        # W x [J W, W_c]
+        P1, P2 = self._P1, self._P2
+        X = Q[:, :2]
+        cr = W[P1][:, None] * X[P2]
+        cr -= W[P2][:, None] * X[P1]
+        # M = W x JW - kR eR - kW (W - W_c) - J (W x W_c - dW_c)
+        M = np.subtract(Q[:, 2], cr[:, 1], out=w[1:])
+        M *= self.J
+        M += cr[:, 0]
+        M -= self.half_kR * eR
+        M += self.kW * (Q[:, 1] - W)
+        out = self.allocation_inv @ w
+        np.maximum(out, 0.0, out=out)
+        return np.minimum(out, self.fmax, out=out)

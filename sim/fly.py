@@ -9,6 +9,14 @@ B vehicles in one ``MjModel`` (:func:`sim.vehicle.build_mjcf`), each step
 3. per physics step the lagged motor thrusts (:class:`sim.vehicle.MotorModel`) give thrust along
    body z and body torque, plus body-frame linear drag, written into ``qfrc_applied``; ``mj_step``.
 
+Performance (the hot path, ~100 numpy operations per step independent of B): the reference, its
+flatness feed-forward and the controller's reference terms are computed for a chunk of steps
+at once (:meth:`sim.controller.LeeKernel.prepare`); per step the true state is copied once into
+component-major arrays ``(3, B)`` that odometry, :class:`sim.controller.LeeKernel` and the force
+computation share; odometry noise is drawn in blocks; MuJoCo stages that compute nothing for
+this model (constraint solver without contacts, damping) are disabled; and no BLAS call is
+large enough to start OpenBLAS worker threads (they spin and steal the second core).
+
 Collision detection: exact ``World.signed_distance`` of the vehicle sphere (obstacles and the
 flight-volume boundary), evaluated on the true position after every control step (in one
 batched call per chunk of steps). A collision *event* is entering contact (distance < 0) after
@@ -31,7 +39,7 @@ import torch
 
 from torch_mppi.trajectory import sample_basis
 
-from .controller import LeeController, LeeGains, load_gains, quat_to_rotmat
+from .controller import LeeController, LeeGains, LeeKernel, flat_feedforward_cm, load_gains, quat_to_rotmat
 from .sensors import Odometry, OdometryNoise
 from .vehicle import GRAVITY, MotorModel, VehicleParams, build_mjcf, build_site_motor_mjcf, load_vehicle
 
@@ -183,14 +191,35 @@ class QuadrotorBatch:
         self._qvel = self.data.qvel.reshape(self.B, 6)
         self._qfrc = self.data.qfrc_applied.reshape(self.B, 6)
         self._xmat = self.data.xmat[1:].reshape(self.B, 3, 3)  # vehicle bodies are 1..B
-        self._prev_qpos = np.zeros((self.B, 7))
+        self._disable_unused_stages()
+        # component-major copies of the true state, refreshed after each mj_step1 (hot path)
+        self._qpos_cm, self._qvel_cm = np.empty((7, self.B)), np.empty((6, self.B))
+        self._R_cm = np.empty((3, 3, self.B))
+        self._prev_qpos = self._qpos_cm.T  # state at the start of the current step (a view)
+        self._qfrc_lin_cm = self._qfrc[:, :3].T
         self.controller = LeeController(p, self.gains)
+        self.kernel = LeeKernel(p, self.gains, self.B)
         self.motors = MotorModel(p, self.B)
         self.rng = np.random.default_rng(int(seed))
         self.odometry = Odometry(noise, self.B, p.control_rate, self.rng)
         self._neg_drag = -np.asarray(p.drag)
+        self._neg_drag_cm = self._neg_drag[:, None]
+        self._tilt_s = (1.0 - self.cos_tilt_limit) / 2.0  # tilt ok  <=>  qx^2 + qy^2 < _tilt_s
         self._weight = np.array([0.0, 0.0, p.mass * GRAVITY])
         self.reset(zeros)
+
+    def _disable_unused_stages(self) -> None:
+        """Skip MuJoCo pipeline stages that compute nothing for this model (same physics): the
+        constraint solver without contacts/equalities/limits, and damping terms (passive
+        dampers, implicit Euler damping) when no dof is damped."""
+        m, bits = self.model, mujoco.mjtDisableBit
+        flags = 0
+        if (not self.physical and m.neq == 0 and m.ntendon == 0 and not m.jnt_limited.any()
+                and (m.opt.disableflags & bits.mjDSBL_CONTACT or m.ngeom == 0)):
+            flags |= bits.mjDSBL_CONSTRAINT
+        if not m.dof_damping.any() and m.ntendon == 0:
+            flags |= bits.mjDSBL_DAMPER | bits.mjDSBL_EULERDAMP
+        m.opt.disableflags |= int(flags)
 
     # ------------------------------------------------------------------ state handling
     def reset(self, position, yaw=None) -> None:
@@ -217,7 +246,8 @@ class QuadrotorBatch:
         self._qvel[:, :3], self._qvel[:, 3:] = vel, omega
         mujoco.mj_forward(self.model, self.data)
         self.motors.thrust[:] = self.params.hover_thrust / 4.0
-        self._command = np.full((B, 4), self.params.hover_thrust / 4.0)
+        self._command_cm = np.full((4, B), self.params.hover_thrust / 4.0)
+        self._command = self._command_cm.T
         if self.site_motors:
             self.data.act[:] = self.params.hover_thrust / 4.0
         self.step_count = 0
@@ -231,6 +261,7 @@ class QuadrotorBatch:
         heading = np.arctan2(2 * (quat[:, 0] * quat[:, 3] + quat[:, 1] * quat[:, 2]),
                              1 - 2 * (quat[:, 2] ** 2 + quat[:, 3] ** 2))
         self.yaw = heading
+        self.kernel.set_heading(heading)
         self._b1c = np.stack([np.cos(heading), np.sin(heading), np.zeros(B)], axis=1)
         hold = np.zeros((B, 1, 6, 3))
         hold[:, 0, 0] = pos
@@ -271,6 +302,7 @@ class QuadrotorBatch:
 
     def _set_reference(self, c: np.ndarray, T: float) -> None:
         self._coeffs = np.ascontiguousarray(c.reshape(self.B, -1, 3).transpose(1, 0, 2)).reshape(-1, 3 * self.B)
+        self._coeffs_cm = np.ascontiguousarray(c.reshape(self.B, -1, 3).transpose(2, 1, 0))  # (3, 6P, B)
         self._P, self._T = c.shape[1], T
         self._ref_start = self.step_count
 
@@ -287,6 +319,33 @@ class QuadrotorBatch:
         ref = basis.reshape(5 * n, -1) @ self._coeffs  # (5n, 3B)
         return np.ascontiguousarray(ref.reshape(5, n, self.B, 3).transpose(1, 0, 2, 3))
 
+    def _basis(self, steps: np.ndarray) -> np.ndarray:
+        """Spline basis (5, n, 6P) of the current reference at control ``steps (n,)``."""
+        t = (steps - self._ref_start) * self.dt
+        horizon = self._P * self._T
+        basis = sample_basis(self._P, self._T, torch.from_numpy(np.clip(t, 0.0, horizon)), order=4,
+                             dtype=torch.float64).numpy()  # (5, n, 6P)
+        beyond = t > horizon
+        if beyond.any():
+            basis[1:, beyond] = 0.0
+        return basis
+
+    def _reference_cm(self, basis: np.ndarray) -> np.ndarray:
+        """Reference (5, 3, n, B) (component-major): pos, vel, acc, jerk, snap from the
+        :meth:`_basis` ``(5, n, 6P)`` of n steps.
+
+        Computed as 15 small matrix products whose size stays below OpenBLAS' threading
+        threshold: a threaded BLAS call leaves its worker threads spinning, which on a
+        2-core machine slows the whole step loop down."""
+        n, k = basis.shape[1], basis.shape[-1]
+        out = np.empty((5, 3, n, self.B))
+        rows = max(1, int(2e5 // (k * self.B)))
+        for d in range(5):
+            for i in range(3):
+                for r0 in range(0, n, rows):
+                    np.matmul(basis[d, r0:r0 + rows], self._coeffs_cm[i], out=out[d, i, r0:r0 + rows])
+        return out
+
     @property
     def reference(self) -> ReferenceState:
         """The commanded state at the current time."""
@@ -294,35 +353,46 @@ class QuadrotorBatch:
         return ReferenceState(*(r[i].copy() for i in range(5)), yaw=self.yaw.copy())
 
     # ------------------------------------------------------------------ stepping
+    def _refresh_cm(self) -> None:
+        """Component-major copies of qpos, qvel and the true attitude (after mj_step1)."""
+        np.copyto(self._qpos_cm, self._qpos.T)
+        np.copyto(self._qvel_cm, self._qvel.T)
+        np.copyto(self._R_cm, self._xmat.transpose(1, 2, 0))
+
     def _apply_forces(self) -> None:
-        """qfrc_applied from motor thrusts (fast variant) and body-frame drag; kinematics current."""
-        R, v = self._xmat, self._qvel[:, :3]
-        v_body = R[:, 0] * v[:, 0, None] + R[:, 1] * v[:, 1, None] + R[:, 2] * v[:, 2, None]  # R^T v
-        v_body *= self._neg_drag
-        drag = R[:, :, 0] * v_body[:, 0, None] + R[:, :, 1] * v_body[:, 1, None] + R[:, :, 2] * v_body[:, 2, None]
+        """qfrc_applied from motor thrusts (fast variant) and body-frame drag; kinematics current
+        and :meth:`_refresh_cm` done: force = R (-diag(drag) R^T v + f e3), torque = body M."""
+        R, v = self._R_cm, self._qvel_cm[:3]
+        vb = (R * v[:, None]).sum(0)  # R^T v
+        vb *= self._neg_drag_cm
         if self.site_motors:
-            self._qfrc[:, :3] = drag
+            (R * vb).sum(1, out=self._qfrc_lin_cm)
         else:
-            w = self.motors.wrench()
-            np.add(R[:, :, 2] * w[:, :1], drag, out=self._qfrc[:, :3])
-            self._qfrc[:, 3:] = w[:, 1:]
-            self.motors.update(self._command)
+            w = self.motors.wrench_cm()
+            vb[2] += w[0]
+            (R * vb).sum(1, out=self._qfrc_lin_cm)
+            self._qfrc[:, 3:] = w[1:].T
+            self.motors.update_cm(self._command_cm)
         if self._any_frozen:
             self._qfrc[self.diverged] = np.r_[self._weight, 0.0, 0.0, 0.0]
 
-    def _control_step(self, ref: np.ndarray, ff: tuple[np.ndarray, np.ndarray]) -> None:
+    def _control_step(self, A: np.ndarray, Wdd: np.ndarray) -> None:
+        """One control step with the prepared reference terms ``A (3, B)``, ``Wdd (3, 2, B)``
+        (:meth:`LeeKernel.prepare`)."""
         m, d, odo = self.model, self.data, self.odometry
-        self._prev_qpos[:] = self._qpos
         mujoco.mj_step1(m, d)  # kinematics of the current state: xmat = true attitude
-        odo.update(self.step_count, self._qpos[:, :3], self._qvel[:, :3], self._qpos[:, 3:], self._xmat,
-                   self._qvel[:, 3:])
-        self._command = self.controller.motor_commands(odo.pos, odo.vel, odo.R, odo.omega, ref[0], ref[1],
-                                                       ref[2], self._b1c, ff[0], ff[1])
+        self._refresh_cm()
+        q, qv = self._qpos_cm, self._qvel_cm
+        odo.update_cm(self.step_count, q[:3], qv[:3], q[3:], self._R_cm, qv[3:])
+        self._command_cm = self.kernel.commands(odo._p, odo._v, odo._R, odo._w, A, Wdd)
+        self._command = self._command_cm.T
         if self.site_motors:
             d.ctrl[:] = self._command[0]
         for sub in range(self.params.substeps):
             if sub:
                 mujoco.mj_step1(m, d)
+                np.copyto(self._qvel_cm, self._qvel.T)
+                np.copyto(self._R_cm, self._xmat.transpose(1, 2, 0))
             self._apply_forces()
             mujoco.mj_step2(m, d)
         self.step_count += 1
@@ -330,13 +400,17 @@ class QuadrotorBatch:
 
     def _check_divergence(self) -> None:
         q = self._qpos
-        cos_tilt = 1.0 - 2.0 * (q[:, 4] ** 2 + q[:, 5] ** 2)
-        bad = ~(cos_tilt > self.cos_tilt_limit)
+        s = q[:, 4] * q[:, 4]
+        s += q[:, 5] * q[:, 5]
         if self._any_frozen:
             q[self.diverged] = self._frozen_qpos[self.diverged]
             self._qvel[self.diverged] = 0.0
-            bad &= ~self.diverged
-        if bad.any():
+            ok = (s < self._tilt_s) | self.diverged
+        else:
+            ok = s < self._tilt_s
+        if not ok.all():
+            cos_tilt = 1.0 - 2.0 * s
+            bad = ~(cos_tilt > self.cos_tilt_limit) & ~self.diverged
             self._freeze(bad, cos_tilt)
 
     def _freeze(self, bad: np.ndarray, cos_tilt: np.ndarray) -> None:
@@ -369,7 +443,8 @@ class QuadrotorBatch:
         self._diverged_any = bool(value.any())
 
     def _chunk_steps(self) -> int:
-        return int(min(500, max(10, 4e6 // (5 * 3 * 8 * self.B))))
+        # ~16k vehicle-steps per chunk: the chunk's reference arrays (3, n, B) stay cache-sized
+        return int(min(500, max(4, 16384 // self.B)))
 
     def advance(self, duration: float) -> Recording:
         """Fly ``duration`` [s] (a whole number of control periods) and record at the record rate.
@@ -391,20 +466,31 @@ class QuadrotorBatch:
                                                          ("cpos", 3), ("cvel", 3))}
         dist = np.full((K, self.B), np.inf)
         k_rec, chunk = 0, self._chunk_steps()
+        basis_steps = chunk * max(1, 500 // chunk)
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             for c0 in range(start, start + n, chunk):
                 m = min(chunk, start + n - c0)
-                ref = self._reference_at(np.arange(c0, c0 + m + 1))
-                W, dW = self.controller.feedforward(ref[:, 2], ref[:, 3], ref[:, 4], self.yaw[None])
-                trail = np.empty((m, self.B, 3))
+                if (c0 - start) % basis_steps == 0:  # one spline-basis evaluation per ~500 steps
+                    b0 = c0
+                    basis = self._basis(np.arange(c0, min(c0 + basis_steps, start + n) + 1))
+                ref = self._reference_cm(basis[:, c0 - b0:c0 - b0 + m + 1])  # (5, 3, m+1, B)
+                r = ref[:, :, :m]
+                W, dW = flat_feedforward_cm(r[2], r[3], r[4], self.kernel._c, self.kernel._s)
+                if not self.gains.feedforward_rate:
+                    W[:] = 0.0
+                if not self.gains.feedforward_angular_acceleration:
+                    dW[:] = 0.0
+                A, Wdd = self.kernel.prepare(r[0], r[1], r[2], W, dW)
+                trail = np.empty((m, self.B, 3)) if self.world is not None else None
                 for j in range(m):
-                    self._control_step(ref[j], (W[j], dW[j]))
-                    trail[j] = self._qpos[:, :3]
+                    self._control_step(A[j], Wdd[j])
+                    if trail is not None:
+                        trail[j] = self._qpos[:, :3]
                     if self.step_count % self.record_div == 0:
                         out["pos"][k_rec] = self._qpos[:, :3]
                         out["vel"][k_rec] = self._qvel[:, :3]
                         out["quat"][k_rec] = self._qpos[:, 3:]
-                        out["cpos"][k_rec], out["cvel"][k_rec] = ref[j + 1, 0], ref[j + 1, 1]
+                        out["cpos"][k_rec], out["cvel"][k_rec] = ref[0, :, j + 1].T, ref[1, :, j + 1].T
                         k_rec += 1
                 if self.world is not None:
                     d = self._detect(c0, trail)

@@ -133,7 +133,14 @@ class Odometry:
 
     After :meth:`reset` / :meth:`update` the attributes ``pos, vel (B, 3)``, ``quat (B, 4)``,
     ``R (B, 3, 3)`` (rotation of ``quat``) and ``omega (B, 3)`` hold the measurement the
-    controller sees.
+    controller sees (views of component-major arrays ``(3, B)``, ``(3, 3, B)``, which the
+    simulator's hot path reads directly).
+
+    Noise is drawn from ``rng`` in blocks of measurements (one ``standard_normal`` call per block
+    and stream), so the stream of draws depends only on the sequence of measurements taken, not
+    on how the caller splits its steps. The attitude noise of a whole block is turned into
+    rotation matrices at once; a measurement then costs one batched 3x3 product
+    ``R_meas = R_true R(dq)`` (the same rotation as ``q (x) dq``, ``dq`` normalised).
     """
 
     def __init__(self, noise: OdometryNoise | None, B: int, control_rate: float, rng: np.random.Generator):
@@ -147,41 +154,126 @@ class Odometry:
                         and self.translation.divisor == self.rotation.divisor == 1
                         and self.translation.delay_steps == self.rotation.delay_steps == 0)
         self.B, self.rng = B, rng
-        self._sig_t = np.repeat([n.position, n.velocity], 3)
-        self._sig_r = np.repeat([n.attitude, n.body_rate], 3)
+        self._sig_t = np.repeat([n.position, n.velocity], 3)[:, None]
+        self._sig_r = np.repeat([n.attitude, n.body_rate], 3)[:, None]
+        self._block = int(max(1, min(256, 4096 // max(1, B))))  # measurements per noise block
+        self._tbuf, self._ti = None, 0
+        self._rbuf, self._ri = None, 0
+        self._qsrc = None
 
-    def _measure_translation(self, pos, vel):
-        e = self.rng.standard_normal((self.B, 6)) * self._sig_t
-        return pos + e[:, :3], vel + e[:, 3:]
+    # ---------------------------------------------------------------- measurement views (B, ...)
+    @property
+    def pos(self) -> np.ndarray:
+        return self._p.T
 
-    def _measure_rotation(self, quat, omega):
-        e = self.rng.standard_normal((self.B, 6)) * self._sig_r
-        dq = np.empty((self.B, 4))
-        dq[:, 0] = 1.0
-        dq[:, 1:] = 0.5 * e[:, :3]
-        q = quat_multiply(quat, dq)
-        q /= np.sqrt((q * q).sum(1))[:, None]
-        return q, quat_to_rotmat(q), omega + e[:, 3:]
+    @property
+    def vel(self) -> np.ndarray:
+        return self._v.T
 
+    @property
+    def R(self) -> np.ndarray:
+        return np.moveaxis(self._R, -1, 0)
+
+    @property
+    def omega(self) -> np.ndarray:
+        return self._w.T
+
+    @property
+    def quat(self) -> np.ndarray:
+        if self._qsrc is not None:  # lazily: q_meas = q (x) dq
+            q, dq = self._qsrc
+            self._q, self._qsrc = quat_multiply(q.T, dq.T).T, None
+        return self._q.T
+
+    # ---------------------------------------------------------------- noise blocks
+    def _translation_noise(self) -> np.ndarray:
+        """(6, B) scaled noise for the next translational measurement."""
+        if self._tbuf is None or self._ti == len(self._tbuf):
+            self._tbuf = self.rng.standard_normal((self._block, 6, self.B))
+            self._tbuf *= self._sig_t
+            self._ti = 0
+        self._ti += 1
+        return self._tbuf[self._ti - 1]
+
+    def _rotation_noise(self):
+        """(Rdq (3, 3, B), dq (4, B), body-rate noise (3, B)) for the next rotational measurement;
+        ``dq = (1, delta/2)/|.|`` and ``Rdq`` its rotation matrix."""
+        if self._rbuf is None or self._ri == len(self._rbuf[0]):
+            e = self.rng.standard_normal((self._block, 6, self.B))
+            e *= self._sig_r
+            dq = np.empty((self._block, 4, self.B))
+            dq[:, 0] = 1.0
+            np.multiply(e[:, :3], 0.5, out=dq[:, 1:])
+            dq /= np.sqrt((dq * dq).sum(1))[:, None]
+            w, x, y, z = dq[:, 0], dq[:, 1], dq[:, 2], dq[:, 3]
+            Rdq = np.empty((self._block, 3, 3, self.B))
+            xx, yy, zz = x * x, y * y, z * z
+            np.subtract(1.0, 2.0 * (yy + zz), out=Rdq[:, 0, 0])
+            np.subtract(1.0, 2.0 * (xx + zz), out=Rdq[:, 1, 1])
+            np.subtract(1.0, 2.0 * (xx + yy), out=Rdq[:, 2, 2])
+            xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+            np.multiply(2.0, xy - wz, out=Rdq[:, 0, 1])
+            np.multiply(2.0, xy + wz, out=Rdq[:, 1, 0])
+            np.multiply(2.0, xz + wy, out=Rdq[:, 0, 2])
+            np.multiply(2.0, xz - wy, out=Rdq[:, 2, 0])
+            np.multiply(2.0, yz - wx, out=Rdq[:, 1, 2])
+            np.multiply(2.0, yz + wx, out=Rdq[:, 2, 1])
+            self._rbuf = (Rdq, dq, np.ascontiguousarray(e[:, 3:]))
+            self._ri = 0
+        i = self._ri
+        self._ri += 1
+        return self._rbuf[0][i], self._rbuf[1][i], self._rbuf[2][i]
+
+    def _measure_translation(self, p, v):
+        e = self._translation_noise()
+        return p + e[:3], v + e[3:]
+
+    def _measure_rotation(self, q, R, w):
+        Rdq, dq, ew = self._rotation_noise()
+        Rm = R[:, 0, None] * Rdq[0]
+        Rm += R[:, 1, None] * Rdq[1]
+        Rm += R[:, 2, None] * Rdq[2]
+        return (q.copy(), dq), Rm, w + ew
+
+    # ---------------------------------------------------------------- public interface
     def reset(self, pos, vel, quat, omega) -> None:
         """Forget pending measurements; publish one (noisy) measurement of the given state now."""
         self.translation.queue.clear()
         self.rotation.queue.clear()
+        q = np.ascontiguousarray(np.asarray(quat, dtype=float).T)
+        R = np.ascontiguousarray(np.moveaxis(quat_to_rotmat(quat), 0, -1))
+        p, v, w = (np.ascontiguousarray(np.asarray(a, dtype=float).T) for a in (pos, vel, omega))
         if self.perfect:
-            self.pos, self.vel, self.quat, self.R, self.omega = pos, vel, quat, quat_to_rotmat(quat), omega
+            self._p, self._v, self._q, self._qsrc, self._R, self._w = p, v, q, None, R, w
         else:
-            self.pos, self.vel = self._measure_translation(pos, vel)
-            self.quat, self.R, self.omega = self._measure_rotation(quat, omega)
+            self._p, self._v = self._measure_translation(p, v)
+            self._qsrc, self._R, self._w = self._measure_rotation(q, R, w)
 
     def update(self, step: int, pos, vel, quat, R, omega) -> None:
         """Control step ``step`` with the true state ``pos, vel (B, 3)``, ``quat (B, 4)``,
         ``R (B, 3, 3)``, ``omega (B, 3)``: measure if due, publish what is due."""
+        cm = lambda a: np.ascontiguousarray(np.asarray(a, dtype=float).T)
+        self.update_cm(step, cm(pos), cm(vel), cm(quat), np.ascontiguousarray(np.moveaxis(R, 0, -1)), cm(omega))
+
+    def update_cm(self, step: int, p, v, q, R, w) -> None:
+        """:meth:`update` with component-major true state ``p, v (3, B)``, ``q (4, B)``,
+        ``R (3, 3, B)``, ``w (3, B)`` (the simulator's hot path; the arrays may be reused by
+        the caller after the next update, as perfect odometry keeps references to them)."""
         if self.perfect:
-            self.pos, self.vel, self.quat, self.R, self.omega = pos, vel, quat, R, omega
+            self._p, self._v, self._q, self._qsrc, self._R, self._w = p, v, q, None, R, w
             return
-        t = self.translation.push_pop(step, lambda: self._measure_translation(pos, vel))
-        if t is not None:
-            self.pos, self.vel = t
-        r = self.rotation.push_pop(step, lambda: self._measure_rotation(quat, omega))
-        if r is not None:
-            self.quat, self.R, self.omega = r
+        tr, rot = self.translation, self.rotation
+        if tr.delay_steps == 0 and step % tr.divisor == 0:
+            tr.queue.clear()
+            self._p, self._v = self._measure_translation(p, v)
+        else:
+            t = tr.push_pop(step, lambda: self._measure_translation(p, v))
+            if t is not None:
+                self._p, self._v = t
+        if rot.delay_steps == 0 and step % rot.divisor == 0:
+            rot.queue.clear()
+            self._qsrc, self._R, self._w = self._measure_rotation(q, R, w)
+        else:
+            r = rot.push_pop(step, lambda: self._measure_rotation(q, R, w))
+            if r is not None:
+                self._qsrc, self._R, self._w = r

@@ -189,20 +189,42 @@ class MotorModel:
 
     ``thrust`` (B, 4) [N] is the current thrust; :meth:`step` returns it and then moves it
     toward the (already saturated) command, like MuJoCo's ``filterexact`` actuator dynamics.
+    The thrusts are stored component-major (``thrust_cm (4, B)``; ``thrust`` is a view of it),
+    the layout of the simulator's hot path (:meth:`wrench_cm`, :meth:`update_cm`).
     """
 
     def __init__(self, params: VehicleParams, B: int):
         self.alpha = -math.expm1(-1.0 / (params.physics_rate * params.motor_time_constant))
-        self.thrust = np.full((B, 4), params.hover_thrust / 4.0)
+        self.thrust_cm = np.full((4, B), params.hover_thrust / 4.0)
+        self._alloc = np.ascontiguousarray(params.allocation)
         self._alloc_T = np.ascontiguousarray(params.allocation.T)
+
+    @property
+    def thrust(self) -> np.ndarray:
+        """(B, 4) current motor thrusts [N] (a view)."""
+        return self.thrust_cm.T
+
+    @thrust.setter
+    def thrust(self, value) -> None:
+        self.thrust_cm[...] = np.asarray(value).T
 
     def wrench(self) -> np.ndarray:
         """(B, 4) total thrust [N] and body torque [N m] of the current motor thrusts."""
         return self.thrust @ self._alloc_T
 
+    def wrench_cm(self) -> np.ndarray:
+        """:meth:`wrench` component-major: (4, B)."""
+        return self._alloc @ self.thrust_cm
+
     def update(self, command: np.ndarray) -> None:
         """Advance the lag one physics step toward ``command (B, 4)`` [N]."""
-        self.thrust += self.alpha * (command - self.thrust)
+        self.update_cm(np.asarray(command).T)
+
+    def update_cm(self, command_cm: np.ndarray) -> None:
+        """:meth:`update` with a component-major ``command (4, B)``."""
+        d = command_cm - self.thrust_cm
+        d *= self.alpha
+        self.thrust_cm += d
 
 
 # ---------------------------------------------------------------------------- MJCF

@@ -113,3 +113,28 @@ def test_lee_control_matches_the_matrix_equations():
               - J @ (hat(om[i]) @ R[i].T @ Rd @ Wd[i] - R[i].T @ Rd @ dWd[i]))
         assert f[i] == pytest.approx(F @ R[i][:, 2], rel=1e-12)
         assert M[i] == pytest.approx(Mi, rel=1e-9, abs=1e-15)
+
+
+def test_fast_kernel_equals_lee_control_and_mix():
+    """The simulator's component-major hot path (LeeKernel + flat_feedforward_cm) computes the
+    same motor commands and feed-forward as the reference functions."""
+    from sim.controller import LeeKernel, flat_feedforward_cm
+
+    p, g = load_vehicle(), load_gains()
+    B, r = 37, np.random.default_rng(0)
+    q = r.standard_normal((B, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    R = quat_to_rotmat(q)
+    pos, vel, om, rp, rv, ra, jerk, snap = (0.5 * r.standard_normal((B, 3)) for _ in range(8))
+    yaw = r.uniform(-3, 3, B)
+    b1c = np.stack([np.cos(yaw), np.sin(yaw), 0 * yaw], 1)
+    Wd, dWd = flat_feedforward(ra, jerk, snap, yaw)
+    cm = lambda a: np.ascontiguousarray(a.T)
+    kernel = LeeKernel(p, g, B)
+    kernel.set_heading(yaw)
+    Wc, dWc = flat_feedforward_cm(cm(ra)[:, None], cm(jerk)[:, None], cm(snap)[:, None], kernel._c, kernel._s)
+    assert np.abs(Wc[:, 0].T - Wd).max() < 1e-12 and np.abs(dWc[:, 0].T - dWd).max() < 1e-10
+    A, Wdd = kernel.prepare(cm(rp)[:, None], cm(rv)[:, None], cm(ra)[:, None], Wc, dWc)
+    fast = kernel.commands(cm(pos), cm(vel), np.ascontiguousarray(np.moveaxis(R, 0, -1)), cm(om), A[0], Wdd[0]).T
+    ref = LeeController(p, g).motor_commands(pos, vel, R, om, rp, rv, ra, b1c, Wd, dWd)
+    assert np.abs(fast - ref).max() < 1e-14

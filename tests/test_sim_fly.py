@@ -179,3 +179,17 @@ def test_symmetric_hausdorff_matches_scipy():
 def test_bad_input_raises_value_error_naming_the_argument(call, name):
     with pytest.raises(ValueError, match=name):
         call()
+
+
+def test_noisy_flight_does_not_depend_on_how_advance_is_split():
+    """Odometry noise is drawn in blocks, but per measurement: flying 0.4 s at once or in
+    four 0.1 s pieces gives the same flight under the same seed."""
+    c = random_min_jerk(3, 1.0, seed=7, start=START)
+    runs = []
+    for pieces in (1, 4):
+        sim = QuadrotorBatch(3, noise=OdometryNoise(), seed=11)
+        sim.reset(c[:, 0, 0])
+        sim.set_reference(c, 1.0)
+        recs = [sim.advance(0.4 / pieces) for _ in range(pieces)]
+        runs.append(np.concatenate([r.pos for r in recs], axis=1))
+    assert np.array_equal(runs[0], runs[1])

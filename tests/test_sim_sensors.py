@@ -55,3 +55,20 @@ def test_same_seed_same_noise():
         odo.reset(pos, vel, q, w)
         draws.append(np.concatenate([odo.pos, odo.omega]))
     assert np.array_equal(draws[0], draws[1]) and not np.allclose(draws[0], draws[2])
+
+
+def test_measured_attitude_is_a_consistent_small_rotation_of_the_truth():
+    """With rotated true attitudes, the measured quaternion, rotation matrix and the truth agree:
+    R_meas = R(q_meas) = R_true R(dq) with a small dq."""
+    B, r = 50, np.random.default_rng(2)
+    q = r.standard_normal((B, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    odo = Odometry(OdometryNoise(attitude=0.01), B, 500.0, np.random.default_rng(0))
+    z = np.zeros((B, 3))
+    odo.update(0, z, z, q, quat_to_rotmat(q), z)
+    assert np.abs(odo.R - quat_to_rotmat(odo.quat)).max() < 1e-14
+    assert np.linalg.norm(odo.quat, axis=1) == pytest.approx(np.ones(B))
+    err = np.einsum("bji,bjk->bik", quat_to_rotmat(q), odo.R)  # R_true^T R_meas
+    angle = np.arccos(np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert 0 < angle.max() < 0.1
+
