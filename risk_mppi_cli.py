@@ -82,7 +82,8 @@ def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time")
     p.add_argument("--out", default=None, help="output folder (default results/<course>, results/demo for demo)")
     p.add_argument("--physical", action="store_true", help="real contacts instead of ghost obstacles")
-    p.add_argument("--workers", type=_positive_int, default=1, help="fly the planners in parallel processes")
+    p.add_argument("--workers", type=_positive_int, default=2 if demo else 1,
+                   help="fly the planners in parallel processes")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--checkpoint-mlp", default=None, help="risk checkpoint for 'risk' (default: shipped)")

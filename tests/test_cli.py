@@ -43,3 +43,52 @@ def test_plan_prints_a_feasible_plan():
     r = cli("plan", "--course", "rect_loop", "--seed", "0")
     assert r.returncode == 0, r.stderr
     assert "feasible=True" in r.stdout and "r1 =" in r.stdout and "r2 =" in r.stdout
+
+
+SMALL = """
+name = "small_loop"
+description = "A 1 x 1 m block in a 3 x 3 m room"
+[bounds]
+min = [0.0, 0.0, 0.0]
+max = [3.0, 3.0, 1.2]
+[start]
+position = [0.5, 0.5, 0.5]
+[[obstacles]]
+kind = "box"
+name = "block"
+center = [1.5, 1.5, 0.6]
+size = [1.0, 1.0, 1.2]
+[laps]
+goals = [[2.5, 0.5, 0.5], [2.5, 2.5, 0.5], [0.5, 2.5, 0.5], [0.5, 0.5, 0.5]]
+goal_radius = 0.25
+"""
+
+KEYS = {"laps_completed", "collisions", "mean_lap_time_s", "mean_speed", "max_speed", "min_clearance_m",
+        "planner_latency_ms", "infeasible_plans", "laps"}
+
+
+def test_evaluate_one_lap_risk_and_no_risk_writes_results_and_figures(tmp_path):
+    import json
+
+    course = tmp_path / "small_loop.toml"
+    course.write_text(SMALL)
+    out = tmp_path / "out"
+    r = cli("evaluate", "--course", str(course), "--laps", "1", "--planners", "risk,no-risk", "--seed", "1",
+            "--out", str(out), "--no-progress", timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "risk" in r.stdout and "no-risk" in r.stdout  # the table
+    res = json.loads((out / "results.json").read_text())
+    assert res["course"] == "small_loop" and res["seed"] == 1
+    assert set(res["planners"]) == {"risk", "no-risk"}
+    for name, s in res["planners"].items():
+        assert KEYS <= set(s), name
+        assert set(s["planner_latency_ms"]) >= {"median", "p95", "max"}
+        assert s["laps_completed"] == 1 == len(s["laps"])
+        lap = s["laps"][0]
+        assert lap["collisions"] == len(lap["events"]) and s["collisions"] == lap["collisions"]
+        assert s["mean_lap_time_s"] == lap["lap_time_s"] and s["max_speed"] >= s["mean_speed"] > 0
+        assert s["planner_latency_ms"]["median"] <= s["planner_latency_ms"]["p95"] <= s["planner_latency_ms"]["max"]
+    for fig in ("trajectories.png", "clearance.png", "speed.png"):
+        assert (out / fig).stat().st_size > 10_000
+    for name in ("risk", "no-risk"):
+        assert (out / f"series_{name}.npz").is_file()
