@@ -308,15 +308,8 @@ class QuadrotorBatch:
 
     def _reference_at(self, steps: np.ndarray) -> np.ndarray:
         """Reference (n, 5, B, 3): pos, vel, acc, jerk, snap at absolute control ``steps (n,)``."""
-        t = (steps - self._ref_start) * self.dt
-        horizon = self._P * self._T
-        basis = sample_basis(self._P, self._T, torch.from_numpy(np.clip(t, 0.0, horizon)), order=4,
-                             dtype=torch.float64).numpy()  # (5, n, 6P)
-        beyond = t > horizon
-        if beyond.any():
-            basis[1:, beyond] = 0.0
         n = len(steps)
-        ref = basis.reshape(5 * n, -1) @ self._coeffs  # (5n, 3B)
+        ref = self._basis(steps).reshape(5 * n, -1) @ self._coeffs  # (5n, 3B)
         return np.ascontiguousarray(ref.reshape(5, n, self.B, 3).transpose(1, 0, 2, 3))
 
     def _basis(self, steps: np.ndarray) -> np.ndarray:

@@ -45,24 +45,6 @@ def test_plan_prints_a_feasible_plan():
     assert "feasible=True" in r.stdout and "r1 =" in r.stdout and "r2 =" in r.stdout
 
 
-SMALL = """
-name = "small_loop"
-description = "A 1 x 1 m block in a 3 x 3 m room"
-[bounds]
-min = [0.0, 0.0, 0.0]
-max = [3.0, 3.0, 1.2]
-[start]
-position = [0.5, 0.5, 0.5]
-[[obstacles]]
-kind = "box"
-name = "block"
-center = [1.5, 1.5, 0.6]
-size = [1.0, 1.0, 1.2]
-[laps]
-goals = [[2.5, 0.5, 0.5], [2.5, 2.5, 0.5], [0.5, 2.5, 0.5], [0.5, 0.5, 0.5]]
-goal_radius = 0.25
-"""
-
 KEYS = {"laps_completed", "collisions", "mean_lap_time_s", "mean_speed", "max_speed", "min_clearance_m",
         "planner_latency_ms", "infeasible_plans", "laps"}
 
@@ -70,8 +52,7 @@ KEYS = {"laps_completed", "collisions", "mean_lap_time_s", "mean_speed", "max_sp
 def test_evaluate_one_lap_risk_and_no_risk_writes_results_and_figures(tmp_path):
     import json
 
-    course = tmp_path / "small_loop.toml"
-    course.write_text(SMALL)
+    course = ROOT / "tests" / "data" / "small_loop.toml"
     out = tmp_path / "out"
     r = cli("evaluate", "--course", str(course), "--laps", "1", "--planners", "risk,no-risk", "--seed", "1",
             "--out", str(out), "--no-progress", timeout=600)

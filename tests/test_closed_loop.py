@@ -1,4 +1,6 @@
 """Receding-horizon closed loop on a small course: laps, metrics consistency, failure handling."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -8,30 +10,12 @@ from sim.courses import load
 from sim.sensors import OdometryNoise
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 
-SMALL = """
-name = "small_loop"
-description = "A 1 x 1 m block in a 3 x 3 m room; a lap goes round it"
-[bounds]
-min = [0.0, 0.0, 0.0]
-max = [3.0, 3.0, 1.2]
-[start]
-position = [0.5, 0.5, 0.5]
-[[obstacles]]
-kind = "box"
-name = "block"
-center = [1.5, 1.5, 0.6]
-size = [1.0, 1.0, 1.2]
-[laps]
-goals = [[2.5, 0.5, 0.5], [2.5, 2.5, 0.5], [0.5, 2.5, 0.5], [0.5, 0.5, 0.5]]
-goal_radius = 0.25
-"""
+SMALL_COURSE = Path(__file__).parent / "data" / "small_loop.toml"  # a lap round one block
 
 
 @pytest.fixture(scope="module")
-def small_course(tmp_path_factory):
-    path = tmp_path_factory.mktemp("courses") / "small_loop.toml"
-    path.write_text(SMALL)
-    return load(path)
+def small_course():
+    return load(SMALL_COURSE)
 
 
 @pytest.fixture(scope="module")
