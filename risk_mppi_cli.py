@@ -75,7 +75,7 @@ def _planner_list(s: str) -> list[str]:
 # ---------------------------------------------------------------------------- evaluate / demo
 def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--course", default="paper_sim", help="a name from sim/courses/ or a path to a course TOML")
-    p.add_argument("--laps", type=_positive_int, default=2 if demo else 5)
+    p.add_argument("--laps", type=_positive_int, default=5)
     p.add_argument("--planners", type=_planner_list, default=["risk", "no-risk"],
                    help="comma-separated: risk, no-risk, vmax-linear, inflate")
     p.add_argument("--seed", type=_int, default=0)

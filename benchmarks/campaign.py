@@ -32,13 +32,14 @@ def _markdown(rows: list[dict], laps: int, seed: int) -> str:
     lines = [f"| course | planner | laps completed | collisions | mean lap time [s] | mean speed [m/s] | max speed [m/s] "
              f"| speed in C [m/s] | min clearance [m] | planner latency median / p95 [ms] | infeasible plans |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    f = lambda x, fmt: "-" if x is None else format(x, fmt)
     for r in rows:
         lat = r["planner_latency_ms"]
-        c = r.get("region_mean_speed", {}).get("C")
+        c = (r.get("region_mean_speed") or {}).get("C")
         lines.append(f"| {r['course']} | {r['planner']} | {r['laps_completed']}/{r['laps_flown']} | {r['collisions']} | "
-                     f"{r['mean_lap_time_s']:.2f} | {r['mean_speed']:.2f} | {r['max_speed']:.2f} | "
-                     f"{'-' if c is None else f'{c:.2f}'} | {r['min_clearance_m']:.3f} | "
-                     f"{lat['median']:.0f} / {lat['p95']:.0f} | {r['infeasible_plans']} |")
+                     f"{f(r['mean_lap_time_s'], '.2f')} | {r['mean_speed']:.2f} | {r['max_speed']:.2f} | "
+                     f"{f(c, '.2f')} | {r['min_clearance_m']:.3f} | "
+                     f"{f(lat['median'], '.0f')} / {f(lat['p95'], '.0f')} | {r['infeasible_plans']} |")
     return "\n".join(lines) + f"\n\n{laps} laps per planner and course, noise seed {seed} (paired).\n"
 
 
@@ -50,7 +51,16 @@ def main(argv=None) -> int:
     ap.add_argument("--courses", default=",".join(COURSES))
     ap.add_argument("--planners", default=",".join(PLANNERS))
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/campaign"))
+    ap.add_argument("--report-only", action="store_true", help="re-render campaign.md from OUT/campaign.json")
     args = ap.parse_args(argv)
+    if args.report_only:
+        import json
+
+        summary = json.loads((Path(args.out) / "campaign.json").read_text())
+        md = _markdown(summary["rows"], summary["laps"], summary["seed"])
+        (Path(args.out) / "campaign.md").write_text(md)
+        print(md)
+        return 0
     from tqdm import tqdm
 
     from sim.courses import load
