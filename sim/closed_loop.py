@@ -202,7 +202,7 @@ def run_closed_loop(course: Course, planner: MPPIPlanner, config: ClosedLoopConf
 
     def close_lap(t_end: float, completed: bool) -> None:
         nonlocal lap, gi, t_lap0
-        lap_events = [e for e in events if t_lap0 < e.time <= t_end + 1e-9 and e.lap == lap]
+        lap_events = [e for e in events if t_lap0 < e.time <= t_end + 1e-9]  # laps partition one clock
         laps.append(LapMetrics(lap=lap, completed=completed, lap_time_s=float(t_end - t_lap0),
                                collisions=len(lap_events), mean_speed=0.0, max_speed=0.0,
                                min_clearance_m=float("inf"), infeasible_plans=lap_infeasible[-1],
@@ -240,8 +240,7 @@ def run_closed_loop(course: Course, planner: MPPIPlanner, config: ClosedLoopConf
             lap_infeasible[-1] += 1  # keep flying the previous trajectory (it stops at r2)
         rec = sim.advance(config.replan_period)
         t = rec.t + offset
-        for e in rec.events:
-            events.append(_LapEvent(lap=lap, time=e.time + offset, position=e.position, obstacle=e.obstacle))
+        events.extend(CollisionEvent(0, e.time + offset, e.position, e.obstacle) for e in rec.events)
         goal_of, lap_of = np.empty(len(t), int), np.empty(len(t), int)
         stop = len(t)
         for k in range(len(t)):
@@ -269,15 +268,7 @@ def run_closed_loop(course: Course, planner: MPPIPlanner, config: ClosedLoopConf
         if on_lap is not None:
             on_lap(m)
     latencies = [ms for l in lap_plans for ms in l]
-    flown = [e for e in events if e.lap < config.laps]
+    t_end = t_lap0  # end of the last lap: events after it (the rest of the last period) are not flown laps
     return ClosedLoopResult(course=course.name, seed=int(seed), laps=laps, series=series,
-                            events=[CollisionEvent(0, e.time, e.position, e.obstacle) for e in flown],
+                            events=[e for e in events if e.time <= t_end + 1e-9],
                             latencies_ms=latencies, infeasible_plans=sum(l.infeasible_plans for l in laps))
-
-
-@dataclass(frozen=True)
-class _LapEvent:
-    lap: int
-    time: float
-    position: tuple
-    obstacle: str
