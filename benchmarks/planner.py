@@ -21,7 +21,6 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sim.evaluate import write_json_atomic  # noqa: E402
 from torch_mppi.costs import ConstantRisk  # noqa: E402
 from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
 from torch_mppi.trajectory import TrajectoryBatch  # noqa: E402
@@ -144,11 +144,7 @@ def main(argv=None) -> int:
         "target": {"plan_median_ms": 50.0},
     }
     results["target"]["met"] = results["plan"]["constant_risk"]["median_ms"] <= 50.0
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
-        json.dump(results, f, indent=2)
-    os.replace(f.name, out)
+    write_json_atomic(Path(args.out), results)
     print(json.dumps(results, indent=2))
     return 0
 

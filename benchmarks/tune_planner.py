@@ -17,7 +17,6 @@ import json
 import os
 import statistics
 import sys
-import tempfile
 from pathlib import Path
 
 import torch
@@ -26,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sim.courses import load  # noqa: E402
+from sim.evaluate import write_json_atomic  # noqa: E402
 from torch_mppi.costs import ConstantRisk  # noqa: E402
 from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
 from torch_mppi.world import Box, World  # noqa: E402
@@ -64,11 +64,7 @@ def main(argv=None) -> int:
                          "feasible_fraction": sum(r.feasible for r in res) / len(res),
                          "median_ess": statistics.median(r.ess for r in res)})
             print(json.dumps(rows[-1]))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
-        json.dump({"benchmark": "tune_planner", "seeds": args.seeds, "rows": rows}, f, indent=2)
-    os.replace(f.name, out)
+    write_json_atomic(Path(args.out), {"benchmark": "tune_planner", "seeds": args.seeds, "rows": rows})
     return 0
 
 

@@ -80,21 +80,27 @@ def make_planner(name: str, course: Course, config: PlannerConfig | None = None,
 
 
 def write_json_atomic(path: Path, data) -> None:
+    """Write ``data`` as JSON (temp file + rename); numpy values become plain numbers and
+    non-finite floats become ``null`` (strict JSON)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
-        json.dump(data, f, indent=2, default=_json_default)
+        json.dump(_plain(data), f, indent=2, allow_nan=False)
     os.replace(f.name, path)
 
 
-def _json_default(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
+def _plain(x):
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
     if isinstance(x, np.ndarray):
-        return x.tolist()
+        return _plain(x.tolist())
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        x = x.item()
     if isinstance(x, float) and not np.isfinite(x):
         return None
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+    return x
 
 
 def save_series(path: Path, result: ClosedLoopResult) -> None:
