@@ -276,6 +276,14 @@ def dataset_features(coefficients, T, t, spec: FeatureSpec = FeatureSpec(), chun
         spec: the feature spec; ``chunk``: trajectories per batch (bounds memory).
         dtype: dtype in which trajectories and features are computed (float32, as the planner).
     """
+    return over_stored(lambda b: trajectory_features(b, spec), coefficients, T, t, chunk, dtype,
+                       empty=(spec.n_features,))
+
+
+def over_stored(fn, coefficients, T, t, chunk: int = 4096, dtype=torch.float32, empty: tuple = ()) -> Tensor:
+    """``fn(batch)`` over stored trajectories ``coefficients (M, P, 6, 3)`` sampled at ``t (K,)``
+    as :class:`TrajectoryBatch` es of ``chunk`` trajectories (the planner's code path), concatenated
+    along the first axis. ``empty``: trailing shape of the result when ``M = 0``."""
     coeffs = torch.as_tensor(np.asarray(coefficients) if not isinstance(coefficients, Tensor) else coefficients)
     if coeffs.ndim != 4 or coeffs.shape[-2:] != (6, 3):
         raise ValueError(f"coefficients must have shape (M, P, 6, 3), got {tuple(coeffs.shape)}")
@@ -283,11 +291,7 @@ def dataset_features(coefficients, T, t, spec: FeatureSpec = FeatureSpec(), chun
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     coeffs = coeffs.to(dtype)
     t = torch.as_tensor(np.asarray(t) if not isinstance(t, Tensor) else t, dtype=dtype)
-    out = []
     with torch.no_grad():
-        for i in range(0, coeffs.shape[0], chunk):
-            batch = TrajectoryBatch.from_coefficients(coeffs[i:i + chunk], float(T), t)
-            out.append(trajectory_features(batch, spec))
-    if not out:
-        return torch.zeros(0, spec.n_features, dtype=dtype)
-    return torch.cat(out, 0)
+        out = [fn(TrajectoryBatch.from_coefficients(coeffs[i:i + chunk], float(T), t))
+               for i in range(0, coeffs.shape[0], chunk)]
+    return torch.cat(out, 0) if out else torch.zeros(0, *empty, dtype=dtype)

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from torch_mppi.trajectory import TrajectoryBatch
 
-from .features import FeatureSpec
+from .features import FeatureSpec, over_stored
 from .linear import VmaxLinear
 from .mlp import MLPRisk, QuantileNet
 
@@ -201,16 +201,7 @@ def fit_mlp(features, d_h, *, spec: FeatureSpec = FeatureSpec(), quantiles: Sequ
 def predict(estimator, coefficients, T, t, chunk: int = 4096, dtype=torch.float32) -> np.ndarray:
     """``estimator`` (any ``RiskEstimator``) on stored trajectories ``coefficients (M, P, 6, 3)``
     sampled at ``t (K,)`` (the planner's code path), in chunks.  Returns ``(M,)`` float64."""
-    coeffs = torch.as_tensor(np.asarray(coefficients) if not isinstance(coefficients, Tensor) else coefficients)
-    if coeffs.ndim != 4 or coeffs.shape[-2:] != (6, 3):
-        raise ValueError(f"coefficients must have shape (M, P, 6, 3), got {tuple(coeffs.shape)}")
-    coeffs = coeffs.to(dtype)
-    t = torch.as_tensor(np.asarray(t) if not isinstance(t, Tensor) else t, dtype=dtype)
-    out = []
-    with torch.no_grad():
-        for i in range(0, coeffs.shape[0], chunk):
-            out.append(estimator(TrajectoryBatch.from_coefficients(coeffs[i:i + chunk], float(T), t)).double())
-    return torch.cat(out).numpy() if out else np.zeros(0)
+    return over_stored(estimator, coefficients, T, t, chunk, dtype).double().numpy()
 
 
 def evaluate_bound(bound, d_h, tau: float = 0.95) -> dict:

@@ -31,10 +31,9 @@ import numpy as np
 import torch
 
 from risk_models import Calibrated, FeatureSpec, save
-from risk_models.features import dataset_features, max_speed
+from risk_models.features import dataset_features, max_speed, over_stored
 from risk_models.fit import dataset_hash, evaluate_bound, fit_mlp, fit_vmax_linear, split_by_group
 from torch_mppi.planner import PlannerConfig
-from torch_mppi.trajectory import TrajectoryBatch
 
 __all__ = ["train", "add_arguments", "run", "main"]
 
@@ -57,12 +56,6 @@ def load_dataset(path) -> dict:
     if data["coefficients"].shape[0] != M or data["group"].shape != (M,) or M < 50:
         raise ValueError(f"{path}: inconsistent or too small dataset (M = {M})")
     return data
-
-
-def _vmax_over(coeffs: np.ndarray, T: float, t: torch.Tensor, chunk: int = 4096) -> np.ndarray:
-    c = torch.as_tensor(coeffs, dtype=torch.float32)
-    out = [max_speed(TrajectoryBatch.from_coefficients(c[i:i + chunk], T, t)).double() for i in range(0, len(c), chunk)]
-    return torch.cat(out).numpy()
 
 
 def _fig(path: Path, v_test, d_test, b_lin, b_mlp, title: str) -> None:
@@ -104,7 +97,7 @@ def train(data_path, out="checkpoints", seed: int = 0, alpha: float = 0.05, resp
     log = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
     log(f"features for {len(d_h)} trajectories ...")
     X = dataset_features(coeffs, T, t, spec)
-    v = _vmax_over(coeffs, T, t)
+    v = over_stored(max_speed, coeffs, T, t).double().numpy()
     tr, cal, te = split_by_group(group, (0.6, 0.2, 0.2), seed)
     log(f"split by group: train {len(tr)}, calibration {len(cal)}, test {len(te)}")
     linear = fit_vmax_linear(v[tr], d_h[tr], tau=0.95)
