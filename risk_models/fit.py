@@ -20,7 +20,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torch_mppi.trajectory import TrajectoryBatch
 
 from .features import FeatureSpec, over_stored
 from .linear import VmaxLinear
