@@ -20,7 +20,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-
 from .features import FeatureSpec, over_stored
 from .linear import VmaxLinear
 from .mlp import MLPRisk, QuantileNet
