@@ -28,6 +28,8 @@ import torch
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.trajectory import TrajectoryBatch
 
+from risk_models.checkpoint import FILE_MODE
+
 from .closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
 from .courses import Course
 
@@ -86,6 +88,7 @@ def write_json_atomic(path: Path, data) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
         json.dump(_plain(data), f, indent=2, allow_nan=False)
+    os.chmod(f.name, FILE_MODE)  # NamedTemporaryFile makes 0600
     os.replace(f.name, path)
 
 
@@ -109,6 +112,7 @@ def save_series(path: Path, result: ClosedLoopResult) -> None:
     ev = np.array([[e.time, *e.position] for e in result.events], dtype=float).reshape(-1, 4)
     with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".npz") as f:
         np.savez_compressed(f, events=ev, **result.series)
+    os.chmod(f.name, FILE_MODE)
     os.replace(f.name, path)
 
 
