@@ -7,6 +7,7 @@ Subcommands::
     risk-mppi evaluate    --course COURSE --laps N [--planners risk,no-risk,vmax-linear,inflate]
                           [--seed S] [--replan-period 1.0] [--out DIR]
     risk-mppi plan        one plan from a course's start toward its first goal, printed
+    risk-mppi plot        --results DIR: redraw the figures of an evaluation from its saved series
     risk-mppi collect     tracking-error data from the simulator (train.collect)
     risk-mppi train       fit + calibrate the risk models, write checkpoints (train.risk)
 
@@ -152,6 +153,17 @@ def _run_plan(args) -> int:
     return 0
 
 
+def _run_plot(args) -> int:
+    from sim.plots import replot
+
+    d = Path(args.results)
+    if not (d / "results.json").is_file():
+        raise FileNotFoundError(f"{d}: no results.json (an output folder of `risk-mppi evaluate`)")
+    for p in replot(d, args.course):
+        print(f"wrote {p}")
+    return 0
+
+
 # ---------------------------------------------------------------------------- delegated commands
 _DELEGATED = {"collect": "train.collect", "train": "train.risk"}
 
@@ -163,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
                        demo=True)
     _add_evaluate_args(sub.add_parser("evaluate", help="closed-loop laps of a course, several planners"))
     _add_plan_args(sub.add_parser("plan", help="plan once from a course's start and print the plan"))
+    pp = sub.add_parser("plot", help="redraw the figures of an evaluation folder from its saved series")
+    pp.add_argument("--results", required=True, help="output folder of `risk-mppi evaluate`")
+    pp.add_argument("--course", default=None, help="course name or path (default: the one in results.json)")
     for name, module in _DELEGATED.items():
         p = sub.add_parser(name, help=f"see python -m {module} --help")
         try:
@@ -182,6 +197,8 @@ def main(argv=None) -> int:
             return _run_evaluate(args, demo=args.command == "demo")
         if args.command == "plan":
             return _run_plan(args)
+        if args.command == "plot":
+            return _run_plot(args)
         return int(importlib.import_module(_DELEGATED[args.command]).run(args) or 0)
     except _UsageError as e:
         print(str(e), file=sys.stderr)

@@ -8,13 +8,54 @@
 """
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .courses import Course, plot_course
+from .courses import Course, load, plot_course
 
-__all__ = ["plot_all", "plot_trajectories", "plot_vs_progress"]
+__all__ = ["plot_all", "plot_trajectories", "plot_vs_progress", "SavedRun", "load_runs", "replot"]
+
+
+@dataclass
+class _Event:
+    position: tuple
+
+
+@dataclass
+class _Lap:
+    completed: bool
+
+
+@dataclass
+class SavedRun:
+    """A closed-loop run read back from disk (what the plots need of a ``ClosedLoopResult``)."""
+
+    series: dict
+    events: list
+    laps: list
+
+
+def load_runs(results_dir) -> tuple[dict, dict[str, SavedRun]]:
+    """``results.json`` and every ``series_<planner>.npz`` of an evaluation folder."""
+    d = Path(results_dir)
+    report = json.loads((d / "results.json").read_text())
+    runs = {}
+    for name, summary in report["planners"].items():
+        with np.load(d / f"series_{name}.npz", allow_pickle=False) as z:
+            series = {k: z[k] for k in z.files if k != "events"}
+            events = [_Event(tuple(row[1:])) for row in z["events"]]
+        runs[name] = SavedRun(series, events, [_Lap(bool(l["completed"])) for l in summary["laps"]])
+    return report, runs
+
+
+def replot(results_dir, course: Course | str | None = None) -> list[Path]:
+    """Redraw the figures of an evaluation folder from its saved series, without flying again."""
+    report, runs = load_runs(results_dir)
+    course = load(course or report["course"]) if not isinstance(course, Course) else course
+    return plot_all(course, runs, Path(results_dir))
 
 COLORS = {"risk": "tab:blue", "no-risk": "tab:orange", "vmax-linear": "tab:green", "inflate": "tab:purple"}
 
@@ -36,8 +77,12 @@ def plot_trajectories(course: Course, results: dict, path: Path, v_max: float | 
     from matplotlib.collections import LineCollection
 
     n = len(results)
-    fig = _figure(4.6 * n + 0.8, 4.2)
-    axes = fig.subplots(1, n, squeeze=False)[0]
+    cols = 2 if n == 4 else n
+    rows = -(-n // cols)
+    fig = _figure(4.6 * cols + 0.8, 4.0 * rows + 0.2)
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax in axes[n:]:
+        ax.set_visible(False)
     speeds = [np.linalg.norm(r.series["vel"], axis=1) for r in results.values()]
     vmax = v_max or max([float(s.max()) for s in speeds if len(s)] + [1.0])
     lc = None
@@ -60,7 +105,7 @@ def plot_trajectories(course: Course, results: dict, path: Path, v_max: float | 
         done = sum(l.completed for l in r.laps)
         ax.set_title(f"{name}: {done}/{len(r.laps)} laps, {len(r.events)} collisions", fontsize=10)
     if lc is not None:
-        fig.colorbar(lc, ax=list(axes), label="speed [m/s]", shrink=0.85)
+        fig.colorbar(lc, ax=list(axes[:n]), label="speed [m/s]", shrink=0.85)
     return _save(fig, path)
 
 

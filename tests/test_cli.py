@@ -73,3 +73,11 @@ def test_evaluate_one_lap_risk_and_no_risk_writes_results_and_figures(tmp_path):
         assert (out / fig).stat().st_size > 10_000
     for name in ("risk", "no-risk"):
         assert (out / f"series_{name}.npz").is_file()
+    # the figures can be redrawn from the saved series alone
+    for fig in ("trajectories.png", "clearance.png", "speed.png"):
+        (out / fig).unlink()
+    r = cli("plot", "--results", str(out), "--course", str(course))
+    assert r.returncode == 0, r.stderr
+    assert all((out / fig).stat().st_size > 10_000 for fig in ("trajectories.png", "clearance.png", "speed.png"))
+    r = cli("plot", "--results", str(tmp_path / "nowhere"))
+    assert r.returncode == 2 and "no results.json" in r.stderr
