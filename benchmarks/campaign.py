@@ -29,8 +29,8 @@ PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
 
 
 def _markdown(rows: list[dict], laps: int, seed: int) -> str:
-    lines = [f"| course | planner | laps completed | collisions | mean lap time [s] | mean speed [m/s] | max speed [m/s] "
-             f"| speed in C [m/s] | min clearance [m] | planner latency median / p95 [ms] | infeasible plans |",
+    lines = ["| course | planner | laps completed | collisions | mean lap time [s] | mean speed [m/s] | max speed [m/s] "
+             "| speed in C [m/s] | min clearance [m] | planner latency median / p95 [ms] | infeasible plans |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda x, fmt: "-" if x is None else format(x, fmt)
     for r in rows:

@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from torch_mppi.planner import MPPIPlanner, PlanResult
+from torch_mppi.planner import MPPIPlanner
 
 from .courses import Course
 from .fly import CollisionEvent, QuadrotorBatch

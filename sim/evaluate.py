@@ -116,11 +116,11 @@ def save_series(path: Path, result: ClosedLoopResult) -> None:
     os.replace(f.name, path)
 
 
-def _run_one(course: Course, name: str, config, checkpoints, loop: ClosedLoopConfig, seed: int, on_lap=None):
-    """Build one planner and fly it (also the worker-process entry point)."""
+def _worker(course: Course, name: str, config, checkpoints, loop: ClosedLoopConfig, seed: int):
+    """Worker-process entry point: build one planner and fly it (single-threaded torch)."""
     torch.set_num_threads(1)
     planner = make_planner(name, course, config, checkpoints)
-    return name, run_closed_loop(course, planner, loop, seed=seed, on_lap=on_lap), planner.config.obstacle_margin
+    return name, run_closed_loop(course, planner, loop, seed=seed), planner.config.obstacle_margin
 
 
 def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-risk"), seed: int = 0,
@@ -147,8 +147,8 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     loop = replace(loop or ClosedLoopConfig(), laps=laps, replan_period=replan_period)
-    for n in names:  # fail early on a missing or broken checkpoint, before any flight
-        make_planner(n, course, config, checkpoints)
+    # built here first: a missing or broken checkpoint fails before any flight
+    built = {n: make_planner(n, course, config, checkpoints) for n in names}
     report = {"course": course.name, "seed": int(seed), "laps": int(laps), "replan_period": float(replan_period),
               "planners": {}}
     results: dict[str, ClosedLoopResult] = {}
@@ -170,13 +170,13 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
     if workers == 1:
         for n in names:
             cb = (lambda m, n=n: on_lap(n, m)) if on_lap is not None else None
-            finish(*_run_one(course, n, config, checkpoints, loop, seed, cb))
-    else:
+            finish(n, run_closed_loop(course, built[n], loop, seed=seed, on_lap=cb), built[n].config.obstacle_margin)
+    else:  # each worker builds its own planner (cheaper than pickling the ESDF across)
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(min(workers, len(names)), mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(_run_one, course, n, config, checkpoints, loop, seed) for n in names]
+            futures = [pool.submit(_worker, course, n, config, checkpoints, loop, seed) for n in names]
             for f in futures:
                 finish(*f.result())
     report["planners"] = {n: report["planners"][n] for n in names}

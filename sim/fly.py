@@ -31,7 +31,7 @@ contain NaN.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -39,7 +39,7 @@ import torch
 
 from torch_mppi.trajectory import sample_basis
 
-from .controller import LeeController, LeeGains, LeeKernel, flat_feedforward_cm, load_gains, quat_to_rotmat
+from .controller import LeeController, LeeGains, LeeKernel, flat_feedforward_cm, load_gains
 from .sensors import Odometry, OdometryNoise
 from .vehicle import GRAVITY, MotorModel, VehicleParams, build_mjcf, build_site_motor_mjcf, load_vehicle
 

@@ -3,7 +3,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from sim.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.courses import load

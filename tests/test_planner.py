@@ -8,7 +8,7 @@ import torch
 from torch_mppi.costs import ConstantRisk
 from torch_mppi.planner import MPPIPlanner, PlannerConfig, PlanResult
 from torch_mppi.trajectory import evaluate
-from torch_mppi.world import Box, Cylinder, World
+from torch_mppi.world import Box, World
 
 BOUNDS = ((-1.0, -2.0, 0.0), (6.0, 3.0, 1.5))
 Z = 0.75

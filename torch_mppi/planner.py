@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -338,7 +338,6 @@ class MPPIPlanner:
         S = torch.empty(c.n_iter, c.N, dtype=self.dtype)
         inv_lam = -1.0 / c.temperature
         total_cost, make_batch, NP3 = self.total_cost, self._batch, c.P * 3
-        w = S[0]
         for k in range(c.n_iter):
             torch.add(R, eps[k], out=samples[k])
             total_cost(make_batch(X0, samples[k]), goal, out=S[k])  # all N trajectories at once

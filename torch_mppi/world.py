@@ -15,8 +15,8 @@ The flight volume ``bounds`` counts as an obstacle: its complement is solid.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Iterable, Sequence, Union
+from dataclasses import dataclass
+from typing import Iterable, Union
 
 import numpy as np
 import torch
