@@ -11,9 +11,10 @@ Subcommands::
     risk-mppi collect     tracking-error data from the simulator (train.collect)
     risk-mppi train       fit + calibrate the risk models, write checkpoints (train.risk)
 
-Errors in the input (unknown course or planner, malformed course file, bad numbers) end the
-program with exit code 2 and a one-line message, never a traceback (set ``RISK_MPPI_DEBUG=1``
-to see the traceback).
+Errors in the input (unknown course or planner, malformed course file, bad numbers, an output
+folder that cannot be written) end the program with exit code 2 and a one-line message that names
+the file or field. Anything else is an internal error: exit code 1 and a one-line summary. Never a
+traceback, unless ``RISK_MPPI_DEBUG=1`` is set.
 """
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ import sys
 import time
 from pathlib import Path
 
-EXIT_USAGE = 2
+EXIT_USAGE = 2  # bad input: one line naming the file or field
+EXIT_INTERNAL = 1  # a bug of ours (or out of memory): one line, RISK_MPPI_DEBUG=1 for the traceback
 
 
 class _Parser(argparse.ArgumentParser):
@@ -169,7 +171,10 @@ _DELEGATED = {"collect": "train.collect", "train": "train.risk"}
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from torch_mppi._version import __version__
+
     ap = _Parser(prog="risk-mppi", description="Risk-aware waypoint MPPI for quadrotors: planner, simulator, risk models.")
+    ap.add_argument("--version", action="version", version=f"risk-mppi {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
     _add_evaluate_args(sub.add_parser("demo", help="the main job: closed-loop demo on paper_sim (shipped checkpoint)"),
                        demo=True)
@@ -203,16 +208,37 @@ def main(argv=None) -> int:
     except _UsageError as e:
         print(str(e), file=sys.stderr)
         return EXIT_USAGE
-    except (ValueError, TypeError, FileNotFoundError) as e:
-        if os.environ.get("RISK_MPPI_DEBUG"):
-            raise
-        msg = " ".join(str(e).split())
-        print(f"risk-mppi: error: {msg}", file=sys.stderr)
-        return EXIT_USAGE
     except KeyboardInterrupt:
-        print("risk-mppi: interrupted (finished results are on disk)", file=sys.stderr)
+        print("risk-mppi: interrupted (results already finished are on disk; see the message above)", file=sys.stderr)
         return 130
+    except BaseException as e:  # noqa: BLE001 - the one place where every error becomes one line
+        if os.environ.get("RISK_MPPI_DEBUG") or isinstance(e, SystemExit):
+            raise
+        code, line = describe_error(e)
+        print(line, file=sys.stderr)
+        return code
 
+
+def describe_error(e: BaseException) -> tuple[int, str]:
+    """``(exit code, one line)`` for an error that ended a command.
+
+    Bad input is a ``ValueError`` raised at the public boundary (its message names the file or
+    field) or an ``OSError`` on a file the user named (it carries the path): exit 2. A
+    ``MemoryError`` is reported plainly (exit 1). Anything else -- a ``TypeError`` or
+    ``RuntimeError`` from inner code, say -- is a bug of ours: exit 1, marked as an internal
+    error, with ``RISK_MPPI_DEBUG=1`` for the traceback.
+    """
+    msg = " ".join(str(e).split())
+    if isinstance(e, ValueError):
+        return EXIT_USAGE, f"risk-mppi: error: {msg}"
+    if isinstance(e, OSError) and (e.filename is not None or isinstance(e, (FileNotFoundError, PermissionError))):
+        where = e.filename if e.filename is not None else "?"
+        return EXIT_USAGE, f"risk-mppi: error: {where}: {e.strerror or msg}"
+    if isinstance(e, MemoryError):
+        return EXIT_INTERNAL, ("risk-mppi: error: out of memory" + (f" ({msg})" if msg else "")
+                               + "; reduce the problem size (see the README's limits)")
+    return EXIT_INTERNAL, (f"risk-mppi: internal error: {type(e).__name__}: {msg or '(no message)'} "
+                           f"(please report it; RISK_MPPI_DEBUG=1 shows the traceback)")
 
 if __name__ == "__main__":
     sys.exit(main())

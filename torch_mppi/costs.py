@@ -53,6 +53,7 @@ from typing import Hashable, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
+from . import validate
 from .trajectory import TrajectoryBatch, _norm3
 
 __all__ = [
@@ -86,8 +87,7 @@ class ConstantRisk:
     d: float
 
     def __post_init__(self):
-        if not (isinstance(self.d, (int, float)) and math.isfinite(self.d) and self.d >= 0):
-            raise ValueError(f"ConstantRisk.d must be a finite distance >= 0 in metres, got {self.d!r}")
+        object.__setattr__(self, "d", validate.number(self.d, "ConstantRisk.d [m]", nonneg=True))
 
     def __call__(self, batch: TrajectoryBatch) -> Tensor:
         return batch.pos.new_full(batch.pos.shape[:-2], float(self.d))
@@ -100,10 +100,7 @@ def _need_distance(batch: TrajectoryBatch, who: str) -> Tensor:
 
 
 def _finite(x, name: str, positive: bool = False) -> float:
-    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and (x > 0 if positive else x >= 0)
-    if not ok:
-        raise ValueError(f"{name} must be finite and {'> 0' if positive else '>= 0'}, got {x!r}")
-    return float(x)
+    return validate.number(x, name, positive=positive, nonneg=not positive)
 
 
 class CostTerm(ABC):

@@ -25,16 +25,16 @@ import time
 from dataclasses import dataclass
 from typing import Sequence
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from .costs import CostTerm, FlatnessConstraints, GoalCost, ObstacleCost, ProgressCost, RiskCost, RiskEstimator
 from .trajectory import (GRAVITY, TrajectoryBatch, boundary_map, evaluate, min_jerk_coefficients, sample_basis,
                          trapezoid_weights)
+from . import validate
 from .world import World
 
-__all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner"]
+__all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError"]
 
 
 @dataclass(frozen=True)
@@ -85,28 +85,17 @@ class PlannerConfig:
     check_dt: float = 0.01
 
     def __post_init__(self):
-        def need(cond: bool, name: str, what: str):
-            if not cond:
-                raise ValueError(f"PlannerConfig.{name} must be {what}, got {getattr(self, name)!r}")
-
-        for name in ("P", "N", "n_iter", "K"):
-            v = getattr(self, name)
-            need(isinstance(v, (int, np.integer)) and not isinstance(v, bool), name, "an integer")
-        need(self.P >= 1, "P", ">= 1")
-        need(self.N >= 2, "N", ">= 2")
-        need(self.n_iter >= 1, "n_iter", ">= 1")
-        need(self.K >= 2, "K", ">= 2")
-        for name in ("T", "temperature", "v_max", "thrust_max", "tilt_max", "body_rate_max",
-                     "check_dt"):
-            v = getattr(self, name)
-            need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "positive and finite")
-        for name in ("w_goal", "w_progress", "w_obstacle", "w_risk", "w_constraint",
-                     "vehicle_radius", "obstacle_margin"):
-            v = getattr(self, name)
-            need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "finite and >= 0")
-        sigma = tuple(float(s) for s in self.sigma)
-        need(len(sigma) == 3 and all(math.isfinite(s) and s >= 0 for s in sigma) and any(sigma),
-             "sigma", "3 finite standard deviations >= 0, not all zero")
+        name = lambda f: f"PlannerConfig.{f}"  # noqa: E731
+        for f, lo in (("P", 1), ("N", 2), ("n_iter", 1), ("K", 2)):
+            object.__setattr__(self, f, validate.integer(getattr(self, f), name(f), min=lo))
+        for f in ("T", "temperature", "v_max", "thrust_max", "tilt_max", "body_rate_max", "check_dt"):
+            object.__setattr__(self, f, validate.number(getattr(self, f), name(f), positive=True))
+        for f in ("w_goal", "w_progress", "w_obstacle", "w_risk", "w_constraint", "vehicle_radius",
+                  "obstacle_margin"):
+            object.__setattr__(self, f, validate.number(getattr(self, f), name(f), nonneg=True))
+        sigma = validate.vec3(self.sigma, name("sigma"), nonneg=True)
+        if not any(sigma):
+            validate.fail(name("sigma"), "3 standard deviations >= 0, not all zero", self.sigma)
         object.__setattr__(self, "sigma", sigma)
 
     @classmethod
@@ -181,15 +170,29 @@ class PlanResult:
 
 
 def _vec3(x, name: str, dtype) -> Tensor:
-    try:
-        t = torch.as_tensor(x, dtype=dtype).detach().cpu()
-    except (TypeError, ValueError, RuntimeError):
-        raise TypeError(f"{name} must be a (3,) tensor or sequence of numbers, got {x!r}") from None
-    if t.shape != (3,):
-        raise ValueError(f"{name} must have shape (3,), got {tuple(t.shape)}")
-    if not bool(torch.isfinite(t).all()):
-        raise ValueError(f"{name} must be finite, got {t.tolist()}")
-    return t
+    return torch.as_tensor(validate.array(x, name, (3,)), dtype=dtype)
+
+
+class StartStateError(ValueError):
+    """The documented rejection of an unplannable start state (``p0`` inside an obstacle or
+    outside the flight volume). A closed loop treats it as an infeasible plan (keep flying the
+    previous trajectory); every other ``ValueError`` is a real input fault and must stop the run."""
+
+
+@dataclass(frozen=True)
+class _Checked:
+    """One candidate plan after the exact check of :meth:`MPPIPlanner._finish`."""
+
+    source: str
+    waypoints: Tensor
+    coefficients: Tensor
+    clearance: float
+    collision_free: bool
+    progress_ok: bool
+
+    @property
+    def feasible(self) -> bool:
+        return self.collision_free and self.progress_ok
 
 
 class MPPIPlanner:
@@ -290,7 +293,7 @@ class MPPIPlanner:
         dt = self.dtype
         p0, v0, a0, goal = (_vec3(x, n, dt) for x, n in ((p0, "p0"), (v0, "v0"), (a0, "a0"), (goal, "goal")))
         if float(self.world.signed_distance(p0.double())) < 0:
-            raise ValueError(f"p0 {p0.tolist()} lies inside an obstacle or outside the flight volume")
+            raise StartStateError(f"p0 {p0.tolist()} lies inside an obstacle or outside the flight volume")
         lo, hi = self.world.bounds
         if any(g < l or g > h for g, l, h in zip(goal.tolist(), lo, hi)):
             raise ValueError(f"goal {goal.tolist()} lies outside the flight volume {self.world.bounds}")
@@ -349,28 +352,30 @@ class MPPIPlanner:
         candidates = [("mean", R), ("best_sample", samples.view(-1, c.P, 3)[best])]
         return self._finish(candidates, start, goal, hist, ess, t_start)
 
-    def _finish(self, candidates, start, goal, hist, ess, t_start) -> PlanResult:
-        c = self.config
+    def _check(self, source: str, R: Tensor, start: Tensor, goal: Tensor) -> "_Checked":
+        """Problem 1 for one candidate: exact collision check and the progress rule."""
         p0, v0, a0 = start
-        d0 = float((p0 - goal).norm())
-        checked = []
+        coeffs = min_jerk_coefficients(p0, v0, a0, R, self.config.T)
+        clearance, collision_free = self.exact_check(coeffs)
+        progress_ok = float((R[-1] - goal).norm()) <= float((p0 - goal).norm()) + 1e-6
+        return _Checked(source, R, coeffs, clearance, collision_free, progress_ok)
+
+    def _finish(self, candidates, start, goal, hist, ess, t_start) -> PlanResult:
+        """The first candidate that passes :meth:`_check`, else the one with the largest clearance."""
+        checked: list[_Checked] = []
         for source, R in candidates:
-            coeffs = min_jerk_coefficients(p0, v0, a0, R, c.T)
-            clearance, collision_free = self.exact_check(coeffs)
-            progress_ok = float((R[-1] - goal).norm()) <= d0 + 1e-6
-            checked.append((collision_free and progress_ok, clearance, source, R, coeffs, collision_free, progress_ok))
-            if collision_free and progress_ok:
+            checked.append(self._check(source, R, start, goal))
+            if checked[-1].feasible:
                 break
-        feasible_any = [x for x in checked if x[0]]
-        chosen = feasible_any[0] if feasible_any else max(checked, key=lambda x: x[1])
-        feasible, clearance, source, R, coeffs, collision_free, progress_ok = chosen
-        batch = self.trajectories(R.unsqueeze(0), start)
+        chosen = checked[-1] if checked[-1].feasible else max(checked, key=lambda x: x.clearance)
+        batch = self.trajectories(chosen.waypoints.unsqueeze(0), start)
         terms = {k: float(v[0]) for k, v in self.cost_breakdown(batch, goal).items()}
+        p0, v0, a0 = start
         return PlanResult(
-            waypoints=R, coefficients=coeffs, T=c.T, feasible=feasible, collision_free=collision_free,
-            progress_ok=progress_ok, cost=float(sum(terms.values())), cost_terms=terms,
-            cost_history=hist, ess=ess, iterations=c.n_iter,
-            wall_time_s=time.perf_counter() - t_start, min_clearance=clearance, source=source,
+            waypoints=chosen.waypoints, coefficients=chosen.coefficients, T=self.config.T, feasible=chosen.feasible,
+            collision_free=chosen.collision_free, progress_ok=chosen.progress_ok, cost=float(sum(terms.values())),
+            cost_terms=terms, cost_history=hist, ess=ess, iterations=self.config.n_iter,
+            wall_time_s=time.perf_counter() - t_start, min_clearance=chosen.clearance, source=chosen.source,
             p0=p0, v0=v0, a0=a0, goal=goal)
 
     def exact_check(self, coefficients: Tensor) -> tuple[float, bool]:

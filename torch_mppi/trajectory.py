@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import validate
+
 __all__ = [
     "min_jerk_coefficients",
     "evaluate",
@@ -52,19 +54,11 @@ def _as_float(x, name: str, dtype=None, device=None) -> Tensor:
 
 
 def _check_T(T) -> float:
-    try:
-        T = float(T)
-    except (TypeError, ValueError):
-        raise TypeError(f"T must be a number of seconds, got {T!r}") from None
-    if not math.isfinite(T) or T <= 0.0:
-        raise ValueError(f"T must be a positive, finite segment duration in seconds, got {T}")
-    return T
+    return validate.number(T, "T", positive=True)
 
 
 def _check_P(P) -> int:
-    if isinstance(P, bool) or not isinstance(P, (int, np.integer)) or P < 1:
-        raise ValueError(f"P (number of waypoints) must be an integer >= 1, got {P!r}")
-    return int(P)
+    return validate.integer(P, "P", min=1)
 
 
 @functools.lru_cache(maxsize=64)

@@ -23,27 +23,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["Box", "Cylinder", "Sphere", "Obstacle", "World", "ESDF"]
+from . import validate
+
+__all__ = ["Box", "Cylinder", "Sphere", "Obstacle", "World", "ESDF", "spans_height"]
 
 
 def _vec3(x, name: str) -> tuple[float, float, float]:
-    try:
-        v = tuple(float(c) for c in x)
-    except TypeError:
-        raise TypeError(f"{name} must be a sequence of 3 numbers, got {x!r}") from None
-    if len(v) != 3 or not all(math.isfinite(c) for c in v):
-        raise ValueError(f"{name} must be 3 finite numbers, got {x!r}")
-    return v  # type: ignore[return-value]
+    return validate.vec3(x, name)
 
 
 def _positive(x, name: str) -> float:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number, got {x!r}") from None
-    if not math.isfinite(v) or v <= 0.0:
-        raise ValueError(f"{name} must be positive and finite, got {x!r}")
-    return v
+    return validate.number(x, name, positive=True)
 
 
 @dataclass(frozen=True)
@@ -170,9 +160,7 @@ class ESDF:
         self.z_range = (z0, z1)
         full, partial = [], []
         for o in world.obstacles:
-            spans = (isinstance(o, (Box, Cylinder))
-                     and o.center[2] - _height(o) / 2 <= z0 and o.center[2] + _height(o) / 2 >= z1)
-            (full if spans else partial).append(o)
+            (full if spans_height(o, (z0, z1)) else partial).append(o)
         self.n_extruded, self.n_volumetric = len(full), len(partial)
         flat = World(full, ((x0, y0, z0), (x1, y1, z1)), esdf_resolution=resolution)
         zmid = (z0 + z1) / 2
@@ -229,6 +217,25 @@ class ESDF:
 
 def _height(o) -> float:
     return o.size[2] if isinstance(o, Box) else o.height
+
+
+#: tolerance [m] of :func:`spans_height`: TOML values written to the mm still count as spanning
+SPAN_TOL = 1e-6
+
+
+def spans_height(o: Obstacle, z_range: tuple[float, float], tol: float = SPAN_TOL) -> bool:
+    """Does ``o`` fill the whole height ``z_range = (z_min, z_max)`` of the flight volume?
+
+    True for vertical boxes (any yaw) and cylinders reaching from at most ``z_min + tol`` to at
+    least ``z_max - tol``; such an obstacle is an extruded 2-D shape for every point between floor
+    and ceiling (the ESDF's 2-D layer, the 2-D cost-to-go, the top-down course plot). Spheres
+    never span. This is the project's one answer to the question.
+    """
+    if not isinstance(o, (Box, Cylinder)):
+        return False
+    z0, z1 = z_range
+    h = _height(o) / 2
+    return o.center[2] - h <= z0 + tol and o.center[2] + h >= z1 - tol
 
 
 class World:

@@ -55,7 +55,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -63,14 +62,12 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-try:  # Python >= 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
+from torch_mppi import validate
+from torch_mppi.world import Box, Cylinder, Obstacle, Sphere, World, spans_height
 
-from torch_mppi.world import Box, Cylinder, Obstacle, Sphere, World
+from ..tomlio import check_keys, read_toml
 
-__all__ = ["Course", "Region", "Start", "available", "load", "plot_course", "COURSE_DIR",
+__all__ = ["Course", "Region", "Start", "available", "load", "from_dict", "plot_course", "COURSE_DIR",
            "DEFAULT_VEHICLE_RADIUS"]
 
 COURSE_DIR = Path(__file__).resolve().parent
@@ -78,7 +75,6 @@ DEFAULT_VEHICLE_RADIUS = 0.06  # m, Crazyflie 2 collision sphere incl. propeller
 
 Vec3 = tuple[float, float, float]
 
-_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 _TOP_KEYS = {"name": True, "description": False, "bounds": True, "start": True,
              "obstacles": False, "laps": True, "regions": False}
 _BOUNDS_KEYS = {"min": True, "max": True}
@@ -192,19 +188,18 @@ def load(name_or_path: str | os.PathLike, vehicle_radius: float = DEFAULT_VEHICL
     """
     vehicle_radius = _check_vehicle_radius(vehicle_radius)
     path = _resolve(name_or_path)
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: malformed TOML: {e}") from None
-    return _build(data, path, vehicle_radius)
+    return _build(read_toml(path), path, vehicle_radius)
+
+
+def from_dict(data: dict, path: str | os.PathLike = "<course>", vehicle_radius: float = DEFAULT_VEHICLE_RADIUS) -> Course:
+    """A :class:`Course` from an already parsed document (the schema above), validated exactly
+    like :func:`load`; ``path`` only labels the error messages (and ``Course.path``)."""
+    return _build(data, Path(os.fspath(path)), _check_vehicle_radius(vehicle_radius))
 
 
 # --------------------------------------------------------------------------- resolution
 def _check_vehicle_radius(r) -> float:
-    if not _is_number(r) or not math.isfinite(r) or r < 0:
-        raise ValueError(f"vehicle_radius must be a finite number >= 0, got {r!r}")
-    return float(r)
+    return validate.number(r, "vehicle_radius", nonneg=True)
 
 
 def _resolve(name_or_path) -> Path:
@@ -237,12 +232,7 @@ class _Checker:
         """``value`` must be a table whose keys are in ``spec`` (key -> required)."""
         if not isinstance(value, dict):
             self.fail(key, f"must be a table, got {_tname(value)}")
-        for k in value:
-            if k not in spec:
-                self.fail(_join(key, k), f"unknown key; allowed keys: {', '.join(spec)}")
-        for k, required in spec.items():
-            if required and k not in value:
-                self.fail(_join(key, k), "missing required key")
+        check_keys(value, self.path, key or "top level", spec, [k for k, req in spec.items() if req])
         return value
 
     def string(self, value, key: str) -> str:
@@ -252,34 +242,32 @@ class _Checker:
 
     def ident(self, value, key: str) -> str:
         s = self.string(value, key)
-        if not _NAME_RE.match(s) or s.lower().startswith("bounds"):
+        if not validate.NAME_RE.match(s) or s.lower().startswith("bounds"):
             self.fail(key, f"invalid name {s!r}: use letters, digits, '_', '.', '-', not starting "
                            "with a digit or with 'bounds'")
         return s
 
+    def _checked(self, check, value, key: str, **kw):
+        try:
+            return check(value, f"'{key}'", **kw)
+        except ValueError as e:
+            raise ValueError(f"{self.path}: {e}") from None
+
     def number(self, value, key: str) -> float:
-        if not _is_number(value):
-            self.fail(key, f"must be a number, got {_tname(value)}")
-        if not math.isfinite(value):
-            self.fail(key, f"must be finite, got {value!r}")
-        return float(value)
+        return self._checked(validate.number, value, key)
 
     def positive(self, value, key: str) -> float:
-        v = self.number(value, key)
-        if v <= 0:
-            self.fail(key, f"must be > 0, got {value!r}")
-        return v
+        return self._checked(validate.number, value, key, positive=True)
 
     def vec3(self, value, key: str) -> Vec3:
-        if not isinstance(value, list) or len(value) != 3:
+        if not isinstance(value, list):
             self.fail(key, f"must be an array of 3 numbers, got {value!r}")
-        return tuple(self.number(v, f"{key}[{i}]") for i, v in enumerate(value))  # type: ignore
+        return self._checked(validate.vec3, value, key)
 
     def positive_vec3(self, value, key: str) -> Vec3:
-        v = self.vec3(value, key)
-        if any(c <= 0 for c in v):
-            self.fail(key, f"every entry must be > 0, got {value!r}")
-        return v
+        if not isinstance(value, list):
+            self.fail(key, f"must be an array of 3 numbers, got {value!r}")
+        return self._checked(validate.vec3, value, key, positive=True)
 
     def min_max(self, table: dict, key: str) -> tuple[Vec3, Vec3]:
         lo, hi = self.vec3(table["min"], f"{key}.min"), self.vec3(table["max"], f"{key}.max")
@@ -292,10 +280,6 @@ class _Checker:
         if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
             self.fail(key, f"must be an array of tables ([[{key}]]), got {_tname(value)}")
         return value
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _tname(v) -> str:
@@ -447,15 +431,8 @@ def plot_course(course: Course, ax=None, *, show_regions: bool = True, show_rout
     return ax
 
 
-def _spans_height(o: Obstacle, z_range: tuple[float, float], tol: float = 1e-6) -> bool:
-    if isinstance(o, Sphere):
-        return False
-    half = o.size[2] / 2 if isinstance(o, Box) else o.height / 2
-    return o.center[2] - half <= z_range[0] + tol and o.center[2] + half >= z_range[1] - tol
-
-
 def _draw_obstacle(ax, o: Obstacle, z_range, Polygon, Circle, annotate: bool, stack: int) -> None:
-    full = _spans_height(o, z_range)
+    full = spans_height(o, z_range)
     style = dict(fc="0.45", ec="0.2", lw=0.8) if full else dict(fc="0.8", ec="0.3", lw=0.8, hatch="//")
     if isinstance(o, Box):
         c, s = math.cos(o.yaw), math.sin(o.yaw)

@@ -1,0 +1,104 @@
+"""Atomic file writes: the one implementation every package uses.
+
+A write goes to a temporary file in the destination's folder, is flushed and ``fsync``-ed,
+gets the mode a plain ``open()`` would have given it (``mkstemp`` makes 0600), and is renamed
+over the destination with ``os.replace`` (atomic on POSIX). On any failure -- an exception, a
+``KeyboardInterrupt`` -- the temporary file is removed and the destination is untouched, so an
+interrupted run never leaves a half-written file looking current.
+
+``risk_models`` is the lowest layer that writes files (checkpoints), so the helper lives here;
+``sim``, ``train`` and ``benchmarks`` import it from this module.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["FILE_MODE", "atomic_write", "write_bytes_atomic", "write_text_atomic", "write_json_atomic",
+           "save_npz_atomic", "to_json"]
+
+
+def _default_mode() -> int:
+    """The mode a plain open() would give a new file (0666 minus the umask)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+FILE_MODE = _default_mode()
+
+
+def atomic_write(path, write: Callable[[str], None]) -> Path:
+    """Call ``write(tmp_path)`` to fill a temporary file, then rename it to ``path``.
+
+    The parent folder is created if needed. Returns ``path`` as a :class:`~pathlib.Path`.
+    """
+    path = Path(os.fspath(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp, FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def write_bytes_atomic(path, data: bytes) -> Path:
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            f.write(data)
+
+    return atomic_write(path, write)
+
+
+def write_text_atomic(path, text: str) -> Path:
+    return write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def to_json(x: Any) -> Any:
+    """Plain JSON values: numpy scalars and arrays become numbers and lists, tuples lists, keys
+    strings, and non-finite floats ``None`` (strict JSON has no NaN or Infinity)."""
+    if isinstance(x, dict):
+        return {str(k): to_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_json(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return to_json(x.tolist())
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        x = x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+def write_json_atomic(path, data: Any, indent: int | None = 2) -> Path:
+    """``data`` as strict JSON (see :func:`to_json`), written atomically, with a final newline."""
+    return write_text_atomic(path, json.dumps(to_json(data), indent=indent, allow_nan=False) + "\n")
+
+
+def save_npz_atomic(path, arrays: dict, compressed: bool = True) -> Path:
+    """``arrays`` (name -> array) as an ``.npz`` file, written atomically (never pickled:
+    object arrays are refused)."""
+    for k, v in arrays.items():
+        if np.asarray(v).dtype == object:
+            raise ValueError(f"array {k!r} has dtype object; .npz files here never hold pickles")
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            (np.savez_compressed if compressed else np.savez)(f, **arrays)
+
+    return atomic_write(path, write)

@@ -1,0 +1,78 @@
+"""Distances between trajectories: the one home of the tracking-error label.
+
+Two definitions of the symmetric Hausdorff distance ``max(h(a, b), h(b, a))`` between a
+commanded and a flown path, both sampled as point sequences ``(B, K, 3)``:
+
+* :func:`symmetric_hausdorff` -- the **point-set** distance of the samples (what scipy's
+  ``directed_hausdorff`` gives taken both ways). It over-estimates the distance between the
+  continuous curves by up to half the sample spacing: a vertex of one path is compared with
+  the other path's vertices only.
+* :func:`polyline_hausdorff` -- the distance between the **polylines** through the samples: a
+  vertex of one path is compared with the nearest point on the other's *segments* (exact
+  point-segment distances). It is <= the point-set distance and converges to the continuous
+  definition of the paper (Eq. 7) as the sampling gets finer. This is the training label
+  (``d_hausdorff`` in datasets) and the in-flight coverage metric.
+
+Both are batched torch float64 code, chunked over the batch to bound memory.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["symmetric_hausdorff", "polyline_hausdorff"]
+
+
+def symmetric_hausdorff(a, b, chunk: int = 64) -> np.ndarray:
+    """Symmetric Hausdorff distance ``max(h(a, b), h(b, a))`` per batch element.
+
+    Args:
+        a: (B, K, 3) and b: (B, L, 3) point sequences (numpy or torch). chunk: batch rows per
+            distance-matrix evaluation (bounds memory to chunk*K*L floats).
+
+    Returns:
+        (B,) float64 distances, equal to scipy's ``directed_hausdorff`` taken both ways.
+    """
+    a = a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a, dtype=np.float64)
+    b = b.detach().cpu().numpy() if isinstance(b, torch.Tensor) else np.asarray(b, dtype=np.float64)
+    if a.ndim != 3 or a.shape[-1] != 3 or a.shape[1] < 1:
+        raise ValueError(f"a must have shape (B, K, 3), got {a.shape}")
+    if b.ndim != 3 or b.shape[-1] != 3 or b.shape[0] != a.shape[0] or b.shape[1] < 1:
+        raise ValueError(f"b must have shape (B={a.shape[0]}, L, 3), got {b.shape}")
+    out = np.empty(a.shape[0])
+    for s in range(0, a.shape[0], chunk):
+        ta, tb = torch.from_numpy(np.ascontiguousarray(a[s:s + chunk], dtype=np.float64)), \
+            torch.from_numpy(np.ascontiguousarray(b[s:s + chunk], dtype=np.float64))
+        d = torch.cdist(ta, tb, compute_mode="donot_use_mm_for_euclid_dist")  # (c, K, L)
+        out[s:s + chunk] = torch.maximum(d.amin(2).amax(1), d.amin(1).amax(1)).numpy()
+    return out
+
+
+def polyline_hausdorff(a, b, chunk: int = 16) -> np.ndarray:
+    """Symmetric Hausdorff distance between the polylines through ``a (B, K, 3)`` and ``b (B, L, 3)``.
+
+    Directed part: the largest distance from a vertex of one polyline to the nearest point on the
+    *segments* of the other (exact point-segment distances). It is <= the point-set distance of
+    the vertices and converges to the continuous curve distance as the sampling gets finer.
+    Returns (B,) float64.
+    """
+    a = torch.as_tensor(np.asarray(a, dtype=np.float64))
+    b = torch.as_tensor(np.asarray(b, dtype=np.float64))
+    if a.ndim != 3 or a.shape[-1] != 3 or b.ndim != 3 or b.shape[-1] != 3 or a.shape[0] != b.shape[0]:
+        raise ValueError(f"a, b must have shapes (B, K, 3), (B, L, 3); got {tuple(a.shape)}, {tuple(b.shape)}")
+
+    def directed(x, y):  # x (c, K, 3) vertices, y (c, L, 3) polyline
+        if y.shape[1] == 1:
+            return (x - y).norm(dim=-1).amax(-1)
+        y0, d = y[:, :-1], y[:, 1:] - y[:, :-1]  # (c, L-1, 3)
+        dd = (d * d).sum(-1).clamp_min(1e-30)  # (c, L-1)
+        rel = x[:, :, None] - y0[:, None]  # (c, K, L-1, 3)
+        u = ((rel * d[:, None]).sum(-1) / dd[:, None]).clamp(0.0, 1.0)
+        dist = (rel - u[..., None] * d[:, None]).norm(dim=-1)
+        return dist.amin(-1).amax(-1)
+
+    out = np.empty(a.shape[0])
+    for s in range(0, a.shape[0], chunk):
+        x, y = a[s:s + chunk], b[s:s + chunk]
+        out[s:s + chunk] = torch.maximum(directed(x, y), directed(y, x)).numpy()
+    return out
