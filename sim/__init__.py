@@ -1,8 +1,9 @@
 """MuJoCo quadrotor simulator: vehicles, Lee SE(3) controller, odometry noise, batched flight.
 
 Modules: :mod:`sim.vehicle` (parameters, MJCF), :mod:`sim.controller` (Lee controller, mixing),
-:mod:`sim.sensors` (odometry noise), :mod:`sim.fly` (``QuadrotorBatch``, ``fly``,
-``symmetric_hausdorff``). Parameters live in ``sim/params/*.toml``.
+:mod:`sim.sensors` (odometry noise), :mod:`sim.fly` (``QuadrotorBatch``, ``fly``).
+``symmetric_hausdorff`` is re-exported from :mod:`risk_models.hausdorff` (its one home).
+Parameters live in ``sim/params/*.toml``.
 """
 from .vehicle import VehicleParams, load_vehicle
 from .controller import LeeGains, load_gains

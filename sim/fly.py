@@ -4,10 +4,14 @@
 B vehicles in one ``MjModel`` (:func:`sim.vehicle.build_mjcf`), each step
 
 1. odometry (:class:`sim.sensors.Odometry`) measures the true state (noise, divisor, delay);
-2. the Lee controller (:class:`sim.controller.LeeController`) turns measurement + reference into
-   saturated motor thrust commands (B, 4);
+2. the Lee controller (:class:`sim.controller.LeeKernel`) turns measurement + reference into
+   saturated motor thrust commands (4, B);
 3. per physics step the lagged motor thrusts (:class:`sim.vehicle.MotorModel`) give thrust along
    body z and body torque, plus body-frame linear drag, written into ``qfrc_applied``; ``mj_step``.
+
+Three small parts keep their own state: :class:`ContactMonitor` (collision events),
+:class:`DivergenceGuard` (freezing diverged vehicles) and :class:`_Recorder` (the samples of one
+:meth:`QuadrotorBatch.advance`, with :class:`ClearanceWindow` for the exact clearance).
 
 Performance (the hot path, ~100 numpy operations per step independent of B): the reference, its
 flatness feed-forward and the controller's reference terms are computed for a chunk of steps
@@ -21,8 +25,9 @@ Collision detection: exact ``World.signed_distance`` of the vehicle sphere (obst
 flight-volume boundary), evaluated on the true position after every control step (in one
 batched call per chunk of steps). A collision *event* is entering contact (distance < 0) after
 having been clear by more than ``release`` (default 2 mm; hysteresis against chattering of real
-contacts). Ghost obstacles (default) never touch the dynamics; ``physical=True`` makes them real
-MuJoCo contacts (the same detector counts the events).
+contacts); its ``depth`` is the deepest penetration until the contact ends. Ghost obstacles
+(default) never touch the dynamics; ``physical=True`` makes them real MuJoCo contacts (the same
+detector counts the events).
 
 Divergence: a vehicle whose tilt exceeds ``tilt_limit`` or whose state is not finite is frozen
 at its last valid state (zero velocity), flagged, and a message is recorded; outputs never
@@ -30,6 +35,7 @@ contain NaN.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -37,14 +43,17 @@ import mujoco
 import numpy as np
 import torch
 
+from risk_models.hausdorff import symmetric_hausdorff
+from torch_mppi import validate
 from torch_mppi.trajectory import sample_basis
 
-from .controller import LeeController, LeeGains, LeeKernel, flat_feedforward_cm, load_gains
+from .controller import LeeGains, LeeKernel, load_gains
 from .sensors import Odometry, OdometryNoise
 from .vehicle import GRAVITY, MotorModel, VehicleParams, build_mjcf, build_site_motor_mjcf, load_vehicle
 
 __all__ = ["VehicleState", "ReferenceState", "CollisionEvent", "Recording", "FlightResult",
-           "QuadrotorBatch", "fly", "symmetric_hausdorff", "random_min_jerk"]
+           "QuadrotorBatch", "ContactMonitor", "DivergenceGuard", "ClearanceWindow", "fly",
+           "symmetric_hausdorff", "random_min_jerk"]
 
 
 @dataclass(frozen=True)
@@ -73,12 +82,18 @@ class ReferenceState:
 @dataclass(frozen=True)
 class CollisionEvent:
     """Vehicle ``vehicle`` entered contact at simulated ``time`` [s] at true ``position`` (3,)
-    with ``obstacle`` (a ``World.names`` entry or ``"bounds"`` for the flight volume)."""
+    with ``obstacle`` (a ``World.names`` entry or ``"bounds"`` for the flight volume).
+
+    ``depth`` [m]: the deepest penetration (``-min`` signed clearance) of that contact, from
+    entering it until it ends (clear by more than the release hysteresis) or the flight ends;
+    the simulator's event list is updated as the contact deepens (a :class:`Recording` holds the
+    events as they stood at the end of its :meth:`QuadrotorBatch.advance`)."""
 
     vehicle: int
     time: float
     position: tuple[float, float, float]
     obstacle: str
+    depth: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -87,8 +102,14 @@ class Recording:
 
     ``t (K,)`` simulated times [s] (on the record grid, in ``(t_start, t_end]``); true
     ``pos, vel (B, K, 3)``, ``quat (B, K, 4)``; ``commanded_pos, commanded_vel (B, K, 3)``;
-    ``distance (B, K)`` signed clearance of the collision sphere (inf without a world);
     ``events``: collision events in time order; ``diverged (B,)`` at the end.
+
+    ``distance (B, K)``: the *minimum* signed clearance [m] of the collision sphere over every
+    control step of the record interval ending at sample k (the steps after the previous record
+    sample, possibly in an earlier ``advance``, up to and including this one), not the value at
+    the sample instant. So the minimum of any recorded series equals the minimum over all
+    control steps, and a contact (clearance < 0 at some control step) always shows as a
+    negative entry. ``inf`` without a world.
     """
 
     t: np.ndarray
@@ -118,29 +139,189 @@ class FlightResult:
     messages: tuple[str, ...] = ()
 
     def hausdorff(self) -> np.ndarray:
-        """(B,) symmetric Hausdorff distance between commanded and flown positions [m]."""
+        """(B,) symmetric Hausdorff distance between commanded and flown positions [m]
+        (:func:`risk_models.hausdorff.symmetric_hausdorff`)."""
         return symmetric_hausdorff(self.commanded_pos, self.flown_pos)
-
-
-def _positive_int(x, name: str) -> int:
-    if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
-        raise ValueError(f"{name} must be a positive integer, got {x!r}")
-    return int(x)
-
-
-def _array(x, name: str, shape: tuple) -> np.ndarray:
-    a = np.asarray(x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
-    if a.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name} must be finite")
-    return a
 
 
 def _yaw_quat(yaw: np.ndarray) -> np.ndarray:
     q = np.zeros((len(yaw), 4))
     q[:, 0], q[:, 3] = np.cos(yaw / 2), np.sin(yaw / 2)
     return q
+
+
+# ---------------------------------------------------------------------------- small parts
+class ContactMonitor:
+    """Collision events of B vehicles from signed clearances, with release hysteresis.
+
+    A vehicle is *in contact* from the step its clearance drops below 0 until it exceeds
+    ``release`` [m]. Entering contact appends a :class:`CollisionEvent` (obstacle from
+    ``world.nearest_obstacle``); while the contact lasts the event's ``depth`` follows the
+    deepest penetration. A vehicle that starts inside an obstacle is in contact without an event.
+
+    State: ``events`` (list, time order), ``collided (B,)``, ``in_contact (B,)``.
+    """
+
+    def __init__(self, world, B: int, release: float, dt: float):
+        self.world, self.B, self.release, self.dt = world, B, release, dt
+        self.reset(np.full(B, np.inf))
+
+    def reset(self, distance: np.ndarray) -> None:
+        """Forget all events; vehicles with ``distance (B,) < 0`` start in contact (no event)."""
+        self.events: list[CollisionEvent] = []
+        self.collided = np.zeros(self.B, bool)
+        self.in_contact = distance < 0
+        self._open = np.full(self.B, -1)  # index into events of each vehicle's ongoing contact
+        self._depth = np.zeros(self.B)    # its deepest penetration so far
+
+    def update(self, first_step: int, trail: np.ndarray, d: np.ndarray) -> None:
+        """Clearances ``d (m, B)`` at true positions ``trail (m, B, 3)`` after the control steps
+        ``first_step .. first_step + m - 1``."""
+        inside = d < 0.0
+        contact = self.in_contact
+        if not (contact.any() or inside.any()):
+            return
+        clear, depth, open_ = d > self.release, self._depth, self._open
+        for j in range(len(d)):
+            new = inside[j] & ~contact
+            if new.any():
+                self._open_events(first_step + j, trail[j], new, -d[j])
+            tracked = open_ >= 0
+            if tracked.any():
+                np.maximum(depth, np.where(tracked, -d[j], 0.0), out=depth)
+            contact = (contact | inside[j]) & ~clear[j]
+            ended = tracked & ~contact
+            if ended.any():
+                self._write_depths(ended)
+                open_[ended] = -1
+        self._write_depths(open_ >= 0)
+        self.in_contact = contact
+
+    def _open_events(self, step: int, pos: np.ndarray, new: np.ndarray, depth: np.ndarray) -> None:
+        idx = np.flatnonzero(new)
+        which, _ = self.world.nearest_obstacle(torch.from_numpy(pos[idx]))
+        for i, w in zip(idx, which.tolist()):
+            name = "bounds" if w < 0 else self.world.names[w]
+            self._open[i], self._depth[i] = len(self.events), float(depth[i])
+            self.events.append(CollisionEvent(int(i), step * self.dt, tuple(float(c) for c in pos[i]), name,
+                                              float(depth[i])))
+            self.collided[i] = True
+
+    def _write_depths(self, which: np.ndarray) -> None:
+        for i in np.flatnonzero(which):
+            k, depth = int(self._open[i]), float(self._depth[i])
+            if self.events[k].depth != depth:
+                self.events[k] = dataclasses.replace(self.events[k], depth=depth)
+
+
+class DivergenceGuard:
+    """Freezes vehicles whose tilt exceeds ``tilt_limit`` [rad] or whose state is not finite.
+
+    State: ``diverged (B,)``, ``any`` (``diverged.any()``), ``messages`` (one line per vehicle),
+    the frozen poses; ``hold_wrench`` is the applied wrench that keeps a frozen vehicle still.
+    """
+
+    def __init__(self, B: int, tilt_limit: float, weight: float):
+        self.B = B
+        self.cos_tilt_limit = math.cos(tilt_limit)
+        self._tilt_s = (1.0 - self.cos_tilt_limit) / 2.0  # tilt ok  <=>  qx^2 + qy^2 < _tilt_s
+        self.hold_wrench = np.array([0.0, 0.0, weight, 0.0, 0.0, 0.0])
+        self.reset(np.zeros((B, 7)))
+
+    def reset(self, qpos: np.ndarray) -> None:
+        """No vehicle diverged; messages cleared."""
+        self.diverged = np.zeros(self.B, bool)
+        self.any = False
+        self.messages: list[str] = []
+        self._frozen_qpos = qpos.copy()
+
+    def check(self, qpos: np.ndarray, qvel: np.ndarray, prev_qpos: np.ndarray, time: float) -> None:
+        """After a control step: hold frozen vehicles, freeze newly diverged ones at ``prev_qpos``
+        (their state before the step); ``qpos (B, 7)``, ``qvel (B, 6)`` are changed in place."""
+        s = qpos[:, 4] * qpos[:, 4]
+        s += qpos[:, 5] * qpos[:, 5]
+        if self.any:
+            qpos[self.diverged] = self._frozen_qpos[self.diverged]
+            qvel[self.diverged] = 0.0
+            ok = (s < self._tilt_s) | self.diverged
+        else:
+            ok = s < self._tilt_s
+        if not ok.all():
+            cos_tilt = 1.0 - 2.0 * s
+            bad = ~(cos_tilt > self.cos_tilt_limit) & ~self.diverged
+            self._freeze(bad, cos_tilt, qpos, qvel, prev_qpos, time)
+
+    def _freeze(self, bad, cos_tilt, qpos, qvel, prev_qpos, time: float) -> None:
+        for i in np.flatnonzero(bad):
+            if np.isfinite(cos_tilt[i]):
+                why = (f"tilt {math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt[i])))):.0f} deg exceeds "
+                       f"tilt_limit {math.degrees(math.acos(self.cos_tilt_limit)):.0f} deg")
+            else:
+                why = "non-finite state"
+            self.messages.append(f"vehicle {i}: diverged at t = {time:.3f} s ({why}); "
+                                 f"stopped at its last valid state")
+        self._frozen_qpos[bad] = prev_qpos[bad]
+        self.diverged = self.diverged | bad
+        self.any = bool(self.diverged.any())
+        qpos[bad] = self._frozen_qpos[bad]
+        qvel[bad] = 0.0
+
+
+class ClearanceWindow:
+    """Minimum clearance per record interval: the record sample at control step ``r * div``
+    covers the steps ``(r - 1) * div + 1 .. r * div``. The running minimum of an interval that is
+    not finished yet carries over to the next :meth:`take` (and so across ``advance`` calls)."""
+
+    def __init__(self, B: int, record_div: int):
+        self.record_div = record_div
+        self.pending = np.full(B, np.inf)
+
+    def reset(self) -> None:
+        self.pending[:] = np.inf
+
+    def take(self, first_step: int, d: np.ndarray) -> np.ndarray:
+        """Clearances ``d (m, B)`` after the control steps ``first_step .. first_step + m - 1`` ->
+        the minima ``(n, B)`` of the n record intervals that end among these steps."""
+        m = len(d)
+        ends = np.flatnonzero((np.arange(first_step, first_step + m) % self.record_div) == 0) + 1
+        starts = np.r_[0, ends]
+        if starts[-1] == m:
+            starts = starts[:-1]
+        seg = np.minimum.reduceat(d, starts, axis=0)
+        seg[0] = np.minimum(seg[0], self.pending)
+        n = len(ends)
+        if n < len(seg):  # steps after the last record sample: carried over
+            self.pending = seg[n].copy()
+        else:
+            self.pending = np.full(d.shape[1], np.inf)
+        return seg[:n]
+
+
+class _Recorder:
+    """The K record samples of one :meth:`QuadrotorBatch.advance`, filled in time order."""
+
+    def __init__(self, K: int, B: int):
+        self.pos, self.vel, self.quat = np.empty((K, B, 3)), np.empty((K, B, 3)), np.empty((K, B, 4))
+        self.cpos, self.cvel = np.empty((K, B, 3)), np.empty((K, B, 3))
+        self.distance = np.full((K, B), np.inf)
+        self.k = self.kd = 0
+
+    def sample(self, qpos: np.ndarray, qvel: np.ndarray, ref_pos: np.ndarray, ref_vel: np.ndarray) -> None:
+        """True ``qpos (B, 7)``, ``qvel (B, 6)`` and the commanded ``ref_pos, ref_vel (3, B)``."""
+        k = self.k
+        self.pos[k], self.vel[k], self.quat[k] = qpos[:, :3], qvel[:, :3], qpos[:, 3:]
+        self.cpos[k], self.cvel[k] = ref_pos.T, ref_vel.T
+        self.k = k + 1
+
+    def clearance(self, minima: np.ndarray) -> None:
+        """The next ``n`` samples' clearance minima ``(n, B)``."""
+        self.distance[self.kd:self.kd + len(minima)] = minima
+        self.kd += len(minima)
+
+    def recording(self, t: np.ndarray, events, diverged: np.ndarray) -> Recording:
+        sw = lambda a: np.ascontiguousarray(a.transpose(1, 0, 2))  # (K, B, d) -> (B, K, d)
+        return Recording(t, sw(self.pos), sw(self.vel), sw(self.quat), sw(self.cpos), sw(self.cvel),
+                         np.ascontiguousarray(self.distance.T), tuple(events), diverged.copy())
 
 
 class QuadrotorBatch:
@@ -163,50 +344,70 @@ class QuadrotorBatch:
     def __init__(self, B: int, vehicle="crazyflie2", noise: OdometryNoise | None = None, seed: int = 0,
                  world=None, physical: bool = False, gains=None, tilt_limit: float = math.radians(80.0),
                  record_rate: float = 100.0, site_motors: bool = False, release: float = 0.002):
-        self.B = _positive_int(B, "B")
+        self.B = B = validate.integer(B, "B", min=1)
         self.params: VehicleParams = load_vehicle(vehicle)
         p = self.params
         self.gains: LeeGains = load_gains(p.name if gains is None else gains)
-        if not (0.0 < float(tilt_limit) <= math.pi):
-            raise ValueError(f"tilt_limit must be in (0, pi] rad, got {tilt_limit!r}")
-        self.cos_tilt_limit = math.cos(float(tilt_limit))
-        ratio = p.control_rate / float(record_rate) if record_rate and record_rate > 0 else -1.0
+        tilt_limit = validate.number(tilt_limit, "tilt_limit", positive=True, max=math.pi)
+        record_rate = validate.number(record_rate, "record_rate", positive=True)
+        ratio = p.control_rate / record_rate
         if ratio < 1 or abs(ratio - round(ratio)) > 1e-6:
-            raise ValueError(f"record_rate must be positive and divide control_rate {p.control_rate} Hz, "
-                             f"got {record_rate!r}")
+            validate.fail("record_rate", f"a divisor of control_rate {p.control_rate:g} Hz", record_rate)
         self.record_div = int(round(ratio))
-        if site_motors and self.B != 1:
-            raise ValueError(f"site_motors=True needs B=1, got B={B}")
-        if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
-            raise ValueError(f"seed must be an integer, got {seed!r}")
+        if site_motors and B != 1:
+            validate.fail("site_motors", f"False for B = {B} (site motors need B = 1)", site_motors)
+        seed = validate.integer(seed, "seed")
+        release = validate.number(release, "release", nonneg=True)
         self.world, self.physical, self.site_motors = world, bool(physical), bool(site_motors)
-        self.release = float(release)
         self.dt = 1.0 / p.control_rate
-        zeros = np.zeros((self.B, 3))
+        zeros = np.zeros((B, 3))
         xml = (build_site_motor_mjcf(p, zeros[0], world, physical) if site_motors
                else build_mjcf(p, zeros, world, physical))
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
-        self._qpos = self.data.qpos.reshape(self.B, 7)
-        self._qvel = self.data.qvel.reshape(self.B, 6)
-        self._qfrc = self.data.qfrc_applied.reshape(self.B, 6)
-        self._xmat = self.data.xmat[1:].reshape(self.B, 3, 3)  # vehicle bodies are 1..B
+        self._qpos = self.data.qpos.reshape(B, 7)
+        self._qvel = self.data.qvel.reshape(B, 6)
+        self._qfrc = self.data.qfrc_applied.reshape(B, 6)
+        self._xmat = self.data.xmat[1:].reshape(B, 3, 3)  # vehicle bodies are 1..B
         self._disable_unused_stages()
         # component-major copies of the true state, refreshed after each mj_step1 (hot path)
-        self._qpos_cm, self._qvel_cm = np.empty((7, self.B)), np.empty((6, self.B))
-        self._R_cm = np.empty((3, 3, self.B))
+        self._qpos_cm, self._qvel_cm = np.empty((7, B)), np.empty((6, B))
+        self._R_cm = np.empty((3, 3, B))
         self._prev_qpos = self._qpos_cm.T  # state at the start of the current step (a view)
         self._qfrc_lin_cm = self._qfrc[:, :3].T
-        self.controller = LeeController(p, self.gains)
-        self.kernel = LeeKernel(p, self.gains, self.B)
-        self.motors = MotorModel(p, self.B)
-        self.rng = np.random.default_rng(int(seed))
-        self.odometry = Odometry(noise, self.B, p.control_rate, self.rng)
-        self._neg_drag = -np.asarray(p.drag)
-        self._neg_drag_cm = self._neg_drag[:, None]
-        self._tilt_s = (1.0 - self.cos_tilt_limit) / 2.0  # tilt ok  <=>  qx^2 + qy^2 < _tilt_s
-        self._weight = np.array([0.0, 0.0, p.mass * GRAVITY])
+        self._neg_drag_cm = -np.asarray(p.drag)[:, None]
+        self.kernel = LeeKernel(p, self.gains, B)
+        self.motors = MotorModel(p, B)
+        self.odometry = Odometry(noise, B, p.control_rate, np.random.default_rng(seed))
+        self.guard = DivergenceGuard(B, tilt_limit, p.mass * GRAVITY)
+        self.contacts = ContactMonitor(world, B, release, self.dt)
+        self.clearance = ClearanceWindow(B, self.record_div)
         self.reset(zeros)
+
+    @property
+    def release(self) -> float:
+        """Collision-event release hysteresis [m]."""
+        return self.contacts.release
+
+    @property
+    def diverged(self) -> np.ndarray:
+        """(B,) bool: vehicles stopped after diverging."""
+        return self.guard.diverged
+
+    @property
+    def messages(self) -> list[str]:
+        """One line per diverged vehicle since the last reset."""
+        return self.guard.messages
+
+    @property
+    def events(self) -> list[CollisionEvent]:
+        """Collision events since the last reset, in time order."""
+        return self.contacts.events
+
+    @property
+    def collided(self) -> np.ndarray:
+        """(B,) bool: vehicles with a collision event since the last reset."""
+        return self.contacts.collided
 
     def _disable_unused_stages(self) -> None:
         """Skip MuJoCo pipeline stages that compute nothing for this model (same physics): the
@@ -225,21 +426,21 @@ class QuadrotorBatch:
     def reset(self, position, yaw=None) -> None:
         """Hover at ``position (B, 3)`` [m] with heading ``yaw (B,)`` [rad] (default 0): zero
         velocity, motors at hover thrust, time 0, reference = hold ``position``; clears flags."""
-        pos = _array(position, "position", (self.B, 3))
-        yaw = np.zeros(self.B) if yaw is None else _array(yaw, "yaw", (self.B,))
+        pos = validate.array(position, "position", (self.B, 3))
+        yaw = np.zeros(self.B) if yaw is None else validate.array(yaw, "yaw", (self.B,))
         self.set_state(VehicleState(pos, np.zeros((self.B, 3)), _yaw_quat(yaw), np.zeros((self.B, 3))))
 
     def set_state(self, state: VehicleState) -> None:
         """Start from an arbitrary true ``state`` (motors at hover thrust); time 0; reference =
         hold the state's position with its heading; flags, events and messages cleared."""
         B = self.B
-        pos = _array(state.pos, "state.pos", (B, 3))
-        vel = _array(state.vel, "state.vel", (B, 3))
-        quat = _array(state.quat, "state.quat", (B, 4))
-        omega = _array(state.omega, "state.omega", (B, 3))
+        pos = validate.array(state.pos, "state.pos", (B, 3))
+        vel = validate.array(state.vel, "state.vel", (B, 3))
+        quat = validate.array(state.quat, "state.quat", (B, 4))
+        omega = validate.array(state.omega, "state.omega", (B, 3))
         norm = np.linalg.norm(quat, axis=1, keepdims=True)
         if (norm < 1e-9).any():
-            raise ValueError("state.quat must be non-zero quaternions (w, x, y, z)")
+            validate.fail("state.quat", "non-zero quaternions (w, x, y, z)", quat)
         quat = quat / norm
         mujoco.mj_resetData(self.model, self.data)
         self._qpos[:, :3], self._qpos[:, 3:] = pos, quat
@@ -247,22 +448,17 @@ class QuadrotorBatch:
         mujoco.mj_forward(self.model, self.data)
         self.motors.thrust[:] = self.params.hover_thrust / 4.0
         self._command_cm = np.full((4, B), self.params.hover_thrust / 4.0)
-        self._command = self._command_cm.T
         if self.site_motors:
             self.data.act[:] = self.params.hover_thrust / 4.0
         self.step_count = 0
-        self.diverged = np.zeros(B, bool)
-        self.collided = np.zeros(B, bool)
-        self.events: list[CollisionEvent] = []
-        self.messages: list[str] = []
-        self._frozen_qpos = self._qpos.copy()
+        self.guard.reset(self._qpos)
         self._prev_qpos[:] = self._qpos
-        self._in_contact = self._distance(pos[None])[0] < 0 if self.world is not None else np.zeros(B, bool)
+        self.contacts.reset(self._distance(pos[None])[0] if self.world is not None else np.full(B, np.inf))
+        self.clearance.reset()
         heading = np.arctan2(2 * (quat[:, 0] * quat[:, 3] + quat[:, 1] * quat[:, 2]),
                              1 - 2 * (quat[:, 2] ** 2 + quat[:, 3] ** 2))
         self.yaw = heading
         self.kernel.set_heading(heading)
-        self._b1c = np.stack([np.cos(heading), np.sin(heading), np.zeros(B)], axis=1)
         hold = np.zeros((B, 1, 6, 3))
         hold[:, 0, 0] = pos
         self._set_reference(hold, 1.0)
@@ -284,33 +480,13 @@ class QuadrotorBatch:
         """Command new trajectories: ``coefficients (B, P, 6, 3)`` (paper convention, float64
         internally) with segment duration ``T`` [s]. Reference time restarts at 0 now; after
         ``P*T`` the end position is held (zero velocity and higher derivatives)."""
-        c = coefficients
-        if isinstance(c, torch.Tensor):
-            c = c.detach().cpu().numpy()
-        c = np.asarray(c, dtype=np.float64)
-        if c.ndim != 4 or c.shape[0] != self.B or c.shape[2:] != (6, 3):
-            raise ValueError(f"coefficients must have shape (B={self.B}, P, 6, 3), got {c.shape}")
-        if not np.isfinite(c).all():
-            raise ValueError("coefficients must be finite")
-        try:
-            T = float(T)
-        except (TypeError, ValueError):
-            raise ValueError(f"T must be a positive number of seconds, got {T!r}") from None
-        if not math.isfinite(T) or T <= 0:
-            raise ValueError(f"T must be a positive number of seconds, got {T!r}")
-        self._set_reference(c, T)
+        c = validate.array(coefficients, "coefficients", (self.B, None, 6, 3))
+        self._set_reference(c, validate.number(T, "T", positive=True))
 
     def _set_reference(self, c: np.ndarray, T: float) -> None:
-        self._coeffs = np.ascontiguousarray(c.reshape(self.B, -1, 3).transpose(1, 0, 2)).reshape(-1, 3 * self.B)
         self._coeffs_cm = np.ascontiguousarray(c.reshape(self.B, -1, 3).transpose(2, 1, 0))  # (3, 6P, B)
         self._P, self._T = c.shape[1], T
         self._ref_start = self.step_count
-
-    def _reference_at(self, steps: np.ndarray) -> np.ndarray:
-        """Reference (n, 5, B, 3): pos, vel, acc, jerk, snap at absolute control ``steps (n,)``."""
-        n = len(steps)
-        ref = self._basis(steps).reshape(5 * n, -1) @ self._coeffs  # (5n, 3B)
-        return np.ascontiguousarray(ref.reshape(5, n, self.B, 3).transpose(1, 0, 2, 3))
 
     def _basis(self, steps: np.ndarray) -> np.ndarray:
         """Spline basis (5, n, 6P) of the current reference at control ``steps (n,)``."""
@@ -342,8 +518,8 @@ class QuadrotorBatch:
     @property
     def reference(self) -> ReferenceState:
         """The commanded state at the current time."""
-        r = self._reference_at(np.array([self.step_count]))[0]
-        return ReferenceState(*(r[i].copy() for i in range(5)), yaw=self.yaw.copy())
+        r = self._reference_cm(self._basis(np.array([self.step_count])))[:, :, 0]  # (5, 3, B)
+        return ReferenceState(*(np.ascontiguousarray(r[i].T) for i in range(5)), yaw=self.yaw.copy())
 
     # ------------------------------------------------------------------ stepping
     def _refresh_cm(self) -> None:
@@ -366,8 +542,8 @@ class QuadrotorBatch:
             (R * vb).sum(1, out=self._qfrc_lin_cm)
             self._qfrc[:, 3:] = w[1:].T
             self.motors.update_cm(self._command_cm)
-        if self._any_frozen:
-            self._qfrc[self.diverged] = np.r_[self._weight, 0.0, 0.0, 0.0]
+        if self.guard.any:
+            self._qfrc[self.guard.diverged] = self.guard.hold_wrench
 
     def _control_step(self, A: np.ndarray, Wdd: np.ndarray) -> None:
         """One control step with the prepared reference terms ``A (3, B)``, ``Wdd (3, 2, B)``
@@ -377,10 +553,9 @@ class QuadrotorBatch:
         self._refresh_cm()
         q, qv = self._qpos_cm, self._qvel_cm
         odo.update_cm(self.step_count, q[:3], qv[:3], q[3:], self._R_cm, qv[3:])
-        self._command_cm = self.kernel.commands(odo._p, odo._v, odo._R, odo._w, A, Wdd)
-        self._command = self._command_cm.T
+        self._command_cm = self.kernel.commands(odo.pos_cm, odo.vel_cm, odo.R_cm, odo.omega_cm, A, Wdd)
         if self.site_motors:
-            d.ctrl[:] = self._command[0]
+            d.ctrl[:] = self._command_cm[:, 0]
         for sub in range(self.params.substeps):
             if sub:
                 mujoco.mj_step1(m, d)
@@ -389,51 +564,7 @@ class QuadrotorBatch:
             self._apply_forces()
             mujoco.mj_step2(m, d)
         self.step_count += 1
-        self._check_divergence()
-
-    def _check_divergence(self) -> None:
-        q = self._qpos
-        s = q[:, 4] * q[:, 4]
-        s += q[:, 5] * q[:, 5]
-        if self._any_frozen:
-            q[self.diverged] = self._frozen_qpos[self.diverged]
-            self._qvel[self.diverged] = 0.0
-            ok = (s < self._tilt_s) | self.diverged
-        else:
-            ok = s < self._tilt_s
-        if not ok.all():
-            cos_tilt = 1.0 - 2.0 * s
-            bad = ~(cos_tilt > self.cos_tilt_limit) & ~self.diverged
-            self._freeze(bad, cos_tilt)
-
-    def _freeze(self, bad: np.ndarray, cos_tilt: np.ndarray) -> None:
-        q = self._qpos
-        for i in np.flatnonzero(bad):
-            if np.isfinite(cos_tilt[i]):
-                why = (f"tilt {math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt[i])))):.0f} deg exceeds "
-                       f"tilt_limit {math.degrees(math.acos(self.cos_tilt_limit)):.0f} deg")
-            else:
-                why = "non-finite state"
-            self.messages.append(f"vehicle {i}: diverged at t = {self.time:.3f} s ({why}); "
-                                 f"stopped at its last valid state")
-        self._frozen_qpos[bad] = self._prev_qpos[bad]
-        self.diverged = self.diverged | bad
-        q[bad] = self._frozen_qpos[bad]
-        self._qvel[bad] = 0.0
-
-    @property
-    def _any_frozen(self) -> bool:
-        return self._diverged_any
-
-    @property
-    def diverged(self) -> np.ndarray:
-        """(B,) bool: vehicles stopped after diverging."""
-        return self._diverged
-
-    @diverged.setter
-    def diverged(self, value: np.ndarray) -> None:
-        self._diverged = value
-        self._diverged_any = bool(value.any())
+        self.guard.check(self._qpos, self._qvel, self._prev_qpos, self.step_count * self.dt)
 
     def _chunk_steps(self) -> int:
         # ~16k vehicle-steps per chunk: the chunk's reference arrays (3, n, B) stay cache-sized
@@ -444,21 +575,14 @@ class QuadrotorBatch:
 
         Returns the :class:`Recording` of the samples whose times lie in ``(t_start, t_end]``.
         """
-        try:
-            duration = float(duration)
-        except (TypeError, ValueError):
-            raise ValueError(f"duration must be a number of seconds, got {duration!r}") from None
-        n = int(round(duration / self.dt)) if math.isfinite(duration) else -1
-        if n < 0 or abs(n * self.dt - duration) > 1e-6 * max(1.0, duration):
-            raise ValueError(f"duration must be >= 0 and a multiple of the control period {self.dt:g} s, "
-                             f"got {duration!r}")
+        duration = validate.number(duration, "duration", nonneg=True)
+        n = int(round(duration / self.dt))
+        if abs(n * self.dt - duration) > 1e-6 * max(1.0, duration):
+            validate.fail("duration", f"a multiple of the control period {self.dt:g} s", duration)
         start, n_events = self.step_count, len(self.events)
         rec_steps = [s for s in range(start + 1, start + n + 1) if s % self.record_div == 0]
-        K = len(rec_steps)
-        out = {k: np.empty((K, self.B, d)) for k, d in (("pos", 3), ("vel", 3), ("quat", 4),
-                                                         ("cpos", 3), ("cvel", 3))}
-        dist = np.full((K, self.B), np.inf)
-        k_rec, chunk = 0, self._chunk_steps()
+        rec = _Recorder(len(rec_steps), self.B)
+        chunk = self._chunk_steps()
         basis_steps = chunk * max(1, 500 // chunk)
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             for c0 in range(start, start + n, chunk):
@@ -468,11 +592,7 @@ class QuadrotorBatch:
                     basis = self._basis(np.arange(c0, min(c0 + basis_steps, start + n) + 1))
                 ref = self._reference_cm(basis[:, c0 - b0:c0 - b0 + m + 1])  # (5, 3, m+1, B)
                 r = ref[:, :, :m]
-                W, dW = flat_feedforward_cm(r[2], r[3], r[4], self.kernel._c, self.kernel._s)
-                if not self.gains.feedforward_rate:
-                    W[:] = 0.0
-                if not self.gains.feedforward_angular_acceleration:
-                    dW[:] = 0.0
+                W, dW = self.kernel.feedforward(r[2], r[3], r[4])
                 A, Wdd = self.kernel.prepare(r[0], r[1], r[2], W, dW)
                 trail = np.empty((m, self.B, 3)) if self.world is not None else None
                 for j in range(m):
@@ -480,48 +600,18 @@ class QuadrotorBatch:
                     if trail is not None:
                         trail[j] = self._qpos[:, :3]
                     if self.step_count % self.record_div == 0:
-                        out["pos"][k_rec] = self._qpos[:, :3]
-                        out["vel"][k_rec] = self._qvel[:, :3]
-                        out["quat"][k_rec] = self._qpos[:, 3:]
-                        out["cpos"][k_rec], out["cvel"][k_rec] = ref[0, :, j + 1].T, ref[1, :, j + 1].T
-                        k_rec += 1
-                if self.world is not None:
-                    d = self._detect(c0, trail)
-                    rec = [i for i, s in enumerate(range(c0 + 1, c0 + m + 1)) if s % self.record_div == 0]
-                    dist[k_rec - len(rec):k_rec] = d[rec]
+                        rec.sample(self._qpos, self._qvel, ref[0, :, j + 1], ref[1, :, j + 1])
+                if trail is not None:
+                    d = self._distance(trail)  # (m, B) after steps c0+1 .. c0+m
+                    self.contacts.update(c0 + 1, trail, d)
+                    rec.clearance(self.clearance.take(c0 + 1, d))
         t = np.asarray(rec_steps, dtype=float) * self.dt
-        sw = lambda a: np.ascontiguousarray(a.transpose(1, 0, 2))  # (K, B, d) -> (B, K, d)
-        return Recording(t, sw(out["pos"]), sw(out["vel"]), sw(out["quat"]), sw(out["cpos"]),
-                         sw(out["cvel"]), np.ascontiguousarray(dist.T), tuple(self.events[n_events:]),
-                         self.diverged.copy())
+        return rec.recording(t, self.events[n_events:], self.diverged)
 
     # ------------------------------------------------------------------ collisions
     def _distance(self, points: np.ndarray) -> np.ndarray:
         d = self.world.signed_distance(torch.from_numpy(points), self.params.collision_radius)
         return d.numpy()
-
-    def _detect(self, c0: int, trail: np.ndarray) -> np.ndarray:
-        """Collision events along ``trail (m, B, 3)`` (true positions after steps c0+1..c0+m)."""
-        d = self._distance(trail)  # (m, B)
-        inside, clear = d < 0.0, d > self.release
-        contact = self._in_contact
-        if not (contact.any() or inside.any()):
-            return d
-        for j in range(len(d)):
-            new = inside[j] & ~contact
-            if new.any():
-                self._record_events(c0 + j + 1, trail[j], new)
-            contact = (contact | inside[j]) & ~clear[j]
-        self._in_contact = contact
-        return d
-
-    def _record_events(self, step: int, pos: np.ndarray, new: np.ndarray) -> None:
-        idx = np.flatnonzero(new)
-        which, _ = self.world.nearest_obstacle(torch.from_numpy(pos[idx]))
-        for i, w in zip(idx, which.tolist()):
-            name = "bounds" if w < 0 else self.world.names[w]
-            self.events.append(CollisionEvent(int(i), step * self.dt, tuple(float(c) for c in pos[i]), name))
-            self.collided[i] = True
 
 
 # ---------------------------------------------------------------------------- one-shot API
@@ -541,12 +631,9 @@ def fly(coefficients, T: float, initial_state: VehicleState | None = None, noise
         :class:`FlightResult` with ``K = round((P*T + hold_time) * record_rate) + 1`` samples from
         ``t = 0``.
     """
-    c = coefficients.detach().cpu().numpy() if isinstance(coefficients, torch.Tensor) else coefficients
-    c = np.asarray(c, dtype=np.float64)
-    if c.ndim != 4 or c.shape[2:] != (6, 3) or c.shape[0] < 1:
-        raise ValueError(f"coefficients must have shape (B, P, 6, 3), got {c.shape}")
-    if not np.isfinite(c).all():
-        raise ValueError("coefficients must be finite")
+    c = validate.array(coefficients, "coefficients", (None, None, 6, 3))
+    if c.shape[0] < 1 or c.shape[1] < 1:
+        validate.fail("coefficients", "of shape (B, P, 6, 3) with B, P >= 1", c.shape)
     sim = QuadrotorBatch(c.shape[0], vehicle=vehicle, noise=noise, seed=seed, world=world, physical=physical,
                          gains=gains, tilt_limit=tilt_limit, record_rate=record_rate)
     if initial_state is None:
@@ -564,31 +651,6 @@ def fly(coefficients, T: float, initial_state: VehicleState | None = None, noise
                         collided=sim.collided.copy(), events=tuple(sim.events), messages=tuple(sim.messages))
 
 
-def symmetric_hausdorff(a, b, chunk: int = 64) -> np.ndarray:
-    """Symmetric Hausdorff distance ``max(h(a, b), h(b, a))`` per batch element.
-
-    Args:
-        a: (B, K, 3) and b: (B, L, 3) point sequences (numpy or torch). chunk: batch rows per
-            distance-matrix evaluation (bounds memory to chunk*K*L floats).
-
-    Returns:
-        (B,) float64 distances, equal to scipy's ``directed_hausdorff`` taken both ways.
-    """
-    a = a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a, dtype=np.float64)
-    b = b.detach().cpu().numpy() if isinstance(b, torch.Tensor) else np.asarray(b, dtype=np.float64)
-    if a.ndim != 3 or a.shape[-1] != 3 or a.shape[1] < 1:
-        raise ValueError(f"a must have shape (B, K, 3), got {a.shape}")
-    if b.ndim != 3 or b.shape[-1] != 3 or b.shape[0] != a.shape[0] or b.shape[1] < 1:
-        raise ValueError(f"b must have shape (B={a.shape[0]}, L, 3), got {b.shape}")
-    out = np.empty(a.shape[0])
-    for s in range(0, a.shape[0], chunk):
-        ta, tb = torch.from_numpy(np.ascontiguousarray(a[s:s + chunk], dtype=np.float64)), \
-            torch.from_numpy(np.ascontiguousarray(b[s:s + chunk], dtype=np.float64))
-        d = torch.cdist(ta, tb, compute_mode="donot_use_mm_for_euclid_dist")  # (c, K, L)
-        out[s:s + chunk] = torch.maximum(d.amin(2).amax(1), d.amin(1).amax(1)).numpy()
-    return out
-
-
 def random_min_jerk(B: int, v_max: float, T: float = 2.5, P: int = 2, seed: int = 0, start=(0.0, 0.0, 1.0),
                     vertical_scale: float = 0.3) -> np.ndarray:
     """Random P-waypoint min-jerk trajectories from rest at ``start`` stopping at the last
@@ -602,9 +664,8 @@ def random_min_jerk(B: int, v_max: float, T: float = 2.5, P: int = 2, seed: int 
     """
     from torch_mppi.trajectory import evaluate, min_jerk_coefficients
 
-    B, P = _positive_int(B, "B"), _positive_int(P, "P")
-    if not (math.isfinite(v_max) and v_max > 0):
-        raise ValueError(f"v_max must be a positive speed in m/s, got {v_max!r}")
+    B, P = validate.integer(B, "B", min=1), validate.integer(P, "P", min=1)
+    v_max = validate.number(v_max, "v_max", positive=True)
     steps = np.random.default_rng(seed).standard_normal((B, P, 3))
     steps[..., 2] *= vertical_scale
     zero = torch.zeros(B, 3, dtype=torch.float64)

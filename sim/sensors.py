@@ -11,15 +11,16 @@ Quaternions are (w, x, y, z).
 """
 from __future__ import annotations
 
-import math
-import tomllib
 from collections import deque
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
+from torch_mppi import validate
+
 from .controller import quat_to_rotmat
+from .tomlio import table as toml_table
 from .vehicle import PARAMS_DIR
 
 __all__ = ["OdometryNoise", "Odometry", "quat_multiply"]
@@ -57,11 +58,8 @@ class OdometryNoise:
             v = getattr(self, f.name)
             if f.name == "attitude_rate" and v is None:
                 continue
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"OdometryNoise.{f.name} must be a finite number >= 0, got {v!r}")
-        for name in ("rate", "attitude_rate"):
-            if getattr(self, name) is not None and getattr(self, name) <= 0:
-                raise ValueError(f"OdometryNoise.{name} must be positive, got {getattr(self, name)!r}")
+            validate.number(v, f"OdometryNoise.{f.name}", positive=f.name in ("rate", "attitude_rate"),
+                            nonneg=True)
 
     @classmethod
     def none(cls) -> "OdometryNoise":
@@ -79,15 +77,7 @@ class OdometryNoise:
     def from_toml(cls, table: str = "default", path: Path | str | None = None) -> "OdometryNoise":
         """Load a table of ``sim/params/noise.toml`` (or another file); ValueError names file/key."""
         path = Path(path) if path is not None else PARAMS_DIR / "noise.toml"
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-        if table not in data:
-            raise ValueError(f"{path}: no table [{table}] (found {sorted(data)})")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data[table]) - known)
-        if unknown:
-            raise ValueError(f"{path}: unknown key(s) {unknown} in [{table}] (known: {sorted(known)})")
-        return cls(**data[table])
+        return cls(**toml_table(path, table, known={f.name for f in fields(cls)}))
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -107,7 +97,7 @@ class _Stream:
         ratio = 1.0 if rate is None or rate >= control_rate * (1 + 1e-9) and delay == 0 else control_rate / rate
         self.divisor = int(round(ratio))
         if self.divisor < 1 or abs(ratio - self.divisor) > 1e-6:
-            raise ValueError(f"noise.{name} must divide the control rate {control_rate:g} Hz, got {rate!r}")
+            validate.fail(f"noise.{name}", f"a divisor of the control rate {control_rate:g} Hz", rate)
         self.delay_steps = int(round(delay * control_rate))
         self.queue: deque = deque()
 
@@ -131,10 +121,11 @@ class Odometry:
         noise: the noise model (``None``: perfect odometry). B: number of vehicles.
         control_rate: [Hz]. rng: seeded ``numpy.random.Generator``.
 
-    After :meth:`reset` / :meth:`update` the attributes ``pos, vel (B, 3)``, ``quat (B, 4)``,
-    ``R (B, 3, 3)`` (rotation of ``quat``) and ``omega (B, 3)`` hold the measurement the
-    controller sees (views of component-major arrays ``(3, B)``, ``(3, 3, B)``, which the
-    simulator's hot path reads directly).
+    After :meth:`reset` / :meth:`update` the read-only properties ``pos, vel (B, 3)``,
+    ``quat (B, 4)``, ``R (B, 3, 3)`` (rotation of ``quat``) and ``omega (B, 3)`` hold the
+    measurement the controller sees. They are views of the component-major measurement
+    ``pos_cm, vel_cm, omega_cm (3, B)``, ``R_cm (3, 3, B)`` (also read-only properties), which
+    the simulator's hot path reads directly; treat all of them as read-only.
 
     Noise is drawn from ``rng`` in blocks of measurements (one ``standard_normal`` call per block
     and stream), so the stream of draws depends only on the sequence of measurements taken, not
@@ -146,7 +137,7 @@ class Odometry:
     def __init__(self, noise: OdometryNoise | None, B: int, control_rate: float, rng: np.random.Generator):
         self.noise = noise if noise is not None else OdometryNoise.none()
         if not isinstance(self.noise, OdometryNoise):
-            raise ValueError(f"noise must be an OdometryNoise or None, got {type(noise).__name__}")
+            validate.fail("noise", "an OdometryNoise or None", noise)
         n = self.noise
         self.translation = _Stream(n.rate, n.delay, control_rate, "rate")
         self.rotation = _Stream(n.attitude_rate, n.attitude_delay, control_rate, "attitude_rate")
@@ -160,6 +151,27 @@ class Odometry:
         self._tbuf, self._ti = None, 0
         self._rbuf, self._ri = None, 0
         self._qsrc = None
+
+    # ---------------------------------------------------------------- measurement, component-major
+    @property
+    def pos_cm(self) -> np.ndarray:
+        """(3, B) measured position [m]."""
+        return self._p
+
+    @property
+    def vel_cm(self) -> np.ndarray:
+        """(3, B) measured velocity [m/s]."""
+        return self._v
+
+    @property
+    def R_cm(self) -> np.ndarray:
+        """(3, 3, B) measured attitude (body -> world)."""
+        return self._R
+
+    @property
+    def omega_cm(self) -> np.ndarray:
+        """(3, B) measured body rate [rad/s]."""
+        return self._w
 
     # ---------------------------------------------------------------- measurement views (B, ...)
     @property

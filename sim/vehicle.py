@@ -6,7 +6,7 @@ Two MJCF variants share one parameter set:
   actuators. Each vehicle's total thrust and body torque are written into ``qfrc_applied``
   (world-frame force on the linear dofs, body-frame torque on the angular dofs of the free
   joint); the per-motor model (first-order lag, saturation, mixing) lives in vectorized numpy
-  (:class:`MotorModel`, :func:`sim.controller.mix`).
+  (:class:`MotorModel`, :class:`sim.controller.LeeKernel`).
 * :func:`build_site_motor_mjcf` -- one vehicle with four site actuators (``dyntype="filterexact"``
   first-order lag, ``ctrlrange`` saturation, yaw torque through ``gear``): the reference the
   fast variant is tested against.
@@ -21,7 +21,6 @@ other (vehicles ``contype=1, conaffinity=0``; obstacles ``contype=0, conaffinity
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Union
@@ -29,11 +28,15 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from torch_mppi import validate
+from torch_mppi.trajectory import GRAVITY  # the one definition (m/s^2); also written into every MJCF
+
+from .tomlio import table as toml_table
+
 __all__ = ["VehicleParams", "load_vehicle", "PARAMS_DIR", "build_mjcf", "build_site_motor_mjcf",
            "MotorModel", "GRAVITY"]
 
 PARAMS_DIR = Path(__file__).resolve().parent / "params"
-GRAVITY = 9.81  # m/s^2, also written into every MJCF
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,12 @@ class VehicleParams:
     def hover_thrust(self) -> float:
         """Total thrust at hover [N]."""
         return self.mass * GRAVITY
+
+    @property
+    def max_acceleration(self) -> float:
+        """Mass-normalised full thrust ``thrust_to_weight * GRAVITY`` [m/s^2]: the largest
+        acceleration the rotors can produce along body z (gravity not subtracted)."""
+        return self.thrust_to_weight * GRAVITY
 
     @property
     def max_motor_thrust(self) -> float:
@@ -119,22 +128,14 @@ def _resolve(name_or_path: Union[str, Path], suffix: str = "") -> tuple[Path, st
     return PARAMS_DIR / f"{s}{suffix}.toml", s
 
 
-def read_table(name_or_path, suffix: str = "", what: str = "vehicle") -> tuple[Path, str, dict]:
-    """Read one TOML table; ValueError naming file and key if the file or table is missing."""
+def read_table(name_or_path, suffix: str = "", what: str = "vehicle", known=None,
+               required=()) -> tuple[Path, str, dict]:
+    """Read one TOML table (:func:`sim.tomlio.table`, keys checked against ``known`` /
+    ``required`` if given); ValueError naming file and key if the file, table or a key is wrong."""
     path, table = _resolve(name_or_path, suffix)
     if not path.is_file():
         raise ValueError(f"{what} {str(name_or_path)!r}: no parameter file {path}")
-    with open(path, "rb") as fh:
-        data = tomllib.load(fh)
-    if table not in data or not isinstance(data[table], dict):
-        raise ValueError(f"{path}: no table [{table}] (found {sorted(data)})")
-    return path, table, data[table]
-
-
-def _number(v, path, table, key) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ValueError(f"{path}: [{table}].{key} must be a finite number, got {v!r}")
-    return float(v)
+    return path, table, toml_table(path, table, known, required)
 
 
 def load_vehicle(name_or_path: Union[str, Path] = "crazyflie2") -> VehicleParams:
@@ -150,37 +151,24 @@ def load_vehicle(name_or_path: Union[str, Path] = "crazyflie2") -> VehicleParams
     """
     if isinstance(name_or_path, VehicleParams):
         return name_or_path
-    path, table, raw = read_table(name_or_path)
     known = {f.name for f in fields(VehicleParams)} - {"name"}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise ValueError(f"{path}: unknown key(s) {unknown} in [{table}] (known: {sorted(known)})")
-    missing = sorted(known - set(raw) - {"description"})
-    if missing:
-        raise ValueError(f"{path}: missing key(s) {missing} in [{table}]")
+    path, table, raw = read_table(name_or_path, known=known, required=known - {"description"})
+    key = lambda k: f"{path}: [{table}].{k}"
     kw: dict = {"name": table, "description": str(raw.get("description", ""))}
-    for key in _FLOAT_KEYS:
-        kw[key] = _number(raw[key], path, table, key)
-        if kw[key] <= 0:
-            raise ValueError(f"{path}: [{table}].{key} must be positive, got {raw[key]!r}")
-    for key, n in _VEC_KEYS.items():
-        v = raw[key]
-        if not isinstance(v, list) or len(v) != n:
-            raise ValueError(f"{path}: [{table}].{key} must be a list of {n} numbers, got {v!r}")
-        kw[key] = tuple(_number(c, path, table, key) for c in v)
-    if min(kw["inertia"]) <= 0 or min(kw["drag"]) < 0:
-        raise ValueError(f"{path}: [{table}].inertia must be > 0 and drag >= 0")
-    if raw["layout"] not in ("x", "+"):
-        raise ValueError(f"{path}: [{table}].layout must be 'x' or '+', got {raw['layout']!r}")
-    kw["layout"] = raw["layout"]
+    for k in _FLOAT_KEYS:
+        kw[k] = validate.number(raw[k], key(k), positive=True)
+    kw["inertia"] = validate.vector(raw["inertia"], key("inertia"), 3, positive=True)
+    kw["drag"] = validate.vector(raw["drag"], key("drag"), 3, nonneg=True)
+    kw["yaw_sign"] = validate.vector(raw["yaw_sign"], key("yaw_sign"), 4)
+    kw["layout"] = validate.one_of(raw["layout"], key("layout"), ("x", "+"))
     if sorted(kw["yaw_sign"]) != [-1.0, -1.0, 1.0, 1.0]:
-        raise ValueError(f"{path}: [{table}].yaw_sign must hold two +1 and two -1, got {raw['yaw_sign']}")
+        validate.fail(key("yaw_sign"), "two +1 and two -1", raw["yaw_sign"])
     if kw["thrust_to_weight"] <= 1.0:
-        raise ValueError(f"{path}: [{table}].thrust_to_weight must exceed 1 to hover")
+        validate.fail(key("thrust_to_weight"), "> 1 to hover", raw["thrust_to_weight"])
     ratio = kw["physics_rate"] / kw["control_rate"]
     if kw["physics_rate"] < 500 or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        raise ValueError(f"{path}: [{table}].physics_rate must be >= 500 Hz and an integer multiple "
-                         f"of control_rate, got {kw['physics_rate']} and {kw['control_rate']}")
+        validate.fail(key("physics_rate"), f">= 500 Hz and an integer multiple of control_rate "
+                      f"{kw['control_rate']:g} Hz", raw["physics_rate"])
     return VehicleParams(**kw)
 
 

@@ -1,10 +1,19 @@
-"""Lee controller kernels: rotations, flatness feed-forward, mixing, gains files."""
+"""Lee controller: rotations, flatness feed-forward, mixing, gains files; the production
+kernel (sim.controller.LeeKernel) against the readable reference (tests/reference_lee.py)."""
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sim.controller import LeeController, flat_feedforward, lee_control, load_gains, mix, quat_to_rotmat
+from reference_lee import lee_control, mix, motor_commands
+from sim.controller import LeeKernel, flat_feedforward_cm, load_gains, quat_to_rotmat
 from sim.vehicle import load_vehicle
+
+
+def flat_feedforward(acc, jerk, snap, yaw):
+    """Row-major (B, 3) wrapper of the component-major production function."""
+    cm = lambda a: np.ascontiguousarray(np.asarray(a, dtype=float).T)
+    W, dW = flat_feedforward_cm(cm(acc), cm(jerk), cm(snap), np.cos(yaw), np.sin(yaw))
+    return W.T, dW.T
 
 
 def test_quat_to_rotmat_matches_scipy():
@@ -47,19 +56,19 @@ def test_flatness_feedforward_matches_finite_differences():
 
 def test_hover_equilibrium_and_mixing():
     p, g = load_vehicle(), load_gains()
-    ctl = LeeController(p, g)
+    allocation_inv = np.linalg.inv(p.allocation)
     B = 4
     pos, zero, R = np.zeros((B, 3)), np.zeros((B, 3)), np.tile(np.eye(3), (B, 1, 1))
     b1c = np.tile([1.0, 0, 0], (B, 1))
     f, M = lee_control(g, p.mass, p.inertia, pos, zero, R, zero, pos, zero, zero, b1c, zero, zero)
     assert f == pytest.approx(p.mass * 9.81) and np.abs(M).max() < 1e-15
-    cmd = ctl.motor_commands(pos, zero, R, zero, pos, zero, zero, b1c, zero, zero)
+    cmd = motor_commands(p, g, pos, zero, R, zero, pos, zero, zero, b1c, zero, zero)
     assert cmd == pytest.approx(np.full((B, 4), p.mass * 9.81 / 4))
     # mixing inverts the allocation, then saturates each motor to [0, max]
     w = np.array([[0.3, 1e-4, -2e-4, 3e-5]])
-    m = mix(w[:, 0], w[:, 1:], ctl.allocation_inv, 1.0)
+    m = mix(w[:, 0], w[:, 1:], allocation_inv, 1.0)
     assert p.allocation @ m[0] == pytest.approx(w[0])
-    sat = mix(np.array([5.0, -1.0]), np.zeros((2, 3)), ctl.allocation_inv, p.max_motor_thrust)
+    sat = mix(np.array([5.0, -1.0]), np.zeros((2, 3)), allocation_inv, p.max_motor_thrust)
     assert sat[0] == pytest.approx([p.max_motor_thrust] * 4) and (sat[1] == 0).all()
 
 
@@ -87,7 +96,7 @@ def test_gains_file_and_errors(tmp_path):
 
 
 def test_lee_control_matches_the_matrix_equations():
-    """The component-major hot path equals a direct transcription of Lee et al.'s equations."""
+    """The vectorized reference equals a per-vehicle transcription of Lee et al.'s equations."""
     p, g = load_vehicle(), load_gains()
     rng = np.random.default_rng(3)
     B = 6
@@ -115,12 +124,9 @@ def test_lee_control_matches_the_matrix_equations():
         assert M[i] == pytest.approx(Mi, rel=1e-9, abs=1e-15)
 
 
-def test_fast_kernel_equals_lee_control_and_mix():
-    """The simulator's component-major hot path (LeeKernel + flat_feedforward_cm) computes the
-    same motor commands and feed-forward as the reference functions."""
-    from sim.controller import LeeKernel, flat_feedforward_cm
-
-    p, g = load_vehicle(), load_gains()
+def _kernel_vs_reference(p, g):
+    """Max |LeeKernel - reference| motor commands over a random batch, and the feed-forward
+    the kernel used (its gain switches applied)."""
     B, r = 37, np.random.default_rng(0)
     q = r.standard_normal((B, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -128,13 +134,47 @@ def test_fast_kernel_equals_lee_control_and_mix():
     pos, vel, om, rp, rv, ra, jerk, snap = (0.5 * r.standard_normal((B, 3)) for _ in range(8))
     yaw = r.uniform(-3, 3, B)
     b1c = np.stack([np.cos(yaw), np.sin(yaw), 0 * yaw], 1)
-    Wd, dWd = flat_feedforward(ra, jerk, snap, yaw)
     cm = lambda a: np.ascontiguousarray(a.T)
     kernel = LeeKernel(p, g, B)
     kernel.set_heading(yaw)
-    Wc, dWc = flat_feedforward_cm(cm(ra)[:, None], cm(jerk)[:, None], cm(snap)[:, None], kernel._c, kernel._s)
-    assert np.abs(Wc[:, 0].T - Wd).max() < 1e-12 and np.abs(dWc[:, 0].T - dWd).max() < 1e-10
+    assert np.array_equal(kernel.cos_yaw, np.cos(yaw)) and np.array_equal(kernel.sin_yaw, np.sin(yaw))
+    Wc, dWc = kernel.feedforward(cm(ra)[:, None], cm(jerk)[:, None], cm(snap)[:, None])
+    Wd, dWd = Wc[:, 0].T, dWc[:, 0].T
     A, Wdd = kernel.prepare(cm(rp)[:, None], cm(rv)[:, None], cm(ra)[:, None], Wc, dWc)
     fast = kernel.commands(cm(pos), cm(vel), np.ascontiguousarray(np.moveaxis(R, 0, -1)), cm(om), A[0], Wdd[0]).T
-    ref = LeeController(p, g).motor_commands(pos, vel, R, om, rp, rv, ra, b1c, Wd, dWd)
-    assert np.abs(fast - ref).max() < 1e-14
+    ref = motor_commands(p, g, pos, vel, R, om, rp, rv, ra, b1c, Wd, dWd)
+    assert np.ptp(ref) > 1e-3  # a non-trivial batch
+    return np.abs(fast - ref).max(), Wd, dWd
+
+
+def test_fast_kernel_equals_the_reference_controller_and_mixing():
+    """The simulator's component-major hot path (LeeKernel, its flatness feed-forward) computes
+    the same motor commands as the readable reference (lee_control + mix)."""
+    p, g = load_vehicle(), load_gains()
+    err, Wd, dWd = _kernel_vs_reference(p, g)
+    assert err < 1e-14
+    assert np.abs(Wd).max() > 0.1 and np.abs(dWd).max() > 0.1  # feed-forward on
+
+
+def test_kernel_feedforward_switches():
+    from dataclasses import replace
+
+    p, g = load_vehicle(), load_gains()
+    err, Wd, dWd = _kernel_vs_reference(p, replace(g, feedforward_angular_acceleration=False))
+    assert err < 1e-14 and np.abs(Wd).max() > 0.1 and not dWd.any()
+    err, Wd, dWd = _kernel_vs_reference(p, replace(g, feedforward_rate=False))
+    assert err < 1e-14 and not Wd.any() and np.abs(dWd).max() > 0.1
+
+
+def test_gains_values_use_the_validator_message_format(tmp_path):
+    bad = tmp_path / "q_lee.toml"
+    bad.write_text("[q]\nkx = [1, 1, -1]\nkv = [1, 1, 1]\nkR = [1, 1, 1]\nkOmega = [1, 1, 1]\n")
+    with pytest.raises(ValueError, match=r"q_lee\.toml: \[q\]\.kx\[2\] must be > 0, got -1"):
+        load_gains(bad)
+    bad.write_text("[q]\nkx = [1, 1, 1]\nkv = [1, 1, 1]\nkR = [1, 1, 1]\nkOmega = [1, 1, 1]\n"
+                   "feedforward_rate = 1\n")
+    with pytest.raises(ValueError, match=r"\[q\]\.feedforward_rate must be true or false, got 1"):
+        load_gains(bad)
+    bad.write_text("[q]\nkx = [1, 1, 1]\nkv = [1, 1, 1]\nkR = [1, 1, 1]\n")
+    with pytest.raises(ValueError, match=r"q_lee\.toml: .*kOmega.*missing"):
+        load_gains(bad)

@@ -160,6 +160,10 @@ def test_symmetric_hausdorff_matches_scipy():
     expected = [max(directed_hausdorff(a[i], b[i])[0], directed_hausdorff(b[i], a[i])[0]) for i in range(5)]
     assert symmetric_hausdorff(a, b) == pytest.approx(expected, rel=1e-12)
     assert symmetric_hausdorff(torch.from_numpy(a), torch.from_numpy(a)) == pytest.approx(np.zeros(5))
+    import risk_models.hausdorff
+    import sim
+
+    assert symmetric_hausdorff is sim.symmetric_hausdorff is risk_models.hausdorff.symmetric_hausdorff
 
 
 @pytest.mark.parametrize("call, name", [
@@ -193,3 +197,68 @@ def test_noisy_flight_does_not_depend_on_how_advance_is_split():
         recs = [sim.advance(0.4 / pieces) for _ in range(pieces)]
         runs.append(np.concatenate([r.pos for r in recs], axis=1))
     assert np.array_equal(runs[0], runs[1])
+
+
+def _contact_depths(t, d, events, release):
+    """-min clearance of each event's contact: from its step until clear by more than release."""
+    out = []
+    for e in events:
+        k = int(np.argmin(np.abs(t - e.time)))
+        assert d[k] < 0 and (k == 0 or d[k - 1] >= 0)  # the event's step enters contact
+        end = k
+        while end < len(d) and not d[end] > release:
+            end += 1
+        out.append(-d[k:end].min())
+    return out
+
+
+@pytest.mark.parametrize("physical", [False, True])
+def test_recorded_clearance_is_the_exact_minimum_and_event_depth_the_deepest_penetration(physical):
+    """Recorded at the control rate, every control step's clearance is seen; at 100 Hz each
+    sample is the minimum over its 5 control steps (also across advance calls), so both series
+    have the same minimum, negative at a contact; each event's depth is -min over its contact."""
+    c = _line(START, [2.0, 0, 1.0], 3.0)
+    recs = {}
+    for rate, pieces in ((500.0, 1), (100.0, 1), (100.0, 7)):
+        sim = QuadrotorBatch(1, world=_wall_world(), physical=physical, record_rate=rate,
+                             noise=OdometryNoise(), seed=1)
+        sim.reset([START])
+        sim.set_reference(c, 3.0)
+        steps = [400] * 7 if pieces == 7 else [2800]  # 7 x 0.8 s: 100 Hz intervals span advances
+        rs = [sim.advance(n * sim.dt) for n in steps]
+        recs[rate, pieces] = (np.concatenate([r.t for r in rs]), np.concatenate([r.distance for r in rs], axis=1),
+                              sim.events, rs)
+    t5, d5, events, _ = recs[500.0, 1]
+    _, d1, events1, _ = recs[100.0, 1]
+    _, d7, _, rs7 = recs[100.0, 7]
+    assert d5.shape == (1, 2800) and d1.shape == (1, 560)
+    assert np.array_equal(d1, d5.reshape(1, 560, 5).min(-1))
+    assert np.array_equal(d7, d1)
+    assert d1.min() == d5.min() < 0
+    assert len(events) >= 1 and events == events1
+    expected = _contact_depths(t5, d5[0], events, release=0.002)
+    assert [e.depth for e in events] == pytest.approx(expected, rel=0, abs=1e-15)
+    assert all(e.depth > 0 for e in events)
+    if not physical:  # one contact through the whole wall: its depth is the flight's deepest point
+        assert len(events) == 1 and events[0].depth == -d5.min()
+        assert events[0].depth > load_vehicle().collision_radius
+    # the Recording holds the events of its own advance, as they stood at its end
+    assert sum(len(r.events) for r in rs7) == len(events)
+
+
+def test_collision_event_depth_defaults_to_zero():
+    from sim.fly import CollisionEvent
+
+    e = CollisionEvent(0, 1.0, (0.0, 0.0, 1.0), "wall")
+    assert e.depth == 0.0 and CollisionEvent(0, 1.0, (0.0, 0.0, 1.0), "wall", 0.01).depth == 0.01
+
+
+def test_clearance_window_carries_unfinished_intervals():
+    from sim.fly import ClearanceWindow
+
+    w = ClearanceWindow(2, 3)  # samples at steps 3, 6, 9, ...
+    d = np.arange(16.0).reshape(8, 2)[::-1].copy()  # steps 1..8, decreasing
+    got = w.take(1, d[:4])  # steps 1..4: the interval ending at 3, step 4 pending
+    assert np.array_equal(got, [d[2]])
+    got = w.take(5, d[4:])  # steps 5..8: interval 4..6, then 7..8 pending
+    assert np.array_equal(got, [d[5]]) and np.array_equal(w.pending, d[7])

@@ -72,3 +72,29 @@ def test_measured_attitude_is_a_consistent_small_rotation_of_the_truth():
     angle = np.arccos(np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1, 1))
     assert 0 < angle.max() < 0.1
 
+
+
+def test_noise_validation_and_file_errors(tmp_path):
+    with pytest.raises(ValueError, match=r"OdometryNoise\.rate must be > 0, got 0"):
+        OdometryNoise(rate=0.0)
+    with pytest.raises(ValueError, match=r"OdometryNoise\.delay must be >= 0, got -0\.1"):
+        OdometryNoise(delay=-0.1)
+    with pytest.raises(ValueError, match=r"OdometryNoise\.velocity must be a number"):
+        OdometryNoise(velocity="0.1")
+    bad = tmp_path / "n.toml"
+    bad.write_text("[x]\nposition = 0.01\njitter = 1\n")
+    with pytest.raises(ValueError, match=r"n\.toml: .*jitter.*unknown key"):
+        OdometryNoise.from_toml("x", bad)
+    with pytest.raises(ValueError, match=r"n\.toml: no table \[y\]"):
+        OdometryNoise.from_toml("y", bad)
+
+
+def test_measurement_is_exposed_component_major():
+    odo = Odometry(OdometryNoise(), 4, 500.0, np.random.default_rng(0))
+    pos, vel, q, R, w = _true_state(4)
+    odo.reset(pos, vel, q, w)
+    assert odo.pos_cm.shape == (3, 4) and np.array_equal(odo.pos_cm.T, odo.pos)
+    assert np.array_equal(odo.vel_cm.T, odo.vel) and np.array_equal(odo.omega_cm.T, odo.omega)
+    assert np.array_equal(np.moveaxis(odo.R_cm, -1, 0), odo.R)
+    with pytest.raises(AttributeError):
+        odo.pos_cm = np.zeros((3, 4))

@@ -90,3 +90,25 @@ def test_site_motor_reference_agrees_with_applied_forces():
     assert err > 0.01  # aggressive enough to exercise motors
     assert np.abs(flown[0].pos - flown[1].pos).max() < 1e-8
     assert np.abs(flown[0].quat - flown[1].quat).max() < 1e-8
+
+
+def test_max_acceleration_and_gravity_have_one_home():
+    import sim.vehicle
+    import torch_mppi.trajectory
+
+    assert sim.vehicle.GRAVITY is torch_mppi.trajectory.GRAVITY
+    p = load_vehicle()
+    assert p.max_acceleration == pytest.approx(2.25 * 9.81)
+    assert p.max_acceleration == pytest.approx(4 * p.max_motor_thrust / p.mass)
+
+
+def test_bad_values_use_the_validator_message_format(tmp_path):
+    base = (PARAMS_DIR / "crazyflie2.toml").read_text().replace("[crazyflie2]", "[myquad]")
+    with pytest.raises(ValueError, match=r"myquad\.toml: \[myquad\]\.mass must be > 0, got -1"):
+        load_vehicle(_write(tmp_path, base.replace("mass = 0.027", "mass = -1")))
+    with pytest.raises(ValueError, match=r"\[myquad\]\.inertia must be a sequence of 3 numbers"):
+        load_vehicle(_write(tmp_path, base.replace("inertia = [", "inertia = [1.0, ")))
+    with pytest.raises(ValueError, match=r"\[myquad\]\.layout must be one of 'x', '\+', got 'h'"):
+        load_vehicle(_write(tmp_path, base.replace('layout = "x"', 'layout = "h"')))
+    with pytest.raises(ValueError, match=r"myquad\.toml: .*TOML"):
+        load_vehicle(_write(tmp_path, base + "mass = \n"))
