@@ -272,6 +272,7 @@ class World:
         self._pack()
         self._esdf: ESDF | None = None
         self._fcl = None
+        self._cost_to_go: dict = {}  # cost_to_go() cache, most recently used last
 
     # ---------------------------------------------------------------- exact, torch
     def _pack(self) -> None:
@@ -475,6 +476,27 @@ class World:
                 d = fcl.distance(o, q, fcl.DistanceRequest(enable_signed_distance=True), res)
                 out[i] = min(out[i], d - (radius - r))
         return out
+
+    # ---------------------------------------------------------------- geodesic cost-to-go
+    #: cost-to-go fields kept per World (least recently used dropped first)
+    COST_TO_GO_CACHE = 8
+
+    def cost_to_go(self, goal, resolution: float = 0.05, margin: float = 0.02, radius: float = 0.06):
+        """Geodesic distance to ``goal (3,)`` through the free space inflated by ``radius +
+        margin`` [m], on a grid of ``resolution`` [m]: a :class:`torch_mppi.geodesic.CostToGo`
+        (2-D if every obstacle spans the flight height, else 3-D). Cached per
+        ``(goal, resolution, margin, radius)``; at most :attr:`COST_TO_GO_CACHE` are kept."""
+        from .geodesic import CostToGo, cost_to_go_key
+
+        key = cost_to_go_key(goal, resolution, margin, radius)
+        cache = self.__dict__.setdefault("_cost_to_go", {})
+        hit = cache.pop(key, None)
+        if hit is None:
+            hit = CostToGo(self, *key)
+        cache[key] = hit
+        while len(cache) > self.COST_TO_GO_CACHE:
+            cache.pop(next(iter(cache)))
+        return hit
 
     def __getstate__(self):
         state = self.__dict__.copy()
