@@ -29,16 +29,18 @@ PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
 
 
 def _markdown(rows: list[dict], laps: int, seed: int) -> str:
-    lines = ["| course | planner | laps completed | collisions | mean lap time [s] | mean speed [m/s] | max speed [m/s] "
-             "| speed in C [m/s] | min clearance [m] | planner latency median / p95 [ms] | infeasible plans |",
+    lines = ["| course | planner | laps completed | collisions | mean lap time [s] | mean speed [m/s] "
+             "| max speed [m/s] | speed in C [m/s] | min clearance [m] | planner latency median / p95 [ms] "
+             "| infeasible plans |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda x, fmt: "-" if x is None else format(x, fmt)
     for r in rows:
         lat = r["planner_latency_ms"]
         c = (r.get("region_mean_speed") or {}).get("C")
-        lines.append(f"| {r['course']} | {r['planner']} | {r['laps_completed']}/{r['laps_flown']} | {r['collisions']} | "
+        lines.append(f"| {r['course']} | {r['planner']} | {r['laps_completed']}/{r['laps_flown']} "
+                     f"| {r['collisions']} | "
                      f"{f(r['mean_lap_time_s'], '.2f')} | {r['mean_speed']:.2f} | {r['max_speed']:.2f} | "
-                     f"{f(c, '.2f')} | {r['min_clearance_m']:.3f} | "
+                     f"{f(c, '.2f')} | {f(r['min_clearance_m'], '.3f')} | "
                      f"{f(lat['median'], '.0f')} / {f(lat['p95'], '.0f')} | {r['infeasible_plans']} |")
     return "\n".join(lines) + f"\n\n{laps} laps per planner and course, noise seed {seed} (paired).\n"
 
@@ -58,13 +60,16 @@ def main(argv=None) -> int:
 
         summary = json.loads((Path(args.out) / "campaign.json").read_text())
         md = _markdown(summary["rows"], summary["laps"], summary["seed"])
-        (Path(args.out) / "campaign.md").write_text(md)
+        from risk_models.files import write_text_atomic
+
+        write_text_atomic(Path(args.out) / "campaign.md", md)
         print(md)
         return 0
     from tqdm import tqdm
 
+    from risk_models.files import write_json_atomic, write_text_atomic
     from sim.courses import load
-    from sim.evaluate import evaluate, write_json_atomic
+    from sim.evaluate import evaluate
 
     courses, planners = args.courses.split(","), args.planners.split(",")
     out = Path(args.out)
@@ -75,7 +80,8 @@ def main(argv=None) -> int:
         reports[c] = evaluate(load(c), args.laps, planners, seed=args.seed, out=out / c, workers=args.workers,
                               on_run=lambda name, r: bar.update(1))
         for p in planners:
-            rows.append({"course": c, "planner": p, **{k: v for k, v in reports[c]["planners"][p].items() if k != "laps"}})
+            row = reports[c]["planners"][p]
+            rows.append({"course": c, "planner": p, **{k: v for k, v in row.items() if k != "laps"}})
     bar.close()
     targets = {}
     for c in courses:
@@ -95,7 +101,7 @@ def main(argv=None) -> int:
                "command": f"python benchmarks/campaign.py --laps {args.laps} --seed {args.seed}"}
     write_json_atomic(out / "campaign.json", summary)
     md = _markdown(rows, args.laps, args.seed)
-    (out / "campaign.md").write_text(md)
+    write_text_atomic(out / "campaign.md", md)
     print(md)
     for c, t in targets.items():
         print(c, t)

@@ -30,7 +30,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sim.evaluate import write_json_atomic  # noqa: E402
+from risk_models.files import write_json_atomic  # noqa: E402
 from torch_mppi.costs import ConstantRisk  # noqa: E402
 from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
 from torch_mppi.trajectory import TrajectoryBatch  # noqa: E402

@@ -15,31 +15,44 @@ Planners (``PLANNERS``):
 """
 from __future__ import annotations
 
-import json
 import os
-import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
+from risk_models import files  # atomic writes: one implementation (not re-exported here)
+from torch_mppi import validate
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
-from torch_mppi.trajectory import TrajectoryBatch
-
-from risk_models.checkpoint import FILE_MODE
+from torch_mppi.trajectory import GRAVITY, TrajectoryBatch
 
 from .closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
 from .courses import Course
+from .vehicle import load_vehicle
 
-__all__ = ["PLANNERS", "DEFAULT_CHECKPOINTS", "make_planner", "top_speed_bound", "evaluate", "write_json_atomic",
-           "format_table", "save_series", "region_speeds"]
+__all__ = ["PLANNERS", "DEFAULT_CHECKPOINTS", "THRUST_AUTHORITY", "make_planner", "vehicle_planner_config",
+           "top_speed_bound", "evaluate", "format_table", "save_series", "region_speeds"]
 
 PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
 _ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CHECKPOINTS = {"mlp": _ROOT / "checkpoints" / "crazyflie2_mlp",
                        "vmax_linear": _ROOT / "checkpoints" / "crazyflie2_vmax_linear"}
+
+#: share of the vehicle's full thrust the planner may use (``PlannerConfig.thrust_max``): leave
+#: the controller 20 % authority to correct tracking errors.
+THRUST_AUTHORITY = 0.8
+
+
+def vehicle_planner_config(config: PlannerConfig, vehicle="crazyflie2") -> PlannerConfig:
+    """``config`` with the vehicle's facts from its TOML (:func:`sim.vehicle.load_vehicle`):
+    ``vehicle_radius = collision_radius`` and ``thrust_max = THRUST_AUTHORITY *
+    thrust_to_weight * GRAVITY`` (17.66 m/s^2 for the Crazyflie 2)."""
+    params = load_vehicle(vehicle)
+    full = getattr(params, "max_acceleration", None)
+    full = params.thrust_to_weight * GRAVITY if full is None else full
+    return replace(config, vehicle_radius=params.collision_radius, thrust_max=THRUST_AUTHORITY * full)
 
 
 def top_speed_bound(estimator, config: PlannerConfig) -> float:
@@ -63,12 +76,15 @@ def _load_checkpoint(kind: str, checkpoints: dict):
 
 
 def make_planner(name: str, course: Course, config: PlannerConfig | None = None,
-                 checkpoints: dict | None = None) -> MPPIPlanner:
+                 checkpoints: dict | None = None, vehicle="crazyflie2") -> MPPIPlanner:
     """Build one of :data:`PLANNERS` for ``course`` (weights from ``config``, default
-    :meth:`PlannerConfig.paper`)."""
-    if name not in PLANNERS:
-        raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")
-    config = PlannerConfig.paper() if config is None else config
+    :meth:`PlannerConfig.paper`), for ``vehicle`` (a name or path for
+    :func:`sim.vehicle.load_vehicle`): the vehicle's collision radius and thrust limit replace
+    ``config.vehicle_radius`` and ``config.thrust_max`` (:func:`vehicle_planner_config`)."""
+    validate.one_of(name, "planner", PLANNERS)
+    if config is not None and not isinstance(config, PlannerConfig):
+        validate.fail("config", "a PlannerConfig or None", type(config).__name__)
+    config = vehicle_planner_config(PlannerConfig.paper() if config is None else config, vehicle)
     checkpoints = {**DEFAULT_CHECKPOINTS, **(checkpoints or {})}
     if name == "no-risk":
         return MPPIPlanner(course.world, replace(config, w_risk=0.0))
@@ -81,45 +97,17 @@ def make_planner(name: str, course: Course, config: PlannerConfig | None = None,
     return MPPIPlanner(course.world, replace(config, w_risk=0.0, obstacle_margin=margin))
 
 
-def write_json_atomic(path: Path, data) -> None:
-    """Write ``data`` as JSON (temp file + rename); numpy values become plain numbers and
-    non-finite floats become ``null`` (strict JSON)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
-        json.dump(_plain(data), f, indent=2, allow_nan=False)
-    os.chmod(f.name, FILE_MODE)  # NamedTemporaryFile makes 0600
-    os.replace(f.name, path)
-
-
-def _plain(x):
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        x = x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
-
-
 def save_series(path: Path, result: ClosedLoopResult) -> None:
-    """The run's time series and collision events as ``.npz`` (atomic)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """The run's time series and collision events (``events (E, 4)``: time, position) as
+    ``.npz`` (atomic, :func:`risk_models.files.save_npz_atomic`)."""
     ev = np.array([[e.time, *e.position] for e in result.events], dtype=float).reshape(-1, 4)
-    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".npz") as f:
-        np.savez_compressed(f, events=ev, **result.series)
-    os.chmod(f.name, FILE_MODE)
-    os.replace(f.name, path)
+    files.save_npz_atomic(path, {"events": ev, **result.series})
 
 
 def _worker(course: Course, name: str, config, checkpoints, loop: ClosedLoopConfig, seed: int):
     """Worker-process entry point: build one planner and fly it (single-threaded torch)."""
     torch.set_num_threads(1)
-    planner = make_planner(name, course, config, checkpoints)
+    planner = make_planner(name, course, config, checkpoints, vehicle=loop.vehicle)
     return name, run_closed_loop(course, planner, loop, seed=seed), planner.config.obstacle_margin
 
 
@@ -144,11 +132,11 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
             raise ValueError(f"unknown planner {n!r}; choose from {', '.join(PLANNERS)}")
     if not names:
         raise ValueError("planners must name at least one planner")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    workers = validate.integer(workers, "workers", min=1)
     loop = replace(loop or ClosedLoopConfig(), laps=laps, replan_period=replan_period)
-    # built here first: a missing or broken checkpoint fails before any flight
-    built = {n: make_planner(n, course, config, checkpoints) for n in names}
+    # built here first: a missing or broken checkpoint fails before any flight; the planners
+    # are built for the vehicle that is flown
+    built = {n: make_planner(n, course, config, checkpoints, vehicle=loop.vehicle) for n in names}
     report = {"course": course.name, "seed": int(seed), "laps": int(laps), "replan_period": float(replan_period),
               "planners": {}}
     results: dict[str, ClosedLoopResult] = {}
@@ -163,7 +151,7 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
         report["planners"][name] = s
         if out is not None:
             save_series(out / f"series_{name}.npz", r)
-            write_json_atomic(out / "results.json", report)
+            files.write_json_atomic(out / "results.json", report)
         if on_run is not None:
             on_run(name, r)
 
@@ -184,7 +172,7 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
         from .plots import plot_all
 
         report["figures"] = [str(p) for p in plot_all(course, {n: results[n] for n in names}, out)]
-        write_json_atomic(out / "results.json", report)
+        files.write_json_atomic(out / "results.json", report)
     return report
 
 
@@ -194,7 +182,8 @@ def region_speeds(course: Course, r: ClosedLoopResult) -> dict:
     for reg in getattr(course, "regions", ()):
         inside = reg.contains(r.series["pos"])
         if inside.any():
-            out.setdefault("region_mean_speed", {})[reg.name] = float(np.linalg.norm(r.series["vel"][inside], axis=1).mean())
+            speed = np.linalg.norm(r.series["vel"][inside], axis=1)
+            out.setdefault("region_mean_speed", {})[reg.name] = float(speed.mean())
     return out
 
 

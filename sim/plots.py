@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from risk_models.files import atomic_write
+
 from .courses import Course, load, plot_course
 
 __all__ = ["plot_all", "plot_trajectories", "plot_vs_progress", "SavedRun", "load_runs", "replot"]
@@ -67,10 +69,8 @@ def _figure(w: float, h: float):
 
 
 def _save(fig, path: Path) -> Path:
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp)
-    tmp.replace(path)
-    return path
+    """``fig`` as PNG, written atomically (:func:`risk_models.files.atomic_write`)."""
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
 
 
 def plot_trajectories(course: Course, results: dict, path: Path, v_max: float | None = None) -> Path:
