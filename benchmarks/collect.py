@@ -21,6 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from risk_models.files import write_json_atomic  # noqa: E402
 from train.collect import collect, load_dataset  # noqa: E402
 
 
@@ -49,9 +50,7 @@ def main(argv=None) -> int:
               "extrapolated_20000_s": 20000 / best["trajectories_per_s"], "extrapolated_from_workers": best["workers"],
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                           "load_average_1min": os.getloadavg()[0]}}
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    out = write_json_atomic(args.out, result)
     print(f"20,000 trajectories: ~{result['extrapolated_20000_s'] / 60:.1f} min with {best['workers']} workers -> {out}")
     return 0
 

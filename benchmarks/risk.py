@@ -4,17 +4,16 @@
 
 Reports, per N in {50, 1000, 10000}: median microseconds per call and per trajectory (K = 51
 samples over the 5 s horizon, float32, under torch.inference_mode as in the planner), and the
-feature-extraction share.  Without ``--checkpoint`` a seeded, untrained 2 x 64 MLPRisk is timed
-(speed does not depend on the weights).  Writes JSON atomically.
+feature-extraction share (a ``FeatureExtractor``, as inside ``MLPRisk``).  Without
+``--checkpoint`` a seeded, untrained 2 x 64 MLPRisk is timed (speed does not depend on the
+weights).  Writes JSON atomically.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -22,7 +21,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from risk_models import Calibrated, FeatureSpec, MLPRisk, QuantileNet, VmaxLinear, load, trajectory_features  # noqa: E402
+from risk_models import Calibrated, FeatureSpec, MLPRisk, QuantileNet, VmaxLinear, load  # noqa: E402
+from risk_models.features import FeatureExtractor  # noqa: E402
+from risk_models.files import write_json_atomic  # noqa: E402
 from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients  # noqa: E402
 
 
@@ -71,13 +72,14 @@ def main(argv=None) -> int:
         net = QuantileNet(spec.n_features, (64, 64), (0.95,), generator=torch.Generator().manual_seed(args.seed))
         mlp = Calibrated(MLPRisk.from_net(net, spec), 0.01)
     lin = Calibrated(VmaxLinear(0.01, 0.03), 0.005)
+    features = FeatureExtractor(spec)  # what MLPRisk holds: t constants kept across calls
     results = []
     batches = {N: make_batch(N, args.K, args.seed) for N in (50, 1000, 10000)}  # t: a plain tensor, as the planner's
     with torch.inference_mode():
         for N, b in batches.items():
             inner = max(1, 2000 // N)
             row = {"N": N, "K": args.K}
-            for name, fn in (("mlp", lambda: mlp(b)), ("features", lambda: trajectory_features(b, spec)),
+            for name, fn in (("mlp", lambda: mlp(b)), ("features", lambda: features(b)),
                              ("vmax_linear", lambda: lin(b))):
                 us = median_us(fn, args.repeats, inner)
                 row[f"{name}_us_per_call"] = us
@@ -90,12 +92,7 @@ def main(argv=None) -> int:
            "repeats": args.repeats, "statistic": "median", "results": results,
            "load_average_1min": os.getloadavg()[0],
            "targets": {"mlp_us_per_call_N50": 150.0, "mlp_us_per_trajectory_N1000": 5.0}}
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(doc, f, indent=1)
-    os.replace(tmp, out)
+    out = write_json_atomic(args.out, doc, indent=1)
     print(f"wrote {out}")
     return 0
 

@@ -15,10 +15,10 @@ from torch_mppi.costs import RiskEstimator  # the planner's Protocol (structural
 
 from .checkpoint import FORMAT_VERSION, load, read_metadata, save
 from .conformal import Calibrated, conformal_offset, conformal_rank
-from .features import FeatureSpec, dataset_features, feature_names, max_speed, trajectory_features
+from .features import FeatureExtractor, FeatureSpec, dataset_features, feature_names, max_speed, trajectory_features
 from .linear import VmaxLinear
 from .mlp import MLPRisk, QuantileNet
 
-__all__ = ["RiskEstimator", "FeatureSpec", "trajectory_features", "dataset_features", "feature_names",
-           "max_speed", "VmaxLinear", "MLPRisk", "QuantileNet", "Calibrated", "conformal_offset",
+__all__ = ["RiskEstimator", "FeatureSpec", "FeatureExtractor", "trajectory_features", "dataset_features",
+           "feature_names", "max_speed", "VmaxLinear", "MLPRisk", "QuantileNet", "Calibrated", "conformal_offset",
            "conformal_rank", "save", "load", "read_metadata", "FORMAT_VERSION"]

@@ -9,23 +9,24 @@ plus the caller's metadata (``dataset_hash``, ``metrics``, ``vehicle``, ...).
 Loading never unpickles: the JSON is parsed with ``json``, the tensors with
 ``safetensors.torch.load_file`` after the file's SHA-256 matched the JSON.  Any problem (a
 missing or corrupt file, a foreign format, a wrong version, shapes that do not fit the
-architecture) raises ``ValueError`` naming the file.  Writes are atomic (temp file +
-``os.replace``), the tensors first, so a crash leaves either the old pair or a pair whose hash
-mismatch is reported.
+architecture) raises ``ValueError`` naming the file.  Writes are atomic
+(:func:`risk_models.files.atomic_write`), the tensors first, so a crash leaves either the old
+pair or a pair whose hash mismatch is reported.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
-import tempfile
 from pathlib import Path
 
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from torch_mppi import validate
+
 from .conformal import Calibrated
+from .files import atomic_write, write_text_atomic
 from .linear import VmaxLinear
 from .mlp import MLPRisk
 
@@ -54,30 +55,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _default_mode() -> int:
-    """The mode a plain open() would give a new file (0666 minus the umask)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-FILE_MODE = _default_mode()
-
-
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, FILE_MODE)  # mkstemp makes 0600; give the usual umask-based mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
     """Write ``model`` (a :class:`Calibrated` around ``MLPRisk`` / ``VmaxLinear``, or a bare one:
     offset 0, alpha null) to ``PATH.safetensors`` + ``PATH.json``.  Returns both paths.
@@ -100,7 +77,7 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
         raise ValueError(f"model must be an MLPRisk or VmaxLinear (optionally Calibrated), got {type(est).__name__}")
     tensors = {k: v.detach().cpu().contiguous() for k, v in est.tensors().items()}
     st_path, js_path = checkpoint_paths(path)
-    _atomic_write(st_path, lambda tmp: save_file(tensors, tmp, metadata={"format": FORMAT}))
+    atomic_write(st_path, lambda tmp: save_file(tensors, tmp, metadata={"format": FORMAT}))
     cfg = est.config()
     doc = {
         "format": FORMAT,
@@ -115,12 +92,7 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
         "safetensors_sha256": _sha256(st_path),
         **metadata,
     }
-    text = json.dumps(doc, indent=1, allow_nan=False)
-
-    def write_json(tmp):
-        with open(tmp, "w") as f:
-            f.write(text + "\n")
-    _atomic_write(js_path, write_json)
+    write_text_atomic(js_path, json.dumps(doc, indent=1, allow_nan=False) + "\n")
     return st_path, js_path
 
 
@@ -177,9 +149,7 @@ def load(path) -> Calibrated:
                          f"{expected}")
     try:
         model = cls.from_tensors(tensors, cfg)
-        offset = doc["conformal_offset"]
-        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
-            raise ValueError(f"conformal_offset must be a finite number, got {offset!r}")
-        return Calibrated(model, float(offset), doc["alpha"], doc.get("n_calibration"))
+        offset = validate.number(doc["conformal_offset"], "conformal_offset")
+        return Calibrated(model, offset, doc["alpha"], doc.get("n_calibration"))
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{js_path}: invalid checkpoint ({e})") from None

@@ -14,24 +14,26 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torch_mppi import validate
 from torch_mppi.trajectory import TrajectoryBatch
 
 __all__ = ["conformal_rank", "conformal_offset", "Calibrated"]
 
 
 def _vec(x, name: str) -> np.ndarray:
-    a = x.detach().cpu().double().numpy() if isinstance(x, Tensor) else np.asarray(x, dtype=np.float64)
-    if a.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite")
+    return validate.array(x, name, (None,))
+
+
+def _alpha(alpha, name: str = "alpha") -> float:
+    a = validate.number(alpha, name)
+    if not 0.0 < a < 1.0:
+        validate.fail(name, "in (0, 1)", alpha)
     return a
 
 
 def conformal_rank(n: int, alpha: float = 0.05) -> int:
     """``k = ceil((n + 1)(1 - alpha))``; raises ValueError when ``k > n`` (set too small)."""
-    if not 0.0 < float(alpha) < 1.0:
-        raise ValueError(f"alpha must lie in (0, 1), got {alpha!r}")
+    alpha = _alpha(alpha)
     k = math.ceil((n + 1) * (1.0 - alpha) - 1e-9)  # tolerance: (n+1)(1-alpha) integral in exact arithmetic
     if k > n:
         need = math.ceil((1.0 - alpha) / alpha - 1e-9)
@@ -61,13 +63,9 @@ class Calibrated:
 
     def __init__(self, estimator, offset: float, alpha: float | None = 0.05, n_calibration: int | None = None):
         if not callable(estimator):
-            raise ValueError(f"estimator must be a RiskEstimator (callable on a TrajectoryBatch), got {estimator!r}")
-        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
-            raise ValueError(f"offset must be a finite number of metres, got {offset!r}")
-        if alpha is not None and not 0.0 < float(alpha) < 1.0:
-            raise ValueError(f"alpha must lie in (0, 1) or be None, got {alpha!r}")
-        self.estimator, self.offset = estimator, float(offset)
-        self.alpha = None if alpha is None else float(alpha)
+            validate.fail("estimator", "a RiskEstimator (callable on a TrajectoryBatch)", estimator, TypeError)
+        self.estimator, self.offset = estimator, validate.number(offset, "offset")
+        self.alpha = None if alpha is None else _alpha(alpha)
         self.n_calibration = n_calibration
 
     @classmethod

@@ -35,23 +35,25 @@ Feature spec (``FeatureSpec(n_grid=G, horizon=H)``, version ``risk_features/v1``
 The horizon means use the batch's own span ``t[-1] - t[0]`` (= ``H`` for the trained horizon).
 
 Performance: everything that depends only on ``t`` (gather rows and blend weights) is computed
-once per distinct ``t`` and cached (a one-entry identity fast path plus a content-keyed LRU);
-a call is one gather plus ~35 small elementwise / reduction ops, no GEMM, no reductions over
-the size-3 axis (slow on CPU).
+once per distinct ``t`` by a :class:`FeatureExtractor`, which keeps it for the last few ``t``
+(keyed on the values, dtype and device of ``t``: a ``torch.equal`` against a stored copy, so an
+in-place change of ``t`` is seen).  :class:`~risk_models.mlp.MLPRisk` holds one, so the planner
+(same ``t`` every iteration) pays one small comparison per call.  A call is one gather plus ~35
+small elementwise / reduction ops, no GEMM, no reductions over the size-3 axis (slow on CPU).
+:func:`trajectory_features` is the uncached one-off form.
 """
 from __future__ import annotations
 
-import math
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from torch_mppi import validate
 from torch_mppi.trajectory import TrajectoryBatch
 
-__all__ = ["FeatureSpec", "FEATURE_VERSION", "trajectory_features", "feature_names",
+__all__ = ["FeatureSpec", "FEATURE_VERSION", "FeatureExtractor", "trajectory_features", "feature_names",
            "dataset_features", "max_speed"]
 
 FEATURE_VERSION = "risk_features/v1"
@@ -79,16 +81,11 @@ class FeatureSpec:
     version: str = FEATURE_VERSION
 
     def __post_init__(self):
-        if isinstance(self.n_grid, bool) or not isinstance(self.n_grid, (int, np.integer)) or self.n_grid < 2:
-            raise ValueError(f"FeatureSpec.n_grid must be an integer >= 2, got {self.n_grid!r}")
-        object.__setattr__(self, "n_grid", int(self.n_grid))
+        object.__setattr__(self, "n_grid", validate.integer(self.n_grid, "FeatureSpec.n_grid", min=2))
         for name in ("horizon", "heading_speed", "heading_mean_speed", "eps_speed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"FeatureSpec.{name} must be a positive finite number, got {v!r}")
-            object.__setattr__(self, name, float(v))
+            object.__setattr__(self, name, validate.number(getattr(self, name), f"FeatureSpec.{name}", positive=True))
         if self.version != FEATURE_VERSION:
-            raise ValueError(f"FeatureSpec.version must be {FEATURE_VERSION!r} (this code), got {self.version!r}")
+            validate.fail("FeatureSpec.version", f"{FEATURE_VERSION!r} (this code)", self.version)
 
     @property
     def n_features(self) -> int:
@@ -179,28 +176,44 @@ class _Consts:
             self.ones3 = torch.ones(3, dtype=dtype, device=device)
 
 
-_CACHE: "OrderedDict[tuple, _Consts]" = OrderedDict()
-_CACHE_SIZE = 32
-_LAST: list = [None, None, -1, None]  # fast path: (spec, t, t._version, consts) of the last call
+class FeatureExtractor:
+    """:func:`trajectory_features` for one spec, with the ``t``-dependent constants kept for the
+    last ``cache_size`` distinct ``t`` (module doc).  ``extractor(batch) -> (..., F)``.
 
+    The key is public state only: a ``t`` matches a stored entry when dtype, device and shape
+    agree and ``torch.equal`` holds against the stored copy, so mutating ``t`` in place (or
+    passing a new tensor with other values) rebuilds the constants.
+    """
 
-def _consts(spec: FeatureSpec, t: Tensor) -> _Consts:
-    # fast path: the same (not in-place modified) t tensor as last call; inference tensors have
-    # no version counter, so they always take the (exact, ~2 us) content-keyed lookup
-    ver = None if t.is_inference() else t._version
-    last = _LAST
-    if ver is not None and t is last[1] and spec is last[0] and ver == last[2]:
-        return last[3]
-    key = (spec, t.dtype, t.device, tuple(t.tolist()))
-    c = _CACHE.get(key)
-    if c is None:
-        c = _Consts(spec, t)
-        _CACHE[key] = c
-        if len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    if ver is not None:
-        last[:] = [spec, t, ver, c]
-    return c
+    __slots__ = ("spec", "cache_size", "_entries")
+
+    def __init__(self, spec: FeatureSpec = FeatureSpec(), cache_size: int = 4):
+        if not isinstance(spec, FeatureSpec):
+            validate.fail("spec", "a FeatureSpec", spec, TypeError)
+        self.spec = spec
+        self.cache_size = validate.integer(cache_size, "cache_size", min=1)
+        self._entries: list = []  # [(t copy, _Consts)], most recent first
+
+    def constants(self, t: Tensor) -> _Consts:
+        """The constants of sample times ``t (K,)`` (built, validated and stored on a miss)."""
+        entries = self._entries
+        for i, (tc, c) in enumerate(entries):
+            if tc.dtype == t.dtype and tc.device == t.device and tc.shape == t.shape and torch.equal(tc, t):
+                if i:
+                    entries.insert(0, entries.pop(i))
+                return c
+        c = _Consts(self.spec, t)
+        with torch.inference_mode(False):  # a plain copy, comparable in and outside inference mode
+            tc = t.detach().clone()
+        entries.insert(0, (tc, c))
+        del entries[self.cache_size:]
+        return c
+
+    def __call__(self, batch: TrajectoryBatch) -> Tensor:
+        return _features(batch, self.spec, self.constants(batch.t))
+
+    def __repr__(self) -> str:
+        return f"FeatureExtractor({self.spec!r})"
 
 
 def _stacked(batch: TrajectoryBatch) -> Tensor:
@@ -210,12 +223,13 @@ def _stacked(batch: TrajectoryBatch) -> Tensor:
     pos, vel, acc, jerk = batch.pos, batch.vel, batch.acc, batch.jerk
     K = pos.shape[-2]
     if pos.ndim == 3:
-        st = pos.stride()
-        step = K * st[1] * pos.element_size()
-        p = pos.data_ptr()
-        if (vel.stride() == st and acc.stride() == st and jerk.stride() == st
-                and vel.data_ptr() == p + step and acc.data_ptr() == p + 2 * step
-                and jerk.data_ptr() == p + 3 * step):
+        # one storage (torch keeps one Python object per storage; were it not so, the check would
+        # fail safe to the copy), equal strides and consecutive offsets: the blocks of one window
+        st, off, step, mem = pos.stride(), pos.storage_offset(), K * pos.stride(1), pos.untyped_storage()
+        if (step > 0 and vel.stride() == st and acc.stride() == st and jerk.stride() == st
+                and vel.storage_offset() == off + step and acc.storage_offset() == off + 2 * step
+                and jerk.storage_offset() == off + 3 * step and vel.untyped_storage() is mem
+                and acc.untyped_storage() is mem and jerk.untyped_storage() is mem):
             return pos.as_strided((pos.shape[0], 4 * K, 3), st).contiguous()  # one copy at most
     return torch.cat([x.reshape(-1, K, 3) for x in (pos, vel, acc, jerk)], 1)
 
@@ -223,15 +237,18 @@ def _stacked(batch: TrajectoryBatch) -> Tensor:
 def trajectory_features(batch: TrajectoryBatch, spec: FeatureSpec = FeatureSpec()) -> Tensor:
     """Features ``(..., F)`` of a batch ``(..., K, 3)``, in the batch's dtype (see module doc).
 
-    Plain tensor algebra, no state except the ``t`` cache.  Feature order: rotated-x of the
-    ``3G + 3`` grid/mean columns, then rotated-y, then z, then the 7 summaries
-    (:func:`feature_names` spells it out).
+    Plain tensor algebra, no state: the ``t`` constants are rebuilt on every call (tens of
+    microseconds); repeated calls go through a :class:`FeatureExtractor`, which keeps them.
+    Feature order: rotated-x of the ``3G + 3`` grid/mean columns, then rotated-y, then z, then
+    the 6 summaries (:func:`feature_names` spells it out).
 
     Raises:
-        ValueError: ``batch.t`` does not cover ``[0, spec.horizon]`` or is not increasing
-            (checked once per distinct ``t``).
+        ValueError: ``batch.t`` does not cover ``[0, spec.horizon]`` or is not increasing.
     """
-    c = _consts(spec, batch.t)
+    return _features(batch, spec, _Consts(spec, batch.t))
+
+
+def _features(batch: TrajectoryBatch, spec: FeatureSpec, c: _Consts) -> Tensor:
     lead = batch.pos.shape[:-2]
     K, R = c.K, c.R
     full = _stacked(batch)  # (N, 4K, 3)
@@ -276,8 +293,7 @@ def dataset_features(coefficients, T, t, spec: FeatureSpec = FeatureSpec(), chun
         spec: the feature spec; ``chunk``: trajectories per batch (bounds memory).
         dtype: dtype in which trajectories and features are computed (float32, as the planner).
     """
-    return over_stored(lambda b: trajectory_features(b, spec), coefficients, T, t, chunk, dtype,
-                       empty=(spec.n_features,))
+    return over_stored(FeatureExtractor(spec), coefficients, T, t, chunk, dtype, empty=(spec.n_features,))
 
 
 def over_stored(fn, coefficients, T, t, chunk: int = 4096, dtype=torch.float32, empty: tuple = ()) -> Tensor:
@@ -287,8 +303,7 @@ def over_stored(fn, coefficients, T, t, chunk: int = 4096, dtype=torch.float32, 
     coeffs = torch.as_tensor(np.asarray(coefficients) if not isinstance(coefficients, Tensor) else coefficients)
     if coeffs.ndim != 4 or coeffs.shape[-2:] != (6, 3):
         raise ValueError(f"coefficients must have shape (M, P, 6, 3), got {tuple(coeffs.shape)}")
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    chunk = validate.integer(chunk, "chunk", min=1)
     coeffs = coeffs.to(dtype)
     t = torch.as_tensor(np.asarray(t) if not isinstance(t, Tensor) else t, dtype=dtype)
     with torch.no_grad():

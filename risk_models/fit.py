@@ -20,6 +20,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torch_mppi import validate
+
 from .features import FeatureSpec, over_stored
 from .linear import VmaxLinear
 from .mlp import MLPRisk, QuantileNet
@@ -28,13 +30,15 @@ __all__ = ["pinball_loss", "split_by_group", "fit_vmax_linear", "fit_mlp", "pred
            "dataset_hash"]
 
 
-def _array(x, name: str, ndim: int = 1) -> np.ndarray:
-    a = x.detach().cpu().double().numpy() if isinstance(x, Tensor) else np.asarray(x, dtype=np.float64)
-    if a.ndim != ndim:
-        raise ValueError(f"{name} must be {ndim}-D, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite")
-    return a
+def _array(x, name: str) -> np.ndarray:
+    return validate.array(x, name, (None,))
+
+
+def _level(x, name: str) -> float:
+    v = validate.number(x, name)
+    if not 0.0 < v < 1.0:
+        validate.fail(name, "in (0, 1)", x)
+    return v
 
 
 def pinball_loss(pred, target, tau) -> Tensor:
@@ -104,8 +108,7 @@ def fit_vmax_linear(v_max, d_h, tau: float = 0.95) -> VmaxLinear:
     v, d = _array(v_max, "v_max"), _array(d_h, "d_h")
     if v.shape != d.shape or v.shape[0] < 2:
         raise ValueError(f"v_max and d_h must have the same shape (M >= 2), got {v.shape} and {d.shape}")
-    if not 0.0 < tau < 1.0:
-        raise ValueError(f"tau must lie in (0, 1), got {tau!r}")
+    tau = _level(tau, "tau")
     M = v.shape[0]
     # variables [a, b, u+ (M), u- (M)]: a + b v_i + u+_i - u-_i = d_i, min sum tau u+ + (1 - tau) u-
     c = np.concatenate([[0.0, 0.0], np.full(M, tau), np.full(M, 1.0 - tau)])
@@ -140,11 +143,10 @@ def fit_mlp(features, d_h, *, spec: FeatureSpec = FeatureSpec(), quantiles: Sequ
         raise ValueError(f"features and d_h must hold the same number of samples, got {X.shape[0]} and {y.shape[0]}")
     if not bool(torch.isfinite(X).all()):
         raise ValueError("features must be finite")
-    if not 0.0 < val_fraction < 1.0:
-        raise ValueError(f"val_fraction must lie in (0, 1), got {val_fraction!r}")
-    for name, v in (("max_epochs", max_epochs), ("patience", patience), ("batch_size", batch_size)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    val_fraction = _level(val_fraction, "val_fraction")
+    max_epochs = validate.integer(max_epochs, "max_epochs", min=1)
+    patience = validate.integer(patience, "patience", min=1)
+    batch_size = validate.integer(batch_size, "batch_size", min=1)
     M = X.shape[0]
     if groups is not None:
         g = np.asarray(groups)

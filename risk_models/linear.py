@@ -6,11 +6,10 @@ the batch's samples.  Fitted by exact linear-programming quantile regression
 """
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
+from torch_mppi import validate
 from torch_mppi.trajectory import TrajectoryBatch
 
 __all__ = ["VmaxLinear"]
@@ -26,12 +25,11 @@ class VmaxLinear:
     kind = "vmax_linear"
 
     def __init__(self, intercept: float, slope: float, quantile: float = 0.95):
-        for name, v in (("intercept", intercept), ("slope", slope)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"VmaxLinear.{name} must be a finite number, got {v!r}")
-        if not 0.0 < float(quantile) < 1.0:
-            raise ValueError(f"VmaxLinear.quantile must lie in (0, 1), got {quantile!r}")
-        self.intercept, self.slope, self.quantile = float(intercept), float(slope), float(quantile)
+        self.intercept = validate.number(intercept, "VmaxLinear.intercept")
+        self.slope = validate.number(slope, "VmaxLinear.slope")
+        self.quantile = validate.number(quantile, "VmaxLinear.quantile")
+        if not 0.0 < self.quantile < 1.0:
+            validate.fail("VmaxLinear.quantile", "in (0, 1)", quantile)
 
     def bound_from_vmax(self, v_max: Tensor) -> Tensor:
         """Bound ``(...)`` [m] from max speeds ``v_max (...)`` [m/s] (training / plotting)."""

@@ -17,21 +17,22 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
+from torch_mppi import validate
 from torch_mppi.trajectory import TrajectoryBatch
 
-from .features import FeatureSpec, trajectory_features
+from .features import FeatureExtractor, FeatureSpec
 
 __all__ = ["QuantileNet", "MLPRisk"]
 
 
 def _check_taus(taus) -> tuple[float, ...]:
     try:
-        taus = tuple(float(t) for t in taus)
-    except TypeError:
-        raise ValueError(f"quantiles must be a sequence of levels in (0, 1), got {taus!r}") from None
-    if not taus or any(not 0.0 < t < 1.0 for t in taus) or any(b <= a for a, b in zip(taus, taus[1:])):
-        raise ValueError(f"quantiles must be strictly increasing levels in (0, 1), got {taus!r}")
-    return taus
+        levels = tuple(float(t) for t in taus)
+    except (TypeError, ValueError):
+        validate.fail("quantiles", "a sequence of levels in (0, 1)", taus)
+    if not levels or any(not 0.0 < t < 1.0 for t in levels) or any(b <= a for a, b in zip(levels, levels[1:])):
+        validate.fail("quantiles", "strictly increasing levels in (0, 1)", taus)
+    return levels
 
 
 class QuantileNet(nn.Module):
@@ -49,14 +50,12 @@ class QuantileNet(nn.Module):
                  mean: Tensor | None = None, std: Tensor | None = None, scale: float = 1.0,
                  generator: torch.Generator | None = None):
         super().__init__()
-        if isinstance(n_features, bool) or not isinstance(n_features, int) or n_features < 1:
-            raise ValueError(f"n_features must be a positive integer, got {n_features!r}")
+        n_features = validate.integer(n_features, "n_features", min=1)
         hidden = tuple(int(h) for h in hidden)
         if not hidden or any(h < 1 for h in hidden):
-            raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden!r}")
+            validate.fail("hidden", "a non-empty sequence of positive widths", hidden)
         self.taus = _check_taus(taus)
-        if not (math.isfinite(scale) and scale > 0):
-            raise ValueError(f"scale must be a positive finite number of metres, got {scale!r}")
+        scale = validate.number(scale, "scale", positive=True)
         self.hidden = hidden
         self.register_buffer("mean", torch.zeros(n_features) if mean is None else torch.as_tensor(mean, dtype=torch.float32).clone())
         self.register_buffer("std", torch.ones(n_features) if std is None else torch.as_tensor(std, dtype=torch.float32).clone())
@@ -84,7 +83,8 @@ class QuantileNet(nn.Module):
 
 
 class MLPRisk:
-    """``RiskEstimator``: the tau-quantile of ``d_H`` [m] from :func:`trajectory_features`.
+    """``RiskEstimator``: the tau-quantile of ``d_H`` [m] from the trajectory features
+    (:class:`~risk_models.features.FeatureExtractor`, held in ``self.features``).
 
     Build with :meth:`from_net` (after training) or :meth:`from_tensors` (checkpoint).
 
@@ -101,10 +101,11 @@ class MLPRisk:
     def __init__(self, spec: FeatureSpec, weights: Sequence[Tensor], biases: Sequence[Tensor], mean: Tensor,
                  std: Tensor, scale: float, taus: Sequence[float] = (0.95,), level: float | None = None):
         self.spec = spec
+        self.features = FeatureExtractor(spec)  # keeps the t constants of the planner's sample times
         self.taus = _check_taus(taus)
         self.level = self.taus[-1] if level is None else float(level)
         if self.level not in self.taus:
-            raise ValueError(f"level {self.level} is not one of the net's quantiles {self.taus}")
+            validate.fail("level", f"one of the net's quantiles {self.taus}", self.level)
         self._j = self.taus.index(self.level)
         f32 = torch.float32
         self.weights = [torch.as_tensor(w, dtype=f32).detach().clone() for w in weights]
@@ -177,7 +178,7 @@ class MLPRisk:
     def __call__(self, batch: TrajectoryBatch) -> Tensor:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m], in the batch's dtype."""
         with torch.no_grad():
-            return self.predict_features(trajectory_features(batch, self.spec))
+            return self.predict_features(self.features(batch))
 
     # ---------------------------------------------------------------- checkpoint interface
     def tensors(self) -> dict[str, Tensor]:

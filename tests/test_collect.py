@@ -11,7 +11,9 @@ from scipy.spatial.distance import directed_hausdorff
 from scipy.stats import spearmanr
 
 import train.collect as tc
+from risk_models.hausdorff import polyline_hausdorff, symmetric_hausdorff
 from torch_mppi.trajectory import evaluate
+from train.sampling import V_MAX_RANGE
 
 M, SHARD, SEED = 64, 32, 3
 
@@ -65,7 +67,7 @@ def test_schema_dtypes_and_metadata(dataset):
 
 def test_v_max_spread_evenly_and_equals_commanded_peak_speed(dataset):
     s = tc.sample_batch(0, 0, 200)
-    counts, _ = np.histogram(s["v_max"], bins=10, range=tc.V_MAX_RANGE)
+    counts, _ = np.histogram(s["v_max"], bins=10, range=V_MAX_RANGE)
     assert counts.min() >= 19 and counts.max() <= 21  # stratified: 20 per bin up to grid rounding
     fine = torch.linspace(0.0, 5.0, 5001, dtype=torch.float64)
     peak = evaluate(torch.from_numpy(s["coefficients"]), 2.5, fine, 1)[1].norm(dim=-1).amax(-1).numpy()
@@ -109,7 +111,7 @@ def test_hausdorff_against_scipy(dataset):
         d_pts, d_poly = z["d_hausdorff_points"], z["d_hausdorff"]
     ref = np.array([max(directed_hausdorff(a[i], b[i])[0], directed_hausdorff(b[i], a[i])[0]) for i in range(len(a))])
     np.testing.assert_allclose(d_pts, ref, rtol=1e-4, atol=1e-6)  # stored arrays are float32
-    np.testing.assert_allclose(tc.polyline_hausdorff(a, b), d_poly, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(polyline_hausdorff(a, b), d_poly, rtol=1e-4, atol=1e-6)
     assert (d_poly <= d_pts + 1e-9).all()
     for i in range(0, len(a), 8):  # vertices vs finely resampled polylines -> the polyline distance
         ad, bd = _dense(a[i]), _dense(b[i])
@@ -118,12 +120,11 @@ def test_hausdorff_against_scipy(dataset):
         assert d_poly[i] - 1e-6 <= dense <= d_poly[i] + spacing / 2 + 1e-6
     # parallel lines 0.1 m apart, interior samples staggered by half a step: the curves are 0.1 m
     # apart, the sample sets sqrt(0.05^2 + 0.1^2)
-    from sim.fly import symmetric_hausdorff
     s = np.linspace(0.0, 1.0, 11)
     sb = np.r_[0.0, s[:-1] + 0.05, 1.0]
     line_a = np.stack([s, 0 * s, 0 * s], 1)[None]
     line_b = np.stack([sb, 0 * sb + 0.1, 0 * sb], 1)[None]
-    assert tc.polyline_hausdorff(line_a, line_b)[0] == pytest.approx(0.1)
+    assert polyline_hausdorff(line_a, line_b)[0] == pytest.approx(0.1)
     assert symmetric_hausdorff(line_a, line_b)[0] == pytest.approx(np.hypot(0.05, 0.1))
 
 
@@ -143,10 +144,11 @@ def test_workers_resume_and_determinism(dataset, tmp_path):
     mtime = first.stat().st_mtime_ns
     second.unlink()
     out.unlink()
-    (shards / "shard_00000.npz.tmp-999").write_bytes(b"partial")  # an interrupted write
+    (shards / "shard_00000.npz.tmp-999").write_bytes(b"partial")  # interrupted writes (old and
+    (shards / ".shard_00001.npz.x1y2.tmp").write_bytes(b"partial")  # risk_models.files naming)
     tc.collect(out, M, SEED, workers=1, shard_size=SHARD, progress=False)
     assert first.stat().st_mtime_ns == mtime and second.exists()  # only the missing shard was redone
-    assert not list(shards.glob("*.tmp-*"))
+    assert not list(shards.glob("*.tmp-*")) and not list(shards.glob(".*.tmp"))
     assert _same(out, dataset)
 
     broken = tmp_path / "broken.npz"  # a truncated shard does not count as done
@@ -178,7 +180,7 @@ def test_refuses_to_resume_a_different_configuration(dataset, tmp_path):
 ])
 def test_invalid_arguments(tmp_path, kwargs, match):
     args = {"out": tmp_path / "d.npz", "trajectories": 4, "seed": 0, "progress": False} | kwargs
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises((ValueError, TypeError), match=match):  # TypeError: a wrong type (bool, float, str)
         tc.collect(**args)
 
 

@@ -220,6 +220,40 @@ def test_estimators_under_inference_mode_and_reused_t(small_mlp, data):
     out.add_(1.0)  # outputs are ordinary tensors the caller may modify
 
 
+def test_feature_extractor_cache_follows_the_values_of_t(data):
+    """The extractor keys its t constants on t's values (not identity): an in-place change of the
+    same tensor, or another tensor with the same values, give the uncached function's result."""
+    from risk_models.features import FeatureExtractor
+
+    C = data["C"][:8].float()
+    ex = FeatureExtractor(FeatureSpec(), cache_size=2)
+    t = torch.linspace(0.0, 5.0, 51)
+    b = TrajectoryBatch.from_coefficients(C, T, t)
+    assert torch.equal(ex(b), trajectory_features(b)) and torch.equal(ex(b), trajectory_features(b))
+    c0 = ex.constants(t)
+    assert ex.constants(torch.linspace(0.0, 5.0, 51)) is c0  # equal values: a hit
+    t.mul_(1.2)  # same tensor object, new sample times: b's t changed in place
+    assert ex.constants(t) is not c0
+    assert torch.equal(ex(b), trajectory_features(b))
+    assert ex.constants(t.double()) is not ex.constants(t)  # dtype is part of the key
+    with pytest.raises(ValueError, match="horizon"):
+        ex(TrajectoryBatch.from_coefficients(C, T, torch.linspace(0.0, 4.0, 41)))
+
+
+def test_feature_view_path_planner_layout(data):
+    """The planner's component-major (N, 3, 4K) buffer: vel/acc/jerk are blocks of one strided
+    view (no copy of the stack needed); the result equals the copy path."""
+    b = batch_of(data["C"][:16])
+    K = b.t.shape[0]
+    X = torch.cat([b.pos, b.vel, b.acc, b.jerk], 1).transpose(1, 2).contiguous()  # (N, 3, 4K)
+    Xt = X.transpose(1, 2)
+    b3 = TrajectoryBatch(Xt[:, :K], Xt[:, K:2 * K], Xt[:, 2 * K:3 * K], Xt[:, 3 * K:], b.t)
+    assert torch.equal(trajectory_features(b3), trajectory_features(b))
+    shuffled = TrajectoryBatch(Xt[:, :K], Xt[:, 2 * K:3 * K], Xt[:, K:2 * K], Xt[:, 3 * K:], b.t)  # vel <-> acc
+    b_sw = TrajectoryBatch(b.pos, b.acc, b.vel, b.jerk, b.t)
+    assert torch.equal(trajectory_features(shuffled), trajectory_features(b_sw))
+
+
 def test_features_reject_short_horizon(data):
     b = batch_of(data["C"][:4], torch.linspace(0, 4, 41))
     with pytest.raises(ValueError, match="horizon"):

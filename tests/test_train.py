@@ -10,11 +10,10 @@ from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients
 from train.risk import train
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    """1200 random 2-waypoint trajectories; d_H grows with v_max (plus noise) as in the simulator."""
-    rng = np.random.default_rng(0)
-    M = 1200
+def synthetic_dataset(path, M: int, seed: int):
+    """``M`` random 2-waypoint trajectories in groups of 20; d_H grows with v_max (plus noise) as
+    in the simulator."""
+    rng = np.random.default_rng(seed)
     p0 = np.zeros((M, 3))
     v0 = rng.normal(0, 0.5, (M, 3)) * [1, 1, 0.2]
     wps = np.cumsum(rng.normal(0, 1.2, (M, 2, 3)) * [1, 1, 0.2], axis=1)
@@ -24,10 +23,14 @@ def dataset(tmp_path_factory):
     b = TrajectoryBatch.from_coefficients(c, 2.5, t)
     v_max = b.speed.max(dim=1).values.numpy()
     d_h = 0.004 + 0.012 * v_max + np.abs(rng.normal(0, 0.002 + 0.002 * v_max))
-    path = tmp_path_factory.mktemp("data") / "synthetic.npz"
     np.savez(path, coefficients=c.numpy(), T=np.array(2.5), t=t.numpy(), v_max=v_max, d_hausdorff=d_h,
-             group=np.arange(M) // 20, metadata=np.array(json.dumps({"vehicle": "testcopter", "seed": 0})))
+             group=np.arange(M) // 20, metadata=np.array(json.dumps({"vehicle": "testcopter", "seed": seed})))
     return path
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return synthetic_dataset(tmp_path_factory.mktemp("data") / "synthetic.npz", 1200, 0)
 
 
 @pytest.fixture(scope="module")
@@ -46,11 +49,56 @@ def test_writes_checkpoints_metrics_and_figure(trained):
     assert sum(on_disk["split"].values()) == 1200
     for k in ("coverage", "mean_bound", "tightness", "pinball", "false_safe_rate", "conformal_offset_m"):
         assert k in on_disk["models"]["mlp"]
-    # split-conformal: held-out coverage near 1 - alpha (binomial tolerance on 240 samples)
     for name in ("mlp", "vmax_linear"):
-        assert on_disk["models"][name]["coverage"] >= 0.9
-        assert on_disk["models"][name]["coverage"] + on_disk["models"][name]["false_safe_rate"] == pytest.approx(1.0)
         assert len(on_disk["models"][name]["coverage_resplits"]["values"]) == 3
+
+
+def coverage_band(n: int, m: int, alpha: float, level: float = 0.999) -> tuple[float, float]:
+    """Central ``level`` interval of the held-out coverage of a split-conformal bound.
+
+    With ``n`` calibration and ``m`` test points, exchangeable, continuous scores and rank
+    ``k = ceil((n + 1)(1 - alpha))``, the coverage given the calibration set is
+    ``C ~ Beta(k, n + 1 - k)`` (mean ``k / (n + 1)``, in ``[1 - alpha, 1 - alpha + 1/(n + 1)]``),
+    and the number of covered test points is ``Binomial(m, C)``: marginally BetaBinomial(m, k,
+    n + 1 - k).  Its interval is a little wider than Binomial(m, 1 - alpha)'s widened by
+    ``1/(n + 1)``, because the calibration set is random too.
+    """
+    from scipy.stats import betabinom
+
+    k = risk_models.conformal_rank(n, alpha)
+    lo, hi = betabinom.interval(level, m, k, n + 1 - k)
+    return lo / m, hi / m
+
+
+@pytest.fixture(scope="module")
+def trained_large(tmp_path_factory):
+    """6000 trajectories (300 groups): calibration and test splits of ~1200 each. Coverage does
+    not depend on how well the model fits, so a few epochs suffice."""
+    data = synthetic_dataset(tmp_path_factory.mktemp("data") / "large.npz", 6000, 1)
+    return train(data, tmp_path_factory.mktemp("ckpt"), seed=0, resplits=3, max_epochs=4, progress=False)
+
+
+def test_held_out_coverage_lies_in_the_finite_sample_band(trained_large):
+    """Split-conformal coverage, checked against its finite-sample distribution (not ">= 0.9").
+
+    Band: :func:`coverage_band`, the central 99.9% interval of the test-split coverage for the
+    split's sizes: n = 1200 calibration and m = 1200 test points at alpha = 0.05 give
+    [0.9175, 0.9758] (the guarantee: 0.95 <= E[coverage] <= 0.95 + 1/(n + 1) = 0.9508). Checked
+    for both calibrated models on the main split and on each of the 3 calibration/test resplits
+    of the held-out groups (halves of 1200 and 1200). Coverage of about 0.90 (a bound calibrated
+    at alpha = 0.1) or 0.98 (alpha = 0.02, or an offset far too large) falls outside the band.
+    """
+    m = trained_large
+    n, n_test = m["split"]["calibration"], m["split"]["test"]
+    assert n == n_test == 1200  # 300 groups of 20 split 60/20/20
+    lo, hi = coverage_band(n, n_test, m["alpha"])
+    assert 0.91 < lo < 0.95 < hi < 0.98  # the band is informative at these sizes
+    for name in ("mlp", "vmax_linear"):
+        r = m["models"][name]
+        assert r["n"] == n_test
+        assert lo <= r["coverage"] <= hi, (name, r["coverage"], (lo, hi))
+        for cov in r["coverage_resplits"]["values"]:  # halves of the 2400 held-out points
+            assert lo <= cov <= hi, (name, cov, (lo, hi))
 
 
 def test_checkpoints_reload_and_match_the_reported_bound(trained, dataset):

@@ -17,6 +17,9 @@
    spread of the coverage;
 6. writes ``OUT/<vehicle>_mlp``, ``OUT/<vehicle>_vmax_linear`` (safetensors + JSON),
    ``OUT/<vehicle>_metrics.json`` and ``OUT/<vehicle>_dh_vs_vmax.png`` (the paper's Fig. 3b).
+
+:func:`train` is these steps as named calls: :func:`load_dataset`, ``_planner_features``,
+``split_by_group``, ``_fit``, ``_calibrate`` / ``_resplit``, ``_report``, ``_save``.
 """
 from __future__ import annotations
 
@@ -28,10 +31,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from risk_models import Calibrated, FeatureSpec, save
 from risk_models.features import dataset_features, max_speed, over_stored
+from risk_models.files import atomic_write, write_json_atomic
 from risk_models.fit import dataset_hash, evaluate_bound, fit_mlp, fit_vmax_linear, split_by_group
+from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
 __all__ = ["train", "add_arguments", "run", "main"]
@@ -71,62 +77,72 @@ def _fig(path: Path, v_test, d_test, b_lin, b_mlp, title: str) -> None:
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, markerscale=3)
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp)
-    tmp.replace(path)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
 
 
-def train(data_path, out="checkpoints", seed: int = 0, alpha: float = 0.05, resplits: int = 5,
-          vehicle: str | None = None, max_epochs: int = 300, patience: int = 30, progress: bool = True) -> dict:
-    """Fit, calibrate and evaluate both models; write checkpoints, metrics and the figure.
-    Returns the metrics dict (also written to ``OUT/<vehicle>_metrics.json``)."""
-    t0 = time.time()
-    data = load_dataset(data_path)
-    meta = json.loads(str(data["metadata"])) if "metadata" in data else {}
+def _vehicle_name(meta: dict, vehicle: str | None) -> str:
+    """``vehicle``, else the dataset's (its metadata stores the vehicle table or a name)."""
     vehicle = vehicle or meta.get("vehicle", "crazyflie2")
-    if isinstance(vehicle, dict):
-        vehicle = vehicle.get("name", "crazyflie2")
+    return vehicle.get("name", "crazyflie2") if isinstance(vehicle, dict) else vehicle
+
+
+def _planner_features(data: dict, data_path, spec: FeatureSpec, cfg: PlannerConfig) -> tuple[Tensor, np.ndarray]:
+    """Features ``(M, F)`` and ``v_max (M,)`` of the stored trajectories at the planner's sample
+    times (step 2 of the module doc)."""
     T = float(data["T"])
-    cfg = PlannerConfig.paper()
     if abs(T - cfg.T) > 1e-9:
         raise ValueError(f"{data_path}: trajectories have T = {T} s, the planner uses T = {cfg.T} s")
     t = torch.linspace(0.0, cfg.horizon, cfg.K)
-    coeffs, d_h, group = data["coefficients"], data["d_hausdorff"].astype(np.float64), data["group"]
-    spec = FeatureSpec(horizon=cfg.horizon)
-    log = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
-    log(f"features for {len(d_h)} trajectories ...")
-    X = dataset_features(coeffs, T, t, spec)
-    v = over_stored(max_speed, coeffs, T, t).double().numpy()
-    tr, cal, te = split_by_group(group, (0.6, 0.2, 0.2), seed)
-    log(f"split by group: train {len(tr)}, calibration {len(cal)}, test {len(te)}")
+    X = dataset_features(data["coefficients"], T, t, spec)
+    v = over_stored(max_speed, data["coefficients"], T, t).double().numpy()
+    return X, v
+
+
+def _fit(X, v, d_h, group, tr, spec: FeatureSpec, seed: int, max_epochs: int, patience: int, log):
+    """Fit both models on the training split; returns ``({name: model}, {name: raw bounds (M,)},
+    MLP training history)``."""
     linear = fit_vmax_linear(v[tr], d_h[tr], tau=0.95)
     log(f"VmaxLinear: d_H = {linear.intercept * 100:.3f} cm + {linear.slope * 100:.3f} cm/(m/s) * v_max")
-    mlp, hist = fit_mlp(X[tr], d_h[tr], spec=spec, groups=group[tr], seed=seed, max_epochs=max_epochs, patience=patience)
+    mlp, hist = fit_mlp(X[tr], d_h[tr], spec=spec, groups=group[tr], seed=seed, max_epochs=max_epochs,
+                        patience=patience)
     log(f"MLP: best epoch {hist['best_epoch']} of {hist['epochs']}, validation pinball {hist['best_val_loss']:.4f}")
     with torch.no_grad():
         raw_mlp = mlp.predict_features(torch.as_tensor(X, dtype=torch.float32)).double().numpy()
     raw_lin = linear.bound_from_vmax(torch.as_tensor(v)).double().numpy()
+    return {"mlp": mlp, "vmax_linear": linear}, {"mlp": raw_mlp, "vmax_linear": raw_lin}, hist
 
-    def calibrate_eval(idx_cal, idx_te):
-        out = {}
-        for name, est, raw in (("mlp", mlp, raw_mlp), ("vmax_linear", linear, raw_lin)):
-            c = Calibrated.fit(est, raw[idx_cal], d_h[idx_cal], alpha)
-            out[name] = (c, evaluate_bound(np.maximum(raw[idx_te] + c.offset, 0.0), d_h[idx_te]))
-        return out
 
-    main = calibrate_eval(cal, te)
-    held = np.concatenate([cal, te])
+def _calibrate(models: dict, raw: dict, d_h, idx_cal, idx_te, alpha: float) -> dict:
+    """``{name: (Calibrated on idx_cal, test metrics on idx_te)}``."""
+    out = {}
+    for name, est in models.items():
+        c = Calibrated.fit(est, raw[name][idx_cal], d_h[idx_cal], alpha)
+        out[name] = (c, evaluate_bound(np.maximum(raw[name][idx_te] + c.offset, 0.0), d_h[idx_te]))
+    return out
+
+
+def _resplit(models: dict, raw: dict, d_h, group, held, alpha: float, seed: int, resplits: int) -> dict:
+    """Test metrics of ``resplits`` seeded half/half calibration/test resplits of the held-out
+    groups ``held`` (step 5): ``{name: [metrics, ...]}``."""
     groups_held = np.unique(group[held])
-    spread = {"mlp": [], "vmax_linear": []}
+    spread = {name: [] for name in models}
     for r in range(resplits):
         rng = np.random.default_rng(seed + 1 + r)
         g_cal = set(rng.permutation(groups_held)[: len(groups_held) // 2].tolist())
         in_cal = np.isin(group[held], list(g_cal))
-        res = calibrate_eval(held[in_cal], held[~in_cal])
-        for k in spread:
-            spread[k].append(res[k][1])
+        res = _calibrate(models, raw, d_h, held[in_cal], held[~in_cal], alpha)
+        for name in spread:
+            spread[name].append(res[name][1])
+    return spread
+
+
+def _report(data, data_path, out, seed: int, alpha: float, vehicle: str, spec: FeatureSpec, cfg: PlannerConfig,
+            split: tuple, hist: dict, main: dict, spread: dict) -> dict:
+    """The metrics document (``OUT/<vehicle>_metrics.json``, less ``wall_time_s``)."""
+    tr, cal, te = split
     metrics = {"dataset": str(data_path), "dataset_hash": dataset_hash({k: data[k] for k in REQUIRED}),
-               "n_trajectories": int(len(d_h)), "split": {"train": len(tr), "calibration": len(cal), "test": len(te)},
+               "n_trajectories": int(len(data["d_hausdorff"])),
+               "split": {"train": len(tr), "calibration": len(cal), "test": len(te)},
                "seed": int(seed), "alpha": alpha, "quantile": 0.95, "vehicle": vehicle,
                "feature_spec": spec.to_dict(), "planner_sample_times": {"K": cfg.K, "horizon_s": cfg.horizon},
                "mlp_training": {k: hist[k] for k in ("best_epoch", "epochs", "best_val_loss")},
@@ -134,35 +150,67 @@ def train(data_path, out="checkpoints", seed: int = 0, alpha: float = 0.05, resp
     for name in ("mlp", "vmax_linear"):
         c, m = main[name]
         covs = [x["coverage"] for x in spread[name]]
+        stat = (lambda f, xs: float(f(xs))) if covs else (lambda f, xs: None)  # --resplits 0: no spread
         metrics["models"][name] = {**m, "conformal_offset_m": c.offset,
-                                   "coverage_resplits": {"mean": float(np.mean(covs)), "std": float(np.std(covs)),
-                                                         "min": float(np.min(covs)), "values": covs},
-                                   "mean_bound_resplits": float(np.mean([x["mean_bound"] for x in spread[name]]))}
+                                   "coverage_resplits": {"mean": stat(np.mean, covs), "std": stat(np.std, covs),
+                                                         "min": stat(np.min, covs), "values": covs},
+                                   "mean_bound_resplits": stat(np.mean, [x["mean_bound"] for x in spread[name]])}
     ratio = metrics["models"]["mlp"]["mean_bound"] / metrics["models"]["vmax_linear"]["mean_bound"]
     metrics["mlp_over_linear_mean_bound"] = ratio
     metrics["targets"] = {"coverage_ge_0.95": {k: metrics["models"][k]["coverage"] >= 0.95 for k in metrics["models"]},
                           "mlp_at_least_25pct_tighter": ratio <= 0.75}
     metrics["command"] = f"risk-mppi train --data {data_path} --out {out} --seed {seed}"
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    return metrics
+
+
+def _save(out: Path, vehicle: str, seed: int, meta: dict, metrics: dict, main: dict, raw: dict, v, d_h, te) -> None:
+    """Checkpoints (``OUT/<vehicle>_<model>``) and the figure; the metrics JSON is written last."""
     common = {"dataset_hash": metrics["dataset_hash"], "vehicle": vehicle, "seed": int(seed),
               "collection": {k: meta.get(k) for k in ("seed", "schema_version", "code_version") if k in meta}}
     for name in ("mlp", "vmax_linear"):
         save(out / f"{vehicle}_{name}", main[name][0], {**common, "metrics": metrics["models"][name]})
-    _fig(out / f"{vehicle}_dh_vs_vmax.png", v[te], d_h[te], np.maximum(raw_lin[te] + main["vmax_linear"][0].offset, 0),
-         np.maximum(raw_mlp[te] + main["mlp"][0].offset, 0),
+    bounds = {name: np.maximum(raw[name][te] + main[name][0].offset, 0) for name in ("mlp", "vmax_linear")}
+    _fig(out / f"{vehicle}_dh_vs_vmax.png", v[te], d_h[te], bounds["vmax_linear"], bounds["mlp"],
          f"{vehicle}: tracking error vs max speed (test split, n = {len(te)})")
-    metrics["wall_time_s"] = time.time() - t0
-    from sim.evaluate import write_json_atomic
 
+
+def train(data_path, out="checkpoints", seed: int = 0, alpha: float = 0.05, resplits: int = 5,
+          vehicle: str | None = None, max_epochs: int = 300, patience: int = 30, progress: bool = True) -> dict:
+    """Fit, calibrate and evaluate both models; write checkpoints, metrics and the figure.
+    Returns the metrics dict (also written to ``OUT/<vehicle>_metrics.json``)."""
+    t0 = time.time()
+    log = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
+    data = load_dataset(data_path)
+    meta = json.loads(str(data["metadata"])) if "metadata" in data else {}
+    vehicle = _vehicle_name(meta, vehicle)
+    cfg = PlannerConfig.paper()
+    spec = FeatureSpec(horizon=cfg.horizon)
+    d_h, group = data["d_hausdorff"].astype(np.float64), data["group"]
+    log(f"features for {len(d_h)} trajectories ...")
+    X, v = _planner_features(data, data_path, spec, cfg)
+    tr, cal, te = split_by_group(group, (0.6, 0.2, 0.2), seed)
+    log(f"split by group: train {len(tr)}, calibration {len(cal)}, test {len(te)}")
+    models, raw, hist = _fit(X, v, d_h, group, tr, spec, seed, max_epochs, patience, log)
+    main = _calibrate(models, raw, d_h, cal, te, alpha)
+    spread = _resplit(models, raw, d_h, group, np.concatenate([cal, te]), alpha, seed, resplits)
+    metrics = _report(data, data_path, out, seed, alpha, vehicle, spec, cfg, (tr, cal, te), hist, main, spread)
+    out = Path(out)
+    _save(out, vehicle, seed, meta, metrics, main, raw, v, d_h, te)
+    metrics["wall_time_s"] = time.time() - t0
     write_json_atomic(out / f"{vehicle}_metrics.json", metrics)
+    _log_summary(log, metrics, out, vehicle)
+    return metrics
+
+
+def _log_summary(log, metrics: dict, out: Path, vehicle: str) -> None:
     for name in ("mlp", "vmax_linear"):
         m = metrics["models"][name]
-        log(f"{name:12s} test coverage {m['coverage']:.3f} (resplits {m['coverage_resplits']['mean']:.3f} "
-            f"± {m['coverage_resplits']['std']:.3f}), mean bound {m['mean_bound'] * 100:.2f} cm, "
+        rs = m["coverage_resplits"]
+        spread = f"resplits {rs['mean']:.3f} ± {rs['std']:.3f}" if rs["values"] else "no resplits"
+        log(f"{name:12s} test coverage {m['coverage']:.3f} ({spread}), mean bound {m['mean_bound'] * 100:.2f} cm, "
             f"bound/d_H {m['tightness']:.2f}, false-safe {m['false_safe_rate']:.3f}")
-    log(f"MLP mean bound = {ratio:.2f} x VmaxLinear's; wrote {out}/{vehicle}_{{mlp,vmax_linear}}.* and metrics")
-    return metrics
+    log(f"MLP mean bound = {metrics['mlp_over_linear_mean_bound']:.2f} x VmaxLinear's; wrote "
+        f"{out}/{vehicle}_{{mlp,vmax_linear}}.* and metrics")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -176,10 +224,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    if not 0 < args.alpha < 1:
-        raise ValueError(f"--alpha must lie in (0, 1), got {args.alpha}")
-    if args.resplits < 0 or args.max_epochs < 1:
-        raise ValueError("--resplits must be >= 0 and --max-epochs >= 1")
+    if not 0 < validate.number(args.alpha, "--alpha") < 1:
+        validate.fail("--alpha", "in (0, 1)", args.alpha)
+    validate.integer(args.resplits, "--resplits", min=0)
+    validate.integer(args.max_epochs, "--max-epochs", min=1)
     train(args.data, args.out, seed=args.seed, alpha=args.alpha, resplits=args.resplits, vehicle=args.vehicle,
           max_epochs=args.max_epochs)
     return 0
