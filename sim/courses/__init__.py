@@ -32,6 +32,11 @@ Schema (SI units: m, rad; every key not marked optional is required; unknown key
     [laps]
     goals = [[4.4, 0.6, 0.5], ...]      # >= 1 goal, each 3 numbers, clear of obstacles and bounds
     goal_radius = 0.25                  # > 0: a goal counts as reached within this distance
+    [generator]                         # optional: provenance of a generated course
+    family = "forest"                   #   sim.courses.generate family, seed, difficulty in [0, 1],
+    seed = 3                            #   and generator version (re-create it with
+    difficulty = 0.5                    #   `risk-mppi courses generate`)
+    version = 1
     [[regions]]                         # optional (schema extension): named boxes for metrics
     name = "gap"                        #   unique str
     min = [3.0, 3.7, 0.0]               #   axis-aligned extent, min < max
@@ -66,17 +71,20 @@ from torch_mppi import validate
 from torch_mppi.world import Box, Cylinder, Obstacle, Sphere, World, spans_height
 
 from ..tomlio import check_keys, read_toml
+from ..vehicle import load_vehicle
 
 __all__ = ["Course", "Region", "Start", "available", "load", "from_dict", "plot_course", "COURSE_DIR",
            "DEFAULT_VEHICLE_RADIUS"]
 
 COURSE_DIR = Path(__file__).resolve().parent
-DEFAULT_VEHICLE_RADIUS = 0.06  # m, Crazyflie 2 collision sphere incl. propellers
+#: [m] the default vehicle's collision sphere (Crazyflie 2 with propellers), read from its TOML
+DEFAULT_VEHICLE_RADIUS = load_vehicle("crazyflie2").collision_radius
 
 Vec3 = tuple[float, float, float]
 
 _TOP_KEYS = {"name": True, "description": False, "bounds": True, "start": True,
-             "obstacles": False, "laps": True, "regions": False}
+             "obstacles": False, "laps": True, "regions": False, "generator": False}
+_GENERATOR_KEYS = {"family": True, "seed": True, "difficulty": True, "version": True}
 _BOUNDS_KEYS = {"min": True, "max": True}
 _START_KEYS = {"position": True, "yaw": False}
 _LAPS_KEYS = {"goals": True, "goal_radius": True}
@@ -135,6 +143,8 @@ class Course:
         vehicle_radius: the collision radius [m] the start and goals were validated with.
         world: the planner's :class:`~torch_mppi.world.World` (same obstacles and bounds); the
             MJCF builder turns it into MuJoCo geoms named ``world.names``.
+        generator: provenance of a generated course (``family``, ``seed``, ``difficulty``,
+            ``version`` of :mod:`sim.courses.generate`), ``None`` for hand-made courses.
     """
 
     name: str
@@ -148,6 +158,7 @@ class Course:
     regions: tuple[Region, ...]
     vehicle_radius: float
     world: World
+    generator: dict | None = None
 
     def region(self, name: str) -> Region:
         """The region called ``name`` (ValueError listing the names if there is none)."""
@@ -301,13 +312,27 @@ def _build(data: dict, path: Path, vehicle_radius: float) -> Course:
     goals, goal_radius = _parse_laps(c, data["laps"])
     obstacles = _parse_obstacles(c, data.get("obstacles", []))
     regions = _parse_regions(c, data.get("regions", []))
+    generator = _parse_generator(c, data["generator"]) if "generator" in data else None
+    diagonal = float(np.linalg.norm(np.subtract(bounds[1], bounds[0])))
+    if goal_radius > diagonal:
+        c.fail("laps.goal_radius", f"must be <= the flight volume's diagonal {diagonal:.3f} m, got {goal_radius!r}")
     world = World(obstacles, bounds)
     _check_clear(c, world, np.asarray([start.position]), ["start.position"], vehicle_radius)
     _check_clear(c, world, goals, [f"laps.goals[{i}]" for i in range(len(goals))], vehicle_radius)
     goals.setflags(write=False)
     return Course(name=name, description=description, path=path, bounds=bounds, start=start,
                   goals=goals, goal_radius=goal_radius, obstacles=obstacles, regions=regions,
-                  vehicle_radius=vehicle_radius, world=world)
+                  vehicle_radius=vehicle_radius, world=world, generator=generator)
+
+
+def _parse_generator(c: _Checker, value) -> dict:
+    t = c.table(value, "generator", _GENERATOR_KEYS)
+    family = c.string(t["family"], "generator.family")
+    for k in ("seed", "version"):
+        if isinstance(t[k], bool) or not isinstance(t[k], int):
+            c.fail(f"generator.{k}", f"must be an integer, got {t[k]!r}")
+    difficulty = c._checked(validate.number, t["difficulty"], "generator.difficulty", min=0.0, max=1.0)
+    return {"family": family, "seed": int(t["seed"]), "difficulty": difficulty, "version": int(t["version"])}
 
 
 def _parse_start(c: _Checker, value) -> Start:

@@ -170,7 +170,7 @@ def to_toml(doc: dict) -> str:
         w("\n[[regions]]\n")
         for k, v in r.items():
             w(f"{k} = {_value(v)}\n")
-    if g and _loader_accepts_generator():
+    if g:
         w("\n[generator]\n")
         w(f"family = {_str(g['family'])}\nseed = {int(g['seed'])}\n"
           f"difficulty = {float(g['difficulty'])!r}\nversion = {int(g['version'])}\n")
@@ -251,14 +251,6 @@ def run(args) -> int:
 # ============================================================================ internals
 class _Invalid(Exception):
     """One draw did not give a valid course (it is re-drawn)."""
-
-
-def _loader_accepts_generator() -> bool:
-    # TRANSITIONAL: the loader rejects unknown top-level keys; until sim.courses accepts a
-    # [generator] table, the record is written only as the header comment.
-    import sim.courses as courses
-
-    return "generator" in getattr(courses, "_TOP_KEYS", {})
 
 
 def _load_text(text: str, label, vehicle_radius: float):
