@@ -29,6 +29,11 @@ contacts); its ``depth`` is the deepest penetration until the contact ends. Ghos
 (default) never touch the dynamics; ``physical=True`` makes them real MuJoCo contacts (the same
 detector counts the events).
 
+Disturbances (:mod:`sim.disturbances`, ``disturbance=``): wind (mean + Dryden turbulence)
+enters the drag as ``v - v_wind``; a payload changes the MJCF body's true mass, inertia and
+centre of mass; a weak motor scales the achieved thrust of one motor; noisy odometry scales the
+noise. The controller keeps the nominal parameters. ``None`` leaves every code path as without.
+
 Divergence: a vehicle whose tilt exceeds ``tilt_limit`` or whose state is not finite is frozen
 at its last valid state (zero velocity), flagged, and a message is recorded; outputs never
 contain NaN.
@@ -48,6 +53,7 @@ from torch_mppi import validate
 from torch_mppi.trajectory import sample_basis
 
 from .controller import LeeGains, LeeKernel, load_gains
+from .disturbances import Disturbance, Wind, load_disturbance
 from .sensors import Odometry, OdometryNoise
 from .vehicle import GRAVITY, MotorModel, VehicleParams, build_mjcf, build_site_motor_mjcf, load_vehicle
 
@@ -337,13 +343,19 @@ class QuadrotorBatch:
         record_rate: [Hz]; must divide the control rate.
         site_motors: (B = 1 only) use the four-site-actuator MJCF instead of applied forces.
         release: clearance [m] a vehicle must regain before a new collision event counts.
+        disturbance: a :class:`sim.disturbances.Disturbance` (or its name in
+            ``sim/params/disturbances.toml``) acting on every vehicle: wind through the drag,
+            true mass/inertia/centre of mass, motor thrust scale, odometry noise scale; the
+            controller keeps the nominal parameters. ``None`` (default): undisturbed (exactly
+            the flight without this argument). Turbulence is seeded by ``seed`` per vehicle.
 
     After construction the vehicles hover at the origin; call :meth:`reset`.
     """
 
     def __init__(self, B: int, vehicle="crazyflie2", noise: OdometryNoise | None = None, seed: int = 0,
                  world=None, physical: bool = False, gains=None, tilt_limit: float = math.radians(80.0),
-                 record_rate: float = 100.0, site_motors: bool = False, release: float = 0.002):
+                 record_rate: float = 100.0, site_motors: bool = False, release: float = 0.002,
+                 disturbance: Disturbance | str | None = None):
         self.B = B = validate.integer(B, "B", min=1)
         self.params: VehicleParams = load_vehicle(vehicle)
         p = self.params
@@ -360,9 +372,14 @@ class QuadrotorBatch:
         release = validate.number(release, "release", nonneg=True)
         self.world, self.physical, self.site_motors = world, bool(physical), bool(site_motors)
         self.dt = 1.0 / p.control_rate
+        dist = self.disturbance = None if disturbance is None else load_disturbance(disturbance)
+        inertial = dist.inertial(p) if dist is not None else None
+        motor_scale = dist.motor_scale if dist is not None and dist.has_motor_fault else None
+        if dist is not None:
+            noise = dist.scaled_noise(noise)
         zeros = np.zeros((B, 3))
-        xml = (build_site_motor_mjcf(p, zeros[0], world, physical) if site_motors
-               else build_mjcf(p, zeros, world, physical))
+        xml = (build_site_motor_mjcf(p, zeros[0], world, physical, inertial=inertial, motor_scale=motor_scale)
+               if site_motors else build_mjcf(p, zeros, world, physical, inertial=inertial))
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         self._qpos = self.data.qpos.reshape(B, 7)
@@ -377,9 +394,10 @@ class QuadrotorBatch:
         self._qfrc_lin_cm = self._qfrc[:, :3].T
         self._neg_drag_cm = -np.asarray(p.drag)[:, None]
         self.kernel = LeeKernel(p, self.gains, B)
-        self.motors = MotorModel(p, B)
+        self.motors = MotorModel(p, B, motor_scale)
         self.odometry = Odometry(noise, B, p.control_rate, np.random.default_rng(seed))
-        self.guard = DivergenceGuard(B, tilt_limit, p.mass * GRAVITY)
+        self.wind = Wind(dist, B, self.dt, seed) if dist is not None and dist.has_wind else None
+        self.guard = DivergenceGuard(B, tilt_limit, (p.mass if inertial is None else inertial[0]) * GRAVITY)
         self.contacts = ContactMonitor(world, B, release, self.dt)
         self.clearance = ClearanceWindow(B, self.record_div)
         self.reset(zeros)
@@ -463,6 +481,15 @@ class QuadrotorBatch:
         hold[:, 0, 0] = pos
         self._set_reference(hold, 1.0)
         self.odometry.reset(pos.copy(), vel.copy(), quat.copy(), omega.copy())
+        if self.wind is not None:
+            self.wind.reset()
+
+    @property
+    def wind_velocity(self) -> np.ndarray:
+        """(B, 3) wind velocity [m/s] (world frame) acting now (zeros without wind)."""
+        if self.wind is None:
+            return np.zeros((self.B, 3))
+        return self.wind.velocity_cm.T.copy()
 
     @property
     def time(self) -> float:
@@ -474,6 +501,13 @@ class QuadrotorBatch:
         """Copy of the true state (B, ...) now."""
         return VehicleState(self._qpos[:, :3].copy(), self._qvel[:, :3].copy(),
                             self._qpos[:, 3:].copy(), self._qvel[:, 3:].copy())
+
+    @property
+    def measurement(self) -> VehicleState:
+        """Copy of the odometry's current measurement (B, ...): what the controller sees now
+        (noisy, decimated, delayed; after :meth:`reset` a measurement of the reset state)."""
+        odo = self.odometry
+        return VehicleState(odo.pos.copy(), odo.vel.copy(), odo.quat.copy(), odo.omega.copy())
 
     # ------------------------------------------------------------------ reference
     def set_reference(self, coefficients, T: float) -> None:
@@ -530,8 +564,11 @@ class QuadrotorBatch:
 
     def _apply_forces(self) -> None:
         """qfrc_applied from motor thrusts (fast variant) and body-frame drag; kinematics current
-        and :meth:`_refresh_cm` done: force = R (-diag(drag) R^T v + f e3), torque = body M."""
+        and :meth:`_refresh_cm` done: force = R (-diag(drag) R^T (v - v_wind) + f e3), torque =
+        body M (force at the body origin: the free joint's translational dofs)."""
         R, v = self._R_cm, self._qvel_cm[:3]
+        if self.wind is not None:
+            v = v - self.wind.velocity_cm
         vb = (R * v[:, None]).sum(0)  # R^T v
         vb *= self._neg_drag_cm
         if self.site_motors:
@@ -556,6 +593,8 @@ class QuadrotorBatch:
         self._command_cm = self.kernel.commands(odo.pos_cm, odo.vel_cm, odo.R_cm, odo.omega_cm, A, Wdd)
         if self.site_motors:
             d.ctrl[:] = self._command_cm[:, 0]
+        if self.wind is not None:
+            self.wind.step()
         for sub in range(self.params.substeps):
             if sub:
                 mujoco.mj_step1(m, d)
@@ -617,14 +656,16 @@ class QuadrotorBatch:
 # ---------------------------------------------------------------------------- one-shot API
 def fly(coefficients, T: float, initial_state: VehicleState | None = None, noise: OdometryNoise | None = None,
         seed: int = 0, vehicle="crazyflie2", world=None, record_rate: float = 100.0, hold_time: float = 0.0,
-        physical: bool = False, gains=None, tilt_limit: float = math.radians(80.0)) -> FlightResult:
+        physical: bool = False, gains=None, tilt_limit: float = math.radians(80.0),
+        disturbance: Disturbance | str | None = None) -> FlightResult:
     """Fly B commanded trajectories at once and record commanded vs flown paths.
 
     Args:
         coefficients: (B, P, 6, 3) min-jerk coefficients (``torch_mppi.trajectory`` convention).
         T: segment duration [s]. initial_state: true start state (default: hover at each
             trajectory's start point, yaw 0). noise: odometry noise (``None``: perfect).
-        seed: noise seed. vehicle, world, physical, gains, tilt_limit: see :class:`QuadrotorBatch`.
+        seed: noise (and turbulence) seed. vehicle, world, physical, gains, tilt_limit,
+            disturbance: see :class:`QuadrotorBatch`.
         record_rate: [Hz]. hold_time: extra time [s] flown after ``P*T`` holding the end point.
 
     Returns:
@@ -635,7 +676,7 @@ def fly(coefficients, T: float, initial_state: VehicleState | None = None, noise
     if c.shape[0] < 1 or c.shape[1] < 1:
         validate.fail("coefficients", "of shape (B, P, 6, 3) with B, P >= 1", c.shape)
     sim = QuadrotorBatch(c.shape[0], vehicle=vehicle, noise=noise, seed=seed, world=world, physical=physical,
-                         gains=gains, tilt_limit=tilt_limit, record_rate=record_rate)
+                         gains=gains, tilt_limit=tilt_limit, record_rate=record_rate, disturbance=disturbance)
     if initial_state is None:
         sim.reset(c[:, 0, 0])
     else:

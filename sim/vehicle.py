@@ -177,15 +177,21 @@ class MotorModel:
 
     ``thrust`` (B, 4) [N] is the current thrust; :meth:`step` returns it and then moves it
     toward the (already saturated) command, like MuJoCo's ``filterexact`` actuator dynamics.
+    ``motor_scale (4,)`` (default 1, a weak motor: ``sim.disturbances``) scales the thrust each
+    motor achieves (and its reaction torque) in :meth:`wrench` / :meth:`wrench_cm`; ``thrust``
+    stays the lagged command.
     The thrusts are stored component-major (``thrust_cm (4, B)``; ``thrust`` is a view of it),
     the layout of the simulator's hot path (:meth:`wrench_cm`, :meth:`update_cm`).
     """
 
-    def __init__(self, params: VehicleParams, B: int):
+    def __init__(self, params: VehicleParams, B: int, motor_scale=None):
         self.alpha = -math.expm1(-1.0 / (params.physics_rate * params.motor_time_constant))
         self.thrust_cm = np.full((4, B), params.hover_thrust / 4.0)
-        self._alloc = np.ascontiguousarray(params.allocation)
-        self._alloc_T = np.ascontiguousarray(params.allocation.T)
+        alloc = params.allocation
+        if motor_scale is not None:  # achieved thrust (and reaction torque) of motor i scaled
+            alloc = alloc * np.asarray(validate.vector(motor_scale, "motor_scale", 4, nonneg=True))[None, :]
+        self._alloc = np.ascontiguousarray(alloc)
+        self._alloc_T = np.ascontiguousarray(alloc.T)
 
     @property
     def thrust(self) -> np.ndarray:
@@ -227,11 +233,28 @@ def _header(params: VehicleParams, physical: bool) -> str:
             f'integrator="Euler">{flags}</option>\n')
 
 
-def _vehicle_body(params: VehicleParams, name: str, pos, physical: bool, sites: bool) -> str:
+def _inertial(params: VehicleParams, inertial) -> str:
+    """The ``<inertial>`` element: the nominal one, or ``inertial = (mass, com (3,), J (3, 3))``
+    (true mass [kg], centre of mass in the body frame [m], inertia about it [kg m^2])."""
+    if inertial is None:
+        return f'      <inertial pos="0 0 0" mass="{params.mass:.10g}" diaginertia="{_fmt(params.inertia)}"/>'
+    mass, com, J = inertial
+    mass = validate.number(mass, "inertial mass", positive=True)
+    com = validate.vec3(com, "inertial com")
+    J = np.asarray(J, dtype=float)
+    if J.shape != (3, 3) or not np.isfinite(J).all() or not np.allclose(J, J.T, atol=1e-15):
+        raise ValueError(f"inertial J must be a finite symmetric (3, 3) matrix, got {J!r}")
+    if (np.linalg.eigvalsh(J) <= 0).any():
+        raise ValueError(f"inertial J must be positive definite, got {J!r}")
+    full = (J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2])
+    return f'      <inertial pos="{_fmt(com)}" mass="{mass:.10g}" fullinertia="{_fmt(full)}"/>'
+
+
+def _vehicle_body(params: VehicleParams, name: str, pos, physical: bool, sites: bool, inertial=None) -> str:
     contype = 1 if physical else 0
     out = [f'    <body name={quoteattr(name)} pos="{_fmt(pos)}">',
            '      <freejoint/>',
-           f'      <inertial pos="0 0 0" mass="{params.mass:.10g}" diaginertia="{_fmt(params.inertia)}"/>',
+           _inertial(params, inertial),
            f'      <geom name={quoteattr(name + "_sphere")} type="sphere" size="{params.collision_radius:.10g}" '
            f'mass="0" contype="{contype}" conaffinity="0" condim="3"/>']
     if sites:
@@ -282,33 +305,42 @@ def _check_positions(positions, B=None) -> np.ndarray:
     return p
 
 
-def build_mjcf(params: VehicleParams, positions, world=None, physical: bool = False) -> str:
+def build_mjcf(params: VehicleParams, positions, world=None, physical: bool = False, inertial=None) -> str:
     """MJCF of B free-flying vehicles (bodies ``q0 .. q{B-1}``, no actuators) plus ``world``.
 
     Args:
         params: vehicle parameters. positions: (B, 3) initial positions [m].
         world: optional ``torch_mppi.world.World``. physical: real contacts (see module doc).
+        inertial: ``None`` (the nominal mass and diagonal inertia at the body origin) or the
+            true ``(mass, com (3,), J (3, 3))`` of every vehicle (a payload,
+            :meth:`sim.disturbances.Disturbance.inertial`); the body origin, where thrust acts
+            and which the odometry measures, stays the geometric centre.
     """
     p = _check_positions(positions)
-    bodies = "\n".join(_vehicle_body(params, f"q{i}", p[i], physical, sites=False) for i in range(len(p)))
+    bodies = "\n".join(_vehicle_body(params, f"q{i}", p[i], physical, sites=False, inertial=inertial)
+                        for i in range(len(p)))
     return (_header(params, physical) + "  <worldbody>\n" + _world_geoms(world, physical)
             + bodies + "\n  </worldbody>\n</mujoco>\n")
 
 
 def build_site_motor_mjcf(params: VehicleParams, position=(0.0, 0.0, 0.0), world=None,
-                          physical: bool = False) -> str:
+                          physical: bool = False, inertial=None, motor_scale=None) -> str:
     """MJCF of one vehicle ``q0`` with four thrust actuators ``q0_m0..3`` on the motor sites.
 
     Each actuator: ``ctrl`` is the commanded motor thrust [N] clipped to [0, max_motor_thrust],
     first-order lag ``dyntype="filterexact"`` with the motor time constant, force along the
     site's z axis and reaction torque ``yaw_sign * moment_ratio`` per newton through ``gear``.
+    ``inertial``: as in :func:`build_mjcf`. ``motor_scale (4,)``: achieved / commanded thrust of
+    each motor (the actuator gain; default 1).
     """
     p = _check_positions(np.reshape(position, (1, 3)))
-    body = _vehicle_body(params, "q0", p[0], physical, sites=True)
+    body = _vehicle_body(params, "q0", p[0], physical, sites=True, inertial=inertial)
+    gains = ["1"] * 4 if motor_scale is None else \
+        [f"{g:.10g}" for g in validate.vector(motor_scale, "motor_scale", 4, nonneg=True)]
     acts = []
     for i, s in enumerate(params.yaw_sign):
         acts.append(f'    <general name="q0_m{i}" site="q0_m{i}" dyntype="filterexact" '
-                    f'dynprm="{params.motor_time_constant:.10g}" gainprm="1" ctrllimited="true" '
+                    f'dynprm="{params.motor_time_constant:.10g}" gainprm="{gains[i]}" ctrllimited="true" '
                     f'ctrlrange="0 {params.max_motor_thrust:.10g}" '
                     f'gear="0 0 1 0 0 {s * params.moment_ratio:.10g}"/>')
     return (_header(params, physical) + "  <worldbody>\n" + _world_geoms(world, physical) + body

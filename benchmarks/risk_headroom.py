@@ -1,0 +1,200 @@
+"""Distance of the shipped risk bounds to the limit (the oracle), and their coverage under shift.
+
+    nice -n 10 .venv/bin/python benchmarks/risk_headroom.py [--trajectories 256] [--draws 32]
+        [--seed 1000] [--batch 512] [--disturbance-trajectories 256]
+        [--checkpoints checkpoints] [--vehicle crazyflie2] [--out benchmarks/results/risk_headroom.json]
+
+**Headroom.** ``--trajectories`` commanded trajectories are sampled exactly as the training
+collection does (:func:`train.sampling.sample_batch`, groups of up to 512; ``--seed`` is not a
+training-collection seed, so these are fresh trajectories from the training distribution) and
+each one is flown ``--draws`` times with independent odometry noise (default noise, the
+collection's initial hand-over state and record rate, as :func:`train.collect.simulate_batch`;
+several draws of one trajectory share a ``fly`` batch as different vehicles, whose noise is
+independent). Labels are the polyline Hausdorff distances
+(:func:`risk_models.hausdorff.polyline_hausdorff`, the dataset label).
+
+* **Oracle**: per trajectory, the 95 % quantile of its draws -- the tightest bound any model of
+  the commanded trajectory could give (the flight is random only through the noise). Reported
+  with numpy's ``linear`` (type 7) and ``median_unbiased`` (type 8) quantile estimators, their
+  in-sample coverage, and an honest split-half variant (quantile from the even draws, coverage
+  on the odd ones).
+* **Models**: the shipped calibrated checkpoints (``risk_models.load``) evaluated on the
+  commanded trajectories through the planner's path (``TrajectoryBatch`` at
+  ``PlannerConfig.paper()`` sample times, :func:`risk_models.features.over_stored`, as
+  ``train.risk`` does). Per model: mean bound, ``ratio_to_oracle`` = mean bound / mean oracle,
+  ``coverage`` = fraction of all draws with ``d_H <= bound``, and ``ratio_at_0.95_coverage``: the
+  ratio after shifting the bound by the constant that makes its coverage on these draws exactly
+  0.95 (what the model's shape allows at the oracle's coverage).
+
+**Shift** (open loop). The first ``--disturbance-trajectories`` of the same commanded
+trajectories are flown once more under each disturbance of ``sim/params/disturbances.toml``
+(and ``none``), with fresh noise seeds; reported: coverage of the shipped MLP (and VmaxLinear)
+bound, mean label, diverged count.
+
+JSON (strict) to ``--out``; the seeds make the run reproducible.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+
+import risk_models  # noqa: E402
+from risk_models.features import over_stored  # noqa: E402
+from risk_models.files import write_json_atomic  # noqa: E402
+from risk_models.hausdorff import polyline_hausdorff  # noqa: E402
+from sim.disturbances import DISTURBANCES, load_disturbance  # noqa: E402
+from sim.fly import VehicleState, fly  # noqa: E402
+from sim.sensors import OdometryNoise  # noqa: E402
+from torch_mppi.planner import PlannerConfig  # noqa: E402
+from train.collect import RECORD_RATE  # noqa: E402
+from train.sampling import T, sample_batch  # noqa: E402
+
+GROUP = 512  # trajectories per sampled group (the collection's batch size)
+
+
+def sample(seed: int, n: int) -> dict:
+    """``n`` commanded trajectories (with their hand-over initial states) from groups of GROUP."""
+    parts = [sample_batch(seed, g, min(GROUP, n - g * GROUP)) for g in range(math.ceil(n / GROUP))]
+    return {k: np.concatenate([p[k] for p in parts]) for k in ("coefficients", "v_max", "p0", "v0", "quat")}
+
+
+def fly_labels(smp: dict, idx: np.ndarray, seed_key: tuple, batch: int, disturbance=None) -> tuple[np.ndarray, int]:
+    """Fly the trajectories ``idx (n,)`` (repeats allowed: independent draws) in batches of
+    ``batch`` vehicles -> polyline Hausdorff labels ``(n,)`` (NaN where diverged), diverged count."""
+    out, diverged = np.empty(len(idx)), 0
+    for k, s in enumerate(range(0, len(idx), batch)):
+        i = idx[s:s + batch]
+        seed = int(np.random.SeedSequence([*seed_key, k]).generate_state(1, np.uint32)[0])
+        state = VehicleState(smp["p0"][i], smp["v0"][i], smp["quat"][i], np.zeros((len(i), 3)))
+        res = fly(smp["coefficients"][i], T, initial_state=state, noise=OdometryNoise(), seed=seed,
+                  record_rate=RECORD_RATE, disturbance=disturbance)
+        d = polyline_hausdorff(res.commanded_pos, res.flown_pos)
+        d[res.diverged] = np.nan
+        diverged += int(res.diverged.sum())
+        out[s:s + batch] = d
+    return out, diverged
+
+
+def bounds(checkpoints: Path, vehicle: str, coefficients: np.ndarray) -> dict:
+    """Calibrated bounds ``(n,)`` [m] of the shipped models on the commanded trajectories."""
+    cfg = PlannerConfig.paper()
+    t = torch.linspace(0.0, cfg.horizon, cfg.K)
+    out = {}
+    for name in ("mlp", "vmax_linear"):
+        est = risk_models.load(checkpoints / f"{vehicle}_{name}")
+        out[name] = over_stored(est, coefficients, T, t).double().numpy()
+    return out
+
+
+def model_report(b: np.ndarray, D: np.ndarray, oracle_mean: float) -> dict:
+    """``b (n,)`` against the draws ``D (n, R)`` (NaN = diverged, ignored)."""
+    ok = np.isfinite(D)
+    excess = (D - b[:, None])[ok]
+    shift = float(np.quantile(excess, 0.95, method="higher"))  # coverage exactly >= 0.95 after
+    cov_traj = np.array([np.mean(D[i][ok[i]] <= b[i]) for i in range(len(b))])
+    return {"mean_bound_m": float(b.mean()), "ratio_to_oracle": float(b.mean() / oracle_mean),
+            "coverage": float(np.mean(excess <= 0.0)),
+            "per_trajectory_coverage": {"mean": float(cov_traj.mean()), "p10": float(np.quantile(cov_traj, 0.1)),
+                                        "min": float(cov_traj.min()),
+                                        "fraction_ge_0.95": float(np.mean(cov_traj >= 0.95))},
+            "shift_to_0.95_coverage_m": shift,
+            "ratio_at_0.95_coverage": float(np.maximum(b + shift, 0.0).mean() / oracle_mean)}
+
+
+def headroom(smp: dict, draws: int, seed: int, batch: int, B: dict) -> dict:
+    n = len(smp["v_max"])
+    idx = np.repeat(np.arange(n), draws)  # draws of one trajectory side by side
+    t0 = time.perf_counter()
+    labels, diverged = fly_labels(smp, idx, (seed, 1), batch)
+    D = labels.reshape(n, draws)
+    wall = time.perf_counter() - t0
+    D_ok = np.where(np.isfinite(D), D, np.nan)
+    oracle = {}
+    for method in ("linear", "median_unbiased"):
+        q = np.nanquantile(D_ok, 0.95, axis=1, method=method)
+        oracle[method] = {"mean_m": float(q.mean()), "coverage_in_sample": float(np.nanmean(D_ok <= q[:, None]))}
+    q_even = np.nanquantile(D_ok[:, 0::2], 0.95, axis=1)
+    oracle["split_half"] = {"mean_m": float(q_even.mean()),
+                            "coverage_on_other_half": float(np.nanmean(D_ok[:, 1::2] <= q_even[:, None]))}
+    q = np.nanquantile(D_ok, 0.95, axis=1)
+    om = float(q.mean())
+    return {"n_trajectories": n, "draws": draws, "n_flights": int(D.size), "diverged": diverged,
+            "flight_wall_s": wall, "mean_d_h_m": float(np.nanmean(D_ok)),
+            "oracle": oracle, "oracle_mean_m": om,
+            "models": {name: model_report(b, D_ok, om) for name, b in B.items()},
+            "mlp_target_ratio_1.03_met": bool(model_report(B["mlp"], D_ok, om)["ratio_to_oracle"] <= 1.03)}
+
+
+def shift(smp: dict, n: int, seed: int, batch: int, B: dict) -> dict:
+    out = {}
+    for j, name in enumerate(("none",) + DISTURBANCES):
+        d = None if name == "none" else load_disturbance(name)
+        t0 = time.perf_counter()
+        labels, diverged = fly_labels(smp, np.arange(n), (seed, 2, j), batch, disturbance=d)
+        ok = np.isfinite(labels)
+        row = {"n": int(ok.sum()), "diverged": diverged, "mean_d_h_m": float(labels[ok].mean()),
+               "p95_d_h_m": float(np.quantile(labels[ok], 0.95)), "wall_s": time.perf_counter() - t0}
+        for model, b in B.items():
+            row[f"{model}_coverage"] = float(np.mean(labels[ok] <= b[:n][ok]))
+            row[f"{model}_mean_bound_m"] = float(b[:n].mean())
+        if d is not None:
+            row["description"] = d.description
+        out[name] = row
+        print(f"  {name:15s} MLP coverage {row['mlp_coverage']:.3f}  line {row['vmax_linear_coverage']:.3f}  "
+              f"mean d_H {row['mean_d_h_m'] * 100:.2f} cm  diverged {diverged}", flush=True)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trajectories", type=int, default=256)
+    ap.add_argument("--draws", type=int, default=32)
+    ap.add_argument("--seed", type=int, default=1000, help="sampling seed (not a training-collection seed)")
+    ap.add_argument("--batch", type=int, default=512, help="vehicles per fly call")
+    ap.add_argument("--disturbance-trajectories", type=int, default=256)
+    ap.add_argument("--checkpoints", default=str(ROOT / "checkpoints"))
+    ap.add_argument("--vehicle", default="crazyflie2")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks/results/risk_headroom.json"))
+    args = ap.parse_args(argv)
+    if args.trajectories < 1 or args.draws < 2 or args.batch < 1 or args.disturbance_trajectories < 0:
+        ap.error("need --trajectories >= 1, --draws >= 2, --batch >= 1, --disturbance-trajectories >= 0")
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    smp = sample(args.seed, args.trajectories)
+    B = bounds(Path(args.checkpoints), args.vehicle, smp["coefficients"])
+    print(f"headroom: {args.trajectories} trajectories x {args.draws} draws ...", flush=True)
+    head = headroom(smp, args.draws, args.seed, args.batch, B)
+    print(f"  oracle {head['oracle_mean_m'] * 100:.3f} cm; " + "; ".join(
+        f"{k} {m['mean_bound_m'] * 100:.3f} cm ({m['ratio_to_oracle']:.3f}x, coverage {m['coverage']:.3f}, "
+        f"{m['ratio_at_0.95_coverage']:.3f}x at 0.95)" for k, m in head["models"].items()), flush=True)
+    n_shift = min(args.disturbance_trajectories, args.trajectories)
+    print(f"shift: {n_shift} trajectories per disturbance ...", flush=True)
+    sh = shift(smp, n_shift, args.seed, args.batch, B) if n_shift else {}
+    cmd = (f"nice -n 10 .venv/bin/python benchmarks/risk_headroom.py --trajectories {args.trajectories} "
+           f"--draws {args.draws} --seed {args.seed} --batch {args.batch} "
+           f"--disturbance-trajectories {args.disturbance_trajectories}")
+    result = {"command": cmd, "seed": args.seed,
+              "checkpoints": {k: f"{args.checkpoints}/{args.vehicle}_{k}" for k in B},
+              "label": "polyline Hausdorff over [0, P*T] at the collection's record rate",
+              "record_rate_hz": RECORD_RATE, "noise": "OdometryNoise() (default)",
+              "headroom": head, "shift_open_loop": sh, "wall_s": time.perf_counter() - t0,
+              "platform": platform.platform(), "load_average_1min": os.getloadavg()[0]}
+    write_json_atomic(Path(args.out), result)
+    print(f"wrote {args.out} ({result['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
