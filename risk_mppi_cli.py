@@ -6,6 +6,12 @@ Subcommands::
                           on the shipped checkpoint (table + results.json + figures in results/demo)
     risk-mppi evaluate    --course COURSE --laps N [--planners risk,no-risk,vmax-linear,inflate]
                           [--seed S] [--replan-period 1.0] [--out DIR]
+                          [--realtime [--latency-ms MS]] [--replan-from commanded|measured]
+                          [--workers W | --ray [ADDRESS]]
+    risk-mppi benchmark   --suite dev|test [--courses-per-family K] [--planners ...] [--laps L]
+                          [--seed S] [--workers W] --out DIR [--vehicle-radius R] [--noise-scale X]:
+                          every planner on every course of a generated suite (sim.suite)
+    risk-mppi courses     generate|list|plot: procedural courses (sim.courses.generate)
     risk-mppi plan        one plan from a course's start toward its first goal, printed
     risk-mppi plot        --results DIR: redraw the figures of an evaluation from its saved series
     risk-mppi collect     tracking-error data from the simulator (train.collect)
@@ -58,11 +64,31 @@ def _positive_float(s: str) -> float:
     return v
 
 
+def _nonneg_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {s!r}") from None
+    if not (v >= 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {s!r}")
+    return v
+
+
 def _int(s: str) -> int:
     try:
         return int(s)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+
+
+def _family_list(s: str) -> list[str]:
+    from sim.courses.generate import FAMILIES
+
+    names = [x.strip() for x in s.split(",") if x.strip()]
+    bad = [n for n in names if n not in FAMILIES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown family {bad[0] if bad else s!r}; choose from {','.join(FAMILIES)}")
+    return names
 
 
 def _planner_list(s: str) -> list[str]:
@@ -76,35 +102,74 @@ def _planner_list(s: str) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- evaluate / demo
-def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
-    p.add_argument("--course", default="paper_sim", help="a name from sim/courses/ or a path to a course TOML")
-    p.add_argument("--laps", type=_positive_int, default=5)
-    p.add_argument("--planners", type=_planner_list, default=["risk", "no-risk"],
-                   help="comma-separated: risk, no-risk, vmax-linear, inflate")
-    p.add_argument("--seed", type=_int, default=0)
-    p.add_argument("--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time")
-    p.add_argument("--out", default=None, help="output folder (default results/<course>, results/demo for demo)")
+def _add_loop_args(p: argparse.ArgumentParser) -> None:
+    """Closed-loop options shared by evaluate, demo and benchmark (-> ClosedLoopConfig)."""
+    p.add_argument("--replan-period", type=_positive_float, default=1.0,
+                   help="seconds of simulated time (<= the planner horizon)")
+    p.add_argument("--lap-timeout", type=_positive_float, default=60.0, help="a lap taking longer [s] is not completed")
     p.add_argument("--physical", action="store_true", help="real contacts instead of ghost obstacles")
-    p.add_argument("--workers", type=_positive_int, default=2 if demo else 1,
-                   help="fly the planners in parallel processes")
+    p.add_argument("--realtime", action="store_true", help="time does not pause while planning")
+    p.add_argument("--latency-ms", type=_nonneg_float, default=None,
+                   help="(with --realtime) simulated planner latency; default: each plan's measured wall time")
+    p.add_argument("--replan-from", choices=["commanded", "measured"], default="commanded",
+                   help="replan from the commanded reference state (default) or the measured odometry")
+    p.add_argument("--workers", type=_positive_int, default=1, help="fly in parallel processes")
+    from sim.backends import add_ray_argument
+
+    add_ray_argument(p)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--checkpoint-mlp", default=None, help="risk checkpoint for 'risk' (default: shipped)")
     p.add_argument("--checkpoint-linear", default=None, help="checkpoint for 'vmax-linear'/'inflate'")
 
 
+def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
+    p.add_argument("--course", default="paper_sim", help="a name from sim/courses/ or a path to a course TOML")
+    p.add_argument("--laps", type=_positive_int, default=5)
+    p.add_argument("--planners", type=_planner_list, default=["risk", "no-risk"],
+                   help="comma-separated: risk, no-risk, vmax-linear, inflate")
+    p.add_argument("--seed", type=_int, default=0)
+    p.add_argument("--out", default=None, help="output folder (default results/<course>, results/demo for demo)")
+    _add_loop_args(p)
+    if demo:
+        p.set_defaults(workers=2)
+
+
+def _loop_config(args):
+    from sim.closed_loop import ClosedLoopConfig
+
+    if args.latency_ms is not None and not args.realtime:
+        raise ValueError(f"--latency-ms needs --realtime, got --latency-ms {args.latency_ms:g} without it")
+    return ClosedLoopConfig(physical=args.physical, lap_timeout=args.lap_timeout, realtime=args.realtime,
+                            latency_s=None if args.latency_ms is None else args.latency_ms / 1e3,
+                            replan_from=args.replan_from)
+
+
+def _checkpoints(args) -> dict:
+    return {k: v for k, v in (("mlp", args.checkpoint_mlp), ("vmax_linear", args.checkpoint_linear)) if v}
+
+
+def _early_out_check(args) -> None:
+    """An --out that cannot be written fails before any course is loaded or planner built
+    (``main`` has already refused a file or a read-only folder before the imports)."""
+    if getattr(args, "out", None):
+        from sim.evaluate import check_output_dir
+
+        check_output_dir(args.out)
+
+
 def _run_evaluate(args, demo: bool = False) -> int:
+    _early_out_check(args)
     import torch
     from tqdm import tqdm
 
-    from sim.closed_loop import ClosedLoopConfig
     from sim.courses import load
     from sim.evaluate import evaluate, format_table
 
     torch.set_num_threads(1)  # small tensors: threads only add overhead
+    loop = _loop_config(args)
     course = load(args.course)
     out = Path(args.out) if args.out else Path("results") / ("demo" if demo else course.name)
-    ck = {k: v for k, v in (("mlp", args.checkpoint_mlp), ("vmax_linear", args.checkpoint_linear)) if v}
     total = args.laps * len(args.planners)
     bar = tqdm(total=total, desc=f"{course.name}", unit="lap", disable=args.no_progress)
 
@@ -113,15 +178,70 @@ def _run_evaluate(args, demo: bool = False) -> int:
         bar.update(1)
 
     t0 = time.time()
-    report = evaluate(course, args.laps, args.planners, seed=args.seed, replan_period=args.replan_period, out=out,
-                      loop=ClosedLoopConfig(physical=args.physical), checkpoints=ck, figures=not args.no_figures,
-                      workers=args.workers, on_lap=on_lap,
-                      on_run=(lambda name, r: bar.update(len(r.laps))) if args.workers > 1 else None)
-    bar.close()
+    from sim.backends import open_ray
+
+    try:
+        with open_ray(args.ray) as backend:
+            remote = args.workers > 1 or backend is not None  # on_lap is not called there
+            report = evaluate(course, args.laps, args.planners, seed=args.seed, replan_period=args.replan_period,
+                              out=out, loop=loop, checkpoints=_checkpoints(args), figures=not args.no_figures,
+                              workers=args.workers, on_lap=on_lap, backend=backend,
+                              on_run=(lambda name, r: bar.update(len(r.laps))) if remote else None)
+    finally:
+        bar.close()
     print(f"\n{course.name}: {args.laps} laps per planner, seed {args.seed}, replan every {args.replan_period:g} s "
           f"({time.time() - t0:.0f} s wall)\n")
     print(format_table(report))
     print(f"\nwrote {out / 'results.json'}" + ("" if args.no_figures else f" and figures in {out}/"))
+    return 0
+
+
+# ---------------------------------------------------------------------------- benchmark (suites)
+def _add_benchmark_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", choices=["dev", "test"], required=True, help="dev: for tuning; test: held out")
+    p.add_argument("--courses-per-family", type=_positive_int, default=1, help="the first K seeds of each family")
+    p.add_argument("--families", type=_family_list, default=None, help="comma-separated (default: all)")
+    p.add_argument("--difficulty", type=float, default=None,
+                   help="in [0, 1] (default: seed i of the split gets level i %% 3 of 0.25, 0.5, 0.75)")
+    p.add_argument("--planners", type=_planner_list, default=["risk", "no-risk"],
+                   help="comma-separated: risk, no-risk, vmax-linear, inflate")
+    p.add_argument("--laps", type=_positive_int, default=1)
+    p.add_argument("--seed", type=_int, default=0)
+    p.add_argument("--out", required=True, help="output folder (a restart with the same arguments resumes)")
+    p.add_argument("--vehicle-radius", type=_positive_float, default=None,
+                   help="collision radius [m] of the flown vehicle and the planner (default: the vehicle TOML's)")
+    p.add_argument("--noise-scale", type=_positive_float, default=1.0,
+                   help="factor on the odometry noise's standard deviations (default 1)")
+    _add_loop_args(p)
+
+
+def _run_benchmark(args) -> int:
+    _early_out_check(args)
+    import torch
+
+    from sim.suite import run_suite
+
+    torch.set_num_threads(1)
+    loop = _loop_config(args)
+    t0 = time.time()
+
+    def on_course(family, seed, report, skipped):
+        what = "already in --out, skipped" if skipped else f"{time.time() - t0:.0f} s"
+        if not args.no_progress:
+            print(f"  {family}-{seed}: {what}", file=sys.stderr)
+
+    from sim.backends import open_ray
+
+    with open_ray(args.ray) as backend:
+        doc = run_suite(args.suite, args.courses_per_family, args.out, planners=args.planners, laps=args.laps,
+                        seed=args.seed, workers=args.workers, families=args.families, difficulty=args.difficulty,
+                        vehicle_radius=args.vehicle_radius, noise_scale=args.noise_scale,
+                        replan_period=args.replan_period, loop=loop, checkpoints=_checkpoints(args),
+                        figures=not args.no_figures, on_course=on_course, backend=backend)
+    out = Path(args.out)
+    print((out / "suite.md").read_text())
+    print(f"wrote {out / 'suite.json'}, {out / 'suite.md'}" + ("" if args.no_figures else " and figures")
+          + f" ({len(doc['courses'])} courses, {time.time() - t0:.0f} s wall)")
     return 0
 
 
@@ -167,7 +287,7 @@ def _run_plot(args) -> int:
 
 
 # ---------------------------------------------------------------------------- delegated commands
-_DELEGATED = {"collect": "train.collect", "train": "train.risk"}
+_DELEGATED = {"collect": "train.collect", "train": "train.risk", "courses": "sim.courses.generate"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -179,6 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_evaluate_args(sub.add_parser("demo", help="the main job: closed-loop demo on paper_sim (shipped checkpoint)"),
                        demo=True)
     _add_evaluate_args(sub.add_parser("evaluate", help="closed-loop laps of a course, several planners"))
+    _add_benchmark_args(sub.add_parser("benchmark", help="every planner on every course of a generated suite"))
     _add_plan_args(sub.add_parser("plan", help="plan once from a course's start and print the plan"))
     pp = sub.add_parser("plot", help="redraw the figures of an evaluation folder from its saved series")
     pp.add_argument("--results", required=True, help="output folder of `risk-mppi evaluate`")
@@ -192,7 +313,34 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _precheck_out(argv) -> str | None:
+    """Before the (slow) imports: an ``--out`` of evaluate/demo/benchmark that is a file or a
+    folder we may not write is reported at once (``sim.evaluate.check_output_dir`` does the
+    full check, with a write probe, before anything is flown)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in ("evaluate", "demo", "benchmark"):
+        return None
+    out = None
+    for i, a in enumerate(argv):
+        if a == "--out" and i + 1 < len(argv):
+            out = argv[i + 1]
+        elif a.startswith("--out="):
+            out = a[len("--out="):]
+    if not out:
+        return None
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        return f"risk-mppi: error: --out {out!r} is not a folder (a file of that name exists)"
+    if p.is_dir() and not os.access(p, os.W_OK | os.X_OK):
+        return f"risk-mppi: error: --out {out!r} is not writable (Permission denied)"
+    return None
+
+
 def main(argv=None) -> int:
+    early = _precheck_out(argv)
+    if early is not None:
+        print(early, file=sys.stderr)
+        return EXIT_USAGE
     try:
         ap = build_parser()
         args = ap.parse_args(argv)
@@ -200,6 +348,8 @@ def main(argv=None) -> int:
             raise _UsageError(f"risk-mppi {args.command}: {args._unavailable}")
         if args.command in ("demo", "evaluate"):
             return _run_evaluate(args, demo=args.command == "demo")
+        if args.command == "benchmark":
+            return _run_benchmark(args)
         if args.command == "plan":
             return _run_plan(args)
         if args.command == "plot":
@@ -208,8 +358,8 @@ def main(argv=None) -> int:
     except _UsageError as e:
         print(str(e), file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("risk-mppi: interrupted (results already finished are on disk; see the message above)", file=sys.stderr)
+    except KeyboardInterrupt as e:  # evaluate's EvaluationInterrupted says what it kept
+        print(f"risk-mppi: {e}" if str(e) else "risk-mppi: interrupted", file=sys.stderr)
         return 130
     except BaseException as e:  # noqa: BLE001 - the one place where every error becomes one line
         if os.environ.get("RISK_MPPI_DEBUG") or isinstance(e, SystemExit):

@@ -16,8 +16,9 @@ Planners (``PLANNERS``):
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,8 @@ from .courses import Course
 from .vehicle import load_vehicle
 
 __all__ = ["PLANNERS", "DEFAULT_CHECKPOINTS", "THRUST_AUTHORITY", "make_planner", "vehicle_planner_config",
-           "top_speed_bound", "evaluate", "format_table", "save_series", "region_speeds"]
+           "top_speed_bound", "evaluate", "format_table", "save_series", "series_arrays", "region_speeds",
+           "check_output_dir", "fan_out", "EvaluationInterrupted"]
 
 PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
 _ROOT = Path(__file__).resolve().parents[1]
@@ -97,11 +99,69 @@ def make_planner(name: str, course: Course, config: PlannerConfig | None = None,
     return MPPIPlanner(course.world, replace(config, w_risk=0.0, obstacle_margin=margin))
 
 
-def save_series(path: Path, result: ClosedLoopResult) -> None:
-    """The run's time series and collision events (``events (E, 4)``: time, position) as
-    ``.npz`` (atomic, :func:`risk_models.files.save_npz_atomic`)."""
+def series_arrays(result: ClosedLoopResult) -> dict[str, np.ndarray]:
+    """The run's time series and collision events (``events (E, 4)``: time, position): the
+    arrays of ``series_<planner>.npz``."""
     ev = np.array([[e.time, *e.position] for e in result.events], dtype=float).reshape(-1, 4)
-    files.save_npz_atomic(path, {"events": ev, **result.series})
+    return {"events": ev, **result.series}
+
+
+def save_series(path: Path, result) -> None:
+    """:func:`series_arrays` of ``result`` (or such a dict) as ``.npz`` (atomic,
+    :func:`risk_models.files.save_npz_atomic`)."""
+    files.save_npz_atomic(path, result if isinstance(result, dict) else series_arrays(result))
+
+
+class EvaluationInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`evaluate`; its message says truthfully what was kept on disk."""
+
+
+def check_output_dir(path, name: str = "--out") -> Path:
+    """Create the output folder ``path`` if needed and check that files can be written in it;
+    ``ValueError`` naming ``name`` and the path otherwise (a file, a read-only folder). Called
+    before anything is flown."""
+    try:
+        path = Path(os.fspath(path))
+    except TypeError:
+        validate.fail(name, "a folder path", path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{name} {str(path)!r} is not a folder (a file of that name exists)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise ValueError(f"{name} {str(path)!r} is not writable ({e.strerror or e})") from None
+    return path
+
+
+def fan_out(fn: Callable, jobs: Sequence[tuple], workers: int, on_result: Callable[[object], None],
+            backend=None) -> None:
+    """Call ``fn(*job)`` for every job and ``on_result(result)`` as each finishes.
+
+    The one place where evaluation fans runs out (:func:`evaluate`: one job per planner run;
+    :func:`sim.suite.run_suite`: one per course), through :mod:`sim.backends`: ``backend`` if
+    given (e.g. a ``RayBackend``; left open), else ``make_backend(workers)`` for ``workers > 1``
+    (spawned processes; ``fn`` and the jobs must pickle; results as they finish). Without a
+    backend and with ``workers == 1``: in this process, in order (``fn`` may be a closure;
+    torch's thread setting is left as the caller has it). On an error or Ctrl-C the pending jobs are
+    cancelled and the error propagates. Jobs return their results; the caller writes the files.
+    """
+    jobs = [tuple(j) for j in jobs]
+    if backend is None and workers == 1:  # here, and the caller's torch thread setting left alone
+        for job in jobs:
+            on_result(fn(*job))
+        return
+    from .backends import make_backend
+
+    if backend is not None:
+        for _, result in backend.imap_unordered(fn, jobs):
+            on_result(result)
+        return
+    with make_backend(workers) as b:
+        for _, result in b.imap_unordered(fn, jobs):
+            on_result(result)
 
 
 def _worker(course: Course, name: str, config, checkpoints, loop: ClosedLoopConfig, seed: int):
@@ -116,15 +176,23 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
              config: PlannerConfig | None = None, loop: ClosedLoopConfig | None = None,
              checkpoints: dict | None = None, figures: bool = True, workers: int = 1,
              on_lap: Callable[[str, object], None] | None = None,
-             on_run: Callable[[str, ClosedLoopResult], None] | None = None) -> dict:
+             on_run: Callable[[str, ClosedLoopResult], None] | None = None, meta: dict | None = None,
+             backend=None) -> dict:
     """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed`` (paired runs).
 
-    Returns ``{"course", "seed", "laps", "replan_period", "planners": {name: summary}}`` (the
-    ``results.json`` schema; see :meth:`ClosedLoopResult.summary`). With ``out`` it also writes
-    ``results.json``, ``series_<planner>.npz`` and the figures there; the JSON is rewritten
-    after every planner, so an interrupted run keeps what it finished. ``workers > 1`` flies
-    the planners in parallel processes (same results: every run is seeded); ``on_lap`` is then
-    not called, ``on_run`` is called per finished planner in both cases.
+    Returns ``{"course", "seed", "laps", "replan_period", "complete", "requested", "planners":
+    {name: summary}}`` (the ``results.json`` schema; see :meth:`ClosedLoopResult.summary`), plus
+    the entries of ``meta``. With ``out`` (checked writable before anything is built or flown:
+    :func:`check_output_dir`) it also writes ``results.json``, ``series_<planner>.npz`` and the
+    figures there. ``results.json`` is replaced at once by one with ``"complete": false`` and
+    the ``requested`` planners (an older file never looks current), rewritten after every lap
+    (``"in_progress"``: the laps so far of the planner being flown; in-process runs only) and
+    every planner, and gets ``"complete": true`` at the end. On Ctrl-C it is rewritten with what
+    finished and :class:`EvaluationInterrupted` says what was kept.
+
+    ``workers > 1`` (or a :mod:`sim.backends` ``backend``) flies the planners in parallel
+    processes (:func:`fan_out`; same results: every run is seeded); ``on_lap`` is then not
+    called, ``on_run`` is called per finished planner in both cases.
     """
     names = list(dict.fromkeys(planners))
     for n in names:
@@ -133,47 +201,79 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
     if not names:
         raise ValueError("planners must name at least one planner")
     workers = validate.integer(workers, "workers", min=1)
+    out = check_output_dir(out) if out is not None else None
     loop = replace(loop or ClosedLoopConfig(), laps=laps, replan_period=replan_period)
     # built here first: a missing or broken checkpoint fails before any flight; the planners
     # are built for the vehicle that is flown
     built = {n: make_planner(n, course, config, checkpoints, vehicle=loop.vehicle) for n in names}
+    horizon = min(p.config.horizon for p in built.values())
+    if loop.replan_period > horizon:
+        raise ValueError(f"replan_period must be <= the planner horizon {horizon:g} s (P * T: a plan must "
+                         f"cover the period it is flown), got {loop.replan_period:g}")
     report = {"course": course.name, "seed": int(seed), "laps": int(laps), "replan_period": float(replan_period),
-              "planners": {}}
+              "loop": loop.describe(), **(meta or {}), "complete": False, "requested": names, "planners": {}}
     results: dict[str, ClosedLoopResult] = {}
-    out = Path(out) if out is not None else None
+    in_progress: dict[str, list] = {}
 
-    def finish(name, r, margin):
+    def write():
+        if out is not None:
+            doc = dict(report)
+            if in_progress:
+                doc["in_progress"] = {n: {"laps": laps_} for n, laps_ in in_progress.items()}
+            files.write_json_atomic(out / "results.json", doc)
+
+    def finish(res):
+        name, r, margin = res
         results[name] = r
         s = r.summary()
         if name == "inflate":
             s["obstacle_margin_m"] = margin
         s.update(region_speeds(course, r))
         report["planners"][name] = s
+        in_progress.pop(name, None)
         if out is not None:
             save_series(out / f"series_{name}.npz", r)
-            files.write_json_atomic(out / "results.json", report)
+        write()
         if on_run is not None:
             on_run(name, r)
 
-    if workers == 1:
-        for n in names:
-            cb = (lambda m, n=n: on_lap(n, m)) if on_lap is not None else None
-            finish(n, run_closed_loop(course, built[n], loop, seed=seed, on_lap=cb), built[n].config.obstacle_margin)
-    else:  # each worker builds its own planner (cheaper than pickling the ESDF across)
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+    def fly_here(n):  # in this process: the planner built above, laps written as they end
+        def lap_done(m):
+            in_progress.setdefault(n, []).append(asdict(m))
+            write()
+            if on_lap is not None:
+                on_lap(n, m)
 
-        with ProcessPoolExecutor(min(workers, len(names)), mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(_worker, course, n, config, checkpoints, loop, seed) for n in names]
-            for f in futures:
-                finish(*f.result())
+        return n, run_closed_loop(course, built[n], loop, seed=seed, on_lap=lap_done), built[n].config.obstacle_margin
+
+    write()  # the fresh, incomplete file replaces any older results.json at once
+    try:
+        if workers == 1 and backend is None:
+            fan_out(fly_here, [(n,) for n in names], 1, finish)
+        else:  # each worker builds its own planner (cheaper than pickling the ESDF across)
+            fan_out(_worker, [(course, n, config, checkpoints, loop, seed) for n in names], workers, finish,
+                    backend=backend)
+    except KeyboardInterrupt:
+        write()
+        raise EvaluationInterrupted(_kept_message(out, names, report["planners"], in_progress)) from None
     report["planners"] = {n: report["planners"][n] for n in names}
+    report["complete"] = True
     if out is not None and figures:
         from .plots import plot_all
 
         report["figures"] = [str(p) for p in plot_all(course, {n: results[n] for n in names}, out)]
-        files.write_json_atomic(out / "results.json", report)
+    write()
     return report
+
+
+def _kept_message(out, names, finished: dict, in_progress: dict) -> str:
+    if out is None:
+        return "interrupted; nothing was written (no output folder)"
+    done = [n for n in names if n in finished]
+    part = [f"{len(v)} lap(s) of {n}" for n, v in in_progress.items() if v]
+    kept = ", ".join(([f"finished planner(s) {', '.join(done)}"] if done else []) + part) or "no finished lap"
+    return (f"interrupted; kept {kept} in {out / 'results.json'} (marked \"complete\": false; "
+            f"{len(done)} of {len(names)} planners finished)")
 
 
 def region_speeds(course: Course, r: ClosedLoopResult) -> dict:

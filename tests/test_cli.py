@@ -1,16 +1,34 @@
-"""The command line: error paths exit 2 with one line and no traceback; plan prints a plan."""
+"""The command line: error paths exit 2 with one line and no traceback; plan prints a plan.
+
+In process (``risk_mppi_cli.main``: a subprocess costs ~3 s of imports), except one test that
+checks the real process's exit code and stderr."""
+import contextlib
+import io
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def cli(*args, timeout=120):
-    return subprocess.run([sys.executable, str(ROOT / "risk_mppi_cli.py"), *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+def cli(*args, timeout=None):
+    """``risk-mppi ARGS`` in this process: returncode, stdout, stderr (``timeout`` unused)."""
+    import risk_mppi_cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = risk_mppi_cli.main([str(a) for a in args])
+    return SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
+
+
+def test_the_real_process_exits_2_with_one_line():
+    r = subprocess.run([sys.executable, str(ROOT / "risk_mppi_cli.py"), "evaluate", "--laps", "0"],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "--laps" in r.stderr
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -81,3 +99,72 @@ def test_evaluate_one_lap_risk_and_no_risk_writes_results_and_figures(tmp_path):
     assert all((out / fig).stat().st_size > 10_000 for fig in ("trajectories.png", "clearance.png", "speed.png"))
     r = cli("plot", "--results", str(tmp_path / "nowhere"))
     assert r.returncode == 2 and "no results.json" in r.stderr
+
+
+# ---------------------------------------------------------------- in process (no subprocess start)
+def main_lines(capsys, *argv):
+    import risk_mppi_cli
+
+    code = risk_mppi_cli.main(list(argv))
+    cap = capsys.readouterr()
+    return code, cap.out, [l for l in cap.err.splitlines() if l.strip()]
+
+
+@pytest.mark.parametrize("family", ["forest", "corridor", "gates", "city"])
+def test_courses_generate_each_family(tmp_path, capsys, family):
+    from sim.courses import load
+
+    path = tmp_path / f"{family}.toml"
+    code, out, err = main_lines(capsys, "courses", "generate", "--family", family, "--seed", "3", "--out", str(path))
+    assert code == 0, err
+    course = load(path)
+    assert course.name == f"{family}_3_d050" and len(course.goals) >= 2 and str(path) in out
+
+
+def test_courses_list_and_plot(tmp_path, capsys):
+    code, out, _ = main_lines(capsys, "courses", "list")
+    assert code == 0 and "forest" in out and "suite test: seeds 100000..100999" in out
+    png = tmp_path / "c.png"
+    code, out, err = main_lines(capsys, "courses", "plot", str(ROOT / "tests" / "data" / "small_loop.toml"),
+                                "--out", str(png))
+    assert code == 0, err
+    assert png.stat().st_size > 5_000
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--family", "warp", "--seed", "1"], "family must be one of forest, corridor, gates, city, got 'warp'"),
+    (["--family", "gates", "--seed", "1", "--difficulty", "1.5"], "difficulty must be <= 1"),
+    (["--family", "gates", "--seed", "1", "--difficulty", "-0.1"], "difficulty must be >= 0"),
+    (["--family", "gates", "--seed", "-2"], "seed must be an integer >= 0"),
+    (["--family", "gates", "--seed", "x"], "--seed"),
+])
+def test_courses_bad_input_exits_2(tmp_path, capsys, args, needle):
+    code, _, err = main_lines(capsys, "courses", "generate", *args, "--out", str(tmp_path / "c.toml"))
+    assert code == 2 and len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "c.toml").exists()
+
+
+def test_courses_seed_without_a_valid_course_exits_2(tmp_path, capsys, monkeypatch):
+    import sim.courses.generate as gen
+
+    def never(rng, *a):
+        raise gen._Invalid("no room")
+
+    monkeypatch.setitem(gen._BUILDERS, "gates", never)
+    code, _, err = main_lines(capsys, "courses", "generate", "--family", "gates", "--seed", "7",
+                              "--out", str(tmp_path / "c.toml"))
+    assert code == 2 and len(err) == 1 and "no valid gates course for seed 7" in err[0] and "re-draws" in err[0]
+
+
+def test_loop_flags_pass_through_to_the_closed_loop():
+    import risk_mppi_cli
+
+    ap = risk_mppi_cli.build_parser()
+    for cmd in (["evaluate"], ["benchmark", "--suite", "dev", "--out", "x"]):
+        loop = risk_mppi_cli._loop_config(ap.parse_args(cmd + ["--realtime", "--latency-ms", "40",
+                                                               "--replan-from", "measured", "--lap-timeout", "9"]))
+        assert (loop.realtime, loop.latency_s, loop.replan_from, loop.lap_timeout) == (True, 0.04, "measured", 9.0)
+        loop = risk_mppi_cli._loop_config(ap.parse_args(cmd))
+        assert (loop.realtime, loop.latency_s, loop.replan_from) == (False, None, "commanded")
+    assert ap.parse_args(["demo"]).workers == 2 and ap.parse_args(["evaluate"]).workers == 1
+    assert ap.parse_args(["evaluate", "--ray"]).ray == "auto" and ap.parse_args(["evaluate"]).ray is None

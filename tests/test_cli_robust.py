@@ -1,0 +1,215 @@
+"""Issue #12, evaluate/CLI side: errors are not hidden, input faults are exit 2 naming the file or
+field before anything is flown, internal errors are exit 1, --out is checked first, and an
+interrupted run keeps (and says truthfully) what finished. In-process (``main(argv)``)."""
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import risk_mppi_cli as cli
+import sim.evaluate as ev
+from sim.closed_loop import ClosedLoopConfig
+from sim.courses import load
+from torch_mppi.planner import MPPIPlanner, PlannerConfig, StartStateError
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = str(ROOT / "tests" / "data" / "small_loop.toml")
+FAST = PlannerConfig.paper(n_iter=5)
+
+
+def run_main(capsys, *argv):
+    code = cli.main(list(argv))
+    err = capsys.readouterr().err
+    lines = [l for l in err.splitlines() if l.strip() and "lap/s" not in l and "%|" not in l]
+    return code, lines
+
+
+@pytest.fixture
+def flights(monkeypatch):
+    """Counts closed-loop runs started by evaluate."""
+    calls = []
+    real = ev.run_closed_loop
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(ev, "run_closed_loop", counting)
+    return calls
+
+
+def evaluate_args(out, *extra):
+    return ["evaluate", "--course", SMALL, "--laps", "1", "--planners", "no-risk", "--lap-timeout", "2",
+            "--no-progress", "--no-figures", "--out", str(out), *extra]
+
+
+# ---------------------------------------------------------------- 7: --out checked before flying
+def test_out_that_is_a_file_exits_2_before_flying(tmp_path, capsys, flights):
+    f = tmp_path / "taken"
+    f.write_text("x")
+    code, lines = run_main(capsys, *evaluate_args(f))
+    assert code == 2 and len(lines) == 1 and "is not a folder" in lines[0] and str(f) in lines[0]
+    assert flights == [] and f.read_text() == "x"
+    code, lines = run_main(capsys, "benchmark", "--suite", "dev", "--out", str(f))
+    assert code == 2 and "is not a folder" in lines[0]
+
+
+def test_check_output_dir_reports_unwritable_folders(tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match="is not a folder"):
+        ev.check_output_dir(Path(__file__))
+    d = ev.check_output_dir(tmp_path / "a" / "b")
+    assert d.is_dir() and list(d.iterdir()) == []  # created, the probe removed
+
+    def denied(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(ev.tempfile, "mkstemp", denied)
+    with pytest.raises(ValueError, match=r"--out .* is not writable \(Permission denied\)"):
+        ev.check_output_dir(tmp_path)
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root may write into read-only folders")
+def test_read_only_out_folder_exits_2(tmp_path, capsys, flights):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        code, lines = run_main(capsys, *evaluate_args(ro))
+    finally:
+        ro.chmod(0o755)
+    assert code == 2 and "not writable" in lines[0] and flights == []
+
+
+# ---------------------------------------------------------------- 7: partial results, SIGINT
+def test_older_results_are_replaced_and_laps_are_written_as_they_end(tmp_path):
+    course = load(SMALL)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps({"course": "old", "complete": True, "planners": {"risk": {}}}))
+    seen = []
+
+    def on_lap(name, lap):
+        doc = json.loads((out / "results.json").read_text())
+        seen.append((name, doc["complete"], doc["requested"], sorted(doc["planners"]),
+                     len(doc["in_progress"][name]["laps"]) if name in doc.get("in_progress", {}) else 0))
+        if name == "risk" and lap.lap == 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(ev.EvaluationInterrupted) as e:
+        ev.evaluate(course, 2, ["no-risk", "risk"], seed=1, out=out, config=FAST,
+                    loop=ClosedLoopConfig(lap_timeout=1.5), figures=False, on_lap=on_lap)
+    # every lap was on disk when on_lap saw it; the old file never looked current
+    assert seen == [("no-risk", False, ["no-risk", "risk"], [], 1), ("no-risk", False, ["no-risk", "risk"], [], 2),
+                    ("risk", False, ["no-risk", "risk"], ["no-risk"], 1)]
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["course"] == "small_loop" and doc["complete"] is False and doc["requested"] == ["no-risk", "risk"]
+    assert list(doc["planners"]) == ["no-risk"] and len(doc["planners"]["no-risk"]["laps"]) == 2
+    assert len(doc["in_progress"]["risk"]["laps"]) == 1
+    assert (out / "series_no-risk.npz").is_file() and not (out / "series_risk.npz").exists()
+    msg = str(e.value)
+    assert "finished planner(s) no-risk" in msg and "1 lap(s) of risk" in msg and "1 of 2 planners" in msg
+    assert str(out / "results.json") in msg
+
+
+def test_sigint_in_the_cli_says_what_was_kept(tmp_path, capsys, monkeypatch):
+    real = ev.run_closed_loop
+
+    def interrupted(course, planner, loop, seed=0, on_lap=None):
+        def cb(m):
+            on_lap(m)
+            raise KeyboardInterrupt
+
+        return real(course, planner, loop, seed=seed, on_lap=cb)
+
+    monkeypatch.setattr(ev, "run_closed_loop", interrupted)
+    code, lines = run_main(capsys, *evaluate_args(tmp_path / "o"))
+    assert code == 130 and len(lines) == 1
+    assert "kept 1 lap(s) of no-risk" in lines[0] and '"complete": false' in lines[0]
+    assert json.loads((tmp_path / "o" / "results.json").read_text())["complete"] is False
+
+
+def test_a_finished_run_is_marked_complete(tmp_path, capsys):
+    code, _ = run_main(capsys, *evaluate_args(tmp_path / "o"))
+    doc = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert code == 0 and doc["complete"] is True and doc["requested"] == ["no-risk"] and "in_progress" not in doc
+    assert doc["loop"]["realtime"] is False and doc["loop"]["replan_from"] == "commanded"
+
+
+# ---------------------------------------------------------------- 1, 9: errors are not hidden
+@pytest.mark.parametrize("exc, code, needle", [
+    (TypeError("inner bug"), 1, "internal error: TypeError: inner bug"),
+    (RuntimeError("cuda gone"), 1, "internal error: RuntimeError: cuda gone"),
+    (ZeroDivisionError("division by zero"), 1, "internal error: ZeroDivisionError"),
+    (ValueError("goal must be finite, got nan"), 2, "error: goal must be finite"),
+])
+def test_planner_errors_stop_the_run(tmp_path, capsys, monkeypatch, exc, code, needle):
+    def plan(self, *a, **k):
+        raise exc
+
+    monkeypatch.setattr(MPPIPlanner, "plan", plan)
+    got, lines = run_main(capsys, *evaluate_args(tmp_path / "o"))
+    assert got == code and len(lines) == 1 and needle in lines[0], lines
+    assert "Traceback" not in "\n".join(lines)
+    assert json.loads((tmp_path / "o" / "results.json").read_text())["complete"] is False
+
+
+def test_only_the_documented_start_state_rejection_is_unplannable():
+    """StartStateError is a ValueError: the closed loop must not read other ValueErrors as
+    'unplannable' (they stop the run, previous test), and evaluate catches none of them."""
+    assert issubclass(StartStateError, ValueError)
+    import inspect
+
+    import sim.closed_loop as cl
+
+    src = inspect.getsource(cl._plan_or_none) + inspect.getsource(ev.evaluate)
+    assert "except ValueError" not in src and "except Exception" not in src
+
+
+def test_corrupt_risk_checkpoint_exits_2_before_any_flight(tmp_path, capsys, flights):
+    ck = tmp_path / "ck"
+    (tmp_path / "ck.json").write_text('{"format": "risk-mppi/risk-model", ')
+    (tmp_path / "ck.safetensors").write_bytes(b"garbage")
+    code, lines = run_main(capsys, *evaluate_args(tmp_path / "o", "--planners", "risk", "--checkpoint-mlp", str(ck)))
+    assert code == 2 and len(lines) == 1 and str(tmp_path / "ck.json") in lines[0]
+    assert flights == []
+    (tmp_path / "ck.json").write_text("[1, 2]")  # metadata that is a list
+    code, lines = run_main(capsys, *evaluate_args(tmp_path / "o", "--planners", "risk", "--checkpoint-mlp", str(ck)))
+    assert code == 2 and str(tmp_path / "ck.json") in lines[0] and flights == []
+
+
+def test_non_utf8_course_file_names_the_file(tmp_path, capsys):
+    bad = tmp_path / "latin.toml"
+    bad.write_bytes('name = "caf\xe9"\n'.encode("latin-1"))
+    code, lines = run_main(capsys, "evaluate", "--course", str(bad), "--laps", "1", "--out", str(tmp_path / "o"))
+    assert code == 2 and len(lines) == 1 and str(bad) in lines[0] and "UTF-8" in lines[0]
+
+
+def test_npy_instead_of_npz_dataset_is_bad_input(tmp_path, capsys):
+    np.save(tmp_path / "data.npy", np.zeros(3))
+    code, lines = run_main(capsys, "train", "--data", str(tmp_path / "data.npy"), "--out", str(tmp_path / "t"))
+    assert code == 2 and str(tmp_path / "data.npy") in lines[0]
+
+
+# ---------------------------------------------------------------- 10: sizes have upper bounds
+def test_replan_period_above_the_horizon_is_bad_input(tmp_path, capsys, flights):
+    code, lines = run_main(capsys, *evaluate_args(tmp_path / "o", "--replan-period", "1e308"))
+    assert code == 2 and len(lines) == 1 and "replan_period must be <= the planner horizon 5 s" in lines[0], lines
+    assert flights == []
+    with pytest.raises(ValueError, match="replan_period must be <= the planner horizon"):
+        ev.evaluate(load(SMALL), 1, ["no-risk"], replan_period=5.5, config=FAST)
+
+
+def test_latency_needs_realtime(tmp_path, capsys):
+    code, lines = run_main(capsys, *evaluate_args(tmp_path / "o", "--latency-ms", "20"))
+    assert code == 2 and "--latency-ms needs --realtime" in lines[0]
+
+
+def test_goal_radius_above_the_bounds_diagonal_is_bad_input(tmp_path, capsys, flights):
+    text = Path(SMALL).read_text().replace("goal_radius = 0.25", "goal_radius = 1e308")
+    course = tmp_path / "huge.toml"
+    course.write_text(text)
+    code, lines = run_main(capsys, "evaluate", "--course", str(course), "--laps", "1", "--out", str(tmp_path / "o"))
+    assert code == 2 and len(lines) == 1 and str(course) in lines[0] and "goal_radius" in lines[0]
+    assert "diagonal" in lines[0] and flights == []

@@ -1,0 +1,198 @@
+"""sim.suite: every planner on every generated course, paired seeds, resumable, aggregated with
+intervals; the `benchmark` command (a 1-course, 1-lap run here; the suites are run by hand)."""
+import json
+
+import pytest
+
+import risk_mppi_cli as cli
+import sim.suite as suite
+from sim.closed_loop import ClosedLoopConfig
+from sim.evaluate import fan_out
+from sim.sensors import OdometryNoise
+from sim.vehicle import load_vehicle
+from torch_mppi.planner import PlannerConfig
+
+FAST = dict(planners=["no-risk", "risk"], laps=1, config=PlannerConfig.paper(n_iter=5),
+            loop=ClosedLoopConfig(lap_timeout=1.5), figures=False)
+
+
+@pytest.fixture
+def flown(monkeypatch):
+    """The courses flown (not skipped) by run_suite, in order."""
+    calls = []
+    real = suite._fly_course
+
+    def counting(family, seed, *rest):
+        calls.append(f"{family}-{seed}")
+        return real(family, seed, *rest)
+
+    monkeypatch.setattr(suite, "_fly_course", counting)
+    return calls
+
+
+def test_restart_flies_only_the_missing_course(tmp_path, flown):
+    out = tmp_path / "s"
+    doc = suite.run_suite("dev", 2, out, families=["gates"], **FAST)
+    assert flown == ["gates-0", "gates-1"] and doc["complete"] is True
+    for c in ("gates-0", "gates-1"):
+        res = json.loads((out / c / "results.json").read_text())
+        assert res["complete"] and list(res["planners"]) == ["no-risk", "risk"] and (out / c / "course.toml").is_file()
+        assert res["suite_run"]["suite"] == "dev" and res["suite_run"]["planners"] == ["no-risk", "risk"]
+    lap = doc["courses"][0]["results"]["planners"]["risk"]["laps"][0]
+    assert "segments" not in lap and "segments" in res["planners"]["risk"]["laps"][0]  # bulky: course file only
+    assert json.loads((out / "suite.json").read_text())["aggregate"] == json.loads(json.dumps(doc["aggregate"]))
+    seeds = [c["results"]["seed"] for c in doc["courses"]]
+    assert seeds == [suite.course_noise_seed(0, "gates", s) for s in (0, 1)] and seeds[0] != seeds[1]
+    # delete the aggregate and one course: a rerun flies that course only, and aggregates the same
+    (out / "suite.json").unlink()
+    for p in (out / "gates-1").iterdir():
+        p.unlink()
+    (out / "gates-1").rmdir()
+    again = suite.run_suite("dev", 2, out, families=["gates"], **FAST)
+    assert flown == ["gates-0", "gates-1", "gates-1"]
+    for n in ("no-risk", "risk"):
+        a, b = doc["aggregate"]["planners"][n], again["aggregate"]["planners"][n]
+        assert (a["laps_flown"], a["collisions"], a["stalls"]) == (b["laps_flown"], b["collisions"], b["stalls"]) == \
+               (2, a["collisions"], a["stalls"])
+    # an incomplete course file (interrupted) is flown again; all complete: nothing is flown
+    res = json.loads((out / "gates-0" / "results.json").read_text())
+    (out / "gates-0" / "results.json").write_text(json.dumps({**res, "complete": False}))
+
+    class InProcess:  # a sim.backends backend (e.g. Ray's) receives the course tasks
+        tasks = []
+
+        def imap_unordered(self, fn, tasks, max_retries=2):
+            self.tasks += tasks
+            return ((i, fn(*t)) for i, t in enumerate(tasks))
+
+    suite.run_suite("dev", 2, out, families=["gates"], backend=InProcess(), **FAST)
+    assert [t[:2] for t in InProcess.tasks] == [("gates", 0)]
+    suite.run_suite("dev", 2, out, families=["gates"], **FAST)
+    assert flown == ["gates-0", "gates-1", "gates-1", "gates-0"]
+    # other arguments are never mixed in
+    with pytest.raises(ValueError, match=r"gates-0/results.json was made with other arguments \(differs in: laps\)"):
+        suite.run_suite("dev", 2, out, families=["gates"], **{**FAST, "laps": 2})
+    assert (out / "suite.md").read_text().startswith("# Suite `dev`: 2 courses")
+
+
+def test_sensitivity_options_reach_the_flown_vehicle_and_the_noise(tmp_path):
+    spec = suite.write_vehicle_toml("crazyflie2", tmp_path / "vehicle.toml", 0.07)
+    v = load_vehicle(spec)
+    assert v.collision_radius == 0.07 and v.name == "crazyflie2"
+    assert v.mass == load_vehicle("crazyflie2").mass
+    n = suite.scaled_noise(OdometryNoise(), 2.0)
+    assert (n.position, n.velocity, n.attitude, n.body_rate) == (0.01, 0.04, 0.01, 0.04)
+    assert n.delay == OdometryNoise().delay and suite.scaled_noise(None, 2.0) is None
+    with pytest.raises(ValueError, match="vehicle_radius must be > 0"):
+        suite.write_vehicle_toml("crazyflie2", tmp_path / "v.toml", -0.01)
+
+
+def _lap(coll, completed=True, t=10.0, stalls=None, clean=None, depths=None):
+    lap = {"completed": completed, "lap_time_s": t, "collisions": coll,
+           "events": [{"time": 1.0} if depths is None else {"time": 1.0, "depth": d} for d in (depths or [0] * coll)]}
+    if stalls is not None:
+        lap["stalls"] = stalls
+    if clean is not None:
+        lap["clean"] = clean
+    return lap
+
+
+def test_aggregate_numbers():
+    def course(fam, seed, risk_laps, base_laps, risk_t, base_t):
+        return {"family": fam, "seed": seed, "results": {"planners": {
+            "risk": {"laps": risk_laps, "mean_lap_time_s": risk_t},
+            "no-risk": {"laps": base_laps, "mean_lap_time_s": base_t}}}}
+
+    cs = [course("forest", 0, [_lap(0), _lap(1)], [_lap(2), _lap(0)], 11.0, 10.0),
+          course("gates", 0, [_lap(0), _lap(0, completed=False, t=60.0)], [_lap(1), _lap(0)], 12.0, 10.0)]
+    agg = suite.aggregate(cs, ["risk", "no-risk"])
+    r = agg["planners"]["risk"]
+    assert (r["laps_flown"], r["laps_completed"], r["collisions"]) == (4, 3, 1)
+    assert r["collisions_per_lap"]["estimate"] == 0.25 and r["collisions_per_lap"]["high"] > 0.25
+    assert r["laps_with_collision"]["successes"] == 1 and r["laps_with_collision"]["trials"] == 4
+    assert r["lap_time_s"]["completed"]["n"] == 3 and r["lap_time_s"]["completed"]["max"] == 10.0
+    # fields an older results.json lacks are None, not guessed
+    assert r["stalls_per_lap"] is None and r["clean_laps"] is None and r["penetration_depth_m"] is None
+    ratio = r["lap_time_ratio_vs_no-risk"]
+    assert ratio["per_course"] == pytest.approx([1.1, 1.2]) and ratio["estimate"] == pytest.approx(1.15)
+    assert ratio["basis"].startswith("mean lap time on completed laps")
+    assert "lap_time_ratio_vs_no-risk" not in agg["planners"]["no-risk"]
+    assert agg["planners"]["no-risk"]["collisions"] == 3
+    assert agg["families"]["gates"]["planners"]["no-risk"]["collisions"] == 1
+    # with the per-lap fields of the new closed loop
+    laps = [_lap(2, stalls=1, clean=False, depths=[0.01, 0.03]), _lap(0, stalls=0, clean=True, t=9.0)]
+    cs = [{"family": "city", "seed": 3, "results": {"planners": {"risk": {"laps": laps}}}}]
+    r = suite.aggregate(cs, ["risk"])["planners"]["risk"]
+    assert r["penetration_depth_m"]["values"] == [0.01, 0.03] and r["penetration_depth_m"]["max"] == 0.03
+    assert r["stalls"] == 1 and r["stalls_per_lap"]["estimate"] == 0.5 and r["clean_laps"] == 1
+    assert r["lap_time_s"]["clean"]["n"] == 1 and r["lap_time_s"]["clean"]["median"] == 9.0
+    md = suite.format_markdown({"suite": "dev", "laps": 2, "seed": 0, "replan_period": 1.0, "vehicle_radius_m": 0.06,
+                                "noise_scale": 1.0, "loop": {}, "complete": True,
+                                "aggregate": suite.aggregate(cs, ["risk"])})
+    assert "| risk | 1 | 2 (2) | 2 | 1.000 [" in md and "0.0300" in md
+
+
+def test_fan_out_runs_in_process_or_on_the_given_backend():
+    got = []
+    fan_out(lambda a, b: a - b, [(2, 3), (3, 2)], 1, got.append)  # in process: closures, in order
+    assert got == [-1, 1]
+
+    class Reversed:  # any sim.backends backend: results as they finish (here: last first)
+        def imap_unordered(self, fn, tasks, max_retries=2):
+            return reversed([(i, fn(*t)) for i, t in enumerate(tasks)])
+
+    got.clear()
+    fan_out(pow, [(2, 3), (3, 2), (5, 1)], 7, got.append, backend=Reversed())
+    assert got == [5, 9, 8]  # (the process pools themselves are tested with sim.backends)
+
+
+# ---------------------------------------------------------------- the CLI
+def test_benchmark_one_course_one_lap(tmp_path, capsys):
+    out = tmp_path / "b"
+    code = cli.main(["benchmark", "--suite", "dev", "--courses-per-family", "1", "--families", "gates", "--laps", "1",
+                     "--lap-timeout", "2", "--vehicle-radius", "0.07", "--noise-scale", "0.5", "--out", str(out),
+                     "--no-progress"])
+    cap = capsys.readouterr()
+    assert code == 0, cap.err
+    doc = json.loads((out / "suite.json").read_text())
+    assert [c["dir"] for c in doc["courses"]] == ["gates-0"] and doc["complete"]
+    assert doc["vehicle_radius_m"] == 0.07 and doc["noise_scale"] == 0.5 and doc["planners"] == ["risk", "no-risk"]
+    assert set(doc["aggregate"]["planners"]) == {"risk", "no-risk"}
+    assert "## gates (1 courses)" in cap.out and "| risk |" in cap.out
+    for fig in ("paths_gates.png", "rates.png"):
+        assert (out / fig).stat().st_size > 5_000
+    res = json.loads((out / "gates-0" / "results.json").read_text())
+    assert res["suite_run"]["vehicle_radius_m"] == 0.07
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--families", "forest,warp"], "unknown family 'warp'"),
+    (["--difficulty", "1.5"], "difficulty must be <= 1"),
+    (["--suite", "train"], "invalid choice"),
+    (["--noise-scale", "-1"], "--noise-scale"),
+    (["--vehicle-radius", "0"], "--vehicle-radius"),
+    (["--courses-per-family", "1001"], "courses_per_family must be an integer <= 1000"),
+])
+def test_benchmark_bad_input_exits_2(tmp_path, capsys, args, needle):
+    base = {"--suite": "dev", "--out": str(tmp_path / "b")}
+    for k, v in zip(args[::2], args[1::2]):
+        base[k] = v
+    code = cli.main(["benchmark", *[x for kv in base.items() for x in kv]])
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert code == 2 and len(lines) == 1 and needle in lines[0], lines
+
+
+def test_interrupted_suite_says_how_many_courses_are_kept(tmp_path, monkeypatch):
+    real = suite._fly_course
+    calls = []
+
+    def second_interrupted(family, seed, *rest):
+        calls.append(seed)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(family, seed, *rest)
+
+    monkeypatch.setattr(suite, "_fly_course", second_interrupted)
+    with pytest.raises(KeyboardInterrupt, match=r"1 of 2 courses are complete in .* skips them"):
+        suite.run_suite("dev", 2, tmp_path / "s", families=["gates"], **FAST)
+    assert not (tmp_path / "s" / "suite.json").exists() and (tmp_path / "s" / "gates-0" / "results.json").is_file()
