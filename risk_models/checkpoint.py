@@ -1,25 +1,38 @@
 """Risk-model checkpoints: ``PATH.safetensors`` (tensors) + ``PATH.json`` (everything else).
 
-JSON fields: ``format`` (``"risk-mppi/risk-model"``), ``format_version``, ``kind``
+JSON fields: ``format`` (``"risk-mppi/risk-model"``), ``format_version`` (2), ``kind``
 (``"mlp"`` | ``"vmax_linear"``), ``config`` (architecture, feature spec, normalisation,
 quantiles), ``quantile``, ``alpha``, ``conformal_offset``, ``n_calibration``, ``tensors``
 (name -> shape, dtype), ``safetensors_sha256`` (ties the pair together and detects corruption),
-plus the caller's metadata (``dataset_hash``, ``metrics``, ``vehicle``, ...).
+``metadata_sha256`` (SHA-256 over the canonical JSON of every other field, the tensor hash
+included: binds the metadata -- an edited offset, say -- to the weights), plus the caller's
+metadata (``dataset_hash``, ``metrics``, ``vehicle``, ...).
 
 Loading never unpickles: the JSON is parsed with ``json``, the tensors with
-``safetensors.torch.load_file`` after the file's SHA-256 matched the JSON.  Any problem (a
-missing or corrupt file, a foreign format, a wrong version, shapes that do not fit the
-architecture) raises ``ValueError`` naming the file.  Writes are atomic
-(:func:`risk_models.files.atomic_write`), the tensors first, so a crash leaves either the old
-pair or a pair whose hash mismatch is reported.
+``safetensors.torch.load_file`` after the file's SHA-256 matched the JSON.  Every value is
+validated at load (and at save): finite weights of the recorded dtypes, ``std > 0``,
+``output_scale > 0``, levels in (0, 1), and a calibrated bound that is not silently zero (a
+``VmaxLinear`` line ``intercept + offset >= 0`` with ``slope >= 0``, not both zero; an MLP offset
+``> -output_scale``).  Any problem (a missing or corrupt file, a foreign format, a wrong
+version, a binding or hash mismatch, a bad value) raises ``ValueError`` naming the file.
+
+Version 1 files (no ``metadata_sha256``) are refused with a message; upgrade them loss-free with
+``python -m risk_models.checkpoint upgrade PATH [PATH ...]`` (load, re-save the same tensors and
+values, check identical outputs on a fixed batch).
+
+Writes are atomic (:func:`risk_models.files.atomic_write`), the tensors first, so a crash leaves
+either the old pair or a pair whose hash mismatch is reported.
 """
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import os
+import sys
 from pathlib import Path
 
+import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -30,18 +43,26 @@ from .files import atomic_write, write_text_atomic
 from .linear import VmaxLinear
 from .mlp import MLPRisk
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "save", "load", "checkpoint_paths", "read_metadata"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "save", "load", "checkpoint_paths", "read_metadata", "metadata_sha256",
+           "check_calibration", "upgrade", "main"]
 
 FORMAT = "risk-mppi/risk-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 _KINDS = {"mlp": MLPRisk, "vmax_linear": VmaxLinear}
+_DTYPES = {"mlp": torch.float32, "vmax_linear": torch.float64}  # every tensor of a kind
 _RESERVED = {"format", "format_version", "kind", "config", "quantile", "alpha", "conformal_offset",
-             "n_calibration", "tensors", "safetensors_sha256"}
+             "n_calibration", "tensors", "safetensors_sha256", "metadata_sha256"}
+_REQUIRED = ("kind", "config", "quantile", "conformal_offset", "alpha", "n_calibration", "tensors",
+             "safetensors_sha256")
+_UPGRADE = "python -m risk_models.checkpoint upgrade"
 
 
 def checkpoint_paths(path) -> tuple[Path, Path]:
     """``(PATH.safetensors, PATH.json)`` for ``PATH``, ``PATH.json`` or ``PATH.safetensors``."""
-    p = Path(os.fspath(path))
+    try:
+        p = Path(os.fspath(path))
+    except TypeError:
+        raise ValueError(f"checkpoint path must be a path, got {path!r}") from None
     if p.suffix in (".json", ".safetensors"):
         p = p.with_suffix("")
     return p.with_name(p.name + ".safetensors"), p.with_name(p.name + ".json")
@@ -55,6 +76,37 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def metadata_sha256(doc: dict) -> str:
+    """SHA-256 of the canonical JSON (sorted keys, no spaces, ASCII) of ``doc`` less its
+    ``metadata_sha256`` field."""
+    body = {k: v for k, v in doc.items() if k != "metadata_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                                     allow_nan=False).encode("ascii")).hexdigest()
+
+
+def check_calibration(estimator, offset: float) -> None:
+    """Refuse a calibrated bound that is silently zero (module doc); ValueError."""
+    offset = validate.number(offset, "conformal_offset")
+    if isinstance(estimator, VmaxLinear):
+        if estimator.slope < 0:
+            validate.fail("VmaxLinear.slope", ">= 0 (a bound that falls with speed)", estimator.slope)
+        at0 = estimator.intercept + offset
+        if at0 < 0 or (at0 == 0 and estimator.slope == 0):
+            raise ValueError(f"VmaxLinear intercept + conformal_offset must be >= 0 (and the line not identically "
+                             f"0), got {estimator.intercept!r} + {offset!r}: the bound would be 0 at low speed, so "
+                             f"the risk term would silently vanish")
+    elif isinstance(estimator, MLPRisk):
+        if not offset > -estimator.scale:
+            raise ValueError(f"conformal_offset must be > -output_scale = {-estimator.scale!r}, got {offset!r}: the "
+                             f"bound of a typical trajectory would be 0, so the risk term would silently vanish")
+
+
+def _split(model):
+    if isinstance(model, Calibrated):
+        return model.estimator, model.offset, model.alpha, model.n_calibration
+    return model, 0.0, None, None
+
+
 def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
     """Write ``model`` (a :class:`Calibrated` around ``MLPRisk`` / ``VmaxLinear``, or a bare one:
     offset 0, alpha null) to ``PATH.safetensors`` + ``PATH.json``.  Returns both paths.
@@ -63,71 +115,116 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
         path: ``PATH`` without extension (``.json`` / ``.safetensors`` are stripped).
         metadata: JSON-serialisable extras (``dataset_hash``, ``metrics``, ``vehicle``, ...);
             keys may not collide with the reserved fields of the module docstring.
+    Raises ValueError for values that :func:`load` would refuse.
     """
     metadata = dict(metadata or {})
     clash = _RESERVED & set(metadata)
     if clash:
         raise ValueError(f"metadata may not set the reserved keys {sorted(clash)}")
-    if isinstance(model, Calibrated):
-        est, offset, alpha, n_cal = model.estimator, model.offset, model.alpha, model.n_calibration
-    else:
-        est, offset, alpha, n_cal = model, 0.0, None, None
+    est, offset, alpha, n_cal = _split(model)
     kind = getattr(est, "kind", None)
     if kind not in _KINDS or not isinstance(est, _KINDS[kind]):
         raise ValueError(f"model must be an MLPRisk or VmaxLinear (optionally Calibrated), got {type(est).__name__}")
+    check_calibration(est, offset)
     tensors = {k: v.detach().cpu().contiguous() for k, v in est.tensors().items()}
     st_path, js_path = checkpoint_paths(path)
     atomic_write(st_path, lambda tmp: save_file(tensors, tmp, metadata={"format": FORMAT}))
-    cfg = est.config()
     doc = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "kind": kind,
-        "config": cfg,
+        "config": est.config(),
         "quantile": getattr(est, "level", getattr(est, "quantile", None)),
         "alpha": alpha,
         "conformal_offset": offset,
         "n_calibration": n_cal,
-        "tensors": {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in tensors.items()},
+        "tensors": {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")}
+                    for k, v in tensors.items()},
         "safetensors_sha256": _sha256(st_path),
         **metadata,
     }
+    doc["metadata_sha256"] = metadata_sha256(doc)
     write_text_atomic(js_path, json.dumps(doc, indent=1, allow_nan=False) + "\n")
     return st_path, js_path
 
 
-def read_metadata(path) -> dict:
-    """The validated JSON document of a checkpoint (no tensors loaded)."""
+def _no_constant(name):
+    raise ValueError(f"non-standard JSON constant {name}")
+
+
+def _read_doc(path, allow_v1: bool = False) -> dict:
     _, js_path = checkpoint_paths(path)
     if not js_path.is_file():
         raise ValueError(f"risk-model checkpoint metadata {js_path} does not exist")
     try:
-        doc = json.loads(js_path.read_bytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        doc = json.loads(js_path.read_bytes().decode("utf-8"), parse_constant=_no_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:  # JSONDecodeError is a ValueError
         raise ValueError(f"{js_path} is not a valid risk-model checkpoint JSON file ({e})") from None
+    except OSError as e:
+        raise ValueError(f"{js_path}: cannot read ({e.strerror or e})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ValueError(f"{js_path} is not a risk-model checkpoint (format must be {FORMAT!r})")
-    if doc.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{js_path} has format_version {doc.get('format_version')!r}; this code reads "
-                         f"version {FORMAT_VERSION} (regenerate the checkpoint)")
-    missing = {"kind", "config", "conformal_offset", "alpha", "tensors", "safetensors_sha256"} - set(doc)
+    version = doc.get("format_version")
+    if version == 1 and not allow_v1:
+        raise ValueError(f"{js_path} has format_version 1 (no metadata_sha256 binding the metadata to the weights); "
+                         f"upgrade it loss-free with `{_UPGRADE} {checkpoint_paths(path)[1].with_suffix('')}`")
+    if type(version) is not int or version not in ((1, FORMAT_VERSION) if allow_v1 else (FORMAT_VERSION,)):
+        raise ValueError(f"{js_path} has format_version {version!r}; this code reads version {FORMAT_VERSION} "
+                         f"(regenerate the checkpoint)")
+    missing = [k for k in _REQUIRED + (("metadata_sha256",) if version == FORMAT_VERSION else ()) if k not in doc]
     if missing:
-        raise ValueError(f"{js_path} lacks the fields {sorted(missing)}")
-    if doc["kind"] not in _KINDS:
-        raise ValueError(f"{js_path}: unknown model kind {doc['kind']!r} (expected one of {sorted(_KINDS)})")
+        raise ValueError(f"{js_path} lacks the fields {missing}")
+    if version == FORMAT_VERSION:
+        try:
+            expect = metadata_sha256(doc)
+        except (ValueError, RecursionError) as e:
+            raise ValueError(f"{js_path}: {e}") from None
+        if doc["metadata_sha256"] != expect:
+            raise ValueError(f"{js_path}: metadata_sha256 does not match its contents: the metadata was edited or "
+                             f"damaged after saving (offset, config, ...); retrain or restore the file")
+    try:
+        _check_fields(doc)
+    except (ValueError, TypeError, KeyError, AttributeError) as e:
+        raise ValueError(f"{js_path}: {e}") from None
     return doc
 
 
-def load(path) -> Calibrated:
-    """Load ``PATH`` (or ``PATH.json`` / ``PATH.safetensors``) as a calibrated ``RiskEstimator``
-    (``Calibrated(model, offset)``; callable on a ``TrajectoryBatch``, returns ``(N,)`` [m]).
+def _check_fields(doc: dict) -> None:
+    if doc["kind"] not in _KINDS:
+        raise ValueError(f"unknown model kind {doc['kind']!r} (expected one of {sorted(_KINDS)})")
+    if not isinstance(doc["config"], dict):
+        validate.fail("config", "a JSON object", doc["config"])
+    q = validate.number(doc["quantile"], "quantile")
+    if not 0.0 < q < 1.0:
+        validate.fail("quantile", "in (0, 1)", doc["quantile"])
+    validate.number(doc["conformal_offset"], "conformal_offset")
+    if doc["alpha"] is not None:
+        a = validate.number(doc["alpha"], "alpha")
+        if not 0.0 < a < 1.0:
+            validate.fail("alpha", "in (0, 1) or null", doc["alpha"])
+    if doc["n_calibration"] is not None:
+        validate.integer(doc["n_calibration"], "n_calibration", min=1)
+    sha = doc["safetensors_sha256"]
+    if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+        validate.fail("safetensors_sha256", "64 lowercase hex digits", sha)
+    tensors = doc["tensors"]
+    if not isinstance(tensors, dict):
+        validate.fail("tensors", "a JSON object of name -> {shape, dtype}", tensors)
+    for name, t in tensors.items():
+        if not (isinstance(t, dict) and isinstance(t.get("shape"), list) and isinstance(t.get("dtype"), str)):
+            validate.fail(f"tensors[{name!r}]", "{shape: [...], dtype: '...'}", t)
+        for i, s in enumerate(t["shape"]):
+            validate.integer(s, f"tensors[{name!r}].shape[{i}]", min=0)
 
-    Raises:
-        ValueError: naming the file, for a missing/corrupt file, a foreign format, a wrong
-            version, a hash mismatch or tensors whose shapes do not fit the architecture.
-    """
+
+def read_metadata(path) -> dict:
+    """The validated JSON document of a checkpoint (no tensors loaded)."""
+    return _read_doc(path)
+
+
+def _load(path, allow_v1: bool = False) -> tuple[Calibrated, dict]:
     st_path, js_path = checkpoint_paths(path)
-    doc = read_metadata(path)
+    doc = _read_doc(path, allow_v1)
     if not st_path.is_file():
         raise ValueError(f"risk-model checkpoint tensors {st_path} do not exist")
     if _sha256(st_path) != doc["safetensors_sha256"]:
@@ -135,21 +232,108 @@ def load(path) -> Calibrated:
                          f"tampered with, or from another save")
     try:
         tensors = load_file(str(st_path))  # safetensors: a header + raw bytes, no pickle
-    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+    except (SafetensorError, OSError, ValueError, RuntimeError, TypeError) as e:
         raise ValueError(f"{st_path} is not a valid safetensors file ({e})") from None
-    cls = _KINDS[doc["kind"]]
+    kind = doc["kind"]
+    cls = _KINDS[kind]
     cfg = doc["config"]
     try:
         expected = cls.expected_shapes(cfg)
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as e:
         raise ValueError(f"{js_path}: invalid model config ({e!r})") from None
     got = {k: tuple(v.shape) for k, v in tensors.items()}
     if got != expected:
         raise ValueError(f"{st_path}: tensor shapes {got} do not match the architecture in {js_path.name} "
                          f"{expected}")
+    recorded = {k: (tuple(v["shape"]), v["dtype"]) for k, v in doc["tensors"].items()}
+    actual = {k: (tuple(v.shape), str(v.dtype).removeprefix("torch.")) for k, v in tensors.items()}
+    if recorded != actual:
+        raise ValueError(f"{st_path}: tensors {actual} differ from those recorded in {js_path.name} {recorded}")
+    want = _DTYPES[kind]
+    for k, v in tensors.items():
+        if v.dtype != want:
+            raise ValueError(f"{st_path}: tensor {k} has dtype {v.dtype}, a {kind} checkpoint holds "
+                             f"{str(want).removeprefix('torch.')}")
+        if not bool(torch.isfinite(v).all()):
+            raise ValueError(f"{st_path}: tensor {k} has {int((~torch.isfinite(v)).sum())} non-finite entries")
     try:
         model = cls.from_tensors(tensors, cfg)
-        offset = validate.number(doc["conformal_offset"], "conformal_offset")
-        return Calibrated(model, offset, doc["alpha"], doc.get("n_calibration"))
-    except (KeyError, TypeError, ValueError) as e:
+        level = getattr(model, "level", getattr(model, "quantile", None))
+        if level != doc["quantile"]:
+            raise ValueError(f"quantile {doc['quantile']!r} does not match the model's level {level!r}")
+        check_calibration(model, doc["conformal_offset"])
+        return Calibrated(model, doc["conformal_offset"], doc["alpha"], doc["n_calibration"]), doc
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError) as e:
         raise ValueError(f"{js_path}: invalid checkpoint ({e})") from None
+
+
+def load(path) -> Calibrated:
+    """Load ``PATH`` (or ``PATH.json`` / ``PATH.safetensors``) as a calibrated ``RiskEstimator``
+    (``Calibrated(model, offset)``; callable on a ``TrajectoryBatch``, returns ``(N,)`` [m]).
+    Check it against the planner with ``estimator.check_horizon(planner_config.horizon)``.
+
+    Raises:
+        ValueError: naming the file, for a missing/corrupt file, a foreign format, a wrong
+            version, a hash or binding mismatch, or any invalid value (module doc).
+    """
+    return _load(path)[0]
+
+
+# ---------------------------------------------------------------------------- upgrade
+def _probe(model: Calibrated) -> torch.Tensor:
+    """Bounds of a fixed, seeded batch of 2-segment min-jerk trajectories over the model's horizon."""
+    from torch_mppi.trajectory import TrajectoryBatch
+
+    spec = getattr(model.estimator, "spec", None)
+    horizon = spec.horizon if spec is not None else 5.0
+    g = torch.Generator().manual_seed(0)
+    coeffs = torch.randn(64, 2, 6, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 1.0, 1.0, 0.5, 0.2, 0.1],
+                                                                                      dtype=torch.float64)[:, None]
+    t = torch.linspace(0.0, horizon, 51, dtype=torch.float64)
+    return torch.cat([model(TrajectoryBatch.from_coefficients(coeffs.to(dt), horizon / 2, t.to(dt)))
+                      .double() for dt in (torch.float32, torch.float64)])
+
+
+def upgrade(path) -> bool:
+    """Rewrite a version-1 checkpoint as version 2, loss-free: same tensors, same values, plus
+    ``metadata_sha256``; verified by identical JSON values and identical outputs on a fixed
+    batch before the files are replaced.  Returns False when ``path`` already is version 2."""
+    st_path, js_path = checkpoint_paths(path)
+    model, doc = _load(path, allow_v1=True)
+    if doc["format_version"] == FORMAT_VERSION:
+        return False
+    extras = {k: v for k, v in doc.items() if k not in _RESERVED}
+    tmp = js_path.with_name(f".{js_path.stem}.upgrade")
+    tmp_st, tmp_js = save(tmp, model, extras)
+    try:
+        new, new_doc = _load(tmp)
+        same_values = {k: v for k, v in new_doc.items() if k not in ("format_version", "metadata_sha256")} == \
+            {k: v for k, v in doc.items() if k != "format_version"}
+        if not same_values or not torch.equal(_probe(new), _probe(model)) or \
+                tmp_st.read_bytes() != st_path.read_bytes():
+            raise ValueError(f"{js_path}: the upgraded checkpoint would differ from the original; left unchanged")
+        os.replace(tmp_js, js_path)  # the tensor file is byte-identical: only the JSON changes
+    finally:
+        for p in (tmp_st, tmp_js):
+            p.unlink(missing_ok=True)
+    return True
+
+
+def main(argv=None) -> int:
+    """``python -m risk_models.checkpoint upgrade PATH [PATH ...]``."""
+    ap = argparse.ArgumentParser(prog="python -m risk_models.checkpoint", description="risk-model checkpoint tools")
+    sub = ap.add_subparsers(dest="command", required=True)
+    up = sub.add_parser("upgrade", help="rewrite version-1 checkpoints as version 2 (loss-free)")
+    up.add_argument("paths", nargs="+", help="checkpoint PATH (or PATH.json / PATH.safetensors)")
+    args = ap.parse_args(argv)
+    try:
+        for p in args.paths:
+            print(f"{p}: {'upgraded to' if upgrade(p) else 'already'} format_version {FORMAT_VERSION}")
+    except ValueError as e:
+        print(f"{ap.prog}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -82,6 +82,13 @@ class Calibrated:
         with torch.no_grad():
             return (self.estimator(batch) + self.offset).clamp_min_(0.0)
 
+    def check_horizon(self, horizon_s: float) -> None:
+        """The wrapped estimator's ``check_horizon`` (ValueError when the planner's horizon
+        ``horizon_s`` [s] does not fit the model); a no-op for estimators without one."""
+        check = getattr(self.estimator, "check_horizon", None)
+        if check is not None:
+            check(horizon_s)
+
     @property
     def kind(self) -> str:
         return getattr(self.estimator, "kind", type(self.estimator).__name__)

@@ -31,6 +31,10 @@ class VmaxLinear:
         if not 0.0 < self.quantile < 1.0:
             validate.fail("VmaxLinear.quantile", "in (0, 1)", quantile)
 
+    def check_horizon(self, horizon_s: float) -> None:
+        """Any positive planner horizon works (``v_max`` is a max over the batch's samples)."""
+        validate.number(horizon_s, "horizon_s", positive=True)
+
     def bound_from_vmax(self, v_max: Tensor) -> Tensor:
         """Bound ``(...)`` [m] from max speeds ``v_max (...)`` [m/s] (training / plotting)."""
         v = torch.as_tensor(v_max)
@@ -53,7 +57,7 @@ class VmaxLinear:
     @classmethod
     def from_tensors(cls, tensors: dict[str, Tensor], config: dict) -> "VmaxLinear":
         coef = tensors["coef"]
-        return cls(float(coef[0]), float(coef[1]), float(config["quantile"]))
+        return cls(float(coef[0]), float(coef[1]), validate.number(config["quantile"], "config.quantile"))
 
     @staticmethod
     def expected_shapes(config: dict) -> dict[str, tuple]:

@@ -27,7 +27,7 @@ __all__ = ["QuantileNet", "MLPRisk"]
 
 def _check_taus(taus) -> tuple[float, ...]:
     try:
-        levels = tuple(float(t) for t in taus)
+        levels = tuple(validate.number(t, "quantiles") for t in taus)
     except (TypeError, ValueError):
         validate.fail("quantiles", "a sequence of levels in (0, 1)", taus)
     if not levels or any(not 0.0 < t < 1.0 for t in levels) or any(b <= a for a, b in zip(levels, levels[1:])):
@@ -103,7 +103,7 @@ class MLPRisk:
         self.spec = spec
         self.features = FeatureExtractor(spec)  # keeps the t constants of the planner's sample times
         self.taus = _check_taus(taus)
-        self.level = self.taus[-1] if level is None else float(level)
+        self.level = self.taus[-1] if level is None else validate.number(level, "level")
         if self.level not in self.taus:
             validate.fail("level", f"one of the net's quantiles {self.taus}", self.level)
         self._j = self.taus.index(self.level)
@@ -112,13 +112,19 @@ class MLPRisk:
         self.biases = [torch.as_tensor(b, dtype=f32).detach().clone() for b in biases]
         self.mean = torch.as_tensor(mean, dtype=f32).detach().clone()
         self.std = torch.as_tensor(std, dtype=f32).detach().clone()
-        self.scale = float(scale)
+        self.scale = validate.number(scale, "output_scale", positive=True)
         F = spec.n_features
         shapes = self.expected_shapes(self.config())
         for name, t in self.tensors().items():
             if tuple(t.shape) != shapes[name]:
                 raise ValueError(f"MLPRisk tensor {name} has shape {tuple(t.shape)}, expected {shapes[name]} "
                                  f"(F = {F} features, hidden {self.hidden}, {len(self.taus)} quantiles)")
+        for name, t in [*self.tensors().items(), ("normalisation mean", self.mean), ("normalisation std", self.std)]:
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"MLPRisk {name} must be finite, got {int((~torch.isfinite(t)).sum())} non-finite "
+                                 f"entries")
+        if not bool((self.std > 0).all()):
+            raise ValueError(f"MLPRisk normalisation std must be > 0 everywhere, got min {float(self.std.min())!r}")
         # fold normalisation into the first layer and the output scale into the last one, in
         # float64: h1 = W1 ((x - m) / s) + b1 = (W1 / s) x + (b1 - (W1 / s) m);
         # scale * softplus(z) = softplus(scale * z, beta = 1 / scale)
@@ -132,6 +138,15 @@ class MLPRisk:
         B[-1] = B[-1][: j + 1] * self.scale
         self._folded64 = [(w.t().contiguous(), b) for w, b in zip(W, B)]
         self._by_dtype: dict = {}
+
+    def check_horizon(self, horizon_s: float) -> None:
+        """Raise ValueError unless ``horizon_s`` (the planner's ``P * T``) is the horizon the
+        features were trained on (``spec.horizon``): the grid and the horizon means would differ."""
+        h = validate.number(horizon_s, "horizon_s", positive=True)
+        if abs(h - self.spec.horizon) > 1e-6 * max(1.0, self.spec.horizon):
+            raise ValueError(f"the risk model was trained on a {self.spec.horizon:g} s feature horizon "
+                             f"(FeatureSpec.horizon), the planner's horizon is {h:g} s; plan with P * T = "
+                             f"{self.spec.horizon:g} s or train a model for this horizon")
 
     @property
     def hidden(self) -> tuple[int, ...]:
@@ -197,7 +212,11 @@ class MLPRisk:
 
     @staticmethod
     def expected_shapes(config: dict) -> dict[str, tuple]:
-        dims = [int(config["n_features"])] + [int(h) for h in config["hidden"]] + [len(config["quantiles"])]
+        hidden = config["hidden"]
+        if not isinstance(hidden, (list, tuple)) or not isinstance(config["quantiles"], (list, tuple)):
+            validate.fail("hidden and quantiles", "lists", (hidden, config["quantiles"]))
+        dims = [validate.integer(config["n_features"], "n_features", min=1)] + \
+            [validate.integer(h, f"hidden[{i}]", min=1) for i, h in enumerate(hidden)] + [len(config["quantiles"])]
         out = {}
         for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
             out[f"layers.{i}.weight"] = (b, a)
@@ -211,13 +230,14 @@ class MLPRisk:
             raise ValueError(f"n_features {config['n_features']} does not match the feature spec ({spec.n_features})")
         n = len(config["hidden"]) + 1
         norm = config["normalisation"]
+        if not isinstance(norm, dict):
+            validate.fail("normalisation", "a JSON object", norm)
         F = spec.n_features
-        mean = torch.tensor(norm["mean"], dtype=torch.float32)
-        std = torch.tensor(norm["std"], dtype=torch.float32)
-        if mean.shape != (F,) or std.shape != (F,):
-            raise ValueError(f"normalisation mean/std must have {F} entries, got {tuple(mean.shape)}, {tuple(std.shape)}")
+        mean = torch.tensor(validate.vector(norm["mean"], "normalisation.mean", F), dtype=torch.float32)
+        std = torch.tensor(validate.vector(norm["std"], "normalisation.std", F, positive=True), dtype=torch.float32)
         return cls(spec, [tensors[f"layers.{i}.weight"] for i in range(n)],
-                   [tensors[f"layers.{i}.bias"] for i in range(n)], mean, std, float(norm["output_scale"]),
+                   [tensors[f"layers.{i}.bias"] for i in range(n)], mean, std,
+                   validate.number(norm["output_scale"], "normalisation.output_scale", positive=True),
                    config["quantiles"], config["level"])
 
     def __repr__(self) -> str:

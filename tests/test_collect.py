@@ -30,8 +30,9 @@ def _same(a, b):
     same_code = all(ma[k] == mb[k] for k in ("code_version", "code_fingerprint"))
     if same_code and _sha(a) != _sha(b):
         return False
-    for m in (ma, mb):
+    for m, d in ((ma, da), (mb, db)):
         m.pop("code_version"), m.pop("code_fingerprint")
+        d.pop("checksum")  # covers the metadata, so the code version too
     return ma == mb and da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)
 
 
@@ -55,6 +56,7 @@ def test_schema_dtypes_and_metadata(dataset):
     for key, (shape, dtype) in expect.items():
         assert d[key].shape == shape and d[key].dtype == dtype, key
     assert d["metadata"].shape == () and d["metadata"].dtype.kind == "U"
+    assert d["checksum"].shape == () and str(d["checksum"]) == tc.content_hash(d)
     assert float(d["T"]) == 2.5 and d["t"][0] == 0.0 and d["t"][-1] == pytest.approx(5.0)
     assert np.allclose(np.diff(d["t"]), 0.02)
     assert set(np.unique(d["group"])) == {0, 1}  # shard_size 32 -> batches of 32, one group each
@@ -156,8 +158,10 @@ def test_workers_resume_and_determinism(dataset, tmp_path):
     meta = tc.load_dataset(out)
     n = SHARD
     config_hash = str(np.load(second, allow_pickle=False)["config_hash"])
-    assert tc._shard_ok(second, config_hash, n) and not tc._shard_ok(broken, config_hash, n)
-    assert not tc._shard_ok(second, "other", n) and meta["metadata"]["n_requested"] == M
+    assert tc._shard_problem(second, config_hash, n, 1) is None
+    assert "unreadable" in tc._shard_problem(broken, config_hash, n, 1)
+    assert "another configuration" in tc._shard_problem(second, "other", n, 1)
+    assert "not 0" in tc._shard_problem(second, config_hash, n, 0) and meta["metadata"]["n_requested"] == M
 
 
 def test_refuses_to_resume_a_different_configuration(dataset, tmp_path):

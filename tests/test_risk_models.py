@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 import risk_models
 from risk_models import Calibrated, FeatureSpec, MLPRisk, VmaxLinear, conformal_offset, trajectory_features
-from risk_models.checkpoint import load, save
+from risk_models.checkpoint import load, metadata_sha256, save
 from risk_models.conformal import conformal_rank
 from risk_models.features import dataset_features, feature_names
 from risk_models.fit import (dataset_hash, evaluate_bound, fit_mlp, fit_vmax_linear, pinball_loss, predict,
@@ -390,7 +390,7 @@ def test_save_load_round_trip(tmp_path, small_mlp, data):
             assert isinstance(loaded, Calibrated) and loaded.offset == 0.0031 and loaded.alpha == 0.05
             assert torch.equal(loaded(b), cal(b))
         doc = json.loads(js_path.read_text())
-        assert doc["kind"] == est.kind and doc["vehicle"] == "crazyflie2" and doc["format_version"] == 1
+        assert doc["kind"] == est.kind and doc["vehicle"] == "crazyflie2" and doc["format_version"] == 2
         assert not list(tmp_path.glob("*.tmp"))
 
 
@@ -419,12 +419,14 @@ def test_tampered_pickle_checkpoint_executes_nothing(tmp_path, small_mlp):
     # 2) ... with the hash "fixed" in the JSON, so the safetensors parser sees it
     doc = json.loads(js_path.read_text())
     doc["safetensors_sha256"] = hashlib.sha256(payload).hexdigest()
+    doc["metadata_sha256"] = metadata_sha256(doc)
     js_path.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match="ckpt.safetensors"):
         load(base)
     # 3) a torch.save (pickle zip) file in its place
     torch.save({"layers.0.weight": _Exploit(str(marker))}, st_path)
     doc["safetensors_sha256"] = hashlib.sha256(st_path.read_bytes()).hexdigest()
+    doc["metadata_sha256"] = metadata_sha256(doc)
     js_path.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match="ckpt.safetensors"):
         load(base)
@@ -448,6 +450,7 @@ def test_wrong_version_missing_file_and_shape_mismatch(tmp_path, small_mlp):
     t["layers.0.weight"] = torch.zeros(16, 7)
     save_file(t, str(st_path))
     doc["safetensors_sha256"] = hashlib.sha256(st_path.read_bytes()).hexdigest()
+    doc["metadata_sha256"] = metadata_sha256(doc)
     js_path.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match=r"m\.safetensors.*shapes"):
         load(base)

@@ -17,6 +17,9 @@
    spread of the coverage;
 6. writes ``OUT/<vehicle>_mlp``, ``OUT/<vehicle>_vmax_linear`` (safetensors + JSON),
    ``OUT/<vehicle>_metrics.json`` and ``OUT/<vehicle>_dh_vs_vmax.png`` (the paper's Fig. 3b).
+   ``<vehicle>`` (``--vehicle`` or the dataset's) must be a plain name
+   (:func:`torch_mppi.validate.name_rule`), so every file stays inside ``OUT``; existing files
+   are not overwritten without ``--force`` (checked before any fitting).
 
 :func:`train` is these steps as named calls: :func:`load_dataset`, ``_planner_features``,
 ``split_by_group``, ``_fit``, ``_calibrate`` / ``_resplit``, ``_report``, ``_save``.
@@ -24,7 +27,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -34,11 +36,13 @@ import torch
 from torch import Tensor
 
 from risk_models import Calibrated, FeatureSpec, save
+from risk_models.checkpoint import checkpoint_paths
 from risk_models.features import dataset_features, max_speed, over_stored
 from risk_models.files import atomic_write, write_json_atomic
 from risk_models.fit import dataset_hash, evaluate_bound, fit_mlp, fit_vmax_linear, split_by_group
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
+from train.collect import load_dataset as _load_npz
 
 __all__ = ["train", "add_arguments", "run", "main"]
 
@@ -46,20 +50,37 @@ REQUIRED = ("coefficients", "T", "d_hausdorff", "group")
 
 
 def load_dataset(path) -> dict:
+    """A training dataset: :func:`train.collect.load_dataset` (arrays + ``metadata`` dict) with
+    the arrays this script reads checked: ``coefficients (M, P, 6, 3)``, ``T ()`` > 0,
+    ``d_hausdorff (M,)`` >= 0 and not all zero, all finite numbers, ``group (M,)`` integers, M >= 50.
+    FileNotFoundError for a missing file, else ValueError naming the file."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: dataset not found (make one with `risk-mppi collect`)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (ValueError, OSError) as e:
-        raise ValueError(f"{path}: not a readable .npz dataset ({e})") from None
+    data = _load_npz(path)
     missing = [k for k in REQUIRED if k not in data]
     if missing:
         raise ValueError(f"{path}: missing arrays {missing}")
-    M = len(data["d_hausdorff"])
-    if data["coefficients"].shape[0] != M or data["group"].shape != (M,) or M < 50:
-        raise ValueError(f"{path}: inconsistent or too small dataset (M = {M})")
+    for k in ("coefficients", "T", "d_hausdorff"):
+        a = data[k]
+        if a.dtype.kind not in "fiu":
+            raise ValueError(f"{path}: {k} must hold real numbers, got dtype {a.dtype}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{path}: {k} must be finite, got {int(a.size - np.isfinite(a).sum())} non-finite entries")
+    c, d, g = data["coefficients"], data["d_hausdorff"], data["group"]
+    if data["T"].shape != () or not float(data["T"]) > 0:
+        raise ValueError(f"{path}: T must be a positive scalar [s], got shape {data['T'].shape}")
+    if d.ndim != 1:
+        raise ValueError(f"{path}: d_hausdorff must have shape (M,), got {d.shape}")
+    M = d.shape[0]
+    if c.ndim != 4 or c.shape[0] != M or c.shape[2:] != (6, 3) or c.shape[1] < 1:
+        raise ValueError(f"{path}: coefficients must have shape ({M}, P, 6, 3), got {c.shape}")
+    if g.shape != (M,) or g.dtype.kind not in "iu":
+        raise ValueError(f"{path}: group must be ({M},) integers, got {g.dtype} {g.shape}")
+    if M < 50:
+        raise ValueError(f"{path}: too small dataset (M = {M} < 50 trajectories)")
+    if (d < 0).any():
+        raise ValueError(f"{path}: d_hausdorff must be >= 0 [m], got min {float(d.min())!r}")
+    if not (d > 0).any():
+        raise ValueError(f"{path}: d_hausdorff is 0 for every trajectory: nothing to learn (a broken collection?)")
     return data
 
 
@@ -80,10 +101,40 @@ def _fig(path: Path, v_test, d_test, b_lin, b_mlp, title: str) -> None:
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
 
 
-def _vehicle_name(meta: dict, vehicle: str | None) -> str:
-    """``vehicle``, else the dataset's (its metadata stores the vehicle table or a name)."""
-    vehicle = vehicle or meta.get("vehicle", "crazyflie2")
-    return vehicle.get("name", "crazyflie2") if isinstance(vehicle, dict) else vehicle
+def _vehicle_name(meta: dict, vehicle: str | None, data_path=None) -> str:
+    """``vehicle``, else the dataset's (its metadata stores the vehicle table or a name); a plain
+    name (:func:`torch_mppi.validate.name_rule`: it becomes the checkpoints' file names)."""
+    if vehicle is not None:
+        return validate.name_rule(vehicle, "--vehicle")
+    v = meta.get("vehicle", "crazyflie2")
+    v = v.get("name", "crazyflie2") if isinstance(v, dict) else v
+    try:
+        return validate.name_rule(v, "metadata vehicle")
+    except ValueError as e:
+        raise ValueError(f"{data_path}: {e} (or pass --vehicle NAME)") from None
+
+
+def _outputs(out, vehicle: str) -> dict[str, Path]:
+    """The files ``train`` writes, all directly inside ``out`` (checked, not assumed)."""
+    base = Path(out)
+    if base.exists() and not base.is_dir():
+        raise ValueError(f"--out {str(base)!r} is not a directory")
+    paths = {"mlp": base / f"{vehicle}_mlp", "vmax_linear": base / f"{vehicle}_vmax_linear",
+             "metrics": base / f"{vehicle}_metrics.json", "figure": base / f"{vehicle}_dh_vs_vmax.png"}
+    root = base.resolve()
+    for p in paths.values():
+        if p.resolve().parent != root:
+            raise ValueError(f"output {str(p)!r} would not be inside --out {str(base)!r}")
+    return paths
+
+
+def _check_overwrite(paths: dict, force: bool) -> None:
+    files = [f for name in ("mlp", "vmax_linear") for f in checkpoint_paths(paths[name])]
+    files += [paths["metrics"], paths["figure"]]
+    existing = [f.name for f in files if f.exists() or f.is_symlink()]
+    if existing and not force:
+        raise ValueError(f"{files[0].parent} already holds {', '.join(existing)}; pass --force to overwrite "
+                         f"(or choose another --out)")
 
 
 def _planner_features(data: dict, data_path, spec: FeatureSpec, cfg: PlannerConfig) -> tuple[Tensor, np.ndarray]:
@@ -163,26 +214,33 @@ def _report(data, data_path, out, seed: int, alpha: float, vehicle: str, spec: F
     return metrics
 
 
-def _save(out: Path, vehicle: str, seed: int, meta: dict, metrics: dict, main: dict, raw: dict, v, d_h, te) -> None:
+def _save(paths: dict, vehicle: str, seed: int, meta: dict, metrics: dict, main: dict, raw: dict, v, d_h, te) -> None:
     """Checkpoints (``OUT/<vehicle>_<model>``) and the figure; the metrics JSON is written last."""
     common = {"dataset_hash": metrics["dataset_hash"], "vehicle": vehicle, "seed": int(seed),
               "collection": {k: meta.get(k) for k in ("seed", "schema_version", "code_version") if k in meta}}
     for name in ("mlp", "vmax_linear"):
-        save(out / f"{vehicle}_{name}", main[name][0], {**common, "metrics": metrics["models"][name]})
+        save(paths[name], main[name][0], {**common, "metrics": metrics["models"][name]})
     bounds = {name: np.maximum(raw[name][te] + main[name][0].offset, 0) for name in ("mlp", "vmax_linear")}
-    _fig(out / f"{vehicle}_dh_vs_vmax.png", v[te], d_h[te], bounds["vmax_linear"], bounds["mlp"],
+    _fig(paths["figure"], v[te], d_h[te], bounds["vmax_linear"], bounds["mlp"],
          f"{vehicle}: tracking error vs max speed (test split, n = {len(te)})")
 
 
 def train(data_path, out="checkpoints", seed: int = 0, alpha: float = 0.05, resplits: int = 5,
-          vehicle: str | None = None, max_epochs: int = 300, patience: int = 30, progress: bool = True) -> dict:
+          vehicle: str | None = None, max_epochs: int = 300, patience: int = 30, progress: bool = True,
+          force: bool = False) -> dict:
     """Fit, calibrate and evaluate both models; write checkpoints, metrics and the figure.
-    Returns the metrics dict (also written to ``OUT/<vehicle>_metrics.json``)."""
+    Returns the metrics dict (also written to ``OUT/<vehicle>_metrics.json``).
+
+    Raises ValueError (before any fitting) for a bad dataset, a vehicle name that is not a plain
+    name, or existing output files when ``force`` is false."""
     t0 = time.time()
     log = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
+    force = validate.boolean(force, "force")
     data = load_dataset(data_path)
-    meta = json.loads(str(data["metadata"])) if "metadata" in data else {}
-    vehicle = _vehicle_name(meta, vehicle)
+    meta = data["metadata"]
+    vehicle = _vehicle_name(meta, vehicle, data_path)
+    paths = _outputs(out, vehicle)
+    _check_overwrite(paths, force)
     cfg = PlannerConfig.paper()
     spec = FeatureSpec(horizon=cfg.horizon)
     d_h, group = data["d_hausdorff"].astype(np.float64), data["group"]
@@ -195,9 +253,9 @@ def train(data_path, out="checkpoints", seed: int = 0, alpha: float = 0.05, resp
     spread = _resplit(models, raw, d_h, group, np.concatenate([cal, te]), alpha, seed, resplits)
     metrics = _report(data, data_path, out, seed, alpha, vehicle, spec, cfg, (tr, cal, te), hist, main, spread)
     out = Path(out)
-    _save(out, vehicle, seed, meta, metrics, main, raw, v, d_h, te)
+    _save(paths, vehicle, seed, meta, metrics, main, raw, v, d_h, te)
     metrics["wall_time_s"] = time.time() - t0
-    write_json_atomic(out / f"{vehicle}_metrics.json", metrics)
+    write_json_atomic(paths["metrics"], metrics)
     _log_summary(log, metrics, out, vehicle)
     return metrics
 
@@ -221,6 +279,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resplits", type=int, default=5, help="calibration/test resplits for the coverage spread")
     p.add_argument("--max-epochs", type=int, default=300)
     p.add_argument("--vehicle", default=None, help="name prefix of the checkpoints (default: from the dataset)")
+    p.add_argument("--force", action="store_true", help="overwrite existing checkpoints, metrics and figure in --out")
 
 
 def run(args) -> int:
@@ -229,7 +288,7 @@ def run(args) -> int:
     validate.integer(args.resplits, "--resplits", min=0)
     validate.integer(args.max_epochs, "--max-epochs", min=1)
     train(args.data, args.out, seed=args.seed, alpha=args.alpha, resplits=args.resplits, vehicle=args.vehicle,
-          max_epochs=args.max_epochs)
+          max_epochs=args.max_epochs, force=bool(getattr(args, "force", False)))
     return 0
 
 
@@ -237,7 +296,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m train.risk", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(ap)
-    return run(ap.parse_args(argv))
+    args = ap.parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError) as e:  # bad input: one line, exit 2 (as risk-mppi train)
+        print(f"{ap.prog}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
