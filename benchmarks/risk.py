@@ -79,8 +79,8 @@ def main(argv=None) -> int:
         for N, b in batches.items():
             inner = max(1, 2000 // N)
             row = {"N": N, "K": args.K}
-            for name, fn in (("mlp", lambda: mlp(b)), ("features", lambda: features(b)),
-                             ("vmax_linear", lambda: lin(b))):
+            for name, fn in (("mlp", lambda b=b: mlp(b)), ("features", lambda b=b: features(b)),
+                             ("vmax_linear", lambda b=b: lin(b))):
                 us = median_us(fn, args.repeats, inner)
                 row[f"{name}_us_per_call"] = us
                 row[f"{name}_us_per_trajectory"] = us / N

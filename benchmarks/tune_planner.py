@@ -23,8 +23,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sim.courses import load  # noqa: E402
 from risk_models.files import write_json_atomic  # noqa: E402
+from sim.courses import load  # noqa: E402
 from torch_mppi.costs import ConstantRisk  # noqa: E402
 from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
 from torch_mppi.world import Box, World  # noqa: E402

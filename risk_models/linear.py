@@ -55,7 +55,7 @@ class VmaxLinear:
         return {"quantile": self.quantile}
 
     @classmethod
-    def from_tensors(cls, tensors: dict[str, Tensor], config: dict) -> "VmaxLinear":
+    def from_tensors(cls, tensors: dict[str, Tensor], config: dict) -> VmaxLinear:
         coef = tensors["coef"]
         return cls(float(coef[0]), float(coef[1]), validate.number(config["quantile"], "config.quantile"))
 

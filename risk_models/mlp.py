@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -67,7 +67,7 @@ class QuantileNet(nn.Module):
         dims = (n_features,) + hidden + (len(self.taus),)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         with torch.no_grad():
-            for i, lin in enumerate(self.layers):
+            for lin in self.layers:
                 nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5), generator=generator)
                 lin.bias.zero_()
             last = self.layers[-1]
@@ -154,7 +154,7 @@ class MLPRisk:
 
     # ---------------------------------------------------------------- construction
     @classmethod
-    def from_net(cls, net: QuantileNet, spec: FeatureSpec, level: float | None = None) -> "MLPRisk":
+    def from_net(cls, net: QuantileNet, spec: FeatureSpec, level: float | None = None) -> MLPRisk:
         return cls(spec, [l.weight for l in net.layers], [l.bias for l in net.layers], net.mean, net.std,
                    float(net.scale), net.taus, level)
 
@@ -224,7 +224,7 @@ class MLPRisk:
         return out
 
     @classmethod
-    def from_tensors(cls, tensors: dict[str, Tensor], config: dict) -> "MLPRisk":
+    def from_tensors(cls, tensors: dict[str, Tensor], config: dict) -> MLPRisk:
         spec = FeatureSpec.from_dict(config["feature_spec"])
         if spec.n_features != int(config["n_features"]):
             raise ValueError(f"n_features {config['n_features']} does not match the feature spec ({spec.n_features})")

@@ -62,19 +62,19 @@ class OdometryNoise:
                             nonneg=True)
 
     @classmethod
-    def none(cls) -> "OdometryNoise":
+    def none(cls) -> OdometryNoise:
         """Perfect odometry: no noise, no delay, at every control step."""
         return cls(0.0, 0.0, 0.0, 0.0, rate=1e12, delay=0.0, attitude_rate=None, attitude_delay=0.0)
 
     @classmethod
     def rotors(cls, position=0.005, velocity=0.02, attitude=0.005, body_rate=0.02, rate=100.0,
-               delay=0.0) -> "OdometryNoise":
+               delay=0.0) -> OdometryNoise:
         """RotorS' structure: the whole odometry at one rate with one delay. Note that with the
         default gains the attitude loop tolerates only ~5 ms of total odometry latency."""
         return cls(position, velocity, attitude, body_rate, rate, delay, attitude_rate=rate, attitude_delay=delay)
 
     @classmethod
-    def from_toml(cls, table: str = "default", path: Path | str | None = None) -> "OdometryNoise":
+    def from_toml(cls, table: str = "default", path: Path | str | None = None) -> OdometryNoise:
         """Load a table of ``sim/params/noise.toml`` (or another file); ValueError names file/key."""
         path = Path(path) if path is not None else PARAMS_DIR / "noise.toml"
         return cls(**toml_table(path, table, known={f.name for f in fields(cls)}))

@@ -19,7 +19,7 @@ serialise straight into ``suite.json``. Intervals are two-sided at level ``1 - a
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from scipy import stats as _st

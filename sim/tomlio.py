@@ -8,8 +8,8 @@
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 try:  # Python >= 3.11
     import tomllib

@@ -7,10 +7,9 @@ import re
 
 import numpy as np
 import pytest
-
-import sim.courses
 import torch
 
+import sim.courses
 from sim.courses import generate as gen
 from sim.courses import load
 

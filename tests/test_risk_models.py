@@ -4,8 +4,8 @@ All data are synthetic with known quantiles; the simulator is not needed.
 """
 from __future__ import annotations
 
-import json
 import hashlib
+import json
 import math
 import pickle
 
@@ -20,8 +20,15 @@ from risk_models import Calibrated, FeatureSpec, MLPRisk, VmaxLinear, conformal_
 from risk_models.checkpoint import load, metadata_sha256, save
 from risk_models.conformal import conformal_rank
 from risk_models.features import dataset_features, feature_names
-from risk_models.fit import (dataset_hash, evaluate_bound, fit_mlp, fit_vmax_linear, pinball_loss, predict,
-                             split_by_group)
+from risk_models.fit import (
+    dataset_hash,
+    evaluate_bound,
+    fit_mlp,
+    fit_vmax_linear,
+    pinball_loss,
+    predict,
+    split_by_group,
+)
 from risk_models.mlp import QuantileNet
 from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients
 

@@ -2,9 +2,9 @@
 kernel (sim.controller.LeeKernel) against the readable reference (tests/reference_lee.py)."""
 import numpy as np
 import pytest
+from reference_lee import lee_control, mix, motor_commands
 from scipy.spatial.transform import Rotation
 
-from reference_lee import lee_control, mix, motor_commands
 from sim.controller import LeeKernel, flat_feedforward_cm, load_gains, quat_to_rotmat
 from sim.vehicle import load_vehicle
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from sim.fly import QuadrotorBatch
-from sim.vehicle import build_mjcf, build_site_motor_mjcf, load_vehicle, PARAMS_DIR
+from sim.vehicle import PARAMS_DIR, build_mjcf, build_site_motor_mjcf, load_vehicle
 from torch_mppi.trajectory import min_jerk_coefficients
 from torch_mppi.world import Box, Cylinder, Sphere, World
 

@@ -4,10 +4,17 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from torch_mppi.trajectory import (TrajectoryBatch, boundary_map, evaluate, min_jerk_coefficients,
-                                   sample_basis, trapezoid_weights)
+from torch_mppi.trajectory import (
+    TrajectoryBatch,
+    boundary_map,
+    evaluate,
+    min_jerk_coefficients,
+    sample_basis,
+    trapezoid_weights,
+)
 
 F64 = torch.float64
 
@@ -38,11 +45,14 @@ def kkt_min_jerk(p0, v0, a0, wps, T, v_end, a_end):
     A += [drow(0, 0, 0), drow(0, 1, 0), drow(0, 2, 0)]
     b += [p0, v0, a0]
     for k in range(P):
-        A.append(drow(k, 0, T)); b.append(wps[k])
+        A.append(drow(k, 0, T))
+        b.append(wps[k])
         if k + 1 < P:
-            A.append(drow(k + 1, 0, 0)); b.append(wps[k])
+            A.append(drow(k + 1, 0, 0))
+            b.append(wps[k])
             for d in (1, 2):
-                A.append(drow(k, d, T) - drow(k + 1, d, 0)); b.append(0.0)
+                A.append(drow(k, d, T) - drow(k + 1, d, 0))
+                b.append(0.0)
     A += [drow(P - 1, 1, T), drow(P - 1, 2, T)]
     b += [v_end, a_end]
     A, b = np.array(A), np.array(b)

@@ -275,14 +275,14 @@ class TrajectoryBatch:
             raise ValueError(f"distance must have shape {tuple(shape[:-1])}, got {tuple(self.distance.shape)}")
 
     @classmethod
-    def from_coefficients(cls, coeffs: Tensor, T, t) -> "TrajectoryBatch":
+    def from_coefficients(cls, coeffs: Tensor, T, t) -> TrajectoryBatch:
         pos, vel, acc, jerk = evaluate(coeffs, T, t, derivatives=3)
         t = torch.as_tensor(t, dtype=pos.dtype, device=pos.device)
         return cls(pos=pos, vel=vel, acc=acc, jerk=jerk, t=t)
 
     @classmethod
     def from_stacked(cls, X: Tensor, t: Tensor, weights: Tensor, gravity: Tensor,
-                     distance: Tensor | None = None) -> "TrajectoryBatch":
+                     distance: Tensor | None = None) -> TrajectoryBatch:
         """Fast path for the planner, inputs trusted (no validation).
 
         ``X (N, 3, 4K)`` is component-major: ``X[:, c, d*K + k]`` is component ``c`` of the d-th
@@ -334,7 +334,7 @@ class TrajectoryBatch:
     def horizon(self) -> float:
         return float(self.t[-1] - self.t[0])
 
-    def with_distance(self, distance: Tensor) -> "TrajectoryBatch":
+    def with_distance(self, distance: Tensor) -> TrajectoryBatch:
         """This batch with ``distance (N, K)`` set (shares all tensors and cached quantities)."""
         if distance.shape != self.pos.shape[:-1]:
             raise ValueError(f"distance must have shape {tuple(self.pos.shape[:-1])}, got {tuple(distance.shape)}")
