@@ -6,30 +6,75 @@ new trajectory replaces the old one. Simulated time pauses while planning; the p
 latency is recorded. Goals advance when the vehicle comes within the course's ``goal_radius``;
 a lap ends when the last goal (the start, closing the loop) is reached.
 
+Real time (``realtime=True``): time does not pause. A replan that starts at ``t`` with latency
+``L`` (``latency_s``, rounded up to whole control periods; ``None``: the plan's measured wall
+time) is made from the state predicted for ``t + L`` on the *current* plan (latency
+compensation); the vehicle flies the current plan until ``t + L`` and the new plan takes over
+then (its reference time 0 is ``t + L``), so with a fixed latency the commanded reference is
+continuous at every takeover. The next replan starts at ``t + replan_period``, or when this one
+finishes if ``L >= replan_period``. ``latency_s = 0`` is exactly the paused loop. With the
+measured latency the prediction uses the previous plan's measured latency (0 for the first plan
+of a run); a plan that takes longer than that takes over when it is finished (a *late* plan,
+counted: the reference may jump there). Such runs depend on the machine's speed and load and are
+**not reproducible**; a fixed ``latency_s`` is (:attr:`ClosedLoopConfig.reproducible`).
+
+Where a replan starts (``replan_from``):
+
+* ``"commanded"`` (default): the commanded reference (p, v, a) at the takeover time -- the
+  paper's receding-horizon choice; the reference stays continuous.
+* ``"measured"``: the paper's "current state of the UAV": position and velocity from the
+  odometry's current measurement (:attr:`sim.fly.QuadrotorBatch.measurement`: noisy and delayed,
+  what the controller sees), acceleration from the reference. In real time the measured p, v are
+  carried to the takeover time by the reference's change over the latency
+  (``p_meas(t) + p_ref(t + L) - p_ref(t)``, likewise v; ``a = a_ref(t + L)``). The commanded
+  reference then jumps by the tracking error at each takeover.
+
+In-flight coverage of the bound: every executed plan *segment* (one plan being commanded within
+one lap: from its takeover to the next takeover, the lap's end or a reset) compares the polyline
+Hausdorff distance ``d_flown`` between commanded and flown positions (the record-rate samples
+plus the exact states at the segment's ends, :func:`risk_models.hausdorff.polyline_hausdorff`)
+with ``d_hat``: the planner's risk estimator (``planner.risk``) on the plan's full-horizon
+trajectory. ``coverage_in_flight`` is the share of segments with ``d_flown <= d_hat`` (``None``
+for planners without a risk estimator; ``d_flown`` is recorded for every planner, with the plan's
+start state and waypoints, so any bound can be evaluated later).
+
 Warm start: the first plan of every goal starts from waypoints along the next lap goals (the
 paper's choice); later plans start from the previous solution shifted by the time flown since
 it was made (:meth:`torch_mppi.planner.PlanResult.shifted`). Without a sensible warm start MPPI
-can route a plan straight through a thin obstacle right after the goal switches.
+can route a plan straight through a thin obstacle right after the goal switches. With
+``PlannerConfig.warm_start_candidates`` (the default; off in ``PlannerConfig.paper()``) that warm
+start is one candidate among the cost-to-go route, the straight line and a stop; the planner
+starts from the cheapest, and each lap counts which one won (``LapMetrics.warm_start_wins``) and
+what the planner's recovery ladder did (``recovery_entered`` / ``recovery_rescued``).
 
 Safety under failure (Sec. IV-D): a plan flagged infeasible (or a start state the planner
 rejects) is not sent; the vehicle keeps flying the previous trajectory, whose second segment
-stops at r2. These events are counted.
+stops at r2. Every such fallback is a stall and is counted. A goal the planner finds unreachable
+(ValueError at planning time) ends the run with that error instead of stalling forever.
 
 Collisions: the course's obstacles are ghosts by default (contacts are detected, the vehicle is
 not stopped), so a lap goes on and every collision *event* -- entering contact of the vehicle's
 collision sphere with an obstacle or the flight-volume boundary, with time, position and
-obstacle name -- is counted, as the paper counts red dots. ``physical=True`` makes contacts
+obstacle name -- is counted, as the paper counts red dots; each event carries its penetration
+``depth`` (final: taken from the simulator's event list, which keeps deepening an ongoing
+contact). ``physical=True`` makes contacts
 real. Clearance is the exact signed distance of the collision sphere, as the simulator records
-it (:attr:`sim.fly.Recording.distance`); ``min_clearance_m`` (per lap and per run) is the minimum
-of that record.
+it (:attr:`sim.fly.Recording.distance`, the minimum over every control step of each record
+interval); ``min_clearance_m`` (per lap and per run) is the minimum of that record, so a
+collision always shows as a negative minimum.
+
+A lap is *clean* when it is completed without a stall (a plan that fell back to the previous
+trajectory: infeasible or unplannable) and without a collision.
 
 A lap that exceeds ``lap_timeout`` is reported as not completed, and the vehicle is reset to the
 start for the next lap.
 
-One loop of named steps over the lap being flown (:class:`_Lap`): plan, fly one replanning
-period, advance the goals along the recorded samples (which closes a lap when its last goal is
-reached), and close a timed-out or diverged lap. A lap's :class:`LapMetrics` is made, complete,
-when it closes, and ``on_lap`` is called with it right then, before the next plan.
+One loop of named steps over the lap being flown (:class:`_Lap`): plan (in real time: fly the
+latency, then plan and take over), fly the rest of the replanning period, advance the goals
+along the recorded samples (which closes a lap when its last goal is reached), and close a
+timed-out or diverged lap. A lap's :class:`LapMetrics` is made, complete, when it closes, and
+``on_lap`` is called with it right then, before the next plan (in real time a plan whose
+latency spans the lap's end is made, and counted, in the next lap).
 """
 from __future__ import annotations
 
@@ -38,11 +83,12 @@ import os
 import statistics
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
 
+from risk_models.hausdorff import polyline_hausdorff
 from torch_mppi import validate
 from torch_mppi.planner import MPPIPlanner, PlanResult
 
@@ -50,7 +96,10 @@ from .courses import Course
 from .fly import CollisionEvent, QuadrotorBatch, Recording
 from .sensors import OdometryNoise
 
-__all__ = ["ClosedLoopConfig", "LapMetrics", "ClosedLoopResult", "run_closed_loop", "lap_progress"]
+__all__ = ["ClosedLoopConfig", "LapMetrics", "ClosedLoopResult", "run_closed_loop", "lap_progress", "REPLAN_FROM"]
+
+#: where a replan starts (:attr:`ClosedLoopConfig.replan_from`; see the module doc)
+REPLAN_FROM = ("commanded", "measured")
 
 #: the time-series columns of :attr:`ClosedLoopResult.series` (``progress`` is derived at the end)
 _SERIES_KEYS = ("t", "pos", "vel", "cmd_pos", "cmd_vel", "clearance", "goal", "lap")
@@ -70,6 +119,12 @@ class ClosedLoopConfig:
         vehicle: vehicle name or path for :func:`sim.vehicle.load_vehicle` (the simulated vehicle;
             :func:`sim.evaluate.evaluate` builds the planner for the same one).
         record_rate: time-series rate [Hz] (must divide the control rate).
+        realtime: time does not pause while planning (see the module doc); default: paused.
+        latency_s: (real time only) the planner latency [s] to simulate, rounded up to whole
+            control periods (reproducible); ``None``: each plan's measured wall time (runs are
+            then **not reproducible**).
+        replan_from: ``"commanded"`` (default: the commanded reference state) or
+            ``"measured"`` (odometry position and velocity, reference acceleration).
     """
 
     laps: int = 1
@@ -79,6 +134,9 @@ class ClosedLoopConfig:
     noise: OdometryNoise | None = field(default_factory=OdometryNoise)
     vehicle: str = "crazyflie2"
     record_rate: float = 50.0
+    realtime: bool = False
+    latency_s: float | None = None
+    replan_from: str = "commanded"
 
     def __post_init__(self):
         put = lambda name, value: object.__setattr__(self, name, value)  # frozen: canonical values
@@ -90,11 +148,40 @@ class ClosedLoopConfig:
             validate.fail("noise", "an OdometryNoise or None", self.noise)
         if not isinstance(self.vehicle, (str, os.PathLike)):
             validate.fail("vehicle", "a vehicle name or a path", self.vehicle)
+        put("realtime", validate.boolean(self.realtime, "realtime"))
+        if self.latency_s is not None:
+            put("latency_s", validate.number(self.latency_s, "latency_s", nonneg=True))
+            if not self.realtime:
+                validate.fail("latency_s", "None unless realtime is true", self.latency_s)
+        put("replan_from", validate.one_of(self.replan_from, "replan_from", REPLAN_FROM))
+
+    @property
+    def reproducible(self) -> bool:
+        """Same seed -> same run: false only for real time with the measured wall latency."""
+        return not (self.realtime and self.latency_s is None)
+
+    def describe(self) -> dict:
+        """The loop's timing settings for ``results.json``."""
+        return {"realtime": self.realtime, "latency_s": self.latency_s, "replan_from": self.replan_from,
+                "replan_period": self.replan_period, "reproducible": self.reproducible}
 
 
 @dataclass
 class LapMetrics:
-    """One lap. Times in s, speeds in m/s, distances in m, latencies in ms."""
+    """One lap. Times in s, speeds in m/s, distances in m, latencies in ms.
+
+    ``stalls``: plans that fell back to the previous trajectory (infeasible or unplannable; equal
+    to ``infeasible_plans``); ``clean``: completed without a stall and without a collision;
+    ``late_plans``: (real time, measured latency) plans that took longer than the latency they
+    were predicted for; ``segments``: the executed plan segments (module doc), each a dict
+    ``plan, t_start, t_end, samples, d_flown, d_hat, jump_pos_m, jump_vel_m_s, T, start (3, 3),
+    waypoints (P, 3)``; ``coverage_in_flight``: share of segments with ``d_flown <= d_hat``
+    (``None`` without a risk estimator or without segments). A plan belongs to the lap in which
+    it takes over (or stalls). ``warm_start_wins``: how often each warm-start candidate
+    (:attr:`torch_mppi.planner.PlanResult.warm_start`) won; ``recovery_entered`` /
+    ``recovery_rescued``: per recovery stage, how often a plan entered it / was made feasible by
+    it (:attr:`~torch_mppi.planner.PlanResult.recovery_tried`, ``.recovery``).
+    """
 
     lap: int
     completed: bool
@@ -107,6 +194,22 @@ class LapMetrics:
     plans: int
     planner_latency_ms: dict
     events: list = field(default_factory=list)
+    stalls: int = 0
+    clean: bool = False
+    late_plans: int = 0
+    coverage_in_flight: float | None = None
+    segments: list = field(default_factory=list)
+    warm_start_wins: dict = field(default_factory=dict)
+    recovery_entered: dict = field(default_factory=dict)
+    recovery_rescued: dict = field(default_factory=dict)
+
+
+def _add_counts(laps, attr: str) -> dict:
+    out: dict = {}
+    for lap in laps:
+        for k, v in getattr(lap, attr).items():
+            out[k] = out.get(k, 0) + v
+    return out
 
 
 @dataclass
@@ -116,8 +219,9 @@ class ClosedLoopResult:
     ``series`` holds the time series at ``record_rate``: ``t (M,)``, true ``pos, vel (M, 3)``,
     commanded ``cmd_pos, cmd_vel (M, 3)``, ``clearance (M,)`` (signed, of the collision sphere, as
     :attr:`sim.fly.Recording.distance`), ``goal (M,)`` the goal being flown to, ``progress (M,)``
-    lap progress in [0, 1], ``lap (M,)`` lap index. ``events`` are all collision events;
-    ``latencies_ms`` every plan's wall time; ``plans`` how many were made.
+    lap progress in [0, 1], ``lap (M,)`` lap index. ``events`` are all collision events (with
+    their final ``depth``); ``latencies_ms`` every plan's wall time; ``plans`` how many were
+    made; ``config`` the loop's settings.
     """
 
     course: str
@@ -127,6 +231,17 @@ class ClosedLoopResult:
     events: list[CollisionEvent]
     latencies_ms: list[float]
     infeasible_plans: int
+    config: ClosedLoopConfig | None = None
+
+    @property
+    def segments(self) -> list[dict]:
+        """Every lap's executed plan segments, in time order."""
+        return [s for l in self.laps for s in l.segments]
+
+    @property
+    def coverage_in_flight(self) -> float | None:
+        """Share of all segments whose flown Hausdorff distance is within the bound."""
+        return _coverage(self.segments)
 
     @property
     def laps_completed(self) -> int:
@@ -139,6 +254,7 @@ class ClosedLoopResult:
     def summary(self) -> dict:
         """Aggregate metrics (the ``results.json`` row of one planner)."""
         done = [l for l in self.laps if l.completed]
+        clean = [l for l in self.laps if l.clean]
         speed = np.linalg.norm(self.series["vel"], axis=-1) if len(self.series["t"]) else np.zeros(0)
         return {
             "laps_flown": len(self.laps),
@@ -152,8 +268,24 @@ class ClosedLoopResult:
             "planner_latency_ms": latency_stats(self.latencies_ms),
             "infeasible_plans": self.infeasible_plans,
             "plans": len(self.latencies_ms),
+            "stalls": sum(l.stalls for l in self.laps),
+            "clean": sum(l.clean for l in self.laps),
+            "clean_mean_lap_time_s": float(np.mean([l.lap_time_s for l in clean])) if clean else None,
+            "coverage_in_flight": self.coverage_in_flight,
+            "max_penetration_m": max((float(e.depth) for e in self.events), default=0.0),
+            "late_plans": sum(l.late_plans for l in self.laps),
+            "warm_start_wins": _add_counts(self.laps, "warm_start_wins"),
+            "recovery_entered": _add_counts(self.laps, "recovery_entered"),
+            "recovery_rescued": _add_counts(self.laps, "recovery_rescued"),
+            "loop": self.config.describe() if self.config is not None else None,
             "laps": [asdict(l) for l in self.laps],
         }
+
+
+def _coverage(segments: list[dict]) -> float | None:
+    """Share of ``segments`` with a bound whose ``d_flown <= d_hat`` (``None``: no bound)."""
+    bounded = [s for s in segments if s["d_hat"] is not None]
+    return sum(s["d_flown"] <= s["d_hat"] for s in bounded) / len(bounded) if bounded else None
 
 
 def latency_stats(ms: list[float]) -> dict:
@@ -184,7 +316,7 @@ class _Lap:
 
     ``t0`` is its start on the run's clock; ``goal`` the index of the goal it flies to;
     ``latencies_ms`` its plans' wall times; ``chunks`` its recorded samples (column ->
-    pieces); ``events`` its collision events.
+    pieces); ``events`` its collision events; ``segments`` its executed plan segments.
     """
 
     index: int
@@ -194,6 +326,23 @@ class _Lap:
     infeasible: int = 0
     chunks: dict = field(default_factory=lambda: {k: [] for k in _SERIES_KEYS})
     events: list = field(default_factory=list)
+    stalls: int = 0
+    late: int = 0
+    segments: list = field(default_factory=list)
+    event_refs: list = field(default_factory=list)
+    warm_starts: dict = field(default_factory=dict)
+    entered: dict = field(default_factory=dict)
+    rescued: dict = field(default_factory=dict)
+
+    def count_plan(self, result) -> None:
+        """Warm-start and recovery counts of one plan (a PlanResult, or None: unplannable)."""
+        if result is None:
+            return
+        self.warm_starts[result.warm_start] = self.warm_starts.get(result.warm_start, 0) + 1
+        for s in result.recovery_tried:
+            self.entered[s] = self.entered.get(s, 0) + 1
+        if result.recovery is not None:
+            self.rescued[result.recovery] = self.rescued.get(result.recovery, 0) + 1
 
     def add_samples(self, columns: dict[str, np.ndarray], lo: int, hi: int) -> None:
         """Samples ``lo:hi`` of one period's ``columns`` belong to this lap."""
@@ -213,7 +362,40 @@ class _Lap:
                           collisions=len(self.events), mean_speed=mean_speed, max_speed=max_speed,
                           min_clearance_m=min_clearance, infeasible_plans=self.infeasible,
                           plans=len(self.latencies_ms), planner_latency_ms=latency_stats(self.latencies_ms),
-                          events=[asdict(e) for e in self.events])
+                          events=[asdict(e) for e in self.events], stalls=self.stalls,
+                          clean=bool(completed and self.stalls == 0 and not self.events), late_plans=self.late,
+                          coverage_in_flight=_coverage(self.segments), segments=list(self.segments),
+                          warm_start_wins=dict(self.warm_starts), recovery_entered=dict(self.entered),
+                          recovery_rescued=dict(self.rescued))
+
+
+@dataclass
+class _Segment:
+    """The open executed segment of plan ``plan``: from ``t0``; commanded / flown points so far."""
+
+    plan: int
+    t0: float
+    info: dict
+    cmd: list = field(default_factory=list)
+    pos: list = field(default_factory=list)
+
+    def add(self, cmd: np.ndarray, pos: np.ndarray) -> None:
+        """Points ``(n, 3)`` in time order."""
+        if len(cmd):
+            self.cmd.append(np.asarray(cmd, dtype=float).reshape(-1, 3))
+            self.pos.append(np.asarray(pos, dtype=float).reshape(-1, 3))
+
+    def record(self, t_end: float) -> dict:
+        cmd, pos = np.concatenate(self.cmd), np.concatenate(self.pos)
+        d = float(polyline_hausdorff(cmd[None], pos[None])[0])
+        return {"plan": self.plan, "t_start": self.t0, "t_end": float(t_end), "samples": len(cmd),
+                "d_flown": d, **self.info}
+
+
+def _steps(seconds: float, dt: float) -> int:
+    """``seconds`` in whole control periods ``dt``, rounded up (a plan cannot take over before
+    it exists; 1e-9 s tolerance)."""
+    return max(0, int(math.ceil(seconds / dt - 1e-9)))
 
 
 def _plan_or_none(planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int) -> PlanResult | None:
@@ -246,7 +428,16 @@ class _Flight:
         self.yaw = np.array([float(course.start.yaw)])
         self.done: list[_Lap] = []
         self.laps: list[LapMetrics] = []
-        self.pending: list[CollisionEvent] = []  # recorded, not yet given to a lap
+        self.pending: list[tuple[int, int, float]] = []  # recorded events not yet given to a lap
+        # collision events are referred to as (epoch, index into the simulator's event list of
+        # that epoch, clock offset) and read when needed: the simulator keeps deepening an ongoing
+        # contact's event; a reset starts a new epoch (its final list is kept)
+        self.epoch_events: list[list[CollisionEvent]] = []
+        self.segment: _Segment | None = None  # the executed plan segment being flown
+        self.has_bound = planner.risk is not None
+        self.period_steps = int(round(config.replan_period / self.sim.dt))
+        self.flown_steps = 0  # control steps flown by the current plan() (latency)
+        self.latency_estimate = 0  # steps: the latency the next measured-latency plan is predicted for
         self.offset = 0.0  # simulated time of the last reset: laps are flown back to back, one clock
         self.active: PlanResult | None = None  # the trajectory being flown
         self.active_t0 = 0.0
@@ -271,37 +462,138 @@ class _Flight:
     def restart(self) -> None:
         """Close the failed lap and put the vehicle back at the start."""
         now = self.now
-        self.close_lap(now, completed=False)
+        end = (self.sim.reference.pos[0], self.sim.state.pos[0])
+        self.close_lap(now, completed=False, end=end)
         self.offset, self.active, self.fresh_goal = now, None, True
+        self.epoch_events.append(list(self.sim.events))  # final depths of the ending epoch
         self.sim.reset(self.start, self.yaw)
 
     def plan(self) -> None:
-        """Plan from the commanded state toward the current goal; send the plan if feasible,
-        else keep flying the previous trajectory (its second segment stops at r2)."""
-        planner, goals, lap, now = self.planner, self.goals, self.lap, self.now
-        ref = self.sim.reference
-        p0, v0, a0 = (torch.as_tensor(x[0], dtype=planner.dtype) for x in (ref.pos, ref.vel, ref.acc))
+        """Plan from the commanded (or measured) state toward the current goal; send the plan if
+        feasible, else keep flying the previous trajectory (its second segment stops at r2).
+
+        In real time the vehicle first flies the current plan for the latency and the plan is
+        made from the state predicted for its takeover (module doc); the paused loop is the
+        latency-0 case. ``flown_steps`` says how long this call flew."""
+        planner, goals, lap, now, dt = self.planner, self.goals, self.lap, self.now, self.sim.dt
+        lead = self._lead_steps()
+        key = (lap.index, lap.goal)
+        goal = goals[lap.goal]
+        measured = self.sim.measurement if self.config.replan_from == "measured" else None
+        ref_then = self.sim.reference if measured is not None and lead else None
         if self.fresh_goal or self.active is None:
             G, P = len(goals), planner.config.P
             warm = torch.stack([goals[(lap.goal + k) % G] for k in range(P)])  # along the next lap goals
         else:
-            warm = self.active.shifted(now - self.active_t0)
+            warm = self.active.shifted(now + lead * dt - self.active_t0)
+        self.flown_steps = 0
+        if lead:  # the current plan is flown while the planner runs
+            self.fly(lead)
+            if self.finished:
+                return
+        p0, v0, a0 = (torch.as_tensor(x, dtype=planner.dtype) for x in self._start_state(measured, ref_then))
         t0 = time.perf_counter()
-        result = _plan_or_none(planner, p0, v0, a0, goals[lap.goal], warm, self.seed * 100003 + self.plan_index)
-        lap.latencies_ms.append((time.perf_counter() - t0) * 1e3)
+        result = _plan_or_none(planner, p0, v0, a0, goal, warm, self.seed * 100003 + self.plan_index)
+        wall_s = time.perf_counter() - t0
+        lap = self.lap  # the lap in which the plan takes over
+        lap.latencies_ms.append(wall_s * 1e3)
+        index = self.plan_index
         self.plan_index += 1
+        if self.config.realtime and self.config.latency_s is None:  # measured latency
+            need = _steps(wall_s, dt)
+            self.latency_estimate = need
+            if need > lead:  # late: it takes over when it is finished
+                lap.late += 1
+                self.fly(need - lead)
+                if self.finished:
+                    return
+                lap = self.lap
+        lap.count_plan(result)
         if result is not None and result.feasible:
-            self.sim.set_reference(result.coefficients.double().numpy()[None], result.T)
-            self.active, self.active_t0, self.fresh_goal = result, now, False
+            self._take_over(result, index)
+            if (self.lap.index, self.lap.goal) == key:
+                self.fresh_goal = False
         else:
             lap.infeasible += 1
+            lap.stalls += 1
 
-    def fly_period(self) -> Recording:
-        """Fly one replanning period; its collision events wait for their lap."""
-        offset = self.offset
-        rec = self.sim.advance(self.config.replan_period)
-        self.pending.extend(CollisionEvent(0, e.time + offset, e.position, e.obstacle) for e in rec.events)
+    def _lead_steps(self) -> int:
+        """Control steps the current plan is flown before a new plan can take over."""
+        c = self.config
+        if not c.realtime:
+            return 0
+        return _steps(c.latency_s, self.sim.dt) if c.latency_s is not None else self.latency_estimate
+
+    def _start_state(self, measured, ref_then) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p0, v0, a0) of the next plan at the takeover time (now): the commanded reference, or
+        the ``measured`` state (taken when planning started, carried forward by the reference's
+        change since then, ``ref_then``) with the reference acceleration."""
+        ref = self.sim.reference
+        if measured is None:
+            return ref.pos[0], ref.vel[0], ref.acc[0]
+        p, v = measured.pos[0], measured.vel[0]
+        if ref_then is not None:
+            p, v = p + (ref.pos[0] - ref_then.pos[0]), v + (ref.vel[0] - ref_then.vel[0])
+        return p, v, ref.acc[0]
+
+    def _take_over(self, result: PlanResult, index: int) -> None:
+        """Command ``result`` from now: the open segment ends, the plan's segment starts."""
+        now, sim = self.now, self.sim
+        before, state = sim.reference, sim.state
+        self._close_segment(now, end=(before.pos[0], state.pos[0]))
+        sim.set_reference(result.coefficients.double().numpy()[None], result.T)
+        self.active, self.active_t0 = result, now
+        after = sim.reference
+        start = torch.stack([result.p0, result.v0, result.a0])
+        info = {"d_hat": self._bound(result, start),
+                "jump_pos_m": float(np.linalg.norm(after.pos[0] - before.pos[0])),
+                "jump_vel_m_s": float(np.linalg.norm(after.vel[0] - before.vel[0])),
+                "T": float(result.T), "start": start.tolist(), "waypoints": result.waypoints.tolist()}
+        self.segment = _Segment(index, now, info)
+        self.segment.add(after.pos, state.pos)
+
+    def _bound(self, result: PlanResult, start) -> float | None:
+        """``d_hat`` the planner's risk estimator gives the plan's full-horizon trajectory."""
+        if not self.has_bound:
+            return None
+        with torch.inference_mode():
+            batch = self.planner.trajectories(result.waypoints.unsqueeze(0), start)
+            return float(self.planner.risk(batch).reshape(-1)[0])
+
+    def _close_segment(self, t_end: float, end=None) -> None:
+        """The open segment ends at ``t_end`` (with the exact commanded / flown ``end`` points,
+        if given) and goes to the current lap; a segment of zero duration is dropped."""
+        seg, self.segment = self.segment, None
+        if seg is None:
+            return
+        if end is not None:
+            seg.add(end[0], end[1])
+        if t_end - seg.t0 > 1e-9:
+            self.lap.segments.append(seg.record(t_end))
+
+    def fly(self, steps: int) -> None:
+        """Fly ``steps`` control periods and walk the goals along them."""
+        self.flown_steps += steps
+        self.advance_goals(self.fly_period(steps * self.sim.dt))
+
+    def fly_period(self, duration: float | None = None) -> Recording:
+        """Fly one replanning period (or ``duration`` [s]); its collision events wait for their lap."""
+        offset, epoch, n0 = self.offset, len(self.epoch_events), len(self.sim.events)
+        rec = self.sim.advance(self.config.replan_period if duration is None else duration)
+        self.pending.extend((epoch, i, offset) for i in range(n0, len(self.sim.events)))
         return rec
+
+    def rest_of_period(self) -> int:
+        """Control steps to fly after a plan() until the next replan (0 when its latency used
+        the period up: the next replan starts when this one has finished)."""
+        return max(self.period_steps - self.flown_steps, 0)
+
+    def _event(self, ref: tuple[int, int, float]) -> CollisionEvent:
+        """The event ``ref`` as it stands now, on the run's clock."""
+        epoch, i, offset = ref
+        events = self.epoch_events[epoch] if epoch < len(self.epoch_events) else self.sim.events
+        e = events[i]
+        return replace(e, time=e.time + offset)
 
     def advance_goals(self, rec: Recording) -> None:
         """Walk the period's samples: a sample within ``goal_radius`` of the goal moves on to the
@@ -320,18 +612,31 @@ class _Flight:
                 lap.goal, self.fresh_goal = lap.goal + 1, True
                 if lap.goal == len(self.goals_np):
                     lap.add_samples(columns, first, k + 1)
+                    self._segment_samples(columns, first, k + 1)
                     first = k + 1
+                    segment = self.segment
                     self.close_lap(float(t[k]), completed=True)
                     if self.finished:
                         return
+                    if segment is not None:  # the plan flies on into the next lap: a new segment
+                        self.segment = _Segment(segment.plan, float(t[k]), segment.info)
+                        self.segment.add(columns["cmd_pos"][k], columns["pos"][k])
         self.lap.add_samples(columns, first, n)
+        self._segment_samples(columns, first, n)
 
-    def close_lap(self, t_end: float, completed: bool) -> None:
-        """The lap ends at ``t_end``: it takes its collision events, its metrics are made and
-        reported (``on_lap``), and the next lap starts."""
+    def _segment_samples(self, columns: dict[str, np.ndarray], lo: int, hi: int) -> None:
+        if self.segment is not None and hi > lo:
+            self.segment.add(columns["cmd_pos"][lo:hi], columns["pos"][lo:hi])
+
+    def close_lap(self, t_end: float, completed: bool, end=None) -> None:
+        """The lap ends at ``t_end``: its open plan segment ends (at the exact ``end`` points if
+        given), it takes its collision events, its metrics are made and reported (``on_lap``),
+        and the next lap starts."""
+        self._close_segment(t_end, end)
         lap = self.lap
-        mine = [e for e in self.pending if e.time <= t_end + 1e-9]  # laps partition one clock
-        lap.events, self.pending = mine, self.pending[len(mine):]
+        n = sum(1 for r in self.pending if self._event(r).time <= t_end + 1e-9)  # laps partition one clock
+        lap.event_refs, self.pending = self.pending[:n], self.pending[n:]
+        lap.events = [self._event(r) for r in lap.event_refs]
         metrics = lap.metrics(t_end, completed)
         self.done.append(lap)
         self.laps.append(metrics)
@@ -340,12 +645,15 @@ class _Flight:
             self.on_lap(metrics)
 
     def result(self) -> ClosedLoopResult:
+        for lap, metrics in zip(self.done, self.laps):  # final depths of contacts that went on
+            lap.events = [self._event(r) for r in lap.event_refs]
+            metrics.events = [asdict(e) for e in lap.events]
         series = {k: np.concatenate([c for lap in self.done for c in lap.chunks[k]]) for k in _SERIES_KEYS}
         series["progress"] = lap_progress(series["pos"], self.course, series["goal"])
         return ClosedLoopResult(course=self.course.name, seed=self.seed, laps=self.laps, series=series,
                                 events=[e for lap in self.done for e in lap.events],
                                 latencies_ms=[ms for lap in self.done for ms in lap.latencies_ms],
-                                infeasible_plans=sum(l.infeasible_plans for l in self.laps))
+                                infeasible_plans=sum(l.infeasible_plans for l in self.laps), config=self.config)
 
 
 def run_closed_loop(course: Course, planner: MPPIPlanner, config: ClosedLoopConfig | None = None, seed: int = 0,
@@ -377,5 +685,7 @@ def run_closed_loop(course: Course, planner: MPPIPlanner, config: ClosedLoopConf
             flight.restart()
             continue
         flight.plan()
-        flight.advance_goals(flight.fly_period())
+        rest = flight.rest_of_period()
+        if rest and not flight.finished:
+            flight.fly(rest)
     return flight.result()

@@ -4,7 +4,10 @@
   dots, one panel per planner (the paper's Fig. 5a/b);
 * ``clearance.png`` -- distance from the vehicle's collision sphere to the nearest obstacle
   against lap progress, per planner (Fig. 5c);
-* ``speed.png`` -- speed against lap progress, per planner.
+* ``speed.png`` -- speed against lap progress, per planner;
+* ``coverage.png`` -- in-flight coverage of the bound: per executed plan segment the flown
+  Hausdorff distance against the bound ``d_hat`` the planner used, per planner with a risk
+  estimator (only written when there is one).
 """
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ from risk_models.files import atomic_write
 
 from .courses import Course, load, plot_course
 
-__all__ = ["plot_all", "plot_trajectories", "plot_vs_progress", "SavedRun", "load_runs", "replot"]
+__all__ = ["plot_all", "plot_trajectories", "plot_vs_progress", "plot_coverage", "SavedRun", "load_runs", "replot"]
 
 
 @dataclass
@@ -29,6 +32,7 @@ class _Event:
 @dataclass
 class _Lap:
     completed: bool
+    segments: list
 
 
 @dataclass
@@ -38,6 +42,10 @@ class SavedRun:
     series: dict
     events: list
     laps: list
+
+    @property
+    def segments(self) -> list[dict]:
+        return [s for l in self.laps for s in l.segments]
 
 
 def load_runs(results_dir) -> tuple[dict, dict[str, SavedRun]]:
@@ -49,7 +57,8 @@ def load_runs(results_dir) -> tuple[dict, dict[str, SavedRun]]:
         with np.load(d / f"series_{name}.npz", allow_pickle=False) as z:
             series = {k: z[k] for k in z.files if k != "events"}
             events = [_Event(tuple(row[1:])) for row in z["events"]]
-        runs[name] = SavedRun(series, events, [_Lap(bool(l["completed"])) for l in summary["laps"]])
+        runs[name] = SavedRun(series, events, [_Lap(bool(l["completed"]), l.get("segments", []))
+                                                   for l in summary["laps"]])
     return report, runs
 
 
@@ -131,11 +140,47 @@ def plot_vs_progress(results: dict, key: str, ylabel: str, path: Path, title: st
     return _save(fig, path)
 
 
+def _bounded(r) -> list[dict]:
+    return [s for s in getattr(r, "segments", []) if s.get("d_hat") is not None]
+
+
+def plot_coverage(results: dict, path: Path) -> Path:
+    """Flown Hausdorff distance of every executed plan segment against its bound ``d_hat``
+    (planners with a risk estimator); points below the diagonal are covered."""
+    fig = _figure(5.2, 4.6)
+    ax = fig.subplots()
+    top = 0.0
+    for name, r in results.items():
+        segs = _bounded(r)
+        if not segs:
+            continue
+        d_hat = np.array([s["d_hat"] for s in segs])
+        d = np.array([s["d_flown"] for s in segs])
+        top = max(top, float(d_hat.max()), float(d.max()))
+        ax.scatter(d_hat, d, s=10, alpha=0.6, color=COLORS.get(name),
+                   label=f"{name}: {np.mean(d <= d_hat):.0%} covered ({len(segs)} segments)")
+    top = 1.05 * max(top, 1e-3)
+    ax.plot([0, top], [0, top], color="black", lw=0.8, ls="--", label="d_flown = d_hat")
+    ax.set_xlim(0, top)
+    ax.set_ylim(0, top)
+    ax.set_xlabel("bound d_hat of the plan [m]")
+    ax.set_ylabel("flown Hausdorff distance over the executed segment [m]")
+    ax.set_title("in-flight coverage of the bound", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    return _save(fig, path)
+
+
 def plot_all(course: Course, results: dict, out: Path) -> list[Path]:
-    """Write the three figures into ``out``; returns their paths."""
+    """Write the figures into ``out`` (``coverage.png`` only when a planner has a risk
+    estimator); returns their paths."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    return [plot_trajectories(course, results, out / "trajectories.png"),
-            plot_vs_progress(results, "clearance", "clearance to nearest obstacle [m]", out / "clearance.png",
-                             f"{course.name}: clearance of the collision sphere vs progress"),
-            plot_vs_progress(results, "speed", "speed [m/s]", out / "speed.png", f"{course.name}: speed vs progress")]
+    figures = [plot_trajectories(course, results, out / "trajectories.png"),
+               plot_vs_progress(results, "clearance", "clearance to nearest obstacle [m]", out / "clearance.png",
+                                f"{course.name}: clearance of the collision sphere vs progress"),
+               plot_vs_progress(results, "speed", "speed [m/s]", out / "speed.png",
+                                f"{course.name}: speed vs progress")]
+    if any(_bounded(r) for r in results.values()):
+        figures.append(plot_coverage(results, out / "coverage.png"))
+    return figures

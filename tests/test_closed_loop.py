@@ -181,8 +181,23 @@ def test_collisions_iff_negative_clearance_per_lap(tight_course, seed):
         assert (m.collisions > 0) == (m.min_clearance_m < 0), (m.lap, m.collisions, m.min_clearance_m)
         t0, t1 = s["t"][sel][0] - 1.0 / 50.0, s["t"][sel][-1]
         assert all(t0 < e["time"] <= t1 + 1e-9 for e in m.events)
+        # every negative clearance belongs to a contact: the deepest event is the lap's minimum
+        # (final depths, also for a contact that went on after the period it started in)
+        assert all(e["depth"] > 0 for e in m.events)
+        if m.events:
+            assert max(e["depth"] for e in m.events) == -m.min_clearance_m
+        assert m.stalls == m.infeasible_plans
+        assert m.clean == (m.completed and m.stalls == 0 and m.collisions == 0)
         outcomes.append(m.collisions > 0)
     assert r.collisions == sum(m.collisions for m in r.laps)
-    assert r.summary()["min_clearance_m"] == min(m.min_clearance_m for m in r.laps)
-    assert (r.collisions > 0) == (r.summary()["min_clearance_m"] < 0)
+    summary = r.summary()
+    assert summary["min_clearance_m"] == min(m.min_clearance_m for m in r.laps)
+    assert (r.collisions > 0) == (summary["min_clearance_m"] < 0)
+    assert summary["max_penetration_m"] == max([e.depth for e in r.events], default=0.0)
+    assert summary["max_penetration_m"] == (-summary["min_clearance_m"] if r.collisions else 0.0)
+    assert [e["depth"] for m in summary["laps"] for e in m["events"]] == [e.depth for e in r.events]
+    clean = [m.lap_time_s for m in r.laps if m.clean]
+    assert summary["clean"] == len(clean) and summary["stalls"] == sum(m.stalls for m in r.laps)
+    assert summary["clean_mean_lap_time_s"] == (pytest.approx(np.mean(clean)) if clean else None)
+    assert summary["coverage_in_flight"] is None  # no risk estimator
     assert any(outcomes) and not all(outcomes)  # both kinds of lap on every seed (the test can fail)

@@ -1,0 +1,122 @@
+"""Collisions and lap time against the replan period in the real-time closed loop (issue #10 §4;
+JSON output, never a timed test).
+
+Runs the dev suite with the suite machinery (:func:`sim.suite.run_suite`: the first
+``--per-family`` dev seeds of every family from :func:`sim.courses.generate.suite_courses`,
+paired noise seeds per course, ``--planners`` default ``risk,no-risk``) once per replan period in
+``--periods`` (default ``1.0,0.5,0.2,0.1`` s), in the real-time loop
+(``ClosedLoopConfig(realtime=True, latency_s=--latency-ms / 1000)``: a fixed, simulated planner
+latency, so the runs are reproducible; ``--latency-ms measured`` uses each plan's wall time
+instead, which is *not* reproducible). ``--replan-from commanded|measured``; ``--n-iter`` lowers
+the MPPI iterations of ``PlannerConfig()`` for a quick run.
+
+Writes each period's suite into ``--work/period_<p>/`` (``suite.json``, per-course folders; a
+restart with the same arguments skips finished courses) and one JSON ``--out``: per (period,
+planner), over all courses, laps flown / completed / clean, collisions (with the suite's exact
+Poisson interval per lap), stalls, mean lap time of the completed and of the clean laps, the
+deepest penetration, the in-flight coverage of the bound (pooled over executed plan segments)
+and the measured planner latency; plus per course.
+
+Usage::
+
+    nice python benchmarks/replan_period.py [--per-family 1] [--laps 1] [--periods 1.0,0.5,0.2,0.1]
+        [--planners risk,no-risk] [--latency-ms 50] [--replan-from commanded] [--seed 0]
+        [--lap-timeout 60] [--n-iter N] [--workers 1] [--work benchmarks/results/replan_period]
+        [--out benchmarks/results/replan_period.json]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from risk_models.files import write_json_atomic  # noqa: E402
+from sim.closed_loop import ClosedLoopConfig  # noqa: E402
+from sim.suite import run_suite  # noqa: E402
+from torch_mppi.planner import PlannerConfig  # noqa: E402
+
+
+def _pooled(rows: list[dict]) -> dict:
+    """Pool the per-course ``results.json`` summaries of one planner."""
+    laps = [l for r in rows for l in r["laps"]]
+    done = [l["lap_time_s"] for l in laps if l["completed"]]
+    clean = [l["lap_time_s"] for l in laps if l["clean"]]
+    segs = [s for l in laps for s in l["segments"] if s["d_hat"] is not None]
+    n, coll = len(laps), sum(r["collisions"] for r in rows)
+    med = [r["planner_latency_ms"]["median"] for r in rows if r["planner_latency_ms"]["median"] is not None]
+    return {"courses": len(rows), "laps_flown": n, "laps_completed": len(done), "laps_clean": len(clean),
+            "collisions": coll, "collisions_per_lap": coll / max(1, n),
+            "stalls": sum(r["stalls"] for r in rows), "late_plans": sum(r["late_plans"] for r in rows),
+            "plans": sum(r["plans"] for r in rows),
+            "mean_lap_time_s": float(np.mean(done)) if done else None,
+            "clean_mean_lap_time_s": float(np.mean(clean)) if clean else None,
+            "max_penetration_m": max([r["max_penetration_m"] for r in rows], default=0.0),
+            "coverage_in_flight": (sum(s["d_flown"] <= s["d_hat"] for s in segs) / len(segs)) if segs else None,
+            "segments": sum(len(l["segments"]) for l in laps),
+            "planner_latency_ms_median_of_courses": float(np.median(med)) if med else None}
+
+
+_COURSE_KEYS = ("laps_completed", "collisions", "stalls", "mean_lap_time_s", "clean_mean_lap_time_s",
+                "max_penetration_m", "coverage_in_flight", "min_clearance_m", "plans", "late_plans")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--per-family", type=int, default=1, help="dev courses per family")
+    ap.add_argument("--families", default="forest,corridor,gates,city")
+    ap.add_argument("--laps", type=int, default=1)
+    ap.add_argument("--periods", default="1.0,0.5,0.2,0.1")
+    ap.add_argument("--planners", default="risk,no-risk")
+    ap.add_argument("--latency-ms", default="50", help="fixed simulated latency [ms], or 'measured'")
+    ap.add_argument("--replan-from", default="commanded", choices=("commanded", "measured"))
+    ap.add_argument("--lap-timeout", type=float, default=60.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--n-iter", type=int, default=None,
+                    help="MPPI iterations (default: PlannerConfig()'s); fewer for a quick run")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--work", default=str(ROOT / "benchmarks" / "results" / "replan_period"))
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "replan_period.json"))
+    a = ap.parse_args(argv)
+    periods = [float(p) for p in a.periods.split(",")]
+    planners = a.planners.split(",")
+    config = None if a.n_iter is None else PlannerConfig(n_iter=a.n_iter)
+    latency_s = None if a.latency_ms == "measured" else float(a.latency_ms) / 1000.0
+    report = {"command": " ".join(["python", "benchmarks/replan_period.py", *(sys.argv[1:] if argv is None else argv)]),
+              "suite": "dev", "per_family": a.per_family, "families": a.families.split(","), "laps": a.laps,
+              "seed": a.seed, "latency_s": latency_s, "reproducible": latency_s is not None,
+              "replan_from": a.replan_from, "lap_timeout": a.lap_timeout,
+              "planner_config": "PlannerConfig()" if a.n_iter is None else f"PlannerConfig(n_iter={a.n_iter})",
+              "periods": {}}
+    t_start = time.time()
+    for period in periods:
+        loop = ClosedLoopConfig(lap_timeout=a.lap_timeout, realtime=True, latency_s=latency_s,
+                                replan_from=a.replan_from)
+        t0 = time.time()
+        doc = run_suite("dev", a.per_family, Path(a.work) / f"period_{period:g}", planners=planners, laps=a.laps,
+                        seed=a.seed, workers=a.workers, families=a.families.split(","), replan_period=period,
+                        loop=loop, config=config, figures=False)
+        entry = report["periods"][f"{period:g}"] = {"wall_s": time.time() - t0}
+        for name in planners:
+            rows = {c["dir"]: c["results"]["planners"][name] for c in doc["courses"]}
+            agg = doc["aggregate"]["planners"][name]
+            entry[name] = {"total": {**_pooled(list(rows.values())),
+                                     "collisions_per_lap_interval": agg["collisions_per_lap"]},
+                           "per_course": {k: {f: r.get(f) for f in _COURSE_KEYS} for k, r in rows.items()}}
+            t = entry[name]["total"]
+            print(f"period {period:g} s {name:8s} laps {t['laps_completed']}/{t['laps_flown']} clean {t['laps_clean']} "
+                  f"coll {t['collisions']} stalls {t['stalls']} lap {t['mean_lap_time_s']} "
+                  f"cov {t['coverage_in_flight']}", flush=True)
+        report["wall_s"] = time.time() - t_start
+        write_json_atomic(a.out, report)
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
