@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from torch_mppi.world import Box, Cylinder, Sphere, World
+from torch_mppi.world import Box, Cylinder, Sphere, World, spans_height
 
 F64 = torch.float64
 BOUNDS = ((-1.0, -2.0, 0.0), (6.0, 3.0, 1.5))
@@ -116,3 +116,145 @@ def test_component_major_fast_path_equals_generic_lookup():
     pts = torch.tensor(rng.uniform(BOUNDS[0], BOUNDS[1], size=(7, 13, 3)), dtype=torch.float32)
     fast = w.esdf.component_major(pts.transpose(1, 2).contiguous())
     torch.testing.assert_close(fast, w.esdf(pts), atol=1e-6, rtol=0)
+
+
+# ---------------------------------------------------------------- bounded memory (issue #12, fault 8)
+def scattered_world(n, size, seed=0, partial=0.2, h=1.5, **kw):
+    """``n`` random boxes, cylinders (full height) and spheres (``partial`` of them) in a
+    ``size`` x ``size`` x ``h`` m volume (overlaps allowed)."""
+    rng = np.random.default_rng(seed)
+    obs = []
+    for _ in range(n):
+        x, y = rng.uniform(0, size, 2)
+        u = rng.random()
+        if u < partial:
+            obs.append(Sphere(center=(x, y, rng.uniform(0.2, h - 0.2)), radius=rng.uniform(0.05, 0.2)))
+        elif u < (1 + partial) / 2:
+            obs.append(Cylinder(center=(x, y, h / 2), radius=rng.uniform(0.03, 0.15), height=h))
+        else:
+            obs.append(Box(center=(x, y, h / 2), size=(*rng.uniform(0.05, 0.3, 2), h), yaw=rng.uniform(0, 3)))
+    return World(obs, ((0.0, 0.0, 0.0), (size, size, h)), **kw)
+
+
+def brute_force_layers(w):
+    """The ESDF's node values without tiles, culling or truncation: (2-D, 3-D) grids."""
+    from torch_mppi.world import _box_sdf
+
+    e = w.esdf
+    (x0, y0, z0), (x1, y1, z1) = w.bounds
+
+    def nodes(g):
+        axes = [torch.linspace(g.lo[i], g.hi[i], g.shape[i], dtype=F64) for i in range(len(g.shape))]
+        mesh = torch.meshgrid(*reversed(axes), indexing="ij")
+        return torch.stack(list(reversed(mesh)), -1).reshape(-1, len(g.shape))
+
+    full = [i for i, o in enumerate(w.obstacles) if spans_height(o, (z0, z1))]
+    xy = nodes(e.layer2d)
+    p = torch.cat([xy, torch.full_like(xy[:, :1], (z0 + z1) / 2)], 1)
+    c = torch.tensor([(x0 + x1) / 2, (y0 + y1) / 2], dtype=F64)
+    h = torch.tensor([(x1 - x0) / 2, (y1 - y0) / 2], dtype=F64)
+    d2 = torch.minimum(-_box_sdf(xy - c, h), w.obstacle_distances(p)[:, full].amin(-1))  # x/y walls only
+    part = [i for i in range(len(w.obstacles)) if i not in full]
+    p3 = nodes(e.layer3d)
+    d3 = w.obstacle_distances(p3)[:, part].amin(-1)
+    return d2.reshape(e.layer2d.grid.shape[2:]), d3.reshape(e.layer3d.grid.shape[2:])
+
+
+def test_tiled_culled_esdf_equals_brute_force(monkeypatch):
+    """Tiles, bounding-box culling and obstacle batches change no node value: below the
+    truncation distance every node equals the brute-force minimum over all obstacles, above it
+    the node is capped (and so is the brute-force value)."""
+    import torch_mppi.world as world_mod
+
+    monkeypatch.setattr(world_mod, "PAIR_BUDGET", 3000)  # several obstacle batches per tile
+    w = scattered_world(24, 5.0, seed=3, partial=0.3, esdf_resolution=0.04)
+    e = w.esdf
+    assert e.n_volumetric >= 4 and e.n_extruded >= 12
+    ref2, ref3 = brute_force_layers(w)
+    for layer, ref, res in ((e.layer2d, ref2, e.resolution2d), (e.layer3d, ref3, e.resolution3d)):
+        t = (1.5 / 2) + 2 * res
+        got = layer.grid[0, 0].double()
+        torch.testing.assert_close(got, ref.clamp(max=t).float().double(), atol=0, rtol=0)
+        assert bool((ref > t).any()) and bool((ref < t).any())  # truncation and culling were exercised
+
+
+def test_truncated_layers_give_the_untruncated_field():
+    """The combined field with truncated layers equals the field from untruncated grids."""
+    from torch_mppi.world import _Grid
+
+    w = scattered_world(40, 2.0, seed=4, partial=0.3, esdf_resolution=0.05)
+    e = w.esdf
+    ref2, ref3 = brute_force_layers(w)
+    g2, g3 = _Grid(ref2, e.layer2d.lo, e.layer2d.hi), _Grid(ref3, e.layer3d.lo, e.layer3d.hi)
+    rng = np.random.default_rng(5)
+    pts = torch.tensor(rng.uniform((-0.1, -0.1, -0.1), (2.1, 2.1, 1.6), size=(20000, 3)), dtype=torch.float32)
+    z = pts[:, 2]
+    ref = torch.minimum(torch.minimum(g2(pts[:, :2]), torch.minimum(z, 1.5 - z)), g3(pts))
+    torch.testing.assert_close(e(pts), ref, atol=1e-6, rtol=0)
+
+
+def test_3d_layer_covers_only_the_partial_obstacles():
+    w = World([Cylinder(center=(1.0, 1.0, 0.75), radius=0.1, height=1.5),
+               Sphere(center=(8.0, 8.0, 0.7), radius=0.2)], bounds=((0, 0, 0), (10, 10, 1.5)), esdf_resolution=0.05)
+    e = w.esdf
+    assert e.resolution3d == 0.05 and e.resolution2d == 0.01
+    ext = e.layer3d.hi - e.layer3d.lo
+    assert (ext[:2] < 4.0).all()  # padded box around the sphere, not the 10 x 10 m volume
+    # far from the sphere the 3-D layer does not lower the field: floor/ceiling/2-D decide
+    p = torch.tensor([[2.0, 2.0, 0.75], [8.0, 8.0, 1.2]])
+    np.testing.assert_allclose(e(p).numpy(), w.signed_distance(p.double()).numpy(), atol=0.05)
+
+
+def test_large_volume_coarsens_2d_layer_with_a_warning():
+    w = World([], bounds=((0, 0, 0), (60, 60, 1.5)), esdf_resolution=0.05)
+    with pytest.warns(RuntimeWarning, match="2-D layer .* coarsened"):
+        e = w.esdf
+    assert 0.01 < e.resolution2d <= 0.05
+    from torch_mppi.world import ESDF_MAX_NODES_2D
+    assert e.layer2d.grid.numel() <= ESDF_MAX_NODES_2D
+    p = torch.tensor([[30.0, 30.0, 0.75], [0.5, 20.0, 0.75]])
+    np.testing.assert_allclose(e(p).numpy(), [0.75, 0.5], atol=1e-5)
+
+
+@pytest.mark.parametrize("bounds, res, match", [
+    (((0, 0, 0), (150, 150, 1.5)), 0.02, r"150 x 150 x 1.5 m needs 56,\d{3},\d{3} nodes .*esdf_resolution >= 0.0"),
+    (((0, 0, 0), (1e4, 1e4, 3)), 0.05, r"10000 x 10000 x 3 m needs 40,\d{3},\d{3},\d{3} nodes"),
+])
+def test_esdf_refuses_oversized_grids_up_front(bounds, res, match):
+    w = World([], bounds=bounds, esdf_resolution=res)  # the World itself is fine (fcl, exact checks)
+    with pytest.raises(ValueError, match=match):
+        _ = w.esdf
+
+
+@pytest.mark.filterwarnings("ignore:ESDF")
+def test_3d_layer_beyond_its_cap_refuses():
+    spheres = [Sphere(center=(x, y, 1.0), radius=0.1) for x in (1.0, 149.0) for y in (1.0, 149.0)]
+    w = World(spheres, bounds=((0, 0, 0), (150, 150, 2)), esdf_resolution=0.05)
+    with pytest.raises(ValueError, match=r"3-D layer .* ESDF_MAX_NODES_3D"):
+        _ = w.esdf
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: World([], bounds=((0, 0, 0), (1e30, 1, 1))), r"bounds\[1\]\[0\] must be <= 100000"),
+    (lambda: World([], bounds=((-1e30, 0, 0), (1, 1, 1))), r"bounds\[0\]\[0\] must be >= -100000"),
+    (lambda: Box(center=(0, 0, 0), size=(1e30, 1, 1)), r"Box.size\[0\]"),
+    (lambda: Sphere(center=(0, 0, 0), radius=1e300), "Sphere.radius"),
+    (lambda: World([], bounds=BOUNDS, esdf_margin=1e30), "esdf_margin"),
+    (lambda: World([Sphere(center=(0, 0, 0), radius=0.1)] * 1_000_000, bounds=BOUNDS), "at most MAX_OBSTACLES"),
+])
+def test_extreme_but_finite_inputs_raise_value_error(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_chunked_exact_queries_equal_unchunked(monkeypatch):
+    """signed_distance / nearest_obstacle chunk over points and obstacles past PAIR_BUDGET."""
+    import torch_mppi.world as world_mod
+
+    w = scattered_world(50, 2.0, seed=6, partial=0.3)
+    pts = torch.tensor(np.random.default_rng(7).uniform((0, 0, 0), (2, 2, 1.5), size=(300, 3)))
+    sd, (idx, dist) = w.signed_distance(pts, radius=0.05), w.nearest_obstacle(pts)
+    monkeypatch.setattr(world_mod, "PAIR_BUDGET", 500)
+    torch.testing.assert_close(w.signed_distance(pts, radius=0.05), sd, atol=0, rtol=0)
+    idx2, dist2 = w.nearest_obstacle(pts.reshape(30, 10, 3))
+    assert torch.equal(idx2.reshape(-1), idx) and torch.equal(dist2.reshape(-1), dist)

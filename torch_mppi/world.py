@@ -11,10 +11,19 @@ Three ways to ask "how far is this point from anything":
   verification and for the simulator.
 
 The flight volume ``bounds`` counts as an obstacle: its complement is solid.
+
+**Memory is bounded.** Every coordinate is at most :data:`MAX_COORD` in magnitude and a world
+holds at most :data:`MAX_OBSTACLES` obstacles (else ``ValueError`` at construction). The ESDF is
+built tile by tile (:data:`ESDF_TILE_NODES` nodes) against the obstacles that can matter for the
+tile only (a bounding-box lower bound culls the rest), in obstacle batches of at most
+:data:`PAIR_BUDGET` point-obstacle pairs (~64 MB of temporaries); its grids are capped at
+:data:`ESDF_MAX_NODES_2D` / :data:`ESDF_MAX_NODES_3D` nodes (see :class:`ESDF`).
+:meth:`World.signed_distance` and :meth:`World.nearest_obstacle` are chunked the same way.
 """
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Iterable, Union
 
@@ -25,15 +34,32 @@ from torch import Tensor
 
 from . import validate
 
-__all__ = ["Box", "Cylinder", "Sphere", "Obstacle", "World", "ESDF", "spans_height"]
+__all__ = ["Box", "Cylinder", "Sphere", "Obstacle", "World", "ESDF", "spans_height", "MAX_COORD",
+           "MAX_OBSTACLES", "ESDF_MAX_NODES_2D", "ESDF_MAX_NODES_3D", "ESDF_COARSEN_3D"]
+
+#: largest magnitude [m] of any coordinate or size (bounds, obstacles): the planner works in
+#: float32, whose spacing at 1e5 m is 7.8 mm -- beyond that a cm-level field is meaningless
+MAX_COORD = 1e5
+#: most obstacles in one :class:`World` (the exact torch / python-fcl paths scale with the count)
+MAX_OBSTACLES = 100_000
+#: node cap of the ESDF's 2-D layer (2**24 = 16.8 M nodes, 64 MB float32: 40 x 40 m at 1 cm)
+ESDF_MAX_NODES_2D = 1 << 24
+#: node cap of the ESDF's 3-D layer (2**25 = 33.6 M nodes, 128 MB float32)
+ESDF_MAX_NODES_3D = 1 << 25
+#: the 3-D layer may be coarsened automatically up to this factor times ``esdf_resolution``
+ESDF_COARSEN_3D = 2.0
+#: nodes per ESDF build tile (2-D: 64 x 64, 3-D: 16 x 16 x 16): small tiles cull tightly
+ESDF_TILE_NODES = 1 << 12
+#: most point-obstacle pairs evaluated at once (float64, ~256 B of temporaries each: ~64 MB)
+PAIR_BUDGET = 1 << 18
 
 
 def _vec3(x, name: str) -> tuple[float, float, float]:
-    return validate.vec3(x, name)
+    return validate.vec3(x, name, min=-MAX_COORD, max=MAX_COORD)
 
 
 def _positive(x, name: str) -> float:
-    return validate.number(x, name, positive=True)
+    return validate.number(x, name, positive=True, max=MAX_COORD)
 
 
 @dataclass(frozen=True)
@@ -100,21 +126,36 @@ def _box_sdf(q: Tensor, half: Tensor) -> Tensor:
     return outside + inside
 
 
-class _Grid:
-    """Values of a function on a regular 2-D or 3-D node grid, looked up by (bi/tri)linear
-    interpolation with one ``grid_sample`` call; outside the grid the border value is used."""
+# exact signed distance of points ``q (..., 1, 3)`` to n packed obstacles of one kind: (..., n)
+def _box_distances(q: Tensor, c: Tensor, cs: Tensor, half: Tensor) -> Tensor:
+    d = q - c
+    co, s = cs[:, 0], cs[:, 1]
+    local = torch.stack([co * d[..., 0] + s * d[..., 1], -s * d[..., 0] + co * d[..., 1], d[..., 2]], -1)
+    return _box_sdf(local, half)
 
-    def __init__(self, fn, lo, hi, resolution: float, chunk: int = 1 << 17):
+
+def _cylinder_distances(q: Tensor, c: Tensor, rh: Tensor) -> Tensor:
+    d = q - c
+    dd = torch.stack([d[..., :2].norm(dim=-1) - rh[:, 0], d[..., 2].abs() - rh[:, 1]], -1)
+    return dd.clamp(min=0).norm(dim=-1) + dd.amax(dim=-1).clamp(max=0)
+
+
+def _sphere_distances(q: Tensor, c: Tensor, r: Tensor) -> Tensor:
+    return (q - c).norm(dim=-1) - r
+
+
+_KERNELS = (_box_distances, _cylinder_distances, _sphere_distances)
+
+
+class _Grid:
+    """Values on a regular 2-D or 3-D node grid ``values ([D,] H, W)`` (layout ``([z,] y, x)``)
+    spanning ``lo..hi``, looked up by (bi/tri)linear interpolation with one ``grid_sample``
+    call; outside the grid the border value is used."""
+
+    def __init__(self, values: Tensor, lo, hi):
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-        n = np.ceil((hi - lo) / resolution).astype(int) + 1
-        hi = lo + (n - 1) * resolution
-        self.lo, self.hi, self.shape = lo, hi, tuple(int(v) for v in n)
-        axes = [torch.linspace(lo[i], hi[i], int(n[i]), dtype=torch.float64) for i in range(len(n))]
-        mesh = torch.meshgrid(*reversed(axes), indexing="ij")  # (z,) y, x
-        pts = torch.stack(list(reversed(mesh)), dim=-1).reshape(-1, len(n))
-        vals = torch.cat([fn(pts[i:i + chunk]) for i in range(0, len(pts), chunk)])
-        # grid_sample layout: (1, 1, [D,] H, W) <-> ([z,] y, x)
-        self.grid = vals.reshape(1, 1, *reversed(self.shape)).to(torch.float32).contiguous()
+        self.lo, self.hi, self.shape = lo, hi, tuple(reversed(values.shape))
+        self.grid = values.reshape(1, 1, *values.shape).to(torch.float32).contiguous()
         scale = 2.0 / (hi - lo)
         self._scale = torch.tensor(scale, dtype=torch.float32)
         self._offset = torch.tensor(-1.0 - lo * scale, dtype=torch.float32)
@@ -135,6 +176,50 @@ class _Grid:
                              align_corners=True).reshape(-1)
 
 
+def _lattice(lo: float, hi: float, res: float) -> tuple[float, float, int]:
+    """Nodes ``lo + i * res`` covering ``[lo, hi]``: ``(lo, hi', n)`` (``n`` as a float: it may be
+    huge before the caps are checked)."""
+    n = math.ceil((hi - lo) / res) + 1
+    return lo, lo + (n - 1) * res, n
+
+
+def _tiled(axes: list[Tensor], fill, tile: tuple[int, ...]) -> Tensor:
+    """Grid ``([z,] y, x)`` float32 of ``fill(points (M, d) float64, tile_lo (d,), tile_hi (d,))
+    -> (M,)`` over the nodes ``axes`` (x, y[, z]), evaluated one tile of ``tile`` nodes at a time."""
+    shape = tuple(len(a) for a in axes)
+    grid = torch.empty(tuple(reversed(shape)), dtype=torch.float32)
+    starts = [range(0, n, t) for n, t in zip(shape, tile)]
+    for corner in np.array(np.meshgrid(*starts, indexing="ij")).reshape(len(shape), -1).T:
+        sub = [a[s:s + t] for a, s, t in zip(axes, corner, tile)]
+        mesh = torch.meshgrid(*reversed(sub), indexing="ij")  # ([z,] y, x)
+        pts = torch.stack(list(reversed(mesh)), dim=-1).reshape(-1, len(shape))
+        lo = np.array([float(s[0]) for s in sub])
+        hi = np.array([float(s[-1]) for s in sub])
+        vals = fill(pts, lo, hi)
+        grid[tuple(slice(s, s + len(v)) for s, v in zip(reversed(corner), reversed(sub)))] = \
+            vals.reshape(mesh[0].shape).to(torch.float32)
+    return grid
+
+
+def _choose_resolution(extent: np.ndarray, count, start: float, limit: float, cap: int) -> float:
+    """The finest resolution in ``[start, limit]`` whose node ``count(res)`` is at most ``cap``
+    (``start`` if it fits; ``inf`` if even ``limit`` does not)."""
+    if count(start) <= cap:
+        return start
+    if count(limit) > cap:
+        return math.inf
+    r = max(start, float(np.prod(extent) / cap) ** (1.0 / len(extent)))
+    while count(r) > cap and r < limit:
+        r = min(limit, r * 1.002)
+    digits = 10 ** (math.floor(math.log10(r)) - 2)  # rounded up to 3 significant digits
+    nice = min(limit, round(math.ceil(r / digits - 1e-9) * digits, 12))
+    return nice if count(nice) <= cap else r
+
+
+def _fmt_size(extent) -> str:
+    return " x ".join(f"{e:.6g}" for e in extent) + " m"
+
+
 class ESDF:
     """Precomputed Euclidean signed distance field of a :class:`World` (the planner's hot path).
 
@@ -144,7 +229,8 @@ class ESDF:
       the floor to the ceiling -- most obstacle courses) and the x/y walls of the flight volume
       go into a **2-D** grid over (x, y): for points between floor and ceiling their distance
       does not depend on z, so the extruded field is exact there;
-    * all other obstacles go into a **3-D** grid (only built if there are any);
+    * all other obstacles go into a **3-D** grid (only built if there are any) over their
+      bounding box, padded by the truncation distance below and clipped to the flight volume;
     * floor and ceiling are analytic: ``min(z - z_min, z_max - z)``.
 
     The world's distance is the minimum of the layers.  Interpolation error of a 1-Lipschitz
@@ -152,34 +238,129 @@ class ESDF:
     ``min(resolution, 0.01)`` since it is cheap.  Outside obstacles the field is the exact
     signed distance up to that error; inside a full-height obstacle it reports the horizontal
     penetration depth (negative), not the distance to its top or bottom.
+
+    **Truncation.** Each layer's node values are capped at ``T = (z_max - z_min) / 2 + 2 *
+    layer resolution``: floor and ceiling are never farther than half the height, so a capped
+    node (and every lookup that touches it) is above the analytic layer and the minimum is
+    unchanged -- the combined field is exactly the untruncated one. Obstacles farther than ``T``
+    from a tile are never evaluated, which is what keeps the build cost proportional to the
+    nearby obstacles.
+
+    **Memory caps.** The 2-D layer has at most :data:`ESDF_MAX_NODES_2D` nodes: when 1 cm does
+    not fit (a volume larger than about 40 x 40 m), its resolution is coarsened automatically,
+    at most up to ``resolution``, with a ``RuntimeWarning``; :attr:`resolution2d` is the one
+    used. The 3-D layer has at most :data:`ESDF_MAX_NODES_3D` nodes and may be coarsened up to
+    ``ESDF_COARSEN_3D * resolution`` (:attr:`resolution3d`; its error bound grows with it).
+    Beyond that the constructor raises ``ValueError`` naming the volume and the node count,
+    before allocating anything. Build temporaries stay within ~64 MB (:data:`PAIR_BUDGET`).
+
+    Attributes:
+        resolution: the requested grid spacing [m] (``World.esdf_resolution``).
+        resolution2d, resolution3d: the spacing used by the 2-D / 3-D layer (``resolution3d``
+            is ``None`` without a 3-D layer).
+        n_extruded, n_volumetric: obstacles in the 2-D / 3-D layer.
     """
 
     def __init__(self, world: "World", resolution: float, margin: float):
         self.resolution = _positive(resolution, "resolution")
         (x0, y0, z0), (x1, y1, z1) = world.bounds
         self.z_range = (z0, z1)
+        half = (z1 - z0) / 2
         full, partial = [], []
-        for o in world.obstacles:
-            (full if spans_height(o, (z0, z1)) else partial).append(o)
+        for i, o in enumerate(world.obstacles):
+            (full if spans_height(o, (z0, z1)) else partial).append(i)
+        full, partial = np.array(full, dtype=np.int64), np.array(partial, dtype=np.int64)
         self.n_extruded, self.n_volumetric = len(full), len(partial)
-        flat = World(full, ((x0, y0, z0), (x1, y1, z1)), esdf_resolution=resolution)
-        zmid = (z0 + z1) / 2
+        volume = (x1 - x0, y1 - y0, z1 - z0)
 
-        def field2d(xy: Tensor) -> Tensor:
-            p = torch.cat([xy, torch.full_like(xy[:, :1], zmid)], dim=1)
-            d = -_box_sdf(p[:, :2] - flat._bounds_c[:2], flat._bounds_h[:2])
-            if full:
-                d = torch.minimum(d, flat.obstacle_distances(p).amin(dim=-1))
+        # ---- plan both layers first (resolutions, node counts): refuse before allocating
+        lo2, hi2 = np.array([x0 - margin, y0 - margin]), np.array([x1 + margin, y1 + margin])
+        count2 = lambda r: float(np.prod([_lattice(a, b, r)[2] for a, b in zip(lo2, hi2)]))
+        fine2 = min(self.resolution, 0.01)
+        res2 = _choose_resolution(hi2 - lo2, count2, fine2, self.resolution, ESDF_MAX_NODES_2D)
+        if not math.isfinite(res2):
+            need = _choose_resolution(hi2 - lo2, count2, fine2, MAX_COORD, ESDF_MAX_NODES_2D)
+            raise ValueError(
+                f"ESDF: the flight volume {_fmt_size(volume)} needs {int(count2(self.resolution)):,} nodes in its "
+                f"2-D layer at esdf_resolution {self.resolution:g} m (cap ESDF_MAX_NODES_2D = "
+                f"{ESDF_MAX_NODES_2D:,}); use esdf_resolution >= {need:.3g} m or a smaller volume")
+        if res2 > fine2:
+            warnings.warn(f"ESDF: 2-D layer over {_fmt_size(hi2 - lo2)} coarsened from {fine2:g} m to "
+                          f"{res2:.4g} m to stay within ESDF_MAX_NODES_2D = {ESDF_MAX_NODES_2D} nodes",
+                          RuntimeWarning, stacklevel=3)
+        self.resolution2d = res2
+
+        res3, box3 = None, None
+        if len(partial):
+            vlo = np.array([x0, y0, z0]) - margin
+            vhi = np.array([x1, y1, z1]) + margin
+            coarsest = ESDF_COARSEN_3D * self.resolution
+            pad = half + 4 * coarsest  # >= truncation + one cell diagonal at any allowed resolution
+            want_lo = np.maximum(vlo, world._aabb_lo[partial].min(0) - pad)
+            want_hi = np.minimum(vhi, world._aabb_hi[partial].max(0) + pad)
+            if (want_hi > want_lo).all():
+                def span(r):  # node index range of the region on the volume's lattice at r
+                    i0 = np.floor((want_lo - vlo) / r + 1e-9)
+                    i1 = np.minimum(np.ceil((want_hi - vlo) / r - 1e-9),
+                                    [_lattice(a, b, r)[2] - 1 for a, b in zip(vlo, vhi)])
+                    return i0, np.maximum(i1, i0 + 1)
+
+                def count3(r):
+                    i0, i1 = span(r)
+                    return float(np.prod(i1 - i0 + 1))
+
+                res3 = _choose_resolution(want_hi - want_lo, count3, self.resolution, coarsest, ESDF_MAX_NODES_3D)
+                if not math.isfinite(res3):
+                    need = _choose_resolution(want_hi - want_lo, count3, self.resolution, MAX_COORD,
+                                              ESDF_MAX_NODES_3D) / ESDF_COARSEN_3D
+                    raise ValueError(
+                        f"ESDF: the flight volume {_fmt_size(volume)} needs {int(count3(coarsest)):,} nodes in its "
+                        f"3-D layer (over {_fmt_size(want_hi - want_lo)}) even at {coarsest:g} m (cap "
+                        f"ESDF_MAX_NODES_3D = {ESDF_MAX_NODES_3D:,}); use esdf_resolution >= {need:.3g} m, "
+                        f"a smaller volume or obstacles that span the flight height")
+                if res3 > self.resolution:
+                    warnings.warn(f"ESDF: 3-D layer over {_fmt_size(want_hi - want_lo)} coarsened from "
+                                  f"{self.resolution:g} m to {res3:.4g} m to stay within ESDF_MAX_NODES_3D = "
+                                  f"{ESDF_MAX_NODES_3D} nodes", RuntimeWarning, stacklevel=3)
+                box3 = (vlo, vhi, *span(res3))
+        self.resolution3d = res3
+
+        # ---- 2-D layer: walls and full-height obstacles at mid-height, truncated at t2
+        zmid = (z0 + z1) / 2
+        t2 = half + 2 * res2
+        axes2 = [torch.linspace(*_lattice(a, b, res2), dtype=torch.float64) for a, b in zip(lo2, hi2)]
+        bc, bh = world._bounds_c[:2], world._bounds_h[:2]
+        anchors2 = world._anchor.copy()
+        anchors2[:, 2] = zmid  # inside every full-height obstacle: an upper bound on its distance
+
+        def fill2d(xy: Tensor, tlo: np.ndarray, thi: np.ndarray) -> Tensor:
+            d = (-_box_sdf(xy - bc, bh)).clamp_(max=t2)
+            if len(full):
+                p = torch.cat([xy, torch.full_like(xy[:, :1], zmid)], dim=1)
+                d = world._running_min(p, d, full, np.append(tlo, zmid), np.append(thi, zmid), anchors2)
             return d
 
-        lo2, hi2 = (x0 - margin, y0 - margin), (x1 + margin, y1 + margin)
-        self.layer2d = _Grid(field2d, lo2, hi2, min(self.resolution, 0.01))
+        tile2 = (64, ESDF_TILE_NODES // 64)
+        self.layer2d = _Grid(_tiled(axes2, fill2d, tile2), [float(a[0]) for a in axes2], [float(a[-1]) for a in axes2])
+
+        # ---- 3-D layer: the other obstacles, truncated at t3, over their padded bounding box
         self.layer3d = None
-        if partial:
-            vol = World(partial, world.bounds, esdf_resolution=resolution)
-            self.layer3d = _Grid(lambda p: vol.obstacle_distances(p).amin(dim=-1),
-                                 (x0 - margin, y0 - margin, z0 - margin),
-                                 (x1 + margin, y1 + margin, z1 + margin), self.resolution)
+        if box3 is not None:
+            vlo, vhi, i0, i1 = box3
+            t3 = half + 2 * res3
+            axes3 = [torch.linspace(*_lattice(a, b, res3), dtype=torch.float64)[int(s):int(e) + 1]
+                     for a, b, s, e in zip(vlo, vhi, i0, i1)]
+
+            def fill3d(p: Tensor, tlo: np.ndarray, thi: np.ndarray) -> Tensor:
+                return world._running_min(p, torch.full_like(p[:, 0], t3), partial, tlo, thi, world._anchor)
+
+            self.layer3d = _Grid(_tiled(axes3, fill3d, (16, 16, ESDF_TILE_NODES // 256)),
+                                 [float(a[0]) for a in axes3], [float(a[-1]) for a in axes3])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the grids."""
+        return sum(g.grid.numel() * g.grid.element_size() for g in (self.layer2d, self.layer3d) if g is not None)
 
     def to(self, dtype=None, device=None) -> "ESDF":
         """A copy with the grids in ``dtype`` / on ``device``."""
@@ -248,11 +429,18 @@ class World:
         esdf_resolution: grid spacing of the ESDF [m] (default 0.02 m: worst-case interpolation
             error 1.7 cm, typically a few mm).
         esdf_margin: how far the grid extends beyond the flight volume [m].
+
+    Coordinates and sizes are limited to :data:`MAX_COORD` in magnitude and the obstacle count
+    to :data:`MAX_OBSTACLES` (``ValueError`` naming the value otherwise); the ESDF refuses a
+    volume whose grid would exceed its node caps (see :class:`ESDF`) when it is first built.
     """
 
     def __init__(self, obstacles: Iterable[Obstacle], bounds, esdf_resolution: float = 0.02,
                  esdf_margin: float = 0.1):
         self.obstacles: tuple[Obstacle, ...] = tuple(obstacles)
+        if len(self.obstacles) > MAX_OBSTACLES:
+            raise ValueError(f"obstacles must be at most MAX_OBSTACLES = {MAX_OBSTACLES} obstacles, "
+                             f"got {len(self.obstacles)}")
         for i, o in enumerate(self.obstacles):
             if not isinstance(o, (Box, Cylinder, Sphere)):
                 raise TypeError(f"obstacles[{i}] must be a Box, Cylinder or Sphere, got {type(o).__name__}")
@@ -265,9 +453,7 @@ class World:
             raise ValueError(f"bounds must satisfy min < max on every axis, got min={lo}, max={hi}")
         self.bounds = (lo, hi)
         self.esdf_resolution = _positive(esdf_resolution, "esdf_resolution")
-        if esdf_margin < 0:
-            raise ValueError(f"esdf_margin must be >= 0, got {esdf_margin}")
-        self.esdf_margin = float(esdf_margin)
+        self.esdf_margin = validate.number(esdf_margin, "esdf_margin", nonneg=True, max=MAX_COORD)
         self.names = tuple(o.name or f"{o.kind}{i}" for i, o in enumerate(self.obstacles))
         self._pack()
         self._esdf: ESDF | None = None
@@ -295,6 +481,81 @@ class World:
         self._order = torch.tensor(order, dtype=torch.long)
         lo, hi = torch.tensor(self.bounds[0], dtype=f64), torch.tensor(self.bounds[1], dtype=f64)
         self._bounds_c, self._bounds_h = (lo + hi) / 2, (hi - lo) / 2
+        # per obstacle (order of self.obstacles): kind (0 box, 1 cylinder, 2 sphere), row in the
+        # packed tensors of its kind, axis-aligned bounding box and an interior anchor point
+        n = len(self.obstacles)
+        kind = np.empty(n, dtype=np.int64)
+        kind[np.asarray(order, dtype=np.int64)] = np.repeat([0, 1, 2], [len(boxes), len(cyls), len(sph)])
+        slot = np.empty(n, dtype=np.int64)
+        slot[np.asarray(order, dtype=np.int64)] = np.concatenate([np.arange(len(boxes)), np.arange(len(cyls)),
+                                                                  np.arange(len(sph))]).astype(np.int64)
+        self._kind, self._slot = kind, slot
+        self._params = ((self._box_c, self._box_cs, self._box_h), (self._cyl_c, self._cyl_rh),
+                        (self._sph_c, self._sph_r))
+        self._anchor = np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 3)
+        ext = np.empty((n, 3))
+        for i, o in enumerate(self.obstacles):
+            if isinstance(o, Box):
+                c, s = abs(math.cos(o.yaw)), abs(math.sin(o.yaw))
+                hx, hy, hz = (v / 2 for v in o.size)
+                ext[i] = (c * hx + s * hy, s * hx + c * hy, hz)
+            elif isinstance(o, Cylinder):
+                ext[i] = (o.radius, o.radius, o.height / 2)
+            else:
+                ext[i] = o.radius
+        self._aabb_lo, self._aabb_hi = self._anchor - ext, self._anchor + ext
+
+    def _subset_distances(self, p: Tensor, index: np.ndarray) -> Tensor:
+        """Exact signed distance of ``p (M, 3)`` to the obstacles ``self.obstacles[index]``:
+        ``(M, len(index))``, columns in the order of ``index``."""
+        dt, dev = p.dtype, p.device
+        q = p.unsqueeze(-2)
+        out = p.new_empty(p.shape[:-1] + (len(index),))
+        kinds = self._kind[index]
+        for k, kernel in enumerate(_KERNELS):
+            mine = kinds == k
+            if mine.any():
+                rows = torch.from_numpy(self._slot[index[mine]])
+                params = [t.index_select(0, rows).to(device=dev, dtype=dt) for t in self._params[k]]
+                out[:, torch.from_numpy(np.nonzero(mine)[0]).to(dev)] = kernel(q, *params)
+        return out
+
+    def _min_over(self, p: Tensor, d: Tensor, index: np.ndarray) -> Tensor:
+        """``min(d, distance of p (M, 3) to each obstacle in index)``, in obstacle batches of at
+        most :data:`PAIR_BUDGET` point-obstacle pairs."""
+        step = max(1, PAIR_BUDGET // max(1, len(p)))
+        for j in range(0, len(index), step):
+            d = torch.minimum(d, self._subset_distances(p, index[j:j + step]).amin(dim=-1))
+        return d
+
+    def _running_min(self, p: Tensor, d: Tensor, index: np.ndarray, tlo: np.ndarray, thi: np.ndarray,
+                     anchors: np.ndarray) -> Tensor:
+        """``min(d, distances of p (M, 3) to obstacles[index])`` for points inside the box
+        ``tlo..thi``, evaluating only the obstacles that can lower it.
+
+        Culling: an obstacle's distance from any point of the box is at least the gap ``L``
+        between the box and the obstacle's bounding box, and at most the distance ``U`` from the
+        farthest box corner to an ``anchor`` point inside the obstacle. Obstacles with ``L``
+        above the current bound ``max(d)`` (tightened by ``min U``) cannot change the minimum.
+        The nearest few (by ``U``) go first, then the bound is ``max(d)`` itself."""
+        gap = np.maximum(0.0, np.maximum(self._aabb_lo[index] - thi, tlo - self._aabb_hi[index]))
+        low = np.sqrt((gap * gap).sum(1))
+        a = anchors[index]
+        far = np.maximum(np.abs(a - tlo), np.abs(a - thi))
+        up = np.sqrt((far * far).sum(1))
+        bound = min(float(d.max()), float(up.min())) + 1e-9  # the slack absorbs rounding
+        keep = low <= bound
+        index, low, up = index[keep], low[keep], up[keep]
+        if not len(index):
+            return d
+        order = np.argsort(up, kind="stable")
+        first = order[:8]
+        d = self._min_over(p, d, index[first])
+        rest = order[8:]
+        if len(rest):
+            rest = rest[low[rest] <= float(d.max()) + 1e-9]
+            d = self._min_over(p, d, index[np.sort(rest)])
+        return d
 
     def obstacle_distances(self, points) -> Tensor:
         """Exact signed distance of ``points (..., 3)`` to every obstacle: ``(..., n_obstacles)``,
@@ -306,19 +567,8 @@ class World:
             raise ValueError(f"points must have shape (..., 3), got {tuple(p.shape)}")
         dt, dev = p.dtype, p.device
         q = p.unsqueeze(-2)
-        parts = []
-        if len(self._box_c):
-            d = q - self._box_c.to(device=dev, dtype=dt)
-            c, s = self._box_cs[:, 0].to(device=dev, dtype=dt), self._box_cs[:, 1].to(device=dev, dtype=dt)
-            local = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
-            parts.append(_box_sdf(local, self._box_h.to(device=dev, dtype=dt)))
-        if len(self._cyl_c):
-            d = q - self._cyl_c.to(device=dev, dtype=dt)
-            rh = self._cyl_rh.to(device=dev, dtype=dt)
-            dd = torch.stack([d[..., :2].norm(dim=-1) - rh[:, 0], d[..., 2].abs() - rh[:, 1]], -1)
-            parts.append(dd.clamp(min=0).norm(dim=-1) + dd.amax(dim=-1).clamp(max=0))
-        if len(self._sph_c):
-            parts.append((q - self._sph_c.to(device=dev, dtype=dt)).norm(dim=-1) - self._sph_r.to(device=dev, dtype=dt))
+        parts = [kernel(q, *(t.to(device=dev, dtype=dt) for t in params))
+                 for kernel, params in zip(_KERNELS, self._params) if len(params[0])]
         if not parts:
             return p.new_zeros(p.shape[:-1] + (0,))
         packed = torch.cat(parts, dim=-1)
@@ -337,9 +587,24 @@ class World:
         """Exact signed distance of spheres of ``radius`` centred at ``points (..., 3)`` to the
         nearest obstacle or flight-volume boundary; negative when they overlap. Shape ``(...)``."""
         d = self.bounds_distance(points)
-        if self.obstacles:
+        n = len(self.obstacles)
+        if n and d.numel() * n <= PAIR_BUDGET:
             d = torch.minimum(d, self.obstacle_distances(points).amin(dim=-1))
+        elif n:  # chunked over points and obstacles: temporaries stay within PAIR_BUDGET pairs
+            p, flat, every = self._flat(points), d.reshape(-1), np.arange(n)
+            rows = max(1, min(4096, PAIR_BUDGET // n))
+            d = torch.cat([self._min_over(p[i:i + rows], flat[i:i + rows], every)
+                           for i in range(0, len(p), rows)]).reshape(d.shape)
         return d - radius
+
+    @staticmethod
+    def _flat(points) -> Tensor:
+        p = torch.as_tensor(points)
+        if not torch.is_floating_point(p):
+            p = p.to(torch.get_default_dtype())
+        if p.ndim == 0 or p.shape[-1] != 3:
+            raise ValueError(f"points must have shape (..., 3), got {tuple(p.shape)}")
+        return p.reshape(-1, 3)
 
     def nearest_obstacle(self, points) -> tuple[Tensor, Tensor]:
         """``(index, distance)`` of the nearest obstacle to each point; index -1 is the flight
@@ -347,8 +612,21 @@ class World:
         d_b = self.bounds_distance(points)
         if not self.obstacles:
             return torch.full_like(d_b, -1, dtype=torch.long), d_b
-        d_o = self.obstacle_distances(points)
-        d_min, idx = d_o.min(dim=-1)
+        n = len(self.obstacles)
+        if d_b.numel() * n <= PAIR_BUDGET:
+            d_min, idx = self.obstacle_distances(points).min(dim=-1)
+        else:  # chunked over obstacles: the first minimum wins, as in one min()
+            p = self._flat(points)
+            step = max(1, PAIR_BUDGET // max(1, len(p)))
+            d_min, idx = None, None
+            for j in range(0, n, step):
+                dj, ij = self._subset_distances(p, np.arange(j, min(n, j + step))).min(dim=-1)
+                if d_min is None:
+                    d_min, idx = dj, ij + j
+                else:
+                    better = dj < d_min
+                    d_min, idx = torch.where(better, dj, d_min), torch.where(better, ij + j, idx)
+            d_min, idx = d_min.reshape(d_b.shape), idx.reshape(d_b.shape)
         use_b = d_b < d_min
         return torch.where(use_b, torch.full_like(idx, -1), idx), torch.where(use_b, d_b, d_min)
 
