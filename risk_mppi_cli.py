@@ -7,6 +7,7 @@ Subcommands::
     risk-mppi evaluate    --course COURSE --laps N [--planners risk,no-risk,vmax-linear,inflate]
                           [--seed S] [--replan-period 1.0] [--out DIR]
                           [--realtime [--latency-ms MS]] [--replan-from commanded|measured]
+                          [--disturbance NAME] [--calibration static|adaptive]
                           [--workers W | --ray [ADDRESS]]
     risk-mppi benchmark   --suite dev|test [--courses-per-family K] [--planners ...] [--laps L]
                           [--seed S] [--workers W] --out DIR [--vehicle-radius R] [--noise-scale X]:
@@ -25,6 +26,7 @@ traceback, unless ``RISK_MPPI_DEBUG=1`` is set.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import os
 import sys
@@ -113,6 +115,11 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
                    help="(with --realtime) simulated planner latency; default: each plan's measured wall time")
     p.add_argument("--replan-from", choices=["commanded", "measured"], default="commanded",
                    help="replan from the commanded reference state (default) or the measured odometry")
+    p.add_argument("--disturbance", default=None, metavar="NAME",
+                   help="disturb the simulated vehicle: a table of sim/params/disturbances.toml (wind-light, "
+                        "wind-moderate, payload, weak-motor, noisy-odometry); default: none")
+    p.add_argument("--calibration", choices=["static", "adaptive"], default="static",
+                   help="the risk bound as shipped (default) or recalibrated online in flight (AdaptiveConformal)")
     p.add_argument("--workers", type=_positive_int, default=1, help="fly in parallel processes")
     from sim.backends import add_ray_argument
 
@@ -142,7 +149,8 @@ def _loop_config(args):
         raise ValueError(f"--latency-ms needs --realtime, got --latency-ms {args.latency_ms:g} without it")
     return ClosedLoopConfig(physical=args.physical, lap_timeout=args.lap_timeout, realtime=args.realtime,
                             latency_s=None if args.latency_ms is None else args.latency_ms / 1e3,
-                            replan_from=args.replan_from)
+                            replan_from=args.replan_from, disturbance=args.disturbance,
+                            calibration=args.calibration)
 
 
 def _checkpoints(args) -> dict:
@@ -171,6 +179,10 @@ def _run_evaluate(args, demo: bool = False) -> int:
     course = load(args.course)
     out = Path(args.out) if args.out else Path("results") / ("demo" if demo else course.name)
     total = args.laps * len(args.planners)
+    from sim.backends import open_ray
+
+    connected = contextlib.ExitStack()  # a bad --ray fails here, in one line, before the bar is drawn
+    backend = connected.enter_context(open_ray(args.ray))
     bar = tqdm(total=total, desc=f"{course.name}", unit="lap", disable=args.no_progress)
 
     def on_lap(name, lap):
@@ -178,10 +190,8 @@ def _run_evaluate(args, demo: bool = False) -> int:
         bar.update(1)
 
     t0 = time.time()
-    from sim.backends import open_ray
-
     try:
-        with open_ray(args.ray) as backend:
+        with connected:
             remote = args.workers > 1 or backend is not None  # on_lap is not called there
             report = evaluate(course, args.laps, args.planners, seed=args.seed, replan_period=args.replan_period,
                               out=out, loop=loop, checkpoints=_checkpoints(args), figures=not args.no_figures,

@@ -30,6 +30,19 @@ A shard's content depends only on (configuration, seed, shard index), so an inte
 resumes where it stopped, bit-identically, with any number of workers; the
 merged ``PATH`` is written atomically at the end. The npz files are written with fixed zip
 timestamps, so equal data gives byte-identical files.
+
+Integrity: every shard and the merged dataset hold ``checksum`` () unicode, the SHA-256 of the
+names, dtypes, shapes and bytes of all their other arrays (:func:`content_hash`); a shard also
+records its ``config_hash`` and ``shard`` index. On a rerun a shard that is unreadable, has
+another checksum, configuration or index (a damaged or swapped file) is flown again, with a
+warning that names it. :func:`load_dataset` checks the dataset's checksum when it has one.
+An existing ``PATH`` without a shard folder (not a resumable collection) is replaced only with
+``force``.
+
+Workers exit when their parent dies (``PR_SET_PDEATHSIG`` on Linux, plus a watchdog thread that
+polls ``os.getppid()``: :func:`sim.backends.exit_with_parent`), so a killed collection leaves no
+processes behind. ``--ray [ADDRESS]`` flies the shards on a Ray cluster instead (one task per
+shard, :mod:`sim.backends`); the driver alone writes the files, so the data is byte-identical.
 """
 from __future__ import annotations
 
@@ -42,9 +55,8 @@ import math
 import os
 import subprocess
 import sys
+import warnings
 import zipfile
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -53,8 +65,8 @@ from risk_models.files import atomic_write, write_text_atomic
 from torch_mppi import validate
 from train.sampling import P, T, sample_batch, sampling_config
 
-__all__ = ["collect", "sample_batch", "simulate_batch", "load_dataset", "add_arguments", "run", "main",
-           "SCHEMA_VERSION"]
+__all__ = ["collect", "sample_batch", "simulate_batch", "load_dataset", "content_hash", "add_arguments", "run",
+           "main", "SCHEMA_VERSION"]
 
 SCHEMA_VERSION = 1
 RECORD_RATE = 50.0
@@ -102,11 +114,73 @@ def _save_npz(path: Path, arrays: dict) -> None:
     atomic_write(path, lambda tmp: _write_npz(tmp, arrays))
 
 
+def content_hash(arrays: dict) -> str:
+    """SHA-256 hex digest over the names, dtypes, shapes and bytes of ``arrays`` (sorted by name),
+    the ``checksum`` entry excluded."""
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        if k == "checksum":
+            continue
+        a = np.ascontiguousarray(np.asarray(arrays[k]))
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _read_npz(path: Path) -> dict:
+    """All arrays of the ``.npz`` file ``path``; ValueError naming the file for anything that is
+    not a readable, pickle-free npz (a ``.npy`` array, damaged bytes, ...)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: dataset not found (make one with `risk-mppi collect`)")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except Exception as e:  # a file-format boundary: any parse failure is bad input
+        raise ValueError(f"{path}: not a readable .npz dataset ({type(e).__name__}: {e})") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: a single .npy array, not an .npz dataset (make one with `risk-mppi collect`)")
+    try:
+        with z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable .npz dataset ({type(e).__name__}: {e})") from None
+
+
+def _checksum_problem(arrays: dict) -> str | None:
+    c = arrays.get("checksum")
+    if c is None:
+        return None
+    if c.shape != () or c.dtype.kind != "U":
+        return "its checksum is not a string"
+    return None if str(c) == content_hash(arrays) else "its checksum does not match its contents"
+
+
 def load_dataset(path) -> dict:
-    """Load a collected dataset: its arrays (numpy) plus ``metadata`` parsed from JSON."""
-    with np.load(path, allow_pickle=False) as z:
-        out = {k: z[k] for k in z.files}
-    out["metadata"] = json.loads(str(out["metadata"]))
+    """Load a collected dataset: its arrays (numpy) plus ``metadata`` parsed from JSON (a dict;
+    ``{}`` when the file has none).  The ``checksum`` is verified when present.
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: naming the file, for anything else (not an
+            npz, damaged, a checksum mismatch, metadata that is not a JSON object).
+    """
+    path = Path(os.fspath(path))
+    out = _read_npz(path)
+    problem = _checksum_problem(out)
+    if problem:
+        raise ValueError(f"{path}: {problem}: the file was damaged or edited after collection")
+    meta = out.get("metadata")
+    if meta is None:
+        out["metadata"] = {}
+        return out
+    if meta.shape != () or meta.dtype.kind != "U":
+        raise ValueError(f"{path}: metadata must be a JSON string (0-d unicode array), got dtype {meta.dtype} "
+                         f"shape {meta.shape}")
+    try:
+        doc = json.loads(str(meta))
+    except (ValueError, RecursionError) as e:
+        raise ValueError(f"{path}: metadata is not valid JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: metadata must be a JSON object, got {type(doc).__name__}")
+    out["metadata"] = doc
     return out
 
 
@@ -114,9 +188,10 @@ def _shard_name(k: int) -> str:
     return f"shard_{k:05d}.npz"
 
 
-def _run_shard(shards_dir: str, seed: int, shard: int, n: int, batch: int, vehicle: str, noise, config_hash: str,
-               group0: int) -> tuple[int, int, int]:
-    """Simulate shard ``shard`` (``n`` trajectories, batches of ``batch``) and write it atomically."""
+def _shard_arrays(seed: int, shard: int, n: int, batch: int, vehicle: str, noise, config_hash: str,
+                  group0: int) -> dict:
+    """Simulate shard ``shard`` (``n`` trajectories, batches of ``batch``) and return its arrays
+    (a :mod:`sim.backends` task: it writes nothing, the driver writes the shard file)."""
     parts = [simulate_batch(seed, group0 + j, min(batch, n - j * batch), vehicle, noise)
              for j in range(math.ceil(n / batch))]
     arrays = {"t": parts[0]["t"], "config_hash": np.array(config_hash), "shard": np.array(shard)}
@@ -124,29 +199,26 @@ def _run_shard(shards_dir: str, seed: int, shard: int, n: int, batch: int, vehic
                 "d_hausdorff_points", "group", "diverged"):
         arrays[key] = np.concatenate([p[key] for p in parts])
     arrays["messages"] = np.array(json.dumps([m for p in parts for m in p["messages"]]))
-    _save_npz(Path(shards_dir) / _shard_name(shard), arrays)
-    return shard, n, int(arrays["diverged"].sum())
+    arrays["checksum"] = np.array(content_hash(arrays))
+    return arrays
 
 
-def _worker_init() -> None:
-    import torch
-    torch.set_num_threads(1)
+def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None) -> None:
+    """Run ``_shard_arrays(*job)`` for every job on ``backend`` (a :mod:`sim.backends` backend;
+    default: ``workers`` spawned local processes, one BLAS/torch thread each, that exit with
+    this process), write each shard file here, in the driver, and call ``on_done((shard, n,
+    n_diverged))`` as each finishes. A job carries its seeds, so where it runs (or reruns, after
+    its worker died) does not change its bytes."""
+    from sim.backends import make_backend
 
-
-@contextlib.contextmanager
-def _single_threaded_env():
-    """Child processes inherit one BLAS/OpenMP thread (set before they import numpy)."""
-    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-    old = {k: os.environ.get(k) for k in keys}
-    os.environ.update({k: "1" for k in keys})
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    # always in spawned workers (also for workers == 1): the floating-point results then do not
+    # depend on the caller's thread settings (they do, at the 1e-16 level)
+    own = backend is None
+    with make_backend(workers, in_process=False) if own else contextlib.nullcontext(backend) as b:
+        for _, arrays in b.imap_unordered(_shard_arrays, jobs):
+            shard = int(arrays["shard"])
+            _save_npz(Path(shards_dir) / _shard_name(shard), arrays)
+            on_done((shard, len(arrays["group"]), int(arrays["diverged"].sum())))
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -235,17 +307,47 @@ def _prepare_shards_dir(shards: Path, config: dict) -> None:
             stale.unlink()
 
 
-def _shard_ok(path: Path, config_hash: str, n: int) -> bool:
+def _shard_problem(path: Path, config_hash: str, n: int, shard: int) -> str | None:
+    """Why the existing shard file ``path`` cannot be used as shard ``shard`` (``n`` rows of the
+    configuration ``config_hash``), or None when it can."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            return str(z["config_hash"]) == config_hash and z["group"].shape == (n,)
-    except Exception:
-        return False
+        z = _read_npz(path)
+    except (OSError, ValueError) as e:
+        return f"unreadable ({e})"
+    try:
+        problem = _checksum_problem(z) if "checksum" in z else "it has no checksum"
+        if problem:
+            return problem
+        if str(z["config_hash"]) != config_hash:
+            return "it belongs to another configuration"
+        if z["shard"].shape != () or int(z["shard"]) != shard:
+            return f"it holds shard {z['shard'].tolist()!r}, not {shard} (a swapped file)"
+        if z["group"].shape != (n,):
+            return f"it holds {z['group'].shape} rows, not {n}"
+    except (KeyError, TypeError, ValueError) as e:
+        return f"incomplete ({type(e).__name__}: {e})"
+    return None
+
+
+def _todo(shards: Path, sizes: list, config_hash: str) -> list:
+    """Indices of the shards to fly: missing ones, and damaged ones (warned about, by name)."""
+    todo = []
+    for k, n in enumerate(sizes):
+        f = shards / _shard_name(k)
+        if not f.exists():
+            todo.append(k)
+            continue
+        problem = _shard_problem(f, config_hash, n, k)
+        if problem:
+            warnings.warn(f"{f}: bad shard, {problem}; flying shard {k} again", RuntimeWarning, stacklevel=3)
+            todo.append(k)
+    return todo
 
 
 # ---------------------------------------------------------------------------- public entry point
 def collect(out, trajectories: int, seed: int, workers: int | None = None, shard_size: int = DEFAULT_SHARD_SIZE,
-            progress: bool = True, vehicle: str = "crazyflie2", noise=None, batch_size: int | None = None) -> Path:
+            progress: bool = True, vehicle: str = "crazyflie2", noise=None, batch_size: int | None = None,
+            force: bool = False, backend=None) -> Path:
     """Collect ``trajectories`` commanded/flown pairs into ``out`` (.npz); see the module doc.
 
     Args:
@@ -257,6 +359,10 @@ def collect(out, trajectories: int, seed: int, workers: int | None = None, shard
             together (one ``group``), default ``min(512, shard_size)``; must divide shard_size.
         progress: tqdm bar on stderr. vehicle: ``sim.vehicle.load_vehicle`` name.
         noise: ``sim.sensors.OdometryNoise`` (default: ``OdometryNoise()``).
+        force: replace an existing ``out`` that has no shard folder (else ValueError).
+        backend: where the shards are flown (a :mod:`sim.backends` backend, e.g. a
+            ``RayBackend``; one task per shard; the caller closes it); default: the local pool of
+            ``workers``. The data does not depend on it.
 
     Returns:
         The output path. Raises ValueError (TypeError for a wrong type) on invalid arguments, or
@@ -283,15 +389,19 @@ def collect(out, trajectories: int, seed: int, workers: int | None = None, shard
     except (OSError, KeyError) as e:
         raise ValueError(f"vehicle {vehicle!r}: {e}") from None
 
+    force = validate.boolean(force, "force")
     config = json.loads(json.dumps(_config(seed, M, shard_size, batch, vehicle, noise)))  # as stored
     config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
     shards = path.with_name(path.name + ".shards")
+    if path.exists() and not shards.exists() and not force:
+        raise ValueError(f"{path} exists and has no shard folder {shards.name}/ (not a collection to resume); "
+                         f"pass --force to replace it, or choose another --out")
     _prepare_shards_dir(shards, config)
 
     n_shards = math.ceil(M / shard_size)
     sizes = [min(shard_size, M - k * shard_size) for k in range(n_shards)]
-    todo = [k for k in range(n_shards) if not _shard_ok(shards / _shard_name(k), config_hash, sizes[k])]
-    jobs = [(str(shards), seed, k, sizes[k], batch, vehicle, noise, config_hash, k * (shard_size // batch))
+    todo = _todo(shards, sizes, config_hash)
+    jobs = [(seed, k, sizes[k], batch, vehicle, noise, config_hash, k * (shard_size // batch))
             for k in todo]
 
     from tqdm import tqdm
@@ -299,20 +409,7 @@ def collect(out, trajectories: int, seed: int, workers: int | None = None, shard
                disable=not progress, dynamic_ncols=True, file=sys.stderr)
     try:
         if jobs:
-            # always in spawned workers with one BLAS/torch thread each: the floating-point results
-            # then do not depend on the caller's thread settings (they do, at the 1e-16 level)
-            with _single_threaded_env(), ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn"),
-                                                             initializer=_worker_init) as pool:
-                pending = {pool.submit(_run_shard, *job) for job in jobs}
-                try:
-                    while pending:
-                        done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                        for f in done:
-                            bar.update(f.result()[1])
-                except BaseException:
-                    for f in pending:
-                        f.cancel()
-                    raise
+            _fan_out(shards, jobs, workers, lambda result: bar.update(result[1]), backend)
     finally:
         bar.close()
     _merge(path, shards, n_shards, config, seed)
@@ -350,6 +447,7 @@ def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> 
         "seed": seed,
     })
     arrays["metadata"] = np.array(json.dumps(meta, sort_keys=True))
+    arrays["checksum"] = np.array(content_hash(arrays))
     try:
         _save_npz(path, arrays)
     except OSError as e:
@@ -372,6 +470,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--noise", default="default",
                         help="odometry noise table of sim/params/noise.toml, or 'none' (default: default)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing OUT that has no shard folder (a dataset from elsewhere)")
+    from sim.backends import add_ray_argument
+    add_ray_argument(parser)  # one task per shard; the data is the same
     return parser
 
 
@@ -379,17 +481,20 @@ def run(args: argparse.Namespace) -> int:
     """Run a parsed ``collect`` command; errors print one line to stderr and return 2."""
     prog = "risk-mppi collect"
     try:
+        from sim.backends import open_ray
         from sim.sensors import OdometryNoise
         noise = OdometryNoise.none() if args.noise == "none" else OdometryNoise.from_toml(args.noise)
-        path = collect(args.out, args.trajectories, args.seed, workers=args.workers, shard_size=args.shard_size,
-                       progress=not args.no_progress, vehicle=args.vehicle, noise=noise, batch_size=args.batch_size)
+        with open_ray(getattr(args, "ray", None)) as backend:  # None: the local pool of --workers
+            path = collect(args.out, args.trajectories, args.seed, workers=args.workers, shard_size=args.shard_size,
+                           progress=not args.no_progress, vehicle=args.vehicle, noise=noise,
+                           batch_size=args.batch_size, force=bool(getattr(args, "force", False)), backend=backend)
     except (ValueError, TypeError, OSError) as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; finished shards are kept, rerun the same command to resume", file=sys.stderr)
         return 130
-    meta = json.loads(str(np.load(path, allow_pickle=False)["metadata"]))
+    meta = load_dataset(path)["metadata"]
     print(f"wrote {path}: {meta['n_trajectories']} trajectories ({meta['n_diverged']} diverged and dropped)")
     return 0
 
