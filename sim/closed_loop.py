@@ -63,6 +63,18 @@ it (:attr:`sim.fly.Recording.distance`, the minimum over every control step of e
 interval); ``min_clearance_m`` (per lap and per run) is the minimum of that record, so a
 collision always shows as a negative minimum.
 
+Disturbances and online recalibration: ``disturbance`` (:mod:`sim.disturbances`) acts on the
+simulated vehicle only (the planner, its bound and the controller keep the nominal model: that is
+the shift). ``calibration="adaptive"`` wraps the planner's risk estimator (``planner.risk``, the
+risk cost term's estimator, and the stop-clearance bound derived from it) in a fresh
+:class:`risk_models.AdaptiveConformal` for the run (given back when the run ends): every executed
+segment, when it ends, updates the offset from whether its ``d_flown`` exceeded its ``d_hat``
+(the bound its plan was made with, offset included), and every plan made after that uses the new
+offset. A segment ends when the next plan takes over, so the plan that ends it was made before
+that update (one segment of lag, the same in paused and real time). The offset after each
+update is recorded per lap (``LapMetrics.adaptive_offset_m``), the final state in
+``ClosedLoopResult.calibration``.
+
 A lap is *clean* when it is completed without a stall (a plan that fell back to the previous
 trajectory: infeasible or unplannable) and without a collision.
 
@@ -93,13 +105,17 @@ from torch_mppi import validate
 from torch_mppi.planner import MPPIPlanner, PlanResult
 
 from .courses import Course
+from .disturbances import Disturbance, load_disturbance
 from .fly import CollisionEvent, QuadrotorBatch, Recording
 from .sensors import OdometryNoise
 
-__all__ = ["ClosedLoopConfig", "LapMetrics", "ClosedLoopResult", "run_closed_loop", "lap_progress", "REPLAN_FROM"]
+__all__ = ["ClosedLoopConfig", "LapMetrics", "ClosedLoopResult", "run_closed_loop", "lap_progress", "REPLAN_FROM",
+           "CALIBRATIONS"]
 
 #: where a replan starts (:attr:`ClosedLoopConfig.replan_from`; see the module doc)
 REPLAN_FROM = ("commanded", "measured")
+#: how the bound is calibrated in flight (:attr:`ClosedLoopConfig.calibration`; see the module doc)
+CALIBRATIONS = ("static", "adaptive")
 
 #: the time-series columns of :attr:`ClosedLoopResult.series` (``progress`` is derived at the end)
 _SERIES_KEYS = ("t", "pos", "vel", "cmd_pos", "cmd_vel", "clearance", "goal", "lap")
@@ -125,6 +141,18 @@ class ClosedLoopConfig:
             then **not reproducible**).
         replan_from: ``"commanded"`` (default: the commanded reference state) or
             ``"measured"`` (odometry position and velocity, reference acceleration).
+        disturbance: a :class:`sim.disturbances.Disturbance` or its name (``DISTURBANCES``)
+            acting on the simulated vehicle (the planner and controller keep the nominal model);
+            ``None`` (default): none, exactly as before. A name is loaded at construction.
+        calibration: ``"static"`` (default: the planner's bound as shipped) or ``"adaptive"``:
+            the planner's risk estimator is wrapped in :class:`risk_models.AdaptiveConformal` for
+            the run, updated after every executed segment (module doc). No effect on planners
+            without a risk estimator.
+        calibration_alpha: (adaptive) target miss rate in (0, 1).
+        calibration_gamma: (adaptive) step size [m]; ``None``: AdaptiveConformal's default rule
+            (``GAMMA_FRACTION`` times the first segment's bound).
+        calibration_variant: (adaptive) ``"aci"`` (quantile tracking, default) or ``"pid"``
+            (plus the conformal-PID integrator: faster on a sustained shift).
     """
 
     laps: int = 1
@@ -137,6 +165,11 @@ class ClosedLoopConfig:
     realtime: bool = False
     latency_s: float | None = None
     replan_from: str = "commanded"
+    disturbance: Disturbance | str | None = None
+    calibration: str = "static"
+    calibration_alpha: float = 0.05
+    calibration_gamma: float | None = None
+    calibration_variant: str = "aci"
 
     def __post_init__(self):
         put = lambda name, value: object.__setattr__(self, name, value)  # frozen: canonical values
@@ -154,6 +187,16 @@ class ClosedLoopConfig:
             if not self.realtime:
                 validate.fail("latency_s", "None unless realtime is true", self.latency_s)
         put("replan_from", validate.one_of(self.replan_from, "replan_from", REPLAN_FROM))
+        if self.disturbance is not None:
+            put("disturbance", load_disturbance(self.disturbance))
+        put("calibration", validate.one_of(self.calibration, "calibration", CALIBRATIONS))
+        alpha = validate.number(self.calibration_alpha, "calibration_alpha")
+        if not 0.0 < alpha < 1.0:
+            validate.fail("calibration_alpha", "in (0, 1)", self.calibration_alpha)
+        put("calibration_alpha", alpha)
+        if self.calibration_gamma is not None:
+            put("calibration_gamma", validate.number(self.calibration_gamma, "calibration_gamma", positive=True))
+        put("calibration_variant", validate.one_of(self.calibration_variant, "calibration_variant", ("aci", "pid")))
 
     @property
     def reproducible(self) -> bool:
@@ -161,9 +204,16 @@ class ClosedLoopConfig:
         return not (self.realtime and self.latency_s is None)
 
     def describe(self) -> dict:
-        """The loop's timing settings for ``results.json``."""
-        return {"realtime": self.realtime, "latency_s": self.latency_s, "replan_from": self.replan_from,
-                "replan_period": self.replan_period, "reproducible": self.reproducible}
+        """The loop's timing settings for ``results.json``, plus the disturbance's name and the
+        calibration where they are not the defaults (none, static)."""
+        out = {"realtime": self.realtime, "latency_s": self.latency_s, "replan_from": self.replan_from,
+               "replan_period": self.replan_period, "reproducible": self.reproducible}
+        if self.disturbance is not None:
+            out["disturbance"] = self.disturbance.name
+        if self.calibration != "static":
+            out["calibration"] = {"mode": self.calibration, "alpha": self.calibration_alpha,
+                                  "gamma_m": self.calibration_gamma, "variant": self.calibration_variant}
+        return out
 
 
 @dataclass
@@ -181,6 +231,8 @@ class LapMetrics:
     (:attr:`torch_mppi.planner.PlanResult.warm_start`) won; ``recovery_entered`` /
     ``recovery_rescued``: per recovery stage, how often a plan entered it / was made feasible by
     it (:attr:`~torch_mppi.planner.PlanResult.recovery_tried`, ``.recovery``).
+    ``adaptive_offset_m``: (``calibration="adaptive"`` with a risk estimator) the offset [m]
+    after each of the lap's segments' updates, in order (one per segment); ``None`` otherwise.
     """
 
     lap: int
@@ -202,6 +254,7 @@ class LapMetrics:
     warm_start_wins: dict = field(default_factory=dict)
     recovery_entered: dict = field(default_factory=dict)
     recovery_rescued: dict = field(default_factory=dict)
+    adaptive_offset_m: list | None = None
 
 
 def _add_counts(laps, attr: str) -> dict:
@@ -221,7 +274,8 @@ class ClosedLoopResult:
     :attr:`sim.fly.Recording.distance`), ``goal (M,)`` the goal being flown to, ``progress (M,)``
     lap progress in [0, 1], ``lap (M,)`` lap index. ``events`` are all collision events (with
     their final ``depth``); ``latencies_ms`` every plan's wall time; ``plans`` how many were
-    made; ``config`` the loop's settings.
+    made; ``config`` the loop's settings; ``calibration`` (adaptive calibration with a risk
+    estimator) the final :meth:`risk_models.AdaptiveConformal.state`, else ``None``.
     """
 
     course: str
@@ -232,6 +286,7 @@ class ClosedLoopResult:
     latencies_ms: list[float]
     infeasible_plans: int
     config: ClosedLoopConfig | None = None
+    calibration: dict | None = None
 
     @property
     def segments(self) -> list[dict]:
@@ -278,6 +333,7 @@ class ClosedLoopResult:
             "recovery_entered": _add_counts(self.laps, "recovery_entered"),
             "recovery_rescued": _add_counts(self.laps, "recovery_rescued"),
             "loop": self.config.describe() if self.config is not None else None,
+            "calibration": self.calibration,
             "laps": [asdict(l) for l in self.laps],
         }
 
@@ -333,6 +389,7 @@ class _Lap:
     warm_starts: dict = field(default_factory=dict)
     entered: dict = field(default_factory=dict)
     rescued: dict = field(default_factory=dict)
+    offsets: list | None = None  # adaptive calibration: the offset after each segment's update
 
     def count_plan(self, result) -> None:
         """Warm-start and recovery counts of one plan (a PlanResult, or None: unplannable)."""
@@ -366,7 +423,8 @@ class _Lap:
                           clean=bool(completed and self.stalls == 0 and not self.events), late_plans=self.late,
                           coverage_in_flight=_coverage(self.segments), segments=list(self.segments),
                           warm_start_wins=dict(self.warm_starts), recovery_entered=dict(self.entered),
-                          recovery_rescued=dict(self.rescued))
+                          recovery_rescued=dict(self.rescued),
+                          adaptive_offset_m=None if self.offsets is None else list(self.offsets))
 
 
 @dataclass
@@ -417,7 +475,8 @@ class _Flight:
                  on_lap: Callable[[LapMetrics], None] | None):
         self.course, self.planner, self.config, self.seed, self.on_lap = course, planner, config, seed, on_lap
         self.sim = QuadrotorBatch(1, vehicle=config.vehicle, noise=config.noise, seed=seed, world=course.world,
-                                  physical=config.physical, record_rate=config.record_rate)
+                                  physical=config.physical, record_rate=config.record_rate,
+                                  disturbance=config.disturbance)
         dt = self.sim.dt
         if abs(round(config.replan_period / dt) * dt - config.replan_period) > 1e-9:
             validate.fail("replan_period", f"a multiple of the control period {dt:g} s", config.replan_period)
@@ -443,8 +502,51 @@ class _Flight:
         self.active_t0 = 0.0
         self.fresh_goal = True  # the next plan is the first toward its goal
         self.plan_index = 0
-        self.lap = _Lap(0, 0.0)
         self.sim.reset(self.start, self.yaw)
+        self.adaptive = None  # AdaptiveConformal wrapping the planner's estimator (adaptive calibration)
+        self._restore: list[tuple[object, str, object]] = []  # (object, attribute, original value)
+        if config.calibration == "adaptive" and self.has_bound:
+            self._wrap_estimator()
+        self.lap = self._new_lap(0, 0.0)
+
+    def _new_lap(self, index: int, t0: float) -> _Lap:
+        return _Lap(index, t0, offsets=[] if self.adaptive is not None else None)
+
+    # ------------------------------------------------------------------ adaptive calibration
+    def _wrap_estimator(self) -> None:
+        """Wrap ``planner.risk`` (and the risk cost term's estimator, the same object) in an
+        :class:`~risk_models.AdaptiveConformal` for this run; :meth:`release` undoes it."""
+        from risk_models.adaptive import AdaptiveConformal
+        from torch_mppi.costs import RiskCost
+
+        planner, c = self.planner, self.config
+        self.adaptive = AdaptiveConformal(planner.risk, alpha=c.calibration_alpha, gamma=c.calibration_gamma,
+                                          variant=c.calibration_variant)
+        targets = [(planner, "risk")] + [(t, "estimator") for t in planner.terms if isinstance(t, RiskCost)]
+        if planner.stop_bound is not None and any(isinstance(t, RiskCost) for t in planner.terms):
+            targets.append((planner, "stop_bound"))  # the hover bound follows the offset
+        self._restore = [(obj, name, getattr(obj, name)) for obj, name in targets]
+        for obj, name, _ in self._restore:
+            if name != "stop_bound":
+                setattr(obj, name, self.adaptive)
+
+    def _recalibrate(self, record: dict) -> None:
+        """One adaptive update from an executed segment's ``d_flown`` and ``d_hat`` (the bound
+        its plan was made with); every later plan uses the new offset."""
+        a = self.adaptive
+        if a is None or record["d_hat"] is None:
+            return
+        if a.gamma is not None or record["d_hat"] > 0:  # a zero first bound cannot set the default gamma
+            a.update(record["d_flown"], record["d_hat"])
+            if any(name == "stop_bound" for _, name, _ in self._restore):
+                self.planner.stop_bound = self.planner.hover_bound()
+        self.lap.offsets.append(float(a.offset))
+
+    def release(self) -> None:
+        """Give the planner its own estimator (and stop bound) back."""
+        for obj, name, value in reversed(self._restore):
+            setattr(obj, name, value)
+        self._restore = []
 
     @property
     def now(self) -> float:
@@ -495,6 +597,9 @@ class _Flight:
         t0 = time.perf_counter()
         result = _plan_or_none(planner, p0, v0, a0, goal, warm, self.seed * 100003 + self.plan_index)
         wall_s = time.perf_counter() - t0
+        # the bound the plan was made with (before any update while a late plan is finished)
+        d_hat = self._bound(result, torch.stack([result.p0, result.v0, result.a0])) \
+            if result is not None and result.feasible else None
         lap = self.lap  # the lap in which the plan takes over
         lap.latencies_ms.append(wall_s * 1e3)
         index = self.plan_index
@@ -510,7 +615,7 @@ class _Flight:
                 lap = self.lap
         lap.count_plan(result)
         if result is not None and result.feasible:
-            self._take_over(result, index)
+            self._take_over(result, index, d_hat)
             if (self.lap.index, self.lap.goal) == key:
                 self.fresh_goal = False
         else:
@@ -536,16 +641,17 @@ class _Flight:
             p, v = p + (ref.pos[0] - ref_then.pos[0]), v + (ref.vel[0] - ref_then.vel[0])
         return p, v, ref.acc[0]
 
-    def _take_over(self, result: PlanResult, index: int) -> None:
-        """Command ``result`` from now: the open segment ends, the plan's segment starts."""
+    def _take_over(self, result: PlanResult, index: int, d_hat: float | None) -> None:
+        """Command ``result`` from now: the open segment ends, the plan's segment starts
+        (``d_hat``: the bound the plan was made with, :meth:`_bound`)."""
         now, sim = self.now, self.sim
+        start = torch.stack([result.p0, result.v0, result.a0])
         before, state = sim.reference, sim.state
         self._close_segment(now, end=(before.pos[0], state.pos[0]))
         sim.set_reference(result.coefficients.double().numpy()[None], result.T)
         self.active, self.active_t0 = result, now
         after = sim.reference
-        start = torch.stack([result.p0, result.v0, result.a0])
-        info = {"d_hat": self._bound(result, start),
+        info = {"d_hat": d_hat,
                 "jump_pos_m": float(np.linalg.norm(after.pos[0] - before.pos[0])),
                 "jump_vel_m_s": float(np.linalg.norm(after.vel[0] - before.vel[0])),
                 "T": float(result.T), "start": start.tolist(), "waypoints": result.waypoints.tolist()}
@@ -569,7 +675,9 @@ class _Flight:
         if end is not None:
             seg.add(end[0], end[1])
         if t_end - seg.t0 > 1e-9:
-            self.lap.segments.append(seg.record(t_end))
+            record = seg.record(t_end)
+            self.lap.segments.append(record)
+            self._recalibrate(record)
 
     def fly(self, steps: int) -> None:
         """Fly ``steps`` control periods and walk the goals along them."""
@@ -640,7 +748,7 @@ class _Flight:
         metrics = lap.metrics(t_end, completed)
         self.done.append(lap)
         self.laps.append(metrics)
-        self.lap = _Lap(lap.index + 1, t_end)
+        self.lap = self._new_lap(lap.index + 1, t_end)
         if self.on_lap is not None:
             self.on_lap(metrics)
 
@@ -653,7 +761,8 @@ class _Flight:
         return ClosedLoopResult(course=self.course.name, seed=self.seed, laps=self.laps, series=series,
                                 events=[e for lap in self.done for e in lap.events],
                                 latencies_ms=[ms for lap in self.done for ms in lap.latencies_ms],
-                                infeasible_plans=sum(l.infeasible_plans for l in self.laps), config=self.config)
+                                infeasible_plans=sum(l.infeasible_plans for l in self.laps), config=self.config,
+                                calibration=None if self.adaptive is None else self.adaptive.state())
 
 
 def run_closed_loop(course: Course, planner: MPPIPlanner, config: ClosedLoopConfig | None = None, seed: int = 0,
@@ -680,12 +789,15 @@ def run_closed_loop(course: Course, planner: MPPIPlanner, config: ClosedLoopConf
     if on_lap is not None and not callable(on_lap):
         validate.fail("on_lap", "callable or None", on_lap)
     flight = _Flight(course, planner, config, seed, on_lap)
-    while not flight.finished:
-        if flight.lap_failed():
-            flight.restart()
-            continue
-        flight.plan()
-        rest = flight.rest_of_period()
-        if rest and not flight.finished:
-            flight.fly(rest)
-    return flight.result()
+    try:
+        while not flight.finished:
+            if flight.lap_failed():
+                flight.restart()
+                continue
+            flight.plan()
+            rest = flight.rest_of_period()
+            if rest and not flight.finished:
+                flight.fly(rest)
+        return flight.result()
+    finally:
+        flight.release()

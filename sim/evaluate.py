@@ -15,6 +15,9 @@ Planners (``PLANNERS``):
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import os
 import tempfile
 from collections.abc import Callable, Sequence
@@ -35,7 +38,7 @@ from .vehicle import load_vehicle
 
 __all__ = ["PLANNERS", "DEFAULT_CHECKPOINTS", "THRUST_AUTHORITY", "make_planner", "vehicle_planner_config",
            "top_speed_bound", "evaluate", "format_table", "save_series", "series_arrays", "region_speeds",
-           "check_output_dir", "fan_out", "EvaluationInterrupted"]
+           "check_output_dir", "fan_out", "EvaluationInterrupted", "run_key"]
 
 PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
 _ROOT = Path(__file__).resolve().parents[1]
@@ -80,13 +83,15 @@ def _load_checkpoint(kind: str, checkpoints: dict):
 def make_planner(name: str, course: Course, config: PlannerConfig | None = None,
                  checkpoints: dict | None = None, vehicle="crazyflie2") -> MPPIPlanner:
     """Build one of :data:`PLANNERS` for ``course`` (weights from ``config``, default
-    :meth:`PlannerConfig.paper`), for ``vehicle`` (a name or path for
+    ``PlannerConfig()``: the geodesic goal distance, warm-start candidates, the graded obstacle
+    term, recovery and the stop-clearance rule; pass :meth:`PlannerConfig.paper` to reproduce the
+    paper's planner), for ``vehicle`` (a name or path for
     :func:`sim.vehicle.load_vehicle`): the vehicle's collision radius and thrust limit replace
     ``config.vehicle_radius`` and ``config.thrust_max`` (:func:`vehicle_planner_config`)."""
     validate.one_of(name, "planner", PLANNERS)
     if config is not None and not isinstance(config, PlannerConfig):
         validate.fail("config", "a PlannerConfig or None", type(config).__name__)
-    config = vehicle_planner_config(PlannerConfig.paper() if config is None else config, vehicle)
+    config = vehicle_planner_config(PlannerConfig() if config is None else config, vehicle)
     checkpoints = {**DEFAULT_CHECKPOINTS, **(checkpoints or {})}
     if name == "no-risk":
         return MPPIPlanner(course.world, replace(config, w_risk=0.0))
@@ -164,6 +169,128 @@ def fan_out(fn: Callable, jobs: Sequence[tuple], workers: int, on_result: Callab
             on_result(result)
 
 
+def _canon(x):
+    """``x`` as plain JSON values, dataclasses as ``{"type": class name, field: value, ...}``."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {"type": type(x).__name__, **{f.name: _canon(getattr(x, f.name)) for f in dataclasses.fields(x)}}
+    if isinstance(x, dict):
+        return {str(k): _canon(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_canon(v) for v in x]
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    return files.to_json(x)
+
+
+def _sha256_json(x) -> str:
+    return hashlib.sha256(json.dumps(_canon(x), sort_keys=True, allow_nan=False).encode()).hexdigest()
+
+
+def _course_identity(course: Course) -> dict:
+    """The course's name and a SHA-256 over everything its file defines (bounds, start, goals,
+    goal radius, obstacles, regions, vehicle radius, generator provenance): a reformatted or
+    commented file still matches, any changed number does not. (The derived ``world`` and the
+    file's location are left out.)"""
+    content = {f.name: getattr(course, f.name) for f in dataclasses.fields(course) if f.name not in ("path", "world")}
+    return {"name": course.name, "sha256": _sha256_json(content)}
+
+
+def _file_sha256(path: Path) -> str | None:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def _checkpoint_identity(checkpoints: dict | None) -> dict:
+    """Per checkpoint kind, the SHA-256 of its ``.json`` and ``.safetensors`` files (``None``
+    where missing: building the planner then fails with the checkpoint's own message)."""
+    from risk_models.checkpoint import checkpoint_paths
+
+    merged = {**DEFAULT_CHECKPOINTS, **(checkpoints or {})}
+    out = {}
+    for kind in sorted(merged):
+        try:
+            st, js = checkpoint_paths(merged[kind])
+        except ValueError:
+            out[kind] = None
+            continue
+        out[kind] = {"json_sha256": _file_sha256(js), "safetensors_sha256": _file_sha256(st)}
+    return out
+
+
+def run_key(course: Course, seed: int, laps: int, replan_period: float, loop: ClosedLoopConfig | None = None,
+            config: PlannerConfig | None = None, checkpoints: dict | None = None) -> dict:
+    """What makes the runs of :func:`evaluate` (stored in ``results.json`` as ``"run_key"``; a
+    restart into the same folder resumes only when it is equal): the course (name + content
+    hash, :func:`_course_identity`), ``seed``, ``laps``, ``replan_period``, every
+    :class:`ClosedLoopConfig` field (noise, disturbance, calibration, ...) and the flown
+    vehicle's parameters, the planner config (``PlannerConfig()`` when ``None``, so a changed
+    default is noticed) and the checkpoints' content hashes. The planner list is not part of it:
+    each planner's run depends only on these."""
+    loop = replace(loop or ClosedLoopConfig(), laps=laps, replan_period=replan_period)
+    key = {"course": _course_identity(course), "seed": int(seed), "laps": int(laps),
+           "replan_period": float(replan_period), "loop": _canon(loop),
+           "vehicle": _canon(load_vehicle(loop.vehicle)),
+           "planner_config": _canon(PlannerConfig() if config is None else config),
+           "checkpoints": _checkpoint_identity(checkpoints)}
+    return json.loads(json.dumps(key, allow_nan=False))  # exactly as it reads back from results.json
+
+
+def _key_differences(mine: dict, theirs) -> list[str]:
+    """The fields (``loop.lap_timeout``: one level down) in which two run keys differ."""
+    if not isinstance(theirs, dict):
+        return ["run_key"]
+    diff = []
+    for k in list(mine) + [k for k in theirs if k not in mine]:
+        a, b = mine.get(k), theirs.get(k)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            diff += [f"{k}.{j}" for j in list(a) + [j for j in b if j not in a] if a.get(j) != b.get(j)]
+        else:
+            diff.append(k)
+    return diff
+
+
+def _series_readable(path: Path) -> bool:
+    """``path`` is a complete, readable ``series_<planner>.npz`` (what :func:`save_series` wrote)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception:  # noqa: BLE001 - missing, truncated, not a zip, a bad member: not finished
+        return False
+    return {"events", "pos", "vel", "lap", "progress", "clearance"} <= set(arrays)
+
+
+def _resumable(out: Path, key: dict, names: list, overwrite: bool) -> dict:
+    """The finished planners' summaries of ``out/results.json`` if it was written by the same
+    :func:`run_key` (``{}`` if there is no such file, with ``overwrite``, or for a file of an
+    older version without a ``run_key``, which is replaced as before); ``ValueError`` naming
+    the file and the differing fields otherwise."""
+    path = out / "results.json"
+    if overwrite or not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: cannot be read as JSON ({e}); pass overwrite=True (--force) to start afresh, "
+                         f"or use another output folder") from None
+    if not isinstance(doc, dict) or "run_key" not in doc:
+        return {}  # an older results.json (no run_key): not resumable, replaced as before
+    diff = _key_differences(key, doc["run_key"])
+    if diff:
+        raise ValueError(f"{path} was written by other arguments (differs in: {', '.join(diff)}); pass "
+                         f"overwrite=True (--force) to start afresh, or use another output folder")
+    done = {}
+    for n in names:
+        s = (doc.get("planners") or {}).get(n)
+        if (isinstance(s, dict) and isinstance(s.get("laps"), list) and len(s["laps"]) == s.get("laps_flown")
+                and _series_readable(out / f"series_{n}.npz")):
+            done[n] = s
+    return done
+
+
 def _worker(course: Course, name: str, config, checkpoints, loop: ClosedLoopConfig, seed: int):
     """Worker-process entry point: build one planner and fly it (single-threaded torch)."""
     torch.set_num_threads(1)
@@ -177,18 +304,32 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
              checkpoints: dict | None = None, figures: bool = True, workers: int = 1,
              on_lap: Callable[[str, object], None] | None = None,
              on_run: Callable[[str, ClosedLoopResult], None] | None = None, meta: dict | None = None,
-             backend=None) -> dict:
+             backend=None, overwrite: bool = False) -> dict:
     """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed`` (paired runs).
 
-    Returns ``{"course", "seed", "laps", "replan_period", "complete", "requested", "planners":
-    {name: summary}}`` (the ``results.json`` schema; see :meth:`ClosedLoopResult.summary`), plus
-    the entries of ``meta``. With ``out`` (checked writable before anything is built or flown:
-    :func:`check_output_dir`) it also writes ``results.json``, ``series_<planner>.npz`` and the
-    figures there. ``results.json`` is replaced at once by one with ``"complete": false`` and
-    the ``requested`` planners (an older file never looks current), rewritten after every lap
+    Returns ``{"course", "seed", "laps", "replan_period", "loop", "run_key", "complete",
+    "requested", "planners": {name: summary}}`` (the ``results.json`` schema; see
+    :meth:`ClosedLoopResult.summary` and :func:`run_key`), plus the entries of ``meta``. With
+    ``out`` (checked writable before anything is built or flown: :func:`check_output_dir`) it
+    also writes ``results.json``, ``series_<planner>.npz`` and the figures there.
+    ``results.json`` is replaced at once by one with ``"complete": false`` and the
+    ``requested`` planners (an older file never looks current), rewritten after every lap
     (``"in_progress"``: the laps so far of the planner being flown; in-process runs only) and
     every planner, and gets ``"complete": true`` at the end. On Ctrl-C it is rewritten with what
     finished and :class:`EvaluationInterrupted` says what was kept.
+
+    Resuming: if ``out/results.json`` exists and was written with the same :func:`run_key`
+    (course content, seed, laps, replan period, loop settings, planner config, checkpoints),
+    every requested planner it records as finished (its whole summary, and its
+    ``series_<planner>.npz`` readable) is kept and not flown again; only the others are flown,
+    then the report is completed and the figures are drawn from all runs (the kept ones from
+    their saved series, :func:`sim.plots.load_runs`). Finished planners that are not requested
+    now are left out of the new report. The per-lap ``in_progress`` data of an unfinished
+    planner is not resumed: that planner is flown again from its first lap. A ``results.json``
+    written with another ``run_key`` is refused (``ValueError`` naming the file and the
+    differing fields) unless ``overwrite=True`` (``--force``: start afresh); one without a
+    ``run_key`` (an older version) is replaced. ``on_run`` / ``on_lap`` are called only for
+    the planners flown.
 
     ``workers > 1`` (or a :mod:`sim.backends` ``backend``) flies the planners in parallel
     processes (:func:`fan_out`; same results: every run is seeded); ``on_lap`` is then not
@@ -201,17 +342,22 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
     if not names:
         raise ValueError("planners must name at least one planner")
     workers = validate.integer(workers, "workers", min=1)
+    overwrite = validate.boolean(overwrite, "overwrite")
     out = check_output_dir(out) if out is not None else None
     loop = replace(loop or ClosedLoopConfig(), laps=laps, replan_period=replan_period)
+    key = run_key(course, seed, laps, replan_period, loop, config, checkpoints)
+    kept = _resumable(out, key, names, overwrite) if out is not None else {}
+    todo = [n for n in names if n not in kept]
     # built here first: a missing or broken checkpoint fails before any flight; the planners
     # are built for the vehicle that is flown
-    built = {n: make_planner(n, course, config, checkpoints, vehicle=loop.vehicle) for n in names}
-    horizon = min(p.config.horizon for p in built.values())
+    built = {n: make_planner(n, course, config, checkpoints, vehicle=loop.vehicle) for n in todo}
+    horizon = min((p.config.horizon for p in built.values()), default=float("inf"))
     if loop.replan_period > horizon:
         raise ValueError(f"replan_period must be <= the planner horizon {horizon:g} s (P * T: a plan must "
                          f"cover the period it is flown), got {loop.replan_period:g}")
     report = {"course": course.name, "seed": int(seed), "laps": int(laps), "replan_period": float(replan_period),
-              "loop": loop.describe(), **(meta or {}), "complete": False, "requested": names, "planners": {}}
+              "loop": loop.describe(), **(meta or {}), "run_key": key, "complete": False, "requested": names,
+              "planners": dict(kept)}
     results: dict[str, ClosedLoopResult] = {}
     in_progress: dict[str, list] = {}
 
@@ -246,12 +392,12 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
 
         return n, run_closed_loop(course, built[n], loop, seed=seed, on_lap=lap_done), built[n].config.obstacle_margin
 
-    write()  # the fresh, incomplete file replaces any older results.json at once
+    write()  # the fresh, incomplete file (with the kept planners) replaces any older results.json at once
     try:
         if workers == 1 and backend is None:
-            fan_out(fly_here, [(n,) for n in names], 1, finish)
-        else:  # each worker builds its own planner (cheaper than pickling the ESDF across)
-            fan_out(_worker, [(course, n, config, checkpoints, loop, seed) for n in names], workers, finish,
+            fan_out(fly_here, [(n,) for n in todo], 1, finish)
+        elif todo:  # each worker builds its own planner (cheaper than pickling the ESDF across)
+            fan_out(_worker, [(course, n, config, checkpoints, loop, seed) for n in todo], workers, finish,
                     backend=backend)
     except KeyboardInterrupt:
         write()
@@ -259,8 +405,11 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
     report["planners"] = {n: report["planners"][n] for n in names}
     report["complete"] = True
     if out is not None and figures:
-        from .plots import plot_all
+        from .plots import load_runs, plot_all
 
+        if kept:  # the kept runs from their saved series (the file on disk lists every planner by now)
+            saved = load_runs(out)[1]
+            results.update({n: saved[n] for n in kept})
         report["figures"] = [str(p) for p in plot_all(course, {n: results[n] for n in names}, out)]
     write()
     return report

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from torch_mppi.costs import (ConstantRisk, FlatnessConstraints, FlightVolume, GoalCost, ObstacleCost,
-                              ProgressCost, RiskCost)
+                              PenetrationCost, ProgressCost, RiskCost)
 from torch_mppi.trajectory import TrajectoryBatch
 from torch_mppi.world import Box, World
 
@@ -113,3 +113,68 @@ def test_constant_risk_shape_and_validation():
         limits(v_max=0.0)
     with pytest.raises(ValueError, match="tilt_max"):
         limits(tilt_max=4.0)
+
+
+# ---------------------------------------------------------------------------- geodesic and graded terms
+def wall_world():
+    """A wall at x = 2 across y in [-2, 1.2]; the volume spans y in [-2, 2]: the way round is north."""
+    return World([Box(center=(2.0, -0.4, 0.75), size=(0.2, 3.2, 1.5))], bounds=((0, -2, 0), (4, 2, 1.5)),
+                 esdf_resolution=0.05)
+
+
+def test_geodesic_goal_distance_decreases_along_a_detour_where_euclidean_does_not():
+    world = wall_world()
+    goal = torch.tensor([3.0, 0.0, 0.75], dtype=F64)
+    # the detour: from (1.5, 0) north to (1.8, 1.35) (5 cm outside the route's corner), round the
+    # wall's end, down to the goal
+    nodes = np.array([[1.5, 0.0], [1.8, 1.35], [2.2, 1.35], [3.0, 0.3]])
+    s = np.linspace(0, 1, 60)
+    seg = np.concatenate([a + (b - a) * s[:, None] for a, b in zip(nodes[:-1], nodes[1:])])
+    pos = torch.tensor(np.c_[seg, np.full(len(seg), 0.75)], dtype=F64)[None]  # (1, M, 3)
+    K = pos.shape[1]
+    b = TrajectoryBatch(pos=pos, vel=torch.zeros_like(pos), acc=torch.zeros_like(pos), jerk=torch.zeros_like(pos),
+                        t=torch.linspace(0, 5, K, dtype=F64))
+    euc = ProgressCost(1.0).integrand
+    term = ProgressCost(1.0, metric="geodesic", world=world)
+    term.bind(goal)
+    dg, de = term.integrand(b, goal)[0], euc(b, goal)[0]
+    assert bool((dg[1:] - dg[:-1] < 1e-2).all())  # geodesic: monotone down the detour (up to the grid)
+    assert float(dg[0] - dg[-1]) > 3.0
+    assert float(de.max()) > float(de[0]) + 0.2  # Euclidean grows while going round: a local minimum
+    assert float(dg[0]) > float(de[0]) + 1.0  # the wall makes the way > 1 m longer
+    assert float(dg[-1]) == pytest.approx(float(de[-1]), abs=0.05)  # no obstacle in between at the end
+    # a goal term called on its own binds itself; geodesic and Euclidean goal terms differ in key
+    g = GoalCost(2.0, metric="geodesic", world=world)
+    assert float(g(b, goal)) == pytest.approx(2.0 * float(dg[-1]), rel=1e-6)
+    assert g.key != GoalCost(1.0).key and g.key == ProgressCost(1.0, metric="geodesic", world=world).key
+    with pytest.raises(ValueError, match="metric"):
+        GoalCost(1.0, metric="manhattan")
+    with pytest.raises(ValueError, match="world"):
+        GoalCost(1.0, metric="geodesic")
+
+
+def test_penetration_is_zero_outside_positive_inside_and_its_gradient_points_out():
+    world = World([Box(center=(2.5, 0.0, 0.5), size=(1.0, 1.0, 1.0))], bounds=((-1, -2, 0), (6, 2, 2)),
+                  esdf_resolution=0.02)
+    term = PenetrationCost(1.0, radius=0.06, margin=0.04)
+    K = 5
+    # points at x = 1.0 (far), 1.95 (inside the 0.1 m inflation), 2.2 (inside the box)
+    xs = torch.tensor([1.0, 1.95, 2.2], dtype=F64, requires_grad=True)
+    pos = torch.stack([xs, torch.zeros(3, dtype=F64), torch.full((3,), 0.5, dtype=F64)], dim=-1)
+    pos = pos[:, None, :].expand(3, K, 3)
+    z = torch.zeros(3, K, 3, dtype=F64)
+    b = TrajectoryBatch(pos=pos, vel=z, acc=z, jerk=z, t=torch.linspace(0, 1, K, dtype=F64))
+    b = b.with_distance(world.signed_distance(pos))
+    c_grad = term.integrand(b, None)[:, 0]
+    c = c_grad.detach()
+    assert float(c[0]) == 0.0
+    assert float(c[1]) == pytest.approx(0.1 - 0.05, abs=1e-9)
+    assert float(c[2]) == pytest.approx(0.1 + 0.2, abs=1e-9)
+    c_grad.sum().backward()
+    # moving in -x (out of the box, toward the far point) lowers the cost: -grad points out
+    assert float(xs.grad[0]) == 0.0 and float(xs.grad[1]) > 0 and float(xs.grad[2]) > 0
+    # graded: deeper costs more; the indicator cannot tell the two inside points apart
+    ind = ObstacleCost(1.0, radius=0.06, margin=0.04).integrand(b, None)[:, 0].detach()
+    assert float(ind[1]) == float(ind[2]) == 1.0 and float(c[2]) > float(c[1])
+    with pytest.raises(ValueError, match="PenetrationCost.margin"):
+        PenetrationCost(1.0, radius=0.06, margin=-1.0)

@@ -146,3 +146,89 @@ def test_bad_input_raises_value_error_naming_the_argument(kwargs, match):
     args.update(kwargs)
     with pytest.raises((ValueError, TypeError), match=match):
         planner.plan(**args)
+
+
+# ---------------------------------------------------------------------------- issue #9: a planner that gets there
+def test_default_preset_adds_our_changes_and_paper_keeps_the_paper():
+    d, p = PlannerConfig(), PlannerConfig.paper()
+    assert (d.goal_metric, p.goal_metric) == ("geodesic", "euclidean")
+    assert d.w_penetration > 0 and p.w_penetration == 0
+    assert d.warm_start_candidates and d.recovery and not p.warm_start_candidates and not p.recovery
+    assert d.stop_clearance is None and p.stop_clearance is False
+    for bad in (dict(goal_metric="manhattan"), dict(route_lookaheads=(1.0, -1.0)), dict(recovery_iters=0),
+                dict(w_penetration=-1.0), dict(stop_clearance="yes"), dict(route_lookaheads=1.0)):
+        name = next(iter(bad))
+        with pytest.raises(ValueError, match=f"PlannerConfig.{name}"):
+            PlannerConfig(**bad)
+
+
+def test_fast_total_cost_equals_the_per_term_reference_with_geodesic_and_penetration(gap_world):
+    planner = MPPIPlanner(gap_world, PlannerConfig(n_iter=2), risk=ConstantRisk(0.05))
+    goal = torch.tensor([3.5, 1.0, Z])
+    planner.bind_goal(goal)
+    g = torch.Generator().manual_seed(0)
+    noise = 0.4 * torch.randn(64, 2, 3, generator=g) * torch.tensor([1, 1, 0])
+    R = torch.tensor([[2.0, 1.0, Z], [3.5, 1.0, Z]]) + noise
+    start = torch.tensor([[0.5, 0.0, Z], [0.5, 0.2, 0.0], [0.0, 0.0, 0.0]])
+    batch = planner.trajectories(R, start)
+    ref = sum(planner.cost_breakdown(batch, goal).values())
+    torch.testing.assert_close(planner.total_cost(batch, goal), ref, rtol=1e-5, atol=1e-4)
+    names = {t.name for t in planner.terms}
+    assert {"goal", "progress", "penetration", "risk"} <= names
+    # the geodesic goal term reads the cost-to-go: behind the wall it exceeds the Euclidean distance
+    behind = torch.tensor([[1.5, -1.0, Z], [1.5, 1.0, Z]])
+    d = planner.cost_to_go(goal).distance(behind)
+    euclid = (behind - goal).norm(dim=-1)
+    assert float(d[0]) > float(euclid[0]) + 0.5 and float(d[1]) == pytest.approx(float(euclid[1]), abs=0.05)
+
+
+def test_warm_start_candidates_pick_the_route_when_the_straight_line_is_blocked(gap_world):
+    planner = MPPIPlanner(gap_world, PlannerConfig(w_risk=0.0))
+    goal = (3.5, 1.0, Z)
+    r = planner.plan((0.5, -1.0, Z), ZERO, ZERO, goal, seed=0)
+    assert r.warm_start.startswith("route") and r.feasible
+    # the straight line to the goal crosses the wall: it is a candidate but never the cheapest
+    r2 = planner.plan((0.5, -1.0, Z), ZERO, ZERO, goal, warm_start=torch.tensor([[2.0, -0.5, Z], [3.5, 1.0, Z]]),
+                      seed=0)
+    assert r2.warm_start not in ("straight", "given")
+    # far from obstacles, the route is the straight line: some candidate reaches the goal
+    open_planner = MPPIPlanner(World([], bounds=BOUNDS, esdf_resolution=0.05), PlannerConfig(w_risk=0.0))
+    r3 = open_planner.plan((0.0, 0.0, Z), ZERO, ZERO, (4.0, 0.0, Z), seed=0)
+    assert r3.feasible and float((r3.waypoints[-1] - torch.tensor([4.0, 0.0, Z])).norm()) < 0.15
+
+
+def test_geodesic_progress_rule_accepts_a_detour_the_euclidean_rule_rejects(gap_world):
+    # p0 west of the wall, the goal just east of it: r2 at (1.6, 1.0), in front of the gap, is
+    # farther from the goal in a straight line than p0 (2.8 m vs 0.9 m) but nearer along the way
+    # through the gap (~3.3 m vs ~5.4 m)
+    p0, goal = (1.7, -1.6, Z), (2.6, -1.6, Z)
+    R = torch.tensor([[1.6, 0.0, Z], [1.6, 1.0, Z]])
+    kw = dict(n_iter=1, sigma=(1e-9, 1e-9, 0.0), warm_start_candidates=False, recovery=False, w_risk=0.0)
+    geo = MPPIPlanner(gap_world, PlannerConfig(**kw)).plan(p0, ZERO, ZERO, goal, warm_start=R)
+    euc = MPPIPlanner(gap_world, PlannerConfig(goal_metric="euclidean", **kw)).plan(p0, ZERO, ZERO, goal, warm_start=R)
+    assert geo.progress_ok and not euc.progress_ok
+
+
+def test_unreachable_goal_raises_naming_the_goal():
+    ring = [Box(center=(3.0, 1.0, Z), size=(1.2, 0.2, 1.5)), Box(center=(3.0, -1.0, Z), size=(1.2, 0.2, 1.5)),
+            Box(center=(2.5, 0.0, Z), size=(0.2, 2.2, 1.5)), Box(center=(3.5, 0.0, Z), size=(0.2, 2.2, 1.5))]
+    planner = MPPIPlanner(World(ring, bounds=BOUNDS, esdf_resolution=0.05), PlannerConfig(n_iter=2))
+    with pytest.raises(ValueError, match=r"goal \(3, 0, 0.75\) cannot be reached from p0"):
+        planner.plan((0.5, 0.0, Z), ZERO, ZERO, (3.0, 0.0, Z))
+    with pytest.raises(ValueError, match=r"goal \(2.65, 0, 0.75\) cannot be planned to"):  # in the inflation
+        planner.plan((0.5, 0.0, Z), ZERO, ZERO, (2.65, 0.0, Z))
+
+
+def test_stop_clearance_rejects_a_stop_next_to_an_obstacle(gap_world):
+    kw = dict(n_iter=1, sigma=(1e-9, 1e-9, 0.0), warm_start_candidates=False, recovery=False)
+    risky = MPPIPlanner(gap_world, PlannerConfig(**kw), risk=ConstantRisk(0.1))
+    assert risky.stop_bound == pytest.approx(0.1)
+    assert MPPIPlanner(gap_world, PlannerConfig(w_risk=0.0)).stop_bound is None
+    assert MPPIPlanner(gap_world, PlannerConfig.paper(), risk=ConstantRisk(0.1)).stop_bound is None
+    # a plan that stops 5 cm (sphere clearance) in front of the wall's west face at x = 1.9
+    R = torch.tensor([[1.0, -0.5, Z], [1.9 - 0.06 - 0.05, -0.5, Z]])
+    r = risky.plan((0.5, -0.5, Z), ZERO, ZERO, (3.5, 1.0, Z), warm_start=R)
+    assert r.collision_free and r.progress_ok and not r.stop_ok and not r.feasible and r.stall
+    lax = MPPIPlanner(gap_world, PlannerConfig(stop_clearance=False, **kw), risk=ConstantRisk(0.1))
+    r2 = lax.plan((0.5, -0.5, Z), ZERO, ZERO, (3.5, 1.0, Z), warm_start=R)
+    assert r2.feasible and r2.stop_ok

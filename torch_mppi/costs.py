@@ -16,11 +16,19 @@ paper's 5 s horizon).  Terminal costs put all their weight on the last sample, `
 
 Terms
 -----
-* :class:`GoalCost` -- ``w_g ||x(PT) - x_g||`` (Eq. 11).
-* :class:`ProgressCost` -- ``w_p integral ||x(t) - x_g|| dt``.  **Our addition to the paper's
+* :class:`GoalCost` -- ``w_g D(x(PT))`` (Eq. 11) with ``D`` the distance to the goal.
+* :class:`ProgressCost` -- ``w_p integral D(x(t)) dt``.  **Our addition to the paper's
   cost**: with the terminal term alone the first waypoint has no cost of its own, so MPPI
   random-walks it (a prototype wandered and never finished a lap).  Rewarding early progress
   pins r1 down and favours reaching the goal sooner.
+
+  Both take ``metric``: ``"euclidean"`` (the paper: ``D = ||x - x_g||``) or ``"geodesic"``
+  (**our change**: ``D`` = the world's cost-to-go, the length of the shortest collision-free
+  path to the goal, :meth:`torch_mppi.world.World.cost_to_go`).  The Euclidean distance has
+  local minima behind obstacles -- a plan pulled straight at the goal stops in front of a
+  trunk; the cost-to-go decreases along every detour that leads to the goal.  A geodesic term
+  is *bound* to its goal's field once per ``plan()`` call (:meth:`GoalCost.bind`; the world
+  caches one field per goal), so its integrand is one ``grid_sample`` lookup, like the ESDF.
 * :class:`FlatnessConstraints` -- ``C_ct`` (Eq. 12): by differential flatness the commanded
   thrust and attitude follow from the trajectory, so the speed limit (``||v|| <= v_max``), the
   thrust limit (``||a + g e3|| <= thrust_max``, mass-normalised), the tilt limit (thrust direction
@@ -33,6 +41,11 @@ Terms
 * :class:`ObstacleCost` -- ``w_obs integral 1[d(x(t)) < r_vehicle + margin] dt`` (Eq. 13), the
   indicator of being inside an obstacle (or outside the flight volume) inflated by the vehicle
   radius and an optional margin.
+* :class:`PenetrationCost` -- ``w_pen integral max(0, r_vehicle + margin - d(x(t))) dt`` [m s]:
+  **our addition**, next to the indicator.  The indicator is flat: every sample in collision
+  costs the same, so MPPI has no direction out of an obstacle once all its samples are inside.
+  The penetration depth is graded (0 outside, growing linearly inside), so samples that are
+  less deep win and the mean is pushed out.
 * :class:`RiskCost` -- ``w_rho integral rho dt`` with ``rho = max(0, d_hat_H / d_obs - 1)``
   (Eq. 9, 14), ``d_obs(t) = d(x(t)) - r_vehicle`` the clearance of the vehicle's collision sphere
   to the nearest obstacle or flight-volume boundary, and ``d_hat_H (N,)`` from a
@@ -65,8 +78,13 @@ __all__ = [
     "FlatnessConstraints",
     "FlightVolume",
     "ObstacleCost",
+    "PenetrationCost",
     "RiskCost",
+    "GOAL_METRICS",
 ]
+
+#: the goal distances of :class:`GoalCost` / :class:`ProgressCost`
+GOAL_METRICS = ("euclidean", "geodesic")
 
 
 @runtime_checkable
@@ -144,21 +162,86 @@ class CostTerm(ABC):
 
 
 class _GoalDistance(CostTerm):
-    key = "goal_distance"
+    """Distance to the goal: Euclidean, or the world's geodesic cost-to-go.
+
+    Args:
+        weight: the term's weight.
+        metric: ``"euclidean"`` (``||x - x_g||``) or ``"geodesic"`` (the cost-to-go of
+            ``world.cost_to_go(goal, resolution, margin, radius)``).
+        world: the :class:`~torch_mppi.world.World` (needed for ``"geodesic"``).
+        resolution, margin, radius: the cost-to-go grid [m] (``"geodesic"`` only).
+
+    A geodesic term reads the field it is bound to (:meth:`bind`); calling the term directly
+    (``term(batch, goal)``) binds it to ``goal`` first.
+    """
+
+    def __init__(self, weight: float, metric: str = "euclidean", world=None, resolution: float = 0.05,
+                 margin: float = 0.02, radius: float = 0.06):
+        super().__init__(weight)
+        who = type(self).__name__
+        self.metric = validate.one_of(metric, f"{who}.metric", GOAL_METRICS)
+        self.field = None
+        if self.metric == "geodesic":
+            if world is None or not callable(getattr(world, "cost_to_go", None)):
+                validate.fail(f"{who}.world", "a World (the geodesic metric needs its cost_to_go)", world)
+            self.world = world
+            self.field_options = dict(resolution=_finite(resolution, f"{who}.resolution", positive=True),
+                                      margin=_finite(margin, f"{who}.margin"), radius=_finite(radius, f"{who}.radius"))
+            self._fields: dict = {}
+            self.integrand = self._geodesic  # resolved once: no metric branch per call
+
+    @property
+    def key(self) -> Hashable:
+        if self.metric == "euclidean":
+            return "goal_distance"
+        return ("goal_geodesic", id(self.world), tuple(sorted(self.field_options.items())))
+
+    def field_for(self, goal: Tensor):
+        """The cost-to-go field of ``goal (3,)`` in ``goal``'s dtype (cached per goal and dtype).
+
+        Raises ValueError (naming the goal) if the goal lies inside an inflated obstacle."""
+        k = (tuple(float(v) for v in goal.reshape(-1).tolist()), goal.dtype)
+        f = self._fields.get(k)
+        if f is None:
+            f = self.world.cost_to_go(k[0], **self.field_options).to(dtype=goal.dtype)
+            while len(self._fields) >= 16:
+                self._fields.pop(next(iter(self._fields)))
+            self._fields[k] = f
+        return f
+
+    def bind(self, goal: Tensor, field=None) -> None:
+        """Use the cost-to-go of ``goal`` (or the given ``field``) until the next ``bind``.
+        A no-op for the Euclidean metric."""
+        if self.metric == "geodesic":
+            self.field = self.field_for(goal) if field is None else field
 
     def integrand(self, batch, goal):
         return _norm3(batch.pos - goal)
 
+    def _geodesic(self, batch, goal):
+        pos = batch.pos
+        if pos.dim() == 3:  # (N, K, 3): the planner's batches are views of a (N, 3, 4K) tensor
+            return self.field.component_major(pos.transpose(1, 2))
+        return self.field.distance(pos)
+
+    def __call__(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
+        if self.metric == "geodesic":
+            self.bind(torch.as_tensor(goal, dtype=batch.pos.dtype))
+        return super().__call__(batch, goal)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(weight={self.weight:g}, metric={self.metric!r})"
+
 
 class GoalCost(_GoalDistance):
-    """``w_g ||x(PT) - x_g||`` [m] (Eq. 11)."""
+    """``w_g D(x(PT))`` [m] (Eq. 11); ``D`` Euclidean or geodesic (``metric``)."""
 
     name = "goal"
     terminal = True
 
 
 class ProgressCost(_GoalDistance):
-    """``w_p integral ||x(t) - x_g|| dt`` [m s] -- our addition, see the module docstring."""
+    """``w_p integral D(x(t)) dt`` [m s] -- our addition, see the module docstring."""
 
     name = "progress"
 
@@ -240,6 +323,22 @@ class ObstacleCost(CostTerm):
     def integrand(self, batch, goal):
         d = _need_distance(batch, "ObstacleCost")
         return (d < self.threshold).to(d.dtype)
+
+
+class PenetrationCost(CostTerm):
+    """``w_pen integral max(0, radius + margin - d(x(t))) dt`` [m s]: the depth of the vehicle's
+    sphere inside the obstacles inflated by ``margin`` -- a graded companion of the indicator
+    :class:`ObstacleCost` (0 outside, pointing out of the obstacle inside)."""
+
+    name = "penetration"
+
+    def __init__(self, weight: float, radius: float, margin: float = 0.0):
+        super().__init__(weight)
+        self.threshold = _finite(radius, "PenetrationCost.radius") + _finite(margin, "PenetrationCost.margin")
+
+    def integrand(self, batch, goal):
+        d = _need_distance(batch, "PenetrationCost")
+        return (self.threshold - d).clamp_(min=0)
 
 
 class RiskCost(CostTerm):

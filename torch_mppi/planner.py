@@ -14,9 +14,32 @@ itself has no Python branches on data.
 
 Safety (the paper's Problem 1): the returned plan is checked *exactly* with python-fcl (the
 vehicle's collision sphere swept along the whole horizon, stopping segment included) and must
-end no farther from the goal than it started.  If the final mean fails, the lowest-cost sample
-seen over all iterations is tried; if both fail, the result is flagged ``feasible=False`` and
-holds the safer of the two (larger exact clearance) -- never NaN.
+end no farther from the goal than it started (in the goal metric, ``PlannerConfig.goal_metric``).
+Risk planners also require the *stop* to keep the clearance that the risk term wants at hover
+(``stop_clearance``: the sphere's clearance over the last ``stop_window`` seconds of the horizon
+is at least the estimator's bound for a hovering trajectory), so that a stall -- flying the last
+feasible plan to its stop -- never parks the vehicle closer to an obstacle than that.  If the
+final mean fails, the lowest-cost sample seen over all iterations is tried; if both fail, the
+result is flagged ``feasible=False`` and holds the safer of the two (larger exact clearance) --
+never NaN.
+
+Beyond the paper (all off in :meth:`PlannerConfig.paper`, on by default):
+
+* **Geodesic goal distance** (``goal_metric="geodesic"``): the goal and progress terms and the
+  progress rule read the world's cost-to-go (:meth:`World.cost_to_go`, built once per goal and
+  cached) instead of the Euclidean distance, which has local minima behind obstacles.  A goal
+  that cannot be reached from ``p0`` raises ValueError at planning time.
+* **Warm-start candidates** (``warm_start_candidates``): every plan evaluates, in one batch,
+  the caller's warm start (e.g. the previous plan, shifted), the straight line, waypoints at
+  arc lengths ``s, 2s`` along the cost-to-go route (``route_lookaheads`` plus the longest one the
+  speed limit allows) and a stop near the current state, and runs MPPI from the cheapest
+  (``PlanResult.warm_start`` names it).
+* **Recovery** (``recovery``): an infeasible plan escalates through a bounded ladder of re-runs,
+  each ``recovery_iters`` iterations from the best warm start: ``"sigma"`` (sigma x
+  ``recovery_sigma_scale``), ``"samples"`` (also N x ``recovery_samples_scale``), ``"lookahead"``
+  (the same, started from the best of the short route candidates ``recovery_lookaheads``).
+  ``PlanResult.recovery`` names the stage that produced the returned plan (``None``: the base
+  run); a plan still infeasible after the last stage is a stall for the caller.
 """
 from __future__ import annotations
 
@@ -25,10 +48,12 @@ import time
 from dataclasses import dataclass
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from .costs import CostTerm, FlatnessConstraints, GoalCost, ObstacleCost, ProgressCost, RiskCost, RiskEstimator
+from .costs import (GOAL_METRICS, CostTerm, FlatnessConstraints, GoalCost, ObstacleCost, PenetrationCost, ProgressCost,
+                    RiskCost, RiskEstimator, _GoalDistance)
 from .trajectory import (GRAVITY, TrajectoryBatch, boundary_map, evaluate, min_jerk_coefficients, sample_basis,
                          trapezoid_weights)
 from . import validate
@@ -55,6 +80,14 @@ class PlannerConfig:
         K: cost sample times over the horizon (both ends included): dt = P*T/(K-1).
         w_goal, w_progress, w_obstacle, w_risk, w_constraint: cost weights
             (``w_constraint`` is shared by the speed, thrust, tilt, body-rate and volume terms).
+            ``w_risk = 5`` was chosen by measurement (issue #9) on tuning forests only (dev seeds
+            3-16, difficulty 0.5, 1 lap each, ``benchmarks/completion.py --w-risk-sweep``, risk
+            planner with the MLP checkpoint and the default config): collisions / forests
+            flown: w_risk 0: 5/6, 2: 1/6, 5: 1/14, 10: 1/6, 20: 1/14, 40: 1/14; mean lap time
+            14.0 s at 0 and 14.16 s for every w_risk in 2..40 on seeds 3-8 (14.77, 14.77, 14.88 s
+            at 5, 20, 40 on seeds 9-16). No weight reached 0 collisions there: the remaining
+            ones are 2-3 mm grazes where the tracking error exceeds the (95 %) bound, not a
+            weight effect, so the least weight at the lowest collision count is kept.
         v_max [m/s], thrust_max [m/s^2, mass-normalised], tilt_max [rad], body_rate_max [rad/s]:
             flatness limits for a Crazyflie 2 (thrust-to-weight 2.25 -> 22 m/s^2 at full thrust;
             we leave the controller 20 % authority).
@@ -62,6 +95,29 @@ class PlannerConfig:
         obstacle_margin: extra inflation [m] of obstacles in the obstacle term (the ``inflate``
             baseline sets it to the tracking-error bound at top speed).
         check_dt: time step [s] of the exact python-fcl check of the returned plan.
+        goal_metric: ``"geodesic"`` (default: the world's cost-to-go, see the module docstring)
+            or ``"euclidean"`` (the paper) for the goal and progress terms and the progress rule.
+        geodesic_resolution, geodesic_margin: grid spacing [m] and extra inflation [m] of the
+            cost-to-go (obstacles inflated by ``vehicle_radius + geodesic_margin``).
+        w_penetration: weight of the graded penetration-depth term
+            (:class:`~torch_mppi.costs.PenetrationCost`) next to the indicator; 0 disables it.
+            It matters when every sample starts in collision: plans from a straight-line warm
+            start through the wall of ``tests/data/blocked_line.toml`` (3 starts x 6 seeds, no
+            candidates, no recovery) were feasible 0/18 at 0, 6/18 at 1000, 6/18 at 10000. With
+            the route warm starts it changed nothing measurable (6 tuning forests, no-risk,
+            no recovery: identical laps at 0, 1000, 10000).
+        warm_start_candidates: start MPPI from the cheapest of several warm starts.
+        route_lookaheads: arc lengths ``s`` [m]; each gives a candidate with r1 at ``s`` and r_P
+            at ``P s`` along the cost-to-go route (clamped to the goal). The longest lookahead
+            the speed limit allows (a rest-to-rest min-jerk segment peaks at 1.875 x its
+            average speed: ``s = v_max T / 1.875``) is always added; longer ones are dropped.
+        recovery: escalate an infeasible plan through the recovery ladder.
+        recovery_iters: MPPI iterations of each recovery stage (bounds its time).
+        recovery_sigma_scale, recovery_samples_scale: the ladder's sigma and N multipliers.
+        recovery_lookaheads: the short route lookaheads [m] of the last stage.
+        stop_clearance: require the stop to keep the hover clearance (module docstring);
+            ``None`` = on for planners with a risk term.
+        stop_window: the stop's duration [s] at the end of the horizon that is checked.
     """
 
     P: int = 2
@@ -83,6 +139,19 @@ class PlannerConfig:
     vehicle_radius: float = 0.06
     obstacle_margin: float = 0.0
     check_dt: float = 0.01
+    goal_metric: str = "geodesic"
+    geodesic_resolution: float = 0.05
+    geodesic_margin: float = 0.02
+    w_penetration: float = 1000.0
+    warm_start_candidates: bool = True
+    route_lookaheads: tuple[float, ...] = (0.5, 1.0, 1.5, 2.5)
+    recovery: bool = True
+    recovery_iters: int = 60
+    recovery_sigma_scale: float = 3.0
+    recovery_samples_scale: int = 4
+    recovery_lookaheads: tuple[float, ...] = (0.25, 0.5)
+    stop_clearance: bool | None = None
+    stop_window: float = 0.5
 
     def __post_init__(self):
         name = lambda f: f"PlannerConfig.{f}"  # noqa: E731
@@ -97,11 +166,36 @@ class PlannerConfig:
         if not any(sigma):
             validate.fail(name("sigma"), "3 standard deviations >= 0, not all zero", self.sigma)
         object.__setattr__(self, "sigma", sigma)
+        put = lambda f, v: object.__setattr__(self, f, v)  # noqa: E731
+        put("goal_metric", validate.one_of(self.goal_metric, name("goal_metric"), GOAL_METRICS))
+        put("geodesic_resolution",
+            validate.number(self.geodesic_resolution, name("geodesic_resolution"), positive=True))
+        for f in ("geodesic_margin", "w_penetration"):
+            put(f, validate.number(getattr(self, f), name(f), nonneg=True))
+        for f in ("warm_start_candidates", "recovery"):
+            put(f, validate.boolean(getattr(self, f), name(f)))
+        for f in ("route_lookaheads", "recovery_lookaheads"):
+            v = getattr(self, f)
+            if isinstance(v, (str, bytes)) or not hasattr(v, "__len__"):
+                validate.fail(name(f), "a sequence of positive lengths [m]", v)
+            put(f, tuple(validate.number(x, f"{name(f)}[{i}]", positive=True) for i, x in enumerate(v)))
+        put("recovery_iters", validate.integer(self.recovery_iters, name("recovery_iters"), min=1))
+        put("recovery_samples_scale",
+            validate.integer(self.recovery_samples_scale, name("recovery_samples_scale"), min=1))
+        put("recovery_sigma_scale",
+            validate.number(self.recovery_sigma_scale, name("recovery_sigma_scale"), positive=True))
+        if self.stop_clearance is not None:
+            put("stop_clearance", validate.boolean(self.stop_clearance, name("stop_clearance")))
+        put("stop_window", validate.number(self.stop_window, name("stop_window"), nonneg=True))
 
     @classmethod
     def paper(cls, **overrides) -> "PlannerConfig":
-        """The paper's setting: P=2, T=2.5 s, N=50, n_iter=200, Sigma=diag(0.15, 0.15, 0) m."""
-        return cls(**{**dict(P=2, T=2.5, N=50, n_iter=200, sigma=(0.15, 0.15, 0.0)), **overrides})
+        """The paper's setting: P=2, T=2.5 s, N=50, n_iter=200, Sigma=diag(0.15, 0.15, 0) m, the
+        Euclidean goal distance, the indicator obstacle term only, one warm start, no recovery
+        and no stop-clearance rule."""
+        return cls(**{**dict(P=2, T=2.5, N=50, n_iter=200, sigma=(0.15, 0.15, 0.0), goal_metric="euclidean",
+                             w_penetration=0.0, warm_start_candidates=False, recovery=False, stop_clearance=False),
+                      **overrides})
 
     @property
     def horizon(self) -> float:
@@ -125,6 +219,13 @@ class PlanResult:
         min_clearance: exact clearance [m] of the vehicle's collision sphere along the plan
             (negative: penetration).
         source: ``"mean"`` (the paper's ``R_{n_iter}``) or ``"best_sample"`` (the fallback).
+        stop_ok: the stop keeps the hover clearance (always True without ``stop_clearance``);
+            the third part of ``feasible``.
+        warm_start: the warm-start candidate MPPI started from: ``"given"`` (the caller's),
+            ``"straight"``, ``"route<s>"`` (route lookahead ``s`` m) or ``"stop"``.
+        recovery: the recovery stage that produced the plan (``"sigma"``, ``"samples"``,
+            ``"lookahead"``), or ``None`` for the base run (also when recovery failed:
+            ``recovery_tried`` lists the stages run).
     """
 
     waypoints: Tensor
@@ -145,10 +246,19 @@ class PlanResult:
     v0: Tensor
     a0: Tensor
     goal: Tensor
+    stop_ok: bool = True
+    warm_start: str = "given"
+    recovery: str | None = None
+    recovery_tried: tuple[str, ...] = ()
 
     @property
     def horizon(self) -> float:
         return self.coefficients.shape[0] * self.T
+
+    @property
+    def stall(self) -> bool:
+        """The plan is infeasible: the caller keeps flying its previous plan to its stop."""
+        return not self.feasible
 
     def sample(self, t, derivatives: int = 3) -> tuple[Tensor, ...]:
         """Evaluate the plan at times ``t (K,)`` in ``[0, P*T]``."""
@@ -169,8 +279,13 @@ class PlanResult:
         return self.sample(t, derivatives=0)[0]
 
 
+def _fmt(t: Tensor) -> str:
+    """A point for messages: ``(x, y, z)`` with 4 significant digits."""
+    return "(" + ", ".join(f"{v:.4g}" for v in t.tolist()) + ")"
+
+
 def _vec3(x, name: str, dtype) -> Tensor:
-    return torch.as_tensor(validate.array(x, name, (3,)), dtype=dtype)
+    return torch.tensor(validate.array(x, name, (3,)), dtype=dtype)
 
 
 class StartStateError(ValueError):
@@ -189,23 +304,30 @@ class _Checked:
     clearance: float
     collision_free: bool
     progress_ok: bool
+    stop_ok: bool = True
 
     @property
     def feasible(self) -> bool:
-        return self.collision_free and self.progress_ok
+        return self.collision_free and self.progress_ok and self.stop_ok
+
 
 
 class MPPIPlanner:
     """Waypoint-space MPPI planner (paper Sec. IV-C).
 
     Args:
-        world: obstacles and flight volume. Its ESDF is built here (once).
+        world: obstacles and flight volume. Its ESDF is built here (once); geodesic cost-to-go
+            fields are built on first use of a goal (and cached by the world).
         config: :class:`PlannerConfig` (weights, limits, sampling).
         risk: a :class:`~torch_mppi.costs.RiskEstimator` (e.g. ``ConstantRisk(0.03)`` or a
             checkpoint from ``risk_models.load``); ``None`` or ``w_risk = 0`` disables the risk
             term (the paper's risk-agnostic baseline).
         extra_terms: further :class:`~torch_mppi.costs.CostTerm` objects added to the cost.
         dtype: planner dtype (float32 by default).
+
+    Attributes:
+        stop_bound: the clearance [m] the stop must keep (``None``: no stop-clearance rule):
+            the estimator's bound for a hovering trajectory.
     """
 
     def __init__(self, world: World, config: PlannerConfig | None = None, risk: RiskEstimator | None = None,
@@ -234,13 +356,17 @@ class MPPIPlanner:
         self._gravity[2, 2 * c.K:3 * c.K] = GRAVITY
         self._sigma = torch.tensor(c.sigma, dtype=dtype)
         r = c.vehicle_radius
+        self._field_options = dict(resolution=c.geodesic_resolution, margin=c.geodesic_margin, radius=r)
+        goal_kw = dict(metric=c.goal_metric, world=world, **self._field_options)
         terms: list[CostTerm] = [
-            GoalCost(c.w_goal),
-            ProgressCost(c.w_progress),
+            GoalCost(c.w_goal, **goal_kw),
+            ProgressCost(c.w_progress, **goal_kw),
             FlatnessConstraints(c.w_constraint, c.v_max, c.thrust_max, c.tilt_max, c.body_rate_max),
             ObstacleCost(c.w_obstacle, r, c.obstacle_margin),
+            PenetrationCost(c.w_penetration, r, c.obstacle_margin),
         ]
-        if risk is not None and c.w_risk > 0:
+        has_risk = risk is not None and c.w_risk > 0
+        if has_risk:
             terms.append(RiskCost(c.w_risk, risk, r))
         for i, t in enumerate(extra_terms):
             if not isinstance(t, CostTerm):
@@ -250,6 +376,12 @@ class MPPIPlanner:
         self.terms: tuple[CostTerm, ...] = tuple(t for t in terms if t.weight > 0)
         if not self.terms:
             raise ValueError("the planner needs at least one cost term with a positive weight")
+        # geodesic goal terms are bound to their goal's cost-to-go once per plan() call
+        self._bindable = tuple(t for t in self.terms if isinstance(t, _GoalDistance) and t.metric == "geodesic")
+        # the planner needs the field itself for the progress rule and the route candidates
+        self._geodesic = c.goal_metric == "geodesic"
+        self._needs_field = self._geodesic or c.warm_start_candidates or c.recovery
+        self._fields: dict = {}
         # terms sharing an integrand (equal key) are computed once; all integrals then come out
         # of one product: S = stack(integrands) (N, n*K) @ W (n*K,)
         groups: dict = {}
@@ -258,8 +390,31 @@ class MPPIPlanner:
             groups[t.key] = (groups[t.key][0], groups[t.key][1] + w) if t.key in groups else (t, w)
         self._integrands = tuple(t.integrand for t, _ in groups.values())
         self._W = torch.stack([w for _, w in groups.values()]).reshape(-1).contiguous()
+        # the stop-clearance rule: the bound the risk term wants at hover
+        stop_rule = has_risk if c.stop_clearance is None else c.stop_clearance
+        self.stop_bound: float | None = None
+        if stop_rule:
+            self.stop_bound = self.hover_bound() if has_risk else 0.0
+        # warm-start lookaheads: the configured ones the speed limit allows, plus the longest
+        s_flat = c.v_max * c.T / 1.875
+        self._lookaheads = tuple(sorted({*(s for s in c.route_lookaheads if s <= s_flat), s_flat}))
+        # the recovery ladder: (stage, sigma, N, iterations, start from the short route candidates)
+        sig, n_up, it = c.recovery_sigma_scale, c.N * c.recovery_samples_scale, c.recovery_iters
+        self._ladder = (("sigma", self._sigma * sig, c.N, it, False),
+                        ("samples", self._sigma * sig, n_up, it, False),
+                        ("lookahead", self._sigma * sig, n_up, it, True)) if c.recovery else ()
 
     # ------------------------------------------------------------------ helpers
+    def hover_bound(self) -> float:
+        """The risk estimator's bound ``d_hat_H`` [m] for a hovering trajectory (zero velocity,
+        acceleration and jerk over the horizon); 0 without a risk estimator."""
+        if self.risk is None:
+            return 0.0
+        zeros = torch.zeros(1, self.config.K, 3, dtype=self.dtype)
+        batch = TrajectoryBatch(pos=zeros, vel=zeros, acc=zeros, jerk=zeros, t=self._t, weights=self._wq)
+        with torch.inference_mode():
+            return float(self.risk(batch).reshape(-1)[0])
+
     def trajectories(self, waypoints: Tensor, start: Tensor) -> TrajectoryBatch:
         """Sample the trajectories of waypoint sets ``(N, P, 3)`` from start state ``start``
         ``(3, 3)`` = rows (p0, v0, a0): one matrix product, plus the ESDF distance."""
@@ -277,7 +432,8 @@ class MPPIPlanner:
 
     def total_cost(self, batch: TrajectoryBatch, goal: Tensor, out: Tensor | None = None) -> Tensor:
         """Total cost ``S (N,)`` of a batch: the MPPI hot path (each distinct integrand once,
-        then one matrix-vector product for all the integrals)."""
+        then one matrix-vector product for all the integrals). Geodesic goal terms must be
+        bound to ``goal`` (:meth:`bind_goal`; ``plan`` does it)."""
         I = torch.stack([f(batch, goal) for f in self._integrands], dim=1)  # (N, n, K)
         return torch.mv(I.view(I.shape[0], -1), self._W, out=out)
 
@@ -289,6 +445,37 @@ class MPPIPlanner:
             out[term.name] = out[term.name] + cost if term.name in out else cost
         return out
 
+    def cost_to_go(self, goal):
+        """The geodesic cost-to-go of ``goal (3,)`` in the planner's dtype (cached), with the
+        planner's grid options; ValueError naming the goal if it lies in an inflated obstacle."""
+        goal = _vec3(goal, "goal", self.dtype)
+        key = tuple(goal.tolist())
+        f = self._fields.get(key)
+        if f is None:
+            f = self.world.cost_to_go(key, **self._field_options).to(dtype=self.dtype)
+            while len(self._fields) >= 16:
+                self._fields.pop(next(iter(self._fields)))
+            self._fields[key] = f
+        return f
+
+    def bind_goal(self, goal) -> object | None:
+        """Bind the geodesic goal terms to ``goal``'s cost-to-go (returned; None if the planner
+        needs none)."""
+        if not self._needs_field:
+            return None
+        goal = _vec3(goal, "goal", self.dtype)
+        field = self.cost_to_go(goal)
+        for t in self._bindable:
+            same = t.world is self.world and t.field_options == self._field_options
+            t.bind(goal, field if same else None)
+        return field
+
+    def goal_distance(self, points: Tensor, goal: Tensor, field=None) -> Tensor:
+        """Distance ``(...)`` of ``points (..., 3)`` to the goal in the planner's metric."""
+        if self._geodesic:
+            return field.distance(points)
+        return (points - goal).norm(dim=-1)
+
     def _validate(self, p0, v0, a0, goal, warm_start):
         dt = self.dtype
         p0, v0, a0, goal = (_vec3(x, n, dt) for x, n in ((p0, "p0"), (v0, "v0"), (a0, "a0"), (goal, "goal")))
@@ -299,8 +486,7 @@ class MPPIPlanner:
             raise ValueError(f"goal {goal.tolist()} lies outside the flight volume {self.world.bounds}")
         P = self.config.P
         if warm_start is None:
-            frac = torch.arange(1, P + 1, dtype=dt).unsqueeze(-1) / P
-            R0 = p0 + frac * (goal - p0)
+            R0 = None
         else:
             if isinstance(warm_start, PlanResult):
                 warm_start = warm_start.waypoints
@@ -314,6 +500,76 @@ class MPPIPlanner:
                 raise ValueError("warm_start must be finite")
         return p0, v0, a0, goal, R0
 
+    def _straight(self, p0: Tensor, goal: Tensor) -> Tensor:
+        P = self.config.P
+        frac = torch.arange(1, P + 1, dtype=self.dtype).unsqueeze(-1) / P
+        return p0 + frac * (goal - p0)
+
+    def _route(self, field, p0: Tensor, goal: Tensor):
+        """The cost-to-go route from ``p0`` (arc lengths ``(M,)``, points ``(M, 3)``), or None
+        when ``p0`` lies in an obstacle's inflation band with no route out. Raises ValueError
+        when ``p0`` is in the inflated free space but not connected to the goal."""
+        try:
+            pts = field.route(p0)
+        except ValueError as e:
+            rho = self.config.vehicle_radius + self.config.geodesic_margin
+            if float(self.world.signed_distance(p0.double())) >= rho:
+                raise ValueError(f"goal {_fmt(goal)} cannot be reached from p0 {_fmt(p0)}: {e}") from None
+            return None
+        if getattr(field, "dims", 3) == 2:  # 2-D routes are flown at p0's height: blend to the goal's
+            L = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
+            cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            frac = cum / L if L > 0 else np.ones_like(cum)
+            pts = pts.copy()
+            pts[:, 2] = float(p0[2]) + frac * (float(goal[2]) - float(p0[2]))
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        return cum, pts
+
+    def _route_candidates(self, route, lookaheads) -> list[tuple[str, Tensor]]:
+        """Waypoints at arc lengths ``s, 2s, .., P s`` along the route, for each lookahead."""
+        if route is None:
+            return []
+        cum, pts = route
+        P = self.config.P
+        out = []
+        for s in lookaheads:
+            a = np.minimum(s * np.arange(1, P + 1), cum[-1])
+            R = np.stack([np.interp(a, cum, pts[:, i]) for i in range(3)], axis=1)
+            out.append((f"route{s:g}", torch.as_tensor(R, dtype=self.dtype)))
+        return out
+
+    def _stop(self, p0: Tensor, v0: Tensor, a0: Tensor) -> Tensor:
+        """Stop near the current state: r1 = ... = r_P at the end point of the smoothest
+        (free-end-point min-jerk) stop within one segment, ``p0 + v0 T/2 + a0 T^2/12``."""
+        T = self.config.T
+        return (p0 + v0 * (T / 2) + a0 * (T * T / 12)).expand(self.config.P, 3).clone()
+
+    def _pick(self, X0: Tensor, goal: Tensor, candidates: list[tuple[str, Tensor]]) -> tuple[str, Tensor]:
+        """The cheapest candidate: all evaluated in one batch."""
+        if len(candidates) == 1:
+            return candidates[0]
+        S = self.total_cost(self._batch(X0, torch.stack([R for _, R in candidates])), goal)
+        return candidates[int(S.argmin())]
+
+    def _mppi(self, X0: Tensor, R: Tensor, goal: Tensor, generator: torch.Generator, n_iter: int, N: int,
+              sigma: Tensor):
+        """``n_iter`` MPPI iterations of ``N`` samples from ``R``: the paper's loop."""
+        c = self.config
+        # all the noise of this call at once; sample 0 of every iteration is the current mean
+        eps = torch.randn(n_iter, N, c.P, 3, generator=generator, dtype=self.dtype).mul_(sigma)
+        eps[:, 0] = 0.0
+        samples = torch.empty_like(eps)  # every sample evaluated, kept for the fallback
+        S = torch.empty(n_iter, N, dtype=self.dtype)
+        inv_lam = -1.0 / c.temperature
+        total_cost, make_batch, NP3 = self.total_cost, self._batch, c.P * 3
+        for k in range(n_iter):
+            torch.add(R, eps[k], out=samples[k])
+            total_cost(make_batch(X0, samples[k]), goal, out=S[k])  # all N trajectories at once
+            w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
+            R = R + (w @ eps[k].view(N, NP3)).view(c.P, 3)
+        best = int(S.argmin())
+        return R, samples.view(-1, c.P, 3)[best], S[:, 0].clone(), float(1.0 / (w * w).sum())
+
     # ------------------------------------------------------------------ main entry
     @torch.inference_mode()
     def plan(self, p0, v0, a0, goal, warm_start=None, seed: int | None = None,
@@ -323,60 +579,87 @@ class MPPIPlanner:
         Args:
             warm_start: initial waypoints ``R_0 (P, 3)`` (e.g. along the next lap goals, or
                 ``previous.shifted(dt)``), a previous :class:`PlanResult` (its waypoints), or
-                ``None`` (evenly spaced on the straight line to the goal).
+                ``None`` (evenly spaced on the straight line to the goal). With
+                ``warm_start_candidates`` it is one candidate among several.
             seed: seed of the sampling noise (a fresh ``torch.Generator``); or pass ``generator``.
                 With neither, seed 0 is used: ``plan`` is deterministic.
+
+        Raises:
+            ValueError: bad input, or (geodesic metric, candidates or recovery on) a goal that
+                lies inside an inflated obstacle or cannot be reached from ``p0``.
         """
         t_start = time.perf_counter()
         c = self.config
-        p0, v0, a0, goal, R = self._validate(p0, v0, a0, goal, warm_start)
+        p0, v0, a0, goal, given = self._validate(p0, v0, a0, goal, warm_start)
         if generator is None:
             generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        field = None
+        if self._needs_field:
+            try:
+                field = self.bind_goal(goal)
+            except ValueError as e:
+                raise ValueError(f"goal {_fmt(goal)} cannot be planned to: {e}") from None
         start = torch.stack([p0, v0, a0])  # (3, 3)
         X0 = self._start_term(start)  # (1, 3, 4K)
-        # all the noise of this call at once; sample 0 of every iteration is the current mean
-        eps = torch.randn(c.n_iter, c.N, c.P, 3, generator=generator, dtype=self.dtype).mul_(self._sigma)
-        eps[:, 0] = 0.0
-        samples = torch.empty_like(eps)  # every sample evaluated, kept for the fallback
-        S = torch.empty(c.n_iter, c.N, dtype=self.dtype)
-        inv_lam = -1.0 / c.temperature
-        total_cost, make_batch, NP3 = self.total_cost, self._batch, c.P * 3
-        for k in range(c.n_iter):
-            torch.add(R, eps[k], out=samples[k])
-            total_cost(make_batch(X0, samples[k]), goal, out=S[k])  # all N trajectories at once
-            w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
-            R = R + (w @ eps[k].view(c.N, NP3)).view(c.P, 3)
-        hist = S[:, 0].clone()  # cost of the mean R_k at every iteration
-        ess = float(1.0 / (w * w).sum())
-        best = int(S.argmin())
-        candidates = [("mean", R), ("best_sample", samples.view(-1, c.P, 3)[best])]
-        return self._finish(candidates, start, goal, hist, ess, t_start)
-
-    def _check(self, source: str, R: Tensor, start: Tensor, goal: Tensor) -> "_Checked":
-        """Problem 1 for one candidate: exact collision check and the progress rule."""
-        p0, v0, a0 = start
-        coeffs = min_jerk_coefficients(p0, v0, a0, R, self.config.T)
-        clearance, collision_free = self.exact_check(coeffs)
-        progress_ok = float((R[-1] - goal).norm()) <= float((p0 - goal).norm()) + 1e-6
-        return _Checked(source, R, coeffs, clearance, collision_free, progress_ok)
-
-    def _finish(self, candidates, start, goal, hist, ess, t_start) -> PlanResult:
-        """The first candidate that passes :meth:`_check`, else the one with the largest clearance."""
-        checked: list[_Checked] = []
-        for source, R in candidates:
-            checked.append(self._check(source, R, start, goal))
-            if checked[-1].feasible:
-                break
+        candidates = [("given", given)] if given is not None else []
+        route = None
+        if c.warm_start_candidates or not candidates:
+            candidates.append(("straight", self._straight(p0, goal)))
+        if c.warm_start_candidates:
+            route = self._route(field, p0, goal)
+            candidates += self._route_candidates(route, self._lookaheads)
+            candidates.append(("stop", self._stop(p0, v0, a0)))
+        winner, R0 = self._pick(X0, goal, candidates)
+        R, best, hist, ess = self._mppi(X0, R0, goal, generator, c.n_iter, c.N, self._sigma)
+        checked = self._check_first([("mean", R), ("best_sample", best)], start, goal, field)
+        stage, tried = None, []
+        if not checked[-1].feasible and self._ladder:
+            if route is None and not c.warm_start_candidates:
+                route = self._route(field, p0, goal)
+            for name, sigma, N, n_iter, short in self._ladder:
+                tried.append(name)
+                if short:
+                    short_c = self._route_candidates(route, c.recovery_lookaheads) or [(winner, R0)]
+                    _, R0 = self._pick(X0, goal, short_c)
+                R, best, _, _ = self._mppi(X0, R0, goal, generator, n_iter, N, sigma)
+                checked += self._check_first([(f"{name}:mean", R), (f"{name}:best_sample", best)], start, goal, field)
+                if checked[-1].feasible:
+                    stage = name
+                    break
         chosen = checked[-1] if checked[-1].feasible else max(checked, key=lambda x: x.clearance)
         batch = self.trajectories(chosen.waypoints.unsqueeze(0), start)
         terms = {k: float(v[0]) for k, v in self.cost_breakdown(batch, goal).items()}
-        p0, v0, a0 = start
+        source = chosen.source.split(":")[-1]
         return PlanResult(
-            waypoints=chosen.waypoints, coefficients=chosen.coefficients, T=self.config.T, feasible=chosen.feasible,
+            waypoints=chosen.waypoints, coefficients=chosen.coefficients, T=c.T, feasible=chosen.feasible,
             collision_free=chosen.collision_free, progress_ok=chosen.progress_ok, cost=float(sum(terms.values())),
-            cost_terms=terms, cost_history=hist, ess=ess, iterations=self.config.n_iter,
-            wall_time_s=time.perf_counter() - t_start, min_clearance=chosen.clearance, source=chosen.source,
-            p0=p0, v0=v0, a0=a0, goal=goal)
+            cost_terms=terms, cost_history=hist, ess=ess, iterations=c.n_iter,
+            wall_time_s=time.perf_counter() - t_start, min_clearance=chosen.clearance, source=source,
+            p0=p0, v0=v0, a0=a0, goal=goal, stop_ok=chosen.stop_ok, warm_start=winner, recovery=stage,
+            recovery_tried=tuple(tried))
+
+    def _check(self, source: str, R: Tensor, start: Tensor, goal: Tensor, field=None) -> "_Checked":
+        """Problem 1 for one candidate: exact collision check, the progress rule (in the goal
+        metric) and, if on, the stop-clearance rule."""
+        p0, v0, a0 = start
+        c = self.config
+        coeffs = min_jerk_coefficients(p0, v0, a0, R, c.T)
+        t, d, clearance, collision_free = self._exact(coeffs)
+        ends = self.goal_distance(torch.stack([R[-1], p0]), goal, field)
+        progress_ok = float(ends[0]) <= float(ends[1]) + 1e-6
+        stop_ok = True
+        if self.stop_bound is not None:
+            stop_ok = float(d[t >= c.horizon - c.stop_window - 1e-9].min()) >= self.stop_bound
+        return _Checked(source, R, coeffs, clearance, collision_free, progress_ok, stop_ok)
+
+    def _check_first(self, candidates, start, goal, field) -> list["_Checked"]:
+        """Check candidates in order up to the first feasible one."""
+        checked: list[_Checked] = []
+        for source, R in candidates:
+            checked.append(self._check(source, R, start, goal, field))
+            if checked[-1].feasible:
+                break
+        return checked
 
     def exact_check(self, coefficients: Tensor) -> tuple[float, bool]:
         """Exact safety check of one trajectory ``(P, 6, 3)`` over its whole horizon.
@@ -391,6 +674,10 @@ class MPPIPlanner:
             ``(min_clearance, collision_free)``: the exact clearance [m] of the sphere at the
             sample points (analytic signed distance) and the swept-capsule verdict.
         """
+        return self._exact(coefficients)[2:]
+
+    def _exact(self, coefficients: Tensor):
+        """:meth:`exact_check` plus the sample times ``t`` and clearances ``d`` (float64)."""
         c = self.config
         n = max(2, int(math.ceil(c.horizon / c.check_dt)) + 1)
         t = torch.linspace(0.0, c.horizon, n, dtype=torch.float64)
@@ -400,11 +687,11 @@ class MPPIPlanner:
         half = (pos[1:] - pos[:-1]).norm(dim=-1) / 2
         suspect = torch.minimum(d[1:], d[:-1]) <= half + 1e-9
         if not bool(suspect.any()):
-            return clearance, True
+            return t, d, clearance, True
         idx = torch.nonzero(suspect).flatten().numpy()
         p = pos.numpy()
         hits = self.world.collides_segments(p[idx], p[idx + 1], c.vehicle_radius)
-        return clearance, not bool(hits.any())
+        return t, d, clearance, not bool(hits.any())
 
     def __repr__(self) -> str:
         return f"MPPIPlanner({self.world!r}, terms={[t.name for t in self.terms]})"
