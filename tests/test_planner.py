@@ -232,3 +232,46 @@ def test_stop_clearance_rejects_a_stop_next_to_an_obstacle(gap_world):
     lax = MPPIPlanner(gap_world, PlannerConfig(stop_clearance=False, **kw), risk=ConstantRisk(0.1))
     r2 = lax.plan((0.5, -0.5, Z), ZERO, ZERO, (3.5, 1.0, Z), warm_start=R)
     assert r2.feasible and r2.stop_ok
+
+
+def test_extreme_inputs_are_blamed_on_themselves():
+    import torch_mppi.planner as pl
+
+    for bad, field in ((dict(sigma=(1e20, 0.1, 0.0)), "sigma"), (dict(temperature=1e-45), "temperature"),
+                       (dict(check_dt=1e300), "check_dt"), (dict(w_risk=1e30), "w_risk")):
+        with pytest.raises(ValueError, match=f"PlannerConfig.{field}"):
+            PlannerConfig(**bad)
+    assert pl.MAX_CHECK_DT <= 0.02
+    world = World([], bounds=((-1.0, -1.0, 0.0), (5.0, 1.0, 1.5)))
+    planner = MPPIPlanner(world, PlannerConfig.paper(n_iter=2))
+    with pytest.raises(ValueError, match="v0 must be"):
+        planner.plan((0, 0, 0.75), (1e30, 0, 0), (0, 0, 0), goal=(4, 0, 0.75))
+    with pytest.raises(ValueError, match="a0 must be"):
+        planner.plan((0, 0, 0.75), (0, 0, 0), (0, 0, 1e6), goal=(4, 0, 0.75))
+
+
+def test_exact_check_is_conservative_at_the_coarsest_step():
+    """At check_dt = MAX_CHECK_DT the swept sphere is inflated by the chord bound: a plan that
+    passes the coarse check also passes a fine one (never the other way round)."""
+    from torch_mppi.planner import MAX_CHECK_DT
+    from torch_mppi.world import Box
+
+    world = World([Box(center=(2.0, 0.0, 0.75), size=(0.2, 1.0, 1.5))], bounds=((-1.0, -2.0, 0.0), (6.0, 2.0, 1.5)))
+    coarse = MPPIPlanner(world, PlannerConfig.paper(check_dt=MAX_CHECK_DT, n_iter=30))
+    fine = MPPIPlanner(world, PlannerConfig.paper(check_dt=0.001, n_iter=30))
+    for seed in range(4):
+        r = coarse.plan((0, 0, 0.75), (0.5, 0, 0), (0, 0, 0), goal=(4, 0.0, 0.75), seed=seed)
+        if r.collision_free:
+            assert fine.exact_check(r.coefficients)[1]
+
+
+def test_learned_bound_refuses_a_planner_of_another_horizon():
+    from pathlib import Path
+
+    import risk_models
+
+    mlp = risk_models.load(Path(__file__).resolve().parents[1] / "checkpoints" / "crazyflie2_mlp")
+    world = World([], bounds=((-1.0, -1.0, 0.0), (5.0, 1.0, 1.5)))
+    MPPIPlanner(world, PlannerConfig.paper(n_iter=1), risk=mlp)  # the trained 5 s horizon
+    with pytest.raises(ValueError, match="horizon"):
+        MPPIPlanner(world, PlannerConfig.paper(T=2.0, n_iter=1), risk=mlp)

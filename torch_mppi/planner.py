@@ -59,7 +59,7 @@ from .trajectory import (GRAVITY, TrajectoryBatch, boundary_map, evaluate, min_j
 from . import validate
 from .world import World
 
-__all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError"]
+__all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError", "MAX_CHECK_DT"]
 
 
 @dataclass(frozen=True)
@@ -89,9 +89,12 @@ class PlannerConfig:
             ones are 2-3 mm grazes where the tracking error exceeds the (95 %) bound, not a
             weight effect, so the least weight at the lowest collision count is kept.
         v_max [m/s], thrust_max [m/s^2, mass-normalised], tilt_max [rad], body_rate_max [rad/s]:
-            flatness limits for a Crazyflie 2 (thrust-to-weight 2.25 -> 22 m/s^2 at full thrust;
-            we leave the controller 20 % authority).
-        vehicle_radius: the collision sphere [m] (Crazyflie 2 with props: 0.06 m).
+            flatness limits for a Crazyflie 2 (thrust-to-weight 2.25 -> 22.07 m/s^2 at full thrust;
+            we leave the controller 20 % authority: 0.8 x 22.07 = 17.66; the default 17.5 is the
+            crazyflie2's, rounded down, and ``sim.evaluate.make_planner`` sets the exact value from
+            the vehicle TOML, as it does ``vehicle_radius``).
+        vehicle_radius: the collision sphere [m] (the crazyflie2's 0.06 m with props; the closed
+            loop takes it from the vehicle TOML).
         obstacle_margin: extra inflation [m] of obstacles in the obstacle term (the ``inflate``
             baseline sets it to the tracking-error bound at top speed).
         check_dt: time step [s] of the exact python-fcl check of the returned plan.
@@ -157,12 +160,19 @@ class PlannerConfig:
         name = lambda f: f"PlannerConfig.{f}"  # noqa: E731
         for f, lo in (("P", 1), ("N", 2), ("n_iter", 1), ("K", 2)):
             object.__setattr__(self, f, validate.integer(getattr(self, f), name(f), min=lo))
-        for f in ("T", "temperature", "v_max", "thrust_max", "tilt_max", "body_rate_max", "check_dt"):
-            object.__setattr__(self, f, validate.number(getattr(self, f), name(f), positive=True))
-        for f in ("w_goal", "w_progress", "w_obstacle", "w_risk", "w_constraint", "vehicle_radius",
-                  "obstacle_margin"):
-            object.__setattr__(self, f, validate.number(getattr(self, f), name(f), nonneg=True))
-        sigma = validate.vec3(self.sigma, name("sigma"), nonneg=True)
+        # upper bounds keep every input where float32 arithmetic stays meaningful, so an absurd
+        # value is blamed on itself (not on "waypoints must be finite" deep inside)
+        for f in ("T", "v_max", "thrust_max", "tilt_max", "body_rate_max"):
+            object.__setattr__(self, f, validate.number(getattr(self, f), name(f), positive=True, max=1e4))
+        object.__setattr__(self, "temperature",
+                           validate.number(self.temperature, name("temperature"), min=1e-8, max=1e8))
+        object.__setattr__(self, "check_dt",
+                           validate.number(self.check_dt, name("check_dt"), positive=True, max=MAX_CHECK_DT))
+        for f in ("w_goal", "w_progress", "w_obstacle", "w_risk", "w_constraint"):
+            object.__setattr__(self, f, validate.number(getattr(self, f), name(f), nonneg=True, max=1e9))
+        for f in ("vehicle_radius", "obstacle_margin"):
+            object.__setattr__(self, f, validate.number(getattr(self, f), name(f), nonneg=True, max=10.0))
+        sigma = validate.vec3(self.sigma, name("sigma"), nonneg=True, max=100.0)
         if not any(sigma):
             validate.fail(name("sigma"), "3 standard deviations >= 0, not all zero", self.sigma)
         object.__setattr__(self, "sigma", sigma)
@@ -288,6 +298,15 @@ def _vec3(x, name: str, dtype) -> Tensor:
     return torch.tensor(validate.array(x, name, (3,)), dtype=dtype)
 
 
+#: [s] largest time step of the exact check: the chord between two samples deviates from the
+#: spline by at most a_max dt^2 / 8 (1.4 mm at 27 m/s^2), and the check inflates the swept sphere
+#: by that bound, so a coarse step can only make the check more conservative, never blind
+MAX_CHECK_DT = 0.02
+
+#: [m/s], [m/s^2] largest start velocity / acceleration the planner accepts
+MAX_START_SPEED, MAX_START_ACCEL = 100.0, 1000.0
+
+
 class StartStateError(ValueError):
     """The documented rejection of an unplannable start state (``p0`` inside an obstacle or
     outside the flight volume). A closed loop treats it as an infeasible plan (keep flying the
@@ -367,6 +386,8 @@ class MPPIPlanner:
         ]
         has_risk = risk is not None and c.w_risk > 0
         if has_risk:
+            if hasattr(risk, "check_horizon"):  # a learned bound is only valid for its trained horizon
+                risk.check_horizon(c.horizon)
             terms.append(RiskCost(c.w_risk, risk, r))
         for i, t in enumerate(extra_terms):
             if not isinstance(t, CostTerm):
@@ -479,6 +500,9 @@ class MPPIPlanner:
     def _validate(self, p0, v0, a0, goal, warm_start):
         dt = self.dtype
         p0, v0, a0, goal = (_vec3(x, n, dt) for x, n in ((p0, "p0"), (v0, "v0"), (a0, "a0"), (goal, "goal")))
+        for x, n, cap in ((v0, "v0", MAX_START_SPEED), (a0, "a0", MAX_START_ACCEL)):
+            if float(x.double().norm()) > cap:
+                validate.fail(n, f"a vector of norm <= {cap:g} (SI units)", x.tolist())
         if float(self.world.signed_distance(p0.double())) < 0:
             raise StartStateError(f"p0 {p0.tolist()} lies inside an obstacle or outside the flight volume")
         lo, hi = self.world.bounds
@@ -668,7 +692,9 @@ class MPPIPlanner:
         sphere is swept along each chord as a capsule. Chords whose end points are farther from
         everything than half their length plus the radius cannot touch anything (the distance
         field is 1-Lipschitz); the rest go to python-fcl. The chord deviates from the spline by
-        at most ``a_max dt^2 / 8`` (0.02 mm at 17.5 m/s^2, dt = 0.01 s).
+        at most ``a_max dt^2 / 8`` (0.03 mm at 27 m/s^2, dt = 0.01 s); the swept sphere is
+        inflated by that bound (``a_max`` the largest sampled acceleration plus the jerk bound
+        over one step), so the verdict is conservative for any ``check_dt <= MAX_CHECK_DT``.
 
         Returns:
             ``(min_clearance, collision_free)``: the exact clearance [m] of the sphere at the
@@ -681,16 +707,19 @@ class MPPIPlanner:
         c = self.config
         n = max(2, int(math.ceil(c.horizon / c.check_dt)) + 1)
         t = torch.linspace(0.0, c.horizon, n, dtype=torch.float64)
-        pos = evaluate(coefficients.double(), c.T, t, derivatives=0)[0]
+        pos, _, acc, jerk = evaluate(coefficients.double(), c.T, t, derivatives=3)
+        dt = c.horizon / (n - 1)
+        a_max = float(acc.norm(dim=-1).max()) + float(jerk.norm(dim=-1).max()) * dt
+        swept = c.vehicle_radius + a_max * dt * dt / 8  # the chord's deviation bound
         d = self.world.signed_distance(pos, radius=c.vehicle_radius)
         clearance = float(d.min())
-        half = (pos[1:] - pos[:-1]).norm(dim=-1) / 2
+        half = (pos[1:] - pos[:-1]).norm(dim=-1) / 2 + (swept - c.vehicle_radius)
         suspect = torch.minimum(d[1:], d[:-1]) <= half + 1e-9
         if not bool(suspect.any()):
             return t, d, clearance, True
         idx = torch.nonzero(suspect).flatten().numpy()
         p = pos.numpy()
-        hits = self.world.collides_segments(p[idx], p[idx + 1], c.vehicle_radius)
+        hits = self.world.collides_segments(p[idx], p[idx + 1], swept)
         return t, d, clearance, not bool(hits.any())
 
     def __repr__(self) -> str:
