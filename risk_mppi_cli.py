@@ -136,7 +136,10 @@ def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--planners", type=_planner_list, default=["risk", "no-risk"],
                    help="comma-separated: risk, no-risk, vmax-linear, inflate")
     p.add_argument("--seed", type=_int, default=0)
-    p.add_argument("--out", default=None, help="output folder (default results/<course>, results/demo for demo)")
+    p.add_argument("--out", default=None, help="output folder (default results/<course>, results/demo for demo); "
+                   "a restart with the same arguments resumes: finished planners are not flown again")
+    p.add_argument("--force", action="store_true",
+                   help="start afresh in --out even if its results.json was made with other arguments")
     _add_loop_args(p)
     if demo:
         p.set_defaults(workers=2)
@@ -195,7 +198,7 @@ def _run_evaluate(args, demo: bool = False) -> int:
             remote = args.workers > 1 or backend is not None  # on_lap is not called there
             report = evaluate(course, args.laps, args.planners, seed=args.seed, replan_period=args.replan_period,
                               out=out, loop=loop, checkpoints=_checkpoints(args), figures=not args.no_figures,
-                              workers=args.workers, on_lap=on_lap, backend=backend,
+                              workers=args.workers, on_lap=on_lap, backend=backend, overwrite=args.force,
                               on_run=(lambda name, r: bar.update(len(r.laps))) if remote else None)
     finally:
         bar.close()
@@ -297,7 +300,8 @@ def _run_plot(args) -> int:
 
 
 # ---------------------------------------------------------------------------- delegated commands
-_DELEGATED = {"collect": "train.collect", "train": "train.risk", "courses": "sim.courses.generate"}
+_DELEGATED = {"collect": "train.collect", "train": "train.risk", "courses": "sim.courses.generate",
+              "import-log": "train.logs"}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -4,7 +4,9 @@
 
 * :class:`VmaxLinear` -- the paper's 95th-percentile line on the max speed;
 * :class:`MLPRisk` -- a small quantile MLP on full trajectory features (:mod:`.features`);
-* :class:`Calibrated` -- either one plus a split-conformal offset (:mod:`.conformal`).
+* :class:`Calibrated` -- either one plus a split-conformal offset (:mod:`.conformal`);
+* :class:`AdaptiveConformal` -- any of them plus an offset recalibrated online after every
+  executed segment (adaptive conformal inference, :mod:`.adaptive`).
 
 ``risk_models.load("checkpoints/crazyflie2_mlp")`` returns a calibrated estimator;
 training helpers live in :mod:`risk_models.fit`.
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 from torch_mppi.costs import RiskEstimator  # the planner's Protocol (structural typing)
 
+from .adaptive import AdaptiveConformal
 from .checkpoint import FORMAT_VERSION, load, read_metadata, save
 from .conformal import Calibrated, conformal_offset, conformal_rank
 from .features import FeatureExtractor, FeatureSpec, dataset_features, feature_names, max_speed, trajectory_features
@@ -20,5 +23,6 @@ from .linear import VmaxLinear
 from .mlp import MLPRisk, QuantileNet
 
 __all__ = ["RiskEstimator", "FeatureSpec", "FeatureExtractor", "trajectory_features", "dataset_features",
-           "feature_names", "max_speed", "VmaxLinear", "MLPRisk", "QuantileNet", "Calibrated", "conformal_offset",
+           "feature_names", "max_speed", "VmaxLinear", "MLPRisk", "QuantileNet", "Calibrated", "AdaptiveConformal",
+           "conformal_offset",
            "conformal_rank", "save", "load", "read_metadata", "FORMAT_VERSION"]

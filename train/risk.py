@@ -7,7 +7,9 @@
 2. builds features exactly as the planner will see them: each stored trajectory is sampled at
    the planner's cost times (``PlannerConfig.paper()``: K = 51 over 5 s) into a
    ``TrajectoryBatch`` and passed through :func:`risk_models.features.trajectory_features`;
-   ``v_max`` for the linear model is the max speed over the same samples;
+   ``v_max`` for the linear model is the max speed over the same samples (a flight log from
+   ``risk-mppi import-log`` has no splines: its stored samples, already at those times, are the
+   ``TrajectoryBatch``, see :mod:`train.logs`);
 3. splits by seed ``group`` into train / calibration / test (60/20/20, whole groups);
 4. fits :class:`~risk_models.VmaxLinear` (exact 95th-percentile LP, the paper's baseline) and
    :class:`~risk_models.MLPRisk` (pinball loss at tau = 0.95, early stopping on a validation part
@@ -43,10 +45,13 @@ from risk_models.fit import dataset_hash, evaluate_bound, fit_mlp, fit_vmax_line
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 from train.collect import load_dataset as _load_npz
+from train.logs import SAMPLE_ARRAYS, check_sample_dataset
+from train.logs import planner_features as _sample_features
 
 __all__ = ["train", "add_arguments", "run", "main"]
 
-REQUIRED = ("coefficients", "T", "d_hausdorff", "group")
+REQUIRED = ("coefficients", "T", "d_hausdorff", "group")  # a collected dataset (risk-mppi collect)
+REQUIRED_SAMPLES = SAMPLE_ARRAYS + ("d_hausdorff", "group")  # an imported flight log (risk-mppi import-log)
 
 
 def load_dataset(path) -> dict:
@@ -56,9 +61,12 @@ def load_dataset(path) -> dict:
     FileNotFoundError for a missing file, else ValueError naming the file."""
     path = Path(path)
     data = _load_npz(path)
+    if "coefficients" not in data and all(k in data for k in SAMPLE_ARRAYS):
+        return check_sample_dataset(data, path)  # samples, no splines: train.logs checks them
     missing = [k for k in REQUIRED if k not in data]
     if missing:
-        raise ValueError(f"{path}: missing arrays {missing}")
+        raise ValueError(f"{path}: missing arrays {missing} (a dataset of `risk-mppi collect` has {list(REQUIRED)}, "
+                         f"one of `risk-mppi import-log` {list(REQUIRED_SAMPLES)})")
     for k in ("coefficients", "T", "d_hausdorff"):
         a = data[k]
         if a.dtype.kind not in "fiu":
@@ -139,7 +147,9 @@ def _check_overwrite(paths: dict, force: bool) -> None:
 
 def _planner_features(data: dict, data_path, spec: FeatureSpec, cfg: PlannerConfig) -> tuple[Tensor, np.ndarray]:
     """Features ``(M, F)`` and ``v_max (M,)`` of the stored trajectories at the planner's sample
-    times (step 2 of the module doc)."""
+    times (step 2 of the module doc); a flight log's from its stored samples (:mod:`train.logs`)."""
+    if "coefficients" not in data:
+        return _sample_features(data, data_path, spec, cfg)
     T = float(data["T"])
     if abs(T - cfg.T) > 1e-9:
         raise ValueError(f"{data_path}: trajectories have T = {T} s, the planner uses T = {cfg.T} s")
@@ -191,7 +201,8 @@ def _report(data, data_path, out, seed: int, alpha: float, vehicle: str, spec: F
             split: tuple, hist: dict, main: dict, spread: dict) -> dict:
     """The metrics document (``OUT/<vehicle>_metrics.json``, less ``wall_time_s``)."""
     tr, cal, te = split
-    metrics = {"dataset": str(data_path), "dataset_hash": dataset_hash({k: data[k] for k in REQUIRED}),
+    hashed = REQUIRED if "coefficients" in data else REQUIRED_SAMPLES
+    metrics = {"dataset": str(data_path), "dataset_hash": dataset_hash({k: data[k] for k in hashed}),
                "n_trajectories": int(len(data["d_hausdorff"])),
                "split": {"train": len(tr), "calibration": len(cal), "test": len(te)},
                "seed": int(seed), "alpha": alpha, "quantile": 0.95, "vehicle": vehicle,

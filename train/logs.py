@@ -1,0 +1,499 @@
+"""Import flight logs: a CSV of commanded vs measured positions -> a tracking-error dataset.
+
+    risk-mppi import-log --in FLIGHT.csv --out DATA.npz [--segment SECONDS] [--stride SECONDS] [--vehicle NAME]
+    python -m train.logs --in ... (same arguments)
+    train.logs.from_arrays(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk=None, ...)  (Python)
+
+The result trains with ``risk-mppi train --data DATA.npz`` like a simulated collection
+(:mod:`train.collect`), through the *samples* path: a log holds samples, not spline coefficients.
+
+CSV format
+----------
+A header row, then one row per sample (comma separated; column order free; extra columns ignored):
+
+    t                     time [s], strictly increasing
+    cmd_x, cmd_y, cmd_z   commanded position [m]
+    cmd_vx, cmd_vy, cmd_vz  commanded velocity [m/s]
+    cmd_ax, cmd_ay, cmd_az  commanded acceleration [m/s^2]
+    cmd_jx, cmd_jy, cmd_jz  commanded jerk [m/s^3] (optional, all three or none)
+    x, y, z               measured position [m] (motion capture / state estimate)
+
+Rate: any rate >= 50 Hz (the median sample period must be <= 20 ms). Sampling need not be
+regular. A step in ``t`` of more than ``GAP_PERIODS = 2`` median periods is a gap: the log is
+cut there into contiguous *pieces*, and no segment spans a gap.
+
+Without jerk columns the jerk is differentiated from the acceleration within each piece
+(``np.gradient``: second-order central differences, one-sided second order at piece ends). For a
+min-jerk spline the error is ``h^2/6 |d^5 p/dt^5|`` (central) with ``h`` the sample period: at
+50 Hz, ``6.7e-5 s^2`` times the crackle: for the trajectories of :mod:`train.sampling` (jerk up
+to ~6 m/s^3) at most 4e-4 m/s^3 inside a piece and 8e-4 m/s^3 at its ends (measured on the
+flights of ``tests/test_logs.py``, which asserts < 2e-3), 4x less at 100 Hz. Logged jerk columns
+are used as they are.
+
+Segments
+--------
+Each piece is cut into segments of ``segment`` seconds (default: the planner's horizon,
+``PlannerConfig.paper().horizon = 5 s``) starting every ``stride`` seconds (default: ``segment``,
+no overlap) from the piece's first sample; the remainder of a piece shorter than a segment is
+dropped. Per segment:
+
+* **features**: the commanded position, velocity, acceleration and jerk resampled (linear
+  interpolation) at ``K`` times ``linspace(0, segment, K)`` from the segment start (default: the
+  planner's cost sample times, ``K = 51`` over 5 s, i.e. its 0.1 s spacing) -- exactly the
+  ``TrajectoryBatch`` the planner hands to a risk model;
+* **label** ``d_hausdorff``: :func:`risk_models.hausdorff.polyline_hausdorff` between the
+  commanded and the measured positions of the segment *at the CSV's own rate* (not resampled),
+  both polylines closed at the segment ends by interpolated points. On a log written from
+  simulated flights at the collector's 50 Hz this is the collector's label.
+
+Dataset (``np.load(path, allow_pickle=False)``), M segments, K samples; the names and units of
+:mod:`train.collect` where they mean the same:
+
+    t (K,) f8 [s]                         horizon () f8 [s] (= segment)
+    commanded_pos, commanded_vel, commanded_acc, commanded_jerk (M, K, 3) f4
+    flown_pos (M, K, 3) f4 (measured, resampled on the grid: for plots only, not the label)
+    v_max (M,) f8 [m/s] (max commanded speed over the segment, at the CSV rate)
+    d_hausdorff (M,) f8 [m]               group (M,) i8 (the contiguous piece: split by it, so
+                                          neighbouring segments stay together)
+    index (M,) i8 (segment number)        t_start (M,) f8 [s] (log time of the segment start)
+    row_start (M,) i8 (CSV row of its first sample; the header is row 1)
+    metadata () unicode: JSON (schema version, source file and sha256, vehicle name, rate, pieces, ...)
+    checksum () unicode: train.collect.content_hash of the other arrays (as collected datasets)
+
+There are no ``coefficients``: :func:`planner_features` builds the models' inputs from the
+stored samples, and :func:`require_arrays` names what a model needs (today the MLP reads
+pos/vel/acc/jerk and the v_max line only the velocity; a model whose features need spline
+coefficients says so by ``needs = ("coefficients", ...)`` and gets a clear error on a log).
+
+Bad input (missing column, non-numeric or non-finite value, time not strictly increasing, rate
+below 50 Hz, no segment fits): ``ValueError`` with one line ``FILE: row R, column C: what``; the
+CLI prints it and exits 2.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import math
+import sys
+from array import array
+from pathlib import Path
+
+import numpy as np
+
+from torch_mppi import validate
+
+__all__ = ["read_csv", "from_arrays", "import_log", "planner_features", "over_samples", "require_arrays",
+           "check_sample_dataset",
+           "NEEDS", "SAMPLE_ARRAYS", "REQUIRED_COLUMNS", "JERK_COLUMNS", "MIN_RATE", "GAP_PERIODS",
+           "SCHEMA_VERSION", "add_arguments", "run", "main"]
+
+SCHEMA_VERSION = 1
+MIN_RATE = 50.0  # [Hz]
+GAP_PERIODS = 2.0  # a time step above this many median periods is a gap
+POS_COLUMNS = ("cmd_x", "cmd_y", "cmd_z")
+VEL_COLUMNS = ("cmd_vx", "cmd_vy", "cmd_vz")
+ACC_COLUMNS = ("cmd_ax", "cmd_ay", "cmd_az")
+JERK_COLUMNS = ("cmd_jx", "cmd_jy", "cmd_jz")
+MEASURED_COLUMNS = ("x", "y", "z")
+REQUIRED_COLUMNS = ("t",) + POS_COLUMNS + VEL_COLUMNS + ACC_COLUMNS + MEASURED_COLUMNS
+#: the arrays of the samples path (what :func:`planner_features` reads)
+SAMPLE_ARRAYS = ("t", "commanded_pos", "commanded_vel", "commanded_acc", "commanded_jerk")
+#: dataset arrays each shipped model's inputs are computed from (``kind`` -> arrays), for models
+#: that do not declare ``needs`` themselves
+NEEDS = {"mlp": SAMPLE_ARRAYS, "vmax_linear": ("t", "commanded_vel")}
+
+
+# ---------------------------------------------------------------------------- reading
+class _Where:
+    """How errors name a sample: ``FILE: row R`` (CSV, header = row 1) or ``SOURCE: sample i``."""
+
+    def __init__(self, source: str, first_row: int | None):
+        self.source, self.first_row = source, first_row
+
+    def row(self, i: int) -> str:
+        return f"row {self.first_row + i}" if self.first_row is not None else f"sample {i}"
+
+    def fail(self, i: int | None, column: str | None, what: str):
+        loc = ", ".join(([self.row(i)] if i is not None else []) + ([f"column {column}"] if column is not None else []))
+        raise ValueError(f"{self.source}: {loc}: {what}" if loc else f"{self.source}: {what}")
+
+
+def read_csv(path) -> dict[str, np.ndarray]:
+    """The columns of a flight-log CSV (module doc) as float64 arrays ``{name: (n,)}``: the
+    required ones and the jerk columns when present (all three). Values are checked to be finite
+    numbers (the row and column of the first bad one are named); time order is checked by
+    :func:`from_arrays`."""
+    path = Path(path)
+    where = _Where(str(path), 2)  # data row i (0-based) is CSV row i + 2
+    try:
+        fh = open(path, newline="", encoding="utf-8-sig")
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
+    with fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise ValueError(f"{path}: row 1: empty file (expected a header row)") from None
+        except (csv.Error, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: row 1: not a CSV header ({e})") from None
+        names = [h.strip() for h in header]
+        index = {}
+        for j, name in enumerate(names):
+            index.setdefault(name, j)
+        missing = [c for c in REQUIRED_COLUMNS if c not in index]
+        if missing:
+            where.fail(-1, missing[0], f"missing from the header (missing: {', '.join(missing)}; required: "
+                                      f"{', '.join(REQUIRED_COLUMNS)}; optional: {', '.join(JERK_COLUMNS)})")
+        jerk = [c for c in JERK_COLUMNS if c in index]
+        if jerk and len(jerk) != 3:
+            absent = [c for c in JERK_COLUMNS if c not in index]
+            where.fail(-1, absent[0], f"missing from the header (jerk columns {', '.join(JERK_COLUMNS)}: all or none)")
+        wanted = list(REQUIRED_COLUMNS) + (list(JERK_COLUMNS) if jerk else [])
+        cols = [index[c] for c in wanted]
+        need = max(cols) + 1
+        store = [array("d") for _ in wanted]  # 8 bytes a value: an hour at 500 Hz is ~100 MB
+        i = -1
+        try:
+            for i, row in enumerate(reader):
+                if not row or (len(row) == 1 and not row[0].strip()):
+                    where.fail(i, None, "empty row")
+                if len(row) < need:
+                    where.fail(i, names[min(len(row), need - 1)] if len(row) < len(names) else None,
+                               f"{len(row)} fields, the header has {len(names)}")
+                for col, j, name in zip(store, cols, wanted):
+                    try:
+                        col.append(float(row[j]))
+                    except ValueError:
+                        where.fail(i, name, f"not a number ({row[j]!r})")
+        except (csv.Error, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: row {i + 3}: unreadable ({e})") from None
+    if i < 0:
+        where.fail(None, None, "no data rows after the header")
+    out = {name: np.frombuffer(col, dtype=np.float64).copy() for name, col in zip(wanted, store)}
+    bad = [(int(np.argmax(~np.isfinite(c))), k) for k, c in enumerate(out.values()) if not np.isfinite(c).all()]
+    if bad:
+        r, k = min(bad)
+        where.fail(r, wanted[k], f"not a finite number ({str(out[wanted[k]][r])!r})")
+    return out
+
+
+# ---------------------------------------------------------------------------- segmenting
+def _planner_grid(segment: float | None, K: int | None) -> tuple[float, int]:
+    from torch_mppi.planner import PlannerConfig
+
+    cfg = PlannerConfig.paper()
+    segment = cfg.horizon if segment is None else validate.number(segment, "segment", positive=True)
+    if K is None:
+        K = max(2, int(round(segment / (cfg.horizon / (cfg.K - 1)))) + 1)
+    return segment, validate.integer(K, "K", min=2)
+
+
+def _columns(name: str, x, n: int | None, where: _Where, names: tuple) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64) if not hasattr(x, "detach") else x.detach().cpu().double().numpy()
+    shape = (n,) if len(names) == 1 else (n, 3)
+    if a.ndim != len(shape) or (n is not None and a.shape[0] != n) or (len(shape) == 2 and a.shape[1] != 3):
+        validate.fail(name, f"of shape {tuple('n' if s is None else s for s in shape)}", a.shape)
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        i = int(bad[0][0])
+        col = names[int(bad[0][1])] if a.ndim == 2 else names[0]
+        where.fail(i, col, f"not a finite number ({a[tuple(bad[0])]!r})")
+    return a
+
+
+def _window(x, t, idx, ends_t):
+    """Samples ``x[idx] (m, L, 3)`` closed by ``x`` interpolated at ``ends_t (m, 2)``: ``(m, L + 2, 3)``."""
+    e = np.stack([np.interp(ends_t.ravel(), t, x[:, c]) for c in range(3)], -1).reshape(-1, 2, 3)
+    return np.concatenate([e[:, :1], x[idx], e[:, 1:]], 1)
+
+
+def from_arrays(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk=None, segment: float | None = None,
+                stride: float | None = None, K: int | None = None, source: str = "from_arrays",
+                _first_row: int | None = None) -> dict:
+    """Cut a log into segments and label them; returns the dataset arrays (module doc), with
+    ``metadata`` as a JSON string (as stored).
+
+    Args:
+        t: ``(n,)`` sample times [s], strictly increasing, median rate >= 50 Hz.
+        cmd_pos, cmd_vel, cmd_acc, measured_pos: ``(n, 3)`` [m, m/s, m/s^2, m].
+        cmd_jerk: ``(n, 3)`` [m/s^3] or ``None`` (differentiated from ``cmd_acc`` per piece).
+        segment: segment length [s] (default: the planner's horizon, 5 s). stride: [s] between
+            segment starts (default ``segment``). K: feature samples per segment (default: the
+            planner's 0.1 s spacing, 51 for 5 s).
+        source: how errors name the input (the CSV path for :func:`import_log`).
+
+    Raises:
+        ValueError: one line naming the source, the sample (row) and column.
+    """
+    where = _Where(str(source), _first_row)
+    segment, K = _planner_grid(segment, K)
+    stride = segment if stride is None else validate.number(stride, "stride", positive=True)
+    t = _columns("t", t, None, where, ("t",))
+    n = t.shape[0]
+    pos = _columns("cmd_pos", cmd_pos, n, where, POS_COLUMNS)
+    vel = _columns("cmd_vel", cmd_vel, n, where, VEL_COLUMNS)
+    acc = _columns("cmd_acc", cmd_acc, n, where, ACC_COLUMNS)
+    meas = _columns("measured_pos", measured_pos, n, where, MEASURED_COLUMNS)
+    jerk = None if cmd_jerk is None else _columns("cmd_jerk", cmd_jerk, n, where, JERK_COLUMNS)
+    if n < 2:
+        where.fail(0, "t", f"{n} sample(s); a log needs at least 2")
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        where.fail(i, "t", f"time {t[i]!r} s is not after the previous sample's {t[i - 1]!r} s "
+                           f"(t must increase strictly)")
+    period = float(np.median(dt))
+    if period > 1.0 / MIN_RATE * (1 + 1e-6):
+        i = int(np.flatnonzero(dt > 1.0 / MIN_RATE * (1 + 1e-6))[0]) + 1
+        where.fail(i, "t", f"sample rate {1.0 / period:.4g} Hz (median period {period * 1e3:.4g} ms) is below "
+                           f"the minimum {MIN_RATE:g} Hz")
+    cuts = np.flatnonzero(dt > GAP_PERIODS * period) + 1
+    starts, ends = np.r_[0, cuts], np.r_[cuts, n]  # pieces [starts[p], ends[p])
+    if jerk is None:
+        jerk = np.empty_like(acc)
+        for a, b in zip(starts, ends):
+            if b - a >= 3:
+                jerk[a:b] = np.gradient(acc[a:b], t[a:b], axis=0, edge_order=2)
+            elif b - a == 2:
+                jerk[a:b] = (acc[a + 1] - acc[a]) / (t[a + 1] - t[a])
+            else:
+                jerk[a:b] = 0.0  # a lone sample: never part of a segment
+    # segment starts: every stride from each piece's first sample while the segment fits
+    tol = 1e-6 * period
+    seg_t0, seg_piece = [], []
+    for p, (a, b) in enumerate(zip(starts, ends)):
+        span = t[b - 1] - t[a]
+        m = int(math.floor((span - segment + tol) / stride)) + 1 if span + tol >= segment else 0
+        seg_t0 += list(t[a] + stride * np.arange(m))
+        seg_piece += [p] * m
+    if not seg_t0:
+        longest = int(np.argmax(t[ends - 1] - t[starts]))
+        a, b = starts[longest], ends[longest]
+        where.fail(int(a), "t", f"no segment of {segment:g} s fits: the longest contiguous piece is "
+                                f"{t[b - 1] - t[a]:.4g} s ({where.row(int(a))} to {where.row(int(b - 1))}; "
+                                f"a step > {GAP_PERIODS:g} sample periods is a gap)")
+    t0 = np.asarray(seg_t0)
+    piece = np.asarray(seg_piece, dtype=np.int64)
+    M = len(t0)
+    grid = np.linspace(0.0, segment, K)
+    tq = (t0[:, None] + grid[None]).ravel()
+    tq = np.minimum(tq, t[ends[piece] - 1].repeat(K))  # float round-off at a piece's last sample
+
+    def resample(x):  # (n, 3) -> (M, K, 3), linear in time
+        return np.stack([np.interp(tq, t, x[:, c]) for c in range(3)], -1).reshape(M, K, 3)
+
+    # labels at the CSV's own rate: samples strictly inside the segment plus interpolated ends
+    t1 = np.minimum(t0 + segment, t[ends[piece] - 1])
+    i_in = np.searchsorted(t, t0 + 1e-3 * period, side="left")
+    i_out = np.searchsorted(t, t1 - 1e-3 * period, side="right")
+    d_h = np.empty(M)
+    v_max = np.empty(M)
+    lengths = i_out - i_in
+    from risk_models.hausdorff import polyline_hausdorff
+
+    for L in np.unique(lengths):
+        sel = np.flatnonzero(lengths == L)
+        idx = i_in[sel, None] + np.arange(L)[None]  # (m, L)
+        ends_t = np.stack([t0[sel], t1[sel]], 1)  # (m, 2)
+
+        wc, wm, wv = (_window(x, t, idx, ends_t) for x in (pos, meas, vel))
+        chunk = max(1, int(4e6 // ((L + 2) ** 2)))
+        d_h[sel] = polyline_hausdorff(wc, wm, chunk=chunk)
+        v_max[sel] = np.linalg.norm(wv, axis=-1).max(-1)
+    row0 = np.searchsorted(t, t0 - 1e-3 * period, side="left")
+    f4 = np.float32
+    meta = {
+        "schema_version": SCHEMA_VERSION, "source": "flight log", "file": str(source),
+        "n_samples": int(n), "rate_hz": 1.0 / period, "median_period_s": period,
+        "n_pieces": int(len(starts)), "gaps_at": [where.row(int(i)) for i in cuts[:50]],
+        "segment_s": segment, "stride_s": stride, "K": K, "n_segments": int(M),
+        "jerk": "from the log" if cmd_jerk is not None else
+                "central differences of acceleration within each piece (np.gradient, edge_order=2)",
+        "hausdorff": "d_hausdorff: symmetric polyline Hausdorff between commanded and measured positions over "
+                     "each segment at the log's own rate, ends interpolated (risk_models.hausdorff)",
+        "features": "commanded pos/vel/acc/jerk linearly resampled at t_start + t (the planner's sample times)",
+        "units": {"t": "s", "positions": "m", "velocities": "m/s", "accelerations": "m/s^2", "jerk": "m/s^3",
+                  "v_max": "m/s", "d_hausdorff": "m"},
+    }
+    return {"t": grid, "horizon": np.array(segment),
+            "commanded_pos": resample(pos).astype(f4), "commanded_vel": resample(vel).astype(f4),
+            "commanded_acc": resample(acc).astype(f4), "commanded_jerk": resample(jerk).astype(f4),
+            "flown_pos": resample(meas).astype(f4), "v_max": v_max, "d_hausdorff": d_h, "group": piece,
+            "index": np.arange(M, dtype=np.int64), "t_start": t0, "row_start": row0.astype(np.int64)
+            + (0 if _first_row is None else _first_row),
+            "metadata": np.array(json.dumps(meta, sort_keys=True))}
+
+
+def import_log(csv_path, out, segment: float | None = None, stride: float | None = None,
+               K: int | None = None, vehicle: str | None = None) -> Path:
+    """Read ``csv_path`` (module doc), cut and label it (:func:`from_arrays`), write ``out``
+    (.npz, atomically). ``vehicle``: the name stored in the metadata, which ``risk-mppi train``
+    uses as the checkpoints' prefix (default: the CSV's file stem when it is a plain name, else
+    ``"flightlog"``). Returns the output path; bad input raises ValueError (one line)."""
+    from risk_models.files import atomic_write
+    from train import collect
+
+    path = collect._check_out(out)
+    if vehicle is None:
+        stem = Path(csv_path).stem
+        vehicle = stem if validate.NAME_RE.match(stem) else "flightlog"
+    vehicle = validate.name_rule(vehicle, "vehicle")
+    cols = read_csv(csv_path)
+    stack = lambda names: np.stack([cols[c] for c in names], -1)
+    data = from_arrays(cols["t"], stack(POS_COLUMNS), stack(VEL_COLUMNS), stack(ACC_COLUMNS),
+                       stack(MEASURED_COLUMNS), stack(JERK_COLUMNS) if JERK_COLUMNS[0] in cols else None,
+                       segment=segment, stride=stride, K=K, source=str(csv_path), _first_row=2)
+    meta = json.loads(str(data["metadata"]))
+    meta["file_sha256"] = hashlib.sha256(Path(csv_path).read_bytes()).hexdigest()
+    meta["columns"] = sorted(cols)
+    meta["vehicle"] = vehicle
+    data["metadata"] = np.array(json.dumps(meta, sort_keys=True))
+    if hasattr(collect, "content_hash"):  # the integrity checksum of collected datasets, where it exists
+        data["checksum"] = np.array(collect.content_hash(data))
+    try:
+        atomic_write(path, lambda tmp: collect._write_npz(tmp, data))
+    except OSError as e:
+        raise ValueError(f"cannot write {str(path)!r}: {e.strerror or e}") from None
+    return path
+
+
+# ---------------------------------------------------------------------------- training on samples
+def require_arrays(data: dict, models, data_path="dataset") -> None:
+    """Raise ValueError naming the first array a model needs and ``data`` lacks.
+
+    ``models``: estimators or kinds (``"mlp"``, ``"vmax_linear"``); an estimator's ``needs``
+    attribute (a tuple of array names, e.g. ``("coefficients", "T")`` for a model whose features
+    need spline coefficients) wins over :data:`NEEDS`. A dataset with ``coefficients`` and ``T``
+    provides every sample array (sampled from the splines)."""
+    spline = "coefficients" in data and "T" in data
+    for m in models:
+        kind = m if isinstance(m, str) else getattr(m, "kind", type(m).__name__)
+        needs = getattr(m, "needs", None) if not isinstance(m, str) else None
+        needs = tuple(needs) if needs is not None else NEEDS.get(kind, SAMPLE_ARRAYS)
+        for name in needs:
+            if name in data or (spline and name in SAMPLE_ARRAYS):
+                continue
+            what = "spline coefficients" if name in ("coefficients", "T") else "trajectory samples"
+            raise ValueError(f"{data_path}: the {kind} risk model's features need {what} (array {name!r}), which "
+                             f"this dataset lacks" + (" (an imported flight log holds samples only)"
+                                                      if name in ("coefficients", "T") else ""))
+
+
+def over_samples(fn, pos, vel, acc, jerk, t, chunk: int = 4096, dtype=None, empty: tuple = ()):
+    """``fn(batch)`` over stored samples ``(M, K, 3)`` at ``t (K,)`` as ``TrajectoryBatch`` es of
+    ``chunk`` rows (the samples counterpart of :func:`risk_models.features.over_stored`)."""
+    import torch
+
+    from torch_mppi.trajectory import TrajectoryBatch
+
+    dtype = torch.float32 if dtype is None else dtype
+    arrs = [torch.as_tensor(np.asarray(x)).to(dtype) for x in (pos, vel, acc, jerk)]
+    tt = torch.as_tensor(np.asarray(t)).to(dtype)
+    chunk = validate.integer(chunk, "chunk", min=1)
+    with torch.no_grad():
+        out = [fn(TrajectoryBatch(*(a[i:i + chunk] for a in arrs), t=tt)) for i in range(0, arrs[0].shape[0], chunk)]
+    return torch.cat(out, 0) if out else torch.zeros(0, *empty, dtype=dtype)
+
+
+def planner_features(data: dict, data_path, spec, cfg, models=("mlp", "vmax_linear")):
+    """Features ``(M, F)`` and ``v_max (M,)`` from a samples dataset (what ``train.risk`` does
+    with coefficients): the stored samples must lie at the planner's cost times
+    ``linspace(0, cfg.horizon, cfg.K)``."""
+    from risk_models.features import FeatureExtractor, max_speed
+
+    require_arrays(data, models, data_path)
+    t = np.asarray(data["t"], dtype=np.float64)
+    want = np.linspace(0.0, cfg.horizon, cfg.K)
+    if t.shape != want.shape or not np.allclose(t, want, rtol=0, atol=1e-9):
+        raise ValueError(f"{data_path}: segments are sampled at K = {t.shape[0]} times over {t[-1]:g} s, the planner "
+                         f"at K = {cfg.K} over {cfg.horizon:g} s; import the log with --segment {cfg.horizon:g}")
+    arrs = [data[k] for k in SAMPLE_ARRAYS[1:]]
+    M = arrs[0].shape[0]
+    for k, a in zip(SAMPLE_ARRAYS[1:], arrs):
+        if a.shape != (M, t.shape[0], 3):
+            raise ValueError(f"{data_path}: {k} has shape {a.shape}, expected ({M}, {t.shape[0]}, 3)")
+    X = over_samples(FeatureExtractor(spec), *arrs, t, empty=(spec.n_features,))
+    v = over_samples(max_speed, *arrs, t).double().numpy()
+    return X, v
+
+
+def check_sample_dataset(data: dict, path="dataset", min_segments: int = 50) -> dict:
+    """Check the arrays ``train.risk`` reads from a samples dataset (module doc) and return
+    ``data``: ``t (K,)`` increasing, the four ``commanded_*`` ``(M, K, 3)``, ``d_hausdorff (M,)``
+    >= 0 and not all zero, ``group (M,)`` integers, all finite, ``M >= min_segments``.
+    ValueError naming the file and the array otherwise."""
+    for k in SAMPLE_ARRAYS + ("d_hausdorff", "group"):
+        if k not in data:
+            raise ValueError(f"{path}: missing array {k!r} (an imported flight log holds {', '.join(SAMPLE_ARRAYS)}, "
+                             f"d_hausdorff, group)")
+        a = data[k]
+        if a.dtype.kind not in "fiu":
+            raise ValueError(f"{path}: {k} must hold real numbers, got dtype {a.dtype}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{path}: {k} must be finite, got {int(a.size - np.isfinite(a).sum())} non-finite entries")
+    t, d, g = data["t"], data["d_hausdorff"], data["group"]
+    if t.ndim != 1 or t.shape[0] < 2 or not np.all(np.diff(t) > 0):
+        raise ValueError(f"{path}: t must be (K,) increasing times, K >= 2, got shape {t.shape}")
+    if d.ndim != 1:
+        raise ValueError(f"{path}: d_hausdorff must have shape (M,), got {d.shape}")
+    M = d.shape[0]
+    for k in SAMPLE_ARRAYS[1:]:
+        if data[k].shape != (M, t.shape[0], 3):
+            raise ValueError(f"{path}: {k} must have shape ({M}, {t.shape[0]}, 3), got {data[k].shape}")
+    if g.shape != (M,) or g.dtype.kind not in "iu":
+        raise ValueError(f"{path}: group must be ({M},) integers, got {g.dtype} {g.shape}")
+    if M < min_segments:
+        raise ValueError(f"{path}: too small dataset (M = {M} < {min_segments} segments; a longer log, or a "
+                         f"shorter --stride for overlapping segments)")
+    if (d < 0).any():
+        raise ValueError(f"{path}: d_hausdorff must be >= 0 [m], got min {float(d.min())!r}")
+    if not (d > 0).any():
+        raise ValueError(f"{path}: d_hausdorff is 0 for every segment: nothing to learn (measured = commanded?)")
+    return data
+
+
+# ---------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``import-log`` options to ``parser`` (for registering it as a subcommand)."""
+    parser.add_argument("--in", dest="input", required=True, metavar="CSV",
+                        help="flight log CSV (columns: see python -m train.logs --help)")
+    parser.add_argument("--out", required=True, help="output dataset (.npz), the schema of `risk-mppi collect`")
+    parser.add_argument("--segment", type=float, default=None,
+                        help="segment length [s] (default: the planner's horizon, 5 s)")
+    parser.add_argument("--stride", type=float, default=None,
+                        help="time [s] between segment starts (default: the segment length, no overlap)")
+    parser.add_argument("--vehicle", default=None,
+                        help="vehicle name stored in the dataset, the checkpoints' prefix in `risk-mppi train` "
+                             "(default: the CSV's file stem)")
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run a parsed ``import-log`` command. Bad input raises ValueError with one line (the CLI
+    prints it and exits 2)."""
+    path = import_log(args.input, args.out, segment=args.segment, stride=args.stride,
+                      vehicle=getattr(args, "vehicle", None))
+    meta = json.loads(str(np.load(path, allow_pickle=False)["metadata"]))
+    print(f"wrote {path}: {meta['n_segments']} segments of {meta['segment_s']:g} s from {meta['n_pieces']} "
+          f"contiguous piece(s) at {meta['rate_hz']:.4g} Hz")
+    return 0
+
+
+def main(argv=None) -> int:
+    """``python -m train.logs`` entry point; returns the exit code (2 on bad input)."""
+    parser = add_arguments(argparse.ArgumentParser(prog="python -m train.logs", description=__doc__,
+                                                   formatter_class=argparse.RawDescriptionHelpFormatter))
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ValueError as e:
+        print(f"{parser.prog}: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
