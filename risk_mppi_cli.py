@@ -138,8 +138,11 @@ def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--seed", type=_int, default=0)
     p.add_argument("--out", default=None, help="output folder (default results/<course>, results/demo for demo); "
                    "a restart with the same arguments resumes: finished planners are not flown again")
-    p.add_argument("--force", action="store_true",
-                   help="start afresh in --out even if its results.json was made with other arguments")
+    if demo:  # the main job always flies afresh: a demo that refused to rerun after an upgrade would be broken
+        p.set_defaults(force=True)
+    else:
+        p.add_argument("--force", action="store_true",
+                       help="start afresh in --out even if its results.json was made with other arguments")
     _add_loop_args(p)
     if demo:
         p.set_defaults(workers=2)

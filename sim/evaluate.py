@@ -146,7 +146,7 @@ def fan_out(fn: Callable, jobs: Sequence[tuple], workers: int, on_result: Callab
     """Call ``fn(*job)`` for every job and ``on_result(result)`` as each finishes.
 
     The one place where evaluation fans runs out (:func:`evaluate`: one job per planner run;
-    :func:`sim.suite.run_suite`: one per course), through :mod:`sim.backends`: ``backend`` if
+    :func:`sim.suite.run_suite`: one per (course, planner) run), through :mod:`sim.backends`: ``backend`` if
     given (e.g. a ``RayBackend``; left open), else ``make_backend(workers)`` for ``workers > 1``
     (spawned processes; ``fn`` and the jobs must pickle; results as they finish). Without a
     backend and with ``workers == 1``: in this process, in order (``fn`` may be a closure;

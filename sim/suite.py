@@ -6,19 +6,24 @@ with the same noise seed (paired runs: :func:`sim.evaluate.evaluate`), and write
 
 * ``<family>-<seed>/`` per course: ``course.toml`` (the generated course), ``results.json``
   (``evaluate``'s schema, plus ``"suite_run"``: the arguments that made it) and
-  ``series_<planner>.npz``, all written atomically; ``results.json`` says ``"complete": true``
-  only when every planner finished;
+  ``series_<planner>.npz``, all written atomically; ``results.json`` is written (``"complete":
+  true``) only when every planner of the course is in; until then ``partial.json`` holds the
+  planners finished so far (their series are already written), so a restart flies only the
+  missing (course, planner) pairs; it is removed when the course is complete;
 * ``suite.json``: the arguments, every course's ``results.json`` content (without the per-lap
   plan ``segments``, which stay in the course's file), and the aggregate
   (:func:`aggregate`), rebuilt from the course files, so a restarted run with the same
   arguments skips the courses already complete in ``out`` (a course made with other
-  arguments is an error, never mixed in);
+  arguments is an error, never mixed in; a ``partial.json`` of other arguments is ignored and
+  its planners are flown again);
 * ``suite.md``: the aggregate as Markdown tables;
 * ``paths_<family>.png`` (flown paths per course, collisions as red dots) and ``rates.png``
   (collisions per lap and the lap-time ratio per family, with 95 % intervals).
 
-Noise seed of a course: ``SeedSequence([seed, family index, course seed])`` (one 32-bit word):
-paired across planners, independent across courses. Sensitivity points: ``vehicle_radius``
+The unit of work (a :mod:`sim.backends` task) is one (course, planner) run: every planner of a
+course flies with the course's noise seed ``SeedSequence([seed, family index, course seed])``
+(one 32-bit word): paired across planners, independent across courses; the driver assembles
+each course's ``results.json`` from its planners' runs. Sensitivity points: ``vehicle_radius``
 (written as ``out/vehicle.toml``, so the simulated collision sphere and the planner's radius
 agree) and ``noise_scale`` (scales the odometry noise's standard deviations; delays and rates
 unchanged). The courses themselves are generated at the generator's default radius, so every
@@ -104,12 +109,13 @@ def _plain(x):
     return json.loads(json.dumps(files.to_json(x)))
 
 
-def _fly_course(family: str, course_seed: int, difficulty: float, names: list, laps: int, seed: int,
-                replan_period: float, loop: ClosedLoopConfig, config, checkpoints, meta: dict) -> tuple:
-    """One course of a suite (a :mod:`sim.backends` task, via :func:`sim.evaluate.fan_out`):
-    generate it, fly every planner on it. Writes nothing (a worker may be on another machine):
-    returns ``(family, seed, course TOML text, results.json report, {planner: series arrays})``
-    for :func:`_write_course`."""
+def _fly_run(family: str, course_seed: int, difficulty: float, name: str, laps: int, seed: int,
+             replan_period: float, loop: ClosedLoopConfig, config, checkpoints, meta: dict) -> tuple:
+    """One (course, planner) run of a suite (a :mod:`sim.backends` task, via
+    :func:`sim.evaluate.fan_out`): generate the course, fly planner ``name`` on it with the
+    course's noise ``seed``. Writes nothing (a worker may be on another machine): returns
+    ``(family, course seed, name, course TOML text, evaluate's one-planner report, series
+    arrays)``."""
     from .courses import from_dict
     from .courses.generate import generate, to_toml
     from .evaluate import series_arrays
@@ -119,21 +125,37 @@ def _fly_course(family: str, course_seed: int, difficulty: float, names: list, l
     text = to_toml(doc)
     course = from_dict(tomllib.loads(text), path=f"{course_dir_name(family, course_seed)}/course.toml")
     runs = {}
-    report = evaluate(course, laps, names, seed=seed, replan_period=replan_period, config=config, loop=loop,
+    report = evaluate(course, laps, [name], seed=seed, replan_period=replan_period, config=config, loop=loop,
                       checkpoints=checkpoints, figures=False, workers=1, meta=meta,
                       on_run=lambda n, r: runs.__setitem__(n, series_arrays(r)))
-    return family, course_seed, text, report, runs
+    return family, course_seed, name, text, report, runs[name]
 
 
-def _write_course(d: Path, text: str, report: dict, series: dict) -> None:
-    """A course's folder, each file atomically; ``results.json`` (complete) last, so a course
-    counts as finished only when everything is on disk."""
-    from .evaluate import save_series
+def _course_report(base: dict, names: list, planners: dict) -> dict:
+    """A course's complete ``results.json`` from one of its one-planner reports (``base``: the
+    fields common to all planners of the course) and every planner's summary, in ``names`` order."""
+    return {**{k: v for k, v in base.items() if k not in ("requested", "planners", "complete")},
+            "complete": True, "requested": list(names), "planners": {n: planners[n] for n in names}}
 
-    files.write_text_atomic(d / "course.toml", text)
-    for n, arrays in series.items():
-        save_series(d / f"series_{n}.npz", arrays)
-    files.write_json_atomic(d / "results.json", report)
+
+def _read_partial(d: Path, key: dict, names: list) -> tuple[dict | None, dict]:
+    """``(base report, {planner: summary})`` of the planners of ``d/partial.json`` finished with
+    the same suite arguments whose series are readable; ``(None, {})`` if there is none, it is
+    unreadable or of other arguments (those planners are flown again)."""
+    from .evaluate import _series_readable
+
+    path = d / "partial.json"
+    if not path.is_file():
+        return None, {}
+    try:
+        doc = _read_json(path)
+    except ValueError:
+        return None, {}
+    base = doc.get("report")
+    if doc.get("suite_run") != key or not isinstance(base, dict) or base.get("suite_run") != key:
+        return None, {}
+    got = doc.get("planners") or {}
+    return base, {n: got[n] for n in names if isinstance(got.get(n), dict) and _series_readable(d / f"series_{n}.npz")}
 
 
 def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] = ("risk", "no-risk"),
@@ -144,9 +166,11 @@ def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] 
               on_course: Callable[[str, int, dict, bool], None] | None = None, backend=None) -> dict:
     """Fly ``planners`` on every course of suite ``split`` (see the module doc); returns the
     ``suite.json`` document. ``on_course(family, seed, report, skipped)`` is called per course
-    (``skipped``: it was already complete in ``out``). Courses are the unit of work fanned out
-    to ``workers`` processes or a :mod:`sim.backends` ``backend`` (:func:`sim.evaluate.fan_out`);
-    the workers return their results and this process writes every file."""
+    (``skipped``: it was already complete in ``out``), when the course is complete. One
+    (course, planner) run is the unit of work fanned out to ``workers`` processes or a
+    :mod:`sim.backends` ``backend`` (:func:`sim.evaluate.fan_out`); the workers return their
+    results and this process writes every file: each run's series and ``partial.json`` as it
+    arrives, the course's ``results.json`` when its last planner is in."""
     from .courses.generate import FAMILIES, suite_courses
 
     names = list(dict.fromkeys(planners))
@@ -174,7 +198,7 @@ def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] 
             "checkpoints": {k: str(v) for k, v in sorted((checkpoints or {}).items())}}
     key = _plain(args)
 
-    jobs, reports = [], {}
+    jobs, reports, partial = [], {}, {}
     for family, cseed, diff in specs:
         d = out / course_dir_name(family, cseed)
         done = _finished(d / "results.json", key)
@@ -183,22 +207,45 @@ def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] 
             if on_course is not None:
                 on_course(family, cseed, done, True)
             continue
-        jobs.append((family, cseed, diff, names, laps, course_noise_seed(seed, family, cseed),
-                     loop.replan_period, loop, config, checkpoints, {"suite_run": key}))
+        base, kept = _read_partial(d, key, names)
+        if len(kept) == len(names):  # (cannot happen from run_suite itself) a run is needed to assemble it
+            kept.pop(names[-1])
+        partial[(family, cseed)] = {"base": base, "planners": kept}
+        for n in names:
+            if n not in kept:
+                jobs.append((family, cseed, diff, n, laps, course_noise_seed(seed, family, cseed),
+                             loop.replan_period, loop, config, checkpoints, {"suite_run": key}))
 
     def finished(res):
-        family, cseed, text, report, series = res
-        _write_course(out / course_dir_name(family, cseed), text, report, series)
-        reports[(family, cseed)] = report
+        from .evaluate import save_series
+
+        family, cseed, name, text, report, series = res
+        d = out / course_dir_name(family, cseed)
+        d.mkdir(parents=True, exist_ok=True)
+        part = partial[(family, cseed)]
+        save_series(d / f"series_{name}.npz", series)
+        part["planners"][name] = report["planners"][name]
+        part["base"] = part["base"] or {k: v for k, v in report.items() if k != "planners"}
+        if any(n not in part["planners"] for n in names):  # more to come: what is in so far
+            files.write_json_atomic(d / "partial.json", {"suite_run": key, "report": part["base"],
+                                                         "planners": part["planners"]})
+            return
+        course_report = _course_report(part["base"], names, part["planners"])
+        files.write_text_atomic(d / "course.toml", text)
+        files.write_json_atomic(d / "results.json", course_report)  # last: the course counts as finished
+        (d / "partial.json").unlink(missing_ok=True)
+        reports[(family, cseed)] = course_report
         if on_course is not None:
-            on_course(family, cseed, report, False)
+            on_course(family, cseed, course_report, False)
 
     try:
-        fan_out(_fly_course, jobs, workers, finished, backend=backend)
+        fan_out(_fly_run, jobs, workers, finished, backend=backend)
     except KeyboardInterrupt as e:
         done = sum(1 for f, c, _ in specs if _finished(out / course_dir_name(f, c) / "results.json", key) is not None)
-        raise KeyboardInterrupt(f"interrupted; {done} of {len(specs)} courses are complete in {out} (a restart with "
-                                f"the same arguments skips them; suite.json was not written)"
+        runs = sum(len(p["planners"]) for k, p in partial.items() if k not in reports)
+        raise KeyboardInterrupt(f"interrupted; {done} of {len(specs)} courses are complete in {out}"
+                                + (f", plus {runs} planner run(s) of unfinished courses" if runs else "")
+                                + " (a restart with the same arguments skips them; suite.json was not written)"
                                 + (f"; last course: {e}" if str(e) else "")) from None
 
     courses = []

@@ -173,3 +173,32 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     assert _untimed(docs[0]) == _untimed(docs[1])
     for n in ("no-risk", "risk"):
         assert _sha(tmp_path / "local" / f"series_{n}.npz") == _sha(tmp_path / "ray" / f"series_{n}.npz")
+    # a restarted driver resumes from the files on disk: drop one planner's series, only it is flown again
+    kept = _sha(tmp_path / "ray" / "series_no-risk.npz")
+    (tmp_path / "ray" / "series_risk.npz").unlink()
+    runs = []
+    with backends.RayBackend("auto") as b:
+        evaluate(course, out=tmp_path / "ray", backend=b, on_run=lambda n, r: runs.append(n), **kw)
+    assert runs == ["risk"] and _sha(tmp_path / "ray" / "series_no-risk.npz") == kept
+    assert _untimed(json.loads((tmp_path / "ray" / "results.json").read_text())) == _untimed(docs[0])
+    assert _sha(tmp_path / "local" / "series_risk.npz") == _sha(tmp_path / "ray" / "series_risk.npz")
+
+
+def test_suite_on_ray_fans_out_course_planner_runs_equal_to_local(ray_instance, tmp_path):
+    import json
+
+    import sim.suite as suite
+    from sim.closed_loop import ClosedLoopConfig
+    from torch_mppi.planner import PlannerConfig
+
+    kw = dict(planners=["no-risk", "risk"], laps=1, config=PlannerConfig.paper(n_iter=5),
+              loop=ClosedLoopConfig(lap_timeout=1.5), figures=False, families=["gates"])
+    suite.run_suite("dev", 1, tmp_path / "local", **kw)
+    with backends.RayBackend("auto") as b:
+        doc = suite.run_suite("dev", 1, tmp_path / "ray", backend=b, **kw)
+    assert doc["complete"]
+    docs = [json.loads((tmp_path / d / "gates-0" / "results.json").read_text()) for d in ("local", "ray")]
+    assert list(docs[1]["planners"]) == ["no-risk", "risk"] and _untimed(docs[0]) == _untimed(docs[1])
+    for n in ("no-risk", "risk"):
+        assert _sha(tmp_path / "local" / "gates-0" / f"series_{n}.npz") == \
+               _sha(tmp_path / "ray" / "gates-0" / f"series_{n}.npz")

@@ -18,25 +18,30 @@ FAST = dict(planners=["no-risk", "risk"], laps=1, config=PlannerConfig.paper(n_i
 
 @pytest.fixture
 def flown(monkeypatch):
-    """The courses flown (not skipped) by run_suite, in order."""
+    """The (course, planner) runs flown (not skipped) by run_suite, in order, as ``course/planner``."""
     calls = []
-    real = suite._fly_course
+    real = suite._fly_run
 
-    def counting(family, seed, *rest):
-        calls.append(f"{family}-{seed}")
-        return real(family, seed, *rest)
+    def counting(family, seed, difficulty, name, *rest):
+        calls.append(f"{family}-{seed}/{name}")
+        return real(family, seed, difficulty, name, *rest)
 
-    monkeypatch.setattr(suite, "_fly_course", counting)
+    monkeypatch.setattr(suite, "_fly_run", counting)
     return calls
+
+
+def _pairs(*courses):
+    return [f"{c}/{n}" for c in courses for n in FAST["planners"]]
 
 
 def test_restart_flies_only_the_missing_course(tmp_path, flown):
     out = tmp_path / "s"
     doc = suite.run_suite("dev", 2, out, families=["gates"], **FAST)
-    assert flown == ["gates-0", "gates-1"] and doc["complete"] is True
+    assert flown == _pairs("gates-0", "gates-1") and doc["complete"] is True
     for c in ("gates-0", "gates-1"):
         res = json.loads((out / c / "results.json").read_text())
         assert res["complete"] and list(res["planners"]) == ["no-risk", "risk"] and (out / c / "course.toml").is_file()
+        assert res["requested"] == ["no-risk", "risk"] and not (out / c / "partial.json").exists()
         assert res["suite_run"]["suite"] == "dev" and res["suite_run"]["planners"] == ["no-risk", "risk"]
     lap = doc["courses"][0]["results"]["planners"]["risk"]["laps"][0]
     assert "segments" not in lap and "segments" in res["planners"]["risk"]["laps"][0]  # bulky: course file only
@@ -49,7 +54,7 @@ def test_restart_flies_only_the_missing_course(tmp_path, flown):
         p.unlink()
     (out / "gates-1").rmdir()
     again = suite.run_suite("dev", 2, out, families=["gates"], **FAST)
-    assert flown == ["gates-0", "gates-1", "gates-1"]
+    assert flown == _pairs("gates-0", "gates-1", "gates-1")
     for n in ("no-risk", "risk"):
         a, b = doc["aggregate"]["planners"][n], again["aggregate"]["planners"][n]
         assert (a["laps_flown"], a["collisions"], a["stalls"]) == (b["laps_flown"], b["collisions"], b["stalls"]) == \
@@ -58,7 +63,7 @@ def test_restart_flies_only_the_missing_course(tmp_path, flown):
     res = json.loads((out / "gates-0" / "results.json").read_text())
     (out / "gates-0" / "results.json").write_text(json.dumps({**res, "complete": False}))
 
-    class InProcess:  # a sim.backends backend (e.g. Ray's) receives the course tasks
+    class InProcess:  # a sim.backends backend (e.g. Ray's) receives the (course, planner) tasks
         tasks = []
 
         def imap_unordered(self, fn, tasks, max_retries=2):
@@ -66,9 +71,9 @@ def test_restart_flies_only_the_missing_course(tmp_path, flown):
             return ((i, fn(*t)) for i, t in enumerate(tasks))
 
     suite.run_suite("dev", 2, out, families=["gates"], backend=InProcess(), **FAST)
-    assert [t[:2] for t in InProcess.tasks] == [("gates", 0)]
+    assert [(t[0], t[1], t[3]) for t in InProcess.tasks] == [("gates", 0, "no-risk"), ("gates", 0, "risk")]
     suite.run_suite("dev", 2, out, families=["gates"], **FAST)
-    assert flown == ["gates-0", "gates-1", "gates-1", "gates-0"]
+    assert flown == _pairs("gates-0", "gates-1", "gates-1", "gates-0")
     # other arguments are never mixed in
     with pytest.raises(ValueError, match=r"gates-0/results.json was made with other arguments \(differs in: laps\)"):
         suite.run_suite("dev", 2, out, families=["gates"], **{**FAST, "laps": 2})
@@ -182,17 +187,64 @@ def test_benchmark_bad_input_exits_2(tmp_path, capsys, args, needle):
     assert code == 2 and len(lines) == 1 and needle in lines[0], lines
 
 
-def test_interrupted_suite_says_how_many_courses_are_kept(tmp_path, monkeypatch):
-    real = suite._fly_course
+def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_path, monkeypatch, flown):
+    real = suite._fly_run  # (the counting one)
     calls = []
 
-    def second_interrupted(family, seed, *rest):
+    def fourth_interrupted(family, seed, *rest):
         calls.append(seed)
-        if len(calls) == 2:
+        if len(calls) == 4:  # the second planner of the second course
             raise KeyboardInterrupt
         return real(family, seed, *rest)
 
-    monkeypatch.setattr(suite, "_fly_course", second_interrupted)
-    with pytest.raises(KeyboardInterrupt, match=r"1 of 2 courses are complete in .* skips them"):
-        suite.run_suite("dev", 2, tmp_path / "s", families=["gates"], **FAST)
-    assert not (tmp_path / "s" / "suite.json").exists() and (tmp_path / "s" / "gates-0" / "results.json").is_file()
+    monkeypatch.setattr(suite, "_fly_run", fourth_interrupted)
+    out = tmp_path / "s"
+    with pytest.raises(KeyboardInterrupt, match=r"1 of 2 courses are complete in .*, plus 1 planner run\(s\) of "
+                                                r"unfinished courses .* skips them"):
+        suite.run_suite("dev", 2, out, families=["gates"], **FAST)
+    assert not (out / "suite.json").exists() and (out / "gates-0" / "results.json").is_file()
+    # the unfinished course: no results.json, its finished planner in partial.json with its series
+    assert not (out / "gates-1" / "results.json").exists() and (out / "gates-1" / "series_no-risk.npz").is_file()
+    part = json.loads((out / "gates-1" / "partial.json").read_text())
+    assert list(part["planners"]) == ["no-risk"] and part["suite_run"]["suite"] == "dev"
+    monkeypatch.setattr(suite, "_fly_run", real)
+    del flown[:]
+    doc = suite.run_suite("dev", 2, out, families=["gates"], **FAST)
+    assert flown == ["gates-1/risk"] and doc["complete"]  # only the missing (course, planner) pair
+    res = json.loads((out / "gates-1" / "results.json").read_text())
+    assert res["complete"] and list(res["planners"]) == ["no-risk", "risk"] and res["requested"] == ["no-risk", "risk"]
+    assert res["planners"]["no-risk"] == part["planners"]["no-risk"] and not (out / "gates-1" / "partial.json").exists()
+    assert res["seed"] == suite.course_noise_seed(0, "gates", 1)
+
+
+def _untimed(doc):
+    """``doc`` without its timing fields (plan latencies, wall times)."""
+    if isinstance(doc, dict):
+        return {k: _untimed(v) for k, v in doc.items() if "latency_ms" not in k and "wall" not in k}
+    if isinstance(doc, list):
+        return [_untimed(v) for v in doc]
+    return doc
+
+
+def test_per_planner_tasks_equal_evaluate_on_the_course(tmp_path):
+    """The (course, planner) tasks give what one evaluate of the whole course gives (the former
+    one-task-per-course scheme): the same noise seed, the same per-planner summaries."""
+    from sim.courses import from_dict
+    from sim.courses.generate import generate, suite_courses, to_toml
+    from sim.evaluate import evaluate
+    from sim.tomlio import tomllib
+
+    doc = suite.run_suite("dev", 1, tmp_path / "s", families=["gates"], **FAST)
+    [(family, cseed, diff)] = suite_courses("dev", 1, None, ["gates"])
+    res = json.loads((tmp_path / "s" / "gates-0" / "results.json").read_text())
+    text = to_toml(generate(family, cseed, diff))
+    assert (tmp_path / "s" / "gates-0" / "course.toml").read_text() == text
+    course = from_dict(tomllib.loads(text), path="gates-0/course.toml")
+    seed = suite.course_noise_seed(0, family, cseed)
+    ref = evaluate(course, 1, FAST["planners"], seed=seed, config=FAST["config"], loop=FAST["loop"], figures=False,
+                   out=tmp_path / "ref")
+    ref = json.loads((tmp_path / "ref" / "results.json").read_text())
+    assert res["seed"] == ref["seed"] == seed and res["run_key"] == ref["run_key"]
+    assert list(res["planners"]) == list(ref["planners"]) == ["no-risk", "risk"]
+    assert _untimed(res["planners"]) == _untimed(ref["planners"])
+    assert doc["courses"][0]["results"]["seed"] == seed
