@@ -40,6 +40,9 @@ once per distinct ``t`` by a :class:`FeatureExtractor`, which keeps it for the l
 in-place change of ``t`` is seen).  :class:`~risk_models.mlp.MLPRisk` holds one, so the planner
 (same ``t`` every iteration) pays one small comparison per call.  A call is one gather plus ~35
 small elementwise / reduction ops, no GEMM, no reductions over the size-3 axis (slow on CPU).
+Planner batches (``TrajectoryBatch.from_stacked``) take a component-major path instead: the
+same arithmetic on the ``(N, 3, 4K)`` samples (no transposed copy), reusing the batch's squared
+norms and writing into one ``(N, F)`` buffer; equal to float32 rounding (``tests/test_hotpath.py``).
 :func:`trajectory_features` is the uncached one-off form.
 """
 from __future__ import annotations
@@ -130,7 +133,7 @@ class _Consts:
     ``(x(end) - x(0)) / span`` of vel, acc, jerk (exact, from pos, vel, acc).
     """
 
-    __slots__ = ("rows", "R", "wa", "wb", "head_rows", "inv_w", "minus1", "x_axis", "ones3", "K", "eps2")
+    __slots__ = ("rows", "R", "wa", "wb", "wa_row", "wb_row", "head_rows", "inv_w", "minus1", "x_axis", "ones3", "K", "eps2")
 
     def __init__(self, spec: FeatureSpec, t: Tensor):
         t64 = t.detach().to("cpu", torch.float64).numpy()
@@ -166,6 +169,7 @@ class _Consts:
             self.rows = torch.tensor(rows_a + rows_b, device=device)
             self.wa = torch.tensor(wa, dtype=dtype, device=device).unsqueeze(-1)  # (R, 1)
             self.wb = torch.tensor(wb, dtype=dtype, device=device).unsqueeze(-1)
+            self.wa_row, self.wb_row = self.wa[:, 0].contiguous(), self.wb[:, 0].contiguous()  # (R,)
             # heading candidates, rows of Z: v(0) (row 0), mean velocity (row 3G)
             self.head_rows = torch.tensor([0, 3 * G], device=device)
             # gates: 0 below the threshold, 1 above threshold + ramp (linear in between)
@@ -210,6 +214,9 @@ class FeatureExtractor:
         return c
 
     def __call__(self, batch: TrajectoryBatch) -> Tensor:
+        X = batch.__dict__.get("component_major")  # set by TrajectoryBatch.from_stacked (the planner)
+        if X is not None:
+            return _features_component_major(X, self.spec, self.constants(batch.t), batch.__dict__.get("sq_norms"))
         return _features(batch, self.spec, self.constants(batch.t))
 
     def __repr__(self) -> str:
@@ -276,6 +283,40 @@ def _features(batch: TrajectoryBatch, spec: FeatureSpec, c: _Consts) -> Tensor:
                       n2[:, 0:K + 1:K]), -1).clamp_(min=0.0).sqrt_()  # (N, 6)
     feats = torch.cat((xr, yr, Z[..., 2], summ), -1)
     return feats.reshape(*lead, spec.n_features)
+
+
+def _features_component_major(X: Tensor, spec: FeatureSpec, c: _Consts, sq: Tensor | None = None) -> Tensor:
+    """:func:`_features` on the planner's component-major layout ``X (N, 3, 4K)`` (rows x, y, z;
+    columns ``[pos; vel; acc; jerk]`` along time): the same arithmetic, no transposed copy of
+    the batch, every op on contiguous ``(N, K)``-sized rows, the result written in place into
+    one ``(N, F)`` buffer (no concatenation).  ``sq (N, 3K)``: ``|v|^2, |a|^2, |j|^2`` if the batch
+    already has them (``TrajectoryBatch.from_stacked``)."""
+    N, K, R = X.shape[0], c.K, c.R
+    sel = X.reshape(N * 3, -1).index_select(1, c.rows).view(N, 3, 2 * R)  # 2-D: ~3x faster than along dim 2
+    Z = torch.addcmul(sel[..., :R] * c.wa_row, sel[..., R:], c.wb_row)  # (N, 3, R): grid rows + means
+    H = Z[:, :2].index_select(2, c.head_rows)  # (N, 2 (x, y), 2 (v(0), v_mean))
+    hx, hy = H[:, 0], H[:, 1]  # (N, 2)
+    gate = torch.addcmul(c.minus1, torch.addcmul(hx * hx, hy, hy).sqrt_(), c.inv_w).clamp_(0.0, 1.0)  # (N, 2)
+    h = torch.lerp(torch.lerp(c.x_axis, H[:, :, 1], gate[:, 1:]), H[:, :, 0], gate[:, :1])  # (N, 2)
+    h = h / torch.linalg.vector_norm(h, dim=-1, keepdim=True).clamp_min_(1e-12)
+    co, si = h[:, 0:1], h[:, 1:2]  # (N, 1)
+    zx, zy = Z[:, 0], Z[:, 1]  # (N, R)
+    feats = X.new_empty(N, spec.n_features)
+    torch.mul(co, zx, out=feats[:, :R]).addcmul_(si, zy)  # x' = c x + s y
+    torch.mul(co, zy, out=feats[:, R:2 * R]).addcmul_(si, zx, value=-1.0)  # y' = c y - s x
+    feats[:, 2 * R:3 * R] = Z[:, 2]
+    # summaries from the batch's own samples
+    x, y, z = X[:, 0, K:], X[:, 1, K:], X[:, 2, K:]  # (N, 3K): vel, acc, jerk blocks
+    n2 = torch.addcmul(torch.addcmul(x * x, y, y), z, z) if sq is None else sq  # (N, 3K): |v|^2, |a|^2, |j|^2
+    n2v, n2a = n2[:, :K], n2[:, K:2 * K]
+    va = torch.addcmul(torch.addcmul(x[:, :K] * x[:, K:2 * K], y[:, :K], y[:, K:2 * K]), z[:, :K], z[:, K:2 * K])
+    cross2 = torch.addcmul(n2v * n2a, va, va, value=-1.0)  # |v x a|^2
+    summ = X.new_empty(N, _N_SUMMARY)  # contiguous: elementwise ops on a strided (N, 6) slice are slow
+    torch.amax(n2.view(N, 3, K), -1, out=summ[:, :3])
+    torch.amax(cross2.div_(n2v + c.eps2), -1, keepdim=True, out=summ[:, 3:4])
+    summ[:, 4:6] = n2[:, 0:K + 1:K]
+    feats[:, 3 * R:] = summ.clamp_(min=0.0).sqrt_()
+    return feats
 
 
 def max_speed(batch: TrajectoryBatch) -> Tensor:

@@ -216,6 +216,11 @@ class _GoalDistance(CostTerm):
             self.field = self.field_for(goal) if field is None else field
 
     def integrand(self, batch, goal):
+        X = batch.__dict__.get("component_major")  # the planner's (N, 3, 4K) layout
+        if X is not None:
+            K = batch.pos.shape[-2]
+            d = X[:, :, :K] - goal.reshape(3, 1)  # (N, 3, K), contiguous rows
+            return d.mul_(d).sum(dim=1).sqrt_()
         return _norm3(batch.pos - goal)
 
     def _geodesic(self, batch, goal):
@@ -268,7 +273,7 @@ class FlatnessConstraints(CostTerm):
             raise ValueError(f"tilt_max must be below pi rad, got {tilt_max!r}")
         self.body_rate_max = _finite(body_rate_max, "body_rate_max", positive=True)
         # rows: speed, thrust, tilt, body rate; columns: kinematics rows (speed, |f|, |j|, f_z)
-        cos = math.cos(self.tilt_max)
+        cos = self._cos = math.cos(self.tilt_max)
         self._C = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, cos, 0, -1.0], [0, -self.body_rate_max, 1.0, 0]],
                                dtype=torch.float64)
         self._b = torch.tensor([[self.v_max], [self.thrust_max], [0.0], [0.0]], dtype=torch.float64)
@@ -280,13 +285,28 @@ class FlatnessConstraints(CostTerm):
             self._cast[k] = (self._C.to(device=like.device, dtype=like.dtype), self._b.to(device=like.device, dtype=like.dtype))
         return self._cast[k]
 
+    def _fused(self, like: Tensor):
+        k = ("fused", like.dtype, like.device)
+        if k not in self._cast:
+            # kinematics rows: speed, |f|, |j|, f_z; excess rows: speed, thrust, body rate, tilt
+            d = torch.tensor([[1.0], [0.0], [1.0], [-1.0]], dtype=torch.float64)
+            t = torch.tensor([[0.0], [1.0], [-self.body_rate_max], [self._cos]], dtype=torch.float64)
+            self._cast[k] = tuple(x.to(device=like.device, dtype=like.dtype) for x in (d, t, -self._b))
+        return self._cast[k]
+
     def violations(self, batch: TrajectoryBatch) -> Tensor:
         """The four excesses ``(N, 4, K)`` in the order of :attr:`parts`."""
         C, b = self._constants(batch.kinematics)
         return torch.matmul(C, batch.kinematics).sub_(b).clamp_(min=0)
 
     def integrand(self, batch, goal):
-        return self.violations(batch).sum(dim=-2)
+        # = violations(batch).sum(-2) without the (4, 4) batched matmul.  With the tilt and body-rate
+        # rows swapped (the sum does not care), C = diag(d) + t e_thrust^T, so the excesses are
+        # d * kin + t * thrust - b (rows speed, thrust, body rate, tilt; exact zeros where C has them)
+        kin = batch.kinematics
+        d, t, nb = self._fused(kin)
+        e = torch.addcmul(nb, kin, d).addcmul_(kin[..., 1:2, :], t)
+        return e.clamp_(min=0).sum(dim=-2)
 
     def __repr__(self) -> str:
         return (f"FlatnessConstraints(weight={self.weight:g}, v_max={self.v_max:g}, thrust_max={self.thrust_max:g}, "

@@ -57,6 +57,7 @@ from .costs import (GOAL_METRICS, CostTerm, FlatnessConstraints, GoalCost, Obsta
 from .trajectory import (GRAVITY, TrajectoryBatch, boundary_map, evaluate, min_jerk_coefficients, sample_basis,
                          trapezoid_weights)
 from . import validate
+from ._heap import keep_heap as _keep_heap_once
 from .world import World
 
 __all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError", "MAX_CHECK_DT"]
@@ -307,6 +308,16 @@ MAX_CHECK_DT = 0.02
 MAX_START_SPEED, MAX_START_ACCEL = 100.0, 1000.0
 
 
+_heap_kept = False
+
+
+def _keep_heap() -> None:
+    """Once per process, on the first batch: keep freed heap memory (``torch_mppi._heap``)."""
+    global _heap_kept
+    _keep_heap_once()
+    _heap_kept = True
+
+
 class StartStateError(ValueError):
     """The documented rejection of an unplannable start state (``p0`` inside an obstacle or
     outside the flight volume). A closed loop treats it as an infeasible plan (keep flying the
@@ -446,6 +457,8 @@ class MPPIPlanner:
         return (start.T @ self._A_start_T).unsqueeze(0)
 
     def _batch(self, X0: Tensor, waypoints: Tensor) -> TrajectoryBatch:
+        if not _heap_kept:
+            _keep_heap()
         X = torch.baddbmm(X0, waypoints.transpose(1, 2), self._A_wp_T.expand(waypoints.shape[0], -1, -1))
         K = self.config.K
         return TrajectoryBatch.from_stacked(X, self._t, self._wq, self._gravity,
@@ -453,10 +466,15 @@ class MPPIPlanner:
 
     def total_cost(self, batch: TrajectoryBatch, goal: Tensor, out: Tensor | None = None) -> Tensor:
         """Total cost ``S (N,)`` of a batch: the MPPI hot path (each distinct integrand once,
-        then one matrix-vector product for all the integrals). Geodesic goal terms must be
-        bound to ``goal`` (:meth:`bind_goal`; ``plan`` does it)."""
-        I = torch.stack([f(batch, goal) for f in self._integrands], dim=1)  # (N, n, K)
-        return torch.mv(I.view(I.shape[0], -1), self._W, out=out)
+        then ``S = sum_i I_i (N, K) @ W_i (K,)``, accumulated term by term: no stacked copy of the
+        integrands). Geodesic goal terms must be bound to ``goal`` (:meth:`bind_goal`; ``plan``
+        does it)."""
+        f0, *rest = self._integrands
+        W = self._W.view(len(self._integrands), -1)  # read per call: _W may be moved (benchmarks)
+        S = torch.mv(f0(batch, goal), W[0], out=out)
+        for i, f in enumerate(rest, 1):
+            S.addmv_(f(batch, goal), W[i])
+        return S
 
     def cost_breakdown(self, batch: TrajectoryBatch, goal: Tensor) -> dict[str, Tensor]:
         """Per-term costs ``name -> (N,)`` of a batch (terms with equal names are summed)."""
