@@ -70,8 +70,12 @@ risk cost term's estimator, and the stop-clearance bound derived from it) in a f
 :class:`risk_models.AdaptiveConformal` for the run (given back when the run ends): every executed
 segment, when it ends, updates the offset from whether its ``d_flown`` exceeded its ``d_hat``
 (the bound its plan was made with, offset included), and every plan made after that uses the new
-offset. A segment ends when the next plan takes over, so the plan that ends it was made before
-that update (one segment of lag, the same in paused and real time). The offset after each
+offset. A segment ends when the next plan takes over. In the paused loop (and real time with
+``latency_s = 0``) nothing is flown while planning, so the segment's outcome is known when the
+plan that ends it starts: the update is made then, and that plan already uses it (it is undone
+if the plan is not sent, a stall: the segment then goes on and is counted when it really ends).
+In real time with a latency the segment ends after its successor was planned: that plan uses the
+offset before the update (one segment of lag). The offset after each
 update is recorded per lap (``LapMetrics.adaptive_offset_m``), the final state in
 ``ClosedLoopResult.calibration``.
 
@@ -90,6 +94,7 @@ latency spans the lap's end is made, and counted, in the next lap).
 """
 from __future__ import annotations
 
+import copy
 import math
 import os
 import statistics
@@ -443,8 +448,14 @@ class _Segment:
             self.cmd.append(np.asarray(cmd, dtype=float).reshape(-1, 3))
             self.pos.append(np.asarray(pos, dtype=float).reshape(-1, 3))
 
-    def record(self, t_end: float) -> dict:
-        cmd, pos = np.concatenate(self.cmd), np.concatenate(self.pos)
+    def record(self, t_end: float, end=None) -> dict:
+        """The segment's record, ending at ``t_end`` with the exact commanded / flown ``end``
+        points if given (the segment itself is not changed)."""
+        cmd, pos = self.cmd, self.pos
+        if end is not None:
+            cmd = cmd + [np.asarray(end[0], dtype=float).reshape(-1, 3)]
+            pos = pos + [np.asarray(end[1], dtype=float).reshape(-1, 3)]
+        cmd, pos = np.concatenate(cmd), np.concatenate(pos)
         d = float(polyline_hausdorff(cmd[None], pos[None])[0])
         return {"plan": self.plan, "t_start": self.t0, "t_end": float(t_end), "samples": len(cmd),
                 "d_flown": d, **self.info}
@@ -504,6 +515,7 @@ class _Flight:
         self.plan_index = 0
         self.sim.reset(self.start, self.yaw)
         self.adaptive = None  # AdaptiveConformal wrapping the planner's estimator (adaptive calibration)
+        self._counted: _Segment | None = None  # the open segment whose update was made early
         self._restore: list[tuple[object, str, object]] = []  # (object, attribute, original value)
         if config.calibration == "adaptive" and self.has_bound:
             self._wrap_estimator()
@@ -530,17 +542,42 @@ class _Flight:
             if name != "stop_bound":
                 setattr(obj, name, self.adaptive)
 
-    def _recalibrate(self, record: dict) -> None:
+    def _recalibrate(self, record: dict, counted: bool = False) -> None:
         """One adaptive update from an executed segment's ``d_flown`` and ``d_hat`` (the bound
-        its plan was made with); every later plan uses the new offset."""
+        its plan was made with; ``counted``: already made by :meth:`_recalibrate_early`); every
+        later plan uses the new offset."""
         a = self.adaptive
         if a is None or record["d_hat"] is None:
             return
+        if not counted:
+            self._update(record)
+        self.lap.offsets.append(float(a.offset))
+
+    def _update(self, record: dict) -> None:
+        a = self.adaptive
         if a.gamma is not None or record["d_hat"] > 0:  # a zero first bound cannot set the default gamma
             a.update(record["d_flown"], record["d_hat"])
             if any(name == "stop_bound" for _, name, _ in self._restore):
                 self.planner.stop_bound = self.planner.hover_bound()
-        self.lap.offsets.append(float(a.offset))
+
+    def _recalibrate_early(self, lead: int):
+        """(adaptive, nothing flown while planning) Update from the open segment as it ends if
+        the plan about to be made takes over now (module doc); returns what undoes it, or None."""
+        c, seg, now = self.config, self.segment, self.now
+        if (self.adaptive is None or lead or (c.realtime and c.latency_s is None) or seg is None
+                or seg.info["d_hat"] is None or now - seg.t0 <= 1e-9):
+            return None
+        undo = (copy.copy(self.adaptive), self.planner.stop_bound)
+        self._update(seg.record(now, (self.sim.reference.pos[0], self.sim.state.pos[0])))
+        self._counted = seg
+        return undo
+
+    def _undo_early(self, undo) -> None:
+        """The plan was not sent: the segment goes on, its early update is undone."""
+        if undo is not None:
+            vars(self.adaptive).update(vars(undo[0]))
+            self.planner.stop_bound = undo[1]
+            self._counted = None
 
     def release(self) -> None:
         """Give the planner its own estimator (and stop bound) back."""
@@ -589,6 +626,7 @@ class _Flight:
         else:
             warm = self.active.shifted(now + lead * dt - self.active_t0)
         self.flown_steps = 0
+        undo = self._recalibrate_early(lead)
         if lead:  # the current plan is flown while the planner runs
             self.fly(lead)
             if self.finished:
@@ -619,6 +657,7 @@ class _Flight:
             if (self.lap.index, self.lap.goal) == key:
                 self.fresh_goal = False
         else:
+            self._undo_early(undo)
             lap.infeasible += 1
             lap.stalls += 1
 
@@ -672,12 +711,11 @@ class _Flight:
         seg, self.segment = self.segment, None
         if seg is None:
             return
-        if end is not None:
-            seg.add(end[0], end[1])
         if t_end - seg.t0 > 1e-9:
-            record = seg.record(t_end)
+            record = seg.record(t_end, end)
             self.lap.segments.append(record)
-            self._recalibrate(record)
+            self._recalibrate(record, counted=seg is self._counted)
+        self._counted = None
 
     def fly(self, steps: int) -> None:
         """Fly ``steps`` control periods and walk the goals along them."""
