@@ -13,6 +13,7 @@ Usage::
 
     python benchmarks/campaign.py [--laps 20] [--seed 0] [--workers 2] [--out benchmarks/results/campaign]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,19 +30,23 @@ PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
 
 
 def _markdown(rows: list[dict], laps: int, seed: int) -> str:
-    lines = ["| course | planner | laps completed | collisions | mean lap time [s] | mean speed [m/s] "
-             "| max speed [m/s] | speed in C [m/s] | min clearance [m] | planner latency median / p95 [ms] "
-             "| infeasible plans |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| course | planner | laps completed | collisions | mean lap time [s] | mean speed [m/s] "
+        "| max speed [m/s] | speed in C [m/s] | min clearance [m] | planner latency median / p95 [ms] "
+        "| infeasible plans |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     f = lambda x, fmt: "-" if x is None else format(x, fmt)
     for r in rows:
         lat = r["planner_latency_ms"]
         c = (r.get("region_mean_speed") or {}).get("C")
-        lines.append(f"| {r['course']} | {r['planner']} | {r['laps_completed']}/{r['laps_flown']} "
-                     f"| {r['collisions']} | "
-                     f"{f(r['mean_lap_time_s'], '.2f')} | {r['mean_speed']:.2f} | {r['max_speed']:.2f} | "
-                     f"{f(c, '.2f')} | {f(r['min_clearance_m'], '.3f')} | "
-                     f"{f(lat['median'], '.0f')} / {f(lat['p95'], '.0f')} | {r['infeasible_plans']} |")
+        lines.append(
+            f"| {r['course']} | {r['planner']} | {r['laps_completed']}/{r['laps_flown']} "
+            f"| {r['collisions']} | "
+            f"{f(r['mean_lap_time_s'], '.2f')} | {r['mean_speed']:.2f} | {r['max_speed']:.2f} | "
+            f"{f(c, '.2f')} | {f(r['min_clearance_m'], '.3f')} | "
+            f"{f(lat['median'], '.0f')} / {f(lat['p95'], '.0f')} | {r['infeasible_plans']} |"
+        )
     return "\n".join(lines) + f"\n\n{laps} laps per planner and course, noise seed {seed} (paired).\n"
 
 
@@ -77,8 +82,15 @@ def main(argv=None) -> int:
     t0 = time.time()
     bar = tqdm(total=len(courses) * len(planners), desc="campaign", unit="run")
     for c in courses:
-        reports[c] = evaluate(load(c), args.laps, planners, seed=args.seed, out=out / c, workers=args.workers,
-                              on_run=lambda name, r: bar.update(1))
+        reports[c] = evaluate(
+            load(c),
+            args.laps,
+            planners,
+            seed=args.seed,
+            out=out / c,
+            workers=args.workers,
+            on_run=lambda name, r: bar.update(1),
+        )
         for p in planners:
             row = reports[c]["planners"][p]
             rows.append({"course": c, "planner": p, **{k: v for k, v in row.items() if k != "laps"}})
@@ -96,9 +108,15 @@ def main(argv=None) -> int:
         if "risk" in P and "inflate" in P and P["risk"]["mean_lap_time_s"] and P["inflate"]["mean_lap_time_s"]:
             t["risk_faster_than_inflate"] = P["risk"]["mean_lap_time_s"] < P["inflate"]["mean_lap_time_s"]
         targets[c] = t
-    summary = {"benchmark": "campaign", "laps": args.laps, "seed": args.seed, "wall_time_s": time.time() - t0,
-               "rows": rows, "targets": targets,
-               "command": f"python benchmarks/campaign.py --laps {args.laps} --seed {args.seed}"}
+    summary = {
+        "benchmark": "campaign",
+        "laps": args.laps,
+        "seed": args.seed,
+        "wall_time_s": time.time() - t0,
+        "rows": rows,
+        "targets": targets,
+        "command": f"python benchmarks/campaign.py --laps {args.laps} --seed {args.seed}",
+    }
     write_json_atomic(out / "campaign.json", summary)
     md = _markdown(rows, args.laps, args.seed)
     write_text_atomic(out / "campaign.md", md)

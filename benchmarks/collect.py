@@ -8,6 +8,7 @@ noise, crazyflie2, 2 x 2.5 s min-jerk, 50 Hz recording) and reports the wall-clo
 includes starting the spawned worker processes, plus the extrapolated wall time for 20,000
 trajectories (rate of the largest worker count; start-up amortised).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,18 +41,34 @@ def main(argv=None) -> int:
             collect(path, args.trajectories, seed=0, workers=w, shard_size=args.shard_size, progress=False)
             wall = time.perf_counter() - t0
             meta = load_dataset(path)["metadata"]
-        row = {"workers": w, "trajectories": args.trajectories, "shard_size": args.shard_size,
-               "batch_size": meta["batch_size"], "wall_s": wall, "trajectories_per_s": args.trajectories / wall,
-               "n_diverged": meta["n_diverged"]}
+        row = {
+            "workers": w,
+            "trajectories": args.trajectories,
+            "shard_size": args.shard_size,
+            "batch_size": meta["batch_size"],
+            "wall_s": wall,
+            "trajectories_per_s": args.trajectories / wall,
+            "n_diverged": meta["n_diverged"],
+        }
         runs.append(row)
         print(json.dumps(row), flush=True)
     best = max(runs, key=lambda r: r["trajectories_per_s"])
-    result = {"benchmark": "collect", "runs": runs,
-              "extrapolated_20000_s": 20000 / best["trajectories_per_s"], "extrapolated_from_workers": best["workers"],
-              "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                          "load_average_1min": os.getloadavg()[0]}}
+    result = {
+        "benchmark": "collect",
+        "runs": runs,
+        "extrapolated_20000_s": 20000 / best["trajectories_per_s"],
+        "extrapolated_from_workers": best["workers"],
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "load_average_1min": os.getloadavg()[0],
+        },
+    }
     out = write_json_atomic(args.out, result)
-    print(f"20,000 trajectories: ~{result['extrapolated_20000_s'] / 60:.1f} min with {best['workers']} workers -> {out}")
+    print(
+        f"20,000 trajectories: ~{result['extrapolated_20000_s'] / 60:.1f} min with {best['workers']} workers -> {out}"
+    )
     return 0
 
 

@@ -28,6 +28,7 @@ Usage::
         [--planners risk,no-risk,vmax-linear] [--courses paper_sim,rect_loop,city_block]
         [--w-risk-sweep 0,2,5,10,20] [--out benchmarks/results/completion.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -50,8 +51,12 @@ from sim.courses import load  # noqa: E402
 from sim.evaluate import make_planner  # noqa: E402
 from torch_mppi.planner import PlannerConfig  # noqa: E402
 
-TARGETS = {"laps_completed_fraction_min": 0.99, "infeasible_per_lap_max": 0.5, "risk_forest_collisions": 0,
-           "city_block_risk_lap_time_vs_no_risk_clean_max": 0.10}
+TARGETS = {
+    "laps_completed_fraction_min": 0.99,
+    "infeasible_per_lap_max": 0.5,
+    "risk_forest_collisions": 0,
+    "city_block_risk_lap_time_vs_no_risk_clean_max": 0.10,
+}
 STAGES = ("sigma", "samples", "lookahead")
 
 
@@ -59,14 +64,19 @@ def forest_courses(n: int, split: str, difficulty: float, first: int = 0):
     """The first ``n`` forests of ``split`` (from seed index ``first``), as Course objects."""
     from sim.courses.generate import SUITES, generate_course
 
-    seeds = list(SUITES[split])[first:first + n]
+    seeds = list(SUITES[split])[first : first + n]
     return [(f"forest_{s}", generate_course("forest", s, difficulty)) for s in seeds]
 
 
 def _counting(planner):
     """Wrap ``planner.plan`` to count warm-start wins and recovery outcomes (instance attribute)."""
-    stats = {"warm_start": Counter(), "stages_entered": Counter(), "stages_rescued": Counter(), "plans": 0,
-             "infeasible": 0}
+    stats = {
+        "warm_start": Counter(),
+        "stages_entered": Counter(),
+        "stages_rescued": Counter(),
+        "plans": 0,
+        "infeasible": 0,
+    }
     plan = planner.plan
 
     def counted(*args, **kwargs):
@@ -84,8 +94,9 @@ def _counting(planner):
     return stats
 
 
-def fly(course_name: str, course, planner_name: str, config: PlannerConfig, laps: int, seed: int,
-        lap_timeout: float) -> dict:
+def fly(
+    course_name: str, course, planner_name: str, config: PlannerConfig, laps: int, seed: int, lap_timeout: float
+) -> dict:
     planner = make_planner(planner_name, course, config)
     stats = _counting(planner)
     t0 = time.perf_counter()
@@ -95,23 +106,43 @@ def fly(course_name: str, course, planner_name: str, config: PlannerConfig, laps
     except ValueError as e:  # e.g. an unreachable goal: reported, never hidden
         err, result = str(e), None
     wall = time.perf_counter() - t0
-    row = {"course": course_name, "planner": planner_name, "laps_flown": laps, "wall_time_s": wall, "error": err,
-           "stop_bound_m": planner.stop_bound,
-           "warm_start_wins": dict(stats["warm_start"]), "recovery_entered": dict(stats["stages_entered"]),
-           "recovery_rescued": dict(stats["stages_rescued"]), "planner_infeasible": stats["infeasible"]}
+    row = {
+        "course": course_name,
+        "planner": planner_name,
+        "laps_flown": laps,
+        "wall_time_s": wall,
+        "error": err,
+        "stop_bound_m": planner.stop_bound,
+        "warm_start_wins": dict(stats["warm_start"]),
+        "recovery_entered": dict(stats["stages_entered"]),
+        "recovery_rescued": dict(stats["stages_rescued"]),
+        "planner_infeasible": stats["infeasible"],
+    }
     if result is None:
-        row.update(laps_completed=0, collisions=0, infeasible_plans=None, lap_times_s=[], clean_lap_times_s=[],
-                   min_clearance_m=None, plans=stats["plans"])
+        row.update(
+            laps_completed=0,
+            collisions=0,
+            infeasible_plans=None,
+            lap_times_s=[],
+            clean_lap_times_s=[],
+            min_clearance_m=None,
+            plans=stats["plans"],
+        )
         return row
     done = [l for l in result.laps if l.completed]
-    row.update(laps_completed=result.laps_completed, collisions=result.collisions,
-               infeasible_plans=result.infeasible_plans, infeasible_per_lap=result.infeasible_plans / laps,
-               plans=len(result.latencies_ms), lap_times_s=[l.lap_time_s for l in done],
-               clean_lap_times_s=[l.lap_time_s for l in done if l.collisions == 0],
-               mean_lap_time_s=float(np.mean([l.lap_time_s for l in done])) if done else None,
-               min_clearance_m=min(l.min_clearance_m for l in result.laps),
-               latency_median_ms=float(np.median(result.latencies_ms)) if result.latencies_ms else None,
-               events=[{"t": e.time, "pos": list(e.position), "obstacle": e.obstacle} for e in result.events])
+    row.update(
+        laps_completed=result.laps_completed,
+        collisions=result.collisions,
+        infeasible_plans=result.infeasible_plans,
+        infeasible_per_lap=result.infeasible_plans / laps,
+        plans=len(result.latencies_ms),
+        lap_times_s=[l.lap_time_s for l in done],
+        clean_lap_times_s=[l.lap_time_s for l in done if l.collisions == 0],
+        mean_lap_time_s=float(np.mean([l.lap_time_s for l in done])) if done else None,
+        min_clearance_m=min(l.min_clearance_m for l in result.laps),
+        latency_median_ms=float(np.median(result.latencies_ms)) if result.latencies_ms else None,
+        events=[{"t": e.time, "pos": list(e.position), "obstacle": e.obstacle} for e in result.events],
+    )
     return row
 
 
@@ -120,11 +151,20 @@ def aggregate(rows: list[dict]) -> dict:
     out: dict = {}
     for r in rows:
         fam = "forest" if r["course"].startswith("forest_") else "shipped"
-        a = out.setdefault(r["planner"], {}).setdefault(fam, {"laps_flown": 0, "laps_completed": 0, "collisions": 0,
-                                                             "infeasible_plans": 0, "errors": 0, "lap_times_s": [],
-                                                             "warm_start_wins": Counter(),
-                                                             "recovery_entered": Counter(),
-                                                             "recovery_rescued": Counter()})
+        a = out.setdefault(r["planner"], {}).setdefault(
+            fam,
+            {
+                "laps_flown": 0,
+                "laps_completed": 0,
+                "collisions": 0,
+                "infeasible_plans": 0,
+                "errors": 0,
+                "lap_times_s": [],
+                "warm_start_wins": Counter(),
+                "recovery_entered": Counter(),
+                "recovery_rescued": Counter(),
+            },
+        )
         a["laps_flown"] += r["laps_flown"]
         a["laps_completed"] += r["laps_completed"]
         a["collisions"] += r["collisions"]
@@ -149,10 +189,14 @@ def campaign_reference() -> dict:
     if not path.exists():
         return {}
     rows = json.loads(path.read_text())["rows"]
-    return {f"{r['course']}/{r['planner']}": {"collisions_per_lap": r["collisions_per_lap"],
-                                             "mean_lap_time_s": r["mean_lap_time_s"],
-                                             "infeasible_per_lap": r["infeasible_plans"] / max(1, r["laps_flown"])}
-            for r in rows}
+    return {
+        f"{r['course']}/{r['planner']}": {
+            "collisions_per_lap": r["collisions_per_lap"],
+            "mean_lap_time_s": r["mean_lap_time_s"],
+            "infeasible_per_lap": r["infeasible_plans"] / max(1, r["laps_flown"]),
+        }
+        for r in rows
+    }
 
 
 def targets(rows: list[dict], agg: dict) -> dict:
@@ -174,8 +218,10 @@ def targets(rows: list[dict], agg: dict) -> dict:
     for r in rows:
         k = f"{r['course']}/{r['planner']}"
         if k in ref:
-            new[k] = {"collisions_per_lap": r["collisions"] / r["laps_flown"],
-                      "campaign_collisions_per_lap": ref[k]["collisions_per_lap"]}
+            new[k] = {
+                "collisions_per_lap": r["collisions"] / r["laps_flown"],
+                "campaign_collisions_per_lap": ref[k]["collisions_per_lap"],
+            }
     t["vs_campaign"] = new
     return t
 
@@ -201,8 +247,13 @@ def main(argv=None) -> int:
     ap.add_argument("--courses", default="paper_sim,rect_loop,city_block", help="shipped courses ('' for none)")
     ap.add_argument("--seed", type=int, default=0, help="closed-loop noise seed")
     ap.add_argument("--lap-timeout", type=float, default=60.0)
-    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                    help="PlannerConfig field override for every run (repeatable)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="PlannerConfig field override for every run (repeatable)",
+    )
     ap.add_argument("--sweep", default=None, metavar="NAME=v1,v2,...")
     ap.add_argument("--w-risk-sweep", default=None, metavar="v1,v2,...")
     ap.add_argument("--sweep-planners", default="risk")
@@ -221,9 +272,15 @@ def main(argv=None) -> int:
         args.sweep = f"w_risk={args.w_risk_sweep}"
     t0 = time.perf_counter()
     forests = forest_courses(args.forests, args.split, args.difficulty, args.forest_first) if args.forests else []
-    out = {"benchmark": "completion", "command": " ".join(["python", "benchmarks/completion.py", *sys.argv[1:]]),
-           "split": args.split, "difficulty": args.difficulty, "seed": args.seed, "overrides": overrides,
-           "forests": [name for name, _ in forests]}
+    out = {
+        "benchmark": "completion",
+        "command": " ".join(["python", "benchmarks/completion.py", *sys.argv[1:]]),
+        "split": args.split,
+        "difficulty": args.difficulty,
+        "seed": args.seed,
+        "overrides": overrides,
+        "forests": [name for name, _ in forests],
+    }
     if args.sweep:
         name, values = args.sweep.split("=", 1)
         if name not in known:
@@ -234,13 +291,25 @@ def main(argv=None) -> int:
             for p in args.sweep_planners.split(","):
                 rows = [fly(cn, c, p, cfg, args.forest_laps, args.seed, args.lap_timeout) for cn, c in forests]
                 a = aggregate(rows)[p]["forest"]
-                curve.append({name: v, "planner": p, "collisions": a["collisions"], "laps_flown": a["laps_flown"],
-                              "laps_completed": a["laps_completed"], "infeasible_per_lap": a["infeasible_per_lap"],
-                              "mean_lap_time_s": a["mean_lap_time_s"], "lap_times_s": a["lap_times_s"],
-                              "rows": rows})
-                print(f"{name}={v} {p}: collisions {a['collisions']}, completed {a['laps_completed']}/"
-                      f"{a['laps_flown']}, infeasible/lap {a['infeasible_per_lap']:.2f}, mean lap "
-                      f"{a['mean_lap_time_s']}", flush=True)
+                curve.append(
+                    {
+                        name: v,
+                        "planner": p,
+                        "collisions": a["collisions"],
+                        "laps_flown": a["laps_flown"],
+                        "laps_completed": a["laps_completed"],
+                        "infeasible_per_lap": a["infeasible_per_lap"],
+                        "mean_lap_time_s": a["mean_lap_time_s"],
+                        "lap_times_s": a["lap_times_s"],
+                        "rows": rows,
+                    }
+                )
+                print(
+                    f"{name}={v} {p}: collisions {a['collisions']}, completed {a['laps_completed']}/"
+                    f"{a['laps_flown']}, infeasible/lap {a['infeasible_per_lap']:.2f}, mean lap "
+                    f"{a['mean_lap_time_s']}",
+                    flush=True,
+                )
         out.update(mode="sweep", sweep=name, curve=curve)
     else:
         shipped = [(n, load(n)) for n in args.courses.split(",") if n]
@@ -250,13 +319,17 @@ def main(argv=None) -> int:
             for p in args.planners.split(","):
                 rows.append(fly(cn, c, p, config, laps, args.seed, args.lap_timeout))
                 r = rows[-1]
-                print(f"{cn:>14} {p:>12}: {r['laps_completed']}/{laps} laps, collisions {r['collisions']}, "
-                      f"infeasible {r['infeasible_plans']}, lap times {[round(x, 2) for x in r['lap_times_s']]}, "
-                      f"wins {r['warm_start_wins']}, rescued {r['recovery_rescued']} of {r['recovery_entered']}"
-                      + (f", ERROR {r['error']}" if r["error"] else ""), flush=True)
+                print(
+                    f"{cn:>14} {p:>12}: {r['laps_completed']}/{laps} laps, collisions {r['collisions']}, "
+                    f"infeasible {r['infeasible_plans']}, lap times {[round(x, 2) for x in r['lap_times_s']]}, "
+                    f"wins {r['warm_start_wins']}, rescued {r['recovery_rescued']} of {r['recovery_entered']}"
+                    + (f", ERROR {r['error']}" if r["error"] else ""),
+                    flush=True,
+                )
         agg = aggregate(rows)
-        out.update(mode="completion", rows=rows, aggregate=agg, targets=targets(rows, agg),
-                   campaign=campaign_reference())
+        out.update(
+            mode="completion", rows=rows, aggregate=agg, targets=targets(rows, agg), campaign=campaign_reference()
+        )
     out["wall_time_s"] = time.perf_counter() - t0
     write_json_atomic(args.out, out)
     print(f"wrote {args.out} ({out['wall_time_s']:.0f} s)")

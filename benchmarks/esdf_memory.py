@@ -15,6 +15,7 @@ Usage::
 
     python benchmarks/esdf_memory.py [--out benchmarks/results/esdf_memory.json] [--cases ...]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -103,8 +104,14 @@ def run_case(case: str, root: Path, limit_gb: float, timeout: float) -> dict:
     """One case in a subprocess; on timeout the row still has the peak RSS seen so far."""
     env = {**os.environ, "PYTHONPATH": str(root)}
     t = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, case, str(limit_gb)], cwd=root, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, case, str(limit_gb)],
+        cwd=root,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     peak = 0.0
     while proc.poll() is None and time.perf_counter() - t < timeout:
         peak = max(peak, _hwm_mb(proc.pid) or 0.0)
@@ -115,8 +122,13 @@ def run_case(case: str, root: Path, limit_gb: float, timeout: float) -> dict:
         return {"case": case, "status": f"timeout after {timeout:g} s", "peak_rss_mb_so_far": round(peak, 1)}
     out, err = proc.communicate()
     if proc.returncode != 0 or not out.strip():
-        return {"case": case, "status": f"exit {proc.returncode}", "stderr_tail": err[-500:],
-                "wall_s": time.perf_counter() - t, "peak_rss_mb_so_far": round(peak, 1)}
+        return {
+            "case": case,
+            "status": f"exit {proc.returncode}",
+            "stderr_tail": err[-500:],
+            "wall_s": time.perf_counter() - t,
+            "peak_rss_mb_so_far": round(peak, 1),
+        }
     row = json.loads(out.strip().splitlines()[-1])
     row["peak_rss_mb"] = round(row.pop("peak_rss_bytes") / 2**20, 1)
     return row
@@ -136,8 +148,10 @@ def main(argv=None) -> int:
         print(json.dumps(rows[-1]), flush=True)
     from risk_models.files import write_json_atomic
 
-    write_json_atomic(args.out, {"benchmark": "esdf_memory", "root": str(args.root), "limit_gb": args.limit_gb,
-                                 "threads": 1, "cases": rows})
+    write_json_atomic(
+        args.out,
+        {"benchmark": "esdf_memory", "root": str(args.root), "limit_gb": args.limit_gb, "threads": 1, "cases": rows},
+    )
     return 0
 
 

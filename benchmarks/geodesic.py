@@ -10,6 +10,7 @@ Usage::
 
     python benchmarks/geodesic.py [--out benchmarks/results/geodesic.json] [--repeats 5] [--threads 2]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,12 +63,19 @@ def measure(world: World, repeats: int) -> dict:
         c.component_major(pos)
         look.append(time.perf_counter() - t0)
     route = c.route(START)
-    return {"dims": c.dims, "shape": list(c.shape), "nodes": int(np.prod(c.shape)), "reachable_nodes": c.n_reachable,
-            "build_s_median": statistics.median(builds), "build_s_min": min(builds),
-            "route_point_ms_median": 1e3 * statistics.median(lat),
-            "component_major_ms_median_N50_K400": 1e3 * statistics.median(look),
-            "route_vertices": len(route), "route_length_m": float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum()),
-            "geodesic_at_start_m": float(c.distance(torch.tensor(START, dtype=torch.float64)))}
+    return {
+        "dims": c.dims,
+        "shape": list(c.shape),
+        "nodes": int(np.prod(c.shape)),
+        "reachable_nodes": c.n_reachable,
+        "build_s_median": statistics.median(builds),
+        "build_s_min": min(builds),
+        "route_point_ms_median": 1e3 * statistics.median(lat),
+        "component_major_ms_median_N50_K400": 1e3 * statistics.median(look),
+        "route_vertices": len(route),
+        "route_length_m": float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum()),
+        "geodesic_at_start_m": float(c.distance(torch.tensor(START, dtype=torch.float64))),
+    }
 
 
 def main() -> None:
@@ -78,12 +86,21 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     trees = forest()
-    boxes = [Box(center=(2.5, 1.0, 0.4), size=(0.6, 0.6, 0.8)), Box(center=(4.5, 4.0, 1.2), size=(0.8, 0.6, 0.6)),
-             Box(center=(6.0, 2.0, 0.75), size=(0.4, 0.4, 0.5))]
-    results = {"platform": platform.platform(), "torch": torch.__version__, "threads": args.threads,
-               "resolution_m": 0.05, "radius_m": 0.06, "margin_m": 0.02,
-               "room_2d_28_cylinders": measure(World(trees, ROOM), args.repeats),
-               "room_3d_28_cylinders_3_boxes": measure(World(trees + boxes, ROOM), args.repeats)}
+    boxes = [
+        Box(center=(2.5, 1.0, 0.4), size=(0.6, 0.6, 0.8)),
+        Box(center=(4.5, 4.0, 1.2), size=(0.8, 0.6, 0.6)),
+        Box(center=(6.0, 2.0, 0.75), size=(0.4, 0.4, 0.5)),
+    ]
+    results = {
+        "platform": platform.platform(),
+        "torch": torch.__version__,
+        "threads": args.threads,
+        "resolution_m": 0.05,
+        "radius_m": 0.06,
+        "margin_m": 0.02,
+        "room_2d_28_cylinders": measure(World(trees, ROOM), args.repeats),
+        "room_3d_28_cylinders_3_boxes": measure(World(trees + boxes, ROOM), args.repeats),
+    }
     write_json_atomic(Path(args.out), results)
     print(json.dumps(results, indent=2))
 

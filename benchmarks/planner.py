@@ -1,17 +1,27 @@
-"""Planner speed benchmark (JSON output; never a timed test).
+"""Planner speed benchmark (JSON output; never a timed test): issue #11's targets side by side.
 
-Measures, on a course-sized world (6 x 4 x 1.5 m) with 20 obstacles and the full cost:
+Measures, in one process, for each thread count of ``--threads`` (default ``1,2``), on a
+course-sized world (6 x 4 x 1.5 m) with 20 obstacles and the full cost:
 
-* ``plan()`` latency (median, p95) at the paper's configuration (N = 50 samples x 200
-  iterations), with a ``ConstantRisk`` and with a 2 x 64 MLP risk estimator (a stand-in with
-  random weights, or a real checkpoint via ``--risk-checkpoint``);
-* the same for a world in which 2 of the 20 obstacles do not span the flight height (the ESDF
-  then needs its 3-D layer);
-* trajectory evaluations per second (build the batch + total cost) at N in {50, 1000, 10000}.
+* ``plan()`` latency (median, p95) at ``PlannerConfig.paper()`` (N = 50 x 200 iterations) and at
+  ``PlannerConfig.fast()``, with a ``ConstantRisk`` and with the shipped MLP risk checkpoint
+  (``checkpoints/crazyflie2_mlp``; ``--risk-checkpoint standin`` uses a random-weight 2 x 64
+  stand-in); the 3-D-layer world (2 of 20 obstacles below the ceiling);
+* (a) on scenes of ``benchmarks/planner_quality.py`` (in motion): the MLP planner's median
+  latency and median reference cost (``PlannerConfig.paper()``'s total cost on its K = 51 batch)
+  with ``paper()``, with ``paper()`` at fast()'s sampling budget (equal cost definition), with
+  the default config and with ``fast()``;
+* (b) trajectory evaluations per second (build the batch + total cost) at N in {50, 1000, 10000}
+  with ConstantRisk and the MLP, at the paper's K and at fast()'s K;
+* (c) the MLP / ConstantRisk ratio of (b) and of the plan latency;
+* (d) construction time and the first plan after construction vs a warm plan;
+* where CUDA is present: evaluations/s at N = 1e4 and 1e5 on the device (skipped cleanly otherwise).
+
+Times are wall times; the thread CPU time is recorded next to them (the machine may be shared).
 
 Usage::
 
-    python benchmarks/planner.py [--out benchmarks/results/planner.json] [--repeats 20] [--threads 2]
+    nice -n 10 python benchmarks/planner.py [--out benchmarks/results/planner.json] [--repeats 20] [--threads 1,2]
 """
 from __future__ import annotations
 
@@ -79,73 +89,273 @@ class MLPStandIn(torch.nn.Module):
 def time_plans(planner: MPPIPlanner, repeats: int) -> dict:
     p0, goal = (0.5, 0.5, 0.75), (5.5, 3.5, 0.75)
     planner.plan(p0, (0, 0, 0), (0, 0, 0), goal, seed=0)  # warm-up
-    times, feasible = [], 0
+    times, cpu, feasible = [], [], 0
     for s in range(repeats):
+        c0 = time.thread_time()
         r = planner.plan(p0, (0, 0, 0), (0, 0, 0), goal, seed=s)
+        cpu.append((time.thread_time() - c0) * 1e3)
         times.append(r.wall_time_s * 1e3)
         feasible += r.feasible
     times.sort()
     return {"median_ms": statistics.median(times), "p95_ms": times[min(len(times) - 1, int(0.95 * len(times)))],
-            "min_ms": times[0], "repeats": repeats, "feasible_fraction": feasible / repeats,
+            "min_ms": times[0], "median_cpu_ms": statistics.median(cpu), "repeats": repeats,
+            "feasible_fraction": feasible / repeats,
             "per_iteration_us": statistics.median(times) * 1e3 / planner.config.n_iter}
 
 
-def evals_per_second(world: World, N: int, risk, repeats: int) -> dict:
-    planner = MPPIPlanner(world, PlannerConfig.paper(N=N), risk=risk)
+BUDGET_FIELDS = ("N", "n_iter", "K", "sigma", "temperature")
+# used only while PlannerConfig.fast() does not exist yet: the budget planner_quality.py chose
+FAST_FALLBACK = dict(N=250, n_iter=16, temperature=0.01)
+
+
+def fast_config(**overrides) -> PlannerConfig:
+    """``PlannerConfig.fast()`` (or, before it exists, the default config at FAST_FALLBACK)."""
+    if hasattr(PlannerConfig, "fast"):
+        return PlannerConfig.fast(**overrides)
+    return PlannerConfig(**{**FAST_FALLBACK, **overrides})
+
+
+def fast_budget() -> dict:
+    """fast()'s sampling budget (N, n_iter, K, sigma, lambda): to put on top of paper()."""
+    f = fast_config()
+    return {k: getattr(f, k) for k in BUDGET_FIELDS}
+
+
+def evals_per_second(world: World, N: int, risk, repeats: int, config: PlannerConfig | None = None) -> dict:
+    config = PlannerConfig.paper(N=N) if config is None else config
+    planner = MPPIPlanner(world, config, risk=risk)
     start = torch.tensor([[0.5, 0.5, 0.75], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
     goal = torch.tensor([5.5, 3.5, 0.75])
+    planner.bind_goal(goal)
     g = torch.Generator().manual_seed(0)
     R = torch.tensor([[2.5, 1.5, 0.75], [5.0, 3.0, 0.75]])
     samples = R + torch.randn(N, 2, 3, generator=g) * torch.tensor([0.15, 0.15, 0.0])
     X0 = planner._start_term(start)
     with torch.inference_mode():
         planner.total_cost(planner._batch(X0, samples), goal)
-        t = []
+        t, cpu = [], []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             planner.total_cost(planner._batch(X0, samples), goal)
             t.append(time.perf_counter() - t0)
-    med = statistics.median(t)
-    return {"N": N, "median_s": med, "trajectories_per_s": N / med}
+            cpu.append(time.thread_time() - c0)
+    med, cmed = statistics.median(t), statistics.median(cpu)
+    return {"N": N, "K": config.K, "goal_metric": config.goal_metric, "median_s": med, "trajectories_per_s": N / med,
+            "median_cpu_s": cmed, "trajectories_per_cpu_s": N / cmed if cmed > 0 else None}
+
+
+def evals_cuda(world: World, risk, Ns=(10_000, 100_000), repeats: int = 20) -> dict:
+    """Evaluations/s on a CUDA device (the planner's batch tensors and the ESDF moved there);
+    ``{"skipped": reason}`` without CUDA or when the risk estimator cannot move."""
+    if not torch.cuda.is_available():
+        return {"skipped": "torch.cuda.is_available() is False"}
+    import copy
+
+    dev = torch.device("cuda")
+    out = {"device": torch.cuda.get_device_name(0), "rows": []}
+    try:
+        base = MPPIPlanner(world, PlannerConfig.paper(), risk=risk)
+        p = copy.copy(base)
+        for name in ("_A_start_T", "_A_wp_T", "_t", "_wq", "_gravity", "_W"):
+            setattr(p, name, getattr(base, name).to(dev))
+        p._esdf = base._esdf.to(device=dev)
+        if isinstance(risk, torch.nn.Module):
+            risk.to(dev)
+        start = torch.tensor([[0.5, 0.5, 0.75], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]], device=dev)
+        goal = torch.tensor([5.5, 3.5, 0.75], device=dev)
+        R = torch.tensor([[2.5, 1.5, 0.75], [5.0, 3.0, 0.75]], device=dev)
+        for N in Ns:
+            samples = R + torch.randn(N, 2, 3, device=dev) * torch.tensor([0.15, 0.15, 0.0], device=dev)
+            with torch.inference_mode():
+                X0 = (start.T @ p._A_start_T).unsqueeze(0)
+                p.total_cost(p._batch(X0, samples), goal)
+                torch.cuda.synchronize()
+                t = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    p.total_cost(p._batch(X0, samples), goal)
+                    torch.cuda.synchronize()
+                    t.append(time.perf_counter() - t0)
+            med = statistics.median(t)
+            out["rows"].append({"N": N, "median_s": med, "trajectories_per_s": N / med})
+    except Exception as e:  # noqa: BLE001 - a device path that cannot run is recorded, not fatal
+        out["error"] = repr(e)
+    finally:
+        if isinstance(risk, torch.nn.Module):
+            risk.to("cpu")
+    return out
+
+
+def quality_scenes():
+    """A small subset of benchmarks/planner_quality.py's scenes (all in motion)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import planner_quality as pq
+
+    pq._import_planner_bench()
+    return pq, [pq.random_scene(1), pq.gap_after_turn(), pq.narrow_slot(), pq.course_cut("forest", 0),
+                pq.course_cut("city", 0)]
+
+
+def target_a(pq, scenes, risk, seeds: int) -> dict:
+    """(a): the MLP planner's median latency and cost per config. Costs are scored with two fixed
+    reference costs (K = 51): the paper's (Euclidean goal metric) and the default config's
+    (geodesic), each as the median over plans of cost / the best cost any config found on that
+    scene (equal cost definitions: compare paper with paper_at_fast_budget under the paper's
+    reference, default with fast under the default's)."""
+    configs = {"paper": PlannerConfig.paper, "paper_at_fast_budget": lambda: PlannerConfig.paper(**fast_budget()),
+               "default": PlannerConfig, "fast": fast_config}
+    refs = {"paper_ref": pq.Reference(PlannerConfig.paper, risk), "default_ref": pq.Reference(PlannerConfig, risk)}
+    out, plans = {}, []
+    for name, mk in configs.items():
+        wall, cpu, infeasible = [], [], 0
+        for sc in scenes:
+            planner = MPPIPlanner(sc.world, mk(), risk=risk)
+            planner.plan(sc.p0, sc.v0, sc.a0, sc.goal, seed=10**6)  # warm (and the cost-to-go cached)
+            for s in range(seeds):
+                c0 = time.thread_time()
+                r = planner.plan(sc.p0, sc.v0, sc.a0, sc.goal, seed=s)
+                cpu.append((time.thread_time() - c0) * 1e3)
+                wall.append(r.wall_time_s * 1e3)
+                costs = {k: ref.cost(sc, r.waypoints) for k, ref in refs.items()}
+                plans.append({"config": name, "scene": sc.name, **costs})
+                infeasible += not r.feasible
+        out[name] = {"median_ms": statistics.median(wall), "median_cpu_ms": statistics.median(cpu),
+                     "infeasible": infeasible, "plans": len(wall)}
+    for k in refs:
+        best = {sc.name: min(x[k] for x in plans if x["scene"] == sc.name) for sc in scenes}
+        for name in configs:
+            out[name][f"median_rel_cost_{k}"] = statistics.median(x[k] / best[x["scene"]] for x in plans
+                                                                 if x["config"] == name)
+    p = out["paper"]
+    d = out["default"]["median_rel_cost_default_ref"]
+    for r in out.values():
+        r["speedup_vs_paper"] = p["median_ms"] / r["median_ms"]
+        r["cpu_speedup_vs_paper"] = p["median_cpu_ms"] / r["median_cpu_ms"]
+        for k in refs:
+            r[f"cost_vs_paper_{k}"] = r[f"median_rel_cost_{k}"] / p[f"median_rel_cost_{k}"]
+        r["cost_vs_default_default_ref"] = r["median_rel_cost_default_ref"] / d
+    f, pf = out["fast"], out["paper_at_fast_budget"]
+    return {"scenes": [s.name for s in scenes], "seeds": seeds, "configs": out,
+            "met_fast": f["speedup_vs_paper"] >= 8 and f["cost_vs_default_default_ref"] <= 1.01,
+            "met_paper_at_fast_budget": pf["speedup_vs_paper"] >= 8 and pf["cost_vs_paper_paper_ref"] <= 1.01}
+
+
+def first_plan(world_seed: int, config_fn, risk, repeats: int) -> dict:
+    """(d): construction (a fresh world: its ESDF is built here), the first plan of the new
+    planner (geodesic configs: it builds the goal's cost-to-go), and warm plans."""
+    p0, goal = (0.5, 0.5, 0.75), (5.5, 3.5, 0.75)
+    world = random_world(world_seed)
+    t0 = time.perf_counter()
+    planner = MPPIPlanner(world, config_fn(), risk=risk)
+    construct = time.perf_counter() - t0
+    first = planner.plan(p0, (0.5, 0.3, 0), (0, 0, 0), goal, seed=0).wall_time_s
+    warm = statistics.median(planner.plan(p0, (0.5, 0.3, 0), (0, 0, 0), goal, seed=s).wall_time_s
+                             for s in range(1, repeats + 1))
+    return {"construct_ms": construct * 1e3, "first_plan_ms": first * 1e3, "warm_plan_median_ms": warm * 1e3,
+            "first_over_warm": first / warm, "met": first <= 2 * warm}
+
+
+def run_threads(threads: int, args, world, mixed, mlp, pq, scenes) -> dict:
+    torch.set_num_threads(threads)
+    cr = ConstantRisk(0.03)
+    rep = args.repeats
+    plan = {
+        "constant_risk": time_plans(MPPIPlanner(world, PlannerConfig.paper(), risk=cr), rep),
+        "mlp_risk": time_plans(MPPIPlanner(world, PlannerConfig.paper(), risk=mlp), rep),
+        "no_risk": time_plans(MPPIPlanner(world, PlannerConfig.paper(w_risk=0.0)), rep),
+        "constant_risk_3d_layer": time_plans(MPPIPlanner(mixed, PlannerConfig.paper(), risk=cr), rep),
+        "fast_constant_risk": time_plans(MPPIPlanner(world, fast_config(), risk=cr), rep),
+        "fast_mlp_risk": time_plans(MPPIPlanner(world, fast_config(), risk=mlp), rep),
+    }
+    fK = fast_config().K
+    evals = []
+    for N in (50, 1000, 10000):
+        r = max(5, rep if N < 10000 else rep // 4)
+        for rname, risk in (("constant", cr), ("mlp", mlp)):
+            evals.append({"risk": rname, **evals_per_second(world, N, risk, r)})
+            if fK != PlannerConfig.paper().K:
+                evals.append({"risk": rname, **evals_per_second(world, N, risk, r, PlannerConfig.paper(N=N, K=fK))})
+    mlp_big = [e["trajectories_per_s"] for e in evals if e["risk"] == "mlp" and e["N"] >= 1000]
+    mlp_big_cpu = [e["trajectories_per_cpu_s"] or 0.0 for e in evals if e["risk"] == "mlp" and e["N"] >= 1000]
+    ratio_evals = {str(e["N"]): next(x["median_s"] for x in evals if x["risk"] == "mlp" and x["N"] == e["N"]
+                                     and x["K"] == e["K"]) / e["median_s"]
+                   for e in evals if e["risk"] == "constant" and e["K"] == PlannerConfig.paper().K}
+    out = {"threads": torch.get_num_threads(), "plan": plan, "evaluations": evals}
+    out["a_fast_vs_paper"] = target_a(pq, scenes, mlp, args.quality_seeds)
+    out["d_first_plan"] = {"paper_mlp": first_plan(0, PlannerConfig.paper, mlp, 5),
+                           "fast_mlp": first_plan(0, fast_config, mlp, 5)}
+    out["targets"] = {
+        "a": {"want": "fast() MLP median latency >= 8x lower than paper(), at <= 1.01x median cost",
+              "met": out["a_fast_vs_paper"]["met_fast"],
+              "speedup": out["a_fast_vs_paper"]["configs"]["fast"]["speedup_vs_paper"],
+              "cpu_speedup": out["a_fast_vs_paper"]["configs"]["fast"]["cpu_speedup_vs_paper"],
+              "cost_ratio_fast_vs_default_geodesic_ref": out["a_fast_vs_paper"]["configs"]["fast"][
+                  "cost_vs_default_default_ref"],
+              "equal_cost_definition": {
+                  "paper_at_fast_budget_speedup": out["a_fast_vs_paper"]["configs"]["paper_at_fast_budget"][
+                      "speedup_vs_paper"],
+                  "paper_at_fast_budget_cpu_speedup": out["a_fast_vs_paper"]["configs"]["paper_at_fast_budget"][
+                      "cpu_speedup_vs_paper"],
+                  "paper_at_fast_budget_cost_ratio": out["a_fast_vs_paper"]["configs"]["paper_at_fast_budget"][
+                      "cost_vs_paper_paper_ref"],
+                  "met": out["a_fast_vs_paper"]["met_paper_at_fast_budget"]}},
+        "b": {"want": ">= 2e6 trajectory evaluations/s (batch + full cost, MLP risk) at N >= 1000",
+              "best_mlp_trajectories_per_s": max(mlp_big), "best_mlp_trajectories_per_cpu_s": max(mlp_big_cpu),
+              "met": max(mlp_big) >= 2e6},
+        "c": {"want": "MLP cost <= 1.3x ConstantRisk",
+              "evals_time_ratio_mlp_over_constant": ratio_evals,
+              "plan_ratio_paper": plan["mlp_risk"]["median_ms"] / plan["constant_risk"]["median_ms"],
+              "plan_ratio_fast": plan["fast_mlp_risk"]["median_ms"] / plan["fast_constant_risk"]["median_ms"]},
+        "d": {"want": "first plan after construction <= 2x a warm plan (or the compile cost stated)",
+              "met": all(v["met"] for v in out["d_first_plan"].values()),
+              "compile_cost": "none: the planner is eager (no torch.compile); construction builds the ESDF"},
+    }
+    t = out["targets"]["c"]
+    t["met"] = max([*ratio_evals.values(), t["plan_ratio_paper"], t["plan_ratio_fast"]]) <= 1.3
+    return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/planner.json"))
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
-    ap.add_argument("--risk-checkpoint", default=None, help="use a real risk_models checkpoint instead of the stand-in")
+    ap.add_argument("--threads", default="1,2", help="comma-separated torch.set_num_threads values, measured in turn")
+    ap.add_argument("--quality-seeds", type=int, default=3, help="seeds per scene for target (a)")
+    ap.add_argument("--risk-checkpoint", default=str(ROOT / "checkpoints" / "crazyflie2_mlp"),
+                    help="risk_models checkpoint of the MLP risk ('standin': a random-weight 2 x 64 MLP)")
     args = ap.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    threads = [int(t) for t in str(args.threads).split(",")]
     torch.manual_seed(0)
-    if args.risk_checkpoint:
+    if args.risk_checkpoint == "standin":
+        mlp = MLPStandIn()
+    else:
         import risk_models
 
         mlp = risk_models.load(args.risk_checkpoint)
-    else:
-        mlp = MLPStandIn()
     world = random_world(0)
     mixed = random_world(0, partial=2)
+    pq, scenes = quality_scenes()
+    f = fast_config()
     results = {
         "benchmark": "planner",
         "config": "PlannerConfig.paper(): P=2, T=2.5 s, N=50, n_iter=200, K=51",
+        "fast": {"source": "PlannerConfig.fast()" if hasattr(PlannerConfig, "fast") else f"fallback {FAST_FALLBACK}",
+                 **{k: (list(v) if isinstance(v, tuple) else v) for k, v in fast_budget().items()},
+                 "goal_metric": f.goal_metric},
+        "risk": ("stand-in 2x64 MLP (random weights)" if args.risk_checkpoint == "standin"
+                 else str(args.risk_checkpoint)),
         "world": "6 x 4 x 1.5 m, 20 obstacles (benchmarks/planner.py:random_world(seed=0))",
-        "machine": {"python": platform.python_version(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+        "machine": {"python": platform.python_version(), "torch": torch.__version__,
                     "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-                    "load_average_1min": os.getloadavg()[0]},
-        "plan": {
-            "constant_risk": time_plans(MPPIPlanner(world, PlannerConfig.paper(), risk=ConstantRisk(0.03)), args.repeats),
-            "mlp_risk": time_plans(MPPIPlanner(world, PlannerConfig.paper(), risk=mlp), args.repeats),
-            "no_risk": time_plans(MPPIPlanner(world, PlannerConfig.paper(w_risk=0.0)), args.repeats),
-            "constant_risk_3d_layer": time_plans(MPPIPlanner(mixed, PlannerConfig.paper(), risk=ConstantRisk(0.03)), args.repeats),
-        },
-        "evaluations": [evals_per_second(world, N, ConstantRisk(0.03), max(5, args.repeats)) for N in (50, 1000, 10000)],
-        "target": {"plan_median_ms": 50.0},
+                    "load_average_1min_start": os.getloadavg()[0]},
+        "by_threads": {str(t): run_threads(t, args, world, mixed, mlp, pq, scenes) for t in threads},
     }
-    results["target"]["met"] = results["plan"]["constant_risk"]["median_ms"] <= 50.0
+    torch.set_num_threads(threads[0])
+    results["cuda"] = evals_cuda(world, mlp)
+    results["machine"]["load_average_1min_end"] = os.getloadavg()[0]
     write_json_atomic(Path(args.out), results)
-    print(json.dumps(results, indent=2))
+    print(json.dumps({t: r["targets"] for t, r in results["by_threads"].items()}, indent=2))
+    print(json.dumps(results["cuda"]))
     return 0
 
 

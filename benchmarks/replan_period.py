@@ -24,6 +24,7 @@ Usage::
         [--lap-timeout 60] [--n-iter N] [--workers 1] [--work benchmarks/results/replan_period]
         [--out benchmarks/results/replan_period.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -50,20 +51,37 @@ def _pooled(rows: list[dict]) -> dict:
     segs = [s for l in laps for s in l["segments"] if s["d_hat"] is not None]
     n, coll = len(laps), sum(r["collisions"] for r in rows)
     med = [r["planner_latency_ms"]["median"] for r in rows if r["planner_latency_ms"]["median"] is not None]
-    return {"courses": len(rows), "laps_flown": n, "laps_completed": len(done), "laps_clean": len(clean),
-            "collisions": coll, "collisions_per_lap": coll / max(1, n),
-            "stalls": sum(r["stalls"] for r in rows), "late_plans": sum(r["late_plans"] for r in rows),
-            "plans": sum(r["plans"] for r in rows),
-            "mean_lap_time_s": float(np.mean(done)) if done else None,
-            "clean_mean_lap_time_s": float(np.mean(clean)) if clean else None,
-            "max_penetration_m": max([r["max_penetration_m"] for r in rows], default=0.0),
-            "coverage_in_flight": (sum(s["d_flown"] <= s["d_hat"] for s in segs) / len(segs)) if segs else None,
-            "segments": sum(len(l["segments"]) for l in laps),
-            "planner_latency_ms_median_of_courses": float(np.median(med)) if med else None}
+    return {
+        "courses": len(rows),
+        "laps_flown": n,
+        "laps_completed": len(done),
+        "laps_clean": len(clean),
+        "collisions": coll,
+        "collisions_per_lap": coll / max(1, n),
+        "stalls": sum(r["stalls"] for r in rows),
+        "late_plans": sum(r["late_plans"] for r in rows),
+        "plans": sum(r["plans"] for r in rows),
+        "mean_lap_time_s": float(np.mean(done)) if done else None,
+        "clean_mean_lap_time_s": float(np.mean(clean)) if clean else None,
+        "max_penetration_m": max([r["max_penetration_m"] for r in rows], default=0.0),
+        "coverage_in_flight": (sum(s["d_flown"] <= s["d_hat"] for s in segs) / len(segs)) if segs else None,
+        "segments": sum(len(l["segments"]) for l in laps),
+        "planner_latency_ms_median_of_courses": float(np.median(med)) if med else None,
+    }
 
 
-_COURSE_KEYS = ("laps_completed", "collisions", "stalls", "mean_lap_time_s", "clean_mean_lap_time_s",
-                "max_penetration_m", "coverage_in_flight", "min_clearance_m", "plans", "late_plans")
+_COURSE_KEYS = (
+    "laps_completed",
+    "collisions",
+    "stalls",
+    "mean_lap_time_s",
+    "clean_mean_lap_time_s",
+    "max_penetration_m",
+    "coverage_in_flight",
+    "min_clearance_m",
+    "plans",
+    "late_plans",
+)
 
 
 def main(argv=None) -> int:
@@ -77,8 +95,9 @@ def main(argv=None) -> int:
     ap.add_argument("--replan-from", default="commanded", choices=("commanded", "measured"))
     ap.add_argument("--lap-timeout", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--n-iter", type=int, default=None,
-                    help="MPPI iterations (default: PlannerConfig()'s); fewer for a quick run")
+    ap.add_argument(
+        "--n-iter", type=int, default=None, help="MPPI iterations (default: PlannerConfig()'s); fewer for a quick run"
+    )
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--work", default=str(ROOT / "benchmarks" / "results" / "replan_period"))
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "replan_period.json"))
@@ -87,31 +106,55 @@ def main(argv=None) -> int:
     planners = a.planners.split(",")
     config = None if a.n_iter is None else PlannerConfig(n_iter=a.n_iter)
     latency_s = None if a.latency_ms == "measured" else float(a.latency_ms) / 1000.0
-    report = {"command": " ".join(["python", "benchmarks/replan_period.py", *(sys.argv[1:] if argv is None else argv)]),
-              "suite": "dev", "per_family": a.per_family, "families": a.families.split(","), "laps": a.laps,
-              "seed": a.seed, "latency_s": latency_s, "reproducible": latency_s is not None,
-              "replan_from": a.replan_from, "lap_timeout": a.lap_timeout,
-              "planner_config": "PlannerConfig()" if a.n_iter is None else f"PlannerConfig(n_iter={a.n_iter})",
-              "periods": {}}
+    report = {
+        "command": " ".join(["python", "benchmarks/replan_period.py", *(sys.argv[1:] if argv is None else argv)]),
+        "suite": "dev",
+        "per_family": a.per_family,
+        "families": a.families.split(","),
+        "laps": a.laps,
+        "seed": a.seed,
+        "latency_s": latency_s,
+        "reproducible": latency_s is not None,
+        "replan_from": a.replan_from,
+        "lap_timeout": a.lap_timeout,
+        "planner_config": "PlannerConfig()" if a.n_iter is None else f"PlannerConfig(n_iter={a.n_iter})",
+        "periods": {},
+    }
     t_start = time.time()
     for period in periods:
-        loop = ClosedLoopConfig(lap_timeout=a.lap_timeout, realtime=True, latency_s=latency_s,
-                                replan_from=a.replan_from)
+        loop = ClosedLoopConfig(
+            lap_timeout=a.lap_timeout, realtime=True, latency_s=latency_s, replan_from=a.replan_from
+        )
         t0 = time.time()
-        doc = run_suite("dev", a.per_family, Path(a.work) / f"period_{period:g}", planners=planners, laps=a.laps,
-                        seed=a.seed, workers=a.workers, families=a.families.split(","), replan_period=period,
-                        loop=loop, config=config, figures=False)
+        doc = run_suite(
+            "dev",
+            a.per_family,
+            Path(a.work) / f"period_{period:g}",
+            planners=planners,
+            laps=a.laps,
+            seed=a.seed,
+            workers=a.workers,
+            families=a.families.split(","),
+            replan_period=period,
+            loop=loop,
+            config=config,
+            figures=False,
+        )
         entry = report["periods"][f"{period:g}"] = {"wall_s": time.time() - t0}
         for name in planners:
             rows = {c["dir"]: c["results"]["planners"][name] for c in doc["courses"]}
             agg = doc["aggregate"]["planners"][name]
-            entry[name] = {"total": {**_pooled(list(rows.values())),
-                                     "collisions_per_lap_interval": agg["collisions_per_lap"]},
-                           "per_course": {k: {f: r.get(f) for f in _COURSE_KEYS} for k, r in rows.items()}}
+            entry[name] = {
+                "total": {**_pooled(list(rows.values())), "collisions_per_lap_interval": agg["collisions_per_lap"]},
+                "per_course": {k: {f: r.get(f) for f in _COURSE_KEYS} for k, r in rows.items()},
+            }
             t = entry[name]["total"]
-            print(f"period {period:g} s {name:8s} laps {t['laps_completed']}/{t['laps_flown']} clean {t['laps_clean']} "
-                  f"coll {t['collisions']} stalls {t['stalls']} lap {t['mean_lap_time_s']} "
-                  f"cov {t['coverage_in_flight']}", flush=True)
+            print(
+                f"period {period:g} s {name:8s} laps {t['laps_completed']}/{t['laps_flown']} clean {t['laps_clean']} "
+                f"coll {t['collisions']} stalls {t['stalls']} lap {t['mean_lap_time_s']} "
+                f"cov {t['coverage_in_flight']}",
+                flush=True,
+            )
         report["wall_s"] = time.time() - t_start
         write_json_atomic(a.out, report)
     print(f"wrote {a.out}")

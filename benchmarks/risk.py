@@ -8,6 +8,7 @@ feature-extraction share (a ``FeatureExtractor``, as inside ``MLPRisk``).  Witho
 ``--checkpoint`` a seeded, untrained 2 x 64 MLPRisk is timed (speed does not depend on the
 weights).  Writes JSON atomically.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -79,19 +80,32 @@ def main(argv=None) -> int:
         for N, b in batches.items():
             inner = max(1, 2000 // N)
             row = {"N": N, "K": args.K}
-            for name, fn in (("mlp", lambda b=b: mlp(b)), ("features", lambda b=b: features(b)),
-                             ("vmax_linear", lambda b=b: lin(b))):
+            for name, fn in (
+                ("mlp", lambda b=b: mlp(b)),
+                ("features", lambda b=b: features(b)),
+                ("vmax_linear", lambda b=b: lin(b)),
+            ):
                 us = median_us(fn, args.repeats, inner)
                 row[f"{name}_us_per_call"] = us
                 row[f"{name}_us_per_trajectory"] = us / N
             results.append(row)
-            print(f"N={N:6d}: mlp {row['mlp_us_per_call']:9.1f} us/call {row['mlp_us_per_trajectory']:7.3f} us/traj"
-                  f" (features {row['features_us_per_call']:9.1f} us)  vmax_linear {row['vmax_linear_us_per_call']:8.1f} us")
-    doc = {"benchmark": "risk_models inference", "model": repr(mlp), "torch": torch.__version__,
-           "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
-           "repeats": args.repeats, "statistic": "median", "results": results,
-           "load_average_1min": os.getloadavg()[0],
-           "targets": {"mlp_us_per_call_N50": 150.0, "mlp_us_per_trajectory_N1000": 5.0}}
+            print(
+                f"N={N:6d}: mlp {row['mlp_us_per_call']:9.1f} us/call {row['mlp_us_per_trajectory']:7.3f} us/traj"
+                f" (features {row['features_us_per_call']:9.1f} us)"
+                f"  vmax_linear {row['vmax_linear_us_per_call']:8.1f} us"
+            )
+    doc = {
+        "benchmark": "risk_models inference",
+        "model": repr(mlp),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "machine": platform.processor() or platform.machine(),
+        "repeats": args.repeats,
+        "statistic": "median",
+        "results": results,
+        "load_average_1min": os.getloadavg()[0],
+        "targets": {"mlp_us_per_call_N50": 150.0, "mlp_us_per_trajectory_N1000": 5.0},
+    }
     out = write_json_atomic(args.out, doc, indent=1)
     print(f"wrote {out}")
     return 0

@@ -33,6 +33,7 @@ bound, mean label, diverged count.
 
 JSON (strict) to ``--out``; the seeds make the run reproducible.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -75,15 +76,22 @@ def fly_labels(smp: dict, idx: np.ndarray, seed_key: tuple, batch: int, disturba
     ``batch`` vehicles -> polyline Hausdorff labels ``(n,)`` (NaN where diverged), diverged count."""
     out, diverged = np.empty(len(idx)), 0
     for k, s in enumerate(range(0, len(idx), batch)):
-        i = idx[s:s + batch]
+        i = idx[s : s + batch]
         seed = int(np.random.SeedSequence([*seed_key, k]).generate_state(1, np.uint32)[0])
         state = VehicleState(smp["p0"][i], smp["v0"][i], smp["quat"][i], np.zeros((len(i), 3)))
-        res = fly(smp["coefficients"][i], T, initial_state=state, noise=OdometryNoise(), seed=seed,
-                  record_rate=RECORD_RATE, disturbance=disturbance)
+        res = fly(
+            smp["coefficients"][i],
+            T,
+            initial_state=state,
+            noise=OdometryNoise(),
+            seed=seed,
+            record_rate=RECORD_RATE,
+            disturbance=disturbance,
+        )
         d = polyline_hausdorff(res.commanded_pos, res.flown_pos)
         d[res.diverged] = np.nan
         diverged += int(res.diverged.sum())
-        out[s:s + batch] = d
+        out[s : s + batch] = d
     return out, diverged
 
 
@@ -104,13 +112,19 @@ def model_report(b: np.ndarray, D: np.ndarray, oracle_mean: float) -> dict:
     excess = (D - b[:, None])[ok]
     shift = float(np.quantile(excess, 0.95, method="higher"))  # coverage exactly >= 0.95 after
     cov_traj = np.array([np.mean(D[i][ok[i]] <= b[i]) for i in range(len(b))])
-    return {"mean_bound_m": float(b.mean()), "ratio_to_oracle": float(b.mean() / oracle_mean),
-            "coverage": float(np.mean(excess <= 0.0)),
-            "per_trajectory_coverage": {"mean": float(cov_traj.mean()), "p10": float(np.quantile(cov_traj, 0.1)),
-                                        "min": float(cov_traj.min()),
-                                        "fraction_ge_0.95": float(np.mean(cov_traj >= 0.95))},
-            "shift_to_0.95_coverage_m": shift,
-            "ratio_at_0.95_coverage": float(np.maximum(b + shift, 0.0).mean() / oracle_mean)}
+    return {
+        "mean_bound_m": float(b.mean()),
+        "ratio_to_oracle": float(b.mean() / oracle_mean),
+        "coverage": float(np.mean(excess <= 0.0)),
+        "per_trajectory_coverage": {
+            "mean": float(cov_traj.mean()),
+            "p10": float(np.quantile(cov_traj, 0.1)),
+            "min": float(cov_traj.min()),
+            "fraction_ge_0.95": float(np.mean(cov_traj >= 0.95)),
+        },
+        "shift_to_0.95_coverage_m": shift,
+        "ratio_at_0.95_coverage": float(np.maximum(b + shift, 0.0).mean() / oracle_mean),
+    }
 
 
 def headroom(smp: dict, draws: int, seed: int, batch: int, B: dict) -> dict:
@@ -126,15 +140,24 @@ def headroom(smp: dict, draws: int, seed: int, batch: int, B: dict) -> dict:
         q = np.nanquantile(D_ok, 0.95, axis=1, method=method)
         oracle[method] = {"mean_m": float(q.mean()), "coverage_in_sample": float(np.nanmean(D_ok <= q[:, None]))}
     q_even = np.nanquantile(D_ok[:, 0::2], 0.95, axis=1)
-    oracle["split_half"] = {"mean_m": float(q_even.mean()),
-                            "coverage_on_other_half": float(np.nanmean(D_ok[:, 1::2] <= q_even[:, None]))}
+    oracle["split_half"] = {
+        "mean_m": float(q_even.mean()),
+        "coverage_on_other_half": float(np.nanmean(D_ok[:, 1::2] <= q_even[:, None])),
+    }
     q = np.nanquantile(D_ok, 0.95, axis=1)
     om = float(q.mean())
-    return {"n_trajectories": n, "draws": draws, "n_flights": int(D.size), "diverged": diverged,
-            "flight_wall_s": wall, "mean_d_h_m": float(np.nanmean(D_ok)),
-            "oracle": oracle, "oracle_mean_m": om,
-            "models": {name: model_report(b, D_ok, om) for name, b in B.items()},
-            "mlp_target_ratio_1.03_met": bool(model_report(B["mlp"], D_ok, om)["ratio_to_oracle"] <= 1.03)}
+    return {
+        "n_trajectories": n,
+        "draws": draws,
+        "n_flights": int(D.size),
+        "diverged": diverged,
+        "flight_wall_s": wall,
+        "mean_d_h_m": float(np.nanmean(D_ok)),
+        "oracle": oracle,
+        "oracle_mean_m": om,
+        "models": {name: model_report(b, D_ok, om) for name, b in B.items()},
+        "mlp_target_ratio_1.03_met": bool(model_report(B["mlp"], D_ok, om)["ratio_to_oracle"] <= 1.03),
+    }
 
 
 def shift(smp: dict, n: int, seed: int, batch: int, B: dict) -> dict:
@@ -144,16 +167,24 @@ def shift(smp: dict, n: int, seed: int, batch: int, B: dict) -> dict:
         t0 = time.perf_counter()
         labels, diverged = fly_labels(smp, np.arange(n), (seed, 2, j), batch, disturbance=d)
         ok = np.isfinite(labels)
-        row = {"n": int(ok.sum()), "diverged": diverged, "mean_d_h_m": float(labels[ok].mean()),
-               "p95_d_h_m": float(np.quantile(labels[ok], 0.95)), "wall_s": time.perf_counter() - t0}
+        row = {
+            "n": int(ok.sum()),
+            "diverged": diverged,
+            "mean_d_h_m": float(labels[ok].mean()),
+            "p95_d_h_m": float(np.quantile(labels[ok], 0.95)),
+            "wall_s": time.perf_counter() - t0,
+        }
         for model, b in B.items():
             row[f"{model}_coverage"] = float(np.mean(labels[ok] <= b[:n][ok]))
             row[f"{model}_mean_bound_m"] = float(b[:n].mean())
         if d is not None:
             row["description"] = d.description
         out[name] = row
-        print(f"  {name:15s} MLP coverage {row['mlp_coverage']:.3f}  line {row['vmax_linear_coverage']:.3f}  "
-              f"mean d_H {row['mean_d_h_m'] * 100:.2f} cm  diverged {diverged}", flush=True)
+        print(
+            f"  {name:15s} MLP coverage {row['mlp_coverage']:.3f}  line {row['vmax_linear_coverage']:.3f}  "
+            f"mean d_H {row['mean_d_h_m'] * 100:.2f} cm  diverged {diverged}",
+            flush=True,
+        )
     return out
 
 
@@ -176,21 +207,36 @@ def main(argv=None) -> int:
     B = bounds(Path(args.checkpoints), args.vehicle, smp["coefficients"])
     print(f"headroom: {args.trajectories} trajectories x {args.draws} draws ...", flush=True)
     head = headroom(smp, args.draws, args.seed, args.batch, B)
-    print(f"  oracle {head['oracle_mean_m'] * 100:.3f} cm; " + "; ".join(
-        f"{k} {m['mean_bound_m'] * 100:.3f} cm ({m['ratio_to_oracle']:.3f}x, coverage {m['coverage']:.3f}, "
-        f"{m['ratio_at_0.95_coverage']:.3f}x at 0.95)" for k, m in head["models"].items()), flush=True)
+    print(
+        f"  oracle {head['oracle_mean_m'] * 100:.3f} cm; "
+        + "; ".join(
+            f"{k} {m['mean_bound_m'] * 100:.3f} cm ({m['ratio_to_oracle']:.3f}x, coverage {m['coverage']:.3f}, "
+            f"{m['ratio_at_0.95_coverage']:.3f}x at 0.95)"
+            for k, m in head["models"].items()
+        ),
+        flush=True,
+    )
     n_shift = min(args.disturbance_trajectories, args.trajectories)
     print(f"shift: {n_shift} trajectories per disturbance ...", flush=True)
     sh = shift(smp, n_shift, args.seed, args.batch, B) if n_shift else {}
-    cmd = (f"nice -n 10 .venv/bin/python benchmarks/risk_headroom.py --trajectories {args.trajectories} "
-           f"--draws {args.draws} --seed {args.seed} --batch {args.batch} "
-           f"--disturbance-trajectories {args.disturbance_trajectories}")
-    result = {"command": cmd, "seed": args.seed,
-              "checkpoints": {k: f"{args.checkpoints}/{args.vehicle}_{k}" for k in B},
-              "label": "polyline Hausdorff over [0, P*T] at the collection's record rate",
-              "record_rate_hz": RECORD_RATE, "noise": "OdometryNoise() (default)",
-              "headroom": head, "shift_open_loop": sh, "wall_s": time.perf_counter() - t0,
-              "platform": platform.platform(), "load_average_1min": os.getloadavg()[0]}
+    cmd = (
+        f"nice -n 10 .venv/bin/python benchmarks/risk_headroom.py --trajectories {args.trajectories} "
+        f"--draws {args.draws} --seed {args.seed} --batch {args.batch} "
+        f"--disturbance-trajectories {args.disturbance_trajectories}"
+    )
+    result = {
+        "command": cmd,
+        "seed": args.seed,
+        "checkpoints": {k: f"{args.checkpoints}/{args.vehicle}_{k}" for k in B},
+        "label": "polyline Hausdorff over [0, P*T] at the collection's record rate",
+        "record_rate_hz": RECORD_RATE,
+        "noise": "OdometryNoise() (default)",
+        "headroom": head,
+        "shift_open_loop": sh,
+        "wall_s": time.perf_counter() - t0,
+        "platform": platform.platform(),
+        "load_average_1min": os.getloadavg()[0],
+    }
     write_json_atomic(Path(args.out), result)
     print(f"wrote {args.out} ({result['wall_s']:.0f} s)")
     return 0

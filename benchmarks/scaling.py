@@ -15,6 +15,7 @@ during ``ray_start_s``; a local pool spawns them inside ``wall_s``. Small on pur
 2-core machine gives noisy ratios (the load average is recorded); on a real cluster the same
 tasks spread over its nodes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,8 +54,13 @@ def _backend(mode: str, timings: dict):
     from sim.backends import RayBackend
 
     t0 = time.perf_counter()
-    ray.init(address="local", num_cpus=int(k), include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}})
+    ray.init(
+        address="local",
+        num_cpus=int(k),
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}},
+    )
     b = RayBackend("auto")  # joins the instance just started (and leaves it to us)
     timings["ray_start_s"] = time.perf_counter() - t0
     timings["resources"] = b.describe()
@@ -77,8 +83,15 @@ def run_collect(mode: str, args, tmp: Path) -> dict:
     try:
         path = tmp / f"collect_{mode}.npz"
         t0 = time.perf_counter()
-        collect(path, args.trajectories, seed=0, workers=workers, shard_size=args.shard_size, progress=False,
-                backend=backend)
+        collect(
+            path,
+            args.trajectories,
+            seed=0,
+            workers=workers,
+            shard_size=args.shard_size,
+            progress=False,
+            backend=backend,
+        )
         row["wall_s"] = time.perf_counter() - t0
     finally:
         _stop(backend)
@@ -99,9 +112,18 @@ def run_evaluate(mode: str, args, tmp: Path) -> dict:
     try:
         out = tmp / f"evaluate_{mode}"
         t0 = time.perf_counter()
-        evaluate(course, args.laps, args.planners, seed=0, out=out, config=PlannerConfig.paper(n_iter=args.n_iter),
-                 loop=ClosedLoopConfig(lap_timeout=args.lap_timeout), figures=False, workers=workers,
-                 backend=backend)
+        evaluate(
+            course,
+            args.laps,
+            args.planners,
+            seed=0,
+            out=out,
+            config=PlannerConfig.paper(n_iter=args.n_iter),
+            loop=ClosedLoopConfig(lap_timeout=args.lap_timeout),
+            figures=False,
+            workers=workers,
+            backend=backend,
+        )
         row["wall_s"] = time.perf_counter() - t0
     finally:
         _stop(backend)
@@ -115,9 +137,11 @@ def _summarise(rows: list[dict], same_key: str) -> dict:
     by = {r["mode"]: r for r in rows}
     for r in rows:
         r["speedup_vs_pool_1"] = base / r["wall_s"]
-    ratios = {"ray_2_vs_ray_1": by["ray-1"]["wall_s"] / by["ray-2"]["wall_s"],
-              "ray_2_vs_pool_2": by["pool-2"]["wall_s"] / by["ray-2"]["wall_s"],
-              "pool_2_vs_pool_1": base / by["pool-2"]["wall_s"]}
+    ratios = {
+        "ray_2_vs_ray_1": by["ray-1"]["wall_s"] / by["ray-2"]["wall_s"],
+        "ray_2_vs_pool_2": by["pool-2"]["wall_s"] / by["ray-2"]["wall_s"],
+        "pool_2_vs_pool_1": base / by["pool-2"]["wall_s"],
+    }
     same = all(r[same_key] == rows[0][same_key] for r in rows)
     for r in rows:
         r.pop("results", None)
@@ -142,8 +166,11 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)  # as the CLI does: the in-process run is single-threaded like the workers
     args.planners = [p for p in args.planners.split(",") if p]
     load0 = os.getloadavg()[0]
-    result = {"benchmark": "scaling", "modes": list(MODES),
-              "settings": {k: v for k, v in vars(args).items() if k != "out"}}
+    result = {
+        "benchmark": "scaling",
+        "modes": list(MODES),
+        "settings": {k: v for k, v in vars(args).items() if k != "out"},
+    }
     with tempfile.TemporaryDirectory() as tmp:
         for what, fn, key in (("collect", run_collect, "sha256"), ("evaluate", run_evaluate, "results")):
             if args.only not in (None, what):
@@ -156,8 +183,12 @@ def main(argv=None) -> int:
                 rows.append(best)
                 print(what, mode, " ".join(f"{w:.1f}" for w in best["wall_s_all"]), "s", flush=True)
             result[what] = _summarise(rows, key)
-    result["machine"] = {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                         "load_average_1min": {"start": load0, "end": os.getloadavg()[0]}}
+    result["machine"] = {
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "load_average_1min": {"start": load0, "end": os.getloadavg()[0]},
+    }
     out = write_json_atomic(args.out, result)
     print(json.dumps({k: result[k]["ratios"] for k in ("collect", "evaluate") if k in result}, indent=1))
     print(f"-> {out}")

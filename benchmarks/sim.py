@@ -9,6 +9,7 @@ hovering/flying random min-jerk trajectories, no world. ``--phenomenon`` also me
 symmetric Hausdorff distance between commanded and flown 2-waypoint min-jerk trajectories
 (T = 2.5 s) at v_max = 0.5 and 2 m/s with default noise (B = 256, seeds 0, 1, 2).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,11 +42,17 @@ def throughput(B: int, seconds: float, noise, repeats: int = 5) -> dict:
     wall = float(np.median(walls))
     load = os.getloadavg()[0]
     physics_steps = round(seconds * sim.params.physics_rate)
-    return {"B": B, "simulated_s": seconds, "wall_s_median": wall,
-            "vehicle_steps_per_s": physics_steps * B / wall,
-            "control_steps_per_s": round(seconds * sim.params.control_rate) / wall,
-            "real_time_factor_per_vehicle": seconds / wall, "repeats": repeats,
-            "wall_s_min": float(min(walls)), "load_average_1min": load}
+    return {
+        "B": B,
+        "simulated_s": seconds,
+        "wall_s_median": wall,
+        "vehicle_steps_per_s": physics_steps * B / wall,
+        "control_steps_per_s": round(seconds * sim.params.control_rate) / wall,
+        "real_time_factor_per_vehicle": seconds / wall,
+        "repeats": repeats,
+        "wall_s_min": float(min(walls)),
+        "load_average_1min": load,
+    }
 
 
 def phenomenon(B: int = 256, seeds=(0, 1, 2)) -> list[dict]:
@@ -76,10 +83,17 @@ def main(argv=None) -> None:
     for B in args.sizes:
         rows.append(throughput(B, args.seconds, noise, args.repeats))
         print(json.dumps(rows[-1]), flush=True)
-    result = {"benchmark": "sim", "noise": "none" if noise is None else "default",
-              "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                          "python": platform.python_version(), "load_average_1min": os.getloadavg()[0]},
-              "throughput": rows}
+    result = {
+        "benchmark": "sim",
+        "noise": "none" if noise is None else "default",
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "load_average_1min": os.getloadavg()[0],
+        },
+        "throughput": rows,
+    }
     if args.phenomenon:
         result["phenomenon"] = phenomenon()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -13,6 +13,7 @@ Usage::
     nice -n 10 python benchmarks/soak.py [--laps 200] [--course tests/data/small_loop.toml]
         [--planner risk] [--out benchmarks/results/soak.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,14 +52,29 @@ def slope(y: np.ndarray) -> dict:
     if n < 3:
         return {"n": n, "slope": None, "ci95": None}
     if np.ptp(y) == 0:  # constant: an exact zero slope (linregress would give a NaN interval)
-        return {"n": n, "slope": 0.0, "ci95": [0.0, 0.0], "intercept": float(y[0]), "first": float(y[0]),
-                "last": float(y[-1]), "min": float(y[0]), "max": float(y[0])}
+        return {
+            "n": n,
+            "slope": 0.0,
+            "ci95": [0.0, 0.0],
+            "intercept": float(y[0]),
+            "first": float(y[0]),
+            "last": float(y[-1]),
+            "min": float(y[0]),
+            "max": float(y[0]),
+        }
     x = np.arange(n, dtype=float)
     fit = stats.linregress(x, y)
     half = float(stats.t.ppf(0.975, n - 2) * fit.stderr)
-    return {"n": n, "slope": float(fit.slope), "ci95": [float(fit.slope) - half, float(fit.slope) + half],
-            "intercept": float(fit.intercept), "first": float(y[0]), "last": float(y[-1]),
-            "min": float(y.min()), "max": float(y.max())}
+    return {
+        "n": n,
+        "slope": float(fit.slope),
+        "ci95": [float(fit.slope) - half, float(fit.slope) + half],
+        "intercept": float(fit.intercept),
+        "first": float(y[0]),
+        "last": float(y[-1]),
+        "min": float(y.min()),
+        "max": float(y.max()),
+    }
 
 
 def main(argv=None) -> int:
@@ -94,17 +110,38 @@ def main(argv=None) -> int:
         m = r.laps[0]
         del r
         gc.collect()
-        rows.append({"lap": lap, "rss_mb": rss_mb(), "open_files": open_files(), "completed": bool(m.completed),
-                     "collisions": m.collisions, "lap_time_s": m.lap_time_s, "plans": m.plans,
-                     "wall_s": time.perf_counter() - t})
-        print(f"lap {lap:4d}  rss {rows[-1]['rss_mb']:8.1f} MB  files {rows[-1]['open_files']:3d}  "
-              f"{'ok' if m.completed else 'FAILED'}  {rows[-1]['wall_s']:.1f} s", flush=True)
-    fit_rows = rows[args.warmup:]
+        rows.append(
+            {
+                "lap": lap,
+                "rss_mb": rss_mb(),
+                "open_files": open_files(),
+                "completed": bool(m.completed),
+                "collisions": m.collisions,
+                "lap_time_s": m.lap_time_s,
+                "plans": m.plans,
+                "wall_s": time.perf_counter() - t,
+            }
+        )
+        print(
+            f"lap {lap:4d}  rss {rows[-1]['rss_mb']:8.1f} MB  files {rows[-1]['open_files']:3d}  "
+            f"{'ok' if m.completed else 'FAILED'}  {rows[-1]['wall_s']:.1f} s",
+            flush=True,
+        )
+    fit_rows = rows[args.warmup :]
     report = {
-        "benchmark": "soak", "course": str(args.course), "planner": args.planner, "laps": args.laps,
-        "warmup": args.warmup, "seed": args.seed, "threads": args.threads,
-        "python": platform.python_version(), "torch": torch.__version__, "machine": platform.machine(),
-        "wall_s": time.perf_counter() - t0, "rss_before_mb": start_rss, "open_files_before": start_files,
+        "benchmark": "soak",
+        "course": str(args.course),
+        "planner": args.planner,
+        "laps": args.laps,
+        "warmup": args.warmup,
+        "seed": args.seed,
+        "threads": args.threads,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+        "wall_s": time.perf_counter() - t0,
+        "rss_before_mb": start_rss,
+        "open_files_before": start_files,
         "laps_completed": sum(r["completed"] for r in rows),
         "rss_mb_per_lap": slope([r["rss_mb"] for r in fit_rows]),
         "open_files_per_lap": slope([r["open_files"] for r in fit_rows]),
@@ -113,9 +150,11 @@ def main(argv=None) -> int:
     write_json_atomic(args.out, report)
     s, f = report["rss_mb_per_lap"], report["open_files_per_lap"]
     if s["slope"] is not None:
-        print(f"RSS slope {s['slope']:+.4f} MB/lap (95 % CI {s['ci95'][0]:+.4f} .. {s['ci95'][1]:+.4f}); "
-              f"open files slope {f['slope']:+.4f}/lap (95 % CI {f['ci95'][0]:+.4f} .. {f['ci95'][1]:+.4f}); "
-              f"{report['laps_completed']}/{args.laps} laps completed -> {args.out}")
+        print(
+            f"RSS slope {s['slope']:+.4f} MB/lap (95 % CI {s['ci95'][0]:+.4f} .. {s['ci95'][1]:+.4f}); "
+            f"open files slope {f['slope']:+.4f}/lap (95 % CI {f['ci95'][0]:+.4f} .. {f['ci95'][1]:+.4f}); "
+            f"{report['laps_completed']}/{args.laps} laps completed -> {args.out}"
+        )
     return 0
 
 

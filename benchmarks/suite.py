@@ -12,6 +12,7 @@ Usage::
         [--planners risk,no-risk] [--laps 1] [--workers 1] [--lap-timeout 60]
         [--out benchmarks/results/suite.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,20 +69,30 @@ def main(argv=None) -> int:
         resume = time.perf_counter() - t1
     result = {
         "benchmark": "suite",
-        "machine": {"python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
-                    "platform": platform.platform()},
+        "machine": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+        },
         "args": vars(args),
         "courses": len(doc["courses"]),
-        "wall_s": {"total": total, "courses": flights, "aggregate_and_figures": total - flights,
-                   "restart_all_skipped": resume,
-                   "per_course_mean": (flights / len(per_course)) if per_course else None},
+        "wall_s": {
+            "total": total,
+            "courses": flights,
+            "aggregate_and_figures": total - flights,
+            "restart_all_skipped": resume,
+            "per_course_mean": (flights / len(per_course)) if per_course else None,
+        },
         "per_course": per_course,
         "collisions_per_lap": {n: a["collisions_per_lap"] for n, a in doc["aggregate"]["planners"].items()},
         "laps_completed": {n: a["laps_completed"] for n, a in doc["aggregate"]["planners"].items()},
     }
     write_json_atomic(args.out, result)
-    print(f"{len(doc['courses'])} courses in {total:.1f} s ({result['wall_s']['per_course_mean']:.1f} s per course, "
-          f"aggregate + figures {total - flights:.1f} s, restart {resume:.2f} s); wrote {args.out}")
+    print(
+        f"{len(doc['courses'])} courses in {total:.1f} s ({result['wall_s']['per_course_mean']:.1f} s per course, "
+        f"aggregate + figures {total - flights:.1f} s, restart {resume:.2f} s); wrote {args.out}"
+    )
     return 0
 
 

@@ -10,6 +10,7 @@ Usage::
 
     python benchmarks/tune_planner.py [--seeds 8] [--out benchmarks/results/tune_planner.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,8 +34,10 @@ BOUNDS = ((-1.0, -2.0, 0.0), (6.0, 3.0, 1.5))
 
 
 def scenes():
-    gap = World([Box(center=(2.0, -0.6, 0.75), size=(0.2, 2.8, 1.5)), Box(center=(2.0, 2.35, 0.75), size=(0.2, 1.3, 1.5))],
-                bounds=BOUNDS)
+    gap = World(
+        [Box(center=(2.0, -0.6, 0.75), size=(0.2, 2.8, 1.5)), Box(center=(2.0, 2.35, 0.75), size=(0.2, 1.3, 1.5))],
+        bounds=BOUNDS,
+    )
     course = load("paper_sim")
     goals = torch.tensor(course.goals, dtype=torch.float32)
     return {
@@ -58,10 +61,17 @@ def main(argv=None) -> int:
             planner = MPPIPlanner(world, PlannerConfig.paper(temperature=lam), risk=ConstantRisk(0.03))
             res = [planner.plan(p0, (0, 0, 0), (0, 0, 0), goal, warm_start=warm, seed=s) for s in range(args.seeds)]
             costs = [r.cost for r in res]
-            rows.append({"scene": name, "temperature": lam, "median_cost": statistics.median(costs),
-                         "mean_cost": statistics.fmean(costs), "worst_cost": max(costs),
-                         "feasible_fraction": sum(r.feasible for r in res) / len(res),
-                         "median_ess": statistics.median(r.ess for r in res)})
+            rows.append(
+                {
+                    "scene": name,
+                    "temperature": lam,
+                    "median_cost": statistics.median(costs),
+                    "mean_cost": statistics.fmean(costs),
+                    "worst_cost": max(costs),
+                    "feasible_fraction": sum(r.feasible for r in res) / len(res),
+                    "median_ess": statistics.median(r.ess for r in res),
+                }
+            )
             print(json.dumps(rows[-1]))
     write_json_atomic(Path(args.out), {"benchmark": "tune_planner", "seeds": args.seeds, "rows": rows})
     return 0

@@ -11,6 +11,7 @@
 ``risk_models.load("checkpoints/crazyflie2_mlp")`` returns a calibrated estimator;
 training helpers live in :mod:`risk_models.fit`.
 """
+
 from __future__ import annotations
 
 from torch_mppi.costs import RiskEstimator  # the planner's Protocol (structural typing)
@@ -22,7 +23,23 @@ from .features import FeatureExtractor, FeatureSpec, dataset_features, feature_n
 from .linear import VmaxLinear
 from .mlp import MLPRisk, QuantileNet
 
-__all__ = ["RiskEstimator", "FeatureSpec", "FeatureExtractor", "trajectory_features", "dataset_features",
-           "feature_names", "max_speed", "VmaxLinear", "MLPRisk", "QuantileNet", "Calibrated", "AdaptiveConformal",
-           "conformal_offset",
-           "conformal_rank", "save", "load", "read_metadata", "FORMAT_VERSION"]
+__all__ = [
+    "RiskEstimator",
+    "FeatureSpec",
+    "FeatureExtractor",
+    "trajectory_features",
+    "dataset_features",
+    "feature_names",
+    "max_speed",
+    "VmaxLinear",
+    "MLPRisk",
+    "QuantileNet",
+    "Calibrated",
+    "AdaptiveConformal",
+    "conformal_offset",
+    "conformal_rank",
+    "save",
+    "load",
+    "read_metadata",
+    "FORMAT_VERSION",
+]

@@ -55,6 +55,7 @@ Which guarantee holds where (copied to the README):
   its bound (a fraction ``alpha`` of them are meant to), and a short flight can see more misses
   than ``alpha``.
 """
+
 from __future__ import annotations
 
 import math
@@ -116,9 +117,19 @@ class AdaptiveConformal:
 
     kind = "adaptive_conformal"
 
-    def __init__(self, estimator, alpha: float = 0.05, gamma: float | None = None, *, scale: float | None = None,
-                 gamma_fraction: float = GAMMA_FRACTION, offset: float = 0.0, variant: str = "aci",
-                 k_i: float | None = None, c_sat: float = 2.0):
+    def __init__(
+        self,
+        estimator,
+        alpha: float = 0.05,
+        gamma: float | None = None,
+        *,
+        scale: float | None = None,
+        gamma_fraction: float = GAMMA_FRACTION,
+        offset: float = 0.0,
+        variant: str = "aci",
+        k_i: float | None = None,
+        c_sat: float = 2.0,
+    ):
         if not callable(estimator):
             validate.fail("estimator", "a RiskEstimator (callable on a TrajectoryBatch)", estimator, TypeError)
         self.estimator = estimator
@@ -135,8 +146,11 @@ class AdaptiveConformal:
     # ---------------------------------------------------------------- state
     def reset(self) -> None:
         """Back to the initial offset, no updates (``gamma`` from ``scale=None`` is re-learned)."""
-        self.gamma = self._gamma0 if self._gamma0 is not None else \
-            (None if self.scale is None else self.gamma_fraction * self.scale)
+        self.gamma = (
+            self._gamma0
+            if self._gamma0 is not None
+            else (None if self.scale is None else self.gamma_fraction * self.scale)
+        )
         self.k_i = self._k_i0
         self._q = self.initial_offset  # quantile-tracking part
         self._integral = 0.0  # sum of (err - alpha)
@@ -151,9 +165,16 @@ class AdaptiveConformal:
 
     def state(self) -> dict:
         """The state as a JSON-ready dict (for logs and results files)."""
-        return {"kind": self.kind, "variant": self.variant, "alpha": self.alpha, "gamma_m": self.gamma,
-                "offset_m": self.offset, "n_updates": self.n_updates, "n_covered": self.n_covered,
-                "coverage_so_far": None if not self.n_updates else self.coverage_so_far}
+        return {
+            "kind": self.kind,
+            "variant": self.variant,
+            "alpha": self.alpha,
+            "gamma_m": self.gamma,
+            "offset_m": self.offset,
+            "n_updates": self.n_updates,
+            "n_covered": self.n_covered,
+            "coverage_so_far": None if not self.n_updates else self.coverage_so_far,
+        }
 
     # ---------------------------------------------------------------- learning
     def observe(self, covered) -> float:
@@ -165,8 +186,10 @@ class AdaptiveConformal:
         if c.ndim != 1 or c.dtype != np.bool_:
             validate.fail("covered", "a bool or a 1-D array of bools", covered)
         if self.gamma is None:
-            raise ValueError("gamma is unknown: give AdaptiveConformal a gamma or a scale, or call "
-                             "update(d_flown, d_hat) first (its first d_hat sets the scale)")
+            raise ValueError(
+                "gamma is unknown: give AdaptiveConformal a gamma or a scale, or call "
+                "update(d_flown, d_hat) first (its first d_hat sets the scale)"
+            )
         for ok in c.tolist():
             self._step(not ok)
         return self.offset
@@ -211,5 +234,7 @@ class AdaptiveConformal:
 
     def __repr__(self) -> str:
         g = "None" if self.gamma is None else f"{self.gamma:.4g}"
-        return (f"AdaptiveConformal({self.estimator!r}, alpha={self.alpha}, gamma={g}, variant={self.variant!r}, "
-                f"offset={self.offset:.4g}, n_updates={self.n_updates})")
+        return (
+            f"AdaptiveConformal({self.estimator!r}, alpha={self.alpha}, gamma={g}, variant={self.variant!r}, "
+            f"offset={self.offset:.4g}, n_updates={self.n_updates})"
+        )

@@ -23,6 +23,7 @@ values, check identical outputs on a fixed batch).
 Writes are atomic (:func:`risk_models.files.atomic_write`), the tensors first, so a crash leaves
 either the old pair or a pair whose hash mismatch is reported.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,17 +44,46 @@ from .files import atomic_write, write_text_atomic
 from .linear import VmaxLinear
 from .mlp import MLPRisk
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "save", "load", "checkpoint_paths", "read_metadata", "metadata_sha256",
-           "check_calibration", "upgrade", "main"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "save",
+    "load",
+    "checkpoint_paths",
+    "read_metadata",
+    "metadata_sha256",
+    "check_calibration",
+    "upgrade",
+    "main",
+]
 
 FORMAT = "risk-mppi/risk-model"
 FORMAT_VERSION = 2
 _KINDS = {"mlp": MLPRisk, "vmax_linear": VmaxLinear}
 _DTYPES = {"mlp": torch.float32, "vmax_linear": torch.float64}  # every tensor of a kind
-_RESERVED = {"format", "format_version", "kind", "config", "quantile", "alpha", "conformal_offset",
-             "n_calibration", "tensors", "safetensors_sha256", "metadata_sha256"}
-_REQUIRED = ("kind", "config", "quantile", "conformal_offset", "alpha", "n_calibration", "tensors",
-             "safetensors_sha256")
+_RESERVED = {
+    "format",
+    "format_version",
+    "kind",
+    "config",
+    "quantile",
+    "alpha",
+    "conformal_offset",
+    "n_calibration",
+    "tensors",
+    "safetensors_sha256",
+    "metadata_sha256",
+}
+_REQUIRED = (
+    "kind",
+    "config",
+    "quantile",
+    "conformal_offset",
+    "alpha",
+    "n_calibration",
+    "tensors",
+    "safetensors_sha256",
+)
 _UPGRADE = "python -m risk_models.checkpoint upgrade"
 
 
@@ -80,8 +110,9 @@ def metadata_sha256(doc: dict) -> str:
     """SHA-256 of the canonical JSON (sorted keys, no spaces, ASCII) of ``doc`` less its
     ``metadata_sha256`` field."""
     body = {k: v for k, v in doc.items() if k != "metadata_sha256"}
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                                     allow_nan=False).encode("ascii")).hexdigest()
+    return hashlib.sha256(
+        json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False).encode("ascii")
+    ).hexdigest()
 
 
 def check_calibration(estimator, offset: float) -> None:
@@ -92,13 +123,17 @@ def check_calibration(estimator, offset: float) -> None:
             validate.fail("VmaxLinear.slope", ">= 0 (a bound that falls with speed)", estimator.slope)
         at0 = estimator.intercept + offset
         if at0 < 0 or (at0 == 0 and estimator.slope == 0):
-            raise ValueError(f"VmaxLinear intercept + conformal_offset must be >= 0 (and the line not identically "
-                             f"0), got {estimator.intercept!r} + {offset!r}: the bound would be 0 at low speed, so "
-                             f"the risk term would silently vanish")
+            raise ValueError(
+                f"VmaxLinear intercept + conformal_offset must be >= 0 (and the line not identically "
+                f"0), got {estimator.intercept!r} + {offset!r}: the bound would be 0 at low speed, so "
+                f"the risk term would silently vanish"
+            )
     elif isinstance(estimator, MLPRisk):
         if not offset > -estimator.scale:
-            raise ValueError(f"conformal_offset must be > -output_scale = {-estimator.scale!r}, got {offset!r}: the "
-                             f"bound of a typical trajectory would be 0, so the risk term would silently vanish")
+            raise ValueError(
+                f"conformal_offset must be > -output_scale = {-estimator.scale!r}, got {offset!r}: the "
+                f"bound of a typical trajectory would be 0, so the risk term would silently vanish"
+            )
 
 
 def _split(model):
@@ -138,8 +173,9 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
         "alpha": alpha,
         "conformal_offset": offset,
         "n_calibration": n_cal,
-        "tensors": {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")}
-                    for k, v in tensors.items()},
+        "tensors": {
+            k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in tensors.items()
+        },
         "safetensors_sha256": _sha256(st_path),
         **metadata,
     }
@@ -166,11 +202,15 @@ def _read_doc(path, allow_v1: bool = False) -> dict:
         raise ValueError(f"{js_path} is not a risk-model checkpoint (format must be {FORMAT!r})")
     version = doc.get("format_version")
     if version == 1 and not allow_v1:
-        raise ValueError(f"{js_path} has format_version 1 (no metadata_sha256 binding the metadata to the weights); "
-                         f"upgrade it loss-free with `{_UPGRADE} {checkpoint_paths(path)[1].with_suffix('')}`")
+        raise ValueError(
+            f"{js_path} has format_version 1 (no metadata_sha256 binding the metadata to the weights); "
+            f"upgrade it loss-free with `{_UPGRADE} {checkpoint_paths(path)[1].with_suffix('')}`"
+        )
     if type(version) is not int or version not in ((1, FORMAT_VERSION) if allow_v1 else (FORMAT_VERSION,)):
-        raise ValueError(f"{js_path} has format_version {version!r}; this code reads version {FORMAT_VERSION} "
-                         f"(regenerate the checkpoint)")
+        raise ValueError(
+            f"{js_path} has format_version {version!r}; this code reads version {FORMAT_VERSION} "
+            f"(regenerate the checkpoint)"
+        )
     missing = [k for k in _REQUIRED + (("metadata_sha256",) if version == FORMAT_VERSION else ()) if k not in doc]
     if missing:
         raise ValueError(f"{js_path} lacks the fields {missing}")
@@ -180,8 +220,10 @@ def _read_doc(path, allow_v1: bool = False) -> dict:
         except (ValueError, RecursionError) as e:
             raise ValueError(f"{js_path}: {e}") from None
         if doc["metadata_sha256"] != expect:
-            raise ValueError(f"{js_path}: metadata_sha256 does not match its contents: the metadata was edited or "
-                             f"damaged after saving (offset, config, ...); retrain or restore the file")
+            raise ValueError(
+                f"{js_path}: metadata_sha256 does not match its contents: the metadata was edited or "
+                f"damaged after saving (offset, config, ...); retrain or restore the file"
+            )
     try:
         _check_fields(doc)
     except (ValueError, TypeError, KeyError, AttributeError) as e:
@@ -228,8 +270,10 @@ def _load(path, allow_v1: bool = False) -> tuple[Calibrated, dict]:
     if not st_path.is_file():
         raise ValueError(f"risk-model checkpoint tensors {st_path} do not exist")
     if _sha256(st_path) != doc["safetensors_sha256"]:
-        raise ValueError(f"{st_path} does not match the SHA-256 recorded in {js_path.name}: the file is corrupt, "
-                         f"tampered with, or from another save")
+        raise ValueError(
+            f"{st_path} does not match the SHA-256 recorded in {js_path.name}: the file is corrupt, "
+            f"tampered with, or from another save"
+        )
     try:
         tensors = load_file(str(st_path))  # safetensors: a header + raw bytes, no pickle
     except (SafetensorError, OSError, ValueError, RuntimeError, TypeError) as e:
@@ -243,8 +287,7 @@ def _load(path, allow_v1: bool = False) -> tuple[Calibrated, dict]:
         raise ValueError(f"{js_path}: invalid model config ({e!r})") from None
     got = {k: tuple(v.shape) for k, v in tensors.items()}
     if got != expected:
-        raise ValueError(f"{st_path}: tensor shapes {got} do not match the architecture in {js_path.name} "
-                         f"{expected}")
+        raise ValueError(f"{st_path}: tensor shapes {got} do not match the architecture in {js_path.name} {expected}")
     recorded = {k: (tuple(v["shape"]), v["dtype"]) for k, v in doc["tensors"].items()}
     actual = {k: (tuple(v.shape), str(v.dtype).removeprefix("torch.")) for k, v in tensors.items()}
     if recorded != actual:
@@ -252,8 +295,10 @@ def _load(path, allow_v1: bool = False) -> tuple[Calibrated, dict]:
     want = _DTYPES[kind]
     for k, v in tensors.items():
         if v.dtype != want:
-            raise ValueError(f"{st_path}: tensor {k} has dtype {v.dtype}, a {kind} checkpoint holds "
-                             f"{str(want).removeprefix('torch.')}")
+            raise ValueError(
+                f"{st_path}: tensor {k} has dtype {v.dtype}, a {kind} checkpoint holds "
+                f"{str(want).removeprefix('torch.')}"
+            )
         if not bool(torch.isfinite(v).all()):
             raise ValueError(f"{st_path}: tensor {k} has {int((~torch.isfinite(v)).sum())} non-finite entries")
     try:
@@ -287,11 +332,17 @@ def _probe(model: Calibrated) -> torch.Tensor:
     spec = getattr(model.estimator, "spec", None)
     horizon = spec.horizon if spec is not None else 5.0
     g = torch.Generator().manual_seed(0)
-    coeffs = torch.randn(64, 2, 6, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 1.0, 1.0, 0.5, 0.2, 0.1],
-                                                                                      dtype=torch.float64)[:, None]
+    coeffs = (
+        torch.randn(64, 2, 6, 3, generator=g, dtype=torch.float64)
+        * torch.tensor([1.0, 1.0, 1.0, 0.5, 0.2, 0.1], dtype=torch.float64)[:, None]
+    )
     t = torch.linspace(0.0, horizon, 51, dtype=torch.float64)
-    return torch.cat([model(TrajectoryBatch.from_coefficients(coeffs.to(dt), horizon / 2, t.to(dt)))
-                      .double() for dt in (torch.float32, torch.float64)])
+    return torch.cat(
+        [
+            model(TrajectoryBatch.from_coefficients(coeffs.to(dt), horizon / 2, t.to(dt))).double()
+            for dt in (torch.float32, torch.float64)
+        ]
+    )
 
 
 def upgrade(path) -> bool:
@@ -307,10 +358,14 @@ def upgrade(path) -> bool:
     tmp_st, tmp_js = save(tmp, model, extras)
     try:
         new, new_doc = _load(tmp)
-        same_values = {k: v for k, v in new_doc.items() if k not in ("format_version", "metadata_sha256")} == \
-            {k: v for k, v in doc.items() if k != "format_version"}
-        if not same_values or not torch.equal(_probe(new), _probe(model)) or \
-                tmp_st.read_bytes() != st_path.read_bytes():
+        same_values = {k: v for k, v in new_doc.items() if k not in ("format_version", "metadata_sha256")} == {
+            k: v for k, v in doc.items() if k != "format_version"
+        }
+        if (
+            not same_values
+            or not torch.equal(_probe(new), _probe(model))
+            or tmp_st.read_bytes() != st_path.read_bytes()
+        ):
             raise ValueError(f"{js_path}: the upgraded checkpoint would differ from the original; left unchanged")
         os.replace(tmp_js, js_path)  # the tensor file is byte-identical: only the JSON changes
     finally:

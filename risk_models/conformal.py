@@ -6,6 +6,7 @@ gives ``P(d_H <= bound + q) >= 1 - alpha`` for a new trajectory (marginally, ove
 the calibration set).  :class:`Calibrated` applies it: ``max(0, bound + q)`` (``d_H >= 0``, so
 the clamp never reduces coverage).
 """
+
 from __future__ import annotations
 
 import math
@@ -37,8 +38,10 @@ def conformal_rank(n: int, alpha: float = 0.05) -> int:
     k = math.ceil((n + 1) * (1.0 - alpha) - 1e-9)  # tolerance: (n+1)(1-alpha) integral in exact arithmetic
     if k > n:
         need = math.ceil((1.0 - alpha) / alpha - 1e-9)
-        raise ValueError(f"calibration set too small: n = {n} scores, alpha = {alpha} needs the k = {k}-th "
-                         f"smallest score; use at least n = {need} calibration trajectories")
+        raise ValueError(
+            f"calibration set too small: n = {n} scores, alpha = {alpha} needs the k = {k}-th "
+            f"smallest score; use at least n = {need} calibration trajectories"
+        )
     return max(k, 1)
 
 
@@ -69,7 +72,7 @@ class Calibrated:
         self.n_calibration = n_calibration
 
     @classmethod
-    def fit(cls, estimator, bound, d_h, alpha: float = 0.05) -> "Calibrated":
+    def fit(cls, estimator, bound, d_h, alpha: float = 0.05) -> Calibrated:
         """Calibrate ``estimator`` from its raw bounds ``(n,)`` on the calibration split."""
         return cls(estimator, conformal_offset(d_h, bound, alpha), alpha, int(np.asarray(_vec(d_h, "d_h")).shape[0]))
 

@@ -45,6 +45,7 @@ same arithmetic on the ``(N, 3, 4K)`` samples (no transposed copy), reusing the 
 norms and writing into one ``(N, F)`` buffer; equal to float32 rounding (``tests/test_hotpath.py``).
 :func:`trajectory_features` is the uncached one-off form.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
@@ -56,8 +57,15 @@ from torch import Tensor
 from torch_mppi import validate
 from torch_mppi.trajectory import TrajectoryBatch
 
-__all__ = ["FeatureSpec", "FEATURE_VERSION", "FeatureExtractor", "trajectory_features", "feature_names",
-           "dataset_features", "max_speed"]
+__all__ = [
+    "FeatureSpec",
+    "FEATURE_VERSION",
+    "FeatureExtractor",
+    "trajectory_features",
+    "feature_names",
+    "dataset_features",
+    "max_speed",
+]
 
 FEATURE_VERSION = "risk_features/v1"
 _N_SUMMARY = 6
@@ -103,7 +111,7 @@ class FeatureSpec:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "FeatureSpec":
+    def from_dict(cls, d: dict) -> FeatureSpec:
         if not isinstance(d, dict):
             raise ValueError(f"feature spec must be a JSON object, got {type(d).__name__}")
         known = {f.name for f in fields(cls)}
@@ -133,7 +141,21 @@ class _Consts:
     ``(x(end) - x(0)) / span`` of vel, acc, jerk (exact, from pos, vel, acc).
     """
 
-    __slots__ = ("rows", "R", "wa", "wb", "wa_row", "wb_row", "head_rows", "inv_w", "minus1", "x_axis", "ones3", "K", "eps2")
+    __slots__ = (
+        "rows",
+        "R",
+        "wa",
+        "wb",
+        "wa_row",
+        "wb_row",
+        "head_rows",
+        "inv_w",
+        "minus1",
+        "x_axis",
+        "ones3",
+        "K",
+        "eps2",
+    )
 
     def __init__(self, spec: FeatureSpec, t: Tensor):
         t64 = t.detach().to("cpu", torch.float64).numpy()
@@ -144,7 +166,8 @@ class _Consts:
         if t64[0] > tol or t64[-1] < spec.horizon - tol:
             raise ValueError(
                 f"batch.t covers [{t64[0]:g}, {t64[-1]:g}] s but the risk model's feature grid spans "
-                f"[0, {spec.horizon:g}] s (FeatureSpec.horizon); plan with the horizon the model was trained on")
+                f"[0, {spec.horizon:g}] s (FeatureSpec.horizon); plan with the horizon the model was trained on"
+            )
         G = spec.n_grid
         tg = spec.grid()
         j = np.clip(np.searchsorted(t64, tg, side="right") - 1, 0, K - 2)
@@ -163,7 +186,7 @@ class _Consts:
             wb.append(1.0 / span)
         dtype, device = t.dtype, t.device
         self.K = K
-        self.eps2 = spec.eps_speed ** 2
+        self.eps2 = spec.eps_speed**2
         self.R = len(rows_a)  # 3G + 3
         with torch.inference_mode(False):  # plain tensors, usable in and outside inference mode
             self.rows = torch.tensor(rows_a + rows_b, device=device)
@@ -210,7 +233,7 @@ class FeatureExtractor:
         with torch.inference_mode(False):  # a plain copy, comparable in and outside inference mode
             tc = t.detach().clone()
         entries.insert(0, (tc, c))
-        del entries[self.cache_size:]
+        del entries[self.cache_size :]
         return c
 
     def __call__(self, batch: TrajectoryBatch) -> Tensor:
@@ -233,10 +256,18 @@ def _stacked(batch: TrajectoryBatch) -> Tensor:
         # one storage (torch keeps one Python object per storage; were it not so, the check would
         # fail safe to the copy), equal strides and consecutive offsets: the blocks of one window
         st, off, step, mem = pos.stride(), pos.storage_offset(), K * pos.stride(1), pos.untyped_storage()
-        if (step > 0 and vel.stride() == st and acc.stride() == st and jerk.stride() == st
-                and vel.storage_offset() == off + step and acc.storage_offset() == off + 2 * step
-                and jerk.storage_offset() == off + 3 * step and vel.untyped_storage() is mem
-                and acc.untyped_storage() is mem and jerk.untyped_storage() is mem):
+        if (
+            step > 0
+            and vel.stride() == st
+            and acc.stride() == st
+            and jerk.stride() == st
+            and vel.storage_offset() == off + step
+            and acc.storage_offset() == off + 2 * step
+            and jerk.storage_offset() == off + 3 * step
+            and vel.untyped_storage() is mem
+            and acc.untyped_storage() is mem
+            and jerk.untyped_storage() is mem
+        ):
             return pos.as_strided((pos.shape[0], 4 * K, 3), st).contiguous()  # one copy at most
     return torch.cat([x.reshape(-1, K, 3) for x in (pos, vel, acc, jerk)], 1)
 
@@ -277,10 +308,15 @@ def _features(batch: TrajectoryBatch, spec: FeatureSpec, c: _Consts) -> Tensor:
     b = full[:, K:]  # (N, 3K, 3): vel, acc, jerk
     n2 = torch.matmul(b * b, c.ones3)  # (N, 3K): |v|^2, |a|^2, |j|^2
     n2v = n2[:, :K]
-    va = torch.matmul(b[:, :K] * b[:, K:2 * K], c.ones3)  # (N, K): v . a
-    cross2 = torch.addcmul(n2v * n2[:, K:2 * K], va, va, value=-1.0)  # |v x a|^2
-    summ = torch.cat((n2.view(N, 3, K).amax(-1), (cross2 / (n2v + c.eps2)).amax(-1, keepdim=True),
-                      n2[:, 0:K + 1:K]), -1).clamp_(min=0.0).sqrt_()  # (N, 6)
+    va = torch.matmul(b[:, :K] * b[:, K : 2 * K], c.ones3)  # (N, K): v . a
+    cross2 = torch.addcmul(n2v * n2[:, K : 2 * K], va, va, value=-1.0)  # |v x a|^2
+    summ = (
+        torch.cat(
+            (n2.view(N, 3, K).amax(-1), (cross2 / (n2v + c.eps2)).amax(-1, keepdim=True), n2[:, 0 : K + 1 : K]), -1
+        )
+        .clamp_(min=0.0)
+        .sqrt_()
+    )  # (N, 6)
     feats = torch.cat((xr, yr, Z[..., 2], summ), -1)
     return feats.reshape(*lead, spec.n_features)
 
@@ -303,19 +339,19 @@ def _features_component_major(X: Tensor, spec: FeatureSpec, c: _Consts, sq: Tens
     zx, zy = Z[:, 0], Z[:, 1]  # (N, R)
     feats = X.new_empty(N, spec.n_features)
     torch.mul(co, zx, out=feats[:, :R]).addcmul_(si, zy)  # x' = c x + s y
-    torch.mul(co, zy, out=feats[:, R:2 * R]).addcmul_(si, zx, value=-1.0)  # y' = c y - s x
-    feats[:, 2 * R:3 * R] = Z[:, 2]
+    torch.mul(co, zy, out=feats[:, R : 2 * R]).addcmul_(si, zx, value=-1.0)  # y' = c y - s x
+    feats[:, 2 * R : 3 * R] = Z[:, 2]
     # summaries from the batch's own samples
     x, y, z = X[:, 0, K:], X[:, 1, K:], X[:, 2, K:]  # (N, 3K): vel, acc, jerk blocks
     n2 = torch.addcmul(torch.addcmul(x * x, y, y), z, z) if sq is None else sq  # (N, 3K): |v|^2, |a|^2, |j|^2
-    n2v, n2a = n2[:, :K], n2[:, K:2 * K]
-    va = torch.addcmul(torch.addcmul(x[:, :K] * x[:, K:2 * K], y[:, :K], y[:, K:2 * K]), z[:, :K], z[:, K:2 * K])
+    n2v, n2a = n2[:, :K], n2[:, K : 2 * K]
+    va = torch.addcmul(torch.addcmul(x[:, :K] * x[:, K : 2 * K], y[:, :K], y[:, K : 2 * K]), z[:, :K], z[:, K : 2 * K])
     cross2 = torch.addcmul(n2v * n2a, va, va, value=-1.0)  # |v x a|^2
     summ = X.new_empty(N, _N_SUMMARY)  # contiguous: elementwise ops on a strided (N, 6) slice are slow
     torch.amax(n2.view(N, 3, K), -1, out=summ[:, :3])
     torch.amax(cross2.div_(n2v + c.eps2), -1, keepdim=True, out=summ[:, 3:4])
-    summ[:, 4:6] = n2[:, 0:K + 1:K]
-    feats[:, 3 * R:] = summ.clamp_(min=0.0).sqrt_()
+    summ[:, 4:6] = n2[:, 0 : K + 1 : K]
+    feats[:, 3 * R :] = summ.clamp_(min=0.0).sqrt_()
     return feats
 
 
@@ -324,8 +360,9 @@ def max_speed(batch: TrajectoryBatch) -> Tensor:
     return torch.linalg.vector_norm(batch.vel, dim=-1).amax(dim=-1)
 
 
-def dataset_features(coefficients, T, t, spec: FeatureSpec = FeatureSpec(), chunk: int = 4096,
-                     dtype=torch.float32) -> Tensor:
+def dataset_features(
+    coefficients, T, t, spec: FeatureSpec = FeatureSpec(), chunk: int = 4096, dtype=torch.float32
+) -> Tensor:
     """Features ``(M, F)`` of stored trajectories, through the planner's own code path.
 
     Args:
@@ -348,6 +385,8 @@ def over_stored(fn, coefficients, T, t, chunk: int = 4096, dtype=torch.float32, 
     coeffs = coeffs.to(dtype)
     t = torch.as_tensor(np.asarray(t) if not isinstance(t, Tensor) else t, dtype=dtype)
     with torch.no_grad():
-        out = [fn(TrajectoryBatch.from_coefficients(coeffs[i:i + chunk], float(T), t))
-               for i in range(0, coeffs.shape[0], chunk)]
+        out = [
+            fn(TrajectoryBatch.from_coefficients(coeffs[i : i + chunk], float(T), t))
+            for i in range(0, coeffs.shape[0], chunk)
+        ]
     return torch.cat(out, 0) if out else torch.zeros(0, *empty, dtype=dtype)

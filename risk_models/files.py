@@ -9,6 +9,7 @@ interrupted run never leaves a half-written file looking current.
 ``risk_models`` is the lowest layer that writes files (checkpoints), so the helper lives here;
 ``sim``, ``train`` and ``benchmarks`` import it from this module.
 """
+
 from __future__ import annotations
 
 import json
@@ -20,8 +21,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FILE_MODE", "atomic_write", "write_bytes_atomic", "write_text_atomic", "write_json_atomic",
-           "save_npz_atomic", "to_json"]
+__all__ = [
+    "FILE_MODE",
+    "atomic_write",
+    "write_bytes_atomic",
+    "write_text_atomic",
+    "write_json_atomic",
+    "save_npz_atomic",
+    "to_json",
+]
 
 
 def _default_mode() -> int:

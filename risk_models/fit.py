@@ -9,6 +9,7 @@
 * :func:`evaluate_bound` -- coverage, tightness, pinball loss, false-safe rate.
 * :func:`dataset_hash` -- SHA-256 over named arrays (for checkpoint metadata).
 """
+
 from __future__ import annotations
 
 import copy
@@ -26,8 +27,7 @@ from .features import FeatureSpec, over_stored
 from .linear import VmaxLinear
 from .mlp import MLPRisk, QuantileNet
 
-__all__ = ["pinball_loss", "split_by_group", "fit_vmax_linear", "fit_mlp", "predict", "evaluate_bound",
-           "dataset_hash"]
+__all__ = ["pinball_loss", "split_by_group", "fit_vmax_linear", "fit_mlp", "predict", "evaluate_bound", "dataset_hash"]
 
 
 def _array(x, name: str) -> np.ndarray:
@@ -62,8 +62,11 @@ def pinball_loss(pred, target, tau) -> Tensor:
     if target.shape[0] != pred.shape[0]:
         raise ValueError(f"target must have {pred.shape[0]} entries, got {target.shape[0]}")
     r = target - pred
-    return torch.maximum(tau_t * r, (tau_t - 1) * r).sum(-1).mean() if pred.ndim == 2 else \
-        torch.maximum(tau_t * r, (tau_t - 1) * r).mean()
+    return (
+        torch.maximum(tau_t * r, (tau_t - 1) * r).sum(-1).mean()
+        if pred.ndim == 2
+        else torch.maximum(tau_t * r, (tau_t - 1) * r).mean()
+    )
 
 
 def split_by_group(groups, fractions: Sequence[float] = (0.6, 0.2, 0.2), seed: int = 0) -> tuple[np.ndarray, ...]:
@@ -93,8 +96,10 @@ def split_by_group(groups, fractions: Sequence[float] = (0.6, 0.2, 0.2), seed: i
     for i, f in enumerate(fr):
         idx = np.flatnonzero(part[inv] == i).astype(np.int64)
         if f > 0 and idx.size == 0:
-            raise ValueError(f"split_by_group: {uniq.shape[0]} groups are too few for fractions {tuple(fractions)} "
-                             f"(part {i} would be empty)")
+            raise ValueError(
+                f"split_by_group: {uniq.shape[0]} groups are too few for fractions {tuple(fractions)} "
+                f"(part {i} would be empty)"
+            )
         out.append(idx)
     return tuple(out)
 
@@ -121,10 +126,22 @@ def fit_vmax_linear(v_max, d_h, tau: float = 0.95) -> VmaxLinear:
     return VmaxLinear(float(res.x[0]), float(res.x[1]), tau)
 
 
-def fit_mlp(features, d_h, *, spec: FeatureSpec = FeatureSpec(), quantiles: Sequence[float] = (0.95,),
-            hidden: Sequence[int] = (64, 64), groups=None, val_fraction: float = 0.2, seed: int = 0,
-            max_epochs: int = 300, patience: int = 30, batch_size: int = 256, lr: float = 2e-3,
-            weight_decay: float = 1e-3) -> tuple[MLPRisk, dict]:
+def fit_mlp(
+    features,
+    d_h,
+    *,
+    spec: FeatureSpec = FeatureSpec(),
+    quantiles: Sequence[float] = (0.95,),
+    hidden: Sequence[int] = (64, 64),
+    groups=None,
+    val_fraction: float = 0.2,
+    seed: int = 0,
+    max_epochs: int = 300,
+    patience: int = 30,
+    batch_size: int = 256,
+    lr: float = 2e-3,
+    weight_decay: float = 1e-3,
+) -> tuple[MLPRisk, dict]:
     """Train a :class:`QuantileNet` on ``features (M, F)`` -> ``d_h (M,)`` [m].
 
     Seeded and deterministic: initialisation and minibatch order come from a
@@ -176,7 +193,7 @@ def fit_mlp(features, d_h, *, spec: FeatureSpec = FeatureSpec(), quantiles: Sequ
         order = torch.randperm(n, generator=gen)
         tot = 0.0
         for i in range(0, n, batch_size):
-            idx = order[i:i + batch_size]
+            idx = order[i : i + batch_size]
             loss = pinball_loss(net(Xtr[idx]), ytr[idx], tau_t) / scale
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -216,10 +233,15 @@ def evaluate_bound(bound, d_h, tau: float = 0.95) -> dict:
         raise ValueError(f"bound and d_h must have the same non-empty shape, got {b.shape} and {d.shape}")
     cov = float(np.mean(d <= b))
     r = d - b
-    return {"n": int(b.shape[0]), "coverage": cov, "false_safe_rate": float(np.mean(b < d)),
-            "mean_bound": float(b.mean()), "mean_d_h": float(d.mean()),
-            "tightness": float(b.mean() / d.mean()) if d.mean() > 0 else math.inf,
-            "pinball": float(np.mean(np.maximum(tau * r, (tau - 1) * r)))}
+    return {
+        "n": int(b.shape[0]),
+        "coverage": cov,
+        "false_safe_rate": float(np.mean(b < d)),
+        "mean_bound": float(b.mean()),
+        "mean_d_h": float(d.mean()),
+        "tightness": float(b.mean() / d.mean()) if d.mean() > 0 else math.inf,
+        "pinball": float(np.mean(np.maximum(tau * r, (tau - 1) * r))),
+    }
 
 
 def dataset_hash(arrays: Mapping[str, np.ndarray]) -> str:

@@ -15,6 +15,7 @@ commanded and a flown path, both sampled as point sequences ``(B, K, 3)``:
 
 Both are batched torch float64 code, chunked over the batch to bound memory.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -41,10 +42,12 @@ def symmetric_hausdorff(a, b, chunk: int = 64) -> np.ndarray:
         raise ValueError(f"b must have shape (B={a.shape[0]}, L, 3), got {b.shape}")
     out = np.empty(a.shape[0])
     for s in range(0, a.shape[0], chunk):
-        ta, tb = torch.from_numpy(np.ascontiguousarray(a[s:s + chunk], dtype=np.float64)), \
-            torch.from_numpy(np.ascontiguousarray(b[s:s + chunk], dtype=np.float64))
+        ta, tb = (
+            torch.from_numpy(np.ascontiguousarray(a[s : s + chunk], dtype=np.float64)),
+            torch.from_numpy(np.ascontiguousarray(b[s : s + chunk], dtype=np.float64)),
+        )
         d = torch.cdist(ta, tb, compute_mode="donot_use_mm_for_euclid_dist")  # (c, K, L)
-        out[s:s + chunk] = torch.maximum(d.amin(2).amax(1), d.amin(1).amax(1)).numpy()
+        out[s : s + chunk] = torch.maximum(d.amin(2).amax(1), d.amin(1).amax(1)).numpy()
     return out
 
 
@@ -73,6 +76,6 @@ def polyline_hausdorff(a, b, chunk: int = 16) -> np.ndarray:
 
     out = np.empty(a.shape[0])
     for s in range(0, a.shape[0], chunk):
-        x, y = a[s:s + chunk], b[s:s + chunk]
-        out[s:s + chunk] = torch.maximum(directed(x, y), directed(y, x)).numpy()
+        x, y = a[s : s + chunk], b[s : s + chunk]
+        out[s : s + chunk] = torch.maximum(directed(x, y), directed(y, x)).numpy()
     return out

@@ -4,6 +4,7 @@
 the batch's samples.  Fitted by exact linear-programming quantile regression
 (:func:`risk_models.fit.fit_vmax_linear`).
 """
+
 from __future__ import annotations
 
 import torch

@@ -9,6 +9,7 @@
   so a planner call is ``features -> 3 matmuls``.  float32 weights, with a cached copy per
   other dtype.
 """
+
 from __future__ import annotations
 
 import math
@@ -46,9 +47,16 @@ class QuantileNet(nn.Module):
             bias starts at ``softplus^-1(1 / Q)`` so the initial top quantile equals ``scale``).
     """
 
-    def __init__(self, n_features: int, hidden: Sequence[int] = (64, 64), taus: Sequence[float] = (0.95,),
-                 mean: Tensor | None = None, std: Tensor | None = None, scale: float = 1.0,
-                 generator: torch.Generator | None = None):
+    def __init__(
+        self,
+        n_features: int,
+        hidden: Sequence[int] = (64, 64),
+        taus: Sequence[float] = (0.95,),
+        mean: Tensor | None = None,
+        std: Tensor | None = None,
+        scale: float = 1.0,
+        generator: torch.Generator | None = None,
+    ):
         super().__init__()
         n_features = validate.integer(n_features, "n_features", min=1)
         hidden = tuple(int(h) for h in hidden)
@@ -57,8 +65,12 @@ class QuantileNet(nn.Module):
         self.taus = _check_taus(taus)
         scale = validate.number(scale, "scale", positive=True)
         self.hidden = hidden
-        self.register_buffer("mean", torch.zeros(n_features) if mean is None else torch.as_tensor(mean, dtype=torch.float32).clone())
-        self.register_buffer("std", torch.ones(n_features) if std is None else torch.as_tensor(std, dtype=torch.float32).clone())
+        self.register_buffer(
+            "mean", torch.zeros(n_features) if mean is None else torch.as_tensor(mean, dtype=torch.float32).clone()
+        )
+        self.register_buffer(
+            "std", torch.ones(n_features) if std is None else torch.as_tensor(std, dtype=torch.float32).clone()
+        )
         self.register_buffer("scale", torch.tensor(float(scale)))
         if self.mean.shape != (n_features,) or self.std.shape != (n_features,):
             raise ValueError(f"mean and std must have shape ({n_features},)")
@@ -98,8 +110,17 @@ class MLPRisk:
 
     kind = "mlp"
 
-    def __init__(self, spec: FeatureSpec, weights: Sequence[Tensor], biases: Sequence[Tensor], mean: Tensor,
-                 std: Tensor, scale: float, taus: Sequence[float] = (0.95,), level: float | None = None):
+    def __init__(
+        self,
+        spec: FeatureSpec,
+        weights: Sequence[Tensor],
+        biases: Sequence[Tensor],
+        mean: Tensor,
+        std: Tensor,
+        scale: float,
+        taus: Sequence[float] = (0.95,),
+        level: float | None = None,
+    ):
         self.spec = spec
         self.features = FeatureExtractor(spec)  # keeps the t constants of the planner's sample times
         self.taus = _check_taus(taus)
@@ -117,12 +138,15 @@ class MLPRisk:
         shapes = self.expected_shapes(self.config())
         for name, t in self.tensors().items():
             if tuple(t.shape) != shapes[name]:
-                raise ValueError(f"MLPRisk tensor {name} has shape {tuple(t.shape)}, expected {shapes[name]} "
-                                 f"(F = {F} features, hidden {self.hidden}, {len(self.taus)} quantiles)")
+                raise ValueError(
+                    f"MLPRisk tensor {name} has shape {tuple(t.shape)}, expected {shapes[name]} "
+                    f"(F = {F} features, hidden {self.hidden}, {len(self.taus)} quantiles)"
+                )
         for name, t in [*self.tensors().items(), ("normalisation mean", self.mean), ("normalisation std", self.std)]:
             if not bool(torch.isfinite(t).all()):
-                raise ValueError(f"MLPRisk {name} must be finite, got {int((~torch.isfinite(t)).sum())} non-finite "
-                                 f"entries")
+                raise ValueError(
+                    f"MLPRisk {name} must be finite, got {int((~torch.isfinite(t)).sum())} non-finite entries"
+                )
         if not bool((self.std > 0).all()):
             raise ValueError(f"MLPRisk normalisation std must be > 0 everywhere, got min {float(self.std.min())!r}")
         # fold normalisation into the first layer and the output scale into the last one, in
@@ -144,9 +168,11 @@ class MLPRisk:
         features were trained on (``spec.horizon``): the grid and the horizon means would differ."""
         h = validate.number(horizon_s, "horizon_s", positive=True)
         if abs(h - self.spec.horizon) > 1e-6 * max(1.0, self.spec.horizon):
-            raise ValueError(f"the risk model was trained on a {self.spec.horizon:g} s feature horizon "
-                             f"(FeatureSpec.horizon), the planner's horizon is {h:g} s; plan with P * T = "
-                             f"{self.spec.horizon:g} s or train a model for this horizon")
+            raise ValueError(
+                f"the risk model was trained on a {self.spec.horizon:g} s feature horizon "
+                f"(FeatureSpec.horizon), the planner's horizon is {h:g} s; plan with P * T = "
+                f"{self.spec.horizon:g} s or train a model for this horizon"
+            )
 
     @property
     def hidden(self) -> tuple[int, ...]:
@@ -155,8 +181,16 @@ class MLPRisk:
     # ---------------------------------------------------------------- construction
     @classmethod
     def from_net(cls, net: QuantileNet, spec: FeatureSpec, level: float | None = None) -> MLPRisk:
-        return cls(spec, [l.weight for l in net.layers], [l.bias for l in net.layers], net.mean, net.std,
-                   float(net.scale), net.taus, level)
+        return cls(
+            spec,
+            [l.weight for l in net.layers],
+            [l.bias for l in net.layers],
+            net.mean,
+            net.std,
+            float(net.scale),
+            net.taus,
+            level,
+        )
 
     def to_net(self) -> QuantileNet:
         """A trainable :class:`QuantileNet` with these weights (e.g. for fine-tuning)."""
@@ -204,19 +238,29 @@ class MLPRisk:
         return out
 
     def config(self) -> dict:
-        return {"hidden": list(self.hidden), "quantiles": list(self.taus), "level": self.level,
-                "n_features": self.spec.n_features, "feature_spec": self.spec.to_dict(),
-                "normalisation": {"mean": [float(v) for v in self.mean.tolist()],
-                                  "std": [float(v) for v in self.std.tolist()],
-                                  "output_scale": self.scale}}
+        return {
+            "hidden": list(self.hidden),
+            "quantiles": list(self.taus),
+            "level": self.level,
+            "n_features": self.spec.n_features,
+            "feature_spec": self.spec.to_dict(),
+            "normalisation": {
+                "mean": [float(v) for v in self.mean.tolist()],
+                "std": [float(v) for v in self.std.tolist()],
+                "output_scale": self.scale,
+            },
+        }
 
     @staticmethod
     def expected_shapes(config: dict) -> dict[str, tuple]:
         hidden = config["hidden"]
         if not isinstance(hidden, (list, tuple)) or not isinstance(config["quantiles"], (list, tuple)):
             validate.fail("hidden and quantiles", "lists", (hidden, config["quantiles"]))
-        dims = [validate.integer(config["n_features"], "n_features", min=1)] + \
-            [validate.integer(h, f"hidden[{i}]", min=1) for i, h in enumerate(hidden)] + [len(config["quantiles"])]
+        dims = (
+            [validate.integer(config["n_features"], "n_features", min=1)]
+            + [validate.integer(h, f"hidden[{i}]", min=1) for i, h in enumerate(hidden)]
+            + [len(config["quantiles"])]
+        )
         out = {}
         for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
             out[f"layers.{i}.weight"] = (b, a)
@@ -235,10 +279,16 @@ class MLPRisk:
         F = spec.n_features
         mean = torch.tensor(validate.vector(norm["mean"], "normalisation.mean", F), dtype=torch.float32)
         std = torch.tensor(validate.vector(norm["std"], "normalisation.std", F, positive=True), dtype=torch.float32)
-        return cls(spec, [tensors[f"layers.{i}.weight"] for i in range(n)],
-                   [tensors[f"layers.{i}.bias"] for i in range(n)], mean, std,
-                   validate.number(norm["output_scale"], "normalisation.output_scale", positive=True),
-                   config["quantiles"], config["level"])
+        return cls(
+            spec,
+            [tensors[f"layers.{i}.weight"] for i in range(n)],
+            [tensors[f"layers.{i}.bias"] for i in range(n)],
+            mean,
+            std,
+            validate.number(norm["output_scale"], "normalisation.output_scale", positive=True),
+            config["quantiles"],
+            config["level"],
+        )
 
     def __repr__(self) -> str:
         return f"MLPRisk(F={self.spec.n_features}, hidden={self.hidden}, quantiles={self.taus}, level={self.level})"

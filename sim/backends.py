@@ -29,6 +29,7 @@ spawned worker processes that exit when the parent dies) and :class:`RayBackend`
 cluster: every node needs ``risk-mppi`` installed (same version) -- tasks refer to its functions
 by module path.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -44,8 +45,19 @@ from typing import Any, Protocol, runtime_checkable
 
 from torch_mppi import validate
 
-__all__ = ["Backend", "LocalBackend", "RayBackend", "make_backend", "INSTALL_RAY", "CONNECT_TIMEOUT_S",
-           "single_threaded_env", "exit_with_parent", "add_ray_argument", "open_ray", "RAY_HELP"]
+__all__ = [
+    "Backend",
+    "LocalBackend",
+    "RayBackend",
+    "make_backend",
+    "INSTALL_RAY",
+    "CONNECT_TIMEOUT_S",
+    "single_threaded_env",
+    "exit_with_parent",
+    "add_ray_argument",
+    "open_ray",
+    "RAY_HELP",
+]
 
 #: how to get the optional dependency (the one line ``--ray`` prints without it)
 INSTALL_RAY = "pip install 'risk-mppi[ray]'"
@@ -100,6 +112,7 @@ def exit_with_parent(parent_pid: int, poll_s: float = 0.25) -> None:
     if sys.platform.startswith("linux"):
         with contextlib.suppress(Exception):
             import ctypes
+
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
     if os.getppid() != parent_pid:  # died before the line above
@@ -168,8 +181,9 @@ class LocalBackend:
         from concurrent.futures import ProcessPoolExecutor
 
         with single_threaded_env():  # the workers are spawned lazily, by submit: keep it set there too
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                             initializer=_pool_worker_init, initargs=(os.getpid(),))
+            self._pool = ProcessPoolExecutor(
+                self.workers, mp_context=mp.get_context("spawn"), initializer=_pool_worker_init, initargs=(os.getpid(),)
+            )
         return self._pool
 
     def _kill_pool(self) -> None:
@@ -222,8 +236,10 @@ class LocalBackend:
                     self._kill_pool()
                     restarts += 1
                     if restarts > max_retries:
-                        raise RuntimeError(f"a worker process died {restarts} times (max_retries {max_retries}); "
-                                           f"{len(todo)} task(s) not finished")
+                        raise RuntimeError(
+                            f"a worker process died {restarts} times (max_retries {max_retries}); "
+                            f"{len(todo)} task(s) not finished"
+                        )
             ok = True
         finally:
             if not ok:  # an error, Ctrl-C, or the caller stopped early: nothing keeps running
@@ -274,8 +290,9 @@ class RayBackend:
     :data:`CONNECT_TIMEOUT_S` (else ValueError). If Ray is already initialised in this process
     (a test fixture, a notebook), that instance is used and left running by :meth:`close`."""
 
-    def __init__(self, address: str = "auto", *, runtime_env: dict | None = None,
-                 connect_timeout: float = CONNECT_TIMEOUT_S):
+    def __init__(
+        self, address: str = "auto", *, runtime_env: dict | None = None, connect_timeout: float = CONNECT_TIMEOUT_S
+    ):
         if not isinstance(address, str) or not address.strip():
             validate.fail("ray", "'auto', HOST:PORT or ray://HOST:PORT", address)
         timeout = validate.number(connect_timeout, "connect_timeout", positive=True, max=CONNECT_TIMEOUT_S)
@@ -296,8 +313,13 @@ class RayBackend:
         env = {"env_vars": {k: "1" for k in _THREAD_VARS}}
         if runtime_env:
             env = {**runtime_env, "env_vars": {**env["env_vars"], **runtime_env.get("env_vars", {})}}
-        kwargs = dict(address=target, ignore_reinit_error=True, log_to_driver=False, runtime_env=env,
-                      logging_level=logging.WARNING)
+        kwargs = dict(
+            address=target,
+            ignore_reinit_error=True,
+            log_to_driver=False,
+            runtime_env=env,
+            logging_level=logging.WARNING,
+        )
         if target in (None, "local"):
             kwargs["include_dashboard"] = False  # only for starting an instance
         where = "a local Ray instance" if target in (None, "local") else target
@@ -314,10 +336,12 @@ class RayBackend:
             nodes = sum(1 for n in ray.nodes() if n.get("Alive"))
         except Exception:  # Ray client may not list nodes
             nodes = None
-        gib = res.get("memory", 0.0) / 2 ** 30
+        gib = res.get("memory", 0.0) / 2**30
         where = "local instance" if self.address == "auto" and self._owner else self.address
-        return (f"ray ({where}): {'?' if nodes is None else nodes} node(s), {res.get('CPU', 0):g} CPUs, "
-                f"{res.get('GPU', 0):g} GPUs, {gib:.1f} GiB memory")
+        return (
+            f"ray ({where}): {'?' if nodes is None else nodes} node(s), {res.get('CPU', 0):g} CPUs, "
+            f"{res.get('GPU', 0):g} GPUs, {gib:.1f} GiB memory"
+        )
 
     def imap_unordered(self, fn: Callable, tasks: Sequence, *, max_retries: int = 2) -> Iterator[tuple[int, Any]]:
         tasks, max_retries = _check_tasks(tasks, max_retries)
@@ -363,8 +387,10 @@ class RayBackend:
         self.close()
 
 
-RAY_HELP = ("run the tasks on a Ray cluster: 'auto' (default; RAY_ADDRESS, or a new local instance), HOST:PORT "
-            "or ray://HOST:PORT (needs the ray extra); --workers then does not apply")
+RAY_HELP = (
+    "run the tasks on a Ray cluster: 'auto' (default; RAY_ADDRESS, or a new local instance), HOST:PORT "
+    "or ray://HOST:PORT (needs the ray extra); --workers then does not apply"
+)
 
 
 def add_ray_argument(parser) -> None:

@@ -22,6 +22,7 @@ component-major: vectors ``(3, ...)``, matrices ``(3, 3, ...)`` with the batch l
 numpy operation runs over contiguous rows of length B. A readable row-major transcription of
 the equations lives in ``tests/reference_lee.py``; the tests check that both agree.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -63,8 +64,9 @@ def load_gains(name_or_path: Union[str, Path, LeeGains] = "crazyflie2") -> LeeGa
         return name_or_path
     known = {f.name for f in fields(LeeGains)} - {"name"}
     gain_keys = ("kx", "kv", "kR", "kOmega")
-    path, table, raw = read_table(name_or_path, suffix="_lee", what="controller gains for",
-                                  known=known, required=gain_keys)
+    path, table, raw = read_table(
+        name_or_path, suffix="_lee", what="controller gains for", known=known, required=gain_keys
+    )
     kw: dict = {"name": table}
     for key in gain_keys:
         kw[key] = validate.vec3(raw[key], f"{path}: [{table}].{key}", positive=True)
@@ -195,8 +197,8 @@ class LeeKernel:
         self.allocation_inv = np.linalg.inv(params.allocation)
         self.fmax = float(params.max_motor_thrust)
         self._Rd = np.empty((3, 3, B))  # Rd[k, j] = component k of b_j
-        self._Q = np.empty((3, 3, B))   # columns J W, W_c, dW_c
-        self._w = np.empty((4, B))      # f, M
+        self._Q = np.empty((3, 3, B))  # columns J W, W_c, dW_c
+        self._w = np.empty((4, B))  # f, M
         self.set_heading(np.zeros(B))
 
     @property

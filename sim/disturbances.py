@@ -43,6 +43,7 @@ disturbed vehicles; the controller always keeps the nominal parameters (that is 
 * **Noisy odometry** (``odometry_noise_scale``): the standard deviations of the odometry noise
   are multiplied (rates and delays unchanged; perfect odometry stays perfect).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
@@ -54,9 +55,20 @@ from torch_mppi import validate
 
 from .tomlio import check_keys, read_toml
 
-__all__ = ["Disturbance", "DrydenScales", "DrydenTurbulence", "Wind", "load_disturbance", "disturbance_names",
-           "DISTURBANCES", "DISTURBANCES_FILE", "DRYDEN_W20", "DRYDEN_MIN_ALTITUDE", "DRYDEN_MIN_AIRSPEED",
-           "TURBULENCE_LEVELS"]
+__all__ = [
+    "Disturbance",
+    "DrydenScales",
+    "DrydenTurbulence",
+    "Wind",
+    "load_disturbance",
+    "disturbance_names",
+    "DISTURBANCES",
+    "DISTURBANCES_FILE",
+    "DRYDEN_W20",
+    "DRYDEN_MIN_ALTITUDE",
+    "DRYDEN_MIN_AIRSPEED",
+    "TURBULENCE_LEVELS",
+]
 
 DISTURBANCES_FILE = Path(__file__).resolve().parent / "params" / "disturbances.toml"
 FT = 0.3048  # m
@@ -89,8 +101,8 @@ class DrydenScales:
         h_ft = h / FT
         base = 0.177 + 0.000823 * h_ft
         sigma_w = 0.1 * w20
-        sigma_uv = sigma_w / base ** 0.4
-        L_uv, L_w = h_ft / base ** 1.2 * FT, h_ft * FT
+        sigma_uv = sigma_w / base**0.4
+        L_uv, L_w = h_ft / base**1.2 * FT, h_ft * FT
         return cls((sigma_uv, sigma_uv, sigma_w), (L_uv, L_uv, L_w), (L_uv / V, L_uv / V, L_w / V), h, V)
 
 
@@ -127,8 +139,7 @@ class Disturbance:
         set_("mass_scale", validate.number(self.mass_scale, n("mass_scale"), min=1.0, max=3.0))
         set_("com_offset", validate.vec3(self.com_offset, n("com_offset"), min=-0.05, max=0.05))
         set_("motor_scale", validate.vector(self.motor_scale, n("motor_scale"), 4, min=0.0, max=1.5))
-        set_("odometry_noise_scale", validate.number(self.odometry_noise_scale, n("odometry_noise_scale"),
-                                                     nonneg=True))
+        set_("odometry_noise_scale", validate.number(self.odometry_noise_scale, n("odometry_noise_scale"), nonneg=True))
         set_("altitude", validate.number(self.altitude, n("altitude"), positive=True))
         set_("description", str(self.description))
 
@@ -147,8 +158,9 @@ class Disturbance:
 
     def dryden(self) -> DrydenScales:
         """The turbulence scales of this disturbance (``sigma = 0`` without turbulence)."""
-        return DrydenScales.mil_f_8785c(DRYDEN_W20[self.turbulence], self.altitude,
-                                        float(np.linalg.norm(self.wind_mean)))
+        return DrydenScales.mil_f_8785c(
+            DRYDEN_W20[self.turbulence], self.altitude, float(np.linalg.norm(self.wind_mean))
+        )
 
     def inertial(self, params):
         """True ``(mass [kg], com (3,) [m], J (3, 3) [kg m^2] about the com)`` of a vehicle with
@@ -175,8 +187,13 @@ class Disturbance:
         s = self.odometry_noise_scale
         if noise is None or s == 1.0:
             return noise
-        return replace(noise, position=noise.position * s, velocity=noise.velocity * s,
-                       attitude=noise.attitude * s, body_rate=noise.body_rate * s)
+        return replace(
+            noise,
+            position=noise.position * s,
+            velocity=noise.velocity * s,
+            attitude=noise.attitude * s,
+            body_rate=noise.body_rate * s,
+        )
 
 
 # ---------------------------------------------------------------------------- processes
@@ -227,8 +244,9 @@ class Wind:
 
     def __init__(self, disturbance: Disturbance, B: int, dt: float, seed: int = 0):
         self.mean = np.asarray(disturbance.wind_mean, dtype=float)[:, None]
-        self.turbulence = (DrydenTurbulence(disturbance.dryden(), B, dt, seed)
-                           if disturbance.turbulence != "none" else None)
+        self.turbulence = (
+            DrydenTurbulence(disturbance.dryden(), B, dt, seed) if disturbance.turbulence != "none" else None
+        )
         self.B = B
         self.velocity_cm = np.repeat(self.mean, B, axis=1)
         self.reset()

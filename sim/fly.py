@@ -38,6 +38,7 @@ Divergence: a vehicle whose tilt exceeds ``tilt_limit`` or whose state is not fi
 at its last valid state (zero velocity), flagged, and a message is recorded; outputs never
 contain NaN.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -57,9 +58,20 @@ from .disturbances import Disturbance, Wind, load_disturbance
 from .sensors import Odometry, OdometryNoise
 from .vehicle import GRAVITY, MotorModel, VehicleParams, build_mjcf, build_site_motor_mjcf, load_vehicle
 
-__all__ = ["VehicleState", "ReferenceState", "CollisionEvent", "Recording", "FlightResult",
-           "QuadrotorBatch", "ContactMonitor", "DivergenceGuard", "ClearanceWindow", "fly",
-           "symmetric_hausdorff", "random_min_jerk"]
+__all__ = [
+    "VehicleState",
+    "ReferenceState",
+    "CollisionEvent",
+    "Recording",
+    "FlightResult",
+    "QuadrotorBatch",
+    "ContactMonitor",
+    "DivergenceGuard",
+    "ClearanceWindow",
+    "fly",
+    "symmetric_hausdorff",
+    "random_min_jerk",
+]
 
 
 @dataclass(frozen=True)
@@ -178,7 +190,7 @@ class ContactMonitor:
         self.collided = np.zeros(self.B, bool)
         self.in_contact = distance < 0
         self._open = np.full(self.B, -1)  # index into events of each vehicle's ongoing contact
-        self._depth = np.zeros(self.B)    # its deepest penetration so far
+        self._depth = np.zeros(self.B)  # its deepest penetration so far
 
     def update(self, first_step: int, trail: np.ndarray, d: np.ndarray) -> None:
         """Clearances ``d (m, B)`` at true positions ``trail (m, B, 3)`` after the control steps
@@ -209,8 +221,9 @@ class ContactMonitor:
         for i, w in zip(idx, which.tolist()):
             name = "bounds" if w < 0 else self.world.names[w]
             self._open[i], self._depth[i] = len(self.events), float(depth[i])
-            self.events.append(CollisionEvent(int(i), step * self.dt, tuple(float(c) for c in pos[i]), name,
-                                              float(depth[i])))
+            self.events.append(
+                CollisionEvent(int(i), step * self.dt, tuple(float(c) for c in pos[i]), name, float(depth[i]))
+            )
             self.collided[i] = True
 
     def _write_depths(self, which: np.ndarray) -> None:
@@ -260,12 +273,13 @@ class DivergenceGuard:
     def _freeze(self, bad, cos_tilt, qpos, qvel, prev_qpos, time: float) -> None:
         for i in np.flatnonzero(bad):
             if np.isfinite(cos_tilt[i]):
-                why = (f"tilt {math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt[i])))):.0f} deg exceeds "
-                       f"tilt_limit {math.degrees(math.acos(self.cos_tilt_limit)):.0f} deg")
+                why = (
+                    f"tilt {math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt[i])))):.0f} deg exceeds "
+                    f"tilt_limit {math.degrees(math.acos(self.cos_tilt_limit)):.0f} deg"
+                )
             else:
                 why = "non-finite state"
-            self.messages.append(f"vehicle {i}: diverged at t = {time:.3f} s ({why}); "
-                                 f"stopped at its last valid state")
+            self.messages.append(f"vehicle {i}: diverged at t = {time:.3f} s ({why}); stopped at its last valid state")
         self._frozen_qpos[bad] = prev_qpos[bad]
         self.diverged = self.diverged | bad
         self.any = bool(self.diverged.any())
@@ -321,13 +335,22 @@ class _Recorder:
 
     def clearance(self, minima: np.ndarray) -> None:
         """The next ``n`` samples' clearance minima ``(n, B)``."""
-        self.distance[self.kd:self.kd + len(minima)] = minima
+        self.distance[self.kd : self.kd + len(minima)] = minima
         self.kd += len(minima)
 
     def recording(self, t: np.ndarray, events, diverged: np.ndarray) -> Recording:
         sw = lambda a: np.ascontiguousarray(a.transpose(1, 0, 2))  # (K, B, d) -> (B, K, d)
-        return Recording(t, sw(self.pos), sw(self.vel), sw(self.quat), sw(self.cpos), sw(self.cvel),
-                         np.ascontiguousarray(self.distance.T), tuple(events), diverged.copy())
+        return Recording(
+            t,
+            sw(self.pos),
+            sw(self.vel),
+            sw(self.quat),
+            sw(self.cpos),
+            sw(self.cvel),
+            np.ascontiguousarray(self.distance.T),
+            tuple(events),
+            diverged.copy(),
+        )
 
 
 class QuadrotorBatch:
@@ -352,10 +375,21 @@ class QuadrotorBatch:
     After construction the vehicles hover at the origin; call :meth:`reset`.
     """
 
-    def __init__(self, B: int, vehicle="crazyflie2", noise: OdometryNoise | None = None, seed: int = 0,
-                 world=None, physical: bool = False, gains=None, tilt_limit: float = math.radians(80.0),
-                 record_rate: float = 100.0, site_motors: bool = False, release: float = 0.002,
-                 disturbance: Disturbance | str | None = None):
+    def __init__(
+        self,
+        B: int,
+        vehicle="crazyflie2",
+        noise: OdometryNoise | None = None,
+        seed: int = 0,
+        world=None,
+        physical: bool = False,
+        gains=None,
+        tilt_limit: float = math.radians(80.0),
+        record_rate: float = 100.0,
+        site_motors: bool = False,
+        release: float = 0.002,
+        disturbance: Disturbance | str | None = None,
+    ):
         self.B = B = validate.integer(B, "B", min=1)
         self.params: VehicleParams = load_vehicle(vehicle)
         p = self.params
@@ -378,8 +412,11 @@ class QuadrotorBatch:
         if dist is not None:
             noise = dist.scaled_noise(noise)
         zeros = np.zeros((B, 3))
-        xml = (build_site_motor_mjcf(p, zeros[0], world, physical, inertial=inertial, motor_scale=motor_scale)
-               if site_motors else build_mjcf(p, zeros, world, physical, inertial=inertial))
+        xml = (
+            build_site_motor_mjcf(p, zeros[0], world, physical, inertial=inertial, motor_scale=motor_scale)
+            if site_motors
+            else build_mjcf(p, zeros, world, physical, inertial=inertial)
+        )
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         self._qpos = self.data.qpos.reshape(B, 7)
@@ -433,8 +470,13 @@ class QuadrotorBatch:
         dampers, implicit Euler damping) when no dof is damped."""
         m, bits = self.model, mujoco.mjtDisableBit
         flags = 0
-        if (not self.physical and m.neq == 0 and m.ntendon == 0 and not m.jnt_limited.any()
-                and (m.opt.disableflags & bits.mjDSBL_CONTACT or m.ngeom == 0)):
+        if (
+            not self.physical
+            and m.neq == 0
+            and m.ntendon == 0
+            and not m.jnt_limited.any()
+            and (m.opt.disableflags & bits.mjDSBL_CONTACT or m.ngeom == 0)
+        ):
             flags |= bits.mjDSBL_CONSTRAINT
         if not m.dof_damping.any() and m.ntendon == 0:
             flags |= bits.mjDSBL_DAMPER | bits.mjDSBL_EULERDAMP
@@ -473,8 +515,9 @@ class QuadrotorBatch:
         self._prev_qpos[:] = self._qpos
         self.contacts.reset(self._distance(pos[None])[0] if self.world is not None else np.full(B, np.inf))
         self.clearance.reset()
-        heading = np.arctan2(2 * (quat[:, 0] * quat[:, 3] + quat[:, 1] * quat[:, 2]),
-                             1 - 2 * (quat[:, 2] ** 2 + quat[:, 3] ** 2))
+        heading = np.arctan2(
+            2 * (quat[:, 0] * quat[:, 3] + quat[:, 1] * quat[:, 2]), 1 - 2 * (quat[:, 2] ** 2 + quat[:, 3] ** 2)
+        )
         self.yaw = heading
         self.kernel.set_heading(heading)
         hold = np.zeros((B, 1, 6, 3))
@@ -499,8 +542,9 @@ class QuadrotorBatch:
     @property
     def state(self) -> VehicleState:
         """Copy of the true state (B, ...) now."""
-        return VehicleState(self._qpos[:, :3].copy(), self._qvel[:, :3].copy(),
-                            self._qpos[:, 3:].copy(), self._qvel[:, 3:].copy())
+        return VehicleState(
+            self._qpos[:, :3].copy(), self._qvel[:, :3].copy(), self._qpos[:, 3:].copy(), self._qvel[:, 3:].copy()
+        )
 
     @property
     def measurement(self) -> VehicleState:
@@ -526,8 +570,9 @@ class QuadrotorBatch:
         """Spline basis (5, n, 6P) of the current reference at control ``steps (n,)``."""
         t = (steps - self._ref_start) * self.dt
         horizon = self._P * self._T
-        basis = sample_basis(self._P, self._T, torch.from_numpy(np.clip(t, 0.0, horizon)), order=4,
-                             dtype=torch.float64).numpy()  # (5, n, 6P)
+        basis = sample_basis(
+            self._P, self._T, torch.from_numpy(np.clip(t, 0.0, horizon)), order=4, dtype=torch.float64
+        ).numpy()  # (5, n, 6P)
         beyond = t > horizon
         if beyond.any():
             basis[1:, beyond] = 0.0
@@ -546,7 +591,7 @@ class QuadrotorBatch:
         for d in range(5):
             for i in range(3):
                 for r0 in range(0, n, rows):
-                    np.matmul(basis[d, r0:r0 + rows], self._coeffs_cm[i], out=out[d, i, r0:r0 + rows])
+                    np.matmul(basis[d, r0 : r0 + rows], self._coeffs_cm[i], out=out[d, i, r0 : r0 + rows])
         return out
 
     @property
@@ -629,7 +674,7 @@ class QuadrotorBatch:
                 if (c0 - start) % basis_steps == 0:  # one spline-basis evaluation per ~500 steps
                     b0 = c0
                     basis = self._basis(np.arange(c0, min(c0 + basis_steps, start + n) + 1))
-                ref = self._reference_cm(basis[:, c0 - b0:c0 - b0 + m + 1])  # (5, 3, m+1, B)
+                ref = self._reference_cm(basis[:, c0 - b0 : c0 - b0 + m + 1])  # (5, 3, m+1, B)
                 r = ref[:, :, :m]
                 W, dW = self.kernel.feedforward(r[2], r[3], r[4])
                 A, Wdd = self.kernel.prepare(r[0], r[1], r[2], W, dW)
@@ -654,10 +699,21 @@ class QuadrotorBatch:
 
 
 # ---------------------------------------------------------------------------- one-shot API
-def fly(coefficients, T: float, initial_state: VehicleState | None = None, noise: OdometryNoise | None = None,
-        seed: int = 0, vehicle="crazyflie2", world=None, record_rate: float = 100.0, hold_time: float = 0.0,
-        physical: bool = False, gains=None, tilt_limit: float = math.radians(80.0),
-        disturbance: Disturbance | str | None = None) -> FlightResult:
+def fly(
+    coefficients,
+    T: float,
+    initial_state: VehicleState | None = None,
+    noise: OdometryNoise | None = None,
+    seed: int = 0,
+    vehicle="crazyflie2",
+    world=None,
+    record_rate: float = 100.0,
+    hold_time: float = 0.0,
+    physical: bool = False,
+    gains=None,
+    tilt_limit: float = math.radians(80.0),
+    disturbance: Disturbance | str | None = None,
+) -> FlightResult:
     """Fly B commanded trajectories at once and record commanded vs flown paths.
 
     Args:
@@ -675,8 +731,18 @@ def fly(coefficients, T: float, initial_state: VehicleState | None = None, noise
     c = validate.array(coefficients, "coefficients", (None, None, 6, 3))
     if c.shape[0] < 1 or c.shape[1] < 1:
         validate.fail("coefficients", "of shape (B, P, 6, 3) with B, P >= 1", c.shape)
-    sim = QuadrotorBatch(c.shape[0], vehicle=vehicle, noise=noise, seed=seed, world=world, physical=physical,
-                         gains=gains, tilt_limit=tilt_limit, record_rate=record_rate, disturbance=disturbance)
+    sim = QuadrotorBatch(
+        c.shape[0],
+        vehicle=vehicle,
+        noise=noise,
+        seed=seed,
+        world=world,
+        physical=physical,
+        gains=gains,
+        tilt_limit=tilt_limit,
+        record_rate=record_rate,
+        disturbance=disturbance,
+    )
     if initial_state is None:
         sim.reset(c[:, 0, 0])
     else:
@@ -686,14 +752,22 @@ def fly(coefficients, T: float, initial_state: VehicleState | None = None, noise
     r0, s0 = sim.reference, sim.state
     rec = sim.advance(duration)
     cat = lambda a, b: np.concatenate([a[:, None], b], axis=1)
-    return FlightResult(t=np.r_[0.0, rec.t], commanded_pos=cat(r0.pos, rec.commanded_pos),
-                        commanded_vel=cat(r0.vel, rec.commanded_vel), flown_pos=cat(s0.pos, rec.pos),
-                        flown_vel=cat(s0.vel, rec.vel), diverged=sim.diverged.copy(),
-                        collided=sim.collided.copy(), events=tuple(sim.events), messages=tuple(sim.messages))
+    return FlightResult(
+        t=np.r_[0.0, rec.t],
+        commanded_pos=cat(r0.pos, rec.commanded_pos),
+        commanded_vel=cat(r0.vel, rec.commanded_vel),
+        flown_pos=cat(s0.pos, rec.pos),
+        flown_vel=cat(s0.vel, rec.vel),
+        diverged=sim.diverged.copy(),
+        collided=sim.collided.copy(),
+        events=tuple(sim.events),
+        messages=tuple(sim.messages),
+    )
 
 
-def random_min_jerk(B: int, v_max: float, T: float = 2.5, P: int = 2, seed: int = 0, start=(0.0, 0.0, 1.0),
-                    vertical_scale: float = 0.3) -> np.ndarray:
+def random_min_jerk(
+    B: int, v_max: float, T: float = 2.5, P: int = 2, seed: int = 0, start=(0.0, 0.0, 1.0), vertical_scale: float = 0.3
+) -> np.ndarray:
     """Random P-waypoint min-jerk trajectories from rest at ``start`` stopping at the last
     waypoint, scaled so each one's peak commanded speed is exactly ``v_max`` [m/s].
 

@@ -9,6 +9,7 @@
   Hausdorff distance against the bound ``d_hat`` the planner used, per planner with a risk
   estimator (only written when there is one).
 """
+
 from __future__ import annotations
 
 import json
@@ -57,8 +58,9 @@ def load_runs(results_dir) -> tuple[dict, dict[str, SavedRun]]:
         with np.load(d / f"series_{name}.npz", allow_pickle=False) as z:
             series = {k: z[k] for k in z.files if k != "events"}
             events = [_Event(tuple(row[1:])) for row in z["events"]]
-        runs[name] = SavedRun(series, events, [_Lap(bool(l["completed"]), l.get("segments", []))
-                                                   for l in summary["laps"]])
+        runs[name] = SavedRun(
+            series, events, [_Lap(bool(l["completed"]), l.get("segments", [])) for l in summary["laps"]]
+        )
     return report, runs
 
 
@@ -67,6 +69,7 @@ def replot(results_dir, course: Course | str | None = None) -> list[Path]:
     report, runs = load_runs(results_dir)
     course = load(course or report["course"]) if not isinstance(course, Course) else course
     return plot_all(course, runs, Path(results_dir))
+
 
 COLORS = {"risk": "tab:blue", "no-risk": "tab:orange", "vmax-linear": "tab:green", "inflate": "tab:purple"}
 
@@ -108,8 +111,16 @@ def plot_trajectories(course: Course, results: dict, path: Path, v_max: float | 
             ax.add_collection(lc)
         if r.events:
             ev = np.array([e.position for e in r.events])
-            ax.scatter(ev[:, 0], ev[:, 1], s=28, c="red", edgecolors="black", linewidths=0.5, zorder=5,
-                       label=f"{len(r.events)} collisions")
+            ax.scatter(
+                ev[:, 0],
+                ev[:, 1],
+                s=28,
+                c="red",
+                edgecolors="black",
+                linewidths=0.5,
+                zorder=5,
+                label=f"{len(r.events)} collisions",
+            )
             ax.legend(loc="upper right", fontsize=8)
         done = sum(l.completed for l in r.laps)
         ax.set_title(f"{name}: {done}/{len(r.laps)} laps, {len(r.events)} collisions", fontsize=10)
@@ -157,8 +168,14 @@ def plot_coverage(results: dict, path: Path) -> Path:
         d_hat = np.array([s["d_hat"] for s in segs])
         d = np.array([s["d_flown"] for s in segs])
         top = max(top, float(d_hat.max()), float(d.max()))
-        ax.scatter(d_hat, d, s=10, alpha=0.6, color=COLORS.get(name),
-                   label=f"{name}: {np.mean(d <= d_hat):.0%} covered ({len(segs)} segments)")
+        ax.scatter(
+            d_hat,
+            d,
+            s=10,
+            alpha=0.6,
+            color=COLORS.get(name),
+            label=f"{name}: {np.mean(d <= d_hat):.0%} covered ({len(segs)} segments)",
+        )
     top = 1.05 * max(top, 1e-3)
     ax.plot([0, top], [0, top], color="black", lw=0.8, ls="--", label="d_flown = d_hat")
     ax.set_xlim(0, top)
@@ -176,11 +193,17 @@ def plot_all(course: Course, results: dict, out: Path) -> list[Path]:
     estimator); returns their paths."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    figures = [plot_trajectories(course, results, out / "trajectories.png"),
-               plot_vs_progress(results, "clearance", "clearance to nearest obstacle [m]", out / "clearance.png",
-                                f"{course.name}: clearance of the collision sphere vs progress"),
-               plot_vs_progress(results, "speed", "speed [m/s]", out / "speed.png",
-                                f"{course.name}: speed vs progress")]
+    figures = [
+        plot_trajectories(course, results, out / "trajectories.png"),
+        plot_vs_progress(
+            results,
+            "clearance",
+            "clearance to nearest obstacle [m]",
+            out / "clearance.png",
+            f"{course.name}: clearance of the collision sphere vs progress",
+        ),
+        plot_vs_progress(results, "speed", "speed [m/s]", out / "speed.png", f"{course.name}: speed vs progress"),
+    ]
     if any(_bounded(r) for r in results.values()):
         figures.append(plot_coverage(results, out / "coverage.png"))
     return figures

@@ -9,6 +9,7 @@ control steps). Between publications the controller holds the last published mea
 All noise comes from one seeded ``numpy.random.Generator`` per vehicle batch.
 Quaternions are (w, x, y, z).
 """
+
 from __future__ import annotations
 
 from collections import deque
@@ -58,8 +59,7 @@ class OdometryNoise:
             v = getattr(self, f.name)
             if f.name == "attitude_rate" and v is None:
                 continue
-            validate.number(v, f"OdometryNoise.{f.name}", positive=f.name in ("rate", "attitude_rate"),
-                            nonneg=True)
+            validate.number(v, f"OdometryNoise.{f.name}", positive=f.name in ("rate", "attitude_rate"), nonneg=True)
 
     @classmethod
     def none(cls) -> OdometryNoise:
@@ -67,8 +67,9 @@ class OdometryNoise:
         return cls(0.0, 0.0, 0.0, 0.0, rate=1e12, delay=0.0, attitude_rate=None, attitude_delay=0.0)
 
     @classmethod
-    def rotors(cls, position=0.005, velocity=0.02, attitude=0.005, body_rate=0.02, rate=100.0,
-               delay=0.0) -> OdometryNoise:
+    def rotors(
+        cls, position=0.005, velocity=0.02, attitude=0.005, body_rate=0.02, rate=100.0, delay=0.0
+    ) -> OdometryNoise:
         """RotorS' structure: the whole odometry at one rate with one delay. Note that with the
         default gains the attitude loop tolerates only ~5 ms of total odometry latency."""
         return cls(position, velocity, attitude, body_rate, rate, delay, attitude_rate=rate, attitude_delay=delay)
@@ -84,10 +85,15 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of (..., 4) quaternions in (w, x, y, z)."""
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 class _Stream:
@@ -141,9 +147,11 @@ class Odometry:
         n = self.noise
         self.translation = _Stream(n.rate, n.delay, control_rate, "rate")
         self.rotation = _Stream(n.attitude_rate, n.attitude_delay, control_rate, "attitude_rate")
-        self.perfect = (n.position == n.velocity == n.attitude == n.body_rate == 0.0
-                        and self.translation.divisor == self.rotation.divisor == 1
-                        and self.translation.delay_steps == self.rotation.delay_steps == 0)
+        self.perfect = (
+            n.position == n.velocity == n.attitude == n.body_rate == 0.0
+            and self.translation.divisor == self.rotation.divisor == 1
+            and self.translation.delay_steps == self.rotation.delay_steps == 0
+        )
         self.B, self.rng = B, rng
         self._sig_t = np.repeat([n.position, n.velocity], 3)[:, None]
         self._sig_r = np.repeat([n.attitude, n.body_rate], 3)[:, None]

@@ -16,6 +16,7 @@ serialise straight into ``suite.json``. Intervals are two-sided at level ``1 - a
   the Poisson interval when the rate varies between courses (over-dispersion).
 * :func:`summary` -- min / quantiles / max of a sample (penetration depths, lap times).
 """
+
 from __future__ import annotations
 
 import math
@@ -40,8 +41,15 @@ def poisson_rate(events: int, exposure: float, alpha: float = 0.05) -> dict:
     a = _alpha(alpha)
     low = 0.0 if k == 0 else float(_st.chi2.ppf(a / 2, 2 * k)) / 2
     high = float(_st.chi2.ppf(1 - a / 2, 2 * k + 2)) / 2
-    return {"estimate": k / n, "low": low / n, "high": high / n, "events": k, "exposure": n,
-            "level": 1 - a, "method": "exact Poisson (Garwood)"}
+    return {
+        "estimate": k / n,
+        "low": low / n,
+        "high": high / n,
+        "events": k,
+        "exposure": n,
+        "level": 1 - a,
+        "method": "exact Poisson (Garwood)",
+    }
 
 
 def proportion(successes: int, trials: int, alpha: float = 0.05) -> dict:
@@ -51,8 +59,15 @@ def proportion(successes: int, trials: int, alpha: float = 0.05) -> dict:
     a = _alpha(alpha)
     low = 0.0 if k == 0 else float(_st.beta.ppf(a / 2, k, n - k + 1))
     high = 1.0 if k == n else float(_st.beta.ppf(1 - a / 2, k + 1, n - k))
-    return {"estimate": k / n, "low": low, "high": high, "successes": k, "trials": n, "level": 1 - a,
-            "method": "exact binomial (Clopper-Pearson)"}
+    return {
+        "estimate": k / n,
+        "low": low,
+        "high": high,
+        "successes": k,
+        "trials": n,
+        "level": 1 - a,
+        "method": "exact binomial (Clopper-Pearson)",
+    }
 
 
 def _bootstrap(values: np.ndarray, stat, n_boot: int, seed: int, alpha: float) -> tuple[float, float]:
@@ -62,8 +77,14 @@ def _bootstrap(values: np.ndarray, stat, n_boot: int, seed: int, alpha: float) -
     return float(np.quantile(boots, alpha / 2)), float(np.quantile(boots, 1 - alpha / 2))
 
 
-def bootstrap_ratio(numerator: Sequence[float], denominator: Sequence[float], statistic: str = "median",
-                    n_boot: int = 10000, seed: int = 0, alpha: float = 0.05) -> dict:
+def bootstrap_ratio(
+    numerator: Sequence[float],
+    denominator: Sequence[float],
+    statistic: str = "median",
+    n_boot: int = 10000,
+    seed: int = 0,
+    alpha: float = 0.05,
+) -> dict:
     """Per-unit paired ratios ``numerator[i] / denominator[i]`` (one per course) summarised by
     their ``median`` or ``mean``, with a percentile bootstrap interval over the units.
 
@@ -80,8 +101,13 @@ def bootstrap_ratio(numerator: Sequence[float], denominator: Sequence[float], st
     ok = np.isfinite(num) & np.isfinite(den) & (den > 0)
     r = num[ok] / den[ok]
     stat = np.median if statistic == "median" else np.mean
-    out = {"statistic": statistic, "units": int(ok.sum()), "dropped": int((~ok).sum()), "level": 1 - a,
-           "method": f"percentile bootstrap over units ({n_boot} resamples, seed {seed})"}
+    out = {
+        "statistic": statistic,
+        "units": int(ok.sum()),
+        "dropped": int((~ok).sum()),
+        "level": 1 - a,
+        "method": f"percentile bootstrap over units ({n_boot} resamples, seed {seed})",
+    }
     if len(r) == 0:
         return {**out, "estimate": None, "low": None, "high": None}
     est = float(stat(r))
@@ -91,8 +117,9 @@ def bootstrap_ratio(numerator: Sequence[float], denominator: Sequence[float], st
     return {**out, "estimate": est, "low": low, "high": high}
 
 
-def bootstrap_rate(events: Sequence[int], exposure: Sequence[float], n_boot: int = 10000, seed: int = 0,
-                   alpha: float = 0.05) -> dict:
+def bootstrap_rate(
+    events: Sequence[int], exposure: Sequence[float], n_boot: int = 10000, seed: int = 0, alpha: float = 0.05
+) -> dict:
     """Pooled rate ``sum(events) / sum(exposure)`` with a bootstrap over units (courses)."""
     e = np.asarray(events, dtype=float)
     x = np.asarray(exposure, dtype=float)
@@ -102,8 +129,12 @@ def bootstrap_rate(events: Sequence[int], exposure: Sequence[float], n_boot: int
         raise ValueError("exposure must be > 0 and events >= 0 for every unit")
     a = _alpha(alpha)
     est = float(e.sum() / x.sum())
-    out = {"estimate": est, "units": len(e), "level": 1 - a,
-           "method": f"percentile bootstrap over units ({n_boot} resamples, seed {seed})"}
+    out = {
+        "estimate": est,
+        "units": len(e),
+        "level": 1 - a,
+        "method": f"percentile bootstrap over units ({n_boot} resamples, seed {seed})",
+    }
     if len(e) < 2:
         return {**out, "low": None, "high": None}
     rng = np.random.default_rng(seed)
@@ -116,8 +147,26 @@ def summary(values: Sequence[float]) -> dict:
     """``n, min, p05, p25, median, p75, p95, max, mean`` of the finite values (``None`` if empty)."""
     v = np.asarray([float(x) for x in values if x is not None and math.isfinite(float(x))], dtype=float)
     if len(v) == 0:
-        return {"n": 0, "min": None, "p05": None, "p25": None, "median": None, "p75": None, "p95": None,
-                "max": None, "mean": None}
+        return {
+            "n": 0,
+            "min": None,
+            "p05": None,
+            "p25": None,
+            "median": None,
+            "p75": None,
+            "p95": None,
+            "max": None,
+            "mean": None,
+        }
     q = np.quantile(v, [0.05, 0.25, 0.5, 0.75, 0.95])
-    return {"n": int(len(v)), "min": float(v.min()), "p05": float(q[0]), "p25": float(q[1]), "median": float(q[2]),
-            "p75": float(q[3]), "p95": float(q[4]), "max": float(v.max()), "mean": float(v.mean())}
+    return {
+        "n": int(len(v)),
+        "min": float(v.min()),
+        "p05": float(q[0]),
+        "p25": float(q[1]),
+        "median": float(q[2]),
+        "p75": float(q[3]),
+        "p95": float(q[4]),
+        "max": float(v.max()),
+        "mean": float(v.mean()),
+    }

@@ -6,6 +6,7 @@
 * :func:`check_keys` rejects unknown keys and reports missing ones, in one message format:
   ``PATH: 'TABLE.KEY': unknown key (known: ...)`` / ``PATH: 'TABLE.KEY': missing required key``.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -57,8 +58,10 @@ def check_keys(raw: dict, path, table: str, known: Iterable[str], required: Iter
     unknown = [k for k in raw if k not in known]
     if unknown:
         keys = ", ".join(f"'{full(k)}'" for k in unknown)
-        raise ValueError(f"{path}: {keys}: unknown key{'s' if len(unknown) > 1 else ''} "
-                         f"(known{'' if top else ' in ' + repr(table)}: {', '.join(known)})")
+        raise ValueError(
+            f"{path}: {keys}: unknown key{'s' if len(unknown) > 1 else ''} "
+            f"(known{'' if top else ' in ' + repr(table)}: {', '.join(known)})"
+        )
     missing = [k for k in required if k not in raw]
     if missing:
         keys = ", ".join(f"'{full(k)}'" for k in missing)

@@ -18,6 +18,7 @@ are disabled in the model; the simulator detects collisions with the exact signe
 with ``physical=True`` vehicle spheres collide with obstacles and planes but never with each
 other (vehicles ``contype=1, conaffinity=0``; obstacles ``contype=0, conaffinity=1``).
 """
+
 from __future__ import annotations
 
 import math
@@ -33,8 +34,15 @@ from torch_mppi.trajectory import GRAVITY  # the one definition (m/s^2); also wr
 
 from .tomlio import table as toml_table
 
-__all__ = ["VehicleParams", "load_vehicle", "PARAMS_DIR", "build_mjcf", "build_site_motor_mjcf",
-           "MotorModel", "GRAVITY"]
+__all__ = [
+    "VehicleParams",
+    "load_vehicle",
+    "PARAMS_DIR",
+    "build_mjcf",
+    "build_site_motor_mjcf",
+    "MotorModel",
+    "GRAVITY",
+]
 
 PARAMS_DIR = Path(__file__).resolve().parent / "params"
 
@@ -112,8 +120,16 @@ class VehicleParams:
         return np.stack([np.ones(4), r[:, 1], -r[:, 0], self.moment_ratio * np.asarray(self.yaw_sign)])
 
 
-_FLOAT_KEYS = ("mass", "arm_length", "moment_ratio", "thrust_to_weight", "motor_time_constant",
-               "collision_radius", "physics_rate", "control_rate")
+_FLOAT_KEYS = (
+    "mass",
+    "arm_length",
+    "moment_ratio",
+    "thrust_to_weight",
+    "motor_time_constant",
+    "collision_radius",
+    "physics_rate",
+    "control_rate",
+)
 _VEC_KEYS = {"inertia": 3, "drag": 3, "yaw_sign": 4}
 
 
@@ -128,8 +144,9 @@ def _resolve(name_or_path: Union[str, Path], suffix: str = "") -> tuple[Path, st
     return PARAMS_DIR / f"{s}{suffix}.toml", s
 
 
-def read_table(name_or_path, suffix: str = "", what: str = "vehicle", known=None,
-               required=()) -> tuple[Path, str, dict]:
+def read_table(
+    name_or_path, suffix: str = "", what: str = "vehicle", known=None, required=()
+) -> tuple[Path, str, dict]:
     """Read one TOML table (:func:`sim.tomlio.table`, keys checked against ``known`` /
     ``required`` if given); ValueError naming file and key if the file, table or a key is wrong."""
     path, table = _resolve(name_or_path, suffix)
@@ -167,8 +184,11 @@ def load_vehicle(name_or_path: Union[str, Path] = "crazyflie2") -> VehicleParams
         validate.fail(key("thrust_to_weight"), "> 1 to hover", raw["thrust_to_weight"])
     ratio = kw["physics_rate"] / kw["control_rate"]
     if kw["physics_rate"] < 500 or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        validate.fail(key("physics_rate"), f">= 500 Hz and an integer multiple of control_rate "
-                      f"{kw['control_rate']:g} Hz", raw["physics_rate"])
+        validate.fail(
+            key("physics_rate"),
+            f">= 500 Hz and an integer multiple of control_rate {kw['control_rate']:g} Hz",
+            raw["physics_rate"],
+        )
     return VehicleParams(**kw)
 
 
@@ -228,9 +248,11 @@ def _fmt(v) -> str:
 
 def _header(params: VehicleParams, physical: bool) -> str:
     flags = '<flag autoreset="disable"' + ("" if physical else ' contact="disable"') + "/>"
-    return (f'<mujoco model="quadrotors">\n'
-            f'  <option timestep="{1.0 / params.physics_rate:.10g}" gravity="0 0 {-GRAVITY}" '
-            f'integrator="Euler">{flags}</option>\n')
+    return (
+        f'<mujoco model="quadrotors">\n'
+        f'  <option timestep="{1.0 / params.physics_rate:.10g}" gravity="0 0 {-GRAVITY}" '
+        f'integrator="Euler">{flags}</option>\n'
+    )
 
 
 def _inertial(params: VehicleParams, inertial) -> str:
@@ -252,11 +274,13 @@ def _inertial(params: VehicleParams, inertial) -> str:
 
 def _vehicle_body(params: VehicleParams, name: str, pos, physical: bool, sites: bool, inertial=None) -> str:
     contype = 1 if physical else 0
-    out = [f'    <body name={quoteattr(name)} pos="{_fmt(pos)}">',
-           '      <freejoint/>',
-           _inertial(params, inertial),
-           f'      <geom name={quoteattr(name + "_sphere")} type="sphere" size="{params.collision_radius:.10g}" '
-           f'mass="0" contype="{contype}" conaffinity="0" condim="3"/>']
+    out = [
+        f'    <body name={quoteattr(name)} pos="{_fmt(pos)}">',
+        "      <freejoint/>",
+        _inertial(params, inertial),
+        f'      <geom name={quoteattr(name + "_sphere")} type="sphere" size="{params.collision_radius:.10g}" '
+        f'mass="0" contype="{contype}" conaffinity="0" condim="3"/>',
+    ]
     if sites:
         for i, r in enumerate(params.motor_positions):
             out.append(f'      <site name="{name}_m{i}" pos="{_fmt(r)}" size="0.005"/>')
@@ -275,8 +299,10 @@ def _world_geoms(world, physical: bool) -> str:
     out = []
     for name, o in zip(names, world.obstacles):
         if o.kind == "box":
-            g = (f'type="box" size="{_fmt(np.asarray(o.size) / 2)}" '
-                 f'quat="{math.cos(o.yaw / 2):.12g} 0 0 {math.sin(o.yaw / 2):.12g}"')
+            g = (
+                f'type="box" size="{_fmt(np.asarray(o.size) / 2)}" '
+                f'quat="{math.cos(o.yaw / 2):.12g} 0 0 {math.sin(o.yaw / 2):.12g}"'
+            )
         elif o.kind == "cylinder":
             g = f'type="cylinder" size="{o.radius:.10g} {o.height / 2:.10g}"'
         else:
@@ -284,15 +310,19 @@ def _world_geoms(world, physical: bool) -> str:
         out.append(f'    <geom name={quoteattr(name)} {g} pos="{_fmt(o.center)}" {common}/>')
     lo, hi = world.bounds
     # planes: normal = local +z, pointing into the flight volume
-    planes = {"xmin": ((lo[0], 0, 0), "0.7071068 0 0.7071068 0"),
-              "xmax": ((hi[0], 0, 0), "0.7071068 0 -0.7071068 0"),
-              "ymin": ((0, lo[1], 0), "0.7071068 -0.7071068 0 0"),
-              "ymax": ((0, hi[1], 0), "0.7071068 0.7071068 0 0"),
-              "zmin": ((0, 0, lo[2]), "1 0 0 0"),
-              "zmax": ((0, 0, hi[2]), "0 1 0 0")}
+    planes = {
+        "xmin": ((lo[0], 0, 0), "0.7071068 0 0.7071068 0"),
+        "xmax": ((hi[0], 0, 0), "0.7071068 0 -0.7071068 0"),
+        "ymin": ((0, lo[1], 0), "0.7071068 -0.7071068 0 0"),
+        "ymax": ((0, hi[1], 0), "0.7071068 0.7071068 0 0"),
+        "zmin": ((0, 0, lo[2]), "1 0 0 0"),
+        "zmax": ((0, 0, hi[2]), "0 1 0 0"),
+    }
     for key, (pos, quat) in planes.items():
-        out.append(f'    <geom name="bounds_{key}" type="plane" size="0 0 1" pos="{_fmt(pos)}" '
-                   f'quat="{quat}" contype="0" conaffinity="{aff}" rgba="0.8 0.8 0.8 0.1"/>')
+        out.append(
+            f'    <geom name="bounds_{key}" type="plane" size="0 0 1" pos="{_fmt(pos)}" '
+            f'quat="{quat}" contype="0" conaffinity="{aff}" rgba="0.8 0.8 0.8 0.1"/>'
+        )
     return "\n".join(out) + "\n"
 
 
@@ -317,14 +347,21 @@ def build_mjcf(params: VehicleParams, positions, world=None, physical: bool = Fa
             and which the odometry measures, stays the geometric centre.
     """
     p = _check_positions(positions)
-    bodies = "\n".join(_vehicle_body(params, f"q{i}", p[i], physical, sites=False, inertial=inertial)
-                        for i in range(len(p)))
-    return (_header(params, physical) + "  <worldbody>\n" + _world_geoms(world, physical)
-            + bodies + "\n  </worldbody>\n</mujoco>\n")
+    bodies = "\n".join(
+        _vehicle_body(params, f"q{i}", p[i], physical, sites=False, inertial=inertial) for i in range(len(p))
+    )
+    return (
+        _header(params, physical)
+        + "  <worldbody>\n"
+        + _world_geoms(world, physical)
+        + bodies
+        + "\n  </worldbody>\n</mujoco>\n"
+    )
 
 
-def build_site_motor_mjcf(params: VehicleParams, position=(0.0, 0.0, 0.0), world=None,
-                          physical: bool = False, inertial=None, motor_scale=None) -> str:
+def build_site_motor_mjcf(
+    params: VehicleParams, position=(0.0, 0.0, 0.0), world=None, physical: bool = False, inertial=None, motor_scale=None
+) -> str:
     """MJCF of one vehicle ``q0`` with four thrust actuators ``q0_m0..3`` on the motor sites.
 
     Each actuator: ``ctrl`` is the commanded motor thrust [N] clipped to [0, max_motor_thrust],
@@ -335,13 +372,25 @@ def build_site_motor_mjcf(params: VehicleParams, position=(0.0, 0.0, 0.0), world
     """
     p = _check_positions(np.reshape(position, (1, 3)))
     body = _vehicle_body(params, "q0", p[0], physical, sites=True, inertial=inertial)
-    gains = ["1"] * 4 if motor_scale is None else \
-        [f"{g:.10g}" for g in validate.vector(motor_scale, "motor_scale", 4, nonneg=True)]
+    gains = (
+        ["1"] * 4
+        if motor_scale is None
+        else [f"{g:.10g}" for g in validate.vector(motor_scale, "motor_scale", 4, nonneg=True)]
+    )
     acts = []
     for i, s in enumerate(params.yaw_sign):
-        acts.append(f'    <general name="q0_m{i}" site="q0_m{i}" dyntype="filterexact" '
-                    f'dynprm="{params.motor_time_constant:.10g}" gainprm="{gains[i]}" ctrllimited="true" '
-                    f'ctrlrange="0 {params.max_motor_thrust:.10g}" '
-                    f'gear="0 0 1 0 0 {s * params.moment_ratio:.10g}"/>')
-    return (_header(params, physical) + "  <worldbody>\n" + _world_geoms(world, physical) + body
-            + "\n  </worldbody>\n  <actuator>\n" + "\n".join(acts) + "\n  </actuator>\n</mujoco>\n")
+        acts.append(
+            f'    <general name="q0_m{i}" site="q0_m{i}" dyntype="filterexact" '
+            f'dynprm="{params.motor_time_constant:.10g}" gainprm="{gains[i]}" ctrllimited="true" '
+            f'ctrlrange="0 {params.max_motor_thrust:.10g}" '
+            f'gear="0 0 1 0 0 {s * params.moment_ratio:.10g}"/>'
+        )
+    return (
+        _header(params, physical)
+        + "  <worldbody>\n"
+        + _world_geoms(world, physical)
+        + body
+        + "\n  </worldbody>\n  <actuator>\n"
+        + "\n".join(acts)
+        + "\n  </actuator>\n</mujoco>\n"
+    )

@@ -8,6 +8,7 @@ docstring of :mod:`sim.controller`) that the tests compare the kernel against:
 * :func:`mix` -- motor thrusts from ``(f, M)`` with per-motor saturation;
 * :func:`motor_commands` -- both, for one vehicle's parameters and gains.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,8 +17,9 @@ from sim.controller import LeeGains
 from sim.vehicle import GRAVITY, VehicleParams
 
 
-def lee_control(gains: LeeGains, mass: float, inertia, pos, vel, R, omega, ref_pos, ref_vel, ref_acc,
-                b1c, omega_d, domega_d) -> tuple[np.ndarray, np.ndarray]:
+def lee_control(
+    gains: LeeGains, mass: float, inertia, pos, vel, R, omega, ref_pos, ref_vel, ref_acc, b1c, omega_d, domega_d
+) -> tuple[np.ndarray, np.ndarray]:
     """Collective thrust ``f (B,)`` [N] and body torque ``M (B, 3)`` [N m].
 
     Args:
@@ -51,9 +53,11 @@ def mix(f, M, allocation_inv, max_motor_thrust: float) -> np.ndarray:
     return np.clip(w @ np.asarray(allocation_inv).T, 0.0, max_motor_thrust)
 
 
-def motor_commands(params: VehicleParams, gains: LeeGains, pos, vel, R, omega, ref_pos, ref_vel, ref_acc,
-                   b1c, omega_d, domega_d) -> np.ndarray:
+def motor_commands(
+    params: VehicleParams, gains: LeeGains, pos, vel, R, omega, ref_pos, ref_vel, ref_acc, b1c, omega_d, domega_d
+) -> np.ndarray:
     """(B, 4) saturated motor thrusts of :func:`lee_control` + :func:`mix` for one vehicle type."""
-    f, M = lee_control(gains, params.mass, params.inertia, pos, vel, R, omega, ref_pos, ref_vel, ref_acc,
-                       b1c, omega_d, domega_d)
+    f, M = lee_control(
+        gains, params.mass, params.inertia, pos, vel, R, omega, ref_pos, ref_vel, ref_acc, b1c, omega_d, domega_d
+    )
     return mix(f, M, np.linalg.inv(params.allocation), params.max_motor_thrust)

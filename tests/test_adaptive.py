@@ -1,4 +1,5 @@
 """risk_models/adaptive.py: adaptive conformal recalibration (coverage under shift, API, errors)."""
+
 import math
 
 import numpy as np
@@ -73,7 +74,7 @@ def test_default_gamma_rule_and_pid_variant_recover_too():
         assert math.isclose(model.gamma, GAMMA_FRACTION * (1 - ALPHA) * SIGMA0 * x[0])  # first d_hat
         # default gamma ~ 1 mm: the bound gives (0.06 + g) / (g T) ~ 0.03 for T = 2500
         assert abs(covered[SHIFT:].mean() - (1 - ALPHA)) < 0.03, (variant, covered[SHIFT:].mean())
-        assert covered[SHIFT + 200:].mean() > 0.9  # recovered well within 200 segments
+        assert covered[SHIFT + 200 :].mean() > 0.9  # recovered well within 200 segments
 
 
 def test_is_a_risk_estimator_using_the_updated_offset_from_the_next_call():
@@ -103,8 +104,12 @@ def test_is_a_risk_estimator_using_the_updated_offset_from_the_next_call():
 
 def test_bad_input():
     est = ConstantRisk(0.01)
-    for kw, msg in [({"alpha": 1.0}, "alpha must be in"), ({"gamma": 0.0}, "gamma must be > 0"),
-                    ({"variant": "p"}, "variant must be one of"), ({"scale": -1.0}, "scale must be > 0")]:
+    for kw, msg in [
+        ({"alpha": 1.0}, "alpha must be in"),
+        ({"gamma": 0.0}, "gamma must be > 0"),
+        ({"variant": "p"}, "variant must be one of"),
+        ({"scale": -1.0}, "scale must be > 0"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             AdaptiveConformal(est, **kw)
     with pytest.raises(TypeError, match="estimator must be a RiskEstimator"):

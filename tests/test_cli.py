@@ -2,6 +2,7 @@
 
 In process (``risk_mppi_cli.main``: a subprocess costs ~3 s of imports), except one test that
 checks the real process's exit code and stderr."""
+
 import contextlib
 import io
 import subprocess
@@ -25,21 +26,29 @@ def cli(*args, timeout=None):
 
 
 def test_the_real_process_exits_2_with_one_line():
-    r = subprocess.run([sys.executable, str(ROOT / "risk_mppi_cli.py"), "evaluate", "--laps", "0"],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "risk_mppi_cli.py"), "evaluate", "--laps", "0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "--laps" in r.stderr
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["evaluate", "--course", "no_such_course", "--laps", "1"], "unknown course 'no_such_course'"),
-    (["evaluate", "--laps", "0"], "--laps"),
-    (["evaluate", "--laps", "two"], "--laps"),
-    (["evaluate", "--replan-period", "-1"], "--replan-period"),
-    (["evaluate", "--planners", "risk,warp"], "unknown planner 'warp'"),
-    (["evaluate", "--seed", "1.5"], "--seed"),
-    (["frobnicate"], "invalid choice"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["evaluate", "--course", "no_such_course", "--laps", "1"], "unknown course 'no_such_course'"),
+        (["evaluate", "--laps", "0"], "--laps"),
+        (["evaluate", "--laps", "two"], "--laps"),
+        (["evaluate", "--replan-period", "-1"], "--replan-period"),
+        (["evaluate", "--planners", "risk,warp"], "unknown planner 'warp'"),
+        (["evaluate", "--seed", "1.5"], "--seed"),
+        (["frobnicate"], "invalid choice"),
+    ],
+)
 def test_bad_input_exits_2_with_one_line(args, needle):
     r = cli(*args)
     assert r.returncode == 2
@@ -50,8 +59,10 @@ def test_bad_input_exits_2_with_one_line(args, needle):
 
 def test_malformed_course_file_is_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text('name = "bad"\n[bounds]\nmin = [0, 0, 0]\nmax = [3, 3, 1]\nwarp = 3\n'
-                   '[start]\nposition = [0.5, 0.5, 0.5]\n[laps]\ngoals = [[2.5, 2.5, 0.5]]\ngoal_radius = 0.25\n')
+    bad.write_text(
+        'name = "bad"\n[bounds]\nmin = [0, 0, 0]\nmax = [3, 3, 1]\nwarp = 3\n'
+        "[start]\nposition = [0.5, 0.5, 0.5]\n[laps]\ngoals = [[2.5, 2.5, 0.5]]\ngoal_radius = 0.25\n"
+    )
     r = cli("evaluate", "--course", str(bad), "--laps", "1")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert str(bad) in r.stderr and "warp" in r.stderr and len(r.stderr.strip().splitlines()) == 1
@@ -63,8 +74,17 @@ def test_plan_prints_a_feasible_plan():
     assert "feasible=True" in r.stdout and "r1 =" in r.stdout and "r2 =" in r.stdout
 
 
-KEYS = {"laps_completed", "collisions", "mean_lap_time_s", "mean_speed", "max_speed", "min_clearance_m",
-        "planner_latency_ms", "infeasible_plans", "laps"}
+KEYS = {
+    "laps_completed",
+    "collisions",
+    "mean_lap_time_s",
+    "mean_speed",
+    "max_speed",
+    "min_clearance_m",
+    "planner_latency_ms",
+    "infeasible_plans",
+    "laps",
+}
 
 
 def test_evaluate_one_lap_risk_and_no_risk_writes_results_and_figures(tmp_path):
@@ -72,8 +92,21 @@ def test_evaluate_one_lap_risk_and_no_risk_writes_results_and_figures(tmp_path):
 
     course = ROOT / "tests" / "data" / "small_loop.toml"
     out = tmp_path / "out"
-    r = cli("evaluate", "--course", str(course), "--laps", "1", "--planners", "risk,no-risk", "--seed", "1",
-            "--out", str(out), "--no-progress", timeout=600)
+    r = cli(
+        "evaluate",
+        "--course",
+        str(course),
+        "--laps",
+        "1",
+        "--planners",
+        "risk,no-risk",
+        "--seed",
+        "1",
+        "--out",
+        str(out),
+        "--no-progress",
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr
     assert "risk" in r.stdout and "no-risk" in r.stdout  # the table
     res = json.loads((out / "results.json").read_text())
@@ -125,19 +158,23 @@ def test_courses_list_and_plot(tmp_path, capsys):
     code, out, _ = main_lines(capsys, "courses", "list")
     assert code == 0 and "forest" in out and "suite test: seeds 100000..100999" in out
     png = tmp_path / "c.png"
-    code, out, err = main_lines(capsys, "courses", "plot", str(ROOT / "tests" / "data" / "small_loop.toml"),
-                                "--out", str(png))
+    code, out, err = main_lines(
+        capsys, "courses", "plot", str(ROOT / "tests" / "data" / "small_loop.toml"), "--out", str(png)
+    )
     assert code == 0, err
     assert png.stat().st_size > 5_000
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--family", "warp", "--seed", "1"], "family must be one of forest, corridor, gates, city, got 'warp'"),
-    (["--family", "gates", "--seed", "1", "--difficulty", "1.5"], "difficulty must be <= 1"),
-    (["--family", "gates", "--seed", "1", "--difficulty", "-0.1"], "difficulty must be >= 0"),
-    (["--family", "gates", "--seed", "-2"], "seed must be an integer >= 0"),
-    (["--family", "gates", "--seed", "x"], "--seed"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--family", "warp", "--seed", "1"], "family must be one of forest, corridor, gates, city, got 'warp'"),
+        (["--family", "gates", "--seed", "1", "--difficulty", "1.5"], "difficulty must be <= 1"),
+        (["--family", "gates", "--seed", "1", "--difficulty", "-0.1"], "difficulty must be >= 0"),
+        (["--family", "gates", "--seed", "-2"], "seed must be an integer >= 0"),
+        (["--family", "gates", "--seed", "x"], "--seed"),
+    ],
+)
 def test_courses_bad_input_exits_2(tmp_path, capsys, args, needle):
     code, _, err = main_lines(capsys, "courses", "generate", *args, "--out", str(tmp_path / "c.toml"))
     assert code == 2 and len(err) == 1 and needle in err[0], err
@@ -151,8 +188,9 @@ def test_courses_seed_without_a_valid_course_exits_2(tmp_path, capsys, monkeypat
         raise gen._Invalid("no room")
 
     monkeypatch.setitem(gen._BUILDERS, "gates", never)
-    code, _, err = main_lines(capsys, "courses", "generate", "--family", "gates", "--seed", "7",
-                              "--out", str(tmp_path / "c.toml"))
+    code, _, err = main_lines(
+        capsys, "courses", "generate", "--family", "gates", "--seed", "7", "--out", str(tmp_path / "c.toml")
+    )
     assert code == 2 and len(err) == 1 and "no valid gates course for seed 7" in err[0] and "re-draws" in err[0]
 
 
@@ -161,8 +199,9 @@ def test_loop_flags_pass_through_to_the_closed_loop():
 
     ap = risk_mppi_cli.build_parser()
     for cmd in (["evaluate"], ["benchmark", "--suite", "dev", "--out", "x"]):
-        loop = risk_mppi_cli._loop_config(ap.parse_args(cmd + ["--realtime", "--latency-ms", "40",
-                                                               "--replan-from", "measured", "--lap-timeout", "9"]))
+        loop = risk_mppi_cli._loop_config(
+            ap.parse_args(cmd + ["--realtime", "--latency-ms", "40", "--replan-from", "measured", "--lap-timeout", "9"])
+        )
         assert (loop.realtime, loop.latency_s, loop.replan_from, loop.lap_timeout) == (True, 0.04, "measured", 9.0)
         loop = risk_mppi_cli._loop_config(ap.parse_args(cmd))
         assert (loop.realtime, loop.latency_s, loop.replan_from) == (False, None, "commanded")

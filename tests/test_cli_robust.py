@@ -1,6 +1,7 @@
 """Issue #12, evaluate/CLI side: errors are not hidden, input faults are exit 2 naming the file or
 field before anything is flown, internal errors are exit 1, --out is checked first, and an
 interrupted run keeps (and says truthfully) what finished. In-process (``main(argv)``)."""
+
 import json
 import os
 from pathlib import Path
@@ -41,8 +42,22 @@ def flights(monkeypatch):
 
 
 def evaluate_args(out, *extra):
-    return ["evaluate", "--course", SMALL, "--laps", "1", "--planners", "no-risk", "--lap-timeout", "2",
-            "--no-progress", "--no-figures", "--out", str(out), *extra]
+    return [
+        "evaluate",
+        "--course",
+        SMALL,
+        "--laps",
+        "1",
+        "--planners",
+        "no-risk",
+        "--lap-timeout",
+        "2",
+        "--no-progress",
+        "--no-figures",
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 # ---------------------------------------------------------------- 7: --out checked before flying
@@ -92,17 +107,36 @@ def test_older_results_are_replaced_and_laps_are_written_as_they_end(tmp_path):
 
     def on_lap(name, lap):
         doc = json.loads((out / "results.json").read_text())
-        seen.append((name, doc["complete"], doc["requested"], sorted(doc["planners"]),
-                     len(doc["in_progress"][name]["laps"]) if name in doc.get("in_progress", {}) else 0))
+        seen.append(
+            (
+                name,
+                doc["complete"],
+                doc["requested"],
+                sorted(doc["planners"]),
+                len(doc["in_progress"][name]["laps"]) if name in doc.get("in_progress", {}) else 0,
+            )
+        )
         if name == "risk" and lap.lap == 0:
             raise KeyboardInterrupt
 
     with pytest.raises(ev.EvaluationInterrupted) as e:
-        ev.evaluate(course, 2, ["no-risk", "risk"], seed=1, out=out, config=FAST,
-                    loop=ClosedLoopConfig(lap_timeout=1.5), figures=False, on_lap=on_lap)
+        ev.evaluate(
+            course,
+            2,
+            ["no-risk", "risk"],
+            seed=1,
+            out=out,
+            config=FAST,
+            loop=ClosedLoopConfig(lap_timeout=1.5),
+            figures=False,
+            on_lap=on_lap,
+        )
     # every lap was on disk when on_lap saw it; the old file never looked current
-    assert seen == [("no-risk", False, ["no-risk", "risk"], [], 1), ("no-risk", False, ["no-risk", "risk"], [], 2),
-                    ("risk", False, ["no-risk", "risk"], ["no-risk"], 1)]
+    assert seen == [
+        ("no-risk", False, ["no-risk", "risk"], [], 1),
+        ("no-risk", False, ["no-risk", "risk"], [], 2),
+        ("risk", False, ["no-risk", "risk"], ["no-risk"], 1),
+    ]
     doc = json.loads((out / "results.json").read_text())
     assert doc["course"] == "small_loop" and doc["complete"] is False and doc["requested"] == ["no-risk", "risk"]
     assert list(doc["planners"]) == ["no-risk"] and len(doc["planners"]["no-risk"]["laps"]) == 2
@@ -138,12 +172,15 @@ def test_a_finished_run_is_marked_complete(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------- 1, 9: errors are not hidden
-@pytest.mark.parametrize("exc, code, needle", [
-    (TypeError("inner bug"), 1, "internal error: TypeError: inner bug"),
-    (RuntimeError("cuda gone"), 1, "internal error: RuntimeError: cuda gone"),
-    (ZeroDivisionError("division by zero"), 1, "internal error: ZeroDivisionError"),
-    (ValueError("goal must be finite, got nan"), 2, "error: goal must be finite"),
-])
+@pytest.mark.parametrize(
+    "exc, code, needle",
+    [
+        (TypeError("inner bug"), 1, "internal error: TypeError: inner bug"),
+        (RuntimeError("cuda gone"), 1, "internal error: RuntimeError: cuda gone"),
+        (ZeroDivisionError("division by zero"), 1, "internal error: ZeroDivisionError"),
+        (ValueError("goal must be finite, got nan"), 2, "error: goal must be finite"),
+    ],
+)
 def test_planner_errors_stop_the_run(tmp_path, capsys, monkeypatch, exc, code, needle):
     def plan(self, *a, **k):
         raise exc

@@ -1,4 +1,5 @@
 """Receding-horizon closed loop on a small course: laps, metrics consistency, failure handling."""
+
 import math
 from pathlib import Path
 
@@ -70,8 +71,9 @@ class FailingPlanner(MPPIPlanner):
 
 def test_infeasible_plans_keep_the_previous_trajectory_which_stops(small_course):
     planner = FailingPlanner(small_course.world, PlannerConfig.paper(n_iter=30, w_risk=0.0))
-    r = run_closed_loop(small_course, planner, ClosedLoopConfig(laps=1, lap_timeout=8.0,
-                                                                noise=OdometryNoise.none()), seed=0)
+    r = run_closed_loop(
+        small_course, planner, ClosedLoopConfig(laps=1, lap_timeout=8.0, noise=OdometryNoise.none()), seed=0
+    )
     lap = r.laps[0]
     assert not lap.completed and lap.infeasible_plans == lap.plans - 1 >= 6
     # the first plan's stopping segment ends at r2: the vehicle comes to rest there
@@ -155,8 +157,13 @@ def grazing_planner(course, cls=MPPIPlanner):
 def test_on_lap_fires_after_each_lap_before_the_next_plan(tight_course):
     planner = grazing_planner(tight_course, CountingPlanner)
     seen = []
-    r = run_closed_loop(tight_course, planner, ClosedLoopConfig(laps=3, lap_timeout=40.0), seed=0,
-                        on_lap=lambda m: seen.append((m, planner.calls)))
+    r = run_closed_loop(
+        tight_course,
+        planner,
+        ClosedLoopConfig(laps=3, lap_timeout=40.0),
+        seed=0,
+        on_lap=lambda m: seen.append((m, planner.calls)),
+    )
     assert [m.lap for m, _ in seen] == [0, 1, 2] and [m for m, _ in seen] == r.laps
     # at lap i's call, exactly the plans of laps 0..i have been made (none of lap i+1 yet)
     assert [calls for _, calls in seen] == list(np.cumsum([m.plans for m in r.laps]))
@@ -170,8 +177,9 @@ def test_on_lap_fires_after_each_lap_before_the_next_plan(tight_course):
 def test_collisions_iff_negative_clearance_per_lap(tight_course, seed):
     """A lap has a collision event exactly when its recorded minimum clearance is negative (the
     recorded distance is the minimum over every control step of each record interval)."""
-    r = run_closed_loop(tight_course, grazing_planner(tight_course), ClosedLoopConfig(laps=3, lap_timeout=40.0),
-                        seed=seed)
+    r = run_closed_loop(
+        tight_course, grazing_planner(tight_course), ClosedLoopConfig(laps=3, lap_timeout=40.0), seed=seed
+    )
     s = r.series
     outcomes = []
     for m in r.laps:

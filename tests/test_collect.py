@@ -1,5 +1,6 @@
 """Tracking-data collection (train.collect): schema, sampling, initial state, Hausdorff, determinism,
 resume, validation, and the paper's speed dependence on a small sample."""
+
 import hashlib
 import json
 import shutil
@@ -49,10 +50,19 @@ def test_schema_dtypes_and_metadata(dataset):
     meta = json.loads(str(d["metadata"]))
     n, K = meta["n_trajectories"], 251
     assert n + meta["n_diverged"] == M and n == len(d["v_max"]) and n >= M - 2
-    expect = {"t": ((K,), np.float64), "coefficients": ((n, 2, 6, 3), np.float64), "T": ((), np.float64),
-              "commanded_pos": ((n, K, 3), np.float32), "commanded_vel": ((n, K, 3), np.float32),
-              "flown_pos": ((n, K, 3), np.float32), "v_max": ((n,), np.float64), "d_hausdorff": ((n,), np.float64),
-              "d_hausdorff_points": ((n,), np.float64), "group": ((n,), np.int64), "index": ((n,), np.int64)}
+    expect = {
+        "t": ((K,), np.float64),
+        "coefficients": ((n, 2, 6, 3), np.float64),
+        "T": ((), np.float64),
+        "commanded_pos": ((n, K, 3), np.float32),
+        "commanded_vel": ((n, K, 3), np.float32),
+        "flown_pos": ((n, K, 3), np.float32),
+        "v_max": ((n,), np.float64),
+        "d_hausdorff": ((n,), np.float64),
+        "d_hausdorff_points": ((n,), np.float64),
+        "group": ((n,), np.int64),
+        "index": ((n,), np.int64),
+    }
     for key, (shape, dtype) in expect.items():
         assert d[key].shape == shape and d[key].dtype == dtype, key
     assert d["metadata"].shape == () and d["metadata"].dtype.kind == "U"
@@ -60,8 +70,17 @@ def test_schema_dtypes_and_metadata(dataset):
     assert float(d["T"]) == 2.5 and d["t"][0] == 0.0 and d["t"][-1] == pytest.approx(5.0)
     assert np.allclose(np.diff(d["t"]), 0.02)
     assert set(np.unique(d["group"])) == {0, 1}  # shard_size 32 -> batches of 32, one group each
-    for key in ("schema_version", "vehicle", "controller", "noise", "seed", "code_version", "n_diverged",
-                "sampling", "trajectory"):
+    for key in (
+        "schema_version",
+        "vehicle",
+        "controller",
+        "noise",
+        "seed",
+        "code_version",
+        "n_diverged",
+        "sampling",
+        "trajectory",
+    ):
         assert key in meta, key
     assert meta["seed"] == SEED and meta["vehicle"]["name"] == "crazyflie2" and meta["noise"]["position"] > 0
     assert np.isfinite(d["flown_pos"]).all() and (d["d_hausdorff"] > 0).all()
@@ -118,7 +137,9 @@ def test_hausdorff_against_scipy(dataset):
     for i in range(0, len(a), 8):  # vertices vs finely resampled polylines -> the polyline distance
         ad, bd = _dense(a[i]), _dense(b[i])
         dense = max(directed_hausdorff(a[i], bd)[0], directed_hausdorff(b[i], ad)[0])
-        spacing = max(np.linalg.norm(np.diff(ad, axis=0), axis=1).max(), np.linalg.norm(np.diff(bd, axis=0), axis=1).max())
+        spacing = max(
+            np.linalg.norm(np.diff(ad, axis=0), axis=1).max(), np.linalg.norm(np.diff(bd, axis=0), axis=1).max()
+        )
         assert d_poly[i] - 1e-6 <= dense <= d_poly[i] + spacing / 2 + 1e-6
     # parallel lines 0.1 m apart, interior samples staggered by half a step: the curves are 0.1 m
     # apart, the sample sets sqrt(0.05^2 + 0.1^2)
@@ -176,12 +197,20 @@ def test_refuses_to_resume_a_different_configuration(dataset, tmp_path):
         tc.collect(tmp_path / "x.npz", M, SEED, workers=1, shard_size=SHARD, progress=False)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"trajectories": 0}, "trajectories"), ({"trajectories": -5}, "trajectories"),
-    ({"trajectories": True}, "trajectories"), ({"trajectories": 2.5}, "trajectories"),
-    ({"seed": -1}, "seed"), ({"workers": 0}, "workers"), ({"shard_size": 0}, "shard_size"),
-    ({"shard_size": 10, "batch_size": 4}, "divide"), ({"noise": "loud"}, "noise"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"trajectories": 0}, "trajectories"),
+        ({"trajectories": -5}, "trajectories"),
+        ({"trajectories": True}, "trajectories"),
+        ({"trajectories": 2.5}, "trajectories"),
+        ({"seed": -1}, "seed"),
+        ({"workers": 0}, "workers"),
+        ({"shard_size": 0}, "shard_size"),
+        ({"shard_size": 10, "batch_size": 4}, "divide"),
+        ({"noise": "loud"}, "noise"),
+    ],
+)
 def test_invalid_arguments(tmp_path, kwargs, match):
     args = {"out": tmp_path / "d.npz", "trajectories": 4, "seed": 0, "progress": False} | kwargs
     with pytest.raises((ValueError, TypeError), match=match):  # TypeError: a wrong type (bool, float, str)
@@ -191,8 +220,11 @@ def test_invalid_arguments(tmp_path, kwargs, match):
 def test_invalid_paths(tmp_path):
     (tmp_path / "file").write_text("x")
     (tmp_path / "dir.npz").mkdir()
-    for out, match in [(tmp_path / "d.txt", ".npz"), (tmp_path / "dir.npz", "directory"),
-                       (tmp_path / "file" / "d.npz", "not a directory")]:
+    for out, match in [
+        (tmp_path / "d.txt", ".npz"),
+        (tmp_path / "dir.npz", "directory"),
+        (tmp_path / "file" / "d.npz", "not a directory"),
+    ]:
         with pytest.raises(ValueError, match=match):
             tc.collect(out, 4, 0, progress=False)
 

@@ -1,12 +1,21 @@
 """Cost terms: each against a direct computation on trajectories with known answers."""
+
 import math
 
 import numpy as np
 import pytest
 import torch
 
-from torch_mppi.costs import (ConstantRisk, FlatnessConstraints, FlightVolume, GoalCost, ObstacleCost,
-                              PenetrationCost, ProgressCost, RiskCost)
+from torch_mppi.costs import (
+    ConstantRisk,
+    FlatnessConstraints,
+    FlightVolume,
+    GoalCost,
+    ObstacleCost,
+    PenetrationCost,
+    ProgressCost,
+    RiskCost,
+)
 from torch_mppi.trajectory import TrajectoryBatch
 from torch_mppi.world import Box, World
 
@@ -66,7 +75,9 @@ def test_flatness_limits_are_zero_inside_and_linear_outside():
     assert parts(limits(body_rate_max=4.0), jerky)["body_rate"] == 0.0
     assert parts(limits(body_rate_max=2.0), jerky)["body_rate"] == pytest.approx((30.0 - 2.0 * 9.81) * 5.0)
     total = limits(2.0, thrust_max=12.0, tilt_max=math.radians(45))(tilted, g)
-    assert float(total) == pytest.approx(2.0 * sum(parts(limits(thrust_max=12.0, tilt_max=math.radians(45)), tilted).values()))
+    assert float(total) == pytest.approx(
+        2.0 * sum(parts(limits(thrust_max=12.0, tilt_max=math.radians(45)), tilted).values())
+    )
 
 
 def test_flight_volume_penalises_metres_outside():
@@ -79,8 +90,9 @@ def test_flight_volume_penalises_metres_outside():
 
 
 def test_obstacle_indicator_counts_time_inside_inflated_obstacle():
-    world = World([Box(center=(2.5, 0.0, 0.5), size=(1.0, 1.0, 1.0))], bounds=((-1, -2, 0), (6, 2, 2)),
-                  esdf_resolution=0.02)
+    world = World(
+        [Box(center=(2.5, 0.0, 0.5), size=(1.0, 1.0, 1.0))], bounds=((-1, -2, 0), (6, 2, 2)), esdf_resolution=0.02
+    )
     b = line_batch(v=(1.0, 0, 0), K=501, start=(0.0, 0.0, 0.5))
     b = b.with_distance(world.signed_distance(b.pos))
     # inside [2, 3] -> 1 s; inflated by 0.1 m -> 1.2 s
@@ -118,8 +130,9 @@ def test_constant_risk_shape_and_validation():
 # ---------------------------------------------------------------------------- geodesic and graded terms
 def wall_world():
     """A wall at x = 2 across y in [-2, 1.2]; the volume spans y in [-2, 2]: the way round is north."""
-    return World([Box(center=(2.0, -0.4, 0.75), size=(0.2, 3.2, 1.5))], bounds=((0, -2, 0), (4, 2, 1.5)),
-                 esdf_resolution=0.05)
+    return World(
+        [Box(center=(2.0, -0.4, 0.75), size=(0.2, 3.2, 1.5))], bounds=((0, -2, 0), (4, 2, 1.5)), esdf_resolution=0.05
+    )
 
 
 def test_geodesic_goal_distance_decreases_along_a_detour_where_euclidean_does_not():
@@ -132,8 +145,13 @@ def test_geodesic_goal_distance_decreases_along_a_detour_where_euclidean_does_no
     seg = np.concatenate([a + (b - a) * s[:, None] for a, b in zip(nodes[:-1], nodes[1:])])
     pos = torch.tensor(np.c_[seg, np.full(len(seg), 0.75)], dtype=F64)[None]  # (1, M, 3)
     K = pos.shape[1]
-    b = TrajectoryBatch(pos=pos, vel=torch.zeros_like(pos), acc=torch.zeros_like(pos), jerk=torch.zeros_like(pos),
-                        t=torch.linspace(0, 5, K, dtype=F64))
+    b = TrajectoryBatch(
+        pos=pos,
+        vel=torch.zeros_like(pos),
+        acc=torch.zeros_like(pos),
+        jerk=torch.zeros_like(pos),
+        t=torch.linspace(0, 5, K, dtype=F64),
+    )
     euc = ProgressCost(1.0).integrand
     term = ProgressCost(1.0, metric="geodesic", world=world)
     term.bind(goal)
@@ -154,8 +172,9 @@ def test_geodesic_goal_distance_decreases_along_a_detour_where_euclidean_does_no
 
 
 def test_penetration_is_zero_outside_positive_inside_and_its_gradient_points_out():
-    world = World([Box(center=(2.5, 0.0, 0.5), size=(1.0, 1.0, 1.0))], bounds=((-1, -2, 0), (6, 2, 2)),
-                  esdf_resolution=0.02)
+    world = World(
+        [Box(center=(2.5, 0.0, 0.5), size=(1.0, 1.0, 1.0))], bounds=((-1, -2, 0), (6, 2, 2)), esdf_resolution=0.02
+    )
     term = PenetrationCost(1.0, radius=0.06, margin=0.04)
     K = 5
     # points at x = 1.0 (far), 1.95 (inside the 0.1 m inflation), 2.2 (inside the box)

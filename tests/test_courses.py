@@ -1,4 +1,5 @@
 """Course files: loading, validation errors, geometry of the shipped courses, plotting."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -173,8 +174,9 @@ def test_paper_sim_gaps_are_named_and_corridor_c_is_wide_open():
         p[2] = c.goals[0][2]
         _, end1, end2 = free_width(c.world, p, _narrow_axis(region))
         idx, _ = c.world.nearest_obstacle(torch.tensor(np.stack([end1, end2])))
-        assert {c.world.names[i] for i in idx.tolist()} == {f"gap{gap}_{s}" for s in (
-            ("north", "south") if gap == "A" else ("west", "east"))}
+        assert {c.world.names[i] for i in idx.tolist()} == {
+            f"gap{gap}_{s}" for s in (("north", "south") if gap == "A" else ("west", "east"))
+        }
     corridor = c.region("C")
     extent = np.asarray(corridor.max) - np.asarray(corridor.min)
     assert extent[0] >= 3.0  # long and straight
@@ -233,10 +235,14 @@ def test_city_block_uturn_around_the_narrow_block():
     assert min(nw.size[:2]) <= 0.4 < max(nw.size[:2])  # a narrow block
     route = _route(c)
     # the route passes the narrow block on both sides: heading north east of it, south west of it
-    north = [k for k in range(len(route) - 1) if route[k + 1][1] - route[k][1] > 0.5
-             and route[k][0] > nw.center[0]]
-    south = [k for k in range(len(route) - 1) if route[k + 1][1] - route[k][1] < -0.5
-             and route[k][0] < nw.center[0] and route[k][1] > nw.center[1] - nw.size[1] / 2]
+    north = [k for k in range(len(route) - 1) if route[k + 1][1] - route[k][1] > 0.5 and route[k][0] > nw.center[0]]
+    south = [
+        k
+        for k in range(len(route) - 1)
+        if route[k + 1][1] - route[k][1] < -0.5
+        and route[k][0] < nw.center[0]
+        and route[k][1] > nw.center[1] - nw.size[1] / 2
+    ]
     assert north and south and min(south) > min(north)
 
 
@@ -328,29 +334,38 @@ ERRORS = [
     ("zero radius", _edit("radius = 0.1\nheight", "radius = 0.0\nheight"), "obstacles[1].radius"),
     ("negative height", _edit("height = 1.5", "height = -1.5"), "obstacles[1].height"),
     ("bounds min >= max", _edit("max = [3.0, 2.0, 1.5]", "max = [3.0, 0.0, 1.5]"), "bounds.min"),
-    ("start inside obstacle", _edit("position = [0.5, 0.5, 0.5]", "position = [1.5, 1.0, 0.5]"),
-     "start.position"),
-    ("start outside bounds", _edit("position = [0.5, 0.5, 0.5]", "position = [0.5, 0.5, 1.6]"),
-     "start.position"),
+    ("start inside obstacle", _edit("position = [0.5, 0.5, 0.5]", "position = [1.5, 1.0, 0.5]"), "start.position"),
+    ("start outside bounds", _edit("position = [0.5, 0.5, 0.5]", "position = [0.5, 0.5, 1.6]"), "start.position"),
     ("goal inside obstacle", _edit("[2.5, 0.5, 0.5]", "[2.5, 1.45, 0.5]"), "laps.goals[0]"),
     ("goal outside bounds", _edit("[0.5, 0.5, 0.5]]", "[0.5, -0.5, 0.5]]"), "laps.goals[1]"),
-    ("goal within vehicle radius of bounds", _edit("[0.5, 0.5, 0.5]]", "[0.5, 0.04, 0.5]]"),
-     "laps.goals[1]"),
+    ("goal within vehicle radius of bounds", _edit("[0.5, 0.5, 0.5]]", "[0.5, 0.04, 0.5]]"), "laps.goals[1]"),
     ("goal_radius zero", _edit("goal_radius = 0.2", "goal_radius = 0.0"), "laps.goal_radius"),
     ("goal_radius negative", _edit("goal_radius = 0.2", "goal_radius = -1"), "laps.goal_radius"),
     ("no goals", _edit("goals = [[2.5, 0.5, 0.5], [0.5, 0.5, 0.5]]", "goals = []"), "laps.goals"),
     ("unknown kind", _edit('kind = "sphere"', 'kind = "cone"'), "obstacles[2].kind"),
     ("missing kind", _edit('kind = "sphere"\n', ""), "obstacles[2].kind"),
-    ("key of another kind", _edit("radius = 0.1\nheight", "size = [1.0, 1.0, 1.0]\nradius = 0.1\nheight"),
-     "obstacles[1].size"),
+    (
+        "key of another kind",
+        _edit("radius = 0.1\nheight", "size = [1.0, 1.0, 1.0]\nradius = 0.1\nheight"),
+        "obstacles[1].size",
+    ),
     ("duplicate name", _edit('name = "ball"', 'name = "box0"'), "obstacles[2].name"),
     ("reserved name", _edit('name = "ball"', 'name = "bounds_xmin"'), "obstacles[2].name"),
-    ("region min >= max", BASE + '[[regions]]\nname = "R"\nmin = [1.0, 0.0, 0.0]\nmax = [1.0, 1.0, 1.0]\n',
-     "regions[0].min"),
-    ("region unknown key", BASE + '[[regions]]\nname = "R"\nmin = [0, 0, 0]\nmax = [1, 1, 1]\nwidth = 1\n',
-     "regions[0].width"),
-    ("obstacles not an array", 'obstacles = 3\n' + BASE[:BASE.index("[[obstacles]]")]
-     + BASE[BASE.index("[laps]"):], "obstacles"),
+    (
+        "region min >= max",
+        BASE + '[[regions]]\nname = "R"\nmin = [1.0, 0.0, 0.0]\nmax = [1.0, 1.0, 1.0]\n',
+        "regions[0].min",
+    ),
+    (
+        "region unknown key",
+        BASE + '[[regions]]\nname = "R"\nmin = [0, 0, 0]\nmax = [1, 1, 1]\nwidth = 1\n',
+        "regions[0].width",
+    ),
+    (
+        "obstacles not an array",
+        "obstacles = 3\n" + BASE[: BASE.index("[[obstacles]]")] + BASE[BASE.index("[laps]") :],
+        "obstacles",
+    ),
 ]
 
 
@@ -400,8 +415,7 @@ def test_plot_course_draws_everything(tmp_path):
     # the yawed box is drawn where the world has it: its corners lie on the box's surface
     corners = np.asarray(polys[0].get_xy())[:4]
     pts = torch.tensor(np.column_stack([corners, np.full(4, 0.75)]))
-    assert torch.allclose(c.world.obstacle_distances(pts)[:, 0], torch.zeros(4, dtype=torch.float64),
-                          atol=1e-9)
+    assert torch.allclose(c.world.obstacle_distances(pts)[:, 0], torch.zeros(4, dtype=torch.float64), atol=1e-9)
     out = tmp_path / "course.png"
     ax.figure.savefig(out)
     assert out.stat().st_size > 1000

@@ -1,4 +1,5 @@
 """Disturbances (sim/disturbances.py): wind + Dryden turbulence, payload, weak motor, noisy odometry."""
+
 from __future__ import annotations
 
 import math
@@ -45,8 +46,9 @@ def test_no_disturbance_is_bit_identical():
         other = fly(c, 2.5, noise=OdometryNoise(), seed=7, disturbance=d)
         assert np.array_equal(base.flown_pos, other.flown_pos)
         assert np.array_equal(base.flown_vel, other.flown_vel)
-    assert not np.array_equal(base.flown_pos, fly(c, 2.5, noise=OdometryNoise(), seed=7,
-                                                   disturbance="noisy-odometry").flown_pos)
+    assert not np.array_equal(
+        base.flown_pos, fly(c, 2.5, noise=OdometryNoise(), seed=7, disturbance="noisy-odometry").flown_pos
+    )
 
 
 def test_steady_wind_pushes_the_hover_downwind_by_drag_over_kx():
@@ -64,13 +66,13 @@ def test_dryden_scales_follow_mil_f_8785c():
     at_clamp = DrydenScales.mil_f_8785c(2.0, altitude=1.0, airspeed=0.2)
     assert at_clamp.altitude == pytest.approx(3.048) and at_clamp.airspeed == 1.0
     assert at_clamp.sigma[2] == pytest.approx(0.2)
-    assert at_clamp.sigma[0] / at_clamp.sigma[2] == pytest.approx(1.0 / 0.18523 ** 0.4, rel=1e-4)
+    assert at_clamp.sigma[0] / at_clamp.sigma[2] == pytest.approx(1.0 / 0.18523**0.4, rel=1e-4)
     assert at_clamp.length[2] == pytest.approx(3.048)
-    assert at_clamp.length[0] == pytest.approx(10.0 / 0.18523 ** 1.2 * 0.3048, rel=1e-4)
+    assert at_clamp.length[0] == pytest.approx(10.0 / 0.18523**1.2 * 0.3048, rel=1e-4)
     high = DrydenScales.mil_f_8785c(2.0, altitude=30.48, airspeed=5.0)  # 100 ft: hand-computed
-    assert high.length[0] == pytest.approx(100 / 0.2593 ** 1.2 * 0.3048, rel=1e-3)
+    assert high.length[0] == pytest.approx(100 / 0.2593**1.2 * 0.3048, rel=1e-3)
     assert high.tau[0] == pytest.approx(high.length[0] / 5.0) and high.tau[2] == pytest.approx(30.48 / 5.0)
-    assert high.sigma[0] / high.sigma[2] == pytest.approx(1 / 0.2593 ** 0.4, rel=1e-3)
+    assert high.sigma[0] / high.sigma[2] == pytest.approx(1 / 0.2593**0.4, rel=1e-3)
 
 
 def test_dryden_turbulence_variance_and_correlation_time():
@@ -147,8 +149,9 @@ def test_weak_motor_hovers_tilted_and_yawed():
 def test_site_motor_reference_agrees_under_payload_and_weak_motor():
     d = Disturbance("both", mass_scale=1.1, com_offset=(0.0005, 0.0, -0.002), motor_scale=(0.9, 1.0, 1.05, 1.0))
     z = torch.zeros(1, 3, dtype=torch.float64)
-    c = min_jerk_coefficients(torch.tensor([[0, 0, 1.0]]), z, z, torch.tensor([[[1.0, 0.5, 1.3], [2.0, -0.5, 1.0]]]),
-                              1.0).numpy()
+    c = min_jerk_coefficients(
+        torch.tensor([[0, 0, 1.0]]), z, z, torch.tensor([[[1.0, 0.5, 1.3], [2.0, -0.5, 1.0]]]), 1.0
+    ).numpy()
     recs = []
     for site in (False, True):
         sim = QuadrotorBatch(1, site_motors=site, disturbance=d)
@@ -187,7 +190,7 @@ def test_bad_names_and_values_raise_value_error(tmp_path):
     with pytest.raises(ValueError, match="Disturbance.wind_mean"):
         Disturbance("x", wind_mean=(1.0, 2.0))
     bad = tmp_path / "d.toml"
-    bad.write_text('[gusty]\nwind_mean = [1.0, 0.0, 0.0]\ngust = 3.0\n')
+    bad.write_text("[gusty]\nwind_mean = [1.0, 0.0, 0.0]\ngust = 3.0\n")
     with pytest.raises(ValueError, match=r"d.toml.*'gusty.gust': unknown key"):
         load_disturbance("gusty", bad)
     bad.write_text('[gusty]\nmass_scale = "heavy"\n')

@@ -1,4 +1,5 @@
 """sim.evaluate: planners built from the vehicle's facts, series files, the file helpers' one home."""
+
 import re
 from pathlib import Path
 

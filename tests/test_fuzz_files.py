@@ -1,6 +1,7 @@
 """Property-based fuzzing of the files the project reads: checkpoint JSON and tensors, dataset
 ``.npz`` files and course TOML files.  Every input either loads or raises ``ValueError`` naming
 the file -- never any other exception.  Bounded: ~50 examples per property."""
+
 from __future__ import annotations
 
 import copy
@@ -24,13 +25,23 @@ from risk_models.checkpoint import load, metadata_sha256, save
 from torch_mppi.trajectory import min_jerk_coefficients
 
 REPO = Path(__file__).resolve().parents[1]
-FUZZ = settings(max_examples=50, deadline=None, derandomize=True,
-                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+FUZZ = settings(
+    max_examples=50,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-10 ** 20, 10 ** 20) | st.sampled_from([0, 1, -1, 0.0, -1e-9, 1e300])
-    | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=6),
-    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4), max_leaves=8)
+    st.none()
+    | st.booleans()
+    | st.integers(-(10**20), 10**20)
+    | st.sampled_from([0, 1, -1, 0.0, -1e-9, 1e300])
+    | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=6),
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4),
+    max_leaves=8,
+)
 
 
 def _paths(x, prefix=()):
@@ -64,8 +75,11 @@ def _assert_names(err: ValueError, *paths: Path) -> None:
 
 
 def _bytes_mutations():
-    return st.lists(st.tuples(st.sampled_from(["flip", "cut", "insert", "delete"]), st.floats(0, 1),
-                              st.integers(1, 255)), min_size=1, max_size=3)
+    return st.lists(
+        st.tuples(st.sampled_from(["flip", "cut", "insert", "delete"]), st.floats(0, 1), st.integers(1, 255)),
+        min_size=1,
+        max_size=3,
+    )
 
 
 def _apply_bytes(raw: bytes, ops) -> bytes:
@@ -81,7 +95,7 @@ def _apply_bytes(raw: bytes, ops) -> bytes:
         elif op == "insert":
             b[i:i] = bytes([x]) * (x % 7 + 1)
         else:
-            del b[i:i + x % 16 + 1]
+            del b[i : i + x % 16 + 1]
     return bytes(b)
 
 
@@ -90,8 +104,15 @@ def _apply_bytes(raw: bytes, ops) -> bytes:
 def checkpoints(tmp_path_factory):
     d = tmp_path_factory.mktemp("ckpt")
     spec = FeatureSpec(n_grid=2)
-    net = QuantileNet(spec.n_features, (6,), (0.5, 0.95), torch.zeros(spec.n_features), torch.ones(spec.n_features),
-                      0.02, generator=torch.Generator().manual_seed(0))
+    net = QuantileNet(
+        spec.n_features,
+        (6,),
+        (0.5, 0.95),
+        torch.zeros(spec.n_features),
+        torch.ones(spec.n_features),
+        0.02,
+        generator=torch.Generator().manual_seed(0),
+    )
     save(d / "mlp", Calibrated(MLPRisk.from_net(net, spec), 0.001, 0.05, 50), {"vehicle": "x", "metrics": {"a": 1}})
     save(d / "vmax_linear", Calibrated(VmaxLinear(0.003, 0.014), -0.0001, 0.05, 50), {"vehicle": "x"})
     return d
@@ -113,8 +134,13 @@ def _load_ok_or_named(base, *paths):
 
 
 @FUZZ
-@given(kind=st.sampled_from(["mlp", "vmax_linear"]), pick=st.integers(0, 10 ** 6), value=json_values,
-       delete=st.booleans(), rebind=st.booleans())
+@given(
+    kind=st.sampled_from(["mlp", "vmax_linear"]),
+    pick=st.integers(0, 10**6),
+    value=json_values,
+    delete=st.booleans(),
+    rebind=st.booleans(),
+)
 def test_checkpoint_json_values(checkpoints, tmp_path_factory, kind, pick, value, delete, rebind):
     base, js, stf = _fresh(checkpoints, kind, tmp_path_factory.mktemp("j"))
     doc = json.loads(js.read_text())
@@ -136,27 +162,40 @@ def test_checkpoint_bytes(checkpoints, tmp_path_factory, kind, ops, which):
 
 
 @FUZZ
-@given(kind=st.sampled_from(["mlp", "vmax_linear"]), pick=st.integers(0, 100),
-       dtype=st.sampled_from([torch.float32, torch.float64, torch.float16, torch.bfloat16, torch.int64, torch.uint8,
-                              torch.bool]),
-       shape=st.sampled_from(["same", "flat", "extra", "empty"]),
-       fill=st.sampled_from(["keep", "nan", "inf", "zero", "huge", "negative"]), record=st.booleans())
+@given(
+    kind=st.sampled_from(["mlp", "vmax_linear"]),
+    pick=st.integers(0, 100),
+    dtype=st.sampled_from(
+        [torch.float32, torch.float64, torch.float16, torch.bfloat16, torch.int64, torch.uint8, torch.bool]
+    ),
+    shape=st.sampled_from(["same", "flat", "extra", "empty"]),
+    fill=st.sampled_from(["keep", "nan", "inf", "zero", "huge", "negative"]),
+    record=st.booleans(),
+)
 def test_checkpoint_tensors(checkpoints, tmp_path_factory, kind, pick, dtype, shape, fill, record):
     base, js, stf = _fresh(checkpoints, kind, tmp_path_factory.mktemp("t"))
     from safetensors.torch import load_file
+
     tensors = load_file(str(stf))
     name = sorted(tensors)[pick % len(tensors)]
     t = tensors[name].clone()
-    t = {"keep": t, "nan": torch.full_like(t, float("nan")), "inf": torch.full_like(t, float("inf")),
-         "zero": torch.zeros_like(t), "huge": torch.full_like(t, 1e38), "negative": -t.abs() - 1}[fill]
+    t = {
+        "keep": t,
+        "nan": torch.full_like(t, float("nan")),
+        "inf": torch.full_like(t, float("inf")),
+        "zero": torch.zeros_like(t),
+        "huge": torch.full_like(t, 1e38),
+        "negative": -t.abs() - 1,
+    }[fill]
     t = {"same": t, "flat": t.reshape(-1), "extra": t.unsqueeze(0), "empty": t.reshape(-1)[:0]}[shape]
     tensors[name] = t.to(dtype).contiguous()
     save_file(tensors, str(stf))
     doc = json.loads(js.read_text())
     doc["safetensors_sha256"] = hashlib.sha256(stf.read_bytes()).hexdigest()
     if record:
-        doc["tensors"] = {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")}
-                          for k, v in tensors.items()}
+        doc["tensors"] = {
+            k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in tensors.items()
+        }
     doc["metadata_sha256"] = metadata_sha256(doc)
     js.write_text(json.dumps(doc))
     _load_ok_or_named(base, js, stf)
@@ -168,13 +207,25 @@ def _dataset_arrays(M: int = 60) -> dict:
     z = np.zeros((M, 3))
     wps = np.cumsum(rng.normal(0, 1.0, (M, 2, 3)), axis=1)
     c = min_jerk_coefficients(torch.tensor(z), torch.tensor(z), torch.tensor(z), torch.tensor(wps), 2.5).numpy()
-    return {"coefficients": c, "T": np.array(2.5), "d_hausdorff": 0.005 + rng.random(M) * 0.01,
-            "group": np.arange(M) // 10, "metadata": np.array(json.dumps({"vehicle": "testcopter"}))}
+    return {
+        "coefficients": c,
+        "T": np.array(2.5),
+        "d_hausdorff": 0.005 + rng.random(M) * 0.01,
+        "group": np.arange(M) // 10,
+        "metadata": np.array(json.dumps({"vehicle": "testcopter"})),
+    }
 
 
 def _weird_array(kind: str, shape: tuple, fill: str) -> np.ndarray:
-    dtype = {"f8": np.float64, "f4": np.float32, "i8": np.int64, "bool": np.bool_, "U": "U5", "c16": np.complex128,
-             "u1": np.uint8}[kind]
+    dtype = {
+        "f8": np.float64,
+        "f4": np.float32,
+        "i8": np.int64,
+        "bool": np.bool_,
+        "U": "U5",
+        "c16": np.complex128,
+        "u1": np.uint8,
+    }[kind]
     if kind == "U":
         return np.full(shape, "ab", dtype=dtype)
     base = {"zero": 0, "one": 1, "nan": np.nan, "inf": np.inf, "neg": -1}[fill]
@@ -185,11 +236,15 @@ def _weird_array(kind: str, shape: tuple, fill: str) -> np.ndarray:
 
 
 @FUZZ
-@given(key=st.sampled_from(["coefficients", "T", "d_hausdorff", "group", "metadata", "t", "checksum"]),
-       op=st.sampled_from(["replace", "delete", "metadata"]),
-       kind=st.sampled_from(["f8", "f4", "i8", "bool", "U", "c16", "u1"]),
-       shape=st.sampled_from([(), (60,), (59,), (60, 2, 6, 3), (60, 3), (0,), (60, 1, 6, 3)]),
-       fill=st.sampled_from(["zero", "one", "nan", "inf", "neg"]), meta=json_values, raw_meta=st.text(max_size=12))
+@given(
+    key=st.sampled_from(["coefficients", "T", "d_hausdorff", "group", "metadata", "t", "checksum"]),
+    op=st.sampled_from(["replace", "delete", "metadata"]),
+    kind=st.sampled_from(["f8", "f4", "i8", "bool", "U", "c16", "u1"]),
+    shape=st.sampled_from([(), (60,), (59,), (60, 2, 6, 3), (60, 3), (0,), (60, 1, 6, 3)]),
+    fill=st.sampled_from(["zero", "one", "nan", "inf", "neg"]),
+    meta=json_values,
+    raw_meta=st.text(max_size=12),
+)
 def test_dataset_arrays(tmp_path_factory, key, op, kind, shape, fill, meta, raw_meta):
     arrays = _dataset_arrays()
     if op == "delete":
@@ -233,14 +288,44 @@ def test_dataset_bytes(tmp_path_factory, dataset_bytes, ops):
 # ------------------------------------------------------------------ course files
 COURSE = (REPO / "tests" / "data" / "small_loop.toml").read_text()
 _LINES = COURSE.splitlines()
-toml_values = st.sampled_from(['0', '-1', '1e9', 'nan', 'inf', '-0.0', '"x"', '""', 'true', '[]', '[1, 2]',
-                               '[0.0, 0.0, 0.0]', '[[1.0, 1.0, 1.0]]', '{a = 1}', '"box"', '"cylinder"', '3',
-                               '[1e400, 0, 0]', '"../x"'])
+toml_values = st.sampled_from(
+    [
+        "0",
+        "-1",
+        "1e9",
+        "nan",
+        "inf",
+        "-0.0",
+        '"x"',
+        '""',
+        "true",
+        "[]",
+        "[1, 2]",
+        "[0.0, 0.0, 0.0]",
+        "[[1.0, 1.0, 1.0]]",
+        "{a = 1}",
+        '"box"',
+        '"cylinder"',
+        "3",
+        "[1e400, 0, 0]",
+        '"../x"',
+    ]
+)
 
 
 @FUZZ
-@given(ops=st.lists(st.tuples(st.sampled_from(["value", "drop", "dup", "char"]), st.integers(0, 10 ** 6),
-                              toml_values, st.characters(codec="utf-8")), min_size=1, max_size=3))
+@given(
+    ops=st.lists(
+        st.tuples(
+            st.sampled_from(["value", "drop", "dup", "char"]),
+            st.integers(0, 10**6),
+            toml_values,
+            st.characters(codec="utf-8"),
+        ),
+        min_size=1,
+        max_size=3,
+    )
+)
 def test_course_toml(tmp_path_factory, ops):
     lines = list(_LINES)
     for op, i, value, ch in ops:
@@ -253,7 +338,7 @@ def test_course_toml(tmp_path_factory, ops):
             lines.insert(j, lines[j])
         elif op == "char" and lines[j]:
             k = i % len(lines[j])
-            lines[j] = lines[j][:k] + ch + lines[j][k + 1:]
+            lines[j] = lines[j][:k] + ch + lines[j][k + 1 :]
         if not lines:
             lines = [""]
     path = tmp_path_factory.mktemp("c") / "course.toml"

@@ -1,4 +1,5 @@
 """Procedural courses (sim.courses.generate): loadable, verified, deterministic, bad input."""
+
 from __future__ import annotations
 
 import argparse
@@ -94,8 +95,13 @@ def test_passages_within_the_stated_widths(written, family, lo, hi):
 
 def test_corridor_turns_within_45_135_degrees():
     def turns(d):
-        return [float(m) for m in re.findall(r"after a ([0-9.]+) deg turn",
-                                             " ".join(r["description"] for r in course("corridor", 0, d)["regions"]))]
+        return [
+            float(m)
+            for m in re.findall(
+                r"after a ([0-9.]+) deg turn", " ".join(r["description"] for r in course("corridor", 0, d)["regions"])
+            )
+        ]
+
     for d in LEVELS:
         assert len(turns(d)) == 3 and all(45 <= t <= 135 for t in turns(d))
     assert np.mean(turns(0.0)) < np.mean(turns(0.5)) < np.mean(turns(1.0))
@@ -108,12 +114,17 @@ def test_forest_default_matches_the_planner_spec(written):
     assert (x1 - x0, y1 - y0) == (8.0, 5.0)
     corners = {(0.5, 0.5), (7.5, 0.5), (7.5, 4.5), (0.5, 4.5)}
     assert {tuple(g[:2]) for g in c.goals} == corners and tuple(c.start.position[:2]) == (0.5, 0.5)
+
     # gaps between bounding circles (a lower bound of the true gaps) >= 0.24 m
     def circle(o):
-        return (np.asarray(o.center[:2]), o.radius) if o.kind == "cylinder" else \
-            (np.asarray(o.center[:2]), 0.5 * math.hypot(o.size[0], o.size[1]))
+        return (
+            (np.asarray(o.center[:2]), o.radius)
+            if o.kind == "cylinder"
+            else (np.asarray(o.center[:2]), 0.5 * math.hypot(o.size[0], o.size[1]))
+        )
+
     circles = [circle(o) for o in c.obstacles]
-    gaps = [np.linalg.norm(a - b) - ra - rb for i, (a, ra) in enumerate(circles) for b, rb in circles[i + 1:]]
+    gaps = [np.linalg.norm(a - b) - ra - rb for i, (a, ra) in enumerate(circles) for b, rb in circles[i + 1 :]]
     assert min(gaps) >= 0.24 - 2e-3
     n = [len(course("forest", 0, d)["obstacles"]) for d in LEVELS]
     assert n[0] < n[2]

@@ -1,4 +1,5 @@
 """Geodesic cost-to-go (torch_mppi.geodesic): values, routes, reachability, 3-D, lookups."""
+
 import functools
 import math
 import pickle
@@ -40,20 +41,24 @@ def wall_world() -> World:
 def slab_world() -> World:
     # horizontal slab at z in [1.4, 1.6] over the whole 4 x 4 room, with a 0.6 x 0.6 hole at (3, 3)
     z, t = 1.5, 0.2
-    parts = [Box(center=(1.35, 2.0, z), size=(2.7, 4.0, t)),      # x < 2.7
-             Box(center=(3.65, 2.0, z), size=(0.7, 4.0, t)),      # x > 3.3
-             Box(center=(3.0, 1.35, z), size=(0.6, 2.7, t)),      # hole column, y < 2.7
-             Box(center=(3.0, 3.65, z), size=(0.6, 0.7, t))]      # hole column, y > 3.3
+    parts = [
+        Box(center=(1.35, 2.0, z), size=(2.7, 4.0, t)),  # x < 2.7
+        Box(center=(3.65, 2.0, z), size=(0.7, 4.0, t)),  # x > 3.3
+        Box(center=(3.0, 1.35, z), size=(0.6, 2.7, t)),  # hole column, y < 2.7
+        Box(center=(3.0, 3.65, z), size=(0.6, 0.7, t)),
+    ]  # hole column, y > 3.3
     return World(parts, ((0.0, 0.0, 0.0), (4.0, 4.0, 3.0)))
 
 
 def detour_around_end(s, g, corner_l, corner_r, rho):
     """Analytic shortest path from s to g (same y) around the end of a wall whose far corners
     are corner_l, corner_r (same y), inflated by rho: tangent + arc + flat top + arc + tangent."""
+
     def half(p, c):
         d = math.dist(p, c)
         theta = math.atan2(abs(c[1] - p[1]), abs(c[0] - p[0])) + math.asin(rho / d)
         return math.sqrt(d * d - rho * rho) + rho * theta
+
     return half(s, corner_l) + half(g, corner_r) + abs(corner_r[0] - corner_l[0])
 
 
@@ -172,8 +177,12 @@ def test_route_point_is_on_the_route_at_arc_length():
 
 
 def test_unreachable_goal_enclosed_by_walls():
-    walls = [Box(center=(6.0, 1.5, 0.75), size=(1.2, 0.1, 1.5)), Box(center=(6.0, 3.5, 0.75), size=(1.2, 0.1, 1.5)),
-             Box(center=(5.45, 2.5, 0.75), size=(0.1, 2.0, 1.5)), Box(center=(6.55, 2.5, 0.75), size=(0.1, 2.0, 1.5))]
+    walls = [
+        Box(center=(6.0, 1.5, 0.75), size=(1.2, 0.1, 1.5)),
+        Box(center=(6.0, 3.5, 0.75), size=(1.2, 0.1, 1.5)),
+        Box(center=(5.45, 2.5, 0.75), size=(0.1, 2.0, 1.5)),
+        Box(center=(6.55, 2.5, 0.75), size=(0.1, 2.0, 1.5)),
+    ]
     w = World(walls, ROOM)
     c = w.cost_to_go((6.0, 2.5, 0.75))
     assert c.reachable((6.2, 2.7, 0.75))
@@ -239,8 +248,11 @@ def reference_dijkstra(world, goal, res, rho, dims):
     g = np.array(goal[:dims])
     base = np.clip(np.floor((g - lo) / res).astype(int), 0, n - 2)
     dist = {}
-    heap = [(float(np.linalg.norm(lo + (base + np.array(o)) * res - g)), tuple(base + np.array(o)))
-            for o in itertools.product([0, 1], repeat=dims) if free[tuple(base + np.array(o))]]
+    heap = [
+        (float(np.linalg.norm(lo + (base + np.array(o)) * res - g)), tuple(base + np.array(o)))
+        for o in itertools.product([0, 1], repeat=dims)
+        if free[tuple(base + np.array(o))]
+    ]
     heapq.heapify(heap)
     steps = [o for o in itertools.product([-1, 0, 1], repeat=dims) if any(o)]
     while heap:
@@ -257,8 +269,10 @@ def reference_dijkstra(world, goal, res, rho, dims):
 
 @pytest.mark.parametrize("dims", [2, 3])
 def test_vectorised_graph_matches_reference_dijkstra(dims):
-    obs = [Cylinder(center=(1.0, 1.0, 0.5), radius=0.2, height=1.0),
-           Box(center=(0.5, 1.5, 0.5), size=(0.6, 0.1, 1.0), yaw=0.4)]
+    obs = [
+        Cylinder(center=(1.0, 1.0, 0.5), radius=0.2, height=1.0),
+        Box(center=(0.5, 1.5, 0.5), size=(0.6, 0.1, 1.0), yaw=0.4),
+    ]
     if dims == 3:
         obs.append(Box(center=(1.5, 0.6, 0.3), size=(0.4, 0.5, 0.3)))
     w = World(obs, ((0.0, 0.0, 0.0), (2.0, 2.0, 1.0)))
@@ -267,8 +281,9 @@ def test_vectorised_graph_matches_reference_dijkstra(dims):
     assert c.dims == dims
     ref = reference_dijkstra(w, goal, 0.1, RHO, dims)
     values = c._values.reshape(-1)
-    got = {tuple(int(v) for v in np.unravel_index(i, c._values.shape)[::-1]): values[i]
-           for i in np.flatnonzero(c._reach)}
+    got = {
+        tuple(int(v) for v in np.unravel_index(i, c._values.shape)[::-1]): values[i] for i in np.flatnonzero(c._reach)
+    }
     assert set(got) == set(ref) and len(ref) > 100
     np.testing.assert_allclose([got[k] for k in ref], [ref[k] for k in ref], rtol=0, atol=1e-9)
 

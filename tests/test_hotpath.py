@@ -5,6 +5,7 @@ and the squared norms; the cost terms and the risk features then take fast paths
 result is compared with the same quantity computed from a plain ``TrajectoryBatch`` holding copies
 of the same samples (no fast-path attributes), to float32 rounding.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -27,9 +28,14 @@ BOUNDS = ((0.0, 0.0, 0.0), (6.0, 4.0, 1.5))
 
 @pytest.fixture(scope="module")
 def world():
-    return World([Box(center=(2.5, 1.5, 0.75), size=(0.4, 0.6, 1.5), yaw=0.3),
-                  Cylinder(center=(4.0, 2.8, 0.75), radius=0.15, height=1.5),
-                  Box(center=(3.2, 0.8, 0.4), size=(0.3, 0.3, 0.8))], BOUNDS)
+    return World(
+        [
+            Box(center=(2.5, 1.5, 0.75), size=(0.4, 0.6, 1.5), yaw=0.3),
+            Cylinder(center=(4.0, 2.8, 0.75), radius=0.15, height=1.5),
+            Box(center=(3.2, 0.8, 0.4), size=(0.3, 0.3, 0.8)),
+        ],
+        BOUNDS,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -44,15 +50,24 @@ def _inner(risk):
 
 def _samples(N, seed, spread=0.6):
     g = torch.Generator().manual_seed(seed)
-    R = torch.tensor([[2.0, 2.0, Z], [5.0, 3.0, Z]]) + spread * torch.randn(N, 2, 3, generator=g) * torch.tensor([1, 1, 0.3])
+    R = torch.tensor([[2.0, 2.0, Z], [5.0, 3.0, Z]]) + spread * torch.randn(N, 2, 3, generator=g) * torch.tensor(
+        [1, 1, 0.3]
+    )
     start = torch.tensor([[0.5, 0.5, Z], [0.8, 0.3, 0.1], [0.5, -1.0, 0.4]])
     return R, start
 
 
 def _generic(b: TrajectoryBatch) -> TrajectoryBatch:
     """The same samples in a plain batch (contiguous copies, no fast-path attributes)."""
-    g = TrajectoryBatch(pos=b.pos.clone(), vel=b.vel.clone(), acc=b.acc.clone(), jerk=b.jerk.clone(), t=b.t.clone(),
-                        weights=b.weights.clone(), distance=b.distance.clone())
+    g = TrajectoryBatch(
+        pos=b.pos.clone(),
+        vel=b.vel.clone(),
+        acc=b.acc.clone(),
+        jerk=b.jerk.clone(),
+        t=b.t.clone(),
+        weights=b.weights.clone(),
+        distance=b.distance.clone(),
+    )
     assert "component_major" not in g.__dict__
     return g
 
@@ -62,8 +77,9 @@ def _close(fast, ref, rel=1e-5):
     assert float((fast - ref).abs().max()) <= rel * scale, (float((fast - ref).abs().max()), scale)
 
 
-@pytest.mark.parametrize("config", [PlannerConfig.paper(), PlannerConfig(w_penetration=1000.0)],
-                         ids=["paper", "default"])
+@pytest.mark.parametrize(
+    "config", [PlannerConfig.paper(), PlannerConfig(w_penetration=1000.0)], ids=["paper", "default"]
+)
 def test_every_fast_term_and_the_total_equal_the_generic_reference(world, mlp, config):
     planner = MPPIPlanner(world, config, risk=mlp)
     goal = torch.tensor([5.5, 3.5, Z])

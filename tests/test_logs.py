@@ -1,4 +1,5 @@
 """train/logs.py: flight-log CSV import (segments, labels, features, bad input, CLI functions)."""
+
 import argparse
 import json
 
@@ -16,10 +17,21 @@ GAP = 1.0  # [s] between flights in a written log (> 2 sample periods: a gap)
 
 def write_csv(path, t, pos, vel, acc, meas, jerk=None, shuffle_seed=None, extra=True, fmt="%.17g"):
     """A flight-log CSV; columns optionally shuffled, plus an ignored extra column."""
-    cols = {"t": t[:, None], "cmd_x": pos[:, :1], "cmd_y": pos[:, 1:2], "cmd_z": pos[:, 2:],
-            "cmd_vx": vel[:, :1], "cmd_vy": vel[:, 1:2], "cmd_vz": vel[:, 2:],
-            "cmd_ax": acc[:, :1], "cmd_ay": acc[:, 1:2], "cmd_az": acc[:, 2:],
-            "x": meas[:, :1], "y": meas[:, 1:2], "z": meas[:, 2:]}
+    cols = {
+        "t": t[:, None],
+        "cmd_x": pos[:, :1],
+        "cmd_y": pos[:, 1:2],
+        "cmd_z": pos[:, 2:],
+        "cmd_vx": vel[:, :1],
+        "cmd_vy": vel[:, 1:2],
+        "cmd_vz": vel[:, 2:],
+        "cmd_ax": acc[:, :1],
+        "cmd_ay": acc[:, 1:2],
+        "cmd_az": acc[:, 2:],
+        "x": meas[:, :1],
+        "y": meas[:, 1:2],
+        "z": meas[:, 2:],
+    }
     if jerk is not None:
         cols.update({"cmd_jx": jerk[:, :1], "cmd_jy": jerk[:, 1:2], "cmd_jz": jerk[:, 2:]})
     if extra:
@@ -27,8 +39,7 @@ def write_csv(path, t, pos, vel, acc, meas, jerk=None, shuffle_seed=None, extra=
     names = list(cols)
     if shuffle_seed is not None:
         names = [names[i] for i in np.random.default_rng(shuffle_seed).permutation(len(names))]
-    np.savetxt(path, np.hstack([cols[n] for n in names]), delimiter=",", header=",".join(names), comments="",
-               fmt=fmt)
+    np.savetxt(path, np.hstack([cols[n] for n in names]), delimiter=",", header=",".join(names), comments="", fmt=fmt)
     return path
 
 
@@ -57,15 +68,22 @@ def simulated():
     assert not col["diverged"].any()
     smp = sample_batch(3, 0, B)
     state = VehicleState(smp["p0"], smp["v0"], smp["quat"], np.zeros((B, 3)))
-    fast = fly(smp["coefficients"], T, initial_state=state, noise=OdometryNoise(), seed=smp["noise_seed"],
-               record_rate=2 * RECORD_RATE)
+    fast = fly(
+        smp["coefficients"],
+        T,
+        initial_state=state,
+        noise=OdometryNoise(),
+        seed=smp["noise_seed"],
+        record_rate=2 * RECORD_RATE,
+    )
     return col, fast, T
 
 
 def test_simulated_log_reproduces_collector_labels(simulated, tmp_path):
     col, _, T = simulated
-    tt, pos, vel, acc, meas, jerk = flights_to_log(col["t"], col["coefficients"], T, col["commanded_pos"],
-                                                   col["commanded_vel"], col["flown_pos"])
+    tt, pos, vel, acc, meas, jerk = flights_to_log(
+        col["t"], col["coefficients"], T, col["commanded_pos"], col["commanded_vel"], col["flown_pos"]
+    )
     csv = write_csv(tmp_path / "sim.csv", tt, pos, vel, acc, meas, jerk, shuffle_seed=1)
     out = logs.import_log(csv, tmp_path / "sim.npz")
     with np.load(out, allow_pickle=False) as z:
@@ -86,8 +104,9 @@ def test_label_at_a_finer_rate_within_polyline_resampling_error(simulated, tmp_p
     col, fast, T = simulated
     assert np.allclose(fast.commanded_pos[:, ::2], col["commanded_pos"], atol=1e-6)  # the same flights
     assert np.allclose(fast.flown_pos[:, ::2], col["flown_pos"], atol=1e-5)
-    tt, pos, vel, acc, meas, _ = flights_to_log(fast.t, col["coefficients"], T, fast.commanded_pos,
-                                                fast.commanded_vel, fast.flown_pos)
+    tt, pos, vel, acc, meas, _ = flights_to_log(
+        fast.t, col["coefficients"], T, fast.commanded_pos, fast.commanded_vel, fast.flown_pos
+    )
     data = logs.from_arrays(tt, pos, vel, acc, meas)
     h = 1.0 / 50
     a_cmd = np.linalg.norm(acc.reshape(6, -1, 3), axis=-1).max(-1)
@@ -102,8 +121,9 @@ def test_features_match_the_planners_from_coefficients(simulated, tmp_path):
     """Stored samples -> features equal the coefficient path's (``train.risk`` on collected data);
     jerk differentiated from 50 Hz acceleration within its documented error."""
     col, _, T = simulated
-    tt, pos, vel, acc, meas, jerk = flights_to_log(col["t"], col["coefficients"], T, col["commanded_pos"],
-                                                   col["commanded_vel"], col["flown_pos"])
+    tt, pos, vel, acc, meas, jerk = flights_to_log(
+        col["t"], col["coefficients"], T, col["commanded_pos"], col["commanded_vel"], col["flown_pos"]
+    )
     cfg = PlannerConfig.paper()
     spec = FeatureSpec(horizon=cfg.horizon)
     t = torch.linspace(0.0, cfg.horizon, cfg.K)
@@ -131,8 +151,8 @@ def synthetic_log(n_pieces=3, seconds=21.0, rate=100.0, seed=0, offset=0.01):
         s = t[:, None]
         P.append(amp * np.sin(w * s + ph))
         V.append(amp * w * np.cos(w * s + ph))
-        A.append(-amp * w ** 2 * np.sin(w * s + ph))
-        J.append(-amp * w ** 3 * np.cos(w * s + ph))
+        A.append(-amp * w**2 * np.sin(w * s + ph))
+        J.append(-amp * w**3 * np.cos(w * s + ph))
         ts.append(t + p * (seconds + 3.0))
     t, pos, vel, acc, jerk = (np.concatenate(x) for x in (ts, P, V, A, J))
     return t, pos, vel, acc, pos + np.array([offset, 0.0, 0.0]), jerk
@@ -174,8 +194,9 @@ def test_an_imported_log_trains_without_coefficients(tmp_path):
     assert m["n_trajectories"] == 120 and m["vehicle"] == "log"  # the CSV's stem
     est = risk_models.load(tmp_path / "ckpt" / "log_mlp")
     with np.load(data) as z:  # the checkpoint reads the planner's batch: the stored samples are one
-        b = TrajectoryBatch(*(torch.from_numpy(z[k][:4]) for k in logs.SAMPLE_ARRAYS[1:]),
-                            t=torch.from_numpy(z["t"]).float())
+        b = TrajectoryBatch(
+            *(torch.from_numpy(z[k][:4]) for k in logs.SAMPLE_ARRAYS[1:]), t=torch.from_numpy(z["t"]).float()
+        )
     assert est(b).shape == (4,) and torch.all(est(b) >= 0)
     # a dataset with neither splines nor samples: the error names both schemas
     with np.load(data) as z:
@@ -208,8 +229,11 @@ def test_a_model_that_needs_coefficients_gets_a_clear_error():
         needs = ("coefficients", "T")
 
     logs.require_arrays(d, ["mlp", "vmax_linear"], "log.npz")  # the shipped models: fine
-    with pytest.raises(ValueError, match=r"log.npz: the spline_thing risk model's features need spline "
-                                         r"coefficients \(array 'coefficients'\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"log.npz: the spline_thing risk model's features need spline "
+        r"coefficients \(array 'coefficients'\)",
+    ):
         logs.require_arrays(d, [SplineModel()], "log.npz")
     with pytest.raises(ValueError, match="array 'commanded_jerk'"):
         logs.require_arrays({k: v for k, v in d.items() if k != "commanded_jerk"}, ["mlp"], "log.npz")
@@ -245,21 +269,28 @@ def test_good_csv_imports(good_csv, tmp_path):
         assert z["d_hausdorff"].shape == (1,) and "coefficients" not in z.files
 
 
-@pytest.mark.parametrize("case, pattern", [
-    ("missing", r"f\.csv: row 1, column cmd_vz: missing from the header"),
-    ("nan", r"f\.csv: row 12, column cmd_ay: not a finite number \('nan'\)"),
-    ("text", r"f\.csv: row 40, column x: not a number \('abc'\)"),
-    ("backwards", r"f\.csv: row 30, column t: time .* is not after the previous sample's .* \(t must increase"),
-    ("slow", r"f\.csv: row 3, column t: sample rate 25 Hz .* below the minimum 50 Hz"),
-    ("short_row", r"f\.csv: row 7, column \w+: 4 fields, the header has 13"),
-    ("half_jerk", r"f\.csv: row 1, column cmd_jy: missing from the header \(jerk columns"),
-])
+@pytest.mark.parametrize(
+    "case, pattern",
+    [
+        ("missing", r"f\.csv: row 1, column cmd_vz: missing from the header"),
+        ("nan", r"f\.csv: row 12, column cmd_ay: not a finite number \('nan'\)"),
+        ("text", r"f\.csv: row 40, column x: not a number \('abc'\)"),
+        ("backwards", r"f\.csv: row 30, column t: time .* is not after the previous sample's .* \(t must increase"),
+        ("slow", r"f\.csv: row 3, column t: sample rate 25 Hz .* below the minimum 50 Hz"),
+        ("short_row", r"f\.csv: row 7, column \w+: 4 fields, the header has 13"),
+        ("half_jerk", r"f\.csv: row 1, column cmd_jy: missing from the header \(jerk columns"),
+    ],
+)
 def test_bad_input_is_one_line_naming_file_row_column(good_csv, case, pattern, tmp_path):
     p = good_csv
     if case == "missing":
         j = col_index(p, "cmd_vz")
-        edit(p, lambda L: [L.__setitem__(i, ",".join(x for k, x in enumerate(L[i].split(",")) if k != j))
-                           for i in range(len(L))])
+        edit(
+            p,
+            lambda L: [
+                L.__setitem__(i, ",".join(x for k, x in enumerate(L[i].split(",")) if k != j)) for i in range(len(L))
+            ],
+        )
     elif case == "nan":
         edit(p, lambda L: set_field(L, 12, col_index(p, "cmd_ay"), "nan"))
     elif case == "text":

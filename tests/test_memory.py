@@ -5,6 +5,7 @@ The case runs in a subprocess so the limit and the peak RSS are its own. Before 
 built in tiles with culling it needed > 10 GB for this volume (131 072 grid points x 1000
 obstacles x float64 temporaries at once).
 """
+
 import json
 import os
 import subprocess
@@ -57,8 +58,9 @@ print(json.dumps({"idle_vsz": base, "limit": limit, "build_s": build_s, "esdf_by
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc (Linux)")
 def test_1000_obstacles_in_20x20_m_plan_within_2_gb():
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.run([sys.executable, "-c", CHILD, str(2 * GB)], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-c", CHILD, str(2 * GB)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["maxrss"] < 2 * GB, out
@@ -68,8 +70,10 @@ def test_1000_obstacles_in_20x20_m_plan_within_2_gb():
 
 def test_memory_limit_is_real():
     """The limit the test sets does stop a process that allocates beyond it."""
-    code = ("import resource, numpy as np\n"
-            "resource.setrlimit(resource.RLIMIT_AS, (1 << 30, resource.getrlimit(resource.RLIMIT_AS)[1]))\n"
-            "np.ones(1 << 28)\n")  # 2 GB of float64 in a 1 GB address space
+    code = (
+        "import resource, numpy as np\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (1 << 30, resource.getrlimit(resource.RLIMIT_AS)[1]))\n"
+        "np.ones(1 << 28)\n"
+    )  # 2 GB of float64 in a 1 GB address space
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "MemoryError" in proc.stderr

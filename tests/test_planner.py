@@ -1,4 +1,5 @@
 """MPPI planner: solution quality on seeded scenes, safety flags, determinism, bad input."""
+
 import math
 
 import numpy as np
@@ -23,9 +24,14 @@ def open_world():
 @pytest.fixture(scope="module")
 def gap_world():
     """A wall across the whole volume at x = 2 with one 0.4 m gap centred at y = 1."""
-    return World([Box(center=(2.0, -0.6, Z), size=(0.2, 2.8, 1.5), name="wall_south"),
-                  Box(center=(2.0, 2.35, Z), size=(0.2, 1.3, 1.5), name="wall_north")],
-                 bounds=BOUNDS, esdf_resolution=0.05)
+    return World(
+        [
+            Box(center=(2.0, -0.6, Z), size=(0.2, 2.8, 1.5), name="wall_south"),
+            Box(center=(2.0, 2.35, Z), size=(0.2, 1.3, 1.5), name="wall_north"),
+        ],
+        bounds=BOUNDS,
+        esdf_resolution=0.05,
+    )
 
 
 def dense(result, n=501):
@@ -36,8 +42,14 @@ def dense(result, n=501):
 def test_paper_preset_and_validation():
     c = PlannerConfig.paper()
     assert (c.P, c.T, c.N, c.n_iter, c.sigma) == (2, 2.5, 50, 200, (0.15, 0.15, 0.0))
-    for bad in (dict(T=0.0), dict(N=0), dict(temperature=-1.0), dict(sigma=(0.0, 0.0, 0.0)),
-                dict(n_iter=1.5), dict(w_risk=float("nan"))):
+    for bad in (
+        dict(T=0.0),
+        dict(N=0),
+        dict(temperature=-1.0),
+        dict(sigma=(0.0, 0.0, 0.0)),
+        dict(n_iter=1.5),
+        dict(w_risk=float("nan")),
+    ):
         name = next(iter(bad))
         with pytest.raises(ValueError, match=f"PlannerConfig.{name}"):
             PlannerConfig(**bad)
@@ -131,14 +143,17 @@ def test_infeasible_start_is_flagged_never_nan():
     assert math.isfinite(r.cost)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(p0=(0.0, 0.0)), "p0"),
-    (dict(v0=(0.0, float("nan"), 0.0)), "v0"),
-    (dict(a0="abc"), "a0"),
-    (dict(goal=(10.0, 0.0, Z)), "goal"),
-    (dict(p0=(2.0, 0.0, Z)), "p0"),  # inside the wall
-    (dict(warm_start=torch.zeros(3, 3)), "warm_start"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(p0=(0.0, 0.0)), "p0"),
+        (dict(v0=(0.0, float("nan"), 0.0)), "v0"),
+        (dict(a0="abc"), "a0"),
+        (dict(goal=(10.0, 0.0, Z)), "goal"),
+        (dict(p0=(2.0, 0.0, Z)), "p0"),  # inside the wall
+        (dict(warm_start=torch.zeros(3, 3)), "warm_start"),
+    ],
+)
 def test_bad_input_raises_value_error_naming_the_argument(kwargs, match):
     world = World([Box(center=(2.0, 0.0, Z), size=(0.2, 1.0, 1.5))], bounds=BOUNDS, esdf_resolution=0.05)
     planner = MPPIPlanner(world, PlannerConfig.paper(n_iter=2))
@@ -155,8 +170,14 @@ def test_default_preset_adds_our_changes_and_paper_keeps_the_paper():
     assert d.w_penetration > 0 and p.w_penetration == 0
     assert d.warm_start_candidates and d.recovery and not p.warm_start_candidates and not p.recovery
     assert d.stop_clearance is None and p.stop_clearance is False
-    for bad in (dict(goal_metric="manhattan"), dict(route_lookaheads=(1.0, -1.0)), dict(recovery_iters=0),
-                dict(w_penetration=-1.0), dict(stop_clearance="yes"), dict(route_lookaheads=1.0)):
+    for bad in (
+        dict(goal_metric="manhattan"),
+        dict(route_lookaheads=(1.0, -1.0)),
+        dict(recovery_iters=0),
+        dict(w_penetration=-1.0),
+        dict(stop_clearance="yes"),
+        dict(route_lookaheads=1.0),
+    ):
         name = next(iter(bad))
         with pytest.raises(ValueError, match=f"PlannerConfig.{name}"):
             PlannerConfig(**bad)
@@ -188,8 +209,9 @@ def test_warm_start_candidates_pick_the_route_when_the_straight_line_is_blocked(
     r = planner.plan((0.5, -1.0, Z), ZERO, ZERO, goal, seed=0)
     assert r.warm_start.startswith("route") and r.feasible
     # the straight line to the goal crosses the wall: it is a candidate but never the cheapest
-    r2 = planner.plan((0.5, -1.0, Z), ZERO, ZERO, goal, warm_start=torch.tensor([[2.0, -0.5, Z], [3.5, 1.0, Z]]),
-                      seed=0)
+    r2 = planner.plan(
+        (0.5, -1.0, Z), ZERO, ZERO, goal, warm_start=torch.tensor([[2.0, -0.5, Z], [3.5, 1.0, Z]]), seed=0
+    )
     assert r2.warm_start not in ("straight", "given")
     # far from obstacles, the route is the straight line: some candidate reaches the goal
     open_planner = MPPIPlanner(World([], bounds=BOUNDS, esdf_resolution=0.05), PlannerConfig(w_risk=0.0))
@@ -210,8 +232,12 @@ def test_geodesic_progress_rule_accepts_a_detour_the_euclidean_rule_rejects(gap_
 
 
 def test_unreachable_goal_raises_naming_the_goal():
-    ring = [Box(center=(3.0, 1.0, Z), size=(1.2, 0.2, 1.5)), Box(center=(3.0, -1.0, Z), size=(1.2, 0.2, 1.5)),
-            Box(center=(2.5, 0.0, Z), size=(0.2, 2.2, 1.5)), Box(center=(3.5, 0.0, Z), size=(0.2, 2.2, 1.5))]
+    ring = [
+        Box(center=(3.0, 1.0, Z), size=(1.2, 0.2, 1.5)),
+        Box(center=(3.0, -1.0, Z), size=(1.2, 0.2, 1.5)),
+        Box(center=(2.5, 0.0, Z), size=(0.2, 2.2, 1.5)),
+        Box(center=(3.5, 0.0, Z), size=(0.2, 2.2, 1.5)),
+    ]
     planner = MPPIPlanner(World(ring, bounds=BOUNDS, esdf_resolution=0.05), PlannerConfig(n_iter=2))
     with pytest.raises(ValueError, match=r"goal \(3, 0, 0.75\) cannot be reached from p0"):
         planner.plan((0.5, 0.0, Z), ZERO, ZERO, (3.0, 0.0, Z))
@@ -237,8 +263,12 @@ def test_stop_clearance_rejects_a_stop_next_to_an_obstacle(gap_world):
 def test_extreme_inputs_are_blamed_on_themselves():
     import torch_mppi.planner as pl
 
-    for bad, field in ((dict(sigma=(1e20, 0.1, 0.0)), "sigma"), (dict(temperature=1e-45), "temperature"),
-                       (dict(check_dt=1e300), "check_dt"), (dict(w_risk=1e30), "w_risk")):
+    for bad, field in (
+        (dict(sigma=(1e20, 0.1, 0.0)), "sigma"),
+        (dict(temperature=1e-45), "temperature"),
+        (dict(check_dt=1e300), "check_dt"),
+        (dict(w_risk=1e30), "w_risk"),
+    ):
         with pytest.raises(ValueError, match=f"PlannerConfig.{field}"):
             PlannerConfig(**bad)
     assert pl.MAX_CHECK_DT <= 0.02

@@ -2,6 +2,7 @@
 a task whose worker dies is retried with the same result, bad addresses fail in one line.
 
 Ray costs several seconds to start: one module-scoped instance (2 CPUs) serves the Ray tests."""
+
 import os
 import subprocess
 import sys
@@ -67,15 +68,37 @@ def test_ray_bad_input_is_one_line(monkeypatch):
     import ray
 
     assert not ray.is_initialized()  # (this test runs before the Ray fixture): every address is tried for real
-    for address, what in (("127.0.0.1:1", "cannot reach"), ("ray://127.0.0.1:1", "cannot reach"),
-                          ("no-such-host.invalid:6379", "cannot reach"), ("nonsense", "must be")):
+    for address, what in (
+        ("127.0.0.1:1", "cannot reach"),
+        ("ray://127.0.0.1:1", "cannot reach"),
+        ("no-such-host.invalid:6379", "cannot reach"),
+        ("nonsense", "must be"),
+    ):
         with pytest.raises(ValueError, match=f"--ray {address}: {what}|--ray must be"):
             backends.RayBackend(address)
     assert not ray.is_initialized()
-    r = subprocess.run([sys.executable, "-m", "train.collect", "--out", "x.npz", "--trajectories", "2", "--seed", "0",
-                        "--ray", "127.0.0.1:1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "train.collect",
+            "--out",
+            "x.npz",
+            "--trajectories",
+            "2",
+            "--seed",
+            "0",
+            "--ray",
+            "127.0.0.1:1",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
-        "risk-mppi collect: error: --ray 127.0.0.1:1: cannot reach the Ray cluster (Connection refused)"], r.stderr
+        "risk-mppi collect: error: --ray 127.0.0.1:1: cannot reach the Ray cluster (Connection refused)"
+    ], r.stderr
 
 
 @pytest.fixture(scope="module")
@@ -138,8 +161,9 @@ def test_collect_on_ray_is_byte_identical_and_retry_keeps_a_shard(ray_instance, 
         from sim.sensors import OdometryNoise
 
         job = (5, 1, 2, 2, "crazyflie2", OdometryNoise(), config_hash, 1)
-        [(_, again)] = list(b.imap_unordered(die_once_then, [(str(tmp_path / "died"), tc._shard_arrays, *job)],
-                                             max_retries=1))
+        [(_, again)] = list(
+            b.imap_unordered(die_once_then, [(str(tmp_path / "died"), tc._shard_arrays, *job)], max_retries=1)
+        )
     assert (tmp_path / "died").exists() and again.keys() == before.keys()
     assert all(np.array_equal(again[k], before[k]) for k in before)
 
@@ -162,8 +186,14 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     from torch_mppi.planner import PlannerConfig
 
     course = load(ROOT / "tests" / "data" / "small_loop.toml")
-    kw = dict(laps=1, planners=("no-risk", "risk"), seed=2, config=PlannerConfig.paper(n_iter=5),
-              loop=ClosedLoopConfig(lap_timeout=2.0), figures=False)
+    kw = dict(
+        laps=1,
+        planners=("no-risk", "risk"),
+        seed=2,
+        config=PlannerConfig.paper(n_iter=5),
+        loop=ClosedLoopConfig(lap_timeout=2.0),
+        figures=False,
+    )
     evaluate(course, out=tmp_path / "local", workers=1, **kw)
     with backends.RayBackend("auto") as b:
         evaluate(course, out=tmp_path / "ray", backend=b, **kw)
@@ -191,8 +221,14 @@ def test_suite_on_ray_fans_out_course_planner_runs_equal_to_local(ray_instance, 
     from sim.closed_loop import ClosedLoopConfig
     from torch_mppi.planner import PlannerConfig
 
-    kw = dict(planners=["no-risk", "risk"], laps=1, config=PlannerConfig.paper(n_iter=5),
-              loop=ClosedLoopConfig(lap_timeout=1.5), figures=False, families=["gates"])
+    kw = dict(
+        planners=["no-risk", "risk"],
+        laps=1,
+        config=PlannerConfig.paper(n_iter=5),
+        loop=ClosedLoopConfig(lap_timeout=1.5),
+        figures=False,
+        families=["gates"],
+    )
     suite.run_suite("dev", 1, tmp_path / "local", **kw)
     with backends.RayBackend("auto") as b:
         doc = suite.run_suite("dev", 1, tmp_path / "ray", backend=b, **kw)
@@ -200,5 +236,6 @@ def test_suite_on_ray_fans_out_course_planner_runs_equal_to_local(ray_instance, 
     docs = [json.loads((tmp_path / d / "gates-0" / "results.json").read_text()) for d in ("local", "ray")]
     assert list(docs[1]["planners"]) == ["no-risk", "risk"] and _untimed(docs[0]) == _untimed(docs[1])
     for n in ("no-risk", "risk"):
-        assert _sha(tmp_path / "local" / "gates-0" / f"series_{n}.npz") == \
-               _sha(tmp_path / "ray" / "gates-0" / f"series_{n}.npz")
+        assert _sha(tmp_path / "local" / "gates-0" / f"series_{n}.npz") == _sha(
+            tmp_path / "ray" / "gates-0" / f"series_{n}.npz"
+        )

@@ -1,5 +1,6 @@
 """Real-time closed loop: latency compensation, takeover continuity, reproducibility, where a
 replan starts, and the in-flight coverage of the bound (short partial laps on a small course)."""
+
 from pathlib import Path
 
 import numpy as np
@@ -60,8 +61,9 @@ def same_run(a, b):
         np.testing.assert_array_equal(a.series[k], b.series[k], err_msg=k)
     assert [l.plans for l in a.laps] == [l.plans for l in b.laps]
     assert [e.time for e in a.events] == [e.time for e in b.events]
-    assert [(s["t_start"], s["t_end"], s["d_flown"]) for s in a.segments] == \
-        [(s["t_start"], s["t_end"], s["d_flown"]) for s in b.segments]
+    assert [(s["t_start"], s["t_end"], s["d_flown"]) for s in a.segments] == [
+        (s["t_start"], s["t_end"], s["d_flown"]) for s in b.segments
+    ]
 
 
 def test_zero_latency_is_the_paused_loop(course):
@@ -80,15 +82,24 @@ def test_fixed_latency_is_reproducible_and_differs_from_paused(course):
     same_run(a, b)
     paused = run_closed_loop(course, planner, ClosedLoopConfig(lap_timeout=2.0, replan_period=0.2), seed=1)
     assert not np.array_equal(a.series["cmd_pos"], paused.series["cmd_pos"])
-    assert a.summary()["loop"] == {"realtime": True, "latency_s": 0.05, "replan_from": "commanded",
-                                   "replan_period": 0.2, "reproducible": True}
+    assert a.summary()["loop"] == {
+        "realtime": True,
+        "latency_s": 0.05,
+        "replan_from": "commanded",
+        "replan_period": 0.2,
+        "reproducible": True,
+    }
 
 
 def test_latency_compensation_keeps_the_reference_continuous(course, takeovers):
     """Plans start at 0, 0.2, 0.4, ... s and take over 0.05 s later, from the state the current
     plan commands then: no jump in position or velocity, although the vehicle moved meanwhile."""
-    r = run_closed_loop(course, planner_for(course), ClosedLoopConfig(
-        lap_timeout=2.0, replan_period=0.2, realtime=True, latency_s=0.05), seed=0)
+    r = run_closed_loop(
+        course,
+        planner_for(course),
+        ClosedLoopConfig(lap_timeout=2.0, replan_period=0.2, realtime=True, latency_s=0.05),
+        seed=0,
+    )
     assert len(takeovers) == r.laps[0].plans - r.laps[0].stalls >= 8
     assert [step % 100 for step, _, _ in takeovers] == [25] * len(takeovers)
     moved = []
@@ -104,8 +115,12 @@ def test_latency_compensation_keeps_the_reference_continuous(course, takeovers):
 
 
 def test_latency_longer_than_the_period_replans_when_the_last_plan_is_done(course, takeovers):
-    r = run_closed_loop(course, planner_for(course), ClosedLoopConfig(
-        lap_timeout=1.5, replan_period=0.2, realtime=True, latency_s=0.29), seed=0)  # 145 steps
+    r = run_closed_loop(
+        course,
+        planner_for(course),
+        ClosedLoopConfig(lap_timeout=1.5, replan_period=0.2, realtime=True, latency_s=0.29),
+        seed=0,
+    )  # 145 steps
     steps = [step for step, _, _ in takeovers]
     # plans start at 0, 0.29, ..., 1.45 s (each when the previous one is done), 0.29 s to take over
     assert steps == [145 * (i + 1) for i in range(6)] and r.laps[0].plans == 6
@@ -142,8 +157,7 @@ def test_measured_latency_predicts_the_last_latency_and_counts_late_plans(course
 
 @pytest.mark.parametrize("realtime", [False, True])
 def test_one_control_period_replan_is_accepted(course, realtime):
-    cfg = ClosedLoopConfig(lap_timeout=0.03, replan_period=DT, realtime=realtime,
-                           latency_s=DT if realtime else None)
+    cfg = ClosedLoopConfig(lap_timeout=0.03, replan_period=DT, realtime=realtime, latency_s=DT if realtime else None)
     r = run_closed_loop(course, planner_for(course), cfg, seed=0)
     assert r.laps[0].plans == 15 and len(r.series["t"]) == 1
 
@@ -186,8 +200,13 @@ def test_in_flight_coverage_per_segment(course):
     for seg in segs:
         # the bound of the executed plan's full horizon, evaluated independently
         start = torch.tensor(seg["start"], dtype=torch.float64)
-        c = min_jerk_coefficients(start[0][None], start[1][None], start[2][None],
-                                  torch.tensor(seg["waypoints"], dtype=torch.float64)[None], seg["T"])[0]
+        c = min_jerk_coefficients(
+            start[0][None],
+            start[1][None],
+            start[2][None],
+            torch.tensor(seg["waypoints"], dtype=torch.float64)[None],
+            seg["T"],
+        )[0]
         _, vel = evaluate(c, seg["T"], torch.linspace(0, c.shape[0] * seg["T"], 2001, dtype=torch.float64), 1)
         assert seg["d_hat"] == pytest.approx(0.015 * float(vel.norm(dim=-1).max()), rel=0.02)
         # paused, 1 s period on the record grid: the segment is the series between its ends
@@ -221,7 +240,9 @@ def test_coverage_figure_is_written_only_with_a_bound(tmp_path):
     from sim.plots import plot_coverage
 
     seg = lambda d, h: {"d_flown": d, "d_hat": h}
-    results = {"risk": SimpleNamespace(segments=[seg(0.01, 0.02), seg(0.03, 0.02)]),
-               "no-risk": SimpleNamespace(segments=[seg(0.01, None)])}
+    results = {
+        "risk": SimpleNamespace(segments=[seg(0.01, 0.02), seg(0.03, 0.02)]),
+        "no-risk": SimpleNamespace(segments=[seg(0.01, None)]),
+    }
     path = plot_coverage(results, tmp_path / "coverage.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,4 +1,5 @@
 """Issue #9: recovery of infeasible plans, and a closed lap where the straight line is blocked."""
+
 from pathlib import Path
 
 import pytest

@@ -1,6 +1,7 @@
 """sim.evaluate resumes an interrupted run from the results.json and series files on disk: the
 finished planners are not flown again, the final file equals an uninterrupted run's (timing
 aside), and a folder made with other arguments is refused unless overwrite/--force."""
+
 import json
 import re
 from pathlib import Path
@@ -15,8 +16,9 @@ from sim.courses import load
 from torch_mppi.planner import PlannerConfig
 
 SMALL = Path(__file__).parent / "data" / "small_loop.toml"
-KW = dict(planners=("no-risk", "risk"), seed=3, config=PlannerConfig.paper(n_iter=5),
-          loop=ClosedLoopConfig(lap_timeout=1.5))
+KW = dict(
+    planners=("no-risk", "risk"), seed=3, config=PlannerConfig.paper(n_iter=5), loop=ClosedLoopConfig(lap_timeout=1.5)
+)
 
 
 def _untimed(doc):
@@ -137,8 +139,9 @@ def test_run_key_names_what_makes_a_run():
     key = ev.run_key(course, 1, 2, 1.0)
     assert set(key) == {"course", "seed", "laps", "replan_period", "loop", "vehicle", "planner_config", "checkpoints"}
     assert key["course"]["name"] == "small_loop" and len(key["course"]["sha256"]) == 64
-    assert set(key["checkpoints"]) == {"mlp", "vmax_linear"} and all(key["checkpoints"][k]["safetensors_sha256"]
-                                                                      for k in key["checkpoints"])
+    assert set(key["checkpoints"]) == {"mlp", "vmax_linear"} and all(
+        key["checkpoints"][k]["safetensors_sha256"] for k in key["checkpoints"]
+    )
     assert key == json.loads(json.dumps(key)) == ev.run_key(course, 1, 2, 1.0)
     assert key["planner_config"] == ev.run_key(course, 1, 2, 1.0, config=PlannerConfig())["planner_config"]
     wind = ev.run_key(course, 1, 2, 1.0, loop=ClosedLoopConfig(disturbance="wind-light"))
@@ -149,8 +152,21 @@ def test_cli_force(tmp_path, capsys):
     out = tmp_path / "o"
     out.mkdir()
     (out / "results.json").write_text(json.dumps({"course": "small_loop", "run_key": {"seed": 99}, "planners": {}}))
-    args = ["evaluate", "--course", str(SMALL), "--laps", "1", "--planners", "no-risk", "--lap-timeout", "1.5",
-            "--out", str(out), "--no-figures", "--no-progress"]
+    args = [
+        "evaluate",
+        "--course",
+        str(SMALL),
+        "--laps",
+        "1",
+        "--planners",
+        "no-risk",
+        "--lap-timeout",
+        "1.5",
+        "--out",
+        str(out),
+        "--no-figures",
+        "--no-progress",
+    ]
     assert cli.main(args) == 2
     err = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
     assert len(err) == 1 and "was written by other arguments" in err[0] and "--force" in err[0], err

@@ -2,6 +2,7 @@
 
 All data are synthetic with known quantiles; the simulator is not needed.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -57,9 +58,9 @@ def synthetic_dh(coeffs: torch.Tensor, seed: int) -> tuple[np.ndarray, np.ndarra
     vmax = b.vel.norm(dim=-1).amax(-1).numpy()
     disp = (b.pos[:, -1] - b.pos[:, 0]).numpy()
     vfrac = np.abs(disp[:, 2]) / (np.linalg.norm(disp, axis=-1) + 1e-9)
-    sigma = 0.002 + 0.08 * vfrac ** 6
+    sigma = 0.002 + 0.08 * vfrac**6
     eps = np.abs(np.random.default_rng(seed).standard_normal(vmax.shape[0]))
-    base = 0.01 + 0.005 * vmax ** 2
+    base = 0.01 + 0.005 * vmax**2
     q95 = base + sigma * 1.959964  # half-normal 95 % quantile = Phi^-1(0.975)
     return base + sigma * eps, vmax, q95
 
@@ -81,8 +82,9 @@ def data():
 @pytest.fixture(scope="module")
 def trained(data):
     X = dataset_features(data["C"][data["tr"]], T, T_SAMPLES)
-    mlp, hist = fit_mlp(X, data["d"][data["tr"]], groups=data["groups"][data["tr"]], seed=0, max_epochs=150,
-                        patience=20)
+    mlp, hist = fit_mlp(
+        X, data["d"][data["tr"]], groups=data["groups"][data["tr"]], seed=0, max_epochs=150, patience=20
+    )
     lin = fit_vmax_linear(data["v"][data["tr"]], data["d"][data["tr"]], 0.95)
     return mlp, lin, hist
 
@@ -92,8 +94,15 @@ def small_mlp():
     """An untrained, seeded MLPRisk with non-trivial normalisation (for interface tests)."""
     spec = FeatureSpec()
     X = dataset_features(random_coefficients(256, seed=5), T, T_SAMPLES)
-    net = QuantileNet(spec.n_features, (16, 16), (0.5, 0.95), X.mean(0), X.std(0).clamp_min(1e-3), 0.05,
-                      generator=torch.Generator().manual_seed(3))
+    net = QuantileNet(
+        spec.n_features,
+        (16, 16),
+        (0.5, 0.95),
+        X.mean(0),
+        X.std(0).clamp_min(1e-3),
+        0.05,
+        generator=torch.Generator().manual_seed(3),
+    )
     with torch.no_grad():
         for lin in net.layers:
             lin.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(4))
@@ -108,7 +117,9 @@ def test_pinball_minimiser_is_the_quantile():
     best = float(grid[losses.argmin()])
     assert abs(best - math.log(20.0)) < 0.05  # exponential(1) 95 % quantile = ln 20
     # value at a point: tau * r for r >= 0, (tau - 1) r for r < 0
-    assert float(pinball_loss(torch.tensor([0.0, 2.0]), torch.tensor([1.0, 1.0]), 0.9)) == pytest.approx((0.9 + 0.1) / 2)
+    assert float(pinball_loss(torch.tensor([0.0, 2.0]), torch.tensor([1.0, 1.0]), 0.9)) == pytest.approx(
+        (0.9 + 0.1) / 2
+    )
     q = pinball_loss(torch.zeros(2, 2), torch.ones(2), [0.5, 0.9])
     assert float(q) == pytest.approx(0.5 + 0.9)
     with pytest.raises(ValueError, match="tau"):
@@ -254,9 +265,9 @@ def test_feature_view_path_planner_layout(data):
     K = b.t.shape[0]
     X = torch.cat([b.pos, b.vel, b.acc, b.jerk], 1).transpose(1, 2).contiguous()  # (N, 3, 4K)
     Xt = X.transpose(1, 2)
-    b3 = TrajectoryBatch(Xt[:, :K], Xt[:, K:2 * K], Xt[:, 2 * K:3 * K], Xt[:, 3 * K:], b.t)
+    b3 = TrajectoryBatch(Xt[:, :K], Xt[:, K : 2 * K], Xt[:, 2 * K : 3 * K], Xt[:, 3 * K :], b.t)
     assert torch.equal(trajectory_features(b3), trajectory_features(b))
-    shuffled = TrajectoryBatch(Xt[:, :K], Xt[:, 2 * K:3 * K], Xt[:, K:2 * K], Xt[:, 3 * K:], b.t)  # vel <-> acc
+    shuffled = TrajectoryBatch(Xt[:, :K], Xt[:, 2 * K : 3 * K], Xt[:, K : 2 * K], Xt[:, 3 * K :], b.t)  # vel <-> acc
     b_sw = TrajectoryBatch(b.pos, b.acc, b.vel, b.jerk, b.t)
     assert torch.equal(trajectory_features(shuffled), trajectory_features(b_sw))
 
@@ -273,9 +284,13 @@ def _rotz(th: float) -> torch.Tensor:
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(yaw=st.floats(-math.pi, math.pi), shift=st.lists(st.floats(-20, 20), min_size=3, max_size=3),
-       v0=st.lists(st.floats(-3, 3), min_size=3, max_size=3), a0=st.lists(st.floats(-3, 3), min_size=3, max_size=3),
-       wp=st.lists(st.floats(-5, 5), min_size=6, max_size=6))
+@given(
+    yaw=st.floats(-math.pi, math.pi),
+    shift=st.lists(st.floats(-20, 20), min_size=3, max_size=3),
+    v0=st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+    a0=st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+    wp=st.lists(st.floats(-5, 5), min_size=6, max_size=6),
+)
 def test_translation_and_yaw_invariance(small_mlp, yaw, shift, v0, a0, wp):
     v0, a0 = torch.tensor(v0, dtype=torch.float64), torch.tensor(a0, dtype=torch.float64)
     wp = torch.tensor(wp, dtype=torch.float64).view(2, 3)
@@ -310,11 +325,12 @@ def test_mlp_batched_equals_per_sample_and_dtype(small_mlp, data):
     b = batch_of(C)
     out = small_mlp(b)
     assert out.shape == (20,) and out.dtype == torch.float32 and bool((out >= 0).all())
-    single = torch.stack([small_mlp(batch_of(C[i:i + 1]))[0] for i in range(20)])
+    single = torch.stack([small_mlp(batch_of(C[i : i + 1]))[0] for i in range(20)])
     assert torch.allclose(out, single, rtol=1e-5, atol=1e-7)
     # leading batch shape (2, 10)
-    b2 = TrajectoryBatch(b.pos.view(2, 10, 51, 3), b.vel.view(2, 10, 51, 3), b.acc.view(2, 10, 51, 3),
-                         b.jerk.view(2, 10, 51, 3), b.t)
+    b2 = TrajectoryBatch(
+        b.pos.view(2, 10, 51, 3), b.vel.view(2, 10, 51, 3), b.acc.view(2, 10, 51, 3), b.jerk.view(2, 10, 51, 3), b.t
+    )
     assert torch.allclose(small_mlp(b2).reshape(20), out, rtol=1e-5, atol=1e-7)
     assert small_mlp(batch_of(C.double())).dtype == torch.float64
 
@@ -389,8 +405,9 @@ def test_save_load_round_trip(tmp_path, small_mlp, data):
     for est in (small_mlp, VmaxLinear(0.012, 0.034)):
         cal = Calibrated(est, 0.0031, 0.05, 200)
         base = tmp_path / est.kind
-        st_path, js_path = save(base, cal, {"dataset_hash": "sha256:abc", "metrics": {"coverage": 0.95},
-                                            "vehicle": "crazyflie2"})
+        st_path, js_path = save(
+            base, cal, {"dataset_hash": "sha256:abc", "metrics": {"coverage": 0.95}, "vehicle": "crazyflie2"}
+        )
         assert st_path.name == f"{est.kind}.safetensors" and js_path.name == f"{est.kind}.json"
         for p in (base, str(js_path), st_path):
             loaded = load(p)
@@ -453,6 +470,7 @@ def test_wrong_version_missing_file_and_shape_mismatch(tmp_path, small_mlp):
         load(base)
     # shape mismatch: a consistent pair whose tensors do not fit the declared architecture
     from safetensors.torch import save_file
+
     t = small_mlp.tensors()
     t["layers.0.weight"] = torch.zeros(16, 7)
     save_file(t, str(st_path))

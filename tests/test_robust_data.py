@@ -1,6 +1,7 @@
 """Robustness of the data files (issue #12): checkpoint values validated at load and bound to the
 weights, train keeps its outputs inside --out and never overwrites silently, datasets and shards
 with damage give clear errors or are re-flown, orphaned collect workers exit."""
+
 from __future__ import annotations
 
 import hashlib
@@ -32,8 +33,15 @@ REPO = Path(__file__).resolve().parents[1]
 def small_mlp(seed: int = 0) -> MLPRisk:
     spec = FeatureSpec(n_grid=2)
     g = torch.Generator().manual_seed(seed)
-    net = QuantileNet(spec.n_features, (8,), (0.95,), torch.randn(spec.n_features, generator=g),
-                      torch.rand(spec.n_features, generator=g) + 0.5, 0.02, generator=g)
+    net = QuantileNet(
+        spec.n_features,
+        (8,),
+        (0.95,),
+        torch.randn(spec.n_features, generator=g),
+        torch.rand(spec.n_features, generator=g) + 0.5,
+        0.02,
+        generator=g,
+    )
     return MLPRisk.from_net(net, spec)
 
 
@@ -53,8 +61,9 @@ def rewrite(base: Path, new_tensors: dict | None = None, rebind: bool = True, **
     if new_tensors is not None:
         save_file(new_tensors, str(st_path))
         doc["safetensors_sha256"] = hashlib.sha256(st_path.read_bytes()).hexdigest()
-        doc["tensors"] = {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")}
-                          for k, v in new_tensors.items()}
+        doc["tensors"] = {
+            k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in new_tensors.items()
+        }
     for path, value in changes.items():
         *head, last = path.split("__")
         d = doc
@@ -191,8 +200,13 @@ def test_upgrade_command_line(tmp_path, lin_ckpt):
     doc = json.loads(lin_ckpt.with_suffix(".json").read_text())
     del doc["metadata_sha256"]
     lin_ckpt.with_suffix(".json").write_text(json.dumps({**doc, "format_version": 1}))
-    r = subprocess.run([sys.executable, "-m", "risk_models.checkpoint", "upgrade", str(lin_ckpt)], cwd=REPO,
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "risk_models.checkpoint", "upgrade", str(lin_ckpt)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0 and "upgraded" in r.stdout, r.stderr
     assert read_metadata(lin_ckpt)["format_version"] == 2
 
@@ -212,8 +226,7 @@ def synthetic(path: Path, M: int = 200, vehicle="testcopter", metadata=None, d_h
     c = min_jerk_coefficients(torch.tensor(z), torch.tensor(z), torch.tensor(z), torch.tensor(wps), 2.5).numpy()
     d = 0.004 + 0.01 * np.abs(wps[:, 0, 0]) + rng.random(M) * 0.002 if d_h is None else d_h
     meta = json.dumps({"vehicle": vehicle}) if metadata is None else metadata
-    np.savez(path, coefficients=c, T=np.array(2.5), d_hausdorff=d, group=np.arange(M) // 20,
-             metadata=np.array(meta))
+    np.savez(path, coefficients=c, T=np.array(2.5), d_hausdorff=d, group=np.arange(M) // 20, metadata=np.array(meta))
     return path
 
 
@@ -248,6 +261,7 @@ def test_train_refuses_to_overwrite_without_force(tmp_path):
 
 def test_train_cli_has_force(tmp_path, capsys):
     from train.risk import main
+
     data = synthetic(tmp_path / "d.npz")
     out = tmp_path / "out"
     out.mkdir()
@@ -262,12 +276,14 @@ def test_bad_datasets_are_value_errors_naming_the_file(tmp_path):
     good = synthetic(tmp_path / "good.npz")
     npy = tmp_path / "d.npy"
     np.save(npy, np.zeros(4))
-    cases = {npy: "npy",
-             synthetic(tmp_path / "badjson.npz", metadata="{not json"): "JSON",
-             synthetic(tmp_path / "list.npz", metadata="[1, 2]"): "JSON object",
-             synthetic(tmp_path / "zero.npz", d_h=np.zeros(200)): "d_hausdorff is 0",
-             synthetic(tmp_path / "neg.npz", d_h=-np.ones(200)): "d_hausdorff must be >= 0",
-             synthetic(tmp_path / "nan.npz", d_h=np.full(200, np.nan)): "finite"}
+    cases = {
+        npy: "npy",
+        synthetic(tmp_path / "badjson.npz", metadata="{not json"): "JSON",
+        synthetic(tmp_path / "list.npz", metadata="[1, 2]"): "JSON object",
+        synthetic(tmp_path / "zero.npz", d_h=np.zeros(200)): "d_hausdorff is 0",
+        synthetic(tmp_path / "neg.npz", d_h=-np.ones(200)): "d_hausdorff must be >= 0",
+        synthetic(tmp_path / "nan.npz", d_h=np.full(200, np.nan)): "finite",
+    }
     for path, match in cases.items():
         with pytest.raises(ValueError, match=match) as e:
             train(path, tmp_path / "out", **FAST)
@@ -392,10 +408,13 @@ def _cmdline(pid: int) -> str:
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
 def test_workers_exit_when_the_parent_is_killed(tmp_path):
-    code = (f"import train.collect as tc; tc.collect({str(tmp_path / 'o.npz')!r}, 400, 0, workers=2, "
-            f"shard_size=4, progress=False)")
-    parent = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+    code = (
+        f"import train.collect as tc; tc.collect({str(tmp_path / 'o.npz')!r}, 400, 0, workers=2, "
+        f"shard_size=4, progress=False)"
+    )
+    parent = subprocess.Popen(
+        [sys.executable, "-c", code], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     workers: list[int] = []
     try:
         deadline = time.monotonic() + 120

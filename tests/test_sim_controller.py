@@ -1,5 +1,6 @@
 """Lee controller: rotations, flatness feed-forward, mixing, gains files; the production
 kernel (sim.controller.LeeKernel) against the readable reference (tests/reference_lee.py)."""
+
 import numpy as np
 import pytest
 from reference_lee import lee_control, mix, motor_commands
@@ -40,8 +41,9 @@ def test_flatness_feedforward_matches_finite_differences():
     s = lambda t: np.array([-3.38 * np.sin(1.3 * t), -0.735 * np.cos(0.7 * t), -3.528 * np.sin(2.1 * t)])
     yaw, h = 0.4, 1e-5
     ts = np.array([0.1, 0.9, 1.7])
-    W, dW = flat_feedforward(np.stack([a(t) for t in ts]), np.stack([j(t) for t in ts]),
-                             np.stack([s(t) for t in ts]), np.full(3, yaw))
+    W, dW = flat_feedforward(
+        np.stack([a(t) for t in ts]), np.stack([j(t) for t in ts]), np.stack([s(t) for t in ts]), np.full(3, yaw)
+    )
 
     def omega_fd(t):
         R0, R1, R2 = _frame(a(t - h), yaw), _frame(a(t), yaw), _frame(a(t + h), yaw)
@@ -76,8 +78,21 @@ def test_position_error_tilts_the_right_way():
     """An error of -x (vehicle behind the reference) commands pitch toward +x: My > 0."""
     p, g = load_vehicle(), load_gains()
     z3 = np.zeros((1, 3))
-    f, M = lee_control(g, p.mass, p.inertia, np.array([[-0.1, 0, 0]]), z3, np.eye(3)[None], z3, z3, z3, z3,
-                       np.array([[1.0, 0, 0]]), z3, z3)
+    f, M = lee_control(
+        g,
+        p.mass,
+        p.inertia,
+        np.array([[-0.1, 0, 0]]),
+        z3,
+        np.eye(3)[None],
+        z3,
+        z3,
+        z3,
+        z3,
+        np.array([[1.0, 0, 0]]),
+        z3,
+        z3,
+    )
     assert M[0, 1] > 0 and abs(M[0, 0]) < 1e-12
 
 
@@ -118,8 +133,12 @@ def test_lee_control_matches_the_matrix_equations():
         A = Rd.T @ R[i] - R[i].T @ Rd
         eR = 0.5 * np.array([A[2, 1], A[0, 2], A[1, 0]])
         eW = om[i] - R[i].T @ Rd @ Wd[i]
-        Mi = (-np.multiply(g.kR, eR) - np.multiply(g.kOmega, eW) + np.cross(om[i], J @ om[i])
-              - J @ (hat(om[i]) @ R[i].T @ Rd @ Wd[i] - R[i].T @ Rd @ dWd[i]))
+        Mi = (
+            -np.multiply(g.kR, eR)
+            - np.multiply(g.kOmega, eW)
+            + np.cross(om[i], J @ om[i])
+            - J @ (hat(om[i]) @ R[i].T @ Rd @ Wd[i] - R[i].T @ Rd @ dWd[i])
+        )
         assert f[i] == pytest.approx(F @ R[i][:, 2], rel=1e-12)
         assert M[i] == pytest.approx(Mi, rel=1e-9, abs=1e-15)
 
@@ -171,8 +190,7 @@ def test_gains_values_use_the_validator_message_format(tmp_path):
     bad.write_text("[q]\nkx = [1, 1, -1]\nkv = [1, 1, 1]\nkR = [1, 1, 1]\nkOmega = [1, 1, 1]\n")
     with pytest.raises(ValueError, match=r"q_lee\.toml: \[q\]\.kx\[2\] must be > 0, got -1"):
         load_gains(bad)
-    bad.write_text("[q]\nkx = [1, 1, 1]\nkv = [1, 1, 1]\nkR = [1, 1, 1]\nkOmega = [1, 1, 1]\n"
-                   "feedforward_rate = 1\n")
+    bad.write_text("[q]\nkx = [1, 1, 1]\nkv = [1, 1, 1]\nkR = [1, 1, 1]\nkOmega = [1, 1, 1]\nfeedforward_rate = 1\n")
     with pytest.raises(ValueError, match=r"\[q\]\.feedforward_rate must be true or false, got 1"):
         load_gains(bad)
     bad.write_text("[q]\nkx = [1, 1, 1]\nkv = [1, 1, 1]\nkR = [1, 1, 1]\n")

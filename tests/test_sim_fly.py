@@ -1,4 +1,5 @@
 """Batched flight: accuracy, reproducibility, batching, divergence, collisions, Hausdorff."""
+
 import numpy as np
 import pytest
 import torch
@@ -79,7 +80,7 @@ def test_batched_flight_equals_one_by_one():
     c = random_min_jerk(3, 1.5, seed=4, start=START)
     batch = fly(c, 1.0)
     for i in range(3):
-        single = fly(c[i:i + 1], 1.0)
+        single = fly(c[i : i + 1], 1.0)
         assert np.abs(single.flown_pos[0] - batch.flown_pos[i]).max() < 1e-9
         assert np.abs(single.flown_vel[0] - batch.flown_vel[i]).max() < 1e-9
 
@@ -102,8 +103,7 @@ def test_speed_dependence_of_the_tracking_error():
     (B = 48 here to stay fast; benchmarks/sim.py --phenomenon measures it with B = 256)."""
     p95 = {}
     for v in (0.5, 2.0):
-        res = fly(random_min_jerk(48, v, seed=0, start=START), 2.5, noise=OdometryNoise(), seed=0,
-                  record_rate=50.0)
+        res = fly(random_min_jerk(48, v, seed=0, start=START), 2.5, noise=OdometryNoise(), seed=0, record_rate=50.0)
         assert not res.diverged.any()
         p95[v] = np.percentile(res.hausdorff(), 95)
     assert p95[2.0] >= 2.5 * p95[0.5]
@@ -166,20 +166,23 @@ def test_symmetric_hausdorff_matches_scipy():
     assert symmetric_hausdorff is sim.symmetric_hausdorff is risk_models.hausdorff.symmetric_hausdorff
 
 
-@pytest.mark.parametrize("call, name", [
-    (lambda: fly(np.zeros((2, 6, 3)), 1.0), "coefficients"),
-    (lambda: fly(np.zeros((1, 1, 6, 3)), -1.0), "T"),
-    (lambda: fly(np.full((1, 1, 6, 3), np.nan), 1.0), "coefficients"),
-    (lambda: QuadrotorBatch(0), "B"),
-    (lambda: QuadrotorBatch(1, record_rate=300.0), "record_rate"),
-    (lambda: QuadrotorBatch(2, site_motors=True), "site_motors"),
-    (lambda: QuadrotorBatch(1).advance(0.0013), "duration"),
-    (lambda: QuadrotorBatch(1).reset([[0, 0, np.nan]]), "position"),
-    (lambda: QuadrotorBatch(2).reset([[0, 0, 1.0]]), "position"),
-    (lambda: QuadrotorBatch(1).set_reference(np.zeros((2, 1, 6, 3)), 1.0), "coefficients"),
-    (lambda: symmetric_hausdorff(np.zeros((2, 3, 3)), np.zeros((3, 3, 3))), "b"),
-    (lambda: random_min_jerk(2, -1.0), "v_max"),
-])
+@pytest.mark.parametrize(
+    "call, name",
+    [
+        (lambda: fly(np.zeros((2, 6, 3)), 1.0), "coefficients"),
+        (lambda: fly(np.zeros((1, 1, 6, 3)), -1.0), "T"),
+        (lambda: fly(np.full((1, 1, 6, 3), np.nan), 1.0), "coefficients"),
+        (lambda: QuadrotorBatch(0), "B"),
+        (lambda: QuadrotorBatch(1, record_rate=300.0), "record_rate"),
+        (lambda: QuadrotorBatch(2, site_motors=True), "site_motors"),
+        (lambda: QuadrotorBatch(1).advance(0.0013), "duration"),
+        (lambda: QuadrotorBatch(1).reset([[0, 0, np.nan]]), "position"),
+        (lambda: QuadrotorBatch(2).reset([[0, 0, 1.0]]), "position"),
+        (lambda: QuadrotorBatch(1).set_reference(np.zeros((2, 1, 6, 3)), 1.0), "coefficients"),
+        (lambda: symmetric_hausdorff(np.zeros((2, 3, 3)), np.zeros((3, 3, 3))), "b"),
+        (lambda: random_min_jerk(2, -1.0), "v_max"),
+    ],
+)
 def test_bad_input_raises_value_error_naming_the_argument(call, name):
     with pytest.raises(ValueError, match=name):
         call()
@@ -220,14 +223,17 @@ def test_recorded_clearance_is_the_exact_minimum_and_event_depth_the_deepest_pen
     c = _line(START, [2.0, 0, 1.0], 3.0)
     recs = {}
     for rate, pieces in ((500.0, 1), (100.0, 1), (100.0, 7)):
-        sim = QuadrotorBatch(1, world=_wall_world(), physical=physical, record_rate=rate,
-                             noise=OdometryNoise(), seed=1)
+        sim = QuadrotorBatch(1, world=_wall_world(), physical=physical, record_rate=rate, noise=OdometryNoise(), seed=1)
         sim.reset([START])
         sim.set_reference(c, 3.0)
         steps = [400] * 7 if pieces == 7 else [2800]  # 7 x 0.8 s: 100 Hz intervals span advances
         rs = [sim.advance(n * sim.dt) for n in steps]
-        recs[rate, pieces] = (np.concatenate([r.t for r in rs]), np.concatenate([r.distance for r in rs], axis=1),
-                              sim.events, rs)
+        recs[rate, pieces] = (
+            np.concatenate([r.t for r in rs]),
+            np.concatenate([r.distance for r in rs], axis=1),
+            sim.events,
+            rs,
+        )
     t5, d5, events, _ = recs[500.0, 1]
     _, d1, events1, _ = recs[100.0, 1]
     _, d7, _, rs7 = recs[100.0, 7]

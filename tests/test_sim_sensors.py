@@ -1,4 +1,5 @@
 """Odometry noise: statistics, divisor and delay, seeding."""
+
 import numpy as np
 import pytest
 
@@ -71,7 +72,6 @@ def test_measured_attitude_is_a_consistent_small_rotation_of_the_truth():
     err = np.einsum("bji,bjk->bik", quat_to_rotmat(q), odo.R)  # R_true^T R_meas
     angle = np.arccos(np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1, 1))
     assert 0 < angle.max() < 0.1
-
 
 
 def test_noise_validation_and_file_errors(tmp_path):

@@ -1,4 +1,5 @@
 """Vehicle parameters, MJCF builders, and the applied-force vs site-motor equivalence."""
+
 import mujoco
 import numpy as np
 import pytest
@@ -53,8 +54,10 @@ def test_bad_vehicle_files_name_file_and_key(tmp_path):
 
 def test_mjcf_with_world_names_geoms_and_no_vehicle_vehicle_contacts():
     p = load_vehicle()
-    world = World([Box((1, 0, 0.5), (0.2, 0.2, 1.0), name="pillar"), Cylinder((2, 1, 0.5), 0.1, 1.0),
-                   Sphere((0, 2, 1), 0.2)], bounds=((-1, -1, 0), (3, 3, 2)))
+    world = World(
+        [Box((1, 0, 0.5), (0.2, 0.2, 1.0), name="pillar"), Cylinder((2, 1, 0.5), 0.1, 1.0), Sphere((0, 2, 1), 0.2)],
+        bounds=((-1, -1, 0), (3, 3, 2)),
+    )
     m = mujoco.MjModel.from_xml_string(build_mjcf(p, np.zeros((3, 3)) + [0, 0, 1], world, physical=True))
     names = {m.geom(i).name for i in range(m.ngeom)}
     assert set(world.names) <= names and "bounds_zmin" in names
@@ -64,8 +67,9 @@ def test_mjcf_with_world_names_geoms_and_no_vehicle_vehicle_contacts():
     d.qpos[0:3] = [1, 0, 0.5]  # vehicle 0 inside the pillar: contacts with it only
     mujoco.mj_forward(m, d)
     assert d.ncon > 0
-    assert {m.geom(c.geom1).name for c in d.contact[:d.ncon]} | {m.geom(c.geom2).name for c in d.contact[:d.ncon]} \
-        >= {"pillar", "q0_sphere"}
+    assert {m.geom(c.geom1).name for c in d.contact[: d.ncon]} | {
+        m.geom(c.geom2).name for c in d.contact[: d.ncon]
+    } >= {"pillar", "q0_sphere"}
     ghost = mujoco.MjModel.from_xml_string(build_mjcf(p, np.zeros((1, 3)) + [1, 0, 0.5], world, physical=False))
     dg = mujoco.MjData(ghost)
     mujoco.mj_forward(ghost, dg)
@@ -78,8 +82,9 @@ def test_site_motor_reference_agrees_with_applied_forces():
     xml = build_site_motor_mjcf(load_vehicle())
     assert xml.count("<general") == 4 and "filterexact" in xml
     z = torch.zeros(1, 3, dtype=torch.float64)
-    c = min_jerk_coefficients(torch.tensor([[0, 0, 1.0]]), z, z,
-                              torch.tensor([[[1.0, 0.5, 1.3], [2.0, -0.5, 1.0]]]), 1.0)
+    c = min_jerk_coefficients(
+        torch.tensor([[0, 0, 1.0]]), z, z, torch.tensor([[[1.0, 0.5, 1.3], [2.0, -0.5, 1.0]]]), 1.0
+    )
     flown = []
     for site in (False, True):
         sim = QuadrotorBatch(1, site_motors=site)

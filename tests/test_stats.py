@@ -1,4 +1,5 @@
 """sim.stats: interval estimates against closed forms and coverage by simulation."""
+
 import math
 
 import numpy as np

@@ -1,5 +1,6 @@
 """sim.suite: every planner on every generated course, paired seeds, resumable, aggregated with
 intervals; the `benchmark` command (a 1-course, 1-lap run here; the suites are run by hand)."""
+
 import json
 
 import pytest
@@ -12,8 +13,13 @@ from sim.sensors import OdometryNoise
 from sim.vehicle import load_vehicle
 from torch_mppi.planner import PlannerConfig
 
-FAST = dict(planners=["no-risk", "risk"], laps=1, config=PlannerConfig.paper(n_iter=5),
-            loop=ClosedLoopConfig(lap_timeout=1.5), figures=False)
+FAST = dict(
+    planners=["no-risk", "risk"],
+    laps=1,
+    config=PlannerConfig.paper(n_iter=5),
+    loop=ClosedLoopConfig(lap_timeout=1.5),
+    figures=False,
+)
 
 
 @pytest.fixture
@@ -57,8 +63,11 @@ def test_restart_flies_only_the_missing_course(tmp_path, flown):
     assert flown == _pairs("gates-0", "gates-1", "gates-1")
     for n in ("no-risk", "risk"):
         a, b = doc["aggregate"]["planners"][n], again["aggregate"]["planners"][n]
-        assert (a["laps_flown"], a["collisions"], a["stalls"]) == (b["laps_flown"], b["collisions"], b["stalls"]) == \
-               (2, a["collisions"], a["stalls"])
+        assert (
+            (a["laps_flown"], a["collisions"], a["stalls"])
+            == (b["laps_flown"], b["collisions"], b["stalls"])
+            == (2, a["collisions"], a["stalls"])
+        )
     # an incomplete course file (interrupted) is flown again; all complete: nothing is flown
     res = json.loads((out / "gates-0" / "results.json").read_text())
     (out / "gates-0" / "results.json").write_text(json.dumps({**res, "complete": False}))
@@ -93,8 +102,12 @@ def test_sensitivity_options_reach_the_flown_vehicle_and_the_noise(tmp_path):
 
 
 def _lap(coll, completed=True, t=10.0, stalls=None, clean=None, depths=None):
-    lap = {"completed": completed, "lap_time_s": t, "collisions": coll,
-           "events": [{"time": 1.0} if depths is None else {"time": 1.0, "depth": d} for d in (depths or [0] * coll)]}
+    lap = {
+        "completed": completed,
+        "lap_time_s": t,
+        "collisions": coll,
+        "events": [{"time": 1.0} if depths is None else {"time": 1.0, "depth": d} for d in (depths or [0] * coll)],
+    }
     if stalls is not None:
         lap["stalls"] = stalls
     if clean is not None:
@@ -104,12 +117,21 @@ def _lap(coll, completed=True, t=10.0, stalls=None, clean=None, depths=None):
 
 def test_aggregate_numbers():
     def course(fam, seed, risk_laps, base_laps, risk_t, base_t):
-        return {"family": fam, "seed": seed, "results": {"planners": {
-            "risk": {"laps": risk_laps, "mean_lap_time_s": risk_t},
-            "no-risk": {"laps": base_laps, "mean_lap_time_s": base_t}}}}
+        return {
+            "family": fam,
+            "seed": seed,
+            "results": {
+                "planners": {
+                    "risk": {"laps": risk_laps, "mean_lap_time_s": risk_t},
+                    "no-risk": {"laps": base_laps, "mean_lap_time_s": base_t},
+                }
+            },
+        }
 
-    cs = [course("forest", 0, [_lap(0), _lap(1)], [_lap(2), _lap(0)], 11.0, 10.0),
-          course("gates", 0, [_lap(0), _lap(0, completed=False, t=60.0)], [_lap(1), _lap(0)], 12.0, 10.0)]
+    cs = [
+        course("forest", 0, [_lap(0), _lap(1)], [_lap(2), _lap(0)], 11.0, 10.0),
+        course("gates", 0, [_lap(0), _lap(0, completed=False, t=60.0)], [_lap(1), _lap(0)], 12.0, 10.0),
+    ]
     agg = suite.aggregate(cs, ["risk", "no-risk"])
     r = agg["planners"]["risk"]
     assert (r["laps_flown"], r["laps_completed"], r["collisions"]) == (4, 3, 1)
@@ -131,9 +153,19 @@ def test_aggregate_numbers():
     assert r["penetration_depth_m"]["values"] == [0.01, 0.03] and r["penetration_depth_m"]["max"] == 0.03
     assert r["stalls"] == 1 and r["stalls_per_lap"]["estimate"] == 0.5 and r["clean_laps"] == 1
     assert r["lap_time_s"]["clean"]["n"] == 1 and r["lap_time_s"]["clean"]["median"] == 9.0
-    md = suite.format_markdown({"suite": "dev", "laps": 2, "seed": 0, "replan_period": 1.0, "vehicle_radius_m": 0.06,
-                                "noise_scale": 1.0, "loop": {}, "complete": True,
-                                "aggregate": suite.aggregate(cs, ["risk"])})
+    md = suite.format_markdown(
+        {
+            "suite": "dev",
+            "laps": 2,
+            "seed": 0,
+            "replan_period": 1.0,
+            "vehicle_radius_m": 0.06,
+            "noise_scale": 1.0,
+            "loop": {},
+            "complete": True,
+            "aggregate": suite.aggregate(cs, ["risk"]),
+        }
+    )
     assert "| risk | 1 | 2 (2) | 2 | 1.000 [" in md and "0.0300" in md
 
 
@@ -154,9 +186,28 @@ def test_fan_out_runs_in_process_or_on_the_given_backend():
 # ---------------------------------------------------------------- the CLI
 def test_benchmark_one_course_one_lap(tmp_path, capsys):
     out = tmp_path / "b"
-    code = cli.main(["benchmark", "--suite", "dev", "--courses-per-family", "1", "--families", "gates", "--laps", "1",
-                     "--lap-timeout", "2", "--vehicle-radius", "0.07", "--noise-scale", "0.5", "--out", str(out),
-                     "--no-progress"])
+    code = cli.main(
+        [
+            "benchmark",
+            "--suite",
+            "dev",
+            "--courses-per-family",
+            "1",
+            "--families",
+            "gates",
+            "--laps",
+            "1",
+            "--lap-timeout",
+            "2",
+            "--vehicle-radius",
+            "0.07",
+            "--noise-scale",
+            "0.5",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     cap = capsys.readouterr()
     assert code == 0, cap.err
     doc = json.loads((out / "suite.json").read_text())
@@ -170,14 +221,17 @@ def test_benchmark_one_course_one_lap(tmp_path, capsys):
     assert res["suite_run"]["vehicle_radius_m"] == 0.07
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--families", "forest,warp"], "unknown family 'warp'"),
-    (["--difficulty", "1.5"], "difficulty must be <= 1"),
-    (["--suite", "train"], "invalid choice"),
-    (["--noise-scale", "-1"], "--noise-scale"),
-    (["--vehicle-radius", "0"], "--vehicle-radius"),
-    (["--courses-per-family", "1001"], "courses_per_family must be an integer <= 1000"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--families", "forest,warp"], "unknown family 'warp'"),
+        (["--difficulty", "1.5"], "difficulty must be <= 1"),
+        (["--suite", "train"], "invalid choice"),
+        (["--noise-scale", "-1"], "--noise-scale"),
+        (["--vehicle-radius", "0"], "--vehicle-radius"),
+        (["--courses-per-family", "1001"], "courses_per_family must be an integer <= 1000"),
+    ],
+)
 def test_benchmark_bad_input_exits_2(tmp_path, capsys, args, needle):
     base = {"--suite": "dev", "--out": str(tmp_path / "b")}
     for k, v in zip(args[::2], args[1::2]):
@@ -199,8 +253,11 @@ def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_pa
 
     monkeypatch.setattr(suite, "_fly_run", fourth_interrupted)
     out = tmp_path / "s"
-    with pytest.raises(KeyboardInterrupt, match=r"1 of 2 courses are complete in .*, plus 1 planner run\(s\) of "
-                                                r"unfinished courses .* skips them"):
+    with pytest.raises(
+        KeyboardInterrupt,
+        match=r"1 of 2 courses are complete in .*, plus 1 planner run\(s\) of "
+        r"unfinished courses .* skips them",
+    ):
         suite.run_suite("dev", 2, out, families=["gates"], **FAST)
     assert not (out / "suite.json").exists() and (out / "gates-0" / "results.json").is_file()
     # the unfinished course: no results.json, its finished planner in partial.json with its series
@@ -241,8 +298,16 @@ def test_per_planner_tasks_equal_evaluate_on_the_course(tmp_path):
     assert (tmp_path / "s" / "gates-0" / "course.toml").read_text() == text
     course = from_dict(tomllib.loads(text), path="gates-0/course.toml")
     seed = suite.course_noise_seed(0, family, cseed)
-    ref = evaluate(course, 1, FAST["planners"], seed=seed, config=FAST["config"], loop=FAST["loop"], figures=False,
-                   out=tmp_path / "ref")
+    ref = evaluate(
+        course,
+        1,
+        FAST["planners"],
+        seed=seed,
+        config=FAST["config"],
+        loop=FAST["loop"],
+        figures=False,
+        out=tmp_path / "ref",
+    )
     ref = json.loads((tmp_path / "ref" / "results.json").read_text())
     assert res["seed"] == ref["seed"] == seed and res["run_key"] == ref["run_key"]
     assert list(res["planners"]) == list(ref["planners"]) == ["no-risk", "risk"]

@@ -1,4 +1,5 @@
 """train/risk.py end to end on a small synthetic dataset: checkpoints, metrics, figure, reload."""
+
 import json
 
 import numpy as np
@@ -17,14 +18,23 @@ def synthetic_dataset(path, M: int, seed: int):
     p0 = np.zeros((M, 3))
     v0 = rng.normal(0, 0.5, (M, 3)) * [1, 1, 0.2]
     wps = np.cumsum(rng.normal(0, 1.2, (M, 2, 3)) * [1, 1, 0.2], axis=1)
-    c = min_jerk_coefficients(torch.tensor(p0), torch.tensor(v0), torch.zeros(M, 3, dtype=torch.float64),
-                              torch.tensor(wps), 2.5)
+    c = min_jerk_coefficients(
+        torch.tensor(p0), torch.tensor(v0), torch.zeros(M, 3, dtype=torch.float64), torch.tensor(wps), 2.5
+    )
     t = torch.linspace(0, 5, 101, dtype=torch.float64)
     b = TrajectoryBatch.from_coefficients(c, 2.5, t)
     v_max = b.speed.max(dim=1).values.numpy()
     d_h = 0.004 + 0.012 * v_max + np.abs(rng.normal(0, 0.002 + 0.002 * v_max))
-    np.savez(path, coefficients=c.numpy(), T=np.array(2.5), t=t.numpy(), v_max=v_max, d_hausdorff=d_h,
-             group=np.arange(M) // 20, metadata=np.array(json.dumps({"vehicle": "testcopter", "seed": seed})))
+    np.savez(
+        path,
+        coefficients=c.numpy(),
+        T=np.array(2.5),
+        t=t.numpy(),
+        v_max=v_max,
+        d_hausdorff=d_h,
+        group=np.arange(M) // 20,
+        metadata=np.array(json.dumps({"vehicle": "testcopter", "seed": seed})),
+    )
     return path
 
 

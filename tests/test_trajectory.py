@@ -1,4 +1,5 @@
 """Min-jerk splines: boundary conditions, continuity, optimality (KKT), batching."""
+
 import math
 
 import numpy as np
@@ -99,8 +100,13 @@ def test_boundary_conditions_and_continuity(P):
 
 
 def test_default_end_is_a_stop():
-    c = min_jerk_coefficients(torch.zeros(3, dtype=F64), torch.ones(3, dtype=F64), torch.zeros(3, dtype=F64),
-                              torch.tensor([[1.0, 2, 0], [2, 3, 1]], dtype=F64), 2.5)
+    c = min_jerk_coefficients(
+        torch.zeros(3, dtype=F64),
+        torch.ones(3, dtype=F64),
+        torch.zeros(3, dtype=F64),
+        torch.tensor([[1.0, 2, 0], [2, 3, 1]], dtype=F64),
+        2.5,
+    )
     p, v, a = evaluate(c, 2.5, torch.tensor([5.0], dtype=F64), derivatives=2)
     torch.testing.assert_close(p[0], torch.tensor([2.0, 3, 1], dtype=F64), atol=1e-9, rtol=0)
     assert float(v.abs().max()) < 1e-9 and float(a.abs().max()) < 1e-9
@@ -116,8 +122,15 @@ def test_equals_independent_kkt_minimum_jerk_solve(P):
         a_end = torch.tensor(rng.normal(size=3), dtype=F64)
         c = min_jerk_coefficients(p0, v0, a0, wps, T, v_end, a_end).numpy()
         for axis in range(3):
-            ref = kkt_min_jerk(float(p0[axis]), float(v0[axis]), float(a0[axis]), wps[:, axis].numpy(), T,
-                               float(v_end[axis]), float(a_end[axis]))
+            ref = kkt_min_jerk(
+                float(p0[axis]),
+                float(v0[axis]),
+                float(a0[axis]),
+                wps[:, axis].numpy(),
+                T,
+                float(v_end[axis]),
+                float(a_end[axis]),
+            )
             np.testing.assert_allclose(c[:, :, axis], ref, rtol=1e-7, atol=1e-7)
 
 
@@ -175,7 +188,7 @@ def test_from_stacked_fast_path_equals_generic_batch():
     b = torch.cat([p0[:, None], v0[:, None], a0[:, None], wps, torch.zeros(7, 2, 3, dtype=F64)], dim=1)
     X = (A @ b).transpose(1, 2)  # (N, 3, 4K)
     g = torch.zeros(3, 4 * K, dtype=F64)
-    g[2, 2 * K:3 * K] = 9.81
+    g[2, 2 * K : 3 * K] = 9.81
     fast = TrajectoryBatch.from_stacked(X.contiguous(), t, ref.weights, g)
     for name in ("pos", "vel", "acc", "jerk", "speed", "thrust", "thrust_norm", "jerk_norm"):
         torch.testing.assert_close(getattr(fast, name), getattr(ref, name), msg=name)
@@ -185,16 +198,19 @@ def test_trapezoid_weights_integrate_exactly_linear_functions():
     t = torch.tensor([0.0, 0.3, 1.0, 1.1, 2.0], dtype=F64)
     w = trapezoid_weights(t)
     assert float(w.sum()) == pytest.approx(2.0)
-    assert float((3 * t + 1) @ w) == pytest.approx(3 * 2.0 ** 2 / 2 + 2.0)
+    assert float((3 * t + 1) @ w) == pytest.approx(3 * 2.0**2 / 2 + 2.0)
 
 
-@pytest.mark.parametrize("bad, match", [
-    (dict(T=0.0), "T must be"),
-    (dict(T=float("nan")), "T must be"),
-    (dict(p0=[0.0, 0.0]), "p0"),
-    (dict(v0=[0.0, float("inf"), 0.0]), "v0"),
-    (dict(waypoints=[0.0, 1.0, 2.0]), "waypoints"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (dict(T=0.0), "T must be"),
+        (dict(T=float("nan")), "T must be"),
+        (dict(p0=[0.0, 0.0]), "p0"),
+        (dict(v0=[0.0, float("inf"), 0.0]), "v0"),
+        (dict(waypoints=[0.0, 1.0, 2.0]), "waypoints"),
+    ],
+)
 def test_bad_input_names_the_argument(bad, match):
     args = dict(p0=[0.0, 0, 0], v0=[0.0, 0, 0], a0=[0.0, 0, 0], waypoints=[[1.0, 0, 0], [2.0, 0, 0]], T=2.5)
     args.update(bad)
@@ -211,7 +227,7 @@ def test_evaluate_rejects_times_outside_horizon():
 
 
 @settings(max_examples=40, deadline=None)
-@given(P=st.integers(1, 4), T=st.floats(0.2, 5.0), seed=st.integers(0, 2 ** 31 - 1))
+@given(P=st.integers(1, 4), T=st.floats(0.2, 5.0), seed=st.integers(0, 2**31 - 1))
 def test_property_passes_through_waypoints_and_is_c2(P, T, seed):
     rng = np.random.default_rng(seed)
     p0, v0, a0, wps = random_problem(rng, P)

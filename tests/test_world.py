@@ -1,4 +1,5 @@
 """Obstacles, exact signed distance, ESDF accuracy, python-fcl checks."""
+
 import math
 
 import numpy as np
@@ -12,10 +13,16 @@ BOUNDS = ((-1.0, -2.0, 0.0), (6.0, 3.0, 1.5))
 
 
 def course_world(**kw):
-    return World([Box(center=(2.0, 0.0, 0.75), size=(0.2, 1.0, 1.5), yaw=0.3),
-                  Cylinder(center=(3.0, 1.0, 0.75), radius=0.15, height=1.5),
-                  Box(center=(4.0, -1.0, 0.3), size=(0.5, 0.4, 0.6), yaw=-0.7),  # not full height
-                  Sphere(center=(1.0, 2.0, 1.0), radius=0.2)], bounds=BOUNDS, **kw)
+    return World(
+        [
+            Box(center=(2.0, 0.0, 0.75), size=(0.2, 1.0, 1.5), yaw=0.3),
+            Cylinder(center=(3.0, 1.0, 0.75), radius=0.15, height=1.5),
+            Box(center=(4.0, -1.0, 0.3), size=(0.5, 0.4, 0.6), yaw=-0.7),  # not full height
+            Sphere(center=(1.0, 2.0, 1.0), radius=0.2),
+        ],
+        bounds=BOUNDS,
+        **kw,
+    )
 
 
 def test_signed_distance_known_values():
@@ -88,22 +95,27 @@ def test_collides_points_and_swept_segments():
 
 
 def test_nearest_obstacle_names():
-    w = World([Box(center=(2.0, 0.0, 0.75), size=(0.1, 2.0, 1.5), name="wall"),
-               Sphere(center=(0.0, 2.0, 0.75), radius=0.1)], bounds=BOUNDS)
+    w = World(
+        [Box(center=(2.0, 0.0, 0.75), size=(0.1, 2.0, 1.5), name="wall"), Sphere(center=(0.0, 2.0, 0.75), radius=0.1)],
+        bounds=BOUNDS,
+    )
     assert w.names == ("wall", "sphere1")
     idx, d = w.nearest_obstacle(torch.tensor([[1.8, 0, 0.75], [0, 1.7, 0.75], [-0.95, -1.0, 0.75]], dtype=F64))
     assert idx.tolist() == [0, 1, -1]
     np.testing.assert_allclose(d.numpy(), [0.15, 0.2, 0.05], atol=1e-12)
 
 
-@pytest.mark.parametrize("make, match", [
-    (lambda: Box(center=(0, 0, 0), size=(1, -1, 1)), "Box.size"),
-    (lambda: Box(center=(0, 0), size=(1, 1, 1)), "Box.center"),
-    (lambda: Cylinder(center=(0, 0, 0), radius=0.0, height=1), "Cylinder.radius"),
-    (lambda: Sphere(center=(0, 0, float("nan")), radius=1), "Sphere.center"),
-    (lambda: World([], bounds=((0, 0, 0), (1, -1, 1))), "bounds"),
-    (lambda: World(["box"], bounds=BOUNDS), r"obstacles\[0\]"),
-])
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: Box(center=(0, 0, 0), size=(1, -1, 1)), "Box.size"),
+        (lambda: Box(center=(0, 0), size=(1, 1, 1)), "Box.center"),
+        (lambda: Cylinder(center=(0, 0, 0), radius=0.0, height=1), "Cylinder.radius"),
+        (lambda: Sphere(center=(0, 0, float("nan")), radius=1), "Sphere.center"),
+        (lambda: World([], bounds=((0, 0, 0), (1, -1, 1))), "bounds"),
+        (lambda: World(["box"], bounds=BOUNDS), r"obstacles\[0\]"),
+    ],
+)
 def test_bad_obstacles_raise(make, match):
     with pytest.raises((ValueError, TypeError), match=match):
         make()
@@ -194,8 +206,11 @@ def test_truncated_layers_give_the_untruncated_field():
 
 
 def test_3d_layer_covers_only_the_partial_obstacles():
-    w = World([Cylinder(center=(1.0, 1.0, 0.75), radius=0.1, height=1.5),
-               Sphere(center=(8.0, 8.0, 0.7), radius=0.2)], bounds=((0, 0, 0), (10, 10, 1.5)), esdf_resolution=0.05)
+    w = World(
+        [Cylinder(center=(1.0, 1.0, 0.75), radius=0.1, height=1.5), Sphere(center=(8.0, 8.0, 0.7), radius=0.2)],
+        bounds=((0, 0, 0), (10, 10, 1.5)),
+        esdf_resolution=0.05,
+    )
     e = w.esdf
     assert e.resolution3d == 0.05 and e.resolution2d == 0.01
     ext = e.layer3d.hi - e.layer3d.lo
@@ -211,15 +226,19 @@ def test_large_volume_coarsens_2d_layer_with_a_warning():
         e = w.esdf
     assert 0.01 < e.resolution2d <= 0.05
     from torch_mppi.world import ESDF_MAX_NODES_2D
+
     assert e.layer2d.grid.numel() <= ESDF_MAX_NODES_2D
     p = torch.tensor([[30.0, 30.0, 0.75], [0.5, 20.0, 0.75]])
     np.testing.assert_allclose(e(p).numpy(), [0.75, 0.5], atol=1e-5)
 
 
-@pytest.mark.parametrize("bounds, res, match", [
-    (((0, 0, 0), (150, 150, 1.5)), 0.02, r"150 x 150 x 1.5 m needs 56,\d{3},\d{3} nodes .*esdf_resolution >= 0.0"),
-    (((0, 0, 0), (1e4, 1e4, 3)), 0.05, r"10000 x 10000 x 3 m needs 40,\d{3},\d{3},\d{3} nodes"),
-])
+@pytest.mark.parametrize(
+    "bounds, res, match",
+    [
+        (((0, 0, 0), (150, 150, 1.5)), 0.02, r"150 x 150 x 1.5 m needs 56,\d{3},\d{3} nodes .*esdf_resolution >= 0.0"),
+        (((0, 0, 0), (1e4, 1e4, 3)), 0.05, r"10000 x 10000 x 3 m needs 40,\d{3},\d{3},\d{3} nodes"),
+    ],
+)
 def test_esdf_refuses_oversized_grids_up_front(bounds, res, match):
     w = World([], bounds=bounds, esdf_resolution=res)  # the World itself is fine (fcl, exact checks)
     with pytest.raises(ValueError, match=match):
@@ -234,14 +253,17 @@ def test_3d_layer_beyond_its_cap_refuses():
         _ = w.esdf
 
 
-@pytest.mark.parametrize("make, match", [
-    (lambda: World([], bounds=((0, 0, 0), (1e30, 1, 1))), r"bounds\[1\]\[0\] must be <= 100000"),
-    (lambda: World([], bounds=((-1e30, 0, 0), (1, 1, 1))), r"bounds\[0\]\[0\] must be >= -100000"),
-    (lambda: Box(center=(0, 0, 0), size=(1e30, 1, 1)), r"Box.size\[0\]"),
-    (lambda: Sphere(center=(0, 0, 0), radius=1e300), "Sphere.radius"),
-    (lambda: World([], bounds=BOUNDS, esdf_margin=1e30), "esdf_margin"),
-    (lambda: World([Sphere(center=(0, 0, 0), radius=0.1)] * 1_000_000, bounds=BOUNDS), "at most MAX_OBSTACLES"),
-])
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: World([], bounds=((0, 0, 0), (1e30, 1, 1))), r"bounds\[1\]\[0\] must be <= 100000"),
+        (lambda: World([], bounds=((-1e30, 0, 0), (1, 1, 1))), r"bounds\[0\]\[0\] must be >= -100000"),
+        (lambda: Box(center=(0, 0, 0), size=(1e30, 1, 1)), r"Box.size\[0\]"),
+        (lambda: Sphere(center=(0, 0, 0), radius=1e300), "Sphere.radius"),
+        (lambda: World([], bounds=BOUNDS, esdf_margin=1e30), "esdf_margin"),
+        (lambda: World([Sphere(center=(0, 0, 0), radius=0.1)] * 1_000_000, bounds=BOUNDS), "at most MAX_OBSTACLES"),
+    ],
+)
 def test_extreme_but_finite_inputs_raise_value_error(make, match):
     with pytest.raises(ValueError, match=match):
         make()

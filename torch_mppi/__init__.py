@@ -3,6 +3,7 @@
 Pure tensor code: it imports nothing else of this project (the simulator, the risk models and
 the training code build on it, never the other way round).
 """
+
 from ._version import __version__
 from .costs import ConstantRisk, RiskEstimator
 from .planner import MPPIPlanner, PlannerConfig, PlanResult
@@ -10,6 +11,17 @@ from .trajectory import TrajectoryBatch, evaluate, min_jerk_coefficients
 from .world import Box, Cylinder, Sphere, World
 
 __all__ = [
-    "__version__", "Box", "ConstantRisk", "Cylinder", "MPPIPlanner", "PlanResult", "PlannerConfig",
-    "RiskEstimator", "Sphere", "TrajectoryBatch", "World", "evaluate", "min_jerk_coefficients",
+    "__version__",
+    "Box",
+    "ConstantRisk",
+    "Cylinder",
+    "MPPIPlanner",
+    "PlanResult",
+    "PlannerConfig",
+    "RiskEstimator",
+    "Sphere",
+    "TrajectoryBatch",
+    "World",
+    "evaluate",
+    "min_jerk_coefficients",
 ]

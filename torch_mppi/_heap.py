@@ -7,6 +7,7 @@ mmapped or trimmed back to the OS when freed, so every iteration page-faults its
 ``mallopt`` once per process (no numeric effect; the process keeps up to 256 MiB of freed heap).
 It is a no-op off glibc and when the environment sets ``TORCH_MPPI_KEEP_HEAP=0``.
 """
+
 from __future__ import annotations
 
 import ctypes

@@ -56,12 +56,14 @@ Terms
 Terms that need the distance field read ``batch.distance`` (filled by the planner from the
 world's ESDF); call ``batch.with_distance(world.esdf(batch.pos))`` when using them directly.
 """
+
 from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Hashable
 from dataclasses import dataclass
-from typing import Hashable, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -175,8 +177,15 @@ class _GoalDistance(CostTerm):
     (``term(batch, goal)``) binds it to ``goal`` first.
     """
 
-    def __init__(self, weight: float, metric: str = "euclidean", world=None, resolution: float = 0.05,
-                 margin: float = 0.02, radius: float = 0.06):
+    def __init__(
+        self,
+        weight: float,
+        metric: str = "euclidean",
+        world=None,
+        resolution: float = 0.05,
+        margin: float = 0.02,
+        radius: float = 0.06,
+    ):
         super().__init__(weight)
         who = type(self).__name__
         self.metric = validate.one_of(metric, f"{who}.metric", GOAL_METRICS)
@@ -185,8 +194,11 @@ class _GoalDistance(CostTerm):
             if world is None or not callable(getattr(world, "cost_to_go", None)):
                 validate.fail(f"{who}.world", "a World (the geodesic metric needs its cost_to_go)", world)
             self.world = world
-            self.field_options = dict(resolution=_finite(resolution, f"{who}.resolution", positive=True),
-                                      margin=_finite(margin, f"{who}.margin"), radius=_finite(radius, f"{who}.radius"))
+            self.field_options = dict(
+                resolution=_finite(resolution, f"{who}.resolution", positive=True),
+                margin=_finite(margin, f"{who}.margin"),
+                radius=_finite(radius, f"{who}.radius"),
+            )
             self._fields: dict = {}
             self.integrand = self._geodesic  # resolved once: no metric branch per call
 
@@ -274,15 +286,19 @@ class FlatnessConstraints(CostTerm):
         self.body_rate_max = _finite(body_rate_max, "body_rate_max", positive=True)
         # rows: speed, thrust, tilt, body rate; columns: kinematics rows (speed, |f|, |j|, f_z)
         cos = self._cos = math.cos(self.tilt_max)
-        self._C = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, cos, 0, -1.0], [0, -self.body_rate_max, 1.0, 0]],
-                               dtype=torch.float64)
+        self._C = torch.tensor(
+            [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, cos, 0, -1.0], [0, -self.body_rate_max, 1.0, 0]], dtype=torch.float64
+        )
         self._b = torch.tensor([[self.v_max], [self.thrust_max], [0.0], [0.0]], dtype=torch.float64)
         self._cast: dict = {}
 
     def _constants(self, like: Tensor):
         k = (like.dtype, like.device)
         if k not in self._cast:
-            self._cast[k] = (self._C.to(device=like.device, dtype=like.dtype), self._b.to(device=like.device, dtype=like.dtype))
+            self._cast[k] = (
+                self._C.to(device=like.device, dtype=like.dtype),
+                self._b.to(device=like.device, dtype=like.dtype),
+            )
         return self._cast[k]
 
     def _fused(self, like: Tensor):
@@ -309,8 +325,10 @@ class FlatnessConstraints(CostTerm):
         return e.clamp_(min=0).sum(dim=-2)
 
     def __repr__(self) -> str:
-        return (f"FlatnessConstraints(weight={self.weight:g}, v_max={self.v_max:g}, thrust_max={self.thrust_max:g}, "
-                f"tilt_max={self.tilt_max:g}, body_rate_max={self.body_rate_max:g})")
+        return (
+            f"FlatnessConstraints(weight={self.weight:g}, v_max={self.v_max:g}, thrust_max={self.thrust_max:g}, "
+            f"tilt_max={self.tilt_max:g}, body_rate_max={self.body_rate_max:g})"
+        )
 
 
 class FlightVolume(CostTerm):
@@ -369,7 +387,9 @@ class RiskCost(CostTerm):
     def __init__(self, weight: float, estimator: RiskEstimator, radius: float, min_clearance: float = 1e-3):
         super().__init__(weight)
         if not callable(estimator):
-            raise TypeError(f"RiskCost.estimator must be a RiskEstimator (callable on a TrajectoryBatch), got {estimator!r}")
+            raise TypeError(
+                f"RiskCost.estimator must be a RiskEstimator (callable on a TrajectoryBatch), got {estimator!r}"
+            )
         self.estimator = estimator
         self.radius = _finite(radius, "RiskCost.radius")
         self.min_clearance = _finite(min_clearance, "RiskCost.min_clearance", positive=True)

@@ -49,6 +49,7 @@ the defaults: 0.087 m <= 0.106 m); with a coarser grid or a thinner margin the s
 to keep an uncertified grid edge. A route costs one exact signed-distance evaluation of a few
 thousand points per route vertex (~10-40 ms for an 8 m forest route on one CPU thread).
 """
+
 from __future__ import annotations
 
 import math
@@ -81,8 +82,12 @@ def cost_to_go_key(goal, resolution=0.05, margin=0.02, radius=0.06) -> tuple:
     :meth:`World.cost_to_go`."""
     if hasattr(goal, "detach"):
         goal = goal.detach().cpu().tolist()
-    return (validate.vec3(goal, "goal"), validate.number(resolution, "resolution", positive=True),
-            validate.number(margin, "margin", nonneg=True), validate.number(radius, "radius", nonneg=True))
+    return (
+        validate.vec3(goal, "goal"),
+        validate.number(resolution, "resolution", positive=True),
+        validate.number(margin, "margin", nonneg=True),
+        validate.number(radius, "radius", nonneg=True),
+    )
 
 
 class CostToGo:
@@ -98,8 +103,15 @@ class CostToGo:
             the grid would exceed :data:`MAX_NODES_2D` / :data:`MAX_NODES_3D` nodes.
     """
 
-    def __init__(self, world: World, goal, resolution: float = 0.05, margin: float = 0.02,
-                 radius: float = 0.06, blocked_cost: float = BLOCKED_COST):
+    def __init__(
+        self,
+        world: World,
+        goal,
+        resolution: float = 0.05,
+        margin: float = 0.02,
+        radius: float = 0.06,
+        blocked_cost: float = BLOCKED_COST,
+    ):
         t0 = time.perf_counter()
         if not isinstance(world, World):
             validate.fail("world", "a World", world)
@@ -109,8 +121,9 @@ class CostToGo:
         (x0, y0, z0), (x1, y1, z1) = world.bounds
         self.dims = 2 if all(spans_height(o, (z0, z1)) for o in world.obstacles) else 3
         # a bare copy: no ESDF / cost-to-go caches travel with a pickled CostToGo
-        self._world = World(world.obstacles, world.bounds, esdf_resolution=world.esdf_resolution,
-                            esdf_margin=world.esdf_margin)
+        self._world = World(
+            world.obstacles, world.bounds, esdf_resolution=world.esdf_resolution, esdf_margin=world.esdf_margin
+        )
         self._zmid = (z0 + z1) / 2
         self._rho = rho = radius + margin
         d = self.dims
@@ -118,18 +131,22 @@ class CostToGo:
         clear = float(self._clearance(g[None])[0])
         if not clear >= rho:
             where = " at mid-height (2-D world)" if d == 2 else ""
-            raise ValueError(f"goal {goal} lies inside an obstacle (or outside the flight volume) inflated by "
-                             f"radius + margin = {rho:g} m: its clearance{where} is {clear:.4g} m")
+            raise ValueError(
+                f"goal {goal} lies inside an obstacle (or outside the flight volume) inflated by "
+                f"radius + margin = {rho:g} m: its clearance{where} is {clear:.4g} m"
+            )
         lo = np.asarray(world.bounds[0][:d], float)
         hi = np.asarray(world.bounds[1][:d], float)
-        n = (np.ceil((hi - lo) / resolution - 1e-9).astype(int) + 1)
+        n = np.ceil((hi - lo) / resolution - 1e-9).astype(int) + 1
         N = int(np.prod(n))
         limit = MAX_NODES_2D if d == 2 else MAX_NODES_3D
         if N > limit:
             suggest = resolution * (N / limit) ** (1.0 / d)
-            raise ValueError(f"cost-to-go grid of {' x '.join(str(int(v)) for v in n)} = {N:,} nodes at resolution "
-                             f"{resolution:g} m exceeds the limit of {limit:,} nodes for a {d}-D field; "
-                             f"use resolution >= {suggest:.3g} m")
+            raise ValueError(
+                f"cost-to-go grid of {' x '.join(str(int(v)) for v in n)} = {N:,} nodes at resolution "
+                f"{resolution:g} m exceeds the limit of {limit:,} nodes for a {d}-D field; "
+                f"use resolution >= {suggest:.3g} m"
+            )
         self.lo, self.shape = lo, tuple(int(v) for v in n)
         self._gshape = gshape = tuple(reversed(self.shape))  # ([z,] y, x): grid_sample layout
         self._hmax = 2.0 * math.sqrt(max(rho * rho - radius * radius, 0.0)) * (1 - 1e-9)
@@ -154,7 +171,7 @@ class CostToGo:
         corners = self._cell_corners(g)
         corners = corners[free.reshape(-1)[corners]]
         indptr = np.zeros(N + 2, dtype=itype)
-        np.cumsum(valid.sum(axis=1), out=indptr[1:N + 1])
+        np.cumsum(valid.sum(axis=1), out=indptr[1 : N + 1])
         indptr[N + 1] = indptr[N] + len(corners)
         indices = np.concatenate([nbr[valid], corners.astype(itype)])
         to_goal = np.linalg.norm(self._coords(corners) - self._node_space(g), axis=1)
@@ -197,28 +214,41 @@ class CostToGo:
             out = np.empty(N, bool)
             for s in range(0, N, _CHUNK):
                 idx = np.arange(s, min(s + _CHUNK, N))
-                out[s:s + len(idx)] = self._clearance(self._coords(idx)) >= rho
+                out[s : s + len(idx)] = self._clearance(self._coords(idx)) >= rho
             return out
         z_range = (world.bounds[0][2], world.bounds[1][2])
         span = [o for o in world.obstacles if spans_height(o, z_range)]
         vol = World([o for o in world.obstacles if not spans_height(o, z_range)], world.bounds)
         nx, ny, nz = self.shape
-        xy = np.stack(np.meshgrid(self.lo[0] + np.arange(nx) * self.resolution,
-                                  self.lo[1] + np.arange(ny) * self.resolution, indexing="xy"), -1).reshape(-1, 2)
+        xy = np.stack(
+            np.meshgrid(
+                self.lo[0] + np.arange(nx) * self.resolution,
+                self.lo[1] + np.arange(ny) * self.resolution,
+                indexing="xy",
+            ),
+            -1,
+        ).reshape(-1, 2)
         flat = World(span, world.bounds)
-        c2 = np.concatenate([flat.signed_distance(torch.from_numpy(np.concatenate(
-            [xy[s:s + _CHUNK], np.full((len(xy[s:s + _CHUNK]), 1), self._zmid)], 1))).numpy()
-            for s in range(0, len(xy), _CHUNK)])  # (ny * nx,), y-major like the nodes
+        c2 = np.concatenate(
+            [
+                flat.signed_distance(
+                    torch.from_numpy(
+                        np.concatenate([xy[s : s + _CHUNK], np.full((len(xy[s : s + _CHUNK]), 1), self._zmid)], 1)
+                    )
+                ).numpy()
+                for s in range(0, len(xy), _CHUNK)
+            ]
+        )  # (ny * nx,), y-major like the nodes
         out = np.empty(N, bool)
         for s in range(0, N, _CHUNK):
             idx = np.arange(s, min(s + _CHUNK, N))
             c3 = vol.signed_distance(torch.from_numpy(self._coords(idx))).numpy()
-            out[s:s + len(idx)] = np.minimum(c3, c2[idx % (nx * ny)]) >= rho
+            out[s : s + len(idx)] = np.minimum(c3, c2[idx % (nx * ny)]) >= rho
         return out
 
     def _node_space(self, p: np.ndarray) -> np.ndarray:
         """Points ``(..., 3)`` -> the field's coordinates ``(..., dims)``."""
-        return np.asarray(p, float)[..., :self.dims]
+        return np.asarray(p, float)[..., : self.dims]
 
     def _coords(self, flat: np.ndarray) -> np.ndarray:
         """Flat node indices ``(M,)`` -> node coordinates ``(M, dims)`` (x first)."""
@@ -280,9 +310,11 @@ class CostToGo:
             return self.grid, self._scale, self._offset
         key = (dtype, device)
         if key not in self._cast:
-            self._cast[key] = (torch.as_tensor(self._values[None, None], dtype=dtype, device=device).contiguous(),
-                               torch.as_tensor(self._scale_np, dtype=dtype, device=device),
-                               torch.as_tensor(self._offset_np, dtype=dtype, device=device))
+            self._cast[key] = (
+                torch.as_tensor(self._values[None, None], dtype=dtype, device=device).contiguous(),
+                torch.as_tensor(self._scale_np, dtype=dtype, device=device),
+                torch.as_tensor(self._offset_np, dtype=dtype, device=device),
+            )
         return self._cast[key]
 
     def distance(self, points) -> Tensor:
@@ -380,8 +412,10 @@ class CostToGo:
                 line = qn + (c - qn) * np.linspace(0, 1, k + 1)[:, None]
                 if (self._clearance(line) >= 0).all():
                     return nearest
-        raise ValueError(f"start {tuple(float(v) for v in s)} is not connected to the goal {self.goal} in the free "
-                         f"space inflated by radius + margin = {self._rho:g} m")
+        raise ValueError(
+            f"start {tuple(float(v) for v in s)} is not connected to the goal {self.goal} in the free "
+            f"space inflated by radius + margin = {self._rho:g} m"
+        )
 
     def _shortcut(self, pts: np.ndarray) -> np.ndarray:
         """Greedy shortcut of a polyline ``(M, dims)``: from each kept vertex jump to the farthest
@@ -415,9 +449,11 @@ class CostToGo:
         return state
 
     def __repr__(self) -> str:
-        return (f"CostToGo(goal={self.goal}, dims={self.dims}, shape={self.shape}, resolution={self.resolution:g}, "
-                f"radius={self.radius:g}, margin={self.margin:g}, "
-                f"reachable nodes={self.n_reachable}/{len(self._reach)})")
+        return (
+            f"CostToGo(goal={self.goal}, dims={self.dims}, shape={self.shape}, resolution={self.resolution:g}, "
+            f"radius={self.radius:g}, margin={self.margin:g}, "
+            f"reachable nodes={self.n_reachable}/{len(self._reach)})"
+        )
 
 
 def _half_offsets(d: int) -> list[tuple[int, ...]]:

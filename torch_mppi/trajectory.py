@@ -17,6 +17,7 @@ The solution is linear in the boundary values ``b = [p0, v0, a0, r_1..r_P, v_end
 so we build the ``(6P, P+5)`` map once per ``(P, T)`` (cached) and apply it as one batched
 matrix product: no per-sample linear solves anywhere.
 """
+
 from __future__ import annotations
 
 import functools
@@ -67,6 +68,7 @@ def _boundary_map_np(P: int, T: float) -> np.ndarray:
     n = 6 * P
     A = np.zeros((n, n))
     E = np.zeros((n, P + 5))  # right-hand side as a linear function of b
+
     # row builders: value of derivative d at local time s of segment k, in coefficient space
     def row(k: int, d: int, s: float) -> np.ndarray:
         r = np.zeros(n)
@@ -133,9 +135,7 @@ def _check_times(t, P: int, T: float, dtype, device) -> Tensor:
     horizon = P * T
     tol = 1e-6 * horizon
     if t.numel() and (float(t.min()) < -tol or float(t.max()) > horizon + tol):
-        raise ValueError(
-            f"t must lie in [0, P*T] = [0, {horizon:g}] s, got [{float(t.min()):g}, {float(t.max()):g}]"
-        )
+        raise ValueError(f"t must lie in [0, P*T] = [0, {horizon:g}] s, got [{float(t.min()):g}, {float(t.max()):g}]")
     return t.clamp(0.0, horizon)
 
 
@@ -196,15 +196,23 @@ def min_jerk_coefficients(p0, v0, a0, waypoints, T, v_end=None, a_end=None) -> T
     a_end = torch.zeros_like(p0) if a_end is None else _as_float(a_end, "a_end", dtype, device)
     # numpy's shape arithmetic: torch.broadcast_shapes imports sympy (~1 s) on first use
     try:
-        batch = tuple(np.broadcast_shapes(p0.shape[:-1], v0.shape[:-1], a0.shape[:-1], wp.shape[:-2],
-                                          v_end.shape[:-1], a_end.shape[:-1]))
+        batch = tuple(
+            np.broadcast_shapes(
+                p0.shape[:-1], v0.shape[:-1], a0.shape[:-1], wp.shape[:-2], v_end.shape[:-1], a_end.shape[:-1]
+            )
+        )
     except ValueError:
-        raise ValueError(f"the batch shapes of p0 {tuple(p0.shape)}, v0 {tuple(v0.shape)}, a0 {tuple(a0.shape)}, "
-                         f"waypoints {tuple(wp.shape)}, v_end and a_end do not broadcast") from None
+        raise ValueError(
+            f"the batch shapes of p0 {tuple(p0.shape)}, v0 {tuple(v0.shape)}, a0 {tuple(a0.shape)}, "
+            f"waypoints {tuple(wp.shape)}, v_end and a_end do not broadcast"
+        ) from None
+
     def expand1(x: Tensor) -> Tensor:
         return x.expand(*batch, 3).unsqueeze(-2)
-    b = torch.cat([expand1(p0), expand1(v0), expand1(a0), wp.expand(*batch, P, 3),
-                   expand1(v_end), expand1(a_end)], dim=-2)  # (..., P+5, 3)
+
+    b = torch.cat(
+        [expand1(p0), expand1(v0), expand1(a0), wp.expand(*batch, P, 3), expand1(v_end), expand1(a_end)], dim=-2
+    )  # (..., P+5, 3)
     M = boundary_map(P, T, dtype, device)
     return (M @ b).reshape(*batch, P, 6, 3)
 
@@ -263,8 +271,9 @@ class TrajectoryBatch:
             raise ValueError(f"pos must have shape (..., K, 3), got {tuple(shape)}")
         for name in ("vel", "acc", "jerk"):
             if getattr(self, name).shape != shape:
-                raise ValueError(f"{name} must have the shape of pos {tuple(shape)}, "
-                                 f"got {tuple(getattr(self, name).shape)}")
+                raise ValueError(
+                    f"{name} must have the shape of pos {tuple(shape)}, got {tuple(getattr(self, name).shape)}"
+                )
         if self.t.ndim != 1 or self.t.shape[0] != shape[-2]:
             raise ValueError(f"t must have shape (K,) = ({shape[-2]},), got {tuple(self.t.shape)}")
         if self.weights is None:
@@ -281,8 +290,9 @@ class TrajectoryBatch:
         return cls(pos=pos, vel=vel, acc=acc, jerk=jerk, t=t)
 
     @classmethod
-    def from_stacked(cls, X: Tensor, t: Tensor, weights: Tensor, gravity: Tensor,
-                     distance: Tensor | None = None) -> TrajectoryBatch:
+    def from_stacked(
+        cls, X: Tensor, t: Tensor, weights: Tensor, gravity: Tensor, distance: Tensor | None = None
+    ) -> TrajectoryBatch:
         """Fast path for the planner, inputs trusted (no validation).
 
         ``X (N, 3, 4K)`` is component-major: ``X[:, c, d*K + k]`` is component ``c`` of the d-th
@@ -299,15 +309,23 @@ class TrajectoryBatch:
         xy2 = torch.addcmul(x * x, y, y)
         sq = torch.addcmul(xy2, z, z)  # (N, 3K): |v|^2, |a|^2, |j|^2 (raw a; the risk features read it)
         kin = X.new_empty(N, 4, K)  # rows |v|, |a + g e3|, |j|, a_z + g
-        fz = torch.add(z[:, K:2 * K], gravity[2, 2 * K:3 * K], out=kin[:, 3])
+        fz = torch.add(z[:, K : 2 * K], gravity[2, 2 * K : 3 * K], out=kin[:, 3])
         torch.sqrt(sq.view(N, 3, K), out=kin[:, :3])  # row 1 (|a|) is overwritten next
-        torch.sqrt(torch.addcmul(xy2[:, K:2 * K], fz, fz), out=kin[:, 1])
+        torch.sqrt(torch.addcmul(xy2[:, K : 2 * K], fz, fz), out=kin[:, 1])
         Xt = X.transpose(1, 2)  # (N, 4K, 3) view
         b = object.__new__(cls)
         b.__dict__.update(
-            pos=Xt[:, :K], vel=Xt[:, K:2 * K], acc=Xt[:, 2 * K:3 * K], jerk=Xt[:, 3 * K:], t=t,
-            weights=weights, distance=distance, kinematics=kin,
-            component_major=X, sq_norms=sq)  # read by fast paths (costs, risk_models.features); not fields
+            pos=Xt[:, :K],
+            vel=Xt[:, K : 2 * K],
+            acc=Xt[:, 2 * K : 3 * K],
+            jerk=Xt[:, 3 * K :],
+            t=t,
+            weights=weights,
+            distance=distance,
+            kinematics=kin,
+            component_major=X,
+            sq_norms=sq,
+        )  # read by fast paths (costs, risk_models.features); not fields
         return b
 
     @functools.cached_property

@@ -3,12 +3,13 @@
 Every check raises ``ValueError`` with the message ``NAME must be WHAT, got VALUE`` -- also for a
 value of the wrong type: at the public boundary a string where a number belongs is bad *input*,
 and the CLI reports every ``ValueError`` as such (exit 2), while a ``TypeError`` escaping from
-inner code is a bug and is reported as an internal error. Checks return the value in canonical form (``float``, ``int``, a tuple, a float64 array).
-Inner code then assumes valid input and stays branch-free (DESIGN.md, conventions).
+inner code is a bug and is reported as an internal error. Checks return the value in canonical
+form (``float``, ``int``, a tuple, a float64 array). Inner code then assumes valid input and stays branch-free (DESIGN.md, conventions).
 
 This module is the lowest layer of the project, so every package uses it: ``torch_mppi``
 imports nothing else of ours, ``sim``, ``risk_models`` and ``train`` import it from here.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,8 +34,16 @@ def _is_real(x) -> bool:
     return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
 
 
-def number(x, name: str, *, positive: bool = False, nonneg: bool = False, min: float | None = None,
-           max: float | None = None, finite: bool = True) -> float:
+def number(
+    x,
+    name: str,
+    *,
+    positive: bool = False,
+    nonneg: bool = False,
+    min: float | None = None,
+    max: float | None = None,
+    finite: bool = True,
+) -> float:
     """A real number (not a bool) as ``float``; optionally ``> 0`` (``positive``), ``>= 0``
     (``nonneg``), ``>= min``, ``<= max``. Non-finite values are rejected unless ``finite=False``."""
     if not _is_real(x):

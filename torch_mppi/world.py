@@ -20,12 +20,14 @@ tile only (a bounding-box lower bound culls the rest), in obstacle batches of at
 :data:`ESDF_MAX_NODES_2D` / :data:`ESDF_MAX_NODES_3D` nodes (see :class:`ESDF`).
 :meth:`World.signed_distance` and :meth:`World.nearest_obstacle` are chunked the same way.
 """
+
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable, Union
+from typing import Union
 
 import numpy as np
 import torch
@@ -34,8 +36,20 @@ from torch import Tensor
 
 from . import validate
 
-__all__ = ["Box", "Cylinder", "Sphere", "Obstacle", "World", "ESDF", "spans_height", "MAX_COORD",
-           "MAX_OBSTACLES", "ESDF_MAX_NODES_2D", "ESDF_MAX_NODES_3D", "ESDF_COARSEN_3D"]
+__all__ = [
+    "Box",
+    "Cylinder",
+    "Sphere",
+    "Obstacle",
+    "World",
+    "ESDF",
+    "spans_height",
+    "MAX_COORD",
+    "MAX_OBSTACLES",
+    "ESDF_MAX_NODES_2D",
+    "ESDF_MAX_NODES_3D",
+    "ESDF_COARSEN_3D",
+]
 
 #: largest magnitude [m] of any coordinate or size (bounds, obstacles): the planner works in
 #: float32, whose spacing at 1e5 m is 7.8 mm -- beyond that a cm-level field is meaningless
@@ -160,7 +174,7 @@ class _Grid:
         self._scale = torch.tensor(scale, dtype=torch.float32)
         self._offset = torch.tensor(-1.0 - lo * scale, dtype=torch.float32)
 
-    def to(self, dtype=None, device=None) -> "_Grid":
+    def to(self, dtype=None, device=None) -> _Grid:
         g = object.__new__(_Grid)
         g.__dict__.update(self.__dict__)
         g.grid = self.grid.to(dtype=dtype, device=device)
@@ -172,8 +186,7 @@ class _Grid:
         """``points (M, dim)`` -> values ``(M,)``."""
         dim = len(self.shape)
         g = torch.addcmul(self._offset, points.reshape((1,) * dim + (-1, dim)), self._scale)
-        return F.grid_sample(self.grid, g, mode="bilinear", padding_mode="border",
-                             align_corners=True).reshape(-1)
+        return F.grid_sample(self.grid, g, mode="bilinear", padding_mode="border", align_corners=True).reshape(-1)
 
 
 def _lattice(lo: float, hi: float, res: float) -> tuple[float, float, int]:
@@ -190,14 +203,15 @@ def _tiled(axes: list[Tensor], fill, tile: tuple[int, ...]) -> Tensor:
     grid = torch.empty(tuple(reversed(shape)), dtype=torch.float32)
     starts = [range(0, n, t) for n, t in zip(shape, tile)]
     for corner in np.array(np.meshgrid(*starts, indexing="ij")).reshape(len(shape), -1).T:
-        sub = [a[s:s + t] for a, s, t in zip(axes, corner, tile)]
+        sub = [a[s : s + t] for a, s, t in zip(axes, corner, tile)]
         mesh = torch.meshgrid(*reversed(sub), indexing="ij")  # ([z,] y, x)
         pts = torch.stack(list(reversed(mesh)), dim=-1).reshape(-1, len(shape))
         lo = np.array([float(s[0]) for s in sub])
         hi = np.array([float(s[-1]) for s in sub])
         vals = fill(pts, lo, hi)
-        grid[tuple(slice(s, s + len(v)) for s, v in zip(reversed(corner), reversed(sub)))] = \
-            vals.reshape(mesh[0].shape).to(torch.float32)
+        grid[tuple(slice(s, s + len(v)) for s, v in zip(reversed(corner), reversed(sub)))] = vals.reshape(
+            mesh[0].shape
+        ).to(torch.float32)
     return grid
 
 
@@ -261,7 +275,7 @@ class ESDF:
         n_extruded, n_volumetric: obstacles in the 2-D / 3-D layer.
     """
 
-    def __init__(self, world: "World", resolution: float, margin: float):
+    def __init__(self, world: World, resolution: float, margin: float):
         self.resolution = _positive(resolution, "resolution")
         (x0, y0, z0), (x1, y1, z1) = world.bounds
         self.z_range = (z0, z1)
@@ -283,11 +297,15 @@ class ESDF:
             raise ValueError(
                 f"ESDF: the flight volume {_fmt_size(volume)} needs {int(count2(self.resolution)):,} nodes in its "
                 f"2-D layer at esdf_resolution {self.resolution:g} m (cap ESDF_MAX_NODES_2D = "
-                f"{ESDF_MAX_NODES_2D:,}); use esdf_resolution >= {need:.3g} m or a smaller volume")
+                f"{ESDF_MAX_NODES_2D:,}); use esdf_resolution >= {need:.3g} m or a smaller volume"
+            )
         if res2 > fine2:
-            warnings.warn(f"ESDF: 2-D layer over {_fmt_size(hi2 - lo2)} coarsened from {fine2:g} m to "
-                          f"{res2:.4g} m to stay within ESDF_MAX_NODES_2D = {ESDF_MAX_NODES_2D} nodes",
-                          RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"ESDF: 2-D layer over {_fmt_size(hi2 - lo2)} coarsened from {fine2:g} m to "
+                f"{res2:.4g} m to stay within ESDF_MAX_NODES_2D = {ESDF_MAX_NODES_2D} nodes",
+                RuntimeWarning,
+                stacklevel=3,
+            )
         self.resolution2d = res2
 
         res3, box3 = None, None
@@ -299,10 +317,12 @@ class ESDF:
             want_lo = np.maximum(vlo, world._aabb_lo[partial].min(0) - pad)
             want_hi = np.minimum(vhi, world._aabb_hi[partial].max(0) + pad)
             if (want_hi > want_lo).all():
+
                 def span(r):  # node index range of the region on the volume's lattice at r
                     i0 = np.floor((want_lo - vlo) / r + 1e-9)
-                    i1 = np.minimum(np.ceil((want_hi - vlo) / r - 1e-9),
-                                    [_lattice(a, b, r)[2] - 1 for a, b in zip(vlo, vhi)])
+                    i1 = np.minimum(
+                        np.ceil((want_hi - vlo) / r - 1e-9), [_lattice(a, b, r)[2] - 1 for a, b in zip(vlo, vhi)]
+                    )
                     return i0, np.maximum(i1, i0 + 1)
 
                 def count3(r):
@@ -311,17 +331,24 @@ class ESDF:
 
                 res3 = _choose_resolution(want_hi - want_lo, count3, self.resolution, coarsest, ESDF_MAX_NODES_3D)
                 if not math.isfinite(res3):
-                    need = _choose_resolution(want_hi - want_lo, count3, self.resolution, MAX_COORD,
-                                              ESDF_MAX_NODES_3D) / ESDF_COARSEN_3D
+                    need = (
+                        _choose_resolution(want_hi - want_lo, count3, self.resolution, MAX_COORD, ESDF_MAX_NODES_3D)
+                        / ESDF_COARSEN_3D
+                    )
                     raise ValueError(
                         f"ESDF: the flight volume {_fmt_size(volume)} needs {int(count3(coarsest)):,} nodes in its "
                         f"3-D layer (over {_fmt_size(want_hi - want_lo)}) even at {coarsest:g} m (cap "
                         f"ESDF_MAX_NODES_3D = {ESDF_MAX_NODES_3D:,}); use esdf_resolution >= {need:.3g} m, "
-                        f"a smaller volume or obstacles that span the flight height")
+                        f"a smaller volume or obstacles that span the flight height"
+                    )
                 if res3 > self.resolution:
-                    warnings.warn(f"ESDF: 3-D layer over {_fmt_size(want_hi - want_lo)} coarsened from "
-                                  f"{self.resolution:g} m to {res3:.4g} m to stay within ESDF_MAX_NODES_3D = "
-                                  f"{ESDF_MAX_NODES_3D} nodes", RuntimeWarning, stacklevel=3)
+                    warnings.warn(
+                        f"ESDF: 3-D layer over {_fmt_size(want_hi - want_lo)} coarsened from "
+                        f"{self.resolution:g} m to {res3:.4g} m to stay within ESDF_MAX_NODES_3D = "
+                        f"{ESDF_MAX_NODES_3D} nodes",
+                        RuntimeWarning,
+                        stacklevel=3,
+                    )
                 box3 = (vlo, vhi, *span(res3))
         self.resolution3d = res3
 
@@ -348,21 +375,26 @@ class ESDF:
         if box3 is not None:
             vlo, vhi, i0, i1 = box3
             t3 = half + 2 * res3
-            axes3 = [torch.linspace(*_lattice(a, b, res3), dtype=torch.float64)[int(s):int(e) + 1]
-                     for a, b, s, e in zip(vlo, vhi, i0, i1)]
+            axes3 = [
+                torch.linspace(*_lattice(a, b, res3), dtype=torch.float64)[int(s) : int(e) + 1]
+                for a, b, s, e in zip(vlo, vhi, i0, i1)
+            ]
 
             def fill3d(p: Tensor, tlo: np.ndarray, thi: np.ndarray) -> Tensor:
                 return world._running_min(p, torch.full_like(p[:, 0], t3), partial, tlo, thi, world._anchor)
 
-            self.layer3d = _Grid(_tiled(axes3, fill3d, (16, 16, ESDF_TILE_NODES // 256)),
-                                 [float(a[0]) for a in axes3], [float(a[-1]) for a in axes3])
+            self.layer3d = _Grid(
+                _tiled(axes3, fill3d, (16, 16, ESDF_TILE_NODES // 256)),
+                [float(a[0]) for a in axes3],
+                [float(a[-1]) for a in axes3],
+            )
 
     @property
     def nbytes(self) -> int:
         """Bytes held by the grids."""
         return sum(g.grid.numel() * g.grid.element_size() for g in (self.layer2d, self.layer3d) if g is not None)
 
-    def to(self, dtype=None, device=None) -> "ESDF":
+    def to(self, dtype=None, device=None) -> ESDF:
         """A copy with the grids in ``dtype`` / on ``device``."""
         e = object.__new__(ESDF)
         e.__dict__.update(self.__dict__)
@@ -379,8 +411,13 @@ class ESDF:
         """Fast path for the planner: ``pos (N, 3, K)`` (x, y, z rows) -> distance ``(N, K)``."""
         N, _, K = pos.shape
         g = torch.addcmul(self.layer2d._offset[:, None], pos[:, :2], self.layer2d._scale[:, None])
-        d = F.grid_sample(self.layer2d.grid, g.transpose(1, 2).reshape(1, N, K, 2), mode="bilinear",
-                          padding_mode="border", align_corners=True).view(N, K)
+        d = F.grid_sample(
+            self.layer2d.grid,
+            g.transpose(1, 2).reshape(1, N, K, 2),
+            mode="bilinear",
+            padding_mode="border",
+            align_corners=True,
+        ).view(N, K)
         z0, z1 = self.z_range
         d = torch.minimum(d, torch.sub(pos[:, 2], (z0 + z1) / 2).abs_().neg_().add_((z1 - z0) / 2))
         if self.layer3d is not None:  # one Python test per call, no tensor work
@@ -435,12 +472,12 @@ class World:
     volume whose grid would exceed its node caps (see :class:`ESDF`) when it is first built.
     """
 
-    def __init__(self, obstacles: Iterable[Obstacle], bounds, esdf_resolution: float = 0.02,
-                 esdf_margin: float = 0.1):
+    def __init__(self, obstacles: Iterable[Obstacle], bounds, esdf_resolution: float = 0.02, esdf_margin: float = 0.1):
         self.obstacles: tuple[Obstacle, ...] = tuple(obstacles)
         if len(self.obstacles) > MAX_OBSTACLES:
-            raise ValueError(f"obstacles must be at most MAX_OBSTACLES = {MAX_OBSTACLES} obstacles, "
-                             f"got {len(self.obstacles)}")
+            raise ValueError(
+                f"obstacles must be at most MAX_OBSTACLES = {MAX_OBSTACLES} obstacles, got {len(self.obstacles)}"
+            )
         for i, o in enumerate(self.obstacles):
             if not isinstance(o, (Box, Cylinder, Sphere)):
                 raise TypeError(f"obstacles[{i}] must be a Box, Cylinder or Sphere, got {type(o).__name__}")
@@ -475,9 +512,11 @@ class World:
         self._sph_c = torch.tensor([s.center for s in sph], dtype=f64).reshape(-1, 3)
         self._sph_r = torch.tensor([s.radius for s in sph], dtype=f64)
         # position of each packed obstacle in self.obstacles (box, cylinder, sphere order)
-        order = ([i for i, o in enumerate(self.obstacles) if isinstance(o, Box)]
-                 + [i for i, o in enumerate(self.obstacles) if isinstance(o, Cylinder)]
-                 + [i for i, o in enumerate(self.obstacles) if isinstance(o, Sphere)])
+        order = (
+            [i for i, o in enumerate(self.obstacles) if isinstance(o, Box)]
+            + [i for i, o in enumerate(self.obstacles) if isinstance(o, Cylinder)]
+            + [i for i, o in enumerate(self.obstacles) if isinstance(o, Sphere)]
+        )
         self._order = torch.tensor(order, dtype=torch.long)
         lo, hi = torch.tensor(self.bounds[0], dtype=f64), torch.tensor(self.bounds[1], dtype=f64)
         self._bounds_c, self._bounds_h = (lo + hi) / 2, (hi - lo) / 2
@@ -487,11 +526,15 @@ class World:
         kind = np.empty(n, dtype=np.int64)
         kind[np.asarray(order, dtype=np.int64)] = np.repeat([0, 1, 2], [len(boxes), len(cyls), len(sph)])
         slot = np.empty(n, dtype=np.int64)
-        slot[np.asarray(order, dtype=np.int64)] = np.concatenate([np.arange(len(boxes)), np.arange(len(cyls)),
-                                                                  np.arange(len(sph))]).astype(np.int64)
+        slot[np.asarray(order, dtype=np.int64)] = np.concatenate(
+            [np.arange(len(boxes)), np.arange(len(cyls)), np.arange(len(sph))]
+        ).astype(np.int64)
         self._kind, self._slot = kind, slot
-        self._params = ((self._box_c, self._box_cs, self._box_h), (self._cyl_c, self._cyl_rh),
-                        (self._sph_c, self._sph_r))
+        self._params = (
+            (self._box_c, self._box_cs, self._box_h),
+            (self._cyl_c, self._cyl_rh),
+            (self._sph_c, self._sph_r),
+        )
         self._anchor = np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 3)
         ext = np.empty((n, 3))
         for i, o in enumerate(self.obstacles):
@@ -525,11 +568,12 @@ class World:
         most :data:`PAIR_BUDGET` point-obstacle pairs."""
         step = max(1, PAIR_BUDGET // max(1, len(p)))
         for j in range(0, len(index), step):
-            d = torch.minimum(d, self._subset_distances(p, index[j:j + step]).amin(dim=-1))
+            d = torch.minimum(d, self._subset_distances(p, index[j : j + step]).amin(dim=-1))
         return d
 
-    def _running_min(self, p: Tensor, d: Tensor, index: np.ndarray, tlo: np.ndarray, thi: np.ndarray,
-                     anchors: np.ndarray) -> Tensor:
+    def _running_min(
+        self, p: Tensor, d: Tensor, index: np.ndarray, tlo: np.ndarray, thi: np.ndarray, anchors: np.ndarray
+    ) -> Tensor:
         """``min(d, distances of p (M, 3) to obstacles[index])`` for points inside the box
         ``tlo..thi``, evaluating only the obstacles that can lower it.
 
@@ -567,8 +611,11 @@ class World:
             raise ValueError(f"points must have shape (..., 3), got {tuple(p.shape)}")
         dt, dev = p.dtype, p.device
         q = p.unsqueeze(-2)
-        parts = [kernel(q, *(t.to(device=dev, dtype=dt) for t in params))
-                 for kernel, params in zip(_KERNELS, self._params) if len(params[0])]
+        parts = [
+            kernel(q, *(t.to(device=dev, dtype=dt) for t in params))
+            for kernel, params in zip(_KERNELS, self._params)
+            if len(params[0])
+        ]
         if not parts:
             return p.new_zeros(p.shape[:-1] + (0,))
         packed = torch.cat(parts, dim=-1)
@@ -581,7 +628,9 @@ class World:
         p = torch.as_tensor(points)
         if not torch.is_floating_point(p):
             p = p.to(torch.get_default_dtype())
-        return -_box_sdf(p - self._bounds_c.to(device=p.device, dtype=p.dtype), self._bounds_h.to(device=p.device, dtype=p.dtype))
+        return -_box_sdf(
+            p - self._bounds_c.to(device=p.device, dtype=p.dtype), self._bounds_h.to(device=p.device, dtype=p.dtype)
+        )
 
     def signed_distance(self, points, radius: float = 0.0) -> Tensor:
         """Exact signed distance of spheres of ``radius`` centred at ``points (..., 3)`` to the
@@ -593,8 +642,9 @@ class World:
         elif n:  # chunked over points and obstacles: temporaries stay within PAIR_BUDGET pairs
             p, flat, every = self._flat(points), d.reshape(-1), np.arange(n)
             rows = max(1, min(4096, PAIR_BUDGET // n))
-            d = torch.cat([self._min_over(p[i:i + rows], flat[i:i + rows], every)
-                           for i in range(0, len(p), rows)]).reshape(d.shape)
+            d = torch.cat(
+                [self._min_over(p[i : i + rows], flat[i : i + rows], every) for i in range(0, len(p), rows)]
+            ).reshape(d.shape)
         return d - radius
 
     @staticmethod
@@ -721,7 +771,9 @@ class World:
             if length < 1e-12:
                 queries.append(fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(p)))
             else:
-                queries.append(fcl.CollisionObject(fcl.Capsule(r, length), fcl.Transform(_rot_z_to(d / length), (p + q) / 2)))
+                queries.append(
+                    fcl.CollisionObject(fcl.Capsule(r, length), fcl.Transform(_rot_z_to(d / length), (p + q) / 2))
+                )
         return self._fcl_hits(queries, out)
 
     def _fcl_hits(self, queries, out: np.ndarray) -> np.ndarray:

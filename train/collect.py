@@ -44,6 +44,7 @@ polls ``os.getppid()``: :func:`sim.backends.exit_with_parent`), so a killed coll
 processes behind. ``--ray [ADDRESS]`` flies the shards on a Ray cluster instead (one task per
 shard, :mod:`sim.backends`); the driver alone writes the files, so the data is byte-identical.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -65,15 +66,35 @@ from risk_models.files import atomic_write, write_text_atomic
 from torch_mppi import validate
 from train.sampling import P, T, sample_batch, sampling_config
 
-__all__ = ["collect", "sample_batch", "simulate_batch", "load_dataset", "content_hash", "add_arguments", "run",
-           "main", "SCHEMA_VERSION"]
+__all__ = [
+    "collect",
+    "sample_batch",
+    "simulate_batch",
+    "load_dataset",
+    "content_hash",
+    "add_arguments",
+    "run",
+    "main",
+    "SCHEMA_VERSION",
+]
 
 SCHEMA_VERSION = 1
 RECORD_RATE = 50.0
 DEFAULT_SHARD_SIZE = 512
 DEFAULT_BATCH_SIZE = 512
-ARRAYS = ("t", "coefficients", "T", "commanded_pos", "commanded_vel", "flown_pos", "v_max", "d_hausdorff",
-          "d_hausdorff_points", "group", "index")
+ARRAYS = (
+    "t",
+    "coefficients",
+    "T",
+    "commanded_pos",
+    "commanded_vel",
+    "flown_pos",
+    "v_max",
+    "d_hausdorff",
+    "d_hausdorff_points",
+    "group",
+    "index",
+)
 _REPO = Path(__file__).resolve().parents[1]
 
 
@@ -88,14 +109,30 @@ def simulate_batch(seed: int, group: int, B: int, vehicle: str = "crazyflie2", n
     noise = OdometryNoise() if noise is None else noise
     smp = sample_batch(seed, group, B)
     state = VehicleState(smp["p0"], smp["v0"], smp["quat"], np.zeros((B, 3)))
-    res = fly(smp["coefficients"], T, initial_state=state, noise=noise, seed=smp["noise_seed"], vehicle=vehicle,
-              record_rate=RECORD_RATE)
-    return {"t": res.t, "coefficients": smp["coefficients"], "commanded_pos": res.commanded_pos.astype(np.float32),
-            "commanded_vel": res.commanded_vel.astype(np.float32), "flown_pos": res.flown_pos.astype(np.float32),
-            "v_max": smp["v_max"], "d_hausdorff": polyline_hausdorff(res.commanded_pos, res.flown_pos),
-            "d_hausdorff_points": symmetric_hausdorff(res.commanded_pos, res.flown_pos),
-            "group": np.full(B, group, dtype=np.int64), "diverged": res.diverged.copy(),
-            "messages": list(res.messages), "flown_vel": res.flown_vel, "initial_quat": smp["quat"]}
+    res = fly(
+        smp["coefficients"],
+        T,
+        initial_state=state,
+        noise=noise,
+        seed=smp["noise_seed"],
+        vehicle=vehicle,
+        record_rate=RECORD_RATE,
+    )
+    return {
+        "t": res.t,
+        "coefficients": smp["coefficients"],
+        "commanded_pos": res.commanded_pos.astype(np.float32),
+        "commanded_vel": res.commanded_vel.astype(np.float32),
+        "flown_pos": res.flown_pos.astype(np.float32),
+        "v_max": smp["v_max"],
+        "d_hausdorff": polyline_hausdorff(res.commanded_pos, res.flown_pos),
+        "d_hausdorff_points": symmetric_hausdorff(res.commanded_pos, res.flown_pos),
+        "group": np.full(B, group, dtype=np.int64),
+        "diverged": res.diverged.copy(),
+        "messages": list(res.messages),
+        "flown_vel": res.flown_vel,
+        "initial_quat": smp["quat"],
+    }
 
 
 # ---------------------------------------------------------------------------- files
@@ -172,8 +209,9 @@ def load_dataset(path) -> dict:
         out["metadata"] = {}
         return out
     if meta.shape != () or meta.dtype.kind != "U":
-        raise ValueError(f"{path}: metadata must be a JSON string (0-d unicode array), got dtype {meta.dtype} "
-                         f"shape {meta.shape}")
+        raise ValueError(
+            f"{path}: metadata must be a JSON string (0-d unicode array), got dtype {meta.dtype} shape {meta.shape}"
+        )
     try:
         doc = json.loads(str(meta))
     except (ValueError, RecursionError) as e:
@@ -188,15 +226,26 @@ def _shard_name(k: int) -> str:
     return f"shard_{k:05d}.npz"
 
 
-def _shard_arrays(seed: int, shard: int, n: int, batch: int, vehicle: str, noise, config_hash: str,
-                  group0: int) -> dict:
+def _shard_arrays(
+    seed: int, shard: int, n: int, batch: int, vehicle: str, noise, config_hash: str, group0: int
+) -> dict:
     """Simulate shard ``shard`` (``n`` trajectories, batches of ``batch``) and return its arrays
     (a :mod:`sim.backends` task: it writes nothing, the driver writes the shard file)."""
-    parts = [simulate_batch(seed, group0 + j, min(batch, n - j * batch), vehicle, noise)
-             for j in range(math.ceil(n / batch))]
+    parts = [
+        simulate_batch(seed, group0 + j, min(batch, n - j * batch), vehicle, noise) for j in range(math.ceil(n / batch))
+    ]
     arrays = {"t": parts[0]["t"], "config_hash": np.array(config_hash), "shard": np.array(shard)}
-    for key in ("coefficients", "commanded_pos", "commanded_vel", "flown_pos", "v_max", "d_hausdorff",
-                "d_hausdorff_points", "group", "diverged"):
+    for key in (
+        "coefficients",
+        "commanded_pos",
+        "commanded_vel",
+        "flown_pos",
+        "v_max",
+        "d_hausdorff",
+        "d_hausdorff_points",
+        "group",
+        "diverged",
+    ):
         arrays[key] = np.concatenate([p[key] for p in parts])
     arrays["messages"] = np.array(json.dumps([m for p in parts for m in p["messages"]]))
     arrays["checksum"] = np.array(content_hash(arrays))
@@ -227,8 +276,12 @@ def _code_fingerprint() -> str:
     parameters, the spline code, the sampling, the distance labels and this file)."""
     files = [_REPO / "sim" / f"{m}.py" for m in ("fly", "controller", "sensors", "vehicle")]
     files += sorted((_REPO / "sim" / "params").glob("*.toml"))
-    files += [_REPO / "torch_mppi" / "trajectory.py", Path(__file__).resolve(), _REPO / "train" / "sampling.py",
-              _REPO / "risk_models" / "hausdorff.py"]
+    files += [
+        _REPO / "torch_mppi" / "trajectory.py",
+        Path(__file__).resolve(),
+        _REPO / "train" / "sampling.py",
+        _REPO / "risk_models" / "hausdorff.py",
+    ]
     h = hashlib.sha256()
     for f in files:
         if f.is_file():
@@ -239,12 +292,20 @@ def _code_fingerprint() -> str:
 def _code_version() -> dict:
     try:
         from importlib.metadata import version
+
         package = version("risk-mppi")
     except Exception:
         package = None
     try:
-        git = subprocess.run(["git", "-C", str(_REPO), "describe", "--always", "--dirty", "--tags"],
-                             capture_output=True, text=True, timeout=10).stdout.strip() or None
+        git = (
+            subprocess.run(
+                ["git", "-C", str(_REPO), "describe", "--always", "--dirty", "--tags"],
+                capture_output=True,
+                text=True,
+                timeout=10,
+            ).stdout.strip()
+            or None
+        )
     except (OSError, subprocess.SubprocessError):
         git = None
     return {"package": package, "git": git}
@@ -273,11 +334,15 @@ def _config(seed, trajectories, shard_size, batch, vehicle, noise) -> dict:
 
     params = load_vehicle(vehicle)
     return {
-        "schema_version": SCHEMA_VERSION, "seed": seed, "trajectories": trajectories, "shard_size": shard_size,
-        "batch_size": batch, "vehicle": dataclasses.asdict(params), "controller": dataclasses.asdict(load_gains(params.name)),
+        "schema_version": SCHEMA_VERSION,
+        "seed": seed,
+        "trajectories": trajectories,
+        "shard_size": shard_size,
+        "batch_size": batch,
+        "vehicle": dataclasses.asdict(params),
+        "controller": dataclasses.asdict(load_gains(params.name)),
         "noise": dataclasses.asdict(noise),
-        "trajectory": {"P": P, "T": T, "v_end": 0.0, "a_end": 0.0, "record_rate_hz": RECORD_RATE,
-                       "horizon_s": P * T},
+        "trajectory": {"P": P, "T": T, "v_end": 0.0, "a_end": 0.0, "record_rate_hz": RECORD_RATE, "horizon_s": P * T},
         "sampling": sampling_config(),
         "code_fingerprint": _code_fingerprint(),
     }
@@ -296,8 +361,10 @@ def _prepare_shards_dir(shards: Path, config: dict) -> None:
             raise ValueError(f"{manifest}: unreadable manifest; delete {shards} to start over") from None
         if old != config:
             keys = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
-            raise ValueError(f"{shards} holds a collection with a different configuration (differs in: "
-                             f"{', '.join(keys)}); delete it or choose another --out to start over")
+            raise ValueError(
+                f"{shards} holds a collection with a different configuration (differs in: "
+                f"{', '.join(keys)}); delete it or choose another --out to start over"
+            )
     else:
         if any(shards.glob("shard_*.npz")):
             raise ValueError(f"{shards} holds shards but no manifest.json; delete it or choose another --out")
@@ -345,9 +412,19 @@ def _todo(shards: Path, sizes: list, config_hash: str) -> list:
 
 
 # ---------------------------------------------------------------------------- public entry point
-def collect(out, trajectories: int, seed: int, workers: int | None = None, shard_size: int = DEFAULT_SHARD_SIZE,
-            progress: bool = True, vehicle: str = "crazyflie2", noise=None, batch_size: int | None = None,
-            force: bool = False, backend=None) -> Path:
+def collect(
+    out,
+    trajectories: int,
+    seed: int,
+    workers: int | None = None,
+    shard_size: int = DEFAULT_SHARD_SIZE,
+    progress: bool = True,
+    vehicle: str = "crazyflie2",
+    noise=None,
+    batch_size: int | None = None,
+    force: bool = False,
+    backend=None,
+) -> Path:
     """Collect ``trajectories`` commanded/flown pairs into ``out`` (.npz); see the module doc.
 
     Args:
@@ -376,8 +453,9 @@ def collect(out, trajectories: int, seed: int, workers: int | None = None, shard
     seed = validate.integer(seed, "seed", min=0)
     shard_size = validate.integer(shard_size, "shard_size", min=1)
     workers = min(2, os.cpu_count() or 1) if workers is None else validate.integer(workers, "workers", min=1)
-    batch = min(DEFAULT_BATCH_SIZE, shard_size) if batch_size is None else \
-        validate.integer(batch_size, "batch_size", min=1)
+    batch = (
+        min(DEFAULT_BATCH_SIZE, shard_size) if batch_size is None else validate.integer(batch_size, "batch_size", min=1)
+    )
     if shard_size % batch:
         raise ValueError(f"batch_size {batch} must divide shard_size {shard_size}")
     if noise is None:
@@ -394,19 +472,28 @@ def collect(out, trajectories: int, seed: int, workers: int | None = None, shard
     config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
     shards = path.with_name(path.name + ".shards")
     if path.exists() and not shards.exists() and not force:
-        raise ValueError(f"{path} exists and has no shard folder {shards.name}/ (not a collection to resume); "
-                         f"pass --force to replace it, or choose another --out")
+        raise ValueError(
+            f"{path} exists and has no shard folder {shards.name}/ (not a collection to resume); "
+            f"pass --force to replace it, or choose another --out"
+        )
     _prepare_shards_dir(shards, config)
 
     n_shards = math.ceil(M / shard_size)
     sizes = [min(shard_size, M - k * shard_size) for k in range(n_shards)]
     todo = _todo(shards, sizes, config_hash)
-    jobs = [(seed, k, sizes[k], batch, vehicle, noise, config_hash, k * (shard_size // batch))
-            for k in todo]
+    jobs = [(seed, k, sizes[k], batch, vehicle, noise, config_hash, k * (shard_size // batch)) for k in todo]
 
     from tqdm import tqdm
-    bar = tqdm(total=M, initial=M - sum(sizes[k] for k in todo), unit="traj", desc="collect",
-               disable=not progress, dynamic_ncols=True, file=sys.stderr)
+
+    bar = tqdm(
+        total=M,
+        initial=M - sum(sizes[k] for k in todo),
+        unit="traj",
+        desc="collect",
+        disable=not progress,
+        dynamic_ncols=True,
+        file=sys.stderr,
+    )
     try:
         if jobs:
             _fan_out(shards, jobs, workers, lambda result: bar.update(result[1]), backend)
@@ -417,8 +504,16 @@ def collect(out, trajectories: int, seed: int, workers: int | None = None, shard
 
 
 def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> None:
-    keys = ("coefficients", "commanded_pos", "commanded_vel", "flown_pos", "v_max", "d_hausdorff",
-            "d_hausdorff_points", "group")
+    keys = (
+        "coefficients",
+        "commanded_pos",
+        "commanded_vel",
+        "flown_pos",
+        "v_max",
+        "d_hausdorff",
+        "d_hausdorff_points",
+        "group",
+    )
     parts = {k: [] for k in keys}
     diverged, messages, t = [], [], None
     for k in range(n_shards):
@@ -435,17 +530,23 @@ def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> 
         arrays[key] = np.concatenate(parts[key])[keep]
     arrays["index"] = np.flatnonzero(keep).astype(np.int64)
     meta = {k: v for k, v in config.items() if k not in ("shard_size", "batch_size")}
-    meta.update({
-        "batch_size": config["batch_size"], "n_requested": int(len(div)), "n_trajectories": int(keep.sum()),
-        "n_diverged": int(div.sum()), "diverged_index": np.flatnonzero(div).tolist(),
-        "diverged_messages": messages[:50], "n_groups": int(len(np.unique(np.concatenate(parts["group"])))),
-        "code_version": _code_version(),
-        "hausdorff": "d_hausdorff: symmetric polyline Hausdorff over [0, P*T] (label); d_hausdorff_points: "
-                     "point-set Hausdorff of the samples (scipy directed_hausdorff both ways)",
-        "units": {"t": "s", "T": "s", "positions": "m", "velocities": "m/s", "v_max": "m/s", "d_hausdorff": "m"},
-        "coefficients": "paper convention tau(s) = sum_j c_j s^j / j!, per segment (torch_mppi.trajectory)",
-        "seed": seed,
-    })
+    meta.update(
+        {
+            "batch_size": config["batch_size"],
+            "n_requested": int(len(div)),
+            "n_trajectories": int(keep.sum()),
+            "n_diverged": int(div.sum()),
+            "diverged_index": np.flatnonzero(div).tolist(),
+            "diverged_messages": messages[:50],
+            "n_groups": int(len(np.unique(np.concatenate(parts["group"])))),
+            "code_version": _code_version(),
+            "hausdorff": "d_hausdorff: symmetric polyline Hausdorff over [0, P*T] (label); d_hausdorff_points: "
+            "point-set Hausdorff of the samples (scipy directed_hausdorff both ways)",
+            "units": {"t": "s", "T": "s", "positions": "m", "velocities": "m/s", "v_max": "m/s", "d_hausdorff": "m"},
+            "coefficients": "paper convention tau(s) = sum_j c_j s^j / j!, per segment (torch_mppi.trajectory)",
+            "seed": seed,
+        }
+    )
     arrays["metadata"] = np.array(json.dumps(meta, sort_keys=True))
     arrays["checksum"] = np.array(content_hash(arrays))
     try:
@@ -460,19 +561,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="output .npz (shards go to OUT.shards/)")
     parser.add_argument("--trajectories", required=True, type=int, help="number of trajectories to fly")
     parser.add_argument("--seed", required=True, type=int, help="random seed (>= 0)")
-    parser.add_argument("--workers", type=int, default=None,
-                        help="local worker processes (default min(2, CPU count)); the data does not depend on it")
-    parser.add_argument("--shard-size", type=int, default=DEFAULT_SHARD_SIZE,
-                        help=f"trajectories per shard file (default {DEFAULT_SHARD_SIZE})")
-    parser.add_argument("--batch-size", type=int, default=None,
-                        help="vehicles simulated together, one 'group' (default min(512, shard size))")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="local worker processes (default min(2, CPU count)); the data does not depend on it",
+    )
+    parser.add_argument(
+        "--shard-size",
+        type=int,
+        default=DEFAULT_SHARD_SIZE,
+        help=f"trajectories per shard file (default {DEFAULT_SHARD_SIZE})",
+    )
+    parser.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="vehicles simulated together, one 'group' (default min(512, shard size))",
+    )
     parser.add_argument("--vehicle", default="crazyflie2", help="vehicle name (sim/params)")
-    parser.add_argument("--noise", default="default",
-                        help="odometry noise table of sim/params/noise.toml, or 'none' (default: default)")
+    parser.add_argument(
+        "--noise", default="default", help="odometry noise table of sim/params/noise.toml, or 'none' (default: default)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--force", action="store_true",
-                        help="replace an existing OUT that has no shard folder (a dataset from elsewhere)")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing OUT that has no shard folder (a dataset from elsewhere)",
+    )
     from sim.backends import add_ray_argument
+
     add_ray_argument(parser)  # one task per shard; the data is the same
     return parser
 
@@ -483,11 +601,22 @@ def run(args: argparse.Namespace) -> int:
     try:
         from sim.backends import open_ray
         from sim.sensors import OdometryNoise
+
         noise = OdometryNoise.none() if args.noise == "none" else OdometryNoise.from_toml(args.noise)
         with open_ray(getattr(args, "ray", None)) as backend:  # None: the local pool of --workers
-            path = collect(args.out, args.trajectories, args.seed, workers=args.workers, shard_size=args.shard_size,
-                           progress=not args.no_progress, vehicle=args.vehicle, noise=noise,
-                           batch_size=args.batch_size, force=bool(getattr(args, "force", False)), backend=backend)
+            path = collect(
+                args.out,
+                args.trajectories,
+                args.seed,
+                workers=args.workers,
+                shard_size=args.shard_size,
+                progress=not args.no_progress,
+                vehicle=args.vehicle,
+                noise=noise,
+                batch_size=args.batch_size,
+                force=bool(getattr(args, "force", False)),
+                backend=backend,
+            )
     except (ValueError, TypeError, OSError) as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2

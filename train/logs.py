@@ -69,6 +69,7 @@ Bad input (missing column, non-numeric or non-finite value, time not strictly in
 below 50 Hz, no segment fits): ``ValueError`` with one line ``FILE: row R, column C: what``; the
 CLI prints it and exits 2.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -84,10 +85,25 @@ import numpy as np
 
 from torch_mppi import validate
 
-__all__ = ["read_csv", "from_arrays", "import_log", "planner_features", "over_samples", "require_arrays",
-           "check_sample_dataset",
-           "NEEDS", "SAMPLE_ARRAYS", "REQUIRED_COLUMNS", "JERK_COLUMNS", "MIN_RATE", "GAP_PERIODS",
-           "SCHEMA_VERSION", "add_arguments", "run", "main"]
+__all__ = [
+    "read_csv",
+    "from_arrays",
+    "import_log",
+    "planner_features",
+    "over_samples",
+    "require_arrays",
+    "check_sample_dataset",
+    "NEEDS",
+    "SAMPLE_ARRAYS",
+    "REQUIRED_COLUMNS",
+    "JERK_COLUMNS",
+    "MIN_RATE",
+    "GAP_PERIODS",
+    "SCHEMA_VERSION",
+    "add_arguments",
+    "run",
+    "main",
+]
 
 SCHEMA_VERSION = 1
 MIN_RATE = 50.0  # [Hz]
@@ -145,8 +161,12 @@ def read_csv(path) -> dict[str, np.ndarray]:
             index.setdefault(name, j)
         missing = [c for c in REQUIRED_COLUMNS if c not in index]
         if missing:
-            where.fail(-1, missing[0], f"missing from the header (missing: {', '.join(missing)}; required: "
-                                      f"{', '.join(REQUIRED_COLUMNS)}; optional: {', '.join(JERK_COLUMNS)})")
+            where.fail(
+                -1,
+                missing[0],
+                f"missing from the header (missing: {', '.join(missing)}; required: "
+                f"{', '.join(REQUIRED_COLUMNS)}; optional: {', '.join(JERK_COLUMNS)})",
+            )
         jerk = [c for c in JERK_COLUMNS if c in index]
         if jerk and len(jerk) != 3:
             absent = [c for c in JERK_COLUMNS if c not in index]
@@ -161,8 +181,11 @@ def read_csv(path) -> dict[str, np.ndarray]:
                 if not row or (len(row) == 1 and not row[0].strip()):
                     where.fail(i, None, "empty row")
                 if len(row) < need:
-                    where.fail(i, names[min(len(row), need - 1)] if len(row) < len(names) else None,
-                               f"{len(row)} fields, the header has {len(names)}")
+                    where.fail(
+                        i,
+                        names[min(len(row), need - 1)] if len(row) < len(names) else None,
+                        f"{len(row)} fields, the header has {len(names)}",
+                    )
                 for col, j, name in zip(store, cols, wanted):
                     try:
                         col.append(float(row[j]))
@@ -210,9 +233,19 @@ def _window(x, t, idx, ends_t):
     return np.concatenate([e[:, :1], x[idx], e[:, 1:]], 1)
 
 
-def from_arrays(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk=None, segment: float | None = None,
-                stride: float | None = None, K: int | None = None, source: str = "from_arrays",
-                _first_row: int | None = None) -> dict:
+def from_arrays(
+    t,
+    cmd_pos,
+    cmd_vel,
+    cmd_acc,
+    measured_pos,
+    cmd_jerk=None,
+    segment: float | None = None,
+    stride: float | None = None,
+    K: int | None = None,
+    source: str = "from_arrays",
+    _first_row: int | None = None,
+) -> dict:
     """Cut a log into segments and label them; returns the dataset arrays (module doc), with
     ``metadata`` as a JSON string (as stored).
 
@@ -244,13 +277,18 @@ def from_arrays(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk=None, segme
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
         i = int(bad[0]) + 1
-        where.fail(i, "t", f"time {t[i]!r} s is not after the previous sample's {t[i - 1]!r} s "
-                           f"(t must increase strictly)")
+        where.fail(
+            i, "t", f"time {t[i]!r} s is not after the previous sample's {t[i - 1]!r} s (t must increase strictly)"
+        )
     period = float(np.median(dt))
     if period > 1.0 / MIN_RATE * (1 + 1e-6):
         i = int(np.flatnonzero(dt > 1.0 / MIN_RATE * (1 + 1e-6))[0]) + 1
-        where.fail(i, "t", f"sample rate {1.0 / period:.4g} Hz (median period {period * 1e3:.4g} ms) is below "
-                           f"the minimum {MIN_RATE:g} Hz")
+        where.fail(
+            i,
+            "t",
+            f"sample rate {1.0 / period:.4g} Hz (median period {period * 1e3:.4g} ms) is below "
+            f"the minimum {MIN_RATE:g} Hz",
+        )
     cuts = np.flatnonzero(dt > GAP_PERIODS * period) + 1
     starts, ends = np.r_[0, cuts], np.r_[cuts, n]  # pieces [starts[p], ends[p])
     if jerk is None:
@@ -273,9 +311,13 @@ def from_arrays(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk=None, segme
     if not seg_t0:
         longest = int(np.argmax(t[ends - 1] - t[starts]))
         a, b = starts[longest], ends[longest]
-        where.fail(int(a), "t", f"no segment of {segment:g} s fits: the longest contiguous piece is "
-                                f"{t[b - 1] - t[a]:.4g} s ({where.row(int(a))} to {where.row(int(b - 1))}; "
-                                f"a step > {GAP_PERIODS:g} sample periods is a gap)")
+        where.fail(
+            int(a),
+            "t",
+            f"no segment of {segment:g} s fits: the longest contiguous piece is "
+            f"{t[b - 1] - t[a]:.4g} s ({where.row(int(a))} to {where.row(int(b - 1))}; "
+            f"a step > {GAP_PERIODS:g} sample periods is a gap)",
+        )
     t0 = np.asarray(seg_t0)
     piece = np.asarray(seg_piece, dtype=np.int64)
     M = len(t0)
@@ -307,29 +349,60 @@ def from_arrays(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk=None, segme
     row0 = np.searchsorted(t, t0 - 1e-3 * period, side="left")
     f4 = np.float32
     meta = {
-        "schema_version": SCHEMA_VERSION, "source": "flight log", "file": str(source),
-        "n_samples": int(n), "rate_hz": 1.0 / period, "median_period_s": period,
-        "n_pieces": int(len(starts)), "gaps_at": [where.row(int(i)) for i in cuts[:50]],
-        "segment_s": segment, "stride_s": stride, "K": K, "n_segments": int(M),
-        "jerk": "from the log" if cmd_jerk is not None else
-                "central differences of acceleration within each piece (np.gradient, edge_order=2)",
+        "schema_version": SCHEMA_VERSION,
+        "source": "flight log",
+        "file": str(source),
+        "n_samples": int(n),
+        "rate_hz": 1.0 / period,
+        "median_period_s": period,
+        "n_pieces": int(len(starts)),
+        "gaps_at": [where.row(int(i)) for i in cuts[:50]],
+        "segment_s": segment,
+        "stride_s": stride,
+        "K": K,
+        "n_segments": int(M),
+        "jerk": "from the log"
+        if cmd_jerk is not None
+        else "central differences of acceleration within each piece (np.gradient, edge_order=2)",
         "hausdorff": "d_hausdorff: symmetric polyline Hausdorff between commanded and measured positions over "
-                     "each segment at the log's own rate, ends interpolated (risk_models.hausdorff)",
+        "each segment at the log's own rate, ends interpolated (risk_models.hausdorff)",
         "features": "commanded pos/vel/acc/jerk linearly resampled at t_start + t (the planner's sample times)",
-        "units": {"t": "s", "positions": "m", "velocities": "m/s", "accelerations": "m/s^2", "jerk": "m/s^3",
-                  "v_max": "m/s", "d_hausdorff": "m"},
+        "units": {
+            "t": "s",
+            "positions": "m",
+            "velocities": "m/s",
+            "accelerations": "m/s^2",
+            "jerk": "m/s^3",
+            "v_max": "m/s",
+            "d_hausdorff": "m",
+        },
     }
-    return {"t": grid, "horizon": np.array(segment),
-            "commanded_pos": resample(pos).astype(f4), "commanded_vel": resample(vel).astype(f4),
-            "commanded_acc": resample(acc).astype(f4), "commanded_jerk": resample(jerk).astype(f4),
-            "flown_pos": resample(meas).astype(f4), "v_max": v_max, "d_hausdorff": d_h, "group": piece,
-            "index": np.arange(M, dtype=np.int64), "t_start": t0, "row_start": row0.astype(np.int64)
-            + (0 if _first_row is None else _first_row),
-            "metadata": np.array(json.dumps(meta, sort_keys=True))}
+    return {
+        "t": grid,
+        "horizon": np.array(segment),
+        "commanded_pos": resample(pos).astype(f4),
+        "commanded_vel": resample(vel).astype(f4),
+        "commanded_acc": resample(acc).astype(f4),
+        "commanded_jerk": resample(jerk).astype(f4),
+        "flown_pos": resample(meas).astype(f4),
+        "v_max": v_max,
+        "d_hausdorff": d_h,
+        "group": piece,
+        "index": np.arange(M, dtype=np.int64),
+        "t_start": t0,
+        "row_start": row0.astype(np.int64) + (0 if _first_row is None else _first_row),
+        "metadata": np.array(json.dumps(meta, sort_keys=True)),
+    }
 
 
-def import_log(csv_path, out, segment: float | None = None, stride: float | None = None,
-               K: int | None = None, vehicle: str | None = None) -> Path:
+def import_log(
+    csv_path,
+    out,
+    segment: float | None = None,
+    stride: float | None = None,
+    K: int | None = None,
+    vehicle: str | None = None,
+) -> Path:
     """Read ``csv_path`` (module doc), cut and label it (:func:`from_arrays`), write ``out``
     (.npz, atomically). ``vehicle``: the name stored in the metadata, which ``risk-mppi train``
     uses as the checkpoints' prefix (default: the CSV's file stem when it is a plain name, else
@@ -344,9 +417,19 @@ def import_log(csv_path, out, segment: float | None = None, stride: float | None
     vehicle = validate.name_rule(vehicle, "vehicle")
     cols = read_csv(csv_path)
     stack = lambda names: np.stack([cols[c] for c in names], -1)
-    data = from_arrays(cols["t"], stack(POS_COLUMNS), stack(VEL_COLUMNS), stack(ACC_COLUMNS),
-                       stack(MEASURED_COLUMNS), stack(JERK_COLUMNS) if JERK_COLUMNS[0] in cols else None,
-                       segment=segment, stride=stride, K=K, source=str(csv_path), _first_row=2)
+    data = from_arrays(
+        cols["t"],
+        stack(POS_COLUMNS),
+        stack(VEL_COLUMNS),
+        stack(ACC_COLUMNS),
+        stack(MEASURED_COLUMNS),
+        stack(JERK_COLUMNS) if JERK_COLUMNS[0] in cols else None,
+        segment=segment,
+        stride=stride,
+        K=K,
+        source=str(csv_path),
+        _first_row=2,
+    )
     meta = json.loads(str(data["metadata"]))
     meta["file_sha256"] = hashlib.sha256(Path(csv_path).read_bytes()).hexdigest()
     meta["columns"] = sorted(cols)
@@ -378,9 +461,11 @@ def require_arrays(data: dict, models, data_path="dataset") -> None:
             if name in data or (spline and name in SAMPLE_ARRAYS):
                 continue
             what = "spline coefficients" if name in ("coefficients", "T") else "trajectory samples"
-            raise ValueError(f"{data_path}: the {kind} risk model's features need {what} (array {name!r}), which "
-                             f"this dataset lacks" + (" (an imported flight log holds samples only)"
-                                                      if name in ("coefficients", "T") else ""))
+            raise ValueError(
+                f"{data_path}: the {kind} risk model's features need {what} (array {name!r}), which "
+                f"this dataset lacks"
+                + (" (an imported flight log holds samples only)" if name in ("coefficients", "T") else "")
+            )
 
 
 def over_samples(fn, pos, vel, acc, jerk, t, chunk: int = 4096, dtype=None, empty: tuple = ()):
@@ -395,7 +480,7 @@ def over_samples(fn, pos, vel, acc, jerk, t, chunk: int = 4096, dtype=None, empt
     tt = torch.as_tensor(np.asarray(t)).to(dtype)
     chunk = validate.integer(chunk, "chunk", min=1)
     with torch.no_grad():
-        out = [fn(TrajectoryBatch(*(a[i:i + chunk] for a in arrs), t=tt)) for i in range(0, arrs[0].shape[0], chunk)]
+        out = [fn(TrajectoryBatch(*(a[i : i + chunk] for a in arrs), t=tt)) for i in range(0, arrs[0].shape[0], chunk)]
     return torch.cat(out, 0) if out else torch.zeros(0, *empty, dtype=dtype)
 
 
@@ -409,8 +494,10 @@ def planner_features(data: dict, data_path, spec, cfg, models=("mlp", "vmax_line
     t = np.asarray(data["t"], dtype=np.float64)
     want = np.linspace(0.0, cfg.horizon, cfg.K)
     if t.shape != want.shape or not np.allclose(t, want, rtol=0, atol=1e-9):
-        raise ValueError(f"{data_path}: segments are sampled at K = {t.shape[0]} times over {t[-1]:g} s, the planner "
-                         f"at K = {cfg.K} over {cfg.horizon:g} s; import the log with --segment {cfg.horizon:g}")
+        raise ValueError(
+            f"{data_path}: segments are sampled at K = {t.shape[0]} times over {t[-1]:g} s, the planner "
+            f"at K = {cfg.K} over {cfg.horizon:g} s; import the log with --segment {cfg.horizon:g}"
+        )
     arrs = [data[k] for k in SAMPLE_ARRAYS[1:]]
     M = arrs[0].shape[0]
     for k, a in zip(SAMPLE_ARRAYS[1:], arrs):
@@ -428,8 +515,10 @@ def check_sample_dataset(data: dict, path="dataset", min_segments: int = 50) -> 
     ValueError naming the file and the array otherwise."""
     for k in SAMPLE_ARRAYS + ("d_hausdorff", "group"):
         if k not in data:
-            raise ValueError(f"{path}: missing array {k!r} (an imported flight log holds {', '.join(SAMPLE_ARRAYS)}, "
-                             f"d_hausdorff, group)")
+            raise ValueError(
+                f"{path}: missing array {k!r} (an imported flight log holds {', '.join(SAMPLE_ARRAYS)}, "
+                f"d_hausdorff, group)"
+            )
         a = data[k]
         if a.dtype.kind not in "fiu":
             raise ValueError(f"{path}: {k} must hold real numbers, got dtype {a.dtype}")
@@ -447,8 +536,10 @@ def check_sample_dataset(data: dict, path="dataset", min_segments: int = 50) -> 
     if g.shape != (M,) or g.dtype.kind not in "iu":
         raise ValueError(f"{path}: group must be ({M},) integers, got {g.dtype} {g.shape}")
     if M < min_segments:
-        raise ValueError(f"{path}: too small dataset (M = {M} < {min_segments} segments; a longer log, or a "
-                         f"shorter --stride for overlapping segments)")
+        raise ValueError(
+            f"{path}: too small dataset (M = {M} < {min_segments} segments; a longer log, or a "
+            f"shorter --stride for overlapping segments)"
+        )
     if (d < 0).any():
         raise ValueError(f"{path}: d_hausdorff must be >= 0 [m], got min {float(d.min())!r}")
     if not (d > 0).any():
@@ -459,34 +550,53 @@ def check_sample_dataset(data: dict, path="dataset", min_segments: int = 50) -> 
 # ---------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``import-log`` options to ``parser`` (for registering it as a subcommand)."""
-    parser.add_argument("--in", dest="input", required=True, metavar="CSV",
-                        help="flight log CSV (columns: see python -m train.logs --help)")
+    parser.add_argument(
+        "--in",
+        dest="input",
+        required=True,
+        metavar="CSV",
+        help="flight log CSV (columns: see python -m train.logs --help)",
+    )
     parser.add_argument("--out", required=True, help="output dataset (.npz), the schema of `risk-mppi collect`")
-    parser.add_argument("--segment", type=float, default=None,
-                        help="segment length [s] (default: the planner's horizon, 5 s)")
-    parser.add_argument("--stride", type=float, default=None,
-                        help="time [s] between segment starts (default: the segment length, no overlap)")
-    parser.add_argument("--vehicle", default=None,
-                        help="vehicle name stored in the dataset, the checkpoints' prefix in `risk-mppi train` "
-                             "(default: the CSV's file stem)")
+    parser.add_argument(
+        "--segment", type=float, default=None, help="segment length [s] (default: the planner's horizon, 5 s)"
+    )
+    parser.add_argument(
+        "--stride",
+        type=float,
+        default=None,
+        help="time [s] between segment starts (default: the segment length, no overlap)",
+    )
+    parser.add_argument(
+        "--vehicle",
+        default=None,
+        help="vehicle name stored in the dataset, the checkpoints' prefix in `risk-mppi train` "
+        "(default: the CSV's file stem)",
+    )
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
     """Run a parsed ``import-log`` command. Bad input raises ValueError with one line (the CLI
     prints it and exits 2)."""
-    path = import_log(args.input, args.out, segment=args.segment, stride=args.stride,
-                      vehicle=getattr(args, "vehicle", None))
+    path = import_log(
+        args.input, args.out, segment=args.segment, stride=args.stride, vehicle=getattr(args, "vehicle", None)
+    )
     meta = json.loads(str(np.load(path, allow_pickle=False)["metadata"]))
-    print(f"wrote {path}: {meta['n_segments']} segments of {meta['segment_s']:g} s from {meta['n_pieces']} "
-          f"contiguous piece(s) at {meta['rate_hz']:.4g} Hz")
+    print(
+        f"wrote {path}: {meta['n_segments']} segments of {meta['segment_s']:g} s from {meta['n_pieces']} "
+        f"contiguous piece(s) at {meta['rate_hz']:.4g} Hz"
+    )
     return 0
 
 
 def main(argv=None) -> int:
     """``python -m train.logs`` entry point; returns the exit code (2 on bad input)."""
-    parser = add_arguments(argparse.ArgumentParser(prog="python -m train.logs", description=__doc__,
-                                                   formatter_class=argparse.RawDescriptionHelpFormatter))
+    parser = add_arguments(
+        argparse.ArgumentParser(
+            prog="python -m train.logs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        )
+    )
     args = parser.parse_args(argv)
     try:
         return run(args)

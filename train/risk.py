@@ -26,6 +26,7 @@
 :func:`train` is these steps as named calls: :func:`load_dataset`, ``_planner_features``,
 ``split_by_group``, ``_fit``, ``_calibrate`` / ``_resplit``, ``_report``, ``_save``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -65,8 +66,10 @@ def load_dataset(path) -> dict:
         return check_sample_dataset(data, path)  # samples, no splines: train.logs checks them
     missing = [k for k in REQUIRED if k not in data]
     if missing:
-        raise ValueError(f"{path}: missing arrays {missing} (a dataset of `risk-mppi collect` has {list(REQUIRED)}, "
-                         f"one of `risk-mppi import-log` {list(REQUIRED_SAMPLES)})")
+        raise ValueError(
+            f"{path}: missing arrays {missing} (a dataset of `risk-mppi collect` has {list(REQUIRED)}, "
+            f"one of `risk-mppi import-log` {list(REQUIRED_SAMPLES)})"
+        )
     for k in ("coefficients", "T", "d_hausdorff"):
         a = data[k]
         if a.dtype.kind not in "fiu":
@@ -127,8 +130,12 @@ def _outputs(out, vehicle: str) -> dict[str, Path]:
     base = Path(out)
     if base.exists() and not base.is_dir():
         raise ValueError(f"--out {str(base)!r} is not a directory")
-    paths = {"mlp": base / f"{vehicle}_mlp", "vmax_linear": base / f"{vehicle}_vmax_linear",
-             "metrics": base / f"{vehicle}_metrics.json", "figure": base / f"{vehicle}_dh_vs_vmax.png"}
+    paths = {
+        "mlp": base / f"{vehicle}_mlp",
+        "vmax_linear": base / f"{vehicle}_vmax_linear",
+        "metrics": base / f"{vehicle}_metrics.json",
+        "figure": base / f"{vehicle}_dh_vs_vmax.png",
+    }
     root = base.resolve()
     for p in paths.values():
         if p.resolve().parent != root:
@@ -141,8 +148,10 @@ def _check_overwrite(paths: dict, force: bool) -> None:
     files += [paths["metrics"], paths["figure"]]
     existing = [f.name for f in files if f.exists() or f.is_symlink()]
     if existing and not force:
-        raise ValueError(f"{files[0].parent} already holds {', '.join(existing)}; pass --force to overwrite "
-                         f"(or choose another --out)")
+        raise ValueError(
+            f"{files[0].parent} already holds {', '.join(existing)}; pass --force to overwrite "
+            f"(or choose another --out)"
+        )
 
 
 def _planner_features(data: dict, data_path, spec: FeatureSpec, cfg: PlannerConfig) -> tuple[Tensor, np.ndarray]:
@@ -164,8 +173,9 @@ def _fit(X, v, d_h, group, tr, spec: FeatureSpec, seed: int, max_epochs: int, pa
     MLP training history)``."""
     linear = fit_vmax_linear(v[tr], d_h[tr], tau=0.95)
     log(f"VmaxLinear: d_H = {linear.intercept * 100:.3f} cm + {linear.slope * 100:.3f} cm/(m/s) * v_max")
-    mlp, hist = fit_mlp(X[tr], d_h[tr], spec=spec, groups=group[tr], seed=seed, max_epochs=max_epochs,
-                        patience=patience)
+    mlp, hist = fit_mlp(
+        X[tr], d_h[tr], spec=spec, groups=group[tr], seed=seed, max_epochs=max_epochs, patience=patience
+    )
     log(f"MLP: best epoch {hist['best_epoch']} of {hist['epochs']}, validation pinball {hist['best_val_loss']:.4f}")
     with torch.no_grad():
         raw_mlp = mlp.predict_features(torch.as_tensor(X, dtype=torch.float32)).double().numpy()
@@ -197,48 +207,95 @@ def _resplit(models: dict, raw: dict, d_h, group, held, alpha: float, seed: int,
     return spread
 
 
-def _report(data, data_path, out, seed: int, alpha: float, vehicle: str, spec: FeatureSpec, cfg: PlannerConfig,
-            split: tuple, hist: dict, main: dict, spread: dict) -> dict:
+def _report(
+    data,
+    data_path,
+    out,
+    seed: int,
+    alpha: float,
+    vehicle: str,
+    spec: FeatureSpec,
+    cfg: PlannerConfig,
+    split: tuple,
+    hist: dict,
+    main: dict,
+    spread: dict,
+) -> dict:
     """The metrics document (``OUT/<vehicle>_metrics.json``, less ``wall_time_s``)."""
     tr, cal, te = split
     hashed = REQUIRED if "coefficients" in data else REQUIRED_SAMPLES
-    metrics = {"dataset": str(data_path), "dataset_hash": dataset_hash({k: data[k] for k in hashed}),
-               "n_trajectories": int(len(data["d_hausdorff"])),
-               "split": {"train": len(tr), "calibration": len(cal), "test": len(te)},
-               "seed": int(seed), "alpha": alpha, "quantile": 0.95, "vehicle": vehicle,
-               "feature_spec": spec.to_dict(), "planner_sample_times": {"K": cfg.K, "horizon_s": cfg.horizon},
-               "mlp_training": {k: hist[k] for k in ("best_epoch", "epochs", "best_val_loss")},
-               "models": {}}
+    metrics = {
+        "dataset": str(data_path),
+        "dataset_hash": dataset_hash({k: data[k] for k in hashed}),
+        "n_trajectories": int(len(data["d_hausdorff"])),
+        "split": {"train": len(tr), "calibration": len(cal), "test": len(te)},
+        "seed": int(seed),
+        "alpha": alpha,
+        "quantile": 0.95,
+        "vehicle": vehicle,
+        "feature_spec": spec.to_dict(),
+        "planner_sample_times": {"K": cfg.K, "horizon_s": cfg.horizon},
+        "mlp_training": {k: hist[k] for k in ("best_epoch", "epochs", "best_val_loss")},
+        "models": {},
+    }
     for name in ("mlp", "vmax_linear"):
         c, m = main[name]
         covs = [x["coverage"] for x in spread[name]]
         stat = (lambda f, xs: float(f(xs))) if covs else (lambda f, xs: None)  # --resplits 0: no spread
-        metrics["models"][name] = {**m, "conformal_offset_m": c.offset,
-                                   "coverage_resplits": {"mean": stat(np.mean, covs), "std": stat(np.std, covs),
-                                                         "min": stat(np.min, covs), "values": covs},
-                                   "mean_bound_resplits": stat(np.mean, [x["mean_bound"] for x in spread[name]])}
+        metrics["models"][name] = {
+            **m,
+            "conformal_offset_m": c.offset,
+            "coverage_resplits": {
+                "mean": stat(np.mean, covs),
+                "std": stat(np.std, covs),
+                "min": stat(np.min, covs),
+                "values": covs,
+            },
+            "mean_bound_resplits": stat(np.mean, [x["mean_bound"] for x in spread[name]]),
+        }
     ratio = metrics["models"]["mlp"]["mean_bound"] / metrics["models"]["vmax_linear"]["mean_bound"]
     metrics["mlp_over_linear_mean_bound"] = ratio
-    metrics["targets"] = {"coverage_ge_0.95": {k: metrics["models"][k]["coverage"] >= 0.95 for k in metrics["models"]},
-                          "mlp_at_least_25pct_tighter": ratio <= 0.75}
+    metrics["targets"] = {
+        "coverage_ge_0.95": {k: metrics["models"][k]["coverage"] >= 0.95 for k in metrics["models"]},
+        "mlp_at_least_25pct_tighter": ratio <= 0.75,
+    }
     metrics["command"] = f"risk-mppi train --data {data_path} --out {out} --seed {seed}"
     return metrics
 
 
 def _save(paths: dict, vehicle: str, seed: int, meta: dict, metrics: dict, main: dict, raw: dict, v, d_h, te) -> None:
     """Checkpoints (``OUT/<vehicle>_<model>``) and the figure; the metrics JSON is written last."""
-    common = {"dataset_hash": metrics["dataset_hash"], "vehicle": vehicle, "seed": int(seed),
-              "collection": {k: meta.get(k) for k in ("seed", "schema_version", "code_version") if k in meta}}
+    common = {
+        "dataset_hash": metrics["dataset_hash"],
+        "vehicle": vehicle,
+        "seed": int(seed),
+        "collection": {k: meta.get(k) for k in ("seed", "schema_version", "code_version") if k in meta},
+    }
     for name in ("mlp", "vmax_linear"):
         save(paths[name], main[name][0], {**common, "metrics": metrics["models"][name]})
     bounds = {name: np.maximum(raw[name][te] + main[name][0].offset, 0) for name in ("mlp", "vmax_linear")}
-    _fig(paths["figure"], v[te], d_h[te], bounds["vmax_linear"], bounds["mlp"],
-         f"{vehicle}: tracking error vs max speed (test split, n = {len(te)})")
+    _fig(
+        paths["figure"],
+        v[te],
+        d_h[te],
+        bounds["vmax_linear"],
+        bounds["mlp"],
+        f"{vehicle}: tracking error vs max speed (test split, n = {len(te)})",
+    )
 
 
-def train(data_path, out="checkpoints", seed: int = 0, alpha: float = 0.05, resplits: int = 5,
-          vehicle: str | None = None, max_epochs: int = 300, patience: int = 30, progress: bool = True,
-          force: bool = False) -> dict:
+def train(
+    data_path,
+    out="checkpoints",
+    seed: int = 0,
+    alpha: float = 0.05,
+    resplits: int = 5,
+    vehicle: str | None = None,
+    max_epochs: int = 300,
+    patience: int = 30,
+    progress: bool = True,
+    force: bool = False,
+) -> dict:
     """Fit, calibrate and evaluate both models; write checkpoints, metrics and the figure.
     Returns the metrics dict (also written to ``OUT/<vehicle>_metrics.json``).
 
@@ -276,10 +333,14 @@ def _log_summary(log, metrics: dict, out: Path, vehicle: str) -> None:
         m = metrics["models"][name]
         rs = m["coverage_resplits"]
         spread = f"resplits {rs['mean']:.3f} ± {rs['std']:.3f}" if rs["values"] else "no resplits"
-        log(f"{name:12s} test coverage {m['coverage']:.3f} ({spread}), mean bound {m['mean_bound'] * 100:.2f} cm, "
-            f"bound/d_H {m['tightness']:.2f}, false-safe {m['false_safe_rate']:.3f}")
-    log(f"MLP mean bound = {metrics['mlp_over_linear_mean_bound']:.2f} x VmaxLinear's; wrote "
-        f"{out}/{vehicle}_{{mlp,vmax_linear}}.* and metrics")
+        log(
+            f"{name:12s} test coverage {m['coverage']:.3f} ({spread}), mean bound {m['mean_bound'] * 100:.2f} cm, "
+            f"bound/d_H {m['tightness']:.2f}, false-safe {m['false_safe_rate']:.3f}"
+        )
+    log(
+        f"MLP mean bound = {metrics['mlp_over_linear_mean_bound']:.2f} x VmaxLinear's; wrote "
+        f"{out}/{vehicle}_{{mlp,vmax_linear}}.* and metrics"
+    )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -298,14 +359,23 @@ def run(args) -> int:
         validate.fail("--alpha", "in (0, 1)", args.alpha)
     validate.integer(args.resplits, "--resplits", min=0)
     validate.integer(args.max_epochs, "--max-epochs", min=1)
-    train(args.data, args.out, seed=args.seed, alpha=args.alpha, resplits=args.resplits, vehicle=args.vehicle,
-          max_epochs=args.max_epochs, force=bool(getattr(args, "force", False)))
+    train(
+        args.data,
+        args.out,
+        seed=args.seed,
+        alpha=args.alpha,
+        resplits=args.resplits,
+        vehicle=args.vehicle,
+        max_epochs=args.max_epochs,
+        force=bool(getattr(args, "force", False)),
+    )
     return 0
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m train.risk", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m train.risk", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     add_arguments(ap)
     args = ap.parse_args(argv)
     try:

@@ -30,6 +30,7 @@ Sampling scheme of one batch (B trajectories; everything from one seeded generat
 Each batch ``(seed, group)`` has its own generator (``SeedSequence(seed, spawn_key=(group,))``),
 so a batch's content does not depend on which worker samples it or in which order.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -50,12 +51,18 @@ SPEED_GRID = 401
 
 def sampling_config() -> dict:
     """The sampling parameters as stored in a dataset's metadata (``"sampling"``)."""
-    return {"v_max_range": list(V_MAX_RANGE), "v_max": "stratified uniform, one per B bins",
-            "vertical_scale": VERTICAL_SCALE, "handover_time_s": list(HANDOVER_TIME),
-            "handover_speed_fraction": list(HANDOVER_SPEED_FRACTION),
-            "continuation_bias": list(CONTINUATION_BIAS), "handover_speed_cap": HANDOVER_SPEED_CAP,
-            "start": list(START), "speed_grid": SPEED_GRID,
-            "initial_state": "true v0, thrust axis along a0 + g e3, ZYX yaw 0, zero body rates"}
+    return {
+        "v_max_range": list(V_MAX_RANGE),
+        "v_max": "stratified uniform, one per B bins",
+        "vertical_scale": VERTICAL_SCALE,
+        "handover_time_s": list(HANDOVER_TIME),
+        "handover_speed_fraction": list(HANDOVER_SPEED_FRACTION),
+        "continuation_bias": list(CONTINUATION_BIAS),
+        "handover_speed_cap": HANDOVER_SPEED_CAP,
+        "start": list(START),
+        "speed_grid": SPEED_GRID,
+        "initial_state": "true v0, thrust axis along a0 + g e3, ZYX yaw 0, zero body rates",
+    }
 
 
 def hover_quaternion(acc: np.ndarray, gravity: float = 9.81) -> np.ndarray:
@@ -121,8 +128,9 @@ def sample_batch(seed: int, group: int, B: int) -> dict:
     V_u = evaluate(c_u, T, tt, 1)[1].numpy()  # (B, G, 3)
 
     def homogeneous(v0_, a0_):
-        return min_jerk_coefficients(p0_t, torch.from_numpy(v0_), torch.from_numpy(a0_),
-                                     p0_t[:, None].expand(B, P, 3), T)
+        return min_jerk_coefficients(
+            p0_t, torch.from_numpy(v0_), torch.from_numpy(a0_), p0_t[:, None].expand(B, P, 3), T
+        )
 
     V_h = evaluate(homogeneous(v0, a0), T, tt, 1)[1].numpy()
     f0 = np.linalg.norm(V_h, axis=-1).max(-1)
@@ -143,5 +151,12 @@ def sample_batch(seed: int, group: int, B: int) -> dict:
     wp = p0_t[:, None] + offsets * torch.from_numpy(s)[:, None, None]
     coeffs = min_jerk_coefficients(p0_t, torch.from_numpy(v0), torch.from_numpy(a0), wp, T)
     v_max = evaluate(coeffs, T, tt, 1)[1].norm(dim=-1).amax(-1).numpy()
-    return {"coefficients": coeffs.numpy(), "v_max": v_max, "p0": p0, "v0": v0, "a0": a0,
-            "quat": hover_quaternion(a0), "noise_seed": noise_seed}
+    return {
+        "coefficients": coeffs.numpy(),
+        "v_max": v_max,
+        "p0": p0,
+        "v0": v0,
+        "a0": a0,
+        "quat": hover_quaternion(a0),
+        "noise_seed": noise_seed,
+    }

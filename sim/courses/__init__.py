@@ -56,6 +56,7 @@ The start and every goal are checked with the vehicle's collision radius (``vehi
 default 0.06 m for a Crazyflie 2 with propellers): the sphere around them must be clear of every
 obstacle and inside the flight volume.
 """
+
 from __future__ import annotations
 
 import math
@@ -73,8 +74,17 @@ from torch_mppi.world import Box, Cylinder, Obstacle, Sphere, World, spans_heigh
 from ..tomlio import check_keys, read_toml
 from ..vehicle import load_vehicle
 
-__all__ = ["Course", "Region", "Start", "available", "load", "from_dict", "plot_course", "COURSE_DIR",
-           "DEFAULT_VEHICLE_RADIUS"]
+__all__ = [
+    "Course",
+    "Region",
+    "Start",
+    "available",
+    "load",
+    "from_dict",
+    "plot_course",
+    "COURSE_DIR",
+    "DEFAULT_VEHICLE_RADIUS",
+]
 
 COURSE_DIR = Path(__file__).resolve().parent
 #: [m] the default vehicle's collision sphere (Crazyflie 2 with propellers), read from its TOML
@@ -82,8 +92,16 @@ DEFAULT_VEHICLE_RADIUS = load_vehicle("crazyflie2").collision_radius
 
 Vec3 = tuple[float, float, float]
 
-_TOP_KEYS = {"name": True, "description": False, "bounds": True, "start": True,
-             "obstacles": False, "laps": True, "regions": False, "generator": False}
+_TOP_KEYS = {
+    "name": True,
+    "description": False,
+    "bounds": True,
+    "start": True,
+    "obstacles": False,
+    "laps": True,
+    "regions": False,
+    "generator": False,
+}
 _GENERATOR_KEYS = {"family": True, "seed": True, "difficulty": True, "version": True}
 _BOUNDS_KEYS = {"min": True, "max": True}
 _START_KEYS = {"position": True, "yaw": False}
@@ -165,16 +183,16 @@ class Course:
         for r in self.regions:
             if r.name == name:
                 return r
-        raise ValueError(f"course {self.name!r} has no region {name!r}; "
-                         f"regions: {[r.name for r in self.regions]}")
+        raise ValueError(f"course {self.name!r} has no region {name!r}; regions: {[r.name for r in self.regions]}")
 
     def obstacle(self, name: str) -> Obstacle:
         """The obstacle called ``name`` (ValueError listing the names if there is none)."""
         for o in self.obstacles:
             if o.name == name:
                 return o
-        raise ValueError(f"course {self.name!r} has no obstacle {name!r}; "
-                         f"obstacles: {[o.name for o in self.obstacles]}")
+        raise ValueError(
+            f"course {self.name!r} has no obstacle {name!r}; obstacles: {[o.name for o in self.obstacles]}"
+        )
 
 
 # --------------------------------------------------------------------------- public API
@@ -202,7 +220,9 @@ def load(name_or_path: str | os.PathLike, vehicle_radius: float = DEFAULT_VEHICL
     return _build(read_toml(path), path, vehicle_radius)
 
 
-def from_dict(data: dict, path: str | os.PathLike = "<course>", vehicle_radius: float = DEFAULT_VEHICLE_RADIUS) -> Course:
+def from_dict(
+    data: dict, path: str | os.PathLike = "<course>", vehicle_radius: float = DEFAULT_VEHICLE_RADIUS
+) -> Course:
     """A :class:`Course` from an already parsed document (the schema above), validated exactly
     like :func:`load`; ``path`` only labels the error messages (and ``Course.path``)."""
     return _build(data, Path(os.fspath(path)), _check_vehicle_radius(vehicle_radius))
@@ -215,8 +235,12 @@ def _check_vehicle_radius(r) -> float:
 
 def _resolve(name_or_path) -> Path:
     s = os.fspath(name_or_path)
-    looks_like_path = (isinstance(name_or_path, os.PathLike) or s.endswith(".toml")
-                       or os.sep in s or (os.altsep is not None and os.altsep in s))
+    looks_like_path = (
+        isinstance(name_or_path, os.PathLike)
+        or s.endswith(".toml")
+        or os.sep in s
+        or (os.altsep is not None and os.altsep in s)
+    )
     if looks_like_path:
         path = Path(s).expanduser()
         if not path.is_file():
@@ -224,8 +248,9 @@ def _resolve(name_or_path) -> Path:
         return path
     path = COURSE_DIR / f"{s}.toml"
     if not path.is_file():
-        raise ValueError(f"unknown course {s!r}; available courses: {', '.join(available())} "
-                         f"(or pass a path to a .toml file)")
+        raise ValueError(
+            f"unknown course {s!r}; available courses: {', '.join(available())} (or pass a path to a .toml file)"
+        )
     return path
 
 
@@ -254,8 +279,10 @@ class _Checker:
     def ident(self, value, key: str) -> str:
         s = self.string(value, key)
         if not validate.NAME_RE.match(s) or s.lower().startswith("bounds"):
-            self.fail(key, f"invalid name {s!r}: use letters, digits, '_', '.', '-', not starting "
-                           "with a digit or with 'bounds'")
+            self.fail(
+                key,
+                f"invalid name {s!r}: use letters, digits, '_', '.', '-', not starting with a digit or with 'bounds'",
+            )
         return s
 
     def _checked(self, check, value, key: str, **kw):
@@ -283,8 +310,7 @@ class _Checker:
     def min_max(self, table: dict, key: str) -> tuple[Vec3, Vec3]:
         lo, hi = self.vec3(table["min"], f"{key}.min"), self.vec3(table["max"], f"{key}.max")
         if not all(l < h for l, h in zip(lo, hi)):
-            self.fail(f"{key}.min", f"must be < {key}.max on every axis, got min={list(lo)}, "
-                                    f"max={list(hi)}")
+            self.fail(f"{key}.min", f"must be < {key}.max on every axis, got min={list(lo)}, max={list(hi)}")
         return lo, hi
 
     def array_of_tables(self, value, key: str) -> list:
@@ -294,8 +320,7 @@ class _Checker:
 
 
 def _tname(v) -> str:
-    return {dict: "a table", list: "an array", str: "a string", bool: "a boolean"}.get(
-        type(v), type(v).__name__)
+    return {dict: "a table", list: "an array", str: "a string", bool: "a boolean"}.get(type(v), type(v).__name__)
 
 
 def _join(key: str, sub: str) -> str:
@@ -320,9 +345,20 @@ def _build(data: dict, path: Path, vehicle_radius: float) -> Course:
     _check_clear(c, world, np.asarray([start.position]), ["start.position"], vehicle_radius)
     _check_clear(c, world, goals, [f"laps.goals[{i}]" for i in range(len(goals))], vehicle_radius)
     goals.setflags(write=False)
-    return Course(name=name, description=description, path=path, bounds=bounds, start=start,
-                  goals=goals, goal_radius=goal_radius, obstacles=obstacles, regions=regions,
-                  vehicle_radius=vehicle_radius, world=world, generator=generator)
+    return Course(
+        name=name,
+        description=description,
+        path=path,
+        bounds=bounds,
+        start=start,
+        goals=goals,
+        goal_radius=goal_radius,
+        obstacles=obstacles,
+        regions=regions,
+        vehicle_radius=vehicle_radius,
+        world=world,
+        generator=generator,
+    )
 
 
 def _parse_generator(c: _Checker, value) -> dict:
@@ -337,8 +373,7 @@ def _parse_generator(c: _Checker, value) -> dict:
 
 def _parse_start(c: _Checker, value) -> Start:
     t = c.table(value, "start", _START_KEYS)
-    return Start(position=c.vec3(t["position"], "start.position"),
-                 yaw=c.number(t.get("yaw", 0.0), "start.yaw"))
+    return Start(position=c.vec3(t["position"], "start.position"), yaw=c.number(t.get("yaw", 0.0), "start.yaw"))
 
 
 def _parse_laps(c: _Checker, value) -> tuple[np.ndarray, float]:
@@ -361,8 +396,7 @@ def _parse_obstacles(c: _Checker, value) -> tuple[Obstacle, ...]:
         if kind is None:
             c.fail(f"{key}.kind", "missing required key")
         if not isinstance(kind, str) or kind not in _OBSTACLE_KEYS:
-            c.fail(f"{key}.kind", f"unknown obstacle kind {kind!r}; known kinds: "
-                                  f"{', '.join(_OBSTACLE_KEYS)}")
+            c.fail(f"{key}.kind", f"unknown obstacle kind {kind!r}; known kinds: {', '.join(_OBSTACLE_KEYS)}")
         c.table(raw, key, _OBSTACLE_KEYS[kind])
         name = c.ident(raw["name"], f"{key}.name") if "name" in raw else f"{kind}{i}"
         if name in seen:
@@ -375,8 +409,12 @@ def _parse_obstacles(c: _Checker, value) -> tuple[Obstacle, ...]:
 def _make_obstacle(c: _Checker, kind: str, raw: dict, key: str, name: str) -> Obstacle:
     center = c.vec3(raw["center"], f"{key}.center")
     if kind == "box":
-        return Box(center, c.positive_vec3(raw["size"], f"{key}.size"),
-                   yaw=c.number(raw.get("yaw", 0.0), f"{key}.yaw"), name=name)
+        return Box(
+            center,
+            c.positive_vec3(raw["size"], f"{key}.size"),
+            yaw=c.number(raw.get("yaw", 0.0), f"{key}.yaw"),
+            name=name,
+        )
     radius = c.positive(raw["radius"], f"{key}.radius")
     if kind == "cylinder":
         return Cylinder(center, radius, c.positive(raw["height"], f"{key}.height"), name=name)
@@ -396,23 +434,19 @@ def _parse_regions(c: _Checker, value) -> tuple[Region, ...]:
     return tuple(out)
 
 
-def _check_clear(c: _Checker, world: World, points: np.ndarray, keys: Sequence[str],
-                 radius: float) -> None:
+def _check_clear(c: _Checker, world: World, points: np.ndarray, keys: Sequence[str], radius: float) -> None:
     """Each point's sphere of ``radius`` must be clear of obstacles and inside the bounds."""
     p = torch.as_tensor(points, dtype=torch.float64)
     idx, dist = world.nearest_obstacle(p)
     for k, i, d, q in zip(keys, idx.tolist(), dist.tolist(), points.tolist()):
         if d - radius > 0:
             continue
-        where = ("outside the flight volume 'bounds'" if i < 0
-                 else f"inside obstacle {world.names[i]!r}")
-        c.fail(k, f"{q} is {where} (clearance {d - radius:+.3f} m with vehicle radius "
-                  f"{radius:.3f} m)")
+        where = "outside the flight volume 'bounds'" if i < 0 else f"inside obstacle {world.names[i]!r}"
+        c.fail(k, f"{q} is {where} (clearance {d - radius:+.3f} m with vehicle radius {radius:.3f} m)")
 
 
 # --------------------------------------------------------------------------- plotting
-def plot_course(course: Course, ax=None, *, show_regions: bool = True, show_route: bool = True,
-                annotate: bool = True):
+def plot_course(course: Course, ax=None, *, show_regions: bool = True, show_route: bool = True, annotate: bool = True):
     """Draw ``course`` top-down (x right, y up) and return the matplotlib ``Axes``.
 
     Bounds are a black frame; full-height obstacles are solid grey; obstacles that do not span
@@ -462,8 +496,10 @@ def _draw_obstacle(ax, o: Obstacle, z_range, Polygon, Circle, annotate: bool, st
     if isinstance(o, Box):
         c, s = math.cos(o.yaw), math.sin(o.yaw)
         hx, hy = o.size[0] / 2, o.size[1] / 2
-        corners = [(o.center[0] + c * u - s * v, o.center[1] + s * u + c * v)
-                   for u, v in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))]
+        corners = [
+            (o.center[0] + c * u - s * v, o.center[1] + s * u + c * v)
+            for u, v in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))
+        ]
         ax.add_patch(Polygon(corners, closed=True, alpha=0.6 if not full else 1.0, **style))
         lo, hi = o.center[2] - o.size[2] / 2, o.center[2] + o.size[2] / 2
     else:
@@ -471,13 +507,21 @@ def _draw_obstacle(ax, o: Obstacle, z_range, Polygon, Circle, annotate: bool, st
         half = o.height / 2 if isinstance(o, Cylinder) else o.radius
         lo, hi = o.center[2] - half, o.center[2] + half
     if annotate and not full:
-        ax.annotate(f"{o.name} z {lo:.2f}-{hi:.2f}", o.center[:2], xytext=(0, -9 * stack),
-                    textcoords="offset points", ha="center", va="center", fontsize=6)
+        ax.annotate(
+            f"{o.name} z {lo:.2f}-{hi:.2f}",
+            o.center[:2],
+            xytext=(0, -9 * stack),
+            textcoords="offset points",
+            ha="center",
+            va="center",
+            fontsize=6,
+        )
 
 
 def _draw_region(ax, r: Region, Rectangle) -> None:
-    ax.add_patch(Rectangle(r.min[:2], r.max[0] - r.min[0], r.max[1] - r.min[1], fill=False,
-                           ls="--", lw=1.0, ec="tab:orange"))
+    ax.add_patch(
+        Rectangle(r.min[:2], r.max[0] - r.min[0], r.max[1] - r.min[1], fill=False, ls="--", lw=1.0, ec="tab:orange")
+    )
     ax.text(r.max[0], r.max[1], r.name, ha="left", va="bottom", fontsize=8, color="tab:orange")
 
 
