@@ -28,6 +28,7 @@ demo: $(STAMP)
 
 test: $(RAY_STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q
 
 bench: $(STAMP)

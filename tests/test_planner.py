@@ -90,22 +90,19 @@ def test_plans_through_the_gap_to_a_goal_behind_the_wall(gap_world):
     assert feasible >= 2
 
 
-def test_large_constant_risk_keeps_away_or_slows_down(gap_world):
+def test_large_constant_risk_keeps_away(gap_world):
+    """A constant bound of 15 cm penalises every sample time spent within 15 cm of an obstacle
+    (rho = d_hat / d_obs - 1 > 0 there), whatever the speed: so the plan's clearance grows. (A
+    bound that grows with speed would slow the plan down instead; that is the learned models'
+    effect, tested with them.)"""
     goal = torch.tensor([3.5, 1.0, Z])
     base = MPPIPlanner(gap_world, PlannerConfig.paper(w_risk=0.0))
     risky = MPPIPlanner(gap_world, PlannerConfig.paper(w_risk=20.0), risk=ConstantRisk(0.15))
-    clearance_gain, slower = [], []
     for seed in range(3):
         a = base.plan((0.5, 0.0, Z), ZERO, ZERO, goal, seed=seed)
         b = risky.plan((0.5, 0.0, Z), ZERO, ZERO, goal, seed=seed)
         assert b.cost_terms["risk"] >= 0.0 and "risk" not in a.cost_terms
-        clearance_gain.append(b.min_clearance - a.min_clearance)
-        pa, va = dense(a)
-        pb, vb = dense(b)
-        near_a = gap_world.signed_distance(pa) < 0.3
-        near_b = gap_world.signed_distance(pb) < 0.3
-        slower.append(float(vb.norm(dim=-1)[near_b].mean()) - float(va.norm(dim=-1)[near_a].mean()))
-    assert np.mean(clearance_gain) > 0.0 or np.mean(slower) < 0.0
+        assert b.min_clearance > a.min_clearance, (seed, a.min_clearance, b.min_clearance)
 
 
 def test_same_seed_same_plan_different_seed_different(gap_world):
