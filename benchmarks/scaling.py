@@ -36,14 +36,6 @@ from risk_models.files import write_json_atomic  # noqa: E402
 MODES = ("pool-1", "pool-2", "ray-1", "ray-2")
 
 
-def _untimed(doc):
-    if isinstance(doc, dict):
-        return {k: _untimed(v) for k, v in doc.items() if "latency_ms" not in k and "wall" not in k}
-    if isinstance(doc, list):
-        return [_untimed(v) for v in doc]
-    return doc
-
-
 def _backend(mode: str, timings: dict):
     """``(backend or None, workers)`` for ``mode``; a Ray mode starts a fresh local instance."""
     kind, k = mode.split("-")
@@ -103,7 +95,7 @@ def run_collect(mode: str, args, tmp: Path) -> dict:
 def run_evaluate(mode: str, args, tmp: Path) -> dict:
     from sim.closed_loop import ClosedLoopConfig
     from sim.courses import load
-    from sim.evaluate import evaluate
+    from sim.evaluate import evaluate, without_timing
     from torch_mppi.planner import PlannerConfig
 
     row = {"mode": mode}
@@ -128,7 +120,7 @@ def run_evaluate(mode: str, args, tmp: Path) -> dict:
     finally:
         _stop(backend)
     row["tasks"] = len(args.planners)
-    row["results"] = _untimed(json.loads((out / "results.json").read_text()))
+    row["results"] = without_timing(json.loads((out / "results.json").read_text()))
     return row
 
 

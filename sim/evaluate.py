@@ -38,7 +38,7 @@ from .vehicle import load_vehicle
 
 __all__ = ["PLANNERS", "DEFAULT_CHECKPOINTS", "THRUST_AUTHORITY", "make_planner", "vehicle_planner_config",
            "top_speed_bound", "evaluate", "format_table", "save_series", "series_arrays", "region_speeds",
-           "check_output_dir", "fan_out", "EvaluationInterrupted", "run_key"]
+           "check_output_dir", "fan_out", "EvaluationInterrupted", "run_key", "without_timing"]
 
 PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
 _ROOT = Path(__file__).resolve().parents[1]
@@ -167,6 +167,19 @@ def fan_out(fn: Callable, jobs: Sequence[tuple], workers: int, on_result: Callab
     with make_backend(workers) as b:
         for _, result in b.imap_unordered(fn, jobs):
             on_result(result)
+
+
+def without_timing(report):
+    """``report`` (a ``results.json`` document, or any part of it) without its timing fields, to
+    compare two runs of the same seeded work: at every depth of nested dicts and lists, the dict
+    keys that contain ``"latency_ms"`` (planner latencies such as ``planner_latency_ms``) or
+    ``"wall"`` (wall-clock times such as ``wall_s``) are left out. Other values are returned as
+    they are; the input is not modified."""
+    if isinstance(report, dict):
+        return {k: without_timing(v) for k, v in report.items() if "latency_ms" not in k and "wall" not in k}
+    if isinstance(report, list):
+        return [without_timing(v) for v in report]
+    return report
 
 
 def _canon(x):

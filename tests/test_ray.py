@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from sim import backends
+from sim.evaluate import without_timing
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -168,15 +169,6 @@ def test_collect_on_ray_is_byte_identical_and_retry_keeps_a_shard(ray_instance, 
     assert all(np.array_equal(again[k], before[k]) for k in before)
 
 
-def _untimed(doc):
-    """``doc`` without its timing fields (plan latencies, wall times)."""
-    if isinstance(doc, dict):
-        return {k: _untimed(v) for k, v in doc.items() if "latency_ms" not in k and "wall" not in k}
-    if isinstance(doc, list):
-        return [_untimed(v) for v in doc]
-    return doc
-
-
 def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     import json
 
@@ -200,7 +192,7 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     docs = [json.loads((tmp_path / d / "results.json").read_text()) for d in ("local", "ray")]
     assert docs[0]["complete"] and list(docs[0]["planners"]) == ["no-risk", "risk"]
     assert docs[0]["planners"]["risk"]["plans"] > 0
-    assert _untimed(docs[0]) == _untimed(docs[1])
+    assert without_timing(docs[0]) == without_timing(docs[1])
     for n in ("no-risk", "risk"):
         assert _sha(tmp_path / "local" / f"series_{n}.npz") == _sha(tmp_path / "ray" / f"series_{n}.npz")
     # a restarted driver resumes from the files on disk: drop one planner's series, only it is flown again
@@ -210,7 +202,7 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     with backends.RayBackend("auto") as b:
         evaluate(course, out=tmp_path / "ray", backend=b, on_run=lambda n, r: runs.append(n), **kw)
     assert runs == ["risk"] and _sha(tmp_path / "ray" / "series_no-risk.npz") == kept
-    assert _untimed(json.loads((tmp_path / "ray" / "results.json").read_text())) == _untimed(docs[0])
+    assert without_timing(json.loads((tmp_path / "ray" / "results.json").read_text())) == without_timing(docs[0])
     assert _sha(tmp_path / "local" / "series_risk.npz") == _sha(tmp_path / "ray" / "series_risk.npz")
 
 
@@ -234,7 +226,7 @@ def test_suite_on_ray_fans_out_course_planner_runs_equal_to_local(ray_instance, 
         doc = suite.run_suite("dev", 1, tmp_path / "ray", backend=b, **kw)
     assert doc["complete"]
     docs = [json.loads((tmp_path / d / "gates-0" / "results.json").read_text()) for d in ("local", "ray")]
-    assert list(docs[1]["planners"]) == ["no-risk", "risk"] and _untimed(docs[0]) == _untimed(docs[1])
+    assert list(docs[1]["planners"]) == ["no-risk", "risk"] and without_timing(docs[0]) == without_timing(docs[1])
     for n in ("no-risk", "risk"):
         assert _sha(tmp_path / "local" / "gates-0" / f"series_{n}.npz") == _sha(
             tmp_path / "ray" / "gates-0" / f"series_{n}.npz"

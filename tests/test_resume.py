@@ -21,15 +21,6 @@ KW = dict(
 )
 
 
-def _untimed(doc):
-    """``doc`` without its timing fields (plan latencies, wall times)."""
-    if isinstance(doc, dict):
-        return {k: _untimed(v) for k, v in doc.items() if "latency_ms" not in k and "wall" not in k}
-    if isinstance(doc, list):
-        return [_untimed(v) for v in doc]
-    return doc
-
-
 def _read(d):
     return json.loads((d / "results.json").read_text())
 
@@ -79,7 +70,9 @@ def test_interrupted_evaluate_resumes_only_the_missing_planner(tmp_path, counted
     assert built == ["risk"] and len(flown) == 1 and runs == ["risk"]
     final = _read(out)
     assert final["complete"] is True and list(final["planners"]) == ["no-risk", "risk"]
-    assert _untimed({k: v for k, v in final.items() if k != "figures"}) == _untimed(_read(tmp_path / "ref"))
+    assert ev.without_timing({k: v for k, v in final.items() if k != "figures"}) == ev.without_timing(
+        _read(tmp_path / "ref")
+    )
     assert final["planners"]["no-risk"] == doc["planners"]["no-risk"]  # kept as it was, timings included
     assert (out / "series_no-risk.npz").read_bytes() == kept_bytes  # not rewritten
     for n in ("no-risk", "risk"):
@@ -93,7 +86,7 @@ def test_interrupted_evaluate_resumes_only_the_missing_planner(tmp_path, counted
 
     # complete: a rerun flies nothing; an unreadable series file means that planner is flown again
     again = ev.evaluate(course, 1, out=out, figures=False, **KW)
-    assert built == [] and flown == [] and _untimed(again["planners"]) == _untimed(final["planners"])
+    assert built == [] and flown == [] and ev.without_timing(again["planners"]) == ev.without_timing(final["planners"])
     (out / "series_risk.npz").write_bytes(b"truncated")
     ev.evaluate(course, 1, out=out, figures=False, **KW)
     assert built == ["risk"] and len(flown) == 1 and _read(out)["complete"]

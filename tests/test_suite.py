@@ -8,7 +8,7 @@ import pytest
 import risk_mppi_cli as cli
 import sim.suite as suite
 from sim.closed_loop import ClosedLoopConfig
-from sim.evaluate import fan_out
+from sim.evaluate import fan_out, without_timing
 from sim.sensors import OdometryNoise
 from sim.vehicle import load_vehicle
 from torch_mppi.planner import PlannerConfig
@@ -274,15 +274,6 @@ def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_pa
     assert res["seed"] == suite.course_noise_seed(0, "gates", 1)
 
 
-def _untimed(doc):
-    """``doc`` without its timing fields (plan latencies, wall times)."""
-    if isinstance(doc, dict):
-        return {k: _untimed(v) for k, v in doc.items() if "latency_ms" not in k and "wall" not in k}
-    if isinstance(doc, list):
-        return [_untimed(v) for v in doc]
-    return doc
-
-
 def test_per_planner_tasks_equal_evaluate_on_the_course(tmp_path):
     """The (course, planner) tasks give what one evaluate of the whole course gives (the former
     one-task-per-course scheme): the same noise seed, the same per-planner summaries."""
@@ -311,5 +302,5 @@ def test_per_planner_tasks_equal_evaluate_on_the_course(tmp_path):
     ref = json.loads((tmp_path / "ref" / "results.json").read_text())
     assert res["seed"] == ref["seed"] == seed and res["run_key"] == ref["run_key"]
     assert list(res["planners"]) == list(ref["planners"]) == ["no-risk", "risk"]
-    assert _untimed(res["planners"]) == _untimed(ref["planners"])
+    assert without_timing(res["planners"]) == without_timing(ref["planners"])
     assert doc["courses"][0]["results"]["seed"] == seed

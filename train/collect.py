@@ -96,6 +96,9 @@ ARRAYS = (
     "index",
 )
 _REPO = Path(__file__).resolve().parents[1]
+#: the per-trajectory arrays of :data:`ARRAYS` (in its order): what a shard holds (besides
+#: ``diverged``) and the merge concatenates
+_SAMPLE_ARRAYS = tuple(k for k in ARRAYS if k not in ("t", "T", "index"))
 
 
 # ---------------------------------------------------------------------------- flying
@@ -235,17 +238,7 @@ def _shard_arrays(
         simulate_batch(seed, group0 + j, min(batch, n - j * batch), vehicle, noise) for j in range(math.ceil(n / batch))
     ]
     arrays = {"t": parts[0]["t"], "config_hash": np.array(config_hash), "shard": np.array(shard)}
-    for key in (
-        "coefficients",
-        "commanded_pos",
-        "commanded_vel",
-        "flown_pos",
-        "v_max",
-        "d_hausdorff",
-        "d_hausdorff_points",
-        "group",
-        "diverged",
-    ):
+    for key in (*_SAMPLE_ARRAYS, "diverged"):
         arrays[key] = np.concatenate([p[key] for p in parts])
     arrays["messages"] = np.array(json.dumps([m for p in parts for m in p["messages"]]))
     arrays["checksum"] = np.array(content_hash(arrays))
@@ -504,16 +497,7 @@ def collect(
 
 
 def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> None:
-    keys = (
-        "coefficients",
-        "commanded_pos",
-        "commanded_vel",
-        "flown_pos",
-        "v_max",
-        "d_hausdorff",
-        "d_hausdorff_points",
-        "group",
-    )
+    keys = _SAMPLE_ARRAYS
     parts = {k: [] for k in keys}
     diverged, messages, t = [], [], None
     for k in range(n_shards):

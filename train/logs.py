@@ -93,6 +93,7 @@ __all__ = [
     "over_samples",
     "require_arrays",
     "check_sample_dataset",
+    "check_real_finite",
     "NEEDS",
     "SAMPLE_ARRAYS",
     "REQUIRED_COLUMNS",
@@ -508,6 +509,15 @@ def planner_features(data: dict, data_path, spec, cfg, models=("mlp", "vmax_line
     return X, v
 
 
+def check_real_finite(path, name: str, a: np.ndarray) -> None:
+    """Raise ValueError naming ``path`` and array ``name`` unless ``a`` holds real numbers (a float,
+    int or uint dtype) that are all finite (shared by the dataset checks of :mod:`train.risk`)."""
+    if a.dtype.kind not in "fiu":
+        raise ValueError(f"{path}: {name} must hold real numbers, got dtype {a.dtype}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{path}: {name} must be finite, got {int(a.size - np.isfinite(a).sum())} non-finite entries")
+
+
 def check_sample_dataset(data: dict, path="dataset", min_segments: int = 50) -> dict:
     """Check the arrays ``train.risk`` reads from a samples dataset (module doc) and return
     ``data``: ``t (K,)`` increasing, the four ``commanded_*`` ``(M, K, 3)``, ``d_hausdorff (M,)``
@@ -519,11 +529,7 @@ def check_sample_dataset(data: dict, path="dataset", min_segments: int = 50) -> 
                 f"{path}: missing array {k!r} (an imported flight log holds {', '.join(SAMPLE_ARRAYS)}, "
                 f"d_hausdorff, group)"
             )
-        a = data[k]
-        if a.dtype.kind not in "fiu":
-            raise ValueError(f"{path}: {k} must hold real numbers, got dtype {a.dtype}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"{path}: {k} must be finite, got {int(a.size - np.isfinite(a).sum())} non-finite entries")
+        check_real_finite(path, k, data[k])
     t, d, g = data["t"], data["d_hausdorff"], data["group"]
     if t.ndim != 1 or t.shape[0] < 2 or not np.all(np.diff(t) > 0):
         raise ValueError(f"{path}: t must be (K,) increasing times, K >= 2, got shape {t.shape}")

@@ -46,7 +46,7 @@ from risk_models.fit import dataset_hash, evaluate_bound, fit_mlp, fit_vmax_line
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 from train.collect import load_dataset as _load_npz
-from train.logs import SAMPLE_ARRAYS, check_sample_dataset
+from train.logs import SAMPLE_ARRAYS, check_real_finite, check_sample_dataset
 from train.logs import planner_features as _sample_features
 
 __all__ = ["train", "add_arguments", "run", "main"]
@@ -71,11 +71,7 @@ def load_dataset(path) -> dict:
             f"one of `risk-mppi import-log` {list(REQUIRED_SAMPLES)})"
         )
     for k in ("coefficients", "T", "d_hausdorff"):
-        a = data[k]
-        if a.dtype.kind not in "fiu":
-            raise ValueError(f"{path}: {k} must hold real numbers, got dtype {a.dtype}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"{path}: {k} must be finite, got {int(a.size - np.isfinite(a).sum())} non-finite entries")
+        check_real_finite(path, k, data[k])
     c, d, g = data["coefficients"], data["d_hausdorff"], data["group"]
     if data["T"].shape != () or not float(data["T"]) > 0:
         raise ValueError(f"{path}: T must be a positive scalar [s], got shape {data['T'].shape}")
