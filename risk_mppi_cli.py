@@ -23,6 +23,7 @@ folder that cannot be written) end the program with exit code 2 and a one-line m
 the file or field. Anything else is an internal error: exit code 1 and a one-line summary. Never a
 traceback, unless ``RISK_MPPI_DEBUG=1`` is set.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -106,20 +107,37 @@ def _planner_list(s: str) -> list[str]:
 # ---------------------------------------------------------------------------- evaluate / demo
 def _add_loop_args(p: argparse.ArgumentParser) -> None:
     """Closed-loop options shared by evaluate, demo and benchmark (-> ClosedLoopConfig)."""
-    p.add_argument("--replan-period", type=_positive_float, default=1.0,
-                   help="seconds of simulated time (<= the planner horizon)")
+    p.add_argument(
+        "--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time (<= the planner horizon)"
+    )
     p.add_argument("--lap-timeout", type=_positive_float, default=60.0, help="a lap taking longer [s] is not completed")
     p.add_argument("--physical", action="store_true", help="real contacts instead of ghost obstacles")
     p.add_argument("--realtime", action="store_true", help="time does not pause while planning")
-    p.add_argument("--latency-ms", type=_nonneg_float, default=None,
-                   help="(with --realtime) simulated planner latency; default: each plan's measured wall time")
-    p.add_argument("--replan-from", choices=["commanded", "measured"], default="commanded",
-                   help="replan from the commanded reference state (default) or the measured odometry")
-    p.add_argument("--disturbance", default=None, metavar="NAME",
-                   help="disturb the simulated vehicle: a table of sim/params/disturbances.toml (wind-light, "
-                        "wind-moderate, payload, weak-motor, noisy-odometry); default: none")
-    p.add_argument("--calibration", choices=["static", "adaptive"], default="static",
-                   help="the risk bound as shipped (default) or recalibrated online in flight (AdaptiveConformal)")
+    p.add_argument(
+        "--latency-ms",
+        type=_nonneg_float,
+        default=None,
+        help="(with --realtime) simulated planner latency; default: each plan's measured wall time",
+    )
+    p.add_argument(
+        "--replan-from",
+        choices=["commanded", "measured"],
+        default="commanded",
+        help="replan from the commanded reference state (default) or the measured odometry",
+    )
+    p.add_argument(
+        "--disturbance",
+        default=None,
+        metavar="NAME",
+        help="disturb the simulated vehicle: a table of sim/params/disturbances.toml (wind-light, "
+        "wind-moderate, payload, weak-motor, noisy-odometry); default: none",
+    )
+    p.add_argument(
+        "--calibration",
+        choices=["static", "adaptive"],
+        default="static",
+        help="the risk bound as shipped (default) or recalibrated online in flight (AdaptiveConformal)",
+    )
     p.add_argument("--workers", type=_positive_int, default=1, help="fly in parallel processes")
     from sim.backends import add_ray_argument
 
@@ -133,16 +151,27 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
 def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--course", default="paper_sim", help="a name from sim/courses/ or a path to a course TOML")
     p.add_argument("--laps", type=_positive_int, default=5)
-    p.add_argument("--planners", type=_planner_list, default=["risk", "no-risk"],
-                   help="comma-separated: risk, no-risk, vmax-linear, inflate")
+    p.add_argument(
+        "--planners",
+        type=_planner_list,
+        default=["risk", "no-risk"],
+        help="comma-separated: risk, no-risk, vmax-linear, inflate",
+    )
     p.add_argument("--seed", type=_int, default=0)
-    p.add_argument("--out", default=None, help="output folder (default results/<course>, results/demo for demo); "
-                   "a restart with the same arguments resumes: finished planners are not flown again")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="output folder (default results/<course>, results/demo for demo); "
+        "a restart with the same arguments resumes: finished planners are not flown again",
+    )
     if demo:  # the main job always flies afresh: a demo that refused to rerun after an upgrade would be broken
         p.set_defaults(force=True)
     else:
-        p.add_argument("--force", action="store_true",
-                       help="start afresh in --out even if its results.json was made with other arguments")
+        p.add_argument(
+            "--force",
+            action="store_true",
+            help="start afresh in --out even if its results.json was made with other arguments",
+        )
     _add_loop_args(p)
     if demo:
         p.set_defaults(workers=2)
@@ -153,10 +182,15 @@ def _loop_config(args):
 
     if args.latency_ms is not None and not args.realtime:
         raise ValueError(f"--latency-ms needs --realtime, got --latency-ms {args.latency_ms:g} without it")
-    return ClosedLoopConfig(physical=args.physical, lap_timeout=args.lap_timeout, realtime=args.realtime,
-                            latency_s=None if args.latency_ms is None else args.latency_ms / 1e3,
-                            replan_from=args.replan_from, disturbance=args.disturbance,
-                            calibration=args.calibration)
+    return ClosedLoopConfig(
+        physical=args.physical,
+        lap_timeout=args.lap_timeout,
+        realtime=args.realtime,
+        latency_s=None if args.latency_ms is None else args.latency_ms / 1e3,
+        replan_from=args.replan_from,
+        disturbance=args.disturbance,
+        calibration=args.calibration,
+    )
 
 
 def _checkpoints(args) -> dict:
@@ -199,14 +233,28 @@ def _run_evaluate(args, demo: bool = False) -> int:
     try:
         with connected:
             remote = args.workers > 1 or backend is not None  # on_lap is not called there
-            report = evaluate(course, args.laps, args.planners, seed=args.seed, replan_period=args.replan_period,
-                              out=out, loop=loop, checkpoints=_checkpoints(args), figures=not args.no_figures,
-                              workers=args.workers, on_lap=on_lap, backend=backend, overwrite=args.force,
-                              on_run=(lambda name, r: bar.update(len(r.laps))) if remote else None)
+            report = evaluate(
+                course,
+                args.laps,
+                args.planners,
+                seed=args.seed,
+                replan_period=args.replan_period,
+                out=out,
+                loop=loop,
+                checkpoints=_checkpoints(args),
+                figures=not args.no_figures,
+                workers=args.workers,
+                on_lap=on_lap,
+                backend=backend,
+                overwrite=args.force,
+                on_run=(lambda name, r: bar.update(len(r.laps))) if remote else None,
+            )
     finally:
         bar.close()
-    print(f"\n{course.name}: {args.laps} laps per planner, seed {args.seed}, replan every {args.replan_period:g} s "
-          f"({time.time() - t0:.0f} s wall)\n")
+    print(
+        f"\n{course.name}: {args.laps} laps per planner, seed {args.seed}, replan every {args.replan_period:g} s "
+        f"({time.time() - t0:.0f} s wall)\n"
+    )
     print(format_table(report))
     print(f"\nwrote {out / 'results.json'}" + ("" if args.no_figures else f" and figures in {out}/"))
     return 0
@@ -217,17 +265,33 @@ def _add_benchmark_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--suite", choices=["dev", "test"], required=True, help="dev: for tuning; test: held out")
     p.add_argument("--courses-per-family", type=_positive_int, default=1, help="the first K seeds of each family")
     p.add_argument("--families", type=_family_list, default=None, help="comma-separated (default: all)")
-    p.add_argument("--difficulty", type=float, default=None,
-                   help="in [0, 1] (default: seed i of the split gets level i %% 3 of 0.25, 0.5, 0.75)")
-    p.add_argument("--planners", type=_planner_list, default=["risk", "no-risk"],
-                   help="comma-separated: risk, no-risk, vmax-linear, inflate")
+    p.add_argument(
+        "--difficulty",
+        type=float,
+        default=None,
+        help="in [0, 1] (default: seed i of the split gets level i %% 3 of 0.25, 0.5, 0.75)",
+    )
+    p.add_argument(
+        "--planners",
+        type=_planner_list,
+        default=["risk", "no-risk"],
+        help="comma-separated: risk, no-risk, vmax-linear, inflate",
+    )
     p.add_argument("--laps", type=_positive_int, default=1)
     p.add_argument("--seed", type=_int, default=0)
     p.add_argument("--out", required=True, help="output folder (a restart with the same arguments resumes)")
-    p.add_argument("--vehicle-radius", type=_positive_float, default=None,
-                   help="collision radius [m] of the flown vehicle and the planner (default: the vehicle TOML's)")
-    p.add_argument("--noise-scale", type=_positive_float, default=1.0,
-                   help="factor on the odometry noise's standard deviations (default 1)")
+    p.add_argument(
+        "--vehicle-radius",
+        type=_positive_float,
+        default=None,
+        help="collision radius [m] of the flown vehicle and the planner (default: the vehicle TOML's)",
+    )
+    p.add_argument(
+        "--noise-scale",
+        type=_positive_float,
+        default=1.0,
+        help="factor on the odometry noise's standard deviations (default 1)",
+    )
     _add_loop_args(p)
 
 
@@ -249,15 +313,32 @@ def _run_benchmark(args) -> int:
     from sim.backends import open_ray
 
     with open_ray(args.ray) as backend:
-        doc = run_suite(args.suite, args.courses_per_family, args.out, planners=args.planners, laps=args.laps,
-                        seed=args.seed, workers=args.workers, families=args.families, difficulty=args.difficulty,
-                        vehicle_radius=args.vehicle_radius, noise_scale=args.noise_scale,
-                        replan_period=args.replan_period, loop=loop, checkpoints=_checkpoints(args),
-                        figures=not args.no_figures, on_course=on_course, backend=backend)
+        doc = run_suite(
+            args.suite,
+            args.courses_per_family,
+            args.out,
+            planners=args.planners,
+            laps=args.laps,
+            seed=args.seed,
+            workers=args.workers,
+            families=args.families,
+            difficulty=args.difficulty,
+            vehicle_radius=args.vehicle_radius,
+            noise_scale=args.noise_scale,
+            replan_period=args.replan_period,
+            loop=loop,
+            checkpoints=_checkpoints(args),
+            figures=not args.no_figures,
+            on_course=on_course,
+            backend=backend,
+        )
     out = Path(args.out)
     print((out / "suite.md").read_text())
-    print(f"wrote {out / 'suite.json'}, {out / 'suite.md'}" + ("" if args.no_figures else " and figures")
-          + f" ({len(doc['courses'])} courses, {time.time() - t0:.0f} s wall)")
+    print(
+        f"wrote {out / 'suite.json'}, {out / 'suite.md'}"
+        + ("" if args.no_figures else " and figures")
+        + f" ({len(doc['courses'])} courses, {time.time() - t0:.0f} s wall)"
+    )
     return 0
 
 
@@ -280,12 +361,14 @@ def _run_plan(args) -> int:
     planner = make_planner(name, course)
     p0 = torch.tensor(course.start.position, dtype=torch.float32)
     goals = torch.tensor(course.goals, dtype=torch.float32)
-    r = planner.plan(p0, torch.zeros(3), torch.zeros(3), goals[0], warm_start=goals[:planner.config.P], seed=args.seed)
+    r = planner.plan(p0, torch.zeros(3), torch.zeros(3), goals[0], warm_start=goals[: planner.config.P], seed=args.seed)
     print(f"course {course.name}: plan from {p0.tolist()} toward goal {goals[0].tolist()} ({name})")
     for i, w in enumerate(r.waypoints.tolist()):
         print(f"  r{i + 1} = [{w[0]:.3f}, {w[1]:.3f}, {w[2]:.3f}] m")
-    print(f"  feasible={r.feasible} (collision-free={r.collision_free}, progress={r.progress_ok}), "
-          f"min clearance {r.min_clearance:.3f} m")
+    print(
+        f"  feasible={r.feasible} (collision-free={r.collision_free}, progress={r.progress_ok}), "
+        f"min clearance {r.min_clearance:.3f} m"
+    )
     print("  cost " + f"{r.cost:.3f} = " + " + ".join(f"{k} {v:.3f}" for k, v in r.cost_terms.items()))
     print(f"  {r.iterations} iterations, ESS {r.ess:.1f}, {r.wall_time_s * 1e3:.0f} ms")
     return 0
@@ -303,18 +386,25 @@ def _run_plot(args) -> int:
 
 
 # ---------------------------------------------------------------------------- delegated commands
-_DELEGATED = {"collect": "train.collect", "train": "train.risk", "courses": "sim.courses.generate",
-              "import-log": "train.logs"}
+_DELEGATED = {
+    "collect": "train.collect",
+    "train": "train.risk",
+    "courses": "sim.courses.generate",
+    "import-log": "train.logs",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
     from torch_mppi._version import __version__
 
-    ap = _Parser(prog="risk-mppi", description="Risk-aware waypoint MPPI for quadrotors: planner, simulator, risk models.")
+    ap = _Parser(
+        prog="risk-mppi", description="Risk-aware waypoint MPPI for quadrotors: planner, simulator, risk models."
+    )
     ap.add_argument("--version", action="version", version=f"risk-mppi {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    _add_evaluate_args(sub.add_parser("demo", help="the main job: closed-loop demo on paper_sim (shipped checkpoint)"),
-                       demo=True)
+    _add_evaluate_args(
+        sub.add_parser("demo", help="the main job: closed-loop demo on paper_sim (shipped checkpoint)"), demo=True
+    )
     _add_evaluate_args(sub.add_parser("evaluate", help="closed-loop laps of a course, several planners"))
     _add_benchmark_args(sub.add_parser("benchmark", help="every planner on every course of a generated suite"))
     _add_plan_args(sub.add_parser("plan", help="plan once from a course's start and print the plan"))
@@ -342,7 +432,7 @@ def _precheck_out(argv) -> str | None:
         if a == "--out" and i + 1 < len(argv):
             out = argv[i + 1]
         elif a.startswith("--out="):
-            out = a[len("--out="):]
+            out = a[len("--out=") :]
     if not out:
         return None
     p = Path(out)
@@ -402,10 +492,16 @@ def describe_error(e: BaseException) -> tuple[int, str]:
         where = e.filename if e.filename is not None else "?"
         return EXIT_USAGE, f"risk-mppi: error: {where}: {e.strerror or msg}"
     if isinstance(e, MemoryError):
-        return EXIT_INTERNAL, ("risk-mppi: error: out of memory" + (f" ({msg})" if msg else "")
-                               + "; reduce the problem size (see the README's limits)")
-    return EXIT_INTERNAL, (f"risk-mppi: internal error: {type(e).__name__}: {msg or '(no message)'} "
-                           f"(please report it; RISK_MPPI_DEBUG=1 shows the traceback)")
+        return EXIT_INTERNAL, (
+            "risk-mppi: error: out of memory"
+            + (f" ({msg})" if msg else "")
+            + "; reduce the problem size (see the README's limits)"
+        )
+    return EXIT_INTERNAL, (
+        f"risk-mppi: internal error: {type(e).__name__}: {msg or '(no message)'} "
+        f"(please report it; RISK_MPPI_DEBUG=1 shows the traceback)"
+    )
+
 
 if __name__ == "__main__":
     sys.exit(main())

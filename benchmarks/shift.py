@@ -23,6 +23,7 @@ Usage::
         [--variant aci|pid]
         [--seed 0] [--out benchmarks/results/shift.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,17 +57,28 @@ def cell(result, wall_s: float) -> dict:
     s = result.summary()
     segs = [g for g in result.segments if g["d_hat"] is not None]
     calib = result.calibration
-    return {"laps_flown": s["laps_flown"], "laps_completed": s["laps_completed"], "laps_clean": s["clean"],
-            "collisions": s["collisions"], "stalls": s["stalls"], "plans": s["plans"],
-            "mean_lap_time_s": s["mean_lap_time_s"], "lap_times_s": [l.lap_time_s for l in result.laps],
-            "min_clearance_m": s["min_clearance_m"], "max_penetration_m": s["max_penetration_m"],
-            "segments": len(segs), "coverage_in_flight": s["coverage_in_flight"],
-            "coverage_by_lap": [l.coverage_in_flight for l in result.laps],
-            "mean_d_hat_m": _mean(g["d_hat"] for g in segs), "mean_d_flown_m": _mean(g["d_flown"] for g in segs),
-            "final_offset_m": None if calib is None else calib["offset_m"],
-            "gamma_m": None if calib is None else calib["gamma_m"],
-            "adaptive_offset_m": [l.adaptive_offset_m for l in result.laps] if calib is not None else None,
-            "planner_latency_ms": s["planner_latency_ms"], "wall_s": wall_s}
+    return {
+        "laps_flown": s["laps_flown"],
+        "laps_completed": s["laps_completed"],
+        "laps_clean": s["clean"],
+        "collisions": s["collisions"],
+        "stalls": s["stalls"],
+        "plans": s["plans"],
+        "mean_lap_time_s": s["mean_lap_time_s"],
+        "lap_times_s": [l.lap_time_s for l in result.laps],
+        "min_clearance_m": s["min_clearance_m"],
+        "max_penetration_m": s["max_penetration_m"],
+        "segments": len(segs),
+        "coverage_in_flight": s["coverage_in_flight"],
+        "coverage_by_lap": [l.coverage_in_flight for l in result.laps],
+        "mean_d_hat_m": _mean(g["d_hat"] for g in segs),
+        "mean_d_flown_m": _mean(g["d_flown"] for g in segs),
+        "final_offset_m": None if calib is None else calib["offset_m"],
+        "gamma_m": None if calib is None else calib["gamma_m"],
+        "adaptive_offset_m": [l.adaptive_offset_m for l in result.laps] if calib is not None else None,
+        "planner_latency_ms": s["planner_latency_ms"],
+        "wall_s": wall_s,
+    }
 
 
 def main(argv=None) -> int:
@@ -77,10 +89,10 @@ def main(argv=None) -> int:
     ap.add_argument("--disturbances", default=",".join(("none",) + DISTURBANCES))
     ap.add_argument("--calibrations", default=",".join(CALIBRATIONS))
     ap.add_argument("--alpha", type=float, default=0.05, help="adaptive: target miss rate")
-    ap.add_argument("--gamma", type=float, default=None,
-                    help="adaptive: step size [m] (default: AdaptiveConformal's rule)")
-    ap.add_argument("--variant", choices=["aci", "pid"], default="aci",
-                    help="adaptive: AdaptiveConformal variant")
+    ap.add_argument(
+        "--gamma", type=float, default=None, help="adaptive: step size [m] (default: AdaptiveConformal's rule)"
+    )
+    ap.add_argument("--variant", choices=["aci", "pid"], default="aci", help="adaptive: AdaptiveConformal variant")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lap-timeout", type=float, default=60.0)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "shift.json"))
@@ -89,11 +101,24 @@ def main(argv=None) -> int:
     config = PlannerConfig() if args.n_iter is None else replace(PlannerConfig(), n_iter=args.n_iter)
     disturbances = [d.strip() for d in args.disturbances.split(",") if d.strip()]
     calibrations = [c.strip() for c in args.calibrations.split(",") if c.strip()]
-    doc = {"command": " ".join(["benchmarks/shift.py", *(argv if argv is not None else sys.argv[1:])]),
-           "machine": {"python": platform.python_version(), "torch": torch.__version__, "cpu": platform.processor(),
-                       "threads": torch.get_num_threads()},
-           "planner": "risk", "n_iter": config.n_iter, "laps": args.laps, "seed": args.seed,
-           "alpha": args.alpha, "gamma_m": args.gamma, "variant": args.variant, "results": {}, "lap_time_cost": {}}
+    doc = {
+        "command": " ".join(["benchmarks/shift.py", *(argv if argv is not None else sys.argv[1:])]),
+        "machine": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "cpu": platform.processor(),
+            "threads": torch.get_num_threads(),
+        },
+        "planner": "risk",
+        "n_iter": config.n_iter,
+        "laps": args.laps,
+        "seed": args.seed,
+        "alpha": args.alpha,
+        "gamma_m": args.gamma,
+        "variant": args.variant,
+        "results": {},
+        "lap_time_cost": {},
+    }
     for name in [c.strip() for c in args.courses.split(",") if c.strip()]:
         course = load(name)
         planner = make_planner("risk", course, config)
@@ -101,24 +126,35 @@ def main(argv=None) -> int:
         for dist in disturbances:
             rows[dist] = {}
             for calib in calibrations:
-                loop = ClosedLoopConfig(laps=args.laps, lap_timeout=args.lap_timeout,
-                                        disturbance=None if dist == "none" else dist, calibration=calib,
-                                        calibration_alpha=args.alpha, calibration_gamma=args.gamma,
-                                        calibration_variant=args.variant)
+                loop = ClosedLoopConfig(
+                    laps=args.laps,
+                    lap_timeout=args.lap_timeout,
+                    disturbance=None if dist == "none" else dist,
+                    calibration=calib,
+                    calibration_alpha=args.alpha,
+                    calibration_gamma=args.gamma,
+                    calibration_variant=args.variant,
+                )
                 t0 = time.perf_counter()
                 result = run_closed_loop(course, planner, loop, seed=args.seed)
                 rows[dist][calib] = row = cell(result, time.perf_counter() - t0)
                 cov = "-" if row["coverage_in_flight"] is None else f"{row['coverage_in_flight']:.3f}"
-                print(f"{course.name:10s} {dist:15s} {calib:8s} coverage {cov} "
-                      f"collisions {row['collisions']} stalls {row['stalls']} laps {row['laps_completed']}/"
-                      f"{row['laps_flown']} lap {row['mean_lap_time_s']} s offset {row['final_offset_m']} "
-                      f"({row['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+                print(
+                    f"{course.name:10s} {dist:15s} {calib:8s} coverage {cov} "
+                    f"collisions {row['collisions']} stalls {row['stalls']} laps {row['laps_completed']}/"
+                    f"{row['laps_flown']} lap {row['mean_lap_time_s']} s offset {row['final_offset_m']} "
+                    f"({row['wall_s']:.0f} s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 write_json_atomic(args.out, doc)  # partial results survive an interruption
             s, a = rows[dist].get("static"), rows[dist].get("adaptive")
             if s and a and s["mean_lap_time_s"] and a["mean_lap_time_s"]:
                 doc["lap_time_cost"].setdefault(course.name, {})[dist] = {
-                    "static_s": s["mean_lap_time_s"], "adaptive_s": a["mean_lap_time_s"],
-                    "relative": a["mean_lap_time_s"] / s["mean_lap_time_s"] - 1.0}
+                    "static_s": s["mean_lap_time_s"],
+                    "adaptive_s": a["mean_lap_time_s"],
+                    "relative": a["mean_lap_time_s"] / s["mean_lap_time_s"] - 1.0,
+                }
             write_json_atomic(args.out, doc)
     return 0
 

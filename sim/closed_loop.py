@@ -92,6 +92,7 @@ timed-out or diverged lap. A lap's :class:`LapMetrics` is made, complete, when i
 ``on_lap`` is called with it right then, before the next plan (in real time a plan whose
 latency spans the lap's end is made, and counted, in the next lap).
 """
+
 from __future__ import annotations
 
 import copy
@@ -114,8 +115,15 @@ from .disturbances import Disturbance, load_disturbance
 from .fly import CollisionEvent, QuadrotorBatch, Recording
 from .sensors import OdometryNoise
 
-__all__ = ["ClosedLoopConfig", "LapMetrics", "ClosedLoopResult", "run_closed_loop", "lap_progress", "REPLAN_FROM",
-           "CALIBRATIONS"]
+__all__ = [
+    "ClosedLoopConfig",
+    "LapMetrics",
+    "ClosedLoopResult",
+    "run_closed_loop",
+    "lap_progress",
+    "REPLAN_FROM",
+    "CALIBRATIONS",
+]
 
 #: where a replan starts (:attr:`ClosedLoopConfig.replan_from`; see the module doc)
 REPLAN_FROM = ("commanded", "measured")
@@ -211,13 +219,22 @@ class ClosedLoopConfig:
     def describe(self) -> dict:
         """The loop's timing settings for ``results.json``, plus the disturbance's name and the
         calibration where they are not the defaults (none, static)."""
-        out = {"realtime": self.realtime, "latency_s": self.latency_s, "replan_from": self.replan_from,
-               "replan_period": self.replan_period, "reproducible": self.reproducible}
+        out = {
+            "realtime": self.realtime,
+            "latency_s": self.latency_s,
+            "replan_from": self.replan_from,
+            "replan_period": self.replan_period,
+            "reproducible": self.reproducible,
+        }
         if self.disturbance is not None:
             out["disturbance"] = self.disturbance.name
         if self.calibration != "static":
-            out["calibration"] = {"mode": self.calibration, "alpha": self.calibration_alpha,
-                                  "gamma_m": self.calibration_gamma, "variant": self.calibration_variant}
+            out["calibration"] = {
+                "mode": self.calibration,
+                "alpha": self.calibration_alpha,
+                "gamma_m": self.calibration_gamma,
+                "variant": self.calibration_variant,
+            }
         return out
 
 
@@ -420,16 +437,28 @@ class _Lap:
             min_clearance = float(np.concatenate(self.chunks["clearance"]).min())
         else:  # no sample recorded (cannot happen with lap_timeout >= one record period)
             mean_speed, max_speed, min_clearance = 0.0, 0.0, float("inf")
-        return LapMetrics(lap=self.index, completed=completed, lap_time_s=float(t_end - self.t0),
-                          collisions=len(self.events), mean_speed=mean_speed, max_speed=max_speed,
-                          min_clearance_m=min_clearance, infeasible_plans=self.infeasible,
-                          plans=len(self.latencies_ms), planner_latency_ms=latency_stats(self.latencies_ms),
-                          events=[asdict(e) for e in self.events], stalls=self.stalls,
-                          clean=bool(completed and self.stalls == 0 and not self.events), late_plans=self.late,
-                          coverage_in_flight=_coverage(self.segments), segments=list(self.segments),
-                          warm_start_wins=dict(self.warm_starts), recovery_entered=dict(self.entered),
-                          recovery_rescued=dict(self.rescued),
-                          adaptive_offset_m=None if self.offsets is None else list(self.offsets))
+        return LapMetrics(
+            lap=self.index,
+            completed=completed,
+            lap_time_s=float(t_end - self.t0),
+            collisions=len(self.events),
+            mean_speed=mean_speed,
+            max_speed=max_speed,
+            min_clearance_m=min_clearance,
+            infeasible_plans=self.infeasible,
+            plans=len(self.latencies_ms),
+            planner_latency_ms=latency_stats(self.latencies_ms),
+            events=[asdict(e) for e in self.events],
+            stalls=self.stalls,
+            clean=bool(completed and self.stalls == 0 and not self.events),
+            late_plans=self.late,
+            coverage_in_flight=_coverage(self.segments),
+            segments=list(self.segments),
+            warm_start_wins=dict(self.warm_starts),
+            recovery_entered=dict(self.entered),
+            recovery_rescued=dict(self.rescued),
+            adaptive_offset_m=None if self.offsets is None else list(self.offsets),
+        )
 
 
 @dataclass
@@ -457,8 +486,14 @@ class _Segment:
             pos = pos + [np.asarray(end[1], dtype=float).reshape(-1, 3)]
         cmd, pos = np.concatenate(cmd), np.concatenate(pos)
         d = float(polyline_hausdorff(cmd[None], pos[None])[0])
-        return {"plan": self.plan, "t_start": self.t0, "t_end": float(t_end), "samples": len(cmd),
-                "d_flown": d, **self.info}
+        return {
+            "plan": self.plan,
+            "t_start": self.t0,
+            "t_end": float(t_end),
+            "samples": len(cmd),
+            "d_flown": d,
+            **self.info,
+        }
 
 
 def _steps(seconds: float, dt: float) -> int:
@@ -482,12 +517,25 @@ def _plan_or_none(planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int) -> Pl
 class _Flight:
     """State of one closed-loop run and its steps (see :func:`run_closed_loop`)."""
 
-    def __init__(self, course: Course, planner: MPPIPlanner, config: ClosedLoopConfig, seed: int,
-                 on_lap: Callable[[LapMetrics], None] | None):
+    def __init__(
+        self,
+        course: Course,
+        planner: MPPIPlanner,
+        config: ClosedLoopConfig,
+        seed: int,
+        on_lap: Callable[[LapMetrics], None] | None,
+    ):
         self.course, self.planner, self.config, self.seed, self.on_lap = course, planner, config, seed, on_lap
-        self.sim = QuadrotorBatch(1, vehicle=config.vehicle, noise=config.noise, seed=seed, world=course.world,
-                                  physical=config.physical, record_rate=config.record_rate,
-                                  disturbance=config.disturbance)
+        self.sim = QuadrotorBatch(
+            1,
+            vehicle=config.vehicle,
+            noise=config.noise,
+            seed=seed,
+            world=course.world,
+            physical=config.physical,
+            record_rate=config.record_rate,
+            disturbance=config.disturbance,
+        )
         dt = self.sim.dt
         if abs(round(config.replan_period / dt) * dt - config.replan_period) > 1e-9:
             validate.fail("replan_period", f"a multiple of the control period {dt:g} s", config.replan_period)
@@ -532,8 +580,9 @@ class _Flight:
         from torch_mppi.costs import RiskCost
 
         planner, c = self.planner, self.config
-        self.adaptive = AdaptiveConformal(planner.risk, alpha=c.calibration_alpha, gamma=c.calibration_gamma,
-                                          variant=c.calibration_variant)
+        self.adaptive = AdaptiveConformal(
+            planner.risk, alpha=c.calibration_alpha, gamma=c.calibration_gamma, variant=c.calibration_variant
+        )
         targets = [(planner, "risk")] + [(t, "estimator") for t in planner.terms if isinstance(t, RiskCost)]
         if planner.stop_bound is not None and any(isinstance(t, RiskCost) for t in planner.terms):
             targets.append((planner, "stop_bound"))  # the hover bound follows the offset
@@ -564,8 +613,14 @@ class _Flight:
         """(adaptive, nothing flown while planning) Update from the open segment as it ends if
         the plan about to be made takes over now (module doc); returns what undoes it, or None."""
         c, seg, now = self.config, self.segment, self.now
-        if (self.adaptive is None or lead or (c.realtime and c.latency_s is None) or seg is None
-                or seg.info["d_hat"] is None or now - seg.t0 <= 1e-9):
+        if (
+            self.adaptive is None
+            or lead
+            or (c.realtime and c.latency_s is None)
+            or seg is None
+            or seg.info["d_hat"] is None
+            or now - seg.t0 <= 1e-9
+        ):
             return None
         undo = (copy.copy(self.adaptive), self.planner.stop_bound)
         self._update(seg.record(now, (self.sim.reference.pos[0], self.sim.state.pos[0])))
@@ -636,8 +691,11 @@ class _Flight:
         result = _plan_or_none(planner, p0, v0, a0, goal, warm, self.seed * 100003 + self.plan_index)
         wall_s = time.perf_counter() - t0
         # the bound the plan was made with (before any update while a late plan is finished)
-        d_hat = self._bound(result, torch.stack([result.p0, result.v0, result.a0])) \
-            if result is not None and result.feasible else None
+        d_hat = (
+            self._bound(result, torch.stack([result.p0, result.v0, result.a0]))
+            if result is not None and result.feasible
+            else None
+        )
         lap = self.lap  # the lap in which the plan takes over
         lap.latencies_ms.append(wall_s * 1e3)
         index = self.plan_index
@@ -690,10 +748,14 @@ class _Flight:
         sim.set_reference(result.coefficients.double().numpy()[None], result.T)
         self.active, self.active_t0 = result, now
         after = sim.reference
-        info = {"d_hat": d_hat,
-                "jump_pos_m": float(np.linalg.norm(after.pos[0] - before.pos[0])),
-                "jump_vel_m_s": float(np.linalg.norm(after.vel[0] - before.vel[0])),
-                "T": float(result.T), "start": start.tolist(), "waypoints": result.waypoints.tolist()}
+        info = {
+            "d_hat": d_hat,
+            "jump_pos_m": float(np.linalg.norm(after.pos[0] - before.pos[0])),
+            "jump_vel_m_s": float(np.linalg.norm(after.vel[0] - before.vel[0])),
+            "T": float(result.T),
+            "start": start.tolist(),
+            "waypoints": result.waypoints.tolist(),
+        }
         self.segment = _Segment(index, now, info)
         self.segment.add(after.pos, state.pos)
 
@@ -747,9 +809,16 @@ class _Flight:
         after it are not kept)."""
         t = rec.t + self.offset
         n = len(t)
-        columns = {"t": t, "pos": rec.pos[0], "vel": rec.vel[0], "cmd_pos": rec.commanded_pos[0],
-                   "cmd_vel": rec.commanded_vel[0], "clearance": rec.distance[0],
-                   "goal": np.empty(n, int), "lap": np.empty(n, int)}
+        columns = {
+            "t": t,
+            "pos": rec.pos[0],
+            "vel": rec.vel[0],
+            "cmd_pos": rec.commanded_pos[0],
+            "cmd_vel": rec.commanded_vel[0],
+            "clearance": rec.distance[0],
+            "goal": np.empty(n, int),
+            "lap": np.empty(n, int),
+        }
         first = 0  # first sample of the current lap in this period
         for k in range(n):
             lap = self.lap
@@ -796,15 +865,26 @@ class _Flight:
             metrics.events = [asdict(e) for e in lap.events]
         series = {k: np.concatenate([c for lap in self.done for c in lap.chunks[k]]) for k in _SERIES_KEYS}
         series["progress"] = lap_progress(series["pos"], self.course, series["goal"])
-        return ClosedLoopResult(course=self.course.name, seed=self.seed, laps=self.laps, series=series,
-                                events=[e for lap in self.done for e in lap.events],
-                                latencies_ms=[ms for lap in self.done for ms in lap.latencies_ms],
-                                infeasible_plans=sum(l.infeasible_plans for l in self.laps), config=self.config,
-                                calibration=None if self.adaptive is None else self.adaptive.state())
+        return ClosedLoopResult(
+            course=self.course.name,
+            seed=self.seed,
+            laps=self.laps,
+            series=series,
+            events=[e for lap in self.done for e in lap.events],
+            latencies_ms=[ms for lap in self.done for ms in lap.latencies_ms],
+            infeasible_plans=sum(l.infeasible_plans for l in self.laps),
+            config=self.config,
+            calibration=None if self.adaptive is None else self.adaptive.state(),
+        )
 
 
-def run_closed_loop(course: Course, planner: MPPIPlanner, config: ClosedLoopConfig | None = None, seed: int = 0,
-                    on_lap: Callable[[LapMetrics], None] | None = None) -> ClosedLoopResult:
+def run_closed_loop(
+    course: Course,
+    planner: MPPIPlanner,
+    config: ClosedLoopConfig | None = None,
+    seed: int = 0,
+    on_lap: Callable[[LapMetrics], None] | None = None,
+) -> ClosedLoopResult:
     """Fly ``config.laps`` laps of ``course`` with ``planner`` in the loop.
 
     Args:

@@ -13,6 +13,7 @@ Planners (``PLANNERS``):
 * ``inflate`` -- risk-agnostic, obstacles inflated by a constant margin equal to the tracking
   error bound at top speed (the conservative baseline).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -36,14 +37,31 @@ from .closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
 from .courses import Course
 from .vehicle import load_vehicle
 
-__all__ = ["PLANNERS", "DEFAULT_CHECKPOINTS", "THRUST_AUTHORITY", "make_planner", "vehicle_planner_config",
-           "top_speed_bound", "evaluate", "format_table", "save_series", "series_arrays", "region_speeds",
-           "check_output_dir", "fan_out", "EvaluationInterrupted", "run_key", "without_timing"]
+__all__ = [
+    "PLANNERS",
+    "DEFAULT_CHECKPOINTS",
+    "THRUST_AUTHORITY",
+    "make_planner",
+    "vehicle_planner_config",
+    "top_speed_bound",
+    "evaluate",
+    "format_table",
+    "save_series",
+    "series_arrays",
+    "region_speeds",
+    "check_output_dir",
+    "fan_out",
+    "EvaluationInterrupted",
+    "run_key",
+    "without_timing",
+]
 
 PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
 _ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_CHECKPOINTS = {"mlp": _ROOT / "checkpoints" / "crazyflie2_mlp",
-                       "vmax_linear": _ROOT / "checkpoints" / "crazyflie2_vmax_linear"}
+DEFAULT_CHECKPOINTS = {
+    "mlp": _ROOT / "checkpoints" / "crazyflie2_mlp",
+    "vmax_linear": _ROOT / "checkpoints" / "crazyflie2_vmax_linear",
+}
 
 #: share of the vehicle's full thrust the planner may use (``PlannerConfig.thrust_max``): leave
 #: the controller 20 % authority to correct tracking errors.
@@ -80,8 +98,13 @@ def _load_checkpoint(kind: str, checkpoints: dict):
     return risk_models.load(path)
 
 
-def make_planner(name: str, course: Course, config: PlannerConfig | None = None,
-                 checkpoints: dict | None = None, vehicle="crazyflie2") -> MPPIPlanner:
+def make_planner(
+    name: str,
+    course: Course,
+    config: PlannerConfig | None = None,
+    checkpoints: dict | None = None,
+    vehicle="crazyflie2",
+) -> MPPIPlanner:
     """Build one of :data:`PLANNERS` for ``course`` (weights from ``config``, default
     ``PlannerConfig()``: the geodesic goal distance, warm-start candidates, the graded obstacle
     term, recovery and the stop-clearance rule; pass :meth:`PlannerConfig.paper` to reproduce the
@@ -141,8 +164,9 @@ def check_output_dir(path, name: str = "--out") -> Path:
     return path
 
 
-def fan_out(fn: Callable, jobs: Sequence[tuple], workers: int, on_result: Callable[[object], None],
-            backend=None) -> None:
+def fan_out(
+    fn: Callable, jobs: Sequence[tuple], workers: int, on_result: Callable[[object], None], backend=None
+) -> None:
     """Call ``fn(*job)`` for every job and ``on_result(result)`` as each finishes.
 
     The one place where evaluation fans runs out (:func:`evaluate`: one job per planner run;
@@ -232,8 +256,15 @@ def _checkpoint_identity(checkpoints: dict | None) -> dict:
     return out
 
 
-def run_key(course: Course, seed: int, laps: int, replan_period: float, loop: ClosedLoopConfig | None = None,
-            config: PlannerConfig | None = None, checkpoints: dict | None = None) -> dict:
+def run_key(
+    course: Course,
+    seed: int,
+    laps: int,
+    replan_period: float,
+    loop: ClosedLoopConfig | None = None,
+    config: PlannerConfig | None = None,
+    checkpoints: dict | None = None,
+) -> dict:
     """What makes the runs of :func:`evaluate` (stored in ``results.json`` as ``"run_key"``; a
     restart into the same folder resumes only when it is equal): the course (name + content
     hash, :func:`_course_identity`), ``seed``, ``laps``, ``replan_period``, every
@@ -242,11 +273,16 @@ def run_key(course: Course, seed: int, laps: int, replan_period: float, loop: Cl
     default is noticed) and the checkpoints' content hashes. The planner list is not part of it:
     each planner's run depends only on these."""
     loop = replace(loop or ClosedLoopConfig(), laps=laps, replan_period=replan_period)
-    key = {"course": _course_identity(course), "seed": int(seed), "laps": int(laps),
-           "replan_period": float(replan_period), "loop": _canon(loop),
-           "vehicle": _canon(load_vehicle(loop.vehicle)),
-           "planner_config": _canon(PlannerConfig() if config is None else config),
-           "checkpoints": _checkpoint_identity(checkpoints)}
+    key = {
+        "course": _course_identity(course),
+        "seed": int(seed),
+        "laps": int(laps),
+        "replan_period": float(replan_period),
+        "loop": _canon(loop),
+        "vehicle": _canon(load_vehicle(loop.vehicle)),
+        "planner_config": _canon(PlannerConfig() if config is None else config),
+        "checkpoints": _checkpoint_identity(checkpoints),
+    }
     return json.loads(json.dumps(key, allow_nan=False))  # exactly as it reads back from results.json
 
 
@@ -287,19 +323,27 @@ def _resumable(out: Path, key: dict, names: list, overwrite: bool) -> dict:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: cannot be read as JSON ({e}); pass overwrite=True (--force) to start afresh, "
-                         f"or use another output folder") from None
+        raise ValueError(
+            f"{path}: cannot be read as JSON ({e}); pass overwrite=True (--force) to start afresh, "
+            f"or use another output folder"
+        ) from None
     if not isinstance(doc, dict) or "run_key" not in doc:
         return {}  # an older results.json (no run_key): not resumable, replaced as before
     diff = _key_differences(key, doc["run_key"])
     if diff:
-        raise ValueError(f"{path} was written by other arguments (differs in: {', '.join(diff)}); pass "
-                         f"overwrite=True (--force) to start afresh, or use another output folder")
+        raise ValueError(
+            f"{path} was written by other arguments (differs in: {', '.join(diff)}); pass "
+            f"overwrite=True (--force) to start afresh, or use another output folder"
+        )
     done = {}
     for n in names:
         s = (doc.get("planners") or {}).get(n)
-        if (isinstance(s, dict) and isinstance(s.get("laps"), list) and len(s["laps"]) == s.get("laps_flown")
-                and _series_readable(out / f"series_{n}.npz")):
+        if (
+            isinstance(s, dict)
+            and isinstance(s.get("laps"), list)
+            and len(s["laps"]) == s.get("laps_flown")
+            and _series_readable(out / f"series_{n}.npz")
+        ):
             done[n] = s
     return done
 
@@ -311,13 +355,24 @@ def _worker(course: Course, name: str, config, checkpoints, loop: ClosedLoopConf
     return name, run_closed_loop(course, planner, loop, seed=seed), planner.config.obstacle_margin
 
 
-def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-risk"), seed: int = 0,
-             replan_period: float = 1.0, out: str | os.PathLike | None = None,
-             config: PlannerConfig | None = None, loop: ClosedLoopConfig | None = None,
-             checkpoints: dict | None = None, figures: bool = True, workers: int = 1,
-             on_lap: Callable[[str, object], None] | None = None,
-             on_run: Callable[[str, ClosedLoopResult], None] | None = None, meta: dict | None = None,
-             backend=None, overwrite: bool = False) -> dict:
+def evaluate(
+    course: Course,
+    laps: int,
+    planners: Sequence[str] = ("risk", "no-risk"),
+    seed: int = 0,
+    replan_period: float = 1.0,
+    out: str | os.PathLike | None = None,
+    config: PlannerConfig | None = None,
+    loop: ClosedLoopConfig | None = None,
+    checkpoints: dict | None = None,
+    figures: bool = True,
+    workers: int = 1,
+    on_lap: Callable[[str, object], None] | None = None,
+    on_run: Callable[[str, ClosedLoopResult], None] | None = None,
+    meta: dict | None = None,
+    backend=None,
+    overwrite: bool = False,
+) -> dict:
     """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed`` (paired runs).
 
     Returns ``{"course", "seed", "laps", "replan_period", "loop", "run_key", "complete",
@@ -366,11 +421,22 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
     built = {n: make_planner(n, course, config, checkpoints, vehicle=loop.vehicle) for n in todo}
     horizon = min((p.config.horizon for p in built.values()), default=float("inf"))
     if loop.replan_period > horizon:
-        raise ValueError(f"replan_period must be <= the planner horizon {horizon:g} s (P * T: a plan must "
-                         f"cover the period it is flown), got {loop.replan_period:g}")
-    report = {"course": course.name, "seed": int(seed), "laps": int(laps), "replan_period": float(replan_period),
-              "loop": loop.describe(), **(meta or {}), "run_key": key, "complete": False, "requested": names,
-              "planners": dict(kept)}
+        raise ValueError(
+            f"replan_period must be <= the planner horizon {horizon:g} s (P * T: a plan must "
+            f"cover the period it is flown), got {loop.replan_period:g}"
+        )
+    report = {
+        "course": course.name,
+        "seed": int(seed),
+        "laps": int(laps),
+        "replan_period": float(replan_period),
+        "loop": loop.describe(),
+        **(meta or {}),
+        "run_key": key,
+        "complete": False,
+        "requested": names,
+        "planners": dict(kept),
+    }
     results: dict[str, ClosedLoopResult] = {}
     in_progress: dict[str, list] = {}
 
@@ -410,8 +476,9 @@ def evaluate(course: Course, laps: int, planners: Sequence[str] = ("risk", "no-r
         if workers == 1 and backend is None:
             fan_out(fly_here, [(n,) for n in todo], 1, finish)
         elif todo:  # each worker builds its own planner (cheaper than pickling the ESDF across)
-            fan_out(_worker, [(course, n, config, checkpoints, loop, seed) for n in todo], workers, finish,
-                    backend=backend)
+            fan_out(
+                _worker, [(course, n, config, checkpoints, loop, seed) for n in todo], workers, finish, backend=backend
+            )
     except KeyboardInterrupt:
         write()
         raise EvaluationInterrupted(_kept_message(out, names, report["planners"], in_progress)) from None
@@ -434,8 +501,10 @@ def _kept_message(out, names, finished: dict, in_progress: dict) -> str:
     done = [n for n in names if n in finished]
     part = [f"{len(v)} lap(s) of {n}" for n, v in in_progress.items() if v]
     kept = ", ".join(([f"finished planner(s) {', '.join(done)}"] if done else []) + part) or "no finished lap"
-    return (f"interrupted; kept {kept} in {out / 'results.json'} (marked \"complete\": false; "
-            f"{len(done)} of {len(names)} planners finished)")
+    return (
+        f'interrupted; kept {kept} in {out / "results.json"} (marked "complete": false; '
+        f"{len(done)} of {len(names)} planners finished)"
+    )
 
 
 def region_speeds(course: Course, r: ClosedLoopResult) -> dict:
@@ -451,16 +520,38 @@ def region_speeds(course: Course, r: ClosedLoopResult) -> dict:
 
 def format_table(report: dict) -> str:
     """The per-planner table printed by ``risk-mppi evaluate``."""
-    head = ("planner", "laps", "coll.", "coll/lap", "lap time s", "mean v", "max v", "min clear. m",
-            "lat. med ms", "lat. p95 ms", "infeas.")
+    head = (
+        "planner",
+        "laps",
+        "coll.",
+        "coll/lap",
+        "lap time s",
+        "mean v",
+        "max v",
+        "min clear. m",
+        "lat. med ms",
+        "lat. p95 ms",
+        "infeas.",
+    )
     rows = []
     for name, s in report["planners"].items():
         lat = s["planner_latency_ms"]
         f = lambda x, fmt: "-" if x is None else format(x, fmt)
-        rows.append((name, f"{s['laps_completed']}/{s['laps_flown']}", str(s["collisions"]),
-                     f(s["collisions_per_lap"], ".2f"), f(s["mean_lap_time_s"], ".2f"), f(s["mean_speed"], ".2f"),
-                     f(s["max_speed"], ".2f"), f(s["min_clearance_m"], ".3f"), f(lat["median"], ".0f"),
-                     f(lat["p95"], ".0f"), str(s["infeasible_plans"])))
+        rows.append(
+            (
+                name,
+                f"{s['laps_completed']}/{s['laps_flown']}",
+                str(s["collisions"]),
+                f(s["collisions_per_lap"], ".2f"),
+                f(s["mean_lap_time_s"], ".2f"),
+                f(s["mean_speed"], ".2f"),
+                f(s["max_speed"], ".2f"),
+                f(s["min_clearance_m"], ".3f"),
+                f(lat["median"], ".0f"),
+                f(lat["p95"], ".0f"),
+                str(s["infeasible_plans"]),
+            )
+        )
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
     line = lambda cells: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
     return "\n".join([line(head), line(["-" * w for w in widths])] + [line(r) for r in rows])

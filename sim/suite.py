@@ -29,6 +29,7 @@ agree) and ``noise_scale`` (scales the odometry noise's standard deviations; del
 unchanged). The courses themselves are generated at the generator's default radius, so every
 sensitivity point flies the same courses.
 """
+
 from __future__ import annotations
 
 import json
@@ -49,8 +50,17 @@ from .evaluate import PLANNERS, check_output_dir, evaluate, fan_out
 from .sensors import OdometryNoise
 from .vehicle import load_vehicle
 
-__all__ = ["SUITE_SCHEMA", "run_suite", "course_dir_name", "course_noise_seed", "aggregate", "format_markdown",
-           "scaled_noise", "write_vehicle_toml", "plot_suite"]
+__all__ = [
+    "SUITE_SCHEMA",
+    "run_suite",
+    "course_dir_name",
+    "course_noise_seed",
+    "aggregate",
+    "format_markdown",
+    "scaled_noise",
+    "write_vehicle_toml",
+    "plot_suite",
+]
 
 SUITE_SCHEMA = 1
 BASELINE = "no-risk"  # the denominator of the paired lap-time ratio
@@ -109,8 +119,19 @@ def _plain(x):
     return json.loads(json.dumps(files.to_json(x)))
 
 
-def _fly_run(family: str, course_seed: int, difficulty: float, name: str, laps: int, seed: int,
-             replan_period: float, loop: ClosedLoopConfig, config, checkpoints, meta: dict) -> tuple:
+def _fly_run(
+    family: str,
+    course_seed: int,
+    difficulty: float,
+    name: str,
+    laps: int,
+    seed: int,
+    replan_period: float,
+    loop: ClosedLoopConfig,
+    config,
+    checkpoints,
+    meta: dict,
+) -> tuple:
     """One (course, planner) run of a suite (a :mod:`sim.backends` task, via
     :func:`sim.evaluate.fan_out`): generate the course, fly planner ``name`` on it with the
     course's noise ``seed``. Writes nothing (a worker may be on another machine): returns
@@ -125,17 +146,32 @@ def _fly_run(family: str, course_seed: int, difficulty: float, name: str, laps: 
     text = to_toml(doc)
     course = from_dict(tomllib.loads(text), path=f"{course_dir_name(family, course_seed)}/course.toml")
     runs = {}
-    report = evaluate(course, laps, [name], seed=seed, replan_period=replan_period, config=config, loop=loop,
-                      checkpoints=checkpoints, figures=False, workers=1, meta=meta,
-                      on_run=lambda n, r: runs.__setitem__(n, series_arrays(r)))
+    report = evaluate(
+        course,
+        laps,
+        [name],
+        seed=seed,
+        replan_period=replan_period,
+        config=config,
+        loop=loop,
+        checkpoints=checkpoints,
+        figures=False,
+        workers=1,
+        meta=meta,
+        on_run=lambda n, r: runs.__setitem__(n, series_arrays(r)),
+    )
     return family, course_seed, name, text, report, runs[name]
 
 
 def _course_report(base: dict, names: list, planners: dict) -> dict:
     """A course's complete ``results.json`` from one of its one-planner reports (``base``: the
     fields common to all planners of the course) and every planner's summary, in ``names`` order."""
-    return {**{k: v for k, v in base.items() if k not in ("requested", "planners", "complete")},
-            "complete": True, "requested": list(names), "planners": {n: planners[n] for n in names}}
+    return {
+        **{k: v for k, v in base.items() if k not in ("requested", "planners", "complete")},
+        "complete": True,
+        "requested": list(names),
+        "planners": {n: planners[n] for n in names},
+    }
 
 
 def _read_partial(d: Path, key: dict, names: list) -> tuple[dict | None, dict]:
@@ -158,12 +194,26 @@ def _read_partial(d: Path, key: dict, names: list) -> tuple[dict | None, dict]:
     return base, {n: got[n] for n in names if isinstance(got.get(n), dict) and _series_readable(d / f"series_{n}.npz")}
 
 
-def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] = ("risk", "no-risk"),
-              laps: int = 1, seed: int = 0, workers: int = 1, families: Sequence[str] | None = None,
-              difficulty: float | None = None, vehicle_radius: float | None = None, noise_scale: float = 1.0,
-              replan_period: float = 1.0, loop: ClosedLoopConfig | None = None,
-              config: PlannerConfig | None = None, checkpoints: dict | None = None, figures: bool = True,
-              on_course: Callable[[str, int, dict, bool], None] | None = None, backend=None) -> dict:
+def run_suite(
+    split: str,
+    courses_per_family: int,
+    out,
+    planners: Sequence[str] = ("risk", "no-risk"),
+    laps: int = 1,
+    seed: int = 0,
+    workers: int = 1,
+    families: Sequence[str] | None = None,
+    difficulty: float | None = None,
+    vehicle_radius: float | None = None,
+    noise_scale: float = 1.0,
+    replan_period: float = 1.0,
+    loop: ClosedLoopConfig | None = None,
+    config: PlannerConfig | None = None,
+    checkpoints: dict | None = None,
+    figures: bool = True,
+    on_course: Callable[[str, int, dict, bool], None] | None = None,
+    backend=None,
+) -> dict:
     """Fly ``planners`` on every course of suite ``split`` (see the module doc); returns the
     ``suite.json`` document. ``on_course(family, seed, report, skipped)`` is called per course
     (``skipped``: it was already complete in ``out``), when the course is complete. One
@@ -190,12 +240,22 @@ def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] 
     if vehicle_radius is not None:
         loop = replace(loop, vehicle=write_vehicle_toml(loop.vehicle, out / "vehicle.toml", vehicle_radius))
     radius = load_vehicle(loop.vehicle).collision_radius
-    args = {"schema": SUITE_SCHEMA, "suite": split, "courses_per_family": int(courses_per_family),
-            "families": list(families), "difficulty": difficulty, "planners": names, "laps": laps, "seed": seed,
-            "replan_period": loop.replan_period, "vehicle_radius_m": radius, "noise_scale": noise_scale,
-            "loop": {**loop.describe(), "physical": loop.physical, "lap_timeout": loop.lap_timeout},
-            "planner_config": None if config is None else asdict(config),
-            "checkpoints": {k: str(v) for k, v in sorted((checkpoints or {}).items())}}
+    args = {
+        "schema": SUITE_SCHEMA,
+        "suite": split,
+        "courses_per_family": int(courses_per_family),
+        "families": list(families),
+        "difficulty": difficulty,
+        "planners": names,
+        "laps": laps,
+        "seed": seed,
+        "replan_period": loop.replan_period,
+        "vehicle_radius_m": radius,
+        "noise_scale": noise_scale,
+        "loop": {**loop.describe(), "physical": loop.physical, "lap_timeout": loop.lap_timeout},
+        "planner_config": None if config is None else asdict(config),
+        "checkpoints": {k: str(v) for k, v in sorted((checkpoints or {}).items())},
+    }
     key = _plain(args)
 
     jobs, reports, partial = [], {}, {}
@@ -213,8 +273,21 @@ def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] 
         partial[(family, cseed)] = {"base": base, "planners": kept}
         for n in names:
             if n not in kept:
-                jobs.append((family, cseed, diff, n, laps, course_noise_seed(seed, family, cseed),
-                             loop.replan_period, loop, config, checkpoints, {"suite_run": key}))
+                jobs.append(
+                    (
+                        family,
+                        cseed,
+                        diff,
+                        n,
+                        laps,
+                        course_noise_seed(seed, family, cseed),
+                        loop.replan_period,
+                        loop,
+                        config,
+                        checkpoints,
+                        {"suite_run": key},
+                    )
+                )
 
     def finished(res):
         from .evaluate import save_series
@@ -227,8 +300,9 @@ def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] 
         part["planners"][name] = report["planners"][name]
         part["base"] = part["base"] or {k: v for k, v in report.items() if k != "planners"}
         if any(n not in part["planners"] for n in names):  # more to come: what is in so far
-            files.write_json_atomic(d / "partial.json", {"suite_run": key, "report": part["base"],
-                                                         "planners": part["planners"]})
+            files.write_json_atomic(
+                d / "partial.json", {"suite_run": key, "report": part["base"], "planners": part["planners"]}
+            )
             return
         course_report = _course_report(part["base"], names, part["planners"])
         files.write_text_atomic(d / "course.toml", text)
@@ -243,18 +317,31 @@ def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] 
     except KeyboardInterrupt as e:
         done = sum(1 for f, c, _ in specs if _finished(out / course_dir_name(f, c) / "results.json", key) is not None)
         runs = sum(len(p["planners"]) for k, p in partial.items() if k not in reports)
-        raise KeyboardInterrupt(f"interrupted; {done} of {len(specs)} courses are complete in {out}"
-                                + (f", plus {runs} planner run(s) of unfinished courses" if runs else "")
-                                + " (a restart with the same arguments skips them; suite.json was not written)"
-                                + (f"; last course: {e}" if str(e) else "")) from None
+        raise KeyboardInterrupt(
+            f"interrupted; {done} of {len(specs)} courses are complete in {out}"
+            + (f", plus {runs} planner run(s) of unfinished courses" if runs else "")
+            + " (a restart with the same arguments skips them; suite.json was not written)"
+            + (f"; last course: {e}" if str(e) else "")
+        ) from None
 
     courses = []
     for family, cseed, diff in specs:  # from the files: what is on disk is what is aggregated
         d = out / course_dir_name(family, cseed)
-        courses.append({"family": family, "seed": cseed, "difficulty": diff, "dir": d.name,
-                        "results": _without_segments(_read_json(d / "results.json"))})
-    doc = {**args, "complete": all(c["results"].get("complete") for c in courses), "courses": courses,
-           "aggregate": aggregate(courses, names, seed=seed)}
+        courses.append(
+            {
+                "family": family,
+                "seed": cseed,
+                "difficulty": diff,
+                "dir": d.name,
+                "results": _without_segments(_read_json(d / "results.json")),
+            }
+        )
+    doc = {
+        **args,
+        "complete": all(c["results"].get("complete") for c in courses),
+        "courses": courses,
+        "aggregate": aggregate(courses, names, seed=seed),
+    }
     files.write_json_atomic(out / "suite.json", doc)
     files.write_text_atomic(out / "suite.md", format_markdown(doc))
     if figures:
@@ -266,8 +353,10 @@ def run_suite(split: str, courses_per_family: int, out, planners: Sequence[str] 
 def _without_segments(report: dict) -> dict:
     """``report`` without the per-lap plan ``segments`` (bulky: start states and waypoints of
     every plan; they stay in the course's own ``results.json``)."""
-    planners = {n: {**p, "laps": [{k: v for k, v in l.items() if k != "segments"} for l in p.get("laps", [])]}
-                for n, p in report.get("planners", {}).items()}
+    planners = {
+        n: {**p, "laps": [{k: v for k, v in l.items() if k != "segments"} for l in p.get("laps", [])]}
+        for n, p in report.get("planners", {}).items()
+    }
     return {**report, "planners": planners}
 
 
@@ -293,8 +382,10 @@ def _finished(path: Path, key: dict) -> dict | None:
     if doc.get("suite_run") != key:
         theirs = doc.get("suite_run") or {}
         diff = sorted(k for k in set(key) | set(theirs) if key.get(k) != theirs.get(k))
-        raise ValueError(f"{path} was made with other arguments (differs in: {', '.join(diff) or 'suite_run'}); "
-                         f"use another --out folder or remove it")
+        raise ValueError(
+            f"{path} was made with other arguments (differs in: {', '.join(diff) or 'suite_run'}); "
+            f"use another --out folder or remove it"
+        )
     return doc
 
 
@@ -328,14 +419,16 @@ def _planner_aggregate(rows: list[dict], seed: int) -> dict:
         "collisions_per_lap": stats.poisson_rate(sum(coll), n),
         "collisions_per_lap_bootstrap": stats.bootstrap_rate(per_course_events, per_course_laps, seed=seed),
         "laps_with_collision": stats.proportion(sum(c > 0 for c in coll), n),
-        "penetration_depth_m": None if depths is None else {"max": max(depths, default=None),
-                                                            "summary": stats.summary(depths), "values": depths},
+        "penetration_depth_m": None
+        if depths is None
+        else {"max": max(depths, default=None), "summary": stats.summary(depths), "values": depths},
         "stalls": None if stalls is None else int(sum(stalls)),
         "stalls_per_lap": None if stalls is None else stats.poisson_rate(int(sum(stalls)), n),
         "clean_laps": None if clean is None else int(sum(bool(c) for c in clean)),
-        "lap_time_s": {"completed": stats.summary([l["lap_time_s"] for l in done]),
-                       "clean": None if clean is None else
-                       stats.summary([l["lap_time_s"] for l in laps if l["clean"]])},
+        "lap_time_s": {
+            "completed": stats.summary([l["lap_time_s"] for l in done]),
+            "clean": None if clean is None else stats.summary([l["lap_time_s"] for l in laps if l["clean"]]),
+        },
         "coverage_in_flight_mean": float(np.mean(coverage)) if coverage else None,
     }
 
@@ -389,8 +482,19 @@ def _ci(d, fmt=".3f") -> str:
 
 
 def _table(block: dict) -> list[str]:
-    head = ["planner", "courses", "laps (done)", "collisions", "coll./lap [95 %]", "laps w/ coll. [95 %]",
-            "max depth m", "stalls/lap [95 %]", "lap time s (all)", "lap time s (clean)", "ratio vs no-risk [95 %]"]
+    head = [
+        "planner",
+        "courses",
+        "laps (done)",
+        "collisions",
+        "coll./lap [95 %]",
+        "laps w/ coll. [95 %]",
+        "max depth m",
+        "stalls/lap [95 %]",
+        "lap time s (all)",
+        "lap time s (clean)",
+        "ratio vs no-risk [95 %]",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for n, a in block["planners"].items():
         if not a.get("laps_flown"):
@@ -398,28 +502,47 @@ def _table(block: dict) -> list[str]:
             continue
         depth = a["penetration_depth_m"]
         lt = a["lap_time_s"]
-        lines.append("| " + " | ".join([
-            n, str(a["courses"]), f"{a['laps_flown']} ({a['laps_completed']})", str(a["collisions"]),
-            _ci(a["collisions_per_lap"]), _ci(a["laps_with_collision"], ".2f"),
-            _fmt(depth["max"] if depth else None, ".4f"), _ci(a["stalls_per_lap"], ".2f"),
-            _fmt(lt["completed"]["median"], ".2f"), _fmt(lt["clean"]["median"] if lt["clean"] else None, ".2f"),
-            _ci(a.get(f"lap_time_ratio_vs_{BASELINE}"), ".3f")]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    n,
+                    str(a["courses"]),
+                    f"{a['laps_flown']} ({a['laps_completed']})",
+                    str(a["collisions"]),
+                    _ci(a["collisions_per_lap"]),
+                    _ci(a["laps_with_collision"], ".2f"),
+                    _fmt(depth["max"] if depth else None, ".4f"),
+                    _ci(a["stalls_per_lap"], ".2f"),
+                    _fmt(lt["completed"]["median"], ".2f"),
+                    _fmt(lt["clean"]["median"] if lt["clean"] else None, ".2f"),
+                    _ci(a.get(f"lap_time_ratio_vs_{BASELINE}"), ".3f"),
+                ]
+            )
+            + " |"
+        )
     return lines
 
 
 def format_markdown(doc: dict) -> str:
     """``suite.md``: the arguments, then the aggregate as tables (all courses, then per family)."""
     agg = doc["aggregate"]
-    lines = [f"# Suite `{doc['suite']}`: {agg['courses']} courses, {doc['laps']} lap(s) per planner",
-             "",
-             f"Seed {doc['seed']}, replan period {doc['replan_period']:g} s, vehicle radius "
-             f"{doc['vehicle_radius_m']:g} m, noise scale {doc['noise_scale']:g}, real time "
-             f"{doc['loop'].get('realtime')}, replan from {doc['loop'].get('replan_from')}"
-             + ("" if doc.get("complete") else " -- **incomplete**"),
-             "",
-             "Lap times are medians; intervals: exact Poisson (collisions, stalls per lap), Clopper-Pearson "
-             "(laps with a collision), percentile bootstrap over courses (lap-time ratio).", "",
-             "## All courses", "", *_table(agg), ""]
+    lines = [
+        f"# Suite `{doc['suite']}`: {agg['courses']} courses, {doc['laps']} lap(s) per planner",
+        "",
+        f"Seed {doc['seed']}, replan period {doc['replan_period']:g} s, vehicle radius "
+        f"{doc['vehicle_radius_m']:g} m, noise scale {doc['noise_scale']:g}, real time "
+        f"{doc['loop'].get('realtime')}, replan from {doc['loop'].get('replan_from')}"
+        + ("" if doc.get("complete") else " -- **incomplete**"),
+        "",
+        "Lap times are medians; intervals: exact Poisson (collisions, stalls per lap), Clopper-Pearson "
+        "(laps with a collision), percentile bootstrap over courses (lap-time ratio).",
+        "",
+        "## All courses",
+        "",
+        *_table(agg),
+        "",
+    ]
     for f, block in agg["families"].items():
         lines += [f"## {f} ({block['courses']} courses)", "", *_table(block), ""]
     return "\n".join(lines)
@@ -458,14 +581,15 @@ def plot_suite(doc: dict, out) -> list[Path]:
                 if len(ev):
                     ax.plot(ev[:, 1], ev[:, 2], "o", color="red", ms=4, zorder=5)
             ax.set_title(f"{c['dir']} (d = {c['difficulty']:g})", fontsize=9)
-        for ax in axes[len(cs):]:
+        for ax in axes[len(cs) :]:
             ax.set_visible(False)
         handles = [Line2D([], [], color=COLORS.get(n, "k"), label=n) for n in planners]
         handles.append(Line2D([], [], marker="o", ls="", color="red", label="collision"))
         fig.legend(handles=handles, loc="outside lower center", ncols=len(handles))
         fig.suptitle(f"{family}: flown paths ({doc['laps']} lap(s) per planner)")
-        written.append(files.atomic_write(out / f"paths_{family}.png",
-                                          lambda tmp, fig=fig: fig.savefig(tmp, format="png")))
+        written.append(
+            files.atomic_write(out / f"paths_{family}.png", lambda tmp, fig=fig: fig.savefig(tmp, format="png"))
+        )
 
     fams = list(doc["aggregate"]["families"])
     fig = Figure(figsize=(10, 3.8), dpi=100, layout="constrained")
@@ -480,8 +604,15 @@ def plot_suite(doc: dict, out) -> list[Path]:
             lo.append(r.get("low", np.nan))
             hi.append(r.get("high", np.nan))
         est, lo, hi = (np.array(v, dtype=float) for v in (est, lo, hi))
-        ax1.errorbar(x + (i - (len(planners) - 1) / 2) * width, est, yerr=[est - lo, hi - est], fmt="o", capsize=3,
-                     color=COLORS.get(n, "k"), label=n)
+        ax1.errorbar(
+            x + (i - (len(planners) - 1) / 2) * width,
+            est,
+            yerr=[est - lo, hi - est],
+            fmt="o",
+            capsize=3,
+            color=COLORS.get(n, "k"),
+            label=n,
+        )
     ax1.set_xticks(x, fams)
     ax1.set_ylabel("collisions per lap (95 % CI)")
     ax1.legend(fontsize=8)
@@ -495,8 +626,15 @@ def plot_suite(doc: dict, out) -> list[Path]:
             hi.append(np.nan if r.get("high") is None else r["high"])
         est, lo, hi = (np.array(v, dtype=float) for v in (est, lo, hi))
         err = np.nan_to_num(np.stack([est - lo, hi - est]), nan=0.0)
-        ax2.errorbar(x + (i - (len(others) - 1) / 2) * width, est, yerr=err, fmt="s", capsize=3,
-                     color=COLORS.get(n, "k"), label=f"{n} / {BASELINE}")
+        ax2.errorbar(
+            x + (i - (len(others) - 1) / 2) * width,
+            est,
+            yerr=err,
+            fmt="s",
+            capsize=3,
+            color=COLORS.get(n, "k"),
+            label=f"{n} / {BASELINE}",
+        )
     ax2.axhline(1.0, color="0.5", lw=0.8, ls="--")
     ax2.set_xticks(x, fams)
     ax2.set_ylabel(f"lap time / {BASELINE} (median, 95 % CI)")

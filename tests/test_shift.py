@@ -1,4 +1,5 @@
 """Disturbances in the closed loop and online recalibration of the bound (issue #14)."""
+
 from pathlib import Path
 
 import numpy as np
@@ -66,9 +67,16 @@ def test_config_validates_disturbance_and_calibration():
     assert ClosedLoopConfig(disturbance="payload").disturbance.name == "payload"
     d = Disturbance(name="mine", wind_mean=(1.0, 0.0, 0.0))
     assert ClosedLoopConfig(disturbance=d).disturbance is d
-    for bad in (dict(disturbance="hurricane"), dict(disturbance=3), dict(calibration="dynamic"),
-                dict(calibration_alpha=1.0), dict(calibration_alpha=0.0), dict(calibration_gamma=0.0),
-                dict(calibration_gamma=-1.0), dict(calibration_variant="p")):
+    for bad in (
+        dict(disturbance="hurricane"),
+        dict(disturbance=3),
+        dict(calibration="dynamic"),
+        dict(calibration_alpha=1.0),
+        dict(calibration_alpha=0.0),
+        dict(calibration_gamma=0.0),
+        dict(calibration_gamma=-1.0),
+        dict(calibration_variant="p"),
+    ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ClosedLoopConfig(**bad)
 
@@ -94,7 +102,7 @@ def test_adaptive_raises_the_bound_after_a_miss_and_the_next_plans_use_it(course
     assert seg[-1]["d_hat"] > BOUND + GAMMA  # every segment missed: the bound grew
     # the risk cost term used the same wrapped estimator, with that offset, at every plan
     assert all(same for same, _ in planner.seen)
-    assert [o for _, o in planner.seen][1:len(seg)] == pytest.approx(offsets[:len(seg) - 1])
+    assert [o for _, o in planner.seen][1 : len(seg)] == pytest.approx(offsets[: len(seg) - 1])
     assert r.calibration["n_updates"] == len(seg) and r.calibration["offset_m"] == pytest.approx(offsets[-1])
     assert r.summary()["loop"]["calibration"]["mode"] == "adaptive"
     # the planner gets its own estimator back
