@@ -23,6 +23,7 @@ Usage::
 
     nice -n 10 python benchmarks/planner.py [--out benchmarks/results/planner.json] [--repeats 20] [--threads 1,2]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -60,7 +61,9 @@ def random_world(seed: int, n: int = 20, partial: int = 0) -> World:
             continue
         h = 0.9 if len(obstacles) < partial else 1.5
         if rng.random() < 0.6:
-            obstacles.append(Box(center=(c[0], c[1], h / 2), size=(*rng.uniform(0.1, 0.5, 2), h), yaw=rng.uniform(0, np.pi)))
+            obstacles.append(
+                Box(center=(c[0], c[1], h / 2), size=(*rng.uniform(0.1, 0.5, 2), h), yaw=rng.uniform(0, np.pi))
+            )
         else:
             obstacles.append(Cylinder(center=(c[0], c[1], h / 2), radius=rng.uniform(0.05, 0.2), height=h))
     return World(obstacles, BOUNDS)
@@ -73,16 +76,23 @@ class MLPStandIn(torch.nn.Module):
     def __init__(self, n_points: int = 11):
         super().__init__()
         self.n_points = n_points
-        self.net = torch.nn.Sequential(torch.nn.Linear(3 * n_points, 64), torch.nn.ReLU(),
-                                       torch.nn.Linear(64, 64), torch.nn.ReLU(),
-                                       torch.nn.Linear(64, 1), torch.nn.Softplus())
+        self.net = torch.nn.Sequential(
+            torch.nn.Linear(3 * n_points, 64),
+            torch.nn.ReLU(),
+            torch.nn.Linear(64, 64),
+            torch.nn.ReLU(),
+            torch.nn.Linear(64, 1),
+            torch.nn.Softplus(),
+        )
         self._idx = None
 
     @torch.inference_mode()
     def forward(self, batch: TrajectoryBatch) -> torch.Tensor:
         if self._idx is None or self._idx[-1] != batch.t.shape[0] - 1:
             self._idx = torch.linspace(0, batch.t.shape[0] - 1, self.n_points).round().long()
-        f = torch.cat([batch.speed[:, self._idx], batch.thrust_norm[:, self._idx], batch.jerk_norm[:, self._idx]], dim=1)
+        f = torch.cat(
+            [batch.speed[:, self._idx], batch.thrust_norm[:, self._idx], batch.jerk_norm[:, self._idx]], dim=1
+        )
         return self.net(f).squeeze(-1) * 0.02
 
 
@@ -97,10 +107,15 @@ def time_plans(planner: MPPIPlanner, repeats: int) -> dict:
         times.append(r.wall_time_s * 1e3)
         feasible += r.feasible
     times.sort()
-    return {"median_ms": statistics.median(times), "p95_ms": times[min(len(times) - 1, int(0.95 * len(times)))],
-            "min_ms": times[0], "median_cpu_ms": statistics.median(cpu), "repeats": repeats,
-            "feasible_fraction": feasible / repeats,
-            "per_iteration_us": statistics.median(times) * 1e3 / planner.config.n_iter}
+    return {
+        "median_ms": statistics.median(times),
+        "p95_ms": times[min(len(times) - 1, int(0.95 * len(times)))],
+        "min_ms": times[0],
+        "median_cpu_ms": statistics.median(cpu),
+        "repeats": repeats,
+        "feasible_fraction": feasible / repeats,
+        "per_iteration_us": statistics.median(times) * 1e3 / planner.config.n_iter,
+    }
 
 
 BUDGET_FIELDS = ("N", "n_iter", "K", "sigma", "temperature")
@@ -140,8 +155,15 @@ def evals_per_second(world: World, N: int, risk, repeats: int, config: PlannerCo
             t.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
     med, cmed = statistics.median(t), statistics.median(cpu)
-    return {"N": N, "K": config.K, "goal_metric": config.goal_metric, "median_s": med, "trajectories_per_s": N / med,
-            "median_cpu_s": cmed, "trajectories_per_cpu_s": N / cmed if cmed > 0 else None}
+    return {
+        "N": N,
+        "K": config.K,
+        "goal_metric": config.goal_metric,
+        "median_s": med,
+        "trajectories_per_s": N / med,
+        "median_cpu_s": cmed,
+        "trajectories_per_cpu_s": N / cmed if cmed > 0 else None,
+    }
 
 
 def evals_cuda(world: World, risk, Ns=(10_000, 100_000), repeats: int = 20) -> dict:
@@ -192,8 +214,13 @@ def quality_scenes():
     import planner_quality as pq
 
     pq._import_planner_bench()
-    return pq, [pq.random_scene(1), pq.gap_after_turn(), pq.narrow_slot(), pq.course_cut("forest", 0),
-                pq.course_cut("city", 0)]
+    return pq, [
+        pq.random_scene(1),
+        pq.gap_after_turn(),
+        pq.narrow_slot(),
+        pq.course_cut("forest", 0),
+        pq.course_cut("city", 0),
+    ]
 
 
 def target_a(pq, scenes, risk, seeds: int) -> dict:
@@ -202,8 +229,12 @@ def target_a(pq, scenes, risk, seeds: int) -> dict:
     (geodesic), each as the median over plans of cost / the best cost any config found on that
     scene (equal cost definitions: compare paper with paper_at_fast_budget under the paper's
     reference, default with fast under the default's)."""
-    configs = {"paper": PlannerConfig.paper, "paper_at_fast_budget": lambda: PlannerConfig.paper(**fast_budget()),
-               "default": PlannerConfig, "fast": fast_config}
+    configs = {
+        "paper": PlannerConfig.paper,
+        "paper_at_fast_budget": lambda: PlannerConfig.paper(**fast_budget()),
+        "default": PlannerConfig,
+        "fast": fast_config,
+    }
     refs = {"paper_ref": pq.Reference(PlannerConfig.paper, risk), "default_ref": pq.Reference(PlannerConfig, risk)}
     out, plans = {}, []
     for name, mk in configs.items():
@@ -219,13 +250,18 @@ def target_a(pq, scenes, risk, seeds: int) -> dict:
                 costs = {k: ref.cost(sc, r.waypoints) for k, ref in refs.items()}
                 plans.append({"config": name, "scene": sc.name, **costs})
                 infeasible += not r.feasible
-        out[name] = {"median_ms": statistics.median(wall), "median_cpu_ms": statistics.median(cpu),
-                     "infeasible": infeasible, "plans": len(wall)}
+        out[name] = {
+            "median_ms": statistics.median(wall),
+            "median_cpu_ms": statistics.median(cpu),
+            "infeasible": infeasible,
+            "plans": len(wall),
+        }
     for k in refs:
         best = {sc.name: min(x[k] for x in plans if x["scene"] == sc.name) for sc in scenes}
         for name in configs:
-            out[name][f"median_rel_cost_{k}"] = statistics.median(x[k] / best[x["scene"]] for x in plans
-                                                                 if x["config"] == name)
+            out[name][f"median_rel_cost_{k}"] = statistics.median(
+                x[k] / best[x["scene"]] for x in plans if x["config"] == name
+            )
     p = out["paper"]
     d = out["default"]["median_rel_cost_default_ref"]
     for r in out.values():
@@ -235,9 +271,13 @@ def target_a(pq, scenes, risk, seeds: int) -> dict:
             r[f"cost_vs_paper_{k}"] = r[f"median_rel_cost_{k}"] / p[f"median_rel_cost_{k}"]
         r["cost_vs_default_default_ref"] = r["median_rel_cost_default_ref"] / d
     f, pf = out["fast"], out["paper_at_fast_budget"]
-    return {"scenes": [s.name for s in scenes], "seeds": seeds, "configs": out,
-            "met_fast": f["speedup_vs_paper"] >= 8 and f["cost_vs_default_default_ref"] <= 1.01,
-            "met_paper_at_fast_budget": pf["speedup_vs_paper"] >= 8 and pf["cost_vs_paper_paper_ref"] <= 1.01}
+    return {
+        "scenes": [s.name for s in scenes],
+        "seeds": seeds,
+        "configs": out,
+        "met_fast": f["speedup_vs_paper"] >= 8 and f["cost_vs_default_default_ref"] <= 1.01,
+        "met_paper_at_fast_budget": pf["speedup_vs_paper"] >= 8 and pf["cost_vs_paper_paper_ref"] <= 1.01,
+    }
 
 
 def first_plan(world_seed: int, config_fn, risk, repeats: int) -> dict:
@@ -249,10 +289,16 @@ def first_plan(world_seed: int, config_fn, risk, repeats: int) -> dict:
     planner = MPPIPlanner(world, config_fn(), risk=risk)
     construct = time.perf_counter() - t0
     first = planner.plan(p0, (0.5, 0.3, 0), (0, 0, 0), goal, seed=0).wall_time_s
-    warm = statistics.median(planner.plan(p0, (0.5, 0.3, 0), (0, 0, 0), goal, seed=s).wall_time_s
-                             for s in range(1, repeats + 1))
-    return {"construct_ms": construct * 1e3, "first_plan_ms": first * 1e3, "warm_plan_median_ms": warm * 1e3,
-            "first_over_warm": first / warm, "met": first <= 2 * warm}
+    warm = statistics.median(
+        planner.plan(p0, (0.5, 0.3, 0), (0, 0, 0), goal, seed=s).wall_time_s for s in range(1, repeats + 1)
+    )
+    return {
+        "construct_ms": construct * 1e3,
+        "first_plan_ms": first * 1e3,
+        "warm_plan_median_ms": warm * 1e3,
+        "first_over_warm": first / warm,
+        "met": first <= 2 * warm,
+    }
 
 
 def run_threads(threads: int, args, world, mixed, mlp, pq, scenes) -> dict:
@@ -277,38 +323,57 @@ def run_threads(threads: int, args, world, mixed, mlp, pq, scenes) -> dict:
                 evals.append({"risk": rname, **evals_per_second(world, N, risk, r, PlannerConfig.paper(N=N, K=fK))})
     mlp_big = [e["trajectories_per_s"] for e in evals if e["risk"] == "mlp" and e["N"] >= 1000]
     mlp_big_cpu = [e["trajectories_per_cpu_s"] or 0.0 for e in evals if e["risk"] == "mlp" and e["N"] >= 1000]
-    ratio_evals = {str(e["N"]): next(x["median_s"] for x in evals if x["risk"] == "mlp" and x["N"] == e["N"]
-                                     and x["K"] == e["K"]) / e["median_s"]
-                   for e in evals if e["risk"] == "constant" and e["K"] == PlannerConfig.paper().K}
+    ratio_evals = {
+        str(e["N"]): next(x["median_s"] for x in evals if x["risk"] == "mlp" and x["N"] == e["N"] and x["K"] == e["K"])
+        / e["median_s"]
+        for e in evals
+        if e["risk"] == "constant" and e["K"] == PlannerConfig.paper().K
+    }
     out = {"threads": torch.get_num_threads(), "plan": plan, "evaluations": evals}
     out["a_fast_vs_paper"] = target_a(pq, scenes, mlp, args.quality_seeds)
-    out["d_first_plan"] = {"paper_mlp": first_plan(0, PlannerConfig.paper, mlp, 5),
-                           "fast_mlp": first_plan(0, fast_config, mlp, 5)}
+    out["d_first_plan"] = {
+        "paper_mlp": first_plan(0, PlannerConfig.paper, mlp, 5),
+        "fast_mlp": first_plan(0, fast_config, mlp, 5),
+    }
     out["targets"] = {
-        "a": {"want": "fast() MLP median latency >= 8x lower than paper(), at <= 1.01x median cost",
-              "met": out["a_fast_vs_paper"]["met_fast"],
-              "speedup": out["a_fast_vs_paper"]["configs"]["fast"]["speedup_vs_paper"],
-              "cpu_speedup": out["a_fast_vs_paper"]["configs"]["fast"]["cpu_speedup_vs_paper"],
-              "cost_ratio_fast_vs_default_geodesic_ref": out["a_fast_vs_paper"]["configs"]["fast"][
-                  "cost_vs_default_default_ref"],
-              "equal_cost_definition": {
-                  "paper_at_fast_budget_speedup": out["a_fast_vs_paper"]["configs"]["paper_at_fast_budget"][
-                      "speedup_vs_paper"],
-                  "paper_at_fast_budget_cpu_speedup": out["a_fast_vs_paper"]["configs"]["paper_at_fast_budget"][
-                      "cpu_speedup_vs_paper"],
-                  "paper_at_fast_budget_cost_ratio": out["a_fast_vs_paper"]["configs"]["paper_at_fast_budget"][
-                      "cost_vs_paper_paper_ref"],
-                  "met": out["a_fast_vs_paper"]["met_paper_at_fast_budget"]}},
-        "b": {"want": ">= 2e6 trajectory evaluations/s (batch + full cost, MLP risk) at N >= 1000",
-              "best_mlp_trajectories_per_s": max(mlp_big), "best_mlp_trajectories_per_cpu_s": max(mlp_big_cpu),
-              "met": max(mlp_big) >= 2e6},
-        "c": {"want": "MLP cost <= 1.3x ConstantRisk",
-              "evals_time_ratio_mlp_over_constant": ratio_evals,
-              "plan_ratio_paper": plan["mlp_risk"]["median_ms"] / plan["constant_risk"]["median_ms"],
-              "plan_ratio_fast": plan["fast_mlp_risk"]["median_ms"] / plan["fast_constant_risk"]["median_ms"]},
-        "d": {"want": "first plan after construction <= 2x a warm plan (or the compile cost stated)",
-              "met": all(v["met"] for v in out["d_first_plan"].values()),
-              "compile_cost": "none: the planner is eager (no torch.compile); construction builds the ESDF"},
+        "a": {
+            "want": "fast() MLP median latency >= 8x lower than paper(), at <= 1.01x median cost",
+            "met": out["a_fast_vs_paper"]["met_fast"],
+            "speedup": out["a_fast_vs_paper"]["configs"]["fast"]["speedup_vs_paper"],
+            "cpu_speedup": out["a_fast_vs_paper"]["configs"]["fast"]["cpu_speedup_vs_paper"],
+            "cost_ratio_fast_vs_default_geodesic_ref": out["a_fast_vs_paper"]["configs"]["fast"][
+                "cost_vs_default_default_ref"
+            ],
+            "equal_cost_definition": {
+                "paper_at_fast_budget_speedup": out["a_fast_vs_paper"]["configs"]["paper_at_fast_budget"][
+                    "speedup_vs_paper"
+                ],
+                "paper_at_fast_budget_cpu_speedup": out["a_fast_vs_paper"]["configs"]["paper_at_fast_budget"][
+                    "cpu_speedup_vs_paper"
+                ],
+                "paper_at_fast_budget_cost_ratio": out["a_fast_vs_paper"]["configs"]["paper_at_fast_budget"][
+                    "cost_vs_paper_paper_ref"
+                ],
+                "met": out["a_fast_vs_paper"]["met_paper_at_fast_budget"],
+            },
+        },
+        "b": {
+            "want": ">= 2e6 trajectory evaluations/s (batch + full cost, MLP risk) at N >= 1000",
+            "best_mlp_trajectories_per_s": max(mlp_big),
+            "best_mlp_trajectories_per_cpu_s": max(mlp_big_cpu),
+            "met": max(mlp_big) >= 2e6,
+        },
+        "c": {
+            "want": "MLP cost <= 1.3x ConstantRisk",
+            "evals_time_ratio_mlp_over_constant": ratio_evals,
+            "plan_ratio_paper": plan["mlp_risk"]["median_ms"] / plan["constant_risk"]["median_ms"],
+            "plan_ratio_fast": plan["fast_mlp_risk"]["median_ms"] / plan["fast_constant_risk"]["median_ms"],
+        },
+        "d": {
+            "want": "first plan after construction <= 2x a warm plan (or the compile cost stated)",
+            "met": all(v["met"] for v in out["d_first_plan"].values()),
+            "compile_cost": "none: the planner is eager (no torch.compile); construction builds the ESDF",
+        },
     }
     t = out["targets"]["c"]
     t["met"] = max([*ratio_evals.values(), t["plan_ratio_paper"], t["plan_ratio_fast"]]) <= 1.3
@@ -321,8 +386,11 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--threads", default="1,2", help="comma-separated torch.set_num_threads values, measured in turn")
     ap.add_argument("--quality-seeds", type=int, default=3, help="seeds per scene for target (a)")
-    ap.add_argument("--risk-checkpoint", default=str(ROOT / "checkpoints" / "crazyflie2_mlp"),
-                    help="risk_models checkpoint of the MLP risk ('standin': a random-weight 2 x 64 MLP)")
+    ap.add_argument(
+        "--risk-checkpoint",
+        default=str(ROOT / "checkpoints" / "crazyflie2_mlp"),
+        help="risk_models checkpoint of the MLP risk ('standin': a random-weight 2 x 64 MLP)",
+    )
     args = ap.parse_args(argv)
     threads = [int(t) for t in str(args.threads).split(",")]
     torch.manual_seed(0)
@@ -339,15 +407,22 @@ def main(argv=None) -> int:
     results = {
         "benchmark": "planner",
         "config": "PlannerConfig.paper(): P=2, T=2.5 s, N=50, n_iter=200, K=51",
-        "fast": {"source": "PlannerConfig.fast()" if hasattr(PlannerConfig, "fast") else f"fallback {FAST_FALLBACK}",
-                 **{k: (list(v) if isinstance(v, tuple) else v) for k, v in fast_budget().items()},
-                 "goal_metric": f.goal_metric},
-        "risk": ("stand-in 2x64 MLP (random weights)" if args.risk_checkpoint == "standin"
-                 else str(args.risk_checkpoint)),
+        "fast": {
+            "source": "PlannerConfig.fast()" if hasattr(PlannerConfig, "fast") else f"fallback {FAST_FALLBACK}",
+            **{k: (list(v) if isinstance(v, tuple) else v) for k, v in fast_budget().items()},
+            "goal_metric": f.goal_metric,
+        },
+        "risk": (
+            "stand-in 2x64 MLP (random weights)" if args.risk_checkpoint == "standin" else str(args.risk_checkpoint)
+        ),
         "world": "6 x 4 x 1.5 m, 20 obstacles (benchmarks/planner.py:random_world(seed=0))",
-        "machine": {"python": platform.python_version(), "torch": torch.__version__,
-                    "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-                    "load_average_1min_start": os.getloadavg()[0]},
+        "machine": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "cpu_count": os.cpu_count(),
+            "processor": platform.processor() or platform.machine(),
+            "load_average_1min_start": os.getloadavg()[0],
+        },
         "by_threads": {str(t): run_threads(t, args, world, mixed, mlp, pq, scenes) for t in threads},
     }
     torch.set_num_threads(threads[0])

@@ -1,4 +1,5 @@
 """Project metadata stays consistent: one version everywhere, license and citation present."""
+
 import re
 import subprocess
 import sys

@@ -41,23 +41,41 @@ Beyond the paper (all off in :meth:`PlannerConfig.paper`, on by default):
   ``PlanResult.recovery`` names the stage that produced the returned plan (``None``: the base
   run); a plan still infeasible after the last stage is a stall for the caller.
 """
+
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from .costs import (GOAL_METRICS, CostTerm, FlatnessConstraints, GoalCost, ObstacleCost, PenetrationCost, ProgressCost,
-                    RiskCost, RiskEstimator, _GoalDistance)
-from .trajectory import (GRAVITY, TrajectoryBatch, boundary_map, evaluate, min_jerk_coefficients, sample_basis,
-                         trapezoid_weights)
 from . import validate
 from ._heap import keep_heap as _keep_heap_once
+from .costs import (
+    GOAL_METRICS,
+    CostTerm,
+    FlatnessConstraints,
+    GoalCost,
+    ObstacleCost,
+    PenetrationCost,
+    ProgressCost,
+    RiskCost,
+    RiskEstimator,
+    _GoalDistance,
+)
+from .trajectory import (
+    GRAVITY,
+    TrajectoryBatch,
+    boundary_map,
+    evaluate,
+    min_jerk_coefficients,
+    sample_basis,
+    trapezoid_weights,
+)
 from .world import World
 
 __all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError", "MAX_CHECK_DT"]
@@ -165,10 +183,12 @@ class PlannerConfig:
         # value is blamed on itself (not on "waypoints must be finite" deep inside)
         for f in ("T", "v_max", "thrust_max", "tilt_max", "body_rate_max"):
             object.__setattr__(self, f, validate.number(getattr(self, f), name(f), positive=True, max=1e4))
-        object.__setattr__(self, "temperature",
-                           validate.number(self.temperature, name("temperature"), min=1e-8, max=1e8))
-        object.__setattr__(self, "check_dt",
-                           validate.number(self.check_dt, name("check_dt"), positive=True, max=MAX_CHECK_DT))
+        object.__setattr__(
+            self, "temperature", validate.number(self.temperature, name("temperature"), min=1e-8, max=1e8)
+        )
+        object.__setattr__(
+            self, "check_dt", validate.number(self.check_dt, name("check_dt"), positive=True, max=MAX_CHECK_DT)
+        )
         for f in ("w_goal", "w_progress", "w_obstacle", "w_risk", "w_constraint"):
             object.__setattr__(self, f, validate.number(getattr(self, f), name(f), nonneg=True, max=1e9))
         for f in ("vehicle_radius", "obstacle_margin"):
@@ -179,8 +199,9 @@ class PlannerConfig:
         object.__setattr__(self, "sigma", sigma)
         put = lambda f, v: object.__setattr__(self, f, v)  # noqa: E731
         put("goal_metric", validate.one_of(self.goal_metric, name("goal_metric"), GOAL_METRICS))
-        put("geodesic_resolution",
-            validate.number(self.geodesic_resolution, name("geodesic_resolution"), positive=True))
+        put(
+            "geodesic_resolution", validate.number(self.geodesic_resolution, name("geodesic_resolution"), positive=True)
+        )
         for f in ("geodesic_margin", "w_penetration"):
             put(f, validate.number(getattr(self, f), name(f), nonneg=True))
         for f in ("warm_start_candidates", "recovery"):
@@ -191,22 +212,51 @@ class PlannerConfig:
                 validate.fail(name(f), "a sequence of positive lengths [m]", v)
             put(f, tuple(validate.number(x, f"{name(f)}[{i}]", positive=True) for i, x in enumerate(v)))
         put("recovery_iters", validate.integer(self.recovery_iters, name("recovery_iters"), min=1))
-        put("recovery_samples_scale",
-            validate.integer(self.recovery_samples_scale, name("recovery_samples_scale"), min=1))
-        put("recovery_sigma_scale",
-            validate.number(self.recovery_sigma_scale, name("recovery_sigma_scale"), positive=True))
+        put(
+            "recovery_samples_scale",
+            validate.integer(self.recovery_samples_scale, name("recovery_samples_scale"), min=1),
+        )
+        put(
+            "recovery_sigma_scale",
+            validate.number(self.recovery_sigma_scale, name("recovery_sigma_scale"), positive=True),
+        )
         if self.stop_clearance is not None:
             put("stop_clearance", validate.boolean(self.stop_clearance, name("stop_clearance")))
         put("stop_window", validate.number(self.stop_window, name("stop_window"), nonneg=True))
 
     @classmethod
-    def paper(cls, **overrides) -> "PlannerConfig":
+    def paper(cls, **overrides) -> PlannerConfig:
         """The paper's setting: P=2, T=2.5 s, N=50, n_iter=200, Sigma=diag(0.15, 0.15, 0) m, the
         Euclidean goal distance, the indicator obstacle term only, one warm start, no recovery
         and no stop-clearance rule."""
-        return cls(**{**dict(P=2, T=2.5, N=50, n_iter=200, sigma=(0.15, 0.15, 0.0), goal_metric="euclidean",
-                             w_penetration=0.0, warm_start_candidates=False, recovery=False, stop_clearance=False),
-                      **overrides})
+        return cls(
+            **{
+                **dict(
+                    P=2,
+                    T=2.5,
+                    N=50,
+                    n_iter=200,
+                    sigma=(0.15, 0.15, 0.0),
+                    goal_metric="euclidean",
+                    w_penetration=0.0,
+                    warm_start_candidates=False,
+                    recovery=False,
+                    stop_clearance=False,
+                ),
+                **overrides,
+            }
+        )
+
+    @classmethod
+    def fast(cls, **overrides) -> PlannerConfig:
+        """The time-to-quality preset chosen by ``benchmarks/planner_quality.py``: the defaults
+        with N=250 samples x n_iter=16 iterations and lambda=0.01 (4 000 trajectory evaluations
+        per plan instead of the paper's 10 000; K=51 and Sigma stay: K=26 misses thin walls).
+        On its 12 in-motion scenes x 3 seeds with the shipped MLP risk, scored with one fixed
+        reference cost, it matched the paper budget's median and mean cost (<= 1.01x) with no
+        more infeasible plans, with either goal metric, in ~1/4 of the CPU time
+        (``benchmarks/results/planner_quality.json``)."""
+        return cls(**{**dict(N=250, n_iter=16, temperature=0.01), **overrides})
 
     @property
     def horizon(self) -> float:
@@ -285,8 +335,7 @@ class PlanResult:
         """Warm start for the next plan made ``dt`` seconds later: this plan at times
         ``dt + k*T`` (k = 1..P), clamped to its end point ``r_P``. ``(P, 3)``."""
         P = self.coefficients.shape[0]
-        t = torch.clamp(float(dt) + self.T * torch.arange(1, P + 1, dtype=self.coefficients.dtype),
-                        max=self.horizon)
+        t = torch.clamp(float(dt) + self.T * torch.arange(1, P + 1, dtype=self.coefficients.dtype), max=self.horizon)
         return self.sample(t, derivatives=0)[0]
 
 
@@ -341,7 +390,6 @@ class _Checked:
         return self.collision_free and self.progress_ok and self.stop_ok
 
 
-
 class MPPIPlanner:
     """Waypoint-space MPPI planner (paper Sec. IV-C).
 
@@ -360,8 +408,14 @@ class MPPIPlanner:
             the estimator's bound for a hovering trajectory.
     """
 
-    def __init__(self, world: World, config: PlannerConfig | None = None, risk: RiskEstimator | None = None,
-                 extra_terms: Sequence[CostTerm] = (), dtype=torch.float32):
+    def __init__(
+        self,
+        world: World,
+        config: PlannerConfig | None = None,
+        risk: RiskEstimator | None = None,
+        extra_terms: Sequence[CostTerm] = (),
+        dtype=torch.float32,
+    ):
         if not isinstance(world, World):
             raise TypeError(f"world must be a torch_mppi.world.World, got {type(world).__name__}")
         config = PlannerConfig() if config is None else config
@@ -378,12 +432,12 @@ class MPPIPlanner:
         A = (basis @ M).reshape(4 * c.K, c.P + 5)  # (4K, P+5): boundary values -> samples
         # transposed maps for the component-major layout X (N, 3, 4K) = R^T (N, 3, P) @ A_wp^T
         self._A_start_T = A[:, :3].T.to(dtype).contiguous()  # (3, 4K): p0, v0, a0 rows
-        self._A_wp_T = A[:, 3:3 + c.P].T.to(dtype).contiguous()  # (P, 4K): waypoints
+        self._A_wp_T = A[:, 3 : 3 + c.P].T.to(dtype).contiguous()  # (P, 4K): waypoints
         # (v_end = a_end = 0, the stop of Sec. IV-D, so their columns never contribute)
         self._t = self._t.to(dtype)
         self._wq = trapezoid_weights(self._t)
         self._gravity = torch.zeros(3, 4 * c.K, dtype=dtype)
-        self._gravity[2, 2 * c.K:3 * c.K] = GRAVITY
+        self._gravity[2, 2 * c.K : 3 * c.K] = GRAVITY
         self._sigma = torch.tensor(c.sigma, dtype=dtype)
         r = c.vehicle_radius
         self._field_options = dict(resolution=c.geodesic_resolution, margin=c.geodesic_margin, radius=r)
@@ -432,9 +486,15 @@ class MPPIPlanner:
         self._lookaheads = tuple(sorted({*(s for s in c.route_lookaheads if s <= s_flat), s_flat}))
         # the recovery ladder: (stage, sigma, N, iterations, start from the short route candidates)
         sig, n_up, it = c.recovery_sigma_scale, c.N * c.recovery_samples_scale, c.recovery_iters
-        self._ladder = (("sigma", self._sigma * sig, c.N, it, False),
-                        ("samples", self._sigma * sig, n_up, it, False),
-                        ("lookahead", self._sigma * sig, n_up, it, True)) if c.recovery else ()
+        self._ladder = (
+            (
+                ("sigma", self._sigma * sig, c.N, it, False),
+                ("samples", self._sigma * sig, n_up, it, False),
+                ("lookahead", self._sigma * sig, n_up, it, True),
+            )
+            if c.recovery
+            else ()
+        )
 
     # ------------------------------------------------------------------ helpers
     def hover_bound(self) -> float:
@@ -461,8 +521,9 @@ class MPPIPlanner:
             _keep_heap()
         X = torch.baddbmm(X0, waypoints.transpose(1, 2), self._A_wp_T.expand(waypoints.shape[0], -1, -1))
         K = self.config.K
-        return TrajectoryBatch.from_stacked(X, self._t, self._wq, self._gravity,
-                                            distance=self._esdf.component_major(X[:, :, :K]))
+        return TrajectoryBatch.from_stacked(
+            X, self._t, self._wq, self._gravity, distance=self._esdf.component_major(X[:, :, :K])
+        )
 
     def total_cost(self, batch: TrajectoryBatch, goal: Tensor, out: Tensor | None = None) -> Tensor:
         """Total cost ``S (N,)`` of a batch: the MPPI hot path (each distinct integrand once,
@@ -535,7 +596,9 @@ class MPPIPlanner:
             try:
                 R0 = torch.as_tensor(warm_start, dtype=dt).detach().cpu().clone()
             except (TypeError, ValueError, RuntimeError):
-                raise TypeError(f"warm_start must be a (P, 3) tensor, a PlanResult or None, got {warm_start!r}") from None
+                raise TypeError(
+                    f"warm_start must be a (P, 3) tensor, a PlanResult or None, got {warm_start!r}"
+                ) from None
             if R0.shape != (P, 3):
                 raise ValueError(f"warm_start must have shape (P, 3) = ({P}, 3), got {tuple(R0.shape)}")
             if not bool(torch.isfinite(R0).all()):
@@ -593,8 +656,9 @@ class MPPIPlanner:
         S = self.total_cost(self._batch(X0, torch.stack([R for _, R in candidates])), goal)
         return candidates[int(S.argmin())]
 
-    def _mppi(self, X0: Tensor, R: Tensor, goal: Tensor, generator: torch.Generator, n_iter: int, N: int,
-              sigma: Tensor):
+    def _mppi(
+        self, X0: Tensor, R: Tensor, goal: Tensor, generator: torch.Generator, n_iter: int, N: int, sigma: Tensor
+    ):
         """``n_iter`` MPPI iterations of ``N`` samples from ``R``: the paper's loop."""
         c = self.config
         # all the noise of this call at once; sample 0 of every iteration is the current mean
@@ -614,8 +678,9 @@ class MPPIPlanner:
 
     # ------------------------------------------------------------------ main entry
     @torch.inference_mode()
-    def plan(self, p0, v0, a0, goal, warm_start=None, seed: int | None = None,
-             generator: torch.Generator | None = None) -> PlanResult:
+    def plan(
+        self, p0, v0, a0, goal, warm_start=None, seed: int | None = None, generator: torch.Generator | None = None
+    ) -> PlanResult:
         """Plan from state (p0, v0, a0) toward ``goal`` (all ``(3,)``).
 
         Args:
@@ -673,14 +738,31 @@ class MPPIPlanner:
         terms = {k: float(v[0]) for k, v in self.cost_breakdown(batch, goal).items()}
         source = chosen.source.split(":")[-1]
         return PlanResult(
-            waypoints=chosen.waypoints, coefficients=chosen.coefficients, T=c.T, feasible=chosen.feasible,
-            collision_free=chosen.collision_free, progress_ok=chosen.progress_ok, cost=float(sum(terms.values())),
-            cost_terms=terms, cost_history=hist, ess=ess, iterations=c.n_iter,
-            wall_time_s=time.perf_counter() - t_start, min_clearance=chosen.clearance, source=source,
-            p0=p0, v0=v0, a0=a0, goal=goal, stop_ok=chosen.stop_ok, warm_start=winner, recovery=stage,
-            recovery_tried=tuple(tried))
+            waypoints=chosen.waypoints,
+            coefficients=chosen.coefficients,
+            T=c.T,
+            feasible=chosen.feasible,
+            collision_free=chosen.collision_free,
+            progress_ok=chosen.progress_ok,
+            cost=float(sum(terms.values())),
+            cost_terms=terms,
+            cost_history=hist,
+            ess=ess,
+            iterations=c.n_iter,
+            wall_time_s=time.perf_counter() - t_start,
+            min_clearance=chosen.clearance,
+            source=source,
+            p0=p0,
+            v0=v0,
+            a0=a0,
+            goal=goal,
+            stop_ok=chosen.stop_ok,
+            warm_start=winner,
+            recovery=stage,
+            recovery_tried=tuple(tried),
+        )
 
-    def _check(self, source: str, R: Tensor, start: Tensor, goal: Tensor, field=None) -> "_Checked":
+    def _check(self, source: str, R: Tensor, start: Tensor, goal: Tensor, field=None) -> _Checked:
         """Problem 1 for one candidate: exact collision check, the progress rule (in the goal
         metric) and, if on, the stop-clearance rule."""
         p0, v0, a0 = start
@@ -694,7 +776,7 @@ class MPPIPlanner:
             stop_ok = float(d[t >= c.horizon - c.stop_window - 1e-9].min()) >= self.stop_bound
         return _Checked(source, R, coeffs, clearance, collision_free, progress_ok, stop_ok)
 
-    def _check_first(self, candidates, start, goal, field) -> list["_Checked"]:
+    def _check_first(self, candidates, start, goal, field) -> list[_Checked]:
         """Check candidates in order up to the first feasible one."""
         checked: list[_Checked] = []
         for source, R in candidates:

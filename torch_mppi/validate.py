@@ -4,7 +4,8 @@ Every check raises ``ValueError`` with the message ``NAME must be WHAT, got VALU
 value of the wrong type: at the public boundary a string where a number belongs is bad *input*,
 and the CLI reports every ``ValueError`` as such (exit 2), while a ``TypeError`` escaping from
 inner code is a bug and is reported as an internal error. Checks return the value in canonical
-form (``float``, ``int``, a tuple, a float64 array). Inner code then assumes valid input and stays branch-free (DESIGN.md, conventions).
+form (``float``, ``int``, a tuple, a float64 array). Inner code then assumes valid input and stays
+branch-free (DESIGN.md, conventions).
 
 This module is the lowest layer of the project, so every package uses it: ``torch_mppi``
 imports nothing else of ours, ``sim``, ``risk_models`` and ``train`` import it from here.

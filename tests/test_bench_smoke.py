@@ -1,0 +1,98 @@
+"""Smoke tests of the benchmark scene builders and the peer's cost adapter (no timing)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import peer_mppi as pm  # noqa: E402
+import planner_quality as pq  # noqa: E402
+
+from torch_mppi.costs import ConstantRisk  # noqa: E402
+from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
+
+
+def _valid(scene: pq.Scene):
+    w = scene.world
+    assert float(w.signed_distance(torch.tensor(scene.p0, dtype=torch.float64))) > 0.06, scene.name
+    assert float(w.signed_distance(torch.tensor(scene.goal, dtype=torch.float64))) > 0.06, scene.name
+    assert np.linalg.norm(scene.v0) > 0.3, f"{scene.name} must start in motion"
+    assert np.linalg.norm(np.subtract(scene.goal, scene.p0)) > 0.3, scene.name
+    # the goal is reachable from the start through the inflated free space
+    route = w.cost_to_go(scene.goal).route(scene.p0)
+    assert np.allclose(route[-1][:2], scene.goal[:2], atol=1e-6)
+
+
+@pytest.mark.parametrize("make", [lambda: pq.random_scene(1), pq.gap_after_turn, pq.narrow_slot])
+def test_handmade_scenes_are_valid(make):
+    _valid(make())
+
+
+def test_course_cut_starts_on_the_route_moving_toward_the_goal():
+    sc = pq.course_cut("forest", 0)
+    _valid(sc)
+    assert sc.world is not None and len(sc.world.obstacles) > 10
+    # velocity points along the route toward the goal: moving a little along v0 lowers the cost-to-go
+    f = sc.world.cost_to_go(sc.goal)
+    p0 = torch.tensor(sc.p0)
+    step = torch.tensor(sc.v0) / np.linalg.norm(sc.v0) * 0.05
+    assert float(f.distance((p0 + step)[None])[0]) < float(f.distance(p0[None])[0])
+    again = pq.course_cut("forest", 0)  # seeded: the same scene every time
+    assert (again.p0, again.v0, again.goal) == (sc.p0, sc.v0, sc.goal)
+
+
+def test_gap_scene_straight_line_collides_and_slot_is_narrow():
+    g = pq.gap_after_turn()
+    line = torch.linspace(0, 1, 50, dtype=torch.float64)[:, None] * (torch.tensor(g.goal) - torch.tensor(g.p0)).double()
+    assert float(g.world.signed_distance(torch.tensor(g.p0).double() + line).min()) < 0  # must turn into the gap
+    s = pq.narrow_slot()
+    assert float(s.world.signed_distance(torch.tensor([2.5, 1.3, 0.75], dtype=torch.float64))) < 0.14
+
+
+def test_reference_cost_matches_the_paper_planner_cost():
+    sc = pq.narrow_slot()
+    risk = ConstantRisk(0.03)
+    ref = pq.Reference(PlannerConfig.paper, risk)
+    r = MPPIPlanner(sc.world, PlannerConfig.paper(N=20, n_iter=3), risk=risk).plan(sc.p0, sc.v0, sc.a0, sc.goal, seed=0)
+    assert ref.cost(sc, r.waypoints) == pytest.approx(r.cost, rel=1e-4)
+    # with another K the plan's own cost differs, the reference cost does not depend on it
+    r26 = MPPIPlanner(sc.world, PlannerConfig.paper(N=20, n_iter=3, K=26), risk=risk).plan(
+        sc.p0, sc.v0, sc.a0, sc.goal, seed=0
+    )
+    assert np.isfinite(ref.cost(sc, r26.waypoints))
+
+
+def test_double_integrator_batch_is_exact_for_constant_acceleration():
+    sc = pq.narrow_slot()
+    planner = MPPIPlanner(sc.world, PlannerConfig.paper(), risk=ConstantRisk(0.03))
+    goal = torch.tensor(sc.goal)
+    cost = pm.DoubleIntegratorCost(planner, 25, sc.start, goal)
+    a = torch.tensor([0.3, -0.2])
+    states, actions = cost.rollout(a.expand(25, 2))
+    b = cost.batch(states, actions)  # (N=1, H, 6), (N=1, H, 3)
+    t = planner._t.view(-1, 1)
+    p0, v0 = torch.tensor(sc.p0), torch.tensor(sc.v0)
+    a3 = torch.tensor([0.3, -0.2, 0.0])
+    torch.testing.assert_close(b.pos[0], p0 + v0 * t + 0.5 * a3 * t * t, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(b.vel[0], v0 + a3 * t, atol=1e-4, rtol=1e-4)
+    # jerk: the step from the start's a0 = 0 to a, on the samples of the first step; zero afterwards
+    first = cost.j == 0
+    assert int(first.sum()) == 2  # dt = 0.2 s, samples every 0.1 s
+    assert float(b.jerk[0, ~first].abs().max()) == 0.0
+    torch.testing.assert_close(b.jerk[0, first], (a3 / cost.dt).expand(2, 3))
+    S = cost(states.unsqueeze(0), actions.unsqueeze(0))  # pytorch_mppi's (M=1, N, H, nx)
+    assert S.shape == (1,) and torch.isfinite(S).all()
+    assert float(S[0]) == pytest.approx(cost.score(a.expand(25, 2)), rel=1e-6)
+
+
+def test_time_to_target_reads_the_first_point_under_the_target():
+    curve = [(0.1, 0.2, 5.0), (0.2, 0.4, 2.0), (0.3, 0.6, 1.0)]
+    assert pm.time_to(curve, 2.2) == 0.2 and pm.time_to(curve, 2.2, col=1) == 0.4
+    assert pm.time_to(curve, 0.5) is None
