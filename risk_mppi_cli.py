@@ -105,8 +105,25 @@ def _planner_list(s: str) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- evaluate / demo
+PLANNER_CONFIGS = ("default", "paper", "fast")
+
+
+def _planner_config(name: str):
+    """``PlannerConfig()`` / ``.paper()`` / ``.fast()`` by name (``--planner-config``)."""
+    from torch_mppi.planner import PlannerConfig
+
+    return {"default": PlannerConfig, "paper": PlannerConfig.paper, "fast": PlannerConfig.fast}[name]()
+
+
 def _add_loop_args(p: argparse.ArgumentParser) -> None:
     """Closed-loop options shared by evaluate, demo and benchmark (-> ClosedLoopConfig)."""
+    p.add_argument(
+        "--planner-config",
+        choices=PLANNER_CONFIGS,
+        default="default",
+        help="planner preset: default (geodesic goal, route warm starts, recovery; 50 x 200 samples), "
+        "paper (the paper's exact setting), fast (the default at 250 x 16 samples, lambda 0.01)",
+    )
     p.add_argument(
         "--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time (<= the planner horizon)"
     )
@@ -241,6 +258,7 @@ def _run_evaluate(args, demo: bool = False) -> int:
                 replan_period=args.replan_period,
                 out=out,
                 loop=loop,
+                config=_planner_config(args.planner_config),
                 checkpoints=_checkpoints(args),
                 figures=not args.no_figures,
                 workers=args.workers,
@@ -327,6 +345,7 @@ def _run_benchmark(args) -> int:
             noise_scale=args.noise_scale,
             replan_period=args.replan_period,
             loop=loop,
+            config=_planner_config(args.planner_config),
             checkpoints=_checkpoints(args),
             figures=not args.no_figures,
             on_course=on_course,

@@ -207,3 +207,36 @@ def test_loop_flags_pass_through_to_the_closed_loop():
         assert (loop.realtime, loop.latency_s, loop.replan_from) == (False, None, "commanded")
     assert ap.parse_args(["demo"]).workers == 2 and ap.parse_args(["evaluate"]).workers == 1
     assert ap.parse_args(["evaluate", "--ray"]).ray == "auto" and ap.parse_args(["evaluate"]).ray is None
+
+
+def test_planner_config_presets_reach_the_run(monkeypatch, tmp_path):
+    import risk_mppi_cli as c
+    import sim.evaluate
+    from torch_mppi.planner import PlannerConfig
+
+    seen = {}
+
+    def fake_evaluate(course, laps, planners, config=None, **kw):
+        seen["config"] = config
+        return {"course": course.name, "planners": {}}
+
+    monkeypatch.setattr(sim.evaluate, "evaluate", fake_evaluate)
+    monkeypatch.setattr(sim.evaluate, "format_table", lambda report: "")
+    for name, want in (("paper", PlannerConfig.paper()), ("fast", PlannerConfig.fast()), ("default", PlannerConfig())):
+        rc = c.main(
+            [
+                "evaluate",
+                "--course",
+                str(ROOT / "tests/data/small_loop.toml"),
+                "--laps",
+                "1",
+                "--planner-config",
+                name,
+                "--out",
+                str(tmp_path / name),
+                "--no-progress",
+                "--no-figures",
+            ]
+        )
+        assert rc == 0 and seen["config"] == want, name
+    assert c.main(["evaluate", "--planner-config", "turbo"]) == 2
