@@ -108,7 +108,7 @@ import torch
 
 from risk_models.hausdorff import polyline_hausdorff
 from torch_mppi import validate
-from torch_mppi.planner import MPPIPlanner, PlanResult
+from torch_mppi.planner import MPPIPlanner, PlanResult, StartStateError
 
 from .courses import Course
 from .disturbances import Disturbance, load_disturbance
@@ -505,13 +505,14 @@ def _steps(seconds: float, dt: float) -> int:
 def _plan_or_none(planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int) -> PlanResult | None:
     """One plan from the commanded state, or ``None`` when that state cannot be planned from.
 
-    The one place that decides "unplannable": the commanded position lies inside an obstacle or
-    outside the flight volume (the planner refuses such a ``p0``; its check, repeated here
-    first so that every other planner error propagates instead of being read as unplannable).
+    "Unplannable" is exactly the planner's documented rejection of the start state
+    (:class:`~torch_mppi.planner.StartStateError`: ``p0`` inside an obstacle or outside the flight
+    volume); every other planner error propagates instead of being read as an infeasible plan.
     """
-    if float(planner.world.signed_distance(p0.double())) < 0:
+    try:
+        return planner.plan(p0, v0, a0, goal, warm_start=warm, seed=seed)
+    except StartStateError:
         return None
-    return planner.plan(p0, v0, a0, goal, warm_start=warm, seed=seed)
 
 
 class _Flight:
