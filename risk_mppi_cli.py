@@ -105,14 +105,14 @@ def _planner_list(s: str) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- evaluate / demo
-PLANNER_CONFIGS = ("default", "paper", "fast")
+PLANNER_CONFIGS = ("fast", "default", "paper")  # sim.evaluate.PLANNER_PRESETS; the first is the default
 
 
 def _planner_config(name: str):
-    """``PlannerConfig()`` / ``.paper()`` / ``.fast()`` by name (``--planner-config``)."""
-    from torch_mppi.planner import PlannerConfig
+    """``PlannerConfig.fast()`` / ``PlannerConfig()`` / ``.paper()`` by name (``--planner-config``)."""
+    from sim.evaluate import planner_preset
 
-    return {"default": PlannerConfig, "paper": PlannerConfig.paper, "fast": PlannerConfig.fast}[name]()
+    return planner_preset(name)
 
 
 def _add_loop_args(p: argparse.ArgumentParser) -> None:
@@ -120,9 +120,10 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--planner-config",
         choices=PLANNER_CONFIGS,
-        default="default",
-        help="planner preset: default (geodesic goal, route warm starts, recovery; 50 x 200 samples), "
-        "paper (the paper's exact setting), fast (the default at 250 x 16 samples, lambda 0.01)",
+        default=PLANNER_CONFIGS[0],
+        help="planner preset: fast (the default: geodesic goal, route warm starts, recovery; 250 x 16 "
+        "samples, lambda 0.01), default (PlannerConfig(): the same at the paper's 50 x 200 samples), "
+        "paper (the paper's exact setting)",
     )
     p.add_argument(
         "--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time (<= the planner horizon)"

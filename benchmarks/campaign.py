@@ -57,6 +57,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--courses", default=",".join(COURSES))
     ap.add_argument("--planners", default=",".join(PLANNERS))
+    ap.add_argument(
+        "--planner-config", default="fast", choices=("fast", "default", "paper"), help="planner preset (as the CLI)"
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/campaign"))
     ap.add_argument("--report-only", action="store_true", help="re-render campaign.md from OUT/campaign.json")
     args = ap.parse_args(argv)
@@ -74,7 +77,7 @@ def main(argv=None) -> int:
 
     from risk_models.files import write_json_atomic, write_text_atomic
     from sim.courses import load
-    from sim.evaluate import evaluate
+    from sim.evaluate import evaluate, planner_preset
 
     courses, planners = args.courses.split(","), args.planners.split(",")
     out = Path(args.out)
@@ -89,6 +92,7 @@ def main(argv=None) -> int:
             seed=args.seed,
             out=out / c,
             workers=args.workers,
+            config=planner_preset(args.planner_config),
             on_run=lambda name, r: bar.update(1),
         )
         for p in planners:

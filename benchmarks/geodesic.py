@@ -4,7 +4,7 @@ Measures :meth:`World.cost_to_go` (5 cm grid, radius 0.06 m, margin 0.02 m) on a
 room with 28 full-height cylinders (the 2-D field) and on the same room with 3 boxes that do not
 span the height (the 3-D field): build time (median of ``--repeats`` fresh builds), grid size,
 reachable nodes, and the latency of ``route_point`` (one route + shortcut) and of a planner-sized
-``component_major`` lookup (N = 50, K = 400, float32).
+lookup of ``distance`` (N = 50, K = 400 points, float32).
 
 Usage::
 
@@ -56,11 +56,11 @@ def measure(world: World, repeats: int) -> dict:
         t0 = time.perf_counter()
         c.route_point(START, 1.0)
         lat.append(time.perf_counter() - t0)
-    pos = torch.rand(50, 3, 400) * torch.tensor(ROOM[1], dtype=torch.float32)[:, None]
+    pos = torch.rand(50, 400, 3) * torch.tensor(ROOM[1], dtype=torch.float32)
     look = []
     for _ in range(50):
         t0 = time.perf_counter()
-        c.component_major(pos)
+        c.distance(pos)
         look.append(time.perf_counter() - t0)
     route = c.route(START)
     return {
@@ -71,7 +71,7 @@ def measure(world: World, repeats: int) -> dict:
         "build_s_median": statistics.median(builds),
         "build_s_min": min(builds),
         "route_point_ms_median": 1e3 * statistics.median(lat),
-        "component_major_ms_median_N50_K400": 1e3 * statistics.median(look),
+        "lookup_ms_median_N50_K400": 1e3 * statistics.median(look),
         "route_vertices": len(route),
         "route_length_m": float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum()),
         "geodesic_at_start_m": float(c.distance(torch.tensor(START, dtype=torch.float64))),

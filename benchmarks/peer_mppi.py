@@ -91,7 +91,7 @@ class DoubleIntegratorCost:
         jerk = (a - a_prev[:, self.j]) / self.dt
         pl = self.planner
         pos = pos.contiguous()
-        d = pl._esdf.component_major(pos.transpose(1, 2))
+        d = pl._esdf(pos)
         return TrajectoryBatch(pos=pos, vel=vel, acc=a.contiguous(), jerk=jerk, t=pl._t, weights=pl._wq, distance=d)
 
     def __call__(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

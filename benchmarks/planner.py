@@ -145,13 +145,13 @@ def evals_per_second(world: World, N: int, risk, repeats: int, config: PlannerCo
     g = torch.Generator().manual_seed(0)
     R = torch.tensor([[2.5, 1.5, 0.75], [5.0, 3.0, 0.75]])
     samples = R + torch.randn(N, 2, 3, generator=g) * torch.tensor([0.15, 0.15, 0.0])
-    X0 = planner._start_term(start)
+    planner.context(start)
     with torch.inference_mode():
-        planner.total_cost(planner._batch(X0, samples), goal)
+        planner.total_cost(planner.samples(samples, start), goal)
         t, cpu = [], []
         for _ in range(repeats):
             c0, t0 = time.thread_time(), time.perf_counter()
-            planner.total_cost(planner._batch(X0, samples), goal)
+            planner.total_cost(planner.samples(samples, start), goal)
             t.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
     med, cmed = statistics.median(t), statistics.median(cpu)
@@ -178,8 +178,9 @@ def evals_cuda(world: World, risk, Ns=(10_000, 100_000), repeats: int = 20) -> d
     try:
         base = MPPIPlanner(world, PlannerConfig.paper(), risk=risk)
         p = copy.copy(base)
-        for name in ("_A_start_T", "_A_wp_T", "_t", "_wq", "_gravity", "_W"):
+        for name in ("_A", "_t", "_wq", "_W"):
             setattr(p, name, getattr(base, name).to(dev))
+        p._W_tm = tuple(w.to(dev) for w in base._W_tm)
         p._esdf = base._esdf.to(device=dev)
         if isinstance(risk, torch.nn.Module):
             risk.to(dev)
@@ -189,13 +190,13 @@ def evals_cuda(world: World, risk, Ns=(10_000, 100_000), repeats: int = 20) -> d
         for N in Ns:
             samples = R + torch.randn(N, 2, 3, device=dev) * torch.tensor([0.15, 0.15, 0.0], device=dev)
             with torch.inference_mode():
-                X0 = (start.T @ p._A_start_T).unsqueeze(0)
-                p.total_cost(p._batch(X0, samples), goal)
+                p.context(start)
+                p.total_cost(p.samples(samples, start), goal)
                 torch.cuda.synchronize()
                 t = []
                 for _ in range(repeats):
                     t0 = time.perf_counter()
-                    p.total_cost(p._batch(X0, samples), goal)
+                    p.total_cost(p.samples(samples, start), goal)
                     torch.cuda.synchronize()
                     t.append(time.perf_counter() - t0)
             med = statistics.median(t)

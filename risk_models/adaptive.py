@@ -65,6 +65,7 @@ import torch
 from torch import Tensor
 
 from torch_mppi import validate
+from torch_mppi.costs import fused_estimator
 from torch_mppi.trajectory import TrajectoryBatch
 
 __all__ = ["AdaptiveConformal", "GAMMA_FRACTION"]
@@ -231,6 +232,12 @@ class AdaptiveConformal:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m] with the current offset."""
         with torch.no_grad():
             return (self.estimator(batch) + self.offset).clamp_min_(0.0)
+
+    def fused(self, context):
+        """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`); the offset
+        is read at every call, so an update between plans is seen."""
+        inner = fused_estimator(self.estimator, context)
+        return lambda samples: (inner(samples) + self.offset).clamp_min_(0.0)
 
     def __repr__(self) -> str:
         g = "None" if self.gamma is None else f"{self.gamma:.4g}"

@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from torch_mppi import validate
+from torch_mppi.costs import fused_estimator
 from torch_mppi.trajectory import TrajectoryBatch
 
 __all__ = ["conformal_rank", "conformal_offset", "Calibrated"]
@@ -84,6 +85,11 @@ class Calibrated:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m], in the batch's dtype."""
         with torch.no_grad():
             return (self.estimator(batch) + self.offset).clamp_min_(0.0)
+
+    def fused(self, context):
+        """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`)."""
+        inner = fused_estimator(self.estimator, context)
+        return lambda samples: (inner(samples) + self.offset).clamp_min_(0.0)
 
     def check_horizon(self, horizon_s: float) -> None:
         """The wrapped estimator's ``check_horizon`` (ValueError when the planner's horizon

@@ -40,9 +40,9 @@ once per distinct ``t`` by a :class:`FeatureExtractor`, which keeps it for the l
 in-place change of ``t`` is seen).  :class:`~risk_models.mlp.MLPRisk` holds one, so the planner
 (same ``t`` every iteration) pays one small comparison per call.  A call is one gather plus ~35
 small elementwise / reduction ops, no GEMM, no reductions over the size-3 axis (slow on CPU).
-Planner batches (``TrajectoryBatch.from_stacked``) take a component-major path instead: the
-same arithmetic on the ``(N, 3, 4K)`` samples (no transposed copy), reusing the batch's squared
-norms and writing into one ``(N, F)`` buffer; equal to float32 rounding (``tests/test_hotpath.py``).
+The planner does not call it per iteration: :meth:`risk_models.mlp.MLPRisk.fused` folds the
+linear part of these features (everything but the 6 summaries) into the MLP's first layer once
+per plan; equal to float32 rounding (``tests/test_hotpath.py``).
 :func:`trajectory_features` is the uncached one-off form.
 """
 
@@ -155,6 +155,9 @@ class _Consts:
         "ones3",
         "K",
         "eps2",
+        "rows_np",
+        "w_np",
+        "heading_np",
     )
 
     def __init__(self, spec: FeatureSpec, t: Tensor):
@@ -187,6 +190,10 @@ class _Consts:
         dtype, device = t.dtype, t.device
         self.K = K
         self.eps2 = spec.eps_speed**2
+        # float64 copies for folding the linear part of the features into a plan (MLPRisk.fused)
+        self.rows_np = np.array([rows_a, rows_b])  # (2, R)
+        self.w_np = np.array([wa, wb])  # (2, R)
+        self.heading_np = (spec.heading_speed, spec.heading_mean_speed, span)
         self.R = len(rows_a)  # 3G + 3
         with torch.inference_mode(False):  # plain tensors, usable in and outside inference mode
             self.rows = torch.tensor(rows_a + rows_b, device=device)
@@ -237,9 +244,6 @@ class FeatureExtractor:
         return c
 
     def __call__(self, batch: TrajectoryBatch) -> Tensor:
-        X = batch.__dict__.get("component_major")  # set by TrajectoryBatch.from_stacked (the planner)
-        if X is not None:
-            return _features_component_major(X, self.spec, self.constants(batch.t), batch.__dict__.get("sq_norms"))
         return _features(batch, self.spec, self.constants(batch.t))
 
     def __repr__(self) -> str:
@@ -249,7 +253,7 @@ class FeatureExtractor:
 def _stacked(batch: TrajectoryBatch) -> Tensor:
     """``(N, 4K, 3)`` = ``[pos; vel; acc; jerk]`` along time.  A view when the four tensors are
     consecutive blocks of one buffer with equal strides (``TrajectoryBatch.from_coefficients``'
-    contiguous layout and the planner's component-major one), else a copy."""
+    contiguous layout and the planner's time-major views), else a copy."""
     pos, vel, acc, jerk = batch.pos, batch.vel, batch.acc, batch.jerk
     K = pos.shape[-2]
     if pos.ndim == 3:
@@ -319,40 +323,6 @@ def _features(batch: TrajectoryBatch, spec: FeatureSpec, c: _Consts) -> Tensor:
     )  # (N, 6)
     feats = torch.cat((xr, yr, Z[..., 2], summ), -1)
     return feats.reshape(*lead, spec.n_features)
-
-
-def _features_component_major(X: Tensor, spec: FeatureSpec, c: _Consts, sq: Tensor | None = None) -> Tensor:
-    """:func:`_features` on the planner's component-major layout ``X (N, 3, 4K)`` (rows x, y, z;
-    columns ``[pos; vel; acc; jerk]`` along time): the same arithmetic, no transposed copy of
-    the batch, every op on contiguous ``(N, K)``-sized rows, the result written in place into
-    one ``(N, F)`` buffer (no concatenation).  ``sq (N, 3K)``: ``|v|^2, |a|^2, |j|^2`` if the batch
-    already has them (``TrajectoryBatch.from_stacked``)."""
-    N, K, R = X.shape[0], c.K, c.R
-    sel = X.reshape(N * 3, -1).index_select(1, c.rows).view(N, 3, 2 * R)  # 2-D: ~3x faster than along dim 2
-    Z = torch.addcmul(sel[..., :R] * c.wa_row, sel[..., R:], c.wb_row)  # (N, 3, R): grid rows + means
-    H = Z[:, :2].index_select(2, c.head_rows)  # (N, 2 (x, y), 2 (v(0), v_mean))
-    hx, hy = H[:, 0], H[:, 1]  # (N, 2)
-    gate = torch.addcmul(c.minus1, torch.addcmul(hx * hx, hy, hy).sqrt_(), c.inv_w).clamp_(0.0, 1.0)  # (N, 2)
-    h = torch.lerp(torch.lerp(c.x_axis, H[:, :, 1], gate[:, 1:]), H[:, :, 0], gate[:, :1])  # (N, 2)
-    h = h / torch.linalg.vector_norm(h, dim=-1, keepdim=True).clamp_min_(1e-12)
-    co, si = h[:, 0:1], h[:, 1:2]  # (N, 1)
-    zx, zy = Z[:, 0], Z[:, 1]  # (N, R)
-    feats = X.new_empty(N, spec.n_features)
-    torch.mul(co, zx, out=feats[:, :R]).addcmul_(si, zy)  # x' = c x + s y
-    torch.mul(co, zy, out=feats[:, R : 2 * R]).addcmul_(si, zx, value=-1.0)  # y' = c y - s x
-    feats[:, 2 * R : 3 * R] = Z[:, 2]
-    # summaries from the batch's own samples
-    x, y, z = X[:, 0, K:], X[:, 1, K:], X[:, 2, K:]  # (N, 3K): vel, acc, jerk blocks
-    n2 = torch.addcmul(torch.addcmul(x * x, y, y), z, z) if sq is None else sq  # (N, 3K): |v|^2, |a|^2, |j|^2
-    n2v, n2a = n2[:, :K], n2[:, K : 2 * K]
-    va = torch.addcmul(torch.addcmul(x[:, :K] * x[:, K : 2 * K], y[:, :K], y[:, K : 2 * K]), z[:, :K], z[:, K : 2 * K])
-    cross2 = torch.addcmul(n2v * n2a, va, va, value=-1.0)  # |v x a|^2
-    summ = X.new_empty(N, _N_SUMMARY)  # contiguous: elementwise ops on a strided (N, 6) slice are slow
-    torch.amax(n2.view(N, 3, K), -1, out=summ[:, :3])
-    torch.amax(cross2.div_(n2v + c.eps2), -1, keepdim=True, out=summ[:, 3:4])
-    summ[:, 4:6] = n2[:, 0 : K + 1 : K]
-    feats[:, 3 * R :] = summ.clamp_(min=0.0).sqrt_()
-    return feats
 
 
 def max_speed(batch: TrajectoryBatch) -> Tensor:

@@ -48,6 +48,10 @@ class VmaxLinear:
             v2 = torch.addcmul(torch.addcmul(v[..., 0] * v[..., 0], v[..., 1], v[..., 1]), v[..., 2], v[..., 2])
             return (v2.amax(-1).sqrt_() * self.slope + self.intercept).clamp_min_(0.0)
 
+    def fused(self, context):
+        """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`)."""
+        return lambda samples: (samples.sq_max[0].sqrt() * self.slope + self.intercept).clamp_min_(0.0)
+
     # ---------------------------------------------------------------- checkpoint interface
     def tensors(self) -> dict[str, Tensor]:
         return {"coef": torch.tensor([self.intercept, self.slope], dtype=torch.float64)}

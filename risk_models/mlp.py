@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from torch_mppi import validate
+from torch_mppi.samples import PlanContext
 from torch_mppi.trajectory import TrajectoryBatch
 
 from .features import FeatureExtractor, FeatureSpec
@@ -228,6 +229,97 @@ class MLPRisk:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m], in the batch's dtype."""
         with torch.no_grad():
             return self.predict_features(self.features(batch))
+
+    def fused(self, context: PlanContext):
+        """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`): the same
+        function of the samples as ``self(samples.batch)``, to float32 rounding, with the
+        features' linear part folded into the first layer.
+
+        Every feature but the 6 summaries is linear in the waypoints given the start state
+        (velocity, acceleration and jerk on the grid, the horizon means), followed by the
+        rotation to the heading. So, per plan, in float64: the grid rows as a map of the
+        waypoints (relative to ``p0``: the features are translation invariant), times the first
+        layer's columns, for the cosine and sine parts of the rotation and for z. Per iteration
+        the first layer is then one ``(N, 3P + 4) @ (3P + 4, H)`` product of the waypoints and the
+        4 sample-dependent summaries (``v_max, a_max, j_max, a_perp_max``; ``|v(0)|, |a(0)|`` are
+        constants), plus the heading blend when the start is slower than twice
+        ``heading_speed`` (else the heading is ``v(0)``'s, constant, and folded as well)."""
+        c = self.features.constants(context.t)  # validates the horizon
+        A = context.A.detach().to("cpu", torch.float64)  # (4K, P+3)
+        P, R = context.P, c.R
+        rows, w = torch.as_tensor(c.rows_np), torch.as_tensor(c.w_np)
+        Zmap = w[0, :, None] * A[rows[0]] + w[1, :, None] * A[rows[1]]  # (R, P+3): grid rows + means
+        start = context.start.detach().to("cpu", torch.float64).clone()
+        p0 = context.start[0].clone()
+        start[0] = 0.0  # relative to p0
+        Z0, Zw = Zmap[:, :3] @ start, Zmap[:, 3:]  # (R, 3) constant part per axis, (R, P)
+        W1T, b1 = self._folded64[0]
+        W1 = W1T.t()  # (H, F), normalisation folded in
+        Wx, Wy, Wz, Ws = W1[:, :R], W1[:, R : 2 * R], W1[:, 2 * R : 3 * R], W1[:, 3 * R :]
+        u, v, zz = Wx @ Zw, Wy @ Zw, Wz @ Zw  # (H, P)
+        H = W1.shape[0]
+        n_in = 3 * P + 4
+        C = torch.zeros(3, n_in, H, dtype=torch.float64)  # blocks: cos part, sin part, the rest
+        for p in range(P):
+            C[0, 3 * p], C[0, 3 * p + 1] = u[:, p], v[:, p]
+            C[1, 3 * p], C[1, 3 * p + 1] = -v[:, p], u[:, p]
+            C[2, 3 * p + 2] = zz[:, p]
+        C[2, 3 * P :] = Ws[:, :4].t()  # the sample-dependent summaries
+        v0, a0 = start[1], start[2]
+        bias = torch.stack(
+            [
+                Wx @ Z0[:, 0] + Wy @ Z0[:, 1],
+                Wx @ Z0[:, 1] - Wy @ Z0[:, 0],
+                b1 + Wz @ Z0[:, 2] + Ws[:, 4] * v0.norm() + Ws[:, 5] * a0.norm(),
+            ]
+        )  # (3, H)
+        hs, hms, span = c.heading_np
+        gate0 = min(max(float(v0[:2].norm()) / hs - 1.0, 0.0), 1.0)
+        dtype, dev = context.t.dtype, context.t.device
+        layers = self._params(dtype, dev)[1:]
+        last_w, last_b = layers[-1]
+        beta, j, eps2 = 1.0 / self.scale, self._j, c.eps2
+        if gate0 == 1.0:  # the heading is v(0)'s for every sample: fold the rotation too
+            h = v0[:2] / v0[:2].norm().clamp_min(1e-12)
+            first_w = (h[0] * C[0] + h[1] * C[1] + C[2]).to(dtype=dtype, device=dev)  # (3P + 4, H)
+            first_b = (h[0] * bias[0] + h[1] * bias[1] + bias[2]).to(dtype=dtype, device=dev)
+            heading = None
+        else:
+            first_w = C.permute(1, 0, 2).reshape(n_in, 3 * H).to(dtype=dtype, device=dev)
+            first_b = bias.reshape(3 * H).to(dtype=dtype, device=dev)
+            x_axis = torch.tensor([1.0, 0.0], dtype=dtype, device=dev)
+            v0xy = v0[:2].to(dtype=dtype, device=dev)
+            inv_hms, inv_span = 1.0 / hms, 1.0 / span
+            heading = (x_axis, v0xy, gate0, inv_hms, inv_span)
+
+        def bound(s) -> Tensor:
+            N, K = s.N, s.K
+            sq = s.sq
+            inp = s.X.new_empty(N, n_in)
+            torch.sub(s.waypoints, p0, out=inp[:, : 3 * P].view(N, P, 3))
+            va = s.block(1, 0) * s.block(2, 0)
+            va.addcmul_(s.block(1, 1), s.block(2, 1)).addcmul_(s.block(1, 2), s.block(2, 2))  # v . a (K, N)
+            n2v = sq[:K]
+            cross2 = torch.addcmul(n2v * sq[K : 2 * K], va, va, value=-1.0).div_(n2v + eps2)  # |v x a|^2 / ..
+            summ = s.X.new_empty(4, N)
+            summ[:3] = s.sq_max
+            torch.amax(cross2, 0, out=summ[3])
+            inp[:, 3 * P :] = summ.clamp_(min=0.0).sqrt_().t()
+            h = torch.addmm(first_b, inp, first_w)
+            if heading is not None:
+                x_axis, v0xy, g0, inv_hms, inv_span = heading
+                hm = inp[:, 3 * (P - 1) : 3 * (P - 1) + 2] * inv_span  # mean velocity (r_P - p0) / span
+                g1 = torch.linalg.vector_norm(hm, dim=-1, keepdim=True).mul_(inv_hms).sub_(1.0).clamp_(0.0, 1.0)
+                hd = torch.lerp(torch.lerp(x_axis, hm, g1), v0xy, g0)
+                hd = hd / torch.linalg.vector_norm(hd, dim=-1, keepdim=True).clamp_min_(1e-12)
+                h = torch.addcmul(h[:, 2 * H :], hd[:, :1], h[:, :H]).addcmul_(hd[:, 1:], h[:, H : 2 * H])
+            h.relu_()
+            for wl, bl in layers[:-1]:
+                h = torch.addmm(bl, h, wl).relu_()
+            out = torch.nn.functional.softplus(torch.addmm(last_b, h, last_w), beta=beta)
+            return out[:, 0] if j == 0 else out.sum(-1)
+
+        return bound
 
     # ---------------------------------------------------------------- checkpoint interface
     def tensors(self) -> dict[str, Tensor]:

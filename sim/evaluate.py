@@ -43,6 +43,9 @@ __all__ = [
     "THRUST_AUTHORITY",
     "make_planner",
     "vehicle_planner_config",
+    "PLANNER_PRESETS",
+    "DEFAULT_PRESET",
+    "planner_preset",
     "top_speed_bound",
     "evaluate",
     "format_table",
@@ -66,6 +69,17 @@ DEFAULT_CHECKPOINTS = {
 #: share of the vehicle's full thrust the planner may use (``PlannerConfig.thrust_max``): leave
 #: the controller 20 % authority to correct tracking errors.
 THRUST_AUTHORITY = 0.8
+
+
+#: the planner presets by name (``--planner-config``); the closed-loop tools default to ``fast``
+#: (issue #11 §5: the time-to-quality preset of ``benchmarks/planner_quality.py``)
+PLANNER_PRESETS = {"fast": PlannerConfig.fast, "default": PlannerConfig, "paper": PlannerConfig.paper}
+DEFAULT_PRESET = "fast"
+
+
+def planner_preset(name: str) -> PlannerConfig:
+    """The :class:`PlannerConfig` of a preset name (:data:`PLANNER_PRESETS`)."""
+    return PLANNER_PRESETS[validate.one_of(name, "planner config", tuple(PLANNER_PRESETS))]()
 
 
 def vehicle_planner_config(config: PlannerConfig, vehicle="crazyflie2") -> PlannerConfig:

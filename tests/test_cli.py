@@ -239,4 +239,8 @@ def test_planner_config_presets_reach_the_run(monkeypatch, tmp_path):
             ]
         )
         assert rc == 0 and seen["config"] == want, name
+    # no flag: the fast preset (issue #11 §5), for evaluate, demo and benchmark alike
+    ap = c.build_parser()
+    for cmd in (["evaluate"], ["demo"], ["benchmark", "--suite", "dev", "--out", "x"]):
+        assert c._planner_config(ap.parse_args(cmd).planner_config) == PlannerConfig.fast(), cmd
     assert c.main(["evaluate", "--planner-config", "turbo"]) == 2

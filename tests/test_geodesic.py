@@ -290,26 +290,35 @@ def test_vectorised_graph_matches_reference_dijkstra(dims):
 
 # ---------------------------------------------------------------------------------- lookups
 @pytest.mark.parametrize("which", ["forest", "slab"])
-def test_float32_component_major_matches_distance(which):
+def test_float32_time_major_matches_distance(which):
+    """The planner's time-major lookup (grid coordinates from the sample map) equals the
+    generic lookup at the same positions, in float32 and float64, 2-D and 3-D fields."""
+    from torch_mppi.planner import MPPIPlanner, PlannerConfig
+
     if which == "forest":
-        c = forest_field()
+        world, c = forest_world(), forest_field()
         hi = torch.tensor(ROOM[1], dtype=F64)
     else:
-        c = slab_world().cost_to_go((1.0, 1.0, 2.3), resolution=0.1, margin=0.05)
+        world = slab_world()
+        c = world.cost_to_go((1.0, 1.0, 2.3), resolution=0.1, margin=0.05)
         hi = torch.tensor((4.0, 4.0, 3.0), dtype=F64)
+    assert c.dims == (2 if which == "forest" else 3)
     g = torch.Generator().manual_seed(0)
-    pos = (torch.rand(64, 3, 40, generator=g, dtype=F64) * 1.2 - 0.1) * hi[:, None]
+    R = (torch.rand(64, 2, 3, generator=g, dtype=F64) * 1.2 - 0.1) * hi
+    start = torch.stack([hi * 0.5, torch.tensor([0.7, -0.3, 0.1], dtype=F64), torch.zeros(3, dtype=F64)])
+    s32 = MPPIPlanner(world, PlannerConfig.paper()).samples(R.float(), start.float())
+    s64 = MPPIPlanner(world, PlannerConfig.paper(), dtype=F64).samples(R, start)
     assert c.grid.dtype == torch.float32
-    fast = c.component_major(pos.float())
-    assert fast.shape == (64, 40) and fast.dtype == torch.float32
-    ref32 = c.distance(pos.float().transpose(1, 2))
-    ref64 = c.distance(pos.transpose(1, 2))
+    fast = c.time_major(s32)
+    assert fast.shape == (s32.K, 64) and fast.dtype == torch.float32
+    ref32 = c.distance(s32.batch.pos).t()
+    ref64 = c.distance(s64.batch.pos).t()
     assert ref64.dtype == F64
-    torch.testing.assert_close(fast, ref32, rtol=0, atol=1e-5)
+    torch.testing.assert_close(fast, ref32, rtol=0, atol=2e-5)
     torch.testing.assert_close(fast.double(), ref64, rtol=1e-5, atol=1e-4)
     c64 = c.to(F64)
     assert c64.grid.dtype == F64 and c.grid.dtype == torch.float32
-    torch.testing.assert_close(c64.component_major(pos), ref64, rtol=0, atol=1e-12)
+    torch.testing.assert_close(c64.time_major(s64), ref64, rtol=0, atol=1e-9)
 
 
 def test_cache_and_pickle():

@@ -1,9 +1,10 @@
 """The planner's fused hot path (issue #11 §2) equals the generic per-term / per-feature reference.
 
-The planner's batches (``TrajectoryBatch.from_stacked``) carry the component-major ``X (N, 3, 4K)``
-and the squared norms; the cost terms and the risk features then take fast paths.  Here every fast
-result is compared with the same quantity computed from a plain ``TrajectoryBatch`` holding copies
-of the same samples (no fast-path attributes), to float32 rounding.
+The planner samples trajectories time-major (:class:`torch_mppi.samples.Samples`, ``X (3, 4K, N)``);
+every cost term has a time-major integrand and the risk estimators a per-plan fused form (the
+MLP's features and first layer folded into one product).  Here every fast result is compared with
+the same quantity computed from a plain ``TrajectoryBatch`` holding contiguous copies of the same
+samples, to float32 rounding.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import pytest
 import torch
 
 import risk_models
-from risk_models.features import FeatureExtractor, trajectory_features
+from risk_models.features import trajectory_features
 from torch_mppi import _heap
 from torch_mppi.costs import ConstantRisk
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
@@ -58,18 +59,16 @@ def _samples(N, seed, spread=0.6):
 
 
 def _generic(b: TrajectoryBatch) -> TrajectoryBatch:
-    """The same samples in a plain batch (contiguous copies, no fast-path attributes)."""
-    g = TrajectoryBatch(
-        pos=b.pos.clone(),
-        vel=b.vel.clone(),
-        acc=b.acc.clone(),
-        jerk=b.jerk.clone(),
+    """The same samples in a plain batch (contiguous copies)."""
+    return TrajectoryBatch(
+        pos=b.pos.contiguous().clone(),
+        vel=b.vel.contiguous().clone(),
+        acc=b.acc.contiguous().clone(),
+        jerk=b.jerk.contiguous().clone(),
         t=b.t.clone(),
         weights=b.weights.clone(),
-        distance=b.distance.clone(),
+        distance=b.distance.contiguous().clone(),
     )
-    assert "component_major" not in g.__dict__
-    return g
 
 
 def _close(fast, ref, rel=1e-5):
@@ -86,49 +85,94 @@ def test_every_fast_term_and_the_total_equal_the_generic_reference(world, mlp, c
     planner.bind_goal(goal)
     R, start = _samples(257, 1)
     with torch.inference_mode():
-        fast = planner.trajectories(R, start)
-        assert fast.__dict__.get("component_major") is not None
-        X_before = fast.component_major.clone()
-        ref = _generic(fast)
-        for name in ("speed", "thrust_norm", "jerk_norm", "thrust", "kinematics"):
-            _close(getattr(fast, name), getattr(ref, name))
-        _close(fast.sq_norms, torch.cat([(x * x).sum(-1) for x in (ref.vel, ref.acc, ref.jerk)], -1))
+        planner.context(start)
+        s = planner.samples(R, start)
+        X_before = s.X.clone()
+        ref = _generic(s.batch)
+        speed, thrust, jerk, fz = s.kinematics
+        for fast_q, ref_q in ((speed, ref.speed), (thrust, ref.thrust_norm), (jerk, ref.jerk_norm)):
+            _close(fast_q.t(), ref_q)
+        _close(fz.t(), ref.thrust[..., 2])
+        _close(
+            s.sq.view(3, s.K, -1).permute(2, 0, 1),
+            torch.stack([(x * x).sum(-1) for x in (ref.vel, ref.acc, ref.jerk)], 1),
+        )
         total_ref = 0
         for term in planner.terms:
-            c_fast, c_ref = term(fast, goal), term(ref, goal)
-            _close(c_fast, c_ref)
+            c_ref = term(ref, goal)
+            # the time-major integrand, integrated with the term's weights (tiled over its blocks)
+            I = term.time_major(s, goal)
+            assert I.shape == (term.time_major_rows * s.K, s.N)
+            w = (term.weight * term.quadrature(s.weights)).repeat(term.time_major_rows)
+            _close(I.t() @ w, c_ref)
+            _close(term(s.batch, goal), c_ref)  # the generic path on the views
             total_ref = total_ref + c_ref
         # the MPPI hot path: each integrand once, accumulated term by term
-        _close(planner.total_cost(fast, goal), total_ref)
-        S = torch.empty(R.shape[0])
-        planner.total_cost(planner._batch(planner._start_term(start), R), goal, out=S)
-        _close(S, total_ref)
-        # nothing in the hot path writes into the batch's samples
-        assert torch.equal(fast.component_major, X_before)
+        _close(planner.total_cost(s, goal), total_ref)
+        out = torch.empty(R.shape[0])
+        planner.total_cost(planner.samples(R, start), goal, out=out)
+        _close(out, total_ref)
+        _close(planner.total_cost(ref, goal), total_ref)  # the reference path of total_cost
+        # nothing in the hot path writes into the samples
+        assert torch.equal(s.X, X_before)
     names = {t.name for t in planner.terms}
     assert {"goal", "progress", "constraints", "obstacle", "risk"} <= names
 
 
 @pytest.mark.parametrize("N", [2, 64, 1000])
-def test_component_major_features_equal_the_reference_features(world, mlp, N):
+@pytest.mark.parametrize(
+    "v0",
+    [(0.8, 0.3, 0.1), (0.07, 0.02, 0.0), (0.0, 0.0, 0.3)],
+    ids=["moving", "slow-heading-blend", "vertical-fallback"],
+)
+def test_fused_mlp_bound_equals_the_reference(world, mlp, N, v0):
+    """The MLP's per-plan fused form (features and first layer folded into one product) gives
+    the bound of the reference features -> net, for a start in motion (heading folded), a slow
+    start (heading blended per sample) and a vertical one (world-x fallback), through the
+    calibrated wrapper and on the planner's batch views."""
     planner = MPPIPlanner(world, PlannerConfig.paper(N=max(N, 2)), risk=mlp)
     est = _inner(mlp)
     R, start = _samples(N, N, spread=1.5)  # fast and slow, turning trajectories
+    start[1] = torch.tensor(v0)
+    if N >= 64:  # some samples with r_P near p0: mean velocity below the heading thresholds
+        R[: N // 8, -1] = start[0] + 0.01 * torch.randn(N // 8, 3)
     with torch.inference_mode():
-        fast = planner.trajectories(R, start)
-        ref = _generic(fast)
-        f_fast = est.features(fast)
+        ctx = planner.context(start)
+        s = planner.samples(R, start)
+        ref = _generic(s.batch)
         f_ref = trajectory_features(ref, est.spec)
-        assert f_fast.shape == (N, est.spec.n_features) and f_fast.is_contiguous()
-        _close(f_fast, f_ref)
-        _close(est(fast), est(ref))
-        _close(mlp(fast), mlp(ref))
-        # a hovering start (heading from the mean velocity / the world-x fallback) as well
-        hover = torch.tensor([[0.5, 0.5, Z], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-        R2 = torch.tensor([[0.5, 0.5, Z], [0.5, 0.5, Z + 0.001]]).expand(N, 2, 3).clone()
-        R2[: N // 2, 1, :2] += torch.linspace(0.0, 0.2, N // 2).unsqueeze(-1)
-        fh = planner.trajectories(R2, hover)
-        _close(FeatureExtractor(est.spec)(fh), trajectory_features(_generic(fh), est.spec))
+        assert f_ref.shape == (N, est.spec.n_features)
+        _close(est.features(s.batch), f_ref)  # the generic features on the strided views
+        _close(est(s.batch), est(ref))
+        _close(est.fused(ctx)(s), est(ref), rel=2e-5)
+        _close(mlp.fused(ctx)(s), mlp(ref), rel=2e-5)
+        risk_term = next(t for t in planner.terms if t.name == "risk")
+        _close(risk_term.time_major(s, None).t() @ s.weights, risk_term(ref, None) / risk_term.weight)
+
+
+def test_fused_estimators_follow_their_state(world):
+    """Wrappers read their offset at every call (the adaptive one changes it between plans) and
+    an estimator without a fused form is called on the batch views."""
+    from risk_models.adaptive import AdaptiveConformal
+    from torch_mppi.costs import fused_estimator
+
+    planner = MPPIPlanner(world, PlannerConfig.paper(), risk=ConstantRisk(0.03))
+    R, start = _samples(16, 4)
+    ctx = planner.context(start)
+    s = planner.samples(R, start)
+    calls = []
+
+    def plain(batch):
+        calls.append(batch.pos.shape)
+        return batch.pos.new_full(batch.pos.shape[:-2], 0.02)
+
+    f = fused_estimator(plain, ctx)
+    assert float(f(s)[0]) == pytest.approx(0.02) and calls == [(16, s.K, 3)]
+    ad = AdaptiveConformal(ConstantRisk(0.03), alpha=0.05)
+    g = fused_estimator(ad, ctx)
+    before = float(g(s)[0])
+    ad.offset = 0.01
+    assert float(g(s)[0]) == pytest.approx(before + 0.01)
 
 
 def test_fast_paths_do_not_depend_on_a_previous_call(world):
@@ -138,9 +182,10 @@ def test_fast_paths_do_not_depend_on_a_previous_call(world):
     with torch.inference_mode():
         for N, seed in ((31, 0), (300, 1), (31, 2)):
             R, start = _samples(N, seed)
-            b = planner.trajectories(R, start)
-            ref = sum(term(_generic(b), goal) for term in planner.terms)
-            _close(planner.total_cost(b, goal), ref)
+            planner.context(start)
+            s = planner.samples(R, start)
+            ref = sum(term(_generic(s.batch), goal) for term in planner.terms)
+            _close(planner.total_cost(s, goal), ref)
 
 
 def test_keep_heap_is_once_per_process_and_can_be_switched_off(monkeypatch):
@@ -161,11 +206,14 @@ def test_fast_flatness_and_goal_integrands_with_every_limit_active(world):
     term = FlatnessConstraints(1.0, v_max=0.5, thrust_max=10.0, tilt_max=0.05, body_rate_max=0.05)
     goal = torch.tensor([5.5, 3.5, Z])
     with torch.inference_mode():
-        fast = planner.trajectories(R, start)
-        ref = _generic(fast)
+        s = planner.samples(R, start)
+        ref = _generic(s.batch)
         parts = term.violations(ref)  # (N, 4, K)
         assert bool((parts.amax(dim=(0, 2)) > 0).all())  # every part active
-        _close(term.integrand(fast, goal), parts.sum(dim=-2))
+        K = s.K
+        tm = term.time_major(s, goal).view(4, K, -1)  # rows speed, thrust, tilt, body rate
+        _close(tm.permute(2, 0, 1), parts)
         _close(term.integrand(ref, goal), parts.sum(dim=-2))
         for t in (GoalCost(1.0), ProgressCost(1.0)):
-            _close(t.integrand(fast, goal), (ref.pos - goal).norm(dim=-1))
+            _close(t.time_major(s, goal).t(), (ref.pos - goal).norm(dim=-1))
+            _close(t.integrand(ref, goal), (ref.pos - goal).norm(dim=-1))

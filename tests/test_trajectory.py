@@ -9,11 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from torch_mppi.trajectory import (
-    TrajectoryBatch,
-    boundary_map,
     evaluate,
     min_jerk_coefficients,
-    sample_basis,
     trapezoid_weights,
 )
 
@@ -175,23 +172,6 @@ def test_float32_matches_float64():
     p64 = evaluate(c64, 2.5, t.double())[0]
     p32 = evaluate(c32, 2.5, t)[0]
     assert float((p64 - p32.double()).abs().max()) < 1e-4
-
-
-def test_from_stacked_fast_path_equals_generic_batch():
-    """The planner's component-major fast path gives the same batch as evaluate()."""
-    rng = np.random.default_rng(6)
-    P, T, K = 2, 2.5, 21
-    p0, v0, a0, wps = random_problem(rng, P, batch=(7,))
-    t = torch.linspace(0, P * T, K, dtype=F64)
-    ref = TrajectoryBatch.from_coefficients(min_jerk_coefficients(p0, v0, a0, wps, T), T, t)
-    A = (sample_basis(P, T, t, 3, F64) @ boundary_map(P, T, F64)).reshape(4 * K, P + 5)
-    b = torch.cat([p0[:, None], v0[:, None], a0[:, None], wps, torch.zeros(7, 2, 3, dtype=F64)], dim=1)
-    X = (A @ b).transpose(1, 2)  # (N, 3, 4K)
-    g = torch.zeros(3, 4 * K, dtype=F64)
-    g[2, 2 * K : 3 * K] = 9.81
-    fast = TrajectoryBatch.from_stacked(X.contiguous(), t, ref.weights, g)
-    for name in ("pos", "vel", "acc", "jerk", "speed", "thrust", "thrust_norm", "jerk_norm"):
-        torch.testing.assert_close(getattr(fast, name), getattr(ref, name), msg=name)
 
 
 def test_trapezoid_weights_integrate_exactly_linear_functions():

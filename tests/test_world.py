@@ -121,13 +121,33 @@ def test_bad_obstacles_raise(make, match):
         make()
 
 
-def test_component_major_fast_path_equals_generic_lookup():
-    """The planner's (N, 3, K) lookup gives the generic (..., 3) lookup, 3-D layer included."""
+def planner_samples(world, lo, hi, N=37, seed=2, dtype=torch.float32):
+    """The planner's time-major samples of random waypoints in ``lo..hi``, from a random start."""
+    from torch_mppi.planner import MPPIPlanner, PlannerConfig
+
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(lo, dtype=dtype), torch.tensor(hi, dtype=dtype)
+    R = lo + (hi - lo) * torch.rand(N, 2, 3, generator=g, dtype=dtype)
+    start = torch.stack(
+        [
+            lo + (hi - lo) * torch.rand(3, generator=g, dtype=dtype),
+            torch.randn(2, 3, generator=g, dtype=dtype)[0],
+            torch.zeros(3, dtype=dtype),
+        ]
+    )
+    planner = MPPIPlanner(world, PlannerConfig.paper(), dtype=dtype)
+    return planner.samples(R, start)
+
+
+def test_time_major_fast_path_equals_generic_lookup():
+    """The planner's time-major (K, N) lookup gives the generic (..., 3) lookup at the same
+    positions, 3-D layer included."""
     w = course_world(esdf_resolution=0.05)
-    rng = np.random.default_rng(2)
-    pts = torch.tensor(rng.uniform(BOUNDS[0], BOUNDS[1], size=(7, 13, 3)), dtype=torch.float32)
-    fast = w.esdf.component_major(pts.transpose(1, 2).contiguous())
-    torch.testing.assert_close(fast, w.esdf(pts), atol=1e-6, rtol=0)
+    assert w.esdf.layer3d is not None
+    s = planner_samples(w, BOUNDS[0], BOUNDS[1])
+    ref = w.esdf.to(dtype=torch.float32)(s.batch.pos)  # (N, K)
+    assert s.distance.shape == (s.K, s.N)
+    torch.testing.assert_close(s.distance, ref.t(), atol=2e-6, rtol=0)
 
 
 # ---------------------------------------------------------------- bounded memory (issue #12, fault 8)

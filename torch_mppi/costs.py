@@ -69,6 +69,7 @@ import torch
 from torch import Tensor
 
 from . import validate
+from .samples import PlanContext, Samples
 from .trajectory import TrajectoryBatch, _norm3
 
 __all__ = [
@@ -83,6 +84,7 @@ __all__ = [
     "PenetrationCost",
     "RiskCost",
     "GOAL_METRICS",
+    "fused_estimator",
 ]
 
 #: the goal distances of :class:`GoalCost` / :class:`ProgressCost`
@@ -112,6 +114,11 @@ class ConstantRisk:
     def __call__(self, batch: TrajectoryBatch) -> Tensor:
         return batch.pos.new_full(batch.pos.shape[:-2], float(self.d))
 
+    def fused(self, context: PlanContext):
+        """The planner's per-plan form (:func:`fused_estimator`)."""
+        d = float(self.d)
+        return lambda samples: samples.X.new_full((samples.N,), d)
+
 
 def _need_distance(batch: TrajectoryBatch, who: str) -> Tensor:
     if batch.distance is None:
@@ -134,6 +141,8 @@ class CostTerm(ABC):
 
     name = "term"
     terminal = False
+    #: ``time_major`` returns ``(time_major_rows * K, N)``: blocks that share the weights (summed)
+    time_major_rows = 1
 
     def __init__(self, weight: float):
         self.weight = _finite(weight, f"{type(self).__name__}.weight")
@@ -146,6 +155,17 @@ class CostTerm(ABC):
     def key(self) -> Hashable:
         """Identifies the integrand: terms with equal keys compute the same ``integrand``."""
         return id(self)
+
+    def time_major(self, samples: Samples, goal: Tensor) -> Tensor:
+        """The integrand on the planner's time-major samples, ``(K, N)``
+        (:mod:`torch_mppi.samples`). This default reads ``samples.batch`` (views in the
+        ``(N, K, 3)`` layout), so any term works in the planner; the built-in terms override it
+        with a direct computation on the ``(K, N)`` blocks."""
+        return self.integrand(samples.batch, goal).t()
+
+    def bind_plan(self, context: PlanContext) -> None:  # noqa: B027 (an optional hook)
+        """Called once per ``plan()`` call with what stays fixed during it (the start state).
+        A no-op by default."""
 
     def quadrature(self, weights: Tensor) -> Tensor:
         """Quadrature weights ``(K,)`` given the batch's trapezoid weights."""
@@ -201,6 +221,7 @@ class _GoalDistance(CostTerm):
             )
             self._fields: dict = {}
             self.integrand = self._geodesic  # resolved once: no metric branch per call
+            self.time_major = self._geodesic_time_major
 
     @property
     def key(self) -> Hashable:
@@ -228,18 +249,19 @@ class _GoalDistance(CostTerm):
             self.field = self.field_for(goal) if field is None else field
 
     def integrand(self, batch, goal):
-        X = batch.__dict__.get("component_major")  # the planner's (N, 3, 4K) layout
-        if X is not None:
-            K = batch.pos.shape[-2]
-            d = X[:, :, :K] - goal.reshape(3, 1)  # (N, 3, K), contiguous rows
-            return d.mul_(d).sum(dim=1).sqrt_()
         return _norm3(batch.pos - goal)
 
+    def time_major(self, samples, goal):
+        g = goal.tolist()
+        dx = samples.x - g[0]
+        d = torch.addcmul(dx.mul_(dx), dy := samples.y - g[1], dy)
+        return d.addcmul_(dz := samples.z - g[2], dz).sqrt_()
+
     def _geodesic(self, batch, goal):
-        pos = batch.pos
-        if pos.dim() == 3:  # (N, K, 3): the planner's batches are views of a (N, 3, 4K) tensor
-            return self.field.component_major(pos.transpose(1, 2))
-        return self.field.distance(pos)
+        return self.field.distance(batch.pos)
+
+    def _geodesic_time_major(self, samples, goal):
+        return self.field.time_major(samples)
 
     def __call__(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
         if self.metric == "geodesic":
@@ -324,6 +346,19 @@ class FlatnessConstraints(CostTerm):
         e = torch.addcmul(nb, kin, d).addcmul_(kin[..., 1:2, :], t)
         return e.clamp_(min=0).sum(dim=-2)
 
+    time_major_rows = 4  # the four excesses, integrated with the same weights
+
+    def time_major(self, samples, goal):
+        """The four excesses ``(4K, N)`` (rows speed, thrust, tilt, body rate), clamped at 0."""
+        speed, f, j, fz = samples.kinematics  # (K, N) each
+        K = samples.K
+        e = f.new_empty(4 * K, samples.N)
+        torch.sub(speed, self.v_max, out=e[:K])
+        torch.sub(f, self.thrust_max, out=e[K : 2 * K])
+        torch.mul(f, self._cos, out=e[2 * K : 3 * K]).sub_(fz)
+        torch.mul(f, -self.body_rate_max, out=e[3 * K :]).add_(j)
+        return e.clamp_(min=0)
+
     def __repr__(self) -> str:
         return (
             f"FlatnessConstraints(weight={self.weight:g}, v_max={self.v_max:g}, thrust_max={self.thrust_max:g}, "
@@ -362,6 +397,11 @@ class ObstacleCost(CostTerm):
         d = _need_distance(batch, "ObstacleCost")
         return (d < self.threshold).to(d.dtype)
 
+    def time_major(self, samples, goal):
+        # 1[d < threshold] as sign(threshold - d) clamped at 0 (0 at equality, as '<'): two
+        # float ops instead of a comparison and a bool -> float conversion (4x slower on CPU)
+        return torch.sub(self.threshold, samples.distance).sign_().clamp_(min=0)
+
 
 class PenetrationCost(CostTerm):
     """``w_pen integral max(0, radius + margin - d(x(t))) dt`` [m s]: the depth of the vehicle's
@@ -377,6 +417,9 @@ class PenetrationCost(CostTerm):
     def integrand(self, batch, goal):
         d = _need_distance(batch, "PenetrationCost")
         return (self.threshold - d).clamp_(min=0)
+
+    def time_major(self, samples, goal):
+        return (self.threshold - samples.distance).clamp_(min=0)
 
 
 class RiskCost(CostTerm):
@@ -404,5 +447,26 @@ class RiskCost(CostTerm):
     def integrand(self, batch, goal):
         return self.rho(batch)
 
+    def bind_plan(self, context: PlanContext) -> None:  # noqa: B027 (an optional hook)
+        """Fold what the estimator can into this plan (:func:`fused_estimator`)."""
+        self._bound = fused_estimator(self.estimator, context)
+
+    def time_major(self, samples, goal):
+        bound = self.__dict__.get("_bound")
+        d_hat = bound(samples) if bound is not None else self.estimator(samples.batch)  # (N,)
+        d_obs = (samples.distance - self.radius).clamp_(min=self.min_clearance)  # (K, N)
+        return torch.div(d_hat, d_obs).sub_(1.0).clamp_(min=0)
+
     def __repr__(self) -> str:
         return f"RiskCost(weight={self.weight:g}, estimator={self.estimator!r})"
+
+
+def fused_estimator(estimator, context: PlanContext):
+    """``estimator`` as a function of the planner's time-major :class:`Samples` -> ``(N,)``.
+
+    An estimator may define ``fused(context) -> callable | None`` to fold work into the plan
+    (``risk_models.MLPRisk`` folds its features and first layer into one small product per
+    iteration); otherwise, or if it returns None, it is called on ``samples.batch``."""
+    fused = getattr(estimator, "fused", None)
+    f = fused(context) if fused is not None else None
+    return f if f is not None else (lambda samples: estimator(samples.batch))

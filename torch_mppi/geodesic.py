@@ -332,14 +332,14 @@ class CostToGo:
         out = F.grid_sample(grid, gcoord, mode="bilinear", padding_mode="border", align_corners=True)
         return out.reshape(p.shape[:-1])
 
-    def component_major(self, pos: Tensor) -> Tensor:
-        """Planner hot path: ``pos (N, 3, K)`` (x, y, z rows, the table's dtype) -> ``(N, K)``,
-        one ``grid_sample`` call (same layout as :meth:`ESDF.component_major`)."""
-        N, _, K = pos.shape
-        d = self.dims
-        g = torch.addcmul(self._offset[:, None], pos[:, :d], self._scale[:, None])
-        g = g.transpose(1, 2).reshape((1,) * (d - 1) + (N, K, d))
-        return F.grid_sample(self.grid, g, mode="bilinear", padding_mode="border", align_corners=True).view(N, K)
+    def time_major(self, samples) -> Tensor:
+        """Planner hot path: the cost-to-go ``(K, N)`` at the positions of the planner's
+        time-major :class:`~torch_mppi.samples.Samples` (the table's dtype), one ``grid_sample``
+        call (2-D fields ignore z)."""
+        g = samples.grid_coords(self._scale, self._offset)  # (K, N, d)
+        K, N, d = g.shape
+        g = g.view((1,) * (d - 1) + (K, N, d))
+        return F.grid_sample(self.grid, g, mode="bilinear", padding_mode="border", align_corners=True).view(K, N)
 
     # ------------------------------------------------------------------ reachability and routes
     def _access(self, p: np.ndarray) -> int | None:

@@ -67,8 +67,8 @@ from .costs import (
     RiskEstimator,
     _GoalDistance,
 )
+from .samples import PlanContext, Samples
 from .trajectory import (
-    GRAVITY,
     TrajectoryBatch,
     boundary_map,
     evaluate,
@@ -429,15 +429,12 @@ class MPPIPlanner:
         self._t = torch.linspace(0.0, c.horizon, c.K, dtype=torch.float64)
         basis = sample_basis(c.P, c.T, self._t, 3, torch.float64)  # (4, K, 6P)
         M = boundary_map(c.P, c.T, torch.float64)  # (6P, P+5)
-        A = (basis @ M).reshape(4 * c.K, c.P + 5)  # (4K, P+5): boundary values -> samples
-        # transposed maps for the component-major layout X (N, 3, 4K) = R^T (N, 3, P) @ A_wp^T
-        self._A_start_T = A[:, :3].T.to(dtype).contiguous()  # (3, 4K): p0, v0, a0 rows
-        self._A_wp_T = A[:, 3 : 3 + c.P].T.to(dtype).contiguous()  # (P, 4K): waypoints
-        # (v_end = a_end = 0, the stop of Sec. IV-D, so their columns never contribute)
+        # (4K, P+3): boundary values [p0, v0, a0, r_1..r_P] -> samples (rows d*K + k); the
+        # columns of v_end = a_end = 0 (the stop of Sec. IV-D) never contribute
+        self._A64 = (basis @ M).reshape(4 * c.K, c.P + 5)[:, : c.P + 3].contiguous()
+        self._A = self._A64.to(dtype)
         self._t = self._t.to(dtype)
         self._wq = trapezoid_weights(self._t)
-        self._gravity = torch.zeros(3, 4 * c.K, dtype=dtype)
-        self._gravity[2, 2 * c.K : 3 * c.K] = GRAVITY
         self._sigma = torch.tensor(c.sigma, dtype=dtype)
         r = c.vehicle_radius
         self._field_options = dict(resolution=c.geodesic_resolution, margin=c.geodesic_margin, radius=r)
@@ -474,8 +471,13 @@ class MPPIPlanner:
         for t in self.terms:
             w = t.weight * t.quadrature(self._wq)
             groups[t.key] = (groups[t.key][0], groups[t.key][1] + w) if t.key in groups else (t, w)
-        self._integrands = tuple(t.integrand for t, _ in groups.values())
+        # the hot path reads each term's time-major integrand (K, N) (torch_mppi.samples)
+        self._groups = tuple(t for t, _ in groups.values())
+        self._integrands = tuple(t.time_major for t in self._groups)
         self._W = torch.stack([w for _, w in groups.values()]).reshape(-1).contiguous()
+        # time-major integrands may stack several (K, N) blocks that share the weights
+        # (CostTerm.time_major_rows): their weights are tiled once here
+        self._W_tm = tuple(w.repeat(t.time_major_rows).contiguous() for t, w in groups.values())
         # the stop-clearance rule: the bound the risk term wants at hover
         stop_rule = has_risk if c.stop_clearance is None else c.stop_clearance
         self.stop_bound: float | None = None
@@ -509,32 +511,49 @@ class MPPIPlanner:
 
     def trajectories(self, waypoints: Tensor, start: Tensor) -> TrajectoryBatch:
         """Sample the trajectories of waypoint sets ``(N, P, 3)`` from start state ``start``
-        ``(3, 3)`` = rows (p0, v0, a0): one matrix product, plus the ESDF distance."""
-        return self._batch(self._start_term(start), waypoints)
+        ``(3, 3)`` = rows (p0, v0, a0), with the ESDF distance: a :class:`TrajectoryBatch` of
+        views of the planner's time-major samples (:meth:`samples`)."""
+        return self.samples(waypoints, start).batch
 
-    def _start_term(self, start: Tensor) -> Tensor:
-        """Contribution ``(1, 3, 4K)`` of the start state, fixed during a plan() call."""
-        return (start.T @ self._A_start_T).unsqueeze(0)
-
-    def _batch(self, X0: Tensor, waypoints: Tensor) -> TrajectoryBatch:
+    def samples(self, waypoints: Tensor, start: Tensor) -> Samples:
+        """The planner's time-major :class:`~torch_mppi.samples.Samples` of waypoint sets
+        ``(N, P, 3)`` from ``start (3, 3)``, with the ESDF distance: one matrix product and one
+        distance lookup."""
         if not _heap_kept:
             _keep_heap()
-        X = torch.baddbmm(X0, waypoints.transpose(1, 2), self._A_wp_T.expand(waypoints.shape[0], -1, -1))
-        K = self.config.K
-        return TrajectoryBatch.from_stacked(
-            X, self._t, self._wq, self._gravity, distance=self._esdf.component_major(X[:, :, :K])
-        )
+        s = Samples.build(self._A, start, waypoints, self._t, self._wq)
+        s.distance = self._esdf.time_major(s)
+        return s
 
-    def total_cost(self, batch: TrajectoryBatch, goal: Tensor, out: Tensor | None = None) -> Tensor:
-        """Total cost ``S (N,)`` of a batch: the MPPI hot path (each distinct integrand once,
-        then ``S = sum_i I_i (N, K) @ W_i (K,)``, accumulated term by term: no stacked copy of the
-        integrands). Geodesic goal terms must be bound to ``goal`` (:meth:`bind_goal`; ``plan``
-        does it)."""
+    def context(self, start: Tensor) -> PlanContext:
+        """What stays fixed while planning from ``start (3, 3)`` (rows p0, v0, a0); every term
+        is bound to it (:meth:`~torch_mppi.costs.CostTerm.bind_plan`: a risk estimator folds
+        its start-dependent work here). ``plan`` does this once per call."""
+        ctx = PlanContext(A=self._A64, t=self._t, weights=self._wq, start=start)
+        for term in self.terms:
+            term.bind_plan(ctx)
+        return ctx
+
+    def total_cost(self, batch: Samples | TrajectoryBatch, goal: Tensor, out: Tensor | None = None) -> Tensor:
+        """Total cost ``S (N,)``.
+
+        On :class:`~torch_mppi.samples.Samples` (:meth:`samples`) this is the MPPI hot path:
+        each distinct integrand once, time-major ``(K, N)``, then ``S = sum_i I_i^T W_i``,
+        accumulated term by term (call :meth:`context` for the samples' start first; ``plan``
+        does). On a :class:`TrajectoryBatch` it is the per-term reference, ``sum`` of every
+        term's ``integrand @ weights``. Geodesic goal terms must be bound to ``goal``
+        (:meth:`bind_goal`; ``plan`` does it)."""
+        if not isinstance(batch, Samples):
+            W = self._W.view(len(self._groups), -1)
+            S = torch.mv(self._groups[0].integrand(batch, goal), W[0], out=out)
+            for i, t in enumerate(self._groups[1:], 1):
+                S.addmv_(t.integrand(batch, goal), W[i])
+            return S
         f0, *rest = self._integrands
-        W = self._W.view(len(self._integrands), -1)  # read per call: _W may be moved (benchmarks)
-        S = torch.mv(f0(batch, goal), W[0], out=out)
+        W = self._W_tm
+        S = torch.mv(f0(batch, goal).t(), W[0], out=out)
         for i, f in enumerate(rest, 1):
-            S.addmv_(f(batch, goal), W[i])
+            S.addmv_(f(batch, goal).t(), W[i])
         return S
 
     def cost_breakdown(self, batch: TrajectoryBatch, goal: Tensor) -> dict[str, Tensor]:
@@ -649,15 +668,15 @@ class MPPIPlanner:
         T = self.config.T
         return (p0 + v0 * (T / 2) + a0 * (T * T / 12)).expand(self.config.P, 3).clone()
 
-    def _pick(self, X0: Tensor, goal: Tensor, candidates: list[tuple[str, Tensor]]) -> tuple[str, Tensor]:
+    def _pick(self, start: Tensor, goal: Tensor, candidates: list[tuple[str, Tensor]]) -> tuple[str, Tensor]:
         """The cheapest candidate: all evaluated in one batch."""
         if len(candidates) == 1:
             return candidates[0]
-        S = self.total_cost(self._batch(X0, torch.stack([R for _, R in candidates])), goal)
+        S = self.total_cost(self.samples(torch.stack([R for _, R in candidates]), start), goal)
         return candidates[int(S.argmin())]
 
     def _mppi(
-        self, X0: Tensor, R: Tensor, goal: Tensor, generator: torch.Generator, n_iter: int, N: int, sigma: Tensor
+        self, start: Tensor, R: Tensor, goal: Tensor, generator: torch.Generator, n_iter: int, N: int, sigma: Tensor
     ):
         """``n_iter`` MPPI iterations of ``N`` samples from ``R``: the paper's loop."""
         c = self.config
@@ -667,10 +686,10 @@ class MPPIPlanner:
         samples = torch.empty_like(eps)  # every sample evaluated, kept for the fallback
         S = torch.empty(n_iter, N, dtype=self.dtype)
         inv_lam = -1.0 / c.temperature
-        total_cost, make_batch, NP3 = self.total_cost, self._batch, c.P * 3
+        total_cost, make_samples, NP3 = self.total_cost, self.samples, c.P * 3
         for k in range(n_iter):
             torch.add(R, eps[k], out=samples[k])
-            total_cost(make_batch(X0, samples[k]), goal, out=S[k])  # all N trajectories at once
+            total_cost(make_samples(samples[k], start), goal, out=S[k])  # all N trajectories at once
             w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
             R = R + (w @ eps[k].view(N, NP3)).view(c.P, 3)
         best = int(S.argmin())
@@ -707,7 +726,7 @@ class MPPIPlanner:
             except ValueError as e:
                 raise ValueError(f"goal {_fmt(goal)} cannot be planned to: {e}") from None
         start = torch.stack([p0, v0, a0])  # (3, 3)
-        X0 = self._start_term(start)  # (1, 3, 4K)
+        self.context(start)
         candidates = [("given", given)] if given is not None else []
         route = None
         if c.warm_start_candidates or not candidates:
@@ -716,8 +735,8 @@ class MPPIPlanner:
             route = self._route(field, p0, goal)
             candidates += self._route_candidates(route, self._lookaheads)
             candidates.append(("stop", self._stop(p0, v0, a0)))
-        winner, R0 = self._pick(X0, goal, candidates)
-        R, best, hist, ess = self._mppi(X0, R0, goal, generator, c.n_iter, c.N, self._sigma)
+        winner, R0 = self._pick(start, goal, candidates)
+        R, best, hist, ess = self._mppi(start, R0, goal, generator, c.n_iter, c.N, self._sigma)
         checked = self._check_first([("mean", R), ("best_sample", best)], start, goal, field)
         stage, tried = None, []
         if not checked[-1].feasible and self._ladder:
@@ -727,8 +746,8 @@ class MPPIPlanner:
                 tried.append(name)
                 if short:
                     short_c = self._route_candidates(route, c.recovery_lookaheads) or [(winner, R0)]
-                    _, R0 = self._pick(X0, goal, short_c)
-                R, best, _, _ = self._mppi(X0, R0, goal, generator, n_iter, N, sigma)
+                    _, R0 = self._pick(start, goal, short_c)
+                R, best, _, _ = self._mppi(start, R0, goal, generator, n_iter, N, sigma)
                 checked += self._check_first([(f"{name}:mean", R), (f"{name}:best_sample", best)], start, goal, field)
                 if checked[-1].feasible:
                     stage = name

@@ -289,45 +289,6 @@ class TrajectoryBatch:
         t = torch.as_tensor(t, dtype=pos.dtype, device=pos.device)
         return cls(pos=pos, vel=vel, acc=acc, jerk=jerk, t=t)
 
-    @classmethod
-    def from_stacked(
-        cls, X: Tensor, t: Tensor, weights: Tensor, gravity: Tensor, distance: Tensor | None = None
-    ) -> TrajectoryBatch:
-        """Fast path for the planner, inputs trusted (no validation).
-
-        ``X (N, 3, 4K)`` is component-major: ``X[:, c, d*K + k]`` is component ``c`` of the d-th
-        derivative (pos, vel, acc, jerk) at time ``t[k]``. ``gravity (3, 4K)`` is zero except
-        ``+g`` in the z row of the acc block (only that row is read). The (N, K, 3) attributes are
-        views of ``X``; the norms come from per-component rows of ``X`` (no transposed copy).
-        Besides the fields, the batch carries ``component_major`` (``X``) and ``sq_norms``
-        ``(N, 3K)`` (``|v|^2, |a|^2, |j|^2``) for the fast paths of the cost terms and features;
-        ``thrust`` is computed on first use.
-        """
-        N, K = X.shape[0], t.shape[0]
-        # norms from per-component rows (contiguous (N, 3K) views): no (N, 3, 3K) temporaries
-        x, y, z = X[:, 0, K:], X[:, 1, K:], X[:, 2, K:]  # vel, acc, jerk blocks
-        xy2 = torch.addcmul(x * x, y, y)
-        sq = torch.addcmul(xy2, z, z)  # (N, 3K): |v|^2, |a|^2, |j|^2 (raw a; the risk features read it)
-        kin = X.new_empty(N, 4, K)  # rows |v|, |a + g e3|, |j|, a_z + g
-        fz = torch.add(z[:, K : 2 * K], gravity[2, 2 * K : 3 * K], out=kin[:, 3])
-        torch.sqrt(sq.view(N, 3, K), out=kin[:, :3])  # row 1 (|a|) is overwritten next
-        torch.sqrt(torch.addcmul(xy2[:, K : 2 * K], fz, fz), out=kin[:, 1])
-        Xt = X.transpose(1, 2)  # (N, 4K, 3) view
-        b = object.__new__(cls)
-        b.__dict__.update(
-            pos=Xt[:, :K],
-            vel=Xt[:, K : 2 * K],
-            acc=Xt[:, 2 * K : 3 * K],
-            jerk=Xt[:, 3 * K :],
-            t=t,
-            weights=weights,
-            distance=distance,
-            kinematics=kin,
-            component_major=X,
-            sq_norms=sq,
-        )  # read by fast paths (costs, risk_models.features); not fields
-        return b
-
     @functools.cached_property
     def thrust(self) -> Tensor:
         """Mass-normalised thrust vector ``a + g e3`` (..., K, 3)."""

@@ -182,6 +182,12 @@ class _Grid:
         g._offset = self._offset.to(dtype=dtype, device=device)
         return g
 
+    def at_coords(self, g: Tensor) -> Tensor:
+        """Values ``(K, N)`` at normalised grid coordinates ``g (K, N, dim)`` (``offset + scale * p``)."""
+        K, N, dim = g.shape
+        g = g.view((1,) * (dim - 1) + (K, N, dim))
+        return F.grid_sample(self.grid, g, mode="bilinear", padding_mode="border", align_corners=True).view(K, N)
+
     def __call__(self, points: Tensor) -> Tensor:
         """``points (M, dim)`` -> values ``(M,)``."""
         dim = len(self.shape)
@@ -407,21 +413,14 @@ class ESDF:
         z0, z1 = self.z_range
         return torch.minimum(self.layer2d(p[:, :2]), torch.minimum(z - z0, z1 - z))
 
-    def component_major(self, pos: Tensor) -> Tensor:
-        """Fast path for the planner: ``pos (N, 3, K)`` (x, y, z rows) -> distance ``(N, K)``."""
-        N, _, K = pos.shape
-        g = torch.addcmul(self.layer2d._offset[:, None], pos[:, :2], self.layer2d._scale[:, None])
-        d = F.grid_sample(
-            self.layer2d.grid,
-            g.transpose(1, 2).reshape(1, N, K, 2),
-            mode="bilinear",
-            padding_mode="border",
-            align_corners=True,
-        ).view(N, K)
+    def time_major(self, samples) -> Tensor:
+        """Planner hot path: the distance ``(K, N)`` at the positions of the planner's
+        time-major :class:`~torch_mppi.samples.Samples`; one ``grid_sample`` for the 2-D layer."""
+        d = self.layer2d.at_coords(samples.grid_coords(self.layer2d._scale, self.layer2d._offset))
         z0, z1 = self.z_range
-        d = torch.minimum(d, torch.sub(pos[:, 2], (z0 + z1) / 2).abs_().neg_().add_((z1 - z0) / 2))
+        d = torch.minimum(d, torch.sub(samples.z, (z0 + z1) / 2).abs_().neg_().add_((z1 - z0) / 2))
         if self.layer3d is not None:  # one Python test per call, no tensor work
-            d = torch.minimum(d, self.layer3d(pos.transpose(1, 2)).view(N, K))
+            d = torch.minimum(d, self.layer3d.at_coords(samples.grid_coords(self.layer3d._scale, self.layer3d._offset)))
         return d
 
     def __call__(self, points: Tensor) -> Tensor:

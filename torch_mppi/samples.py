@@ -1,0 +1,169 @@
+"""The planner's hot-path layout: N trajectories sampled *time-major* (issue #11 §2).
+
+MPPI evaluates one batch of ``N`` trajectories per iteration. On a CPU the cost of that batch is
+set by the number of eager tensor ops and by how they walk memory, not by arithmetic: every
+trajectory is a linear function of its waypoints, and every cost term is an elementwise function
+of a few per-sample quantities followed by one integral over the ``K`` sample times.  So the
+planner keeps the samples as
+
+    ``X (3, 4K, N)``: ``X[c, d*K + k, n]`` = component ``c`` (x, y, z) of derivative ``d``
+    (position, velocity, acceleration, jerk) of trajectory ``n`` at time ``t[k]``,
+
+built with *one* batched matrix product ``A (4K, P+3) @ B_c (P+3, N)`` per axis (``A`` folds the
+min-jerk boundary-value map and the evaluation basis; ``B`` holds the start state and the
+waypoints).  Grid lookups (the ESDF, the cost-to-go) get their normalised grid coordinates,
+interleaved as ``grid_sample`` reads them, from one more small product (:meth:`Samples.grid_coords`):
+an affine map of positions is the same affine map of the boundary values.
+Every per-time quantity is then a ``(K, N)`` block whose rows are contiguous: elementwise ops run
+at full vector width, reductions over time (maxima, integrals) are reductions over the *outer*
+axis (several times faster than over a short inner axis on CPU), and an integral is one
+matrix-vector product ``W (K,) @ I (K, N)``.
+
+:class:`Samples` holds ``X`` and derives, on first use, what several terms share (squared norms,
+speed / thrust / jerk norms, their maxima over time). Terms and risk estimators that know the
+layout read it directly (:meth:`torch_mppi.costs.CostTerm.time_major`); anything else reads
+:attr:`Samples.batch`, a :class:`~torch_mppi.trajectory.TrajectoryBatch` of ``(N, K, 3)`` *views*
+of the same memory (no copy), so every cost term and estimator keeps working unchanged.
+
+:class:`PlanContext` is what is fixed during one ``plan()`` call (the start state and the sample
+map); estimators may fold work into it once per plan (:func:`torch_mppi.costs.fused_estimator`).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .trajectory import GRAVITY, TrajectoryBatch
+
+__all__ = ["PlanContext", "Samples"]
+
+
+@dataclass(frozen=True)
+class PlanContext:
+    """What stays fixed during one ``plan()`` call.
+
+    Attributes:
+        A: ``(4K, P+3)`` float64 linear map from the boundary values ``[p0, v0, a0, r_1..r_P]``
+            (per axis) to the samples' rows ``d*K + k`` (``v_end = a_end = 0``: the stop).
+        t: ``(K,)`` sample times [s] (the planner's dtype); ``weights`` their quadrature weights.
+        start: ``(3, 3)`` rows ``p0, v0, a0`` (the planner's dtype).
+    """
+
+    A: Tensor
+    t: Tensor
+    weights: Tensor
+    start: Tensor
+
+    @property
+    def P(self) -> int:
+        return self.A.shape[1] - 3
+
+    @property
+    def K(self) -> int:
+        return self.t.shape[0]
+
+
+class Samples:
+    """``N`` trajectories sampled time-major (module doc). Build with :meth:`build`.
+
+    Attributes:
+        X: ``(3, 4K, N)`` samples; ``waypoints``: ``(N, P, 3)`` the waypoints they came from.
+        start: ``(3, 3)`` rows p0, v0, a0; t, weights: ``(K,)`` sample times and quadrature weights.
+        distance: ``(K, N)`` signed distance of the positions to the world (set by the planner).
+    """
+
+    def __init__(self, X: Tensor, waypoints: Tensor, start: Tensor, A: Tensor, t: Tensor, weights: Tensor):
+        self.X, self.waypoints, self.start, self._A, self.t, self.weights = X, waypoints, start, A, t, weights
+        self.K, self.N = t.shape[0], X.shape[2]
+        self.distance: Tensor | None = None
+
+    @classmethod
+    def build(cls, A: Tensor, start: Tensor, waypoints: Tensor, t: Tensor, weights: Tensor) -> Samples:
+        """Samples of ``waypoints (N, P, 3)`` from ``start (3, 3)`` (rows p0, v0, a0), with
+        ``A (4K, P+3)`` the planner's sample map in its dtype: one ``(4K, P+3) @ (P+3, N)``
+        product per axis."""
+        N, P = waypoints.shape[0], waypoints.shape[1]
+        B = waypoints.new_empty(3, P + 3, N)
+        B[:, :3] = start.t().unsqueeze(-1)  # p0, v0, a0: the same for every sample
+        B[:, 3:] = waypoints.permute(2, 1, 0)
+        X = torch.bmm(A.expand(3, -1, -1), B)
+        return cls(X, waypoints, start, A, t, weights)
+
+    def grid_coords(self, scale: Tensor, offset: Tensor) -> Tensor:
+        """``(K, N, d)``: ``offset + scale * pos[:d]`` at every sample time (``d = len(scale)``),
+        interleaved as ``grid_sample`` reads it: one small product. Exact because every position
+        row of the sample map weighs ``p0`` and the waypoints with weights summing to 1 (a
+        translated trajectory is the translated spline) and ``v0, a0`` linearly."""
+        d, P, N = scale.shape[0], self.waypoints.shape[1], self.N
+        B = self.waypoints.new_empty(P + 3, N, d)
+        sp = self.start[:, :d] * scale  # (3, d)
+        sp[0] += offset
+        B[:3] = sp.unsqueeze(1)
+        torch.addcmul(offset, self.waypoints[:, :, :d].transpose(0, 1), scale, out=B[3:])
+        return torch.mm(self._A[: self.K], B.view(P + 3, N * d)).view(self.K, N, d)
+
+    # ------------------------------------------------------------------ per-time blocks (K, N)
+    def block(self, d: int, c: int) -> Tensor:
+        """Component ``c`` of derivative ``d`` at every sample time, ``(K, N)`` (a view)."""
+        K = self.K
+        return self.X[c, d * K : (d + 1) * K]
+
+    @property
+    def x(self) -> Tensor:
+        return self.X[0, : self.K]
+
+    @property
+    def y(self) -> Tensor:
+        return self.X[1, : self.K]
+
+    @property
+    def z(self) -> Tensor:
+        return self.X[2, : self.K]
+
+    @functools.cached_property
+    def sq(self) -> Tensor:
+        """``(3K, N)``: ``|v|^2``, ``|a|^2`` (raw acceleration), ``|j|^2`` stacked along time."""
+        x, y, z = self.X[:, self.K :]  # (3K, N) each: vel, acc, jerk
+        return torch.addcmul(torch.addcmul(x * x, y, y), z, z)
+
+    @functools.cached_property
+    def sq_max(self) -> Tensor:
+        """``(3, N)``: the largest ``|v|^2, |a|^2, |j|^2`` over the sample times."""
+        return self.sq.view(3, self.K, self.N).amax(dim=1)
+
+    @functools.cached_property
+    def kinematics(self) -> Tensor:
+        """``(4, K, N)``: rows ``|v|``, ``|a + g e3|``, ``|j|``, ``a_z + g`` (the flatness
+        constraints' inputs; as :attr:`TrajectoryBatch.kinematics`, time-major)."""
+        K, g = self.K, GRAVITY
+        sq = self.sq
+        kin = sq.new_empty(4, K, self.N)
+        az = self.X[2, 2 * K : 3 * K]
+        torch.add(az, g, out=kin[3])
+        # |a + g e3|^2 = |a|^2 + 2 g a_z + g^2
+        torch.add(sq[K : 2 * K], az, alpha=2.0 * g, out=kin[1]).add_(g * g).clamp_(min=0.0).sqrt_()
+        torch.sqrt(sq[:K], out=kin[0])
+        torch.sqrt(sq[2 * K :], out=kin[2])
+        return kin
+
+    @functools.cached_property
+    def batch(self) -> TrajectoryBatch:
+        """The same samples as a :class:`TrajectoryBatch` ``(N, K, 3)`` of views (no copy): what
+        terms and estimators without a time-major path read. ``distance`` is included once set."""
+        K = self.K
+        v = [self.X[:, d * K : (d + 1) * K].permute(2, 1, 0) for d in range(4)]  # (N, K, 3) views
+        b = object.__new__(TrajectoryBatch)
+        b.__dict__.update(
+            pos=v[0],
+            vel=v[1],
+            acc=v[2],
+            jerk=v[3],
+            t=self.t,
+            weights=self.weights,
+            distance=None if self.distance is None else self.distance.t(),
+        )
+        return b
