@@ -363,3 +363,37 @@ def test_goal_free_but_no_free_grid_node_in_its_cell():
     assert torch.isfinite(d).all() and d[0] > d[1]
     with pytest.raises(ValueError, match="not connected"):
         c.route((1.5, 1.5, 0.5))
+
+
+def test_esdf_prefilter_gives_the_same_routes_and_refuses_another_world():
+    """``use_esdf``: the certified checks decided by the ESDF's lower bound where it is
+    conclusive give exactly the exact-distance routes; an ESDF of another world is refused."""
+    w, c = forest_world(), forest_field()
+    rng = np.random.default_rng(5)
+    starts = [rng.uniform((0.2, 0.2, 0.5), (7.8, 4.8, 1.0)) for _ in range(25)]
+
+    def routes():
+        out = []
+        for s in starts:
+            try:
+                out.append(c.route(s))
+            except ValueError as e:
+                out.append(str(e))
+        return out
+
+    c.use_esdf(None)
+    exact = routes()
+    try:
+        c.use_esdf(w.esdf)
+        fast = routes()
+        assert sum(isinstance(r, np.ndarray) for r in exact) >= 15
+        for a, b in zip(exact, fast):
+            assert (isinstance(a, str) and a == b) or np.array_equal(a, b)
+        # the bound holds: the lower bound never exceeds the exact distance
+        pts = torch.tensor(rng.uniform((0, 0, 0.1), (8, 5, 1.4), size=(4000, 3)))
+        assert bool((w.esdf.lower_bound(pts).double() <= w.signed_distance(pts)).all())
+        with pytest.raises(ValueError, match="esdf"):
+            c.use_esdf(slab_world().esdf)
+    finally:
+        c.use_esdf(None)
+    assert pickle.loads(pickle.dumps(c))._esdf is None

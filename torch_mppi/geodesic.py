@@ -125,6 +125,7 @@ class CostToGo:
             world.obstacles, world.bounds, esdf_resolution=world.esdf_resolution, esdf_margin=world.esdf_margin
         )
         self._zmid = (z0 + z1) / 2
+        self._esdf = None  # see use_esdf
         self._rho = rho = radius + margin
         d = self.dims
         g = np.asarray(goal, float)
@@ -269,6 +270,31 @@ class CostToGo:
             p = np.concatenate([p[:, :2], np.full((len(p), 1), self._zmid)], axis=1)
         return self._world.signed_distance(torch.from_numpy(np.ascontiguousarray(p))).numpy()
 
+    def _clear(self, p: np.ndarray) -> np.ndarray:
+        """``clearance >= radius + margin`` at points ``(M, dims or 3)``, exactly. With an ESDF
+        of this world (:meth:`use_esdf`) most points are decided by one lookup of its lower
+        bound; the exact distance is computed only where that bound is below the threshold."""
+        esdf = self._esdf
+        if esdf is None:
+            return self._clearance(p) >= self._rho
+        p = np.asarray(p, float)
+        if self.dims == 2:
+            p = np.concatenate([p[:, :2], np.full((len(p), 1), self._zmid)], axis=1)
+        ok = esdf.lower_bound(torch.from_numpy(p)).numpy() >= self._rho
+        todo = ~ok
+        if todo.any():
+            ok[todo] = self._clearance(p[todo]) >= self._rho
+        return ok
+
+    def use_esdf(self, esdf) -> None:
+        """Let the certified segment checks (:meth:`route`, :meth:`reachable`) skip the exact
+        distance where ``esdf`` -- an :class:`~torch_mppi.world.ESDF` of the same world, e.g.
+        ``world.esdf`` -- already proves the clearance (``ESDF.lower_bound``): the same verdicts,
+        several times faster. ``None`` switches it off. ValueError for an ESDF of another world."""
+        if esdf is not None and esdf.source != (tuple(self._world.obstacles), self._world.bounds):
+            validate.fail("esdf", "an ESDF of the world this cost-to-go was built on", esdf)
+        self._esdf = esdf
+
     def _cell_corners(self, p: np.ndarray) -> np.ndarray:
         """Flat indices of the ``2**dims`` nodes of the grid cell containing ``p`` (clamped)."""
         q = (self._node_space(p) - self.lo) / self.resolution
@@ -288,7 +314,7 @@ class CostToGo:
         start = np.concatenate([[0], np.cumsum(k + 1)[:-1]])
         t = (np.arange(len(seg)) - start[seg]) / k[seg]
         pts = a[seg] + (b - a)[seg] * t[:, None]
-        ok = self._clearance(pts) >= self._rho
+        ok = self._clear(pts)
         return np.logical_and.reduceat(ok, start)
 
     # ------------------------------------------------------------------ lookup
@@ -446,6 +472,7 @@ class CostToGo:
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_cast"] = {}
+        state["_esdf"] = None  # a hint, not state: no grid travels with a pickled field
         return state
 
     def __repr__(self) -> str:

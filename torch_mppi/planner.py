@@ -572,6 +572,7 @@ class MPPIPlanner:
         f = self._fields.get(key)
         if f is None:
             f = self.world.cost_to_go(key, **self._field_options).to(dtype=self.dtype)
+            f.use_esdf(self.world.esdf)  # routes certified mostly by ESDF lookups (same verdicts)
             while len(self._fields) >= 16:
                 self._fields.pop(next(iter(self._fields)))
             self._fields[key] = f

@@ -283,6 +283,7 @@ class ESDF:
 
     def __init__(self, world: World, resolution: float, margin: float):
         self.resolution = _positive(resolution, "resolution")
+        self.source = (tuple(world.obstacles), world.bounds)  # what it is the field of (see lower_bound)
         (x0, y0, z0), (x1, y1, z1) = world.bounds
         self.z_range = (z0, z1)
         half = (z1 - z0) / 2
@@ -394,6 +395,21 @@ class ESDF:
                 [float(a[0]) for a in axes3],
                 [float(a[-1]) for a in axes3],
             )
+
+    @property
+    def error_bound(self) -> float:
+        """[m] a bound on ``|field - signed distance|`` outside obstacles: twice the documented
+        interpolation bound of the coarsest layer (``sqrt(d) * resolution``), plus float32
+        rounding of the stored values."""
+        b = math.sqrt(2) * self.resolution2d
+        if self.layer3d is not None:
+            b = max(b, math.sqrt(3) * self.resolution3d)
+        return b + 1e-5
+
+    def lower_bound(self, points: Tensor) -> Tensor:
+        """A lower bound on the signed distance at ``points (..., 3)`` (float32): the field
+        minus :attr:`error_bound`. Where it is ``>= c`` the exact distance is ``>= c`` too."""
+        return self(points.to(self.layer2d.grid.dtype)) - self.error_bound
 
     @property
     def nbytes(self) -> int:
