@@ -258,6 +258,19 @@ def run_suite(
     }
     key = _plain(args)
 
+    # a vehicle radius other than the one the courses were generated for may put a goal inside
+    # the planner's inflated obstacles: such courses are excluded for every planner (paired), by
+    # geometry alone, before anything is flown, and listed in suite.json / suite.md
+    excluded = []
+    if vehicle_radius is not None:
+        excluded = [
+            {"family": f, "seed": c, "dir": course_dir_name(f, c), "reason": why}
+            for f, c, d in specs
+            if (why := unplannable_goal(f, c, d, config, loop.vehicle)) is not None
+        ]
+        gone = {(e["family"], e["seed"]) for e in excluded}
+        specs = [sp for sp in specs if (sp[0], sp[1]) not in gone]
+
     jobs, reports, partial = [], {}, {}
     for family, cseed, diff in specs:
         d = out / course_dir_name(family, cseed)
@@ -340,6 +353,7 @@ def run_suite(
         **args,
         "complete": all(c["results"].get("complete") for c in courses),
         "courses": courses,
+        "excluded": excluded,
         "aggregate": aggregate(courses, names, seed=seed),
     }
     files.write_json_atomic(out / "suite.json", doc)
@@ -348,6 +362,34 @@ def run_suite(
         doc["figures"] = [str(p) for p in plot_suite(doc, out)]
         files.write_json_atomic(out / "suite.json", doc)
     return doc
+
+
+def unplannable_goal(family: str, seed: int, difficulty: float, config: PlannerConfig | None, vehicle) -> str | None:
+    """Why the planner (``config``, default ``PlannerConfig()``, with ``vehicle``'s radius) cannot
+    plan to some goal of the generated course, or ``None``: planners that need the geodesic
+    cost-to-go (goal metric, warm-start candidates or recovery) refuse a goal inside the
+    obstacles inflated by ``radius + geodesic_margin``."""
+    from .courses import from_dict
+    from .courses.generate import generate, to_toml
+    from .evaluate import vehicle_planner_config
+    from .tomlio import tomllib
+
+    cfg = vehicle_planner_config(PlannerConfig() if config is None else config, vehicle)
+    if not (cfg.goal_metric == "geodesic" or cfg.warm_start_candidates or cfg.recovery):
+        return None
+    doc = generate(family, seed, difficulty)
+    course = from_dict(tomllib.loads(to_toml(doc)), path=f"{course_dir_name(family, seed)}/course.toml")
+    for g in course.goals:
+        try:
+            course.world.cost_to_go(
+                tuple(float(v) for v in g),
+                resolution=cfg.geodesic_resolution,
+                margin=cfg.geodesic_margin,
+                radius=cfg.vehicle_radius,
+            )
+        except ValueError as e:
+            return f"radius {cfg.vehicle_radius:g} m: {e}"
+    return None
 
 
 def _without_segments(report: dict) -> dict:
@@ -545,6 +587,13 @@ def format_markdown(doc: dict) -> str:
     ]
     for f, block in agg["families"].items():
         lines += [f"## {f} ({block['courses']} courses)", "", *_table(block), ""]
+    if doc.get("excluded"):
+        lines += [
+            f"## Excluded ({len(doc['excluded'])} courses, for every planner, before flying)",
+            "",
+            *[f"- `{e['dir']}`: {e['reason']}" for e in doc["excluded"]],
+            "",
+        ]
     return "\n".join(lines)
 
 

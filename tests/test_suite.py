@@ -101,6 +101,28 @@ def test_sensitivity_options_reach_the_flown_vehicle_and_the_noise(tmp_path):
         suite.write_vehicle_toml("crazyflie2", tmp_path / "v.toml", -0.01)
 
 
+def test_a_radius_that_makes_goals_unplannable_excludes_the_course_for_every_planner(tmp_path, flown):
+    """Geometry alone decides: at a radius whose inflated obstacles swallow a goal the course is
+    excluded before anything is flown (listed with its reason); at the generation radius it is not."""
+    assert suite.unplannable_goal("corridor", 0, 0.5, PlannerConfig.fast(), "crazyflie2") is None
+    big = suite.write_vehicle_toml("crazyflie2", tmp_path / "big.toml", 0.3)
+    why = suite.unplannable_goal("corridor", 0, 0.5, PlannerConfig.fast(), big)
+    assert why is not None and "radius 0.3 m" in why
+    # the paper's planner (Euclidean goal, no candidates, no recovery) needs no cost-to-go
+    assert suite.unplannable_goal("corridor", 0, 0.5, PlannerConfig.paper(), big) is None
+    doc = suite.run_suite(
+        "dev",
+        1,
+        tmp_path / "out",
+        families=["corridor"],
+        vehicle_radius=0.3,
+        **{**FAST, "config": PlannerConfig.fast()},
+    )
+    assert flown == [] and doc["aggregate"]["courses"] == 0
+    assert [e["dir"] for e in doc["excluded"]] == ["corridor-0"] and "radius 0.3 m" in doc["excluded"][0]["reason"]
+    assert "Excluded (1 courses" in (tmp_path / "out" / "suite.md").read_text()
+
+
 def _lap(coll, completed=True, t=10.0, stalls=None, clean=None, depths=None):
     lap = {
         "completed": completed,
