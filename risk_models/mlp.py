@@ -297,8 +297,9 @@ class MLPRisk:
             sq = s.sq
             inp = s.X.new_empty(N, n_in)
             torch.sub(s.waypoints, p0, out=inp[:, : 3 * P].view(N, P, 3))
-            va = s.block(1, 0) * s.block(2, 0)
-            va.addcmul_(s.block(1, 1), s.block(2, 1)).addcmul_(s.block(1, 2), s.block(2, 2))  # v . a (K, N)
+            b = s.blocks  # index 4 c + d
+            va = b[1] * b[2]
+            va.addcmul_(b[5], b[6]).addcmul_(b[9], b[10])  # v . a (K, N)
             n2v = sq[:K]
             cross2 = torch.addcmul(n2v * sq[K : 2 * K], va, va, value=-1.0).div_(n2v + eps2)  # |v x a|^2 / ..
             summ = s.X.new_empty(4, N)

@@ -107,27 +107,32 @@ class Samples:
         return torch.mm(self._A[: self.K], B.view(P + 3, N * d)).view(self.K, N, d)
 
     # ------------------------------------------------------------------ per-time blocks (K, N)
+    @functools.cached_property
+    def blocks(self) -> tuple[Tensor, ...]:
+        """The 12 ``(K, N)`` views ``X[c, d*K:(d+1)*K]``, index ``4c + d``: made by one op (view
+        creation costs about as much as a small kernel here)."""
+        return self.X.view(12, self.K, self.N).unbind(0)
+
     def block(self, d: int, c: int) -> Tensor:
         """Component ``c`` of derivative ``d`` at every sample time, ``(K, N)`` (a view)."""
-        K = self.K
-        return self.X[c, d * K : (d + 1) * K]
+        return self.blocks[4 * c + d]
 
     @property
     def x(self) -> Tensor:
-        return self.X[0, : self.K]
+        return self.blocks[0]
 
     @property
     def y(self) -> Tensor:
-        return self.X[1, : self.K]
+        return self.blocks[4]
 
     @property
     def z(self) -> Tensor:
-        return self.X[2, : self.K]
+        return self.blocks[8]
 
     @functools.cached_property
     def sq(self) -> Tensor:
         """``(3K, N)``: ``|v|^2``, ``|a|^2`` (raw acceleration), ``|j|^2`` stacked along time."""
-        x, y, z = self.X[:, self.K :]  # (3K, N) each: vel, acc, jerk
+        x, y, z = self.X[:, self.K :].unbind(0)  # (3K, N) each: vel, acc, jerk
         return torch.addcmul(torch.addcmul(x * x, y, y), z, z)
 
     @functools.cached_property
@@ -142,7 +147,7 @@ class Samples:
         K, g = self.K, GRAVITY
         sq = self.sq
         kin = sq.new_empty(4, K, self.N)
-        az = self.X[2, 2 * K : 3 * K]
+        az = self.blocks[10]  # a_z
         torch.add(az, g, out=kin[3])
         # |a + g e3|^2 = |a|^2 + 2 g a_z + g^2
         torch.add(sq[K : 2 * K], az, alpha=2.0 * g, out=kin[1]).add_(g * g).clamp_(min=0.0).sqrt_()
