@@ -238,24 +238,30 @@ def target_a(pq, scenes, risk, seeds: int) -> dict:
     }
     refs = {"paper_ref": pq.Reference(PlannerConfig.paper, risk), "default_ref": pq.Reference(PlannerConfig, risk)}
     out, plans = {}, []
-    for name, mk in configs.items():
-        wall, cpu, infeasible = [], [], 0
-        for sc in scenes:
-            planner = MPPIPlanner(sc.world, mk(), risk=risk)
+    wall, cpu, infeasible = ({n: [] for n in configs} for _ in range(3))
+    # interleaved: for every (scene, seed) each config plans in turn, so a slow spell of a
+    # shared machine hits all configs alike (timing them in blocks biased the ratio by 2x)
+    for sc in scenes:
+        planners = {name: MPPIPlanner(sc.world, mk(), risk=risk) for name, mk in configs.items()}
+        for planner in planners.values():
             planner.plan(sc.p0, sc.v0, sc.a0, sc.goal, seed=10**6)  # warm (and the cost-to-go cached)
-            for s in range(seeds):
+        for s in range(seeds):
+            for name, planner in planners.items():
                 c0 = time.thread_time()
                 r = planner.plan(sc.p0, sc.v0, sc.a0, sc.goal, seed=s)
-                cpu.append((time.thread_time() - c0) * 1e3)
-                wall.append(r.wall_time_s * 1e3)
+                cpu[name].append((time.thread_time() - c0) * 1e3)
+                wall[name].append(r.wall_time_s * 1e3)
                 costs = {k: ref.cost(sc, r.waypoints) for k, ref in refs.items()}
                 plans.append({"config": name, "scene": sc.name, **costs})
-                infeasible += not r.feasible
+                infeasible[name].append(not r.feasible)
+    for name in configs:
         out[name] = {
-            "median_ms": statistics.median(wall),
-            "median_cpu_ms": statistics.median(cpu),
-            "infeasible": infeasible,
-            "plans": len(wall),
+            "median_ms": statistics.median(wall[name]),
+            "median_cpu_ms": statistics.median(cpu[name]),
+            "infeasible": int(sum(infeasible[name])),
+            "plans": len(wall[name]),
+            # the median over (scene, seed) of the paired CPU-time ratio paper / this config
+            "median_paired_cpu_speedup_vs_paper": statistics.median(p / q for p, q in zip(cpu["paper"], cpu[name])),
         }
     for k in refs:
         best = {sc.name: min(x[k] for x in plans if x["scene"] == sc.name) for sc in scenes}
@@ -342,6 +348,7 @@ def run_threads(threads: int, args, world, mixed, mlp, pq, scenes) -> dict:
             "met": out["a_fast_vs_paper"]["met_fast"],
             "speedup": out["a_fast_vs_paper"]["configs"]["fast"]["speedup_vs_paper"],
             "cpu_speedup": out["a_fast_vs_paper"]["configs"]["fast"]["cpu_speedup_vs_paper"],
+            "paired_cpu_speedup": out["a_fast_vs_paper"]["configs"]["fast"]["median_paired_cpu_speedup_vs_paper"],
             "cost_ratio_fast_vs_default_geodesic_ref": out["a_fast_vs_paper"]["configs"]["fast"][
                 "cost_vs_default_default_ref"
             ],
