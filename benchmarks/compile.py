@@ -1,0 +1,87 @@
+"""Does ``torch.compile`` help the planner's hot path? (JSON output; never a timed test.)
+
+Times one full cost evaluation (samples + every cost term, shipped MLP risk, ``PlannerConfig.paper(N=N)``,
+the 20-obstacle world of ``benchmarks/planner.py``) eagerly and compiled with ``torch.compile``
+(inductor, its C++ CPU backend; needs a C++ compiler), and records the compile time and the
+largest difference between the two results. The planner ships no compile path; this is the
+measurement behind that choice (README, "Speed").
+
+Usage::
+
+    python benchmarks/compile.py [--N 1000] [--repeats 200] [--out benchmarks/results/compile.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from risk_models.files import write_json_atomic  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--N", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks/results/compile.json"))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    from planner import random_world
+
+    import risk_models
+    from torch_mppi.planner import MPPIPlanner, PlannerConfig
+
+    mlp = risk_models.load(str(ROOT / "checkpoints" / "crazyflie2_mlp"))
+    pl = MPPIPlanner(random_world(0), PlannerConfig.paper(N=args.N), risk=mlp)
+    start = torch.tensor([[0.5, 0.5, 0.75], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    goal = torch.tensor([5.5, 3.5, 0.75])
+    g = torch.Generator().manual_seed(0)
+    R = torch.tensor([[2.5, 1.5, 0.75], [5.0, 3.0, 0.75]]) + torch.randn(args.N, 2, 3, generator=g) * torch.tensor(
+        [0.15, 0.15, 0.0]
+    )
+    pl.context(start)
+
+    def cost(Rs):
+        return pl.total_cost(pl.samples(Rs, start), goal)
+
+    def timed(fn):
+        for _ in range(10):
+            fn(R)
+        t = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            fn(R)
+            t.append(time.perf_counter() - t0)
+        return statistics.median(t)
+
+    out = {"benchmark": "compile", "N": args.N, "torch": torch.__version__, "python": platform.python_version()}
+    with torch.no_grad():
+        ref = cost(R)
+        out["eager_ms"] = 1e3 * timed(cost)
+        try:
+            t0 = time.perf_counter()
+            compiled = torch.compile(cost, dynamic=False)
+            res = compiled(R)
+            out["compile_s"] = time.perf_counter() - t0
+            out["max_rel_diff"] = float((res - ref).abs().max() / ref.abs().max())
+            out["compiled_ms"] = 1e3 * timed(compiled)
+            out["speedup"] = out["eager_ms"] / out["compiled_ms"]
+        except Exception as e:  # noqa: BLE001 - a compile that fails is the result
+            out["error"] = repr(e)[:500]
+    write_json_atomic(Path(args.out), out)
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
