@@ -1,10 +1,13 @@
-"""Does ``torch.compile`` help the planner's hot path? (JSON output; never a timed test.)
+"""Does ``torch.compile`` help the planner's hot path, and which CPU GEMM kernels serve its small
+products? (JSON output; never a timed test.)
 
 Times one full cost evaluation (samples + every cost term, shipped MLP risk, ``PlannerConfig.paper(N=N)``,
 the 20-obstacle world of ``benchmarks/planner.py``) eagerly and compiled with ``torch.compile``
 (inductor, its C++ CPU backend; needs a C++ compiler), and records the compile time and the
 largest difference between the two results. The planner ships no compile path; this is the
-measurement behind that choice (README, "Speed").
+measurement behind that choice (README, "Speed"). It also times the same evaluation with torch's
+oneDNN (mkldnn) CPU kernels switched off (``torch.backends.mkldnn.flags(enabled=False)``), and the
+shipped MLP's 64 x 64 layer alone as ``addmm`` and as ``F.linear``.
 
 Usage::
 
@@ -78,6 +81,13 @@ def main(argv=None) -> int:
             out["speedup"] = out["eager_ms"] / out["compiled_ms"]
         except Exception as e:  # noqa: BLE001 - a compile that fails is the result
             out["error"] = repr(e)[:500]
+        with torch.backends.mkldnn.flags(enabled=False):
+            out["eager_ms_mkldnn_off"] = 1e3 * timed(cost)
+        h, W, b = torch.randn(args.N, 64), torch.randn(64, 64), torch.randn(64)
+        out["mlp_layer_addmm_us"] = 1e6 * timed(lambda _: torch.addmm(b, h, W))
+        out["mlp_layer_linear_us"] = 1e6 * timed(lambda _: torch.nn.functional.linear(h, W.t(), b))
+        with torch.backends.mkldnn.flags(enabled=False):
+            out["mlp_layer_addmm_us_mkldnn_off"] = 1e6 * timed(lambda _: torch.addmm(b, h, W))
     write_json_atomic(Path(args.out), out)
     print(out)
     return 0
