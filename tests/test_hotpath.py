@@ -150,6 +150,23 @@ def test_fused_mlp_bound_equals_the_reference(world, mlp, N, v0):
         _close(risk_term.time_major(s, None).t() @ s.weights, risk_term(ref, None) / risk_term.weight)
 
 
+def test_risk_term_never_uses_a_fusion_folded_for_another_start(world, mlp):
+    """A risk term bound to one start (the last plan) still gives the right bound for samples
+    from another start: the generic path, not the stale folding."""
+    planner = MPPIPlanner(world, PlannerConfig.paper(), risk=mlp)
+    R, start = _samples(64, 7)
+    other = start.clone()
+    other[1] = torch.tensor([-0.4, 0.9, 0.0])
+    risk_term = next(t for t in planner.terms if t.name == "risk")
+    with torch.inference_mode():
+        planner.context(start)
+        s = planner.samples(R, other)
+        ref = risk_term(_generic(s.batch), None) / risk_term.weight
+        _close(risk_term.time_major(s, None).t() @ s.weights, ref)
+        planner.context(other)  # bound to the samples' start: the fused path, same numbers
+        _close(risk_term.time_major(s, None).t() @ s.weights, ref, rel=2e-5)
+
+
 def test_fused_estimators_follow_their_state(world):
     """Wrappers read their offset at every call (the adaptive one changes it between plans) and
     an estimator without a fused form is called on the batch views."""

@@ -447,13 +447,18 @@ class RiskCost(CostTerm):
     def integrand(self, batch, goal):
         return self.rho(batch)
 
-    def bind_plan(self, context: PlanContext) -> None:  # noqa: B027 (an optional hook)
+    def bind_plan(self, context: PlanContext) -> None:
         """Fold what the estimator can into this plan (:func:`fused_estimator`)."""
-        self._bound = fused_estimator(self.estimator, context)
+        self._bound = (context.start, fused_estimator(self.estimator, context))
 
     def time_major(self, samples, goal):
-        bound = self.__dict__.get("_bound")
-        d_hat = bound(samples) if bound is not None else self.estimator(samples.batch)  # (N,)
+        start, fused = self.__dict__.get("_bound") or (None, None)
+        # the fused form is only valid for the start it was folded for: samples from another
+        # start (a caller that did not bind it) take the estimator's generic path
+        if start is not None and (samples.start is start or torch.equal(samples.start, start)):
+            d_hat = fused(samples)  # (N,)
+        else:
+            d_hat = self.estimator(samples.batch)
         d_obs = (samples.distance - self.radius).clamp_(min=self.min_clearance)  # (K, N)
         return torch.div(d_hat, d_obs).sub_(1.0).clamp_(min=0)
 
