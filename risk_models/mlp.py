@@ -292,24 +292,29 @@ class MLPRisk:
             inv_hms, inv_span = 1.0 / hms, 1.0 / span
             heading = (x_axis, v0xy, gate0, inv_hms, inv_span)
 
+        # the first layer's bias as one more input row of ones (no broadcast copy of the bias)
+        first = torch.cat([first_w, first_b.unsqueeze(0)])  # (n_in + 1, H or 3H)
+        p0_rows = p0.repeat(P).unsqueeze(-1)  # (3P, 1)
+
         def bound(s) -> Tensor:
             N, K = s.N, s.K
             sq = s.sq
-            inp = s.X.new_empty(N, n_in)
-            torch.sub(s.waypoints, p0, out=inp[:, : 3 * P].view(N, P, 3))
+            # the inputs transposed, (n_in + 1, N): contiguous rows, written without strided copies
+            inp = s.X.new_empty(n_in + 1, N)
+            torch.sub(s.waypoints.view(N, 3 * P).t(), p0_rows, out=inp[: 3 * P])  # relative waypoints
             b = s.blocks  # index 4 c + d
             va = b[1] * b[2]
             va.addcmul_(b[5], b[6]).addcmul_(b[9], b[10])  # v . a (K, N)
             n2v = sq[:K]
             cross2 = torch.addcmul(n2v * sq[K : 2 * K], va, va, value=-1.0).div_(n2v + eps2)  # |v x a|^2 / ..
-            summ = s.X.new_empty(4, N)
-            summ[:3] = s.sq_max
-            torch.amax(cross2, 0, out=summ[3])
-            inp[:, 3 * P :] = summ.clamp_(min=0.0).sqrt_().t()
-            h = torch.addmm(first_b, inp, first_w)
+            torch.amax(sq.view(3, K, N), 1, out=inp[3 * P : 3 * P + 3])  # max |v|^2, |a|^2, |j|^2
+            torch.amax(cross2, 0, out=inp[3 * P + 3])
+            inp[3 * P : n_in].clamp_(min=0.0).sqrt_()
+            inp[n_in].fill_(1.0)
+            h = torch.mm(inp.t(), first)
             if heading is not None:
                 x_axis, v0xy, g0, inv_hms, inv_span = heading
-                hm = inp[:, 3 * (P - 1) : 3 * (P - 1) + 2] * inv_span  # mean velocity (r_P - p0) / span
+                hm = inp[3 * (P - 1) : 3 * (P - 1) + 2].t() * inv_span  # mean velocity (r_P - p0) / span
                 g1 = torch.linalg.vector_norm(hm, dim=-1, keepdim=True).mul_(inv_hms).sub_(1.0).clamp_(0.0, 1.0)
                 hd = torch.lerp(torch.lerp(x_axis, hm, g1), v0xy, g0)
                 hd = hd / torch.linalg.vector_norm(hd, dim=-1, keepdim=True).clamp_min_(1e-12)
