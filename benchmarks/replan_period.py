@@ -7,8 +7,9 @@ paired noise seeds per course, ``--planners`` default ``risk,no-risk``) once per
 ``--periods`` (default ``1.0,0.5,0.2,0.1`` s), in the real-time loop
 (``ClosedLoopConfig(realtime=True, latency_s=--latency-ms / 1000)``: a fixed, simulated planner
 latency, so the runs are reproducible; ``--latency-ms measured`` uses each plan's wall time
-instead, which is *not* reproducible). ``--replan-from commanded|measured``; ``--n-iter`` lowers
-the MPPI iterations of ``PlannerConfig()`` for a quick run.
+instead, which is *not* reproducible). ``--replan-from commanded|measured``; ``--planner-config``
+the preset (default ``fast``, the closed loop's default); ``--n-iter`` lowers its MPPI iterations
+for a quick run.
 
 Writes each period's suite into ``--work/period_<p>/`` (``suite.json``, per-course folders; a
 restart with the same arguments skips finished courses) and one JSON ``--out``: per (period,
@@ -21,7 +22,7 @@ Usage::
 
     nice python benchmarks/replan_period.py [--per-family 1] [--laps 1] [--periods 1.0,0.5,0.2,0.1]
         [--planners risk,no-risk] [--latency-ms 50] [--replan-from commanded] [--seed 0]
-        [--lap-timeout 60] [--n-iter N] [--workers 1] [--work benchmarks/results/replan_period]
+        [--lap-timeout 60] [--planner-config fast] [--n-iter N] [--workers 1] [--work benchmarks/results/replan_period]
         [--out benchmarks/results/replan_period.json]
 """
 
@@ -30,6 +31,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +41,8 @@ sys.path.insert(0, str(ROOT))
 
 from risk_models.files import write_json_atomic  # noqa: E402
 from sim.closed_loop import ClosedLoopConfig  # noqa: E402
+from sim.evaluate import planner_preset  # noqa: E402
 from sim.suite import run_suite  # noqa: E402
-from torch_mppi.planner import PlannerConfig  # noqa: E402
 
 
 def _pooled(rows: list[dict]) -> dict:
@@ -95,8 +97,9 @@ def main(argv=None) -> int:
     ap.add_argument("--replan-from", default="commanded", choices=("commanded", "measured"))
     ap.add_argument("--lap-timeout", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--planner-config", default="fast", choices=("fast", "default", "paper"))
     ap.add_argument(
-        "--n-iter", type=int, default=None, help="MPPI iterations (default: PlannerConfig()'s); fewer for a quick run"
+        "--n-iter", type=int, default=None, help="MPPI iterations (default: the preset's); fewer for a quick run"
     )
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--work", default=str(ROOT / "benchmarks" / "results" / "replan_period"))
@@ -104,7 +107,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     periods = [float(p) for p in a.periods.split(",")]
     planners = a.planners.split(",")
-    config = None if a.n_iter is None else PlannerConfig(n_iter=a.n_iter)
+    config = planner_preset(a.planner_config)
+    if a.n_iter is not None:
+        config = replace(config, n_iter=a.n_iter)
     latency_s = None if a.latency_ms == "measured" else float(a.latency_ms) / 1000.0
     report = {
         "command": " ".join(["python", "benchmarks/replan_period.py", *(sys.argv[1:] if argv is None else argv)]),
@@ -117,7 +122,7 @@ def main(argv=None) -> int:
         "reproducible": latency_s is not None,
         "replan_from": a.replan_from,
         "lap_timeout": a.lap_timeout,
-        "planner_config": "PlannerConfig()" if a.n_iter is None else f"PlannerConfig(n_iter={a.n_iter})",
+        "planner_config": a.planner_config + ("" if a.n_iter is None else f", n_iter={a.n_iter}"),
         "periods": {},
     }
     t_start = time.time()
