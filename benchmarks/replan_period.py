@@ -29,6 +29,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from dataclasses import replace
@@ -147,7 +148,12 @@ def main(argv=None) -> int:
         )
         entry = report["periods"][f"{period:g}"] = {"wall_s": time.time() - t0}
         for name in planners:
-            rows = {c["dir"]: c["results"]["planners"][name] for c in doc["courses"]}
+            # the per-course results.json (suite.json drops the per-lap plan segments)
+            work = Path(a.work) / f"period_{period:g}"
+            rows = {
+                c["dir"]: json.loads((work / c["dir"] / "results.json").read_text())["planners"][name]
+                for c in doc["courses"]
+            }
             agg = doc["aggregate"]["planners"][name]
             entry[name] = {
                 "total": {**_pooled(list(rows.values())), "collisions_per_lap_interval": agg["collisions_per_lap"]},
