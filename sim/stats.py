@@ -143,6 +143,33 @@ def bootstrap_rate(
     return {**out, "low": float(np.quantile(boots, a / 2)), "high": float(np.quantile(boots, 1 - a / 2))}
 
 
+def rate_ratio(events_a: int, exposure_a: float, events_b: int, exposure_b: float, alpha: float = 0.05) -> dict:
+    """The ratio of two Poisson rates ``(events_a / exposure_a) / (events_b / exposure_b)`` with
+    the exact conditional interval: given the total ``n = events_a + events_b``, ``events_a`` is
+    binomial with ``p = r t / (r t + 1)`` (``r`` the ratio, ``t = exposure_a / exposure_b``), so
+    the Clopper-Pearson interval of ``p`` maps to one for ``r``. ``estimate`` is ``None`` when
+    ``events_b`` is 0 (the upper end is then infinite); no events at all give ``[0, inf]``."""
+    beta = _st.beta
+    for name, v in (("events_a", events_a), ("events_b", events_b)):
+        validate.integer(v, name, min=0)
+    ta = validate.number(exposure_a, "exposure_a", positive=True)
+    tb = validate.number(exposure_b, "exposure_b", positive=True)
+    a = _alpha(alpha)
+    x, n, t = int(events_a), int(events_a) + int(events_b), ta / tb
+    lo_p = 0.0 if x == 0 else float(beta.ppf(a / 2, x, n - x + 1))
+    hi_p = 1.0 if x == n else float(beta.ppf(1 - a / 2, x + 1, n - x))
+    to_r = lambda p: p / (1 - p) / t if p < 1 else math.inf  # noqa: E731
+    return {
+        "estimate": None if events_b == 0 else (events_a / ta) / (events_b / tb),
+        "low": to_r(lo_p) if n else 0.0,
+        "high": to_r(hi_p) if n else math.inf,
+        "events": [int(events_a), int(events_b)],
+        "exposure": [ta, tb],
+        "level": 1 - a,
+        "method": "exact conditional (binomial, Clopper-Pearson)",
+    }
+
+
 def summary(values: Sequence[float]) -> dict:
     """``n, min, p05, p25, median, p75, p95, max, mean`` of the finite values (``None`` if empty)."""
     v = np.asarray([float(x) for x in values if x is not None and math.isfinite(float(x))], dtype=float)

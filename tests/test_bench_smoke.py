@@ -12,6 +12,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+import paired_suites  # noqa: E402, F401  (importable: the test below)
 import peer_mppi as pm  # noqa: E402
 import planner_quality as pq  # noqa: E402
 
@@ -96,3 +97,31 @@ def test_time_to_target_reads_the_first_point_under_the_target():
     curve = [(0.1, 0.2, 5.0), (0.2, 0.4, 2.0), (0.3, 0.6, 1.0)]
     assert pm.time_to(curve, 2.2) == 0.2 and pm.time_to(curve, 2.2, col=1) == 0.4
     assert pm.time_to(curve, 0.5) is None
+
+
+def test_paired_suites_compares_the_same_courses(tmp_path):
+    import json
+
+    import paired_suites as ps
+
+    def lap(c, t=10.0):
+        return {"collisions": c, "lap_time_s": t, "completed": True}
+
+    def write(d, laps_by_course):
+        d.mkdir()
+        courses = [
+            {"dir": k, "results": {"planners": {"risk": {"laps": v, "coverage_in_flight": 0.5}}}}
+            for k, v in laps_by_course.items()
+        ]
+        (d / "suite.json").write_text(json.dumps({"courses": courses}))
+
+    write(tmp_path / "a", {"c0": [lap(1), lap(0)], "c1": [lap(2, 20.0)]})
+    write(tmp_path / "b", {"c0": [lap(0, 11.0), lap(0, 11.0)], "c1": [lap(1, 22.0)]})
+    r = ps.compare(tmp_path / "a", tmp_path / "b", ["risk"])["planners"]["risk"]
+    assert r["collisions"] == {"a": 3, "b": 1} and r["laps"] == {"a": 3, "b": 3}
+    assert r["per_course_collision_difference_b_minus_a"] == [-1, -1]
+    assert r["rate_ratio_b_over_a"]["estimate"] == pytest.approx(1 / 3)
+    assert r["lap_time_ratio_b_over_a"]["estimate"] == pytest.approx(1.1)
+    write(tmp_path / "c", {"c0": [lap(0)]})
+    with pytest.raises(ValueError, match="different courses"):
+        ps.compare(tmp_path / "a", tmp_path / "c", ["risk"])

@@ -68,3 +68,28 @@ def test_summary_ignores_missing():
     s = stats.summary([0.001, None, 0.004, float("nan"), 0.002])
     assert s["n"] == 3 and s["max"] == 0.004 and s["median"] == 0.002
     assert stats.summary([])["n"] == 0
+
+
+def test_rate_ratio_exact_conditional_interval():
+    from scipy.stats import beta
+
+    r = stats.rate_ratio(3, 40, 2, 40)
+    assert r["estimate"] == pytest.approx(1.5)
+    lo, hi = beta.ppf(0.025, 3, 3), beta.ppf(0.975, 4, 2)
+    assert r["low"] == pytest.approx(lo / (1 - lo)) and r["high"] == pytest.approx(hi / (1 - hi))
+    # unequal exposure scales the interval: the same counts over twice the exposure halve the ratio
+    r2 = stats.rate_ratio(3, 80, 2, 40)
+    assert (r2["estimate"], r2["low"], r2["high"]) == pytest.approx((0.75, r["low"] / 2, r["high"] / 2))
+    z = stats.rate_ratio(0, 10, 5, 10)
+    assert z["estimate"] == 0 and z["low"] == 0 and 0 < z["high"] < 1.5
+    assert stats.rate_ratio(4, 10, 0, 10)["estimate"] is None and stats.rate_ratio(4, 10, 0, 10)["high"] == math.inf
+    # coverage of the exact interval on simulated counts (it is conservative: >= 95 %)
+    rng = np.random.default_rng(0)
+    hits = 0
+    for _ in range(400):
+        x, y = rng.poisson(2.0 * 30), rng.poisson(1.0 * 30)
+        c = stats.rate_ratio(int(x), 30, int(y), 30)
+        hits += c["low"] <= 2.0 <= c["high"]
+    assert hits / 400 >= 0.93
+    with pytest.raises(ValueError, match="exposure_a"):
+        stats.rate_ratio(1, 0.0, 1, 1)
