@@ -12,7 +12,6 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import paired_suites  # noqa: E402, F401  (importable: the test below)
 import peer_mppi as pm  # noqa: E402
 import planner_quality as pq  # noqa: E402
 
