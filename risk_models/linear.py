@@ -50,7 +50,7 @@ class VmaxLinear:
 
     def fused(self, context):
         """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`)."""
-        return lambda samples: (samples.sq_max[0].sqrt() * self.slope + self.intercept).clamp_min_(0.0)
+        return lambda s: (s.sq[: s.K].amax(0).sqrt_() * self.slope + self.intercept).clamp_min_(0.0)
 
     # ---------------------------------------------------------------- checkpoint interface
     def tensors(self) -> dict[str, Tensor]:

@@ -281,20 +281,33 @@ class MLPRisk:
         beta, j, eps2 = 1.0 / self.scale, self._j, c.eps2
         if gate0 == 1.0:  # the heading is v(0)'s for every sample: fold the rotation too
             h = v0[:2] / v0[:2].norm().clamp_min(1e-12)
-            first_w = (h[0] * C[0] + h[1] * C[1] + C[2]).to(dtype=dtype, device=dev)  # (3P + 4, H)
-            first_b = (h[0] * bias[0] + h[1] * bias[1] + bias[2]).to(dtype=dtype, device=dev)
-            heading = None
+            first_w = h[0] * C[0] + h[1] * C[1] + C[2]  # (3P + 4, H)
+            first_b = h[0] * bias[0] + h[1] * bias[1] + bias[2]
         else:
-            first_w = C.permute(1, 0, 2).reshape(n_in, 3 * H).to(dtype=dtype, device=dev)
-            first_b = bias.reshape(3 * H).to(dtype=dtype, device=dev)
-            x_axis = torch.tensor([1.0, 0.0], dtype=dtype, device=dev)
-            v0xy = v0[:2].to(dtype=dtype, device=dev)
-            inv_hms, inv_span = 1.0 / hms, 1.0 / span
-            heading = (x_axis, v0xy, gate0, inv_hms, inv_span)
-
+            first_w = C.permute(1, 0, 2).reshape(n_in, 3 * H)  # cos, sin and rest blocks side by side
+            first_b = bias.reshape(3 * H)
         # the first layer's bias as one more input row of ones (no broadcast copy of the bias)
-        first = torch.cat([first_w, first_b.unsqueeze(0)])  # (n_in + 1, H or 3H)
+        first = torch.cat([first_w, first_b.unsqueeze(0)]).to(dtype=dtype, device=dev)  # (n_in + 1, H or 3H)
         p0_rows = p0.repeat(P).unsqueeze(-1)  # (3P, 1)
+
+        def first_layer_folded(inp: Tensor) -> Tensor:
+            return torch.mm(inp.t(), first)
+
+        x_axis = torch.tensor([1.0, 0.0], dtype=dtype, device=dev)
+        v0xy = v0[:2].to(dtype=dtype, device=dev)
+        inv_hms, inv_span = 1.0 / hms, 1.0 / span
+
+        def first_layer_blended(inp: Tensor) -> Tensor:
+            """The heading blended per sample from v(0) and the mean velocity (module doc of
+            ``risk_models.features``), applied to the cos / sin blocks."""
+            g = torch.mm(inp.t(), first)  # (N, 3H)
+            hm = inp[3 * (P - 1) : 3 * (P - 1) + 2].t() * inv_span  # mean velocity (r_P - p0) / span
+            g1 = torch.linalg.vector_norm(hm, dim=-1, keepdim=True).mul_(inv_hms).sub_(1.0).clamp_(0.0, 1.0)
+            hd = torch.lerp(torch.lerp(x_axis, hm, g1), v0xy, gate0)
+            hd = hd / torch.linalg.vector_norm(hd, dim=-1, keepdim=True).clamp_min_(1e-12)
+            return torch.addcmul(g[:, 2 * H :], hd[:, :1], g[:, :H]).addcmul_(hd[:, 1:], g[:, H : 2 * H])
+
+        first_layer = first_layer_folded if gate0 == 1.0 else first_layer_blended  # resolved once per plan
 
         def bound(s) -> Tensor:
             N, K = s.N, s.K
@@ -311,15 +324,7 @@ class MLPRisk:
             torch.amax(cross2, 0, out=inp[3 * P + 3])
             inp[3 * P : n_in].clamp_(min=0.0).sqrt_()
             inp[n_in].fill_(1.0)
-            h = torch.mm(inp.t(), first)
-            if heading is not None:
-                x_axis, v0xy, g0, inv_hms, inv_span = heading
-                hm = inp[3 * (P - 1) : 3 * (P - 1) + 2].t() * inv_span  # mean velocity (r_P - p0) / span
-                g1 = torch.linalg.vector_norm(hm, dim=-1, keepdim=True).mul_(inv_hms).sub_(1.0).clamp_(0.0, 1.0)
-                hd = torch.lerp(torch.lerp(x_axis, hm, g1), v0xy, g0)
-                hd = hd / torch.linalg.vector_norm(hd, dim=-1, keepdim=True).clamp_min_(1e-12)
-                h = torch.addcmul(h[:, 2 * H :], hd[:, :1], h[:, :H]).addcmul_(hd[:, 1:], h[:, H : 2 * H])
-            h.relu_()
+            h = first_layer(inp).relu_()
             for wl, bl in layers[:-1]:
                 h = torch.addmm(bl, h, wl).relu_()
             out = torch.nn.functional.softplus(torch.addmm(last_b, h, last_w), beta=beta)

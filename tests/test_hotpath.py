@@ -159,9 +159,12 @@ def test_risk_term_never_uses_a_fusion_folded_for_another_start(world, mlp):
     other[1] = torch.tensor([-0.4, 0.9, 0.0])
     risk_term = next(t for t in planner.terms if t.name == "risk")
     with torch.inference_mode():
-        planner.context(start)
+        ctx = planner.context(start)
         s = planner.samples(R, other)
         ref = risk_term(_generic(s.batch), None) / risk_term.weight
+        # the folding for `start` applied to these samples would be wrong: the guard matters
+        stale = mlp.fused(ctx)(s)
+        assert float((stale - mlp(_generic(s.batch))).abs().max()) > 1e-4
         _close(risk_term.time_major(s, None).t() @ s.weights, ref)
         planner.context(other)  # bound to the samples' start: the fused path, same numbers
         _close(risk_term.time_major(s, None).t() @ s.weights, ref, rel=2e-5)
@@ -185,6 +188,9 @@ def test_fused_estimators_follow_their_state(world):
 
     f = fused_estimator(plain, ctx)
     assert float(f(s)[0]) == pytest.approx(0.02) and calls == [(16, s.K, 3)]
+    lin = risk_models.load(str(ROOT / "checkpoints" / "crazyflie2_vmax_linear"))
+    with torch.inference_mode():
+        _close(fused_estimator(lin, ctx)(s), lin(_generic(s.batch)))  # v_max from the squared speeds
     ad = AdaptiveConformal(ConstantRisk(0.03), alpha=0.05)
     g = fused_estimator(ad, ctx)
     before = float(g(s)[0])

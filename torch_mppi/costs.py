@@ -436,6 +436,7 @@ class RiskCost(CostTerm):
         self.estimator = estimator
         self.radius = _finite(radius, "RiskCost.radius")
         self.min_clearance = _finite(min_clearance, "RiskCost.min_clearance", positive=True)
+        self._bound = (None, None)  # (start, fused estimator) of the last bind_plan
 
     def rho(self, batch: TrajectoryBatch) -> Tensor:
         """The risk measure ``rho (N, K)``."""
@@ -452,7 +453,7 @@ class RiskCost(CostTerm):
         self._bound = (context.start, fused_estimator(self.estimator, context))
 
     def time_major(self, samples, goal):
-        start, fused = self.__dict__.get("_bound") or (None, None)
+        start, fused = self._bound
         # the fused form is only valid for the start it was folded for: samples from another
         # start (a caller that did not bind it) take the estimator's generic path
         if start is not None and (samples.start is start or torch.equal(samples.start, start)):

@@ -64,7 +64,7 @@ from scipy.sparse.csgraph import dijkstra
 from torch import Tensor
 
 from . import validate
-from .world import World, spans_height
+from .world import World, grid_values, spans_height
 
 __all__ = ["CostToGo", "BLOCKED_COST", "MAX_NODES_2D", "MAX_NODES_3D", "cost_to_go_key"]
 
@@ -262,28 +262,27 @@ class CostToGo:
             return c
         return np.concatenate([c, np.full((len(c), 1), z)], axis=1)
 
+    def _probe(self, p: np.ndarray) -> np.ndarray:
+        """Points ``(M, dims or 3)`` as the 3-D points their clearance is taken at (2-D fields:
+        at mid-height)."""
+        return self._lift(np.asarray(p, float)[:, : self.dims], self._zmid)
+
     def _clearance(self, p: np.ndarray) -> np.ndarray:
         """Exact clearance (signed distance, radius 0) at points ``(M, dims or 3)``; 2-D fields
         evaluate it at mid-height."""
-        p = np.asarray(p, float)
-        if self.dims == 2:
-            p = np.concatenate([p[:, :2], np.full((len(p), 1), self._zmid)], axis=1)
-        return self._world.signed_distance(torch.from_numpy(np.ascontiguousarray(p))).numpy()
+        return self._world.signed_distance(torch.from_numpy(np.ascontiguousarray(self._probe(p)))).numpy()
 
     def _clear(self, p: np.ndarray) -> np.ndarray:
         """``clearance >= radius + margin`` at points ``(M, dims or 3)``, exactly. With an ESDF
         of this world (:meth:`use_esdf`) most points are decided by one lookup of its lower
         bound; the exact distance is computed only where that bound is below the threshold."""
-        esdf = self._esdf
-        if esdf is None:
+        if self._esdf is None:
             return self._clearance(p) >= self._rho
-        p = np.asarray(p, float)
-        if self.dims == 2:
-            p = np.concatenate([p[:, :2], np.full((len(p), 1), self._zmid)], axis=1)
-        ok = esdf.lower_bound(torch.from_numpy(p)).numpy() >= self._rho
+        q = self._probe(p)
+        ok = self._esdf.lower_bound(torch.from_numpy(q)).numpy() >= self._rho
         todo = ~ok
         if todo.any():
-            ok[todo] = self._clearance(p[todo]) >= self._rho
+            ok[todo] = self._clearance(q[todo]) >= self._rho
         return ok
 
     def use_esdf(self, esdf) -> None:
@@ -362,10 +361,7 @@ class CostToGo:
         """Planner hot path: the cost-to-go ``(K, N)`` at the positions of the planner's
         time-major :class:`~torch_mppi.samples.Samples` (the table's dtype), one ``grid_sample``
         call (2-D fields ignore z)."""
-        g = samples.grid_coords(self._scale, self._offset)  # (K, N, d)
-        K, N, d = g.shape
-        g = g.view((1,) * (d - 1) + (K, N, d))
-        return F.grid_sample(self.grid, g, mode="bilinear", padding_mode="border", align_corners=True).view(K, N)
+        return grid_values(self.grid, samples.grid_coords(self._scale, self._offset))
 
     # ------------------------------------------------------------------ reachability and routes
     def _access(self, p: np.ndarray) -> int | None:

@@ -20,7 +20,7 @@ axis (several times faster than over a short inner axis on CPU), and an integral
 matrix-vector product ``W (K,) @ I (K, N)``.
 
 :class:`Samples` holds ``X`` and derives, on first use, what several terms share (squared norms,
-speed / thrust / jerk norms, their maxima over time). Terms and risk estimators that know the
+speed / thrust / jerk norms). Terms and risk estimators that know the
 layout read it directly (:meth:`torch_mppi.costs.CostTerm.time_major`); anything else reads
 :attr:`Samples.batch`, a :class:`~torch_mppi.trajectory.TrajectoryBatch` of ``(N, K, 3)`` *views*
 of the same memory (no copy), so every cost term and estimator keeps working unchanged.
@@ -134,11 +134,6 @@ class Samples:
         """``(3K, N)``: ``|v|^2``, ``|a|^2`` (raw acceleration), ``|j|^2`` stacked along time."""
         x, y, z = self.X[:, self.K :].unbind(0)  # (3K, N) each: vel, acc, jerk
         return torch.addcmul(torch.addcmul(x * x, y, y), z, z)
-
-    @functools.cached_property
-    def sq_max(self) -> Tensor:
-        """``(3, N)``: the largest ``|v|^2, |a|^2, |j|^2`` over the sample times."""
-        return self.sq.view(3, self.K, self.N).amax(dim=1)
 
     @functools.cached_property
     def kinematics(self) -> Tensor:

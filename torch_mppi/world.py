@@ -184,15 +184,22 @@ class _Grid:
 
     def at_coords(self, g: Tensor) -> Tensor:
         """Values ``(K, N)`` at normalised grid coordinates ``g (K, N, dim)`` (``offset + scale * p``)."""
-        K, N, dim = g.shape
-        g = g.view((1,) * (dim - 1) + (K, N, dim))
-        return F.grid_sample(self.grid, g, mode="bilinear", padding_mode="border", align_corners=True).view(K, N)
+        return grid_values(self.grid, g)
 
     def __call__(self, points: Tensor) -> Tensor:
         """``points (M, dim)`` -> values ``(M,)``."""
         dim = len(self.shape)
         g = torch.addcmul(self._offset, points.reshape((1,) * dim + (-1, dim)), self._scale)
         return F.grid_sample(self.grid, g, mode="bilinear", padding_mode="border", align_corners=True).reshape(-1)
+
+
+def grid_values(grid: Tensor, g: Tensor) -> Tensor:
+    """Bilinear / trilinear values ``(K, N)`` of a ``grid_sample`` table ``grid (1, 1, [D,] H, W)``
+    at normalised coordinates ``g (K, N, dim)`` (border padding, corners aligned): the one lookup
+    of the planner's time-major hot path (:mod:`torch_mppi.samples`)."""
+    K, N, dim = g.shape
+    g = g.view((1,) * (dim - 1) + (K, N, dim))
+    return F.grid_sample(grid, g, mode="bilinear", padding_mode="border", align_corners=True).view(K, N)
 
 
 def _lattice(lo: float, hi: float, res: float) -> tuple[float, float, int]:
