@@ -37,7 +37,6 @@ import argparse
 import itertools
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -50,6 +49,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import planner_quality as pq  # noqa: E402
+from _machine import machine_info  # noqa: E402
 
 from risk_models.files import write_json_atomic  # noqa: E402
 from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
@@ -237,12 +237,7 @@ def main(argv=None) -> int:
         "ours": f"PlannerConfig.paper(N={args.ours_N}, temperature={args.ours_temperature}, n_iter=b), "
         f"b in {args.budgets}",
         "time": "thread CPU time of one torch thread (wall time recorded next to it)",
-        "machine": {
-            "python": platform.python_version(),
-            "torch": torch.__version__,
-            "cpu_count": os.cpu_count(),
-            "load_average_1min_start": os.getloadavg()[0],
-        },
+        "machine": machine_info(),
     }
     # fair tuning: the sweep
     sweep = []

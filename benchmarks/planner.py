@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -40,6 +39,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _machine import machine_info  # noqa: E402
 
 from risk_models.files import write_json_atomic  # noqa: E402
 from torch_mppi.costs import ConstantRisk  # noqa: E402
@@ -424,13 +425,7 @@ def main(argv=None) -> int:
             "stand-in 2x64 MLP (random weights)" if args.risk_checkpoint == "standin" else str(args.risk_checkpoint)
         ),
         "world": "6 x 4 x 1.5 m, 20 obstacles (benchmarks/planner.py:random_world(seed=0))",
-        "machine": {
-            "python": platform.python_version(),
-            "torch": torch.__version__,
-            "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(),
-            "load_average_1min_start": os.getloadavg()[0],
-        },
+        "machine": machine_info(),
         "by_threads": {str(t): run_threads(t, args, world, mixed, mlp, pq, scenes) for t in threads},
     }
     torch.set_num_threads(threads[0])

@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -53,6 +52,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _machine import machine_info  # noqa: E402
 
 from risk_models.files import write_json_atomic  # noqa: E402
 from torch_mppi.costs import ConstantRisk  # noqa: E402
@@ -364,13 +365,7 @@ def main(argv=None) -> int:
             {"name": s.name, "p0": s.p0, "v0": s.v0, "goal": s.goal, "obstacles": len(s.world.obstacles)} for s in sc
         ],
         "scene_setup_s": setup_s,
-        "machine": {
-            "python": platform.python_version(),
-            "torch": torch.__version__,
-            "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(),
-            "load_average_1min_start": os.getloadavg()[0],
-        },
+        "machine": machine_info(),
         "candidates": {
             n: {k: list(v) if isinstance(v, tuple) else v for k, v in CANDIDATES[n].items()} for n in CANDIDATES
         },
