@@ -47,7 +47,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -79,6 +79,11 @@ from .trajectory import (
 from .world import World
 
 __all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError", "MAX_CHECK_DT"]
+
+
+#: share of the vehicle's full thrust the planner may use (:meth:`PlannerConfig.for_vehicle`):
+#: the controller keeps 20 % authority to correct tracking errors
+THRUST_AUTHORITY = 0.8
 
 
 @dataclass(frozen=True)
@@ -257,6 +262,18 @@ class PlannerConfig:
         more infeasible plans, with either goal metric, in ~1/4 of the CPU time
         (``benchmarks/results/planner_quality.json``)."""
         return cls(**{**dict(N=250, n_iter=16, temperature=0.01), **overrides})
+
+    def for_vehicle(self, vehicle, thrust_authority: float = THRUST_AUTHORITY) -> PlannerConfig:
+        """This config with the vehicle's facts: ``vehicle_radius = vehicle.collision_radius`` and
+        ``thrust_max = thrust_authority * vehicle.max_acceleration`` (the mass-normalised full
+        thrust; 0.8 x 22.07 = 17.66 m/s^2 for the Crazyflie 2). ``vehicle`` is any object with
+        those two attributes (``sim.vehicle.VehicleParams``); every other field is kept."""
+        radius = getattr(vehicle, "collision_radius", None)
+        full = getattr(vehicle, "max_acceleration", None)
+        if radius is None or full is None:
+            validate.fail("vehicle", "an object with collision_radius and max_acceleration", vehicle)
+        authority = validate.number(thrust_authority, "thrust_authority", positive=True, max=1.0)
+        return replace(self, vehicle_radius=radius, thrust_max=authority * full)
 
     @property
     def horizon(self) -> float:
