@@ -30,6 +30,7 @@ import argparse
 import hashlib
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -348,15 +349,19 @@ def _probe(model: Calibrated) -> torch.Tensor:
 def upgrade(path) -> bool:
     """Rewrite a version-1 checkpoint as version 2, loss-free: same tensors, same values, plus
     ``metadata_sha256``; verified by identical JSON values and identical outputs on a fixed
-    batch before the files are replaced.  Returns False when ``path`` already is version 2."""
+    batch before the files are replaced.  Returns False when ``path`` already is version 2.
+
+    The new JSON is written through :func:`risk_models.files.atomic_write`: an interrupted
+    upgrade leaves the version-1 file as it was (and no temporary file)."""
     st_path, js_path = checkpoint_paths(path)
     model, doc = _load(path, allow_v1=True)
     if doc["format_version"] == FORMAT_VERSION:
         return False
     extras = {k: v for k, v in doc.items() if k not in _RESERVED}
     tmp = js_path.with_name(f".{js_path.stem}.upgrade")
-    tmp_st, tmp_js = save(tmp, model, extras)
+    tmp_st, tmp_js = checkpoint_paths(tmp)
     try:
+        save(tmp, model, extras)
         new, new_doc = _load(tmp)
         same_values = {k: v for k, v in new_doc.items() if k not in ("format_version", "metadata_sha256")} == {
             k: v for k, v in doc.items() if k != "format_version"
@@ -367,7 +372,8 @@ def upgrade(path) -> bool:
             or tmp_st.read_bytes() != st_path.read_bytes()
         ):
             raise ValueError(f"{js_path}: the upgraded checkpoint would differ from the original; left unchanged")
-        os.replace(tmp_js, js_path)  # the tensor file is byte-identical: only the JSON changes
+        # the tensor file is byte-identical: only the JSON changes, to the verified bytes
+        atomic_write(js_path, lambda dst: shutil.copyfile(tmp_js, dst))
     finally:
         for p in (tmp_st, tmp_js):
             p.unlink(missing_ok=True)

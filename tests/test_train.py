@@ -142,3 +142,64 @@ def test_bad_dataset_is_a_clear_error(tmp_path):
     np.savez(bad, coefficients=np.zeros((10, 2, 6, 3)))
     with pytest.raises(ValueError, match="missing arrays"):
         train(bad, tmp_path)
+
+
+# ------------------------------------------------------------------ checkpoint upgrade: atomic JSON write
+def version_1_checkpoint(base):
+    """A VmaxLinear checkpoint at ``base`` rewritten as format version 1 (no metadata_sha256);
+    returns the version-1 JSON bytes."""
+    from risk_models.checkpoint import save
+    from risk_models.linear import VmaxLinear
+
+    save(base, VmaxLinear(0.004, 0.012, 0.95), {"vehicle": "testcopter"})
+    js = base.with_suffix(".json")
+    doc = json.loads(js.read_text())
+    del doc["metadata_sha256"]
+    js.write_text(json.dumps({**doc, "format_version": 1}, indent=1) + "\n")
+    return js.read_bytes()
+
+
+def _interrupt_copy(src, dst):
+    """Writes half of ``src`` to ``dst``, then fails: an upgrade interrupted while writing its JSON."""
+    with open(src, "rb") as f:
+        data = f.read()
+    with open(dst, "wb") as f:
+        f.write(data[: len(data) // 2])
+    raise KeyboardInterrupt
+
+
+def _failing_file_dump(real):
+    """``json.dumps`` that fails for the checkpoint file's document (``indent=1``) only."""
+
+    def dumps(obj, *args, **kwargs):
+        if kwargs.get("indent") == 1:
+            raise OSError(28, "No space left on device")
+        return real(obj, *args, **kwargs)
+
+    return dumps
+
+
+@pytest.mark.parametrize("where", ["final JSON write", "temporary checkpoint's JSON"])
+def test_interrupted_upgrade_leaves_the_old_file_intact(tmp_path, monkeypatch, where):
+    """An upgrade that fails midway -- while writing the upgraded JSON over the old one, or while
+    saving the temporary checkpoint it verifies first -- leaves the version-1 pair byte-identical
+    and no temporary file; a later upgrade then succeeds."""
+    import risk_models.checkpoint as ckpt
+
+    base = tmp_path / "m"
+    v1 = version_1_checkpoint(base)
+    tensors = base.with_suffix(".safetensors").read_bytes()
+    with monkeypatch.context() as mp:
+        if where == "final JSON write":
+            mp.setattr(ckpt.shutil, "copyfile", _interrupt_copy)
+            error = KeyboardInterrupt
+        else:
+            mp.setattr(ckpt.json, "dumps", _failing_file_dump(json.dumps))
+            error = OSError
+        with pytest.raises(error):
+            ckpt.upgrade(base)
+    assert base.with_suffix(".json").read_bytes() == v1
+    assert base.with_suffix(".safetensors").read_bytes() == tensors
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.safetensors"]  # no temporary file
+    assert ckpt.upgrade(base) is True and ckpt.read_metadata(base)["format_version"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.safetensors"]
