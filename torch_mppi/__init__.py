@@ -6,6 +6,7 @@ the training code build on it, never the other way round).
 
 from ._version import __version__
 from .costs import ConstantRisk, RiskEstimator
+from .fields import FieldOptions
 from .planner import MPPIPlanner, PlannerConfig, PlanResult
 from .trajectory import TrajectoryBatch, evaluate, min_jerk_coefficients
 from .world import Box, Cylinder, Sphere, World
@@ -15,6 +16,7 @@ __all__ = [
     "Box",
     "ConstantRisk",
     "Cylinder",
+    "FieldOptions",
     "MPPIPlanner",
     "PlanResult",
     "PlannerConfig",
