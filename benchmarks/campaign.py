@@ -23,7 +23,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 COURSES = ("paper_sim", "rect_loop", "city_block")
 PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")

@@ -20,10 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from risk_models.files import write_json_atomic  # noqa: E402
-from train.collect import collect, load_dataset  # noqa: E402
+from risk_models.files import write_json_atomic
+from train.collect import collect, load_dataset
 
 
 def main(argv=None) -> int:

@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 CASES = ("empty150", "empty150_5cm", "room3_1000", "course20_1000", "course20_1000_mixed")
 

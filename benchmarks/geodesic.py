@@ -17,19 +17,17 @@ import argparse
 import json
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from risk_models.files import write_json_atomic
+from torch_mppi.geodesic import CostToGo
+from torch_mppi.world import Box, Cylinder, World
 
-from risk_models.files import write_json_atomic  # noqa: E402
-from torch_mppi.geodesic import CostToGo  # noqa: E402
-from torch_mppi.world import Box, Cylinder, World  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 ROOM = ((0.0, 0.0, 0.0), (8.0, 5.0, 1.5))
 START, GOAL = (0.5, 2.5, 1.0), (7.5, 2.5, 1.0)

@@ -20,11 +20,10 @@ import statistics
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from risk_models.files import write_json_atomic
+from sim import stats
 
-from risk_models.files import write_json_atomic  # noqa: E402
-from sim import stats  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _courses(d: Path) -> dict:

@@ -42,18 +42,15 @@ import sys
 import time
 from pathlib import Path
 
+import planner_quality as pq
 import torch
+from _machine import machine_info
+
+from risk_models.files import write_json_atomic
+from torch_mppi.planner import MPPIPlanner, PlannerConfig
+from torch_mppi.trajectory import TrajectoryBatch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-import planner_quality as pq  # noqa: E402
-from _machine import machine_info  # noqa: E402
-
-from risk_models.files import write_json_atomic  # noqa: E402
-from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
-from torch_mppi.trajectory import TrajectoryBatch  # noqa: E402
 
 SCENES = ("random1", "gap_after_turn", "narrow_slot", "forest0", "corridor0", "city0")
 TUNE_SCENES = ("random1", "gap_after_turn")

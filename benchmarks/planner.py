@@ -36,17 +36,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _machine import machine_info
+
+from risk_models.files import write_json_atomic
+from torch_mppi.costs import ConstantRisk
+from torch_mppi.planner import MPPIPlanner, PlannerConfig
+from torch_mppi.trajectory import TrajectoryBatch
+from torch_mppi.world import Box, Cylinder, World
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from _machine import machine_info  # noqa: E402
-
-from risk_models.files import write_json_atomic  # noqa: E402
-from torch_mppi.costs import ConstantRisk  # noqa: E402
-from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
-from torch_mppi.trajectory import TrajectoryBatch  # noqa: E402
-from torch_mppi.world import Box, Cylinder, World  # noqa: E402
 
 BOUNDS = ((0.0, 0.0, 0.0), (6.0, 4.0, 1.5))
 
@@ -212,10 +210,8 @@ def evals_cuda(world: World, risk, Ns=(10_000, 100_000), repeats: int = 20) -> d
 
 def quality_scenes():
     """A small subset of benchmarks/planner_quality.py's scenes (all in motion)."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
     import planner_quality as pq
 
-    pq._import_planner_bench()
     return pq, [
         pq.random_scene(1),
         pq.gap_after_turn(),

@@ -48,17 +48,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import planner as planner_bench
 import torch
+from _machine import machine_info
+
+from risk_models.files import write_json_atomic
+from torch_mppi.costs import ConstantRisk
+from torch_mppi.planner import MPPIPlanner, PlannerConfig
+from torch_mppi.world import Box, World
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from _machine import machine_info  # noqa: E402
-
-from risk_models.files import write_json_atomic  # noqa: E402
-from torch_mppi.costs import ConstantRisk  # noqa: E402
-from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
-from torch_mppi.world import Box, World  # noqa: E402
 
 MLP_CHECKPOINT = ROOT / "checkpoints" / "crazyflie2_mlp"
 COURSE_CUTS = (
@@ -95,7 +94,7 @@ def _t(v) -> tuple:
 
 
 def random_scene(seed: int) -> Scene:
-    world = _import_planner_bench().random_world(seed)
+    world = planner_bench.random_world(seed)
     p0, goal = np.array([0.5, 0.5, 0.75]), np.array([5.5, 3.5, 0.75])
     v = (goal - p0) / np.linalg.norm(goal - p0)
     return Scene(f"random{seed}", world, _t(p0), _t(v * 1.0), (0.0, 0.0, 0.0), _t(goal))
@@ -165,21 +164,8 @@ def course_cut(family: str, seed: int, difficulty: float = 0.5) -> Scene:
     raise RuntimeError(f"no start found on course {family} {seed}")
 
 
-def _import_planner_bench():
-    """``benchmarks/planner.py`` as module ``benchmarks_planner`` (benchmarks/ is no package)."""
-    import importlib.util
-
-    if "benchmarks_planner" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("benchmarks_planner", ROOT / "benchmarks" / "planner.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules["benchmarks_planner"] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules["benchmarks_planner"]
-
-
 def scenes(n_random: int = 2, cuts=COURSE_CUTS) -> list[Scene]:
     """The fixed scene set (12 scenes by default)."""
-    _import_planner_bench()
     out = [random_scene(s) for s in range(1, n_random + 1)]
     out += [gap_after_turn(), narrow_slot()]
     out += [course_cut(f, s) for f, s in cuts]

@@ -14,18 +14,14 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
 
-import torch  # noqa: E402
-
-from risk_models import Calibrated, FeatureSpec, MLPRisk, QuantileNet, VmaxLinear, load  # noqa: E402
-from risk_models.features import FeatureExtractor  # noqa: E402
-from risk_models.files import write_json_atomic  # noqa: E402
-from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients  # noqa: E402
+from risk_models import Calibrated, FeatureSpec, MLPRisk, QuantileNet, VmaxLinear, load
+from risk_models.features import FeatureExtractor
+from risk_models.files import write_json_atomic
+from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients
 
 
 def make_batch(N: int, K: int, seed: int) -> TrajectoryBatch:

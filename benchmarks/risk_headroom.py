@@ -45,22 +45,20 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+
+import risk_models
+from risk_models.features import over_stored
+from risk_models.files import write_json_atomic
+from risk_models.hausdorff import polyline_hausdorff
+from sim.disturbances import DISTURBANCES, load_disturbance
+from sim.fly import VehicleState, fly
+from sim.sensors import OdometryNoise
+from torch_mppi.planner import PlannerConfig
+from train.collect import RECORD_RATE
+from train.sampling import T, sample_batch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import torch  # noqa: E402
-
-import risk_models  # noqa: E402
-from risk_models.features import over_stored  # noqa: E402
-from risk_models.files import write_json_atomic  # noqa: E402
-from risk_models.hausdorff import polyline_hausdorff  # noqa: E402
-from sim.disturbances import DISTURBANCES, load_disturbance  # noqa: E402
-from sim.fly import VehicleState, fly  # noqa: E402
-from sim.sensors import OdometryNoise  # noqa: E402
-from torch_mppi.planner import PlannerConfig  # noqa: E402
-from train.collect import RECORD_RATE  # noqa: E402
-from train.sampling import T, sample_batch  # noqa: E402
 
 GROUP = 512  # trajectories per sampled group (the collection's batch size)
 

@@ -28,10 +28,9 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from risk_models.files import write_json_atomic
 
-from risk_models.files import write_json_atomic  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 MODES = ("pool-1", "pool-2", "ray-1", "ray-2")
 

@@ -36,15 +36,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from risk_models.files import write_json_atomic
+from sim.closed_loop import CALIBRATIONS, ClosedLoopConfig, run_closed_loop
+from sim.courses import load
+from sim.disturbances import DISTURBANCES
+from sim.evaluate import make_planner
+from torch_mppi.planner import PlannerConfig
 
-from risk_models.files import write_json_atomic  # noqa: E402
-from sim.closed_loop import CALIBRATIONS, ClosedLoopConfig, run_closed_loop  # noqa: E402
-from sim.courses import load  # noqa: E402
-from sim.disturbances import DISTURBANCES  # noqa: E402
-from sim.evaluate import make_planner  # noqa: E402
-from torch_mppi.planner import PlannerConfig  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _mean(xs) -> float | None:

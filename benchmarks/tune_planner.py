@@ -21,14 +21,13 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from risk_models.files import write_json_atomic
+from sim.courses import load
+from torch_mppi.costs import ConstantRisk
+from torch_mppi.planner import MPPIPlanner, PlannerConfig
+from torch_mppi.world import Box, World
 
-from risk_models.files import write_json_atomic  # noqa: E402
-from sim.courses import load  # noqa: E402
-from torch_mppi.costs import ConstantRisk  # noqa: E402
-from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
-from torch_mppi.world import Box, World  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 BOUNDS = ((-1.0, -2.0, 0.0), (6.0, 3.0, 1.5))
 

@@ -1,22 +1,58 @@
-"""Smoke tests of the benchmark scene builders and the peer's cost adapter (no timing)."""
+"""Smoke tests of the benchmark scripts: their imports, the scene builders and the peer's cost
+adapter (no timing).
+
+``benchmarks/`` is a folder of scripts, not a package: ``python benchmarks/x.py`` puts the
+script's folder first on ``sys.path``, so the scripts import each other by bare module name
+(``from _machine import machine_info``) and the library by its installed names. The pytest
+configuration (``pythonpath = ["benchmarks"]`` in pyproject.toml) gives the tests the same view.
+"""
 
 from __future__ import annotations
 
+import importlib
+import importlib.machinery
+import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import peer_mppi as pm
+import planner_quality as pq
 import pytest
 import torch
 
+from torch_mppi.costs import ConstantRisk
+from torch_mppi.planner import MPPIPlanner, PlannerConfig
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
+BENCH = ROOT / "benchmarks"
+SCRIPTS = sorted(p.stem for p in BENCH.glob("*.py"))
+FIRST_PARTY = ("torch_mppi", "risk_models", "sim", "train", "risk_mppi_cli")
 
-import peer_mppi as pm  # noqa: E402
-import planner_quality as pq  # noqa: E402
 
-from torch_mppi.costs import ConstantRisk  # noqa: E402
-from torch_mppi.planner import MPPIPlanner, PlannerConfig  # noqa: E402
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_script_names_hide_no_other_module(name):
+    # the script's folder is first on sys.path: a benchmarks/sim.py would hide the sim package
+    assert name not in FIRST_PARTY and name not in sys.stdlib_module_names
+    elsewhere = [p for p in sys.path if Path(p or ".").resolve() != BENCH]
+    assert importlib.machinery.PathFinder.find_spec(name, elsewhere) is None, name
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_every_benchmark_imports(name):
+    mod = importlib.import_module(name)
+    assert Path(mod.__file__).resolve() == BENCH / f"{name}.py"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["planner.py", "completion.py", "sim_speed.py"])
+def test_scripts_run_as_the_readme_runs_them(script):
+    # `python benchmarks/X.py` from any folder: siblings and the installed library resolve
+    r = subprocess.run(
+        [sys.executable, str(BENCH / script), "--help"], cwd="/", capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0, r.stderr
+    assert "usage:" in r.stdout
 
 
 def _valid(scene: pq.Scene):

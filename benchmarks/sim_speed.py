@@ -1,13 +1,16 @@
 """Simulator throughput (and optionally the speed-dependence check) -> JSON.
 
-    .venv/bin/python benchmarks/sim.py [--out benchmarks/results/sim.json] [--sizes 1 64 512 2048]
-                                       [--seconds 0.5] [--phenomenon]
+    .venv/bin/python benchmarks/sim_speed.py [--out benchmarks/results/sim.json] [--sizes 1 64 512 2048]
+                                             [--seconds 0.5] [--phenomenon]
 
 Throughput: simulated vehicle-steps per second (physics steps x B / wall time) of
 ``QuadrotorBatch.advance`` with the Lee controller, odometry noise and recording in the loop,
 hovering/flying random min-jerk trajectories, no world. ``--phenomenon`` also measures the p95
 symmetric Hausdorff distance between commanded and flown 2-waypoint min-jerk trajectories
 (T = 2.5 s) at v_max = 0.5 and 2 m/s with default noise (B = 256, seeds 0, 1, 2).
+
+(Named ``sim_speed``, not ``sim``: a script's folder comes first on ``sys.path``, so a
+``benchmarks/sim.py`` would hide the ``sim`` package from every benchmark.)
 """
 
 from __future__ import annotations
@@ -16,16 +19,13 @@ import argparse
 import json
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sim.fly import QuadrotorBatch, fly, random_min_jerk  # noqa: E402
-from sim.sensors import OdometryNoise  # noqa: E402
+from sim.fly import QuadrotorBatch, fly, random_min_jerk
+from sim.sensors import OdometryNoise
 
 
 def throughput(B: int, seconds: float, noise, repeats: int = 5) -> dict:
