@@ -66,6 +66,7 @@ import json
 import math
 import tempfile
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -567,8 +568,55 @@ def _forest(rng, d, radius, margin) -> dict:
 
 
 # ---------------------------------------------------------------------------- corridor
+CORRIDOR_WIDTH = 0.9  # inside width of the corridor tube [m]
+CORRIDOR_TURNS = 3
+PINCH_DEPTH = 0.12  # length along the corridor of the walls that narrow a passage [m]
+
+
+@dataclass(frozen=True)
+class _Tube:
+    """A corridor's centreline in its own (unshifted) frame.
+
+    Per turn k (``CORRIDOR_TURNS``): ``angles`` [rad], ``signs`` (+1: a left turn), passage
+    ``widths`` [m], and ``after`` [m]: from the turn's vertex along the next segment to the
+    passage centre. Per segment: ``heading`` [rad], unit ``dirs`` and left ``normals (n + 1, 2)``.
+    ``P (n + 2, 2)``: the vertices, from the start cap to the end cap.
+    """
+
+    angles: np.ndarray
+    widths: np.ndarray
+    signs: np.ndarray
+    after: np.ndarray
+    heading: list
+    P: np.ndarray
+    dirs: np.ndarray
+    normals: np.ndarray
+
+
 def _corridor(rng, d, radius, margin) -> dict:
-    W, t, n_turns, depth = 0.9, WALL, 3, 0.12
+    tube = _centreline(rng, d)
+    _check_no_self_overlap(tube)
+    walls = _tube_walls(tube)
+    pinches, passages = _pinches(rng, tube)
+    obstacles, regions, lo, size = _shift_to_origin(walls + pinches, passages)
+    start = tube.P[0] - lo + 0.35 * tube.dirs[0]
+    far = tube.P[-1] - lo - 0.35 * tube.dirs[-1]
+    doc = _doc(
+        f"corridor: {CORRIDOR_TURNS} turns of {', '.join(f'{math.degrees(a):.0f}' for a in tube.angles)} deg, "
+        f"passages of {', '.join(f'{w:.2f}' for w in tube.widths)} m",
+        (*size, HEIGHT),
+        (*start, Z_FLY),
+        obstacles,
+        regions,
+    )
+    a, b = np.array(doc["start"]["position"]), np.array([*_rv(far), Z_FLY])
+    return _finish(rng, doc, [(a, b), (b, a)], radius, margin)
+
+
+def _centreline(rng, d) -> _Tube:
+    """Draw the turns (angle, direction, passage width and place) and the segment lengths; the
+    first segment's heading is U(-0.3, 0.3) rad."""
+    W, t, n_turns, depth = CORRIDOR_WIDTH, WALL, CORRIDOR_TURNS, PINCH_DEPTH
     o = W / 2 + t / 2
     angles = np.radians(np.clip(45 + 90 * d + rng.uniform(-10, 10, n_turns), 45, 135))
     widths = np.clip(0.40 - 0.20 * d + rng.uniform(-0.02, 0.02, n_turns), 0.20, 0.40)
@@ -587,17 +635,29 @@ def _corridor(rng, d, radius, margin) -> dict:
     P = [np.zeros(2)]
     for k, L in enumerate(lengths):
         P.append(P[-1] + L * np.array([math.cos(heading[k]), math.sin(heading[k])]))
-    P = np.array(P)
-    # tubes must not overlap: non-adjacent segments at least W + 2t + 0.1 apart
-    for i in range(len(lengths)):
-        for j in range(i + 2, len(lengths)):
-            if _seg_dist(P[i], P[i + 1], P[j], P[j + 1]) < W + 2 * t + 0.1:
-                raise _Invalid("corridor overlaps itself")
     dirs = np.array([[math.cos(h), math.sin(h)] for h in heading])
     normals = np.stack([-dirs[:, 1], dirs[:, 0]], -1)
-    shapes = []  # (kind, args) in the unshifted frame
+    return _Tube(angles, widths, signs, after, heading, np.array(P), dirs, normals)
+
+
+def _check_no_self_overlap(tube: _Tube) -> None:
+    """Tubes must not overlap: non-adjacent segments at least ``W + 2t + 0.1`` m apart."""
+    P, n = tube.P, len(tube.P) - 1
+    for i in range(n):
+        for j in range(i + 2, n):
+            if _seg_dist(P[i], P[i + 1], P[j], P[j + 1]) < CORRIDOR_WIDTH + 2 * WALL + 0.1:
+                raise _Invalid("corridor overlaps itself")
+
+
+def _tube_walls(tube: _Tube) -> list:
+    """The tube's wall shapes ``(kind, name, centre, size_or_radius[, yaw])``: per side a polyline
+    of boxes (mitred joints, bevelled outer corners of turns > 90 deg) with a cylinder at each
+    joint, and a cap box at each end."""
+    W, t, n_turns = CORRIDOR_WIDTH, WALL, CORRIDOR_TURNS
+    o = W / 2 + t / 2
+    P, dirs, normals, angles, signs = tube.P, tube.dirs, tube.normals, tube.angles, tube.signs
+    shapes = []
     for s, side in ((1.0, "l"), (-1.0, "r")):
-        # wall polyline of this side: mitred joints, bevelled outer corners of turns > 90 deg
         J = [P[0] + s * o * normals[0] - t * dirs[0]]
         for k in range(1, n_turns + 1):
             na, nb = normals[k - 1], normals[k]
@@ -615,18 +675,36 @@ def _corridor(rng, d, radius, margin) -> dict:
             shapes.append(("cyl", f"joint_{side}{k}", J[k], t / 2))
     for end, k, sgn in (("start", 0, -1.0), ("end", n_turns, 1.0)):
         c = (P[0] if end == "start" else P[-1]) + sgn * (t / 2) * dirs[k]
-        shapes.append(("box", f"cap_{end}", c, (t, W + 2 * t), heading[k]))
-    passages = []
-    for k in range(n_turns):
-        seg, w = k + 1, widths[k]
+        shapes.append(("box", f"cap_{end}", c, (t, W + 2 * t), tube.heading[k]))
+    return shapes
+
+
+def _pinches(rng, tube: _Tube) -> tuple[list, list]:
+    """The passage after each turn: two boxes narrowing the tube to the passage width, the gap
+    offset sideways by a U(-cmax, cmax) draw. Returns the shapes and per passage ``(centre,
+    half extent (2,), width, turn angle [deg])``."""
+    W, t, depth = CORRIDOR_WIDTH, WALL, PINCH_DEPTH
+    P, dirs, normals = tube.P, tube.dirs, tube.normals
+    shapes, passages = [], []
+    for k in range(CORRIDOR_TURNS):
+        seg, w = k + 1, tube.widths[k]
         cmax = W / 2 - w / 2 - 0.12
         cgap = rng.uniform(-cmax, cmax)
-        base = P[seg] + after[k] * dirs[seg]
+        base = P[seg] + tube.after[k] * dirs[seg]
         for side, (a, b) in (("l", (cgap + w / 2, W / 2 + t / 2)), ("r", (-W / 2 - t / 2, cgap - w / 2))):
-            shapes.append(("box", f"pinch{k}_{side}", base + (a + b) / 2 * normals[seg], (depth, b - a), heading[seg]))
+            shapes.append(
+                ("box", f"pinch{k}_{side}", base + (a + b) / 2 * normals[seg], (depth, b - a), tube.heading[seg])
+            )
         centre = base + cgap * normals[seg]
         ext = np.abs(dirs[seg]) * depth / 2 + np.abs(normals[seg]) * w / 2
-        passages.append((centre, ext, w, math.degrees(angles[k])))
+        passages.append((centre, ext, w, math.degrees(tube.angles[k])))
+    return shapes, passages
+
+
+def _shift_to_origin(shapes: list, passages: list) -> tuple[list, list, np.ndarray, np.ndarray]:
+    """Shapes and passages moved so that their bounding box plus 0.3 m starts at the origin:
+    ``(obstacles, regions, lo, size)`` with ``lo (2,)`` the shift subtracted and ``size (2,)``
+    the flight volume's extent."""
     pts = np.array([q for sh in shapes for q in _extent(sh)])
     lo = pts.min(0) - 0.3
     hi = pts.max(0) + 0.3
@@ -643,18 +721,7 @@ def _corridor(rng, d, radius, margin) -> dict:
         )
         for i, (c, e, w, deg) in enumerate(passages)
     ]
-    start = P[0] - lo + 0.35 * dirs[0]
-    far = P[-1] - lo - 0.35 * dirs[-1]
-    doc = _doc(
-        f"corridor: {n_turns} turns of {', '.join(f'{math.degrees(a):.0f}' for a in angles)} deg, "
-        f"passages of {', '.join(f'{w:.2f}' for w in widths)} m",
-        (*(hi - lo), HEIGHT),
-        (*start, Z_FLY),
-        obstacles,
-        regions,
-    )
-    a, b = np.array(doc["start"]["position"]), np.array([*_rv(far), Z_FLY])
-    return _finish(rng, doc, [(a, b), (b, a)], radius, margin)
+    return obstacles, regions, lo, hi - lo
 
 
 def _extent(shape) -> list[np.ndarray]:
