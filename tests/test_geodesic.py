@@ -10,12 +10,13 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from torch_mppi import FieldOptions
 from torch_mppi.geodesic import MAX_NODES_2D, CostToGo
 from torch_mppi.world import Box, Cylinder, World
 
 F64 = torch.float64
 ROOM = ((0.0, 0.0, 0.0), (8.0, 5.0, 1.5))
-RHO = 0.06 + 0.02  # default radius + margin
+RHO = FieldOptions().radius + FieldOptions().margin  # default radius + margin (0.08 m)
 BIAS = 1.0 / math.cos(math.pi / 8)  # 8-connected grid metric: worst-case length factor (~1.082)
 SLOW = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -333,7 +334,75 @@ def test_cache_and_pickle():
     np.testing.assert_array_equal(b.route((0.5, 2.5, 1.0)), a.route((0.5, 2.5, 1.0)))
     for k in range(World.COST_TO_GO_CACHE + 2):
         w.cost_to_go((7.5, 0.5 + 0.1 * k, 1.0), resolution=0.1)
-    assert len(w._cost_to_go) == World.COST_TO_GO_CACHE
+    assert len(w._cost_to_go[FieldOptions(resolution=0.1)]) == World.COST_TO_GO_CACHE
+
+
+def test_field_options_are_validated_frozen_and_hashable():
+    o = FieldOptions()
+    assert (o.resolution, o.margin, o.radius) == (0.05, 0.02, 0.06)
+    assert FieldOptions(resolution=1, margin=0, radius=np.float32(0.5)) == FieldOptions(1.0, 0.0, 0.5)
+    assert type(FieldOptions(resolution=1).resolution) is float
+    assert hash(FieldOptions()) == hash(FieldOptions(0.05, 0.02, 0.06))
+    with pytest.raises(AttributeError):
+        o.radius = 0.1
+    for kw, match in (
+        (dict(resolution=0.0), r"FieldOptions.resolution must be > 0, got 0.0"),
+        (dict(resolution=-1), r"FieldOptions.resolution must be > 0, got -1"),
+        (dict(margin=-0.01), r"FieldOptions.margin must be >= 0, got -0.01"),
+        (dict(radius=float("nan")), r"FieldOptions.radius must be finite, got nan"),
+        (dict(radius="0.06"), r"FieldOptions.radius must be a number, got '0.06'"),
+        (dict(margin=True), r"FieldOptions.margin must be a number, got True"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            FieldOptions(**kw)
+
+
+def test_one_cache_keyed_by_goal_options_and_dtype():
+    w = wall_world()
+    goal, opts = (6.0, 2.5, 0.75), FieldOptions(resolution=0.1)
+    base = w.cost_to_go(goal, opts)
+    assert w.cost_to_go(goal, resolution=0.1) is base  # legacy keywords build the same options
+    assert w.cost_to_go(list(goal), FieldOptions(0.1, 0.02, 0.06)) is base
+    assert base._esdf is None and base.grid.dtype == torch.float32  # dtype=None: the field as built
+    f32 = w.cost_to_go(goal, opts, dtype=torch.float32)
+    assert f32 is not base and w.cost_to_go(goal, resolution=0.1, dtype=torch.float32) is f32
+    f64 = w.cost_to_go(goal, opts, dtype=F64)
+    assert f64 is not f32 and f64.grid.dtype == F64 and w.cost_to_go(goal, opts, dtype=F64) is f64
+    # the planner's field: the base converted with .to(dtype) and use_esdf(world.esdf) applied
+    ref = base.to(dtype=torch.float32)
+    ref.use_esdf(w.esdf)
+    assert f32._esdf is w.esdf and f64._esdf is w.esdf
+    assert torch.equal(f32.grid, ref.grid) and torch.equal(f64.grid, base.to(dtype=F64).grid)
+    pts = torch.rand(500, 3, dtype=F64) * torch.tensor([8.0, 5.0, 1.5], dtype=F64)
+    assert torch.equal(f32.distance(pts.float()), ref.distance(pts.float()))
+    for s in ((1.0, 1.0, 0.75), (2.0, 4.5, 0.75)):
+        np.testing.assert_array_equal(f32.route(s), ref.route(s))
+        np.testing.assert_array_equal(f32.route(s), base.route(s))
+    # dropping a goal drops its converted fields; options beyond COST_TO_GO_OPTIONS are dropped
+    cache = w._cost_to_go[opts]
+    assert set(cache[goal]) == {None, torch.float32, F64}
+    for k in range(World.COST_TO_GO_OPTIONS + 1):
+        w.cost_to_go(goal, FieldOptions(resolution=0.2, margin=0.01 * k))
+    assert len(w._cost_to_go) == World.COST_TO_GO_OPTIONS and opts not in w._cost_to_go
+    assert w.cost_to_go(goal, opts) is not base  # rebuilt ...
+    assert torch.equal(w.cost_to_go(goal, opts).grid, base.grid)  # ... to the same field
+
+
+def test_cost_to_go_arguments_are_checked():
+    w = wall_world()
+    with pytest.raises(ValueError, match=r"options or resolution, not both.*resolution=0.1"):
+        w.cost_to_go((6.0, 2.5, 0.75), FieldOptions(), resolution=0.1)
+    with pytest.raises(ValueError, match=r"options or margin, radius, not both"):
+        w.cost_to_go((6.0, 2.5, 0.75), FieldOptions(), margin=0.0, radius=0.1)
+    with pytest.raises(ValueError, match="options must be a FieldOptions, got 0.05"):
+        w.cost_to_go((6.0, 2.5, 0.75), 0.05)
+    with pytest.raises(ValueError, match="dtype must be None or a floating-point torch.dtype"):
+        w.cost_to_go((6.0, 2.5, 0.75), dtype=torch.int64)
+    with pytest.raises(ValueError, match="FieldOptions.margin must be >= 0"):
+        w.cost_to_go((6.0, 2.5, 0.75), margin=-1.0)
+    for dtype in (None, torch.float32):  # a goal in the inflated wall: the error names the goal
+        with pytest.raises(ValueError, match=r"goal \(4.0, 2.5, 0.75\) lies inside an obstacle"):
+            w.cost_to_go((4.0, 2.5, 0.75), dtype=dtype)
 
 
 def test_direct_construction_blocked_cost_and_validation():

@@ -170,7 +170,7 @@ def scattered_world(n, size, seed=0, partial=0.2, h=1.5, **kw):
 
 def brute_force_layers(w):
     """The ESDF's node values without tiles, culling or truncation: (2-D, 3-D) grids."""
-    from torch_mppi.world import _box_sdf
+    from torch_mppi.primitives import _box_sdf
 
     e = w.esdf
     (x0, y0, z0), (x1, y1, z1) = w.bounds
@@ -196,9 +196,9 @@ def test_tiled_culled_esdf_equals_brute_force(monkeypatch):
     """Tiles, bounding-box culling and obstacle batches change no node value: below the
     truncation distance every node equals the brute-force minimum over all obstacles, above it
     the node is capped (and so is the brute-force value)."""
-    import torch_mppi.world as world_mod
+    import torch_mppi.distance as distance_mod
 
-    monkeypatch.setattr(world_mod, "PAIR_BUDGET", 3000)  # several obstacle batches per tile
+    monkeypatch.setattr(distance_mod, "PAIR_BUDGET", 3000)  # several obstacle batches per tile
     w = scattered_world(24, 5.0, seed=3, partial=0.3, esdf_resolution=0.04)
     e = w.esdf
     assert e.n_volumetric >= 4 and e.n_extruded >= 12
@@ -212,12 +212,12 @@ def test_tiled_culled_esdf_equals_brute_force(monkeypatch):
 
 def test_truncated_layers_give_the_untruncated_field():
     """The combined field with truncated layers equals the field from untruncated grids."""
-    from torch_mppi.world import _Grid
+    from torch_mppi.grid import LookupGrid
 
     w = scattered_world(40, 2.0, seed=4, partial=0.3, esdf_resolution=0.05)
     e = w.esdf
     ref2, ref3 = brute_force_layers(w)
-    g2, g3 = _Grid(ref2, e.layer2d.lo, e.layer2d.hi), _Grid(ref3, e.layer3d.lo, e.layer3d.hi)
+    g2, g3 = LookupGrid(ref2, e.layer2d.lo, e.layer2d.hi), LookupGrid(ref3, e.layer3d.lo, e.layer3d.hi)
     rng = np.random.default_rng(5)
     pts = torch.tensor(rng.uniform((-0.1, -0.1, -0.1), (2.1, 2.1, 1.6), size=(20000, 3)), dtype=torch.float32)
     z = pts[:, 2]
@@ -291,12 +291,73 @@ def test_extreme_but_finite_inputs_raise_value_error(make, match):
 
 def test_chunked_exact_queries_equal_unchunked(monkeypatch):
     """signed_distance / nearest_obstacle chunk over points and obstacles past PAIR_BUDGET."""
-    import torch_mppi.world as world_mod
+    import torch_mppi.distance as distance_mod
 
     w = scattered_world(50, 2.0, seed=6, partial=0.3)
     pts = torch.tensor(np.random.default_rng(7).uniform((0, 0, 0), (2, 2, 1.5), size=(300, 3)))
     sd, (idx, dist) = w.signed_distance(pts, radius=0.05), w.nearest_obstacle(pts)
-    monkeypatch.setattr(world_mod, "PAIR_BUDGET", 500)
+    monkeypatch.setattr(distance_mod, "PAIR_BUDGET", 500)
     torch.testing.assert_close(w.signed_distance(pts, radius=0.05), sd, atol=0, rtol=0)
     idx2, dist2 = w.nearest_obstacle(pts.reshape(30, 10, 3))
     assert torch.equal(idx2.reshape(-1), idx) and torch.equal(dist2.reshape(-1), dist)
+
+
+def _package_imports() -> dict[str, set[str]]:
+    """``module -> torch_mppi modules it imports`` over every import statement of the package's
+    modules, function-local ones included (the package ``__init__`` itself left out)."""
+    import ast
+    from pathlib import Path
+
+    import torch_mppi
+
+    root = Path(torch_mppi.__file__).parent
+    mods = {p.stem for p in root.glob("*.py") if p.stem != "__init__"}
+    graph: dict[str, set[str]] = {}
+    for m in mods:
+        deps = set()
+        for node in ast.walk(ast.parse((root / f"{m}.py").read_text())):
+            if isinstance(node, ast.ImportFrom):
+                if node.level == 1:
+                    base = node.module
+                elif node.level == 0 and (node.module or "").startswith("torch_mppi."):
+                    base = node.module.split(".", 1)[1]
+                else:
+                    continue
+                deps |= {base.split(".")[0]} if base else {a.name for a in node.names}
+            elif isinstance(node, ast.Import):
+                deps |= {a.name.split(".")[1] for a in node.names if a.name.startswith("torch_mppi.")}
+        graph[m] = deps & mods
+    return graph
+
+
+def test_no_import_cycle_in_the_package():
+    """No torch_mppi module imports another in a cycle (function-local imports count)."""
+    graph = _package_imports()
+    assert "geodesic" in graph["world"] and "world" not in graph["geodesic"]
+    state: dict[str, int] = {}
+
+    def visit(m, path):
+        state[m] = 1
+        for d in sorted(graph[m]):
+            assert state.get(d) != 1, "import cycle: " + " -> ".join(path + [m, d])
+            if d not in state:
+                visit(d, path + [m])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [])
+
+
+def test_geodesic_imports_before_world_in_a_fresh_interpreter():
+    import subprocess
+    import sys
+
+    code = (
+        "import torch_mppi.geodesic as g, torch_mppi.world as w\n"
+        "assert w.World.cost_to_go.__annotations__ and g.CostToGo.__mro__[1].__name__ == 'CertifiedRoutes'\n"
+        "from torch_mppi.world import ESDF, FieldOptions, grid_values, spans_height, World, Box, MAX_COORD\n"
+        "print(g.CostToGo(w.World([], ((0, 0, 0), (1, 1, 1))), (0.5, 0.5, 0.5)).dims)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "2"
