@@ -152,57 +152,24 @@ def fit_mlp(
     Returns ``(MLPRisk at the largest quantile, history)`` with ``history`` = dict of
     ``train_loss``, ``val_loss`` lists, ``best_epoch``, ``epochs``.
     """
-    X = torch.as_tensor(features).detach().to(torch.float32)
-    y = torch.as_tensor(_array(d_h, "d_h"), dtype=torch.float32)
-    if X.ndim != 2 or X.shape[1] != spec.n_features:
-        raise ValueError(f"features must have shape (M, {spec.n_features}), got {tuple(X.shape)}")
-    if X.shape[0] != y.shape[0]:
-        raise ValueError(f"features and d_h must hold the same number of samples, got {X.shape[0]} and {y.shape[0]}")
-    if not bool(torch.isfinite(X).all()):
-        raise ValueError("features must be finite")
+    X, y = _training_data(features, d_h, spec)
     val_fraction = _level(val_fraction, "val_fraction")
     max_epochs = validate.integer(max_epochs, "max_epochs", min=1)
     patience = validate.integer(patience, "patience", min=1)
     batch_size = validate.integer(batch_size, "batch_size", min=1)
-    M = X.shape[0]
-    if groups is not None:
-        g = np.asarray(groups)
-        if g.shape != (M,):
-            raise ValueError(f"groups must have shape ({M},), got {g.shape}")
-        tr, va = split_by_group(g, (1.0 - val_fraction, val_fraction), seed)
-    else:
-        perm = np.random.default_rng(seed).permutation(M)
-        n_val = max(1, int(round(val_fraction * M)))
-        va, tr = np.sort(perm[:n_val]), np.sort(perm[n_val:])
-    tr, va = torch.as_tensor(tr), torch.as_tensor(va)
+    tr, va = _validation_split(X.shape[0], groups, val_fraction, seed)
     Xtr, ytr, Xva, yva = X[tr], y[tr], X[va], y[va]
-    mean = Xtr.mean(0)
-    std = Xtr.std(0)
-    std = torch.where(std > 1e-6 * (1.0 + mean.abs()), std, torch.ones_like(std))  # constant features
     taus = tuple(float(q) for q in quantiles)
     scale = float(torch.quantile(ytr.double(), max(taus)).clamp_min(1e-6))
     gen = torch.Generator().manual_seed(int(seed))
-    net = QuantileNet(spec.n_features, hidden, taus, mean, std, scale, generator=gen)
+    net = QuantileNet(spec.n_features, hidden, taus, *_normalisation(Xtr), scale, generator=gen)
     opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
-    tau_t = torch.tensor(taus)
+    loss = _ScaledPinball(torch.tensor(taus), scale)
     best, best_state, best_epoch, bad = math.inf, copy.deepcopy(net.state_dict()), -1, 0
     hist = {"train_loss": [], "val_loss": []}
-    n = Xtr.shape[0]
     for epoch in range(max_epochs):
-        net.train()
-        order = torch.randperm(n, generator=gen)
-        tot = 0.0
-        for i in range(0, n, batch_size):
-            idx = order[i : i + batch_size]
-            loss = pinball_loss(net(Xtr[idx]), ytr[idx], tau_t) / scale
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            tot += float(loss.detach()) * idx.numel()
-        net.eval()
-        with torch.no_grad():
-            vl = float(pinball_loss(net(Xva), yva, tau_t) / scale)
-        hist["train_loss"].append(tot / n)
+        hist["train_loss"].append(_train_epoch(net, opt, loss, Xtr, ytr, batch_size, gen))
+        vl = _validation_loss(net, loss, Xva, yva)
         hist["val_loss"].append(vl)
         if vl < best - 1e-7:
             best, best_state, best_epoch, bad = vl, copy.deepcopy(net.state_dict()), epoch, 0
@@ -213,6 +180,75 @@ def fit_mlp(
     net.load_state_dict(best_state)
     hist.update(best_epoch=best_epoch, epochs=len(hist["val_loss"]), best_val_loss=best)
     return MLPRisk.from_net(net, spec), hist
+
+
+def _training_data(features, d_h, spec: FeatureSpec) -> tuple[Tensor, Tensor]:
+    """Checked float32 ``features (M, F)`` and labels ``d_h (M,)`` of :func:`fit_mlp`."""
+    X = torch.as_tensor(features).detach().to(torch.float32)
+    y = torch.as_tensor(_array(d_h, "d_h"), dtype=torch.float32)
+    if X.ndim != 2 or X.shape[1] != spec.n_features:
+        raise ValueError(f"features must have shape (M, {spec.n_features}), got {tuple(X.shape)}")
+    if X.shape[0] != y.shape[0]:
+        raise ValueError(f"features and d_h must hold the same number of samples, got {X.shape[0]} and {y.shape[0]}")
+    if not bool(torch.isfinite(X).all()):
+        raise ValueError("features must be finite")
+    return X, y
+
+
+def _validation_split(M: int, groups, val_fraction: float, seed: int) -> tuple[Tensor, Tensor]:
+    """Sorted (train, validation) index tensors of ``M`` samples: whole ``groups (M,)`` by
+    :func:`split_by_group` when given, else a seeded permutation of the samples."""
+    if groups is not None:
+        g = np.asarray(groups)
+        if g.shape != (M,):
+            raise ValueError(f"groups must have shape ({M},), got {g.shape}")
+        tr, va = split_by_group(g, (1.0 - val_fraction, val_fraction), seed)
+    else:
+        perm = np.random.default_rng(seed).permutation(M)
+        n_val = max(1, int(round(val_fraction * M)))
+        va, tr = np.sort(perm[:n_val]), np.sort(perm[n_val:])
+    return torch.as_tensor(tr), torch.as_tensor(va)
+
+
+def _normalisation(X: Tensor) -> tuple[Tensor, Tensor]:
+    """Feature ``mean, std (F,)`` of the training rows ``X (M, F)``; constant features get std 1."""
+    mean = X.mean(0)
+    std = X.std(0)
+    std = torch.where(std > 1e-6 * (1.0 + mean.abs()), std, torch.ones_like(std))  # constant features
+    return mean, std
+
+
+class _ScaledPinball:
+    """The training objective: :func:`pinball_loss` at ``taus (Q,)`` divided by the label ``scale``."""
+
+    def __init__(self, taus: Tensor, scale: float):
+        self.taus, self.scale = taus, scale
+
+    def __call__(self, pred: Tensor, target: Tensor) -> Tensor:
+        return pinball_loss(pred, target, self.taus) / self.scale
+
+
+def _train_epoch(net, opt, loss: _ScaledPinball, X: Tensor, y: Tensor, batch_size: int, gen) -> float:
+    """One epoch of Adam steps over minibatches in a ``gen``-drawn order; the mean training loss."""
+    net.train()
+    n = X.shape[0]
+    order = torch.randperm(n, generator=gen)
+    tot = 0.0
+    for i in range(0, n, batch_size):
+        idx = order[i : i + batch_size]
+        value = loss(net(X[idx]), y[idx])
+        opt.zero_grad(set_to_none=True)
+        value.backward()
+        opt.step()
+        tot += float(value.detach()) * idx.numel()
+    return tot / n
+
+
+def _validation_loss(net, loss: _ScaledPinball, X: Tensor, y: Tensor) -> float:
+    """The loss of ``net`` (in eval mode, no gradients) on the validation rows."""
+    net.eval()
+    with torch.no_grad():
+        return float(loss(net(X), y))
 
 
 def predict(estimator, coefficients, T, t, chunk: int = 4096, dtype=torch.float32) -> np.ndarray:
