@@ -438,10 +438,30 @@ def collect(
         The output path. Raises ValueError (TypeError for a wrong type) on invalid arguments, or
         ValueError for a mismatched shard directory.
     """
+    path = _check_out(out)
+    M, seed, shard_size, workers, batch, noise = _checked_arguments(
+        trajectories, seed, workers, shard_size, batch_size, vehicle, noise
+    )
+    force = validate.boolean(force, "force")
+    config = json.loads(json.dumps(_config(seed, M, shard_size, batch, vehicle, noise)))  # as stored
+    config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+    shards = _shard_folder(path, force)
+    _prepare_shards_dir(shards, config)
+    n_shards = math.ceil(M / shard_size)
+    sizes = [min(shard_size, M - k * shard_size) for k in range(n_shards)]
+    todo = _todo(shards, sizes, config_hash)
+    jobs = [(seed, k, sizes[k], batch, vehicle, noise, config_hash, k * (shard_size // batch)) for k in todo]
+    _fly_shards(shards, jobs, M - sum(sizes[k] for k in todo), M, workers, progress, backend)
+    _merge(path, shards, n_shards, config, seed)
+    return path
+
+
+def _checked_arguments(trajectories, seed, workers, shard_size, batch_size, vehicle, noise) -> tuple:
+    """:func:`collect`'s arguments checked, defaults filled in: ``(M, seed, shard_size, workers,
+    batch, noise)``; ``vehicle`` must load."""
     from sim.sensors import OdometryNoise
     from sim.vehicle import load_vehicle
 
-    path = _check_out(out)
     M = validate.integer(trajectories, "trajectories", min=1)
     seed = validate.integer(seed, "seed", min=0)
     shard_size = validate.integer(shard_size, "shard_size", min=1)
@@ -459,28 +479,28 @@ def collect(
         load_vehicle(vehicle)
     except (OSError, KeyError) as e:
         raise ValueError(f"vehicle {vehicle!r}: {e}") from None
+    return M, seed, shard_size, workers, batch, noise
 
-    force = validate.boolean(force, "force")
-    config = json.loads(json.dumps(_config(seed, M, shard_size, batch, vehicle, noise)))  # as stored
-    config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+
+def _shard_folder(path: Path, force: bool) -> Path:
+    """``PATH.shards``; refuses (ValueError) an existing ``path`` without one unless ``force``."""
     shards = path.with_name(path.name + ".shards")
     if path.exists() and not shards.exists() and not force:
         raise ValueError(
             f"{path} exists and has no shard folder {shards.name}/ (not a collection to resume); "
             f"pass --force to replace it, or choose another --out"
         )
-    _prepare_shards_dir(shards, config)
+    return shards
 
-    n_shards = math.ceil(M / shard_size)
-    sizes = [min(shard_size, M - k * shard_size) for k in range(n_shards)]
-    todo = _todo(shards, sizes, config_hash)
-    jobs = [(seed, k, sizes[k], batch, vehicle, noise, config_hash, k * (shard_size // batch)) for k in todo]
 
+def _fly_shards(shards: Path, jobs: list, done: int, total: int, workers: int, progress: bool, backend) -> None:
+    """Fly the shard ``jobs`` (:func:`_fan_out`) under a tqdm bar on stderr that starts at the
+    ``done`` of ``total`` trajectories already on disk."""
     from tqdm import tqdm
 
     bar = tqdm(
-        total=M,
-        initial=M - sum(sizes[k] for k in todo),
+        total=total,
+        initial=done,
         unit="traj",
         desc="collect",
         disable=not progress,
@@ -492,8 +512,6 @@ def collect(
             _fan_out(shards, jobs, workers, lambda result: bar.update(result[1]), backend)
     finally:
         bar.close()
-    _merge(path, shards, n_shards, config, seed)
-    return path
 
 
 def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> None:
