@@ -265,6 +265,40 @@ def from_arrays(
     where = _Where(str(source), _first_row)
     segment, K = _planner_grid(segment, K)
     stride = segment if stride is None else validate.number(stride, "stride", positive=True)
+    t, pos, vel, acc, meas, jerk = _checked_log(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk, where)
+    period = _sample_period(t, where)
+    starts, ends = _pieces(t, period)
+    if jerk is None:
+        jerk = _differentiated_jerk(acc, t, starts, ends)
+    t0, piece = _segment_starts(t, starts, ends, segment, stride, period, where)
+    t_last = t[ends[piece] - 1]  # the last sample of each segment's piece
+    grid = np.linspace(0.0, segment, K)
+    tq = np.minimum((t0[:, None] + grid[None]).ravel(), t_last.repeat(K))  # float round-off at a piece's end
+    d_h, v_max = _labels(t, t0, np.minimum(t0 + segment, t_last), period, pos, meas, vel)
+    row0 = np.searchsorted(t, t0 - 1e-3 * period, side="left")
+    meta = _metadata(source, t, period, starts, where, segment, stride, K, len(t0), cmd_jerk is not None)
+    f4 = np.float32
+    return {
+        "t": grid,
+        "horizon": np.array(segment),
+        "commanded_pos": _resample(pos, t, tq, K).astype(f4),
+        "commanded_vel": _resample(vel, t, tq, K).astype(f4),
+        "commanded_acc": _resample(acc, t, tq, K).astype(f4),
+        "commanded_jerk": _resample(jerk, t, tq, K).astype(f4),
+        "flown_pos": _resample(meas, t, tq, K).astype(f4),
+        "v_max": v_max,
+        "d_hausdorff": d_h,
+        "group": piece,
+        "index": np.arange(len(t0), dtype=np.int64),
+        "t_start": t0,
+        "row_start": row0.astype(np.int64) + (0 if _first_row is None else _first_row),
+        "metadata": np.array(json.dumps(meta, sort_keys=True)),
+    }
+
+
+def _checked_log(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk, where: _Where) -> tuple:
+    """The log's arrays as float64, shapes and finiteness checked: ``t (n,)``, ``pos, vel, acc,
+    meas (n, 3)``, ``jerk (n, 3)`` or None; at least 2 samples."""
     t = _columns("t", t, None, where, ("t",))
     n = t.shape[0]
     pos = _columns("cmd_pos", cmd_pos, n, where, POS_COLUMNS)
@@ -274,6 +308,11 @@ def from_arrays(
     jerk = None if cmd_jerk is None else _columns("cmd_jerk", cmd_jerk, n, where, JERK_COLUMNS)
     if n < 2:
         where.fail(0, "t", f"{n} sample(s); a log needs at least 2")
+    return t, pos, vel, acc, meas, jerk
+
+
+def _sample_period(t: np.ndarray, where: _Where) -> float:
+    """The median sample period [s] of strictly increasing ``t`` at a rate >= :data:`MIN_RATE`."""
     dt = np.diff(t)
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
@@ -290,18 +329,33 @@ def from_arrays(
             f"sample rate {1.0 / period:.4g} Hz (median period {period * 1e3:.4g} ms) is below "
             f"the minimum {MIN_RATE:g} Hz",
         )
-    cuts = np.flatnonzero(dt > GAP_PERIODS * period) + 1
-    starts, ends = np.r_[0, cuts], np.r_[cuts, n]  # pieces [starts[p], ends[p])
-    if jerk is None:
-        jerk = np.empty_like(acc)
-        for a, b in zip(starts, ends):
-            if b - a >= 3:
-                jerk[a:b] = np.gradient(acc[a:b], t[a:b], axis=0, edge_order=2)
-            elif b - a == 2:
-                jerk[a:b] = (acc[a + 1] - acc[a]) / (t[a + 1] - t[a])
-            else:
-                jerk[a:b] = 0.0  # a lone sample: never part of a segment
-    # segment starts: every stride from each piece's first sample while the segment fits
+    return period
+
+
+def _pieces(t: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
+    """The contiguous pieces ``[starts[p], ends[p])`` of the log, cut before each sample that
+    follows a gap (a step above :data:`GAP_PERIODS` periods): ``starts[1:]`` are those samples."""
+    cuts = np.flatnonzero(np.diff(t) > GAP_PERIODS * period) + 1
+    return np.r_[0, cuts], np.r_[cuts, len(t)]
+
+
+def _differentiated_jerk(acc: np.ndarray, t: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Jerk ``(n, 3)`` from ``acc`` within each piece: second-order differences (np.gradient,
+    edge_order 2), a difference quotient for a 2-sample piece, 0 for a lone sample."""
+    jerk = np.empty_like(acc)
+    for a, b in zip(starts, ends):
+        if b - a >= 3:
+            jerk[a:b] = np.gradient(acc[a:b], t[a:b], axis=0, edge_order=2)
+        elif b - a == 2:
+            jerk[a:b] = (acc[a + 1] - acc[a]) / (t[a + 1] - t[a])
+        else:
+            jerk[a:b] = 0.0  # a lone sample: never part of a segment
+    return jerk
+
+
+def _segment_starts(t, starts, ends, segment: float, stride: float, period: float, where: _Where):
+    """Segment start times ``t0 (M,)`` and their pieces ``(M,)`` int64: every ``stride`` from each
+    piece's first sample while the segment fits; ValueError when none fits."""
     tol = 1e-6 * period
     seg_t0, seg_piece = [], []
     for p, (a, b) in enumerate(zip(starts, ends)):
@@ -319,25 +373,26 @@ def from_arrays(
             f"{t[b - 1] - t[a]:.4g} s ({where.row(int(a))} to {where.row(int(b - 1))}; "
             f"a step > {GAP_PERIODS:g} sample periods is a gap)",
         )
-    t0 = np.asarray(seg_t0)
-    piece = np.asarray(seg_piece, dtype=np.int64)
+    return np.asarray(seg_t0), np.asarray(seg_piece, dtype=np.int64)
+
+
+def _resample(x: np.ndarray, t: np.ndarray, tq: np.ndarray, K: int) -> np.ndarray:
+    """``x (n, 3)`` at the times ``tq (M * K,)``, linear in time: ``(M, K, 3)``."""
+    return np.stack([np.interp(tq, t, x[:, c]) for c in range(3)], -1).reshape(-1, K, 3)
+
+
+def _labels(t, t0, t1, period: float, pos, meas, vel) -> tuple[np.ndarray, np.ndarray]:
+    """``d_hausdorff (M,)`` and ``v_max (M,)`` of the segments ``[t0, t1]`` at the log's own rate:
+    the samples strictly inside each segment plus interpolated end points, in groups of equal
+    sample count."""
+    from risk_models.hausdorff import polyline_hausdorff
+
     M = len(t0)
-    grid = np.linspace(0.0, segment, K)
-    tq = (t0[:, None] + grid[None]).ravel()
-    tq = np.minimum(tq, t[ends[piece] - 1].repeat(K))  # float round-off at a piece's last sample
-
-    def resample(x):  # (n, 3) -> (M, K, 3), linear in time
-        return np.stack([np.interp(tq, t, x[:, c]) for c in range(3)], -1).reshape(M, K, 3)
-
-    # labels at the CSV's own rate: samples strictly inside the segment plus interpolated ends
-    t1 = np.minimum(t0 + segment, t[ends[piece] - 1])
     i_in = np.searchsorted(t, t0 + 1e-3 * period, side="left")
     i_out = np.searchsorted(t, t1 - 1e-3 * period, side="right")
     d_h = np.empty(M)
     v_max = np.empty(M)
     lengths = i_out - i_in
-    from risk_models.hausdorff import polyline_hausdorff
-
     for L in np.unique(lengths):
         sel = np.flatnonzero(lengths == L)
         idx = i_in[sel, None] + np.arange(L)[None]  # (m, L)
@@ -347,23 +402,26 @@ def from_arrays(
         chunk = max(1, int(4e6 // ((L + 2) ** 2)))
         d_h[sel] = polyline_hausdorff(wc, wm, chunk=chunk)
         v_max[sel] = np.linalg.norm(wv, axis=-1).max(-1)
-    row0 = np.searchsorted(t, t0 - 1e-3 * period, side="left")
-    f4 = np.float32
-    meta = {
+    return d_h, v_max
+
+
+def _metadata(source, t, period, starts, where: _Where, segment, stride, K, M, logged_jerk: bool) -> dict:
+    """The dataset's ``metadata`` document (before :func:`import_log` adds the file's hash)."""
+    return {
         "schema_version": SCHEMA_VERSION,
         "source": "flight log",
         "file": str(source),
-        "n_samples": int(n),
+        "n_samples": int(len(t)),
         "rate_hz": 1.0 / period,
         "median_period_s": period,
         "n_pieces": int(len(starts)),
-        "gaps_at": [where.row(int(i)) for i in cuts[:50]],
+        "gaps_at": [where.row(int(i)) for i in starts[1:51]],
         "segment_s": segment,
         "stride_s": stride,
         "K": K,
         "n_segments": int(M),
         "jerk": "from the log"
-        if cmd_jerk is not None
+        if logged_jerk
         else "central differences of acceleration within each piece (np.gradient, edge_order=2)",
         "hausdorff": "d_hausdorff: symmetric polyline Hausdorff between commanded and measured positions over "
         "each segment at the log's own rate, ends interpolated (risk_models.hausdorff)",
@@ -377,22 +435,6 @@ def from_arrays(
             "v_max": "m/s",
             "d_hausdorff": "m",
         },
-    }
-    return {
-        "t": grid,
-        "horizon": np.array(segment),
-        "commanded_pos": resample(pos).astype(f4),
-        "commanded_vel": resample(vel).astype(f4),
-        "commanded_acc": resample(acc).astype(f4),
-        "commanded_jerk": resample(jerk).astype(f4),
-        "flown_pos": resample(meas).astype(f4),
-        "v_max": v_max,
-        "d_hausdorff": d_h,
-        "group": piece,
-        "index": np.arange(M, dtype=np.int64),
-        "t_start": t0,
-        "row_start": row0.astype(np.int64) + (0 if _first_row is None else _first_row),
-        "metadata": np.array(json.dumps(meta, sort_keys=True)),
     }
 
 
