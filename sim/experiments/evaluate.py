@@ -1,0 +1,278 @@
+"""Closed-loop evaluation: the paper's experiments (Sec. V, VI) as one function.
+
+:func:`evaluate` flies each planner (:mod:`sim.experiments.planners`) on the same course with
+the same noise seed (paired runs), N laps each, and returns / writes the per-planner metrics
+(``results.json``), the time series (``series_<planner>.npz``) and the paper-like figures
+(:mod:`sim.experiments.plots`). :func:`evaluate_spec` does the same for a
+:class:`~sim.experiments.spec.RunSpec` built by the caller (the suites do).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from risk_models import files
+from torch_mppi import validate
+from torch_mppi.planner import PlannerConfig
+
+from ..closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
+from ..courses import Course
+from . import plots
+from .backends import fan_out
+from .outdir import check_output_dir, finished_planners, key_differences, run_key, save_series
+from .planners import make_planner, planner_names
+from .spec import RunSpec
+
+__all__ = ["evaluate", "evaluate_spec", "EvaluationInterrupted", "region_speeds"]
+
+
+class EvaluationInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`evaluate`; its message says truthfully what was kept on disk."""
+
+
+def evaluate(
+    course: Course,
+    laps: int,
+    planners: Sequence[str] = ("risk", "no-risk"),
+    seed: int = 0,
+    replan_period: float | None = None,
+    out: str | os.PathLike | None = None,
+    config: PlannerConfig | None = None,
+    loop: ClosedLoopConfig | None = None,
+    checkpoints: dict | None = None,
+    figures: bool = True,
+    workers: int = 1,
+    on_lap: Callable[[str, object], None] | None = None,
+    on_run: Callable[[str, ClosedLoopResult], None] | None = None,
+    meta: dict | None = None,
+    backend=None,
+    overwrite: bool = False,
+) -> dict:
+    """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed`` (paired runs):
+    :func:`evaluate_spec` of ``RunSpec.build(course, laps, replan_period, loop=loop,
+    config=config, checkpoints=checkpoints, seed=seed)``. ``laps`` and ``replan_period`` (when
+    not ``None``) replace the fields of ``loop`` (default ``ClosedLoopConfig()``) of the same
+    names; ``config`` (default ``PlannerConfig()``) is the planner preset, built for the flown
+    vehicle (``loop.vehicle``)."""
+    spec = RunSpec.build(course, laps, replan_period, loop=loop, config=config, checkpoints=checkpoints, seed=seed)
+    return evaluate_spec(
+        spec,
+        planners,
+        out=out,
+        figures=figures,
+        workers=workers,
+        on_lap=on_lap,
+        on_run=on_run,
+        meta=meta,
+        backend=backend,
+        overwrite=overwrite,
+    )
+
+
+def evaluate_spec(
+    spec: RunSpec,
+    planners: Sequence[str] = ("risk", "no-risk"),
+    out: str | os.PathLike | None = None,
+    figures: bool = True,
+    workers: int = 1,
+    on_lap: Callable[[str, object], None] | None = None,
+    on_run: Callable[[str, ClosedLoopResult], None] | None = None,
+    meta: dict | None = None,
+    backend=None,
+    overwrite: bool = False,
+) -> dict:
+    """Fly every planner of ``planners`` on the run ``spec`` (paired: the same course, loop and seed).
+
+    Returns ``{"course", "seed", "laps", "replan_period", "loop", "run_key", "complete",
+    "requested", "planners": {name: summary}}`` (the ``results.json`` schema; see
+    :meth:`ClosedLoopResult.summary` and :func:`~sim.experiments.outdir.run_key`), plus the
+    entries of ``meta``. With ``out`` (checked writable before anything is built or flown:
+    :func:`~sim.experiments.outdir.check_output_dir`) it also writes ``results.json``,
+    ``series_<planner>.npz`` and the figures there. ``results.json`` is replaced at once by one
+    with ``"complete": false`` and the ``requested`` planners (an older file never looks
+    current), rewritten after every lap (``"in_progress"``: the laps so far of the planner being
+    flown; in-process runs only) and every planner, and gets ``"complete": true`` at the end. On
+    Ctrl-C it is rewritten with what finished and :class:`EvaluationInterrupted` says what was kept.
+
+    Resuming: if ``out/results.json`` exists and was written with the same run key (course
+    content, seed, laps, replan period, loop settings, planner preset, checkpoints), every
+    requested planner it records as finished
+    (:func:`~sim.experiments.outdir.finished_planners`) is kept and not flown again; only the
+    others are flown, then the report is completed and the figures are drawn from all runs (the
+    kept ones from their saved series, :func:`sim.experiments.plots.load_runs`). Finished
+    planners that are not requested now are left out of the new report. The per-lap
+    ``in_progress`` data of an unfinished planner is not resumed: that planner is flown again
+    from its first lap. A ``results.json`` written with another run key is refused
+    (``ValueError`` naming the file and the differing fields) unless ``overwrite=True``
+    (``--force``: start afresh); one without a ``run_key`` (an older version) is replaced.
+    ``on_run`` / ``on_lap`` are called only for the planners flown.
+
+    ``workers > 1`` (or a :mod:`sim.experiments.backends` ``backend``) flies the planners in
+    parallel processes (:func:`~sim.experiments.backends.fan_out`; same results: every run is
+    seeded); ``on_lap`` is then not called, ``on_run`` is called per finished planner in both cases.
+    """
+    names = planner_names(planners)
+    workers = validate.integer(workers, "workers", min=1)
+    overwrite = validate.boolean(overwrite, "overwrite")
+    out = check_output_dir(out) if out is not None else None
+    key = run_key(spec)
+    kept = _resumable(out, key, names, overwrite) if out is not None else {}
+    run = _Evaluation(spec, names, out, key, kept, meta, on_lap, on_run)
+    run.write()  # the fresh, incomplete file (with the kept planners) replaces any older results.json at once
+    run.fly(workers, backend)
+    return run.finish(figures)
+
+
+def _resumable(out: Path, key: dict, names: list, overwrite: bool) -> dict:
+    """The finished planners' summaries of ``out/results.json`` if it was written by the same
+    run key (``{}`` if there is no such file, with ``overwrite``, or for a file of an older
+    version without a ``run_key``, which is replaced as before); ``ValueError`` naming the file
+    and the differing fields otherwise."""
+    path = out / "results.json"
+    if overwrite or not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(
+            f"{path}: cannot be read as JSON ({e}); pass overwrite=True (--force) to start afresh, "
+            f"or use another output folder"
+        ) from None
+    if not isinstance(doc, dict) or "run_key" not in doc:
+        return {}  # an older results.json (no run_key): not resumable, replaced as before
+    diff = key_differences(key, doc["run_key"])
+    if diff:
+        raise ValueError(
+            f"{path} was written by other arguments (differs in: {', '.join(diff)}); pass "
+            f"overwrite=True (--force) to start afresh, or use another output folder"
+        )
+    return finished_planners(out, doc.get("planners"), names)
+
+
+def _worker(spec: RunSpec, name: str):
+    """Worker-process entry point: build one planner and fly it (single-threaded torch)."""
+    torch.set_num_threads(1)
+    planner = make_planner(name, spec.course, spec.planner_config, spec.checkpoints)
+    return name, run_closed_loop(spec.course, planner, spec.loop, seed=spec.seed), planner.config.obstacle_margin
+
+
+class _Evaluation:
+    """One call of :func:`evaluate_spec`: the report being written, the planners built here."""
+
+    def __init__(self, spec: RunSpec, names, out, key, kept, meta, on_lap, on_run):
+        self.spec, self.names, self.out, self.kept = spec, names, out, kept
+        self.on_lap, self.on_run = on_lap, on_run
+        self.todo = [n for n in names if n not in kept]
+        # built here first: a missing or broken checkpoint fails before any flight
+        self.built = {n: make_planner(n, spec.course, spec.planner_config, spec.checkpoints) for n in self.todo}
+        horizon = min((p.config.horizon for p in self.built.values()), default=float("inf"))
+        if spec.loop.replan_period > horizon:
+            raise ValueError(
+                f"replan_period must be <= the planner horizon {horizon:g} s (P * T: a plan must "
+                f"cover the period it is flown), got {spec.loop.replan_period:g}"
+            )
+        self.report = {
+            "course": spec.course.name,
+            "seed": int(spec.seed),
+            "laps": int(spec.loop.laps),
+            "replan_period": float(spec.loop.replan_period),
+            "loop": spec.loop.describe(),
+            **(meta or {}),
+            "run_key": key,
+            "complete": False,
+            "requested": names,
+            "planners": dict(kept),
+        }
+        self.results: dict[str, ClosedLoopResult] = {}
+        self.in_progress: dict[str, list] = {}
+
+    def write(self) -> None:
+        if self.out is not None:
+            doc = dict(self.report)
+            if self.in_progress:
+                doc["in_progress"] = {n: {"laps": laps} for n, laps in self.in_progress.items()}
+            files.write_json_atomic(self.out / "results.json", doc)
+
+    def done(self, res) -> None:
+        """One planner's run is in: its summary into the report, its series on disk."""
+        name, r, margin = res
+        self.results[name] = r
+        s = r.summary()
+        if name == "inflate":
+            s["obstacle_margin_m"] = margin
+        s.update(region_speeds(self.spec.course, r))
+        self.report["planners"][name] = s
+        self.in_progress.pop(name, None)
+        if self.out is not None:
+            save_series(self.out / f"series_{name}.npz", r)
+        self.write()
+        if self.on_run is not None:
+            self.on_run(name, r)
+
+    def fly_here(self, n):
+        """In this process: the planner built above, laps written as they end."""
+
+        def lap_done(m):
+            self.in_progress.setdefault(n, []).append(asdict(m))
+            self.write()
+            if self.on_lap is not None:
+                self.on_lap(n, m)
+
+        planner, spec = self.built[n], self.spec
+        return (
+            n,
+            run_closed_loop(spec.course, planner, spec.loop, seed=spec.seed, on_lap=lap_done),
+            (planner.config.obstacle_margin),
+        )
+
+    def fly(self, workers: int, backend) -> None:
+        try:
+            if workers == 1 and backend is None:
+                fan_out(self.fly_here, [(n,) for n in self.todo], 1, self.done)
+            elif self.todo:  # each worker builds its own planner (cheaper than pickling the ESDF across)
+                fan_out(_worker, [(self.spec, n) for n in self.todo], workers, self.done, backend=backend)
+        except KeyboardInterrupt:
+            self.write()
+            raise EvaluationInterrupted(self.kept_message()) from None
+
+    def finish(self, figures: bool) -> dict:
+        self.report["planners"] = {n: self.report["planners"][n] for n in self.names}
+        self.report["complete"] = True
+        if self.out is not None and figures:
+            if self.kept:  # the kept runs from their saved series (the file on disk lists every planner by now)
+                saved = plots.load_runs(self.out)[1]
+                self.results.update({n: saved[n] for n in self.kept})
+            runs = {n: self.results[n] for n in self.names}
+            self.report["figures"] = [str(p) for p in plots.plot_all(self.spec.course, runs, self.out)]
+        self.write()
+        return self.report
+
+    def kept_message(self) -> str:
+        if self.out is None:
+            return "interrupted; nothing was written (no output folder)"
+        finished = self.report["planners"]
+        done = [n for n in self.names if n in finished]
+        part = [f"{len(v)} lap(s) of {n}" for n, v in self.in_progress.items() if v]
+        kept = ", ".join(([f"finished planner(s) {', '.join(done)}"] if done else []) + part) or "no finished lap"
+        return (
+            f'interrupted; kept {kept} in {self.out / "results.json"} (marked "complete": false; '
+            f"{len(done)} of {len(self.names)} planners finished)"
+        )
+
+
+def region_speeds(course: Course, r: ClosedLoopResult) -> dict:
+    """Mean true speed inside each named region of the course (e.g. corridor C of paper_sim)."""
+    out = {}
+    for reg in getattr(course, "regions", ()):
+        inside = reg.contains(r.series["pos"])
+        if inside.any():
+            speed = np.linalg.norm(r.series["vel"][inside], axis=1)
+            out.setdefault("region_mean_speed", {})[reg.name] = float(speed.mean())
+    return out

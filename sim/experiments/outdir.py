@@ -1,0 +1,206 @@
+"""Output folders of the experiments: the write check, the run key, the series files, resuming.
+
+One resume scheme serves :func:`sim.experiments.evaluate.evaluate` and the suites: a folder's
+JSON document records the key of the arguments that made it; a planner counts as finished when
+the document holds its whole summary (:func:`finished_planners`: every lap it flew) and its
+``series_<planner>.npz`` is complete (:func:`series_complete`). The callers decide what a
+document with another key means (evaluate: refused unless ``overwrite``; a suite: a finished
+course is refused, an unfinished one is flown again).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from risk_models import files  # atomic writes: one implementation (not re-exported here)
+from torch_mppi import validate
+
+from ..closed_loop import ClosedLoopResult
+from ..courses import Course
+from .spec import RunSpec
+
+__all__ = [
+    "check_output_dir",
+    "run_key",
+    "canonical",
+    "course_identity",
+    "key_differences",
+    "read_json_object",
+    "series_arrays",
+    "save_series",
+    "series_complete",
+    "finished_planners",
+]
+
+#: the arrays every ``series_<planner>.npz`` holds (what :func:`save_series` writes)
+SERIES_KEYS = frozenset({"events", "pos", "vel", "lap", "progress", "clearance"})
+
+
+def check_output_dir(path, name: str = "--out") -> Path:
+    """Create the output folder ``path`` if needed and check that files can be written in it;
+    ``ValueError`` naming ``name`` and the path otherwise (a file, a read-only folder). Called
+    before anything is flown."""
+    try:
+        path = Path(os.fspath(path))
+    except TypeError:
+        validate.fail(name, "a folder path", path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{name} {str(path)!r} is not a folder (a file of that name exists)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise ValueError(f"{name} {str(path)!r} is not writable ({e.strerror or e})") from None
+    return path
+
+
+# ---------------------------------------------------------------------------- the run key
+def canonical(x):
+    """``x`` as plain JSON values, dataclasses as ``{"type": class name, field: value, ...}``."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {"type": type(x).__name__, **{f.name: canonical(getattr(x, f.name)) for f in dataclasses.fields(x)}}
+    if isinstance(x, dict):
+        return {str(k): canonical(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [canonical(v) for v in x]
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    return files.to_json(x)
+
+
+def _sha256_json(x) -> str:
+    return hashlib.sha256(json.dumps(canonical(x), sort_keys=True, allow_nan=False).encode()).hexdigest()
+
+
+def course_identity(course: Course) -> dict:
+    """The course's name and a SHA-256 over everything its file defines (bounds, start, goals,
+    goal radius, obstacles, regions, vehicle radius, generator provenance): a reformatted or
+    commented file still matches, any changed number does not. (The derived ``world`` and the
+    file's location are left out.)"""
+    content = {f.name: getattr(course, f.name) for f in dataclasses.fields(course) if f.name not in ("path", "world")}
+    return {"name": course.name, "sha256": _sha256_json(content)}
+
+
+def _file_sha256(path: Path) -> str | None:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def _checkpoint_identity(checkpoints: dict) -> dict:
+    """Per checkpoint kind, the SHA-256 of its ``.json`` and ``.safetensors`` files (``None``
+    where missing: building the planner then fails with the checkpoint's own message)."""
+    from risk_models.checkpoint import checkpoint_paths
+
+    out = {}
+    for kind in sorted(checkpoints):
+        try:
+            st, js = checkpoint_paths(checkpoints[kind])
+        except ValueError:
+            out[kind] = None
+            continue
+        out[kind] = {"json_sha256": _file_sha256(js), "safetensors_sha256": _file_sha256(st)}
+    return out
+
+
+def run_key(spec: RunSpec) -> dict:
+    """What makes the runs of ``spec`` (stored in ``results.json`` as ``"run_key"``; a restart
+    into the same folder resumes only when it is equal): the course (name + content hash,
+    :func:`course_identity`), the seed, the laps and the replan period, every
+    :class:`ClosedLoopConfig` field (noise, disturbance, calibration, ...) and the flown
+    vehicle's parameters, the planner preset (so a changed default is noticed) and the
+    checkpoints' content hashes. The planner list is not part of it: each planner's run depends
+    only on these."""
+    key = {
+        "course": course_identity(spec.course),
+        "seed": int(spec.seed),
+        "laps": int(spec.loop.laps),
+        "replan_period": float(spec.loop.replan_period),
+        "loop": canonical(spec.loop),
+        "vehicle": canonical(spec.vehicle),
+        "planner_config": canonical(spec.preset),
+        "checkpoints": _checkpoint_identity(spec.checkpoints),
+    }
+    return json.loads(json.dumps(key, allow_nan=False))  # exactly as it reads back from results.json
+
+
+def key_differences(mine: dict, theirs) -> list[str]:
+    """The fields (``loop.lap_timeout``: one level down) in which two keys differ, in the order
+    of ``mine`` (then the fields only ``theirs`` has); ``["run_key"]`` if ``theirs`` is no dict."""
+    if not isinstance(theirs, dict):
+        return ["run_key"]
+    diff = []
+    for k in list(mine) + [k for k in theirs if k not in mine]:
+        a, b = mine.get(k), theirs.get(k)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            diff += [f"{k}.{j}" for j in list(a) + [j for j in b if j not in a] if a.get(j) != b.get(j)]
+        else:
+            diff.append(k)
+    return diff
+
+
+def read_json_object(path: Path) -> dict:
+    """The JSON object in ``path``; ``ValueError`` naming the file if it cannot be read as JSON
+    or holds something else."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: cannot be read as JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: must hold a JSON object, got {type(doc).__name__}")
+    return doc
+
+
+# ---------------------------------------------------------------------------- series files
+def series_arrays(result: ClosedLoopResult) -> dict[str, np.ndarray]:
+    """The run's time series and collision events (``events (E, 4)``: time, position): the
+    arrays of ``series_<planner>.npz``."""
+    ev = np.array([[e.time, *e.position] for e in result.events], dtype=float).reshape(-1, 4)
+    return {"events": ev, **result.series}
+
+
+def save_series(path: Path, result) -> None:
+    """:func:`series_arrays` of ``result`` (or such a dict) as ``.npz`` (atomic,
+    :func:`risk_models.files.save_npz_atomic`)."""
+    files.save_npz_atomic(path, result if isinstance(result, dict) else series_arrays(result))
+
+
+def series_complete(path: Path) -> bool:
+    """``path`` is a complete, readable ``series_<planner>.npz`` (what :func:`save_series` wrote)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception:  # noqa: BLE001 - missing, truncated, not a zip, a bad member: not finished
+        return False
+    return SERIES_KEYS <= set(arrays)
+
+
+# ---------------------------------------------------------------------------- resuming
+def finished_planners(folder: Path, summaries, names) -> dict:
+    """The summaries (of ``summaries``: planner -> summary, as in ``results.json``) of the
+    planners in ``names`` that finished: the whole summary (a lap list of ``laps_flown``
+    entries) and a complete ``folder/series_<planner>.npz``."""
+    summaries = summaries if isinstance(summaries, dict) else {}
+    done = {}
+    for n in names:
+        s = summaries.get(n)
+        if (
+            isinstance(s, dict)
+            and isinstance(s.get("laps"), list)
+            and len(s["laps"]) == s.get("laps_flown")
+            and series_complete(Path(folder) / f"series_{n}.npz")
+        ):
+            done[n] = s
+    return done

@@ -1,0 +1,136 @@
+"""The planners of the experiments by name: the registry, the presets, the checkpoints.
+
+Planners (:data:`PLANNERS`):
+
+* ``risk`` -- the shipped MLP risk checkpoint in the cost (the paper's full approach, with our
+  learned, calibrated bound);
+* ``no-risk`` -- the same planner with ``w_rho = 0`` (the paper's baseline);
+* ``vmax-linear`` -- the paper's own risk model: a 95th-percentile line in ``v_max``;
+* ``inflate`` -- risk-agnostic, obstacles inflated by a constant margin equal to the tracking
+  error bound at top speed (the conservative baseline).
+
+:func:`make_planner` builds one of them from a :class:`PlannerConfig` taken as given: the
+vehicle's facts (radius, thrust limit) are put in by whoever knows the vehicle, once, with
+:meth:`PlannerConfig.for_vehicle` (:class:`sim.experiments.spec.RunSpec` does it for a run).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from torch_mppi import validate
+from torch_mppi.planner import THRUST_AUTHORITY, MPPIPlanner, PlannerConfig
+from torch_mppi.trajectory import TrajectoryBatch
+
+from ..courses import Course
+from ..vehicle import load_vehicle
+
+__all__ = [
+    "PLANNERS",
+    "DEFAULT_CHECKPOINTS",
+    "THRUST_AUTHORITY",
+    "PLANNER_PRESETS",
+    "DEFAULT_PRESET",
+    "planner_preset",
+    "planner_names",
+    "checkpoints_with_defaults",
+    "make_planner",
+    "vehicle_planner_config",
+    "top_speed_bound",
+]
+
+PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
+_ROOT = Path(__file__).resolve().parents[2]
+#: the shipped risk checkpoints by kind: ``mlp`` (for ``risk``), ``vmax_linear`` (``vmax-linear``, ``inflate``)
+DEFAULT_CHECKPOINTS = {
+    "mlp": _ROOT / "checkpoints" / "crazyflie2_mlp",
+    "vmax_linear": _ROOT / "checkpoints" / "crazyflie2_vmax_linear",
+}
+
+#: the planner presets by name (``--planner-config``); the closed-loop tools default to ``fast``
+#: (the time-to-quality preset of ``benchmarks/planner_quality.py``)
+PLANNER_PRESETS = {"fast": PlannerConfig.fast, "default": PlannerConfig, "paper": PlannerConfig.paper}
+DEFAULT_PRESET = "fast"
+
+
+def planner_preset(name: str) -> PlannerConfig:
+    """The :class:`PlannerConfig` of a preset name (:data:`PLANNER_PRESETS`)."""
+    return PLANNER_PRESETS[validate.one_of(name, "planner config", tuple(PLANNER_PRESETS))]()
+
+
+def planner_names(planners: Sequence[str] | str) -> list[str]:
+    """``planners`` (names, or one comma-separated string) as a list without repeats, in order;
+    ``ValueError`` for a name not in :data:`PLANNERS` (``unknown planner 'x'; choose from
+    risk,no-risk,...``) or for no name at all."""
+    if isinstance(planners, str):
+        planners = [p.strip() for p in planners.split(",") if p.strip()]
+    names = list(dict.fromkeys(planners))
+    for n in names:
+        if n not in PLANNERS:
+            raise ValueError(f"unknown planner {n!r}; choose from {','.join(PLANNERS)}")
+    if not names:
+        raise ValueError("planners must name at least one planner")
+    return names
+
+
+def checkpoints_with_defaults(checkpoints: dict | None) -> dict:
+    """``checkpoints`` (kind -> path) over :data:`DEFAULT_CHECKPOINTS`: the given kinds replace
+    the shipped ones, the others stay."""
+    return {**DEFAULT_CHECKPOINTS, **(checkpoints or {})}
+
+
+def vehicle_planner_config(config: PlannerConfig, vehicle="crazyflie2") -> PlannerConfig:
+    """``config.for_vehicle(load_vehicle(vehicle))``: an alias kept for older callers (use
+    :meth:`PlannerConfig.for_vehicle` with a :class:`sim.vehicle.VehicleParams`)."""
+    return config.for_vehicle(load_vehicle(vehicle))
+
+
+def top_speed_bound(estimator, config: PlannerConfig) -> float:
+    """The estimator's bound [m] for a straight, level flight at the planner's speed limit
+    ``config.v_max`` (constant velocity over the whole horizon): the margin of ``inflate``."""
+    K = config.K
+    t = torch.linspace(0.0, config.horizon, K)
+    v = torch.tensor([config.v_max, 0.0, 0.0])
+    pos = (t[:, None] * v)[None]
+    vel = v.expand(1, K, 3).clone()
+    zeros = torch.zeros(1, K, 3)
+    with torch.inference_mode():
+        return float(estimator(TrajectoryBatch(pos=pos, vel=vel, acc=zeros, jerk=zeros, t=t))[0])
+
+
+def _load_checkpoint(kind: str, checkpoints: dict):
+    import risk_models  # sim -> risk_models is an allowed dependency
+
+    return risk_models.load(Path(checkpoints[kind]))
+
+
+def make_planner(
+    name: str, course: Course, config: PlannerConfig | None = None, checkpoints: dict | None = None
+) -> MPPIPlanner:
+    """Build planner ``name`` (one of :data:`PLANNERS`) for ``course`` with ``config`` exactly as
+    given (its weights, and its ``vehicle_radius`` and ``thrust_max``: pass
+    ``preset.for_vehicle(vehicle)`` for the vehicle that is flown). ``None``: ``PlannerConfig()``
+    for the default vehicle (``PlannerConfig().for_vehicle(load_vehicle())``: the geodesic goal
+    distance, warm-start candidates, the graded obstacle term, recovery and the stop-clearance
+    rule; :meth:`PlannerConfig.paper` is the paper's planner). ``checkpoints``: kind -> path
+    over :data:`DEFAULT_CHECKPOINTS`. ``no-risk`` and ``inflate`` set ``w_risk = 0``; ``inflate``
+    sets ``obstacle_margin`` to :func:`top_speed_bound` of the ``vmax_linear`` checkpoint."""
+    validate.one_of(name, "planner", PLANNERS)
+    if config is None:
+        config = PlannerConfig().for_vehicle(load_vehicle())
+    elif not isinstance(config, PlannerConfig):
+        validate.fail("config", "a PlannerConfig or None", type(config).__name__)
+    checkpoints = checkpoints_with_defaults(checkpoints)
+    if name == "no-risk":
+        return MPPIPlanner(course.world, replace(config, w_risk=0.0))
+    if name == "risk":
+        return MPPIPlanner(course.world, config, risk=_load_checkpoint("mlp", checkpoints))
+    linear = _load_checkpoint("vmax_linear", checkpoints)
+    if name == "vmax-linear":
+        return MPPIPlanner(course.world, config, risk=linear)
+    margin = top_speed_bound(linear, config)
+    return MPPIPlanner(course.world, replace(config, w_risk=0.0, obstacle_margin=margin))

@@ -1,0 +1,410 @@
+"""Evaluation suites: every planner on every course of a generated suite, with intervals.
+
+:func:`run_suite` takes the courses of ``sim.courses.generate.suite_courses(split, K)`` (the
+first K seeds of the ``dev`` or ``test`` split per family), flies every planner on every course
+with the same noise seed (paired runs: :func:`sim.experiments.evaluate.evaluate_spec`), and writes into ``out``:
+
+* ``<family>-<seed>/`` per course: ``course.toml`` (the generated course), ``results.json``
+  (``evaluate``'s schema, plus ``"suite_run"``: the arguments that made it) and
+  ``series_<planner>.npz``, all written atomically; ``results.json`` is written (``"complete":
+  true``) only when every planner of the course is in; until then ``partial.json`` holds the
+  planners finished so far (their series are already written), so a restart flies only the
+  missing (course, planner) pairs; it is removed when the course is complete;
+* ``suite.json``: the arguments, every course's ``results.json`` content (without the per-lap
+  plan ``segments``, which stay in the course's file), and the aggregate
+  (:func:`sim.experiments.stats.aggregate`), rebuilt from the course files, so a restarted run with the same
+  arguments skips the courses already complete in ``out`` (a course made with other
+  arguments is an error, never mixed in; a ``partial.json`` of other arguments is ignored and
+  its planners are flown again);
+* ``suite.md``: the aggregate as Markdown tables (:func:`sim.experiments.report.format_markdown`);
+* ``paths_<family>.png`` (flown paths per course, collisions as red dots) and ``rates.png``
+  (collisions per lap and the lap-time ratio per family, with 95 % intervals):
+  :func:`sim.experiments.plots.plot_suite`.
+
+The unit of work (a :mod:`sim.experiments.backends` task) is one (course, planner) run: every planner of a
+course flies with the course's noise seed ``SeedSequence([seed, family index, course seed])``
+(one 32-bit word): paired across planners, independent across courses; the driver assembles
+each course's ``results.json`` from its planners' runs. Sensitivity points: ``vehicle_radius``
+(written as ``out/vehicle.toml``, so the simulated collision sphere and the planner's radius
+agree) and ``noise_scale`` (scales the odometry noise's standard deviations; delays and rates
+unchanged). The courses themselves are generated at the generator's default radius, so every
+sensitivity point flies the same courses.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from risk_models import files
+from torch_mppi import validate
+from torch_mppi.planner import PlannerConfig
+
+from ..closed_loop import ClosedLoopConfig
+from ..courses.generate import FAMILIES, generate, generate_course, suite_courses, write_course
+from ..sensors import OdometryNoise
+from ..vehicle import load_vehicle
+from . import plots
+from .backends import fan_out
+from .evaluate import evaluate_spec
+from .outdir import (
+    check_output_dir,
+    finished_planners,
+    key_differences,
+    read_json_object,
+    save_series,
+    series_arrays,
+)
+from .planners import planner_names
+from .report import format_markdown
+from .spec import RunSpec, loop_config
+from .stats import aggregate
+
+__all__ = [
+    "SUITE_SCHEMA",
+    "run_suite",
+    "course_dir_name",
+    "course_noise_seed",
+    "scaled_noise",
+    "write_vehicle_toml",
+    "unplannable_goal",
+]
+
+SUITE_SCHEMA = 1
+
+
+def course_dir_name(family: str, seed: int) -> str:
+    return f"{family}-{int(seed)}"
+
+
+def course_noise_seed(seed: int, family: str, course_seed: int) -> int:
+    """The noise seed every planner flies course ``(family, course_seed)`` with."""
+    ss = np.random.SeedSequence([int(seed), FAMILIES.index(family), int(course_seed)])
+    return int(ss.generate_state(1)[0])
+
+
+def scaled_noise(noise: OdometryNoise | None, scale: float) -> OdometryNoise | None:
+    """``noise`` with its standard deviations (position, velocity, attitude, body rate) times
+    ``scale``; delays and rates unchanged."""
+    scale = validate.number(scale, "noise_scale", nonneg=True)
+    if noise is None or scale == 1.0:
+        return noise
+    return replace(noise, **{k: getattr(noise, k) * scale for k in ("position", "velocity", "attitude", "body_rate")})
+
+
+def write_vehicle_toml(vehicle, path, collision_radius: float) -> str:
+    """Write the parameters of ``vehicle`` (name or path) with ``collision_radius`` replaced to
+    ``path`` (atomically) and return the spec ``"PATH:table"`` for
+    :func:`sim.vehicle.load_vehicle` (the table keeps the vehicle's name, so its controller
+    gains are still found)."""
+    params = load_vehicle(vehicle)
+    r = validate.number(collision_radius, "vehicle_radius", positive=True, max=1.0)
+
+    def value(v):
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (tuple, list)):
+            return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+        return repr(float(v))
+
+    lines = [f"# {params.name} with collision_radius = {r!r} m (written by sim.suite)", f"[{params.name}]"]
+    for f in fields(params):
+        if f.name != "name":
+            lines.append(f"{f.name} = {value(r if f.name == 'collision_radius' else getattr(params, f.name))}")
+    files.write_text_atomic(path, "\n".join(lines) + "\n")
+    spec = f"{Path(path)}:{params.name}"
+    got = load_vehicle(spec)
+    if got != replace(params, collision_radius=r):  # pragma: no cover - a writer bug
+        raise RuntimeError(f"{path}: the written vehicle does not read back as written")
+    return spec
+
+
+def unplannable_goal(family: str, seed: int, difficulty: float, config: PlannerConfig | None, vehicle) -> str | None:
+    """Why the planner (``config``, default ``PlannerConfig()``, with ``vehicle``'s radius) cannot
+    plan to some goal of the generated course, or ``None``: planners that need the geodesic
+    cost-to-go (goal metric, warm-start candidates or recovery) refuse a goal inside the
+    obstacles inflated by ``radius + geodesic_margin``."""
+    cfg = (PlannerConfig() if config is None else config).for_vehicle(load_vehicle(vehicle))
+    if not (cfg.goal_metric == "geodesic" or cfg.warm_start_candidates or cfg.recovery):
+        return None
+    course = generate_course(family, seed, difficulty)
+    for g in course.goals:
+        try:
+            course.world.cost_to_go(
+                tuple(float(v) for v in g),
+                resolution=cfg.geodesic_resolution,
+                margin=cfg.geodesic_margin,
+                radius=cfg.vehicle_radius,
+            )
+        except ValueError as e:
+            return f"radius {cfg.vehicle_radius:g} m: {e}"
+    return None
+
+
+def _plain(x):
+    """``x`` as it reads back from JSON (for comparing suite keys)."""
+    return json.loads(json.dumps(files.to_json(x)))
+
+
+def _fly_run(
+    family: str,
+    course_seed: int,
+    difficulty: float,
+    name: str,
+    loop: ClosedLoopConfig,
+    config: PlannerConfig,
+    checkpoints: dict,
+    seed: int,
+    meta: dict,
+) -> tuple:
+    """One (course, planner) run of a suite (a :mod:`sim.experiments.backends` task, via
+    :func:`~sim.experiments.backends.fan_out`): generate the course, fly planner ``name`` on it
+    with the course's noise ``seed``. Writes nothing (a worker may be on another machine):
+    returns ``(family, course seed, name, evaluate's one-planner report, series arrays)``."""
+    spec = RunSpec(generate_course(family, course_seed, difficulty), loop, config, checkpoints, seed)
+    runs = {}
+    report = evaluate_spec(
+        spec, [name], figures=False, meta=meta, on_run=lambda n, r: runs.__setitem__(n, series_arrays(r))
+    )
+    return family, course_seed, name, report, runs[name]
+
+
+def _course_report(base: dict, names: list, planners: dict) -> dict:
+    """A course's complete ``results.json`` from one of its one-planner reports (``base``: the
+    fields common to all planners of the course) and every planner's summary, in ``names`` order."""
+    return {
+        **{k: v for k, v in base.items() if k not in ("requested", "planners", "complete")},
+        "complete": True,
+        "requested": list(names),
+        "planners": {n: planners[n] for n in names},
+    }
+
+
+def _read_partial(d: Path, key: dict, names: list) -> tuple[dict | None, dict]:
+    """``(base report, {planner: summary})`` of the planners of ``d/partial.json`` finished with
+    the same suite arguments (:func:`~sim.experiments.outdir.finished_planners`); ``(None, {})``
+    if there is none, it is unreadable or of other arguments (those planners are flown again)."""
+    path = d / "partial.json"
+    if not path.is_file():
+        return None, {}
+    try:
+        doc = read_json_object(path)
+    except ValueError:
+        return None, {}
+    base = doc.get("report")
+    if doc.get("suite_run") != key or not isinstance(base, dict) or base.get("suite_run") != key:
+        return None, {}
+    return base, finished_planners(d, doc.get("planners"), names)
+
+
+def _finished(path: Path, key: dict) -> dict | None:
+    """The course's results if ``path`` is a complete run of the same suite arguments; ``None``
+    if it is missing or incomplete (the course is flown again); ValueError if it is complete but
+    was made with other arguments."""
+    if not path.is_file():
+        return None
+    doc = read_json_object(path)
+    if not doc.get("complete"):
+        return None
+    if doc.get("suite_run") != key:
+        diff = key_differences(key, doc.get("suite_run") or {})
+        raise ValueError(
+            f"{path} was made with other arguments (differs in: {', '.join(diff) or 'suite_run'}); "
+            f"use another --out folder or remove it"
+        )
+    return doc
+
+
+def _without_segments(report: dict) -> dict:
+    """``report`` without the per-lap plan ``segments`` (bulky: start states and waypoints of
+    every plan; they stay in the course's own ``results.json``)."""
+    planners = {
+        n: {**p, "laps": [{k: v for k, v in l.items() if k != "segments"} for l in p.get("laps", [])]}
+        for n, p in report.get("planners", {}).items()
+    }
+    return {**report, "planners": planners}
+
+
+def run_suite(
+    split: str,
+    courses_per_family: int,
+    out,
+    planners: Sequence[str] = ("risk", "no-risk"),
+    laps: int = 1,
+    seed: int = 0,
+    workers: int = 1,
+    families: Sequence[str] | None = None,
+    difficulty: float | None = None,
+    vehicle_radius: float | None = None,
+    noise_scale: float = 1.0,
+    replan_period: float | None = None,
+    loop: ClosedLoopConfig | None = None,
+    config: PlannerConfig | None = None,
+    checkpoints: dict | None = None,
+    figures: bool = True,
+    on_course: Callable[[str, int, dict, bool], None] | None = None,
+    backend=None,
+) -> dict:
+    """Fly ``planners`` on every course of suite ``split`` (see the module doc); returns the
+    ``suite.json`` document. ``laps`` and ``replan_period`` (when not ``None``) replace the
+    fields of ``loop`` of the same names (:func:`sim.experiments.spec.loop_config`); ``config``
+    (default ``PlannerConfig()``) is the planner preset. ``on_course(family, seed, report,
+    skipped)`` is called per course (``skipped``: it was already complete in ``out``), when the
+    course is complete. One (course, planner) run is the unit of work fanned out to ``workers``
+    processes or a :mod:`sim.experiments.backends` ``backend``
+    (:func:`~sim.experiments.backends.fan_out`); the workers return their results and this
+    process writes every file: each run's series and ``partial.json`` as it arrives, the
+    course's ``results.json`` when its last planner is in."""
+    names = planner_names(planners)
+    families = tuple(FAMILIES if families is None else families)
+    courses = suite_courses(split, courses_per_family, difficulty, families)
+    laps = validate.integer(laps, "laps", min=1)
+    seed = validate.integer(seed, "seed", min=0)
+    workers = validate.integer(workers, "workers", min=1)
+    noise_scale = validate.number(noise_scale, "noise_scale", positive=True, max=100.0)
+    out = check_output_dir(out)
+    loop = loop_config(loop, laps, replan_period)
+    loop = replace(loop, noise=scaled_noise(loop.noise, noise_scale))
+    if vehicle_radius is not None:
+        loop = replace(loop, vehicle=write_vehicle_toml(loop.vehicle, out / "vehicle.toml", vehicle_radius))
+    args = {
+        "schema": SUITE_SCHEMA,
+        "suite": split,
+        "courses_per_family": int(courses_per_family),
+        "families": list(families),
+        "difficulty": difficulty,
+        "planners": names,
+        "laps": loop.laps,
+        "seed": seed,
+        "replan_period": loop.replan_period,
+        "vehicle_radius_m": load_vehicle(loop.vehicle).collision_radius,
+        "noise_scale": noise_scale,
+        "loop": {**loop.describe(), "physical": loop.physical, "lap_timeout": loop.lap_timeout},
+        "planner_config": None if config is None else asdict(config),
+        "checkpoints": {k: str(v) for k, v in sorted((checkpoints or {}).items())},
+    }
+    # a vehicle radius other than the one the courses were generated for may put a goal inside
+    # the planner's inflated obstacles: such courses are excluded for every planner (paired), by
+    # geometry alone, before anything is flown, and listed in suite.json / suite.md
+    excluded = [] if vehicle_radius is None else _unplannable(courses, config, loop.vehicle)
+    gone = {(e["family"], e["seed"]) for e in excluded}
+    courses = [c for c in courses if (c[0], c[1]) not in gone]
+    preset = PlannerConfig() if config is None else config
+    run = _SuiteRun(out, _plain(args), names, on_course)
+    run.fly(courses, (loop, preset, checkpoints or {}, seed), workers, backend)
+    return _write_suite(out, args, courses, excluded, figures)
+
+
+def _unplannable(courses: list[tuple], config: PlannerConfig | None, vehicle) -> list[dict]:
+    """The courses of ``courses`` (``(family, seed, difficulty)``) with a goal the planner
+    cannot plan to (:func:`unplannable_goal`), each ``{"family", "seed", "dir", "reason"}``."""
+    return [
+        {"family": f, "seed": c, "dir": course_dir_name(f, c), "reason": why}
+        for f, c, d in courses
+        if (why := unplannable_goal(f, c, d, config, vehicle)) is not None
+    ]
+
+
+class _SuiteRun:
+    """The (course, planner) runs of one :func:`run_suite` call: which are flown, and the files
+    written as they arrive (series and ``partial.json`` per run, ``results.json`` per course)."""
+
+    def __init__(self, out: Path, key: dict, names: list, on_course):
+        self.out, self.key, self.names, self.on_course = out, key, names, on_course
+        self.reports: dict[tuple, dict] = {}  # complete courses
+        self.partial: dict[tuple, dict] = {}  # unfinished courses: {"base", "planners", "difficulty"}
+
+    def jobs(self, courses: list[tuple], settings: tuple) -> list[tuple]:
+        """The tasks for the runs not yet in ``out`` (``settings``: loop, preset, checkpoints,
+        suite seed); complete courses are reported to ``on_course`` as skipped."""
+        loop, preset, checkpoints, seed = settings
+        jobs = []
+        for family, cseed, diff in courses:
+            d = self.out / course_dir_name(family, cseed)
+            done = _finished(d / "results.json", self.key)
+            if done is not None:
+                self.reports[(family, cseed)] = done
+                if self.on_course is not None:
+                    self.on_course(family, cseed, done, True)
+                continue
+            base, kept = _read_partial(d, self.key, self.names)
+            if len(kept) == len(self.names):  # (cannot happen from run_suite itself) a run is needed to assemble it
+                kept.pop(self.names[-1])
+            self.partial[(family, cseed)] = {"base": base, "planners": kept, "difficulty": diff}
+            noise_seed = course_noise_seed(seed, family, cseed)
+            meta = {"suite_run": self.key}
+            jobs += [
+                (family, cseed, diff, n, loop, preset, checkpoints, noise_seed, meta)
+                for n in self.names
+                if n not in kept
+            ]
+        return jobs
+
+    def arrived(self, res: tuple) -> None:
+        """One run is in: its series and ``partial.json``, or the course's ``results.json`` if it was the last."""
+        family, cseed, name, report, series = res
+        d = self.out / course_dir_name(family, cseed)
+        d.mkdir(parents=True, exist_ok=True)
+        part = self.partial[(family, cseed)]
+        save_series(d / f"series_{name}.npz", series)
+        part["planners"][name] = report["planners"][name]
+        part["base"] = part["base"] or {k: v for k, v in report.items() if k != "planners"}
+        if any(n not in part["planners"] for n in self.names):  # more to come: what is in so far
+            files.write_json_atomic(
+                d / "partial.json", {"suite_run": self.key, "report": part["base"], "planners": part["planners"]}
+            )
+            return
+        course_report = _course_report(part["base"], self.names, part["planners"])
+        write_course(generate(family, cseed, part["difficulty"]), d / "course.toml")
+        files.write_json_atomic(d / "results.json", course_report)  # last: the course counts as finished
+        (d / "partial.json").unlink(missing_ok=True)
+        self.reports[(family, cseed)] = course_report
+        if self.on_course is not None:
+            self.on_course(family, cseed, course_report, False)
+
+    def fly(self, courses: list[tuple], settings: tuple, workers: int, backend) -> None:
+        """Fly the missing runs (:meth:`jobs`); on Ctrl-C a ``KeyboardInterrupt`` saying what is kept."""
+        try:
+            fan_out(_fly_run, self.jobs(courses, settings), workers, self.arrived, backend=backend)
+        except KeyboardInterrupt as e:
+            path = lambda c: self.out / course_dir_name(c[0], c[1]) / "results.json"  # noqa: E731
+            finished = [c for c in courses if _finished(path(c), self.key) is not None]
+            runs = sum(len(p["planners"]) for k, p in self.partial.items() if k not in self.reports)
+            raise KeyboardInterrupt(
+                f"interrupted; {len(finished)} of {len(courses)} courses are complete in {self.out}"
+                + (f", plus {runs} planner run(s) of unfinished courses" if runs else "")
+                + " (a restart with the same arguments skips them; suite.json was not written)"
+                + (f"; last course: {e}" if str(e) else "")
+            ) from None
+
+
+def _write_suite(out: Path, args: dict, courses: list[tuple], excluded: list, figures: bool) -> dict:
+    """``suite.json`` and ``suite.md`` (and the figures) from the course files in ``out``: what
+    is on disk is what is aggregated."""
+    rows = [
+        {
+            "family": family,
+            "seed": cseed,
+            "difficulty": diff,
+            "dir": course_dir_name(family, cseed),
+            "results": _without_segments(read_json_object(out / course_dir_name(family, cseed) / "results.json")),
+        }
+        for family, cseed, diff in courses
+    ]
+    doc = {
+        **args,
+        "complete": all(c["results"].get("complete") for c in rows),
+        "courses": rows,
+        "excluded": excluded,
+        "aggregate": aggregate(rows, args["planners"], seed=args["seed"]),
+    }
+    files.write_json_atomic(out / "suite.json", doc)
+    files.write_text_atomic(out / "suite.md", format_markdown(doc))
+    if figures:
+        doc["figures"] = [str(p) for p in plots.plot_suite(doc, out)]
+        files.write_json_atomic(out / "suite.json", doc)
+    return doc
