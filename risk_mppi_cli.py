@@ -11,7 +11,7 @@ Subcommands::
                           [--workers W | --ray [ADDRESS]]
     risk-mppi benchmark   --suite dev|test [--courses-per-family K] [--planners ...] [--laps L]
                           [--seed S] [--workers W] --out DIR [--vehicle-radius R] [--noise-scale X]:
-                          every planner on every course of a generated suite (sim.suite)
+                          every planner on every course of a generated suite (sim.experiments.suite)
     risk-mppi courses     generate|list|plot: procedural courses (sim.courses.generate)
     risk-mppi plan        one plan from a course's start toward its first goal, printed
     risk-mppi plot        --results DIR: redraw the figures of an evaluation from its saved series
@@ -47,80 +47,68 @@ class _UsageError(Exception):
     pass
 
 
-def _positive_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}")
-    return v
+def _arg_type(convert, ok, expected: str):
+    """An argparse ``type``: ``convert(s)``, refused with ``expected a ..., got 's'`` unless ``ok``."""
+
+    def parse(s: str):
+        try:
+            v = convert(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {s!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {s!r}")
+        return v
+
+    return parse
 
 
-def _positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {s!r}") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {s!r}")
-    return v
+_positive_int = _arg_type(int, lambda v: v >= 1, "a positive integer")
+_positive_float = _arg_type(float, lambda v: 0 < v < float("inf"), "a positive number")
+_nonneg_float = _arg_type(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
+_int = _arg_type(int, lambda v: True, "an integer")
 
 
-def _nonneg_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {s!r}") from None
-    if not (v >= 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {s!r}")
-    return v
+def _name_list(what: str, choices):
+    """An argparse ``type`` for a comma-separated list of names from the library's ``choices()``."""
+
+    def parse(s: str) -> list[str]:
+        known = choices()
+        names = [x.strip() for x in s.split(",") if x.strip()]
+        bad = [n for n in names if n not in known]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"unknown {what} {bad[0] if bad else s!r}; choose from {','.join(known)}")
+        return names
+
+    return parse
 
 
-def _int(s: str) -> int:
-    try:
-        return int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
-
-
-def _family_list(s: str) -> list[str]:
+def _families():
     from sim.courses.generate import FAMILIES
 
-    names = [x.strip() for x in s.split(",") if x.strip()]
-    bad = [n for n in names if n not in FAMILIES]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"unknown family {bad[0] if bad else s!r}; choose from {','.join(FAMILIES)}")
-    return names
+    return FAMILIES
 
 
-def _planner_list(s: str) -> list[str]:
-    from sim.evaluate import PLANNERS
+def _planners():
+    from sim.experiments.planners import PLANNERS
 
-    names = [x.strip() for x in s.split(",") if x.strip()]
-    bad = [n for n in names if n not in PLANNERS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"unknown planner {bad[0] if bad else s!r}; choose from {','.join(PLANNERS)}")
-    return names
+    return PLANNERS
+
+
+_family_list = _name_list("family", _families)
+_planner_list = _name_list("planner", _planners)
 
 
 # ---------------------------------------------------------------------------- evaluate / demo
-PLANNER_CONFIGS = ("fast", "default", "paper")  # sim.evaluate.PLANNER_PRESETS; the first is the default
-
-
-def _planner_config(name: str):
-    """``PlannerConfig.fast()`` / ``PlannerConfig()`` / ``.paper()`` by name (``--planner-config``)."""
-    from sim.evaluate import planner_preset
-
-    return planner_preset(name)
-
-
 def _add_loop_args(p: argparse.ArgumentParser) -> None:
     """Closed-loop options shared by evaluate, demo and benchmark (-> ClosedLoopConfig)."""
+    from sim.closed_loop import CALIBRATIONS, REPLAN_FROM
+    from sim.experiments.backends import add_ray_argument
+    from sim.experiments.planners import DEFAULT_PRESET, PLANNER_PRESETS
+
     p.add_argument(
         "--planner-config",
-        choices=PLANNER_CONFIGS,
-        default=PLANNER_CONFIGS[0],
+        choices=tuple(PLANNER_PRESETS),
+        default=DEFAULT_PRESET,
         help="planner preset: fast (the default: geodesic goal, route warm starts, recovery; 250 x 16 "
         "samples, lambda 0.01), default (PlannerConfig(): the same at the paper's 50 x 200 samples), "
         "paper (the paper's exact setting)",
@@ -139,8 +127,8 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--replan-from",
-        choices=["commanded", "measured"],
-        default="commanded",
+        choices=REPLAN_FROM,
+        default=REPLAN_FROM[0],
         help="replan from the commanded reference state (default) or the measured odometry",
     )
     p.add_argument(
@@ -152,13 +140,11 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--calibration",
-        choices=["static", "adaptive"],
-        default="static",
+        choices=CALIBRATIONS,
+        default=CALIBRATIONS[0],
         help="the risk bound as shipped (default) or recalibrated online in flight (AdaptiveConformal)",
     )
     p.add_argument("--workers", type=_positive_int, default=1, help="fly in parallel processes")
-    from sim.backends import add_ray_argument
-
     add_ray_argument(p)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
@@ -173,7 +159,7 @@ def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
         "--planners",
         type=_planner_list,
         default=["risk", "no-risk"],
-        help="comma-separated: risk, no-risk, vmax-linear, inflate",
+        help="comma-separated: " + ", ".join(_planners()),
     )
     p.add_argument("--seed", type=_int, default=0)
     p.add_argument(
@@ -195,7 +181,8 @@ def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
         p.set_defaults(workers=2)
 
 
-def _loop_config(args):
+def loop_config(args):
+    """The :class:`ClosedLoopConfig` of the parsed loop options (evaluate, demo, benchmark)."""
     from sim.closed_loop import ClosedLoopConfig
 
     if args.latency_ms is not None and not args.realtime:
@@ -215,29 +202,31 @@ def _checkpoints(args) -> dict:
     return {k: v for k, v in (("mlp", args.checkpoint_mlp), ("vmax_linear", args.checkpoint_linear)) if v}
 
 
-def _early_out_check(args) -> None:
-    """An --out that cannot be written fails before any course is loaded or planner built
-    (``main`` has already refused a file or a read-only folder before the imports)."""
+def _check_out(args) -> None:
+    """The one check of ``--out`` (a folder that can be written), before any course is loaded or
+    planner built (:func:`sim.experiments.outdir.check_output_dir`)."""
     if getattr(args, "out", None):
-        from sim.evaluate import check_output_dir
+        from sim.experiments.outdir import check_output_dir
 
         check_output_dir(args.out)
 
 
 def _run_evaluate(args, demo: bool = False) -> int:
-    _early_out_check(args)
+    _check_out(args)
     import torch
     from tqdm import tqdm
 
     from sim.courses import load
-    from sim.evaluate import evaluate, format_table
+    from sim.experiments.backends import open_ray
+    from sim.experiments.evaluate import evaluate
+    from sim.experiments.planners import planner_preset
+    from sim.experiments.report import format_table
 
     torch.set_num_threads(1)  # small tensors: threads only add overhead
-    loop = _loop_config(args)
+    loop = loop_config(args)
     course = load(args.course)
     out = Path(args.out) if args.out else Path("results") / ("demo" if demo else course.name)
     total = args.laps * len(args.planners)
-    from sim.backends import open_ray
 
     connected = contextlib.ExitStack()  # a bad --ray fails here, in one line, before the bar is drawn
     backend = connected.enter_context(open_ray(args.ray))
@@ -259,7 +248,7 @@ def _run_evaluate(args, demo: bool = False) -> int:
                 replan_period=args.replan_period,
                 out=out,
                 loop=loop,
-                config=_planner_config(args.planner_config),
+                config=planner_preset(args.planner_config),
                 checkpoints=_checkpoints(args),
                 figures=not args.no_figures,
                 workers=args.workers,
@@ -281,7 +270,9 @@ def _run_evaluate(args, demo: bool = False) -> int:
 
 # ---------------------------------------------------------------------------- benchmark (suites)
 def _add_benchmark_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", choices=["dev", "test"], required=True, help="dev: for tuning; test: held out")
+    from sim.courses.generate import SUITES
+
+    p.add_argument("--suite", choices=tuple(SUITES), required=True, help="dev: for tuning; test: held out")
     p.add_argument("--courses-per-family", type=_positive_int, default=1, help="the first K seeds of each family")
     p.add_argument("--families", type=_family_list, default=None, help="comma-separated (default: all)")
     p.add_argument(
@@ -294,7 +285,7 @@ def _add_benchmark_args(p: argparse.ArgumentParser) -> None:
         "--planners",
         type=_planner_list,
         default=["risk", "no-risk"],
-        help="comma-separated: risk, no-risk, vmax-linear, inflate",
+        help="comma-separated: " + ", ".join(_planners()),
     )
     p.add_argument("--laps", type=_positive_int, default=1)
     p.add_argument("--seed", type=_int, default=0)
@@ -315,21 +306,21 @@ def _add_benchmark_args(p: argparse.ArgumentParser) -> None:
 
 
 def _run_benchmark(args) -> int:
-    _early_out_check(args)
+    _check_out(args)
     import torch
 
-    from sim.suite import run_suite
+    from sim.experiments.backends import open_ray
+    from sim.experiments.planners import planner_preset
+    from sim.experiments.suite import run_suite
 
     torch.set_num_threads(1)
-    loop = _loop_config(args)
+    loop = loop_config(args)
     t0 = time.time()
 
     def on_course(family, seed, report, skipped):
         what = "already in --out, skipped" if skipped else f"{time.time() - t0:.0f} s"
         if not args.no_progress:
             print(f"  {family}-{seed}: {what}", file=sys.stderr)
-
-    from sim.backends import open_ray
 
     with open_ray(args.ray) as backend:
         doc = run_suite(
@@ -346,7 +337,7 @@ def _run_benchmark(args) -> int:
             noise_scale=args.noise_scale,
             replan_period=args.replan_period,
             loop=loop,
-            config=_planner_config(args.planner_config),
+            config=planner_preset(args.planner_config),
             checkpoints=_checkpoints(args),
             figures=not args.no_figures,
             on_course=on_course,
@@ -373,7 +364,7 @@ def _run_plan(args) -> int:
     import torch
 
     from sim.courses import load
-    from sim.evaluate import make_planner
+    from sim.experiments.planners import make_planner
 
     torch.set_num_threads(1)
     course = load(args.course)
@@ -395,7 +386,7 @@ def _run_plan(args) -> int:
 
 
 def _run_plot(args) -> int:
-    from sim.plots import replot
+    from sim.experiments.plots import replot
 
     d = Path(args.results)
     if not (d / "results.json").is_file():
@@ -440,34 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _precheck_out(argv) -> str | None:
-    """Before the (slow) imports: an ``--out`` of evaluate/demo/benchmark that is a file or a
-    folder we may not write is reported at once (``sim.evaluate.check_output_dir`` does the
-    full check, with a write probe, before anything is flown)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in ("evaluate", "demo", "benchmark"):
-        return None
-    out = None
-    for i, a in enumerate(argv):
-        if a == "--out" and i + 1 < len(argv):
-            out = argv[i + 1]
-        elif a.startswith("--out="):
-            out = a[len("--out=") :]
-    if not out:
-        return None
-    p = Path(out)
-    if p.exists() and not p.is_dir():
-        return f"risk-mppi: error: --out {out!r} is not a folder (a file of that name exists)"
-    if p.is_dir() and not os.access(p, os.W_OK | os.X_OK):
-        return f"risk-mppi: error: --out {out!r} is not writable (Permission denied)"
-    return None
-
-
 def main(argv=None) -> int:
-    early = _precheck_out(argv)
-    if early is not None:
-        print(early, file=sys.stderr)
-        return EXIT_USAGE
     try:
         ap = build_parser()
         args = ap.parse_args(argv)
