@@ -199,11 +199,11 @@ def test_loop_flags_pass_through_to_the_closed_loop():
 
     ap = risk_mppi_cli.build_parser()
     for cmd in (["evaluate"], ["benchmark", "--suite", "dev", "--out", "x"]):
-        loop = risk_mppi_cli._loop_config(
+        loop = risk_mppi_cli.loop_config(
             ap.parse_args(cmd + ["--realtime", "--latency-ms", "40", "--replan-from", "measured", "--lap-timeout", "9"])
         )
         assert (loop.realtime, loop.latency_s, loop.replan_from, loop.lap_timeout) == (True, 0.04, "measured", 9.0)
-        loop = risk_mppi_cli._loop_config(ap.parse_args(cmd))
+        loop = risk_mppi_cli.loop_config(ap.parse_args(cmd))
         assert (loop.realtime, loop.latency_s, loop.replan_from) == (False, None, "commanded")
     assert ap.parse_args(["demo"]).workers == 2 and ap.parse_args(["evaluate"]).workers == 1
     assert ap.parse_args(["evaluate", "--ray"]).ray == "auto" and ap.parse_args(["evaluate"]).ray is None
@@ -211,7 +211,9 @@ def test_loop_flags_pass_through_to_the_closed_loop():
 
 def test_planner_config_presets_reach_the_run(monkeypatch, tmp_path):
     import risk_mppi_cli as c
-    import sim.evaluate
+    import sim.experiments.evaluate
+    import sim.experiments.report
+    from sim.experiments.planners import planner_preset
     from torch_mppi.planner import PlannerConfig
 
     seen = {}
@@ -220,8 +222,8 @@ def test_planner_config_presets_reach_the_run(monkeypatch, tmp_path):
         seen["config"] = config
         return {"course": course.name, "planners": {}}
 
-    monkeypatch.setattr(sim.evaluate, "evaluate", fake_evaluate)
-    monkeypatch.setattr(sim.evaluate, "format_table", lambda report: "")
+    monkeypatch.setattr(sim.experiments.evaluate, "evaluate", fake_evaluate)
+    monkeypatch.setattr(sim.experiments.report, "format_table", lambda report: "")
     for name, want in (("paper", PlannerConfig.paper()), ("fast", PlannerConfig.fast()), ("default", PlannerConfig())):
         rc = c.main(
             [
@@ -242,5 +244,5 @@ def test_planner_config_presets_reach_the_run(monkeypatch, tmp_path):
     # no flag: the fast preset (issue #11 §5), for evaluate, demo and benchmark alike
     ap = c.build_parser()
     for cmd in (["evaluate"], ["demo"], ["benchmark", "--suite", "dev", "--out", "x"]):
-        assert c._planner_config(ap.parse_args(cmd).planner_config) == PlannerConfig.fast(), cmd
+        assert planner_preset(ap.parse_args(cmd).planner_config) == PlannerConfig.fast(), cmd
     assert c.main(["evaluate", "--planner-config", "turbo"]) == 2

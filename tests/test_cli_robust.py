@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 import risk_mppi_cli as cli
-import sim.evaluate as ev
+import sim.experiments.evaluate as ev
 from sim.closed_loop import ClosedLoopConfig
 from sim.courses import load
+from sim.experiments import outdir
 from torch_mppi.planner import MPPIPlanner, PlannerConfig, StartStateError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,16 +74,16 @@ def test_out_that_is_a_file_exits_2_before_flying(tmp_path, capsys, flights):
 
 def test_check_output_dir_reports_unwritable_folders(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="is not a folder"):
-        ev.check_output_dir(Path(__file__))
-    d = ev.check_output_dir(tmp_path / "a" / "b")
+        outdir.check_output_dir(Path(__file__))
+    d = outdir.check_output_dir(tmp_path / "a" / "b")
     assert d.is_dir() and list(d.iterdir()) == []  # created, the probe removed
 
     def denied(*a, **k):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(ev.tempfile, "mkstemp", denied)
+    monkeypatch.setattr(outdir.tempfile, "mkstemp", denied)
     with pytest.raises(ValueError, match=r"--out .* is not writable \(Permission denied\)"):
-        ev.check_output_dir(tmp_path)
+        outdir.check_output_dir(tmp_path)
 
 
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root may write into read-only folders")
@@ -200,7 +201,7 @@ def test_only_the_documented_start_state_rejection_is_unplannable():
 
     import sim.closed_loop as cl
 
-    src = inspect.getsource(cl._plan_or_none) + inspect.getsource(ev.evaluate)
+    src = inspect.getsource(cl._plan_or_none) + inspect.getsource(ev)
     assert "except ValueError" not in src and "except Exception" not in src
 
 

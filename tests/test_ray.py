@@ -1,4 +1,4 @@
-"""sim.backends: the local pool and a real local Ray instance behind one interface -- same results,
+"""sim.experiments.backends: the local pool and a real local Ray instance behind one interface -- same results,
 a task whose worker dies is retried with the same result, bad addresses fail in one line.
 
 Ray costs several seconds to start: one module-scoped instance (2 CPUs) serves the Ray tests."""
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from sim import backends
-from sim.evaluate import without_timing
+from sim.experiments import backends
+from sim.experiments.report import without_timing
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -174,7 +174,7 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
 
     from sim.closed_loop import ClosedLoopConfig
     from sim.courses import load
-    from sim.evaluate import evaluate
+    from sim.experiments.evaluate import evaluate
     from torch_mppi.planner import PlannerConfig
 
     course = load(ROOT / "tests" / "data" / "small_loop.toml")
@@ -209,7 +209,7 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
 def test_suite_on_ray_fans_out_course_planner_runs_equal_to_local(ray_instance, tmp_path):
     import json
 
-    import sim.suite as suite
+    import sim.experiments.suite as suite
     from sim.closed_loop import ClosedLoopConfig
     from torch_mppi.planner import PlannerConfig
 

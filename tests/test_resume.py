@@ -1,4 +1,4 @@
-"""sim.evaluate resumes an interrupted run from the results.json and series files on disk: the
+"""sim.experiments.evaluate resumes an interrupted run from the results.json and series files on disk: the
 finished planners are not flown again, the final file equals an uninterrupted run's (timing
 aside), and a folder made with other arguments is refused unless overwrite/--force."""
 
@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 
 import risk_mppi_cli as cli
-import sim.evaluate as ev
+import sim.experiments.evaluate as ev
 from sim.closed_loop import ClosedLoopConfig
 from sim.courses import load
+from sim.experiments.outdir import key_differences, run_key
+from sim.experiments.report import without_timing
+from sim.experiments.spec import RunSpec
 from torch_mppi.planner import PlannerConfig
 
 SMALL = Path(__file__).parent / "data" / "small_loop.toml"
@@ -70,9 +73,7 @@ def test_interrupted_evaluate_resumes_only_the_missing_planner(tmp_path, counted
     assert built == ["risk"] and len(flown) == 1 and runs == ["risk"]
     final = _read(out)
     assert final["complete"] is True and list(final["planners"]) == ["no-risk", "risk"]
-    assert ev.without_timing({k: v for k, v in final.items() if k != "figures"}) == ev.without_timing(
-        _read(tmp_path / "ref")
-    )
+    assert without_timing({k: v for k, v in final.items() if k != "figures"}) == without_timing(_read(tmp_path / "ref"))
     assert final["planners"]["no-risk"] == doc["planners"]["no-risk"]  # kept as it was, timings included
     assert (out / "series_no-risk.npz").read_bytes() == kept_bytes  # not rewritten
     for n in ("no-risk", "risk"):
@@ -86,7 +87,7 @@ def test_interrupted_evaluate_resumes_only_the_missing_planner(tmp_path, counted
 
     # complete: a rerun flies nothing; an unreadable series file means that planner is flown again
     again = ev.evaluate(course, 1, out=out, figures=False, **KW)
-    assert built == [] and flown == [] and ev.without_timing(again["planners"]) == ev.without_timing(final["planners"])
+    assert built == [] and flown == [] and without_timing(again["planners"]) == without_timing(final["planners"])
     (out / "series_risk.npz").write_bytes(b"truncated")
     ev.evaluate(course, 1, out=out, figures=False, **KW)
     assert built == ["risk"] and len(flown) == 1 and _read(out)["complete"]
@@ -129,16 +130,16 @@ def test_other_arguments_are_refused_unless_overwrite(tmp_path, counted):
 
 def test_run_key_names_what_makes_a_run():
     course = load(SMALL)
-    key = ev.run_key(course, 1, 2, 1.0)
+    key = run_key(RunSpec.build(course, 2, 1.0, seed=1))
     assert set(key) == {"course", "seed", "laps", "replan_period", "loop", "vehicle", "planner_config", "checkpoints"}
     assert key["course"]["name"] == "small_loop" and len(key["course"]["sha256"]) == 64
     assert set(key["checkpoints"]) == {"mlp", "vmax_linear"} and all(
         key["checkpoints"][k]["safetensors_sha256"] for k in key["checkpoints"]
     )
-    assert key == json.loads(json.dumps(key)) == ev.run_key(course, 1, 2, 1.0)
-    assert key["planner_config"] == ev.run_key(course, 1, 2, 1.0, config=PlannerConfig())["planner_config"]
-    wind = ev.run_key(course, 1, 2, 1.0, loop=ClosedLoopConfig(disturbance="wind-light"))
-    assert ev._key_differences(key, wind) == ["loop.disturbance"]
+    assert key == json.loads(json.dumps(key)) == run_key(RunSpec(course, ClosedLoopConfig(laps=2), seed=1))
+    assert key["planner_config"] == run_key(RunSpec.build(course, 2, seed=1, config=PlannerConfig()))["planner_config"]
+    wind = run_key(RunSpec.build(course, 2, 1.0, seed=1, loop=ClosedLoopConfig(disturbance="wind-light")))
+    assert key_differences(key, wind) == ["loop.disturbance"]
 
 
 def test_cli_force(tmp_path, capsys):

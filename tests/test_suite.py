@@ -1,4 +1,4 @@
-"""sim.suite: every planner on every generated course, paired seeds, resumable, aggregated with
+"""sim.experiments.suite: every planner on every generated course, paired seeds, resumable, aggregated with
 intervals; the `benchmark` command (a 1-course, 1-lap run here; the suites are run by hand)."""
 
 import json
@@ -6,9 +6,11 @@ import json
 import pytest
 
 import risk_mppi_cli as cli
-import sim.suite as suite
+import sim.experiments.suite as suite
 from sim.closed_loop import ClosedLoopConfig
-from sim.evaluate import fan_out, without_timing
+from sim.experiments.backends import fan_out
+from sim.experiments.report import format_markdown, without_timing
+from sim.experiments.stats import aggregate
 from sim.sensors import OdometryNoise
 from sim.vehicle import load_vehicle
 from torch_mppi.planner import PlannerConfig
@@ -26,13 +28,14 @@ FAST = dict(
 def flown(monkeypatch):
     """The (course, planner) runs flown (not skipped) by run_suite, in order, as ``course/planner``."""
     calls = []
-    real = suite._fly_run
+    real = suite.evaluate_spec
 
-    def counting(family, seed, difficulty, name, *rest):
-        calls.append(f"{family}-{seed}/{name}")
-        return real(family, seed, difficulty, name, *rest)
+    def counting(spec, planners, **kw):
+        g = spec.course.generator
+        calls.append(f"{g['family']}-{g['seed']}/{planners[0]}")
+        return real(spec, planners, **kw)
 
-    monkeypatch.setattr(suite, "_fly_run", counting)
+    monkeypatch.setattr(suite, "evaluate_spec", counting)
     return calls
 
 
@@ -154,7 +157,7 @@ def test_aggregate_numbers():
         course("forest", 0, [_lap(0), _lap(1)], [_lap(2), _lap(0)], 11.0, 10.0),
         course("gates", 0, [_lap(0), _lap(0, completed=False, t=60.0)], [_lap(1), _lap(0)], 12.0, 10.0),
     ]
-    agg = suite.aggregate(cs, ["risk", "no-risk"])
+    agg = aggregate(cs, ["risk", "no-risk"])
     r = agg["planners"]["risk"]
     assert (r["laps_flown"], r["laps_completed"], r["collisions"]) == (4, 3, 1)
     assert r["collisions_per_lap"]["estimate"] == 0.25 and r["collisions_per_lap"]["high"] > 0.25
@@ -171,11 +174,11 @@ def test_aggregate_numbers():
     # with the per-lap fields of the new closed loop
     laps = [_lap(2, stalls=1, clean=False, depths=[0.01, 0.03]), _lap(0, stalls=0, clean=True, t=9.0)]
     cs = [{"family": "city", "seed": 3, "results": {"planners": {"risk": {"laps": laps}}}}]
-    r = suite.aggregate(cs, ["risk"])["planners"]["risk"]
+    r = aggregate(cs, ["risk"])["planners"]["risk"]
     assert r["penetration_depth_m"]["values"] == [0.01, 0.03] and r["penetration_depth_m"]["max"] == 0.03
     assert r["stalls"] == 1 and r["stalls_per_lap"]["estimate"] == 0.5 and r["clean_laps"] == 1
     assert r["lap_time_s"]["clean"]["n"] == 1 and r["lap_time_s"]["clean"]["median"] == 9.0
-    md = suite.format_markdown(
+    md = format_markdown(
         {
             "suite": "dev",
             "laps": 2,
@@ -185,7 +188,7 @@ def test_aggregate_numbers():
             "noise_scale": 1.0,
             "loop": {},
             "complete": True,
-            "aggregate": suite.aggregate(cs, ["risk"]),
+            "aggregate": aggregate(cs, ["risk"]),
         }
     )
     assert "| risk | 1 | 2 (2) | 2 | 1.000 [" in md and "0.0300" in md
@@ -264,16 +267,16 @@ def test_benchmark_bad_input_exits_2(tmp_path, capsys, args, needle):
 
 
 def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_path, monkeypatch, flown):
-    real = suite._fly_run  # (the counting one)
+    real = suite.evaluate_spec  # (the counting one)
     calls = []
 
-    def fourth_interrupted(family, seed, *rest):
-        calls.append(seed)
+    def fourth_interrupted(spec, planners, **kw):
+        calls.append(spec.seed)
         if len(calls) == 4:  # the second planner of the second course
             raise KeyboardInterrupt
-        return real(family, seed, *rest)
+        return real(spec, planners, **kw)
 
-    monkeypatch.setattr(suite, "_fly_run", fourth_interrupted)
+    monkeypatch.setattr(suite, "evaluate_spec", fourth_interrupted)
     out = tmp_path / "s"
     with pytest.raises(
         KeyboardInterrupt,
@@ -286,7 +289,7 @@ def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_pa
     assert not (out / "gates-1" / "results.json").exists() and (out / "gates-1" / "series_no-risk.npz").is_file()
     part = json.loads((out / "gates-1" / "partial.json").read_text())
     assert list(part["planners"]) == ["no-risk"] and part["suite_run"]["suite"] == "dev"
-    monkeypatch.setattr(suite, "_fly_run", real)
+    monkeypatch.setattr(suite, "evaluate_spec", real)
     del flown[:]
     doc = suite.run_suite("dev", 2, out, families=["gates"], **FAST)
     assert flown == ["gates-1/risk"] and doc["complete"]  # only the missing (course, planner) pair
@@ -299,17 +302,15 @@ def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_pa
 def test_per_planner_tasks_equal_evaluate_on_the_course(tmp_path):
     """The (course, planner) tasks give what one evaluate of the whole course gives (the former
     one-task-per-course scheme): the same noise seed, the same per-planner summaries."""
-    from sim.courses import from_dict
-    from sim.courses.generate import generate, suite_courses, to_toml
-    from sim.evaluate import evaluate
-    from sim.tomlio import tomllib
+    from sim.courses.generate import generate, generate_course, suite_courses, to_toml
+    from sim.experiments.evaluate import evaluate
 
     doc = suite.run_suite("dev", 1, tmp_path / "s", families=["gates"], **FAST)
     [(family, cseed, diff)] = suite_courses("dev", 1, None, ["gates"])
     res = json.loads((tmp_path / "s" / "gates-0" / "results.json").read_text())
     text = to_toml(generate(family, cseed, diff))
     assert (tmp_path / "s" / "gates-0" / "course.toml").read_text() == text
-    course = from_dict(tomllib.loads(text), path="gates-0/course.toml")
+    course = generate_course(family, cseed, diff)
     seed = suite.course_noise_seed(0, family, cseed)
     ref = evaluate(
         course,
