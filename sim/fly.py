@@ -9,9 +9,12 @@ B vehicles in one ``MjModel`` (:func:`sim.vehicle.build_mjcf`), each step
 3. per physics step the lagged motor thrusts (:class:`sim.vehicle.MotorModel`) give thrust along
    body z and body torque, plus body-frame linear drag, written into ``qfrc_applied``; ``mj_step``.
 
-Three small parts keep their own state: :class:`ContactMonitor` (collision events),
-:class:`DivergenceGuard` (freezing diverged vehicles) and :class:`_Recorder` (the samples of one
-:meth:`QuadrotorBatch.advance`, with :class:`ClearanceWindow` for the exact clearance).
+:class:`QuadrotorBatch` runs the step loop and composes parts with one job each:
+:class:`sim.mjbatch.MjBatch` (the ``MjModel``/``MjData`` and the arrays the steps share),
+:class:`sim.reference.SplineReference` (the commanded splines at control steps),
+:class:`ContactMonitor` (collision events), :class:`DivergenceGuard` (freezing diverged
+vehicles) and :class:`_Recorder` (the samples of one :meth:`QuadrotorBatch.advance`, with
+:class:`ClearanceWindow` for the exact clearance).
 
 Performance (the hot path, ~100 numpy operations per step independent of B): the reference, its
 flatness feed-forward and the controller's reference terms are computed for a chunk of steps
@@ -51,12 +54,13 @@ import torch
 
 from risk_models.hausdorff import symmetric_hausdorff
 from torch_mppi import validate
-from torch_mppi.trajectory import sample_basis
 
 from .controller import LeeGains, LeeKernel, load_gains
 from .disturbances import Disturbance, Wind, load_disturbance
+from .mjbatch import MjBatch
+from .reference import SplineReference
 from .sensors import Odometry, OdometryNoise
-from .vehicle import GRAVITY, MotorModel, VehicleParams, build_mjcf, build_site_motor_mjcf, load_vehicle
+from .vehicle import GRAVITY, MotorModel, VehicleParams, load_vehicle
 
 __all__ = [
     "VehicleState",
@@ -411,24 +415,9 @@ class QuadrotorBatch:
         motor_scale = dist.motor_scale if dist is not None and dist.has_motor_fault else None
         if dist is not None:
             noise = dist.scaled_noise(noise)
-        zeros = np.zeros((B, 3))
-        xml = (
-            build_site_motor_mjcf(p, zeros[0], world, physical, inertial=inertial, motor_scale=motor_scale)
-            if site_motors
-            else build_mjcf(p, zeros, world, physical, inertial=inertial)
-        )
-        self.model = mujoco.MjModel.from_xml_string(xml)
-        self.data = mujoco.MjData(self.model)
-        self._qpos = self.data.qpos.reshape(B, 7)
-        self._qvel = self.data.qvel.reshape(B, 6)
-        self._qfrc = self.data.qfrc_applied.reshape(B, 6)
-        self._xmat = self.data.xmat[1:].reshape(B, 3, 3)  # vehicle bodies are 1..B
-        self._disable_unused_stages()
-        # component-major copies of the true state, refreshed after each mj_step1 (hot path)
-        self._qpos_cm, self._qvel_cm = np.empty((7, B)), np.empty((6, B))
-        self._R_cm = np.empty((3, 3, B))
-        self._prev_qpos = self._qpos_cm.T  # state at the start of the current step (a view)
-        self._qfrc_lin_cm = self._qfrc[:, :3].T
+        self._mj = MjBatch(p, B, world, self.physical, self.site_motors, inertial, motor_scale)
+        self.model, self.data = self._mj.model, self._mj.data
+        self._ref = SplineReference(B, self.dt)
         self._neg_drag_cm = -np.asarray(p.drag)[:, None]
         self.kernel = LeeKernel(p, self.gains, B)
         self.motors = MotorModel(p, B, motor_scale)
@@ -437,7 +426,7 @@ class QuadrotorBatch:
         self.guard = DivergenceGuard(B, tilt_limit, (p.mass if inertial is None else inertial[0]) * GRAVITY)
         self.contacts = ContactMonitor(world, B, release, self.dt)
         self.clearance = ClearanceWindow(B, self.record_div)
-        self.reset(zeros)
+        self.reset(np.zeros((B, 3)))
 
     @property
     def release(self) -> float:
@@ -464,24 +453,6 @@ class QuadrotorBatch:
         """(B,) bool: vehicles with a collision event since the last reset."""
         return self.contacts.collided
 
-    def _disable_unused_stages(self) -> None:
-        """Skip MuJoCo pipeline stages that compute nothing for this model (same physics): the
-        constraint solver without contacts/equalities/limits, and damping terms (passive
-        dampers, implicit Euler damping) when no dof is damped."""
-        m, bits = self.model, mujoco.mjtDisableBit
-        flags = 0
-        if (
-            not self.physical
-            and m.neq == 0
-            and m.ntendon == 0
-            and not m.jnt_limited.any()
-            and (m.opt.disableflags & bits.mjDSBL_CONTACT or m.ngeom == 0)
-        ):
-            flags |= bits.mjDSBL_CONSTRAINT
-        if not m.dof_damping.any() and m.ntendon == 0:
-            flags |= bits.mjDSBL_DAMPER | bits.mjDSBL_EULERDAMP
-        m.opt.disableflags |= int(flags)
-
     # ------------------------------------------------------------------ state handling
     def reset(self, position, yaw=None) -> None:
         """Hover at ``position (B, 3)`` [m] with heading ``yaw (B,)`` [rad] (default 0): zero
@@ -502,17 +473,15 @@ class QuadrotorBatch:
         if (norm < 1e-9).any():
             validate.fail("state.quat", "non-zero quaternions (w, x, y, z)", quat)
         quat = quat / norm
-        mujoco.mj_resetData(self.model, self.data)
-        self._qpos[:, :3], self._qpos[:, 3:] = pos, quat
-        self._qvel[:, :3], self._qvel[:, 3:] = vel, omega
-        mujoco.mj_forward(self.model, self.data)
+        mj = self._mj
+        mj.place(pos, quat, vel, omega)
         self.motors.thrust[:] = self.params.hover_thrust / 4.0
         self._command_cm = np.full((4, B), self.params.hover_thrust / 4.0)
         if self.site_motors:
             self.data.act[:] = self.params.hover_thrust / 4.0
         self.step_count = 0
-        self.guard.reset(self._qpos)
-        self._prev_qpos[:] = self._qpos
+        self.guard.reset(mj.qpos)
+        mj.prev_qpos[:] = mj.qpos
         self.contacts.reset(self._distance(pos[None])[0] if self.world is not None else np.full(B, np.inf))
         self.clearance.reset()
         heading = np.arctan2(
@@ -522,7 +491,7 @@ class QuadrotorBatch:
         self.kernel.set_heading(heading)
         hold = np.zeros((B, 1, 6, 3))
         hold[:, 0, 0] = pos
-        self._set_reference(hold, 1.0)
+        self._ref.set(hold, 1.0, self.step_count)
         self.odometry.reset(pos.copy(), vel.copy(), quat.copy(), omega.copy())
         if self.wind is not None:
             self.wind.reset()
@@ -542,9 +511,8 @@ class QuadrotorBatch:
     @property
     def state(self) -> VehicleState:
         """Copy of the true state (B, ...) now."""
-        return VehicleState(
-            self._qpos[:, :3].copy(), self._qvel[:, :3].copy(), self._qpos[:, 3:].copy(), self._qvel[:, 3:].copy()
-        )
+        qpos, qvel = self._mj.qpos, self._mj.qvel
+        return VehicleState(qpos[:, :3].copy(), qvel[:, :3].copy(), qpos[:, 3:].copy(), qvel[:, 3:].copy())
 
     @property
     def measurement(self) -> VehicleState:
@@ -559,82 +527,45 @@ class QuadrotorBatch:
         internally) with segment duration ``T`` [s]. Reference time restarts at 0 now; after
         ``P*T`` the end position is held (zero velocity and higher derivatives)."""
         c = validate.array(coefficients, "coefficients", (self.B, None, 6, 3))
-        self._set_reference(c, validate.number(T, "T", positive=True))
-
-    def _set_reference(self, c: np.ndarray, T: float) -> None:
-        self._coeffs_cm = np.ascontiguousarray(c.reshape(self.B, -1, 3).transpose(2, 1, 0))  # (3, 6P, B)
-        self._P, self._T = c.shape[1], T
-        self._ref_start = self.step_count
-
-    def _basis(self, steps: np.ndarray) -> np.ndarray:
-        """Spline basis (5, n, 6P) of the current reference at control ``steps (n,)``."""
-        t = (steps - self._ref_start) * self.dt
-        horizon = self._P * self._T
-        basis = sample_basis(
-            self._P, self._T, torch.from_numpy(np.clip(t, 0.0, horizon)), order=4, dtype=torch.float64
-        ).numpy()  # (5, n, 6P)
-        beyond = t > horizon
-        if beyond.any():
-            basis[1:, beyond] = 0.0
-        return basis
-
-    def _reference_cm(self, basis: np.ndarray) -> np.ndarray:
-        """Reference (5, 3, n, B) (component-major): pos, vel, acc, jerk, snap from the
-        :meth:`_basis` ``(5, n, 6P)`` of n steps.
-
-        Computed as 15 small matrix products whose size stays below OpenBLAS' threading
-        threshold: a threaded BLAS call leaves its worker threads spinning, which on a
-        2-core machine slows the whole step loop down."""
-        n, k = basis.shape[1], basis.shape[-1]
-        out = np.empty((5, 3, n, self.B))
-        rows = max(1, int(2e5 // (k * self.B)))
-        for d in range(5):
-            for i in range(3):
-                for r0 in range(0, n, rows):
-                    np.matmul(basis[d, r0 : r0 + rows], self._coeffs_cm[i], out=out[d, i, r0 : r0 + rows])
-        return out
+        self._ref.set(c, validate.number(T, "T", positive=True), self.step_count)
 
     @property
     def reference(self) -> ReferenceState:
         """The commanded state at the current time."""
-        r = self._reference_cm(self._basis(np.array([self.step_count])))[:, :, 0]  # (5, 3, B)
+        r = self._ref.at(self.step_count)  # (5, 3, B)
         return ReferenceState(*(np.ascontiguousarray(r[i].T) for i in range(5)), yaw=self.yaw.copy())
 
     # ------------------------------------------------------------------ stepping
-    def _refresh_cm(self) -> None:
-        """Component-major copies of qpos, qvel and the true attitude (after mj_step1)."""
-        np.copyto(self._qpos_cm, self._qpos.T)
-        np.copyto(self._qvel_cm, self._qvel.T)
-        np.copyto(self._R_cm, self._xmat.transpose(1, 2, 0))
-
     def _apply_forces(self) -> None:
         """qfrc_applied from motor thrusts (fast variant) and body-frame drag; kinematics current
-        and :meth:`_refresh_cm` done: force = R (-diag(drag) R^T (v - v_wind) + f e3), torque =
-        body M (force at the body origin: the free joint's translational dofs)."""
-        R, v = self._R_cm, self._qvel_cm[:3]
+        and the component-major copies refreshed (:meth:`sim.mjbatch.MjBatch.refresh_cm`):
+        force = R (-diag(drag) R^T (v - v_wind) + f e3), torque = body M (force at the body
+        origin: the free joint's translational dofs)."""
+        mj = self._mj
+        R, v = mj.R_cm, mj.qvel_cm[:3]
         if self.wind is not None:
             v = v - self.wind.velocity_cm
         vb = (R * v[:, None]).sum(0)  # R^T v
         vb *= self._neg_drag_cm
         if self.site_motors:
-            (R * vb).sum(1, out=self._qfrc_lin_cm)
+            (R * vb).sum(1, out=mj.qfrc_lin_cm)
         else:
             w = self.motors.wrench_cm()
             vb[2] += w[0]
-            (R * vb).sum(1, out=self._qfrc_lin_cm)
-            self._qfrc[:, 3:] = w[1:].T
+            (R * vb).sum(1, out=mj.qfrc_lin_cm)
+            mj.qfrc[:, 3:] = w[1:].T
             self.motors.update_cm(self._command_cm)
         if self.guard.any:
-            self._qfrc[self.guard.diverged] = self.guard.hold_wrench
+            mj.qfrc[self.guard.diverged] = self.guard.hold_wrench
 
     def _control_step(self, A: np.ndarray, Wdd: np.ndarray) -> None:
         """One control step with the prepared reference terms ``A (3, B)``, ``Wdd (3, 2, B)``
         (:meth:`LeeKernel.prepare`)."""
-        m, d, odo = self.model, self.data, self.odometry
+        m, d, odo, mj = self.model, self.data, self.odometry, self._mj
         mujoco.mj_step1(m, d)  # kinematics of the current state: xmat = true attitude
-        self._refresh_cm()
-        q, qv = self._qpos_cm, self._qvel_cm
-        odo.update_cm(self.step_count, q[:3], qv[:3], q[3:], self._R_cm, qv[3:])
+        mj.refresh_cm()
+        q, qv = mj.qpos_cm, mj.qvel_cm
+        odo.update_cm(self.step_count, q[:3], qv[:3], q[3:], mj.R_cm, qv[3:])
         self._command_cm = self.kernel.commands(odo.pos_cm, odo.vel_cm, odo.R_cm, odo.omega_cm, A, Wdd)
         if self.site_motors:
             d.ctrl[:] = self._command_cm[:, 0]
@@ -643,12 +574,11 @@ class QuadrotorBatch:
         for sub in range(self.params.substeps):
             if sub:
                 mujoco.mj_step1(m, d)
-                np.copyto(self._qvel_cm, self._qvel.T)
-                np.copyto(self._R_cm, self._xmat.transpose(1, 2, 0))
+                mj.refresh_motion_cm()
             self._apply_forces()
             mujoco.mj_step2(m, d)
         self.step_count += 1
-        self.guard.check(self._qpos, self._qvel, self._prev_qpos, self.step_count * self.dt)
+        self.guard.check(mj.qpos, mj.qvel, mj.prev_qpos, self.step_count * self.dt)
 
     def _chunk_steps(self) -> int:
         # ~16k vehicle-steps per chunk: the chunk's reference arrays (3, n, B) stay cache-sized
@@ -673,24 +603,32 @@ class QuadrotorBatch:
                 m = min(chunk, start + n - c0)
                 if (c0 - start) % basis_steps == 0:  # one spline-basis evaluation per ~500 steps
                     b0 = c0
-                    basis = self._basis(np.arange(c0, min(c0 + basis_steps, start + n) + 1))
-                ref = self._reference_cm(basis[:, c0 - b0 : c0 - b0 + m + 1])  # (5, 3, m+1, B)
-                r = ref[:, :, :m]
-                W, dW = self.kernel.feedforward(r[2], r[3], r[4])
-                A, Wdd = self.kernel.prepare(r[0], r[1], r[2], W, dW)
-                trail = np.empty((m, self.B, 3)) if self.world is not None else None
-                for j in range(m):
-                    self._control_step(A[j], Wdd[j])
-                    if trail is not None:
-                        trail[j] = self._qpos[:, :3]
-                    if self.step_count % self.record_div == 0:
-                        rec.sample(self._qpos, self._qvel, ref[0, :, j + 1], ref[1, :, j + 1])
-                if trail is not None:
-                    d = self._distance(trail)  # (m, B) after steps c0+1 .. c0+m
-                    self.contacts.update(c0 + 1, trail, d)
-                    rec.clearance(self.clearance.take(c0 + 1, d))
+                    basis = self._ref.basis(np.arange(c0, min(c0 + basis_steps, start + n) + 1))
+                self._fly_chunk(c0, self._ref.derivatives_cm(basis[:, c0 - b0 : c0 - b0 + m + 1]), rec)
         t = np.asarray(rec_steps, dtype=float) * self.dt
         return rec.recording(t, self.events[n_events:], self.diverged)
+
+    def _fly_chunk(self, c0: int, ref: np.ndarray, rec: _Recorder) -> None:
+        """The m control steps after step ``c0``, given the reference ``ref (5, 3, m + 1, B)`` at
+        steps ``c0 .. c0 + m``: the controller's reference terms for all of them at once, then
+        step by step control, physics and the record samples, then the chunk's clearances
+        (collision events and recorded minima) in one batched call."""
+        m = ref.shape[2] - 1
+        qpos, qvel = self._mj.qpos, self._mj.qvel
+        r = ref[:, :, :m]
+        W, dW = self.kernel.feedforward(r[2], r[3], r[4])
+        A, Wdd = self.kernel.prepare(r[0], r[1], r[2], W, dW)
+        trail = np.empty((m, self.B, 3)) if self.world is not None else None
+        for j in range(m):
+            self._control_step(A[j], Wdd[j])
+            if trail is not None:
+                trail[j] = qpos[:, :3]
+            if self.step_count % self.record_div == 0:
+                rec.sample(qpos, qvel, ref[0, :, j + 1], ref[1, :, j + 1])
+        if trail is not None:
+            d = self._distance(trail)  # (m, B) after steps c0+1 .. c0+m
+            self.contacts.update(c0 + 1, trail, d)
+            rec.clearance(self.clearance.take(c0 + 1, d))
 
     # ------------------------------------------------------------------ collisions
     def _distance(self, points: np.ndarray) -> np.ndarray:
