@@ -267,7 +267,7 @@ def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None) 
 def _code_fingerprint() -> str:
     """sha256 over the sources that determine a shard's content (the flight simulator, its
     parameters, the spline code, the sampling, the distance labels and this file)."""
-    files = [_REPO / "sim" / f"{m}.py" for m in ("fly", "controller", "sensors", "vehicle")]
+    files = [_REPO / "sim" / f"{m}.py" for m in ("fly", "mjbatch", "reference", "controller", "sensors", "vehicle")]
     files += sorted((_REPO / "sim" / "params").glob("*.toml"))
     files += [
         _REPO / "torch_mppi" / "trajectory.py",
