@@ -154,14 +154,14 @@ def test_geodesic_goal_distance_decreases_along_a_detour_where_euclidean_does_no
     )
     euc = ProgressCost(1.0).integrand
     term = ProgressCost(1.0, metric="geodesic", world=world)
-    term.bind(goal)
     dg, de = term.integrand(b, goal)[0], euc(b, goal)[0]
     assert bool((dg[1:] - dg[:-1] < 1e-2).all())  # geodesic: monotone down the detour (up to the grid)
     assert float(dg[0] - dg[-1]) > 3.0
     assert float(de.max()) > float(de[0]) + 0.2  # Euclidean grows while going round: a local minimum
     assert float(dg[0]) > float(de[0]) + 1.0  # the wall makes the way > 1 m longer
     assert float(dg[-1]) == pytest.approx(float(de[-1]), abs=0.05)  # no obstacle in between at the end
-    # a goal term called on its own binds itself; geodesic and Euclidean goal terms differ in key
+    # a goal term called on its own looks its field up (the world's cache);
+    # geodesic and Euclidean goal terms differ in key
     g = GoalCost(2.0, metric="geodesic", world=world)
     assert float(g(b, goal)) == pytest.approx(2.0 * float(dg[-1]), rel=1e-6)
     assert g.key != GoalCost(1.0).key and g.key == ProgressCost(1.0, metric="geodesic", world=world).key

@@ -1,10 +1,10 @@
 """The planner's fused hot path (issue #11 §2) equals the generic per-term / per-feature reference.
 
 The planner samples trajectories time-major (:class:`torch_mppi.samples.Samples`, ``X (3, 4K, N)``);
-every cost term has a time-major integrand and the risk estimators a per-plan fused form (the
+every cost term has one time-major integrand and the risk estimators a per-plan fused form (the
 MLP's features and first layer folded into one product).  Here every fast result is compared with
-the same quantity computed from a plain ``TrajectoryBatch`` holding contiguous copies of the same
-samples, to float32 rounding.
+the same quantity computed by the readable reference forms (``tests/reference_costs.py``) from a
+plain ``TrajectoryBatch`` holding contiguous copies of the same samples, to float32 rounding.
 """
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import reference_costs as reference
 import torch
 
 import risk_models
 from risk_models.features import trajectory_features
-from torch_mppi import _heap
 from torch_mppi.costs import ConstantRisk
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.trajectory import TrajectoryBatch
@@ -79,14 +79,14 @@ def _close(fast, ref, rel=1e-5):
 @pytest.mark.parametrize(
     "config", [PlannerConfig.paper(), PlannerConfig(w_penetration=1000.0)], ids=["paper", "default"]
 )
-def test_every_fast_term_and_the_total_equal_the_generic_reference(world, mlp, config):
+def test_every_fast_term_and_the_total_equal_the_reference(world, mlp, config):
     planner = MPPIPlanner(world, config, risk=mlp)
     goal = torch.tensor([5.5, 3.5, Z])
-    planner.bind_goal(goal)
     R, start = _samples(257, 1)
     with torch.inference_mode():
-        planner.context(start)
-        s = planner.samples(R, start)
+        ctx = planner.context(start, goal)
+        cost = planner.plan_cost(ctx)
+        s = cost.samples(R)
         X_before = s.X.clone()
         ref = _generic(s.batch)
         speed, thrust, jerk, fz = s.kinematics
@@ -99,20 +99,25 @@ def test_every_fast_term_and_the_total_equal_the_generic_reference(world, mlp, c
         )
         total_ref = 0
         for term in planner.terms:
-            c_ref = term(ref, goal)
-            # the time-major integrand, integrated with the term's weights (tiled over its blocks)
-            I = term.time_major(s, goal)
+            c_ref = reference.cost(term, ref, goal)
+            # the term's integrand for this plan, integrated with its weights (tiled over its blocks)
+            I = term.prepare(ctx)(s)
             assert I.shape == (term.time_major_rows * s.K, s.N)
             w = (term.weight * term.quadrature(s.weights)).repeat(term.time_major_rows)
             _close(I.t() @ w, c_ref)
-            _close(term(s.batch, goal), c_ref)  # the generic path on the views
+            _close(term(ref, goal), c_ref)  # on a batch from elsewhere: the same integrand, converted
             total_ref = total_ref + c_ref
-        # the MPPI hot path: each integrand once, accumulated term by term
-        _close(planner.total_cost(s, goal), total_ref)
+        # the MPPI hot path: each integrand once, accumulated group by group
+        _close(cost.total(s), total_ref)
         out = torch.empty(R.shape[0])
-        planner.total_cost(planner.samples(R, start), goal, out=out)
+        cost(R, out=out)
         _close(out, total_ref)
-        _close(planner.total_cost(ref, goal), total_ref)  # the reference path of total_cost
+        _close(planner.total_cost(s, goal), total_ref)
+        _close(planner.total_cost(ref, goal), total_ref)  # a batch without a common start
+        parts = cost.breakdown(R)
+        _close(sum(parts.values()), total_ref)
+        for name in ("goal", "progress", "risk"):
+            _close(parts[name], sum(reference.cost(t, ref, goal) for t in planner.terms if t.name == name))
         # nothing in the hot path writes into the samples
         assert torch.equal(s.X, X_before)
     names = {t.name for t in planner.terms}
@@ -147,27 +152,30 @@ def test_fused_mlp_bound_equals_the_reference(world, mlp, N, v0):
         _close(est.fused(ctx)(s), est(ref), rel=2e-5)
         _close(mlp.fused(ctx)(s), mlp(ref), rel=2e-5)
         risk_term = next(t for t in planner.terms if t.name == "risk")
-        _close(risk_term.time_major(s, None).t() @ s.weights, risk_term(ref, None) / risk_term.weight)
+        _close(risk_term.prepare(ctx)(s).t() @ s.weights, reference.cost(risk_term, ref, None) / risk_term.weight)
 
 
-def test_risk_term_never_uses_a_fusion_folded_for_another_start(world, mlp):
-    """A risk term bound to one start (the last plan) still gives the right bound for samples
-    from another start: the generic path, not the stale folding."""
+def test_a_plan_cost_only_sees_samples_of_its_own_start(world, mlp):
+    """A folding is only valid for the start it was made for (applied to samples from another
+    start it is wrong), so a plan's cost builds its samples itself, from its context's start:
+    two plans from two starts each equal their own reference, whatever the order."""
     planner = MPPIPlanner(world, PlannerConfig.paper(), risk=mlp)
     R, start = _samples(64, 7)
     other = start.clone()
     other[1] = torch.tensor([-0.4, 0.9, 0.0])
     risk_term = next(t for t in planner.terms if t.name == "risk")
+    goal = torch.tensor([5.5, 3.5, Z])
     with torch.inference_mode():
-        ctx = planner.context(start)
-        s = planner.samples(R, other)
-        ref = risk_term(_generic(s.batch), None) / risk_term.weight
-        # the folding for `start` applied to these samples would be wrong: the guard matters
-        stale = mlp.fused(ctx)(s)
-        assert float((stale - mlp(_generic(s.batch))).abs().max()) > 1e-4
-        _close(risk_term.time_major(s, None).t() @ s.weights, ref)
-        planner.context(other)  # bound to the samples' start: the fused path, same numbers
-        _close(risk_term.time_major(s, None).t() @ s.weights, ref, rel=2e-5)
+        s_other = planner.samples(R, other)
+        stale = mlp.fused(planner.context(start))(s_other)
+        assert float((stale - mlp(_generic(s_other.batch))).abs().max()) > 1e-4  # the reason
+        costs = {tuple(x.flatten().tolist()): planner.plan_cost(planner.context(x, goal)) for x in (start, other)}
+        for x in (other, start, other):
+            cost = costs[tuple(x.flatten().tolist())]
+            s = cost.samples(R)
+            assert torch.equal(s.start, x)
+            ref = reference.cost(risk_term, _generic(s.batch), None)
+            _close(cost.breakdown(R)["risk"], ref, rel=2e-5)
 
 
 def test_fused_estimators_follow_their_state(world):
@@ -205,18 +213,9 @@ def test_fast_paths_do_not_depend_on_a_previous_call(world):
     with torch.inference_mode():
         for N, seed in ((31, 0), (300, 1), (31, 2)):
             R, start = _samples(N, seed)
-            planner.context(start)
-            s = planner.samples(R, start)
-            ref = sum(term(_generic(s.batch), goal) for term in planner.terms)
-            _close(planner.total_cost(s, goal), ref)
-
-
-def test_keep_heap_is_once_per_process_and_can_be_switched_off(monkeypatch):
-    assert isinstance(_heap.keep_heap(), bool)
-    monkeypatch.setattr(_heap, "_done", None)
-    monkeypatch.setenv("TORCH_MPPI_KEEP_HEAP", "0")
-    assert _heap.keep_heap() is False
-    assert _heap.keep_heap() is False  # remembered: no second attempt
+            cost = planner.plan_cost(planner.context(start, goal))
+            ref = reference.total(planner.terms, _generic(cost.samples(R).batch), goal)
+            _close(cost(R), ref)
 
 
 def test_fast_flatness_and_goal_integrands_with_every_limit_active(world):
@@ -231,12 +230,44 @@ def test_fast_flatness_and_goal_integrands_with_every_limit_active(world):
     with torch.inference_mode():
         s = planner.samples(R, start)
         ref = _generic(s.batch)
-        parts = term.violations(ref)  # (N, 4, K)
+        parts = reference.violations(term, ref)  # (N, 4, K)
         assert bool((parts.amax(dim=(0, 2)) > 0).all())  # every part active
         K = s.K
         tm = term.time_major(s, goal).view(4, K, -1)  # rows speed, thrust, tilt, body rate
         _close(tm.permute(2, 0, 1), parts)
+        _close(term.violations(ref), parts)
         _close(term.integrand(ref, goal), parts.sum(dim=-2))
         for t in (GoalCost(1.0), ProgressCost(1.0)):
             _close(t.time_major(s, goal).t(), (ref.pos - goal).norm(dim=-1))
             _close(t.integrand(ref, goal), (ref.pos - goal).norm(dim=-1))
+
+
+def test_planning_leaves_the_allocator_alone_until_asked(monkeypatch):
+    """The library changes no process-wide setting by itself: a plan never calls mallopt; the
+    explicit opt-in does, once, and can be switched off from the environment."""
+    import ctypes
+
+    from torch_mppi import allocator, tune_allocator
+
+    calls = []
+    real_cdll = ctypes.CDLL
+
+    def spy(name, *a, **kw):
+        lib = real_cdll(name, *a, **kw)
+        calls.append(name)
+        return lib
+
+    monkeypatch.setattr(ctypes, "CDLL", spy)
+    monkeypatch.setattr(allocator, "_done", None)
+    w = World([Box(center=(2.5, 1.5, 0.75), size=(0.4, 0.6, 1.5))], BOUNDS)
+    MPPIPlanner(w, PlannerConfig.paper(n_iter=2), risk=ConstantRisk(0.03)).plan(
+        (0.5, 0.5, Z), (0, 0, 0), (0, 0, 0), (5.0, 3.0, Z)
+    )
+    assert calls == [] and allocator._done is None
+    monkeypatch.setenv("TORCH_MPPI_KEEP_HEAP", "0")
+    assert tune_allocator() is False and calls == []
+    monkeypatch.setattr(allocator, "_done", None)
+    monkeypatch.delenv("TORCH_MPPI_KEEP_HEAP")
+    first = tune_allocator()
+    assert isinstance(first, bool) and len(calls) == 1
+    assert tune_allocator() is first and len(calls) == 1  # once per process

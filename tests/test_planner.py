@@ -3,6 +3,7 @@
 import math
 
 import pytest
+import reference_costs
 import torch
 
 from torch_mppi.costs import ConstantRisk
@@ -182,14 +183,15 @@ def test_default_preset_adds_our_changes_and_paper_keeps_the_paper():
 def test_fast_total_cost_equals_the_per_term_reference_with_geodesic_and_penetration(gap_world):
     planner = MPPIPlanner(gap_world, PlannerConfig(n_iter=2), risk=ConstantRisk(0.05))
     goal = torch.tensor([3.5, 1.0, Z])
-    planner.bind_goal(goal)
     g = torch.Generator().manual_seed(0)
     noise = 0.4 * torch.randn(64, 2, 3, generator=g) * torch.tensor([1, 1, 0])
     R = torch.tensor([[2.0, 1.0, Z], [3.5, 1.0, Z]]) + noise
     start = torch.tensor([[0.5, 0.0, Z], [0.5, 0.2, 0.0], [0.0, 0.0, 0.0]])
     batch = planner.trajectories(R, start)
-    ref = sum(planner.cost_breakdown(batch, goal).values())
-    torch.testing.assert_close(planner.total_cost(batch, goal), ref, rtol=1e-5, atol=1e-4)
+    ref = reference_costs.total(planner.terms, batch, goal)
+    fast = planner.plan_cost(planner.context(start, goal))(R)  # the MPPI hot path
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(sum(planner.cost_breakdown(batch, goal).values()), ref, rtol=1e-5, atol=1e-4)
     names = {t.name for t in planner.terms}
     assert {"goal", "progress", "penetration", "risk"} <= names
     # the geodesic goal term reads the cost-to-go: behind the wall it exceeds the Euclidean distance

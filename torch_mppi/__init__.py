@@ -1,10 +1,12 @@
 """torch_mppi: waypoint-space MPPI planning with min-jerk splines, batched in torch.
 
 Pure tensor code: it imports nothing else of this project (the simulator, the risk models and
-the training code build on it, never the other way round).
+the training code build on it, never the other way round). It changes no process-wide
+setting on its own: :func:`tune_allocator` is an explicit opt-in for programs that plan a lot.
 """
 
 from ._version import __version__
+from .allocator import tune_allocator
 from .costs import ConstantRisk, RiskEstimator
 from .fields import FieldOptions
 from .planner import MPPIPlanner, PlannerConfig, PlanResult
@@ -26,4 +28,5 @@ __all__ = [
     "World",
     "evaluate",
     "min_jerk_coefficients",
+    "tune_allocator",
 ]

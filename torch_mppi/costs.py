@@ -3,9 +3,19 @@
 Every term is a small unit with a ``name`` and a ``weight``; all read the same batch and
 ``term(batch, goal)`` returns an ``(N,)`` cost (weight applied), so a user can evaluate any of
 them alone and the planner reports the per-term breakdown of the plan it returns (Nav2-style
-"critics").  For speed, every term is written as ``weight * integrand (N, K) @ quadrature (K,)``:
-the planner stacks all integrands and integrates them with one product, and terms that share an
-integrand (same ``key``: the goal and progress terms both read ``||x(t) - x_g||``) compute it once.
+"critics").  Every term is ``weight * integrand @ quadrature (K,)`` with one production integrand,
+:meth:`CostTerm.time_major`, on the planner's time-major samples (:mod:`torch_mppi.samples`):
+the planner integrates all terms with one product each, and terms that share an integrand (same
+``key``: the goal and progress terms both read ``||x(t) - x_g||``) compute it once.  A
+:class:`~torch_mppi.trajectory.TrajectoryBatch` from anywhere else is converted to that layout
+(:meth:`Samples.from_batch <torch_mppi.samples.Samples.from_batch>`), so a term has one
+implementation whatever it is called on; the readable ``(N, K)`` reference forms of the built-in
+terms live in the tests (``tests/reference_costs.py``), with the equivalence tests.
+
+Per-plan inputs are **arguments**: once per plan the planner hands every term the plan's
+:class:`~torch_mppi.samples.PlanContext` (start state, goal, sample map) and gets back the term's
+integrand for that plan (:meth:`CostTerm.prepare`); no term keeps state that a caller must bind
+or reset.
 
 Integration rule
 ----------------
@@ -27,8 +37,8 @@ Terms
   path to the goal, :meth:`torch_mppi.world.World.cost_to_go`).  The Euclidean distance has
   local minima behind obstacles -- a plan pulled straight at the goal stops in front of a
   trunk; the cost-to-go decreases along every detour that leads to the goal.  A geodesic term
-  is *bound* to its goal's field once per ``plan()`` call (:meth:`GoalCost.bind`; the world
-  caches one field per goal), so its integrand is one ``grid_sample`` lookup, like the ESDF.
+  looks its goal's field up once per plan (:meth:`CostTerm.prepare`; the world keeps the one
+  cache of fields), so its integrand is one ``grid_sample`` lookup, like the ESDF.
 * :class:`FlatnessConstraints` -- ``C_ct`` (Eq. 12): by differential flatness the commanded
   thrust and attitude follow from the trajectory, so the speed limit (``||v|| <= v_max``), the
   thrust limit (``||a + g e3|| <= thrust_max``, mass-normalised), the tilt limit (thrust direction
@@ -53,15 +63,14 @@ Terms
   sample already touching an obstacle gets a large finite risk (``~ d_hat_H / 1 mm``) instead of
   a division by zero or a negative, "safe-looking" ratio; the obstacle term penalises it anyway.
 
-Terms that need the distance field read ``batch.distance`` (filled by the planner from the
-world's ESDF); call ``batch.with_distance(world.esdf(batch.pos))`` when using them directly.
+Terms that need the distance field read the samples' ``distance`` (filled by the planner from
+the world's ESDF); call ``batch.with_distance(world.esdf(batch.pos))`` when using them directly.
 """
 
 from __future__ import annotations
 
 import math
-from abc import ABC, abstractmethod
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -69,8 +78,9 @@ import torch
 from torch import Tensor
 
 from . import validate
+from .fields import FieldOptions
 from .samples import PlanContext, Samples
-from .trajectory import TrajectoryBatch, _norm3
+from .trajectory import TrajectoryBatch
 
 __all__ = [
     "RiskEstimator",
@@ -90,13 +100,17 @@ __all__ = [
 #: the goal distances of :class:`GoalCost` / :class:`ProgressCost`
 GOAL_METRICS = ("euclidean", "geodesic")
 
+#: a term's integrand for one plan: time-major samples -> ``(rows * K, N)``
+Integrand = Callable[[Samples], Tensor]
+
 
 @runtime_checkable
 class RiskEstimator(Protocol):
     """Anything that bounds the tracking error of commanded trajectories.
 
     ``estimator(batch)`` returns ``d_hat_H`` of shape ``batch.pos.shape[:-2]`` (one bound per
-    trajectory) in metres, in the batch's dtype.
+    trajectory) in metres, in the batch's dtype. Optionally ``fused(context)`` returns the same
+    function on the planner's time-major samples, folded for one plan (:func:`fused_estimator`).
     """
 
     def __call__(self, batch: TrajectoryBatch) -> Tensor: ...
@@ -120,23 +134,28 @@ class ConstantRisk:
         return lambda samples: samples.X.new_full((samples.N,), d)
 
 
-def _need_distance(batch: TrajectoryBatch, who: str) -> Tensor:
-    if batch.distance is None:
-        raise ValueError(f"{who} needs batch.distance; build it with batch.with_distance(world.esdf(batch.pos))")
-    return batch.distance
-
-
 def _finite(x, name: str, positive: bool = False) -> float:
     return validate.number(x, name, positive=positive, nonneg=not positive)
 
 
-class CostTerm(ABC):
-    """A weighted cost term: ``weight * integrand (N, K) @ quadrature (K,)``.
+def _need_distance(samples: Samples, who: str) -> Tensor:
+    if samples.distance is None:
+        raise ValueError(f"{who} needs batch.distance; build it with batch.with_distance(world.esdf(batch.pos))")
+    return samples.distance
 
-    Subclasses set ``name`` and implement :meth:`integrand`. Running costs integrate over the
-    horizon (``quadrature`` = the batch's trapezoid weights); terminal costs set
-    ``terminal = True`` and read the last sample only. Terms with equal :attr:`key` have equal
-    integrands, which the planner then computes once.
+
+class CostTerm:
+    """A weighted cost term: ``weight * integrand @ quadrature (K,)``.
+
+    Subclasses set ``name`` and implement :meth:`time_major`, the term's integrand on the
+    planner's time-major samples ``(time_major_rows * K, N)`` (``time_major_rows`` blocks of
+    ``(K, N)`` that share the quadrature weights); a term whose integrand needs per-plan inputs
+    beyond the goal overrides :meth:`prepare` instead. A user term may implement the readable
+    ``integrand(batch, goal) -> (N, K)`` on a :class:`~torch_mppi.trajectory.TrajectoryBatch`
+    instead (it then reads the samples' batch views, no copy). Running costs integrate over the
+    horizon (``quadrature`` = the trapezoid weights); terminal costs set ``terminal = True`` and
+    read the last sample only. Terms with equal :attr:`key` have equal integrands, which the
+    planner then computes once.
     """
 
     name = "term"
@@ -144,28 +163,37 @@ class CostTerm(ABC):
     #: ``time_major`` returns ``(time_major_rows * K, N)``: blocks that share the weights (summed)
     time_major_rows = 1
 
+    def __init_subclass__(cls, **kw):
+        super().__init_subclass__(**kw)
+        own = lambda m: getattr(cls, m) is not getattr(CostTerm, m)  # noqa: E731
+        if not (own("time_major") or own("prepare") or own("integrand")):
+            raise TypeError(f"{cls.__name__} must implement CostTerm.time_major (or integrand)")
+
     def __init__(self, weight: float):
         self.weight = _finite(weight, f"{type(self).__name__}.weight")
 
-    @abstractmethod
-    def integrand(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
-        """Unweighted integrand ``(N, K)``."""
-
     @property
     def key(self) -> Hashable:
-        """Identifies the integrand: terms with equal keys compute the same ``integrand``."""
+        """Identifies the integrand: terms with equal keys compute the same integrand."""
         return id(self)
 
-    def time_major(self, samples: Samples, goal: Tensor) -> Tensor:
-        """The integrand on the planner's time-major samples, ``(K, N)``
-        (:mod:`torch_mppi.samples`). This default reads ``samples.batch`` (views in the
-        ``(N, K, 3)`` layout), so any term works in the planner; the built-in terms override it
-        with a direct computation on the ``(K, N)`` blocks."""
+    def time_major(self, samples: Samples, goal: Tensor | None) -> Tensor:
+        """The unweighted integrand ``(time_major_rows * K, N)`` on time-major samples."""
         return self.integrand(samples.batch, goal).t()
 
-    def bind_plan(self, context: PlanContext) -> None:  # noqa: B027 (an optional hook)
-        """Called once per ``plan()`` call with what stays fixed during it (the start state).
-        A no-op by default."""
+    def prepare(self, context: PlanContext) -> Integrand:
+        """This term's integrand for one plan (``context``: the plan's start, goal and sample
+        map), a function of the plan's samples. Called once per ``plan()`` call; the term keeps
+        nothing of it."""
+        goal, f = context.goal, self.time_major
+        return lambda samples: f(samples, goal)
+
+    def integrand(self, batch: TrajectoryBatch, goal: Tensor | None) -> Tensor:
+        """The unweighted integrand ``(N, K)`` of any batch (the time-major one, transposed;
+        ``time_major_rows`` blocks summed)."""
+        I = self.prepare(_batch_context(batch, goal))(Samples.from_batch(batch))
+        K = batch.t.shape[0]
+        return I.view(self.time_major_rows, K, -1).sum(0).t()
 
     def quadrature(self, weights: Tensor) -> Tensor:
         """Quadrature weights ``(K,)`` given the batch's trapezoid weights."""
@@ -175,12 +203,30 @@ class CostTerm(ABC):
         q[-1] = 1.0
         return q
 
-    def __call__(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
+    def __call__(self, batch: TrajectoryBatch, goal: Tensor | None) -> Tensor:
         """Weighted cost ``(N,)`` of every trajectory in ``batch`` for goal ``(3,)``."""
         return (self.integrand(batch, goal) @ self.quadrature(batch.weights)) * self.weight
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(weight={self.weight:g})"
+
+
+def _batch_context(batch: TrajectoryBatch, goal) -> PlanContext:
+    """The context of trajectories with no common start (any batch)."""
+    goal = None if goal is None else torch.as_tensor(goal, dtype=batch.pos.dtype)
+    return PlanContext(A=None, t=batch.t, weights=batch.weights, start=None, goal=goal)
+
+
+def _field_options(who: str, options, **legacy) -> FieldOptions:
+    """``options``, or the legacy keywords (``resolution``, ``margin``, ``radius``) as options."""
+    given = {k: v for k, v in legacy.items() if v is not None}
+    if options is None:
+        return FieldOptions(**given)
+    if not isinstance(options, FieldOptions):
+        validate.fail(f"{who}.options", "a FieldOptions or None", options)
+    if given:
+        validate.fail(f"{who}.options", f"None when {', '.join(given)} is given", options)
+    return options
 
 
 class _GoalDistance(CostTerm):
@@ -189,12 +235,14 @@ class _GoalDistance(CostTerm):
     Args:
         weight: the term's weight.
         metric: ``"euclidean"`` (``||x - x_g||``) or ``"geodesic"`` (the cost-to-go of
-            ``world.cost_to_go(goal, resolution, margin, radius)``).
+            ``world.cost_to_go(goal, options)``).
         world: the :class:`~torch_mppi.world.World` (needed for ``"geodesic"``).
-        resolution, margin, radius: the cost-to-go grid [m] (``"geodesic"`` only).
+        options: the cost-to-go grid, a :class:`~torch_mppi.fields.FieldOptions` (``"geodesic"``
+            only; default ``FieldOptions()``); ``resolution``, ``margin``, ``radius`` [m] are
+            accepted instead, as before.
 
-    A geodesic term reads the field it is bound to (:meth:`bind`); calling the term directly
-    (``term(batch, goal)``) binds it to ``goal`` first.
+    A geodesic term reads its goal's field from the world's cache, once per plan
+    (:meth:`prepare`).
     """
 
     def __init__(
@@ -202,54 +250,34 @@ class _GoalDistance(CostTerm):
         weight: float,
         metric: str = "euclidean",
         world=None,
-        resolution: float = 0.05,
-        margin: float = 0.02,
-        radius: float = 0.06,
+        options: FieldOptions | None = None,
+        *,
+        resolution: float | None = None,
+        margin: float | None = None,
+        radius: float | None = None,
     ):
         super().__init__(weight)
         who = type(self).__name__
         self.metric = validate.one_of(metric, f"{who}.metric", GOAL_METRICS)
-        self.field = None
+        self.world = world
+        self.options = None
         if self.metric == "geodesic":
             if world is None or not callable(getattr(world, "cost_to_go", None)):
                 validate.fail(f"{who}.world", "a World (the geodesic metric needs its cost_to_go)", world)
-            self.world = world
-            self.field_options = dict(
-                resolution=_finite(resolution, f"{who}.resolution", positive=True),
-                margin=_finite(margin, f"{who}.margin"),
-                radius=_finite(radius, f"{who}.radius"),
-            )
-            self._fields: dict = {}
-            self.integrand = self._geodesic  # resolved once: no metric branch per call
-            self.time_major = self._geodesic_time_major
+            self.options = _field_options(who, options, resolution=resolution, margin=margin, radius=radius)
+            self.prepare = self._prepare_geodesic  # resolved once: no metric branch per plan
 
     @property
     def key(self) -> Hashable:
         if self.metric == "euclidean":
             return "goal_distance"
-        return ("goal_geodesic", id(self.world), tuple(sorted(self.field_options.items())))
+        return ("goal_geodesic", id(self.world), self.options)
 
-    def field_for(self, goal: Tensor):
-        """The cost-to-go field of ``goal (3,)`` in ``goal``'s dtype (cached per goal and dtype).
+    def field(self, goal: Tensor):
+        """The cost-to-go field of ``goal (3,)`` in ``goal``'s dtype (the world's cache).
 
         Raises ValueError (naming the goal) if the goal lies inside an inflated obstacle."""
-        k = (tuple(float(v) for v in goal.reshape(-1).tolist()), goal.dtype)
-        f = self._fields.get(k)
-        if f is None:
-            f = self.world.cost_to_go(k[0], **self.field_options).to(dtype=goal.dtype)
-            while len(self._fields) >= 16:
-                self._fields.pop(next(iter(self._fields)))
-            self._fields[k] = f
-        return f
-
-    def bind(self, goal: Tensor, field=None) -> None:
-        """Use the cost-to-go of ``goal`` (or the given ``field``) until the next ``bind``.
-        A no-op for the Euclidean metric."""
-        if self.metric == "geodesic":
-            self.field = self.field_for(goal) if field is None else field
-
-    def integrand(self, batch, goal):
-        return _norm3(batch.pos - goal)
+        return self.world.cost_to_go(tuple(goal.tolist()), self.options, dtype=goal.dtype)
 
     def time_major(self, samples, goal):
         g = goal.tolist()
@@ -257,16 +285,8 @@ class _GoalDistance(CostTerm):
         d = torch.addcmul(dx.mul_(dx), dy := samples.y - g[1], dy)
         return d.addcmul_(dz := samples.z - g[2], dz).sqrt_()
 
-    def _geodesic(self, batch, goal):
-        return self.field.distance(batch.pos)
-
-    def _geodesic_time_major(self, samples, goal):
-        return self.field.time_major(samples)
-
-    def __call__(self, batch: TrajectoryBatch, goal: Tensor) -> Tensor:
-        if self.metric == "geodesic":
-            self.bind(torch.as_tensor(goal, dtype=batch.pos.dtype))
-        return super().__call__(batch, goal)
+    def _prepare_geodesic(self, context: PlanContext) -> Integrand:
+        return self.field(context.goal).time_major
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(weight={self.weight:g}, metric={self.metric!r})"
@@ -292,11 +312,12 @@ class FlatnessConstraints(CostTerm):
     ``max(0, ||v|| - v_max)`` [m/s] + ``max(0, ||f|| - thrust_max)`` [m/s^2] +
     ``max(0, cos(tilt_max) ||f|| - f_z)`` [m/s^2] (the thrust direction outside the tilt cone;
     correct for any sign of ``f_z``, no division or arccos) + ``max(0, ||j|| - omega_max ||f||)``
-    [m/s^3], with ``f = a + g e3``. All four are one linear map of ``batch.kinematics``.
+    [m/s^3], with ``f = a + g e3``. All four are linear in the samples' ``kinematics``.
     """
 
     name = "constraints"
     parts = ("speed", "thrust", "tilt", "body_rate")
+    time_major_rows = 4  # the four excesses, integrated with the same weights
 
     def __init__(self, weight: float, v_max: float, thrust_max: float, tilt_max: float, body_rate_max: float):
         super().__init__(weight)
@@ -306,47 +327,12 @@ class FlatnessConstraints(CostTerm):
         if self.tilt_max >= math.pi:
             raise ValueError(f"tilt_max must be below pi rad, got {tilt_max!r}")
         self.body_rate_max = _finite(body_rate_max, "body_rate_max", positive=True)
-        # rows: speed, thrust, tilt, body rate; columns: kinematics rows (speed, |f|, |j|, f_z)
-        cos = self._cos = math.cos(self.tilt_max)
-        self._C = torch.tensor(
-            [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, cos, 0, -1.0], [0, -self.body_rate_max, 1.0, 0]], dtype=torch.float64
-        )
-        self._b = torch.tensor([[self.v_max], [self.thrust_max], [0.0], [0.0]], dtype=torch.float64)
-        self._cast: dict = {}
-
-    def _constants(self, like: Tensor):
-        k = (like.dtype, like.device)
-        if k not in self._cast:
-            self._cast[k] = (
-                self._C.to(device=like.device, dtype=like.dtype),
-                self._b.to(device=like.device, dtype=like.dtype),
-            )
-        return self._cast[k]
-
-    def _fused(self, like: Tensor):
-        k = ("fused", like.dtype, like.device)
-        if k not in self._cast:
-            # kinematics rows: speed, |f|, |j|, f_z; excess rows: speed, thrust, body rate, tilt
-            d = torch.tensor([[1.0], [0.0], [1.0], [-1.0]], dtype=torch.float64)
-            t = torch.tensor([[0.0], [1.0], [-self.body_rate_max], [self._cos]], dtype=torch.float64)
-            self._cast[k] = tuple(x.to(device=like.device, dtype=like.dtype) for x in (d, t, -self._b))
-        return self._cast[k]
+        self._cos = math.cos(self.tilt_max)
 
     def violations(self, batch: TrajectoryBatch) -> Tensor:
         """The four excesses ``(N, 4, K)`` in the order of :attr:`parts`."""
-        C, b = self._constants(batch.kinematics)
-        return torch.matmul(C, batch.kinematics).sub_(b).clamp_(min=0)
-
-    def integrand(self, batch, goal):
-        # = violations(batch).sum(-2) without the (4, 4) batched matmul.  With the tilt and body-rate
-        # rows swapped (the sum does not care), C = diag(d) + t e_thrust^T, so the excesses are
-        # d * kin + t * thrust - b (rows speed, thrust, body rate, tilt; exact zeros where C has them)
-        kin = batch.kinematics
-        d, t, nb = self._fused(kin)
-        e = torch.addcmul(nb, kin, d).addcmul_(kin[..., 1:2, :], t)
-        return e.clamp_(min=0).sum(dim=-2)
-
-    time_major_rows = 4  # the four excesses, integrated with the same weights
+        e = self.time_major(Samples.from_batch(batch), None)
+        return e.view(4, batch.t.shape[0], -1).permute(2, 0, 1)
 
     def time_major(self, samples, goal):
         """The four excesses ``(4K, N)`` (rows speed, thrust, tilt, body rate), clamped at 0."""
@@ -378,10 +364,12 @@ class FlightVolume(CostTerm):
             raise ValueError(f"FlightVolume radius must be >= 0 and fit inside the bounds, got {radius}")
         self._center, self._half = (lo + hi) / 2, (hi - lo) / 2 - radius
 
-    def integrand(self, batch, goal):
-        c = self._center.to(device=batch.pos.device, dtype=batch.pos.dtype)
-        h = self._half.to(device=batch.pos.device, dtype=batch.pos.dtype)
-        return (batch.pos - c).abs_().sub_(h).clamp_(min=0).sum(dim=-1)
+    def time_major(self, samples, goal):
+        like = samples.X
+        out = like.new_zeros(samples.K, samples.N)
+        for c, (m, h) in enumerate(zip(self._center.tolist(), self._half.tolist())):
+            out.add_((samples.block(0, c) - m).abs_().sub_(h).clamp_(min=0))
+        return out
 
 
 class ObstacleCost(CostTerm):
@@ -393,14 +381,10 @@ class ObstacleCost(CostTerm):
         super().__init__(weight)
         self.threshold = _finite(radius, "ObstacleCost.radius") + _finite(margin, "ObstacleCost.margin")
 
-    def integrand(self, batch, goal):
-        d = _need_distance(batch, "ObstacleCost")
-        return (d < self.threshold).to(d.dtype)
-
     def time_major(self, samples, goal):
         # 1[d < threshold] as sign(threshold - d) clamped at 0 (0 at equality, as '<'): two
         # float ops instead of a comparison and a bool -> float conversion (4x slower on CPU)
-        return torch.sub(self.threshold, samples.distance).sign_().clamp_(min=0)
+        return torch.sub(self.threshold, _need_distance(samples, "ObstacleCost")).sign_().clamp_(min=0)
 
 
 class PenetrationCost(CostTerm):
@@ -414,16 +398,18 @@ class PenetrationCost(CostTerm):
         super().__init__(weight)
         self.threshold = _finite(radius, "PenetrationCost.radius") + _finite(margin, "PenetrationCost.margin")
 
-    def integrand(self, batch, goal):
-        d = _need_distance(batch, "PenetrationCost")
-        return (self.threshold - d).clamp_(min=0)
-
     def time_major(self, samples, goal):
-        return (self.threshold - samples.distance).clamp_(min=0)
+        return (self.threshold - _need_distance(samples, "PenetrationCost")).clamp_(min=0)
 
 
 class RiskCost(CostTerm):
-    """``w_rho integral max(0, d_hat_H / d_obs - 1) dt`` (Eq. 9, 14)."""
+    """``w_rho integral max(0, d_hat_H / d_obs - 1) dt`` (Eq. 9, 14).
+
+    The estimator is this term's, given at construction (an adaptive recalibration is an
+    estimator wrapper, :class:`risk_models.AdaptiveConformal`, handed in the same way). Per plan
+    the term folds what the estimator can into the plan (:func:`fused_estimator`, for samples of
+    the plan's start); on a batch without a common start it calls the estimator on the batch.
+    """
 
     name = "risk"
 
@@ -436,39 +422,30 @@ class RiskCost(CostTerm):
         self.estimator = estimator
         self.radius = _finite(radius, "RiskCost.radius")
         self.min_clearance = _finite(min_clearance, "RiskCost.min_clearance", positive=True)
-        self._bound = (None, None)  # (start, fused estimator) of the last bind_plan
 
     def rho(self, batch: TrajectoryBatch) -> Tensor:
         """The risk measure ``rho (N, K)``."""
-        d = _need_distance(batch, "RiskCost")
-        d_obs = (d - self.radius).clamp_(min=self.min_clearance)
-        d_hat = self.estimator(batch)
-        return torch.div(d_hat.unsqueeze(-1), d_obs).sub_(1.0).clamp_(min=0)
+        return self.integrand(batch, None)
 
-    def integrand(self, batch, goal):
-        return self.rho(batch)
+    def prepare(self, context: PlanContext) -> Integrand:
+        est = self.estimator
+        d_hat_of = fused_estimator(est, context) if context.start is not None else (lambda s: est(s.batch))
+        r, m = self.radius, self.min_clearance
 
-    def bind_plan(self, context: PlanContext) -> None:
-        """Fold what the estimator can into this plan (:func:`fused_estimator`)."""
-        self._bound = (context.start, fused_estimator(self.estimator, context))
+        def rho(samples: Samples) -> Tensor:
+            d_hat = d_hat_of(samples)  # (N,)
+            d_obs = (_need_distance(samples, "RiskCost") - r).clamp_(min=m)  # (K, N)
+            return torch.div(d_hat, d_obs).sub_(1.0).clamp_(min=0)
 
-    def time_major(self, samples, goal):
-        start, fused = self._bound
-        # the fused form is only valid for the start it was folded for: samples from another
-        # start (a caller that did not bind it) take the estimator's generic path
-        if start is not None and (samples.start is start or torch.equal(samples.start, start)):
-            d_hat = fused(samples)  # (N,)
-        else:
-            d_hat = self.estimator(samples.batch)
-        d_obs = (samples.distance - self.radius).clamp_(min=self.min_clearance)  # (K, N)
-        return torch.div(d_hat, d_obs).sub_(1.0).clamp_(min=0)
+        return rho
 
     def __repr__(self) -> str:
         return f"RiskCost(weight={self.weight:g}, estimator={self.estimator!r})"
 
 
 def fused_estimator(estimator, context: PlanContext):
-    """``estimator`` as a function of the planner's time-major :class:`Samples` -> ``(N,)``.
+    """``estimator`` as a function of the planner's time-major :class:`Samples` -> ``(N,)``,
+    valid for samples from ``context.start``.
 
     An estimator may define ``fused(context) -> callable | None`` to fold work into the plan
     (``risk_models.MLPRisk`` folds its features and first layer into one small product per

@@ -44,17 +44,15 @@ Beyond the paper (all off in :meth:`PlannerConfig.paper`, on by default):
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from . import validate
-from ._heap import keep_heap as _keep_heap_once
+from .cost_model import CostModel, PlanCost, build_samples
 from .costs import (
     GOAL_METRICS,
     CostTerm,
@@ -65,20 +63,23 @@ from .costs import (
     ProgressCost,
     RiskCost,
     RiskEstimator,
-    _GoalDistance,
 )
+from .fields import FieldOptions
+from .mppi import mppi
+from .recovery import ladder, recover
+from .safety import MAX_CHECK_DT, SafetyCheck
 from .samples import PlanContext, Samples
 from .trajectory import (
     TrajectoryBatch,
     boundary_map,
     evaluate,
-    min_jerk_coefficients,
     sample_basis,
     trapezoid_weights,
 )
+from .warm_start import WarmStarts, fmt_point, pick
 from .world import World
 
-__all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError", "MAX_CHECK_DT"]
+__all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError", "MAX_CHECK_DT", "THRUST_AUTHORITY"]
 
 
 #: share of the vehicle's full thrust the planner may use (:meth:`PlannerConfig.for_vehicle`):
@@ -279,6 +280,14 @@ class PlannerConfig:
     def horizon(self) -> float:
         return self.P * self.T
 
+    @property
+    def field_options(self) -> FieldOptions:
+        """The cost-to-go grid of this config: ``geodesic_resolution``, ``geodesic_margin`` and
+        ``vehicle_radius`` (the cache key of :meth:`torch_mppi.world.World.cost_to_go`)."""
+        return FieldOptions(
+            resolution=self.geodesic_resolution, margin=self.geodesic_margin, radius=self.vehicle_radius
+        )
+
 
 @dataclass
 class PlanResult:
@@ -356,32 +365,15 @@ class PlanResult:
         return self.sample(t, derivatives=0)[0]
 
 
-def _fmt(t: Tensor) -> str:
-    """A point for messages: ``(x, y, z)`` with 4 significant digits."""
-    return "(" + ", ".join(f"{v:.4g}" for v in t.tolist()) + ")"
-
-
 def _vec3(x, name: str, dtype) -> Tensor:
     return torch.tensor(validate.array(x, name, (3,)), dtype=dtype)
 
-
-#: [s] largest time step of the exact check: the chord between two samples deviates from the
-#: spline by at most a_max dt^2 / 8 (1.4 mm at 27 m/s^2), and the check inflates the swept sphere
-#: by that bound, so a coarse step can only make the check more conservative, never blind
-MAX_CHECK_DT = 0.02
 
 #: [m/s], [m/s^2] largest start velocity / acceleration the planner accepts
 MAX_START_SPEED, MAX_START_ACCEL = 100.0, 1000.0
 
 
-_heap_kept = False
-
-
-def _keep_heap() -> None:
-    """Once per process, on the first batch: keep freed heap memory (``torch_mppi._heap``)."""
-    global _heap_kept
-    _keep_heap_once()
-    _heap_kept = True
+_UNSET = object()  # no hover bound computed yet
 
 
 class StartStateError(ValueError):
@@ -390,39 +382,76 @@ class StartStateError(ValueError):
     previous trajectory); every other ``ValueError`` is a real input fault and must stop the run."""
 
 
-@dataclass(frozen=True)
-class _Checked:
-    """One candidate plan after the exact check of :meth:`MPPIPlanner._finish`."""
+def _inputs(world: World, P: int, dtype, p0, v0, a0, goal, warm_start):
+    """``plan()``'s arguments validated and in the planner's dtype: ``(p0, v0, a0, goal, R0)``."""
+    p0, v0, a0, goal = (_vec3(x, n, dtype) for x, n in ((p0, "p0"), (v0, "v0"), (a0, "a0"), (goal, "goal")))
+    for x, n, cap in ((v0, "v0", MAX_START_SPEED), (a0, "a0", MAX_START_ACCEL)):
+        if float(x.double().norm()) > cap:
+            validate.fail(n, f"a vector of norm <= {cap:g} (SI units)", x.tolist())
+    if float(world.signed_distance(p0.double())) < 0:
+        raise StartStateError(f"p0 {p0.tolist()} lies inside an obstacle or outside the flight volume")
+    lo, hi = world.bounds
+    if any(g < l or g > h for g, l, h in zip(goal.tolist(), lo, hi)):
+        raise ValueError(f"goal {goal.tolist()} lies outside the flight volume {world.bounds}")
+    if warm_start is None:
+        return p0, v0, a0, goal, None
+    if isinstance(warm_start, PlanResult):
+        warm_start = warm_start.waypoints
+    try:
+        R0 = torch.as_tensor(warm_start, dtype=dtype).detach().cpu().clone()
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"warm_start must be a (P, 3) tensor, a PlanResult or None, got {warm_start!r}") from None
+    if R0.shape != (P, 3):
+        raise ValueError(f"warm_start must have shape (P, 3) = ({P}, 3), got {tuple(R0.shape)}")
+    if not bool(torch.isfinite(R0).all()):
+        raise ValueError("warm_start must be finite")
+    return p0, v0, a0, goal, R0
 
-    source: str
-    waypoints: Tensor
-    coefficients: Tensor
-    clearance: float
-    collision_free: bool
-    progress_ok: bool
-    stop_ok: bool = True
 
-    @property
-    def feasible(self) -> bool:
-        return self.collision_free and self.progress_ok and self.stop_ok
+def _terms(world: World, c: PlannerConfig, risk, extra_terms) -> tuple[CostTerm, ...]:
+    """The planner's cost terms for ``c`` (zero-weight terms dropped: no work for them)."""
+    r = c.vehicle_radius
+    goal_kw = dict(metric=c.goal_metric, world=world, options=c.field_options)
+    terms: list[CostTerm] = [
+        GoalCost(c.w_goal, **goal_kw),
+        ProgressCost(c.w_progress, **goal_kw),
+        FlatnessConstraints(c.w_constraint, c.v_max, c.thrust_max, c.tilt_max, c.body_rate_max),
+        ObstacleCost(c.w_obstacle, r, c.obstacle_margin),
+        PenetrationCost(c.w_penetration, r, c.obstacle_margin),
+    ]
+    if risk is not None and c.w_risk > 0:
+        if hasattr(risk, "check_horizon"):  # a learned bound is only valid for its trained horizon
+            risk.check_horizon(c.horizon)
+        terms.append(RiskCost(c.w_risk, risk, r))
+    for i, t in enumerate(extra_terms):
+        if not isinstance(t, CostTerm):
+            raise TypeError(f"extra_terms[{i}] must be a torch_mppi.costs.CostTerm, got {type(t).__name__}")
+        terms.append(t)
+    terms = tuple(t for t in terms if t.weight > 0)
+    if not terms:
+        raise ValueError("the planner needs at least one cost term with a positive weight")
+    return terms
 
 
 class MPPIPlanner:
     """Waypoint-space MPPI planner (paper Sec. IV-C).
 
+    A plan is assembled from parts with one concept each: the cost (:mod:`torch_mppi.cost_model`,
+    the terms of :mod:`torch_mppi.costs`), the warm starts (:mod:`torch_mppi.warm_start`), the MPPI
+    iteration (:mod:`torch_mppi.mppi`), the exact safety check (:mod:`torch_mppi.safety`) and the
+    recovery ladder (:mod:`torch_mppi.recovery`). The planner keeps no state between calls and
+    changes nothing of its parts while planning: the per-plan inputs go to them as arguments.
+
     Args:
         world: obstacles and flight volume. Its ESDF is built here (once); geodesic cost-to-go
             fields are built on first use of a goal (and cached by the world).
         config: :class:`PlannerConfig` (weights, limits, sampling).
-        risk: a :class:`~torch_mppi.costs.RiskEstimator` (e.g. ``ConstantRisk(0.03)`` or a
-            checkpoint from ``risk_models.load``); ``None`` or ``w_risk = 0`` disables the risk
-            term (the paper's risk-agnostic baseline).
+        risk: a :class:`~torch_mppi.costs.RiskEstimator` (e.g. ``ConstantRisk(0.03)``, a
+            checkpoint from ``risk_models.load``, or one wrapped for online recalibration,
+            ``risk_models.AdaptiveConformal``); ``None`` or ``w_risk = 0`` disables the risk term
+            (the paper's risk-agnostic baseline).
         extra_terms: further :class:`~torch_mppi.costs.CostTerm` objects added to the cost.
         dtype: planner dtype (float32 by default).
-
-    Attributes:
-        stop_bound: the clearance [m] the stop must keep (``None``: no stop-clearance rule):
-            the estimator's bound for a hovering trajectory.
     """
 
     def __init__(
@@ -440,91 +469,72 @@ class MPPIPlanner:
             raise TypeError(f"config must be a PlannerConfig, got {type(config).__name__}")
         if risk is not None and not callable(risk):
             raise TypeError(f"risk must be a RiskEstimator (callable on a TrajectoryBatch), got {risk!r}")
-        self.world, self.config, self.risk, self.dtype = world, config, risk, dtype
+        self.world, self.config, self.dtype = world, config, dtype
+        self._risk, self._extra = risk, tuple(extra_terms)
         c = config
         self._esdf = world.esdf.to(dtype=dtype)
-        self._t = torch.linspace(0.0, c.horizon, c.K, dtype=torch.float64)
-        basis = sample_basis(c.P, c.T, self._t, 3, torch.float64)  # (4, K, 6P)
+        t64 = torch.linspace(0.0, c.horizon, c.K, dtype=torch.float64)
+        basis = sample_basis(c.P, c.T, t64, 3, torch.float64)  # (4, K, 6P)
         M = boundary_map(c.P, c.T, torch.float64)  # (6P, P+5)
         # (4K, P+3): boundary values [p0, v0, a0, r_1..r_P] -> samples (rows d*K + k); the
         # columns of v_end = a_end = 0 (the stop of Sec. IV-D) never contribute
         self._A64 = (basis @ M).reshape(4 * c.K, c.P + 5)[:, : c.P + 3].contiguous()
         self._A = self._A64.to(dtype)
-        self._t = self._t.to(dtype)
+        self._t = t64.to(dtype)
         self._wq = trapezoid_weights(self._t)
         self._sigma = torch.tensor(c.sigma, dtype=dtype)
-        r = c.vehicle_radius
-        self._field_options = dict(resolution=c.geodesic_resolution, margin=c.geodesic_margin, radius=r)
-        goal_kw = dict(metric=c.goal_metric, world=world, **self._field_options)
-        terms: list[CostTerm] = [
-            GoalCost(c.w_goal, **goal_kw),
-            ProgressCost(c.w_progress, **goal_kw),
-            FlatnessConstraints(c.w_constraint, c.v_max, c.thrust_max, c.tilt_max, c.body_rate_max),
-            ObstacleCost(c.w_obstacle, r, c.obstacle_margin),
-            PenetrationCost(c.w_penetration, r, c.obstacle_margin),
-        ]
-        has_risk = risk is not None and c.w_risk > 0
-        if has_risk:
-            if hasattr(risk, "check_horizon"):  # a learned bound is only valid for its trained horizon
-                risk.check_horizon(c.horizon)
-            terms.append(RiskCost(c.w_risk, risk, r))
-        for i, t in enumerate(extra_terms):
-            if not isinstance(t, CostTerm):
-                raise TypeError(f"extra_terms[{i}] must be a torch_mppi.costs.CostTerm, got {type(t).__name__}")
-            terms.append(t)
-        # zero-weight terms are dropped at construction: no work for them in the loop
-        self.terms: tuple[CostTerm, ...] = tuple(t for t in terms if t.weight > 0)
-        if not self.terms:
-            raise ValueError("the planner needs at least one cost term with a positive weight")
-        # geodesic goal terms are bound to their goal's cost-to-go once per plan() call
-        self._bindable = tuple(t for t in self.terms if isinstance(t, _GoalDistance) and t.metric == "geodesic")
+        self._field_options = c.field_options
+        self.terms: tuple[CostTerm, ...] = _terms(world, c, risk, self._extra)
+        self.cost_model = CostModel(self.terms, self._wq)
         # the planner needs the field itself for the progress rule and the route candidates
         self._geodesic = c.goal_metric == "geodesic"
         self._needs_field = self._geodesic or c.warm_start_candidates or c.recovery
-        self._fields: dict = {}
-        # terms sharing an integrand (equal key) are computed once; all integrals then come out
-        # of one product: S = stack(integrands) (N, n*K) @ W (n*K,)
-        groups: dict = {}
-        for t in self.terms:
-            w = t.weight * t.quadrature(self._wq)
-            groups[t.key] = (groups[t.key][0], groups[t.key][1] + w) if t.key in groups else (t, w)
-        # the hot path reads each term's time-major integrand (K, N) (torch_mppi.samples)
-        self._groups = tuple(t for t, _ in groups.values())
-        self._integrands = tuple(t.time_major for t in self._groups)
-        self._W = torch.stack([w for _, w in groups.values()]).reshape(-1).contiguous()
-        # time-major integrands may stack several (K, N) blocks that share the weights
-        # (CostTerm.time_major_rows): their weights are tiled once here
-        self._W_tm = tuple(w.repeat(t.time_major_rows).contiguous() for t, w in groups.values())
-        # the stop-clearance rule: the bound the risk term wants at hover
+        self._warm = WarmStarts(world, c, dtype)
+        self._safety = SafetyCheck(world, c.P, c.T, c.vehicle_radius, c.check_dt, c.stop_window)
+        self._ladder = ladder(c, self._sigma)
+        # the stop-clearance rule: the bound the risk term wants at hover (0 without a risk term)
+        has_risk = any(isinstance(t, RiskCost) for t in self.terms)
         stop_rule = has_risk if c.stop_clearance is None else c.stop_clearance
-        self.stop_bound: float | None = None
-        if stop_rule:
-            self.stop_bound = self.hover_bound() if has_risk else 0.0
-        # warm-start lookaheads: the configured ones the speed limit allows, plus the longest
-        s_flat = c.v_max * c.T / 1.875
-        self._lookaheads = tuple(sorted({*(s for s in c.route_lookaheads if s <= s_flat), s_flat}))
-        # the recovery ladder: (stage, sigma, N, iterations, start from the short route candidates)
-        sig, n_up, it = c.recovery_sigma_scale, c.N * c.recovery_samples_scale, c.recovery_iters
-        self._ladder = (
-            (
-                ("sigma", self._sigma * sig, c.N, it, False),
-                ("samples", self._sigma * sig, n_up, it, False),
-                ("lookahead", self._sigma * sig, n_up, it, True),
-            )
-            if c.recovery
-            else ()
-        )
+        self._stop_rule = None if not stop_rule else ("hover" if has_risk else "zero")
+        self._hover: tuple = (_UNSET, None)  # (the estimator's state_key, its hover bound)
+
+    @property
+    def risk(self) -> RiskEstimator | None:
+        """The risk estimator given at construction (read-only: build a new planner for another,
+        :meth:`with_risk`)."""
+        return self._risk
+
+    def with_risk(self, risk: RiskEstimator | None) -> MPPIPlanner:
+        """A planner like this one (world, config, extra terms, dtype) with the estimator ``risk``:
+        e.g. ``planner.with_risk(risk_models.AdaptiveConformal(planner.risk))``."""
+        return MPPIPlanner(self.world, self.config, risk, self._extra, self.dtype)
+
+    @property
+    def stop_bound(self) -> float | None:
+        """The clearance [m] the stop must keep (``None``: no stop-clearance rule): the risk
+        estimator's bound for a hovering trajectory (:meth:`hover_bound`), as it stands now. An
+        estimator whose bounds change in flight exposes ``state_key`` (a value that changes
+        whenever its bounds may, e.g. ``AdaptiveConformal``'s offset); the hover bound is
+        computed again only then."""
+        if self._stop_rule is None:
+            return None
+        if self._stop_rule == "zero":
+            return 0.0
+        key = getattr(self._risk, "state_key", None)
+        if self._hover[0] is _UNSET or self._hover[0] != key:
+            self._hover = (key, self.hover_bound())
+        return self._hover[1]
 
     # ------------------------------------------------------------------ helpers
     def hover_bound(self) -> float:
         """The risk estimator's bound ``d_hat_H`` [m] for a hovering trajectory (zero velocity,
         acceleration and jerk over the horizon); 0 without a risk estimator."""
-        if self.risk is None:
+        if self._risk is None:
             return 0.0
         zeros = torch.zeros(1, self.config.K, 3, dtype=self.dtype)
         batch = TrajectoryBatch(pos=zeros, vel=zeros, acc=zeros, jerk=zeros, t=self._t, weights=self._wq)
         with torch.inference_mode():
-            return float(self.risk(batch).reshape(-1)[0])
+            return float(self._risk(batch).reshape(-1)[0])
 
     def trajectories(self, waypoints: Tensor, start: Tensor) -> TrajectoryBatch:
         """Sample the trajectories of waypoint sets ``(N, P, 3)`` from start state ``start``
@@ -536,42 +546,31 @@ class MPPIPlanner:
         """The planner's time-major :class:`~torch_mppi.samples.Samples` of waypoint sets
         ``(N, P, 3)`` from ``start (3, 3)``, with the ESDF distance: one matrix product and one
         distance lookup."""
-        if not _heap_kept:
-            _keep_heap()
-        s = Samples.build(self._A, start, waypoints, self._t, self._wq)
-        s.distance = self._esdf.time_major(s)
-        return s
+        return build_samples(self._A, self._esdf, start, waypoints, self._t, self._wq)
 
-    def context(self, start: Tensor) -> PlanContext:
-        """What stays fixed while planning from ``start (3, 3)`` (rows p0, v0, a0); every term
-        is bound to it (:meth:`~torch_mppi.costs.CostTerm.bind_plan`: a risk estimator folds
-        its start-dependent work here). ``plan`` does this once per call."""
-        ctx = PlanContext(A=self._A64, t=self._t, weights=self._wq, start=start)
-        for term in self.terms:
-            term.bind_plan(ctx)
-        return ctx
+    def context(self, start: Tensor | None, goal: Tensor | None = None) -> PlanContext:
+        """The :class:`~torch_mppi.samples.PlanContext` of a plan from ``start (3, 3)`` (rows p0,
+        v0, a0) toward ``goal (3,)``: what every cost term is handed (:meth:`plan_cost`)."""
+        goal = None if goal is None else torch.as_tensor(goal, dtype=self.dtype)
+        return PlanContext(A=self._A64, t=self._t, weights=self._wq, start=start, goal=goal)
 
-    def total_cost(self, batch: Samples | TrajectoryBatch, goal: Tensor, out: Tensor | None = None) -> Tensor:
-        """Total cost ``S (N,)``.
+    def plan_cost(self, context: PlanContext) -> PlanCost:
+        """The cost function of one plan, ``waypoints (N, P, 3) -> S (N,)``: every term prepared
+        for ``context`` once (a risk estimator folds its start-dependent work here)."""
+        return self.cost_model.bind(context, self._A, self._esdf)
 
-        On :class:`~torch_mppi.samples.Samples` (:meth:`samples`) this is the MPPI hot path:
-        each distinct integrand once, time-major ``(K, N)``, then ``S = sum_i I_i^T W_i``,
-        accumulated term by term (call :meth:`context` for the samples' start first; ``plan``
-        does). On a :class:`TrajectoryBatch` it is the per-term reference, ``sum`` of every
-        term's ``integrand @ weights``. Geodesic goal terms must be bound to ``goal``
-        (:meth:`bind_goal`; ``plan`` does it)."""
-        if not isinstance(batch, Samples):
-            W = self._W.view(len(self._groups), -1)
-            S = torch.mv(self._groups[0].integrand(batch, goal), W[0], out=out)
-            for i, t in enumerate(self._groups[1:], 1):
-                S.addmv_(t.integrand(batch, goal), W[i])
-            return S
-        f0, *rest = self._integrands
-        W = self._W_tm
-        S = torch.mv(f0(batch, goal).t(), W[0], out=out)
-        for i, f in enumerate(rest, 1):
-            S.addmv_(f(batch, goal).t(), W[i])
-        return S
+    def total_cost(self, batch: Samples | TrajectoryBatch, goal, out: Tensor | None = None) -> Tensor:
+        """Total cost ``S (N,)`` of a batch toward ``goal (3,)`` (or a :class:`PlanContext`).
+
+        On :class:`~torch_mppi.samples.Samples` (:meth:`samples`) the terms are prepared for the
+        samples' start; a :class:`TrajectoryBatch` is evaluated as trajectories with no common
+        start (a risk estimator is then called on the batch). For many evaluations of one plan,
+        build its cost once (:meth:`plan_cost`)."""
+        if isinstance(batch, Samples):
+            ctx = goal if isinstance(goal, PlanContext) else self.context(batch.start, goal)
+            return self.plan_cost(ctx).total(batch, out)
+        S = sum(self.cost_breakdown(batch, goal.goal if isinstance(goal, PlanContext) else goal).values())
+        return S if out is None else out.copy_(S)
 
     def cost_breakdown(self, batch: TrajectoryBatch, goal: Tensor) -> dict[str, Tensor]:
         """Per-term costs ``name -> (N,)`` of a batch (terms with equal names are summed)."""
@@ -582,30 +581,11 @@ class MPPIPlanner:
         return out
 
     def cost_to_go(self, goal):
-        """The geodesic cost-to-go of ``goal (3,)`` in the planner's dtype (cached), with the
-        planner's grid options; ValueError naming the goal if it lies in an inflated obstacle."""
+        """The geodesic cost-to-go of ``goal (3,)`` in the planner's dtype (the world's cache),
+        with the planner's grid options; ValueError naming the goal if it lies in an inflated
+        obstacle."""
         goal = _vec3(goal, "goal", self.dtype)
-        key = tuple(goal.tolist())
-        f = self._fields.get(key)
-        if f is None:
-            f = self.world.cost_to_go(key, **self._field_options).to(dtype=self.dtype)
-            f.use_esdf(self.world.esdf)  # routes certified mostly by ESDF lookups (same verdicts)
-            while len(self._fields) >= 16:
-                self._fields.pop(next(iter(self._fields)))
-            self._fields[key] = f
-        return f
-
-    def bind_goal(self, goal) -> object | None:
-        """Bind the geodesic goal terms to ``goal``'s cost-to-go (returned; None if the planner
-        needs none)."""
-        if not self._needs_field:
-            return None
-        goal = _vec3(goal, "goal", self.dtype)
-        field = self.cost_to_go(goal)
-        for t in self._bindable:
-            same = t.world is self.world and t.field_options == self._field_options
-            t.bind(goal, field if same else None)
-        return field
+        return self.world.cost_to_go(tuple(goal.tolist()), self._field_options, dtype=self.dtype)
 
     def goal_distance(self, points: Tensor, goal: Tensor, field=None) -> Tensor:
         """Distance ``(...)`` of ``points (..., 3)`` to the goal in the planner's metric."""
@@ -613,105 +593,14 @@ class MPPIPlanner:
             return field.distance(points)
         return (points - goal).norm(dim=-1)
 
-    def _validate(self, p0, v0, a0, goal, warm_start):
-        dt = self.dtype
-        p0, v0, a0, goal = (_vec3(x, n, dt) for x, n in ((p0, "p0"), (v0, "v0"), (a0, "a0"), (goal, "goal")))
-        for x, n, cap in ((v0, "v0", MAX_START_SPEED), (a0, "a0", MAX_START_ACCEL)):
-            if float(x.double().norm()) > cap:
-                validate.fail(n, f"a vector of norm <= {cap:g} (SI units)", x.tolist())
-        if float(self.world.signed_distance(p0.double())) < 0:
-            raise StartStateError(f"p0 {p0.tolist()} lies inside an obstacle or outside the flight volume")
-        lo, hi = self.world.bounds
-        if any(g < l or g > h for g, l, h in zip(goal.tolist(), lo, hi)):
-            raise ValueError(f"goal {goal.tolist()} lies outside the flight volume {self.world.bounds}")
-        P = self.config.P
-        if warm_start is None:
-            R0 = None
-        else:
-            if isinstance(warm_start, PlanResult):
-                warm_start = warm_start.waypoints
-            try:
-                R0 = torch.as_tensor(warm_start, dtype=dt).detach().cpu().clone()
-            except (TypeError, ValueError, RuntimeError):
-                raise TypeError(
-                    f"warm_start must be a (P, 3) tensor, a PlanResult or None, got {warm_start!r}"
-                ) from None
-            if R0.shape != (P, 3):
-                raise ValueError(f"warm_start must have shape (P, 3) = ({P}, 3), got {tuple(R0.shape)}")
-            if not bool(torch.isfinite(R0).all()):
-                raise ValueError("warm_start must be finite")
-        return p0, v0, a0, goal, R0
-
-    def _straight(self, p0: Tensor, goal: Tensor) -> Tensor:
-        P = self.config.P
-        frac = torch.arange(1, P + 1, dtype=self.dtype).unsqueeze(-1) / P
-        return p0 + frac * (goal - p0)
-
-    def _route(self, field, p0: Tensor, goal: Tensor):
-        """The cost-to-go route from ``p0`` (arc lengths ``(M,)``, points ``(M, 3)``), or None
-        when ``p0`` lies in an obstacle's inflation band with no route out. Raises ValueError
-        when ``p0`` is in the inflated free space but not connected to the goal."""
-        try:
-            pts = field.route(p0)
-        except ValueError as e:
-            rho = self.config.vehicle_radius + self.config.geodesic_margin
-            if float(self.world.signed_distance(p0.double())) >= rho:
-                raise ValueError(f"goal {_fmt(goal)} cannot be reached from p0 {_fmt(p0)}: {e}") from None
+    def _goal_field(self, goal: Tensor):
+        """The goal's cost-to-go when the plan needs it (else None)."""
+        if not self._needs_field:
             return None
-        if getattr(field, "dims", 3) == 2:  # 2-D routes are flown at p0's height: blend to the goal's
-            L = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
-            cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-            frac = cum / L if L > 0 else np.ones_like(cum)
-            pts = pts.copy()
-            pts[:, 2] = float(p0[2]) + frac * (float(goal[2]) - float(p0[2]))
-        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-        return cum, pts
-
-    def _route_candidates(self, route, lookaheads) -> list[tuple[str, Tensor]]:
-        """Waypoints at arc lengths ``s, 2s, .., P s`` along the route, for each lookahead."""
-        if route is None:
-            return []
-        cum, pts = route
-        P = self.config.P
-        out = []
-        for s in lookaheads:
-            a = np.minimum(s * np.arange(1, P + 1), cum[-1])
-            R = np.stack([np.interp(a, cum, pts[:, i]) for i in range(3)], axis=1)
-            out.append((f"route{s:g}", torch.as_tensor(R, dtype=self.dtype)))
-        return out
-
-    def _stop(self, p0: Tensor, v0: Tensor, a0: Tensor) -> Tensor:
-        """Stop near the current state: r1 = ... = r_P at the end point of the smoothest
-        (free-end-point min-jerk) stop within one segment, ``p0 + v0 T/2 + a0 T^2/12``."""
-        T = self.config.T
-        return (p0 + v0 * (T / 2) + a0 * (T * T / 12)).expand(self.config.P, 3).clone()
-
-    def _pick(self, start: Tensor, goal: Tensor, candidates: list[tuple[str, Tensor]]) -> tuple[str, Tensor]:
-        """The cheapest candidate: all evaluated in one batch."""
-        if len(candidates) == 1:
-            return candidates[0]
-        S = self.total_cost(self.samples(torch.stack([R for _, R in candidates]), start), goal)
-        return candidates[int(S.argmin())]
-
-    def _mppi(
-        self, start: Tensor, R: Tensor, goal: Tensor, generator: torch.Generator, n_iter: int, N: int, sigma: Tensor
-    ):
-        """``n_iter`` MPPI iterations of ``N`` samples from ``R``: the paper's loop."""
-        c = self.config
-        # all the noise of this call at once; sample 0 of every iteration is the current mean
-        eps = torch.randn(n_iter, N, c.P, 3, generator=generator, dtype=self.dtype).mul_(sigma)
-        eps[:, 0] = 0.0
-        samples = torch.empty_like(eps)  # every sample evaluated, kept for the fallback
-        S = torch.empty(n_iter, N, dtype=self.dtype)
-        inv_lam = -1.0 / c.temperature
-        total_cost, make_samples, NP3 = self.total_cost, self.samples, c.P * 3
-        for k in range(n_iter):
-            torch.add(R, eps[k], out=samples[k])
-            total_cost(make_samples(samples[k], start), goal, out=S[k])  # all N trajectories at once
-            w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
-            R = R + (w @ eps[k].view(N, NP3)).view(c.P, 3)
-        best = int(S.argmin())
-        return R, samples.view(-1, c.P, 3)[best], S[:, 0].clone(), float(1.0 / (w * w).sum())
+        try:
+            return self.cost_to_go(goal)
+        except ValueError as e:
+            raise ValueError(f"goal {fmt_point(goal)} cannot be planned to: {e}") from None
 
     # ------------------------------------------------------------------ main entry
     @torch.inference_mode()
@@ -734,46 +623,27 @@ class MPPIPlanner:
         """
         t_start = time.perf_counter()
         c = self.config
-        p0, v0, a0, goal, given = self._validate(p0, v0, a0, goal, warm_start)
+        p0, v0, a0, goal, given = _inputs(self.world, c.P, self.dtype, p0, v0, a0, goal, warm_start)
         if generator is None:
             generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
-        field = None
-        if self._needs_field:
-            try:
-                field = self.bind_goal(goal)
-            except ValueError as e:
-                raise ValueError(f"goal {_fmt(goal)} cannot be planned to: {e}") from None
+        field = self._goal_field(goal)
         start = torch.stack([p0, v0, a0])  # (3, 3)
-        self.context(start)
-        candidates = [("given", given)] if given is not None else []
-        route = None
-        if c.warm_start_candidates or not candidates:
-            candidates.append(("straight", self._straight(p0, goal)))
-        if c.warm_start_candidates:
-            route = self._route(field, p0, goal)
-            candidates += self._route_candidates(route, self._lookaheads)
-            candidates.append(("stop", self._stop(p0, v0, a0)))
-        winner, R0 = self._pick(start, goal, candidates)
-        R, best, hist, ess = self._mppi(start, R0, goal, generator, c.n_iter, c.N, self._sigma)
-        checked = self._check_first([("mean", R), ("best_sample", best)], start, goal, field)
-        stage, tried = None, []
+        cost = self.plan_cost(self.context(start, goal))
+        candidates, route = self._warm.candidates(given, start, goal, field)
+        winner, R0 = pick(cost, candidates)
+        run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature)
+        dist, stop_bound = (lambda pts: self.goal_distance(pts, goal, field)), self.stop_bound
+        check = lambda cands: self._safety.first_feasible(cands, start, dist, stop_bound)  # noqa: E731
+        checked = check([("mean", run.mean), ("best_sample", run.best)])
+        stage, tried = None, ()
         if not checked[-1].feasible and self._ladder:
             if route is None and not c.warm_start_candidates:
-                route = self._route(field, p0, goal)
-            for name, sigma, N, n_iter, short in self._ladder:
-                tried.append(name)
-                if short:
-                    short_c = self._route_candidates(route, c.recovery_lookaheads) or [(winner, R0)]
-                    _, R0 = self._pick(start, goal, short_c)
-                R, best, _, _ = self._mppi(start, R0, goal, generator, n_iter, N, sigma)
-                checked += self._check_first([(f"{name}:mean", R), (f"{name}:best_sample", best)], start, goal, field)
-                if checked[-1].feasible:
-                    stage = name
-                    break
+                route = self._warm.route(field, p0, goal)
+            short = lambda: self._warm.along(route, c.recovery_lookaheads)  # noqa: E731
+            stage, tried, more = recover(self._ladder, cost, (winner, R0), short, check, generator, c.temperature)
+            checked += more
         chosen = checked[-1] if checked[-1].feasible else max(checked, key=lambda x: x.clearance)
-        batch = self.trajectories(chosen.waypoints.unsqueeze(0), start)
-        terms = {k: float(v[0]) for k, v in self.cost_breakdown(batch, goal).items()}
-        source = chosen.source.split(":")[-1]
+        terms = {k: float(v[0]) for k, v in cost.breakdown(chosen.waypoints.unsqueeze(0)).items()}
         return PlanResult(
             waypoints=chosen.waypoints,
             coefficients=chosen.coefficients,
@@ -783,12 +653,12 @@ class MPPIPlanner:
             progress_ok=chosen.progress_ok,
             cost=float(sum(terms.values())),
             cost_terms=terms,
-            cost_history=hist,
-            ess=ess,
+            cost_history=run.history,
+            ess=run.ess,
             iterations=c.n_iter,
             wall_time_s=time.perf_counter() - t_start,
             min_clearance=chosen.clearance,
-            source=source,
+            source=chosen.source.split(":")[-1],
             p0=p0,
             v0=v0,
             a0=a0,
@@ -796,31 +666,8 @@ class MPPIPlanner:
             stop_ok=chosen.stop_ok,
             warm_start=winner,
             recovery=stage,
-            recovery_tried=tuple(tried),
+            recovery_tried=tried,
         )
-
-    def _check(self, source: str, R: Tensor, start: Tensor, goal: Tensor, field=None) -> _Checked:
-        """Problem 1 for one candidate: exact collision check, the progress rule (in the goal
-        metric) and, if on, the stop-clearance rule."""
-        p0, v0, a0 = start
-        c = self.config
-        coeffs = min_jerk_coefficients(p0, v0, a0, R, c.T)
-        t, d, clearance, collision_free = self._exact(coeffs)
-        ends = self.goal_distance(torch.stack([R[-1], p0]), goal, field)
-        progress_ok = float(ends[0]) <= float(ends[1]) + 1e-6
-        stop_ok = True
-        if self.stop_bound is not None:
-            stop_ok = float(d[t >= c.horizon - c.stop_window - 1e-9].min()) >= self.stop_bound
-        return _Checked(source, R, coeffs, clearance, collision_free, progress_ok, stop_ok)
-
-    def _check_first(self, candidates, start, goal, field) -> list[_Checked]:
-        """Check candidates in order up to the first feasible one."""
-        checked: list[_Checked] = []
-        for source, R in candidates:
-            checked.append(self._check(source, R, start, goal, field))
-            if checked[-1].feasible:
-                break
-        return checked
 
     def exact_check(self, coefficients: Tensor) -> tuple[float, bool]:
         """Exact safety check of one trajectory ``(P, 6, 3)`` over its whole horizon.
@@ -837,27 +684,7 @@ class MPPIPlanner:
             ``(min_clearance, collision_free)``: the exact clearance [m] of the sphere at the
             sample points (analytic signed distance) and the swept-capsule verdict.
         """
-        return self._exact(coefficients)[2:]
-
-    def _exact(self, coefficients: Tensor):
-        """:meth:`exact_check` plus the sample times ``t`` and clearances ``d`` (float64)."""
-        c = self.config
-        n = max(2, int(math.ceil(c.horizon / c.check_dt)) + 1)
-        t = torch.linspace(0.0, c.horizon, n, dtype=torch.float64)
-        pos, _, acc, jerk = evaluate(coefficients.double(), c.T, t, derivatives=3)
-        dt = c.horizon / (n - 1)
-        a_max = float(acc.norm(dim=-1).max()) + float(jerk.norm(dim=-1).max()) * dt
-        swept = c.vehicle_radius + a_max * dt * dt / 8  # the chord's deviation bound
-        d = self.world.signed_distance(pos, radius=c.vehicle_radius)
-        clearance = float(d.min())
-        half = (pos[1:] - pos[:-1]).norm(dim=-1) / 2 + (swept - c.vehicle_radius)
-        suspect = torch.minimum(d[1:], d[:-1]) <= half + 1e-9
-        if not bool(suspect.any()):
-            return t, d, clearance, True
-        idx = torch.nonzero(suspect).flatten().numpy()
-        p = pos.numpy()
-        hits = self.world.collides_segments(p[idx], p[idx + 1], swept)
-        return t, d, clearance, not bool(hits.any())
+        return self._safety.exact(coefficients)[1:]
 
     def __repr__(self) -> str:
         return f"MPPIPlanner({self.world!r}, terms={[t.name for t in self.terms]})"

@@ -44,19 +44,24 @@ __all__ = ["PlanContext", "Samples"]
 
 @dataclass(frozen=True)
 class PlanContext:
-    """What stays fixed during one ``plan()`` call.
+    """What stays fixed during one ``plan()`` call, handed to every cost term as an argument
+    (:meth:`torch_mppi.costs.CostTerm.prepare`): terms and estimators keep no per-plan state.
 
     Attributes:
         A: ``(4K, P+3)`` float64 linear map from the boundary values ``[p0, v0, a0, r_1..r_P]``
-            (per axis) to the samples' rows ``d*K + k`` (``v_end = a_end = 0``: the stop).
+            (per axis) to the samples' rows ``d*K + k`` (``v_end = a_end = 0``: the stop);
+            ``None`` for trajectories that do not come from the planner's sample map.
         t: ``(K,)`` sample times [s] (the planner's dtype); ``weights`` their quadrature weights.
-        start: ``(3, 3)`` rows ``p0, v0, a0`` (the planner's dtype).
+        start: ``(3, 3)`` rows ``p0, v0, a0`` (the planner's dtype); ``None`` when the
+            trajectories have no common start (a term then takes its generic path).
+        goal: ``(3,)`` the goal of the plan (``None`` for terms that need none).
     """
 
-    A: Tensor
+    A: Tensor | None
     t: Tensor
     weights: Tensor
-    start: Tensor
+    start: Tensor | None
+    goal: Tensor | None = None
 
     @property
     def P(self) -> int:
@@ -82,6 +87,21 @@ class Samples:
         self.distance: Tensor | None = None
 
     @classmethod
+    def from_batch(cls, batch: TrajectoryBatch) -> Samples:
+        """The trajectories of any :class:`~torch_mppi.trajectory.TrajectoryBatch` ``(N, K, 3)``
+        in the time-major layout (a copy): what lets a cost term be evaluated on a batch that did
+        not come from the planner. Its grid coordinates are computed from the positions
+        (there is no sample map), its ``distance`` is the batch's, transposed."""
+        if batch.pos.dim() != 3:
+            raise ValueError(f"batch.pos must have shape (N, K, 3), got {tuple(batch.pos.shape)}")
+        N, K = batch.pos.shape[:2]
+        X = torch.stack([batch.pos, batch.vel, batch.acc, batch.jerk]).permute(3, 0, 2, 1).reshape(3, 4 * K, N)
+        s = cls(X.contiguous(), None, None, None, batch.t, batch.weights)
+        if batch.distance is not None:
+            s.distance = batch.distance.t()
+        return s
+
+    @classmethod
     def build(cls, A: Tensor, start: Tensor, waypoints: Tensor, t: Tensor, weights: Tensor) -> Samples:
         """Samples of ``waypoints (N, P, 3)`` from ``start (3, 3)`` (rows p0, v0, a0), with
         ``A (4K, P+3)`` the planner's sample map in its dtype: one ``(4K, P+3) @ (P+3, N)``
@@ -98,6 +118,8 @@ class Samples:
         interleaved as ``grid_sample`` reads it: one small product. Exact because every position
         row of the sample map weighs ``p0`` and the waypoints with weights summing to 1 (a
         translated trajectory is the translated spline) and ``v0, a0`` linearly."""
+        if self._A is None:  # not from the sample map: from the positions
+            return torch.addcmul(offset, self.X[: scale.shape[0], : self.K].permute(1, 2, 0), scale)
         d, P, N = scale.shape[0], self.waypoints.shape[1], self.N
         B = self.waypoints.new_empty(P + 3, N, d)
         sp = self.start[:, :d] * scale  # (3, d)

@@ -1,0 +1,105 @@
+"""The safety check of a plan (the paper's Problem 1), exact: python-fcl on the swept sphere.
+
+A candidate plan is *feasible* when it is collision-free over its whole horizon (stopping
+segment included), ends no farther from the goal than it started (in the planner's goal metric)
+and, where the stop-clearance rule is on, its stop keeps the clearance the risk term wants at
+hover (:attr:`torch_mppi.planner.MPPIPlanner.stop_bound`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .trajectory import evaluate, min_jerk_coefficients
+
+__all__ = ["Checked", "SafetyCheck", "MAX_CHECK_DT"]
+
+#: [s] largest time step of the exact check: the chord between two samples deviates from the
+#: spline by at most a_max dt^2 / 8 (1.4 mm at 27 m/s^2), and the check inflates the swept sphere
+#: by that bound, so a coarse step can only make the check more conservative, never blind
+MAX_CHECK_DT = 0.02
+
+
+@dataclass(frozen=True)
+class Checked:
+    """One candidate plan after the exact check (:meth:`SafetyCheck.check`)."""
+
+    source: str
+    waypoints: Tensor
+    coefficients: Tensor
+    clearance: float
+    collision_free: bool
+    progress_ok: bool
+    stop_ok: bool = True
+
+    @property
+    def feasible(self) -> bool:
+        return self.collision_free and self.progress_ok and self.stop_ok
+
+
+class SafetyCheck:
+    """The exact check of candidate plans for one world and planner configuration.
+
+    Args:
+        world: the :class:`~torch_mppi.world.World`.
+        P, T: segments and segment duration [s]; ``radius``: the collision sphere [m];
+        check_dt: time step [s] of the check (``<= MAX_CHECK_DT``); stop_window: the stop's
+        duration [s] at the end of the horizon that the stop-clearance rule reads.
+    """
+
+    def __init__(self, world, P: int, T: float, radius: float, check_dt: float, stop_window: float):
+        self.world, self.T, self.radius, self.stop_window = world, T, radius, stop_window
+        self.horizon = P * T
+        n = max(2, int(math.ceil(self.horizon / check_dt)) + 1)
+        self._t = torch.linspace(0.0, self.horizon, n, dtype=torch.float64)
+        self._dt = self.horizon / (n - 1)
+        self._stop = self._t >= self.horizon - stop_window - 1e-9
+
+    def exact(self, coefficients: Tensor) -> tuple[Tensor, float, bool]:
+        """Clearances ``d`` at the check's sample times (float64), their minimum [m] and the
+        swept-capsule verdict of one trajectory ``(P, 6, 3)`` (see
+        :meth:`torch_mppi.planner.MPPIPlanner.exact_check`)."""
+        pos, _, acc, jerk = evaluate(coefficients.double(), self.T, self._t, derivatives=3)
+        dt, r = self._dt, self.radius
+        a_max = float(acc.norm(dim=-1).max()) + float(jerk.norm(dim=-1).max()) * dt
+        swept = r + a_max * dt * dt / 8  # the chord's deviation bound
+        d = self.world.signed_distance(pos, radius=r)
+        clearance = float(d.min())
+        half = (pos[1:] - pos[:-1]).norm(dim=-1) / 2 + (swept - r)
+        suspect = torch.minimum(d[1:], d[:-1]) <= half + 1e-9
+        if not bool(suspect.any()):
+            return d, clearance, True
+        idx = torch.nonzero(suspect).flatten().numpy()
+        p = pos.numpy()
+        hits = self.world.collides_segments(p[idx], p[idx + 1], swept)
+        return d, clearance, not bool(hits.any())
+
+    def check(
+        self, source: str, R: Tensor, start: Tensor, goal_distance: Callable[[Tensor], Tensor], stop_bound
+    ) -> Checked:
+        """Problem 1 for one candidate ``R (P, 3)`` from ``start (3, 3)``: the exact collision
+        check, the progress rule (``goal_distance`` of points ``(2, 3)``: the planner's metric)
+        and, with a ``stop_bound`` [m] (``None``: off), the stop-clearance rule."""
+        p0, v0, a0 = start
+        coeffs = min_jerk_coefficients(p0, v0, a0, R, self.T)
+        d, clearance, collision_free = self.exact(coeffs)
+        ends = goal_distance(torch.stack([R[-1], p0]))
+        progress_ok = float(ends[0]) <= float(ends[1]) + 1e-6
+        stop_ok = True if stop_bound is None else float(d[self._stop].min()) >= stop_bound
+        return Checked(source, R, coeffs, clearance, collision_free, progress_ok, stop_ok)
+
+    def first_feasible(
+        self, candidates: Sequence[tuple[str, Tensor]], start: Tensor, goal_distance, stop_bound
+    ) -> list[Checked]:
+        """Check ``(source, R)`` candidates in order, up to the first feasible one."""
+        checked: list[Checked] = []
+        for source, R in candidates:
+            checked.append(self.check(source, R, start, goal_distance, stop_bound))
+            if checked[-1].feasible:
+                break
+        return checked
