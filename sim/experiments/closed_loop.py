@@ -110,10 +110,10 @@ from risk_models.hausdorff import polyline_hausdorff
 from torch_mppi import validate
 from torch_mppi.planner import MPPIPlanner, PlanResult, StartStateError
 
-from .courses import Course
-from .disturbances import Disturbance, load_disturbance
-from .fly import CollisionEvent, QuadrotorBatch, Recording
-from .sensors import OdometryNoise
+from ..courses import Course
+from ..disturbances import Disturbance, load_disturbance
+from ..fly import CollisionEvent, QuadrotorBatch, Recording
+from ..sensors import OdometryNoise
 
 __all__ = [
     "ClosedLoopConfig",
