@@ -42,14 +42,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from risk_models.files import write_json_atomic
+from sim.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.courses import load
+from sim.evaluate import make_planner
+from torch_mppi.planner import PlannerConfig
 
-from risk_models.files import write_json_atomic  # noqa: E402
-from sim.closed_loop import ClosedLoopConfig, run_closed_loop  # noqa: E402
-from sim.courses import load  # noqa: E402
-from sim.evaluate import make_planner  # noqa: E402
-from torch_mppi.planner import PlannerConfig  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 TARGETS = {
     "laps_completed_fraction_min": 0.99,
@@ -57,7 +56,6 @@ TARGETS = {
     "risk_forest_collisions": 0,
     "city_block_risk_lap_time_vs_no_risk_clean_max": 0.10,
 }
-STAGES = ("sigma", "samples", "lookahead")
 
 
 def forest_courses(n: int, split: str, difficulty: float, first: int = 0):
@@ -68,44 +66,45 @@ def forest_courses(n: int, split: str, difficulty: float, first: int = 0):
     return [(f"forest_{s}", generate_course("forest", s, difficulty)) for s in seeds]
 
 
-def _counting(planner):
-    """Wrap ``planner.plan`` to count warm-start wins and recovery outcomes (instance attribute)."""
-    stats = {
-        "warm_start": Counter(),
-        "stages_entered": Counter(),
-        "stages_rescued": Counter(),
-        "plans": 0,
-        "infeasible": 0,
-    }
-    plan = planner.plan
-
-    def counted(*args, **kwargs):
-        r = plan(*args, **kwargs)
-        stats["plans"] += 1
-        stats["warm_start"][r.warm_start] += 1
-        for s in r.recovery_tried:
-            stats["stages_entered"][s] += 1
-        if r.recovery is not None:
-            stats["stages_rescued"][r.recovery] += 1
-        stats["infeasible"] += int(not r.feasible)
-        return r
-
-    planner.plan = counted
-    return stats
+def _summed(laps, attr: str) -> dict:
+    """The per-lap counts ``attr`` of ``laps`` (:class:`sim.closed_loop.LapMetrics`), added up."""
+    total: Counter = Counter()
+    for lap in laps:
+        total.update(getattr(lap, attr))
+    return dict(total)
 
 
 def fly(
     course_name: str, course, planner_name: str, config: PlannerConfig, laps: int, seed: int, lap_timeout: float
 ) -> dict:
+    """One closed-loop run of ``planner_name`` on ``course``: the row of the JSON.
+
+    The plan counts come from the closed loop's lap records (:class:`sim.closed_loop.LapMetrics`:
+    ``warm_start_wins``, ``recovery_entered`` / ``recovery_rescued``, ``infeasible_plans``,
+    ``plans``), collected as each lap ends, so a run that ends in an error (e.g. an unreachable
+    goal) still reports the laps it finished. ``planner_infeasible`` counts the plans the planner
+    flagged infeasible: the lap's infeasible plans less the unplannable ones (no PlanResult, so
+    not in ``warm_start_wins``). A lap is clean as the closed loop defines it
+    (:attr:`LapMetrics.clean <sim.closed_loop.LapMetrics>`: completed, no stall, no collision).
+    """
     planner = make_planner(planner_name, course, config)
-    stats = _counting(planner)
+    finished: list = []  # LapMetrics of every lap that ended
     t0 = time.perf_counter()
     err = None
     try:
-        result = run_closed_loop(course, planner, ClosedLoopConfig(laps=laps, lap_timeout=lap_timeout), seed=seed)
+        result = run_closed_loop(
+            course,
+            planner,
+            ClosedLoopConfig(laps=laps, lap_timeout=lap_timeout),
+            seed=seed,
+            on_lap=finished.append,
+        )
     except ValueError as e:  # e.g. an unreachable goal: reported, never hidden
         err, result = str(e), None
     wall = time.perf_counter() - t0
+    wins = _summed(finished, "warm_start_wins")
+    plans = sum(l.plans for l in finished)
+    unplannable = plans - sum(wins.values())
     row = {
         "course": course_name,
         "planner": planner_name,
@@ -113,10 +112,10 @@ def fly(
         "wall_time_s": wall,
         "error": err,
         "stop_bound_m": planner.stop_bound,
-        "warm_start_wins": dict(stats["warm_start"]),
-        "recovery_entered": dict(stats["stages_entered"]),
-        "recovery_rescued": dict(stats["stages_rescued"]),
-        "planner_infeasible": stats["infeasible"],
+        "warm_start_wins": wins,
+        "recovery_entered": _summed(finished, "recovery_entered"),
+        "recovery_rescued": _summed(finished, "recovery_rescued"),
+        "planner_infeasible": sum(l.infeasible_plans for l in finished) - unplannable,
     }
     if result is None:
         row.update(
@@ -126,7 +125,7 @@ def fly(
             lap_times_s=[],
             clean_lap_times_s=[],
             min_clearance_m=None,
-            plans=stats["plans"],
+            plans=plans,
         )
         return row
     done = [l for l in result.laps if l.completed]
@@ -137,7 +136,7 @@ def fly(
         infeasible_per_lap=result.infeasible_plans / laps,
         plans=len(result.latencies_ms),
         lap_times_s=[l.lap_time_s for l in done],
-        clean_lap_times_s=[l.lap_time_s for l in done if l.collisions == 0],
+        clean_lap_times_s=[l.lap_time_s for l in result.laps if l.clean],
         mean_lap_time_s=float(np.mean([l.lap_time_s for l in done])) if done else None,
         min_clearance_m=min(l.min_clearance_m for l in result.laps),
         latency_median_ms=float(np.median(result.latencies_ms)) if result.latencies_ms else None,
