@@ -37,36 +37,42 @@ from pathlib import Path
 
 import numpy as np
 
+from risk_models.files import write_json_atomic
+from sim.closed_loop import ClosedLoopConfig
+from sim.evaluate import planner_preset
+from sim.suite import run_suite
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from risk_models.files import write_json_atomic  # noqa: E402
-from sim.closed_loop import ClosedLoopConfig  # noqa: E402
-from sim.evaluate import planner_preset  # noqa: E402
-from sim.suite import run_suite  # noqa: E402
 
 
-def _pooled(rows: list[dict]) -> dict:
-    """Pool the per-course ``results.json`` summaries of one planner."""
+def _total(agg: dict, rows: list[dict]) -> dict:
+    """One planner's totals over the period's courses.
+
+    ``agg`` is the planner's block of the suite aggregate (:func:`sim.suite.aggregate`, as
+    ``run_suite`` wrote it): laps flown / completed / clean, collisions, stalls, mean lap time of
+    the completed and of the clean laps, the deepest penetration. ``rows`` are the planner's
+    per-course ``results.json`` summaries, for what the aggregate does not hold: plans and late
+    plans (summed), the in-flight coverage pooled over every executed plan segment (the
+    aggregate has the mean over courses), the segment count and the median over courses of the
+    median planner latency.
+    """
     laps = [l for r in rows for l in r["laps"]]
-    done = [l["lap_time_s"] for l in laps if l["completed"]]
-    clean = [l["lap_time_s"] for l in laps if l["clean"]]
     segs = [s for l in laps for s in l["segments"] if s["d_hat"] is not None]
-    n, coll = len(laps), sum(r["collisions"] for r in rows)
     med = [r["planner_latency_ms"]["median"] for r in rows if r["planner_latency_ms"]["median"] is not None]
+    lap_time = agg["lap_time_s"]
     return {
-        "courses": len(rows),
-        "laps_flown": n,
-        "laps_completed": len(done),
-        "laps_clean": len(clean),
-        "collisions": coll,
-        "collisions_per_lap": coll / max(1, n),
-        "stalls": sum(r["stalls"] for r in rows),
+        "courses": agg["courses"],
+        "laps_flown": agg["laps_flown"],
+        "laps_completed": agg["laps_completed"],
+        "laps_clean": agg["clean_laps"],
+        "collisions": agg["collisions"],
+        "collisions_per_lap": agg["collisions_per_lap"]["estimate"],
+        "stalls": agg["stalls"],
         "late_plans": sum(r["late_plans"] for r in rows),
         "plans": sum(r["plans"] for r in rows),
-        "mean_lap_time_s": float(np.mean(done)) if done else None,
-        "clean_mean_lap_time_s": float(np.mean(clean)) if clean else None,
-        "max_penetration_m": max([r["max_penetration_m"] for r in rows], default=0.0),
+        "mean_lap_time_s": lap_time["completed"]["mean"],
+        "clean_mean_lap_time_s": lap_time["clean"]["mean"],
+        "max_penetration_m": agg["penetration_depth_m"]["max"] or 0.0,
         "coverage_in_flight": (sum(s["d_flown"] <= s["d_hat"] for s in segs) / len(segs)) if segs else None,
         "segments": sum(len(l["segments"]) for l in laps),
         "planner_latency_ms_median_of_courses": float(np.median(med)) if med else None,
@@ -156,7 +162,7 @@ def main(argv=None) -> int:
             }
             agg = doc["aggregate"]["planners"][name]
             entry[name] = {
-                "total": {**_pooled(list(rows.values())), "collisions_per_lap_interval": agg["collisions_per_lap"]},
+                "total": {**_total(agg, list(rows.values())), "collisions_per_lap_interval": agg["collisions_per_lap"]},
                 "per_course": {k: {f: r.get(f) for f in _COURSE_KEYS} for k, r in rows.items()},
             }
             t = entry[name]["total"]
