@@ -40,15 +40,18 @@ once per distinct ``t`` by a :class:`FeatureExtractor`, which keeps it for the l
 in-place change of ``t`` is seen).  :class:`~risk_models.mlp.MLPRisk` holds one, so the planner
 (same ``t`` every iteration) pays one small comparison per call.  A call is one gather plus ~35
 small elementwise / reduction ops, no GEMM, no reductions over the size-3 axis (slow on CPU).
-The planner does not call it per iteration: :meth:`risk_models.mlp.MLPRisk.fused` folds the
-linear part of these features (everything but the 6 summaries) into the MLP's first layer once
-per plan; equal to float32 rounding (``tests/test_hotpath.py``).
-:func:`trajectory_features` is the uncached one-off form.
+The planner does not call it per iteration. :meth:`FeatureExtractor.for_plan` gives the same
+features in the planner's time-major layout (:class:`torch_mppi.samples.Samples`), as a
+:class:`PlanFeatures`: their linear part as a map of the waypoints, fixed for one plan, and the
+per-sample summaries and heading as functions of the samples; :meth:`risk_models.mlp.MLPRisk.fused`
+folds that map into the MLP's first layer once per plan; equal to float32 rounding
+(``tests/test_hotpath.py``).  :func:`trajectory_features` is the uncached one-off form.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -57,10 +60,14 @@ from torch import Tensor
 from torch_mppi import validate
 from torch_mppi.trajectory import TrajectoryBatch
 
+if TYPE_CHECKING:
+    from torch_mppi.samples import PlanContext, Samples
+
 __all__ = [
     "FeatureSpec",
     "FEATURE_VERSION",
     "FeatureExtractor",
+    "PlanFeatures",
     "trajectory_features",
     "feature_names",
     "dataset_features",
@@ -190,7 +197,7 @@ class _Consts:
         dtype, device = t.dtype, t.device
         self.K = K
         self.eps2 = spec.eps_speed**2
-        # float64 copies for folding the linear part of the features into a plan (MLPRisk.fused)
+        # float64 copies for the features' linear map of one plan's waypoints (PlanFeatures)
         self.rows_np = np.array([rows_a, rows_b])  # (2, R)
         self.w_np = np.array([wa, wb])  # (2, R)
         self.heading_np = (spec.heading_speed, spec.heading_mean_speed, span)
@@ -246,8 +253,108 @@ class FeatureExtractor:
     def __call__(self, batch: TrajectoryBatch) -> Tensor:
         return _features(batch, self.spec, self.constants(batch.t))
 
+    def for_plan(self, context: PlanContext) -> PlanFeatures:
+        """The features of the samples of one plan (``context``: its sample map ``A``, times
+        ``t`` and start state) in the planner's time-major layout (:class:`PlanFeatures`).
+
+        Raises:
+            ValueError: ``context.t`` does not cover ``[0, spec.horizon]`` or is not increasing.
+        """
+        return PlanFeatures(self.constants(context.t), context)
+
     def __repr__(self) -> str:
         return f"FeatureExtractor({self.spec!r})"
+
+
+class PlanFeatures:
+    """The features of one plan's samples (:meth:`FeatureExtractor.for_plan`), for samples in the
+    planner's time-major layout (:class:`torch_mppi.samples.Samples`, built by the plan's sample
+    map from its start state): the same features as :func:`trajectory_features`, split into what
+    is fixed for the plan and what each sample adds.
+
+    Given the start state ``p0, v0, a0``, every feature but the summaries is linear in the
+    waypoints: the ``R = 3G + 3`` grid and mean rows of axis ``c`` are
+    ``offset[:, c] + weights @ (r[:, c] - p0[c])`` (relative to ``p0``: the features are
+    translation invariant).  The features are these rows' x and y rotated to the heading
+    ``(cos, sin)`` (``x' = cos x + sin y``, ``y' = cos y - sin x``), their z, then the 6
+    summaries, of which ``|v(0)|, |a(0)|`` are constants of the plan (:attr:`start_norms`) and
+    ``v_max, a_max, j_max, a_perp_max`` are per sample (:meth:`inputs`).  The heading is ``v(0)``'s
+    for every sample when ``|v_xy(0)| >= 2 heading_speed`` (:attr:`heading`); otherwise it is
+    blended per sample with the mean velocity (:meth:`heading_of`; module doc).
+
+    Attributes:
+        P: waypoints per sample; R: grid and mean rows per axis; n_inputs: ``3P + 4``, the rows
+            that :meth:`inputs` writes.
+        weights: ``(R, P)`` float64, the rows' weights of the relative waypoints (every axis).
+        offset: ``(R, 3)`` float64, the rows' constant part per axis (from ``v0, a0``).
+        start_norms: ``(2,)`` float64, ``|v(0)|, |a(0)|``.
+        heading: ``(2,)`` float64, the unit heading of every sample; ``None`` when it is
+            blended per sample.
+    """
+
+    __slots__ = (
+        "P",
+        "R",
+        "n_inputs",
+        "weights",
+        "offset",
+        "start_norms",
+        "heading",
+        "_p0_rows",
+        "_eps2",
+        "_gate0",
+        "_v0xy",
+        "_x_axis",
+        "_inv_mean_speed",
+        "_inv_span",
+    )
+
+    def __init__(self, c: _Consts, context: PlanContext):
+        A = context.A.detach().to("cpu", torch.float64)  # (4K, P+3)
+        self.P, self.R = context.P, c.R
+        self.n_inputs = 3 * self.P + 4
+        rows, w = torch.as_tensor(c.rows_np), torch.as_tensor(c.w_np)
+        Zmap = w[0, :, None] * A[rows[0]] + w[1, :, None] * A[rows[1]]  # (R, P+3): grid rows + means
+        start = context.start.detach().to("cpu", torch.float64).clone()
+        start[0] = 0.0  # relative to p0
+        self.offset, self.weights = Zmap[:, :3] @ start, Zmap[:, 3:]
+        v0, a0 = start[1], start[2]
+        self.start_norms = torch.stack([v0.norm(), a0.norm()])
+        heading_speed, mean_speed, span = c.heading_np
+        self._gate0 = min(max(float(v0[:2].norm()) / heading_speed - 1.0, 0.0), 1.0)
+        self.heading = v0[:2] / v0[:2].norm().clamp_min(1e-12) if self._gate0 == 1.0 else None
+        dtype, dev = context.t.dtype, context.t.device
+        self._p0_rows = context.start[0].clone().repeat(self.P).unsqueeze(-1)  # (3P, 1)
+        self._eps2 = c.eps2
+        self._x_axis = torch.tensor([1.0, 0.0], dtype=dtype, device=dev)
+        self._v0xy = v0[:2].to(dtype=dtype, device=dev)
+        self._inv_mean_speed, self._inv_span = 1.0 / mean_speed, 1.0 / span
+
+    def inputs(self, s: Samples, out: Tensor) -> Tensor:
+        """The per-sample part of the features, written into the rows ``out[:n_inputs]`` of
+        ``out (>= n_inputs, N)`` (the samples' dtype) and returned: the relative waypoints
+        ``r[n, p, c] - p0[c]`` in row ``3p + c``, then ``v_max, a_max, j_max, a_perp_max``."""
+        N, K, P = s.N, s.K, self.P
+        torch.sub(s.waypoints.view(N, 3 * P).t(), self._p0_rows, out=out[: 3 * P])
+        sq, b = s.sq, s.blocks  # blocks: index 4 c + d
+        va = b[1] * b[2]
+        va.addcmul_(b[5], b[6]).addcmul_(b[9], b[10])  # v . a (K, N)
+        n2v = sq[:K]
+        cross2 = torch.addcmul(n2v * sq[K : 2 * K], va, va, value=-1.0).div_(n2v + self._eps2)  # |v x a|^2 / ..
+        torch.amax(sq.view(3, K, N), 1, out=out[3 * P : 3 * P + 3])  # max |v|^2, |a|^2, |j|^2
+        torch.amax(cross2, 0, out=out[3 * P + 3])
+        out[3 * P : self.n_inputs].clamp_(min=0.0).sqrt_()
+        return out
+
+    def heading_of(self, inputs: Tensor) -> Tensor:
+        """``(N, 2)`` the unit heading ``(cos, sin)`` of each sample from its :meth:`inputs`
+        ``(>= n_inputs, N)``: ``v(0)``'s blended with the mean velocity ``(r_P - p0) / span``
+        (the samples end at their last waypoint), itself blended with world x (module doc)."""
+        i = 3 * (self.P - 1)
+        hm = inputs[i : i + 2].t() * self._inv_span  # mean velocity (r_P - p0) / span
+        g1 = torch.linalg.vector_norm(hm, dim=-1, keepdim=True).mul_(self._inv_mean_speed).sub_(1.0).clamp_(0.0, 1.0)
+        hd = torch.lerp(torch.lerp(self._x_axis, hm, g1), self._v0xy, self._gate0)
+        return hd / torch.linalg.vector_norm(hd, dim=-1, keepdim=True).clamp_min_(1e-12)
 
 
 def _stacked(batch: TrajectoryBatch) -> Tensor:

@@ -22,7 +22,7 @@ from torch_mppi import validate
 from torch_mppi.samples import PlanContext
 from torch_mppi.trajectory import TrajectoryBatch
 
-from .features import FeatureExtractor, FeatureSpec
+from .features import FeatureExtractor, FeatureSpec, PlanFeatures
 
 __all__ = ["QuantileNet", "MLPRisk"]
 
@@ -235,52 +235,23 @@ class MLPRisk:
         function of the samples as ``self(samples.batch)``, to float32 rounding, with the
         features' linear part folded into the first layer.
 
-        Every feature but the 6 summaries is linear in the waypoints given the start state
-        (velocity, acceleration and jerk on the grid, the horizon means), followed by the
-        rotation to the heading. So, per plan, in float64: the grid rows as a map of the
-        waypoints (relative to ``p0``: the features are translation invariant), times the first
-        layer's columns, for the cosine and sine parts of the rotation and for z. Per iteration
-        the first layer is then one ``(N, 3P + 4) @ (3P + 4, H)`` product of the waypoints and the
-        4 sample-dependent summaries (``v_max, a_max, j_max, a_perp_max``; ``|v(0)|, |a(0)|`` are
-        constants), plus the heading blend when the start is slower than twice
-        ``heading_speed`` (else the heading is ``v(0)``'s, constant, and folded as well)."""
-        c = self.features.constants(context.t)  # validates the horizon
-        A = context.A.detach().to("cpu", torch.float64)  # (4K, P+3)
-        P, R = context.P, c.R
-        rows, w = torch.as_tensor(c.rows_np), torch.as_tensor(c.w_np)
-        Zmap = w[0, :, None] * A[rows[0]] + w[1, :, None] * A[rows[1]]  # (R, P+3): grid rows + means
-        start = context.start.detach().to("cpu", torch.float64).clone()
-        p0 = context.start[0].clone()
-        start[0] = 0.0  # relative to p0
-        Z0, Zw = Zmap[:, :3] @ start, Zmap[:, 3:]  # (R, 3) constant part per axis, (R, P)
-        W1T, b1 = self._folded64[0]
-        W1 = W1T.t()  # (H, F), normalisation folded in
-        Wx, Wy, Wz, Ws = W1[:, :R], W1[:, R : 2 * R], W1[:, 2 * R : 3 * R], W1[:, 3 * R :]
-        u, v, zz = Wx @ Zw, Wy @ Zw, Wz @ Zw  # (H, P)
-        H = W1.shape[0]
-        n_in = 3 * P + 4
-        C = torch.zeros(3, n_in, H, dtype=torch.float64)  # blocks: cos part, sin part, the rest
-        for p in range(P):
-            C[0, 3 * p], C[0, 3 * p + 1] = u[:, p], v[:, p]
-            C[1, 3 * p], C[1, 3 * p + 1] = -v[:, p], u[:, p]
-            C[2, 3 * p + 2] = zz[:, p]
-        C[2, 3 * P :] = Ws[:, :4].t()  # the sample-dependent summaries
-        v0, a0 = start[1], start[2]
-        bias = torch.stack(
-            [
-                Wx @ Z0[:, 0] + Wy @ Z0[:, 1],
-                Wx @ Z0[:, 1] - Wy @ Z0[:, 0],
-                b1 + Wz @ Z0[:, 2] + Ws[:, 4] * v0.norm() + Ws[:, 5] * a0.norm(),
-            ]
-        )  # (3, H)
-        hs, hms, span = c.heading_np
-        gate0 = min(max(float(v0[:2].norm()) / hs - 1.0, 0.0), 1.0)
+        The feature extractor gives the plan's features as a linear map of the waypoints plus
+        per-sample summaries (:meth:`~risk_models.features.FeatureExtractor.for_plan`); the first
+        layer is folded onto that map once per plan, in float64 (:meth:`_first_layer_blocks`).
+        Per iteration the first layer is then one ``(N, 3P + 4) @ (3P + 4, H)`` product of the
+        relative waypoints and the 4 sample-dependent summaries, plus the heading blend when the
+        start is slower than twice ``heading_speed`` (else the heading is ``v(0)``'s, constant,
+        and folded as well)."""
+        plan = self.features.for_plan(context)  # validates the horizon
+        n_in = plan.n_inputs
+        C, bias = self._first_layer_blocks(plan)  # (3, n_in, H), (3, H)
+        H = C.shape[-1]
         dtype, dev = context.t.dtype, context.t.device
         layers = self._params(dtype, dev)[1:]
         last_w, last_b = layers[-1]
-        beta, j, eps2 = 1.0 / self.scale, self._j, c.eps2
-        if gate0 == 1.0:  # the heading is v(0)'s for every sample: fold the rotation too
-            h = v0[:2] / v0[:2].norm().clamp_min(1e-12)
+        beta, j = 1.0 / self.scale, self._j
+        if plan.heading is not None:  # the heading is v(0)'s for every sample: fold the rotation too
+            h = plan.heading
             first_w = h[0] * C[0] + h[1] * C[1] + C[2]  # (3P + 4, H)
             first_b = h[0] * bias[0] + h[1] * bias[1] + bias[2]
         else:
@@ -288,41 +259,21 @@ class MLPRisk:
             first_b = bias.reshape(3 * H)
         # the first layer's bias as one more input row of ones (no broadcast copy of the bias)
         first = torch.cat([first_w, first_b.unsqueeze(0)]).to(dtype=dtype, device=dev)  # (n_in + 1, H or 3H)
-        p0_rows = p0.repeat(P).unsqueeze(-1)  # (3P, 1)
 
         def first_layer_folded(inp: Tensor) -> Tensor:
             return torch.mm(inp.t(), first)
 
-        x_axis = torch.tensor([1.0, 0.0], dtype=dtype, device=dev)
-        v0xy = v0[:2].to(dtype=dtype, device=dev)
-        inv_hms, inv_span = 1.0 / hms, 1.0 / span
-
         def first_layer_blended(inp: Tensor) -> Tensor:
-            """The heading blended per sample from v(0) and the mean velocity (module doc of
-            ``risk_models.features``), applied to the cos / sin blocks."""
+            """The heading blended per sample, applied to the cos / sin blocks."""
             g = torch.mm(inp.t(), first)  # (N, 3H)
-            hm = inp[3 * (P - 1) : 3 * (P - 1) + 2].t() * inv_span  # mean velocity (r_P - p0) / span
-            g1 = torch.linalg.vector_norm(hm, dim=-1, keepdim=True).mul_(inv_hms).sub_(1.0).clamp_(0.0, 1.0)
-            hd = torch.lerp(torch.lerp(x_axis, hm, g1), v0xy, gate0)
-            hd = hd / torch.linalg.vector_norm(hd, dim=-1, keepdim=True).clamp_min_(1e-12)
+            hd = plan.heading_of(inp)
             return torch.addcmul(g[:, 2 * H :], hd[:, :1], g[:, :H]).addcmul_(hd[:, 1:], g[:, H : 2 * H])
 
-        first_layer = first_layer_folded if gate0 == 1.0 else first_layer_blended  # resolved once per plan
+        first_layer = first_layer_folded if plan.heading is not None else first_layer_blended  # once per plan
 
         def bound(s) -> Tensor:
-            N, K = s.N, s.K
-            sq = s.sq
             # the inputs transposed, (n_in + 1, N): contiguous rows, written without strided copies
-            inp = s.X.new_empty(n_in + 1, N)
-            torch.sub(s.waypoints.view(N, 3 * P).t(), p0_rows, out=inp[: 3 * P])  # relative waypoints
-            b = s.blocks  # index 4 c + d
-            va = b[1] * b[2]
-            va.addcmul_(b[5], b[6]).addcmul_(b[9], b[10])  # v . a (K, N)
-            n2v = sq[:K]
-            cross2 = torch.addcmul(n2v * sq[K : 2 * K], va, va, value=-1.0).div_(n2v + eps2)  # |v x a|^2 / ..
-            torch.amax(sq.view(3, K, N), 1, out=inp[3 * P : 3 * P + 3])  # max |v|^2, |a|^2, |j|^2
-            torch.amax(cross2, 0, out=inp[3 * P + 3])
-            inp[3 * P : n_in].clamp_(min=0.0).sqrt_()
+            inp = plan.inputs(s, s.X.new_empty(n_in + 1, s.N))
             inp[n_in].fill_(1.0)
             h = first_layer(inp).relu_()
             for wl, bl in layers[:-1]:
@@ -331,6 +282,34 @@ class MLPRisk:
             return out[:, 0] if j == 0 else out.sum(-1)
 
         return bound
+
+    def _first_layer_blocks(self, plan: PlanFeatures) -> tuple[Tensor, Tensor]:
+        """The first layer (normalisation folded in) composed with the plan's feature map, float64:
+        ``C (3, 3P + 4, H)`` and ``bias (3, H)``, so that the first layer's pre-activation is
+        ``cos (x C[0] + bias[0]) + sin (x C[1] + bias[1]) + x C[2] + bias[2]`` for the
+        :meth:`~risk_models.features.PlanFeatures.inputs` ``x`` of a sample and its heading
+        ``(cos, sin)``: the x and y feature columns rotated, z and the summaries in block 2."""
+        P, R = plan.P, plan.R
+        W1T, b1 = self._folded64[0]
+        W1 = W1T.t()  # (H, F), normalisation folded in
+        Wx, Wy, Wz, Ws = W1[:, :R], W1[:, R : 2 * R], W1[:, 2 * R : 3 * R], W1[:, 3 * R :]
+        u, v, zz = Wx @ plan.weights, Wy @ plan.weights, Wz @ plan.weights  # (H, P)
+        C = torch.zeros(3, plan.n_inputs, W1.shape[0], dtype=torch.float64)  # blocks: cos part, sin part, the rest
+        for p in range(P):
+            C[0, 3 * p], C[0, 3 * p + 1] = u[:, p], v[:, p]
+            C[1, 3 * p], C[1, 3 * p + 1] = -v[:, p], u[:, p]
+            C[2, 3 * p + 2] = zz[:, p]
+        C[2, 3 * P :] = Ws[:, :4].t()  # the sample-dependent summaries
+        Z0 = plan.offset  # (R, 3)
+        speed0, acc0 = plan.start_norms
+        bias = torch.stack(
+            [
+                Wx @ Z0[:, 0] + Wy @ Z0[:, 1],
+                Wx @ Z0[:, 1] - Wy @ Z0[:, 0],
+                b1 + Wz @ Z0[:, 2] + Ws[:, 4] * speed0 + Ws[:, 5] * acc0,
+            ]
+        )  # (3, H)
+        return C, bias
 
     # ---------------------------------------------------------------- checkpoint interface
     def tensors(self) -> dict[str, Tensor]:

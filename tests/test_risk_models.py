@@ -20,7 +20,7 @@ import risk_models
 from risk_models import Calibrated, FeatureSpec, MLPRisk, VmaxLinear, conformal_offset, trajectory_features
 from risk_models.checkpoint import load, metadata_sha256, save
 from risk_models.conformal import conformal_rank
-from risk_models.features import dataset_features, feature_names
+from risk_models.features import FeatureExtractor, dataset_features, feature_names
 from risk_models.fit import (
     dataset_hash,
     evaluate_bound,
@@ -317,6 +317,39 @@ def test_heading_at_rest_uses_the_end_point():
     names = feature_names()
     assert float(f[names.index("vel@mean_y")]) == pytest.approx(0.0, abs=1e-12)
     assert float(f[names.index("vel@mean_x")]) == pytest.approx(math.hypot(2, 2) / 5.0)
+
+
+@pytest.mark.parametrize(
+    "v0", [(0.8, 0.3, 0.1), (0.07, 0.02, 0.0), (0.0, 0.0, 0.3)], ids=["moving", "slow-heading-blend", "vertical"]
+)
+def test_plan_features_are_the_features_of_the_samples(v0):
+    """The time-major form (FeatureExtractor.for_plan) assembled as its docstring says (rows
+    ``offset + weights @ (r - p0)`` per axis, rotated to the heading, then the summaries) equals
+    the generic features of the same samples, for a start in motion (one heading), a slow one
+    (heading blended per sample) and a vertical one (world-x fallback)."""
+    from torch_mppi.planner import MPPIPlanner, PlannerConfig
+    from torch_mppi.world import World
+
+    f64 = torch.float64
+    planner = MPPIPlanner(World([], ((-5.0, -5.0, -1.0), (10.0, 10.0, 3.0))), PlannerConfig.paper(N=64), dtype=f64)
+    start = torch.tensor([[0.5, 0.5, 0.75], v0, [0.5, -1.0, 0.4]], dtype=f64)
+    g = torch.Generator().manual_seed(0)
+    R = torch.tensor([[2.0, 2.0, 0.75], [5.0, 3.0, 0.75]], dtype=f64) + 1.5 * torch.randn(
+        64, 2, 3, generator=g, dtype=f64
+    )
+    R[:8, -1] = start[0] + 0.01 * torch.randn(8, 3, generator=g, dtype=f64)  # mean velocity below the thresholds
+    s = planner.samples(R, start)
+    plan = FeatureExtractor().for_plan(planner.context(start))
+    P, N = plan.P, s.N
+    assert (plan.heading is not None) == (v0[0] == 0.8) and plan.weights.shape == (plan.R, P)
+    x = plan.inputs(s, torch.empty(plan.n_inputs + 2, N, dtype=f64))
+    rows = plan.offset.T[:, None] + (plan.weights @ x[: 3 * P].view(P, 3, N).permute(1, 0, 2)).transpose(1, 2)
+    hd = plan.heading_of(x) if plan.heading is None else plan.heading.expand(N, 2)
+    co, si = hd[:, :1], hd[:, 1:]
+    summaries = torch.cat([x[3 * P : plan.n_inputs].T, plan.start_norms.expand(N, 2)], 1)
+    f = torch.cat([co * rows[0] + si * rows[1], co * rows[1] - si * rows[0], rows[2], summaries], 1)
+    ref = trajectory_features(s.batch)
+    assert torch.allclose(f, ref, rtol=0.0, atol=1e-9 * float(ref.abs().max()))
 
 
 # ------------------------------------------------------------------ MLP
