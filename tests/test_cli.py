@@ -25,6 +25,7 @@ def cli(*args, timeout=None):
     return SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
+@pytest.mark.slow
 def test_the_real_process_exits_2_with_one_line():
     r = subprocess.run(
         [sys.executable, str(ROOT / "risk_mppi_cli.py"), "evaluate", "--laps", "0"],
@@ -87,6 +88,7 @@ KEYS = {
 }
 
 
+@pytest.mark.slow
 def test_evaluate_one_lap_risk_and_no_risk_writes_results_and_figures(tmp_path):
     import json
 

@@ -154,6 +154,7 @@ def grazing_planner(course, cls=MPPIPlanner):
     return cls(course.world, PlannerConfig.paper(n_iter=20, w_risk=0.0, v_max=4.0, vehicle_radius=0.055))
 
 
+@pytest.mark.slow
 def test_on_lap_fires_after_each_lap_before_the_next_plan(tight_course):
     planner = grazing_planner(tight_course, CountingPlanner)
     seen = []
@@ -174,6 +175,7 @@ def test_on_lap_fires_after_each_lap_before_the_next_plan(tight_course):
 
 
 @pytest.mark.parametrize("seed", [0, 2, 5])
+@pytest.mark.slow
 def test_collisions_iff_negative_clearance_per_lap(tight_course, seed):
     """A lap has a collision event exactly when its recorded minimum clearance is negative (the
     recorded distance is the minimum over every control step of each record interval)."""

@@ -157,6 +157,7 @@ def test_hausdorff_grows_with_v_max(dataset):
     assert rho > 0.5
 
 
+@pytest.mark.slow
 def test_workers_resume_and_determinism(dataset, tmp_path):
     out = tmp_path / "w2.npz"
     tc.collect(out, M, SEED, workers=2, shard_size=SHARD, progress=False)

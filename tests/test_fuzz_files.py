@@ -141,6 +141,7 @@ def _load_ok_or_named(base, *paths):
     delete=st.booleans(),
     rebind=st.booleans(),
 )
+@pytest.mark.slow
 def test_checkpoint_json_values(checkpoints, tmp_path_factory, kind, pick, value, delete, rebind):
     base, js, stf = _fresh(checkpoints, kind, tmp_path_factory.mktemp("j"))
     doc = json.loads(js.read_text())

@@ -158,6 +158,7 @@ def synthetic_log(n_pieces=3, seconds=21.0, rate=100.0, seed=0, offset=0.01):
     return t, pos, vel, acc, pos + np.array([offset, 0.0, 0.0]), jerk
 
 
+@pytest.mark.slow
 def test_segments_never_span_a_gap_and_groups_are_pieces():
     t, pos, vel, acc, meas, jerk = synthetic_log()
     d = logs.from_arrays(t, pos, vel, acc, meas, jerk)
@@ -179,6 +180,7 @@ def test_segments_never_span_a_gap_and_groups_are_pieces():
     np.testing.assert_allclose(d["commanded_vel"][k, 10], vel[i], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_an_imported_log_trains_without_coefficients(tmp_path):
     """``risk-mppi train`` on an imported log: the samples path of train/risk.py."""
     import risk_models
@@ -205,6 +207,7 @@ def test_an_imported_log_trains_without_coefficients(tmp_path):
         tr.load_dataset(tmp_path / "neither.npz")
 
 
+@pytest.mark.slow
 def test_check_sample_dataset():
     t, pos, vel, acc, meas, jerk = synthetic_log(n_pieces=2, seconds=31.0)
     d = logs.from_arrays(t, pos, vel, acc, meas, jerk, stride=0.5)

@@ -56,6 +56,7 @@ print(json.dumps({"idle_vsz": base, "limit": limit, "build_s": build_s, "esdf_by
 
 
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc (Linux)")
+@pytest.mark.slow
 def test_1000_obstacles_in_20x20_m_plan_within_2_gb():
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     proc = subprocess.run(

@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from torch_mppi import __version__
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,6 +21,7 @@ def test_version_is_single_sourced():
     assert 'dynamic = ["version"]' in (ROOT / "pyproject.toml").read_text()
 
 
+@pytest.mark.slow
 def test_cli_prints_the_version():
     r = subprocess.run([sys.executable, str(ROOT / "risk_mppi_cli.py"), "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.strip() == f"risk-mppi {__version__}"

@@ -13,6 +13,9 @@ import pytest
 from sim.experiments import backends
 from sim.experiments.report import without_timing
 
+# every test here starts worker processes or a Ray instance (seconds each)
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -61,6 +64,7 @@ def test_local_backend_in_process_pool_and_retry(tmp_path):
         backends.LocalBackend(1).imap_unordered(seeded, tasks, max_retries=-1)
 
 
+@pytest.mark.ray
 def test_ray_bad_input_is_one_line(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if the extra were not installed
     with pytest.raises(ValueError, match=r"pip install 'risk-mppi\[ray\]'"):
@@ -113,6 +117,7 @@ def ray_instance():
         ray.shutdown()
 
 
+@pytest.mark.ray
 def test_ray_backend_results_retry_and_errors(ray_instance, tmp_path):
     tasks = [(s, 3) for s in range(4)]
     expected = {i: seeded(*t) for i, t in enumerate(tasks)}
@@ -142,6 +147,7 @@ def die_once_then(marker: str, fn, *args):
     return fn(*args)
 
 
+@pytest.mark.ray
 def test_collect_on_ray_is_byte_identical_and_retry_keeps_a_shard(ray_instance, tmp_path):
     import numpy as np
 
@@ -169,6 +175,7 @@ def test_collect_on_ray_is_byte_identical_and_retry_keeps_a_shard(ray_instance, 
     assert all(np.array_equal(again[k], before[k]) for k in before)
 
 
+@pytest.mark.ray
 def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     import json
 
@@ -206,6 +213,7 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     assert _sha(tmp_path / "local" / "series_risk.npz") == _sha(tmp_path / "ray" / "series_risk.npz")
 
 
+@pytest.mark.ray
 def test_suite_on_ray_fans_out_course_planner_runs_equal_to_local(ray_instance, tmp_path):
     import json
 

@@ -54,6 +54,7 @@ def test_recovery_ladder_rescues_a_plan_the_base_run_fails(course):
     assert ok.feasible and ok.recovery is None and ok.recovery_tried == ()
 
 
+@pytest.mark.slow
 def test_blocked_line_lap_completes_with_the_default_planner_and_not_with_the_paper_one(course):
     loop = ClosedLoopConfig(laps=1, lap_timeout=30.0)
     ours = run_closed_loop(course, MPPIPlanner(course.world, PlannerConfig(n_iter=60, w_risk=0.0)), loop, seed=3)

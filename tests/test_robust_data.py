@@ -196,6 +196,7 @@ def test_version_1_is_refused_and_upgraded_loss_free(mlp_ckpt, lin_ckpt):
         assert torch.equal(load(base)(probe_batch()), before)
 
 
+@pytest.mark.slow
 def test_upgrade_command_line(tmp_path, lin_ckpt):
     doc = json.loads(lin_ckpt.with_suffix(".json").read_text())
     del doc["metadata_sha256"]
@@ -245,6 +246,7 @@ def test_vehicle_names_from_the_dataset_cannot_escape_out(tmp_path, vehicle):
     assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["d.npz", "ok.npz"]
 
 
+@pytest.mark.slow
 def test_train_refuses_to_overwrite_without_force(tmp_path):
     data = synthetic(tmp_path / "d.npz")
     out = tmp_path / "out"
@@ -327,6 +329,7 @@ def _flip_inside(path: Path, member: str) -> None:
     path.write_bytes(bytes(raw))
 
 
+@pytest.mark.slow
 def test_damaged_and_swapped_shards_are_flown_again_with_a_warning(collected, tmp_path):
     shards = tmp_path / "d.npz.shards"
     shutil.copytree(collected.with_name("d.npz.shards"), shards)
@@ -347,6 +350,7 @@ def test_damaged_and_swapped_shards_are_flown_again_with_a_warning(collected, tm
     assert _same_arrays(out, collected)
 
 
+@pytest.mark.slow
 def test_shard_with_edited_array_and_valid_zip_is_detected(collected, tmp_path):
     shards = tmp_path / "d.npz.shards"
     shutil.copytree(collected.with_name("d.npz.shards"), shards)
@@ -359,6 +363,7 @@ def test_shard_with_edited_array_and_valid_zip_is_detected(collected, tmp_path):
     assert problem and "checksum" in problem
 
 
+@pytest.mark.slow
 def test_dataset_checksum_is_verified(collected, tmp_path):
     with np.load(collected, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
@@ -368,6 +373,7 @@ def test_dataset_checksum_is_verified(collected, tmp_path):
         tc.load_dataset(tmp_path / "edited.npz")
 
 
+@pytest.mark.slow
 def test_collect_refuses_to_replace_a_foreign_npz_without_force(collected, tmp_path):
     out = tmp_path / "d.npz"
     shutil.copy(collected, out)  # no shards folder beside it
@@ -407,6 +413,7 @@ def _cmdline(pid: int) -> str:
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
+@pytest.mark.slow
 def test_workers_exit_when_the_parent_is_killed(tmp_path):
     code = (
         f"import train.collect as tc; tc.collect({str(tmp_path / 'o.npz')!r}, 400, 0, workers=2, "

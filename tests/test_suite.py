@@ -43,6 +43,7 @@ def _pairs(*courses):
     return [f"{c}/{n}" for c in courses for n in FAST["planners"]]
 
 
+@pytest.mark.slow
 def test_restart_flies_only_the_missing_course(tmp_path, flown):
     out = tmp_path / "s"
     doc = suite.run_suite("dev", 2, out, families=["gates"], **FAST)
@@ -209,6 +210,7 @@ def test_fan_out_runs_in_process_or_on_the_given_backend():
 
 
 # ---------------------------------------------------------------- the CLI
+@pytest.mark.slow
 def test_benchmark_one_course_one_lap(tmp_path, capsys):
     out = tmp_path / "b"
     code = cli.main(
@@ -266,6 +268,7 @@ def test_benchmark_bad_input_exits_2(tmp_path, capsys, args, needle):
     assert code == 2 and len(lines) == 1 and needle in lines[0], lines
 
 
+@pytest.mark.slow
 def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_path, monkeypatch, flown):
     real = suite.evaluate_spec  # (the counting one)
     calls = []
@@ -299,6 +302,7 @@ def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_pa
     assert res["seed"] == suite.course_noise_seed(0, "gates", 1)
 
 
+@pytest.mark.slow
 def test_per_planner_tasks_equal_evaluate_on_the_course(tmp_path):
     """The (course, planner) tasks give what one evaluate of the whole course gives (the former
     one-task-per-course scheme): the same noise seed, the same per-planner summaries."""

@@ -192,6 +192,7 @@ def brute_force_layers(w):
     return d2.reshape(e.layer2d.grid.shape[2:]), d3.reshape(e.layer3d.grid.shape[2:])
 
 
+@pytest.mark.slow
 def test_tiled_culled_esdf_equals_brute_force(monkeypatch):
     """Tiles, bounding-box culling and obstacle batches change no node value: below the
     truncation distance every node equals the brute-force minimum over all obstacles, above it
