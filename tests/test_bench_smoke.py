@@ -71,6 +71,7 @@ def test_handmade_scenes_are_valid(make):
     _valid(make())
 
 
+@pytest.mark.slow
 def test_course_cut_starts_on_the_route_moving_toward_the_goal():
     sc = pq.course_cut("forest", 0)
     _valid(sc)

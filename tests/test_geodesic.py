@@ -291,6 +291,7 @@ def test_vectorised_graph_matches_reference_dijkstra(dims):
 
 # ---------------------------------------------------------------------------------- lookups
 @pytest.mark.parametrize("which", ["forest", "slab"])
+@pytest.mark.slow
 def test_float32_time_major_matches_distance(which):
     """The planner's time-major lookup (grid coordinates from the sample map) equals the
     generic lookup at the same positions, in float32 and float64, 2-D and 3-D fields."""

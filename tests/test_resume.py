@@ -47,6 +47,7 @@ def counted(monkeypatch):
     return built, flown
 
 
+@pytest.mark.slow
 def test_interrupted_evaluate_resumes_only_the_missing_planner(tmp_path, counted):
     built, flown = counted
     course = load(SMALL)

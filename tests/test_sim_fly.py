@@ -100,7 +100,7 @@ def test_reference_restarts_and_holds_end_point():
 
 def test_speed_dependence_of_the_tracking_error():
     """The paper's phenomenon with default noise: p95 Hausdorff at 2 m/s >= 2.5x that at 0.5 m/s
-    (B = 48 here to stay fast; benchmarks/sim.py --phenomenon measures it with B = 256)."""
+    (B = 48 here to stay fast; benchmarks/sim_speed.py --phenomenon measures it with B = 256)."""
     p95 = {}
     for v in (0.5, 2.0):
         res = fly(random_min_jerk(48, v, seed=0, start=START), 2.5, noise=OdometryNoise(), seed=0, record_rate=50.0)
@@ -216,6 +216,7 @@ def _contact_depths(t, d, events, release):
 
 
 @pytest.mark.parametrize("physical", [False, True])
+@pytest.mark.slow
 def test_recorded_clearance_is_the_exact_minimum_and_event_depth_the_deepest_penetration(physical):
     """Recorded at the control rate, every control step's clearance is seen; at 100 Hz each
     sample is the minimum over its 5 control steps (also across advance calls), so both series

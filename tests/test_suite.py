@@ -105,6 +105,7 @@ def test_sensitivity_options_reach_the_flown_vehicle_and_the_noise(tmp_path):
         suite.write_vehicle_toml("crazyflie2", tmp_path / "v.toml", -0.01)
 
 
+@pytest.mark.slow
 def test_a_radius_that_makes_goals_unplannable_excludes_the_course_for_every_planner(tmp_path, flown):
     """Geometry alone decides: at a radius whose inflated obstacles swallow a goal the course is
     excluded before anything is flown (listed with its reason); at the generation radius it is not."""

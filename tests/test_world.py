@@ -350,6 +350,7 @@ def test_no_import_cycle_in_the_package():
             visit(m, [])
 
 
+@pytest.mark.slow
 def test_geodesic_imports_before_world_in_a_fresh_interpreter():
     import subprocess
     import sys
