@@ -187,9 +187,9 @@ def test_courses_seed_without_a_valid_course_exits_2(tmp_path, capsys, monkeypat
     import sim.courses.generate as gen
 
     def never(rng, *a):
-        raise gen._Invalid("no room")
+        raise gen.InvalidDraw("no room")
 
-    monkeypatch.setitem(gen._BUILDERS, "gates", never)
+    monkeypatch.setitem(gen.BUILDERS, "gates", never)
     code, _, err = main_lines(
         capsys, "courses", "generate", "--family", "gates", "--seed", "7", "--out", str(tmp_path / "c.toml")
     )

@@ -81,6 +81,8 @@ __all__ = [
     "FAMILY_DESCRIPTIONS",
     "SUITES",
     "DIFFICULTY_LEVELS",
+    "BUILDERS",
+    "InvalidDraw",
     "generate",
     "write_course",
     "to_toml",
@@ -110,6 +112,11 @@ WALL = 0.1  # wall thickness [m]
 
 
 # ============================================================================ public API
+class InvalidDraw(Exception):
+    """One draw did not give a valid course: raised by a family's builder (:data:`BUILDERS`),
+    and the course is re-drawn with the next attempt's rng (:func:`generate`)."""
+
+
 def generate(
     family: str,
     seed: int,
@@ -144,14 +151,14 @@ def generate(
 
 
 def _generate(family, seed, difficulty, vehicle_radius, margin, max_redraws) -> dict:
-    build = _BUILDERS[family]
+    build = BUILDERS[family]
     fam = FAMILIES.index(family)
     why = ""
     for attempt in range(max_redraws + 1):
         rng = np.random.default_rng([GENERATOR_VERSION, fam, seed, attempt])
         try:
             doc = build(rng, difficulty, vehicle_radius, margin)
-        except _Invalid as e:
+        except InvalidDraw as e:
             why = str(e)
             continue
         doc["name"] = f"{family}_{seed}_d{round(difficulty * 100):03d}"
@@ -294,10 +301,6 @@ def run(args) -> int:
 
 
 # ============================================================================ internals
-class _Invalid(Exception):
-    """One draw did not give a valid course (it is re-drawn)."""
-
-
 def _load_text(text: str, label, vehicle_radius: float):
     """Validate TOML ``text`` through the real course loader."""
     import sim.courses as courses
@@ -391,7 +394,7 @@ def _world(doc: dict, vehicle_radius: float):
     try:
         return _load_text(to_toml(doc), "<generated>", vehicle_radius).world
     except ValueError as e:
-        raise _Invalid(str(e)) from None
+        raise InvalidDraw(str(e)) from None
 
 
 # ---------------------------------------------------------------------------- routes
@@ -440,14 +443,14 @@ def _cost_to_go(world, goal, radius: float, margin: float):
     try:
         return route_search(world, goal, radius, margin)
     except ValueError as e:  # goal inside an inflated obstacle
-        raise _Invalid(str(e)) from None
+        raise InvalidDraw(str(e)) from None
 
 
 def _route(world, a, b, radius: float, margin: float):
     """``(route (M, 3) from a to b, resampled every 0.02 m and rounded to mm, its CostToGo)``."""
     ctg = _cost_to_go(world, b, radius, margin)
     if not ctg.reachable(a):
-        raise _Invalid(f"no route from {_rv(a)} to {_rv(b)}")
+        raise InvalidDraw(f"no route from {_rv(a)} to {_rv(b)}")
     route = np.round(np.asarray(ctg.route(np.asarray(a, float), step=0.02), float), 3)  # as written
     return route, ctg
 
@@ -481,7 +484,7 @@ def _goals_along(rng, world, legs: list[tuple[np.ndarray, object]], radius: floa
         s = _arc(route)
         ok = world.signed_distance(torch.as_tensor(route), radius + margin).numpy() >= 0
         if not ok[-1]:
-            raise _Invalid(f"leg end {route[-1].tolist()} is not clear by {radius + margin:g} m")
+            raise InvalidDraw(f"leg end {route[-1].tolist()} is not clear by {radius + margin:g} m")
         cand = np.flatnonzero(ok)
         for t in _spacings(rng, float(s[-1]))[:-1]:
             for i in cand[np.argsort(np.abs(s[cand] - t), kind="stable")][:50]:
@@ -489,7 +492,7 @@ def _goals_along(rng, world, legs: list[tuple[np.ndarray, object]], radius: floa
                     goals.append(route[i])
                     break
             else:
-                raise _Invalid(f"no reachable route point near arc length {t:.2f} m")
+                raise InvalidDraw(f"no reachable route point near arc length {t:.2f} m")
         goals.append(route[-1])
     return [_rv(p) for p in goals]
 
@@ -498,7 +501,7 @@ def _check_routes(world, legs, radius: float) -> None:
     """Independent exact check (python-fcl swept sphere of ``radius``) of every route."""
     for route, _ in legs:
         if len(route) >= 2 and world.collides(route, radius=radius, swept=True).any():
-            raise _Invalid("a route fails the exact swept-sphere check")
+            raise InvalidDraw("a route fails the exact swept-sphere check")
 
 
 def _verify(doc: dict, radius: float, margin: float, world=None) -> dict:
@@ -510,10 +513,10 @@ def _verify(doc: dict, radius: float, margin: float, world=None) -> dict:
     ctg = _cost_to_go(world, start, radius, margin)
     for g in doc["laps"]["goals"]:
         if not ctg.reachable(g):
-            raise _Invalid(f"goal {g} not reachable from the start {start}")
+            raise InvalidDraw(f"goal {g} not reachable from the start {start}")
     clear = world.signed_distance(torch.as_tensor(doc["laps"]["goals"], dtype=torch.float64), radius + margin)
     if (clear < -1e-9).any():
-        raise _Invalid("a goal is not clear by vehicle_radius + margin")
+        raise InvalidDraw("a goal is not clear by vehicle_radius + margin")
     return doc
 
 
@@ -552,7 +555,7 @@ def _forest(rng, d, radius, margin) -> dict:
                 continue
             break
         else:
-            raise _Invalid(f"could not place tree {k} of {n} with gaps >= {gap:.3f} m")
+            raise InvalidDraw(f"could not place tree {k} of {n} with gaps >= {gap:.3f} m")
         trees.append((c, R + 0.001))  # + rounding slack
         obstacles.append(_cyl(f"tree{k}", c, r) if kind == "cylinder" else _box(f"tree{k}", c, (sx, sy), yaw))
     goals = [_rv((x, y, Z_FLY)) for x, y in corners[[1, 2, 3, 0]]]
@@ -646,7 +649,7 @@ def _check_no_self_overlap(tube: _Tube) -> None:
     for i in range(n):
         for j in range(i + 2, n):
             if _seg_dist(P[i], P[i + 1], P[j], P[j + 1]) < CORRIDOR_WIDTH + 2 * WALL + 0.1:
-                raise _Invalid("corridor overlaps itself")
+                raise InvalidDraw("corridor overlaps itself")
 
 
 def _tube_walls(tube: _Tube) -> list:
@@ -826,4 +829,7 @@ def _city(rng, d, radius, margin) -> dict:
     return _finish(rng, doc, list(zip(tour[:-1], tour[1:])), radius, margin)
 
 
-_BUILDERS = {"forest": _forest, "corridor": _corridor, "gates": _gates, "city": _city}
+# ============================================================================ family registry (public)
+# each family's builder: (rng, difficulty, vehicle_radius, margin) -> the course's TOML document,
+# or InvalidDraw when the draw gives no valid course; generate() names the course and re-draws
+BUILDERS = {"forest": _forest, "corridor": _corridor, "gates": _gates, "city": _city}
