@@ -169,7 +169,7 @@ def test_collect_on_ray_is_byte_identical_and_retry_keeps_a_shard(ray_instance, 
 
         job = (5, 1, 2, 2, "crazyflie2", OdometryNoise(), config_hash, 1)
         [(_, again)] = list(
-            b.imap_unordered(die_once_then, [(str(tmp_path / "died"), tc._shard_arrays, *job)], max_retries=1)
+            b.imap_unordered(die_once_then, [(str(tmp_path / "died"), tc.shard_arrays, *job)], max_retries=1)
         )
     assert (tmp_path / "died").exists() and again.keys() == before.keys()
     assert all(np.array_equal(again[k], before[k]) for k in before)

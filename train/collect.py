@@ -70,6 +70,7 @@ __all__ = [
     "collect",
     "sample_batch",
     "simulate_batch",
+    "shard_arrays",
     "load_dataset",
     "content_hash",
     "add_arguments",
@@ -229,11 +230,14 @@ def _shard_name(k: int) -> str:
     return f"shard_{k:05d}.npz"
 
 
-def _shard_arrays(
-    seed: int, shard: int, n: int, batch: int, vehicle: str, noise, config_hash: str, group0: int
-) -> dict:
+def shard_arrays(seed: int, shard: int, n: int, batch: int, vehicle: str, noise, config_hash: str, group0: int) -> dict:
     """Simulate shard ``shard`` (``n`` trajectories, batches of ``batch``) and return its arrays
-    (a :mod:`sim.backends` task: it writes nothing, the driver writes the shard file)."""
+    (a :mod:`sim.backends` task: it writes nothing, the driver writes the shard file).
+
+    The arguments are one job of :func:`collect`: its ``seed``, the shard's index and size, the
+    batch size, the vehicle name, the odometry noise, the configuration's hash (stored in the
+    shard) and the group index of the shard's first batch. A job carries its seeds, so the
+    arrays do not depend on where or how often it runs."""
     parts = [
         simulate_batch(seed, group0 + j, min(batch, n - j * batch), vehicle, noise) for j in range(math.ceil(n / batch))
     ]
@@ -246,7 +250,7 @@ def _shard_arrays(
 
 
 def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None) -> None:
-    """Run ``_shard_arrays(*job)`` for every job on ``backend`` (a :mod:`sim.backends` backend;
+    """Run ``shard_arrays(*job)`` for every job on ``backend`` (a :mod:`sim.backends` backend;
     default: ``workers`` spawned local processes, one BLAS/torch thread each, that exit with
     this process), write each shard file here, in the driver, and call ``on_done((shard, n,
     n_diverged))`` as each finishes. A job carries its seeds, so where it runs (or reruns, after
@@ -257,7 +261,7 @@ def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None) 
     # depend on the caller's thread settings (they do, at the 1e-16 level)
     own = backend is None
     with make_backend(workers, in_process=False) if own else contextlib.nullcontext(backend) as b:
-        for _, arrays in b.imap_unordered(_shard_arrays, jobs):
+        for _, arrays in b.imap_unordered(shard_arrays, jobs):
             shard = int(arrays["shard"])
             _save_npz(Path(shards_dir) / _shard_name(shard), arrays)
             on_done((shard, len(arrays["group"]), int(arrays["diverged"].sum())))
