@@ -72,6 +72,8 @@ __all__ = ["AdaptiveConformal", "GAMMA_FRACTION"]
 
 GAMMA_FRACTION = 0.05
 _PID_CLIP = 1.5  # [rad] bound of the tan argument of the PID saturation
+#: the attributes that change with updates (:meth:`AdaptiveConformal.snapshot`)
+_STATE = ("gamma", "scale", "k_i", "_q", "_integral", "offset", "n_updates", "n_covered")
 
 
 def _alpha(alpha) -> float:
@@ -158,6 +160,24 @@ class AdaptiveConformal:
         self.offset = self.initial_offset
         self.n_updates = 0
         self.n_covered = 0
+
+    def snapshot(self) -> dict:
+        """Everything :meth:`restore` needs to undo later updates (a plain dict)."""
+        return {k: getattr(self, k) for k in _STATE}
+
+    def restore(self, snapshot: dict) -> None:
+        """Back to the state of an earlier :meth:`snapshot` (e.g. an update made for a segment
+        whose successor plan was not sent)."""
+        if not isinstance(snapshot, dict) or set(snapshot) != set(_STATE):
+            validate.fail("snapshot", "a dict from AdaptiveConformal.snapshot()", snapshot)
+        for k in _STATE:
+            setattr(self, k, snapshot[k])
+
+    @property
+    def state_key(self) -> float:
+        """What the bounds depend on besides the trajectory (the offset): a planner recomputes
+        what it derives from this estimator (its hover bound) only when it changes."""
+        return self.offset
 
     @property
     def coverage_so_far(self) -> float:

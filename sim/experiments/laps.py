@@ -1,0 +1,222 @@
+"""What a closed-loop lap accumulates while it is flown, and the metrics made when it closes.
+
+:class:`LapRecord` is the lap being flown (its samples, plans, events and executed segments);
+:class:`Segment` one executed plan *segment*: one plan being commanded within one lap, from its
+takeover to the next takeover, the lap's end or a reset. Its record compares the polyline
+Hausdorff distance ``d_flown`` between commanded and flown positions (the record-rate samples plus
+the exact states at the segment's ends, :func:`risk_models.hausdorff.polyline_hausdorff`) with
+``d_hat``, the bound the plan was made with (``None`` for planners without a risk estimator);
+``coverage_in_flight`` is the share of segments with ``d_flown <= d_hat``. :class:`LapMetrics`
+is the closed lap, as ``results.json`` stores it.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from risk_models.hausdorff import polyline_hausdorff
+
+from ..courses import Course
+
+__all__ = [
+    "LapMetrics",
+    "LapRecord",
+    "Segment",
+    "SERIES_KEYS",
+    "add_counts",
+    "coverage",
+    "latency_stats",
+    "lap_progress",
+]
+
+#: the time-series columns of :attr:`ClosedLoopResult.series` (``progress`` is derived at the end)
+SERIES_KEYS = ("t", "pos", "vel", "cmd_pos", "cmd_vel", "clearance", "goal", "lap")
+
+
+@dataclass
+class LapMetrics:
+    """One lap. Times in s, speeds in m/s, distances in m, latencies in ms.
+
+    ``stalls``: plans that fell back to the previous trajectory (infeasible or unplannable; equal
+    to ``infeasible_plans``); ``clean``: completed without a stall and without a collision;
+    ``late_plans``: (real time, measured latency) plans that took longer than the latency they
+    were predicted for; ``segments``: the executed plan segments (module doc), each a dict
+    ``plan, t_start, t_end, samples, d_flown, d_hat, jump_pos_m, jump_vel_m_s, T, start (3, 3),
+    waypoints (P, 3)``; ``coverage_in_flight``: share of segments with ``d_flown <= d_hat``
+    (``None`` without a risk estimator or without segments). A plan belongs to the lap in which
+    it takes over (or stalls). ``warm_start_wins``: how often each warm-start candidate
+    (:attr:`torch_mppi.planner.PlanResult.warm_start`) won; ``recovery_entered`` /
+    ``recovery_rescued``: per recovery stage, how often a plan entered it / was made feasible by
+    it (:attr:`~torch_mppi.planner.PlanResult.recovery_tried`, ``.recovery``).
+    ``adaptive_offset_m``: (``calibration="adaptive"`` with a risk estimator) the offset [m]
+    after each of the lap's segments' updates, in order (one per segment); ``None`` otherwise.
+    """
+
+    lap: int
+    completed: bool
+    lap_time_s: float
+    collisions: int
+    mean_speed: float
+    max_speed: float
+    min_clearance_m: float
+    infeasible_plans: int
+    plans: int
+    planner_latency_ms: dict
+    events: list = field(default_factory=list)
+    stalls: int = 0
+    clean: bool = False
+    late_plans: int = 0
+    coverage_in_flight: float | None = None
+    segments: list = field(default_factory=list)
+    warm_start_wins: dict = field(default_factory=dict)
+    recovery_entered: dict = field(default_factory=dict)
+    recovery_rescued: dict = field(default_factory=dict)
+    adaptive_offset_m: list | None = None
+
+
+def add_counts(laps, attr: str) -> dict:
+    """The per-lap counts ``attr`` (a dict of counts) of ``laps``, added up."""
+    out: dict = {}
+    for lap in laps:
+        for k, v in getattr(lap, attr).items():
+            out[k] = out.get(k, 0) + v
+    return out
+
+
+def coverage(segments: list[dict]) -> float | None:
+    """Share of ``segments`` with a bound whose ``d_flown <= d_hat`` (``None``: no bound)."""
+    bounded = [s for s in segments if s["d_hat"] is not None]
+    return sum(s["d_flown"] <= s["d_hat"] for s in bounded) / len(bounded) if bounded else None
+
+
+def latency_stats(ms: list[float]) -> dict:
+    if not ms:
+        return {"median": None, "p95": None, "max": None}
+    s = sorted(ms)
+    return {"median": statistics.median(s), "p95": s[min(len(s) - 1, int(math.ceil(0.95 * len(s))) - 1)], "max": s[-1]}
+
+
+def lap_progress(points: np.ndarray, course: Course, goal_index: np.ndarray) -> np.ndarray:
+    """Lap progress in [0, 1] of ``points (M, 3)`` heading for goal ``goal_index (M,)``: arc
+    length along the lap polyline start -> goal_0 -> ... -> goal_{G-1}, of the point's
+    projection onto the leg it is flying, divided by the lap length (x-y plane)."""
+    nodes = np.vstack([np.asarray(course.start.position)[None], np.asarray(course.goals)])[:, :2]
+    legs = np.diff(nodes, axis=0)
+    length = np.linalg.norm(legs, axis=1)
+    cum = np.r_[0.0, np.cumsum(length)]
+    a, d = nodes[goal_index], legs[goal_index]
+    L = np.maximum(length[goal_index], 1e-9)
+    s = np.clip(((points[:, :2] - a) * d).sum(-1) / L, 0.0, L)
+    return (cum[goal_index] + s) / max(cum[-1], 1e-9)
+
+
+@dataclass
+class LapRecord:
+    """The lap being flown: what it accumulates until it closes.
+
+    ``t0`` is its start on the run's clock; ``goal`` the index of the goal it flies to;
+    ``latencies_ms`` its plans' wall times; ``chunks`` its recorded samples (column ->
+    pieces); ``events`` its collision events; ``segments`` its executed plan segments.
+    """
+
+    index: int
+    t0: float
+    goal: int = 0
+    latencies_ms: list = field(default_factory=list)
+    infeasible: int = 0
+    chunks: dict = field(default_factory=lambda: {k: [] for k in SERIES_KEYS})
+    events: list = field(default_factory=list)
+    stalls: int = 0
+    late: int = 0
+    segments: list = field(default_factory=list)
+    event_refs: list = field(default_factory=list)
+    warm_starts: dict = field(default_factory=dict)
+    entered: dict = field(default_factory=dict)
+    rescued: dict = field(default_factory=dict)
+    offsets: list | None = None  # adaptive calibration: the offset after each segment's update
+
+    def count_plan(self, result) -> None:
+        """Warm-start and recovery counts of one plan (a PlanResult, or None: unplannable)."""
+        if result is None:
+            return
+        self.warm_starts[result.warm_start] = self.warm_starts.get(result.warm_start, 0) + 1
+        for s in result.recovery_tried:
+            self.entered[s] = self.entered.get(s, 0) + 1
+        if result.recovery is not None:
+            self.rescued[result.recovery] = self.rescued.get(result.recovery, 0) + 1
+
+    def add_samples(self, columns: dict[str, np.ndarray], lo: int, hi: int) -> None:
+        """Samples ``lo:hi`` of one period's ``columns`` belong to this lap."""
+        if hi > lo:
+            for k in SERIES_KEYS:
+                self.chunks[k].append(columns[k][lo:hi])
+
+    def metrics(self, t_end: float, completed: bool) -> LapMetrics:
+        """The finished lap's metrics (speeds and clearance from its recorded samples)."""
+        if self.chunks["vel"]:
+            speed = np.linalg.norm(np.concatenate(self.chunks["vel"]), axis=-1)
+            mean_speed, max_speed = float(speed.mean()), float(speed.max())
+            min_clearance = float(np.concatenate(self.chunks["clearance"]).min())
+        else:  # no sample recorded (cannot happen with lap_timeout >= one record period)
+            mean_speed, max_speed, min_clearance = 0.0, 0.0, float("inf")
+        return LapMetrics(
+            lap=self.index,
+            completed=completed,
+            lap_time_s=float(t_end - self.t0),
+            collisions=len(self.events),
+            mean_speed=mean_speed,
+            max_speed=max_speed,
+            min_clearance_m=min_clearance,
+            infeasible_plans=self.infeasible,
+            plans=len(self.latencies_ms),
+            planner_latency_ms=latency_stats(self.latencies_ms),
+            events=[asdict(e) for e in self.events],
+            stalls=self.stalls,
+            clean=bool(completed and self.stalls == 0 and not self.events),
+            late_plans=self.late,
+            coverage_in_flight=coverage(self.segments),
+            segments=list(self.segments),
+            warm_start_wins=dict(self.warm_starts),
+            recovery_entered=dict(self.entered),
+            recovery_rescued=dict(self.rescued),
+            adaptive_offset_m=None if self.offsets is None else list(self.offsets),
+        )
+
+
+@dataclass
+class Segment:
+    """The open executed segment of plan ``plan``: from ``t0``; commanded / flown points so far."""
+
+    plan: int
+    t0: float
+    info: dict
+    cmd: list = field(default_factory=list)
+    pos: list = field(default_factory=list)
+
+    def add(self, cmd: np.ndarray, pos: np.ndarray) -> None:
+        """Points ``(n, 3)`` in time order."""
+        if len(cmd):
+            self.cmd.append(np.asarray(cmd, dtype=float).reshape(-1, 3))
+            self.pos.append(np.asarray(pos, dtype=float).reshape(-1, 3))
+
+    def record(self, t_end: float, end=None) -> dict:
+        """The segment's record, ending at ``t_end`` with the exact commanded / flown ``end``
+        points if given (the segment itself is not changed)."""
+        cmd, pos = self.cmd, self.pos
+        if end is not None:
+            cmd = cmd + [np.asarray(end[0], dtype=float).reshape(-1, 3)]
+            pos = pos + [np.asarray(end[1], dtype=float).reshape(-1, 3)]
+        cmd, pos = np.concatenate(cmd), np.concatenate(pos)
+        d = float(polyline_hausdorff(cmd[None], pos[None])[0])
+        return {
+            "plan": self.plan,
+            "t_start": self.t0,
+            "t_end": float(t_end),
+            "samples": len(cmd),
+            "d_flown": d,
+            **self.info,
+        }
