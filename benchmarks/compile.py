@@ -50,10 +50,10 @@ def main(argv=None) -> int:
     R = torch.tensor([[2.5, 1.5, 0.75], [5.0, 3.0, 0.75]]) + torch.randn(args.N, 2, 3, generator=g) * torch.tensor(
         [0.15, 0.15, 0.0]
     )
-    pl.context(start)
+    plan_cost = pl.plan_cost(pl.context(start, goal))  # built once per plan, as plan() does
 
     def cost(Rs):
-        return pl.total_cost(pl.samples(Rs, start), goal)
+        return plan_cost(Rs)
 
     def timed(fn):
         for _ in range(10):

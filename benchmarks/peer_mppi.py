@@ -72,7 +72,6 @@ class DoubleIntegratorCost:
         self.tau = (t - j.double() * self.dt).to(planner.dtype).view(1, -1, 1)
         self.x0 = torch.cat([start[0], start[1]]).to(planner.dtype)
         self.a_prev0 = start[2].to(planner.dtype)
-        planner.bind_goal(goal)
 
     def batch(self, states: torch.Tensor, actions: torch.Tensor) -> TrajectoryBatch:
         """``states (N, H, 6)`` (after each step), ``actions (N, H, 3)`` -> a K-point batch."""
@@ -183,7 +182,6 @@ def ours_curve(scene, ref: MPPIPlanner, risk, N: int, budgets, seed: int, base=P
 @torch.inference_mode()
 def _ref_cost(ref: MPPIPlanner, scene, waypoints) -> float:
     goal = torch.tensor(scene.goal, dtype=ref.dtype)
-    ref.bind_goal(goal)
     return float(ref.total_cost(ref.trajectories(waypoints.unsqueeze(0), scene.start), goal)[0])
 
 

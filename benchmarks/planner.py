@@ -140,17 +140,16 @@ def evals_per_second(world: World, N: int, risk, repeats: int, config: PlannerCo
     planner = MPPIPlanner(world, config, risk=risk)
     start = torch.tensor([[0.5, 0.5, 0.75], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
     goal = torch.tensor([5.5, 3.5, 0.75])
-    planner.bind_goal(goal)
     g = torch.Generator().manual_seed(0)
     R = torch.tensor([[2.5, 1.5, 0.75], [5.0, 3.0, 0.75]])
     samples = R + torch.randn(N, 2, 3, generator=g) * torch.tensor([0.15, 0.15, 0.0])
-    planner.context(start)
+    cost = planner.plan_cost(planner.context(start, goal))  # built once per plan, as plan() does
     with torch.inference_mode():
-        planner.total_cost(planner.samples(samples, start), goal)
+        cost(samples)
         t, cpu = [], []
         for _ in range(repeats):
             c0, t0 = time.thread_time(), time.perf_counter()
-            planner.total_cost(planner.samples(samples, start), goal)
+            cost(samples)
             t.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
     med, cmed = statistics.median(t), statistics.median(cpu)

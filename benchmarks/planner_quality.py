@@ -238,7 +238,6 @@ class Reference:
     def cost(self, scene: Scene, waypoints: torch.Tensor) -> float:
         p = self.planner(scene)
         goal = torch.tensor(scene.goal, dtype=p.dtype)
-        p.bind_goal(goal)
         batch = p.trajectories(waypoints.to(p.dtype).unsqueeze(0), scene.start.to(p.dtype))
         return float(p.total_cost(batch, goal)[0])
 
