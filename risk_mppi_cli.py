@@ -40,10 +40,10 @@ EXIT_INTERNAL = 1  # a bug of ours (or out of memory): one line, RISK_MPPI_DEBUG
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, no usage dump
-        raise _UsageError(f"{self.prog}: error: {message}")
+        raise UsageError(f"{self.prog}: error: {message}")
 
 
-class _UsageError(Exception):
+class UsageError(Exception):
     pass
 
 
@@ -436,7 +436,7 @@ def main(argv=None) -> int:
         ap = build_parser()
         args = ap.parse_args(argv)
         if getattr(args, "_unavailable", None):
-            raise _UsageError(f"risk-mppi {args.command}: {args._unavailable}")
+            raise UsageError(f"risk-mppi {args.command}: {args._unavailable}")
         if args.command in ("demo", "evaluate"):
             return _run_evaluate(args, demo=args.command == "demo")
         if args.command == "benchmark":
@@ -446,7 +446,7 @@ def main(argv=None) -> int:
         if args.command == "plot":
             return _run_plot(args)
         return int(importlib.import_module(_DELEGATED[args.command]).run(args) or 0)
-    except _UsageError as e:
+    except UsageError as e:
         print(str(e), file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt as e:  # evaluate's EvaluationInterrupted says what it kept

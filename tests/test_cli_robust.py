@@ -199,9 +199,9 @@ def test_only_the_documented_start_state_rejection_is_unplannable():
     assert issubclass(StartStateError, ValueError)
     import inspect
 
-    import sim.closed_loop as cl
+    import sim.experiments.closed_loop as cl
 
-    src = inspect.getsource(cl._plan_or_none) + inspect.getsource(ev)
+    src = inspect.getsource(cl.plan_or_none) + inspect.getsource(ev)
     assert "except ValueError" not in src and "except Exception" not in src
 
 

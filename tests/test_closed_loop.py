@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from sim.closed_loop import ClosedLoopConfig, _plan_or_none, run_closed_loop
+from sim.experiments.closed_loop import ClosedLoopConfig, plan_or_none, run_closed_loop
 from sim.courses import load
 from sim.sensors import OdometryNoise
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
@@ -125,12 +125,12 @@ def test_unplannable_start_is_the_only_planner_error_read_as_infeasible(small_co
     planner = MPPIPlanner(small_course.world, PlannerConfig.paper(n_iter=5, w_risk=0.0))
     zero, goal = torch.zeros(3), torch.tensor(small_course.goals[0], dtype=torch.float32)
     inside = torch.tensor([1.5, 1.5, 0.5])  # inside the block
-    assert _plan_or_none(planner, inside, zero, zero, goal, None, 0) is None
+    assert plan_or_none(planner, inside, zero, zero, goal, None, 0) is None
     with pytest.raises(ValueError, match="inside an obstacle"):  # the planner refuses the same state
         planner.plan(inside, zero, zero, goal)
     start = torch.tensor(small_course.start.position, dtype=torch.float32)
     with pytest.raises(ValueError, match="warm_start"):  # any other planner error propagates
-        _plan_or_none(planner, start, zero, zero, goal, torch.full((2, 3), float("nan")), 0)
+        plan_or_none(planner, start, zero, zero, goal, torch.full((2, 3), float("nan")), 0)
 
 
 class CountingPlanner(MPPIPlanner):

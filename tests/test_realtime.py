@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-import sim.closed_loop as closed_loop
+import sim.experiments.closed_loop as closed_loop
 from risk_models.hausdorff import polyline_hausdorff
 from sim.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.courses import load

@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sim.closed_loop as closed_loop
-from risk_mppi_cli import _loop_config, _UsageError, build_parser
+import sim.experiments.closed_loop as closed_loop
+from risk_mppi_cli import UsageError, build_parser, loop_config
 from sim.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.courses import load
 from sim.disturbances import Disturbance
@@ -25,12 +25,16 @@ def course():
 
 
 class SpyPlanner(MPPIPlanner):
-    """Records, at every plan, what the risk cost term and ``planner.risk`` give a batch."""
+    """Records in ``log`` (shared by every instance: the loop flies a planner built for the run),
+    at every plan: which planner planned, whether its risk term's estimator is its ``risk``, the
+    estimator's offset and the stop bound."""
+
+    log: list = []
 
     def plan(self, p0, v0, a0, goal, **kw):
         term = next(t for t in self.terms if isinstance(t, RiskCost))
-        self.seen = getattr(self, "seen", [])
-        self.seen.append((term.estimator is self.risk, float(getattr(self.risk, "offset", 0.0))))
+        offset = float(getattr(self.risk, "offset", 0.0))
+        self.log.append((id(self), term.estimator is self.risk, offset, self.stop_bound))
         return super().plan(p0, v0, a0, goal, **kw)
 
 
@@ -82,6 +86,7 @@ def test_config_validates_disturbance_and_calibration():
 
 
 def test_adaptive_raises_the_bound_after_a_miss_and_the_next_plans_use_it(course):
+    SpyPlanner.log = []
     planner = SpyPlanner(course.world, PlannerConfig.paper(n_iter=20), risk=ConstantRisk(BOUND))
     own_risk, own_stop = planner.risk, planner.stop_bound
     r = _fly(course, planner, calibration="adaptive", calibration_gamma=GAMMA, calibration_alpha=ALPHA)
@@ -100,12 +105,15 @@ def test_adaptive_raises_the_bound_after_a_miss_and_the_next_plans_use_it(course
     for k in range(1, len(seg)):
         assert seg[k]["d_hat"] == pytest.approx(BOUND + offsets[k - 1], abs=1e-6)
     assert seg[-1]["d_hat"] > BOUND + GAMMA  # every segment missed: the bound grew
-    # the risk cost term used the same wrapped estimator, with that offset, at every plan
-    assert all(same for same, _ in planner.seen)
-    assert [o for _, o in planner.seen][1 : len(seg)] == pytest.approx(offsets[: len(seg) - 1])
+    # one planner, built for the run with the wrapped estimator (not the caller's), flew every
+    # plan; its risk cost term used that estimator, with that offset, at every plan
+    flown = {i for i, *_ in SpyPlanner.log}
+    assert len(flown) == 1 and id(planner) not in flown
+    assert all(same for _, same, _, _ in SpyPlanner.log)
+    assert [o for _, _, o, _ in SpyPlanner.log][1 : len(seg)] == pytest.approx(offsets[: len(seg) - 1])
     assert r.calibration["n_updates"] == len(seg) and r.calibration["offset_m"] == pytest.approx(offsets[-1])
     assert r.summary()["loop"]["calibration"]["mode"] == "adaptive"
-    # the planner gets its own estimator back
+    # the caller's planner is untouched: its own estimator, its own stop bound
     term = next(t for t in planner.terms if isinstance(t, RiskCost))
     assert planner.risk is own_risk and term.estimator is own_risk and planner.stop_bound == own_stop
 
@@ -117,15 +125,14 @@ def test_static_leaves_the_bound_unchanged(course):
 
 
 def test_adaptive_follows_the_stop_bound_and_ignores_planners_without_risk(course):
-    planner = MPPIPlanner(course.world, PlannerConfig.paper(n_iter=20, stop_clearance=True), risk=ConstantRisk(0.02))
+    SpyPlanner.log = []
+    planner = SpyPlanner(course.world, PlannerConfig.paper(n_iter=20, stop_clearance=True), risk=ConstantRisk(0.02))
     stop0 = planner.stop_bound
-    seen = []
-    real = planner.plan
-    planner.plan = lambda *a, **kw: (seen.append(planner.stop_bound), real(*a, **kw))[1]
     r = _fly(course, planner, timeout=4.0, calibration="adaptive", calibration_gamma=GAMMA)
     offsets = r.laps[0].adaptive_offset_m
+    seen = [stop for *_, stop in SpyPlanner.log]
     assert stop0 == pytest.approx(0.02) and planner.stop_bound == stop0
-    assert seen[1] == pytest.approx(max(0.0, 0.02 + offsets[0]), abs=1e-6)
+    assert seen[0] == pytest.approx(0.02) and seen[1] == pytest.approx(max(0.0, 0.02 + offsets[0]), abs=1e-6)
     plain = MPPIPlanner(course.world, PlannerConfig.paper(n_iter=20, w_risk=0.0))
     r = _fly(course, plain, timeout=2.0, calibration="adaptive")
     assert r.calibration is None and r.laps[0].adaptive_offset_m is None and r.coverage_in_flight is None
@@ -162,11 +169,11 @@ def test_realtime_with_latency_updates_when_the_segment_ends(course):
 def test_cli_flags_reach_the_config(command):
     ap = build_parser()
     args = ap.parse_args(command + ["--disturbance", "wind-light", "--calibration", "adaptive"])
-    loop = _loop_config(args)
+    loop = loop_config(args)
     assert loop.disturbance.name == "wind-light" and loop.calibration == "adaptive"
-    loop = _loop_config(ap.parse_args(command))
+    loop = loop_config(ap.parse_args(command))
     assert loop.disturbance is None and loop.calibration == "static"
-    with pytest.raises(_UsageError, match="--calibration"):
+    with pytest.raises(UsageError, match="--calibration"):
         ap.parse_args(command + ["--calibration", "dynamic"])
     with pytest.raises(ValueError, match="disturbance"):
-        _loop_config(ap.parse_args(command + ["--disturbance", "hurricane"]))
+        loop_config(ap.parse_args(command + ["--disturbance", "hurricane"]))

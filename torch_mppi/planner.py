@@ -505,9 +505,9 @@ class MPPIPlanner:
         return self._risk
 
     def with_risk(self, risk: RiskEstimator | None) -> MPPIPlanner:
-        """A planner like this one (world, config, extra terms, dtype) with the estimator ``risk``:
+        """A planner like this one (its class, world, config, extra terms, dtype) with the estimator ``risk``:
         e.g. ``planner.with_risk(risk_models.AdaptiveConformal(planner.risk))``."""
-        return MPPIPlanner(self.world, self.config, risk, self._extra, self.dtype)
+        return type(self)(self.world, self.config, risk, self._extra, self.dtype)
 
     @property
     def stop_bound(self) -> float | None:

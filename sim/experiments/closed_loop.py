@@ -70,6 +70,7 @@ __all__ = [
     "LapMetrics",
     "ClosedLoopResult",
     "run_closed_loop",
+    "plan_or_none",
     "lap_progress",
     "latency_stats",
     "REPLAN_FROM",
@@ -261,7 +262,7 @@ class ClosedLoopResult:
         }
 
 
-def _plan_or_none(planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int) -> PlanResult | None:
+def plan_or_none(planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int) -> PlanResult | None:
     """One plan from the commanded state, or ``None`` when that state cannot be planned from.
 
     "Unplannable" is exactly the planner's documented rejection of the start state
@@ -407,7 +408,7 @@ class _Flight:
         dtype = self.planner.dtype
         p0, v0, a0 = (torch.as_tensor(x, dtype=dtype) for x in self._start_state(measured, ref_then))
         t0 = time.perf_counter()
-        result = _plan_or_none(self.planner, p0, v0, a0, goal, warm, self.seed * 100003 + self.plan_index)
+        result = plan_or_none(self.planner, p0, v0, a0, goal, warm, self.seed * 100003 + self.plan_index)
         return result, time.perf_counter() - t0
 
     def _start_state(self, measured, ref_then) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
