@@ -65,6 +65,7 @@ import io
 import json
 import math
 import tempfile
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -398,6 +399,10 @@ def _world(doc: dict, vehicle_radius: float):
 
 
 # ---------------------------------------------------------------------------- routes
+#: the planar sections of worlds (:func:`_planar`), per world and inflation, kept while the world lives
+_PLANAR: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _planar(world, radius: float, margin: float):
     """The world the route search runs on: ``world`` itself if every obstacle spans the flight
     height (a 2-D field); otherwise its section at the flight height ``Z_FLY`` (every course's
@@ -410,10 +415,10 @@ def _planar(world, radius: float, margin: float):
     (x0, y0, z0), (x1, y1, z1) = world.bounds
     if all(spans_height(o, (z0, z1)) for o in world.obstacles):
         return world
-    cached = world.__dict__.get("_generate_planar")
+    rho, zc, h = radius + margin, (z0 + z1) / 2, z1 - z0
+    cached = _PLANAR.get(world, {}).get(rho)
     if cached is not None:
         return cached
-    rho, zc, h = radius + margin, (z0 + z1) / 2, z1 - z0
     keep = []
     for o in world.obstacles:
         half = o.size[2] / 2 if isinstance(o, Box) else (o.height / 2 if isinstance(o, Cylinder) else o.radius)
@@ -424,7 +429,7 @@ def _planar(world, radius: float, margin: float):
                 else Cylinder((*o.center[:2], zc), o.radius, h, o.name)
             )
     flat = World(keep, world.bounds)
-    world.__dict__["_generate_planar"] = flat
+    _PLANAR.setdefault(world, {})[rho] = flat
     return flat
 
 
