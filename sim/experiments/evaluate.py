@@ -22,10 +22,10 @@ from risk_models import files
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
-from ..closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
 from ..courses import Course
 from . import plots
 from .backends import fan_out
+from .closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
 from .outdir import check_output_dir, finished_planners, key_differences, run_key, save_series
 from .planners import make_planner, planner_names
 from .spec import RunSpec

@@ -22,8 +22,8 @@ import numpy as np
 from risk_models import files  # atomic writes: one implementation (not re-exported here)
 from torch_mppi import validate
 
-from ..closed_loop import ClosedLoopResult
 from ..courses import Course
+from .closed_loop import ClosedLoopResult
 from .spec import RunSpec
 
 __all__ = [

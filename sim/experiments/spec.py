@@ -15,9 +15,9 @@ from dataclasses import dataclass, field, replace
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
-from ..closed_loop import ClosedLoopConfig
 from ..courses import Course
 from ..vehicle import VehicleParams, load_vehicle
+from .closed_loop import ClosedLoopConfig
 from .planners import checkpoints_with_defaults
 
 __all__ = ["RunSpec", "loop_config"]

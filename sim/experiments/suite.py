@@ -25,10 +25,10 @@ The unit of work (a :mod:`sim.experiments.backends` task) is one (course, planne
 course flies with the course's noise seed ``SeedSequence([seed, family index, course seed])``
 (one 32-bit word): paired across planners, independent across courses; the driver assembles
 each course's ``results.json`` from its planners' runs. Sensitivity points: ``vehicle_radius``
-(written as ``out/vehicle.toml``, so the simulated collision sphere and the planner's radius
-agree) and ``noise_scale`` (scales the odometry noise's standard deviations; delays and rates
-unchanged). The courses themselves are generated at the generator's default radius, so every
-sensitivity point flies the same courses.
+(the loop's :class:`~sim.vehicle.VehicleParams` with that collision radius, so the simulated
+collision sphere and the planner's radius agree) and ``noise_scale`` (scales the odometry noise's
+standard deviations; delays and rates unchanged). The courses themselves are generated at the
+generator's default radius, so every sensitivity point flies the same courses.
 """
 
 from __future__ import annotations
@@ -44,12 +44,12 @@ from risk_models import files
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
-from ..closed_loop import ClosedLoopConfig
 from ..courses.generate import FAMILIES, generate, generate_course, suite_courses, write_course
 from ..sensors import OdometryNoise
 from ..vehicle import load_vehicle
 from . import plots
 from .backends import fan_out
+from .closed_loop import ClosedLoopConfig
 from .evaluate import evaluate_spec
 from .outdir import (
     check_output_dir,
@@ -100,7 +100,8 @@ def write_vehicle_toml(vehicle, path, collision_radius: float) -> str:
     """Write the parameters of ``vehicle`` (name or path) with ``collision_radius`` replaced to
     ``path`` (atomically) and return the spec ``"PATH:table"`` for
     :func:`sim.vehicle.load_vehicle` (the table keeps the vehicle's name, so its controller
-    gains are still found)."""
+    gains are still found): a vehicle variant as a file, for tools that take a vehicle path.
+    Suites pass the variant itself (a :class:`~sim.vehicle.VehicleParams`)."""
     params = load_vehicle(vehicle)
     r = validate.number(collision_radius, "vehicle_radius", positive=True, max=1.0)
 
@@ -269,8 +270,9 @@ def run_suite(
     out = check_output_dir(out)
     loop = loop_config(loop, laps, replan_period)
     loop = replace(loop, noise=scaled_noise(loop.noise, noise_scale))
-    if vehicle_radius is not None:
-        loop = replace(loop, vehicle=write_vehicle_toml(loop.vehicle, out / "vehicle.toml", vehicle_radius))
+    if vehicle_radius is not None:  # the simulated sphere and the planner's radius agree (RunSpec)
+        r = validate.number(vehicle_radius, "vehicle_radius", positive=True, max=1.0)
+        loop = replace(loop, vehicle=replace(load_vehicle(loop.vehicle), collision_radius=r))
     args = {
         "schema": SUITE_SCHEMA,
         "suite": split,
