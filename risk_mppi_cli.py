@@ -47,6 +47,15 @@ class UsageError(Exception):
     pass
 
 
+def _tune_allocator() -> None:
+    """The CLI plans a lot: it opts in to the planner's process-wide allocator setting
+    (:func:`torch_mppi.tune_allocator`; ``TORCH_MPPI_KEEP_HEAP=0`` turns it off). Imported here,
+    after parsing, so that ``--help`` stays fast."""
+    from torch_mppi.allocator import tune_allocator
+
+    tune_allocator()
+
+
 def _arg_type(convert, ok, expected: str):
     """An argparse ``type``: ``convert(s)``, refused with ``expected a ..., got 's'`` unless ``ok``."""
 
@@ -435,6 +444,7 @@ def main(argv=None) -> int:
     try:
         ap = build_parser()
         args = ap.parse_args(argv)
+        _tune_allocator()
         if getattr(args, "_unavailable", None):
             raise UsageError(f"risk-mppi {args.command}: {args._unavailable}")
         if args.command in ("demo", "evaluate"):

@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from torch_mppi import tune_allocator
+
 ROOT = Path(__file__).resolve().parents[1]
 
 COURSES = ("paper_sim", "rect_loop", "city_block")
@@ -50,6 +52,7 @@ def _markdown(rows: list[dict], laps: int, seed: int) -> str:
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--laps", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)

@@ -21,10 +21,12 @@ import time
 from pathlib import Path
 
 from risk_models.files import write_json_atomic
+from torch_mppi import tune_allocator
 from train.collect import collect, load_dataset
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="benchmarks/results/collect.json")
     ap.add_argument("--trajectories", type=int, default=512)

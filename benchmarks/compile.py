@@ -26,11 +26,13 @@ from pathlib import Path
 import torch
 
 from risk_models.files import write_json_atomic
+from torch_mppi import tune_allocator
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--N", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=200)

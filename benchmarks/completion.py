@@ -46,6 +46,7 @@ from risk_models.files import write_json_atomic
 from sim.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.courses import load
 from sim.evaluate import make_planner
+from torch_mppi import tune_allocator
 from torch_mppi.planner import PlannerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -235,6 +236,7 @@ def _value(s: str):
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--forests", type=int, default=3)
     ap.add_argument("--forest-first", type=int, default=0, help="index of the first seed of the split")

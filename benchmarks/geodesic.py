@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from risk_models.files import write_json_atomic
+from torch_mppi import tune_allocator
 from torch_mppi.geodesic import CostToGo
 from torch_mppi.world import Box, Cylinder, World
 
@@ -77,6 +78,7 @@ def measure(world: World, repeats: int) -> dict:
 
 
 def main() -> None:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/geodesic.json"))
     ap.add_argument("--repeats", type=int, default=5)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from risk_models.files import write_json_atomic
 from sim import stats
+from torch_mppi import tune_allocator
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,6 +65,7 @@ def compare(a: Path, b: Path, planners: list[str]) -> dict:
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("a", type=Path)
     ap.add_argument("b", type=Path)

@@ -47,6 +47,7 @@ import torch
 from _machine import machine_info
 
 from risk_models.files import write_json_atomic
+from torch_mppi import tune_allocator
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.trajectory import TrajectoryBatch
 
@@ -193,6 +194,7 @@ def time_to(curve, target: float, col: int = 0):
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--risk", choices=("mlp", "constant"), default="mlp")

@@ -39,6 +39,7 @@ import torch
 from _machine import machine_info
 
 from risk_models.files import write_json_atomic
+from torch_mppi import tune_allocator
 from torch_mppi.costs import ConstantRisk
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.trajectory import TrajectoryBatch
@@ -385,6 +386,7 @@ def run_threads(threads: int, args, world, mixed, mlp, pq, scenes) -> dict:
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/planner.json"))
     ap.add_argument("--repeats", type=int, default=20)

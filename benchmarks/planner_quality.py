@@ -53,6 +53,7 @@ import torch
 from _machine import machine_info
 
 from risk_models.files import write_json_atomic
+from torch_mppi import tune_allocator
 from torch_mppi.costs import ConstantRisk
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.world import Box, World
@@ -313,6 +314,7 @@ def choose(*tables: dict) -> str | None:
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--risk", choices=("mlp", "constant"), default="mlp")

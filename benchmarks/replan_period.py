@@ -41,6 +41,7 @@ from risk_models.files import write_json_atomic
 from sim.closed_loop import ClosedLoopConfig
 from sim.evaluate import planner_preset
 from sim.suite import run_suite
+from torch_mppi import tune_allocator
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,6 +95,7 @@ _COURSE_KEYS = (
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--per-family", type=int, default=1, help="dev courses per family")
     ap.add_argument("--families", default="forest,corridor,gates,city")

@@ -21,6 +21,7 @@ import torch
 from risk_models import Calibrated, FeatureSpec, MLPRisk, QuantileNet, VmaxLinear, load
 from risk_models.features import FeatureExtractor
 from risk_models.files import write_json_atomic
+from torch_mppi import tune_allocator
 from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients
 
 
@@ -48,6 +49,7 @@ def median_us(fn, repeats: int, inner: int) -> float:
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="benchmarks/results/risk.json")
     ap.add_argument("--checkpoint", default=None, help="a risk-model checkpoint to time instead of a random MLP")

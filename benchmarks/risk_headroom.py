@@ -54,6 +54,7 @@ from risk_models.hausdorff import polyline_hausdorff
 from sim.disturbances import DISTURBANCES, load_disturbance
 from sim.fly import VehicleState, fly
 from sim.sensors import OdometryNoise
+from torch_mppi import tune_allocator
 from torch_mppi.planner import PlannerConfig
 from train.collect import RECORD_RATE
 from train.sampling import T, sample_batch
@@ -187,6 +188,7 @@ def shift(smp: dict, n: int, seed: int, batch: int, B: dict) -> dict:
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--trajectories", type=int, default=256)
     ap.add_argument("--draws", type=int, default=32)

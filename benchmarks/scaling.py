@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 from risk_models.files import write_json_atomic
+from torch_mppi import tune_allocator
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -140,6 +141,7 @@ def _summarise(rows: list[dict], same_key: str) -> dict:
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "scaling.json"))
     ap.add_argument("--trajectories", type=int, default=64)

@@ -41,6 +41,7 @@ from sim.closed_loop import CALIBRATIONS, ClosedLoopConfig, run_closed_loop
 from sim.courses import load
 from sim.disturbances import DISTURBANCES
 from sim.evaluate import make_planner
+from torch_mppi import tune_allocator
 from torch_mppi.planner import PlannerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,6 +82,7 @@ def cell(result, wall_s: float) -> dict:
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--courses", default="paper_sim", help="comma-separated course names or paths")
     ap.add_argument("--laps", type=int, default=2)

@@ -26,6 +26,7 @@ import numpy as np
 
 from sim.fly import QuadrotorBatch, fly, random_min_jerk
 from sim.sensors import OdometryNoise
+from torch_mppi import tune_allocator
 
 
 def throughput(B: int, seconds: float, noise, repeats: int = 5) -> dict:
@@ -70,6 +71,7 @@ def phenomenon(B: int = 256, seeds=(0, 1, 2)) -> list[dict]:
 
 
 def main(argv=None) -> None:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="benchmarks/results/sim.json")
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 512, 2048])

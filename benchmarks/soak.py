@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from torch_mppi import tune_allocator
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -76,6 +78,7 @@ def slope(y: np.ndarray) -> dict:
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--laps", type=int, default=200)
     ap.add_argument("--course", default=str(ROOT / "tests" / "data" / "small_loop.toml"))

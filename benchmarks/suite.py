@@ -23,10 +23,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from torch_mppi import tune_allocator
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default="dev", choices=["dev", "test"])
     ap.add_argument("--courses-per-family", type=int, default=1)

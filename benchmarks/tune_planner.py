@@ -23,6 +23,7 @@ import torch
 
 from risk_models.files import write_json_atomic
 from sim.courses import load
+from torch_mppi import tune_allocator
 from torch_mppi.costs import ConstantRisk
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.world import Box, World
@@ -47,6 +48,7 @@ def scenes():
 
 
 def main(argv=None) -> int:
+    tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--temperatures", default="0.005,0.02,0.05,0.2,1.0")
