@@ -110,8 +110,8 @@ _planner_list = _name_list("planner", _planners)
 # ---------------------------------------------------------------------------- evaluate / demo
 def _add_loop_args(p: argparse.ArgumentParser) -> None:
     """Closed-loop options shared by evaluate, demo and benchmark (-> ClosedLoopConfig)."""
-    from sim.closed_loop import CALIBRATIONS, REPLAN_FROM
     from sim.experiments.backends import add_ray_argument
+    from sim.experiments.closed_loop import CALIBRATIONS, REPLAN_FROM
     from sim.experiments.planners import DEFAULT_PRESET, PLANNER_PRESETS
 
     p.add_argument(
@@ -192,7 +192,7 @@ def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
 
 def loop_config(args):
     """The :class:`ClosedLoopConfig` of the parsed loop options (evaluate, demo, benchmark)."""
-    from sim.closed_loop import ClosedLoopConfig
+    from sim.experiments.closed_loop import ClosedLoopConfig
 
     if args.latency_ms is not None and not args.realtime:
         raise ValueError(f"--latency-ms needs --realtime, got --latency-ms {args.latency_ms:g} without it")

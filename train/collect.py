@@ -255,7 +255,7 @@ def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None) 
     this process), write each shard file here, in the driver, and call ``on_done((shard, n,
     n_diverged))`` as each finishes. A job carries its seeds, so where it runs (or reruns, after
     its worker died) does not change its bytes."""
-    from sim.backends import make_backend
+    from sim.experiments.backends import make_backend
 
     # always in spawned workers (also for workers == 1): the floating-point results then do not
     # depend on the caller's thread settings (they do, at the 1e-16 level)
@@ -595,7 +595,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         action="store_true",
         help="replace an existing OUT that has no shard folder (a dataset from elsewhere)",
     )
-    from sim.backends import add_ray_argument
+    from sim.experiments.backends import add_ray_argument
 
     add_ray_argument(parser)  # one task per shard; the data is the same
     return parser
@@ -605,7 +605,7 @@ def run(args: argparse.Namespace) -> int:
     """Run a parsed ``collect`` command; errors print one line to stderr and return 2."""
     prog = "risk-mppi collect"
     try:
-        from sim.backends import open_ray
+        from sim.experiments.backends import open_ray
         from sim.sensors import OdometryNoise
 
         noise = OdometryNoise.none() if args.noise == "none" else OdometryNoise.from_toml(args.noise)
