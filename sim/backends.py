@@ -3,35 +3,10 @@
 ``python -m sim.backends [ADDRESS]`` still prints a backend's resources.
 """
 
-from .experiments.backends import (
-    CONNECT_TIMEOUT_S,
-    INSTALL_RAY,
-    RAY_HELP,
-    Backend,
-    LocalBackend,
-    RayBackend,
-    add_ray_argument,
-    exit_with_parent,
-    fan_out,
-    make_backend,
-    open_ray,
-    single_threaded_env,
-)
+from .experiments import backends as _backends
+from .experiments.backends import *  # noqa: F403 (the alias: every public name of sim.experiments.backends)
 
-__all__ = [
-    "Backend",
-    "LocalBackend",
-    "RayBackend",
-    "make_backend",
-    "INSTALL_RAY",
-    "CONNECT_TIMEOUT_S",
-    "single_threaded_env",
-    "exit_with_parent",
-    "add_ray_argument",
-    "open_ray",
-    "RAY_HELP",
-    "fan_out",
-]
+__all__ = list(_backends.__all__)
 
 if __name__ == "__main__":  # pragma: no cover - `python -m sim.backends [ADDRESS]`: print the resources
     import runpy

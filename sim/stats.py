@@ -1,23 +1,6 @@
 """Alias of the former ``sim.stats``: the public names of :mod:`sim.experiments.stats`."""
 
-from .experiments.stats import (
-    BASELINE,
-    aggregate,
-    bootstrap_rate,
-    bootstrap_ratio,
-    poisson_rate,
-    proportion,
-    rate_ratio,
-    summary,
-)
+from .experiments import stats as _stats
+from .experiments.stats import *  # noqa: F403 (the alias: every public name of sim.experiments.stats)
 
-__all__ = [
-    "poisson_rate",
-    "proportion",
-    "bootstrap_ratio",
-    "bootstrap_rate",
-    "rate_ratio",
-    "summary",
-    "aggregate",
-    "BASELINE",
-]
+__all__ = list(_stats.__all__)

@@ -108,18 +108,9 @@ class World(ObstacleSet):
 
     # ---------------------------------------------------------------- python-fcl
     def collides(self, points, radius: float = 0.0, swept: bool = False) -> np.ndarray:
-        """Exact collision check through python-fcl.
-
-        Args:
-            points: ``(M, 3)`` sphere centres (or one ``(3,)``).
-            radius: sphere radius [m] (the vehicle's collision sphere). ``0`` checks points.
-            swept: if True, ``points`` is a polyline and each consecutive pair is checked as the
-                capsule swept by the sphere along that segment: returns ``(M-1,)``.
-
-        Returns:
-            Boolean array, True where the sphere (or capsule) touches an obstacle or leaves the
-            flight volume.
-        """
+        """Exact collision check through python-fcl of spheres of ``radius`` at ``points (M, 3)``
+        (or, ``swept``, of the capsules along the polyline): :meth:`FclChecker.collides
+        <torch_mppi.collision.FclChecker.collides>`."""
         return self._fcl.collides(points, radius, swept)
 
     def collides_segments(self, starts, ends, radius: float = 0.0) -> np.ndarray:
