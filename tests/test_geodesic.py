@@ -467,3 +467,14 @@ def test_esdf_prefilter_gives_the_same_routes_and_refuses_another_world():
     finally:
         c.use_esdf(None)
     assert pickle.loads(pickle.dumps(c))._esdf is None
+
+
+def test_a_route_has_no_repeated_point_when_the_goal_is_a_grid_node():
+    """The goal (7.5, 2.5) lies on a node of the 5 cm grid: the chain ends on it and the goal is
+    appended again; the route keeps one of them (found by hypothesis at start (1.125, 2.5, 1.0))."""
+    c = forest_field()
+    r = c.route((1.125, 2.5, 1.0))
+    assert (np.linalg.norm(np.diff(r, axis=0), axis=1) > 0).all()
+    vals = c.distance(torch.tensor(r)).numpy()
+    assert (np.diff(vals) < 0).all()
+    np.testing.assert_allclose(r[-1], (7.5, 2.5, 1.0))

@@ -133,6 +133,8 @@ class CertifiedRoutes:
         q = self._node_space(s)
         pts = np.concatenate([q[None], self._coords(np.asarray(chain)), self._node_space(np.asarray(self.goal))[None]])
         pts = self._shortcut(pts)
+        # a goal exactly on a grid node is in the chain and appended again: one point, not two
+        pts = pts[np.r_[True, (np.diff(pts, axis=0) != 0).any(axis=1)]]
         out = self._lift(pts, float(s[2]))
         if step is not None:
             out = _resample(out, step)
