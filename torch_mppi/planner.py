@@ -168,8 +168,8 @@ class PlannerConfig:
     obstacle_margin: float = 0.0
     check_dt: float = 0.01
     goal_metric: str = "geodesic"
-    geodesic_resolution: float = 0.05
-    geodesic_margin: float = 0.02
+    geodesic_resolution: float = FieldOptions.resolution
+    geodesic_margin: float = FieldOptions.margin
     w_penetration: float = 1000.0
     warm_start_candidates: bool = True
     route_lookaheads: tuple[float, ...] = (0.5, 1.0, 1.5, 2.5)
@@ -643,11 +643,16 @@ class MPPIPlanner:
             stage, tried, more = recover(self._ladder, cost, (winner, R0), short, check, generator, c.temperature)
             checked += more
         chosen = checked[-1] if checked[-1].feasible else max(checked, key=lambda x: x.clearance)
+        return self._result(chosen, cost, run, winner, stage, tried, t_start)
+
+    def _result(self, chosen, cost: PlanCost, run, winner: str, stage, tried, t_start: float) -> PlanResult:
+        """The :class:`PlanResult` of the chosen candidate (its cost breakdown from the plan's cost)."""
         terms = {k: float(v[0]) for k, v in cost.breakdown(chosen.waypoints.unsqueeze(0)).items()}
+        p0, v0, a0 = cost.context.start
         return PlanResult(
             waypoints=chosen.waypoints,
             coefficients=chosen.coefficients,
-            T=c.T,
+            T=self.config.T,
             feasible=chosen.feasible,
             collision_free=chosen.collision_free,
             progress_ok=chosen.progress_ok,
@@ -655,14 +660,14 @@ class MPPIPlanner:
             cost_terms=terms,
             cost_history=run.history,
             ess=run.ess,
-            iterations=c.n_iter,
+            iterations=self.config.n_iter,
             wall_time_s=time.perf_counter() - t_start,
             min_clearance=chosen.clearance,
             source=chosen.source.split(":")[-1],
             p0=p0,
             v0=v0,
             a0=a0,
-            goal=goal,
+            goal=cost.context.goal,
             stop_ok=chosen.stop_ok,
             warm_start=winner,
             recovery=stage,

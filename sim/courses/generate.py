@@ -75,6 +75,7 @@ import torch
 
 from risk_models.files import write_bytes_atomic, write_text_atomic
 from torch_mppi import validate
+from torch_mppi.fields import FieldOptions
 
 __all__ = [
     "GENERATOR_VERSION",
@@ -122,8 +123,8 @@ def generate(
     family: str,
     seed: int,
     difficulty: float = 0.5,
-    vehicle_radius: float = 0.06,
-    margin: float = 0.02,
+    vehicle_radius: float = FieldOptions.radius,
+    margin: float = FieldOptions.margin,
     max_redraws: int = 20,
 ) -> dict:
     """The TOML document (a dict in the course schema) of course ``(family, seed, difficulty)``.
@@ -227,8 +228,8 @@ def generate_course(
     family: str,
     seed: int,
     difficulty: float = 0.5,
-    vehicle_radius: float = 0.06,
-    margin: float = 0.02,
+    vehicle_radius: float = FieldOptions.radius,
+    margin: float = FieldOptions.margin,
     max_redraws: int = 20,
 ):
     """:func:`generate`, serialised to TOML and read back through the course loader."""
@@ -433,7 +434,7 @@ def _planar(world, radius: float, margin: float):
     return flat
 
 
-def route_search(world, goal, vehicle_radius: float = 0.06, margin: float = 0.02):
+def route_search(world, goal, vehicle_radius: float = FieldOptions.radius, margin: float = FieldOptions.margin):
     """The grid search the generator verifies courses with: :meth:`World.cost_to_go
     <torch_mppi.world.World.cost_to_go>` to ``goal`` (resolution :data:`ROUTE_RESOLUTION`,
     inflation ``vehicle_radius + margin``) on the planar section :func:`_planar` of ``world``.
