@@ -273,7 +273,7 @@ class MLPRisk:
 
         def bound(s) -> Tensor:
             # the inputs transposed, (n_in + 1, N): contiguous rows, written without strided copies
-            inp = plan.inputs(s, s.X.new_empty(n_in + 1, s.N))
+            inp = plan.inputs(s, s.buffer("mlp_inputs", (n_in + 1, s.N)))
             inp[n_in].fill_(1.0)
             h = first_layer(inp).relu_()
             for wl, bl in layers[:-1]:

@@ -271,3 +271,22 @@ def test_planning_leaves_the_allocator_alone_until_asked(monkeypatch):
     first = tune_allocator()
     assert isinstance(first, bool) and len(calls) == 1
     assert tune_allocator() is first and len(calls) == 1  # once per process
+
+
+def test_a_plans_cost_reuses_its_buffers_without_stale_values(world, mlp):
+    """The hot path writes its samples and large intermediates into the plan's reused buffers:
+    batches of different sizes and contents in turn each give their own reference cost, and the
+    samples handed out by ``PlanCost.samples`` are the caller's (a later call leaves them alone)."""
+    planner = MPPIPlanner(world, PlannerConfig(), risk=mlp)
+    goal = torch.tensor([5.5, 3.5, Z])
+    _, start = _samples(1, 0)
+    with torch.inference_mode():
+        cost = planner.plan_cost(planner.context(start, goal))
+        kept = cost.samples(_samples(40, 9)[0])
+        X_kept = kept.X.clone()
+        for N, seed in ((31, 0), (300, 1), (31, 2), (31, 0)):
+            R = _samples(N, seed)[0]
+            ref = reference.total(planner.terms, _generic(cost.samples(R).batch), goal)
+            _close(cost(R), ref)
+            _close(cost(R), ref)  # the same buffers again
+        assert torch.equal(kept.X, X_kept)

@@ -1,10 +1,13 @@
 """An explicit, process-wide allocator setting for planning-heavy programs (glibc only).
 
-The planner's hot path allocates and frees the same few-hundred-kB..MB tensors every MPPI
-iteration. With glibc's defaults such blocks are mmapped, or trimmed back to the OS when freed,
-so every iteration may page-fault its tensors in again. :func:`tune_allocator` raises the mmap
+The planner's hot path reuses its own buffers across MPPI iterations (the samples, the grid
+coordinates, the squared norms, the flatness inputs and excesses, the MLP's inputs:
+:class:`torch_mppi.samples.Workspace`), so with glibc's defaults a plan's cost at N = 1000 takes
+no page fault per evaluation. At larger batches the remaining per-iteration temporaries (grid
+lookups, elementwise results, a few MB each at N = 10000) are still returned to the OS when freed
+and faulted in again (``benchmarks/allocator.py``). :func:`tune_allocator` raises the mmap
 threshold to 32 MiB and the trim threshold to 256 MiB with ``mallopt`` (no numeric effect; the
-process then keeps up to 256 MiB of freed heap).
+process then keeps up to 256 MiB of freed heap), which removes those too.
 
 It changes the whole host process, so the library never calls it on its own: a program opts in.
 The ``risk-mppi`` CLI and the benchmarks do (``TORCH_MPPI_KEEP_HEAP=0`` in the environment

@@ -22,15 +22,17 @@ import torch
 from torch import Tensor
 
 from .costs import CostTerm
-from .samples import PlanContext, Samples
+from .samples import PlanContext, Samples, Workspace
 
 __all__ = ["CostModel", "PlanCost", "build_samples"]
 
 
-def build_samples(A: Tensor, esdf, start: Tensor, waypoints: Tensor, t: Tensor, weights: Tensor) -> Samples:
+def build_samples(
+    A: Tensor, esdf, start: Tensor, waypoints: Tensor, t: Tensor, weights: Tensor, workspace: Workspace | None = None
+) -> Samples:
     """The time-major samples of ``waypoints (N, P, 3)`` from ``start (3, 3)`` with the ESDF
-    distance: one matrix product and one distance lookup."""
-    s = Samples.build(A, start, waypoints, t, weights)
+    distance: one matrix product and one distance lookup (into ``workspace``'s buffers if given)."""
+    s = Samples.build(A, start, waypoints, t, weights, workspace)
     s.distance = esdf.time_major(s)
     return s
 
@@ -73,15 +75,20 @@ class PlanCost:
         self.model, self.context, self._A, self._esdf = model, context, A, esdf
         self._integrands = tuple(rep.prepare(context) for rep, _ in model.groups)
         self._W = model.weights
+        self._workspace = Workspace()  # the hot path's buffers, reused across iterations
 
     def samples(self, waypoints: Tensor) -> Samples:
-        """The plan's time-major samples of ``waypoints (N, P, 3)``, with the ESDF distance."""
+        """The plan's time-major samples of ``waypoints (N, P, 3)``, with the ESDF distance
+        (new tensors, the caller's to keep)."""
         c = self.context
         return build_samples(self._A, self._esdf, c.start, waypoints, c.t, c.weights)
 
     def __call__(self, waypoints: Tensor, out: Tensor | None = None) -> Tensor:
-        """Total cost ``S (N,)`` of ``waypoints (N, P, 3)`` (the MPPI hot path)."""
-        return self.total(self.samples(waypoints), out)
+        """Total cost ``S (N,)`` of ``waypoints (N, P, 3)`` (the MPPI hot path: the samples and
+        the large intermediate results live in this plan's reused buffers)."""
+        c = self.context
+        s = build_samples(self._A, self._esdf, c.start, waypoints, c.t, c.weights, self._workspace)
+        return self.total(s, out)
 
     def total(self, samples: Samples, out: Tensor | None = None) -> Tensor:
         """Total cost ``S (N,)`` of samples of this plan's start: ``S = sum_g I_g^T W_g``,

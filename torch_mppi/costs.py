@@ -338,7 +338,7 @@ class FlatnessConstraints(CostTerm):
         """The four excesses ``(4K, N)`` (rows speed, thrust, tilt, body rate), clamped at 0."""
         speed, f, j, fz = samples.kinematics  # (K, N) each
         K = samples.K
-        e = f.new_empty(4 * K, samples.N)
+        e = samples.buffer("flatness", (4 * K, samples.N))
         torch.sub(speed, self.v_max, out=e[:K])
         torch.sub(f, self.thrust_max, out=e[K : 2 * K])
         torch.mul(f, self._cos, out=e[2 * K : 3 * K]).sub_(fz)

@@ -39,7 +39,26 @@ from torch import Tensor
 
 from .trajectory import GRAVITY, TrajectoryBatch
 
-__all__ = ["PlanContext", "Samples"]
+__all__ = ["PlanContext", "Samples", "Workspace"]
+
+
+class Workspace:
+    """Buffers the hot path reuses from one MPPI iteration to the next (``out=``), so that the
+    planner's speed does not depend on how the process's allocator treats freed memory: the
+    large per-iteration tensors are allocated once per plan, not once per iteration.
+
+    ``buffer(name, shape, like)`` returns the buffer ``name``, made (uninitialised) on first use
+    or when the shape or dtype changes. A buffer is overwritten by the next iteration: a
+    :class:`Samples` built on a workspace is valid until the next one is built on it."""
+
+    def __init__(self):
+        self._buffers: dict[str, Tensor] = {}
+
+    def buffer(self, name: str, shape: tuple[int, ...], like: Tensor) -> Tensor:
+        b = self._buffers.get(name)
+        if b is None or b.shape != shape or b.dtype != like.dtype:
+            b = self._buffers[name] = like.new_empty(shape)
+        return b
 
 
 @dataclass(frozen=True)
@@ -81,10 +100,28 @@ class Samples:
         distance: ``(K, N)`` signed distance of the positions to the world (set by the planner).
     """
 
-    def __init__(self, X: Tensor, waypoints: Tensor, start: Tensor, A: Tensor, t: Tensor, weights: Tensor):
+    def __init__(
+        self,
+        X: Tensor,
+        waypoints: Tensor,
+        start: Tensor,
+        A: Tensor,
+        t: Tensor,
+        weights: Tensor,
+        workspace: Workspace | None = None,
+    ):
         self.X, self.waypoints, self.start, self._A, self.t, self.weights = X, waypoints, start, A, t, weights
         self.K, self.N = t.shape[0], X.shape[2]
         self.distance: Tensor | None = None
+        self._ws = workspace
+
+    def buffer(self, name: str, shape: tuple[int, ...]) -> Tensor:
+        """An uninitialised tensor ``shape`` for a result derived from these samples: a reused
+        buffer of the samples' :class:`Workspace` (valid until the next samples are built on
+        it), else a new tensor."""
+        if self._ws is None:
+            return self.X.new_empty(shape)
+        return self._ws.buffer(name, shape, self.X)
 
     @classmethod
     def from_batch(cls, batch: TrajectoryBatch) -> Samples:
@@ -102,16 +139,25 @@ class Samples:
         return s
 
     @classmethod
-    def build(cls, A: Tensor, start: Tensor, waypoints: Tensor, t: Tensor, weights: Tensor) -> Samples:
+    def build(
+        cls,
+        A: Tensor,
+        start: Tensor,
+        waypoints: Tensor,
+        t: Tensor,
+        weights: Tensor,
+        workspace: Workspace | None = None,
+    ) -> Samples:
         """Samples of ``waypoints (N, P, 3)`` from ``start (3, 3)`` (rows p0, v0, a0), with
         ``A (4K, P+3)`` the planner's sample map in its dtype: one ``(4K, P+3) @ (P+3, N)``
-        product per axis."""
+        product per axis (into ``workspace``'s buffers if given)."""
         N, P = waypoints.shape[0], waypoints.shape[1]
-        B = waypoints.new_empty(3, P + 3, N)
+        ws = workspace if workspace is not None else Workspace()
+        B = ws.buffer("B", (3, P + 3, N), waypoints)
         B[:, :3] = start.t().unsqueeze(-1)  # p0, v0, a0: the same for every sample
         B[:, 3:] = waypoints.permute(2, 1, 0)
-        X = torch.bmm(A.expand(3, -1, -1), B)
-        return cls(X, waypoints, start, A, t, weights)
+        X = torch.bmm(A.expand(3, -1, -1), B, out=ws.buffer("X", (3, A.shape[0], N), waypoints))
+        return cls(X, waypoints, start, A, t, weights, workspace)
 
     def grid_coords(self, scale: Tensor, offset: Tensor) -> Tensor:
         """``(K, N, d)``: ``offset + scale * pos[:d]`` at every sample time (``d = len(scale)``),
@@ -121,12 +167,13 @@ class Samples:
         if self._A is None:  # not from the sample map: from the positions
             return torch.addcmul(offset, self.X[: scale.shape[0], : self.K].permute(1, 2, 0), scale)
         d, P, N = scale.shape[0], self.waypoints.shape[1], self.N
-        B = self.waypoints.new_empty(P + 3, N, d)
+        B = self.buffer(f"coords_in{d}", (P + 3, N, d))
         sp = self.start[:, :d] * scale  # (3, d)
         sp[0] += offset
         B[:3] = sp.unsqueeze(1)
         torch.addcmul(offset, self.waypoints[:, :, :d].transpose(0, 1), scale, out=B[3:])
-        return torch.mm(self._A[: self.K], B.view(P + 3, N * d)).view(self.K, N, d)
+        out = self.buffer(f"coords{d}", (self.K, N * d))
+        return torch.mm(self._A[: self.K], B.view(P + 3, N * d), out=out).view(self.K, N, d)
 
     # ------------------------------------------------------------------ per-time blocks (K, N)
     @functools.cached_property
@@ -155,7 +202,8 @@ class Samples:
     def sq(self) -> Tensor:
         """``(3K, N)``: ``|v|^2``, ``|a|^2`` (raw acceleration), ``|j|^2`` stacked along time."""
         x, y, z = self.X[:, self.K :].unbind(0)  # (3K, N) each: vel, acc, jerk
-        return torch.addcmul(torch.addcmul(x * x, y, y), z, z)
+        sq = torch.mul(x, x, out=self.buffer("sq", tuple(x.shape)))
+        return sq.addcmul_(y, y).addcmul_(z, z)
 
     @functools.cached_property
     def kinematics(self) -> Tensor:
@@ -163,7 +211,7 @@ class Samples:
         constraints' inputs; as :attr:`TrajectoryBatch.kinematics`, time-major)."""
         K, g = self.K, GRAVITY
         sq = self.sq
-        kin = sq.new_empty(4, K, self.N)
+        kin = self.buffer("kinematics", (4, K, self.N))
         az = self.blocks[10]  # a_z
         torch.add(az, g, out=kin[3])
         # |a + g e3|^2 = |a|^2 + 2 g a_z + g^2
