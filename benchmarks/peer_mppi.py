@@ -67,7 +67,7 @@ class DoubleIntegratorCost:
         c = planner.config
         self.planner, self.goal = planner, goal
         self.dt = c.horizon / steps
-        t = planner._t.double()
+        t = planner.sample_times.double()
         j = torch.clamp(torch.floor(t / self.dt).long(), max=steps - 1)
         self.j = j
         self.tau = (t - j.double() * self.dt).to(planner.dtype).view(1, -1, 1)
@@ -88,8 +88,9 @@ class DoubleIntegratorCost:
         jerk = (a - a_prev[:, self.j]) / self.dt
         pl = self.planner
         pos = pos.contiguous()
-        d = pl._esdf(pos)
-        return TrajectoryBatch(pos=pos, vel=vel, acc=a.contiguous(), jerk=jerk, t=pl._t, weights=pl._wq, distance=d)
+        d = pl.esdf(pos)
+        t, w = pl.sample_times, pl.quadrature_weights
+        return TrajectoryBatch(pos=pos, vel=vel, acc=a.contiguous(), jerk=jerk, t=t, weights=w, distance=d)
 
     def __call__(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         # pytorch_mppi passes (M=1, N, H, nx) / (1, N, H, nu)

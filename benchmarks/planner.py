@@ -27,6 +27,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -40,6 +41,7 @@ from _machine import machine_info
 
 from risk_models.files import write_json_atomic
 from torch_mppi import tune_allocator
+from torch_mppi.cost_model import CostModel
 from torch_mppi.costs import ConstantRisk
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.trajectory import TrajectoryBatch
@@ -166,39 +168,37 @@ def evals_per_second(world: World, N: int, risk, repeats: int, config: PlannerCo
 
 
 def evals_cuda(world: World, risk, Ns=(10_000, 100_000), repeats: int = 20) -> dict:
-    """Evaluations/s on a CUDA device (the planner's batch tensors and the ESDF moved there);
-    ``{"skipped": reason}`` without CUDA or when the risk estimator cannot move."""
+    """Evaluations/s on a CUDA device: one plan's cost (:class:`torch_mppi.cost_model.PlanCost`)
+    built from the planner's public parts moved there (the sample map, the sample times and
+    weights, the ESDF; the risk estimator if it is a module); ``{"skipped": reason}`` without
+    CUDA. The planner itself runs on the CPU (it has no device option); this measures the batch."""
     if not torch.cuda.is_available():
         return {"skipped": "torch.cuda.is_available() is False"}
-    import copy
-
     dev = torch.device("cuda")
     out = {"device": torch.cuda.get_device_name(0), "rows": []}
     try:
         base = MPPIPlanner(world, PlannerConfig.paper(), risk=risk)
-        p = copy.copy(base)
-        for name in ("_A", "_t", "_wq", "_W"):
-            setattr(p, name, getattr(base, name).to(dev))
-        p._W_tm = tuple(w.to(dev) for w in base._W_tm)
-        p._esdf = base._esdf.to(device=dev)
         if isinstance(risk, torch.nn.Module):
             risk.to(dev)
         start = torch.tensor([[0.5, 0.5, 0.75], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]], device=dev)
         goal = torch.tensor([5.5, 3.5, 0.75], device=dev)
         R = torch.tensor([[2.5, 1.5, 0.75], [5.0, 3.0, 0.75]], device=dev)
+        ctx = base.context(None)
+        t, w = base.sample_times.to(dev), base.quadrature_weights.to(dev)
+        ctx = dataclasses.replace(ctx, t=t, weights=w, start=start, goal=goal)
+        cost = CostModel(base.terms, w).bind(ctx, base.sample_map.to(dev), base.esdf.to(device=dev))
         for N in Ns:
             samples = R + torch.randn(N, 2, 3, device=dev) * torch.tensor([0.15, 0.15, 0.0], device=dev)
             with torch.inference_mode():
-                p.context(start)
-                p.total_cost(p.samples(samples, start), goal)
+                cost(samples)
                 torch.cuda.synchronize()
-                t = []
+                times = []
                 for _ in range(repeats):
                     t0 = time.perf_counter()
-                    p.total_cost(p.samples(samples, start), goal)
+                    cost(samples)
                     torch.cuda.synchronize()
-                    t.append(time.perf_counter() - t0)
-            med = statistics.median(t)
+                    times.append(time.perf_counter() - t0)
+            med = statistics.median(times)
             out["rows"].append({"N": N, "median_s": med, "trajectories_per_s": N / med})
     except Exception as e:  # noqa: BLE001 - a device path that cannot run is recorded, not fatal
         out["error"] = repr(e)

@@ -114,7 +114,7 @@ def test_double_integrator_batch_is_exact_for_constant_acceleration():
     a = torch.tensor([0.3, -0.2])
     states, actions = cost.rollout(a.expand(25, 2))
     b = cost.batch(states, actions)  # (N=1, H, 6), (N=1, H, 3)
-    t = planner._t.view(-1, 1)
+    t = planner.sample_times.view(-1, 1)
     p0, v0 = torch.tensor(sc.p0), torch.tensor(sc.v0)
     a3 = torch.tensor([0.3, -0.2, 0.0])
     torch.testing.assert_close(b.pos[0], p0 + v0 * t + 0.5 * a3 * t * t, atol=1e-4, rtol=1e-4)

@@ -499,6 +499,27 @@ class MPPIPlanner:
         self._hover: tuple = (_UNSET, None)  # (the estimator's state_key, its hover bound)
 
     @property
+    def sample_times(self) -> Tensor:
+        """``(K,)`` the cost sample times [s] over the horizon (the planner's dtype)."""
+        return self._t
+
+    @property
+    def quadrature_weights(self) -> Tensor:
+        """``(K,)`` the trapezoid weights of :attr:`sample_times`."""
+        return self._wq
+
+    @property
+    def sample_map(self) -> Tensor:
+        """``(4K, P+3)`` the map from boundary values ``[p0, v0, a0, r_1..r_P]`` (per axis) to the
+        samples (the planner's dtype; :class:`~torch_mppi.samples.PlanContext` holds it in float64)."""
+        return self._A
+
+    @property
+    def esdf(self):
+        """The world's ESDF in the planner's dtype (what the cost terms read)."""
+        return self._esdf
+
+    @property
     def risk(self) -> RiskEstimator | None:
         """The risk estimator given at construction (read-only: build a new planner for another,
         :meth:`with_risk`)."""
