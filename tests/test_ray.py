@@ -38,6 +38,13 @@ def fails(x):
     raise ValueError(f"bad task {x}")
 
 
+def allocator_tuned(_) -> bool:
+    """Whether this worker runs with torch_mppi.tune_allocator in effect."""
+    from torch_mppi import allocator
+
+    return allocator.tuned()
+
+
 def test_local_backend_in_process_pool_and_retry(tmp_path):
     tasks = [(s, 3) for s in range(4)]
     expected = {i: seeded(*t) for i, t in enumerate(tasks)}
@@ -62,6 +69,20 @@ def test_local_backend_in_process_pool_and_retry(tmp_path):
         backends.make_backend(0)
     with pytest.raises(ValueError, match="max_retries must be"):
         backends.LocalBackend(1).imap_unordered(seeded, tasks, max_retries=-1)
+
+
+def test_pool_workers_take_the_parents_allocator_setting(monkeypatch):
+    """The allocator setting is an opt-in of the process that runs the experiment (the CLI, a
+    benchmark); the worker processes it starts take the same setting, and none without it."""
+    from torch_mppi import allocator
+
+    monkeypatch.setattr(allocator, "_done", None)
+    with backends.LocalBackend(2) as pool:
+        assert set(dict(pool.imap_unordered(allocator_tuned, [(0,), (1,)])).values()) == {False}
+    if not allocator.tune_allocator():
+        pytest.skip("no glibc mallopt here")
+    with backends.LocalBackend(2) as pool:
+        assert set(dict(pool.imap_unordered(allocator_tuned, [(0,), (1,)])).values()) == {True}
 
 
 @pytest.mark.ray

@@ -20,7 +20,7 @@ import ctypes
 import ctypes.util
 import os
 
-__all__ = ["tune_allocator"]
+__all__ = ["tune_allocator", "tuned"]
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 _done: bool | None = None  # the outcome, once applied
@@ -44,3 +44,9 @@ def tune_allocator() -> bool:
             ok = False
     _done = ok
     return ok
+
+
+def tuned() -> bool:
+    """Whether :func:`tune_allocator` is in effect in this process (process pools and Ray
+    workers started by ``sim.experiments.backends`` take the same setting)."""
+    return _done is True

@@ -98,9 +98,26 @@ def _one_thread() -> None:
         torch.set_num_threads(1)
 
 
-def _call(fn: Callable, task: tuple):
-    """The task wrapper every worker runs: ``fn(*task)`` on one thread."""
+def _parent_tuned() -> bool:
+    """The calling process opted in to :func:`torch_mppi.tune_allocator` (then its workers do
+    too; read without importing torch)."""
+    allocator = sys.modules.get("torch_mppi.allocator")
+    return bool(allocator is not None and allocator.tuned())
+
+
+def _tune_if(tuned: bool) -> None:
+    """A worker takes the allocator setting of the process that started it."""
+    if tuned:
+        from torch_mppi.allocator import tune_allocator
+
+        tune_allocator()
+
+
+def _call(fn: Callable, task: tuple, tuned: bool = False):
+    """The task wrapper every worker runs: ``fn(*task)`` on one thread (with the parent's
+    allocator setting, ``tuned``)."""
     _one_thread()
+    _tune_if(tuned)
     try:
         return fn(*task)
     finally:
@@ -128,13 +145,14 @@ def exit_with_parent(parent_pid: int, poll_s: float = 0.25) -> None:
     threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
 
 
-def _pool_worker_init(parent_pid: int) -> None:
+def _pool_worker_init(parent_pid: int, tuned: bool = False) -> None:
     """Initializer of a :class:`LocalBackend` pool process: exit when the parent dies
     (:func:`exit_with_parent`), leave Ctrl-C to the parent (it cancels and terminates us), one
-    torch thread."""
+    torch thread, the parent's allocator setting."""
     exit_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _one_thread()
+    _tune_if(tuned)
 
 
 @contextlib.contextmanager
@@ -184,7 +202,10 @@ class LocalBackend:
 
         with single_threaded_env():  # the workers are spawned lazily, by submit: keep it set there too
             self._pool = ProcessPoolExecutor(
-                self.workers, mp_context=mp.get_context("spawn"), initializer=_pool_worker_init, initargs=(os.getpid(),)
+                self.workers,
+                mp_context=mp.get_context("spawn"),
+                initializer=_pool_worker_init,
+                initargs=(os.getpid(), _parent_tuned()),
             )
         return self._pool
 
@@ -353,7 +374,8 @@ class RayBackend:
         ray = self._ray
         remote = self._remote.options(max_retries=max_retries, retry_exceptions=False)
         fn_ref = ray.put(fn)
-        refs = {remote.remote(fn_ref, task): i for i, task in enumerate(tasks)}
+        tuned = _parent_tuned()
+        refs = {remote.remote(fn_ref, task, tuned): i for i, task in enumerate(tasks)}
         try:
             while refs:
                 done, _ = ray.wait(list(refs), num_returns=1)
