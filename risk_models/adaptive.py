@@ -244,6 +244,12 @@ class AdaptiveConformal:
         self.offset = self._q + k_i * math.tan(max(-_PID_CLIP, min(_PID_CLIP, arg)))
 
     # ---------------------------------------------------------------- RiskEstimator
+    def check_horizon(self, horizon_s: float) -> None:
+        """The wrapped estimator's horizon check (a learned bound holds for its trained horizon)."""
+        check = getattr(self.estimator, "check_horizon", None)
+        if check is not None:
+            check(horizon_s)
+
     def apply(self, bound) -> Tensor:
         """Adapted bound from the wrapped estimator's bounds (any shape)."""
         return (torch.as_tensor(bound) + self.offset).clamp_min(0.0)

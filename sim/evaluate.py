@@ -12,9 +12,6 @@ this alias, to change what the experiments call.
 
 from __future__ import annotations
 
-from torch_mppi import validate
-from torch_mppi.planner import PlannerConfig
-
 from .experiments import outdir, planners
 from .experiments.backends import fan_out
 from .experiments.evaluate import EvaluationInterrupted, evaluate, region_speeds
@@ -56,15 +53,10 @@ __all__ = [
 
 
 def make_planner(name, course, config=None, checkpoints=None, vehicle="crazyflie2"):
-    """The former ``make_planner``: :func:`sim.experiments.planners.make_planner` with ``config``
-    (default ``PlannerConfig()``) for ``vehicle`` (a name, path or
-    :class:`~sim.vehicle.VehicleParams`): its collision radius and thrust limit replace
-    ``config.vehicle_radius`` and ``config.thrust_max``."""
-    validate.one_of(name, "planner", PLANNERS)
-    if config is not None and not isinstance(config, PlannerConfig):
-        validate.fail("config", "a PlannerConfig or None", type(config).__name__)
-    config = vehicle_planner_config(PlannerConfig() if config is None else config, vehicle)
-    return planners.make_planner(name, course, config, checkpoints)
+    """The former ``make_planner``: :func:`sim.experiments.planners.make_planner` with the
+    vehicle applied by default (``vehicle="crazyflie2"``): its collision radius and thrust limit
+    replace ``config.vehicle_radius`` and ``config.thrust_max``."""
+    return planners.make_planner(name, course, config, checkpoints, vehicle=vehicle)
 
 
 def run_key(course, seed, laps, replan_period, loop=None, config=None, checkpoints=None) -> dict:

@@ -16,6 +16,7 @@ from torch_mppi.costs import (
     ProgressCost,
     RiskCost,
 )
+from torch_mppi.fields import FieldOptions
 from torch_mppi.trajectory import TrajectoryBatch
 from torch_mppi.world import Box, World
 
@@ -197,3 +198,13 @@ def test_penetration_is_zero_outside_positive_inside_and_its_gradient_points_out
     assert float(ind[1]) == float(ind[2]) == 1.0 and float(c[2]) > float(c[1])
     with pytest.raises(ValueError, match="PenetrationCost.margin"):
         PenetrationCost(1.0, radius=0.06, margin=-1.0)
+
+
+def test_goal_terms_take_field_options_or_the_legacy_keywords_not_both():
+    world = World([Box(center=(2.5, 0.0, 0.5), size=(0.4, 0.4, 1.0))], bounds=((-1, -2, 0), (6, 2, 1.5)))
+    t = GoalCost(1.0, metric="geodesic", world=world, resolution=0.1)
+    assert t.options == FieldOptions(resolution=0.1) and t.key == GoalCost(1.0, "geodesic", world, t.options).key
+    with pytest.raises(ValueError, match="GoalCost.options or resolution, not both"):
+        GoalCost(1.0, metric="geodesic", world=world, options=FieldOptions(), resolution=0.1)
+    with pytest.raises(ValueError, match="GoalCost.options must be a FieldOptions or None"):
+        GoalCost(1.0, metric="geodesic", world=world, options={"resolution": 0.1})

@@ -395,7 +395,7 @@ def test_cost_to_go_arguments_are_checked():
         w.cost_to_go((6.0, 2.5, 0.75), FieldOptions(), resolution=0.1)
     with pytest.raises(ValueError, match=r"options or margin, radius, not both"):
         w.cost_to_go((6.0, 2.5, 0.75), FieldOptions(), margin=0.0, radius=0.1)
-    with pytest.raises(ValueError, match="options must be a FieldOptions, got 0.05"):
+    with pytest.raises(ValueError, match="options must be a FieldOptions or None, got 0.05"):
         w.cost_to_go((6.0, 2.5, 0.75), 0.05)
     with pytest.raises(ValueError, match="dtype must be None or a floating-point torch.dtype"):
         w.cost_to_go((6.0, 2.5, 0.75), dtype=torch.int64)

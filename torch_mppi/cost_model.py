@@ -60,7 +60,8 @@ class CostModel:
         # a time-major integrand may stack several (K, N) blocks sharing the weights
         # (CostTerm.time_major_rows): their weights are tiled once here
         self.weights = tuple(w.repeat(rep.time_major_rows).contiguous() for rep, _, w in groups.values())
-        self._quadrature = weights
+        #: ``(K,)`` the trapezoid weights every term's quadrature derives from
+        self.quadrature = weights
 
     def bind(self, context: PlanContext, A: Tensor, esdf) -> PlanCost:
         """The cost function of one plan (``context``), sampling with the map ``A`` and ``esdf``."""
@@ -104,7 +105,7 @@ class PlanCost:
         """Per-term costs ``name -> (N,)`` of ``waypoints (N, P, 3)`` (terms with equal names are
         summed): each group's integrand once, integrated with each member's weighted quadrature."""
         s = self.samples(waypoints)
-        q = self.model._quadrature
+        q = self.model.quadrature
         out: dict[str, Tensor] = {}
         for (rep, members), f in zip(self.model.groups, self._integrands):
             I = f(s)

@@ -217,18 +217,6 @@ def _batch_context(batch: TrajectoryBatch, goal) -> PlanContext:
     return PlanContext(A=None, t=batch.t, weights=batch.weights, start=None, goal=goal)
 
 
-def _field_options(who: str, options, **legacy) -> FieldOptions:
-    """``options``, or the legacy keywords (``resolution``, ``margin``, ``radius``) as options."""
-    given = {k: v for k, v in legacy.items() if v is not None}
-    if options is None:
-        return FieldOptions(**given)
-    if not isinstance(options, FieldOptions):
-        validate.fail(f"{who}.options", "a FieldOptions or None", options)
-    if given:
-        validate.fail(f"{who}.options", f"None when {', '.join(given)} is given", options)
-    return options
-
-
 class _GoalDistance(CostTerm):
     """Distance to the goal: Euclidean, or the world's geodesic cost-to-go.
 
@@ -264,7 +252,9 @@ class _GoalDistance(CostTerm):
         if self.metric == "geodesic":
             if world is None or not callable(getattr(world, "cost_to_go", None)):
                 validate.fail(f"{who}.world", "a World (the geodesic metric needs its cost_to_go)", world)
-            self.options = _field_options(who, options, resolution=resolution, margin=margin, radius=radius)
+            self.options = FieldOptions.of(
+                options, resolution=resolution, margin=margin, radius=radius, name=f"{who}.options"
+            )
             self.prepare = self._prepare_geodesic  # resolved once: no metric branch per plan
 
     @property

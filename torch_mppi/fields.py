@@ -36,3 +36,18 @@ class FieldOptions:
         )
         object.__setattr__(self, "margin", validate.number(self.margin, "FieldOptions.margin", nonneg=True))
         object.__setattr__(self, "radius", validate.number(self.radius, "FieldOptions.radius", nonneg=True))
+
+    @classmethod
+    def of(cls, options=None, *, resolution=None, margin=None, radius=None, name: str = "options") -> FieldOptions:
+        """``options`` as given, or the options of the legacy keywords (``resolution``,
+        ``margin``, ``radius`` [m]: those not None, the defaults for the rest); ValueError naming
+        ``name`` for anything else, or for both at once."""
+        given = {k: v for k, v in dict(resolution=resolution, margin=margin, radius=radius).items() if v is not None}
+        if options is None:
+            return cls(**given)
+        if not isinstance(options, cls):
+            validate.fail(name, "a FieldOptions or None", options)
+        if given:
+            names = ", ".join(f"{k}={v!r}" for k, v in given.items())
+            raise ValueError(f"give either {name} or {', '.join(given)}, not both: got {name}={options!r} and {names}")
+        return options

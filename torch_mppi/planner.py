@@ -76,7 +76,8 @@ from .trajectory import (
     sample_basis,
     trapezoid_weights,
 )
-from .warm_start import WarmStarts, fmt_point, pick
+from .validate import fmt_point
+from .warm_start import WarmStarts, pick
 from .world import World
 
 __all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError", "MAX_CHECK_DT", "THRUST_AUTHORITY"]
@@ -116,10 +117,11 @@ class PlannerConfig:
         v_max [m/s], thrust_max [m/s^2, mass-normalised], tilt_max [rad], body_rate_max [rad/s]:
             flatness limits for a Crazyflie 2 (thrust-to-weight 2.25 -> 22.07 m/s^2 at full thrust;
             we leave the controller 20 % authority: 0.8 x 22.07 = 17.66; the default 17.5 is the
-            crazyflie2's, rounded down, and ``sim.evaluate.make_planner`` sets the exact value from
-            the vehicle TOML, as it does ``vehicle_radius``).
-        vehicle_radius: the collision sphere [m] (the crazyflie2's 0.06 m with props; the closed
-            loop takes it from the vehicle TOML).
+            crazyflie2's, rounded down; :meth:`for_vehicle` sets the exact value from a vehicle's
+            parameters, as it does ``vehicle_radius``, and the experiment tools build every run's
+            config that way).
+        vehicle_radius: the collision sphere [m] (the crazyflie2's 0.06 m with props;
+            :meth:`for_vehicle` takes it from the vehicle).
         obstacle_margin: extra inflation [m] of obstacles in the obstacle term (the ``inflate``
             baseline sets it to the tracking-error bound at top speed).
         check_dt: time step [s] of the exact python-fcl check of the returned plan.
@@ -439,8 +441,10 @@ class MPPIPlanner:
     A plan is assembled from parts with one concept each: the cost (:mod:`torch_mppi.cost_model`,
     the terms of :mod:`torch_mppi.costs`), the warm starts (:mod:`torch_mppi.warm_start`), the MPPI
     iteration (:mod:`torch_mppi.mppi`), the exact safety check (:mod:`torch_mppi.safety`) and the
-    recovery ladder (:mod:`torch_mppi.recovery`). The planner keeps no state between calls and
-    changes nothing of its parts while planning: the per-plan inputs go to them as arguments.
+    recovery ladder (:mod:`torch_mppi.recovery`). Plans do not depend on earlier calls and the
+    planner changes nothing of its parts while planning: the per-plan inputs go to them as
+    arguments (its one cache, the hover bound of :attr:`stop_bound`, follows the estimator's
+    ``state_key``).
 
     Args:
         world: obstacles and flight volume. Its ESDF is built here (once); geodesic cost-to-go

@@ -20,7 +20,19 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["fail", "number", "integer", "boolean", "vec3", "vector", "array", "one_of", "name_rule", "NAME_RE"]
+__all__ = [
+    "fail",
+    "number",
+    "integer",
+    "boolean",
+    "vec3",
+    "vector",
+    "array",
+    "one_of",
+    "name_rule",
+    "NAME_RE",
+    "fmt_point",
+]
 
 #: names that become file names, MuJoCo geom names or table keys (courses, obstacles, vehicles)
 NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
@@ -132,3 +144,9 @@ def name_rule(x, name: str) -> str:
     if not NAME_RE.match(x) or ".." in x:
         fail(name, "a name of letters, digits, '_', '.' and '-' (starting with a letter or '_', no '..')", x)
     return x
+
+
+def fmt_point(t) -> str:
+    """A point for messages: ``(x, y, z)`` with 4 significant digits (a tensor or a sequence)."""
+    values = t.tolist() if hasattr(t, "tolist") else list(t)
+    return "(" + ", ".join(f"{float(v):.4g}" for v in values) + ")"

@@ -13,15 +13,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["WarmStarts", "pick", "fmt_point"]
+from .validate import fmt_point
+
+__all__ = ["WarmStarts", "pick"]
 
 #: a rest-to-rest min-jerk segment peaks at 1.875 x its average speed
 MIN_JERK_PEAK_RATIO = 1.875
-
-
-def fmt_point(t: Tensor) -> str:
-    """A point for messages: ``(x, y, z)`` with 4 significant digits."""
-    return "(" + ", ".join(f"{v:.4g}" for v in t.tolist()) + ")"
 
 
 class WarmStarts:

@@ -157,7 +157,7 @@ class World(ObstacleSet):
                 goal inside an inflated obstacle (naming the goal).
         """
         goal = goal_key(goal)
-        options = _field_options(options, resolution=resolution, margin=margin, radius=radius)
+        options = FieldOptions.of(options, resolution=resolution, margin=margin, radius=radius)
         if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             validate.fail("dtype", "None or a floating-point torch.dtype", dtype)
         fields = self._cost_to_go.get(options, {})
@@ -180,16 +180,3 @@ class World(ObstacleSet):
 
     def __repr__(self) -> str:
         return f"World({len(self.obstacles)} obstacles, bounds={self.bounds})"
-
-
-def _field_options(options, **legacy) -> FieldOptions:
-    """``options``, or a :class:`FieldOptions` of the legacy keywords that are not None."""
-    given = {k: v for k, v in legacy.items() if v is not None}
-    if options is None:
-        return FieldOptions(**given)
-    if given:
-        names = ", ".join(f"{k}={v!r}" for k, v in given.items())
-        raise ValueError(f"give either options or {', '.join(given)}, not both: got options={options!r} and {names}")
-    if not isinstance(options, FieldOptions):
-        validate.fail("options", "a FieldOptions", options)
-    return options

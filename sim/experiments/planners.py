@@ -109,21 +109,29 @@ def _load_checkpoint(kind: str, checkpoints: dict):
 
 
 def make_planner(
-    name: str, course: Course, config: PlannerConfig | None = None, checkpoints: dict | None = None
+    name: str,
+    course: Course,
+    config: PlannerConfig | None = None,
+    checkpoints: dict | None = None,
+    *,
+    vehicle=None,
 ) -> MPPIPlanner:
     """Build planner ``name`` (one of :data:`PLANNERS`) for ``course`` with ``config`` exactly as
-    given (its weights, and its ``vehicle_radius`` and ``thrust_max``: pass
-    ``preset.for_vehicle(vehicle)`` for the vehicle that is flown). ``None``: ``PlannerConfig()``
-    for the default vehicle (``PlannerConfig().for_vehicle(load_vehicle())``: the geodesic goal
-    distance, warm-start candidates, the graded obstacle term, recovery and the stop-clearance
-    rule; :meth:`PlannerConfig.paper` is the paper's planner). ``checkpoints``: kind -> path
-    over :data:`DEFAULT_CHECKPOINTS`. ``no-risk`` and ``inflate`` set ``w_risk = 0``; ``inflate``
+    given (its weights, and its ``vehicle_radius`` and ``thrust_max``), or, with ``vehicle`` (a
+    name, path or :class:`~sim.vehicle.VehicleParams`), ``config.for_vehicle(vehicle)``: one
+    explicit place where the vehicle's facts enter. ``config=None``: ``PlannerConfig()`` for
+    ``vehicle`` (default: the default vehicle): the geodesic goal distance, warm-start
+    candidates, the graded obstacle term, recovery and the stop-clearance rule
+    (:meth:`PlannerConfig.paper` is the paper's planner). ``checkpoints``: kind -> path over
+    :data:`DEFAULT_CHECKPOINTS`. ``no-risk`` and ``inflate`` set ``w_risk = 0``; ``inflate``
     sets ``obstacle_margin`` to :func:`top_speed_bound` of the ``vmax_linear`` checkpoint."""
     validate.one_of(name, "planner", PLANNERS)
     if config is None:
-        config = PlannerConfig().for_vehicle(load_vehicle())
+        config = PlannerConfig().for_vehicle(load_vehicle() if vehicle is None else load_vehicle(vehicle))
     elif not isinstance(config, PlannerConfig):
         validate.fail("config", "a PlannerConfig or None", type(config).__name__)
+    elif vehicle is not None:
+        config = config.for_vehicle(load_vehicle(vehicle))
     checkpoints = checkpoints_with_defaults(checkpoints)
     if name == "no-risk":
         return MPPIPlanner(course.world, replace(config, w_risk=0.0))
