@@ -180,10 +180,10 @@ def test_workers_resume_and_determinism(dataset, tmp_path):
     meta = tc.load_dataset(out)
     n = SHARD
     config_hash = str(np.load(second, allow_pickle=False)["config_hash"])
-    assert tc._shard_problem(second, config_hash, n, 1) is None
-    assert "unreadable" in tc._shard_problem(broken, config_hash, n, 1)
-    assert "another configuration" in tc._shard_problem(second, "other", n, 1)
-    assert "not 0" in tc._shard_problem(second, config_hash, n, 0) and meta["metadata"]["n_requested"] == M
+    assert tc.shard_problem(second, config_hash, n, 1) is None
+    assert "unreadable" in tc.shard_problem(broken, config_hash, n, 1)
+    assert "another configuration" in tc.shard_problem(second, "other", n, 1)
+    assert "not 0" in tc.shard_problem(second, config_hash, n, 0) and meta["metadata"]["n_requested"] == M
 
 
 def test_refuses_to_resume_a_different_configuration(dataset, tmp_path):

@@ -269,7 +269,7 @@ def dataset_bytes(tmp_path_factory):
     path = tmp_path_factory.mktemp("db") / "data.npz"
     arrays = _dataset_arrays()
     arrays["checksum"] = np.array(tc.content_hash(arrays))
-    tc._save_npz(path, arrays)
+    tc.save_npz(path, arrays)
     return path.read_bytes()
 
 

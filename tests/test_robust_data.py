@@ -358,8 +358,8 @@ def test_shard_with_edited_array_and_valid_zip_is_detected(collected, tmp_path):
     with np.load(f, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
     arrays["d_hausdorff"] = arrays["d_hausdorff"] * 0.5  # a consistent zip, other content
-    tc._save_npz(f, arrays)
-    problem = tc._shard_problem(f, str(arrays["config_hash"]), SHARD, 0)
+    tc.save_npz(f, arrays)
+    problem = tc.shard_problem(f, str(arrays["config_hash"]), SHARD, 0)
     assert problem and "checksum" in problem
 
 
@@ -368,7 +368,7 @@ def test_dataset_checksum_is_verified(collected, tmp_path):
     with np.load(collected, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
     arrays["v_max"] = arrays["v_max"] + 1.0
-    tc._save_npz(tmp_path / "edited.npz", arrays)
+    tc.save_npz(tmp_path / "edited.npz", arrays)
     with pytest.raises(ValueError, match=r"edited\.npz.*checksum"):
         tc.load_dataset(tmp_path / "edited.npz")
 

@@ -71,6 +71,8 @@ __all__ = [
     "sample_batch",
     "simulate_batch",
     "shard_arrays",
+    "shard_problem",
+    "save_npz",
     "load_dataset",
     "content_hash",
     "add_arguments",
@@ -150,8 +152,9 @@ def _write_npz(file, arrays: dict) -> None:
                 np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
 
 
-def _save_npz(path: Path, arrays: dict) -> None:
-    """:func:`_write_npz` to ``path``, atomically."""
+def save_npz(path: Path, arrays: dict) -> None:
+    """The arrays (no pickles) as an npz at ``path``, atomically (an interrupted write leaves any
+    earlier file intact)."""
     atomic_write(path, lambda tmp: _write_npz(tmp, arrays))
 
 
@@ -263,7 +266,7 @@ def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None) 
     with make_backend(workers, in_process=False) if own else contextlib.nullcontext(backend) as b:
         for _, arrays in b.imap_unordered(shard_arrays, jobs):
             shard = int(arrays["shard"])
-            _save_npz(Path(shards_dir) / _shard_name(shard), arrays)
+            save_npz(Path(shards_dir) / _shard_name(shard), arrays)
             on_done((shard, len(arrays["group"]), int(arrays["diverged"].sum())))
 
 
@@ -371,7 +374,7 @@ def _prepare_shards_dir(shards: Path, config: dict) -> None:
             stale.unlink()
 
 
-def _shard_problem(path: Path, config_hash: str, n: int, shard: int) -> str | None:
+def shard_problem(path: Path, config_hash: str, n: int, shard: int) -> str | None:
     """Why the existing shard file ``path`` cannot be used as shard ``shard`` (``n`` rows of the
     configuration ``config_hash``), or None when it can."""
     try:
@@ -401,7 +404,7 @@ def _todo(shards: Path, sizes: list, config_hash: str) -> list:
         if not f.exists():
             todo.append(k)
             continue
-        problem = _shard_problem(f, config_hash, n, k)
+        problem = shard_problem(f, config_hash, n, k)
         if problem:
             warnings.warn(f"{f}: bad shard, {problem}; flying shard {k} again", RuntimeWarning, stacklevel=3)
             todo.append(k)
@@ -556,7 +559,7 @@ def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> 
     arrays["metadata"] = np.array(json.dumps(meta, sort_keys=True))
     arrays["checksum"] = np.array(content_hash(arrays))
     try:
-        _save_npz(path, arrays)
+        save_npz(path, arrays)
     except OSError as e:
         raise ValueError(f"cannot write {str(path)!r}: {e.strerror or e}") from None
 
