@@ -10,6 +10,14 @@
 
 ``risk_models.load("checkpoints/crazyflie2_mlp")`` returns a calibrated estimator;
 training helpers live in :mod:`risk_models.fit`.
+
+What a bound has to cover to keep the vehicle out of obstacles: if every flown point of an
+executed window lies within ``d_hat`` of the commanded path (the directed distance,
+:func:`risk_models.hausdorff.directed_polyline_distance`) and the planner keeps
+``d_obs >= d_hat + radius`` along that path, the window is collision-free
+(``tests/test_label.py``). The shipped checkpoints are trained on the paper's symmetric
+full-horizon Hausdorff label (:func:`~risk_models.hausdorff.polyline_hausdorff`), a different
+quantity.
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["symmetric_hausdorff", "polyline_hausdorff"]
+__all__ = ["symmetric_hausdorff", "polyline_hausdorff", "directed_polyline_distance"]
 
 
 def symmetric_hausdorff(a, b, chunk: int = 64) -> np.ndarray:
@@ -64,18 +64,43 @@ def polyline_hausdorff(a, b, chunk: int = 16) -> np.ndarray:
     if a.ndim != 3 or a.shape[-1] != 3 or b.ndim != 3 or b.shape[-1] != 3 or a.shape[0] != b.shape[0]:
         raise ValueError(f"a, b must have shapes (B, K, 3), (B, L, 3); got {tuple(a.shape)}, {tuple(b.shape)}")
 
-    def directed(x, y):  # x (c, K, 3) vertices, y (c, L, 3) polyline
-        if y.shape[1] == 1:
-            return (x - y).norm(dim=-1).amax(-1)
-        y0, d = y[:, :-1], y[:, 1:] - y[:, :-1]  # (c, L-1, 3)
-        dd = (d * d).sum(-1).clamp_min(1e-30)  # (c, L-1)
-        rel = x[:, :, None] - y0[:, None]  # (c, K, L-1, 3)
-        u = ((rel * d[:, None]).sum(-1) / dd[:, None]).clamp(0.0, 1.0)
-        dist = (rel - u[..., None] * d[:, None]).norm(dim=-1)
-        return dist.amin(-1).amax(-1)
-
     out = np.empty(a.shape[0])
     for s in range(0, a.shape[0], chunk):
         x, y = a[s : s + chunk], b[s : s + chunk]
-        out[s : s + chunk] = torch.maximum(directed(x, y), directed(y, x)).numpy()
+        out[s : s + chunk] = torch.maximum(_directed(x, y), _directed(y, x)).numpy()
+    return out
+
+
+def _directed(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Largest distance from a vertex of ``x (c, K, 3)`` to the polyline ``y (c, L, 3)``: ``(c,)``."""
+    if y.shape[1] == 1:
+        return (x - y).norm(dim=-1).amax(-1)
+    y0, d = y[:, :-1], y[:, 1:] - y[:, :-1]  # (c, L-1, 3)
+    dd = (d * d).sum(-1).clamp_min(1e-30)  # (c, L-1)
+    rel = x[:, :, None] - y0[:, None]  # (c, K, L-1, 3)
+    u = ((rel * d[:, None]).sum(-1) / dd[:, None]).clamp(0.0, 1.0)
+    dist = (rel - u[..., None] * d[:, None]).norm(dim=-1)
+    return dist.amin(-1).amax(-1)
+
+
+def directed_polyline_distance(a, b, chunk: int = 16) -> np.ndarray:
+    """Directed distance from the points ``a (B, K, 3)`` to the polylines ``b (B, L, 3)``: the
+    largest distance from a point of ``a`` to the nearest point on ``b``'s segments (exact
+    point-segment distances), ``(B,)`` float64.
+
+    This is the quantity that keeps a vehicle out of obstacles: if every flown point lies within
+    ``d`` of the commanded path (``directed_polyline_distance(flown, path) <= d``) and the path
+    keeps a signed distance ``>= d + radius`` from every obstacle, no flown point's sphere of
+    ``radius`` touches one (the signed distance is 1-Lipschitz). The symmetric distances above
+    also count how far the *path* strays from the flown points, which a collision does not care
+    about."""
+    a = torch.as_tensor(np.asarray(a, dtype=np.float64))
+    b = torch.as_tensor(np.asarray(b, dtype=np.float64))
+    if a.ndim != 3 or a.shape[-1] != 3 or b.ndim != 3 or b.shape[-1] != 3 or a.shape[0] != b.shape[0]:
+        raise ValueError(f"a, b must have shapes (B, K, 3), (B, L, 3); got {tuple(a.shape)}, {tuple(b.shape)}")
+    if a.shape[1] < 1 or b.shape[1] < 1:
+        raise ValueError(f"a and b need at least one point each, got {tuple(a.shape)}, {tuple(b.shape)}")
+    out = np.empty(a.shape[0])
+    for s in range(0, a.shape[0], chunk):
+        out[s : s + chunk] = _directed(a[s : s + chunk], b[s : s + chunk]).numpy()
     return out

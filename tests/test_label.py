@@ -1,0 +1,69 @@
+"""The label that keeps the vehicle out of obstacles (issue #19 §1): if every flown point lies
+within ``d`` of the commanded path and the path keeps a signed distance ``>= d + radius`` from
+the world, no flown point's collision sphere touches anything -- in the exact python-fcl check."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from risk_models.hausdorff import directed_polyline_distance, polyline_hausdorff
+from torch_mppi.world import Box, Cylinder, World
+
+RADIUS = 0.06
+WORLD = World(
+    [
+        Box(center=(1.5, 1.0, 0.75), size=(0.4, 0.8, 1.5), yaw=0.4),
+        Cylinder(center=(3.0, 2.2, 0.75), radius=0.2, height=1.5),
+        Box(center=(2.4, 0.3, 0.3), size=(0.3, 0.3, 0.6)),
+    ],
+    ((0.0, 0.0, 0.0), (4.0, 3.0, 1.5)),
+)
+
+
+def _dense(path: np.ndarray, h: float) -> np.ndarray:
+    """The polyline through ``path (L, 3)`` subdivided to spacing <= ``h`` (vertices kept)."""
+    out = [path[:1]]
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / h)))
+        out.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.concatenate(out)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    vertices=st.lists(st.tuples(st.floats(0.2, 3.8), st.floats(0.2, 2.8), st.floats(0.2, 1.3)), min_size=2, max_size=5),
+    seed=st.integers(0, 2**31 - 1),
+    share=st.floats(0.0, 0.999),
+)
+def test_a_window_within_the_bound_of_a_path_with_that_clearance_never_collides(vertices, seed, share):
+    path = np.asarray(vertices, dtype=float)
+    h = 0.01
+    dense = _dense(path, h)
+    # a lower bound of the polyline's clearance: the signed distance is 1-Lipschitz
+    clearance = float(WORLD.signed_distance(dense).min()) - h / 2
+    assume(clearance > RADIUS + 1e-3)  # else the planner would not keep this path
+    d_hat = share * (clearance - RADIUS)  # the bound the planner kept d_obs >= d_hat + radius for
+    rng = np.random.default_rng(seed)
+    # flown points: anywhere on the path's segments, displaced by less than d_hat
+    k = rng.integers(0, len(path) - 1, 64)
+    t = rng.random(64)[:, None]
+    on_path = path[k] + t * (path[k + 1] - path[k])
+    u = rng.normal(size=(64, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    flown = on_path + u * (d_hat * rng.random((64, 1)))
+    assert directed_polyline_distance(flown[None], path[None])[0] <= d_hat + 1e-12
+    assert not WORLD.collides(flown, radius=RADIUS).any()
+
+
+def test_directed_distance_is_one_sided_and_below_the_symmetric_one():
+    path = np.array([[[0.0, 0.0, 0.5], [2.0, 0.0, 0.5]]])
+    window = np.array([[[0.5, 0.1, 0.5], [1.0, -0.05, 0.5]]])  # near the path's first half
+    assert directed_polyline_distance(window, path)[0] == pytest.approx(0.1)
+    # the symmetric distance also counts the path's far end, 1 m beyond the window
+    assert polyline_hausdorff(window, path)[0] == pytest.approx(np.hypot(1.0, 0.05))
+    assert directed_polyline_distance(path, window)[0] == pytest.approx(np.hypot(1.0, 0.05))
+    with pytest.raises(ValueError, match="shapes"):
+        directed_polyline_distance(window[0], path)
