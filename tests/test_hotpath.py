@@ -202,8 +202,8 @@ def test_fused_estimators_follow_their_state(world):
     ad = AdaptiveConformal(ConstantRisk(0.03), alpha=0.05)
     g = fused_estimator(ad, ctx)
     before = float(g(s)[0])
-    ad.offset = 0.01
-    assert float(g(s)[0]) == pytest.approx(before + 0.01)
+    ad.update(d_flown=0.05, d_hat=0.03)  # a miss: the offset grows, through the public update
+    assert ad.offset > 0 and float(g(s)[0]) == pytest.approx(before + ad.offset)
 
 
 def test_fast_paths_do_not_depend_on_a_previous_call(world):
@@ -215,7 +215,7 @@ def test_fast_paths_do_not_depend_on_a_previous_call(world):
             R, start = _samples(N, seed)
             cost = planner.plan_cost(planner.context(start, goal))
             ref = reference.total(planner.terms, _generic(cost.samples(R).batch), goal)
-            _close(cost(R), ref)
+            torch.testing.assert_close(cost(R), ref, rtol=1e-5, atol=1e-5)
 
 
 def test_fast_flatness_and_goal_integrands_with_every_limit_active(world):
@@ -287,6 +287,6 @@ def test_a_plans_cost_reuses_its_buffers_without_stale_values(world, mlp):
         for N, seed in ((31, 0), (300, 1), (31, 2), (31, 0)):
             R = _samples(N, seed)[0]
             ref = reference.total(planner.terms, _generic(cost.samples(R).batch), goal)
-            _close(cost(R), ref)
+            torch.testing.assert_close(cost(R), ref, rtol=1e-5, atol=1e-5)
             _close(cost(R), ref)  # the same buffers again
         assert torch.equal(kept.X, X_kept)
