@@ -40,6 +40,7 @@ import numpy as np
 from risk_models.files import write_json_atomic
 from sim.closed_loop import ClosedLoopConfig
 from sim.evaluate import planner_preset
+from sim.experiments.laps import coverage
 from sim.suite import run_suite
 from torch_mppi import tune_allocator
 
@@ -53,12 +54,15 @@ def _total(agg: dict, rows: list[dict]) -> dict:
     ``run_suite`` wrote it): laps flown / completed / clean, collisions, stalls, mean lap time of
     the completed and of the clean laps, the deepest penetration. ``rows`` are the planner's
     per-course ``results.json`` summaries, for what the aggregate does not hold: plans and late
-    plans (summed), the in-flight coverage pooled over every executed plan segment (the
-    aggregate has the mean over courses), the segment count and the median over courses of the
-    median planner latency.
+    plans (summed), the in-flight coverage pooled over every executed plan (the window label,
+    :func:`sim.experiments.laps.coverage`; v0.3's per-segment symmetric one as
+    ``coverage_window_symmetric``; the aggregate has the means over courses), the segment count
+    and the median over courses of the median planner latency.
     """
     laps = [l for r in rows for l in r["laps"]]
-    segs = [s for l in laps for s in l["segments"] if s["d_hat"] is not None]
+    # plan indices count within one run: a course's plans are told apart by the course
+    segs = [{**s, "plan": (i, s["plan"])} for i, r in enumerate(rows) for l in r["laps"] for s in l["segments"]]
+    segs = [s for s in segs if s["d_hat"] is not None]
     med = [r["planner_latency_ms"]["median"] for r in rows if r["planner_latency_ms"]["median"] is not None]
     lap_time = agg["lap_time_s"]
     return {
@@ -74,7 +78,8 @@ def _total(agg: dict, rows: list[dict]) -> dict:
         "mean_lap_time_s": lap_time["completed"]["mean"],
         "clean_mean_lap_time_s": lap_time["clean"]["mean"],
         "max_penetration_m": agg["penetration_depth_m"]["max"] or 0.0,
-        "coverage_in_flight": (sum(s["d_flown"] <= s["d_hat"] for s in segs) / len(segs)) if segs else None,
+        "coverage_in_flight": coverage(segs),
+        "coverage_window_symmetric": coverage(segs, "d_flown", once_per_plan=False),
         "segments": sum(len(l["segments"]) for l in laps),
         "planner_latency_ms_median_of_courses": float(np.median(med)) if med else None,
     }

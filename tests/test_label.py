@@ -67,3 +67,18 @@ def test_directed_distance_is_one_sided_and_below_the_symmetric_one():
     assert directed_polyline_distance(path, window)[0] == pytest.approx(np.hypot(1.0, 0.05))
     with pytest.raises(ValueError, match="shapes"):
         directed_polyline_distance(window[0], path)
+
+
+def test_in_flight_coverage_counts_a_plan_cut_by_a_lap_boundary_once():
+    from sim.experiments.laps import coverage, coverage_interval
+
+    def seg(plan, d_window, d_flown, d_hat=0.1):
+        return {"plan": plan, "d_hat": d_hat, "d_window_directed": d_window, "d_flown": d_flown}
+
+    # plan 0 flies on into the next lap: two pieces, the second outside its bound
+    segs = [seg(0, 0.05, 0.05), seg(0, 0.15, 0.15), seg(1, 0.02, 0.2), seg(2, None, 0.3, d_hat=None)]
+    assert coverage(segs) == pytest.approx(1 / 2)  # plans 0 (missed) and 1 (covered); 2 has no bound
+    assert coverage(segs, "d_flown", once_per_plan=False) == pytest.approx(1 / 3)  # v0.3: per piece
+    lo, hi = coverage_interval(segs)
+    assert 0.0 < lo < 0.5 < hi < 1.0
+    assert coverage([seg(3, None, 0.1, d_hat=None)]) is None and coverage_interval([]) is None

@@ -215,11 +215,20 @@ def test_in_flight_coverage_per_segment(course):
             ref = polyline_hausdorff(s["cmd_pos"][sel][None], s["pos"][sel][None])[0]
             assert seg["d_flown"] == pytest.approx(ref, abs=1e-6)
         assert 0 < seg["d_flown"] < 0.2
-    cov = np.mean([seg["d_flown"] <= seg["d_hat"] for seg in segs])
-    assert r.summary()["coverage_in_flight"] == pytest.approx(cov) == r.laps[0].coverage_in_flight
-    assert 0.0 < cov  # the bound covers something; a stricter bound would cover less
+        # the window label: the flown window against the commanded path, which holds the window's
+        # commanded samples (up to the polylines' chord error), so it never exceeds d_flown
+        assert 0 < seg["d_window_directed"] <= seg["d_flown"] + 1e-4
+    old = np.mean([seg["d_flown"] <= seg["d_hat"] for seg in segs])
+    summary = r.summary()
+    assert summary["coverage_window_symmetric"] == pytest.approx(old) == r.laps[0].coverage_window_symmetric
+    cov = np.mean([seg["d_window_directed"] <= seg["d_hat"] for seg in segs])  # one lap: a plan, a segment
+    assert summary["coverage_in_flight"] == pytest.approx(cov) == r.laps[0].coverage_in_flight
+    lo, hi = summary["coverage_in_flight_ci"]
+    assert 0.0 <= lo <= cov <= hi <= 1.0 and hi - lo > 0.1  # a handful of segments: a wide interval
+    assert 0.0 < old <= cov  # the bound covers something; the window label covers at least as much
     none = run_closed_loop(course, planner_for(course), ClosedLoopConfig(lap_timeout=2.0), seed=2)
     assert none.summary()["coverage_in_flight"] is None and all(seg["d_hat"] is None for seg in none.segments)
+    assert none.summary()["coverage_in_flight_ci"] is None and none.summary()["coverage_window_symmetric"] is None
     assert all(seg["d_flown"] > 0 for seg in none.segments)
 
 

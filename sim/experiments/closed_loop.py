@@ -44,6 +44,7 @@ then, before the next plan.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections.abc import Callable
@@ -54,6 +55,7 @@ import torch
 
 from torch_mppi import validate
 from torch_mppi.planner import MPPIPlanner, PlanResult, StartStateError
+from torch_mppi.trajectory import evaluate
 
 from ..courses import Course
 from ..disturbances import Disturbance, load_disturbance
@@ -61,7 +63,17 @@ from ..fly import CollisionEvent, QuadrotorBatch, Recording
 from ..sensors import OdometryNoise
 from ..vehicle import VehicleParams
 from .collisions import CollisionLog
-from .laps import SERIES_KEYS, LapMetrics, LapRecord, Segment, add_counts, coverage, lap_progress, latency_stats
+from .laps import (
+    SERIES_KEYS,
+    LapMetrics,
+    LapRecord,
+    Segment,
+    add_counts,
+    coverage,
+    coverage_interval,
+    lap_progress,
+    latency_stats,
+)
 from .latency import Latency
 from .recalibration import Recalibrator
 
@@ -76,6 +88,10 @@ __all__ = [
     "REPLAN_FROM",
     "CALIBRATIONS",
 ]
+
+#: [s] spacing of the plan's path in a segment's commanded path (:attr:`Segment.path`): the chord
+#: error of the polyline is at most a_max dt^2 / 8 (0.05 mm at 1 g)
+PATH_DT = 0.01
 
 #: where a replan starts (:attr:`ClosedLoopConfig.replan_from`; see the module doc)
 REPLAN_FROM = ("commanded", "measured")
@@ -219,8 +235,14 @@ class ClosedLoopResult:
 
     @property
     def coverage_in_flight(self) -> float | None:
-        """Share of all segments whose flown Hausdorff distance is within the bound."""
+        """Share of the executed plans whose flown window stayed within the bound of the commanded
+        path (``d_window_directed <= d_hat``; a plan cut by a lap boundary counts once)."""
         return coverage(self.segments)
+
+    @property
+    def coverage_window_symmetric(self) -> float | None:
+        """v0.3's ``coverage_in_flight``: share of segments with ``d_flown <= d_hat``."""
+        return coverage(self.segments, "d_flown", once_per_plan=False)
 
     @property
     def laps_completed(self) -> int:
@@ -251,6 +273,8 @@ class ClosedLoopResult:
             "clean": sum(l.clean for l in self.laps),
             "clean_mean_lap_time_s": float(np.mean([l.lap_time_s for l in clean])) if clean else None,
             "coverage_in_flight": self.coverage_in_flight,
+            "coverage_in_flight_ci": coverage_interval(self.segments),
+            "coverage_window_symmetric": self.coverage_window_symmetric,
             "max_penetration_m": max((float(e.depth) for e in self.events), default=0.0),
             "late_plans": sum(l.late_plans for l in self.laps),
             "warm_start_wins": add_counts(self.laps, "warm_start_wins"),
@@ -429,6 +453,7 @@ class _Flight:
         now, sim = self.now, self.sim
         start = torch.stack([result.p0, result.v0, result.a0])
         before, state = sim.reference, sim.state
+        path = self._commanded_path(result, before.pos[0])
         self._close_segment(now, end=(before.pos[0], state.pos[0]))
         sim.set_reference(result.coefficients.double().numpy()[None], result.T)
         self.active, self.active_t0 = result, now
@@ -441,8 +466,18 @@ class _Flight:
             "start": start.tolist(),
             "waypoints": result.waypoints.tolist(),
         }
-        self.segment = Segment(index, now, info)
+        self.segment = Segment(index, now, info, path)
         self.segment.add(after.pos, state.pos)
+
+    def _commanded_path(self, result: PlanResult, ref_now: np.ndarray) -> np.ndarray:
+        """``(L, 3)`` the commanded path a plan's window is measured against: the reference taken
+        over from (the open segment's commanded samples up to now, or the reference point now)
+        followed by the plan's whole path (every ``PATH_DT``)."""
+        taken = (self.segment.cmd if self.segment is not None else []) + [np.asarray(ref_now, float).reshape(1, 3)]
+        horizon = result.horizon
+        t = torch.linspace(0.0, horizon, max(2, int(math.ceil(horizon / PATH_DT)) + 1), dtype=torch.float64)
+        plan = evaluate(result.coefficients.double(), result.T, t, derivatives=0)[0].numpy()
+        return np.concatenate(taken + [plan])
 
     def _bound(self, result: PlanResult) -> float | None:
         """``d_hat`` the planner's risk estimator gives the plan's full-horizon trajectory."""
@@ -504,7 +539,7 @@ class _Flight:
                     if self.finished:
                         return
                     if segment is not None:  # the plan flies on into the next lap: a new segment
-                        self.segment = Segment(segment.plan, float(t[k]), segment.info)
+                        self.segment = Segment(segment.plan, float(t[k]), segment.info, segment.path)
                         self.segment.add(columns["cmd_pos"][k], columns["pos"][k])
         self._add_samples(columns, first, n)
 

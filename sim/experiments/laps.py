@@ -2,12 +2,23 @@
 
 :class:`LapRecord` is the lap being flown (its samples, plans, events and executed segments);
 :class:`Segment` one executed plan *segment*: one plan being commanded within one lap, from its
-takeover to the next takeover, the lap's end or a reset. Its record compares the polyline
-Hausdorff distance ``d_flown`` between commanded and flown positions (the record-rate samples plus
-the exact states at the segment's ends, :func:`risk_models.hausdorff.polyline_hausdorff`) with
-``d_hat``, the bound the plan was made with (``None`` for planners without a risk estimator);
-``coverage_in_flight`` is the share of segments with ``d_flown <= d_hat``. :class:`LapMetrics`
-is the closed lap, as ``results.json`` stores it.
+takeover to the next takeover, the lap's end or a reset. Its record holds ``d_hat``, the bound the
+plan was made with (``None`` for planners without a risk estimator), and two distances of the
+flown window (the record-rate samples plus the exact states at the segment's ends):
+
+* ``d_window_directed`` -- the label that keeps the vehicle out of obstacles (README, "Which
+  guarantee holds where"): the directed distance from the flown window to the commanded path,
+  the reference the plan took over from (the previous segment's commanded samples, or the
+  reference point at takeover) followed by the plan's whole path
+  (:func:`risk_models.hausdorff.directed_polyline_distance`);
+* ``d_flown`` -- v0.3's quantity: the symmetric polyline Hausdorff distance between the commanded
+  and the flown window (:func:`risk_models.hausdorff.polyline_hausdorff`).
+
+``coverage_in_flight`` is the share of executed plans with ``d_window_directed <= d_hat`` (a plan
+cut by a lap boundary counts once, with the larger distance of its pieces), with its
+Clopper-Pearson interval ``coverage_in_flight_ci``; ``coverage_window_symmetric`` is v0.3's
+``coverage_in_flight``, the share of segments with ``d_flown <= d_hat``. :class:`LapMetrics` is
+the closed lap, as ``results.json`` stores it.
 """
 
 from __future__ import annotations
@@ -18,9 +29,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from risk_models.hausdorff import polyline_hausdorff
+from risk_models.hausdorff import directed_polyline_distance, polyline_hausdorff
 
 from ..courses import Course
+from .stats import proportion
 
 __all__ = [
     "LapMetrics",
@@ -29,6 +41,7 @@ __all__ = [
     "SERIES_KEYS",
     "add_counts",
     "coverage",
+    "coverage_interval",
     "latency_stats",
     "lap_progress",
 ]
@@ -45,10 +58,11 @@ class LapMetrics:
     to ``infeasible_plans``); ``clean``: completed without a stall and without a collision;
     ``late_plans``: (real time, measured latency) plans that took longer than the latency they
     were predicted for; ``segments``: the executed plan segments (module doc), each a dict
-    ``plan, t_start, t_end, samples, d_flown, d_hat, jump_pos_m, jump_vel_m_s, T, start (3, 3),
-    waypoints (P, 3)``; ``coverage_in_flight``: share of segments with ``d_flown <= d_hat``
-    (``None`` without a risk estimator or without segments). A plan belongs to the lap in which
-    it takes over (or stalls). ``warm_start_wins``: how often each warm-start candidate
+    ``plan, t_start, t_end, samples, d_flown, d_window_directed, d_hat, jump_pos_m, jump_vel_m_s,
+    T, start (3, 3), waypoints (P, 3)``; ``coverage_in_flight``: share of the lap's plans with
+    ``d_window_directed <= d_hat``, ``coverage_window_symmetric``: v0.3's, share of segments with
+    ``d_flown <= d_hat`` (module doc; ``None`` without a risk estimator or without segments). A
+    plan belongs to the lap in which it takes over (or stalls). ``warm_start_wins``: how often each warm-start candidate
     (:attr:`torch_mppi.planner.PlanResult.warm_start`) won; ``recovery_entered`` /
     ``recovery_rescued``: per recovery stage, how often a plan entered it / was made feasible by
     it (:attr:`~torch_mppi.planner.PlanResult.recovery_tried`, ``.recovery``).
@@ -71,6 +85,7 @@ class LapMetrics:
     clean: bool = False
     late_plans: int = 0
     coverage_in_flight: float | None = None
+    coverage_window_symmetric: float | None = None
     segments: list = field(default_factory=list)
     warm_start_wins: dict = field(default_factory=dict)
     recovery_entered: dict = field(default_factory=dict)
@@ -87,10 +102,33 @@ def add_counts(laps, attr: str) -> dict:
     return out
 
 
-def coverage(segments: list[dict]) -> float | None:
-    """Share of ``segments`` with a bound whose ``d_flown <= d_hat`` (``None``: no bound)."""
-    bounded = [s for s in segments if s["d_hat"] is not None]
-    return sum(s["d_flown"] <= s["d_hat"] for s in bounded) / len(bounded) if bounded else None
+def _covered(segments: list[dict], key: str, once_per_plan: bool) -> list[bool]:
+    """Per bounded segment (or per plan: its pieces' largest ``key``) whether ``key <= d_hat``."""
+    bounded = [s for s in segments if s["d_hat"] is not None and s.get(key) is not None]
+    if not once_per_plan:
+        return [s[key] <= s["d_hat"] for s in bounded]
+    worst: dict = {}
+    for s in bounded:
+        d, b = worst.get(s["plan"], (-math.inf, s["d_hat"]))
+        worst[s["plan"]] = (max(d, s[key]), b)
+    return [d <= b for d, b in worst.values()]
+
+
+def coverage(segments: list[dict], key: str = "d_window_directed", once_per_plan: bool = True) -> float | None:
+    """Share of ``segments`` (records with a bound) whose ``key`` is within ``d_hat`` (``None``:
+    no bound). Default: the window label, a plan cut by a lap boundary counted once;
+    ``coverage(segments, "d_flown", once_per_plan=False)`` is v0.3's ``coverage_in_flight``."""
+    c = _covered(segments, key, once_per_plan)
+    return sum(c) / len(c) if c else None
+
+
+def coverage_interval(segments: list[dict], alpha: float = 0.05) -> list[float] | None:
+    """The Clopper-Pearson ``1 - alpha`` interval ``[low, high]`` of :func:`coverage`."""
+    c = _covered(segments, "d_window_directed", True)
+    if not c:
+        return None
+    p = proportion(sum(c), len(c), alpha)
+    return [p["low"], p["high"]]
 
 
 def latency_stats(ms: list[float]) -> dict:
@@ -179,6 +217,7 @@ class LapRecord:
             clean=bool(completed and self.stalls == 0 and not self.events),
             late_plans=self.late,
             coverage_in_flight=coverage(self.segments),
+            coverage_window_symmetric=coverage(self.segments, "d_flown", once_per_plan=False),
             segments=list(self.segments),
             warm_start_wins=dict(self.warm_starts),
             recovery_entered=dict(self.entered),
@@ -194,6 +233,7 @@ class Segment:
     plan: int
     t0: float
     info: dict
+    path: np.ndarray | None = None  # (L, 3) the commanded path: the reference taken over from + the plan
     cmd: list = field(default_factory=list)
     pos: list = field(default_factory=list)
 
@@ -212,11 +252,13 @@ class Segment:
             pos = pos + [np.asarray(end[1], dtype=float).reshape(-1, 3)]
         cmd, pos = np.concatenate(cmd), np.concatenate(pos)
         d = float(polyline_hausdorff(cmd[None], pos[None])[0])
+        window = None if self.path is None else float(directed_polyline_distance(pos[None], self.path[None])[0])
         return {
             "plan": self.plan,
             "t_start": self.t0,
             "t_end": float(t_end),
             "samples": len(cmd),
             "d_flown": d,
+            "d_window_directed": window,
             **self.info,
         }

@@ -175,8 +175,10 @@ def _bounded(r) -> list[dict]:
 
 
 def plot_coverage(results: dict, path: Path) -> Path:
-    """Flown Hausdorff distance of every executed plan segment against its bound ``d_hat``
-    (planners with a risk estimator); points below the diagonal are covered."""
+    """The window label of every executed plan segment (the directed distance from the flown
+    window to the commanded path, ``d_window_directed``; v0.3's results: the symmetric ``d_flown``)
+    against its bound ``d_hat`` (planners with a risk estimator); points below the diagonal are
+    covered."""
     fig = _figure(5.2, 4.6)
     ax = fig.subplots()
     top = 0.0
@@ -185,7 +187,8 @@ def plot_coverage(results: dict, path: Path) -> Path:
         if not segs:
             continue
         d_hat = np.array([s["d_hat"] for s in segs])
-        d = np.array([s["d_flown"] for s in segs])
+        key = "d_window_directed" if all(s.get("d_window_directed") is not None for s in segs) else "d_flown"
+        d = np.array([s[key] for s in segs])
         top = max(top, float(d_hat.max()), float(d.max()))
         ax.scatter(
             d_hat,
@@ -196,11 +199,11 @@ def plot_coverage(results: dict, path: Path) -> Path:
             label=f"{name}: {np.mean(d <= d_hat):.0%} covered ({len(segs)} segments)",
         )
     top = 1.05 * max(top, 1e-3)
-    ax.plot([0, top], [0, top], color="black", lw=0.8, ls="--", label="d_flown = d_hat")
+    ax.plot([0, top], [0, top], color="black", lw=0.8, ls="--", label="distance = d_hat")
     ax.set_xlim(0, top)
     ax.set_ylim(0, top)
     ax.set_xlabel("bound d_hat of the plan [m]")
-    ax.set_ylabel("flown Hausdorff distance over the executed segment [m]")
+    ax.set_ylabel("flown window to commanded path, directed [m]")
     ax.set_title("in-flight coverage of the bound", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")

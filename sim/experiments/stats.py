@@ -235,6 +235,7 @@ def _planner_aggregate(rows: list[dict], seed: int) -> dict:
     per_course_events = [sum(int(l["collisions"]) for l in r["laps"]) for r in rows]
     per_course_laps = [len(r["laps"]) for r in rows]
     coverage = [r["coverage_in_flight"] for r in rows if r.get("coverage_in_flight") is not None]
+    symmetric = [r["coverage_window_symmetric"] for r in rows if r.get("coverage_window_symmetric") is not None]
     return {
         "courses": len(rows),
         "laps_flown": n,
@@ -254,6 +255,7 @@ def _planner_aggregate(rows: list[dict], seed: int) -> dict:
             "clean": None if clean is None else summary([l["lap_time_s"] for l in laps if l["clean"]]),
         },
         "coverage_in_flight_mean": float(np.mean(coverage)) if coverage else None,
+        "coverage_window_symmetric_mean": float(np.mean(symmetric)) if symmetric else None,
     }
 
 
