@@ -21,7 +21,31 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["symmetric_hausdorff", "polyline_hausdorff", "directed_polyline_distance"]
+__all__ = [
+    "symmetric_hausdorff",
+    "polyline_hausdorff",
+    "directed_polyline_distance",
+    "LABELS",
+    "LEGACY_LABEL",
+    "checkpoint_label",
+]
+
+#: the labels a bound is trained on (``metadata["label"]`` of a checkpoint) -> the dataset column:
+#: ``window_directed``, the directed distance from the flown window to the commanded path (what
+#: keeps the vehicle out of obstacles), and ``paper_symmetric``, the paper's symmetric Hausdorff
+#: distance of the whole plan
+LABELS = {"window_directed": "d_window_directed", "paper_symmetric": "d_hausdorff"}
+#: the label of a checkpoint whose metadata names none (v0.3 and earlier: the paper's)
+LEGACY_LABEL = "paper_symmetric"
+
+
+def checkpoint_label(metadata: dict) -> str:
+    """The label a checkpoint's bound was trained on, from its metadata (:data:`LEGACY_LABEL` when
+    it names none); ValueError for a name that is not one of :data:`LABELS`."""
+    label = metadata.get("label", LEGACY_LABEL) if isinstance(metadata, dict) else LEGACY_LABEL
+    if label not in LABELS:
+        raise ValueError(f"metadata label must be one of {', '.join(LABELS)}, got {label!r}")
+    return label
 
 
 def symmetric_hausdorff(a, b, chunk: int = 64) -> np.ndarray:

@@ -60,6 +60,7 @@ def test_schema_dtypes_and_metadata(dataset):
         "v_max": ((n,), np.float64),
         "d_hausdorff": ((n,), np.float64),
         "d_hausdorff_points": ((n,), np.float64),
+        "d_window_directed": ((n,), np.float64),
         "group": ((n,), np.int64),
         "index": ((n,), np.int64),
     }
@@ -84,6 +85,9 @@ def test_schema_dtypes_and_metadata(dataset):
         assert key in meta, key
     assert meta["seed"] == SEED and meta["vehicle"]["name"] == "crazyflie2" and meta["noise"]["position"] > 0
     assert np.isfinite(d["flown_pos"]).all() and (d["d_hausdorff"] > 0).all()
+    # the window label: the directed part of the symmetric distance (flown -> commanded)
+    assert (d["d_window_directed"] > 0).all() and (d["d_window_directed"] <= d["d_hausdorff"]).all()
+    assert meta["schema_version"] == 2
 
 
 def test_v_max_spread_evenly_and_equals_commanded_peak_speed(dataset):

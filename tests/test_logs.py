@@ -92,6 +92,9 @@ def test_simulated_log_reproduces_collector_labels(simulated, tmp_path):
     # the collector's label is computed in float64, its stored paths (our CSV) are float32: 1e-6 m
     np.testing.assert_allclose(data["d_hausdorff"], col["d_hausdorff"], rtol=0, atol=2e-6)
     assert np.ptp(col["d_hausdorff"]) > 1e-3  # the labels differ from each other: the match is not trivial
+    # and the window label (issue #19): the directed part, flown -> commanded
+    np.testing.assert_allclose(data["d_window_directed"], col["d_window_directed"], rtol=0, atol=2e-6)
+    assert (col["d_window_directed"] <= col["d_hausdorff"]).all() and np.ptp(col["d_window_directed"]) > 1e-3
     np.testing.assert_allclose(data["v_max"], col["v_max"], rtol=2e-3)  # collect: 401-point grid
     assert data["row_start"].tolist() == [2 + 251 * b for b in range(6)]
     meta = json.loads(str(data["metadata"]))

@@ -227,7 +227,8 @@ def synthetic(path: Path, M: int = 200, vehicle="testcopter", metadata=None, d_h
     c = min_jerk_coefficients(torch.tensor(z), torch.tensor(z), torch.tensor(z), torch.tensor(wps), 2.5).numpy()
     d = 0.004 + 0.01 * np.abs(wps[:, 0, 0]) + rng.random(M) * 0.002 if d_h is None else d_h
     meta = json.dumps({"vehicle": vehicle}) if metadata is None else metadata
-    np.savez(path, coefficients=c, T=np.array(2.5), d_hausdorff=d, group=np.arange(M) // 20, metadata=np.array(meta))
+    arrays = dict(coefficients=c, T=np.array(2.5), d_hausdorff=d, d_window_directed=0.7 * d, group=np.arange(M) // 20)
+    np.savez(path, **arrays, metadata=np.array(meta))
     return path
 
 

@@ -32,6 +32,7 @@ def synthetic_dataset(path, M: int, seed: int):
         t=t.numpy(),
         v_max=v_max,
         d_hausdorff=d_h,
+        d_window_directed=0.6 * d_h,  # the directed part: never above the symmetric distance
         group=np.arange(M) // 20,
         metadata=np.array(json.dumps({"vehicle": "testcopter", "seed": seed})),
     )
@@ -61,6 +62,32 @@ def test_writes_checkpoints_metrics_and_figure(trained):
         assert k in on_disk["models"]["mlp"]
     for name in ("mlp", "vmax_linear"):
         assert len(on_disk["models"][name]["coverage_resplits"]["values"]) == 3
+    # the label it was trained on, in the metrics and in every checkpoint's metadata
+    assert on_disk["label"] == "window_directed"
+    for name in ("testcopter_mlp", "testcopter_vmax_linear"):
+        assert risk_models.read_metadata(out / name)["label"] == "window_directed"
+
+
+def test_the_paper_label_and_old_datasets(dataset, tmp_path):
+    """``label="paper_symmetric"`` trains on d_hausdorff (Fig. 3b) and says so; a dataset without
+    the window label is refused with the way out; the shipped (v0.3) checkpoints name no label and
+    read as the paper's."""
+    from risk_models.hausdorff import checkpoint_label
+
+    m = train(dataset, tmp_path / "p", seed=0, resplits=0, max_epochs=5, progress=False, label="paper_symmetric")
+    assert m["label"] == "paper_symmetric"
+    assert risk_models.read_metadata(tmp_path / "p" / "testcopter_mlp")["label"] == "paper_symmetric"
+    z = dict(np.load(dataset))
+    del z["d_window_directed"]
+    old = tmp_path / "old.npz"
+    np.savez(old, **z)
+    with pytest.raises(ValueError, match=r"old.npz: no d_window_directed .*--label paper"):
+        train(old, tmp_path / "q", progress=False)
+    with pytest.raises(ValueError, match="label must be one of"):
+        train(dataset, tmp_path / "r", progress=False, label="symmetric")
+    shipped = risk_models.read_metadata("checkpoints/crazyflie2_mlp")
+    assert "label" not in shipped and checkpoint_label(shipped) == "paper_symmetric"
+    assert checkpoint_label({"label": "window_directed"}) == "window_directed"
 
 
 def coverage_band(n: int, m: int, alpha: float, level: float = 0.999) -> tuple[float, float]:

@@ -15,13 +15,18 @@ counted in the metadata), K samples:
     t (K,) f8 [s]                 coefficients (M, P, 6, 3) f8     T () f8 [s]
     commanded_pos, commanded_vel, flown_pos (M, K, 3) f4 [m, m/s]
     v_max (M,) f8 [m/s]           d_hausdorff (M,) f8 [m]          d_hausdorff_points (M,) f8 [m]
+    d_window_directed (M,) f8 [m]
     group (M,) i8 (one per simulated batch: split by it)          index (M,) i8 (position in the run)
     metadata () unicode: JSON (schema version, vehicle, controller gains, noise, sampling, seed, code)
 
-``d_hausdorff`` (the label) is the symmetric Hausdorff distance between the two *polylines*
-through the samples; ``d_hausdorff_points`` the point-set distance of the samples, which
-over-estimates with speed -- don't train on it. Both come from :mod:`risk_models.hausdorff`,
-where the difference is documented.
+``d_window_directed`` (the label ``risk-mppi train`` fits by default, ``--label window``) is the
+directed distance from the flown samples to the commanded *polyline*, the quantity that keeps the
+vehicle out of obstacles (:func:`risk_models.hausdorff.directed_polyline_distance`; here the
+window is the whole plan, flown from the commanded start). ``d_hausdorff`` (the paper's label,
+``--label paper``) is the symmetric Hausdorff distance between the two polylines;
+``d_hausdorff_points`` the point-set distance of the samples, which over-estimates with speed --
+don't train on it. All come from :mod:`risk_models.hausdorff`, where the differences are
+documented.
 
 Storage: ``PATH.shards/`` holds ``manifest.json`` (the configuration; resuming with another one
 is refused) and ``shard_XXXXX.npz`` files, each written atomically
@@ -81,7 +86,7 @@ __all__ = [
     "SCHEMA_VERSION",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: d_window_directed
 RECORD_RATE = 50.0
 DEFAULT_SHARD_SIZE = 512
 DEFAULT_BATCH_SIZE = 512
@@ -95,6 +100,7 @@ ARRAYS = (
     "v_max",
     "d_hausdorff",
     "d_hausdorff_points",
+    "d_window_directed",
     "group",
     "index",
 )
@@ -108,7 +114,7 @@ _SAMPLE_ARRAYS = tuple(k for k in ARRAYS if k not in ("t", "T", "index"))
 def simulate_batch(seed: int, group: int, B: int, vehicle: str = "crazyflie2", noise=None) -> dict:
     """Sample and fly batch ``group``; returns the shard arrays (all B rows, diverged included,
     with a ``diverged (B,)`` mask), plus ``flown_vel`` and ``initial_quat`` for inspection."""
-    from risk_models.hausdorff import polyline_hausdorff, symmetric_hausdorff
+    from risk_models.hausdorff import directed_polyline_distance, polyline_hausdorff, symmetric_hausdorff
     from sim.fly import VehicleState, fly
     from sim.sensors import OdometryNoise
 
@@ -133,6 +139,7 @@ def simulate_batch(seed: int, group: int, B: int, vehicle: str = "crazyflie2", n
         "v_max": smp["v_max"],
         "d_hausdorff": polyline_hausdorff(res.commanded_pos, res.flown_pos),
         "d_hausdorff_points": symmetric_hausdorff(res.commanded_pos, res.flown_pos),
+        "d_window_directed": directed_polyline_distance(res.flown_pos, res.commanded_pos),
         "group": np.full(B, group, dtype=np.int64),
         "diverged": res.diverged.copy(),
         "messages": list(res.messages),
@@ -549,7 +556,9 @@ def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> 
             "diverged_messages": messages[:50],
             "n_groups": int(len(np.unique(np.concatenate(parts["group"])))),
             "code_version": _code_version(),
-            "hausdorff": "d_hausdorff: symmetric polyline Hausdorff over [0, P*T] (label); d_hausdorff_points: "
+            "hausdorff": "d_window_directed: directed polyline distance flown -> commanded over [0, P*T] (label "
+            "window_directed); d_hausdorff: symmetric polyline Hausdorff over [0, P*T] (label paper_symmetric); "
+            "d_hausdorff_points: "
             "point-set Hausdorff of the samples (scipy directed_hausdorff both ways)",
             "units": {"t": "s", "T": "s", "positions": "m", "velocities": "m/s", "v_max": "m/s", "d_hausdorff": "m"},
             "coefficients": "paper convention tau(s) = sum_j c_j s^j / j!, per segment (torch_mppi.trajectory)",

@@ -41,10 +41,12 @@ dropped. Per segment:
   interpolation) at ``K`` times ``linspace(0, segment, K)`` from the segment start (default: the
   planner's cost sample times, ``K = 51`` over 5 s, i.e. its 0.1 s spacing) -- exactly the
   ``TrajectoryBatch`` the planner hands to a risk model;
-* **label** ``d_hausdorff``: :func:`risk_models.hausdorff.polyline_hausdorff` between the
-  commanded and the measured positions of the segment *at the CSV's own rate* (not resampled),
-  both polylines closed at the segment ends by interpolated points. On a log written from
-  simulated flights at the collector's 50 Hz this is the collector's label.
+* **labels**, at the CSV's own rate (not resampled), both polylines closed at the segment ends
+  by interpolated points: ``d_window_directed``, the directed distance from the measured to the
+  commanded positions (:func:`risk_models.hausdorff.directed_polyline_distance`, what ``risk-mppi
+  train`` fits by default), and ``d_hausdorff``, the paper's symmetric polyline Hausdorff distance
+  (:func:`~risk_models.hausdorff.polyline_hausdorff`, ``--label paper``). On a log written from
+  simulated flights at the collector's 50 Hz these are the collector's labels.
 
 Dataset (``np.load(path, allow_pickle=False)``), M segments, K samples; the names and units of
 :mod:`train.collect` where they mean the same:
@@ -54,7 +56,7 @@ Dataset (``np.load(path, allow_pickle=False)``), M segments, K samples; the name
     flown_pos (M, K, 3) f4 (measured, resampled on the grid: for plots only, not the label)
     v_max (M,) f8 [m/s] (max commanded speed over the segment, at the CSV rate)
     d_hausdorff (M,) f8 [m]               group (M,) i8 (the contiguous piece: split by it, so
-                                          neighbouring segments stay together)
+    d_window_directed (M,) f8 [m]         neighbouring segments stay together)
     index (M,) i8 (segment number)        t_start (M,) f8 [s] (log time of the segment start)
     row_start (M,) i8 (CSV row of its first sample; the header is row 1)
     metadata () unicode: JSON (schema version, source file and sha256, vehicle name, rate, pieces, ...)
@@ -106,7 +108,7 @@ __all__ = [
     "main",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: d_window_directed
 MIN_RATE = 50.0  # [Hz]
 GAP_PERIODS = 2.0  # a time step above this many median periods is a gap
 POS_COLUMNS = ("cmd_x", "cmd_y", "cmd_z")
@@ -274,7 +276,7 @@ def from_arrays(
     t_last = t[ends[piece] - 1]  # the last sample of each segment's piece
     grid = np.linspace(0.0, segment, K)
     tq = np.minimum((t0[:, None] + grid[None]).ravel(), t_last.repeat(K))  # float round-off at a piece's end
-    d_h, v_max = _labels(t, t0, np.minimum(t0 + segment, t_last), period, pos, meas, vel)
+    d_h, d_w, v_max = _labels(t, t0, np.minimum(t0 + segment, t_last), period, pos, meas, vel)
     row0 = np.searchsorted(t, t0 - 1e-3 * period, side="left")
     meta = _metadata(source, t, period, starts, where, segment, stride, K, len(t0), cmd_jerk is not None)
     f4 = np.float32
@@ -288,6 +290,7 @@ def from_arrays(
         "flown_pos": _resample(meas, t, tq, K).astype(f4),
         "v_max": v_max,
         "d_hausdorff": d_h,
+        "d_window_directed": d_w,
         "group": piece,
         "index": np.arange(len(t0), dtype=np.int64),
         "t_start": t0,
@@ -381,16 +384,17 @@ def _resample(x: np.ndarray, t: np.ndarray, tq: np.ndarray, K: int) -> np.ndarra
     return np.stack([np.interp(tq, t, x[:, c]) for c in range(3)], -1).reshape(-1, K, 3)
 
 
-def _labels(t, t0, t1, period: float, pos, meas, vel) -> tuple[np.ndarray, np.ndarray]:
-    """``d_hausdorff (M,)`` and ``v_max (M,)`` of the segments ``[t0, t1]`` at the log's own rate:
-    the samples strictly inside each segment plus interpolated end points, in groups of equal
-    sample count."""
-    from risk_models.hausdorff import polyline_hausdorff
+def _labels(t, t0, t1, period: float, pos, meas, vel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``d_hausdorff (M,)``, ``d_window_directed (M,)`` and ``v_max (M,)`` of the segments
+    ``[t0, t1]`` at the log's own rate: the samples strictly inside each segment plus interpolated
+    end points, in groups of equal sample count."""
+    from risk_models.hausdorff import directed_polyline_distance, polyline_hausdorff
 
     M = len(t0)
     i_in = np.searchsorted(t, t0 + 1e-3 * period, side="left")
     i_out = np.searchsorted(t, t1 - 1e-3 * period, side="right")
     d_h = np.empty(M)
+    d_w = np.empty(M)
     v_max = np.empty(M)
     lengths = i_out - i_in
     for L in np.unique(lengths):
@@ -401,8 +405,9 @@ def _labels(t, t0, t1, period: float, pos, meas, vel) -> tuple[np.ndarray, np.nd
         wc, wm, wv = (_window(x, t, idx, ends_t) for x in (pos, meas, vel))
         chunk = max(1, int(4e6 // ((L + 2) ** 2)))
         d_h[sel] = polyline_hausdorff(wc, wm, chunk=chunk)
+        d_w[sel] = directed_polyline_distance(wm, wc, chunk=chunk)
         v_max[sel] = np.linalg.norm(wv, axis=-1).max(-1)
-    return d_h, v_max
+    return d_h, d_w, v_max
 
 
 def _metadata(source, t, period, starts, where: _Where, segment, stride, K, M, logged_jerk: bool) -> dict:
@@ -423,8 +428,9 @@ def _metadata(source, t, period, starts, where: _Where, segment, stride, K, M, l
         "jerk": "from the log"
         if logged_jerk
         else "central differences of acceleration within each piece (np.gradient, edge_order=2)",
-        "hausdorff": "d_hausdorff: symmetric polyline Hausdorff between commanded and measured positions over "
-        "each segment at the log's own rate, ends interpolated (risk_models.hausdorff)",
+        "hausdorff": "d_window_directed: directed polyline distance measured -> commanded (label window_directed); "
+        "d_hausdorff: symmetric polyline Hausdorff between commanded and measured positions (label "
+        "paper_symmetric); over each segment at the log's own rate, ends interpolated (risk_models.hausdorff)",
         "features": "commanded pos/vel/acc/jerk linearly resampled at t_start + t (the planner's sample times)",
         "units": {
             "t": "s",

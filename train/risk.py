@@ -11,7 +11,11 @@
    ``risk-mppi import-log`` has no splines: its stored samples, already at those times, are the
    ``TrajectoryBatch``, see :mod:`train.logs`);
 3. splits by seed ``group`` into train / calibration / test (60/20/20, whole groups);
-4. fits :class:`~risk_models.VmaxLinear` (exact 95th-percentile LP, the paper's baseline) and
+4. on the label ``--label`` (default ``window``: ``d_window_directed``, the directed distance from
+   the flown to the commanded path, what keeps the vehicle out of obstacles; ``paper``:
+   ``d_hausdorff``, the paper's symmetric distance, for its Fig. 3b), recorded as
+   ``metadata["label"]`` (``window_directed`` / ``paper_symmetric``) in every checkpoint,
+   fits :class:`~risk_models.VmaxLinear` (exact 95th-percentile LP, the paper's baseline) and
    :class:`~risk_models.MLPRisk` (pinball loss at tau = 0.95, early stopping on a validation part
    of the training split), calibrates both with one-sided split conformal (alpha = 0.05) on the
    calibration split, and reports held-out test metrics;
@@ -43,16 +47,38 @@ from risk_models.checkpoint import checkpoint_paths
 from risk_models.features import dataset_features, max_speed, over_stored
 from risk_models.files import atomic_write, write_json_atomic
 from risk_models.fit import dataset_hash, evaluate_bound, fit_mlp, fit_vmax_linear, split_by_group
+from risk_models.hausdorff import LABELS
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 from train.collect import load_dataset as _load_npz
 from train.logs import SAMPLE_ARRAYS, check_real_finite, check_sample_dataset
 from train.logs import planner_features as _sample_features
 
-__all__ = ["train", "add_arguments", "run", "main"]
+__all__ = ["train", "add_arguments", "run", "main", "LABEL_CHOICES"]
+
+#: ``--label``: the short names of :data:`risk_models.hausdorff.LABELS`
+LABEL_CHOICES = {"window": "window_directed", "paper": "paper_symmetric"}
 
 REQUIRED = ("coefficients", "T", "d_hausdorff", "group")  # a collected dataset (risk-mppi collect)
 REQUIRED_SAMPLES = SAMPLE_ARRAYS + ("d_hausdorff", "group")  # an imported flight log (risk-mppi import-log)
+
+
+def _label_column(data: dict, path, label: str) -> np.ndarray:
+    """The dataset's column of ``label`` (:data:`risk_models.hausdorff.LABELS`), checked: finite,
+    >= 0, not all zero; ValueError naming the file, the column and the way out."""
+    column = LABELS[label]
+    if column not in data:
+        raise ValueError(
+            f"{path}: no {column} (the {label} label; collected before it existed?): collect the data "
+            f"again, or train on the paper's label with --label paper"
+        )
+    d = np.asarray(data[column])
+    check_real_finite(path, column, d)
+    if d.shape != data["d_hausdorff"].shape:
+        raise ValueError(f"{path}: {column} must have shape {data['d_hausdorff'].shape}, got {d.shape}")
+    if (d < 0).any() or not (d > 0).any():
+        raise ValueError(f"{path}: {column} must be >= 0 [m] and not all zero")
+    return d.astype(np.float64)
 
 
 def load_dataset(path) -> dict:
@@ -91,7 +117,7 @@ def load_dataset(path) -> dict:
     return data
 
 
-def _fig(path: Path, v_test, d_test, b_lin, b_mlp, title: str) -> None:
+def _fig(path: Path, v_test, d_test, b_lin, b_mlp, title: str, label: str = "paper_symmetric") -> None:
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6.2, 4.2), dpi=110, layout="constrained")
@@ -101,7 +127,7 @@ def _fig(path: Path, v_test, d_test, b_lin, b_mlp, title: str) -> None:
     ax.plot(v_test[order], b_lin[order] * 100, color="tab:green", lw=2, label="VmaxLinear bound (calibrated)")
     ax.scatter(v_test, b_mlp * 100, s=3, c="tab:blue", alpha=0.35, label="MLP bound (calibrated)")
     ax.set_xlabel("max commanded speed $v_{max}$ [m/s]")
-    ax.set_ylabel("Hausdorff distance [cm]")
+    ax.set_ylabel("Hausdorff distance [cm]" if label == "paper_symmetric" else "flown to commanded, directed [cm]")
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, markerscale=3)
@@ -262,6 +288,7 @@ def _report(
 def _save(paths: dict, vehicle: str, seed: int, meta: dict, metrics: dict, main: dict, raw: dict, v, d_h, te) -> None:
     """Checkpoints (``OUT/<vehicle>_<model>``) and the figure; the metrics JSON is written last."""
     common = {
+        "label": metrics["label"],
         "dataset_hash": metrics["dataset_hash"],
         "vehicle": vehicle,
         "seed": int(seed),
@@ -277,6 +304,7 @@ def _save(paths: dict, vehicle: str, seed: int, meta: dict, metrics: dict, main:
         bounds["vmax_linear"],
         bounds["mlp"],
         f"{vehicle}: tracking error vs max speed (test split, n = {len(te)})",
+        metrics["label"],
     )
 
 
@@ -291,23 +319,28 @@ def train(
     patience: int = 30,
     progress: bool = True,
     force: bool = False,
+    label: str = "window_directed",
 ) -> dict:
-    """Fit, calibrate and evaluate both models; write checkpoints, metrics and the figure.
-    Returns the metrics dict (also written to ``OUT/<vehicle>_metrics.json``).
+    """Fit, calibrate and evaluate both models on ``label`` (:data:`risk_models.hausdorff.LABELS`:
+    ``window_directed``, the default, or the paper's ``paper_symmetric``); write checkpoints
+    (their metadata records the label), metrics and the figure. Returns the metrics dict (also
+    written to ``OUT/<vehicle>_metrics.json``).
 
     Raises ValueError (before any fitting) for a bad dataset, a vehicle name that is not a plain
     name, or existing output files when ``force`` is false."""
     t0 = time.time()
     log = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
     force = validate.boolean(force, "force")
+    label = validate.one_of(label, "label", tuple(LABELS))
     data = load_dataset(data_path)
+    d_h = _label_column(data, data_path, label)
     meta = data["metadata"]
     vehicle = _vehicle_name(meta, vehicle, data_path)
     paths = _outputs(out, vehicle)
     _check_overwrite(paths, force)
     cfg = PlannerConfig.paper()
     spec = FeatureSpec(horizon=cfg.horizon)
-    d_h, group = data["d_hausdorff"].astype(np.float64), data["group"]
+    group = data["group"]
     log(f"features for {len(d_h)} trajectories ...")
     X, v = _planner_features(data, data_path, spec, cfg)
     tr, cal, te = split_by_group(group, (0.6, 0.2, 0.2), seed)
@@ -316,6 +349,7 @@ def train(
     main = _calibrate(models, raw, d_h, cal, te, alpha)
     spread = _resplit(models, raw, d_h, group, np.concatenate([cal, te]), alpha, seed, resplits)
     metrics = _report(data, data_path, out, seed, alpha, vehicle, spec, cfg, (tr, cal, te), hist, main, spread)
+    metrics["label"] = label
     out = Path(out)
     _save(paths, vehicle, seed, meta, metrics, main, raw, v, d_h, te)
     metrics["wall_time_s"] = time.time() - t0
@@ -348,6 +382,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-epochs", type=int, default=300)
     p.add_argument("--vehicle", default=None, help="name prefix of the checkpoints (default: from the dataset)")
     p.add_argument("--force", action="store_true", help="overwrite existing checkpoints, metrics and figure in --out")
+    p.add_argument(
+        "--label",
+        choices=tuple(LABEL_CHOICES),
+        default="window",
+        help="what the bound covers: window (default: the directed distance from the flown trajectory to the "
+        "commanded path, what keeps the vehicle out of obstacles) or paper (the paper's symmetric Hausdorff "
+        "distance, for its Fig. 3b)",
+    )
 
 
 def run(args) -> int:
@@ -364,6 +406,7 @@ def run(args) -> int:
         vehicle=args.vehicle,
         max_epochs=args.max_epochs,
         force=bool(getattr(args, "force", False)),
+        label=LABEL_CHOICES[getattr(args, "label", "window")],
     )
     return 0
 
