@@ -92,11 +92,14 @@ class PlanContext:
 
 
 class Samples:
-    """``N`` trajectories sampled time-major (module doc). Build with :meth:`build`.
+    """``N`` trajectories sampled time-major (module doc). Build with :meth:`build` (from the
+    planner's sample map) or :meth:`from_batch` (any batch).
 
     Attributes:
-        X: ``(3, 4K, N)`` samples; ``waypoints``: ``(N, P, 3)`` the waypoints they came from.
-        start: ``(3, 3)`` rows p0, v0, a0; t, weights: ``(K,)`` sample times and quadrature weights.
+        X: ``(3, 4K, N)`` samples; ``waypoints``: ``(N, P, 3)`` the waypoints they came from
+            (``None`` from a batch).
+        start: ``(3, 3)`` rows p0, v0, a0 (``None`` from a batch); t, weights: ``(K,)`` sample
+            times and quadrature weights.
         distance: ``(K, N)`` signed distance of the positions to the world (set by the planner).
     """
 
