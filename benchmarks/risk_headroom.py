@@ -2,7 +2,8 @@
 
     nice -n 10 .venv/bin/python benchmarks/risk_headroom.py [--trajectories 256] [--draws 32]
         [--seed 1000] [--batch 512] [--disturbance-trajectories 256]
-        [--checkpoints checkpoints] [--vehicle crazyflie2] [--out benchmarks/results/risk_headroom.json]
+        [--checkpoints checkpoints] [--vehicle crazyflie2] [--label auto|window|paper]
+        [--out benchmarks/results/risk_headroom.json]
 
 **Headroom.** ``--trajectories`` commanded trajectories are sampled exactly as the training
 collection does (:func:`train.sampling.sample_batch`, groups of up to 512; ``--seed`` is not a
@@ -10,8 +11,11 @@ training-collection seed, so these are fresh trajectories from the training dist
 each one is flown ``--draws`` times with independent odometry noise (default noise, the
 collection's initial hand-over state and record rate, as :func:`train.collect.simulate_batch`;
 several draws of one trajectory share a ``fly`` batch as different vehicles, whose noise is
-independent). Labels are the polyline Hausdorff distances
-(:func:`risk_models.hausdorff.polyline_hausdorff`, the dataset label).
+independent). Labels are the ones the checkpoints were trained on (``--label auto``, from the
+MLP checkpoint's ``metadata["label"]``: the shipped v0.3 models name none and are the paper's
+symmetric polyline Hausdorff distance, :func:`risk_models.hausdorff.polyline_hausdorff`; a model
+of the window label is measured on the directed distance flown -> commanded,
+:func:`~risk_models.hausdorff.directed_polyline_distance`), or ``--label window|paper``.
 
 * **Oracle**: per trajectory, the 95 % quantile of its draws -- the tightest bound any model of
   the commanded trajectory could give (the flight is random only through the noise). Reported
@@ -50,7 +54,7 @@ import torch
 import risk_models
 from risk_models.features import over_stored
 from risk_models.files import write_json_atomic
-from risk_models.hausdorff import polyline_hausdorff
+from risk_models.hausdorff import checkpoint_label, directed_polyline_distance, polyline_hausdorff
 from sim.disturbances import DISTURBANCES, load_disturbance
 from sim.fly import VehicleState, fly
 from sim.sensors import OdometryNoise
@@ -70,9 +74,18 @@ def sample(seed: int, n: int) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in ("coefficients", "v_max", "p0", "v0", "quat")}
 
 
-def fly_labels(smp: dict, idx: np.ndarray, seed_key: tuple, batch: int, disturbance=None) -> tuple[np.ndarray, int]:
+#: a label name (:data:`risk_models.hausdorff.LABELS`) -> its distance of (commanded, flown) paths
+LABEL_FUNCTIONS = {
+    "paper_symmetric": lambda cmd, flown: polyline_hausdorff(cmd, flown),
+    "window_directed": lambda cmd, flown: directed_polyline_distance(flown, cmd),
+}
+
+
+def fly_labels(
+    smp: dict, idx: np.ndarray, seed_key: tuple, batch: int, disturbance=None, label: str = "paper_symmetric"
+) -> tuple[np.ndarray, int]:
     """Fly the trajectories ``idx (n,)`` (repeats allowed: independent draws) in batches of
-    ``batch`` vehicles -> polyline Hausdorff labels ``(n,)`` (NaN where diverged), diverged count."""
+    ``batch`` vehicles -> the ``label`` distances ``(n,)`` (NaN where diverged), diverged count."""
     out, diverged = np.empty(len(idx)), 0
     for k, s in enumerate(range(0, len(idx), batch)):
         i = idx[s : s + batch]
@@ -87,7 +100,7 @@ def fly_labels(smp: dict, idx: np.ndarray, seed_key: tuple, batch: int, disturba
             record_rate=RECORD_RATE,
             disturbance=disturbance,
         )
-        d = polyline_hausdorff(res.commanded_pos, res.flown_pos)
+        d = LABEL_FUNCTIONS[label](res.commanded_pos, res.flown_pos)
         d[res.diverged] = np.nan
         diverged += int(res.diverged.sum())
         out[s : s + batch] = d
@@ -126,11 +139,11 @@ def model_report(b: np.ndarray, D: np.ndarray, oracle_mean: float) -> dict:
     }
 
 
-def headroom(smp: dict, draws: int, seed: int, batch: int, B: dict) -> dict:
+def headroom(smp: dict, draws: int, seed: int, batch: int, B: dict, label: str = "paper_symmetric") -> dict:
     n = len(smp["v_max"])
     idx = np.repeat(np.arange(n), draws)  # draws of one trajectory side by side
     t0 = time.perf_counter()
-    labels, diverged = fly_labels(smp, idx, (seed, 1), batch)
+    labels, diverged = fly_labels(smp, idx, (seed, 1), batch, label=label)
     D = labels.reshape(n, draws)
     wall = time.perf_counter() - t0
     D_ok = np.where(np.isfinite(D), D, np.nan)
@@ -159,12 +172,12 @@ def headroom(smp: dict, draws: int, seed: int, batch: int, B: dict) -> dict:
     }
 
 
-def shift(smp: dict, n: int, seed: int, batch: int, B: dict) -> dict:
+def shift(smp: dict, n: int, seed: int, batch: int, B: dict, label: str = "paper_symmetric") -> dict:
     out = {}
     for j, name in enumerate(("none",) + DISTURBANCES):
         d = None if name == "none" else load_disturbance(name)
         t0 = time.perf_counter()
-        labels, diverged = fly_labels(smp, np.arange(n), (seed, 2, j), batch, disturbance=d)
+        labels, diverged = fly_labels(smp, np.arange(n), (seed, 2, j), batch, disturbance=d, label=label)
         ok = np.isfinite(labels)
         row = {
             "n": int(ok.sum()),
@@ -197,6 +210,12 @@ def main(argv=None) -> int:
     ap.add_argument("--disturbance-trajectories", type=int, default=256)
     ap.add_argument("--checkpoints", default=str(ROOT / "checkpoints"))
     ap.add_argument("--vehicle", default="crazyflie2")
+    ap.add_argument(
+        "--label",
+        choices=("auto", "window", "paper"),
+        default="auto",
+        help="the distance the bounds are measured against (auto: the one the MLP checkpoint was trained on)",
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/risk_headroom.json"))
     args = ap.parse_args(argv)
     if args.trajectories < 1 or args.draws < 2 or args.batch < 1 or args.disturbance_trajectories < 0:
@@ -205,8 +224,11 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     smp = sample(args.seed, args.trajectories)
     B = bounds(Path(args.checkpoints), args.vehicle, smp["coefficients"])
-    print(f"headroom: {args.trajectories} trajectories x {args.draws} draws ...", flush=True)
-    head = headroom(smp, args.draws, args.seed, args.batch, B)
+    label = {"window": "window_directed", "paper": "paper_symmetric"}.get(args.label) or checkpoint_label(
+        risk_models.read_metadata(Path(args.checkpoints) / f"{args.vehicle}_mlp")
+    )
+    print(f"headroom ({label}): {args.trajectories} trajectories x {args.draws} draws ...", flush=True)
+    head = headroom(smp, args.draws, args.seed, args.batch, B, label)
     print(
         f"  oracle {head['oracle_mean_m'] * 100:.3f} cm; "
         + "; ".join(
@@ -218,17 +240,21 @@ def main(argv=None) -> int:
     )
     n_shift = min(args.disturbance_trajectories, args.trajectories)
     print(f"shift: {n_shift} trajectories per disturbance ...", flush=True)
-    sh = shift(smp, n_shift, args.seed, args.batch, B) if n_shift else {}
+    sh = shift(smp, n_shift, args.seed, args.batch, B, label) if n_shift else {}
     cmd = (
         f"nice -n 10 .venv/bin/python benchmarks/risk_headroom.py --trajectories {args.trajectories} "
         f"--draws {args.draws} --seed {args.seed} --batch {args.batch} "
-        f"--disturbance-trajectories {args.disturbance_trajectories}"
+        f"--disturbance-trajectories {args.disturbance_trajectories} --label {args.label}"
     )
     result = {
         "command": cmd,
         "seed": args.seed,
         "checkpoints": {k: f"{args.checkpoints}/{args.vehicle}_{k}" for k in B},
-        "label": "polyline Hausdorff over [0, P*T] at the collection's record rate",
+        "label": label,
+        "label_definition": {
+            "paper_symmetric": "symmetric polyline Hausdorff over [0, P*T] at the collection's record rate",
+            "window_directed": "directed polyline distance flown -> commanded over [0, P*T] at the record rate",
+        }[label],
         "record_rate_hz": RECORD_RATE,
         "noise": "OdometryNoise() (default)",
         "headroom": head,
