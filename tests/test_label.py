@@ -82,3 +82,34 @@ def test_in_flight_coverage_counts_a_plan_cut_by_a_lap_boundary_once():
     lo, hi = coverage_interval(segs)
     assert 0.0 < lo < 0.5 < hi < 1.0
     assert coverage([seg(3, None, 0.1, d_hat=None)]) is None and coverage_interval([]) is None
+
+
+def test_the_shipped_v03_checkpoints_load_and_give_their_old_outputs():
+    """The bounds of the shipped checkpoints on 16 fixed trajectories, as v0.3 (77659f7) gave them
+    (``tests/data/v03_checkpoint_outputs.json``): new labels and datasets leave the old models
+    alone, and they read as trained on the paper's label."""
+    import json
+    from pathlib import Path
+
+    import torch
+
+    import risk_models
+    from risk_models.hausdorff import checkpoint_label
+    from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients
+
+    root = Path(__file__).resolve().parents[1]
+    ref = json.loads((root / "tests" / "data" / "v03_checkpoint_outputs.json").read_text())
+    g = torch.Generator().manual_seed(ref["trajectories"]["seed"])
+    M, f64 = ref["trajectories"]["M"], torch.float64
+    v0 = torch.randn(M, 3, generator=g, dtype=f64) * torch.tensor([0.8, 0.8, 0.1], dtype=f64)
+    steps = torch.randn(M, 2, 3, generator=g, dtype=f64) * torch.tensor([1.2, 1.2, 0.2], dtype=f64)
+    zero = torch.zeros(M, 3, dtype=f64)
+    c = min_jerk_coefficients(zero, v0, zero, torch.cumsum(steps, dim=1), ref["trajectories"]["T"])
+    b = TrajectoryBatch.from_coefficients(c.float(), ref["trajectories"]["T"], torch.linspace(0, 5, 51))
+    for name in ("crazyflie2_mlp", "crazyflie2_vmax_linear"):
+        est = risk_models.load(root / "checkpoints" / name)
+        with torch.inference_mode():
+            got = [float(x) for x in est(b)]
+        # the same float32 ops: equal here; a tolerance for other CPUs' kernels
+        assert got == pytest.approx(ref[name], rel=1e-6, abs=1e-9), name
+        assert checkpoint_label(risk_models.read_metadata(root / "checkpoints" / name)) == "paper_symmetric"
