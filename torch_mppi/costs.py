@@ -95,6 +95,7 @@ __all__ = [
     "RiskCost",
     "GOAL_METRICS",
     "fused_estimator",
+    "batch_context",
 ]
 
 #: the goal distances of :class:`GoalCost` / :class:`ProgressCost`
@@ -191,9 +192,16 @@ class CostTerm:
     def integrand(self, batch: TrajectoryBatch, goal: Tensor | None) -> Tensor:
         """The unweighted integrand ``(N, K)`` of any batch (the time-major one, transposed;
         ``time_major_rows`` blocks summed)."""
-        I = self.prepare(_batch_context(batch, goal))(Samples.from_batch(batch))
-        K = batch.t.shape[0]
-        return I.view(self.time_major_rows, K, -1).sum(0).t()
+        return self._summed(Samples.from_batch(batch), batch_context(batch, goal))
+
+    def _summed(self, samples: Samples, context: PlanContext) -> Tensor:
+        I = self.prepare(context)(samples)
+        return I.view(self.time_major_rows, samples.K, -1).sum(0).t()
+
+    def cost(self, samples: Samples, context: PlanContext) -> Tensor:
+        """Weighted cost ``(N,)`` of ``samples`` in ``context`` (e.g. one
+        :meth:`Samples.from_batch <torch_mppi.samples.Samples.from_batch>` shared by all terms)."""
+        return (self._summed(samples, context) @ self.quadrature(samples.weights)) * self.weight
 
     def quadrature(self, weights: Tensor) -> Tensor:
         """Quadrature weights ``(K,)`` given the batch's trapezoid weights."""
@@ -205,13 +213,13 @@ class CostTerm:
 
     def __call__(self, batch: TrajectoryBatch, goal: Tensor | None) -> Tensor:
         """Weighted cost ``(N,)`` of every trajectory in ``batch`` for goal ``(3,)``."""
-        return (self.integrand(batch, goal) @ self.quadrature(batch.weights)) * self.weight
+        return self.cost(Samples.from_batch(batch), batch_context(batch, goal))
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(weight={self.weight:g})"
 
 
-def _batch_context(batch: TrajectoryBatch, goal) -> PlanContext:
+def batch_context(batch: TrajectoryBatch, goal) -> PlanContext:
     """The context of trajectories with no common start (any batch)."""
     goal = None if goal is None else torch.as_tensor(goal, dtype=batch.pos.dtype)
     return PlanContext(A=None, t=batch.t, weights=batch.weights, start=None, goal=goal)

@@ -63,6 +63,7 @@ from .costs import (
     ProgressCost,
     RiskCost,
     RiskEstimator,
+    batch_context,
 )
 from .fields import FieldOptions
 from .mppi import mppi
@@ -598,10 +599,12 @@ class MPPIPlanner:
         return S if out is None else out.copy_(S)
 
     def cost_breakdown(self, batch: TrajectoryBatch, goal: Tensor) -> dict[str, Tensor]:
-        """Per-term costs ``name -> (N,)`` of a batch (terms with equal names are summed)."""
+        """Per-term costs ``name -> (N,)`` of a batch (terms with equal names are summed); the
+        batch is converted to the time-major layout once for all terms."""
+        samples, ctx = Samples.from_batch(batch), batch_context(batch, goal)
         out: dict[str, Tensor] = {}
         for term in self.terms:
-            cost = term(batch, goal)
+            cost = term.cost(samples, ctx)
             out[term.name] = out[term.name] + cost if term.name in out else cost
         return out
 

@@ -90,7 +90,7 @@ __all__ = [
 ]
 
 #: [s] spacing of the plan's path in a segment's commanded path (:attr:`Segment.path`): the chord
-#: error of the polyline is at most a_max dt^2 / 8 (0.05 mm at 1 g)
+#: error of the polyline is at most a_max dt^2 / 8 (0.12 mm at 1 g)
 PATH_DT = 0.01
 
 #: where a replan starts (:attr:`ClosedLoopConfig.replan_from`; see the module doc)

@@ -39,14 +39,12 @@ class Latency:
         self.dt = dt
         #: the plan's measured wall time is its latency (real time, ``latency_s=None``)
         self.measured = realtime and latency_s is None
-        self._fixed = None if not realtime else (steps(latency_s, dt) if latency_s is not None else None)
-        self._paused = not realtime
+        # steps of a fixed latency (0 paused), or None: measured
+        self._fixed = 0 if not realtime else (None if latency_s is None else steps(latency_s, dt))
         self.estimate = 0  # steps: the latency the next measured-latency plan is predicted for
 
     def lead(self) -> int:
         """Control steps the current plan is flown before a new plan can take over."""
-        if self._paused:
-            return 0
         return self._fixed if self._fixed is not None else self.estimate
 
     def observe(self, wall_s: float) -> int:

@@ -50,10 +50,6 @@ class Recalibrator:
         )
         return planner.with_risk(adaptive), cls(adaptive, early)
 
-    @property
-    def active(self) -> bool:
-        return self.adaptive is not None
-
     def lap_offsets(self) -> list | None:
         """A new lap's list of offsets (``None`` without adaptive calibration)."""
         return [] if self.adaptive is not None else None
