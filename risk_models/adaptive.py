@@ -65,7 +65,7 @@ import torch
 from torch import Tensor
 
 from torch_mppi import validate
-from torch_mppi.costs import fused_estimator
+from torch_mppi.costs import call_estimator, fused_estimator
 from torch_mppi.trajectory import TrajectoryBatch
 
 __all__ = ["AdaptiveConformal", "GAMMA_FRACTION"]
@@ -254,10 +254,15 @@ class AdaptiveConformal:
         """Adapted bound from the wrapped estimator's bounds (any shape)."""
         return (torch.as_tensor(bound) + self.offset).clamp_min(0.0)
 
-    def __call__(self, batch: TrajectoryBatch) -> Tensor:
+    @property
+    def takes_plan_inputs(self) -> bool:
+        """Whether the wrapped estimator reads plan-time inputs (``__call__(batch, inputs=)``)."""
+        return bool(getattr(self.estimator, "takes_plan_inputs", False))
+
+    def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m] with the current offset."""
         with torch.no_grad():
-            return (self.estimator(batch) + self.offset).clamp_min_(0.0)
+            return (call_estimator(self.estimator, batch, inputs) + self.offset).clamp_min_(0.0)
 
     def fused(self, context):
         """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`); the offset

@@ -66,6 +66,10 @@ if TYPE_CHECKING:
 __all__ = [
     "FeatureSpec",
     "FEATURE_VERSION",
+    "PlanInputs",
+    "PLAN_INPUT_NAMES",
+    "plan_inputs_matrix",
+    "rotate_plan_inputs",
     "FeatureExtractor",
     "PlanFeatures",
     "trajectory_features",
@@ -76,6 +80,10 @@ __all__ = [
 
 FEATURE_VERSION = "risk_features/v1"
 _N_SUMMARY = 6
+#: the plan-time inputs (:class:`PlanInputs`) appended to the features when
+#: ``FeatureSpec.plan_inputs``: position and velocity tracking error in the heading frame, window
+PLAN_INPUT_NAMES = ("e_pos_x", "e_pos_y", "e_pos_z", "e_vel_x", "e_vel_y", "e_vel_z", "window_s")
+N_PLAN_INPUTS = len(PLAN_INPUT_NAMES)
 
 
 @dataclass(frozen=True)
@@ -97,25 +105,39 @@ class FeatureSpec:
     heading_mean_speed: float = 0.02
     eps_speed: float = 0.1
     version: str = FEATURE_VERSION
+    plan_inputs: bool = False
+    default_window: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "n_grid", validate.integer(self.n_grid, "FeatureSpec.n_grid", min=2))
-        for name in ("horizon", "heading_speed", "heading_mean_speed", "eps_speed"):
+        names = ("horizon", "heading_speed", "heading_mean_speed", "eps_speed", "default_window")
+        for name in names:
             object.__setattr__(self, name, validate.number(getattr(self, name), f"FeatureSpec.{name}", positive=True))
         if self.version != FEATURE_VERSION:
             validate.fail("FeatureSpec.version", f"{FEATURE_VERSION!r} (this code)", self.version)
+        object.__setattr__(self, "plan_inputs", validate.boolean(self.plan_inputs, "FeatureSpec.plan_inputs"))
+
+    @property
+    def n_trajectory_features(self) -> int:
+        """``9 (G + 1) + 6``: the features of the trajectory alone."""
+        return 9 * (self.n_grid + 1) + _N_SUMMARY
 
     @property
     def n_features(self) -> int:
-        """``F = 9 (G + 1) + 6``."""
-        return 9 * (self.n_grid + 1) + _N_SUMMARY
+        """``F = 9 (G + 1) + 6``, plus the 7 plan-time inputs when ``plan_inputs``."""
+        return self.n_trajectory_features + (N_PLAN_INPUTS if self.plan_inputs else 0)
 
     def grid(self) -> np.ndarray:
         """Feature times ``(G,)`` [s], float64."""
         return np.linspace(0.0, self.horizon, self.n_grid)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The spec as stored in a checkpoint; a spec without plan inputs is written as before
+        (v0.3's keys), so old and new files of the same model are alike."""
+        d = asdict(self)
+        if not self.plan_inputs:
+            d.pop("plan_inputs"), d.pop("default_window")
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> FeatureSpec:
@@ -134,7 +156,62 @@ def feature_names(spec: FeatureSpec = FeatureSpec()) -> list[str]:
     rows += ["vel@mean", "acc@mean", "jerk@mean"]
     names = [f"{r}_{a}" for a in "xyz" for r in rows]
     names += ["v_max", "a_max", "j_max", "a_perp_max", "speed0", "acc0"]
-    return names
+    return names + (list(PLAN_INPUT_NAMES) if spec.plan_inputs else [])
+
+
+# --------------------------------------------------------------------------- plan-time inputs
+@dataclass(frozen=True)
+class PlanInputs:
+    """What the planner knows at plan time besides the trajectory (the estimator's inputs when
+    ``FeatureSpec.plan_inputs``): the estimated tracking error at takeover and the window.
+
+    Attributes:
+        position_error: ``(3,)`` [m] state estimate minus commanded position, world frame (the
+            features rotate it into the trajectory's heading frame).
+        velocity_error: ``(3,)`` [m/s] likewise for the velocity.
+        window: [s] how long the plan will be flown before the next one takes over from it (the
+            replan period plus the latency).
+    """
+
+    position_error: tuple = (0.0, 0.0, 0.0)
+    velocity_error: tuple = (0.0, 0.0, 0.0)
+    window: float = 1.0
+
+    def __post_init__(self):
+        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
+        put("position_error", tuple(validate.vector(self.position_error, "PlanInputs.position_error", 3)))
+        put("velocity_error", tuple(validate.vector(self.velocity_error, "PlanInputs.velocity_error", 3)))
+        put("window", validate.number(self.window, "PlanInputs.window [s]", positive=True))
+
+    def vector(self, dtype=torch.float64) -> Tensor:
+        """``(7,)``: position error, velocity error (world frame), window."""
+        return torch.tensor([*self.position_error, *self.velocity_error, self.window], dtype=dtype)
+
+
+def plan_inputs_matrix(inputs, n: int, spec: FeatureSpec, dtype) -> Tensor:
+    """``(n, 7)`` raw plan inputs (world frame) from ``None`` (no tracking error, the spec's
+    ``default_window``), a :class:`PlanInputs`, or an array ``(7,)`` / ``(n, 7)``."""
+    if inputs is None:
+        inputs = PlanInputs(window=spec.default_window)
+    x = inputs.vector(dtype) if isinstance(inputs, PlanInputs) else torch.as_tensor(inputs, dtype=dtype)
+    if x.shape == (N_PLAN_INPUTS,):
+        x = x.expand(n, N_PLAN_INPUTS)
+    if tuple(x.shape) != (n, N_PLAN_INPUTS):
+        raise ValueError(f"plan inputs must have shape (7,) or ({n}, 7), got {tuple(x.shape)}")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError("plan inputs must be finite")
+    return x
+
+
+def rotate_plan_inputs(x: Tensor, heading: Tensor) -> Tensor:
+    """``(n, 7)`` plan inputs with their x, y components rotated into the heading frame
+    ``(cos, sin)`` ``(n, 2)`` (``x' = c x + s y``, ``y' = c y - s x``, as the features)."""
+    co, si = heading[:, 0], heading[:, 1]
+    out = x.clone()
+    for i in (0, 3):
+        out[:, i] = co * x[:, i] + si * x[:, i + 1]
+        out[:, i + 1] = co * x[:, i + 1] - si * x[:, i]
+    return out
 
 
 # --------------------------------------------------------------------------- cached constants
@@ -250,8 +327,10 @@ class FeatureExtractor:
         del entries[self.cache_size :]
         return c
 
-    def __call__(self, batch: TrajectoryBatch) -> Tensor:
-        return _features(batch, self.spec, self.constants(batch.t))
+    def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
+        """Features ``(..., F)``; ``inputs``: the plan inputs (:func:`plan_inputs_matrix`),
+        used only when the spec has ``plan_inputs``."""
+        return _features(batch, self.spec, self.constants(batch.t), inputs)
 
     def for_plan(self, context: PlanContext) -> PlanFeatures:
         """The features of the samples of one plan (``context``: its sample map ``A``, times
@@ -260,7 +339,7 @@ class FeatureExtractor:
         Raises:
             ValueError: ``context.t`` does not cover ``[0, spec.horizon]`` or is not increasing.
         """
-        return PlanFeatures(self.constants(context.t), context)
+        return PlanFeatures(self.constants(context.t), context, self.spec)
 
     def __repr__(self) -> str:
         return f"FeatureExtractor({self.spec!r})"
@@ -290,6 +369,9 @@ class PlanFeatures:
         start_norms: ``(2,)`` float64, ``|v(0)|, |a(0)|``.
         heading: ``(2,)`` float64, the unit heading of every sample; ``None`` when it is
             blended per sample.
+        inputs_raw: ``(7,)`` float64 the plan-time inputs in the world frame (``None`` for a
+            spec without them): rotated with the heading like the grid rows, so they fold into
+            the first layer's bias.
     """
 
     __slots__ = (
@@ -307,9 +389,10 @@ class PlanFeatures:
         "_x_axis",
         "_inv_mean_speed",
         "_inv_span",
+        "inputs_raw",
     )
 
-    def __init__(self, c: _Consts, context: PlanContext):
+    def __init__(self, c: _Consts, context: PlanContext, spec: FeatureSpec | None = None):
         A = context.A.detach().to("cpu", torch.float64)  # (4K, P+3)
         self.P, self.R = context.P, c.R
         self.n_inputs = 3 * self.P + 4
@@ -329,6 +412,12 @@ class PlanFeatures:
         self._x_axis = torch.tensor([1.0, 0.0], dtype=dtype, device=dev)
         self._v0xy = v0[:2].to(dtype=dtype, device=dev)
         self._inv_mean_speed, self._inv_span = 1.0 / mean_speed, 1.0 / span
+        # the plan-time inputs (world frame, float64), for a spec with plan_inputs
+        self.inputs_raw = (
+            plan_inputs_matrix(context.inputs, 1, spec, torch.float64)[0]
+            if spec is not None and spec.plan_inputs
+            else None
+        )
 
     def inputs(self, s: Samples, out: Tensor) -> Tensor:
         """The per-sample part of the features, written into the rows ``out[:n_inputs]`` of
@@ -383,7 +472,7 @@ def _stacked(batch: TrajectoryBatch) -> Tensor:
     return torch.cat([x.reshape(-1, K, 3) for x in (pos, vel, acc, jerk)], 1)
 
 
-def trajectory_features(batch: TrajectoryBatch, spec: FeatureSpec = FeatureSpec()) -> Tensor:
+def trajectory_features(batch: TrajectoryBatch, spec: FeatureSpec = FeatureSpec(), inputs=None) -> Tensor:
     """Features ``(..., F)`` of a batch ``(..., K, 3)``, in the batch's dtype (see module doc).
 
     Plain tensor algebra, no state: the ``t`` constants are rebuilt on every call (tens of
@@ -394,10 +483,10 @@ def trajectory_features(batch: TrajectoryBatch, spec: FeatureSpec = FeatureSpec(
     Raises:
         ValueError: ``batch.t`` does not cover ``[0, spec.horizon]`` or is not increasing.
     """
-    return _features(batch, spec, _Consts(spec, batch.t))
+    return _features(batch, spec, _Consts(spec, batch.t), inputs)
 
 
-def _features(batch: TrajectoryBatch, spec: FeatureSpec, c: _Consts) -> Tensor:
+def _features(batch: TrajectoryBatch, spec: FeatureSpec, c: _Consts, inputs=None) -> Tensor:
     lead = batch.pos.shape[:-2]
     K, R = c.K, c.R
     full = _stacked(batch)  # (N, 4K, 3)
@@ -428,8 +517,10 @@ def _features(batch: TrajectoryBatch, spec: FeatureSpec, c: _Consts) -> Tensor:
         .clamp_(min=0.0)
         .sqrt_()
     )  # (N, 6)
-    feats = torch.cat((xr, yr, Z[..., 2], summ), -1)
-    return feats.reshape(*lead, spec.n_features)
+    parts = [xr, yr, Z[..., 2], summ]
+    if spec.plan_inputs:
+        parts.append(rotate_plan_inputs(plan_inputs_matrix(inputs, N, spec, summ.dtype), h))
+    return torch.cat(parts, -1).reshape(*lead, spec.n_features)
 
 
 def max_speed(batch: TrajectoryBatch) -> Tensor:
@@ -438,7 +529,7 @@ def max_speed(batch: TrajectoryBatch) -> Tensor:
 
 
 def dataset_features(
-    coefficients, T, t, spec: FeatureSpec = FeatureSpec(), chunk: int = 4096, dtype=torch.float32
+    coefficients, T, t, spec: FeatureSpec = FeatureSpec(), chunk: int = 4096, dtype=torch.float32, inputs=None
 ) -> Tensor:
     """Features ``(M, F)`` of stored trajectories, through the planner's own code path.
 
@@ -447,23 +538,40 @@ def dataset_features(
         T: segment duration [s]; ``t (K,)``: sample times (the dataset's).
         spec: the feature spec; ``chunk``: trajectories per batch (bounds memory).
         dtype: dtype in which trajectories and features are computed (float32, as the planner).
+        inputs: ``(M, 7)`` raw plan inputs (:func:`plan_inputs_matrix`; world frame), for a spec
+            with ``plan_inputs``; ``None``: none known (zero error, the default window).
     """
-    return over_stored(FeatureExtractor(spec), coefficients, T, t, chunk, dtype, empty=(spec.n_features,))
+    fe = FeatureExtractor(spec)
+    return over_stored(fe, coefficients, T, t, chunk, dtype, empty=(spec.n_features,), inputs=inputs)
 
 
-def over_stored(fn, coefficients, T, t, chunk: int = 4096, dtype=torch.float32, empty: tuple = ()) -> Tensor:
+def over_stored(
+    fn, coefficients, T, t, chunk: int = 4096, dtype=torch.float32, empty: tuple = (), inputs=None
+) -> Tensor:
     """``fn(batch)`` over stored trajectories ``coefficients (M, P, 6, 3)`` sampled at ``t (K,)``
     as :class:`TrajectoryBatch` es of ``chunk`` trajectories (the planner's code path), concatenated
-    along the first axis. ``empty``: trailing shape of the result when ``M = 0``."""
+    along the first axis. ``empty``: trailing shape of the result when ``M = 0``. ``inputs``
+    ``(M, 7)``: per-trajectory plan inputs handed on as ``fn(batch, inputs=...)``
+    (:func:`torch_mppi.costs.call_estimator`)."""
+    from torch_mppi.costs import call_estimator
+
     coeffs = torch.as_tensor(np.asarray(coefficients) if not isinstance(coefficients, Tensor) else coefficients)
     if coeffs.ndim != 4 or coeffs.shape[-2:] != (6, 3):
         raise ValueError(f"coefficients must have shape (M, P, 6, 3), got {tuple(coeffs.shape)}")
     chunk = validate.integer(chunk, "chunk", min=1)
     coeffs = coeffs.to(dtype)
     t = torch.as_tensor(np.asarray(t) if not isinstance(t, Tensor) else t, dtype=dtype)
+    if inputs is not None:
+        inputs = torch.as_tensor(np.asarray(inputs) if not isinstance(inputs, Tensor) else inputs, dtype=dtype)
+        if tuple(inputs.shape) != (coeffs.shape[0], N_PLAN_INPUTS):
+            raise ValueError(f"inputs must have shape ({coeffs.shape[0]}, 7), got {tuple(inputs.shape)}")
     with torch.no_grad():
         out = [
-            fn(TrajectoryBatch.from_coefficients(coeffs[i : i + chunk], float(T), t))
+            call_estimator(
+                fn,
+                TrajectoryBatch.from_coefficients(coeffs[i : i + chunk], float(T), t),
+                None if inputs is None else inputs[i : i + chunk],
+            )
             for i in range(0, coeffs.shape[0], chunk)
         ]
     return torch.cat(out, 0) if out else torch.zeros(0, *empty, dtype=dtype)

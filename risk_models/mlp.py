@@ -110,6 +110,9 @@ class MLPRisk:
     """
 
     kind = "mlp"
+    #: ``__call__`` takes ``inputs=`` (:func:`torch_mppi.costs.call_estimator`); they are used
+    #: when the spec has ``plan_inputs``
+    takes_plan_inputs = True
 
     def __init__(
         self,
@@ -225,10 +228,12 @@ class MLPRisk:
             out = out[:, 0] if self._j == 0 else out.sum(-1)
             return out.reshape(lead)
 
-    def __call__(self, batch: TrajectoryBatch) -> Tensor:
-        """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m], in the batch's dtype."""
+    def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
+        """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m], in the batch's dtype. ``inputs``:
+        the plan-time inputs (:class:`~risk_models.features.PlanInputs` or ``(7,)`` / ``(N, 7)``),
+        read when the spec has ``plan_inputs`` (``None``: zero error, the default window)."""
         with torch.no_grad():
-            return self.predict_features(self.features(batch))
+            return self.predict_features(self.features(batch, inputs))
 
     def fused(self, context: PlanContext):
         """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`): the same
@@ -241,7 +246,9 @@ class MLPRisk:
         Per iteration the first layer is then one ``(N, 3P + 4) @ (3P + 4, H)`` product of the
         relative waypoints and the 4 sample-dependent summaries, plus the heading blend when the
         start is slower than twice ``heading_speed`` (else the heading is ``v(0)``'s, constant,
-        and folded as well)."""
+        and folded as well). The plan-time inputs (``context.inputs``, when the spec has
+        ``plan_inputs``) are constants of the plan: folded into the first layer's bias, no cost
+        per sample."""
         plan = self.features.for_plan(context)  # validates the horizon
         n_in = plan.n_inputs
         C, bias = self._first_layer_blocks(plan)  # (3, n_in, H), (3, H)
@@ -309,6 +316,14 @@ class MLPRisk:
                 b1 + Wz @ Z0[:, 2] + Ws[:, 4] * speed0 + Ws[:, 5] * acc0,
             ]
         )  # (3, H)
+        if self.spec.plan_inputs:  # x' = c x + s y, y' = c y - s x of the errors, as the features
+            x = plan.inputs_raw  # (7,) world frame
+            Wi = W1[:, 3 * R + 6 :]  # (H, 7)
+            for i in (0, 3):
+                bias[0] += Wi[:, i] * x[i] + Wi[:, i + 1] * x[i + 1]
+                bias[1] += Wi[:, i] * x[i + 1] - Wi[:, i + 1] * x[i]
+                bias[2] += Wi[:, i + 2] * x[i + 2]
+            bias[2] += Wi[:, 6] * x[6]
         return C, bias
 
     # ---------------------------------------------------------------- checkpoint interface

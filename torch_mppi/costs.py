@@ -95,6 +95,7 @@ __all__ = [
     "RiskCost",
     "GOAL_METRICS",
     "fused_estimator",
+    "call_estimator",
     "batch_context",
 ]
 
@@ -427,7 +428,12 @@ class RiskCost(CostTerm):
 
     def prepare(self, context: PlanContext) -> Integrand:
         est = self.estimator
-        d_hat_of = fused_estimator(est, context) if context.start is not None else (lambda s: est(s.batch))
+        inputs = context.inputs
+        d_hat_of = (
+            fused_estimator(est, context)
+            if context.start is not None
+            else (lambda s: call_estimator(est, s.batch, inputs))
+        )
         r, m = self.radius, self.min_clearance
 
         def rho(samples: Samples) -> Tensor:
@@ -441,6 +447,15 @@ class RiskCost(CostTerm):
         return f"RiskCost(weight={self.weight:g}, estimator={self.estimator!r})"
 
 
+def call_estimator(estimator, batch: TrajectoryBatch, inputs=None) -> Tensor:
+    """``estimator(batch)``, with the plan-time inputs (``risk_models.PlanInputs`` or a tensor
+    ``(7,)`` / ``(N, 7)``) handed on as ``estimator(batch, inputs=inputs)`` when it takes them
+    (its ``takes_plan_inputs`` is true): any other estimator keeps the one-argument protocol."""
+    if inputs is not None and getattr(estimator, "takes_plan_inputs", False):
+        return estimator(batch, inputs=inputs)
+    return estimator(batch)
+
+
 def fused_estimator(estimator, context: PlanContext):
     """``estimator`` as a function of the planner's time-major :class:`Samples` -> ``(N,)``,
     valid for samples from ``context.start``.
@@ -450,4 +465,5 @@ def fused_estimator(estimator, context: PlanContext):
     iteration); otherwise, or if it returns None, it is called on ``samples.batch``."""
     fused = getattr(estimator, "fused", None)
     f = fused(context) if fused is not None else None
-    return f if f is not None else (lambda samples: estimator(samples.batch))
+    inputs = context.inputs
+    return f if f is not None else (lambda samples: call_estimator(estimator, samples.batch, inputs))

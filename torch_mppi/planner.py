@@ -64,6 +64,7 @@ from .costs import (
     RiskCost,
     RiskEstimator,
     batch_context,
+    call_estimator,
 )
 from .fields import FieldOptions
 from .mppi import mppi
@@ -316,6 +317,8 @@ class PlanResult:
         recovery: the recovery stage that produced the plan (``"sigma"``, ``"samples"``,
             ``"lookahead"``), or ``None`` for the base run (also when recovery failed:
             ``recovery_tried`` lists the stages run).
+        inputs: the plan-time inputs the risk estimator was given (``risk_models.PlanInputs``),
+            or ``None``.
     """
 
     waypoints: Tensor
@@ -340,6 +343,7 @@ class PlanResult:
     warm_start: str = "given"
     recovery: str | None = None
     recovery_tried: tuple[str, ...] = ()
+    inputs: object | None = None
 
     @property
     def horizon(self) -> float:
@@ -574,11 +578,22 @@ class MPPIPlanner:
         distance lookup."""
         return build_samples(self._A, self._esdf, start, waypoints, self._t, self._wq)
 
-    def context(self, start: Tensor | None, goal: Tensor | None = None) -> PlanContext:
+    def context(self, start: Tensor | None, goal: Tensor | None = None, inputs=None) -> PlanContext:
         """The :class:`~torch_mppi.samples.PlanContext` of a plan from ``start (3, 3)`` (rows p0,
-        v0, a0) toward ``goal (3,)``: what every cost term is handed (:meth:`plan_cost`)."""
+        v0, a0) toward ``goal (3,)`` with the risk estimator's plan-time ``inputs``
+        (``risk_models.PlanInputs`` or ``None``): what every cost term is handed (:meth:`plan_cost`)."""
         goal = None if goal is None else torch.as_tensor(goal, dtype=self.dtype)
-        return PlanContext(A=self._A64, t=self._t, weights=self._wq, start=start, goal=goal)
+        return PlanContext(A=self._A64, t=self._t, weights=self._wq, start=start, goal=goal, inputs=inputs)
+
+    def bound(self, result: PlanResult) -> float | None:
+        """``d_hat`` [m] the planner's risk estimator gives the plan ``result`` (its full-horizon
+        trajectory, with the plan-time inputs it was made with); ``None`` without an estimator."""
+        if self._risk is None:
+            return None
+        start = torch.stack([result.p0, result.v0, result.a0])
+        with torch.inference_mode():
+            batch = self.trajectories(result.waypoints.unsqueeze(0), start)
+            return float(call_estimator(self._risk, batch, result.inputs).reshape(-1)[0])
 
     def plan_cost(self, context: PlanContext) -> PlanCost:
         """The cost function of one plan, ``waypoints (N, P, 3) -> S (N,)``: every term prepared
@@ -633,7 +648,15 @@ class MPPIPlanner:
     # ------------------------------------------------------------------ main entry
     @torch.inference_mode()
     def plan(
-        self, p0, v0, a0, goal, warm_start=None, seed: int | None = None, generator: torch.Generator | None = None
+        self,
+        p0,
+        v0,
+        a0,
+        goal,
+        warm_start=None,
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        inputs=None,
     ) -> PlanResult:
         """Plan from state (p0, v0, a0) toward ``goal`` (all ``(3,)``).
 
@@ -644,6 +667,9 @@ class MPPIPlanner:
                 ``warm_start_candidates`` it is one candidate among several.
             seed: seed of the sampling noise (a fresh ``torch.Generator``); or pass ``generator``.
                 With neither, seed 0 is used: ``plan`` is deterministic.
+            inputs: what the risk estimator is told at plan time (``risk_models.PlanInputs``:
+                the estimated tracking error at takeover and the window length); ``None``: the
+                estimator's defaults (no error). Read only by estimators trained with them.
 
         Raises:
             ValueError: bad input, or (geodesic metric, candidates or recovery on) a goal that
@@ -656,7 +682,9 @@ class MPPIPlanner:
             generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         field = self._goal_field(goal)
         start = torch.stack([p0, v0, a0])  # (3, 3)
-        cost = self.plan_cost(self.context(start, goal))
+        if inputs is not None and not hasattr(inputs, "vector"):
+            raise TypeError(f"inputs must be a risk_models.PlanInputs or None, got {type(inputs).__name__}")
+        cost = self.plan_cost(self.context(start, goal, inputs))
         candidates, route = self._warm.candidates(given, start, goal, field)
         winner, R0 = pick(cost, candidates)
         run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature)
@@ -700,6 +728,7 @@ class MPPIPlanner:
             warm_start=winner,
             recovery=stage,
             recovery_tried=tried,
+            inputs=cost.context.inputs,
         )
 
     def exact_check(self, coefficients: Tensor) -> tuple[float, bool]:

@@ -74,6 +74,9 @@ class PlanContext:
         start: ``(3, 3)`` rows ``p0, v0, a0`` (the planner's dtype); ``None`` when the
             trajectories have no common start (a term then takes its generic path).
         goal: ``(3,)`` the goal of the plan (``None`` for terms that need none).
+        inputs: what the risk estimator is told at plan time (``risk_models.PlanInputs``:
+            tracking error at takeover, window length); ``None``: nothing (the estimator's
+            defaults).
     """
 
     A: Tensor | None
@@ -81,6 +84,7 @@ class PlanContext:
     weights: Tensor
     start: Tensor | None
     goal: Tensor | None = None
+    inputs: object | None = None
 
     @property
     def P(self) -> int:

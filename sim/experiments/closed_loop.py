@@ -53,6 +53,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from risk_models.features import PlanInputs
 from torch_mppi import validate
 from torch_mppi.planner import MPPIPlanner, PlanResult, StartStateError
 from torch_mppi.trajectory import evaluate
@@ -286,7 +287,7 @@ class ClosedLoopResult:
         }
 
 
-def plan_or_none(planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int) -> PlanResult | None:
+def plan_or_none(planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int, inputs=None) -> PlanResult | None:
     """One plan from the commanded state, or ``None`` when that state cannot be planned from.
 
     "Unplannable" is exactly the planner's documented rejection of the start state
@@ -294,7 +295,7 @@ def plan_or_none(planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int) -> Pla
     volume); every other planner error propagates instead of being read as an infeasible plan.
     """
     try:
-        return planner.plan(p0, v0, a0, goal, warm_start=warm, seed=seed)
+        return planner.plan(p0, v0, a0, goal, warm_start=warm, seed=seed, inputs=inputs)
     except StartStateError:
         return None
 
@@ -387,7 +388,9 @@ class _Flight:
         lap, now = self.lap, self.now
         lead = self.latency.lead()
         key, goal = (lap.index, lap.goal), self.goals[lap.goal]
-        measured = self.sim.measurement if self.config.replan_from == "measured" else None
+        estimate = self.sim.measurement  # what the planner can see now: delayed, noisy odometry
+        inputs, known = self._plan_inputs(estimate, lead)
+        measured = estimate if self.config.replan_from == "measured" else None
         ref_then = self.sim.reference if measured is not None and lead else None
         warm = self._warm_start(lead)
         self.flown_steps = 0
@@ -396,7 +399,7 @@ class _Flight:
             self.fly(lead)
             if self.finished:
                 return
-        result, wall_s = self._plan_now(goal, warm, measured, ref_then)
+        result, wall_s = self._plan_now(goal, warm, measured, ref_then, inputs)
         # the bound the plan was made with (before any update while a late plan is finished)
         d_hat = self._bound(result) if result is not None and result.feasible else None
         self.lap.latencies_ms.append(wall_s * 1e3)  # the lap in which the plan takes over
@@ -411,7 +414,7 @@ class _Flight:
                     return
         self.lap.count_plan(result)
         if result is not None and result.feasible:
-            self._take_over(result, index, d_hat)
+            self._take_over(result, index, d_hat, known)
             if (self.lap.index, self.lap.goal) == key:
                 self.fresh_goal = False
         else:
@@ -427,12 +430,29 @@ class _Flight:
             return torch.stack([self.goals[(g + k) % G] for k in range(P)])
         return self.active.shifted(self.now + lead * self.sim.dt - self.active_t0)
 
-    def _plan_now(self, goal, warm, measured, ref_then) -> tuple[PlanResult | None, float]:
+    def _plan_inputs(self, estimate, lead: int) -> tuple[PlanInputs, dict]:
+        """The risk estimator's plan-time inputs (:class:`risk_models.PlanInputs`): the state
+        estimate minus the commanded state now, and the window the plan will be flown (the
+        replan period plus the latency); and what the segment records of them."""
+        ref = self.sim.reference
+        e_p, e_v = estimate.pos[0] - ref.pos[0], estimate.vel[0] - ref.vel[0]
+        window = self.config.replan_period + lead * self.sim.dt
+        known = {
+            "estimate_pos": estimate.pos[0].tolist(),
+            "estimate_vel": estimate.vel[0].tolist(),
+            "commanded_pos_at_plan": ref.pos[0].tolist(),
+            "commanded_vel_at_plan": ref.vel[0].tolist(),
+            "window_s": window,
+        }
+        return PlanInputs(tuple(e_p.tolist()), tuple(e_v.tolist()), window), known
+
+    def _plan_now(self, goal, warm, measured, ref_then, inputs) -> tuple[PlanResult | None, float]:
         """One plan from the takeover state, and its wall time [s]."""
         dtype = self.planner.dtype
         p0, v0, a0 = (torch.as_tensor(x, dtype=dtype) for x in self._start_state(measured, ref_then))
         t0 = time.perf_counter()
-        result = plan_or_none(self.planner, p0, v0, a0, goal, warm, self.seed * 100003 + self.plan_index)
+        seed = self.seed * 100003 + self.plan_index
+        result = plan_or_none(self.planner, p0, v0, a0, goal, warm, seed, inputs)
         return result, time.perf_counter() - t0
 
     def _start_state(self, measured, ref_then) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -447,9 +467,10 @@ class _Flight:
             p, v = p + (ref.pos[0] - ref_then.pos[0]), v + (ref.vel[0] - ref_then.vel[0])
         return p, v, ref.acc[0]
 
-    def _take_over(self, result: PlanResult, index: int, d_hat: float | None) -> None:
+    def _take_over(self, result: PlanResult, index: int, d_hat: float | None, known: dict) -> None:
         """Command ``result`` from now: the open segment ends, the plan's segment starts
-        (``d_hat``: the bound the plan was made with, :meth:`_bound`)."""
+        (``d_hat``: the bound the plan was made with, :meth:`_bound`; ``known``: what the planner
+        knew at plan time, :meth:`_plan_inputs`; the true state at takeover is recorded too)."""
         now, sim = self.now, self.sim
         start = torch.stack([result.p0, result.v0, result.a0])
         before, state = sim.reference, sim.state
@@ -465,6 +486,9 @@ class _Flight:
             "T": float(result.T),
             "start": start.tolist(),
             "waypoints": result.waypoints.tolist(),
+            **known,
+            "true_pos": state.pos[0].tolist(),
+            "true_vel": state.vel[0].tolist(),
         }
         self.segment = Segment(index, now, info, path)
         self.segment.add(after.pos, state.pos)
@@ -480,13 +504,9 @@ class _Flight:
         return np.concatenate(taken + [plan])
 
     def _bound(self, result: PlanResult) -> float | None:
-        """``d_hat`` the planner's risk estimator gives the plan's full-horizon trajectory."""
-        if not self.has_bound:
-            return None
-        start = torch.stack([result.p0, result.v0, result.a0])
-        with torch.inference_mode():
-            batch = self.planner.trajectories(result.waypoints.unsqueeze(0), start)
-            return float(self.planner.risk(batch).reshape(-1)[0])
+        """``d_hat`` the planner's risk estimator gives the plan's full-horizon trajectory (with
+        the plan-time inputs it was made with)."""
+        return self.planner.bound(result) if self.has_bound else None
 
     def _close_segment(self, t_end: float, end=None) -> None:
         """The open segment ends at ``t_end`` (with the exact commanded / flown ``end`` points,
