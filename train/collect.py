@@ -259,11 +259,12 @@ def shard_arrays(seed: int, shard: int, n: int, batch: int, vehicle: str, noise,
     return arrays
 
 
-def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None) -> None:
+def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None, fn=None) -> None:
     """Run ``shard_arrays(*job)`` for every job on ``backend`` (a :mod:`sim.backends` backend;
     default: ``workers`` spawned local processes, one BLAS/torch thread each, that exit with
     this process), write each shard file here, in the driver, and call ``on_done((shard, n,
-    n_diverged))`` as each finishes. A job carries its seeds, so where it runs (or reruns, after
+    n_diverged))`` as each finishes (``fn``: another shard task returning such arrays, e.g.
+    :mod:`train.closed_loop`'s). A job carries its seeds, so where it runs (or reruns, after
     its worker died) does not change its bytes."""
     from sim.experiments.backends import make_backend
 
@@ -271,10 +272,10 @@ def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None) 
     # depend on the caller's thread settings (they do, at the 1e-16 level)
     own = backend is None
     with make_backend(workers, in_process=False) if own else contextlib.nullcontext(backend) as b:
-        for _, arrays in b.imap_unordered(shard_arrays, jobs):
+        for _, arrays in b.imap_unordered(shard_arrays if fn is None else fn, jobs):
             shard = int(arrays["shard"])
             save_npz(Path(shards_dir) / _shard_name(shard), arrays)
-            on_done((shard, len(arrays["group"]), int(arrays["diverged"].sum())))
+            on_done((shard, len(arrays["group"]), int(arrays["diverged"].sum()) if "diverged" in arrays else 0))
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -381,9 +382,9 @@ def _prepare_shards_dir(shards: Path, config: dict) -> None:
             stale.unlink()
 
 
-def shard_problem(path: Path, config_hash: str, n: int, shard: int) -> str | None:
+def shard_problem(path: Path, config_hash: str, n: int | None, shard: int) -> str | None:
     """Why the existing shard file ``path`` cannot be used as shard ``shard`` (``n`` rows of the
-    configuration ``config_hash``), or None when it can."""
+    configuration ``config_hash``; ``None``: any number), or None when it can."""
     try:
         z = _read_npz(path)
     except (OSError, ValueError) as e:
@@ -396,7 +397,7 @@ def shard_problem(path: Path, config_hash: str, n: int, shard: int) -> str | Non
             return "it belongs to another configuration"
         if z["shard"].shape != () or int(z["shard"]) != shard:
             return f"it holds shard {z['shard'].tolist()!r}, not {shard} (a swapped file)"
-        if z["group"].shape != (n,):
+        if n is not None and z["group"].shape != (n,):
             return f"it holds {z['group'].shape} rows, not {n}"
     except (KeyError, TypeError, ValueError) as e:
         return f"incomplete ({type(e).__name__}: {e})"
@@ -577,7 +578,9 @@ def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``collect`` options to ``parser`` (for registering it as a subcommand)."""
     parser.add_argument("--out", required=True, help="output .npz (shards go to OUT.shards/)")
-    parser.add_argument("--trajectories", required=True, type=int, help="number of trajectories to fly")
+    parser.add_argument(
+        "--trajectories", type=int, default=None, help="number of trajectories to fly (required without --closed-loop)"
+    )
     parser.add_argument("--seed", required=True, type=int, help="random seed (>= 0)")
     parser.add_argument(
         "--workers",
@@ -607,6 +610,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         action="store_true",
         help="replace an existing OUT that has no shard folder (a dataset from elsewhere)",
     )
+    g = parser.add_argument_group(
+        "closed-loop collection (--closed-loop; python -m train.closed_loop's doc has the schema)"
+    )
+    g.add_argument(
+        "--closed-loop",
+        action="store_true",
+        help="fly chained receding-horizon segments as the closed loop does (random chains and the risk "
+        "planner on dev courses; replan periods U[0.05, 1] s, latencies U[0, 0.1] s), label per executed window",
+    )
+    g.add_argument("--chain-flights", type=int, default=512, help="random chain flights (default 512)")
+    g.add_argument("--chain-batch", type=int, default=32, help="chain flights simulated together (default 32)")
+    g.add_argument("--chain-plans", type=int, default=24, help="plans per chain flight (default 24)")
+    g.add_argument("--planner-flights", type=int, default=80, help="flights of the risk planner (default 80)")
+    g.add_argument("--laps", type=int, default=1, help="laps per planner flight (default 1)")
+    g.add_argument("--planner-config", choices=("fast", "default", "paper"), default="fast", help="planner preset")
+    g.add_argument("--checkpoint-mlp", default=None, help="the collecting planner's MLP (default: shipped)")
     from sim.experiments.backends import add_ray_argument
 
     add_ray_argument(parser)  # one task per shard; the data is the same
@@ -621,6 +640,10 @@ def run(args: argparse.Namespace) -> int:
         from sim.sensors import OdometryNoise
 
         noise = OdometryNoise.none() if args.noise == "none" else OdometryNoise.from_toml(args.noise)
+        if getattr(args, "closed_loop", False):
+            return _run_closed_loop(args, noise, prog)
+        if args.trajectories is None:
+            raise ValueError("--trajectories is required (or pass --closed-loop)")
         with open_ray(getattr(args, "ray", None)) as backend:  # None: the local pool of --workers
             path = collect(
                 args.out,
@@ -643,6 +666,37 @@ def run(args: argparse.Namespace) -> int:
         return 130
     meta = load_dataset(path)["metadata"]
     print(f"wrote {path}: {meta['n_trajectories']} trajectories ({meta['n_diverged']} diverged and dropped)")
+    return 0
+
+
+def _run_closed_loop(args, noise, prog: str) -> int:
+    """``collect --closed-loop``: :func:`train.closed_loop.collect_closed_loop` (errors as in :func:`run`)."""
+    from sim.experiments.backends import open_ray
+    from train.closed_loop import collect_closed_loop
+
+    with open_ray(getattr(args, "ray", None)) as backend:
+        path = collect_closed_loop(
+            args.out,
+            args.seed,
+            chain_flights=args.chain_flights,
+            chain_batch=args.chain_batch,
+            chain_plans=args.chain_plans,
+            planner_flights=args.planner_flights,
+            laps=args.laps,
+            preset=args.planner_config,
+            checkpoint=args.checkpoint_mlp,
+            workers=args.workers,
+            progress=not args.no_progress,
+            vehicle=args.vehicle,
+            noise=noise,
+            force=bool(getattr(args, "force", False)),
+            backend=backend,
+        )
+    meta = load_dataset(path)["metadata"]
+    print(
+        f"wrote {path}: {meta['n_segments']} executed segments from {meta['n_flights']} flights "
+        f"({meta['n_chain_segments']} chain, {meta['n_planner_segments']} planner)"
+    )
     return 0
 
 

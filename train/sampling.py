@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["sample_batch", "hover_quaternion", "sampling_config", "P", "T", "V_MAX_RANGE"]
+__all__ = ["sample_batch", "chain_waypoints", "hover_quaternion", "sampling_config", "P", "T", "V_MAX_RANGE"]
 
 P = 2
 T = 2.5
@@ -86,6 +86,54 @@ def _rng_pair(seed: int, group: int) -> tuple[np.random.Generator, int]:
     return np.random.default_rng(ss_sample), int(ss_noise.generate_state(1, np.uint32)[0])
 
 
+def _speed_scale(V_h: np.ndarray, V_u: np.ndarray, v_target: np.ndarray) -> np.ndarray:
+    """The smallest ``s > 0`` with ``max_t |V_h + s V_u| = v_target`` (each ``|.|^2`` is a convex
+    quadratic in ``s``, below ``v_target^2`` at ``s = 0``); ``(B,)`` from ``(B, G, 3)``."""
+    qa = (V_u * V_u).sum(-1)
+    qb = (V_h * V_u).sum(-1)
+    qc = (V_h * V_h).sum(-1) - v_target[:, None] ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        root = (-qb + np.sqrt(qb * qb - qa * qc)) / qa
+    root = np.where(qa > 1e-18, root, np.inf)
+    return root.min(-1)
+
+
+def _waypoint_steps(rng: np.random.Generator, v0: np.ndarray) -> np.ndarray:
+    """Scheme step 3: ``(B, P, 3)`` cumulative waypoint offsets with a continuation bias along ``v0``."""
+    B = len(v0)
+    steps = rng.standard_normal((B, P, 3))
+    steps[..., 2] *= VERTICAL_SCALE
+    speed0 = np.linalg.norm(v0, axis=1, keepdims=True)
+    heading = np.divide(v0, speed0, out=np.zeros_like(v0), where=speed0 > 1e-9)
+    steps += rng.uniform(*CONTINUATION_BIAS, B)[:, None, None] * heading[:, None, :]
+    return np.cumsum(steps, axis=1)
+
+
+def chain_waypoints(rng: np.random.Generator, p0: np.ndarray, v0: np.ndarray, a0: np.ndarray) -> np.ndarray:
+    """Waypoints ``(B, P, 3)`` of the next random plan of a chain (:mod:`train.closed_loop`) from
+    the commanded state ``p0, v0, a0 (B, 3)`` at takeover: steps 1, 3 and 4 of the scheme (a
+    target peak speed uniform in ``V_MAX_RANGE``, the continuation bias along ``v0``, the exact
+    speed), but the start state is the loop's and is not scaled: when flying it back to ``p0``
+    alone is faster than ``HANDOVER_SPEED_CAP`` times the target, the target is raised to match."""
+    import torch
+
+    from torch_mppi.trajectory import evaluate, min_jerk_coefficients
+
+    B = len(p0)
+    f64 = torch.float64
+    tt = torch.from_numpy(np.linspace(0.0, P * T, SPEED_GRID))
+    zero = torch.zeros(B, 3, dtype=f64)
+    v_target = rng.uniform(*V_MAX_RANGE, B)
+    offsets = torch.from_numpy(_waypoint_steps(rng, np.asarray(v0, float)))
+    p0_t, v0_t, a0_t = (torch.as_tensor(np.asarray(x, float)) for x in (p0, v0, a0))
+    V_u = evaluate(min_jerk_coefficients(zero, zero, zero, offsets, T), T, tt, 1)[1].numpy()
+    V_h = evaluate(min_jerk_coefficients(p0_t, v0_t, a0_t, p0_t[:, None].expand(B, P, 3), T), T, tt, 1)[1].numpy()
+    v_target = np.maximum(v_target, np.linalg.norm(V_h, axis=-1).max(-1) / HANDOVER_SPEED_CAP)
+    s = _speed_scale(V_h, V_u, v_target)
+    s = np.where(np.isfinite(s), s, 0.0)
+    return (p0_t[:, None] + offsets * torch.from_numpy(s)[:, None, None]).numpy()
+
+
 def sample_batch(seed: int, group: int, B: int) -> dict:
     """Sample batch ``group`` of seed ``seed`` (see the module doc): a dict of float64 arrays
     ``coefficients (B, P, 6, 3)``, ``v_max (B,)``, ``p0, v0, a0 (B, 3)``, ``quat (B, 4)`` and the
@@ -114,13 +162,7 @@ def sample_batch(seed: int, group: int, B: int) -> dict:
     scale_prev = (rho * v_target / prev_peak)[:, None]
     v0, a0 = vh.numpy()[k, k] * scale_prev, ah.numpy()[k, k] * scale_prev
 
-    # waypoint steps with a continuation bias along v0
-    steps = rng.standard_normal((B, P, 3))
-    steps[..., 2] *= VERTICAL_SCALE
-    speed0 = np.linalg.norm(v0, axis=1, keepdims=True)
-    heading = np.divide(v0, speed0, out=np.zeros_like(v0), where=speed0 > 1e-9)
-    steps += rng.uniform(*CONTINUATION_BIAS, B)[:, None, None] * heading[:, None, :]
-    offsets = torch.from_numpy(np.cumsum(steps, axis=1))
+    offsets = torch.from_numpy(_waypoint_steps(rng, v0))  # with a continuation bias along v0
 
     p0 = np.broadcast_to(np.asarray(START, dtype=np.float64), (B, 3)).copy()
     p0_t = torch.from_numpy(p0)
@@ -138,16 +180,7 @@ def sample_batch(seed: int, group: int, B: int) -> dict:
     v0, a0 = v0 * factor[:, None], a0 * factor[:, None]
     V_h = V_h * factor[:, None, None]
 
-    # smallest s > 0 with max_t |V_h + s V_u| = v_target (each |.|^2 is a convex quadratic in s,
-    # below v_target^2 at s = 0)
-    qa = (V_u * V_u).sum(-1)
-    qb = (V_h * V_u).sum(-1)
-    qc = (V_h * V_h).sum(-1) - v_target[:, None] ** 2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        root = (-qb + np.sqrt(qb * qb - qa * qc)) / qa
-    root = np.where(qa > 1e-18, root, np.inf)
-    s = root.min(-1)
-
+    s = _speed_scale(V_h, V_u, v_target)
     wp = p0_t[:, None] + offsets * torch.from_numpy(s)[:, None, None]
     coeffs = min_jerk_coefficients(p0_t, torch.from_numpy(v0), torch.from_numpy(a0), wp, T)
     v_max = evaluate(coeffs, T, tt, 1)[1].norm(dim=-1).amax(-1).numpy()
