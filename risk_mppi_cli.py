@@ -159,6 +159,7 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--checkpoint-mlp", default=None, help="risk checkpoint for 'risk' (default: shipped)")
     p.add_argument("--checkpoint-linear", default=None, help="checkpoint for 'vmax-linear'/'inflate'")
+    p.add_argument("--checkpoint-rescaled", default=None, help="checkpoint for 'risk-rescaled' (default: shipped)")
 
 
 def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
@@ -208,7 +209,12 @@ def loop_config(args):
 
 
 def _checkpoints(args) -> dict:
-    return {k: v for k, v in (("mlp", args.checkpoint_mlp), ("vmax_linear", args.checkpoint_linear)) if v}
+    given = (
+        ("mlp", args.checkpoint_mlp),
+        ("vmax_linear", args.checkpoint_linear),
+        ("mlp_rescaled", getattr(args, "checkpoint_rescaled", None)),
+    )
+    return {k: v for k, v in given if v}
 
 
 def _check_out(args) -> None:

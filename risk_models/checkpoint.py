@@ -70,6 +70,7 @@ _RESERVED = {
     "quantile",
     "alpha",
     "conformal_offset",
+    "scale",
     "n_calibration",
     "tensors",
     "safetensors_sha256",
@@ -139,8 +140,8 @@ def check_calibration(estimator, offset: float) -> None:
 
 def _split(model):
     if isinstance(model, Calibrated):
-        return model.estimator, model.offset, model.alpha, model.n_calibration
-    return model, 0.0, None, None
+        return model.estimator, model.offset, model.alpha, model.n_calibration, model.scale
+    return model, 0.0, None, None, 1.0
 
 
 def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
@@ -157,7 +158,7 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
     clash = _RESERVED & set(metadata)
     if clash:
         raise ValueError(f"metadata may not set the reserved keys {sorted(clash)}")
-    est, offset, alpha, n_cal = _split(model)
+    est, offset, alpha, n_cal, scale = _split(model)
     kind = getattr(est, "kind", None)
     if kind not in _KINDS or not isinstance(est, _KINDS[kind]):
         raise ValueError(f"model must be an MLPRisk or VmaxLinear (optionally Calibrated), got {type(est).__name__}")
@@ -174,6 +175,7 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
         "alpha": alpha,
         "conformal_offset": offset,
         "n_calibration": n_cal,
+        **({"scale": scale} if scale != 1.0 else {}),  # v0.3's files have none: 1
         "tensors": {
             k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in tensors.items()
         },
@@ -308,7 +310,8 @@ def _load(path, allow_v1: bool = False) -> tuple[Calibrated, dict]:
         if level != doc["quantile"]:
             raise ValueError(f"quantile {doc['quantile']!r} does not match the model's level {level!r}")
         check_calibration(model, doc["conformal_offset"])
-        return Calibrated(model, doc["conformal_offset"], doc["alpha"], doc["n_calibration"]), doc
+        scale = validate.number(doc.get("scale", 1.0), "scale", positive=True)
+        return Calibrated(model, doc["conformal_offset"], doc["alpha"], doc["n_calibration"], scale), doc
     except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError) as e:
         raise ValueError(f"{js_path}: invalid checkpoint ({e})") from None
 

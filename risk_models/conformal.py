@@ -56,19 +56,29 @@ def conformal_offset(d_h, bound, alpha: float = 0.05) -> float:
 
 
 class Calibrated:
-    """``RiskEstimator``: ``max(0, estimator(batch) + offset)`` [m].
+    """``RiskEstimator``: ``max(0, scale * estimator(batch) + offset)`` [m].
 
     Args:
         estimator: any ``RiskEstimator`` (``VmaxLinear``, ``MLPRisk``, ...).
         offset: conformal offset [m] (may be negative when the raw bound over-covers).
         alpha: the miscoverage level it was calibrated at (``None``: not calibrated).
         n_calibration: size of the calibration set (for the record).
+        scale: a constant factor on the estimator (default 1: the conformal offset alone); the
+            ``risk-rescaled`` baseline is a v0.3 model times one factor (:meth:`fit_scale`).
     """
 
-    def __init__(self, estimator, offset: float, alpha: float | None = 0.05, n_calibration: int | None = None):
+    def __init__(
+        self,
+        estimator,
+        offset: float,
+        alpha: float | None = 0.05,
+        n_calibration: int | None = None,
+        scale: float = 1.0,
+    ):
         if not callable(estimator):
             validate.fail("estimator", "a RiskEstimator (callable on a TrajectoryBatch)", estimator, TypeError)
         self.estimator, self.offset = estimator, validate.number(offset, "offset")
+        self.scale = validate.number(scale, "scale", positive=True)
         self.alpha = None if alpha is None else _alpha(alpha)
         self.n_calibration = n_calibration
 
@@ -77,9 +87,19 @@ class Calibrated:
         """Calibrate ``estimator`` from its raw bounds ``(n,)`` on the calibration split."""
         return cls(estimator, conformal_offset(d_h, bound, alpha), alpha, int(np.asarray(_vec(d_h, "d_h")).shape[0]))
 
+    @classmethod
+    def fit_scale(cls, estimator, bound, d_h, alpha: float = 0.05) -> Calibrated:
+        """``estimator`` times the one factor ``c`` that covers the calibration scores at level
+        ``1 - alpha``: ``c`` = the conformal quantile of ``d_h / bound`` (offset 0)."""
+        d, b = _vec(d_h, "d_h"), _vec(bound, "bound")
+        if (b <= 0).any():
+            raise ValueError("fit_scale needs positive raw bounds")
+        c = conformal_offset(d / b, np.zeros_like(b), alpha)
+        return cls(estimator, 0.0, alpha, int(d.shape[0]), scale=max(c, 1e-6))
+
     def apply(self, bound: Tensor) -> Tensor:
         """Calibrated bound from raw bounds (any shape)."""
-        return (torch.as_tensor(bound) + self.offset).clamp_min(0.0)
+        return (torch.as_tensor(bound) * self.scale + self.offset).clamp_min(0.0)
 
     @property
     def takes_plan_inputs(self) -> bool:
@@ -89,12 +109,12 @@ class Calibrated:
     def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m], in the batch's dtype."""
         with torch.no_grad():
-            return (call_estimator(self.estimator, batch, inputs) + self.offset).clamp_min_(0.0)
+            return (call_estimator(self.estimator, batch, inputs) * self.scale + self.offset).clamp_min_(0.0)
 
     def fused(self, context):
         """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`)."""
         inner = fused_estimator(self.estimator, context)
-        return lambda samples: (inner(samples) + self.offset).clamp_min_(0.0)
+        return lambda samples: (inner(samples) * self.scale + self.offset).clamp_min_(0.0)
 
     def check_horizon(self, horizon_s: float) -> None:
         """The wrapped estimator's ``check_horizon`` (ValueError when the planner's horizon

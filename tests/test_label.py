@@ -107,9 +107,11 @@ def test_the_shipped_v03_checkpoints_load_and_give_their_old_outputs():
     c = min_jerk_coefficients(zero, v0, zero, torch.cumsum(steps, dim=1), ref["trajectories"]["T"])
     b = TrajectoryBatch.from_coefficients(c.float(), ref["trajectories"]["T"], torch.linspace(0, 5, 51))
     for name in ("crazyflie2_mlp", "crazyflie2_vmax_linear"):
-        est = risk_models.load(root / "checkpoints" / name)
+        est = risk_models.load(root / "checkpoints" / f"{name}_paper")  # v0.3's models, kept by name
         with torch.inference_mode():
             got = [float(x) for x in est(b)]
         # the same float32 ops: equal here; a tolerance for other CPUs' kernels
         assert got == pytest.approx(ref[name], rel=1e-6, abs=1e-9), name
-        assert checkpoint_label(risk_models.read_metadata(root / "checkpoints" / name)) == "paper_symmetric"
+        assert checkpoint_label(risk_models.read_metadata(root / "checkpoints" / f"{name}_paper")) == "paper_symmetric"
+        # the shipped models under the plain names are this wave's: the window label
+        assert checkpoint_label(risk_models.read_metadata(root / "checkpoints" / name)) == "window_directed"

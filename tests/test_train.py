@@ -85,7 +85,7 @@ def test_the_paper_label_and_old_datasets(dataset, tmp_path):
         train(old, tmp_path / "q", progress=False)
     with pytest.raises(ValueError, match="label must be one of"):
         train(dataset, tmp_path / "r", progress=False, label="symmetric")
-    shipped = risk_models.read_metadata("checkpoints/crazyflie2_mlp")
+    shipped = risk_models.read_metadata("checkpoints/crazyflie2_mlp_paper")
     assert "label" not in shipped and checkpoint_label(shipped) == "paper_symmetric"
     assert checkpoint_label({"label": "window_directed"}) == "window_directed"
 

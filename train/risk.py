@@ -10,7 +10,11 @@
    ``v_max`` for the linear model is the max speed over the same samples (a flight log from
    ``risk-mppi import-log`` has no splines: its stored samples, already at those times, are the
    ``TrajectoryBatch``, see :mod:`train.logs`);
-3. splits by seed ``group`` into train / calibration / test (60/20/20, whole groups);
+3. splits by seed ``group`` into train / calibration / test (60/20/20, whole groups: for
+   closed-loop data a group is a flight, so segments of one flight never straddle two parts;
+   there the models are trained on every flight, chain and planner, and calibrated and tested on
+   the planner's flights only, the windows the bound is used on; the estimator also reads the
+   plan-time inputs, ``FeatureSpec(plan_inputs=True)``);
 4. on the label ``--label`` (default ``window``: ``d_window_directed``, the directed distance from
    the flown to the commanded path, what keeps the vehicle out of obstacles; ``paper``:
    ``d_hausdorff``, the paper's symmetric distance, for its Fig. 3b), recorded as
@@ -60,6 +64,8 @@ __all__ = ["train", "add_arguments", "run", "main", "LABEL_CHOICES"]
 LABEL_CHOICES = {"window": "window_directed", "paper": "paper_symmetric"}
 
 REQUIRED = ("coefficients", "T", "d_hausdorff", "group")  # a collected dataset (risk-mppi collect)
+#: a closed-loop collection (risk-mppi collect --closed-loop, :mod:`train.closed_loop`)
+REQUIRED_CLOSED_LOOP = ("coefficients", "T", "d_window_directed", "group", "plan_inputs", "source")
 REQUIRED_SAMPLES = SAMPLE_ARRAYS + ("d_hausdorff", "group")  # an imported flight log (risk-mppi import-log)
 
 
@@ -90,6 +96,8 @@ def load_dataset(path) -> dict:
     data = _load_npz(path)
     if "coefficients" not in data and all(k in data for k in SAMPLE_ARRAYS):
         return check_sample_dataset(data, path)  # samples, no splines: train.logs checks them
+    if data["metadata"].get("source") == "closed_loop":
+        return _check_closed_loop(data, path)
     missing = [k for k in REQUIRED if k not in data]
     if missing:
         raise ValueError(
@@ -115,6 +123,49 @@ def load_dataset(path) -> dict:
     if not (d > 0).any():
         raise ValueError(f"{path}: d_hausdorff is 0 for every trajectory: nothing to learn (a broken collection?)")
     return data
+
+
+def _check_closed_loop(data: dict, path) -> dict:
+    """A closed-loop collection's arrays checked (:data:`REQUIRED_CLOSED_LOOP`); ValueError naming
+    the file and the array."""
+    missing = [k for k in REQUIRED_CLOSED_LOOP if k not in data]
+    if missing:
+        raise ValueError(f"{path}: a closed-loop dataset without {missing} (collect it again with --closed-loop)")
+    for k in ("coefficients", "T", "d_window_directed", "plan_inputs"):
+        check_real_finite(path, k, data[k])
+    M = data["d_window_directed"].shape[0]
+    if data["coefficients"].shape[0] != M or data["plan_inputs"].shape != (M, 7) or data["group"].shape != (M,):
+        raise ValueError(f"{path}: coefficients, plan_inputs (M, 7) and group must have M = {M} rows")
+    if M < 50:
+        raise ValueError(f"{path}: too small dataset (M = {M} < 50 segments)")
+    return data
+
+
+def concatenate(datasets: list[dict], paths: list) -> dict:
+    """One training set from several datasets of one kind (e.g. two rounds of a closed-loop
+    collection): rows concatenated, ``group`` offset so that every file's flights stay distinct,
+    the first file's metadata plus ``"sources"`` (every file's). ValueError when they differ in
+    kind, ``T`` or ``t``."""
+    if len(datasets) == 1:
+        return datasets[0]
+    kinds = {d["metadata"].get("source", "open_loop") for d in datasets}
+    if len(kinds) > 1:
+        raise ValueError(f"--data: datasets of different kinds ({sorted(kinds)}) cannot be trained on together")
+    first = datasets[0]
+    for d, p in zip(datasets[1:], paths[1:]):
+        for k in ("T", "t"):
+            if k in first and (k not in d or not np.array_equal(d[k], first[k])):
+                raise ValueError(f"{p}: its {k} differs from {paths[0]}'s")
+    rows = [k for k, v in first.items() if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == len(first["group"])]
+    out = {k: v for k, v in first.items() if k not in rows}
+    offset, groups = 0, []
+    for d in datasets:
+        groups.append(d["group"] + offset)
+        offset = int(groups[-1].max()) + 1
+    out.update({k: np.concatenate([d[k] for d in datasets]) for k in rows if all(k in d for d in datasets)})
+    out["group"] = np.concatenate(groups)
+    out["metadata"] = {**first["metadata"], "sources": [str(p) for p in paths]}
+    return out
 
 
 def _fig(path: Path, v_test, d_test, b_lin, b_mlp, title: str, label: str = "paper_symmetric") -> None:
@@ -185,7 +236,7 @@ def _planner_features(data: dict, data_path, spec: FeatureSpec, cfg: PlannerConf
     if abs(T - cfg.T) > 1e-9:
         raise ValueError(f"{data_path}: trajectories have T = {T} s, the planner uses T = {cfg.T} s")
     t = torch.linspace(0.0, cfg.horizon, cfg.K)
-    X = dataset_features(data["coefficients"], T, t, spec)
+    X = dataset_features(data["coefficients"], T, t, spec, inputs=data["plan_inputs"] if spec.plan_inputs else None)
     v = over_stored(max_speed, data["coefficients"], T, t).double().numpy()
     return X, v
 
@@ -245,7 +296,9 @@ def _report(
 ) -> dict:
     """The metrics document (``OUT/<vehicle>_metrics.json``, less ``wall_time_s``)."""
     tr, cal, te = split
-    hashed = REQUIRED if "coefficients" in data else REQUIRED_SAMPLES
+    hashed = (
+        (REQUIRED_CLOSED_LOOP if "plan_inputs" in data else REQUIRED) if "coefficients" in data else REQUIRED_SAMPLES
+    )
     metrics = {
         "dataset": str(data_path),
         "dataset_hash": dataset_hash({k: data[k] for k in hashed}),
@@ -332,30 +385,62 @@ def train(
     log = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
     force = validate.boolean(force, "force")
     label = validate.one_of(label, "label", tuple(LABELS))
-    data = load_dataset(data_path)
+    paths_in = list(data_path) if isinstance(data_path, (list, tuple)) else [data_path]
+    data = concatenate([load_dataset(p) for p in paths_in], paths_in)
+    data_path = paths_in[0] if len(paths_in) == 1 else ",".join(str(p) for p in paths_in)
+    closed_loop = data["metadata"].get("source") == "closed_loop"
+    if closed_loop and label != "window_directed":
+        raise ValueError(
+            f"{data_path}: closed-loop data has only the window label (a window is not the paper's full-horizon "
+            f"flight): train it with --label window"
+        )
     d_h = _label_column(data, data_path, label)
     meta = data["metadata"]
     vehicle = _vehicle_name(meta, vehicle, data_path)
     paths = _outputs(out, vehicle)
     _check_overwrite(paths, force)
     cfg = PlannerConfig.paper()
-    spec = FeatureSpec(horizon=cfg.horizon)
+    # closed-loop data: the estimator also reads what the planner knows at plan time (PlanInputs)
+    spec = FeatureSpec(horizon=cfg.horizon, plan_inputs=closed_loop)
     group = data["group"]
     log(f"features for {len(d_h)} trajectories ...")
     X, v = _planner_features(data, data_path, spec, cfg)
     tr, cal, te = split_by_group(group, (0.6, 0.2, 0.2), seed)
     log(f"split by group: train {len(tr)}, calibration {len(cal)}, test {len(te)}")
     models, raw, hist = _fit(X, v, d_h, group, tr, spec, seed, max_epochs, patience, log)
+    if closed_loop and (data["source"][cal] == 1).any() and (data["source"][te] == 1).any():
+        # calibrate and test on the planner's own flights: the windows the bound is used on
+        cal, te = cal[data["source"][cal] == 1], te[data["source"][te] == 1]
+        log(f"calibration / test on the planner flights: {len(cal)} / {len(te)} segments")
     main = _calibrate(models, raw, d_h, cal, te, alpha)
     spread = _resplit(models, raw, d_h, group, np.concatenate([cal, te]), alpha, seed, resplits)
     metrics = _report(data, data_path, out, seed, alpha, vehicle, spec, cfg, (tr, cal, te), hist, main, spread)
     metrics["label"] = label
+    if closed_loop:
+        metrics["closed_loop"] = _by_source(data, main, raw, d_h, te)
     out = Path(out)
     _save(paths, vehicle, seed, meta, metrics, main, raw, v, d_h, te)
     metrics["wall_time_s"] = time.time() - t0
     write_json_atomic(paths["metrics"], metrics)
     _log_summary(log, metrics, out, vehicle)
     return metrics
+
+
+def _by_source(data: dict, main: dict, raw: dict, d_h, te) -> dict:
+    """Test-split coverage and mean bound of both models per closed-loop source (chain flights,
+    planner flights), split by flight as everything else."""
+    from train.closed_loop import _CHAIN, _PLANNER
+
+    out = {}
+    for name, code in (("chain", _CHAIN), ("planner", _PLANNER)):
+        idx = te[data["source"][te] == code]
+        if not len(idx):
+            continue
+        out[name] = {"n": int(len(idx)), "flights": int(len(np.unique(data["group"][idx])))}
+        for model in ("mlp", "vmax_linear"):
+            b = np.maximum(raw[model][idx] + main[model][0].offset, 0.0)
+            out[name][model] = {"coverage": float(np.mean(d_h[idx] <= b)), "mean_bound": float(b.mean())}
+    return out
 
 
 def _log_summary(log, metrics: dict, out: Path, vehicle: str) -> None:
@@ -374,7 +459,13 @@ def _log_summary(log, metrics: dict, out: Path, vehicle: str) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="dataset from `risk-mppi collect` (.npz)")
+    p.add_argument(
+        "--data",
+        required=True,
+        nargs="+",
+        help="dataset(s) from `risk-mppi collect` (.npz); several of one kind are trained on together "
+        "(e.g. two rounds of `collect --closed-loop`), each file's flights kept apart",
+    )
     p.add_argument("--out", default="checkpoints", help="folder for the checkpoints and metrics")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--alpha", type=float, default=0.05, help="conformal miscoverage level")

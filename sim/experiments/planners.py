@@ -7,7 +7,11 @@ Planners (:data:`PLANNERS`):
 * ``no-risk`` -- the same planner with ``w_rho = 0`` (the paper's baseline);
 * ``vmax-linear`` -- the paper's own risk model: a 95th-percentile line in ``v_max``;
 * ``inflate`` -- risk-agnostic, obstacles inflated by a constant margin equal to the tracking
-  error bound at top speed (the conservative baseline).
+  error bound at top speed (the conservative baseline);
+* ``risk-rescaled`` -- the simplest fix of v0.3's bound: the v0.3 MLP (paper label) times one
+  constant factor chosen on closed-loop ``dev`` data for the same coverage
+  (``checkpoints/crazyflie2_mlp_rescaled``, :meth:`risk_models.Calibrated.fit_scale`), the
+  baseline the retrained closed-loop MLP must beat.
 
 :func:`make_planner` builds one of them from a :class:`PlannerConfig` taken as given: the
 vehicle's facts (radius, thrust limit) are put in by whoever knows the vehicle, once, with
@@ -43,12 +47,13 @@ __all__ = [
     "top_speed_bound",
 ]
 
-PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate")
+PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate", "risk-rescaled")
 _ROOT = Path(__file__).resolve().parents[2]
 #: the shipped risk checkpoints by kind: ``mlp`` (for ``risk``), ``vmax_linear`` (``vmax-linear``, ``inflate``)
 DEFAULT_CHECKPOINTS = {
     "mlp": _ROOT / "checkpoints" / "crazyflie2_mlp",
     "vmax_linear": _ROOT / "checkpoints" / "crazyflie2_vmax_linear",
+    "mlp_rescaled": _ROOT / "checkpoints" / "crazyflie2_mlp_rescaled",
 }
 
 #: the planner presets by name (``--planner-config``); the closed-loop tools default to ``fast``
@@ -137,6 +142,8 @@ def make_planner(
         return MPPIPlanner(course.world, replace(config, w_risk=0.0))
     if name == "risk":
         return MPPIPlanner(course.world, config, risk=_load_checkpoint("mlp", checkpoints))
+    if name == "risk-rescaled":
+        return MPPIPlanner(course.world, config, risk=_load_checkpoint("mlp_rescaled", checkpoints))
     linear = _load_checkpoint("vmax_linear", checkpoints)
     if name == "vmax-linear":
         return MPPIPlanner(course.world, config, risk=linear)

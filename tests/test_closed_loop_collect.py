@@ -1,0 +1,88 @@
+"""`risk-mppi collect --closed-loop` (issue 19 §2, §6): segments flown as the loop flies them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from risk_models.conformal import conformal_offset
+from risk_models.fit import split_by_group
+from sim.courses.generate import generate_course, suite_courses
+from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.experiments.planners import make_planner
+from sim.sensors import OdometryNoise
+from sim.vehicle import load_vehicle
+from torch_mppi.planner import PlannerConfig
+from train.closed_loop import _PLANNER, PERIOD_RANGE, chain_shard, collect_closed_loop, flight_draws, planner_shard
+
+
+@pytest.mark.slow
+def test_planner_flights_reproduce_the_loops_takeover_state_bit_for_bit():
+    """A planner flight's records are the closed loop's own: run independently with the flight's
+    draws, the loop's segments hold the same true takeover states, estimates and labels."""
+    course = suite_courses("dev", 1, families=("forest",))[0]
+    j, seed = 3, 0
+    rows = planner_shard(seed, j, course, 1, "fast", None, "crazyflie2", OdometryNoise(), 7)
+    params = load_vehicle("crazyflie2")
+    _, noise_seed, period, latency = flight_draws(seed, _PLANNER, j, 1.0 / params.control_rate)
+    assert PERIOD_RANGE[0] <= period <= PERIOD_RANGE[1]
+    c = generate_course(*course)
+    planner = make_planner("risk", c, PlannerConfig.fast(), vehicle=params)
+    loop = ClosedLoopConfig(
+        laps=1, replan_period=period, vehicle=params, realtime=latency > 0, latency_s=latency or None
+    )
+    segs = run_closed_loop(c, planner, loop, seed=noise_seed % (2**31)).segments
+    first = {}
+    for s in segs:
+        first.setdefault(s["plan"], s)
+    assert len(rows) == len(first) > 5
+    for r in rows:
+        s = first[r["plan"]]
+        for key in ("true_pos", "true_vel", "estimate_pos", "estimate_vel", "start", "waypoints", "d_hat"):
+            assert r[key] == s[key], key
+        assert r["group"] == 7 and r["executed_s"] >= s["t_end"] - s["t_start"]
+
+
+def test_chain_segments_take_over_where_the_last_one_ended():
+    """In a chain, plan k+1 starts from the commanded state the loop hands over (the end of the
+    executed window of plan k) while the vehicle goes on from its true state: each segment's
+    flown window ends exactly where the next one's begins, and the start is the reference, not
+    the vehicle (so the tracking error carries over, as in the loop)."""
+    rows = chain_shard(0, 0, 4, 5, "crazyflie2", OdometryNoise(), 100)
+    assert len(rows) == 4 * 5
+    by_flight = {}
+    for r in rows:
+        by_flight.setdefault(r["group"], []).append(r)
+    errors = []
+    for flight in by_flight.values():
+        flight.sort(key=lambda r: r["plan"])
+        for a, b in zip(flight, flight[1:]):
+            assert np.array_equal(a["flown"][-1], np.asarray(b["true_pos"]))  # the exact takeover point
+            assert a["t_end"] == pytest.approx(b["t_start"])
+            assert b["window_s"] == pytest.approx(b["replan_period"] + b["latency_s"])
+            errors.append(np.linalg.norm(np.asarray(b["true_pos"]) - np.asarray(b["start"][0])))
+        assert all(r["d_window_directed"] >= 0 for r in flight)
+    assert max(errors) > 1e-4  # the vehicle is not where the plan starts
+
+
+def test_coverage_on_flights_held_out_lies_in_the_conformal_band(tmp_path):
+    """Calibrated on whole flights, a bound covers held-out flights' windows at about 1 - alpha:
+    the offset of a constant bound from the calibration flights covers the test flights within
+    the binomial band (a split by segment would mix flights across the two sets)."""
+    path = collect_closed_loop(
+        tmp_path / "cl.npz", 0, chain_flights=96, chain_batch=16, chain_plans=12, planner_flights=0, progress=False
+    )
+    z = np.load(path)
+    d, group = z["d_window_directed"], z["group"]
+    assert len(np.unique(group)) == 96 and set(z["source"]) == {0}
+    cal, te = split_by_group(group, (0.5, 0.5), seed=1)
+    alpha = 0.1
+    bound = conformal_offset(d[cal], np.zeros(len(cal)), alpha)
+    cov = float(np.mean(d[te] <= bound))
+    n = len(te)
+    sd = np.sqrt(alpha * (1 - alpha) / n)
+    assert 1 - alpha - 4 * sd <= cov <= 1 - alpha + 4 * sd + 1 / (len(cal) + 1), (cov, n)
+    # what the estimator is told: estimate - commanded at plan time, and the window
+    x = z["plan_inputs"]
+    assert np.allclose(x[:, :3], z["estimate_pos"] - z["commanded_pos_at_plan"])
+    assert np.allclose(x[:, 6], z["replan_period"] + z["latency_s"])
