@@ -1,6 +1,8 @@
 """Tracking-error bound estimators behind one interface (``RiskEstimator``).
 
-``estimator(batch: TrajectoryBatch) -> d_hat_H (N,)`` [m]:
+``estimator(batch: TrajectoryBatch) -> d_hat_H (N,)`` [m] (estimators with
+``takes_plan_inputs`` also read ``inputs=``, a :class:`PlanInputs`: what the planner knows at plan
+time, the estimated tracking error at takeover and the window length):
 
 * :class:`VmaxLinear` -- the paper's 95th-percentile line on the max speed;
 * :class:`MLPRisk` -- a small quantile MLP on full trajectory features (:mod:`.features`);
@@ -15,9 +17,13 @@ What a bound has to cover to keep the vehicle out of obstacles: if every flown p
 executed window lies within ``d_hat`` of the commanded path (the directed distance,
 :func:`risk_models.hausdorff.directed_polyline_distance`) and the planner keeps
 ``d_obs >= d_hat + radius`` along that path, the window is collision-free
-(``tests/test_label.py``). The shipped checkpoints are trained on the paper's symmetric
-full-horizon Hausdorff label (:func:`~risk_models.hausdorff.polyline_hausdorff`), a different
-quantity.
+(``tests/test_label.py``). The shipped checkpoints (``crazyflie2_mlp``,
+``crazyflie2_vmax_linear``) are trained and calibrated on that label, from closed-loop windows
+(``risk-mppi collect --closed-loop``, :mod:`train.closed_loop`), split by flight; v0.3's models,
+trained on the paper's symmetric full-horizon Hausdorff label
+(:func:`~risk_models.hausdorff.polyline_hausdorff`, a different quantity), are kept as
+``crazyflie2_mlp_paper`` and ``crazyflie2_vmax_linear_paper``. A checkpoint's label is
+``metadata["label"]`` (:func:`~risk_models.hausdorff.checkpoint_label`).
 """
 
 from __future__ import annotations
@@ -27,7 +33,15 @@ from torch_mppi.costs import RiskEstimator  # the planner's Protocol (structural
 from .adaptive import AdaptiveConformal
 from .checkpoint import FORMAT_VERSION, load, read_metadata, save
 from .conformal import Calibrated, conformal_offset, conformal_rank
-from .features import FeatureExtractor, FeatureSpec, dataset_features, feature_names, max_speed, trajectory_features
+from .features import (
+    FeatureExtractor,
+    FeatureSpec,
+    PlanInputs,
+    dataset_features,
+    feature_names,
+    max_speed,
+    trajectory_features,
+)
 from .linear import VmaxLinear
 from .mlp import MLPRisk, QuantileNet
 
@@ -35,6 +49,7 @@ __all__ = [
     "RiskEstimator",
     "FeatureSpec",
     "FeatureExtractor",
+    "PlanInputs",
     "trajectory_features",
     "dataset_features",
     "feature_names",

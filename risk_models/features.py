@@ -304,6 +304,8 @@ class FeatureExtractor:
     """
 
     __slots__ = ("spec", "cache_size", "_entries")
+    #: ``__call__`` takes ``inputs=`` (:func:`torch_mppi.costs.call_estimator` hands them on)
+    takes_plan_inputs = True
 
     def __init__(self, spec: FeatureSpec = FeatureSpec(), cache_size: int = 4):
         if not isinstance(spec, FeatureSpec):

@@ -251,10 +251,11 @@ def _validation_loss(net, loss: _ScaledPinball, X: Tensor, y: Tensor) -> float:
         return float(loss(net(X), y))
 
 
-def predict(estimator, coefficients, T, t, chunk: int = 4096, dtype=torch.float32) -> np.ndarray:
+def predict(estimator, coefficients, T, t, chunk: int = 4096, dtype=torch.float32, inputs=None) -> np.ndarray:
     """``estimator`` (any ``RiskEstimator``) on stored trajectories ``coefficients (M, P, 6, 3)``
-    sampled at ``t (K,)`` (the planner's code path), in chunks.  Returns ``(M,)`` float64."""
-    return over_stored(estimator, coefficients, T, t, chunk, dtype).double().numpy()
+    sampled at ``t (K,)`` (the planner's code path), in chunks, with their plan-time ``inputs``
+    ``(M, 7)`` if given (e.g. a closed-loop collection's ``plan_inputs``).  Returns ``(M,)`` float64."""
+    return over_stored(estimator, coefficients, T, t, chunk, dtype, inputs=inputs).double().numpy()
 
 
 def evaluate_bound(bound, d_h, tau: float = 0.95) -> dict:

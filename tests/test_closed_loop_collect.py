@@ -86,3 +86,38 @@ def test_coverage_on_flights_held_out_lies_in_the_conformal_band(tmp_path):
     x = z["plan_inputs"]
     assert np.allclose(x[:, :3], z["estimate_pos"] - z["commanded_pos_at_plan"])
     assert np.allclose(x[:, 6], z["replan_period"] + z["latency_s"])
+
+
+def test_train_on_closed_loop_data_reads_the_plan_inputs(tmp_path):
+    """`risk-mppi train` on a closed-loop collection: the MLP's spec has the plan inputs, the label
+    is the window's, the split is by flight; the paper's label is refused (a window is no
+    full-horizon flight); the shipped models load and use the inputs in the planner."""
+    import risk_models
+    from risk_models.features import PlanInputs
+    from risk_models.hausdorff import checkpoint_label
+    from train.risk import train
+
+    path = collect_closed_loop(
+        tmp_path / "cl.npz", 3, chain_flights=80, chain_batch=40, chain_plans=6, planner_flights=0, progress=False
+    )
+    with pytest.raises(ValueError, match="only the window label"):
+        train(path, tmp_path / "p", progress=False, label="paper_symmetric")
+    m = train(path, tmp_path / "ck", progress=False, max_epochs=5, resplits=0)
+    assert m["label"] == "window_directed" and m["feature_spec"]["plan_inputs"] is True
+    est = risk_models.load(tmp_path / "ck" / "crazyflie2_mlp")
+    assert est.estimator.spec.plan_inputs
+    assert checkpoint_label(risk_models.read_metadata(tmp_path / "ck" / "crazyflie2_mlp")) == "window_directed"
+    shipped = risk_models.load("checkpoints/crazyflie2_mlp")
+    assert shipped.estimator.spec.plan_inputs and shipped.takes_plan_inputs
+    z = np.load(path)
+    import torch
+
+    from risk_models.fit import predict
+
+    t = torch.linspace(0, 5, 51)
+    a = predict(shipped, z["coefficients"][:20], 2.5, t, inputs=z["plan_inputs"][:20])
+    big = z["plan_inputs"][:20].copy()
+    big[:, :3] += 0.05  # 5 cm more tracking error at takeover
+    b = predict(shipped, z["coefficients"][:20], 2.5, t, inputs=big)
+    assert not np.allclose(a, b)
+    assert isinstance(PlanInputs(), PlanInputs)

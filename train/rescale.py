@@ -1,6 +1,6 @@
 """The ``risk-rescaled`` baseline: a v0.3 (paper-label) MLP times one constant factor.
 
-    python -m train.rescale --data data/cl_round0.npz --base checkpoints/crazyflie2_mlp_paper \
+    python -m train.rescale --data data/cl_round0.npz [data/cl_round1.npz] --base checkpoints/crazyflie2_mlp_paper \
         --out checkpoints/crazyflie2_mlp_rescaled [--alpha 0.05] [--seed 0]
 
 The simplest fix of v0.3's bound (issue 19 §5): keep the network, scale it. The factor ``c`` is
@@ -31,9 +31,11 @@ __all__ = ["rescale", "main"]
 def rescale(data_path, base, out, alpha: float = 0.05, seed: int = 0) -> dict:
     """Fit and write the rescaled checkpoint; returns its record (factor, coverage on the test
     flights, mean bounds)."""
-    from train.risk import REQUIRED_CLOSED_LOOP, load_dataset
+    from train.risk import REQUIRED_CLOSED_LOOP, concatenate, load_dataset
 
-    data = load_dataset(data_path)
+    paths = list(data_path) if isinstance(data_path, (list, tuple)) else [data_path]
+    data = concatenate([load_dataset(p) for p in paths], paths)
+    data_path = ",".join(str(p) for p in paths)
     if data["metadata"].get("source") != "closed_loop":
         raise ValueError(f"{data_path}: not a closed-loop collection (risk-mppi collect --closed-loop)")
     alpha = validate.number(alpha, "alpha")
@@ -67,7 +69,7 @@ def rescale(data_path, base, out, alpha: float = 0.05, seed: int = 0) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m train.rescale", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--data", required=True, nargs="+", help="closed-loop collections (as risk-mppi train)")
     ap.add_argument("--base", default="checkpoints/crazyflie2_mlp_paper")
     ap.add_argument("--out", default="checkpoints/crazyflie2_mlp_rescaled")
     ap.add_argument("--alpha", type=float, default=0.05)
