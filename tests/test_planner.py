@@ -253,9 +253,31 @@ def test_stop_clearance_rejects_a_stop_next_to_an_obstacle(gap_world):
     R = torch.tensor([[1.0, -0.5, Z], [1.9 - 0.06 - 0.05, -0.5, Z]])
     r = risky.plan((0.5, -0.5, Z), ZERO, ZERO, (3.5, 1.0, Z), warm_start=R)
     assert r.collision_free and r.progress_ok and not r.stop_ok and not r.feasible and r.stall
-    lax = MPPIPlanner(gap_world, PlannerConfig(stop_clearance=False, **kw), risk=ConstantRisk(0.1))
+    lax = MPPIPlanner(
+        gap_world, PlannerConfig(stop_clearance=False, bound_clearance=False, **kw), risk=ConstantRisk(0.1)
+    )
     r2 = lax.plan((0.5, -0.5, Z), ZERO, ZERO, (3.5, 1.0, Z), warm_start=R)
     assert r2.feasible and r2.stop_ok
+
+
+def test_bound_clearance_keeps_the_path_a_bound_away(gap_world):
+    """The planner's half of the guarantee (torch_mppi.safety): a plan whose path passes closer
+    to an obstacle than its bound is not sent, with or without the rule's counterpart in the
+    cost; from a start already closer than the bound a plan may leave but not come closer."""
+    kw = dict(n_iter=1, sigma=(1e-9, 1e-9, 0.0), warm_start_candidates=False, recovery=False, stop_clearance=False)
+    strict = MPPIPlanner(gap_world, PlannerConfig(**kw), risk=ConstantRisk(0.1))
+    lax = MPPIPlanner(gap_world, PlannerConfig(bound_clearance=False, **kw), risk=ConstantRisk(0.1))
+    # passes 5 cm (sphere clearance) from the wall's west face at x = 1.9, then turns away
+    R = torch.tensor([[1.9 - 0.06 - 0.05, -0.5, Z], [1.2, -1.5, Z]])
+    a = strict.plan((0.5, -0.5, Z), ZERO, ZERO, (1.2, -1.6, Z), warm_start=R)
+    b = lax.plan((0.5, -0.5, Z), ZERO, ZERO, (1.2, -1.6, Z), warm_start=R)
+    assert a.collision_free and not a.feasible and b.feasible
+    assert 0.0 < b.min_clearance < 0.1
+    # from 5 cm away, moving away from the wall: allowed (never closer than it starts)
+    start = (1.9 - 0.06 - 0.05, -0.5, Z)
+    away = torch.tensor([[1.2, -0.5, Z], [0.8, -0.5, Z]])
+    c = strict.plan(start, ZERO, ZERO, (0.5, -0.5, Z), warm_start=away)
+    assert c.feasible and c.min_clearance == pytest.approx(0.05, abs=2e-3)
 
 
 def test_extreme_inputs_are_blamed_on_themselves():

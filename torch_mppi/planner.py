@@ -149,6 +149,13 @@ class PlannerConfig:
         recovery_lookaheads: the short route lookaheads [m] of the last stage.
         stop_clearance: require the stop to keep the hover clearance (module docstring);
             ``None`` = on for planners with a risk term.
+        bound_clearance: require the plan to keep a clearance of at least its own bound
+            ``d_hat`` along its whole path (or, from a start already closer, never to get closer
+            than it starts; :mod:`torch_mppi.safety`); ``None`` = on for planners with a risk
+            term, off in :meth:`paper`. Chosen on ``dev`` (issue #19): with the closed-loop
+            bound every collision of the soft risk term alone happened in a window the bound
+            covered -- the plan had come closer than ``d_hat`` -- so the planner's half of the
+            guarantee is enforced, not only priced.
         stop_window: the stop's duration [s] at the end of the horizon that is checked.
     """
 
@@ -183,6 +190,7 @@ class PlannerConfig:
     recovery_samples_scale: int = 4
     recovery_lookaheads: tuple[float, ...] = (0.25, 0.5)
     stop_clearance: bool | None = None
+    bound_clearance: bool | None = None
     stop_window: float = 0.5
 
     def __post_init__(self):
@@ -232,6 +240,8 @@ class PlannerConfig:
         )
         if self.stop_clearance is not None:
             put("stop_clearance", validate.boolean(self.stop_clearance, name("stop_clearance")))
+        if self.bound_clearance is not None:
+            put("bound_clearance", validate.boolean(self.bound_clearance, name("bound_clearance")))
         put("stop_window", validate.number(self.stop_window, name("stop_window"), nonneg=True))
 
     @classmethod
@@ -252,6 +262,7 @@ class PlannerConfig:
                     warm_start_candidates=False,
                     recovery=False,
                     stop_clearance=False,
+                    bound_clearance=False,
                 ),
                 **overrides,
             }
@@ -506,6 +517,8 @@ class MPPIPlanner:
         stop_rule = has_risk if c.stop_clearance is None else c.stop_clearance
         self._stop_rule = None if not stop_rule else ("hover" if has_risk else "zero")
         self._hover: tuple = (_UNSET, None)  # (the estimator's state_key, its hover bound)
+        # the bound-clearance rule (torch_mppi.safety): on by default with a risk term
+        self._bound_rule = has_risk and (c.bound_clearance is None or c.bound_clearance)
 
     @property
     def sample_times(self) -> Tensor:
@@ -584,6 +597,16 @@ class MPPIPlanner:
         (``risk_models.PlanInputs`` or ``None``): what every cost term is handed (:meth:`plan_cost`)."""
         goal = None if goal is None else torch.as_tensor(goal, dtype=self.dtype)
         return PlanContext(A=self._A64, t=self._t, weights=self._wq, start=start, goal=goal, inputs=inputs)
+
+    def _bound_of(self, start: Tensor, inputs):
+        """``R (P, 3) -> d_hat`` [m] of a candidate from ``start`` with the plan's inputs (the
+        bound-clearance rule), as :meth:`bound` computes it for the returned plan."""
+
+        def bound_of(R: Tensor) -> float:
+            batch = self.trajectories(R.to(self.dtype).unsqueeze(0), start)
+            return float(call_estimator(self._risk, batch, inputs).reshape(-1)[0])
+
+        return bound_of
 
     def bound(self, result: PlanResult) -> float | None:
         """``d_hat`` [m] the planner's risk estimator gives the plan ``result`` (its full-horizon
@@ -689,7 +712,8 @@ class MPPIPlanner:
         winner, R0 = pick(cost, candidates)
         run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature)
         dist, stop_bound = (lambda pts: self.goal_distance(pts, goal, field)), self.stop_bound
-        check = lambda cands: self._safety.first_feasible(cands, start, dist, stop_bound)  # noqa: E731
+        bound_of = self._bound_of(start, inputs) if self._bound_rule else None
+        check = lambda cands: self._safety.first_feasible(cands, start, dist, stop_bound, bound_of)  # noqa: E731
         checked = check([("mean", run.mean), ("best_sample", run.best)])
         stage, tried = None, ()
         if not checked[-1].feasible and self._ladder:

@@ -3,7 +3,12 @@
 A candidate plan is *feasible* when it is collision-free over its whole horizon (stopping
 segment included), ends no farther from the goal than it started (in the planner's goal metric)
 and, where the stop-clearance rule is on, its stop keeps the clearance the risk term wants at
-hover (:attr:`torch_mppi.planner.MPPIPlanner.stop_bound`).
+hover (:attr:`torch_mppi.planner.MPPIPlanner.stop_bound`); where the bound-clearance rule is on
+(``PlannerConfig.bound_clearance``), its sphere also keeps a clearance of at least the plan's own
+bound ``d_hat`` everywhere along the path, or, from a start already closer than that, never gets
+closer than it starts: ``min_t d(t) >= min(d_hat, d(0))``. That is the half of the guarantee the
+planner owns: a flown window within ``d_hat`` of a path that keeps ``d_hat`` from every obstacle
+(radius included) is collision-free (``risk_models`` doc, ``tests/test_label.py``).
 """
 
 from __future__ import annotations
@@ -36,10 +41,11 @@ class Checked:
     collision_free: bool
     progress_ok: bool
     stop_ok: bool = True
+    bound_ok: bool = True
 
     @property
     def feasible(self) -> bool:
-        return self.collision_free and self.progress_ok and self.stop_ok
+        return self.collision_free and self.progress_ok and self.stop_ok and self.bound_ok
 
 
 class SafetyCheck:
@@ -80,26 +86,37 @@ class SafetyCheck:
         return d, clearance, not bool(hits.any())
 
     def check(
-        self, source: str, R: Tensor, start: Tensor, goal_distance: Callable[[Tensor], Tensor], stop_bound
+        self,
+        source: str,
+        R: Tensor,
+        start: Tensor,
+        goal_distance: Callable[[Tensor], Tensor],
+        stop_bound,
+        bound_of: Callable[[Tensor], float] | None = None,
     ) -> Checked:
         """Problem 1 for one candidate ``R (P, 3)`` from ``start (3, 3)``: the exact collision
-        check, the progress rule (``goal_distance`` of points ``(2, 3)``: the planner's metric)
-        and, with a ``stop_bound`` [m] (``None``: off), the stop-clearance rule."""
+        check, the progress rule (``goal_distance`` of points ``(2, 3)``: the planner's metric),
+        with a ``stop_bound`` [m] (``None``: off) the stop-clearance rule, and with ``bound_of``
+        (the candidate's bound ``d_hat`` [m] from its waypoints; ``None``: off) the
+        bound-clearance rule (module doc)."""
         p0, v0, a0 = start
         coeffs = min_jerk_coefficients(p0, v0, a0, R, self.T)
         d, clearance, collision_free = self.exact(coeffs)
         ends = goal_distance(torch.stack([R[-1], p0]))
         progress_ok = float(ends[0]) <= float(ends[1]) + 1e-6
         stop_ok = True if stop_bound is None else float(d[self._stop].min()) >= stop_bound
-        return Checked(source, R, coeffs, clearance, collision_free, progress_ok, stop_ok)
+        bound_ok = True
+        if bound_of is not None and collision_free:
+            bound_ok = clearance >= min(bound_of(R), float(d[0])) - 1e-9
+        return Checked(source, R, coeffs, clearance, collision_free, progress_ok, stop_ok, bound_ok)
 
     def first_feasible(
-        self, candidates: Sequence[tuple[str, Tensor]], start: Tensor, goal_distance, stop_bound
+        self, candidates: Sequence[tuple[str, Tensor]], start: Tensor, goal_distance, stop_bound, bound_of=None
     ) -> list[Checked]:
         """Check ``(source, R)`` candidates in order, up to the first feasible one."""
         checked: list[Checked] = []
         for source, R in candidates:
-            checked.append(self.check(source, R, start, goal_distance, stop_bound))
+            checked.append(self.check(source, R, start, goal_distance, stop_bound, bound_of))
             if checked[-1].feasible:
                 break
         return checked

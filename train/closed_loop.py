@@ -347,16 +347,20 @@ def _config(seed, chain_flights, chain_batch, chain_plans, planner_flights, laps
 
     from risk_models.checkpoint import checkpoint_paths
     from sim.courses.generate import suite_courses
+    from sim.experiments.planners import DEFAULT_CHECKPOINTS
     from sim.vehicle import load_vehicle
     from train.collect import _code_fingerprint
     from train.sampling import P, T
 
     ck = None
     if planner_flights:
-        st, js = checkpoint_paths(checkpoint or "checkpoints/crazyflie2_mlp")
+        st, js = checkpoint_paths(checkpoint or DEFAULT_CHECKPOINTS["mlp"])
         if not st.is_file():
             raise ValueError(f"--checkpoint-mlp {checkpoint!r}: no {st.name}")
-        ck = {"path": str(checkpoint), "sha256": hashlib.sha256(st.read_bytes() + js.read_bytes()).hexdigest()}
+        ck = {
+            "path": str(checkpoint or DEFAULT_CHECKPOINTS["mlp"]),
+            "sha256": hashlib.sha256(st.read_bytes() + js.read_bytes()).hexdigest(),
+        }
     return {
         "schema_version": CLOSED_LOOP_SCHEMA,
         "source": "closed_loop",
