@@ -116,6 +116,12 @@ class PlannerConfig:
             at 5, 20, 40 on seeds 9-16). No weight reached 0 collisions there: the remaining
             ones are 2-3 mm grazes where the tracking error exceeds the (95 %) bound, not a
             weight effect, so the least weight at the lowest collision count is kept.
+            Re-tuned for the closed-loop bound (issue #19) with the bound-clearance rule on, on
+            ``dev`` only (16 courses x 2 laps, risk planner, ``fast()``;
+            ``docs/results/issue19/dev_tuning.json``): w_risk 5: 0 collisions, 37 stalls, 10
+            clean laps; w_risk 20: 0 collisions, 26 stalls, 14 clean laps, the same median lap
+            time (30.41 s): **20**, the weight at the lowest collision count with the fewest
+            stalls. :meth:`paper` keeps 5.
         v_max [m/s], thrust_max [m/s^2, mass-normalised], tilt_max [rad], body_rate_max [rad/s]:
             flatness limits for a Crazyflie 2 (thrust-to-weight 2.25 -> 22.07 m/s^2 at full thrust;
             we leave the controller 20 % authority: 0.8 x 22.07 = 17.66; the default 17.5 is the
@@ -169,7 +175,7 @@ class PlannerConfig:
     w_goal: float = 1.0
     w_progress: float = 0.3
     w_obstacle: float = 1000.0
-    w_risk: float = 5.0
+    w_risk: float = 20.0
     w_constraint: float = 100.0
     v_max: float = 3.0
     thrust_max: float = 17.5
@@ -258,6 +264,7 @@ class PlannerConfig:
                     n_iter=200,
                     sigma=(0.15, 0.15, 0.0),
                     goal_metric="euclidean",
+                    w_risk=5.0,
                     w_penetration=0.0,
                     warm_start_candidates=False,
                     recovery=False,
