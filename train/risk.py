@@ -173,7 +173,8 @@ def _fig(path: Path, v_test, d_test, b_lin, b_mlp, title: str, label: str = "pap
 
     fig = Figure(figsize=(6.2, 4.2), dpi=110, layout="constrained")
     ax = fig.subplots()
-    ax.scatter(v_test, d_test * 100, s=3, c="0.55", alpha=0.5, label="measured $d_H$ (test split)")
+    measured = "measured $d_H$" if label == "paper_symmetric" else "measured window distance"
+    ax.scatter(v_test, d_test * 100, s=3, c="0.55", alpha=0.5, label=f"{measured} (test split)")
     order = np.argsort(v_test)
     ax.plot(v_test[order], b_lin[order] * 100, color="tab:green", lw=2, label="VmaxLinear bound (calibrated)")
     ax.scatter(v_test, b_mlp * 100, s=3, c="tab:blue", alpha=0.35, label="MLP bound (calibrated)")
