@@ -77,6 +77,29 @@ _nonneg_float = _arg_type(float, lambda v: 0 <= v < float("inf"), "a number >= 0
 _int = _arg_type(int, lambda v: True, "an integer")
 
 
+def _int_in(lo: int, hi: int):
+    return _arg_type(int, lambda v: lo <= v <= hi, f"an integer in [{lo}, {hi}]")
+
+
+def _float_in(lo: float, hi: float, open_lo: bool = False):
+    ok = (lambda v: lo < v <= hi) if open_lo else (lambda v: lo <= v <= hi)
+    return _arg_type(float, ok, f"a number in {'(' if open_lo else '['}{lo:g}, {hi:g}]")
+
+
+#: upper bounds of the numeric flags: a value past them is a typo (or hostile), and would hang,
+#: exhaust memory or overflow before anything useful happens
+MAX_LAPS = 10_000
+MAX_SEED = 2**32 - 1  # numpy's SeedSequence and every seed derived from it stay in range
+MAX_LAP_TIMEOUT_S = 3600.0  # an hour of simulated time per lap
+MAX_LATENCY_MS = 60_000.0  # the library then checks it against the planner horizon (--replan-period too)
+MAX_WORKERS = 256
+MAX_NOISE_SCALE = 100.0
+MAX_VEHICLE_RADIUS_M = 1.0
+_laps = _int_in(1, MAX_LAPS)
+_seed = _int_in(0, MAX_SEED)
+_workers = _int_in(1, MAX_WORKERS)
+
+
 def _name_list(what: str, choices):
     """An argparse ``type`` for a comma-separated list of names from the library's ``choices()``."""
 
@@ -125,14 +148,20 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time (<= the planner horizon)"
     )
-    p.add_argument("--lap-timeout", type=_positive_float, default=60.0, help="a lap taking longer [s] is not completed")
+    p.add_argument(
+        "--lap-timeout",
+        type=_float_in(0.0, MAX_LAP_TIMEOUT_S, open_lo=True),
+        default=60.0,
+        help="a lap taking longer [s] of simulated time (whatever the latency) is not completed",
+    )
     p.add_argument("--physical", action="store_true", help="real contacts instead of ghost obstacles")
     p.add_argument("--realtime", action="store_true", help="time does not pause while planning")
     p.add_argument(
         "--latency-ms",
-        type=_nonneg_float,
+        type=_float_in(0.0, MAX_LATENCY_MS),
         default=None,
-        help="(with --realtime) simulated planner latency; default: each plan's measured wall time",
+        help="(with --realtime) simulated planner latency, <= the planner horizon; default: each plan's measured "
+        "wall time",
     )
     p.add_argument(
         "--replan-from",
@@ -153,7 +182,7 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
         default=CALIBRATIONS[0],
         help="the risk bound as shipped (default) or recalibrated online in flight (AdaptiveConformal)",
     )
-    p.add_argument("--workers", type=_positive_int, default=1, help="fly in parallel processes")
+    p.add_argument("--workers", type=_workers, default=1, help=f"fly in parallel processes (<= {MAX_WORKERS})")
     add_ray_argument(p)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
@@ -163,14 +192,14 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
 
 def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--course", default="paper_sim", help="a name from sim/courses/ or a path to a course TOML")
-    p.add_argument("--laps", type=_positive_int, default=5)
+    p.add_argument("--laps", type=_laps, default=5, help=f"laps per planner (<= {MAX_LAPS})")
     p.add_argument(
         "--planners",
         type=_planner_list,
         default=["risk", "no-risk"],
         help="comma-separated: " + ", ".join(_planners()),
     )
-    p.add_argument("--seed", type=_int, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="noise seed, an integer >= 0")
     p.add_argument(
         "--out",
         default=None,
@@ -282,11 +311,13 @@ def _add_benchmark_args(p: argparse.ArgumentParser) -> None:
     from sim.courses.generate import SUITES
 
     p.add_argument("--suite", choices=tuple(SUITES), required=True, help="dev: for tuning; test: held out")
-    p.add_argument("--courses-per-family", type=_positive_int, default=1, help="the first K seeds of each family")
+    p.add_argument(
+        "--courses-per-family", type=_int_in(1, 1000), default=1, help="the first K seeds of each family (<= 1000)"
+    )
     p.add_argument("--families", type=_family_list, default=None, help="comma-separated (default: all)")
     p.add_argument(
         "--difficulty",
-        type=float,
+        type=_float_in(0.0, 1.0),
         default=None,
         help="in [0, 1] (default: seed i of the split gets level i %% 3 of 0.25, 0.5, 0.75)",
     )
@@ -296,20 +327,20 @@ def _add_benchmark_args(p: argparse.ArgumentParser) -> None:
         default=["risk", "no-risk"],
         help="comma-separated: " + ", ".join(_planners()),
     )
-    p.add_argument("--laps", type=_positive_int, default=1)
-    p.add_argument("--seed", type=_int, default=0)
+    p.add_argument("--laps", type=_laps, default=1, help=f"laps per planner and course (<= {MAX_LAPS})")
+    p.add_argument("--seed", type=_seed, default=0, help="noise seed, an integer >= 0")
     p.add_argument("--out", required=True, help="output folder (a restart with the same arguments resumes)")
     p.add_argument(
         "--vehicle-radius",
-        type=_positive_float,
+        type=_float_in(0.0, MAX_VEHICLE_RADIUS_M, open_lo=True),
         default=None,
         help="collision radius [m] of the flown vehicle and the planner (default: the vehicle TOML's)",
     )
     p.add_argument(
         "--noise-scale",
-        type=_positive_float,
+        type=_float_in(0.0, MAX_NOISE_SCALE),
         default=1.0,
-        help="factor on the odometry noise's standard deviations (default 1)",
+        help="factor on the odometry noise's standard deviations (default 1; 0: no noise)",
     )
     _add_loop_args(p)
 
@@ -365,7 +396,7 @@ def _run_benchmark(args) -> int:
 # ---------------------------------------------------------------------------- plan
 def _add_plan_args(p):
     p.add_argument("--course", default="paper_sim")
-    p.add_argument("--seed", type=_int, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="noise seed, an integer >= 0")
     p.add_argument("--risk", choices=["none", "mlp", "vmax-linear"], default="none")
 
 

@@ -251,3 +251,80 @@ def test_goal_radius_above_the_bounds_diagonal_is_bad_input(tmp_path, capsys, fl
     code, lines = run_main(capsys, "evaluate", "--course", str(course), "--laps", "1", "--out", str(tmp_path / "o"))
     assert code == 2 and len(lines) == 1 and str(course) in lines[0] and "goal_radius" in lines[0]
     assert "diagonal" in lines[0] and flights == []
+
+
+# ================================================================ issue 20
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+from sim.experiments.closed_loop import run_closed_loop  # noqa: E402
+from sim.experiments.planners import make_planner  # noqa: E402
+
+
+def cli_subprocess(*argv, timeout=120, cwd=None):
+    """The CLI in a fresh process (hang guard: ``timeout``); (exit code, stderr lines)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    p = subprocess.run(
+        [sys.executable, "-m", "risk_mppi_cli", *argv],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=cwd or ROOT,
+    )
+    lines = [l for l in p.stderr.splitlines() if l.strip() and "lap/s" not in l and "%|" not in l]
+    return p.returncode, lines
+
+
+# ---------------------------------------------------------------- 20.1: an upper bound on every input
+def test_huge_latency_is_refused_at_once_and_writes_nothing(tmp_path):
+    out = tmp_path / "o5x"
+    code, lines = cli_subprocess(
+        *evaluate_args(out, "--realtime", "--latency-ms", "1e9"), timeout=60
+    )  # v0.3: still at lap 0 after 400 s
+    assert code == 2 and len(lines) == 1 and "--latency-ms" in lines[0] and "1e9" in lines[0], lines
+    assert not (out / "results.json").exists()
+    # within the flag's range but above the planner horizon: refused by the library, before flying
+    code, lines = cli_subprocess(*evaluate_args(out, "--realtime", "--latency-ms", "6000"), timeout=60)
+    assert code == 2 and len(lines) == 1 and "latency_s must be <= the planner horizon" in lines[0], lines
+    assert not (out / "results.json").exists()
+
+
+def test_lap_timeout_holds_in_simulated_time_whatever_the_latency():
+    course = load(SMALL)
+    planner = make_planner("no-risk", course, FAST)
+    loop = ClosedLoopConfig(lap_timeout=0.5, realtime=True, latency_s=4.0, laps=2)  # latency > timeout
+    r = run_closed_loop(course, planner, loop)
+    assert [l.completed for l in r.laps] == [False, False]
+    assert all(l.lap_time_s <= 0.5 + 1e-6 for l in r.laps), [l.lap_time_s for l in r.laps]
+    assert r.series["t"].max() <= 1.0 + 1e-6
+    with pytest.raises(ValueError, match="latency_s must be <= the planner horizon"):
+        run_closed_loop(course, planner, ClosedLoopConfig(realtime=True, latency_s=1e6))
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [
+        ("--laps", "1000000000"),
+        ("--lap-timeout", "1e308"),
+        ("--workers", "100000"),
+        ("--seed", "-3"),
+        ("--seed", str(2**64)),
+        ("--latency-ms", "-1"),
+    ],
+)
+def test_numeric_flags_have_bounds_named_in_one_line(tmp_path, capsys, flights, flag, value):
+    out = tmp_path / "o"
+    code, lines = run_main(capsys, *evaluate_args(out, "--realtime", flag, value))
+    assert code == 2 and len(lines) == 1 and flag in lines[0] and value in lines[0], lines
+    assert flights == [] and not (out / "results.json").exists()
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [("--noise-scale", "1e308"), ("--vehicle-radius", "1e308"), ("--difficulty", "2"), ("--courses-per-family", "1e9")],
+)
+def test_benchmark_numeric_flags_have_bounds(tmp_path, capsys, flag, value):
+    code, lines = run_main(capsys, "benchmark", "--suite", "dev", "--out", str(tmp_path / "b"), flag, value)
+    assert code == 2 and len(lines) == 1 and flag in lines[0] and value in lines[0], lines
+    assert not (tmp_path / "b").exists()

@@ -122,8 +122,10 @@ def test_latency_longer_than_the_period_replans_when_the_last_plan_is_done(cours
         seed=0,
     )  # 145 steps
     steps = [step for step, _, _ in takeovers]
-    # plans start at 0, 0.29, ..., 1.45 s (each when the previous one is done), 0.29 s to take over
-    assert steps == [145 * (i + 1) for i in range(6)] and r.laps[0].plans == 6
+    # plans start at 0, 0.29, ..., 1.16 s (each when the previous one is done), 0.29 s to take over;
+    # the one started at 1.45 s would take over at 1.74 s, past the lap timeout: the lap ends at 1.5 s
+    assert steps == [145 * (i + 1) for i in range(5)] and r.laps[0].plans == 5
+    assert r.laps[0].lap_time_s == pytest.approx(1.5)
 
 
 class FakeClock:

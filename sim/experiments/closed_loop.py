@@ -75,6 +75,7 @@ from .laps import (
     latency_stats,
 )
 from .latency import Latency
+from .latency import steps as latency_steps
 from .recalibration import Recalibrator
 
 __all__ = [
@@ -327,6 +328,8 @@ class _Flight:
         dt = self.sim.dt
         if abs(round(config.replan_period / dt) * dt - config.replan_period) > 1e-9:
             validate.fail("replan_period", f"a multiple of the control period {dt:g} s", config.replan_period)
+        if config.latency_s is not None and config.latency_s > planner.config.horizon:
+            validate.fail("latency_s", f"<= the planner horizon {planner.config.horizon:g} s", config.latency_s)
         self.planner, self.recal = Recalibrator.for_run(planner, config)
         self.goals = torch.tensor(np.array(course.goals, dtype=float), dtype=planner.dtype)
         self.goals_np = np.asarray(course.goals, dtype=float)
@@ -393,8 +396,7 @@ class _Flight:
         self.flown_steps = 0
         undo = self.recal.early(self.segment, lead, now, self._ends)
         if lead:  # the current plan is flown while the planner runs
-            self.fly(lead)
-            if self.finished:
+            if not self.fly_within_lap(lead) or self.finished:
                 return
         result, wall_s = self._plan_now(goal, warm, measured, ref_then)
         # the bound the plan was made with (before any update while a late plan is finished)
@@ -406,8 +408,7 @@ class _Flight:
             need = self.latency.observe(wall_s)
             if need > lead:  # late: it takes over when it is finished
                 self.lap.late += 1
-                self.fly(need - lead)
-                if self.finished:
+                if not self.fly_within_lap(need - lead) or self.finished:
                     return
         self.lap.count_plan(result)
         if result is not None and result.feasible:
@@ -503,6 +504,15 @@ class _Flight:
         """Fly ``steps`` control periods and walk the goals along them."""
         self.flown_steps += steps
         self.advance_goals(self.collisions.advance(steps * self.sim.dt, self.offset))
+
+    def fly_within_lap(self, steps: int) -> bool:
+        """Fly a latency of ``steps`` control periods, but not past the lap timeout (simulated
+        time, whatever the latency): False if the lap timed out first (the plan is dropped)."""
+        left = latency_steps(self.lap.t0 + self.config.lap_timeout - self.now, self.sim.dt)
+        self.fly(min(steps, left))
+        if steps > left:  # the lap is over: no rest of the period either
+            self.flown_steps = max(self.flown_steps, self.period_steps)
+        return steps <= left
 
     def rest_of_period(self) -> int:
         """Control steps to fly after a plan() until the next replan (0 when its latency used

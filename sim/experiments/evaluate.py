@@ -178,6 +178,11 @@ class _Evaluation:
                 f"replan_period must be <= the planner horizon {horizon:g} s (P * T: a plan must "
                 f"cover the period it is flown), got {spec.loop.replan_period:g}"
             )
+        if spec.loop.latency_s is not None and spec.loop.latency_s > horizon:
+            raise ValueError(
+                f"latency_s must be <= the planner horizon {horizon:g} s (--latency-ms {horizon * 1e3:g}: a plan "
+                f"must take over before the one flown ends), got {spec.loop.latency_s:g}"
+            )
         self.report = {
             "course": spec.course.name,
             "seed": int(spec.seed),

@@ -266,7 +266,7 @@ def run_suite(
     laps = validate.integer(laps, "laps", min=1)
     seed = validate.integer(seed, "seed", min=0)
     workers = validate.integer(workers, "workers", min=1)
-    noise_scale = validate.number(noise_scale, "noise_scale", positive=True, max=100.0)
+    noise_scale = validate.number(noise_scale, "noise_scale", nonneg=True, max=100.0)
     out = check_output_dir(out)
     loop = loop_config(loop, laps, replan_period)
     loop = replace(loop, noise=scaled_noise(loop.noise, noise_scale))
