@@ -204,7 +204,8 @@ def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
         "--out",
         default=None,
         help="output folder (default results/<course>, results/demo for demo); "
-        "a restart with the same arguments resumes: finished planners are not flown again",
+        "a restart with the same arguments resumes: finished planners are not flown again (and are kept when "
+        "--planners lists others)",
     )
     if demo:  # the main job always flies afresh: a demo that refused to rerun after an upgrade would be broken
         p.set_defaults(force=True)

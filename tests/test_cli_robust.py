@@ -328,3 +328,21 @@ def test_benchmark_numeric_flags_have_bounds(tmp_path, capsys, flag, value):
     code, lines = run_main(capsys, "benchmark", "--suite", "dev", "--out", str(tmp_path / "b"), flag, value)
     assert code == 2 and len(lines) == 1 and flag in lines[0] and value in lines[0], lines
     assert not (tmp_path / "b").exists()
+
+
+# ---------------------------------------------------------------- 20.2: a rerun keeps finished results
+def test_rerun_with_fewer_or_other_planners_keeps_the_finished_ones(tmp_path, capsys, flights):
+    out = tmp_path / "p1"
+    assert run_main(capsys, *evaluate_args(out, "--planners", "risk,no-risk"))[0] == 0
+    assert len(flights) == 2
+    first = json.loads((out / "results.json").read_text())
+    code, _ = run_main(capsys, *evaluate_args(out, "--planners", "risk"))
+    doc = json.loads((out / "results.json").read_text())
+    assert code == 0 and len(flights) == 2  # nothing flown again
+    assert list(doc["planners"]) == ["risk", "no-risk"] and doc["requested"] == ["risk"] and doc["complete"]
+    assert doc["planners"]["no-risk"] == first["planners"]["no-risk"]
+    assert (out / "series_no-risk.npz").is_file()
+    # a new planner is added to the finished ones; only it is flown
+    code, _ = run_main(capsys, *evaluate_args(out, "--planners", "vmax-linear"))
+    doc = json.loads((out / "results.json").read_text())
+    assert code == 0 and len(flights) == 3 and list(doc["planners"]) == ["risk", "no-risk", "vmax-linear"]

@@ -107,7 +107,8 @@ def evaluate_spec(
     (:func:`~sim.experiments.outdir.finished_planners`) is kept and not flown again; only the
     others are flown, then the report is completed and the figures are drawn from all runs (the
     kept ones from their saved series, :func:`sim.experiments.plots.load_runs`). Finished
-    planners that are not requested now are left out of the new report. The per-lap
+    planners that are not requested now are kept too (a rerun with another ``planners`` list
+    adds to the finished ones; ``requested`` says what this call asked for). The per-lap
     ``in_progress`` data of an unfinished planner is not resumed: that planner is flown again
     from its first lap. A ``results.json`` written with another run key is refused
     (``ValueError`` naming the file and the differing fields) unless ``overwrite=True``
@@ -153,7 +154,8 @@ def _resumable(out: Path, key: dict, names: list, overwrite: bool) -> dict:
             f"{path} was written by other arguments (differs in: {', '.join(diff)}); pass "
             f"overwrite=True (--force) to start afresh, or use another output folder"
         )
-    return finished_planners(out, doc.get("planners"), names)
+    before = doc.get("planners") if isinstance(doc.get("planners"), dict) else {}
+    return finished_planners(out, before, list(before) + [n for n in names if n not in before])
 
 
 def _worker(spec: RunSpec, name: str):
@@ -170,6 +172,7 @@ class _Evaluation:
         self.spec, self.names, self.out, self.kept = spec, names, out, kept
         self.on_lap, self.on_run = on_lap, on_run
         self.todo = [n for n in names if n not in kept]
+        self.order = list(kept) + self.todo  # every planner of the report: the kept ones first, in their order
         # built here first: a missing or broken checkpoint fails before any flight
         self.built = {n: make_planner(n, spec.course, spec.planner_config, spec.checkpoints) for n in self.todo}
         horizon = min((p.config.horizon for p in self.built.values()), default=float("inf"))
@@ -248,13 +251,13 @@ class _Evaluation:
             raise EvaluationInterrupted(self.kept_message()) from None
 
     def finish(self, figures: bool) -> dict:
-        self.report["planners"] = {n: self.report["planners"][n] for n in self.names}
+        self.report["planners"] = {n: self.report["planners"][n] for n in self.order}
         self.report["complete"] = True
         if self.out is not None and figures:
             if self.kept:  # the kept runs from their saved series (the file on disk lists every planner by now)
                 saved = plots.load_runs(self.out)[1]
                 self.results.update({n: saved[n] for n in self.kept})
-            runs = {n: self.results[n] for n in self.names}
+            runs = {n: self.results[n] for n in self.order}
             self.report["figures"] = [str(p) for p in plots.plot_all(self.spec.course, runs, self.out)]
         self.write()
         return self.report
