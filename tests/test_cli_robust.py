@@ -346,3 +346,16 @@ def test_rerun_with_fewer_or_other_planners_keeps_the_finished_ones(tmp_path, ca
     code, _ = run_main(capsys, *evaluate_args(out, "--planners", "vmax-linear"))
     doc = json.loads((out / "results.json").read_text())
     assert code == 0 and len(flights) == 3 and list(doc["planners"]) == ["risk", "no-risk", "vmax-linear"]
+
+
+# ---------------------------------------------------------------- 20.6: a bad --seed writes nothing
+def test_bad_seed_names_the_flag_and_leaves_nothing_that_blocks_the_rerun(tmp_path, capsys, flights):
+    out = tmp_path / "p12"
+    code, lines = run_main(capsys, *evaluate_args(out, "--seed", "-3"))
+    assert code == 2 and len(lines) == 1 and "--seed" in lines[0] and "-3" in lines[0], lines
+    assert not (out / "results.json").exists() and flights == []
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+        ev.evaluate(load(SMALL), 1, ["no-risk"], seed=-3, out=out, config=FAST, figures=False)
+    assert not (out / "results.json").exists() and flights == []
+    code, _ = run_main(capsys, *evaluate_args(out, "--seed", "3"))
+    assert code == 0 and json.loads((out / "results.json").read_text())["seed"] == 3

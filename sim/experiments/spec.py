@@ -68,7 +68,7 @@ class RunSpec:
         if not isinstance(self.preset, PlannerConfig):
             validate.fail("config", "a PlannerConfig or None", type(self.preset).__name__)
         put("checkpoints", checkpoints_with_defaults(self.checkpoints))
-        put("seed", validate.integer(self.seed, "seed"))
+        put("seed", validate.integer(self.seed, "seed", min=0, max=2**32 - 1))
         put("vehicle", load_vehicle(self.loop.vehicle))
         put("planner_config", self.preset.for_vehicle(self.vehicle))
 
