@@ -258,6 +258,7 @@ def _run_evaluate(args, demo: bool = False) -> int:
     from sim.courses import load
     from sim.experiments.backends import open_ray
     from sim.experiments.evaluate import evaluate
+    from sim.experiments.outdir import lock_output_dir
     from sim.experiments.planners import planner_preset
     from sim.experiments.report import format_table
 
@@ -267,17 +268,16 @@ def _run_evaluate(args, demo: bool = False) -> int:
     out = Path(args.out) if args.out else Path("results") / ("demo" if demo else course.name)
     total = args.laps * len(args.planners)
 
-    connected = contextlib.ExitStack()  # a bad --ray fails here, in one line, before the bar is drawn
-    backend = connected.enter_context(open_ray(args.ray))
-    bar = tqdm(total=total, desc=f"{course.name}", unit="lap", disable=args.no_progress)
-
     def on_lap(name, lap):
         bar.set_postfix_str(f"{name} lap {lap.lap + 1}: {lap.lap_time_s:.1f} s, {lap.collisions} coll.")
         bar.update(1)
 
     t0 = time.time()
-    try:
-        with connected:
+    with contextlib.ExitStack() as held:
+        held.enter_context(lock_output_dir(out))  # a second process on --out is refused at once
+        backend = held.enter_context(open_ray(args.ray))  # a bad --ray fails here, before the bar is drawn
+        bar = tqdm(total=total, desc=f"{course.name}", unit="lap", disable=args.no_progress)
+        try:
             remote = args.workers > 1 or backend is not None  # on_lap is not called there
             report = evaluate(
                 course,
@@ -296,8 +296,8 @@ def _run_evaluate(args, demo: bool = False) -> int:
                 overwrite=args.force,
                 on_run=(lambda name, r: bar.update(len(r.laps))) if remote else None,
             )
-    finally:
-        bar.close()
+        finally:
+            bar.close()
     print(
         f"\n{course.name}: {args.laps} laps per planner, seed {args.seed}, replan every {args.replan_period:g} s "
         f"({time.time() - t0:.0f} s wall)\n"
@@ -351,6 +351,7 @@ def _run_benchmark(args) -> int:
     import torch
 
     from sim.experiments.backends import open_ray
+    from sim.experiments.outdir import lock_output_dir
     from sim.experiments.planners import planner_preset
     from sim.experiments.suite import run_suite
 
@@ -363,7 +364,7 @@ def _run_benchmark(args) -> int:
         if not args.no_progress:
             print(f"  {family}-{seed}: {what}", file=sys.stderr)
 
-    with open_ray(args.ray) as backend:
+    with lock_output_dir(args.out), open_ray(args.ray) as backend:
         doc = run_suite(
             args.suite,
             args.courses_per_family,

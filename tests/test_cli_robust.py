@@ -359,3 +359,61 @@ def test_bad_seed_names_the_flag_and_leaves_nothing_that_blocks_the_rerun(tmp_pa
     assert not (out / "results.json").exists() and flights == []
     code, _ = run_main(capsys, *evaluate_args(out, "--seed", "3"))
     assert code == 0 and json.loads((out / "results.json").read_text())["seed"] == 3
+
+
+# ---------------------------------------------------------------- 20.4: one process per --out
+HOLD = """
+import fcntl, os, sys, time
+fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT, 0o644)
+fcntl.flock(fd, fcntl.LOCK_EX)
+os.ftruncate(fd, 0)
+os.write(fd, (sys.argv[2] if len(sys.argv) > 2 else str(os.getpid())).encode())
+print("locked", flush=True)
+time.sleep(60)
+"""
+
+
+def hold_lock(path, pid_text=None):
+    """A process that holds ``path``'s flock (as another risk-mppi would), writing ``pid_text``
+    (default: its PID) into it."""
+    p = subprocess.Popen(
+        [sys.executable, "-c", HOLD, str(path), *([pid_text] if pid_text else [])], stdout=subprocess.PIPE, text=True
+    )
+    assert p.stdout.readline().strip() == "locked"
+    return p
+
+
+def test_second_process_on_the_same_out_is_refused_at_once_naming_the_pid(tmp_path, capsys, flights):
+    out = tmp_path / "o"
+    out.mkdir()
+    holder = hold_lock(out / outdir.LOCK_NAME)
+    try:
+        code, lines = run_main(capsys, *evaluate_args(out))
+        assert code == 2 and len(lines) == 1 and f"PID {holder.pid}" in lines[0] and str(out) in lines[0], lines
+        assert flights == [] and not (out / "results.json").exists()
+        code, lines = run_main(capsys, "benchmark", "--suite", "dev", "--out", str(out), "--no-progress")
+        assert code == 2 and f"PID {holder.pid}" in lines[0]
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder is gone (the system dropped its lock; its file is left): taken over, and released on exit
+    code, _ = run_main(capsys, *evaluate_args(out))
+    assert code == 0 and flights == [1] and not (out / outdir.LOCK_NAME).exists()
+
+
+def test_lock_writes_the_pid_and_takes_over_a_stale_lock(tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    with outdir.lock_output_dir(out):
+        assert (out / outdir.LOCK_NAME).read_text().strip() == str(os.getpid())
+    assert not (out / outdir.LOCK_NAME).exists()
+    # still locked by a stray process, but the PID it records is dead: stale, taken over
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stray = hold_lock(out / outdir.LOCK_NAME, str(dead.pid))
+    try:
+        with outdir.lock_output_dir(out):
+            assert (out / outdir.LOCK_NAME).read_text().strip() == str(os.getpid())
+    finally:
+        stray.kill()
+        stray.wait()
