@@ -417,3 +417,72 @@ def test_lock_writes_the_pid_and_takes_over_a_stale_lock(tmp_path):
     finally:
         stray.kill()
         stray.wait()
+
+
+# ---------------------------------------------------------------- 20.3, 20.10: import-log
+@pytest.fixture()
+def log_csv(tmp_path):
+    from test_logs import synthetic_log, write_csv
+
+    t, pos, vel, acc, meas, _ = synthetic_log(n_pieces=1, seconds=6.0, rate=50.0)
+    return write_csv(tmp_path / "f.csv", t, pos, vel, acc, meas, extra=False, fmt="%.10g")
+
+
+def test_import_log_does_not_overwrite_a_dataset_without_force(log_csv, tmp_path, capsys):
+    out = tmp_path / "data.npz"
+    out.write_bytes(b"a collected dataset")
+    code, lines = run_main(capsys, "import-log", "--in", str(log_csv), "--out", str(out))
+    assert code == 2 and len(lines) == 1 and str(out) in lines[0] and "--force" in lines[0], lines
+    assert out.read_bytes() == b"a collected dataset"
+    assert run_main(capsys, "import-log", "--in", str(log_csv), "--out", str(out), "--force")[0] == 0
+    with np.load(out) as z:
+        assert z["d_hausdorff"].shape == (1,)
+
+
+def test_csv_trailing_blank_lines_are_accepted_but_not_inner_ones(log_csv, tmp_path):
+    from train import logs
+
+    text = log_csv.read_text()
+    log_csv.write_text(text + "\n\n")
+    assert logs.import_log(log_csv, tmp_path / "a.npz").is_file()
+    lines = text.splitlines()
+    log_csv.write_text("\n".join(lines[:10] + [""] + lines[10:]) + "\n")
+    with pytest.raises(ValueError, match=r"f\.csv: row 11: empty row"):
+        logs.import_log(log_csv, tmp_path / "b.npz")
+
+
+def test_csv_duplicated_column_is_refused(log_csv, tmp_path):
+    from train import logs
+
+    lines = log_csv.read_text().splitlines()
+    log_csv.write_text("\n".join([lines[0] + ",x"] + [l + ",0" for l in lines[1:]]) + "\n")
+    with pytest.raises(ValueError, match=r"f\.csv: row 1, column x: appears twice in the header \(fields 11 and 14\)"):
+        logs.import_log(log_csv, tmp_path / "b.npz")
+    assert not (tmp_path / "b.npz").exists()
+
+
+def test_csv_errors_print_plain_numbers(log_csv, tmp_path):
+    from train import logs
+
+    lines = log_csv.read_text().splitlines()
+    f = lines[29].split(",")
+    f[0] = lines[27].split(",")[0]
+    lines[29] = ",".join(f)
+    log_csv.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError) as e:
+        logs.import_log(log_csv, tmp_path / "b.npz")
+    assert "np.float64" not in str(e.value) and f"time {float(f[0])!r} s" in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "stem, name", [("my flight", "my_flight"), ("vol_été", "vol_ete"), ("飛行", None), ("2024 log", "_2024_log")]
+)
+def test_csv_stem_that_is_no_name_is_made_one_not_flightlog(log_csv, tmp_path, capsys, stem, name):
+    p = log_csv.rename(tmp_path / f"{stem}.csv")
+    code, lines = run_main(capsys, "import-log", "--in", str(p), "--out", str(tmp_path / "o.npz"))
+    if name is None:  # nothing left of the stem: asked for --vehicle, nothing written
+        assert code == 2 and len(lines) == 1 and "--vehicle" in lines[0] and not (tmp_path / "o.npz").exists()
+        return
+    assert code == 0 and any(repr(name) in l for l in lines), lines
+    with np.load(tmp_path / "o.npz") as z:
+        assert json.loads(str(z["metadata"]))["vehicle"] == name

@@ -79,7 +79,9 @@ import csv
 import hashlib
 import json
 import math
+import re
 import sys
+import unicodedata
 from array import array
 from pathlib import Path
 
@@ -161,6 +163,8 @@ def read_csv(path) -> dict[str, np.ndarray]:
         names = [h.strip() for h in header]
         index = {}
         for j, name in enumerate(names):
+            if name and name in index:  # which of the two would be read is a guess: refused
+                where.fail(-1, name, f"appears twice in the header (fields {index[name] + 1} and {j + 1})")
             index.setdefault(name, j)
         missing = [c for c in REQUIRED_COLUMNS if c not in index]
         if missing:
@@ -178,11 +182,14 @@ def read_csv(path) -> dict[str, np.ndarray]:
         cols = [index[c] for c in wanted]
         need = max(cols) + 1
         store = [array("d") for _ in wanted]  # 8 bytes a value: an hour at 500 Hz is ~100 MB
-        i = -1
+        i, blank = -1, None  # blank: the first empty row (allowed only at the end of the file)
         try:
             for i, row in enumerate(reader):
                 if not row or (len(row) == 1 and not row[0].strip()):
-                    where.fail(i, None, "empty row")
+                    blank = i if blank is None else blank
+                    continue
+                if blank is not None:
+                    where.fail(blank, None, "empty row")
                 if len(row) < need:
                     where.fail(
                         i,
@@ -196,7 +203,7 @@ def read_csv(path) -> dict[str, np.ndarray]:
                         where.fail(i, name, f"not a number ({row[j]!r})")
         except (csv.Error, UnicodeDecodeError) as e:
             raise ValueError(f"{path}: row {i + 3}: unreadable ({e})") from None
-    if i < 0:
+    if i < 0 or blank == 0:
         where.fail(None, None, "no data rows after the header")
     out = {name: np.frombuffer(col, dtype=np.float64).copy() for name, col in zip(wanted, store)}
     bad = [(int(np.argmax(~np.isfinite(c))), k) for k, c in enumerate(out.values()) if not np.isfinite(c).all()]
@@ -226,7 +233,7 @@ def _columns(name: str, x, n: int | None, where: _Where, names: tuple) -> np.nda
     if bad.size:
         i = int(bad[0][0])
         col = names[int(bad[0][1])] if a.ndim == 2 else names[0]
-        where.fail(i, col, f"not a finite number ({a[tuple(bad[0])]!r})")
+        where.fail(i, col, f"not a finite number ({float(a[tuple(bad[0])])!r})")
     return a
 
 
@@ -321,7 +328,10 @@ def _sample_period(t: np.ndarray, where: _Where) -> float:
     if bad.size:
         i = int(bad[0]) + 1
         where.fail(
-            i, "t", f"time {t[i]!r} s is not after the previous sample's {t[i - 1]!r} s (t must increase strictly)"
+            i,
+            "t",
+            f"time {float(t[i])!r} s is not after the previous sample's {float(t[i - 1])!r} s "
+            f"(t must increase strictly)",
         )
     period = float(np.median(dt))
     if period > 1.0 / MIN_RATE * (1 + 1e-6):
@@ -451,19 +461,22 @@ def import_log(
     stride: float | None = None,
     K: int | None = None,
     vehicle: str | None = None,
+    force: bool = False,
 ) -> Path:
     """Read ``csv_path`` (module doc), cut and label it (:func:`from_arrays`), write ``out``
     (.npz, atomically). ``vehicle``: the name stored in the metadata, which ``risk-mppi train``
-    uses as the checkpoints' prefix (default: the CSV's file stem when it is a plain name, else
-    ``"flightlog"``). Returns the output path; bad input raises ValueError (one line)."""
+    uses as the checkpoints' prefix (default: :func:`vehicle_from_stem` of the CSV's file name).
+    An existing ``out`` is refused unless ``force`` (``--force``), before the log is read.
+    Returns the output path; bad input raises ValueError (one line)."""
     from risk_models.files import atomic_write
     from train import collect
 
     path = collect._check_out(out)
+    if path.exists() and not validate.boolean(force, "force"):
+        raise ValueError(f"{path} exists; pass --force to replace it, or choose another --out")
     if vehicle is None:
-        stem = Path(csv_path).stem
-        vehicle = stem if validate.NAME_RE.match(stem) else "flightlog"
-    vehicle = validate.name_rule(vehicle, "vehicle")
+        vehicle = vehicle_from_stem(csv_path)
+    vehicle = validate.name_rule(vehicle, "--vehicle")
     cols = read_csv(csv_path)
     stack = lambda names: np.stack([cols[c] for c in names], -1)
     data = from_arrays(
@@ -491,6 +504,19 @@ def import_log(
     except OSError as e:
         raise ValueError(f"cannot write {str(path)!r}: {e.strerror or e}") from None
     return path
+
+
+def vehicle_from_stem(csv_path) -> str:
+    """The default vehicle name of a log: its file stem, with every character that a name cannot
+    hold replaced by ``_`` (accents dropped: ``vol été`` is ``vol_ete``); ValueError asking for ``--vehicle``
+    when nothing of the stem is left."""
+    stem = Path(csv_path).stem
+    ascii_stem = unicodedata.normalize("NFKD", stem).encode("ascii", "ignore").decode()  # accents dropped
+    name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_.\-]", "_", ascii_stem)).replace("..", "_")
+    name = name if validate.NAME_RE.match(name) else "_" + name.lstrip(".-")
+    if not name.strip("_.-"):
+        raise ValueError(f"{csv_path}: no vehicle name can be made of the file name {stem!r}; pass --vehicle NAME")
+    return name
 
 
 # ---------------------------------------------------------------------------- training on samples
@@ -625,8 +651,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--vehicle",
         default=None,
         help="vehicle name stored in the dataset, the checkpoints' prefix in `risk-mppi train` "
-        "(default: the CSV's file stem)",
+        "(default: the CSV's file stem, other characters than letters, digits, '_', '.', '-' replaced by '_')",
     )
+    parser.add_argument("--force", action="store_true", help="replace an existing --out dataset")
     return parser
 
 
@@ -634,9 +661,16 @@ def run(args: argparse.Namespace) -> int:
     """Run a parsed ``import-log`` command. Bad input raises ValueError with one line (the CLI
     prints it and exits 2)."""
     path = import_log(
-        args.input, args.out, segment=args.segment, stride=args.stride, vehicle=getattr(args, "vehicle", None)
+        args.input,
+        args.out,
+        segment=args.segment,
+        stride=args.stride,
+        vehicle=getattr(args, "vehicle", None),
+        force=bool(getattr(args, "force", False)),
     )
     meta = json.loads(str(np.load(path, allow_pickle=False)["metadata"]))
+    if getattr(args, "vehicle", None) is None and meta["vehicle"] != Path(args.input).stem:
+        print(f"note: vehicle name {meta['vehicle']!r} (from the file name; --vehicle to choose)", file=sys.stderr)
     print(
         f"wrote {path}: {meta['n_segments']} segments of {meta['segment_s']:g} s from {meta['n_pieces']} "
         f"contiguous piece(s) at {meta['rate_hz']:.4g} Hz"
