@@ -207,17 +207,20 @@ def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
         "a restart with the same arguments resumes: finished planners are not flown again (and are kept when "
         "--planners lists others)",
     )
-    if demo:  # the main job always flies afresh: a demo that refused to rerun after an upgrade would be broken
-        p.set_defaults(force=True)
-    else:
-        p.add_argument(
-            "--force",
-            action="store_true",
-            help="start afresh in --out even if its results.json was made with other arguments",
-        )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="start afresh in --out even if its results.json was made with other arguments"
+        + (" (a demo made by an older version of the code is replaced without it)" if demo else ""),
+    )
     _add_loop_args(p)
     if demo:
         p.set_defaults(workers=2)
+
+
+#: run-key fields (sim.experiments.outdir.run_key) that only a new version of the code changes: a
+#: results/demo that differs in nothing else is replaced (other arguments are refused without --force)
+DEMO_UPGRADE_FIELDS = ("planner_config", "vehicle", "course.sha256")
 
 
 def loop_config(args):
@@ -294,6 +297,8 @@ def _run_evaluate(args, demo: bool = False) -> int:
                 on_lap=on_lap,
                 backend=backend,
                 overwrite=args.force,
+                # the demo after an upgrade: what the code sets (not the user) may differ, it flies afresh
+                afresh_if_only=DEMO_UPGRADE_FIELDS if demo else (),
                 on_run=(lambda name, r: bar.update(len(r.laps))) if remote else None,
             )
         finally:

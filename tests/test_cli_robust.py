@@ -486,3 +486,22 @@ def test_csv_stem_that_is_no_name_is_made_one_not_flightlog(log_csv, tmp_path, c
     assert code == 0 and any(repr(name) in l for l in lines), lines
     with np.load(tmp_path / "o.npz") as z:
         assert json.loads(str(z["metadata"]))["vehicle"] == name
+
+
+# ---------------------------------------------------------------- 20.3b: demo resumes, refuses, or --force
+def test_demo_with_other_arguments_is_refused_without_force(tmp_path, capsys, flights):
+    out = tmp_path / "demo"
+    demo = lambda *extra: ["demo", *evaluate_args(out, "--workers", "1", *extra)[1:]]
+    assert run_main(capsys, *demo())[0] == 0 and len(flights) == 1
+    before = (out / "results.json").read_text()
+    assert run_main(capsys, *demo())[0] == 0 and len(flights) == 1  # the same arguments: resumed, nothing flown
+    code, lines = run_main(capsys, *demo("--seed", "3"))
+    assert code == 2 and len(lines) == 1 and "differs in: seed" in lines[0] and "--force" in lines[0], lines
+    assert "overwrite=True" not in lines[0] and (out / "results.json").read_text() == before and len(flights) == 1
+    assert run_main(capsys, *demo("--seed", "3", "--force"))[0] == 0 and len(flights) == 2
+    assert json.loads((out / "results.json").read_text())["seed"] == 3
+    # made by an older version of the code (another planner preset): replaced without --force
+    doc = json.loads((out / "results.json").read_text())
+    doc["run_key"]["planner_config"]["n_iter"] = 1
+    (out / "results.json").write_text(json.dumps(doc))
+    assert run_main(capsys, *demo("--seed", "3"))[0] == 0 and len(flights) == 3

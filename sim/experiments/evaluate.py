@@ -54,6 +54,7 @@ def evaluate(
     meta: dict | None = None,
     backend=None,
     overwrite: bool = False,
+    afresh_if_only: Sequence[str] = (),
 ) -> dict:
     """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed`` (paired runs):
     :func:`evaluate_spec` of ``RunSpec.build(course, laps, replan_period, loop=loop,
@@ -73,6 +74,7 @@ def evaluate(
         meta=meta,
         backend=backend,
         overwrite=overwrite,
+        afresh_if_only=afresh_if_only,
     )
 
 
@@ -87,6 +89,7 @@ def evaluate_spec(
     meta: dict | None = None,
     backend=None,
     overwrite: bool = False,
+    afresh_if_only: Sequence[str] = (),
 ) -> dict:
     """Fly every planner of ``planners`` on the run ``spec`` (paired: the same course, loop and seed).
 
@@ -112,7 +115,10 @@ def evaluate_spec(
     ``in_progress`` data of an unfinished planner is not resumed: that planner is flown again
     from its first lap. A ``results.json`` written with another run key is refused
     (``ValueError`` naming the file and the differing fields) unless ``overwrite=True``
-    (``--force``: start afresh); one without a ``run_key`` (an older version) is replaced.
+    (``--force``: start afresh); one without a ``run_key`` (an older version) is replaced, and so
+    is one that differs only in fields of ``afresh_if_only`` (run-key fields such as
+    ``"planner_config"`` or ``"course.sha256"``: the demo's, which a new version of the code
+    changes, not its user).
     ``on_run`` / ``on_lap`` are called only for the planners flown.
 
     ``workers > 1`` (or a :mod:`sim.experiments.backends` ``backend``) flies the planners in
@@ -124,14 +130,15 @@ def evaluate_spec(
     overwrite = validate.boolean(overwrite, "overwrite")
     out = check_output_dir(out) if out is not None else None
     key = run_key(spec)
-    kept = _resumable(out, key, names, overwrite) if out is not None else {}
+    afresh_if_only = tuple(afresh_if_only)
+    kept = _resumable(out, key, names, overwrite, afresh_if_only) if out is not None else {}
     run = _Evaluation(spec, names, out, key, kept, meta, on_lap, on_run)
     run.write()  # the fresh, incomplete file (with the kept planners) replaces any older results.json at once
     run.fly(workers, backend)
     return run.finish(figures)
 
 
-def _resumable(out: Path, key: dict, names: list, overwrite: bool) -> dict:
+def _resumable(out: Path, key: dict, names: list, overwrite: bool, afresh_if_only=()) -> dict:
     """The finished planners' summaries of ``out/results.json`` if it was written by the same
     run key (``{}`` if there is no such file, with ``overwrite``, or for a file of an older
     version without a ``run_key``, which is replaced as before); ``ValueError`` naming the file
@@ -143,16 +150,17 @@ def _resumable(out: Path, key: dict, names: list, overwrite: bool) -> dict:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(
-            f"{path}: cannot be read as JSON ({e}); pass overwrite=True (--force) to start afresh, "
-            f"or use another output folder"
+            f"{path}: cannot be read as JSON ({e}); pass --force to start afresh, or use another output folder"
         ) from None
     if not isinstance(doc, dict) or "run_key" not in doc:
         return {}  # an older results.json (no run_key): not resumable, replaced as before
     diff = key_differences(key, doc["run_key"])
+    if diff and all(d in afresh_if_only or d.split(".")[0] in afresh_if_only for d in diff):
+        return {}  # e.g. the demo after an upgrade: started afresh
     if diff:
         raise ValueError(
             f"{path} was written by other arguments (differs in: {', '.join(diff)}); pass "
-            f"overwrite=True (--force) to start afresh, or use another output folder"
+            f"--force to start afresh, or use another output folder"
         )
     before = doc.get("planners") if isinstance(doc.get("planners"), dict) else {}
     return finished_planners(out, before, list(before) + [n for n in names if n not in before])
