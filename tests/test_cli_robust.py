@@ -505,3 +505,19 @@ def test_demo_with_other_arguments_is_refused_without_force(tmp_path, capsys, fl
     doc["run_key"]["planner_config"]["n_iter"] = 1
     (out / "results.json").write_text(json.dumps(doc))
     assert run_main(capsys, *demo("--seed", "3"))[0] == 0 and len(flights) == 3
+
+
+# ---------------------------------------------------------------- 20.5: the checkpoint's kind is checked
+@pytest.mark.parametrize(
+    "planner, flag, given, kinds",
+    [
+        ("risk", "--checkpoint-mlp", "crazyflie2_vmax_linear", ("vmax_linear", "mlp")),
+        ("vmax-linear", "--checkpoint-linear", "crazyflie2_mlp", ("mlp", "vmax_linear")),
+    ],
+)
+def test_checkpoint_of_the_wrong_kind_is_refused_before_flying(tmp_path, capsys, flights, planner, flag, given, kinds):
+    ck = str(ROOT / "checkpoints" / given)
+    code, lines = run_main(capsys, *evaluate_args(tmp_path / "o", "--planners", planner, flag, ck))
+    assert code == 2 and len(lines) == 1 and flag in lines[0] and ck in lines[0], lines
+    assert f"a {kinds[0]} checkpoint, expected a {kinds[1]} one" in lines[0]
+    assert flights == [] and not (tmp_path / "o" / "results.json").exists()

@@ -102,10 +102,21 @@ def top_speed_bound(estimator, config: PlannerConfig) -> float:
         return float(estimator(TrajectoryBatch(pos=pos, vel=vel, acc=zeros, jerk=zeros, t=t))[0])
 
 
+#: the CLI flag that gives each checkpoint kind (named in the kind-mismatch error)
+CHECKPOINT_FLAGS = {"mlp": "--checkpoint-mlp", "vmax_linear": "--checkpoint-linear"}
+
+
 def _load_checkpoint(kind: str, checkpoints: dict):
+    """The checkpoint of ``kind`` in ``checkpoints``; ``ValueError`` naming the file when it
+    holds another kind of model (a v_max-linear checkpoint given for the MLP, or the reverse)."""
     import risk_models  # sim -> risk_models is an allowed dependency
 
-    return risk_models.load(Path(checkpoints[kind]))
+    path = Path(checkpoints[kind])
+    model = risk_models.load(path)
+    got = getattr(getattr(model, "estimator", model), "kind", None)
+    if got != kind:
+        raise ValueError(f"{CHECKPOINT_FLAGS.get(kind, kind)} {str(path)!r}: a {got} checkpoint, expected a {kind} one")
+    return model
 
 
 def make_planner(
