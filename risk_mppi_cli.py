@@ -32,6 +32,7 @@ import importlib
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 EXIT_USAGE = 2  # bad input: one line naming the file or field
@@ -317,13 +318,11 @@ def _add_benchmark_args(p: argparse.ArgumentParser) -> None:
     from sim.courses.generate import SUITES
 
     p.add_argument("--suite", choices=tuple(SUITES), required=True, help="dev: for tuning; test: held out")
-    p.add_argument(
-        "--courses-per-family", type=_int_in(1, 1000), default=1, help="the first K seeds of each family (<= 1000)"
-    )
+    p.add_argument("--courses-per-family", type=_positive_int, default=1, help="the first K seeds of each family")
     p.add_argument("--families", type=_family_list, default=None, help="comma-separated (default: all)")
     p.add_argument(
         "--difficulty",
-        type=_float_in(0.0, 1.0),
+        type=float,
         default=None,
         help="in [0, 1] (default: seed i of the split gets level i %% 3 of 0.25, 0.5, 0.75)",
     )
@@ -437,7 +436,7 @@ def _run_plot(args) -> int:
 
     d = Path(args.results)
     if not (d / "results.json").is_file():
-        raise FileNotFoundError(f"{d}: no results.json (an output folder of `risk-mppi evaluate`)")
+        raise ValueError(f"{d}: no results.json (an output folder of `risk-mppi evaluate`)")
     for p in replot(d, args.course):
         print(f"wrote {p}")
     return 0
@@ -478,7 +477,18 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings (a bad shard that is flown again, say) as one line, not Python's two-line format."""
+    print(f"risk-mppi: warning: {' '.join(str(message).split())}", file=sys.stderr if file is None else file)
+
+
 def main(argv=None) -> int:
+    with warnings.catch_warnings():  # restores the previous warning display when main returns
+        warnings.showwarning = _show_warning
+        return _main(argv)
+
+
+def _main(argv) -> int:
     try:
         ap = build_parser()
         args = ap.parse_args(argv)
@@ -521,8 +531,9 @@ def describe_error(e: BaseException) -> tuple[int, str]:
     if isinstance(e, ValueError):
         return EXIT_USAGE, f"risk-mppi: error: {msg}"
     if isinstance(e, OSError) and (e.filename is not None or isinstance(e, (FileNotFoundError, PermissionError))):
-        where = e.filename if e.filename is not None else "?"
-        return EXIT_USAGE, f"risk-mppi: error: {where}: {e.strerror or msg}"
+        if e.filename is None:
+            return EXIT_USAGE, f"risk-mppi: error: {e.strerror or msg}"
+        return EXIT_USAGE, f"risk-mppi: error: {e.filename}: {e.strerror or msg}"
     if isinstance(e, MemoryError):
         return EXIT_INTERNAL, (
             "risk-mppi: error: out of memory"

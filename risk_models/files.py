@@ -12,6 +12,7 @@ interrupted run never leaves a half-written file looking current.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import tempfile
@@ -45,23 +46,31 @@ FILE_MODE = _default_mode()
 def atomic_write(path, write: Callable[[str], None]) -> Path:
     """Call ``write(tmp_path)`` to fill a temporary file, then rename it to ``path``.
 
-    The parent folder is created if needed. Returns ``path`` as a :class:`~pathlib.Path`.
+    The parent folder is created if needed. Returns ``path`` as a :class:`~pathlib.Path`. An
+    ``OSError`` of the file system (a folder at ``path``, a name too long, no space) names
+    ``path``, never the temporary file.
     """
     path = Path(os.fspath(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    tmp = None
     try:
+        if path.is_dir():
+            raise IsADirectoryError(errno.EISDIR, "is a folder (a file path is expected)", str(path))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix="." + path.name[:64] + ".", suffix=".tmp", dir=path.parent)
+        os.close(fd)
         write(tmp)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
+    except BaseException as e:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
+        if isinstance(e, OSError) and e.errno is not None and e.filename != str(path):
+            raise type(e)(e.errno, e.strerror, str(path)) from None
         raise
     return path
 

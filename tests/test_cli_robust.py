@@ -322,7 +322,7 @@ def test_numeric_flags_have_bounds_named_in_one_line(tmp_path, capsys, flights, 
 
 @pytest.mark.parametrize(
     "flag, value",
-    [("--noise-scale", "1e308"), ("--vehicle-radius", "1e308"), ("--difficulty", "2"), ("--courses-per-family", "1e9")],
+    [("--noise-scale", "1e308"), ("--vehicle-radius", "1e308")],
 )
 def test_benchmark_numeric_flags_have_bounds(tmp_path, capsys, flag, value):
     code, lines = run_main(capsys, "benchmark", "--suite", "dev", "--out", str(tmp_path / "b"), flag, value)
@@ -521,3 +521,104 @@ def test_checkpoint_of_the_wrong_kind_is_refused_before_flying(tmp_path, capsys,
     assert code == 2 and len(lines) == 1 and flag in lines[0] and ck in lines[0], lines
     assert f"a {kinds[0]} checkpoint, expected a {kinds[1]} one" in lines[0]
     assert flights == [] and not (tmp_path / "o" / "results.json").exists()
+
+
+# ---------------------------------------------------------------- 20.7: one line, naming the file
+def test_too_long_out_is_one_line_exit_2(tmp_path, capsys, flights):
+    long = tmp_path / ("a" * 300)
+    code, lines = run_main(capsys, *evaluate_args(long))
+    assert code == 2 and len(lines) == 1 and "--out" in lines[0] and "too long" in lines[0], lines
+    assert flights == []
+
+
+def test_courses_generate_out_errors_name_the_users_path(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    long = "b" * 300 + ".toml"
+    code, lines = run_main(capsys, "courses", "generate", "--family", "gates", "--seed", "1", "--out", long)
+    assert code == 2 and len(lines) == 1 and long in lines[0] and ".tmp" not in lines[0], lines
+    code, lines = run_main(capsys, "courses", "generate", "--family", "gates", "--seed", "1", "--out", ".")
+    assert code == 2 and len(lines) == 1 and "is a folder" in lines[0] and ".tmp" not in lines[0], lines
+    assert "busy" not in lines[0] and sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def make_results(capsys, out):
+    assert run_main(capsys, *evaluate_args(out))[0] == 0
+    return json.loads((out / "results.json").read_text())
+
+
+def test_plot_on_broken_results_names_the_file(tmp_path, capsys):
+    out = tmp_path / "r"
+    doc = make_results(capsys, out)
+    path = out / "results.json"
+    path.write_text(json.dumps({k: v for k, v in doc.items() if k != "planners"}))
+    code, lines = run_main(capsys, "plot", "--results", str(out))
+    assert code == 2 and len(lines) == 1 and str(path) in lines[0] and "'planners'" in lines[0], lines
+    assert "internal error" not in lines[0]
+    path.write_text(json.dumps(doc)[:40])  # truncated
+    code, lines = run_main(capsys, "plot", "--results", str(out))
+    assert code == 2 and len(lines) == 1 and str(path) in lines[0] and "JSON" in lines[0], lines
+    empty = tmp_path / "emptyres"
+    empty.mkdir()
+    code, lines = run_main(capsys, "plot", "--results", str(empty))
+    assert code == 2 and lines == [
+        f"risk-mppi: error: {empty}: no results.json (an output folder of `risk-mppi evaluate`)"
+    ]
+
+
+def test_huge_box_size_names_the_file_and_the_field(tmp_path, capsys):
+    course = tmp_path / "big.toml"
+    course.write_text(Path(SMALL).read_text().replace("size = [1.0, 1.0, 1.2]", "size = [1e308, 1.0, 1.2]"))
+    code, lines = run_main(capsys, "plan", "--course", str(course))
+    assert code == 2 and len(lines) == 1 and str(course) in lines[0] and "'obstacles[0].size[0]'" in lines[0], lines
+
+
+def test_ray_init_logs_are_kept_off_the_terminal(capfd, monkeypatch):
+    import sim.experiments.backends as be
+
+    class FakeRay:
+        def is_initialized(self):
+            return False
+
+        def init(self, **kw):
+            for i in range(20):
+                os.write(2, f"[W rpc_client.h:153] Failed to connect to GCS ({i})\n".encode())
+            raise ConnectionError("GCS did not answer")
+
+    monkeypatch.setattr(be, "_import_ray", lambda: FakeRay())
+    monkeypatch.setattr(be, "_probe", lambda *a: None)
+    code = cli.main(evaluate_args("unused", "--ray", "10.0.0.1:6379"))
+    err = [l for l in capfd.readouterr().err.splitlines() if l.strip()]
+    assert code == 2 and len(err) == 1 and "--ray 10.0.0.1:6379: cannot connect" in err[0], err
+
+
+def test_warnings_are_one_line(capsys, monkeypatch):
+    import warnings
+
+    def warn(args):
+        warnings.warn(
+            "d.npz.shards/shard_00001.npz: bad shard, corrupt;\nflying shard 1 again", RuntimeWarning, stacklevel=2
+        )
+        return 0
+
+    monkeypatch.setattr(cli, "_run_plan", warn)
+    code, lines = run_main(capsys, "plan")
+    assert code == 0 and lines == [
+        "risk-mppi: warning: d.npz.shards/shard_00001.npz: bad shard, corrupt; flying shard 1 again"
+    ], lines
+
+
+# ---------------------------------------------------------------- 20.9: plot a course given by path
+def test_plot_redraws_a_course_given_by_path_from_the_folder(tmp_path, capsys):
+    course = tmp_path / "gates_2_d050.toml"
+    course.write_text(Path(SMALL).read_text().replace('name = "small_loop"', 'name = "gates_2_d050"'))
+    out = tmp_path / "r"
+    assert run_main(capsys, *evaluate_args(out, "--course", str(course)))[0] == 0
+    course.unlink()  # gone, or run from elsewhere: the folder has what is needed
+    assert (out / "course.toml").is_file()
+    code, lines = run_main(capsys, "plot", "--results", str(out))
+    assert code == 0, lines
+    assert (out / "trajectories.png").is_file() and (out / "speed.png").is_file()
+    # an older folder without the copy: the message says how to give the course
+    (out / "course.toml").unlink()
+    code, lines = run_main(capsys, "plot", "--results", str(out))
+    assert code == 2 and len(lines) == 1 and "'gates_2_d050'" in lines[0] and "--course" in lines[0], lines

@@ -341,7 +341,10 @@ def _build(data: dict, path: Path, vehicle_radius: float) -> Course:
     diagonal = float(np.linalg.norm(np.subtract(bounds[1], bounds[0])))
     if goal_radius > diagonal:
         c.fail("laps.goal_radius", f"must be <= the flight volume's diagonal {diagonal:.3f} m, got {goal_radius!r}")
-    world = World(obstacles, bounds)
+    try:
+        world = World(obstacles, bounds)
+    except ValueError as e:  # the world's own range checks: named with the file
+        c.fail("bounds", str(e))
     _check_clear(c, world, np.asarray([start.position]), ["start.position"], vehicle_radius)
     _check_clear(c, world, goals, [f"laps.goals[{i}]" for i in range(len(goals))], vehicle_radius)
     goals.setflags(write=False)
@@ -407,6 +410,21 @@ def _parse_obstacles(c: _Checker, value) -> tuple[Obstacle, ...]:
 
 
 def _make_obstacle(c: _Checker, kind: str, raw: dict, key: str, name: str) -> Obstacle:
+    """The obstacle ``key``; the primitive's own range checks (``Box.size[0] must be <= ...``)
+    are reported with the file and the key (``FILE: 'obstacles[0].size[0]': must be ...``)."""
+    try:
+        return _obstacle(c, kind, raw, key, name)
+    except ValueError as e:
+        msg = str(e)
+        if msg.startswith(f"{c.path}:"):
+            raise
+        field, _, rest = msg.partition(" ")
+        if "." in field and rest:  # "Box.size[0] must be ..." -> 'obstacles[0].size[0]': must be ...
+            c.fail(f"{key}.{field.split('.', 1)[1]}", rest)
+        c.fail(key, msg)
+
+
+def _obstacle(c: _Checker, kind: str, raw: dict, key: str, name: str) -> Obstacle:
     center = c.vec3(raw["center"], f"{key}.center")
     if kind == "box":
         return Box(

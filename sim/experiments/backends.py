@@ -292,6 +292,35 @@ def _import_ray():
     return ray
 
 
+class _Captured:
+    text = ""
+
+
+@contextlib.contextmanager
+def _stderr_captured():
+    """Everything written to file descriptor 2 (C++ logs included) while the block runs goes to
+    a temporary file instead; its text is in the yielded object's ``text`` afterwards."""
+    import tempfile
+
+    out = _Captured()
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no fd 2 (a daemon): nothing to capture
+        yield out
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield out
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            out.text = tmp.read().decode("utf-8", "replace")
+
+
 def _probe(address: str, timeout: float) -> None:
     """Fail fast (ValueError, one line) if nothing listens at ``host:port`` (``ray://`` allowed)."""
     hostport = address.split("://", 1)[-1].rstrip("/")
@@ -347,10 +376,13 @@ class RayBackend:
             kwargs["include_dashboard"] = False  # only for starting an instance
         where = "a local Ray instance" if target in (None, "local") else target
         try:  # in this thread (Ray installs signal handlers); an address was probed above, so this is bounded
-            ray.init(**kwargs)
+            with _stderr_captured() as captured:  # Ray's core logs its retries to fd 2 itself
+                ray.init(**kwargs)
         except Exception as e:  # noqa: BLE001 - ConnectionError, RuntimeError, ... become one line
             msg = " ".join(str(e).split()) or type(e).__name__
             raise ValueError(f"--ray {self.address}: cannot connect to {where} ({msg[:300]})") from None
+        if captured.text.strip() and os.environ.get("RISK_MPPI_DEBUG"):
+            sys.stderr.write(captured.text)
 
     def describe(self) -> str:
         ray = self._ray

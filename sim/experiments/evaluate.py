@@ -98,7 +98,8 @@ def evaluate_spec(
     :meth:`ClosedLoopResult.summary` and :func:`~sim.experiments.outdir.run_key`), plus the
     entries of ``meta``. With ``out`` (checked writable before anything is built or flown:
     :func:`~sim.experiments.outdir.check_output_dir`) it also writes ``results.json``,
-    ``series_<planner>.npz`` and the figures there. ``results.json`` is replaced at once by one
+    ``series_<planner>.npz``, a copy of the course file (``course.toml``) and the figures there.
+    ``results.json`` is replaced at once by one
     with ``"complete": false`` and the ``requested`` planners (an older file never looks
     current), rewritten after every lap (``"in_progress"``: the laps so far of the planner being
     flown; in-process runs only) and every planner, and gets ``"complete": true`` at the end. On
@@ -134,8 +135,18 @@ def evaluate_spec(
     kept = _resumable(out, key, names, overwrite, afresh_if_only) if out is not None else {}
     run = _Evaluation(spec, names, out, key, kept, meta, on_lap, on_run)
     run.write()  # the fresh, incomplete file (with the kept planners) replaces any older results.json at once
+    if out is not None:
+        _keep_course(out, spec.course)
     run.fly(workers, backend)
     return run.finish(figures)
+
+
+def _keep_course(out: Path, course: Course) -> None:
+    """A copy of the course file in ``out`` (:data:`sim.experiments.plots.COURSE_FILE`): ``risk-mppi
+    plot`` redraws from it wherever the course came from (a path, a generated file)."""
+    src = Path(course.path) if course.path is not None else None
+    if src is not None and src.is_file():
+        files.write_bytes_atomic(out / plots.COURSE_FILE, src.read_bytes())
 
 
 def _resumable(out: Path, key: dict, names: list, overwrite: bool, afresh_if_only=()) -> dict:

@@ -54,9 +54,9 @@ def check_output_dir(path, name: str = "--out") -> Path:
         path = Path(os.fspath(path))
     except TypeError:
         validate.fail(name, "a folder path", path)
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"{name} {str(path)!r} is not a folder (a file of that name exists)")
     try:
+        if path.exists() and not path.is_dir():
+            raise ValueError(f"{name} {str(path)!r} is not a folder (a file of that name exists)")
         path.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=path)
         os.close(fd)

@@ -17,7 +17,6 @@ and of a suite (:func:`plot_suite`, read from its output folder):
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,23 +70,59 @@ class SavedRun:
 def load_runs(results_dir) -> tuple[dict, dict[str, SavedRun]]:
     """``results.json`` and every ``series_<planner>.npz`` of an evaluation folder."""
     d = Path(results_dir)
-    report = json.loads((d / "results.json").read_text())
+    path = d / "results.json"
+    if not path.is_file():
+        raise ValueError(f"{d}: no results.json (an output folder of `risk-mppi evaluate`)")
+    from .outdir import read_json_object, series_complete
+
+    report = read_json_object(path)
+    planners = report.get("planners")
+    if not isinstance(planners, dict) or not planners:
+        raise ValueError(f"{path}: 'planners' must be an object of planner results, got {planners!r:.60}")
     runs = {}
-    for name, summary in report["planners"].items():
-        with np.load(d / f"series_{name}.npz", allow_pickle=False) as z:
+    for name, summary in planners.items():
+        series_path = d / f"series_{name}.npz"
+        laps = summary.get("laps") if isinstance(summary, dict) else None
+        if not isinstance(laps, list) or not all(isinstance(l, dict) and "completed" in l for l in laps):
+            raise ValueError(f"{path}: 'planners.{name}.laps' must be a list of laps (as evaluate writes it)")
+        if not series_complete(series_path):
+            raise ValueError(f"{series_path}: missing or not a complete series file (rerun evaluate for {name!r})")
+        with np.load(series_path, allow_pickle=False) as z:
             series = {k: z[k] for k in z.files if k != "events"}
             events = [_Event(tuple(row[1:])) for row in z["events"]]
-        runs[name] = SavedRun(
-            series, events, [_Lap(bool(l["completed"]), l.get("segments", [])) for l in summary["laps"]]
-        )
+        runs[name] = SavedRun(series, events, [_Lap(bool(l["completed"]), l.get("segments", [])) for l in laps])
     return report, runs
 
 
 def replot(results_dir, course: Course | str | None = None) -> list[Path]:
     """Redraw the figures of an evaluation folder from its saved series, without flying again."""
     report, runs = load_runs(results_dir)
-    course = load(course or report["course"]) if not isinstance(course, Course) else course
+    if course is None:
+        course = saved_course(results_dir, report)
+    elif not isinstance(course, Course):
+        course = load(course)
     return plot_all(course, runs, Path(results_dir))
+
+
+#: the copy of the flown course file that :func:`sim.experiments.evaluate.evaluate` keeps in its
+#: output folder, so that the figures can be redrawn wherever the course came from
+COURSE_FILE = "course.toml"
+
+
+def saved_course(results_dir, report: dict) -> Course:
+    """The course of an evaluation folder: its ``course.toml`` (:data:`COURSE_FILE`), else the
+    shipped course named in ``results.json``; ``ValueError`` saying how to give it otherwise."""
+    copy = Path(results_dir) / COURSE_FILE
+    if copy.is_file():
+        return load(copy)
+    name = report.get("course")
+    try:
+        return load(str(name))
+    except ValueError as e:
+        raise ValueError(
+            f"{Path(results_dir) / 'results.json'}: its course {name!r} cannot be loaded ({e}) and the folder has "
+            f"no {COURSE_FILE}; pass --course PATH"
+        ) from None
 
 
 COLORS = {"risk": "tab:blue", "no-risk": "tab:orange", "vmax-linear": "tab:green", "inflate": "tab:purple"}
