@@ -401,9 +401,14 @@ def _run_benchmark(args) -> int:
 
 # ---------------------------------------------------------------------------- plan
 def _add_plan_args(p):
-    p.add_argument("--course", default="paper_sim")
-    p.add_argument("--seed", type=_seed, default=0, help="noise seed, an integer >= 0")
-    p.add_argument("--risk", choices=["none", "mlp", "vmax-linear"], default="none")
+    p.add_argument("--course", default="paper_sim", help="a name from sim/courses/ or a path to a course TOML")
+    p.add_argument("--seed", type=_seed, default=0, help="the planner's sampling seed, an integer >= 0")
+    p.add_argument(
+        "--risk",
+        choices=["none", "mlp", "vmax-linear"],
+        default="none",
+        help="the risk term: none (default), the shipped MLP bound, or the v_max-linear bound",
+    )
 
 
 def _run_plan(args) -> int:
@@ -451,6 +456,14 @@ _DELEGATED = {
 }
 
 
+_DELEGATED_HELP = {
+    "collect": "fly random trajectories in the simulator and record the tracking-error dataset (.npz)",
+    "train": "fit and calibrate the risk models on a dataset and write their checkpoints",
+    "courses": "procedural obstacle courses: generate one, list the families, plot a course",
+    "import-log": "a flight-log CSV (commanded and measured states) as a training dataset (.npz)",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     from torch_mppi._version import __version__
 
@@ -464,12 +477,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_evaluate_args(sub.add_parser("evaluate", help="closed-loop laps of a course, several planners"))
     _add_benchmark_args(sub.add_parser("benchmark", help="every planner on every course of a generated suite"))
-    _add_plan_args(sub.add_parser("plan", help="plan once from a course's start and print the plan"))
+    _add_plan_args(
+        sub.add_parser(
+            "plan",
+            help="plan once from a course's start and print the plan",
+            description="Plan once from a course's start toward its first goal and print the waypoints, "
+            "feasibility, clearance and cost terms.",
+        )
+    )
     pp = sub.add_parser("plot", help="redraw the figures of an evaluation folder from its saved series")
     pp.add_argument("--results", required=True, help="output folder of `risk-mppi evaluate`")
     pp.add_argument("--course", default=None, help="course name or path (default: the one in results.json)")
     for name, module in _DELEGATED.items():
-        p = sub.add_parser(name, help=f"see python -m {module} --help")
+        p = sub.add_parser(name, help=_DELEGATED_HELP[name], description=_DELEGATED_HELP[name])
         try:
             importlib.import_module(module).add_arguments(p)
         except (ImportError, AttributeError) as e:  # pragma: no cover - partial checkout

@@ -622,3 +622,49 @@ def test_plot_redraws_a_course_given_by_path_from_the_folder(tmp_path, capsys):
     (out / "course.toml").unlink()
     code, lines = run_main(capsys, "plot", "--results", str(out))
     assert code == 2 and len(lines) == 1 and "'gates_2_d050'" in lines[0] and "--course" in lines[0], lines
+
+
+# ---------------------------------------------------------------- 20.11: help and exit codes
+def test_top_level_help_describes_every_command(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    out = capsys.readouterr().out
+    assert "see python -m" not in out
+    for name in ("collect", "train", "courses", "import-log"):
+        line = next(l for l in out.splitlines() if l.strip().startswith(name + " "))
+        assert len(line.split(None, 1)[1]) > 20, line
+
+
+def test_plan_help_describes_its_options(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["plan", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "a path to a course TOML" in out and "seed" in out and "v_max-linear bound" in out
+
+
+def test_noise_scale_zero_is_accepted():
+    args = cli.build_parser().parse_args(["benchmark", "--suite", "dev", "--out", "x", "--noise-scale", "0"])
+    assert args.noise_scale == 0.0
+    from sim.experiments.suite import scaled_noise
+    from sim.sensors import OdometryNoise
+
+    n = scaled_noise(OdometryNoise(), 0.0)
+    assert (n.position, n.velocity, n.attitude, n.body_rate) == (0.0, 0.0, 0.0, 0.0)
+
+
+def test_benchmark_with_every_course_excluded_exits_2_with_the_reason(tmp_path, capsys):
+    out = tmp_path / "b"
+    code, lines = run_main(
+        capsys, "benchmark", "--suite", "dev", "--families", "gates", "--vehicle-radius", "1.0", "--out", str(out)
+    )
+    assert code == 2 and len(lines) == 1 and "every course of the suite is excluded" in lines[0], lines
+    assert "gates-0" in lines[0] and "inside an obstacle" in lines[0]
+    assert not (out / "suite.json").exists()
+
+
+def test_a_dataset_that_is_no_npz_gets_no_allow_pickle_hint(tmp_path, capsys):
+    bad = tmp_path / "data.npz"
+    bad.write_text("t,x\n0,1\n")
+    code, lines = run_main(capsys, "train", "--data", str(bad), "--out", str(tmp_path / "t"))
+    assert code == 2 and len(lines) == 1 and str(bad) in lines[0] and "not an .npz dataset" in lines[0], lines
+    assert "allow_pickle" not in lines[0] and "pickle" not in lines[0]

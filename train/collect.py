@@ -183,6 +183,13 @@ def _read_npz(path: Path) -> dict:
     not a readable, pickle-free npz (a ``.npy`` array, damaged bytes, ...)."""
     if not path.is_file():
         raise FileNotFoundError(f"{path}: dataset not found (make one with `risk-mppi collect`)")
+    with open(path, "rb") as fh:  # numpy's hint for a foreign file (allow_pickle=...) would mislead
+        head = fh.read(6)
+    if not head.startswith((b"PK", b"\x93NUMPY")):
+        raise ValueError(
+            f"{path}: not an .npz dataset (not a zip archive: starts with {head!r}); make one with "
+            f"`risk-mppi collect` or `risk-mppi import-log`"
+        )
     try:
         z = np.load(path, allow_pickle=False)
     except Exception as e:  # a file-format boundary: any parse failure is bad input

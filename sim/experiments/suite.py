@@ -295,6 +295,12 @@ def run_suite(
     excluded = [] if vehicle_radius is None else _unplannable(courses, config, loop.vehicle)
     gone = {(e["family"], e["seed"]) for e in excluded}
     courses = [c for c in courses if (c[0], c[1]) not in gone]
+    if not courses:  # nothing would be flown: bad input, not an empty success
+        e = excluded[0]
+        raise ValueError(
+            f"--vehicle-radius {load_vehicle(loop.vehicle).collision_radius:g}: every course of the suite is "
+            f"excluded ({len(excluded)}; {e['family']}-{e['seed']}: {e['reason']}); try a smaller radius"
+        )
     preset = PlannerConfig() if config is None else config
     run = _SuiteRun(out, _plain(args), names, on_course)
     run.fly(courses, (loop, preset, checkpoints or {}, seed), workers, backend)
