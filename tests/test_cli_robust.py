@@ -668,3 +668,31 @@ def test_a_dataset_that_is_no_npz_gets_no_allow_pickle_hint(tmp_path, capsys):
     code, lines = run_main(capsys, "train", "--data", str(bad), "--out", str(tmp_path / "t"))
     assert code == 2 and len(lines) == 1 and str(bad) in lines[0] and "not an .npz dataset" in lines[0], lines
     assert "allow_pickle" not in lines[0] and "pickle" not in lines[0]
+
+
+# ---------------------------------------------------------------- 20.8: train's limits, all at once
+def test_train_names_all_its_data_limits_together(log_csv, tmp_path, capsys):
+    data = tmp_path / "few.npz"
+    code, _ = run_main(capsys, "import-log", "--in", str(log_csv), "--out", str(data), "--stride", "0.25")
+    assert code == 0  # 5 segments of one contiguous piece: one group
+    out = tmp_path / "ck"
+    code, lines = run_main(capsys, "train", "--data", str(data), "--out", str(out))
+    assert code == 2 and len(lines) == 1 and str(data) in lines[0], lines
+    line = lines[0]
+    assert "M = 5 segments < 50 (a longer log or a shorter --stride)" in line
+    assert "1 group(s) are too few for the 60/20/20 split by group" in line
+    assert not out.exists() or list(out.iterdir()) == []
+
+
+def test_train_limits_report_calibration_resplits_and_constant_speed():
+    from train import limits
+
+    group = np.repeat(np.arange(80), 1)  # 80 pieces of one segment each
+    v = np.linspace(0.5, 2.0, 80)
+    found = limits.problems(group, v, alpha=0.05, seed=0, resplits=5, imported=True)
+    assert len(found) == 2, found
+    assert "calibration split holds 16 segments, alpha = 0.05 needs at least n = 19" in found[0]
+    assert "resplit" in found[1] and "--resplits 0" in found[1]
+    assert limits.problems(np.arange(200), np.linspace(0.5, 2.0, 200), 0.05, 0, 5) == []
+    flat = limits.problems(np.arange(200), np.full(200, 0.5), 0.05, 0, 5)
+    assert len(flat) == 1 and "v_max spans only 0 m/s" in flat[0] and "degenerate" in flat[0]

@@ -50,6 +50,7 @@ from risk_models.fit import dataset_hash, evaluate_bound, fit_mlp, fit_vmax_line
 from risk_models.hausdorff import LABELS
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
+from train import limits
 from train.collect import load_dataset as _load_npz
 from train.logs import SAMPLE_ARRAYS, check_real_finite, check_sample_dataset
 from train.logs import planner_features as _sample_features
@@ -81,15 +82,16 @@ def _label_column(data: dict, path, label: str) -> np.ndarray:
     return d.astype(np.float64)
 
 
-def load_dataset(path) -> dict:
+def load_dataset(path, min_trajectories: int = 50) -> dict:
     """A training dataset: :func:`train.collect.load_dataset` (arrays + ``metadata`` dict) with
     the arrays this script reads checked: ``coefficients (M, P, 6, 3)``, ``T ()`` > 0,
-    ``d_hausdorff (M,)`` >= 0 and not all zero, all finite numbers, ``group (M,)`` integers, M >= 50.
+    ``d_hausdorff (M,)`` >= 0 and not all zero, all finite numbers, ``group (M,)`` integers,
+    M >= ``min_trajectories``.
     FileNotFoundError for a missing file, else ValueError naming the file."""
     path = Path(path)
     data = _load_npz(path)
     if "coefficients" not in data and all(k in data for k in SAMPLE_ARRAYS):
-        return check_sample_dataset(data, path)  # samples, no splines: train.logs checks them
+        return check_sample_dataset(data, path, min_trajectories)  # samples, no splines: train.logs checks them
     missing = [k for k in REQUIRED if k not in data]
     if missing:
         raise ValueError(
@@ -108,8 +110,8 @@ def load_dataset(path) -> dict:
         raise ValueError(f"{path}: coefficients must have shape ({M}, P, 6, 3), got {c.shape}")
     if g.shape != (M,) or g.dtype.kind not in "iu":
         raise ValueError(f"{path}: group must be ({M},) integers, got {g.dtype} {g.shape}")
-    if M < 50:
-        raise ValueError(f"{path}: too small dataset (M = {M} < 50 trajectories)")
+    if M < min_trajectories:
+        raise ValueError(f"{path}: too small dataset (M = {M} < {min_trajectories} trajectories)")
     if (d < 0).any():
         raise ValueError(f"{path}: d_hausdorff must be >= 0 [m], got min {float(d.min())!r}")
     if not (d > 0).any():
@@ -332,7 +334,11 @@ def train(
     log = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
     force = validate.boolean(force, "force")
     label = validate.one_of(label, "label", tuple(LABELS))
-    data = load_dataset(data_path)
+    alpha = validate.number(alpha, "alpha", positive=True)
+    if alpha >= 1:
+        validate.fail("alpha", "in (0, 1)", alpha)
+    resplits = validate.integer(resplits, "resplits", min=0, max=1000)
+    data = load_dataset(data_path, min_trajectories=1)  # its size is checked with the other limits below
     d_h = _label_column(data, data_path, label)
     meta = data["metadata"]
     vehicle = _vehicle_name(meta, vehicle, data_path)
@@ -343,7 +349,10 @@ def train(
     group = data["group"]
     log(f"features for {len(d_h)} trajectories ...")
     X, v = _planner_features(data, data_path, spec, cfg)
-    tr, cal, te = split_by_group(group, (0.6, 0.2, 0.2), seed)
+    found = limits.problems(group, v, alpha, seed, resplits, imported="coefficients" not in data)
+    if found:  # every limit at once, before any fitting
+        raise ValueError(f"{data_path}: cannot train on this dataset: {'; '.join(found)}")
+    tr, cal, te = split_by_group(group, limits.FRACTIONS, seed)
     log(f"split by group: train {len(tr)}, calibration {len(cal)}, test {len(te)}")
     models, raw, hist = _fit(X, v, d_h, group, tr, spec, seed, max_epochs, patience, log)
     main = _calibrate(models, raw, d_h, cal, te, alpha)
@@ -395,8 +404,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     if not 0 < validate.number(args.alpha, "--alpha") < 1:
         validate.fail("--alpha", "in (0, 1)", args.alpha)
-    validate.integer(args.resplits, "--resplits", min=0)
-    validate.integer(args.max_epochs, "--max-epochs", min=1)
+    validate.integer(args.resplits, "--resplits", min=0, max=1000)
+    validate.integer(args.max_epochs, "--max-epochs", min=1, max=100_000)
+    validate.integer(args.seed, "--seed", min=0, max=2**32 - 1)
     train(
         args.data,
         args.out,
