@@ -696,3 +696,19 @@ def test_train_limits_report_calibration_resplits_and_constant_speed():
     assert limits.problems(np.arange(200), np.linspace(0.5, 2.0, 200), 0.05, 0, 5) == []
     flat = limits.problems(np.arange(200), np.full(200, 0.5), 0.05, 0, 5)
     assert len(flat) == 1 and "v_max spans only 0 m/s" in flat[0] and "degenerate" in flat[0]
+
+
+def test_collect_import_and_config_fields_have_upper_bounds(log_csv, tmp_path, capsys):
+    code, lines = run_main(
+        capsys, "collect", "--out", str(tmp_path / "d.npz"), "--trajectories", "1000000000", "--seed", "0"
+    )
+    assert code == 2 and len(lines) == 1 and "trajectories must be an integer <= 10000000" in lines[0], lines
+    assert not (tmp_path / "d.npz").exists() and not (tmp_path / "d.npz.shards").exists()
+    code, lines = run_main(
+        capsys, "import-log", "--in", str(log_csv), "--out", str(tmp_path / "o.npz"), "--stride", "1e-9"
+    )
+    assert code == 2 and len(lines) == 1 and "--stride must be >= the sample period 0.02 s" in lines[0], lines
+    with pytest.raises(ValueError, match="laps must be an integer <= 10000"):
+        ClosedLoopConfig(laps=10**9)
+    with pytest.raises(ValueError, match="lap_timeout must be <= 3600 s"):
+        ClosedLoopConfig(lap_timeout=1e308)

@@ -90,6 +90,7 @@ SCHEMA_VERSION = 2  # 2: d_window_directed
 RECORD_RATE = 50.0
 DEFAULT_SHARD_SIZE = 512
 DEFAULT_BATCH_SIZE = 512
+MAX_TRAJECTORIES = 10_000_000  # an upper bound on --trajectories and --shard-size (a typo would fly for weeks)
 ARRAYS = (
     "t",
     "coefficients",
@@ -483,12 +484,14 @@ def _checked_arguments(trajectories, seed, workers, shard_size, batch_size, vehi
     from sim.sensors import OdometryNoise
     from sim.vehicle import load_vehicle
 
-    M = validate.integer(trajectories, "trajectories", min=1)
-    seed = validate.integer(seed, "seed", min=0)
-    shard_size = validate.integer(shard_size, "shard_size", min=1)
-    workers = min(2, os.cpu_count() or 1) if workers is None else validate.integer(workers, "workers", min=1)
+    M = validate.integer(trajectories, "trajectories", min=1, max=MAX_TRAJECTORIES)
+    seed = validate.integer(seed, "seed", min=0, max=2**32 - 1)
+    shard_size = validate.integer(shard_size, "shard_size", min=1, max=MAX_TRAJECTORIES)
+    workers = min(2, os.cpu_count() or 1) if workers is None else validate.integer(workers, "workers", min=1, max=256)
     batch = (
-        min(DEFAULT_BATCH_SIZE, shard_size) if batch_size is None else validate.integer(batch_size, "batch_size", min=1)
+        min(DEFAULT_BATCH_SIZE, shard_size)
+        if batch_size is None
+        else validate.integer(batch_size, "batch_size", min=1, max=100_000)
     )
     if shard_size % batch:
         raise ValueError(f"batch_size {batch} must divide shard_size {shard_size}")

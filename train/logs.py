@@ -276,6 +276,8 @@ def from_arrays(
     stride = segment if stride is None else validate.number(stride, "stride", positive=True)
     t, pos, vel, acc, meas, jerk = _checked_log(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk, where)
     period = _sample_period(t, where)
+    if stride < period * (1 - 1e-6):  # finer than the samples: the same segments over and over (and no end)
+        raise ValueError(f"{where.source}: --stride must be >= the sample period {period:.4g} s, got {stride:g}")
     starts, ends = _pieces(t, period)
     if jerk is None:
         jerk = _differentiated_jerk(acc, t, starts, ends)

@@ -94,6 +94,10 @@ __all__ = [
 #: error of the polyline is at most a_max dt^2 / 8 (0.12 mm at 1 g)
 PATH_DT = 0.01
 
+#: upper bounds of :class:`ClosedLoopConfig` (the CLI's flags have the same)
+MAX_LAPS = 10_000
+MAX_LAP_TIMEOUT = 3600.0  # [s] of simulated time
+
 #: where a replan starts (:attr:`ClosedLoopConfig.replan_from`; see the module doc)
 REPLAN_FROM = ("commanded", "measured")
 #: how the bound is calibrated in flight (:attr:`ClosedLoopConfig.calibration`; see the module doc)
@@ -154,9 +158,11 @@ class ClosedLoopConfig:
 
     def __post_init__(self):
         put = lambda name, value: object.__setattr__(self, name, value)  # frozen: canonical values
-        put("laps", validate.integer(self.laps, "laps", min=1))
+        put("laps", validate.integer(self.laps, "laps", min=1, max=MAX_LAPS))
         for name in ("replan_period", "lap_timeout", "record_rate"):
             put(name, validate.number(getattr(self, name), name, positive=True))
+        if self.lap_timeout > MAX_LAP_TIMEOUT:
+            validate.fail("lap_timeout", f"<= {MAX_LAP_TIMEOUT:g} s", self.lap_timeout)
         put("physical", validate.boolean(self.physical, "physical"))
         if self.noise is not None and not isinstance(self.noise, OdometryNoise):
             validate.fail("noise", "an OdometryNoise or None", self.noise)
