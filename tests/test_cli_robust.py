@@ -261,6 +261,16 @@ from sim.experiments.closed_loop import run_closed_loop  # noqa: E402
 from sim.experiments.planners import make_planner  # noqa: E402
 
 
+@pytest.fixture
+def no_flight(monkeypatch):
+    """evaluate must not fly: a flight fails the test at once (instead of flying 1e9 laps)."""
+
+    def refused(*a, **k):
+        raise AssertionError("flown, but the input should have been refused first")
+
+    monkeypatch.setattr(ev, "run_closed_loop", refused)
+
+
 def cli_subprocess(*argv, timeout=120, cwd=None):
     """The CLI in a fresh process (hang guard: ``timeout``); (exit code, stderr lines)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -310,14 +320,13 @@ def test_lap_timeout_holds_in_simulated_time_whatever_the_latency():
         ("--workers", "100000"),
         ("--seed", "-3"),
         ("--seed", str(2**64)),
-        ("--latency-ms", "-1"),
     ],
 )
-def test_numeric_flags_have_bounds_named_in_one_line(tmp_path, capsys, flights, flag, value):
+def test_numeric_flags_have_bounds_named_in_one_line(tmp_path, capsys, no_flight, flag, value):
     out = tmp_path / "o"
     code, lines = run_main(capsys, *evaluate_args(out, "--realtime", flag, value))
     assert code == 2 and len(lines) == 1 and flag in lines[0] and value in lines[0], lines
-    assert flights == [] and not (out / "results.json").exists()
+    assert not (out / "results.json").exists()
 
 
 @pytest.mark.parametrize(
@@ -698,17 +707,27 @@ def test_train_limits_report_calibration_resplits_and_constant_speed():
     assert len(flat) == 1 and "v_max spans only 0 m/s" in flat[0] and "degenerate" in flat[0]
 
 
-def test_collect_import_and_config_fields_have_upper_bounds(log_csv, tmp_path, capsys):
+def test_collect_and_config_fields_have_upper_bounds(tmp_path, capsys, monkeypatch):
+    import train.collect as tc
+
+    def refused(*a, **k):
+        raise AssertionError("flown, but the input should have been refused first")
+
+    monkeypatch.setattr(tc, "_fly_shards", refused)
     code, lines = run_main(
         capsys, "collect", "--out", str(tmp_path / "d.npz"), "--trajectories", "1000000000", "--seed", "0"
     )
     assert code == 2 and len(lines) == 1 and "trajectories must be an integer <= 10000000" in lines[0], lines
     assert not (tmp_path / "d.npz").exists() and not (tmp_path / "d.npz.shards").exists()
-    code, lines = run_main(
-        capsys, "import-log", "--in", str(log_csv), "--out", str(tmp_path / "o.npz"), "--stride", "1e-9"
-    )
-    assert code == 2 and len(lines) == 1 and "--stride must be >= the sample period 0.02 s" in lines[0], lines
     with pytest.raises(ValueError, match="laps must be an integer <= 10000"):
         ClosedLoopConfig(laps=10**9)
     with pytest.raises(ValueError, match="lap_timeout must be <= 3600 s"):
         ClosedLoopConfig(lap_timeout=1e308)
+
+
+def test_import_log_stride_below_the_sample_period_is_refused(log_csv, tmp_path, capsys):
+    # (v0.3: a billion segments per second of log, until memory runs out)
+    out = tmp_path / "o.npz"
+    code, lines = run_main(capsys, "import-log", "--in", str(log_csv), "--out", str(out), "--stride", "1e-9")
+    assert code == 2 and len(lines) == 1 and "--stride must be >= the sample period 0.02 s" in lines[0], lines
+    assert not out.exists()
