@@ -390,6 +390,12 @@ def _run_benchmark(args) -> int:
             backend=backend,
         )
     out = Path(args.out)
+    if not doc["courses"] and doc.get("excluded"):  # nothing was flown: bad input, not an empty success
+        e = doc["excluded"][0]
+        raise ValueError(
+            f"--vehicle-radius {doc['vehicle_radius_m']:g}: every course of the suite is excluded "
+            f"({len(doc['excluded'])}, listed in {out / 'suite.json'}; {e['dir']}: {e['reason']}); try a smaller radius"
+        )
     print((out / "suite.md").read_text())
     print(
         f"wrote {out / 'suite.json'}, {out / 'suite.md'}"

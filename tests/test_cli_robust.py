@@ -668,7 +668,7 @@ def test_benchmark_with_every_course_excluded_exits_2_with_the_reason(tmp_path, 
     )
     assert code == 2 and len(lines) == 1 and "every course of the suite is excluded" in lines[0], lines
     assert "gates-0" in lines[0] and "inside an obstacle" in lines[0]
-    assert not (out / "suite.json").exists()
+    assert json.loads((out / "suite.json").read_text())["courses"] == []  # the record of the exclusions
 
 
 def test_a_dataset_that_is_no_npz_gets_no_allow_pickle_hint(tmp_path, capsys):

@@ -295,12 +295,6 @@ def run_suite(
     excluded = [] if vehicle_radius is None else _unplannable(courses, config, loop.vehicle)
     gone = {(e["family"], e["seed"]) for e in excluded}
     courses = [c for c in courses if (c[0], c[1]) not in gone]
-    if not courses:  # nothing would be flown: bad input, not an empty success
-        e = excluded[0]
-        raise ValueError(
-            f"--vehicle-radius {load_vehicle(loop.vehicle).collision_radius:g}: every course of the suite is "
-            f"excluded ({len(excluded)}; {e['family']}-{e['seed']}: {e['reason']}); try a smaller radius"
-        )
     preset = PlannerConfig() if config is None else config
     run = _SuiteRun(out, _plain(args), names, on_course)
     run.fly(courses, (loop, preset, checkpoints or {}, seed), workers, backend)
@@ -412,7 +406,7 @@ def _write_suite(out: Path, args: dict, courses: list[tuple], excluded: list, fi
     }
     files.write_json_atomic(out / "suite.json", doc)
     files.write_text_atomic(out / "suite.md", format_markdown(doc))
-    if figures:
+    if figures and rows:  # no course flown (all excluded): nothing to draw
         doc["figures"] = [str(p) for p in plots.plot_suite(doc, out)]
         files.write_json_atomic(out / "suite.json", doc)
     return doc
