@@ -529,7 +529,13 @@ def _main(argv) -> int:
             return _run_plan(args)
         if args.command == "plot":
             return _run_plot(args)
-        return int(importlib.import_module(_DELEGATED[args.command]).run(args) or 0)
+        run = importlib.import_module(_DELEGATED[args.command]).run
+        if args.command == "train":  # its --out folder, like evaluate's: one process at a time
+            from sim.experiments.outdir import lock_output_dir
+
+            with lock_output_dir(args.out):
+                return int(run(args) or 0)
+        return int(run(args) or 0)
     except UsageError as e:
         print(str(e), file=sys.stderr)
         return EXIT_USAGE

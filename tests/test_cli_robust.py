@@ -402,6 +402,8 @@ def test_second_process_on_the_same_out_is_refused_at_once_naming_the_pid(tmp_pa
         assert flights == [] and not (out / "results.json").exists()
         code, lines = run_main(capsys, "benchmark", "--suite", "dev", "--out", str(out), "--no-progress")
         assert code == 2 and f"PID {holder.pid}" in lines[0]
+        code, lines = run_main(capsys, "train", "--data", str(tmp_path / "none.npz"), "--out", str(out))
+        assert code == 2 and len(lines) == 1 and f"PID {holder.pid}" in lines[0], lines
     finally:
         holder.kill()
         holder.wait()
