@@ -32,6 +32,7 @@ import importlib
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 EXIT_USAGE = 2  # bad input: one line naming the file or field
@@ -75,6 +76,29 @@ _positive_int = _arg_type(int, lambda v: v >= 1, "a positive integer")
 _positive_float = _arg_type(float, lambda v: 0 < v < float("inf"), "a positive number")
 _nonneg_float = _arg_type(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
 _int = _arg_type(int, lambda v: True, "an integer")
+
+
+def _int_in(lo: int, hi: int):
+    return _arg_type(int, lambda v: lo <= v <= hi, f"an integer in [{lo}, {hi}]")
+
+
+def _float_in(lo: float, hi: float, open_lo: bool = False):
+    ok = (lambda v: lo < v <= hi) if open_lo else (lambda v: lo <= v <= hi)
+    return _arg_type(float, ok, f"a number in {'(' if open_lo else '['}{lo:g}, {hi:g}]")
+
+
+#: upper bounds of the numeric flags: a value past them is a typo (or hostile), and would hang,
+#: exhaust memory or overflow before anything useful happens
+MAX_LAPS = 10_000
+MAX_SEED = 2**32 - 1  # numpy's SeedSequence and every seed derived from it stay in range
+MAX_LAP_TIMEOUT_S = 3600.0  # an hour of simulated time per lap
+MAX_LATENCY_MS = 60_000.0  # the library then checks it against the planner horizon (--replan-period too)
+MAX_WORKERS = 256
+MAX_NOISE_SCALE = 100.0
+MAX_VEHICLE_RADIUS_M = 1.0
+_laps = _int_in(1, MAX_LAPS)
+_seed = _int_in(0, MAX_SEED)
+_workers = _int_in(1, MAX_WORKERS)
 
 
 def _name_list(what: str, choices):
@@ -125,14 +149,20 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time (<= the planner horizon)"
     )
-    p.add_argument("--lap-timeout", type=_positive_float, default=60.0, help="a lap taking longer [s] is not completed")
+    p.add_argument(
+        "--lap-timeout",
+        type=_float_in(0.0, MAX_LAP_TIMEOUT_S, open_lo=True),
+        default=60.0,
+        help="a lap taking longer [s] of simulated time (whatever the latency) is not completed",
+    )
     p.add_argument("--physical", action="store_true", help="real contacts instead of ghost obstacles")
     p.add_argument("--realtime", action="store_true", help="time does not pause while planning")
     p.add_argument(
         "--latency-ms",
-        type=_nonneg_float,
+        type=_float_in(0.0, MAX_LATENCY_MS),
         default=None,
-        help="(with --realtime) simulated planner latency; default: each plan's measured wall time",
+        help="(with --realtime) simulated planner latency, <= the planner horizon; default: each plan's measured "
+        "wall time",
     )
     p.add_argument(
         "--replan-from",
@@ -153,7 +183,7 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
         default=CALIBRATIONS[0],
         help="the risk bound as shipped (default) or recalibrated online in flight (AdaptiveConformal)",
     )
-    p.add_argument("--workers", type=_positive_int, default=1, help="fly in parallel processes")
+    p.add_argument("--workers", type=_workers, default=1, help=f"fly in parallel processes (<= {MAX_WORKERS})")
     add_ray_argument(p)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
@@ -164,31 +194,35 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
 
 def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--course", default="paper_sim", help="a name from sim/courses/ or a path to a course TOML")
-    p.add_argument("--laps", type=_positive_int, default=5)
+    p.add_argument("--laps", type=_laps, default=5, help=f"laps per planner (<= {MAX_LAPS})")
     p.add_argument(
         "--planners",
         type=_planner_list,
         default=["risk", "no-risk"],
         help="comma-separated: " + ", ".join(_planners()),
     )
-    p.add_argument("--seed", type=_int, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="noise seed, an integer >= 0")
     p.add_argument(
         "--out",
         default=None,
         help="output folder (default results/<course>, results/demo for demo); "
-        "a restart with the same arguments resumes: finished planners are not flown again",
+        "a restart with the same arguments resumes: finished planners are not flown again (and are kept when "
+        "--planners lists others)",
     )
-    if demo:  # the main job always flies afresh: a demo that refused to rerun after an upgrade would be broken
-        p.set_defaults(force=True)
-    else:
-        p.add_argument(
-            "--force",
-            action="store_true",
-            help="start afresh in --out even if its results.json was made with other arguments",
-        )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="start afresh in --out even if its results.json was made with other arguments"
+        + (" (a demo made by an older version of the code is replaced without it)" if demo else ""),
+    )
     _add_loop_args(p)
     if demo:
         p.set_defaults(workers=2)
+
+
+#: run-key fields (sim.experiments.outdir.run_key) that only a new version of the code changes: a
+#: results/demo that differs in nothing else is replaced (other arguments are refused without --force)
+DEMO_UPGRADE_FIELDS = ("planner_config", "vehicle", "course.sha256")
 
 
 def loop_config(args):
@@ -234,6 +268,7 @@ def _run_evaluate(args, demo: bool = False) -> int:
     from sim.courses import load
     from sim.experiments.backends import open_ray
     from sim.experiments.evaluate import evaluate
+    from sim.experiments.outdir import lock_output_dir
     from sim.experiments.planners import planner_preset
     from sim.experiments.report import format_table
 
@@ -243,17 +278,16 @@ def _run_evaluate(args, demo: bool = False) -> int:
     out = Path(args.out) if args.out else Path("results") / ("demo" if demo else course.name)
     total = args.laps * len(args.planners)
 
-    connected = contextlib.ExitStack()  # a bad --ray fails here, in one line, before the bar is drawn
-    backend = connected.enter_context(open_ray(args.ray))
-    bar = tqdm(total=total, desc=f"{course.name}", unit="lap", disable=args.no_progress)
-
     def on_lap(name, lap):
         bar.set_postfix_str(f"{name} lap {lap.lap + 1}: {lap.lap_time_s:.1f} s, {lap.collisions} coll.")
         bar.update(1)
 
     t0 = time.time()
-    try:
-        with connected:
+    with contextlib.ExitStack() as held:
+        held.enter_context(lock_output_dir(out))  # a second process on --out is refused at once
+        backend = held.enter_context(open_ray(args.ray))  # a bad --ray fails here, before the bar is drawn
+        bar = tqdm(total=total, desc=f"{course.name}", unit="lap", disable=args.no_progress)
+        try:
             remote = args.workers > 1 or backend is not None  # on_lap is not called there
             report = evaluate(
                 course,
@@ -270,10 +304,12 @@ def _run_evaluate(args, demo: bool = False) -> int:
                 on_lap=on_lap,
                 backend=backend,
                 overwrite=args.force,
+                # the demo after an upgrade: what the code sets (not the user) may differ, it flies afresh
+                afresh_if_only=DEMO_UPGRADE_FIELDS if demo else (),
                 on_run=(lambda name, r: bar.update(len(r.laps))) if remote else None,
             )
-    finally:
-        bar.close()
+        finally:
+            bar.close()
     print(
         f"\n{course.name}: {args.laps} laps per planner, seed {args.seed}, replan every {args.replan_period:g} s "
         f"({time.time() - t0:.0f} s wall)\n"
@@ -302,20 +338,20 @@ def _add_benchmark_args(p: argparse.ArgumentParser) -> None:
         default=["risk", "no-risk"],
         help="comma-separated: " + ", ".join(_planners()),
     )
-    p.add_argument("--laps", type=_positive_int, default=1)
-    p.add_argument("--seed", type=_int, default=0)
+    p.add_argument("--laps", type=_laps, default=1, help=f"laps per planner and course (<= {MAX_LAPS})")
+    p.add_argument("--seed", type=_seed, default=0, help="noise seed, an integer >= 0")
     p.add_argument("--out", required=True, help="output folder (a restart with the same arguments resumes)")
     p.add_argument(
         "--vehicle-radius",
-        type=_positive_float,
+        type=_float_in(0.0, MAX_VEHICLE_RADIUS_M, open_lo=True),
         default=None,
         help="collision radius [m] of the flown vehicle and the planner (default: the vehicle TOML's)",
     )
     p.add_argument(
         "--noise-scale",
-        type=_positive_float,
+        type=_float_in(0.0, MAX_NOISE_SCALE),
         default=1.0,
-        help="factor on the odometry noise's standard deviations (default 1)",
+        help="factor on the odometry noise's standard deviations (default 1; 0: no noise)",
     )
     _add_loop_args(p)
 
@@ -325,6 +361,7 @@ def _run_benchmark(args) -> int:
     import torch
 
     from sim.experiments.backends import open_ray
+    from sim.experiments.outdir import lock_output_dir
     from sim.experiments.planners import planner_preset
     from sim.experiments.suite import run_suite
 
@@ -337,7 +374,7 @@ def _run_benchmark(args) -> int:
         if not args.no_progress:
             print(f"  {family}-{seed}: {what}", file=sys.stderr)
 
-    with open_ray(args.ray) as backend:
+    with lock_output_dir(args.out), open_ray(args.ray) as backend:
         doc = run_suite(
             args.suite,
             args.courses_per_family,
@@ -359,6 +396,12 @@ def _run_benchmark(args) -> int:
             backend=backend,
         )
     out = Path(args.out)
+    if not doc["courses"] and doc.get("excluded"):  # nothing was flown: bad input, not an empty success
+        e = doc["excluded"][0]
+        raise ValueError(
+            f"--vehicle-radius {doc['vehicle_radius_m']:g}: every course of the suite is excluded "
+            f"({len(doc['excluded'])}, listed in {out / 'suite.json'}; {e['dir']}: {e['reason']}); try a smaller radius"
+        )
     print((out / "suite.md").read_text())
     print(
         f"wrote {out / 'suite.json'}, {out / 'suite.md'}"
@@ -370,9 +413,14 @@ def _run_benchmark(args) -> int:
 
 # ---------------------------------------------------------------------------- plan
 def _add_plan_args(p):
-    p.add_argument("--course", default="paper_sim")
-    p.add_argument("--seed", type=_int, default=0)
-    p.add_argument("--risk", choices=["none", "mlp", "vmax-linear"], default="none")
+    p.add_argument("--course", default="paper_sim", help="a name from sim/courses/ or a path to a course TOML")
+    p.add_argument("--seed", type=_seed, default=0, help="the planner's sampling seed, an integer >= 0")
+    p.add_argument(
+        "--risk",
+        choices=["none", "mlp", "vmax-linear"],
+        default="none",
+        help="the risk term: none (default), the shipped MLP bound, or the v_max-linear bound",
+    )
 
 
 def _run_plan(args) -> int:
@@ -405,7 +453,7 @@ def _run_plot(args) -> int:
 
     d = Path(args.results)
     if not (d / "results.json").is_file():
-        raise FileNotFoundError(f"{d}: no results.json (an output folder of `risk-mppi evaluate`)")
+        raise ValueError(f"{d}: no results.json (an output folder of `risk-mppi evaluate`)")
     for p in replot(d, args.course):
         print(f"wrote {p}")
     return 0
@@ -417,6 +465,14 @@ _DELEGATED = {
     "train": "train.risk",
     "courses": "sim.courses.generate",
     "import-log": "train.logs",
+}
+
+
+_DELEGATED_HELP = {
+    "collect": "fly random trajectories in the simulator and record the tracking-error dataset (.npz)",
+    "train": "fit and calibrate the risk models on a dataset and write their checkpoints",
+    "courses": "procedural obstacle courses: generate one, list the families, plot a course",
+    "import-log": "a flight-log CSV (commanded and measured states) as a training dataset (.npz)",
 }
 
 
@@ -433,12 +489,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_evaluate_args(sub.add_parser("evaluate", help="closed-loop laps of a course, several planners"))
     _add_benchmark_args(sub.add_parser("benchmark", help="every planner on every course of a generated suite"))
-    _add_plan_args(sub.add_parser("plan", help="plan once from a course's start and print the plan"))
+    _add_plan_args(
+        sub.add_parser(
+            "plan",
+            help="plan once from a course's start and print the plan",
+            description="Plan once from a course's start toward its first goal and print the waypoints, "
+            "feasibility, clearance and cost terms.",
+        )
+    )
     pp = sub.add_parser("plot", help="redraw the figures of an evaluation folder from its saved series")
     pp.add_argument("--results", required=True, help="output folder of `risk-mppi evaluate`")
     pp.add_argument("--course", default=None, help="course name or path (default: the one in results.json)")
     for name, module in _DELEGATED.items():
-        p = sub.add_parser(name, help=f"see python -m {module} --help")
+        p = sub.add_parser(name, help=_DELEGATED_HELP[name], description=_DELEGATED_HELP[name])
         try:
             importlib.import_module(module).add_arguments(p)
         except (ImportError, AttributeError) as e:  # pragma: no cover - partial checkout
@@ -446,7 +509,18 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings (a bad shard that is flown again, say) as one line, not Python's two-line format."""
+    print(f"risk-mppi: warning: {' '.join(str(message).split())}", file=sys.stderr if file is None else file)
+
+
 def main(argv=None) -> int:
+    with warnings.catch_warnings():  # restores the previous warning display when main returns
+        warnings.showwarning = _show_warning
+        return _main(argv)
+
+
+def _main(argv) -> int:
     try:
         ap = build_parser()
         args = ap.parse_args(argv)
@@ -461,7 +535,13 @@ def main(argv=None) -> int:
             return _run_plan(args)
         if args.command == "plot":
             return _run_plot(args)
-        return int(importlib.import_module(_DELEGATED[args.command]).run(args) or 0)
+        run = importlib.import_module(_DELEGATED[args.command]).run
+        if args.command == "train":  # its --out folder, like evaluate's: one process at a time
+            from sim.experiments.outdir import lock_output_dir
+
+            with lock_output_dir(args.out):
+                return int(run(args) or 0)
+        return int(run(args) or 0)
     except UsageError as e:
         print(str(e), file=sys.stderr)
         return EXIT_USAGE
@@ -489,8 +569,9 @@ def describe_error(e: BaseException) -> tuple[int, str]:
     if isinstance(e, ValueError):
         return EXIT_USAGE, f"risk-mppi: error: {msg}"
     if isinstance(e, OSError) and (e.filename is not None or isinstance(e, (FileNotFoundError, PermissionError))):
-        where = e.filename if e.filename is not None else "?"
-        return EXIT_USAGE, f"risk-mppi: error: {where}: {e.strerror or msg}"
+        if e.filename is None:
+            return EXIT_USAGE, f"risk-mppi: error: {e.strerror or msg}"
+        return EXIT_USAGE, f"risk-mppi: error: {e.filename}: {e.strerror or msg}"
     if isinstance(e, MemoryError):
         return EXIT_INTERNAL, (
             "risk-mppi: error: out of memory"

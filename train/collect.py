@@ -90,6 +90,7 @@ SCHEMA_VERSION = 2  # 2: d_window_directed
 RECORD_RATE = 50.0
 DEFAULT_SHARD_SIZE = 512
 DEFAULT_BATCH_SIZE = 512
+MAX_TRAJECTORIES = 10_000_000  # an upper bound on --trajectories and --shard-size (a typo would fly for weeks)
 ARRAYS = (
     "t",
     "coefficients",
@@ -183,6 +184,13 @@ def _read_npz(path: Path) -> dict:
     not a readable, pickle-free npz (a ``.npy`` array, damaged bytes, ...)."""
     if not path.is_file():
         raise FileNotFoundError(f"{path}: dataset not found (make one with `risk-mppi collect`)")
+    with open(path, "rb") as fh:  # numpy's hint for a foreign file (allow_pickle=...) would mislead
+        head = fh.read(6)
+    if not head.startswith((b"PK", b"\x93NUMPY")):
+        raise ValueError(
+            f"{path}: not an .npz dataset (not a zip archive: starts with {head!r}); make one with "
+            f"`risk-mppi collect` or `risk-mppi import-log`"
+        )
     try:
         z = np.load(path, allow_pickle=False)
     except Exception as e:  # a file-format boundary: any parse failure is bad input
@@ -477,12 +485,14 @@ def _checked_arguments(trajectories, seed, workers, shard_size, batch_size, vehi
     from sim.sensors import OdometryNoise
     from sim.vehicle import load_vehicle
 
-    M = validate.integer(trajectories, "trajectories", min=1)
-    seed = validate.integer(seed, "seed", min=0)
-    shard_size = validate.integer(shard_size, "shard_size", min=1)
-    workers = min(2, os.cpu_count() or 1) if workers is None else validate.integer(workers, "workers", min=1)
+    M = validate.integer(trajectories, "trajectories", min=1, max=MAX_TRAJECTORIES)
+    seed = validate.integer(seed, "seed", min=0, max=2**32 - 1)
+    shard_size = validate.integer(shard_size, "shard_size", min=1, max=MAX_TRAJECTORIES)
+    workers = min(2, os.cpu_count() or 1) if workers is None else validate.integer(workers, "workers", min=1, max=256)
     batch = (
-        min(DEFAULT_BATCH_SIZE, shard_size) if batch_size is None else validate.integer(batch_size, "batch_size", min=1)
+        min(DEFAULT_BATCH_SIZE, shard_size)
+        if batch_size is None
+        else validate.integer(batch_size, "batch_size", min=1, max=100_000)
     )
     if shard_size % batch:
         raise ValueError(f"batch_size {batch} must divide shard_size {shard_size}")

@@ -54,6 +54,7 @@ def evaluate(
     meta: dict | None = None,
     backend=None,
     overwrite: bool = False,
+    afresh_if_only: Sequence[str] = (),
 ) -> dict:
     """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed`` (paired runs):
     :func:`evaluate_spec` of ``RunSpec.build(course, laps, replan_period, loop=loop,
@@ -73,6 +74,7 @@ def evaluate(
         meta=meta,
         backend=backend,
         overwrite=overwrite,
+        afresh_if_only=afresh_if_only,
     )
 
 
@@ -87,6 +89,7 @@ def evaluate_spec(
     meta: dict | None = None,
     backend=None,
     overwrite: bool = False,
+    afresh_if_only: Sequence[str] = (),
 ) -> dict:
     """Fly every planner of ``planners`` on the run ``spec`` (paired: the same course, loop and seed).
 
@@ -95,7 +98,8 @@ def evaluate_spec(
     :meth:`ClosedLoopResult.summary` and :func:`~sim.experiments.outdir.run_key`), plus the
     entries of ``meta``. With ``out`` (checked writable before anything is built or flown:
     :func:`~sim.experiments.outdir.check_output_dir`) it also writes ``results.json``,
-    ``series_<planner>.npz`` and the figures there. ``results.json`` is replaced at once by one
+    ``series_<planner>.npz``, a copy of the course file (``course.toml``) and the figures there.
+    ``results.json`` is replaced at once by one
     with ``"complete": false`` and the ``requested`` planners (an older file never looks
     current), rewritten after every lap (``"in_progress"``: the laps so far of the planner being
     flown; in-process runs only) and every planner, and gets ``"complete": true`` at the end. On
@@ -107,11 +111,15 @@ def evaluate_spec(
     (:func:`~sim.experiments.outdir.finished_planners`) is kept and not flown again; only the
     others are flown, then the report is completed and the figures are drawn from all runs (the
     kept ones from their saved series, :func:`sim.experiments.plots.load_runs`). Finished
-    planners that are not requested now are left out of the new report. The per-lap
+    planners that are not requested now are kept too (a rerun with another ``planners`` list
+    adds to the finished ones; ``requested`` says what this call asked for). The per-lap
     ``in_progress`` data of an unfinished planner is not resumed: that planner is flown again
     from its first lap. A ``results.json`` written with another run key is refused
     (``ValueError`` naming the file and the differing fields) unless ``overwrite=True``
-    (``--force``: start afresh); one without a ``run_key`` (an older version) is replaced.
+    (``--force``: start afresh); one without a ``run_key`` (an older version) is replaced, and so
+    is one that differs only in fields of ``afresh_if_only`` (run-key fields such as
+    ``"planner_config"`` or ``"course.sha256"``: the demo's, which a new version of the code
+    changes, not its user).
     ``on_run`` / ``on_lap`` are called only for the planners flown.
 
     ``workers > 1`` (or a :mod:`sim.experiments.backends` ``backend``) flies the planners in
@@ -123,14 +131,25 @@ def evaluate_spec(
     overwrite = validate.boolean(overwrite, "overwrite")
     out = check_output_dir(out) if out is not None else None
     key = run_key(spec)
-    kept = _resumable(out, key, names, overwrite) if out is not None else {}
+    afresh_if_only = tuple(afresh_if_only)
+    kept = _resumable(out, key, names, overwrite, afresh_if_only) if out is not None else {}
     run = _Evaluation(spec, names, out, key, kept, meta, on_lap, on_run)
     run.write()  # the fresh, incomplete file (with the kept planners) replaces any older results.json at once
+    if out is not None:
+        _keep_course(out, spec.course)
     run.fly(workers, backend)
     return run.finish(figures)
 
 
-def _resumable(out: Path, key: dict, names: list, overwrite: bool) -> dict:
+def _keep_course(out: Path, course: Course) -> None:
+    """A copy of the course file in ``out`` (:data:`sim.experiments.plots.COURSE_FILE`): ``risk-mppi
+    plot`` redraws from it wherever the course came from (a path, a generated file)."""
+    src = Path(course.path) if course.path is not None else None
+    if src is not None and src.is_file():
+        files.write_bytes_atomic(out / plots.COURSE_FILE, src.read_bytes())
+
+
+def _resumable(out: Path, key: dict, names: list, overwrite: bool, afresh_if_only=()) -> dict:
     """The finished planners' summaries of ``out/results.json`` if it was written by the same
     run key (``{}`` if there is no such file, with ``overwrite``, or for a file of an older
     version without a ``run_key``, which is replaced as before); ``ValueError`` naming the file
@@ -142,18 +161,20 @@ def _resumable(out: Path, key: dict, names: list, overwrite: bool) -> dict:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(
-            f"{path}: cannot be read as JSON ({e}); pass overwrite=True (--force) to start afresh, "
-            f"or use another output folder"
+            f"{path}: cannot be read as JSON ({e}); pass --force to start afresh, or use another output folder"
         ) from None
     if not isinstance(doc, dict) or "run_key" not in doc:
         return {}  # an older results.json (no run_key): not resumable, replaced as before
     diff = key_differences(key, doc["run_key"])
+    if diff and all(d in afresh_if_only or d.split(".")[0] in afresh_if_only for d in diff):
+        return {}  # e.g. the demo after an upgrade: started afresh
     if diff:
         raise ValueError(
             f"{path} was written by other arguments (differs in: {', '.join(diff)}); pass "
-            f"overwrite=True (--force) to start afresh, or use another output folder"
+            f"--force to start afresh, or use another output folder"
         )
-    return finished_planners(out, doc.get("planners"), names)
+    before = doc.get("planners") if isinstance(doc.get("planners"), dict) else {}
+    return finished_planners(out, before, list(before) + [n for n in names if n not in before])
 
 
 def _worker(spec: RunSpec, name: str):
@@ -170,6 +191,7 @@ class _Evaluation:
         self.spec, self.names, self.out, self.kept = spec, names, out, kept
         self.on_lap, self.on_run = on_lap, on_run
         self.todo = [n for n in names if n not in kept]
+        self.order = list(kept) + self.todo  # every planner of the report: the kept ones first, in their order
         # built here first: a missing or broken checkpoint fails before any flight
         self.built = {n: make_planner(n, spec.course, spec.planner_config, spec.checkpoints) for n in self.todo}
         horizon = min((p.config.horizon for p in self.built.values()), default=float("inf"))
@@ -177,6 +199,11 @@ class _Evaluation:
             raise ValueError(
                 f"replan_period must be <= the planner horizon {horizon:g} s (P * T: a plan must "
                 f"cover the period it is flown), got {spec.loop.replan_period:g}"
+            )
+        if spec.loop.latency_s is not None and spec.loop.latency_s > horizon:
+            raise ValueError(
+                f"latency_s must be <= the planner horizon {horizon:g} s (--latency-ms {horizon * 1e3:g}: a plan "
+                f"must take over before the one flown ends), got {spec.loop.latency_s:g}"
             )
         self.report = {
             "course": spec.course.name,
@@ -243,13 +270,13 @@ class _Evaluation:
             raise EvaluationInterrupted(self.kept_message()) from None
 
     def finish(self, figures: bool) -> dict:
-        self.report["planners"] = {n: self.report["planners"][n] for n in self.names}
+        self.report["planners"] = {n: self.report["planners"][n] for n in self.order}
         self.report["complete"] = True
         if self.out is not None and figures:
             if self.kept:  # the kept runs from their saved series (the file on disk lists every planner by now)
                 saved = plots.load_runs(self.out)[1]
                 self.results.update({n: saved[n] for n in self.kept})
-            runs = {n: self.results[n] for n in self.names}
+            runs = {n: self.results[n] for n in self.order}
             self.report["figures"] = [str(p) for p in plots.plot_all(self.spec.course, runs, self.out)]
         self.write()
         return self.report
