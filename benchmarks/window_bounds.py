@@ -51,12 +51,23 @@ def main(argv=None) -> int:
     cfg = PlannerConfig.paper()
     t = torch.linspace(0.0, cfg.horizon, cfg.K)
     C, T, X = data["coefficients"][te], float(data["T"]), data["plan_inputs"][te]
+    sym = np.asarray(data["d_flown"], float)[te]
+    # the tracking error at takeover: the true position minus the plan's start, and its part
+    # along the commanded velocity (lag)
+    e = data["true_pos"][te] - data["start"][te, 0]
+    v0 = data["start"][te, 1]
+    u = v0 / np.maximum(np.linalg.norm(v0, axis=1, keepdims=True), 1e-9)
+    along = np.abs((e * u).sum(1))
     rows, raw = {}, {}
     for name in MODELS:
         est = risk_models.load(ROOT / "checkpoints" / name)
         b = predict(est, C, T, t, inputs=X)
         raw[name] = predict(est.estimator, C, T, t, inputs=X)
-        rows[name] = {"coverage": proportion(int((d <= b).sum()), len(d)), "mean_bound_m": float(b.mean())}
+        rows[name] = {
+            "coverage": proportion(int((d <= b).sum()), len(d)),
+            "mean_bound_m": float(b.mean()),
+            "coverage_window_symmetric": float(np.mean(sym <= b)),  # v0.3's in-flight metric
+        }
     est = risk_models.load(ROOT / "checkpoints" / "crazyflie2_mlp")
     b = predict(est, C, T, t)  # no plan inputs: zero error, the default window
     rows["crazyflie2_mlp without plan inputs"] = {
@@ -69,6 +80,10 @@ def main(argv=None) -> int:
         "windows": int(len(te)),
         "flights": int(len(np.unique(data["group"][te]))),
         "label_mean_m": float(d.mean()),
+        "window_symmetric_mean_m": float(sym.mean()),
+        "takeover_error_mean_m": float(np.linalg.norm(e, axis=1).mean()),
+        "takeover_error_along_track_mean_m": float(along.mean()),
+        "speed_at_takeover_mean_m_s": float(np.linalg.norm(v0, axis=1).mean()),
         "bounds": rows,
         "equal_coverage_0.95": {"mlp_mean_bound_m": mlp, "line_mean_bound_m": line, "mlp_over_line": mlp / line},
     }
