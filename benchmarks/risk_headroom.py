@@ -35,7 +35,26 @@ trajectories are flown once more under each disturbance of ``sim/params/disturba
 (and ``none``), with fresh noise seeds; reported: coverage of the shipped MLP (and VmaxLinear)
 bound, mean label, diverged count.
 
-JSON (strict) to ``--out``; the seeds make the run reproducible.
+**Closed-loop oracle** (issue 19). The windows the closed loop executes, not whole plans from an
+exact start: ``--closed-loop-batches`` chain batches of ``--closed-loop-vehicles`` vehicles each
+fly ``--closed-loop-plans`` chained random plans exactly as ``risk-mppi collect --closed-loop``
+does (:func:`train.closed_loop.chain_shard`, with its draws of replan period in 0.05–1 s and
+latency in 0–100 ms; seed ``--seed``). Every executed window after the first plan of a flight
+is then **re-flown** ``--closed-loop-draws`` times from the same true takeover state (position,
+velocity, attitude, body rates, motor thrusts, the controller's heading and the clock's phase;
+:func:`train.closed_loop.refly_windows`, which with perfect odometry repeats the original window
+to 1e-9 m; not carried over: the odometry's pending delayed measurements, 10 ms of them by
+default) with the same plan for the same executed time, each draw with independent odometry
+noise. The label of every draw is the loop's: the directed distance from the flown window
+(the takeover point, the record samples, the end point) to the window's commanded path (the
+reference taken over from plus the plan). The oracle is the 95 % quantile of a window's draws;
+the models are evaluated on the window's plan with its plan-time inputs (the odometry estimate
+minus the reference at plan time, the window length) -- exactly what the planner is given.
+``original_within_oracle``: the share of original windows (flown in the chain) that the oracle
+covers -- near 0.95 when re-flying reproduces the loop's conditions.
+
+``--parts`` picks the sections (default all three). JSON (strict) to ``--out``; the seeds make
+the run reproducible.
 """
 
 from __future__ import annotations
@@ -54,6 +73,7 @@ import torch
 import risk_models
 from risk_models.features import over_stored
 from risk_models.files import write_json_atomic
+from risk_models.fit import predict
 from risk_models.hausdorff import checkpoint_label, directed_polyline_distance, polyline_hausdorff
 from sim.disturbances import DISTURBANCES, load_disturbance
 from sim.fly import VehicleState, fly
@@ -200,6 +220,69 @@ def shift(smp: dict, n: int, seed: int, batch: int, B: dict, label: str = "paper
     return out
 
 
+def closed_loop_oracle(
+    checkpoints: Path, vehicle: str, seed: int, n_batches: int, B: int, n_plans: int, draws: int, batch: int
+) -> dict:
+    """The closed-loop oracle of the module doc: chained windows re-flown from their takeover state."""
+    from train.closed_loop import _rows, chain_shard, refly_windows
+
+    cfg = PlannerConfig.paper()
+    t_plan = torch.linspace(0.0, cfg.horizon, cfg.K)
+    t_rows = np.linspace(0.0, cfg.horizon, 251)
+    ests = {
+        name: risk_models.load(checkpoints / f"{vehicle}_{name}") for name in ("mlp", "vmax_linear", "mlp_rescaled")
+    }
+    Ds, originals, Bs, periods, windows, t0 = [], [], {k: [] for k in ests}, [], [], time.perf_counter()
+    for k in range(n_batches):
+        recs = chain_shard(seed, k, B, n_plans, vehicle, OdometryNoise(), k * B, keep_states=True)
+        recs = [r for r in recs if r["plan"] >= 1 and r["executed_s"] > 0]  # not the take-off from hover
+        if not recs:
+            continue
+        rows = _rows(recs, t_rows, T)
+        for name, est in ests.items():
+            Bs[name].append(predict(est, rows["coefficients"], T, t_plan, inputs=rows["plan_inputs"]))
+        L = max(len(r["path"]) for r in recs)
+        paths = np.stack([np.concatenate([r["path"], np.repeat(r["path"][-1:], L - len(r["path"]), 0)]) for r in recs])
+        n = len(recs)
+        D = np.empty((n, draws))
+        for s0 in range(0, n * draws, batch):
+            idx = np.arange(s0, min(s0 + batch, n * draws)) // draws  # draws of one window side by side
+            sub_seed = int(np.random.SeedSequence([seed, 3, k, s0]).generate_state(1, np.uint32)[0])
+            flown, diverged = refly_windows([recs[i] for i in idx], vehicle, OdometryNoise(), sub_seed)
+            d = directed_polyline_distance(flown, paths[idx])
+            d[diverged] = np.nan
+            D.reshape(-1)[s0 : s0 + len(idx)] = d
+        Ds.append(D)
+        originals.append(rows["d_window_directed"])
+        periods.append(np.full(n, recs[0]["replan_period"]))
+        windows.append(rows["window_s"])
+        print(
+            f"  closed-loop batch {k}: {n} windows x {draws} draws, period {recs[0]['replan_period']:.2f} s", flush=True
+        )
+    D = np.concatenate(Ds)
+    orig = np.concatenate(originals)
+    q = np.nanquantile(D, 0.95, axis=1)
+    om = float(q.mean())
+    B_all = {name: np.concatenate(v) for name, v in Bs.items()}
+    models = {name: model_report(b, D, om) for name, b in B_all.items()}
+    return {
+        "windows": int(len(q)),
+        "draws": draws,
+        "chain_batches": n_batches,
+        "vehicles_per_batch": B,
+        "plans_per_flight": n_plans,
+        "replan_periods_s": sorted({float(p) for p in np.concatenate(periods)}),
+        "mean_window_s": float(np.concatenate(windows).mean()),
+        "diverged": int(np.isnan(D).sum()),
+        "mean_label_m": float(np.nanmean(D)),
+        "oracle_mean_m": om,
+        "original_within_oracle": float(np.mean(orig <= q)),
+        "models": models,
+        "mlp_within_1.05_of_oracle": bool(models["mlp"]["ratio_to_oracle"] <= 1.05),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
 def main(argv=None) -> int:
     tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -216,8 +299,21 @@ def main(argv=None) -> int:
         default="auto",
         help="the distance the bounds are measured against (auto: the one the MLP checkpoint was trained on)",
     )
+    ap.add_argument("--closed-loop-batches", type=int, default=16)
+    ap.add_argument("--closed-loop-vehicles", type=int, default=8)
+    ap.add_argument("--closed-loop-plans", type=int, default=12)
+    ap.add_argument("--closed-loop-draws", type=int, default=32)
+    ap.add_argument("--parts", default="headroom,shift,closed_loop", help="comma-separated sections to run")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/risk_headroom.json"))
     args = ap.parse_args(argv)
+    parts = set(args.parts.split(","))
+    if not parts or parts - {"headroom", "shift", "closed_loop"}:
+        ap.error(f"--parts: comma-separated from headroom, shift, closed_loop, got {args.parts!r}")
+    if (
+        min(args.closed_loop_batches, args.closed_loop_vehicles, args.closed_loop_plans) < 1
+        or args.closed_loop_draws < 2
+    ):
+        ap.error("need --closed-loop-batches/-vehicles/-plans >= 1 and --closed-loop-draws >= 2")
     if args.trajectories < 1 or args.draws < 2 or args.batch < 1 or args.disturbance_trajectories < 0:
         ap.error("need --trajectories >= 1, --draws >= 2, --batch >= 1, --disturbance-trajectories >= 0")
     torch.set_num_threads(1)
@@ -227,24 +323,52 @@ def main(argv=None) -> int:
     label = {"window": "window_directed", "paper": "paper_symmetric"}.get(args.label) or checkpoint_label(
         risk_models.read_metadata(Path(args.checkpoints) / f"{args.vehicle}_mlp")
     )
-    print(f"headroom ({label}): {args.trajectories} trajectories x {args.draws} draws ...", flush=True)
-    head = headroom(smp, args.draws, args.seed, args.batch, B, label)
-    print(
-        f"  oracle {head['oracle_mean_m'] * 100:.3f} cm; "
-        + "; ".join(
-            f"{k} {m['mean_bound_m'] * 100:.3f} cm ({m['ratio_to_oracle']:.3f}x, coverage {m['coverage']:.3f}, "
-            f"{m['ratio_at_0.95_coverage']:.3f}x at 0.95)"
-            for k, m in head["models"].items()
-        ),
-        flush=True,
-    )
+    head, sh, cl = {}, {}, {}
+    if "headroom" in parts:
+        print(f"headroom ({label}): {args.trajectories} trajectories x {args.draws} draws ...", flush=True)
+        head = headroom(smp, args.draws, args.seed, args.batch, B, label)
+        print(
+            f"  oracle {head['oracle_mean_m'] * 100:.3f} cm; "
+            + "; ".join(
+                f"{k} {m['mean_bound_m'] * 100:.3f} cm ({m['ratio_to_oracle']:.3f}x, coverage {m['coverage']:.3f}, "
+                f"{m['ratio_at_0.95_coverage']:.3f}x at 0.95)"
+                for k, m in head["models"].items()
+            ),
+            flush=True,
+        )
     n_shift = min(args.disturbance_trajectories, args.trajectories)
-    print(f"shift: {n_shift} trajectories per disturbance ...", flush=True)
-    sh = shift(smp, n_shift, args.seed, args.batch, B, label) if n_shift else {}
+    if "shift" in parts and n_shift:
+        print(f"shift: {n_shift} trajectories per disturbance ...", flush=True)
+        sh = shift(smp, n_shift, args.seed, args.batch, B, label)
+    if "closed_loop" in parts:
+        print("closed-loop oracle: executed windows re-flown from their takeover state ...", flush=True)
+        cl = closed_loop_oracle(
+            Path(args.checkpoints),
+            args.vehicle,
+            args.seed,
+            args.closed_loop_batches,
+            args.closed_loop_vehicles,
+            args.closed_loop_plans,
+            args.closed_loop_draws,
+            args.batch,
+        )
+        print(
+            f"  oracle {cl['oracle_mean_m'] * 1e3:.2f} mm "
+            f"(original windows covered {cl['original_within_oracle']:.3f}); "
+            + "; ".join(
+                f"{k} {m['mean_bound_m'] * 1e3:.2f} mm ({m['ratio_to_oracle']:.3f}x, coverage {m['coverage']:.3f}, "
+                f"{m['ratio_at_0.95_coverage']:.3f}x at 0.95)"
+                for k, m in cl["models"].items()
+            ),
+            flush=True,
+        )
     cmd = (
         f"nice -n 10 .venv/bin/python benchmarks/risk_headroom.py --trajectories {args.trajectories} "
         f"--draws {args.draws} --seed {args.seed} --batch {args.batch} "
-        f"--disturbance-trajectories {args.disturbance_trajectories} --label {args.label}"
+        f"--disturbance-trajectories {args.disturbance_trajectories} --label {args.label} "
+        f"--closed-loop-batches {args.closed_loop_batches} --closed-loop-vehicles {args.closed_loop_vehicles} "
+        f"--closed-loop-plans {args.closed_loop_plans} --closed-loop-draws {args.closed_loop_draws} "
+        f"--parts {args.parts}"
     )
     result = {
         "command": cmd,
@@ -259,6 +383,7 @@ def main(argv=None) -> int:
         "noise": "OdometryNoise() (default)",
         "headroom": head,
         "shift_open_loop": sh,
+        "closed_loop_oracle": cl,
         "wall_s": time.perf_counter() - t0,
         "platform": platform.platform(),
         "load_average_1min": os.getloadavg()[0],

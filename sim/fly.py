@@ -461,10 +461,22 @@ class QuadrotorBatch:
         yaw = np.zeros(self.B) if yaw is None else validate.array(yaw, "yaw", (self.B,))
         self.set_state(VehicleState(pos, np.zeros((self.B, 3)), _yaw_quat(yaw), np.zeros((self.B, 3))))
 
-    def set_state(self, state: VehicleState) -> None:
-        """Start from an arbitrary true ``state`` (motors at hover thrust); time 0; reference =
-        hold the state's position with its heading; flags, events and messages cleared."""
+    def set_state(self, state: VehicleState, motor_thrust=None, time: float = 0.0, heading=None) -> None:
+        """Start from an arbitrary true ``state``; reference = hold the state's position with its
+        heading; flags, events and messages cleared. ``motor_thrust (B, 4)`` [N]: the motors'
+        lagged thrusts (:attr:`motor_thrust` of another simulator, to continue its flight
+        exactly); default hover thrust. ``time`` [s]: the clock's start (a whole number of control
+        periods; default 0): it sets the phase of the record grid and of the odometry's
+        decimation, so a flight continued from another simulator's :attr:`time` samples at the
+        same instants. ``heading (B,)`` [rad]: the commanded heading the controller holds (another
+        simulator's ``reference.yaw``); default the state's own yaw."""
         B = self.B
+        time = validate.number(time, "time", nonneg=True)
+        if heading is not None:
+            heading = validate.array(heading, "heading", (B,)).copy()
+        steps = int(round(time / self.dt))
+        if abs(steps * self.dt - time) > 1e-6 * max(1.0, time):
+            validate.fail("time", f"a multiple of the control period {self.dt:g} s", time)
         pos = validate.array(state.pos, "state.pos", (B, 3))
         vel = validate.array(state.vel, "state.vel", (B, 3))
         quat = validate.array(state.quat, "state.quat", (B, 4))
@@ -475,18 +487,23 @@ class QuadrotorBatch:
         quat = quat / norm
         mj = self._mj
         mj.place(pos, quat, vel, omega)
-        self.motors.thrust[:] = self.params.hover_thrust / 4.0
-        self._command_cm = np.full((4, B), self.params.hover_thrust / 4.0)
+        hover = np.full((B, 4), self.params.hover_thrust / 4.0)
+        thrust = hover if motor_thrust is None else validate.array(motor_thrust, "motor_thrust", (B, 4))
+        if (thrust < 0).any():
+            validate.fail("motor_thrust", "non-negative thrusts [N]", thrust)
+        self.motors.thrust = thrust
+        self._command_cm = np.ascontiguousarray(thrust.T)
         if self.site_motors:
-            self.data.act[:] = self.params.hover_thrust / 4.0
-        self.step_count = 0
+            self.data.act[:] = thrust.reshape(-1)
+        self.step_count = steps
         self.guard.reset(mj.qpos)
         mj.prev_qpos[:] = mj.qpos
         self.contacts.reset(self._distance(pos[None])[0] if self.world is not None else np.full(B, np.inf))
         self.clearance.reset()
-        heading = np.arctan2(
-            2 * (quat[:, 0] * quat[:, 3] + quat[:, 1] * quat[:, 2]), 1 - 2 * (quat[:, 2] ** 2 + quat[:, 3] ** 2)
-        )
+        if heading is None:
+            heading = np.arctan2(
+                2 * (quat[:, 0] * quat[:, 3] + quat[:, 1] * quat[:, 2]), 1 - 2 * (quat[:, 2] ** 2 + quat[:, 3] ** 2)
+            )
         self.yaw = heading
         self.kernel.set_heading(heading)
         hold = np.zeros((B, 1, 6, 3))
@@ -505,7 +522,7 @@ class QuadrotorBatch:
 
     @property
     def time(self) -> float:
-        """Simulated time since the last reset [s]."""
+        """Simulated time [s]: since :meth:`reset`, or from :meth:`set_state`'s ``time``."""
         return self.step_count * self.dt
 
     @property
@@ -513,6 +530,12 @@ class QuadrotorBatch:
         """Copy of the true state (B, ...) now."""
         qpos, qvel = self._mj.qpos, self._mj.qvel
         return VehicleState(qpos[:, :3].copy(), qvel[:, :3].copy(), qpos[:, 3:].copy(), qvel[:, 3:].copy())
+
+    @property
+    def motor_thrust(self) -> np.ndarray:
+        """Copy of the motors' current (lagged) thrusts ``(B, 4)`` [N]: with :attr:`state`, what
+        :meth:`set_state` needs to continue a flight."""
+        return self.motors.thrust.copy()
 
     @property
     def measurement(self) -> VehicleState:

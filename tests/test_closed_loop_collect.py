@@ -13,7 +13,15 @@ from sim.experiments.planners import make_planner
 from sim.sensors import OdometryNoise
 from sim.vehicle import load_vehicle
 from torch_mppi.planner import PlannerConfig
-from train.closed_loop import _PLANNER, PERIOD_RANGE, chain_shard, collect_closed_loop, flight_draws, planner_shard
+from train.closed_loop import (
+    _PLANNER,
+    PERIOD_RANGE,
+    chain_shard,
+    collect_closed_loop,
+    flight_draws,
+    planner_shard,
+    refly_windows,
+)
 
 
 @pytest.mark.slow
@@ -121,3 +129,32 @@ def test_train_on_closed_loop_data_reads_the_plan_inputs(tmp_path):
     b = predict(shipped, z["coefficients"][:20], 2.5, t, inputs=big)
     assert not np.allclose(a, b)
     assert isinstance(PlanInputs(), PlanInputs)
+
+
+def test_refly_with_perfect_odometry_repeats_the_original_window():
+    """The closed-loop oracle re-flies kept windows from their takeover state. With perfect
+    odometry nothing random is left, so every piece of state the flight carries (pose, rates,
+    the motors' lagged thrusts) must come across: the re-flown window is the original one."""
+    from risk_models.hausdorff import directed_polyline_distance
+
+    rows = chain_shard(0, 1, 3, 3, "crazyflie2", None, 0, keep_states=True)
+    later = [r for r in rows if r["plan"] >= 1]
+    assert len(later) == 6
+    flown, diverged = refly_windows(later, "crazyflie2", None, seed=5)
+    assert not diverged.any()
+    original = np.stack([r["flown"] for r in later])
+    assert flown.shape == original.shape
+    np.testing.assert_allclose(flown, original, atol=1e-9)
+    labels = directed_polyline_distance(flown, np.stack([r["path"] for r in later]))
+    np.testing.assert_allclose(labels, [r["d_window_directed"] for r in later], atol=1e-9)
+    # and with noise the draws differ from each other
+    noisy, _ = refly_windows(later[:1] * 2, "crazyflie2", OdometryNoise(), seed=5)
+    assert np.abs(noisy[0] - noisy[1]).max() > 1e-5
+
+
+def test_refly_rejects_records_without_kept_state():
+    rows = chain_shard(0, 0, 1, 2, "crazyflie2", None, 0)
+    with pytest.raises(ValueError, match="keep_states=True"):
+        refly_windows(rows, "crazyflie2", None, seed=0)
+    with pytest.raises(ValueError, match="at least one"):
+        refly_windows([], "crazyflie2", None, seed=0)

@@ -269,3 +269,45 @@ def test_clearance_window_carries_unfinished_intervals():
     assert np.array_equal(got, [d[2]])
     got = w.take(5, d[4:])  # steps 5..8: interval 4..6, then 7..8 pending
     assert np.array_equal(got, [d[5]]) and np.array_equal(w.pending, d[7])
+
+
+def test_set_state_takes_the_motor_thrusts_and_checks_them():
+    """``set_state(..., motor_thrust=)`` continues a flight: the lagged thrusts are the given
+    ones (read back through ``motor_thrust``); a wrong shape or a negative thrust is refused."""
+    sim = QuadrotorBatch(2, noise=None)
+    sim.reset(np.tile([0.0, 0.0, 1.0], (2, 1)))
+    state = sim.state
+    hover = sim.motor_thrust
+    assert np.allclose(hover, hover[0, 0])  # reset: all four at hover
+    thrust = hover * np.array([[1.1, 0.9, 1.0, 1.2], [1.0, 1.0, 0.8, 1.0]])
+    sim.set_state(state, motor_thrust=thrust)
+    np.testing.assert_array_equal(sim.motor_thrust, thrust)
+    sim.set_state(state)
+    np.testing.assert_array_equal(sim.motor_thrust, hover)
+    with pytest.raises(ValueError, match="motor_thrust"):
+        sim.set_state(state, motor_thrust=np.ones((2, 3)))
+    with pytest.raises(ValueError, match="motor_thrust"):
+        sim.set_state(state, motor_thrust=-thrust)
+
+
+def test_set_state_starts_the_clock_and_holds_the_given_heading():
+    """``time`` sets the clock (and with it the record grid's phase): a flight continued at
+    t = 0.07 s records at the same absolute instants as the original; ``heading`` is the yaw the
+    controller holds (default the state's own). Off-grid times and bad shapes are refused."""
+    sim = QuadrotorBatch(1, noise=None, record_rate=50.0)
+    sim.reset(np.array([[0.0, 0.0, 1.0]]))
+    sim.advance(0.07)
+    state, ref = sim.state, sim.reference
+    other = QuadrotorBatch(1, noise=None, record_rate=50.0)
+    other.set_state(state, time=0.07, heading=ref.yaw)
+    assert other.time == pytest.approx(0.07)
+    np.testing.assert_array_equal(other.reference.yaw, ref.yaw)
+    a, b = sim.advance(0.1), other.advance(0.1)
+    np.testing.assert_allclose(b.t, a.t)
+    np.testing.assert_allclose(b.pos, a.pos, atol=1e-12)
+    other.set_state(state, heading=[0.3])
+    assert other.time == 0.0 and other.reference.yaw[0] == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="time"):
+        other.set_state(state, time=0.0005)
+    with pytest.raises(ValueError, match="heading"):
+        other.set_state(state, heading=[0.1, 0.2])

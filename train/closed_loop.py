@@ -198,10 +198,18 @@ def _empty_rows(K: int, P: int) -> dict:
 
 
 # ---------------------------------------------------------------------------- chain flights
-def chain_shard(seed: int, k: int, B: int, n_plans: int, vehicle: str, noise, flight0: int) -> list[dict]:
+def chain_shard(
+    seed: int, k: int, B: int, n_plans: int, vehicle: str, noise, flight0: int, keep_states: bool = False
+) -> list[dict]:
     """Chain batch ``k``: ``B`` vehicles (flights ``flight0 .. flight0 + B - 1``) each fly
     ``n_plans`` chained random plans with the batch's period and latency (module doc). Returns
-    the segment records (a diverged vehicle's flight is dropped whole)."""
+    the segment records (a diverged vehicle's flight is dropped whole).
+
+    ``keep_states``: each record also carries what re-flying its window needs (the closed-loop
+    oracle of ``benchmarks/risk_headroom.py``): ``true_quat (4,)``, ``true_omega (3,)``, ``true_thrust (4,)``
+    (the rest of the true state at takeover: attitude, body rates, the motors' lagged thrusts),
+    ``heading`` (the controller's commanded yaw [rad]), ``plan_coefficients (P, 6, 3)`` and
+    ``path (L, 3)``, the commanded path its label is measured against."""
     import torch
 
     from sim.experiments.closed_loop import PATH_DT
@@ -232,6 +240,8 @@ def chain_shard(seed: int, k: int, B: int, n_plans: int, vehicle: str, noise, fl
                 r = seg.record(t_end, (ref.pos[b], state.pos[b]))
                 r["flown"] = np.concatenate(seg.pos + [state.pos[b][None]])
                 r["executed_s"] = t_end - seg.t0
+                if keep_states:
+                    r["path"] = seg.path
                 records.append(r)
 
     for plan in range(n_plans + 1):
@@ -239,6 +249,7 @@ def chain_shard(seed: int, k: int, B: int, n_plans: int, vehicle: str, noise, fl
         if lead:
             add(sim.advance(lead * sim.dt))
         ref, state, now = sim.reference, sim.state, sim.time
+        thrust = sim.motor_thrust if keep_states else None
         close(ref, state, now)
         if plan == n_plans:
             break
@@ -263,6 +274,14 @@ def chain_shard(seed: int, k: int, B: int, n_plans: int, vehicle: str, noise, fl
                 "latency_s": lead * sim.dt,
                 "d_hat": None,
             }
+            if keep_states:
+                info.update(
+                    true_quat=state.quat[b].copy(),
+                    true_omega=state.omega[b].copy(),
+                    true_thrust=thrust[b].copy(),
+                    heading=float(ref.yaw[b]),
+                    plan_coefficients=c[b].numpy(),
+                )
             open_[b] = Segment(plan, now, info, np.concatenate(taken + [paths[b]]))
         sim.set_reference(c.numpy(), T)
         after = sim.reference
@@ -272,6 +291,58 @@ def chain_shard(seed: int, k: int, B: int, n_plans: int, vehicle: str, noise, fl
             add(sim.advance(rest * sim.dt))
     keep = set(range(flight0, flight0 + B)) - {flight0 + b for b in np.flatnonzero(sim.diverged)}
     return [r for r in records if r["group"] in keep]
+
+
+def refly_windows(records: list[dict], vehicle: str, noise, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fly the executed windows of ``records`` (kept with ``chain_shard(..., keep_states=True)``)
+    again, each from its exact true takeover state (pose, velocities, motor thrusts, commanded heading) and clock
+    (``t_start``: the record grid's phase) under its own plan, with a fresh odometry-noise stream
+    drawn from ``seed``. Windows that start at the same instant fly side by side in one batch;
+    those must have one length ``executed_s`` (as a chain batch's do). Returns ``flown (n, M, 3)``
+    in the order of ``records`` (the takeover point, the recorded samples and the end point, like
+    a record's ``flown``; a window with fewer samples, from its record grid's phase, repeats its
+    end point, which leaves its directed distance unchanged) and ``diverged (n,)``. With
+    ``noise=None`` it repeats the original flight: the check that every piece of state the
+    simulator carries is carried over (tests/test_closed_loop_collect.py)."""
+    from sim.fly import QuadrotorBatch, VehicleState
+    from train.sampling import T
+
+    if not records:
+        raise ValueError("records must hold at least one segment, got none")
+    needed = ("true_quat", "true_omega", "true_thrust", "heading", "plan_coefficients")
+    missing = [k for k in needed if k not in records[0]]
+    if missing:
+        raise ValueError(f"records lack {missing}: collect them with chain_shard(..., keep_states=True)")
+    groups: dict[float, list[int]] = {}
+    for i, r in enumerate(records):
+        groups.setdefault(round(float(r["t_start"]), 9), []).append(i)
+    flown: list = [None] * len(records)
+    diverged = np.zeros(len(records), bool)
+    for g, (t0, idx) in enumerate(sorted(groups.items())):
+        rs = [records[i] for i in idx]
+        executed = {round(float(r["executed_s"]), 9) for r in rs}
+        if len(executed) != 1:
+            raise ValueError(f"records starting at t_start={t0:g} s must share executed_s, got {sorted(executed)}")
+        sim = QuadrotorBatch(
+            len(rs),
+            vehicle=vehicle,
+            noise=noise,
+            seed=int(np.random.SeedSequence([seed, g]).generate_state(1)[0]),
+            record_rate=RECORD_RATE,
+        )
+        keys = ("true_pos", "true_vel", "true_quat", "true_omega")
+        state = VehicleState(*(np.array([r[k] for r in rs], dtype=float) for k in keys))
+        thrust = np.array([r["true_thrust"] for r in rs])
+        sim.set_state(state, motor_thrust=thrust, time=t0, heading=np.array([r["heading"] for r in rs]))
+        sim.set_reference(np.stack([r["plan_coefficients"] for r in rs]), T)
+        start = sim.state.pos
+        rec = sim.advance(executed.pop())
+        out = np.concatenate([start[:, None], rec.pos, sim.state.pos[:, None]], axis=1)
+        for j, i in enumerate(idx):
+            flown[i] = out[j]
+            diverged[i] = sim.diverged[j]
+    M = max(f.shape[0] for f in flown)
+    return np.stack([np.concatenate([f, np.repeat(f[-1:], M - len(f), 0)]) for f in flown]), diverged
 
 
 # ---------------------------------------------------------------------------- planner flights
