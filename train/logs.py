@@ -76,7 +76,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import json
 import math
 import re
@@ -354,18 +353,25 @@ def _pieces(t: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
     return np.r_[0, cuts], np.r_[cuts, len(t)]
 
 
-def _differentiated_jerk(acc: np.ndarray, t: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Jerk ``(n, 3)`` from ``acc`` within each piece: second-order differences (np.gradient,
-    edge_order 2), a difference quotient for a 2-sample piece, 0 for a lone sample."""
-    jerk = np.empty_like(acc)
+def _derivative(x: np.ndarray, t: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """The time derivative ``(n, 3)`` of ``x`` within each piece ``[starts[p], ends[p])``:
+    second-order differences (np.gradient, edge_order 2), a difference quotient for a 2-sample
+    piece, 0 for a lone sample (jerk from acceleration here; velocity and acceleration of the
+    formats of :mod:`train.log_formats` that lack them)."""
+    d = np.empty(np.shape(x), dtype=np.float64)
     for a, b in zip(starts, ends):
         if b - a >= 3:
-            jerk[a:b] = np.gradient(acc[a:b], t[a:b], axis=0, edge_order=2)
+            d[a:b] = np.gradient(x[a:b], t[a:b], axis=0, edge_order=2)
         elif b - a == 2:
-            jerk[a:b] = (acc[a + 1] - acc[a]) / (t[a + 1] - t[a])
+            d[a:b] = (x[a + 1] - x[a]) / (t[a + 1] - t[a])
         else:
-            jerk[a:b] = 0.0  # a lone sample: never part of a segment
-    return jerk
+            d[a:b] = 0.0  # a lone sample: never part of a segment
+    return d
+
+
+def _differentiated_jerk(acc: np.ndarray, t: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Jerk ``(n, 3)`` from ``acc`` within each piece (:func:`_derivative`)."""
+    return _derivative(acc, t, starts, ends)
 
 
 def _segment_starts(t, starts, ends, segment: float, stride: float, period: float, where: _Where):
@@ -457,62 +463,108 @@ def _metadata(source, t, period, starts, where: _Where, segment, stride, K, M, l
 
 
 def import_log(
-    csv_path,
+    path,
     out,
     segment: float | None = None,
     stride: float | None = None,
     K: int | None = None,
     vehicle: str | None = None,
     force: bool = False,
+    format: str | None = None,
+    commanded_topic: str | None = None,
+    actual_topic: str | None = None,
+    time: str = "header",
+    instance: int = 0,
 ) -> Path:
-    """Read ``csv_path`` (module doc), cut and label it (:func:`from_arrays`), write ``out``
-    (.npz, atomically). ``vehicle``: the name stored in the metadata, which ``risk-mppi train``
-    uses as the checkpoints' prefix (default: :func:`vehicle_from_stem` of the CSV's file name).
-    An existing ``out`` is refused unless ``force`` (``--force``), before the log is read.
-    Returns the output path; bad input raises ValueError (one line)."""
+    """Read the log at ``path`` (a CSV: module doc; a PX4 ULog or a ROS 2 / ROS 1 bag:
+    :mod:`train.log_formats`), cut and label it (:func:`from_arrays`), write ``out`` (.npz,
+    atomically). ``format``: one of ``csv, ulog, rosbag2, rosbag1``, or None to detect it from the
+    content (:func:`train.log_formats.detect_format`). ``commanded_topic``, ``actual_topic``,
+    ``time`` (``header`` or ``receive``) and ``instance``: the topics of a ULog / bag (module doc
+    of :mod:`train.log_formats`). ``vehicle``: the name stored in the metadata, which ``risk-mppi
+    train`` uses as the checkpoints' prefix (default: :func:`vehicle_from_stem` of the file or
+    folder name). An existing ``out`` is refused unless ``force`` (``--force``), before the log
+    is read. Returns the output path; bad input raises ValueError (one line)."""
     from risk_models.files import atomic_write
-    from train import collect
+    from train import collect, log_formats
 
-    path = collect._check_out(out)
-    if path.exists() and not validate.boolean(force, "force"):
-        raise ValueError(f"{path} exists; pass --force to replace it, or choose another --out")
+    out_path = collect._check_out(out)
+    if out_path.exists() and not validate.boolean(force, "force"):
+        raise ValueError(f"{out_path} exists; pass --force to replace it, or choose another --out")
+    if format is not None and format not in log_formats.FORMATS:
+        raise ValueError(f"--format must be one of {', '.join(log_formats.FORMATS)}, got {format!r}")
     if vehicle is None:
-        vehicle = vehicle_from_stem(csv_path)
+        vehicle = vehicle_from_stem(path)
     vehicle = validate.name_rule(vehicle, "--vehicle")
-    cols = read_csv(csv_path)
-    stack = lambda names: np.stack([cols[c] for c in names], -1)
-    data = from_arrays(
-        cols["t"],
-        stack(POS_COLUMNS),
-        stack(VEL_COLUMNS),
-        stack(ACC_COLUMNS),
-        stack(MEASURED_COLUMNS),
-        stack(JERK_COLUMNS) if JERK_COLUMNS[0] in cols else None,
-        segment=segment,
-        stride=stride,
-        K=K,
-        source=str(csv_path),
-        _first_row=2,
-    )
+    fmt = log_formats.detect_format(path) if format is None else format
+    if fmt == "csv":
+        for flag, value, default in (
+            ("--commanded-topic", commanded_topic, None),
+            ("--actual-topic", actual_topic, None),
+            ("--time", time, "header"),
+            ("--instance", instance, 0),
+        ):
+            if value != default:
+                raise ValueError(f"{path}: {flag} applies to ULog and ROS bags, not to a CSV log")
+        cols = read_csv(path)
+        stack = lambda names: np.stack([cols[c] for c in names], -1)
+        data = from_arrays(
+            cols["t"],
+            stack(POS_COLUMNS),
+            stack(VEL_COLUMNS),
+            stack(ACC_COLUMNS),
+            stack(MEASURED_COLUMNS),
+            stack(JERK_COLUMNS) if JERK_COLUMNS[0] in cols else None,
+            segment=segment,
+            stride=stride,
+            K=K,
+            source=str(path),
+            _first_row=2,
+        )
+        extra = {"columns": sorted(cols)}
+    else:
+        seg, _ = _planner_grid(segment, K)
+        flight = log_formats.load_flight(
+            path,
+            format=fmt,
+            commanded_topic=commanded_topic,
+            actual_topic=actual_topic,
+            time=time,
+            instance=instance,
+            segment=seg,
+        )
+        data = from_arrays(
+            flight["t"],
+            flight["cmd_pos"],
+            flight["cmd_vel"],
+            flight["cmd_acc"],
+            flight["measured_pos"],
+            segment=segment,
+            stride=stride,
+            K=K,
+            source=str(path),
+        )
+        extra = flight["meta"]
     meta = json.loads(str(data["metadata"]))
-    meta["file_sha256"] = hashlib.sha256(Path(csv_path).read_bytes()).hexdigest()
-    meta["columns"] = sorted(cols)
+    meta["format"] = fmt
+    meta["file_sha256"] = log_formats.file_sha256(path)
+    meta.update(extra)
     meta["vehicle"] = vehicle
     data["metadata"] = np.array(json.dumps(meta, sort_keys=True))
     if hasattr(collect, "content_hash"):  # the integrity checksum of collected datasets, where it exists
         data["checksum"] = np.array(collect.content_hash(data))
     try:
-        atomic_write(path, lambda tmp: collect._write_npz(tmp, data))
+        atomic_write(out_path, lambda tmp: collect._write_npz(tmp, data))
     except OSError as e:
-        raise ValueError(f"cannot write {str(path)!r}: {e.strerror or e}") from None
-    return path
+        raise ValueError(f"cannot write {str(out_path)!r}: {e.strerror or e}") from None
+    return out_path
 
 
 def vehicle_from_stem(csv_path) -> str:
     """The default vehicle name of a log: its file stem, with every character that a name cannot
     hold replaced by ``_`` (accents dropped: ``vol été`` is ``vol_ete``); ValueError asking for ``--vehicle``
     when nothing of the stem is left."""
-    stem = Path(csv_path).stem
+    stem = Path(csv_path).name if Path(csv_path).is_dir() else Path(csv_path).stem  # a ROS 2 bag folder: its name
     ascii_stem = unicodedata.normalize("NFKD", stem).encode("ascii", "ignore").decode()  # accents dropped
     name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_.\-]", "_", ascii_stem)).replace("..", "_")
     name = name if validate.NAME_RE.match(name) else "_" + name.lstrip(".-")
@@ -636,8 +688,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--in",
         dest="input",
         required=True,
-        metavar="CSV",
-        help="flight log CSV (columns: see python -m train.logs --help)",
+        metavar="LOG",
+        help="flight log: a CSV (columns: see python -m train.logs --help), a PX4 .ulg, a ROS 2 bag "
+        "(folder, .db3 or .mcap) or a ROS 1 .bag",
+    )
+    parser.add_argument(
+        "--format",
+        choices=("csv", "ulog", "rosbag2", "rosbag1"),
+        default=None,
+        help="the log's format (default: detected from its content)",
+    )
+    parser.add_argument(
+        "--commanded-topic",
+        default=None,
+        help="topic of the commanded path (ULog default: trajectory_setpoint; a ROS bag: required, "
+        "nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped or PointStamped, "
+        "trajectory_msgs/msg/MultiDOFJointTrajectory)",
+    )
+    parser.add_argument(
+        "--actual-topic",
+        default=None,
+        help="topic of the measured position (ULog default: vehicle_local_position; a ROS bag: "
+        "required, Odometry, PoseStamped or PointStamped)",
+    )
+    parser.add_argument(
+        "--time",
+        choices=("header", "receive"),
+        default="header",
+        help="ROS bags: message time from header.stamp (default) or the bag's receive time",
+    )
+    parser.add_argument(
+        "--instance",
+        type=int,
+        default=0,
+        help="ULog: the instance (multi_id) of the actual topic (default 0); the commanded one is instance 0",
     )
     parser.add_argument("--out", required=True, help="output dataset (.npz), the schema of `risk-mppi collect`")
     parser.add_argument(
@@ -669,13 +753,27 @@ def run(args: argparse.Namespace) -> int:
         stride=args.stride,
         vehicle=getattr(args, "vehicle", None),
         force=bool(getattr(args, "force", False)),
+        format=getattr(args, "format", None),
+        commanded_topic=getattr(args, "commanded_topic", None),
+        actual_topic=getattr(args, "actual_topic", None),
+        time=getattr(args, "time", "header"),
+        instance=getattr(args, "instance", 0),
     )
-    meta = json.loads(str(np.load(path, allow_pickle=False)["metadata"]))
-    if getattr(args, "vehicle", None) is None and meta["vehicle"] != Path(args.input).stem:
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["metadata"]))
+    stem = Path(args.input).name if Path(args.input).is_dir() else Path(args.input).stem
+    if getattr(args, "vehicle", None) is None and meta["vehicle"] != stem:
         print(f"note: vehicle name {meta['vehicle']!r} (from the file name; --vehicle to choose)", file=sys.stderr)
+    actual = meta.get("topics", {}).get("actual", {})
+    if len(actual.get("instances", ())) > 1:
+        print(
+            f"note: {actual['topic']} has instances {actual['instances']}; read instance {actual['instance']} "
+            f"(--instance to choose)",
+            file=sys.stderr,
+        )
     print(
         f"wrote {path}: {meta['n_segments']} segments of {meta['segment_s']:g} s from {meta['n_pieces']} "
-        f"contiguous piece(s) at {meta['rate_hz']:.4g} Hz"
+        f"contiguous piece(s) at {meta['rate_hz']:.4g} Hz ({meta['format']})"
     )
     return 0
 
