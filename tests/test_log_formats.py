@@ -1,0 +1,269 @@
+"""train/log_formats.py: PX4 ULog and ROS 2 bags into ``risk-mppi import-log``.
+
+Every log here is written by the test: ULog files byte by byte from the published format
+(https://docs.px4.io/main/en/dev_log/ulog_file_format.html: header, flag bits 'B', format 'F',
+info 'I', add-logged 'A', data 'D', dropout 'O'), ROS 2 bags with rosbags' own writer in both
+storage formats (sqlite3, MCAP). Each carries flights flown in the simulator, and the imported
+labels are checked against the simulator's own for the same flights (as tests/test_logs.py
+does for a CSV, to 2e-6 m).
+"""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+import torch
+
+from torch_mppi.trajectory import evaluate
+from train import log_formats, logs
+
+pytest.importorskip("pyulog")  # the `logs` extra (the test command installs it)
+pytest.importorskip("rosbags")
+
+B = 6  # flights
+GAP = 1.0  # [s] between flights in a log: a gap, so each flight is one piece
+T0_US = 12_345_678  # [us] the first sample's timestamp (since boot) in a ULog
+T0_NS = 1_734_000_000_123_456_789  # [ns] the first header stamp in a bag (a wall-clock time)
+
+
+# ---------------------------------------------------------------------------- the flights
+@pytest.fixture(scope="module")
+def flights():
+    """The collector's own 50 Hz flights and labels for B trajectories, and the commanded
+    splines evaluated (float64) at 100 Hz on the same clock."""
+    from train.collect import simulate_batch
+    from train.sampling import T
+
+    col = simulate_batch(3, 0, B)
+    assert not col["diverged"].any()
+    t100 = np.arange(2 * (len(col["t"]) - 1) + 1) * 0.01
+    p, v, a, _ = (x.numpy() for x in evaluate(torch.from_numpy(col["coefficients"]), T, torch.from_numpy(t100), 3))
+    _, _, a50, _ = (x.numpy() for x in evaluate(torch.from_numpy(col["coefficients"]), T, torch.from_numpy(col["t"]), 3))
+    assert np.abs(p[:, ::2] - col["commanded_pos"]).max() < 1e-5  # the same flights
+    return {"col": col, "acc50": a50, "t100": t100, "pos100": p, "vel100": v, "acc100": a}
+
+
+def check_labels(path, col, flights=range(B), atol=2e-6):
+    """The dataset at ``path`` has one segment per flight in ``flights``, labelled as the
+    simulator labelled them; returns the dataset."""
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    sel = list(flights)
+    assert len(data["d_window_directed"]) == len(sel), data["t_start"]
+    np.testing.assert_allclose(data["d_window_directed"], col["d_window_directed"][sel], rtol=0, atol=atol)
+    np.testing.assert_allclose(data["d_hausdorff"], col["d_hausdorff"][sel], rtol=0, atol=atol)
+    assert np.ptp(col["d_window_directed"][sel]) > 1e-3  # the labels differ: the match is not trivial
+    return data
+
+
+# ---------------------------------------------------------------------------- ULog, from the spec
+_CODES = {"uint64_t": "Q", "uint32_t": "I", "int32_t": "i", "uint16_t": "H", "uint8_t": "B", "float": "f", "bool": "?"}
+
+
+def _msg(kind: str, payload: bytes) -> bytes:
+    return struct.pack("<HB", len(payload), ord(kind)) + payload
+
+
+class ULogWriter:
+    """A ULog file (format version 1) built from the published message layouts."""
+
+    def __init__(self, start_us: int):
+        self.buf = bytearray(b"ULog\x01\x12\x35" + b"\x01" + struct.pack("<Q", start_us))
+        # 'B' flag bits, right after the header: compat[8], incompat[8], appended_offsets[3]
+        self.buf += _msg("B", bytes(8) + bytes(8) + struct.pack("<3Q", 0, 0, 0))
+        self.layouts, self.ids = {}, {}
+
+    def info(self, key: str, value: str):
+        v = value.encode()
+        k = f"char[{len(v)}] {key}".encode()
+        self.buf += _msg("I", struct.pack("<B", len(k)) + k + v)
+
+    def format(self, name: str, fields: list[tuple[str, str]]):
+        """'F': ``name:type field;...``; fields ``(type, name)``, arrays as ``float[3]``."""
+        text = name + ":" + "".join(f"{t} {f};" for t, f in fields)
+        self.buf += _msg("F", text.encode())
+        if fields[-1][1].startswith("_padding"):  # the spec: a trailing padding field is not logged
+            fields = fields[:-1]
+        code = "<"
+        for t, _ in fields:
+            base, _, n = t.partition("[")
+            code += (n.rstrip("]") if n else "") + _CODES[base]
+        self.layouts[name] = code
+
+    def subscribe(self, name: str, multi_id: int = 0) -> int:
+        """'A': subscribe ``name`` (instance ``multi_id``); returns its msg_id."""
+        msg_id = len(self.ids)
+        self.ids[msg_id] = name
+        self.buf += _msg("A", struct.pack("<BH", multi_id, msg_id) + name.encode())
+        return msg_id
+
+    def data(self, msg_id: int, values):
+        self.buf += _msg("D", struct.pack("<H", msg_id) + struct.pack(self.layouts[self.ids[msg_id]], *values))
+
+    def dropout(self, ms: int):
+        self.buf += _msg("O", struct.pack("<H", ms))
+
+    def write(self, path):
+        path.write_bytes(bytes(self.buf))
+        return path
+
+
+TRAJECTORY_SETPOINT = [  # PX4 v1.14 msg/TrajectorySetpoint.msg
+    ("uint64_t", "timestamp"),
+    ("float[3]", "position"),
+    ("float[3]", "velocity"),
+    ("float[3]", "acceleration"),
+    ("float[3]", "jerk"),
+    ("float", "yaw"),
+    ("float", "yawspeed"),
+]
+VEHICLE_LOCAL_POSITION = [  # the leading fields of msg/VehicleLocalPosition.msg, with a padding field
+    ("uint64_t", "timestamp"),
+    ("uint64_t", "timestamp_sample"),
+    ("bool", "xy_valid"),
+    ("bool", "z_valid"),
+    ("uint8_t[2]", "_padding0"),
+    ("float", "x"),
+    ("float", "y"),
+    ("float", "z"),
+    ("float", "vx"),
+    ("float", "vy"),
+    ("float", "vz"),
+]
+
+
+def enu_to_ned(a):
+    a = np.asarray(a, dtype=np.float64)
+    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], -1)
+
+
+def write_ulog(
+    path,
+    flights,
+    drop_both=None,
+    drop_cmd=None,
+    second_instance=0.5,
+    unset_before=25,
+    invalid=None,
+    only=range(B),
+):
+    """The flights as a PX4 ULog at 50 Hz, one flight every 5 s + GAP, in NED.
+
+    ``drop_both = (flight, first, n)``: n messages of both topics lost, with a dropout record;
+    ``drop_cmd``: of the setpoint only. ``second_instance``: a vehicle_local_position instance 1
+    offset by this many metres north. ``unset_before``: setpoints with a NaN position (PX4: not
+    set) logged before the first flight. ``invalid = (flight, k)``: an actual sample flagged
+    invalid (xy_valid false)."""
+    col, acc = flights["col"], flights["acc50"]
+    w = ULogWriter(T0_US - 10_000_000)
+    w.info("sys_name", "PX4")
+    w.info("ver_hw", "SITL")
+    w.format("trajectory_setpoint", TRAJECTORY_SETPOINT)
+    w.format("vehicle_local_position", VEHICLE_LOCAL_POSITION)
+    w.format("vehicle_status", [("uint64_t", "timestamp"), ("uint8_t", "nav_state"), ("uint8_t[7]", "_padding0")])
+    sp = w.subscribe("trajectory_setpoint")
+    lp = w.subscribe("vehicle_local_position", 0)
+    lp1 = w.subscribe("vehicle_local_position", 1) if second_instance is not None else None
+    st = w.subscribe("vehicle_status")
+    n = len(col["t"])
+    period_us = 20_000
+    nan3 = [float("nan")] * 3
+    for k in range(unset_before):  # before the flight: velocity control, no position setpoint
+        ts = T0_US - (unset_before - k) * period_us
+        w.data(sp, [ts, *nan3, 0.0, 0.0, 0.0, *nan3, *nan3, 0.0, 0.0])
+    for b in only:
+        pos, vel, a = (enu_to_ned(x[b]) for x in (col["commanded_pos"], col["commanded_vel"], acc))
+        meas = enu_to_ned(col["flown_pos"][b])
+        start = T0_US + b * int(round((5.0 + GAP) * 1e6))
+        for k in range(n):
+            ts = start + k * period_us
+            lost_both = drop_both is not None and drop_both[0] == b and drop_both[1] <= k < drop_both[1] + drop_both[2]
+            lost_cmd = drop_cmd is not None and drop_cmd[0] == b and drop_cmd[1] <= k < drop_cmd[1] + drop_cmd[2]
+            if lost_both:
+                if k == drop_both[1]:
+                    w.dropout(int(round(drop_both[2] * period_us / 1000)))
+                continue
+            if not lost_cmd:
+                w.data(sp, [ts, *pos[k], *vel[k], *a[k], 0.0, 0.0, 0.0, 0.0, 0.0])
+            valid = not (invalid is not None and invalid == (b, k))
+            w.data(lp, [ts, ts - 3000, valid, True, 0, 0, *meas[k], 0.0, 0.0, 0.0])
+            if lp1 is not None:
+                w.data(lp1, [ts, ts - 3000, True, True, 0, 0, *(meas[k] + [second_instance, 0, 0]), 0.0, 0.0, 0.0])
+            if k % 25 == 0:
+                w.data(st, [ts, 14])
+    return w.write(path)
+
+
+def test_ulog_imports_the_simulators_labels_in_enu(flights, tmp_path):
+    col = flights["col"]
+    ulg = write_ulog(tmp_path / "px4 flight.ulg", flights)
+    out = logs.import_log(ulg, tmp_path / "ulog.npz")
+    data = check_labels(out, col)
+    # features back in ENU: the commanded position at the segment's grid (0.1 s = every 5th sample)
+    np.testing.assert_allclose(data["commanded_pos"], col["commanded_pos"][:, ::5], atol=1e-6)
+    np.testing.assert_allclose(data["commanded_vel"], col["commanded_vel"][:, ::5], atol=1e-6)
+    np.testing.assert_allclose(data["flown_pos"], col["flown_pos"][:, ::5], atol=1e-6)
+    assert np.ptp(col["commanded_pos"][..., 2]) > 0.1  # z moves: a sign error would show
+    meta = json.loads(str(data["metadata"]))
+    assert meta["format"] == "ulog" and meta["vehicle"] == "px4_flight"
+    assert meta["topics"]["commanded"]["position_not_set_dropped"] == 25
+    assert meta["topics"]["actual"]["instances"] == [0, 1] and meta["dropouts"]["count"] == 0
+    assert meta["n_pieces"] == B and abs(meta["rate_hz"] - 50.0) < 1e-6
+    assert "x_enu = y_ned" in meta["frame"]
+    # the second instance (0.5 m north of the first) is read when asked for
+    out1 = logs.import_log(ulg, tmp_path / "ulog1.npz", instance=1)
+    with np.load(out1) as z:
+        assert np.all(z["d_window_directed"] > col["d_window_directed"] + 0.3)
+        np.testing.assert_allclose(z["flown_pos"][..., 1] - data["flown_pos"][..., 1], 0.5, atol=1e-5)  # north = y
+
+
+def test_ulog_dropped_messages_split_segments(flights, tmp_path):
+    """Lost messages (both topics, with the logger's dropout record; or the setpoint only; or an
+    invalid estimate) leave steps > 2 periods that cut the flight into pieces shorter than a
+    segment: those flights give no segment, the others keep their labels."""
+    col = flights["col"]
+    ulg = write_ulog(tmp_path / "drops.ulg", flights, drop_both=(1, 100, 10), drop_cmd=(3, 120, 3))
+    out = logs.import_log(ulg, tmp_path / "drops.npz")
+    data = check_labels(out, col, flights=[0, 2, 4, 5])
+    meta = json.loads(str(data["metadata"]))
+    assert meta["dropouts"] == {"count": 1, "total_ms": 200}
+    assert meta["n_pieces"] == B + 2
+    assert data["group"].tolist() == [0, 3, 6, 7]  # pieces: flight 0 | 1, 1 | 2 | 3, 3 | 4 | 5
+    # one dropped sample (a 40 ms step = 2 periods) is not a gap: the flight stays one piece
+    ulg = write_ulog(tmp_path / "one.ulg", flights, invalid=(2, 100), second_instance=None, only=[2])
+    with np.load(logs.import_log(ulg, tmp_path / "one.npz")) as z:
+        meta = json.loads(str(z["metadata"]))
+        assert meta["n_pieces"] == 1 and z["d_window_directed"].shape == (1,)
+        assert abs(z["d_window_directed"][0] - col["d_window_directed"][2]) < 2e-3  # one sample fewer
+    assert meta["topics"]["actual"]["invalid_dropped"] == 1
+
+
+def test_ulog_errors_name_the_topic_and_list_the_others(flights, tmp_path):
+    ulg = write_ulog(tmp_path / "f.ulg", flights, only=[0, 1])
+    cases = [
+        (dict(commanded_topic="vehicle_attitude_setpoint"), r"topic 'vehicle_attitude_setpoint' \(--commanded-topic\) is not in the log"),
+        (dict(actual_topic="vehicle_status"), r"topic 'vehicle_status' \(--actual-topic\) has no fields x, y, z"),
+        (dict(commanded_topic="vehicle_status"), r"topic 'vehicle_status' \(--commanded-topic\) has no position fields"),
+        (dict(instance=3), r"topic 'vehicle_local_position' \(--actual-topic\) has no instance 3 \(instances: 0, 1"),
+        (dict(segment=20.0), r"topic 'trajectory_setpoint' \(--commanded-topic\): too short: .* a segment needs 20 s"),
+    ]
+    for kw, pattern in cases:
+        with pytest.raises(ValueError, match=pattern) as e:
+            logs.import_log(ulg, tmp_path / "bad.npz", **kw)
+        line = str(e.value)
+        assert "\n" not in line and str(ulg) in line
+        if "instance" not in kw:
+            assert "topics: trajectory_setpoint (instance 0: " in line and "vehicle_status (instance 0: 22 msgs)" in line
+    assert not (tmp_path / "bad.npz").exists()
+    with pytest.raises(ValueError, match=r"--time applies to ROS bags"):
+        logs.import_log(ulg, tmp_path / "bad.npz", time="receive")
+    broken = tmp_path / "broken.ulg"
+    broken.write_bytes(ulg.read_bytes()[:16] + b"\xff" * 7)
+    with pytest.raises(ValueError, match=r"broken.ulg: not a readable ULog file \("):
+        logs.import_log(broken, tmp_path / "bad.npz")
+    # a log that ends in the middle of a message (power lost) is read up to it
+    cut = tmp_path / "cut.ulg"
+    cut.write_bytes(ulg.read_bytes()[:-7])
+    with np.load(logs.import_log(cut, tmp_path / "cut.npz")) as z:
+        assert z["d_window_directed"].shape == (2,)
