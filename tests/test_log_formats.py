@@ -267,3 +267,223 @@ def test_ulog_errors_name_the_topic_and_list_the_others(flights, tmp_path):
     cut.write_bytes(ulg.read_bytes()[:-7])
     with np.load(logs.import_log(cut, tmp_path / "cut.npz")) as z:
         assert z["d_window_directed"].shape == (2,)
+
+
+# ---------------------------------------------------------------------------- ROS 2 bags, rosbags' writer
+ODOM, POSE, POINT = log_formats.ODOMETRY, log_formats.POSE, log_formats.POINT
+MULTIDOF = log_formats.MULTIDOF
+
+
+def _yaw_quat(yaw):
+    return np.array([0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])  # ROS order x, y, z, w
+
+
+def write_bag(
+    path,
+    flights,
+    storage="sqlite3",
+    cmd_type=MULTIDOF,
+    act_type=POSE,
+    body_twist=False,
+    zero_stamps=False,
+    act_frame="map",
+    only=range(B),
+):
+    """The flights as a ROS 2 bag (rosbags.rosbag2.Writer): commanded ``/cmd`` at 100 Hz (the
+    splines), actual ``/state`` at 50 Hz (the flown positions), a ``/rosout`` string topic, one
+    flight every 5 s + GAP. Receive times lag the header stamps by 2 ms (commanded) and 5 ms (actual). ``body_twist``: the
+    commanded Odometry's twist in its child (body) frame, yawed. ``zero_stamps``: every header
+    stamp 0 (a publisher that never sets it) and the receive times exact instead."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.LATEST)
+    M = ts.types
+    col = flights["col"]
+    Time, Duration = M["builtin_interfaces/msg/Time"], M["builtin_interfaces/msg/Duration"]
+    Vec, Pt, Quat = M["geometry_msgs/msg/Vector3"], M["geometry_msgs/msg/Point"], M["geometry_msgs/msg/Quaternion"]
+    Pose, Twist = M["geometry_msgs/msg/Pose"], M["geometry_msgs/msg/Twist"]
+    cov = np.zeros(36)
+
+    def header(ns, frame):
+        ns = 0 if zero_stamps else ns
+        return M["std_msgs/msg/Header"](stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame)
+
+    def pose(p, q=(0.0, 0.0, 0.0, 1.0)):
+        return Pose(position=Pt(x=p[0], y=p[1], z=p[2]), orientation=Quat(x=q[0], y=q[1], z=q[2], w=q[3]))
+
+    def twist(v):
+        return Twist(linear=Vec(x=v[0], y=v[1], z=v[2]), angular=Vec(x=0.0, y=0.0, z=0.0))
+
+    def message(kind, ns, frame, p, v=None, a=None, yaw=0.0):
+        if kind == POSE:
+            return M[POSE](header=header(ns, frame), pose=pose(p))
+        if kind == POINT:
+            return M[POINT](header=header(ns, frame), point=Pt(x=p[0], y=p[1], z=p[2]))
+        if kind == ODOM:
+            q, child, tw = (0.0, 0.0, 0.0, 1.0), "", np.zeros(3) if v is None else v
+            if body_twist and v is not None:  # REP-105: twist in the child frame; world = R(yaw) body
+                q, child = _yaw_quat(yaw), "base_link"
+                c, s = np.cos(yaw), np.sin(yaw)
+                tw = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]])
+            return M[ODOM](
+                header=header(ns, frame),
+                child_frame_id=child,
+                pose=M["geometry_msgs/msg/PoseWithCovariance"](pose=pose(p, q), covariance=cov),
+                twist=M["geometry_msgs/msg/TwistWithCovariance"](twist=twist(tw), covariance=cov),
+            )
+        lead = 50_000_000  # a trajectory stamped 50 ms before its first point is due
+        point = M["trajectory_msgs/msg/MultiDOFJointTrajectoryPoint"](
+            transforms=[M["geometry_msgs/msg/Transform"](translation=Vec(x=p[0], y=p[1], z=p[2]), rotation=Quat(x=0.0, y=0.0, z=0.0, w=1.0))],
+            velocities=[twist(v)],
+            accelerations=[twist(a)],
+            time_from_start=Duration(sec=0, nanosec=0 if zero_stamps else lead),
+        )
+        return M[MULTIDOF](header=header(ns - lead, frame), joint_names=["base_link"], points=[point])
+
+    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
+    queue = []  # (receive ns, connection, message, type)
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        cmd = w.add_connection("/cmd", cmd_type, typestore=ts)
+        act = w.add_connection("/state", act_type, typestore=ts)
+        log = w.add_connection("/rosout", "std_msgs/msg/String", typestore=ts)
+        for b in only:
+            start = T0_NS + b * int(round((5.0 + GAP) * 1e9))
+            for k in range(len(flights["t100"])):
+                ns = start + k * 10_000_000
+                p, v, a = (flights[x][b, k] for x in ("pos100", "vel100", "acc100"))
+                queue.append((ns, cmd, message(cmd_type, ns, "map", p, v, a, yaw=0.3 + 0.2 * k / 100), cmd_type))
+            for k in range(len(col["t"])):
+                ns = start + k * 20_000_000
+                queue.append((ns, act, message(act_type, ns, act_frame, col["flown_pos"][b, k].astype(np.float64)), act_type))
+            queue.append((start, log, M["std_msgs/msg/String"](data=f"flight {b}"), "std_msgs/msg/String"))
+        for ns, conn, msg, kind in sorted(queue, key=lambda q: q[0]):
+            lag = 0 if zero_stamps else (2_000_000 if conn is cmd else 5_000_000)
+            w.write(conn, ns + lag, ts.serialize_cdr(msg, kind))
+    return path
+
+
+@pytest.mark.parametrize(
+    "storage, cmd_type, act_type, body_twist",
+    [
+        ("sqlite3", MULTIDOF, POSE, False),
+        ("mcap", MULTIDOF, POINT, False),
+        ("sqlite3", ODOM, ODOM, True),
+        ("mcap", POSE, POINT, False),
+    ],
+)
+def test_rosbag2_imports_the_simulators_labels(flights, tmp_path, storage, cmd_type, act_type, body_twist):
+    """Commanded at 100 Hz, actual at 50 Hz: resampled onto the actual clock (module doc), the
+    commanded samples at the actual times are the 50 Hz ones the simulator labelled."""
+    import risk_mppi_cli
+
+    col = flights["col"]
+    bag = write_bag(tmp_path / "bag", flights, storage, cmd_type, act_type, body_twist)
+    out = tmp_path / "bag.npz"
+    argv = ["import-log", "--in", str(bag), "--out", str(out), "--commanded-topic", "/cmd", "--actual-topic", "/state"]
+    assert risk_mppi_cli.main(argv) == 0
+    data = check_labels(out, col)
+    np.testing.assert_allclose(data["commanded_pos"], col["commanded_pos"][:, ::5], atol=2e-6)
+    if cmd_type == POSE:  # no velocity in the message: differentiated (second order, 100 Hz)
+        np.testing.assert_allclose(data["commanded_vel"], col["commanded_vel"][:, ::5], atol=2e-3)
+    else:  # logged, and an Odometry's body-frame twist rotated into the world frame
+        np.testing.assert_allclose(data["commanded_vel"], col["commanded_vel"][:, ::5], atol=2e-6)
+    if cmd_type == MULTIDOF:
+        np.testing.assert_allclose(data["commanded_acc"], flights["acc50"][:, ::5], atol=1e-5)
+    meta = json.loads(str(data["metadata"]))
+    assert meta["format"] == "rosbag2" and meta["t0_ns"] == T0_NS and meta["n_pieces"] == B
+    assert meta["topics"]["commanded"]["type"] == cmd_type and meta["topics"]["actual"]["type"] == act_type
+    assert abs(meta["topics"]["commanded"]["rate_hz"] - 100) < 1e-6 and abs(meta["rate_hz"] - 50) < 1e-6
+    # `risk-mppi train --data` reads it as it reads a CSV import: the window label, no splines
+    import train.risk as tr
+
+    loaded = tr.load_dataset(out, min_trajectories=B)
+    assert "coefficients" not in loaded
+    np.testing.assert_array_equal(tr._label_column(loaded, out, "window_directed"), data["d_window_directed"])
+    # the storage file alone, and under a name that does not say what it is
+    (db,) = bag.glob("*.mcap" if storage == "mcap" else "*.db3")
+    check_labels(logs.import_log(db, tmp_path / "file.npz", commanded_topic="/cmd", actual_topic="/state"), col)
+    renamed = tmp_path / "flight.bin"
+    renamed.write_bytes(db.read_bytes())
+    assert log_formats.detect_format(renamed) == "rosbag2"
+    check_labels(logs.import_log(renamed, tmp_path / "bin.npz", commanded_topic="/cmd", actual_topic="/state"), col)
+
+
+def test_rosbag2_time_header_or_receive(flights, tmp_path):
+    col = flights["col"]
+    bag = write_bag(tmp_path / "zero", flights, "mcap", ODOM, POSE, zero_stamps=True, only=[0, 1, 2])
+    kw = dict(commanded_topic="/cmd", actual_topic="/state")
+    with pytest.raises(ValueError, match=r"every header stamp is 0 ns .* use --time receive") as e:
+        logs.import_log(bag, tmp_path / "x.npz", **kw)
+    assert "\n" not in str(e.value)
+    check_labels(logs.import_log(bag, tmp_path / "rx.npz", time="receive", **kw), col, flights=[0, 1, 2])
+    # stamped, received 2 ms (commanded) and 5 ms (actual) late: header time gives the
+    # simulator's labels; receive time shifts the commanded path 3 ms against the actual one (and
+    # the streams overlap 3 ms less than 5 s: 4.9 s segments), so the labels move a little
+    bag = write_bag(tmp_path / "late", flights, "sqlite3", MULTIDOF, POINT, only=[0, 1, 2])
+    check_labels(logs.import_log(bag, tmp_path / "hdr.npz", **kw), col, flights=[0, 1, 2])
+    seg = dict(segment=4.9, **kw)
+    with np.load(logs.import_log(bag, tmp_path / "h49.npz", **seg)) as h, np.load(
+        logs.import_log(bag, tmp_path / "r49.npz", time="receive", **seg)
+    ) as r:
+        diff = np.abs(h["d_window_directed"] - r["d_window_directed"])
+        assert h["d_window_directed"].shape == (3,) and 1e-5 < diff.max() < 5e-3, diff
+        mh, mr = (json.loads(str(z["metadata"])) for z in (h, r))
+        assert mr["time"].startswith("the bag's receive time") and mh["time"].startswith("header.stamp")
+        assert mh["t0_ns"] == T0_NS and mr["t0_ns"] == T0_NS + 2_000_000
+
+
+def test_rosbag2_errors_name_the_topic_and_list_the_others(flights, tmp_path):
+    bag = write_bag(tmp_path / "bag", flights, "sqlite3", MULTIDOF, POSE, only=[0, 1])
+    listing = "topics: /cmd (trajectory_msgs/msg/MultiDOFJointTrajectory, 1002 msgs), /rosout (std_msgs/msg/String, 2 msgs), /state (geometry_msgs/msg/PoseStamped, 502 msgs)"
+    cases = [
+        (dict(actual_topic="/state"), r"--commanded-topic is required for a ROS bag \(the commanded topic\)"),
+        (dict(commanded_topic="/cmd", actual_topic="/odom"), r"topic '/odom' \(--actual-topic\) is not in the bag"),
+        (
+            dict(commanded_topic="/cmd", actual_topic="/rosout"),
+            r"topic '/rosout' \(--actual-topic\) has type std_msgs/msg/String; the actual topic must be nav_msgs/msg/Odometry or",
+        ),
+        (
+            dict(commanded_topic="/state", actual_topic="/cmd"),
+            r"topic '/cmd' \(--actual-topic\) has type trajectory_msgs/msg/MultiDOFJointTrajectory",
+        ),
+        (dict(commanded_topic="/cmd", actual_topic="/state", segment=20.0), r"topic '/cmd' \(--commanded-topic, .*\): too short"),
+    ]
+    for kw, pattern in cases:
+        with pytest.raises(ValueError, match=pattern) as e:
+            logs.import_log(bag, tmp_path / "bad.npz", **kw)
+        assert "\n" not in str(e.value) and str(e.value).endswith(listing), str(e.value)
+    assert not (tmp_path / "bad.npz").exists()
+    other = write_bag(tmp_path / "frames", flights, "mcap", POSE, POSE, act_frame="odom", only=[0])
+    with pytest.raises(ValueError, match=r"in frame 'map', .* in 'odom': both must be given in the same world frame"):
+        logs.import_log(other, tmp_path / "bad.npz", commanded_topic="/cmd", actual_topic="/state")
+    with pytest.raises(ValueError, match=r"--instance applies to ULog topics"):
+        logs.import_log(bag, tmp_path / "bad.npz", commanded_topic="/cmd", actual_topic="/state", instance=1)
+
+
+# ---------------------------------------------------------------------------- format detection
+def test_format_from_the_content(flights, tmp_path):
+    ulg = write_ulog(tmp_path / "f.ulg", flights, only=[0], second_instance=None)
+    disguised = tmp_path / "flight.csv"  # a ULog under a CSV's name: read as a ULog
+    disguised.write_bytes(ulg.read_bytes())
+    bag = write_bag(tmp_path / "bag", flights, "mcap", POSE, POSE, only=[0])
+    csv = tmp_path / "f.csv"
+    csv.write_text("t,cmd_x\n0,1\n")
+    junk = tmp_path / "f.dat"
+    junk.write_bytes(b"\x00\x01binary")
+    (tmp_path / "empty").mkdir()
+    assert log_formats.detect_format(ulg) == "ulog" and log_formats.detect_format(disguised) == "ulog"
+    assert log_formats.detect_format(bag) == "rosbag2" and log_formats.detect_format(next(bag.glob("*.mcap"))) == "rosbag2"
+    assert log_formats.detect_format(csv) == "csv"
+    with pytest.raises(ValueError, match=r"f.dat: unknown log format \(binary, .*\); pass --format csv\|ulog\|rosbag2"):
+        log_formats.detect_format(junk)
+    with pytest.raises(ValueError, match=r"empty: a folder without a ROS 2 bag"):
+        log_formats.detect_format(tmp_path / "empty")
+    with np.load(logs.import_log(disguised, tmp_path / "d.npz")) as z:
+        assert json.loads(str(z["metadata"]))["format"] == "ulog"
+    with pytest.raises(ValueError, match=r"--commanded-topic applies to ULog and ROS bags, not to a CSV log"):
+        logs.import_log(csv, tmp_path / "c.npz", commanded_topic="/cmd")
+    with pytest.raises(ValueError, match=r"f.ulg: not a readable ROS bag"):
+        logs.import_log(ulg, tmp_path / "u.npz", format="rosbag2", commanded_topic="/cmd", actual_topic="/state")
+    with pytest.raises(ValueError, match=r"--format must be one of csv, ulog, rosbag2, rosbag1, got 'px4'"):
+        logs.import_log(ulg, tmp_path / "u.npz", format="px4")
