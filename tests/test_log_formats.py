@@ -39,7 +39,9 @@ def flights():
     assert not col["diverged"].any()
     t100 = np.arange(2 * (len(col["t"]) - 1) + 1) * 0.01
     p, v, a, _ = (x.numpy() for x in evaluate(torch.from_numpy(col["coefficients"]), T, torch.from_numpy(t100), 3))
-    _, _, a50, _ = (x.numpy() for x in evaluate(torch.from_numpy(col["coefficients"]), T, torch.from_numpy(col["t"]), 3))
+    _, _, a50, _ = (
+        x.numpy() for x in evaluate(torch.from_numpy(col["coefficients"]), T, torch.from_numpy(col["t"]), 3)
+    )
     assert np.abs(p[:, ::2] - col["commanded_pos"]).max() < 1e-5  # the same flights
     return {"col": col, "acc50": a50, "t100": t100, "pos100": p, "vel100": v, "acc100": a}
 
@@ -242,9 +244,15 @@ def test_ulog_dropped_messages_split_segments(flights, tmp_path):
 def test_ulog_errors_name_the_topic_and_list_the_others(flights, tmp_path):
     ulg = write_ulog(tmp_path / "f.ulg", flights, only=[0, 1])
     cases = [
-        (dict(commanded_topic="vehicle_attitude_setpoint"), r"topic 'vehicle_attitude_setpoint' \(--commanded-topic\) is not in the log"),
+        (
+            dict(commanded_topic="vehicle_attitude_setpoint"),
+            r"topic 'vehicle_attitude_setpoint' \(--commanded-topic\) is not in the log",
+        ),
         (dict(actual_topic="vehicle_status"), r"topic 'vehicle_status' \(--actual-topic\) has no fields x, y, z"),
-        (dict(commanded_topic="vehicle_status"), r"topic 'vehicle_status' \(--commanded-topic\) has no position fields"),
+        (
+            dict(commanded_topic="vehicle_status"),
+            r"topic 'vehicle_status' \(--commanded-topic\) has no position fields",
+        ),
         (dict(instance=3), r"topic 'vehicle_local_position' \(--actual-topic\) has no instance 3 \(instances: 0, 1"),
         (dict(segment=20.0), r"topic 'trajectory_setpoint' \(--commanded-topic\): too short: .* a segment needs 20 s"),
     ]
@@ -254,7 +262,9 @@ def test_ulog_errors_name_the_topic_and_list_the_others(flights, tmp_path):
         line = str(e.value)
         assert "\n" not in line and str(ulg) in line
         if "instance" not in kw:
-            assert "topics: trajectory_setpoint (instance 0: " in line and "vehicle_status (instance 0: 22 msgs)" in line
+            assert (
+                "topics: trajectory_setpoint (instance 0: " in line and "vehicle_status (instance 0: 22 msgs)" in line
+            )
     assert not (tmp_path / "bad.npz").exists()
     with pytest.raises(ValueError, match=r"--time applies to ROS bags"):
         logs.import_log(ulg, tmp_path / "bad.npz", time="receive")
@@ -289,15 +299,19 @@ def write_bag(
     act_frame="map",
     only=range(B),
 ):
-    """The flights as a ROS 2 bag (rosbags.rosbag2.Writer): commanded ``/cmd`` at 100 Hz (the
+    """The flights as a ROS 2 bag (rosbags.rosbag2.Writer; ``storage="ros1"``: a ROS 1 bag,
+    rosbags.rosbag1.Writer): commanded ``/cmd`` at 100 Hz (the
     splines), actual ``/state`` at 50 Hz (the flown positions), a ``/rosout`` string topic, one
-    flight every 5 s + GAP. Receive times lag the header stamps by 2 ms (commanded) and 5 ms (actual). ``body_twist``: the
-    commanded Odometry's twist in its child (body) frame, yawed. ``zero_stamps``: every header
-    stamp 0 (a publisher that never sets it) and the receive times exact instead."""
+    flight every 5 s + GAP. Receive times lag the header stamps by 2 ms (commanded) and 5 ms
+    (actual). ``body_twist``: the commanded Odometry's twist in its child (body) frame, yawed.
+    ``zero_stamps``: every header stamp 0 (a publisher that never sets it) and the receive times
+    exact instead."""
+    from rosbags import rosbag1
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    ts = get_typestore(Stores.LATEST)
+    ros1 = storage == "ros1"
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.LATEST)
     M = ts.types
     col = flights["col"]
     Time, Duration = M["builtin_interfaces/msg/Time"], M["builtin_interfaces/msg/Duration"]
@@ -307,7 +321,8 @@ def write_bag(
 
     def header(ns, frame):
         ns = 0 if zero_stamps else ns
-        return M["std_msgs/msg/Header"](stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame)
+        stamp = Time(sec=ns // 10**9, nanosec=ns % 10**9)
+        return M["std_msgs/msg/Header"](stamp=stamp, frame_id=frame, **({"seq": 0} if ros1 else {}))
 
     def pose(p, q=(0.0, 0.0, 0.0, 1.0)):
         return Pose(position=Pt(x=p[0], y=p[1], z=p[2]), orientation=Quat(x=q[0], y=q[1], z=q[2], w=q[3]))
@@ -334,16 +349,21 @@ def write_bag(
             )
         lead = 50_000_000  # a trajectory stamped 50 ms before its first point is due
         point = M["trajectory_msgs/msg/MultiDOFJointTrajectoryPoint"](
-            transforms=[M["geometry_msgs/msg/Transform"](translation=Vec(x=p[0], y=p[1], z=p[2]), rotation=Quat(x=0.0, y=0.0, z=0.0, w=1.0))],
+            transforms=[
+                M["geometry_msgs/msg/Transform"](
+                    translation=Vec(x=p[0], y=p[1], z=p[2]), rotation=Quat(x=0.0, y=0.0, z=0.0, w=1.0)
+                )
+            ],
             velocities=[twist(v)],
             accelerations=[twist(a)],
             time_from_start=Duration(sec=0, nanosec=0 if zero_stamps else lead),
         )
         return M[MULTIDOF](header=header(ns - lead, frame), joint_names=["base_link"], points=[point])
 
-    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
+    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}.get(storage)
     queue = []  # (receive ns, connection, message, type)
-    with Writer(path, version=9, storage_plugin=plugin) as w:
+    serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    with rosbag1.Writer(path) if ros1 else Writer(path, version=9, storage_plugin=plugin) as w:
         cmd = w.add_connection("/cmd", cmd_type, typestore=ts)
         act = w.add_connection("/state", act_type, typestore=ts)
         log = w.add_connection("/rosout", "std_msgs/msg/String", typestore=ts)
@@ -355,11 +375,13 @@ def write_bag(
                 queue.append((ns, cmd, message(cmd_type, ns, "map", p, v, a, yaw=0.3 + 0.2 * k / 100), cmd_type))
             for k in range(len(col["t"])):
                 ns = start + k * 20_000_000
-                queue.append((ns, act, message(act_type, ns, act_frame, col["flown_pos"][b, k].astype(np.float64)), act_type))
+                queue.append(
+                    (ns, act, message(act_type, ns, act_frame, col["flown_pos"][b, k].astype(np.float64)), act_type)
+                )
             queue.append((start, log, M["std_msgs/msg/String"](data=f"flight {b}"), "std_msgs/msg/String"))
         for ns, conn, msg, kind in sorted(queue, key=lambda q: q[0]):
             lag = 0 if zero_stamps else (2_000_000 if conn is cmd else 5_000_000)
-            w.write(conn, ns + lag, ts.serialize_cdr(msg, kind))
+            w.write(conn, ns + lag, serialize(msg, kind))
     return path
 
 
@@ -370,6 +392,7 @@ def write_bag(
         ("mcap", MULTIDOF, POINT, False),
         ("sqlite3", ODOM, ODOM, True),
         ("mcap", POSE, POINT, False),
+        ("ros1", ODOM, POINT, True),  # a ROS 1 bag: rosbags reads it too
     ],
 )
 def test_rosbag2_imports_the_simulators_labels(flights, tmp_path, storage, cmd_type, act_type, body_twist):
@@ -378,7 +401,9 @@ def test_rosbag2_imports_the_simulators_labels(flights, tmp_path, storage, cmd_t
     import risk_mppi_cli
 
     col = flights["col"]
-    bag = write_bag(tmp_path / "bag", flights, storage, cmd_type, act_type, body_twist)
+    bag = write_bag(
+        tmp_path / ("flight.bag" if storage == "ros1" else "bag"), flights, storage, cmd_type, act_type, body_twist
+    )
     out = tmp_path / "bag.npz"
     argv = ["import-log", "--in", str(bag), "--out", str(out), "--commanded-topic", "/cmd", "--actual-topic", "/state"]
     assert risk_mppi_cli.main(argv) == 0
@@ -391,7 +416,11 @@ def test_rosbag2_imports_the_simulators_labels(flights, tmp_path, storage, cmd_t
     if cmd_type == MULTIDOF:
         np.testing.assert_allclose(data["commanded_acc"], flights["acc50"][:, ::5], atol=1e-5)
     meta = json.loads(str(data["metadata"]))
-    assert meta["format"] == "rosbag2" and meta["t0_ns"] == T0_NS and meta["n_pieces"] == B
+    assert (
+        meta["format"] == ("rosbag1" if storage == "ros1" else "rosbag2")
+        and meta["t0_ns"] == T0_NS
+        and meta["n_pieces"] == B
+    )
     assert meta["topics"]["commanded"]["type"] == cmd_type and meta["topics"]["actual"]["type"] == act_type
     assert abs(meta["topics"]["commanded"]["rate_hz"] - 100) < 1e-6 and abs(meta["rate_hz"] - 50) < 1e-6
     # `risk-mppi train --data` reads it as it reads a CSV import: the window label, no splines
@@ -400,6 +429,8 @@ def test_rosbag2_imports_the_simulators_labels(flights, tmp_path, storage, cmd_t
     loaded = tr.load_dataset(out, min_trajectories=B)
     assert "coefficients" not in loaded
     np.testing.assert_array_equal(tr._label_column(loaded, out, "window_directed"), data["d_window_directed"])
+    if storage == "ros1":
+        return
     # the storage file alone, and under a name that does not say what it is
     (db,) = bag.glob("*.mcap" if storage == "mcap" else "*.db3")
     check_labels(logs.import_log(db, tmp_path / "file.npz", commanded_topic="/cmd", actual_topic="/state"), col)
@@ -407,6 +438,8 @@ def test_rosbag2_imports_the_simulators_labels(flights, tmp_path, storage, cmd_t
     renamed.write_bytes(db.read_bytes())
     assert log_formats.detect_format(renamed) == "rosbag2"
     check_labels(logs.import_log(renamed, tmp_path / "bin.npz", commanded_topic="/cmd", actual_topic="/state"), col)
+    (bag / "metadata.yaml").unlink()  # a bag folder copied without its metadata: its one storage file
+    check_labels(logs.import_log(bag, tmp_path / "nometa.npz", commanded_topic="/cmd", actual_topic="/state"), col)
 
 
 def test_rosbag2_time_header_or_receive(flights, tmp_path):
@@ -423,9 +456,10 @@ def test_rosbag2_time_header_or_receive(flights, tmp_path):
     bag = write_bag(tmp_path / "late", flights, "sqlite3", MULTIDOF, POINT, only=[0, 1, 2])
     check_labels(logs.import_log(bag, tmp_path / "hdr.npz", **kw), col, flights=[0, 1, 2])
     seg = dict(segment=4.9, **kw)
-    with np.load(logs.import_log(bag, tmp_path / "h49.npz", **seg)) as h, np.load(
-        logs.import_log(bag, tmp_path / "r49.npz", time="receive", **seg)
-    ) as r:
+    with (
+        np.load(logs.import_log(bag, tmp_path / "h49.npz", **seg)) as h,
+        np.load(logs.import_log(bag, tmp_path / "r49.npz", time="receive", **seg)) as r,
+    ):
         diff = np.abs(h["d_window_directed"] - r["d_window_directed"])
         assert h["d_window_directed"].shape == (3,) and 1e-5 < diff.max() < 5e-3, diff
         mh, mr = (json.loads(str(z["metadata"])) for z in (h, r))
@@ -435,19 +469,26 @@ def test_rosbag2_time_header_or_receive(flights, tmp_path):
 
 def test_rosbag2_errors_name_the_topic_and_list_the_others(flights, tmp_path):
     bag = write_bag(tmp_path / "bag", flights, "sqlite3", MULTIDOF, POSE, only=[0, 1])
-    listing = "topics: /cmd (trajectory_msgs/msg/MultiDOFJointTrajectory, 1002 msgs), /rosout (std_msgs/msg/String, 2 msgs), /state (geometry_msgs/msg/PoseStamped, 502 msgs)"
+    listing = (
+        "topics: /cmd (trajectory_msgs/msg/MultiDOFJointTrajectory, 1002 msgs), /rosout (std_msgs/msg/String, "
+        "2 msgs), /state (geometry_msgs/msg/PoseStamped, 502 msgs)"
+    )
     cases = [
         (dict(actual_topic="/state"), r"--commanded-topic is required for a ROS bag \(the commanded topic\)"),
         (dict(commanded_topic="/cmd", actual_topic="/odom"), r"topic '/odom' \(--actual-topic\) is not in the bag"),
         (
             dict(commanded_topic="/cmd", actual_topic="/rosout"),
-            r"topic '/rosout' \(--actual-topic\) has type std_msgs/msg/String; the actual topic must be nav_msgs/msg/Odometry or",
+            r"topic '/rosout' \(--actual-topic\) has type std_msgs/msg/String; the actual topic must be "
+            r"nav_msgs/msg/Odometry or",
         ),
         (
             dict(commanded_topic="/state", actual_topic="/cmd"),
             r"topic '/cmd' \(--actual-topic\) has type trajectory_msgs/msg/MultiDOFJointTrajectory",
         ),
-        (dict(commanded_topic="/cmd", actual_topic="/state", segment=20.0), r"topic '/cmd' \(--commanded-topic, .*\): too short"),
+        (
+            dict(commanded_topic="/cmd", actual_topic="/state", segment=20.0),
+            r"topic '/cmd' \(--commanded-topic, .*\): too short",
+        ),
     ]
     for kw, pattern in cases:
         with pytest.raises(ValueError, match=pattern) as e:
@@ -473,7 +514,9 @@ def test_format_from_the_content(flights, tmp_path):
     junk.write_bytes(b"\x00\x01binary")
     (tmp_path / "empty").mkdir()
     assert log_formats.detect_format(ulg) == "ulog" and log_formats.detect_format(disguised) == "ulog"
-    assert log_formats.detect_format(bag) == "rosbag2" and log_formats.detect_format(next(bag.glob("*.mcap"))) == "rosbag2"
+    assert (
+        log_formats.detect_format(bag) == "rosbag2" and log_formats.detect_format(next(bag.glob("*.mcap"))) == "rosbag2"
+    )
     assert log_formats.detect_format(csv) == "csv"
     with pytest.raises(ValueError, match=r"f.dat: unknown log format \(binary, .*\); pass --format csv\|ulog\|rosbag2"):
         log_formats.detect_format(junk)

@@ -47,8 +47,9 @@ PX4 ULog (``--format ulog``)
 
 ROS 2 bags (``--format rosbag2``; ROS 1 ``.bag``: ``--format rosbag1``)
 -----------------------------------------------------------------------
-Read with ``rosbags``: a bag folder (``metadata.yaml``) or one storage file (``.db3`` sqlite3,
-``.mcap``); ROS 1 bags through the same reader. ``--commanded-topic`` and ``--actual-topic`` are
+Read with ``rosbags``: a bag folder (``metadata.yaml``; a folder without one that holds a single
+storage file is read as that file) or one storage file (``.db3`` sqlite3, ``.mcap``); ROS 1 bags
+through the same reader. ``--commanded-topic`` and ``--actual-topic`` are
 required (without them the error lists the bag's topics and types).
 
 * **commanded** types: ``nav_msgs/msg/Odometry`` (``pose.pose.position``; velocity from
@@ -479,10 +480,14 @@ _STORAGE_SUFFIX = {_SQLITE_MAGIC: ".db3", _MCAP_MAGIC: ".mcap", ROSBAG1_MAGIC: "
 def _storage_path(p: Path):
     """``p``, or where its suffix does not say what its content is (rosbags picks its reader by
     the suffix: ``.db3``, ``.mcap``, ``.bag``), a symbolic link to it with the right one in a
-    temporary folder: the format comes from the content, not the name."""
+    temporary folder: the format comes from the content, not the name. A folder without
+    ``metadata.yaml`` that holds one storage file (a bag copied without it) is read as that file."""
     if p.is_dir():
-        yield p
-        return
+        files = sorted(p.glob("*.db3")) + sorted(p.glob("*.mcap"))
+        if (p / "metadata.yaml").is_file() or len(files) != 1:
+            yield p  # a bag folder (rosbags reads its metadata.yaml; without one, it says so)
+            return
+        p = files[0]  # a folder holding one storage file and no metadata.yaml: that file
     with open(p, "rb") as fh:
         head = fh.read(16)
     suffix = next((s for magic, s in _STORAGE_SUFFIX.items() if head.startswith(magic)), None)
@@ -576,10 +581,10 @@ def _read_topic(reader, info, topic, flag, msgtype, commanded, time, source) -> 
     except Exception as e:  # noqa: BLE001 - a corrupt message or an undeserializable type
         raise ValueError(f"{source}: topic {topic!r} ({flag}): unreadable message ({type(e).__name__}: {e})") from None
     name = f"topic {topic!r} ({flag}, {msgtype})"
+    stamps = np.array([r[0] for r in rows], dtype=np.int64).reshape(-1)
+    t_ns = np.array(receive, dtype=np.int64).reshape(-1) if time == "receive" else stamps
     if len(rows) < 3:  # too short: _check_stream says so, after both topics are read
-        return Stream(name, np.zeros(len(rows), np.int64), np.zeros((len(rows), 3)), info={"_frame": ""})
-    stamps = np.array([r[0] for r in rows], dtype=np.int64)
-    t_ns = np.array(receive, dtype=np.int64) if time == "receive" else stamps
+        return Stream(name, t_ns, np.zeros((len(rows), 3)), info={"_frame": ""})
     if time == "header" and not (np.diff(np.sort(stamps)) > 0).any():
         raise ValueError(
             f"{source}: {name}: every header stamp is {stamps[0]} ns (the publisher leaves it unset); "

@@ -1,8 +1,16 @@
-"""Import flight logs: a CSV of commanded vs measured positions -> a tracking-error dataset.
+"""Import flight logs: commanded vs measured positions -> a tracking-error dataset.
 
     risk-mppi import-log --in FLIGHT.csv --out DATA.npz [--segment SECONDS] [--stride SECONDS] [--vehicle NAME]
+    risk-mppi import-log --in FLIGHT.ulg --out DATA.npz [--actual-topic T] [--instance I]     (PX4 ULog)
+    risk-mppi import-log --in BAG --out DATA.npz --commanded-topic T --actual-topic T [--time header|receive]
     python -m train.logs --in ... (same arguments)
     train.logs.from_arrays(t, cmd_pos, cmd_vel, cmd_acc, measured_pos, cmd_jerk=None, ...)  (Python)
+
+``--format csv|ulog|rosbag2|rosbag1`` names the log's format; without it the format comes from
+the content (:func:`train.log_formats.detect_format`). This module documents the CSV; PX4 ULog
+and ROS bags (their topics, the NED -> ENU frame change, dropped messages, and how two streams
+are put on one clock) are documented in :mod:`train.log_formats`. Every format is cut and
+labelled the same way (:func:`from_arrays`, below).
 
 The result trains with ``risk-mppi train --data DATA.npz`` like a simulated collection
 (:mod:`train.collect`), through the *samples* path: a log holds samples, not spline coefficients.
