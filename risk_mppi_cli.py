@@ -472,7 +472,7 @@ _DELEGATED_HELP = {
     "collect": "fly random trajectories in the simulator and record the tracking-error dataset (.npz)",
     "train": "fit and calibrate the risk models on a dataset and write their checkpoints",
     "courses": "procedural obstacle courses: generate one, list the families, plot a course",
-    "import-log": "a flight-log CSV (commanded and measured states) as a training dataset (.npz)",
+    "import-log": "a flight log (CSV, PX4 ULog or ROS bag: commanded and measured states) as a training dataset (.npz)",
 }
 
 

@@ -745,7 +745,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--vehicle",
         default=None,
         help="vehicle name stored in the dataset, the checkpoints' prefix in `risk-mppi train` "
-        "(default: the CSV's file stem, other characters than letters, digits, '_', '.', '-' replaced by '_')",
+        "(default: the log file's stem or the bag folder's name, other characters than letters, digits, "
+        "'_', '.', '-' replaced by '_')",
     )
     parser.add_argument("--force", action="store_true", help="replace an existing --out dataset")
     return parser
