@@ -530,3 +530,17 @@ def test_format_from_the_content(flights, tmp_path):
         logs.import_log(ulg, tmp_path / "u.npz", format="rosbag2", commanded_topic="/cmd", actual_topic="/state")
     with pytest.raises(ValueError, match=r"--format must be one of csv, ulog, rosbag2, rosbag1, got 'px4'"):
         logs.import_log(ulg, tmp_path / "u.npz", format="px4")
+
+
+def test_without_the_logs_extra_the_error_says_how_to_install_it(flights, tmp_path, monkeypatch):
+    import sys
+
+    ulg = write_ulog(tmp_path / "f.ulg", flights, only=[0], second_instance=None)
+    monkeypatch.setitem(sys.modules, "pyulog", None)  # import pyulog -> ImportError
+    with pytest.raises(ValueError, match=r"reading this log format needs pyulog: pip install 'risk-mppi\[logs\]'"):
+        logs.import_log(ulg, tmp_path / "x.npz")
+    monkeypatch.setitem(sys.modules, "rosbags", None)
+    with pytest.raises(ValueError, match=r"needs rosbags: pip install 'risk-mppi\[logs\]'"):
+        logs.import_log(
+            tmp_path / "f.ulg", tmp_path / "x.npz", format="rosbag2", commanded_topic="/a", actual_topic="/b"
+        )
