@@ -149,6 +149,7 @@ def write_ulog(
     unset_before=25,
     invalid=None,
     only=range(B),
+    nan_acc=(),
 ):
     """The flights as a PX4 ULog at 50 Hz, one flight every 5 s + GAP, in NED.
 
@@ -156,7 +157,8 @@ def write_ulog(
     ``drop_cmd``: of the setpoint only. ``second_instance``: a vehicle_local_position instance 1
     offset by this many metres north. ``unset_before``: setpoints with a NaN position (PX4: not
     set) logged before the first flight. ``invalid = (flight, k)``: an actual sample flagged
-    invalid (xy_valid false)."""
+    invalid (xy_valid false). ``nan_acc``: flights whose setpoints leave the acceleration NaN
+    (not set)."""
     col, acc = flights["col"], flights["acc50"]
     w = ULogWriter(T0_US - 10_000_000)
     w.info("sys_name", "PX4")
@@ -176,6 +178,8 @@ def write_ulog(
         w.data(sp, [ts, *nan3, 0.0, 0.0, 0.0, *nan3, *nan3, 0.0, 0.0])
     for b in only:
         pos, vel, a = (enu_to_ned(x[b]) for x in (col["commanded_pos"], col["commanded_vel"], acc))
+        if b in nan_acc:
+            a = np.full_like(a, np.nan)
         meas = enu_to_ned(col["flown_pos"][b])
         start = T0_US + b * int(round((5.0 + GAP) * 1e6))
         for k in range(n):
@@ -199,9 +203,13 @@ def write_ulog(
 
 def test_ulog_imports_the_simulators_labels_in_enu(flights, tmp_path):
     col = flights["col"]
-    ulg = write_ulog(tmp_path / "px4 flight.ulg", flights)
+    ulg = write_ulog(tmp_path / "px4 flight.ulg", flights, nan_acc=(1,))
     out = logs.import_log(ulg, tmp_path / "ulog.npz")
     data = check_labels(out, col)
+    # a NaN acceleration (not set) is the derivative of the commanded velocity (50 Hz, float32)
+    np.testing.assert_allclose(data["commanded_acc"][0], flights["acc50"][0, ::5], atol=1e-5)
+    err = np.abs(data["commanded_acc"][1] - flights["acc50"][1, ::5]).max()
+    assert 0 < err < 5e-3 and np.abs(flights["acc50"][1]).max() > 1.0, err  # measured 7.4e-4 m/s^2
     # features back in ENU: the commanded position at the segment's grid (0.1 s = every 5th sample)
     np.testing.assert_allclose(data["commanded_pos"], col["commanded_pos"][:, ::5], atol=1e-6)
     np.testing.assert_allclose(data["commanded_vel"], col["commanded_vel"][:, ::5], atol=1e-6)
@@ -210,6 +218,7 @@ def test_ulog_imports_the_simulators_labels_in_enu(flights, tmp_path):
     meta = json.loads(str(data["metadata"]))
     assert meta["format"] == "ulog" and meta["vehicle"] == "px4_flight"
     assert meta["topics"]["commanded"]["position_not_set_dropped"] == 25
+    assert meta["topics"]["commanded"]["acceleration_differentiated"] == 251
     assert meta["topics"]["actual"]["instances"] == [0, 1] and meta["dropouts"]["count"] == 0
     assert meta["n_pieces"] == B and abs(meta["rate_hz"] - 50.0) < 1e-6
     assert "x_enu = y_ned" in meta["frame"]
