@@ -356,3 +356,17 @@ def test_as_a_risk_mppi_subcommand(good_csv, tmp_path, capsys, monkeypatch):
     assert risk_mppi_cli.main(["import-log", "--in", str(good_csv), "--out", str(tmp_path / "bad.npz")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "f.csv: row 5, column cmd_z: not a number ('')" in err[0], err
+
+
+def test_a_jittery_50_hz_log_passes_and_a_48_hz_one_is_refused():
+    """A nominal 50 Hz logger's median step is rarely exactly 20 ms: up to RATE_SLACK (2 %) above
+    it passes, with the labels still exact; 48 Hz (20.8 ms) is refused naming the limit."""
+    for rate in (49.75, 49.1):  # median periods 20.1 and 20.37 ms
+        t, pos, vel, acc, meas, jerk = synthetic_log(n_pieces=1, seconds=11.0, rate=rate)
+        t = t + np.random.default_rng(3).uniform(-1e-4, 1e-4, t.shape)  # 0.1 ms of clock jitter
+        d = logs.from_arrays(t, pos, vel, acc, meas, jerk)
+        assert len(d["d_hausdorff"]) == 2
+        np.testing.assert_allclose(d["d_hausdorff"], 0.01, atol=1e-12)
+    t, pos, vel, acc, meas, jerk = synthetic_log(n_pieces=1, seconds=11.0, rate=48.0)
+    with pytest.raises(ValueError, match=r"sample rate 48 Hz .* below the minimum 50 Hz \(median period <= 20.4 ms\)"):
+        logs.from_arrays(t, pos, vel, acc, meas, jerk)

@@ -40,10 +40,10 @@ PX4 ULog (``--format ulog``)
   flip of z, determinant +1). The labels are distances, so they do not change; the features do.
 * **dropped messages**: ULog dropout records are counted in the metadata; the lost messages show
   as steps in ``timestamp``, which split the log into pieces as a CSV's gaps do.
-* **rate**: both topics need >= 50 Hz (``train.logs.MIN_RATE``). PX4's default logger profile
-  logs ``trajectory_setpoint`` every 200 ms and ``vehicle_local_position`` every 100 ms: log them
-  at full rate (an SD card ``etc/logging/logger_topics.txt`` with the lines
-  ``trajectory_setpoint 0`` and ``vehicle_local_position 0``).
+* **rate**: both topics need >= 50 Hz (``train.logs.MIN_RATE``, less ``RATE_SLACK`` = 2 % for
+  jitter). PX4's default logger profile logs ``trajectory_setpoint`` every 200 ms and
+  ``vehicle_local_position`` every 100 ms: log them at full rate (an SD card
+  ``etc/logging/logger_topics.txt`` with the lines ``trajectory_setpoint 0`` and ``vehicle_local_position 0``).
 
 ROS 2 bags (``--format rosbag2``; ROS 1 ``.bag``: ``--format rosbag1``)
 -----------------------------------------------------------------------
@@ -235,7 +235,7 @@ def _check_stream(s: Stream, source: str, segment: float, listing) -> None:
             f"{segment:g} s; topics: {listing()}"
         )
     period = _median_period(s.t)
-    if period > 1.0 / logs.MIN_RATE * (1 + 1e-6):
+    if period > 1.0 / logs.MIN_RATE * (1 + logs.RATE_SLACK):
         raise ValueError(
             f"{source}: {s.name}: rate {1.0 / period:.4g} Hz (median period {period * 1e3:.4g} ms) is "
             f"below the minimum {logs.MIN_RATE:g} Hz"

@@ -26,9 +26,11 @@ A header row, then one row per sample (comma separated; column order free; extra
     cmd_jx, cmd_jy, cmd_jz  commanded jerk [m/s^3] (optional, all three or none)
     x, y, z               measured position [m] (motion capture / state estimate)
 
-Rate: any rate >= 50 Hz (the median sample period must be <= 20 ms). Sampling need not be
-regular. A step in ``t`` of more than ``GAP_PERIODS = 2`` median periods is a gap: the log is
-cut there into contiguous *pieces*, and no segment spans a gap.
+Rate: any rate >= 50 Hz, with ``RATE_SLACK = 2 %`` for clock jitter and drift (the median
+sample period must be <= 20.4 ms: a nominal 50 Hz logger whose median step comes out at 20.01 ms
+is a 50 Hz log; the labels' chord error grows with the square of the period, by 4 % at the
+limit). Sampling need not be regular. A step in ``t`` of more than ``GAP_PERIODS = 2`` median
+periods is a gap: the log is cut there into contiguous *pieces*, and no segment spans a gap.
 
 Without jerk columns the jerk is differentiated from the acceleration within each piece
 (``np.gradient``: second-order central differences, one-sided second order at piece ends). For a
@@ -119,6 +121,7 @@ __all__ = [
 
 SCHEMA_VERSION = 2  # 2: d_window_directed
 MIN_RATE = 50.0  # [Hz]
+RATE_SLACK = 0.02  # a median period up to 2 % above 1 / MIN_RATE passes (logger jitter, clock drift)
 GAP_PERIODS = 2.0  # a time step above this many median periods is a gap
 POS_COLUMNS = ("cmd_x", "cmd_y", "cmd_z")
 VEL_COLUMNS = ("cmd_vx", "cmd_vy", "cmd_vz")
@@ -343,13 +346,14 @@ def _sample_period(t: np.ndarray, where: _Where) -> float:
             f"(t must increase strictly)",
         )
     period = float(np.median(dt))
-    if period > 1.0 / MIN_RATE * (1 + 1e-6):
-        i = int(np.flatnonzero(dt > 1.0 / MIN_RATE * (1 + 1e-6))[0]) + 1
+    longest = 1.0 / MIN_RATE * (1 + RATE_SLACK)
+    if period > longest:
+        i = int(np.flatnonzero(dt > longest)[0]) + 1
         where.fail(
             i,
             "t",
             f"sample rate {1.0 / period:.4g} Hz (median period {period * 1e3:.4g} ms) is below "
-            f"the minimum {MIN_RATE:g} Hz",
+            f"the minimum {MIN_RATE:g} Hz (median period <= {longest * 1e3:.4g} ms)",
         )
     return period
 
