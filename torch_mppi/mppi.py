@@ -9,7 +9,7 @@ every batch (``PlanResult.cost_history``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -26,19 +26,32 @@ class MPPIRun:
         best: ``(P, 3)`` the lowest-cost sample seen over all iterations (the fallback).
         history: ``(n_iter,)`` cost of the mean at every iteration.
         ess: effective sample size ``1 / sum w_i^2`` of the last iteration.
+        last_samples: ``(N, P, 3)`` the waypoint sets of the last iteration and ``last_costs``
+            ``(N,)`` their costs (copies), only with ``keep_last=True``; else ``None``.
     """
 
     mean: Tensor
     best: Tensor
     history: Tensor
     ess: float
+    last_samples: Tensor | None = None
+    last_costs: Tensor | None = None
 
 
 def mppi(
-    cost, R: Tensor, generator: torch.Generator, n_iter: int, N: int, sigma: Tensor, temperature: float
+    cost,
+    R: Tensor,
+    generator: torch.Generator,
+    n_iter: int,
+    N: int,
+    sigma: Tensor,
+    temperature: float,
+    keep_last: bool = False,
 ) -> MPPIRun:
     """``n_iter`` MPPI iterations of ``N`` samples from ``R (P, 3)`` under ``cost`` (waypoint
-    sets ``(N, P, 3)`` -> ``(N,)``, e.g. a :class:`~torch_mppi.cost_model.PlanCost`)."""
+    sets ``(N, P, 3)`` -> ``(N,)``, e.g. a :class:`~torch_mppi.cost_model.PlanCost`).
+    ``keep_last``: also return the last iteration's samples and costs (for a viewer; one copy of
+    ``N x P x 3`` numbers after the loop, nothing inside it)."""
     P = R.shape[0]
     # all the noise of this call at once; sample 0 of every iteration is the current mean
     eps = torch.randn(n_iter, N, P, 3, generator=generator, dtype=R.dtype).mul_(sigma)
@@ -53,4 +66,7 @@ def mppi(
         w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
         R = R + (w @ eps[k].view(N, NP3)).view(P, 3)
     best = int(S.argmin())
-    return MPPIRun(R, samples.view(-1, P, 3)[best], S[:, 0].clone(), float(1.0 / (w * w).sum()))
+    run = MPPIRun(R, samples.view(-1, P, 3)[best], S[:, 0].clone(), float(1.0 / (w * w).sum()))
+    if keep_last:
+        run = replace(run, last_samples=samples[-1].clone(), last_costs=S[-1].clone())
+    return run

@@ -337,6 +337,10 @@ class PlanResult:
             ``recovery_tried`` lists the stages run).
         inputs: the plan-time inputs the risk estimator was given (``risk_models.PlanInputs``),
             or ``None``.
+        samples: (``plan(keep_samples=True)`` only, else ``None``) ``(N, P, 3)`` the waypoint
+            sets sampled in the last MPPI iteration of the base run (not of a recovery stage),
+            and ``sample_costs`` ``(N,)`` their total costs; their trajectories from this plan's
+            start: ``planner.trajectories(result.samples, torch.stack([p0, v0, a0]))``.
     """
 
     waypoints: Tensor
@@ -362,6 +366,8 @@ class PlanResult:
     recovery: str | None = None
     recovery_tried: tuple[str, ...] = ()
     inputs: object | None = None
+    samples: Tensor | None = None
+    sample_costs: Tensor | None = None
 
     @property
     def horizon(self) -> float:
@@ -687,6 +693,7 @@ class MPPIPlanner:
         seed: int | None = None,
         generator: torch.Generator | None = None,
         inputs=None,
+        keep_samples: bool = False,
     ) -> PlanResult:
         """Plan from state (p0, v0, a0) toward ``goal`` (all ``(3,)``).
 
@@ -700,6 +707,8 @@ class MPPIPlanner:
             inputs: what the risk estimator is told at plan time (``risk_models.PlanInputs``:
                 the estimated tracking error at takeover and the window length); ``None``: the
                 estimator's defaults (no error). Read only by estimators trained with them.
+            keep_samples: also return the last MPPI iteration's sampled waypoints and costs
+                (:attr:`PlanResult.samples`, for a live view); off by default: nothing is kept.
 
         Raises:
             ValueError: bad input, or (geodesic metric, candidates or recovery on) a goal that
@@ -712,12 +721,13 @@ class MPPIPlanner:
             generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         field = self._goal_field(goal)
         start = torch.stack([p0, v0, a0])  # (3, 3)
+        keep_samples = validate.boolean(keep_samples, "keep_samples")
         if inputs is not None and not hasattr(inputs, "vector"):
             raise TypeError(f"inputs must be a risk_models.PlanInputs or None, got {type(inputs).__name__}")
         cost = self.plan_cost(self.context(start, goal, inputs))
         candidates, route = self._warm.candidates(given, start, goal, field)
         winner, R0 = pick(cost, candidates)
-        run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature)
+        run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature, keep_last=keep_samples)
         dist, stop_bound = (lambda pts: self.goal_distance(pts, goal, field)), self.stop_bound
         bound_of = self._bound_of(start, inputs) if self._bound_rule else None
         check = lambda cands: self._safety.first_feasible(cands, start, dist, stop_bound, bound_of)  # noqa: E731
@@ -760,6 +770,8 @@ class MPPIPlanner:
             recovery=stage,
             recovery_tried=tried,
             inputs=cost.context.inputs,
+            samples=run.last_samples,
+            sample_costs=run.last_costs,
         )
 
     def exact_check(self, coefficients: Tensor) -> tuple[float, bool]:

@@ -83,6 +83,7 @@ __all__ = [
     "ClosedLoopConfig",
     "LapMetrics",
     "ClosedLoopResult",
+    "Period",
     "run_closed_loop",
     "plan_or_none",
     "lap_progress",
@@ -294,15 +295,59 @@ class ClosedLoopResult:
         }
 
 
-def plan_or_none(planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int, inputs=None) -> PlanResult | None:
+@dataclass(frozen=True)
+class Period:
+    """What one replanning period of a watched run did (``run_closed_loop(on_period=...)``).
+
+    Times are on the run's one clock [s] (laps back to back); positions in the world frame [m].
+
+    Attributes:
+        t: ``(M,)`` the record times flown since the previous period (the latency, if any, and
+            the rest of the period; all samples, also those after a lap's end), with the true
+            ``pos, vel (M, 3)``, attitude ``quat (M, 4)`` (w, x, y, z; body -> world),
+            commanded ``cmd_pos (M, 3)`` and ``clearance (M,)`` (signed, of the collision
+            sphere, :attr:`sim.fly.Recording.distance`).
+        now: the clock at the period's end.
+        lap, goal: the lap being flown and the index of its goal (after the period).
+        plan: the plan made in this period (its :attr:`~torch_mppi.planner.PlanResult.samples`
+            kept), ``None`` when none was made (start state rejected, or the lap ended first);
+            ``taken_over``: it was sent (feasible), else the previous trajectory flies on.
+        latency_ms: that plan's wall time.
+        active, active_t0, d_hat: the trajectory being flown, the clock when it took over, and
+            the bound [m] it was made with (``None`` without a risk estimator).
+        collisions: collision events so far in the run.
+    """
+
+    t: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    quat: np.ndarray
+    cmd_pos: np.ndarray
+    clearance: np.ndarray
+    now: float
+    lap: int
+    goal: int
+    plan: PlanResult | None
+    taken_over: bool
+    latency_ms: float | None
+    active: PlanResult | None
+    active_t0: float
+    d_hat: float | None
+    collisions: int
+
+
+def plan_or_none(
+    planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int, inputs=None, keep_samples: bool = False
+) -> PlanResult | None:
     """One plan from the commanded state, or ``None`` when that state cannot be planned from.
 
     "Unplannable" is exactly the planner's documented rejection of the start state
     (:class:`~torch_mppi.planner.StartStateError`: ``p0`` inside an obstacle or outside the flight
     volume); every other planner error propagates instead of being read as an infeasible plan.
+    ``keep_samples``: :meth:`~torch_mppi.planner.MPPIPlanner.plan`'s (for a watched run).
     """
     try:
-        return planner.plan(p0, v0, a0, goal, warm_start=warm, seed=seed, inputs=inputs)
+        return planner.plan(p0, v0, a0, goal, warm_start=warm, seed=seed, inputs=inputs, keep_samples=keep_samples)
     except StartStateError:
         return None
 
@@ -320,8 +365,11 @@ class _Flight:
         config: ClosedLoopConfig,
         seed: int,
         on_lap: Callable[[LapMetrics], None] | None,
+        watched: bool = False,
     ):
         self.course, self.config, self.seed, self.on_lap = course, config, seed, on_lap
+        self.watched = watched  # keep what a Period shows: the plans' samples, the flown records
+        self.watch: dict = {"records": [], "plan": None, "latency_ms": None, "taken_over": False}
         self.sim = QuadrotorBatch(
             1,
             vehicle=config.vehicle,
@@ -459,8 +507,11 @@ class _Flight:
         p0, v0, a0 = (torch.as_tensor(x, dtype=dtype) for x in self._start_state(measured, ref_then))
         t0 = time.perf_counter()
         seed = self.seed * 100003 + self.plan_index
-        result = plan_or_none(self.planner, p0, v0, a0, goal, warm, seed, inputs)
-        return result, time.perf_counter() - t0
+        result = plan_or_none(self.planner, p0, v0, a0, goal, warm, seed, inputs, keep_samples=self.watched)
+        wall = time.perf_counter() - t0
+        if self.watched:
+            self.watch.update(plan=result, latency_ms=wall * 1e3, taken_over=result is not None and result.feasible)
+        return result, wall
 
     def _start_state(self, measured, ref_then) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p0, v0, a0) of the next plan at the takeover time (now): the commanded reference, or
@@ -529,7 +580,10 @@ class _Flight:
     def fly(self, steps: int) -> None:
         """Fly ``steps`` control periods and walk the goals along them."""
         self.flown_steps += steps
-        self.advance_goals(self.collisions.advance(steps * self.sim.dt, self.offset))
+        rec = self.collisions.advance(steps * self.sim.dt, self.offset)
+        if self.watched:
+            self.watch["records"].append((rec, self.offset))
+        self.advance_goals(rec)
 
     def fly_within_lap(self, steps: int) -> bool:
         """Fly a latency of ``steps`` control periods, but not past the lap timeout (simulated
@@ -600,6 +654,31 @@ class _Flight:
         if self.on_lap is not None:
             self.on_lap(metrics)
 
+    def period(self) -> Period:
+        """What was flown and planned since the last call (a watched run only), then forgotten."""
+        w, self.watch = self.watch, {"records": [], "plan": None, "latency_ms": None, "taken_over": False}
+        recs = w["records"]
+        cat = lambda f, shape: np.concatenate([f(r) for r in recs]) if recs else np.zeros(shape)  # noqa: E731
+        seg = self.segment
+        return Period(
+            t=cat(lambda r: r[0].t + r[1], (0,)),
+            pos=cat(lambda r: r[0].pos[0], (0, 3)),
+            vel=cat(lambda r: r[0].vel[0], (0, 3)),
+            quat=cat(lambda r: r[0].quat[0], (0, 4)),
+            cmd_pos=cat(lambda r: r[0].commanded_pos[0], (0, 3)),
+            clearance=cat(lambda r: r[0].distance[0], (0,)),
+            now=self.now,
+            lap=self.lap.index,
+            goal=self.lap.goal,
+            plan=w["plan"],
+            taken_over=w["taken_over"],
+            latency_ms=w["latency_ms"],
+            active=self.active,
+            active_t0=self.active_t0,
+            d_hat=None if seg is None else seg.info.get("d_hat"),
+            collisions=sum(l.collisions for l in self.laps) + len(self.collisions.pending),
+        )
+
     def result(self) -> ClosedLoopResult:
         for lap, metrics in zip(self.done, self.laps):  # final depths of contacts that went on
             lap.events = [self.collisions.event(r) for r in lap.event_refs]
@@ -625,6 +704,7 @@ def run_closed_loop(
     config: ClosedLoopConfig | None = None,
     seed: int = 0,
     on_lap: Callable[[LapMetrics], None] | None = None,
+    on_period: Callable[[Period], None] | None = None,
 ) -> ClosedLoopResult:
     """Fly ``config.laps`` laps of ``course`` with ``planner`` in the loop.
 
@@ -636,6 +716,11 @@ def run_closed_loop(
             run is reproducible and two planners flown with the same seed see the same noise.
         on_lap: called with each lap's :class:`LapMetrics` as soon as the lap ends (before the
             next plan), e.g. for progress bars.
+        on_period: called with a :class:`Period` after every replanning period (and after a
+            failed lap's reset), e.g. for a live view (:mod:`sim.experiments.view`); the run's
+            plans then also keep their last MPPI iteration's samples. It may block (the
+            simulated clock waits: pause); an exception it raises ends the run and propagates.
+            ``None`` (default): nothing is kept, the run is exactly as without it.
     """
     config = ClosedLoopConfig() if config is None else config
     if not isinstance(course, Course):
@@ -647,13 +732,17 @@ def run_closed_loop(
     seed = validate.integer(seed, "seed")
     if on_lap is not None and not callable(on_lap):
         validate.fail("on_lap", "callable or None", on_lap)
-    flight = _Flight(course, planner, config, seed, on_lap)
+    if on_period is not None and not callable(on_period):
+        validate.fail("on_period", "callable or None", on_period)
+    flight = _Flight(course, planner, config, seed, on_lap, watched=on_period is not None)
     while not flight.finished:
         if flight.lap_failed():
             flight.restart()
-            continue
-        flight.plan()
-        rest = flight.rest_of_period()
-        if rest and not flight.finished:
-            flight.fly(rest)
+        else:
+            flight.plan()
+            rest = flight.rest_of_period()
+            if rest and not flight.finished:
+                flight.fly(rest)
+        if on_period is not None:
+            on_period(flight.period())
     return flight.result()

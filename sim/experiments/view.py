@@ -1,0 +1,607 @@
+"""The closed loop live in a browser: ``risk-mppi view`` (viser, the ``view`` extra).
+
+    risk-mppi view --course C [--planner risk] [--port 8080] [--host 127.0.0.1] [--speed 1.0]
+
+serves a 3-D view of :func:`sim.experiments.closed_loop.run_closed_loop` flying a course, lap
+after lap, at ``http://HOST:PORT``. It shows, in the world frame (z up, metres):
+
+* the course: obstacles (boxes, cylinders, spheres), the flight volume (wireframe), the lap
+  goals (small green spheres) and the floor grid;
+* the vehicle: its body frame (axes: x red, y green, z blue) at the simulated attitude, its
+  collision sphere, and the last ``TRAIL_S`` seconds of the flown path;
+* the current plan (the trajectory being flown, white) and the bound tube around it: the
+  space the collision sphere may sweep when the flown path stays within the plan's tracking
+  error bound ``d_hat`` (radius ``d_hat + vehicle radius``; translucent blue; not drawn for a
+  planner without a bound, ``no-risk`` and ``inflate``);
+* the sampled trajectories of the last MPPI iteration of each plan (``--samples`` of the ``N``,
+  chosen at evenly spaced cost ranks), coloured by cost rank from green (cheapest) to red;
+* collisions: a red sphere where a contact began;
+* a live table: planner, lap, simulated time, speed, clearance of the collision sphere, plan
+  latency (last and median of the lap), the bound, collisions (this lap and in all).
+
+Controls (the panel on the right): **Pause** / **Resume**, **Step** (while paused: play one
+replanning period), the planner of the *next* lap (a dropdown of
+:data:`sim.experiments.planners.PLANNERS`) and the playback speed.
+
+How it runs: a background thread flies one lap at a time with ``run_closed_loop(...,
+on_period=...)`` (each lap a run of its own, from the course start, with seed ``seed + lap``;
+the planner of each lap is the one chosen when it starts) and queues what every replanning
+period flew and planned (:class:`~sim.experiments.closed_loop.Period`); the main thread plays
+the queued periods back in simulated time paced to the wall clock times ``--speed``, at up to
+``FPS`` frames per second. The queue holds ``QUEUE_PERIODS`` periods, so a plan made while the
+previous period plays costs no visible time; while paused the simulation waits too. The loop is
+the real one (default: the paused-time loop of ``risk-mppi evaluate``, replanning every
+``--replan-period`` seconds of simulated time); the planner latency in the table is the measured
+wall time of each plan.
+
+Safety: the server binds to 127.0.0.1 unless ``--host`` says otherwise; any other address prints
+a warning (whoever reaches it sees and controls the view). Errors: an unknown course or planner,
+a port in use or an address that cannot be bound: one line, exit 2; Ctrl-C: a clean stop, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import math
+import queue
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+__all__ = [
+    "add_arguments",
+    "run",
+    "Frame",
+    "make_frame",
+    "tube_mesh",
+    "check_bind",
+    "is_loopback",
+    "serve",
+    "EXTRA_HINT",
+]
+
+#: the one-line hint when viser is missing
+EXTRA_HINT = "risk-mppi view needs the 'view' extra: pip install 'risk-mppi[view]' (viser)"
+FPS = 30.0  # playback frames per second (at most)
+QUEUE_PERIODS = 2  # replanning periods flown ahead of the playback
+TRAIL_S = 10.0  # [s] of flown path shown behind the vehicle
+PATH_DT = 0.05  # [s] spacing of the drawn plan and tube
+TUBE_SIDES = 16  # vertices around the tube
+MAX_SAMPLES_SHOWN = 1000
+TABLE_PERIOD_S = 0.1  # [s] wall time between table updates
+
+
+# ---------------------------------------------------------------------------- pure helpers
+def is_loopback(host: str) -> bool:
+    """``host`` (a name or an address) is a loopback address (127.0.0.0/8, ::1, localhost)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_bind(host: str, port: int) -> None:
+    """``ValueError`` naming ``--host`` / ``--port`` unless a TCP server can listen there now
+    (viser itself would move on to the next free port, or wait forever for an address it cannot
+    bind). Port 0: any free port."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as e:
+        raise ValueError(f"--host {host!r}: cannot be resolved ({e.strerror})") from None
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will
+        try:
+            s.bind(addr)
+            s.listen(1)
+        except OSError as e:
+            if e.errno == 98 or "in use" in str(e):  # EADDRINUSE
+                raise ValueError(f"--port {port}: already in use on {host} (choose another --port)") from None
+            raise ValueError(f"--host {host!r} --port {port}: cannot listen there ({e.strerror or e})") from None
+
+
+def _yaw_wxyz(yaw: float) -> tuple[float, float, float, float]:
+    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+
+
+def tube_mesh(path: np.ndarray, radius: float, sides: int = TUBE_SIDES) -> tuple[np.ndarray, np.ndarray]:
+    """A closed-sided tube of ``radius`` [m] around the polyline ``path (L, 3)``: vertices
+    ``(L * sides, 3)`` (rings perpendicular to the path, frames carried along it without
+    twisting) and triangles ``(2 * (L - 1) * sides, 3)``. Repeated points are dropped first."""
+    path = np.asarray(path, float)
+    keep = np.r_[True, np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-6]
+    path = path[keep]
+    if len(path) < 2:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int32)
+    tangent = np.gradient(path, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(tangent[0, 2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    n = np.cross(tangent[0], ref)
+    n /= np.linalg.norm(n)
+    normals = np.empty_like(path)
+    for i, t in enumerate(tangent):  # parallel transport: project the previous normal
+        n = n - (n @ t) * t
+        norm = np.linalg.norm(n)
+        n = n / norm if norm > 1e-9 else normals[i - 1]
+        normals[i] = n
+    binormals = np.cross(tangent, normals)
+    phi = np.linspace(0.0, 2 * np.pi, sides, endpoint=False)
+    ring = np.cos(phi)[None, :, None] * normals[:, None] + np.sin(phi)[None, :, None] * binormals[:, None]
+    vertices = (path[:, None] + radius * ring).reshape(-1, 3)
+    L = len(path)
+    i = np.arange(L - 1)[:, None] * sides
+    j = np.arange(sides)[None, :]
+    a, b = i + j, i + (j + 1) % sides
+    c, d = a + sides, b + sides
+    faces = np.concatenate([np.stack([a, b, c], -1), np.stack([b, d, c], -1)], axis=1).reshape(-1, 3)
+    return vertices, faces.astype(np.int32)
+
+
+def _cost_colors(rank: np.ndarray) -> np.ndarray:
+    """``(n, 3)`` uint8 colours of cost ranks in [0, 1]: green (cheapest) -> yellow -> red."""
+    r = np.clip(2.0 * rank, 0.0, 1.0)
+    g = np.clip(2.0 * (1.0 - rank), 0.0, 1.0)
+    return (np.stack([r, g, np.full_like(rank, 0.15)], -1) * 255).astype(np.uint8)
+
+
+@dataclass
+class Frame:
+    """One replanning period ready to draw (world frame, metres, the run's clock in seconds).
+
+    ``t, pos, quat, vel, clearance``: the flown samples (as :class:`~sim.experiments.closed_loop.Period`);
+    ``plan (L, 3)``: the trajectory being flown at the period's end from its takeover, every
+    ``PATH_DT`` (``None`` before the first plan); ``tube``: its bound tube (vertices, faces) or
+    ``None``; ``samples (n, 2, 3)`` line segments of the shown sampled trajectories and
+    ``sample_colors (n, 2, 3)`` uint8 (``None`` when the period made no plan); ``contacts (c, 3)``:
+    where contacts began; the rest as in the Period.
+    """
+
+    t: np.ndarray
+    pos: np.ndarray
+    quat: np.ndarray
+    vel: np.ndarray
+    clearance: np.ndarray
+    lap: int
+    planner: str
+    plan: np.ndarray | None
+    tube: tuple[np.ndarray, np.ndarray] | None
+    samples: np.ndarray | None
+    sample_colors: np.ndarray | None
+    contacts: np.ndarray
+    latency_ms: float | None
+    taken_over: bool
+    d_hat: float | None
+    collisions: int
+    goal: int
+
+
+def make_frame(period, planner, name: str, lap: int, shown: int, radius: float, in_contact: bool) -> Frame:
+    """The :class:`Frame` of a :class:`~sim.experiments.closed_loop.Period` flown by ``planner``
+    (named ``name``, lap ``lap``): ``shown`` sampled trajectories, the tube of the collision
+    sphere's ``radius`` plus the bound; ``in_contact``: the previous period ended in contact."""
+    import torch
+
+    from torch_mppi.trajectory import evaluate
+
+    plan = tube = None
+    if period.active is not None:
+        a = period.active
+        t = torch.arange(0.0, a.horizon + 1e-9, PATH_DT, dtype=torch.float64)
+        plan = evaluate(a.coefficients.double(), a.T, t, derivatives=0)[0].numpy()
+        if period.d_hat is not None:
+            tube = tube_mesh(plan, radius + float(period.d_hat))
+    segs = colors = None
+    p = period.plan
+    if p is not None and p.samples is not None:
+        costs = p.sample_costs.double().numpy()
+        order = np.argsort(costs, kind="stable")
+        n = min(shown, len(order))
+        pick = order[np.unique(np.linspace(0, len(order) - 1, n).round().astype(int))]
+        with torch.inference_mode():
+            batch = planner.trajectories(p.samples[pick], torch.stack([p.p0, p.v0, p.a0]))
+        pts = batch.pos.double().numpy()  # (n, K, 3)
+        segs = np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3)
+        rank = np.linspace(0.0, 1.0, len(pick)) if len(pick) > 1 else np.zeros(1)
+        c = _cost_colors(rank)  # pick is in cost order
+        colors = np.repeat(c[:, None, None, :], pts.shape[1] - 1, axis=1).repeat(2, axis=2).reshape(-1, 2, 3)
+    inside = period.clearance < 0
+    before = np.r_[in_contact, inside[:-1]] if len(inside) else inside
+    return Frame(
+        t=period.t,
+        pos=period.pos,
+        quat=period.quat,
+        vel=period.vel,
+        clearance=period.clearance,
+        lap=lap,
+        planner=name,
+        plan=plan,
+        tube=tube,
+        samples=segs,
+        sample_colors=colors,
+        contacts=period.pos[inside & ~before],
+        latency_ms=period.latency_ms,
+        taken_over=period.taken_over,
+        d_hat=period.d_hat,
+        collisions=period.collisions,
+        goal=period.goal,
+    )
+
+
+# ---------------------------------------------------------------------------- the flying thread
+class _Stopped(Exception):
+    """The view is closing: ends the run from inside ``on_period``."""
+
+
+@dataclass
+class _Controls:
+    """What the GUI sets and both threads read (plain values: one writer each)."""
+
+    planner: str
+    speed: float = 1.0
+    paused: bool = False
+    step: int = 0  # periods still to play while paused
+    stop: threading.Event = field(default_factory=threading.Event)
+
+
+class _Flyer(threading.Thread):
+    """Flies lap after lap, one ``run_closed_loop`` per lap, and queues their frames (a
+    ``("lap", index, name)`` marker before each lap's frames)."""
+
+    def __init__(self, course, build, loop, controls: _Controls, frames: queue.Queue, seed: int, shown: int, laps):
+        super().__init__(name="risk-mppi-view-flyer", daemon=True)
+        self.course, self.build, self.loop, self.controls = course, build, loop, controls
+        self.frames, self.seed, self.shown, self.laps = frames, seed, shown, laps
+        self.error: BaseException | None = None
+        self.planners: dict = {}
+
+    def _put(self, item) -> None:
+        while not self.controls.stop.is_set():
+            try:
+                self.frames.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+        raise _Stopped
+
+    def run(self) -> None:
+        from .closed_loop import run_closed_loop
+
+        try:
+            lap = 0
+            while not self.controls.stop.is_set() and (self.laps is None or lap < self.laps):
+                name = self.controls.planner
+                if name not in self.planners:
+                    self.planners[name] = self.build(name)
+                planner = self.planners[name]
+                radius = planner.config.vehicle_radius
+                self._put(("lap", lap, name))
+                state = {"contact": False}
+
+                def on_period(period, lap=lap, name=name, planner=planner, radius=radius, state=state):
+                    frame = make_frame(period, planner, name, lap, self.shown, radius, state["contact"])
+                    if len(period.clearance):
+                        state["contact"] = bool(period.clearance[-1] < 0)
+                    self._put(frame)
+
+                run_closed_loop(self.course, planner, self.loop, seed=self.seed + lap, on_period=on_period)
+                lap += 1
+            self._put(("end", lap, None))
+        except _Stopped:
+            pass
+        except BaseException as e:  # noqa: BLE001 - reported by the main thread as one line
+            self.error = e
+            self.controls.stop.set()
+
+
+# ---------------------------------------------------------------------------- the scene
+_OBSTACLE_COLOR = (120, 130, 150)
+_PLAN_COLOR = (255, 255, 255)
+_TRAIL_COLOR = (255, 170, 40)
+_TUBE_COLOR = (80, 160, 255)
+
+
+class _Scene:
+    """The viser scene and panel of one course; every update goes through it."""
+
+    def __init__(self, server, course, controls: _Controls, planners, radius: float):
+        self.server, self.course, self.controls = server, course, controls
+        s = server.scene
+        s.set_up_direction("+z")
+        lo, hi = (np.asarray(b, float) for b in course.bounds)
+        centre, span = (lo + hi) / 2, float(np.max(hi - lo))
+        s.add_grid("/course/floor", width=float(hi[0] - lo[0]), height=float(hi[1] - lo[1]),
+                   position=(float(centre[0]), float(centre[1]), float(lo[2])), cell_size=0.5)
+        s.add_box("/course/volume", color=(90, 90, 110), dimensions=tuple(hi - lo), wireframe=True,
+                  position=tuple(centre))
+        for i, o in enumerate(course.obstacles):
+            name = f"/course/obstacle_{i}"
+            if o.kind == "box":
+                s.add_box(name, color=_OBSTACLE_COLOR, dimensions=o.size, position=o.center, wxyz=_yaw_wxyz(o.yaw))
+            elif o.kind == "cylinder":
+                s.add_cylinder(name, radius=o.radius, height=o.height, color=_OBSTACLE_COLOR, position=o.center)
+            else:
+                s.add_icosphere(name, radius=o.radius, color=_OBSTACLE_COLOR, position=o.center)
+        for i, g in enumerate(np.asarray(course.goals, float)):
+            s.add_icosphere(f"/course/goal_{i}", radius=0.05, color=(40, 200, 90), position=tuple(g))
+        start = np.asarray(course.start.position, float)
+        self.vehicle = s.add_frame("/vehicle", axes_length=0.15, axes_radius=0.008, position=tuple(start))
+        s.add_icosphere("/vehicle/sphere", radius=radius, color=(255, 200, 60), opacity=0.35)
+        self.trail = s.add_line_segments("/trail", points=np.zeros((1, 2, 3)) + start, colors=_TRAIL_COLOR,
+                                         thickness=0.012)
+        self.plan = s.add_line_segments("/plan", points=np.zeros((1, 2, 3)) + start, colors=_PLAN_COLOR,
+                                        thickness=0.015)
+        self.samples = s.add_line_segments("/samples", points=np.zeros((1, 2, 3)) + start, colors=(0, 255, 0),
+                                           thickness=0.004)
+        self.tube = None
+        self.contacts = 0
+        server.initial_camera.position = tuple(centre + np.array([-0.15, -0.95, 0.85]) * span)
+        server.initial_camera.look_at = tuple(centre)
+
+        g = server.gui
+        g.set_panel_label(f"risk-mppi: {course.name}")
+        self.table = g.add_markdown("starting ...")
+        self.pause = g.add_button("Pause", hint="pause / resume the simulation")
+        self.step = g.add_button("Step", hint="while paused: fly one replanning period")
+        self.choice = g.add_dropdown("Next lap's planner", tuple(planners), initial_value=controls.planner)
+        self.speed = g.add_slider("Speed", min=0.1, max=4.0, step=0.1, initial_value=controls.speed)
+
+        @self.pause.on_click
+        def _(_event):
+            controls.paused = not controls.paused
+            self.pause.label = "Resume" if controls.paused else "Pause"
+
+        @self.step.on_click
+        def _(_event):
+            if not controls.paused:
+                controls.paused = True
+                self.pause.label = "Resume"
+            controls.step += 1
+
+        @self.choice.on_update
+        def _(_event):
+            controls.planner = self.choice.value
+
+        @self.speed.on_update
+        def _(_event):
+            controls.speed = float(self.speed.value)
+
+    @staticmethod
+    def _segments(points: np.ndarray) -> np.ndarray:
+        return np.stack([points[:-1], points[1:]], axis=1) if len(points) > 1 else np.repeat(points[:1, None], 2, 1)
+
+    def new_lap(self) -> None:
+        for i in range(self.contacts):
+            self.server.scene.remove_by_name(f"/contacts/{i}") if hasattr(self.server.scene, "remove_by_name") else None
+        self.contacts = 0
+
+    def show_frame(self, f: Frame) -> None:
+        """What changes once per period: the plan, the tube, the samples, the contacts."""
+        s = self.server.scene
+        with self.server.atomic():
+            if f.plan is not None:
+                self.plan.points = self._segments(f.plan)
+            if f.samples is not None:
+                self.samples.points, self.samples.colors = f.samples, f.sample_colors
+            if self.tube is not None and f.tube is None:
+                self.tube.remove()
+                self.tube = None
+            elif f.tube is not None and len(f.tube[0]):
+                if self.tube is None:
+                    self.tube = s.add_mesh_simple("/tube", f.tube[0], f.tube[1], color=_TUBE_COLOR, opacity=0.3,
+                                                  side="double")
+                else:
+                    self.tube.vertices, self.tube.faces = f.tube[0], f.tube[1]
+            for p in f.contacts:
+                s.add_icosphere(f"/contacts/{self.contacts}", radius=0.05, color=(255, 0, 0), position=tuple(p))
+                self.contacts += 1
+
+    def show_state(self, pos, quat, trail: np.ndarray) -> None:
+        self.vehicle.position, self.vehicle.wxyz = tuple(pos), tuple(quat)
+        self.trail.points = self._segments(trail)
+
+
+def _table(rows: dict) -> str:
+    return "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows.items())
+
+
+# ---------------------------------------------------------------------------- serving
+def serve(course, build, planners, first: str, loop, *, host: str, port: int, speed: float = 1.0, seed: int = 0,
+          shown: int = 96, laps: int | None = None, ready=None) -> int:
+    """Serve the live view of ``course`` until Ctrl-C (or ``laps`` laps); returns the exit code.
+
+    ``build(name)`` makes the planner ``name`` (one of ``planners``; ``first`` flies the first lap);
+    ``loop``: the :class:`~sim.experiments.closed_loop.ClosedLoopConfig` of each lap (its
+    ``laps`` is set to 1). ``ready(url)`` is called once the server listens."""
+    try:
+        import viser
+    except ImportError:
+        raise ValueError(EXTRA_HINT) from None
+    check_bind(host, port)
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    if port and server.get_port() != port:  # taken between the check and now
+        server.stop()
+        raise ValueError(f"--port {port}: already in use on {host} (choose another --port)")
+    controls = _Controls(planner=first, speed=speed)
+    radius = build(first).config.vehicle_radius  # built once more by the flyer: cheap and checked early
+    scene = _Scene(server, course, controls, planners, radius)
+    frames: queue.Queue = queue.Queue(maxsize=QUEUE_PERIODS)
+    flyer = _Flyer(course, build, replace(loop, laps=1), controls, frames, seed, shown, laps)
+    url = f"http://{host if ':' not in host else f'[{host}]'}:{server.get_port()}"
+    if ready is not None:
+        ready(url)
+    flyer.start()
+    try:
+        _play(scene, controls, frames, flyer)
+    finally:
+        controls.stop.set()
+        flyer.join(timeout=10.0)
+        server.stop()
+    if flyer.error is not None:
+        raise flyer.error
+    return 0
+
+
+def _play(scene: _Scene, controls: _Controls, frames: queue.Queue, flyer: _Flyer) -> None:
+    """Play the queued frames back in simulated time paced to the wall clock (module doc)."""
+    frame: Frame | None = None
+    clock = 0.0  # simulated time shown [s]
+    lap, name = 0, controls.planner
+    trail_t, trail_p = np.zeros(0), np.zeros((0, 3))
+    latencies: list[float] = []
+    lap_collisions, last_table, last_wall = 0, 0.0, time.perf_counter()
+    status = "starting"
+    while not controls.stop.is_set():
+        now = time.perf_counter()
+        dt, last_wall = now - last_wall, now
+        if frame is None or clock >= (frame.t[-1] if len(frame.t) else -np.inf):
+            if controls.paused and controls.step <= 0 and frame is not None:
+                status = "paused"
+            else:
+                try:
+                    item = frames.get(timeout=0.05)
+                except queue.Empty:
+                    status = "waiting for the planner"
+                    item = None
+                if isinstance(item, tuple):
+                    if item[0] == "end":
+                        return
+                    _, lap, name = item
+                    clock, frame, latencies, lap_collisions = 0.0, None, [], 0
+                    trail_t, trail_p = np.zeros(0), np.zeros((0, 3))
+                    scene.new_lap()
+                elif item is not None:
+                    if frame is not None and controls.paused and controls.step > 0:
+                        controls.step -= 1
+                    frame = item
+                    scene.show_frame(frame)
+                    if frame.latency_ms is not None:
+                        latencies.append(frame.latency_ms)
+                    lap_collisions = frame.collisions
+                    trail_t, trail_p = np.r_[trail_t, frame.t], np.r_[trail_p, frame.pos]
+        if frame is not None and len(frame.t):
+            playing = not controls.paused or controls.step > 0
+            if playing:
+                clock = min(clock + dt * controls.speed, frame.t[-1]) if clock >= frame.t[0] else frame.t[0]
+                status = "flying" if not controls.paused else "stepping"
+            k = int(np.clip(np.searchsorted(frame.t, clock), 0, len(frame.t) - 1))
+            keep = (trail_t <= clock) & (trail_t >= clock - TRAIL_S)
+            scene.show_state(frame.pos[k], frame.quat[k], trail_p[keep] if keep.any() else frame.pos[k : k + 1])
+            if now - last_table >= TABLE_PERIOD_S:
+                last_table = now
+                rows = {
+                    "planner": name + ("" if controls.planner == name else f" (next lap: {controls.planner})"),
+                    "lap": f"{lap + 1}, goal {frame.goal + 1}",
+                    "sim time": f"{clock:.2f} s",
+                    "speed": f"{float(np.linalg.norm(frame.vel[k])):.2f} m/s",
+                    "clearance": f"{float(frame.clearance[k]):.3f} m",
+                    "plan latency": (
+                        f"{latencies[-1]:.0f} ms (median {float(np.median(latencies)):.0f})" if latencies else "-"
+                    ),
+                    "bound d_hat": "-" if frame.d_hat is None else f"{frame.d_hat * 100:.1f} cm",
+                    "collisions": f"{lap_collisions} this lap",
+                    "status": status,
+                }
+                scene.table.content = _table(rows)
+        time.sleep(max(0.0, 1.0 / FPS - (time.perf_counter() - now)))
+
+
+# ---------------------------------------------------------------------------- the command
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The ``view`` options (for registering it as a subcommand)."""
+    from .planners import DEFAULT_PRESET, PLANNER_PRESETS, PLANNERS
+
+    parser.add_argument("--course", required=True, help="a name from sim/courses/ or a path to a course TOML")
+    parser.add_argument("--planner", choices=PLANNERS, default="risk", help="the first lap's planner (default risk)")
+    parser.add_argument("--port", type=_port, default=8080, help="TCP port (default 8080; 0: any free port)")
+    parser.add_argument(
+        "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; anything else is reachable by others)"
+    )
+    parser.add_argument("--speed", type=_speed, default=1.0, help="playback speed, simulated s per wall s (0.05..20)")
+    parser.add_argument("--seed", type=_seed, default=0, help="noise seed of the first lap (lap k: seed + k)")
+    parser.add_argument("--planner-config", choices=tuple(PLANNER_PRESETS), default=DEFAULT_PRESET)
+    parser.add_argument(
+        "--replan-period", type=_speed, default=1.0, help="seconds of simulated time between plans (default 1)"
+    )
+    parser.add_argument(
+        "--samples", type=_shown, default=96, help=f"sampled trajectories drawn per plan (1..{MAX_SAMPLES_SHOWN})"
+    )
+    parser.add_argument("--laps", type=_shown, default=None, help="stop after this many laps (default: until Ctrl-C)")
+    return parser
+
+
+def _checked(convert, ok, what):
+    def parse(s):
+        try:
+            v = convert(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {s!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {s!r}")
+        return v
+
+    return parse
+
+
+_port = _checked(int, lambda v: 0 <= v <= 65535, "a port in [0, 65535]")
+_speed = _checked(float, lambda v: 0.05 <= v <= 20.0, "a number in [0.05, 20]")
+_seed = _checked(int, lambda v: 0 <= v <= 2**32 - 1, "an integer in [0, 2^32 - 1]")
+_shown = _checked(int, lambda v: 1 <= v <= MAX_SAMPLES_SHOWN, f"an integer in [1, {MAX_SAMPLES_SHOWN}]")
+
+
+def run(args) -> int:
+    """``risk-mppi view``: exit 0 on Ctrl-C; bad input raises ValueError (the CLI: one line, exit 2)."""
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        print("risk-mppi view: stopped", file=sys.stderr)
+        return 0
+
+
+def _run(args) -> int:
+    try:
+        import viser  # noqa: F401 - checked before anything is built
+    except ImportError:
+        raise ValueError(EXTRA_HINT) from None
+    import torch
+
+    from ..courses import load
+    from ..vehicle import load_vehicle
+    from .closed_loop import ClosedLoopConfig
+    from .planners import PLANNERS, make_planner, planner_preset
+
+    torch.set_num_threads(1)
+    course = load(args.course)
+    config = planner_preset(args.planner_config).for_vehicle(load_vehicle())
+    build = lambda name: make_planner(name, course, config)  # noqa: E731
+    loop = ClosedLoopConfig(replan_period=args.replan_period)
+    if not is_loopback(args.host):
+        print(
+            f"risk-mppi: warning: --host {args.host} is not a loopback address: anyone who can reach it "
+            "can watch and control this view",
+            file=sys.stderr,
+        )
+
+    def ready(url):
+        print(f"risk-mppi view: {course.name} at {url} (Ctrl-C to stop)", flush=True)
+
+    return serve(
+        course,
+        build,
+        PLANNERS,
+        args.planner,
+        loop,
+        host=args.host,
+        port=args.port,
+        speed=args.speed,
+        seed=args.seed,
+        shown=args.samples,
+        laps=args.laps,
+        ready=ready,
+    )
