@@ -49,7 +49,7 @@ import socket
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -58,6 +58,12 @@ __all__ = [
     "run",
     "Frame",
     "make_frame",
+    "Controls",
+    "Flyer",
+    "Player",
+    "Scene",
+    "table_rows",
+    "table_markdown",
     "tube_mesh",
     "check_bind",
     "is_loopback",
@@ -234,32 +240,79 @@ def make_frame(period, planner, name: str, lap: int, shown: int, radius: float, 
     )
 
 
+# ---------------------------------------------------------------------------- the controls
+class Controls:
+    """What the panel sets and the playback and flying threads read.
+
+    ``planner``: the planner of the next lap; ``speed``: simulated seconds per wall second;
+    ``paused``; a count of **Step** presses not yet played (:meth:`request_step`,
+    :meth:`take_step`, under a lock: the panel's thread adds, the playback takes); ``stop``: set
+    when the view closes."""
+
+    def __init__(self, planner: str, speed: float = 1.0):
+        self.planner, self.speed, self.paused = planner, float(speed), False
+        self.stop = threading.Event()
+        self._steps = 0
+        self._lock = threading.Lock()
+
+    @property
+    def steps(self) -> int:
+        """Step presses not yet played."""
+        return self._steps
+
+    def toggle_pause(self) -> bool:
+        """Pause, or resume (forgetting unplayed steps); returns ``paused``."""
+        with self._lock:
+            self.paused = not self.paused
+            self._steps = 0
+            return self.paused
+
+    def request_step(self) -> None:
+        """Play one more replanning period (and pause, if playing)."""
+        with self._lock:
+            self.paused = True
+            self._steps += 1
+
+    def take_step(self) -> bool:
+        """One unplayed step, if any, is taken (True)."""
+        with self._lock:
+            if self._steps <= 0:
+                return False
+            self._steps -= 1
+            return True
+
+
 # ---------------------------------------------------------------------------- the flying thread
 class _Stopped(Exception):
     """The view is closing: ends the run from inside ``on_period``."""
 
 
-@dataclass
-class _Controls:
-    """What the GUI sets and both threads read (plain values: one writer each)."""
+class Flyer(threading.Thread):
+    """Flies lap after lap, one ``run_closed_loop`` per lap, and queues their frames, each lap's
+    after a ``("lap", index, planner name)`` marker, and ``("end", laps, None)`` after the last.
 
-    planner: str
-    speed: float = 1.0
-    paused: bool = False
-    step: int = 0  # periods still to play while paused
-    stop: threading.Event = field(default_factory=threading.Event)
+    A lap starts once the playback has taken every frame of the one before (so the planner chosen
+    while a lap plays flies the next one); lap ``k`` is flown with seed ``seed + k``. ``build(name)``
+    makes a planner (each once; ``planners`` may hold some already built). An error ends the
+    thread, sets ``controls.stop`` and is kept in :attr:`error`."""
 
-
-class _Flyer(threading.Thread):
-    """Flies lap after lap, one ``run_closed_loop`` per lap, and queues their frames (a
-    ``("lap", index, name)`` marker before each lap's frames)."""
-
-    def __init__(self, course, build, loop, controls: _Controls, frames: queue.Queue, seed: int, shown: int, laps):
+    def __init__(
+        self,
+        course,
+        build,
+        loop,
+        controls: Controls,
+        frames: queue.Queue,
+        seed: int,
+        shown: int,
+        laps: int | None,
+        planners: dict | None = None,
+    ):
         super().__init__(name="risk-mppi-view-flyer", daemon=True)
         self.course, self.build, self.loop, self.controls = course, build, loop, controls
         self.frames, self.seed, self.shown, self.laps = frames, seed, shown, laps
         self.error: BaseException | None = None
-        self.planners: dict = {}
+        self.planners: dict = dict(planners or {})
 
     def _put(self, item) -> None:
         while not self.controls.stop.is_set():
@@ -270,12 +323,18 @@ class _Flyer(threading.Thread):
                 continue
         raise _Stopped
 
+    def _drained(self) -> None:
+        while not self.frames.empty():
+            if self.controls.stop.wait(0.02):
+                raise _Stopped
+
     def run(self) -> None:
         from .closed_loop import run_closed_loop
 
         try:
             lap = 0
             while not self.controls.stop.is_set() and (self.laps is None or lap < self.laps):
+                self._drained()
                 name = self.controls.planner
                 if name not in self.planners:
                     self.planners[name] = self.build(name)
@@ -300,26 +359,151 @@ class _Flyer(threading.Thread):
             self.controls.stop.set()
 
 
+# ---------------------------------------------------------------------------- the playback
+def table_rows(player: Player) -> dict[str, str]:
+    """The live table of what ``player`` shows now (name -> text)."""
+    c, f, k = player.controls, player.frame, player.k
+    rows = {"planner": player.name + ("" if c.planner == player.name else f" (next lap: {c.planner})")}
+    if f is None:
+        return {**rows, "status": player.status}
+    lat = player.latencies
+    return {
+        **rows,
+        "lap": f"{player.lap + 1}, goal {f.goal + 1}",
+        "sim time": f"{player.clock:.2f} s",
+        "speed": f"{float(np.linalg.norm(f.vel[k])):.2f} m/s",
+        "clearance": f"{float(f.clearance[k]):.3f} m",
+        "plan latency": f"{lat[-1]:.0f} ms (median {float(np.median(lat)):.0f})" if lat else "-",
+        "bound d_hat": "-" if f.d_hat is None else f"{f.d_hat * 100:.1f} cm",
+        "collisions": f"{player.lap_collisions} this lap, {player.earlier_collisions + player.lap_collisions} in all",
+        "status": player.status,
+    }
+
+
+def table_markdown(rows: dict[str, str]) -> str:
+    """``rows`` as a two-column markdown table."""
+    return "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows.items())
+
+
+class Player:
+    """Plays the queued frames back in simulated time, paced by the wall time it is given.
+
+    ``scene`` takes ``new_lap()``, ``show_frame(frame)`` (once per period: plan, tube, samples,
+    contacts) and ``show_state(pos, quat, trail)`` (every tick: the vehicle and its trail);
+    :func:`table_rows` reads what it shows. :meth:`tick` moves the shown time (``clock`` [s],
+    the lap's clock) on by the wall time times ``controls.speed`` within the current period and
+    takes the next frame at its end; while paused it stands still, except that a **Step** plays
+    the rest of the current period, or the next one from the current period's end."""
+
+    def __init__(self, scene, controls: Controls, frames: queue.Queue):
+        self.scene, self.controls, self.frames = scene, controls, frames
+        self.frame: Frame | None = None
+        self.clock = 0.0
+        self.k = 0  # the sample of ``frame`` shown
+        self.lap, self.name = 0, controls.planner
+        self.latencies: list[float] = []
+        self.lap_collisions = 0
+        self.earlier_collisions = 0  # of the laps before
+        self.status = "starting"
+        self.ended = False
+        self._step_until: float | None = None
+        self._trail_t, self._trail_p = np.zeros(0), np.zeros((0, 3))
+
+    def _at_end(self) -> bool:
+        return self.frame is None or self.clock >= self.frame.t[-1]
+
+    def _take(self, wait: float) -> bool:
+        """The next queued item (waiting up to ``wait`` s for it); False if none came."""
+        try:
+            item = self.frames.get(timeout=wait) if wait > 0 else self.frames.get_nowait()
+        except queue.Empty:
+            return False
+        if isinstance(item, tuple):
+            kind, lap, name = item
+            if kind == "end":
+                self.ended = True
+                return True
+            self.earlier_collisions += self.lap_collisions
+            self.lap, self.name = lap, name
+            self.clock, self.frame, self.k, self.latencies, self.lap_collisions = 0.0, None, 0, [], 0
+            self._trail_t, self._trail_p = np.zeros(0), np.zeros((0, 3))
+            self.scene.new_lap()
+            return True
+        self.scene.show_frame(item)
+        if item.latency_ms is not None:
+            self.latencies.append(item.latency_ms)
+        self.lap_collisions = item.collisions
+        if len(item.t):
+            self.frame = item
+            self._trail_t, self._trail_p = np.r_[self._trail_t, item.t], np.r_[self._trail_p, item.pos]
+        return True
+
+    def tick(self, dt: float, wait: float = 0.0) -> bool:
+        """Play ``dt`` wall seconds; False once the flyer's last lap has been played."""
+        c = self.controls
+        while not self.ended and self._at_end():
+            if c.paused and c.steps <= 0 and self.frame is not None:
+                break
+            if not self._take(wait):
+                self.status = "waiting for the planner"
+                break
+        f = self.frame
+        if self.ended:
+            self.status = "done"
+            return False
+        if f is None:
+            return True
+        end = float(f.t[-1])
+        if c.paused and self.clock < end and (self._step_until is None or self.clock >= self._step_until):
+            self._step_until = end if c.take_step() else None
+        stepping = c.paused and self._step_until is not None and self.clock < self._step_until
+        if not c.paused or stepping:
+            start = float(f.t[0])
+            self.clock = min(self.clock + dt * c.speed, end) if self.clock >= start else start
+            self.status = "stepping" if stepping else "flying"
+        elif c.paused:
+            self.status = "paused"
+        self.k = int(np.clip(np.searchsorted(f.t, self.clock), 0, len(f.t) - 1))
+        keep = (self._trail_t <= self.clock + 1e-12) & (self._trail_t >= self.clock - TRAIL_S)
+        trail = self._trail_p[keep] if keep.any() else f.pos[self.k : self.k + 1]
+        self.scene.show_state(f.pos[self.k], f.quat[self.k], trail)
+        return True
+
+
 # ---------------------------------------------------------------------------- the scene
 _OBSTACLE_COLOR = (120, 130, 150)
 _PLAN_COLOR = (255, 255, 255)
 _TRAIL_COLOR = (255, 170, 40)
 _TUBE_COLOR = (80, 160, 255)
+_CONTACT_COLOR = (255, 0, 0)
 
 
-class _Scene:
-    """The viser scene and panel of one course; every update goes through it."""
+def _segments(points: np.ndarray) -> np.ndarray:
+    """``(L - 1, 2, 3)`` the segments of a polyline ``(L, 3)`` (one degenerate segment if L = 1)."""
+    points = np.asarray(points, float)
+    return np.stack([points[:-1], points[1:]], axis=1) if len(points) > 1 else np.repeat(points[:1, None], 2, 1)
 
-    def __init__(self, server, course, controls: _Controls, planners, radius: float):
+
+class Scene:
+    """The viser scene and panel of one course (``server``: a ``viser.ViserServer``); the panel's
+    controls write into ``controls``; ``planners``: the names the next-lap dropdown offers."""
+
+    def __init__(self, server, course, controls: Controls, planners, radius: float):
         self.server, self.course, self.controls = server, course, controls
         s = server.scene
         s.set_up_direction("+z")
         lo, hi = (np.asarray(b, float) for b in course.bounds)
         centre, span = (lo + hi) / 2, float(np.max(hi - lo))
-        s.add_grid("/course/floor", width=float(hi[0] - lo[0]), height=float(hi[1] - lo[1]),
-                   position=(float(centre[0]), float(centre[1]), float(lo[2])), cell_size=0.5)
-        s.add_box("/course/volume", color=(90, 90, 110), dimensions=tuple(hi - lo), wireframe=True,
-                  position=tuple(centre))
+        s.add_grid(
+            "/course/floor",
+            width=float(hi[0] - lo[0]),
+            height=float(hi[1] - lo[1]),
+            position=(float(centre[0]), float(centre[1]), float(lo[2])),
+            cell_size=0.5,
+        )
+        s.add_box(
+            "/course/volume", color=(90, 90, 110), dimensions=tuple(hi - lo), wireframe=True, position=tuple(centre)
+        )
         for i, o in enumerate(course.obstacles):
             name = f"/course/obstacle_{i}"
             if o.kind == "box":
@@ -333,14 +517,12 @@ class _Scene:
         start = np.asarray(course.start.position, float)
         self.vehicle = s.add_frame("/vehicle", axes_length=0.15, axes_radius=0.008, position=tuple(start))
         s.add_icosphere("/vehicle/sphere", radius=radius, color=(255, 200, 60), opacity=0.35)
-        self.trail = s.add_line_segments("/trail", points=np.zeros((1, 2, 3)) + start, colors=_TRAIL_COLOR,
-                                         thickness=0.012)
-        self.plan = s.add_line_segments("/plan", points=np.zeros((1, 2, 3)) + start, colors=_PLAN_COLOR,
-                                        thickness=0.015)
-        self.samples = s.add_line_segments("/samples", points=np.zeros((1, 2, 3)) + start, colors=(0, 255, 0),
-                                           thickness=0.004)
+        one = np.zeros((1, 2, 3)) + start
+        self.trail = s.add_line_segments("/trail", points=one, colors=_TRAIL_COLOR, thickness=0.012)
+        self.plan = s.add_line_segments("/plan", points=one, colors=_PLAN_COLOR, thickness=0.015)
+        self.samples = s.add_line_segments("/samples", points=one, colors=(0, 255, 0), thickness=0.004)
         self.tube = None
-        self.contacts = 0
+        self.contacts: list = []
         server.initial_camera.position = tuple(centre + np.array([-0.15, -0.95, 0.85]) * span)
         server.initial_camera.look_at = tuple(centre)
 
@@ -348,21 +530,18 @@ class _Scene:
         g.set_panel_label(f"risk-mppi: {course.name}")
         self.table = g.add_markdown("starting ...")
         self.pause = g.add_button("Pause", hint="pause / resume the simulation")
-        self.step = g.add_button("Step", hint="while paused: fly one replanning period")
+        self.step = g.add_button("Step", hint="fly one replanning period (pauses)")
         self.choice = g.add_dropdown("Next lap's planner", tuple(planners), initial_value=controls.planner)
-        self.speed = g.add_slider("Speed", min=0.1, max=4.0, step=0.1, initial_value=controls.speed)
+        self.speed = g.add_slider("Speed", min=0.1, max=4.0, step=0.1, initial_value=min(controls.speed, 4.0))
 
         @self.pause.on_click
         def _(_event):
-            controls.paused = not controls.paused
-            self.pause.label = "Resume" if controls.paused else "Pause"
+            self.pause.label = "Resume" if controls.toggle_pause() else "Pause"
 
         @self.step.on_click
         def _(_event):
-            if not controls.paused:
-                controls.paused = True
-                self.pause.label = "Resume"
-            controls.step += 1
+            controls.request_step()
+            self.pause.label = "Resume"
 
         @self.choice.on_update
         def _(_event):
@@ -372,143 +551,106 @@ class _Scene:
         def _(_event):
             controls.speed = float(self.speed.value)
 
-    @staticmethod
-    def _segments(points: np.ndarray) -> np.ndarray:
-        return np.stack([points[:-1], points[1:]], axis=1) if len(points) > 1 else np.repeat(points[:1, None], 2, 1)
-
     def new_lap(self) -> None:
-        for i in range(self.contacts):
-            self.server.scene.remove_by_name(f"/contacts/{i}") if hasattr(self.server.scene, "remove_by_name") else None
-        self.contacts = 0
+        """A new lap: the last lap's contact markers go."""
+        for h in self.contacts:
+            h.remove()
+        self.contacts = []
 
     def show_frame(self, f: Frame) -> None:
         """What changes once per period: the plan, the tube, the samples, the contacts."""
         s = self.server.scene
         with self.server.atomic():
             if f.plan is not None:
-                self.plan.points = self._segments(f.plan)
+                self.plan.points = _segments(f.plan)
             if f.samples is not None:
                 self.samples.points, self.samples.colors = f.samples, f.sample_colors
-            if self.tube is not None and f.tube is None:
+            if self.tube is not None and (f.tube is None or not len(f.tube[0])):
                 self.tube.remove()
                 self.tube = None
             elif f.tube is not None and len(f.tube[0]):
                 if self.tube is None:
-                    self.tube = s.add_mesh_simple("/tube", f.tube[0], f.tube[1], color=_TUBE_COLOR, opacity=0.3,
-                                                  side="double")
+                    self.tube = s.add_mesh_simple(
+                        "/tube", f.tube[0], f.tube[1], color=_TUBE_COLOR, opacity=0.3, side="double"
+                    )
                 else:
                     self.tube.vertices, self.tube.faces = f.tube[0], f.tube[1]
             for p in f.contacts:
-                s.add_icosphere(f"/contacts/{self.contacts}", radius=0.05, color=(255, 0, 0), position=tuple(p))
-                self.contacts += 1
+                name = f"/contacts/{len(self.contacts)}"
+                self.contacts.append(s.add_icosphere(name, radius=0.05, color=_CONTACT_COLOR, position=tuple(p)))
 
     def show_state(self, pos, quat, trail: np.ndarray) -> None:
-        self.vehicle.position, self.vehicle.wxyz = tuple(pos), tuple(quat)
-        self.trail.points = self._segments(trail)
-
-
-def _table(rows: dict) -> str:
-    return "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows.items())
+        """The vehicle at ``pos`` with attitude ``quat`` (w, x, y, z) and its flown ``trail (L, 3)``."""
+        self.vehicle.position, self.vehicle.wxyz = tuple(map(float, pos)), tuple(map(float, quat))
+        self.trail.points = _segments(trail)
 
 
 # ---------------------------------------------------------------------------- serving
-def serve(course, build, planners, first: str, loop, *, host: str, port: int, speed: float = 1.0, seed: int = 0,
-          shown: int = 96, laps: int | None = None, ready=None) -> int:
-    """Serve the live view of ``course`` until Ctrl-C (or ``laps`` laps); returns the exit code.
+def serve(
+    course,
+    build,
+    planners,
+    first: str,
+    loop,
+    *,
+    host: str,
+    port: int,
+    speed: float = 1.0,
+    seed: int = 0,
+    shown: int = 96,
+    laps: int | None = None,
+    ready=None,
+) -> int:
+    """Serve the live view of ``course`` until Ctrl-C (or ``laps`` laps); returns the exit code 0.
 
     ``build(name)`` makes the planner ``name`` (one of ``planners``; ``first`` flies the first lap);
     ``loop``: the :class:`~sim.experiments.closed_loop.ClosedLoopConfig` of each lap (its
-    ``laps`` is set to 1). ``ready(url)`` is called once the server listens."""
+    ``laps`` is set to 1). ``ready(url)`` is called once the server listens. An error of the
+    flying thread is raised here, after the server has stopped."""
     try:
         import viser
     except ImportError:
         raise ValueError(EXTRA_HINT) from None
     check_bind(host, port)
+    first_planner = build(first)  # before the server: a planner that cannot be built fails at once
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    if port and server.get_port() != port:  # taken between the check and now
-        server.stop()
-        raise ValueError(f"--port {port}: already in use on {host} (choose another --port)")
-    controls = _Controls(planner=first, speed=speed)
-    radius = build(first).config.vehicle_radius  # built once more by the flyer: cheap and checked early
-    scene = _Scene(server, course, controls, planners, radius)
-    frames: queue.Queue = queue.Queue(maxsize=QUEUE_PERIODS)
-    flyer = _Flyer(course, build, replace(loop, laps=1), controls, frames, seed, shown, laps)
-    url = f"http://{host if ':' not in host else f'[{host}]'}:{server.get_port()}"
-    if ready is not None:
-        ready(url)
-    flyer.start()
     try:
-        _play(scene, controls, frames, flyer)
+        if port and server.get_port() != port:  # taken between the check and now
+            raise ValueError(f"--port {port}: already in use on {host} (choose another --port)")
+        controls = Controls(planner=first, speed=speed)
+        scene = Scene(server, course, controls, planners, first_planner.config.vehicle_radius)
+        frames: queue.Queue = queue.Queue(maxsize=QUEUE_PERIODS)
+        flyer = Flyer(
+            course, build, replace(loop, laps=1), controls, frames, seed, shown, laps, planners={first: first_planner}
+        )
+        url = f"http://{host if ':' not in host else f'[{host}]'}:{server.get_port()}"
+        if ready is not None:
+            ready(url)
+        flyer.start()
+        try:
+            _play(Player(scene, controls, frames), scene)
+        finally:
+            controls.stop.set()
+            flyer.join(timeout=10.0)
     finally:
-        controls.stop.set()
-        flyer.join(timeout=10.0)
         server.stop()
     if flyer.error is not None:
         raise flyer.error
     return 0
 
 
-def _play(scene: _Scene, controls: _Controls, frames: queue.Queue, flyer: _Flyer) -> None:
-    """Play the queued frames back in simulated time paced to the wall clock (module doc)."""
-    frame: Frame | None = None
-    clock = 0.0  # simulated time shown [s]
-    lap, name = 0, controls.planner
-    trail_t, trail_p = np.zeros(0), np.zeros((0, 3))
-    latencies: list[float] = []
-    lap_collisions, last_table, last_wall = 0, 0.0, time.perf_counter()
-    status = "starting"
-    while not controls.stop.is_set():
+def _play(player: Player, scene: Scene) -> None:
+    """The playback loop: ``FPS`` ticks a second, the table every ``TABLE_PERIOD_S``."""
+    last_wall = last_table = time.perf_counter()
+    while not player.controls.stop.is_set():
         now = time.perf_counter()
-        dt, last_wall = now - last_wall, now
-        if frame is None or clock >= (frame.t[-1] if len(frame.t) else -np.inf):
-            if controls.paused and controls.step <= 0 and frame is not None:
-                status = "paused"
-            else:
-                try:
-                    item = frames.get(timeout=0.05)
-                except queue.Empty:
-                    status = "waiting for the planner"
-                    item = None
-                if isinstance(item, tuple):
-                    if item[0] == "end":
-                        return
-                    _, lap, name = item
-                    clock, frame, latencies, lap_collisions = 0.0, None, [], 0
-                    trail_t, trail_p = np.zeros(0), np.zeros((0, 3))
-                    scene.new_lap()
-                elif item is not None:
-                    if frame is not None and controls.paused and controls.step > 0:
-                        controls.step -= 1
-                    frame = item
-                    scene.show_frame(frame)
-                    if frame.latency_ms is not None:
-                        latencies.append(frame.latency_ms)
-                    lap_collisions = frame.collisions
-                    trail_t, trail_p = np.r_[trail_t, frame.t], np.r_[trail_p, frame.pos]
-        if frame is not None and len(frame.t):
-            playing = not controls.paused or controls.step > 0
-            if playing:
-                clock = min(clock + dt * controls.speed, frame.t[-1]) if clock >= frame.t[0] else frame.t[0]
-                status = "flying" if not controls.paused else "stepping"
-            k = int(np.clip(np.searchsorted(frame.t, clock), 0, len(frame.t) - 1))
-            keep = (trail_t <= clock) & (trail_t >= clock - TRAIL_S)
-            scene.show_state(frame.pos[k], frame.quat[k], trail_p[keep] if keep.any() else frame.pos[k : k + 1])
-            if now - last_table >= TABLE_PERIOD_S:
-                last_table = now
-                rows = {
-                    "planner": name + ("" if controls.planner == name else f" (next lap: {controls.planner})"),
-                    "lap": f"{lap + 1}, goal {frame.goal + 1}",
-                    "sim time": f"{clock:.2f} s",
-                    "speed": f"{float(np.linalg.norm(frame.vel[k])):.2f} m/s",
-                    "clearance": f"{float(frame.clearance[k]):.3f} m",
-                    "plan latency": (
-                        f"{latencies[-1]:.0f} ms (median {float(np.median(latencies)):.0f})" if latencies else "-"
-                    ),
-                    "bound d_hat": "-" if frame.d_hat is None else f"{frame.d_hat * 100:.1f} cm",
-                    "collisions": f"{lap_collisions} this lap",
-                    "status": status,
-                }
-                scene.table.content = _table(rows)
+        going = player.tick(now - last_wall, wait=0.02)
+        last_wall = now
+        if now - last_table >= TABLE_PERIOD_S or not going:
+            last_table = now
+            scene.table.content = table_markdown(table_rows(player))
+        if not going:
+            return
         time.sleep(max(0.0, 1.0 / FPS - (time.perf_counter() - now)))
 
 
