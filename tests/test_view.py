@@ -467,7 +467,7 @@ def test_the_page_in_a_real_browser(tmp_path):
     pytest.importorskip("websockets.sync.client")
     port = _free_port()
     cmd = [sys.executable, "-m", "risk_mppi_cli", "view", "--course", "rect_loop", "--port", str(port)]
-    cmd += ["--samples", "24", "--speed", "2"]
+    cmd += ["--samples", "24", "--speed", "2", "--lighting", "simple"]  # simple: software WebGL here
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     server = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     browser = None
@@ -497,7 +497,8 @@ def test_the_page_in_a_real_browser(tmp_path):
                 break
             time.sleep(0.5)
         assert std > 10 and drawn > 0.03, f"blank 3-D view: std {std:.1f}, {drawn:.1%} drawn pixels"
-        second = _table(browser)
+        while "sim time" not in (second := _table(browser)):  # (not between two laps)
+            time.sleep(0.1)
         assert second["sim time"] != first["sim time"], (first, second)  # the table updates
         assert set(second) >= {"speed", "clearance", "plan latency", "collisions"}
         assert second["planner"].startswith("risk")

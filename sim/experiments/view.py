@@ -80,6 +80,9 @@ PATH_DT = 0.05  # [s] spacing of the drawn plan and tube
 TUBE_SIDES = 16  # vertices around the tube
 MAX_SAMPLES_SHOWN = 1000
 TABLE_PERIOD_S = 0.1  # [s] wall time between table updates
+#: ``full``: viser's (an environment map and shadows); ``simple``: a hemisphere light, no
+#: shadows (a software-rendered browser draws it many times faster)
+LIGHTING = ("full", "simple")
 
 
 # ---------------------------------------------------------------------------- pure helpers
@@ -364,8 +367,8 @@ def table_rows(player: Player) -> dict[str, str]:
     """The live table of what ``player`` shows now (name -> text)."""
     c, f, k = player.controls, player.frame, player.k
     rows = {"planner": player.name + ("" if c.planner == player.name else f" (next lap: {c.planner})")}
-    if f is None:
-        return {**rows, "status": player.status}
+    if f is None:  # a lap's first period is on its way
+        return {**rows, "lap": f"{player.lap + 1}", "status": player.status}
     lat = player.latencies
     return {
         **rows,
@@ -486,12 +489,19 @@ def _segments(points: np.ndarray) -> np.ndarray:
 
 class Scene:
     """The viser scene and panel of one course (``server``: a ``viser.ViserServer``); the panel's
-    controls write into ``controls``; ``planners``: the names the next-lap dropdown offers."""
+    controls write into ``controls``; ``planners``: the names the next-lap dropdown offers;
+    ``radius``: the vehicle's collision sphere [m]; ``lighting``: one of :data:`LIGHTING`."""
 
-    def __init__(self, server, course, controls: Controls, planners, radius: float):
+    def __init__(self, server, course, controls: Controls, planners, radius: float, lighting: str = "full"):
         self.server, self.course, self.controls = server, course, controls
         s = server.scene
         s.set_up_direction("+z")
+        if lighting == "simple":  # no environment map, no shadows: cheap for software WebGL
+            s.configure_environment_map(None)
+            s.configure_default_lights(cast_shadow=False)
+            s.add_light_hemisphere("/light/sky", sky_color=(255, 255, 255), ground_color=(150, 150, 160), intensity=1.5)
+        elif lighting != "full":
+            raise ValueError(f"lighting must be one of {LIGHTING}, got {lighting!r}")
         lo, hi = (np.asarray(b, float) for b in course.bounds)
         centre, span = (lo + hi) / 2, float(np.max(hi - lo))
         s.add_grid(
@@ -523,7 +533,7 @@ class Scene:
         self.samples = s.add_line_segments("/samples", points=one, colors=(0, 255, 0), thickness=0.004)
         self.tube = None
         self.contacts: list = []
-        server.initial_camera.position = tuple(centre + np.array([-0.15, -0.95, 0.85]) * span)
+        server.initial_camera.position = tuple(centre + np.array([-0.1, -0.75, 0.7]) * span)
         server.initial_camera.look_at = tuple(centre)
 
         g = server.gui
@@ -599,6 +609,7 @@ def serve(
     seed: int = 0,
     shown: int = 96,
     laps: int | None = None,
+    lighting: str = "full",
     ready=None,
 ) -> int:
     """Serve the live view of ``course`` until Ctrl-C (or ``laps`` laps); returns the exit code 0.
@@ -618,7 +629,7 @@ def serve(
         if port and server.get_port() != port:  # taken between the check and now
             raise ValueError(f"--port {port}: already in use on {host} (choose another --port)")
         controls = Controls(planner=first, speed=speed)
-        scene = Scene(server, course, controls, planners, first_planner.config.vehicle_radius)
+        scene = Scene(server, course, controls, planners, first_planner.config.vehicle_radius, lighting)
         frames: queue.Queue = queue.Queue(maxsize=QUEUE_PERIODS)
         flyer = Flyer(
             course, build, replace(loop, laps=1), controls, frames, seed, shown, laps, planners={first: first_planner}
@@ -675,6 +686,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--samples", type=_shown, default=96, help=f"sampled trajectories drawn per plan (1..{MAX_SAMPLES_SHOWN})"
     )
     parser.add_argument("--laps", type=_shown, default=None, help="stop after this many laps (default: until Ctrl-C)")
+    parser.add_argument(
+        "--lighting",
+        choices=LIGHTING,
+        default="full",
+        help="full: an environment map and shadows (default); simple: much cheaper in a software-rendered browser",
+    )
     return parser
 
 
@@ -745,5 +762,6 @@ def _run(args) -> int:
         seed=args.seed,
         shown=args.samples,
         laps=args.laps,
+        lighting=args.lighting,
         ready=ready,
     )
