@@ -438,6 +438,9 @@ _HIDE_TOASTS_JS = (
 )
 
 
+_CLICK_JS = "[...document.querySelectorAll('button')].find(b => b.innerText.trim() == '%s').click(); true"
+
+
 def _table(browser) -> dict[str, str]:
     cells = json.loads(browser.eval(_TABLE_JS) or "[]")
     return dict(zip(cells[::2], cells[1::2]))
@@ -502,6 +505,24 @@ def test_the_page_in_a_real_browser(tmp_path):
         assert second["sim time"] != first["sim time"], (first, second)  # the table updates
         assert set(second) >= {"speed", "clearance", "plan latency", "collisions"}
         assert second["planner"].startswith("risk")
+        # the panel's Pause: the simulated time stands still, and Step flies one period on
+        browser.eval(_CLICK_JS % "Pause")
+        deadline = time.monotonic() + 60
+        while (paused := _table(browser)).get("status") != "paused":
+            assert time.monotonic() < deadline, paused
+            time.sleep(0.1)
+        time.sleep(1.0)
+        assert _table(browser)["sim time"] == paused["sim time"]
+        browser.eval(_CLICK_JS % "Step")
+        deadline = time.monotonic() + 60
+        while (stepped := _table(browser)).get("sim time") == paused["sim time"] or stepped["status"] != "paused":
+            assert time.monotonic() < deadline, stepped
+            time.sleep(0.1)
+        t0, t1 = (float(r["sim time"].split()[0]) for r in (paused, stepped))
+        if stepped["lap"].split(",")[0] == paused["lap"].split(",")[0]:
+            assert 0 < t1 - t0 <= 1.0 + 1e-9  # the rest of the period (replan period 1 s)
+        else:  # the step began the next lap
+            assert 0 < t1 <= 1.0 + 1e-9
         (tmp_path / "view.png").write_bytes(browser.last_png)
         shot = os.environ.get("RISK_MPPI_VIEW_SHOT")  # e.g. docs/img/view.png (the README's)
         if shot:
