@@ -525,7 +525,7 @@ class Scene:
         for i, g in enumerate(np.asarray(course.goals, float)):
             s.add_icosphere(f"/course/goal_{i}", radius=0.05, color=(40, 200, 90), position=tuple(g))
         start = np.asarray(course.start.position, float)
-        self.vehicle = s.add_frame("/vehicle", axes_length=0.15, axes_radius=0.008, position=tuple(start))
+        self.vehicle = s.add_frame("/vehicle", axes_length=0.25, axes_radius=0.012, position=tuple(start))
         s.add_icosphere("/vehicle/sphere", radius=radius, color=(255, 200, 60), opacity=0.35)
         one = np.zeros((1, 2, 3)) + start
         self.trail = s.add_line_segments("/trail", points=one, colors=_TRAIL_COLOR, thickness=0.012)
@@ -533,8 +533,10 @@ class Scene:
         self.samples = s.add_line_segments("/samples", points=one, colors=(0, 255, 0), thickness=0.004)
         self.tube = None
         self.contacts: list = []
-        server.initial_camera.position = tuple(centre + np.array([-0.1, -0.75, 0.7]) * span)
-        server.initial_camera.look_at = tuple(centre)
+        # from above the south side, the course left of the panel (which covers the right third)
+        aim = centre + np.array([0.18, 0.05, -0.5 * float(hi[2] - lo[2]) / span]) * span
+        server.initial_camera.position = tuple(aim + np.array([0.0, -0.35, 0.85]) * span)
+        server.initial_camera.look_at = tuple(aim)
 
         g = server.gui
         g.set_panel_label(f"risk-mppi: {course.name}")
