@@ -363,7 +363,19 @@ def test_cli_defaults_and_errors(capsys):
         s.listen(1)
         port = s.getsockname()[1]
         assert risk_mppi_cli.main(["view", "--course", "rect_loop", "--port", str(port)]) == 2
-    assert f"--port {port}: already in use" in capsys.readouterr().err
+        assert f"--port {port}: already in use" in capsys.readouterr().err
+        # another address only when asked for, and with a warning (the port is in use there too)
+        assert risk_mppi_cli.main(["view", "--course", "rect_loop", "--host", "0.0.0.0", "--port", str(port)]) == 2
+    err = capsys.readouterr().err
+    assert "--host 0.0.0.0 is not a loopback address" in err and f"--port {port}: already in use" in err
+
+
+def test_without_the_extra_one_line_names_it(monkeypatch, capsys):
+    import risk_mppi_cli
+
+    monkeypatch.setitem(sys.modules, "viser", None)  # import viser -> ImportError
+    assert risk_mppi_cli.main(["view", "--course", "rect_loop"]) == 2
+    assert capsys.readouterr().err.strip() == f"risk-mppi: error: {view.EXTRA_HINT}"
 
 
 # ---------------------------------------------------------------------------- in a real browser

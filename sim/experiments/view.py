@@ -1,6 +1,7 @@
 """The closed loop live in a browser: ``risk-mppi view`` (viser, the ``view`` extra).
 
     risk-mppi view --course C [--planner risk] [--port 8080] [--host 127.0.0.1] [--speed 1.0]
+                   [--samples 96] [--laps K] [--seed S] [--replan-period 1] [--lighting full|simple]
 
 serves a 3-D view of :func:`sim.experiments.closed_loop.run_closed_loop` flying a course, lap
 after lap, at ``http://HOST:PORT``. It shows, in the world frame (z up, metres):
@@ -19,14 +20,18 @@ after lap, at ``http://HOST:PORT``. It shows, in the world frame (z up, metres):
 * a live table: planner, lap, simulated time, speed, clearance of the collision sphere, plan
   latency (last and median of the lap), the bound, collisions (this lap and in all).
 
-Controls (the panel on the right): **Pause** / **Resume**, **Step** (while paused: play one
-replanning period), the planner of the *next* lap (a dropdown of
-:data:`sim.experiments.planners.PLANNERS`) and the playback speed.
+Controls (the panel on the right): **Pause** / **Resume**, **Step** (pauses, then plays the rest
+of the current replanning period, or the next period when the current one has been played), the
+planner of the *next* lap (a dropdown of :data:`sim.experiments.planners.PLANNERS`) and the
+playback speed. ``--lighting simple`` replaces viser's environment map and shadows by a
+hemisphere light (a software-rendered browser draws it many times faster).
 
-How it runs: a background thread flies one lap at a time with ``run_closed_loop(...,
-on_period=...)`` (each lap a run of its own, from the course start, with seed ``seed + lap``;
-the planner of each lap is the one chosen when it starts) and queues what every replanning
-period flew and planned (:class:`~sim.experiments.closed_loop.Period`); the main thread plays
+How it runs: a background thread (:class:`Flyer`) flies one lap at a time with
+``run_closed_loop(..., on_period=...)`` (each lap a run of its own, from the course start, with
+seed ``seed + lap``; a lap starts once the previous lap's periods have all been taken by the
+playback, with the planner chosen by then) and queues what every replanning
+period flew and planned (:class:`~sim.experiments.closed_loop.Period`, made a :class:`Frame`);
+the main thread (:class:`Player`, :class:`Scene`) plays
 the queued periods back in simulated time paced to the wall clock times ``--speed``, at up to
 ``FPS`` frames per second. The queue holds ``QUEUE_PERIODS`` periods, so a plan made while the
 previous period plays costs no visible time; while paused the simulation waits too. The loop is
