@@ -334,6 +334,23 @@ def test_scene_updates(course, risk_planner, watched):
         server.stop()
 
 
+def test_serve_flies_the_laps_asked_for_and_returns(course, risk_planner):
+    pytest.importorskip("viser")
+    urls, built = [], []
+
+    def build(name):
+        built.append(name)
+        return risk_planner
+
+    loop = ClosedLoopConfig(lap_timeout=2.0)
+    code = view.serve(course, build, ("risk",), "risk", loop, host="127.0.0.1", port=0, speed=20.0, laps=2,
+                      shown=4, lighting="simple", ready=urls.append)  # fmt: skip
+    assert code == 0 and built == ["risk"]  # built once, before the server
+    assert len(urls) == 1 and urls[0].startswith("http://127.0.0.1:") and not urls[0].endswith(":0")
+    with pytest.raises(ValueError, match="lighting"):
+        view.serve(course, build, ("risk",), "risk", loop, host="127.0.0.1", port=0, laps=1, lighting="dim")
+
+
 # ---------------------------------------------------------------------------- the command
 def test_binding_is_checked():
     assert view.is_loopback("127.0.0.1") and view.is_loopback("::1") and view.is_loopback("localhost")

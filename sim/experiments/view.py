@@ -629,6 +629,8 @@ def serve(
         import viser
     except ImportError:
         raise ValueError(EXTRA_HINT) from None
+    if lighting not in LIGHTING:
+        raise ValueError(f"lighting must be one of {LIGHTING}, got {lighting!r}")
     check_bind(host, port)
     first_planner = build(first)  # before the server: a planner that cannot be built fails at once
     server = viser.ViserServer(host=host, port=port, verbose=False)
