@@ -687,7 +687,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     parser.add_argument("--speed", type=_speed, default=1.0, help="playback speed, simulated s per wall s (0.05..20)")
     parser.add_argument("--seed", type=_seed, default=0, help="noise seed of the first lap (lap k: seed + k)")
-    parser.add_argument("--planner-config", choices=tuple(PLANNER_PRESETS), default=DEFAULT_PRESET)
+    parser.add_argument(
+        "--planner-config",
+        choices=tuple(PLANNER_PRESETS),
+        default=DEFAULT_PRESET,
+        help=f"planner preset (default {DEFAULT_PRESET})",
+    )
     parser.add_argument(
         "--replan-period", type=_speed, default=1.0, help="seconds of simulated time between plans (default 1)"
     )
