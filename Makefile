@@ -6,6 +6,8 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 RAY_STAMP := $(VENV)/.installed-ray
+# what the tests exercise: a real local Ray instance, flight-log formats, rendering, the browser view
+TEST_EXTRAS := dev,ray,logs,render,view
 
 .PHONY: demo test test-fast setup bench clean
 
@@ -16,9 +18,17 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --disable-pip-version-check -q -e '.[dev]'
 	touch $(STAMP)
 
-# the tests also exercise a real local Ray instance: the `ray` extra
+# the tests' extras (TEST_EXTRAS), and headless Chromium for the browser test of `risk-mppi view`
+# (Debian's chromium + chromium-driver; apt as root, else through sudo)
 $(RAY_STAMP): $(STAMP)
-	$(PY) -m pip install --disable-pip-version-check -q -e '.[dev,ray]'
+	$(PY) -m pip install --disable-pip-version-check -q -e '.[$(TEST_EXTRAS)]'
+	@command -v chromium >/dev/null 2>&1 || { \
+	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	  echo "installing Debian's chromium for the browser test"; \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium chromium-driver >/dev/null || { \
+	    $$SUDO apt-get update -q >/dev/null && \
+	    DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium chromium-driver >/dev/null; } || \
+	  echo "warning: could not install chromium: tests/test_view.py's browser test will be skipped"; }
 	touch $(RAY_STAMP)
 
 setup: $(STAMP)
