@@ -385,6 +385,10 @@ def test_cli_defaults_and_errors(capsys):
         assert risk_mppi_cli.main(["view", "--course", "rect_loop", "--host", "0.0.0.0", "--port", str(port)]) == 2
     err = capsys.readouterr().err
     assert "--host 0.0.0.0 is not a loopback address" in err and f"--port {port}: already in use" in err
+    # a replan period off the 2 ms control grid is refused before the server starts
+    assert risk_mppi_cli.main(["view", "--course", "rect_loop", "--replan-period", "0.1003", "--port", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--replan-period must be a multiple of the control period 0.002 s, got 0.1003" in err and "\n" not in err
 
 
 def test_without_the_extra_one_line_names_it(monkeypatch, capsys):

@@ -754,6 +754,11 @@ def _run(args) -> int:
     config = planner_preset(args.planner_config).for_vehicle(load_vehicle())
     build = lambda name: make_planner(name, course, config)  # noqa: E731
     loop = ClosedLoopConfig(replan_period=args.replan_period)
+    dt = 1.0 / load_vehicle().control_rate  # checked here, before the server starts (the loop checks it too)
+    if abs(round(loop.replan_period / dt) * dt - loop.replan_period) > 1e-9:
+        raise ValueError(
+            f"--replan-period must be a multiple of the control period {dt:g} s, got {loop.replan_period:g}"
+        )
     if not is_loopback(args.host):
         print(
             f"risk-mppi: warning: --host {args.host} is not a loopback address: anyone who can reach it "
