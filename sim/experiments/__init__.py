@@ -13,7 +13,8 @@ of :mod:`sim`; this package flies planners on it and writes up what happened:
 * :mod:`~sim.experiments.suite` -- the experiment over a generated suite of courses;
 * :mod:`~sim.experiments.stats` -- intervals and a suite's aggregate;
 * :mod:`~sim.experiments.report` -- the tables and the Markdown;
-* :mod:`~sim.experiments.plots` -- every figure (matplotlib).
+* :mod:`~sim.experiments.plots` -- every figure (matplotlib);
+* :mod:`~sim.experiments.view` -- ``risk-mppi view``: the closed loop live in a browser (viser).
 
 The former module paths (``sim.evaluate``, ``sim.suite``, ``sim.stats``, ``sim.plots``,
 ``sim.backends``) remain as aliases that re-export these names.
