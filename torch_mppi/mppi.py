@@ -5,16 +5,25 @@ Each iteration perturbs the current waypoints ``R_k (P, 3)`` with ``N`` Gaussian
 ``R_{k+1} = R_k + sum_i w_i eps_i`` with ``w_i ∝ exp(-(S_i - min S) / lambda)`` (a softmax,
 numerically stable). Sample 0 always has zero noise, so the cost of the current mean is part of
 every batch (``PlanResult.cost_history``).
+
+:func:`mppi` runs a fixed number of iterations with all the noise drawn at once (the paper's
+loop, kept bit for bit). :func:`anytime_mppi` (issue #22) draws the noise iteration by iteration
+and stops on an iteration cap, a CPU-time budget or convergence (:class:`Stop`); it can also adapt
+the sampling spread across iterations (:class:`Adapt`) and carry the best samples of one iteration
+into the next one's weighted update (``elites``). Its first ``k`` iterations do not depend on when
+it stops, so a run that stopped on its budget after ``k`` iterations returns exactly what
+``max_iters = k`` returns.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-__all__ = ["MPPIRun", "mppi"]
+__all__ = ["Adapt", "MPPIRun", "Stop", "anytime_mppi", "mppi"]
 
 
 @dataclass(frozen=True)
@@ -26,12 +35,22 @@ class MPPIRun:
         best: ``(P, 3)`` the lowest-cost sample seen over all iterations (the fallback).
         history: ``(n_iter,)`` cost of the mean at every iteration.
         ess: effective sample size ``1 / sum w_i^2`` of the last iteration.
+        iterations: iterations run; ``evaluations``: trajectories evaluated (``N`` per iteration).
+        stop_reason: ``"max_iters"`` (the iteration cap), ``"budget"`` (the CPU-time budget) or
+            ``"converged"`` (:class:`Stop`).
+        sigma: ``(P, 3)`` the final sampling standard deviation [m] per waypoint and axis.
+        best_cost: the cost of ``best``.
     """
 
     mean: Tensor
     best: Tensor
     history: Tensor
     ess: float
+    iterations: int = 0
+    evaluations: int = 0
+    stop_reason: str = "max_iters"
+    sigma: Tensor | None = None
+    best_cost: float = float("nan")
 
 
 def mppi(
@@ -53,4 +72,140 @@ def mppi(
         w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
         R = R + (w @ eps[k].view(N, NP3)).view(P, 3)
     best = int(S.argmin())
-    return MPPIRun(R, samples.view(-1, P, 3)[best], S[:, 0].clone(), float(1.0 / (w * w).sum()))
+    return MPPIRun(
+        R,
+        samples.view(-1, P, 3)[best],
+        S[:, 0].clone(),
+        float(1.0 / (w * w).sum()),
+        iterations=n_iter,
+        evaluations=n_iter * N,
+        sigma=sigma.expand(P, 3).clone(),
+        best_cost=float(S.view(-1)[best]),
+    )
+
+
+@dataclass(frozen=True)
+class Stop:
+    """When :func:`anytime_mppi` stops: after ``max_iters`` iterations; once the thread's CPU
+    time since ``t0`` (``time.thread_time()``) plus one more iteration (the mean so far) would
+    exceed ``budget_s`` [s] (``None``: no budget); or, with ``tol`` (``None``: off), once the best
+    cost found improved by less than ``tol`` (relative) over the last ``window`` iterations and
+    the effective sample size of those iterations stayed within a factor ``ess_ratio`` (max/min).
+    At least one iteration always runs."""
+
+    max_iters: int
+    budget_s: float | None = None
+    t0: float = 0.0
+    tol: float | None = None
+    window: int = 5
+    ess_ratio: float = 2.0
+
+
+@dataclass(frozen=True)
+class Adapt:
+    """The adaptive sampling spread (MPPI's own weighted covariance update, diagonal per waypoint
+    and axis): after every iteration ``var <- (1 - rate) var + rate sum_i w_i eps_i^2``, clamped to
+    ``[(floor sigma0)^2, (ceiling sigma0)^2]`` (``sigma0`` the configured sigma: a zero axis stays
+    unperturbed)."""
+
+    rate: float
+    floor: float = 0.2
+    ceiling: float = 2.0
+
+
+def anytime_mppi(
+    cost,
+    R: Tensor,
+    generator: torch.Generator,
+    N: int,
+    sigma: Tensor,
+    temperature: float,
+    stop: Stop,
+    adapt: Adapt | None = None,
+    elites: int = 0,
+    sigma_start: Tensor | None = None,
+) -> MPPIRun:
+    """MPPI from ``R (P, 3)`` under ``cost`` until ``stop`` (module doc).
+
+    Args:
+        sigma: ``(3,)`` the configured standard deviation [m] per axis (the reference of
+            ``adapt``'s bounds); ``sigma_start``: ``(P, 3)`` the spread to start from (e.g. the
+            previous plan's final one), clamped to ``adapt``'s bounds; ignored without ``adapt``.
+        elites: the lowest-cost samples of each iteration that join the next iteration's weighted
+            update (and spread update) next to its ``N`` new samples, with their known costs (the
+            cost of a waypoint set does not change within a plan): they cost no evaluation.
+    """
+    P, dtype = R.shape[0], R.dtype
+    sig0 = sigma.to(dtype).expand(P, 3).clone()
+    lo = hi = None
+    if adapt is not None:
+        lo, hi = (sig0 * adapt.floor).square(), (sig0 * adapt.ceiling).square()
+        var = sig0.square() if sigma_start is None else torch.maximum(torch.minimum(sigma_start.square(), hi), lo)
+        sig = var.sqrt()
+    else:
+        sig = sig0
+    inv_lam = -1.0 / temperature
+    NP3, M = P * 3, N + elites
+    eps = torch.empty(M, P, 3, dtype=dtype)  # rows N.. hold the carried elites (relative to R)
+    pts = torch.empty(N, P, 3, dtype=dtype)
+    S = torch.empty(M, dtype=dtype)
+    keep = torch.empty(elites, P, 3, dtype=dtype)  # the elites' absolute waypoints
+    n_keep = 0
+    history, ess_hist, best_hist = [], [], []
+    best_cost, best = float("inf"), R
+    reason = "max_iters"
+    budget, t0 = stop.budget_s, stop.t0
+    t_loop = time.thread_time()
+    k = 0
+    while k < stop.max_iters:
+        new = eps[:N]
+        torch.randn(N, P, 3, generator=generator, dtype=dtype, out=new).mul_(sig)
+        new[0] = 0.0
+        torch.add(R, new, out=pts)
+        cost(pts, out=S[:N])
+        m = N + n_keep
+        if n_keep:
+            torch.sub(keep[:n_keep], R, out=eps[N:m])
+        Sk, Ek = S[:m], eps[:m].view(m, NP3)
+        w = torch.softmax(Sk * inv_lam, dim=0)
+        dR = (w @ Ek).view(P, 3)
+        if adapt is not None:
+            # the weighted second moment about the sampling mean, smoothed, within its bounds
+            var = torch.lerp(var, (w @ (Ek * Ek)).view(P, 3), adapt.rate)
+            var = torch.maximum(torch.minimum(var, hi), lo)
+            sig = var.sqrt()
+        i = int(S[:N].argmin())
+        c_i = float(S[i])
+        if c_i < best_cost:
+            best_cost, best = c_i, pts[i].clone()
+        if elites:
+            n_keep = min(elites, m)
+            top = torch.topk(Sk, n_keep, largest=False).indices
+            keep[:n_keep] = torch.index_select(Ek, 0, top).view(n_keep, P, 3) + R
+            S[N : N + n_keep] = Sk[top]
+        R = R + dR
+        k += 1
+        history.append(float(S[0]))
+        ess_hist.append(float(1.0 / (w * w).sum()))
+        best_hist.append(best_cost)
+        if stop.tol is not None and k > stop.window:
+            old, e = best_hist[-1 - stop.window], ess_hist[-stop.window :]
+            if old - best_cost < stop.tol * max(abs(best_cost), 1e-12) and max(e) <= stop.ess_ratio * min(e):
+                reason = "converged"
+                break
+        if budget is not None and k < stop.max_iters:
+            now = time.thread_time()
+            if (now - t0) + (now - t_loop) / k > budget:
+                reason = "budget"
+                break
+    return MPPIRun(
+        R,
+        best,
+        torch.tensor(history, dtype=dtype),
+        ess_hist[-1],
+        iterations=k,
+        evaluations=k * N,
+        stop_reason=reason,
+        sigma=sig.clone(),
+        best_cost=best_cost,
+    )

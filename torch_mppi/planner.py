@@ -67,7 +67,7 @@ from .costs import (
     call_estimator,
 )
 from .fields import FieldOptions
-from .mppi import mppi
+from .mppi import Adapt, Stop, anytime_mppi, mppi
 from .recovery import ladder, recover
 from .safety import MAX_CHECK_DT, SafetyCheck
 from .samples import PlanContext, Samples
@@ -163,6 +163,20 @@ class PlannerConfig:
             covered -- the plan had come closer than ``d_hat`` -- so the planner's half of the
             guarantee is enforced, not only priced.
         stop_window: the stop's duration [s] at the end of the horizon that is checked.
+        tol: the anytime convergence test (issue #22; ``None``: off, the default; ``plan(tol=)``
+            overrides it): stop once the best cost found improved by less than ``tol``
+            (relative) over the last ``converge_window`` iterations and their effective sample
+            sizes stayed within a factor ``ess_ratio`` (max/min); ``n_iter`` stays the cap.
+            Deterministic: it reads costs, not clocks.
+        converge_window, ess_ratio: the ``k`` and the ESS stability factor of ``tol``.
+        sigma_adapt: the rate of the adaptive sampling spread (:class:`torch_mppi.mppi.Adapt`;
+            0 = the fixed ``sigma``, the default): after every iteration the per-waypoint, per-axis
+            variance moves by this share toward the weighted second moment of the samples,
+            within ``[sigma_floor, sigma_ceiling] x sigma``. A plan warm-started from a
+            :class:`PlanResult` (the caller's warm start winning) starts from its final spread.
+        sigma_floor, sigma_ceiling: the adaptive spread's bounds, as multiples of ``sigma``.
+        elites: the lowest-cost samples of each iteration carried into the next one's weighted
+            update with their known costs (0 = off, the default).
     """
 
     P: int = 2
@@ -198,6 +212,13 @@ class PlannerConfig:
     stop_clearance: bool | None = None
     bound_clearance: bool | None = None
     stop_window: float = 0.5
+    tol: float | None = None
+    converge_window: int = 5
+    ess_ratio: float = 2.0
+    sigma_adapt: float = 0.0
+    sigma_floor: float = 0.2
+    sigma_ceiling: float = 2.0
+    elites: int = 0
 
     def __post_init__(self):
         name = lambda f: f"PlannerConfig.{f}"  # noqa: E731
@@ -249,6 +270,14 @@ class PlannerConfig:
         if self.bound_clearance is not None:
             put("bound_clearance", validate.boolean(self.bound_clearance, name("bound_clearance")))
         put("stop_window", validate.number(self.stop_window, name("stop_window"), nonneg=True))
+        if self.tol is not None:
+            put("tol", validate.number(self.tol, name("tol"), nonneg=True, max=1.0))
+        put("converge_window", validate.integer(self.converge_window, name("converge_window"), min=1))
+        put("ess_ratio", validate.number(self.ess_ratio, name("ess_ratio"), min=1.0, max=1e9))
+        put("sigma_adapt", validate.number(self.sigma_adapt, name("sigma_adapt"), nonneg=True, max=1.0))
+        put("sigma_floor", validate.number(self.sigma_floor, name("sigma_floor"), positive=True, max=1.0))
+        put("sigma_ceiling", validate.number(self.sigma_ceiling, name("sigma_ceiling"), min=1.0, max=100.0))
+        put("elites", validate.integer(self.elites, name("elites"), min=0, max=self.N))
 
     @classmethod
     def paper(cls, **overrides) -> PlannerConfig:
@@ -303,6 +332,13 @@ class PlannerConfig:
         return self.P * self.T
 
     @property
+    def anytime(self) -> bool:
+        """The config uses the anytime loop (:func:`torch_mppi.mppi.anytime_mppi`) even when
+        ``plan()`` is given no budget, tolerance or iteration cap: ``tol``, ``sigma_adapt`` or
+        ``elites`` set."""
+        return self.tol is not None or self.sigma_adapt > 0 or self.elites > 0
+
+    @property
     def field_options(self) -> FieldOptions:
         """The cost-to-go grid of this config: ``geodesic_resolution``, ``geodesic_margin`` and
         ``vehicle_radius`` (the cache key of :meth:`torch_mppi.world.World.cost_to_go`)."""
@@ -323,7 +359,7 @@ class PlanResult:
             and ends no farther from the goal than it started).
         collision_free, progress_ok: the two halves of ``feasible``.
         cost: total cost of the plan; ``cost_terms`` its per-term breakdown (name -> float).
-        cost_history: ``(n_iter,)`` cost of the mean ``R_k`` at every iteration.
+        cost_history: ``(iterations,)`` cost of the mean ``R_k`` at every iteration.
         ess: effective sample size ``1 / sum w_i^2`` of the last iteration.
         min_clearance: exact clearance [m] of the vehicle's collision sphere along the plan
             (negative: penetration).
@@ -337,6 +373,15 @@ class PlanResult:
             ``recovery_tried`` lists the stages run).
         inputs: the plan-time inputs the risk estimator was given (``risk_models.PlanInputs``),
             or ``None``.
+        iterations: MPPI iterations of the base run (recovery stages not counted).
+        evaluations: trajectories whose cost was evaluated: the warm-start candidates, the base
+            run's samples and every recovery stage's.
+        stop_reason: why the base run stopped: ``"max_iters"`` (its iteration cap: ``max_iters``,
+            else ``n_iter``), ``"budget"`` (the CPU-time budget) or ``"converged"`` (``tol``).
+        cpu_time_s: the thread's CPU time [s] of the ``plan()`` call (``time.thread_time``).
+        sampling_sigma: ``(P, 3)`` the base run's final sampling standard deviation [m] (the
+            configured sigma unless ``sigma_adapt``): what a plan warm-started from this result
+            starts from when ``sigma_adapt`` is on.
     """
 
     waypoints: Tensor
@@ -362,6 +407,10 @@ class PlanResult:
     recovery: str | None = None
     recovery_tried: tuple[str, ...] = ()
     inputs: object | None = None
+    evaluations: int = 0
+    stop_reason: str = "max_iters"
+    cpu_time_s: float = 0.0
+    sampling_sigma: Tensor | None = None
 
     @property
     def horizon(self) -> float:
@@ -431,6 +480,26 @@ def _inputs(world: World, P: int, dtype, p0, v0, a0, goal, warm_start):
     if not bool(torch.isfinite(R0).all()):
         raise ValueError("warm_start must be finite")
     return p0, v0, a0, goal, R0
+
+
+def _stop(c: PlannerConfig, budget_ms, tol, max_iters, cpu_start: float) -> Stop | None:
+    """The anytime stop rule of a ``plan()`` call (validated), or None for the paper's loop."""
+    if budget_ms is not None:
+        budget_ms = validate.number(budget_ms, "budget_ms", positive=True, max=1e9)
+    if tol is not None:
+        tol = validate.number(tol, "tol", nonneg=True, max=1.0)
+    if max_iters is not None:
+        max_iters = validate.integer(max_iters, "max_iters", min=1, max=10**9)
+    if budget_ms is None and tol is None and max_iters is None and not c.anytime:
+        return None
+    return Stop(
+        max_iters=c.n_iter if max_iters is None else max_iters,
+        budget_s=None if budget_ms is None else budget_ms * 1e-3,
+        t0=cpu_start,
+        tol=c.tol if tol is None else tol,
+        window=c.converge_window,
+        ess_ratio=c.ess_ratio,
+    )
 
 
 def _terms(world: World, c: PlannerConfig, risk, extra_terms) -> tuple[CostTerm, ...]:
@@ -519,6 +588,7 @@ class MPPIPlanner:
         self._warm = WarmStarts(world, c, dtype)
         self._safety = SafetyCheck(world, c.P, c.T, c.vehicle_radius, c.check_dt, c.stop_window)
         self._ladder = ladder(c, self._sigma)
+        self._adapt = Adapt(c.sigma_adapt, c.sigma_floor, c.sigma_ceiling) if c.sigma_adapt > 0 else None
         # the stop-clearance rule: the bound the risk term wants at hover (0 without a risk term)
         has_risk = any(isinstance(t, RiskCost) for t in self.terms)
         stop_rule = has_risk if c.stop_clearance is None else c.stop_clearance
@@ -687,6 +757,9 @@ class MPPIPlanner:
         seed: int | None = None,
         generator: torch.Generator | None = None,
         inputs=None,
+        budget_ms: float | None = None,
+        tol: float | None = None,
+        max_iters: int | None = None,
     ) -> PlanResult:
         """Plan from state (p0, v0, a0) toward ``goal`` (all ``(3,)``).
 
@@ -700,14 +773,34 @@ class MPPIPlanner:
             inputs: what the risk estimator is told at plan time (``risk_models.PlanInputs``:
                 the estimated tracking error at takeover and the window length); ``None``: the
                 estimator's defaults (no error). Read only by estimators trained with them.
+            budget_ms: the anytime CPU-time budget [ms] (issue #22; ``None``: none): the MPPI
+                iterations stop once the thread's CPU time since the call began
+                (``time.thread_time()``: other processes' load barely moves it) plus one more
+                iteration would exceed it; the best plan found so far goes to the exact check,
+                which, the result's assembly and any recovery stage come on top of the budget.
+                **The stop point then depends on timing**: for reproducible runs give an
+                iteration cap (``max_iters``) instead; ``PlanResult.iterations`` and
+                ``stop_reason`` say where and why it stopped.
+            tol: the convergence tolerance (``PlannerConfig.tol``; ``None``: the config's): stop
+                once the best cost improved by less than ``tol`` (relative) over
+                ``converge_window`` iterations with a stable effective sample size.
+            max_iters: the iteration cap (``None``: ``n_iter``).
+
+            With none of the three and a config without anytime options
+            (:attr:`PlannerConfig.anytime`) the paper's loop runs, unchanged. Otherwise the
+            anytime loop (:func:`torch_mppi.mppi.anytime_mppi`) draws the noise iteration by
+            iteration: deterministic given the seed and the number of iterations run (a budget
+            run that stopped after ``k`` iterations equals ``max_iters=k``).
 
         Raises:
             ValueError: bad input, or (geodesic metric, candidates or recovery on) a goal that
                 lies inside an inflated obstacle or cannot be reached from ``p0``.
         """
-        t_start = time.perf_counter()
+        t_start, cpu_start = time.perf_counter(), time.thread_time()
         c = self.config
+        stop = _stop(c, budget_ms, tol, max_iters, cpu_start)
         p0, v0, a0, goal, given = _inputs(self.world, c.P, self.dtype, p0, v0, a0, goal, warm_start)
+        carried = getattr(warm_start, "sampling_sigma", None) if isinstance(warm_start, PlanResult) else None
         if generator is None:
             generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         field = self._goal_field(goal)
@@ -717,7 +810,14 @@ class MPPIPlanner:
         cost = self.plan_cost(self.context(start, goal, inputs))
         candidates, route = self._warm.candidates(given, start, goal, field)
         winner, R0 = pick(cost, candidates)
-        run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature)
+        if stop is None:  # the paper's loop, bit for bit
+            run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature)
+        else:
+            start_sigma = carried if winner == "given" else None
+            run = anytime_mppi(
+                cost, R0, generator, c.N, self._sigma, c.temperature, stop, self._adapt, c.elites, start_sigma
+            )
+        evaluations = (len(candidates) if len(candidates) > 1 else 0) + run.evaluations
         dist, stop_bound = (lambda pts: self.goal_distance(pts, goal, field)), self.stop_bound
         bound_of = self._bound_of(start, inputs) if self._bound_rule else None
         check = lambda cands: self._safety.first_feasible(cands, start, dist, stop_bound, bound_of)  # noqa: E731
@@ -729,8 +829,12 @@ class MPPIPlanner:
             short = lambda: self._warm.along(route, c.recovery_lookaheads)  # noqa: E731
             stage, tried, more = recover(self._ladder, cost, (winner, R0), short, check, generator, c.temperature)
             checked += more
+            evaluations += sum(st.N * st.n_iter for st in self._ladder if st.name in tried)
         chosen = checked[-1] if checked[-1].feasible else max(checked, key=lambda x: x.clearance)
-        return self._result(chosen, cost, run, winner, stage, tried, t_start)
+        result = self._result(chosen, cost, run, winner, stage, tried, t_start)
+        result.evaluations = evaluations
+        result.cpu_time_s = time.thread_time() - cpu_start
+        return result
 
     def _result(self, chosen, cost: PlanCost, run, winner: str, stage, tried, t_start: float) -> PlanResult:
         """The :class:`PlanResult` of the chosen candidate (its cost breakdown from the plan's cost)."""
@@ -747,7 +851,7 @@ class MPPIPlanner:
             cost_terms=terms,
             cost_history=run.history,
             ess=run.ess,
-            iterations=self.config.n_iter,
+            iterations=run.iterations,
             wall_time_s=time.perf_counter() - t_start,
             min_clearance=chosen.clearance,
             source=chosen.source.split(":")[-1],
@@ -760,6 +864,9 @@ class MPPIPlanner:
             recovery=stage,
             recovery_tried=tried,
             inputs=cost.context.inputs,
+            evaluations=run.evaluations,
+            stop_reason=run.stop_reason,
+            sampling_sigma=run.sigma,
         )
 
     def exact_check(self, coefficients: Tensor) -> tuple[float, bool]:

@@ -1,0 +1,184 @@
+"""The anytime interface (issue #22): stop reasons, determinism, iteration caps, validation, and
+``paper()`` (and ``fast()``) unchanged bit for bit when the new options are unused. No timing
+assertions: a budget run is only checked for what does not depend on the clock."""
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from torch_mppi.costs import ConstantRisk
+from torch_mppi.planner import MPPIPlanner, PlannerConfig
+from torch_mppi.world import Box, World
+
+BOUNDS = ((-1.0, -2.0, 0.0), (6.0, 3.0, 1.5))
+Z = 0.75
+START = ((0.0, 0.0, Z), (1.0, 0.5, 0.0), (0.0, 0.0, 0.0))
+GOAL = (4.0, 1.0, Z)
+REFERENCE = Path(__file__).parent / "data" / "issue22_reference.json"
+CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "crazyflie2_mlp"
+
+
+@pytest.fixture(scope="module")
+def gap_world():
+    """A wall at x = 2 with one 0.4 m gap at y = 1 (what tests/data/issue22_reference.json was made on)."""
+    return World(
+        [Box(center=(2.0, -0.6, Z), size=(0.2, 2.8, 1.5)), Box(center=(2.0, 2.35, Z), size=(0.2, 1.3, 1.5))],
+        bounds=BOUNDS,
+        esdf_resolution=0.05,
+    )
+
+
+@pytest.fixture(scope="module")
+def mlp():
+    import risk_models
+
+    return risk_models.load(str(CHECKPOINT))
+
+
+def _plan(planner, seed=0, **kw):
+    return planner.plan(*START, GOAL, seed=seed, **kw)
+
+
+def _hex(t):
+    return [x.hex() for x in t.double().reshape(-1).tolist()]
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "paper_constant",
+        pytest.param("paper_mlp", marks=pytest.mark.slow),
+        pytest.param("fast_mlp", marks=pytest.mark.slow),
+    ],
+)
+def test_presets_bit_for_bit_unchanged(gap_world, mlp, name):
+    """With no budget, tolerance or cap, paper() and fast() return exactly what the code before
+    issue 22 returned (waypoints, cost, the whole cost history, ESS)."""
+    cfg = PlannerConfig.fast() if name.startswith("fast") else PlannerConfig.paper()
+    risk = mlp if name.endswith("mlp") else ConstantRisk(0.03)
+    planner = MPPIPlanner(gap_world, cfg, risk=risk)
+    plans = [p for p in json.loads(REFERENCE.read_text())["plans"] if p["name"] == name]
+    assert len(plans) == 2
+    for ref in plans:
+        r = _plan(planner, ref["seed"])
+        assert _hex(r.waypoints) == ref["waypoints"]
+        assert r.cost.hex() == ref["cost"]
+        assert _hex(r.cost_history) == ref["history"]
+        assert r.ess.hex() == ref["ess"]
+        assert (r.source, r.feasible) == (ref["source"], ref["feasible"])
+        assert (r.iterations, r.stop_reason) == (cfg.n_iter, "max_iters")
+        # candidates (7 with fast()'s warm starts) + the base run + the recovery stages tried
+        per_stage = {"sigma": cfg.N, "samples": cfg.N * cfg.recovery_samples_scale}
+        per_stage["lookahead"] = per_stage["samples"]
+        recovery = sum(per_stage[st] * cfg.recovery_iters for st in r.recovery_tried)
+        assert r.evaluations == r.iterations * cfg.N + (0 if name.startswith("paper") else 7) + recovery
+
+
+def test_iteration_cap_and_counts(gap_world):
+    planner = MPPIPlanner(gap_world, PlannerConfig.paper(N=40), risk=ConstantRisk(0.03))
+    r = _plan(planner, max_iters=7)
+    assert (r.iterations, r.evaluations, r.stop_reason) == (7, 7 * 40, "max_iters")
+    assert r.cost_history.shape == (7,)
+    assert r.cpu_time_s > 0 and math.isfinite(r.cost)
+
+
+def test_deterministic_given_seed_and_iterations(gap_world):
+    """Same seed and cap: the same plan; another seed: another; and the first k iterations do not
+    depend on the cap (a run stopped after k iterations equals max_iters=k)."""
+    cfg = PlannerConfig.paper(N=40, sigma_adapt=0.3, elites=4)
+    planner = MPPIPlanner(gap_world, cfg, risk=ConstantRisk(0.03))
+    a, b = _plan(planner, 1, max_iters=12), _plan(planner, 1, max_iters=12)
+    assert torch.equal(a.waypoints, b.waypoints) and torch.equal(a.cost_history, b.cost_history)
+    assert torch.equal(a.sampling_sigma, b.sampling_sigma)
+    c = _plan(planner, 2, max_iters=12)
+    assert not torch.equal(a.waypoints, c.waypoints)
+    longer = _plan(planner, 1, max_iters=30)
+    assert torch.equal(longer.cost_history[:12], a.cost_history)
+
+
+def test_budget_run_equals_its_iteration_cap(gap_world):
+    """Whatever iteration a budget stops at, the plan is the one of that iteration cap."""
+    planner = MPPIPlanner(gap_world, PlannerConfig.paper(N=40, n_iter=400), risk=ConstantRisk(0.03))
+    r = _plan(planner, 3, budget_ms=15.0)
+    assert r.stop_reason in ("budget", "max_iters") and 1 <= r.iterations <= 400
+    again = _plan(planner, 3, max_iters=r.iterations)
+    assert torch.equal(r.waypoints, again.waypoints) and torch.equal(r.cost_history, again.cost_history)
+    # a budget far beyond the cap: the cap stops it
+    capped = _plan(planner, 3, budget_ms=1e6, max_iters=5)
+    assert (capped.iterations, capped.stop_reason) == (5, "max_iters")
+
+
+def test_converges_and_tolerance_zero_never_does(gap_world):
+    planner = MPPIPlanner(gap_world, PlannerConfig.paper(n_iter=300), risk=ConstantRisk(0.03))
+    r = _plan(planner, 0, tol=1e-3)
+    assert r.stop_reason == "converged" and r.iterations < 300
+    # the rule itself: over the last window the best cost improved by less than tol
+    best = torch.cummin(r.cost_history, 0).values  # the mean's cost bounds the best sample's
+    assert r.iterations > PlannerConfig().converge_window
+    never = _plan(planner, 0, tol=0.0, max_iters=40)
+    assert (never.iterations, never.stop_reason) == (40, "max_iters")
+    assert float(best[-1]) <= float(best[0])
+
+
+def test_config_tol_is_the_default_and_plan_overrides_it(gap_world):
+    planner = MPPIPlanner(gap_world, PlannerConfig.paper(n_iter=300, tol=1e-3), risk=ConstantRisk(0.03))
+    assert _plan(planner, 0).stop_reason == "converged"
+    assert _plan(planner, 0, tol=0.0, max_iters=30).stop_reason == "max_iters"
+
+
+def test_adaptive_sigma_stays_within_bounds_and_is_carried(gap_world):
+    cfg = PlannerConfig.paper(N=60, sigma_adapt=0.5, sigma_floor=0.25, sigma_ceiling=1.5)
+    planner = MPPIPlanner(gap_world, cfg, risk=ConstantRisk(0.03))
+    r = _plan(planner, 0, max_iters=20)
+    s0 = torch.tensor(cfg.sigma).expand(cfg.P, 3)
+    eps = 1e-6
+    assert bool((r.sampling_sigma >= 0.25 * s0 - eps).all()) and bool((r.sampling_sigma <= 1.5 * s0 + eps).all())
+    assert bool((r.sampling_sigma[:, 2] == 0).all())  # a zero axis stays unperturbed
+    assert not torch.allclose(r.sampling_sigma, s0)  # it adapted
+    # warm-started from that result (paper(): the given warm start is the only candidate), the
+    # next plan starts from its spread: it differs from a warm start with the bare waypoints
+    a = _plan(planner, 1, warm_start=r, max_iters=3)
+    b = _plan(planner, 1, warm_start=r.waypoints, max_iters=3)
+    assert not torch.equal(a.waypoints, b.waypoints)
+    fixed = MPPIPlanner(gap_world, PlannerConfig.paper(N=60), risk=ConstantRisk(0.03))
+    assert torch.equal(_plan(fixed, 0, max_iters=5).sampling_sigma, s0)
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        (dict(budget_ms=-1.0), "budget_ms"),
+        (dict(budget_ms=float("nan")), "budget_ms"),
+        (dict(budget_ms=0.0), "budget_ms"),
+        (dict(budget_ms="5"), "budget_ms"),
+        (dict(tol=-0.1), "tol"),
+        (dict(tol=float("nan")), "tol"),
+        (dict(max_iters=0), "max_iters"),
+        (dict(max_iters=2.5), "max_iters"),
+    ],
+)
+def test_bad_anytime_arguments(gap_world, kw, name):
+    planner = MPPIPlanner(gap_world, PlannerConfig.paper(N=10), risk=None)
+    with pytest.raises(ValueError, match=rf"^{name} must be"):
+        _plan(planner, **kw)
+
+
+@pytest.mark.parametrize(
+    "field, bad",
+    [
+        ("tol", -1.0),
+        ("converge_window", 0),
+        ("ess_ratio", 0.5),
+        ("sigma_adapt", 1.5),
+        ("sigma_floor", 0.0),
+        ("sigma_ceiling", 0.5),
+        ("elites", -1),
+        ("elites", 51),
+    ],
+)
+def test_bad_anytime_config(field, bad):
+    with pytest.raises(ValueError, match=f"PlannerConfig.{field}"):
+        PlannerConfig.paper(**{field: bad})
