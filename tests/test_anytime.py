@@ -182,3 +182,56 @@ def test_bad_anytime_arguments(gap_world, kw, name):
 def test_bad_anytime_config(field, bad):
     with pytest.raises(ValueError, match=f"PlannerConfig.{field}"):
         PlannerConfig.paper(**{field: bad})
+
+
+def test_sigma_start_widens_the_first_search_only_when_adapting(gap_world):
+    """sigma_start scales the spread a plan starts from (with sigma_adapt; clamped to the
+    bounds); without sigma_adapt it changes nothing."""
+    base = dict(N=40, sigma_adapt=0.3, sigma_ceiling=2.0)
+    one = MPPIPlanner(gap_world, PlannerConfig.paper(**base), risk=ConstantRisk(0.03))
+    wide = MPPIPlanner(gap_world, PlannerConfig.paper(**base, sigma_start=2.0), risk=ConstantRisk(0.03))
+    a, b = _plan(one, 0, max_iters=1), _plan(wide, 0, max_iters=1)
+    s0 = torch.tensor(PlannerConfig.paper().sigma).expand(2, 3)
+    assert not torch.equal(a.waypoints, b.waypoints)
+    # one iteration from 2 sigma (var moves 30 % toward the samples' second moment): wider than from sigma
+    assert bool((b.sampling_sigma[:, :2] > a.sampling_sigma[:, :2]).all())
+    assert bool((b.sampling_sigma <= 2.0 * s0 + 1e-6).all())
+    fixed = MPPIPlanner(gap_world, PlannerConfig.paper(N=40, sigma_start=2.0), risk=ConstantRisk(0.03))
+    plain = MPPIPlanner(gap_world, PlannerConfig.paper(N=40), risk=ConstantRisk(0.03))
+    x, y = _plan(fixed, 0, max_iters=3), _plan(plain, 0, max_iters=3)
+    assert torch.equal(x.waypoints, y.waypoints) and torch.equal(x.sampling_sigma, s0)
+    with pytest.raises(ValueError, match="PlannerConfig.sigma_start"):
+        PlannerConfig.paper(sigma_start=0.0)
+
+
+def test_anytime_preset(gap_world):
+    """The preset: paper()'s cost definition with the anytime loop's options; deterministic."""
+    c = PlannerConfig.anytime()
+    p = PlannerConfig.paper()
+    assert c.anytime_loop and not p.anytime_loop and not PlannerConfig.fast().anytime_loop
+    assert (c.goal_metric, c.warm_start_candidates, c.recovery, c.K) == (p.goal_metric, False, False, p.K)
+    assert (c.N, c.temperature, c.sigma_adapt, c.sigma_start, c.elites) == (150, 0.01, 0.3, 2.0, 10)
+    assert PlannerConfig.anytime(N=60).N == 60
+    planner = MPPIPlanner(gap_world, PlannerConfig.anytime(N=30), risk=ConstantRisk(0.03))
+    r, again = _plan(planner, 4), _plan(planner, 4)
+    assert (r.iterations, r.stop_reason) == (24, "max_iters")
+    assert torch.equal(r.waypoints, again.waypoints)
+
+
+def test_time_to_quality_rule():
+    """benchmarks/anytime.py's target rule: the first budget at or under the target median with
+    no more infeasible plans than allowed (None when none does)."""
+    import anytime as bench
+
+    pt = lambda m, inf: {
+        "median_rel_cost": m,
+        "infeasible": inf,
+        "median_cpu_ms": m * 10,
+        "p95_cpu_ms": 0.0,
+        "mean_rel_cost": m,
+    }  # noqa: E731
+    curve = {"a": pt(1.3, 0), "b": pt(1.0, 5), "c": pt(1.02, 1), "d": pt(1.0, 0)}
+    got = bench.time_to_quality(curve, 1.025, 1)
+    assert got["budget"] == "c" and got["median_rel_cost"] == 1.02
+    assert bench.time_to_quality(curve, 1.025, 0)["budget"] == "d"
+    assert bench.time_to_quality(curve, 0.9, 5) is None

@@ -175,6 +175,9 @@ class PlannerConfig:
             within ``[sigma_floor, sigma_ceiling] x sigma``. A plan warm-started from a
             :class:`PlanResult` (the caller's warm start winning) starts from its final spread.
         sigma_floor, sigma_ceiling: the adaptive spread's bounds, as multiples of ``sigma``.
+        sigma_start: with ``sigma_adapt``, the spread a plan starts from when it is not
+            warm-started from a :class:`PlanResult`, as a multiple of ``sigma`` (1 = ``sigma``,
+            the default; clamped to the bounds): a wide first search that the adaptation narrows.
         elites: the lowest-cost samples of each iteration carried into the next one's weighted
             update with their known costs (0 = off, the default).
     """
@@ -219,6 +222,7 @@ class PlannerConfig:
     sigma_floor: float = 0.2
     sigma_ceiling: float = 2.0
     elites: int = 0
+    sigma_start: float = 1.0
 
     def __post_init__(self):
         name = lambda f: f"PlannerConfig.{f}"  # noqa: E731
@@ -278,6 +282,7 @@ class PlannerConfig:
         put("sigma_floor", validate.number(self.sigma_floor, name("sigma_floor"), positive=True, max=1.0))
         put("sigma_ceiling", validate.number(self.sigma_ceiling, name("sigma_ceiling"), min=1.0, max=100.0))
         put("elites", validate.integer(self.elites, name("elites"), min=0, max=self.N))
+        put("sigma_start", validate.number(self.sigma_start, name("sigma_start"), positive=True, max=100.0))
 
     @classmethod
     def paper(cls, **overrides) -> PlannerConfig:
@@ -315,6 +320,22 @@ class PlannerConfig:
         (``benchmarks/results/planner_quality.json``)."""
         return cls(**{**dict(N=250, n_iter=16, temperature=0.01), **overrides})
 
+    @classmethod
+    def anytime(cls, **overrides) -> PlannerConfig:
+        """The anytime preset (issue #22): ``paper()``'s cost definition (Euclidean goal metric,
+        no warm-start candidates, no recovery) sampled by the anytime loop
+        (:func:`torch_mppi.mppi.anytime_mppi`): N=150 samples per iteration, lambda=0.01, the
+        adaptive spread (``sigma_adapt=0.3``) starting at twice ``sigma`` (``sigma_start=2``)
+        and 10 elites carried between iterations; ``n_iter=24`` is only the cap -- give
+        ``plan(budget_ms=...)`` or ``plan(max_iters=...)``. ``benchmarks/anytime.py`` measures it
+        against ``paper()`` and ``fast()`` (``docs/results/issue22/``): about 1.00x paper()'s
+        median cost at 12 iterations (1 800 evaluations instead of 10 000), not the 5 ms the
+        issue asked for. Not a closed-loop default."""
+        return cls.paper(
+            **{**dict(N=150, n_iter=24, temperature=0.01, sigma_adapt=0.3, sigma_start=2.0, elites=10), **overrides}
+        )
+
+    @classmethod
     def for_vehicle(self, vehicle, thrust_authority: float = THRUST_AUTHORITY) -> PlannerConfig:
         """This config with the vehicle's facts: ``vehicle_radius = vehicle.collision_radius`` and
         ``thrust_max = thrust_authority * vehicle.max_acceleration`` (the mass-normalised full
@@ -332,7 +353,7 @@ class PlannerConfig:
         return self.P * self.T
 
     @property
-    def anytime(self) -> bool:
+    def anytime_loop(self) -> bool:
         """The config uses the anytime loop (:func:`torch_mppi.mppi.anytime_mppi`) even when
         ``plan()`` is given no budget, tolerance or iteration cap: ``tol``, ``sigma_adapt`` or
         ``elites`` set."""
@@ -490,7 +511,7 @@ def _stop(c: PlannerConfig, budget_ms, tol, max_iters, cpu_start: float) -> Stop
         tol = validate.number(tol, "tol", nonneg=True, max=1.0)
     if max_iters is not None:
         max_iters = validate.integer(max_iters, "max_iters", min=1, max=10**9)
-    if budget_ms is None and tol is None and max_iters is None and not c.anytime:
+    if budget_ms is None and tol is None and max_iters is None and not c.anytime_loop:
         return None
     return Stop(
         max_iters=c.n_iter if max_iters is None else max_iters,
@@ -787,7 +808,7 @@ class MPPIPlanner:
             max_iters: the iteration cap (``None``: ``n_iter``).
 
             With none of the three and a config without anytime options
-            (:attr:`PlannerConfig.anytime`) the paper's loop runs, unchanged. Otherwise the
+            (:attr:`PlannerConfig.anytime_loop`) the paper's loop runs, unchanged. Otherwise the
             anytime loop (:func:`torch_mppi.mppi.anytime_mppi`) draws the noise iteration by
             iteration: deterministic given the seed and the number of iterations run (a budget
             run that stopped after ``k`` iterations equals ``max_iters=k``).
@@ -814,6 +835,8 @@ class MPPIPlanner:
             run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature)
         else:
             start_sigma = carried if winner == "given" else None
+            if start_sigma is None and c.sigma_start != 1.0:
+                start_sigma = self._sigma.to(self.dtype).expand(c.P, 3) * c.sigma_start
             run = anytime_mppi(
                 cost, R0, generator, c.N, self._sigma, c.temperature, stop, self._adapt, c.elites, start_sigma
             )

@@ -1,0 +1,440 @@
+"""Quality vs CPU time of the planners (issue #22; JSON + plot, never a timed test).
+
+On ``benchmarks/planner_quality.py``'s 12 in-motion scenes x ``--seeds`` seeds (paired: every
+method plans the same (scene, seed) problems), with the shipped MLP risk and one torch thread,
+every returned plan is scored with ONE reference cost -- ``PlannerConfig.paper()``'s
+``total_cost`` on its K = 51 batch, as in planner_quality -- and divided by the reference cost
+of a *long reference run* on the same problem (``REFERENCE``: fast()'s sampling at 10x its
+iterations, 40 000 evaluations, on the paper's cost definition). For each method and budget the
+JSON has the median (and mean, p95) of that relative cost, the infeasible count and the median /
+p95 thread CPU time of ``plan()``; the plot draws median relative cost against median CPU time.
+
+Methods (``--part profile``):
+
+* ``paper()``: ``PlannerConfig.paper(n_iter=b)``, the paper's own loop (b = 200 is the preset);
+* ``fast()``: ``PlannerConfig.fast(n_iter=b)`` as shipped (geodesic goal metric, warm-start
+  candidates, recovery: it optimises another cost definition than the reference's, so its curve
+  is offset; b = 16 is the preset); ``fast() budget, paper cost`` is its sampling budget on the
+  paper's cost definition (planner_quality's ``N250x16_l0.01``);
+* ``anytime``: ``PlannerConfig.anytime()`` (paper cost definition; the anytime loop) at
+  iteration caps ``max_iters`` (deterministic), at CPU budgets ``budget_ms`` and with the
+  convergence stop ``tol``;
+* ``pytorch_mppi``: the ``bench`` extra's control-space MPPI as in ``benchmarks/peer_mppi.py``,
+  only if it is installed (otherwise the JSON says so and the curve is left out).
+
+``--part ablation`` measures the sample-efficiency options of issue #22 one at a time on the same
+problems (each at iteration caps): fixed vs adaptive spread, elites (importance-sampling reuse),
+fewer cost sample times K (the exact python-fcl check of the returned plan is unchanged), the
+previous plan's final spread as the warm start of the next plan (a replan 0.1 s along the first
+plan), and the share of samples in collision per iteration (the most early rejection could save).
+
+The target of issue #22: the least CPU time whose median relative cost is <= 1.01 x paper()'s
+(at its 200 iterations), with no more infeasible plans than paper().
+
+Usage (one thread; the CPU is shared)::
+
+    nice -n 10 python benchmarks/anytime.py [--seeds 3] [--part profile|ablation|all]
+        [--out-dir docs/results/issue22]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import planner_quality as pq
+import torch
+from _machine import machine_info
+
+from risk_models.files import atomic_write, write_json_atomic
+from torch_mppi import tune_allocator
+from torch_mppi.planner import MPPIPlanner, PlannerConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+REFERENCE = dict(N=250, n_iter=160, temperature=0.01)  # the long run: paper(**REFERENCE), paper loop
+QUALITY = 1.01  # the target: median relative cost <= QUALITY x paper()'s
+CAPS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)
+
+
+def _pct(xs, q: float) -> float:
+    xs = sorted(xs)
+    if not xs:
+        return float("nan")
+    i = min(len(xs) - 1, max(0, int(round(q * (len(xs) - 1)))))
+    return xs[i]
+
+
+class Problems:
+    """The (scene, seed) problems, one planner per (scene, config key), and the reference cost."""
+
+    def __init__(self, seeds: int, risk):
+        self.scenes = pq.scenes()
+        self.seeds, self.risk = seeds, risk
+        self.ref = pq.Reference(PlannerConfig.paper, risk)
+        self._long: dict = {}
+
+    def planner(self, scene, config: PlannerConfig, **warm_kw) -> MPPIPlanner:
+        p = MPPIPlanner(scene.world, config, risk=self.risk)
+        p.plan(scene.p0, scene.v0, scene.a0, scene.goal, seed=10**6, **warm_kw)
+        return p  # one untimed plan: first-call overheads are planner.py's (d), not this profile's
+
+    def long_cost(self, scene, seed: int) -> float:
+        """The reference cost of the long reference run's plan of this problem."""
+        key = (scene.name, seed)
+        if key not in self._long:
+            p = MPPIPlanner(scene.world, PlannerConfig.paper(**REFERENCE), risk=self.risk)
+            r = p.plan(scene.p0, scene.v0, scene.a0, scene.goal, seed=seed)
+            self._long[key] = self.ref.cost(scene, r.waypoints)
+        return self._long[key]
+
+
+def timed_plan(planner: MPPIPlanner, scene, seed: int, **kw):
+    c0 = time.thread_time()
+    r = planner.plan(scene.p0, scene.v0, scene.a0, scene.goal, seed=seed, **kw)
+    return r, (time.thread_time() - c0) * 1e3
+
+
+def row(probs: Problems, scene, seed: int, r, cpu_ms: float, start=None) -> dict:
+    cost = probs.ref.cost(scene, r.waypoints) if start is None else _ref_cost_from(probs, scene, start, r.waypoints)
+    return {
+        "scene": scene.name,
+        "seed": seed,
+        "cpu_ms": cpu_ms,
+        "iterations": r.iterations,
+        "evaluations": r.evaluations,
+        "stop_reason": r.stop_reason,
+        "feasible": bool(r.feasible),
+        "ref_cost": cost,
+    }
+
+
+@torch.inference_mode()
+def _ref_cost_from(probs: Problems, scene, start: torch.Tensor, waypoints) -> float:
+    p = probs.ref.planner(scene)
+    goal = torch.tensor(scene.goal, dtype=p.dtype)
+    return float(p.total_cost(p.trajectories(waypoints.to(p.dtype).unsqueeze(0), start.to(p.dtype)), goal)[0])
+
+
+def summarise_point(rows: list[dict], long: dict) -> dict:
+    rel = [r["ref_cost"] / long[(r["scene"], r["seed"])] for r in rows]
+    for r, x in zip(rows, rel):
+        r["rel_cost"] = x
+    cpu = [r["cpu_ms"] for r in rows]
+    gap = [r["ref_cost"] for r in rows if r["scene"] == "gap_after_turn"]
+    return {
+        "median_rel_cost": statistics.median(rel),
+        "mean_rel_cost": statistics.fmean(rel),
+        "p95_rel_cost": _pct(rel, 0.95),
+        "infeasible": sum(not r["feasible"] for r in rows),
+        "median_cpu_ms": statistics.median(cpu),
+        "p95_cpu_ms": _pct(cpu, 0.95),
+        "median_iterations": statistics.median(r["iterations"] for r in rows),
+        "median_evaluations": statistics.median(r["evaluations"] for r in rows),
+        "gap_after_turn_median_cost": statistics.median(gap) if gap else None,
+        "plans": len(rows),
+    }
+
+
+def run_method(probs: Problems, name: str, points: list[tuple[str, PlannerConfig, dict]], log=True) -> dict:
+    """``points``: (label, config, plan kwargs) in increasing budget; one planner per (scene,
+    config) (a config shared by several points is planned with one planner)."""
+    out = {}
+    cache: dict = {}
+    for label, cfg, kw in points:
+        rows = []
+        for scene in probs.scenes:
+            key = (scene.name, id(cfg))
+            if key not in cache:
+                cache[key] = probs.planner(scene, cfg, **({"max_iters": 1} if "max_iters" in kw else {}))
+            for seed in range(probs.seeds):
+                r, cpu = timed_plan(cache[key], scene, seed, **kw)
+                rows.append(row(probs, scene, seed, r, cpu))
+        long = {(s.name, k): probs.long_cost(s, k) for s in probs.scenes for k in range(probs.seeds)}
+        out[label] = {"budget": label, "plan_kwargs": kw, **summarise_point(rows, long), "rows": rows}
+        if log:
+            t = out[label]
+            print(
+                f"[{name}] {label}: median rel {t['median_rel_cost']:.4f} mean {t['mean_rel_cost']:.4f} "
+                f"infeasible {t['infeasible']} cpu {t['median_cpu_ms']:.2f} ms (p95 {t['p95_cpu_ms']:.2f}) "
+                f"gap {t['gap_after_turn_median_cost']:.3f}",
+                file=sys.stderr,
+                flush=True,
+            )
+    return out
+
+
+def time_to_quality(curve: dict, target_rel: float, max_infeasible: int) -> dict | None:
+    """The first point (in budget order) at median relative cost <= ``target_rel`` with no more
+    infeasible plans than ``max_infeasible``."""
+    for label, t in curve.items():
+        if t["median_rel_cost"] <= target_rel and t["infeasible"] <= max_infeasible:
+            return {
+                "budget": label,
+                "median_cpu_ms": t["median_cpu_ms"],
+                "p95_cpu_ms": t["p95_cpu_ms"],
+                "median_rel_cost": t["median_rel_cost"],
+                "mean_rel_cost": t["mean_rel_cost"],
+                "infeasible": t["infeasible"],
+            }
+    return None
+
+
+def strip_rows(d: dict) -> dict:
+    return {k: {kk: vv for kk, vv in v.items() if kk != "rows"} for k, v in d.items()}
+
+
+def anytime_points(cfg: PlannerConfig, caps=CAPS, budgets_ms=(), tols=()) -> list:
+    pts = [(f"max_iters={k}", cfg, dict(max_iters=k)) for k in caps]
+    pts += [(f"budget_ms={b:g}", cfg, dict(budget_ms=b, max_iters=1000)) for b in budgets_ms]
+    pts += [(f"tol={t:g}", cfg, dict(tol=t, max_iters=64)) for t in tols]
+    return pts
+
+
+def profile(probs: Problems, args) -> dict:
+    methods = {
+        "paper()": [(f"n_iter={b}", PlannerConfig.paper(n_iter=b), {}) for b in (12, 25, 50, 100, 200)],
+        "fast()": [(f"n_iter={b}", PlannerConfig.fast(n_iter=b), {}) for b in (2, 4, 8, 16)],
+        "fast() budget, paper cost": [
+            (f"n_iter={b}", PlannerConfig.paper(N=250, temperature=0.01, n_iter=b), {}) for b in (2, 4, 8, 16, 32)
+        ],
+        "anytime": anytime_points(PlannerConfig.anytime(), budgets_ms=(4.0, 5.0, 8.0, 12.0), tols=(1e-3, 1e-2)),
+    }
+    curves = {name: run_method(probs, name, pts) for name, pts in methods.items()}
+    try:
+        import pytorch_mppi  # noqa: F401
+
+        peer = "installed but not run here: benchmarks/peer_mppi.py measures it"
+    except ImportError:
+        peer = "not installed in this venv (the `bench` extra, pytorch-mppi==0.9.1): curve left out"
+    paper = curves["paper()"]["n_iter=200"]
+    target = QUALITY * paper["median_rel_cost"]
+    ttq = {n: time_to_quality(c, target, paper["infeasible"]) for n, c in curves.items()}
+    any_ttq = ttq["anytime"]
+    return {
+        "curves": curves,
+        "pytorch_mppi": peer,
+        "paper_preset": strip_rows({"n_iter=200": paper})["n_iter=200"],
+        "target_median_rel_cost": target,
+        "time_to_quality": ttq,
+        "anytime_cpu_ratio_vs_paper": (paper["median_cpu_ms"] / any_ttq["median_cpu_ms"]) if any_ttq else None,
+        "anytime_config": _config_dict(PlannerConfig.anytime()),
+    }
+
+
+def _config_dict(c: PlannerConfig) -> dict:
+    keys = ("N", "n_iter", "temperature", "sigma", "K", "sigma_adapt", "sigma_start", "sigma_floor", "sigma_ceiling")
+    keys += ("elites", "tol")
+    return {k: getattr(c, k) for k in keys}
+
+
+def ablation(probs: Problems, args) -> dict:
+    base = dict(N=100, temperature=0.01)
+    caps = (2, 4, 6, 8, 12, 16, 24)
+    variants = {
+        "fixed sigma": PlannerConfig.paper(**base),
+        "adaptive sigma 0.3": PlannerConfig.paper(**base, sigma_adapt=0.3),
+        "adaptive sigma 0.3, start 2x": PlannerConfig.paper(**base, sigma_adapt=0.3, sigma_start=2.0),
+        "elites 10": PlannerConfig.paper(**base, elites=10),
+        "adaptive 0.3 + elites 10": PlannerConfig.paper(**base, sigma_adapt=0.3, elites=10),
+        "adaptive 0.3, start 2x + elites 10 (N=100)": PlannerConfig.anytime(N=100),
+        "anytime()": PlannerConfig.anytime(),
+        "anytime(), elites 0": PlannerConfig.anytime(elites=0),
+        "anytime() K=26": PlannerConfig.anytime(K=26),
+        "anytime() K=34": PlannerConfig.anytime(K=34),
+        "anytime() N=250": PlannerConfig.anytime(N=250),
+    }
+    # the fixed-sigma base must use the anytime loop too (per-iteration noise): max_iters does that
+    curves = {
+        n: run_method(probs, n, [(f"max_iters={k}", c, dict(max_iters=k)) for k in caps]) for n, c in variants.items()
+    }
+    out = {"variants": {n: _config_dict(c) for n, c in variants.items()}, "curves": curves}
+    out["warm_start"] = warm_start_carry(probs)
+    out["collision_share"] = collision_share(probs)
+    return out
+
+
+def warm_start_carry(probs: Problems, caps=(1, 2, 4, 8)) -> dict:
+    """A replan 0.1 s along a first plan (anytime(), 8 iterations), warm-started with the first
+    plan's waypoints and (a) its final sampling spread (``warm_start=result``) or (b) the
+    start spread ``sigma_start x sigma`` (``warm_start=result.waypoints``)."""
+    cfg = PlannerConfig.anytime()
+    res: dict = {"carried spread": {}, "start spread": {}}
+    rows = {k: {c: [] for c in caps} for k in res}
+    for scene in probs.scenes:
+        p = probs.planner(scene, cfg, max_iters=1)
+        for seed in range(probs.seeds):
+            first = p.plan(scene.p0, scene.v0, scene.a0, scene.goal, seed=seed, max_iters=8)
+            b = p.trajectories(first.waypoints.unsqueeze(0), scene.start.to(p.dtype))
+            start = torch.stack([b.pos[0, 1], b.vel[0, 1], b.acc[0, 1]]).to(p.dtype)
+            for kind, warm in (("carried spread", first), ("start spread", first.waypoints)):
+                for c in caps:
+                    c0 = time.thread_time()
+                    r = p.plan(start[0], start[1], start[2], scene.goal, warm_start=warm, seed=seed + 100, max_iters=c)
+                    cpu = (time.thread_time() - c0) * 1e3
+                    rows[kind][c].append(row(probs, scene, seed, r, cpu, start=start))
+    for kind in res:
+        for c in caps:
+            rs = rows[kind][c]
+            res[kind][f"max_iters={c}"] = {
+                "median_ref_cost": statistics.median(r["ref_cost"] for r in rs),
+                "mean_ref_cost": statistics.fmean(r["ref_cost"] for r in rs),
+                "infeasible": sum(not r["feasible"] for r in rs),
+                "median_cpu_ms": statistics.median(r["cpu_ms"] for r in rs),
+            }
+        # paired: the share of problems where the carried spread gave the lower cost
+    for c in caps:
+        a, b = rows["carried spread"][c], rows["start spread"][c]
+        res.setdefault("paired_carried_better_share", {})[f"max_iters={c}"] = sum(
+            x["ref_cost"] < y["ref_cost"] for x, y in zip(a, b)
+        ) / len(a)
+        res.setdefault("paired_median_cost_ratio_carried_over_start", {})[f"max_iters={c}"] = statistics.median(
+            x["ref_cost"] / y["ref_cost"] for x, y in zip(a, b)
+        )
+    for kind, d in res.items():
+        if kind in ("carried spread", "start spread"):
+            print(f"[warm start] {kind}: {json.dumps(d)}", file=sys.stderr, flush=True)
+    return res
+
+
+@torch.inference_mode()
+def collision_share(probs: Problems, iters: int = 16) -> dict:
+    """The share of anytime()'s samples whose trajectory touches an inflated obstacle (the
+    indicator term's integrand nonzero at any sample time), per iteration: the evaluations that
+    early rejection could at most skip (after the ESDF lookup it needs anyway)."""
+    from torch_mppi.costs import ObstacleCost
+
+    cfg = PlannerConfig.anytime()
+    per_iter = [[] for _ in range(iters)]
+    for scene in probs.scenes:
+        p = MPPIPlanner(scene.world, cfg, risk=probs.risk)
+        obst = next(t for t in p.terms if isinstance(t, ObstacleCost))
+        start = scene.start.to(p.dtype)
+        goal = torch.tensor(scene.goal, dtype=p.dtype)
+        cost = p.plan_cost(p.context(start, goal))
+        seen = []
+
+        def spy(pts, out=None, cost=cost, seen=seen, obst=obst):
+            s = cost.samples(pts)
+            hit = obst.time_major(s, None).amax(0) > 0
+            seen.append(float(hit.double().mean()))
+            return cost(pts, out=out)
+
+        from torch_mppi.mppi import Adapt, Stop, anytime_mppi
+
+        for seed in range(probs.seeds):
+            seen.clear()
+            g = torch.Generator().manual_seed(seed)
+            R0 = _straight_start(p, scene)
+            adapt = Adapt(cfg.sigma_adapt, cfg.sigma_floor, cfg.sigma_ceiling) if cfg.sigma_adapt > 0 else None
+            s0 = p._sigma.to(p.dtype).expand(cfg.P, 3) * cfg.sigma_start
+            anytime_mppi(spy, R0, g, cfg.N, p._sigma, cfg.temperature, Stop(iters), adapt, cfg.elites, s0)
+            for k, x in enumerate(seen):
+                per_iter[k].append(x)
+    med = [statistics.median(x) for x in per_iter]
+    return {
+        "median_share_per_iteration": med,
+        "mean_share_all_iterations": statistics.fmean(x for xs in per_iter for x in xs),
+        "note": "share of N samples whose trajectory enters an obstacle inflated by radius + margin, anytime() from "
+        "the paper's warm start",
+    }
+
+
+def _straight_start(p: MPPIPlanner, scene) -> torch.Tensor:
+    """The initial waypoints ``plan()`` starts from without a warm start (its candidates' pick)."""
+    from torch_mppi.warm_start import pick
+
+    start = scene.start.to(p.dtype)
+    goal = torch.tensor(scene.goal, dtype=p.dtype)
+    candidates, _ = p._warm.candidates(None, start, goal, p._goal_field(goal))
+    return pick(p.plan_cost(p.context(start, goal)), candidates)[1]
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    styles = {"paper()": "o-", "fast()": "s-", "fast() budget, paper cost": "^--", "anytime": "D-"}
+    for name, curve in result["curves"].items():
+        pts = [(t["median_cpu_ms"], t["median_rel_cost"]) for k, t in curve.items() if k.startswith(("n_iter", "max"))]
+        if pts:
+            ax.plot(*zip(*pts), styles.get(name, "x-"), label=name, ms=4)
+        bud = [(t["median_cpu_ms"], t["median_rel_cost"]) for k, t in curve.items() if k.startswith("budget")]
+        if bud:
+            ax.plot(*zip(*bud), "k*", ms=9, label=f"{name}, budget_ms = 4/5/8/12")
+        tol = [(t["median_cpu_ms"], t["median_rel_cost"]) for k, t in curve.items() if k.startswith("tol")]
+        if tol:
+            ax.plot(*zip(*tol), "bP", ms=8, label=f"{name}, tol = 1e-3 / 1e-2")
+    ax.axhline(result["target_median_rel_cost"], color="grey", lw=0.8, ls=":", label="1.01 x paper()'s median")
+    ax.axvline(5.0, color="red", lw=0.8, ls=":", label="5 ms target")
+    ax.set_xscale("log")
+    ax.set_xlabel("median CPU time per plan() [ms] (one thread)")
+    ax.set_ylabel("median cost / long reference run's")
+    ax.set_ylim(0.98, 1.35)
+    ax.set_title(
+        f"planner_quality scenes x {result['seeds']} seeds, shipped MLP risk; pytorch_mppi: not installed"
+        if "not installed" in result["pytorch_mppi"]
+        else "planner_quality scenes, shipped MLP risk",
+        fontsize=9,
+    )
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    tune_allocator()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--part", choices=("profile", "ablation", "all"), default="profile")
+    ap.add_argument("--out-dir", default=str(ROOT / "docs/results/issue22"))
+    args = ap.parse_args(argv)
+    if args.seeds < 1:
+        ap.error(f"--seeds must be >= 1, got {args.seeds}")
+    torch.set_num_threads(1)
+    t0, c0 = time.perf_counter(), time.process_time()
+    probs = Problems(args.seeds, pq.make_risk("mlp"))
+    head = {
+        "benchmark": "anytime",
+        "seeds": args.seeds,
+        "scenes": [s.name for s in probs.scenes],
+        "risk": "mlp (checkpoints/crazyflie2_mlp)",
+        "threads": torch.get_num_threads(),
+        "reference_cost": "PlannerConfig.paper() total_cost, K=51",
+        "long_reference_run": f"PlannerConfig.paper(**{REFERENCE}) (paper loop)",
+        "time": "thread CPU time of plan() (time.thread_time), one torch thread",
+        "machine": machine_info(),
+    }
+    out = Path(args.out_dir)
+    if args.part in ("ablation", "all"):
+        res = {**head, **ablation(probs, args)}
+        res["total_cpu_s"] = time.process_time() - c0
+        write_json_atomic(out / "ablation.json", res)
+    if args.part in ("profile", "all"):
+        res = {**head, **profile(probs, args)}
+        res["total_cpu_s"] = time.process_time() - c0
+        res["total_wall_s"] = time.perf_counter() - t0
+        res["machine"]["load_average_1min_end"] = os.getloadavg()[0]
+        write_json_atomic(out / "anytime.json", res)
+        plot(res, out / "anytime.png")
+        print(
+            json.dumps(
+                {k: res[k] for k in ("time_to_quality", "target_median_rel_cost", "anytime_cpu_ratio_vs_paper")},
+                indent=1,
+            )
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
