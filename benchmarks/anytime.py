@@ -26,7 +26,10 @@ Methods (``--part profile``):
 problems (each at iteration caps): fixed vs adaptive spread, elites (importance-sampling reuse),
 fewer cost sample times K (the exact python-fcl check of the returned plan is unchanged), the
 previous plan's final spread as the warm start of the next plan (a replan 0.1 s along the first
-plan), and the share of samples in collision per iteration (the most early rejection could save).
+plan). ``--part rejection`` measures the share of samples in collision per iteration and the
+share of an evaluation's time after the ESDF lookup: the most early rejection could save.
+``--part paired`` times paper() and the anytime points problem by problem, back to back, for
+the CPU ratio (a slow spell of the shared machine hits them alike).
 
 The target of issue #22: the least CPU time whose median relative cost is <= 1.01 x paper()'s
 (at its 200 iterations), with no more infeasible plans than paper().
@@ -45,6 +48,7 @@ import os
 import statistics
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import planner_quality as pq
@@ -227,6 +231,36 @@ def profile(probs: Problems, args) -> dict:
     }
 
 
+def paired_timing(probs: Problems, points=None) -> dict:
+    """The CPU-time ratio to ``paper()`` measured problem by problem: every (scene, seed) is
+    planned by each point back to back (a slow spell of the shared machine hits all alike); the
+    median over problems of ``paper()``'s time / the point's."""
+    if points is None:
+        points = {
+            "paper()": (PlannerConfig.paper(), {}),
+            "anytime max_iters=8": (PlannerConfig.anytime(), dict(max_iters=8)),
+            "anytime max_iters=12": (PlannerConfig.anytime(), dict(max_iters=12)),
+            "fast() budget, paper cost, n_iter=8": (PlannerConfig.paper(N=250, temperature=0.01, n_iter=8), {}),
+        }
+    times: dict = {n: [] for n in points}
+    for scene in probs.scenes:
+        planners = {n: probs.planner(scene, c, **({"max_iters": 1} if kw else {})) for n, (c, kw) in points.items()}
+        for seed in range(probs.seeds):
+            for n, (_, kw) in points.items():
+                times[n].append(timed_plan(planners[n], scene, seed, **kw)[1])
+    base = times["paper()"]
+    out = {}
+    for n, ts in times.items():
+        ratio = [b / t for b, t in zip(base, ts)]
+        out[n] = {
+            "median_cpu_ms": statistics.median(ts),
+            "p95_cpu_ms": _pct(ts, 0.95),
+            "median_ratio_paper_over_this": statistics.median(ratio),
+        }
+        print(f"[paired] {n}: {json.dumps(out[n])}", file=sys.stderr, flush=True)
+    return out
+
+
 def _config_dict(c: PlannerConfig) -> dict:
     keys = ("N", "n_iter", "temperature", "sigma", "K", "sigma_adapt", "sigma_start", "sigma_floor", "sigma_ceiling")
     keys += ("elites", "tol")
@@ -242,12 +276,12 @@ def ablation(probs: Problems, args) -> dict:
         "adaptive sigma 0.3, start 2x": PlannerConfig.paper(**base, sigma_adapt=0.3, sigma_start=2.0),
         "elites 10": PlannerConfig.paper(**base, elites=10),
         "adaptive 0.3 + elites 10": PlannerConfig.paper(**base, sigma_adapt=0.3, elites=10),
-        "adaptive 0.3, start 2x + elites 10 (N=100)": PlannerConfig.anytime(N=100),
+        "adaptive 0.3, start 2x + elites 10 (N=100)": PlannerConfig.anytime(N=100, elites=10),
+        "anytime() + elites 10": PlannerConfig.anytime(elites=10),
         "anytime()": PlannerConfig.anytime(),
-        "anytime(), elites 0": PlannerConfig.anytime(elites=0),
-        "anytime() K=26": PlannerConfig.anytime(K=26),
-        "anytime() K=34": PlannerConfig.anytime(K=34),
-        "anytime() N=250": PlannerConfig.anytime(N=250),
+        "anytime() + elites 10, K=26": PlannerConfig.anytime(elites=10, K=26),
+        "anytime() + elites 10, K=34": PlannerConfig.anytime(elites=10, K=34),
+        "anytime() + elites 10, N=250": PlannerConfig.anytime(elites=10, N=250),
     }
     # the fixed-sigma base must use the anytime loop too (per-iteration noise): max_iters does that
     curves = {
@@ -345,6 +379,49 @@ def collision_share(probs: Problems, iters: int = 16) -> dict:
     }
 
 
+def _cpu_ms_per_call(f, repeats: int) -> float:
+    f()
+    c0 = time.thread_time()
+    for _ in range(repeats):
+        f()
+    return (time.thread_time() - c0) / repeats * 1e3
+
+
+@torch.inference_mode()
+def evaluation_split(probs: Problems, repeats: int = 200) -> dict:
+    """Thread CPU time of one cost evaluation of anytime()'s N samples on every scene: the
+    samples and their ESDF lookup (what a cheap first pass of early rejection needs anyway) vs the
+    whole cost; the rest is what rejecting a colliding sample could at most save."""
+    from torch_mppi.cost_model import build_samples
+    from torch_mppi.samples import Workspace
+
+    cfg = PlannerConfig.anytime()
+    first, total = [], []
+    for scene in probs.scenes:
+        p = MPPIPlanner(scene.world, cfg, risk=probs.risk)
+        start = scene.start.to(p.dtype)
+        goal = torch.tensor(scene.goal, dtype=p.dtype)
+        cost = p.plan_cost(p.context(start, goal))
+        g = torch.Generator().manual_seed(0)
+        pts = _straight_start(p, scene) + 0.15 * torch.randn(cfg.N, cfg.P, 3, generator=g, dtype=p.dtype)
+        pts[..., 2] = _straight_start(p, scene)[..., 2]
+        ws, ctx = Workspace(), cost.context
+        out = torch.empty(cfg.N, dtype=p.dtype)
+        first.append(
+            _cpu_ms_per_call(partial(build_samples, p._A, p._esdf, ctx.start, pts, ctx.t, ctx.weights, ws), repeats)
+        )
+        total.append(_cpu_ms_per_call(partial(cost, pts, out=out), repeats))
+    a, b = statistics.median(first), statistics.median(total)
+    return {
+        "N": cfg.N,
+        "median_samples_and_esdf_ms": a,
+        "median_full_cost_ms": b,
+        "share_after_esdf": (b - a) / b,
+        "note": "per evaluation of N samples, median over scenes; early rejection could at most save "
+        "share_after_esdf x the colliding share of the samples, before the cost of compacting the batch",
+    }
+
+
 def _straight_start(p: MPPIPlanner, scene) -> torch.Tensor:
     """The initial waypoints ``plan()`` starts from without a warm start (its candidates' pick)."""
     from torch_mppi.warm_start import pick
@@ -396,7 +473,7 @@ def main(argv=None) -> int:
     tune_allocator()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--part", choices=("profile", "ablation", "all"), default="profile")
+    ap.add_argument("--part", choices=("profile", "ablation", "rejection", "paired", "all"), default="profile")
     ap.add_argument("--out-dir", default=str(ROOT / "docs/results/issue22"))
     args = ap.parse_args(argv)
     if args.seeds < 1:
@@ -420,6 +497,14 @@ def main(argv=None) -> int:
         res = {**head, **ablation(probs, args)}
         res["total_cpu_s"] = time.process_time() - c0
         write_json_atomic(out / "ablation.json", res)
+    if args.part in ("rejection", "all"):
+        res = {**head, "evaluation_split": evaluation_split(probs), "collision_share": collision_share(probs)}
+        write_json_atomic(out / "rejection.json", res)
+        print(json.dumps(res["evaluation_split"], indent=1))
+    if args.part in ("paired", "all"):
+        res = {**head, "paired_timing": paired_timing(probs)}
+        res["machine"]["load_average_1min_end"] = os.getloadavg()[0]
+        write_json_atomic(out / "paired_timing.json", res)
     if args.part in ("profile", "all"):
         res = {**head, **profile(probs, args)}
         res["total_cpu_s"] = time.process_time() - c0

@@ -210,7 +210,7 @@ def test_anytime_preset(gap_world):
     p = PlannerConfig.paper()
     assert c.anytime_loop and not p.anytime_loop and not PlannerConfig.fast().anytime_loop
     assert (c.goal_metric, c.warm_start_candidates, c.recovery, c.K) == (p.goal_metric, False, False, p.K)
-    assert (c.N, c.temperature, c.sigma_adapt, c.sigma_start, c.elites) == (150, 0.01, 0.3, 2.0, 10)
+    assert (c.N, c.temperature, c.sigma_adapt, c.sigma_start, c.elites) == (150, 0.01, 0.3, 2.0, 0)
     assert PlannerConfig.anytime(N=60).N == 60
     planner = MPPIPlanner(gap_world, PlannerConfig.anytime(N=30), risk=ConstantRisk(0.03))
     r, again = _plan(planner, 4), _plan(planner, 4)

@@ -324,18 +324,16 @@ class PlannerConfig:
     def anytime(cls, **overrides) -> PlannerConfig:
         """The anytime preset (issue #22): ``paper()``'s cost definition (Euclidean goal metric,
         no warm-start candidates, no recovery) sampled by the anytime loop
-        (:func:`torch_mppi.mppi.anytime_mppi`): N=150 samples per iteration, lambda=0.01, the
-        adaptive spread (``sigma_adapt=0.3``) starting at twice ``sigma`` (``sigma_start=2``)
-        and 10 elites carried between iterations; ``n_iter=24`` is only the cap -- give
-        ``plan(budget_ms=...)`` or ``plan(max_iters=...)``. ``benchmarks/anytime.py`` measures it
-        against ``paper()`` and ``fast()`` (``docs/results/issue22/``): about 1.00x paper()'s
-        median cost at 12 iterations (1 800 evaluations instead of 10 000), not the 5 ms the
-        issue asked for. Not a closed-loop default."""
-        return cls.paper(
-            **{**dict(N=150, n_iter=24, temperature=0.01, sigma_adapt=0.3, sigma_start=2.0, elites=10), **overrides}
-        )
+        (:func:`torch_mppi.mppi.anytime_mppi`): N=150 samples per iteration, lambda=0.01 and the
+        adaptive spread (``sigma_adapt=0.3``) starting at twice ``sigma`` (``sigma_start=2``);
+        ``n_iter=24`` is only the cap -- give ``plan(budget_ms=...)`` or ``plan(max_iters=...)``.
+        Elites are off: 10 of them did not pay on ``benchmarks/anytime.py``'s ablation.
+        ``benchmarks/anytime.py`` measures it against ``paper()`` and ``fast()``
+        (``docs/results/issue22/``): paper()'s median cost in 8-12 iterations (1 200-1 800
+        evaluations instead of 10 000), with more infeasible plans than paper() and not in the
+        5 ms the issue asked for. Not a closed-loop default."""
+        return cls.paper(**{**dict(N=150, n_iter=24, temperature=0.01, sigma_adapt=0.3, sigma_start=2.0), **overrides})
 
-    @classmethod
     def for_vehicle(self, vehicle, thrust_authority: float = THRUST_AUTHORITY) -> PlannerConfig:
         """This config with the vehicle's facts: ``vehicle_radius = vehicle.collision_radius`` and
         ``thrust_max = thrust_authority * vehicle.max_acceleration`` (the mass-normalised full
