@@ -218,12 +218,15 @@ class ClosedLoopResult:
     """Everything one closed-loop run produced.
 
     ``series`` holds the time series at ``record_rate``: ``t (M,)``, true ``pos, vel (M, 3)``,
-    commanded ``cmd_pos, cmd_vel (M, 3)``, ``clearance (M,)`` (signed, of the collision sphere, as
+    true attitude ``quat (M, 4)`` (w, x, y, z; body -> world), commanded ``cmd_pos, cmd_vel (M, 3)``, ``clearance (M,)`` (signed, of the collision sphere, as
     :attr:`sim.fly.Recording.distance`), ``goal (M,)`` the goal being flown to, ``progress (M,)``
     lap progress in [0, 1], ``lap (M,)`` lap index. ``events`` are all collision events (with
     their final ``depth``); ``latencies_ms`` every plan's wall time; ``plans`` how many were
     made; ``config`` the loop's settings; ``calibration`` (adaptive calibration with a risk
-    estimator) the final :meth:`risk_models.AdaptiveConformal.state`, else ``None``.
+    estimator) the final :meth:`risk_models.AdaptiveConformal.state`, else ``None``; ``plans``
+    every plan that was commanded, in time order, as ``{"plan": index, "t": takeover time [s],
+    "d_hat": bound [m] or None, "T": segment duration [s], "coefficients": (P, 6, 3)}`` (what a
+    replay needs, :mod:`sim.experiments.replay`).
     """
 
     course: str
@@ -235,6 +238,7 @@ class ClosedLoopResult:
     infeasible_plans: int
     config: ClosedLoopConfig | None = None
     calibration: dict | None = None
+    plans: list[dict] = field(default_factory=list)
 
     @property
     def segments(self) -> list[dict]:
@@ -356,6 +360,7 @@ class _Flight:
         self.active_t0 = 0.0
         self.fresh_goal = True  # the next plan is the first toward its goal
         self.plan_index = 0
+        self.commanded: list[dict] = []  # every plan taken over (ClosedLoopResult.plans)
         self.sim.reset(self.start, self.yaw)
         self.lap = self._new_lap(0, 0.0)
 
@@ -499,6 +504,8 @@ class _Flight:
         }
         self.segment = Segment(index, now, info, path)
         self.segment.add(after.pos, state.pos)
+        coefficients = result.coefficients.double().numpy().copy()
+        self.commanded.append({"plan": index, "t": now, "d_hat": d_hat, "T": float(result.T), "coefficients": coefficients})
 
     def _commanded_path(self, result: PlanResult, ref_now: np.ndarray) -> np.ndarray:
         """``(L, 3)`` the commanded path a plan's window is measured against: the reference taken
@@ -555,6 +562,7 @@ class _Flight:
             "t": t,
             "pos": rec.pos[0],
             "vel": rec.vel[0],
+            "quat": rec.quat[0],
             "cmd_pos": rec.commanded_pos[0],
             "cmd_vel": rec.commanded_vel[0],
             "clearance": rec.distance[0],
@@ -616,6 +624,7 @@ class _Flight:
             infeasible_plans=sum(l.infeasible_plans for l in self.laps),
             config=self.config,
             calibration=self.recal.state(),
+            plans=self.commanded,
         )
 
 

@@ -2,7 +2,8 @@
 
 :func:`evaluate` flies each planner (:mod:`sim.experiments.planners`) on the same course with
 the same noise seed (paired runs), N laps each, and returns / writes the per-planner metrics
-(``results.json``), the time series (``series_<planner>.npz``) and the paper-like figures
+(``results.json``), the time series (``series_<planner>.npz``), the replay files for
+``risk-mppi render`` (``replay_<planner>.npz``, :mod:`sim.experiments.replay`) and the paper-like figures
 (:mod:`sim.experiments.plots`). :func:`evaluate_spec` does the same for a
 :class:`~sim.experiments.spec.RunSpec` built by the caller (the suites do).
 """
@@ -28,6 +29,7 @@ from .backends import fan_out
 from .closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
 from .outdir import check_output_dir, finished_planners, key_differences, run_key, save_series
 from .planners import make_planner, planner_names
+from .replay import replay_path, save_replay
 from .spec import RunSpec
 
 __all__ = ["evaluate", "evaluate_spec", "EvaluationInterrupted", "region_speeds"]
@@ -98,7 +100,8 @@ def evaluate_spec(
     :meth:`ClosedLoopResult.summary` and :func:`~sim.experiments.outdir.run_key`), plus the
     entries of ``meta``. With ``out`` (checked writable before anything is built or flown:
     :func:`~sim.experiments.outdir.check_output_dir`) it also writes ``results.json``,
-    ``series_<planner>.npz``, a copy of the course file (``course.toml``) and the figures there.
+    ``series_<planner>.npz``, ``replay_<planner>.npz``, a copy of the course file
+    (``course.toml``) and the figures there.
     ``results.json`` is replaced at once by one
     with ``"complete": false`` and the ``requested`` planners (an older file never looks
     current), rewritten after every lap (``"in_progress"``: the laps so far of the planner being
@@ -174,7 +177,7 @@ def _resumable(out: Path, key: dict, names: list, overwrite: bool, afresh_if_onl
             f"--force to start afresh, or use another output folder"
         )
     before = doc.get("planners") if isinstance(doc.get("planners"), dict) else {}
-    return finished_planners(out, before, list(before) + [n for n in names if n not in before])
+    return finished_planners(out, before, list(before) + [n for n in names if n not in before], replay=True)
 
 
 def _worker(spec: RunSpec, name: str):
@@ -239,6 +242,7 @@ class _Evaluation:
         self.in_progress.pop(name, None)
         if self.out is not None:
             save_series(self.out / f"series_{name}.npz", r)
+            save_replay(replay_path(self.out, name), r)  # before the summary enters results.json
         self.write()
         if self.on_run is not None:
             self.on_run(name, r)

@@ -47,7 +47,7 @@ __all__ = [
 ]
 
 #: the time-series columns of :attr:`ClosedLoopResult.series` (``progress`` is derived at the end)
-SERIES_KEYS = ("t", "pos", "vel", "cmd_pos", "cmd_vel", "clearance", "goal", "lap")
+SERIES_KEYS = ("t", "pos", "vel", "quat", "cmd_pos", "cmd_vel", "clearance", "goal", "lap")
 
 
 @dataclass

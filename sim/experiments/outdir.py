@@ -3,7 +3,8 @@
 One resume scheme serves :func:`sim.experiments.evaluate.evaluate` and the suites: a folder's
 JSON document records the key of the arguments that made it; a planner counts as finished when
 the document holds its whole summary (:func:`finished_planners`: every lap it flew) and its
-``series_<planner>.npz`` is complete (:func:`series_complete`). The callers decide what a
+``series_<planner>.npz`` is complete (:func:`series_complete`; for evaluate also its
+``replay_<planner>.npz``). The callers decide what a
 document with another key means (evaluate: refused unless ``overwrite``; a suite: a finished
 course is refused, an unfinished one is flown again).
 """
@@ -25,6 +26,7 @@ from torch_mppi import validate
 
 from ..courses import Course
 from .closed_loop import ClosedLoopResult
+from .replay import replay_complete, replay_path
 from .spec import RunSpec
 
 __all__ = [
@@ -265,10 +267,12 @@ def series_complete(path: Path) -> bool:
 
 
 # ---------------------------------------------------------------------------- resuming
-def finished_planners(folder: Path, summaries, names) -> dict:
+def finished_planners(folder: Path, summaries, names, replay: bool = False) -> dict:
     """The summaries (of ``summaries``: planner -> summary, as in ``results.json``) of the
     planners in ``names`` that finished: the whole summary (a lap list of ``laps_flown``
-    entries) and a complete ``folder/series_<planner>.npz``."""
+    entries) and a complete ``folder/series_<planner>.npz`` (with ``replay``, as evaluate asks:
+    also a complete ``folder/replay_<planner>.npz``, :mod:`sim.experiments.replay`; a folder
+    written before replay files existed flies its planners again)."""
     summaries = summaries if isinstance(summaries, dict) else {}
     done = {}
     for n in names:
@@ -278,6 +282,7 @@ def finished_planners(folder: Path, summaries, names) -> dict:
             and isinstance(s.get("laps"), list)
             and len(s["laps"]) == s.get("laps_flown")
             and series_complete(Path(folder) / f"series_{n}.npz")
+            and (not replay or replay_complete(replay_path(folder, n)))
         ):
             done[n] = s
     return done
