@@ -17,6 +17,8 @@ Subcommands::
     risk-mppi plot        --results DIR: redraw the figures of an evaluation from its saved series
     risk-mppi collect     tracking-error data from the simulator (train.collect)
     risk-mppi train       fit + calibrate the risk models, write checkpoints (train.risk)
+    risk-mppi render      --results DIR [--planner risk] [--lap K] [--out flight.mp4|flight.gif]
+                          [--camera follow|top|free] [--fps 30]: a flown lap as a video (sim.experiments.render)
 
 Errors in the input (unknown course or planner, malformed course file, bad numbers, an output
 folder that cannot be written) end the program with exit code 2 and a one-line message that names
@@ -465,6 +467,7 @@ _DELEGATED = {
     "train": "train.risk",
     "courses": "sim.courses.generate",
     "import-log": "train.logs",
+    "render": "sim.experiments.render",
 }
 
 
@@ -473,6 +476,7 @@ _DELEGATED_HELP = {
     "train": "fit and calibrate the risk models on a dataset and write their checkpoints",
     "courses": "procedural obstacle courses: generate one, list the families, plot a course",
     "import-log": "a flight-log CSV (commanded and measured states) as a training dataset (.npz)",
+    "render": "a flown lap of an evaluation folder as a video (.mp4 or .gif), in MuJoCo's offscreen renderer",
 }
 
 

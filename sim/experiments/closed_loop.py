@@ -218,15 +218,16 @@ class ClosedLoopResult:
     """Everything one closed-loop run produced.
 
     ``series`` holds the time series at ``record_rate``: ``t (M,)``, true ``pos, vel (M, 3)``,
-    true attitude ``quat (M, 4)`` (w, x, y, z; body -> world), commanded ``cmd_pos, cmd_vel (M, 3)``, ``clearance (M,)`` (signed, of the collision sphere, as
+    true attitude ``quat (M, 4)`` (w, x, y, z; body -> world), commanded ``cmd_pos, cmd_vel
+    (M, 3)``, ``clearance (M,)`` (signed, of the collision sphere, as
     :attr:`sim.fly.Recording.distance`), ``goal (M,)`` the goal being flown to, ``progress (M,)``
     lap progress in [0, 1], ``lap (M,)`` lap index. ``events`` are all collision events (with
-    their final ``depth``); ``latencies_ms`` every plan's wall time; ``plans`` how many were
-    made; ``config`` the loop's settings; ``calibration`` (adaptive calibration with a risk
+    their final ``depth``); ``latencies_ms`` every plan's wall time (as many as plans were
+    made); ``config`` the loop's settings; ``calibration`` (adaptive calibration with a risk
     estimator) the final :meth:`risk_models.AdaptiveConformal.state`, else ``None``; ``plans``
-    every plan that was commanded, in time order, as ``{"plan": index, "t": takeover time [s],
-    "d_hat": bound [m] or None, "T": segment duration [s], "coefficients": (P, 6, 3)}`` (what a
-    replay needs, :mod:`sim.experiments.replay`).
+    every plan that was commanded (taken over), in time order, as ``{"plan": index, "t":
+    takeover time [s], "d_hat": bound [m] or None, "T": segment duration [s], "coefficients":
+    (P, 6, 3)}`` (what a replay needs, :mod:`sim.experiments.replay`; not in :meth:`summary`).
     """
 
     course: str
@@ -505,7 +506,9 @@ class _Flight:
         self.segment = Segment(index, now, info, path)
         self.segment.add(after.pos, state.pos)
         coefficients = result.coefficients.double().numpy().copy()
-        self.commanded.append({"plan": index, "t": now, "d_hat": d_hat, "T": float(result.T), "coefficients": coefficients})
+        self.commanded.append(
+            {"plan": index, "t": now, "d_hat": d_hat, "T": float(result.T), "coefficients": coefficients}
+        )
 
     def _commanded_path(self, result: PlanResult, ref_now: np.ndarray) -> np.ndarray:
         """``(L, 3)`` the commanded path a plan's window is measured against: the reference taken
