@@ -80,7 +80,7 @@ FRONT_RGBA = (1.0, 0.85, 0.0, 1.0)
 MARKER_RGBA = (1.0, 0.0, 0.0, 0.9)
 TRAIL_RGBA = (1.0, 0.55, 0.0, 1.0)
 PATH_RGBA = (0.1, 0.35, 1.0, 1.0)
-TUBE_RGBA = (0.25, 0.65, 1.0, 0.18)
+TUBE_RGBA = (0.25, 0.65, 1.0, 0.15)
 OBSTACLE_RGBA = (0.55, 0.58, 0.62, 1.0)
 
 INSTALL = "pip install 'risk-mppi[render]'"
@@ -401,7 +401,7 @@ class FlightRenderer:
         else:  # free: a fixed oblique view of the whole volume
             cam.lookat[:] = centre
             cam.distance = 0.5 * float(np.linalg.norm(hi - lo)) / math.sin(fovy / 2) * 0.95
-            cam.azimuth, cam.elevation = -60.0, -35.0
+            cam.azimuth, cam.elevation = 60.0, -35.0
 
     # -------------------------------------------------------------- user geoms
     def _add(self, type_, size, pos, rgba, mat=None) -> mujoco.MjvGeom | None:
@@ -432,9 +432,10 @@ class FlightRenderer:
         g.emission = emission
 
     def _polyline(self, pts: np.ndarray, rgba, width: float, line: bool = False, emission: float = 0.0) -> None:
-        """Segments between consecutive ``pts``: capsules of radius ``width`` [m], or with
-        ``line`` GL lines ``width`` pixels wide (the same on screen at any distance)."""
-        kind = mujoco.mjtGeom.mjGEOM_LINE if line else mujoco.mjtGeom.mjGEOM_CAPSULE
+        """Segments between consecutive ``pts``: cylinders of radius ``width`` [m] (butted, so a
+        translucent tube does not darken where pieces would overlap), or with ``line`` GL lines
+        ``width`` pixels wide (the same on screen at any distance)."""
+        kind = mujoco.mjtGeom.mjGEOM_LINE if line else mujoco.mjtGeom.mjGEOM_CYLINDER
         for a, b in zip(pts[:-1], pts[1:]):
             self._connector(kind, width, a, b, rgba, emission)
 
@@ -454,10 +455,7 @@ class FlightRenderer:
             _, d_hat, path = plan
             self._polyline(path, PATH_RGBA, 2 * px, line=True, emission=1.0)
             if np.isfinite(d_hat) and d_hat > 0:
-                pts = path[:: max(1, len(path) // 80)]
-                if not np.array_equal(pts[-1], path[-1]):
-                    pts = np.vstack([pts, path[-1]])
-                self._polyline(pts, TUBE_RGBA, float(d_hat))
+                self._polyline(_simplify(path, 0.25 * float(d_hat)), TUBE_RGBA, float(d_hat))
         # collisions so far this lap, where they happened
         r = max(2.0 * f.collision_radius, 0.012 * self.extent)
         for ct, cp in zip(f.collision_t, f.collision_pos):
@@ -475,6 +473,26 @@ class FlightRenderer:
         self.renderer.update_scene(self.data, self.camera)
         self._decorate(float(t))
         return self.renderer.render().copy()
+
+
+def _simplify(pts: np.ndarray, tol: float) -> np.ndarray:
+    """The points of the polyline ``pts`` that keep every dropped point within ``tol`` [m] of
+    the chord that replaces it (greedy): fewer, longer tube pieces, fewer overlapping caps."""
+    keep, i, n = [0], 0, len(pts)
+    while i < n - 1:
+        j = i + 1
+        while j + 1 < n:
+            a, b = pts[i], pts[j + 1]
+            ab = b - a
+            L2 = float(ab @ ab)
+            mid = pts[i + 1 : j + 1] - a
+            w = np.clip(mid @ ab / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(mid))
+            if float(np.max(np.linalg.norm(mid - w[:, None] * ab, axis=1))) > tol:
+                break
+            j += 1
+        keep.append(j)
+        i = j
+    return pts[keep]
 
 
 def project(scene: mujoco.MjvScene, points, width: int, height: int) -> np.ndarray:
