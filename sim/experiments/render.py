@@ -226,14 +226,14 @@ def _fmt(v) -> str:
 
 def vehicle_scale(flight: Flight, camera: str) -> float:
     """How much the vehicle body is enlarged when drawn: 1 (true size) for the ``follow``
-    camera; in the overview cameras enough for its rotor span to be about 2.5 % of the course's
+    camera; in the overview cameras enough for its rotor span to be about 6 % of the course's
     size (never smaller than true size)."""
     if camera == "follow":
         return 1.0
     lo, hi = (np.asarray(b, float) for b in flight.course.world.bounds)
     extent = float(np.max(hi[:2] - lo[:2]))
     span = 2.0 * (flight.arm_length + 0.5 * flight.arm_length)
-    return max(1.0, 0.04 * extent / span)
+    return max(1.0, 0.06 * extent / span)
 
 
 def _scene_xml(flight: Flight, width: int, height: int, scale: float) -> str:
@@ -391,16 +391,17 @@ class FlightRenderer:
             elif self._azimuth is None:
                 self._azimuth = 45.0
             cam.lookat[:] = pos
-            cam.distance = max(0.8, 20 * f.arm_length * self.scale)
-            cam.azimuth, cam.elevation = self._azimuth, -30.0
+            cam.distance = max(1.5, 30 * f.arm_length * self.scale)
+            cam.azimuth, cam.elevation = self._azimuth, -35.0
         elif self.camera_mode == "top":
             half = (hi - lo) / 2
             cam.lookat[:] = [centre[0], centre[1], lo[2]]  # the floor fills the frame
             cam.distance = max(half[1], half[0] / aspect) * 1.05 / math.tan(fovy / 2)
             cam.azimuth, cam.elevation = 90.0, -89.9
+            cam.orthographic = 1  # a map: walls seen from above, not leaning outwards
         else:  # free: a fixed oblique view of the whole volume
             cam.lookat[:] = centre
-            cam.distance = 0.5 * float(np.linalg.norm(hi - lo)) / math.sin(fovy / 2) * 0.95
+            cam.distance = 0.5 * float(np.linalg.norm(hi - lo)) / math.sin(fovy / 2) * 0.7
             cam.azimuth, cam.elevation = 60.0, -35.0
 
     # -------------------------------------------------------------- user geoms
