@@ -45,20 +45,14 @@ def _centroid(mask):
     return np.array([xs.mean(), ys.mean()]) if len(xs) else None
 
 
+RUN = dict(seed=3, figures=False, config=PlannerConfig.paper(n_iter=3), loop=ClosedLoopConfig(lap_timeout=2.5))
+
+
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory):
     """A tiny real evaluation folder: the risk planner, one (timed-out) lap of small_loop."""
     out = tmp_path_factory.mktemp("flown")
-    ev.evaluate(
-        load(SMALL),
-        1,
-        ["risk"],
-        seed=3,
-        out=out,
-        figures=False,
-        config=PlannerConfig.paper(n_iter=3),
-        loop=ClosedLoopConfig(lap_timeout=2.5),
-    )
+    ev.evaluate(load(SMALL), 1, ["risk"], out=out, **RUN)
     return out
 
 
@@ -143,6 +137,14 @@ def test_a_folder_without_replay_files_says_to_rerun(flown, tmp_path):
         rd.load_flight(flown, "risk", lap=4)
     with pytest.raises(ValueError, match=r"no results.json"):
         rd.load_flight(tmp_path, "risk")
+    # rerunning the same evaluation into it flies the planner again and writes the file
+    flew = []
+    ev.evaluate(load(SMALL), 1, ["risk"], out=old, on_run=lambda n, r: flew.append(n), **RUN)
+    assert flew == ["risk"]
+    a, b = load_replay(old / "replay_risk.npz"), load_replay(flown / "replay_risk.npz")
+    assert all(np.array_equal(a[k], b[k]) for k in REPLAY_KEYS)  # seeded: the same flight
+    ev.evaluate(load(SMALL), 1, ["risk"], out=old, on_run=lambda n, r: flew.append(n), **RUN)
+    assert flew == ["risk"]  # now complete: not flown again
 
 
 # ---------------------------------------------------------------------------- frames
