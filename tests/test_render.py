@@ -249,3 +249,31 @@ def test_no_opengl_is_one_line(synthetic, tmp_path, monkeypatch, capsys):
     assert err.startswith("risk-mppi render: error: no OpenGL for offscreen rendering (MUJOCO_GL=")
     assert "EGL_NOT_INITIALIZED" in err and "libegl1" in err
     assert not any(tmp_path.iterdir())
+
+
+def test_a_lap_takes_its_own_samples_plans_and_collisions(synthetic):
+    one = load_replay(replay_path(synthetic, "risk"))
+    two = dict(one)
+    n = len(one["t"])
+    two["t"] = np.concatenate([one["t"], one["t"][-1] + 0.02 + one["t"]])
+    two["lap"] = np.repeat(np.array([0, 1], np.int32), n)
+    for k in ("pos", "quat", "cmd_pos", "clearance"):
+        two[k] = np.concatenate([one[k], one[k]])
+    path = one["plan_path"]
+    two["plan_t"], two["plan_d_hat"] = np.array([0.0, 1.5, 2.5]), np.array([0.05, 0.06, 0.07])
+    two["plan_offsets"], two["plan_path"] = np.array([0, 35, 70, 105]), np.concatenate([path, path, path])
+    two["collision_t"], two["collision_depth"] = np.array([1.0, 3.0]), np.array([0.01, 0.02])
+    two["collision_pos"] = np.array([[1.5, 0.5, 0.5], [0.9, 0.5, 0.5]])
+    d = synthetic.parent / "two_laps"
+    d.mkdir(exist_ok=True)
+    shutil.copy(synthetic / "course.toml", d / "course.toml")
+    shutil.copy(synthetic / "results.json", d / "results.json")
+    save_replay(replay_path(d, "risk"), two)
+    last = rd.load_flight(d, "risk")  # default: the last lap
+    first = rd.load_flight(d, "risk", lap=0)
+    assert (last.lap, first.lap) == (1, 0) and len(last.t) == len(first.t) == n
+    assert last.t[0] == pytest.approx(2.02) and first.t[-1] == pytest.approx(2.0)
+    assert list(first.collision_t) == [1.0] and list(last.collision_t) == [3.0]
+    # lap 1 starts under the plan of 1.5 s and takes over the one of 2.5 s
+    assert [p[0] for p in first.plans] == [0.0, 1.5] and [p[0] for p in last.plans] == [1.5, 2.5]
+    assert last.plan(2.4)[1] == pytest.approx(0.06) and last.plan(2.6)[1] == pytest.approx(0.07)
