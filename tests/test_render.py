@@ -164,6 +164,8 @@ def test_frames_have_the_requested_size_in_both_formats(synthetic, tmp_path):
         rd.render_video(f, tmp_path / "b.mp4", width=81, height=48)
     with pytest.raises(ValueError, match=r"out must end in .mp4 or .gif, got '.*b.avi'"):
         rd.render_video(f, tmp_path / "b.avi")
+    with pytest.raises(ValueError, match=r"a GIF of 201 frames of 4096 x 4096 would hold more than 1 GiB"):
+        rd.render_video(f, tmp_path / "b.gif", fps=100, width=4096, height=4096)
     with pytest.raises(ValueError, match=r"fps must be a number in \(0, 120\], got 0"):
         rd.render_video(f, tmp_path / "b.gif", fps=0)
     with pytest.raises(ValueError, match=r"camera must be one of follow, top, free, got 'side'"):
@@ -277,3 +279,14 @@ def test_a_lap_takes_its_own_samples_plans_and_collisions(synthetic):
     # lap 1 starts under the plan of 1.5 s and takes over the one of 2.5 s
     assert [p[0] for p in first.plans] == [0.0, 1.5] and [p[0] for p in last.plans] == [1.5, 2.5]
     assert last.plan(2.4)[1] == pytest.approx(0.06) and last.plan(2.6)[1] == pytest.approx(0.07)
+
+
+def test_a_bad_vehicle_entry_names_the_field(synthetic):
+    replay = load_replay(replay_path(synthetic, "risk"))
+    course = load(SMALL)
+    f = rd.Flight.from_replay(replay, course, vehicle={"arm_length": 0.1, "layout": "+", "collision_radius": 0.2})
+    assert (f.arm_length, f.layout, f.collision_radius) == (0.1, "+", 0.2)
+    with pytest.raises(ValueError, match=r"run_key.vehicle.arm_length must be a length in \(0, 10\) m, got 'big'"):
+        rd.Flight.from_replay(replay, course, vehicle={"arm_length": "big"})
+    with pytest.raises(ValueError, match=r"run_key.vehicle.layout must be 'x' or '\+', got 'h'"):
+        rd.Flight.from_replay(replay, course, vehicle={"layout": "h"})

@@ -73,6 +73,8 @@ CAMERAS = ("follow", "top", "free")
 VIDEO_SUFFIXES = (".mp4", ".gif")
 MAX_SIZE = 4096  # [px] width / height
 MAX_FPS = 120.0
+#: [bytes] the raw frames a GIF may hold (Pillow writes a GIF's frames at the end; MP4 is streamed)
+MAX_GIF_BYTES = 2**30
 
 #: colours (RGBA in [0, 1]); the tests find the vehicle and the collision markers by them
 VEHICLE_RGBA = (1.0, 0.0, 1.0, 1.0)
@@ -143,6 +145,15 @@ class Flight:
                 )
             )
         v = vehicle if isinstance(vehicle, dict) else {}
+        size = {}
+        for key in ("arm_length", "collision_radius"):
+            x = v.get(key, getattr(cls, key))
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not 0 < x < 10:
+                raise ValueError(f"run_key.vehicle.{key} must be a length in (0, 10) m, got {x!r}")
+            size[key] = float(x)
+        layout = v.get("layout", cls.layout)
+        if layout not in ("x", "+"):
+            raise ValueError(f"run_key.vehicle.layout must be 'x' or '+', got {layout!r}")
         return cls(
             t=t,
             pos=replay["pos"][sel].astype(float),
@@ -152,9 +163,8 @@ class Flight:
             collision_pos=replay["collision_pos"][mine].astype(float).reshape(-1, 3),
             course=course,
             lap=lap,
-            arm_length=float(v.get("arm_length", cls.arm_length)),
-            layout=str(v.get("layout", cls.layout)),
-            collision_radius=float(v.get("collision_radius", cls.collision_radius)),
+            layout=layout,
+            **size,
         )
 
     def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -560,6 +570,12 @@ def render_video(
         raise ValueError(f"width and height must be even for an .mp4 (H.264), got {width} x {height}")
     iio, imageio_ffmpeg = _imageio()
     times = flight.frame_times(fps)
+    if suffix == ".gif" and len(times) * width * height * 3 > MAX_GIF_BYTES:
+        raise ValueError(
+            f"a GIF of {len(times)} frames of {width} x {height} would hold more than "
+            f"{MAX_GIF_BYTES / 2**30:g} GiB in memory while it is written; lower --fps, --width / --height, or "
+            f"write an .mp4 (streamed)"
+        )
     with FlightRenderer(flight, width, height, camera) as r:
 
         def write(tmp: str) -> None:
