@@ -213,13 +213,13 @@ def test_the_vehicle_faces_where_its_attitude_says(synthetic):
 
 def test_a_collision_frame_carries_the_marker(synthetic):
     f = rd.load_flight(synthetic, "risk")
-    W, H = 240, 180
+    W, H = 320, 240
     with rd.FlightRenderer(f, W, H, "top") as r:
         before = r.render(0.9)
         after = r.render(1.6)
         uv = rd.project(r.scene, f.collision_pos[0], W, H)[0]
     assert _red(before).sum() == 0
-    assert _red(after).sum() > 30
+    assert _red(after).sum() > 40  # a disc of the collision sphere's radius (0.06 m, ~4.5 px here)
     assert np.linalg.norm(_centroid(_red(after)) - uv) < 4.0
     # the vehicle has flown on: its pixels are away from the marker
     assert np.linalg.norm(_centroid(_magenta(after)) - uv) > 15

@@ -468,7 +468,8 @@ class FlightRenderer:
             if np.isfinite(d_hat) and d_hat > 0:
                 self._polyline(_simplify(path, 0.25 * float(d_hat)), TUBE_RGBA, float(d_hat))
         # collisions so far this lap, where they happened
-        r = max(2.0 * f.collision_radius, 0.012 * self.extent)
+        # (the collision sphere where it touched; at least 1.2 % of the course in the overviews)
+        r = f.collision_radius if self.camera_mode == "follow" else max(f.collision_radius, 0.012 * self.extent)
         for ct, cp in zip(f.collision_t, f.collision_pos):
             if ct <= t + 1e-9:
                 g = self._add(mujoco.mjtGeom.mjGEOM_SPHERE, [r, r, r], cp, MARKER_RGBA)
