@@ -131,6 +131,10 @@ def test_a_folder_without_replay_files_says_to_rerun(flown, tmp_path):
     (old / "replay_risk.npz").unlink()
     with pytest.raises(ValueError, match=r"replay_risk.npz: missing .*written before replay files.* again"):
         rd.load_flight(old, "risk")
+    (tmp_path / "suite.json").write_text("{}")  # a course folder of a benchmark suite
+    with pytest.raises(ValueError, match=r"replay_risk.npz: missing -- a course folder of `risk-mppi benchmark`"):
+        rd.load_flight(old, "risk")
+    (tmp_path / "suite.json").unlink()
     with pytest.raises(ValueError, match=r"planner 'no-risk' is not in .*results.json \(it has: risk\)"):
         rd.load_flight(flown, "no-risk")
     with pytest.raises(ValueError, match=r"lap must be one of the laps flown \(0\), got 4"):

@@ -218,6 +218,11 @@ def load_flight(results, planner: str = "risk", lap: int | None = None) -> Fligh
         have = ", ".join(flown) or "none"
         raise ValueError(f"planner {planner!r} is not in {d / 'results.json'} (it has: {have})")
     path = replay_path(d, planner)
+    if not path.is_file() and (d.parent / "suite.json").is_file():
+        raise ValueError(
+            f"{path}: missing -- a course folder of `risk-mppi benchmark` keeps no replay files; fly the course "
+            f"with `risk-mppi evaluate --course {d / 'course.toml'} --planners {planner} --out DIR` and render DIR"
+        )
     if not path.is_file():
         raise ValueError(
             f"{path}: missing -- {d} was written before replay files existed; run the same "
