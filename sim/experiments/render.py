@@ -397,7 +397,7 @@ class FlightRenderer:
         aspect = self.width / self.height
         if self.camera_mode == "follow":
             f = self.flight
-            i0, i1 = np.searchsorted(f.t, [t - 0.4, t + 0.4])
+            i0, i1 = np.searchsorted(f.t, [t - 0.3, t + 0.9])  # where it is heading
             i1 = min(max(i1, i0 + 1), len(f.t) - 1)
             i0 = min(i0, i1)
             d = f.pos[i1, :2] - f.pos[i0, :2]
