@@ -5,6 +5,7 @@ attitude says, and collision markers from the moment of the collision on."""
 
 import json
 import math
+import os
 import shutil
 from pathlib import Path
 
@@ -294,3 +295,21 @@ def test_a_bad_vehicle_entry_names_the_field(synthetic):
         rd.Flight.from_replay(replay, course, vehicle={"arm_length": "big"})
     with pytest.raises(ValueError, match=r"run_key.vehicle.layout must be 'x' or '\+', got 'h'"):
         rd.Flight.from_replay(replay, course, vehicle={"layout": "h"})
+
+
+def test_egl_is_the_default_and_is_not_left_behind(synthetic, monkeypatch):
+    import mujoco
+    from mujoco.rendering.classic import gl_context
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    seen = []
+    make = mujoco.Renderer
+
+    def spy(*a, **k):
+        seen.append((os.environ.get("MUJOCO_GL"), gl_context.GLContext.__module__))
+        return make(*a, **k)
+
+    monkeypatch.setattr(mujoco, "Renderer", spy)
+    with rd.FlightRenderer(rd.load_flight(synthetic, "risk"), 32, 24, "top") as r:
+        assert r.render(0.0).shape == (24, 32, 3)
+    assert seen == [("egl", "mujoco.egl")] and "MUJOCO_GL" not in os.environ

@@ -21,13 +21,13 @@ are interpolated linearly and attitudes by normalised quaternion interpolation b
 samples. ``--lap`` is the lap index as in ``results.json`` (default: the last lap flown).
 
 Cameras: ``follow`` (default) trails the vehicle, looking along its direction of flight from above
-and behind; ``top`` looks straight down on the whole course; ``free`` is a fixed oblique view of
+and behind; ``top`` looks straight down on the whole course (orthographic); ``free`` is a fixed oblique view of
 the whole course.
 
 Rendering back end: MuJoCo's :class:`mujoco.Renderer` on the OpenGL context that ``MUJOCO_GL``
-names; when it is unset, the first renderer sets ``MUJOCO_GL=egl`` (headless, no display needed)
-before MuJoCo's GL back end is loaded (importing this module changes nothing; MuJoCo itself picks
-its context class when first imported, which the renderer does not rely on). Where no OpenGL
+names; when it is unset, a renderer is made with ``MUJOCO_GL=egl`` (headless, no display needed:
+set before MuJoCo's EGL back end is loaded, unset again after; importing this module changes
+nothing, and MuJoCo's own choice of context class at its first import is not relied on). Where no OpenGL
 context can be made: :class:`NoOpenGLError` (one line, saying what to install). Video: MP4
 (H.264) through ``imageio-ffmpeg``, whose wheel brings its own ffmpeg; GIF through ``imageio``'s
 Pillow plugin (the ``render`` extra: ``pip install 'risk-mppi[render]'``). Files are written
@@ -311,33 +311,40 @@ def _scene_xml(flight: Flight, width: int, height: int, scale: float) -> str:
 
 @contextlib.contextmanager
 def _gl_backend():
-    """MuJoCo's :class:`mujoco.Renderer` made on the context ``MUJOCO_GL`` names now (MuJoCo
-    picks its context class once, when first imported -- maybe before this module set
-    ``MUJOCO_GL``); any failure to make it becomes one :class:`NoOpenGLError`."""
-    if not os.environ.get("MUJOCO_GL", "").strip():
+    """MuJoCo's :class:`mujoco.Renderer` made on the context ``MUJOCO_GL`` names (``egl`` when
+    unset: set for the context's making, so that MuJoCo's EGL module and PyOpenGL load for it,
+    then unset again, so that processes started later do not inherit it). MuJoCo picks its own
+    context class once, when first imported -- maybe before anyone set ``MUJOCO_GL`` -- so the
+    class is chosen here. Any failure to make the context becomes one :class:`NoOpenGLError`."""
+    unset = not os.environ.get("MUJOCO_GL", "").strip()
+    if unset:
         os.environ["MUJOCO_GL"] = "egl"
     backend = os.environ["MUJOCO_GL"].strip().lower()
     try:
-        from mujoco.rendering.classic import gl_context
+        try:
+            from mujoco.rendering.classic import gl_context
 
-        if backend == "egl":
-            from mujoco.egl import GLContext
-        elif backend == "osmesa":
-            from mujoco.osmesa import GLContext
-        else:
-            GLContext = gl_context.GLContext
-    except Exception as e:  # noqa: BLE001 - a missing libEGL / libOSMesa / PyOpenGL: one line
-        raise NoOpenGLError(_no_gl(backend, e)) from None
-    saved = gl_context.GLContext
-    gl_context.GLContext = GLContext
-    try:
-        yield
-    except (NoOpenGLError, ValueError):
-        raise
-    except Exception as e:  # noqa: BLE001 - no display, no EGL device, no GL driver
-        raise NoOpenGLError(_no_gl(backend, e)) from None
+            if backend == "egl":
+                from mujoco.egl import GLContext
+            elif backend == "osmesa":
+                from mujoco.osmesa import GLContext
+            else:
+                GLContext = gl_context.GLContext
+        except Exception as e:  # noqa: BLE001 - a missing libEGL / libOSMesa / PyOpenGL: one line
+            raise NoOpenGLError(_no_gl(backend, e)) from None
+        saved = gl_context.GLContext
+        gl_context.GLContext = GLContext
+        try:
+            yield
+        except (NoOpenGLError, ValueError):
+            raise
+        except Exception as e:  # noqa: BLE001 - no display, no EGL device, no GL driver
+            raise NoOpenGLError(_no_gl(backend, e)) from None
+        finally:
+            gl_context.GLContext = saved
     finally:
-        gl_context.GLContext = saved
+        if unset:
+            os.environ.pop("MUJOCO_GL", None)
 
 
 def _no_gl(backend: str, e: BaseException) -> str:
