@@ -349,9 +349,10 @@ def _gl_backend():
 
 def _no_gl(backend: str, e: BaseException) -> str:
     msg = " ".join(str(e).split()) or type(e).__name__
+    headless = "" if backend == "egl" else "use MUJOCO_GL=egl (headless, the default when unset) or "
     return (
         f"no OpenGL for offscreen rendering (MUJOCO_GL={backend}: {type(e).__name__}: {msg}); "
-        f"install an EGL driver (Debian: apt-get install libegl1 libgl1-mesa-dri) or OSMesa "
+        f"{headless}install an EGL driver (Debian: apt-get install libegl1 libgl1-mesa-dri) or OSMesa "
         f"(libosmesa6, then MUJOCO_GL=osmesa)"
     )
 
