@@ -18,23 +18,38 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --disable-pip-version-check -q -e '.[dev]'
 	touch $(STAMP)
 
-# the tests' extras (TEST_EXTRAS), and headless Chromium for the browser test of `risk-mppi view`
-# (Debian's chromium + chromium-driver; apt as root, else through sudo)
+# Debian packages: EGL for MuJoCo's headless renderer (`risk-mppi render`, make demo's video) and
+# Chromium for the browser test of `risk-mppi view`; apt as root, else through sudo; where apt
+# cannot, a warning (the renderer's and the browser's tests then fail or skip, naming what is missing)
+APT_PKGS := libegl1 libgl1-mesa-dri chromium chromium-driver
+define apt_install
+@dpkg -s $(1) >/dev/null 2>&1 || { \
+	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	  echo "installing Debian packages: $(1)"; \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q $(1) >/dev/null || { \
+	    $$SUDO apt-get update -q >/dev/null && \
+	    DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q $(1) >/dev/null; } || \
+	  echo "warning: could not install $(1)"; }
+endef
+
+# the tests' extras (TEST_EXTRAS) and Debian packages (APT_PKGS)
 $(RAY_STAMP): $(STAMP)
 	$(PY) -m pip install --disable-pip-version-check -q -e '.[$(TEST_EXTRAS)]'
-	@command -v chromium >/dev/null 2>&1 || { \
-	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
-	  echo "installing Debian's chromium for the browser test"; \
-	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium chromium-driver >/dev/null || { \
-	    $$SUDO apt-get update -q >/dev/null && \
-	    DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium chromium-driver >/dev/null; } || \
-	  echo "warning: could not install chromium: tests/test_view.py's browser test will be skipped"; }
+	$(call apt_install,$(APT_PKGS))
 	touch $(RAY_STAMP)
 
 setup: $(STAMP)
 
-demo: $(STAMP)
+# the demo's video of the risk planner's last lap: the `render` extra and EGL
+RENDER_STAMP := $(VENV)/.installed-render
+$(RENDER_STAMP): $(STAMP)
+	$(PY) -m pip install --disable-pip-version-check -q -e '.[dev,render]'
+	$(call apt_install,libegl1 libgl1-mesa-dri)
+	touch $(RENDER_STAMP)
+
+demo: $(RENDER_STAMP)
 	$(VENV)/bin/risk-mppi demo
+	$(VENV)/bin/risk-mppi render --results results/demo --planner risk --out results/demo/flight.mp4
 
 test: $(RAY_STAMP)
 	$(VENV)/bin/ruff check .

@@ -17,6 +17,8 @@ Subcommands::
     risk-mppi plot        --results DIR: redraw the figures of an evaluation from its saved series
     risk-mppi collect     tracking-error data from the simulator (train.collect)
     risk-mppi train       fit + calibrate the risk models, write checkpoints (train.risk)
+    risk-mppi render      --results DIR [--planner risk] [--lap K] [--out flight.mp4|flight.gif]
+                          [--camera follow|top|free] [--fps 30]: a flown lap as a video (sim.experiments.render)
     risk-mppi view        --course C [--planner risk] [--port 8080] [--host H]: the closed loop
                           live in a browser (sim.experiments.view, the 'view' extra)
 
@@ -467,6 +469,7 @@ _DELEGATED = {
     "train": "train.risk",
     "courses": "sim.courses.generate",
     "import-log": "train.logs",
+    "render": "sim.experiments.render",
     "view": "sim.experiments.view",
 }
 
@@ -476,6 +479,7 @@ _DELEGATED_HELP = {
     "train": "fit and calibrate the risk models on a dataset and write their checkpoints",
     "courses": "procedural obstacle courses: generate one, list the families, plot a course",
     "import-log": "a flight log (CSV, PX4 ULog or ROS bag: commanded and measured states) as a training dataset (.npz)",
+    "render": "a flown lap of an evaluation folder as a video (.mp4 or .gif), in MuJoCo's offscreen renderer",
     "view": "the closed loop live in a browser: a 3-D view over HTTP on 127.0.0.1 (the 'view' extra)",
 }
 
