@@ -199,8 +199,22 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--risk", choices=("mlp", "constant"), default="mlp")
-    ap.add_argument("--ours-N", type=int, default=250, help="our samples per iteration (fast()'s)")
-    ap.add_argument("--ours-temperature", type=float, default=0.01, help="our lambda (fast()'s)")
+    ap.add_argument(
+        "--ours-config",
+        choices=("paper", "anytime"),
+        default="paper",
+        help="our preset: paper() at --ours-N / --ours-temperature, or the anytime() preset (issue 22; "
+        "its adaptive loop, n_iter = the budget as its iteration cap)",
+    )
+    ap.add_argument(
+        "--ours-N",
+        type=int,
+        default=None,
+        help="our samples per iteration (default: 250, fast()'s; anytime: its preset's 150)",
+    )
+    ap.add_argument(
+        "--ours-temperature", type=float, default=None, help="our lambda (default 0.01: fast()'s and anytime()'s)"
+    )
     ap.add_argument("--budgets", default="1,2,4,8,16,32,64")
     ap.add_argument("--peer-budget-s", type=float, default=0.5, help="CPU seconds per peer run")
     ap.add_argument("--tune-budget-s", type=float, default=0.25, help="CPU seconds per peer run in the sweep")
@@ -209,6 +223,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/peer_mppi.json"))
     ap.add_argument("--resummarise", action="store_true", help="recompute the summary of --out's rows only")
     args = ap.parse_args(argv)
+    if args.ours_N is None:
+        args.ours_N = PlannerConfig.anytime().N if args.ours_config == "anytime" else 250
+    if args.ours_temperature is None:
+        args.ours_temperature = 0.01
+    if args.ours_N < 1 or not args.ours_temperature > 0:
+        ap.error(f"--ours-N must be >= 1 and --ours-temperature > 0, got {args.ours_N}, {args.ours_temperature}")
+    preset = PlannerConfig.anytime if args.ours_config == "anytime" else PlannerConfig.paper
     if args.resummarise:
         d = json.loads(Path(args.out).read_text())
         d["summary"] = summary(d["rows"])
@@ -232,7 +253,7 @@ def main(argv=None) -> int:
         "reference_cost": "PlannerConfig.paper() total_cost, K=51 (goal, progress, obstacle, flatness, risk)",
         "peer_problem": "double integrator, state (p, v), input (a_x, a_y) (a_z = 0, like our Sigma_z = 0), "
         "H steps over 5 s, u clamped to +-10 m/s^2",
-        "ours": f"PlannerConfig.paper(N={args.ours_N}, temperature={args.ours_temperature}, n_iter=b), "
+        "ours": f"PlannerConfig.{args.ours_config}(N={args.ours_N}, temperature={args.ours_temperature}, n_iter=b), "
         f"b in {args.budgets}",
         "time": "thread CPU time of one torch thread (wall time recorded next to it)",
         "machine": machine_info(),
@@ -269,7 +290,7 @@ def main(argv=None) -> int:
                 args.ours_N,
                 budgets,
                 seed,
-                base=lambda **kw: PlannerConfig.paper(temperature=args.ours_temperature, **kw),
+                base=lambda **kw: preset(temperature=args.ours_temperature, **kw),
             )
             peer = peer_curve(sc, refs[name], peer_cfg, seed, args.peer_budget_s)
             best = min(ours["final_cost"], peer["final_cost"])
