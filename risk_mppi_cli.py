@@ -148,7 +148,8 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
         default=DEFAULT_PRESET,
         help="planner preset: fast (the default: geodesic goal, route warm starts, recovery; 250 x 16 "
         "samples, lambda 0.01), default (PlannerConfig(): the same at the paper's 50 x 200 samples), "
-        "paper (the paper's exact setting)",
+        "paper (the paper's exact setting), fast-anytime (fast() through the anytime loop: 150 x 12 samples, "
+        "adaptive spread; issue 22's candidate)",
     )
     p.add_argument(
         "--replan-period", type=_positive_float, default=1.0, help="seconds of simulated time (<= the planner horizon)"

@@ -239,6 +239,20 @@ def test_anytime_preset(gap_world):
     assert torch.equal(r.waypoints, again.waypoints)
 
 
+def test_fast_anytime_preset_is_fast_through_the_anytime_loop(gap_world):
+    """fast-anytime keeps every closed-loop feature of fast() and only changes the sampling; the
+    planner preset of that name is it, and a plan with it stops at its 12-iteration cap."""
+    from sim.experiments.planners import planner_preset
+
+    c, f = PlannerConfig.fast_anytime(), PlannerConfig.fast()
+    assert c.anytime_loop and planner_preset("fast-anytime") == c
+    same = ("goal_metric", "warm_start_candidates", "recovery", "K", "temperature", "w_risk", "bound_clearance")
+    assert all(getattr(c, k) == getattr(f, k) for k in same)
+    assert (c.N, c.n_iter, c.sigma_adapt, c.sigma_start) == (150, 12, 0.3, 2.0)
+    r = _plan(MPPIPlanner(gap_world, PlannerConfig.fast_anytime(N=40), risk=ConstantRisk(0.03)), 2)
+    assert (r.iterations, r.stop_reason) == (12, "max_iters") and r.sampling_sigma is not None
+
+
 def test_time_to_quality_rule():
     """benchmarks/anytime.py's target rule: the first budget at or under the target median with
     no more infeasible plans than allowed (None when none does)."""

@@ -334,6 +334,15 @@ class PlannerConfig:
         5 ms the issue asked for. Not a closed-loop default."""
         return cls.paper(**{**dict(N=150, n_iter=24, temperature=0.01, sigma_adapt=0.3, sigma_start=2.0), **overrides})
 
+    @classmethod
+    def fast_anytime(cls, **overrides) -> PlannerConfig:
+        """``fast()`` (the closed-loop default: geodesic goal, warm-start candidates, recovery, the
+        stop- and bound-clearance rules) sampled by the anytime loop with ``anytime()``'s spread:
+        N=150 x n_iter=12 (1 800 evaluations a plan instead of fast()'s 4 000), ``sigma_adapt=0.3``
+        from ``sigma_start=2``. The closed-loop candidate of issue #22 (the ``fast-anytime``
+        planner preset); measured against ``fast()`` on ``dev`` in the README ("Anytime planning")."""
+        return cls.fast(**{**dict(N=150, n_iter=12, sigma_adapt=0.3, sigma_start=2.0), **overrides})
+
     def for_vehicle(self, vehicle, thrust_authority: float = THRUST_AUTHORITY) -> PlannerConfig:
         """This config with the vehicle's facts: ``vehicle_radius = vehicle.collision_radius`` and
         ``thrust_max = thrust_authority * vehicle.max_acceleration`` (the mass-normalised full

@@ -58,7 +58,12 @@ DEFAULT_CHECKPOINTS = {
 
 #: the planner presets by name (``--planner-config``); the closed-loop tools default to ``fast``
 #: (the time-to-quality preset of ``benchmarks/planner_quality.py``)
-PLANNER_PRESETS = {"fast": PlannerConfig.fast, "default": PlannerConfig, "paper": PlannerConfig.paper}
+PLANNER_PRESETS = {
+    "fast": PlannerConfig.fast,
+    "default": PlannerConfig,
+    "paper": PlannerConfig.paper,
+    "fast-anytime": PlannerConfig.fast_anytime,  # issue 22's closed-loop candidate (not the default)
+}
 DEFAULT_PRESET = "fast"
 
 
