@@ -28,6 +28,7 @@ fewer cost sample times K (the exact python-fcl check of the returned plan is un
 previous plan's final spread as the warm start of the next plan (a replan 0.1 s along the first
 plan). ``--part rejection`` measures the share of samples in collision per iteration and the
 share of an evaluation's time after the ESDF lookup: the most early rejection could save.
+``--part candidate`` compares ``fast_anytime()`` (the closed-loop candidate) with ``fast()``.
 ``--part paired`` times paper() and the anytime points problem by problem, back to back, for
 the CPU ratio (a slow spell of the shared machine hits them alike).
 
@@ -261,6 +262,24 @@ def paired_timing(probs: Problems, points=None) -> dict:
     return out
 
 
+def candidate(probs: Problems) -> dict:
+    """The closed-loop candidate ``fast_anytime()`` against ``fast()`` on the same problems: the
+    relative cost under the reference cost, infeasible plans and CPU time of each, and the median
+    over problems of the CPU-time ratio fast() / fast_anytime() (each problem planned by both)."""
+    res = run_method(
+        probs, "candidate", [("fast()", PlannerConfig.fast(), {}), ("fast_anytime()", PlannerConfig.fast_anytime(), {})]
+    )
+    a, b = res["fast()"]["rows"], res["fast_anytime()"]["rows"]
+    ratio = [x["cpu_ms"] / y["cpu_ms"] for x, y in zip(a, b)]
+    cost = [y["rel_cost"] / x["rel_cost"] for x, y in zip(a, b)]
+    out = strip_rows(res)
+    out["median_cpu_ratio_fast_over_candidate"] = statistics.median(ratio)
+    out["median_cost_ratio_candidate_over_fast"] = statistics.median(cost)
+    out["candidate_config"] = _config_dict(PlannerConfig.fast_anytime())
+    print(f"[candidate] {json.dumps({k: v for k, v in out.items() if k.startswith('median')})}", file=sys.stderr)
+    return out
+
+
 def _config_dict(c: PlannerConfig) -> dict:
     keys = ("N", "n_iter", "temperature", "sigma", "K", "sigma_adapt", "sigma_start", "sigma_floor", "sigma_ceiling")
     keys += ("elites", "tol")
@@ -473,7 +492,9 @@ def main(argv=None) -> int:
     tune_allocator()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--part", choices=("profile", "ablation", "rejection", "paired", "all"), default="profile")
+    ap.add_argument(
+        "--part", choices=("profile", "ablation", "rejection", "paired", "candidate", "all"), default="profile"
+    )
     ap.add_argument("--out-dir", default=str(ROOT / "docs/results/issue22"))
     args = ap.parse_args(argv)
     if args.seeds < 1:
@@ -505,6 +526,10 @@ def main(argv=None) -> int:
         res = {**head, "paired_timing": paired_timing(probs)}
         res["machine"]["load_average_1min_end"] = os.getloadavg()[0]
         write_json_atomic(out / "paired_timing.json", res)
+    if args.part in ("candidate", "all"):
+        res = {**head, "candidate": candidate(probs)}
+        res["machine"]["load_average_1min_end"] = os.getloadavg()[0]
+        write_json_atomic(out / "candidate.json", res)
     if args.part in ("profile", "all"):
         res = {**head, **profile(probs, args)}
         res["total_cpu_s"] = time.process_time() - c0
