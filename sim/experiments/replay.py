@@ -83,7 +83,7 @@ def replay_path(planner_dir, planner: str) -> Path:
 
 def _plan_path(plan: dict, dt: float) -> np.ndarray:
     """``(n, 3)`` the plan's position every ``dt`` over its horizon (both ends included)."""
-    c = torch.as_tensor(np.asarray(plan["coefficients"], dtype=float))
+    c = torch.tensor(np.asarray(plan["coefficients"], dtype=float))  # a copy: Ray hands read-only arrays
     horizon = c.shape[0] * float(plan["T"])
     t = torch.linspace(0.0, horizon, max(2, int(math.ceil(horizon / dt - 1e-9)) + 1), dtype=torch.float64)
     return evaluate(c, float(plan["T"]), t, derivatives=0)[0].numpy()
