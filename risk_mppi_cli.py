@@ -529,8 +529,20 @@ def main(argv=None) -> int:
         return _main(argv)
 
 
+# the values `import mujoco` accepts on Linux (mujoco/rendering/classic/gl_context.py); any other
+# makes every import of mujoco raise, so it is checked before anything imports it
+_MUJOCO_GL_VALUES = ("", "egl", "osmesa", "glfw", "glx", "enable", "enabled", "on", "true", "1")
+_MUJOCO_GL_VALUES += ("disable", "disabled", "off", "false", "0")
+
+
 def _main(argv) -> int:
     try:
+        gl = os.environ.get("MUJOCO_GL", "")
+        if sys.platform.startswith("linux") and gl.lower().strip() not in _MUJOCO_GL_VALUES:
+            raise UsageError(
+                f"risk-mppi: error: environment variable MUJOCO_GL={gl!r} is not a value MuJoCo accepts: "
+                "use egl (headless), osmesa, glfw or glx, or unset it"
+            )
         ap = build_parser()
         args = ap.parse_args(argv)
         _tune_allocator()

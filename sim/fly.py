@@ -485,12 +485,12 @@ class QuadrotorBatch:
         if (norm < 1e-9).any():
             validate.fail("state.quat", "non-zero quaternions (w, x, y, z)", quat)
         quat = quat / norm
-        mj = self._mj
-        mj.place(pos, quat, vel, omega)
         hover = np.full((B, 4), self.params.hover_thrust / 4.0)
         thrust = hover if motor_thrust is None else validate.array(motor_thrust, "motor_thrust", (B, 4))
         if (thrust < 0).any():
             validate.fail("motor_thrust", "non-negative thrusts [N]", thrust)
+        mj = self._mj  # everything checked: only now is any state changed
+        mj.place(pos, quat, vel, omega)
         self.motors.thrust = thrust
         self._command_cm = np.ascontiguousarray(thrust.T)
         if self.site_motors:

@@ -509,6 +509,8 @@ def test_rosbag2_errors_name_the_topic_and_list_the_others(flights, tmp_path):
         logs.import_log(other, tmp_path / "bad.npz", commanded_topic="/cmd", actual_topic="/state")
     with pytest.raises(ValueError, match=r"--instance applies to ULog topics"):
         logs.import_log(bag, tmp_path / "bad.npz", commanded_topic="/cmd", actual_topic="/state", instance=1)
+    with pytest.raises(ValueError, match=r"--commanded-topic and --actual-topic are both '/state': .* different"):
+        logs.import_log(bag, tmp_path / "bad.npz", commanded_topic="/state", actual_topic="/state")
 
 
 # ---------------------------------------------------------------------------- format detection

@@ -169,10 +169,14 @@ def test_frames_have_the_requested_size_in_both_formats(synthetic, tmp_path):
         rd.render_video(f, tmp_path / "b.mp4", width=81, height=48)
     with pytest.raises(ValueError, match=r"out must end in .mp4 or .gif, got '.*b.avi'"):
         rd.render_video(f, tmp_path / "b.avi")
-    with pytest.raises(ValueError, match=r"a GIF of 201 frames of 4096 x 4096 would hold more than 1 GiB"):
-        rd.render_video(f, tmp_path / "b.gif", fps=100, width=4096, height=4096)
-    with pytest.raises(ValueError, match=r"fps must be a number in \(0, 120\], got 0"):
-        rd.render_video(f, tmp_path / "b.gif", fps=0)
+    with pytest.raises(ValueError, match=r"a GIF of 101 frames of 4096 x 4096 would hold more than 1 GiB"):
+        rd.render_video(f, tmp_path / "b.gif", fps=50, width=4096, height=4096)
+    for bad in (0, 0.5, 1e-9, 121):  # below 1 fps ffmpeg writes "-r 0" and a GIF's delay overflows
+        with pytest.raises(ValueError, match=r"fps must be a number in \[1, 120\], got "):
+            rd.render_video(f, tmp_path / "b.mp4", fps=bad)
+    for bad in (30, 60, 100):  # a GIF's delay is whole centiseconds, >= 2: 3.33 cs or 1 cs would play at another speed
+        with pytest.raises(ValueError, match=r"fps of a GIF must be 100 / k for a whole k >= 2"):
+            rd.render_video(f, tmp_path / "b.gif", fps=bad)
     with pytest.raises(ValueError, match=r"camera must be one of follow, top, free, got 'side'"):
         rd.FlightRenderer(f, 64, 48, "side")
     with pytest.raises(ValueError, match=r"height must be an integer number of pixels in \[16, 4096\], got 8"):
@@ -313,3 +317,34 @@ def test_egl_is_the_default_and_is_not_left_behind(synthetic, monkeypatch):
     with rd.FlightRenderer(rd.load_flight(synthetic, "risk"), 32, 24, "top") as r:
         assert r.render(0.0).shape == (24, 32, 3)
     assert seen == [("egl", "mujoco.egl")] and "MUJOCO_GL" not in os.environ
+
+
+def test_a_failed_ffmpeg_never_replaces_a_video_and_a_gif_keeps_time(synthetic, tmp_path, monkeypatch):
+    """ffmpeg's failures do not raise in imageio-ffmpeg: the written .mp4 is read back, and one
+    short of its frames leaves the old file in place. A GIF's frame delay is 100 / fps cs exactly."""
+    import imageio_ffmpeg
+
+    f = rd.load_flight(synthetic, "risk")
+    good = rd.render_video(f, tmp_path / "v.mp4", fps=5, camera="top", width=32, height=32)
+    before = (tmp_path / "v.mp4").read_bytes()
+    assert imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "v.mp4"))[0] == good["frames"]
+    monkeypatch.setattr(imageio_ffmpeg, "count_frames_and_secs", lambda path: (good["frames"] - 1, 0.0))
+    with pytest.raises(RuntimeError, match=rf"ffmpeg wrote {good['frames'] - 1} of {good['frames']} frames"):
+        rd.render_video(f, tmp_path / "v.mp4", fps=5, camera="top", width=32, height=32)
+    assert (tmp_path / "v.mp4").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["v.mp4"]  # no temporary file left
+    info = rd.render_video(f, tmp_path / "g.gif", camera="top", width=32, height=32)
+    assert info["fps"] == 25.0  # the GIF default
+    from PIL import Image
+
+    with Image.open(tmp_path / "g.gif") as im:
+        im.seek(1)
+        assert im.info["duration"] == 40
+
+
+def test_an_unknown_mujoco_gl_is_one_usage_line(monkeypatch, capsys):
+    """Every `import mujoco` raises on an unknown MUJOCO_GL: the CLI says so first, exit 2."""
+    monkeypatch.setenv("MUJOCO_GL", "foo")
+    assert cli.main(["render", "--results", "nowhere"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("risk-mppi: error: environment variable MUJOCO_GL='foo'") and "\n" not in err

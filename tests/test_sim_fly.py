@@ -286,8 +286,10 @@ def test_set_state_takes_the_motor_thrusts_and_checks_them():
     np.testing.assert_array_equal(sim.motor_thrust, hover)
     with pytest.raises(ValueError, match="motor_thrust"):
         sim.set_state(state, motor_thrust=np.ones((2, 3)))
+    moved = VehicleState(state.pos + 5.0, state.vel, state.quat, state.omega)
     with pytest.raises(ValueError, match="motor_thrust"):
-        sim.set_state(state, motor_thrust=-thrust)
+        sim.set_state(moved, motor_thrust=-thrust)
+    np.testing.assert_array_equal(sim.state.pos, state.pos)  # refused: nothing changed
 
 
 def test_set_state_starts_the_clock_and_holds_the_given_heading():

@@ -389,6 +389,8 @@ def test_cli_defaults_and_errors(capsys):
     assert risk_mppi_cli.main(["view", "--course", "rect_loop", "--replan-period", "0.1003", "--port", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--replan-period must be a multiple of the control period 0.002 s, got 0.1003" in err and "\n" not in err
+    assert risk_mppi_cli.main(["view", "--course", "rect_loop", "--replan-period", "6", "--port", "1"]) == 2
+    assert "--replan-period must be <= the planner horizon 5 s, got 6" in capsys.readouterr().err
 
 
 def test_without_the_extra_one_line_names_it(monkeypatch, capsys):

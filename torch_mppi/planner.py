@@ -818,7 +818,8 @@ class MPPIPlanner:
                 ``stop_reason`` say where and why it stopped.
             tol: the convergence tolerance (``PlannerConfig.tol``; ``None``: the config's): stop
                 once the best cost improved by less than ``tol`` (relative) over
-                ``converge_window`` iterations with a stable effective sample size.
+                ``converge_window`` iterations with a stable effective sample size; ``0`` never
+                stops on convergence (switches a config's ``tol`` off for this call).
             max_iters: the iteration cap (``None``: ``n_iter``).
 
             With none of the three and a config without anytime options

@@ -638,6 +638,11 @@ def load_flight(
     fmt = detect_format(path) if format is None else format
     if fmt not in FORMATS[1:]:
         raise ValueError(f"--format must be one of {', '.join(FORMATS)} here, got {fmt!r}")
+    if commanded_topic is not None and commanded_topic == actual_topic:
+        raise ValueError(
+            f"--commanded-topic and --actual-topic are both {commanded_topic!r}: the commanded and the flown "
+            "path must come from different topics (every label would be 0)"
+        )
     if fmt == "ulog":
         if time != "header":
             raise ValueError("--time applies to ROS bags; a ULog's clock is its timestamp field")
@@ -646,7 +651,10 @@ def load_flight(
     else:
         if instance:
             raise ValueError("--instance applies to ULog topics; a ROS bag names its topics")
-        found = detect_format(path) if format is not None else fmt
+        try:
+            found = detect_format(path) if format is not None else fmt
+        except ValueError:  # not recognisable by its content: the bag reader names what is wrong
+            found = None
         if found in ("rosbag1", "rosbag2") and found != fmt:
             raise ValueError(f"{path}: --format {fmt}, but by its content this is a {found} bag; --format {found}")
         out = read_rosbag(path, commanded_topic, actual_topic, time=time, segment=segment)

@@ -73,6 +73,8 @@ CAMERAS = ("follow", "top", "free")
 VIDEO_SUFFIXES = (".mp4", ".gif")
 MAX_SIZE = 4096  # [px] width / height
 MAX_FPS = 120.0
+MIN_FPS = 1.0  # below, ffmpeg's frame-rate fraction degenerates (-r 0) and a GIF's delay overflows
+DEFAULT_FPS = {".mp4": 30.0, ".gif": 25.0}  # a GIF's frame delay is whole centiseconds: 100 / fps
 #: [bytes] the raw frames a GIF may hold (Pillow writes a GIF's frames at the end; MP4 is streamed)
 MAX_GIF_BYTES = 2**30
 
@@ -550,13 +552,23 @@ def _size(v, name: str) -> int:
     return int(v)
 
 
-def _fps(v) -> float:
+def _fps(v, suffix: str) -> float:
+    """``v`` as frames per second for a ``suffix`` video: in [MIN_FPS, MAX_FPS]; for a GIF also
+    100 / k for a whole k >= 2 (its frame delay is stored in centiseconds, and players stretch
+    delays under 2 cs), so that one video second stays one simulated second."""
     try:
         fps = float(v)
     except (TypeError, ValueError):
         fps = float("nan")
-    if isinstance(v, bool) or not (math.isfinite(fps) and 0 < fps <= MAX_FPS):
-        raise ValueError(f"fps must be a number in (0, {MAX_FPS:g}], got {v!r}")
+    if isinstance(v, bool) or not (math.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+        raise ValueError(f"fps must be a number in [{MIN_FPS:g}, {MAX_FPS:g}], got {v!r}")
+    if suffix == ".gif":
+        k = 100.0 / fps
+        if round(k) < 2 or abs(k - round(k)) > 1e-6 * k:
+            raise ValueError(
+                f"fps of a GIF must be 100 / k for a whole k >= 2 (50, 25, 20, 12.5, 10, 5, ...: its frame "
+                f"delay is whole centiseconds), got {v!r}"
+            )
     return fps
 
 
@@ -570,15 +582,17 @@ def _imageio():
 
 
 def render_video(
-    flight: Flight, out, fps: float = 30.0, camera: str = "follow", width: int = 640, height: int = 480
+    flight: Flight, out, fps: float | None = None, camera: str = "follow", width: int = 640, height: int = 480
 ) -> dict:
-    """Every frame of ``flight`` at ``fps`` as ``out`` (``.mp4``: H.264, or ``.gif``), written
-    atomically. Returns ``{"path", "frames", "seconds", "width", "height"}``."""
+    """Every frame of ``flight`` at ``fps`` (default: 30 for an ``.mp4``, 25 for a ``.gif``) as
+    ``out`` (``.mp4``: H.264, or ``.gif``), written atomically; an ``.mp4`` is read back (its
+    frame count) before it replaces ``out``, since ffmpeg's failures do not raise. Returns
+    ``{"path", "frames", "seconds", "width", "height", "fps"}``."""
     out = Path(out)
     suffix = out.suffix.lower()
     if suffix not in VIDEO_SUFFIXES:
         raise ValueError(f"out must end in {' or '.join(VIDEO_SUFFIXES)}, got {str(out)!r}")
-    fps = _fps(fps)
+    fps = _fps(DEFAULT_FPS[suffix] if fps is None else fps, suffix)
     width, height = _size(width, "width"), _size(height, "height")
     if suffix == ".mp4" and (width % 2 or height % 2):
         raise ValueError(f"width and height must be even for an .mp4 (H.264), got {width} x {height}")
@@ -595,7 +609,7 @@ def render_video(
         def write(tmp: str) -> None:
             if suffix == ".gif":
                 frames = np.stack([r.render(t) for t in times])
-                iio.imwrite(tmp, frames, extension=".gif", plugin="pillow", duration=1000.0 / fps, loop=0)
+                iio.imwrite(tmp, frames, extension=".gif", plugin="pillow", duration=round(1000.0 / fps), loop=0)
                 return
             gen = imageio_ffmpeg.write_frames(
                 tmp,
@@ -614,9 +628,21 @@ def render_video(
                     gen.send(np.ascontiguousarray(r.render(t)))
             finally:
                 gen.close()
+            written = imageio_ffmpeg.count_frames_and_secs(tmp)[0] if os.path.getsize(tmp) else 0
+            if written != len(times):
+                raise RuntimeError(
+                    f"ffmpeg wrote {written} of {len(times)} frames to {out} (the file was not replaced)"
+                )
 
         files.atomic_write(out, write)
-    return {"path": out, "frames": len(times), "seconds": float(times[-1] - times[0]), "width": width, "height": height}
+    return {
+        "path": out,
+        "frames": len(times),
+        "seconds": float(times[-1] - times[0]),
+        "width": width,
+        "height": height,
+        "fps": fps,
+    }
 
 
 # ---------------------------------------------------------------------------- CLI
@@ -627,7 +653,9 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--lap", type=int, default=None, help="lap index as in results.json (default: the last lap)")
     p.add_argument("--out", default=None, help="video file, .mp4 or .gif (default: DIR/flight_<planner>.mp4)")
     p.add_argument("--camera", choices=CAMERAS, default="follow", help="follow (default), top or free")
-    p.add_argument("--fps", type=float, default=30.0, help="frames per second of run time (default 30)")
+    p.add_argument(
+        "--fps", type=float, default=None, help="frames per second of run time (default 30 for .mp4, 25 for .gif)"
+    )
     p.add_argument("--width", type=int, default=640, help="frame width [px] (default 640)")
     p.add_argument("--height", type=int, default=480, help="frame height [px] (default 480)")
     return p
@@ -644,7 +672,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     print(
         f"wrote {info['path']}: {args.planner}, lap {flight.lap}, {info['frames']} frames "
-        f"({info['seconds']:.1f} s at {args.fps:g} fps, {info['width']} x {info['height']}, "
+        f"({info['seconds']:.1f} s at {info['fps']:g} fps, {info['width']} x {info['height']}, "
         f"{len(flight.collision_t)} collision(s))"
     )
     return 0

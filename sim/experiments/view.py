@@ -754,6 +754,10 @@ def _run(args) -> int:
     config = planner_preset(args.planner_config).for_vehicle(load_vehicle())
     build = lambda name: make_planner(name, course, config)  # noqa: E731
     loop = ClosedLoopConfig(replan_period=args.replan_period)
+    if loop.replan_period > config.horizon:  # as evaluate refuses it, before the server starts
+        raise ValueError(
+            f"--replan-period must be <= the planner horizon {config.horizon:g} s, got {loop.replan_period:g}"
+        )
     dt = 1.0 / load_vehicle().control_rate  # checked here, before the server starts (the loop checks it too)
     if abs(round(loop.replan_period / dt) * dt - loop.replan_period) > 1e-9:
         raise ValueError(
