@@ -61,8 +61,9 @@ def _tune_allocator() -> None:
     tune_allocator()
 
 
-def _arg_type(convert, ok, expected: str):
-    """An argparse ``type``: ``convert(s)``, refused with ``expected a ..., got 's'`` unless ``ok``."""
+def arg_type(convert, ok, expected: str):
+    """An argparse ``type``: ``convert(s)``, refused with ``expected a ..., got 's'`` unless ``ok``
+    (also for the subcommand modules' own flags, e.g. ``risk-mppi view``'s)."""
 
     def parse(s: str):
         try:
@@ -76,19 +77,19 @@ def _arg_type(convert, ok, expected: str):
     return parse
 
 
-_positive_int = _arg_type(int, lambda v: v >= 1, "a positive integer")
-_positive_float = _arg_type(float, lambda v: 0 < v < float("inf"), "a positive number")
-_nonneg_float = _arg_type(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
-_int = _arg_type(int, lambda v: True, "an integer")
+_positive_int = arg_type(int, lambda v: v >= 1, "a positive integer")
+_positive_float = arg_type(float, lambda v: 0 < v < float("inf"), "a positive number")
+_nonneg_float = arg_type(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
+_int = arg_type(int, lambda v: True, "an integer")
 
 
 def _int_in(lo: int, hi: int):
-    return _arg_type(int, lambda v: lo <= v <= hi, f"an integer in [{lo}, {hi}]")
+    return arg_type(int, lambda v: lo <= v <= hi, f"an integer in [{lo}, {hi}]")
 
 
 def _float_in(lo: float, hi: float, open_lo: bool = False):
     ok = (lambda v: lo < v <= hi) if open_lo else (lambda v: lo <= v <= hi)
-    return _arg_type(float, ok, f"a number in {'(' if open_lo else '['}{lo:g}, {hi:g}]")
+    return arg_type(float, ok, f"a number in {'(' if open_lo else '['}{lo:g}, {hi:g}]")
 
 
 #: upper bounds of the numeric flags: a value past them is a typo (or hostile), and would hang,

@@ -283,6 +283,15 @@ def closed_loop_oracle(
     }
 
 
+def _models_line(models: dict, scale: float, unit: str, digits: int) -> str:
+    """One line of every model's mean bound, ratio to the oracle and coverage."""
+    return "; ".join(
+        f"{k} {m['mean_bound_m'] * scale:.{digits}f} {unit} ({m['ratio_to_oracle']:.3f}x, coverage "
+        f"{m['coverage']:.3f}, {m['ratio_at_0.95_coverage']:.3f}x at 0.95)"
+        for k, m in models.items()
+    )
+
+
 def main(argv=None) -> int:
     tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -328,13 +337,7 @@ def main(argv=None) -> int:
         print(f"headroom ({label}): {args.trajectories} trajectories x {args.draws} draws ...", flush=True)
         head = headroom(smp, args.draws, args.seed, args.batch, B, label)
         print(
-            f"  oracle {head['oracle_mean_m'] * 100:.3f} cm; "
-            + "; ".join(
-                f"{k} {m['mean_bound_m'] * 100:.3f} cm ({m['ratio_to_oracle']:.3f}x, coverage {m['coverage']:.3f}, "
-                f"{m['ratio_at_0.95_coverage']:.3f}x at 0.95)"
-                for k, m in head["models"].items()
-            ),
-            flush=True,
+            f"  oracle {head['oracle_mean_m'] * 100:.3f} cm; " + _models_line(head["models"], 100, "cm", 3), flush=True
         )
     n_shift = min(args.disturbance_trajectories, args.trajectories)
     if "shift" in parts and n_shift:
@@ -355,11 +358,7 @@ def main(argv=None) -> int:
         print(
             f"  oracle {cl['oracle_mean_m'] * 1e3:.2f} mm "
             f"(original windows covered {cl['original_within_oracle']:.3f}); "
-            + "; ".join(
-                f"{k} {m['mean_bound_m'] * 1e3:.2f} mm ({m['ratio_to_oracle']:.3f}x, coverage {m['coverage']:.3f}, "
-                f"{m['ratio_at_0.95_coverage']:.3f}x at 0.95)"
-                for k, m in cl["models"].items()
-            ),
+            + _models_line(cl["models"], 1e3, "mm", 2),
             flush=True,
         )
     cmd = (

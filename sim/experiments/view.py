@@ -58,6 +58,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from risk_mppi_cli import arg_type as _checked  # the CLI's flag types (the CLI imports this module lazily)
+
 __all__ = [
     "add_arguments",
     "run",
@@ -707,19 +709,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="full: an environment map and shadows (default); simple: much cheaper in a software-rendered browser",
     )
     return parser
-
-
-def _checked(convert, ok, what):
-    def parse(s):
-        try:
-            v = convert(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {s!r}") from None
-        if not ok(v):
-            raise argparse.ArgumentTypeError(f"expected {what}, got {s!r}")
-        return v
-
-    return parse
 
 
 _port = _checked(int, lambda v: 0 <= v <= 65535, "a port in [0, 65535]")
