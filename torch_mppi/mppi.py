@@ -18,7 +18,7 @@ it stops, so a run that stopped on its budget after ``k`` iterations returns exa
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -85,19 +85,18 @@ def mppi(
         w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
         R = R + (w @ eps[k].view(N, NP3)).view(P, 3)
     best = int(S.argmin())
-    run = MPPIRun(
+    return MPPIRun(
         R,
         samples.view(-1, P, 3)[best],
         S[:, 0].clone(),
         float(1.0 / (w * w).sum()),
+        last_samples=samples[-1].clone() if keep_last else None,
+        last_costs=S[-1].clone() if keep_last else None,
         iterations=n_iter,
         evaluations=n_iter * N,
         sigma=sigma.expand(P, 3).clone(),
         best_cost=float(S.view(-1)[best]),
     )
-    if keep_last:
-        run = replace(run, last_samples=samples[-1].clone(), last_costs=S[-1].clone())
-    return run
 
 
 @dataclass(frozen=True)

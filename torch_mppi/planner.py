@@ -623,6 +623,8 @@ class MPPIPlanner:
         self._safety = SafetyCheck(world, c.P, c.T, c.vehicle_radius, c.check_dt, c.stop_window)
         self._ladder = ladder(c, self._sigma)
         self._adapt = Adapt(c.sigma_adapt, c.sigma_floor, c.sigma_ceiling) if c.sigma_adapt > 0 else None
+        # the spread a plan starts from unless carried over from a PlanResult (None: sigma)
+        self._sigma_start = None if c.sigma_start == 1.0 else self._sigma.expand(c.P, 3) * c.sigma_start
         # the stop-clearance rule: the bound the risk term wants at hover (0 without a risk term)
         has_risk = any(isinstance(t, RiskCost) for t in self.terms)
         stop_rule = has_risk if c.stop_clearance is None else c.stop_clearance
@@ -852,9 +854,7 @@ class MPPIPlanner:
         if stop is None:  # the paper's loop, bit for bit
             run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature, keep_last=keep_samples)
         else:
-            start_sigma = carried if winner == "given" else None
-            if start_sigma is None and c.sigma_start != 1.0:
-                start_sigma = self._sigma.to(self.dtype).expand(c.P, 3) * c.sigma_start
+            start_sigma = carried if winner == "given" and carried is not None else self._sigma_start
             run = anytime_mppi(
                 cost,
                 R0,

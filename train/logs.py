@@ -290,7 +290,7 @@ def from_arrays(
         raise ValueError(f"{where.source}: --stride must be >= the sample period {period:.4g} s, got {stride:g}")
     starts, ends = _pieces(t, period)
     if jerk is None:
-        jerk = _differentiated_jerk(acc, t, starts, ends)
+        jerk = _derivative(acc, t, starts, ends)
     t0, piece = _segment_starts(t, starts, ends, segment, stride, period, where)
     t_last = t[ends[piece] - 1]  # the last sample of each segment's piece
     grid = np.linspace(0.0, segment, K)
@@ -379,11 +379,6 @@ def _derivative(x: np.ndarray, t: np.ndarray, starts: np.ndarray, ends: np.ndarr
         else:
             d[a:b] = 0.0  # a lone sample: never part of a segment
     return d
-
-
-def _differentiated_jerk(acc: np.ndarray, t: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Jerk ``(n, 3)`` from ``acc`` within each piece (:func:`_derivative`)."""
-    return _derivative(acc, t, starts, ends)
 
 
 def _segment_starts(t, starts, ends, segment: float, stride: float, period: float, where: _Where):
@@ -503,7 +498,7 @@ def import_log(
     out_path = collect._check_out(out)
     if out_path.exists() and not validate.boolean(force, "force"):
         raise ValueError(f"{out_path} exists; pass --force to replace it, or choose another --out")
-    if format is not None and format not in log_formats.FORMATS:
+    if format is not None and format not in log_formats.FORMATS:  # the CLI's choices are the same
         raise ValueError(f"--format must be one of {', '.join(log_formats.FORMATS)}, got {format!r}")
     if vehicle is None:
         vehicle = vehicle_from_stem(path)
@@ -519,23 +514,11 @@ def import_log(
             if value != default:
                 raise ValueError(f"{path}: {flag} applies to ULog and ROS bags, not to a CSV log")
         cols = read_csv(path)
-        stack = lambda names: np.stack([cols[c] for c in names], -1)
-        data = from_arrays(
-            cols["t"],
-            stack(POS_COLUMNS),
-            stack(VEL_COLUMNS),
-            stack(ACC_COLUMNS),
-            stack(MEASURED_COLUMNS),
-            stack(JERK_COLUMNS) if JERK_COLUMNS[0] in cols else None,
-            segment=segment,
-            stride=stride,
-            K=K,
-            source=str(path),
-            _first_row=2,
-        )
-        extra = {"columns": sorted(cols)}
+        stack = lambda names: np.stack([cols[c] for c in names], -1)  # noqa: E731
+        arrays = [cols["t"], *(stack(c) for c in (POS_COLUMNS, VEL_COLUMNS, ACC_COLUMNS, MEASURED_COLUMNS))]
+        jerk = stack(JERK_COLUMNS) if JERK_COLUMNS[0] in cols else None
+        extra, first_row = {"columns": sorted(cols)}, 2
     else:
-        seg, _ = _planner_grid(segment, K)
         flight = log_formats.load_flight(
             path,
             format=fmt,
@@ -543,20 +526,11 @@ def import_log(
             actual_topic=actual_topic,
             time=time,
             instance=instance,
-            segment=seg,
+            segment=_planner_grid(segment, K)[0],
         )
-        data = from_arrays(
-            flight["t"],
-            flight["cmd_pos"],
-            flight["cmd_vel"],
-            flight["cmd_acc"],
-            flight["measured_pos"],
-            segment=segment,
-            stride=stride,
-            K=K,
-            source=str(path),
-        )
-        extra = flight["meta"]
+        arrays = [flight[k] for k in ("t", "cmd_pos", "cmd_vel", "cmd_acc", "measured_pos")]
+        jerk, extra, first_row = None, flight["meta"], None
+    data = from_arrays(*arrays, jerk, segment=segment, stride=stride, K=K, source=str(path), _first_row=first_row)
     meta = json.loads(str(data["metadata"]))
     meta["format"] = fmt
     meta["file_sha256"] = log_formats.file_sha256(path)
@@ -696,6 +670,8 @@ def check_sample_dataset(data: dict, path="dataset", min_segments: int = 50) -> 
 # ---------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``import-log`` options to ``parser`` (for registering it as a subcommand)."""
+    from train import log_formats  # light: its readers import pyulog / rosbags only when used
+
     parser.add_argument(
         "--in",
         dest="input",
@@ -706,7 +682,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--format",
-        choices=("csv", "ulog", "rosbag2", "rosbag1"),
+        choices=log_formats.FORMATS,
         default=None,
         help="the log's format (default: detected from its content)",
     )
