@@ -385,6 +385,9 @@ class FlightRenderer:
         self._lo, self._hi = lo, hi
         self.extent = float(np.linalg.norm(hi - lo))
         self._azimuth = None
+        dt = float(np.median(np.diff(flight.t))) if len(flight.t) > 1 else 0.1
+        self._trail_step = max(1, int(round(0.1 / max(dt, 1e-6))))  # a trail point every ~0.1 s
+        self._tubes: dict[float, np.ndarray] = {}  # each plan's simplified tube, by takeover time
 
     @property
     def scene(self) -> mujoco.MjvScene:
@@ -470,18 +473,19 @@ class FlightRenderer:
         px = max(1.0, self.height / 240.0)  # line widths [px] grow with the frame
         # trail: the lap's flown path so far, every ~0.1 s
         k = int(np.searchsorted(f.t, t, side="right"))
-        dt = float(np.median(np.diff(f.t))) if len(f.t) > 1 else 0.1
-        trail = f.pos[: k : max(1, int(round(0.1 / max(dt, 1e-6))))]
+        trail = f.pos[: k : self._trail_step]
         if k > 0:
             trail = np.vstack([trail, f.state(t)[0]])
         self._polyline(trail, TRAIL_RGBA, 2 * px, line=True, emission=1.0)
         # the commanded plan and its bound tube
         plan = f.plan(t)
         if plan is not None:
-            _, d_hat, path = plan
+            t0, d_hat, path = plan
             self._polyline(path, PATH_RGBA, 2 * px, line=True, emission=1.0)
             if np.isfinite(d_hat) and d_hat > 0:
-                self._polyline(_simplify(path, 0.25 * float(d_hat)), TUBE_RGBA, float(d_hat))
+                if t0 not in self._tubes:  # simplified once per plan, not per frame
+                    self._tubes[t0] = _simplify(path, 0.25 * float(d_hat))
+                self._polyline(self._tubes[t0], TUBE_RGBA, float(d_hat))
         # collisions so far this lap, where they happened
         # (the collision sphere where it touched; at least 1.2 % of the course in the overviews)
         r = f.collision_radius if self.camera_mode == "follow" else max(f.collision_radius, 0.012 * self.extent)
