@@ -95,11 +95,14 @@ class ObstacleSet:
             [np.arange(len(boxes)), np.arange(len(cyls)), np.arange(len(sph))]
         ).astype(np.int64)
         self._kind, self._slot = kind, slot
+        # per kind, the packed parameters as contiguous (n_kind,) columns (the kernels' arguments)
+        cols = lambda *ts: tuple(c.contiguous() for t in ts for c in t.unbind(1))  # noqa: E731  (ts: (n, m) each)
         self._params = (
-            (self._box_c, self._box_cs, self._box_h),
-            (self._cyl_c, self._cyl_rh),
-            (self._sph_c, self._sph_r),
+            cols(self._box_c, self._box_cs, self._box_h),
+            cols(self._cyl_c, self._cyl_rh),
+            cols(self._sph_c, self._sph_r.unsqueeze(1)),
         )
+        self._columns: dict = {}  # (dtype, device) -> the packed parameters, one column each
         self._anchor = np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 3)
         ext = np.empty((n, 3))
         for i, o in enumerate(self.obstacles):
@@ -166,6 +169,23 @@ class ObstacleSet:
             d = self._min_over(p, d, index[np.sort(rest)])
         return d
 
+    def _columns_for(self, dtype, device) -> tuple:
+        """:attr:`_params` in ``dtype`` on ``device`` (converted once, not per call)."""
+        key = (dtype, device)
+        if key not in self._columns:
+            self._columns[key] = tuple(tuple(c.to(device=device, dtype=dtype) for c in k) for k in self._params)
+        return self._columns[key]
+
+    def _nearest_distance(self, p: Tensor) -> Tensor:
+        """``obstacle_distances(p).amin(-1)`` for ``p (M, 3)`` and at least one obstacle, without
+        the per-obstacle columns (their reordering and concatenation cost more than the kernels)."""
+        q, best = p.unsqueeze(-2), None
+        for kernel, params in zip(_KERNELS, self._columns_for(p.dtype, p.device)):
+            if len(params[0]):
+                m = kernel(q, *params).amin(dim=-1)
+                best = m if best is None else torch.minimum(best, m)
+        return best
+
     def obstacle_distances(self, points) -> Tensor:
         """Exact signed distance of ``points (..., 3)`` to every obstacle: ``(..., n_obstacles)``,
         columns in the order of ``self.obstacles``. The flight volume is not included."""
@@ -176,11 +196,7 @@ class ObstacleSet:
             raise ValueError(f"points must have shape (..., 3), got {tuple(p.shape)}")
         dt, dev = p.dtype, p.device
         q = p.unsqueeze(-2)
-        parts = [
-            kernel(q, *(t.to(device=dev, dtype=dt) for t in params))
-            for kernel, params in zip(_KERNELS, self._params)
-            if len(params[0])
-        ]
+        parts = [kernel(q, *params) for kernel, params in zip(_KERNELS, self._columns_for(dt, dev)) if len(params[0])]
         if not parts:
             return p.new_zeros(p.shape[:-1] + (0,))
         packed = torch.cat(parts, dim=-1)
@@ -203,7 +219,7 @@ class ObstacleSet:
         d = self.bounds_distance(points)
         n = len(self.obstacles)
         if n and d.numel() * n <= PAIR_BUDGET:
-            d = torch.minimum(d, self.obstacle_distances(points).amin(dim=-1))
+            d = torch.minimum(d, self._nearest_distance(self._flat(points)).reshape(d.shape))
         elif n:  # chunked over points and obstacles: temporaries stay within PAIR_BUDGET pairs
             p, flat, every = self._flat(points), d.reshape(-1), np.arange(n)
             rows = max(1, min(4096, PAIR_BUDGET // n))

@@ -926,9 +926,11 @@ class MPPIPlanner:
         """Exact safety check of one trajectory ``(P, 6, 3)`` over its whole horizon.
 
         The trajectory is sampled every ``check_dt`` (float64) and the vehicle's collision
-        sphere is swept along each chord as a capsule. Chords whose end points are farther from
-        everything than half their length plus the radius cannot touch anything (the distance
-        field is 1-Lipschitz); the rest go to python-fcl. The chord deviates from the spline by
+        sphere is swept along each chord as a capsule. A sample whose sphere already overlaps an
+        obstacle (analytic signed distance below zero) decides the verdict at once. Otherwise a
+        chord of length ``L`` between clearances ``d_a, d_b`` keeps at least
+        ``(d_a + d_b - L) / 2`` everywhere (the distance field is 1-Lipschitz): chords whose
+        bound clears the inflation below cannot touch anything, and the rest go to python-fcl. The chord deviates from the spline by
         at most ``a_max dt^2 / 8`` (0.03 mm at 27 m/s^2, dt = 0.01 s); the swept sphere is
         inflated by that bound (``a_max`` the largest sampled acceleration plus the jerk bound
         over one step), so the verdict is conservative for any ``check_dt <= MAX_CHECK_DT``.

@@ -97,22 +97,32 @@ def _box_sdf(q: Tensor, half: Tensor) -> Tensor:
     return outside + inside
 
 
-# exact signed distance of points ``q (..., 1, 3)`` to n packed obstacles of one kind: (..., n)
-def _box_distances(q: Tensor, c: Tensor, cs: Tensor, half: Tensor) -> Tensor:
-    d = q - c
-    co, s = cs[:, 0], cs[:, 1]
-    local = torch.stack([co * d[..., 0] + s * d[..., 1], -s * d[..., 0] + co * d[..., 1], d[..., 2]], -1)
-    return _box_sdf(local, half)
+# exact signed distance of points ``q (..., 1, 3)`` to n packed obstacles of one kind: (..., n).
+# The parameters are (n,) columns (distance.ObstacleSet packs them); the kernels work axis by axis
+# on (..., n) arrays, with no (..., n, 3) temporaries: a few hundred points cost ~25 small ops
+# (out of place: the signed distance is differentiated through, e.g. by the penetration term).
+def _box_distances(q: Tensor, cx, cy, cz, co, si, hx, hy, hz) -> Tensor:
+    dx, dy = q[..., 0] - cx, q[..., 1] - cy
+    lx = torch.addcmul(dx * co, dy, si).abs() - hx  # |R(-yaw) (q - c)| - half, per axis
+    ly = torch.addcmul(dy * co, dx, si, value=-1.0).abs() - hy
+    lz = (q[..., 2] - cz).abs() - hz
+    inside = torch.maximum(torch.maximum(lx, ly), lz).clamp(max=0.0)
+    lx, ly, lz = lx.clamp(min=0.0), ly.clamp(min=0.0), lz.clamp(min=0.0)
+    return torch.addcmul(torch.addcmul(lx * lx, ly, ly), lz, lz).sqrt() + inside
 
 
-def _cylinder_distances(q: Tensor, c: Tensor, rh: Tensor) -> Tensor:
-    d = q - c
-    dd = torch.stack([d[..., :2].norm(dim=-1) - rh[:, 0], d[..., 2].abs() - rh[:, 1]], -1)
-    return dd.clamp(min=0).norm(dim=-1) + dd.amax(dim=-1).clamp(max=0)
+def _cylinder_distances(q: Tensor, cx, cy, cz, r, h) -> Tensor:
+    dx, dy = q[..., 0] - cx, q[..., 1] - cy
+    a = torch.addcmul(dx * dx, dy, dy).sqrt() - r  # radial and vertical excess
+    b = (q[..., 2] - cz).abs() - h
+    inside = torch.maximum(a, b).clamp(max=0.0)
+    a, b = a.clamp(min=0.0), b.clamp(min=0.0)
+    return torch.addcmul(a * a, b, b).sqrt() + inside
 
 
-def _sphere_distances(q: Tensor, c: Tensor, r: Tensor) -> Tensor:
-    return (q - c).norm(dim=-1) - r
+def _sphere_distances(q: Tensor, cx, cy, cz, r) -> Tensor:
+    dx, dy, dz = q[..., 0] - cx, q[..., 1] - cy, q[..., 2] - cz
+    return torch.addcmul(torch.addcmul(dx * dx, dy, dy), dz, dz).sqrt() - r
 
 
 _KERNELS = (_box_distances, _cylinder_distances, _sphere_distances)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .trajectory import evaluate, min_jerk_coefficients
+from .trajectory import min_jerk_coefficients, sample_basis
 
 __all__ = ["Checked", "SafetyCheck", "MAX_CHECK_DT"]
 
@@ -64,22 +64,29 @@ class SafetyCheck:
         n = max(2, int(math.ceil(self.horizon / check_dt)) + 1)
         self._t = torch.linspace(0.0, self.horizon, n, dtype=torch.float64)
         self._dt = self.horizon / (n - 1)
+        self._basis = sample_basis(P, T, self._t, 3, torch.float64)  # (4, n, 6P): built once, not per check
         self._stop = self._t >= self.horizon - stop_window - 1e-9
 
     def exact(self, coefficients: Tensor) -> tuple[Tensor, float, bool]:
         """Clearances ``d`` at the check's sample times (float64), their minimum [m] and the
         swept-capsule verdict of one trajectory ``(P, 6, 3)`` (see
         :meth:`torch_mppi.planner.MPPIPlanner.exact_check`)."""
-        pos, _, acc, jerk = evaluate(coefficients.double(), self.T, self._t, derivatives=3)
+        pos, _, acc, jerk = (self._basis @ coefficients.double().reshape(1, -1, 3)).unbind(0)
         dt, r = self._dt, self.radius
-        a_max = float(acc.norm(dim=-1).max()) + float(jerk.norm(dim=-1).max()) * dt
-        swept = r + a_max * dt * dt / 8  # the chord's deviation bound
         d = self.world.signed_distance(pos, radius=r)
         clearance = float(d.min())
-        half = (pos[1:] - pos[:-1]).norm(dim=-1) / 2 + (swept - r)
-        suspect = torch.minimum(d[1:], d[:-1]) <= half + 1e-9
+        if clearance < 0.0:  # a sample point's sphere already overlaps: python-fcl could only agree
+            return d, clearance, False
+        a_max = float(acc.norm(dim=-1).max()) + float(jerk.norm(dim=-1).max()) * dt
+        inflate = a_max * dt * dt / 8  # the chord's deviation bound
+        # the distance field is 1-Lipschitz, so along a chord of length L between clearances d_a
+        # and d_b the clearance is at least (d_a + d_b - L) / 2: only chords whose bound comes
+        # within the inflation can touch anything
+        low = (d[1:] + d[:-1] - (pos[1:] - pos[:-1]).norm(dim=-1)) / 2
+        suspect = low <= inflate + 1e-9
         if not bool(suspect.any()):
             return d, clearance, True
+        swept = r + inflate
         idx = torch.nonzero(suspect).flatten().numpy()
         p = pos.numpy()
         hits = self.world.collides_segments(p[idx], p[idx + 1], swept)
