@@ -325,3 +325,39 @@ def test_learned_bound_refuses_a_planner_of_another_horizon():
     MPPIPlanner(world, PlannerConfig.paper(n_iter=1), risk=mlp)  # the trained 5 s horizon
     with pytest.raises(ValueError, match="horizon"):
         MPPIPlanner(world, PlannerConfig.paper(T=2.0, n_iter=1), risk=mlp)
+
+
+def test_exact_check_verdict_equals_python_fcl_on_every_chord():
+    """The shortcuts of the exact check (an overlapping sample decides; the Lipschitz chord bound
+    skips far chords) give the verdict of python-fcl run on every chord's swept capsule."""
+    import numpy as np
+
+    from torch_mppi.trajectory import min_jerk_coefficients
+    from torch_mppi.world import Cylinder, Sphere
+
+    world = World(
+        [
+            Box(center=(1.5, 0.1, 0.75), size=(0.3, 0.6, 1.5), yaw=0.4),
+            Cylinder(center=(2.6, -0.4, 0.75), radius=0.2, height=1.5),
+            Sphere(center=(3.2, 0.4, 0.8), radius=0.25),
+        ],
+        bounds=((-1.0, -1.5, 0.0), (5.0, 1.5, 1.5)),
+    )
+    planner = MPPIPlanner(world, PlannerConfig.paper(n_iter=1))
+    check = planner._safety
+    gen = torch.Generator().manual_seed(3)
+    start = torch.tensor([[0.0, 0.0, 0.75], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    verdicts = []
+    for _ in range(60):
+        R = torch.tensor([[2.0, 0.0, 0.75], [4.0, 0.0, 0.75]], dtype=torch.float64)
+        R += torch.randn(2, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.6, 0.6, 0.1])
+        coeffs = min_jerk_coefficients(start[0], start[1], start[2], R, planner.config.T)
+        clearance, free = planner.exact_check(coeffs)
+        pos, _, acc, jerk = evaluate(coeffs, planner.config.T, check._t, derivatives=3)
+        dt = check._dt
+        swept = check.radius + (float(acc.norm(dim=-1).max()) + float(jerk.norm(dim=-1).max()) * dt) * dt * dt / 8
+        p = pos.numpy()
+        brute = not bool(np.asarray(world.collides_segments(p[:-1], p[1:], swept)).any())
+        assert free == brute, (R, clearance)
+        verdicts.append(free)
+    assert 5 <= sum(verdicts) <= 55  # both verdicts are exercised
