@@ -72,6 +72,22 @@ def test_open_goal_straight_line(open_world):
     assert r.cost == pytest.approx(sum(r.cost_terms.values()), rel=1e-6)
 
 
+def test_cost_breakdown_is_computed_on_first_read_and_survives_pickling(open_world):
+    import pickle
+
+    planner = MPPIPlanner(open_world, PlannerConfig.paper(n_iter=5))
+    start = ((0.0, 0.0, Z), ZERO, ZERO)
+    r = planner.plan(*start, (4.0, 0.0, Z), seed=1)
+    copy = pickle.loads(pickle.dumps(r))  # pickling reads the breakdown: no closure is pickled
+    assert r._breakdown is None and copy.cost_terms == r.cost_terms
+    goal = torch.tensor([4.0, 0.0, Z])
+    batch = planner.trajectories(r.waypoints.unsqueeze(0), torch.tensor(start))
+    # the plan's total cost under the planner's own cost function
+    assert r.cost == pytest.approx(float(planner.total_cost(batch, goal)[0]), rel=1e-5)
+    fresh = planner.plan(*start, (4.0, 0.0, Z), seed=1)
+    assert fresh._terms is None and fresh.cost_terms == r.cost_terms  # lazily, the same numbers
+
+
 def test_plans_through_the_gap_to_a_goal_behind_the_wall(gap_world):
     planner = MPPIPlanner(gap_world, PlannerConfig.paper())
     goal = torch.tensor([3.5, 1.0, Z])

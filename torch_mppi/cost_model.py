@@ -78,6 +78,11 @@ class PlanCost:
         self._W = model.weights
         self._workspace = Workspace()  # the hot path's buffers, reused across iterations
 
+    def release(self) -> None:
+        """Free the hot path's buffers (a later call allocates them again): a plan's result keeps
+        its cost function for the cost breakdown, not the buffers of its iterations."""
+        self._workspace = Workspace()
+
     def samples(self, waypoints: Tensor) -> Samples:
         """The plan's time-major samples of ``waypoints (N, P, 3)``, with the ESDF distance
         (new tensors, the caller's to keep)."""

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor
@@ -387,6 +387,8 @@ class PlanResult:
             and ends no farther from the goal than it started).
         collision_free, progress_ok: the two halves of ``feasible``.
         cost: total cost of the plan; ``cost_terms`` its per-term breakdown (name -> float).
+            Both are computed on first read (one evaluation of the plan's cost, ~1 ms), not by
+            ``plan()``: a closed loop that never reads them does not pay for them.
         cost_history: ``(iterations,)`` cost of the mean ``R_k`` at every iteration.
         ess: effective sample size ``1 / sum w_i^2`` of the last iteration.
         min_clearance: exact clearance [m] of the vehicle's collision sphere along the plan
@@ -422,8 +424,6 @@ class PlanResult:
     feasible: bool
     collision_free: bool
     progress_ok: bool
-    cost: float
-    cost_terms: dict[str, float]
     cost_history: Tensor
     ess: float
     iterations: int
@@ -445,6 +445,25 @@ class PlanResult:
     sampling_sigma: Tensor | None = None
     samples: Tensor | None = None
     sample_costs: Tensor | None = None
+    #: the per-term costs once computed, or the function that computes them (``cost_terms``)
+    _terms: dict | None = field(default=None, repr=False, compare=False)
+    _breakdown: object | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def cost_terms(self) -> dict[str, float]:
+        if self._terms is None:
+            self._terms = self._breakdown() if self._breakdown is not None else {}
+            self._breakdown = None  # the plan's cost function is released once read
+        return self._terms
+
+    @property
+    def cost(self) -> float:
+        return float(sum(self.cost_terms.values()))
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_terms"], state["_breakdown"] = self.cost_terms, None  # a closure does not pickle
+        return state
 
     @property
     def horizon(self) -> float:
@@ -889,7 +908,8 @@ class MPPIPlanner:
 
     def _result(self, chosen, cost: PlanCost, run, winner: str, stage, tried, t_start: float) -> PlanResult:
         """The :class:`PlanResult` of the chosen candidate (its cost breakdown from the plan's cost)."""
-        terms = {k: float(v[0]) for k, v in cost.breakdown(chosen.waypoints.unsqueeze(0)).items()}
+        cost.release()  # the hot path's buffers go; the breakdown below builds its own samples
+        wp = chosen.waypoints.unsqueeze(0)
         p0, v0, a0 = cost.context.start
         return PlanResult(
             waypoints=chosen.waypoints,
@@ -898,8 +918,6 @@ class MPPIPlanner:
             feasible=chosen.feasible,
             collision_free=chosen.collision_free,
             progress_ok=chosen.progress_ok,
-            cost=float(sum(terms.values())),
-            cost_terms=terms,
             cost_history=run.history,
             ess=run.ess,
             iterations=run.iterations,
@@ -920,6 +938,7 @@ class MPPIPlanner:
             evaluations=run.evaluations,
             stop_reason=run.stop_reason,
             sampling_sigma=run.sigma,
+            _breakdown=lambda: {k: float(v[0]) for k, v in cost.breakdown(wp).items()},
         )
 
     def exact_check(self, coefficients: Tensor) -> tuple[float, bool]:
@@ -930,10 +949,11 @@ class MPPIPlanner:
         obstacle (analytic signed distance below zero) decides the verdict at once. Otherwise a
         chord of length ``L`` between clearances ``d_a, d_b`` keeps at least
         ``(d_a + d_b - L) / 2`` everywhere (the distance field is 1-Lipschitz): chords whose
-        bound clears the inflation below cannot touch anything, and the rest go to python-fcl. The chord deviates from the spline by
-        at most ``a_max dt^2 / 8`` (0.03 mm at 27 m/s^2, dt = 0.01 s); the swept sphere is
-        inflated by that bound (``a_max`` the largest sampled acceleration plus the jerk bound
-        over one step), so the verdict is conservative for any ``check_dt <= MAX_CHECK_DT``.
+        bound clears the inflation below cannot touch anything, and the rest go to python-fcl.
+        The chord deviates from the spline by at most ``a_max dt^2 / 8`` (0.03 mm at 27 m/s^2,
+        dt = 0.01 s); the swept sphere is inflated by that bound (``a_max`` the largest sampled
+        acceleration plus the jerk bound over one step), so the verdict is conservative for
+        any ``check_dt <= MAX_CHECK_DT``.
 
         Returns:
             ``(min_clearance, collision_free)``: the exact clearance [m] of the sphere at the
