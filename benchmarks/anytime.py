@@ -78,9 +78,9 @@ def _pct(xs, q: float) -> float:
 class Problems:
     """The (scene, seed) problems, one planner per (scene, config key), and the reference cost."""
 
-    def __init__(self, seeds: int, risk):
+    def __init__(self, seeds: int, risk, seed_offset: int = 0):
         self.scenes = pq.scenes()
-        self.seeds, self.risk = seeds, risk
+        self.seeds, self.risk = range(seed_offset, seed_offset + seeds), risk
         self.ref = pq.Reference(PlannerConfig.paper, risk)
         self._long: dict = {}
 
@@ -157,10 +157,10 @@ def run_method(probs: Problems, name: str, points: list[tuple[str, PlannerConfig
             key = (scene.name, id(cfg))
             if key not in cache:
                 cache[key] = probs.planner(scene, cfg, **({"max_iters": 1} if "max_iters" in kw else {}))
-            for seed in range(probs.seeds):
+            for seed in probs.seeds:
                 r, cpu = timed_plan(cache[key], scene, seed, **kw)
                 rows.append(row(probs, scene, seed, r, cpu))
-        long = {(s.name, k): probs.long_cost(s, k) for s in probs.scenes for k in range(probs.seeds)}
+        long = {(s.name, k): probs.long_cost(s, k) for s in probs.scenes for k in probs.seeds}
         out[label] = {"budget": label, "plan_kwargs": kw, **summarise_point(rows, long), "rows": rows}
         if log:
             t = out[label]
@@ -246,7 +246,7 @@ def paired_timing(probs: Problems, points=None) -> dict:
     times: dict = {n: [] for n in points}
     for scene in probs.scenes:
         planners = {n: probs.planner(scene, c, **({"max_iters": 1} if kw else {})) for n, (c, kw) in points.items()}
-        for seed in range(probs.seeds):
+        for seed in probs.seeds:
             for n, (_, kw) in points.items():
                 times[n].append(timed_plan(planners[n], scene, seed, **kw)[1])
     base = times["paper()"]
@@ -282,7 +282,7 @@ def candidate(probs: Problems) -> dict:
 
 def _config_dict(c: PlannerConfig) -> dict:
     keys = ("N", "n_iter", "temperature", "sigma", "K", "sigma_adapt", "sigma_start", "sigma_floor", "sigma_ceiling")
-    keys += ("elites", "tol")
+    keys += ("elites", "tol", "fallback_samples")
     return {k: getattr(c, k) for k in keys}
 
 
@@ -312,6 +312,55 @@ def ablation(probs: Problems, args) -> dict:
     return out
 
 
+SWEEP_CAPS = (2, 3, 4, 5, 6, 8, 10, 12, 16)
+
+
+def sweep_variants() -> dict:
+    """The sampling settings ``--part sweep`` compares: ``anytime()``'s samples per iteration,
+    start spread, spread adaptation rate and temperature, one at a time around the preset, each
+    without and with ``fallback_samples = 8`` (the last iteration's samples checked in cost order
+    when the mean and the best sample are infeasible)."""
+    v = {}
+    for fb in (0, 8):
+        tag = f", fallback {fb}" if fb else ""
+
+        def cfg(**kw):
+            return PlannerConfig.anytime(**kw, fallback_samples=fb)
+
+        for n in (75, 100, 150, 200, 300, 400):
+            v[f"N={n}{tag}"] = cfg(N=n)
+        for n in (150, 300):
+            v[f"N={n}, sigma_start 1.5{tag}"] = cfg(N=n, sigma_start=1.5)
+            v[f"N={n}, sigma_start 3{tag}"] = cfg(N=n, sigma_start=3.0)
+            v[f"N={n}, sigma_adapt 0.5{tag}"] = cfg(N=n, sigma_adapt=0.5)
+        v[f"N=150, lambda 0.003{tag}"] = cfg(temperature=0.003)
+        v[f"N=150, lambda 0.03{tag}"] = cfg(temperature=0.03)
+        v[f"N=150, elites 10{tag}"] = cfg(elites=10)
+    v["N=150, fallback 16"] = PlannerConfig.anytime(fallback_samples=16)
+    return v
+
+
+def sweep(probs: Problems) -> dict:
+    """The least CPU time to the target quality of each :func:`sweep_variants` setting (iteration
+    caps ``SWEEP_CAPS``), with ``paper()``'s 200 iterations on the same problems as the target.
+    Meant for a block of seeds the evaluation does not use (``--seed-offset``)."""
+    paper = run_method(probs, "paper()", [("n_iter=200", PlannerConfig.paper(), {})])["n_iter=200"]
+    target = QUALITY * paper["median_rel_cost"]
+    variants = sweep_variants()
+    out = {"paper_preset": strip_rows({"p": paper})["p"], "target_median_rel_cost": target, "variants": {}}
+    for name, cfg in variants.items():
+        curve = run_method(probs, name, [(f"max_iters={k}", cfg, dict(max_iters=k)) for k in SWEEP_CAPS])
+        out["variants"][name] = {
+            "config": _config_dict(cfg),
+            "time_to_quality": time_to_quality(curve, target, paper["infeasible"]),
+            "curve": strip_rows(curve),
+        }
+    reached = {n: v["time_to_quality"] for n, v in out["variants"].items() if v["time_to_quality"]}
+    out["fastest"] = min(reached, key=lambda n: reached[n]["median_cpu_ms"]) if reached else None
+    print(f"[sweep] fastest to quality: {out['fastest']}", file=sys.stderr, flush=True)
+    return out
+
+
 def warm_start_carry(probs: Problems, caps=(1, 2, 4, 8)) -> dict:
     """A replan 0.1 s along a first plan (anytime(), 8 iterations), warm-started with the first
     plan's waypoints and (a) its final sampling spread (``warm_start=result``) or (b) the
@@ -321,7 +370,7 @@ def warm_start_carry(probs: Problems, caps=(1, 2, 4, 8)) -> dict:
     rows = {k: {c: [] for c in caps} for k in res}
     for scene in probs.scenes:
         p = probs.planner(scene, cfg, max_iters=1)
-        for seed in range(probs.seeds):
+        for seed in probs.seeds:
             first = p.plan(scene.p0, scene.v0, scene.a0, scene.goal, seed=seed, max_iters=8)
             b = p.trajectories(first.waypoints.unsqueeze(0), scene.start.to(p.dtype))
             start = torch.stack([b.pos[0, 1], b.vel[0, 1], b.acc[0, 1]]).to(p.dtype)
@@ -380,7 +429,7 @@ def collision_share(probs: Problems, iters: int = 16) -> dict:
 
         from torch_mppi.mppi import Adapt, Stop, anytime_mppi
 
-        for seed in range(probs.seeds):
+        for seed in probs.seeds:
             seen.clear()
             g = torch.Generator().manual_seed(seed)
             R0 = _straight_start(p, scene)
@@ -493,18 +542,28 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument(
-        "--part", choices=("profile", "ablation", "rejection", "paired", "candidate", "all"), default="profile"
+        "--part", choices=("profile", "ablation", "rejection", "paired", "candidate", "sweep", "all"), default="profile"
+    )
+    ap.add_argument(
+        "--seed-offset",
+        type=int,
+        default=0,
+        help="first seed of the problems (default 0; the sweep's tuning block uses 100 so that no setting is "
+        "chosen on the seeds the other parts report)",
     )
     ap.add_argument("--out-dir", default=str(ROOT / "docs/results/issue22"))
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error(f"--seeds must be >= 1, got {args.seeds}")
+    if not 0 <= args.seed_offset <= 10**6:
+        ap.error(f"--seed-offset must be in [0, 1000000], got {args.seed_offset}")
     torch.set_num_threads(1)
     t0, c0 = time.perf_counter(), time.process_time()
-    probs = Problems(args.seeds, pq.make_risk("mlp"))
+    probs = Problems(args.seeds, pq.make_risk("mlp"), args.seed_offset)
     head = {
         "benchmark": "anytime",
         "seeds": args.seeds,
+        "seed_offset": args.seed_offset,
         "scenes": [s.name for s in probs.scenes],
         "risk": "mlp (checkpoints/crazyflie2_mlp)",
         "threads": torch.get_num_threads(),
@@ -530,6 +589,11 @@ def main(argv=None) -> int:
         res = {**head, "candidate": candidate(probs)}
         res["machine"]["load_average_1min_end"] = os.getloadavg()[0]
         write_json_atomic(out / "candidate.json", res)
+    if args.part == "sweep":  # not in "all": a tuning run, on its own seed block
+        res = {**head, **sweep(probs)}
+        res["total_cpu_s"] = time.process_time() - c0
+        res["machine"]["load_average_1min_end"] = os.getloadavg()[0]
+        write_json_atomic(out / f"sweep_seeds{args.seed_offset}.json", res)
     if args.part in ("profile", "all"):
         res = {**head, **profile(probs, args)}
         res["total_cpu_s"] = time.process_time() - c0

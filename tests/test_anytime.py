@@ -198,6 +198,8 @@ def test_bad_anytime_arguments(gap_world, kw, name):
         ("sigma_ceiling", 0.5),
         ("elites", -1),
         ("elites", 51),
+        ("fallback_samples", -1),
+        ("fallback_samples", 51),
     ],
 )
 def test_bad_anytime_config(field, bad):
@@ -270,3 +272,35 @@ def test_time_to_quality_rule():
     assert got["budget"] == "c" and got["median_rel_cost"] == 1.02
     assert bench.time_to_quality(curve, 1.025, 0)["budget"] == "d"
     assert bench.time_to_quality(curve, 0.9, 5) is None
+
+
+def test_fallback_samples_rescue_infeasible_plans_and_change_nothing_else(gap_world):
+    """fallback_samples: a plan whose mean and best sample fail the exact check becomes the
+    cheapest feasible one of the last iteration's samples; feasible plans are untouched."""
+    plain = MPPIPlanner(gap_world, PlannerConfig.anytime(N=50))
+    fb = MPPIPlanner(gap_world, PlannerConfig.anytime(N=50, fallback_samples=50))
+    rescued = 0
+    for iters in (2, 3):
+        for seed in range(20):
+            args = ((0, 0, Z), (0, 0, 0), (0, 0, 0), (4, 1, Z))
+            a = plain.plan(*args, seed=seed, max_iters=iters)
+            b = fb.plan(*args, seed=seed, max_iters=iters, keep_samples=True)
+            if a.feasible:
+                assert torch.equal(a.waypoints, b.waypoints) and a.source == b.source
+                continue
+            if b.feasible:
+                rescued += 1
+                assert b.source == "ranked_sample"
+                match = [i for i in range(50) if torch.equal(b.samples[i], b.waypoints)]
+                assert len(match) == 1  # one of the last iteration's samples ...
+                cheaper = b.sample_costs < b.sample_costs[match[0]]
+                for i in torch.nonzero(cheaper).flatten().tolist():  # ... and no cheaper one is feasible
+                    cand = fb._safety.check(
+                        "x",
+                        b.samples[i],
+                        torch.stack([b.p0, b.v0, b.a0]),
+                        lambda p, g=b.goal: fb.goal_distance(p, g),
+                        fb.stop_bound,
+                    )
+                    assert not cand.feasible
+    assert rescued >= 1

@@ -180,6 +180,11 @@ class PlannerConfig:
             the default; clamped to the bounds): a wide first search that the adaptation narrows.
         elites: the lowest-cost samples of each iteration carried into the next one's weighted
             update with their known costs (0 = off, the default).
+        fallback_samples: when neither the final mean nor the best sample passes the exact
+            check, up to this many of the last iteration's samples are checked in order of cost
+            and the first feasible one is the plan (source ``"ranked_sample"``; 0 = off, the
+            default, as in the paper). Work the MPPI run has already done: a feasible plan it
+            found instead of an infeasible one (issue #22; before any recovery stage).
     """
 
     P: int = 2
@@ -223,6 +228,7 @@ class PlannerConfig:
     sigma_ceiling: float = 2.0
     elites: int = 0
     sigma_start: float = 1.0
+    fallback_samples: int = 0
 
     def __post_init__(self):
         name = lambda f: f"PlannerConfig.{f}"  # noqa: E731
@@ -283,6 +289,7 @@ class PlannerConfig:
         put("sigma_ceiling", validate.number(self.sigma_ceiling, name("sigma_ceiling"), min=1.0, max=100.0))
         put("elites", validate.integer(self.elites, name("elites"), min=0, max=self.N))
         put("sigma_start", validate.number(self.sigma_start, name("sigma_start"), positive=True, max=100.0))
+        put("fallback_samples", validate.integer(self.fallback_samples, name("fallback_samples"), min=0, max=self.N))
 
     @classmethod
     def paper(cls, **overrides) -> PlannerConfig:
@@ -393,7 +400,8 @@ class PlanResult:
         ess: effective sample size ``1 / sum w_i^2`` of the last iteration.
         min_clearance: exact clearance [m] of the vehicle's collision sphere along the plan
             (negative: penetration).
-        source: ``"mean"`` (the paper's ``R_{n_iter}``) or ``"best_sample"`` (the fallback).
+        source: ``"mean"`` (the paper's ``R_{n_iter}``), ``"best_sample"`` (the fallback) or
+            ``"ranked_sample"`` (one of the last iteration's samples: ``fallback_samples``).
         stop_ok: the stop keeps the hover clearance (always True without ``stop_clearance``);
             the third part of ``feasible``.
         warm_start: the warm-start candidate MPPI started from: ``"given"`` (the caller's),
@@ -553,6 +561,14 @@ def _stop(c: PlannerConfig, budget_ms, tol, max_iters, cpu_start: float) -> Stop
         window=c.converge_window,
         ess_ratio=c.ess_ratio,
     )
+
+
+def _ranked(run, k: int) -> list[tuple[str, Tensor]]:
+    """The ``k`` lowest-cost samples of the run's last iteration, in order of cost, without the
+    run's best sample (checked already): the candidates of ``fallback_samples``."""
+    order = torch.argsort(run.last_costs, stable=True)[: k + 1].tolist()
+    cands = [run.last_samples[i] for i in order]
+    return [("ranked_sample", R) for R in cands if not torch.equal(R, run.best)][:k]
 
 
 def _terms(world: World, c: PlannerConfig, risk, extra_terms) -> tuple[CostTerm, ...]:
@@ -870,8 +886,9 @@ class MPPIPlanner:
         cost = self.plan_cost(self.context(start, goal, inputs))
         candidates, route = self._warm.candidates(given, start, goal, field)
         winner, R0 = pick(cost, candidates)
+        keep_last = keep_samples or c.fallback_samples > 0
         if stop is None:  # the paper's loop, bit for bit
-            run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature, keep_last=keep_samples)
+            run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature, keep_last=keep_last)
         else:
             start_sigma = carried if winner == "given" and carried is not None else self._sigma_start
             run = anytime_mppi(
@@ -885,13 +902,15 @@ class MPPIPlanner:
                 self._adapt,
                 c.elites,
                 start_sigma,
-                keep_last=keep_samples,
+                keep_last=keep_last,
             )
         evaluations = (len(candidates) if len(candidates) > 1 else 0) + run.evaluations
         dist, stop_bound = (lambda pts: self.goal_distance(pts, goal, field)), self.stop_bound
         bound_of = self._bound_of(start, inputs) if self._bound_rule else None
         check = lambda cands: self._safety.first_feasible(cands, start, dist, stop_bound, bound_of)  # noqa: E731
         checked = check([("mean", run.mean), ("best_sample", run.best)])
+        if not checked[-1].feasible and c.fallback_samples:
+            checked += check(_ranked(run, c.fallback_samples))
         stage, tried = None, ()
         if not checked[-1].feasible and self._ladder:
             if route is None and not c.warm_start_candidates:
@@ -901,6 +920,8 @@ class MPPIPlanner:
             checked += more
             evaluations += sum(st.N * st.n_iter for st in self._ladder if st.name in tried)
         chosen = checked[-1] if checked[-1].feasible else max(checked, key=lambda x: x.clearance)
+        if not keep_samples:
+            run = replace(run, last_samples=None, last_costs=None)
         result = self._result(chosen, cost, run, winner, stage, tried, t_start)
         result.evaluations = evaluations
         result.cpu_time_s = time.thread_time() - cpu_start
