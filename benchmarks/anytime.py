@@ -239,8 +239,8 @@ def paired_timing(probs: Problems, points=None) -> dict:
     if points is None:
         points = {
             "paper()": (PlannerConfig.paper(), {}),
+            "anytime max_iters=6": (PlannerConfig.anytime(), dict(max_iters=6)),
             "anytime max_iters=8": (PlannerConfig.anytime(), dict(max_iters=8)),
-            "anytime max_iters=12": (PlannerConfig.anytime(), dict(max_iters=12)),
             "fast() budget, paper cost, n_iter=8": (PlannerConfig.paper(N=250, temperature=0.01, n_iter=8), {}),
         }
     times: dict = {n: [] for n in points}
@@ -316,16 +316,18 @@ SWEEP_CAPS = (2, 3, 4, 5, 6, 8, 10, 12, 16)
 
 
 def sweep_variants() -> dict:
-    """The sampling settings ``--part sweep`` compares: ``anytime()``'s samples per iteration,
-    start spread, spread adaptation rate and temperature, one at a time around the preset, each
+    """The sampling settings ``--part sweep`` compares: samples per iteration, start spread, spread
+    adaptation rate and temperature, one at a time around anytime()'s settings before the sweep, each
     without and with ``fallback_samples = 8`` (the last iteration's samples checked in cost order
     when the mean and the best sample are infeasible)."""
     v = {}
+    # the settings of anytime() before the sweep, spelled out: the sweep does not move with the preset
+    base = dict(N=150, n_iter=24, temperature=0.01, sigma_adapt=0.3, sigma_start=2.0)
     for fb in (0, 8):
         tag = f", fallback {fb}" if fb else ""
 
-        def cfg(**kw):
-            return PlannerConfig.anytime(**kw, fallback_samples=fb)
+        def cfg(fb=fb, **kw):
+            return PlannerConfig.paper(**{**base, **kw, "fallback_samples": fb})
 
         for n in (75, 100, 150, 200, 300, 400):
             v[f"N={n}{tag}"] = cfg(N=n)
@@ -336,7 +338,7 @@ def sweep_variants() -> dict:
         v[f"N=150, lambda 0.003{tag}"] = cfg(temperature=0.003)
         v[f"N=150, lambda 0.03{tag}"] = cfg(temperature=0.03)
         v[f"N=150, elites 10{tag}"] = cfg(elites=10)
-    v["N=150, fallback 16"] = PlannerConfig.anytime(fallback_samples=16)
+    v["N=150, fallback 16"] = PlannerConfig.paper(**{**base, "fallback_samples": 16})
     return v
 
 

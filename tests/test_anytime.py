@@ -233,7 +233,8 @@ def test_anytime_preset(gap_world):
     p = PlannerConfig.paper()
     assert c.anytime_loop and not p.anytime_loop and not PlannerConfig.fast().anytime_loop
     assert (c.goal_metric, c.warm_start_candidates, c.recovery, c.K) == (p.goal_metric, False, False, p.K)
-    assert (c.N, c.temperature, c.sigma_adapt, c.sigma_start, c.elites) == (150, 0.01, 0.3, 2.0, 0)
+    assert (c.N, c.temperature, c.sigma_adapt, c.sigma_start, c.elites) == (150, 0.01, 0.5, 2.0, 0)
+    assert c.fallback_samples == 8 and p.fallback_samples == 0 and PlannerConfig.fast().fallback_samples == 0
     assert PlannerConfig.anytime(N=60).N == 60
     planner = MPPIPlanner(gap_world, PlannerConfig.anytime(N=30), risk=ConstantRisk(0.03))
     r, again = _plan(planner, 4), _plan(planner, 4)
@@ -277,7 +278,7 @@ def test_time_to_quality_rule():
 def test_fallback_samples_rescue_infeasible_plans_and_change_nothing_else(gap_world):
     """fallback_samples: a plan whose mean and best sample fail the exact check becomes the
     cheapest feasible one of the last iteration's samples; feasible plans are untouched."""
-    plain = MPPIPlanner(gap_world, PlannerConfig.anytime(N=50))
+    plain = MPPIPlanner(gap_world, PlannerConfig.anytime(N=50, fallback_samples=0))
     fb = MPPIPlanner(gap_world, PlannerConfig.anytime(N=50, fallback_samples=50))
     rescued = 0
     for iters in (2, 3):

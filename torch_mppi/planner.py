@@ -331,22 +331,32 @@ class PlannerConfig:
     def anytime(cls, **overrides) -> PlannerConfig:
         """The anytime preset (issue #22): ``paper()``'s cost definition (Euclidean goal metric,
         no warm-start candidates, no recovery) sampled by the anytime loop
-        (:func:`torch_mppi.mppi.anytime_mppi`): N=150 samples per iteration, lambda=0.01 and the
-        adaptive spread (``sigma_adapt=0.3``) starting at twice ``sigma`` (``sigma_start=2``);
-        ``n_iter=24`` is only the cap -- give ``plan(budget_ms=...)`` or ``plan(max_iters=...)``.
-        Elites are off: 10 of them did not pay on ``benchmarks/anytime.py``'s ablation.
-        ``benchmarks/anytime.py`` measures it against ``paper()`` and ``fast()``
-        (``docs/results/issue22/``): paper()'s median cost in 8-12 iterations (1 200-1 800
-        evaluations instead of 10 000), with more infeasible plans than paper() and not in the
-        5 ms the issue asked for. Not a closed-loop default."""
-        return cls.paper(**{**dict(N=150, n_iter=24, temperature=0.01, sigma_adapt=0.3, sigma_start=2.0), **overrides})
+        (:func:`torch_mppi.mppi.anytime_mppi`): N=150 samples per iteration, lambda=0.01, the
+        adaptive spread at rate ``sigma_adapt=0.5`` starting at twice ``sigma``
+        (``sigma_start=2``), and ``fallback_samples=8`` (the last iteration's 8 cheapest samples
+        checked when the mean and the best sample are infeasible). ``n_iter=24`` is only the
+        cap -- give ``plan(budget_ms=...)`` or ``plan(max_iters=...)``; 6 iterations reach
+        ``paper()``'s median cost. Chosen by ``benchmarks/anytime.py --part sweep`` on its own
+        seed block (seeds 100-104, not the ones reported): of 31 settings, this one and
+        ``sigma_start=1.5`` reached ``paper()``'s median cost with no more infeasible plans in
+        the fewest evaluations (150 x 6), this one with the larger margin; without the fallback
+        no setting but one reached it with as few infeasible plans as ``paper()``. Elites did
+        not pay. Measured against ``paper()`` and ``fast()`` in ``docs/results/issue22/``. Not
+        a closed-loop default."""
+        return cls.paper(
+            **{
+                **dict(N=150, n_iter=24, temperature=0.01, sigma_adapt=0.5, sigma_start=2.0, fallback_samples=8),
+                **overrides,
+            }
+        )
 
     @classmethod
     def fast_anytime(cls, **overrides) -> PlannerConfig:
         """``fast()`` (the closed-loop default: geodesic goal, warm-start candidates, recovery, the
-        stop- and bound-clearance rules) sampled by the anytime loop with ``anytime()``'s spread:
+        stop- and bound-clearance rules) sampled by the anytime loop with an adaptive spread:
         N=150 x n_iter=12 (1 800 evaluations a plan instead of fast()'s 4 000), ``sigma_adapt=0.3``
-        from ``sigma_start=2``. The closed-loop candidate of issue #22 (the ``fast-anytime``
+        from ``sigma_start=2`` (the settings of its dev-suite run; no ``fallback_samples``: its
+        recovery ladder handles infeasible plans). The closed-loop candidate of issue #22 (the ``fast-anytime``
         planner preset); measured against ``fast()`` on ``dev`` in the README ("Anytime planning")."""
         return cls.fast(**{**dict(N=150, n_iter=12, sigma_adapt=0.3, sigma_start=2.0), **overrides})
 
