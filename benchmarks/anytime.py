@@ -30,15 +30,18 @@ plan). ``--part rejection`` measures the share of samples in collision per itera
 share of an evaluation's time after the ESDF lookup: the most early rejection could save.
 ``--part candidate`` compares ``fast_anytime()`` (the closed-loop candidate) with ``fast()``.
 ``--part paired`` times paper() and the anytime points problem by problem, back to back, for
-the CPU ratio (a slow spell of the shared machine hits them alike).
+the CPU ratio (a slow spell of the shared machine hits them alike). ``--part sweep`` (a tuning
+run, not in ``all``; give it its own seeds with ``--seed-offset``) compares sampling settings by
+time to the target. ``--part family`` grid-searches every waypoint pair of ``gap_after_turn``:
+the best cost the paper's two-segment family can reach there.
 
 The target of issue #22: the least CPU time whose median relative cost is <= 1.01 x paper()'s
 (at its 200 iterations), with no more infeasible plans than paper().
 
 Usage (one thread; the CPU is shared)::
 
-    nice -n 10 python benchmarks/anytime.py [--seeds 3] [--part profile|ablation|all]
-        [--out-dir docs/results/issue22]
+    nice -n 10 python benchmarks/anytime.py [--seeds 3] [--seed-offset 0]
+        [--part profile|ablation|rejection|paired|candidate|sweep|family|all] [--out-dir docs/results/issue22]
 """
 
 from __future__ import annotations
@@ -363,6 +366,54 @@ def sweep(probs: Problems) -> dict:
     return out
 
 
+@torch.inference_mode()
+def family_grid(probs: Problems, step: float = 0.05) -> dict:
+    """Is ``gap_after_turn``'s ~1.55 a local minimum of our optimiser or the best of the paper's
+    trajectory family? Every pair of waypoints on a ``step`` grid -- r1 over x 0.5-2.5, y 1.5-3.8
+    (the turn, the gap and beyond), r2 over x 1.0-2.2, y 2.8-3.8 (around the goal), z at the
+    flight height -- scored with the reference cost in batches: the grid's minimum, against what
+    ``anytime()`` and ``paper()`` end at on the same scene and seeds."""
+    scene = next(s for s in probs.scenes if s.name == "gap_after_turn")
+    p = probs.ref.planner(scene)
+    start = torch.tensor([scene.p0, scene.v0, scene.a0], dtype=p.dtype)
+    goal = torch.tensor(scene.goal, dtype=p.dtype)
+
+    def axis(a, b):
+        return torch.arange(a, b + 1e-9, step, dtype=p.dtype)
+
+    r1 = torch.stack(torch.meshgrid(axis(0.5, 2.5), axis(1.5, 3.8), indexing="ij"), -1).reshape(-1, 2)
+    r2 = torch.stack(torch.meshgrid(axis(1.0, 2.2), axis(2.8, 3.8), indexing="ij"), -1).reshape(-1, 2)
+    best, best_w = float("inf"), None
+    W = torch.full((len(r1), 2, 3), float(scene.p0[2]), dtype=p.dtype)
+    W[:, 0, :2] = r1
+    for j in range(len(r2)):
+        W[:, 1, :2] = r2[j]
+        c = p.total_cost(p.trajectories(W, start), goal)
+        i = int(c.argmin())
+        if float(c[i]) < best:
+            best, best_w = float(c[i]), W[i].clone()
+    ours = {}
+    for name, cfg, kw in (
+        ("anytime()", PlannerConfig.anytime(), dict(max_iters=24)),
+        ("paper()", PlannerConfig.paper(), {}),
+    ):
+        planner = MPPIPlanner(scene.world, cfg, risk=probs.risk)
+        ours[name] = [
+            probs.ref.cost(scene, planner.plan(scene.p0, scene.v0, scene.a0, scene.goal, seed=k, **kw).waypoints)
+            for k in probs.seeds
+        ]
+    out = {
+        "scene": "gap_after_turn",
+        "grid_step_m": step,
+        "evaluations": len(r1) * len(r2),
+        "grid_best_cost": best,
+        "grid_best_waypoints": best_w.tolist(),
+        "final_costs": ours,
+    }
+    print(f"[family] {json.dumps({k: v for k, v in out.items() if k != 'grid_best_waypoints'})}", file=sys.stderr)
+    return out
+
+
 def warm_start_carry(probs: Problems, caps=(1, 2, 4, 8)) -> dict:
     """A replan 0.1 s along a first plan (anytime(), 8 iterations), warm-started with the first
     plan's waypoints and (a) its final sampling spread (``warm_start=result``) or (b) the
@@ -544,7 +595,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument(
-        "--part", choices=("profile", "ablation", "rejection", "paired", "candidate", "sweep", "all"), default="profile"
+        "--part",
+        choices=("profile", "ablation", "rejection", "paired", "candidate", "sweep", "family", "all"),
+        default="profile",
     )
     ap.add_argument(
         "--seed-offset",
@@ -591,6 +644,9 @@ def main(argv=None) -> int:
         res = {**head, "candidate": candidate(probs)}
         res["machine"]["load_average_1min_end"] = os.getloadavg()[0]
         write_json_atomic(out / "candidate.json", res)
+    if args.part in ("family", "all"):
+        res = {**head, "family": family_grid(probs)}
+        write_json_atomic(out / "gap_after_turn_family.json", res)
     if args.part == "sweep":  # not in "all": a tuning run, on its own seed block
         res = {**head, **sweep(probs)}
         res["total_cpu_s"] = time.process_time() - c0
