@@ -251,7 +251,7 @@ def test_fast_anytime_preset_is_fast_through_the_anytime_loop(gap_world):
     assert c.anytime_loop and planner_preset("fast-anytime") == c
     same = ("goal_metric", "warm_start_candidates", "recovery", "K", "temperature", "w_risk", "bound_clearance")
     assert all(getattr(c, k) == getattr(f, k) for k in same)
-    assert (c.N, c.n_iter, c.sigma_adapt, c.sigma_start) == (150, 12, 0.3, 2.0)
+    assert (c.N, c.n_iter, c.sigma_adapt, c.sigma_start, c.fallback_samples) == (150, 12, 0.3, 2.0, 8)
     r = _plan(MPPIPlanner(gap_world, PlannerConfig.fast_anytime(N=40), risk=ConstantRisk(0.03)), 2)
     assert (r.iterations, r.stop_reason) == (12, "max_iters") and r.sampling_sigma is not None
 

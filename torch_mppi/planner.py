@@ -355,10 +355,11 @@ class PlannerConfig:
         """``fast()`` (the closed-loop default: geodesic goal, warm-start candidates, recovery, the
         stop- and bound-clearance rules) sampled by the anytime loop with an adaptive spread:
         N=150 x n_iter=12 (1 800 evaluations a plan instead of fast()'s 4 000), ``sigma_adapt=0.3``
-        from ``sigma_start=2`` (the settings of its dev-suite run; no ``fallback_samples``: its
-        recovery ladder handles infeasible plans). The closed-loop candidate of issue #22 (the ``fast-anytime``
-        planner preset); measured against ``fast()`` on ``dev`` in the README ("Anytime planning")."""
-        return cls.fast(**{**dict(N=150, n_iter=12, sigma_adapt=0.3, sigma_start=2.0), **overrides})
+        from ``sigma_start=2``, and ``fallback_samples=8`` before the recovery ladder. The
+        closed-loop candidate of issue #22 (the ``fast-anytime`` planner preset); measured against
+        ``fast()`` on ``dev`` in the README ("Anytime planning"): no collisions either way, the
+        same lap times, more stalls for the risk planner (16 vs 10), so not the default."""
+        return cls.fast(**{**dict(N=150, n_iter=12, sigma_adapt=0.3, sigma_start=2.0, fallback_samples=8), **overrides})
 
     def for_vehicle(self, vehicle, thrust_authority: float = THRUST_AUTHORITY) -> PlannerConfig:
         """This config with the vehicle's facts: ``vehicle_radius = vehicle.collision_radius`` and
