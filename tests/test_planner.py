@@ -86,6 +86,11 @@ def test_cost_breakdown_is_computed_on_first_read_and_survives_pickling(open_wor
     assert r.cost == pytest.approx(float(planner.total_cost(batch, goal)[0]), rel=1e-5)
     fresh = planner.plan(*start, (4.0, 0.0, Z), seed=1)
     assert fresh._terms is None and fresh.cost_terms == r.cost_terms  # lazily, the same numbers
+    import dataclasses
+
+    bare = dataclasses.replace(fresh, _terms=None, _breakdown=None)  # not made by plan()
+    with pytest.raises(ValueError, match="no cost breakdown"):
+        _ = bare.cost
 
 
 def test_plans_through_the_gap_to_a_goal_behind_the_wall(gap_world):

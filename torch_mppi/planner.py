@@ -471,7 +471,9 @@ class PlanResult:
     @property
     def cost_terms(self) -> dict[str, float]:
         if self._terms is None:
-            self._terms = self._breakdown() if self._breakdown is not None else {}
+            if self._breakdown is None:
+                raise ValueError("this PlanResult carries no cost breakdown (it was not made by MPPIPlanner.plan)")
+            self._terms = self._breakdown()
             self._breakdown = None  # the plan's cost function is released once read
         return self._terms
 
@@ -580,6 +582,12 @@ def _ranked(run, k: int) -> list[tuple[str, Tensor]]:
     order = torch.argsort(run.last_costs, stable=True)[: k + 1].tolist()
     cands = [run.last_samples[i] for i in order]
     return [("ranked_sample", R) for R in cands if not torch.equal(R, run.best)][:k]
+
+
+@torch.inference_mode()
+def _breakdown_of(cost: PlanCost, waypoints: Tensor) -> dict[str, float]:
+    """The per-term costs of one plan's waypoints ``(1, P, 3)`` (read lazily by ``PlanResult``)."""
+    return {k: float(v[0]) for k, v in cost.breakdown(waypoints).items()}
 
 
 def _terms(world: World, c: PlannerConfig, risk, extra_terms) -> tuple[CostTerm, ...]:
@@ -970,7 +978,7 @@ class MPPIPlanner:
             evaluations=run.evaluations,
             stop_reason=run.stop_reason,
             sampling_sigma=run.sigma,
-            _breakdown=lambda: {k: float(v[0]) for k, v in cost.breakdown(wp).items()},
+            _breakdown=lambda: _breakdown_of(cost, wp),
         )
 
     def exact_check(self, coefficients: Tensor) -> tuple[float, bool]:
