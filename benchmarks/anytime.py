@@ -346,9 +346,9 @@ def sweep_variants() -> dict:
 
 
 def sweep(probs: Problems) -> dict:
-    """The least CPU time to the target quality of each :func:`sweep_variants` setting (iteration
-    caps ``SWEEP_CAPS``), with ``paper()``'s 200 iterations on the same problems as the target.
-    Meant for a block of seeds the evaluation does not use (``--seed-offset``)."""
+    """The time (CPU and evaluations) to the target quality of each :func:`sweep_variants` setting
+    (iteration caps ``SWEEP_CAPS``), with ``paper()``'s 200 iterations on the same problems as the
+    target. Meant for a block of seeds the evaluation does not use (``--seed-offset``)."""
     paper = run_method(probs, "paper()", [("n_iter=200", PlannerConfig.paper(), {})])["n_iter=200"]
     target = QUALITY * paper["median_rel_cost"]
     variants = sweep_variants()
@@ -360,10 +360,51 @@ def sweep(probs: Problems) -> dict:
             "time_to_quality": time_to_quality(curve, target, paper["infeasible"]),
             "curve": strip_rows(curve),
         }
-    reached = {n: v["time_to_quality"] for n, v in out["variants"].items() if v["time_to_quality"]}
-    out["fastest"] = min(reached, key=lambda n: reached[n]["median_cpu_ms"]) if reached else None
-    print(f"[sweep] fastest to quality: {out['fastest']}", file=sys.stderr, flush=True)
+    out.update(sweep_summary(out["variants"]))
+    out["paired_at_quality"] = sweep_paired(probs, variants, out["variants"])
+    print(f"[sweep] {json.dumps(sweep_summary(out['variants']))}", file=sys.stderr, flush=True)
     return out
+
+
+def sweep_paired(probs: Problems, configs: dict, results: dict) -> dict:
+    """The settings that reach the target, each at its own iteration cap, timed problem by
+    problem back to back (the robust ranking on a shared machine): median CPU time and the median
+    over problems of its time / the fastest setting's; ``best`` is the lowest median ratio."""
+    caps = {n: int(v["time_to_quality"]["budget"].split("=")[1]) for n, v in results.items() if v["time_to_quality"]}
+    if not caps:
+        return {}
+    times: dict = {n: [] for n in caps}
+    for scene in probs.scenes:
+        planners = {n: probs.planner(scene, configs[n], max_iters=1) for n in caps}
+        for seed in probs.seeds:
+            for n, k in caps.items():
+                times[n].append(timed_plan(planners[n], scene, seed, max_iters=k)[1])
+    fastest = min(times, key=lambda n: statistics.median(times[n]))
+    out = {
+        n: {
+            "max_iters": caps[n],
+            "median_cpu_ms": statistics.median(ts),
+            "median_ratio_to_fastest": statistics.median(a / b for a, b in zip(ts, times[fastest])),
+        }
+        for n, ts in times.items()
+    }
+    best = min(out, key=lambda n: out[n]["median_ratio_to_fastest"])
+    return {"best": best, "settings": out}
+
+
+def sweep_summary(variants: dict) -> dict:
+    """The settings that reach the target: the fastest by median CPU time (noisy on a shared
+    machine) and those with the fewest evaluations to it (deterministic; what the preset follows)."""
+    reached = {n: v for n, v in variants.items() if v["time_to_quality"]}
+    if not reached:
+        return {"fastest": None, "fewest_evaluations": [], "evaluations_to_quality": {}}
+    evals = {n: v["curve"][v["time_to_quality"]["budget"]]["median_evaluations"] for n, v in reached.items()}
+    least = min(evals.values())
+    return {
+        "fastest": min(reached, key=lambda n: reached[n]["time_to_quality"]["median_cpu_ms"]),
+        "fewest_evaluations": sorted(n for n, e in evals.items() if e == least),
+        "evaluations_to_quality": evals,
+    }
 
 
 @torch.inference_mode()

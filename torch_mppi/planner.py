@@ -337,12 +337,12 @@ class PlannerConfig:
         checked when the mean and the best sample are infeasible). ``n_iter=24`` is only the
         cap -- give ``plan(budget_ms=...)`` or ``plan(max_iters=...)``; 6 iterations reach
         ``paper()``'s median cost. Chosen by ``benchmarks/anytime.py --part sweep`` on its own
-        seed block (seeds 100-104, not the ones reported): of 31 settings, this one and
-        ``sigma_start=1.5`` reached ``paper()``'s median cost with no more infeasible plans in
-        the fewest evaluations (150 x 6), this one with the larger margin; without the fallback
-        no setting but one reached it with as few infeasible plans as ``paper()``. Elites did
-        not pay. Measured against ``paper()`` and ``fast()`` in ``docs/results/issue22/``. Not
-        a closed-loop default."""
+        seed block (seeds 100-104, not the ones reported): of the 31 settings, 17 reached
+        ``paper()``'s median cost with no more infeasible plans, and timed back to back at their
+        own iteration caps four tied within 1 % for the least CPU time; this one has the largest
+        cost margin of the four. Without the fallback only one setting reached it with as few
+        infeasible plans as ``paper()``. Elites did not pay. Measured against ``paper()`` and
+        ``fast()`` in ``docs/results/issue22/``. Not a closed-loop default."""
         return cls.paper(
             **{
                 **dict(N=150, n_iter=24, temperature=0.01, sigma_adapt=0.5, sigma_start=2.0, fallback_samples=8),
