@@ -575,3 +575,53 @@ def test_the_page_in_a_real_browser(tmp_path):
         if server.poll() is None:
             server.kill()
             server.wait()
+
+
+_HUNG_AFTER_CTRL_C = """
+import sys, threading, time
+sys.path.insert(0, {root!r})
+from sim.experiments import view
+threading.Thread(target=lambda: time.sleep(600)).start()  # not a daemon: exit would wait for it
+with view._bounded_ctrl_c(0.5):
+    print("ready", flush=True)
+    try:
+        time.sleep(600)
+    except KeyboardInterrupt:
+        print("interrupted", flush=True)
+        time.sleep(600)  # and the clean-up hangs too
+"""
+
+
+@pytest.mark.parametrize("presses, code", [(1, 0), (2, 130)])
+def test_ctrl_c_ends_the_process_even_when_a_thread_hangs(presses, code):
+    """The view's Ctrl-C: a clean-up or a thread that does not stop cannot keep the process alive
+    past the grace period (exit 0); a second Ctrl-C exits at once (130)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HUNG_AFTER_CTRL_C.format(root=str(ROOT))],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        if presses == 2:  # once the first one has been taken
+            assert proc.stdout.readline().strip() == "interrupted"
+            proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == code and "risk-mppi view: stopped" in err
+        assert time.monotonic() - t0 < 20  # not the hung thread's 600 s
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_the_ctrl_c_handler_is_restored():
+    from sim.experiments import view
+
+    before = signal.getsignal(signal.SIGINT)
+    with view._bounded_ctrl_c(5.0):
+        assert signal.getsignal(signal.SIGINT) is not before
+    assert signal.getsignal(signal.SIGINT) is before

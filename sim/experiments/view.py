@@ -47,9 +47,12 @@ a port in use or an address that cannot be bound: one line, exit 2; Ctrl-C: a cl
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ipaddress
 import math
+import os
 import queue
+import signal
 import socket
 import sys
 import threading
@@ -717,13 +720,54 @@ _seed = _checked(int, lambda v: 0 <= v <= 2**32 - 1, "an integer in [0, 2^32 - 1
 _shown = _checked(int, lambda v: 1 <= v <= MAX_SAMPLES_SHOWN, f"an integer in [1, {MAX_SAMPLES_SHOWN}]")
 
 
-def run(args) -> int:
-    """``risk-mppi view``: exit 0 on Ctrl-C; bad input raises ValueError (the CLI: one line, exit 2)."""
+#: [s] after Ctrl-C, the most ``risk-mppi view`` waits for its threads and the web server before
+#: the process exits anyway
+SHUTDOWN_GRACE_S = 10.0
+
+
+def _force_exit(code: int) -> None:
+    print("risk-mppi view: stopped", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(code)
+
+
+@contextlib.contextmanager
+def _bounded_ctrl_c(grace_s: float):
+    """Ctrl-C raises KeyboardInterrupt as usual (``serve`` stops its threads and the server in its
+    ``finally``), and arms a deadline: if the process has not exited ``grace_s`` later -- a thread
+    of the web server still busy with a connected browser -- it exits anyway (code 0); a second
+    Ctrl-C exits at once (130). The view keeps nothing that needs saving. The previous handler is
+    restored on the way out; an armed deadline stays (the command is ending the process)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    armed = []
+
+    def handler(signum, frame):
+        if armed:
+            _force_exit(130)
+        timer = threading.Timer(grace_s, _force_exit, args=(0,))
+        timer.daemon = True
+        timer.start()
+        armed.append(timer)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, handler)
     try:
-        return _run(args)
-    except KeyboardInterrupt:
-        print("risk-mppi view: stopped", file=sys.stderr)
-        return 0
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def run(args) -> int:
+    """``risk-mppi view``: exit 0 on Ctrl-C (the process within ``SHUTDOWN_GRACE_S``); bad input
+    raises ValueError (the CLI: one line, exit 2). From Python, use :func:`serve`."""
+    with _bounded_ctrl_c(SHUTDOWN_GRACE_S):
+        try:
+            return _run(args)
+        except KeyboardInterrupt:
+            print("risk-mppi view: stopped", file=sys.stderr)
+            return 0
 
 
 def _run(args) -> int:
