@@ -905,24 +905,8 @@ class MPPIPlanner:
         cost = self.plan_cost(self.context(start, goal, inputs))
         candidates, route = self._warm.candidates(given, start, goal, field)
         winner, R0 = pick(cost, candidates)
-        keep_last = keep_samples or c.fallback_samples > 0
-        if stop is None:  # the paper's loop, bit for bit
-            run = mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature, keep_last=keep_last)
-        else:
-            start_sigma = carried if winner == "given" and carried is not None else self._sigma_start
-            run = anytime_mppi(
-                cost,
-                R0,
-                generator,
-                c.N,
-                self._sigma,
-                c.temperature,
-                stop,
-                self._adapt,
-                c.elites,
-                start_sigma,
-                keep_last=keep_last,
-            )
+        start_sigma = carried if winner == "given" and carried is not None else self._sigma_start
+        run = self._base_run(cost, R0, generator, stop, start_sigma, keep_samples or c.fallback_samples > 0)
         evaluations = (len(candidates) if len(candidates) > 1 else 0) + run.evaluations
         dist, stop_bound = (lambda pts: self.goal_distance(pts, goal, field)), self.stop_bound
         bound_of = self._bound_of(start, inputs) if self._bound_rule else None
@@ -939,15 +923,34 @@ class MPPIPlanner:
             checked += more
             evaluations += sum(st.N * st.n_iter for st in self._ladder if st.name in tried)
         chosen = checked[-1] if checked[-1].feasible else max(checked, key=lambda x: x.clearance)
-        if not keep_samples:
-            run = replace(run, last_samples=None, last_costs=None)
-        result = self._result(chosen, cost, run, winner, stage, tried, t_start)
-        result.evaluations = evaluations
+        result = self._result(chosen, cost, run, winner, stage, tried, t_start, evaluations, keep_samples)
         result.cpu_time_s = time.thread_time() - cpu_start
         return result
 
-    def _result(self, chosen, cost: PlanCost, run, winner: str, stage, tried, t_start: float) -> PlanResult:
-        """The :class:`PlanResult` of the chosen candidate (its cost breakdown from the plan's cost)."""
+    def _base_run(self, cost: PlanCost, R0: Tensor, generator, stop: Stop | None, start_sigma, keep_last: bool):
+        """The base MPPI run from ``R0``: the paper's loop (``stop`` None) or the anytime loop."""
+        c = self.config
+        if stop is None:  # the paper's loop, bit for bit
+            return mppi(cost, R0, generator, c.n_iter, c.N, self._sigma, c.temperature, keep_last=keep_last)
+        return anytime_mppi(
+            cost,
+            R0,
+            generator,
+            c.N,
+            self._sigma,
+            c.temperature,
+            stop,
+            self._adapt,
+            c.elites,
+            start_sigma,
+            keep_last=keep_last,
+        )
+
+    def _result(
+        self, chosen, cost: PlanCost, run, winner: str, stage, tried, t_start: float, evaluations: int, keep: bool
+    ) -> PlanResult:
+        """The :class:`PlanResult` of the chosen candidate (its cost breakdown from the plan's cost,
+        on first read; the last iteration's samples only with ``keep``: ``plan(keep_samples=)``)."""
         cost.release()  # the hot path's buffers go; the breakdown below builds its own samples
         wp = chosen.waypoints.unsqueeze(0)
         p0, v0, a0 = cost.context.start
@@ -973,9 +976,9 @@ class MPPIPlanner:
             recovery=stage,
             recovery_tried=tried,
             inputs=cost.context.inputs,
-            samples=run.last_samples,
-            sample_costs=run.last_costs,
-            evaluations=run.evaluations,
+            samples=run.last_samples if keep else None,
+            sample_costs=run.last_costs if keep else None,
+            evaluations=evaluations,
             stop_reason=run.stop_reason,
             sampling_sigma=run.sigma,
             _breakdown=lambda: _breakdown_of(cost, wp),
