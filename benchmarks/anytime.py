@@ -235,6 +235,18 @@ def profile(probs: Problems, args) -> dict:
     }
 
 
+def paired_times(probs: Problems, points: dict) -> dict:
+    """``name -> [CPU ms]``: every (scene, seed) planned by each point ``name -> (config, plan
+    kwargs)`` back to back, so that a slow spell of the shared machine hits them alike."""
+    times: dict = {n: [] for n in points}
+    for scene in probs.scenes:
+        planners = {n: probs.planner(scene, c, **({"max_iters": 1} if kw else {})) for n, (c, kw) in points.items()}
+        for seed in probs.seeds:
+            for n, (_, kw) in points.items():
+                times[n].append(timed_plan(planners[n], scene, seed, **kw)[1])
+    return times
+
+
 def paired_timing(probs: Problems, points=None) -> dict:
     """The CPU-time ratio to ``paper()`` measured problem by problem: every (scene, seed) is
     planned by each point back to back (a slow spell of the shared machine hits all alike); the
@@ -246,12 +258,7 @@ def paired_timing(probs: Problems, points=None) -> dict:
             "anytime max_iters=8": (PlannerConfig.anytime(), dict(max_iters=8)),
             "fast() budget, paper cost, n_iter=8": (PlannerConfig.paper(N=250, temperature=0.01, n_iter=8), {}),
         }
-    times: dict = {n: [] for n in points}
-    for scene in probs.scenes:
-        planners = {n: probs.planner(scene, c, **({"max_iters": 1} if kw else {})) for n, (c, kw) in points.items()}
-        for seed in probs.seeds:
-            for n, (_, kw) in points.items():
-                times[n].append(timed_plan(planners[n], scene, seed, **kw)[1])
+    times = paired_times(probs, points)
     base = times["paper()"]
     out = {}
     for n, ts in times.items():
@@ -373,12 +380,7 @@ def sweep_paired(probs: Problems, configs: dict, results: dict) -> dict:
     caps = {n: int(v["time_to_quality"]["budget"].split("=")[1]) for n, v in results.items() if v["time_to_quality"]}
     if not caps:
         return {}
-    times: dict = {n: [] for n in caps}
-    for scene in probs.scenes:
-        planners = {n: probs.planner(scene, configs[n], max_iters=1) for n in caps}
-        for seed in probs.seeds:
-            for n, k in caps.items():
-                times[n].append(timed_plan(planners[n], scene, seed, max_iters=k)[1])
+    times = paired_times(probs, {n: (configs[n], dict(max_iters=k)) for n, k in caps.items()})
     fastest = min(times, key=lambda n: statistics.median(times[n]))
     out = {
         n: {
