@@ -33,7 +33,8 @@ share of an evaluation's time after the ESDF lookup: the most early rejection co
 the CPU ratio (a slow spell of the shared machine hits them alike). ``--part sweep`` (a tuning
 run, not in ``all``; give it its own seeds with ``--seed-offset``) compares sampling settings by
 time to the target. ``--part family`` grid-searches every waypoint pair of ``gap_after_turn``:
-the best cost the paper's two-segment family can reach there.
+the best cost the paper's two-segment family can reach there. ``--part overhead`` splits a
+plan's CPU time into its parts and counts the torch ops of one cost evaluation.
 
 The target of issue #22: the least CPU time whose median relative cost is <= 1.01 x paper()'s
 (at its 200 iterations), with no more infeasible plans than paper().
@@ -41,7 +42,7 @@ The target of issue #22: the least CPU time whose median relative cost is <= 1.0
 Usage (one thread; the CPU is shared)::
 
     nice -n 10 python benchmarks/anytime.py [--seeds 3] [--seed-offset 0]
-        [--part profile|ablation|rejection|paired|candidate|sweep|family|all] [--out-dir docs/results/issue22]
+        [--part profile|ablation|rejection|paired|candidate|sweep|family|overhead|all] [--out-dir docs/results/issue22]
 """
 
 from __future__ import annotations
@@ -457,6 +458,88 @@ def family_grid(probs: Problems, step: float = 0.05) -> dict:
     return out
 
 
+#: the parts of ``plan()`` that ``--part overhead`` times: (owner, attribute, label)
+PHASES = (
+    ("planner", "_inputs", "input checks"),
+    ("MPPIPlanner", "plan_cost", "cost binding (MLP folded into the plan)"),
+    ("planner", "anytime_mppi", "MPPI iterations"),
+    ("SafetyCheck", "first_feasible", "exact check"),
+    ("MPPIPlanner", "_result", "result assembly"),
+)
+
+
+#: the first pass's anytime() settings, spelled out: valid at every commit since the anytime loop
+OVERHEAD_CONFIG = dict(N=150, n_iter=24, temperature=0.01, sigma_adapt=0.3, sigma_start=2.0)
+
+
+def overhead(probs: Problems, max_iters: int = 8) -> dict:
+    """Where a plan's CPU time goes: ``OVERHEAD_CONFIG`` at ``max_iters`` on every problem, each
+    part of ``plan()`` (``PHASES``) timed by wrapping it (thread CPU time), per plan; and the
+    torch ops one N = 150 cost evaluation dispatches (counted, not timed). The same file runs
+    against an older checkout (``PYTHONPATH``) to compare commits."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    import torch_mppi.planner as planner_mod
+
+    owners = {"planner": planner_mod, "MPPIPlanner": planner_mod.MPPIPlanner, "SafetyCheck": planner_mod.SafetyCheck}
+    spent = {label: 0.0 for *_, label in PHASES}
+    saved = []
+    for owner, attr, label in PHASES:
+        obj = owners[owner]
+        f = getattr(obj, attr)
+        saved.append((obj, attr, f))
+
+        def timed(*a, _f=f, _label=label, **kw):
+            c0 = time.thread_time()
+            try:
+                return _f(*a, **kw)
+            finally:
+                spent[_label] += time.thread_time() - c0
+
+        setattr(obj, attr, timed)
+    cfg = PlannerConfig.paper(**OVERHEAD_CONFIG)
+    try:
+        planners = {s.name: probs.planner(s, cfg, max_iters=1) for s in probs.scenes}
+        for k in spent:
+            spent[k] = 0.0
+        total, n = 0.0, 0
+        for scene in probs.scenes:
+            for seed in probs.seeds:
+                total += timed_plan(planners[scene.name], scene, seed, max_iters=max_iters)[1]
+                n += 1
+    finally:
+        for obj, attr, f in saved:
+            setattr(obj, attr, f)
+
+    class Count(TorchDispatchMode):
+        ops = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            Count.ops += 1
+            return func(*args, **(kwargs or {}))
+
+    scene = probs.scenes[0]
+    p = planners[scene.name]
+    start = scene.start.to(p.dtype)
+    cost = p.plan_cost(p.context(start, torch.tensor(scene.goal, dtype=p.dtype), None))
+    R = torch.randn(cfg.N, cfg.P, 3, generator=torch.Generator().manual_seed(0)) * 0.1 + cost.context.start[0]
+    out = torch.empty(cfg.N)
+    with torch.inference_mode():
+        cost(R, out=out)
+        with Count():
+            cost(R, out=out)
+    res = {
+        "config": f"PlannerConfig.paper(**{OVERHEAD_CONFIG})",
+        "max_iters": max_iters,
+        "plans": n,
+        "mean_total_cpu_ms": total / n,
+        "mean_cpu_ms_per_plan": {k: v * 1e3 / n for k, v in spent.items()},
+        "torch_ops_per_cost_evaluation": Count.ops,
+    }
+    print(f"[overhead] {json.dumps(res)}", file=sys.stderr, flush=True)
+    return res
+
+
 def warm_start_carry(probs: Problems, caps=(1, 2, 4, 8)) -> dict:
     """A replan 0.1 s along a first plan (anytime(), 8 iterations), warm-started with the first
     plan's waypoints and (a) its final sampling spread (``warm_start=result``) or (b) the
@@ -639,7 +722,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument(
         "--part",
-        choices=("profile", "ablation", "rejection", "paired", "candidate", "sweep", "family", "all"),
+        choices=("profile", "ablation", "rejection", "paired", "candidate", "sweep", "family", "overhead", "all"),
         default="profile",
     )
     ap.add_argument(
@@ -687,6 +770,9 @@ def main(argv=None) -> int:
         res = {**head, "candidate": candidate(probs)}
         res["machine"]["load_average_1min_end"] = os.getloadavg()[0]
         write_json_atomic(out / "candidate.json", res)
+    if args.part in ("overhead", "all"):
+        res = {**head, "overhead": overhead(probs)}
+        write_json_atomic(out / "overhead.json", res)
     if args.part in ("family", "all"):
         res = {**head, "family": family_grid(probs)}
         write_json_atomic(out / "gap_after_turn_family.json", res)
