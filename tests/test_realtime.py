@@ -151,6 +151,8 @@ def test_measured_latency_predicts_the_last_latency_and_counts_late_plans(course
     lap = r.laps[0]
     assert r.summary()["loop"]["reproducible"] is False
     assert lap.plans == 4 and lap.late_plans == 2  # plans 0 (predicted 0 s) and 2 (predicted 0.01 s)
+    assert lap.stalls_by_reason.get("late") == 2  # late plans are on record too (stalls only if also refused)
+    assert [e["plan"] for e in lap.refusals if e["late"]] == [0, 2]
     assert [step for step, _, _ in takeovers] == [15, 65, 125, 175]
     jumps = [float(np.linalg.norm(after.pos - before.pos)) for _, before, after in takeovers]
     assert jumps[0] < 1e-6 and jumps[1] < 1e-6 and jumps[3] < 1e-6  # on time: continuous

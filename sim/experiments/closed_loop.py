@@ -78,6 +78,7 @@ from .laps import (
 from .latency import Latency
 from .latency import steps as latency_steps
 from .recalibration import Recalibrator
+from .stats import lap_outcomes
 
 __all__ = [
     "ClosedLoopConfig",
@@ -267,13 +268,26 @@ class ClosedLoopResult:
         return len(self.events)
 
     def summary(self) -> dict:
-        """Aggregate metrics (the ``results.json`` row of one planner)."""
+        """Aggregate metrics (the ``results.json`` row of one planner).
+
+        User outcomes first: ``lap_time_all_laps_s`` (:func:`~sim.experiments.stats.summary` of
+        the lap times of all completed laps, clean or not), ``laps_with_stall`` (share of laps
+        with a stall, Clopper-Pearson), ``stalls_by_reason`` (:mod:`sim.experiments.reasons`),
+        and ``planner_latency_ms`` (median, p95, max, p95 / median over every plan,
+        :func:`~sim.experiments.stats.latency_stats`). The paired ratios against the other
+        planners of a run (``lap_time_ratio_all_laps``) are added by the report that holds them
+        (:func:`sim.experiments.evaluate.evaluate_spec`)."""
         done = [l for l in self.laps if l.completed]
         clean = [l for l in self.laps if l.clean]
         speed = np.linalg.norm(self.series["vel"], axis=-1) if len(self.series["t"]) else np.zeros(0)
+        laps = [asdict(l) for l in self.laps]
+        outcomes = lap_outcomes(laps)
         return {
             "laps_flown": len(self.laps),
             "laps_completed": self.laps_completed,
+            "lap_time_all_laps_s": outcomes["lap_time_all_laps_s"],
+            "laps_with_stall": outcomes["laps_with_stall"],
+            "stalls_by_reason": outcomes["stalls_by_reason"],
             "collisions": self.collisions,
             "collisions_per_lap": self.collisions / max(1, len(self.laps)),
             "mean_lap_time_s": float(np.mean([l.lap_time_s for l in done])) if done else None,
@@ -296,7 +310,7 @@ class ClosedLoopResult:
             "recovery_rescued": add_counts(self.laps, "recovery_rescued"),
             "loop": self.config.describe() if self.config is not None else None,
             "calibration": self.calibration,
-            "laps": [asdict(l) for l in self.laps],
+            "laps": laps,
         }
 
 
@@ -467,21 +481,20 @@ class _Flight:
         self.lap.latencies_ms.append(wall_s * 1e3)  # the lap in which the plan takes over
         index = self.plan_index
         self.plan_index += 1
+        late = False
         if self.latency.measured:
             need = self.latency.observe(wall_s)
             if need > lead:  # late: it takes over when it is finished
+                late = True
                 self.lap.late += 1
                 if not self.fly_within_lap(need - lead) or self.finished:
                     return
-        self.lap.count_plan(result)
-        if result is not None and result.feasible:
+        if self.lap.record_plan(index, result, late):  # counted, and a stall recorded with why
             self._take_over(result, index, d_hat, known)
             if (self.lap.index, self.lap.goal) == key:
                 self.fresh_goal = False
         else:
             self.recal.undo(undo)
-            self.lap.infeasible += 1
-            self.lap.stalls += 1
 
     def _warm_start(self, lead: int):
         """Waypoints along the next lap goals for a goal's first plan, else the active plan

@@ -24,7 +24,6 @@ the closed lap, as ``results.json`` stores it.
 from __future__ import annotations
 
 import math
-import statistics
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -32,7 +31,8 @@ import numpy as np
 from risk_models.hausdorff import directed_polyline_distance, polyline_hausdorff
 
 from ..courses import Course
-from .stats import proportion
+from . import reasons
+from .stats import latency_stats, proportion
 
 __all__ = [
     "LapMetrics",
@@ -68,6 +68,18 @@ class LapMetrics:
     it (:attr:`~torch_mppi.planner.PlanResult.recovery_tried`, ``.recovery``).
     ``adaptive_offset_m``: (``calibration="adaptive"`` with a risk estimator) the offset [m]
     after each of the lap's segments' updates, in order (one per segment); ``None`` otherwise.
+
+    Every refusal on record (:mod:`sim.experiments.reasons`): ``refusals`` holds one entry
+    ``{"plan": int, "failed": [str, ...], "late": bool}`` per plan of the lap that stalled
+    (``failed``: the exact checks it failed in ``torch_mppi.planner.CHECKS`` order, or
+    ``["unplannable"]``, or ``["other"]``) or that was sent late (``failed == []``);
+    ``stalls_by_reason``: ``{reason: count}``, only the reasons that occurred, keys in the order
+    of :data:`sim.experiments.reasons.REASONS`: each stall under the first entry of its
+    ``failed`` (these counts add up to ``stalls``), and ``"late"`` the late plans (equal to
+    ``late_plans``; a late plan is a stall only if it was also refused, then it is counted under
+    both). ``planner_latency_ms`` summarises the lap's plan latencies
+    (:func:`~sim.experiments.stats.latency_stats`); ``plan_latency_ms`` lists them, per plan in
+    order, rounded to 0.01 ms (so that suites pool them).
     """
 
     lap: int
@@ -91,6 +103,9 @@ class LapMetrics:
     recovery_entered: dict = field(default_factory=dict)
     recovery_rescued: dict = field(default_factory=dict)
     adaptive_offset_m: list | None = None
+    refusals: list = field(default_factory=list)
+    stalls_by_reason: dict = field(default_factory=dict)
+    plan_latency_ms: list = field(default_factory=list)
 
 
 def add_counts(laps, attr: str) -> dict:
@@ -131,13 +146,6 @@ def coverage_interval(segments: list[dict], alpha: float = 0.05) -> list[float] 
     return [p["low"], p["high"]]
 
 
-def latency_stats(ms: list[float]) -> dict:
-    if not ms:
-        return {"median": None, "p95": None, "max": None}
-    s = sorted(ms)
-    return {"median": statistics.median(s), "p95": s[min(len(s) - 1, int(math.ceil(0.95 * len(s))) - 1)], "max": s[-1]}
-
-
 def lap_progress(points: np.ndarray, course: Course, goal_index: np.ndarray) -> np.ndarray:
     """Lap progress in [0, 1] of ``points (M, 3)`` heading for goal ``goal_index (M,)``: arc
     length along the lap polyline start -> goal_0 -> ... -> goal_{G-1}, of the point's
@@ -158,7 +166,8 @@ class LapRecord:
 
     ``t0`` is its start on the run's clock; ``goal`` the index of the goal it flies to;
     ``latencies_ms`` its plans' wall times; ``chunks`` its recorded samples (column ->
-    pieces); ``events`` its collision events; ``segments`` its executed plan segments.
+    pieces); ``events`` its collision events; ``segments`` its executed plan segments;
+    ``refusals`` its stalled or late plans (:class:`LapMetrics`, :meth:`record_plan`).
     """
 
     index: int
@@ -176,6 +185,7 @@ class LapRecord:
     entered: dict = field(default_factory=dict)
     rescued: dict = field(default_factory=dict)
     offsets: list | None = None  # adaptive calibration: the offset after each segment's update
+    refusals: list = field(default_factory=list)
 
     def count_plan(self, result) -> None:
         """Warm-start and recovery counts of one plan (a PlanResult, or None: unplannable)."""
@@ -186,6 +196,21 @@ class LapRecord:
             self.entered[s] = self.entered.get(s, 0) + 1
         if result.recovery is not None:
             self.rescued[result.recovery] = self.rescued.get(result.recovery, 0) + 1
+
+    def record_plan(self, index: int, result, late: bool) -> bool:
+        """The outcome of plan ``index`` (a PlanResult, or ``None``: unplannable; ``late``: it
+        took longer than predicted) in this lap: its warm-start and recovery counts
+        (:meth:`count_plan`); a stall (``None`` or infeasible) counts in ``infeasible`` and
+        ``stalls`` and enters ``refusals`` with why (:func:`sim.experiments.reasons.failed`), a
+        late plan that is sent enters it with ``failed == []``. Returns whether it is sent."""
+        self.count_plan(result)
+        why = reasons.failed(result)
+        if why:
+            self.infeasible += 1
+            self.stalls += 1
+        if why or late:
+            self.refusals.append({"plan": int(index), "failed": why, "late": bool(late)})
+        return not why
 
     def add_samples(self, columns: dict[str, np.ndarray], lo: int, hi: int) -> None:
         """Samples ``lo:hi`` of one period's ``columns`` belong to this lap."""
@@ -223,6 +248,9 @@ class LapRecord:
             recovery_entered=dict(self.entered),
             recovery_rescued=dict(self.rescued),
             adaptive_offset_m=None if self.offsets is None else list(self.offsets),
+            refusals=[dict(r, failed=list(r["failed"])) for r in self.refusals],
+            stalls_by_reason=reasons.by_reason(self.refusals, self.late),
+            plan_latency_ms=[round(float(ms), 2) for ms in self.latencies_ms],
         )
 
 

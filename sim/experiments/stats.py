@@ -15,6 +15,11 @@ serialise straight into ``suite.json``. Intervals are two-sided at level ``1 - a
 * :func:`bootstrap_rate` -- collisions per lap with a bootstrap over courses, the alternative to
   the Poisson interval when the rate varies between courses (over-dispersion).
 * :func:`summary` -- min / quantiles / max of a sample (penetration depths, lap times).
+* :func:`latency_stats` -- median, p95 (nearest rank), max and p95 / median of planner latencies.
+* :func:`lap_outcomes` -- what a user meets over a set of laps: lap time over all completed laps,
+  the share of laps with a stall, stalls by reason, pooled latency percentiles.
+* :func:`paired_lap_time_ratios` -- per-course paired ratios of mean lap time over all completed
+  laps against every other planner, bootstrapped over courses.
 * :func:`aggregate` -- a suite's statistics from its courses' ``results.json`` (per planner and
   per family), built from the functions above.
 """
@@ -22,12 +27,15 @@ serialise straight into ``suite.json``. Intervals are two-sided at level ``1 - a
 from __future__ import annotations
 
 import math
+import statistics
 from collections.abc import Sequence
 
 import numpy as np
 from scipy import stats as _st
 
 from torch_mppi import validate
+
+from . import reasons
 
 __all__ = [
     "poisson_rate",
@@ -36,6 +44,11 @@ __all__ = [
     "bootstrap_rate",
     "rate_ratio",
     "summary",
+    "latency_stats",
+    "lap_outcomes",
+    "paired_lap_time_ratios",
+    "with_paired_ratios",
+    "refreshed_summary",
     "aggregate",
     "BASELINE",
 ]
@@ -87,7 +100,7 @@ def proportion(successes: int, trials: int, alpha: float = 0.05) -> dict:
 def _bootstrap(values: np.ndarray, stat, n_boot: int, seed: int, alpha: float) -> tuple[float, float]:
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, len(values), size=(n_boot, len(values)))
-    boots = np.array([stat(values[i]) for i in idx])
+    boots = stat(values[idx], axis=1)  # one row per resample
     return float(np.quantile(boots, alpha / 2)), float(np.quantile(boots, 1 - alpha / 2))
 
 
@@ -213,12 +226,128 @@ def summary(values: Sequence[float]) -> dict:
     }
 
 
-# ---------------------------------------------------------------------------- suites
+def latency_stats(ms: Sequence[float]) -> dict:
+    """Planner latencies [ms]: ``median``, ``p95`` (nearest rank: the smallest value with at
+    least 95 % of the values at or below it), ``max`` and ``p95_over_median`` (the tail a
+    refused plan's recovery adds; ``None`` for a zero median); all ``None`` for no values."""
+    if not len(ms):
+        return {"median": None, "p95": None, "max": None, "p95_over_median": None}
+    s = sorted(float(x) for x in ms)
+    med = statistics.median(s)
+    p95 = s[min(len(s) - 1, int(math.ceil(0.95 * len(s))) - 1)]
+    return {"median": med, "p95": p95, "max": s[-1], "p95_over_median": p95 / med if med > 0 else None}
+
+
+# ---------------------------------------------------------------------------- runs and suites
 def _lap_field(laps: list, name: str):
     """Per-lap values of ``name``, or ``None`` if any lap lacks it (an older results.json)."""
     if any(name not in l for l in laps):
         return None
     return [l[name] for l in laps]
+
+
+def lap_outcomes(laps: Sequence[dict]) -> dict:
+    """What a user meets, from laps as ``results.json`` stores them (one run or a suite's pool):
+
+    * ``lap_time_all_laps_s``: :func:`summary` (``n, min, ..., median, ..., mean``) of the lap
+      times of **all completed laps**, clean or not (a failed lap has no lap time);
+    * ``laps_with_stall``: the share of the laps flown with at least one stall, with its
+      Clopper-Pearson interval (:func:`proportion`);
+    * ``stalls_by_reason``: the laps' ``stalls_by_reason`` added up
+      (:mod:`sim.experiments.reasons`: only the reasons that occurred; ``"late"`` counts late
+      plans, which are stalls only if also refused);
+    * ``planner_latency_ms``: :func:`latency_stats` of every plan of every lap (their
+      ``plan_latency_ms``), plus ``plans``, their number.
+
+    A field the laps lack (an older ``results.json``: ``stalls``, ``stalls_by_reason``,
+    ``plan_latency_ms``) gives ``None``; so do no laps."""
+    laps = list(laps)
+    stalls = _lap_field(laps, "stalls")
+    by = _lap_field(laps, "stalls_by_reason")
+    lat = _lap_field(laps, "plan_latency_ms")
+    ms = None if lat is None else [x for l in lat for x in l]
+    return {
+        "lap_time_all_laps_s": summary([l["lap_time_s"] for l in laps if l["completed"]]),
+        "laps_with_stall": None
+        if stalls is None or not laps
+        else proportion(sum(int(x) > 0 for x in stalls), len(laps)),
+        "stalls_by_reason": None if by is None else reasons.add(by),
+        "planner_latency_ms": None if ms is None else {**latency_stats(ms), "plans": len(ms)},
+    }
+
+
+def _mean_completed(laps: Sequence[dict]) -> float | None:
+    t = [float(l["lap_time_s"]) for l in laps if l["completed"]]
+    return float(np.mean(t)) if t else None
+
+
+#: what :func:`paired_lap_time_ratios` compares, per course
+ALL_LAPS_BASIS = (
+    "median over courses of the per-course ratio of mean lap times over all completed laps "
+    "(clean or not; paired: the same course and noise seed)"
+)
+
+
+def paired_lap_time_ratios(courses: Sequence[tuple], planners: Sequence[str], seed: int = 0) -> dict:
+    """Per planner ``a`` and every other planner ``b``: the ratio ``a / b`` of mean lap times
+    over all completed laps, per course, summarised by the median over courses with a
+    percentile bootstrap interval over courses (:func:`bootstrap_ratio`).
+
+    ``courses`` is a sequence of ``(course id, {planner: laps})`` (laps as in ``results.json``).
+    Returns ``{a: {b: ratio}}`` with ``ratio`` as :func:`bootstrap_ratio` gives it
+    (``estimate, low, high, units, dropped, statistic, level, method``) plus ``basis``,
+    ``course_ids`` and ``per_course`` (the ratio per course flown by both, in that order;
+    ``None`` where either planner completed no lap: dropped), ``courses_slower`` /
+    ``courses_faster`` (per-course ratio above / below 1), and ``ratio_of_pooled_means`` (the
+    mean of all completed laps of ``a`` over those of ``b``, on the courses both flew: a
+    secondary figure, laps of long courses weigh more). One course gives the ratio without an
+    interval."""
+    out: dict = {}
+    for a in planners:
+        out[a] = {}
+        for b in planners:
+            if b == a:
+                continue
+            both = [(cid, p) for cid, p in courses if a in p and b in p]
+            num = [_mean_completed(p[a]) for _, p in both]
+            den = [_mean_completed(p[b]) for _, p in both]
+            per = [None if x is None or not y else x / y for x, y in zip(num, den)]
+            r = bootstrap_ratio(num, den, seed=seed)
+            pooled = [_mean_completed([l for _, p in both for l in p[k]]) for k in (a, b)]
+            out[a][b] = {
+                **r,
+                "basis": ALL_LAPS_BASIS,
+                "ratio_of_pooled_means": None if None in pooled or not pooled[1] else pooled[0] / pooled[1],
+                "course_ids": [cid for cid, _ in both],
+                "per_course": per,
+                "courses_slower": sum(x is not None and x > 1 for x in per),
+                "courses_faster": sum(x is not None and x < 1 for x in per),
+            }
+    return out
+
+
+def with_paired_ratios(planners: dict, course: str) -> dict:
+    """``planners`` (one run's ``{name: summary}``, as in ``results.json``) with each summary's
+    ``lap_time_ratio_all_laps`` set against every other planner of the run
+    (:func:`paired_lap_time_ratios` over the one course ``course``: ratios without an
+    interval). The summaries are copied, not modified."""
+    ratios = paired_lap_time_ratios([(course, {n: s["laps"] for n, s in planners.items()})], list(planners))
+    return {n: {**s, "lap_time_ratio_all_laps": ratios[n]} for n, s in planners.items()}
+
+
+def refreshed_summary(s: dict) -> dict:
+    """One planner's run summary (as in ``results.json``, possibly of an older version) with the
+    user-outcome fields of :meth:`~sim.experiments.closed_loop.ClosedLoopResult.summary`
+    recomputed from its laps (``lap_time_all_laps_s``, ``laps_with_stall``,
+    ``stalls_by_reason``: ``None`` where the laps lack what they need) and ``p95_over_median``
+    added to its ``planner_latency_ms`` when missing; a copy, the input is not modified."""
+    o = lap_outcomes(s.get("laps", []))
+    lat = dict(s.get("planner_latency_ms") or {})
+    if "p95_over_median" not in lat and lat:
+        med, p95 = lat.get("median"), lat.get("p95")
+        lat["p95_over_median"] = p95 / med if med and p95 is not None else None
+    keys = ("lap_time_all_laps_s", "laps_with_stall", "stalls_by_reason")
+    return {**s, **{k: o[k] for k in keys}, **({"planner_latency_ms": lat} if lat else {})}
 
 
 def _planner_aggregate(rows: list[dict], seed: int) -> dict:
@@ -240,6 +369,7 @@ def _planner_aggregate(rows: list[dict], seed: int) -> dict:
         "courses": len(rows),
         "laps_flown": n,
         "laps_completed": len(done),
+        **lap_outcomes(laps),
         "collisions": sum(coll),
         "collisions_per_lap": poisson_rate(sum(coll), n),
         "collisions_per_lap_bootstrap": bootstrap_rate(per_course_events, per_course_laps, seed=seed),
@@ -260,6 +390,7 @@ def _planner_aggregate(rows: list[dict], seed: int) -> dict:
 
 
 def _ratio(courses: list[dict], name: str, seed: int) -> dict | None:
+    """The secondary, clean-lap ratio ``name / no-risk`` (conditioned on clean laps)."""
     rows = [c["results"]["planners"] for c in courses]
     rows = [r for r in rows if name in r and BASELINE in r]
     if not rows:
@@ -270,24 +401,45 @@ def _ratio(courses: list[dict], name: str, seed: int) -> dict | None:
     den = [r[BASELINE][field] for r in rows]
     out = bootstrap_ratio(num, den, seed=seed)
     out["basis"] = "mean lap time on clean laps, per course" if clean else "mean lap time on completed laps, per course"
+    out["conditions_on"] = (
+        f"clean laps only (completed, no stall, no collision) of both planners: every stalled or colliding "
+        f"lap is left out, and {out['dropped']} of {len(rows)} courses without a clean lap of either are dropped; "
+        f"see lap_time_ratio_all_laps for all laps"
+        if clean
+        else f"completed laps (an older results.json without clean laps); "
+        f"{out['dropped']} of {len(rows)} courses dropped"
+    )
     out["per_course"] = [None if a is None or b is None or not b else a / b for a, b in zip(num, den)]
     return out
 
 
+def _course_id(c: dict) -> str:
+    return str(c.get("dir") or f"{c.get('family')}-{c.get('seed')}")
+
+
 def aggregate(courses: list[dict], planners: Sequence[str], seed: int = 0) -> dict:
     """The suite's aggregate from its courses (each ``{"family", "seed", "results"}``, results
-    as in ``results.json``): per planner and per family, laps, collisions, collisions per lap
-    (exact Poisson and bootstrap over courses), the fraction of laps with a collision, every
-    collision's penetration depth, stalls per lap, lap times on completed and clean laps, and
-    the paired lap-time ratio ``planner / no-risk`` per course with a bootstrap interval.
-    Per-lap fields an older ``results.json`` lacks (``stalls``, ``clean``, event ``depth``)
-    give ``None``."""
+    as in ``results.json``): per planner and per family, laps, the user outcomes of
+    :func:`lap_outcomes` (lap time over all completed laps, laps with a stall, stalls by reason,
+    pooled latency percentiles), collisions, collisions per lap (exact Poisson and bootstrap over
+    courses), the fraction of laps with a collision, every collision's penetration depth, stalls
+    per lap, lap times on completed and clean laps, the paired all-laps lap-time ratio against
+    every other planner (``lap_time_ratio_all_laps``: :func:`paired_lap_time_ratios`), and the
+    secondary clean-lap ratio ``planner / no-risk`` (``lap_time_ratio_vs_no-risk``, which says
+    what it conditions on). Per-lap fields an older ``results.json`` lacks (``stalls``,
+    ``clean``, ``stalls_by_reason``, ``plan_latency_ms``, event ``depth``) give ``None``."""
 
     def block(cs):
         per = {}
+        ratios = paired_lap_time_ratios(
+            [(_course_id(c), {n: p["laps"] for n, p in c["results"].get("planners", {}).items()}) for c in cs],
+            planners,
+            seed,
+        )
         for n in planners:
             rows = [c["results"]["planners"][n] for c in cs if n in c["results"].get("planners", {})]
             per[n] = _planner_aggregate(rows, seed)
+            per[n]["lap_time_ratio_all_laps"] = ratios[n]
             if n != BASELINE and BASELINE in planners:
                 per[n][f"lap_time_ratio_vs_{BASELINE}"] = _ratio(cs, n, seed)
         return {"courses": len(cs), "planners": per}
