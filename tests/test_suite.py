@@ -167,6 +167,10 @@ def test_aggregate_numbers():
     assert r["lap_time_s"]["completed"]["n"] == 3 and r["lap_time_s"]["completed"]["max"] == 10.0
     # fields an older results.json lacks are None, not guessed
     assert r["stalls_per_lap"] is None and r["clean_laps"] is None and r["penetration_depth_m"] is None
+    assert r["laps_with_stall"] is None and r["stalls_by_reason"] is None and r["planner_latency_ms"] is None
+    # the headline ratio is over every completed lap of each course (the failed 60 s lap has no lap time)
+    assert r["lap_time_ratio_all_laps"]["no-risk"]["per_course"] == [1.0, 1.0]
+    assert r["lap_time_all_laps_s"]["n"] == 3 and r["lap_time_all_laps_s"]["mean"] == 10.0
     ratio = r["lap_time_ratio_vs_no-risk"]
     assert ratio["per_course"] == pytest.approx([1.1, 1.2]) and ratio["estimate"] == pytest.approx(1.15)
     assert ratio["basis"].startswith("mean lap time on completed laps")
@@ -193,7 +197,7 @@ def test_aggregate_numbers():
             "aggregate": aggregate(cs, ["risk"]),
         }
     )
-    assert "| risk | 1 | 2 (2) | 2 | 1.000 [" in md and "0.0300" in md
+    assert "| risk | 1 | 2 (2) | 9.50 | 9.50 | 1.000 [" in md and "0.0300" in md
 
 
 def test_fan_out_runs_in_process_or_on_the_given_backend():
@@ -299,7 +303,11 @@ def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_pa
     assert flown == ["gates-1/risk"] and doc["complete"]  # only the missing (course, planner) pair
     res = json.loads((out / "gates-1" / "results.json").read_text())
     assert res["complete"] and list(res["planners"]) == ["no-risk", "risk"] and res["requested"] == ["no-risk", "risk"]
-    assert res["planners"]["no-risk"] == part["planners"]["no-risk"] and not (out / "gates-1" / "partial.json").exists()
+    unpaired = lambda s: {k: v for k, v in s.items() if k != "lap_time_ratio_all_laps"}  # noqa: E731
+    assert unpaired(res["planners"]["no-risk"]) == unpaired(part["planners"]["no-risk"])
+    assert not (out / "gates-1" / "partial.json").exists()
+    assert part["planners"]["no-risk"]["lap_time_ratio_all_laps"] == {}  # flown alone: no other planner yet
+    assert set(res["planners"]["no-risk"]["lap_time_ratio_all_laps"]) == {"risk"}  # paired once both are in
     assert res["seed"] == suite.course_noise_seed(0, "gates", 1)
 
 

@@ -31,6 +31,7 @@ from .outdir import check_output_dir, finished_planners, key_differences, run_ke
 from .planners import make_planner, planner_names
 from .replay import replay_path, save_replay
 from .spec import RunSpec
+from .stats import with_paired_ratios
 
 __all__ = ["evaluate", "evaluate_spec", "EvaluationInterrupted", "region_speeds"]
 
@@ -97,7 +98,9 @@ def evaluate_spec(
 
     Returns ``{"course", "seed", "laps", "replan_period", "loop", "run_key", "complete",
     "requested", "planners": {name: summary}}`` (the ``results.json`` schema; see
-    :meth:`ClosedLoopResult.summary` and :func:`~sim.experiments.outdir.run_key`), plus the
+    :meth:`ClosedLoopResult.summary` and :func:`~sim.experiments.outdir.run_key`; each summary
+    also holds ``lap_time_ratio_all_laps``, its mean lap time over all completed laps against
+    every other planner of the report, :func:`sim.experiments.stats.with_paired_ratios`), plus the
     entries of ``meta``. With ``out`` (checked writable before anything is built or flown:
     :func:`~sim.experiments.outdir.check_output_dir`) it also writes ``results.json``,
     ``series_<planner>.npz``, ``replay_<planner>.npz``, a copy of the course file
@@ -239,6 +242,7 @@ class _Evaluation:
             s["obstacle_margin_m"] = margin
         s.update(region_speeds(self.spec.course, r))
         self.report["planners"][name] = s
+        self.report["planners"] = with_paired_ratios(self.report["planners"], self.report["course"])
         self.in_progress.pop(name, None)
         if self.out is not None:
             save_series(self.out / f"series_{name}.npz", r)
@@ -274,7 +278,8 @@ class _Evaluation:
             raise EvaluationInterrupted(self.kept_message()) from None
 
     def finish(self, figures: bool) -> dict:
-        self.report["planners"] = {n: self.report["planners"][n] for n in self.order}
+        planners = {n: self.report["planners"][n] for n in self.order}
+        self.report["planners"] = with_paired_ratios(planners, self.report["course"])  # kept ones included
         self.report["complete"] = True
         if self.out is not None and figures:
             if self.kept:  # the kept runs from their saved series (the file on disk lists every planner by now)

@@ -78,46 +78,93 @@ def _ci(d, fmt=".3f") -> str:
     return f"{_fmt(d['estimate'], fmt)}{ci}"
 
 
+def _pct(d) -> str:
+    """A proportion dict as a percentage with its interval."""
+    if d is None or d.get("estimate") is None:
+        return "-"
+    return f"{100 * d['estimate']:.1f} [{100 * d['low']:.1f}, {100 * d['high']:.1f}]"
+
+
+def _reasons(by) -> str:
+    """``stalls_by_reason`` as ``reason n, ...`` (``-``: not recorded, ``0``: none)."""
+    if by is None:
+        return "-"
+    return ", ".join(f"{k} {v}" for k, v in by.items()) or "0"
+
+
+def _clean_ratio(d) -> str:
+    if d is None:
+        return "-"
+    return f"{_ci(d, '.3f')} ({d.get('units', 0)} courses, {d.get('dropped', 0)} dropped)"
+
+
 def _table(block: dict) -> list[str]:
+    """The headline table (user outcomes first: lap time over all laps, collisions, stalls, the
+    paired all-laps ratio against every other planner; the clean-lap ratio as a secondary
+    column), then the details (refusals by reason, latencies, collision depth, clean laps)."""
+    names = list(block["planners"])
     head = [
         "planner",
         "courses",
         "laps (done)",
-        "collisions",
+        "mean lap s (all laps)",
+        "median lap s (all laps)",
         "coll./lap [95 %]",
-        "laps w/ coll. [95 %]",
-        "max depth m",
         "stalls/lap [95 %]",
-        "lap time s (all)",
-        "lap time s (clean)",
-        "ratio vs no-risk [95 %]",
+        "laps w/ stall % [95 %]",
+        *[f"ratio vs {o} (all laps) [95 %]" for o in names],
     ]
+    if BASELINE in names:  # the secondary ratio
+        head.append(f"clean-lap ratio vs {BASELINE} [95 %] (conditioned on clean laps)")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for n, a in block["planners"].items():
         if not a.get("laps_flown"):
             lines.append(f"| {n} | {a.get('courses', 0)} | 0 |" + " - |" * (len(head) - 3))
             continue
-        depth = a["penetration_depth_m"]
-        lt = a["lap_time_s"]
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    n,
-                    str(a["courses"]),
-                    f"{a['laps_flown']} ({a['laps_completed']})",
-                    str(a["collisions"]),
-                    _ci(a["collisions_per_lap"]),
-                    _ci(a["laps_with_collision"], ".2f"),
-                    _fmt(depth["max"] if depth else None, ".4f"),
-                    _ci(a["stalls_per_lap"], ".2f"),
-                    _fmt(lt["completed"]["median"], ".2f"),
-                    _fmt(lt["clean"]["median"] if lt["clean"] else None, ".2f"),
-                    _ci(a.get(f"lap_time_ratio_vs_{BASELINE}"), ".3f"),
-                ]
-            )
-            + " |"
-        )
+        lt = a.get("lap_time_all_laps_s") or a["lap_time_s"]["completed"]
+        ratios = a.get("lap_time_ratio_all_laps") or {}
+        cells = [
+            n,
+            str(a["courses"]),
+            f"{a['laps_flown']} ({a['laps_completed']})",
+            _fmt(lt["mean"], ".2f"),
+            _fmt(lt["median"], ".2f"),
+            _ci(a["collisions_per_lap"]),
+            _ci(a["stalls_per_lap"], ".3f"),
+            _pct(a.get("laps_with_stall")),
+            *["-" if o == n else _ci(ratios.get(o), ".3f") for o in names],
+        ]
+        if BASELINE in names:
+            cells.append("-" if n == BASELINE else _clean_ratio(a.get(f"lap_time_ratio_vs_{BASELINE}")))
+        lines.append("| " + " | ".join(cells) + " |")
+    head = [
+        "planner",
+        "collisions",
+        "laps w/ coll. [95 %]",
+        "max depth m",
+        "stalls by reason",
+        "latency ms median / p95 / max",
+        "p95 / median",
+        "clean laps",
+        "median lap s (clean)",
+    ]
+    lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for n, a in block["planners"].items():
+        if not a.get("laps_flown"):
+            continue
+        depth, lat, clean = a["penetration_depth_m"], a.get("planner_latency_ms"), a["lap_time_s"]["clean"]
+        cells = [
+            n,
+            str(a["collisions"]),
+            _ci(a["laps_with_collision"], ".2f"),
+            _fmt(depth["max"] if depth else None, ".4f"),
+            _reasons(a.get("stalls_by_reason")),
+            "-" if lat is None else " / ".join(_fmt(lat[k], ".0f") for k in ("median", "p95", "max")),
+            "-" if lat is None else _fmt(lat["p95_over_median"], ".1f"),
+            _fmt(a.get("clean_laps"), "d"),
+            _fmt(clean["median"] if clean else None, ".2f"),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
@@ -132,8 +179,14 @@ def format_markdown(doc: dict) -> str:
         f"{doc['loop'].get('realtime')}, replan from {doc['loop'].get('replan_from')}"
         + ("" if doc.get("complete") else " -- **incomplete**"),
         "",
-        "Lap times are medians; intervals: exact Poisson (collisions, stalls per lap), Clopper-Pearson "
-        "(laps with a collision), percentile bootstrap over courses (lap-time ratio).",
+        "Lap times over all completed laps (clean or not). Ratios: median over courses of the per-course "
+        "ratio of mean lap times (row planner / column planner), paired (same course, same noise seed); the "
+        f"clean-lap ratio vs {BASELINE} conditions on clean laps (no stall, no collision) and drops the courses "
+        "without one. Intervals: exact Poisson (collisions, stalls per lap), Clopper-Pearson (laps with a "
+        "stall, laps with a collision), percentile bootstrap over courses (ratios). Stalls by reason: the "
+        "first exact check a stalled plan failed (collision, bound, progress, stop) or unplannable; `late` "
+        "counts plans that arrived later than predicted (stalls only if also refused). Latencies pooled "
+        "over every plan; `-`: not recorded (an older results.json).",
         "",
         "## All courses",
         "",

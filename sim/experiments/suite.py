@@ -15,8 +15,11 @@ with the same noise seed (paired runs: :func:`sim.experiments.evaluate.evaluate_
   (:func:`sim.experiments.stats.aggregate`), rebuilt from the course files, so a restarted run with the same
   arguments skips the courses already complete in ``out`` (a course made with other
   arguments is an error, never mixed in; a ``partial.json`` of other arguments is ignored and
-  its planners are flown again);
-* ``suite.md``: the aggregate as Markdown tables (:func:`sim.experiments.report.format_markdown`);
+  its planners are flown again); :func:`reaggregate` recomputes it from the laps it holds (an
+  older ``suite.json`` too: ``benchmarks/recompute_suite.py``);
+* ``suite.md``: the aggregate as Markdown tables (:func:`sim.experiments.report.format_markdown`:
+  user outcomes first -- lap time over all laps, collisions, stalls, laps with a stall, the
+  paired ratio against every other planner -- then stalls by reason and latency percentiles);
 * ``paths_<family>.png`` (flown paths per course, collisions as red dots) and ``rates.png``
   (collisions per lap and the lap-time ratio per family, with 95 % intervals):
   :func:`sim.experiments.plots.plot_suite`.
@@ -62,7 +65,7 @@ from .outdir import (
 from .planners import planner_names
 from .report import format_markdown
 from .spec import RunSpec, loop_config
-from .stats import aggregate
+from .stats import aggregate, refreshed_summary, with_paired_ratios
 
 __all__ = [
     "SUITE_SCHEMA",
@@ -72,6 +75,7 @@ __all__ = [
     "scaled_noise",
     "write_vehicle_toml",
     "unplannable_goal",
+    "reaggregate",
 ]
 
 SUITE_SCHEMA = 1
@@ -176,12 +180,13 @@ def _fly_run(
 
 def _course_report(base: dict, names: list, planners: dict) -> dict:
     """A course's complete ``results.json`` from one of its one-planner reports (``base``: the
-    fields common to all planners of the course) and every planner's summary, in ``names`` order."""
+    fields common to all planners of the course) and every planner's summary, in ``names`` order,
+    with the paired ratios between them (as :func:`~sim.experiments.evaluate.evaluate_spec`)."""
     return {
         **{k: v for k, v in base.items() if k not in ("requested", "planners", "complete")},
         "complete": True,
         "requested": list(names),
-        "planners": {n: planners[n] for n in names},
+        "planners": with_paired_ratios({n: planners[n] for n in names}, base["course"]),
     }
 
 
@@ -382,6 +387,27 @@ class _SuiteRun:
                 + " (a restart with the same arguments skips them; suite.json was not written)"
                 + (f"; last course: {e}" if str(e) else "")
             ) from None
+
+
+def reaggregate(doc: dict) -> dict:
+    """A ``suite.json`` document (possibly written by an older version) with what this version
+    derives from its laps recomputed: every course's per-planner summaries
+    (:func:`~sim.experiments.stats.refreshed_summary` and the paired ratios between the
+    planners, :func:`~sim.experiments.stats.with_paired_ratios`) and the ``aggregate``
+    (:func:`~sim.experiments.stats.aggregate`, with the suite's seed). What the laps do not
+    record (an older file: per-plan stall reasons, per-plan latencies) comes out ``None``. The
+    input is not modified; ``ValueError`` if ``doc`` is not a suite document."""
+    if not (isinstance(doc, dict) and isinstance(doc.get("courses"), list) and isinstance(doc.get("planners"), list)):
+        raise ValueError("doc must be a suite.json document (with 'courses' and 'planners' lists)")
+    courses = []
+    for c in doc["courses"]:
+        res = c.get("results") if isinstance(c, dict) else None
+        if not isinstance(res, dict) or not isinstance(res.get("planners"), dict):
+            raise ValueError(f"course {c.get('dir') if isinstance(c, dict) else c!r}: no 'results' with 'planners'")
+        planners = {n: refreshed_summary(p) for n, p in res["planners"].items()}
+        course = res.get("course") or c.get("dir") or f"{c.get('family')}-{c.get('seed')}"
+        courses.append({**c, "results": {**res, "planners": with_paired_ratios(planners, course)}})
+    return {**doc, "courses": courses, "aggregate": aggregate(courses, doc["planners"], seed=int(doc.get("seed", 0)))}
 
 
 def _write_suite(out: Path, args: dict, courses: list[tuple], excluded: list, figures: bool) -> dict:
