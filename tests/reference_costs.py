@@ -11,7 +11,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from torch_mppi.costs import FlatnessConstraints, GoalCost, ObstacleCost, PenetrationCost, ProgressCost, RiskCost
+from torch_mppi.costs import (
+    BoundClearanceCost,
+    FlatnessConstraints,
+    GoalCost,
+    ObstacleCost,
+    PenetrationCost,
+    ProgressCost,
+    RiskCost,
+)
 from torch_mppi.trajectory import TrajectoryBatch
 
 
@@ -43,6 +51,11 @@ def integrand(term, batch: TrajectoryBatch, goal) -> Tensor:
     if isinstance(term, RiskCost):
         d_obs = (d - term.radius).clamp(min=term.min_clearance)
         return (term.estimator(batch).unsqueeze(-1) / d_obs - 1.0).clamp(min=0)
+    if isinstance(term, BoundClearanceCost):
+        # min(d_hat, the start's exact clearance) as a distance, minus the distance at each time
+        c0 = term.world.signed_distance(batch.pos[:, 0].double(), radius=term.radius).to(d.dtype)
+        need = torch.minimum(term.estimator(batch), c0) + term.radius
+        return (need.unsqueeze(-1) - d).clamp(min=0)
     raise TypeError(f"no reference form for {type(term).__name__}")
 
 

@@ -63,6 +63,11 @@ Terms
   sample already touching an obstacle gets a large finite risk (``~ d_hat_H / 1 mm``) instead of
   a division by zero or a negative, "safe-looking" ratio; the obstacle term penalises it anyway.
 
+* :class:`BoundClearanceCost` -- ``w_bound integral max(0, min(d_hat, d_obs(0)) - d_obs(t)) dt``
+  [m s] (issue #27): the bound-clearance rule of the exact check (:mod:`torch_mppi.safety`) as a
+  soft constraint with the same ``d_hat`` and the same ``min(d_hat, d(0))`` form, so that MPPI
+  searches where the check will accept; ``d_obs(0)`` is the start's exact clearance.
+
 Terms that need the distance field read the samples' ``distance`` (filled by the planner from
 the world's ESDF); call ``batch.with_distance(world.esdf(batch.pos))`` when using them directly.
 """
@@ -93,6 +98,7 @@ __all__ = [
     "ObstacleCost",
     "PenetrationCost",
     "RiskCost",
+    "BoundClearanceCost",
     "GOAL_METRICS",
     "fused_estimator",
     "call_estimator",
@@ -434,10 +440,10 @@ class RiskCost(CostTerm):
             if context.start is not None
             else (lambda s: call_estimator(est, s.batch, inputs))
         )
-        r, m = self.radius, self.min_clearance
+        r, m, key = self.radius, self.min_clearance, ("d_hat", id(est))
 
         def rho(samples: Samples) -> Tensor:
-            d_hat = d_hat_of(samples)  # (N,)
+            d_hat = samples.memo(key, d_hat_of)  # (N,), shared with the bound-clearance term
             d_obs = (_need_distance(samples, "RiskCost") - r).clamp_(min=m)  # (K, N)
             return torch.div(d_hat, d_obs).sub_(1.0).clamp_(min=0)
 
@@ -445,6 +451,52 @@ class RiskCost(CostTerm):
 
     def __repr__(self) -> str:
         return f"RiskCost(weight={self.weight:g}, estimator={self.estimator!r})"
+
+
+class BoundClearanceCost(CostTerm):
+    """``w_bound integral max(0, min(d_hat, d_obs(0)) - d_obs(t)) dt`` [m s]: the exact check's
+    bound-clearance rule as a soft constraint (module doc).
+
+    ``d_hat (N,)`` is the risk term's (the same estimator and fold; computed once per iteration
+    for both), ``d_obs(t) = d(x(t)) - radius`` the clearance the samples' distance gives (the
+    planner's interval bound, :mod:`torch_mppi.clearance`), ``d_obs(0)`` the exact clearance of
+    the plan's start (``world.signed_distance``), as the check reads it. Linear in the shortfall,
+    zero where the check's rule holds.
+    """
+
+    name = "bound"
+
+    def __init__(self, weight: float, estimator: RiskEstimator, radius: float, world):
+        super().__init__(weight)
+        if not callable(estimator):
+            raise TypeError(f"BoundClearanceCost.estimator must be a RiskEstimator, got {estimator!r}")
+        if not callable(getattr(world, "signed_distance", None)):
+            validate.fail("BoundClearanceCost.world", "a World (the start's exact clearance)", world)
+        self.estimator, self.world = estimator, world
+        self.radius = _finite(radius, "BoundClearanceCost.radius")
+
+    def prepare(self, context: PlanContext) -> Integrand:
+        est, inputs, r = self.estimator, context.inputs, self.radius
+        d_hat_of = (
+            fused_estimator(est, context)
+            if context.start is not None
+            else (lambda s: call_estimator(est, s.batch, inputs))
+        )
+        key = ("d_hat", id(est))
+        if context.start is not None:
+            c0 = float(self.world.signed_distance(context.start[0].double(), radius=r))
+            start_clearance = lambda samples: c0  # noqa: E731
+        else:  # trajectories with no common start: each one's first sample
+            start_clearance = lambda samples: _need_distance(samples, "BoundClearanceCost")[0] - r  # noqa: E731
+
+        def shortfall(samples: Samples) -> Tensor:
+            need = samples.memo(key, d_hat_of).clamp(max=start_clearance(samples)) + r  # (N,) as a distance
+            return torch.sub(need, _need_distance(samples, "BoundClearanceCost")).clamp_(min=0)
+
+        return shortfall
+
+    def __repr__(self) -> str:
+        return f"BoundClearanceCost(weight={self.weight:g}, estimator={self.estimator!r})"
 
 
 def call_estimator(estimator, batch: TrajectoryBatch, inputs=None) -> Tensor:

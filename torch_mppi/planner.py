@@ -52,9 +52,11 @@ import torch
 from torch import Tensor
 
 from . import validate
+from .clearance import CLEARANCE_MODES, make_clearance
 from .cost_model import CostModel, PlanCost, build_samples
 from .costs import (
     GOAL_METRICS,
+    BoundClearanceCost,
     CostTerm,
     FlatnessConstraints,
     GoalCost,
@@ -82,8 +84,19 @@ from .validate import fmt_point
 from .warm_start import WarmStarts, pick
 from .world import World
 
-__all__ = ["PlannerConfig", "PlanResult", "MPPIPlanner", "StartStateError", "MAX_CHECK_DT", "THRUST_AUTHORITY"]
+__all__ = [
+    "CHECKS",
+    "PlannerConfig",
+    "PlanResult",
+    "MPPIPlanner",
+    "StartStateError",
+    "MAX_CHECK_DT",
+    "THRUST_AUTHORITY",
+]
 
+
+#: the parts of the exact check a plan can fail (:attr:`PlanResult.failed_checks`), in order
+CHECKS = ("collision", "bound", "progress", "stop")
 
 #: share of the vehicle's full thrust the planner may use (:meth:`PlannerConfig.for_vehicle`):
 #: the controller keeps 20 % authority to correct tracking errors
@@ -185,6 +198,21 @@ class PlannerConfig:
             and the first feasible one is the plan (source ``"ranked_sample"``; 0 = off, the
             default, as in the paper). Work the MPPI run has already done: a feasible plan it
             found instead of an infeasible one (issue #22; before any recovery stage).
+        clearance: what the clearance-reading cost terms (obstacle, penetration, risk, bound) see
+            as the samples' distance (issue #27, :mod:`torch_mppi.clearance`): ``"interval"``
+            (the default: at each sample time a lower bound of the field over the intervals next
+            to it, so a sample the cost scores as clear is clear for the exact check) or
+            ``"samples"`` (the ESDF at the sample times only, blind between them: :meth:`paper`).
+        clearance_dt: the interval bound's refinement step [s] (the exact check's 0.01 s).
+        clearance_refine: intervals whose coarse bound of the sphere's clearance is below
+            ``obstacle_margin`` plus this [m] are refined; above it the terms read a looser (still
+            lower) bound. 0.04 m: above the bounds the risk term meets (the v_max-linear model's
+            bound at 3 m/s is 0.035 m, the MLP's 0.005 m).
+        w_bound: weight of the bound-clearance term (:class:`~torch_mppi.costs.BoundClearanceCost`,
+            the check's bound-clearance rule as a soft constraint; on where the rule is on).
+        recovery_budget_ms: the recovery ladder's CPU-time budget [ms] (``None``: bounded by
+            its iterations only): a stage is not started once the plan's CPU time has passed it,
+            and a running stage stops at it (:mod:`torch_mppi.recovery`).
     """
 
     P: int = 2
@@ -229,6 +257,11 @@ class PlannerConfig:
     elites: int = 0
     sigma_start: float = 1.0
     fallback_samples: int = 0
+    clearance: str = "interval"
+    clearance_dt: float = 0.01
+    clearance_refine: float = 0.04
+    w_bound: float = 1000.0
+    recovery_budget_ms: float | None = None
 
     def __post_init__(self):
         name = lambda f: f"PlannerConfig.{f}"  # noqa: E731
@@ -290,6 +323,17 @@ class PlannerConfig:
         put("elites", validate.integer(self.elites, name("elites"), min=0, max=self.N))
         put("sigma_start", validate.number(self.sigma_start, name("sigma_start"), positive=True, max=100.0))
         put("fallback_samples", validate.integer(self.fallback_samples, name("fallback_samples"), min=0, max=self.N))
+        put("clearance", validate.one_of(self.clearance, name("clearance"), CLEARANCE_MODES))
+        put("clearance_dt", validate.number(self.clearance_dt, name("clearance_dt"), positive=True, max=10.0))
+        put(
+            "clearance_refine", validate.number(self.clearance_refine, name("clearance_refine"), nonneg=True, max=100.0)
+        )
+        put("w_bound", validate.number(self.w_bound, name("w_bound"), nonneg=True, max=1e9))
+        if self.recovery_budget_ms is not None:
+            put(
+                "recovery_budget_ms",
+                validate.number(self.recovery_budget_ms, name("recovery_budget_ms"), positive=True, max=1e9),
+            )
 
     @classmethod
     def paper(cls, **overrides) -> PlannerConfig:
@@ -311,6 +355,7 @@ class PlannerConfig:
                     recovery=False,
                     stop_clearance=False,
                     bound_clearance=False,
+                    clearance="samples",
                 ),
                 **overrides,
             }
@@ -415,6 +460,9 @@ class PlanResult:
             ``"ranked_sample"`` (one of the last iteration's samples: ``fallback_samples``).
         stop_ok: the stop keeps the hover clearance (always True without ``stop_clearance``);
             the third part of ``feasible``.
+        bound_ok: the plan keeps its own bound ``d_hat`` from every obstacle, or never gets
+            closer than it starts (the bound-clearance rule; always True without it, and not
+            judged for a plan that collides); the fourth part of ``feasible``.
         warm_start: the warm-start candidate MPPI started from: ``"given"`` (the caller's),
             ``"straight"``, ``"route<s>"`` (route lookahead ``s`` m) or ``"stop"``.
         recovery: the recovery stage that produced the plan (``"sigma"``, ``"samples"``,
@@ -454,6 +502,7 @@ class PlanResult:
     a0: Tensor
     goal: Tensor
     stop_ok: bool = True
+    bound_ok: bool = True
     warm_start: str = "given"
     recovery: str | None = None
     recovery_tried: tuple[str, ...] = ()
@@ -489,6 +538,13 @@ class PlanResult:
     @property
     def horizon(self) -> float:
         return self.coefficients.shape[0] * self.T
+
+    @property
+    def failed_checks(self) -> tuple[str, ...]:
+        """The parts of the exact check the plan failed, in the order of :data:`CHECKS`
+        (``"collision"``, ``"bound"``, ``"progress"``, ``"stop"``); empty for a feasible plan."""
+        ok = (self.collision_free, self.bound_ok, self.progress_ok, self.stop_ok)
+        return tuple(name for name, passed in zip(CHECKS, ok) if not passed)
 
     @property
     def stall(self) -> bool:
@@ -605,6 +661,8 @@ def _terms(world: World, c: PlannerConfig, risk, extra_terms) -> tuple[CostTerm,
         if hasattr(risk, "check_horizon"):  # a learned bound is only valid for its trained horizon
             risk.check_horizon(c.horizon)
         terms.append(RiskCost(c.w_risk, risk, r))
+        if c.bound_clearance is not False:  # the bound-clearance rule, priced (issue #27)
+            terms.append(BoundClearanceCost(c.w_bound, risk, r, world))
     for i, t in enumerate(extra_terms):
         if not isinstance(t, CostTerm):
             raise TypeError(f"extra_terms[{i}] must be a torch_mppi.costs.CostTerm, got {type(t).__name__}")
@@ -657,6 +715,18 @@ class MPPIPlanner:
         self._risk, self._extra = risk, tuple(extra_terms)
         c = config
         self._esdf = world.esdf.to(dtype=dtype)
+        # what the cost terms read as the samples' distance (torch_mppi.clearance)
+        self._clearance = make_clearance(
+            c.clearance,
+            self._esdf,
+            c.P,
+            c.T,
+            c.K,
+            c.vehicle_radius,
+            c.clearance_dt,
+            c.obstacle_margin + c.clearance_refine,
+            dtype,
+        )
         t64 = torch.linspace(0.0, c.horizon, c.K, dtype=torch.float64)
         basis = sample_basis(c.P, c.T, t64, 3, torch.float64)  # (4, K, 6P)
         M = boundary_map(c.P, c.T, torch.float64)  # (6P, P+5)
@@ -748,15 +818,16 @@ class MPPIPlanner:
 
     def trajectories(self, waypoints: Tensor, start: Tensor) -> TrajectoryBatch:
         """Sample the trajectories of waypoint sets ``(N, P, 3)`` from start state ``start``
-        ``(3, 3)`` = rows (p0, v0, a0), with the ESDF distance: a :class:`TrajectoryBatch` of
-        views of the planner's time-major samples (:meth:`samples`)."""
+        ``(3, 3)`` = rows (p0, v0, a0), with the distance the cost terms read
+        (``PlannerConfig.clearance``): a :class:`TrajectoryBatch` of views of the planner's
+        time-major samples (:meth:`samples`)."""
         return self.samples(waypoints, start).batch
 
     def samples(self, waypoints: Tensor, start: Tensor) -> Samples:
         """The planner's time-major :class:`~torch_mppi.samples.Samples` of waypoint sets
-        ``(N, P, 3)`` from ``start (3, 3)``, with the ESDF distance: one matrix product and one
-        distance lookup."""
-        return build_samples(self._A, self._esdf, start, waypoints, self._t, self._wq)
+        ``(N, P, 3)`` from ``start (3, 3)``, with the distance the cost terms read
+        (``PlannerConfig.clearance``: the interval bound by default, :mod:`torch_mppi.clearance`)."""
+        return build_samples(self._A, self._clearance, start, waypoints, self._t, self._wq)
 
     def context(self, start: Tensor | None, goal: Tensor | None = None, inputs=None) -> PlanContext:
         """The :class:`~torch_mppi.samples.PlanContext` of a plan from ``start (3, 3)`` (rows p0,
@@ -788,7 +859,7 @@ class MPPIPlanner:
     def plan_cost(self, context: PlanContext) -> PlanCost:
         """The cost function of one plan, ``waypoints (N, P, 3) -> S (N,)``: every term prepared
         for ``context`` once (a risk estimator folds its start-dependent work here)."""
-        return self.cost_model.bind(context, self._A, self._esdf)
+        return self.cost_model.bind(context, self._A, self._clearance)
 
     def total_cost(self, batch: Samples | TrajectoryBatch, goal, out: Tensor | None = None) -> Tensor:
         """Total cost ``S (N,)`` of a batch toward ``goal (3,)`` (or a :class:`PlanContext`).
@@ -972,6 +1043,7 @@ class MPPIPlanner:
             a0=a0,
             goal=cost.context.goal,
             stop_ok=chosen.stop_ok,
+            bound_ok=chosen.bound_ok,
             warm_start=winner,
             recovery=stage,
             recovery_tried=tried,

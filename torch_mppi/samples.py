@@ -121,6 +121,15 @@ class Samples:
         self.K, self.N = t.shape[0], X.shape[2]
         self.distance: Tensor | None = None
         self._ws = workspace
+        self._memo: dict = {}
+
+    def memo(self, key, compute):
+        """``compute(self)`` once per samples object for ``key``: what several terms derive
+        alike (the risk term and the bound-clearance term read the same ``d_hat``)."""
+        v = self._memo.get(key)
+        if v is None:
+            v = self._memo[key] = compute(self)
+        return v
 
     def buffer(self, name: str, shape: tuple[int, ...]) -> Tensor:
         """An uninitialised tensor ``shape`` for a result derived from these samples: a reused

@@ -1,0 +1,186 @@
+"""The cost sees what the exact check sees (issue #27): a sample the cost scores as clear and
+within its bound passes the exact check.
+
+Over random worlds (boxes with yaw, cylinders, spheres, thin walls, some below the ceiling so the
+3-D layer is used), random starts in motion and random waypoint samples, every sample whose
+obstacle and penetration terms are zero must be collision-free for the exact check (python-fcl on
+the swept sphere), and of those whose bound-clearance term is zero too, >= 99.9 % must pass the
+check's bound rule. The blind field (``clearance="samples"``, the ESDF at the sample times only)
+must fail the same test: that is what makes it a test of the interval bound.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from torch_mppi import Box, Cylinder, MPPIPlanner, PlannerConfig, Sphere, World
+from torch_mppi.clearance import hermite_weights, interval_bound
+from torch_mppi.costs import call_estimator
+from torch_mppi.trajectory import evaluate, min_jerk_coefficients
+
+BOUNDS = ((0.0, 0.0, 0.0), (6.0, 4.0, 1.5))
+
+
+class SpeedBound:
+    """A per-sample bound that grows with the sample's top speed (like the v_max-linear model)."""
+
+    def __init__(self, base: float, slope: float):
+        self.base, self.slope = base, slope
+
+    def __call__(self, batch):
+        return self.base + self.slope * batch.vel.norm(dim=-1).amax(-1)
+
+
+def random_world(rng: np.random.Generator) -> World:
+    obstacles = []
+    for _ in range(int(rng.integers(6, 14))):
+        c = rng.uniform((1.0, 0.3, 0.0), (5.5, 3.7, 0.0))
+        kind = rng.integers(4)
+        low = rng.random() < 0.25  # some stop below the ceiling: the ESDF's 3-D layer
+        h = 0.9 if low else 1.5
+        if kind == 0:
+            obstacles.append(
+                Box((c[0], c[1], h / 2), tuple(rng.uniform(0.05, 0.5, 2)) + (h,), yaw=rng.uniform(0, math.pi))
+            )
+        elif kind == 1:
+            obstacles.append(Cylinder((c[0], c[1], h / 2), radius=float(rng.uniform(0.03, 0.2)), height=h))
+        elif kind == 2:  # a thin wall
+            obstacles.append(
+                Box((c[0], c[1], h / 2), (0.02, float(rng.uniform(0.3, 1.0)), h), yaw=rng.uniform(0, math.pi))
+            )
+        else:
+            obstacles.append(Sphere((c[0], c[1], float(rng.uniform(0.3, 1.2))), radius=float(rng.uniform(0.05, 0.2))))
+    return World(obstacles, BOUNDS)
+
+
+@functools.lru_cache(maxsize=32)
+def world_of(seed: int) -> World:
+    return random_world(np.random.default_rng(seed))
+
+
+def scene(seed: int, clearance: str, n: int = 160):
+    """A world, a planner on it with a per-sample bound, a clear start in motion and ``n``
+    waypoint samples around the line ahead."""
+    world = world_of(seed)
+    rng = np.random.default_rng([seed, 1])
+    risk = SpeedBound(float(rng.uniform(0.005, 0.02)), float(rng.uniform(0.0, 0.01)))
+    config = PlannerConfig.fast(
+        clearance=clearance, N=n, goal_metric="euclidean", warm_start_candidates=False, recovery=False
+    )
+    planner = MPPIPlanner(world, config, risk=risk)
+    while True:
+        p0 = rng.uniform((0.4, 1.0, 0.5), (1.5, 3.0, 1.0))
+        if float(world.signed_distance(torch.tensor(p0), radius=config.vehicle_radius)) > 0.02:
+            break
+    v0 = np.array([rng.uniform(0.5, 2.5), rng.uniform(-0.5, 0.5), 0.0])
+    a0 = np.append(rng.normal(0, 1.0, 2), 0.0)
+    r1 = p0 + np.array([rng.uniform(1.0, 2.0), rng.uniform(-0.5, 0.5), 0.0])
+    R = torch.tensor(np.stack([r1, r1 + np.array([rng.uniform(1.0, 2.0), rng.uniform(-0.5, 0.5), 0.0])]))
+    samples = R.float() + torch.from_numpy(rng.normal(0, (0.3, 0.3, 0.05), (n, 2, 3))).float()
+    lo, hi = torch.tensor(BOUNDS[0]) + 0.3, torch.tensor(BOUNDS[1]) - 0.3
+    samples = torch.maximum(torch.minimum(samples, hi), lo)
+    start = torch.tensor(np.stack([p0, v0, a0]), dtype=torch.float32)
+    return planner, start, samples
+
+
+def verdicts(planner: MPPIPlanner, start: torch.Tensor, samples: torch.Tensor):
+    """Per sample: (scored clear, scored within bound, exact collision-free, exact bound rule)."""
+    goal = samples[0, -1]
+    cost = planner.plan_cost(planner.context(start, goal))
+    terms = cost.breakdown(samples)
+    clear = (terms["obstacle"] == 0) & (terms["penetration"] == 0)
+    within = terms["bound"] == 0
+    d_hat = call_estimator(planner.risk, planner.trajectories(samples, start))
+    r = planner.config.vehicle_radius
+    d0 = float(planner.world.signed_distance(start[0].double(), radius=r))
+    free, bound_ok = [], []
+    p0, v0, a0 = start.double()
+    for i in range(len(samples)):
+        coeffs = min_jerk_coefficients(p0, v0, a0, samples[i].double(), planner.config.T)
+        clearance, ok = planner.exact_check(coeffs)
+        free.append(ok)
+        bound_ok.append(ok and clearance >= min(float(d_hat[i]), d0) - 1e-9)
+    return clear.numpy(), within.numpy(), np.array(free), np.array(bound_ok)
+
+
+def tally(clearance: str, seeds) -> dict:
+    out = {"clear": 0, "clear_colliding": 0, "within": 0, "within_bound_failed": 0, "colliding": 0}
+    for seed in seeds:
+        clear, within, free, bound_ok = verdicts(*scene(seed, clearance))
+        out["clear"] += int(clear.sum())
+        out["clear_colliding"] += int((clear & ~free).sum())
+        both = clear & within
+        out["within"] += int(both.sum())
+        out["within_bound_failed"] += int((both & ~bound_ok).sum())
+        out["colliding"] += int((~free).sum())
+    return out
+
+
+SEEDS = range(24)
+
+
+@pytest.fixture(scope="module")
+def interval_tally():
+    return tally("interval", SEEDS)
+
+
+def test_interval_cost_agrees_with_exact_check(interval_tally):
+    t = interval_tally
+    # the scenes are not trivial: many samples collide, many are clear
+    assert t["colliding"] > 300 and t["clear"] > 1000 and t["within"] > 1000, t
+    assert t["clear_colliding"] == 0, t
+    assert t["within_bound_failed"] <= 0.001 * t["within"], t
+
+
+def test_blind_cost_fails_the_same_test(interval_tally):
+    t = tally("samples", SEEDS)
+    assert t["clear_colliding"] > 0 or t["within_bound_failed"] > 0.001 * t["within"], t
+    # and the interval bound does not buy its agreement by calling everything unclear
+    assert interval_tally["clear"] >= 0.8 * t["clear"], (interval_tally, t)
+
+
+@settings(max_examples=8, deadline=None, derandomize=True)
+@given(seed=st.integers(1000, 10**6))
+def test_interval_cost_never_calls_a_colliding_sample_clear(seed):
+    clear, _, free, _ = verdicts(*scene(seed, "interval", n=64))
+    assert not (clear & ~free).any()
+
+
+def test_interval_bound_is_a_lower_bound_of_the_distance_to_a_set():
+    """The ball cover (module doc) never exceeds the true minimum over the chord, for a point
+    set: random points, chords and their exact minimum distance."""
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    a, b = torch.rand(2000, 3, generator=g, dtype=torch.float64), torch.rand(2000, 3, generator=g, dtype=torch.float64)
+    s = torch.linspace(0, 1, 2001, dtype=torch.float64)
+    chord = a[:, None] + s[None, :, None] * (b - a)[:, None]  # (M, S, 3)
+    dist = lambda q: torch.cdist(q.reshape(-1, 3), pts).amin(-1).reshape(q.shape[:-1])  # noqa: E731
+    true_min = dist(chord).amin(-1)
+    bound = interval_bound(dist(a), dist(b), ((b - a) ** 2).sum(-1))
+    assert bool((bound <= true_min + 1e-12).all())
+    # and it is much tighter than the Lipschitz bound on average
+    lips = (dist(a) + dist(b) - (b - a).norm(dim=-1)) / 2
+    assert float((true_min - bound).mean()) < 0.5 * float((true_min - lips).mean())
+
+
+def test_hermite_weights_reproduce_the_spline_inside_an_interval():
+    c = min_jerk_coefficients(
+        torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64),
+        torch.tensor([1.0, 0.5, 0.0], dtype=torch.float64),
+        torch.tensor([0.0, 2.0, 0.0], dtype=torch.float64),
+        torch.tensor([[2.0, 1.0, 0.5], [3.0, -1.0, 0.5]], dtype=torch.float64),
+        2.5,
+    )
+    W = hermite_weights(10, 0.1)
+    for t0 in (0.0, 1.3, 2.45, 4.9):  # 2.45: across the waypoint at 2.5 s
+        p, v, a = evaluate(c, 2.5, torch.tensor([t0, t0 + 0.1], dtype=torch.float64), 2)
+        rows = torch.stack([p[0], p[1], v[0], v[1], a[0], a[1], torch.zeros(3), torch.zeros(3)])
+        t = t0 + torch.arange(11, dtype=torch.float64) * 0.01
+        assert torch.allclose(W @ rows, evaluate(c, 2.5, t, 0)[0], atol=1e-6)
