@@ -18,7 +18,12 @@ BOUNDS = ((-1.0, -2.0, 0.0), (6.0, 3.0, 1.5))
 Z = 0.75
 START = ((0.0, 0.0, Z), (1.0, 0.5, 0.0), (0.0, 0.0, 0.0))
 GOAL = (4.0, 1.0, Z)
-REFERENCE = Path(__file__).parent / "data" / "issue22_reference.json"
+#: the references, one per torch build and CPU vector unit they were made on (AVX2 first: the
+#: one a build without its own reference is compared with, to a tolerance)
+REFERENCES = (
+    Path(__file__).parent / "data" / "issue22_reference.json",
+    Path(__file__).parent / "data" / "issue22_reference_avx512.json",
+)
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "crazyflie2_mlp"
 
 
@@ -69,10 +74,12 @@ def test_presets_bit_for_bit_unchanged(gap_world, mlp, name):
     build and CPU vector unit the reference was made with (tests/data/make_issue22_reference.py);
     elsewhere the reduction order of vectorised float32 sums differs by a few ulps, so there the
     check is to 2e-5 relative, far below what any change of the algorithm moves (percents)."""
-    cfg = PlannerConfig.fast() if name.startswith("fast") else PlannerConfig.paper()
+    # fast() before issue 27's cost (the interval clearance, the bound-clearance term)
+    cfg = PlannerConfig.fast(clearance="samples", w_bound=0.0) if name.startswith("fast") else PlannerConfig.paper()
     risk = mlp if name.endswith("mlp") else ConstantRisk(0.03)
     planner = MPPIPlanner(gap_world, cfg, risk=risk)
-    doc = json.loads(REFERENCE.read_text())
+    docs = [json.loads(p.read_text()) for p in REFERENCES]
+    doc = next((d for d in docs if _same_build(d)), docs[0])
     plans = [p for p in doc["plans"] if p["name"] == name]
     assert len(plans) == 2
     for ref in plans:

@@ -66,11 +66,15 @@ def mppi(
     sigma: Tensor,
     temperature: float,
     keep_last: bool = False,
+    deadline: float | None = None,
 ) -> MPPIRun:
     """``n_iter`` MPPI iterations of ``N`` samples from ``R (P, 3)`` under ``cost`` (waypoint
     sets ``(N, P, 3)`` -> ``(N,)``, e.g. a :class:`~torch_mppi.cost_model.PlanCost`).
     ``keep_last``: also return the last iteration's samples and costs (for a viewer; one copy of
-    ``N x P x 3`` numbers after the loop, nothing inside it)."""
+    ``N x P x 3`` numbers after the loop, nothing inside it). ``deadline``: a thread CPU time
+    (``time.thread_time()``) after which no further iteration starts once one more iteration (as
+    long as the last) would pass it; at least one runs. The noise is drawn for ``n_iter``
+    iterations up front, so a run that stopped after ``k`` equals ``n_iter=k``'s first ``k``."""
     P = R.shape[0]
     # all the noise of this call at once; sample 0 of every iteration is the current mean
     eps = torch.randn(n_iter, N, P, 3, generator=generator, dtype=R.dtype).mul_(sigma)
@@ -79,11 +83,26 @@ def mppi(
     S = torch.empty(n_iter, N, dtype=R.dtype)
     inv_lam = -1.0 / temperature
     NP3 = P * 3
-    for k in range(n_iter):
-        torch.add(R, eps[k], out=samples[k])
-        cost(samples[k], out=S[k])  # all N trajectories at once
-        w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
-        R = R + (w @ eps[k].view(N, NP3)).view(P, 3)
+    done = n_iter
+    if deadline is None:
+        for k in range(n_iter):
+            torch.add(R, eps[k], out=samples[k])
+            cost(samples[k], out=S[k])  # all N trajectories at once
+            w = torch.softmax(S[k] * inv_lam, dim=0)  # exp(-(S - min S)/lambda), normalised
+            R = R + (w @ eps[k].view(N, NP3)).view(P, 3)
+    else:  # the same loop with the clock read between iterations
+        t = time.thread_time()
+        for k in range(n_iter):
+            torch.add(R, eps[k], out=samples[k])
+            cost(samples[k], out=S[k])
+            w = torch.softmax(S[k] * inv_lam, dim=0)
+            R = R + (w @ eps[k].view(N, NP3)).view(P, 3)
+            now = time.thread_time()
+            if now + (now - t) > deadline and k + 1 < n_iter:
+                done = k + 1
+                break
+            t = now
+        samples, S = samples[:done], S[:done]
     best = int(S.argmin())
     return MPPIRun(
         R,
@@ -92,8 +111,8 @@ def mppi(
         float(1.0 / (w * w).sum()),
         last_samples=samples[-1].clone() if keep_last else None,
         last_costs=S[-1].clone() if keep_last else None,
-        iterations=n_iter,
-        evaluations=n_iter * N,
+        iterations=done,
+        evaluations=done * N,
         sigma=sigma.expand(P, 3).clone(),
         best_cost=float(S.view(-1)[best]),
     )

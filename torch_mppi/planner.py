@@ -990,9 +990,12 @@ class MPPIPlanner:
             if route is None and not c.warm_start_candidates:
                 route = self._warm.route(field, p0, goal)
             short = lambda: self._warm.along(route, c.recovery_lookaheads)  # noqa: E731
-            stage, tried, more = recover(self._ladder, cost, (winner, R0), short, check, generator, c.temperature)
+            deadline = None if c.recovery_budget_ms is None else cpu_start + c.recovery_budget_ms * 1e-3
+            stage, tried, more, spent = recover(
+                self._ladder, cost, (winner, R0), short, check, generator, c.temperature, deadline
+            )
             checked += more
-            evaluations += sum(st.N * st.n_iter for st in self._ladder if st.name in tried)
+            evaluations += spent
         chosen = checked[-1] if checked[-1].feasible else max(checked, key=lambda x: x.clearance)
         result = self._result(chosen, cost, run, winner, stage, tried, t_start, evaluations, keep_samples)
         result.cpu_time_s = time.thread_time() - cpu_start

@@ -8,10 +8,16 @@ bounded series of re-runs, each ``recovery_iters`` MPPI iterations from the best
 
 ``PlanResult.recovery`` names the stage that produced the returned plan (``None``: the base run);
 a plan still infeasible after the last stage is a stall for the caller.
+
+With a CPU-time budget (``PlannerConfig.recovery_budget_ms``, issue #27) the ladder is bounded by
+time as well: no stage starts once the plan's thread CPU time has passed the budget, and a
+running stage ends its iterations early at it (:func:`torch_mppi.mppi.mppi`'s ``deadline``);
+where the clock stops it then depends on timing, so reproducible runs leave it off.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -54,7 +60,8 @@ def recover(
     check: Callable[[list[tuple[str, Tensor]]], list[Checked]],
     generator,
     temperature: float,
-) -> tuple[str | None, tuple[str, ...], list[Checked]]:
+    deadline: float | None = None,
+) -> tuple[str | None, tuple[str, ...], list[Checked], int]:
     """Run ``stages`` until one gives a feasible plan.
 
     Args:
@@ -62,18 +69,24 @@ def recover(
         start_from: the warm start ``(name, R)`` of the base run.
         short_candidates: the short route candidates (called at the first stage that needs them).
         check: the safety check of ``(source, R)`` candidates up to the first feasible one.
+        deadline: the thread CPU time (``time.thread_time()``) past which no stage starts and a
+            running one stops (``None``: bounded by iterations only).
 
     Returns:
-        ``(stage, tried, checked)``: the stage that produced a feasible plan (or None), the
-        names of the stages run, and every checked candidate in order.
+        ``(stage, tried, checked, evaluations)``: the stage that produced a feasible plan (or
+        None), the names of the stages run, every checked candidate in order, and the
+        trajectories the stages evaluated.
     """
-    R0, checked, tried = start_from[1], [], []
+    R0, checked, tried, evaluations = start_from[1], [], [], 0
     for st in stages:
+        if deadline is not None and time.thread_time() >= deadline:
+            break
         tried.append(st.name)
         if st.short_route:
             _, R0 = pick(cost, short_candidates() or [start_from])
-        run = mppi(cost, R0, generator, st.n_iter, st.N, st.sigma, temperature)
+        run = mppi(cost, R0, generator, st.n_iter, st.N, st.sigma, temperature, deadline=deadline)
+        evaluations += run.evaluations
         checked += check([(f"{st.name}:mean", run.mean), (f"{st.name}:best_sample", run.best)])
         if checked[-1].feasible:
-            return st.name, tuple(tried), checked
-    return None, tuple(tried), checked
+            return st.name, tuple(tried), checked, evaluations
+    return None, tuple(tried), checked, evaluations

@@ -9,8 +9,10 @@ from the code before issue 22::
     cp tests/data/make_issue22_reference.py /tmp/pre22/tests/data/
     cd /tmp/pre22 && OMP_NUM_THREADS=1 python tests/data/make_issue22_reference.py OUT.json
 
-and OUT.json is copied over ``tests/data/issue22_reference.json``. ``test_anytime.py`` then checks
-that the current code with no anytime option returns exactly that.
+and OUT.json is copied over ``tests/data/issue22_reference.json`` (made on AVX2) or saved beside
+it for another build (``issue22_reference_avx512.json``; listed in ``test_anytime.REFERENCES``).
+``test_anytime.py`` then checks that the current code with no anytime option returns exactly the
+reference of its build.
 """
 
 from __future__ import annotations
