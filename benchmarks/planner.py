@@ -22,6 +22,10 @@ Times are wall times; the thread CPU time is recorded next to them (the machine 
 Usage::
 
     nice -n 10 python benchmarks/planner.py [--out benchmarks/results/planner.json] [--repeats 20] [--threads 1,2]
+    python benchmarks/planner.py --ab --threads 1 --repeats 3 --out docs/results/issue27/planner_ab.json
+
+``--ab`` runs only issue 27's paired A/B (:func:`paired_ab`): ``fast()`` against ``fast()`` with the
+blind field, on the 12 in-motion scenes of ``planner_quality.py``.
 """
 
 from __future__ import annotations
@@ -385,6 +389,64 @@ def run_threads(threads: int, args, world, mixed, mlp, pq, scenes) -> dict:
     return out
 
 
+#: issue 27's A/B: fast() against fast() before the interval clearance and the bound-clearance term
+AB_CONFIGS = {
+    "fast": lambda **kw: PlannerConfig.fast(**kw),
+    "fast_blind": lambda **kw: PlannerConfig.fast(clearance="samples", w_bound=0.0, **kw),
+}
+
+
+def paired_ab(risk, seeds: int, threads: int) -> dict:
+    """Paired A/B of ``fast()`` against ``fast()`` with the blind field (issue 27): on every
+    in-motion scene of ``benchmarks/planner_quality.py`` (12) and ``seeds`` seeds, the two plan
+    the same problem back to back (order alternating), so machine drift hits both alike. Per
+    pair the ratio of thread CPU times; reported: the median ratio and the ratio of total CPU,
+    with a bootstrap interval over pairs; once for the whole ``plan()`` (recovery included: a
+    refused base run pays the ladder) and once with ``recovery=False`` (the cost's own price),
+    with each side's feasible share and ladder entries."""
+    import planner_quality as pq
+
+    torch.set_num_threads(threads)
+    out = {"threads": threads, "seeds": seeds, "configs": {k: repr(v()) for k, v in AB_CONFIGS.items()}}
+    for label, extra in (("plan", {}), ("base_run_only", {"recovery": False})):
+        rows = []
+        for scene in pq.scenes():
+            planners = {k: MPPIPlanner(scene.world, make(**extra), risk=risk) for k, make in AB_CONFIGS.items()}
+            for p in planners.values():  # untimed first plan: first-call overheads
+                p.plan(scene.p0, scene.v0, scene.a0, scene.goal, seed=10**6)
+            for s in range(seeds):
+                order = list(planners) if s % 2 == 0 else list(reversed(planners))
+                row = {"scene": scene.name, "seed": s}
+                for k in order:
+                    c0 = time.thread_time()
+                    r = planners[k].plan(scene.p0, scene.v0, scene.a0, scene.goal, seed=s)
+                    row[k] = {
+                        "cpu_ms": (time.thread_time() - c0) * 1e3,
+                        "feasible": bool(r.feasible),
+                        "recovery_entered": len(r.recovery_tried),
+                        "failed_checks": list(r.failed_checks),
+                    }
+                rows.append(row)
+        a = np.array([r["fast"]["cpu_ms"] for r in rows])
+        b = np.array([r["fast_blind"]["cpu_ms"] for r in rows])
+        rng = np.random.default_rng(0)
+        idx = rng.integers(0, len(rows), (10000, len(rows)))
+        med = np.median(a[idx] / b[idx], axis=1)
+        tot = a[idx].sum(1) / b[idx].sum(1)
+        out[label] = {
+            "pairs": len(rows),
+            "median_ratio_fast_over_blind": float(np.median(a / b)),
+            "median_ratio_95ci": [float(x) for x in np.quantile(med, [0.025, 0.975])],
+            "total_cpu_ratio": float(a.sum() / b.sum()),
+            "total_cpu_ratio_95ci": [float(x) for x in np.quantile(tot, [0.025, 0.975])],
+            "median_cpu_ms": {"fast": float(np.median(a)), "fast_blind": float(np.median(b))},
+            "feasible": {k: sum(r[k]["feasible"] for r in rows) for k in AB_CONFIGS},
+            "recovery_entered": {k: sum(r[k]["recovery_entered"] > 0 for r in rows) for k in AB_CONFIGS},
+            "rows": rows,
+        }
+    return out
+
+
 def main(argv=None) -> int:
     tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -397,6 +459,11 @@ def main(argv=None) -> int:
         default=str(ROOT / "checkpoints" / "crazyflie2_mlp"),
         help="risk_models checkpoint of the MLP risk ('standin': a random-weight 2 x 64 MLP)",
     )
+    ap.add_argument(
+        "--ab",
+        action="store_true",
+        help="only issue 27's paired A/B: fast() vs fast() with the blind field (--repeats seeds a scene)",
+    )
     args = ap.parse_args(argv)
     threads = [int(t) for t in str(args.threads).split(",")]
     torch.manual_seed(0)
@@ -406,6 +473,15 @@ def main(argv=None) -> int:
         import risk_models
 
         mlp = risk_models.load(args.risk_checkpoint)
+    if args.ab:
+        ab = {"benchmark": "planner --ab", "machine": machine_info(), "risk": str(args.risk_checkpoint)}
+        ab["by_threads"] = {str(t): paired_ab(mlp, args.repeats, t) for t in threads}
+        ab["machine"]["load_average_1min_end"] = os.getloadavg()[0]
+        write_json_atomic(Path(args.out), ab)
+        for t, r in ab["by_threads"].items():
+            for part in ("plan", "base_run_only"):
+                print(t, part, json.dumps({k: v for k, v in r[part].items() if k != "rows"}))
+        return 0
     world = random_world(0)
     mixed = random_world(0, partial=2)
     pq, scenes = quality_scenes()

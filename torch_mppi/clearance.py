@@ -66,23 +66,25 @@ __all__ = [
 CLEARANCE_MODES = ("interval", "samples")
 
 
-def interval_bound(Da: Tensor, Db: Tensor, L2: Tensor) -> Tensor:
+def interval_bound(Da: Tensor, Db: Tensor, L2: Tensor, lowest: Tensor | None = None) -> Tensor:
     """A lower bound of a distance-to-a-set field along the chord from ``a`` to ``b`` given the
     field at its ends ``Da, Db`` and its squared length ``L2`` (any equal shapes): the ball cover
-    of the module doc; ``min(Da, Db)`` where either end is inside (negative)."""
-    pa, pb = Da.clamp(min=0), Db.clamp(min=0)
+    of the module doc, never above ``min(Da, Db)`` (``lowest``, if the caller has it), which it is
+    where either end is inside (negative)."""
     L = L2.sqrt().clamp_(min=1e-9)
-    pa2 = pa * pa
-    x = torch.sub(pa2, pb * pb).add_(L2).div_(L).mul_(0.5)
-    x = torch.minimum(x.clamp_(min=0), L)
-    h = pa2.sub_(x.mul_(x)).clamp_(min=0).sqrt_()
-    return torch.minimum(torch.minimum(h, Db), Da)
+    pa2 = Da * Da
+    # 2x: twice the foot of the circle where the spheres meet, along the chord, clamped to [0, 2L]
+    x2 = torch.addcmul(pa2, Db, Db, value=-1.0).add_(L2).div_(L)
+    x2 = torch.clamp(x2, min=torch.zeros_like(L), max=L.mul_(2.0))
+    h = pa2.addcmul_(x2, x2, value=-0.25).clamp_(min=0).sqrt_()
+    return torch.minimum(h, torch.minimum(Da, Db) if lowest is None else lowest)
 
 
 class SampledClearance:
     """The field at the sample times only (blind between them): the paper's cost."""
 
     mode = "samples"
+    takes_need = False
 
     def __init__(self, esdf):
         self.esdf = esdf
@@ -105,6 +107,8 @@ class IntervalClearance:
     """
 
     mode = "interval"
+    #: ``time_major`` takes the plan's ``need`` (:meth:`torch_mppi.cost_model.PlanCost`)
+    takes_need = True
 
     def __init__(self, esdf, P: int, T: float, K: int, radius: float, clearance_dt: float, refine_below: float, dtype):
         self.esdf, self.radius, self.refine_below = esdf, float(radius), float(refine_below)
@@ -128,52 +132,47 @@ class IntervalClearance:
             s = max(s, 3 * esdf.resolution3d**2 / (8 * D))
         return s + 1e-6  # float32 rounding of the stored values
 
-    def time_major(self, samples) -> Tensor:
+    def time_major(self, samples, need=None) -> Tensor:
         """``(K, N)``: at each sample time the lower bound of the field over the neighbouring
-        intervals (module doc); the samples' raw ESDF values are not kept."""
+        intervals (module doc); the samples' raw ESDF values are not kept. ``need`` (a float or
+        ``(N,)``): the largest distance any cost term reads, per sample; intervals whose coarse
+        bound is above it are not refined (their terms are zero either way). ``None``: refine
+        below ``radius + refine_below``."""
         d = self.esdf.time_major(samples)
         K = samples.K
-        x, y, z = samples.x, samples.y, samples.z  # (K, N) views
-        dx, dy, dz = x[1:] - x[:-1], y[1:] - y[:-1], z[1:] - z[:-1]
-        L2 = dx.mul_(dx).addcmul_(dy, dy).addcmul_(dz, dz)  # (K-1, N) squared chord lengths
+        pos = samples.X[:, :K]  # (3, K, N)
+        step = torch.sub(pos[:, 1:], pos[:, :-1]).square_()
+        L2 = step[0].add_(step[1]).add_(step[2])  # (K-1, N) squared chord lengths
         a, j = samples.sq[K : 2 * K].sqrt(), samples.kinematics[2]  # |a|, |j| (shared with the flatness term)
         amax = torch.maximum(a[1:], a[:-1]).add_(torch.maximum(j[1:], j[:-1]), alpha=self.dt)
-        # the coarse screen: the Lipschitz bound (d_a + d_b - L) / 2 (at 0.1 s and in motion the
-        # ball cover proves no more: the same intervals were refined either way)
-        low = torch.add(d[:-1], d[1:]).sub_(L2.sqrt_()).mul_(0.5).sub_(amax, alpha=self._dev)
+        # the coarse screen: the ball cover of each interval (it refines 2-3x fewer intervals than
+        # the Lipschitz bound (d_a + d_b - L) / 2 on planner_quality's scenes)
+        low = interval_bound(d[:-1], d[1:], L2).sub_(amax, alpha=self._dev)
         if self._hermite is not None:
-            self._refine(samples, d, low, amax)
+            # the terms compare the bound less the slack with their need
+            below = self.radius + self.refine_below if need is None else need + self.slack
+            self._refine(samples, d, low, amax, below)
         out = torch.empty_like(d)
         out[0] = d[0]
         torch.minimum(d[1:], low, out=out[1:])
         torch.minimum(out[:-1], low, out=out[:-1])
         return out.sub_(self.slack)
 
-    def _refine(self, samples, d: Tensor, low: Tensor, amax: Tensor) -> None:
-        """Re-bound, in place, the intervals of ``low (K-1, N)`` whose clearance bound is below
-        ``refine_below``, from ``substeps`` sub-intervals each."""
-        # an interval whose end already overlaps an obstacle shows the collision at that sample:
-        # refining it would change nothing a term reads
-        near = low < self.radius + self.refine_below
-        near &= torch.minimum(d[:-1], d[1:]) > self.radius
+    def _refine(self, samples, d: Tensor, low: Tensor, amax: Tensor, below) -> None:
+        """Re-bound, in place, the intervals of ``low (K-1, N)`` whose bound is below ``below``
+        (a float or per sample ``(N,)``), from ``substeps`` sub-intervals each."""
+        # a sample that already overlaps an obstacle at a sample time carries the obstacle cost:
+        # refining its intervals would change nothing that ranks it
+        near = (low < below).logical_and_(d.amin(0) > self.radius)
         ia = torch.nonzero(near.view(-1)).squeeze(1)  # flat (k, n) of each interval's first end
         M = ia.numel()
         if M == 0:
             return
         N, K, m = samples.N, samples.K, self.substeps
-        ib = ia + N  # its second end
         # (3, 8, M): per axis the rows p, v, a, j of the samples, at both ends of each interval
-        ends = samples.X.view(12, K * N).index_select(1, torch.cat([ia, ib])).view(3, 8, M)
-        chain = torch.bmm(self._hermite.expand(3, -1, -1), ends)  # (3, m+1, M): the ends and m-1 inner points
-        inner = chain[:, 1:-1].permute(1, 2, 0)  # (m-1, M, 3)
-        flat = d.view(-1)
-        D = torch.cat(
-            [
-                flat.index_select(0, ia).unsqueeze(0),
-                self.esdf(inner).view(m - 1, M),
-                flat.index_select(0, ib).unsqueeze(0),
-            ]
-        )
+        ends = samples.X.view(12, K * N).index_select(1, torch.cat([ia, ia + N])).view(3, 8, M)
+        chain = torch.bmm(self._hermite.expand(3, -1, -1), ends)  # (3, m+1, M): the ends and m-1 points between
+        D = self.esdf(chain.permute(1, 2, 0)).view(m + 1, M)  # the ends looked up again: fewer ops than a gather
         step = chain[:, 1:] - chain[:, :-1]  # (3, m, M)
         L2 = step[0].square().addcmul_(step[1], step[1]).addcmul_(step[2], step[2])
         fine = interval_bound(D[:-1], D[1:], L2).amin(0).sub_(amax.view(-1).index_select(0, ia), alpha=self._fine_dev)

@@ -24,17 +24,56 @@ from torch import Tensor
 from .costs import CostTerm
 from .samples import PlanContext, Samples, Workspace
 
-__all__ = ["CostModel", "PlanCost", "build_samples"]
+__all__ = ["CostModel", "PlanCost", "build_samples", "distance_need"]
 
 
 def build_samples(
-    A: Tensor, esdf, start: Tensor, waypoints: Tensor, t: Tensor, weights: Tensor, workspace: Workspace | None = None
+    A: Tensor,
+    esdf,
+    start: Tensor,
+    waypoints: Tensor,
+    t: Tensor,
+    weights: Tensor,
+    workspace: Workspace | None = None,
+    need=None,
 ) -> Samples:
-    """The time-major samples of ``waypoints (N, P, 3)`` from ``start (3, 3)`` with the ESDF
-    distance: one matrix product and one distance lookup (into ``workspace``'s buffers if given)."""
+    """The time-major samples of ``waypoints (N, P, 3)`` from ``start (3, 3)`` with the distance
+    of ``esdf`` (the ESDF, or the planner's clearance, :mod:`torch_mppi.clearance`): one matrix
+    product and one distance lookup (into ``workspace``'s buffers if given). ``need``: the
+    plan's ``samples -> float | (N,)``, the largest distance any cost term reads
+    (:meth:`PlanCost.need`), handed to a clearance that refines only below it."""
     s = Samples.build(A, start, waypoints, t, weights, workspace)
-    s.distance = esdf.time_major(s)
+    s.distance = esdf.time_major(s) if need is None else esdf.time_major(s, need(s))
     return s
+
+
+def distance_need(terms, context: PlanContext):
+    """``samples -> float | (N,)``: the largest distance any of ``terms`` reads for the plan
+    (:meth:`~torch_mppi.costs.CostTerm.distance_need`); ``None`` when none reads the distance."""
+    fs = [f for f in (t.distance_need(context) for t in terms) if f is not None]
+    if not fs:
+        return None
+    if len(fs) == 1:
+        return fs[0]
+
+    def need(samples):
+        out = fs[0](samples)
+        for f in fs[1:]:
+            out = _larger(out, f(samples))
+        return out
+
+    return need
+
+
+def _larger(a, b):
+    """The elementwise larger of two needs (floats or ``(N,)`` tensors)."""
+    if torch.is_tensor(a) and torch.is_tensor(b):
+        return torch.maximum(a, b)
+    if torch.is_tensor(a):
+        return a.clamp(min=float(b))
+    if torch.is_tensor(b):
+        return b.clamp(min=float(a))
+    return max(a, b)
 
 
 class CostModel:
@@ -77,6 +116,7 @@ class PlanCost:
         self._integrands = tuple(rep.prepare(context) for rep, _ in model.groups)
         self._W = model.weights
         self._workspace = Workspace()  # the hot path's buffers, reused across iterations
+        self._need = distance_need(model.terms, context) if getattr(esdf, "takes_need", False) else None
 
     def release(self) -> None:
         """Free the hot path's buffers (a later call allocates them again): a plan's result keeps
@@ -87,13 +127,13 @@ class PlanCost:
         """The plan's time-major samples of ``waypoints (N, P, 3)``, with the ESDF distance
         (new tensors, the caller's to keep)."""
         c = self.context
-        return build_samples(self._A, self._esdf, c.start, waypoints, c.t, c.weights)
+        return build_samples(self._A, self._esdf, c.start, waypoints, c.t, c.weights, need=self._need)
 
     def __call__(self, waypoints: Tensor, out: Tensor | None = None) -> Tensor:
         """Total cost ``S (N,)`` of ``waypoints (N, P, 3)`` (the MPPI hot path: the samples and
         the large intermediate results live in this plan's reused buffers)."""
         c = self.context
-        s = build_samples(self._A, self._esdf, c.start, waypoints, c.t, c.weights, self._workspace)
+        s = build_samples(self._A, self._esdf, c.start, waypoints, c.t, c.weights, self._workspace, self._need)
         return self.total(s, out)
 
     def total(self, samples: Samples, out: Tensor | None = None) -> Tensor:

@@ -196,6 +196,14 @@ class CostTerm:
         goal, f = context.goal, self.time_major
         return lambda samples: f(samples, goal)
 
+    def distance_need(self, context: PlanContext):
+        """What this term reads of the samples' distance, for one plan: ``None`` (nothing), or a
+        function ``samples -> float | (N,) tensor`` giving the largest distance [m] at which the
+        integrand can be nonzero (``math.inf``: any). The planner's interval clearance is refined
+        only below it (:mod:`torch_mppi.clearance`), so a term that reads the distance and does
+        not say so gets a looser (still lower) bound above ``PlannerConfig.clearance_refine``."""
+        return None
+
     def integrand(self, batch: TrajectoryBatch, goal: Tensor | None) -> Tensor:
         """The unweighted integrand ``(N, K)`` of any batch (the time-major one, transposed;
         ``time_major_rows`` blocks summed)."""
@@ -386,6 +394,10 @@ class ObstacleCost(CostTerm):
         super().__init__(weight)
         self.threshold = _finite(radius, "ObstacleCost.radius") + _finite(margin, "ObstacleCost.margin")
 
+    def distance_need(self, context: PlanContext):
+        threshold = self.threshold
+        return lambda samples: threshold
+
     def time_major(self, samples, goal):
         # 1[d < threshold] as sign(threshold - d) clamped at 0 (0 at equality, as '<'): two
         # float ops instead of a comparison and a bool -> float conversion (4x slower on CPU)
@@ -402,6 +414,10 @@ class PenetrationCost(CostTerm):
     def __init__(self, weight: float, radius: float, margin: float = 0.0):
         super().__init__(weight)
         self.threshold = _finite(radius, "PenetrationCost.radius") + _finite(margin, "PenetrationCost.margin")
+
+    def distance_need(self, context: PlanContext):
+        threshold = self.threshold
+        return lambda samples: threshold
 
     def time_major(self, samples, goal):
         return (self.threshold - _need_distance(samples, "PenetrationCost")).clamp_(min=0)
@@ -434,12 +450,7 @@ class RiskCost(CostTerm):
 
     def prepare(self, context: PlanContext) -> Integrand:
         est = self.estimator
-        inputs = context.inputs
-        d_hat_of = (
-            fused_estimator(est, context)
-            if context.start is not None
-            else (lambda s: call_estimator(est, s.batch, inputs))
-        )
+        d_hat_of = _d_hat_of(est, context)
         r, m, key = self.radius, self.min_clearance, ("d_hat", id(est))
 
         def rho(samples: Samples) -> Tensor:
@@ -448,6 +459,11 @@ class RiskCost(CostTerm):
             return torch.div(d_hat, d_obs).sub_(1.0).clamp_(min=0)
 
         return rho
+
+    def distance_need(self, context: PlanContext):
+        """``rho > 0`` only where ``d_obs < d_hat``: the distance ``radius + d_hat`` (per sample)."""
+        d_hat_of, key, r = _d_hat_of(self.estimator, context), ("d_hat", id(self.estimator)), self.radius
+        return lambda samples: samples.memo(key, d_hat_of) + r
 
     def __repr__(self) -> str:
         return f"RiskCost(weight={self.weight:g}, estimator={self.estimator!r})"
@@ -476,12 +492,8 @@ class BoundClearanceCost(CostTerm):
         self.radius = _finite(radius, "BoundClearanceCost.radius")
 
     def prepare(self, context: PlanContext) -> Integrand:
-        est, inputs, r = self.estimator, context.inputs, self.radius
-        d_hat_of = (
-            fused_estimator(est, context)
-            if context.start is not None
-            else (lambda s: call_estimator(est, s.batch, inputs))
-        )
+        est, r = self.estimator, self.radius
+        d_hat_of = _d_hat_of(est, context)
         key = ("d_hat", id(est))
         if context.start is not None:
             c0 = float(self.world.signed_distance(context.start[0].double(), radius=r))
@@ -495,8 +507,22 @@ class BoundClearanceCost(CostTerm):
 
         return shortfall
 
+    def distance_need(self, context: PlanContext):
+        """Nonzero only below ``radius + min(d_hat, d_obs(0)) <= radius + d_hat`` (the risk term's)."""
+        d_hat_of, key, r = _d_hat_of(self.estimator, context), ("d_hat", id(self.estimator)), self.radius
+        return lambda samples: samples.memo(key, d_hat_of) + r
+
     def __repr__(self) -> str:
         return f"BoundClearanceCost(weight={self.weight:g}, estimator={self.estimator!r})"
+
+
+def _d_hat_of(estimator, context: PlanContext):
+    """The plan's ``samples -> d_hat (N,)``: the estimator folded for the plan's start, or (no
+    common start) called on the samples' batch."""
+    if context.start is not None:
+        return fused_estimator(estimator, context)
+    inputs = context.inputs
+    return lambda s: call_estimator(estimator, s.batch, inputs)
 
 
 def call_estimator(estimator, batch: TrajectoryBatch, inputs=None) -> Tensor:

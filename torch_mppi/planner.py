@@ -53,7 +53,7 @@ from torch import Tensor
 
 from . import validate
 from .clearance import CLEARANCE_MODES, make_clearance
-from .cost_model import CostModel, PlanCost, build_samples
+from .cost_model import CostModel, PlanCost, build_samples, distance_need
 from .costs import (
     GOAL_METRICS,
     BoundClearanceCost,
@@ -827,7 +827,10 @@ class MPPIPlanner:
         """The planner's time-major :class:`~torch_mppi.samples.Samples` of waypoint sets
         ``(N, P, 3)`` from ``start (3, 3)``, with the distance the cost terms read
         (``PlannerConfig.clearance``: the interval bound by default, :mod:`torch_mppi.clearance`)."""
-        return build_samples(self._A, self._clearance, start, waypoints, self._t, self._wq)
+        need = None
+        if self._clearance.takes_need:  # refined below what the terms read, as in a plan's cost
+            need = distance_need(self.terms, self.context(start))
+        return build_samples(self._A, self._clearance, start, waypoints, self._t, self._wq, need=need)
 
     def context(self, start: Tensor | None, goal: Tensor | None = None, inputs=None) -> PlanContext:
         """The :class:`~torch_mppi.samples.PlanContext` of a plan from ``start (3, 3)`` (rows p0,
