@@ -133,6 +133,7 @@ def interval_tally():
 
 def test_interval_cost_agrees_with_exact_check(interval_tally):
     t = interval_tally
+    print("interval:", t)  # pytest -s shows the counts (docs/results/issue27/README.md)
     # the scenes are not trivial: many samples collide, many are clear
     assert t["colliding"] > 300 and t["clear"] > 1000 and t["within"] > 1000, t
     assert t["clear_colliding"] == 0, t
@@ -141,6 +142,7 @@ def test_interval_cost_agrees_with_exact_check(interval_tally):
 
 def test_blind_cost_fails_the_same_test(interval_tally):
     t = tally("samples", SEEDS)
+    print("samples:", t)
     assert t["clear_colliding"] > 0 or t["within_bound_failed"] > 0.001 * t["within"], t
     # and the interval bound does not buy its agreement by calling everything unclear
     assert interval_tally["clear"] >= 0.8 * t["clear"], (interval_tally, t)

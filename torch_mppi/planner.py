@@ -338,8 +338,9 @@ class PlannerConfig:
     @classmethod
     def paper(cls, **overrides) -> PlannerConfig:
         """The paper's setting: P=2, T=2.5 s, N=50, n_iter=200, Sigma=diag(0.15, 0.15, 0) m, the
-        Euclidean goal distance, the indicator obstacle term only, one warm start, no recovery
-        and no stop-clearance rule."""
+        Euclidean goal distance, the indicator obstacle term only, one warm start, no recovery,
+        no stop- or bound-clearance rule, and the cost's distance at its sample times only
+        (``clearance="samples"``: the paper's cost, blind between samples)."""
         return cls(
             **{
                 **dict(
