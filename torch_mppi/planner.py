@@ -204,10 +204,12 @@ class PlannerConfig:
             to it, so a sample the cost scores as clear is clear for the exact check) or
             ``"samples"`` (the ESDF at the sample times only, blind between them: :meth:`paper`).
         clearance_dt: the interval bound's refinement step [s] (the exact check's 0.01 s).
-        clearance_refine: intervals whose coarse bound of the sphere's clearance is below
-            ``obstacle_margin`` plus this [m] are refined; above it the terms read a looser (still
-            lower) bound. 0.04 m: above the bounds the risk term meets (the v_max-linear model's
-            bound at 3 m/s is 0.035 m, the MLP's 0.005 m).
+        clearance_refine: where no cost term says what it reads of the distance
+            (:meth:`~torch_mppi.costs.CostTerm.distance_need`; the built-in terms all do, and
+            the interval bound is then refined exactly below it), intervals whose coarse bound of
+            the sphere's clearance is below ``obstacle_margin`` plus this [m] are refined; above
+            it a term reads a looser (still lower) bound. 0.04 m: above the bounds the risk term
+            meets (the v_max-linear model's bound at 3 m/s is 0.035 m, the MLP's 0.005 m).
         w_bound: weight of the bound-clearance term (:class:`~torch_mppi.costs.BoundClearanceCost`,
             the check's bound-clearance rule as a soft constraint; on where the rule is on).
         recovery_budget_ms: the recovery ladder's CPU-time budget [ms] (``None``: bounded by
@@ -845,10 +847,15 @@ class MPPIPlanner:
         bound-clearance rule), as :meth:`bound` computes it for the returned plan."""
 
         def bound_of(R: Tensor) -> float:
-            batch = self.trajectories(R.to(self.dtype).unsqueeze(0), start)
-            return float(call_estimator(self._risk, batch, inputs).reshape(-1)[0])
+            return self._d_hat(R.to(self.dtype).unsqueeze(0), start, inputs)
 
         return bound_of
+
+    def _d_hat(self, waypoints: Tensor, start: Tensor, inputs) -> float:
+        """The estimator's bound of one waypoint set ``(1, P, 3)`` from ``start``: its samples with
+        the ESDF at the sample times (a bound reads the trajectory, not the clearance bound)."""
+        batch = build_samples(self._A, self._esdf, start, waypoints, self._t, self._wq).batch
+        return float(call_estimator(self._risk, batch, inputs).reshape(-1)[0])
 
     def bound(self, result: PlanResult) -> float | None:
         """``d_hat`` [m] the planner's risk estimator gives the plan ``result`` (its full-horizon
@@ -857,8 +864,7 @@ class MPPIPlanner:
             return None
         start = torch.stack([result.p0, result.v0, result.a0])
         with torch.inference_mode():
-            batch = self.trajectories(result.waypoints.unsqueeze(0), start)
-            return float(call_estimator(self._risk, batch, result.inputs).reshape(-1)[0])
+            return self._d_hat(result.waypoints.unsqueeze(0), start, result.inputs)
 
     def plan_cost(self, context: PlanContext) -> PlanCost:
         """The cost function of one plan, ``waypoints (N, P, 3) -> S (N,)``: every term prepared
