@@ -186,3 +186,51 @@ def test_hermite_weights_reproduce_the_spline_inside_an_interval():
         rows = torch.stack([p[0], p[1], v[0], v[1], a[0], a[1], torch.zeros(3), torch.zeros(3)])
         t = t0 + torch.arange(11, dtype=torch.float64) * 0.01
         assert torch.allclose(W @ rows, evaluate(c, 2.5, t, 0)[0], atol=1e-6)
+
+
+def test_an_unfused_estimator_leaves_the_distance_on_the_batch():
+    """The need is computed before the distance; a batch view made for an estimator without a
+    fused form then must not stay without the distance (planner.trajectories, total_cost)."""
+    planner, start, samples = scene(0, "interval", n=32)
+    batch = planner.trajectories(samples, start)
+    assert batch.distance is not None
+    torch.testing.assert_close(batch.distance, planner.samples(samples, start).distance.t())
+    goal = samples[0, -1]
+    torch.testing.assert_close(planner.total_cost(batch, goal).isfinite(), torch.ones(32, dtype=torch.bool))
+
+
+def test_each_plan_reads_its_own_d_hat():
+    """The risk and bound terms of one plan share one fold (one d_hat per evaluation); another
+    plan's context (other inputs) never reads a d_hat memoised for the first."""
+    from torch_mppi.costs import d_hat_fold
+
+    planner, start, samples = scene(1, "interval", n=16)
+    a, b = planner.context(start), planner.context(start)
+    assert d_hat_fold(planner.risk, a) is d_hat_fold(planner.risk, a)
+    assert d_hat_fold(planner.risk, a) is not d_hat_fold(planner.risk, b)
+    s = planner.samples(samples, start)
+    first = s.memo(lambda _: torch.zeros(16))
+    other = s.memo(lambda _: torch.ones(16))  # another function: its own value
+    assert float(first.sum()) == 0 and float(other.sum()) == 16
+
+
+def test_from_a_start_closer_than_its_bound_moving_away_is_within_the_bound():
+    """The rule's second branch: from a start closer than d_hat the plan must never come closer
+    than it starts. Leaving the wall is scored within the bound and passes the check; heading
+    into it is priced and refused."""
+    from torch_mppi import ConstantRisk
+
+    world = World([Box((2.0, 2.0, 0.75), (2.0, 0.1, 1.5))], BOUNDS)  # a wall, faces at y = 1.95, 2.05
+    planner = MPPIPlanner(world, PlannerConfig.fast(goal_metric="euclidean"), risk=ConstantRisk(0.04))
+    r = planner.config.vehicle_radius
+    p0 = (2.0, 2.05 + r + 0.01, 0.75)  # 1 cm from the wall, bound 4 cm
+    start = torch.tensor([p0, (0.0, 0.5, 0.0), (0.0, 0.0, 0.0)])
+    away = torch.tensor([[[2.3, 2.9, 0.75], [2.8, 3.5, 0.75]]])
+    along_in = torch.tensor([[[3.0, 2.05 + r + 0.002, 0.75], [4.5, 2.05 + r + 0.002, 0.75]]])
+    terms = planner.plan_cost(planner.context(start, away[0, -1])).breakdown(torch.cat([away, along_in]))
+    assert float(terms["bound"][0]) == 0.0 and float(terms["bound"][1]) > 0.0
+    p, v, a = start.double()
+    d0 = float(world.signed_distance(p, radius=r))
+    for R, accepted in ((away[0], True), (along_in[0], False)):
+        clearance, free = planner.exact_check(min_jerk_coefficients(p, v, a, R.double(), planner.config.T))
+        assert free and (clearance >= min(0.04, d0) - 1e-9) == accepted

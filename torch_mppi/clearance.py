@@ -69,8 +69,11 @@ CLEARANCE_MODES = ("interval", "samples")
 def interval_bound(Da: Tensor, Db: Tensor, L2: Tensor, lowest: Tensor | None = None) -> Tensor:
     """A lower bound of a distance-to-a-set field along the chord from ``a`` to ``b`` given the
     field at its ends ``Da, Db`` and its squared length ``L2`` (any equal shapes): the ball cover
-    of the module doc, never above ``min(Da, Db)`` (``lowest``, if the caller has it), which it is
-    where either end is inside (negative)."""
+    of the module doc, never above ``min(Da, Db)`` (``lowest``, if the caller has it). Where the
+    balls do not cover the chord it is 0, and where an end is inside (negative) it is that end's
+    value: then the chord *may* touch, and the bound says so, but it is not a bound of the depth
+    the chord may reach inside an obstacle (the penetration term reads less than the deepest
+    point between samples there; the indicator and every clearance verdict are unaffected)."""
     L = L2.sqrt().clamp_(min=1e-9)
     pa2 = Da * Da
     # 2x: twice the foot of the circle where the spheres meet, along the chord, clamped to [0, 2L]
@@ -101,17 +104,33 @@ class IntervalClearance:
         P, T, K: the planner's segments, segment duration [s] and cost sample times.
         radius: the vehicle's collision sphere [m] (the interpolation slack is taken at it).
         clearance_dt: largest time step [s] of the refinement.
-        refine_below: intervals whose coarse bound of the sphere's clearance is below this [m]
-            are refined.
+        refine_below: where the caller gives no ``need``, intervals whose coarse bound of the
+            sphere's clearance is below this [m] are refined.
         dtype: the planner's dtype.
+        check_dt: the exact check's step [s]: its swept sphere is inflated by
+            ``a_max check_dt^2 / 8``, and the bound is lowered by as much (per sample).
     """
 
     mode = "interval"
     #: ``time_major`` takes the plan's ``need`` (:meth:`torch_mppi.cost_model.PlanCost`)
     takes_need = True
 
-    def __init__(self, esdf, P: int, T: float, K: int, radius: float, clearance_dt: float, refine_below: float, dtype):
+    def __init__(
+        self,
+        esdf,
+        P: int,
+        T: float,
+        K: int,
+        radius: float,
+        clearance_dt: float,
+        refine_below: float,
+        dtype,
+        check_dt: float = 0.0,
+    ):
         self.esdf, self.radius, self.refine_below = esdf, float(radius), float(refine_below)
+        # the exact check sweeps a sphere inflated by a_max check_dt^2 / 8 (torch_mppi.safety):
+        # a sample the cost calls clear must clear that too
+        self._check_dev = float(check_dt) ** 2 / 8
         self.dt = P * T / (K - 1)
         self.substeps = max(1, int(math.ceil(self.dt / clearance_dt - 1e-9)))
         # (m+1, 8): the ends and interior positions of an interval from (p, v, a) at its two ends, the
@@ -149,21 +168,23 @@ class IntervalClearance:
         # the Lipschitz bound (d_a + d_b - L) / 2 on planner_quality's scenes)
         low = interval_bound(d[:-1], d[1:], L2).sub_(amax, alpha=self._dev)
         if self._hermite is not None:
-            # the terms compare the bound less the slack with their need
-            below = self.radius + self.refine_below if need is None else need + self.slack
+            # the terms compare the bound less the slack (and the check's inflation, <= 1 mm below
+            # 80 m/s^2) with their need
+            below = self.radius + self.refine_below if need is None else need + (self.slack + 1e-3)
             self._refine(samples, d, low, amax, below)
         out = torch.empty_like(d)
         out[0] = d[0]
         torch.minimum(d[1:], low, out=out[1:])
         torch.minimum(out[:-1], low, out=out[:-1])
-        return out.sub_(self.slack)
+        # less the ESDF's slack and, per sample, the exact check's own inflation
+        return out.sub_(amax.amax(0).mul_(self._check_dev).add_(self.slack))
 
     def _refine(self, samples, d: Tensor, low: Tensor, amax: Tensor, below) -> None:
         """Re-bound, in place, the intervals of ``low (K-1, N)`` whose bound is below ``below``
         (a float or per sample ``(N,)``), from ``substeps`` sub-intervals each."""
-        # a sample that already overlaps an obstacle at a sample time carries the obstacle cost:
-        # refining its intervals would change nothing that ranks it
-        near = (low < below).logical_and_(d.amin(0) > self.radius)
+        # an interval with an end inside the sphere's reach shows the collision at that sample
+        # already (its value there is the end's); the intervals of clear ends are refined
+        near = (low < below).logical_and_(torch.minimum(d[:-1], d[1:]) > self.radius)
         ia = torch.nonzero(near.view(-1)).squeeze(1)  # flat (k, n) of each interval's first end
         M = ia.numel()
         if M == 0:
@@ -176,7 +197,10 @@ class IntervalClearance:
         step = chain[:, 1:] - chain[:, :-1]  # (3, m, M)
         L2 = step[0].square().addcmul_(step[1], step[1]).addcmul_(step[2], step[2])
         fine = interval_bound(D[:-1], D[1:], L2).amin(0).sub_(amax.view(-1).index_select(0, ia), alpha=self._fine_dev)
-        low.view(-1).index_copy_(0, ia, fine)
+        # both are lower bounds: the larger one (so an interval left coarse reads no lower than
+        # it would refined, and the screen changes no cost)
+        flat = low.view(-1)
+        flat.index_copy_(0, ia, torch.maximum(fine, flat.index_select(0, ia)))
 
 
 def hermite_weights(m: int, dt: float) -> Tensor:
@@ -204,8 +228,10 @@ def hermite_weights(m: int, dt: float) -> Tensor:
     return out
 
 
-def make_clearance(mode: str, esdf, P: int, T: float, K: int, radius: float, clearance_dt, refine_below, dtype):
+def make_clearance(
+    mode: str, esdf, P: int, T: float, K: int, radius: float, clearance_dt, refine_below, dtype, check_dt: float = 0.0
+):
     """The planner's clearance lookup for ``PlannerConfig.clearance`` ``mode``."""
     if mode == "samples":
         return SampledClearance(esdf)
-    return IntervalClearance(esdf, P, T, K, radius, clearance_dt, refine_below, dtype)
+    return IntervalClearance(esdf, P, T, K, radius, clearance_dt, refine_below, dtype, check_dt)

@@ -44,6 +44,7 @@ def build_samples(
     (:meth:`PlanCost.need`), handed to a clearance that refines only below it."""
     s = Samples.build(A, start, waypoints, t, weights, workspace)
     s.distance = esdf.time_major(s) if need is None else esdf.time_major(s, need(s))
+    s.__dict__.pop("batch", None)  # a batch view made for the need (an unfused estimator) has no distance
     return s
 
 

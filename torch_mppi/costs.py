@@ -101,6 +101,7 @@ __all__ = [
     "BoundClearanceCost",
     "GOAL_METRICS",
     "fused_estimator",
+    "d_hat_fold",
     "call_estimator",
     "batch_context",
 ]
@@ -200,8 +201,10 @@ class CostTerm:
         """What this term reads of the samples' distance, for one plan: ``None`` (nothing), or a
         function ``samples -> float | (N,) tensor`` giving the largest distance [m] at which the
         integrand can be nonzero (``math.inf``: any). The planner's interval clearance is refined
-        only below it (:mod:`torch_mppi.clearance`), so a term that reads the distance and does
-        not say so gets a looser (still lower) bound above ``PlannerConfig.clearance_refine``."""
+        only below the largest need of the plan's terms (:mod:`torch_mppi.clearance`), so a
+        term that reads the distance and does not declare it gets a looser (still lower) bound
+        above the other terms' needs (above ``PlannerConfig.clearance_refine`` if none declares
+        one)."""
         return None
 
     def integrand(self, batch: TrajectoryBatch, goal: Tensor | None) -> Tensor:
@@ -449,12 +452,11 @@ class RiskCost(CostTerm):
         return self.integrand(batch, None)
 
     def prepare(self, context: PlanContext) -> Integrand:
-        est = self.estimator
-        d_hat_of = _d_hat_of(est, context)
-        r, m, key = self.radius, self.min_clearance, ("d_hat", id(est))
+        d_hat_of = d_hat_fold(self.estimator, context)
+        r, m = self.radius, self.min_clearance
 
         def rho(samples: Samples) -> Tensor:
-            d_hat = samples.memo(key, d_hat_of)  # (N,), shared with the bound-clearance term
+            d_hat = samples.memo(d_hat_of)  # (N,), shared with the bound-clearance term
             d_obs = (_need_distance(samples, "RiskCost") - r).clamp_(min=m)  # (K, N)
             return torch.div(d_hat, d_obs).sub_(1.0).clamp_(min=0)
 
@@ -462,8 +464,8 @@ class RiskCost(CostTerm):
 
     def distance_need(self, context: PlanContext):
         """``rho > 0`` only where ``d_obs < d_hat``: the distance ``radius + d_hat`` (per sample)."""
-        d_hat_of, key, r = _d_hat_of(self.estimator, context), ("d_hat", id(self.estimator)), self.radius
-        return lambda samples: samples.memo(key, d_hat_of) + r
+        d_hat_of, r = d_hat_fold(self.estimator, context), self.radius
+        return lambda samples: samples.memo(d_hat_of) + r
 
     def __repr__(self) -> str:
         return f"RiskCost(weight={self.weight:g}, estimator={self.estimator!r})"
@@ -476,13 +478,16 @@ class BoundClearanceCost(CostTerm):
     ``d_hat (N,)`` is the risk term's (the same estimator and fold; computed once per iteration
     for both), ``d_obs(t) = d(x(t)) - radius`` the clearance the samples' distance gives (the
     planner's interval bound, :mod:`torch_mppi.clearance`), ``d_obs(0)`` the exact clearance of
-    the plan's start (``world.signed_distance``), as the check reads it. Linear in the shortfall,
-    zero where the check's rule holds.
+    the plan's start (``world.signed_distance``), as the check reads it, less ``start_tolerance``
+    [m]: from a start closer than ``d_hat`` the rule is "never closer than the start", which a
+    lower bound cannot prove (it is below the start's clearance by its own slack), so the planner
+    sets the tolerance to that slack and the rule's last fraction of a millimetre is left to the
+    exact check. Linear in the shortfall, zero where the rule holds.
     """
 
     name = "bound"
 
-    def __init__(self, weight: float, estimator: RiskEstimator, radius: float, world):
+    def __init__(self, weight: float, estimator: RiskEstimator, radius: float, world, start_tolerance: float = 0.0):
         super().__init__(weight)
         if not callable(estimator):
             raise TypeError(f"BoundClearanceCost.estimator must be a RiskEstimator, got {estimator!r}")
@@ -490,39 +495,46 @@ class BoundClearanceCost(CostTerm):
             validate.fail("BoundClearanceCost.world", "a World (the start's exact clearance)", world)
         self.estimator, self.world = estimator, world
         self.radius = _finite(radius, "BoundClearanceCost.radius")
+        self.start_tolerance = _finite(start_tolerance, "BoundClearanceCost.start_tolerance")
 
     def prepare(self, context: PlanContext) -> Integrand:
-        est, r = self.estimator, self.radius
-        d_hat_of = _d_hat_of(est, context)
-        key = ("d_hat", id(est))
+        r, tol = self.radius, self.start_tolerance
+        d_hat_of = d_hat_fold(self.estimator, context)
         if context.start is not None:
-            c0 = float(self.world.signed_distance(context.start[0].double(), radius=r))
+            c0 = float(self.world.signed_distance(context.start[0].double(), radius=r)) - tol
             start_clearance = lambda samples: c0  # noqa: E731
         else:  # trajectories with no common start: each one's first sample
-            start_clearance = lambda samples: _need_distance(samples, "BoundClearanceCost")[0] - r  # noqa: E731
+            start_clearance = lambda samples: _need_distance(samples, "BoundClearanceCost")[0] - (r + tol)  # noqa: E731
 
         def shortfall(samples: Samples) -> Tensor:
-            need = samples.memo(key, d_hat_of).clamp(max=start_clearance(samples)) + r  # (N,) as a distance
+            need = samples.memo(d_hat_of).clamp(max=start_clearance(samples)) + r  # (N,) as a distance
             return torch.sub(need, _need_distance(samples, "BoundClearanceCost")).clamp_(min=0)
 
         return shortfall
 
     def distance_need(self, context: PlanContext):
         """Nonzero only below ``radius + min(d_hat, d_obs(0)) <= radius + d_hat`` (the risk term's)."""
-        d_hat_of, key, r = _d_hat_of(self.estimator, context), ("d_hat", id(self.estimator)), self.radius
-        return lambda samples: samples.memo(key, d_hat_of) + r
+        d_hat_of, r = d_hat_fold(self.estimator, context), self.radius
+        return lambda samples: samples.memo(d_hat_of) + r
 
     def __repr__(self) -> str:
         return f"BoundClearanceCost(weight={self.weight:g}, estimator={self.estimator!r})"
 
 
-def _d_hat_of(estimator, context: PlanContext):
-    """The plan's ``samples -> d_hat (N,)``: the estimator folded for the plan's start, or (no
-    common start) called on the samples' batch."""
-    if context.start is not None:
-        return fused_estimator(estimator, context)
-    inputs = context.inputs
-    return lambda s: call_estimator(estimator, s.batch, inputs)
+def d_hat_fold(estimator, context: PlanContext):
+    """The plan's ``samples -> d_hat (N,)`` of ``estimator``: folded for the plan's start
+    (:func:`fused_estimator`), or (no common start) called on the samples' batch. Made once per
+    plan and estimator and kept in ``context.folds``, so every term of the plan reads the same
+    function and :meth:`Samples.memo <torch_mppi.samples.Samples.memo>` computes ``d_hat`` once."""
+    fold = context.folds.get(id(estimator))
+    if fold is None or fold[0] is not estimator:
+        if context.start is not None:
+            f = fused_estimator(estimator, context)
+        else:
+            inputs = context.inputs
+            f = lambda s: call_estimator(estimator, s.batch, inputs)  # noqa: E731
+        fold = context.folds[id(estimator)] = (estimator, f)
+    return fold[1]
 
 
 def call_estimator(estimator, batch: TrajectoryBatch, inputs=None) -> Tensor:

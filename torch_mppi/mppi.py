@@ -74,7 +74,9 @@ def mppi(
     ``N x P x 3`` numbers after the loop, nothing inside it). ``deadline``: a thread CPU time
     (``time.thread_time()``) after which no further iteration starts once one more iteration (as
     long as the last) would pass it; at least one runs. The noise is drawn for ``n_iter``
-    iterations up front, so a run that stopped after ``k`` equals ``n_iter=k``'s first ``k``."""
+    iterations up front: a run that stopped after ``k`` ran the first ``k`` iterations of that
+    draw (deterministic given the seed and ``k``; not the same as a run with ``n_iter=k``, whose
+    draw has another shape)."""
     P = R.shape[0]
     # all the noise of this call at once; sample 0 of every iteration is the current mean
     eps = torch.randn(n_iter, N, P, 3, generator=generator, dtype=R.dtype).mul_(sigma)

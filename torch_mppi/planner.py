@@ -649,8 +649,9 @@ def _breakdown_of(cost: PlanCost, waypoints: Tensor) -> dict[str, float]:
     return {k: float(v[0]) for k, v in cost.breakdown(waypoints).items()}
 
 
-def _terms(world: World, c: PlannerConfig, risk, extra_terms) -> tuple[CostTerm, ...]:
-    """The planner's cost terms for ``c`` (zero-weight terms dropped: no work for them)."""
+def _terms(world: World, c: PlannerConfig, risk, extra_terms, slack: float = 0.0) -> tuple[CostTerm, ...]:
+    """The planner's cost terms for ``c`` (zero-weight terms dropped: no work for them);
+    ``slack``: the clearance bound's own slack [m] (the bound-clearance term's start tolerance)."""
     r = c.vehicle_radius
     goal_kw = dict(metric=c.goal_metric, world=world, options=c.field_options)
     terms: list[CostTerm] = [
@@ -665,7 +666,7 @@ def _terms(world: World, c: PlannerConfig, risk, extra_terms) -> tuple[CostTerm,
             risk.check_horizon(c.horizon)
         terms.append(RiskCost(c.w_risk, risk, r))
         if c.bound_clearance is not False:  # the bound-clearance rule, priced (issue #27)
-            terms.append(BoundClearanceCost(c.w_bound, risk, r, world))
+            terms.append(BoundClearanceCost(c.w_bound, risk, r, world, start_tolerance=slack + 1e-3))
     for i, t in enumerate(extra_terms):
         if not isinstance(t, CostTerm):
             raise TypeError(f"extra_terms[{i}] must be a torch_mppi.costs.CostTerm, got {type(t).__name__}")
@@ -729,6 +730,7 @@ class MPPIPlanner:
             c.clearance_dt,
             c.obstacle_margin + c.clearance_refine,
             dtype,
+            c.check_dt,
         )
         t64 = torch.linspace(0.0, c.horizon, c.K, dtype=torch.float64)
         basis = sample_basis(c.P, c.T, t64, 3, torch.float64)  # (4, K, 6P)
@@ -741,7 +743,7 @@ class MPPIPlanner:
         self._wq = trapezoid_weights(self._t)
         self._sigma = torch.tensor(c.sigma, dtype=dtype)
         self._field_options = c.field_options
-        self.terms: tuple[CostTerm, ...] = _terms(world, c, risk, self._extra)
+        self.terms: tuple[CostTerm, ...] = _terms(world, c, risk, self._extra, getattr(self._clearance, "slack", 0.0))
         self.cost_model = CostModel(self.terms, self._wq)
         # the planner needs the field itself for the progress rule and the route candidates
         self._geodesic = c.goal_metric == "geodesic"

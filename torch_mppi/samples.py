@@ -32,7 +32,7 @@ map); estimators may fold work into it once per plan (:func:`torch_mppi.costs.fu
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -85,6 +85,9 @@ class PlanContext:
     start: Tensor | None
     goal: Tensor | None = None
     inputs: object | None = None
+    #: what the terms of this plan share and fold once (the risk estimator's fold, keyed by the
+    #: estimator: the risk and bound-clearance terms read one ``d_hat``); filled on first use
+    folds: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def P(self) -> int:
@@ -123,13 +126,15 @@ class Samples:
         self._ws = workspace
         self._memo: dict = {}
 
-    def memo(self, key, compute):
-        """``compute(self)`` once per samples object for ``key``: what several terms derive
-        alike (the risk term and the bound-clearance term read the same ``d_hat``)."""
-        v = self._memo.get(key)
-        if v is None:
-            v = self._memo[key] = compute(self)
-        return v
+    def memo(self, compute):
+        """``compute(self)`` once per samples object and function ``compute``: what several
+        terms derive alike (the risk and bound-clearance terms read the same ``d_hat`` of one
+        plan's fold, :attr:`PlanContext.folds`). The function is kept with its value, so a
+        later function can never take its place."""
+        hit = self._memo.get(id(compute))
+        if hit is None or hit[0] is not compute:
+            hit = self._memo[id(compute)] = (compute, compute(self))
+        return hit[1]
 
     def buffer(self, name: str, shape: tuple[int, ...]) -> Tensor:
         """An uninitialised tensor ``shape`` for a result derived from these samples: a reused
