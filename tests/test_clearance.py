@@ -12,6 +12,7 @@ must fail the same test: that is what makes it a test of the interval bound.
 from __future__ import annotations
 
 import functools
+import gc
 import math
 
 import numpy as np
@@ -124,6 +125,14 @@ def tally(clearance: str, seeds) -> dict:
 
 
 SEEDS = range(24)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def free_worlds():
+    """The cached worlds (each with its ESDF) are freed when the module is done."""
+    yield
+    world_of.cache_clear()
+    gc.collect()
 
 
 @pytest.fixture(scope="module")

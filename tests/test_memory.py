@@ -1,7 +1,10 @@
 """Memory is bounded (issue #12, fault 8): a 1000-obstacle course in a 20 x 20 m volume plans
 under an address-space limit of (idle import) + 2 GB, and its peak RSS stays below 2 GB.
 
-The case runs in a subprocess so the limit and the peak RSS are its own. Before the ESDF was
+The case runs in a subprocess so the limit and the peak RSS are its own: the peak is the child's
+``VmHWM`` (its own address space), not ``ru_maxrss``, which Linux carries over from the forking
+test process through ``execve`` (a pytest process holding 2 GB made a 340 MB child read 2.4 GB).
+Before the ESDF was
 built in tiles with culling it needed > 10 GB for this volume (131 072 grid points x 1000
 obstacles x float64 temporaries at once).
 """
@@ -24,10 +27,13 @@ torch.set_num_threads(1)
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.world import Box, Cylinder, World
 
-def vsz():
+def status(key):
     for line in open("/proc/self/status"):
-        if line.startswith("VmSize:"):
+        if line.startswith(key + ":"):
             return int(line.split()[1]) * 1024
+
+def vsz():
+    return status("VmSize")
 
 base = vsz()  # address space of an idle import (torch maps large libraries)
 limit = base + int(sys.argv[1])
@@ -51,7 +57,7 @@ build_s = time.perf_counter() - t
 zero = torch.zeros(3)
 result = planner.plan(torch.tensor(start, dtype=torch.float32), zero, zero, torch.tensor(goal, dtype=torch.float32))
 print(json.dumps({"idle_vsz": base, "limit": limit, "build_s": build_s, "esdf_bytes": world.esdf.nbytes,
-                  "cost": float(result.cost), "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
+                  "cost": float(result.cost), "maxrss": status("VmHWM")}))
 """
 
 

@@ -75,7 +75,12 @@ def test_interrupted_evaluate_resumes_only_the_missing_planner(tmp_path, counted
     final = _read(out)
     assert final["complete"] is True and list(final["planners"]) == ["no-risk", "risk"]
     assert without_timing({k: v for k, v in final.items() if k != "figures"}) == without_timing(_read(tmp_path / "ref"))
-    assert final["planners"]["no-risk"] == doc["planners"]["no-risk"]  # kept as it was, timings included
+    # kept as it was, timings included; only its ratios against the other planners of the run
+    # (lap_time_ratio_all_laps) are derived again once the run holds them
+    derived = "lap_time_ratio_all_laps"
+    kept = {k: v for k, v in final["planners"]["no-risk"].items() if k != derived}
+    assert kept == {k: v for k, v in doc["planners"]["no-risk"].items() if k != derived}
+    assert doc["planners"]["no-risk"][derived] == {} and "risk" in final["planners"]["no-risk"][derived]
     assert (out / "series_no-risk.npz").read_bytes() == kept_bytes  # not rewritten
     for n in ("no-risk", "risk"):
         with np.load(out / f"series_{n}.npz") as a, np.load(tmp_path / "ref" / f"series_{n}.npz") as b:

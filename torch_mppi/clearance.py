@@ -66,10 +66,10 @@ __all__ = [
 CLEARANCE_MODES = ("interval", "samples")
 
 
-def interval_bound(Da: Tensor, Db: Tensor, L2: Tensor, lowest: Tensor | None = None) -> Tensor:
+def interval_bound(Da: Tensor, Db: Tensor, L2: Tensor) -> Tensor:
     """A lower bound of a distance-to-a-set field along the chord from ``a`` to ``b`` given the
     field at its ends ``Da, Db`` and its squared length ``L2`` (any equal shapes): the ball cover
-    of the module doc, never above ``min(Da, Db)`` (``lowest``, if the caller has it). Where the
+    of the module doc, never above ``min(Da, Db)``. Where the
     balls do not cover the chord it is 0, and where an end is inside (negative) it is that end's
     value: then the chord *may* touch, and the bound says so, but it is not a bound of the depth
     the chord may reach inside an obstacle (the penetration term reads less than the deepest
@@ -80,7 +80,7 @@ def interval_bound(Da: Tensor, Db: Tensor, L2: Tensor, lowest: Tensor | None = N
     x2 = torch.addcmul(pa2, Db, Db, value=-1.0).add_(L2).div_(L)
     x2 = torch.clamp(x2, min=torch.zeros_like(L), max=L.mul_(2.0))
     h = pa2.addcmul_(x2, x2, value=-0.25).clamp_(min=0).sqrt_()
-    return torch.minimum(h, torch.minimum(Da, Db) if lowest is None else lowest)
+    return torch.minimum(h, torch.minimum(Da, Db))
 
 
 class SampledClearance:

@@ -41,7 +41,7 @@ def build_samples(
     of ``esdf`` (the ESDF, or the planner's clearance, :mod:`torch_mppi.clearance`): one matrix
     product and one distance lookup (into ``workspace``'s buffers if given). ``need``: the
     plan's ``samples -> float | (N,)``, the largest distance any cost term reads
-    (:meth:`PlanCost.need`), handed to a clearance that refines only below it."""
+    (:func:`distance_need`), handed to a clearance that refines only below it."""
     s = Samples.build(A, start, waypoints, t, weights, workspace)
     s.distance = esdf.time_major(s) if need is None else esdf.time_major(s, need(s))
     s.__dict__.pop("batch", None)  # a batch view made for the need (an unfused estimator) has no distance
@@ -125,8 +125,8 @@ class PlanCost:
         self._workspace = Workspace()
 
     def samples(self, waypoints: Tensor) -> Samples:
-        """The plan's time-major samples of ``waypoints (N, P, 3)``, with the ESDF distance
-        (new tensors, the caller's to keep)."""
+        """The plan's time-major samples of ``waypoints (N, P, 3)``, with the distance the terms
+        read (new tensors, the caller's to keep)."""
         c = self.context
         return build_samples(self._A, self._esdf, c.start, waypoints, c.t, c.weights, need=self._need)
 
