@@ -464,8 +464,7 @@ class RiskCost(CostTerm):
 
     def distance_need(self, context: PlanContext):
         """``rho > 0`` only where ``d_obs < d_hat``: the distance ``radius + d_hat`` (per sample)."""
-        d_hat_of, r = d_hat_fold(self.estimator, context), self.radius
-        return lambda samples: samples.memo(d_hat_of) + r
+        return _within_bound(self.estimator, self.radius, context)
 
     def __repr__(self) -> str:
         return f"RiskCost(weight={self.weight:g}, estimator={self.estimator!r})"
@@ -514,11 +513,17 @@ class BoundClearanceCost(CostTerm):
 
     def distance_need(self, context: PlanContext):
         """Nonzero only below ``radius + min(d_hat, d_obs(0)) <= radius + d_hat`` (the risk term's)."""
-        d_hat_of, r = d_hat_fold(self.estimator, context), self.radius
-        return lambda samples: samples.memo(d_hat_of) + r
+        return _within_bound(self.estimator, self.radius, context)
 
     def __repr__(self) -> str:
         return f"BoundClearanceCost(weight={self.weight:g}, estimator={self.estimator!r})"
+
+
+def _within_bound(estimator, radius: float, context: PlanContext):
+    """``samples -> radius + d_hat (N,)``: the distance below which a bound-reading term of the
+    plan is nonzero (the risk and bound-clearance terms' :meth:`CostTerm.distance_need`)."""
+    d_hat_of = d_hat_fold(estimator, context)
+    return lambda samples: samples.memo(d_hat_of) + radius
 
 
 def d_hat_fold(estimator, context: PlanContext):
