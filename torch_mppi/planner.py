@@ -34,6 +34,11 @@ Beyond the paper (all off in :meth:`PlannerConfig.paper`, on by default):
   arc lengths ``s, 2s`` along the cost-to-go route (``route_lookaheads`` plus the longest one the
   speed limit allows) and a stop near the current state, and runs MPPI from the cheapest
   (``PlanResult.warm_start`` names it).
+* **A cost that sees between its samples** (``clearance="interval"``, issue #27;
+  :mod:`torch_mppi.clearance`): every clearance-reading term reads a lower bound of the distance
+  over the intervals next to each cost sample, and the bound-clearance rule is priced
+  (:class:`~torch_mppi.costs.BoundClearanceCost`), so MPPI searches where the exact check will
+  accept; ``PlanResult.failed_checks`` says which part of the check a refused plan failed.
 * **Recovery** (``recovery``): an infeasible plan escalates through a bounded ladder of re-runs,
   each ``recovery_iters`` iterations from the best warm start: ``"sigma"`` (sigma x
   ``recovery_sigma_scale``), ``"samples"`` (also N x ``recovery_samples_scale``), ``"lookahead"``
