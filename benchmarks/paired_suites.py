@@ -9,7 +9,10 @@ courses (:func:`sim.stats.bootstrap_ratio`); the in-flight coverage of each.
 
 Usage::
 
-    python benchmarks/paired_suites.py A_DIR B_DIR [--planners risk,no-risk] [--out compare.json]
+    python benchmarks/paired_suites.py A_DIR B_DIR [--planners risk,no-risk] [--first-laps N] [--out compare.json]
+
+``--first-laps N`` compares only the first ``N`` laps of each run (e.g. a 2-lap run against a
+1-lap one on the same seeds); the stalls of each side are counted too.
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ def _courses(d: Path) -> dict:
     return {c["dir"]: c["results"]["planners"] for c in doc["courses"]}
 
 
-def compare(a: Path, b: Path, planners: list[str]) -> dict:
+def compare(a: Path, b: Path, planners: list[str], first_laps: int | None = None) -> dict:
+    """``first_laps``: compare only each run's first laps (runs with different lap counts)."""
     ca, cb = _courses(a), _courses(b)
     if set(ca) != set(cb):
         raise ValueError(f"{a} and {b} hold different courses: {sorted(set(ca) ^ set(cb))}")
@@ -42,8 +46,11 @@ def compare(a: Path, b: Path, planners: list[str]) -> dict:
             raise ValueError(f"planner {n!r} was not flown on every course of both runs")
         diffs, ta, tb, cov = [], [], [], {"a": [], "b": []}
         ea = eb = la = lb = 0
+        stalls = {"a": 0, "b": 0}
         for k in sorted(ca):
-            pa, pb = ca[k][n], cb[k][n]
+            pa, pb = ({**p, "laps": p["laps"][:first_laps]} for p in (ca[k][n], cb[k][n]))
+            stalls["a"] += sum(int(l.get("stalls", 0)) for l in pa["laps"])
+            stalls["b"] += sum(int(l.get("stalls", 0)) for l in pb["laps"])
             xa, xb = sum(l["collisions"] for l in pa["laps"]), sum(l["collisions"] for l in pb["laps"])
             ea, eb, la, lb = ea + xa, eb + xb, la + len(pa["laps"]), lb + len(pb["laps"])
             diffs.append(xb - xa)
@@ -56,6 +63,7 @@ def compare(a: Path, b: Path, planners: list[str]) -> dict:
         out["planners"][n] = {
             "collisions": {"a": ea, "b": eb},
             "laps": {"a": la, "b": lb},
+            "stalls": stalls,
             "rate_ratio_b_over_a": stats.rate_ratio(eb, lb, ea, la),
             "per_course_collision_difference_b_minus_a": diffs,
             "lap_time_ratio_b_over_a": stats.bootstrap_ratio(tb, ta),
@@ -71,8 +79,9 @@ def main(argv=None) -> int:
     ap.add_argument("b", type=Path)
     ap.add_argument("--planners", default="risk,no-risk")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--first-laps", type=int, default=None, help="compare only each run's first N laps")
     args = ap.parse_args(argv)
-    res = compare(args.a, args.b, args.planners.split(","))
+    res = compare(args.a, args.b, args.planners.split(","), args.first_laps)
     if args.out is not None:
         write_json_atomic(args.out, res)
     for n, r in res["planners"].items():

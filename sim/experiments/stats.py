@@ -235,7 +235,12 @@ def latency_stats(ms: Sequence[float]) -> dict:
     s = sorted(float(x) for x in ms)
     med = statistics.median(s)
     p95 = s[min(len(s) - 1, int(math.ceil(0.95 * len(s))) - 1)]
-    return {"median": med, "p95": p95, "max": s[-1], "p95_over_median": p95 / med if med > 0 else None}
+    return {"median": med, "p95": p95, "max": s[-1], "p95_over_median": _tail(med, p95)}
+
+
+def _tail(median, p95) -> float | None:
+    """``p95 / median`` (``None`` without both or for a zero median)."""
+    return p95 / median if median and p95 is not None else None
 
 
 # ---------------------------------------------------------------------------- runs and suites
@@ -344,8 +349,7 @@ def refreshed_summary(s: dict) -> dict:
     o = lap_outcomes(s.get("laps", []))
     lat = dict(s.get("planner_latency_ms") or {})
     if "p95_over_median" not in lat and lat:
-        med, p95 = lat.get("median"), lat.get("p95")
-        lat["p95_over_median"] = p95 / med if med and p95 is not None else None
+        lat["p95_over_median"] = _tail(lat.get("median"), lat.get("p95"))
     keys = ("lap_time_all_laps_s", "laps_with_stall", "stalls_by_reason")
     return {**s, **{k: o[k] for k in keys}, **({"planner_latency_ms": lat} if lat else {})}
 
