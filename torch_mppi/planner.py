@@ -1004,12 +1004,8 @@ class MPPIPlanner:
             checked += check(_ranked(run, c.fallback_samples))
         stage, tried = None, ()
         if not checked[-1].feasible and self._ladder:
-            if route is None and not c.warm_start_candidates:
-                route = self._warm.route(field, p0, goal)
-            short = lambda: self._warm.along(route, c.recovery_lookaheads)  # noqa: E731
-            deadline = None if c.recovery_budget_ms is None else cpu_start + c.recovery_budget_ms * 1e-3
-            stage, tried, more, spent = recover(
-                self._ladder, cost, (winner, R0), short, check, generator, c.temperature, deadline
+            stage, tried, more, spent = self._recover(
+                cost, (winner, R0), route, field, goal, check, generator, cpu_start
             )
             checked += more
             evaluations += spent
@@ -1017,6 +1013,17 @@ class MPPIPlanner:
         result = self._result(chosen, cost, run, winner, stage, tried, t_start, evaluations, keep_samples)
         result.cpu_time_s = time.thread_time() - cpu_start
         return result
+
+    def _recover(self, cost: PlanCost, start_from, route, field, goal, check, generator, cpu_start: float):
+        """The recovery ladder after a refused base run (:func:`torch_mppi.recovery.recover`), its
+        short route candidates from ``route`` (made here if the warm starts did not), bounded by
+        ``recovery_budget_ms`` of the plan's CPU time if set."""
+        c = self.config
+        if route is None and not c.warm_start_candidates:
+            route = self._warm.route(field, cost.context.start[0], goal)
+        short = lambda: self._warm.along(route, c.recovery_lookaheads)  # noqa: E731
+        deadline = None if c.recovery_budget_ms is None else cpu_start + c.recovery_budget_ms * 1e-3
+        return recover(self._ladder, cost, start_from, short, check, generator, c.temperature, deadline)
 
     def _base_run(self, cost: PlanCost, R0: Tensor, generator, stop: Stop | None, start_sigma, keep_last: bool):
         """The base MPPI run from ``R0``: the paper's loop (``stop`` None) or the anytime loop."""
