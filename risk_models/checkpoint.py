@@ -1,8 +1,10 @@
 """Risk-model checkpoints: ``PATH.safetensors`` (tensors) + ``PATH.json`` (everything else).
 
 JSON fields: ``format`` (``"risk-mppi/risk-model"``), ``format_version`` (2), ``kind``
-(``"mlp"`` | ``"vmax_linear"``), ``config`` (architecture, feature spec, normalisation,
-quantiles), ``quantile``, ``alpha``, ``conformal_offset``, ``n_calibration``, ``tensors``
+(``"mlp"`` | ``"vmax_linear"`` | ``"mlp_tube"`` | ``"speed_tube"``, :mod:`risk_models.tube`), ``config`` (architecture, feature spec, normalisation,
+quantiles), ``quantile``, ``alpha``, ``conformal_offset`` (and optionally ``conformal_by_window``:
+``window_s_edges`` and one offset per window-length bin, :class:`~risk_models.Calibrated`),
+``n_calibration``, ``tensors``
 (name -> shape, dtype), ``safetensors_sha256`` (ties the pair together and detects corruption),
 ``metadata_sha256`` (SHA-256 over the canonical JSON of every other field, the tensor hash
 included: binds the metadata -- an edited offset, say -- to the weights), plus the caller's
@@ -44,6 +46,7 @@ from .conformal import Calibrated
 from .files import atomic_write, write_text_atomic
 from .linear import VmaxLinear
 from .mlp import MLPRisk
+from .tube import SpeedTube, TubeMLP
 
 __all__ = [
     "FORMAT",
@@ -60,8 +63,9 @@ __all__ = [
 
 FORMAT = "risk-mppi/risk-model"
 FORMAT_VERSION = 2
-_KINDS = {"mlp": MLPRisk, "vmax_linear": VmaxLinear}
-_DTYPES = {"mlp": torch.float32, "vmax_linear": torch.float64}  # every tensor of a kind
+_KINDS = {"mlp": MLPRisk, "vmax_linear": VmaxLinear, "mlp_tube": TubeMLP, "speed_tube": SpeedTube}
+# every tensor of a kind
+_DTYPES = {"mlp": torch.float32, "vmax_linear": torch.float64, "mlp_tube": torch.float32, "speed_tube": torch.float64}
 _RESERVED = {
     "format",
     "format_version",
@@ -71,6 +75,7 @@ _RESERVED = {
     "alpha",
     "conformal_offset",
     "scale",
+    "conformal_by_window",
     "n_calibration",
     "tensors",
     "safetensors_sha256",
@@ -130,6 +135,12 @@ def check_calibration(estimator, offset: float) -> None:
                 f"0), got {estimator.intercept!r} + {offset!r}: the bound would be 0 at low speed, so "
                 f"the risk term would silently vanish"
             )
+    elif isinstance(estimator, SpeedTube):
+        if estimator.a + offset <= 0 and estimator.b == 0 and estimator.c == 0:
+            raise ValueError(
+                f"SpeedTube a + conformal_offset must be > 0 when b = c = 0, got {estimator.a!r} + {offset!r}: "
+                f"the bound would be 0 everywhere, so the risk term would silently vanish"
+            )
     elif isinstance(estimator, MLPRisk):
         if not offset > -estimator.scale:
             raise ValueError(
@@ -142,6 +153,13 @@ def _split(model):
     if isinstance(model, Calibrated):
         return model.estimator, model.offset, model.alpha, model.n_calibration, model.scale
     return model, 0.0, None, None, 1.0
+
+
+def _window_bins(model) -> dict:
+    """The per-window offsets of a calibrated model as the JSON field ``conformal_by_window``."""
+    if not isinstance(model, Calibrated) or model.window_offsets is None:
+        return {}
+    return {"conformal_by_window": {"window_s_edges": list(model.window_edges), "offsets": list(model.window_offsets)}}
 
 
 def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
@@ -161,8 +179,14 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
     est, offset, alpha, n_cal, scale = _split(model)
     kind = getattr(est, "kind", None)
     if kind not in _KINDS or not isinstance(est, _KINDS[kind]):
-        raise ValueError(f"model must be an MLPRisk or VmaxLinear (optionally Calibrated), got {type(est).__name__}")
+        raise ValueError(
+            f"model must be one of {', '.join(c.__name__ for c in _KINDS.values())} (optionally Calibrated), "
+            f"got {type(est).__name__}"
+        )
     check_calibration(est, offset)
+    bins = _window_bins(model)
+    for o in bins.get("conformal_by_window", {}).get("offsets", []):
+        check_calibration(est, o)
     tensors = {k: v.detach().cpu().contiguous() for k, v in est.tensors().items()}
     st_path, js_path = checkpoint_paths(path)
     atomic_write(st_path, lambda tmp: save_file(tensors, tmp, metadata={"format": FORMAT}))
@@ -176,6 +200,7 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
         "conformal_offset": offset,
         "n_calibration": n_cal,
         **({"scale": scale} if scale != 1.0 else {}),  # v0.3's files have none: 1
+        **bins,
         "tensors": {
             k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in tensors.items()
         },
@@ -311,7 +336,17 @@ def _load(path, allow_v1: bool = False) -> tuple[Calibrated, dict]:
             raise ValueError(f"quantile {doc['quantile']!r} does not match the model's level {level!r}")
         check_calibration(model, doc["conformal_offset"])
         scale = validate.number(doc.get("scale", 1.0), "scale", positive=True)
-        return Calibrated(model, doc["conformal_offset"], doc["alpha"], doc["n_calibration"], scale), doc
+        bins = doc.get("conformal_by_window")
+        edges = offsets = None
+        if bins is not None:
+            if not isinstance(bins, dict) or set(bins) != {"window_s_edges", "offsets"}:
+                raise ValueError("conformal_by_window must hold window_s_edges and offsets")
+            edges, offsets = bins["window_s_edges"], bins["offsets"]
+            for o in offsets:
+                check_calibration(model, o)
+        return Calibrated(
+            model, doc["conformal_offset"], doc["alpha"], doc["n_calibration"], scale, edges, offsets
+        ), doc
     except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError) as e:
         raise ValueError(f"{js_path}: invalid checkpoint ({e})") from None
 

@@ -161,11 +161,23 @@ class MLPRisk:
         W0 = W[0] / self.std.double()
         B[0] = B[0] - W0 @ self.mean.double()
         W[0] = W0
-        j = self._j
-        W[-1] = W[-1][: j + 1] * self.scale
-        B[-1] = B[-1][: j + 1] * self.scale
+        W[-1], B[-1] = self._fold_output(W[-1], B[-1])
         self._folded64 = [(w.t().contiguous(), b) for w, b in zip(W, B)]
         self._by_dtype: dict = {}
+
+    def _fold_output(self, W: Tensor, B: Tensor) -> tuple[Tensor, Tensor]:
+        """The output layer's rows the estimator reads (the levels up to its own: their softplus
+        sum is its quantile), with the output scale folded in."""
+        j = self._j
+        return W[: j + 1] * self.scale, B[: j + 1] * self.scale
+
+    def _head(self, out: Tensor) -> Tensor:
+        """``(M, rows)`` softplus outputs -> the bound ``(M,)``."""
+        return out[:, 0] if self._j == 0 else out.sum(-1)
+
+    def _fused_head(self, context: PlanContext):
+        """The planner's form of :meth:`_head`: ``(N, rows) -> (N,)``."""
+        return self._head
 
     def check_horizon(self, horizon_s: float) -> None:
         """Raise ValueError unless ``horizon_s`` (the planner's ``P * T``) is the horizon the
@@ -224,9 +236,8 @@ class MLPRisk:
             for w, b in p[:-1]:
                 h = torch.addmm(b, h, w).relu_()
             w, b = p[-1]
-            out = torch.nn.functional.softplus(torch.addmm(b, h, w), beta=1.0 / self.scale)
-            out = out[:, 0] if self._j == 0 else out.sum(-1)
-            return out.reshape(lead)
+            out = self._head(torch.nn.functional.softplus(torch.addmm(b, h, w), beta=1.0 / self.scale))
+            return out.reshape(lead + out.shape[1:])
 
     def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m], in the batch's dtype. ``inputs``:
@@ -256,7 +267,7 @@ class MLPRisk:
         dtype, dev = context.t.dtype, context.t.device
         layers = self._params(dtype, dev)[1:]
         last_w, last_b = layers[-1]
-        beta, j = 1.0 / self.scale, self._j
+        beta, head = 1.0 / self.scale, self._fused_head(context)
         if plan.heading is not None:  # the heading is v(0)'s for every sample: fold the rotation too
             h = plan.heading
             first_w = h[0] * C[0] + h[1] * C[1] + C[2]  # (3P + 4, H)
@@ -285,8 +296,7 @@ class MLPRisk:
             h = first_layer(inp).relu_()
             for wl, bl in layers[:-1]:
                 h = torch.addmm(bl, h, wl).relu_()
-            out = torch.nn.functional.softplus(torch.addmm(last_b, h, last_w), beta=beta)
-            return out[:, 0] if j == 0 else out.sum(-1)
+            return head(torch.nn.functional.softplus(torch.addmm(last_b, h, last_w), beta=beta))
 
         return bound
 
@@ -348,15 +358,19 @@ class MLPRisk:
             },
         }
 
-    @staticmethod
-    def expected_shapes(config: dict) -> dict[str, tuple]:
+    @classmethod
+    def _n_outputs(cls, config: dict) -> int:
+        return len(config["quantiles"])
+
+    @classmethod
+    def expected_shapes(cls, config: dict) -> dict[str, tuple]:
         hidden = config["hidden"]
         if not isinstance(hidden, (list, tuple)) or not isinstance(config["quantiles"], (list, tuple)):
             validate.fail("hidden and quantiles", "lists", (hidden, config["quantiles"]))
         dims = (
             [validate.integer(config["n_features"], "n_features", min=1)]
             + [validate.integer(h, f"hidden[{i}]", min=1) for i, h in enumerate(hidden)]
-            + [len(config["quantiles"])]
+            + [cls._n_outputs(config)]
         )
         out = {}
         for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):

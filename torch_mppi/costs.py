@@ -118,8 +118,10 @@ class RiskEstimator(Protocol):
     """Anything that bounds the tracking error of commanded trajectories.
 
     ``estimator(batch)`` returns ``d_hat_H`` of shape ``batch.pos.shape[:-2]`` (one bound per
-    trajectory) in metres, in the batch's dtype. Optionally ``fused(context)`` returns the same
-    function on the planner's time-major samples, folded for one plan (:func:`fused_estimator`).
+    trajectory) in metres, in the batch's dtype, or -- a *tube*, ``tube = True``
+    (:mod:`risk_models.tube`) -- ``batch.pos.shape[:-1]``, one bound per sample time. Optionally
+    ``fused(context)`` returns the same function on the planner's time-major samples, folded for
+    one plan (:func:`fused_estimator`): ``(N,)``, or ``(K, N)`` for a tube.
     """
 
     def __call__(self, batch: TrajectoryBatch) -> Tensor: ...
@@ -521,9 +523,18 @@ class BoundClearanceCost(CostTerm):
 
 def _within_bound(estimator, radius: float, context: PlanContext):
     """``samples -> radius + d_hat (N,)``: the distance below which a bound-reading term of the
-    plan is nonzero (the risk and bound-clearance terms' :meth:`CostTerm.distance_need`)."""
+    plan is nonzero (the risk and bound-clearance terms' :meth:`CostTerm.distance_need`; a
+    tube's largest value over the horizon)."""
     d_hat_of = d_hat_fold(estimator, context)
+    if getattr(estimator, "tube", False):  # (K, N): the largest value over the horizon
+        return lambda samples: samples.memo(d_hat_of).amax(0).add_(radius)
     return lambda samples: samples.memo(d_hat_of) + radius
+
+
+def _time_major(d: Tensor) -> Tensor:
+    """An estimator's bound on a batch as the integrands read it: ``(N,)`` as is, a tube
+    ``(N, K)`` transposed to ``(K, N)``."""
+    return d.t() if d.dim() == 2 else d
 
 
 def d_hat_fold(estimator, context: PlanContext):
@@ -537,7 +548,7 @@ def d_hat_fold(estimator, context: PlanContext):
             f = fused_estimator(estimator, context)
         else:
             inputs = context.inputs
-            f = lambda s: call_estimator(estimator, s.batch, inputs)  # noqa: E731
+            f = lambda s: _time_major(call_estimator(estimator, s.batch, inputs))  # noqa: E731
         fold = context.folds[id(estimator)] = (estimator, f)
     return fold[1]
 
@@ -561,4 +572,4 @@ def fused_estimator(estimator, context: PlanContext):
     fused = getattr(estimator, "fused", None)
     f = fused(context) if fused is not None else None
     inputs = context.inputs
-    return f if f is not None else (lambda samples: call_estimator(estimator, samples.batch, inputs))
+    return f if f is not None else (lambda samples: _time_major(call_estimator(estimator, samples.batch, inputs)))

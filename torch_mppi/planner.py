@@ -754,7 +754,9 @@ class MPPIPlanner:
         self._geodesic = c.goal_metric == "geodesic"
         self._needs_field = self._geodesic or c.warm_start_candidates or c.recovery
         self._warm = WarmStarts(world, c, dtype)
-        self._safety = SafetyCheck(world, c.P, c.T, c.vehicle_radius, c.check_dt, c.stop_window)
+        self._safety = SafetyCheck(world, c.P, c.T, c.vehicle_radius, c.check_dt, c.stop_window, bound_t=t64)
+        #: the estimator's bound is time-varying (a tube, ``risk_models.tube``): ``(K,)`` per plan
+        self._is_tube = bool(getattr(risk, "tube", False))
         self._ladder = ladder(c, self._sigma)
         self._adapt = Adapt(c.sigma_adapt, c.sigma_floor, c.sigma_ceiling) if c.sigma_adapt > 0 else None
         # the spread a plan starts from unless carried over from a PlanResult (None: sigma)
@@ -824,7 +826,7 @@ class MPPIPlanner:
         zeros = torch.zeros(1, self.config.K, 3, dtype=self.dtype)
         batch = TrajectoryBatch(pos=zeros, vel=zeros, acc=zeros, jerk=zeros, t=self._t, weights=self._wq)
         with torch.inference_mode():
-            return float(self._risk(batch).reshape(-1)[0])
+            return float(self._risk(batch).reshape(-1).max())  # a tube: its largest value
 
     def trajectories(self, waypoints: Tensor, start: Tensor) -> TrajectoryBatch:
         """Sample the trajectories of waypoint sets ``(N, P, 3)`` from start state ``start``
@@ -851,27 +853,42 @@ class MPPIPlanner:
 
     def _bound_of(self, start: Tensor, inputs):
         """``R (P, 3) -> d_hat`` [m] of a candidate from ``start`` with the plan's inputs (the
-        bound-clearance rule), as :meth:`bound` computes it for the returned plan."""
+        bound-clearance rule), as :meth:`bound` computes it for the returned plan: a float, or a
+        tube's ``(K,)`` float64 values at the sample times."""
 
-        def bound_of(R: Tensor) -> float:
-            return self._d_hat(R.to(self.dtype).unsqueeze(0), start, inputs)
+        def bound_of(R: Tensor):
+            d = self._d_hat(R.to(self.dtype).unsqueeze(0), start, inputs)
+            return d.double() if self._is_tube else float(d[0])
 
         return bound_of
 
-    def _d_hat(self, waypoints: Tensor, start: Tensor, inputs) -> float:
-        """The estimator's bound of one waypoint set ``(1, P, 3)`` from ``start``: its samples with
-        the ESDF at the sample times (a bound reads the trajectory, not the clearance bound)."""
+    def _d_hat(self, waypoints: Tensor, start: Tensor, inputs) -> Tensor:
+        """The estimator's bound of one waypoint set ``(1, P, 3)`` from ``start``, flattened: ``(1,)``,
+        or a tube's ``(K,)`` values at the sample times. Its samples carry the ESDF at the sample
+        times (a bound reads the trajectory, not the clearance bound)."""
         batch = build_samples(self._A, self._esdf, start, waypoints, self._t, self._wq).batch
-        return float(call_estimator(self._risk, batch, inputs).reshape(-1)[0])
+        return call_estimator(self._risk, batch, inputs).reshape(-1)
 
     def bound(self, result: PlanResult) -> float | None:
         """``d_hat`` [m] the planner's risk estimator gives the plan ``result`` (its full-horizon
-        trajectory, with the plan-time inputs it was made with); ``None`` without an estimator."""
+        trajectory, with the plan-time inputs it was made with): for a tube, its largest value
+        (:meth:`tube` gives all of them); ``None`` without an estimator."""
         if self._risk is None:
             return None
         start = torch.stack([result.p0, result.v0, result.a0])
         with torch.inference_mode():
-            return self._d_hat(result.waypoints.unsqueeze(0), start, result.inputs)
+            return float(self._d_hat(result.waypoints.unsqueeze(0), start, result.inputs).max())
+
+    def tube(self, result: PlanResult) -> tuple | None:
+        """A tube estimator's bound of the plan ``result`` as ``(t, d_hat)``: numpy ``(K,)`` sample
+        times [s after the plan's start] and values [m]; ``None`` for a constant bound or without
+        an estimator."""
+        if self._risk is None or not self._is_tube:
+            return None
+        start = torch.stack([result.p0, result.v0, result.a0])
+        with torch.inference_mode():
+            d = self._d_hat(result.waypoints.unsqueeze(0), start, result.inputs)
+        return self._t.double().numpy().copy(), d.double().numpy()
 
     def plan_cost(self, context: PlanContext) -> PlanCost:
         """The cost function of one plan, ``waypoints (N, P, 3) -> S (N,)``: every term prepared

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from .trajectory import min_jerk_coefficients, sample_basis
 
-__all__ = ["Checked", "SafetyCheck", "MAX_CHECK_DT"]
+__all__ = ["Checked", "SafetyCheck", "MAX_CHECK_DT", "interpolation_matrix"]
 
 #: [s] largest time step of the exact check: the chord between two samples deviates from the
 #: spline by at most a_max dt^2 / 8 (1.4 mm at 27 m/s^2), and the check inflates the swept sphere
@@ -58,7 +58,9 @@ class SafetyCheck:
         duration [s] at the end of the horizon that the stop-clearance rule reads.
     """
 
-    def __init__(self, world, P: int, T: float, radius: float, check_dt: float, stop_window: float):
+    def __init__(
+        self, world, P: int, T: float, radius: float, check_dt: float, stop_window: float, bound_t: Tensor | None = None
+    ):
         self.world, self.T, self.radius, self.stop_window = world, T, radius, stop_window
         self.horizon = P * T
         n = max(2, int(math.ceil(self.horizon / check_dt)) + 1)
@@ -66,6 +68,8 @@ class SafetyCheck:
         self._dt = self.horizon / (n - 1)
         self._basis = sample_basis(P, T, self._t, 3, torch.float64)  # (4, n, 6P): built once, not per check
         self._stop = self._t >= self.horizon - stop_window - 1e-9
+        # a tube's bound, given at the times bound_t, linearly interpolated to the check's times
+        self._bound_map = None if bound_t is None else interpolation_matrix(bound_t.double(), self._t)
 
     def exact(self, coefficients: Tensor) -> tuple[Tensor, float, bool]:
         """Clearances ``d`` at the check's sample times (float64), their minimum [m] and the
@@ -114,7 +118,14 @@ class SafetyCheck:
         stop_ok = True if stop_bound is None else float(d[self._stop].min()) >= stop_bound
         bound_ok = True
         if bound_of is not None and collision_free:
-            bound_ok = clearance >= min(bound_of(R), float(d[0])) - 1e-9
+            b = bound_of(R)
+            if torch.is_tensor(b):  # a tube: min_t d(t) - min(d_hat(t), d(0)) >= 0
+                if self._bound_map is None or b.shape != (self._bound_map.shape[1],):
+                    raise ValueError(f"a tube bound needs SafetyCheck(bound_t=...) of its {tuple(b.shape)} times")
+                need = (self._bound_map @ b.double()).clamp_(max=float(d[0]))
+                bound_ok = bool((d - need).min() >= -1e-9)
+            else:
+                bound_ok = clearance >= min(b, float(d[0])) - 1e-9
         return Checked(source, R, coeffs, clearance, collision_free, progress_ok, stop_ok, bound_ok)
 
     def first_feasible(
@@ -127,3 +138,17 @@ class SafetyCheck:
             if checked[-1].feasible:
                 break
         return checked
+
+
+def interpolation_matrix(src: Tensor, dst: Tensor) -> Tensor:
+    """``(len(dst), len(src))`` float64 weights of linear interpolation from values at the
+    increasing times ``src`` to the times ``dst`` (held beyond the ends)."""
+    t = dst.clamp(float(src[0]), float(src[-1]))
+    i = torch.searchsorted(src, t, right=True).clamp(1, len(src) - 1)
+    lo, hi = src[i - 1], src[i]
+    w = ((t - lo) / (hi - lo)).clamp(0.0, 1.0)
+    W = torch.zeros(len(dst), len(src), dtype=torch.float64)
+    rows = torch.arange(len(dst))
+    W[rows, i - 1] = 1.0 - w
+    W[rows, i] += w
+    return W
