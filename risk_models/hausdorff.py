@@ -25,6 +25,9 @@ __all__ = [
     "symmetric_hausdorff",
     "polyline_hausdorff",
     "directed_polyline_distance",
+    "point_polyline_distances",
+    "LAG_S",
+    "window_excess",
     "LABELS",
     "LEGACY_LABEL",
     "checkpoint_label",
@@ -97,14 +100,19 @@ def polyline_hausdorff(a, b, chunk: int = 16) -> np.ndarray:
 
 def _directed(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Largest distance from a vertex of ``x (c, K, 3)`` to the polyline ``y (c, L, 3)``: ``(c,)``."""
+    return _to_polyline(x, y).amax(-1)
+
+
+def _to_polyline(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Distance from each vertex of ``x (c, K, 3)`` to the polyline ``y (c, L, 3)``: ``(c, K)``."""
     if y.shape[1] == 1:
-        return (x - y).norm(dim=-1).amax(-1)
+        return (x - y).norm(dim=-1)
     y0, d = y[:, :-1], y[:, 1:] - y[:, :-1]  # (c, L-1, 3)
     dd = (d * d).sum(-1).clamp_min(1e-30)  # (c, L-1)
     rel = x[:, :, None] - y0[:, None]  # (c, K, L-1, 3)
     u = ((rel * d[:, None]).sum(-1) / dd[:, None]).clamp(0.0, 1.0)
     dist = (rel - u[..., None] * d[:, None]).norm(dim=-1)
-    return dist.amin(-1).amax(-1)
+    return dist.amin(-1)
 
 
 def directed_polyline_distance(a, b, chunk: int = 16) -> np.ndarray:
@@ -128,3 +136,49 @@ def directed_polyline_distance(a, b, chunk: int = 16) -> np.ndarray:
     for s in range(0, a.shape[0], chunk):
         out[s : s + chunk] = _directed(a[s : s + chunk], b[s : s + chunk]).numpy()
     return out
+
+
+def point_polyline_distances(points, path, chunk: int = 256) -> np.ndarray:
+    """Distance from each of ``points (K, 3)`` to the polyline ``path (L, 3)`` (exact
+    point-segment distances), ``(K,)`` float64: the per-time label ``d(t)`` of a flown window
+    (``d_window_t`` in datasets), whose maximum is :func:`directed_polyline_distance`. Batched:
+    ``points (B, K, 3)`` and ``path (B, L, 3)`` give ``(B, K)`` (``chunk``: batch rows at a time)."""
+    a = torch.as_tensor(np.asarray(points, dtype=np.float64))
+    b = torch.as_tensor(np.asarray(path, dtype=np.float64))
+    if a.ndim == 3 and b.ndim == 3 and a.shape[0] == b.shape[0] and a.shape[-1] == b.shape[-1] == 3 and b.shape[1]:
+        out = np.empty(a.shape[:2])
+        for s in range(0, a.shape[0], chunk):
+            out[s : s + chunk] = _to_polyline(a[s : s + chunk], b[s : s + chunk]).numpy()
+        return out
+    if a.ndim != 2 or a.shape[-1] != 3 or b.ndim != 2 or b.shape[-1] != 3 or len(b) < 1:
+        raise ValueError(f"points, path must have shapes (K, 3), (L >= 1, 3); got {tuple(a.shape)}, {tuple(b.shape)}")
+    out = np.empty(a.shape[0])
+    for s in range(0, a.shape[0], chunk):
+        out[s : s + chunk] = _to_polyline(a[None, s : s + chunk], b[None])[0].numpy()
+    return out
+
+
+#: [s] the tracking lag a time-varying bound is measured over: a flown point at time ``t`` after
+#: takeover is scored against the *smallest* bound over ``[t - LAG_S, t]``, because the nearest
+#: point of the commanded path is the one the vehicle lags (at most ``LAG_S`` behind; measured in
+#: the README, "A tube, not a number"), and the planner keeps the bound at that point's time. For
+#: a constant bound this is the plain comparison ``d(t) <= d_hat``.
+LAG_S = 0.1
+
+
+def window_excess(t_flown, d_flown, tube_t, tube, lag: float = LAG_S) -> tuple[float, float]:
+    """How far a flown window leaves its tube: ``(max_j d_j - low(t_j), mean_j low(t_j))`` [m],
+    with ``low(t)`` the smallest value of the tube over ``[t - lag, t]``; the tube is
+    ``tube (n,)`` at the increasing times ``tube_t (n,)`` [s after takeover], linear between them
+    and held beyond its ends. The window lies inside the tube when the excess is <= 0."""
+    t = np.asarray(t_flown, dtype=np.float64)
+    d = np.asarray(d_flown, dtype=np.float64)
+    tt, v = np.asarray(tube_t, dtype=np.float64), np.asarray(tube, dtype=np.float64)
+    if t.shape != d.shape or t.ndim != 1 or not len(t):
+        raise ValueError(f"t_flown and d_flown must be equal non-empty (K,) arrays, got {t.shape} and {d.shape}")
+    low = np.minimum(np.interp(t, tt, v), np.interp(t - lag, tt, v))
+    if len(tt) > 2:  # a knot inside [t - lag, t] can be lower than both ends
+        inside = (tt[None, :] > (t - lag)[:, None]) & (tt[None, :] < t[:, None])
+        if inside.any():
+            low = np.minimum(low, np.where(inside, v[None, :], np.inf).min(1))
+    return float((d - low).max()), float(low.mean())

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -112,12 +114,37 @@ def test_train_on_closed_loop_data_reads_the_plan_inputs(tmp_path):
         train(path, tmp_path / "p", progress=False, label="paper_symmetric")
     m = train(path, tmp_path / "ck", progress=False, max_epochs=5, resplits=0)
     assert m["label"] == "window_directed" and m["feature_spec"]["plan_inputs"] is True
+    # schema 4: the learned tube is crazyflie2_mlp, the scalar MLP crazyflie2_mlp_scalar, and the
+    # speed tube crazyflie2_speed_tube, all measured on the same test windows
     est = risk_models.load(tmp_path / "ck" / "crazyflie2_mlp")
-    assert est.estimator.spec.plan_inputs
+    assert est.estimator.kind == "mlp_tube" and est.tube and est.estimator.spec.plan_inputs
+    assert risk_models.load(tmp_path / "ck" / "crazyflie2_mlp_scalar").estimator.kind == "mlp"
+    assert risk_models.load(tmp_path / "ck" / "crazyflie2_speed_tube").estimator.kind == "speed_tube"
+    tubes = m["tubes"]["models"]
+    assert set(tubes) == {"mlp_tube", "speed_tube", "mlp", "vmax_linear"}
+    # a constant bound's window coverage is its own calibration's coverage on the same windows
+    assert tubes["mlp"]["coverage"] == pytest.approx(m["models"]["mlp"]["coverage"])
+    assert all(0.0 < t["coverage"] <= 1.0 and t["mean_width"] > 0 for t in tubes.values())
     assert checkpoint_label(risk_models.read_metadata(tmp_path / "ck" / "crazyflie2_mlp")) == "window_directed"
     shipped = risk_models.load("checkpoints/crazyflie2_mlp")
     assert shipped.estimator.spec.plan_inputs and shipped.takes_plan_inputs
     z = np.load(path)
+    # the per-time label: its maximum is the window label, times from the takeover, NaN-padded
+    assert np.allclose(np.nanmax(z["d_window_t"], 1), z["d_window_directed"], atol=1e-6)
+    assert np.all(z["flown_t"][:, 0] == 0) and np.all(np.nan_to_num(np.diff(z["flown_t"], axis=1), nan=1) > 0)
+    # an older collection is refused with one line naming the way out
+    old = dict(z)
+    meta = json.loads(str(old["metadata"]))
+    old["metadata"] = np.array(json.dumps({**meta, "schema_version": 3}))
+    del old["d_window_t"], old["flown_t"]
+    from train.collect import content_hash, save_npz
+
+    old.pop("checksum")
+    old["checksum"] = np.array(content_hash(old))
+    save_npz(tmp_path / "old.npz", old)
+    with pytest.raises(ValueError, match=r"schema 3.*collect it again: risk-mppi collect --closed-loop") as e:
+        train(tmp_path / "old.npz", tmp_path / "o", progress=False)
+    assert "\n" not in str(e.value)
     import torch
 
     from risk_models.fit import predict

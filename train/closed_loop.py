@@ -25,14 +25,17 @@ Each flight draws its replan period from ``U[0.05, 1] s`` (rounded to 0.01 s) an
 ``U[0, 0.1] s`` (rounded to control periods; 0 is the paused loop). A flight is the unit of
 splitting (``group``): segments of one flight are not exchangeable.
 
-Dataset (``np.load(path, allow_pickle=False)``, schema 3, ``metadata["source"] ==
+Dataset (``np.load(path, allow_pickle=False)``, schema 4, ``metadata["source"] ==
 "closed_loop"``), M executed segments (a plan cut by a lap boundary is one segment), K = 251
 plan samples at 50 Hz over the 5 s horizon:
 
     t (K,) f8                       coefficients (M, P, 6, 3) f8 (from the stored start, waypoints)
     T () f8                         commanded_pos, commanded_vel (M, K, 3) f4: the plan over [0, 5 s]
-    flown_pos (M, K, 3) f4          the flown window's points (record samples and, for chain flights,
-                                    the exact takeover points), NaN after the window's end
+    flown_pos (M, K, 3) f4          the flown window's points (the exact takeover states at its ends and
+                                    the record samples between), NaN after the window's end
+    flown_t (M, K) f4               each flown point's time after the plan's takeover [s], NaN after the end
+    d_window_t (M, K) f4            the per-time label d(t): each flown point's distance to the commanded
+                                    path (its maximum is d_window_directed), NaN after the end
     v_max (M,) f8                   d_window_directed (M,) f8: the label (directed, flown window ->
                                     commanded path); d_flown (M,) f8: v0.3's symmetric window distance
     d_hausdorff (M,) f8             NaN: the paper's full-horizon label is not defined for a window
@@ -74,7 +77,7 @@ __all__ = [
     "LATENCY_RANGE",
 ]
 
-CLOSED_LOOP_SCHEMA = 3
+CLOSED_LOOP_SCHEMA = 4  # 4: the per-time label d_window_t (issue 28)
 PERIOD_RANGE = (0.05, 1.0)  # [s] replan period of a flight, uniform, rounded to PERIOD_STEP
 PERIOD_STEP = 0.01
 LATENCY_RANGE = (0.0, 0.1)  # [s] latency of a flight, uniform, rounded to control periods
@@ -86,6 +89,8 @@ ROW_ARRAYS = (
     "commanded_pos",
     "commanded_vel",
     "flown_pos",
+    "flown_t",
+    "d_window_t",
     "v_max",
     "d_window_directed",
     "d_flown",
@@ -130,8 +135,9 @@ def _plan_samples(coefficients: np.ndarray, T: float, t: np.ndarray) -> tuple[np
     return p.numpy(), v.numpy()
 
 
-def _padded(points: list[np.ndarray], K: int) -> np.ndarray:
-    out = np.full((len(points), K, 3), np.nan, dtype=np.float32)
+def _padded(points: list[np.ndarray], K: int, dim: int | None = 3) -> np.ndarray:
+    """``(n, K, dim)`` (``dim=None``: ``(n, K)``) float32 rows of ``points``, NaN after each one's end."""
+    out = np.full((len(points), K) + (() if dim is None else (dim,)), np.nan, dtype=np.float32)
     for i, p in enumerate(points):
         n = min(len(p), K)
         out[i, :n] = p[:n]
@@ -159,6 +165,8 @@ def _rows(records: list[dict], t: np.ndarray, T: float) -> dict:
         "commanded_pos": cmd_p.astype(np.float32),
         "commanded_vel": cmd_v.astype(np.float32),
         "flown_pos": _padded([r["flown"] for r in records], len(t)),
+        "flown_t": _padded([r["flown_t"] for r in records], len(t), None),
+        "d_window_t": _padded([r["d_window_t"] for r in records], len(t), None),
         "v_max": np.linalg.norm(cmd_v, axis=-1).max(-1),
         "d_window_directed": num("d_window_directed"),
         "d_flown": num("d_flown"),
@@ -188,6 +196,8 @@ def _empty_rows(K: int, P: int) -> dict:
     for k in ROW_ARRAYS:
         if k in ("commanded_pos", "commanded_vel", "flown_pos"):
             out[k] = np.zeros((0, K, 3), np.float32)
+        elif k in ("flown_t", "d_window_t"):
+            out[k] = np.zeros((0, K), np.float32)
         elif k in ("group", "index", "source"):
             out[k] = np.zeros(0, np.int64)
         elif k.endswith(("_pos", "_vel", "_at_plan")):
@@ -231,14 +241,15 @@ def chain_shard(
     def add(rec):
         for b in range(B):
             if open_[b] is not None and len(rec.t):
-                open_[b].add(rec.commanded_pos[b], rec.pos[b])
+                open_[b].add(rec.commanded_pos[b], rec.pos[b], rec.t)
 
     def close(ref, state, t_end):
         for b in range(B):
             seg = open_[b]
             if seg is not None:
-                r = seg.record(t_end, (ref.pos[b], state.pos[b]))
-                r["flown"] = np.concatenate(seg.pos + [state.pos[b][None]])
+                end = (ref.pos[b], state.pos[b])
+                r = seg.record(t_end, end)
+                r["flown_t"], r["flown"], r["d_window_t"] = seg.points(t_end, end)
                 r["executed_s"] = t_end - seg.t0
                 if keep_states:
                     r["path"] = seg.path
@@ -273,6 +284,7 @@ def chain_shard(
                 "replan_period": period,
                 "latency_s": lead * sim.dt,
                 "d_hat": None,
+                "t_takeover": now,
             }
             if keep_states:
                 info.update(
@@ -286,7 +298,7 @@ def chain_shard(
         sim.set_reference(c.numpy(), T)
         after = sim.reference
         for b in range(B):
-            open_[b].add(after.pos[b], state.pos[b])
+            open_[b].add(after.pos[b], state.pos[b], now)
         if rest:
             add(sim.advance(rest * sim.dt))
     keep = set(range(flight0, flight0 + B)) - {flight0 + b for b in np.flatnonzero(sim.diverged)}
@@ -370,12 +382,12 @@ def planner_shard(
         vehicle=params,
         realtime=latency > 0,
         latency_s=latency if latency > 0 else None,
+        keep_windows=True,
     )
     result = run_closed_loop(c, planner, loop, seed=noise_seed % (2**31))
-    t, pos = result.series["t"], result.series["pos"]
     merged: dict[int, dict] = {}
     for s in result.segments:
-        inside = (t >= s["t_start"] - 1e-9) & (t <= s["t_end"] + 1e-9)
+        wt, wpos, wd = s.pop("window_points")
         r = merged.get(s["plan"])
         if r is None:
             merged[s["plan"]] = r = {
@@ -383,6 +395,8 @@ def planner_shard(
                 "group": flight,
                 "source": _PLANNER,
                 "flown": [],
+                "flown_t": [],
+                "d_window_t": [],
                 "executed_s": 0.0,
                 "replan_period": period,
                 "latency_s": latency,
@@ -390,11 +404,16 @@ def planner_shard(
         else:
             r["d_window_directed"] = max(r["d_window_directed"], s["d_window_directed"])
             r["d_flown"] = max(r["d_flown"], s["d_flown"])
-        r["flown"].append(pos[inside])
+            if "tube_excess" in s:
+                r["tube_excess"] = max(r.get("tube_excess", -math.inf), s["tube_excess"])
+        r["flown"].append(wpos)
+        r["flown_t"].append(wt)
+        r["d_window_t"].append(wd)
         r["executed_s"] += s["t_end"] - s["t_start"]
     out = []
     for r in merged.values():
-        r["flown"] = np.concatenate(r["flown"]) if r["flown"] else np.zeros((0, 3))
+        for k in ("flown", "flown_t", "d_window_t"):
+            r[k] = np.concatenate(r[k])
         out.append(r)
     return out
 

@@ -67,6 +67,10 @@ Dataset (``np.load(path, allow_pickle=False)``), M segments, K samples; the name
     v_max (M,) f8 [m/s] (max commanded speed over the segment, at the CSV rate)
     d_hausdorff (M,) f8 [m]               group (M,) i8 (the contiguous piece: split by it, so
     d_window_directed (M,) f8 [m]         neighbouring segments stay together)
+    flown_t (M, L) f4 [s]                 each label point's time from the segment start (the log's own
+                                          samples plus the interpolated ends), NaN-padded
+    d_window_t (M, L) f4 [m]              the per-time label: each measured point's distance to the
+                                          commanded path (its maximum is d_window_directed), NaN-padded
     index (M,) i8 (segment number)        t_start (M,) f8 [s] (log time of the segment start)
     row_start (M,) i8 (CSV row of its first sample; the header is row 1)
     metadata () unicode: JSON (schema version, source file and sha256, vehicle name, rate, pieces, ...)
@@ -119,7 +123,7 @@ __all__ = [
     "main",
 ]
 
-SCHEMA_VERSION = 2  # 2: d_window_directed
+SCHEMA_VERSION = 3  # 2: d_window_directed; 3: the per-time label d_window_t (issue 28)
 MIN_RATE = 50.0  # [Hz]
 RATE_SLACK = 0.02  # a median period up to 2 % above 1 / MIN_RATE passes (logger jitter, clock drift)
 GAP_PERIODS = 2.0  # a time step above this many median periods is a gap
@@ -295,7 +299,7 @@ def from_arrays(
     t_last = t[ends[piece] - 1]  # the last sample of each segment's piece
     grid = np.linspace(0.0, segment, K)
     tq = np.minimum((t0[:, None] + grid[None]).ravel(), t_last.repeat(K))  # float round-off at a piece's end
-    d_h, d_w, v_max = _labels(t, t0, np.minimum(t0 + segment, t_last), period, pos, meas, vel)
+    d_h, d_w, v_max, w_t, w_d = _labels(t, t0, np.minimum(t0 + segment, t_last), period, pos, meas, vel)
     row0 = np.searchsorted(t, t0 - 1e-3 * period, side="left")
     meta = _metadata(source, t, period, starts, where, segment, stride, K, len(t0), cmd_jerk is not None)
     f4 = np.float32
@@ -310,6 +314,8 @@ def from_arrays(
         "v_max": v_max,
         "d_hausdorff": d_h,
         "d_window_directed": d_w,
+        "flown_t": w_t,
+        "d_window_t": w_d,
         "group": piece,
         "index": np.arange(len(t0), dtype=np.int64),
         "t_start": t0,
@@ -409,11 +415,12 @@ def _resample(x: np.ndarray, t: np.ndarray, tq: np.ndarray, K: int) -> np.ndarra
     return np.stack([np.interp(tq, t, x[:, c]) for c in range(3)], -1).reshape(-1, K, 3)
 
 
-def _labels(t, t0, t1, period: float, pos, meas, vel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``d_hausdorff (M,)``, ``d_window_directed (M,)`` and ``v_max (M,)`` of the segments
-    ``[t0, t1]`` at the log's own rate: the samples strictly inside each segment plus interpolated
-    end points, in groups of equal sample count."""
-    from risk_models.hausdorff import directed_polyline_distance, polyline_hausdorff
+def _labels(t, t0, t1, period: float, pos, meas, vel) -> tuple[np.ndarray, ...]:
+    """``d_hausdorff (M,)``, ``d_window_directed (M,)``, ``v_max (M,)`` and the per-time label
+    (``flown_t, d_window_t (M, L)`` f4, NaN-padded) of the segments ``[t0, t1]`` at the log's
+    own rate: the samples strictly inside each segment plus interpolated end points, in groups of
+    equal sample count."""
+    from risk_models.hausdorff import point_polyline_distances, polyline_hausdorff
 
     M = len(t0)
     i_in = np.searchsorted(t, t0 + 1e-3 * period, side="left")
@@ -422,6 +429,8 @@ def _labels(t, t0, t1, period: float, pos, meas, vel) -> tuple[np.ndarray, np.nd
     d_w = np.empty(M)
     v_max = np.empty(M)
     lengths = i_out - i_in
+    w_t = np.full((M, int(lengths.max(initial=0)) + 2), np.nan, dtype=np.float32)
+    w_d = np.full_like(w_t, np.nan)
     for L in np.unique(lengths):
         sel = np.flatnonzero(lengths == L)
         idx = i_in[sel, None] + np.arange(L)[None]  # (m, L)
@@ -430,9 +439,12 @@ def _labels(t, t0, t1, period: float, pos, meas, vel) -> tuple[np.ndarray, np.nd
         wc, wm, wv = (_window(x, t, idx, ends_t) for x in (pos, meas, vel))
         chunk = max(1, int(4e6 // ((L + 2) ** 2)))
         d_h[sel] = polyline_hausdorff(wc, wm, chunk=chunk)
-        d_w[sel] = directed_polyline_distance(wm, wc, chunk=chunk)
+        per_point = point_polyline_distances(wm, wc, chunk=chunk)  # (m, L + 2)
+        d_w[sel] = per_point.max(-1)
+        w_d[sel, : L + 2] = per_point
+        w_t[sel, : L + 2] = np.concatenate([t0[sel, None], t[idx], t1[sel, None]], 1) - t0[sel, None]
         v_max[sel] = np.linalg.norm(wv, axis=-1).max(-1)
-    return d_h, d_w, v_max
+    return d_h, d_w, v_max, w_t, w_d
 
 
 def _metadata(source, t, period, starts, where: _Where, segment, stride, K, M, logged_jerk: bool) -> dict:
@@ -637,6 +649,12 @@ def check_sample_dataset(data: dict, path="dataset", min_segments: int = 50) -> 
     ``data``: ``t (K,)`` increasing, the four ``commanded_*`` ``(M, K, 3)``, ``d_hausdorff (M,)``
     >= 0 and not all zero, ``group (M,)`` integers, all finite, ``M >= min_segments``.
     ValueError naming the file and the array otherwise."""
+    version = data.get("metadata", {}).get("schema_version") if isinstance(data.get("metadata"), dict) else None
+    if version is not None and version < SCHEMA_VERSION:
+        raise ValueError(
+            f"{path}: an imported flight log of schema {version}, this code reads schema {SCHEMA_VERSION} (the "
+            f"per-time label d_window_t); import it again: risk-mppi import-log --in LOG --out {path}"
+        )
     for k in SAMPLE_ARRAYS + ("d_hausdorff", "group"):
         if k not in data:
             raise ValueError(

@@ -53,6 +53,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from risk_models.adaptive import VARIANTS
 from risk_models.features import PlanInputs
 from torch_mppi import validate
 from torch_mppi.planner import MPPIPlanner, PlanResult, StartStateError
@@ -139,8 +140,13 @@ class ClosedLoopConfig:
         calibration_alpha: (adaptive) target miss rate in (0, 1).
         calibration_gamma: (adaptive) step size [m]; ``None``: AdaptiveConformal's default rule
             (``GAMMA_FRACTION`` times the first segment's bound).
-        calibration_variant: (adaptive) ``"aci"`` (quantile tracking, default) or ``"pid"``
-            (plus the conformal-PID integrator: faster on a sustained shift).
+        calibration_variant: (adaptive) ``"aci"`` (quantile tracking on an offset, default),
+            ``"pid"`` (plus the conformal-PID integrator: faster on a sustained shift) or
+            ``"ratio"`` (a factor on the bound in log units: its step scales with the bound).
+        keep_windows: every segment record also carries ``window_points``, the flown window's
+            times after takeover, points and per-time label ``(t (n,), pos (n, 3), d (n,))``
+            (numpy; :meth:`Segment.points <sim.experiments.laps.Segment.points>`), for the
+            closed-loop collector; off by default (not JSON).
     """
 
     laps: int = 1
@@ -158,6 +164,7 @@ class ClosedLoopConfig:
     calibration_alpha: float = 0.05
     calibration_gamma: float | None = None
     calibration_variant: str = "aci"
+    keep_windows: bool = False
 
     def __post_init__(self):
         put = lambda name, value: object.__setattr__(self, name, value)  # frozen: canonical values
@@ -186,7 +193,8 @@ class ClosedLoopConfig:
         put("calibration_alpha", alpha)
         if self.calibration_gamma is not None:
             put("calibration_gamma", validate.number(self.calibration_gamma, "calibration_gamma", positive=True))
-        put("calibration_variant", validate.one_of(self.calibration_variant, "calibration_variant", ("aci", "pid")))
+        put("calibration_variant", validate.one_of(self.calibration_variant, "calibration_variant", VARIANTS))
+        put("keep_windows", validate.boolean(self.keep_windows, "keep_windows"))
 
     @property
     def reproducible(self) -> bool:
@@ -567,8 +575,12 @@ class _Flight:
             "true_pos": state.pos[0].tolist(),
             "true_vel": state.vel[0].tolist(),
         }
+        tube = self._tube(result)
+        if tube is not None:
+            info["tube"] = tube
+        info["t_takeover"] = now
         self.segment = Segment(index, now, info, path)
-        self.segment.add(after.pos, state.pos)
+        self.segment.add(after.pos, state.pos, now)
         coefficients = result.coefficients.double().numpy().copy()
         self.commanded.append(
             {"plan": index, "t": now, "d_hat": d_hat, "T": float(result.T), "coefficients": coefficients}
@@ -589,6 +601,12 @@ class _Flight:
         the plan-time inputs it was made with)."""
         return self.planner.bound(result) if self.has_bound else None
 
+    def _tube(self, result: PlanResult):
+        """The plan's time-varying bound ``(times after takeover (n,), values (n,))`` [s, m] when
+        the planner's estimator is a tube (:meth:`~torch_mppi.planner.MPPIPlanner.tube`), else
+        ``None`` (a constant bound is the record's ``d_hat``)."""
+        return self.planner.tube(result) if self.has_bound else None
+
     def _close_segment(self, t_end: float, end=None) -> None:
         """The open segment ends at ``t_end`` (with the exact commanded / flown ``end`` points,
         if given) and goes to the current lap; a segment of zero duration is dropped."""
@@ -597,6 +615,8 @@ class _Flight:
             return
         record = seg.record(t_end, end) if t_end - seg.t0 > 1e-9 else None
         if record is not None:
+            if self.config.keep_windows:
+                record["window_points"] = seg.points(t_end, end)
             self.lap.segments.append(record)
         self.recal.segment_closed(seg, record, self.lap.offsets)
 
@@ -654,14 +674,14 @@ class _Flight:
                         return
                     if segment is not None:  # the plan flies on into the next lap: a new segment
                         self.segment = Segment(segment.plan, float(t[k]), segment.info, segment.path)
-                        self.segment.add(columns["cmd_pos"][k], columns["pos"][k])
+                        self.segment.add(columns["cmd_pos"][k], columns["pos"][k], t[k])
         self._add_samples(columns, first, n)
 
     def _add_samples(self, columns: dict[str, np.ndarray], lo: int, hi: int) -> None:
         """Samples ``lo:hi`` of one period's ``columns`` go to the lap and the open segment."""
         self.lap.add_samples(columns, lo, hi)
         if self.segment is not None and hi > lo:
-            self.segment.add(columns["cmd_pos"][lo:hi], columns["pos"][lo:hi])
+            self.segment.add(columns["cmd_pos"][lo:hi], columns["pos"][lo:hi], columns["t"][lo:hi])
 
     def close_lap(self, t_end: float, completed: bool, end=None) -> None:
         """The lap ends at ``t_end``: its open plan segment ends (at the exact ``end`` points if

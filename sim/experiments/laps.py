@@ -14,8 +14,10 @@ flown window (the record-rate samples plus the exact states at the segment's end
 * ``d_flown`` -- v0.3's quantity: the symmetric polyline Hausdorff distance between the commanded
   and the flown window (:func:`risk_models.hausdorff.polyline_hausdorff`).
 
-``coverage_in_flight`` is the share of executed plans with ``d_window_directed <= d_hat`` (a plan
-cut by a lap boundary counts once, with the larger distance of its pieces), with its
+``coverage_in_flight`` is the share of executed plans whose flown window lies inside its bound
+(``d_window_directed <= d_hat``; for a time-varying bound, a tube, every flown point within the
+tube at its time: ``tube_excess <= 0``, :func:`risk_models.hausdorff.window_excess`; a plan cut
+by a lap boundary counts once, with the larger excess of its pieces), with its
 Clopper-Pearson interval ``coverage_in_flight_ci``; ``coverage_window_symmetric`` is v0.3's
 ``coverage_in_flight``, the share of segments with ``d_flown <= d_hat``. :class:`LapMetrics` is
 the closed lap, as ``results.json`` stores it.
@@ -28,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from risk_models.hausdorff import directed_polyline_distance, polyline_hausdorff
+from risk_models.hausdorff import point_polyline_distances, polyline_hausdorff, window_excess
 
 from ..courses import Course
 from . import reasons
@@ -118,15 +120,20 @@ def add_counts(laps, attr: str) -> dict:
 
 
 def _covered(segments: list[dict], key: str, once_per_plan: bool) -> list[bool]:
-    """Per bounded segment (or per plan: its pieces' largest ``key``) whether ``key <= d_hat``."""
+    """Per bounded segment (or per plan: its pieces' largest ``key``) whether ``key <= d_hat``;
+    for the window label, whether the window lies inside its tube (``tube_excess <= 0``, which
+    for a constant bound is ``d_window_directed <= d_hat``) where the record has it."""
     bounded = [s for s in segments if s["d_hat"] is not None and s.get(key) is not None]
+    if key == "d_window_directed":
+        excess = [s.get("tube_excess", s[key] - s["d_hat"]) for s in bounded]
+    else:
+        excess = [s[key] - s["d_hat"] for s in bounded]
     if not once_per_plan:
-        return [s[key] <= s["d_hat"] for s in bounded]
+        return [e <= 0 for e in excess]
     worst: dict = {}
-    for s in bounded:
-        d, b = worst.get(s["plan"], (-math.inf, s["d_hat"]))
-        worst[s["plan"]] = (max(d, s[key]), b)
-    return [d <= b for d, b in worst.values()]
+    for s, e in zip(bounded, excess):
+        worst[s["plan"]] = max(worst.get(s["plan"], -math.inf), e)
+    return [e <= 0 for e in worst.values()]
 
 
 def coverage(segments: list[dict], key: str = "d_window_directed", once_per_plan: bool = True) -> float | None:
@@ -256,7 +263,10 @@ class LapRecord:
 
 @dataclass
 class Segment:
-    """The open executed segment of plan ``plan``: from ``t0``; commanded / flown points so far."""
+    """The open executed segment of plan ``plan``: from ``t0``; commanded / flown points so far
+    and their times ``t`` (the run's clock). ``info["t_takeover"]`` (default ``t0``) is the
+    plan's takeover, from which the window's times count; ``info["tube"]`` (optional, not
+    recorded) the plan's time-varying bound ``(times after takeover (n,), values (n,))``."""
 
     plan: int
     t0: float
@@ -264,29 +274,52 @@ class Segment:
     path: np.ndarray | None = None  # (L, 3) the commanded path: the reference taken over from + the plan
     cmd: list = field(default_factory=list)
     pos: list = field(default_factory=list)
+    t: list = field(default_factory=list)
 
-    def add(self, cmd: np.ndarray, pos: np.ndarray) -> None:
-        """Points ``(n, 3)`` in time order."""
+    def add(self, cmd: np.ndarray, pos: np.ndarray, t) -> None:
+        """Points ``(n, 3)`` in time order, at times ``t (n,)`` (or a scalar for one point)."""
         if len(cmd):
             self.cmd.append(np.asarray(cmd, dtype=float).reshape(-1, 3))
             self.pos.append(np.asarray(pos, dtype=float).reshape(-1, 3))
+            self.t.append(np.asarray(t, dtype=float).reshape(-1))
+
+    def points(self, t_end: float | None = None, end=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The flown window: times after the plan's takeover ``(n,)`` [s], flown points ``(n, 3)``
+        and each point's distance to the commanded path ``(n,)`` (the per-time label ``d(t)``;
+        ``None`` without a path), with the exact flown ``end`` point at ``t_end`` if given."""
+        pos, t = self.pos, self.t
+        if end is not None:
+            pos = pos + [np.asarray(end[1], dtype=float).reshape(-1, 3)]
+            t = t + [np.array([float(t_end)])]
+        pos, t = np.concatenate(pos), np.concatenate(t) - float(self.info.get("t_takeover", self.t0))
+        d = None if self.path is None else point_polyline_distances(pos, self.path)
+        return t, pos, d
 
     def record(self, t_end: float, end=None) -> dict:
         """The segment's record, ending at ``t_end`` with the exact commanded / flown ``end``
-        points if given (the segment itself is not changed)."""
-        cmd, pos = self.cmd, self.pos
-        if end is not None:
-            cmd = cmd + [np.asarray(end[0], dtype=float).reshape(-1, 3)]
-            pos = pos + [np.asarray(end[1], dtype=float).reshape(-1, 3)]
-        cmd, pos = np.concatenate(cmd), np.concatenate(pos)
+        points if given (the segment itself is not changed). With a bound, ``tube_excess`` [m]
+        is how far the window leaves it (:func:`risk_models.hausdorff.window_excess`: <= 0
+        inside; for a constant bound ``d_window_directed - d_hat``) and ``tube_mean`` [m] the
+        bound's mean over the window."""
+        cmd = self.cmd if end is None else self.cmd + [np.asarray(end[0], dtype=float).reshape(-1, 3)]
+        cmd = np.concatenate(cmd)
+        t, pos, d_t = self.points(t_end, end)
         d = float(polyline_hausdorff(cmd[None], pos[None])[0])
-        window = None if self.path is None else float(directed_polyline_distance(pos[None], self.path[None])[0])
-        return {
+        window = None if d_t is None else float(d_t.max())
+        info = {k: v for k, v in self.info.items() if k != "tube"}
+        out = {
             "plan": self.plan,
             "t_start": self.t0,
             "t_end": float(t_end),
             "samples": len(cmd),
             "d_flown": d,
             "d_window_directed": window,
-            **self.info,
+            **info,
         }
+        d_hat, tube = self.info.get("d_hat"), self.info.get("tube")
+        if d_t is not None and (d_hat is not None or tube is not None):
+            if tube is None:
+                out["tube_excess"], out["tube_mean"] = window - float(d_hat), float(d_hat)
+            else:
+                out["tube_excess"], out["tube_mean"] = window_excess(t, d_t, *tube)
+        return out
