@@ -32,6 +32,14 @@ consecutive updates the miss rate satisfies ``|mean(err) - alpha| = |offset_end 
 below every bound; it then turns hits into misses, which raise the offset, so the bound never
 goes negative and the argument is unchanged.)
 
+``variant="ratio"`` adapts a *factor* instead of an offset (issue 28): ``d_hat_t = max(0,
+estimator(plan_t)) * exp(theta_t)`` with ``theta_{t+1} = theta_t + eta (err_t - alpha)`` in log
+units. The same argument (on ``theta``, with the log of the window's ratio score as the score)
+gives the same long-run guarantee, and the step scales itself with the bound: a miss widens the
+tube by ``exp(eta (1 - alpha))`` (x1.33 at the default ``eta = RATIO_ETA = 0.3``), so a shift from
+millimetres to centimetres is followed in a few windows, where a fixed additive step of about
+1 mm needs tens. It is the form for a tube: the whole tube is scaled, its shape kept.
+
 ``variant="pid"`` adds the conformal-PID integrator (Angelopoulos et al. 2023, Sec. 2.2):
 ``offset = q_t + r_t(S_t)`` with ``q_t`` the quantile tracking above, ``S_t = sum_{i<=t}
 (err_i - alpha)`` and the saturation ``r_t(x) = k_i * tan(x log(t) / (t c_sat))``, its argument
@@ -68,12 +76,15 @@ from torch_mppi import validate
 from torch_mppi.costs import call_estimator, fused_estimator
 from torch_mppi.trajectory import TrajectoryBatch
 
-__all__ = ["AdaptiveConformal", "GAMMA_FRACTION"]
+__all__ = ["AdaptiveConformal", "GAMMA_FRACTION", "RATIO_ETA", "VARIANTS"]
 
 GAMMA_FRACTION = 0.05
+#: the ``ratio`` variant's step [log units]: chosen on dev (README, "The same score under shift")
+RATIO_ETA = 0.3
+VARIANTS = ("aci", "pid", "ratio")
 _PID_CLIP = 1.5  # [rad] bound of the tan argument of the PID saturation
 #: the attributes that change with updates (:meth:`AdaptiveConformal.snapshot`)
-_STATE = ("gamma", "scale", "k_i", "_q", "_integral", "offset", "n_updates", "n_covered")
+_STATE = ("gamma", "scale", "k_i", "_q", "_integral", "offset", "_log", "factor", "n_updates", "n_covered")
 
 
 def _alpha(alpha) -> float:
@@ -109,7 +120,9 @@ class AdaptiveConformal:
             given to :meth:`update` (then ``gamma`` is fixed from there on).
         gamma_fraction: the default rule's fraction (``GAMMA_FRACTION = 0.05``).
         offset: initial offset [m] (0: start from the wrapped estimator's calibration).
-        variant: ``"aci"`` (quantile tracking) or ``"pid"`` (plus the conformal-PID integrator).
+        variant: ``"aci"`` (quantile tracking), ``"pid"`` (plus the conformal-PID integrator) or
+            ``"ratio"`` (a factor on the bound, adapted in log units with step ``eta``).
+        eta: the ``ratio`` variant's step (log units, default :data:`RATIO_ETA`).
         k_i, c_sat: the PID integrator's gain [m] (``None``: ``scale``, i.e. ``gamma /
             gamma_fraction``) and saturation constant.
 
@@ -132,6 +145,7 @@ class AdaptiveConformal:
         variant: str = "aci",
         k_i: float | None = None,
         c_sat: float = 2.0,
+        eta: float = RATIO_ETA,
     ):
         if not callable(estimator):
             validate.fail("estimator", "a RiskEstimator (callable on a TrajectoryBatch)", estimator, TypeError)
@@ -141,7 +155,8 @@ class AdaptiveConformal:
         self.scale = None if scale is None else validate.number(scale, "scale", positive=True)
         self._gamma0 = None if gamma is None else validate.number(gamma, "gamma", positive=True)
         self.initial_offset = validate.number(offset, "offset")
-        self.variant = validate.one_of(variant, "variant", ("aci", "pid"))
+        self.variant = validate.one_of(variant, "variant", VARIANTS)
+        self.eta = validate.number(eta, "eta", positive=True, max=10.0)
         self._k_i0 = None if k_i is None else validate.number(k_i, "k_i", positive=True)
         self.c_sat = validate.number(c_sat, "c_sat", positive=True)
         self.reset()
@@ -158,6 +173,7 @@ class AdaptiveConformal:
         self._q = self.initial_offset  # quantile-tracking part
         self._integral = 0.0  # sum of (err - alpha)
         self.offset = self.initial_offset
+        self._log, self.factor = 0.0, 1.0  # the ratio variant's log factor and factor
         self.n_updates = 0
         self.n_covered = 0
 
@@ -174,10 +190,10 @@ class AdaptiveConformal:
             setattr(self, k, snapshot[k])
 
     @property
-    def state_key(self) -> float:
-        """What the bounds depend on besides the trajectory (the offset): a planner recomputes
-        what it derives from this estimator (its hover bound) only when it changes."""
-        return self.offset
+    def state_key(self) -> tuple[float, float]:
+        """What the bounds depend on besides the trajectory (the offset and factor): a planner
+        recomputes what it derives from this estimator (its hover bound) only when it changes."""
+        return (self.offset, self.factor)
 
     @property
     def coverage_so_far(self) -> float:
@@ -192,6 +208,7 @@ class AdaptiveConformal:
             "alpha": self.alpha,
             "gamma_m": self.gamma,
             "offset_m": self.offset,
+            **({"eta": self.eta, "factor": self.factor} if self.variant == "ratio" else {}),
             "n_updates": self.n_updates,
             "n_covered": self.n_covered,
             "coverage_so_far": None if not self.n_updates else self.coverage_so_far,
@@ -206,7 +223,7 @@ class AdaptiveConformal:
         c = np.atleast_1d(np.asarray(covered))
         if c.ndim != 1 or c.dtype != np.bool_:
             validate.fail("covered", "a bool or a 1-D array of bools", covered)
-        if self.gamma is None:
+        if self.gamma is None and self.variant != "ratio":
             raise ValueError(
                 "gamma is unknown: give AdaptiveConformal a gamma or a scale, or call "
                 "update(d_flown, d_hat) first (its first d_hat sets the scale)"
@@ -229,10 +246,30 @@ class AdaptiveConformal:
             self.gamma = self.gamma_fraction * self.scale
         return self.observe(d <= b)
 
+    def update_window(self, excess, d_hat) -> float:
+        """Update from executed window(s) scored as the bound is calibrated: ``excess`` [m] how
+        far each window left the tube it was planned with (``tube_excess`` of a segment record,
+        :func:`risk_models.hausdorff.window_excess`: a miss is ``excess > 0``), ``d_hat`` [m] its
+        bound (the first one sets the default additive step's scale). Returns the new offset."""
+        e = np.atleast_1d(np.asarray(excess, dtype=np.float64))
+        b = _values(d_hat, "d_hat")
+        if e.ndim != 1 or e.shape != b.shape or not np.all(np.isfinite(e)):
+            validate.fail("excess", f"finite numbers, one per d_hat ({b.shape[0]})", excess)
+        if self.gamma is None and self.variant != "ratio":
+            if b[0] <= 0:
+                validate.fail("d_hat (the first one sets the default gamma's scale)", "> 0", float(b[0]))
+            self.scale = float(b[0])
+            self.gamma = self.gamma_fraction * self.scale
+        return self.observe(e <= 0)
+
     def _step(self, miss: bool) -> None:
         e = (1.0 if miss else 0.0) - self.alpha
         self.n_updates += 1
         self.n_covered += 0 if miss else 1
+        if self.variant == "ratio":
+            self._log += self.eta * e
+            self.factor = math.exp(self._log)
+            return
         self._q += self.gamma * e
         if self.variant == "aci":
             self.offset = self._q
@@ -252,7 +289,12 @@ class AdaptiveConformal:
 
     def apply(self, bound) -> Tensor:
         """Adapted bound from the wrapped estimator's bounds (any shape)."""
-        return (torch.as_tensor(bound) + self.offset).clamp_min(0.0)
+        return (torch.as_tensor(bound).clamp_min(0.0) * self.factor + self.offset).clamp_min(0.0)
+
+    @property
+    def tube(self) -> bool:
+        """Whether the wrapped estimator's bound is time-varying (:mod:`risk_models.tube`)."""
+        return bool(getattr(self.estimator, "tube", False))
 
     @property
     def takes_plan_inputs(self) -> bool:
@@ -262,17 +304,19 @@ class AdaptiveConformal:
     def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m] with the current offset."""
         with torch.no_grad():
-            return (call_estimator(self.estimator, batch, inputs) + self.offset).clamp_min_(0.0)
+            return self.apply(call_estimator(self.estimator, batch, inputs))
 
     def fused(self, context):
         """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`); the offset
         is read at every call, so an update between plans is seen."""
         inner = fused_estimator(self.estimator, context)
+        if self.variant == "ratio":
+            return lambda samples: inner(samples).clamp_min(0.0).mul_(self.factor).add_(self.offset).clamp_min_(0.0)
         return lambda samples: (inner(samples) + self.offset).clamp_min_(0.0)
 
     def __repr__(self) -> str:
         g = "None" if self.gamma is None else f"{self.gamma:.4g}"
         return (
             f"AdaptiveConformal({self.estimator!r}, alpha={self.alpha}, gamma={g}, variant={self.variant!r}, "
-            f"offset={self.offset:.4g}, n_updates={self.n_updates})"
+            f"offset={self.offset:.4g}, factor={self.factor:.4g}, n_updates={self.n_updates})"
         )

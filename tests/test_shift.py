@@ -92,19 +92,22 @@ def test_adaptive_raises_the_bound_after_a_miss_and_the_next_plans_use_it(course
     r = _fly(course, planner, calibration="adaptive", calibration_gamma=GAMMA, calibration_alpha=ALPHA)
     seg, offsets = r.segments, r.laps[0].adaptive_offset_m
     assert len(seg) >= 4 and len(offsets) == len(seg)
-    # the offset follows the ACI recursion, one update per executed segment
+    # the offset follows the ACI recursion, one update per executed segment, on the window score
+    # the bound is calibrated on (the window outside its bound: tube_excess > 0, which for this
+    # constant bound is d_window_directed > d_hat), not v0.3's symmetric d_flown
     expect, off = [], 0.0
     for s in seg:
-        off += GAMMA * (float(s["d_flown"] > s["d_hat"]) - ALPHA)
+        assert s["tube_excess"] == pytest.approx(s["d_window_directed"] - s["d_hat"])
+        off += GAMMA * (float(s["tube_excess"] > 0) - ALPHA)
         expect.append(off)
     np.testing.assert_allclose(offsets, expect, rtol=0, atol=1e-12)
-    assert seg[0]["d_flown"] > seg[0]["d_hat"] and offsets[0] == pytest.approx(GAMMA * (1 - ALPHA))
+    assert sum(s["tube_excess"] > 0 for s in seg) >= 2  # a 1 mm bound: windows leave it
     # paused loop: segment k - 1 ends when plan k starts, so plan k >= 1 is made with the offset
     # after segment k - 1, and its recorded d_hat is that bound
     assert seg[0]["d_hat"] == pytest.approx(BOUND)
     for k in range(1, len(seg)):
         assert seg[k]["d_hat"] == pytest.approx(BOUND + offsets[k - 1], abs=1e-6)
-    assert seg[-1]["d_hat"] > BOUND + GAMMA  # every segment missed: the bound grew
+    assert seg[-1]["d_hat"] > BOUND + GAMMA  # the segments missed: the bound grew
     # one planner, built for the run with the wrapped estimator (not the caller's), flew every
     # plan; its risk cost term used that estimator, with that offset, at every plan
     flown = {i for i, *_ in SpyPlanner.log}

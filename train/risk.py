@@ -25,8 +25,14 @@
    calibration split, and reports held-out test metrics;
 5. repeats the calibration/test split ``--resplits`` times (training split fixed) to report the
    spread of the coverage;
-6. writes ``OUT/<vehicle>_mlp``, ``OUT/<vehicle>_vmax_linear`` (safetensors + JSON),
-   ``OUT/<vehicle>_metrics.json`` and ``OUT/<vehicle>_dh_vs_vmax.png`` (the paper's Fig. 3b).
+6. on a closed-loop collection of schema 4 (the per-time label ``d_window_t``) also fits the two
+   tubes, the learned one and ``a + b |v| + c |a|``, and calibrates all four models on the window
+   score per window-length bin (:mod:`train.tube`; older collections are refused with the
+   command that collects them again);
+7. writes ``OUT/<vehicle>_mlp``, ``OUT/<vehicle>_vmax_linear`` (safetensors + JSON),
+   ``OUT/<vehicle>_metrics.json`` and ``OUT/<vehicle>_dh_vs_vmax.png`` (the paper's Fig. 3b); with
+   the tubes ``OUT/<vehicle>_mlp`` is the learned tube, ``OUT/<vehicle>_mlp_scalar`` the scalar
+   MLP and ``OUT/<vehicle>_speed_tube`` the speed tube.
    ``<vehicle>`` (``--vehicle`` or the dataset's) must be a plain name
    (:func:`torch_mppi.validate.name_rule`), so every file stays inside ``OUT``; existing files
    are not overwritten without ``--force`` (checked before any fitting).
@@ -58,6 +64,7 @@ from train import limits
 from train.collect import load_dataset as _load_npz
 from train.logs import SAMPLE_ARRAYS, check_real_finite, check_sample_dataset
 from train.logs import planner_features as _sample_features
+from train.tube import TUBE_MODELS, train_tubes
 
 __all__ = ["train", "add_arguments", "run", "main", "LABEL_CHOICES"]
 
@@ -67,7 +74,9 @@ LABEL_CHOICES = {"window": "window_directed", "paper": "paper_symmetric"}
 REQUIRED = ("coefficients", "T", "d_hausdorff", "group")  # a collected dataset (risk-mppi collect)
 #: a closed-loop collection (risk-mppi collect --closed-loop, :mod:`train.closed_loop`)
 REQUIRED_CLOSED_LOOP = ("coefficients", "T", "d_window_directed", "group", "plan_inputs", "source")
-REQUIRED_SAMPLES = SAMPLE_ARRAYS + ("d_hausdorff", "group")  # an imported flight log (risk-mppi import-log)
+REQUIRED_SAMPLES = SAMPLE_ARRAYS + ("d_hausdorff", "group")
+#: the per-time label of a closed-loop collection (schema 4): what the tubes are fitted on
+TUBE_ARRAYS = ("flown_t", "d_window_t")  # an imported flight log (risk-mppi import-log)
 
 
 def _label_column(data: dict, path, label: str) -> np.ndarray:
@@ -133,6 +142,14 @@ def _check_closed_loop(data: dict, path, min_trajectories: int = 50) -> dict:
     missing = [k for k in REQUIRED_CLOSED_LOOP if k not in data]
     if missing:
         raise ValueError(f"{path}: a closed-loop dataset without {missing} (collect it again with --closed-loop)")
+    from train.closed_loop import CLOSED_LOOP_SCHEMA
+
+    version = data["metadata"].get("schema_version")
+    if version != CLOSED_LOOP_SCHEMA or any(k not in data for k in TUBE_ARRAYS):
+        raise ValueError(
+            f"{path}: closed-loop schema {version!r}, this code trains on schema {CLOSED_LOOP_SCHEMA} (the per-time "
+            f"label d_window_t); collect it again: risk-mppi collect --closed-loop --out {path} --force"
+        )
     for k in ("coefficients", "T", "d_window_directed", "plan_inputs"):
         check_real_finite(path, k, data[k])
     M = data["d_window_directed"].shape[0]
@@ -201,17 +218,21 @@ def _vehicle_name(meta: dict, vehicle: str | None, data_path=None) -> str:
         raise ValueError(f"{data_path}: {e} (or pass --vehicle NAME)") from None
 
 
-def _outputs(out, vehicle: str) -> dict[str, Path]:
-    """The files ``train`` writes, all directly inside ``out`` (checked, not assumed)."""
+def _outputs(out, vehicle: str, tubes: bool = False) -> dict[str, Path]:
+    """The files ``train`` writes, all directly inside ``out`` (checked, not assumed). With
+    ``tubes`` (data with the per-time label) the learned tube is ``<vehicle>_mlp`` and the
+    scalar MLP ``<vehicle>_mlp_scalar``."""
     base = Path(out)
     if base.exists() and not base.is_dir():
         raise ValueError(f"--out {str(base)!r} is not a directory")
     paths = {
-        "mlp": base / f"{vehicle}_mlp",
+        "mlp": base / f"{vehicle}_mlp{'_scalar' if tubes else ''}",
         "vmax_linear": base / f"{vehicle}_vmax_linear",
         "metrics": base / f"{vehicle}_metrics.json",
         "figure": base / f"{vehicle}_dh_vs_vmax.png",
     }
+    if tubes:
+        paths.update({name: base / f"{vehicle}_{suffix}" for name, suffix in TUBE_MODELS.items()})
     root = base.resolve()
     for p in paths.values():
         if p.resolve().parent != root:
@@ -220,7 +241,8 @@ def _outputs(out, vehicle: str) -> dict[str, Path]:
 
 
 def _check_overwrite(paths: dict, force: bool) -> None:
-    files = [f for name in ("mlp", "vmax_linear") for f in checkpoint_paths(paths[name])]
+    models = [n for n in paths if n not in ("metrics", "figure")]
+    files = [f for name in models for f in checkpoint_paths(paths[name])]
     files += [paths["metrics"], paths["figure"]]
     existing = [f.name for f in files if f.exists() or f.is_symlink()]
     if existing and not force:
@@ -302,6 +324,7 @@ def _report(
     hashed = (
         (REQUIRED_CLOSED_LOOP if "plan_inputs" in data else REQUIRED) if "coefficients" in data else REQUIRED_SAMPLES
     )
+    hashed += tuple(k for k in TUBE_ARRAYS if k in data and "plan_inputs" in data)
     metrics = {
         "dataset": str(data_path),
         "dataset_hash": dataset_hash({k: data[k] for k in hashed}),
@@ -341,15 +364,20 @@ def _report(
     return metrics
 
 
-def _save(paths: dict, vehicle: str, seed: int, meta: dict, metrics: dict, main: dict, raw: dict, v, d_h, te) -> None:
-    """Checkpoints (``OUT/<vehicle>_<model>``) and the figure; the metrics JSON is written last."""
-    common = {
+def _common(metrics: dict, vehicle: str, seed: int, meta: dict) -> dict:
+    """The metadata every checkpoint of one ``train`` run carries."""
+    return {
         "label": metrics["label"],
         "dataset_hash": metrics["dataset_hash"],
         "vehicle": vehicle,
         "seed": int(seed),
         "collection": {k: meta.get(k) for k in ("seed", "schema_version", "code_version") if k in meta},
     }
+
+
+def _save(paths: dict, vehicle: str, seed: int, meta: dict, metrics: dict, main: dict, raw: dict, v, d_h, te) -> None:
+    """Checkpoints (``OUT/<vehicle>_<model>``) and the figure; the metrics JSON is written last."""
+    common = _common(metrics, vehicle, seed, meta)
     for name in ("mlp", "vmax_linear"):
         save(paths[name], main[name][0], {**common, "metrics": metrics["models"][name]})
     bounds = {name: np.maximum(raw[name][te] + main[name][0].offset, 0) for name in ("mlp", "vmax_linear")}
@@ -405,7 +433,8 @@ def train(
     d_h = _label_column(data, data_path, label)
     meta = data["metadata"]
     vehicle = _vehicle_name(meta, vehicle, data_path)
-    paths = _outputs(out, vehicle)
+    tubes = closed_loop and all(k in data for k in TUBE_ARRAYS)
+    paths = _outputs(out, vehicle, tubes)
     _check_overwrite(paths, force)
     cfg = PlannerConfig.paper()
     # closed-loop data: the estimator also reads what the planner knows at plan time (PlanInputs)
@@ -429,8 +458,20 @@ def train(
     metrics["label"] = label
     if closed_loop:
         metrics["closed_loop"] = _by_source(data, main, raw, d_h, te)
+    tube_models = {}
+    if tubes:
+        scalars = {name: (main[name][0], raw[name]) for name in ("mlp", "vmax_linear")}
+        tube_models, metrics["tubes"] = train_tubes(
+            data, X, spec, cfg, (tr, cal, te), scalars, seed=seed, alpha=alpha, max_epochs=max_epochs,
+            patience=patience, log=log,
+        )
+        for name in scalars:  # the scalar models are saved with the per-window calibration as well
+            main[name] = (tube_models.pop(name), main[name][1])
+            metrics["models"][name]["saved_calibration"] = "per window length: metrics['tubes']['models']"
     out = Path(out)
     _save(paths, vehicle, seed, meta, metrics, main, raw, v, d_h, te)
+    for name, model in tube_models.items():
+        save(paths[name], model, {**_common(metrics, vehicle, seed, meta), "metrics": metrics["tubes"]["models"][name]})
     metrics["wall_time_s"] = time.time() - t0
     write_json_atomic(paths["metrics"], metrics)
     _log_summary(log, metrics, out, vehicle)

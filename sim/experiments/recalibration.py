@@ -66,9 +66,14 @@ class Recalibrator:
         offsets.append(float(a.offset))
 
     def _update(self, record: dict) -> None:
+        """One update on the window score the bound is calibrated on (the window inside the tube
+        it was planned with: ``tube_excess <= 0``), not v0.3's symmetric ``d_flown``."""
         a = self.adaptive
-        if a.gamma is not None or record["d_hat"] > 0:  # a zero first bound cannot set the default gamma
-            a.update(record["d_flown"], record["d_hat"])
+        if a.gamma is not None or a.variant == "ratio" or record["d_hat"] > 0:  # a zero first bound sets no gamma
+            excess = record.get("tube_excess")
+            if excess is None:  # no path recorded: the window label is unknown
+                excess = record["d_flown"] - record["d_hat"]
+            a.update_window(excess, record["d_hat"])
 
     def early(self, segment, lead: int, now: float, ends) -> dict | None:
         """Update from the open ``segment`` as it ends if the plan about to be made takes over
