@@ -196,6 +196,7 @@ def _add_loop_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-mlp", default=None, help="risk checkpoint for 'risk' (default: shipped)")
     p.add_argument("--checkpoint-linear", default=None, help="checkpoint for 'vmax-linear'/'inflate'")
     p.add_argument("--checkpoint-rescaled", default=None, help="checkpoint for 'risk-rescaled' (default: shipped)")
+    p.add_argument("--checkpoint-speed-tube", default=None, help="checkpoint for 'speed-tube' (default: shipped)")
 
 
 def _add_evaluate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
@@ -253,6 +254,7 @@ def _checkpoints(args) -> dict:
         ("mlp", args.checkpoint_mlp),
         ("vmax_linear", args.checkpoint_linear),
         ("mlp_rescaled", getattr(args, "checkpoint_rescaled", None)),
+        ("speed_tube", getattr(args, "checkpoint_speed_tube", None)),
     )
     return {k: v for k, v in given if v}
 

@@ -5,9 +5,10 @@
 For every suite folder (``risk-mppi benchmark --out DIR``) and planner: laps, collisions with the
 exact Poisson interval, the paired clean-lap time ratio against ``no-risk`` (when flown), and the
 matched in-flight coverage pooled over every executed plan of every course
-(``d_window_directed <= d_hat``, a plan cut by a lap boundary counted once) with its
-Clopper-Pearson interval, per family too, plus the mean bound and the mean window label over
-the same plans. Reads each course's ``results.json`` (which keeps the per-plan segments).
+(the window inside its bound: ``tube_excess <= 0``, for a constant bound ``d_window_directed <=
+d_hat``; a plan cut by a lap boundary counted once) with its Clopper-Pearson interval, per family
+too, plus the mean bound (a tube's largest value), the mean tube width over the flown points and
+the mean window label over the same plans. Reads each course's ``results.json`` (which keeps the per-plan segments).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ def _plans(segments: list[dict]) -> list[dict]:
         key = s["plan"]
         if key in out:
             out[key]["d_window_directed"] = max(out[key]["d_window_directed"], s["d_window_directed"])
+            if "tube_excess" in s:
+                out[key]["tube_excess"] = max(out[key].get("tube_excess", -np.inf), s["tube_excess"])
         else:
             out[key] = dict(s)
     return list(out.values())
@@ -66,6 +69,8 @@ def summarise(folder: Path) -> dict:
             by = {f: _covered(v, "d_window_directed", False) for f, v in segs_by_family.items() if v}
             row["coverage_by_family"] = {f: proportion(sum(c), len(c)) for f, c in by.items()}
             row["mean_bound_m"] = float(np.mean([s["d_hat"] for s in plans]))
+            widths = [s["tube_mean"] for s in plans if "tube_mean" in s]
+            row["mean_tube_width_m"] = float(np.mean(widths)) if widths else None
             row["mean_window_label_m"] = float(np.mean([s["d_window_directed"] for s in plans]))
         out["planners"][name] = row
     return out

@@ -53,7 +53,21 @@ minus the reference at plan time, the window length) -- exactly what the planner
 ``original_within_oracle``: the share of original windows (flown in the chain) that the oracle
 covers -- near 0.95 when re-flying reproduces the loop's conditions.
 
-``--parts`` picks the sections (default all three). JSON (strict) to ``--out``; the seeds make
+**A limit the model could reach** (issue 28, ``--parts local --data DATA.npz [...]``). The
+closed-loop oracle conditions on the full true state at takeover, which no model of plan-time
+odometry can see. This limit conditions only on what the planner knows: the plan-time inputs
+(odometry minus reference at plan time, in the trajectory's heading frame, and the window length)
+and the commanded trajectory's summaries (top speed, acceleration, jerk, centripetal acceleration,
+speed and acceleration at takeover), the last 13 of the MLP's features. It is a large-sample
+local quantile: for every held-out window, the 0.95 quantile of the window label over its ``k``
+nearest training windows (standardised inputs; ``k`` chosen on the calibration windows), a
+constant tube, then split-conformal calibrated on the calibration windows as every model. The
+split is ``risk-mppi train``'s (60/20/20 by flight, seed 0; calibration and test on the planner's
+flights). Reported: each model's mean tube width on the test windows at exactly equal coverage
+(0.95 of them inside), and its ratio to this limit's. The re-flight estimate of the same limit
+(true states drawn to agree with the delayed, noisy odometry) is not implemented.
+
+``--parts`` picks the sections (default the first three). JSON (strict) to ``--out``; the seeds make
 the run reproducible.
 """
 
@@ -128,13 +142,15 @@ def fly_labels(
 
 
 def bounds(checkpoints: Path, vehicle: str, coefficients: np.ndarray) -> dict:
-    """Calibrated bounds ``(n,)`` [m] of the shipped models on the commanded trajectories."""
+    """Calibrated bounds ``(n,)`` [m] of the shipped models on the commanded trajectories (a
+    tube's largest value over the horizon: these labels are one number per trajectory)."""
     cfg = PlannerConfig.paper()
     t = torch.linspace(0.0, cfg.horizon, cfg.K)
     out = {}
     for name in ("mlp", "vmax_linear"):
         est = risk_models.load(checkpoints / f"{vehicle}_{name}")
-        out[name] = over_stored(est, coefficients, T, t).double().numpy()
+        b = over_stored(est, coefficients, T, t).double().numpy()
+        out[name] = b.max(-1) if b.ndim == 2 else b
     return out
 
 
@@ -240,7 +256,8 @@ def closed_loop_oracle(
             continue
         rows = _rows(recs, t_rows, T)
         for name, est in ests.items():
-            Bs[name].append(predict(est, rows["coefficients"], T, t_plan, inputs=rows["plan_inputs"]))
+            b = predict(est, rows["coefficients"], T, t_plan, inputs=rows["plan_inputs"])
+            Bs[name].append(b.max(-1) if b.ndim == 2 else b)  # a tube: its largest value (one label per window)
         L = max(len(r["path"]) for r in recs)
         paths = np.stack([np.concatenate([r["path"], np.repeat(r["path"][-1:], L - len(r["path"]), 0)]) for r in recs])
         n = len(recs)
@@ -283,6 +300,70 @@ def closed_loop_oracle(
     }
 
 
+def local_limit(data_paths: list, checkpoints: Path, vehicle: str, seed: int = 0, ks=(30, 100, 300)) -> dict:
+    """The plan-time limit of the module doc (``--parts local``)."""
+    from risk_models.fit import split_by_group
+    from risk_models.tube_fit import calibrated_scores, tube_on_grid, window_scores
+    from train.risk import _planner_features, concatenate, load_dataset
+    from train.tube import trimmed_points
+
+    data = concatenate([load_dataset(p) for p in data_paths], data_paths)
+    cfg = PlannerConfig.paper()
+    spec = risk_models.FeatureSpec(horizon=cfg.horizon, plan_inputs=True)
+    X, _ = _planner_features(data, data_paths[0], spec, cfg)
+    tr, cal, te = split_by_group(data["group"], (0.6, 0.2, 0.2), seed)
+    planner = data["source"] == 1
+    cal, te = cal[planner[cal]], te[planner[te]]
+    t_fl, d_fl = trimmed_points(data)
+    label = np.asarray(data["d_window_directed"], dtype=np.float64)
+    Z = X[:, -13:].double()
+    Z = (Z - Z[tr].mean(0)) / Z[tr].std(0).clamp_min(1e-9)
+
+    def knn_quantile(idx, k):
+        out = np.empty(len(idx))
+        ref = Z[tr]
+        for i in range(0, len(idx), 512):
+            d = torch.cdist(Z[idx[i : i + 512]], ref)
+            nn = d.topk(k, largest=False).indices.numpy()
+            out[i : i + 512] = np.quantile(label[tr][nn], 0.95, axis=1)
+        return out
+
+    def grid_of(b):
+        return np.repeat(np.asarray(b, dtype=np.float64)[:, None], cfg.K, 1)
+
+    def equal_width(g, idx):
+        e, _ = window_scores(t_fl[idx], d_fl[idx], g, cfg.horizon)
+        q = float(np.quantile(e, 0.95, method="higher"))
+        e2, w = calibrated_scores(g, q, t_fl[idx], d_fl[idx], cfg.horizon)
+        return float(w.mean()), float((e2 <= 0).mean())
+
+    # k on the calibration windows: the narrowest at equal coverage there
+    by_k = {k: equal_width(grid_of(knn_quantile(cal, k)), cal)[0] for k in ks}
+    k = min(by_k, key=by_k.get)
+    limit_w, limit_cov = equal_width(grid_of(knn_quantile(te, k)), te)
+    models = {}
+    for name in ("mlp", "mlp_scalar", "speed_tube", "vmax_linear", "mlp_rescaled"):
+        path = checkpoints / f"{vehicle}_{name}"
+        if not path.with_suffix(".json").exists():
+            continue
+        est = risk_models.load(path).estimator
+        g = tube_on_grid(est, data["coefficients"][te], float(data["T"]), cfg.horizon, cfg.K, data["plan_inputs"][te])
+        w, cov = equal_width(g, te)
+        models[name] = {"mean_width_at_equal_coverage_m": w, "coverage": cov, "ratio_to_limit": w / limit_w}
+    return {
+        "datasets": [str(p) for p in data_paths],
+        "n_train": int(len(tr)),
+        "n_calibration": int(len(cal)),
+        "n_test": int(len(te)),
+        "inputs": "the MLP's last 13 features: 6 trajectory summaries + 7 plan-time inputs, standardised",
+        "k_by_calibration_width_m": {str(kk): v for kk, v in by_k.items()},
+        "k": int(k),
+        "limit_mean_width_at_equal_coverage_m": limit_w,
+        "limit_coverage": limit_cov,
+        "models": models,
+    }
+
+
 def _models_line(models: dict, scale: float, unit: str, digits: int) -> str:
     """One line of every model's mean bound, ratio to the oracle and coverage."""
     return "; ".join(
@@ -312,12 +393,17 @@ def main(argv=None) -> int:
     ap.add_argument("--closed-loop-vehicles", type=int, default=8)
     ap.add_argument("--closed-loop-plans", type=int, default=12)
     ap.add_argument("--closed-loop-draws", type=int, default=32)
-    ap.add_argument("--parts", default="headroom,shift,closed_loop", help="comma-separated sections to run")
+    ap.add_argument(
+        "--parts", default="headroom,shift,closed_loop", help="comma-separated sections (headroom, shift, closed_loop, local)"
+    )
+    ap.add_argument("--data", nargs="+", default=None, help="(local) closed-loop collections, as risk-mppi train")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/risk_headroom.json"))
     args = ap.parse_args(argv)
     parts = set(args.parts.split(","))
-    if not parts or parts - {"headroom", "shift", "closed_loop"}:
-        ap.error(f"--parts: comma-separated from headroom, shift, closed_loop, got {args.parts!r}")
+    if not parts or parts - {"headroom", "shift", "closed_loop", "local"}:
+        ap.error(f"--parts: comma-separated from headroom, shift, closed_loop, local, got {args.parts!r}")
+    if "local" in parts and not args.data:
+        ap.error("--parts local needs --data (closed-loop collections)")
     if (
         min(args.closed_loop_batches, args.closed_loop_vehicles, args.closed_loop_plans) < 1
         or args.closed_loop_draws < 2
@@ -327,12 +413,22 @@ def main(argv=None) -> int:
         ap.error("need --trajectories >= 1, --draws >= 2, --batch >= 1, --disturbance-trajectories >= 0")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    smp = sample(args.seed, args.trajectories)
-    B = bounds(Path(args.checkpoints), args.vehicle, smp["coefficients"])
+    smp, B = None, {}
+    if parts & {"headroom", "shift"}:
+        smp = sample(args.seed, args.trajectories)
+        B = bounds(Path(args.checkpoints), args.vehicle, smp["coefficients"])
     label = {"window": "window_directed", "paper": "paper_symmetric"}.get(args.label) or checkpoint_label(
         risk_models.read_metadata(Path(args.checkpoints) / f"{args.vehicle}_mlp")
     )
-    head, sh, cl = {}, {}, {}
+    head, sh, cl, local = {}, {}, {}, {}
+    if "local" in parts:
+        print("plan-time limit: local quantile of the window label ...", flush=True)
+        local = local_limit(args.data, Path(args.checkpoints), args.vehicle)
+        print(
+            f"  limit {local['limit_mean_width_at_equal_coverage_m'] * 1e3:.2f} mm (k = {local['k']}); "
+            + ", ".join(f"{n} {m['ratio_to_limit']:.2f}x" for n, m in local["models"].items()),
+            flush=True,
+        )
     if "headroom" in parts:
         print(f"headroom ({label}): {args.trajectories} trajectories x {args.draws} draws ...", flush=True)
         head = headroom(smp, args.draws, args.seed, args.batch, B, label)
@@ -367,7 +463,7 @@ def main(argv=None) -> int:
         f"--disturbance-trajectories {args.disturbance_trajectories} --label {args.label} "
         f"--closed-loop-batches {args.closed_loop_batches} --closed-loop-vehicles {args.closed_loop_vehicles} "
         f"--closed-loop-plans {args.closed_loop_plans} --closed-loop-draws {args.closed_loop_draws} "
-        f"--parts {args.parts}"
+        f"--parts {args.parts}" + (f" --data {' '.join(args.data)}" if args.data else "")
     )
     result = {
         "command": cmd,
@@ -383,6 +479,7 @@ def main(argv=None) -> int:
         "headroom": head,
         "shift_open_loop": sh,
         "closed_loop_oracle": cl,
+        "plan_time_limit": local,
         "wall_s": time.perf_counter() - t0,
         "platform": platform.platform(),
         "load_average_1min": os.getloadavg()[0],

@@ -33,6 +33,16 @@ def _describe(data, rows, est) -> dict:
     d = np.asarray(data["d_window_directed"], float)[rows]
     b = predict(est, data["coefficients"][rows], float(data["T"]), t, inputs=data["plan_inputs"][rows])
     e = np.linalg.norm(data["plan_inputs"][rows, :3], axis=1)
+    window = {}
+    if "d_window_t" in data:  # schema 4: the window inside its tube (a constant bound: d <= b), the mean width
+        from risk_models.tube_fit import tube_on_grid, window_scores
+        from train.tube import trimmed_points
+
+        tf, df = trimmed_points(data)
+        grid = tube_on_grid(est, data["coefficients"][rows], float(data["T"]), cfg.horizon, cfg.K, data["plan_inputs"][rows])
+        excess, width = window_scores(tf[rows], df[rows], grid, cfg.horizon)
+        window = {"coverage_window_inside": float(np.mean(excess <= 0)), "mean_tube_width_m": float(width.mean())}
+        b = grid.max(1)  # a tube's largest value, for the scalar fields below
     return {
         "windows": int(len(rows)),
         "flights": int(len(np.unique(data["group"][rows]))),
@@ -42,6 +52,7 @@ def _describe(data, rows, est) -> dict:
         "position_error_at_plan_mean_m": float(e.mean()),
         "coverage": float(np.mean(d <= b)),
         "mean_bound_m": float(b.mean()),
+        **window,
     }
 
 

@@ -9,6 +9,10 @@ course of ``--courses`` (default ``paper_sim``) for ``--laps`` laps in the pause
 (``ClosedLoopConfig(disturbance=..., calibration=...)``), the same ``--seed`` in every cell (paired
 odometry noise, turbulence and planner seeds).
 
+``--courses dev:N`` flies the first ``N`` courses per family of the ``dev`` suite; ``pooled`` sums,
+per (disturbance, calibration), the plans of laps 2 onward whose flown window stayed inside the
+bound they were planned with (the window score the bound is calibrated on) and the collisions.
+
 Per cell: laps flown / completed / clean, collisions, stalls (plans that fell back), mean lap time
 of the completed laps, ``coverage_in_flight`` (the share of executed plan segments whose flown
 Hausdorff distance stays within the bound the plan was made with), per lap too, the mean bound
@@ -20,7 +24,7 @@ Usage::
 
     nice python benchmarks/shift.py [--courses paper_sim,rect_loop] [--laps 2] [--n-iter N]
         [--disturbances none,wind-light,...] [--calibrations static,adaptive] [--gamma G] [--alpha 0.05]
-        [--variant aci|pid]
+        [--variant aci|pid|ratio] [--planner-config default|fast|...]
         [--seed 0] [--out benchmarks/results/shift.json]
 """
 
@@ -36,13 +40,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from risk_models.adaptive import VARIANTS
 from risk_models.files import write_json_atomic
 from sim.closed_loop import CALIBRATIONS, ClosedLoopConfig, run_closed_loop
 from sim.courses import load
+from sim.courses.generate import generate_course, suite_courses
 from sim.disturbances import DISTURBANCES
-from sim.evaluate import make_planner
+from sim.experiments.planners import make_planner, planner_preset
+from sim.vehicle import load_vehicle
 from torch_mppi import tune_allocator
-from torch_mppi.planner import PlannerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,6 +56,26 @@ ROOT = Path(__file__).resolve().parents[1]
 def _mean(xs) -> float | None:
     xs = [x for x in xs if x is not None]
     return float(np.mean(xs)) if xs else None
+
+
+def _inside(segments: list) -> list[int]:
+    """``[plans whose window stayed inside its bound, plans]`` (a plan cut by a lap counted once)."""
+    from sim.experiments.laps import _covered
+
+    c = _covered(segments, "d_window_directed", True)
+    return [int(sum(c)), len(c)]
+
+
+def _courses(spec: str) -> list:
+    """Course names or paths, or ``dev:N`` / ``test:N``: the first N courses per family of a suite."""
+    out = []
+    for item in (c.strip() for c in spec.split(",") if c.strip()):
+        if ":" in item and item.split(":")[0] in ("dev", "test"):
+            split, n = item.split(":")
+            out += [generate_course(*c) for c in suite_courses(split, int(n))]
+        else:
+            out.append(load(item))
+    return out
 
 
 def cell(result, wall_s: float) -> dict:
@@ -71,6 +97,8 @@ def cell(result, wall_s: float) -> dict:
         "segments": len(segs),
         "coverage_in_flight": s["coverage_in_flight"],
         "coverage_by_lap": [l.coverage_in_flight for l in result.laps],
+        # laps 2 onward (the adaptive offset has had a lap to learn): plans inside / plans
+        "inside_from_lap_2": _inside([g for l in result.laps[1:] for g in l.segments]),
         "mean_d_hat_m": _mean(g["d_hat"] for g in segs),
         "mean_d_flown_m": _mean(g["d_flown"] for g in segs),
         "final_offset_m": None if calib is None else calib["offset_m"],
@@ -84,7 +112,10 @@ def cell(result, wall_s: float) -> dict:
 def main(argv=None) -> int:
     tune_allocator()  # the CLI's process setting: time what its users get (TORCH_MPPI_KEEP_HEAP=0: off)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--courses", default="paper_sim", help="comma-separated course names or paths")
+    ap.add_argument(
+        "--courses", default="paper_sim", help="comma-separated course names or paths, or dev:N (N per family)"
+    )
+    ap.add_argument("--planner-config", default="default", help="planner preset (fast, default, paper, ...)")
     ap.add_argument("--laps", type=int, default=2)
     ap.add_argument("--n-iter", type=int, default=None, help="MPPI iterations (default: PlannerConfig()'s)")
     ap.add_argument("--disturbances", default=",".join(("none",) + DISTURBANCES))
@@ -93,13 +124,14 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--gamma", type=float, default=None, help="adaptive: step size [m] (default: AdaptiveConformal's rule)"
     )
-    ap.add_argument("--variant", choices=["aci", "pid"], default="aci", help="adaptive: AdaptiveConformal variant")
+    ap.add_argument("--variant", choices=list(VARIANTS), default="aci", help="adaptive: AdaptiveConformal variant")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lap-timeout", type=float, default=60.0)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "shift.json"))
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    config = PlannerConfig() if args.n_iter is None else replace(PlannerConfig(), n_iter=args.n_iter)
+    base = planner_preset(args.planner_config).for_vehicle(load_vehicle())
+    config = base if args.n_iter is None else replace(base, n_iter=args.n_iter)
     disturbances = [d.strip() for d in args.disturbances.split(",") if d.strip()]
     calibrations = [c.strip() for c in args.calibrations.split(",") if c.strip()]
     doc = {
@@ -120,8 +152,8 @@ def main(argv=None) -> int:
         "results": {},
         "lap_time_cost": {},
     }
-    for name in [c.strip() for c in args.courses.split(",") if c.strip()]:
-        course = load(name)
+    pooled: dict = {}
+    for course in _courses(args.courses):
         planner = make_planner("risk", course, config)
         rows = doc["results"][course.name] = {}
         for dist in disturbances:
@@ -139,6 +171,12 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 result = run_closed_loop(course, planner, loop, seed=args.seed)
                 rows[dist][calib] = row = cell(result, time.perf_counter() - t0)
+                p = pooled.setdefault(dist, {}).setdefault(calib, {"inside": 0, "plans": 0, "collisions": 0})
+                p["inside"] += row["inside_from_lap_2"][0]
+                p["plans"] += row["inside_from_lap_2"][1]
+                p["collisions"] += row["collisions"]
+                p["coverage_from_lap_2"] = p["inside"] / p["plans"] if p["plans"] else None
+                doc["pooled"] = pooled
                 cov = "-" if row["coverage_in_flight"] is None else f"{row['coverage_in_flight']:.3f}"
                 print(
                     f"{course.name:10s} {dist:15s} {calib:8s} coverage {cov} "

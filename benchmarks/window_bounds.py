@@ -29,8 +29,9 @@ from torch_mppi.planner import PlannerConfig
 from train.risk import concatenate, load_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-MODELS = ("crazyflie2_mlp", "crazyflie2_vmax_linear", "crazyflie2_mlp_rescaled", "crazyflie2_mlp_paper",
-          "crazyflie2_vmax_linear_paper")  # fmt: skip
+# issue 19's models (the plain names hold issue 28's tubes since; see benchmarks/tube_ablation.py)
+MODELS = ("crazyflie2_mlp_scalar_issue19", "crazyflie2_vmax_linear_issue19", "crazyflie2_mlp_rescaled_issue19",
+          "crazyflie2_mlp_paper", "crazyflie2_vmax_linear_paper")  # fmt: skip
 
 
 def _at_coverage(raw: np.ndarray, d: np.ndarray, level: float) -> float:
@@ -68,13 +69,13 @@ def main(argv=None) -> int:
             "mean_bound_m": float(b.mean()),
             "coverage_window_symmetric": float(np.mean(sym <= b)),  # v0.3's in-flight metric
         }
-    est = risk_models.load(ROOT / "checkpoints" / "crazyflie2_mlp")
+    est = risk_models.load(ROOT / "checkpoints" / MODELS[0])
     b = predict(est, C, T, t)  # no plan inputs: zero error, the default window
-    rows["crazyflie2_mlp without plan inputs"] = {
+    rows[f"{MODELS[0]} without plan inputs"] = {
         "coverage": proportion(int((d <= b).sum()), len(d)),
         "mean_bound_m": float(b.mean()),
     }
-    mlp, line = (_at_coverage(raw[k], d, 0.95) for k in ("crazyflie2_mlp", "crazyflie2_vmax_linear"))
+    mlp, line = (_at_coverage(raw[k], d, 0.95) for k in MODELS[:2])
     doc = {
         "command": "python benchmarks/window_bounds.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "windows": int(len(te)),

@@ -24,7 +24,8 @@ REFERENCES = (
     Path(__file__).parent / "data" / "issue22_reference.json",
     Path(__file__).parent / "data" / "issue22_reference_avx512.json",
 )
-CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "crazyflie2_mlp"
+# issue 19's scalar MLP: the stored per-CPU references of issue 22 were made with it
+CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "crazyflie2_mlp_scalar_issue19"
 
 
 @pytest.fixture(scope="module")

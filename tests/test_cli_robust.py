@@ -528,8 +528,9 @@ def test_demo_with_other_arguments_is_refused_without_force(tmp_path, capsys, fl
 @pytest.mark.parametrize(
     "planner, flag, given, kinds",
     [
-        ("risk", "--checkpoint-mlp", "crazyflie2_vmax_linear", ("vmax_linear", "mlp")),
-        ("vmax-linear", "--checkpoint-linear", "crazyflie2_mlp", ("mlp", "vmax_linear")),
+        ("risk", "--checkpoint-mlp", "crazyflie2_vmax_linear", ("vmax_linear", "mlp or mlp_tube")),
+        ("vmax-linear", "--checkpoint-linear", "crazyflie2_mlp", ("mlp_tube", "vmax_linear")),
+        ("speed-tube", "--checkpoint-speed-tube", "crazyflie2_mlp_scalar", ("mlp", "speed_tube")),
     ],
 )
 def test_checkpoint_of_the_wrong_kind_is_refused_before_flying(tmp_path, capsys, flights, planner, flag, given, kinds):

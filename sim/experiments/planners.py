@@ -11,7 +11,14 @@ Planners (:data:`PLANNERS`):
 * ``risk-rescaled`` -- the simplest fix of v0.3's bound: the v0.3 MLP (paper label) times one
   constant factor chosen on closed-loop ``dev`` data for the same coverage
   (``checkpoints/crazyflie2_mlp_rescaled``, :meth:`risk_models.Calibrated.fit_scale`), the
-  baseline the retrained closed-loop MLP must beat.
+  baseline the retrained closed-loop MLP must beat;
+* ``speed-tube`` -- the simple time-varying bound: ``d_hat(t) = a + b |v(t)| + c |a(t)|`` fitted
+  and calibrated on the same data, score and level as the MLP's tube
+  (``checkpoints/crazyflie2_speed_tube``, :class:`risk_models.tube.SpeedTube`).
+
+The ``risk`` checkpoint may hold a scalar MLP (kind ``mlp``) or the learned tube (``mlp_tube``,
+the shipped one since issue 28); v0.3 and issue 19's scalar MLPs are ``crazyflie2_mlp_paper`` and
+``crazyflie2_mlp_scalar_issue19``.
 
 :func:`make_planner` builds one of them from a :class:`PlannerConfig` taken as given: the
 vehicle's facts (radius, thrust limit) are put in by whoever knows the vehicle, once, with
@@ -47,13 +54,14 @@ __all__ = [
     "top_speed_bound",
 ]
 
-PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate", "risk-rescaled")
+PLANNERS = ("risk", "no-risk", "vmax-linear", "inflate", "risk-rescaled", "speed-tube")
 _ROOT = Path(__file__).resolve().parents[2]
 #: the shipped risk checkpoints by kind: ``mlp`` (for ``risk``), ``vmax_linear`` (``vmax-linear``, ``inflate``)
 DEFAULT_CHECKPOINTS = {
     "mlp": _ROOT / "checkpoints" / "crazyflie2_mlp",
     "vmax_linear": _ROOT / "checkpoints" / "crazyflie2_vmax_linear",
     "mlp_rescaled": _ROOT / "checkpoints" / "crazyflie2_mlp_rescaled",
+    "speed_tube": _ROOT / "checkpoints" / "crazyflie2_speed_tube",
 }
 
 #: the planner presets by name (``--planner-config``); the closed-loop tools default to ``fast``
@@ -117,11 +125,13 @@ CHECKPOINT_FLAGS = {
     "mlp": "--checkpoint-mlp",
     "vmax_linear": "--checkpoint-linear",
     "mlp_rescaled": "--checkpoint-rescaled",
+    "speed_tube": "--checkpoint-speed-tube",
 }
 
 
-#: the model kind each checkpoint kind holds (``mlp_rescaled``: an MLP with a scale)
-_MODEL_KIND = {"mlp_rescaled": "mlp"}
+#: the model kinds each checkpoint kind may hold (``mlp``: a scalar MLP or the learned tube;
+#: ``mlp_rescaled``: an MLP with a scale)
+_MODEL_KIND = {"mlp": ("mlp", "mlp_tube"), "mlp_rescaled": ("mlp",)}
 
 
 def _load_checkpoint(kind: str, checkpoints: dict):
@@ -132,9 +142,11 @@ def _load_checkpoint(kind: str, checkpoints: dict):
     path = Path(checkpoints[kind])
     model = risk_models.load(path)
     got = getattr(getattr(model, "estimator", model), "kind", None)
-    want = _MODEL_KIND.get(kind, kind)
-    if got != want:
-        raise ValueError(f"{CHECKPOINT_FLAGS.get(kind, kind)} {str(path)!r}: a {got} checkpoint, expected a {want} one")
+    want = _MODEL_KIND.get(kind, (kind,))
+    if got not in want:
+        raise ValueError(
+            f"{CHECKPOINT_FLAGS.get(kind, kind)} {str(path)!r}: a {got} checkpoint, expected a {' or '.join(want)} one"
+        )
     return model
 
 
@@ -169,6 +181,8 @@ def make_planner(
         return MPPIPlanner(course.world, config, risk=_load_checkpoint("mlp", checkpoints))
     if name == "risk-rescaled":
         return MPPIPlanner(course.world, config, risk=_load_checkpoint("mlp_rescaled", checkpoints))
+    if name == "speed-tube":
+        return MPPIPlanner(course.world, config, risk=_load_checkpoint("speed_tube", checkpoints))
     linear = _load_checkpoint("vmax_linear", checkpoints)
     if name == "vmax-linear":
         return MPPIPlanner(course.world, config, risk=linear)
