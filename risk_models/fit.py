@@ -163,13 +163,24 @@ def fit_mlp(
     scale = float(torch.quantile(ytr.double(), max(taus)).clamp_min(1e-6))
     gen = torch.Generator().manual_seed(int(seed))
     net = QuantileNet(spec.n_features, hidden, taus, *_normalisation(Xtr), scale, generator=gen)
-    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
     loss = _ScaledPinball(torch.tensor(taus), scale)
+    hist = early_stopping_fit(net, loss, (Xtr, ytr), (Xva, yva), gen, max_epochs, patience, batch_size, lr, weight_decay)
+    return MLPRisk.from_net(net, spec), hist
+
+
+def early_stopping_fit(
+    net, loss, train, val, gen, max_epochs: int, patience: int, batch_size: int, lr: float, weight_decay: float
+) -> dict:
+    """Adam on ``loss(net(X), Y)`` over minibatches of ``train = (X, Y)`` in a ``gen``-drawn
+    order; after every epoch the validation loss on ``val``; the weights of the best epoch are
+    kept (loaded into ``net``), training stops ``patience`` epochs without improvement. Returns
+    the history: ``train_loss``, ``val_loss`` lists, ``best_epoch``, ``epochs``, ``best_val_loss``."""
+    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
     best, best_state, best_epoch, bad = math.inf, copy.deepcopy(net.state_dict()), -1, 0
     hist = {"train_loss": [], "val_loss": []}
     for epoch in range(max_epochs):
-        hist["train_loss"].append(_train_epoch(net, opt, loss, Xtr, ytr, batch_size, gen))
-        vl = _validation_loss(net, loss, Xva, yva)
+        hist["train_loss"].append(_train_epoch(net, opt, loss, *train, batch_size, gen))
+        vl = _validation_loss(net, loss, *val)
         hist["val_loss"].append(vl)
         if vl < best - 1e-7:
             best, best_state, best_epoch, bad = vl, copy.deepcopy(net.state_dict()), epoch, 0
@@ -179,7 +190,7 @@ def fit_mlp(
                 break
     net.load_state_dict(best_state)
     hist.update(best_epoch=best_epoch, epochs=len(hist["val_loss"]), best_val_loss=best)
-    return MLPRisk.from_net(net, spec), hist
+    return hist
 
 
 def _training_data(features, d_h, spec: FeatureSpec) -> tuple[Tensor, Tensor]:

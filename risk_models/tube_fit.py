@@ -22,7 +22,6 @@ commanded path ``d_window_t (M, L)`` (NaN-padded). From these:
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Sequence
 
@@ -235,7 +234,7 @@ def fit_tube_mlp(
     :func:`lagged_label`): mean pinball loss at ``tau`` over every point, the tube interpolated to
     the point's time. Seeded and deterministic, early stopping on a validation part (by
     ``groups`` when given) as :func:`risk_models.fit.fit_mlp`. Returns ``(TubeMLP, history)``."""
-    from .fit import _normalisation, _train_epoch, _validation_loss, _validation_split
+    from .fit import _normalisation, _validation_split, early_stopping_fit
 
     X = torch.as_tensor(features).detach().to(torch.float32)
     t = np.asarray(t_flown, dtype=np.float64)
@@ -260,22 +259,9 @@ def fit_tube_mlp(
     scale = max(scale, 1e-6)
     gen = torch.Generator().manual_seed(int(seed))
     net = TubeNet(spec.n_features, knots, hidden, *_normalisation(X[tr]), scale, generator=gen)
-    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
     loss = _PointPinball(tau, scale, len(knots), t.shape[1])
-    best, best_state, best_epoch, bad = math.inf, copy.deepcopy(net.state_dict()), -1, 0
-    hist = {"train_loss": [], "val_loss": []}
-    for epoch in range(validate.integer(max_epochs, "max_epochs", min=1)):
-        hist["train_loss"].append(_train_epoch(net, opt, loss, X[tr], Y[tr], batch_size, gen))
-        vl = _validation_loss(net, loss, X[va], Y[va])
-        hist["val_loss"].append(vl)
-        if vl < best - 1e-7:
-            best, best_state, best_epoch, bad = vl, copy.deepcopy(net.state_dict()), epoch, 0
-        else:
-            bad += 1
-            if bad >= patience:
-                break
-    net.load_state_dict(best_state)
-    hist.update(best_epoch=best_epoch, epochs=len(hist["val_loss"]), best_val_loss=best)
+    epochs = validate.integer(max_epochs, "max_epochs", min=1)
+    hist = early_stopping_fit(net, loss, (X[tr], Y[tr]), (X[va], Y[va]), gen, epochs, patience, batch_size, lr, weight_decay)
     return TubeMLP.from_net(net, spec, level=tau), hist
 
 
