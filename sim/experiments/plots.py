@@ -125,7 +125,14 @@ def saved_course(results_dir, report: dict) -> Course:
         ) from None
 
 
-COLORS = {"risk": "tab:blue", "no-risk": "tab:orange", "vmax-linear": "tab:green", "inflate": "tab:purple"}
+COLORS = {
+    "risk": "tab:blue",
+    "no-risk": "tab:orange",
+    "vmax-linear": "tab:green",
+    "inflate": "tab:purple",
+    "risk-rescaled": "tab:brown",
+    "speed-tube": "tab:red",
+}
 
 
 def _figure(w: float, h: float):
