@@ -394,7 +394,9 @@ def main(argv=None) -> int:
     ap.add_argument("--closed-loop-plans", type=int, default=12)
     ap.add_argument("--closed-loop-draws", type=int, default=32)
     ap.add_argument(
-        "--parts", default="headroom,shift,closed_loop", help="comma-separated sections (headroom, shift, closed_loop, local)"
+        "--parts",
+        default="headroom,shift,closed_loop",
+        help="comma-separated sections (headroom, shift, closed_loop, local)",
     )
     ap.add_argument("--data", nargs="+", default=None, help="(local) closed-loop collections, as risk-mppi train")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/risk_headroom.json"))

@@ -39,7 +39,9 @@ def _describe(data, rows, est) -> dict:
         from train.tube import trimmed_points
 
         tf, df = trimmed_points(data)
-        grid = tube_on_grid(est, data["coefficients"][rows], float(data["T"]), cfg.horizon, cfg.K, data["plan_inputs"][rows])
+        grid = tube_on_grid(
+            est, data["coefficients"][rows], float(data["T"]), cfg.horizon, cfg.K, data["plan_inputs"][rows]
+        )
         excess, width = window_scores(tf[rows], df[rows], grid, cfg.horizon)
         window = {"coverage_window_inside": float(np.mean(excess <= 0)), "mean_tube_width_m": float(width.mean())}
         b = grid.max(1)  # a tube's largest value, for the scalar fields below

@@ -20,7 +20,6 @@ the 6-knot tube without the plan-time inputs (zero error, 1 s window); the speed
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -143,7 +142,8 @@ def main(argv=None) -> int:
         results[name].update(notes.get(name, {}))
         r = results[name]
         print(
-            f"{name:28s} offset: inside {r['offset']['coverage']:.3f}, width {r['offset']['mean_width_m'] * 1e3:.2f} mm; "
+            f"{name:28s} offset: inside {r['offset']['coverage']:.3f}, "
+            f"width {r['offset']['mean_width_m'] * 1e3:.2f} mm; "
             f"ratio: inside {r['ratio']['coverage']:.3f}, width {r['ratio']['mean_width_m'] * 1e3:.2f} mm; "
             f"equal coverage {r['offset']['mean_width_at_equal_coverage_m'] * 1e3:.2f} mm",
             flush=True,
@@ -154,8 +154,13 @@ def main(argv=None) -> int:
     profile = []
     for lo, hi in zip(bins[:-1], bins[1:]):
         sel = (t_fl[s] >= lo) & (t_fl[s] < hi)
-        profile.append({"t_s": [lo, hi], "mean_label_m": float(np.nanmean(np.where(sel, d_fl[s], np.nan))),
-                        "points": int(sel.sum())})
+        profile.append(
+            {
+                "t_s": [lo, hi],
+                "mean_label_m": float(np.nanmean(np.where(sel, d_fl[s], np.nan))),
+                "points": int(sel.sum()),
+            }
+        )
     doc = {
         "command": f"python benchmarks/tube_ablation.py --data {' '.join(args.data)} --seed {args.seed} "
         f"--max-epochs {args.max_epochs}",

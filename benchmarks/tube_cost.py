@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -100,8 +99,10 @@ def main(argv=None) -> int:
     write_json_atomic(Path(args.out), doc)
     for part in ("cost_evaluation", "plan_fast"):
         r = doc[part]
-        print(f"{part}: a {r['median_a_ms']:.2f} ms, b {r['median_b_ms']:.2f} ms, b/a {r['ratio_b_over_a']:.3f} "
-              f"[{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]")
+        print(
+            f"{part}: a {r['median_a_ms']:.2f} ms, b {r['median_b_ms']:.2f} ms, b/a {r['ratio_b_over_a']:.3f} "
+            f"[{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]"
+        )
     return 0
 
 

@@ -53,16 +53,31 @@ def main(argv=None) -> int:
     out = {"marginal": [], "per_window_bin": []}
     for P, Q in ((A, B), (B, A)):
         e, _ = window_scores(t[P], d[P], G[P], cfg.horizon)
-        for name, c in (("marginal", calibrate_window(est, e)), ("per_window_bin", calibrate_window(est, e, 0.05, w[P], WINDOW_EDGES))):
+        for name, c in (
+            ("marginal", calibrate_window(est, e)),
+            ("per_window_bin", calibrate_window(est, e, 0.05, w[P], WINDOW_EDGES)),
+        ):
             eq, _ = calibrated_scores(G[Q], calibrated_offsets(c, w[Q]), t[Q], d[Q], cfg.horizon)
             long_ = w[Q] > 0.7
-            out[name].append({"windows": int(len(Q)), "inside": float((eq <= 0).mean()),
-                              "long_windows": int(long_.sum()), "long_inside": float((eq[long_] <= 0).mean())})
-    doc = {"command": "python benchmarks/window_bins.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "window_edges_s": list(WINDOW_EDGES), "halves": out}
+            out[name].append(
+                {
+                    "windows": int(len(Q)),
+                    "inside": float((eq <= 0).mean()),
+                    "long_windows": int(long_.sum()),
+                    "long_inside": float((eq[long_] <= 0).mean()),
+                }
+            )
+    doc = {
+        "command": "python benchmarks/window_bins.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "window_edges_s": list(WINDOW_EDGES),
+        "halves": out,
+    }
     write_json_atomic(Path(args.out), doc)
     for name, rows in out.items():
-        print(name, ", ".join(f"all {r['inside']:.3f}, > 0.7 s {r['long_inside']:.3f} ({r['long_windows']})" for r in rows))
+        print(
+            name,
+            ", ".join(f"all {r['inside']:.3f}, > 0.7 s {r['long_inside']:.3f} ({r['long_windows']})" for r in rows),
+        )
     return 0
 
 

@@ -1,10 +1,10 @@
 """Risk-model checkpoints: ``PATH.safetensors`` (tensors) + ``PATH.json`` (everything else).
 
 JSON fields: ``format`` (``"risk-mppi/risk-model"``), ``format_version`` (2), ``kind``
-(``"mlp"`` | ``"vmax_linear"`` | ``"mlp_tube"`` | ``"speed_tube"``, :mod:`risk_models.tube`), ``config`` (architecture, feature spec, normalisation,
-quantiles), ``quantile``, ``alpha``, ``conformal_offset`` (and optionally ``conformal_by_window``:
-``window_s_edges`` and one offset per window-length bin, :class:`~risk_models.Calibrated`),
-``n_calibration``, ``tensors``
+(``"mlp"`` | ``"vmax_linear"`` | ``"mlp_tube"`` | ``"speed_tube"``, :mod:`risk_models.tube`),
+``config`` (architecture, feature spec, normalisation, quantiles), ``quantile``, ``alpha``,
+``conformal_offset`` (and optionally ``conformal_by_window``: ``window_s_edges`` and one offset
+per window-length bin, :class:`~risk_models.Calibrated`), ``n_calibration``, ``tensors``
 (name -> shape, dtype), ``safetensors_sha256`` (ties the pair together and detects corruption),
 ``metadata_sha256`` (SHA-256 over the canonical JSON of every other field, the tensor hash
 included: binds the metadata -- an edited offset, say -- to the weights), plus the caller's

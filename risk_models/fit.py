@@ -164,7 +164,9 @@ def fit_mlp(
     gen = torch.Generator().manual_seed(int(seed))
     net = QuantileNet(spec.n_features, hidden, taus, *_normalisation(Xtr), scale, generator=gen)
     loss = _ScaledPinball(torch.tensor(taus), scale)
-    hist = early_stopping_fit(net, loss, (Xtr, ytr), (Xva, yva), gen, max_epochs, patience, batch_size, lr, weight_decay)
+    hist = early_stopping_fit(
+        net, loss, (Xtr, ytr), (Xva, yva), gen, max_epochs, patience, batch_size, lr, weight_decay
+    )
     return MLPRisk.from_net(net, spec), hist
 
 

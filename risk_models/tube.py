@@ -168,8 +168,15 @@ class TubeNet(nn.Module):
 
         self.knots = _knots(knots)
         # the same layers and initialisation as the quantile net with one output per knot
-        base = QuantileNet(n_features, hidden, tuple((i + 1) / (len(self.knots) + 1) for i in range(len(self.knots))),
-                           mean, std, scale, generator)
+        base = QuantileNet(
+            n_features,
+            hidden,
+            tuple((i + 1) / (len(self.knots) + 1) for i in range(len(self.knots))),
+            mean,
+            std,
+            scale,
+            generator,
+        )
         self.hidden, self.layers = base.hidden, base.layers
         self.register_buffer("mean", base.mean)
         self.register_buffer("std", base.std)
@@ -195,8 +202,9 @@ class TubeMLP(MLPRisk):
     kind = "mlp_tube"
     tube = True
 
-    def __init__(self, spec: FeatureSpec, weights, biases, mean, std, scale: float, knots=DEFAULT_KNOTS,
-                 level: float = 0.95):
+    def __init__(
+        self, spec: FeatureSpec, weights, biases, mean, std, scale: float, knots=DEFAULT_KNOTS, level: float = 0.95
+    ):
         self.knots = _knots(knots)
         self._interp: dict = {}
         super().__init__(spec, weights, biases, mean, std, scale, taus=(level,), level=level)
@@ -234,8 +242,16 @@ class TubeMLP(MLPRisk):
 
     @classmethod
     def from_net(cls, net: TubeNet, spec: FeatureSpec, level: float = 0.95) -> TubeMLP:
-        return cls(spec, [l.weight for l in net.layers], [l.bias for l in net.layers], net.mean, net.std,
-                   float(net.scale), net.knots, level)
+        return cls(
+            spec,
+            [l.weight for l in net.layers],
+            [l.bias for l in net.layers],
+            net.mean,
+            net.std,
+            float(net.scale),
+            net.knots,
+            level,
+        )
 
     def to_net(self) -> TubeNet:
         net = TubeNet(self.spec.n_features, self.knots, self.hidden, self.mean, self.std, self.scale)

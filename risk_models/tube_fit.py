@@ -124,7 +124,9 @@ class _AtEveryTime:
         return tube_values(self.estimator, batch, inputs)
 
 
-def tube_on_grid(estimator, coefficients, T: float, horizon: float, K: int, inputs=None, chunk: int = 4096) -> np.ndarray:
+def tube_on_grid(
+    estimator, coefficients, T: float, horizon: float, K: int, inputs=None, chunk: int = 4096
+) -> np.ndarray:
     """``estimator`` on stored plans ``coefficients (M, P, 6, 3)`` with their plan-time ``inputs``
     ``(M, 7)`` at the planner's sample times ``linspace(0, horizon, K)`` (float32, the planner's
     code path), ``(M, K)`` float64; a scalar estimator's bound repeated along time."""
@@ -170,7 +172,11 @@ def _quantile(e: np.ndarray, alpha: float) -> float:
 def calibrated_offsets(model: Calibrated, window) -> np.ndarray:
     """Each window's offset under ``model`` (per window-length bin or the one offset), ``(n,)``."""
     w = np.asarray(window, dtype=np.float64)
-    return np.array([model.offset_for(x) for x in w]) if model.window_offsets is not None else np.full(len(w), model.offset)
+    return (
+        np.array([model.offset_for(x) for x in w])
+        if model.window_offsets is not None
+        else np.full(len(w), model.offset)
+    )
 
 
 def calibrated_scores(grid_raw, offset, t_flown, d_flown, horizon: float, lag: float = LAG_S):
@@ -261,7 +267,9 @@ def fit_tube_mlp(
     net = TubeNet(spec.n_features, knots, hidden, *_normalisation(X[tr]), scale, generator=gen)
     loss = _PointPinball(tau, scale, len(knots), t.shape[1])
     epochs = validate.integer(max_epochs, "max_epochs", min=1)
-    hist = early_stopping_fit(net, loss, (X[tr], Y[tr]), (X[va], Y[va]), gen, epochs, patience, batch_size, lr, weight_decay)
+    hist = early_stopping_fit(
+        net, loss, (X[tr], Y[tr]), (X[va], Y[va]), gen, epochs, patience, batch_size, lr, weight_decay
+    )
     return TubeMLP.from_net(net, spec, level=tau), hist
 
 

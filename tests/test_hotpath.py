@@ -41,7 +41,9 @@ def world():
 
 @pytest.fixture(scope="module")
 def mlp():
-    return risk_models.load(str(ROOT / "checkpoints" / "crazyflie2_mlp_scalar_issue19"))  # a scalar MLP (tubes: test_tube)
+    return risk_models.load(
+        str(ROOT / "checkpoints" / "crazyflie2_mlp_scalar_issue19")
+    )  # a scalar MLP (tubes: test_tube)
 
 
 def _inner(risk):

@@ -172,8 +172,14 @@ def test_tube_checkpoints_round_trip(tmp_path, kind):
     g = torch.Generator().manual_seed(0)
     pos = torch.randn(5, 51, 3, generator=g)
     t = torch.linspace(0, 5, 51)
-    b = TrajectoryBatch(pos=pos, vel=torch.randn(5, 51, 3, generator=g), acc=torch.randn(5, 51, 3, generator=g),
-                        jerk=torch.randn(5, 51, 3, generator=g), t=t, weights=torch.full((51,), 0.1))
+    b = TrajectoryBatch(
+        pos=pos,
+        vel=torch.randn(5, 51, 3, generator=g),
+        acc=torch.randn(5, 51, 3, generator=g),
+        jerk=torch.randn(5, 51, 3, generator=g),
+        t=t,
+        weights=torch.full((51,), 0.1),
+    )
     assert torch.allclose(back(b), model(b)) and back(b).shape == (5, 51)
     assert torch.equal(tube_values(ConstantRisk(0.01), b), torch.full((5, 51), 0.01))
 

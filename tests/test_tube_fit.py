@@ -92,9 +92,12 @@ def test_the_offset_of_a_plan_follows_its_window_in_every_path(tmp_path):
     g = torch.Generator().manual_seed(0)
     K = 51
     b = TrajectoryBatch(
-        pos=torch.randn(3, K, 3, generator=g), vel=torch.randn(3, K, 3, generator=g),
-        acc=torch.randn(3, K, 3, generator=g), jerk=torch.randn(3, K, 3, generator=g),
-        t=torch.linspace(0, 5, K), weights=torch.full((K,), 0.1),
+        pos=torch.randn(3, K, 3, generator=g),
+        vel=torch.randn(3, K, 3, generator=g),
+        acc=torch.randn(3, K, 3, generator=g),
+        jerk=torch.randn(3, K, 3, generator=g),
+        t=torch.linspace(0, 5, K),
+        weights=torch.full((K,), 0.1),
     )
     raw = base(b)
     inputs = torch.zeros(3, 7)
@@ -135,8 +138,12 @@ def test_the_ratio_recalibration_follows_a_tenfold_shift_in_few_windows():
     ratio = AdaptiveConformal(est, alpha=0.05, variant="ratio")
     additive = AdaptiveConformal(est, alpha=0.05, scale=0.001)
     b = TrajectoryBatch(
-        pos=torch.zeros(1, 5, 3), vel=torch.zeros(1, 5, 3), acc=torch.zeros(1, 5, 3), jerk=torch.zeros(1, 5, 3),
-        t=torch.linspace(0, 1, 5), weights=torch.full((5,), 0.25),
+        pos=torch.zeros(1, 5, 3),
+        vel=torch.zeros(1, 5, 3),
+        acc=torch.zeros(1, 5, 3),
+        jerk=torch.zeros(1, 5, 3),
+        t=torch.linspace(0, 1, 5),
+        weights=torch.full((5,), 0.25),
     )
     caught = {}
     for name, a in (("ratio", ratio), ("additive", additive)):

@@ -462,8 +462,17 @@ def train(
     if tubes:
         scalars = {name: (main[name][0], raw[name]) for name in ("mlp", "vmax_linear")}
         tube_models, metrics["tubes"] = train_tubes(
-            data, X, spec, cfg, (tr, cal, te), scalars, seed=seed, alpha=alpha, max_epochs=max_epochs,
-            patience=patience, log=log,
+            data,
+            X,
+            spec,
+            cfg,
+            (tr, cal, te),
+            scalars,
+            seed=seed,
+            alpha=alpha,
+            max_epochs=max_epochs,
+            patience=patience,
+            log=log,
         )
         for name in scalars:  # the scalar models are saved with the per-window calibration as well
             main[name] = (tube_models.pop(name), main[name][1])

@@ -25,10 +25,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from risk_models.conformal import WINDOW_EDGES
 from risk_models.features import over_stored
 from risk_models.hausdorff import LAG_S
 from risk_models.tube import DEFAULT_KNOTS, interp_matrix
-from risk_models.conformal import WINDOW_EDGES
 from risk_models.tube_fit import (
     _on_grid,
     calibrate_window,
@@ -123,13 +123,22 @@ def train_tubes(
     speed_pts, acc_pts = _on_grid(speed_g, t_fl, h), _on_grid(acc_g, t_fl, h)
     valid = ~np.isnan(t_fl)
     log(f"tubes: {int(valid[tr].sum())} labelled points in {len(tr)} training windows (lag {LAG_S:g} s)")
-    speed = fit_speed_tube(
-        np.where(valid, speed_pts, np.nan)[tr], acc_pts[tr], lab[tr], tau=0.95, seed=seed
+    speed = fit_speed_tube(np.where(valid, speed_pts, np.nan)[tr], acc_pts[tr], lab[tr], tau=0.95, seed=seed)
+    log(
+        f"SpeedTube: d_hat(t) = {speed.a * 1000:.2f} mm + {speed.b * 1000:.2f} mm/(m/s) |v| "
+        f"+ {speed.c * 1000:.2f} mm/(m/s^2) |a|"
     )
-    log(f"SpeedTube: d_hat(t) = {speed.a * 1000:.2f} mm + {speed.b * 1000:.2f} mm/(m/s) |v| + {speed.c * 1000:.2f} mm/(m/s^2) |a|")
     mlp, hist = fit_tube_mlp(
-        X[tr], t_fl[tr], lab[tr], spec=spec, knots=knots, tau=0.95, groups=data["group"][tr], seed=seed,
-        max_epochs=max_epochs, patience=patience,
+        X[tr],
+        t_fl[tr],
+        lab[tr],
+        spec=spec,
+        knots=knots,
+        tau=0.95,
+        groups=data["group"][tr],
+        seed=seed,
+        max_epochs=max_epochs,
+        patience=patience,
     )
     log(f"TubeMLP: best epoch {hist['best_epoch']} of {hist['epochs']}, validation pinball {hist['best_val_loss']:.4f}")
     with torch.no_grad():
@@ -144,15 +153,19 @@ def train_tubes(
         grids[name] = np.repeat(np.asarray(raw, dtype=np.float64)[:, None], cfg.K, 1)
     window = np.asarray(data["plan_inputs"], dtype=np.float64)[:, 6]
     bins = np.searchsorted(np.asarray(WINDOW_EDGES), window[te], side="right")
-    calibrated, out = {}, {
-        "knots_s": list(mlp.knots),
-        "lag_s": LAG_S,
-        "window_edges_s": list(WINDOW_EDGES),
-        "calibration": "split conformal on the window score max_t d(t) - d_hat(t), one offset per window-length bin",
-        "mlp_tube_training": {k: hist[k] for k in ("best_epoch", "epochs", "best_val_loss")},
-        "speed_tube_coefficients": {"a_m": speed.a, "b_m_per_m_s": speed.b, "c_m_per_m_s2": speed.c},
-        "models": {},
-    }
+    calibrated, out = (
+        {},
+        {
+            "knots_s": list(mlp.knots),
+            "lag_s": LAG_S,
+            "window_edges_s": list(WINDOW_EDGES),
+            "calibration": "split conformal on the window score max_t d(t) - d_hat(t), "
+            "one offset per window-length bin",
+            "mlp_tube_training": {k: hist[k] for k in ("best_epoch", "epochs", "best_val_loss")},
+            "speed_tube_coefficients": {"a_m": speed.a, "b_m_per_m_s": speed.b, "c_m_per_m_s2": speed.c},
+            "models": {},
+        },
+    )
     for name, est in models.items():
         g = grids[name]
         raw_cal, _ = window_scores(t_fl[cal], d_fl[cal], g[cal], cfg.horizon)
