@@ -131,7 +131,9 @@ def test_train_on_closed_loop_data_reads_the_plan_inputs(tmp_path):
     z = np.load(path)
     # the per-time label: its maximum is the window label, times from the takeover, NaN-padded
     assert np.allclose(np.nanmax(z["d_window_t"], 1), z["d_window_directed"], atol=1e-6)
-    assert np.all(z["flown_t"][:, 0] == 0) and np.all(np.nan_to_num(np.diff(z["flown_t"], axis=1), nan=1) > 0)
+    # (non-decreasing: the exact end state shares its instant with the last record sample when they meet)
+    assert np.all(z["flown_t"][:, 0] == 0) and np.all(np.nan_to_num(np.diff(z["flown_t"], axis=1), nan=1) >= 0)
+    assert np.allclose(np.nanmax(z["flown_t"], 1), z["executed_s"], atol=1e-6)
     # an older collection is refused with one line naming the way out
     old = dict(z)
     meta = json.loads(str(old["metadata"]))
