@@ -139,7 +139,7 @@ def test_run_key_names_what_makes_a_run():
     key = run_key(RunSpec.build(course, 2, 1.0, seed=1))
     assert set(key) == {"course", "seed", "laps", "replan_period", "loop", "vehicle", "planner_config", "checkpoints"}
     assert key["course"]["name"] == "small_loop" and len(key["course"]["sha256"]) == 64
-    assert set(key["checkpoints"]) == {"mlp", "vmax_linear", "mlp_rescaled"} and all(
+    assert set(key["checkpoints"]) == {"mlp", "vmax_linear", "mlp_rescaled", "speed_tube"} and all(
         key["checkpoints"][k]["safetensors_sha256"] for k in key["checkpoints"]
     )
     assert key == json.loads(json.dumps(key)) == run_key(RunSpec(course, ClosedLoopConfig(laps=2), seed=1))
