@@ -1,8 +1,8 @@
-"""Tracking-error bound estimators behind one interface (``RiskEstimator``).
+"""Tracking-error bound estimators behind one contract (:class:`torch_mppi.estimator.RiskEstimator`).
 
-``estimator(batch: TrajectoryBatch) -> d_hat_H (N,)`` [m] (estimators with
-``takes_plan_inputs`` also read ``inputs=``, a :class:`PlanInputs`: what the planner knows at plan
-time, the estimated tracking error at takeover and the window length):
+``estimator(batch: TrajectoryBatch, inputs=None) -> d_hat_H (N,)`` [m], or ``(N, K)`` for a tube
+(estimators with ``takes_plan_inputs`` read ``inputs``, a :class:`PlanInputs`: what the planner
+knows at plan time, the estimated tracking error at takeover and the window length):
 
 * :class:`VmaxLinear` -- the paper's 95th-percentile line on the max speed;
 * :class:`MLPRisk` -- a small quantile MLP on full trajectory features (:mod:`.features`);
@@ -28,7 +28,7 @@ trained on the paper's symmetric full-horizon Hausdorff label
 
 from __future__ import annotations
 
-from torch_mppi.costs import RiskEstimator  # the planner's Protocol (structural typing)
+from torch_mppi.estimator import DerivedBound, RiskEstimator  # the planner's contract
 
 from .adaptive import AdaptiveConformal
 from .checkpoint import FORMAT_VERSION, load, read_metadata, save
@@ -47,6 +47,7 @@ from .mlp import MLPRisk, QuantileNet
 
 __all__ = [
     "RiskEstimator",
+    "DerivedBound",
     "FeatureSpec",
     "FeatureExtractor",
     "PlanInputs",

@@ -73,13 +73,13 @@ import torch
 from torch import Tensor
 
 from torch_mppi import validate
-from torch_mppi.costs import call_estimator, fused_estimator
+from torch_mppi.estimator import DerivedBound, call_estimator, fused_estimator
 from torch_mppi.trajectory import TrajectoryBatch
 
 __all__ = ["AdaptiveConformal", "GAMMA_FRACTION", "RATIO_ETA", "VARIANTS"]
 
 GAMMA_FRACTION = 0.05
-#: the ``ratio`` variant's step [log units]: chosen on dev (README, "The same score under shift")
+#: the ``ratio`` variant's step [log units]: chosen on dev (docs/results/README.md, "Shift")
 RATIO_ETA = 0.3
 VARIANTS = ("aci", "pid", "ratio")
 _PID_CLIP = 1.5  # [rad] bound of the tan argument of the PID saturation
@@ -108,7 +108,7 @@ def _values(x, name: str) -> np.ndarray:
     return a
 
 
-class AdaptiveConformal:
+class AdaptiveConformal(DerivedBound):
     """``RiskEstimator``: ``max(0, estimator(batch) + offset)`` [m], ``offset`` updated online
     (module doc).
 
@@ -147,9 +147,7 @@ class AdaptiveConformal:
         c_sat: float = 2.0,
         eta: float = RATIO_ETA,
     ):
-        if not callable(estimator):
-            validate.fail("estimator", "a RiskEstimator (callable on a TrajectoryBatch)", estimator, TypeError)
-        self.estimator = estimator
+        super().__init__(estimator)
         self.alpha = _alpha(alpha)
         self.gamma_fraction = validate.number(gamma_fraction, "gamma_fraction", positive=True)
         self.scale = None if scale is None else validate.number(scale, "scale", positive=True)
@@ -281,25 +279,9 @@ class AdaptiveConformal:
         self.offset = self._q + k_i * math.tan(max(-_PID_CLIP, min(_PID_CLIP, arg)))
 
     # ---------------------------------------------------------------- RiskEstimator
-    def check_horizon(self, horizon_s: float) -> None:
-        """The wrapped estimator's horizon check (a learned bound holds for its trained horizon)."""
-        check = getattr(self.estimator, "check_horizon", None)
-        if check is not None:
-            check(horizon_s)
-
     def apply(self, bound) -> Tensor:
         """Adapted bound from the wrapped estimator's bounds (any shape)."""
         return (torch.as_tensor(bound).clamp_min(0.0) * self.factor + self.offset).clamp_min(0.0)
-
-    @property
-    def tube(self) -> bool:
-        """Whether the wrapped estimator's bound is time-varying (:mod:`risk_models.tube`)."""
-        return bool(getattr(self.estimator, "tube", False))
-
-    @property
-    def takes_plan_inputs(self) -> bool:
-        """Whether the wrapped estimator reads plan-time inputs (``__call__(batch, inputs=)``)."""
-        return bool(getattr(self.estimator, "takes_plan_inputs", False))
 
     def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m] with the current offset."""
@@ -307,7 +289,7 @@ class AdaptiveConformal:
             return self.apply(call_estimator(self.estimator, batch, inputs))
 
     def fused(self, context):
-        """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`); the offset
+        """The planner's per-plan form (:func:`torch_mppi.estimator.fused_estimator`); the offset
         is read at every call, so an update between plans is seen."""
         inner = fused_estimator(self.estimator, context)
         if self.variant == "ratio":

@@ -177,7 +177,7 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
     if clash:
         raise ValueError(f"metadata may not set the reserved keys {sorted(clash)}")
     est, offset, alpha, n_cal, scale = _split(model)
-    kind = getattr(est, "kind", None)
+    kind = est.kind if isinstance(est, tuple(_KINDS.values())) else None
     if kind not in _KINDS or not isinstance(est, _KINDS[kind]):
         raise ValueError(
             f"model must be one of {', '.join(c.__name__ for c in _KINDS.values())} (optionally Calibrated), "
@@ -195,7 +195,7 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
         "format_version": FORMAT_VERSION,
         "kind": kind,
         "config": est.config(),
-        "quantile": getattr(est, "level", getattr(est, "quantile", None)),
+        "quantile": est.level,
         "alpha": alpha,
         "conformal_offset": offset,
         "n_calibration": n_cal,
@@ -331,7 +331,7 @@ def _load(path, allow_v1: bool = False) -> tuple[Calibrated, dict]:
             raise ValueError(f"{st_path}: tensor {k} has {int((~torch.isfinite(v)).sum())} non-finite entries")
     try:
         model = cls.from_tensors(tensors, cfg)
-        level = getattr(model, "level", getattr(model, "quantile", None))
+        level = model.level
         if level != doc["quantile"]:
             raise ValueError(f"quantile {doc['quantile']!r} does not match the model's level {level!r}")
         check_calibration(model, doc["conformal_offset"])
@@ -368,8 +368,7 @@ def _probe(model: Calibrated) -> torch.Tensor:
     """Bounds of a fixed, seeded batch of 2-segment min-jerk trajectories over the model's horizon."""
     from torch_mppi.trajectory import TrajectoryBatch
 
-    spec = getattr(model.estimator, "spec", None)
-    horizon = spec.horizon if spec is not None else 5.0
+    horizon = model.estimator.spec.horizon if isinstance(model.estimator, MLPRisk) else 5.0
     g = torch.Generator().manual_seed(0)
     coeffs = (
         torch.randn(64, 2, 6, 3, generator=g, dtype=torch.float64)

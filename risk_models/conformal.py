@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from torch_mppi import validate
-from torch_mppi.costs import call_estimator, fused_estimator
+from torch_mppi.estimator import DerivedBound, PlanInputs, call_estimator, fused_estimator
 from torch_mppi.trajectory import TrajectoryBatch
 
 __all__ = ["conformal_rank", "conformal_offset", "Calibrated", "WINDOW_EDGES"]
@@ -67,7 +67,7 @@ def conformal_offset(d_h, bound, alpha: float = 0.05) -> float:
     return float(np.partition(d - b, k - 1)[k - 1])
 
 
-class Calibrated:
+class Calibrated(DerivedBound):
     """``RiskEstimator``: ``max(0, scale * estimator(batch) + offset)`` [m].
 
     Args:
@@ -92,9 +92,8 @@ class Calibrated:
         window_edges=None,
         window_offsets=None,
     ):
-        if not callable(estimator):
-            validate.fail("estimator", "a RiskEstimator (callable on a TrajectoryBatch)", estimator, TypeError)
-        self.estimator, self.offset = estimator, validate.number(offset, "offset")
+        super().__init__(estimator)
+        self.offset = validate.number(offset, "offset")
         if (window_edges is None) != (window_offsets is None):
             validate.fail("window_edges and window_offsets", "both given or both None", (window_edges, window_offsets))
         self.window_edges = self.window_offsets = None
@@ -141,7 +140,7 @@ class Calibrated:
             return self.offset
         if inputs is None:
             return self.offset_for(None)
-        if hasattr(inputs, "window"):
+        if isinstance(inputs, PlanInputs):
             return self.offset_for(inputs.window)
         x = torch.as_tensor(inputs)
         if x.dim() == 1:
@@ -150,15 +149,10 @@ class Calibrated:
         return torch.tensor(self.window_offsets, dtype=x.dtype)[idx]
 
     @property
-    def tube(self) -> bool:
-        """Whether the wrapped estimator's bound is time-varying (:mod:`risk_models.tube`)."""
-        return bool(getattr(self.estimator, "tube", False))
-
-    @property
     def takes_plan_inputs(self) -> bool:
         """Whether the bound reads plan-time inputs (``__call__(batch, inputs=)``): the wrapped
         estimator's, or the window length of per-window offsets."""
-        return self.window_offsets is not None or bool(getattr(self.estimator, "takes_plan_inputs", False))
+        return self.window_offsets is not None or self.estimator.takes_plan_inputs
 
     def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]`` [m] (a tube: ``batch.pos.shape[:-1]``), in
@@ -171,22 +165,11 @@ class Calibrated:
             return (d * self.scale + off).clamp_min_(0.0)
 
     def fused(self, context):
-        """The planner's per-plan form (:func:`torch_mppi.costs.fused_estimator`); the offset of
+        """The planner's per-plan form (:func:`torch_mppi.estimator.fused_estimator`); the offset of
         the plan's window is chosen once per plan."""
         inner = fused_estimator(self.estimator, context)
         offset, scale = self._offsets(context.inputs), self.scale
         return lambda samples: (inner(samples) * scale + offset).clamp_min_(0.0)
-
-    def check_horizon(self, horizon_s: float) -> None:
-        """The wrapped estimator's ``check_horizon`` (ValueError when the planner's horizon
-        ``horizon_s`` [s] does not fit the model); a no-op for estimators without one."""
-        check = getattr(self.estimator, "check_horizon", None)
-        if check is not None:
-            check(horizon_s)
-
-    @property
-    def kind(self) -> str:
-        return getattr(self.estimator, "kind", type(self.estimator).__name__)
 
     def __repr__(self) -> str:
         by = "" if self.window_offsets is None else f", window_offsets={self.window_offsets}"

@@ -58,6 +58,7 @@ import torch
 from torch import Tensor
 
 from torch_mppi import validate
+from torch_mppi.estimator import PlanInputs  # a planner concept, re-exported here
 from torch_mppi.trajectory import TrajectoryBatch
 
 if TYPE_CHECKING:
@@ -160,34 +161,6 @@ def feature_names(spec: FeatureSpec = FeatureSpec()) -> list[str]:
 
 
 # --------------------------------------------------------------------------- plan-time inputs
-@dataclass(frozen=True)
-class PlanInputs:
-    """What the planner knows at plan time besides the trajectory (the estimator's inputs when
-    ``FeatureSpec.plan_inputs``): the estimated tracking error at takeover and the window.
-
-    Attributes:
-        position_error: ``(3,)`` [m] state estimate minus commanded position, world frame (the
-            features rotate it into the trajectory's heading frame).
-        velocity_error: ``(3,)`` [m/s] likewise for the velocity.
-        window: [s] how long the plan will be flown before the next one takes over from it (the
-            replan period plus the latency).
-    """
-
-    position_error: tuple = (0.0, 0.0, 0.0)
-    velocity_error: tuple = (0.0, 0.0, 0.0)
-    window: float = 1.0
-
-    def __post_init__(self):
-        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
-        put("position_error", tuple(validate.vector(self.position_error, "PlanInputs.position_error", 3)))
-        put("velocity_error", tuple(validate.vector(self.velocity_error, "PlanInputs.velocity_error", 3)))
-        put("window", validate.number(self.window, "PlanInputs.window [s]", positive=True))
-
-    def vector(self, dtype=torch.float64) -> Tensor:
-        """``(7,)``: position error, velocity error (world frame), window."""
-        return torch.tensor([*self.position_error, *self.velocity_error, self.window], dtype=dtype)
-
-
 def plan_inputs_matrix(inputs, n: int, spec: FeatureSpec, dtype) -> Tensor:
     """``(n, 7)`` raw plan inputs (world frame) from ``None`` (no tracking error, the spec's
     ``default_window``), a :class:`PlanInputs`, or an array ``(7,)`` / ``(n, 7)``."""

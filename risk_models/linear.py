@@ -11,12 +11,13 @@ import torch
 from torch import Tensor
 
 from torch_mppi import validate
+from torch_mppi.estimator import RiskEstimator
 from torch_mppi.trajectory import TrajectoryBatch
 
 __all__ = ["VmaxLinear"]
 
 
-class VmaxLinear:
+class VmaxLinear(RiskEstimator):
     """``d_hat_H (N,) = max(0, intercept + slope * v_max)`` [m]; a ``RiskEstimator``.
 
     Args:
@@ -32,6 +33,11 @@ class VmaxLinear:
         if not 0.0 < self.quantile < 1.0:
             validate.fail("VmaxLinear.quantile", "in (0, 1)", quantile)
 
+    @property
+    def level(self) -> float:
+        """The level the bound was fitted at (the checkpoint's ``quantile``)."""
+        return self.quantile
+
     def check_horizon(self, horizon_s: float) -> None:
         """Any positive planner horizon works (``v_max`` is a max over the batch's samples)."""
         validate.number(horizon_s, "horizon_s", positive=True)
@@ -41,7 +47,7 @@ class VmaxLinear:
         v = torch.as_tensor(v_max)
         return (v * self.slope + self.intercept).clamp_min(0.0)
 
-    def __call__(self, batch: TrajectoryBatch) -> Tensor:
+    def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
         """``d_hat_H`` of shape ``batch.pos.shape[:-2]``, in the batch's dtype."""
         with torch.no_grad():
             v = batch.vel

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from torch_mppi import validate
+from torch_mppi.estimator import RiskEstimator
 from torch_mppi.samples import PlanContext
 from torch_mppi.trajectory import TrajectoryBatch
 
@@ -95,7 +96,7 @@ class QuantileNet(nn.Module):
         return self.scale * torch.cumsum(nn.functional.softplus(self.layers[-1](h)), dim=-1)
 
 
-class MLPRisk:
+class MLPRisk(RiskEstimator):
     """``RiskEstimator``: the tau-quantile of ``d_H`` [m] from the trajectory features
     (:class:`~risk_models.features.FeatureExtractor`, held in ``self.features``).
 

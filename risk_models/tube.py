@@ -35,6 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from torch_mppi import validate
+from torch_mppi.estimator import RiskEstimator, as_estimator
 from torch_mppi.safety import interpolation_matrix
 from torch_mppi.samples import PlanContext
 from torch_mppi.trajectory import TrajectoryBatch
@@ -46,13 +47,13 @@ __all__ = ["SpeedTube", "TubeMLP", "TubeNet", "interp_matrix", "is_tube", "DEFAU
 
 #: [s after takeover] default knot times of :class:`TubeMLP`: dense near takeover, where the
 #: error changes fastest, up to the longest executed window (1 s replanning + 0.1 s latency);
-#: the tube is held at the last knot's value beyond it. Chosen on dev (README, "A tube, not a number").
+#: the tube is held at the last knot's value beyond it. Chosen on dev (docs/results/README.md, "A tube, not a number").
 DEFAULT_KNOTS = (0.0, 0.1, 0.2, 0.4, 0.7, 1.1)
 
 
 def is_tube(estimator) -> bool:
     """Whether ``estimator``'s bound is time-varying (module doc)."""
-    return bool(getattr(estimator, "tube", False))
+    return as_estimator(estimator, "estimator").tube
 
 
 def _knots(knots) -> tuple[float, ...]:
@@ -84,7 +85,7 @@ def tube_values(estimator, batch: TrajectoryBatch, inputs=None) -> Tensor:
     return d
 
 
-class SpeedTube:
+class SpeedTube(RiskEstimator):
     """``d_hat(t) = max(0, a + b |v(t)| + c |a(t)|)`` [m] at every sample time: a tube from the
     commanded speed and acceleration only (module doc).
 
@@ -103,6 +104,11 @@ class SpeedTube:
         if not 0.0 < self.quantile < 1.0:
             validate.fail("SpeedTube.quantile", "in (0, 1)", quantile)
 
+    @property
+    def level(self) -> float:
+        """The level the bound was fitted at (the checkpoint's ``quantile``)."""
+        return self.quantile
+
     def check_horizon(self, horizon_s: float) -> None:
         """Any positive planner horizon works (the tube reads each sample alone)."""
         validate.number(horizon_s, "horizon_s", positive=True)
@@ -112,7 +118,7 @@ class SpeedTube:
         v, a = torch.as_tensor(speed), torch.as_tensor(acc)
         return (v * self.b + a * self.c + self.a).clamp_min(0.0)
 
-    def __call__(self, batch: TrajectoryBatch) -> Tensor:
+    def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
         """``(..., K)`` [m], in the batch's dtype."""
         with torch.no_grad():
             return self.from_kinematics(batch.vel.norm(dim=-1), batch.acc.norm(dim=-1))

@@ -112,7 +112,7 @@ def test_bad_input():
     ]:
         with pytest.raises(ValueError, match=msg):
             AdaptiveConformal(est, **kw)
-    with pytest.raises(TypeError, match="estimator must be a RiskEstimator"):
+    with pytest.raises(TypeError, match="estimator must be a torch_mppi.RiskEstimator"):
         AdaptiveConformal("mlp")
     m = AdaptiveConformal(est)
     with pytest.raises(ValueError, match="gamma is unknown"):

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from risk_models.features import FeatureSpec, dataset_features
+from torch_mppi.estimator import RiskEstimator
 from torch_mppi.planner import PlannerConfig
 from torch_mppi.trajectory import TrajectoryBatch, evaluate
 from train import logs
@@ -230,7 +231,7 @@ def test_a_model_that_needs_coefficients_gets_a_clear_error():
     t, pos, vel, acc, meas, jerk = synthetic_log(n_pieces=1)
     d = logs.from_arrays(t, pos, vel, acc, meas, jerk)
 
-    class SplineModel:
+    class SplineModel(RiskEstimator):
         kind = "spline_thing"
         needs = ("coefficients", "T")
 

@@ -14,6 +14,7 @@ from risk_models import Calibrated, FeatureSpec
 from risk_models.hausdorff import LAG_S, point_polyline_distances, window_excess
 from risk_models.tube import SpeedTube, TubeMLP, TubeNet, interp_matrix, is_tube, tube_values
 from torch_mppi.costs import ConstantRisk
+from torch_mppi.estimator import RiskEstimator
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.world import Box, Cylinder, World
 
@@ -87,7 +88,7 @@ def test_fused_tube_equals_the_batch_tube(world, kind):
 def test_a_scalar_estimator_is_the_constant_tube(world):
     """Cost, check and bound of a scalar estimator equal those of the same value as a tube."""
 
-    class Flat:
+    class Flat(RiskEstimator):
         tube = True
 
         def __init__(self, d):

@@ -7,7 +7,8 @@ setting on its own: :func:`tune_allocator` is an explicit opt-in for programs th
 
 from ._version import __version__
 from .allocator import tune_allocator
-from .costs import ConstantRisk, RiskEstimator
+from .costs import ConstantRisk
+from .estimator import DerivedBound, PlanInputs, RiskEstimator
 from .fields import FieldOptions
 from .planner import MPPIPlanner, PlannerConfig, PlanResult
 from .trajectory import TrajectoryBatch, evaluate, min_jerk_coefficients
@@ -18,8 +19,10 @@ __all__ = [
     "Box",
     "ConstantRisk",
     "Cylinder",
+    "DerivedBound",
     "FieldOptions",
     "MPPIPlanner",
+    "PlanInputs",
     "PlanResult",
     "PlannerConfig",
     "RiskEstimator",

@@ -77,12 +77,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
 
 from . import validate
+from .estimator import RiskEstimator, as_estimator, call_estimator, fused_estimator, time_major
 from .fields import FieldOptions
 from .samples import PlanContext, Samples
 from .trajectory import TrajectoryBatch
@@ -113,30 +113,18 @@ GOAL_METRICS = ("euclidean", "geodesic")
 Integrand = Callable[[Samples], Tensor]
 
 
-@runtime_checkable
-class RiskEstimator(Protocol):
-    """Anything that bounds the tracking error of commanded trajectories.
-
-    ``estimator(batch)`` returns ``d_hat_H`` of shape ``batch.pos.shape[:-2]`` (one bound per
-    trajectory) in metres, in the batch's dtype, or -- a *tube*, ``tube = True``
-    (:mod:`risk_models.tube`) -- ``batch.pos.shape[:-1]``, one bound per sample time. Optionally
-    ``fused(context)`` returns the same function on the planner's time-major samples, folded for
-    one plan (:func:`fused_estimator`): ``(N,)``, or ``(K, N)`` for a tube.
-    """
-
-    def __call__(self, batch: TrajectoryBatch) -> Tensor: ...
-
-
 @dataclass(frozen=True)
-class ConstantRisk:
-    """The simplest :class:`RiskEstimator`: the same bound ``d`` [m] for every trajectory."""
+class ConstantRisk(RiskEstimator):
+    """The simplest :class:`~torch_mppi.estimator.RiskEstimator`: the same bound ``d`` [m] for
+    every trajectory."""
 
     d: float
+    kind = "constant"
 
     def __post_init__(self):
         object.__setattr__(self, "d", validate.number(self.d, "ConstantRisk.d [m]", nonneg=True))
 
-    def __call__(self, batch: TrajectoryBatch) -> Tensor:
+    def __call__(self, batch: TrajectoryBatch, inputs=None) -> Tensor:
         return batch.pos.new_full(batch.pos.shape[:-2], float(self.d))
 
     def fused(self, context: PlanContext):
@@ -441,11 +429,7 @@ class RiskCost(CostTerm):
 
     def __init__(self, weight: float, estimator: RiskEstimator, radius: float, min_clearance: float = 1e-3):
         super().__init__(weight)
-        if not callable(estimator):
-            raise TypeError(
-                f"RiskCost.estimator must be a RiskEstimator (callable on a TrajectoryBatch), got {estimator!r}"
-            )
-        self.estimator = estimator
+        self.estimator = as_estimator(estimator, "RiskCost.estimator")
         self.radius = _finite(radius, "RiskCost.radius")
         self.min_clearance = _finite(min_clearance, "RiskCost.min_clearance", positive=True)
 
@@ -490,11 +474,9 @@ class BoundClearanceCost(CostTerm):
 
     def __init__(self, weight: float, estimator: RiskEstimator, radius: float, world, start_tolerance: float = 0.0):
         super().__init__(weight)
-        if not callable(estimator):
-            raise TypeError(f"BoundClearanceCost.estimator must be a RiskEstimator, got {estimator!r}")
         if not callable(getattr(world, "signed_distance", None)):
             validate.fail("BoundClearanceCost.world", "a World (the start's exact clearance)", world)
-        self.estimator, self.world = estimator, world
+        self.estimator, self.world = as_estimator(estimator, "BoundClearanceCost.estimator"), world
         self.radius = _finite(radius, "BoundClearanceCost.radius")
         self.start_tolerance = _finite(start_tolerance, "BoundClearanceCost.start_tolerance")
 
@@ -526,15 +508,9 @@ def _within_bound(estimator, radius: float, context: PlanContext):
     plan is nonzero (the risk and bound-clearance terms' :meth:`CostTerm.distance_need`; a
     tube's largest value over the horizon)."""
     d_hat_of = d_hat_fold(estimator, context)
-    if getattr(estimator, "tube", False):  # (K, N): the largest value over the horizon
+    if estimator.tube:  # (K, N): the largest value over the horizon
         return lambda samples: samples.memo(d_hat_of).amax(0).add_(radius)
     return lambda samples: samples.memo(d_hat_of) + radius
-
-
-def _time_major(d: Tensor) -> Tensor:
-    """An estimator's bound on a batch as the integrands read it: ``(N,)`` as is, a tube
-    ``(N, K)`` transposed to ``(K, N)``."""
-    return d.t() if d.dim() == 2 else d
 
 
 def d_hat_fold(estimator, context: PlanContext):
@@ -548,28 +524,6 @@ def d_hat_fold(estimator, context: PlanContext):
             f = fused_estimator(estimator, context)
         else:
             inputs = context.inputs
-            f = lambda s: _time_major(call_estimator(estimator, s.batch, inputs))  # noqa: E731
+            f = lambda s: time_major(call_estimator(estimator, s.batch, inputs))  # noqa: E731
         fold = context.folds[id(estimator)] = (estimator, f)
     return fold[1]
-
-
-def call_estimator(estimator, batch: TrajectoryBatch, inputs=None) -> Tensor:
-    """``estimator(batch)``, with the plan-time inputs (``risk_models.PlanInputs`` or a tensor
-    ``(7,)`` / ``(N, 7)``) handed on as ``estimator(batch, inputs=inputs)`` when it takes them
-    (its ``takes_plan_inputs`` is true): any other estimator keeps the one-argument protocol."""
-    if inputs is not None and getattr(estimator, "takes_plan_inputs", False):
-        return estimator(batch, inputs=inputs)
-    return estimator(batch)
-
-
-def fused_estimator(estimator, context: PlanContext):
-    """``estimator`` as a function of the planner's time-major :class:`Samples` -> ``(N,)``,
-    valid for samples from ``context.start``.
-
-    An estimator may define ``fused(context) -> callable | None`` to fold work into the plan
-    (``risk_models.MLPRisk`` folds its features and first layer into one small product per
-    iteration); otherwise, or if it returns None, it is called on ``samples.batch``."""
-    fused = getattr(estimator, "fused", None)
-    f = fused(context) if fused is not None else None
-    inputs = context.inputs
-    return f if f is not None else (lambda samples: _time_major(call_estimator(estimator, samples.batch, inputs)))

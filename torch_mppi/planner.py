@@ -69,10 +69,9 @@ from .costs import (
     PenetrationCost,
     ProgressCost,
     RiskCost,
-    RiskEstimator,
     batch_context,
-    call_estimator,
 )
+from .estimator import PlanInputs, RiskEstimator, as_estimator, call_estimator
 from .fields import FieldOptions
 from .mppi import Adapt, Stop, anytime_mppi, mppi
 from .recovery import ladder, recover
@@ -667,8 +666,7 @@ def _terms(world: World, c: PlannerConfig, risk, extra_terms, slack: float = 0.0
         PenetrationCost(c.w_penetration, r, c.obstacle_margin),
     ]
     if risk is not None and c.w_risk > 0:
-        if hasattr(risk, "check_horizon"):  # a learned bound is only valid for its trained horizon
-            risk.check_horizon(c.horizon)
+        risk.check_horizon(c.horizon)  # a learned bound is only valid for its trained horizon
         terms.append(RiskCost(c.w_risk, risk, r))
         if c.bound_clearance is not False:  # the bound-clearance rule, priced (issue #27)
             terms.append(BoundClearanceCost(c.w_bound, risk, r, world, start_tolerance=slack + 1e-3))
@@ -697,7 +695,7 @@ class MPPIPlanner:
         world: obstacles and flight volume. Its ESDF is built here (once); geodesic cost-to-go
             fields are built on first use of a goal (and cached by the world).
         config: :class:`PlannerConfig` (weights, limits, sampling).
-        risk: a :class:`~torch_mppi.costs.RiskEstimator` (e.g. ``ConstantRisk(0.03)``, a
+        risk: a :class:`~torch_mppi.estimator.RiskEstimator` (e.g. ``ConstantRisk(0.03)``, a
             checkpoint from ``risk_models.load``, or one wrapped for online recalibration,
             ``risk_models.AdaptiveConformal``); ``None`` or ``w_risk = 0`` disables the risk term
             (the paper's risk-agnostic baseline).
@@ -718,8 +716,7 @@ class MPPIPlanner:
         config = PlannerConfig() if config is None else config
         if not isinstance(config, PlannerConfig):
             raise TypeError(f"config must be a PlannerConfig, got {type(config).__name__}")
-        if risk is not None and not callable(risk):
-            raise TypeError(f"risk must be a RiskEstimator (callable on a TrajectoryBatch), got {risk!r}")
+        risk = None if risk is None else as_estimator(risk, "risk")
         self.world, self.config, self.dtype = world, config, dtype
         self._risk, self._extra = risk, tuple(extra_terms)
         c = config
@@ -756,7 +753,7 @@ class MPPIPlanner:
         self._warm = WarmStarts(world, c, dtype)
         self._safety = SafetyCheck(world, c.P, c.T, c.vehicle_radius, c.check_dt, c.stop_window, bound_t=t64)
         #: the estimator's bound is time-varying (a tube, ``risk_models.tube``): ``(K,)`` per plan
-        self._is_tube = bool(getattr(risk, "tube", False))
+        self._is_tube = risk is not None and risk.tube
         self._ladder = ladder(c, self._sigma)
         self._adapt = Adapt(c.sigma_adapt, c.sigma_floor, c.sigma_ceiling) if c.sigma_adapt > 0 else None
         # the spread a plan starts from unless carried over from a PlanResult (None: sigma)
@@ -812,7 +809,7 @@ class MPPIPlanner:
             return None
         if self._stop_rule == "zero":
             return 0.0
-        key = getattr(self._risk, "state_key", None)
+        key = self._risk.state_key
         if self._hover[0] is _UNSET or self._hover[0] != key:
             self._hover = (key, self.hover_bound())
         return self._hover[1]
@@ -826,7 +823,7 @@ class MPPIPlanner:
         zeros = torch.zeros(1, self.config.K, 3, dtype=self.dtype)
         batch = TrajectoryBatch(pos=zeros, vel=zeros, acc=zeros, jerk=zeros, t=self._t, weights=self._wq)
         with torch.inference_mode():
-            return float(self._risk(batch).reshape(-1).max())  # a tube: its largest value
+            return float(call_estimator(self._risk, batch).reshape(-1).max())  # a tube: its largest value
 
     def trajectories(self, waypoints: Tensor, start: Tensor) -> TrajectoryBatch:
         """Sample the trajectories of waypoint sets ``(N, P, 3)`` from start state ``start``
@@ -1005,8 +1002,8 @@ class MPPIPlanner:
         field = self._goal_field(goal)
         start = torch.stack([p0, v0, a0])  # (3, 3)
         keep_samples = validate.boolean(keep_samples, "keep_samples")
-        if inputs is not None and not hasattr(inputs, "vector"):
-            raise TypeError(f"inputs must be a risk_models.PlanInputs or None, got {type(inputs).__name__}")
+        if inputs is not None and not isinstance(inputs, PlanInputs):
+            raise TypeError(f"inputs must be a torch_mppi.PlanInputs or None, got {type(inputs).__name__}")
         cost = self.plan_cost(self.context(start, goal, inputs))
         candidates, route = self._warm.candidates(given, start, goal, field)
         winner, R0 = pick(cost, candidates)

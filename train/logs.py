@@ -101,6 +101,7 @@ from pathlib import Path
 import numpy as np
 
 from torch_mppi import validate
+from torch_mppi.estimator import as_estimator
 
 __all__ = [
     "read_csv",
@@ -581,8 +582,9 @@ def require_arrays(data: dict, models, data_path="dataset") -> None:
     provides every sample array (sampled from the splines)."""
     spline = "coefficients" in data and "T" in data
     for m in models:
-        kind = m if isinstance(m, str) else getattr(m, "kind", type(m).__name__)
-        needs = getattr(m, "needs", None) if not isinstance(m, str) else None
+        est = None if isinstance(m, str) else as_estimator(m, "models[]")
+        kind = m if est is None else est.kind
+        needs = None if est is None else est.needs
         needs = tuple(needs) if needs is not None else NEEDS.get(kind, SAMPLE_ARRAYS)
         for name in needs:
             if name in data or (spline and name in SAMPLE_ARRAYS):

@@ -141,7 +141,7 @@ def _load_checkpoint(kind: str, checkpoints: dict):
 
     path = Path(checkpoints[kind])
     model = risk_models.load(path)
-    got = getattr(getattr(model, "estimator", model), "kind", None)
+    got = model.kind
     want = _MODEL_KIND.get(kind, (kind,))
     if got not in want:
         raise ValueError(
