@@ -600,7 +600,7 @@ def describe_error(e: BaseException) -> tuple[int, str]:
         return EXIT_INTERNAL, (
             "risk-mppi: error: out of memory"
             + (f" ({msg})" if msg else "")
-            + "; reduce the problem size (see the README's limits)"
+            + "; reduce the problem size (see docs/results/README.md, 'Robustness and limits')"
         )
     return EXIT_INTERNAL, (
         f"risk-mppi: internal error: {type(e).__name__}: {msg or '(no message)'} "

@@ -5,7 +5,7 @@ Times one full cost evaluation (samples + every cost term, shipped MLP risk, ``P
 the 20-obstacle world of ``benchmarks/planner.py``) eagerly and compiled with ``torch.compile``
 (inductor, its C++ CPU backend; needs a C++ compiler), and records the compile time and the
 largest difference between the two results. The planner ships no compile path; this is the
-measurement behind that choice (README, "Speed"). It also times the same evaluation with torch's
+measurement behind that choice (docs/results/README.md, "Speed"). It also times the same evaluation with torch's
 oneDNN (mkldnn) CPU kernels switched off (``torch.backends.mkldnn.flags(enabled=False)``), and the
 shipped MLP's 64 x 64 layer alone as ``addmm`` and as ``F.linear``.
 
