@@ -1,7 +1,7 @@
 """Collisions and lap time against the replan period in the real-time closed loop (issue #10 §4;
 JSON output, never a timed test).
 
-Runs the dev suite with the suite machinery (:func:`sim.suite.run_suite`: the first
+Runs the dev suite with the suite machinery (:func:`sim.experiments.suite.run_suite`: the first
 ``--per-family`` dev seeds of every family from :func:`sim.courses.generate.suite_courses`,
 paired noise seeds per course, ``--planners`` default ``risk,no-risk``) once per replan period in
 ``--periods`` (default ``1.0,0.5,0.2,0.1`` s), in the real-time loop
@@ -38,10 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from risk_models.files import write_json_atomic
-from sim.closed_loop import ClosedLoopConfig
-from sim.evaluate import planner_preset
+from sim.experiments.closed_loop import ClosedLoopConfig
 from sim.experiments.laps import coverage
-from sim.suite import run_suite
+from sim.experiments.planners import planner_preset
+from sim.experiments.suite import run_suite
 from torch_mppi import tune_allocator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,7 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _total(agg: dict, rows: list[dict]) -> dict:
     """One planner's totals over the period's courses.
 
-    ``agg`` is the planner's block of the suite aggregate (:func:`sim.suite.aggregate`, as
+    ``agg`` is the planner's block of the suite aggregate (:func:`sim.experiments.stats.aggregate`, as
     ``run_suite`` wrote it): laps flown / completed / clean, collisions, stalls, mean lap time of
     the completed and of the clean laps, the deepest penetration. ``rows`` are the planner's
     per-course ``results.json`` summaries, for what the aggregate does not hold: plans and late

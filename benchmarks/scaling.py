@@ -1,4 +1,4 @@
-"""Scale-out of ``collect`` and ``evaluate`` over the execution backends (:mod:`sim.backends`) -> JSON.
+"""Scale-out of ``collect`` and ``evaluate`` over the execution backends (:mod:`sim.experiments.backends`) -> JSON.
 
     nice -n 10 .venv/bin/python benchmarks/scaling.py [--out benchmarks/results/scaling.json]
         [--trajectories 64] [--shard-size 16] [--course tests/data/small_loop.toml] [--laps 1]
@@ -43,7 +43,7 @@ def _backend(mode: str, timings: dict):
         return None, int(k)
     import ray
 
-    from sim.backends import RayBackend
+    from sim.experiments.backends import RayBackend
 
     t0 = time.perf_counter()
     ray.init(
@@ -93,9 +93,10 @@ def run_collect(mode: str, args, tmp: Path) -> dict:
 
 
 def run_evaluate(mode: str, args, tmp: Path) -> dict:
-    from sim.closed_loop import ClosedLoopConfig
     from sim.courses import load
-    from sim.evaluate import evaluate, without_timing
+    from sim.experiments.closed_loop import ClosedLoopConfig
+    from sim.experiments.evaluate import evaluate
+    from sim.experiments.report import without_timing
     from torch_mppi.planner import PlannerConfig
 
     row = {"mode": mode}

@@ -1,6 +1,6 @@
 """Suite benchmark (JSON output; never a timed test): how long ``risk-mppi benchmark`` takes.
 
-Runs :func:`sim.suite.run_suite` into a temporary folder and records the wall time of the whole
+Runs :func:`sim.experiments.suite.run_suite` into a temporary folder and records the wall time of the whole
 run, of every course (generation + every planner's laps), of the aggregate + figures, and of a
 restart with the same arguments (every course skipped: the resume overhead), plus the run's
 collisions per lap per planner. Use it to size a suite (courses x planners x laps) before
@@ -45,8 +45,8 @@ def main(argv=None) -> int:
     import torch
 
     from risk_models.files import write_json_atomic
-    from sim.closed_loop import ClosedLoopConfig
-    from sim.suite import run_suite
+    from sim.experiments.closed_loop import ClosedLoopConfig
+    from sim.experiments.suite import run_suite
 
     torch.set_num_threads(1)
     families = [f for f in args.families.split(",") if f]

@@ -1,8 +1,10 @@
-"""Alias of the former ``sim.closed_loop``: its public names, now in
-:mod:`sim.experiments.closed_loop`. Patch that module, not this alias, to change what the loop
-calls."""
+"""Deprecated alias of the former ``sim.closed_loop`` (removed in 0.5): its public names, now in
+:mod:`sim.experiments.closed_loop` (the same objects). Patch that module, not this alias, to
+change what the loop calls. Importing it raises a :class:`DeprecationWarning`."""
 
 from __future__ import annotations
+
+import warnings
 
 from .experiments.closed_loop import (
     CALIBRATIONS,
@@ -13,6 +15,12 @@ from .experiments.closed_loop import (
     lap_progress,
     latency_stats,
     run_closed_loop,
+)
+
+warnings.warn(
+    "sim.closed_loop is deprecated and will be removed in 0.5; import from sim.experiments.closed_loop",
+    DeprecationWarning,
+    stacklevel=2,
 )
 
 __all__ = [

@@ -1,10 +1,14 @@
-"""Alias of the former ``sim.suite``: its public names, now in :mod:`sim.experiments`.
+"""Deprecated alias of the former ``sim.suite`` (removed in 0.5): its public names, now in
+:mod:`sim.experiments` (the same objects).
 
-``run_suite`` and the suite helpers live in :mod:`sim.experiments.suite`, ``aggregate`` in
-:mod:`sim.experiments.stats`, ``format_markdown`` in :mod:`sim.experiments.report`,
-``plot_suite`` in :mod:`sim.experiments.plots`. Patch those modules, not this alias, to change
-what a suite calls.
+``run_suite`` and the suite helpers live in :mod:`sim.experiments.suite`, ``aggregate`` and
+``BASELINE`` in :mod:`sim.experiments.stats`, ``format_markdown`` in
+:mod:`sim.experiments.report`, ``plot_suite`` in :mod:`sim.experiments.plots`. Patch those
+modules, not this alias, to change what a suite calls. Importing it raises a
+:class:`DeprecationWarning`.
 """
+
+import warnings
 
 from .experiments.plots import plot_suite
 from .experiments.report import format_markdown
@@ -17,6 +21,14 @@ from .experiments.suite import (
     scaled_noise,
     unplannable_goal,
     write_vehicle_toml,
+)
+
+warnings.warn(
+    "sim.suite is deprecated and will be removed in 0.5; import from sim.experiments.suite (run_suite, "
+    "SUITE_SCHEMA, course_dir_name, ...), sim.experiments.stats (aggregate, BASELINE), "
+    "sim.experiments.report (format_markdown) or sim.experiments.plots (plot_suite)",
+    DeprecationWarning,
+    stacklevel=2,
 )
 
 __all__ = [

@@ -11,9 +11,9 @@ import pytest
 
 import risk_mppi_cli as cli
 import sim.experiments.evaluate as ev
-from sim.closed_loop import ClosedLoopConfig
 from sim.courses import load
 from sim.experiments import outdir
+from sim.experiments.closed_loop import ClosedLoopConfig
 from torch_mppi.planner import MPPIPlanner, PlannerConfig, StartStateError
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,5 +1,5 @@
 """sim.experiments: planners built from the vehicle's facts once (RunSpec), series files, the file
-helpers' one home, the former module paths as aliases."""
+helpers' one home (the former module paths, deprecated aliases: tests/test_aliases.py)."""
 
 import re
 from pathlib import Path
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import sim.experiments.evaluate as ev
-from sim.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.courses import load
+from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.experiments.outdir import save_series
 from sim.experiments.planners import THRUST_AUTHORITY, make_planner, planner_names
 from sim.experiments.spec import RunSpec, loop_config
@@ -47,10 +47,8 @@ def test_make_planner_takes_the_config_as_given(small_course):
     config = PlannerConfig.paper(n_iter=3, vehicle_radius=0.1, thrust_max=12.0)
     p = make_planner("vmax-linear", small_course, config)
     assert p.config == config
-    # the former signature (sim.evaluate) still puts the vehicle's facts in
-    import sim.evaluate
-
-    q = sim.evaluate.make_planner("vmax-linear", small_course, config)
+    # the vehicle's facts go in only when asked for, explicitly (the one make_planner)
+    q = make_planner("vmax-linear", small_course, config, vehicle="crazyflie2")
     assert q.config.vehicle_radius == 0.06 and q.config.thrust_max == pytest.approx(17.658)
 
 
@@ -78,29 +76,6 @@ def test_laps_and_replan_period_have_one_home(small_course):
 
 def test_file_helpers_have_one_home():
     assert not hasattr(ev, "write_json_atomic") and not hasattr(ev, "_plain")
-
-
-def test_former_module_paths_are_aliases():
-    import sim.backends
-    import sim.evaluate
-    import sim.experiments.backends
-    import sim.experiments.plots
-    import sim.experiments.stats
-    import sim.experiments.suite
-    import sim.plots
-    import sim.stats
-    import sim.suite
-
-    pairs = [
-        (sim.backends, sim.experiments.backends),
-        (sim.stats, sim.experiments.stats),
-        (sim.plots, sim.experiments.plots),
-    ]
-    for alias, home in pairs:
-        assert alias.__all__ == home.__all__ and all(getattr(alias, n) is getattr(home, n) for n in alias.__all__)
-    assert all(hasattr(sim.evaluate, n) for n in sim.evaluate.__all__)
-    assert sim.evaluate.evaluate is ev.evaluate and sim.suite.run_suite is sim.experiments.suite.run_suite
-    assert sim.evaluate.THRUST_AUTHORITY == THRUST_AUTHORITY == 0.8
 
 
 def test_save_series_round_trip(small_course, tmp_path):

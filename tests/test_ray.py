@@ -200,8 +200,8 @@ def test_collect_on_ray_is_byte_identical_and_retry_keeps_a_shard(ray_instance, 
 def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     import json
 
-    from sim.closed_loop import ClosedLoopConfig
     from sim.courses import load
+    from sim.experiments.closed_loop import ClosedLoopConfig
     from sim.experiments.evaluate import evaluate
     from torch_mppi.planner import PlannerConfig
 
@@ -239,7 +239,7 @@ def test_suite_on_ray_fans_out_course_planner_runs_equal_to_local(ray_instance, 
     import json
 
     import sim.experiments.suite as suite
-    from sim.closed_loop import ClosedLoopConfig
+    from sim.experiments.closed_loop import ClosedLoopConfig
     from torch_mppi.planner import PlannerConfig
 
     kw = dict(

@@ -9,8 +9,8 @@ import torch
 
 import sim.experiments.closed_loop as closed_loop
 from risk_models.hausdorff import polyline_hausdorff
-from sim.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.courses import load
+from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.fly import QuadrotorBatch
 from sim.sensors import OdometryNoise
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
@@ -250,7 +250,7 @@ def test_realtime_config_validation():
 def test_coverage_figure_is_written_only_with_a_bound(tmp_path):
     from types import SimpleNamespace
 
-    from sim.plots import plot_coverage
+    from sim.experiments.plots import plot_coverage
 
     seg = lambda d, h: {"d_flown": d, "d_hat": h}
     results = {

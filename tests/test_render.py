@@ -15,8 +15,8 @@ import pytest
 import risk_mppi_cli as cli
 import sim.experiments.evaluate as ev
 import sim.experiments.render as rd
-from sim.closed_loop import ClosedLoopConfig
 from sim.courses import load
+from sim.experiments.closed_loop import ClosedLoopConfig
 from sim.experiments.replay import REPLAY_KEYS, REPLAY_VERSION, load_replay, replay_path, save_replay
 from torch_mppi.planner import PlannerConfig
 

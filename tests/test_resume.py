@@ -11,8 +11,8 @@ import pytest
 
 import risk_mppi_cli as cli
 import sim.experiments.evaluate as ev
-from sim.closed_loop import ClosedLoopConfig
 from sim.courses import load
+from sim.experiments.closed_loop import ClosedLoopConfig
 from sim.experiments.outdir import key_differences, run_key
 from sim.experiments.report import without_timing
 from sim.experiments.spec import RunSpec

@@ -17,5 +17,6 @@ of :mod:`sim`; this package flies planners on it and writes up what happened:
 * :mod:`~sim.experiments.view` -- ``risk-mppi view``: the closed loop live in a browser (viser).
 
 The former module paths (``sim.evaluate``, ``sim.suite``, ``sim.stats``, ``sim.plots``,
-``sim.backends``) remain as aliases that re-export these names.
+``sim.backends``, ``sim.closed_loop``) remain until 0.5 as deprecated aliases that re-export these
+names (importing one warns).
 """
