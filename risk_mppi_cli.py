@@ -63,7 +63,7 @@ def _tune_allocator() -> None:
 
 def arg_type(convert, ok, expected: str):
     """An argparse ``type``: ``convert(s)``, refused with ``expected a ..., got 's'`` unless ``ok``
-    (also for the subcommand modules' own flags, e.g. ``risk-mppi view``'s)."""
+    (also for the subcommand modules' own flags)."""
 
     def parse(s: str):
         try:
@@ -467,8 +467,48 @@ def _run_plot(args) -> int:
     return 0
 
 
+def _add_view_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``risk-mppi view``'s options (:func:`sim.experiments.view.run` runs it)."""
+    from sim.experiments.planners import DEFAULT_PRESET, PLANNER_PRESETS, PLANNERS
+    from sim.experiments.view import LIGHTING, MAX_SAMPLES_SHOWN
+
+    _port = arg_type(int, lambda v: 0 <= v <= 65535, "a port in [0, 65535]")
+    _speed = arg_type(float, lambda v: 0.05 <= v <= 20.0, "a number in [0.05, 20]")
+    _seed = arg_type(int, lambda v: 0 <= v <= 2**32 - 1, "an integer in [0, 2^32 - 1]")
+    _shown = arg_type(int, lambda v: 1 <= v <= MAX_SAMPLES_SHOWN, f"an integer in [1, {MAX_SAMPLES_SHOWN}]")
+
+    parser.add_argument("--course", required=True, help="a name from sim/courses/ or a path to a course TOML")
+    parser.add_argument("--planner", choices=PLANNERS, default="risk", help="the first lap's planner (default risk)")
+    parser.add_argument("--port", type=_port, default=8080, help="TCP port (default 8080; 0: any free port)")
+    parser.add_argument(
+        "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; anything else is reachable by others)"
+    )
+    parser.add_argument("--speed", type=_speed, default=1.0, help="playback speed, simulated s per wall s (0.05..20)")
+    parser.add_argument("--seed", type=_seed, default=0, help="noise seed of the first lap (lap k: seed + k)")
+    parser.add_argument(
+        "--planner-config",
+        choices=tuple(PLANNER_PRESETS),
+        default=DEFAULT_PRESET,
+        help=f"planner preset (default {DEFAULT_PRESET})",
+    )
+    parser.add_argument(
+        "--replan-period", type=_speed, default=1.0, help="seconds of simulated time between plans (default 1)"
+    )
+    parser.add_argument(
+        "--samples", type=_shown, default=96, help=f"sampled trajectories drawn per plan (1..{MAX_SAMPLES_SHOWN})"
+    )
+    parser.add_argument("--laps", type=_shown, default=None, help="stop after this many laps (default: until Ctrl-C)")
+    parser.add_argument(
+        "--lighting",
+        choices=LIGHTING,
+        default="full",
+        help="full: an environment map and shadows (default); simple: much cheaper in a software-rendered browser",
+    )
+    return parser
+
+
 # ---------------------------------------------------------------------------- delegated commands
-_DELEGATED = {
+DELEGATED = {
     "collect": "train.collect",
     "train": "train.risk",
     "courses": "sim.courses.generate",
@@ -478,7 +518,7 @@ _DELEGATED = {
 }
 
 
-_DELEGATED_HELP = {
+DELEGATED_HELP = {
     "collect": "fly random trajectories in the simulator and record the tracking-error dataset (.npz)",
     "train": "fit and calibrate the risk models on a dataset and write their checkpoints",
     "courses": "procedural obstacle courses: generate one, list the families, plot a course",
@@ -486,6 +526,10 @@ _DELEGATED_HELP = {
     "render": "a flown lap of an evaluation folder as a video (.mp4 or .gif), in MuJoCo's offscreen renderer",
     "view": "the closed loop live in a browser: a 3-D view over HTTP on 127.0.0.1 (the 'view' extra)",
 }
+
+
+#: delegated commands whose flags the CLI defines itself (the module runs them: ``run(args)``)
+_OWN_ARGS = {"view": _add_view_args}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -512,10 +556,10 @@ def build_parser() -> argparse.ArgumentParser:
     pp = sub.add_parser("plot", help="redraw the figures of an evaluation folder from its saved series")
     pp.add_argument("--results", required=True, help="output folder of `risk-mppi evaluate`")
     pp.add_argument("--course", default=None, help="course name or path (default: the one in results.json)")
-    for name, module in _DELEGATED.items():
-        p = sub.add_parser(name, help=_DELEGATED_HELP[name], description=_DELEGATED_HELP[name])
+    for name, module in DELEGATED.items():
+        p = sub.add_parser(name, help=DELEGATED_HELP[name], description=DELEGATED_HELP[name])
         try:
-            importlib.import_module(module).add_arguments(p)
+            _OWN_ARGS[name](p) if name in _OWN_ARGS else importlib.import_module(module).add_arguments(p)
         except (ImportError, AttributeError) as e:  # pragma: no cover - partial checkout
             p.set_defaults(_unavailable=f"{module} is not available ({e})")
     return ap
@@ -559,7 +603,7 @@ def _main(argv) -> int:
             return _run_plan(args)
         if args.command == "plot":
             return _run_plot(args)
-        run = importlib.import_module(_DELEGATED[args.command]).run
+        run = importlib.import_module(DELEGATED[args.command]).run
         if args.command == "train":  # its --out folder, like evaluate's: one process at a time
             from sim.experiments.outdir import lock_output_dir
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from risk_models.files import write_json_atomic
-from sim.experiments.laps import _covered
+from sim.experiments.laps import covered_windows
 from sim.experiments.stats import proportion
 
 
@@ -64,9 +64,9 @@ def summarise(folder: Path) -> dict:
         }
         plans = [s for v in segs_by_family.values() for s in v]
         if plans:
-            cov = _covered(plans, "d_window_directed", False)  # plans already merged per course
+            cov = covered_windows(plans, "d_window_directed", False)  # plans already merged per course
             row["coverage_in_flight"] = proportion(sum(cov), len(cov))
-            by = {f: _covered(v, "d_window_directed", False) for f, v in segs_by_family.items() if v}
+            by = {f: covered_windows(v, "d_window_directed", False) for f, v in segs_by_family.items() if v}
             row["coverage_by_family"] = {f: proportion(sum(c), len(c)) for f, c in by.items()}
             row["mean_bound_m"] = float(np.mean([s["d_hat"] for s in plans]))
             widths = [s["tube_mean"] for s in plans if "tube_mean" in s]

@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/compile.json"))
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    from planner import random_world
+    from scenes import random_world
 
     import risk_models
     from torch_mppi.planner import MPPIPlanner, PlannerConfig

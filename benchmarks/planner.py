@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from _machine import machine_info
+from scenes import random_world
 
 from risk_models.files import write_json_atomic
 from torch_mppi import tune_allocator
@@ -49,30 +50,9 @@ from torch_mppi.cost_model import CostModel
 from torch_mppi.costs import ConstantRisk
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.trajectory import TrajectoryBatch
-from torch_mppi.world import Box, Cylinder, World
+from torch_mppi.world import World
 
 ROOT = Path(__file__).resolve().parents[1]
-
-BOUNDS = ((0.0, 0.0, 0.0), (6.0, 4.0, 1.5))
-
-
-def random_world(seed: int, n: int = 20, partial: int = 0) -> World:
-    """``n`` obstacles (boxes with yaw and cylinders) away from the start (0.5, 0.5) and the
-    goal (5.5, 3.5); the first ``partial`` of them stop below the ceiling."""
-    rng = np.random.default_rng(seed)
-    obstacles = []
-    while len(obstacles) < n:
-        c = rng.uniform((0.8, 0.4), (5.2, 3.6))
-        if min(np.linalg.norm(c - (0.5, 0.5)), np.linalg.norm(c - (5.5, 3.5))) < 0.6:
-            continue
-        h = 0.9 if len(obstacles) < partial else 1.5
-        if rng.random() < 0.6:
-            obstacles.append(
-                Box(center=(c[0], c[1], h / 2), size=(*rng.uniform(0.1, 0.5, 2), h), yaw=rng.uniform(0, np.pi))
-            )
-        else:
-            obstacles.append(Cylinder(center=(c[0], c[1], h / 2), radius=rng.uniform(0.05, 0.2), height=h))
-    return World(obstacles, BOUNDS)
 
 
 class MLPStandIn(torch.nn.Module):

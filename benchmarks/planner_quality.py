@@ -48,9 +48,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import planner as planner_bench
 import torch
 from _machine import machine_info
+from scenes import random_world
 
 from risk_models.files import write_json_atomic
 from torch_mppi import tune_allocator
@@ -95,7 +95,7 @@ def _t(v) -> tuple:
 
 
 def random_scene(seed: int) -> Scene:
-    world = planner_bench.random_world(seed)
+    world = random_world(seed)
     p0, goal = np.array([0.5, 0.5, 0.75]), np.array([5.5, 3.5, 0.75])
     v = (goal - p0) / np.linalg.norm(goal - p0)
     return Scene(f"random{seed}", world, _t(p0), _t(v * 1.0), (0.0, 0.0, 0.0), _t(goal))

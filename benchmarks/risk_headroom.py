@@ -240,7 +240,7 @@ def closed_loop_oracle(
     checkpoints: Path, vehicle: str, seed: int, n_batches: int, B: int, n_plans: int, draws: int, batch: int
 ) -> dict:
     """The closed-loop oracle of the module doc: chained windows re-flown from their takeover state."""
-    from train.closed_loop import _rows, chain_shard, refly_windows
+    from train.closed_loop import chain_shard, refly_windows, window_rows
 
     cfg = PlannerConfig.paper()
     t_plan = torch.linspace(0.0, cfg.horizon, cfg.K)
@@ -254,7 +254,7 @@ def closed_loop_oracle(
         recs = [r for r in recs if r["plan"] >= 1 and r["executed_s"] > 0]  # not the take-off from hover
         if not recs:
             continue
-        rows = _rows(recs, t_rows, T)
+        rows = window_rows(recs, t_rows, T)
         for name, est in ests.items():
             b = predict(est, rows["coefficients"], T, t_plan, inputs=rows["plan_inputs"])
             Bs[name].append(b.max(-1) if b.ndim == 2 else b)  # a tube: its largest value (one label per window)
@@ -304,13 +304,13 @@ def local_limit(data_paths: list, checkpoints: Path, vehicle: str, seed: int = 0
     """The plan-time limit of the module doc (``--parts local``)."""
     from risk_models.fit import split_by_group
     from risk_models.tube_fit import calibrated_scores, tube_on_grid, window_scores
-    from train.risk import _planner_features, concatenate, load_dataset
+    from train.risk import concatenate, load_dataset, planner_features
     from train.tube import trimmed_points
 
     data = concatenate([load_dataset(p) for p in data_paths], data_paths)
     cfg = PlannerConfig.paper()
     spec = risk_models.FeatureSpec(horizon=cfg.horizon, plan_inputs=True)
-    X, _ = _planner_features(data, data_paths[0], spec, cfg)
+    X, _ = planner_features(data, data_paths[0], spec, cfg)
     tr, cal, te = split_by_group(data["group"], (0.6, 0.2, 0.2), seed)
     planner = data["source"] == 1
     cal, te = cal[planner[cal]], te[planner[te]]

@@ -37,16 +37,16 @@ from risk_models.fit import fit_mlp, fit_vmax_linear, split_by_group  # noqa: E4
 from risk_models.hausdorff import LAG_S  # noqa: E402
 from risk_models.tube import DEFAULT_KNOTS, interp_matrix  # noqa: E402
 from risk_models.tube_fit import (  # noqa: E402
-    _on_grid,
     calibrated_scores,
     fit_speed_tube,
     fit_tube_mlp,
     lagged_label,
+    on_grid,
     window_scores,
 )
 from torch_mppi.planner import PlannerConfig  # noqa: E402
-from train.risk import _planner_features, concatenate, load_dataset  # noqa: E402
-from train.tube import _kinematics_grid, trimmed_points  # noqa: E402
+from train.risk import concatenate, load_dataset, planner_features  # noqa: E402
+from train.tube import kinematics_grid, trimmed_points  # noqa: E402
 
 
 def _halves(group, idx, seed):
@@ -106,9 +106,9 @@ def main(argv=None) -> int:
     t_grid = torch.linspace(0.0, cfg.horizon, cfg.K)
     grids, notes = {}, {}
     spec = FeatureSpec(horizon=cfg.horizon, plan_inputs=True)
-    X, v = _planner_features(data, args.data[0], spec, cfg)
+    X, v = planner_features(data, args.data[0], spec, cfg)
     spec0 = FeatureSpec(horizon=cfg.horizon, plan_inputs=False)
-    X0, _ = _planner_features(data, args.data[0], spec0, cfg)
+    X0, _ = planner_features(data, args.data[0], spec0, cfg)
     d_w = np.asarray(data["d_window_directed"], dtype=np.float64)
     common = dict(groups=data["group"][tr], seed=args.seed, max_epochs=args.max_epochs)
     print("scalar MLP ...", flush=True)
@@ -117,10 +117,10 @@ def main(argv=None) -> int:
         grids["scalar_mlp"] = np.repeat(mlp.predict_features(X).double().numpy()[:, None], cfg.K, 1)
     lin = fit_vmax_linear(v[tr], d_w[tr])
     grids["vmax_linear"] = np.repeat(lin.bound_from_vmax(torch.as_tensor(v)).numpy()[:, None], cfg.K, 1)
-    sp_g, ac_g = _kinematics_grid(data, t_grid)
+    sp_g, ac_g = kinematics_grid(data, t_grid)
     h = cfg.horizon / (cfg.K - 1)
     st = fit_speed_tube(
-        np.where(np.isnan(t_fl), np.nan, _on_grid(sp_g, t_fl, h))[tr], _on_grid(ac_g, t_fl, h)[tr], lab[tr]
+        np.where(np.isnan(t_fl), np.nan, on_grid(sp_g, t_fl, h))[tr], on_grid(ac_g, t_fl, h)[tr], lab[tr]
     )
     grids["speed_tube"] = st.from_kinematics(torch.from_numpy(sp_g), torch.from_numpy(ac_g)).numpy()
     variants = {

@@ -157,12 +157,12 @@ def fit_mlp(
     max_epochs = validate.integer(max_epochs, "max_epochs", min=1)
     patience = validate.integer(patience, "patience", min=1)
     batch_size = validate.integer(batch_size, "batch_size", min=1)
-    tr, va = _validation_split(X.shape[0], groups, val_fraction, seed)
+    tr, va = validation_split(X.shape[0], groups, val_fraction, seed)
     Xtr, ytr, Xva, yva = X[tr], y[tr], X[va], y[va]
     taus = tuple(float(q) for q in quantiles)
     scale = float(torch.quantile(ytr.double(), max(taus)).clamp_min(1e-6))
     gen = torch.Generator().manual_seed(int(seed))
-    net = QuantileNet(spec.n_features, hidden, taus, *_normalisation(Xtr), scale, generator=gen)
+    net = QuantileNet(spec.n_features, hidden, taus, *normalisation(Xtr), scale, generator=gen)
     loss = _ScaledPinball(torch.tensor(taus), scale)
     hist = early_stopping_fit(
         net, loss, (Xtr, ytr), (Xva, yva), gen, max_epochs, patience, batch_size, lr, weight_decay
@@ -208,7 +208,7 @@ def _training_data(features, d_h, spec: FeatureSpec) -> tuple[Tensor, Tensor]:
     return X, y
 
 
-def _validation_split(M: int, groups, val_fraction: float, seed: int) -> tuple[Tensor, Tensor]:
+def validation_split(M: int, groups, val_fraction: float, seed: int) -> tuple[Tensor, Tensor]:
     """Sorted (train, validation) index tensors of ``M`` samples: whole ``groups (M,)`` by
     :func:`split_by_group` when given, else a seeded permutation of the samples."""
     if groups is not None:
@@ -223,7 +223,7 @@ def _validation_split(M: int, groups, val_fraction: float, seed: int) -> tuple[T
     return torch.as_tensor(tr), torch.as_tensor(va)
 
 
-def _normalisation(X: Tensor) -> tuple[Tensor, Tensor]:
+def normalisation(X: Tensor) -> tuple[Tensor, Tensor]:
     """Feature ``mean, std (F,)`` of the training rows ``X (M, F)``; constant features get std 1."""
     mean = X.mean(0)
     std = X.std(0)

@@ -96,6 +96,44 @@ class QuantileNet(nn.Module):
         return self.scale * torch.cumsum(nn.functional.softplus(self.layers[-1](h)), dim=-1)
 
 
+def _first_layer_blocks(first: tuple[Tensor, Tensor], plan: PlanFeatures, plan_inputs: bool) -> tuple[Tensor, Tensor]:
+    """An :class:`MLPRisk`'s first layer ``first = (W1^T, b1)`` (normalisation folded in)
+    composed with the plan's feature map, float64: ``C (3, 3P + 4, H)`` and ``bias (3, H)`` (the
+    plan-time inputs folded in when ``plan_inputs``), so that the first layer's pre-activation is
+    ``cos (x C[0] + bias[0]) + sin (x C[1] + bias[1]) + x C[2] + bias[2]`` for the
+    :meth:`~risk_models.features.PlanFeatures.inputs` ``x`` of a sample and its heading
+    ``(cos, sin)``: the x and y feature columns rotated, z and the summaries in block 2."""
+    P, R = plan.P, plan.R
+    W1T, b1 = first
+    W1 = W1T.t()  # (H, F), normalisation folded in
+    Wx, Wy, Wz, Ws = W1[:, :R], W1[:, R : 2 * R], W1[:, 2 * R : 3 * R], W1[:, 3 * R :]
+    u, v, zz = Wx @ plan.weights, Wy @ plan.weights, Wz @ plan.weights  # (H, P)
+    C = torch.zeros(3, plan.n_inputs, W1.shape[0], dtype=torch.float64)  # blocks: cos part, sin part, the rest
+    for p in range(P):
+        C[0, 3 * p], C[0, 3 * p + 1] = u[:, p], v[:, p]
+        C[1, 3 * p], C[1, 3 * p + 1] = -v[:, p], u[:, p]
+        C[2, 3 * p + 2] = zz[:, p]
+    C[2, 3 * P :] = Ws[:, :4].t()  # the sample-dependent summaries
+    Z0 = plan.offset  # (R, 3)
+    speed0, acc0 = plan.start_norms
+    bias = torch.stack(
+        [
+            Wx @ Z0[:, 0] + Wy @ Z0[:, 1],
+            Wx @ Z0[:, 1] - Wy @ Z0[:, 0],
+            b1 + Wz @ Z0[:, 2] + Ws[:, 4] * speed0 + Ws[:, 5] * acc0,
+        ]
+    )  # (3, H)
+    if plan_inputs:  # x' = c x + s y, y' = c y - s x of the errors, as the features
+        x = plan.inputs_raw  # (7,) world frame
+        Wi = W1[:, 3 * R + 6 :]  # (H, 7)
+        for i in (0, 3):
+            bias[0] += Wi[:, i] * x[i] + Wi[:, i + 1] * x[i + 1]
+            bias[1] += Wi[:, i] * x[i + 1] - Wi[:, i + 1] * x[i]
+            bias[2] += Wi[:, i + 2] * x[i + 2]
+        bias[2] += Wi[:, 6] * x[6]
+    return C, bias
+
+
 class MLPRisk(RiskEstimator):
     """``RiskEstimator``: the tau-quantile of ``d_H`` [m] from the trajectory features
     (:class:`~risk_models.features.FeatureExtractor`, held in ``self.features``).
@@ -254,7 +292,7 @@ class MLPRisk(RiskEstimator):
 
         The feature extractor gives the plan's features as a linear map of the waypoints plus
         per-sample summaries (:meth:`~risk_models.features.FeatureExtractor.for_plan`); the first
-        layer is folded onto that map once per plan, in float64 (:meth:`_first_layer_blocks`).
+        layer is folded onto that map once per plan, in float64 (:func:`_first_layer_blocks`).
         Per iteration the first layer is then one ``(N, 3P + 4) @ (3P + 4, H)`` product of the
         relative waypoints and the 4 sample-dependent summaries, plus the heading blend when the
         start is slower than twice ``heading_speed`` (else the heading is ``v(0)``'s, constant,
@@ -263,7 +301,7 @@ class MLPRisk(RiskEstimator):
         per sample."""
         plan = self.features.for_plan(context)  # validates the horizon
         n_in = plan.n_inputs
-        C, bias = self._first_layer_blocks(plan)  # (3, n_in, H), (3, H)
+        C, bias = _first_layer_blocks(self._folded64[0], plan, self.spec.plan_inputs)  # (3, n_in, H), (3, H)
         H = C.shape[-1]
         dtype, dev = context.t.dtype, context.t.device
         layers = self._params(dtype, dev)[1:]
@@ -300,42 +338,6 @@ class MLPRisk(RiskEstimator):
             return head(torch.nn.functional.softplus(torch.addmm(last_b, h, last_w), beta=beta))
 
         return bound
-
-    def _first_layer_blocks(self, plan: PlanFeatures) -> tuple[Tensor, Tensor]:
-        """The first layer (normalisation folded in) composed with the plan's feature map, float64:
-        ``C (3, 3P + 4, H)`` and ``bias (3, H)``, so that the first layer's pre-activation is
-        ``cos (x C[0] + bias[0]) + sin (x C[1] + bias[1]) + x C[2] + bias[2]`` for the
-        :meth:`~risk_models.features.PlanFeatures.inputs` ``x`` of a sample and its heading
-        ``(cos, sin)``: the x and y feature columns rotated, z and the summaries in block 2."""
-        P, R = plan.P, plan.R
-        W1T, b1 = self._folded64[0]
-        W1 = W1T.t()  # (H, F), normalisation folded in
-        Wx, Wy, Wz, Ws = W1[:, :R], W1[:, R : 2 * R], W1[:, 2 * R : 3 * R], W1[:, 3 * R :]
-        u, v, zz = Wx @ plan.weights, Wy @ plan.weights, Wz @ plan.weights  # (H, P)
-        C = torch.zeros(3, plan.n_inputs, W1.shape[0], dtype=torch.float64)  # blocks: cos part, sin part, the rest
-        for p in range(P):
-            C[0, 3 * p], C[0, 3 * p + 1] = u[:, p], v[:, p]
-            C[1, 3 * p], C[1, 3 * p + 1] = -v[:, p], u[:, p]
-            C[2, 3 * p + 2] = zz[:, p]
-        C[2, 3 * P :] = Ws[:, :4].t()  # the sample-dependent summaries
-        Z0 = plan.offset  # (R, 3)
-        speed0, acc0 = plan.start_norms
-        bias = torch.stack(
-            [
-                Wx @ Z0[:, 0] + Wy @ Z0[:, 1],
-                Wx @ Z0[:, 1] - Wy @ Z0[:, 0],
-                b1 + Wz @ Z0[:, 2] + Ws[:, 4] * speed0 + Ws[:, 5] * acc0,
-            ]
-        )  # (3, H)
-        if self.spec.plan_inputs:  # x' = c x + s y, y' = c y - s x of the errors, as the features
-            x = plan.inputs_raw  # (7,) world frame
-            Wi = W1[:, 3 * R + 6 :]  # (H, 7)
-            for i in (0, 3):
-                bias[0] += Wi[:, i] * x[i] + Wi[:, i + 1] * x[i + 1]
-                bias[1] += Wi[:, i] * x[i + 1] - Wi[:, i + 1] * x[i]
-                bias[2] += Wi[:, i + 2] * x[i + 2]
-            bias[2] += Wi[:, 6] * x[6]
-        return C, bias
 
     # ---------------------------------------------------------------- checkpoint interface
     def tensors(self) -> dict[str, Tensor]:

@@ -75,7 +75,7 @@ def lagged_label(t_flown, d_flown, lag: float = LAG_S) -> np.ndarray:
     return out
 
 
-def _on_grid(grid: np.ndarray, x: np.ndarray, h: float) -> np.ndarray:
+def on_grid(grid: np.ndarray, x: np.ndarray, h: float) -> np.ndarray:
     """Linear interpolation of ``grid (M, K)`` (times ``k h``) at ``x (M, L)``, held at the ends."""
     K = grid.shape[1]
     u = np.clip(np.nan_to_num(x) / h, 0.0, K - 1)
@@ -97,7 +97,7 @@ def window_scores(t_flown, d_flown, grid, horizon: float, lag: float = LAG_S) ->
     if g.ndim != 2 or g.shape[0] != t.shape[0] or g.shape[1] < 2:
         raise ValueError(f"grid must have shape ({t.shape[0]}, K >= 2), got {g.shape}")
     h = float(horizon) / (g.shape[1] - 1)
-    low = np.minimum(_on_grid(g, t, h), _on_grid(g, t - lag, h))
+    low = np.minimum(on_grid(g, t, h), on_grid(g, t - lag, h))
     # grid points strictly inside (t - lag, t) can be lower than both ends
     first = np.floor(np.nan_to_num(t - lag) / h).astype(np.int64) + 1
     for m in range(int(math.ceil(lag / h)) + 1):
@@ -240,7 +240,7 @@ def fit_tube_mlp(
     :func:`lagged_label`): mean pinball loss at ``tau`` over every point, the tube interpolated to
     the point's time. Seeded and deterministic, early stopping on a validation part (by
     ``groups`` when given) as :func:`risk_models.fit.fit_mlp`. Returns ``(TubeMLP, history)``."""
-    from .fit import _normalisation, _validation_split, early_stopping_fit
+    from .fit import early_stopping_fit, normalisation, validation_split
 
     X = torch.as_tensor(features).detach().to(torch.float32)
     t = np.asarray(t_flown, dtype=np.float64)
@@ -260,11 +260,11 @@ def fit_tube_mlp(
     # the batch's "labels": interpolation weights, targets and the mask of each window, flattened
     Y = torch.cat([W.reshape(W.shape[0], -1), target, pts], 1)
     val_fraction = validate.number(val_fraction, "val_fraction", positive=True)
-    tr, va = _validation_split(X.shape[0], groups, val_fraction, seed)
+    tr, va = validation_split(X.shape[0], groups, val_fraction, seed)
     scale = float(np.quantile(y[tr.numpy()][mask[tr.numpy()]], tau)) if mask[tr.numpy()].any() else 1e-3
     scale = max(scale, 1e-6)
     gen = torch.Generator().manual_seed(int(seed))
-    net = TubeNet(spec.n_features, knots, hidden, *_normalisation(X[tr]), scale, generator=gen)
+    net = TubeNet(spec.n_features, knots, hidden, *normalisation(X[tr]), scale, generator=gen)
     loss = _PointPinball(tau, scale, len(knots), t.shape[1])
     epochs = validate.integer(max_epochs, "max_epochs", min=1)
     hist = early_stopping_fit(

@@ -16,8 +16,8 @@ from sim.sensors import OdometryNoise
 from sim.vehicle import load_vehicle
 from torch_mppi.planner import PlannerConfig
 from train.closed_loop import (
-    _PLANNER,
     PERIOD_RANGE,
+    PLANNER_SOURCE,
     chain_shard,
     collect_closed_loop,
     flight_draws,
@@ -34,7 +34,7 @@ def test_planner_flights_reproduce_the_loops_takeover_state_bit_for_bit():
     j, seed = 3, 0
     rows = planner_shard(seed, j, course, 1, "fast", None, "crazyflie2", OdometryNoise(), 7)
     params = load_vehicle("crazyflie2")
-    _, noise_seed, period, latency = flight_draws(seed, _PLANNER, j, 1.0 / params.control_rate)
+    _, noise_seed, period, latency = flight_draws(seed, PLANNER_SOURCE, j, 1.0 / params.control_rate)
     assert PERIOD_RANGE[0] <= period <= PERIOD_RANGE[1]
     c = generate_course(*course)
     planner = make_planner("risk", c, PlannerConfig.fast(), vehicle=params)

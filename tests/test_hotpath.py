@@ -51,7 +51,7 @@ def _inner(risk):
     return getattr(risk, "estimator", risk)
 
 
-def _samples(N, seed, spread=0.6):
+def random_waypoints(N, seed, spread=0.6):
     g = torch.Generator().manual_seed(seed)
     R = torch.tensor([[2.0, 2.0, Z], [5.0, 3.0, Z]]) + spread * torch.randn(N, 2, 3, generator=g) * torch.tensor(
         [1, 1, 0.3]
@@ -60,7 +60,7 @@ def _samples(N, seed, spread=0.6):
     return R, start
 
 
-def _generic(b: TrajectoryBatch) -> TrajectoryBatch:
+def generic_batch(b: TrajectoryBatch) -> TrajectoryBatch:
     """The same samples in a plain batch (contiguous copies)."""
     return TrajectoryBatch(
         pos=b.pos.contiguous().clone(),
@@ -73,7 +73,7 @@ def _generic(b: TrajectoryBatch) -> TrajectoryBatch:
     )
 
 
-def _close(fast, ref, rel=1e-5):
+def assert_close(fast, ref, rel=1e-5):
     scale = max(1.0, float(ref.abs().max()))
     assert float((fast - ref).abs().max()) <= rel * scale, (float((fast - ref).abs().max()), scale)
 
@@ -84,18 +84,18 @@ def _close(fast, ref, rel=1e-5):
 def test_every_fast_term_and_the_total_equal_the_reference(world, mlp, config):
     planner = MPPIPlanner(world, config, risk=mlp)
     goal = torch.tensor([5.5, 3.5, Z])
-    R, start = _samples(257, 1)
+    R, start = random_waypoints(257, 1)
     with torch.inference_mode():
         ctx = planner.context(start, goal)
         cost = planner.plan_cost(ctx)
         s = cost.samples(R)
         X_before = s.X.clone()
-        ref = _generic(s.batch)
+        ref = generic_batch(s.batch)
         speed, thrust, jerk, fz = s.kinematics
         for fast_q, ref_q in ((speed, ref.speed), (thrust, ref.thrust_norm), (jerk, ref.jerk_norm)):
-            _close(fast_q.t(), ref_q)
-        _close(fz.t(), ref.thrust[..., 2])
-        _close(
+            assert_close(fast_q.t(), ref_q)
+        assert_close(fz.t(), ref.thrust[..., 2])
+        assert_close(
             s.sq.view(3, s.K, -1).permute(2, 0, 1),
             torch.stack([(x * x).sum(-1) for x in (ref.vel, ref.acc, ref.jerk)], 1),
         )
@@ -106,20 +106,20 @@ def test_every_fast_term_and_the_total_equal_the_reference(world, mlp, config):
             I = term.prepare(ctx)(s)
             assert I.shape == (term.time_major_rows * s.K, s.N)
             w = (term.weight * term.quadrature(s.weights)).repeat(term.time_major_rows)
-            _close(I.t() @ w, c_ref)
-            _close(term(ref, goal), c_ref)  # on a batch from elsewhere: the same integrand, converted
+            assert_close(I.t() @ w, c_ref)
+            assert_close(term(ref, goal), c_ref)  # on a batch from elsewhere: the same integrand, converted
             total_ref = total_ref + c_ref
         # the MPPI hot path: each integrand once, accumulated group by group
-        _close(cost.total(s), total_ref)
+        assert_close(cost.total(s), total_ref)
         out = torch.empty(R.shape[0])
         cost(R, out=out)
-        _close(out, total_ref)
-        _close(planner.total_cost(s, goal), total_ref)
-        _close(planner.total_cost(ref, goal), total_ref)  # a batch without a common start
+        assert_close(out, total_ref)
+        assert_close(planner.total_cost(s, goal), total_ref)
+        assert_close(planner.total_cost(ref, goal), total_ref)  # a batch without a common start
         parts = cost.breakdown(R)
-        _close(sum(parts.values()), total_ref)
+        assert_close(sum(parts.values()), total_ref)
         for name in ("goal", "progress", "risk"):
-            _close(parts[name], sum(reference.cost(t, ref, goal) for t in planner.terms if t.name == name))
+            assert_close(parts[name], sum(reference.cost(t, ref, goal) for t in planner.terms if t.name == name))
         # nothing in the hot path writes into the samples
         assert torch.equal(s.X, X_before)
     names = {t.name for t in planner.terms}
@@ -139,22 +139,22 @@ def test_fused_mlp_bound_equals_the_reference(world, mlp, N, v0):
     calibrated wrapper and on the planner's batch views."""
     planner = MPPIPlanner(world, PlannerConfig.paper(N=max(N, 2)), risk=mlp)
     est = _inner(mlp)
-    R, start = _samples(N, N, spread=1.5)  # fast and slow, turning trajectories
+    R, start = random_waypoints(N, N, spread=1.5)  # fast and slow, turning trajectories
     start[1] = torch.tensor(v0)
     if N >= 64:  # some samples with r_P near p0: mean velocity below the heading thresholds
         R[: N // 8, -1] = start[0] + 0.01 * torch.randn(N // 8, 3)
     with torch.inference_mode():
         ctx = planner.context(start)
         s = planner.samples(R, start)
-        ref = _generic(s.batch)
+        ref = generic_batch(s.batch)
         f_ref = trajectory_features(ref, est.spec)
         assert f_ref.shape == (N, est.spec.n_features)
-        _close(est.features(s.batch), f_ref)  # the generic features on the strided views
-        _close(est(s.batch), est(ref))
-        _close(est.fused(ctx)(s), est(ref), rel=2e-5)
-        _close(mlp.fused(ctx)(s), mlp(ref), rel=2e-5)
+        assert_close(est.features(s.batch), f_ref)  # the generic features on the strided views
+        assert_close(est(s.batch), est(ref))
+        assert_close(est.fused(ctx)(s), est(ref), rel=2e-5)
+        assert_close(mlp.fused(ctx)(s), mlp(ref), rel=2e-5)
         risk_term = next(t for t in planner.terms if t.name == "risk")
-        _close(risk_term.prepare(ctx)(s).t() @ s.weights, reference.cost(risk_term, ref, None) / risk_term.weight)
+        assert_close(risk_term.prepare(ctx)(s).t() @ s.weights, reference.cost(risk_term, ref, None) / risk_term.weight)
 
 
 def test_a_plan_cost_only_sees_samples_of_its_own_start(world, mlp):
@@ -162,7 +162,7 @@ def test_a_plan_cost_only_sees_samples_of_its_own_start(world, mlp):
     start it is wrong), so a plan's cost builds its samples itself, from its context's start:
     two plans from two starts each equal their own reference, whatever the order."""
     planner = MPPIPlanner(world, PlannerConfig.paper(), risk=mlp)
-    R, start = _samples(64, 7)
+    R, start = random_waypoints(64, 7)
     other = start.clone()
     other[1] = torch.tensor([-0.4, 0.9, 0.0])
     risk_term = next(t for t in planner.terms if t.name == "risk")
@@ -170,14 +170,14 @@ def test_a_plan_cost_only_sees_samples_of_its_own_start(world, mlp):
     with torch.inference_mode():
         s_other = planner.samples(R, other)
         stale = mlp.fused(planner.context(start))(s_other)
-        assert float((stale - mlp(_generic(s_other.batch))).abs().max()) > 1e-4  # the reason
+        assert float((stale - mlp(generic_batch(s_other.batch))).abs().max()) > 1e-4  # the reason
         costs = {tuple(x.flatten().tolist()): planner.plan_cost(planner.context(x, goal)) for x in (start, other)}
         for x in (other, start, other):
             cost = costs[tuple(x.flatten().tolist())]
             s = cost.samples(R)
             assert torch.equal(s.start, x)
-            ref = reference.cost(risk_term, _generic(s.batch), None)
-            _close(cost.breakdown(R)["risk"], ref, rel=2e-5)
+            ref = reference.cost(risk_term, generic_batch(s.batch), None)
+            assert_close(cost.breakdown(R)["risk"], ref, rel=2e-5)
 
 
 def test_fused_estimators_follow_their_state(world):
@@ -187,7 +187,7 @@ def test_fused_estimators_follow_their_state(world):
     from torch_mppi.costs import fused_estimator
 
     planner = MPPIPlanner(world, PlannerConfig.paper(), risk=ConstantRisk(0.03))
-    R, start = _samples(16, 4)
+    R, start = random_waypoints(16, 4)
     ctx = planner.context(start)
     s = planner.samples(R, start)
     calls = []
@@ -200,7 +200,7 @@ def test_fused_estimators_follow_their_state(world):
     assert float(f(s)[0]) == pytest.approx(0.02) and calls == [(16, s.K, 3)]
     lin = risk_models.load(str(ROOT / "checkpoints" / "crazyflie2_vmax_linear"))
     with torch.inference_mode():
-        _close(fused_estimator(lin, ctx)(s), lin(_generic(s.batch)))  # v_max from the squared speeds
+        assert_close(fused_estimator(lin, ctx)(s), lin(generic_batch(s.batch)))  # v_max from the squared speeds
     ad = AdaptiveConformal(ConstantRisk(0.03), alpha=0.05)
     g = fused_estimator(ad, ctx)
     before = float(g(s)[0])
@@ -214,9 +214,9 @@ def test_fast_paths_do_not_depend_on_a_previous_call(world):
     goal = torch.tensor([5.5, 3.5, Z])
     with torch.inference_mode():
         for N, seed in ((31, 0), (300, 1), (31, 2)):
-            R, start = _samples(N, seed)
+            R, start = random_waypoints(N, seed)
             cost = planner.plan_cost(planner.context(start, goal))
-            ref = reference.total(planner.terms, _generic(cost.samples(R).batch), goal)
+            ref = reference.total(planner.terms, generic_batch(cost.samples(R).batch), goal)
             torch.testing.assert_close(cost(R), ref, rtol=1e-5, atol=1e-5)
 
 
@@ -226,22 +226,22 @@ def test_fast_flatness_and_goal_integrands_with_every_limit_active(world):
     from torch_mppi.costs import FlatnessConstraints, GoalCost, ProgressCost
 
     planner = MPPIPlanner(world, PlannerConfig.paper(), risk=None)
-    R, start = _samples(64, 3, spread=1.5)
+    R, start = random_waypoints(64, 3, spread=1.5)
     term = FlatnessConstraints(1.0, v_max=0.5, thrust_max=10.0, tilt_max=0.05, body_rate_max=0.05)
     goal = torch.tensor([5.5, 3.5, Z])
     with torch.inference_mode():
         s = planner.samples(R, start)
-        ref = _generic(s.batch)
+        ref = generic_batch(s.batch)
         parts = reference.violations(term, ref)  # (N, 4, K)
         assert bool((parts.amax(dim=(0, 2)) > 0).all())  # every part active
         K = s.K
         tm = term.time_major(s, goal).view(4, K, -1)  # rows speed, thrust, tilt, body rate
-        _close(tm.permute(2, 0, 1), parts)
-        _close(term.violations(ref), parts)
-        _close(term.integrand(ref, goal), parts.sum(dim=-2))
+        assert_close(tm.permute(2, 0, 1), parts)
+        assert_close(term.violations(ref), parts)
+        assert_close(term.integrand(ref, goal), parts.sum(dim=-2))
         for t in (GoalCost(1.0), ProgressCost(1.0)):
-            _close(t.time_major(s, goal).t(), (ref.pos - goal).norm(dim=-1))
-            _close(t.integrand(ref, goal), (ref.pos - goal).norm(dim=-1))
+            assert_close(t.time_major(s, goal).t(), (ref.pos - goal).norm(dim=-1))
+            assert_close(t.integrand(ref, goal), (ref.pos - goal).norm(dim=-1))
 
 
 def test_planning_leaves_the_allocator_alone_until_asked(monkeypatch):
@@ -260,15 +260,15 @@ def test_planning_leaves_the_allocator_alone_until_asked(monkeypatch):
         return lib
 
     monkeypatch.setattr(ctypes, "CDLL", spy)
-    monkeypatch.setattr(allocator, "_done", None)
+    allocator.forget_outcome()
     w = World([Box(center=(2.5, 1.5, 0.75), size=(0.4, 0.6, 1.5))], BOUNDS)
     MPPIPlanner(w, PlannerConfig.paper(n_iter=2), risk=ConstantRisk(0.03)).plan(
         (0.5, 0.5, Z), (0, 0, 0), (0, 0, 0), (5.0, 3.0, Z)
     )
-    assert calls == [] and allocator._done is None
+    assert calls == [] and allocator.outcome() is None
     monkeypatch.setenv("TORCH_MPPI_KEEP_HEAP", "0")
     assert tune_allocator() is False and calls == []
-    monkeypatch.setattr(allocator, "_done", None)
+    allocator.forget_outcome()
     monkeypatch.delenv("TORCH_MPPI_KEEP_HEAP")
     first = tune_allocator()
     assert isinstance(first, bool) and len(calls) == 1
@@ -281,14 +281,14 @@ def test_a_plans_cost_reuses_its_buffers_without_stale_values(world, mlp):
     samples handed out by ``PlanCost.samples`` are the caller's (a later call leaves them alone)."""
     planner = MPPIPlanner(world, PlannerConfig(), risk=mlp)
     goal = torch.tensor([5.5, 3.5, Z])
-    _, start = _samples(1, 0)
+    _, start = random_waypoints(1, 0)
     with torch.inference_mode():
         cost = planner.plan_cost(planner.context(start, goal))
-        kept = cost.samples(_samples(40, 9)[0])
+        kept = cost.samples(random_waypoints(40, 9)[0])
         X_kept = kept.X.clone()
         for N, seed in ((31, 0), (300, 1), (31, 2), (31, 0)):
-            R = _samples(N, seed)[0]
-            ref = reference.total(planner.terms, _generic(cost.samples(R).batch), goal)
+            R = random_waypoints(N, seed)[0]
+            ref = reference.total(planner.terms, generic_batch(cost.samples(R).batch), goal)
             torch.testing.assert_close(cost(R), ref, rtol=1e-5, atol=1e-5)
-            _close(cost(R), ref)  # the same buffers again
+            assert_close(cost(R), ref)  # the same buffers again
         assert torch.equal(kept.X, X_kept)

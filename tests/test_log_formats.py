@@ -437,7 +437,7 @@ def test_rosbag2_imports_the_simulators_labels(flights, tmp_path, storage, cmd_t
 
     loaded = tr.load_dataset(out, min_trajectories=B)
     assert "coefficients" not in loaded
-    np.testing.assert_array_equal(tr._label_column(loaded, out, "window_directed"), data["d_window_directed"])
+    np.testing.assert_array_equal(tr.label_column(loaded, out, "window_directed"), data["d_window_directed"])
     if storage == "ros1":
         return
     # the storage file alone, and under a name that does not say what it is

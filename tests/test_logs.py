@@ -346,11 +346,11 @@ def test_cli_functions(good_csv, tmp_path, capsys):
 
 
 def test_as_a_risk_mppi_subcommand(good_csv, tmp_path, capsys, monkeypatch):
-    """Registered the way the CLI delegates (``_DELEGATED["import-log"] = "train.logs"``): bad
+    """Registered the way the CLI delegates (``DELEGATED["import-log"] = "train.logs"``): bad
     input is one line on stderr and exit 2."""
     import risk_mppi_cli
 
-    monkeypatch.setitem(risk_mppi_cli._DELEGATED, "import-log", "train.logs")
+    monkeypatch.setitem(risk_mppi_cli.DELEGATED, "import-log", "train.logs")
     assert risk_mppi_cli.main(["import-log", "--in", str(good_csv), "--out", str(tmp_path / "ok.npz")]) == 0
     edit(good_csv, lambda L: set_field(L, 5, col_index(good_csv, "cmd_z"), ""))
     capsys.readouterr()

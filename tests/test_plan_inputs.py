@@ -7,7 +7,7 @@ import math
 
 import pytest
 import torch
-from test_hotpath import BOUNDS, Z, _close, _generic, _samples  # noqa: F401
+from test_hotpath import BOUNDS, Z, assert_close, generic_batch, random_waypoints  # noqa: F401
 
 import risk_models
 from risk_models.features import FeatureSpec, PlanInputs, feature_names, trajectory_features
@@ -54,20 +54,20 @@ def test_fused_bound_with_plan_inputs_equals_the_reference(world, v0):
     it equals features -> net on a plain batch, whether the heading is folded or blended."""
     mlp = _random_mlp()
     planner = MPPIPlanner(world, PlannerConfig.paper(N=64), risk=mlp)
-    R, start = _samples(64, 3, spread=1.5)
+    R, start = random_waypoints(64, 3, spread=1.5)
     start[1] = torch.tensor(v0)
     with torch.inference_mode():
         ctx = planner.context(start, inputs=INPUTS)
         s = planner.samples(R, start)
-        ref = _generic(s.batch)
+        ref = generic_batch(s.batch)
         want = mlp(ref, inputs=INPUTS)
-        _close(mlp.fused(ctx)(s), want, rel=2e-5)
+        assert_close(mlp.fused(ctx)(s), want, rel=2e-5)
         cal = risk_models.Calibrated(mlp, 0.003)
-        _close(cal.fused(ctx)(s), cal(ref, inputs=INPUTS), rel=2e-5)
+        assert_close(cal.fused(ctx)(s), cal(ref, inputs=INPUTS), rel=2e-5)
         # and the inputs matter: without them (zero error, the default window) the bound differs
         none = mlp.fused(planner.context(start))(s)
         assert float((none - want).abs().max()) > 1e-4  # 5x the tolerance above
-        _close(none, mlp(ref), rel=2e-5)
+        assert_close(none, mlp(ref), rel=2e-5)
 
 
 def test_errors_are_read_in_the_heading_frame():

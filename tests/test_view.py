@@ -390,7 +390,8 @@ def test_cli_defaults_and_errors(capsys):
     err = capsys.readouterr().err.strip()
     assert "--replan-period must be a multiple of the control period 0.002 s, got 0.1003" in err and "\n" not in err
     assert risk_mppi_cli.main(["view", "--course", "rect_loop", "--replan-period", "6", "--port", "1"]) == 2
-    assert "--replan-period must be <= the planner horizon 5 s, got 6" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--replan-period must be <= the planner horizon 5 s" in err and err.rstrip().endswith("got 6")
 
 
 def test_without_the_extra_one_line_names_it(monkeypatch, capsys):
@@ -582,7 +583,7 @@ import sys, threading, time
 sys.path.insert(0, {root!r})
 from sim.experiments import view
 threading.Thread(target=lambda: time.sleep(600)).start()  # not a daemon: exit would wait for it
-with view._bounded_ctrl_c(0.5):
+with view.bounded_ctrl_c(0.5):
     print("ready", flush=True)
     try:
         time.sleep(600)
@@ -622,6 +623,6 @@ def test_the_ctrl_c_handler_is_restored():
     from sim.experiments import view
 
     before = signal.getsignal(signal.SIGINT)
-    with view._bounded_ctrl_c(5.0):
+    with view.bounded_ctrl_c(5.0):
         assert signal.getsignal(signal.SIGINT) is not before
     assert signal.getsignal(signal.SIGINT) is before

@@ -170,7 +170,7 @@ def scattered_world(n, size, seed=0, partial=0.2, h=1.5, **kw):
 
 def brute_force_layers(w):
     """The ESDF's node values without tiles, culling or truncation: (2-D, 3-D) grids."""
-    from torch_mppi.primitives import _box_sdf
+    from torch_mppi.primitives import box_sdf
 
     e = w.esdf
     (x0, y0, z0), (x1, y1, z1) = w.bounds
@@ -185,7 +185,7 @@ def brute_force_layers(w):
     p = torch.cat([xy, torch.full_like(xy[:, :1], (z0 + z1) / 2)], 1)
     c = torch.tensor([(x0 + x1) / 2, (y0 + y1) / 2], dtype=F64)
     h = torch.tensor([(x1 - x0) / 2, (y1 - y0) / 2], dtype=F64)
-    d2 = torch.minimum(-_box_sdf(xy - c, h), w.obstacle_distances(p)[:, full].amin(-1))  # x/y walls only
+    d2 = torch.minimum(-box_sdf(xy - c, h), w.obstacle_distances(p)[:, full].amin(-1))  # x/y walls only
     part = [i for i in range(len(w.obstacles)) if i not in full]
     p3 = nodes(e.layer3d)
     d3 = w.obstacle_distances(p3)[:, part].amin(-1)

@@ -20,7 +20,7 @@ import ctypes
 import ctypes.util
 import os
 
-__all__ = ["tune_allocator", "tuned"]
+__all__ = ["tune_allocator", "tuned", "outcome", "forget_outcome"]
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 _done: bool | None = None  # the outcome, once applied
@@ -44,6 +44,17 @@ def tune_allocator() -> bool:
             ok = False
     _done = ok
     return ok
+
+
+def outcome() -> bool | None:
+    """What :func:`tune_allocator` decided in this process: True / False, or None before it ran."""
+    return _done
+
+
+def forget_outcome() -> None:
+    """Forget the outcome, as in a new process (the next :func:`tune_allocator` decides again)."""
+    global _done
+    _done = None
 
 
 def tuned() -> bool:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .primitives import Box, Cylinder, Obstacle, _box_sdf
+from .primitives import Box, Cylinder, Obstacle, box_sdf
 
 __all__ = ["FclChecker"]
 
@@ -135,7 +135,7 @@ class FclChecker:
         r = max(float(radius), 1e-9)
         objs, _ = self._fcl_objects()
         lo, hi = np.asarray(self.bounds[0]), np.asarray(self.bounds[1])
-        d_bounds = -_box_sdf(torch.as_tensor(p - (lo + hi) / 2), torch.as_tensor((hi - lo) / 2)).numpy() - radius
+        d_bounds = -box_sdf(torch.as_tensor(p - (lo + hi) / 2), torch.as_tensor((hi - lo) / 2)).numpy() - radius
         out = d_bounds.copy()
         for i, c in enumerate(p):
             q = fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(c))

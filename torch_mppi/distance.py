@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .primitives import _KERNELS, Box, Cylinder, Obstacle, Sphere, _box_sdf, _vec3
+from .primitives import DISTANCE_KERNELS, Box, Cylinder, Obstacle, Sphere, box_sdf, coord3
 
 __all__ = ["ObstacleSet", "MAX_OBSTACLES", "PAIR_BUDGET"]
 
@@ -55,7 +55,7 @@ class ObstacleSet:
             lo, hi = bounds
         except (TypeError, ValueError):
             raise ValueError(f"bounds must be ((xmin, ymin, zmin), (xmax, ymax, zmax)), got {bounds!r}") from None
-        lo, hi = _vec3(lo, "bounds[0]"), _vec3(hi, "bounds[1]")
+        lo, hi = coord3(lo, "bounds[0]"), coord3(hi, "bounds[1]")
         if not all(h > l for l, h in zip(lo, hi)):
             raise ValueError(f"bounds must satisfy min < max on every axis, got min={lo}, max={hi}")
         self.bounds = (lo, hi)
@@ -123,7 +123,7 @@ class ObstacleSet:
         q = p.unsqueeze(-2)
         out = p.new_empty(p.shape[:-1] + (len(index),))
         kinds = self._kind[index]
-        for k, kernel in enumerate(_KERNELS):
+        for k, kernel in enumerate(DISTANCE_KERNELS):
             mine = kinds == k
             if mine.any():
                 rows = torch.from_numpy(self._slot[index[mine]])
@@ -180,7 +180,7 @@ class ObstacleSet:
         """``obstacle_distances(p).amin(-1)`` for ``p (M, 3)`` and at least one obstacle, without
         the per-obstacle columns (their reordering and concatenation cost more than the kernels)."""
         q, best = p.unsqueeze(-2), None
-        for kernel, params in zip(_KERNELS, self._columns_for(p.dtype, p.device)):
+        for kernel, params in zip(DISTANCE_KERNELS, self._columns_for(p.dtype, p.device)):
             if len(params[0]):
                 m = kernel(q, *params).amin(dim=-1)
                 best = m if best is None else torch.minimum(best, m)
@@ -196,7 +196,9 @@ class ObstacleSet:
             raise ValueError(f"points must have shape (..., 3), got {tuple(p.shape)}")
         dt, dev = p.dtype, p.device
         q = p.unsqueeze(-2)
-        parts = [kernel(q, *params) for kernel, params in zip(_KERNELS, self._columns_for(dt, dev)) if len(params[0])]
+        parts = [
+            kernel(q, *params) for kernel, params in zip(DISTANCE_KERNELS, self._columns_for(dt, dev)) if len(params[0])
+        ]
         if not parts:
             return p.new_zeros(p.shape[:-1] + (0,))
         packed = torch.cat(parts, dim=-1)
@@ -209,7 +211,7 @@ class ObstacleSet:
         p = torch.as_tensor(points)
         if not torch.is_floating_point(p):
             p = p.to(torch.get_default_dtype())
-        return -_box_sdf(
+        return -box_sdf(
             p - self._bounds_c.to(device=p.device, dtype=p.dtype), self._bounds_h.to(device=p.device, dtype=p.dtype)
         )
 

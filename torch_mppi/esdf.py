@@ -20,7 +20,7 @@ from torch import Tensor
 
 from .distance import ObstacleSet
 from .grid import LookupGrid
-from .primitives import MAX_COORD, _box_sdf, _positive, spans_height
+from .primitives import MAX_COORD, box_sdf, positive_number, spans_height
 
 __all__ = ["ESDF", "ESDF_MAX_NODES_2D", "ESDF_MAX_NODES_3D", "ESDF_COARSEN_3D", "ESDF_TILE_NODES"]
 
@@ -122,7 +122,7 @@ class ESDF:
     """
 
     def __init__(self, world: ObstacleSet, resolution: float, margin: float):
-        self.resolution = _positive(resolution, "resolution")
+        self.resolution = positive_number(resolution, "resolution")
         self.source = (tuple(world.obstacles), world.bounds)  # what it is the field of (see lower_bound)
         (x0, y0, z0), (x1, y1, z1) = world.bounds
         self.z_range = (z0, z1)
@@ -276,7 +276,7 @@ def _layer_2d(world: ObstacleSet, full: np.ndarray, lo2: np.ndarray, hi2: np.nda
     anchors2[:, 2] = zmid  # inside every full-height obstacle: an upper bound on its distance
 
     def fill2d(xy: Tensor, tlo: np.ndarray, thi: np.ndarray) -> Tensor:
-        d = (-_box_sdf(xy - bc, bh)).clamp_(max=t2)
+        d = (-box_sdf(xy - bc, bh)).clamp_(max=t2)
         if len(full):
             p = torch.cat([xy, torch.full_like(xy[:, :1], zmid)], dim=1)
             d = world._running_min(p, d, full, np.append(tlo, zmid), np.append(thi, zmid), anchors2)

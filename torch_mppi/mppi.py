@@ -149,6 +149,52 @@ class Adapt:
     ceiling: float = 2.0
 
 
+def _initial_spread(
+    sig0: Tensor, adapt: Adapt | None, sigma_start: Tensor | None
+) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
+    """The first iteration's sampling spread of :func:`anytime_mppi` from the configured ``sig0
+    (P, 3)``: ``(sig, var, lo, hi)``, the standard deviation, its square and the variance bounds
+    of ``adapt`` (``sigma_start`` clamped to them); without ``adapt``, ``sig0`` and ``None``."""
+    if adapt is None:
+        return sig0, None, None, None
+    lo, hi = (sig0 * adapt.floor).square(), (sig0 * adapt.ceiling).square()
+    var = sig0.square() if sigma_start is None else torch.maximum(torch.minimum(sigma_start.square(), hi), lo)
+    return var.sqrt(), var, lo, hi
+
+
+def _adapted_spread(var: Tensor, w: Tensor, Ek: Tensor, adapt: Adapt, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+    """``(var, sig)`` after one iteration (:class:`Adapt`): the weighted second moment of the
+    noise ``Ek (M, 3P)`` about the sampling mean, smoothed, within ``[lo, hi]``."""
+    var = torch.lerp(var, (w @ (Ek * Ek)).view(var.shape), adapt.rate)
+    var = torch.maximum(torch.minimum(var, hi), lo)
+    return var, var.sqrt()
+
+
+def _carry_elites(Sk: Tensor, Ek: Tensor, R: Tensor, keep: Tensor, S_keep: Tensor, n_keep: int) -> int:
+    """Write the ``n_keep`` lowest-cost samples of this iteration (costs ``Sk``, noise ``Ek``
+    about ``R``) into ``keep`` as absolute waypoints and their costs into ``S_keep``; returns
+    ``n_keep``."""
+    top = torch.topk(Sk, n_keep, largest=False).indices
+    keep[:n_keep] = torch.index_select(Ek, 0, top).view(n_keep, *R.shape) + R
+    S_keep[:n_keep] = Sk[top]
+    return n_keep
+
+
+def _early_stop(stop: Stop, k: int, best_hist: list, ess_hist: list, t_loop: float) -> str | None:
+    """``"converged"`` or ``"budget"`` when :func:`anytime_mppi` stops after its iteration ``k``
+    before the iteration cap (:class:`Stop`), else ``None``; ``t_loop``: the loop's start."""
+    if stop.tol is not None and k > stop.window:
+        best_cost = best_hist[-1]
+        old, e = best_hist[-1 - stop.window], ess_hist[-stop.window :]
+        if old - best_cost < stop.tol * max(abs(best_cost), 1e-12) and max(e) <= stop.ess_ratio * min(e):
+            return "converged"
+    if stop.budget_s is not None and k < stop.max_iters:
+        now = time.thread_time()
+        if (now - stop.t0) + (now - t_loop) / k > stop.budget_s:
+            return "budget"
+    return None
+
+
 def anytime_mppi(
     cost,
     R: Tensor,
@@ -174,14 +220,7 @@ def anytime_mppi(
         keep_last: as for :func:`mppi`: the last iteration's ``N`` new samples and their costs.
     """
     P, dtype = R.shape[0], R.dtype
-    sig0 = sigma.to(dtype).expand(P, 3).clone()
-    lo = hi = None
-    if adapt is not None:
-        lo, hi = (sig0 * adapt.floor).square(), (sig0 * adapt.ceiling).square()
-        var = sig0.square() if sigma_start is None else torch.maximum(torch.minimum(sigma_start.square(), hi), lo)
-        sig = var.sqrt()
-    else:
-        sig = sig0
+    sig, var, lo, hi = _initial_spread(sigma.to(dtype).expand(P, 3).clone(), adapt, sigma_start)
     inv_lam = -1.0 / temperature
     NP3, M = P * 3, N + elites
     eps = torch.empty(M, P, 3, dtype=dtype)  # rows N.. hold the carried elites (relative to R)
@@ -192,7 +231,6 @@ def anytime_mppi(
     history, ess_hist, best_hist = [], [], []
     best_cost, best = float("inf"), R
     reason = "max_iters"
-    budget, t0 = stop.budget_s, stop.t0
     t_loop = time.thread_time()
     k = 0
     while k < stop.max_iters:
@@ -208,34 +246,22 @@ def anytime_mppi(
         w = torch.softmax(Sk * inv_lam, dim=0)
         dR = (w @ Ek).view(P, 3)
         if adapt is not None:
-            # the weighted second moment about the sampling mean, smoothed, within its bounds
-            var = torch.lerp(var, (w @ (Ek * Ek)).view(P, 3), adapt.rate)
-            var = torch.maximum(torch.minimum(var, hi), lo)
-            sig = var.sqrt()
+            var, sig = _adapted_spread(var, w, Ek, adapt, lo, hi)
         i = int(S[:N].argmin())
         c_i = float(S[i])
         if c_i < best_cost:
             best_cost, best = c_i, pts[i].clone()
         if elites:
-            n_keep = min(elites, m)
-            top = torch.topk(Sk, n_keep, largest=False).indices
-            keep[:n_keep] = torch.index_select(Ek, 0, top).view(n_keep, P, 3) + R
-            S[N : N + n_keep] = Sk[top]
+            n_keep = _carry_elites(Sk, Ek, R, keep, S[N:], min(elites, m))
         R = R + dR
         k += 1
         history.append(float(S[0]))
         ess_hist.append(float(1.0 / (w * w).sum()))
         best_hist.append(best_cost)
-        if stop.tol is not None and k > stop.window:
-            old, e = best_hist[-1 - stop.window], ess_hist[-stop.window :]
-            if old - best_cost < stop.tol * max(abs(best_cost), 1e-12) and max(e) <= stop.ess_ratio * min(e):
-                reason = "converged"
-                break
-        if budget is not None and k < stop.max_iters:
-            now = time.thread_time()
-            if (now - t0) + (now - t_loop) / k > budget:
-                reason = "budget"
-                break
+        early = _early_stop(stop, k, best_hist, ess_hist, t_loop)
+        if early is not None:
+            reason = early
+            break
     return MPPIRun(
         R,
         best,

@@ -16,18 +16,30 @@ from torch import Tensor
 
 from . import validate
 
-__all__ = ["Box", "Cylinder", "Sphere", "Obstacle", "spans_height", "SPAN_TOL", "MAX_COORD"]
+__all__ = [
+    "Box",
+    "Cylinder",
+    "Sphere",
+    "Obstacle",
+    "spans_height",
+    "SPAN_TOL",
+    "MAX_COORD",
+    "box_sdf",
+    "coord3",
+    "positive_number",
+    "DISTANCE_KERNELS",
+]
 
 #: largest magnitude [m] of any coordinate or size (bounds, obstacles): the planner works in
 #: float32, whose spacing at 1e5 m is 7.8 mm -- beyond that a cm-level field is meaningless
 MAX_COORD = 1e5
 
 
-def _vec3(x, name: str) -> tuple[float, float, float]:
+def coord3(x, name: str) -> tuple[float, float, float]:
     return validate.vec3(x, name, min=-MAX_COORD, max=MAX_COORD)
 
 
-def _positive(x, name: str) -> float:
+def positive_number(x, name: str) -> float:
     return validate.number(x, name, positive=True, max=MAX_COORD)
 
 
@@ -41,10 +53,10 @@ class Box:
     name: str | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "center", _vec3(self.center, "Box.center"))
-        size = _vec3(self.size, "Box.size")
+        object.__setattr__(self, "center", coord3(self.center, "Box.center"))
+        size = coord3(self.size, "Box.size")
         for s in size:
-            _positive(s, "Box.size")
+            positive_number(s, "Box.size")
         object.__setattr__(self, "size", size)
         yaw = float(self.yaw)
         if not math.isfinite(yaw):
@@ -64,9 +76,9 @@ class Cylinder:
     name: str | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "center", _vec3(self.center, "Cylinder.center"))
-        object.__setattr__(self, "radius", _positive(self.radius, "Cylinder.radius"))
-        object.__setattr__(self, "height", _positive(self.height, "Cylinder.height"))
+        object.__setattr__(self, "center", coord3(self.center, "Cylinder.center"))
+        object.__setattr__(self, "radius", positive_number(self.radius, "Cylinder.radius"))
+        object.__setattr__(self, "height", positive_number(self.height, "Cylinder.height"))
 
     kind = "cylinder"
 
@@ -80,8 +92,8 @@ class Sphere:
     name: str | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "center", _vec3(self.center, "Sphere.center"))
-        object.__setattr__(self, "radius", _positive(self.radius, "Sphere.radius"))
+        object.__setattr__(self, "center", coord3(self.center, "Sphere.center"))
+        object.__setattr__(self, "radius", positive_number(self.radius, "Sphere.radius"))
 
     kind = "sphere"
 
@@ -89,7 +101,7 @@ class Sphere:
 Obstacle = Union[Box, Cylinder, Sphere]
 
 
-def _box_sdf(q: Tensor, half: Tensor) -> Tensor:
+def box_sdf(q: Tensor, half: Tensor) -> Tensor:
     """Signed distance of points ``q (..., 3)`` (box frame) to an axis-aligned box."""
     d = q.abs() - half
     outside = d.clamp(min=0).norm(dim=-1)
@@ -125,7 +137,7 @@ def _sphere_distances(q: Tensor, cx, cy, cz, r) -> Tensor:
     return torch.addcmul(torch.addcmul(dx * dx, dy, dy), dz, dz).sqrt() - r
 
 
-_KERNELS = (_box_distances, _cylinder_distances, _sphere_distances)
+DISTANCE_KERNELS = (_box_distances, _cylinder_distances, _sphere_distances)
 
 
 def _height(o) -> float:

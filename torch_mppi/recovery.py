@@ -42,14 +42,14 @@ class Stage:
     short_route: bool = False
 
 
-def ladder(config, sigma: Tensor) -> tuple[Stage, ...]:
-    """The stages of ``config`` (a :class:`~torch_mppi.planner.PlannerConfig`) from the base
-    noise ``sigma``; empty without recovery."""
-    c = config
+def ladder(settings, N: int, sigma: Tensor) -> tuple[Stage, ...]:
+    """The stages of ``settings`` (its section, :class:`~torch_mppi.config.RecoveryConfig`) from
+    the base run's ``N`` samples and noise ``sigma``; empty without recovery."""
+    c = settings
     if not c.recovery:
         return ()
-    up, n_up, it = sigma * c.recovery_sigma_scale, c.N * c.recovery_samples_scale, c.recovery_iters
-    return (Stage("sigma", up, c.N, it), Stage("samples", up, n_up, it), Stage("lookahead", up, n_up, it, True))
+    up, n_up, it = sigma * c.recovery_sigma_scale, N * c.recovery_samples_scale, c.recovery_iters
+    return (Stage("sigma", up, N, it), Stage("samples", up, n_up, it), Stage("lookahead", up, n_up, it, True))
 
 
 def recover(

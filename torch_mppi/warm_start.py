@@ -27,16 +27,19 @@ class WarmStarts:
     Args:
         world: the :class:`~torch_mppi.world.World` (its signed distance tells a start in an
             inflation band from one that cannot reach the goal).
-        config: the :class:`~torch_mppi.planner.PlannerConfig`.
+        settings: its section of the planner's settings (:class:`~torch_mppi.config.WarmStartConfig`).
+        P, T: waypoints and segment duration [s] of a plan; v_max: the speed limit [m/s] (the
+            longest route lookahead it allows); inflation: the cost-to-go's obstacle inflation
+            [m] (vehicle radius plus margin: a start within it has no route).
         dtype: the planner's dtype.
     """
 
-    def __init__(self, world, config, dtype):
-        self.world, self.config, self.dtype = world, config, dtype
-        c = config
+    def __init__(self, world, settings, P: int, T: float, v_max: float, inflation: float, dtype):
+        self.world, self.settings, self.dtype = world, settings, dtype
+        self.P, self.T, self.inflation = P, T, inflation
         # the configured lookaheads the speed limit allows, plus the longest
-        s_flat = c.v_max * c.T / MIN_JERK_PEAK_RATIO
-        self.lookaheads = tuple(sorted({*(s for s in c.route_lookaheads if s <= s_flat), s_flat}))
+        s_flat = v_max * T / MIN_JERK_PEAK_RATIO
+        self.lookaheads = tuple(sorted({*(s for s in settings.route_lookaheads if s <= s_flat), s_flat}))
 
     def candidates(self, given, start: Tensor, goal: Tensor, field):
         """``([(name, R (P, 3)), ...], route)``: the caller's warm start (``given``, or None),
@@ -46,9 +49,9 @@ class WarmStarts:
         p0, v0, a0 = start
         out = [("given", given)] if given is not None else []
         route = None
-        if self.config.warm_start_candidates or not out:
+        if self.settings.warm_start_candidates or not out:
             out.append(("straight", self.straight(p0, goal)))
-        if self.config.warm_start_candidates:
+        if self.settings.warm_start_candidates:
             route = self.route(field, p0, goal)
             out += self.along(route, self.lookaheads)
             out.append(("stop", self.stop(p0, v0, a0)))
@@ -56,7 +59,7 @@ class WarmStarts:
 
     def straight(self, p0: Tensor, goal: Tensor) -> Tensor:
         """Waypoints evenly spaced on the straight line to the goal."""
-        P = self.config.P
+        P = self.P
         frac = torch.arange(1, P + 1, dtype=self.dtype).unsqueeze(-1) / P
         return p0 + frac * (goal - p0)
 
@@ -67,8 +70,7 @@ class WarmStarts:
         try:
             pts = field.route(p0)
         except ValueError as e:
-            c = self.config
-            rho = c.vehicle_radius + c.geodesic_margin
+            rho = self.inflation
             if float(self.world.signed_distance(p0.double())) >= rho:
                 raise ValueError(f"goal {fmt_point(goal)} cannot be reached from p0 {fmt_point(p0)}: {e}") from None
             return None
@@ -86,7 +88,7 @@ class WarmStarts:
         if route is None:
             return []
         cum, pts = route
-        P = self.config.P
+        P = self.P
         out = []
         for s in lookaheads:
             a = np.minimum(s * np.arange(1, P + 1), cum[-1])
@@ -97,8 +99,8 @@ class WarmStarts:
     def stop(self, p0: Tensor, v0: Tensor, a0: Tensor) -> Tensor:
         """Stop near the current state: r1 = ... = r_P at the end point of the smoothest
         (free-end-point min-jerk) stop within one segment, ``p0 + v0 T/2 + a0 T^2/12``."""
-        T = self.config.T
-        return (p0 + v0 * (T / 2) + a0 * (T * T / 12)).expand(self.config.P, 3).clone()
+        T = self.T
+        return (p0 + v0 * (T / 2) + a0 * (T * T / 12)).expand(self.P, 3).clone()
 
 
 def pick(cost, candidates: list[tuple[str, Tensor]]) -> tuple[str, Tensor]:

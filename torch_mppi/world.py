@@ -43,7 +43,7 @@ from .esdf import ESDF, ESDF_COARSEN_3D, ESDF_MAX_NODES_2D, ESDF_MAX_NODES_3D, E
 from .fields import FieldOptions
 from .geodesic import CostToGo, goal_key
 from .grid import grid_values
-from .primitives import MAX_COORD, SPAN_TOL, Box, Cylinder, Obstacle, Sphere, _positive, spans_height
+from .primitives import MAX_COORD, SPAN_TOL, Box, Cylinder, Obstacle, Sphere, positive_number, spans_height
 
 __all__ = [
     "Box",
@@ -91,7 +91,7 @@ class World(ObstacleSet):
 
     def __init__(self, obstacles: Iterable[Obstacle], bounds, esdf_resolution: float = 0.02, esdf_margin: float = 0.1):
         super().__init__(obstacles, bounds)
-        self.esdf_resolution = _positive(esdf_resolution, "esdf_resolution")
+        self.esdf_resolution = positive_number(esdf_resolution, "esdf_resolution")
         self.esdf_margin = validate.number(esdf_margin, "esdf_margin", nonneg=True, max=MAX_COORD)
         self._esdf: ESDF | None = None
         self._fcl = FclChecker(self.obstacles, self.bounds)

@@ -82,7 +82,7 @@ PERIOD_RANGE = (0.05, 1.0)  # [s] replan period of a flight, uniform, rounded to
 PERIOD_STEP = 0.01
 LATENCY_RANGE = (0.0, 0.1)  # [s] latency of a flight, uniform, rounded to control periods
 RECORD_RATE = 50.0
-_CHAIN, _PLANNER = 0, 1
+CHAIN_SOURCE, PLANNER_SOURCE = 0, 1
 #: per-segment arrays of a shard and the dataset (in this order)
 ROW_ARRAYS = (
     "coefficients",
@@ -144,7 +144,7 @@ def _padded(points: list[np.ndarray], K: int, dim: int | None = 3) -> np.ndarray
     return out
 
 
-def _rows(records: list[dict], t: np.ndarray, T: float) -> dict:
+def window_rows(records: list[dict], t: np.ndarray, T: float) -> dict:
     """The shard arrays of per-segment ``records`` (dicts with the row fields and ``flown``)."""
     import torch
 
@@ -208,6 +208,43 @@ def _empty_rows(K: int, P: int) -> dict:
 
 
 # ---------------------------------------------------------------------------- chain flights
+def _chain_info(
+    b: int, group: int, ref, wp, estimate, at_plan, state, period: float, latency: float, now: float
+) -> dict:
+    """The record fields of chain vehicle ``b``'s new segment, fixed when it takes over at time
+    ``now``: its start, waypoints, the estimate and the references it planned from, the true
+    state, and the window (``period`` plus the executed ``latency`` [s])."""
+    return {
+        "group": group,
+        "source": CHAIN_SOURCE,
+        "start": [ref.pos[b].tolist(), ref.vel[b].tolist(), ref.acc[b].tolist()],
+        "waypoints": wp[b].tolist(),
+        "estimate_pos": estimate.pos[b].tolist(),
+        "estimate_vel": estimate.vel[b].tolist(),
+        "commanded_pos_at_plan": at_plan.pos[b].tolist(),
+        "commanded_vel_at_plan": at_plan.vel[b].tolist(),
+        "true_pos": state.pos[b].tolist(),
+        "true_vel": state.vel[b].tolist(),
+        "window_s": period + latency,
+        "replan_period": period,
+        "latency_s": latency,
+        "d_hat": None,
+        "t_takeover": now,
+    }
+
+
+def _takeover_state(b: int, state, thrust, ref, c) -> dict:
+    """What re-flying vehicle ``b``'s window needs (``chain_shard(..., keep_states=True)``): the
+    rest of its true state at takeover, the commanded heading and the plan's coefficients."""
+    return {
+        "true_quat": state.quat[b].copy(),
+        "true_omega": state.omega[b].copy(),
+        "true_thrust": thrust[b].copy(),
+        "heading": float(ref.yaw[b]),
+        "plan_coefficients": c[b].numpy(),
+    }
+
+
 def chain_shard(
     seed: int, k: int, B: int, n_plans: int, vehicle: str, noise, flight0: int, keep_states: bool = False
 ) -> list[dict]:
@@ -229,7 +266,7 @@ def chain_shard(
     from torch_mppi.trajectory import min_jerk_coefficients
     from train.sampling import P, T, chain_waypoints
 
-    rng, noise_seed, period, latency = flight_draws(seed, _CHAIN, k, 1.0 / load_vehicle(vehicle).control_rate)
+    rng, noise_seed, period, latency = flight_draws(seed, CHAIN_SOURCE, k, 1.0 / load_vehicle(vehicle).control_rate)
     sim = QuadrotorBatch(B, vehicle=vehicle, noise=noise, seed=noise_seed, world=None, record_rate=RECORD_RATE)
     sim.reset(np.tile([0.0, 0.0, 1.0], (B, 1)))
     lead = int(round(latency / sim.dt))
@@ -269,31 +306,9 @@ def chain_shard(
         paths = _plan_samples(c.numpy(), T, path_t.numpy())[0]  # (B, L, 3)
         for b in range(B):
             taken = (open_[b].cmd if open_[b] is not None else []) + [ref.pos[b][None]]
-            info = {
-                "group": flight0 + b,
-                "source": _CHAIN,
-                "start": [ref.pos[b].tolist(), ref.vel[b].tolist(), ref.acc[b].tolist()],
-                "waypoints": wp[b].tolist(),
-                "estimate_pos": estimate.pos[b].tolist(),
-                "estimate_vel": estimate.vel[b].tolist(),
-                "commanded_pos_at_plan": at_plan.pos[b].tolist(),
-                "commanded_vel_at_plan": at_plan.vel[b].tolist(),
-                "true_pos": state.pos[b].tolist(),
-                "true_vel": state.vel[b].tolist(),
-                "window_s": period + lead * sim.dt,
-                "replan_period": period,
-                "latency_s": lead * sim.dt,
-                "d_hat": None,
-                "t_takeover": now,
-            }
+            info = _chain_info(b, flight0 + b, ref, wp, estimate, at_plan, state, period, lead * sim.dt, now)
             if keep_states:
-                info.update(
-                    true_quat=state.quat[b].copy(),
-                    true_omega=state.omega[b].copy(),
-                    true_thrust=thrust[b].copy(),
-                    heading=float(ref.yaw[b]),
-                    plan_coefficients=c[b].numpy(),
-                )
+                info.update(_takeover_state(b, state, thrust, ref, c))
             open_[b] = Segment(plan, now, info, np.concatenate(taken + [paths[b]]))
         sim.set_reference(c.numpy(), T)
         after = sim.reference
@@ -371,7 +386,7 @@ def planner_shard(
     from torch_mppi.planner import PlannerConfig
 
     params = load_vehicle(vehicle)
-    _, noise_seed, period, latency = flight_draws(seed, _PLANNER, j, 1.0 / params.control_rate)
+    _, noise_seed, period, latency = flight_draws(seed, PLANNER_SOURCE, j, 1.0 / params.control_rate)
     c = generate_course(*course)
     config = getattr(PlannerConfig, preset)()
     planner = make_planner("risk", c, config, {"mlp": checkpoint} if checkpoint else None, vehicle=params)
@@ -393,7 +408,7 @@ def planner_shard(
             merged[s["plan"]] = r = {
                 **s,
                 "group": flight,
-                "source": _PLANNER,
+                "source": PLANNER_SOURCE,
                 "flown": [],
                 "flown_t": [],
                 "d_window_t": [],
@@ -422,11 +437,11 @@ def planner_shard(
 def _shard_task(kind: int, args: tuple, shard: int, config_hash: str, t: np.ndarray) -> dict:
     """One shard (a :mod:`sim.backends` task): the records of one chain batch or planner flight
     as arrays, with the shard's index, configuration hash and checksum. Writes nothing."""
-    from train.collect import content_hash
     from train.sampling import P, T
+    from train.shards import content_hash
 
-    records = chain_shard(*args) if kind == _CHAIN else planner_shard(*args)
-    arrays = _rows(records, t, T) if records else _empty_rows(len(t), P)
+    records = chain_shard(*args) if kind == CHAIN_SOURCE else planner_shard(*args)
+    arrays = window_rows(records, t, T) if records else _empty_rows(len(t), P)
     arrays.update({"t": t, "config_hash": np.array(config_hash), "shard": np.array(shard)})
     arrays["checksum"] = np.array(content_hash(arrays))
     return arrays
@@ -439,8 +454,8 @@ def _config(seed, chain_flights, chain_batch, chain_plans, planner_flights, laps
     from sim.courses.generate import suite_courses
     from sim.experiments.planners import DEFAULT_CHECKPOINTS
     from sim.vehicle import load_vehicle
-    from train.collect import _code_fingerprint
     from train.sampling import P, T
+    from train.shards import code_fingerprint
 
     ck = None
     if planner_flights:
@@ -470,7 +485,7 @@ def _config(seed, chain_flights, chain_batch, chain_plans, planner_flights, laps
         "vehicle": dataclasses.asdict(load_vehicle(vehicle)),
         "noise": dataclasses.asdict(noise),
         "trajectory": {"P": P, "T": T, "horizon_s": P * T},
-        "code_fingerprint": _code_fingerprint(),
+        "code_fingerprint": code_fingerprint(),
     }
 
 
@@ -503,10 +518,10 @@ def collect_closed_loop(
     from sim.courses.generate import suite_courses
     from sim.sensors import OdometryNoise
     from sim.vehicle import load_vehicle
-    from train import collect as base
+    from train import shards as shards_mod
     from train.sampling import T
 
-    path = base._check_out(out)
+    path = shards_mod.check_npz_out(out)
     seed = validate.integer(seed, "seed", min=0)
     chain_flights = validate.integer(chain_flights, "chain_flights", min=0, max=10**6)
     chain_batch = validate.integer(chain_batch, "chain_batch", min=1, max=4096)
@@ -530,17 +545,19 @@ def collect_closed_loop(
         )
     )
     config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
-    shards = base._shard_folder(path, force)
-    base._prepare_shards_dir(shards, config)
+    shards = shards_mod.shard_folder(path, force)
+    shards_mod.prepare_shards_dir(shards, config)
     t = np.linspace(0.0, 2 * T, int(round(2 * T * RECORD_RATE)) + 1)
     courses = suite_courses("dev", 5)
     jobs = []
     n_chain = chain_flights // chain_batch
     for k in range(n_chain):
-        jobs.append((_CHAIN, (seed, k, chain_batch, chain_plans, vehicle, noise, k * chain_batch), k, config_hash, t))
+        jobs.append(
+            (CHAIN_SOURCE, (seed, k, chain_batch, chain_plans, vehicle, noise, k * chain_batch), k, config_hash, t)
+        )
     for j in range(planner_flights):
         args = (seed, j, courses[j % len(courses)], laps, preset, checkpoint, vehicle, noise, chain_flights + j)
-        jobs.append((_PLANNER, args, n_chain + j, config_hash, t))
+        jobs.append((PLANNER_SOURCE, args, n_chain + j, config_hash, t))
     todo = [job for job in jobs if _shard_bad(shards, job[2], config_hash)]
     _fly(shards, todo, len(jobs), workers, progress, backend)
     _merge(path, shards, len(jobs), config, t)
@@ -551,9 +568,9 @@ def _shard_bad(shards: Path, k: int, config_hash: str) -> bool:
     """Whether shard ``k`` must be flown (missing, or damaged: warned about by name)."""
     import warnings
 
-    from train.collect import _shard_name, shard_problem
+    from train.shards import shard_name, shard_problem
 
-    f = shards / _shard_name(k)
+    f = shards / shard_name(k)
     if not f.exists():
         return True
     problem = shard_problem(f, config_hash, None, k)
@@ -567,24 +584,24 @@ def _fly(shards: Path, jobs: list, total: int, workers: int, progress: bool, bac
 
     from tqdm import tqdm
 
-    from train.collect import _fan_out
+    from train.shards import fan_out_shards
 
     bar = tqdm(total=total, initial=total - len(jobs), unit="flight", desc="collect --closed-loop",
                disable=not progress, dynamic_ncols=True, file=sys.stderr)  # fmt: skip
     try:
         if jobs:
-            _fan_out(shards, jobs, workers, lambda _: bar.update(1), backend, fn=_shard_task)
+            fan_out_shards(shards, jobs, workers, lambda _: bar.update(1), _shard_task, backend)
     finally:
         bar.close()
 
 
 def _merge(path: Path, shards: Path, n_shards: int, config: dict, t: np.ndarray) -> None:
-    from train.collect import _code_version, _shard_name, content_hash, save_npz
     from train.sampling import T
+    from train.shards import code_version, content_hash, save_npz, shard_name
 
     parts = {k: [] for k in ROW_ARRAYS}
     for k in range(n_shards):
-        with np.load(shards / _shard_name(k), allow_pickle=False) as z:
+        with np.load(shards / shard_name(k), allow_pickle=False) as z:
             for key in ROW_ARRAYS:
                 parts[key].append(z[key])
     arrays = {"t": t, "T": np.array(T)}
@@ -595,9 +612,9 @@ def _merge(path: Path, shards: Path, n_shards: int, config: dict, t: np.ndarray)
         **config,
         "n_segments": int(M),
         "n_flights": int(len(np.unique(arrays["group"]))),
-        "n_chain_segments": int((arrays["source"] == _CHAIN).sum()),
-        "n_planner_segments": int((arrays["source"] == _PLANNER).sum()),
-        "code_version": _code_version(),
+        "n_chain_segments": int((arrays["source"] == CHAIN_SOURCE).sum()),
+        "n_planner_segments": int((arrays["source"] == PLANNER_SOURCE).sum()),
+        "code_version": code_version(),
         "label": "d_window_directed: directed polyline distance from the flown window to the commanded path "
         "(the reference taken over from + the plan's whole path), label window_directed",
         "units": {"t": "s", "positions": "m", "velocities": "m/s", "window_s": "s", "d_window_directed": "m"},

@@ -53,23 +53,32 @@ shard, :mod:`sim.backends`); the driver alone writes the files, so the data is b
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import hashlib
 import json
 import math
 import os
-import subprocess
 import sys
 import warnings
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from risk_models.files import atomic_write, write_text_atomic
 from torch_mppi import validate
 from train.sampling import P, T, sample_batch, sampling_config
+from train.shards import (
+    check_npz_out,
+    code_fingerprint,
+    code_version,
+    content_hash,
+    fan_out_shards,
+    load_dataset,
+    prepare_shards_dir,
+    save_npz,
+    shard_folder,
+    shard_name,
+    shard_problem,
+)
 
 __all__ = [
     "collect",
@@ -105,7 +114,6 @@ ARRAYS = (
     "group",
     "index",
 )
-_REPO = Path(__file__).resolve().parents[1]
 #: the per-trajectory arrays of :data:`ARRAYS` (in its order): what a shard holds (besides
 #: ``diverged``) and the merge concatenates
 _SAMPLE_ARRAYS = tuple(k for k in ARRAYS if k not in ("t", "T", "index"))
@@ -149,105 +157,6 @@ def simulate_batch(seed: int, group: int, B: int, vehicle: str = "crazyflie2", n
     }
 
 
-# ---------------------------------------------------------------------------- files
-def _write_npz(file, arrays: dict) -> None:
-    """``arrays`` as an uncompressed npz with fixed zip timestamps (equal data, equal bytes)."""
-    with zipfile.ZipFile(file, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
-        for name, value in arrays.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.external_attr = 0o644 << 16
-            with zf.open(info, "w", force_zip64=True) as fh:
-                np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
-
-
-def save_npz(path: Path, arrays: dict) -> None:
-    """The arrays (no pickles) as an npz at ``path``, atomically (an interrupted write leaves any
-    earlier file intact)."""
-    atomic_write(path, lambda tmp: _write_npz(tmp, arrays))
-
-
-def content_hash(arrays: dict) -> str:
-    """SHA-256 hex digest over the names, dtypes, shapes and bytes of ``arrays`` (sorted by name),
-    the ``checksum`` entry excluded."""
-    h = hashlib.sha256()
-    for k in sorted(arrays):
-        if k == "checksum":
-            continue
-        a = np.ascontiguousarray(np.asarray(arrays[k]))
-        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-def _read_npz(path: Path) -> dict:
-    """All arrays of the ``.npz`` file ``path``; ValueError naming the file for anything that is
-    not a readable, pickle-free npz (a ``.npy`` array, damaged bytes, ...)."""
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: dataset not found (make one with `risk-mppi collect`)")
-    with open(path, "rb") as fh:  # numpy's hint for a foreign file (allow_pickle=...) would mislead
-        head = fh.read(6)
-    if not head.startswith((b"PK", b"\x93NUMPY")):
-        raise ValueError(
-            f"{path}: not an .npz dataset (not a zip archive: starts with {head!r}); make one with "
-            f"`risk-mppi collect` or `risk-mppi import-log`"
-        )
-    try:
-        z = np.load(path, allow_pickle=False)
-    except Exception as e:  # a file-format boundary: any parse failure is bad input
-        raise ValueError(f"{path}: not a readable .npz dataset ({type(e).__name__}: {e})") from None
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise ValueError(f"{path}: a single .npy array, not an .npz dataset (make one with `risk-mppi collect`)")
-    try:
-        with z:
-            return {k: z[k] for k in z.files}
-    except Exception as e:
-        raise ValueError(f"{path}: not a readable .npz dataset ({type(e).__name__}: {e})") from None
-
-
-def _checksum_problem(arrays: dict) -> str | None:
-    c = arrays.get("checksum")
-    if c is None:
-        return None
-    if c.shape != () or c.dtype.kind != "U":
-        return "its checksum is not a string"
-    return None if str(c) == content_hash(arrays) else "its checksum does not match its contents"
-
-
-def load_dataset(path) -> dict:
-    """Load a collected dataset: its arrays (numpy) plus ``metadata`` parsed from JSON (a dict;
-    ``{}`` when the file has none).  The ``checksum`` is verified when present.
-
-    Raises:
-        FileNotFoundError: no such file. ValueError: naming the file, for anything else (not an
-            npz, damaged, a checksum mismatch, metadata that is not a JSON object).
-    """
-    path = Path(os.fspath(path))
-    out = _read_npz(path)
-    problem = _checksum_problem(out)
-    if problem:
-        raise ValueError(f"{path}: {problem}: the file was damaged or edited after collection")
-    meta = out.get("metadata")
-    if meta is None:
-        out["metadata"] = {}
-        return out
-    if meta.shape != () or meta.dtype.kind != "U":
-        raise ValueError(
-            f"{path}: metadata must be a JSON string (0-d unicode array), got dtype {meta.dtype} shape {meta.shape}"
-        )
-    try:
-        doc = json.loads(str(meta))
-    except (ValueError, RecursionError) as e:
-        raise ValueError(f"{path}: metadata is not valid JSON ({e})") from None
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: metadata must be a JSON object, got {type(doc).__name__}")
-    out["metadata"] = doc
-    return out
-
-
-def _shard_name(k: int) -> str:
-    return f"shard_{k:05d}.npz"
-
-
 def shard_arrays(seed: int, shard: int, n: int, batch: int, vehicle: str, noise, config_hash: str, group0: int) -> dict:
     """Simulate shard ``shard`` (``n`` trajectories, batches of ``batch``) and return its arrays
     (a :mod:`sim.backends` task: it writes nothing, the driver writes the shard file).
@@ -267,83 +176,7 @@ def shard_arrays(seed: int, shard: int, n: int, batch: int, vehicle: str, noise,
     return arrays
 
 
-def _fan_out(shards_dir: Path, jobs: list, workers: int, on_done, backend=None, fn=None) -> None:
-    """Run ``shard_arrays(*job)`` for every job on ``backend`` (a :mod:`sim.backends` backend;
-    default: ``workers`` spawned local processes, one BLAS/torch thread each, that exit with
-    this process), write each shard file here, in the driver, and call ``on_done((shard, n,
-    n_diverged))`` as each finishes (``fn``: another shard task returning such arrays, e.g.
-    :mod:`train.closed_loop`'s). A job carries its seeds, so where it runs (or reruns, after
-    its worker died) does not change its bytes."""
-    from sim.experiments.backends import make_backend
-
-    # always in spawned workers (also for workers == 1): the floating-point results then do not
-    # depend on the caller's thread settings (they do, at the 1e-16 level)
-    own = backend is None
-    with make_backend(workers, in_process=False) if own else contextlib.nullcontext(backend) as b:
-        for _, arrays in b.imap_unordered(shard_arrays if fn is None else fn, jobs):
-            shard = int(arrays["shard"])
-            save_npz(Path(shards_dir) / _shard_name(shard), arrays)
-            on_done((shard, len(arrays["group"]), int(arrays["diverged"].sum()) if "diverged" in arrays else 0))
-
-
 # ---------------------------------------------------------------------------- configuration
-def _code_fingerprint() -> str:
-    """sha256 over the sources that determine a shard's content (the flight simulator, its
-    parameters, the spline code, the sampling, the distance labels and this file)."""
-    files = [_REPO / "sim" / f"{m}.py" for m in ("fly", "mjbatch", "reference", "controller", "sensors", "vehicle")]
-    files += sorted((_REPO / "sim" / "params").glob("*.toml"))
-    files += [
-        _REPO / "torch_mppi" / "trajectory.py",
-        Path(__file__).resolve(),
-        _REPO / "train" / "sampling.py",
-        _REPO / "risk_models" / "hausdorff.py",
-    ]
-    h = hashlib.sha256()
-    for f in files:
-        if f.is_file():
-            h.update(str(f.relative_to(_REPO)).encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()
-
-
-def _code_version() -> dict:
-    try:
-        from importlib.metadata import version
-
-        package = version("risk-mppi")
-    except Exception:
-        package = None
-    try:
-        git = (
-            subprocess.run(
-                ["git", "-C", str(_REPO), "describe", "--always", "--dirty", "--tags"],
-                capture_output=True,
-                text=True,
-                timeout=10,
-            ).stdout.strip()
-            or None
-        )
-    except (OSError, subprocess.SubprocessError):
-        git = None
-    return {"package": package, "git": git}
-
-
-def _check_out(out) -> Path:
-    try:
-        path = Path(os.fspath(out))
-    except TypeError:
-        raise ValueError(f"out must be a path, got {out!r}") from None
-    if path.suffix != ".npz":
-        raise ValueError(f"out must be a .npz file path, got {str(path)!r}")
-    if path.is_dir():
-        raise ValueError(f"out {str(path)!r} is a directory")
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ValueError(f"out {str(path)!r}: {str(parent)!r} is not a directory")
-            break
-    return path
-
-
 def _config(seed, trajectories, shard_size, batch, vehicle, noise) -> dict:
     from sim.controller import load_gains
     from sim.vehicle import load_vehicle
@@ -360,63 +193,15 @@ def _config(seed, trajectories, shard_size, batch, vehicle, noise) -> dict:
         "noise": dataclasses.asdict(noise),
         "trajectory": {"P": P, "T": T, "v_end": 0.0, "a_end": 0.0, "record_rate_hz": RECORD_RATE, "horizon_s": P * T},
         "sampling": sampling_config(),
-        "code_fingerprint": _code_fingerprint(),
+        "code_fingerprint": code_fingerprint(),
     }
-
-
-def _prepare_shards_dir(shards: Path, config: dict) -> None:
-    manifest = shards / "manifest.json"
-    try:
-        shards.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"cannot create shard directory {str(shards)!r}: {e.strerror or e}") from None
-    if manifest.exists():
-        try:
-            old = json.loads(manifest.read_text())
-        except (OSError, ValueError):
-            raise ValueError(f"{manifest}: unreadable manifest; delete {shards} to start over") from None
-        if old != config:
-            keys = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
-            raise ValueError(
-                f"{shards} holds a collection with a different configuration (differs in: "
-                f"{', '.join(keys)}); delete it or choose another --out to start over"
-            )
-    else:
-        if any(shards.glob("shard_*.npz")):
-            raise ValueError(f"{shards} holds shards but no manifest.json; delete it or choose another --out")
-        write_text_atomic(manifest, json.dumps(config, indent=1, sort_keys=True))
-    for stale in [*shards.glob(".*.tmp"), *shards.glob("*.tmp-*")]:  # interrupted writes (and the old naming)
-        with contextlib.suppress(OSError):
-            stale.unlink()
-
-
-def shard_problem(path: Path, config_hash: str, n: int | None, shard: int) -> str | None:
-    """Why the existing shard file ``path`` cannot be used as shard ``shard`` (``n`` rows of the
-    configuration ``config_hash``; ``None``: any number), or None when it can."""
-    try:
-        z = _read_npz(path)
-    except (OSError, ValueError) as e:
-        return f"unreadable ({e})"
-    try:
-        problem = _checksum_problem(z) if "checksum" in z else "it has no checksum"
-        if problem:
-            return problem
-        if str(z["config_hash"]) != config_hash:
-            return "it belongs to another configuration"
-        if z["shard"].shape != () or int(z["shard"]) != shard:
-            return f"it holds shard {z['shard'].tolist()!r}, not {shard} (a swapped file)"
-        if n is not None and z["group"].shape != (n,):
-            return f"it holds {z['group'].shape} rows, not {n}"
-    except (KeyError, TypeError, ValueError) as e:
-        return f"incomplete ({type(e).__name__}: {e})"
-    return None
 
 
 def _todo(shards: Path, sizes: list, config_hash: str) -> list:
     """Indices of the shards to fly: missing ones, and damaged ones (warned about, by name)."""
     todo = []
     for k, n in enumerate(sizes):
-        f = shards / _shard_name(k)
+        f = shards / shard_name(k)
         if not f.exists():
             todo.append(k)
             continue
@@ -461,15 +246,15 @@ def collect(
         The output path. Raises ValueError (TypeError for a wrong type) on invalid arguments, or
         ValueError for a mismatched shard directory.
     """
-    path = _check_out(out)
+    path = check_npz_out(out)
     M, seed, shard_size, workers, batch, noise = _checked_arguments(
         trajectories, seed, workers, shard_size, batch_size, vehicle, noise
     )
     force = validate.boolean(force, "force")
     config = json.loads(json.dumps(_config(seed, M, shard_size, batch, vehicle, noise)))  # as stored
     config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
-    shards = _shard_folder(path, force)
-    _prepare_shards_dir(shards, config)
+    shards = shard_folder(path, force)
+    prepare_shards_dir(shards, config)
     n_shards = math.ceil(M / shard_size)
     sizes = [min(shard_size, M - k * shard_size) for k in range(n_shards)]
     todo = _todo(shards, sizes, config_hash)
@@ -507,19 +292,8 @@ def _checked_arguments(trajectories, seed, workers, shard_size, batch_size, vehi
     return M, seed, shard_size, workers, batch, noise
 
 
-def _shard_folder(path: Path, force: bool) -> Path:
-    """``PATH.shards``; refuses (ValueError) an existing ``path`` without one unless ``force``."""
-    shards = path.with_name(path.name + ".shards")
-    if path.exists() and not shards.exists() and not force:
-        raise ValueError(
-            f"{path} exists and has no shard folder {shards.name}/ (not a collection to resume); "
-            f"pass --force to replace it, or choose another --out"
-        )
-    return shards
-
-
 def _fly_shards(shards: Path, jobs: list, done: int, total: int, workers: int, progress: bool, backend) -> None:
-    """Fly the shard ``jobs`` (:func:`_fan_out`) under a tqdm bar on stderr that starts at the
+    """Fly the shard ``jobs`` (:func:`fan_out_shards`) under a tqdm bar on stderr that starts at the
     ``done`` of ``total`` trajectories already on disk."""
     from tqdm import tqdm
 
@@ -534,7 +308,7 @@ def _fly_shards(shards: Path, jobs: list, done: int, total: int, workers: int, p
     )
     try:
         if jobs:
-            _fan_out(shards, jobs, workers, lambda result: bar.update(result[1]), backend)
+            fan_out_shards(shards, jobs, workers, lambda result: bar.update(result[1]), shard_arrays, backend)
     finally:
         bar.close()
 
@@ -544,7 +318,7 @@ def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> 
     parts = {k: [] for k in keys}
     diverged, messages, t = [], [], None
     for k in range(n_shards):
-        with np.load(shards / _shard_name(k), allow_pickle=False) as z:
+        with np.load(shards / shard_name(k), allow_pickle=False) as z:
             t = z["t"]
             for key in keys:
                 parts[key].append(z[key])
@@ -566,7 +340,7 @@ def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> 
             "diverged_index": np.flatnonzero(div).tolist(),
             "diverged_messages": messages[:50],
             "n_groups": int(len(np.unique(np.concatenate(parts["group"])))),
-            "code_version": _code_version(),
+            "code_version": code_version(),
             "hausdorff": "d_window_directed: directed polyline distance flown -> commanded over [0, P*T] (label "
             "window_directed); d_hausdorff: symmetric polyline Hausdorff over [0, P*T] (label paper_symmetric); "
             "d_hausdorff_points: "

@@ -40,7 +40,7 @@ PX4 ULog (``--format ulog``)
   flip of z, determinant +1). The labels are distances, so they do not change; the features do.
 * **dropped messages**: ULog dropout records are counted in the metadata; the lost messages show
   as steps in ``timestamp``, which split the log into pieces as a CSV's gaps do.
-* **rate**: both topics need >= 50 Hz (``train.logs.MIN_RATE``, less ``RATE_SLACK`` = 2 % for
+* **rate**: both topics need >= 50 Hz (``train.log_timing.MIN_RATE``, less ``RATE_SLACK`` = 2 % for
   jitter). PX4's default logger profile logs ``trajectory_setpoint`` every 200 ms and
   ``vehicle_local_position`` every 100 ms: log them at full rate (an SD card
   ``etc/logging/logger_topics.txt`` with the lines ``trajectory_setpoint 0`` and ``vehicle_local_position 0``).
@@ -95,6 +95,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from train import log_timing
 
 __all__ = [
     "FORMATS",
@@ -212,21 +214,17 @@ def _median_period(t: np.ndarray) -> float:
 def _fill_derivative(x: np.ndarray | None, of: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, int]:
     """``x`` with its rows that hold a NaN (all of them where ``x`` is None) replaced by the time
     derivative of ``of`` within the contiguous pieces of ``t`` (module doc); and how many were."""
-    from train import logs
-
     bad = np.ones(len(t), bool) if x is None else ~np.isfinite(x).all(-1)
     if not bad.any():
         return x, 0
-    starts, ends = logs._pieces(t, _median_period(t))
-    d = logs._derivative(of, t, starts, ends)
+    starts, ends = log_timing.pieces(t, _median_period(t))
+    d = log_timing.piecewise_derivative(of, t, starts, ends)
     out = d if x is None else np.where(bad[:, None], d, x)
     return out, int(bad.sum())
 
 
 def _check_stream(s: Stream, source: str, segment: float, listing) -> None:
     """Refuse a stream that is too short or too slow (one line naming it and listing topics)."""
-    from train import logs
-
     n = len(s.t)
     span = float(s.t[-1] - s.t[0]) if n else 0.0
     if n < 3 or span < segment:
@@ -235,10 +233,10 @@ def _check_stream(s: Stream, source: str, segment: float, listing) -> None:
             f"{segment:g} s; topics: {listing()}"
         )
     period = _median_period(s.t)
-    if period > 1.0 / logs.MIN_RATE * (1 + logs.RATE_SLACK):
+    if period > 1.0 / log_timing.MIN_RATE * (1 + log_timing.RATE_SLACK):
         raise ValueError(
             f"{source}: {s.name}: rate {1.0 / period:.4g} Hz (median period {period * 1e3:.4g} ms) is "
-            f"below the minimum {logs.MIN_RATE:g} Hz"
+            f"below the minimum {log_timing.MIN_RATE:g} Hz"
             + (
                 " (PX4's default logger profile throttles it: log it at full rate, e.g. a line "
                 f"'{s.info.get('topic')} 0' in etc/logging/logger_topics.txt on the SD card)"
@@ -253,10 +251,8 @@ def merge_streams(cmd: Stream, act: Stream) -> dict:
     ``cmd_acc``, ``measured_pos`` ``(m, 3)`` at the actual stream's times bracketed by commanded
     samples no more than ``GAP_PERIODS`` commanded periods apart; ``clock`` (a dict for the
     metadata). The commanded velocity and acceleration must be filled (no NaN)."""
-    from train import logs
-
     tc, ta = cmd.t, act.t
-    gap = logs.GAP_PERIODS * _median_period(tc)
+    gap = log_timing.GAP_PERIODS * _median_period(tc)
     i = np.searchsorted(tc, ta, side="right")  # tc[i - 1] <= ta < tc[i]
     at = (i >= 1) & (ta == tc[np.maximum(i - 1, 0)])
     inside = (i >= 1) & (i < len(tc))
@@ -272,7 +268,7 @@ def merge_streams(cmd: Stream, act: Stream) -> dict:
         "measured_pos": act.pos[keep],
         "clock": {
             "rule": "the actual topic's timestamps where commanded samples bracket them no more than "
-            f"{logs.GAP_PERIODS:g} commanded periods apart; commanded interpolated linearly",
+            f"{log_timing.GAP_PERIODS:g} commanded periods apart; commanded interpolated linearly",
             "actual_samples": int(len(ta)),
             "kept": int(keep.sum()),
         },
@@ -306,6 +302,105 @@ def _ulog_fields(data: dict, names: list[tuple[str, ...]]) -> tuple[str, ...] | 
     return None
 
 
+def _ulog_parse(pyulog, source: str, names):
+    """``pyulog.ULog`` of ``source`` with the topics ``names`` (``None``: all), its warnings
+    silenced; ValueError naming the file if it cannot be read."""
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # pyulog prints its warnings
+            return pyulog.ULog(source, names)
+    except Exception as e:  # noqa: BLE001 - pyulog raises many kinds on a broken file
+        raise ValueError(f"{source}: not a readable ULog file ({type(e).__name__}: {e})") from None
+
+
+def _ulog_listing(ulog) -> str:
+    """The topics of a fully read ULog with each instance's message count (for an error line)."""
+    counts: dict[str, dict[int, int]] = {}
+    for d in ulog.data_list:
+        counts.setdefault(d.name, {})[d.multi_id] = len(d.data["timestamp"])
+    items = [
+        f"{n} ({', '.join(f'instance {i}: {c} msgs' for i, c in sorted(inst.items()))})"
+        for n, inst in sorted(counts.items())
+    ]
+    more = f", and {len(items) - _MAX_LISTED} more" if len(items) > _MAX_LISTED else ""
+    return (", ".join(items[:_MAX_LISTED]) + more) if items else "none"
+
+
+def _ulog_dataset(ulog, name: str, flag: str, inst: int, source: str, listing) -> tuple[dict, list[int]]:
+    """Topic ``name``'s instance ``inst`` (``flag``: the option that named it) as ``(data, the
+    topic's instances)``; ValueError if the log has no such topic or instance."""
+    have = sorted(d.multi_id for d in ulog.data_list if d.name == name)
+    if not have:
+        raise ValueError(f"{source}: topic {name!r} ({flag}) is not in the log; topics: {listing()}")
+    if inst not in have:
+        raise ValueError(
+            f"{source}: topic {name!r} ({flag}) has no instance {inst} (instances: "
+            f"{', '.join(map(str, have))}; --instance chooses the actual topic's)"
+        )
+    return ulog.get_dataset(name, inst).data, have
+
+
+def _ulog_columns(data: dict, names: tuple[str, ...]) -> np.ndarray:
+    """The fields ``names`` of ``data`` side by side, ``(n, len(names))`` float64."""
+    return np.stack([np.asarray(data[k], dtype=np.float64) for k in names], -1)
+
+
+def _ulog_commanded(cd: dict, name: str, instances: list[int], fields: tuple, source: str) -> Stream:
+    """The commanded stream of topic ``name`` (data ``cd``; ``fields``: the position, velocity
+    and acceleration field names, the last two or ``None``) in ENU, the messages without a
+    position (PX4: not set) dropped; ValueError if none has one."""
+    pos_f, vel_f, acc_f = fields
+    tc = np.asarray(cd["timestamp"], dtype=np.float64) * 1e-6
+    pos = _ulog_columns(cd, pos_f)
+    vel = _ulog_columns(cd, vel_f) if vel_f else None
+    acc = _ulog_columns(cd, acc_f) if acc_f else None
+    unset = ~np.isfinite(pos).all(-1)
+    if unset.all():
+        raise ValueError(
+            f"{source}: topic {name!r} (--commanded-topic): the position is NaN (PX4: not set) in all "
+            f"{len(tc)} messages: the vehicle was never position-controlled (velocity or acceleration "
+            f"setpoints only), so there is no commanded path to label"
+        )
+    ok = ~unset
+    return Stream(
+        f"topic {name!r} (--commanded-topic)",
+        tc[ok],
+        ned_to_enu(pos[ok]),
+        None if vel is None else ned_to_enu(vel[ok]),
+        None if acc is None else ned_to_enu(acc[ok]),
+        {
+            "topic": name,
+            "instance": 0,
+            "instances": instances,
+            "format": "ulog",
+            "fields": list(pos_f) + list(vel_f or ()) + list(acc_f or ()),
+            "position_not_set_dropped": int(unset.sum()),
+        },
+    )
+
+
+def _ulog_actual(ad: dict, name: str, instance: int, instances: list[int], meas_f: tuple) -> Stream:
+    """The actual stream of topic ``name``'s ``instance`` (data ``ad``, position fields
+    ``meas_f``) in ENU, the messages with a non-finite or flagged-invalid position dropped."""
+    ta = np.asarray(ad["timestamp"], dtype=np.float64) * 1e-6
+    meas = _ulog_columns(ad, meas_f)
+    valid = np.isfinite(meas).all(-1)
+    for flag in ("xy_valid", "z_valid"):
+        if flag in ad:
+            valid &= np.asarray(ad[flag]) != 0
+    return Stream(
+        f"topic {name!r} (--actual-topic, instance {instance})",
+        ta[valid],
+        ned_to_enu(meas[valid]),
+        info={
+            "topic": name,
+            "instance": int(instance),
+            "instances": instances,
+            "format": "ulog",
+            "invalid_dropped": int((~valid).sum()),
+        },
+    )
+
+
 def read_ulog(
     path,
     commanded_topic: str | None = None,
@@ -318,43 +413,16 @@ def read_ulog(
     source = str(path)
     cmd_name = commanded_topic or ULOG_COMMANDED
     act_name = actual_topic or ULOG_ACTUAL
-
-    def parse(names):
-        try:
-            with contextlib.redirect_stdout(io.StringIO()):  # pyulog prints its warnings
-                return pyulog.ULog(source, names)
-        except Exception as e:  # noqa: BLE001 - pyulog raises many kinds on a broken file
-            raise ValueError(f"{source}: not a readable ULog file ({type(e).__name__}: {e})") from None
-
-    ulog = parse([cmd_name, act_name])
+    ulog = _ulog_parse(pyulog, source, [cmd_name, act_name])
     everything = []
 
-    def listing() -> str:
+    def listing() -> str:  # the whole log is read only for an error line
         if not everything:
-            everything.append(parse(None))
-        counts: dict[str, dict[int, int]] = {}
-        for d in everything[0].data_list:
-            counts.setdefault(d.name, {})[d.multi_id] = len(d.data["timestamp"])
-        items = [
-            f"{n} ({', '.join(f'instance {i}: {c} msgs' for i, c in sorted(inst.items()))})"
-            for n, inst in sorted(counts.items())
-        ]
-        more = f", and {len(items) - _MAX_LISTED} more" if len(items) > _MAX_LISTED else ""
-        return (", ".join(items[:_MAX_LISTED]) + more) if items else "none"
+            everything.append(_ulog_parse(pyulog, source, None))
+        return _ulog_listing(everything[0])
 
-    def dataset(name, flag, inst):
-        have = sorted(d.multi_id for d in ulog.data_list if d.name == name)
-        if not have:
-            raise ValueError(f"{source}: topic {name!r} ({flag}) is not in the log; topics: {listing()}")
-        if inst not in have:
-            raise ValueError(
-                f"{source}: topic {name!r} ({flag}) has no instance {inst} (instances: "
-                f"{', '.join(map(str, have))}; --instance chooses the actual topic's)"
-            )
-        return ulog.get_dataset(name, inst).data, have
-
-    cd, cmd_instances = dataset(cmd_name, "--commanded-topic", 0)
-    ad, act_instances = dataset(act_name, "--actual-topic", instance)
+    cd, cmd_instances = _ulog_dataset(ulog, cmd_name, "--commanded-topic", 0, source, listing)
+    ad, act_instances = _ulog_dataset(ulog, act_name, "--actual-topic", instance, source, listing)
     pos_f = _ulog_fields(cd, [tuple(f"position[{i}]" for i in range(3)), ("x", "y", "z")])
     if pos_f is None:
         raise ValueError(
@@ -369,53 +437,8 @@ def read_ulog(
         )
     vel_f = _ulog_fields(cd, [tuple(f"velocity[{i}]" for i in range(3)), ("vx", "vy", "vz")])
     acc_f = _ulog_fields(cd, [tuple(f"acceleration[{i}]" for i in range(3))])
-    stack = lambda d, f: np.stack([np.asarray(d[k], dtype=np.float64) for k in f], -1)
-
-    tc = np.asarray(cd["timestamp"], dtype=np.float64) * 1e-6
-    pos = stack(cd, pos_f)
-    vel = stack(cd, vel_f) if vel_f else None
-    acc = stack(cd, acc_f) if acc_f else None
-    unset = ~np.isfinite(pos).all(-1)
-    if unset.all():
-        raise ValueError(
-            f"{source}: topic {cmd_name!r} (--commanded-topic): the position is NaN (PX4: not set) in all "
-            f"{len(tc)} messages: the vehicle was never position-controlled (velocity or acceleration "
-            f"setpoints only), so there is no commanded path to label"
-        )
-    ok = ~unset
-    cmd = Stream(
-        f"topic {cmd_name!r} (--commanded-topic)",
-        tc[ok],
-        ned_to_enu(pos[ok]),
-        None if vel is None else ned_to_enu(vel[ok]),
-        None if acc is None else ned_to_enu(acc[ok]),
-        {
-            "topic": cmd_name,
-            "instance": 0,
-            "instances": cmd_instances,
-            "format": "ulog",
-            "fields": list(pos_f) + list(vel_f or ()) + list(acc_f or ()),
-            "position_not_set_dropped": int(unset.sum()),
-        },
-    )
-    ta = np.asarray(ad["timestamp"], dtype=np.float64) * 1e-6
-    meas = stack(ad, meas_f)
-    valid = np.isfinite(meas).all(-1)
-    for flag in ("xy_valid", "z_valid"):
-        if flag in ad:
-            valid &= np.asarray(ad[flag]) != 0
-    act = Stream(
-        f"topic {act_name!r} (--actual-topic, instance {instance})",
-        ta[valid],
-        ned_to_enu(meas[valid]),
-        info={
-            "topic": act_name,
-            "instance": int(instance),
-            "instances": act_instances,
-            "format": "ulog",
-            "invalid_dropped": int((~valid).sum()),
-        },
-    )
+    cmd = _ulog_commanded(cd, cmd_name, cmd_instances, (pos_f, vel_f, acc_f), source)
+    act = _ulog_actual(ad, act_name, instance, act_instances, meas_f)
     out = _finish(cmd, act, source, segment, listing)
     drops = ulog.dropouts
     out["dropouts"] = {"count": len(drops), "total_ms": int(sum(d.duration for d in drops))}

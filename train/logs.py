@@ -102,6 +102,7 @@ import numpy as np
 
 from torch_mppi import validate
 from torch_mppi.estimator import as_estimator
+from train.log_timing import GAP_PERIODS, MIN_RATE, RATE_SLACK, pieces, piecewise_derivative
 
 __all__ = [
     "read_csv",
@@ -125,9 +126,6 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 3  # 2: d_window_directed; 3: the per-time label d_window_t (issue 28)
-MIN_RATE = 50.0  # [Hz]
-RATE_SLACK = 0.02  # a median period up to 2 % above 1 / MIN_RATE passes (logger jitter, clock drift)
-GAP_PERIODS = 2.0  # a time step above this many median periods is a gap
 POS_COLUMNS = ("cmd_x", "cmd_y", "cmd_z")
 VEL_COLUMNS = ("cmd_vx", "cmd_vy", "cmd_vz")
 ACC_COLUMNS = ("cmd_ax", "cmd_ay", "cmd_az")
@@ -293,9 +291,9 @@ def from_arrays(
     period = _sample_period(t, where)
     if stride < period * (1 - 1e-6):  # finer than the samples: the same segments over and over (and no end)
         raise ValueError(f"{where.source}: --stride must be >= the sample period {period:.4g} s, got {stride:g}")
-    starts, ends = _pieces(t, period)
+    starts, ends = pieces(t, period)
     if jerk is None:
-        jerk = _derivative(acc, t, starts, ends)
+        jerk = piecewise_derivative(acc, t, starts, ends)
     t0, piece = _segment_starts(t, starts, ends, segment, stride, period, where)
     t_last = t[ends[piece] - 1]  # the last sample of each segment's piece
     grid = np.linspace(0.0, segment, K)
@@ -363,29 +361,6 @@ def _sample_period(t: np.ndarray, where: _Where) -> float:
             f"the minimum {MIN_RATE:g} Hz (median period <= {longest * 1e3:.4g} ms)",
         )
     return period
-
-
-def _pieces(t: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
-    """The contiguous pieces ``[starts[p], ends[p])`` of the log, cut before each sample that
-    follows a gap (a step above :data:`GAP_PERIODS` periods): ``starts[1:]`` are those samples."""
-    cuts = np.flatnonzero(np.diff(t) > GAP_PERIODS * period) + 1
-    return np.r_[0, cuts], np.r_[cuts, len(t)]
-
-
-def _derivative(x: np.ndarray, t: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """The time derivative ``(n, 3)`` of ``x`` within each piece ``[starts[p], ends[p])``:
-    second-order differences (np.gradient, edge_order 2), a difference quotient for a 2-sample
-    piece, 0 for a lone sample (jerk from acceleration here; velocity and acceleration of the
-    formats of :mod:`train.log_formats` that lack them)."""
-    d = np.empty(np.shape(x), dtype=np.float64)
-    for a, b in zip(starts, ends):
-        if b - a >= 3:
-            d[a:b] = np.gradient(x[a:b], t[a:b], axis=0, edge_order=2)
-        elif b - a == 2:
-            d[a:b] = (x[a + 1] - x[a]) / (t[a + 1] - t[a])
-        else:
-            d[a:b] = 0.0  # a lone sample: never part of a segment
-    return d
 
 
 def _segment_starts(t, starts, ends, segment: float, stride: float, period: float, where: _Where):
@@ -506,9 +481,9 @@ def import_log(
     folder name). An existing ``out`` is refused unless ``force`` (``--force``), before the log
     is read. Returns the output path; bad input raises ValueError (one line)."""
     from risk_models.files import atomic_write
-    from train import collect, log_formats
+    from train import log_formats, shards
 
-    out_path = collect._check_out(out)
+    out_path = shards.check_npz_out(out)
     if out_path.exists() and not validate.boolean(force, "force"):
         raise ValueError(f"{out_path} exists; pass --force to replace it, or choose another --out")
     if format is not None and format not in log_formats.FORMATS:  # the CLI's choices are the same
@@ -550,10 +525,9 @@ def import_log(
     meta.update(extra)
     meta["vehicle"] = vehicle
     data["metadata"] = np.array(json.dumps(meta, sort_keys=True))
-    if hasattr(collect, "content_hash"):  # the integrity checksum of collected datasets, where it exists
-        data["checksum"] = np.array(collect.content_hash(data))
+    data["checksum"] = np.array(shards.content_hash(data))  # the integrity checksum of collected datasets
     try:
-        atomic_write(out_path, lambda tmp: collect._write_npz(tmp, data))
+        atomic_write(out_path, lambda tmp: shards.write_npz(tmp, data))
     except OSError as e:
         raise ValueError(f"cannot write {str(out_path)!r}: {e.strerror or e}") from None
     return out_path

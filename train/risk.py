@@ -37,7 +37,7 @@
    (:func:`torch_mppi.validate.name_rule`), so every file stays inside ``OUT``; existing files
    are not overwritten without ``--force`` (checked before any fitting).
 
-:func:`train` is these steps as named calls: :func:`load_dataset`, ``_planner_features``,
+:func:`train` is these steps as named calls: :func:`load_dataset`, ``planner_features``,
 ``split_by_group``, ``_fit``, ``_calibrate`` / ``_resplit``, ``_report``, ``_save``.
 """
 
@@ -79,7 +79,7 @@ REQUIRED_SAMPLES = SAMPLE_ARRAYS + ("d_hausdorff", "group")
 TUBE_ARRAYS = ("flown_t", "d_window_t")  # an imported flight log (risk-mppi import-log)
 
 
-def _label_column(data: dict, path, label: str) -> np.ndarray:
+def label_column(data: dict, path, label: str) -> np.ndarray:
     """The dataset's column of ``label`` (:data:`risk_models.hausdorff.LABELS`), checked: finite,
     >= 0, not all zero; ValueError naming the file, the column and the way out."""
     column = LABELS[label]
@@ -252,7 +252,7 @@ def _check_overwrite(paths: dict, force: bool) -> None:
         )
 
 
-def _planner_features(data: dict, data_path, spec: FeatureSpec, cfg: PlannerConfig) -> tuple[Tensor, np.ndarray]:
+def planner_features(data: dict, data_path, spec: FeatureSpec, cfg: PlannerConfig) -> tuple[Tensor, np.ndarray]:
     """Features ``(M, F)`` and ``v_max (M,)`` of the stored trajectories at the planner's sample
     times (step 2 of the module doc); a flight log's from its stored samples (:mod:`train.logs`)."""
     if "coefficients" not in data:
@@ -392,6 +392,34 @@ def _save(paths: dict, vehicle: str, seed: int, meta: dict, metrics: dict, main:
     )
 
 
+def _training_data(data_path, label: str) -> tuple[dict, str, bool, np.ndarray]:
+    """The dataset(s) ``data_path`` (a path or a list of them) for :func:`train`: ``(data, the
+    path(s) as one string, whether it is closed-loop data, the label column)``."""
+    paths_in = list(data_path) if isinstance(data_path, (list, tuple)) else [data_path]
+    # the size is checked with the other limits (train)
+    data = concatenate([load_dataset(p, min_trajectories=1) for p in paths_in], paths_in)
+    data_path = paths_in[0] if len(paths_in) == 1 else ",".join(str(p) for p in paths_in)
+    closed_loop = data["metadata"].get("source") == "closed_loop"
+    if closed_loop and label != "window_directed":
+        raise ValueError(
+            f"{data_path}: closed-loop data has only the window label (a window is not the paper's full-horizon "
+            f"flight): train it with --label window"
+        )
+    return data, data_path, closed_loop, label_column(data, data_path, label)
+
+
+def _fit_tubes(data: dict, X, spec, cfg, split: tuple, main: dict, raw: dict, metrics: dict, fit: dict) -> dict:
+    """Fit the tubes (:func:`~train.tube.train_tubes`, keyword arguments ``fit``) and recalibrate
+    the scalar models in ``main`` per window length (in place, noted in ``metrics``, which gets
+    ``tubes``); returns the tube models."""
+    scalars = {name: (main[name][0], raw[name]) for name in ("mlp", "vmax_linear")}
+    tube_models, metrics["tubes"] = train_tubes(data, X, spec, cfg, split, scalars, **fit)
+    for name in scalars:  # the scalar models are saved with the per-window calibration as well
+        main[name] = (tube_models.pop(name), main[name][1])
+        metrics["models"][name]["saved_calibration"] = "per window length: metrics['tubes']['models']"
+    return tube_models
+
+
 def train(
     data_path,
     out="checkpoints",
@@ -420,17 +448,7 @@ def train(
     if alpha >= 1:
         validate.fail("alpha", "in (0, 1)", alpha)
     resplits = validate.integer(resplits, "resplits", min=0, max=1000)
-    paths_in = list(data_path) if isinstance(data_path, (list, tuple)) else [data_path]
-    # the size is checked with the other limits below
-    data = concatenate([load_dataset(p, min_trajectories=1) for p in paths_in], paths_in)
-    data_path = paths_in[0] if len(paths_in) == 1 else ",".join(str(p) for p in paths_in)
-    closed_loop = data["metadata"].get("source") == "closed_loop"
-    if closed_loop and label != "window_directed":
-        raise ValueError(
-            f"{data_path}: closed-loop data has only the window label (a window is not the paper's full-horizon "
-            f"flight): train it with --label window"
-        )
-    d_h = _label_column(data, data_path, label)
+    data, data_path, closed_loop, d_h = _training_data(data_path, label)
     meta = data["metadata"]
     vehicle = _vehicle_name(meta, vehicle, data_path)
     tubes = closed_loop and all(k in data for k in TUBE_ARRAYS)
@@ -441,7 +459,7 @@ def train(
     spec = FeatureSpec(horizon=cfg.horizon, plan_inputs=closed_loop)
     group = data["group"]
     log(f"features for {len(d_h)} trajectories ...")
-    X, v = _planner_features(data, data_path, spec, cfg)
+    X, v = planner_features(data, data_path, spec, cfg)
     found = limits.problems(group, v, alpha, seed, resplits, imported="coefficients" not in data)
     if found:  # every limit at once, before any fitting
         raise ValueError(f"{data_path}: cannot train on this dataset: {'; '.join(found)}")
@@ -460,23 +478,8 @@ def train(
         metrics["closed_loop"] = _by_source(data, main, raw, d_h, te)
     tube_models = {}
     if tubes:
-        scalars = {name: (main[name][0], raw[name]) for name in ("mlp", "vmax_linear")}
-        tube_models, metrics["tubes"] = train_tubes(
-            data,
-            X,
-            spec,
-            cfg,
-            (tr, cal, te),
-            scalars,
-            seed=seed,
-            alpha=alpha,
-            max_epochs=max_epochs,
-            patience=patience,
-            log=log,
-        )
-        for name in scalars:  # the scalar models are saved with the per-window calibration as well
-            main[name] = (tube_models.pop(name), main[name][1])
-            metrics["models"][name]["saved_calibration"] = "per window length: metrics['tubes']['models']"
+        fit = dict(seed=seed, alpha=alpha, max_epochs=max_epochs, patience=patience, log=log)
+        tube_models = _fit_tubes(data, X, spec, cfg, (tr, cal, te), main, raw, metrics, fit)
     out = Path(out)
     _save(paths, vehicle, seed, meta, metrics, main, raw, v, d_h, te)
     for name, model in tube_models.items():
@@ -490,10 +493,10 @@ def train(
 def _by_source(data: dict, main: dict, raw: dict, d_h, te) -> dict:
     """Test-split coverage and mean bound of both models per closed-loop source (chain flights,
     planner flights), split by flight as everything else."""
-    from train.closed_loop import _CHAIN, _PLANNER
+    from train.closed_loop import CHAIN_SOURCE, PLANNER_SOURCE
 
     out = {}
-    for name, code in (("chain", _CHAIN), ("planner", _PLANNER)):
+    for name, code in (("chain", CHAIN_SOURCE), ("planner", PLANNER_SOURCE)):
         idx = te[data["source"][te] == code]
         if not len(idx):
             continue

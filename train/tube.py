@@ -30,13 +30,13 @@ from risk_models.features import over_stored
 from risk_models.hausdorff import LAG_S
 from risk_models.tube import DEFAULT_KNOTS, interp_matrix
 from risk_models.tube_fit import (
-    _on_grid,
     calibrate_window,
     calibrated_offsets,
     calibrated_scores,
     fit_speed_tube,
     fit_tube_mlp,
     lagged_label,
+    on_grid,
     window_scores,
 )
 
@@ -55,7 +55,7 @@ def trimmed_points(data: dict) -> tuple[np.ndarray, np.ndarray]:
     return t[:, :L], d[:, :L]
 
 
-def _kinematics_grid(data: dict, t_grid: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+def kinematics_grid(data: dict, t_grid: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """``|v|, |a|`` ``(M, K)`` of the stored plans at the planner's sample times (float32 path)."""
     out = over_stored(
         lambda b: torch.stack([b.vel.norm(dim=-1), b.acc.norm(dim=-1)], -1),
@@ -90,6 +90,51 @@ def _equal_coverage_width(grid_raw, t_fl, d_fl, horizon: float, level: float) ->
     return {"offset_m": q, "coverage": float((e <= 0).mean()), "mean_width": float(w.mean())}
 
 
+def _bound_grids(mlp, speed, scalars: dict, X, t_grid: torch.Tensor, speed_g, acc_g) -> tuple[dict, dict]:
+    """``({name: estimator}, {name: raw bound (M, K)})`` of the tubes and the ``scalars``
+    (:func:`train_tubes`) on the planner's sample times ``t_grid (K,)`` of every window (the
+    speed tube from the kinematics ``speed_g``, ``acc_g`` there; a scalar bound is constant)."""
+    with torch.no_grad():
+        knot_vals = mlp.predict_features(torch.as_tensor(X, dtype=torch.float32)).double()
+    grids = {
+        "mlp_tube": (knot_vals @ interp_matrix(mlp.knots, t_grid.double()).t()).numpy(),
+        "speed_tube": speed.from_kinematics(torch.from_numpy(speed_g), torch.from_numpy(acc_g)).numpy(),
+    }
+    models = {"mlp_tube": mlp, "speed_tube": speed}
+    for name, (c, raw) in scalars.items():
+        models[name] = c.estimator
+        grids[name] = np.repeat(np.asarray(raw, dtype=np.float64)[:, None], len(t_grid), 1)
+    return models, grids
+
+
+def _test_metrics(c, grid_te, window_te, t_fl, d_fl, horizon: float, alpha: float) -> dict:
+    """The test metrics of the calibrated model ``c`` (raw bound ``grid_te`` on the test
+    windows, of lengths ``window_te`` [s]): overall, its offsets and per window-length bin."""
+    bins = np.searchsorted(np.asarray(WINDOW_EDGES), window_te, side="right")
+    e, w = calibrated_scores(grid_te, calibrated_offsets(c, window_te), t_fl, d_fl, horizon)
+    return {
+        **_metrics(e, w, alpha),
+        "conformal_offset_m": c.offset,
+        "conformal_by_window_m": list(c.window_offsets),
+        "by_window": [
+            {"window_s": [lo, hi], **_metrics(e[bins == i], w[bins == i], alpha)}
+            for i, (lo, hi) in enumerate(zip((0.0,) + WINDOW_EDGES, WINDOW_EDGES + (None,)))
+            if (bins == i).any()
+        ],
+    }
+
+
+def _log_models(log, models: dict) -> None:
+    """One line per model of :func:`train_tubes`' metrics ``models``."""
+    for name, m in models.items():
+        by = ", ".join(f"{b['window_s'][0]:g}-{b['window_s'][1] or ''} s {b['coverage']:.3f}" for b in m["by_window"])
+        log(
+            f"{name:12s} windows inside the tube {m['coverage']:.3f} [{m['coverage_ci'][0]:.3f}, "
+            f"{m['coverage_ci'][1]:.3f}] ({by}), mean width {m['mean_width'] * 1000:.2f} mm "
+            f"(at equal coverage {m['equal_coverage']['mean_width'] * 1000:.2f} mm)"
+        )
+
+
 def train_tubes(
     data: dict,
     X,
@@ -118,9 +163,9 @@ def train_tubes(
     t_fl, d_fl = trimmed_points(data)
     lab = lagged_label(t_fl, d_fl, LAG_S)
     t_grid = torch.linspace(0.0, cfg.horizon, cfg.K)
-    speed_g, acc_g = _kinematics_grid(data, t_grid)
+    speed_g, acc_g = kinematics_grid(data, t_grid)
     h = cfg.horizon / (cfg.K - 1)
-    speed_pts, acc_pts = _on_grid(speed_g, t_fl, h), _on_grid(acc_g, t_fl, h)
+    speed_pts, acc_pts = on_grid(speed_g, t_fl, h), on_grid(acc_g, t_fl, h)
     valid = ~np.isnan(t_fl)
     log(f"tubes: {int(valid[tr].sum())} labelled points in {len(tr)} training windows (lag {LAG_S:g} s)")
     speed = fit_speed_tube(np.where(valid, speed_pts, np.nan)[tr], acc_pts[tr], lab[tr], tau=0.95, seed=seed)
@@ -141,18 +186,8 @@ def train_tubes(
         patience=patience,
     )
     log(f"TubeMLP: best epoch {hist['best_epoch']} of {hist['epochs']}, validation pinball {hist['best_val_loss']:.4f}")
-    with torch.no_grad():
-        knot_vals = mlp.predict_features(torch.as_tensor(X, dtype=torch.float32)).double()
-    grids = {
-        "mlp_tube": (knot_vals @ interp_matrix(mlp.knots, t_grid.double()).t()).numpy(),
-        "speed_tube": speed.from_kinematics(torch.from_numpy(speed_g), torch.from_numpy(acc_g)).numpy(),
-    }
-    models = {"mlp_tube": mlp, "speed_tube": speed}
-    for name, (c, raw) in scalars.items():
-        models[name] = c.estimator
-        grids[name] = np.repeat(np.asarray(raw, dtype=np.float64)[:, None], cfg.K, 1)
+    models, grids = _bound_grids(mlp, speed, scalars, X, t_grid, speed_g, acc_g)
     window = np.asarray(data["plan_inputs"], dtype=np.float64)[:, 6]
-    bins = np.searchsorted(np.asarray(WINDOW_EDGES), window[te], side="right")
     calibrated, out = (
         {},
         {
@@ -170,28 +205,12 @@ def train_tubes(
         g = grids[name]
         raw_cal, _ = window_scores(t_fl[cal], d_fl[cal], g[cal], cfg.horizon)
         calibrated[name] = c = calibrate_window(est, raw_cal, alpha, window[cal], WINDOW_EDGES)
-        e, w = calibrated_scores(g[te], calibrated_offsets(c, window[te]), t_fl[te], d_fl[te], cfg.horizon)
-        out["models"][name] = {
-            **_metrics(e, w, alpha),
-            "conformal_offset_m": c.offset,
-            "conformal_by_window_m": list(c.window_offsets),
-            "by_window": [
-                {"window_s": [lo, hi], **_metrics(e[bins == i], w[bins == i], alpha)}
-                for i, (lo, hi) in enumerate(zip((0.0,) + WINDOW_EDGES, WINDOW_EDGES + (None,)))
-                if (bins == i).any()
-            ],
-        }
+        out["models"][name] = _test_metrics(c, g[te], window[te], t_fl[te], d_fl[te], cfg.horizon, alpha)
     for name, g in grids.items():
         out["models"][name]["equal_coverage"] = _equal_coverage_width(g[te], t_fl[te], d_fl[te], cfg.horizon, 1 - alpha)
     base = out["models"]["mlp_tube"]["equal_coverage"]["mean_width"]
     out["width_at_equal_coverage_over_mlp_tube"] = {
         n: m["equal_coverage"]["mean_width"] / base for n, m in out["models"].items()
     }
-    for name, m in out["models"].items():
-        by = ", ".join(f"{b['window_s'][0]:g}-{b['window_s'][1] or ''} s {b['coverage']:.3f}" for b in m["by_window"])
-        log(
-            f"{name:12s} windows inside the tube {m['coverage']:.3f} [{m['coverage_ci'][0]:.3f}, "
-            f"{m['coverage_ci'][1]:.3f}] ({by}), mean width {m['mean_width'] * 1000:.2f} mm "
-            f"(at equal coverage {m['equal_coverage']['mean_width'] * 1000:.2f} mm)"
-        )
+    _log_models(log, out["models"])
     return calibrated, out

@@ -56,6 +56,7 @@ import torch
 from risk_models.adaptive import VARIANTS
 from risk_models.features import PlanInputs
 from torch_mppi import validate
+from torch_mppi.config import Composed
 from torch_mppi.planner import MPPIPlanner, PlanResult, StartStateError
 from torch_mppi.trajectory import evaluate
 
@@ -88,6 +89,7 @@ __all__ = [
     "Period",
     "run_closed_loop",
     "plan_or_none",
+    "check_timing",
     "lap_progress",
     "latency_stats",
     "REPLAN_FROM",
@@ -109,83 +111,90 @@ CALIBRATIONS = ("static", "adaptive")
 
 
 @dataclass(frozen=True)
-class ClosedLoopConfig:
-    """Closed-loop settings.
+class SimulatorConfig:
+    """The simulated vehicle and what is recorded of it."""
 
-    Attributes:
-        laps: laps to fly.
-        replan_period: simulated time between replans [s] (paper: 1.0 s; >= one control period).
-        lap_timeout: a lap taking longer [s] is not completed.
-        physical: real contacts with obstacles (default: ghost obstacles, events counted).
-        noise: odometry noise (default: ``OdometryNoise()``, the documented default; pass
-            ``OdometryNoise.none()`` for perfect odometry).
-        vehicle: vehicle name, path or :class:`~sim.vehicle.VehicleParams` for
-            :func:`sim.vehicle.load_vehicle` (the simulated vehicle;
-            :func:`sim.experiments.evaluate.evaluate` builds the planner for the same one).
-        record_rate: time-series rate [Hz] (must divide the control rate).
-        realtime: time does not pause while planning (see the module doc); default: paused.
-        latency_s: (real time only) the planner latency [s] to simulate, rounded up to whole
-            control periods (reproducible); ``None``: each plan's measured wall time (runs are
-            then **not reproducible**).
-        replan_from: ``"commanded"`` (default: the commanded reference state) or
-            ``"measured"`` (odometry position and velocity, reference acceleration).
-        disturbance: a :class:`sim.disturbances.Disturbance` or its name (``DISTURBANCES``)
-            acting on the simulated vehicle (the planner and controller keep the nominal model);
-            ``None`` (default): none, exactly as before. A name is loaded at construction.
-        calibration: ``"static"`` (default: the planner's bound as shipped) or ``"adaptive"``:
-            the run flies a planner whose risk estimator is wrapped in a fresh
-            :class:`risk_models.AdaptiveConformal`, updated after every executed segment
-            (:mod:`sim.experiments.recalibration`). No effect on planners without a risk
-            estimator.
-        calibration_alpha: (adaptive) target miss rate in (0, 1).
-        calibration_gamma: (adaptive) step size [m]; ``None``: AdaptiveConformal's default rule
-            (``GAMMA_FRACTION`` times the first segment's bound).
-        calibration_variant: (adaptive) ``"aci"`` (quantile tracking on an offset, default),
-            ``"pid"`` (plus the conformal-PID integrator: faster on a sustained shift) or
-            ``"ratio"`` (a factor on the bound in log units: its step scales with the bound).
-        keep_windows: every segment record also carries ``window_points``, the flown window's
-            times after takeover, points and per-time label ``(t (n,), pos (n, 3), d (n,))``
-            (numpy; :meth:`Segment.points <sim.experiments.laps.Segment.points>`), for the
-            closed-loop collector; off by default (not JSON).
-    """
-
-    laps: int = 1
-    replan_period: float = 1.0
-    lap_timeout: float = 60.0
+    #: real contacts with obstacles (default: ghost obstacles, events counted)
     physical: bool = False
+    #: odometry noise (``OdometryNoise.none()``: perfect odometry)
     noise: OdometryNoise | None = field(default_factory=OdometryNoise)
+    #: vehicle name, path or :class:`~sim.vehicle.VehicleParams` (the planner is built for the same one)
     vehicle: str | os.PathLike | VehicleParams = "crazyflie2"
+    #: time-series rate [Hz] (must divide the control rate)
     record_rate: float = 50.0
-    realtime: bool = False
-    latency_s: float | None = None
-    replan_from: str = "commanded"
+    #: a :class:`sim.disturbances.Disturbance` or its name acting on the vehicle (None: none)
     disturbance: Disturbance | str | None = None
-    calibration: str = "static"
-    calibration_alpha: float = 0.05
-    calibration_gamma: float | None = None
-    calibration_variant: str = "aci"
+    #: every segment record also carries its flown window (``window_points``, numpy; the collector's)
     keep_windows: bool = False
 
     def __post_init__(self):
-        put = lambda name, value: object.__setattr__(self, name, value)  # frozen: canonical values
-        put("laps", validate.integer(self.laps, "laps", min=1, max=MAX_LAPS))
-        for name in ("replan_period", "lap_timeout", "record_rate"):
-            put(name, validate.number(getattr(self, name), name, positive=True))
-        if self.lap_timeout > MAX_LAP_TIMEOUT:
-            validate.fail("lap_timeout", f"<= {MAX_LAP_TIMEOUT:g} s", self.lap_timeout)
+        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 - frozen: canonical values
         put("physical", validate.boolean(self.physical, "physical"))
         if self.noise is not None and not isinstance(self.noise, OdometryNoise):
             validate.fail("noise", "an OdometryNoise or None", self.noise)
         if not isinstance(self.vehicle, (str, os.PathLike, VehicleParams)):
             validate.fail("vehicle", "a vehicle name, a path or a VehicleParams", self.vehicle)
+        put("record_rate", validate.number(self.record_rate, "record_rate", positive=True))
+        if self.disturbance is not None:
+            put("disturbance", load_disturbance(self.disturbance))
+        put("keep_windows", validate.boolean(self.keep_windows, "keep_windows"))
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """When plans are made and taken over (module doc)."""
+
+    #: simulated time between replans [s] (paper: 1 s; a whole number of control periods)
+    replan_period: float = 1.0
+    #: time does not pause while planning (default: paused)
+    realtime: bool = False
+    #: (real time) the planner latency [s] to simulate; None: each plan's wall time (not reproducible)
+    latency_s: float | None = None
+    #: ``"commanded"`` (the reference state) or ``"measured"`` (odometry position and velocity)
+    replan_from: str = "commanded"
+
+    def __post_init__(self):
+        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
+        put("replan_period", validate.number(self.replan_period, "replan_period", positive=True))
         put("realtime", validate.boolean(self.realtime, "realtime"))
         if self.latency_s is not None:
             put("latency_s", validate.number(self.latency_s, "latency_s", nonneg=True))
             if not self.realtime:
                 validate.fail("latency_s", "None unless realtime is true", self.latency_s)
         put("replan_from", validate.one_of(self.replan_from, "replan_from", REPLAN_FROM))
-        if self.disturbance is not None:
-            put("disturbance", load_disturbance(self.disturbance))
+
+
+@dataclass(frozen=True)
+class LapsConfig:
+    """How many laps, and how long one may take."""
+
+    #: laps to fly
+    laps: int = 1
+    #: a lap taking longer [s of simulated time] is not completed
+    lap_timeout: float = 60.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "laps", validate.integer(self.laps, "laps", min=1, max=MAX_LAPS))
+        object.__setattr__(self, "lap_timeout", validate.number(self.lap_timeout, "lap_timeout", positive=True))
+        if self.lap_timeout > MAX_LAP_TIMEOUT:
+            validate.fail("lap_timeout", f"<= {MAX_LAP_TIMEOUT:g} s", self.lap_timeout)
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """The bound as shipped, or recalibrated online after every executed segment."""
+
+    #: ``"static"`` (as shipped) or ``"adaptive"`` (:class:`risk_models.AdaptiveConformal`, fresh per run)
+    calibration: str = "static"
+    #: (adaptive) target miss rate in (0, 1)
+    calibration_alpha: float = 0.05
+    #: (adaptive) step size [m]; None: AdaptiveConformal's rule (a share of the first bound)
+    calibration_gamma: float | None = None
+    #: (adaptive) ``"aci"`` (an offset, default), ``"pid"`` (plus an integrator) or ``"ratio"`` (a factor)
+    calibration_variant: str = "aci"
+
+    def __post_init__(self):
+        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
         put("calibration", validate.one_of(self.calibration, "calibration", CALIBRATIONS))
         alpha = validate.number(self.calibration_alpha, "calibration_alpha")
         if not 0.0 < alpha < 1.0:
@@ -194,7 +203,30 @@ class ClosedLoopConfig:
         if self.calibration_gamma is not None:
             put("calibration_gamma", validate.number(self.calibration_gamma, "calibration_gamma", positive=True))
         put("calibration_variant", validate.one_of(self.calibration_variant, "calibration_variant", VARIANTS))
-        put("keep_windows", validate.boolean(self.keep_windows, "keep_windows"))
+
+
+@dataclass(frozen=True, init=False)
+class ClosedLoopConfig(Composed):
+    """Closed-loop settings, composed of four sections (simulator, timing, laps, calibration);
+    built and read flat as well (``ClosedLoopConfig(laps=3, replan_period=0.5)``,
+    ``config.laps``, ``dataclasses.replace(config, laps=2)``), like
+    :class:`~torch_mppi.config.PlannerConfig`."""
+
+    simulator: SimulatorConfig
+    timing: TimingConfig
+    lap_settings: LapsConfig
+    calibration_settings: CalibrationConfig
+
+    SECTIONS = {
+        "simulator": SimulatorConfig,
+        "timing": TimingConfig,
+        "lap_settings": LapsConfig,
+        "calibration_settings": CalibrationConfig,
+    }
+    FLAT_ORDER = (
+        "laps replan_period lap_timeout physical noise vehicle record_rate realtime latency_s replan_from "
+        "disturbance calibration calibration_alpha calibration_gamma calibration_variant keep_windows"
+    ).split()
 
     @property
     def reproducible(self) -> bool:
@@ -362,6 +394,97 @@ class Period:
     d_hat: float | None
     collisions: int
 
+    @classmethod
+    def from_records(cls, records: list, **state) -> Period:
+        """The period of the flown ``records`` (``(Recording, clock offset)`` pairs) and the run's
+        ``state`` (the other attributes)."""
+        cat = lambda f, shape: np.concatenate([f(r) for r in records]) if records else np.zeros(shape)  # noqa: E731
+        return cls(
+            t=cat(lambda r: r[0].t + r[1], (0,)),
+            pos=cat(lambda r: r[0].pos[0], (0, 3)),
+            vel=cat(lambda r: r[0].vel[0], (0, 3)),
+            quat=cat(lambda r: r[0].quat[0], (0, 4)),
+            cmd_pos=cat(lambda r: r[0].commanded_pos[0], (0, 3)),
+            clearance=cat(lambda r: r[0].distance[0], (0,)),
+            **state,
+        )
+
+
+def _period_columns(rec: Recording, offset: float) -> dict[str, np.ndarray]:
+    """One period's record samples of vehicle 0 as the lap's columns (times on the run's clock;
+    ``goal`` and ``lap`` to be filled)."""
+    n = len(rec.t)
+    return {
+        "t": rec.t + offset,
+        "pos": rec.pos[0],
+        "vel": rec.vel[0],
+        "quat": rec.quat[0],
+        "cmd_pos": rec.commanded_pos[0],
+        "cmd_vel": rec.commanded_vel[0],
+        "clearance": rec.distance[0],
+        "goal": np.empty(n, int),
+        "lap": np.empty(n, int),
+    }
+
+
+def _plan_inputs(estimate, ref, window: float) -> tuple[PlanInputs, dict]:
+    """The risk estimator's plan-time inputs (:class:`~torch_mppi.PlanInputs`): the state
+    ``estimate`` minus the commanded state ``ref`` now, and the ``window`` [s] the plan will be
+    flown (the replan period plus the latency); and what the segment records of them."""
+    e_p, e_v = estimate.pos[0] - ref.pos[0], estimate.vel[0] - ref.vel[0]
+    known = {
+        "estimate_pos": estimate.pos[0].tolist(),
+        "estimate_vel": estimate.vel[0].tolist(),
+        "commanded_pos_at_plan": ref.pos[0].tolist(),
+        "commanded_vel_at_plan": ref.vel[0].tolist(),
+        "window_s": window,
+    }
+    return PlanInputs(tuple(e_p.tolist()), tuple(e_v.tolist()), window), known
+
+
+def _start_state(ref, measured, ref_then) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(p0, v0, a0) of the next plan at the takeover time: the commanded reference ``ref``, or the
+    ``measured`` state (taken when planning started, carried forward by the reference's change
+    since then, ``ref_then``) with the reference acceleration."""
+    if measured is None:
+        return ref.pos[0], ref.vel[0], ref.acc[0]
+    p, v = measured.pos[0], measured.vel[0]
+    if ref_then is not None:
+        p, v = p + (ref.pos[0] - ref_then.pos[0]), v + (ref.vel[0] - ref_then.vel[0])
+    return p, v, ref.acc[0]
+
+
+def _commanded_path(taken: list, result: PlanResult) -> np.ndarray:
+    """``(L, 3)`` the commanded path a plan's window is measured against: the reference ``taken``
+    over from (a list of ``(n, 3)`` arrays) followed by the plan's whole path (every ``PATH_DT``)."""
+    horizon = result.horizon
+    t = torch.linspace(0.0, horizon, max(2, int(math.ceil(horizon / PATH_DT)) + 1), dtype=torch.float64)
+    plan = evaluate(result.coefficients.double(), result.T, t, derivatives=0)[0].numpy()
+    return np.concatenate(taken + [plan])
+
+
+def check_timing(replan_period: float, latency_s: float | None, dt: float, horizon: float, names=None) -> None:
+    """The loop's timing rules, in one place (the loop, ``evaluate``, a run spec and ``view`` call
+    it): the replan period and the latency are at most the planner horizon ``horizon`` [s] (a plan
+    must cover the time it is flown, and take over before the one flown ends), and the period is
+    a whole number of control periods ``dt`` [s]. ``names``: how to call the two settings in the
+    error (default ``replan_period`` and ``latency_s``; the CLI's flags for ``view``)."""
+    names = {"replan_period": "replan_period", "latency_s": "latency_s", **(names or {})}
+    if replan_period > horizon:
+        raise ValueError(
+            f"{names['replan_period']} must be <= the planner horizon {horizon:g} s (P * T: a plan must "
+            f"cover the period it is flown), got {replan_period:g}"
+        )
+    if latency_s is not None and latency_s > horizon:
+        raise ValueError(
+            f"{names['latency_s']} must be <= the planner horizon {horizon:g} s (--latency-ms {horizon * 1e3:g}: "
+            f"a plan must take over before the one flown ends), got {latency_s:g}"
+        )
+    if abs(round(replan_period / dt) * dt - replan_period) > 1e-9:
+        raise ValueError(
+            f"{names['replan_period']} must be a multiple of the control period {dt:g} s, got {replan_period!r}"
+        )
+
 
 def plan_or_none(
     planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int, inputs=None, keep_samples: bool = False
@@ -408,10 +531,7 @@ class _Flight:
             disturbance=config.disturbance,
         )
         dt = self.sim.dt
-        if abs(round(config.replan_period / dt) * dt - config.replan_period) > 1e-9:
-            validate.fail("replan_period", f"a multiple of the control period {dt:g} s", config.replan_period)
-        if config.latency_s is not None and config.latency_s > planner.config.horizon:
-            validate.fail("latency_s", f"<= the planner horizon {planner.config.horizon:g} s", config.latency_s)
+        check_timing(config.replan_period, config.latency_s, dt, planner.config.horizon)
         self.planner, self.recal = Recalibrator.for_run(planner, config)
         self.goals = torch.tensor(np.array(course.goals, dtype=float), dtype=planner.dtype)
         self.goals_np = np.asarray(course.goals, dtype=float)
@@ -464,17 +584,14 @@ class _Flight:
         self.sim.reset(self.start, self.yaw)
 
     def plan(self) -> None:
-        """Plan from the commanded (or measured) state toward the current goal; send the plan if
-        feasible, else keep flying the previous trajectory (its second segment stops at r2).
-
-        In real time the vehicle first flies the current plan for the latency and the plan is
-        made from the state predicted for its takeover (module doc); the paused loop is the
-        latency-0 case. ``flown_steps`` says how long this call flew."""
+        """Plan toward the current goal and send the plan if feasible, else fly the previous one on
+        (its second segment stops at r2). In real time the current plan is flown for the latency
+        first (module doc); ``flown_steps`` says how long this call flew."""
         lap, now = self.lap, self.now
         lead = self.latency.lead()
         key, goal = (lap.index, lap.goal), self.goals[lap.goal]
         estimate = self.sim.measurement  # what the planner can see now: delayed, noisy odometry
-        inputs, known = self._plan_inputs(estimate, lead)
+        inputs, known = _plan_inputs(estimate, self.sim.reference, self.config.replan_period + lead * self.sim.dt)
         measured = estimate if self.config.replan_from == "measured" else None
         ref_then = self.sim.reference if measured is not None and lead else None
         warm = self._warm_start(lead)
@@ -512,26 +629,10 @@ class _Flight:
             return torch.stack([self.goals[(g + k) % G] for k in range(P)])
         return self.active.shifted(self.now + lead * self.sim.dt - self.active_t0)
 
-    def _plan_inputs(self, estimate, lead: int) -> tuple[PlanInputs, dict]:
-        """The risk estimator's plan-time inputs (:class:`risk_models.PlanInputs`): the state
-        estimate minus the commanded state now, and the window the plan will be flown (the
-        replan period plus the latency); and what the segment records of them."""
-        ref = self.sim.reference
-        e_p, e_v = estimate.pos[0] - ref.pos[0], estimate.vel[0] - ref.vel[0]
-        window = self.config.replan_period + lead * self.sim.dt
-        known = {
-            "estimate_pos": estimate.pos[0].tolist(),
-            "estimate_vel": estimate.vel[0].tolist(),
-            "commanded_pos_at_plan": ref.pos[0].tolist(),
-            "commanded_vel_at_plan": ref.vel[0].tolist(),
-            "window_s": window,
-        }
-        return PlanInputs(tuple(e_p.tolist()), tuple(e_v.tolist()), window), known
-
     def _plan_now(self, goal, warm, measured, ref_then, inputs) -> tuple[PlanResult | None, float]:
         """One plan from the takeover state, and its wall time [s]."""
         dtype = self.planner.dtype
-        p0, v0, a0 = (torch.as_tensor(x, dtype=dtype) for x in self._start_state(measured, ref_then))
+        p0, v0, a0 = (torch.as_tensor(x, dtype=dtype) for x in _start_state(self.sim.reference, measured, ref_then))
         t0 = time.perf_counter()
         seed = self.seed * 100003 + self.plan_index
         result = plan_or_none(self.planner, p0, v0, a0, goal, warm, seed, inputs, keep_samples=self.watched)
@@ -540,18 +641,6 @@ class _Flight:
             self.watch.update(plan=result, latency_ms=wall * 1e3, taken_over=result is not None and result.feasible)
         return result, wall
 
-    def _start_state(self, measured, ref_then) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(p0, v0, a0) of the next plan at the takeover time (now): the commanded reference, or
-        the ``measured`` state (taken when planning started, carried forward by the reference's
-        change since then, ``ref_then``) with the reference acceleration."""
-        ref = self.sim.reference
-        if measured is None:
-            return ref.pos[0], ref.vel[0], ref.acc[0]
-        p, v = measured.pos[0], measured.vel[0]
-        if ref_then is not None:
-            p, v = p + (ref.pos[0] - ref_then.pos[0]), v + (ref.vel[0] - ref_then.vel[0])
-        return p, v, ref.acc[0]
-
     def _take_over(self, result: PlanResult, index: int, d_hat: float | None, known: dict) -> None:
         """Command ``result`` from now: the open segment ends, the plan's segment starts
         (``d_hat``: the bound the plan was made with, :meth:`_bound`; ``known``: what the planner
@@ -559,7 +648,8 @@ class _Flight:
         now, sim = self.now, self.sim
         start = torch.stack([result.p0, result.v0, result.a0])
         before, state = sim.reference, sim.state
-        path = self._commanded_path(result, before.pos[0])
+        taken = self.segment.cmd if self.segment is not None else []
+        path = _commanded_path([*taken, np.asarray(before.pos[0], float).reshape(1, 3)], result)
         self._close_segment(now, end=(before.pos[0], state.pos[0]))
         sim.set_reference(result.coefficients.double().numpy()[None], result.T)
         self.active, self.active_t0 = result, now
@@ -586,25 +676,12 @@ class _Flight:
             {"plan": index, "t": now, "d_hat": d_hat, "T": float(result.T), "coefficients": coefficients}
         )
 
-    def _commanded_path(self, result: PlanResult, ref_now: np.ndarray) -> np.ndarray:
-        """``(L, 3)`` the commanded path a plan's window is measured against: the reference taken
-        over from (the open segment's commanded samples up to now, or the reference point now)
-        followed by the plan's whole path (every ``PATH_DT``)."""
-        taken = (self.segment.cmd if self.segment is not None else []) + [np.asarray(ref_now, float).reshape(1, 3)]
-        horizon = result.horizon
-        t = torch.linspace(0.0, horizon, max(2, int(math.ceil(horizon / PATH_DT)) + 1), dtype=torch.float64)
-        plan = evaluate(result.coefficients.double(), result.T, t, derivatives=0)[0].numpy()
-        return np.concatenate(taken + [plan])
-
     def _bound(self, result: PlanResult) -> float | None:
-        """``d_hat`` the planner's risk estimator gives the plan's full-horizon trajectory (with
-        the plan-time inputs it was made with)."""
+        """``d_hat`` of the plan (:meth:`~torch_mppi.planner.MPPIPlanner.bound`), None without one."""
         return self.planner.bound(result) if self.has_bound else None
 
     def _tube(self, result: PlanResult):
-        """The plan's time-varying bound ``(times after takeover (n,), values (n,))`` [s, m] when
-        the planner's estimator is a tube (:meth:`~torch_mppi.planner.MPPIPlanner.tube`), else
-        ``None`` (a constant bound is the record's ``d_hat``)."""
+        """A tube's ``(t, d_hat)`` of the plan (:meth:`~torch_mppi.planner.MPPIPlanner.tube`), else None."""
         return self.planner.tube(result) if self.has_bound else None
 
     def _close_segment(self, t_end: float, end=None) -> None:
@@ -646,19 +723,8 @@ class _Flight:
         """Walk the period's samples: a sample within ``goal_radius`` of the goal moves on to the
         next one; reaching the last closes the lap (and the run's last lap ends the run: samples
         after it are not kept)."""
-        t = rec.t + self.offset
-        n = len(t)
-        columns = {
-            "t": t,
-            "pos": rec.pos[0],
-            "vel": rec.vel[0],
-            "quat": rec.quat[0],
-            "cmd_pos": rec.commanded_pos[0],
-            "cmd_vel": rec.commanded_vel[0],
-            "clearance": rec.distance[0],
-            "goal": np.empty(n, int),
-            "lap": np.empty(n, int),
-        }
+        columns = _period_columns(rec, self.offset)
+        t, n = columns["t"], len(rec.t)
         first = 0  # first sample of the current lap in this period
         for k in range(n):
             lap = self.lap
@@ -701,16 +767,9 @@ class _Flight:
     def period(self) -> Period:
         """What was flown and planned since the last call (a watched run only), then forgotten."""
         w, self.watch = self.watch, {"records": [], "plan": None, "latency_ms": None, "taken_over": False}
-        recs = w["records"]
-        cat = lambda f, shape: np.concatenate([f(r) for r in recs]) if recs else np.zeros(shape)  # noqa: E731
         seg = self.segment
-        return Period(
-            t=cat(lambda r: r[0].t + r[1], (0,)),
-            pos=cat(lambda r: r[0].pos[0], (0, 3)),
-            vel=cat(lambda r: r[0].vel[0], (0, 3)),
-            quat=cat(lambda r: r[0].quat[0], (0, 4)),
-            cmd_pos=cat(lambda r: r[0].commanded_pos[0], (0, 3)),
-            clearance=cat(lambda r: r[0].distance[0], (0,)),
+        return Period.from_records(
+            w["records"],
             now=self.now,
             lap=self.lap.index,
             goal=self.lap.goal,

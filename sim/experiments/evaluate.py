@@ -26,7 +26,7 @@ from torch_mppi.planner import PlannerConfig
 from ..courses import Course
 from . import plots
 from .backends import fan_out
-from .closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
+from .closed_loop import ClosedLoopConfig, ClosedLoopResult, check_timing, run_closed_loop
 from .outdir import check_output_dir, finished_planners, key_differences, run_key, save_series
 from .planners import make_planner, planner_names
 from .replay import replay_path, save_replay
@@ -201,16 +201,7 @@ class _Evaluation:
         # built here first: a missing or broken checkpoint fails before any flight
         self.built = {n: make_planner(n, spec.course, spec.planner_config, spec.checkpoints) for n in self.todo}
         horizon = min((p.config.horizon for p in self.built.values()), default=float("inf"))
-        if spec.loop.replan_period > horizon:
-            raise ValueError(
-                f"replan_period must be <= the planner horizon {horizon:g} s (P * T: a plan must "
-                f"cover the period it is flown), got {spec.loop.replan_period:g}"
-            )
-        if spec.loop.latency_s is not None and spec.loop.latency_s > horizon:
-            raise ValueError(
-                f"latency_s must be <= the planner horizon {horizon:g} s (--latency-ms {horizon * 1e3:g}: a plan "
-                f"must take over before the one flown ends), got {spec.loop.latency_s:g}"
-            )
+        check_timing(spec.loop.replan_period, spec.loop.latency_s, 1.0 / spec.vehicle.control_rate, horizon)
         self.report = {
             "course": spec.course.name,
             "seed": int(spec.seed),

@@ -119,7 +119,7 @@ def add_counts(laps, attr: str) -> dict:
     return out
 
 
-def _covered(segments: list[dict], key: str, once_per_plan: bool) -> list[bool]:
+def covered_windows(segments: list[dict], key: str, once_per_plan: bool) -> list[bool]:
     """Per bounded segment (or per plan: its pieces' largest ``key``) whether ``key <= d_hat``;
     for the window label, whether the window lies inside its tube (``tube_excess <= 0``, which
     for a constant bound is ``d_window_directed <= d_hat``) where the record has it."""
@@ -140,13 +140,13 @@ def coverage(segments: list[dict], key: str = "d_window_directed", once_per_plan
     """Share of ``segments`` (records with a bound) whose ``key`` is within ``d_hat`` (``None``:
     no bound). Default: the window label, a plan cut by a lap boundary counted once;
     ``coverage(segments, "d_flown", once_per_plan=False)`` is v0.3's ``coverage_in_flight``."""
-    c = _covered(segments, key, once_per_plan)
+    c = covered_windows(segments, key, once_per_plan)
     return sum(c) / len(c) if c else None
 
 
 def coverage_interval(segments: list[dict], alpha: float = 0.05) -> list[float] | None:
     """The Clopper-Pearson ``1 - alpha`` interval ``[low, high]`` of :func:`coverage`."""
-    c = _covered(segments, "d_window_directed", True)
+    c = covered_windows(segments, "d_window_directed", True)
     if not c:
         return None
     p = proportion(sum(c), len(c), alpha)

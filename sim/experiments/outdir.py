@@ -23,6 +23,7 @@ import numpy as np
 
 from risk_models import files  # atomic writes: one implementation (not re-exported here)
 from torch_mppi import validate
+from torch_mppi.config import Composed
 
 from ..courses import Course
 from .closed_loop import ClosedLoopResult
@@ -144,7 +145,11 @@ def lock_output_dir(path, name: str = "--out"):
 
 # ---------------------------------------------------------------------------- the run key
 def canonical(x):
-    """``x`` as plain JSON values, dataclasses as ``{"type": class name, field: value, ...}``."""
+    """``x`` as plain JSON values, dataclasses as ``{"type": class name, field: value, ...}`` (a
+    config composed of sections, :class:`~torch_mppi.config.Composed`, by its flat fields: the
+    run keys of the flat configs it replaced)."""
+    if isinstance(x, Composed):
+        return {"type": type(x).__name__, **{k: canonical(v) for k, v in x.flat().items()}}
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
         return {"type": type(x).__name__, **{f.name: canonical(getattr(x, f.name)) for f in dataclasses.fields(x)}}
     if isinstance(x, dict):

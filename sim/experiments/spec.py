@@ -17,7 +17,7 @@ from torch_mppi.planner import PlannerConfig
 
 from ..courses import Course
 from ..vehicle import VehicleParams, load_vehicle
-from .closed_loop import ClosedLoopConfig
+from .closed_loop import ClosedLoopConfig, check_timing
 from .planners import checkpoints_with_defaults
 
 __all__ = ["RunSpec", "loop_config"]
@@ -71,12 +71,9 @@ class RunSpec:
         put("seed", validate.integer(self.seed, "seed", min=0, max=2**32 - 1))
         put("vehicle", load_vehicle(self.loop.vehicle))
         put("planner_config", self.preset.for_vehicle(self.vehicle))
-        # the simulator's own checks, here: before evaluate writes anything (a stub would block the rerun);
-        # a period above the planner horizon is refused by evaluate, naming the horizon
-        rate, dt = self.vehicle.control_rate, 1.0 / self.vehicle.control_rate
-        period = self.loop.replan_period
-        if period <= self.planner_config.horizon and abs(round(period / dt) * dt - period) > 1e-9:
-            validate.fail("replan_period", f"a multiple of the control period {dt:g} s", period)
+        # the loop's timing rules, here: before evaluate writes anything (a stub would block the rerun)
+        rate = self.vehicle.control_rate
+        check_timing(self.loop.replan_period, self.loop.latency_s, 1.0 / rate, self.planner_config.horizon)
         ratio = rate / self.loop.record_rate
         if ratio < 1 or abs(ratio - round(ratio)) > 1e-6:
             validate.fail("record_rate", f"a divisor of control_rate {rate:g} Hz", self.loop.record_rate)

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, fields, replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -291,7 +291,7 @@ def run_suite(
         "vehicle_radius_m": load_vehicle(loop.vehicle).collision_radius,
         "noise_scale": noise_scale,
         "loop": {**loop.describe(), "physical": loop.physical, "lap_timeout": loop.lap_timeout},
-        "planner_config": None if config is None else asdict(config),
+        "planner_config": None if config is None else config.flat(),
         "checkpoints": {k: str(v) for k, v in sorted((checkpoints or {}).items())},
     }
     # a vehicle radius other than the one the courses were generated for may put a goal inside

@@ -46,7 +46,6 @@ a port in use or an address that cannot be bound: one line, exit 2; Ctrl-C: a cl
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ipaddress
 import math
@@ -61,10 +60,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from risk_mppi_cli import arg_type as _checked  # the CLI's flag types (the CLI imports this module lazily)
-
 __all__ = [
-    "add_arguments",
     "run",
     "Frame",
     "make_frame",
@@ -680,46 +676,6 @@ def _play(player: Player, scene: Scene) -> None:
 
 
 # ---------------------------------------------------------------------------- the command
-def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The ``view`` options (for registering it as a subcommand)."""
-    from .planners import DEFAULT_PRESET, PLANNER_PRESETS, PLANNERS
-
-    parser.add_argument("--course", required=True, help="a name from sim/courses/ or a path to a course TOML")
-    parser.add_argument("--planner", choices=PLANNERS, default="risk", help="the first lap's planner (default risk)")
-    parser.add_argument("--port", type=_port, default=8080, help="TCP port (default 8080; 0: any free port)")
-    parser.add_argument(
-        "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; anything else is reachable by others)"
-    )
-    parser.add_argument("--speed", type=_speed, default=1.0, help="playback speed, simulated s per wall s (0.05..20)")
-    parser.add_argument("--seed", type=_seed, default=0, help="noise seed of the first lap (lap k: seed + k)")
-    parser.add_argument(
-        "--planner-config",
-        choices=tuple(PLANNER_PRESETS),
-        default=DEFAULT_PRESET,
-        help=f"planner preset (default {DEFAULT_PRESET})",
-    )
-    parser.add_argument(
-        "--replan-period", type=_speed, default=1.0, help="seconds of simulated time between plans (default 1)"
-    )
-    parser.add_argument(
-        "--samples", type=_shown, default=96, help=f"sampled trajectories drawn per plan (1..{MAX_SAMPLES_SHOWN})"
-    )
-    parser.add_argument("--laps", type=_shown, default=None, help="stop after this many laps (default: until Ctrl-C)")
-    parser.add_argument(
-        "--lighting",
-        choices=LIGHTING,
-        default="full",
-        help="full: an environment map and shadows (default); simple: much cheaper in a software-rendered browser",
-    )
-    return parser
-
-
-_port = _checked(int, lambda v: 0 <= v <= 65535, "a port in [0, 65535]")
-_speed = _checked(float, lambda v: 0.05 <= v <= 20.0, "a number in [0.05, 20]")
-_seed = _checked(int, lambda v: 0 <= v <= 2**32 - 1, "an integer in [0, 2^32 - 1]")
-_shown = _checked(int, lambda v: 1 <= v <= MAX_SAMPLES_SHOWN, f"an integer in [1, {MAX_SAMPLES_SHOWN}]")
-
-
 #: [s] after Ctrl-C, the most ``risk-mppi view`` waits for its threads and the web server before
 #: the process exits anyway
 SHUTDOWN_GRACE_S = 10.0
@@ -732,7 +688,7 @@ def _force_exit(code: int) -> None:
 
 
 @contextlib.contextmanager
-def _bounded_ctrl_c(grace_s: float):
+def bounded_ctrl_c(grace_s: float):
     """Ctrl-C raises KeyboardInterrupt as usual (``serve`` stops its threads and the server in its
     ``finally``), and arms a deadline: if the process has not exited ``grace_s`` later -- a thread
     of the web server still busy with a connected browser -- it exits anyway (code 0); a second
@@ -762,7 +718,7 @@ def _bounded_ctrl_c(grace_s: float):
 def run(args) -> int:
     """``risk-mppi view``: exit 0 on Ctrl-C (the process within ``SHUTDOWN_GRACE_S``); bad input
     raises ValueError (the CLI: one line, exit 2). From Python, use :func:`serve`."""
-    with _bounded_ctrl_c(SHUTDOWN_GRACE_S):
+    with bounded_ctrl_c(SHUTDOWN_GRACE_S):
         try:
             return _run(args)
         except KeyboardInterrupt:
@@ -779,7 +735,7 @@ def _run(args) -> int:
 
     from ..courses import load
     from ..vehicle import load_vehicle
-    from .closed_loop import ClosedLoopConfig
+    from .closed_loop import ClosedLoopConfig, check_timing
     from .planners import PLANNERS, make_planner, planner_preset
 
     torch.set_num_threads(1)
@@ -787,15 +743,14 @@ def _run(args) -> int:
     config = planner_preset(args.planner_config).for_vehicle(load_vehicle())
     build = lambda name: make_planner(name, course, config)  # noqa: E731
     loop = ClosedLoopConfig(replan_period=args.replan_period)
-    if loop.replan_period > config.horizon:  # as evaluate refuses it, before the server starts
-        raise ValueError(
-            f"--replan-period must be <= the planner horizon {config.horizon:g} s, got {loop.replan_period:g}"
-        )
-    dt = 1.0 / load_vehicle().control_rate  # checked here, before the server starts (the loop checks it too)
-    if abs(round(loop.replan_period / dt) * dt - loop.replan_period) > 1e-9:
-        raise ValueError(
-            f"--replan-period must be a multiple of the control period {dt:g} s, got {loop.replan_period:g}"
-        )
+    # the loop's timing rules, before the server starts
+    check_timing(
+        loop.replan_period,
+        None,
+        1.0 / load_vehicle().control_rate,
+        config.horizon,
+        {"replan_period": "--replan-period"},
+    )
     if not is_loopback(args.host):
         print(
             f"risk-mppi: warning: --host {args.host} is not a loopback address: anyone who can reach it "

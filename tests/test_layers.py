@@ -1,0 +1,180 @@
+"""The layers you can draw (docs/DESIGN.md): read every Python file of the repository (packages,
+tests, benchmarks, the CLI) and check that imports form no cycle, that no module reaches for
+another's private (``_name``) names, and that the arrows between the packages point one way."""
+
+from __future__ import annotations
+
+import ast
+from functools import cache
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+#: folders whose files are scripts that import their siblings by bare name (``import planner``)
+SCRIPT_DIRS = ("tests", "benchmarks")
+PACKAGES = ("torch_mppi", "risk_models", "sim", "train")
+#: package -> the packages of ours it may import (the arrows of docs/DESIGN.md)
+ALLOWED = {
+    "torch_mppi": set(),
+    "risk_models": {"torch_mppi"},
+    "sim": {"torch_mppi", "risk_models"},
+    "train": {"torch_mppi", "risk_models", "sim"},
+}
+
+
+def _files() -> list[Path]:
+    skip = {".venv", "build", "dist", "results", "node_modules"}
+    return sorted(
+        p
+        for p in ROOT.rglob("*.py")
+        if not any(part in skip or part.startswith(".") for part in p.relative_to(ROOT).parts)
+    )
+
+
+def _name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+@cache
+def _graph():
+    """``(modules, edges, private)``: every module of ours, the imports between them (function-local
+    ones included) and every private name taken from another module."""
+    files = _files()
+    modules = {_name(p): p for p in files}
+    edges: dict[str, set[str]] = {m: set() for m in modules}
+    private: list[str] = []
+    for path in files:
+        me = _name(path)
+        package = me if path.name == "__init__.py" else me.rpartition(".")[0]
+        script_dir = path.parent.name if path.parent.parent == ROOT and path.parent.name in SCRIPT_DIRS else None
+
+        def resolve(name: str, script_dir=script_dir) -> str | None:
+            if name in modules:
+                return name
+            if script_dir and f"{script_dir}.{name}" in modules:
+                return f"{script_dir}.{name}"
+            return None
+
+        bound: dict[str, str] = {}  # local name -> one of our modules
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    target = resolve(a.name)
+                    if target:
+                        edges[me].add(target)
+                        bound[a.asname or a.name] = target
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")
+                    base = base[: len(base) - node.level + 1]
+                    source = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    source = node.module or ""
+                src = resolve(source)
+                for a in node.names:
+                    sub = resolve(f"{source}.{a.name}")
+                    if sub:
+                        edges[me].add(sub)
+                        bound[a.asname or a.name] = sub
+                    elif src:
+                        edges[me].add(src)
+                    if src and a.name.startswith("_") and not a.name.startswith("__") and src != me:
+                        private.append(f"{path.relative_to(ROOT)}:{node.lineno}: from {source} import {a.name}")
+        for node in ast.walk(tree):
+            if (
+                isinstance(node, ast.Attribute)
+                and node.attr.startswith("_")
+                and not node.attr.startswith("__")
+                and isinstance(node.value, ast.Name)
+                and bound.get(node.value.id, me) != me
+            ):
+                private.append(f"{path.relative_to(ROOT)}:{node.lineno}: {node.value.id}.{node.attr}")
+        edges[me].discard(me)
+    return modules, edges, private
+
+
+def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan, iterative)."""
+    index, low, on, stack, out, counter = {}, {}, set(), [], [], [0]
+    for root in edges:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(edges[root])))]
+        index[root] = low[root] = counter[0]
+        counter[0] += 1
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = counter[0]
+                    counter[0] += 1
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(edges.get(w, ())))))
+                elif w in on:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    out.append(sorted(comp))
+    return out
+
+
+def _module_edges():
+    """The import graph without package ``__init__`` re-exports (a package importing its own
+    submodules is not a cycle of the modules)."""
+    modules, edges, _ = _graph()
+    inits = {m for m, p in modules.items() if p.name == "__init__.py"}
+    return {m: {t for t in ts if t not in inits or not m.startswith(t + ".")} for m, ts in edges.items()}
+
+
+def test_the_reader_sees_every_file():
+    modules, edges, _ = _graph()
+    assert {"torch_mppi.planner", "train.collect", "benchmarks.planner", "tests.test_layers", "risk_mppi_cli"} <= set(
+        modules
+    )
+    assert "benchmarks.planner_quality" in edges["benchmarks.planner"]  # a sibling script import is resolved
+    assert "train.shards" in edges["train.collect"]  # function-local and module-level imports both count
+
+
+def test_no_import_cycle_anywhere():
+    edges = {m: {t for t in ts if not m.startswith(t + ".")} for m, ts in _module_edges().items()}
+    assert _cycles(edges) == []
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_no_private_name_crosses_a_module():
+    _, _, private = _graph()
+    assert private == []
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_the_arrows_point_one_way(package):
+    bad = []
+    for m, targets in _module_edges().items():
+        if m.split(".")[0] != package:
+            continue
+        for t in targets:
+            top = t.split(".")[0]
+            if top != package and top not in ALLOWED[package]:
+                bad.append(f"{m} -> {t}")
+    assert bad == []
