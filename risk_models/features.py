@@ -1,9 +1,9 @@
 """Trajectory -> feature tensors for the risk models (translation and yaw invariant).
 
 One function, :func:`trajectory_features`, turns a :class:`~torch_mppi.trajectory.TrajectoryBatch`
-``(N, K, 3)`` into features ``(N, F)``.  The planner calls it on every MPPI iteration and the
-training code calls it (through :func:`dataset_features`) on the collected trajectories, so both
-use exactly the same code.
+``(N, K, 3)`` into features ``(N, F)``: the training code calls it (through
+:func:`dataset_features`) on the collected trajectories, and the planner's per-plan form
+(:meth:`FeatureExtractor.for_plan`) gives the same features (Performance, below).
 
 Feature spec (``FeatureSpec(n_grid=G, horizon=H)``, version ``risk_features/v1``):
 
@@ -450,8 +450,8 @@ def _stacked(batch: TrajectoryBatch) -> Tensor:
 def trajectory_features(batch: TrajectoryBatch, spec: FeatureSpec = FeatureSpec(), inputs=None) -> Tensor:
     """Features ``(..., F)`` of a batch ``(..., K, 3)``, in the batch's dtype (see module doc).
 
-    Plain tensor algebra, no state: the ``t`` constants are rebuilt on every call (tens of
-    microseconds); repeated calls go through a :class:`FeatureExtractor`, which keeps them.
+    Plain tensor algebra, no state: the ``t`` constants are rebuilt on every call; repeated
+    calls go through a :class:`FeatureExtractor`, which keeps them.
     Feature order: rotated-x of the ``3G + 3`` grid/mean columns, then rotated-y, then z, then
     the 6 summaries (:func:`feature_names` spells it out).
 

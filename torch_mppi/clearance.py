@@ -164,8 +164,8 @@ class IntervalClearance:
         L2 = step[0].add_(step[1]).add_(step[2])  # (K-1, N) squared chord lengths
         a, j = samples.sq[K : 2 * K].sqrt(), samples.kinematics[2]  # |a|, |j| (shared with the flatness term)
         amax = torch.maximum(a[1:], a[:-1]).add_(torch.maximum(j[1:], j[:-1]), alpha=self.dt)
-        # the coarse screen: the ball cover of each interval (it refines 2-3x fewer intervals than
-        # the Lipschitz bound (d_a + d_b - L) / 2 on planner_quality's scenes)
+        # the coarse screen: the ball cover of each interval (tighter than the Lipschitz bound
+        # (d_a + d_b - L) / 2, so fewer intervals are refined)
         low = interval_bound(d[:-1], d[1:], L2).sub_(amax, alpha=self._dev)
         if self._hermite is not None:
             # the terms compare the bound less the slack (and the check's inflation, <= 1 mm below

@@ -389,8 +389,8 @@ class PlannerConfig(Composed):
 
     @classmethod
     def fast(cls, **overrides) -> PlannerConfig:
-        """The closed-loop default: the defaults with N=250 x n_iter=16 and lambda=0.01, chosen
-        by ``benchmarks/planner_quality.py`` (the paper budget's cost in ~1/4 of its CPU time)."""
+        """The closed-loop default: the defaults with N=250 x n_iter=16 and lambda=0.01, chosen by
+        ``benchmarks/planner_quality.py`` (``docs/results/README.md``, "How the parameters were chosen")."""
         return cls(**{**dict(N=250, n_iter=16, temperature=0.01), **overrides})
 
     @classmethod

@@ -29,8 +29,7 @@ Terms
 * :class:`GoalCost` -- ``w_g D(x(PT))`` (Eq. 11) with ``D`` the distance to the goal.
 * :class:`ProgressCost` -- ``w_p integral D(x(t)) dt``.  **Our addition to the paper's
   cost**: with the terminal term alone the first waypoint has no cost of its own, so MPPI
-  random-walks it (a prototype wandered and never finished a lap).  Rewarding early progress
-  pins r1 down and favours reaching the goal sooner.
+  random-walks it.  Rewarding early progress pins r1 down and favours reaching the goal sooner.
 
   Both take ``metric``: ``"euclidean"`` (the paper: ``D = ||x - x_g||``) or ``"geodesic"``
   (**our change**: ``D`` = the world's cost-to-go, the length of the shortest collision-free
@@ -393,7 +392,7 @@ class ObstacleCost(CostTerm):
 
     def time_major(self, samples, goal):
         # 1[d < threshold] as sign(threshold - d) clamped at 0 (0 at equality, as '<'): two
-        # float ops instead of a comparison and a bool -> float conversion (4x slower on CPU)
+        # float ops instead of a comparison and a bool -> float conversion (slower on CPU)
         return torch.sub(self.threshold, _need_distance(samples, "ObstacleCost")).sign_().clamp_(min=0)
 
 

@@ -48,7 +48,7 @@ accepted segment is *certified* collision-free for the vehicle sphere of ``radiu
 (length ``resolution * sqrt(dims)``) are certified the same way when that is ``<= h`` (true for
 the defaults: 0.087 m <= 0.106 m); with a coarser grid or a thinner margin the shortcut may have
 to keep an uncertified grid edge. A route costs one exact signed-distance evaluation of a few
-thousand points per route vertex (~10-40 ms for an 8 m forest route on one CPU thread).
+thousand points per route vertex.
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ __all__ = ["CostToGo", "BLOCKED_COST", "MAX_NODES_2D", "MAX_NODES_3D", "cost_to_
 
 #: slope [m/m] of the graded continuation inside inflated obstacles and unreachable free space
 BLOCKED_COST = 10.0
-#: largest grids built (3-D: 13 undirected edges per node; measured ~0.4 GB peak, 5 s at 1.46e6 nodes)
+#: largest grids built (3-D: 13 undirected edges per node): the caps bound the build's memory and time
 MAX_NODES_2D = 4_000_000
 MAX_NODES_3D = 1_500_000
 _CHUNK = 1 << 16  # nodes per exact signed-distance evaluation (bounds memory: chunk x obstacles)

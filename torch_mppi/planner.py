@@ -115,7 +115,7 @@ class PlanResult:
             and ends no farther from the goal than it started).
         collision_free, progress_ok: the two halves of ``feasible``.
         cost: total cost of the plan; ``cost_terms`` its per-term breakdown (name -> float).
-            Both are computed on first read (one evaluation of the plan's cost, ~0.7 ms), not by
+            Both are computed on first read (one evaluation of the plan's cost), not by
             ``plan()``: a closed loop that never reads them does not pay for them.
         cost_history: ``(iterations,)`` cost of the mean ``R_k`` at every iteration.
         ess: effective sample size ``1 / sum w_i^2`` of the last iteration.

@@ -194,7 +194,7 @@ def min_jerk_coefficients(p0, v0, a0, waypoints, T, v_end=None, a_end=None) -> T
     a0 = _as_float(a0, "a0", dtype, device)
     v_end = torch.zeros_like(p0) if v_end is None else _as_float(v_end, "v_end", dtype, device)
     a_end = torch.zeros_like(p0) if a_end is None else _as_float(a_end, "a_end", dtype, device)
-    # numpy's shape arithmetic: torch.broadcast_shapes imports sympy (~1 s) on first use
+    # numpy's shape arithmetic: torch.broadcast_shapes imports sympy on first use
     try:
         batch = tuple(
             np.broadcast_shapes(
