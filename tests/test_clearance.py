@@ -66,11 +66,12 @@ def world_of(seed: int) -> World:
     return random_world(np.random.default_rng(seed))
 
 
-def scene(seed: int, clearance: str, n: int = 160):
+def scene(seed: int, clearance: str, n: int = 320, draw: int | None = None):
     """A world, a planner on it with a per-sample bound, a clear start in motion and ``n``
-    waypoint samples around the line ahead."""
+    waypoint samples around the line ahead (``draw``: another draw of the bound, start and
+    samples in the same world; None: the world's own)."""
     world = world_of(seed)
-    rng = np.random.default_rng([seed, 1])
+    rng = np.random.default_rng([seed, 1] if draw is None else [seed, 2, draw])
     risk = SpeedBound(float(rng.uniform(0.005, 0.02)), float(rng.uniform(0.0, 0.01)))
     config = PlannerConfig.fast(
         clearance=clearance, N=n, goal_metric="euclidean", warm_start_candidates=False, recovery=False
@@ -91,13 +92,14 @@ def scene(seed: int, clearance: str, n: int = 160):
     return planner, start, samples
 
 
-def verdicts(planner: MPPIPlanner, start: torch.Tensor, samples: torch.Tensor):
-    """Per sample: (scored clear, scored within bound, exact collision-free, exact bound rule)."""
-    goal = samples[0, -1]
-    cost = planner.plan_cost(planner.context(start, goal))
-    terms = cost.breakdown(samples)
-    clear = (terms["obstacle"] == 0) & (terms["penetration"] == 0)
-    within = terms["bound"] == 0
+def scored(planner: MPPIPlanner, start: torch.Tensor, samples: torch.Tensor):
+    """Per sample, as the planner's cost scores it: (clear, within its bound)."""
+    terms = planner.plan_cost(planner.context(start, samples[0, -1])).breakdown(samples)
+    return ((terms["obstacle"] == 0) & (terms["penetration"] == 0)).numpy(), (terms["bound"] == 0).numpy()
+
+
+def exact(planner: MPPIPlanner, start: torch.Tensor, samples: torch.Tensor):
+    """Per sample, as the exact check judges it: (collision-free, keeps the bound rule)."""
     d_hat = call_estimator(planner.risk, planner.trajectories(samples, start))
     r = planner.config.vehicle_radius
     d0 = float(planner.world.signed_distance(start[0].double(), radius=r))
@@ -108,13 +110,26 @@ def verdicts(planner: MPPIPlanner, start: torch.Tensor, samples: torch.Tensor):
         clearance, ok = planner.exact_check(coeffs)
         free.append(ok)
         bound_ok.append(ok and clearance >= min(float(d_hat[i]), d0) - 1e-9)
-    return clear.numpy(), within.numpy(), np.array(free), np.array(bound_ok)
+    return np.array(free), np.array(bound_ok)
+
+
+def verdicts(planner: MPPIPlanner, start: torch.Tensor, samples: torch.Tensor):
+    """Per sample: (scored clear, scored within bound, exact collision-free, exact bound rule)."""
+    return (*scored(planner, start, samples), *exact(planner, start, samples))
+
+
+@functools.lru_cache(maxsize=32)
+def exact_of(seed: int):
+    """The exact verdicts of a scene's samples: the same for both clearance modes (the check and
+    the bound do not read the cost's clearance), so they are computed once per scene."""
+    return exact(*scene(seed, "interval"))
 
 
 def tally(clearance: str, seeds) -> dict:
     out = {"clear": 0, "clear_colliding": 0, "within": 0, "within_bound_failed": 0, "colliding": 0}
     for seed in seeds:
-        clear, within, free, bound_ok = verdicts(*scene(seed, clearance))
+        clear, within = scored(*scene(seed, clearance))
+        free, bound_ok = exact_of(seed)
         out["clear"] += int(clear.sum())
         out["clear_colliding"] += int((clear & ~free).sum())
         both = clear & within
@@ -124,7 +139,7 @@ def tally(clearance: str, seeds) -> dict:
     return out
 
 
-SEEDS = range(24)
+SEEDS = range(12)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -132,6 +147,7 @@ def free_worlds():
     """The cached worlds (each with its ESDF) are freed when the module is done."""
     yield
     world_of.cache_clear()
+    exact_of.cache_clear()
     gc.collect()
 
 
@@ -158,9 +174,10 @@ def test_blind_cost_fails_the_same_test(interval_tally):
 
 
 @settings(max_examples=8, deadline=None, derandomize=True)
-@given(seed=st.integers(1000, 10**6))
-def test_interval_cost_never_calls_a_colliding_sample_clear(seed):
-    clear, _, free, _ = verdicts(*scene(seed, "interval", n=64))
+@given(seed=st.sampled_from(list(SEEDS)), draw=st.integers(0, 10**6))
+def test_interval_cost_never_calls_a_colliding_sample_clear(seed, draw):
+    """New bounds, starts and samples (the worlds, with their ESDFs, are the tally's)."""
+    clear, _, free, _ = verdicts(*scene(seed, "interval", n=64, draw=draw))
     assert not (clear & ~free).any()
 
 

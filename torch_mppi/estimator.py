@@ -177,9 +177,8 @@ def call_estimator(estimator: RiskEstimator, batch, inputs=None) -> Tensor:
     """The one way to ask an estimator for its bound of a batch: ``estimator(batch, inputs=)``
     when it reads plan-time inputs (``PlanInputs`` or a tensor ``(7,)`` / ``(N, 7)``) and some
     are given, else ``estimator(batch)``. Batch layout: ``(N,)``, or ``(N, K)`` for a tube. A
-    plain callable is taken as a scalar bound (:func:`as_estimator`)."""
-    estimator = as_estimator(estimator, "estimator")
-    if inputs is not None and estimator.takes_plan_inputs:
+    plain callable (not a :class:`RiskEstimator`) is called on the batch alone."""
+    if inputs is not None and isinstance(estimator, RiskEstimator) and estimator.takes_plan_inputs:
         return estimator(batch, inputs=inputs)
     return estimator(batch)
 
@@ -188,8 +187,7 @@ def fused_estimator(estimator: RiskEstimator, context) -> Callable:
     """``estimator`` as a function of the planner's time-major samples -> ``(N,)`` or ``(K, N)``,
     valid for samples from ``context.start``: its :meth:`~RiskEstimator.fused` form, or (None)
     :func:`call_estimator` on the samples' batch. Both give the same values."""
-    estimator = as_estimator(estimator, "estimator")
-    f = estimator.fused(context)
+    f = estimator.fused(context) if isinstance(estimator, RiskEstimator) else None
     if f is not None:
         return f
     inputs = context.inputs
