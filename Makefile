@@ -51,14 +51,18 @@ demo: $(RENDER_STAMP)
 	$(VENV)/bin/risk-mppi demo
 	$(VENV)/bin/risk-mppi render --results results/demo --planner risk --out results/demo/flight.mp4
 
+# the tests in two processes (pytest-xdist; a file's tests stay in one, so module fixtures are
+# built once), each with one BLAS/torch thread: on 2 cores about 1.5x faster than one process
+PYTEST := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile
+
 test: $(RAY_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(PY) -m pytest -q
+	$(PYTEST)
 
 # the quick loop while editing: every test not marked slow (the Ray tests are slow too)
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PYTEST) -m "not slow"
 
 bench: $(STAMP)
 	$(PY) benchmarks/planner.py

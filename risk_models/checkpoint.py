@@ -28,7 +28,6 @@ either the old pair or a pair whose hash mismatch is reported.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -58,7 +57,6 @@ __all__ = [
     "metadata_sha256",
     "check_calibration",
     "upgrade",
-    "main",
 ]
 
 FORMAT = "risk-mppi/risk-model"
@@ -417,21 +415,7 @@ def upgrade(path) -> bool:
     return True
 
 
-def main(argv=None) -> int:
-    """``python -m risk_models.checkpoint upgrade PATH [PATH ...]``."""
-    ap = argparse.ArgumentParser(prog="python -m risk_models.checkpoint", description="risk-model checkpoint tools")
-    sub = ap.add_subparsers(dest="command", required=True)
-    up = sub.add_parser("upgrade", help="rewrite version-1 checkpoints as version 2 (loss-free)")
-    up.add_argument("paths", nargs="+", help="checkpoint PATH (or PATH.json / PATH.safetensors)")
-    args = ap.parse_args(argv)
-    try:
-        for p in args.paths:
-            print(f"{p}: {'upgraded to' if upgrade(p) else 'already'} format_version {FORMAT_VERSION}")
-    except ValueError as e:
-        print(f"{ap.prog}: error: {e}", file=sys.stderr)
-        return 2
-    return 0
+if __name__ == "__main__":  # the command line lives in risk_mppi_cli
+    from risk_mppi_cli.checkpoint import main
 
-
-if __name__ == "__main__":
     sys.exit(main())

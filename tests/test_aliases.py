@@ -230,8 +230,8 @@ def test_the_scan_finds_every_form_of_import():
 
 
 def _first_party_files() -> list[Path]:
-    files = [ROOT / "risk_mppi_cli.py"]
-    for folder in ("tests", "benchmarks", *PACKAGES):
+    files = []
+    for folder in ("tests", "benchmarks", "risk_mppi_cli", *PACKAGES):
         files += sorted((ROOT / folder).rglob("*.py"))
     return [f for f in files if f.resolve() != HERE]
 

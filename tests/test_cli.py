@@ -28,7 +28,7 @@ def cli(*args, timeout=None):
 @pytest.mark.slow
 def test_the_real_process_exits_2_with_one_line():
     r = subprocess.run(
-        [sys.executable, str(ROOT / "risk_mppi_cli.py"), "evaluate", "--laps", "0"],
+        [sys.executable, "-m", "risk_mppi_cli", "evaluate", "--laps", "0"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -248,3 +248,15 @@ def test_planner_config_presets_reach_the_run(monkeypatch, tmp_path):
     for cmd in (["evaluate"], ["demo"], ["benchmark", "--suite", "dev", "--out", "x"]):
         assert planner_preset(ap.parse_args(cmd).planner_config) == PlannerConfig.fast(), cmd
     assert c.main(["evaluate", "--planner-config", "turbo"]) == 2
+
+
+def test_the_module_doc_lists_every_subcommand():
+    import argparse
+    import re
+
+    import risk_mppi_cli
+
+    ap = risk_mppi_cli.build_parser()
+    (sub,) = [a for a in ap._actions if isinstance(a, argparse._SubParsersAction)]
+    listed = re.findall(r"^ {4}risk-mppi ([a-z][a-z-]*)", risk_mppi_cli.__doc__, re.M)
+    assert sorted(listed) == sorted(sub.choices) == sorted(risk_mppi_cli.COMMANDS), listed  # each once

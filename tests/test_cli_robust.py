@@ -618,7 +618,7 @@ def test_warnings_are_one_line(capsys, monkeypatch):
         )
         return 0
 
-    monkeypatch.setattr(cli, "_run_plan", warn)
+    monkeypatch.setattr("risk_mppi_cli.plan.run", warn)  # the module that runs `risk-mppi plan`
     code, lines = run_main(capsys, "plan")
     assert code == 0 and lines == [
         "risk-mppi: warning: d.npz.shards/shard_00001.npz: bad shard, corrupt; flying shard 1 again"

@@ -13,6 +13,7 @@ from scipy.stats import spearmanr
 
 import train.collect as tc
 from risk_models.hausdorff import polyline_hausdorff, symmetric_hausdorff
+from risk_mppi_cli import collect as collect_cli
 from torch_mppi.trajectory import evaluate
 from train.sampling import V_MAX_RANGE
 
@@ -235,12 +236,12 @@ def test_invalid_paths(tmp_path):
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
-    assert tc.main(["--out", str(tmp_path / "d.npz"), "--trajectories", "0", "--seed", "0"]) == 2
+    assert collect_cli.main(["--out", str(tmp_path / "d.npz"), "--trajectories", "0", "--seed", "0"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "trajectories" in err and "Traceback" not in err
     with pytest.raises(SystemExit) as e:
-        tc.main(["--out", str(tmp_path / "d.npz"), "--trajectories", "many", "--seed", "0"])
+        collect_cli.main(["--out", str(tmp_path / "d.npz"), "--trajectories", "many", "--seed", "0"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and err.count("\n") == 1 and "--trajectories" in err
-    assert tc.main(["--out", str(tmp_path / "d.txt"), "--trajectories", "4", "--seed", "0"]) == 2
+    assert collect_cli.main(["--out", str(tmp_path / "d.txt"), "--trajectories", "4", "--seed", "0"]) == 2
     assert capsys.readouterr().err.count("\n") == 1

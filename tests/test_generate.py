@@ -169,9 +169,11 @@ def test_bad_input():
 
 
 def _cli(argv):
+    from risk_mppi_cli import courses
+
     ap = argparse.ArgumentParser()
-    gen.add_arguments(ap)
-    return gen.run(ap.parse_args(argv))
+    courses.add_arguments(ap)
+    return courses.run(ap.parse_args(argv))
 
 
 def test_cli_generate_list_plot(tmp_path, capsys):

@@ -1,6 +1,10 @@
 """The layers you can draw (docs/DESIGN.md): read every Python file of the repository (packages,
 tests, benchmarks, the CLI) and check that imports form no cycle, that no module reaches for
-another's private (``_name``) names, and that the arrows between the packages point one way."""
+another's private (``_name``) names, and that the arrows between the packages point one way.
+
+A module's ``if __name__ == "__main__":`` block is its entry point, not the library: it belongs to
+the command line (``python -m train.collect`` forwards to :mod:`risk_mppi_cli.collect` there), so
+its imports draw no arrow (private names are still refused there)."""
 
 from __future__ import annotations
 
@@ -13,13 +17,17 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 #: folders whose files are scripts that import their siblings by bare name (``import planner``)
 SCRIPT_DIRS = ("tests", "benchmarks")
-PACKAGES = ("torch_mppi", "risk_models", "sim", "train")
-#: package -> the packages of ours it may import (the arrows of docs/DESIGN.md)
+#: the library; the CLI (every argparse definition) stands on all of it
+LIBRARY = ("torch_mppi", "risk_models", "sim", "train")
+PACKAGES = (*LIBRARY, "risk_mppi_cli")
+#: package -> the packages of ours it may import (the arrows of docs/DESIGN.md); nothing of the
+#: library imports the CLI (but from an entry point: :func:`_entry_point_nodes`)
 ALLOWED = {
     "torch_mppi": set(),
     "risk_models": {"torch_mppi"},
     "sim": {"torch_mppi", "risk_models"},
     "train": {"torch_mppi", "risk_models", "sim"},
+    "risk_mppi_cli": {"torch_mppi", "risk_models", "sim", "train"},
 }
 
 
@@ -37,10 +45,30 @@ def _name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
+def _is_main_guard(node: ast.AST) -> bool:
+    """``if __name__ == "__main__":`` (either operand order)."""
+    if not isinstance(node, ast.If) or not isinstance(node.test, ast.Compare):
+        return False
+    t = node.test
+    if len(t.ops) != 1 or not isinstance(t.ops[0], ast.Eq):
+        return False
+    sides = [t.left, t.comparators[0]]
+    return any(isinstance(a, ast.Name) and a.id == "__name__" for a in sides) and any(
+        isinstance(a, ast.Constant) and a.value == "__main__" for a in sides
+    )
+
+
+def _entry_point_nodes(tree: ast.Module) -> set[int]:
+    """``id()`` of every node inside a module-level ``if __name__ == "__main__":`` block (its
+    ``else`` too): the module run as a script, the CLI layer."""
+    return {id(n) for top in tree.body if _is_main_guard(top) for n in ast.walk(top)}
+
+
 @cache
 def _graph():
     """``(modules, edges, private)``: every module of ours, the imports between them (function-local
-    ones included) and every private name taken from another module."""
+    ones included; not those of an entry point, :func:`_entry_point_nodes`) and every private name
+    taken from another module."""
     files = _files()
     modules = {_name(p): p for p in files}
     edges: dict[str, set[str]] = {m: set() for m in modules}
@@ -59,12 +87,14 @@ def _graph():
 
         bound: dict[str, str] = {}  # local name -> one of our modules
         tree = ast.parse(path.read_text(encoding="utf-8"))
+        entry = _entry_point_nodes(tree)
         for node in ast.walk(tree):
+            arrows = edges[me] if id(node) not in entry else set()  # an entry point's imports: no arrow
             if isinstance(node, ast.Import):
                 for a in node.names:
                     target = resolve(a.name)
                     if target:
-                        edges[me].add(target)
+                        arrows.add(target)
                         bound[a.asname or a.name] = target
             elif isinstance(node, ast.ImportFrom):
                 if node.level:
@@ -77,10 +107,10 @@ def _graph():
                 for a in node.names:
                     sub = resolve(f"{source}.{a.name}")
                     if sub:
-                        edges[me].add(sub)
+                        arrows.add(sub)
                         bound[a.asname or a.name] = sub
                     elif src:
-                        edges[me].add(src)
+                        arrows.add(src)
                     if src and a.name.startswith("_") and not a.name.startswith("__") and src != me:
                         private.append(f"{path.relative_to(ROOT)}:{node.lineno}: from {source} import {a.name}")
         for node in ast.walk(tree):
@@ -151,6 +181,55 @@ def test_the_reader_sees_every_file():
     )
     assert "benchmarks.planner_quality" in edges["benchmarks.planner"]  # a sibling script import is resolved
     assert "train.shards" in edges["train.collect"]  # function-local and module-level imports both count
+    assert "risk_mppi_cli.collect" not in edges["train.collect"]  # its `python -m` shim: the CLI layer
+    assert "train.collect" in edges["risk_mppi_cli.collect"]
+
+
+def test_an_entry_point_block_is_told_apart():
+    tree = ast.parse(
+        "import a\n"
+        "def f():\n    import b\n"
+        "if __name__ == '__main__':\n    import c\n    if x:\n        from d import e\n"
+        "else:\n    import g\n"
+        "if '__main__' == __name__:\n    import h\n"
+        "if __name__ != '__main__':\n    import i\n"
+    )
+    entry = _entry_point_nodes(tree)
+    imported = lambda n: [a.name for a in n.names] if isinstance(n, ast.Import) else [n.module]  # noqa: E731
+    names = {
+        x for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)) and id(n) in entry for x in imported(n)
+    }
+    assert names == {"c", "d", "g", "h"}
+
+
+def test_the_library_runs_the_command_line_only_from_entry_points():
+    """The ``python -m`` shims of the library (``train.collect``, ``train.risk``, ``train.logs``,
+    ``train.rescale``, ``sim.experiments.render``, ``risk_models.checkpoint``) forward to the CLI
+    package, from their ``__main__`` block only; no library module defines argparse options."""
+    modules, _, _ = _graph()
+    shims, argparse_users = set(), []
+    for m, path in modules.items():
+        if m.split(".")[0] not in LIBRARY:
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        entry = _entry_point_nodes(tree)
+        for n in ast.walk(tree):
+            if isinstance(n, (ast.Import, ast.ImportFrom)):
+                names = [n.module or ""] if isinstance(n, ast.ImportFrom) else [a.name for a in n.names]
+                if any(x.split(".")[0] == "risk_mppi_cli" for x in names):
+                    assert id(n) in entry, f"{m}:{n.lineno} imports the CLI outside its entry point"
+                    shims.add(m)
+                if "argparse" in names:
+                    argparse_users.append(m)
+    assert argparse_users == []
+    assert {
+        "train.collect",
+        "train.risk",
+        "train.logs",
+        "train.rescale",
+        "sim.experiments.render",
+        "risk_models.checkpoint",
+    } <= shims
 
 
 def test_no_import_cycle_anywhere():

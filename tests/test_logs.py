@@ -331,26 +331,26 @@ def test_no_segment_fits_and_from_arrays_errors():
 
 def test_cli_functions(good_csv, tmp_path, capsys):
     from risk_mppi_cli import describe_error
+    from risk_mppi_cli import import_log as cli
 
-    ap = logs.add_arguments(argparse.ArgumentParser())
+    ap = cli.add_arguments(argparse.ArgumentParser())
     args = ap.parse_args(["--in", str(good_csv), "--out", str(tmp_path / "cli.npz"), "--segment", "5"])
-    assert logs.run(args) == 0
+    assert cli.run(args) == 0
     assert "1 segments of 5 s" in capsys.readouterr().out and (tmp_path / "cli.npz").is_file()
     bad = ap.parse_args(["--in", str(tmp_path / "nope.csv"), "--out", str(tmp_path / "x.npz")])
     with pytest.raises(ValueError) as e:
-        logs.run(bad)
+        cli.run(bad)
     code, line = describe_error(e.value)
     assert code == 2 and "nope.csv" in line
-    assert logs.main(["--in", str(tmp_path / "nope.csv"), "--out", str(tmp_path / "x.npz")]) == 2
+    assert cli.main(["--in", str(tmp_path / "nope.csv"), "--out", str(tmp_path / "x.npz")]) == 2  # python -m train.logs
     assert "nope.csv: cannot read" in capsys.readouterr().err
 
 
-def test_as_a_risk_mppi_subcommand(good_csv, tmp_path, capsys, monkeypatch):
-    """Registered the way the CLI delegates (``DELEGATED["import-log"] = "train.logs"``): bad
-    input is one line on stderr and exit 2."""
+def test_as_a_risk_mppi_subcommand(good_csv, tmp_path, capsys):
+    """``risk-mppi import-log`` (:mod:`risk_mppi_cli.import_log`): bad input is one line on stderr
+    and exit 2."""
     import risk_mppi_cli
 
-    monkeypatch.setitem(risk_mppi_cli.DELEGATED, "import-log", "train.logs")
     assert risk_mppi_cli.main(["import-log", "--in", str(good_csv), "--out", str(tmp_path / "ok.npz")]) == 0
     edit(good_csv, lambda L: set_field(L, 5, col_index(good_csv, "cmd_z"), ""))
     capsys.readouterr()

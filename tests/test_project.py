@@ -23,7 +23,7 @@ def test_version_is_single_sourced():
 
 @pytest.mark.slow
 def test_cli_prints_the_version():
-    r = subprocess.run([sys.executable, str(ROOT / "risk_mppi_cli.py"), "--version"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "risk_mppi_cli", "--version"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0 and r.stdout.strip() == f"risk-mppi {__version__}"
 
 

@@ -23,6 +23,7 @@ from safetensors.torch import save_file
 import train.collect as tc
 from risk_models import Calibrated, FeatureSpec, MLPRisk, QuantileNet, VmaxLinear
 from risk_models.checkpoint import load, metadata_sha256, read_metadata, save, upgrade
+from risk_mppi_cli import collect as collect_cli
 from torch_mppi.trajectory import TrajectoryBatch, min_jerk_coefficients
 from train.risk import train
 
@@ -263,7 +264,7 @@ def test_train_refuses_to_overwrite_without_force(tmp_path):
 
 
 def test_train_cli_has_force(tmp_path, capsys):
-    from train.risk import main
+    from risk_mppi_cli.train import main  # python -m train.risk
 
     data = synthetic(tmp_path / "d.npz")
     out = tmp_path / "out"
@@ -382,7 +383,7 @@ def test_collect_refuses_to_replace_a_foreign_npz_without_force(collected, tmp_p
     with pytest.raises(ValueError, match=r"d\.npz exists.*--force"):
         tc.collect(out, 4, 5, workers=1, shard_size=SHARD, progress=False)
     assert out.read_bytes() == before and not (tmp_path / "d.npz.shards").exists()
-    assert tc.main(["--out", str(out), "--trajectories", "4", "--seed", "5", "--no-progress"]) == 2
+    assert collect_cli.main(["--out", str(out), "--trajectories", "4", "--seed", "5", "--no-progress"]) == 2
     tc.collect(out, 4, 5, workers=1, shard_size=SHARD, progress=False, force=True)
     assert tc.load_dataset(out)["metadata"]["n_requested"] == 4
 

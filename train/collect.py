@@ -52,7 +52,6 @@ shard, :mod:`sim.backends`); the driver alone writes the files, so the data is b
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -89,9 +88,6 @@ __all__ = [
     "save_npz",
     "load_dataset",
     "content_hash",
-    "add_arguments",
-    "run",
-    "main",
     "SCHEMA_VERSION",
 ]
 
@@ -358,144 +354,9 @@ def _merge(path: Path, shards: Path, n_shards: int, config: dict, seed: int) -> 
         raise ValueError(f"cannot write {str(path)!r}: {e.strerror or e}") from None
 
 
-# ---------------------------------------------------------------------------- CLI
-def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``collect`` options to ``parser`` (for registering it as a subcommand)."""
-    parser.add_argument("--out", required=True, help="output .npz (shards go to OUT.shards/)")
-    parser.add_argument(
-        "--trajectories", type=int, default=None, help="number of trajectories to fly (required without --closed-loop)"
-    )
-    parser.add_argument("--seed", required=True, type=int, help="random seed (>= 0)")
-    parser.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help="local worker processes (default min(2, CPU count)); the data does not depend on it",
-    )
-    parser.add_argument(
-        "--shard-size",
-        type=int,
-        default=DEFAULT_SHARD_SIZE,
-        help=f"trajectories per shard file (default {DEFAULT_SHARD_SIZE})",
-    )
-    parser.add_argument(
-        "--batch-size",
-        type=int,
-        default=None,
-        help="vehicles simulated together, one 'group' (default min(512, shard size))",
-    )
-    parser.add_argument("--vehicle", default="crazyflie2", help="vehicle name (sim/params)")
-    parser.add_argument(
-        "--noise", default="default", help="odometry noise table of sim/params/noise.toml, or 'none' (default: default)"
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument(
-        "--force",
-        action="store_true",
-        help="replace an existing OUT that has no shard folder (a dataset from elsewhere)",
-    )
-    g = parser.add_argument_group(
-        "closed-loop collection (--closed-loop; python -m train.closed_loop's doc has the schema)"
-    )
-    g.add_argument(
-        "--closed-loop",
-        action="store_true",
-        help="fly chained receding-horizon segments as the closed loop does (random chains and the risk "
-        "planner on dev courses; replan periods U[0.05, 1] s, latencies U[0, 0.1] s), label per executed window",
-    )
-    g.add_argument("--chain-flights", type=int, default=512, help="random chain flights (default 512)")
-    g.add_argument("--chain-batch", type=int, default=32, help="chain flights simulated together (default 32)")
-    g.add_argument("--chain-plans", type=int, default=24, help="plans per chain flight (default 24)")
-    g.add_argument("--planner-flights", type=int, default=80, help="flights of the risk planner (default 80)")
-    g.add_argument("--laps", type=int, default=1, help="laps per planner flight (default 1)")
-    g.add_argument("--planner-config", choices=("fast", "default", "paper"), default="fast", help="planner preset")
-    g.add_argument("--checkpoint-mlp", default=None, help="the collecting planner's MLP (default: shipped)")
-    from sim.experiments.backends import add_ray_argument
-
-    add_ray_argument(parser)  # one task per shard; the data is the same
-    return parser
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run a parsed ``collect`` command; errors print one line to stderr and return 2."""
-    prog = "risk-mppi collect"
-    try:
-        from sim.experiments.backends import open_ray
-        from sim.sensors import OdometryNoise
-
-        noise = OdometryNoise.none() if args.noise == "none" else OdometryNoise.from_toml(args.noise)
-        if getattr(args, "closed_loop", False):
-            return _run_closed_loop(args, noise, prog)
-        if args.trajectories is None:
-            raise ValueError("--trajectories is required (or pass --closed-loop)")
-        with open_ray(getattr(args, "ray", None)) as backend:  # None: the local pool of --workers
-            path = collect(
-                args.out,
-                args.trajectories,
-                args.seed,
-                workers=args.workers,
-                shard_size=args.shard_size,
-                progress=not args.no_progress,
-                vehicle=args.vehicle,
-                noise=noise,
-                batch_size=args.batch_size,
-                force=bool(getattr(args, "force", False)),
-                backend=backend,
-            )
-    except (ValueError, TypeError, OSError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted; finished shards are kept, rerun the same command to resume", file=sys.stderr)
-        return 130
-    meta = load_dataset(path)["metadata"]
-    print(f"wrote {path}: {meta['n_trajectories']} trajectories ({meta['n_diverged']} diverged and dropped)")
-    return 0
-
-
-def _run_closed_loop(args, noise, prog: str) -> int:
-    """``collect --closed-loop``: :func:`train.closed_loop.collect_closed_loop` (errors as in :func:`run`)."""
-    from sim.experiments.backends import open_ray
-    from train.closed_loop import collect_closed_loop
-
-    with open_ray(getattr(args, "ray", None)) as backend:
-        path = collect_closed_loop(
-            args.out,
-            args.seed,
-            chain_flights=args.chain_flights,
-            chain_batch=args.chain_batch,
-            chain_plans=args.chain_plans,
-            planner_flights=args.planner_flights,
-            laps=args.laps,
-            preset=args.planner_config,
-            checkpoint=args.checkpoint_mlp,
-            workers=args.workers,
-            progress=not args.no_progress,
-            vehicle=args.vehicle,
-            noise=noise,
-            force=bool(getattr(args, "force", False)),
-            backend=backend,
-        )
-    meta = load_dataset(path)["metadata"]
-    print(
-        f"wrote {path}: {meta['n_segments']} executed segments from {meta['n_flights']} flights "
-        f"({meta['n_chain_segments']} chain, {meta['n_planner_segments']} planner)"
-    )
-    return 0
-
-
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def main(argv=None) -> int:
-    """``python -m train.collect`` / ``risk-mppi collect`` entry point; returns the exit code."""
-    parser = add_arguments(_OneLineParser(prog="risk-mppi collect", description=__doc__.split("\n\n")[0]))
-    return run(parser.parse_args(argv))
-
-
 if __name__ == "__main__":
-    from train.collect import main as _main  # so worker processes pickle train.collect, not __main__
+    # the command line lives in risk_mppi_cli; it imports train.collect itself, so worker
+    # processes pickle train.collect, not __main__
+    from risk_mppi_cli.collect import main
 
-    sys.exit(_main())
+    sys.exit(main())

@@ -88,7 +88,6 @@ CLI prints it and exits 2.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -120,9 +119,6 @@ __all__ = [
     "MIN_RATE",
     "GAP_PERIODS",
     "SCHEMA_VERSION",
-    "add_arguments",
-    "run",
-    "main",
 ]
 
 SCHEMA_VERSION = 3  # 2: d_window_directed; 3: the per-time label d_window_t (issue 28)
@@ -661,120 +657,7 @@ def check_sample_dataset(data: dict, path="dataset", min_segments: int = 50) -> 
     return data
 
 
-# ---------------------------------------------------------------------------- CLI
-def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``import-log`` options to ``parser`` (for registering it as a subcommand)."""
-    from train import log_formats  # light: its readers import pyulog / rosbags only when used
+if __name__ == "__main__":  # the command line lives in risk_mppi_cli
+    from risk_mppi_cli.import_log import main
 
-    parser.add_argument(
-        "--in",
-        dest="input",
-        required=True,
-        metavar="LOG",
-        help="flight log: a CSV (columns: see python -m train.logs --help), a PX4 .ulg, a ROS 2 bag "
-        "(folder, .db3 or .mcap) or a ROS 1 .bag",
-    )
-    parser.add_argument(
-        "--format",
-        choices=log_formats.FORMATS,
-        default=None,
-        help="the log's format (default: detected from its content)",
-    )
-    parser.add_argument(
-        "--commanded-topic",
-        default=None,
-        help="topic of the commanded path (ULog default: trajectory_setpoint; a ROS bag: required, "
-        "nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped or PointStamped, "
-        "trajectory_msgs/msg/MultiDOFJointTrajectory)",
-    )
-    parser.add_argument(
-        "--actual-topic",
-        default=None,
-        help="topic of the measured position (ULog default: vehicle_local_position; a ROS bag: "
-        "required, Odometry, PoseStamped or PointStamped)",
-    )
-    parser.add_argument(
-        "--time",
-        choices=("header", "receive"),
-        default="header",
-        help="ROS bags: message time from header.stamp (default) or the bag's receive time",
-    )
-    parser.add_argument(
-        "--instance",
-        type=int,
-        default=0,
-        help="ULog: the instance (multi_id) of the actual topic (default 0); the commanded one is instance 0",
-    )
-    parser.add_argument("--out", required=True, help="output dataset (.npz), the schema of `risk-mppi collect`")
-    parser.add_argument(
-        "--segment", type=float, default=None, help="segment length [s] (default: the planner's horizon, 5 s)"
-    )
-    parser.add_argument(
-        "--stride",
-        type=float,
-        default=None,
-        help="time [s] between segment starts (default: the segment length, no overlap)",
-    )
-    parser.add_argument(
-        "--vehicle",
-        default=None,
-        help="vehicle name stored in the dataset, the checkpoints' prefix in `risk-mppi train` "
-        "(default: the log file's stem or the bag folder's name, other characters than letters, digits, "
-        "'_', '.', '-' replaced by '_')",
-    )
-    parser.add_argument("--force", action="store_true", help="replace an existing --out dataset")
-    return parser
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run a parsed ``import-log`` command. Bad input raises ValueError with one line (the CLI
-    prints it and exits 2)."""
-    path = import_log(
-        args.input,
-        args.out,
-        segment=args.segment,
-        stride=args.stride,
-        vehicle=getattr(args, "vehicle", None),
-        force=bool(getattr(args, "force", False)),
-        format=getattr(args, "format", None),
-        commanded_topic=getattr(args, "commanded_topic", None),
-        actual_topic=getattr(args, "actual_topic", None),
-        time=getattr(args, "time", "header"),
-        instance=getattr(args, "instance", 0),
-    )
-    with np.load(path, allow_pickle=False) as z:
-        meta = json.loads(str(z["metadata"]))
-    stem = Path(args.input).name if Path(args.input).is_dir() else Path(args.input).stem
-    if getattr(args, "vehicle", None) is None and meta["vehicle"] != stem:
-        print(f"note: vehicle name {meta['vehicle']!r} (from the file name; --vehicle to choose)", file=sys.stderr)
-    actual = meta.get("topics", {}).get("actual", {})
-    if len(actual.get("instances", ())) > 1:
-        print(
-            f"note: {actual['topic']} has instances {actual['instances']}; read instance {actual['instance']} "
-            f"(--instance to choose)",
-            file=sys.stderr,
-        )
-    print(
-        f"wrote {path}: {meta['n_segments']} segments of {meta['segment_s']:g} s from {meta['n_pieces']} "
-        f"contiguous piece(s) at {meta['rate_hz']:.4g} Hz ({meta['format']})"
-    )
-    return 0
-
-
-def main(argv=None) -> int:
-    """``python -m train.logs`` entry point; returns the exit code (2 on bad input)."""
-    parser = add_arguments(
-        argparse.ArgumentParser(
-            prog="python -m train.logs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-        )
-    )
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except ValueError as e:
-        print(f"{parser.prog}: error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
     sys.exit(main())

@@ -13,7 +13,6 @@ calibration part), so the two models are calibrated on the same windows for the 
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import numpy as np
@@ -25,7 +24,7 @@ from risk_models.fit import dataset_hash, predict, split_by_group
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
-__all__ = ["rescale", "main"]
+__all__ = ["rescale"]
 
 
 def rescale(data_path, base, out, alpha: float = 0.05, seed: int = 0) -> dict:
@@ -67,25 +66,7 @@ def rescale(data_path, base, out, alpha: float = 0.05, seed: int = 0) -> dict:
     return record
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m train.rescale", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True, nargs="+", help="closed-loop collections (as risk-mppi train)")
-    ap.add_argument("--base", default="checkpoints/crazyflie2_mlp_paper")
-    ap.add_argument("--out", default="checkpoints/crazyflie2_mlp_rescaled")
-    ap.add_argument("--alpha", type=float, default=0.05)
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
-    try:
-        rec = rescale(args.data, args.base, args.out, args.alpha, args.seed)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"{ap.prog}: error: {e}", file=sys.stderr)
-        return 2
-    print(
-        f"factor {rec['factor']:.3f}: test coverage {rec['test_coverage']:.3f} on {rec['n_test']} planner "
-        f"windows, mean bound {rec['test_mean_bound_m'] * 100:.2f} cm; wrote {args.out}"
-    )
-    return 0
+if __name__ == "__main__":  # the command line lives in risk_mppi_cli
+    from risk_mppi_cli.rescale import main
 
-
-if __name__ == "__main__":
     sys.exit(main())

@@ -43,7 +43,6 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -66,7 +65,7 @@ from train.logs import SAMPLE_ARRAYS, check_real_finite, check_sample_dataset
 from train.logs import planner_features as _sample_features
 from train.tube import TUBE_MODELS, train_tubes
 
-__all__ = ["train", "add_arguments", "run", "main", "LABEL_CHOICES"]
+__all__ = ["train", "LABEL_CHOICES"]
 
 #: ``--label``: the short names of :data:`risk_models.hausdorff.LABELS`
 LABEL_CHOICES = {"window": "window_directed", "paper": "paper_symmetric"}
@@ -522,63 +521,7 @@ def _log_summary(log, metrics: dict, out: Path, vehicle: str) -> None:
     )
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--data",
-        required=True,
-        nargs="+",
-        help="dataset(s) from `risk-mppi collect` (.npz); several of one kind are trained on together "
-        "(e.g. two rounds of `collect --closed-loop`), each file's flights kept apart",
-    )
-    p.add_argument("--out", default="checkpoints", help="folder for the checkpoints and metrics")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--alpha", type=float, default=0.05, help="conformal miscoverage level")
-    p.add_argument("--resplits", type=int, default=5, help="calibration/test resplits for the coverage spread")
-    p.add_argument("--max-epochs", type=int, default=300)
-    p.add_argument("--vehicle", default=None, help="name prefix of the checkpoints (default: from the dataset)")
-    p.add_argument("--force", action="store_true", help="overwrite existing checkpoints, metrics and figure in --out")
-    p.add_argument(
-        "--label",
-        choices=tuple(LABEL_CHOICES),
-        default="window",
-        help="what the bound covers: window (default: the directed distance from the flown trajectory to the "
-        "commanded path, what keeps the vehicle out of obstacles) or paper (the paper's symmetric Hausdorff "
-        "distance, for its Fig. 3b)",
-    )
+if __name__ == "__main__":  # the command line lives in risk_mppi_cli
+    from risk_mppi_cli.train import main
 
-
-def run(args) -> int:
-    if not 0 < validate.number(args.alpha, "--alpha") < 1:
-        validate.fail("--alpha", "in (0, 1)", args.alpha)
-    validate.integer(args.resplits, "--resplits", min=0, max=1000)
-    validate.integer(args.max_epochs, "--max-epochs", min=1, max=100_000)
-    validate.integer(args.seed, "--seed", min=0, max=2**32 - 1)
-    train(
-        args.data,
-        args.out,
-        seed=args.seed,
-        alpha=args.alpha,
-        resplits=args.resplits,
-        vehicle=args.vehicle,
-        max_epochs=args.max_epochs,
-        force=bool(getattr(args, "force", False)),
-        label=LABEL_CHOICES[getattr(args, "label", "window")],
-    )
-    return 0
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m train.risk", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    add_arguments(ap)
-    args = ap.parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, FileNotFoundError) as e:  # bad input: one line, exit 2 (as risk-mppi train)
-        print(f"{ap.prog}: error: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
     sys.exit(main())

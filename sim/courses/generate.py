@@ -73,7 +73,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from risk_models.files import write_bytes_atomic, write_text_atomic
+from risk_models.files import write_text_atomic
 from torch_mppi import validate
 from torch_mppi.fields import FieldOptions
 
@@ -91,8 +91,6 @@ __all__ = [
     "generate_course",
     "suite_courses",
     "route_search",
-    "add_arguments",
-    "run",
 ]
 
 GENERATOR_VERSION = 1
@@ -255,51 +253,6 @@ def suite_courses(
         for f in families
         for i in range(k)
     ]
-
-
-# ============================================================================ CLI glue
-def add_arguments(parser) -> None:
-    """Sub-commands ``generate``, ``list`` and ``plot`` of ``risk-mppi courses``."""
-    sub = parser.add_subparsers(dest="courses_command", required=True)
-    g = sub.add_parser("generate", help="generate one course TOML")
-    g.add_argument("--family", required=True, help=f"one of {', '.join(FAMILIES)}")
-    g.add_argument("--seed", type=int, required=True, help="integer >= 0")
-    g.add_argument("--difficulty", type=float, default=0.5, help="in [0, 1] (default 0.5)")
-    g.add_argument("--out", required=True, help="output .toml path")
-    sub.add_parser("list", help="families and suite seed ranges")
-    p = sub.add_parser("plot", help="draw a course top-down")
-    p.add_argument("path", help="course name or .toml path")
-    p.add_argument("--out", required=True, help="output image (.png, .pdf, .svg)")
-
-
-def run(args) -> int:
-    """Run the ``courses`` sub-command in ``args``; ValueError (one line) on bad input."""
-    cmd = args.courses_command
-    if cmd == "generate":
-        doc = generate(args.family, args.seed, args.difficulty)
-        path = write_course(doc, args.out)
-        print(
-            f"wrote {path}: {doc['name']}, {len(doc['obstacles'])} obstacles, "
-            f"{len(doc['laps']['goals'])} goals, {len(doc.get('regions', []))} passages"
-        )
-        return 0
-    if cmd == "list":
-        for f in FAMILIES:
-            print(f"{f:9s} {FAMILY_DESCRIPTIONS[f]}")
-        for s, r in SUITES.items():
-            print(f"suite {s}: seeds {r.start}..{r.stop - 1}")
-        return 0
-    if cmd == "plot":
-        from sim.courses import load, plot_course
-
-        course = load(args.path)
-        ax = plot_course(course)
-        buf = io.BytesIO()
-        fmt = Path(args.out).suffix.lstrip(".").lower() or "png"
-        ax.figure.savefig(buf, format=fmt, dpi=120)
-        print(f"wrote {write_bytes_atomic(args.out, buf.getvalue())}")
-        return 0
-    raise ValueError(f"unknown courses command {cmd!r}")
 
 
 # ============================================================================ internals

@@ -55,9 +55,7 @@ __all__ = [
     "CONNECT_TIMEOUT_S",
     "single_threaded_env",
     "exit_with_parent",
-    "add_ray_argument",
     "open_ray",
-    "RAY_HELP",
     "fan_out",
 ]
 
@@ -441,18 +439,6 @@ class RayBackend:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-RAY_HELP = (
-    "run the tasks on a Ray cluster: 'auto' (default; RAY_ADDRESS, or a new local instance), HOST:PORT "
-    "or ray://HOST:PORT (needs the ray extra); --workers then does not apply"
-)
-
-
-def add_ray_argument(parser) -> None:
-    """``--ray [ADDRESS]`` on an argparse parser (``args.ray``: None, or the address; bare ``--ray``
-    means ``auto``): the one spelling of the flag for ``collect``, ``evaluate`` and ``benchmark``."""
-    parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS", help=RAY_HELP)
 
 
 @contextlib.contextmanager

@@ -36,7 +36,6 @@ atomically (temporary file + rename).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import math
 import os
@@ -63,8 +62,6 @@ __all__ = [
     "project",
     "render_video",
     "vehicle_scale",
-    "add_arguments",
-    "run",
     "VEHICLE_RGBA",
     "MARKER_RGBA",
 ]
@@ -649,38 +646,7 @@ def render_video(
     }
 
 
-# ---------------------------------------------------------------------------- CLI
-def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The ``risk-mppi render`` arguments."""
-    p.add_argument("--results", required=True, help="output folder of `risk-mppi evaluate` / `risk-mppi demo`")
-    p.add_argument("--planner", default="risk", help="which planner's flight (default: risk)")
-    p.add_argument("--lap", type=int, default=None, help="lap index as in results.json (default: the last lap)")
-    p.add_argument("--out", default=None, help="video file, .mp4 or .gif (default: DIR/flight_<planner>.mp4)")
-    p.add_argument("--camera", choices=CAMERAS, default="follow", help="follow (default), top or free")
-    p.add_argument(
-        "--fps", type=float, default=None, help="frames per second of run time (default 30 for .mp4, 25 for .gif)"
-    )
-    p.add_argument("--width", type=int, default=640, help="frame width [px] (default 640)")
-    p.add_argument("--height", type=int, default=480, help="frame height [px] (default 480)")
-    return p
+if __name__ == "__main__":  # pragma: no cover - the command line lives in risk_mppi_cli
+    from risk_mppi_cli.render import main
 
-
-def run(args: argparse.Namespace) -> int:
-    """``risk-mppi render``: one line on success; a missing OpenGL is one line on stderr, exit 1."""
-    flight = load_flight(args.results, args.planner, args.lap)
-    out = Path(args.out) if args.out else Path(args.results) / f"flight_{args.planner}.mp4"
-    try:
-        info = render_video(flight, out, fps=args.fps, camera=args.camera, width=args.width, height=args.height)
-    except NoOpenGLError as e:
-        print(f"risk-mppi render: error: {e}", file=sys.stderr)
-        return 1
-    print(
-        f"wrote {info['path']}: {args.planner}, lap {flight.lap}, {info['frames']} frames "
-        f"({info['seconds']:.1f} s at {info['fps']:g} fps, {info['width']} x {info['height']}, "
-        f"{len(flight.collision_t)} collision(s))"
-    )
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(run(add_arguments(argparse.ArgumentParser(prog="risk-mppi render")).parse_args()))
+    sys.exit(main())

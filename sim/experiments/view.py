@@ -715,18 +715,47 @@ def bounded_ctrl_c(grace_s: float):
         signal.signal(signal.SIGINT, previous)
 
 
-def run(args) -> int:
-    """``risk-mppi view``: exit 0 on Ctrl-C (the process within ``SHUTDOWN_GRACE_S``); bad input
-    raises ValueError (the CLI: one line, exit 2). From Python, use :func:`serve`."""
+def run(
+    course,
+    planner: str = "risk",
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    speed: float = 1.0,
+    seed: int = 0,
+    planner_config: str | None = None,
+    replan_period: float = 1.0,
+    samples: int = 96,
+    laps: int | None = None,
+    lighting: str = "full",
+) -> int:
+    """``risk-mppi view``: serve the live view of ``course`` (a name from sim/courses/ or a path to
+    a course TOML), ``planner`` flying the first lap, until Ctrl-C (exit 0, the process within
+    ``SHUTDOWN_GRACE_S``) or ``laps`` laps. ``planner_config``: a preset name
+    (:data:`sim.experiments.planners.PLANNER_PRESETS`, default ``DEFAULT_PRESET``); ``samples``:
+    sampled trajectories drawn per plan; the other arguments as :func:`serve`'s. Bad input raises
+    ValueError (the CLI: one line, exit 2). With planners of your own, use :func:`serve`."""
     with bounded_ctrl_c(SHUTDOWN_GRACE_S):
         try:
-            return _run(args)
+            return _run(
+                course,
+                planner,
+                host=host,
+                port=port,
+                speed=speed,
+                seed=seed,
+                planner_config=planner_config,
+                replan_period=replan_period,
+                shown=samples,
+                laps=laps,
+                lighting=lighting,
+            )
         except KeyboardInterrupt:
             print("risk-mppi view: stopped", file=sys.stderr)
             return 0
 
 
-def _run(args) -> int:
+def _run(course, planner: str, *, host, port, speed, seed, planner_config, replan_period, shown, laps, lighting) -> int:
     try:
         import viser  # noqa: F401 - checked before anything is built
     except ImportError:
@@ -736,13 +765,13 @@ def _run(args) -> int:
     from ..courses import load
     from ..vehicle import load_vehicle
     from .closed_loop import ClosedLoopConfig, check_timing
-    from .planners import PLANNERS, make_planner, planner_preset
+    from .planners import DEFAULT_PRESET, PLANNERS, make_planner, planner_preset
 
     torch.set_num_threads(1)
-    course = load(args.course)
-    config = planner_preset(args.planner_config).for_vehicle(load_vehicle())
+    course = load(course)
+    config = planner_preset(DEFAULT_PRESET if planner_config is None else planner_config).for_vehicle(load_vehicle())
     build = lambda name: make_planner(name, course, config)  # noqa: E731
-    loop = ClosedLoopConfig(replan_period=args.replan_period)
+    loop = ClosedLoopConfig(replan_period=replan_period)
     # the loop's timing rules, before the server starts
     check_timing(
         loop.replan_period,
@@ -751,9 +780,9 @@ def _run(args) -> int:
         config.horizon,
         {"replan_period": "--replan-period"},
     )
-    if not is_loopback(args.host):
+    if not is_loopback(host):
         print(
-            f"risk-mppi: warning: --host {args.host} is not a loopback address: anyone who can reach it "
+            f"risk-mppi: warning: --host {host} is not a loopback address: anyone who can reach it "
             "can watch and control this view",
             file=sys.stderr,
         )
@@ -765,14 +794,14 @@ def _run(args) -> int:
         course,
         build,
         PLANNERS,
-        args.planner,
+        planner,
         loop,
-        host=args.host,
-        port=args.port,
-        speed=args.speed,
-        seed=args.seed,
-        shown=args.samples,
-        laps=args.laps,
-        lighting=args.lighting,
+        host=host,
+        port=port,
+        speed=speed,
+        seed=seed,
+        shown=shown,
+        laps=laps,
+        lighting=lighting,
         ready=ready,
     )
