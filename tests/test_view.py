@@ -584,8 +584,8 @@ sys.path.insert(0, {root!r})
 from sim.experiments import view
 threading.Thread(target=lambda: time.sleep(600)).start()  # not a daemon: exit would wait for it
 with view.bounded_ctrl_c(0.5):
-    print("ready", flush=True)
-    try:
+    try:  # "ready" inside the try: the test's Ctrl-C may come before print returns
+        print("ready", flush=True)
         time.sleep(600)
     except KeyboardInterrupt:
         print("interrupted", flush=True)
