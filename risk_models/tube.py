@@ -35,7 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from torch_mppi import validate
-from torch_mppi.estimator import RiskEstimator, as_estimator
+from torch_mppi.estimator import RiskEstimator
 from torch_mppi.safety import interpolation_matrix
 from torch_mppi.samples import PlanContext
 from torch_mppi.trajectory import TrajectoryBatch
@@ -53,7 +53,7 @@ DEFAULT_KNOTS = (0.0, 0.1, 0.2, 0.4, 0.7, 1.1)
 
 def is_tube(estimator) -> bool:
     """Whether ``estimator``'s bound is time-varying (module doc)."""
-    return as_estimator(estimator, "estimator").tube
+    return isinstance(estimator, RiskEstimator) and estimator.tube
 
 
 def _knots(knots) -> tuple[float, ...]:

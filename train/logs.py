@@ -100,7 +100,7 @@ from pathlib import Path
 import numpy as np
 
 from torch_mppi import validate
-from torch_mppi.estimator import as_estimator
+from torch_mppi.estimator import RiskEstimator
 from train.log_timing import GAP_PERIODS, MIN_RATE, RATE_SLACK, pieces, piecewise_derivative
 
 __all__ = [
@@ -552,8 +552,8 @@ def require_arrays(data: dict, models, data_path="dataset") -> None:
     provides every sample array (sampled from the splines)."""
     spline = "coefficients" in data and "T" in data
     for m in models:
-        est = None if isinstance(m, str) else as_estimator(m, "models[]")
-        kind = m if est is None else est.kind
+        est = m if isinstance(m, RiskEstimator) else None
+        kind = m if isinstance(m, str) else (est.kind if est is not None else type(m).__name__)
         needs = None if est is None else est.needs
         needs = tuple(needs) if needs is not None else NEEDS.get(kind, SAMPLE_ARRAYS)
         for name in needs:

@@ -410,6 +410,11 @@ class Period:
         )
 
 
+def _fresh_watch() -> dict:
+    """What a watched run keeps of one period until :meth:`_Flight.period` hands it on."""
+    return {"records": [], "plan": None, "latency_ms": None, "taken_over": False}
+
+
 def _period_columns(rec: Recording, offset: float) -> dict[str, np.ndarray]:
     """One period's record samples of vehicle 0 as the lap's columns (times on the run's clock;
     ``goal`` and ``lap`` to be filled)."""
@@ -519,7 +524,7 @@ class _Flight:
     ):
         self.course, self.config, self.seed, self.on_lap = course, config, seed, on_lap
         self.watched = watched  # keep what a Period shows: the plans' samples, the flown records
-        self.watch: dict = {"records": [], "plan": None, "latency_ms": None, "taken_over": False}
+        self.watch = _fresh_watch()
         self.sim = QuadrotorBatch(
             1,
             vehicle=config.vehicle,
@@ -766,7 +771,7 @@ class _Flight:
 
     def period(self) -> Period:
         """What was flown and planned since the last call (a watched run only), then forgotten."""
-        w, self.watch = self.watch, {"records": [], "plan": None, "latency_ms": None, "taken_over": False}
+        w, self.watch = self.watch, _fresh_watch()
         seg = self.segment
         return Period.from_records(
             w["records"],
