@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     from risk_models.files import write_json_atomic, write_text_atomic
     from sim.courses import load
     from sim.experiments.evaluate import evaluate
-    from sim.experiments.planners import planner_preset
+    from sim.loop.planners import planner_preset
 
     courses, planners = args.courses.split(","), args.planners.split(",")
     out = Path(args.out)

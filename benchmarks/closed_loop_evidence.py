@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from risk_models.files import write_json_atomic
-from sim.experiments.laps import covered_windows
-from sim.experiments.stats import proportion
+from sim.loop.laps import covered_windows
+from sim.loop.stats import proportion
 
 
 def _plans(segments: list[dict]) -> list[dict]:

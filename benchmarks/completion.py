@@ -1,6 +1,6 @@
 """Lap completion benchmark for issue #9, "A planner that gets there" (JSON output; never a timed test).
 
-Flies ``risk``, ``no-risk`` and ``vmax-linear`` (:func:`sim.experiments.planners.make_planner` with
+Flies ``risk``, ``no-risk`` and ``vmax-linear`` (:func:`sim.loop.planners.make_planner` with
 ``PlannerConfig()``, i.e. the geodesic goal distance, warm-start candidates, the graded obstacle
 term, recovery and the stop-clearance rule) in the closed loop on
 
@@ -44,8 +44,8 @@ import torch
 
 from risk_models.files import write_json_atomic
 from sim.courses import load
-from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
-from sim.experiments.planners import make_planner
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.planners import make_planner
 from torch_mppi import tune_allocator
 from torch_mppi.planner import PlannerConfig
 
@@ -68,7 +68,7 @@ def forest_courses(n: int, split: str, difficulty: float, first: int = 0):
 
 
 def _summed(laps, attr: str) -> dict:
-    """The per-lap counts ``attr`` of ``laps`` (:class:`sim.experiments.closed_loop.LapMetrics`), added up."""
+    """The per-lap counts ``attr`` of ``laps`` (:class:`sim.loop.closed_loop.LapMetrics`), added up."""
     total: Counter = Counter()
     for lap in laps:
         total.update(getattr(lap, attr))
@@ -80,13 +80,13 @@ def fly(
 ) -> dict:
     """One closed-loop run of ``planner_name`` on ``course``: the row of the JSON.
 
-    The plan counts come from the closed loop's lap records (:class:`sim.experiments.closed_loop.LapMetrics`:
+    The plan counts come from the closed loop's lap records (:class:`sim.loop.closed_loop.LapMetrics`:
     ``warm_start_wins``, ``recovery_entered`` / ``recovery_rescued``, ``infeasible_plans``,
     ``plans``), collected as each lap ends, so a run that ends in an error (e.g. an unreachable
     goal) still reports the laps it finished. ``planner_infeasible`` counts the plans the planner
     flagged infeasible: the lap's infeasible plans less the unplannable ones (no PlanResult, so
     not in ``warm_start_wins``). A lap is clean as the closed loop defines it
-    (:attr:`LapMetrics.clean <sim.experiments.closed_loop.LapMetrics>`: completed, no stall, no collision).
+    (:attr:`LapMetrics.clean <sim.loop.closed_loop.LapMetrics>`: completed, no stall, no collision).
     """
     planner = make_planner(planner_name, course, config, vehicle="crazyflie2")
     finished: list = []  # LapMetrics of every lap that ended

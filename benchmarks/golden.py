@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from sim.courses import load
-from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
-from sim.experiments.planners import PLANNERS, make_planner
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.planners import PLANNERS, make_planner
 from torch_mppi.planner import PlannerConfig
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -3,9 +3,9 @@
 ``A`` and ``B`` are ``risk-mppi benchmark`` output folders over the same courses and noise seeds
 (e.g. ``--planner-config default`` vs ``fast``, or ``--calibration static`` vs ``adaptive``). Per
 planner flown in both: collisions and laps in each, the rate ratio B / A with its exact
-conditional interval (:func:`sim.experiments.stats.rate_ratio`), the per-course differences in collisions,
+conditional interval (:func:`sim.loop.stats.rate_ratio`), the per-course differences in collisions,
 and the median per-course ratio of mean completed-lap times B / A with a bootstrap interval over
-courses (:func:`sim.experiments.stats.bootstrap_ratio`); the in-flight coverage of each.
+courses (:func:`sim.loop.stats.bootstrap_ratio`); the in-flight coverage of each.
 
 Usage::
 
@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from risk_models.files import write_json_atomic
-from sim.experiments import stats
+from sim.loop import stats
 from torch_mppi import tune_allocator
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -38,10 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from risk_models.files import write_json_atomic
-from sim.experiments.closed_loop import ClosedLoopConfig
-from sim.experiments.laps import coverage
-from sim.experiments.planners import planner_preset
 from sim.experiments.suite import run_suite
+from sim.loop.closed_loop import ClosedLoopConfig
+from sim.loop.laps import coverage
+from sim.loop.planners import planner_preset
 from torch_mppi import tune_allocator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,12 +50,12 @@ ROOT = Path(__file__).resolve().parents[1]
 def _total(agg: dict, rows: list[dict]) -> dict:
     """One planner's totals over the period's courses.
 
-    ``agg`` is the planner's block of the suite aggregate (:func:`sim.experiments.stats.aggregate`, as
+    ``agg`` is the planner's block of the suite aggregate (:func:`sim.loop.stats.aggregate`, as
     ``run_suite`` wrote it): laps flown / completed / clean, collisions, stalls, mean lap time of
     the completed and of the clean laps, the deepest penetration. ``rows`` are the planner's
     per-course ``results.json`` summaries, for what the aggregate does not hold: plans and late
     plans (summed), the in-flight coverage pooled over every executed plan (the window label,
-    :func:`sim.experiments.laps.coverage`; v0.3's per-segment symmetric one as
+    :func:`sim.loop.laps.coverage`; v0.3's per-segment symmetric one as
     ``coverage_window_symmetric``; the aggregate has the means over courses), the segment count
     and the median over courses of the median planner latency.
     """

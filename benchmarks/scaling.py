@@ -1,4 +1,4 @@
-"""Scale-out of ``collect`` and ``evaluate`` over the execution backends (:mod:`sim.experiments.backends`) -> JSON.
+"""Scale-out of ``collect`` and ``evaluate`` over the execution backends (:mod:`sim.loop.backends`) -> JSON.
 
     nice -n 10 .venv/bin/python benchmarks/scaling.py [--out benchmarks/results/scaling.json]
         [--trajectories 64] [--shard-size 16] [--course tests/data/small_loop.toml] [--laps 1]
@@ -43,7 +43,7 @@ def _backend(mode: str, timings: dict):
         return None, int(k)
     import ray
 
-    from sim.experiments.backends import RayBackend
+    from sim.loop.backends import RayBackend
 
     t0 = time.perf_counter()
     ray.init(
@@ -94,9 +94,9 @@ def run_collect(mode: str, args, tmp: Path) -> dict:
 
 def run_evaluate(mode: str, args, tmp: Path) -> dict:
     from sim.courses import load
-    from sim.experiments.closed_loop import ClosedLoopConfig
     from sim.experiments.evaluate import evaluate
     from sim.experiments.report import without_timing
+    from sim.loop.closed_loop import ClosedLoopConfig
     from torch_mppi.planner import PlannerConfig
 
     row = {"mode": mode}

@@ -3,7 +3,7 @@ calibration (issue #14; JSON output, never a timed test).
 
 For every disturbance in ``--disturbances`` (default: ``none`` and every table of
 ``sim/params/disturbances.toml``) and every calibration in ``--calibrations`` (default
-``static,adaptive``), flies the ``risk`` planner (:func:`sim.experiments.planners.make_planner`, shipped
+``static,adaptive``), flies the ``risk`` planner (:func:`sim.loop.planners.make_planner`, shipped
 checkpoint, ``PlannerConfig()``; ``--n-iter`` lowers its MPPI iterations for a quick run) on each
 course of ``--courses`` (default ``paper_sim``) for ``--laps`` laps in the paused closed loop
 (``ClosedLoopConfig(disturbance=..., calibration=...)``), the same ``--seed`` in every cell (paired
@@ -45,8 +45,8 @@ from risk_models.files import write_json_atomic
 from sim.courses import load
 from sim.courses.generate import generate_course, suite_courses
 from sim.disturbances import DISTURBANCES
-from sim.experiments.closed_loop import CALIBRATIONS, ClosedLoopConfig, run_closed_loop
-from sim.experiments.planners import make_planner, planner_preset
+from sim.loop.closed_loop import CALIBRATIONS, ClosedLoopConfig, run_closed_loop
+from sim.loop.planners import make_planner, planner_preset
 from sim.vehicle import load_vehicle
 from torch_mppi import tune_allocator
 
@@ -60,7 +60,7 @@ def _mean(xs) -> float | None:
 
 def _inside(segments: list) -> list[int]:
     """``[plans whose window stayed inside its bound, plans]`` (a plan cut by a lap counted once)."""
-    from sim.experiments.laps import covered_windows
+    from sim.loop.laps import covered_windows
 
     c = covered_windows(segments, "d_window_directed", True)
     return [int(sum(c)), len(c)]

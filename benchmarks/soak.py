@@ -1,7 +1,7 @@
 """Soak test (issue #12): fly many laps in one process and watch for leaks.
 
 Flies ``--laps`` laps of ``--course`` with one planner (default ``risk``: the shipped MLP risk
-checkpoint in the cost), one :func:`sim.experiments.closed_loop.run_closed_loop` call per lap (a fresh
+checkpoint in the cost), one :func:`sim.loop.closed_loop.run_closed_loop` call per lap (a fresh
 simulator each lap, the same planner throughout; each lap's result is dropped), and after every
 lap samples the process's resident set size (``VmRSS``) and its open file descriptors
 (``/proc/self/fd``), after a ``gc.collect()``. Neither may grow beyond noise: the report gives
@@ -95,8 +95,8 @@ def main(argv=None) -> int:
 
     from risk_models.files import write_json_atomic
     from sim import courses
-    from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
-    from sim.experiments.planners import make_planner
+    from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+    from sim.loop.planners import make_planner
 
     torch.set_num_threads(args.threads)
     course = courses.load(args.course)

@@ -45,8 +45,8 @@ def main(argv=None) -> int:
     import torch
 
     from risk_models.files import write_json_atomic
-    from sim.experiments.closed_loop import ClosedLoopConfig
     from sim.experiments.suite import run_suite
+    from sim.loop.closed_loop import ClosedLoopConfig
 
     torch.set_num_threads(1)
     families = [f for f in args.families.split(",") if f]

@@ -24,7 +24,7 @@ import torch
 import risk_models
 from risk_models.files import write_json_atomic
 from risk_models.fit import predict, split_by_group
-from sim.experiments.stats import proportion
+from sim.loop.stats import proportion
 from torch_mppi.planner import PlannerConfig
 from train.risk import concatenate, load_dataset
 

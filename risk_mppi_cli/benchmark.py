@@ -65,10 +65,10 @@ def run(args) -> int:
     check_out(args)
     import torch
 
-    from sim.experiments.backends import open_ray
     from sim.experiments.outdir import lock_output_dir
-    from sim.experiments.planners import planner_preset
     from sim.experiments.suite import run_suite
+    from sim.loop.backends import open_ray
+    from sim.loop.planners import planner_preset
 
     torch.set_num_threads(1)
     loop = loop_config(args)

@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from train.collect import collect, load_dataset
 
     try:
-        from sim.experiments.backends import open_ray
+        from sim.loop.backends import open_ray
         from sim.sensors import OdometryNoise
 
         noise = OdometryNoise.none() if args.noise == "none" else OdometryNoise.from_toml(args.noise)
@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_closed_loop(args, noise) -> int:
     """``collect --closed-loop``: :func:`train.closed_loop.collect_closed_loop` (errors as in :func:`run`)."""
-    from sim.experiments.backends import open_ray
+    from sim.loop.backends import open_ray
     from train.closed_loop import collect_closed_loop
     from train.collect import load_dataset
 

@@ -40,8 +40,8 @@ DEMO_UPGRADE_FIELDS = ("planner_config", "vehicle", "course.sha256")
 
 def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     """Closed-loop options shared by evaluate, demo and benchmark (-> ClosedLoopConfig)."""
-    from sim.experiments.closed_loop import CALIBRATIONS, REPLAN_FROM
-    from sim.experiments.planners import DEFAULT_PRESET, PLANNER_PRESETS
+    from sim.loop.closed_loop import CALIBRATIONS, REPLAN_FROM
+    from sim.loop.planners import DEFAULT_PRESET, PLANNER_PRESETS
 
     p.add_argument(
         "--planner-config",
@@ -130,7 +130,7 @@ def add_arguments(p: argparse.ArgumentParser, demo: bool = False) -> None:
 
 def loop_config(args):
     """The :class:`ClosedLoopConfig` of the parsed loop options (evaluate, demo, benchmark)."""
-    from sim.experiments.closed_loop import ClosedLoopConfig
+    from sim.loop.closed_loop import ClosedLoopConfig
 
     if args.latency_ms is not None and not args.realtime:
         raise ValueError(f"--latency-ms needs --realtime, got --latency-ms {args.latency_ms:g} without it")
@@ -172,11 +172,11 @@ def run(args, demo: bool = False) -> int:
     from tqdm import tqdm
 
     from sim.courses import load
-    from sim.experiments.backends import open_ray
     from sim.experiments.evaluate import evaluate
     from sim.experiments.outdir import lock_output_dir
-    from sim.experiments.planners import planner_preset
     from sim.experiments.report import format_table
+    from sim.loop.backends import open_ray
+    from sim.loop.planners import planner_preset
 
     torch.set_num_threads(1)  # small tensors: threads only add overhead
     loop = loop_config(args)

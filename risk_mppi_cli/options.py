@@ -98,7 +98,7 @@ def families():
 
 
 def planners():
-    from sim.experiments.planners import PLANNERS
+    from sim.loop.planners import PLANNERS
 
     return PLANNERS
 
@@ -114,6 +114,6 @@ RAY_HELP = (
 
 def add_ray_argument(parser) -> None:
     """``--ray [ADDRESS]`` on an argparse parser (``args.ray``: None, or the address; bare ``--ray``
-    means ``auto``; :func:`sim.experiments.backends.open_ray` opens it): the one spelling of the
+    means ``auto``; :func:`sim.loop.backends.open_ray` opens it): the one spelling of the
     flag for ``collect``, ``evaluate`` and ``benchmark``."""
     parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS", help=RAY_HELP)

@@ -23,7 +23,7 @@ def run(args) -> int:
     import torch
 
     from sim.courses import load
-    from sim.experiments.planners import make_planner
+    from sim.loop.planners import make_planner
 
     torch.set_num_threads(1)
     course = load(args.course)

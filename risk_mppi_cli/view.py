@@ -12,8 +12,8 @@ __all__ = ["add_arguments", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """``risk-mppi view``'s options."""
-    from sim.experiments.planners import DEFAULT_PRESET, PLANNER_PRESETS, PLANNERS
     from sim.experiments.view import LIGHTING, MAX_SAMPLES_SHOWN
+    from sim.loop.planners import DEFAULT_PRESET, PLANNER_PRESETS, PLANNERS
 
     _port = arg_type(int, lambda v: 0 <= v <= 65535, "a port in [0, 65535]")
     _speed = arg_type(float, lambda v: 0.05 <= v <= 20.0, "a number in [0.05, 20]")

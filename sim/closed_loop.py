@@ -1,12 +1,12 @@
 """Deprecated alias of the former ``sim.closed_loop`` (removed in 0.5): its public names, now in
-:mod:`sim.experiments.closed_loop` (the same objects). Patch that module, not this alias, to
+:mod:`sim.loop.closed_loop` (the same objects). Patch that module, not this alias, to
 change what the loop calls. Importing it raises a :class:`DeprecationWarning`."""
 
 from __future__ import annotations
 
 import warnings
 
-from .experiments.closed_loop import (
+from .loop.closed_loop import (
     CALIBRATIONS,
     REPLAN_FROM,
     ClosedLoopConfig,
@@ -18,7 +18,7 @@ from .experiments.closed_loop import (
 )
 
 warnings.warn(
-    "sim.closed_loop is deprecated and will be removed in 0.5; import from sim.experiments.closed_loop",
+    "sim.closed_loop is deprecated and will be removed in 0.5; import from sim.loop.closed_loop",
     DeprecationWarning,
     stacklevel=2,
 )

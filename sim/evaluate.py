@@ -3,12 +3,12 @@
 
 ``evaluate``, ``EvaluationInterrupted`` and ``region_speeds`` live in
 :mod:`sim.experiments.evaluate`; the planner registry and :func:`make_planner` in
-:mod:`sim.experiments.planners`; the output-folder helpers in :mod:`sim.experiments.outdir`;
-``fan_out`` in :mod:`sim.experiments.backends`; ``format_table`` and ``without_timing`` in
+:mod:`sim.loop.planners`; the output-folder helpers in :mod:`sim.experiments.outdir`;
+``fan_out`` in :mod:`sim.loop.backends`; ``format_table`` and ``without_timing`` in
 :mod:`sim.experiments.report`. Every name here is the object of its home module, except
 :func:`run_key`: a thin wrapper that keeps the former signature (separate arguments instead of a
 :class:`~sim.experiments.spec.RunSpec`) and warns. ``make_planner`` is
-:func:`sim.experiments.planners.make_planner` itself: it takes ``config`` as given (the former
+:func:`sim.loop.planners.make_planner` itself: it takes ``config`` as given (the former
 alias put the crazyflie2's facts into it; pass ``vehicle="crazyflie2"`` for that). Importing
 this module raises a :class:`DeprecationWarning`.
 """
@@ -18,10 +18,12 @@ from __future__ import annotations
 import warnings
 
 from .experiments import outdir
-from .experiments.backends import fan_out
 from .experiments.evaluate import EvaluationInterrupted, evaluate, region_speeds
 from .experiments.outdir import check_output_dir, save_series, series_arrays
-from .experiments.planners import (
+from .experiments.report import format_table, without_timing
+from .experiments.spec import RunSpec
+from .loop.backends import fan_out
+from .loop.planners import (
     DEFAULT_CHECKPOINTS,
     DEFAULT_PRESET,
     PLANNER_PRESETS,
@@ -32,14 +34,12 @@ from .experiments.planners import (
     top_speed_bound,
     vehicle_planner_config,
 )
-from .experiments.report import format_table, without_timing
-from .experiments.spec import RunSpec
 
 warnings.warn(
     "sim.evaluate is deprecated and will be removed in 0.5; import from sim.experiments.evaluate "
-    "(evaluate, EvaluationInterrupted, region_speeds), sim.experiments.planners (make_planner, "
+    "(evaluate, EvaluationInterrupted, region_speeds), sim.loop.planners (make_planner, "
     "PLANNERS, PLANNER_PRESETS, ...), sim.experiments.outdir (run_key, save_series, ...), "
-    "sim.experiments.backends (fan_out) or sim.experiments.report (format_table, without_timing)",
+    "sim.loop.backends (fan_out) or sim.experiments.report (format_table, without_timing)",
     DeprecationWarning,
     stacklevel=2,
 )

@@ -2,7 +2,7 @@
 :mod:`sim.experiments` (the same objects).
 
 ``run_suite`` and the suite helpers live in :mod:`sim.experiments.suite`, ``aggregate`` and
-``BASELINE`` in :mod:`sim.experiments.stats`, ``format_markdown`` in
+``BASELINE`` in :mod:`sim.loop.stats`, ``format_markdown`` in
 :mod:`sim.experiments.report`, ``plot_suite`` in :mod:`sim.experiments.plots`. Patch those
 modules, not this alias, to change what a suite calls. Importing it raises a
 :class:`DeprecationWarning`.
@@ -12,7 +12,6 @@ import warnings
 
 from .experiments.plots import plot_suite
 from .experiments.report import format_markdown
-from .experiments.stats import BASELINE, aggregate
 from .experiments.suite import (
     SUITE_SCHEMA,
     course_dir_name,
@@ -22,10 +21,11 @@ from .experiments.suite import (
     unplannable_goal,
     write_vehicle_toml,
 )
+from .loop.stats import BASELINE, aggregate
 
 warnings.warn(
     "sim.suite is deprecated and will be removed in 0.5; import from sim.experiments.suite (run_suite, "
-    "SUITE_SCHEMA, course_dir_name, ...), sim.experiments.stats (aggregate, BASELINE), "
+    "SUITE_SCHEMA, course_dir_name, ...), sim.loop.stats (aggregate, BASELINE), "
     "sim.experiments.report (format_markdown) or sim.experiments.plots (plot_suite)",
     DeprecationWarning,
     stacklevel=2,

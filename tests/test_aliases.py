@@ -14,15 +14,15 @@ from pathlib import Path
 
 import pytest
 
-import sim.experiments.backends
-import sim.experiments.closed_loop
 import sim.experiments.evaluate
 import sim.experiments.outdir
-import sim.experiments.planners
 import sim.experiments.plots
 import sim.experiments.report
-import sim.experiments.stats
 import sim.experiments.suite
+import sim.loop.backends
+import sim.loop.closed_loop
+import sim.loop.planners
+import sim.loop.stats
 from sim.courses import load
 from sim.experiments.spec import RunSpec
 
@@ -34,7 +34,7 @@ HERE = Path(__file__).resolve()
 HOMES = {
     "sim.evaluate": {
         "sim.experiments.evaluate": ("evaluate", "EvaluationInterrupted", "region_speeds"),
-        "sim.experiments.planners": (
+        "sim.loop.planners": (
             "PLANNERS",
             "DEFAULT_CHECKPOINTS",
             "THRUST_AUTHORITY",
@@ -46,12 +46,12 @@ HOMES = {
             "top_speed_bound",
         ),
         "sim.experiments.outdir": ("save_series", "series_arrays", "check_output_dir", "run_key"),
-        "sim.experiments.backends": ("fan_out",),
+        "sim.loop.backends": ("fan_out",),
         "sim.experiments.report": ("format_table", "without_timing"),
     },
-    "sim.backends": {"sim.experiments.backends": tuple(sim.experiments.backends.__all__)},
+    "sim.backends": {"sim.loop.backends": tuple(sim.loop.backends.__all__)},
     "sim.closed_loop": {
-        "sim.experiments.closed_loop": (
+        "sim.loop.closed_loop": (
             "ClosedLoopConfig",
             "LapMetrics",
             "ClosedLoopResult",
@@ -63,7 +63,7 @@ HOMES = {
         )
     },
     "sim.plots": {"sim.experiments.plots": tuple(sim.experiments.plots.__all__)},
-    "sim.stats": {"sim.experiments.stats": tuple(sim.experiments.stats.__all__)},
+    "sim.stats": {"sim.loop.stats": tuple(sim.loop.stats.__all__)},
     "sim.suite": {
         "sim.experiments.suite": (
             "SUITE_SCHEMA",
@@ -74,12 +74,27 @@ HOMES = {
             "write_vehicle_toml",
             "unplannable_goal",
         ),
-        "sim.experiments.stats": ("BASELINE", "aggregate"),
+        "sim.loop.stats": ("BASELINE", "aggregate"),
         "sim.experiments.report": ("format_markdown",),
         "sim.experiments.plots": ("plot_suite",),
     },
 }
-ALIASES = tuple(HOMES)
+#: the loop's modules under their former paths: each alias is its home module itself (in sys.modules)
+MOVED = {
+    f"sim.experiments.{m}": f"sim.loop.{m}"
+    for m in (
+        "closed_loop",
+        "laps",
+        "latency",
+        "collisions",
+        "recalibration",
+        "backends",
+        "reasons",
+        "planners",
+        "stats",
+    )
+}
+ALIASES = (*HOMES, *MOVED)
 #: the documented wrappers: (alias, name) -> keeps a former signature and warns when called
 WRAPPERS = {("sim.evaluate", "run_key")}
 
@@ -93,13 +108,13 @@ def fresh_import(name: str):
     return module, record
 
 
-@pytest.mark.parametrize("alias", ALIASES)
+@pytest.mark.parametrize("alias", tuple(HOMES))
 def test_importing_an_alias_warns_naming_its_replacement(alias):
     _, record = fresh_import(alias)
     ours = [w for w in record if issubclass(w.category, DeprecationWarning) and str(w.message).startswith(alias)]
     assert len(ours) == 1, [str(w.message) for w in record]
     message = str(ours[0].message)
-    assert message.startswith(f"{alias} is deprecated and will be removed in 0.5; import from sim.experiments.")
+    assert message.startswith(f"{alias} is deprecated and will be removed in 0.5; import from sim.")
     for home in HOMES[alias]:
         assert re.search(rf"\b{re.escape(home)}\b", message), (home, message)
 
@@ -109,11 +124,11 @@ def test_the_warning_points_at_the_importing_line():
     sys.modules.pop("sim.stats", None)
     with pytest.warns(DeprecationWarning, match=r"^sim\.stats is deprecated") as record:
         import sim.stats
-    assert sim.stats.aggregate is sim.experiments.stats.aggregate
+    assert sim.stats.aggregate is sim.loop.stats.aggregate
     assert {Path(w.filename).resolve() for w in record if str(w.message).startswith("sim.stats")} == {HERE}
 
 
-@pytest.mark.parametrize("alias", ALIASES)
+@pytest.mark.parametrize("alias", tuple(HOMES))
 def test_every_name_of_an_alias_is_its_home_modules_object(alias):
     module, _ = fresh_import(alias)
     homes = HOMES[alias]
@@ -130,17 +145,30 @@ def test_every_name_of_an_alias_is_its_home_modules_object(alias):
 
 
 def test_the_star_aliases_export_their_homes_all():
-    for alias in ("sim.backends", "sim.plots", "sim.stats"):
+    for alias, home in (("sim.backends", "sim.loop"), ("sim.plots", "sim.experiments"), ("sim.stats", "sim.loop")):
         module, _ = fresh_import(alias)
-        home = importlib.import_module(alias.replace("sim.", "sim.experiments.", 1))
-        assert module.__all__ == home.__all__
+        assert module.__all__ == importlib.import_module(alias.replace("sim", home, 1)).__all__
+
+
+@pytest.mark.parametrize("alias", tuple(MOVED))
+def test_a_moved_module_warns_and_is_its_new_home(alias):
+    home = importlib.import_module(MOVED[alias])
+    sys.modules.pop(alias, None)
+    with pytest.warns(
+        DeprecationWarning,
+        match=rf"^{re.escape(alias)} is deprecated and will be removed in 0.5; import {re.escape(MOVED[alias])}$",
+    ):
+        module = importlib.import_module(alias)
+    # the module itself, not a copy of its names: patching either path patches what the loop calls
+    assert module is home and sys.modules[alias] is home
+    assert getattr(sim.experiments, alias.rpartition(".")[2]) is home
 
 
 def test_one_make_planner():
     module, _ = fresh_import("sim.evaluate")
-    assert module.make_planner is sim.experiments.planners.make_planner
+    assert module.make_planner is sim.loop.planners.make_planner
     assert module.evaluate is sim.experiments.evaluate.evaluate
-    assert module.THRUST_AUTHORITY == sim.experiments.planners.THRUST_AUTHORITY == 0.8
+    assert module.THRUST_AUTHORITY == sim.loop.planners.THRUST_AUTHORITY == 0.8
 
 
 def test_the_former_run_key_is_a_wrapper_that_warns():
@@ -221,12 +249,14 @@ def test_the_scan_finds_every_form_of_import():
         (5, "sim.closed_loop"),
         (6, "sim.backends"),
         (7, "sim.evaluate"),
+        (9, "sim.experiments.stats"),  # a moved module under its former path
         (10, "sim.evaluate"),
     ]
     # relative imports resolve against the importing module's package
     assert alias_imports("from .. import suite\nfrom . import suite", "sim.experiments.x") == [(1, "sim.suite")]
     assert alias_imports("from . import stats", "sim", is_package=True) == [(1, "sim.stats")]
-    assert alias_imports("from .experiments import stats", "sim.stats") == []
+    assert alias_imports("from .experiments import report", "sim.stats") == []
+    assert alias_imports("from .experiments import stats", "sim.stats") == [(1, "sim.experiments.stats")]
 
 
 def _first_party_files() -> list[Path]:
@@ -242,11 +272,11 @@ def test_no_first_party_file_imports_an_alias():
         name = _module_name(path)
         for line, alias in alias_imports(path.read_text(), name, path.name == "__init__.py"):
             offenders.append(f"{path.relative_to(ROOT)}:{line}: {alias}")
-    assert not offenders, "import the sim.experiments module instead:\n" + "\n".join(offenders)
+    assert not offenders, "import the sim.experiments or sim.loop module instead:\n" + "\n".join(offenders)
 
 
 def test_no_document_runs_an_alias():
-    # `python -m sim.backends` is `python -m sim.experiments.backends` (the CHANGELOG is history)
+    # `python -m sim.backends` is `python -m sim.loop.backends` (the CHANGELOG is history)
     docs = [ROOT / "Makefile", ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
     pattern = re.compile(r"-m\s+(" + "|".join(re.escape(a) for a in ALIASES) + r")\b(?!\.)")
     offenders = [

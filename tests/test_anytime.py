@@ -253,7 +253,7 @@ def test_anytime_preset(gap_world):
 def test_fast_anytime_preset_is_fast_through_the_anytime_loop(gap_world):
     """fast-anytime keeps every closed-loop feature of fast() and only changes the sampling; the
     planner preset of that name is it, and a plan with it stops at its 12-iteration cap."""
-    from sim.experiments.planners import planner_preset
+    from sim.loop.planners import planner_preset
 
     c, f = PlannerConfig.fast_anytime(), PlannerConfig.fast()
     assert c.anytime_loop and planner_preset("fast-anytime") == c

@@ -215,7 +215,7 @@ def test_planner_config_presets_reach_the_run(monkeypatch, tmp_path):
     import risk_mppi_cli as c
     import sim.experiments.evaluate
     import sim.experiments.report
-    from sim.experiments.planners import planner_preset
+    from sim.loop.planners import planner_preset
     from torch_mppi.planner import PlannerConfig
 
     seen = {}

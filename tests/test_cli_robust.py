@@ -13,7 +13,7 @@ import risk_mppi_cli as cli
 import sim.experiments.evaluate as ev
 from sim.courses import load
 from sim.experiments import outdir
-from sim.experiments.closed_loop import ClosedLoopConfig
+from sim.loop.closed_loop import ClosedLoopConfig
 from torch_mppi.planner import MPPIPlanner, PlannerConfig, StartStateError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -199,7 +199,7 @@ def test_only_the_documented_start_state_rejection_is_unplannable():
     assert issubclass(StartStateError, ValueError)
     import inspect
 
-    import sim.experiments.closed_loop as cl
+    import sim.loop.closed_loop as cl
 
     src = inspect.getsource(cl.plan_or_none) + inspect.getsource(ev)
     assert "except ValueError" not in src and "except Exception" not in src
@@ -257,8 +257,8 @@ def test_goal_radius_above_the_bounds_diagonal_is_bad_input(tmp_path, capsys, fl
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 
-from sim.experiments.closed_loop import run_closed_loop  # noqa: E402
-from sim.experiments.planners import make_planner  # noqa: E402
+from sim.loop.closed_loop import run_closed_loop  # noqa: E402
+from sim.loop.planners import make_planner  # noqa: E402
 
 
 @pytest.fixture
@@ -591,7 +591,7 @@ def test_huge_box_size_names_the_file_and_the_field(tmp_path, capsys):
 
 
 def test_ray_init_logs_are_kept_off_the_terminal(capfd, monkeypatch):
-    import sim.experiments.backends as be
+    import sim.loop.backends as be
 
     class FakeRay:
         def is_initialized(self):

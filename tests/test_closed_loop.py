@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from sim.courses import load
-from sim.experiments.closed_loop import ClosedLoopConfig, plan_or_none, run_closed_loop
+from sim.loop.closed_loop import ClosedLoopConfig, plan_or_none, run_closed_loop
 from sim.sensors import OdometryNoise
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 

@@ -10,8 +10,8 @@ import pytest
 from risk_models.conformal import conformal_offset
 from risk_models.fit import split_by_group
 from sim.courses.generate import generate_course, suite_courses
-from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
-from sim.experiments.planners import make_planner
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.planners import make_planner
 from sim.sensors import OdometryNoise
 from sim.vehicle import load_vehicle
 from torch_mppi.planner import PlannerConfig

@@ -113,7 +113,7 @@ def test_each_part_reads_its_section():
 
 
 def test_the_closed_loop_config_is_composed_of_four_sections():
-    from sim.experiments.closed_loop import CalibrationConfig, ClosedLoopConfig, LapsConfig, TimingConfig
+    from sim.loop.closed_loop import CalibrationConfig, ClosedLoopConfig, LapsConfig, TimingConfig
 
     c = ClosedLoopConfig(laps=3, replan_period=0.5, calibration="adaptive")
     assert (c.laps, c.replan_period, c.calibration) == (3, 0.5, "adaptive")
@@ -128,7 +128,7 @@ def test_the_closed_loop_config_is_composed_of_four_sections():
 
 
 def test_one_home_for_the_timing_rules():
-    from sim.experiments.closed_loop import check_timing
+    from sim.loop.closed_loop import check_timing
 
     check_timing(1.0, 0.1, 0.002, 5.0)  # fits
     with pytest.raises(ValueError, match="replan_period must be <= the planner horizon 5 s"):

@@ -119,7 +119,7 @@ CONTRACT_MODULES = [
     "risk_models/adaptive.py",
     "risk_models/tube.py",
     "risk_models/checkpoint.py",
-    "sim/experiments/planners.py",
+    "sim/loop/planners.py",
 ]
 
 

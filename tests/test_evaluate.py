@@ -9,10 +9,10 @@ import pytest
 
 import sim.experiments.evaluate as ev
 from sim.courses import load
-from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.experiments.outdir import save_series
-from sim.experiments.planners import THRUST_AUTHORITY, make_planner, planner_names
 from sim.experiments.spec import RunSpec, loop_config
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.planners import THRUST_AUTHORITY, make_planner, planner_names
 from sim.vehicle import PARAMS_DIR, load_vehicle
 from torch_mppi.planner import PlannerConfig
 from torch_mppi.trajectory import GRAVITY

@@ -70,7 +70,7 @@ def test_directed_distance_is_one_sided_and_below_the_symmetric_one():
 
 
 def test_in_flight_coverage_counts_a_plan_cut_by_a_lap_boundary_once():
-    from sim.experiments.laps import coverage, coverage_interval
+    from sim.loop.laps import coverage, coverage_interval
 
     def seg(plan, d_window, d_flown, d_hat=0.1):
         return {"plan": plan, "d_hat": d_hat, "d_window_directed": d_window, "d_flown": d_flown}

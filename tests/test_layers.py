@@ -257,3 +257,54 @@ def test_the_arrows_point_one_way(package):
             if top != package and top not in ALLOWED[package]:
                 bad.append(f"{m} -> {t}")
     assert bad == []
+
+
+#: the layers inside :mod:`sim`, bottom up: the simulator (every other module of ``sim``), the
+#: closed loop, the experiments. A module imports its own layer or those below; ``train`` stands on
+#: the loop, never on the experiments.
+SIM_LAYERS = ("sim", "sim.loop", "sim.experiments")
+
+
+def _sim_layer(module: str) -> int | None:
+    if module.split(".")[0] == "train":
+        return 1  # train stands where the loop does
+    if module.split(".")[0] != "sim":
+        return None
+    return max(i for i, p in enumerate(SIM_LAYERS) if module == p or module.startswith(p + "."))
+
+
+def _is_deprecated_alias(path: Path) -> bool:
+    """A former module path kept until 0.5 (it warns on import and re-exports or becomes its new
+    home): it points at the layer its names moved to, whatever its own name says."""
+    return "will be removed in 0.5" in path.read_text(encoding="utf-8") and "DeprecationWarning" in path.read_text(
+        encoding="utf-8"
+    )
+
+
+def test_the_sim_layers_point_down():
+    modules, _, _ = _graph()
+    edges = _module_edges()
+    bad = []
+    for m, targets in edges.items():
+        mine = _sim_layer(m)
+        if mine is None or _is_deprecated_alias(modules[m]):
+            continue
+        for t in targets:
+            theirs = _sim_layer(t) if t.split(".")[0] == "sim" else None
+            if theirs is not None and theirs > mine:
+                bad.append(f"{m} -> {t}")
+    assert bad == []
+
+
+def test_the_sim_layers_are_told_apart():
+    assert [_sim_layer(m) for m in ("sim.fly", "sim.courses.generate", "sim.loop.laps", "sim.experiments.view")] == [
+        0,
+        0,
+        1,
+        2,
+    ]
+    assert _sim_layer("train.closed_loop") == 1 and _sim_layer("torch_mppi.planner") is None
+    # the loop layer is real: train flies through it, the experiments stand on it
+    edges = _module_edges()
+    assert "sim.loop.closed_loop" in edges["train.closed_loop"]
+    assert "sim.loop.closed_loop" in edges["sim.experiments.evaluate"]

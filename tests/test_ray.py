@@ -1,4 +1,4 @@
-"""sim.experiments.backends: the local pool and a real local Ray instance behind one interface -- same results,
+"""sim.loop.backends: the local pool and a real local Ray instance behind one interface -- same results,
 a task whose worker dies is retried with the same result, bad addresses fail in one line.
 
 Ray costs several seconds to start: one module-scoped instance (2 CPUs) serves the Ray tests."""
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from sim.experiments import backends
 from sim.experiments.report import without_timing
+from sim.loop import backends
 
 # every test here starts worker processes or a Ray instance (seconds each)
 pytestmark = pytest.mark.slow
@@ -201,8 +201,8 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     import json
 
     from sim.courses import load
-    from sim.experiments.closed_loop import ClosedLoopConfig
     from sim.experiments.evaluate import evaluate
+    from sim.loop.closed_loop import ClosedLoopConfig
     from torch_mppi.planner import PlannerConfig
 
     course = load(ROOT / "tests" / "data" / "small_loop.toml")
@@ -239,7 +239,7 @@ def test_suite_on_ray_fans_out_course_planner_runs_equal_to_local(ray_instance, 
     import json
 
     import sim.experiments.suite as suite
-    from sim.experiments.closed_loop import ClosedLoopConfig
+    from sim.loop.closed_loop import ClosedLoopConfig
     from torch_mppi.planner import PlannerConfig
 
     kw = dict(

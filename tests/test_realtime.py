@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-import sim.experiments.closed_loop as closed_loop
+import sim.loop.closed_loop as closed_loop
 from risk_models.hausdorff import polyline_hausdorff
 from sim.courses import load
-from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.fly import QuadrotorBatch
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.sensors import OdometryNoise
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 from torch_mppi.trajectory import evaluate, min_jerk_coefficients

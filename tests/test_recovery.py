@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from sim.courses import load
-from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
 
 BLOCKED = Path(__file__).parent / "data" / "blocked_line.toml"  # a wall across the line to goal 0

@@ -16,8 +16,8 @@ import risk_mppi_cli as cli
 import sim.experiments.evaluate as ev
 import sim.experiments.render as rd
 from sim.courses import load
-from sim.experiments.closed_loop import ClosedLoopConfig
 from sim.experiments.replay import REPLAY_KEYS, REPLAY_VERSION, load_replay, replay_path, save_replay
+from sim.loop.closed_loop import ClosedLoopConfig
 from torch_mppi.planner import PlannerConfig
 
 iio = pytest.importorskip("imageio.v3")  # the `render` extra (installed by the test command)

@@ -12,10 +12,10 @@ import pytest
 import risk_mppi_cli as cli
 import sim.experiments.evaluate as ev
 from sim.courses import load
-from sim.experiments.closed_loop import ClosedLoopConfig
 from sim.experiments.outdir import key_differences, run_key
 from sim.experiments.report import without_timing
 from sim.experiments.spec import RunSpec
+from sim.loop.closed_loop import ClosedLoopConfig
 from torch_mppi.planner import PlannerConfig
 
 SMALL = Path(__file__).parent / "data" / "small_loop.toml"

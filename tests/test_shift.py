@@ -5,11 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sim.experiments.closed_loop as closed_loop
+import sim.loop.closed_loop as closed_loop
 from risk_mppi_cli import UsageError, build_parser, loop_config
 from sim.courses import load
 from sim.disturbances import Disturbance
-from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.sensors import OdometryNoise
 from torch_mppi.costs import ConstantRisk, RiskCost
 from torch_mppi.planner import MPPIPlanner, PlannerConfig

@@ -11,12 +11,12 @@ import recompute_suite
 
 from risk_models.files import write_json_atomic
 from sim.courses import load
-from sim.experiments import reasons
-from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
-from sim.experiments.laps import LapRecord
 from sim.experiments.report import format_markdown
-from sim.experiments.stats import aggregate, lap_outcomes, latency_stats, with_paired_ratios
 from sim.experiments.suite import reaggregate
+from sim.loop import reasons
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.laps import LapRecord
+from sim.loop.stats import aggregate, lap_outcomes, latency_stats, with_paired_ratios
 from sim.sensors import OdometryNoise
 from torch_mppi.planner import CHECKS, MPPIPlanner, PlannerConfig, StartStateError
 

@@ -1,4 +1,4 @@
-"""sim.experiments.stats: interval estimates against closed forms and coverage by simulation."""
+"""sim.loop.stats: interval estimates against closed forms and coverage by simulation."""
 
 import math
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim.experiments import stats
+from sim.loop import stats
 
 
 def test_poisson_zero_events_upper_bound_is_minus_log_half_alpha():

@@ -7,10 +7,10 @@ import pytest
 
 import risk_mppi_cli as cli
 import sim.experiments.suite as suite
-from sim.experiments.backends import fan_out
-from sim.experiments.closed_loop import ClosedLoopConfig
 from sim.experiments.report import format_markdown, without_timing
-from sim.experiments.stats import aggregate
+from sim.loop.backends import fan_out
+from sim.loop.closed_loop import ClosedLoopConfig
+from sim.loop.stats import aggregate
 from sim.sensors import OdometryNoise
 from sim.vehicle import load_vehicle
 from torch_mppi.planner import PlannerConfig
@@ -76,7 +76,7 @@ def test_restart_flies_only_the_missing_course(tmp_path, flown):
     res = json.loads((out / "gates-0" / "results.json").read_text())
     (out / "gates-0" / "results.json").write_text(json.dumps({**res, "complete": False}))
 
-    class InProcess:  # a sim.experiments.backends backend (e.g. Ray's) receives the (course, planner) tasks
+    class InProcess:  # a sim.loop.backends backend (e.g. Ray's) receives the (course, planner) tasks
         tasks = []
 
         def imap_unordered(self, fn, tasks, max_retries=2):
@@ -205,13 +205,13 @@ def test_fan_out_runs_in_process_or_on_the_given_backend():
     fan_out(lambda a, b: a - b, [(2, 3), (3, 2)], 1, got.append)  # in process: closures, in order
     assert got == [-1, 1]
 
-    class Reversed:  # any sim.experiments.backends backend: results as they finish (here: last first)
+    class Reversed:  # any sim.loop.backends backend: results as they finish (here: last first)
         def imap_unordered(self, fn, tasks, max_retries=2):
             return reversed([(i, fn(*t)) for i, t in enumerate(tasks)])
 
     got.clear()
     fan_out(pow, [(2, 3), (3, 2), (5, 1)], 7, got.append, backend=Reversed())
-    assert got == [5, 9, 8]  # (the process pools themselves are tested with sim.experiments.backends)
+    assert got == [5, 9, 8]  # (the process pools themselves are tested with sim.loop.backends)
 
 
 # ---------------------------------------------------------------- the CLI

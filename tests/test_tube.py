@@ -190,7 +190,7 @@ def test_the_loop_records_each_window_against_its_own_tube():
     were made with (between the excess over the tube's largest and smallest values), coverage
     counts windows inside their tube, and a flat tube reads exactly as a scalar bound."""
     from sim.courses import load
-    from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
+    from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
     from sim.sensors import OdometryNoise
 
     course = load(Path(__file__).parent / "data" / "small_loop.toml")

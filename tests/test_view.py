@@ -24,8 +24,8 @@ import torch
 
 from sim.courses import load
 from sim.experiments import view
-from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
-from sim.experiments.planners import make_planner
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.planners import make_planner
 from torch_mppi.planner import PlannerConfig
 
 ROOT = Path(__file__).resolve().parents[1]

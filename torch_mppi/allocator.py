@@ -59,5 +59,5 @@ def forget_outcome() -> None:
 
 def tuned() -> bool:
     """Whether :func:`tune_allocator` is in effect in this process (process pools and Ray
-    workers started by ``sim.experiments.backends`` take the same setting)."""
+    workers started by ``sim.loop.backends`` take the same setting)."""
     return _done is True

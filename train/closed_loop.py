@@ -9,14 +9,14 @@ loop every plan takes over from the *true* state at takeover (the vehicle lags i
 is flown for one window (the replan period; in real time from ``latency`` after the plan was
 started) and is measured against the commanded path it left (the reference taken over from plus
 the plan). :mod:`train.collect` flies whole 5 s plans from an exact start instead. Here both
-sources fly chained segments exactly as :func:`sim.experiments.closed_loop.run_closed_loop` does:
+sources fly chained segments exactly as :func:`sim.loop.closed_loop.run_closed_loop` does:
 
 * **chain** flights: ``--chain-batch`` vehicles at a time (one ``QuadrotorBatch``, open space)
   each fly ``--chain-plans`` chained random min-jerk plans
   (:func:`train.sampling.chain_waypoints`): at every replan the state estimate (odometry) is
   read, the current plan is flown for the latency, and the next plan starts from the commanded
   state at takeover while the vehicle carries on from its true state; the loop's own steps.
-* **planner** flights: :func:`~sim.experiments.closed_loop.run_closed_loop` itself, the
+* **planner** flights: :func:`~sim.loop.closed_loop.run_closed_loop` itself, the
   ``risk`` planner (``--planner-config``, default ``fast``, with the MLP checkpoint
   ``--checkpoint-mlp``) on the ``dev`` suite's courses (flight ``j`` flies course ``j mod n``):
   the planner that collects is the one that uses the data.
@@ -259,9 +259,9 @@ def chain_shard(
     ``path (L, 3)``, the commanded path its label is measured against."""
     import torch
 
-    from sim.experiments.closed_loop import PATH_DT
-    from sim.experiments.laps import Segment
     from sim.fly import QuadrotorBatch
+    from sim.loop.closed_loop import PATH_DT
+    from sim.loop.laps import Segment
     from sim.vehicle import load_vehicle
     from torch_mppi.trajectory import min_jerk_coefficients
     from train.sampling import P, T, chain_waypoints
@@ -376,12 +376,12 @@ def refly_windows(records: list[dict], vehicle: str, noise, seed: int) -> tuple[
 def planner_shard(
     seed: int, j: int, course: tuple, laps: int, preset: str, checkpoint: str | None, vehicle: str, noise, flight: int
 ) -> list[dict]:
-    """Planner flight ``j``: :func:`~sim.experiments.closed_loop.run_closed_loop` of the ``risk``
+    """Planner flight ``j``: :func:`~sim.loop.closed_loop.run_closed_loop` of the ``risk``
     planner on the generated ``course`` ``(family, seed, difficulty)``, with the flight's period
     and latency. Returns one record per executed plan (pieces cut by a lap boundary merged)."""
     from sim.courses.generate import generate_course
-    from sim.experiments.closed_loop import ClosedLoopConfig, run_closed_loop
-    from sim.experiments.planners import make_planner
+    from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+    from sim.loop.planners import make_planner
     from sim.vehicle import load_vehicle
     from torch_mppi.planner import PlannerConfig
 
@@ -452,7 +452,7 @@ def _config(seed, chain_flights, chain_batch, chain_plans, planner_flights, laps
 
     from risk_models.checkpoint import checkpoint_paths
     from sim.courses.generate import suite_courses
-    from sim.experiments.planners import DEFAULT_CHECKPOINTS
+    from sim.loop.planners import DEFAULT_CHECKPOINTS
     from sim.vehicle import load_vehicle
     from train.sampling import P, T
     from train.shards import code_fingerprint

@@ -146,7 +146,7 @@ def fan_out_shards(shards_dir: Path, jobs: list, workers: int, on_done, fn, back
     n_diverged))`` as each finishes (``fn``: another shard task returning such arrays, e.g.
     :mod:`train.closed_loop`'s). A job carries its seeds, so where it runs (or reruns, after
     its worker died) does not change its bytes."""
-    from sim.experiments.backends import make_backend
+    from sim.loop.backends import make_backend
 
     # always in spawned workers (also for workers == 1): the floating-point results then do not
     # depend on the caller's thread settings (they do, at the 1e-16 level)

@@ -69,7 +69,7 @@ def kinematics_grid(data: dict, t_grid: torch.Tensor) -> tuple[np.ndarray, np.nd
 
 
 def _metrics(excess, width, alpha: float) -> dict:
-    from sim.experiments.stats import proportion
+    from sim.loop.stats import proportion
 
     inside = excess <= 0
     p = proportion(int(inside.sum()), int(len(inside)), alpha)

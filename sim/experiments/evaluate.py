@@ -1,6 +1,6 @@
 """Closed-loop evaluation: the paper's experiments (Sec. V, VI) as one function.
 
-:func:`evaluate` flies each planner (:mod:`sim.experiments.planners`) on the same course with
+:func:`evaluate` flies each planner (:mod:`sim.loop.planners`) on the same course with
 the same noise seed (paired runs), N laps each, and returns / writes the per-planner metrics
 (``results.json``), the time series (``series_<planner>.npz``), the replay files for
 ``risk-mppi render`` (``replay_<planner>.npz``, :mod:`sim.experiments.replay`) and the paper-like figures
@@ -24,14 +24,14 @@ from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
 from ..courses import Course
+from ..loop.backends import fan_out
+from ..loop.closed_loop import ClosedLoopConfig, ClosedLoopResult, check_timing, run_closed_loop
+from ..loop.planners import make_planner, planner_names
+from ..loop.stats import with_paired_ratios
 from . import plots
-from .backends import fan_out
-from .closed_loop import ClosedLoopConfig, ClosedLoopResult, check_timing, run_closed_loop
 from .outdir import check_output_dir, finished_planners, key_differences, run_key, save_series
-from .planners import make_planner, planner_names
 from .replay import replay_path, save_replay
 from .spec import RunSpec
-from .stats import with_paired_ratios
 
 __all__ = ["evaluate", "evaluate_spec", "EvaluationInterrupted", "region_speeds"]
 
@@ -100,7 +100,7 @@ def evaluate_spec(
     "requested", "planners": {name: summary}}`` (the ``results.json`` schema; see
     :meth:`ClosedLoopResult.summary` and :func:`~sim.experiments.outdir.run_key`; each summary
     also holds ``lap_time_ratio_all_laps``, its mean lap time over all completed laps against
-    every other planner of the report, :func:`sim.experiments.stats.with_paired_ratios`), plus the
+    every other planner of the report, :func:`sim.loop.stats.with_paired_ratios`), plus the
     entries of ``meta``. With ``out`` (checked writable before anything is built or flown:
     :func:`~sim.experiments.outdir.check_output_dir`) it also writes ``results.json``,
     ``series_<planner>.npz``, ``replay_<planner>.npz``, a copy of the course file
@@ -128,8 +128,8 @@ def evaluate_spec(
     changes, not its user).
     ``on_run`` / ``on_lap`` are called only for the planners flown.
 
-    ``workers > 1`` (or a :mod:`sim.experiments.backends` ``backend``) flies the planners in
-    parallel processes (:func:`~sim.experiments.backends.fan_out`; same results: every run is
+    ``workers > 1`` (or a :mod:`sim.loop.backends` ``backend``) flies the planners in
+    parallel processes (:func:`~sim.loop.backends.fan_out`; same results: every run is
     seeded); ``on_lap`` is then not called, ``on_run`` is called per finished planner in both cases.
     """
     names = planner_names(planners)

@@ -26,7 +26,7 @@ from torch_mppi import validate
 from torch_mppi.config import Composed
 
 from ..courses import Course
-from .closed_loop import ClosedLoopResult
+from ..loop.closed_loop import ClosedLoopResult
 from .replay import replay_complete, replay_path
 from .spec import RunSpec
 

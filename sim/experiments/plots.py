@@ -26,7 +26,7 @@ import numpy as np
 from risk_models.files import atomic_write
 
 from ..courses import Course, load, plot_course
-from .stats import BASELINE
+from ..loop.stats import BASELINE
 
 __all__ = [
     "COLORS",
@@ -329,7 +329,7 @@ def _family_intervals(doc: dict, planner: str, field: str) -> tuple[np.ndarray, 
 
 def plot_suite_rates(doc: dict, out: Path) -> Path:
     """``out/rates.png``: per family, collisions per lap (every planner) and the lap-time ratio
-    to :data:`~sim.experiments.stats.BASELINE` (the others), with their 95 % intervals."""
+    to :data:`~sim.loop.stats.BASELINE` (the others), with their 95 % intervals."""
     from matplotlib.figure import Figure
 
     planners = doc["planners"]

@@ -90,7 +90,7 @@ def _plan_path(plan: dict, dt: float) -> np.ndarray:
 
 
 def replay_arrays(result) -> dict[str, np.ndarray]:
-    """The replay arrays (module doc) of a :class:`~sim.experiments.closed_loop.ClosedLoopResult`."""
+    """The replay arrays (module doc) of a :class:`~sim.loop.closed_loop.ClosedLoopResult`."""
     s = result.series
     plans = list(result.plans)
     paths = [_plan_path(p, PATH_DT) for p in plans]

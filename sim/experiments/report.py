@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from .stats import BASELINE
+from ..loop.stats import BASELINE
 
 __all__ = ["format_table", "format_markdown", "without_timing"]
 

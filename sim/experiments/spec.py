@@ -16,9 +16,9 @@ from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
 from ..courses import Course
+from ..loop.closed_loop import ClosedLoopConfig, check_timing
+from ..loop.planners import checkpoints_with_defaults
 from ..vehicle import VehicleParams, load_vehicle
-from .closed_loop import ClosedLoopConfig, check_timing
-from .planners import checkpoints_with_defaults
 
 __all__ = ["RunSpec", "loop_config"]
 
@@ -44,7 +44,7 @@ class RunSpec:
         preset: the planner config as chosen (a preset such as ``PlannerConfig.fast()``), before
             the vehicle's facts are put in; it is what the run key records.
         checkpoints: risk checkpoints, kind -> path, over the shipped ones
-            (:func:`~sim.experiments.planners.checkpoints_with_defaults`).
+            (:func:`~sim.loop.planners.checkpoints_with_defaults`).
         seed: the noise seed.
         vehicle: (derived) the flown vehicle's parameters, ``load_vehicle(loop.vehicle)``.
         planner_config: (derived) ``preset.for_vehicle(vehicle)``: the config every planner of

@@ -12,7 +12,7 @@ with the same noise seed (paired runs: :func:`sim.experiments.evaluate.evaluate_
   missing (course, planner) pairs; it is removed when the course is complete;
 * ``suite.json``: the arguments, every course's ``results.json`` content (without the per-lap
   plan ``segments``, which stay in the course's file), and the aggregate
-  (:func:`sim.experiments.stats.aggregate`), rebuilt from the course files, so a restarted run with the same
+  (:func:`sim.loop.stats.aggregate`), rebuilt from the course files, so a restarted run with the same
   arguments skips the courses already complete in ``out`` (a course made with other
   arguments is an error, never mixed in; a ``partial.json`` of other arguments is ignored and
   its planners are flown again); :func:`reaggregate` recomputes it from the laps it holds (an
@@ -24,7 +24,7 @@ with the same noise seed (paired runs: :func:`sim.experiments.evaluate.evaluate_
   (collisions per lap and the lap-time ratio per family, with 95 % intervals):
   :func:`sim.experiments.plots.plot_suite`.
 
-The unit of work (a :mod:`sim.experiments.backends` task) is one (course, planner) run: every planner of a
+The unit of work (a :mod:`sim.loop.backends` task) is one (course, planner) run: every planner of a
 course flies with the course's noise seed ``SeedSequence([seed, family index, course seed])``
 (one 32-bit word): paired across planners, independent across courses; the driver assembles
 each course's ``results.json`` from its planners' runs. Sensitivity points: ``vehicle_radius``
@@ -48,11 +48,13 @@ from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
 from ..courses.generate import FAMILIES, generate, generate_course, suite_courses, write_course
+from ..loop.backends import fan_out
+from ..loop.closed_loop import ClosedLoopConfig
+from ..loop.planners import planner_names
+from ..loop.stats import aggregate, refreshed_summary, with_paired_ratios
 from ..sensors import OdometryNoise
 from ..vehicle import load_vehicle
 from . import plots
-from .backends import fan_out
-from .closed_loop import ClosedLoopConfig
 from .evaluate import evaluate_spec
 from .outdir import (
     check_output_dir,
@@ -62,10 +64,8 @@ from .outdir import (
     save_series,
     series_arrays,
 )
-from .planners import planner_names
 from .report import format_markdown
 from .spec import RunSpec, loop_config
-from .stats import aggregate, refreshed_summary, with_paired_ratios
 
 __all__ = [
     "SUITE_SCHEMA",
@@ -166,8 +166,8 @@ def _fly_run(
     seed: int,
     meta: dict,
 ) -> tuple:
-    """One (course, planner) run of a suite (a :mod:`sim.experiments.backends` task, via
-    :func:`~sim.experiments.backends.fan_out`): generate the course, fly planner ``name`` on it
+    """One (course, planner) run of a suite (a :mod:`sim.loop.backends` task, via
+    :func:`~sim.loop.backends.fan_out`): generate the course, fly planner ``name`` on it
     with the course's noise ``seed``. Writes nothing (a worker may be on another machine):
     returns ``(family, course seed, name, evaluate's one-planner report, series arrays)``."""
     spec = RunSpec(generate_course(family, course_seed, difficulty), loop, config, checkpoints, seed)
@@ -261,8 +261,8 @@ def run_suite(
     (default ``PlannerConfig()``) is the planner preset. ``on_course(family, seed, report,
     skipped)`` is called per course (``skipped``: it was already complete in ``out``), when the
     course is complete. One (course, planner) run is the unit of work fanned out to ``workers``
-    processes or a :mod:`sim.experiments.backends` ``backend``
-    (:func:`~sim.experiments.backends.fan_out`); the workers return their results and this
+    processes or a :mod:`sim.loop.backends` ``backend``
+    (:func:`~sim.loop.backends.fan_out`); the workers return their results and this
     process writes every file: each run's series and ``partial.json`` as it arrives, the
     course's ``results.json`` when its last planner is in."""
     names = planner_names(planners)
@@ -392,9 +392,9 @@ class _SuiteRun:
 def reaggregate(doc: dict) -> dict:
     """A ``suite.json`` document (possibly written by an older version) with what this version
     derives from its laps recomputed: every course's per-planner summaries
-    (:func:`~sim.experiments.stats.refreshed_summary` and the paired ratios between the
-    planners, :func:`~sim.experiments.stats.with_paired_ratios`) and the ``aggregate``
-    (:func:`~sim.experiments.stats.aggregate`, with the suite's seed). What the laps do not
+    (:func:`~sim.loop.stats.refreshed_summary` and the paired ratios between the
+    planners, :func:`~sim.loop.stats.with_paired_ratios`) and the ``aggregate``
+    (:func:`~sim.loop.stats.aggregate`, with the suite's seed). What the laps do not
     record (an older file: per-plan stall reasons, per-plan latencies) comes out ``None``. The
     input is not modified; ``ValueError`` if ``doc`` is not a suite document."""
     if not (isinstance(doc, dict) and isinstance(doc.get("courses"), list) and isinstance(doc.get("planners"), list)):

@@ -3,7 +3,7 @@
     risk-mppi view --course C [--planner risk] [--port 8080] [--host 127.0.0.1] [--speed 1.0]
                    [--samples 96] [--laps K] [--seed S] [--replan-period 1] [--lighting full|simple]
 
-serves a 3-D view of :func:`sim.experiments.closed_loop.run_closed_loop` flying a course, lap
+serves a 3-D view of :func:`sim.loop.closed_loop.run_closed_loop` flying a course, lap
 after lap, at ``http://HOST:PORT``. It shows, in the world frame (z up, metres):
 
 * the course: obstacles (boxes, cylinders, spheres), the flight volume (wireframe), the lap
@@ -22,7 +22,7 @@ after lap, at ``http://HOST:PORT``. It shows, in the world frame (z up, metres):
 
 Controls (the panel on the right): **Pause** / **Resume**, **Step** (pauses, then plays the rest
 of the current replanning period, or the next period when the current one has been played), the
-planner of the *next* lap (a dropdown of :data:`sim.experiments.planners.PLANNERS`) and the
+planner of the *next* lap (a dropdown of :data:`sim.loop.planners.PLANNERS`) and the
 playback speed. ``--lighting simple`` replaces viser's environment map and shadows by a
 hemisphere light (a software-rendered browser draws it many times faster).
 
@@ -30,7 +30,7 @@ How it runs: a background thread (:class:`Flyer`) flies one lap at a time with
 ``run_closed_loop(..., on_period=...)`` (each lap a run of its own, from the course start, with
 seed ``seed + lap``; a lap starts once the previous lap's periods have all been taken by the
 playback, with the planner chosen by then) and queues what every replanning
-period flew and planned (:class:`~sim.experiments.closed_loop.Period`, made a :class:`Frame`);
+period flew and planned (:class:`~sim.loop.closed_loop.Period`, made a :class:`Frame`);
 the main thread (:class:`Player`, :class:`Scene`) plays
 the queued periods back in simulated time paced to the wall clock times ``--speed``, at up to
 ``FPS`` frames per second. The queue holds ``QUEUE_PERIODS`` periods, so a plan made while the
@@ -170,7 +170,7 @@ def _cost_colors(rank: np.ndarray) -> np.ndarray:
 class Frame:
     """One replanning period ready to draw (world frame, metres, the run's clock in seconds).
 
-    ``t, pos, quat, vel, clearance``: the flown samples (as :class:`~sim.experiments.closed_loop.Period`);
+    ``t, pos, quat, vel, clearance``: the flown samples (as :class:`~sim.loop.closed_loop.Period`);
     ``plan (L, 3)``: the trajectory being flown at the period's end from its takeover, every
     ``PATH_DT`` (``None`` before the first plan); ``tube``: its bound tube (vertices, faces) or
     ``None``; ``samples (n, 2, 3)`` line segments of the shown sampled trajectories and
@@ -198,7 +198,7 @@ class Frame:
 
 
 def make_frame(period, planner, name: str, lap: int, shown: int, radius: float, in_contact: bool) -> Frame:
-    """The :class:`Frame` of a :class:`~sim.experiments.closed_loop.Period` flown by ``planner``
+    """The :class:`Frame` of a :class:`~sim.loop.closed_loop.Period` flown by ``planner``
     (named ``name``, lap ``lap``): ``shown`` sampled trajectories, the tube of the collision
     sphere's ``radius`` plus the bound; ``in_contact``: the previous period ended in contact."""
     import torch
@@ -338,7 +338,7 @@ class Flyer(threading.Thread):
                 raise _Stopped
 
     def run(self) -> None:
-        from .closed_loop import run_closed_loop
+        from ..loop.closed_loop import run_closed_loop
 
         try:
             lap = 0
@@ -623,7 +623,7 @@ def serve(
     """Serve the live view of ``course`` until Ctrl-C (or ``laps`` laps); returns the exit code 0.
 
     ``build(name)`` makes the planner ``name`` (one of ``planners``; ``first`` flies the first lap);
-    ``loop``: the :class:`~sim.experiments.closed_loop.ClosedLoopConfig` of each lap (its
+    ``loop``: the :class:`~sim.loop.closed_loop.ClosedLoopConfig` of each lap (its
     ``laps`` is set to 1). ``ready(url)`` is called once the server listens. An error of the
     flying thread is raised here, after the server has stopped."""
     try:
@@ -732,7 +732,7 @@ def run(
     """``risk-mppi view``: serve the live view of ``course`` (a name from sim/courses/ or a path to
     a course TOML), ``planner`` flying the first lap, until Ctrl-C (exit 0, the process within
     ``SHUTDOWN_GRACE_S``) or ``laps`` laps. ``planner_config``: a preset name
-    (:data:`sim.experiments.planners.PLANNER_PRESETS`, default ``DEFAULT_PRESET``); ``samples``:
+    (:data:`sim.loop.planners.PLANNER_PRESETS`, default ``DEFAULT_PRESET``); ``samples``:
     sampled trajectories drawn per plan; the other arguments as :func:`serve`'s. Bad input raises
     ValueError (the CLI: one line, exit 2). With planners of your own, use :func:`serve`."""
     with bounded_ctrl_c(SHUTDOWN_GRACE_S):
@@ -763,9 +763,9 @@ def _run(course, planner: str, *, host, port, speed, seed, planner_config, repla
     import torch
 
     from ..courses import load
+    from ..loop.closed_loop import ClosedLoopConfig, check_timing
+    from ..loop.planners import DEFAULT_PRESET, PLANNERS, make_planner, planner_preset
     from ..vehicle import load_vehicle
-    from .closed_loop import ClosedLoopConfig, check_timing
-    from .planners import DEFAULT_PRESET, PLANNERS, make_planner, planner_preset
 
     torch.set_num_threads(1)
     course = load(course)
