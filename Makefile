@@ -11,11 +11,15 @@ TEST_EXTRAS := dev,ray,logs,render,view
 
 .PHONY: demo test test-fast setup bench clean
 
+# uv installs what torch leaves, in parallel and without compiling bytecode (Python compiles what it
+# imports): the set-up takes about a third of pip's time. pip installs torch and uv themselves.
+INSTALL := $(VENV)/bin/uv pip install -q --python $(PY)
+
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	# torch first, pinned: the CPU wheel. An open range here would pull a multi-GB CUDA build.
-	$(PY) -m pip install --disable-pip-version-check -q torch==2.13.0
-	$(PY) -m pip install --disable-pip-version-check -q -e '.[dev]'
+	$(PY) -m pip install --disable-pip-version-check -q --no-compile torch==2.13.0 uv==0.13.15
+	$(INSTALL) -e '.[dev]'
 	touch $(STAMP)
 
 # Debian packages: EGL for MuJoCo's headless renderer (`risk-mppi render`, make demo's video) and
@@ -34,7 +38,7 @@ endef
 
 # the tests' extras (TEST_EXTRAS) and Debian packages (APT_PKGS)
 $(RAY_STAMP): $(STAMP)
-	$(PY) -m pip install --disable-pip-version-check -q -e '.[$(TEST_EXTRAS)]'
+	$(INSTALL) -e '.[$(TEST_EXTRAS)]'
 	$(call apt_install,$(APT_PKGS))
 	touch $(RAY_STAMP)
 
@@ -43,7 +47,7 @@ setup: $(STAMP)
 # the demo's video of the risk planner's last lap: the `render` extra and EGL
 RENDER_STAMP := $(VENV)/.installed-render
 $(RENDER_STAMP): $(STAMP)
-	$(PY) -m pip install --disable-pip-version-check -q -e '.[dev,render]'
+	$(INSTALL) -e '.[dev,render]'
 	$(call apt_install,libegl1 libgl1-mesa-dri)
 	touch $(RENDER_STAMP)
 
@@ -53,7 +57,7 @@ demo: $(RENDER_STAMP)
 
 # the tests in two processes (pytest-xdist; a file's tests stay in one, so module fixtures are
 # built once), each with one BLAS/torch thread: on 2 cores about 1.5x faster than one process
-PYTEST := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile
+PYTEST := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile --durations=10
 
 test: $(RAY_STAMP)
 	$(VENV)/bin/ruff check .

@@ -53,8 +53,29 @@ def _hex(t):
     return [x.hex() for x in t.double().reshape(-1).tolist()]
 
 
+def _cpu_vendor() -> str:
+    """``GenuineIntel`` / ``AuthenticAMD`` on Linux: MKL takes another code path on another vendor's
+    CPU with the same vector unit (an AMD CPU with AVX512 gives neither Intel reference)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
 def _same_build(ref) -> bool:
-    return (ref.get("torch"), ref.get("cpu_capability")) == (torch.__version__, torch.backends.cpu.get_cpu_capability())
+    build = (torch.__version__, torch.backends.cpu.get_cpu_capability(), _cpu_vendor())
+    return (ref.get("torch"), ref.get("cpu_capability"), ref.get("cpu_vendor")) == build
+
+
+def _matches(r, ref) -> bool:
+    """Equal to ``ref`` to 2e-5 relative (the waypoints, cost and history) and 1e-4 (ESS)."""
+    close = np.allclose(r.waypoints.double().reshape(-1).numpy(), _floats(ref["waypoints"]), rtol=2e-5, atol=1e-6)
+    close &= np.allclose(r.cost, float.fromhex(ref["cost"]), rtol=2e-5)
+    close &= np.allclose(r.cost_history.double().numpy(), _floats(ref["history"]), rtol=2e-5, atol=1e-7)
+    return bool(close & np.allclose(r.ess, float.fromhex(ref["ess"]), rtol=1e-4))
 
 
 def _floats(hexes):
@@ -72,7 +93,7 @@ def _floats(hexes):
 def test_presets_bit_for_bit_unchanged(gap_world, mlp, name):
     """With no budget, tolerance or cap, paper() and fast() return exactly what the code before
     issue 22 returned (waypoints, cost, the whole cost history, ESS): bit for bit on the torch
-    build and CPU vector unit the reference was made with (tests/data/make_issue22_reference.py);
+    build, vector unit and CPU vendor a reference was made with (tests/data/make_issue22_reference.py);
     elsewhere the reduction order of vectorised float32 sums differs by a few ulps, so there the
     check is to 2e-5 relative, far below what any change of the algorithm moves (percents)."""
     # fast() before issue 27's cost (the interval clearance, the bound-clearance term)
@@ -80,23 +101,27 @@ def test_presets_bit_for_bit_unchanged(gap_world, mlp, name):
     risk = mlp if name.endswith("mlp") else ConstantRisk(0.03)
     planner = MPPIPlanner(gap_world, cfg, risk=risk)
     docs = [json.loads(p.read_text()) for p in REFERENCES]
-    doc = next((d for d in docs if _same_build(d)), docs[0])
-    plans = [p for p in doc["plans"] if p["name"] == name]
-    assert len(plans) == 2
-    for ref in plans:
-        r = _plan(planner, ref["seed"])
-        if _same_build(doc):
+    seeds = sorted({p["seed"] for d in docs for p in d["plans"] if p["name"] == name})
+    assert len(seeds) == 2
+    results = {seed: _plan(planner, seed) for seed in seeds}
+
+    def refs(doc):
+        return {p["seed"]: p for p in doc["plans"] if p["name"] == name}
+
+    doc = next((d for d in docs if _same_build(d)), None)
+    if doc is not None:  # the build and CPU a reference was made on: bit for bit
+        for seed in seeds:
+            r, ref = results[seed], refs(doc)[seed]
             assert _hex(r.waypoints) == ref["waypoints"]
             assert r.cost.hex() == ref["cost"]
             assert _hex(r.cost_history) == ref["history"]
             assert r.ess.hex() == ref["ess"]
-        else:
-            np.testing.assert_allclose(
-                r.waypoints.double().reshape(-1).numpy(), _floats(ref["waypoints"]), rtol=2e-5, atol=1e-6
-            )
-            np.testing.assert_allclose(r.cost, float.fromhex(ref["cost"]), rtol=2e-5)
-            np.testing.assert_allclose(r.cost_history.double().numpy(), _floats(ref["history"]), rtol=2e-5, atol=1e-7)
-            np.testing.assert_allclose(r.ess, float.fromhex(ref["ess"]), rtol=1e-4)
+    else:  # elsewhere: to a tolerance, against one of the references
+        close = [d for d in docs if all(_matches(results[s], refs(d)[s]) for s in seeds)]
+        assert close, f"the plans are within 2e-5 of none of {[p.name for p in REFERENCES]}"
+        doc = close[0]
+    for seed in seeds:
+        r, ref = results[seed], refs(doc)[seed]
         assert (r.source, r.feasible) == (ref["source"], ref["feasible"])
         assert (r.iterations, r.stop_reason) == (cfg.n_iter, "max_iters")
         # candidates (7 with fast()'s warm starts) + the base run + the recovery stages tried

@@ -75,16 +75,23 @@ def test_chain_segments_take_over_where_the_last_one_ended():
     assert max(errors) > 1e-4  # the vehicle is not where the plan starts
 
 
-def test_coverage_on_flights_held_out_lies_in_the_conformal_band(tmp_path):
+@pytest.fixture(scope="module")
+def chain_collection(tmp_path_factory):
+    """One closed-loop chain collection (80 flights x 6 plans, in batches of 40: two draws of period
+    and latency, in one window-length bin) for the tests that read one: flown once per module."""
+    out = tmp_path_factory.mktemp("cl") / "cl.npz"
+    return collect_closed_loop(
+        out, 3, chain_flights=80, chain_batch=40, chain_plans=6, planner_flights=0, progress=False
+    )
+
+
+def test_coverage_on_flights_held_out_lies_in_the_conformal_band(chain_collection):
     """Calibrated on whole flights, a bound covers held-out flights' windows at about 1 - alpha:
     the offset of a constant bound from the calibration flights covers the test flights within
     the binomial band (a split by segment would mix flights across the two sets)."""
-    path = collect_closed_loop(
-        tmp_path / "cl.npz", 0, chain_flights=96, chain_batch=16, chain_plans=12, planner_flights=0, progress=False
-    )
-    z = np.load(path)
+    z = np.load(chain_collection)
     d, group = z["d_window_directed"], z["group"]
-    assert len(np.unique(group)) == 96 and set(z["source"]) == {0}
+    assert len(np.unique(group)) == 80 and set(z["source"]) == {0}
     cal, te = split_by_group(group, (0.5, 0.5), seed=1)
     alpha = 0.1
     bound = conformal_offset(d[cal], np.zeros(len(cal)), alpha)
@@ -98,7 +105,7 @@ def test_coverage_on_flights_held_out_lies_in_the_conformal_band(tmp_path):
     assert np.allclose(x[:, 6], z["replan_period"] + z["latency_s"])
 
 
-def test_train_on_closed_loop_data_reads_the_plan_inputs(tmp_path):
+def test_train_on_closed_loop_data_reads_the_plan_inputs(chain_collection, tmp_path):
     """`risk-mppi train` on a closed-loop collection: the MLP's spec has the plan inputs, the label
     is the window's, the split is by flight; the paper's label is refused (a window is no
     full-horizon flight); the shipped models load and use the inputs in the planner."""
@@ -107,9 +114,7 @@ def test_train_on_closed_loop_data_reads_the_plan_inputs(tmp_path):
     from risk_models.hausdorff import checkpoint_label
     from train.risk import train
 
-    path = collect_closed_loop(
-        tmp_path / "cl.npz", 3, chain_flights=80, chain_batch=40, chain_plans=6, planner_flights=0, progress=False
-    )
+    path = chain_collection
     with pytest.raises(ValueError, match="only the window label"):
         train(path, tmp_path / "p", progress=False, label="paper_symmetric")
     m = train(path, tmp_path / "ck", progress=False, max_epochs=5, resplits=0)
@@ -123,6 +128,10 @@ def test_train_on_closed_loop_data_reads_the_plan_inputs(tmp_path):
     tubes = m["tubes"]["models"]
     assert set(tubes) == {"mlp_tube", "speed_tube", "mlp", "vmax_linear"}
     # a constant bound's window coverage is its own calibration's coverage on the same windows
+    # (one offset: the collection's windows lie in one window-length bin of the tubes' calibration)
+    from risk_models.conformal import WINDOW_EDGES
+
+    assert len(np.unique(np.digitize(np.load(path)["window_s"], WINDOW_EDGES))) == 1
     assert tubes["mlp"]["coverage"] == pytest.approx(m["models"]["mlp"]["coverage"])
     assert all(0.0 < t["coverage"] <= 1.0 and t["mean_width"] > 0 for t in tubes.values())
     assert checkpoint_label(risk_models.read_metadata(tmp_path / "ck" / "crazyflie2_mlp")) == "window_directed"

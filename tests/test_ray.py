@@ -1,7 +1,8 @@
 """sim.loop.backends: the local pool and a real local Ray instance behind one interface -- same results,
 a task whose worker dies is retried with the same result, bad addresses fail in one line.
 
-Ray costs several seconds to start: one module-scoped instance (2 CPUs) serves the Ray tests."""
+Ray costs several seconds to start: one module-scoped instance (2 CPUs) serves the Ray tests. The
+worker processes import this file to run its tasks, so it imports nothing heavy at module level."""
 
 import os
 import subprocess
@@ -10,8 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.experiments.report import without_timing
-from sim.loop import backends
+from sim.loop import backends  # light: no torch (the pool and Ray workers import this file)
 
 # every test here starts worker processes or a Ray instance (seconds each)
 pytestmark = pytest.mark.slow
@@ -152,6 +152,12 @@ def test_ray_backend_results_retry_and_errors(ray_instance, tmp_path):
         with pytest.raises(ValueError, match="bad task 3"):
             list(b.imap_unordered(fails, [(3,)]))
     assert ray_instance.is_initialized()  # not ours to shut down
+
+
+def without_timing(doc):
+    from sim.experiments.report import without_timing
+
+    return without_timing(doc)
 
 
 def _sha(path):

@@ -76,6 +76,10 @@ def main(out: str) -> None:
         f"{torch.__version__}, {platform.machine()}, {os.cpu_count()} CPUs",
         "torch": torch.__version__,
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        # MKL's code path depends on the vendor too (tests/test_anytime.py::_cpu_vendor)
+        "cpu_vendor": next(
+            (ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("vendor_id")), "unknown"
+        ),
         "plans": plans,
     }
     path = Path(out)
