@@ -8,10 +8,16 @@ interrupted run never leaves a half-written file looking current.
 
 ``risk_models`` is the lowest layer that writes files (checkpoints), so the helper lives here;
 ``sim``, ``train`` and ``benchmarks`` import it from this module.
+
+Outputs are also *held* while a command writes them (:func:`hold_lock`: an ``fcntl.flock`` on a
+lock file that holds the PID), so that a second process on the same output is refused at once
+instead of silently replacing the first one's work: a folder through
+:func:`sim.experiments.outdir.lock_output_dir`, one file through :func:`lock_output_file`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
@@ -30,6 +36,10 @@ __all__ = [
     "write_json_atomic",
     "save_npz_atomic",
     "to_json",
+    "LOCK_NAME",
+    "hold_lock",
+    "lock_path",
+    "lock_output_file",
 ]
 
 
@@ -120,3 +130,112 @@ def save_npz_atomic(path, arrays: dict, compressed: bool = True) -> Path:
             (np.savez_compressed if compressed else np.savez)(f, **arrays)
 
     return atomic_write(path, write)
+
+
+# ---------------------------------------------------------------------------- output locks
+#: the lock file an output folder holds while a command writes it (the holder's PID in it)
+LOCK_NAME = ".risk-mppi.lock"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return pid > 0  # another user's process (or a number no process can have)
+    return True
+
+
+def _read_pid(fd: int) -> int | None:
+    try:
+        text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
+        return int(text) if text else None
+    except (OSError, ValueError):
+        return None
+
+
+@contextlib.contextmanager
+def hold_lock(lock, name: str, target, what: str = "folder"):
+    """Hold the lock file ``lock`` (its folder must exist) for this process while the ``with``
+    block runs: an exclusive ``fcntl.flock``, the file holding this process's PID; released (and
+    the file removed) on exit, and by the system when the process dies. A second process is
+    refused at once: ``ValueError`` naming ``name`` (the option), ``target`` (the output it
+    guards, a ``what``: ``folder`` or ``file``) and the holder's PID. A stale lock -- a file left
+    by a process that is gone, or a lock still held (by a stray child) for a recorded PID that is
+    no longer alive -- is taken over."""
+    import fcntl
+
+    lock = Path(os.fspath(lock))
+    fd = None
+    for _ in range(5):
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise ValueError(f"{name} {str(target)!r}: cannot create its lock {lock} ({e.strerror or e})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # held by another open file: another process
+            pid = _read_pid(fd)
+            os.close(fd)
+            fd = None
+            if pid is not None and not _pid_alive(pid):  # stale: its process is gone
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(lock)
+                continue
+            holder = f"PID {pid}" if pid is not None else "a process that is starting"
+            raise ValueError(
+                f"{name} {str(target)!r} is in use by another risk-mppi process ({holder}, lock {lock}); "
+                f"wait for it to finish or use another {what}"
+            ) from None
+        try:  # the file may have been replaced while we waited: lock the one at the path
+            same = os.path.samestat(os.fstat(fd), os.stat(lock))
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+        fd = None
+    if fd is None:
+        raise ValueError(f"{name} {str(target)!r}: cannot take its lock {lock} (it keeps changing)")
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield lock
+    finally:
+        with contextlib.suppress(OSError):
+            if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                os.unlink(lock)  # still ours: removed while held (a waiting process retries on the new file)
+        os.close(fd)
+
+
+def lock_path(path) -> Path:
+    """The lock file of the output file ``path``: ``.<name>.lock`` beside it."""
+    path = Path(os.fspath(path))
+    return path.parent / f".{path.name}.lock"
+
+
+@contextlib.contextmanager
+def lock_output_file(path, name: str = "--out"):
+    """Hold the output file ``path`` for this process while the ``with`` block runs
+    (:func:`hold_lock` on :func:`lock_path`, beside it), so that two commands writing the same
+    file cannot both check that it is free and then replace each other's result: the second is
+    refused at once. Folders missing above ``path`` are created for the lock and removed again
+    when the block fails (a refused run leaves nothing behind). Yields ``path``."""
+    path = Path(os.fspath(path))
+    created = []
+    for parent in reversed(path.parents):  # the first missing ancestor first
+        if not parent.exists():
+            created.append(parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{name} {str(path)!r}: cannot create its folder ({e.strerror or e})") from None
+    try:
+        with hold_lock(lock_path(path), name, path, "file"):
+            yield path
+    except BaseException:
+        for d in reversed(created):  # deepest first; only what this call made, and only if empty
+            with contextlib.suppress(OSError):
+                d.rmdir()
+        raise

@@ -70,25 +70,7 @@ def check_output_dir(path, name: str = "--out") -> Path:
 
 
 #: the lock file :func:`lock_output_dir` holds in an output folder (it holds the holder's PID)
-LOCK_NAME = ".risk-mppi.lock"
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, ValueError):
-        return pid > 0  # another user's process (or a number no process can have)
-    return True
-
-
-def _read_pid(fd: int) -> int | None:
-    try:
-        text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
-        return int(text) if text else None
-    except (OSError, ValueError):
-        return None
+LOCK_NAME = files.LOCK_NAME
 
 
 @contextlib.contextmanager
@@ -99,48 +81,11 @@ def lock_output_dir(path, name: str = "--out"):
     process dies. A second process is refused at once: ``ValueError`` naming ``name``, the path
     and the holder's PID. A stale lock -- a file left by a process that is gone, or a lock still
     held (by a stray child) for a recorded PID that is no longer alive -- is taken over.
-    Yields the folder as a :class:`~pathlib.Path`."""
-    import fcntl
-
+    Yields the folder as a :class:`~pathlib.Path`. (The primitive, shared with the commands that
+    write one file: :func:`risk_models.files.hold_lock`.)"""
     path = check_output_dir(path, name)
-    lock = path / LOCK_NAME
-    fd = None
-    for _ in range(5):
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:  # held by another open file: another process
-            pid = _read_pid(fd)
-            os.close(fd)
-            fd = None
-            if pid is not None and not _pid_alive(pid):  # stale: its process is gone
-                with contextlib.suppress(FileNotFoundError):
-                    os.unlink(lock)
-                continue
-            holder = f"PID {pid}" if pid is not None else "a process that is starting"
-            raise ValueError(
-                f"{name} {str(path)!r} is in use by another risk-mppi process ({holder}, lock {lock}); "
-                f"wait for it to finish or use another folder"
-            ) from None
-        try:  # the file may have been replaced while we waited: lock the one at the path
-            same = os.path.samestat(os.fstat(fd), os.stat(lock))
-        except FileNotFoundError:
-            same = False
-        if same:
-            break
-        os.close(fd)
-        fd = None
-    if fd is None:
-        raise ValueError(f"{name} {str(path)!r}: cannot take its lock {lock} (it keeps changing)")
-    try:
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    with files.hold_lock(path / LOCK_NAME, name, path, "folder"):
         yield path
-    finally:
-        with contextlib.suppress(OSError):
-            if os.path.samestat(os.fstat(fd), os.stat(lock)):
-                os.unlink(lock)  # still ours: removed while held (a waiting process retries on the new file)
-        os.close(fd)
 
 
 # ---------------------------------------------------------------------------- the run key
