@@ -95,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
         actual_topic=getattr(args, "actual_topic", None),
         time=getattr(args, "time", "header"),
         instance=getattr(args, "instance", 0),
+        progress=True,
     )
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["metadata"]))

@@ -91,6 +91,8 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -107,6 +109,7 @@ __all__ = [
     "ACTUAL_TYPES",
     "ULOG_COMMANDED",
     "ULOG_ACTUAL",
+    "check_input",
     "detect_format",
     "ned_to_enu",
     "Stream",
@@ -136,10 +139,56 @@ _MAX_LISTED = 60  # topics named in an error line (a PX4 log has ~150)
 
 
 # ---------------------------------------------------------------------------- detection
+_NOT_REGULAR = (
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def _not_a_file(p: Path, mode: int, what: str) -> None:
+    kind = next((k for test, k in _NOT_REGULAR if test(mode)), "not a regular file")
+    raise ValueError(
+        f"--in {str(p)!r}: {what}{kind}, not a regular file; a log is read from a file (a CSV, .ulg, .db3, "
+        f".mcap or .bag) or a ROS 2 bag folder"
+    )
+
+
+def check_input(path) -> Path:
+    """``--in`` as a :class:`~pathlib.Path`, refused at once (ValueError, one line) unless it is a
+    regular file or a folder (a ROS 2 bag; :func:`detect_format` says if it is not one): ``-``
+    (standard input is not supported), a missing path, a device, a FIFO or a socket (reading one
+    would block or never end), or a bag folder whose storage files are not regular files. Nothing
+    is opened."""
+    if str(path) == "-":
+        raise ValueError(
+            "--in -: reading a log from standard input is not supported; save it to a file and pass its path"
+        )
+    p = Path(os.fspath(path))
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise ValueError(f"--in {str(p)!r}: no such file or folder") from None
+    except OSError as e:
+        raise ValueError(f"--in {str(p)!r}: cannot read ({e.strerror or e})") from None
+    if stat.S_ISDIR(st.st_mode):
+        for f in sorted(p.glob("*.db3")) + sorted(p.glob("*.mcap")) + [p / "metadata.yaml"]:
+            with contextlib.suppress(OSError):
+                mode = os.stat(f).st_mode
+                if not stat.S_ISREG(mode):
+                    _not_a_file(f, mode, "in the bag folder, ")
+        return p
+    if not stat.S_ISREG(st.st_mode):
+        _not_a_file(p, st.st_mode, "")
+    return p
+
+
 def detect_format(path) -> str:
     """The format of the log at ``path`` from its content (module doc): one of :data:`FORMATS`.
-    ValueError (one line) for a path that is missing or in no known format."""
-    p = Path(path)
+    ValueError (one line) for a path that is missing, not a regular file or a folder
+    (:func:`check_input`), or in no known format."""
+    p = check_input(path)
     if p.is_dir():
         if (p / "metadata.yaml").is_file() or any(p.glob("*.db3")) or any(p.glob("*.mcap")):
             return "rosbag2"
@@ -197,14 +246,37 @@ class Stream:
     info: dict = field(default_factory=dict)
 
 
-def _sorted_unique(s: Stream) -> Stream:
-    """``s`` sorted by time (stable), a sample at the time of the one before dropped."""
-    order = np.argsort(s.t, kind="stable")
-    t = s.t[order]
-    keep = np.r_[True, np.diff(t) > 0]
-    pick = lambda x: None if x is None else x[order][keep]
-    s.info["repeated_times_dropped"] = int((~keep).sum())
-    return Stream(s.name, t[keep], pick(s.pos), pick(s.vel), pick(s.acc), s.info)
+def _check_order(t, source: str, name: str, scale: float = 1.0, since: str = "") -> None:
+    """Refuse a topic whose times ``t`` (every message, in the order logged; integers, ``scale``:
+    to seconds) do not increase strictly (:func:`train.log_timing.order_problem`): one line naming
+    the topic, the message (0-based, in file order) and both times. ``since``: what the times
+    are counted from, for the message (integers are offset by the first one first: nanosecond
+    stamps keep their resolution)."""
+    t = np.asarray(t)
+    if since and len(t):
+        t = t - t[0]
+    found = log_timing.order_problem(t.astype(np.float64) * scale)
+    if found is not None:
+        i, what = found
+        raise ValueError(f"{source}: {name}: message {i}{since}: {what}")
+
+
+def _no_samples_why(s: Stream) -> str:
+    """Why a stream was left with no sample (from its reader's counts), for an error line."""
+    n = s.info.get("messages", 0)
+    if not n:
+        return "the topic holds 0 messages"
+    reasons = [
+        f"{s.info[k]} {what}"
+        for k, what in (
+            ("non_finite_dropped", "with a NaN or infinite position"),
+            ("invalid_dropped", "flagged invalid (xy_valid or z_valid false)"),
+            ("position_not_set_dropped", "with no position set (NaN)"),
+            ("empty_messages_skipped", "without a trajectory point"),
+        )
+        if s.info.get(k)
+    ]
+    return f"all {n} message(s) were dropped: " + ", ".join(reasons or ["unusable"])
 
 
 def _median_period(t: np.ndarray) -> float:
@@ -276,8 +348,11 @@ def merge_streams(cmd: Stream, act: Stream) -> dict:
 
 
 def _finish(cmd: Stream, act: Stream, source: str, segment: float, listing) -> dict:
-    """Sort, check, fill derivatives, merge: :func:`load_flight`'s result (without format keys)."""
-    cmd, act = _sorted_unique(cmd), _sorted_unique(act)
+    """Check, fill derivatives, merge: :func:`load_flight`'s result (without format keys). The
+    streams' order was checked by their readers (:func:`_check_order`), on every message."""
+    for s in (cmd, act):
+        if not len(s.t):
+            raise ValueError(f"{source}: {s.name}: no valid samples ({_no_samples_why(s)}); topics: {listing()}")
     for s in (cmd, act):
         _check_stream(s, source, segment, listing)
     cmd.vel, n_vel = _fill_derivative(cmd.vel, cmd.pos, cmd.t)
@@ -312,6 +387,45 @@ def _ulog_parse(pyulog, source: str, names):
         raise ValueError(f"{source}: not a readable ULog file ({type(e).__name__}: {e})") from None
 
 
+def _ulog_cut(source: str) -> tuple[int, int] | None:
+    """Where the ULog file ``source`` ends inside a message (a log cut off: the logger stopped
+    while writing, e.g. on power loss): ``(offset of that last, incomplete message, file size)``;
+    None where the file ends at a message boundary. Walks the message headers (2-byte size, type)
+    from the end of the 16-byte file header."""
+    import mmap
+
+    with open(source, "rb") as fh:
+        n = os.fstat(fh.fileno()).st_size
+        if n <= 16:
+            return None
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            pos = 16
+            while pos + 3 <= n:
+                nxt = pos + 3 + (data[pos] | data[pos + 1] << 8)
+                if nxt > n:
+                    return pos, n
+                pos = nxt
+    return (pos, n) if pos != n else None
+
+
+def _ulog_check_whole(ulog, source: str) -> None:
+    """Refuse a ULog that pyulog read only in part (it skips both silently): a corrupt stretch
+    it resynchronised over, or a file cut off mid-message."""
+    if ulog.file_corruption:
+        raise ValueError(
+            f"{source}: corrupt ULog file (pyulog found bytes that are no ULog message and skipped them: "
+            f"messages are lost); it is not imported"
+        )
+    cut = _ulog_cut(source)
+    if cut is not None:
+        at, size = cut
+        raise ValueError(
+            f"{source}: the ULog file is cut off mid-message: its last {size - at} byte(s), from byte {at} of "
+            f"{size}, are an incomplete message (the logger stopped while writing); it is not imported. To "
+            f"import what was written completely: head -c {at} FILE > WHOLE.ulg"
+        )
+
+
 def _ulog_listing(ulog) -> str:
     """The topics of a fully read ULog with each instance's message count (for an error line)."""
     counts: dict[str, dict[int, int]] = {}
@@ -330,7 +444,10 @@ def _ulog_dataset(ulog, name: str, flag: str, inst: int, source: str, listing) -
     topic's instances)``; ValueError if the log has no such topic or instance."""
     have = sorted(d.multi_id for d in ulog.data_list if d.name == name)
     if not have:
-        raise ValueError(f"{source}: topic {name!r} ({flag}) is not in the log; topics: {listing()}")
+        raise ValueError(
+            f"{source}: topic {name!r} ({flag}) is not in the log (or logged no message: no valid samples); "
+            f"topics: {listing()}"
+        )
     if inst not in have:
         raise ValueError(
             f"{source}: topic {name!r} ({flag}) has no instance {inst} (instances: "
@@ -349,6 +466,8 @@ def _ulog_commanded(cd: dict, name: str, instances: list[int], fields: tuple, so
     and acceleration field names, the last two or ``None``) in ENU, the messages without a
     position (PX4: not set) dropped; ValueError if none has one."""
     pos_f, vel_f, acc_f = fields
+    stream = f"topic {name!r} (--commanded-topic)"
+    _check_order(cd["timestamp"], source, stream, 1e-6)
     tc = np.asarray(cd["timestamp"], dtype=np.float64) * 1e-6
     pos = _ulog_columns(cd, pos_f)
     vel = _ulog_columns(cd, vel_f) if vel_f else None
@@ -362,7 +481,7 @@ def _ulog_commanded(cd: dict, name: str, instances: list[int], fields: tuple, so
         )
     ok = ~unset
     return Stream(
-        f"topic {name!r} (--commanded-topic)",
+        stream,
         tc[ok],
         ned_to_enu(pos[ok]),
         None if vel is None else ned_to_enu(vel[ok]),
@@ -373,22 +492,27 @@ def _ulog_commanded(cd: dict, name: str, instances: list[int], fields: tuple, so
             "instances": instances,
             "format": "ulog",
             "fields": list(pos_f) + list(vel_f or ()) + list(acc_f or ()),
+            "messages": int(len(tc)),
             "position_not_set_dropped": int(unset.sum()),
         },
     )
 
 
-def _ulog_actual(ad: dict, name: str, instance: int, instances: list[int], meas_f: tuple) -> Stream:
+def _ulog_actual(ad: dict, name: str, instance: int, instances: list[int], meas_f: tuple, source: str) -> Stream:
     """The actual stream of topic ``name``'s ``instance`` (data ``ad``, position fields
     ``meas_f``) in ENU, the messages with a non-finite or flagged-invalid position dropped."""
+    stream = f"topic {name!r} (--actual-topic, instance {instance})"
+    _check_order(ad["timestamp"], source, stream, 1e-6)
     ta = np.asarray(ad["timestamp"], dtype=np.float64) * 1e-6
     meas = _ulog_columns(ad, meas_f)
-    valid = np.isfinite(meas).all(-1)
+    finite = np.isfinite(meas).all(-1)
+    flagged = np.zeros(len(ta), bool)
     for flag in ("xy_valid", "z_valid"):
         if flag in ad:
-            valid &= np.asarray(ad[flag]) != 0
+            flagged |= np.asarray(ad[flag]) == 0
+    valid = finite & ~flagged
     return Stream(
-        f"topic {name!r} (--actual-topic, instance {instance})",
+        stream,
         ta[valid],
         ned_to_enu(meas[valid]),
         info={
@@ -396,7 +520,9 @@ def _ulog_actual(ad: dict, name: str, instance: int, instances: list[int], meas_
             "instance": int(instance),
             "instances": instances,
             "format": "ulog",
-            "invalid_dropped": int((~valid).sum()),
+            "messages": int(len(ta)),
+            "invalid_dropped": int((finite & flagged).sum()),
+            "non_finite_dropped": int((~finite).sum()),
         },
     )
 
@@ -414,6 +540,7 @@ def read_ulog(
     cmd_name = commanded_topic or ULOG_COMMANDED
     act_name = actual_topic or ULOG_ACTUAL
     ulog = _ulog_parse(pyulog, source, [cmd_name, act_name])
+    _ulog_check_whole(ulog, source)
     everything = []
 
     def listing() -> str:  # the whole log is read only for an error line
@@ -438,7 +565,7 @@ def read_ulog(
     vel_f = _ulog_fields(cd, [tuple(f"velocity[{i}]" for i in range(3)), ("vx", "vy", "vz")])
     acc_f = _ulog_fields(cd, [tuple(f"acceleration[{i}]" for i in range(3))])
     cmd = _ulog_commanded(cd, cmd_name, cmd_instances, (pos_f, vel_f, acc_f), source)
-    act = _ulog_actual(ad, act_name, instance, act_instances, meas_f)
+    act = _ulog_actual(ad, act_name, instance, act_instances, meas_f, source)
     out = _finish(cmd, act, source, segment, listing)
     drops = ulog.dropouts
     out["dropouts"] = {"count": len(drops), "total_ms": int(sum(d.duration for d in drops))}
@@ -592,9 +719,10 @@ def read_rosbag(
 
 
 def _read_topic(reader, info, topic, flag, msgtype, commanded, time, source) -> Stream:
-    rows, receive, skipped = [], [], 0
+    rows, receive, skipped, total = [], [], 0, 0
     try:
         for conn, t_ns, raw in reader.messages(connections=info.connections):
+            total += 1
             row = _extract(reader.deserialize(raw, conn.msgtype), msgtype, commanded)
             if row is None:
                 skipped += 1
@@ -606,22 +734,22 @@ def _read_topic(reader, info, topic, flag, msgtype, commanded, time, source) -> 
     name = f"topic {topic!r} ({flag}, {msgtype})"
     stamps = np.array([r[0] for r in rows], dtype=np.int64).reshape(-1)
     t_ns = np.array(receive, dtype=np.int64).reshape(-1) if time == "receive" else stamps
-    if len(rows) < 3:  # too short: _check_stream says so, after both topics are read
-        return Stream(name, t_ns, np.zeros((len(rows), 3)), info={"_frame": ""})
-    if time == "header" and not (np.diff(np.sort(stamps)) > 0).any():
+    counts = {"messages": total, "empty_messages_skipped": skipped}
+    if time == "header" and len(rows) >= 3 and not (np.diff(np.sort(stamps)) > 0).any():
         raise ValueError(
             f"{source}: {name}: every header stamp is {stamps[0]} ns (the publisher leaves it unset); "
             f"use --time receive for the bag's receive time"
         )
-    pos = np.array([r[2] for r in rows], dtype=np.float64)
-    vel = np.array([r[3] for r in rows], dtype=np.float64)
-    acc = np.array([r[6] for r in rows], dtype=np.float64)
+    _check_order(t_ns, source, name, 1e-9, " (times from the topic's first message)")  # of those with a sample
+    pos = np.array([r[2] for r in rows], dtype=np.float64).reshape(-1, 3)
+    vel = np.array([r[3] for r in rows], dtype=np.float64).reshape(-1, 3)
+    acc = np.array([r[6] for r in rows], dtype=np.float64).reshape(-1, 3)
     frames = {r[1].lstrip("/") for r in rows}
     frame = frames.pop() if len(frames) == 1 else ""
-    s_info = {"topic": topic, "type": msgtype, "format": "rosbag", "empty_messages_skipped": skipped}
+    s_info = {"topic": topic, "type": msgtype, "format": "rosbag", **counts}
     if msgtype == ODOMETRY and commanded:
-        quat = np.array([r[4] for r in rows], dtype=np.float64)
-        body = np.array([bool(r[5].lstrip("/")) and r[5].lstrip("/") != r[1].lstrip("/") for r in rows])
+        quat = np.array([r[4] for r in rows], dtype=np.float64).reshape(-1, 4)
+        body = np.array([bool(r[5].lstrip("/")) and r[5].lstrip("/") != r[1].lstrip("/") for r in rows], dtype=bool)
         vel = np.where(body[:, None], _rotate(quat, vel), vel)
         s_info["twist"] = (
             "twist.linear rotated from child_frame_id into header.frame_id by pose.orientation"

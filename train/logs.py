@@ -101,6 +101,7 @@ import numpy as np
 
 from torch_mppi import validate
 from torch_mppi.estimator import RiskEstimator
+from train import log_labels
 from train.log_timing import GAP_PERIODS, MIN_RATE, RATE_SLACK, pieces, piecewise_derivative
 
 __all__ = [
@@ -246,12 +247,6 @@ def _columns(name: str, x, n: int | None, where: _Where, names: tuple) -> np.nda
     return a
 
 
-def _window(x, t, idx, ends_t):
-    """Samples ``x[idx] (m, L, 3)`` closed by ``x`` interpolated at ``ends_t (m, 2)``: ``(m, L + 2, 3)``."""
-    e = np.stack([np.interp(ends_t.ravel(), t, x[:, c]) for c in range(3)], -1).reshape(-1, 2, 3)
-    return np.concatenate([e[:, :1], x[idx], e[:, 1:]], 1)
-
-
 def from_arrays(
     t,
     cmd_pos,
@@ -264,6 +259,7 @@ def from_arrays(
     K: int | None = None,
     source: str = "from_arrays",
     _first_row: int | None = None,
+    progress: bool = False,
 ) -> dict:
     """Cut a log into segments and label them; returns the dataset arrays (module doc), with
     ``metadata`` as a JSON string (as stored).
@@ -276,6 +272,8 @@ def from_arrays(
             segment starts (default ``segment``). K: feature samples per segment (default: the
             planner's 0.1 s spacing, 51 for 5 s).
         source: how errors name the input (the CSV path for :func:`import_log`).
+        progress: a progress bar on stderr while the segments are labelled, when that takes
+            more than 2 s (:func:`train.log_labels.window_labels`).
 
     Raises:
         ValueError: one line naming the source, the sample (row) and column.
@@ -294,7 +292,9 @@ def from_arrays(
     t_last = t[ends[piece] - 1]  # the last sample of each segment's piece
     grid = np.linspace(0.0, segment, K)
     tq = np.minimum((t0[:, None] + grid[None]).ravel(), t_last.repeat(K))  # float round-off at a piece's end
-    d_h, d_w, v_max, w_t, w_d = _labels(t, t0, np.minimum(t0 + segment, t_last), period, pos, meas, vel)
+    d_h, d_w, v_max, w_t, w_d = log_labels.window_labels(
+        t, t0, np.minimum(t0 + segment, t_last), period, pos, meas, vel, progress=progress
+    )
     row0 = np.searchsorted(t, t0 - 1e-3 * period, side="left")
     meta = _metadata(source, t, period, starts, where, segment, stride, K, len(t0), cmd_jerk is not None)
     f4 = np.float32
@@ -387,38 +387,6 @@ def _resample(x: np.ndarray, t: np.ndarray, tq: np.ndarray, K: int) -> np.ndarra
     return np.stack([np.interp(tq, t, x[:, c]) for c in range(3)], -1).reshape(-1, K, 3)
 
 
-def _labels(t, t0, t1, period: float, pos, meas, vel) -> tuple[np.ndarray, ...]:
-    """``d_hausdorff (M,)``, ``d_window_directed (M,)``, ``v_max (M,)`` and the per-time label
-    (``flown_t, d_window_t (M, L)`` f4, NaN-padded) of the segments ``[t0, t1]`` at the log's
-    own rate: the samples strictly inside each segment plus interpolated end points, in groups of
-    equal sample count."""
-    from risk_models.hausdorff import point_polyline_distances, polyline_hausdorff
-
-    M = len(t0)
-    i_in = np.searchsorted(t, t0 + 1e-3 * period, side="left")
-    i_out = np.searchsorted(t, t1 - 1e-3 * period, side="right")
-    d_h = np.empty(M)
-    d_w = np.empty(M)
-    v_max = np.empty(M)
-    lengths = i_out - i_in
-    w_t = np.full((M, int(lengths.max(initial=0)) + 2), np.nan, dtype=np.float32)
-    w_d = np.full_like(w_t, np.nan)
-    for L in np.unique(lengths):
-        sel = np.flatnonzero(lengths == L)
-        idx = i_in[sel, None] + np.arange(L)[None]  # (m, L)
-        ends_t = np.stack([t0[sel], t1[sel]], 1)  # (m, 2)
-
-        wc, wm, wv = (_window(x, t, idx, ends_t) for x in (pos, meas, vel))
-        chunk = max(1, int(4e6 // ((L + 2) ** 2)))
-        d_h[sel] = polyline_hausdorff(wc, wm, chunk=chunk)
-        per_point = point_polyline_distances(wm, wc, chunk=chunk)  # (m, L + 2)
-        d_w[sel] = per_point.max(-1)
-        w_d[sel, : L + 2] = per_point
-        w_t[sel, : L + 2] = np.concatenate([t0[sel, None], t[idx], t1[sel, None]], 1) - t0[sel, None]
-        v_max[sel] = np.linalg.norm(wv, axis=-1).max(-1)
-    return d_h, d_w, v_max, w_t, w_d
-
-
 def _metadata(source, t, period, starts, where: _Where, segment, stride, K, M, logged_jerk: bool) -> dict:
     """The dataset's ``metadata`` document (before :func:`import_log` adds the file's hash)."""
     return {
@@ -466,6 +434,7 @@ def import_log(
     actual_topic: str | None = None,
     time: str = "header",
     instance: int = 0,
+    progress: bool = False,
 ) -> Path:
     """Read the log at ``path`` (a CSV: module doc; a PX4 ULog or a ROS 2 / ROS 1 bag:
     :mod:`train.log_formats`), cut and label it (:func:`from_arrays`), write ``out`` (.npz,
@@ -474,16 +443,37 @@ def import_log(
     ``time`` (``header`` or ``receive``) and ``instance``: the topics of a ULog / bag (module doc
     of :mod:`train.log_formats`). ``vehicle``: the name stored in the metadata, which ``risk-mppi
     train`` uses as the checkpoints' prefix (default: :func:`vehicle_from_stem` of the file or
-    folder name). An existing ``out`` is refused unless ``force`` (``--force``), before the log
-    is read. Returns the output path; bad input raises ValueError (one line)."""
-    from risk_models.files import atomic_write
+    folder name). ``path`` must be a regular file or a bag folder (a device, a FIFO or ``-`` is
+    refused at once: :func:`train.log_formats.check_input`). ``out`` is held while the log is
+    read and written (:func:`risk_models.files.lock_output_file`: a second import into the same
+    ``out`` is refused at once); an existing ``out`` is refused unless ``force`` (``--force``),
+    before the log is read. ``progress``: a bar on stderr while labelling takes more than 2 s.
+    Returns the output path; bad input raises ValueError (one line)."""
+    from risk_models.files import lock_output_file
     from train import log_formats, shards
 
     out_path = shards.check_npz_out(out)
-    if out_path.exists() and not validate.boolean(force, "force"):
-        raise ValueError(f"{out_path} exists; pass --force to replace it, or choose another --out")
+    force = validate.boolean(force, "force")
     if format is not None and format not in log_formats.FORMATS:  # the CLI's choices are the same
         raise ValueError(f"--format must be one of {', '.join(log_formats.FORMATS)}, got {format!r}")
+    path = log_formats.check_input(path)
+    if out_path.exists() and not force:
+        raise ValueError(f"{out_path} exists; pass --force to replace it, or choose another --out")
+    with lock_output_file(out_path, "--out"):
+        if out_path.exists() and not force:  # written by another import since the check above
+            raise ValueError(f"{out_path} exists; pass --force to replace it, or choose another --out")
+        return _import_locked(
+            path, out_path, segment, stride, K, vehicle, format, commanded_topic, actual_topic, time, instance, progress
+        )
+
+
+def _import_locked(
+    path, out_path, segment, stride, K, vehicle, format, commanded_topic, actual_topic, time, instance, progress
+):
+    """:func:`import_log` once its ``out`` is held."""
+    from risk_models.files import atomic_write
+    from train import log_formats, shards
+
     if vehicle is None:
         vehicle = vehicle_from_stem(path)
     vehicle = validate.name_rule(vehicle, "--vehicle")
@@ -514,7 +504,9 @@ def import_log(
         )
         arrays = [flight[k] for k in ("t", "cmd_pos", "cmd_vel", "cmd_acc", "measured_pos")]
         jerk, extra, first_row = None, flight["meta"], None
-    data = from_arrays(*arrays, jerk, segment=segment, stride=stride, K=K, source=str(path), _first_row=first_row)
+    data = from_arrays(
+        *arrays, jerk, segment=segment, stride=stride, K=K, source=str(path), _first_row=first_row, progress=progress
+    )
     meta = json.loads(str(data["metadata"]))
     meta["format"] = fmt
     meta["file_sha256"] = log_formats.file_sha256(path)
