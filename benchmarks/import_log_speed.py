@@ -83,7 +83,9 @@ def main(argv=None) -> int:
                 h = hashlib.sha256()
                 for k in LABELS:
                     h.update(np.ascontiguousarray(z[k]).tobytes())
-                runs.append({"wall_s": round(wall, 3), "segments": int(len(z["d_hausdorff"])), "labels_sha256": h.hexdigest()})
+                runs.append(
+                    {"wall_s": round(wall, 3), "segments": int(len(z["d_hausdorff"])), "labels_sha256": h.hexdigest()}
+                )
     doc = {
         "benchmark": "import_log_speed",
         "commit": _commit(),

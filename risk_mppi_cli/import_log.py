@@ -97,16 +97,27 @@ def run(args: argparse.Namespace) -> int:
         instance=getattr(args, "instance", 0),
         progress=True,
     )
+    from train import limits
+
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["metadata"]))
+        found = limits.problems(z["group"], z["v_max"], limits.ALPHA, 0, limits.RESPLITS, imported=True)
     stem = Path(args.input).name if Path(args.input).is_dir() else Path(args.input).stem
     if getattr(args, "vehicle", None) is None and meta["vehicle"] != stem:
         print(f"note: vehicle name {meta['vehicle']!r} (from the file name; --vehicle to choose)", file=sys.stderr)
+    if "cut_off" in meta:
+        print(f"note: {args.input}: {meta['cut_off']['note']}", file=sys.stderr)
     actual = meta.get("topics", {}).get("actual", {})
     if len(actual.get("instances", ())) > 1:
         print(
             f"note: {actual['topic']} has instances {actual['instances']}; read instance {actual['instance']} "
             f"(--instance to choose)",
+            file=sys.stderr,
+        )
+    if found:  # what train would say: at import time, while more flights can still be recorded
+        print(
+            f"note: `risk-mppi train` (--alpha {limits.ALPHA:g}, --resplits {limits.RESPLITS}) would refuse this "
+            f"dataset on its own: {'; '.join(found)}",
             file=sys.stderr,
         )
     print(

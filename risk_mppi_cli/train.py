@@ -10,6 +10,7 @@ __all__ = ["add_arguments", "run", "main"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from train.limits import ALPHA, RESPLITS
     from train.risk import LABEL_CHOICES
 
     p.add_argument(
@@ -21,8 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", default="checkpoints", help="folder for the checkpoints and metrics")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--alpha", type=float, default=0.05, help="conformal miscoverage level")
-    p.add_argument("--resplits", type=int, default=5, help="calibration/test resplits for the coverage spread")
+    p.add_argument("--alpha", type=float, default=ALPHA, help="conformal miscoverage level")
+    p.add_argument("--resplits", type=int, default=RESPLITS, help="calibration/test resplits for the coverage spread")
     p.add_argument("--max-epochs", type=int, default=300)
     p.add_argument("--vehicle", default=None, help="name prefix of the checkpoints (default: from the dataset)")
     p.add_argument("--force", action="store_true", help="overwrite existing checkpoints, metrics and figure in --out")

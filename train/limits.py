@@ -17,9 +17,20 @@ import numpy as np
 
 from risk_models.fit import split_by_group
 
-__all__ = ["MIN_TRAJECTORIES", "MIN_VMAX_SPREAD", "FRACTIONS", "VAL_FRACTION", "calibration_need", "problems"]
+__all__ = [
+    "MIN_TRAJECTORIES",
+    "MIN_GROUPS",
+    "MIN_VMAX_SPREAD",
+    "FRACTIONS",
+    "VAL_FRACTION",
+    "calibration_need",
+    "problems",
+]
 
 MIN_TRAJECTORIES = 50  # the dataset size train refuses below (collected trajectories or imported segments)
+ALPHA = 0.05  # ``risk-mppi train --alpha``'s default
+RESPLITS = 5  # ``risk-mppi train --resplits``' default
+MIN_GROUPS = 3  # groups the 60/20/20 split by group needs at the least (one per part)
 MIN_VMAX_SPREAD = 0.05  # [m/s] range of v_max over the training split below which the linear fit is degenerate
 FRACTIONS = (0.6, 0.2, 0.2)  # train / calibration / test (train.risk.train)
 VAL_FRACTION = 0.2  # the MLP's validation part of the training split (risk_models.fit.fit_mlp's default)
@@ -55,16 +66,26 @@ def problems(group, v_max, alpha: float, seed: int, resplits: int, imported: boo
         out.append(f"M = {M} {unit} < {MIN_TRAJECTORIES} ({more})")
     parts = _parts(g, FRACTIONS, seed)
     if parts is None:
-        out.append(
-            f"{n_groups} group(s) are too few for the 60/20/20 split by group (at least 3, more for even parts: "
-            f"{more_groups})"
-        )
+        if imported:
+            missing = max(MIN_GROUPS - n_groups, 1)
+            out.append(
+                f"{n_groups} group(s) are too few for the 60/20/20 split by group (need >= {MIN_GROUPS} independent "
+                f"groups, got {n_groups}: a group is one contiguous piece of log, a flight or a stretch between "
+                f"gaps, and overlapping segments (--stride) stay in their piece's group; record {missing} more "
+                f"flight(s), each at least one segment long, and train on the imports together: --data a.npz b.npz)"
+            )
+        else:
+            out.append(
+                f"{n_groups} group(s) are too few for the 60/20/20 split by group (at least {MIN_GROUPS}, more for "
+                f"even parts: {more_groups})"
+            )
     else:
         tr, cal, te = parts
         if len(cal) < need:
+            total = math.ceil(need / FRACTIONS[1])
             out.append(
                 f"the calibration split holds {len(cal)} {unit}, alpha = {alpha:g} needs at least n = {need} "
-                f"(about {math.ceil(need / FRACTIONS[1])} {unit} in all, or a larger --alpha)"
+                f"(about {total} {unit} in all, got {M}: about {max(total - M, 1)} more, or a larger --alpha)"
             )
         if _parts(g[tr], (1.0 - VAL_FRACTION, VAL_FRACTION), seed) is None:
             out.append(

@@ -408,22 +408,27 @@ def _ulog_cut(source: str) -> tuple[int, int] | None:
     return (pos, n) if pos != n else None
 
 
-def _ulog_check_whole(ulog, source: str) -> None:
-    """Refuse a ULog that pyulog read only in part (it skips both silently): a corrupt stretch
-    it resynchronised over, or a file cut off mid-message."""
+def _ulog_check_whole(ulog, source: str) -> dict | None:
+    """Refuse a ULog that pyulog resynchronised over a corrupt stretch (messages lost in the
+    middle, silently); for a file cut off mid-message (the logger stopped while writing, e.g. on
+    power loss: what was written before is whole and is read), the ``cut_off`` metadata entry
+    that says so (the CLI prints it); None for a whole file."""
     if ulog.file_corruption:
         raise ValueError(
             f"{source}: corrupt ULog file (pyulog found bytes that are no ULog message and skipped them: "
             f"messages are lost); it is not imported"
         )
     cut = _ulog_cut(source)
-    if cut is not None:
-        at, size = cut
-        raise ValueError(
-            f"{source}: the ULog file is cut off mid-message: its last {size - at} byte(s), from byte {at} of "
-            f"{size}, are an incomplete message (the logger stopped while writing); it is not imported. To "
-            f"import what was written completely: head -c {at} FILE > WHOLE.ulg"
-        )
+    if cut is None:
+        return None
+    at, size = cut
+    return {
+        "at_byte": at,
+        "file_bytes": size,
+        "note": f"the file is cut off mid-message: its last {size - at} byte(s), from byte {at} of {size}, are "
+        f"an incomplete message (the logger stopped while writing) and are not read; every whole message before "
+        f"them is",
+    }
 
 
 def _ulog_listing(ulog) -> str:
@@ -540,7 +545,7 @@ def read_ulog(
     cmd_name = commanded_topic or ULOG_COMMANDED
     act_name = actual_topic or ULOG_ACTUAL
     ulog = _ulog_parse(pyulog, source, [cmd_name, act_name])
-    _ulog_check_whole(ulog, source)
+    cut_off = _ulog_check_whole(ulog, source)
     everything = []
 
     def listing() -> str:  # the whole log is read only for an error line
@@ -569,6 +574,8 @@ def read_ulog(
     out = _finish(cmd, act, source, segment, listing)
     drops = ulog.dropouts
     out["dropouts"] = {"count": len(drops), "total_ms": int(sum(d.duration for d in drops))}
+    if cut_off is not None:
+        out["cut_off"] = cut_off
     out["frame"] = "PX4 local NED -> ENU: x_enu = y_ned, y_enu = x_ned, z_enu = -z_ned"
     out["time"] = "ULog timestamp [us since boot] / 1e6"
     return out
