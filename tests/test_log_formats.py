@@ -150,8 +150,11 @@ def write_ulog(
     invalid=None,
     only=range(B),
     nan_acc=(),
+    invalid_all=False,
 ):
-    """The flights as a PX4 ULog at 50 Hz, one flight every 5 s + GAP, in NED.
+    """The flights as a PX4 ULog at 50 Hz, one flight every 5 s + GAP, in NED, in the order of
+    ``only`` (``[0, 2, 1]``: the clock steps back in file order). ``invalid_all``: every actual
+    sample flagged invalid (xy_valid false).
 
     ``drop_both = (flight, first, n)``: n messages of both topics lost, with a dropout record;
     ``drop_cmd``: of the setpoint only. ``second_instance``: a vehicle_local_position instance 1
@@ -192,7 +195,7 @@ def write_ulog(
                 continue
             if not lost_cmd:
                 w.data(sp, [ts, *pos[k], *vel[k], *a[k], 0.0, 0.0, 0.0, 0.0, 0.0])
-            valid = not (invalid is not None and invalid == (b, k))
+            valid = not (invalid_all or (invalid is not None and invalid == (b, k)))
             w.data(lp, [ts, ts - 3000, valid, True, 0, 0, *meas[k], 0.0, 0.0, 0.0])
             if lp1 is not None:
                 w.data(lp1, [ts, ts - 3000, True, True, 0, 0, *(meas[k] + [second_instance, 0, 0]), 0.0, 0.0, 0.0])
@@ -281,11 +284,22 @@ def test_ulog_errors_name_the_topic_and_list_the_others(flights, tmp_path):
     broken.write_bytes(ulg.read_bytes()[:16] + b"\xff" * 7)
     with pytest.raises(ValueError, match=r"broken.ulg: not a readable ULog file \("):
         logs.import_log(broken, tmp_path / "bad.npz")
-    # a log that ends in the middle of a message (power lost) is read up to it
+    # a log that ends in the middle of a message (power lost) is read up to it, and says so
     cut = tmp_path / "cut.ulg"
+    size = len(ulg.read_bytes())
     cut.write_bytes(ulg.read_bytes()[:-7])
     with np.load(logs.import_log(cut, tmp_path / "cut.npz")) as z:
         assert z["d_window_directed"].shape == (2,)
+        meta = json.loads(str(z["metadata"]))
+    last = size - 7 - (len(ulg.read_bytes()) - size)  # the cut message's offset is before the cut
+    assert meta["cut_off"]["file_bytes"] == size - 7 and meta["cut_off"]["at_byte"] < size - 7, meta["cut_off"]
+    assert "cut off mid-message" in meta["cut_off"]["note"] and last
+    whole = tmp_path / "whole.ulg"  # the advice works: the whole messages alone are a whole file
+    whole.write_bytes(ulg.read_bytes()[: meta["cut_off"]["at_byte"]])
+    with np.load(logs.import_log(whole, tmp_path / "whole.npz")) as z:
+        assert "cut_off" not in json.loads(str(z["metadata"]))
+    with np.load(logs.import_log(ulg, tmp_path / "full.npz")) as z:
+        assert "cut_off" not in json.loads(str(z["metadata"]))
 
 
 # ---------------------------------------------------------------------------- ROS 2 bags, rosbags' writer
@@ -307,6 +321,9 @@ def write_bag(
     zero_stamps=False,
     act_frame="map",
     only=range(B),
+    act_pos=None,
+    act_stamp=None,
+    empty_topic=False,
 ):
     """The flights as a ROS 2 bag (rosbags.rosbag2.Writer; ``storage="ros1"``: a ROS 1 bag,
     rosbags.rosbag1.Writer): commanded ``/cmd`` at 100 Hz (the
@@ -314,7 +331,8 @@ def write_bag(
     flight every 5 s + GAP. Receive times lag the header stamps by 2 ms (commanded) and 5 ms
     (actual). ``body_twist``: the commanded Odometry's twist in its child (body) frame, yawed.
     ``zero_stamps``: every header stamp 0 (a publisher that never sets it) and the receive times
-    exact instead."""
+    exact instead. ``act_pos(p)``, ``act_stamp(ns)``: the actual position / header stamp written for
+    the flown one (receive times unchanged). ``empty_topic``: a ``/empty`` Odometry topic with no message."""
     from rosbags import rosbag1
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
@@ -376,6 +394,8 @@ def write_bag(
         cmd = w.add_connection("/cmd", cmd_type, typestore=ts)
         act = w.add_connection("/state", act_type, typestore=ts)
         log = w.add_connection("/rosout", "std_msgs/msg/String", typestore=ts)
+        if empty_topic:
+            w.add_connection("/empty", ODOM, typestore=ts)
         for b in only:
             start = T0_NS + b * int(round((5.0 + GAP) * 1e9))
             for k in range(len(flights["t100"])):
@@ -384,9 +404,10 @@ def write_bag(
                 queue.append((ns, cmd, message(cmd_type, ns, "map", p, v, a, yaw=0.3 + 0.2 * k / 100), cmd_type))
             for k in range(len(col["t"])):
                 ns = start + k * 20_000_000
-                queue.append(
-                    (ns, act, message(act_type, ns, act_frame, col["flown_pos"][b, k].astype(np.float64)), act_type)
-                )
+                p = col["flown_pos"][b, k].astype(np.float64)
+                p = p if act_pos is None else act_pos(p)
+                stamp = ns if act_stamp is None else act_stamp(ns)
+                queue.append((ns, act, message(act_type, stamp, act_frame, p), act_type))
             queue.append((start, log, M["std_msgs/msg/String"](data=f"flight {b}"), "std_msgs/msg/String"))
         for ns, conn, msg, kind in sorted(queue, key=lambda q: q[0]):
             lag = 0 if zero_stamps else (2_000_000 if conn is cmd else 5_000_000)
@@ -555,3 +576,103 @@ def test_without_the_logs_extra_the_error_says_how_to_install_it(flights, tmp_pa
         logs.import_log(
             tmp_path / "f.ulg", tmp_path / "x.npz", format="rosbag2", commanded_topic="/a", actual_topic="/b"
         )
+
+
+# ---------------------------------------------------------------------------- issue 30: bad logs, named
+def _cli(argv, capsys):
+    """``risk-mppi import-log ARGV``: (exit code, stderr's last line)."""
+    import risk_mppi_cli
+
+    rc = risk_mppi_cli.main(["import-log", *map(str, argv)])
+    err = capsys.readouterr().err.strip().splitlines()
+    return rc, err[-1] if err else ""
+
+
+def test_a_topic_with_no_valid_samples_is_one_line_naming_it(flights, tmp_path, capsys):
+    """Issue 30: a topic left with no usable sample was an IndexError (exit 1); now exit 2 and
+    one line naming the topic and why."""
+    bagkw = ["--commanded-topic", "/cmd", "--actual-topic"]
+    ulg = write_ulog(tmp_path / "invalid.ulg", flights, only=[0, 1], second_instance=None, invalid_all=True)
+    rc, line = _cli(["--in", ulg, "--out", tmp_path / "a.npz"], capsys)
+    assert rc == 2 and "topic 'vehicle_local_position' (--actual-topic, instance 0): no valid samples (all" in line
+    assert "flagged invalid (xy_valid or z_valid false)" in line and "internal error" not in line, line
+    nan = write_bag(tmp_path / "nan", flights, "mcap", POSE, ODOM, only=[0, 1], act_pos=lambda p: p * np.nan)
+    rc, line = _cli(["--in", nan, "--out", tmp_path / "b.npz", *bagkw, "/state"], capsys)
+    assert rc == 2 and "topic '/state' (--actual-topic, nav_msgs/msg/Odometry): no valid samples" in line, line
+    assert "all 502 message(s) were dropped: 502 with a NaN or infinite position" in line
+    empty = write_bag(tmp_path / "empty", flights, "sqlite3", POSE, POSE, only=[0], empty_topic=True)
+    rc, line = _cli(["--in", empty, "--out", tmp_path / "c.npz", *bagkw, "/empty"], capsys)
+    assert rc == 2 and "topic '/empty' (--actual-topic, nav_msgs/msg/Odometry): no valid samples (the topic " in line
+    assert "holds 0 messages); topics: /cmd" in line, line
+    # of my own: an infinite position, and a topic with one valid sample left (too short, not an IndexError)
+    inf = write_bag(tmp_path / "inf", flights, "mcap", POSE, POINT, only=[0], act_pos=lambda p: p + np.inf)
+    rc, line = _cli(["--in", inf, "--out", tmp_path / "d.npz", *bagkw, "/state"], capsys)
+    assert rc == 2 and "no valid samples (all 251 message(s) were dropped: 251 with a NaN or infinite" in line, line
+    first = {}
+
+    def one_left(p):
+        first.setdefault("seen", p)
+        return p if p is first["seen"] else p * np.nan
+
+    one = write_bag(tmp_path / "one", flights, "mcap", POSE, POINT, only=[0], act_pos=one_left)
+    rc, line = _cli(["--in", one, "--out", tmp_path / "e.npz", *bagkw, "/state"], capsys)
+    assert rc == 2 and "topic '/state' (--actual-topic, geometry_msgs/msg/PointStamped): too short: 1 usable" in line
+    assert not any(tmp_path.glob("*.npz"))
+
+
+def test_a_clock_that_steps_back_is_refused_in_every_format(flights, tmp_path, capsys):
+    """Issue 30: a ULog whose clock steps back in file order was re-sorted (two stretches of
+    flight interleaved); a CSV with the same times was refused. Now every format refuses it,
+    naming the topic, the message and both times."""
+    ulg = write_ulog(tmp_path / "back.ulg", flights, only=[0, 2, 1], second_instance=None)
+    rc, line = _cli(["--in", ulg, "--out", tmp_path / "u.npz"], capsys)
+    assert rc == 2, line
+    assert "topic 'trajectory_setpoint' (--commanded-topic): message 527: time 18.345678 s is not after" in line
+    assert "previous sample's 29.345678 s" in line and "a step back of 11 s" in line and "not re-sorted" in line
+    # a bag whose header stamps step back 2 s (flight 1 stamped 3 s early) while received in order
+    late = T0_NS + int(5.5e9)
+    bag = write_bag(
+        tmp_path / "bag", flights, "mcap", POSE, POSE, only=[0, 1], act_stamp=lambda ns: ns - 3 * 10**9 * (ns > late)
+    )
+    rc, line = _cli(
+        ["--in", bag, "--out", tmp_path / "b.npz", "--commanded-topic", "/cmd", "--actual-topic", "/state"], capsys
+    )
+    assert rc == 2 and "topic '/state' (--actual-topic, geometry_msgs/msg/PoseStamped): message 251 (times from" in line
+    assert "time 3.0 s is not after the previous sample's 5.0 s" in line and "a step back of 2 s" in line, line
+    # the CSV refuses the same times (row = message + 2: the header is row 1)
+    t = np.r_[np.arange(300) * 0.02, 3.0 + np.arange(300) * 0.02]
+    xyz = np.zeros((600, 3))
+    names = "t,cmd_x,cmd_y,cmd_z,cmd_vx,cmd_vy,cmd_vz,cmd_ax,cmd_ay,cmd_az,x,y,z"
+    csv = tmp_path / "back.csv"
+    np.savetxt(csv, np.hstack([t[:, None]] + [xyz] * 4), delimiter=",", header=names, comments="")
+    rc, line = _cli(["--in", csv, "--out", tmp_path / "c.npz"], capsys)
+    assert rc == 2 and "row 302, column t: time 3.0 s is not after the previous sample's 5.98 s" in line, line
+    # of my own: one message logged twice (a repeated timestamp) is refused too, not dropped quietly
+    w = ULogWriter(T0_US)
+    w.format("trajectory_setpoint", TRAJECTORY_SETPOINT)
+    w.format("vehicle_local_position", VEHICLE_LOCAL_POSITION)
+    sp, lp = w.subscribe("trajectory_setpoint"), w.subscribe("vehicle_local_position")
+    for k in range(400):
+        ts = T0_US + k * 20_000
+        for _ in range(2 if k == 7 else 1):
+            w.data(sp, [ts, 0.1 * k, 0.0, 0.0, *([0.0] * 9), 0.0, 0.0])
+        w.data(lp, [ts, ts, True, True, 0, 0, 0.1 * k, 0.0, 0.0, 0.0, 0.0, 0.0])
+    rc, line = _cli(["--in", w.write(tmp_path / "twice.ulg"), "--out", tmp_path / "t.npz"], capsys)
+    assert rc == 2 and "(--commanded-topic): message 8: time 12.485678 s is not after the previous sample's" in line
+    assert not any(tmp_path.glob("*.npz"))
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap", "ros1"])
+def test_a_bag_cut_off_is_refused_or_read_whole_never_an_internal_error(flights, tmp_path, capsys, storage):
+    """Issue 30: a bag cut off (the recorder killed) is refused with one line, or, where what is
+    left is a whole bag, read: never an internal error, never silently short."""
+    bag = write_bag(tmp_path / ("f.bag" if storage == "ros1" else "bag"), flights, storage, POSE, POSE, only=[0, 1])
+    (f,) = [bag] if storage == "ros1" else [*bag.glob("*.db3"), *bag.glob("*.mcap")]
+    data = f.read_bytes()
+    cut = tmp_path / ("cut" + f.suffix)
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    rc, line = _cli(
+        ["--in", cut, "--out", tmp_path / "c.npz", "--commanded-topic", "/cmd", "--actual-topic", "/state"], capsys
+    )
+    assert rc == 2 and line.startswith("risk-mppi: error: ") and "internal error" not in line, line
+    assert str(cut) in line and not (tmp_path / "c.npz").exists()

@@ -478,6 +478,8 @@ def _import_locked(
         vehicle = vehicle_from_stem(path)
     vehicle = validate.name_rule(vehicle, "--vehicle")
     fmt = log_formats.detect_format(path) if format is None else format
+    if path.is_dir() and fmt != "rosbag2":
+        raise ValueError(f"--in {str(path)!r} is a folder; --format {fmt} reads a file (only a ROS 2 bag is a folder)")
     if fmt == "csv":
         for flag, value, default in (
             ("--commanded-topic", commanded_topic, None),
