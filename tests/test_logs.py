@@ -371,3 +371,131 @@ def test_a_jittery_50_hz_log_passes_and_a_48_hz_one_is_refused():
     t, pos, vel, acc, meas, jerk = synthetic_log(n_pieces=1, seconds=11.0, rate=48.0)
     with pytest.raises(ValueError, match=r"sample rate 48 Hz .* below the minimum 50 Hz \(median period <= 20.4 ms\)"):
         logs.from_arrays(t, pos, vel, acc, meas, jerk)
+
+
+# ---------------------------------------------------------------------------- issue 30
+def _cli(argv, capsys):
+    """``risk-mppi import-log ARGV``: (exit code, stderr)."""
+    import risk_mppi_cli
+
+    rc = risk_mppi_cli.main(["import-log", *map(str, argv)])
+    return rc, capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_in_must_be_a_regular_file_or_a_bag_folder(good_csv, tmp_path, capsys):
+    """Issue 30: ``--in /dev/zero --format csv`` hung; a device, a FIFO, a folder and ``-`` are
+    refused at once, in one line."""
+    import os
+    import subprocess
+    import sys
+
+    cases = [
+        (["--in", "/dev/zero", "--format", "csv"], "'/dev/zero': a character device, not a regular file"),
+        (["--in", "/dev/zero"], "'/dev/zero': a character device, not a regular file"),
+        (["--in", "-"], "--in -: reading a log from standard input is not supported"),
+        (["--in", tmp_path, "--format", "csv"], "is a folder; --format csv reads a file"),
+        (["--in", tmp_path / "missing.csv"], "missing.csv': no such file or folder"),
+    ]
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    cases.append((["--in", fifo, "--format", "csv"], "pipe.csv': a FIFO (named pipe), not a regular file"))
+    for argv, want in cases:
+        rc, err = _cli([*argv, "--out", tmp_path / "x.npz"], capsys)
+        assert rc == 2 and want in err and len(err.strip().splitlines()) == 1, (argv, err)
+    # in a process of its own, so that a regression hangs there (killed), not here
+    argv = ["import-log", "--in", str(fifo), "--out", "y.npz"]
+    code = f"import sys, risk_mppi_cli; sys.exit(risk_mppi_cli.main({argv!r}))"
+    run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "a FIFO (named pipe)" in run.stderr, run.stderr
+    assert not any(tmp_path.glob("*.npz"))
+    rc, _ = _cli(["--in", good_csv, "--out", tmp_path / "ok.npz"], capsys)  # a symbolic link to a file is a file
+    link = tmp_path / "link.csv"
+    link.symlink_to(good_csv)
+    assert rc == 0 and _cli(["--in", link, "--out", tmp_path / "ok2.npz"], capsys)[0] == 0
+
+
+@pytest.mark.slow
+def test_two_imports_into_one_out_the_second_is_refused(good_csv, tmp_path, capsys):
+    """Issue 30: import-log had no output lock: two at once into one --out, and the second
+    silently replaced the first. The second is refused at once while the first holds it."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "d.npz"
+    hold = (
+        "import sys, time; from risk_models.files import lock_output_file\n"
+        f"with lock_output_file({str(out)!r}):\n    print('held', flush=True); sys.stdin.read()\n"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", hold], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        for extra in ([], ["--force"]):
+            rc, err = _cli(["--in", good_csv, "--out", out, *extra], capsys)
+            assert rc == 2 and f"--out {str(out)!r} is in use by another risk-mppi process (PID {holder.pid}" in err
+        assert not out.exists()
+    finally:
+        holder.communicate("", timeout=30)
+    assert _cli(["--in", good_csv, "--out", out], capsys)[0] == 0 and out.exists()
+    assert not (tmp_path / ".d.npz.lock").exists()  # released with the run
+    rc, err = _cli(["--in", good_csv, "--out", out], capsys)
+    assert rc == 2 and "exists; pass --force" in err
+    # of my own: a refused import into folders that do not exist yet leaves none of them behind
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,cmd_x\n0,1\n")
+    rc, err = _cli(["--in", bad, "--out", tmp_path / "new" / "sub" / "d.npz"], capsys)
+    assert rc == 2 and "missing from the header" in err and not (tmp_path / "new").exists()
+
+
+def test_the_note_says_how_much_more_data_train_needs(tmp_path, capsys):
+    """Issue 30: 55 overlapping segments from one log were refused by train ("1 group < 3")
+    though the README promised 50 segments; the rule (whole pieces of log in each split part) is
+    now said at import time, with how much more is needed."""
+    t, pos, vel, acc, meas, _ = synthetic_log(n_pieces=1, seconds=15.8, rate=50.0)
+    one = write_csv(tmp_path / "one.csv", t, pos, vel, acc, meas)
+    rc, err = _cli(["--in", one, "--out", tmp_path / "one.npz", "--stride", "0.2"], capsys)
+    assert rc == 0 and "would refuse this dataset on its own: 1 group(s) are too few" in err
+    assert "need >= 3 independent groups, got 1" in err and "record 2 more flight(s)" in err, err
+    with np.load(tmp_path / "one.npz") as z:
+        assert len(z["d_hausdorff"]) == 55
+    # of my own: 5 pieces of 11 segments (55 in all): enough groups, too few for calibration
+    t, pos, vel, acc, meas, _ = synthetic_log(n_pieces=5, seconds=7.0, rate=50.0)
+    five = write_csv(tmp_path / "five.csv", t, pos, vel, acc, meas)
+    rc, err = _cli(["--in", five, "--out", tmp_path / "five.npz", "--stride", "0.2"], capsys)
+    assert rc == 0 and "the calibration split holds 11 segments, alpha = 0.05 needs at least n = 19" in err
+    assert "(about 95 segments in all, got 55: about 40 more" in err, err
+    # enough of both: no note
+    t, pos, vel, acc, meas, _ = synthetic_log(n_pieces=10, seconds=7.0, rate=50.0)
+    ten = write_csv(tmp_path / "ten.csv", t, pos, vel, acc, meas)
+    rc, err = _cli(["--in", ten, "--out", tmp_path / "ten.npz", "--stride", "0.2"], capsys)
+    assert rc == 0 and "would refuse" not in err, err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stride", [None, 0.02, 0.1])
+def test_labels_of_overlapping_segments_match_the_direct_ones_to_the_bit(tmp_path, stride):
+    """Issue 30: the vectorised labels (train.log_labels, the band method where segments overlap)
+    are the per-segment polyline distances of risk_models.hausdorff to the last bit."""
+    from risk_models.hausdorff import point_polyline_distances, polyline_hausdorff
+    from train import log_labels
+
+    t, pos, vel, acc, meas, _ = synthetic_log(n_pieces=2, seconds=6.0, rate=50.0, offset=0.0)
+    meas = meas + 0.02 * np.sin(3.0 * t[:, None] + np.arange(3))  # labels that vary along the path
+    data = logs.from_arrays(t, pos, vel, acc, meas, stride=stride)
+    t0 = data["t_start"]
+    t1 = t0 + 5.0
+    i_in, i_out = log_labels.window_indices(t, t0, t1, 0.02)
+    for w in range(0, len(t0), 5):
+        idx = np.arange(i_in[w], i_out[w])
+
+        def close(x, idx=idx, ab=(t0[w], t1[w])):  # the samples inside, closed by points at the ends
+            ends = np.array([[np.interp(tt, t, x[:, c]) for c in range(3)] for tt in ab])
+            return np.concatenate([ends[:1], x[idx], ends[1:]])[None]
+
+        wc, wm = close(pos), close(meas)
+        per_point = point_polyline_distances(wm, wc)[0]
+        assert data["d_window_directed"][w] == per_point.max()
+        assert data["d_hausdorff"][w] == polyline_hausdorff(wc, wm)[0]
+        np.testing.assert_array_equal(data["d_window_t"][w, : len(idx) + 2], per_point.astype(np.float32))
+    band, direct = (log_labels.window_distances(meas, pos, t, t0, t1, 0.02, m) for m in ("band", "direct"))
+    np.testing.assert_array_equal(band, direct)
