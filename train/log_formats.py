@@ -73,7 +73,13 @@ required (without them the error lists the bag's topics and types).
 
 One clock (all formats but CSV)
 -------------------------------
-The two streams are sorted by time (a repeated time keeps its first message). The dataset's
+Each topic's times must increase strictly in the order its messages were logged (ULog: file
+order; a bag: as recorded); a step back or a repeated time is refused naming the topic, the
+message and both times (:func:`train.log_timing.order_problem`, as a CSV is): never re-sorted. A
+topic left with no usable sample (0 messages, all NaN, all flagged invalid) is refused naming it
+("no valid samples" and why). A ULog cut off mid-message (the logger stopped while writing) is
+read up to the cut and says so (metadata ``cut_off``, a note from the CLI); a corrupt one that
+pyulog resynchronised over is refused; a cut-off bag is refused by its reader. The dataset's
 clock is the **actual** topic's timestamps: the commanded position, velocity and acceleration are
 interpolated linearly at them. An actual sample is kept only where commanded samples bracket it
 no more than ``GAP_PERIODS`` median commanded periods apart (so no commanded gap is bridged by
