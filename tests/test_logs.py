@@ -343,7 +343,7 @@ def test_cli_functions(good_csv, tmp_path, capsys):
     code, line = describe_error(e.value)
     assert code == 2 and "nope.csv" in line
     assert cli.main(["--in", str(tmp_path / "nope.csv"), "--out", str(tmp_path / "x.npz")]) == 2  # python -m train.logs
-    assert "nope.csv: cannot read" in capsys.readouterr().err
+    assert "nope.csv': no such file or folder" in capsys.readouterr().err
 
 
 def test_as_a_risk_mppi_subcommand(good_csv, tmp_path, capsys):
