@@ -588,6 +588,7 @@ def _cli(argv, capsys):
     return rc, err[-1] if err else ""
 
 
+@pytest.mark.slow
 def test_a_topic_with_no_valid_samples_is_one_line_naming_it(flights, tmp_path, capsys):
     """Issue 30: a topic left with no usable sample was an IndexError (exit 1); now exit 2 and
     one line naming the topic and why."""
@@ -663,9 +664,10 @@ def test_a_clock_that_steps_back_is_refused_in_every_format(flights, tmp_path, c
 
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap", "ros1"])
-def test_a_bag_cut_off_is_refused_or_read_whole_never_an_internal_error(flights, tmp_path, capsys, storage):
-    """Issue 30: a bag cut off (the recorder killed) is refused with one line, or, where what is
-    left is a whole bag, read: never an internal error, never silently short."""
+def test_a_bag_cut_off_is_refused_in_one_line_never_an_internal_error(flights, tmp_path, capsys, storage):
+    """Issue 30: a bag cut off (the recorder killed) is refused with one line naming it (by
+    rosbags' reader: a bag's index or summary is at its end), never an internal error, never
+    silently short."""
     bag = write_bag(tmp_path / ("f.bag" if storage == "ros1" else "bag"), flights, storage, POSE, POSE, only=[0, 1])
     (f,) = [bag] if storage == "ros1" else [*bag.glob("*.db3"), *bag.glob("*.mcap")]
     data = f.read_bytes()
