@@ -291,9 +291,8 @@ def test_ulog_errors_name_the_topic_and_list_the_others(flights, tmp_path):
     with np.load(logs.import_log(cut, tmp_path / "cut.npz")) as z:
         assert z["d_window_directed"].shape == (2,)
         meta = json.loads(str(z["metadata"]))
-    last = size - 7 - (len(ulg.read_bytes()) - size)  # the cut message's offset is before the cut
     assert meta["cut_off"]["file_bytes"] == size - 7 and meta["cut_off"]["at_byte"] < size - 7, meta["cut_off"]
-    assert "cut off mid-message" in meta["cut_off"]["note"] and last
+    assert "cut off mid-message" in meta["cut_off"]["note"]
     whole = tmp_path / "whole.ulg"  # the advice works: the whole messages alone are a whole file
     whole.write_bytes(ulg.read_bytes()[: meta["cut_off"]["at_byte"]])
     with np.load(logs.import_log(whole, tmp_path / "whole.npz")) as z:
