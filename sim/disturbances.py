@@ -226,6 +226,20 @@ class DrydenTurbulence:
         self._i += 1
         return self._buf[self._i - 1]
 
+    def state_dict(self) -> dict:
+        """The generators' states, the drawn block and the current value (copies)."""
+        buf = None if self._buf is None else self._buf.copy()
+        rngs = [r.bit_generator.state for r in self._rngs]
+        return {"rngs": rngs, "buf": buf, "i": self._i, "velocity": self.velocity.copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if len(state["rngs"]) != len(self._rngs):
+            raise ValueError(f"a turbulence state of {len(state['rngs'])} vehicles does not fit {self.B}")
+        for r, s in zip(self._rngs, state["rngs"]):
+            r.bit_generator.state = s
+        self._buf = None if state["buf"] is None else np.array(state["buf"], float)
+        self._i, self.velocity = int(state["i"]), np.array(state["velocity"], float)
+
     def reset(self) -> None:
         """A new state from the stationary distribution ``N(0, sigma^2)``."""
         self.velocity = self.sigma * self._normal()
@@ -255,6 +269,15 @@ class Wind:
         if self.turbulence is not None:
             self.turbulence.reset()
             self.velocity_cm = self.mean + self.turbulence.velocity
+
+    def state_dict(self) -> dict:
+        turbulence = None if self.turbulence is None else self.turbulence.state_dict()
+        return {"velocity_cm": self.velocity_cm.copy(), "turbulence": turbulence}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.velocity_cm = np.array(state["velocity_cm"], float)
+        if self.turbulence is not None:
+            self.turbulence.load_state_dict(state["turbulence"])
 
     def step(self) -> np.ndarray:
         """Advance one control step; returns ``velocity_cm (3, B)``."""

@@ -172,6 +172,29 @@ def _yaw_quat(yaw: np.ndarray) -> np.ndarray:
     return q
 
 
+def _checked_start(B: int, dt: float, hover_thrust: float, state: VehicleState, motor_thrust, time, heading):
+    """:meth:`QuadrotorBatch.set_state`'s arguments checked: ``(pos, vel, unit quat, omega, motor
+    thrusts (B, 4), control steps of time, heading or None)``; ValueError naming the field."""
+    time = validate.number(time, "time", nonneg=True)
+    if heading is not None:
+        heading = validate.array(heading, "heading", (B,)).copy()
+    steps = int(round(time / dt))
+    if abs(steps * dt - time) > 1e-6 * max(1.0, time):
+        validate.fail("time", f"a multiple of the control period {dt:g} s", time)
+    pos = validate.array(state.pos, "state.pos", (B, 3))
+    vel = validate.array(state.vel, "state.vel", (B, 3))
+    quat = validate.array(state.quat, "state.quat", (B, 4))
+    omega = validate.array(state.omega, "state.omega", (B, 3))
+    norm = np.linalg.norm(quat, axis=1, keepdims=True)
+    if (norm < 1e-9).any():
+        validate.fail("state.quat", "non-zero quaternions (w, x, y, z)", quat)
+    hover = np.full((B, 4), hover_thrust / 4.0)
+    thrust = hover if motor_thrust is None else validate.array(motor_thrust, "motor_thrust", (B, 4))
+    if (thrust < 0).any():
+        validate.fail("motor_thrust", "non-negative thrusts [N]", thrust)
+    return pos, vel, quat / norm, omega, thrust, steps, heading
+
+
 # ---------------------------------------------------------------------------- small parts
 class ContactMonitor:
     """Collision events of B vehicles from signed clearances, with release hysteresis.
@@ -195,6 +218,17 @@ class ContactMonitor:
         self.in_contact = distance < 0
         self._open = np.full(self.B, -1)  # index into events of each vehicle's ongoing contact
         self._depth = np.zeros(self.B)  # its deepest penetration so far
+
+    def state_dict(self) -> dict:
+        """The monitor's state (copies): the events as dicts, the contact flags and open contacts."""
+        events = [dataclasses.asdict(e) for e in self.events]
+        flags = {"collided": self.collided.copy(), "in_contact": self.in_contact.copy()}
+        return {"events": events, **flags, "open": self._open.copy(), "depth": self._depth.copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.events = [CollisionEvent(**e) for e in state["events"]]
+        self.collided, self.in_contact = np.array(state["collided"], bool), np.array(state["in_contact"], bool)
+        self._open, self._depth = np.array(state["open"]), np.array(state["depth"], float)
 
     def update(self, first_step: int, trail: np.ndarray, d: np.ndarray) -> None:
         """Clearances ``d (m, B)`` at true positions ``trail (m, B, 3)`` after the control steps
@@ -258,6 +292,15 @@ class DivergenceGuard:
         self.messages: list[str] = []
         self._frozen_qpos = qpos.copy()
 
+    def state_dict(self) -> dict:
+        """The guard's state (copies)."""
+        return {"diverged": self.diverged.copy(), "messages": list(self.messages), "frozen": self._frozen_qpos.copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.diverged = np.array(state["diverged"], bool)
+        self.any, self.messages = bool(self.diverged.any()), list(state["messages"])
+        self._frozen_qpos = np.array(state["frozen"], float)
+
     def check(self, qpos: np.ndarray, qvel: np.ndarray, prev_qpos: np.ndarray, time: float) -> None:
         """After a control step: hold frozen vehicles, freeze newly diverged ones at ``prev_qpos``
         (their state before the step); ``qpos (B, 7)``, ``qvel (B, 6)`` are changed in place."""
@@ -302,6 +345,12 @@ class ClearanceWindow:
 
     def reset(self) -> None:
         self.pending[:] = np.inf
+
+    def state_dict(self) -> dict:
+        return {"pending": self.pending.copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.pending = np.array(state["pending"], float)
 
     def take(self, first_step: int, d: np.ndarray) -> np.ndarray:
         """Clearances ``d (m, B)`` after the control steps ``first_step .. first_step + m - 1`` ->
@@ -471,24 +520,9 @@ class QuadrotorBatch:
         same instants. ``heading (B,)`` [rad]: the commanded heading the controller holds (another
         simulator's ``reference.yaw``); default the state's own yaw."""
         B = self.B
-        time = validate.number(time, "time", nonneg=True)
-        if heading is not None:
-            heading = validate.array(heading, "heading", (B,)).copy()
-        steps = int(round(time / self.dt))
-        if abs(steps * self.dt - time) > 1e-6 * max(1.0, time):
-            validate.fail("time", f"a multiple of the control period {self.dt:g} s", time)
-        pos = validate.array(state.pos, "state.pos", (B, 3))
-        vel = validate.array(state.vel, "state.vel", (B, 3))
-        quat = validate.array(state.quat, "state.quat", (B, 4))
-        omega = validate.array(state.omega, "state.omega", (B, 3))
-        norm = np.linalg.norm(quat, axis=1, keepdims=True)
-        if (norm < 1e-9).any():
-            validate.fail("state.quat", "non-zero quaternions (w, x, y, z)", quat)
-        quat = quat / norm
-        hover = np.full((B, 4), self.params.hover_thrust / 4.0)
-        thrust = hover if motor_thrust is None else validate.array(motor_thrust, "motor_thrust", (B, 4))
-        if (thrust < 0).any():
-            validate.fail("motor_thrust", "non-negative thrusts [N]", thrust)
+        pos, vel, quat, omega, thrust, steps, heading = _checked_start(
+            B, self.dt, self.params.hover_thrust, state, motor_thrust, time, heading
+        )
         mj = self._mj  # everything checked: only now is any state changed
         mj.place(pos, quat, vel, omega)
         self.motors.thrust = thrust
@@ -512,6 +546,22 @@ class QuadrotorBatch:
         self.odometry.reset(pos.copy(), vel.copy(), quat.copy(), omega.copy())
         if self.wind is not None:
             self.wind.reset()
+
+    def state_dict(self) -> dict:
+        """The flight's whole state as copies, every stateful part's ``state_dict`` (MuJoCo, the
+        reference, motors, odometry and its noise generator, wind, divergence, contacts): with
+        :meth:`load_state_dict` a simulator built with the same arguments continues it bit for bit."""
+        clock = {"steps": self.step_count, "yaw": self.yaw.copy(), "command_cm": self._command_cm.copy()}
+        return {**{name: part.state_dict() for name, part in _parts(self).items()}, "clock": clock}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue the flight of a :meth:`state_dict`."""
+        for name, part in _parts(self).items():
+            part.load_state_dict(state[name])
+        clock = state["clock"]
+        self.step_count, self.yaw = int(clock["steps"]), np.array(clock["yaw"], float)
+        self.kernel.set_heading(self.yaw)
+        self._command_cm = np.array(clock["command_cm"], float)
 
     @property
     def wind_velocity(self) -> np.ndarray:
@@ -603,10 +653,6 @@ class QuadrotorBatch:
         self.step_count += 1
         self.guard.check(mj.qpos, mj.qvel, mj.prev_qpos, self.step_count * self.dt)
 
-    def _chunk_steps(self) -> int:
-        # ~16k vehicle-steps per chunk: the chunk's reference arrays (3, n, B) stay cache-sized
-        return int(min(500, max(4, 16384 // self.B)))
-
     def advance(self, duration: float) -> Recording:
         """Fly ``duration`` [s] (a whole number of control periods) and record at the record rate.
 
@@ -619,7 +665,7 @@ class QuadrotorBatch:
         start, n_events = self.step_count, len(self.events)
         rec_steps = [s for s in range(start + 1, start + n + 1) if s % self.record_div == 0]
         rec = _Recorder(len(rec_steps), self.B)
-        chunk = self._chunk_steps()
+        chunk = _chunk_steps(self.B)
         basis_steps = chunk * max(1, 500 // chunk)
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             for c0 in range(start, start + n, chunk):
@@ -657,6 +703,19 @@ class QuadrotorBatch:
     def _distance(self, points: np.ndarray) -> np.ndarray:
         d = self.world.signed_distance(torch.from_numpy(points), self.params.collision_radius)
         return d.numpy()
+
+
+def _chunk_steps(B: int) -> int:
+    """Control steps per chunk of :meth:`QuadrotorBatch.advance`: ~16k vehicle-steps, so that the
+    chunk's reference arrays (3, n, B) stay cache-sized."""
+    return int(min(500, max(4, 16384 // B)))
+
+
+def _parts(sim: QuadrotorBatch) -> dict:
+    """The parts of ``sim`` that hold state of the flight (:meth:`QuadrotorBatch.state_dict`)."""
+    parts = {"mujoco": sim._mj, "reference": sim._ref, "motors": sim.motors, "odometry": sim.odometry}
+    parts.update(guard=sim.guard, contacts=sim.contacts, clearance=sim.clearance)
+    return parts if sim.wind is None else {**parts, "wind": sim.wind}
 
 
 # ---------------------------------------------------------------------------- one-shot API

@@ -88,6 +88,26 @@ class MjBatch:
         self.qvel[:, :3], self.qvel[:, 3:] = vel, omega
         mujoco.mj_forward(self.model, self.data)
 
+    def state_dict(self) -> dict:
+        """MuJoCo's integration state (``mj_getState``: time, qpos, qvel, act, warm start, controls,
+        applied forces) and the component-major copies, as copies."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        copies = {"qpos_cm": self.qpos_cm.copy(), "qvel_cm": self.qvel_cm.copy(), "R_cm": self.R_cm.copy()}
+        return {"integration": state, **copies}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Back to a :meth:`state_dict` (in place: the views stay valid); ValueError if it is of
+        another model."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        integration = np.ascontiguousarray(state["integration"], dtype=np.float64)
+        if integration.shape != (mujoco.mj_stateSize(self.model, spec),):
+            raise ValueError(f"a MuJoCo state of shape {integration.shape} does not fit this model")
+        mujoco.mj_setState(self.model, self.data, integration, spec)
+        for name in ("qpos_cm", "qvel_cm", "R_cm"):
+            np.copyto(getattr(self, name), state[name])
+
     def refresh_cm(self) -> None:
         """Component-major copies of qpos, qvel and the true attitude (after mj_step1)."""
         np.copyto(self.qpos_cm, self.qpos.T)

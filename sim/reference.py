@@ -32,6 +32,14 @@ class SplineReference:
         self._P, self._T = c.shape[1], T
         self._start = start
 
+    def state_dict(self) -> dict:
+        """The current reference (a copy)."""
+        return {"coefficients_cm": self._coeffs_cm.copy(), "P": self._P, "T": self._T, "start": self._start}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._coeffs_cm = np.ascontiguousarray(state["coefficients_cm"], dtype=np.float64)
+        self._P, self._T, self._start = int(state["P"]), float(state["T"]), int(state["start"])
+
     def basis(self, steps: np.ndarray) -> np.ndarray:
         """Spline basis (5, n, 6P) of the current reference at control ``steps (n,)``."""
         t = (steps - self._start) * self.dt

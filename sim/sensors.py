@@ -12,6 +12,7 @@ Quaternions are (w, x, y, z).
 
 from __future__ import annotations
 
+import copy
 from collections import deque
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -254,6 +255,27 @@ class Odometry:
         Rm += R[:, 1, None] * Rdq[1]
         Rm += R[:, 2, None] * Rdq[2]
         return (q.copy(), dq), Rm, w + ew
+
+    # ---------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        """Everything the coming measurements depend on, as copies: the noise generator's state
+        (``bit_generator.state``), the drawn noise blocks and where they are read, the pending
+        (delayed) measurements of both streams and the published one."""
+        out = {"rng": self.rng.bit_generator.state, "tbuf": self._tbuf, "ti": self._ti, "rbuf": self._rbuf}
+        out.update(ri=self._ri, translation=list(self.translation.queue), rotation=list(self.rotation.queue))
+        out.update(p=self._p, v=self._v, q=getattr(self, "_q", None), qsrc=self._qsrc, R=self._R, w=self._w)
+        return copy.deepcopy(out)
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from a :meth:`state_dict` (of odometry with the same noise and B)."""
+        s = copy.deepcopy(state)
+        self.rng.bit_generator.state = s["rng"]
+        self._tbuf, self._ti = s["tbuf"], int(s["ti"])
+        self._rbuf, self._ri = None if s["rbuf"] is None else tuple(s["rbuf"]), int(s["ri"])
+        self.translation.queue = deque(tuple(m) for m in s["translation"])
+        self.rotation.queue = deque(tuple(m) for m in s["rotation"])
+        self._p, self._v, self._q, self._R, self._w = s["p"], s["v"], s["q"], s["R"], s["w"]
+        self._qsrc = None if s["qsrc"] is None else tuple(s["qsrc"])
 
     # ---------------------------------------------------------------- public interface
     def reset(self, pos, vel, quat, omega) -> None:

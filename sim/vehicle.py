@@ -222,6 +222,12 @@ class MotorModel:
     def thrust(self, value) -> None:
         self.thrust_cm[...] = np.asarray(value).T
 
+    def state_dict(self) -> dict:
+        return {"thrust_cm": self.thrust_cm.copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        np.copyto(self.thrust_cm, state["thrust_cm"])
+
     def wrench(self) -> np.ndarray:
         """(B, 4) total thrust [N] and body torque [N m] of the current motor thrusts."""
         return self.thrust @ self._alloc_T

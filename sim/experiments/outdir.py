@@ -6,7 +6,9 @@ the document holds its whole summary (:func:`finished_planners`: every lap it fl
 ``series_<planner>.npz`` is complete (:func:`series_complete`; for evaluate also its
 ``replay_<planner>.npz``). The callers decide what a
 document with another key means (evaluate: refused unless ``overwrite``; a suite: a finished
-course is refused, an unfinished one is flown again).
+course is refused, an unfinished one is flown again). An unfinished planner of evaluate goes on
+from its last finished lap: ``flight_<planner>.safetensors`` holds its whole flight state then
+(:mod:`sim.loop.flight_state`), saved with the run key (:func:`flight_states`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import hashlib
 import json
 import os
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +29,7 @@ from torch_mppi import validate
 from torch_mppi.config import Composed
 
 from ..courses import Course
+from ..loop import flight_state
 from ..loop.closed_loop import ClosedLoopResult
 from .replay import replay_complete, replay_path
 from .spec import RunSpec
@@ -43,6 +47,10 @@ __all__ = [
     "save_series",
     "series_complete",
     "finished_planners",
+    "flight_state_path",
+    "save_flight_state",
+    "flight_states",
+    "remove_flight_states",
 ]
 
 #: the arrays every ``series_<planner>.npz`` holds (what :func:`save_series` writes)
@@ -291,3 +299,40 @@ def finished_planners(folder: Path, summaries, names, replay: bool = False) -> d
         ):
             done[n] = s
     return done
+
+
+def flight_state_path(folder, name: str) -> Path:
+    """Where planner ``name``'s flight state at its last finished lap is kept in ``folder``."""
+    return Path(folder) / f"flight_{name}.safetensors"
+
+
+def save_flight_state(folder, name: str, state: dict, key: dict) -> None:
+    """Planner ``name``'s flight ``state`` (:func:`sim.loop.flight_state.capture`) into ``folder``,
+    atomically, with the run ``key``."""
+    done = flight_state.laps_done(state)
+    flight_state.save(flight_state_path(folder, name), state, {"run_key": key, "planner": name, "laps_done": done})
+
+
+def flight_states(folder, key: dict, names) -> dict:
+    """The flight states in ``folder`` of the planners ``names`` saved with the run ``key``
+    (name -> state); a file of another key or planner is left out, and so, with a warning, is
+    one that cannot be read (that planner is flown from its first lap)."""
+    out = {}
+    for n in names:
+        path = flight_state_path(folder, n)
+        if not path.is_file():
+            continue
+        try:
+            meta = flight_state.read_meta(path)
+            if meta.get("run_key") != key or meta.get("planner") != n:
+                continue
+            out[n] = flight_state.load(path)[1]
+        except (OSError, ValueError) as e:
+            warnings.warn(f"{n} cannot be resumed ({e}); it is flown from its first lap", stacklevel=2)
+    return out
+
+
+def remove_flight_states(folder) -> None:
+    """Remove every planner's flight state from ``folder`` (a run started afresh there)."""
+    for path in Path(folder).glob("flight_*.safetensors"):
+        path.unlink(missing_ok=True)

@@ -38,8 +38,9 @@ of the bound: :mod:`sim.loop.recalibration`.
 One loop of named steps over the lap being flown: plan (in real time: fly the latency, then plan
 and take over), fly the rest of the replanning period, advance the goals along the recorded
 samples (which closes a lap when its last goal is reached), and close a timed-out or diverged
-lap. A lap's :class:`LapMetrics` is made when it closes, and ``on_lap`` is called with it right
-then, before the next plan.
+lap. A lap's :class:`LapMetrics` is made when it closes; at the end of that replanning period
+(before the next plan starts) the flight's whole state is handed to ``on_checkpoint`` and the
+lap to ``on_lap``. A run goes on from such a state with ``resume`` (:mod:`sim.loop.flight_state`).
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ from ..disturbances import Disturbance, load_disturbance
 from ..fly import CollisionEvent, QuadrotorBatch, Recording
 from ..sensors import OdometryNoise
 from ..vehicle import VehicleParams
+from . import flight_state
 from .collisions import CollisionLog
 from .laps import (
     SERIES_KEYS,
@@ -521,8 +523,10 @@ class _Flight:
         seed: int,
         on_lap: Callable[[LapMetrics], None] | None,
         watched: bool = False,
+        on_checkpoint: Callable[[dict], None] | None = None,
     ):
         self.course, self.config, self.seed, self.on_lap = course, config, seed, on_lap
+        self.on_checkpoint, self.closed = on_checkpoint, []  # closed: laps not yet reported (report_laps)
         self.watched = watched  # keep what a Period shows: the plans' samples, the flown records
         self.watch = _fresh_watch()
         self.sim = QuadrotorBatch(
@@ -765,8 +769,16 @@ class _Flight:
         metrics = lap.metrics(t_end, completed)
         self.done.append(lap)
         self.laps.append(metrics)
+        self.closed.append(metrics)
         self.lap = self._new_lap(lap.index + 1, t_end)
-        if self.on_lap is not None:
+
+    def report_laps(self) -> None:
+        """After a replanning period in which laps closed: the checkpoint of the flight state
+        (``on_checkpoint``, :func:`sim.loop.flight_state.capture`), then ``on_lap`` for each lap."""
+        closed, self.closed = self.closed, []
+        if closed and self.on_checkpoint is not None:
+            self.on_checkpoint(flight_state.capture(self))
+        for metrics in closed if self.on_lap is not None else ():
             self.on_lap(metrics)
 
     def period(self) -> Period:
@@ -787,24 +799,26 @@ class _Flight:
             collisions=sum(l.collisions for l in self.laps) + len(self.collisions.pending),
         )
 
-    def result(self) -> ClosedLoopResult:
-        for lap, metrics in zip(self.done, self.laps):  # final depths of contacts that went on
-            lap.events = [self.collisions.event(r) for r in lap.event_refs]
-            metrics.events = [asdict(e) for e in lap.events]
-        series = {k: np.concatenate([c for lap in self.done for c in lap.chunks[k]]) for k in SERIES_KEYS}
-        series["progress"] = lap_progress(series["pos"], self.course, series["goal"])
-        return ClosedLoopResult(
-            course=self.course.name,
-            seed=self.seed,
-            laps=self.laps,
-            series=series,
-            events=[e for lap in self.done for e in lap.events],
-            latencies_ms=[ms for lap in self.done for ms in lap.latencies_ms],
-            infeasible_plans=sum(l.infeasible_plans for l in self.laps),
-            config=self.config,
-            calibration=self.recal.state(),
-            plans=self.commanded,
-        )
+
+def _result(flight: _Flight) -> ClosedLoopResult:
+    """The run's result from its finished flight."""
+    for lap, metrics in zip(flight.done, flight.laps):  # final depths of contacts that went on
+        lap.events = [flight.collisions.event(r) for r in lap.event_refs]
+        metrics.events = [asdict(e) for e in lap.events]
+    series = {k: np.concatenate([c for lap in flight.done for c in lap.chunks[k]]) for k in SERIES_KEYS}
+    series["progress"] = lap_progress(series["pos"], flight.course, series["goal"])
+    return ClosedLoopResult(
+        course=flight.course.name,
+        seed=flight.seed,
+        laps=flight.laps,
+        series=series,
+        events=[e for lap in flight.done for e in lap.events],
+        latencies_ms=[ms for lap in flight.done for ms in lap.latencies_ms],
+        infeasible_plans=sum(l.infeasible_plans for l in flight.laps),
+        config=flight.config,
+        calibration=flight.recal.state(),
+        plans=flight.commanded,
+    )
 
 
 def run_closed_loop(
@@ -814,6 +828,8 @@ def run_closed_loop(
     seed: int = 0,
     on_lap: Callable[[LapMetrics], None] | None = None,
     on_period: Callable[[Period], None] | None = None,
+    on_checkpoint: Callable[[dict], None] | None = None,
+    resume: dict | None = None,
 ) -> ClosedLoopResult:
     """Fly ``config.laps`` laps of ``course`` with ``planner`` in the loop.
 
@@ -823,13 +839,22 @@ def run_closed_loop(
         config: :class:`ClosedLoopConfig`.
         seed: seeds the odometry noise; plan ``i`` uses planner seed ``seed * 100003 + i``, so a
             run is reproducible and two planners flown with the same seed see the same noise.
-        on_lap: called with each lap's :class:`LapMetrics` as soon as the lap ends (before the
-            next plan), e.g. for progress bars.
+        on_lap: called with each lap's :class:`LapMetrics` at the end of the replanning period
+            in which the lap ended (after ``on_checkpoint``, before the next plan starts), e.g.
+            for progress bars.
         on_period: called with a :class:`Period` after every replanning period (and after a
             failed lap's reset), e.g. for a live view (:mod:`sim.experiments.view`); the run's
             plans then also keep their last MPPI iteration's samples. It may block (the
             simulated clock waits: pause); an exception it raises ends the run and propagates.
             ``None`` (default): nothing is kept, the run is exactly as without it.
+        on_checkpoint: called, at the end of every replanning period in which a lap ended, with
+            the flight's whole state then (:func:`sim.loop.flight_state.capture`: plain values,
+            arrays and tensors; :func:`sim.loop.flight_state.save` stores it), before ``on_lap``.
+        resume: such a state: the run goes on from it instead of from the start (the planner
+            and ``config``, ``course`` and ``seed`` must be the run's that made it; ValueError
+            otherwise). Where the run is reproducible (``config.reproducible``) the result is
+            bit-identical to an uninterrupted run's (timing fields aside); with the measured
+            latency it is a valid continuation, not a copy (:mod:`sim.loop.flight_state`).
     """
     config = ClosedLoopConfig() if config is None else config
     if not isinstance(course, Course):
@@ -843,7 +868,11 @@ def run_closed_loop(
         validate.fail("on_lap", "callable or None", on_lap)
     if on_period is not None and not callable(on_period):
         validate.fail("on_period", "callable or None", on_period)
-    flight = _Flight(course, planner, config, seed, on_lap, watched=on_period is not None)
+    if on_checkpoint is not None and not callable(on_checkpoint):
+        validate.fail("on_checkpoint", "callable or None", on_checkpoint)
+    flight = _Flight(course, planner, config, seed, on_lap, on_period is not None, on_checkpoint)
+    if resume is not None:
+        flight_state.restore(flight, resume)
     while not flight.finished:
         if flight.lap_failed():
             flight.restart()
@@ -852,6 +881,7 @@ def run_closed_loop(
             rest = flight.rest_of_period()
             if rest and not flight.finished:
                 flight.fly(rest)
+        flight.report_laps()
         if on_period is not None:
             on_period(flight.period())
-    return flight.result()
+    return _result(flight)

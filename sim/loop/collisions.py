@@ -8,7 +8,7 @@ its penetration ``depth`` (final: taken from the simulator's event list when rea
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 from ..fly import CollisionEvent
 
@@ -22,6 +22,14 @@ class CollisionLog:
         self.sim = sim
         self.epochs: list[list[CollisionEvent]] = []  # the final lists of ended epochs
         self.pending: list[tuple[int, int, float]] = []  # recorded, not yet given to a lap
+
+    def state_dict(self) -> dict:
+        """The ended epochs' events (as dicts) and the pending references (copies)."""
+        return {"epochs": [[asdict(e) for e in ep] for ep in self.epochs], "pending": list(self.pending)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.epochs = [[CollisionEvent(**e) for e in ep] for ep in state["epochs"]]
+        self.pending = [tuple(r) for r in state["pending"]]
 
     def advance(self, duration: float, offset: float):
         """Fly ``duration`` [s] (clock offset ``offset``); its events wait for their lap.

@@ -25,14 +25,16 @@ the closed lap, as ``results.json`` stores it.
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
 from risk_models.hausdorff import point_polyline_distances, polyline_hausdorff, window_excess
 
 from ..courses import Course
+from ..fly import CollisionEvent
 from . import reasons
 from .stats import latency_stats, proportion
 
@@ -194,6 +196,21 @@ class LapRecord:
     offsets: list | None = None  # adaptive calibration: the offset after each segment's update
     refusals: list = field(default_factory=list)
 
+    def state_dict(self) -> dict:
+        """The lap so far as plain values and arrays (copies; each column's pieces joined, the
+        events as dicts): :meth:`from_state` makes it again (the closed loop's checkpoints)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["chunks"] = {k: [np.concatenate(v)] if v else [] for k, v in self.chunks.items()}
+        out["events"] = [asdict(e) for e in self.events]
+        return copy.deepcopy(out)
+
+    @classmethod
+    def from_state(cls, state: dict) -> LapRecord:
+        s = copy.deepcopy(state)
+        s["events"] = [CollisionEvent(**e) for e in s["events"]]
+        s["event_refs"] = [tuple(r) for r in s["event_refs"]]
+        return cls(**s)
+
     def count_plan(self, result) -> None:
         """Warm-start and recovery counts of one plan (a PlanResult, or None: unplannable)."""
         if result is None:
@@ -275,6 +292,16 @@ class Segment:
     cmd: list = field(default_factory=list)
     pos: list = field(default_factory=list)
     t: list = field(default_factory=list)
+
+    def state_dict(self) -> dict:
+        """The open segment as plain values and arrays (copies; the points joined)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out.update({k: [np.concatenate(getattr(self, k))] if getattr(self, k) else [] for k in ("cmd", "pos", "t")})
+        return copy.deepcopy(out)
+
+    @classmethod
+    def from_state(cls, state: dict) -> Segment:
+        return cls(**copy.deepcopy(state))
 
     def add(self, cmd: np.ndarray, pos: np.ndarray, t) -> None:
         """Points ``(n, 3)`` in time order, at times ``t (n,)`` (or a scalar for one point)."""

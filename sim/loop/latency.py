@@ -43,6 +43,12 @@ class Latency:
         self._fixed = 0 if not realtime else (None if latency_s is None else steps(latency_s, dt))
         self.estimate = 0  # steps: the latency the next measured-latency plan is predicted for
 
+    def state_dict(self) -> dict:
+        return {"estimate": self.estimate}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.estimate = int(state["estimate"])
+
     def lead(self) -> int:
         """Control steps the current plan is flown before a new plan can take over."""
         return self._fixed if self._fixed is not None else self.estimate

@@ -99,5 +99,19 @@ class Recalibrator:
             self.adaptive.restore(snapshot)
             self.counted = None
 
+    def state_dict(self, segment) -> dict:
+        """The calibration's state (:meth:`risk_models.AdaptiveConformal.snapshot`) and whether the
+        open ``segment`` was counted early (for the closed loop's checkpoints)."""
+        snapshot = None if self.adaptive is None else self.adaptive.snapshot()
+        return {"adaptive": snapshot, "counted": segment is not None and self.counted is segment}
+
+    def load_state_dict(self, state: dict, segment) -> None:
+        """Back to a :meth:`state_dict`; ``segment``: the restored open segment."""
+        if (state["adaptive"] is None) != (self.adaptive is None):
+            raise ValueError("a flight state with adaptive calibration does not fit a run without it, or back")
+        if self.adaptive is not None:
+            self.adaptive.restore(state["adaptive"])
+        self.counted = segment if state["counted"] else None
+
     def state(self) -> dict | None:
         return None if self.adaptive is None else self.adaptive.state()
