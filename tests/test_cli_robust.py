@@ -144,24 +144,26 @@ def test_older_results_are_replaced_and_laps_are_written_as_they_end(tmp_path):
     assert len(doc["in_progress"]["risk"]["laps"]) == 1
     assert (out / "series_no-risk.npz").is_file() and not (out / "series_risk.npz").exists()
     msg = str(e.value)
-    assert "finished planner(s) no-risk" in msg and "1 lap(s) of risk" in msg and "1 of 2 planners" in msg
-    assert str(out / "results.json") in msg
+    assert "finished planner(s) no-risk" in msg and "1 of 2 lap(s) of risk" in msg and "1 of 2 planners" in msg
+    assert str(out) in msg and "rerun the same command to resume" in msg and "risk goes on from lap 2" in msg
+    assert (out / "flight_risk.safetensors").is_file() and not (out / "flight_no-risk.safetensors").exists()
 
 
 def test_sigint_in_the_cli_says_what_was_kept(tmp_path, capsys, monkeypatch):
     real = ev.run_closed_loop
 
-    def interrupted(course, planner, loop, seed=0, on_lap=None):
+    def interrupted(course, planner, loop, seed=0, on_lap=None, **kw):
         def cb(m):
             on_lap(m)
             raise KeyboardInterrupt
 
-        return real(course, planner, loop, seed=seed, on_lap=cb)
+        return real(course, planner, loop, seed=seed, on_lap=cb, **kw)
 
     monkeypatch.setattr(ev, "run_closed_loop", interrupted)
     code, lines = run_main(capsys, *evaluate_args(tmp_path / "o"))
     assert code == 130 and len(lines) == 1
-    assert "kept 1 lap(s) of no-risk" in lines[0] and '"complete": false' in lines[0]
+    assert "kept 1 of 1 lap(s) of no-risk" in lines[0] and '"complete": false' in lines[0]
+    assert "rerun the same command to resume" in lines[0]
     assert json.loads((tmp_path / "o" / "results.json").read_text())["complete"] is False
 
 

@@ -10,6 +10,7 @@ the same noise seed (paired runs), N laps each, and returns / writes the per-pla
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from collections.abc import Callable, Sequence
@@ -29,7 +30,19 @@ from ..loop.closed_loop import ClosedLoopConfig, ClosedLoopResult, check_timing,
 from ..loop.planners import make_planner, planner_names
 from ..loop.stats import with_paired_ratios
 from . import plots
-from .outdir import check_output_dir, finished_planners, key_differences, run_key, save_series
+from .outdir import (
+    check_output_dir,
+    finished_planners,
+    flight_state_path,
+    flight_states,
+    key_differences,
+    remove_flight_state,
+    remove_flight_states,
+    run_key,
+    save_flight_state,
+    save_series,
+    saved_laps,
+)
 from .replay import replay_path, save_replay
 from .spec import RunSpec
 
@@ -138,8 +151,12 @@ def evaluate_spec(
     out = check_output_dir(out) if out is not None else None
     key = run_key(spec)
     afresh_if_only = tuple(afresh_if_only)
-    kept = _resumable(out, key, names, overwrite, afresh_if_only) if out is not None else {}
-    run = _Evaluation(spec, names, out, key, kept, meta, on_lap, on_run)
+    kept = _resumable(out, key, names, overwrite, afresh_if_only) if out is not None else None
+    todo = [n for n in names if n not in (kept or {})]
+    states = flight_states(out, key, todo) if kept is not None else {}  # a bad file is refused here
+    run = _Evaluation(spec, names, out, key, kept or {}, meta, on_lap, on_run, states)
+    if out is not None and kept is None:
+        remove_flight_states(out)  # started afresh: no older flight is resumed later
     run.write()  # the fresh, incomplete file (with the kept planners) replaces any older results.json at once
     if out is not None:
         _keep_course(out, spec.course)
@@ -157,12 +174,12 @@ def _keep_course(out: Path, course: Course) -> None:
 
 def _resumable(out: Path, key: dict, names: list, overwrite: bool, afresh_if_only=()) -> dict:
     """The finished planners' summaries of ``out/results.json`` if it was written by the same
-    run key (``{}`` if there is no such file, with ``overwrite``, or for a file of an older
-    version without a ``run_key``, which is replaced as before); ``ValueError`` naming the file
-    and the differing fields otherwise."""
+    run key (``None``: start afresh, if there is no such file, with ``overwrite``, or for a file
+    of an older version without a ``run_key``, which is replaced as before); ``ValueError`` naming
+    the file and the differing fields otherwise."""
     path = out / "results.json"
     if overwrite or not path.is_file():
-        return {}
+        return None
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -170,10 +187,10 @@ def _resumable(out: Path, key: dict, names: list, overwrite: bool, afresh_if_onl
             f"{path}: cannot be read as JSON ({e}); pass --force to start afresh, or use another output folder"
         ) from None
     if not isinstance(doc, dict) or "run_key" not in doc:
-        return {}  # an older results.json (no run_key): not resumable, replaced as before
+        return None  # an older results.json (no run_key): not resumable, replaced as before
     diff = key_differences(key, doc["run_key"])
     if diff and all(d in afresh_if_only or d.split(".")[0] in afresh_if_only for d in diff):
-        return {}  # e.g. the demo after an upgrade: started afresh
+        return None  # e.g. the demo after an upgrade: started afresh
     if diff:
         raise ValueError(
             f"{path} was written by other arguments (differs in: {', '.join(diff)}); pass "
@@ -183,19 +200,21 @@ def _resumable(out: Path, key: dict, names: list, overwrite: bool, afresh_if_onl
     return finished_planners(out, before, list(before) + [n for n in names if n not in before], replay=True)
 
 
-def _worker(spec: RunSpec, name: str):
-    """Worker-process entry point: build one planner and fly it (single-threaded torch)."""
+def _worker(spec: RunSpec, name: str, resume: dict | None = None):
+    """Worker-process entry point: build one planner and fly it (single-threaded torch), from the
+    flight state ``resume`` if given (no checkpoints are saved there: a task is resumed whole)."""
     torch.set_num_threads(1)
     planner = make_planner(name, spec.course, spec.planner_config, spec.checkpoints)
-    return name, run_closed_loop(spec.course, planner, spec.loop, seed=spec.seed), planner.config.obstacle_margin
+    result = run_closed_loop(spec.course, planner, spec.loop, seed=spec.seed, resume=resume)
+    return name, result, planner.config.obstacle_margin
 
 
 class _Evaluation:
     """One call of :func:`evaluate_spec`: the report being written, the planners built here."""
 
-    def __init__(self, spec: RunSpec, names, out, key, kept, meta, on_lap, on_run):
+    def __init__(self, spec: RunSpec, names, out, key, kept, meta, on_lap, on_run, states):
         self.spec, self.names, self.out, self.kept = spec, names, out, kept
-        self.on_lap, self.on_run = on_lap, on_run
+        self.on_lap, self.on_run, self.key, self.states = on_lap, on_run, key, states
         self.todo = [n for n in names if n not in kept]
         self.order = list(kept) + self.todo  # every planner of the report: the kept ones first, in their order
         # built here first: a missing or broken checkpoint fails before any flight
@@ -215,7 +234,8 @@ class _Evaluation:
             "planners": dict(kept),
         }
         self.results: dict[str, ClosedLoopResult] = {}
-        self.in_progress: dict[str, list] = {}
+        # the laps of the planners resumed from a flight state (results.json shows them at once)
+        self.in_progress: dict[str, list] = {n: copy.deepcopy(s["laps"]) for n, s in states.items()}
 
     def write(self) -> None:
         if self.out is not None:
@@ -239,6 +259,8 @@ class _Evaluation:
             save_series(self.out / f"series_{name}.npz", r)
             save_replay(replay_path(self.out, name), r)  # before the summary enters results.json
         self.write()
+        if self.out is not None:  # finished: the series holds the run, the flight is not resumed
+            remove_flight_state(self.out, name)
         if self.on_run is not None:
             self.on_run(name, r)
 
@@ -251,19 +273,24 @@ class _Evaluation:
             if self.on_lap is not None:
                 self.on_lap(n, m)
 
+        def checkpoint(state):  # before lap_done: what results.json shows is always resumable
+            save_flight_state(self.out, n, state, self.key)
+
         planner, spec = self.built[n], self.spec
-        return (
-            n,
-            run_closed_loop(spec.course, planner, spec.loop, seed=spec.seed, on_lap=lap_done),
-            (planner.config.obstacle_margin),
+        saving = checkpoint if self.out is not None else None
+        resume = self.states.get(n)
+        result = run_closed_loop(
+            spec.course, planner, spec.loop, seed=spec.seed, on_lap=lap_done, on_checkpoint=saving, resume=resume
         )
+        return n, result, planner.config.obstacle_margin
 
     def fly(self, workers: int, backend) -> None:
         try:
             if workers == 1 and backend is None:
                 fan_out(self.fly_here, [(n,) for n in self.todo], 1, self.done)
             elif self.todo:  # each worker builds its own planner (cheaper than pickling the ESDF across)
-                fan_out(_worker, [(self.spec, n) for n in self.todo], workers, self.done, backend=backend)
+                jobs = [(self.spec, n, self.states.get(n)) for n in self.todo]
+                fan_out(_worker, jobs, workers, self.done, backend=backend)
         except KeyboardInterrupt:
             self.write()
             raise EvaluationInterrupted(self.kept_message()) from None
@@ -282,15 +309,25 @@ class _Evaluation:
         return self.report
 
     def kept_message(self) -> str:
+        """What an interrupt leaves on disk (read back from there) and what a rerun does with it."""
         if self.out is None:
             return "interrupted; nothing was written (no output folder)"
         finished = self.report["planners"]
         done = [n for n in self.names if n in finished]
-        part = [f"{len(v)} lap(s) of {n}" for n, v in self.in_progress.items() if v]
+        saved = {n: k for n, k in saved_laps(self.out, [n for n in self.todo if n not in finished]).items() if k}
+        laps = self.spec.loop.laps
+        part = [f"{k} of {laps} lap(s) of {n} ({flight_state_path(self.out, n).name})" for n, k in saved.items()]
         kept = ", ".join(([f"finished planner(s) {', '.join(done)}"] if done else []) + part) or "no finished lap"
+        if done or saved:
+            goes_on = "".join(
+                f", {n} goes on from lap {k + 1}" if k < laps else f", {n} is only written" for n, k in saved.items()
+            )
+            rerun = f"rerun the same command to resume (finished planners are not flown again{goes_on})"
+        else:
+            rerun = "a rerun starts from the first lap"
         return (
-            f'interrupted; kept {kept} in {self.out / "results.json"} (marked "complete": false; '
-            f"{len(done)} of {len(self.names)} planners finished)"
+            f'interrupted; kept {kept} in {self.out}/ (results.json marked "complete": false; '
+            f"{len(done)} of {len(self.names)} planners finished); {rerun}"
         )
 
 

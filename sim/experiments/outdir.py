@@ -19,7 +19,6 @@ import hashlib
 import json
 import os
 import tempfile
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +49,8 @@ __all__ = [
     "flight_state_path",
     "save_flight_state",
     "flight_states",
+    "saved_laps",
+    "remove_flight_state",
     "remove_flight_states",
 ]
 
@@ -314,22 +315,43 @@ def save_flight_state(folder, name: str, state: dict, key: dict) -> None:
 
 
 def flight_states(folder, key: dict, names) -> dict:
-    """The flight states in ``folder`` of the planners ``names`` saved with the run ``key``
-    (name -> state); a file of another key or planner is left out, and so, with a warning, is
-    one that cannot be read (that planner is flown from its first lap)."""
+    """The flight states in ``folder`` of the planners ``names`` (name -> state; a planner without
+    a file is not in it). A file that cannot be read, is cut off or corrupt, or was saved by another
+    run key or planner is refused: ``ValueError`` naming it and why (a run is never restarted
+    silently over a saved flight; ``overwrite``/``--force`` starts afresh)."""
     out = {}
     for n in names:
         path = flight_state_path(folder, n)
         if not path.is_file():
             continue
+        advice = "pass --force to start afresh, or use another output folder"
         try:
-            meta = flight_state.read_meta(path)
-            if meta.get("run_key") != key or meta.get("planner") != n:
-                continue
-            out[n] = flight_state.load(path)[1]
+            meta, state = flight_state.load(path)
         except (OSError, ValueError) as e:
-            warnings.warn(f"{n} cannot be resumed ({e}); it is flown from its first lap", stacklevel=2)
+            raise ValueError(f"{path}: cannot be resumed ({e}); {advice}") from None
+        if meta.get("planner") != n:
+            raise ValueError(f"{path}: holds the flight of planner {meta.get('planner')!r}, not {n!r}; {advice}")
+        if not isinstance(meta.get("run_key"), dict) or meta["run_key"] != key:
+            diff = key_differences(key, meta["run_key"]) if isinstance(meta.get("run_key"), dict) else ["run_key"]
+            raise ValueError(f"{path} was saved by other arguments (differs in: {', '.join(diff)}); {advice}")
+        out[n] = state
     return out
+
+
+def saved_laps(folder, names) -> dict:
+    """Planner -> the laps its flight state in ``folder`` has finished, for the planners ``names``
+    that have a readable one (header only: what a rerun resumes from)."""
+    out = {}
+    for n in names:
+        path = flight_state_path(folder, n)
+        with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+            out[n] = int(flight_state.read_meta(path)["laps_done"])
+    return out
+
+
+def remove_flight_state(folder, name: str) -> None:
+    """Remove planner ``name``'s flight state from ``folder`` (it finished: its series holds the run)."""
+    flight_state_path(folder, name).unlink(missing_ok=True)
 
 
 def remove_flight_states(folder) -> None:
