@@ -265,16 +265,20 @@ class _Evaluation:
             self.on_run(name, r)
 
     def fly_here(self, n):
-        """In this process: the planner built above, laps written as they end."""
+        """In this process: the planner built above, laps written as they end (with an output
+        folder, each lap boundary's flight state first: results.json never shows a lap that a
+        rerun would not resume from)."""
 
         def lap_done(m):
-            self.in_progress.setdefault(n, []).append(asdict(m))
+            if self.out is None:
+                self.in_progress.setdefault(n, []).append(asdict(m))
             self.write()
             if self.on_lap is not None:
                 self.on_lap(n, m)
 
-        def checkpoint(state):  # before lap_done: what results.json shows is always resumable
+        def checkpoint(state):  # before lap_done, once for the laps that closed in one period
             save_flight_state(self.out, n, state, self.key)
+            self.in_progress[n] = copy.deepcopy(state["laps"])
 
         planner, spec = self.built[n], self.spec
         saving = checkpoint if self.out is not None else None
