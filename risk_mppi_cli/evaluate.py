@@ -115,7 +115,7 @@ def add_arguments(p: argparse.ArgumentParser, demo: bool = False) -> None:
         default=None,
         help="output folder (default results/<course>, results/demo for demo); "
         "a restart with the same arguments resumes: finished planners are not flown again (and are kept when "
-        "--planners lists others)",
+        "--planners lists others), an unfinished one goes on from its last finished lap",
     )
     p.add_argument(
         "--force",
