@@ -112,6 +112,14 @@ def test_cli_interrupted_after_lap_1_then_rerun_equals_an_uninterrupted_run(tmp_
     doc = json.loads((out / "results.json").read_text())
     assert doc["complete"] is False and len(doc["in_progress"]["no-risk"]["laps"]) == 1
 
+    saved = outdir.flight_state_path(out, "no-risk").read_bytes()
+    outdir.flight_state_path(out, "no-risk").write_bytes(saved[:-100])  # cut off: refused, nothing flown
+    assert cli.main(cli_args(out)) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "flight_no-risk.safetensors: cannot be resumed" in err[0] and "--force" in err[0], err
+    assert resumed_from == [None]
+    outdir.flight_state_path(out, "no-risk").write_bytes(saved)
+
     assert cli.main(cli_args(out)) == 0  # the same command again: resumed, not flown from lap 0
     assert resumed_from == [None, 1]
     got, ref = (json.loads((d / "results.json").read_text()) for d in (out, tmp_path / "ref"))

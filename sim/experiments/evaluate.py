@@ -131,11 +131,17 @@ def evaluate_spec(
     others are flown, then the report is completed and the figures are drawn from all runs (the
     kept ones from their saved series, :func:`sim.experiments.plots.load_runs`). Finished
     planners that are not requested now are kept too (a rerun with another ``planners`` list
-    adds to the finished ones; ``requested`` says what this call asked for). The per-lap
-    ``in_progress`` data of an unfinished planner is not resumed: that planner is flown again
-    from its first lap. A ``results.json`` written with another run key is refused
+    adds to the finished ones; ``requested`` says what this call asked for). An unfinished
+    planner goes on from its last finished lap: flown in this process, its whole flight state is
+    saved at every lap boundary (``flight_<planner>.safetensors``,
+    :func:`~sim.experiments.outdir.save_flight_state`; before the lap enters ``in_progress``),
+    and a rerun resumes it there, bit-identical to an uninterrupted run (timing aside) where the
+    loop is reproducible; the file is removed when the planner finishes. Such a file that is cut
+    off, corrupt, of another planner or saved with another run key is refused (``ValueError``
+    naming it), never flown over. A ``results.json`` written with another run key is refused
     (``ValueError`` naming the file and the differing fields) unless ``overwrite=True``
-    (``--force``: start afresh); one without a ``run_key`` (an older version) is replaced, and so
+    (``--force``: start afresh, the saved flights removed); one without a ``run_key`` (an older
+    version) is replaced, and so
     is one that differs only in fields of ``afresh_if_only`` (run-key fields such as
     ``"planner_config"`` or ``"course.sha256"``: the demo's, which a new version of the code
     changes, not its user).
@@ -143,7 +149,8 @@ def evaluate_spec(
 
     ``workers > 1`` (or a :mod:`sim.loop.backends` ``backend``) flies the planners in
     parallel processes (:func:`~sim.loop.backends.fan_out`; same results: every run is
-    seeded); ``on_lap`` is then not called, ``on_run`` is called per finished planner in both cases.
+    seeded); ``on_lap`` is then not called, ``on_run`` is called per finished planner in both cases;
+    a task resumes from a saved flight state too, but saves none (it is resumed as a whole).
     """
     names = planner_names(planners)
     workers = validate.integer(workers, "workers", min=1)

@@ -327,12 +327,16 @@ def flight_states(folder, key: dict, names) -> dict:
         advice = "pass --force to start afresh, or use another output folder"
         try:
             meta, state = flight_state.load(path)
+            if not isinstance(meta, dict):
+                raise ValueError(f"its header holds a {type(meta).__name__}, not a run's description")
         except (OSError, ValueError) as e:
-            raise ValueError(f"{path}: cannot be resumed ({e}); {advice}") from None
+            reason = (e.strerror if isinstance(e, OSError) and e.strerror else str(e)).removeprefix(f"{path}: ")
+            raise ValueError(f"{path}: cannot be resumed ({reason}); {advice}") from None
         if meta.get("planner") != n:
             raise ValueError(f"{path}: holds the flight of planner {meta.get('planner')!r}, not {n!r}; {advice}")
-        if not isinstance(meta.get("run_key"), dict) or meta["run_key"] != key:
-            diff = key_differences(key, meta["run_key"]) if isinstance(meta.get("run_key"), dict) else ["run_key"]
+        saved_key, mine = meta.get("run_key"), files.to_json(key)  # the key as the file holds it
+        if not isinstance(saved_key, dict) or saved_key != mine:
+            diff = key_differences(mine, saved_key) if isinstance(saved_key, dict) else ["run_key"]
             raise ValueError(f"{path} was saved by other arguments (differs in: {', '.join(diff)}); {advice}")
         out[n] = state
     return out
