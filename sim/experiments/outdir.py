@@ -6,7 +6,9 @@ the document holds its whole summary (:func:`finished_planners`: every lap it fl
 ``series_<planner>.npz`` is complete (:func:`series_complete`; for evaluate also its
 ``replay_<planner>.npz``). The callers decide what a
 document with another key means (evaluate: refused unless ``overwrite``; a suite: a finished
-course is refused, an unfinished one is flown again).
+course is refused, an unfinished one is flown again). An unfinished planner of evaluate goes on
+from its last finished lap: ``flight_<planner>.safetensors`` holds its whole flight state then
+(:mod:`sim.loop.flight_state`), saved with the run key (:func:`flight_states`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from torch_mppi import validate
 from torch_mppi.config import Composed
 
 from ..courses import Course
+from ..loop import flight_state
 from ..loop.closed_loop import ClosedLoopResult
 from .replay import replay_complete, replay_path
 from .spec import RunSpec
@@ -43,6 +46,12 @@ __all__ = [
     "save_series",
     "series_complete",
     "finished_planners",
+    "flight_state_path",
+    "save_flight_state",
+    "flight_states",
+    "saved_laps",
+    "remove_flight_state",
+    "remove_flight_states",
 ]
 
 #: the arrays every ``series_<planner>.npz`` holds (what :func:`save_series` writes)
@@ -236,3 +245,65 @@ def finished_planners(folder: Path, summaries, names, replay: bool = False) -> d
         ):
             done[n] = s
     return done
+
+
+def flight_state_path(folder, name: str) -> Path:
+    """Where planner ``name``'s flight state at its last finished lap is kept in ``folder``."""
+    return Path(folder) / f"flight_{name}.safetensors"
+
+
+def save_flight_state(folder, name: str, state: dict, key: dict) -> None:
+    """Planner ``name``'s flight ``state`` (:func:`sim.loop.flight_state.capture`) into ``folder``,
+    atomically, with the run ``key``."""
+    done = flight_state.laps_done(state)
+    flight_state.save(flight_state_path(folder, name), state, {"run_key": key, "planner": name, "laps_done": done})
+
+
+def flight_states(folder, key: dict, names) -> dict:
+    """The flight states in ``folder`` of the planners ``names`` (name -> state; a planner without
+    a file is not in it). A file that cannot be read, is cut off or corrupt, or was saved by another
+    run key or planner is refused: ``ValueError`` naming it and why (a run is never restarted
+    silently over a saved flight; ``overwrite``/``--force`` starts afresh)."""
+    out = {}
+    for n in names:
+        path = flight_state_path(folder, n)
+        if not path.is_file():
+            continue
+        advice = "pass --force to start afresh, or use another output folder"
+        try:
+            meta, state = flight_state.load(path)
+            if not isinstance(meta, dict):
+                raise ValueError(f"its header holds a {type(meta).__name__}, not a run's description")
+        except (OSError, ValueError) as e:
+            reason = (e.strerror if isinstance(e, OSError) and e.strerror else str(e)).removeprefix(f"{path}: ")
+            raise ValueError(f"{path}: cannot be resumed ({reason}); {advice}") from None
+        if meta.get("planner") != n:
+            raise ValueError(f"{path}: holds the flight of planner {meta.get('planner')!r}, not {n!r}; {advice}")
+        saved_key, mine = meta.get("run_key"), files.to_json(key)  # the key as the file holds it
+        if not isinstance(saved_key, dict) or saved_key != mine:
+            diff = key_differences(mine, saved_key) if isinstance(saved_key, dict) else ["run_key"]
+            raise ValueError(f"{path} was saved by other arguments (differs in: {', '.join(diff)}); {advice}")
+        out[n] = state
+    return out
+
+
+def saved_laps(folder, names) -> dict:
+    """Planner -> the laps its flight state in ``folder`` has finished, for the planners ``names``
+    that have a readable one (header only: what a rerun resumes from)."""
+    out = {}
+    for n in names:
+        path = flight_state_path(folder, n)
+        with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+            out[n] = int(flight_state.read_meta(path)["laps_done"])
+    return out
+
+
+def remove_flight_state(folder, name: str) -> None:
+    """Remove planner ``name``'s flight state from ``folder`` (it finished: its series holds the run)."""
+    flight_state_path(folder, name).unlink(missing_ok=True)
+
+
+def remove_flight_states(folder) -> None:
+    """Remove every planner's flight state from ``folder`` (a run started afresh there)."""
+    for path in Path(folder).glob("flight_*.safetensors"):
+        path.unlink(missing_ok=True)
