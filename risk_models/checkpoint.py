@@ -8,7 +8,10 @@ per window-length bin, :class:`~risk_models.Calibrated`), ``n_calibration``, ``t
 (name -> shape, dtype), ``safetensors_sha256`` (ties the pair together and detects corruption),
 ``metadata_sha256`` (SHA-256 over the canonical JSON of every other field, the tensor hash
 included: binds the metadata -- an edited offset, say -- to the weights), plus the caller's
-metadata (``dataset_hash``, ``metrics``, ``vehicle``, ...).
+metadata (``dataset_hash``, ``metrics``, ``vehicle``, ...). A checkpoint of ``risk-mppi train``
+also has ``train_run`` (the run's id, its metrics file, its command): it is complete only with
+that metrics file next to it, of the same run (its ``run_id``), and refused otherwise, with the
+command that rebuilds it (checkpoints of earlier versions have no ``train_run``).
 
 Loading never unpickles: the JSON is parsed with ``json``, the tensors with
 ``safetensors.torch.load_file`` after the file's SHA-256 matched the JSON.  Every value is
@@ -22,8 +25,10 @@ Version 1 files (no ``metadata_sha256``) are refused with a message; upgrade the
 ``python -m risk_models.checkpoint upgrade PATH [PATH ...]`` (load, re-save the same tensors and
 values, check identical outputs on a fixed batch).
 
-Writes are atomic (:func:`risk_models.files.atomic_write`), the tensors first, so a crash leaves
-either the old pair or a pair whose hash mismatch is reported.
+Writes are atomic as a pair: both files are written under temporary names and moved into place
+together (:func:`risk_models.files.staged_files`), so a failure or a Ctrl-C leaves the old pair
+(or none); only a ``kill -9`` between the two renames can leave a pair whose hash mismatch is
+reported.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ from safetensors.torch import load_file, save_file
 from torch_mppi import validate
 
 from .conformal import Calibrated
-from .files import atomic_write, write_text_atomic
+from .files import atomic_write, staged_files
 from .linear import VmaxLinear
 from .mlp import MLPRisk
 from .tube import SpeedTube, TubeMLP
@@ -187,7 +192,15 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
         check_calibration(est, o)
     tensors = {k: v.detach().cpu().contiguous() for k, v in est.tensors().items()}
     st_path, js_path = checkpoint_paths(path)
-    atomic_write(st_path, lambda tmp: save_file(tensors, tmp, metadata={"format": FORMAT}))
+    with staged_files((st_path, js_path)) as (tmp_st, tmp_js):  # the pair is put in place together
+        save_file(tensors, str(tmp_st), metadata={"format": FORMAT})
+        doc = _document(est, kind, offset, alpha, n_cal, scale, bins, tensors, _sha256(tmp_st), metadata)
+        tmp_js.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    return st_path, js_path
+
+
+def _document(est, kind, offset, alpha, n_cal, scale, bins, tensors, sha, metadata) -> dict:
+    """The checkpoint's JSON document (module doc), ``metadata_sha256`` included."""
     doc = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -202,12 +215,11 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
         "tensors": {
             k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in tensors.items()
         },
-        "safetensors_sha256": _sha256(st_path),
+        "safetensors_sha256": sha,
         **metadata,
     }
     doc["metadata_sha256"] = metadata_sha256(doc)
-    write_text_atomic(js_path, json.dumps(doc, indent=1, allow_nan=False) + "\n")
-    return st_path, js_path
+    return doc
 
 
 def _no_constant(name):
@@ -254,7 +266,41 @@ def _read_doc(path, allow_v1: bool = False) -> dict:
         _check_fields(doc)
     except (ValueError, TypeError, KeyError, AttributeError) as e:
         raise ValueError(f"{js_path}: {e}") from None
+    if "train_run" in doc:
+        _check_run(js_path, doc["train_run"])
     return doc
+
+
+def _check_run(js_path: Path, run) -> None:
+    """A checkpoint of a ``risk-mppi train`` run (metadata ``train_run``: the run's ``id``, the
+    name of its ``metrics`` file and the ``command`` that made it) is complete only with that
+    metrics file next to it, of the same run (its ``run_id``); ValueError naming the file and the
+    command that rebuilds it otherwise (a run that stopped midway, a metrics file deleted or
+    replaced by another run's, a checkpoint copied without it)."""
+    if not (
+        isinstance(run, dict)
+        and all(isinstance(run.get(k), str) and run[k] for k in ("id", "metrics", "command"))
+        and Path(run["metrics"]).name == run["metrics"]
+        and run["metrics"] not in (".", "..")
+    ):
+        raise ValueError(f"{js_path}: train_run must hold the run's id, its metrics file name and command")
+    metrics = js_path.parent / run["metrics"]
+    rebuild = f"rebuild it with `{run['command']} --force`, or copy {run['metrics']} of its run next to it"
+    if not metrics.is_file():
+        raise ValueError(
+            f"{js_path}: incomplete: the `risk-mppi train` run that wrote it left no {run['metrics']} next to it "
+            f"(a run is complete only with its metrics); {rebuild}"
+        )
+    try:
+        got = json.loads(metrics.read_bytes().decode("utf-8"), parse_constant=_no_constant)
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise ValueError(f"{js_path}: its metrics {metrics} cannot be read ({e}); {rebuild}") from None
+    theirs = got.get("run_id") if isinstance(got, dict) else None
+    if theirs != run["id"]:
+        raise ValueError(
+            f"{js_path}: incomplete: {metrics.name} next to it is of another `risk-mppi train` run (run_id "
+            f"{str(theirs)[:12]}, this checkpoint's {run['id'][:12]}: the run that wrote it did not finish); {rebuild}"
+        )
 
 
 def _check_fields(doc: dict) -> None:

@@ -12,11 +12,14 @@ interrupted run never leaves a half-written file looking current.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
+import signal
 import tempfile
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +33,8 @@ __all__ = [
     "write_json_atomic",
     "save_npz_atomic",
     "to_json",
+    "replace_together",
+    "staged_files",
 ]
 
 
@@ -73,6 +78,65 @@ def atomic_write(path, write: Callable[[str], None]) -> Path:
             raise type(e)(e.errno, e.strerror, str(path)) from None
         raise
     return path
+
+
+#: the signals held back while a set of files is moved into place (:func:`replace_together`)
+_DEFERRED = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+def replace_together(moves: Sequence[tuple]) -> None:
+    """``os.replace(src, dst)`` for every ``(src, dst)`` of ``moves``, in order: files written
+    under temporary names put in place as one set. In the main thread a Ctrl-C (or a SIGTERM,
+    SIGHUP) that arrives meanwhile is held back and delivered when the last file is in place,
+    so it cannot split the set (a ``kill -9`` still can: order ``moves`` so that the file
+    saying the set is complete comes last)."""
+    got: list[int] = []
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for s in _DEFERRED:
+            with contextlib.suppress(ValueError, OSError):  # (an embedded interpreter's restrictions)
+                old[s] = signal.signal(s, lambda sig, _frame: got.append(sig))
+    try:
+        for src, dst in moves:
+            os.replace(src, dst)
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+        for s in dict.fromkeys(got):
+            signal.raise_signal(s)  # the handler of before: KeyboardInterrupt, exit, ...
+
+
+@contextlib.contextmanager
+def staged_files(paths: Sequence) -> Iterator[list[Path]]:
+    """Temporary files next to each of ``paths`` (created empty), for the ``with`` block to
+    fill; when it ends normally they are flushed to disk, given a plain file's mode and moved
+    over ``paths`` together, in order (:func:`replace_together`). On any failure (an
+    exception, a ``KeyboardInterrupt``) they are removed and ``paths`` are untouched."""
+    paths = [Path(os.fspath(p)) for p in paths]
+    tmps: list[Path] = []
+    try:
+        for p in paths:
+            if p.is_dir():
+                raise IsADirectoryError(errno.EISDIR, "is a folder (a file path is expected)", str(p))
+            p.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix="." + p.name[:64] + ".", suffix=".tmp", dir=p.parent)
+            os.close(fd)
+            tmps.append(Path(tmp))
+        yield list(tmps)
+        for tmp in tmps:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            os.chmod(tmp, FILE_MODE)
+        replace_together(list(zip(tmps, paths)))
+    except OSError as e:  # named by the destination, never the temporary file (as atomic_write)
+        dest = dict(zip(map(str, tmps), map(str, paths))).get(str(e.filename))
+        if dest is not None and e.errno is not None:
+            raise type(e)(e.errno, e.strerror, dest) from None
+        raise
+    finally:
+        for tmp in tmps:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
 
 
 def write_bytes_atomic(path, data: bytes) -> Path:

@@ -451,6 +451,58 @@ def test_save_load_round_trip(tmp_path, small_mlp, data):
         assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_an_interrupted_save_over_a_checkpoint_leaves_the_old_pair(tmp_path, monkeypatch):
+    """Issue 30: a save that fails or is interrupted after its tensors are written (e.g. `python
+    -m train.rescale` rewriting its checkpoint, Ctrl-C) leaves the old pair byte for byte, and no
+    temporary file (before, the new tensors were already in place next to the old JSON: a pair
+    whose hash mismatch made the checkpoint unloadable)."""
+    import risk_models.checkpoint as ckpt
+
+    base = tmp_path / "m"
+    save(base, Calibrated(VmaxLinear(0.004, 0.012), 0.001, 0.05, 100), {"vehicle": "a"})
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    real = json.dumps
+
+    def interrupted(obj, *a, **k):
+        if k.get("indent") == 1:
+            raise KeyboardInterrupt
+        return real(obj, *a, **k)
+
+    monkeypatch.setattr(ckpt.json, "dumps", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        save(base, Calibrated(VmaxLinear(0.005, 0.02), 0.002, 0.05, 100), {"vehicle": "b"})
+    monkeypatch.undo()
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    assert load(base).offset == 0.001
+
+
+def test_a_ctrl_c_while_files_are_moved_into_place_waits_for_the_last(tmp_path, monkeypatch):
+    """:func:`risk_models.files.replace_together` holds a Ctrl-C back until every file of the set is
+    in place, then delivers it (a KeyboardInterrupt as before)."""
+    import os
+    import signal
+
+    from risk_models import files
+
+    srcs = [tmp_path / f"s{i}" for i in range(3)]
+    for i, p in enumerate(srcs):
+        p.write_text(str(i))
+    real = os.replace
+    calls = []
+
+    def replace(a, b):
+        calls.append(b)
+        if len(calls) == 1:
+            signal.raise_signal(signal.SIGINT)  # Ctrl-C after the first of three
+        real(a, b)
+
+    monkeypatch.setattr(files.os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt):
+        files.replace_together([(p, tmp_path / f"d{i}") for i, p in enumerate(srcs)])
+    assert [(tmp_path / f"d{i}").read_text() for i in range(3)] == ["0", "1", "2"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_risk_models_load_is_exported(tmp_path, small_mlp):
     save(tmp_path / "crazyflie2_mlp", Calibrated(small_mlp, 0.01), {})
     assert isinstance(risk_models.load(str(tmp_path / "crazyflie2_mlp")), Calibrated)

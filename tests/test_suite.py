@@ -214,6 +214,43 @@ def test_fan_out_runs_in_process_or_on_the_given_backend():
     assert got == [5, 9, 8]  # (the process pools themselves are tested with sim.loop.backends)
 
 
+@pytest.mark.slow
+def test_planners_added_to_a_finished_suite_equal_one_run_with_all(tmp_path, flown, capsys):
+    """Issue 30: more planners into a finished suite (as evaluate adds them to a finished run): only
+    the new ones are flown, the old runs are kept, and every file -- course results with their paired
+    ratios, suite.json's aggregate, suite.md -- equals one run with all the planners for the same
+    seeds. Other differences (seed, courses) are still refused, naming the field."""
+    out = tmp_path / "s"
+    suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["no-risk"]})
+    doc = suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["risk"]})
+    assert flown == ["gates-0/no-risk", "gates-0/risk"] and doc["planners"] == ["no-risk", "risk"]
+    ref_out = tmp_path / "ref"
+    ref = suite.run_suite("dev", 1, ref_out, families=["gates"], **FAST)  # both at once
+    assert flown[2:] == ["gates-0/no-risk", "gates-0/risk"]
+    for f in ("suite.json", "gates-0/results.json"):
+        a, b = (json.loads((o / f).read_text()) for o in (out, ref_out))
+        assert without_timing(a) == without_timing(b), f
+    res = json.loads((out / "gates-0" / "results.json").read_text())
+    assert set(res["planners"]["no-risk"]["lap_time_ratio_all_laps"]) == {"risk"}  # paired with the new one
+    assert res["requested"] == res["suite_run"]["planners"] == ["no-risk", "risk"]
+    assert not (out / "gates-0" / "partial.json").exists()
+    assert (out / "suite.md").read_text() == format_markdown(json.loads((out / "suite.json").read_text()))
+    assert "| risk |" in (out / "suite.md").read_text() and without_timing(doc) == without_timing(ref)
+    # a planner it holds: nothing flown, the suite keeps all of them
+    again = suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["no-risk"]})
+    assert len(flown) == 4 and again["planners"] == ["no-risk", "risk"]
+    # any other difference is refused before anything is flown, naming it (not the planners)
+    with pytest.raises(ValueError, match=r"gates-0/results.json was made with other arguments \(differs in: seed\)"):
+        suite.run_suite("dev", 1, out, families=["gates"], seed=1, **{**FAST, "planners": ["inflate"]})
+    with pytest.raises(ValueError, match=r"\(differs in: courses_per_family\)"):
+        suite.run_suite("dev", 2, out, families=["gates"], **{**FAST, "planners": ["inflate"]})
+    code = cli.main(["benchmark", "--suite", "dev", "--families", "gates", "--seed", "3", "--planners", "inflate",
+                     "--out", str(out), "--no-progress"])  # fmt: skip
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert code == 2 and len(lines) == 1 and "differs in: " in lines[0] and "seed" in lines[0], lines
+    assert "planners" not in lines[0].split("differs in: ")[1] and len(flown) == 4
+
+
 # ---------------------------------------------------------------- the CLI
 @pytest.mark.slow
 def test_benchmark_one_course_one_lap(tmp_path, capsys):

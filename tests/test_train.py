@@ -1,6 +1,8 @@
 """train/risk.py end to end on a small synthetic dataset: checkpoints, metrics, figure, reload."""
 
 import json
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -230,3 +232,204 @@ def test_interrupted_upgrade_leaves_the_old_file_intact(tmp_path, monkeypatch, w
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.safetensors"]  # no temporary file
     assert ckpt.upgrade(base) is True and ckpt.read_metadata(base)["format_version"] == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.safetensors"]
+
+
+# ------------------------------------------------------------------ issue 30: each flight once
+def _rows(src, dst, keep=None, **extra):
+    """The arrays of ``src`` (rows ``keep``: a mask) written to ``dst`` with the metadata updated
+    by ``extra`` (another file: another checksum, the same flights)."""
+    z = dict(np.load(src))
+    M = len(z["group"])
+    if keep is not None:
+        z = {k: (v[keep] if v.ndim and v.shape[0] == M else v) for k, v in z.items()}
+    z["metadata"] = np.array(json.dumps({**json.loads(str(z["metadata"])), **extra}))
+    np.savez(dst, **z)
+    return dst
+
+
+def test_a_file_given_twice_or_copied_is_refused_naming_the_files(dataset, tmp_path, capsys):
+    """`train --data a.npz a.npz` (or the same file by two names, or a copy) would train on every
+    flight twice and put its copies in train, calibration and test: refused, one line naming the
+    files, before anything is written."""
+    import shutil
+
+    import risk_mppi_cli as cli
+
+    out = tmp_path / "ck"
+    with pytest.raises(ValueError, match=r"--data: .*synthetic.npz is given twice"):
+        train([dataset, dataset], out, progress=False)
+    link = tmp_path / "link.npz"
+    link.symlink_to(dataset)
+    with pytest.raises(ValueError, match=r"synthetic.npz and .*link.npz are the same file"):
+        train([dataset, link], out, progress=False)
+    copy = tmp_path / "copy.npz"
+    shutil.copy(dataset, copy)  # no checksum in this file: found by its flights
+    with pytest.raises(ValueError, match=r"synthetic.npz and .*copy.npz share 60 of their flights \(group 0, 1, 2"):
+        train([dataset, copy], out, progress=False)
+    code = cli.main(["train", "--data", str(dataset), str(dataset), "--out", str(out)])
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert code == 2 and len(lines) == 1 and f"{dataset} is given twice" in lines[0], lines
+    assert not out.exists() or list(out.iterdir()) == []
+
+
+def test_two_files_with_one_checksum_are_refused_as_copies(dataset, tmp_path):
+    """A collected file carries the SHA-256 of its arrays (``checksum``): two files with the same
+    one are copies, whatever their names."""
+    from train.shards import content_hash, save_npz
+
+    z = dict(np.load(dataset))
+    z["checksum"] = np.array(content_hash(z))
+    a, b = tmp_path / "a.npz", tmp_path / "sub" / "b.npz"
+    save_npz(a, z)
+    save_npz(b, z)
+    same = r"a.npz and .*b.npz hold the same data \(SHA-256 " + z["checksum"].item()[:16]
+    with pytest.raises(ValueError, match=same):
+        train([a, b], tmp_path / "ck", progress=False)
+
+
+def test_flights_shared_by_two_files_are_refused_and_distinct_files_train_together(dataset, tmp_path):
+    """Two collections that share flights (the same seed: part of a collection re-merged under
+    another name, another metadata and checksum) are refused naming the shared groups; two
+    distinct ones train together, each file's flights kept apart."""
+    g = np.load(dataset)["group"]
+    part = _rows(dataset, tmp_path / "part.npz", keep=(g >= 50), note="re-merged")
+    with pytest.raises(ValueError, match=r"share 10 of their flights \(group 50, 51, 52, 53, 54, \.\.\. of "):
+        train([dataset, part], tmp_path / "ck", progress=False)
+    other = synthetic_dataset(tmp_path / "other.npz", 600, 7)
+    m = train([part, other], tmp_path / "ok", seed=0, resplits=0, max_epochs=2, progress=False)
+    assert m["n_trajectories"] == 200 + 600 and (tmp_path / "ok" / "testcopter_metrics.json").is_file()
+
+
+def test_rescale_refuses_a_file_given_twice(dataset, tmp_path):
+    """The same check in `python -m train.rescale --data` (it puts its files together as train does)."""
+    from train.rescale import rescale
+
+    out = tmp_path / "r" / "rescaled"
+    with pytest.raises(ValueError, match=r"synthetic.npz is given twice"):
+        rescale([dataset, dataset], "checkpoints/crazyflie2_mlp_paper", out)
+    assert not out.parent.exists()
+
+
+# ------------------------------------------------------------------ issue 30: a run is all or nothing
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """600 trajectories (30 groups): the cheapest dataset train accepts, for runs that fail."""
+    return synthetic_dataset(tmp_path_factory.mktemp("data") / "small.npz", 600, 3)
+
+
+def _quick(data, out, **kw):
+    return train(data, out, seed=0, resplits=0, max_epochs=2, progress=False, **kw)
+
+
+def _failing(where: str, monkeypatch):
+    """Make the run fail at ``where``: the second checkpoint's save refused (as a calibration that
+    would make the bound vanish is), the figure (a full disk) or the metrics JSON (Ctrl-C)."""
+    import train.risk as risk
+
+    if where == "calibration":
+        real = risk.save
+
+        def save(path, model, meta):
+            if "vmax_linear" in str(path):
+                raise ValueError("VmaxLinear intercept + conformal_offset must be >= 0")
+            return real(path, model, meta)
+
+        monkeypatch.setattr(risk, "save", save)
+        return ValueError
+    if where == "figure":
+
+        def fig(*a, **k):
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(risk, "_fig", fig)
+        return OSError
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(risk, "write_json_atomic", interrupted)
+    return KeyboardInterrupt
+
+
+@pytest.mark.parametrize("where", ["calibration", "figure", "metrics"])
+def test_a_run_that_fails_after_fitting_leaves_nothing_and_a_rerun_is_accepted(small, tmp_path, monkeypatch, where):
+    """A train that fails anywhere after it started writing -- a checkpoint refused, the figure,
+    a Ctrl-C while the metrics are written -- leaves --out as it was: no checkpoint without its
+    metrics, no temporary folder; the same command then runs (nothing "already holds")."""
+    out = tmp_path / "ck"
+    with monkeypatch.context() as mp:
+        error = _failing(where, mp)
+        with pytest.raises(error):
+            _quick(small, out)
+    assert list(out.iterdir()) == []
+    m = _quick(small, out)
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(
+        ["testcopter_dh_vs_vmax.png", "testcopter_metrics.json"]
+        + [f"testcopter_{n}.{e}" for n in ("mlp", "vmax_linear") for e in ("json", "safetensors")]
+    )
+    assert risk_models.read_metadata(out / "testcopter_mlp")["train_run"]["id"] == m["run_id"]
+
+
+def test_a_failed_forced_rerun_leaves_the_earlier_run_intact(small, tmp_path, monkeypatch):
+    """--force over a complete run, failing midway: the earlier run's files, byte for byte, still
+    loadable (before, the first checkpoints were already replaced: a mix of two runs)."""
+    out = tmp_path / "ck"
+    _quick(small, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with monkeypatch.context() as mp:
+        error = _failing("calibration", mp)
+        with pytest.raises(error):
+            train(small, out, seed=1, resplits=0, max_epochs=2, progress=False, force=True)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    risk_models.load(out / "testcopter_mlp")
+
+
+def test_a_checkpoint_without_its_runs_metrics_is_refused_with_the_command_to_rebuild_it(small, tmp_path, capsys):
+    """A checkpoint whose metrics JSON is missing (a run killed between its renames, a file
+    deleted or left behind by a copy) or of another run (a mix of two runs) is refused by the
+    loader, evaluate and the planners, with the command that rebuilds it; shipped checkpoints
+    (no train_run) still load."""
+    import shutil
+
+    import risk_mppi_cli as cli
+    from sim.courses import load as load_course
+    from sim.loop.planners import make_planner
+
+    out = tmp_path / "ck"
+    _quick(small, out, vehicle="copter")
+    risk_models.load(out / "copter_mlp")
+    other = tmp_path / "other"
+    _quick(small, other, vehicle="copter", alpha=0.1)
+    shutil.copy(other / "copter_metrics.json", out / "copter_metrics.json")  # another run's metrics
+    with pytest.raises(ValueError, match=r"copter_mlp.json: incomplete: copter_metrics.json next to it is of another"):
+        risk_models.load(out / "copter_mlp")
+    (out / "copter_metrics.json").unlink()
+    rebuild = f"risk-mppi train --data {small} --out {out} --seed 0 --vehicle copter --resplits 0 --max-epochs 2"
+    rebuild += " --force"
+    with pytest.raises(ValueError, match=r"incomplete: the `risk-mppi train` run that wrote it left no copter_metrics"):
+        risk_models.read_metadata(out / "copter_vmax_linear")
+    with pytest.raises(ValueError, match=re.escape(rebuild)):
+        make_planner("risk", load_course("paper_sim"), checkpoints={"mlp": out / "copter_mlp"})
+    ev = ["--out", str(tmp_path / "ev"), "--no-progress"]
+    code = cli.main(["evaluate", "--course", "paper_sim", "--laps", "1", "--planners", "risk",
+                     "--checkpoint-mlp", str(out / "copter_mlp"), *ev])  # fmt: skip
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert code == 2 and len(lines) == 1 and "incomplete" in lines[0] and rebuild in lines[0], lines
+    for p in Path("checkpoints").glob("*.safetensors"):  # the shipped ones: no train_run, loaded as before
+        assert "train_run" not in risk_models.read_metadata(p) and risk_models.load(p) is not None
+
+
+def test_a_killed_runs_private_folder_is_removed_by_the_next_run(small, tmp_path):
+    """`kill -9` during a run leaves only its private folder (never a file in place); the next run
+    into that folder removes it (its process is gone) and leaves a live process's alone."""
+    import os
+
+    out = tmp_path / "ck"
+    dead = out / ".train-999999999.abc.tmp"
+    live = out / f".train-{os.getpid()}.abc.tmp"
+    for d in (dead, live):
+        d.mkdir(parents=True)
+        (d / "testcopter_mlp.json").write_text("{}")
+    _quick(small, out)
+    assert not dead.exists() and live.is_dir()

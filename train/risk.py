@@ -35,10 +35,18 @@
    MLP and ``OUT/<vehicle>_speed_tube`` the speed tube.
    ``<vehicle>`` (``--vehicle`` or the dataset's) must be a plain name
    (:func:`torch_mppi.validate.name_rule`), so every file stays inside ``OUT``; existing files
-   are not overwritten without ``--force`` (checked before any fitting).
+   are not overwritten without ``--force`` (checked before any fitting). All or nothing
+   (:mod:`train.outputs`): the files are written into a private folder and moved into place
+   together once every one is written, the metrics JSON last; a run that fails or is
+   interrupted leaves ``OUT`` as it was. Each checkpoint names its run (``train_run``) and is
+   loaded only next to that run's metrics JSON.
+
+Several ``--data`` files are trained on together (:func:`concatenate`); a file given twice, two
+copies of one file, or two files that share a flight are refused (:mod:`train.sources`).
 
 :func:`train` is these steps as named calls: :func:`load_dataset`, ``planner_features``,
-``split_by_group``, ``_fit``, ``_calibrate`` / ``_resplit``, ``_report``, ``_save``.
+``split_by_group``, ``_fit``, ``_calibrate`` / ``_resplit``, ``_report``, ``_save`` (through
+:func:`train.outputs.write_run`).
 """
 
 from __future__ import annotations
@@ -52,7 +60,6 @@ import torch
 from torch import Tensor
 
 from risk_models import Calibrated, FeatureSpec, save
-from risk_models.checkpoint import checkpoint_paths
 from risk_models.features import dataset_features, max_speed, over_stored
 from risk_models.files import atomic_write, write_json_atomic
 from risk_models.fit import dataset_hash, evaluate_bound, fit_mlp, fit_vmax_linear, split_by_group
@@ -63,7 +70,9 @@ from train import limits
 from train.collect import load_dataset as _load_npz
 from train.logs import SAMPLE_ARRAYS, check_real_finite, check_sample_dataset
 from train.logs import planner_features as _sample_features
-from train.tube import TUBE_MODELS, train_tubes
+from train.outputs import check_overwrite, command, output_paths, run_id, write_run
+from train.sources import check_distinct
+from train.tube import train_tubes
 
 __all__ = ["train", "LABEL_CHOICES"]
 
@@ -163,7 +172,9 @@ def concatenate(datasets: list[dict], paths: list) -> dict:
     """One training set from several datasets of one kind (e.g. two rounds of a closed-loop
     collection): rows concatenated, ``group`` offset so that every file's flights stay distinct,
     the first file's metadata plus ``"sources"`` (every file's). ValueError when they differ in
-    kind, ``T`` or ``t``."""
+    kind, ``T`` or ``t``, and (:func:`train.sources.check_distinct`) when a file is given twice,
+    two files are copies of one another or share a flight."""
+    check_distinct(datasets, paths)
     if len(datasets) == 1:
         return datasets[0]
     kinds = {d["metadata"].get("source", "open_loop") for d in datasets}
@@ -215,40 +226,6 @@ def _vehicle_name(meta: dict, vehicle: str | None, data_path=None) -> str:
         return validate.name_rule(v, "metadata vehicle")
     except ValueError as e:
         raise ValueError(f"{data_path}: {e} (or pass --vehicle NAME)") from None
-
-
-def _outputs(out, vehicle: str, tubes: bool = False) -> dict[str, Path]:
-    """The files ``train`` writes, all directly inside ``out`` (checked, not assumed). With
-    ``tubes`` (data with the per-time label) the learned tube is ``<vehicle>_mlp`` and the
-    scalar MLP ``<vehicle>_mlp_scalar``."""
-    base = Path(out)
-    if base.exists() and not base.is_dir():
-        raise ValueError(f"--out {str(base)!r} is not a directory")
-    paths = {
-        "mlp": base / f"{vehicle}_mlp{'_scalar' if tubes else ''}",
-        "vmax_linear": base / f"{vehicle}_vmax_linear",
-        "metrics": base / f"{vehicle}_metrics.json",
-        "figure": base / f"{vehicle}_dh_vs_vmax.png",
-    }
-    if tubes:
-        paths.update({name: base / f"{vehicle}_{suffix}" for name, suffix in TUBE_MODELS.items()})
-    root = base.resolve()
-    for p in paths.values():
-        if p.resolve().parent != root:
-            raise ValueError(f"output {str(p)!r} would not be inside --out {str(base)!r}")
-    return paths
-
-
-def _check_overwrite(paths: dict, force: bool) -> None:
-    models = [n for n in paths if n not in ("metrics", "figure")]
-    files = [f for name in models for f in checkpoint_paths(paths[name])]
-    files += [paths["metrics"], paths["figure"]]
-    existing = [f.name for f in files if f.exists() or f.is_symlink()]
-    if existing and not force:
-        raise ValueError(
-            f"{files[0].parent} already holds {', '.join(existing)}; pass --force to overwrite "
-            f"(or choose another --out)"
-        )
 
 
 def planner_features(data: dict, data_path, spec: FeatureSpec, cfg: PlannerConfig) -> tuple[Tensor, np.ndarray]:
@@ -359,7 +336,6 @@ def _report(
         "coverage_ge_0.95": {k: metrics["models"][k]["coverage"] >= 0.95 for k in metrics["models"]},
         "mlp_at_least_25pct_tighter": ratio <= 0.75,
     }
-    metrics["command"] = f"risk-mppi train --data {data_path} --out {out} --seed {seed}"
     return metrics
 
 
@@ -374,11 +350,15 @@ def _common(metrics: dict, vehicle: str, seed: int, meta: dict) -> dict:
     }
 
 
-def _save(paths: dict, vehicle: str, seed: int, meta: dict, metrics: dict, main: dict, raw: dict, v, d_h, te) -> None:
-    """Checkpoints (``OUT/<vehicle>_<model>``) and the figure; the metrics JSON is written last."""
-    common = _common(metrics, vehicle, seed, meta)
+def _save(paths: dict, common: dict, metrics: dict, main: dict, tube_models: dict, test: tuple) -> None:
+    """Every file of a run into ``paths`` (the private folder of :func:`train.outputs.write_run`):
+    the checkpoints (``<vehicle>_<model>``, each with ``common`` and its metrics), the figure and
+    the metrics JSON. ``test``: ``(v, d_h, te, raw)``, what the figure shows."""
+    v, d_h, te, raw = test
     for name in ("mlp", "vmax_linear"):
         save(paths[name], main[name][0], {**common, "metrics": metrics["models"][name]})
+    for name, model in tube_models.items():
+        save(paths[name], model, {**common, "metrics": metrics["tubes"]["models"][name]})
     bounds = {name: np.maximum(raw[name][te] + main[name][0].offset, 0) for name in ("mlp", "vmax_linear")}
     _fig(
         paths["figure"],
@@ -386,15 +366,15 @@ def _save(paths: dict, vehicle: str, seed: int, meta: dict, metrics: dict, main:
         d_h[te],
         bounds["vmax_linear"],
         bounds["mlp"],
-        f"{vehicle}: tracking error vs max speed (test split, n = {len(te)})",
+        f"{common['vehicle']}: tracking error vs max speed (test split, n = {len(te)})",
         metrics["label"],
     )
+    write_json_atomic(paths["metrics"], metrics)
 
 
-def _training_data(data_path, label: str) -> tuple[dict, str, bool, np.ndarray]:
-    """The dataset(s) ``data_path`` (a path or a list of them) for :func:`train`: ``(data, the
-    path(s) as one string, whether it is closed-loop data, the label column)``."""
-    paths_in = list(data_path) if isinstance(data_path, (list, tuple)) else [data_path]
+def _training_data(paths_in: list, label: str) -> tuple[dict, str, bool, np.ndarray]:
+    """The datasets ``paths_in`` for :func:`train`: ``(data, the path(s) as one string, whether
+    it is closed-loop data, the label column)``."""
     # the size is checked with the other limits (train)
     data = concatenate([load_dataset(p, min_trajectories=1) for p in paths_in], paths_in)
     data_path = paths_in[0] if len(paths_in) == 1 else ",".join(str(p) for p in paths_in)
@@ -447,12 +427,13 @@ def train(
     if alpha >= 1:
         validate.fail("alpha", "in (0, 1)", alpha)
     resplits = validate.integer(resplits, "resplits", min=0, max=1000)
-    data, data_path, closed_loop, d_h = _training_data(data_path, label)
+    paths_in = list(data_path) if isinstance(data_path, (list, tuple)) else [data_path]
+    data, data_path, closed_loop, d_h = _training_data(paths_in, label)
     meta = data["metadata"]
-    vehicle = _vehicle_name(meta, vehicle, data_path)
+    name = _vehicle_name(meta, vehicle, data_path)
     tubes = closed_loop and all(k in data for k in TUBE_ARRAYS)
-    paths = _outputs(out, vehicle, tubes)
-    _check_overwrite(paths, force)
+    paths = output_paths(out, name, tubes)
+    check_overwrite(paths, force)
     cfg = PlannerConfig.paper()
     # closed-loop data: the estimator also reads what the planner knows at plan time (PlanInputs)
     spec = FeatureSpec(horizon=cfg.horizon, plan_inputs=closed_loop)
@@ -471,7 +452,7 @@ def train(
         log(f"calibration / test on the planner flights: {len(cal)} / {len(te)} segments")
     main = _calibrate(models, raw, d_h, cal, te, alpha)
     spread = _resplit(models, raw, d_h, group, np.concatenate([cal, te]), alpha, seed, resplits)
-    metrics = _report(data, data_path, out, seed, alpha, vehicle, spec, cfg, (tr, cal, te), hist, main, spread)
+    metrics = _report(data, data_path, out, seed, alpha, name, spec, cfg, (tr, cal, te), hist, main, spread)
     metrics["label"] = label
     if closed_loop:
         metrics["closed_loop"] = _by_source(data, main, raw, d_h, te)
@@ -479,14 +460,24 @@ def train(
     if tubes:
         fit = dict(seed=seed, alpha=alpha, max_epochs=max_epochs, patience=patience, log=log)
         tube_models = _fit_tubes(data, X, spec, cfg, (tr, cal, te), main, raw, metrics, fit)
-    out = Path(out)
-    _save(paths, vehicle, seed, meta, metrics, main, raw, v, d_h, te)
-    for name, model in tube_models.items():
-        save(paths[name], model, {**_common(metrics, vehicle, seed, meta), "metrics": metrics["tubes"]["models"][name]})
+    options = {"vehicle": vehicle, "alpha": alpha, "resplits": resplits, "max_epochs": max_epochs}
+    metrics["command"] = command(paths_in, out, seed, label, **_non_default(options))
     metrics["wall_time_s"] = time.time() - t0
-    write_json_atomic(paths["metrics"], metrics)
-    _log_summary(log, metrics, out, vehicle)
+    metrics["run_id"] = run_id(metrics)
+    run = {"id": metrics["run_id"], "metrics": paths["metrics"].name, "command": metrics["command"]}
+    common = {**_common(metrics, name, seed, meta), "train_run": run}
+    # every file into a private folder, moved into place together once all are written
+    write_run(paths, lambda staged: _save(staged, common, metrics, main, tube_models, (v, d_h, te, raw)))
+    _log_summary(log, metrics, Path(out), name)
     return metrics
+
+
+#: the defaults of :func:`train`'s options that the command line also has (left out of its command)
+_DEFAULTS = {"vehicle": None, "alpha": 0.05, "resplits": 5, "max_epochs": 300}
+
+
+def _non_default(options: dict) -> dict:
+    return {k: v for k, v in options.items() if v != _DEFAULTS[k]}
 
 
 def _by_source(data: dict, main: dict, raw: dict, d_h, te) -> dict:

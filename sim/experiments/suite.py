@@ -14,9 +14,15 @@ with the same noise seed (paired runs: :func:`sim.experiments.evaluate.evaluate_
   plan ``segments``, which stay in the course's file), and the aggregate
   (:func:`sim.loop.stats.aggregate`), rebuilt from the course files, so a restarted run with the same
   arguments skips the courses already complete in ``out`` (a course made with other
-  arguments is an error, never mixed in; a ``partial.json`` of other arguments is ignored and
-  its planners are flown again); :func:`reaggregate` recomputes it from the laps it holds (an
-  older ``suite.json`` too: ``benchmarks/recompute_suite.py``);
+  arguments is an error naming the differing fields, never mixed in; a ``partial.json`` of other
+  arguments is ignored and its planners are flown again); :func:`reaggregate` recomputes it from
+  the laps it holds (an older ``suite.json`` too: ``benchmarks/recompute_suite.py``);
+* planners added: the planner list is no part of the arguments that must match (each (course,
+  planner) run depends only on the others). A run with more or other ``planners`` into a suite
+  flies, on every course, only the planners it lacks, keeps the runs it holds, and rebuilds every
+  course file, the paired ratios, the aggregate and the report with all of them (the planners
+  already there first, in their order): what one run with all of them gives for the same seeds
+  (as ``evaluate`` adds planners to a finished run);
 * ``suite.md``: the aggregate as Markdown tables (:func:`sim.experiments.report.format_markdown`:
   user outcomes first -- lap time over all laps, collisions, stalls, laps with a stall, the
   paired ratio against every other planner -- then stalls by reason and latency percentiles);
@@ -178,15 +184,27 @@ def _fly_run(
     return family, course_seed, name, report, runs[name]
 
 
-def _course_report(base: dict, names: list, planners: dict) -> dict:
+def _course_report(base: dict, names: list, planners: dict, key: dict) -> dict:
     """A course's complete ``results.json`` from one of its one-planner reports (``base``: the
-    fields common to all planners of the course) and every planner's summary, in ``names`` order,
-    with the paired ratios between them (as :func:`~sim.experiments.evaluate.evaluate_spec`)."""
+    fields common to all planners of the course; or the course's earlier ``results.json``, when
+    planners are added to it) and every planner's summary, in ``names`` order, with the paired
+    ratios between them (as :func:`~sim.experiments.evaluate.evaluate_spec`); ``suite_run``: the
+    suite arguments ``key`` of this run (every planner)."""
     return {
         **{k: v for k, v in base.items() if k not in ("requested", "planners", "complete")},
+        **({"suite_run": key} if "suite_run" in base else {}),
         "complete": True,
         "requested": list(names),
         "planners": with_paired_ratios({n: planners[n] for n in names}, base["course"]),
+    }
+
+
+def _same_suite(key: dict, other) -> bool:
+    """``other`` (a stored ``suite_run``) holds the suite arguments ``key``, whatever its planners:
+    the planner list is no part of a run's identity (each (course, planner) run depends only on
+    the rest), so a suite's planners can be added to."""
+    return isinstance(other, dict) and {k: v for k, v in other.items() if k != "planners"} == {
+        k: v for k, v in key.items() if k != "planners"
     }
 
 
@@ -202,27 +220,43 @@ def _read_partial(d: Path, key: dict, names: list) -> tuple[dict | None, dict]:
     except ValueError:
         return None, {}
     base = doc.get("report")
-    if doc.get("suite_run") != key or not isinstance(base, dict) or base.get("suite_run") != key:
+    if not _same_suite(key, doc.get("suite_run")) or not isinstance(base, dict):
+        return None, {}
+    if not _same_suite(key, base.get("suite_run")):
         return None, {}
     return base, finished_planners(d, doc.get("planners"), names)
 
 
 def _finished(path: Path, key: dict) -> dict | None:
-    """The course's results if ``path`` is a complete run of the same suite arguments; ``None``
-    if it is missing or incomplete (the course is flown again); ValueError if it is complete but
-    was made with other arguments."""
+    """The course's results if ``path`` is a complete run of the same suite arguments (its
+    planners may be fewer or others: :func:`_same_suite`); ``None`` if it is missing or
+    incomplete (the course is flown again); ValueError naming the differing fields if it is
+    complete but was made with other arguments."""
     if not path.is_file():
         return None
     doc = read_json_object(path)
     if not doc.get("complete"):
         return None
-    if doc.get("suite_run") != key:
-        diff = key_differences(key, doc.get("suite_run") or {})
+    if not _same_suite(key, doc.get("suite_run")):
+        diff = [f for f in key_differences(key, doc.get("suite_run") or {}) if f != "planners"]
         raise ValueError(
             f"{path} was made with other arguments (differs in: {', '.join(diff) or 'suite_run'}); "
             f"use another --out folder or remove it"
         )
     return doc
+
+
+def _all_planners(out: Path, courses: list[tuple], key: dict, names: list) -> list[str]:
+    """The planners of a run into ``out``: those of every course already complete there with the
+    same suite arguments, in their order, then the requested ``names`` not among them (as
+    evaluate adds planners to a finished run). ValueError (:func:`_finished`), before anything
+    is flown, for a course made with other arguments."""
+    union: list[str] = []
+    for family, cseed, _ in courses:
+        doc = _finished(out / course_dir_name(family, cseed) / "results.json", key)
+        if doc is not None and isinstance(doc.get("planners"), dict):
+            union += [n for n in doc["planners"] if n not in union]
+    return planner_names(union + [n for n in names if n not in union])
 
 
 def _without_segments(report: dict) -> dict:
@@ -301,6 +335,8 @@ def run_suite(
     gone = {(e["family"], e["seed"]) for e in excluded}
     courses = [c for c in courses if (c[0], c[1]) not in gone]
     preset = PlannerConfig() if config is None else config
+    # planners added to a finished suite: only they are flown, the report covers them all
+    names = args["planners"] = _all_planners(out, courses, _plain(args), names)
     run = _SuiteRun(out, _plain(args), names, on_course)
     run.fly(courses, (loop, preset, checkpoints or {}, seed), workers, backend)
     return _write_suite(out, args, courses, excluded, figures)
@@ -333,15 +369,19 @@ class _SuiteRun:
         for family, cseed, diff in courses:
             d = self.out / course_dir_name(family, cseed)
             done = _finished(d / "results.json", self.key)
-            if done is not None:
-                self.reports[(family, cseed)] = done
-                if self.on_course is not None:
-                    self.on_course(family, cseed, done, True)
-                continue
             base, kept = _read_partial(d, self.key, self.names)
-            if len(kept) == len(self.names):  # (cannot happen from run_suite itself) a run is needed to assemble it
-                kept.pop(self.names[-1])
+            if done is not None:  # complete: skipped, or the planners it lacks are added
+                have = finished_planners(d, done.get("planners"), self.names)
+                if list(have) == self.names and list(done.get("planners") or ()) == self.names:
+                    self.reports[(family, cseed)] = done
+                    if self.on_course is not None:
+                        self.on_course(family, cseed, done, True)
+                    continue
+                base, kept = {k: v for k, v in done.items() if k not in ("planners", "requested")}, {**kept, **have}
             self.partial[(family, cseed)] = {"base": base, "planners": kept, "difficulty": diff}
+            if all(n in kept for n in self.names):  # nothing to fly: only the course file to assemble
+                self.complete(family, cseed)
+                continue
             noise_seed = course_noise_seed(seed, family, cseed)
             meta = {"suite_run": self.key}
             jobs += [
@@ -365,7 +405,13 @@ class _SuiteRun:
                 d / "partial.json", {"suite_run": self.key, "report": part["base"], "planners": part["planners"]}
             )
             return
-        course_report = _course_report(part["base"], self.names, part["planners"])
+        self.complete(family, cseed)
+
+    def complete(self, family: str, cseed: int) -> None:
+        """Every planner of the course is in: its ``results.json`` (and ``course.toml``)."""
+        d = self.out / course_dir_name(family, cseed)
+        part = self.partial[(family, cseed)]
+        course_report = _course_report(part["base"], self.names, part["planners"], self.key)
         write_course(generate(family, cseed, part["difficulty"]), d / "course.toml")
         files.write_json_atomic(d / "results.json", course_report)  # last: the course counts as finished
         (d / "partial.json").unlink(missing_ok=True)
@@ -378,8 +424,7 @@ class _SuiteRun:
         try:
             fan_out(_fly_run, self.jobs(courses, settings), workers, self.arrived, backend=backend)
         except KeyboardInterrupt as e:
-            path = lambda c: self.out / course_dir_name(c[0], c[1]) / "results.json"  # noqa: E731
-            finished = [c for c in courses if _finished(path(c), self.key) is not None]
+            finished = [c for c in courses if (c[0], c[1]) in self.reports]
             runs = sum(len(p["planners"]) for k, p in self.partial.items() if k not in self.reports)
             raise KeyboardInterrupt(
                 f"interrupted; {len(finished)} of {len(courses)} courses are complete in {self.out}"
