@@ -108,6 +108,11 @@ def run(args) -> int:
             f"({len(doc['excluded'])}, listed in {out / 'suite.json'}; {e['dir']}: {e['reason']}); try a smaller radius"
         )
     print((out / "suite.md").read_text())
+    if doc.get("added_planners"):
+        print(
+            f"added planner(s) {', '.join(doc['added_planners'])} to courses already complete in {out} "
+            f"(the planners they held were kept, not flown again; suite.json: added_planners)"
+        )
     print(
         f"wrote {out / 'suite.json'}, {out / 'suite.md'}"
         + ("" if args.no_figures else " and figures")

@@ -22,7 +22,9 @@ with the same noise seed (paired runs: :func:`sim.experiments.evaluate.evaluate_
   flies, on every course, only the planners it lacks, keeps the runs it holds, and rebuilds every
   course file, the paired ratios, the aggregate and the report with all of them (the planners
   already there first, in their order): what one run with all of them gives for the same seeds
-  (as ``evaluate`` adds planners to a finished run);
+  (as ``evaluate`` adds planners to a finished run). What was added says so: a course file's
+  ``added_planners`` lists the planners flown into it after it was complete, ``suite.json``'s
+  those added to any course (``[]`` for a suite flown at once);
 * ``suite.md``: the aggregate as Markdown tables (:func:`sim.experiments.report.format_markdown`:
   user outcomes first -- lap time over all laps, collisions, stalls, laps with a stall, the
   paired ratio against every other planner -- then stalls by reason and latency percentiles);
@@ -197,6 +199,14 @@ def _course_report(base: dict, names: list, planners: dict, key: dict) -> dict:
         "requested": list(names),
         "planners": with_paired_ratios({n: planners[n] for n in names}, base["course"]),
     }
+
+
+def _added(done: dict, names: list) -> list[str]:
+    """The planners added to the complete course ``done`` (its ``results.json``): those it
+    records as added by earlier runs, then those of ``names`` it lacks (flown now)."""
+    before = [n for n in done.get("added_planners") or () if isinstance(n, str)]
+    held = done.get("planners") if isinstance(done.get("planners"), dict) else {}
+    return before + [n for n in names if n not in held and n not in before]
 
 
 def _same_suite(key: dict, other) -> bool:
@@ -378,6 +388,7 @@ class _SuiteRun:
                         self.on_course(family, cseed, done, True)
                     continue
                 base, kept = {k: v for k, v in done.items() if k not in ("planners", "requested")}, {**kept, **have}
+                base["added_planners"] = _added(done, self.names)
             self.partial[(family, cseed)] = {"base": base, "planners": kept, "difficulty": diff}
             if all(n in kept for n in self.names):  # nothing to fly: only the course file to assemble
                 self.complete(family, cseed)
@@ -474,6 +485,8 @@ def _write_suite(out: Path, args: dict, courses: list[tuple], excluded: list, fi
         "courses": rows,
         "excluded": excluded,
         "aggregate": aggregate(rows, args["planners"], seed=args["seed"]),
+        # the planners flown into courses that were already complete with others (not reflown)
+        "added_planners": [n for n in args["planners"] if any(n in c["results"].get("added_planners", ()) for c in rows)],
     }
     files.write_json_atomic(out / "suite.json", doc)
     files.write_text_atomic(out / "suite.md", format_markdown(doc))
