@@ -214,31 +214,70 @@ def test_fan_out_runs_in_process_or_on_the_given_backend():
     assert got == [5, 9, 8]  # (the process pools themselves are tested with sim.loop.backends)
 
 
+#: the ESDFs built under :func:`one_esdf`, by world (kept for the module's tests)
+ESDFS: dict = {}
+
+
+@pytest.fixture
+def one_esdf(monkeypatch):
+    """Every World of the same obstacles, bounds and resolution shares one ESDF (built once for
+    the module's tests, not once per planner run: the same field, the same flights, a fraction of
+    the time)."""
+    import torch_mppi.world as world
+
+    built = ESDFS
+    real = world.ESDF
+
+    def cached(w, resolution, margin):
+        key = (repr(w.obstacles), repr(w.bounds), resolution, margin)
+        if key not in built:
+            built[key] = real(w, resolution, margin)
+        return built[key]
+
+    monkeypatch.setattr(world, "ESDF", cached)
+    return built
+
+
+def _no_record(doc: dict) -> dict:
+    """``doc`` (without timing) less what says which planners were added."""
+    doc = without_timing(doc)
+    doc.pop("added_planners", None)
+    for c in doc.get("courses", ()):
+        c["results"].pop("added_planners", None)
+    return doc
+
+
 @pytest.mark.slow
-def test_planners_added_to_a_finished_suite_equal_one_run_with_all(tmp_path, flown, capsys):
+def test_planners_added_to_a_finished_suite_equal_one_run_with_all(tmp_path, flown, one_esdf, capsys):
     """Issue 30: more planners into a finished suite (as evaluate adds them to a finished run): only
     the new ones are flown, the old runs are kept, and every file -- course results with their paired
     ratios, suite.json's aggregate, suite.md -- equals one run with all the planners for the same
-    seeds. Other differences (seed, courses) are still refused, naming the field."""
+    seeds, but for ``added_planners`` (which planners came later). Other differences (seed, courses)
+    are still refused, naming the field."""
     out = tmp_path / "s"
-    suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["no-risk"]})
+    first = suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["no-risk"]})
+    assert first["added_planners"] == []
     doc = suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["risk"]})
     assert flown == ["gates-0/no-risk", "gates-0/risk"] and doc["planners"] == ["no-risk", "risk"]
+    assert doc["added_planners"] == ["risk"]
     ref_out = tmp_path / "ref"
     ref = suite.run_suite("dev", 1, ref_out, families=["gates"], **FAST)  # both at once
-    assert flown[2:] == ["gates-0/no-risk", "gates-0/risk"]
+    assert flown[2:] == ["gates-0/no-risk", "gates-0/risk"] and ref["added_planners"] == []
     for f in ("suite.json", "gates-0/results.json"):
         a, b = (json.loads((o / f).read_text()) for o in (out, ref_out))
-        assert without_timing(a) == without_timing(b), f
+        assert _no_record(a) == _no_record(b), f
     res = json.loads((out / "gates-0" / "results.json").read_text())
     assert set(res["planners"]["no-risk"]["lap_time_ratio_all_laps"]) == {"risk"}  # paired with the new one
     assert res["requested"] == res["suite_run"]["planners"] == ["no-risk", "risk"]
+    assert res["added_planners"] == ["risk"] and "added_planners" not in json.loads(
+        (ref_out / "gates-0" / "results.json").read_text()
+    )
     assert not (out / "gates-0" / "partial.json").exists()
     assert (out / "suite.md").read_text() == format_markdown(json.loads((out / "suite.json").read_text()))
-    assert "| risk |" in (out / "suite.md").read_text() and without_timing(doc) == without_timing(ref)
-    # a planner it holds: nothing flown, the suite keeps all of them
+    assert "| risk |" in (out / "suite.md").read_text() and _no_record(doc) == _no_record(ref)
+    # a planner it holds: nothing flown, the suite keeps all of them (and the record)
     again = suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["no-risk"]})
-    assert len(flown) == 4 and again["planners"] == ["no-risk", "risk"]
+    assert len(flown) == 4 and again["planners"] == ["no-risk", "risk"] and again["added_planners"] == ["risk"]
     # any other difference is refused before anything is flown, naming it (not the planners)
     with pytest.raises(ValueError, match=r"gates-0/results.json was made with other arguments \(differs in: seed\)"):
         suite.run_suite("dev", 1, out, families=["gates"], seed=1, **{**FAST, "planners": ["inflate"]})
@@ -249,6 +288,39 @@ def test_planners_added_to_a_finished_suite_equal_one_run_with_all(tmp_path, flo
     lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
     assert code == 2 and len(lines) == 1 and "differs in: " in lines[0] and "seed" in lines[0], lines
     assert "planners" not in lines[0].split("differs in: ")[1] and len(flown) == 4
+
+
+@pytest.mark.slow
+def test_benchmark_adds_planners_to_a_finished_suite_and_says_so(tmp_path, flown, one_esdf, capsys):
+    """`benchmark --planners no-risk`, then the same command with `--planners risk inflate` (before,
+    refused: the suite "was made with other arguments"): only the two new planners are flown, an
+    interrupted addition resumes, and the output says which planners were added."""
+    out = tmp_path / "b"
+    cmd = ["benchmark", "--suite", "dev", "--families", "gates", "--laps", "1", "--lap-timeout", "1.5",
+           "--no-figures", "--out", str(out), "--no-progress"]  # fmt: skip
+    assert cli.main([*cmd, "--planners", "no-risk"]) == 0
+    assert "added planner" not in capsys.readouterr().out
+    counting = suite.evaluate_spec
+
+    def interrupted(spec, planners, **kw):  # Ctrl-C when the second new planner starts
+        if planners[0] == "inflate":
+            raise KeyboardInterrupt
+        return counting(spec, planners, **kw)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(suite, "evaluate_spec", interrupted)
+        assert cli.main([*cmd, "--planners", "risk,inflate"]) not in (0, 2)
+    assert flown == ["gates-0/no-risk", "gates-0/risk"] and (out / "gates-0" / "partial.json").is_file()
+    capsys.readouterr()
+    assert cli.main([*cmd, "--planners", "risk,inflate"]) == 0
+    cap = capsys.readouterr()
+    assert flown == ["gates-0/no-risk", "gates-0/risk", "gates-0/inflate"], flown  # resumed: inflate only
+    said = [l for l in cap.out.splitlines() if l.startswith("added planner")]
+    assert said and "risk, inflate" in said[0] and str(out) in said[0], cap.out
+    doc = json.loads((out / "suite.json").read_text())
+    assert doc["planners"] == ["no-risk", "risk", "inflate"] and doc["added_planners"] == ["risk", "inflate"]
+    res = json.loads((out / "gates-0" / "results.json").read_text())
+    assert list(res["planners"]) == ["no-risk", "risk", "inflate"] and res["added_planners"] == ["risk", "inflate"]
 
 
 # ---------------------------------------------------------------- the CLI

@@ -486,7 +486,9 @@ def _write_suite(out: Path, args: dict, courses: list[tuple], excluded: list, fi
         "excluded": excluded,
         "aggregate": aggregate(rows, args["planners"], seed=args["seed"]),
         # the planners flown into courses that were already complete with others (not reflown)
-        "added_planners": [n for n in args["planners"] if any(n in c["results"].get("added_planners", ()) for c in rows)],
+        "added_planners": [
+            n for n in args["planners"] if any(n in c["results"].get("added_planners", ()) for c in rows)
+        ],
     }
     files.write_json_atomic(out / "suite.json", doc)
     files.write_text_atomic(out / "suite.md", format_markdown(doc))
