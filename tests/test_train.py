@@ -300,6 +300,23 @@ def test_flights_shared_by_two_files_are_refused_and_distinct_files_train_togeth
     assert m["n_trajectories"] == 200 + 600 and (tmp_path / "ok" / "testcopter_metrics.json").is_file()
 
 
+def test_two_imports_of_one_flight_log_are_refused(dataset, tmp_path):
+    """Two `import-log` outputs of one log (the same ``file_sha256`` in their metadata) cut the same
+    flight, whatever their --segment / --stride: no row is shared byte for byte (here: disjoint
+    groups), yet their segments overlap in time. Refused, naming both files; other logs train."""
+    g = np.load(dataset)["group"]
+    log = "ab" * 32
+    a = _rows(dataset, tmp_path / "a.npz", keep=(g < 25), file_sha256=log)
+    b = _rows(dataset, tmp_path / "b.npz", keep=(g >= 25), file_sha256=log, segment_s=1.5)
+    with pytest.raises(ValueError, match=r"a.npz and .*b.npz are imported from one flight log \(file_sha256 abab"):
+        train([a, b], tmp_path / "ck", progress=False)
+    assert not (tmp_path / "ck").exists()
+    c = _rows(dataset, tmp_path / "c.npz", keep=(g >= 25), file_sha256="cd" * 32)
+    from train.sources import check_distinct
+
+    check_distinct([{**np.load(p), "metadata": json.loads(str(np.load(p)["metadata"]))} for p in (a, c)], [a, c])
+
+
 def test_rescale_refuses_a_file_given_twice(dataset, tmp_path):
     """The same check in `python -m train.rescale --data` (it puts its files together as train does)."""
     from train.rescale import rescale

@@ -11,7 +11,10 @@ files), cheapest test first:
    ``a.npz``);
 2. two files with the same contents (their ``checksum``: the SHA-256 of every array, verified
    when the file was read, :func:`train.shards.content_hash`): a copy;
-3. a whole flight (every row of one ``group``) of one file found again in another: two
+3. two files imported from one flight log (``import-log``: the same ``file_sha256``, the
+   SHA-256 of the log file, in their metadata), whatever their ``--segment`` or ``--stride``:
+   their segments cut the same flight, so they overlap;
+4. a whole flight (every row of one ``group``) of one file found again in another: two
    collections that share flights (the same ``--seed``: a collection and a larger one, or one
    re-merged under another name), or a dataset together with one built from part of it. Rows
    are compared by their bytes: the commanded trajectory (``coefficients``, or the samples of an
@@ -37,6 +40,14 @@ def _same_file(a, b) -> bool:
         return os.path.samefile(a, b)
     except OSError:
         return Path(os.fspath(a)).resolve() == Path(os.fspath(b)).resolve()
+
+
+def _log_sha256(data: dict) -> str | None:
+    """The SHA-256 of the flight log a dataset was imported from (its metadata's ``file_sha256``,
+    :func:`train.logs.import_log`); ``None`` for collected data."""
+    meta = data.get("metadata")
+    sha = meta.get("file_sha256") if isinstance(meta, dict) else None
+    return sha if isinstance(sha, str) and sha else None
 
 
 def flight_digests(data: dict) -> dict[bytes, int]:
@@ -75,6 +86,14 @@ def check_distinct(datasets: list[dict], paths: list) -> None:
                 raise ValueError(
                     f"--data: {paths[i]} and {paths[j]} hold the same data (SHA-256 {sums[i][:16]}...: a copy; {why}); "
                     f"give one of them"
+                )
+    logs = [_log_sha256(d) for d in datasets]
+    for j in range(len(paths)):
+        for i in range(j):
+            if logs[i] is not None and logs[i] == logs[j]:
+                raise ValueError(
+                    f"--data: {paths[i]} and {paths[j]} are imported from one flight log (file_sha256 "
+                    f"{logs[i][:16]}...): their segments cut the same flight, so {why}; give one of them"
                 )
     digests = [flight_digests(d) for d in datasets]
     for j in range(len(paths)):
