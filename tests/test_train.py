@@ -388,6 +388,25 @@ def test_a_run_that_fails_after_fitting_leaves_nothing_and_a_rerun_is_accepted(s
     assert risk_models.read_metadata(out / "testcopter_mlp")["train_run"]["id"] == m["run_id"]
 
 
+def test_leftovers_of_an_unfinished_run_are_named_as_such_and_force_replaces_them(small, tmp_path, capsys):
+    """The orphans an earlier version left (checkpoints, no metrics JSON): the rerun's refusal says
+    they are a run that did not finish (exit 2, one line); with --force the run replaces them."""
+    import risk_mppi_cli as cli
+
+    out = tmp_path / "ck"
+    out.mkdir()
+    for f in ("testcopter_mlp.json", "testcopter_mlp.safetensors"):
+        (out / f).write_text("{}")
+    cmd = ["train", "--data", str(small), "--out", str(out), "--resplits", "0", "--max-epochs", "2"]
+    assert cli.main(cmd) == 2
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert len(lines) == 1 and "already holds testcopter_mlp.safetensors, testcopter_mlp.json" in lines[0], lines
+    assert "left by a run that did not finish: no testcopter_metrics.json" in lines[0] and "--force" in lines[0]
+    assert cli.main([*cmd, "--force"]) == 0
+    m = json.loads((out / "testcopter_metrics.json").read_text())
+    assert risk_models.read_metadata(out / "testcopter_mlp")["train_run"]["id"] == m["run_id"]
+
+
 def test_a_failed_forced_rerun_leaves_the_earlier_run_intact(small, tmp_path, monkeypatch):
     """--force over a complete run, failing midway: the earlier run's files, byte for byte, still
     loadable (before, the first checkpoints were already replaced: a mix of two runs)."""
