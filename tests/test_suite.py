@@ -39,12 +39,36 @@ def flown(monkeypatch):
     return calls
 
 
+#: the ESDFs built under :func:`one_esdf`, by world (kept for the module's tests)
+ESDFS: dict = {}
+
+
+@pytest.fixture
+def one_esdf(monkeypatch):
+    """Every World of the same obstacles, bounds and resolution shares one ESDF (built once for
+    the module's tests, not once per planner run: the same field, the same flights, a fraction of
+    the time)."""
+    import torch_mppi.world as world
+
+    built = ESDFS
+    real = world.ESDF
+
+    def cached(w, resolution, margin):
+        key = (repr(w.obstacles), repr(w.bounds), resolution, margin)
+        if key not in built:
+            built[key] = real(w, resolution, margin)
+        return built[key]
+
+    monkeypatch.setattr(world, "ESDF", cached)
+    return built
+
+
 def _pairs(*courses):
     return [f"{c}/{n}" for c in courses for n in FAST["planners"]]
 
 
 @pytest.mark.slow
-def test_restart_flies_only_the_missing_course(tmp_path, flown):
+def test_restart_flies_only_the_missing_course(tmp_path, flown, one_esdf):
     out = tmp_path / "s"
     doc = suite.run_suite("dev", 2, out, families=["gates"], **FAST)
     assert flown == _pairs("gates-0", "gates-1") and doc["complete"] is True
@@ -212,30 +236,6 @@ def test_fan_out_runs_in_process_or_on_the_given_backend():
     got.clear()
     fan_out(pow, [(2, 3), (3, 2), (5, 1)], 7, got.append, backend=Reversed())
     assert got == [5, 9, 8]  # (the process pools themselves are tested with sim.loop.backends)
-
-
-#: the ESDFs built under :func:`one_esdf`, by world (kept for the module's tests)
-ESDFS: dict = {}
-
-
-@pytest.fixture
-def one_esdf(monkeypatch):
-    """Every World of the same obstacles, bounds and resolution shares one ESDF (built once for
-    the module's tests, not once per planner run: the same field, the same flights, a fraction of
-    the time)."""
-    import torch_mppi.world as world
-
-    built = ESDFS
-    real = world.ESDF
-
-    def cached(w, resolution, margin):
-        key = (repr(w.obstacles), repr(w.bounds), resolution, margin)
-        if key not in built:
-            built[key] = real(w, resolution, margin)
-        return built[key]
-
-    monkeypatch.setattr(world, "ESDF", cached)
-    return built
 
 
 def _no_record(doc: dict) -> dict:
