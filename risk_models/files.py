@@ -12,11 +12,12 @@ interrupted run never leaves a half-written file looking current.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,8 @@ import numpy as np
 
 __all__ = [
     "FILE_MODE",
+    "make_parents",
+    "new_folders_removed_on_failure",
     "atomic_write",
     "write_bytes_atomic",
     "write_text_atomic",
@@ -43,19 +46,72 @@ def _default_mode() -> int:
 FILE_MODE = _default_mode()
 
 
+def _nearest_existing(path: Path) -> Path | None:
+    """The first of ``path`` and its ancestors that exists (``None`` if none can be seen)."""
+    for p in (path, *path.parents):
+        if os.path.lexists(p):
+            return p
+    return None
+
+
+def make_parents(path, folder: bool = False) -> Path:
+    """Create the folders above ``path`` (with ``folder``, ``path`` itself too). A file where a
+    folder must be is a :class:`NotADirectoryError` naming ``path`` and saying which ancestor is
+    a file (``the parent good.mp4 is a file, not a folder``), not the system's bare ``File
+    exists``. Returns ``path`` as a :class:`~pathlib.Path`."""
+    path = Path(os.fspath(path))
+    target = path if folder else path.parent
+    found = _nearest_existing(target)
+    if found is not None and not found.is_dir():
+        what = "is a file, not a folder" if found == target else f"the parent {found} is a file, not a folder"
+        raise NotADirectoryError(errno.ENOTDIR, what, str(path))
+    target.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+@contextlib.contextmanager
+def new_folders_removed_on_failure(*paths) -> Iterator[Callable[[], None]]:
+    """Remove again, when the ``with`` block fails (an exception, Ctrl-C) or calls the function
+    it yields, the folders among ``paths`` and their ancestors that did not exist when it began
+    and are still empty: a command refused after it made its output folder leaves nothing
+    behind. A folder that existed before, or holds anything, is never touched (only
+    ``os.rmdir``, which removes empty folders only). ``None`` entries are skipped."""
+    new: list[Path] = []
+    for p in paths:
+        if p is None:
+            continue
+        p = Path(os.fspath(p)).absolute()
+        for q in (p, *p.parents):
+            if os.path.lexists(q):
+                break
+            if q not in new:
+                new.append(q)
+
+    def remove() -> None:
+        for q in sorted(new, key=lambda q: len(q.parts), reverse=True):  # the deepest first
+            with contextlib.suppress(OSError):
+                q.rmdir()
+
+    try:
+        yield remove
+    except BaseException:
+        remove()
+        raise
+
+
 def atomic_write(path, write: Callable[[str], None]) -> Path:
     """Call ``write(tmp_path)`` to fill a temporary file, then rename it to ``path``.
 
-    The parent folder is created if needed. Returns ``path`` as a :class:`~pathlib.Path`. An
-    ``OSError`` of the file system (a folder at ``path``, a name too long, no space) names
-    ``path``, never the temporary file.
+    The parent folder is created if needed (:func:`make_parents`). Returns ``path`` as a
+    :class:`~pathlib.Path`. An ``OSError`` of the file system (a folder at ``path``, a name too
+    long, no space) names ``path``, never the temporary file.
     """
     path = Path(os.fspath(path))
     tmp = None
     try:
         if path.is_dir():
             raise IsADirectoryError(errno.EISDIR, "is a folder (a file path is expected)", str(path))
-        path.parent.mkdir(parents=True, exist_ok=True)
+        make_parents(path)
         fd, tmp = tempfile.mkstemp(prefix="." + path.name[:64] + ".", suffix=".tmp", dir=path.parent)
         os.close(fd)
         write(tmp)

@@ -42,10 +42,15 @@ traceback, unless ``RISK_MPPI_DEBUG=1`` is set.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import importlib
 import os
+import signal
 import sys
+import threading
 import warnings
+from pathlib import Path
 
 from .evaluate import DEMO_UPGRADE_FIELDS, loop_config
 from .options import (
@@ -176,7 +181,71 @@ _MUJOCO_GL_VALUES = ("", "egl", "osmesa", "glfw", "glx", "enable", "enabled", "o
 _MUJOCO_GL_VALUES += ("disable", "disabled", "off", "false", "0")
 
 
+#: commands whose ``--out`` is a folder (the others' is a file: its folder is the parent)
+_OUT_FOLDERS = ("evaluate", "demo", "benchmark", "train")
+
+
+def _out_folder(args) -> Path | None:
+    """The folder the command's ``--out`` makes (``None`` without one)."""
+    out = getattr(args, "out", None)
+    if not isinstance(out, str) or not out:
+        return None
+    return Path(out) if args.command in _OUT_FOLDERS else Path(out).parent
+
+
+def _run(args, signalled: list) -> int:
+    """The command's ``run(args)``; a folder its ``--out`` created is removed again when the
+    command fails before writing anything in it (:func:`risk_models.files.new_folders_removed_on_failure`),
+    and a command ended by SIGTERM exits with 128 + 15."""
+    from risk_models.files import new_folders_removed_on_failure
+
+    with new_folders_removed_on_failure(_out_folder(args)) as remove:
+        code = int(_module(args.command).run(args) or 0)
+        if code:
+            remove()
+    return 128 + signalled[0] if signalled and code else code
+
+
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c(command: str | None):
+    """SIGTERM (``kill``, a batch system's time limit) ends a command as Ctrl-C does -- the
+    ``KeyboardInterrupt`` path that writes and says what was kept -- instead of killing it
+    silently; the yielded list then holds the signal number (exit 128 + 15). A second SIGTERM
+    ends the process at once (the default action). ``view`` keeps its own Ctrl-C handling (it
+    keeps nothing). The previous handler is restored on the way out."""
+    got: list[int] = []
+    if command == "view" or threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    pid = os.getpid()
+
+    def handler(signum, frame):
+        signal.signal(signum, signal.SIG_DFL)  # a second one: the default action
+        if os.getpid() != pid:  # a forked child that inherited the handler: the default action
+            os.kill(os.getpid(), signum)
+            return
+        got.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield got
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+def _command(argv) -> str | None:
+    """The subcommand named in ``argv`` (before parsing: the SIGTERM handler is installed first)."""
+    argv = sys.argv[1:] if argv is None else argv
+    return next((a for a in argv if isinstance(a, str) and a in COMMANDS), None)
+
+
 def _main(argv) -> int:
+    with _sigterm_as_ctrl_c(_command(argv)) as signalled:
+        return _guarded(argv, signalled)
+
+
+def _guarded(argv, signalled: list) -> int:
     try:
         gl = os.environ.get("MUJOCO_GL", "")
         if sys.platform.startswith("linux") and gl.lower().strip() not in _MUJOCO_GL_VALUES:
@@ -189,13 +258,14 @@ def _main(argv) -> int:
         _tune_allocator()
         if getattr(args, "_unavailable", None):
             raise UsageError(f"risk-mppi {args.command}: {args._unavailable}")
-        return int(_module(args.command).run(args) or 0)
+        return _run(args, signalled)
     except UsageError as e:
         print(str(e), file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt as e:  # evaluate's EvaluationInterrupted says what it kept
-        print(f"risk-mppi: {e}" if str(e) else "risk-mppi: interrupted", file=sys.stderr)
-        return 130
+        how = "risk-mppi: SIGTERM: " if signalled else "risk-mppi: "
+        print(how + (str(e) or "interrupted"), file=sys.stderr)
+        return 128 + signalled[0] if signalled else 130
     except BaseException as e:  # noqa: BLE001 - the one place where every error becomes one line
         if os.environ.get("RISK_MPPI_DEBUG") or isinstance(e, SystemExit):
             raise
@@ -204,11 +274,19 @@ def _main(argv) -> int:
         return code
 
 
+#: the errors of writing a file that are the machine's state, not a bug: no space, over quota,
+#: a read-only file system, no permission, a file too large
+WRITE_ERRNOS = frozenset(
+    getattr(errno, n) for n in ("ENOSPC", "EDQUOT", "EROFS", "EACCES", "EPERM", "EFBIG") if hasattr(errno, n)
+)
+
+
 def describe_error(e: BaseException) -> tuple[int, str]:
     """``(exit code, one line)`` for an error that ended a command.
 
     Bad input is a ``ValueError`` raised at the public boundary (its message names the file or
-    field) or an ``OSError`` on a file the user named (it carries the path): exit 2. A
+    field) or an ``OSError`` on a file the user named (it carries the path), or one of writing
+    (:data:`WRITE_ERRNOS`: no space left, over quota, read-only, no permission): exit 2. A
     ``MemoryError`` is reported plainly (exit 1). Anything else -- a ``TypeError`` or
     ``RuntimeError`` from inner code, say -- is a bug of ours: exit 1, marked as an internal
     error, with ``RISK_MPPI_DEBUG=1`` for the traceback.
@@ -216,7 +294,9 @@ def describe_error(e: BaseException) -> tuple[int, str]:
     msg = " ".join(str(e).split())
     if isinstance(e, ValueError):
         return EXIT_USAGE, f"risk-mppi: error: {msg}"
-    if isinstance(e, OSError) and (e.filename is not None or isinstance(e, (FileNotFoundError, PermissionError))):
+    if isinstance(e, OSError) and (
+        e.filename is not None or isinstance(e, (FileNotFoundError, PermissionError)) or e.errno in WRITE_ERRNOS
+    ):
         if e.filename is None:
             return EXIT_USAGE, f"risk-mppi: error: {e.strerror or msg}"
         return EXIT_USAGE, f"risk-mppi: error: {e.filename}: {e.strerror or msg}"

@@ -18,11 +18,24 @@ def add_arguments(parser) -> None:
     g.add_argument("--family", required=True, help=f"one of {', '.join(FAMILIES)}")
     g.add_argument("--seed", type=int, required=True, help="integer >= 0")
     g.add_argument("--difficulty", type=float, default=0.5, help="in [0, 1] (default 0.5)")
-    g.add_argument("--out", required=True, help="output .toml path")
+    g.add_argument("--out", required=True, help="output course file (must end in .toml)")
     sub.add_parser("list", help="families and suite seed ranges")
     p = sub.add_parser("plot", help="draw a course top-down")
     p.add_argument("path", help="course name or .toml path")
-    p.add_argument("--out", required=True, help="output image (.png, .pdf, .svg)")
+    p.add_argument("--out", required=True, help="output image: .png, .pdf or .svg (the suffix picks the format)")
+
+
+#: the image formats of ``courses plot --out``, picked by its suffix
+IMAGE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def _check_suffix(out: str, suffixes: tuple, what: str, case: bool = False) -> str:
+    """The suffix of ``--out`` (lower case unless ``case``) if it is one of ``suffixes``;
+    ``ValueError`` otherwise (checked before anything is made: the suffix says what the file is)."""
+    suffix = Path(out).suffix if case else Path(out).suffix.lower()
+    if suffix not in suffixes:
+        raise ValueError(f"--out must end in {', '.join(suffixes)} ({what}), got {out!r}")
+    return suffix
 
 
 def run(args) -> int:
@@ -31,6 +44,7 @@ def run(args) -> int:
 
     cmd = args.courses_command
     if cmd == "generate":
+        _check_suffix(args.out, (".toml",), "a course file", case=True)  # the loader reads *.toml
         doc = generate(args.family, args.seed, args.difficulty)
         path = write_course(doc, args.out)
         print(
@@ -48,10 +62,10 @@ def run(args) -> int:
         from risk_models.files import write_bytes_atomic
         from sim.courses import load, plot_course
 
+        fmt = _check_suffix(args.out, IMAGE_SUFFIXES, "the image format").lstrip(".")
         course = load(args.path)
         ax = plot_course(course)
         buf = io.BytesIO()
-        fmt = Path(args.out).suffix.lstrip(".").lower() or "png"
         ax.figure.savefig(buf, format=fmt, dpi=120)
         print(f"wrote {write_bytes_atomic(args.out, buf.getvalue())}")
         return 0

@@ -171,6 +171,7 @@ def run(args, demo: bool = False) -> int:
     import torch
     from tqdm import tqdm
 
+    from risk_models.files import new_folders_removed_on_failure
     from sim.courses import load
     from sim.experiments.evaluate import evaluate
     from sim.experiments.outdir import lock_output_dir
@@ -190,6 +191,7 @@ def run(args, demo: bool = False) -> int:
 
     t0 = time.time()
     with contextlib.ExitStack() as held:
+        held.enter_context(new_folders_removed_on_failure(out))  # the default folder too (main: an --out)
         held.enter_context(lock_output_dir(out))  # a second process on --out is refused at once
         backend = held.enter_context(open_ray(args.ray))  # a bad --ray fails here, before the bar is drawn
         bar = tqdm(total=total, desc=f"{course.name}", unit="lap", disable=args.no_progress)

@@ -24,15 +24,22 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     p.add_argument("--width", type=int, default=640, help="frame width [px] (default 640)")
     p.add_argument("--height", type=int, default=480, help="frame height [px] (default 480)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="draw the folder's course even if it is not the one flown (its hash differs from results.json's)",
+    )
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """``risk-mppi render``: one line on success; a missing OpenGL is one line on stderr, exit 1."""
-    from sim.experiments.render import NoOpenGLError, load_flight, render_video
+    from sim.experiments.render import VIDEO_SUFFIXES, NoOpenGLError, load_flight, render_video
 
-    flight = load_flight(args.results, args.planner, args.lap)
     out = Path(args.out) if args.out else Path(args.results) / f"flight_{args.planner}.mp4"
+    if out.suffix.lower() not in VIDEO_SUFFIXES:  # the suffix picks the format: checked before anything is read
+        raise ValueError(f"--out must end in {' or '.join(VIDEO_SUFFIXES)} (the format), got {str(out)!r}")
+    flight = load_flight(args.results, args.planner, args.lap, force=args.force)
     try:
         info = render_video(flight, out, fps=args.fps, camera=args.camera, width=args.width, height=args.height)
     except NoOpenGLError as e:

@@ -135,10 +135,11 @@ class ESDF:
 
         # plan both layers first (resolutions, node counts): refuse before allocating
         lo2, hi2 = np.array([x0 - margin, y0 - margin]), np.array([x1 + margin, y1 + margin])
-        self.resolution2d = _plan_2d(lo2, hi2, self.resolution, volume)
+        where = getattr(world, "settings_source", None)  # where the resolution is set, for the advice
+        self.resolution2d = _plan_2d(lo2, hi2, self.resolution, volume, where)
         self.resolution3d, box3 = None, None
         if len(partial):
-            self.resolution3d, box3 = _plan_3d(world, partial, self.resolution, margin, volume)
+            self.resolution3d, box3 = _plan_3d(world, partial, self.resolution, margin, volume, where)
         self.layer2d = _layer_2d(world, full, lo2, hi2, self.resolution2d)
         self.layer3d = None if box3 is None else _layer_3d(world, partial, self.resolution3d, box3)
 
@@ -194,7 +195,12 @@ class ESDF:
         return d.reshape(points.shape[:-1])
 
 
-def _plan_2d(lo2: np.ndarray, hi2: np.ndarray, resolution: float, volume) -> float:
+def _set_it(need: float, where: str | None) -> str:
+    """The end of the advice to coarsen the grid: where to set it (``World.settings_source``)."""
+    return f" (set `esdf_resolution = {need:.3g}` in {where})" if where else ""
+
+
+def _plan_2d(lo2: np.ndarray, hi2: np.ndarray, resolution: float, volume, where: str | None = None) -> float:
     """Resolution of the 2-D layer over ``lo2..hi2``: ``min(resolution, 0.01)``, coarsened (with a
     ``RuntimeWarning``) up to ``resolution`` to fit :data:`ESDF_MAX_NODES_2D`; ValueError if even
     ``resolution`` does not fit."""
@@ -206,7 +212,7 @@ def _plan_2d(lo2: np.ndarray, hi2: np.ndarray, resolution: float, volume) -> flo
         raise ValueError(
             f"ESDF: the flight volume {_fmt_size(volume)} needs {int(count2(resolution)):,} nodes in its "
             f"2-D layer at esdf_resolution {resolution:g} m (cap ESDF_MAX_NODES_2D = "
-            f"{ESDF_MAX_NODES_2D:,}); use esdf_resolution >= {need:.3g} m or a smaller volume"
+            f"{ESDF_MAX_NODES_2D:,}); use esdf_resolution >= {need:.3g} m{_set_it(need, where)} or a smaller volume"
         )
     if res2 > fine2:
         warnings.warn(
@@ -218,7 +224,7 @@ def _plan_2d(lo2: np.ndarray, hi2: np.ndarray, resolution: float, volume) -> flo
     return res2
 
 
-def _plan_3d(world: ObstacleSet, partial: np.ndarray, resolution: float, margin: float, volume):
+def _plan_3d(world: ObstacleSet, partial: np.ndarray, resolution: float, margin: float, volume, where=None):
     """``(resolution3d, (vlo, vhi, i0, i1))`` of the 3-D layer over the padded bounding box of the
     obstacles ``partial`` (node index range ``i0..i1`` on the lattice of the volume ``vlo..vhi``),
     coarsened (with a ``RuntimeWarning``) up to ``ESDF_COARSEN_3D * resolution`` to fit
@@ -249,7 +255,7 @@ def _plan_3d(world: ObstacleSet, partial: np.ndarray, resolution: float, margin:
         raise ValueError(
             f"ESDF: the flight volume {_fmt_size(volume)} needs {int(count3(coarsest)):,} nodes in its "
             f"3-D layer (over {_fmt_size(want_hi - want_lo)}) even at {coarsest:g} m (cap "
-            f"ESDF_MAX_NODES_3D = {ESDF_MAX_NODES_3D:,}); use esdf_resolution >= {need:.3g} m, "
+            f"ESDF_MAX_NODES_3D = {ESDF_MAX_NODES_3D:,}); use esdf_resolution >= {need:.3g} m{_set_it(need, where)}, "
             f"a smaller volume or obstacles that span the flight height"
         )
     if res3 > resolution:

@@ -338,10 +338,13 @@ def _node_counts(world: ObstacleSet, resolution: float, d: int) -> np.ndarray:
     limit = MAX_NODES_2D if d == 2 else MAX_NODES_3D
     if N > limit:
         suggest = resolution * (N / limit) ** (1.0 / d)
+        suggest = math.ceil(suggest * 1000 - 1e-9) / 1000  # rounded up: the advice is enough
+        where = getattr(world, "settings_source", None)
         raise ValueError(
             f"cost-to-go grid of {' x '.join(str(int(v)) for v in n)} = {N:,} nodes at resolution "
             f"{resolution:g} m exceeds the limit of {limit:,} nodes for a {d}-D field; "
             f"use resolution >= {suggest:.3g} m"
+            + (f" (set `geodesic_resolution = {suggest:.3g}` in {where})" if where else "")
         )
     return n
 

@@ -76,6 +76,9 @@ class World(ObstacleSet):
         esdf_resolution: grid spacing of the ESDF [m] (default 0.02 m: worst-case interpolation
             error 1.7 cm, typically a few mm).
         esdf_margin: how far the grid extends beyond the flight volume [m].
+        settings_source: where the grid settings of this world are set (``"the [world] table
+            of course.toml"``, say): the errors of the ESDF and of the cost-to-go grids for a
+            volume too large at their resolution say to set it there.
 
     Coordinates and sizes are limited to :data:`MAX_COORD` in magnitude and the obstacle count
     to :data:`MAX_OBSTACLES` (``ValueError`` naming the value otherwise); the ESDF refuses a
@@ -89,10 +92,20 @@ class World(ObstacleSet):
     #: :class:`FieldOptions` whose fields are kept (least recently used dropped first)
     COST_TO_GO_OPTIONS = 4
 
-    def __init__(self, obstacles: Iterable[Obstacle], bounds, esdf_resolution: float = 0.02, esdf_margin: float = 0.1):
+    def __init__(
+        self,
+        obstacles: Iterable[Obstacle],
+        bounds,
+        esdf_resolution: float = 0.02,
+        esdf_margin: float = 0.1,
+        settings_source: str | None = None,
+    ):
         super().__init__(obstacles, bounds)
         self.esdf_resolution = positive_number(esdf_resolution, "esdf_resolution")
         self.esdf_margin = validate.number(esdf_margin, "esdf_margin", nonneg=True, max=MAX_COORD)
+        if settings_source is not None and not isinstance(settings_source, str):
+            validate.fail("settings_source", "a string or None", settings_source)
+        self.settings_source = settings_source
         self._esdf: ESDF | None = None
         self._fcl = FclChecker(self.obstacles, self.bounds)
         # cost_to_go() cache: options -> goal -> dtype (None: as built) -> field, most recently used last

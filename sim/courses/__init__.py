@@ -37,6 +37,12 @@ Schema (SI units: m, rad; every key not marked optional is required; unknown key
     seed = 3                            #   and generator version (re-create it with
     difficulty = 0.5                    #   `risk-mppi courses generate`)
     version = 1
+    [world]                             # optional: how the planner represents the course
+    esdf_resolution = 0.02              #   grid spacing [m] of its distance field (ESDF), in
+                                        #   (0, 10]; default 0.02
+    geodesic_resolution = 0.05          #   grid spacing [m] of its cost-to-go fields, in (0, 10];
+                                        #   default: the planner preset's. A large volume needs
+                                        #   coarser grids (their errors name the values to use)
     [[regions]]                         # optional (schema extension): named boxes for metrics
     name = "gap"                        #   unique str
     min = [3.0, 3.7, 0.0]               #   axis-aligned extent, min < max
@@ -84,6 +90,7 @@ __all__ = [
     "plot_course",
     "COURSE_DIR",
     "DEFAULT_VEHICLE_RADIUS",
+    "MAX_GRID_RESOLUTION",
 ]
 
 COURSE_DIR = Path(__file__).resolve().parent
@@ -101,7 +108,11 @@ _TOP_KEYS = {
     "laps": True,
     "regions": False,
     "generator": False,
+    "world": False,
 }
+_WORLD_KEYS = {"esdf_resolution": False, "geodesic_resolution": False}
+#: [m] the largest ``[world]`` grid resolution a course may set (the grids' errors grow with it)
+MAX_GRID_RESOLUTION = 10.0
 _GENERATOR_KEYS = {"family": True, "seed": True, "difficulty": True, "version": True}
 _BOUNDS_KEYS = {"min": True, "max": True}
 _START_KEYS = {"position": True, "yaw": False}
@@ -163,6 +174,11 @@ class Course:
             MJCF builder turns it into MuJoCo geoms named ``world.names``.
         generator: provenance of a generated course (``family``, ``seed``, ``difficulty``,
             ``version`` of :mod:`sim.courses.generate`), ``None`` for hand-made courses.
+        esdf_resolution: the ``[world] esdf_resolution`` of the file [m] (the grid spacing of
+            ``world``'s distance field), ``None`` where it sets none (the World's default).
+        geodesic_resolution: the ``[world] geodesic_resolution`` of the file [m] (the grid
+            spacing of the planners' cost-to-go fields,
+            :func:`sim.loop.planners.make_planner`), ``None``: the planner config's.
     """
 
     name: str
@@ -177,6 +193,8 @@ class Course:
     vehicle_radius: float
     world: World
     generator: dict | None = None
+    esdf_resolution: float | None = None
+    geodesic_resolution: float | None = None
 
     def region(self, name: str) -> Region:
         """The region called ``name`` (ValueError listing the names if there is none)."""
@@ -338,11 +356,14 @@ def _build(data: dict, path: Path, vehicle_radius: float) -> Course:
     obstacles = _parse_obstacles(c, data.get("obstacles", []))
     regions = _parse_regions(c, data.get("regions", []))
     generator = _parse_generator(c, data["generator"]) if "generator" in data else None
+    esdf_resolution, geodesic_resolution = _parse_world(c, data.get("world", {}))
     diagonal = float(np.linalg.norm(np.subtract(bounds[1], bounds[0])))
     if goal_radius > diagonal:
         c.fail("laps.goal_radius", f"must be <= the flight volume's diagonal {diagonal:.3f} m, got {goal_radius!r}")
+    where = f"the [world] table of {path}"  # named in the grids' advice on their resolution
+    esdf = {} if esdf_resolution is None else {"esdf_resolution": esdf_resolution}
     try:
-        world = World(obstacles, bounds)
+        world = World(obstacles, bounds, settings_source=where, **esdf)
     except ValueError as e:  # the world's own range checks: named with the file
         c.fail("bounds", str(e))
     _check_clear(c, world, np.asarray([start.position]), ["start.position"], vehicle_radius)
@@ -361,6 +382,17 @@ def _build(data: dict, path: Path, vehicle_radius: float) -> Course:
         vehicle_radius=vehicle_radius,
         world=world,
         generator=generator,
+        esdf_resolution=esdf_resolution,
+        geodesic_resolution=geodesic_resolution,
+    )
+
+
+def _parse_world(c: _Checker, value) -> tuple[float | None, float | None]:
+    """``(esdf_resolution, geodesic_resolution)`` of the ``[world]`` table (``None``: not set)."""
+    t = c.table(value, "world", _WORLD_KEYS)
+    return tuple(
+        c._checked(validate.number, t[k], f"world.{k}", positive=True, max=MAX_GRID_RESOLUTION) if k in t else None
+        for k in ("esdf_resolution", "geodesic_resolution")
     )
 
 

@@ -64,6 +64,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import tempfile
 import weakref
 from collections.abc import Sequence
@@ -218,7 +219,10 @@ def to_toml(doc: dict) -> str:
 
 
 def write_course(doc: dict, path) -> Path:
-    """Write ``doc`` to ``path`` as TOML (atomically); returns the path."""
+    """Write ``doc`` to ``path`` as TOML (atomically); returns the path. ``path`` must end in
+    ``.toml`` (``ValueError`` otherwise: a course under another name is not found as one)."""
+    if Path(os.fspath(path)).suffix != ".toml":
+        raise ValueError(f"out must end in .toml (a course file), got {os.fspath(path)!r}")
     return write_text_atomic(path, to_toml(doc))
 
 

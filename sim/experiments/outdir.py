@@ -16,6 +16,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import shlex
 import tempfile
 from pathlib import Path
 
@@ -43,6 +44,8 @@ __all__ = [
     "save_series",
     "series_complete",
     "finished_planners",
+    "rerun_command",
+    "flown_course_sha256",
 ]
 
 #: the arrays every ``series_<planner>.npz`` holds (what :func:`save_series` writes)
@@ -51,8 +54,8 @@ SERIES_KEYS = frozenset({"events", "pos", "vel", "lap", "progress", "clearance"}
 
 def check_output_dir(path, name: str = "--out") -> Path:
     """Create the output folder ``path`` if needed and check that files can be written in it;
-    ``ValueError`` naming ``name`` and the path otherwise (a file, a read-only folder). Called
-    before anything is flown."""
+    ``ValueError`` naming ``name`` and the path otherwise (a file, a file where a parent folder
+    must be, a read-only folder). Called before anything is flown."""
     try:
         path = Path(os.fspath(path))
     except TypeError:
@@ -60,10 +63,12 @@ def check_output_dir(path, name: str = "--out") -> Path:
     try:
         if path.exists() and not path.is_dir():
             raise ValueError(f"{name} {str(path)!r} is not a folder (a file of that name exists)")
-        path.mkdir(parents=True, exist_ok=True)
+        files.make_parents(path, folder=True)
         fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=path)
         os.close(fd)
         os.unlink(probe)
+    except NotADirectoryError as e:
+        raise ValueError(f"{name} {str(path)!r}: {e.strerror}") from None
     except OSError as e:
         raise ValueError(f"{name} {str(path)!r} is not writable ({e.strerror or e})") from None
     return path
@@ -167,10 +172,13 @@ def _sha256_json(x) -> str:
 
 def course_identity(course: Course) -> dict:
     """The course's name and a SHA-256 over everything its file defines (bounds, start, goals,
-    goal radius, obstacles, regions, vehicle radius, generator provenance): a reformatted or
-    commented file still matches, any changed number does not. (The derived ``world`` and the
-    file's location are left out.)"""
+    goal radius, obstacles, regions, vehicle radius, generator provenance, the ``[world]``
+    resolutions where set): a reformatted or commented file still matches, any changed
+    number does not. (The derived ``world`` and the file's location are left out.)"""
     content = {f.name: getattr(course, f.name) for f in dataclasses.fields(course) if f.name not in ("path", "world")}
+    for k in ("esdf_resolution", "geodesic_resolution"):  # [world] keys not set: the hash from before them
+        if content.get(k) is None:
+            content.pop(k, None)
     return {"name": course.name, "sha256": _sha256_json(content)}
 
 
@@ -291,3 +299,47 @@ def finished_planners(folder: Path, summaries, names, replay: bool = False) -> d
         ):
             done[n] = s
     return done
+
+
+def flown_course_sha256(report: dict) -> str | None:
+    """The SHA-256 of the flown course (:func:`course_identity`) that ``results.json``'s
+    ``report`` records in its run key (``None`` for a file of an older version without one)."""
+    key = report.get("run_key") if isinstance(report, dict) else None
+    course = key.get("course") if isinstance(key, dict) else None
+    sha = course.get("sha256") if isinstance(course, dict) else None
+    return sha if isinstance(sha, str) and len(sha) == 64 else None
+
+
+def rerun_command(folder, report: dict, planners) -> str:
+    """The ``risk-mppi evaluate`` command that writes the files of ``planners`` in the evaluation
+    folder ``folder`` again, from its ``results.json`` ``report``: the same course (the folder's
+    ``course.toml``), laps, seed, replan period and loop options, into the same folder -- a
+    resume, which flies only the planners whose files are missing. (The planner preset and the
+    checkpoints are recorded by content hash only: the caller says to add them.)"""
+    folder = Path(folder)
+    q = lambda v: shlex.quote(str(v))  # noqa: E731
+    course = folder / "course.toml" if (folder / "course.toml").is_file() else report.get("course", "COURSE")
+    cmd = ["risk-mppi evaluate --course", q(course), "--planners", q(",".join(planners))]
+    for flag, field in (("--laps", "laps"), ("--seed", "seed"), ("--replan-period", "replan_period")):
+        v = report.get(field)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            cmd += [flag, f"{v:g}"]
+    shown = report.get("loop") if isinstance(report.get("loop"), dict) else {}
+    key = report.get("run_key") if isinstance(report.get("run_key"), dict) else {}
+    loop = key.get("loop") if isinstance(key.get("loop"), dict) else {}
+    if loop.get("physical") is True:
+        cmd.append("--physical")
+    if isinstance(loop.get("lap_timeout"), (int, float)) and loop["lap_timeout"] != 60.0:
+        cmd += ["--lap-timeout", f"{loop['lap_timeout']:g}"]
+    if shown.get("realtime") is True:
+        cmd.append("--realtime")
+        if isinstance(shown.get("latency_s"), (int, float)):
+            cmd += ["--latency-ms", f"{shown['latency_s'] * 1e3:g}"]
+    if shown.get("replan_from") not in (None, "commanded"):
+        cmd += ["--replan-from", q(shown["replan_from"])]
+    if isinstance(shown.get("disturbance"), str):
+        cmd += ["--disturbance", q(shown["disturbance"])]
+    calibration = shown.get("calibration")
+    if isinstance(calibration, dict) and isinstance(calibration.get("mode"), str):
+        cmd += ["--calibration", q(calibration["mode"])]
+    return " ".join(cmd + ["--out", q(folder)])

@@ -37,6 +37,8 @@ __all__ = [
     "SavedRun",
     "load_runs",
     "replot",
+    "saved_course",
+    "check_flown_course",
     "plot_suite",
     "plot_suite_paths",
     "plot_suite_rates",
@@ -73,7 +75,7 @@ def load_runs(results_dir) -> tuple[dict, dict[str, SavedRun]]:
     path = d / "results.json"
     if not path.is_file():
         raise ValueError(f"{d}: no results.json (an output folder of `risk-mppi evaluate`)")
-    from .outdir import read_json_object, series_complete
+    from .outdir import read_json_object, rerun_command, series_complete
 
     report = read_json_object(path)
     planners = report.get("planners")
@@ -86,7 +88,11 @@ def load_runs(results_dir) -> tuple[dict, dict[str, SavedRun]]:
         if not isinstance(laps, list) or not all(isinstance(l, dict) and "completed" in l for l in laps):
             raise ValueError(f"{path}: 'planners.{name}.laps' must be a list of laps (as evaluate writes it)")
         if not series_complete(series_path):
-            raise ValueError(f"{series_path}: missing or not a complete series file (rerun evaluate for {name!r})")
+            raise ValueError(
+                f"{series_path}: missing or not a complete series file (of planner {name!r}); write it again "
+                f"with `{rerun_command(d, report, [name])}` (with the run's --planner-config and --checkpoint-* "
+                f"options, if not the defaults: it flies {name!r} again and keeps the rest)"
+            )
         with np.load(series_path, allow_pickle=False) as z:
             series = {k: z[k] for k in z.files if k != "events"}
             events = [_Event(tuple(row[1:])) for row in z["events"]]
@@ -94,13 +100,25 @@ def load_runs(results_dir) -> tuple[dict, dict[str, SavedRun]]:
     return report, runs
 
 
-def replot(results_dir, course: Course | str | None = None) -> list[Path]:
-    """Redraw the figures of an evaluation folder from its saved series, without flying again."""
+def replot(results_dir, course: Course | str | None = None, force: bool = False) -> list[Path]:
+    """Redraw the figures of an evaluation folder from its saved series, without flying again.
+    ``course`` (default: the folder's, :func:`saved_course`) must be the course the run was
+    flown on -- its content hash is the one in ``results.json``'s run key -- else ``ValueError``
+    naming both, unless ``force`` (drawing the run over another course's obstacles)."""
     report, runs = load_runs(results_dir)
     if course is None:
-        course = saved_course(results_dir, report)
-    elif not isinstance(course, Course):
-        course = load(course)
+        course = saved_course(results_dir, report, force=force)
+    else:
+        given = course.path or course.name if isinstance(course, Course) else course
+        course = course if isinstance(course, Course) else load(course)
+        check_flown_course(
+            course,
+            report,
+            results_dir,
+            f"--course {given}",
+            "omit --course to draw the folder's own course, or pass --force to draw over this one anyway",
+            force,
+        )
     return plot_all(course, runs, Path(results_dir))
 
 
@@ -109,20 +127,46 @@ def replot(results_dir, course: Course | str | None = None) -> list[Path]:
 COURSE_FILE = "course.toml"
 
 
-def saved_course(results_dir, report: dict) -> Course:
+def check_flown_course(course: Course, report: dict, results_dir, what: str, hint: str, force: bool = False) -> Course:
+    """``course`` if it is the course the run of ``results.json``'s ``report`` was flown on
+    (the same content hash, :func:`sim.experiments.outdir.course_identity`; a file of an older
+    version records none and is not checked) or ``force``; otherwise ``ValueError``: one line
+    naming ``what`` (where the course came from), both courses and their hashes, and ``hint``."""
+    from .outdir import course_identity, flown_course_sha256
+
+    flown = flown_course_sha256(report)
+    mine = course_identity(course)["sha256"]
+    if force or flown is None or flown == mine:
+        return course
+    name = report.get("course") if isinstance(report.get("course"), str) else "?"
+    raise ValueError(
+        f"{what}: course {course.name!r} (sha256 {mine[:12]}) is not the course {name!r} (sha256 "
+        f"{flown[:12]}) that {Path(results_dir) / 'results.json'} was flown on; {hint}"
+    )
+
+
+def saved_course(results_dir, report: dict, force: bool = False, course_flag: bool = True) -> Course:
     """The course of an evaluation folder: its ``course.toml`` (:data:`COURSE_FILE`), else the
-    shipped course named in ``results.json``; ``ValueError`` saying how to give it otherwise."""
+    shipped course named in ``results.json``; ``ValueError`` saying how to give it otherwise,
+    or when it is not the course flown (:func:`check_flown_course`: the copy was edited, the
+    shipped course has changed since) unless ``force``. ``course_flag``: the command has a
+    ``--course`` option (``plot``) to name in that advice."""
     copy = Path(results_dir) / COURSE_FILE
+    other = "pass --course PATH (the flown course file)" if course_flag else ""
     if copy.is_file():
-        return load(copy)
+        hint = "restore the copy of the flown course file" + (f", {other}" if other else "")
+        return check_flown_course(load(copy), report, results_dir, str(copy), hint + ", or pass --force", force)
     name = report.get("course")
     try:
-        return load(str(name))
+        course = load(str(name))
     except ValueError as e:
         raise ValueError(
             f"{Path(results_dir) / 'results.json'}: its course {name!r} cannot be loaded ({e}) and the folder has "
-            f"no {COURSE_FILE}; pass --course PATH"
+            f"no {COURSE_FILE}; " + (other or f"copy the flown course file to {copy}")
         ) from None
+    where = f"the shipped course {name!r} (the folder has no {COURSE_FILE})"
+    hint = "it has changed since the run: " + (other or f"copy the flown course file to {copy}") + ", or pass --force"
+    return check_flown_course(course, report, results_dir, where, hint, force)
 
 
 COLORS = {

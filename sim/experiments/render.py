@@ -37,6 +37,7 @@ atomically (temporary file + rename).
 from __future__ import annotations
 
 import contextlib
+import errno
 import math
 import os
 import sys
@@ -49,12 +50,13 @@ import numpy as np
 from risk_models import files
 
 from ..courses import Course
-from .outdir import read_json_object
+from .outdir import read_json_object, rerun_command
 from .plots import saved_course
 from .replay import load_replay, plan_at, replay_path
 
 __all__ = [
     "CAMERAS",
+    "VIDEO_SUFFIXES",
     "NoOpenGLError",
     "Flight",
     "load_flight",
@@ -204,10 +206,12 @@ def _unit(q: np.ndarray) -> np.ndarray:
     return q / n if n > 0 else np.array([1.0, 0.0, 0.0, 0.0])
 
 
-def load_flight(results, planner: str = "risk", lap: int | None = None) -> Flight:
+def load_flight(results, planner: str = "risk", lap: int | None = None, force: bool = False) -> Flight:
     """Lap ``lap`` (default: the last) of ``planner`` in the evaluation folder ``results``;
-    ``ValueError`` naming the folder, planner or file when something is missing -- a folder
-    written before replay files existed says to run the evaluation again."""
+    ``ValueError`` naming the folder, planner or file when something is missing -- a missing
+    replay file says the command that writes it again. The course is the folder's
+    (:func:`~sim.experiments.plots.saved_course`: refused when it is not the course flown, unless
+    ``force``)."""
     d = Path(results)
     if not (d / "results.json").is_file():
         raise ValueError(f"{d}: no results.json (an output folder of `risk-mppi evaluate` or `risk-mppi demo`)")
@@ -224,11 +228,12 @@ def load_flight(results, planner: str = "risk", lap: int | None = None) -> Fligh
         )
     if not path.is_file():
         raise ValueError(
-            f"{path}: missing -- {d} was written before replay files existed; run the same "
-            f"`risk-mppi evaluate` (or `demo`) again into it to write them (the finished planners are flown again)"
+            f"{path}: missing (the replay file of planner {planner!r}, which render draws); write it again with "
+            f"`{rerun_command(d, doc, [planner])}` (with the run's --planner-config and --checkpoint-* options, "
+            f"if not the defaults: it flies {planner!r} again and keeps the other planners)"
         )
     replay = load_replay(path)
-    course = saved_course(d, doc)
+    course = saved_course(d, doc, force=force, course_flag=False)
     vehicle = (doc.get("run_key") or {}).get("vehicle") if isinstance(doc.get("run_key"), dict) else None
     return Flight.from_replay(replay, course, lap, vehicle)
 
@@ -582,12 +587,79 @@ def _imageio():
     return iio, imageio_ffmpeg
 
 
+#: ffmpeg's words for the write errors that are the machine's state (no space, quota, read-only,
+#: permission, file too large): reported as that ``OSError`` naming the video, not as ffmpeg's log
+_FFMPEG_OS_ERRORS = tuple(
+    (getattr(errno, n), os.strerror(getattr(errno, n)))
+    for n in ("ENOSPC", "EDQUOT", "EROFS", "EACCES", "EFBIG")
+    if hasattr(errno, n)
+)
+#: lines of ffmpeg's log that say nothing of their own (the summary after the real error)
+_FFMPEG_NOISE = ("conversion failed", "exiting normally", "error while filtering", "error closing file")
+
+
+def ffmpeg_last_line(log: str) -> str:
+    """The last meaningful line of an ffmpeg log ``log`` (never the whole log: its banner and
+    configuration run to kilobytes): the last line that is not empty, not indented (stream
+    details) and not a generic summary such as ``Conversion failed!``; at most 200 characters."""
+    lines = [l.strip() for l in log.splitlines() if l.strip() and not l[:1].isspace()]
+    useful = [l for l in lines if not l.lower().startswith(_FFMPEG_NOISE)]
+    line = (useful or lines or ["(no output)"])[-1]
+    return line if len(line) <= 200 else line[:197] + "..."
+
+
+def _ffmpeg_failed(log: str, returncode, out: Path) -> OSError | RuntimeError:
+    """The error of an ffmpeg that failed writing ``out``: an ``OSError`` (ENOSPC, ...) naming
+    ``out`` when its log names one of :data:`_FFMPEG_OS_ERRORS`, else a one-line RuntimeError
+    with the last meaningful line of the log."""
+    low = log.lower()
+    for code, text in _FFMPEG_OS_ERRORS:
+        if text.lower() in low:
+            return OSError(code, text, str(out))
+    return RuntimeError(f"ffmpeg failed writing {out} (exit {returncode}): {ffmpeg_last_line(log)}")
+
+
+def _ffmpeg_mp4(tmp: str, out: Path, frames, width: int, height: int, fps: float, exe: str) -> None:
+    """``frames`` (RGB uint8 ``(height, width, 3)``) as an H.264 MP4 in ``tmp``, through the
+    ``ffmpeg`` at ``exe`` fed raw frames on its stdin (the command of imageio-ffmpeg's
+    ``write_frames``). Its log goes to a temporary file, never to the terminal; a failure is
+    :func:`_ffmpeg_failed` (its log is read only then). ffmpeg is killed if this is interrupted."""
+    import subprocess
+    import tempfile
+    from fractions import Fraction
+
+    cmd = [exe, "-y", "-hide_banner", "-f", "rawvideo", "-vcodec", "rawvideo", "-s", f"{width}x{height}"]
+    cmd += ["-pix_fmt", "rgb24", "-r", str(Fraction(fps).limit_denominator()), "-i", "-", "-an"]
+    cmd += ["-vcodec", "libx264", "-pix_fmt", "yuv420p", "-crf", "15", "-v", "error", "-f", "mp4", tmp]
+    with tempfile.TemporaryFile() as log:
+        p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=log)
+        try:
+            try:
+                for frame in frames:
+                    p.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).tobytes())
+                p.stdin.close()
+            except BrokenPipeError:  # ffmpeg has exited: its log says why
+                pass
+            code = p.wait()
+        finally:
+            if p.poll() is None:  # interrupted (Ctrl-C, an error rendering a frame)
+                p.kill()
+                p.wait()
+            with contextlib.suppress(OSError):
+                p.stdin.close()
+        if code != 0:
+            log.seek(0)
+            raise _ffmpeg_failed(log.read().decode("utf-8", "replace"), code, out)
+
+
 def render_video(
     flight: Flight, out, fps: float | None = None, camera: str = "follow", width: int = 640, height: int = 480
 ) -> dict:
     """Every frame of ``flight`` at ``fps`` (default: 30 for an ``.mp4``, 25 for a ``.gif``) as
     ``out`` (``.mp4``: H.264, or ``.gif``), written atomically; an ``.mp4`` is read back (its
-    frame count) before it replaces ``out``, since ffmpeg's failures do not raise. Returns
+    frame count) before it replaces ``out``. ffmpeg's log is never shown whole: a full disk (or
+    quota, read-only folder) is that ``OSError`` naming ``out``, another failure one line with
+    the log's last meaningful line (:func:`ffmpeg_last_line`). Returns
     ``{"path", "frames", "seconds", "width", "height", "fps"}``."""
     out = Path(out)
     suffix = out.suffix.lower()
@@ -612,24 +684,11 @@ def render_video(
                 frames = np.stack([r.render(t) for t in times])
                 iio.imwrite(tmp, frames, extension=".gif", plugin="pillow", duration=round(1000.0 / fps), loop=0)
                 return
-            gen = imageio_ffmpeg.write_frames(
-                tmp,
-                (width, height),
-                fps=fps,
-                codec="libx264",
-                pix_fmt_out="yuv420p",
-                macro_block_size=1,
-                quality=7,
-                output_params=["-f", "mp4"],
-                ffmpeg_log_level="error",
-            )
-            gen.send(None)
+            _ffmpeg_mp4(tmp, out, (r.render(t) for t in times), width, height, fps, imageio_ffmpeg.get_ffmpeg_exe())
             try:
-                for t in times:
-                    gen.send(np.ascontiguousarray(r.render(t)))
-            finally:
-                gen.close()
-            written = imageio_ffmpeg.count_frames_and_secs(tmp)[0] if os.path.getsize(tmp) else 0
+                written = imageio_ffmpeg.count_frames_and_secs(tmp)[0] if os.path.getsize(tmp) else 0
+            except RuntimeError as e:  # its message is ffmpeg's whole output
+                raise RuntimeError(f"ffmpeg cannot read back {out} ({ffmpeg_last_line(str(e))})") from None
             if written != len(times):
                 raise RuntimeError(
                     f"ffmpeg wrote {written} of {len(times)} frames to {out} (the file was not replaced)"

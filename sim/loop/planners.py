@@ -166,7 +166,9 @@ def make_planner(
     candidates, the graded obstacle term, recovery and the stop-clearance rule
     (:meth:`PlannerConfig.paper` is the paper's planner). ``checkpoints``: kind -> path over
     :data:`DEFAULT_CHECKPOINTS`. ``no-risk`` and ``inflate`` set ``w_risk = 0``; ``inflate``
-    sets ``obstacle_margin`` to :func:`top_speed_bound` of the ``vmax_linear`` checkpoint."""
+    sets ``obstacle_margin`` to :func:`top_speed_bound` of the ``vmax_linear`` checkpoint. A
+    course that sets ``[world] geodesic_resolution`` (``course.geodesic_resolution``) has its
+    cost-to-go grids at that spacing."""
     validate.one_of(name, "planner", PLANNERS)
     if config is None:
         config = PlannerConfig().for_vehicle(load_vehicle() if vehicle is None else load_vehicle(vehicle))
@@ -174,6 +176,8 @@ def make_planner(
         validate.fail("config", "a PlannerConfig or None", type(config).__name__)
     elif vehicle is not None:
         config = config.for_vehicle(load_vehicle(vehicle))
+    if getattr(course, "geodesic_resolution", None) is not None:  # the course file's [world] setting
+        config = replace(config, geodesic_resolution=course.geodesic_resolution)
     checkpoints = checkpoints_with_defaults(checkpoints)
     if name == "no-risk":
         return MPPIPlanner(course.world, replace(config, w_risk=0.0))
