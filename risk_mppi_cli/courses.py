@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import errno
 import io
 from pathlib import Path
 
@@ -31,7 +32,10 @@ IMAGE_SUFFIXES = (".png", ".pdf", ".svg")
 
 def _check_suffix(out: str, suffixes: tuple, what: str, case: bool = False) -> str:
     """The suffix of ``--out`` (lower case unless ``case``) if it is one of ``suffixes``;
-    ``ValueError`` otherwise (checked before anything is made: the suffix says what the file is)."""
+    ``ValueError`` otherwise (checked before anything is made: the suffix says what the file is).
+    A folder at ``out`` is that ``IsADirectoryError`` (what :func:`risk_models.files.atomic_write` says)."""
+    if Path(out).is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder (a file path is expected)", out)
     suffix = Path(out).suffix if case else Path(out).suffix.lower()
     if suffix not in suffixes:
         raise ValueError(f"--out must end in {', '.join(suffixes)} ({what}), got {out!r}")
