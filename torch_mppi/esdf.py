@@ -21,6 +21,7 @@ from torch import Tensor
 from .distance import ObstacleSet
 from .grid import LookupGrid
 from .primitives import MAX_COORD, box_sdf, positive_number, spans_height
+from .validate import round_up
 
 __all__ = ["ESDF", "ESDF_MAX_NODES_2D", "ESDF_MAX_NODES_3D", "ESDF_COARSEN_3D", "ESDF_TILE_NODES"]
 
@@ -195,9 +196,11 @@ class ESDF:
         return d.reshape(points.shape[:-1])
 
 
-def _set_it(need: float, where: str | None) -> str:
-    """The end of the advice to coarsen the grid: where to set it (``World.settings_source``)."""
-    return f" (set `esdf_resolution = {need:.3g}` in {where})" if where else ""
+def _advice(need: float, where: str | None) -> str:
+    """``use esdf_resolution >= NEED m`` (``need`` rounded up: enough when followed literally)
+    and where to set it (``World.settings_source``, e.g. a course file's ``[world]`` table)."""
+    need = round_up(need)
+    return f"use esdf_resolution >= {need:g} m" + (f" (set `esdf_resolution = {need:g}` in {where})" if where else "")
 
 
 def _plan_2d(lo2: np.ndarray, hi2: np.ndarray, resolution: float, volume, where: str | None = None) -> float:
@@ -212,7 +215,7 @@ def _plan_2d(lo2: np.ndarray, hi2: np.ndarray, resolution: float, volume, where:
         raise ValueError(
             f"ESDF: the flight volume {_fmt_size(volume)} needs {int(count2(resolution)):,} nodes in its "
             f"2-D layer at esdf_resolution {resolution:g} m (cap ESDF_MAX_NODES_2D = "
-            f"{ESDF_MAX_NODES_2D:,}); use esdf_resolution >= {need:.3g} m{_set_it(need, where)} or a smaller volume"
+            f"{ESDF_MAX_NODES_2D:,}); {_advice(need, where)} or a smaller volume"
         )
     if res2 > fine2:
         warnings.warn(
@@ -255,7 +258,7 @@ def _plan_3d(world: ObstacleSet, partial: np.ndarray, resolution: float, margin:
         raise ValueError(
             f"ESDF: the flight volume {_fmt_size(volume)} needs {int(count3(coarsest)):,} nodes in its "
             f"3-D layer (over {_fmt_size(want_hi - want_lo)}) even at {coarsest:g} m (cap "
-            f"ESDF_MAX_NODES_3D = {ESDF_MAX_NODES_3D:,}); use esdf_resolution >= {need:.3g} m{_set_it(need, where)}, "
+            f"ESDF_MAX_NODES_3D = {ESDF_MAX_NODES_3D:,}); {_advice(need, where)}, "
             f"a smaller volume or obstacles that span the flight height"
         )
     if res3 > resolution:

@@ -333,18 +333,21 @@ def _node_counts(world: ObstacleSet, resolution: float, d: int) -> np.ndarray:
     ValueError if their product exceeds :data:`MAX_NODES_2D` / :data:`MAX_NODES_3D`."""
     lo = np.asarray(world.bounds[0][:d], float)
     hi = np.asarray(world.bounds[1][:d], float)
-    n = np.ceil((hi - lo) / resolution - 1e-9).astype(int) + 1
+    counts = lambda r: np.ceil((hi - lo) / r - 1e-9).astype(int) + 1  # noqa: E731
+    n = counts(resolution)
     N = int(np.prod(n))
     limit = MAX_NODES_2D if d == 2 else MAX_NODES_3D
     if N > limit:
         suggest = resolution * (N / limit) ** (1.0 / d)
-        suggest = math.ceil(suggest * 1000 - 1e-9) / 1000  # rounded up: the advice is enough
+        while np.prod(counts(suggest).astype(float)) > limit:  # the +1 node per axis: a little coarser
+            suggest *= 1.002
+        suggest = validate.round_up(suggest)  # enough when followed literally
         where = getattr(world, "settings_source", None)
         raise ValueError(
             f"cost-to-go grid of {' x '.join(str(int(v)) for v in n)} = {N:,} nodes at resolution "
             f"{resolution:g} m exceeds the limit of {limit:,} nodes for a {d}-D field; "
-            f"use resolution >= {suggest:.3g} m"
-            + (f" (set `geodesic_resolution = {suggest:.3g}` in {where})" if where else "")
+            f"use resolution >= {suggest:g} m"
+            + (f" (set `geodesic_resolution = {suggest:g}` in {where})" if where else "")
         )
     return n
 

@@ -32,6 +32,7 @@ __all__ = [
     "name_rule",
     "NAME_RE",
     "fmt_point",
+    "round_up",
 ]
 
 #: names that become file names, MuJoCo geom names or table keys (courses, obstacles, vehicles)
@@ -150,3 +151,11 @@ def fmt_point(t) -> str:
     """A point for messages: ``(x, y, z)`` with 4 significant digits (a tensor or a sequence)."""
     values = t.tolist() if hasattr(t, "tolist") else list(t)
     return "(" + ", ".join(f"{float(v):.4g}" for v in values) + ")"
+
+
+def round_up(x: float, digits: int = 3) -> float:
+    """``x > 0`` rounded up to ``digits`` significant digits (``0.1093 -> 0.11``, ``0.2236 ->
+    0.224``): a limit advised in a message (``use resolution >= ...``) that is enough when
+    followed literally, as ``:.3g`` alone is not (it may round down)."""
+    step = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    return round(math.ceil(x / step - 1e-9) * step, 12)
