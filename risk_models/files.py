@@ -63,7 +63,7 @@ def make_parents(path, folder: bool = False) -> Path:
     target = path if folder else path.parent
     found = _nearest_existing(target)
     if found is not None and not found.is_dir():
-        what = "is a file, not a folder" if found == target else f"the parent {found} is a file, not a folder"
+        what = "is a file, not a folder" if found == path else f"the parent {found} is a file, not a folder"
         raise NotADirectoryError(errno.ENOTDIR, what, str(path))
     target.mkdir(parents=True, exist_ok=True)
     return path

@@ -241,6 +241,7 @@ def test_the_grid_advice_names_the_course_file_and_a_key_that_works(tmp_path, ca
     world = {}
     for key in ("esdf_resolution", "geodesic_resolution"):
         code, lines = run_main(capsys, "plan", "--course", path)
+        lines = [l for l in lines if "warning: ESDF: 2-D layer" not in l]  # coarsened to the value set: said
         assert code == 2 and len(lines) == 1, lines
         m = re.search(rf"\(set `{key} = ([0-9.]+)` in the \[world\] table of {re.escape(str(path))}\)", lines[0])
         assert m, lines
