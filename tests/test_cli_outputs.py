@@ -304,7 +304,9 @@ def test_a_parent_that_is_a_file_is_said_so(tmp_path, capsys, flown):
     code, lines = run_main(capsys, "courses", "generate", "--family", "gates", "--seed", "1", "--out", good / "c.toml")
     assert code == 2 and "the parent" in lines[0] and "File exists" not in lines[0], lines
     code, lines = run_main(capsys, *evaluate_args(good / "sub"))
-    assert code == 2 and lines == [f"risk-mppi: error: --out '{good / 'sub'}': the parent {good} is a file, not a folder"]
+    assert code == 2 and lines == [
+        f"risk-mppi: error: --out '{good / 'sub'}': the parent {good} is a file, not a folder"
+    ]
     assert good.read_text() == "a video"
 
 
@@ -322,31 +324,54 @@ def test_sigterm_in_process_ends_the_command_as_ctrl_c(tmp_path, capsys, monkeyp
     assert signal.getsignal(signal.SIGTERM) == before  # the handler is restored
 
 
-@pytest.mark.slow
-def test_sigterm_ends_a_run_saying_what_was_kept(tmp_path):
+def test_sigterm_during_evaluate_says_what_was_kept(tmp_path, capsys, monkeypatch):
+    """A real SIGTERM to this process after the first lap: evaluate's Ctrl-C path writes the
+    report and its line says what it kept, where; exit 143."""
+    real = ev.run_closed_loop
+
+    def killed_after_a_lap(course, planner, loop, seed=0, on_lap=None):
+        def lap(m):
+            on_lap(m)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+        return real(course, planner, loop, seed=seed, on_lap=lap)
+
+    monkeypatch.setattr(ev, "run_closed_loop", killed_after_a_lap)
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "risk_mppi_cli", *map(str, evaluate_args(out))]
-    cmd[cmd.index("1", cmd.index("--laps"))] = "20"
-    cmd[cmd.index("no-risk")] = "no-risk,inflate"
+    code, lines = run_main(capsys, *evaluate_args(out, "--laps", "2"))
+    assert code == 143 and len(lines) == 1 and lines[0].startswith("risk-mppi: SIGTERM: interrupted; kept "), lines
+    assert str(out / "results.json") in lines[0] and "no-risk" in lines[0]
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["complete"] is False and len(doc["in_progress"]["no-risk"]["laps"]) == 1
+
+
+#: a real ``risk-mppi`` process whose ``plan`` command says it runs, then waits
+STAND_IN = """
+import sys, time
+import risk_mppi_cli as cli, risk_mppi_cli.plan as plan
+
+def run(args):
+    print("ready", flush=True)
+    time.sleep(60)
+    return 0
+
+plan.run = run
+sys.exit(cli.main(["plan"]))
+"""
+
+
+@pytest.mark.slow
+def test_sigterm_to_a_real_process_is_exit_143_with_one_line(tmp_path):
+    """``kill PID`` on a running command: not a silent death but Ctrl-C's path -- one line,
+    exit 143 (the parser builds first: importing torch takes seconds)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen(cmd, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
+    cmd = [sys.executable, "-c", STAND_IN]
+    p = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and p.poll() is None:  # until a lap of no-risk is on disk
-            try:
-                doc = json.loads((out / "results.json").read_text())
-            except (OSError, ValueError):
-                doc = {}
-            if doc.get("in_progress", {}).get("no-risk", {}).get("laps"):
-                break
-            time.sleep(0.05)
+        assert p.stdout.readline() == "ready\n"
         p.send_signal(signal.SIGTERM)
-        err = p.communicate(timeout=60)[1]
+        _, err = p.communicate(timeout=30)
     finally:
         if p.poll() is None:
             p.kill()
-    lines = [l for l in err.splitlines() if l.strip()]
-    # evaluate's own Ctrl-C message (what it kept, and where), after the signal's name
-    assert p.returncode == 143 and lines[-1].startswith("risk-mppi: SIGTERM: interrupted; "), err
-    assert str(out / "results.json") in lines[-1] and "no-risk" in lines[-1], err
-    assert json.loads((out / "results.json").read_text())["complete"] is False
+    assert p.returncode == 143 and err.splitlines() == ["risk-mppi: SIGTERM: interrupted"], err

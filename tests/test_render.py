@@ -130,7 +130,7 @@ def test_a_folder_without_replay_files_says_to_rerun(flown, tmp_path):
     old = tmp_path / "old"
     shutil.copytree(flown, old)
     (old / "replay_risk.npz").unlink()
-    with pytest.raises(ValueError, match=r"replay_risk.npz: missing .*written before replay files.* again"):
+    with pytest.raises(ValueError, match=r"replay_risk.npz: missing \(the replay file of planner 'risk'.*evaluate"):
         rd.load_flight(old, "risk")
     (tmp_path / "suite.json").write_text("{}")  # a course folder of a benchmark suite
     with pytest.raises(ValueError, match=r"replay_risk.npz: missing -- a course folder of `risk-mppi benchmark`"):
