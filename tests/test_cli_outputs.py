@@ -101,6 +101,14 @@ def test_a_full_disk_under_evaluate_and_plot_is_one_line(folder, tmp_path, capsy
     assert code == 2 and lines == [f"risk-mppi: error: {folder / 'trajectories.png'}: {os.strerror(errno.EDQUOT)}"]
 
 
+def test_a_write_error_without_a_file_name_is_still_bad_input_not_internal():
+    """Raised by a library below us with no file name (a stream, a pipe): the machine's state,
+    one line, exit 2 -- not ``internal error ... please report``."""
+    for code in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+        assert cli.describe_error(OSError(code, os.strerror(code))) == (2, f"risk-mppi: error: {os.strerror(code)}")
+    assert cli.describe_error(OSError(errno.EIO, "I/O error"))[0] == 1  # not one of them: still reported
+
+
 FFMPEG_BANNER = "ffmpeg version 7.0 Copyright (c) 2000-2024 the FFmpeg developers\n" + "  configuration: --x" * 300
 
 
