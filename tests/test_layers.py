@@ -308,3 +308,35 @@ def test_the_sim_layers_are_told_apart():
     edges = _module_edges()
     assert "sim.loop.closed_loop" in edges["train.closed_loop"]
     assert "sim.loop.closed_loop" in edges["sim.experiments.evaluate"]
+
+
+#: the sizes issue #29 set for the packages: a class a reader takes in, a function that fits a screen
+MAX_CLASS_LINES, MAX_FUNCTION_LINES = 300, 80
+
+
+def _oversized(tree: ast.AST, where: str) -> list[str]:
+    """``where:name (n lines)`` for every class over :data:`MAX_CLASS_LINES` and function (method,
+    nested function) over :data:`MAX_FUNCTION_LINES` in ``tree``, counted from the ``def`` /
+    ``class`` line to the last, the docstring included."""
+    out = []
+    for node in ast.walk(tree):
+        n = (node.end_lineno - node.lineno + 1) if hasattr(node, "end_lineno") else 0
+        if isinstance(node, ast.ClassDef) and n > MAX_CLASS_LINES:
+            out.append(f"{where}:{node.name} (class, {n} lines)")
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and n > MAX_FUNCTION_LINES:
+            out.append(f"{where}:{node.name} (function, {n} lines)")
+    return out
+
+
+def test_no_class_over_300_lines_and_no_function_over_80_in_the_packages():
+    files = [p for p in _files() if p.relative_to(ROOT).parts[0] in PACKAGES]
+    assert len(files) > 100  # the reader sees the packages
+    big = [b for p in files for b in _oversized(ast.parse(p.read_text()), str(p.relative_to(ROOT)))]
+    assert not big, big
+
+
+def test_the_size_check_finds_a_long_function_and_a_long_class():
+    body = "".join(f"    x{i} = {i}\n" for i in range(80))
+    tree = ast.parse(f"def f():\n{body}\nclass C:\n" + "".join(f"    y{i} = {i}\n" for i in range(300)))
+    assert _oversized(tree, "m") == ["m:f (function, 81 lines)", "m:C (class, 301 lines)"]
+    assert _oversized(ast.parse("def g():\n" + body[: body.index("x79")]), "m") == []
