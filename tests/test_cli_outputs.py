@@ -334,21 +334,23 @@ def test_sigterm_in_process_ends_the_command_as_ctrl_c(tmp_path, capsys, monkeyp
 
 def test_sigterm_during_evaluate_says_what_was_kept(tmp_path, capsys, monkeypatch):
     """A real SIGTERM to this process after the first lap: evaluate's Ctrl-C path writes the
-    report and its line says what it kept, where; exit 143."""
+    report and the lap's flight state, and its line says what it kept, where, and that a rerun
+    resumes; exit 143."""
     real = ev.run_closed_loop
 
-    def killed_after_a_lap(course, planner, loop, seed=0, on_lap=None):
+    def killed_after_a_lap(course, planner, loop, seed=0, on_lap=None, **kw):
         def lap(m):
             on_lap(m)
             os.kill(os.getpid(), signal.SIGTERM)
 
-        return real(course, planner, loop, seed=seed, on_lap=lap)
+        return real(course, planner, loop, seed=seed, on_lap=lap, **kw)
 
     monkeypatch.setattr(ev, "run_closed_loop", killed_after_a_lap)
     out = tmp_path / "run"
     code, lines = run_main(capsys, *evaluate_args(out, "--laps", "2"))
     assert code == 143 and len(lines) == 1 and lines[0].startswith("risk-mppi: SIGTERM: interrupted; kept "), lines
-    assert str(out / "results.json") in lines[0] and "no-risk" in lines[0]
+    assert f"kept 1 of 2 lap(s) of no-risk (flight_no-risk.safetensors) in {out}" in lines[0], lines
+    assert "rerun the same command to resume" in lines[0] and (out / "flight_no-risk.safetensors").is_file()
     doc = json.loads((out / "results.json").read_text())
     assert doc["complete"] is False and len(doc["in_progress"]["no-risk"]["laps"]) == 1
 

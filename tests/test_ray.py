@@ -174,27 +174,43 @@ def die_once_then(marker: str, fn, *args):
     return fn(*args)
 
 
+#: the collection both Ray collect tests compare with
+COLLECT_KW = dict(trajectories=4, seed=5, shard_size=2, progress=False)
+
+
+@pytest.fixture(scope="module")
+def local_collection(tmp_path_factory):
+    """``train.collect.collect`` of :data:`COLLECT_KW` in this process (its shards kept beside)."""
+    import train.collect as tc
+
+    return tc.collect(tmp_path_factory.mktemp("local") / "local.npz", workers=1, **COLLECT_KW)
+
+
 @pytest.mark.ray
-def test_collect_on_ray_is_byte_identical_and_retry_keeps_a_shard(ray_instance, tmp_path):
+def test_collect_on_ray_is_byte_identical(ray_instance, local_collection, tmp_path):
+    import train.collect as tc
+
+    with backends.RayBackend("auto") as b:
+        remote = tc.collect(tmp_path / "ray.npz", backend=b, **COLLECT_KW)
+    meta = [tc.load_dataset(p)["metadata"] for p in (local_collection, remote)]
+    if meta[0]["code_fingerprint"] == meta[1]["code_fingerprint"]:  # (others may edit the code meanwhile)
+        assert _sha(local_collection) == _sha(remote)
+    shard = tmp_path / "ray.npz.shards" / "shard_00001.npz"
+    assert _sha(shard) == _sha(local_collection.parent / "local.npz.shards" / "shard_00001.npz")
+
+
+@pytest.mark.ray
+def test_a_shard_task_on_a_worker_that_dies_once_is_rerun_to_the_same_bytes(ray_instance, local_collection, tmp_path):
     import numpy as np
 
     import train.collect as tc
+    from sim.sensors import OdometryNoise
 
-    kw = dict(trajectories=4, seed=5, shard_size=2, progress=False)
-    local = tc.collect(tmp_path / "local.npz", workers=1, **kw)
+    shard = local_collection.parent / "local.npz.shards" / "shard_00001.npz"
+    with np.load(shard, allow_pickle=False) as z:
+        config_hash, before = str(z["config_hash"]), {k: z[k] for k in z.files}
+    job = (5, 1, 2, 2, "crazyflie2", OdometryNoise(), config_hash, 1)
     with backends.RayBackend("auto") as b:
-        remote = tc.collect(tmp_path / "ray.npz", backend=b, **kw)
-        meta = [tc.load_dataset(p)["metadata"] for p in (local, remote)]
-        if meta[0]["code_fingerprint"] == meta[1]["code_fingerprint"]:  # (others may edit the code meanwhile)
-            assert _sha(local) == _sha(remote)
-        shard = tmp_path / "ray.npz.shards" / "shard_00001.npz"
-        assert _sha(shard) == _sha(tmp_path / "local.npz.shards" / "shard_00001.npz")
-        # the shard's task again, on a worker that dies once: Ray reruns it, the bytes do not change
-        with np.load(shard, allow_pickle=False) as z:
-            config_hash, before = str(z["config_hash"]), {k: z[k] for k in z.files}
-        from sim.sensors import OdometryNoise
-
-        job = (5, 1, 2, 2, "crazyflie2", OdometryNoise(), config_hash, 1)
         [(_, again)] = list(
             b.imap_unordered(die_once_then, [(str(tmp_path / "died"), tc.shard_arrays, *job)], max_retries=1)
         )
