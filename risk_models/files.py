@@ -41,6 +41,7 @@ __all__ = [
     "save_npz_atomic",
     "to_json",
     "LOCK_NAME",
+    "pid_alive",
     "hold_lock",
     "lock_path",
     "lock_output_file",
@@ -255,7 +256,8 @@ def save_npz_atomic(path, arrays: dict, compressed: bool = True) -> Path:
 LOCK_NAME = ".risk-mppi.lock"
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (another user's counts as running)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -297,7 +299,7 @@ def hold_lock(lock, name: str, target, what: str = "folder"):
             pid = _read_pid(fd)
             os.close(fd)
             fd = None
-            if pid is not None and not _pid_alive(pid):  # stale: its process is gone
+            if pid is not None and not pid_alive(pid):  # stale: its process is gone
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(lock)
                 continue

@@ -27,7 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from risk_models.checkpoint import checkpoint_paths
-from risk_models.files import replace_together, to_json
+from risk_models.files import pid_alive, replace_together, to_json
 from train.tube import TUBE_MODELS
 
 __all__ = ["output_paths", "check_overwrite", "run_id", "command", "write_run", "STAGING"]
@@ -97,21 +97,11 @@ def command(paths_in: list, out, seed: int, label: str, **options) -> str:
     return shlex.join(parts)
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, ValueError):
-        return True
-    return True
-
-
 def _remove_stale(out: Path) -> None:
     """The private folders of runs into ``out`` whose process is gone (killed outright)."""
     for d in out.glob(f"{STAGING[0]}*{STAGING[1]}"):
         pid = d.name[len(STAGING[0]) :].split(".", 1)[0]
-        if d.is_dir() and pid.isdigit() and not _pid_alive(int(pid)):
+        if d.is_dir() and pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(d, ignore_errors=True)
 
 

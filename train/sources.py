@@ -68,6 +68,18 @@ def flight_digests(data: dict) -> dict[bytes, int]:
     return out
 
 
+def _first_equal(values: list) -> tuple[int, int] | None:
+    """``(i, j)``, ``i < j``, of the first two equal values that are not ``None`` (in the order of
+    ``j``), or ``None``."""
+    seen: dict = {}
+    for j, v in enumerate(values):
+        if v is not None and v in seen:
+            return seen[v], j
+        if v is not None:
+            seen[v] = j
+    return None
+
+
 def check_distinct(datasets: list[dict], paths: list) -> None:
     """Refuse (``ValueError``, one line naming the two files) a file given twice, two copies of
     one file or two files that share a flight (module doc). ``datasets``: the loaded files of
@@ -80,21 +92,19 @@ def check_distinct(datasets: list[dict], paths: list) -> None:
             if _same_file(paths[i], paths[j]):
                 raise ValueError(f"--data: {paths[i]} and {paths[j]} are the same file ({why}); give it once")
     sums = [str(d["checksum"]) if "checksum" in d else None for d in datasets]
-    for j in range(len(paths)):
-        for i in range(j):
-            if sums[i] is not None and sums[i] == sums[j]:
-                raise ValueError(
-                    f"--data: {paths[i]} and {paths[j]} hold the same data (SHA-256 {sums[i][:16]}...: a copy; {why}); "
-                    f"give one of them"
-                )
+    if pair := _first_equal(sums):
+        i, j = pair
+        raise ValueError(
+            f"--data: {paths[i]} and {paths[j]} hold the same data (SHA-256 {sums[i][:16]}...: a copy; {why}); "
+            f"give one of them"
+        )
     logs = [_log_sha256(d) for d in datasets]
-    for j in range(len(paths)):
-        for i in range(j):
-            if logs[i] is not None and logs[i] == logs[j]:
-                raise ValueError(
-                    f"--data: {paths[i]} and {paths[j]} are imported from one flight log (file_sha256 "
-                    f"{logs[i][:16]}...): their segments cut the same flight, so {why}; give one of them"
-                )
+    if pair := _first_equal(logs):
+        i, j = pair
+        raise ValueError(
+            f"--data: {paths[i]} and {paths[j]} are imported from one flight log (file_sha256 "
+            f"{logs[i][:16]}...): their segments cut the same flight, so {why}; give one of them"
+        )
     digests = [flight_digests(d) for d in datasets]
     for j in range(len(paths)):
         for i in range(j):
