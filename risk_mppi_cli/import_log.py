@@ -101,7 +101,11 @@ def run(args: argparse.Namespace) -> int:
 
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["metadata"]))
-        found = limits.problems(z["group"], z["v_max"], limits.ALPHA, 0, limits.RESPLITS, imported=True)
+        # a shorter stride adds segments only where a piece is longer than one segment (by a sample)
+        helps = meta.get("longest_piece_s", np.inf) >= meta["segment_s"] + 1.0 / meta["rate_hz"] - 1e-9
+        found = limits.problems(
+            z["group"], z["v_max"], limits.ALPHA, 0, limits.RESPLITS, imported=True, stride_helps=bool(helps)
+        )
     stem = Path(args.input).name if Path(args.input).is_dir() else Path(args.input).stem
     if getattr(args, "vehicle", None) is None and meta["vehicle"] != stem:
         print(f"note: vehicle name {meta['vehicle']!r} (from the file name; --vehicle to choose)", file=sys.stderr)

@@ -464,6 +464,13 @@ def test_the_note_says_how_much_more_data_train_needs(tmp_path, capsys):
     rc, err = _cli(["--in", five, "--out", tmp_path / "five.npz", "--stride", "0.2"], capsys)
     assert rc == 0 and "the calibration split holds 11 segments, alpha = 0.05 needs at least n = 19" in err
     assert "(about 95 segments in all, got 55: about 40 more" in err, err
+    assert "a longer log or a shorter --stride" in err  # 7 s pieces: a finer stride adds segments
+    # pieces of exactly one 5 s segment: no --stride adds one, and the note does not advise one
+    t, pos, vel, acc, meas, _ = synthetic_log(n_pieces=6, seconds=5.0, rate=50.0)
+    six = write_csv(tmp_path / "six.csv", t, pos, vel, acc, meas)
+    rc, err = _cli(["--in", six, "--out", tmp_path / "six.npz", "--stride", "0.02"], capsys)
+    assert rc == 0 and "M = 6 segments < 50 (a longer log: no piece of this one is longer than a segment" in err, err
+    assert "shorter --stride" not in err
     # enough of both: no note
     t, pos, vel, acc, meas, _ = synthetic_log(n_pieces=10, seconds=7.0, rate=50.0)
     ten = write_csv(tmp_path / "ten.csv", t, pos, vel, acc, meas)

@@ -49,14 +49,24 @@ def _parts(group, fractions, seed):
         return None
 
 
-def problems(group, v_max, alpha: float, seed: int, resplits: int, imported: bool = False) -> list[str]:
+def problems(
+    group, v_max, alpha: float, seed: int, resplits: int, imported: bool = False, stride_helps: bool = True
+) -> list[str]:
     """Every limit of :mod:`train.risk` that a dataset with these ``group (M,)`` and ``v_max (M,)``
-    columns misses, each as ``what is wrong (what would satisfy it)``; ``[]`` if none."""
+    columns misses, each as ``what is wrong (what would satisfy it)``; ``[]`` if none.
+    ``stride_helps``: for an imported log, whether a shorter ``--stride`` could add segments (no
+    piece of it longer than one segment: it cannot, and the advice leaves it out)."""
     g = np.asarray(group)
     M = int(g.shape[0])
     n_groups = int(np.unique(g).shape[0])
     unit = "segments" if imported else "trajectories"
-    more = "a longer log or a shorter --stride" if imported else "a larger --trajectories"
+    more = "a larger --trajectories"
+    if imported:
+        more = (
+            "a longer log or a shorter --stride"
+            if stride_helps
+            else "a longer log: no piece of this one is longer than a segment, so no --stride adds one"
+        )
     more_groups = (
         "several flights or pieces of log separated by gaps" if imported else "a larger --trajectories (more shards)"
     )

@@ -297,6 +297,7 @@ def from_arrays(
     )
     row0 = np.searchsorted(t, t0 - 1e-3 * period, side="left")
     meta = _metadata(source, t, period, starts, where, segment, stride, K, len(t0), cmd_jerk is not None)
+    meta["longest_piece_s"] = float(np.max(t[ends - 1] - t[starts]))
     f4 = np.float32
     return {
         "t": grid,
