@@ -229,6 +229,12 @@ def _no_constant(name):
 def _read_doc(path, allow_v1: bool = False) -> dict:
     _, js_path = checkpoint_paths(path)
     if not js_path.is_file():
+        given = Path(os.fspath(path))
+        if given.is_file() and given.suffix not in (".json", ".safetensors"):  # e.g. a course file
+            raise ValueError(
+                f"{given} is not a risk-model checkpoint: a checkpoint is a pair NAME.json + NAME.safetensors "
+                f"(give NAME or either file of the pair)"
+            )
         raise ValueError(f"risk-model checkpoint metadata {js_path} does not exist")
     try:
         doc = json.loads(js_path.read_bytes().decode("utf-8"), parse_constant=_no_constant)

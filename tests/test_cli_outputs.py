@@ -385,3 +385,21 @@ def test_sigterm_to_a_real_process_is_exit_143_with_one_line(tmp_path):
         if p.poll() is None:
             p.kill()
     assert p.returncode == 143 and err.splitlines() == ["risk-mppi: SIGTERM: interrupted"], err
+
+
+def test_a_course_that_is_no_regular_file_and_a_checkpoint_that_is_a_course_are_named(tmp_path):
+    """Hostile pass: ``--course /dev/null`` said "course file not found" (it exists: a device), and a
+    course given as a checkpoint said its ``.toml.json`` did not exist."""
+    import risk_models
+    from sim.courses import load
+
+    with pytest.raises(ValueError, match=r"^/dev/null: is not a regular file \(a course is a \.toml file\)$"):
+        load("/dev/null")
+    with pytest.raises(ValueError, match="course file not found"):
+        load(tmp_path / "missing.toml")
+    course = tmp_path / "c.toml"
+    course.write_text("[world]\n")
+    with pytest.raises(ValueError, match=rf"^{course} is not a risk-model checkpoint: a checkpoint is a pair"):
+        risk_models.load(course)
+    with pytest.raises(ValueError, match="c_missing.json does not exist"):
+        risk_models.load(tmp_path / "c_missing")

@@ -262,7 +262,8 @@ def _resolve(name_or_path) -> Path:
     if looks_like_path:
         path = Path(s).expanduser()
         if not path.is_file():
-            raise ValueError(f"{path}: course file not found")
+            what = "is not a regular file" if path.exists() else "course file not found"
+            raise ValueError(f"{path}: {what}" + (" (a course is a .toml file)" if path.exists() else ""))
         return path
     path = COURSE_DIR / f"{s}.toml"
     if not path.is_file():
