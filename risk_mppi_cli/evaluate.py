@@ -177,10 +177,20 @@ def run(args, demo: bool = False) -> int:
     from sim.experiments.outdir import lock_output_dir
     from sim.experiments.report import format_table
     from sim.loop.backends import open_ray
+    from sim.loop.closed_loop import check_timing
     from sim.loop.planners import planner_preset
+    from sim.vehicle import load_vehicle
 
     torch.set_num_threads(1)  # small tensors: threads only add overhead
     loop = loop_config(args)
+    config = planner_preset(args.planner_config)
+    check_timing(  # before a folder is made or a bar drawn (the library checks it again)
+        args.replan_period,
+        loop.latency_s,
+        1.0 / load_vehicle(loop.vehicle).control_rate,
+        config.horizon,
+        names={"replan_period": "--replan-period"},
+    )
     course = load(args.course)
     out = Path(args.out) if args.out else Path("results") / ("demo" if demo else course.name)
     total = args.laps * len(args.planners)
@@ -205,7 +215,7 @@ def run(args, demo: bool = False) -> int:
                 replan_period=args.replan_period,
                 out=out,
                 loop=loop,
-                config=planner_preset(args.planner_config),
+                config=config,
                 checkpoints=checkpoints(args),
                 figures=not args.no_figures,
                 workers=args.workers,

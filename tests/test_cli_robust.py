@@ -235,8 +235,11 @@ def test_npy_instead_of_npz_dataset_is_bad_input(tmp_path, capsys):
 # ---------------------------------------------------------------- 10: sizes have upper bounds
 def test_replan_period_above_the_horizon_is_bad_input(tmp_path, capsys, flights):
     code, lines = run_main(capsys, *evaluate_args(tmp_path / "o", "--replan-period", "1e308"))
-    assert code == 2 and len(lines) == 1 and "replan_period must be <= the planner horizon 5 s" in lines[0], lines
+    assert code == 2 and len(lines) == 1 and "--replan-period must be <= the planner horizon 5 s" in lines[0], lines
     assert flights == []
+    # (hostile pass) refused before the folder is made or a progress bar drawn
+    code, lines = run_main(capsys, *evaluate_args(tmp_path / "o", "--replan-period", "99"))
+    assert code == 2 and lines == [lines[0]] and lines[0].endswith("got 99") and not (tmp_path / "o").exists()
     with pytest.raises(ValueError, match="replan_period must be <= the planner horizon"):
         ev.evaluate(load(SMALL), 1, ["no-risk"], replan_period=5.5, config=FAST)
 
@@ -373,7 +376,7 @@ def test_bad_seed_names_the_flag_and_leaves_nothing_that_blocks_the_rerun(tmp_pa
     # likewise a replan period that is no multiple of the control period: refused before writing
     out = tmp_path / "p13"
     code, lines = run_main(capsys, *evaluate_args(out, "--replan-period", "0.0013"))
-    assert code == 2 and len(lines) == 1 and "replan_period must be a multiple of the control period" in lines[0]
+    assert code == 2 and len(lines) == 1 and "--replan-period must be a multiple of the control period" in lines[0]
     assert not (out / "results.json").exists()
     assert run_main(capsys, *evaluate_args(out, "--replan-period", "0.5"))[0] == 0
 
