@@ -280,6 +280,10 @@ class LeeKernel:
         M += cr[:, 0]
         M -= self.half_kR * eR
         M += self.kW * (Q[:, 1] - W)
-        out = self.allocation_inv @ w
+        out = self.mix(w)
         np.maximum(out, 0.0, out=out)
         return np.minimum(out, self.fmax, out=out)
+
+    def mix(self, w: np.ndarray) -> np.ndarray:
+        """Motor thrusts ``(4, B)`` (unsaturated) of the total thrust and torques ``w (4, B)``."""
+        return self.allocation_inv @ w

@@ -141,7 +141,14 @@ class Odometry:
     ``R_meas = R_true R(dq)`` (the same rotation as ``q (x) dq``, ``dq`` normalised).
     """
 
-    def __init__(self, noise: OdometryNoise | None, B: int, control_rate: float, rng: np.random.Generator):
+    def __init__(
+        self,
+        noise: OdometryNoise | None,
+        B: int,
+        control_rate: float,
+        rng: np.random.Generator,
+        block: int | None = None,
+    ):
         self.noise = noise if noise is not None else OdometryNoise.none()
         if not isinstance(self.noise, OdometryNoise):
             validate.fail("noise", "an OdometryNoise or None", noise)
@@ -156,7 +163,8 @@ class Odometry:
         self.B, self.rng = B, rng
         self._sig_t = np.repeat([n.position, n.velocity], 3)[:, None]
         self._sig_r = np.repeat([n.attitude, n.body_rate], 3)[:, None]
-        self._block = int(max(1, min(256, 4096 // max(1, B))))  # measurements per noise block
+        # measurements per noise block (``block``: a subclass that draws each vehicle's own block)
+        self._block = int(max(1, min(256, 4096 // max(1, B)))) if block is None else int(block)
         self._tbuf, self._ti = None, 0
         self._rbuf, self._ri = None, 0
         self._qsrc = None
@@ -210,7 +218,7 @@ class Odometry:
     def _translation_noise(self) -> np.ndarray:
         """(6, B) scaled noise for the next translational measurement."""
         if self._tbuf is None or self._ti == len(self._tbuf):
-            self._tbuf = self.rng.standard_normal((self._block, 6, self.B))
+            self._tbuf = self.noise_block(self._block)
             self._tbuf *= self._sig_t
             self._ti = 0
         self._ti += 1
@@ -220,7 +228,7 @@ class Odometry:
         """(Rdq (3, 3, B), dq (4, B), body-rate noise (3, B)) for the next rotational measurement;
         ``dq = (1, delta/2)/|.|`` and ``Rdq`` its rotation matrix."""
         if self._rbuf is None or self._ri == len(self._rbuf[0]):
-            e = self.rng.standard_normal((self._block, 6, self.B))
+            e = self.noise_block(self._block)
             e *= self._sig_r
             dq = np.empty((self._block, 4, self.B))
             dq[:, 0] = 1.0
@@ -244,6 +252,23 @@ class Odometry:
         i = self._ri
         self._ri += 1
         return self._rbuf[0][i], self._rbuf[1][i], self._rbuf[2][i]
+
+    def noise_block(self, n: int) -> np.ndarray:
+        """``(n, 6, B)`` standard normal draws: the next block of one stream."""
+        return self.rng.standard_normal((n, 6, self.B))
+
+    def noise_state(self) -> dict:
+        """The noise generator's state and the drawn blocks, where they are read (copies): what
+        the coming draws depend on, beyond the pending measurements."""
+        blocks = {"tbuf": self._tbuf, "ti": self._ti, "rbuf": self._rbuf, "ri": self._ri}
+        return copy.deepcopy({"rng": self.rng.bit_generator.state, **blocks})
+
+    def load_noise_state(self, state: dict) -> None:
+        """Continue the noise of a :meth:`noise_state` (of odometry with the same noise and B)."""
+        s = copy.deepcopy(state)
+        self.rng.bit_generator.state = s["rng"]
+        self._tbuf, self._ti = s["tbuf"], int(s["ti"])
+        self._rbuf, self._ri = None if s["rbuf"] is None else tuple(s["rbuf"]), int(s["ri"])
 
     def _measure_translation(self, p, v):
         e = self._translation_noise()

@@ -214,6 +214,11 @@ class MotorModel:
         self._alloc_T = np.ascontiguousarray(alloc.T)
 
     @property
+    def allocation(self) -> np.ndarray:
+        """(4, 4) achieved thrust and torques of the four motor thrusts (motor scales applied)."""
+        return self._alloc
+
+    @property
     def thrust(self) -> np.ndarray:
         """(B, 4) current motor thrusts [N] (a view)."""
         return self.thrust_cm.T
