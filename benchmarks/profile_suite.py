@@ -127,7 +127,10 @@ def instrument(timers: Timers) -> None:
     timers.patch(SafetyCheck, "first_feasible", "plan.exact_check")
     timers.patch(planner.MPPIPlanner, "bound", "loop.bound")
     timers.patch(planner.MPPIPlanner, "tube", "loop.bound")
+    import sim.experiments.evaluate as ev
+
     timers.patch(loop, "run_closed_loop", "loop.recording")
+    ev.run_closed_loop = loop.run_closed_loop  # evaluate holds its own reference
 
 
 def workload(courses: list, planners: list, laps: int, out: Path, timers: Timers | None) -> float:

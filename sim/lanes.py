@@ -37,7 +37,7 @@ from .reference import SplineReference
 from .sensors import Odometry
 from .vehicle import MotorModel
 
-__all__ = ["LaneBatch", "LaneOdometry", "LaneReference", "LANE_BLOCK", "CHUNK"]
+__all__ = ["LaneBatch", "LaneOdometry", "LaneReference", "LANE_BLOCK", "CHUNK", "joined"]
 
 #: noise measurements per block of one lane: what ``Odometry`` draws for one vehicle
 LANE_BLOCK = 256
@@ -53,7 +53,7 @@ def _columns(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     return out
 
 
-def _joined(pieces: list[Recording], events) -> Recording:
+def joined(pieces: list[Recording], events) -> Recording:
     """The recording of consecutive advances, as one advance over them all records it
     (``events``: those since the first began, as they stand now)."""
     cat = lambda name, axis: np.concatenate([getattr(r, name) for r in pieces], axis=axis)  # noqa: E731
@@ -256,4 +256,4 @@ class LaneBatch(QuadrotorBatch):
         for cut in sorted(cuts):
             pieces.append(super().advance((cut - at) * self.dt))
             at = cut
-        return pieces[0] if len(pieces) == 1 else _joined(pieces, self.events[e0:])
+        return pieces[0] if len(pieces) == 1 else joined(pieces, self.events[e0:])

@@ -91,6 +91,7 @@ __all__ = [
     "Period",
     "run_closed_loop",
     "plan_or_none",
+    "one_vehicle",
     "check_timing",
     "lap_progress",
     "latency_stats",
@@ -493,6 +494,20 @@ def check_timing(replan_period: float, latency_s: float | None, dt: float, horiz
         )
 
 
+def one_vehicle(course: Course, config: ClosedLoopConfig, seed: int) -> QuadrotorBatch:
+    """The simulator a run flies: one vehicle in ``course``'s world, noise seeded by ``seed``."""
+    return QuadrotorBatch(
+        1,
+        vehicle=config.vehicle,
+        noise=config.noise,
+        seed=seed,
+        world=course.world,
+        physical=config.physical,
+        record_rate=config.record_rate,
+        disturbance=config.disturbance,
+    )
+
+
 def plan_or_none(
     planner: MPPIPlanner, p0, v0, a0, goal, warm, seed: int, inputs=None, keep_samples: bool = False
 ) -> PlanResult | None:
@@ -524,21 +539,13 @@ class _Flight:
         on_lap: Callable[[LapMetrics], None] | None,
         watched: bool = False,
         on_checkpoint: Callable[[dict], None] | None = None,
+        simulator: Callable | None = None,
     ):
         self.course, self.config, self.seed, self.on_lap = course, config, seed, on_lap
         self.on_checkpoint, self.closed = on_checkpoint, []  # closed: laps not yet reported (report_laps)
         self.watched = watched  # keep what a Period shows: the plans' samples, the flown records
         self.watch = _fresh_watch()
-        self.sim = QuadrotorBatch(
-            1,
-            vehicle=config.vehicle,
-            noise=config.noise,
-            seed=seed,
-            world=course.world,
-            physical=config.physical,
-            record_rate=config.record_rate,
-            disturbance=config.disturbance,
-        )
+        self.sim = (one_vehicle if simulator is None else simulator)(course, config, seed)
         dt = self.sim.dt
         check_timing(config.replan_period, config.latency_s, dt, planner.config.horizon)
         self.planner, self.recal = Recalibrator.for_run(planner, config)
@@ -830,6 +837,7 @@ def run_closed_loop(
     on_period: Callable[[Period], None] | None = None,
     on_checkpoint: Callable[[dict], None] | None = None,
     resume: dict | None = None,
+    simulator: Callable | None = None,
 ) -> ClosedLoopResult:
     """Fly ``config.laps`` laps of ``course`` with ``planner`` in the loop.
 
@@ -855,6 +863,9 @@ def run_closed_loop(
             otherwise). Where the run is reproducible (``config.reproducible``) the result is
             bit-identical to an uninterrupted run's (timing fields aside); with the measured
             latency it is a valid continuation, not a copy (:mod:`sim.loop.flight_state`).
+        simulator: ``(course, config, seed) ->`` the one-vehicle simulator flown (default
+            :func:`one_vehicle`): the lockstep runner's vehicle of a shared batch
+            (:mod:`sim.loop.lockstep`), which flies it exactly as :func:`one_vehicle`'s.
     """
     config = ClosedLoopConfig() if config is None else config
     if not isinstance(course, Course):
@@ -870,7 +881,9 @@ def run_closed_loop(
         validate.fail("on_period", "callable or None", on_period)
     if on_checkpoint is not None and not callable(on_checkpoint):
         validate.fail("on_checkpoint", "callable or None", on_checkpoint)
-    flight = _Flight(course, planner, config, seed, on_lap, on_period is not None, on_checkpoint)
+    if simulator is not None and not callable(simulator):
+        validate.fail("simulator", "callable or None", simulator)
+    flight = _Flight(course, planner, config, seed, on_lap, on_period is not None, on_checkpoint, simulator)
     if resume is not None:
         flight_state.restore(flight, resume)
     while not flight.finished:
