@@ -1,0 +1,142 @@
+"""Flights in lockstep (issue 31): one simulator batch for many flights, results bit for bit the
+serial loop's (sim.lanes, sim.loop.lockstep)."""
+
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sim.courses import load
+from sim.fly import QuadrotorBatch, random_min_jerk
+from sim.lanes import LaneBatch
+from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.lockstep import lockstep_refusal, run_flights
+from sim.sensors import OdometryNoise
+from torch_mppi.planner import MPPIPlanner, PlannerConfig
+
+SMALL_COURSE = Path(__file__).parent / "data" / "small_loop.toml"
+TIMING = ("planner_latency_ms", "plan_latency_ms")  # wall-clock fields: never reproducible
+
+
+@pytest.fixture(scope="module")
+def course():
+    return load(SMALL_COURSE)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_each_lane_flies_as_a_simulator_of_one(course):
+    """Noise on, lanes taking new references at different times, batch advances cut across the
+    lanes' chunks: every lane's recording, state, measurement and events are a one-vehicle
+    simulator's, bit for bit."""
+    seeds, kw = [5, 17, 99], dict(noise=OdometryNoise(), world=course.world, record_rate=50.0)
+    coef = random_min_jerk(6, 1.0, T=1.0, P=3, seed=1, start=course.start.position)
+    start = np.asarray(course.start.position, float)
+    lanes = LaneBatch(seeds, **kw)
+    lanes.reset(np.tile(start, (3, 1)))
+    for b in range(3):
+        lanes.set_lane_reference(b, coef[b : b + 1], 1.0)
+        lanes.set_window(b, 0, 250)
+    recs = [lanes.advance(0.3), lanes.advance(0.2)]
+    lanes.set_lane_reference(1, coef[4:5], 1.0)  # lane 1 replans at 0.5 s, the others fly on
+    for b in range(3):
+        lanes.set_window(b, 250, 750)
+    recs += [lanes.advance(0.7), lanes.advance(0.8)]
+    for b in range(3):
+        one = QuadrotorBatch(1, seed=seeds[b], **kw)
+        one.reset(start[None])
+        one.set_reference(coef[b : b + 1], 1.0)
+        alone = [one.advance(0.5)]
+        if b == 1:
+            one.set_reference(coef[4:5], 1.0)
+        alone.append(one.advance(1.5))
+        for f in ("pos", "vel", "quat", "commanded_pos", "commanded_vel", "distance"):
+            got = np.concatenate([getattr(r, f)[b] for r in recs])
+            assert np.array_equal(got, np.concatenate([getattr(r, f)[0] for r in alone])), (b, f)
+        assert np.array_equal(one.measurement.pos[0], lanes.measurement.pos[b])
+        assert np.array_equal(one.state.quat[0], lanes.state.quat[b])
+        mine = [replace(e, vehicle=0) for e in lanes.events if e.vehicle == b]
+        assert mine == one.events
+    assert any(lanes.events)  # the check saw a collision
+
+
+def test_lanes_refuse_what_they_cannot_keep_apart(course):
+    with pytest.raises(ValueError, match="physical"):
+        LaneBatch([0, 1], world=course.world, physical=True)
+    with pytest.raises(ValueError, match="seeds"):
+        LaneBatch([])
+    assert "physical" in lockstep_refusal(ClosedLoopConfig(physical=True))
+    assert lockstep_refusal(ClosedLoopConfig()) is None
+
+
+def _same(serial, lockstep):
+    """Every lap record, series, event and commanded plan identical (wall-clock fields aside)."""
+    assert len(serial) == len(lockstep)
+    for a, b in zip(serial, lockstep):
+        la, lb = ([{k: v for k, v in asdict(l).items() if k not in TIMING} for l in r.laps] for r in (a, b))
+        assert repr(la) == repr(lb)
+        assert a.series.keys() == b.series.keys()
+        for k in a.series:
+            assert np.array_equal(a.series[k], b.series[k]), k
+        assert a.events == b.events
+        assert len(a.plans) == len(b.plans)
+        for pa, pb in zip(a.plans, b.plans):
+            assert np.array_equal(pa["coefficients"], pb["coefficients"]) and pa["t"] == pb["t"]
+
+
+def _flights(course, loop, iters, seeds):
+    planners = lambda: [MPPIPlanner(course.world, PlannerConfig.paper(n_iter=n, w_risk=0.0)) for n in iters]  # noqa: E731
+    serial = [run_closed_loop(course, p, loop, seed=s) for p, s in zip(planners(), seeds)]
+    laps: list = []
+    together = run_flights(course, planners(), loop, seeds, on_lap=lambda i, m: laps.append((i, m.lap)))
+    assert sorted(laps) == sorted((i, l) for i, r in enumerate(serial) for l in range(len(r.laps)))
+    return serial, together
+
+
+@pytest.mark.slow
+def test_lockstep_flights_equal_serial_ones_through_timeouts_and_resets(course):
+    """Three flights (two planners, three seeds) whose laps time out: each reset moves the flight
+    out of the batch, the others fly on undisturbed."""
+    loop = ClosedLoopConfig(laps=2, lap_timeout=4.0, replan_period=0.5)
+    serial, together = _flights(course, loop, [20, 30, 20], [0, 1, 2])
+    assert all(not l.completed for r in serial for l in r.laps)  # every lap timed out: resets flown
+    _same(serial, together)
+
+
+@pytest.mark.slow
+def test_lockstep_flights_equal_serial_ones_in_real_time_with_latency(course):
+    """Real time at 30 ms latency (each flight takes over at its own time), full laps that end at
+    different times: a finished flight stays in the batch, unread."""
+    loop = ClosedLoopConfig(laps=1, lap_timeout=20.0, replan_period=0.5, realtime=True, latency_s=0.03)
+    serial, together = _flights(course, loop, [20, 25], [3, 3])
+    assert all(l.completed for r in serial for l in r.laps)
+    assert serial[0].laps[0].lap_time_s != serial[1].laps[0].lap_time_s
+    _same(serial, together)
+
+
+def test_run_flights_checks_its_arguments(course):
+    planner = MPPIPlanner(course.world, PlannerConfig.paper(n_iter=5, w_risk=0.0))
+    with pytest.raises(ValueError, match="seeds"):
+        run_flights(course, [planner, planner], ClosedLoopConfig(), [0, 1, 2])
+    with pytest.raises(ValueError, match="planners"):
+        run_flights(course, [], ClosedLoopConfig())
+    with pytest.raises(ValueError, match="config"):
+        run_flights(course, [planner], "fast")
+    with pytest.raises(ValueError, match="on_lap"):
+        run_flights(course, [planner], ClosedLoopConfig(), on_lap=3)
+
+
+def test_turbulence_is_refused_by_the_batch_and_flown_serially(course):
+    """wind-light has turbulence (streams per batch): refused, so run_flights flies it serially."""
+    assert "turbulence" in lockstep_refusal(ClosedLoopConfig(disturbance="wind-light"))
+    with pytest.raises(ValueError, match="turbulence"):
+        LaneBatch([0, 1], world=course.world, disturbance="wind-light")
+    assert lockstep_refusal(ClosedLoopConfig(disturbance="payload")) is None
