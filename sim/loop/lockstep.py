@@ -250,7 +250,7 @@ def run_flights(
     every ``i``, all in one batch (module doc); returns their results in order, each identical to
     the serial call's. ``seeds``: one per planner, or one for all (paired flights).
     ``on_lap(i, metrics)``: as ``run_closed_loop``'s, with the flight's index. ``lockstep=False``
-    (or a config :func:`lockstep_refusal` refuses) flies them one after the other."""
+    (or one flight, or a config :func:`lockstep_refusal` refuses) flies them one after the other."""
     config = ClosedLoopConfig() if config is None else config
     if not isinstance(config, ClosedLoopConfig):
         validate.fail("config", "a ClosedLoopConfig or None", type(config).__name__)
@@ -264,7 +264,7 @@ def run_flights(
     if on_lap is not None and not callable(on_lap):
         validate.fail("on_lap", "callable or None", on_lap)
     laps = lambda i: None if on_lap is None else (lambda m: on_lap(i, m))  # noqa: E731
-    if not lockstep or lockstep_refusal(config) is not None:
+    if not lockstep or len(planners) == 1 or lockstep_refusal(config) is not None:
         return [
             run_closed_loop(course, p, config, seed=s, on_lap=laps(i)) for i, (p, s) in enumerate(zip(planners, seeds))
         ]
