@@ -19,6 +19,11 @@ the same order for any B, but three things are not:
 * **one reference clock**: a batch's references all start at one control step; here each lane's
   reference starts when it is set (:meth:`LaneBatch.set_lane_reference`).
 
+A lane's whole state is that of its one-vehicle simulator (:meth:`LaneBatch.lane_state_dict`: what
+``QuadrotorBatch(1, ...).state_dict()`` of the same flight holds), so a flight flown in a lane can
+be saved at any step and continued by a one-vehicle simulator (the lockstep runner's per-lap
+flight state, :mod:`sim.loop.flight_state`).
+
 Not covered (ValueError): real contacts (``physical=True``: MuJoCo solves every vehicle's contacts
 in one constraint problem) and turbulence (its streams are seeded per batch).
 """
@@ -33,11 +38,12 @@ from torch_mppi import validate
 
 from .controller import LeeKernel
 from .fly import QuadrotorBatch, Recording
+from .mjbatch import MjBatch
 from .reference import SplineReference
 from .sensors import Odometry
 from .vehicle import MotorModel
 
-__all__ = ["LaneBatch", "LaneOdometry", "LaneReference", "LANE_BLOCK", "CHUNK", "joined"]
+__all__ = ["LaneBatch", "LaneOdometry", "LaneReference", "LANE_BLOCK", "CHUNK", "joined", "lane_of"]
 
 #: noise measurements per block of one lane: what ``Odometry`` draws for one vehicle
 LANE_BLOCK = 256
@@ -51,6 +57,38 @@ def _columns(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     for b in range(X.shape[1]):
         out[:, b : b + 1] = M @ np.ascontiguousarray(X[:, b : b + 1])
     return out
+
+
+def lane_of(x, b: int):
+    """Vehicle ``b``'s part of a state tree whose arrays have the vehicles on their last axis
+    (component-major, as the simulator keeps them): each array ``a[..., b : b + 1]`` (a copy);
+    tuples, lists and dicts mapped, other values kept."""
+    if isinstance(x, np.ndarray):
+        return np.ascontiguousarray(x[..., b : b + 1])
+    if isinstance(x, tuple):
+        return tuple(lane_of(v, b) for v in x)
+    if isinstance(x, list):
+        return [lane_of(v, b) for v in x]
+    if isinstance(x, dict):
+        return {k: lane_of(v, b) for k, v in x.items()}
+    return x
+
+
+def _lane_contacts(state: dict, b: int) -> dict:
+    """The contact monitor's :meth:`~sim.fly.ContactMonitor.state_dict` of vehicle ``b`` as one
+    vehicle's: its events (renumbered vehicle 0), its flags, its open event's index among them."""
+    mine = [i for i, e in enumerate(state["events"]) if e["vehicle"] == b]
+    events = [{**state["events"][i], "vehicle": 0} for i in mine]
+    open_ = int(state["open"][b])
+    flags = {k: np.array(state[k][b : b + 1]) for k in ("collided", "in_contact", "depth")}
+    return {"events": events, **flags, "open": np.array([mine.index(open_) if open_ >= 0 else -1])}
+
+
+def _lane_guard(state: dict, b: int) -> dict:
+    """The divergence guard's state of vehicle ``b`` as one vehicle's (its messages say vehicle 0)."""
+    mark = f"vehicle {b}: "
+    messages = ["vehicle 0: " + m[len(mark) :] for m in state["messages"] if m.startswith(mark)]
+    return {"diverged": state["diverged"][b : b + 1].copy(), "messages": messages, "frozen": state["frozen"][b : b + 1]}
 
 
 def joined(pieces: list[Recording], events) -> Recording:
@@ -222,6 +260,8 @@ class LaneBatch(QuadrotorBatch):
         self.motors = LaneMotors(p, B, motor_scale)
         rngs = [np.random.default_rng(s) for s in seeds]
         self.odometry = LaneOdometry(self.odometry.noise, B, p.control_rate, rngs)
+        self._one = None  # a one-vehicle MuJoCo model of the same vehicle and world (lane_state_dict)
+        self._inertial = dist.inertial(p) if dist is not None else None
         self.reset(np.zeros((B, 3)))
 
     def set_lane_reference(self, b: int, coefficients, T: float) -> None:
@@ -233,6 +273,53 @@ class LaneBatch(QuadrotorBatch):
     def lane_noise_state(self, b: int) -> dict:
         """Lane ``b``'s odometry noise as one vehicle's (:meth:`LaneOdometry.lane_noise_state`)."""
         return self.odometry.lane_noise_state(b)
+
+    def lane_state_dict(self, b: int) -> dict:
+        """Lane ``b``'s whole state as the :meth:`~sim.fly.QuadrotorBatch.state_dict` of the
+        one-vehicle simulator that flew its flight: a ``QuadrotorBatch(1, seed=seeds[b], ...)``
+        built with this batch's other arguments continues it bit for bit after
+        :meth:`~sim.fly.QuadrotorBatch.load_state_dict` (a flight saved in lockstep resumes in
+        either mode)."""
+        b = validate.integer(b, "lane", min=0, max=self.B - 1)
+        full = self.state_dict()
+        odometry = lane_of({k: v for k, v in full["odometry"].items() if k != "rng"}, b)
+        odometry["rng"] = self.odometry.rngs[b].bit_generator.state
+        state = {
+            "mujoco": self._lane_mujoco(b),
+            "reference": self._ref.lanes[b].state_dict(),
+            "motors": lane_of(full["motors"], b),
+            "odometry": odometry,
+            "guard": _lane_guard(full["guard"], b),
+            "contacts": _lane_contacts(full["contacts"], b),
+            "clearance": {"pending": full["clearance"]["pending"][b : b + 1].copy()},
+            "clock": lane_of(full["clock"], b),
+        }
+        if "wind" in full:
+            state["wind"] = lane_of(full["wind"], b)
+        return state
+
+    def _lane_mujoco(self, b: int) -> dict:
+        """Lane ``b``'s MuJoCo state in a one-vehicle model's layout (its integration vector made by
+        MuJoCo from the lane's fields: time, the free joint's qpos / qvel / warm start / applied
+        forces, the body's applied wrench)."""
+        if self._one is None:
+            self._one = MjBatch(self.params, 1, self.world, False, False, self._inertial)
+        one, mj = self._one, self._mj
+        src, dst = mj.data, one.data
+        extra = mj.model.nbody - one.model.nbody  # the other lanes' bodies
+        if extra != self.B - 1 or one.model.na or one.model.nu or one.model.nmocap or one.model.neq:
+            raise ValueError("lane_state_dict: the one-vehicle model does not match the batch's layout")
+        dst.time = src.time
+        dst.qpos[:], dst.qvel[:] = mj.qpos[b], mj.qvel[b]
+        dst.qacc_warmstart[:] = src.qacc_warmstart.reshape(self.B, 6)[b]
+        dst.qfrc_applied[:] = mj.qfrc[b]
+        dst.xfrc_applied[0] = src.xfrc_applied[0]
+        dst.xfrc_applied[1] = src.xfrc_applied[1 + b]
+        dst.xfrc_applied[2:] = src.xfrc_applied[1 + self.B :]
+        np.copyto(one.qpos_cm, mj.qpos_cm[:, b : b + 1])
+        np.copyto(one.qvel_cm, mj.qvel_cm[:, b : b + 1])
+        np.copyto(one.R_cm, mj.R_cm[..., b : b + 1])
+        return one.state_dict()
 
     def set_window(self, b: int, start: int, n: int) -> None:
         """Lane ``b`` flies a one-vehicle ``advance`` of ``n`` control steps from step ``start``
