@@ -18,6 +18,7 @@ from torch_mppi.planner import MPPIPlanner, PlannerConfig
 
 SMALL_COURSE = Path(__file__).parent / "data" / "small_loop.toml"
 TIMING = ("planner_latency_ms", "plan_latency_ms")  # wall-clock fields: never reproducible
+WALL_CLOCK = (*TIMING, "wall_time_s", "cpu_time_s", "latencies_ms", "latency_ms")  # and in a flight state
 
 
 @pytest.fixture(scope="module")
@@ -140,3 +141,92 @@ def test_turbulence_is_refused_by_the_batch_and_flown_serially(course):
     with pytest.raises(ValueError, match="turbulence"):
         LaneBatch([0, 1], world=course.world, disturbance="wind-light")
     assert lockstep_refusal(ClosedLoopConfig(disturbance="payload")) is None
+
+
+def _equal_trees(a, b, path="state"):
+    """Two state trees equal value for value (arrays by shape and bits)."""
+    if isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), path
+    elif isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        assert np.shape(a) == np.shape(b) and np.array_equal(a, b), path
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            if k not in WALL_CLOCK:
+                _equal_trees(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _equal_trees(x, y, f"{path}[{i}]")
+    else:
+        assert a == b, path
+
+
+def _comparable(state: dict) -> dict:
+    """A simulator state without the last step's motor command: it is recomputed before it is
+    used (so it never steers a continued flight), and the batch's elementwise controller can
+    round it 1 ulp apart from a one-vehicle one's."""
+    return {**state, "clock": {k: v for k, v in state["clock"].items() if k != "command_cm"}}
+
+
+def test_a_lane_state_is_its_one_vehicle_simulators_state(course):
+    """Mid-flight, after collisions, cut across the lanes' chunks: each lane's state is the
+    one-vehicle simulator's state_dict, and a one-vehicle simulator loaded with it flies on
+    exactly as the original."""
+    seeds, kw = [5, 17, 99], dict(noise=OdometryNoise(), world=course.world, record_rate=50.0)
+    coef = random_min_jerk(3, 1.0, T=1.0, P=3, seed=1, start=course.start.position)
+    start = np.asarray(course.start.position, float)
+    lanes = LaneBatch(seeds, **kw)
+    lanes.reset(np.tile(start, (3, 1)))
+    for b in range(3):
+        lanes.set_lane_reference(b, coef[b : b + 1], 1.0)
+        lanes.set_window(b, 0, 2650)
+    lanes.advance(0.3)
+    lanes.advance(2.35)
+    lanes.measurement  # noqa: B018 - the lazy measured attitude resolved, as one.measurement below
+    assert any(lanes.events)
+    for b in range(3):
+        one = QuadrotorBatch(1, seed=seeds[b], **kw)
+        one.reset(start[None])
+        one.set_reference(coef[b : b + 1], 1.0)
+        one.advance(2.65)
+        one.measurement  # noqa: B018
+        state = lanes.lane_state_dict(b)
+        _equal_trees(_comparable(state), _comparable(one.state_dict()), f"lane {b}")
+        again = QuadrotorBatch(1, seed=1234, **kw)
+        again.load_state_dict(state)
+        a, c = one.advance(1.0), again.advance(1.0)
+        assert np.array_equal(a.pos, c.pos) and np.array_equal(a.distance, c.distance) and a.events == c.events
+    with pytest.raises(ValueError, match="lane"):
+        lanes.lane_state_dict(3)
+
+
+@pytest.mark.slow
+def test_lockstep_flight_states_resume_in_either_mode(course):
+    """Per-lap flight states saved in lockstep are the serial loop's (the simulator's as a
+    one-vehicle simulator's); resumed from lap 1 -- serially, in lockstep, or mixed with a fresh
+    flight -- every flight ends as the uninterrupted one."""
+    loop = ClosedLoopConfig(laps=2, lap_timeout=20.0, replan_period=0.5)
+    planners = lambda: [MPPIPlanner(course.world, PlannerConfig.paper(n_iter=n, w_risk=0.0)) for n in (20, 25)]  # noqa: E731
+    saved: dict = {}
+    together = run_flights(
+        course, planners(), loop, [4, 4], on_checkpoint=lambda i, s: saved.setdefault(i, []).append(s)
+    )
+    serial_states = []
+    serial = [
+        run_closed_loop(course, p, loop, seed=4, on_checkpoint=serial_states.append if i == 0 else None)
+        for i, p in enumerate(planners())
+    ]
+    _same(serial, together)
+    first = {i: next(s for s in saved[i] if len(s["laps"]) == 1) for i in saved}
+    mine, theirs = first[0], next(s for s in serial_states if len(s["laps"]) == 1)
+    _equal_trees(_comparable(mine["simulator"]), _comparable(theirs["simulator"]))
+    _equal_trees(
+        {k: v for k, v in mine.items() if k != "simulator"}, {k: v for k, v in theirs.items() if k != "simulator"}
+    )
+    resumed_serially = [run_closed_loop(course, p, loop, seed=4, resume=first[i]) for i, p in enumerate(planners())]
+    _same(serial, resumed_serially)
+    results: dict = {}
+    mixed = run_flights(course, planners(), loop, 4, resume=[first[0], None], on_result=results.__setitem__)
+    _same(serial, mixed)
+    assert sorted(results) == [0, 1] and results[1] is mixed[1]

@@ -21,6 +21,13 @@ the serial one for the same planner and seed (``tests/test_lockstep.py``):
   (:func:`~sim.loop.closed_loop.one_vehicle`) that continues its noise stream exactly, the others
   undisturbed.
 
+Per-lap flight state (``on_checkpoint``): a flight's state is captured as in the serial loop
+(:func:`sim.loop.flight_state.capture`), its simulator part being the lane's state as the one-vehicle
+simulator's (:meth:`sim.lanes.LaneBatch.lane_state_dict`), so a state saved in lockstep resumes in
+either mode, and one saved serially resumes here. A flight resumed from a state (``resume``) flies
+alone (a one-vehicle simulator continuing it: the batch shares one clock, a resumed flight has its
+own), the flights that start afresh share the batch.
+
 Not in lockstep (flown one after the other by :func:`run_flights`, same results): real contacts
 (``physical``) and turbulence (:class:`sim.lanes.LaneBatch`).
 """
@@ -44,6 +51,11 @@ from .closed_loop import ClosedLoopConfig, ClosedLoopResult, LapMetrics, one_veh
 __all__ = ["run_flights", "lockstep_refusal"]
 
 _COORDINATOR = -1
+_ABORT = -2  # the run was interrupted: every waiting flight ends
+
+
+class _Aborted(Exception):
+    """A flight thread ends because the run was interrupted (never seen by the caller)."""
 
 
 def lockstep_refusal(config: ClosedLoopConfig) -> str | None:
@@ -145,7 +157,15 @@ class _Vehicle:
         return self.fleet.fly(self.b, int(round(duration / self.dt)), len(self.events))
 
     def state_dict(self) -> dict:
-        raise ValueError("a flight in lockstep has no checkpoint: fly it alone (lockstep off) to resume it")
+        """The one-vehicle simulator's state of this flight (:meth:`sim.lanes.LaneBatch.lane_state_dict`)."""
+        return self.alone.state_dict() if self.alone is not None else self.fleet.sim.lane_state_dict(self.b)
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue a saved flight: in a simulator of its own (the batch's clock is shared)."""
+        alone = one_vehicle(self.course, self.config, self.seed)
+        alone.load_state_dict(state)
+        self.alone, self.placed = alone, True
+        self.fleet.leave(self.b)
 
 
 class _Fleet:
@@ -167,6 +187,7 @@ class _Fleet:
         self.status = ["ready"] * F  # ready, waiting (for steps), alone, done
         self.want = [0] * F
         self.got: list[list[Recording]] = [[] for _ in range(F)]
+        self.aborted = False
 
     def leave(self, b: int) -> None:
         self.status[b] = "alone"
@@ -179,7 +200,9 @@ class _Fleet:
             self.want[b], self.status[b] = n, "waiting"
             self.turn = _COORDINATOR
             self.cond.notify_all()
-            self.cond.wait_for(lambda: self.turn == b)
+            self.cond.wait_for(lambda: self.turn in (b, _ABORT))
+            if self.turn == _ABORT:
+                raise _Aborted
         pieces, self.got[b] = self.got[b], []
         rec = pieces[0] if len(pieces) == 1 else joined(pieces, pieces[-1].events)
         events = [replace(e, vehicle=0) for e in self.sim.events if e.vehicle == b][e0:]
@@ -212,30 +235,47 @@ class _Fleet:
 
         def body(b: int):
             with self.cond:
-                self.cond.wait_for(lambda: self.turn == b)
+                self.cond.wait_for(lambda: self.turn in (b, _ABORT))
             try:
+                if self.aborted:
+                    raise _Aborted
                 results[b] = flights[b]()
             except BaseException as e:  # handed to the caller below
                 errors[b] = e
             with self.cond:
-                self.status[b], self.turn = "done", _COORDINATOR
+                self.status[b] = "done"
+                if not self.aborted:
+                    self.turn = _COORDINATOR
                 self.cond.notify_all()
 
         threads = [threading.Thread(target=body, args=(b,), daemon=True) for b in range(len(flights))]
         for t in threads:
             t.start()
-        while True:
-            for b, s in enumerate(self.status):
-                if s in ("ready", "alone"):
-                    self.give_turn(b)
-            if not self.step() and all(s == "done" for s in self.status):
-                break
+        try:
+            while True:
+                for b, s in enumerate(self.status):
+                    if s in ("ready", "alone"):
+                        self.give_turn(b)
+                if not self.step() and all(s == "done" for s in self.status):
+                    break
+        except BaseException:  # Ctrl-C here: the flight holding the baton finishes its turn, the rest end
+            self.abort()
+            raise
         for t in threads:
             t.join()
         for e in errors:
-            if e is not None:
+            if e is not None and not isinstance(e, _Aborted):
                 raise e
         return results
+
+    def abort(self) -> None:
+        """End every flight: the one running goes on to its next request (so a checkpoint it is
+        writing is written whole), then each raises :class:`_Aborted` where it waits."""
+        with self.cond:
+            self.aborted = True
+            self.cond.wait_for(lambda: self.turn == _COORDINATOR, timeout=60.0)
+            self.turn = _ABORT
+            self.cond.notify_all()
 
 
 def run_flights(
@@ -245,37 +285,66 @@ def run_flights(
     seeds: Sequence[int] | int = 0,
     on_lap: Callable[[int, LapMetrics], None] | None = None,
     lockstep: bool = True,
+    on_checkpoint: Callable[[int, dict], None] | None = None,
+    resume: Sequence[dict | None] | None = None,
+    batch: int | None = None,
+    on_result: Callable[[int, ClosedLoopResult], None] | None = None,
 ) -> list[ClosedLoopResult]:
     """Fly flight ``i`` = ``run_closed_loop(course, planners[i], config, seed=seeds[i])`` for
-    every ``i``, all in one batch (module doc); returns their results in order, each identical to
-    the serial call's. ``seeds``: one per planner, or one for all (paired flights).
-    ``on_lap(i, metrics)``: as ``run_closed_loop``'s, with the flight's index. ``lockstep=False``
-    (or one flight, or a config :func:`lockstep_refusal` refuses) flies them one after the other."""
+    every ``i``, in batches of at most ``batch`` flights (default: all in one; module doc);
+    returns their results in order, each identical to the serial call's. ``seeds``: one per
+    planner, or one for all (paired flights). ``on_lap(i, metrics)``, ``on_checkpoint(i, state)``:
+    as ``run_closed_loop``'s, with the flight's index; ``resume``: one flight state or ``None``
+    per flight (a resumed flight flies alone); ``on_result(i, result)``: as each flight ends.
+    ``lockstep=False`` (or one flight, or a config :func:`lockstep_refusal` refuses) flies them
+    one after the other (the callbacks called as there)."""
     config = ClosedLoopConfig() if config is None else config
     if not isinstance(config, ClosedLoopConfig):
         validate.fail("config", "a ClosedLoopConfig or None", type(config).__name__)
     planners = list(planners)
     if not planners:
         validate.fail("planners", "at least one planner", planners)
-    seeds = [seeds] * len(planners) if isinstance(seeds, (int, np.integer)) else list(seeds)
-    if len(seeds) != len(planners):
-        validate.fail("seeds", f"one seed or {len(planners)} (one per planner)", len(seeds))
+    F = len(planners)
+    seeds = [seeds] * F if isinstance(seeds, (int, np.integer)) else list(seeds)
+    if len(seeds) != F:
+        validate.fail("seeds", f"one seed or {F} (one per planner)", len(seeds))
     seeds = [validate.integer(s, "seed") for s in seeds]
-    if on_lap is not None and not callable(on_lap):
-        validate.fail("on_lap", "callable or None", on_lap)
-    laps = lambda i: None if on_lap is None else (lambda m: on_lap(i, m))  # noqa: E731
-    if not lockstep or len(planners) == 1 or lockstep_refusal(config) is not None:
-        return [
-            run_closed_loop(course, p, config, seed=s, on_lap=laps(i)) for i, (p, s) in enumerate(zip(planners, seeds))
-        ]
-    fleet = _Fleet(course, config, seeds)
-    vehicles = [_Vehicle(fleet, b, course, config, s) for b, s in enumerate(seeds)]
-    flights = [
-        (
-            lambda i=i, p=p, s=s: run_closed_loop(
-                course, p, config, seed=s, on_lap=laps(i), simulator=lambda *_: vehicles[i]
-            )
+    resume = [None] * F if resume is None else list(resume)
+    if len(resume) != F:
+        validate.fail("resume", f"None or {F} flight states or None (one per planner)", len(resume))
+    batch = F if batch is None else validate.integer(batch, "batch", min=1)
+    for name, fn in (("on_lap", on_lap), ("on_checkpoint", on_checkpoint), ("on_result", on_result)):
+        if fn is not None and not callable(fn):
+            validate.fail(name, "callable or None", fn)
+    lockstep = validate.boolean(lockstep, "lockstep")
+    bind = lambda fn, i: None if fn is None else (lambda x: fn(i, x))  # noqa: E731
+
+    def flight(i: int, simulator=None) -> ClosedLoopResult:
+        r = run_closed_loop(
+            course,
+            planners[i],
+            config,
+            seed=seeds[i],
+            on_lap=bind(on_lap, i),
+            on_checkpoint=bind(on_checkpoint, i),
+            resume=resume[i],
+            simulator=simulator,
         )
-        for i, (p, s) in enumerate(zip(planners, seeds))
-    ]
-    return fleet.run(flights)
+        if on_result is not None:
+            on_result(i, r)
+        return r
+
+    results: list = [None] * F
+    fresh = [i for i in range(F) if resume[i] is None]
+    together = lockstep and lockstep_refusal(config) is None
+    groups = [fresh[k : k + batch] for k in range(0, len(fresh), batch)] if together else []
+    groups = [g for g in groups if len(g) > 1]  # one flight flies alone (no lane overhead)
+    for i in sorted(set(range(F)) - {i for g in groups for i in g}):
+        results[i] = flight(i)
+    for group in groups:
+        fleet = _Fleet(course, config, [seeds[i] for i in group])
+        vehicles = [_Vehicle(fleet, b, course, config, seeds[i]) for b, i in enumerate(group)]
+        runs = [(lambda i=i, v=v: flight(i, simulator=lambda *_: v)) for i, v in zip(group, vehicles)]
+        for i, r in zip(group, fleet.run(runs)):
+            results[i] = r
+    return results
