@@ -26,7 +26,8 @@ from torch_mppi.planner import PlannerConfig
 
 from ..courses import Course
 from ..loop.backends import fan_out
-from ..loop.closed_loop import ClosedLoopConfig, ClosedLoopResult, check_timing, run_closed_loop
+from ..loop.closed_loop import ClosedLoopConfig, ClosedLoopResult, check_timing
+from ..loop.lockstep import run_flights
 from ..loop.planners import make_planner, planner_names
 from ..loop.stats import with_paired_ratios
 from . import plots
@@ -46,7 +47,26 @@ from .outdir import (
 from .replay import replay_path, save_replay
 from .spec import RunSpec
 
-__all__ = ["evaluate", "evaluate_spec", "EvaluationInterrupted", "region_speeds"]
+__all__ = [
+    "evaluate",
+    "evaluate_spec",
+    "EvaluationInterrupted",
+    "region_speeds",
+    "DEFAULT_BATCH",
+    "MAX_BATCH",
+    "groups",
+]
+
+#: flights per lockstep batch by default (``--batch``), and the most allowed
+DEFAULT_BATCH, MAX_BATCH = 16, 1024
+
+
+def groups(names: Sequence, batch: int, tasks: int = 1) -> list[list]:
+    """``names`` cut into consecutive groups flown together: ``ceil(len / tasks)`` each (so
+    ``tasks`` workers all get work), at most ``batch``."""
+    names = list(names)
+    size = max(1, min(batch, -(-len(names) // max(1, tasks))))
+    return [names[k : k + size] for k in range(0, len(names), size)]
 
 
 class EvaluationInterrupted(KeyboardInterrupt):
@@ -71,6 +91,8 @@ def evaluate(
     backend=None,
     overwrite: bool = False,
     afresh_if_only: Sequence[str] = (),
+    lockstep: bool = True,
+    batch: int = DEFAULT_BATCH,
 ) -> dict:
     """Fly every planner ``laps`` laps on ``course`` with the same noise ``seed`` (paired runs):
     :func:`evaluate_spec` of ``RunSpec.build(course, laps, replan_period, loop=loop,
@@ -91,6 +113,8 @@ def evaluate(
         backend=backend,
         overwrite=overwrite,
         afresh_if_only=afresh_if_only,
+        lockstep=lockstep,
+        batch=batch,
     )
 
 
@@ -106,6 +130,8 @@ def evaluate_spec(
     backend=None,
     overwrite: bool = False,
     afresh_if_only: Sequence[str] = (),
+    lockstep: bool = True,
+    batch: int = DEFAULT_BATCH,
 ) -> dict:
     """Fly every planner of ``planners`` on the run ``spec`` (paired: the same course, loop and seed).
 
@@ -151,9 +177,18 @@ def evaluate_spec(
     parallel processes (:func:`~sim.loop.backends.fan_out`; same results: every run is
     seeded); ``on_lap`` is then not called, ``on_run`` is called per finished planner in both cases;
     a task resumes from a saved flight state too, but saves none (it is resumed as a whole).
+
+    ``lockstep`` (default True): the planners flown are flown together, at most ``batch`` at a
+    time, in one simulator batch (:func:`sim.loop.lockstep.run_flights`: every result, saved
+    flight state and file bit for bit what one at a time gives, timing fields aside; a planner
+    resumed from a flight state flies alone). With ``workers > 1`` or a backend the planners are
+    split into one lockstep group per task (``ceil(planners / workers)`` each, at most ``batch``),
+    so every worker stays busy. ``lockstep=False``: one planner after the other (one per task).
     """
     names = planner_names(planners)
     workers = validate.integer(workers, "workers", min=1)
+    lockstep = validate.boolean(lockstep, "lockstep")
+    batch = validate.integer(batch, "batch", min=1, max=MAX_BATCH)
     overwrite = validate.boolean(overwrite, "overwrite")
     out = check_output_dir(out) if out is not None else None
     key = run_key(spec)
@@ -167,7 +202,7 @@ def evaluate_spec(
     run.write()  # the fresh, incomplete file (with the kept planners) replaces any older results.json at once
     if out is not None:
         _keep_course(out, spec.course)
-    run.fly(workers, backend)
+    run.fly(workers, backend, batch if lockstep else 1)
     return run.finish(figures)
 
 
@@ -207,13 +242,15 @@ def _resumable(out: Path, key: dict, names: list, overwrite: bool, afresh_if_onl
     return finished_planners(out, before, list(before) + [n for n in names if n not in before], replay=True)
 
 
-def _worker(spec: RunSpec, name: str, resume: dict | None = None):
-    """Worker-process entry point: build one planner and fly it (single-threaded torch), from the
-    flight state ``resume`` if given (no checkpoints are saved there: a task is resumed whole)."""
+def _worker(spec: RunSpec, names: list, resume: list):
+    """Worker-process entry point: build the planners ``names`` and fly them in lockstep
+    (single-threaded torch; one planner: alone), each from its flight state in ``resume`` if
+    given (no checkpoints are saved there: a task is resumed whole). Returns one
+    ``(name, result, obstacle margin)`` per planner."""
     torch.set_num_threads(1)
-    planner = make_planner(name, spec.course, spec.planner_config, spec.checkpoints)
-    result = run_closed_loop(spec.course, planner, spec.loop, seed=spec.seed, resume=resume)
-    return name, result, planner.config.obstacle_margin
+    planners = [make_planner(n, spec.course, spec.planner_config, spec.checkpoints) for n in names]
+    results = run_flights(spec.course, planners, spec.loop, spec.seed, resume=resume)
+    return [(n, r, p.config.obstacle_margin) for n, r, p in zip(names, results, planners)]
 
 
 class _Evaluation:
@@ -271,37 +308,45 @@ class _Evaluation:
         if self.on_run is not None:
             self.on_run(name, r)
 
-    def fly_here(self, n):
-        """In this process: the planner built above, laps written as they end (with an output
-        folder, each lap boundary's flight state first: results.json never shows a lap that a
-        rerun would not resume from)."""
+    def fly_here(self, names: list) -> None:
+        """In this process, together (one planner: alone): the planners built above, each
+        reported as it ends (:meth:`done`), laps written as they end (with an output folder, each
+        lap boundary's flight state first: results.json never shows a lap that a rerun would not
+        resume from)."""
 
-        def lap_done(m):
+        def lap_done(i, m):
+            n = names[i]
             if self.out is None:
                 self.in_progress.setdefault(n, []).append(asdict(m))
             self.write()
             if self.on_lap is not None:
                 self.on_lap(n, m)
 
-        def checkpoint(state):  # before lap_done, once for the laps that closed in one period
-            save_flight_state(self.out, n, state, self.key)
-            self.in_progress[n] = copy.deepcopy(state["laps"])
+        def checkpoint(i, state):  # before lap_done, once for the laps that closed in one period
+            save_flight_state(self.out, names[i], state, self.key)
+            self.in_progress[names[i]] = copy.deepcopy(state["laps"])
 
-        planner, spec = self.built[n], self.spec
-        saving = checkpoint if self.out is not None else None
-        resume = self.states.get(n)
-        result = run_closed_loop(
-            spec.course, planner, spec.loop, seed=spec.seed, on_lap=lap_done, on_checkpoint=saving, resume=resume
+        planners, spec = [self.built[n] for n in names], self.spec
+        run_flights(
+            spec.course,
+            planners,
+            spec.loop,
+            spec.seed,
+            on_lap=lap_done,
+            on_checkpoint=checkpoint if self.out is not None else None,
+            resume=[self.states.get(n) for n in names],
+            on_result=lambda i, r: self.done((names[i], r, planners[i].config.obstacle_margin)),
         )
-        return n, result, planner.config.obstacle_margin
 
-    def fly(self, workers: int, backend) -> None:
+    def fly(self, workers: int, backend, batch: int) -> None:
         try:
             if workers == 1 and backend is None:
-                fan_out(self.fly_here, [(n,) for n in self.todo], 1, self.done)
-            elif self.todo:  # each worker builds its own planner (cheaper than pickling the ESDF across)
-                jobs = [(self.spec, n, self.states.get(n)) for n in self.todo]
-                fan_out(_worker, jobs, workers, self.done, backend=backend)
+                for group in groups(self.todo, batch):
+                    self.fly_here(group)
+            elif self.todo:  # each worker builds its own planners (cheaper than pickling the ESDF across)
+                tasks = groups(self.todo, batch, workers if backend is None else len(self.todo))
+                jobs = [(self.spec, g, [self.states.get(n) for n in g]) for g in tasks]
+                fan_out(_worker, jobs, workers, lambda rs: [self.done(r) for r in rs], backend=backend)
         except KeyboardInterrupt:
             self.write()
             raise EvaluationInterrupted(self.kept_message()) from None

@@ -32,10 +32,12 @@ with the same noise seed (paired runs: :func:`sim.experiments.evaluate.evaluate_
   (collisions per lap and the lap-time ratio per family, with 95 % intervals):
   :func:`sim.experiments.plots.plot_suite`.
 
-The unit of work (a :mod:`sim.loop.backends` task) is one (course, planner) run: every planner of a
-course flies with the course's noise seed ``SeedSequence([seed, family index, course seed])``
-(one 32-bit word): paired across planners, independent across courses; the driver assembles
-each course's ``results.json`` from its planners' runs. Sensitivity points: ``vehicle_radius``
+The unit of work (a :mod:`sim.loop.backends` task) is a group of (course, planner) runs of one
+course (all the planners it lacks, at most ``batch``, flown in lockstep; one run with
+``lockstep=False``): every planner of a course flies with the course's noise seed
+``SeedSequence([seed, family index, course seed])`` (one 32-bit word): paired across planners,
+independent across courses; the driver assembles each course's ``results.json`` from its
+planners' runs. Sensitivity points: ``vehicle_radius``
 (the loop's :class:`~sim.vehicle.VehicleParams` with that collision radius, so the simulated
 collision sphere and the planner's radius agree) and ``noise_scale`` (scales the odometry noise's
 standard deviations; delays and rates unchanged). The courses themselves are generated at the
@@ -63,7 +65,7 @@ from ..loop.stats import aggregate, refreshed_summary, with_paired_ratios
 from ..sensors import OdometryNoise
 from ..vehicle import load_vehicle
 from . import plots
-from .evaluate import evaluate_spec
+from .evaluate import DEFAULT_BATCH, MAX_BATCH, evaluate_spec, groups
 from .outdir import (
     check_output_dir,
     finished_planners,
@@ -167,23 +169,30 @@ def _fly_run(
     family: str,
     course_seed: int,
     difficulty: float,
-    name: str,
+    names: list,
     loop: ClosedLoopConfig,
     config: PlannerConfig,
     checkpoints: dict,
     seed: int,
     meta: dict,
 ) -> tuple:
-    """One (course, planner) run of a suite (a :mod:`sim.loop.backends` task, via
-    :func:`~sim.loop.backends.fan_out`): generate the course, fly planner ``name`` on it
-    with the course's noise ``seed``. Writes nothing (a worker may be on another machine):
-    returns ``(family, course seed, name, evaluate's one-planner report, series arrays)``."""
+    """The (course, planner) runs of a group of planners of one course (a
+    :mod:`sim.loop.backends` task, via :func:`~sim.loop.backends.fan_out`): generate the course,
+    fly the planners ``names`` on it with the course's noise ``seed``, together in lockstep
+    (:func:`sim.loop.lockstep.run_flights`; one planner: alone). Writes nothing (a worker may be
+    on another machine): returns ``(family, course seed, names, evaluate's report of them,
+    {name: series arrays})``."""
     spec = RunSpec(generate_course(family, course_seed, difficulty), loop, config, checkpoints, seed)
     runs = {}
     report = evaluate_spec(
-        spec, [name], figures=False, meta=meta, on_run=lambda n, r: runs.__setitem__(n, series_arrays(r))
+        spec,
+        names,
+        figures=False,
+        meta=meta,
+        on_run=lambda n, r: runs.__setitem__(n, series_arrays(r)),
+        batch=max(1, len(names)),
     )
-    return family, course_seed, name, report, runs[name]
+    return family, course_seed, names, report, runs
 
 
 def _course_report(base: dict, names: list, planners: dict, key: dict) -> dict:
@@ -298,6 +307,8 @@ def run_suite(
     figures: bool = True,
     on_course: Callable[[str, int, dict, bool], None] | None = None,
     backend=None,
+    lockstep: bool = True,
+    batch: int = DEFAULT_BATCH,
 ) -> dict:
     """Fly ``planners`` on every course of suite ``split`` (see the module doc); returns the
     ``suite.json`` document. ``laps`` and ``replan_period`` (when not ``None``) replace the
@@ -308,8 +319,13 @@ def run_suite(
     processes or a :mod:`sim.loop.backends` ``backend``
     (:func:`~sim.loop.backends.fan_out`); the workers return their results and this
     process writes every file: each run's series and ``partial.json`` as it arrives, the
-    course's ``results.json`` when its last planner is in."""
+    course's ``results.json`` when its last planner is in. ``lockstep`` (default True): the
+    planners a course lacks go to a task together (at most ``batch`` per task) and fly there in
+    one simulator batch (:func:`sim.loop.lockstep.run_flights`; the same results and files as
+    ``lockstep=False``, one task per (course, planner) run, timing fields aside)."""
     names = planner_names(planners)
+    lockstep = validate.boolean(lockstep, "lockstep")
+    batch = validate.integer(batch, "batch", min=1, max=MAX_BATCH)
     families = tuple(FAMILIES if families is None else families)
     courses = suite_courses(split, courses_per_family, difficulty, families)
     laps = validate.integer(laps, "laps", min=1)
@@ -347,7 +363,7 @@ def run_suite(
     preset = PlannerConfig() if config is None else config
     # planners added to a finished suite: only they are flown, the report covers them all
     names = args["planners"] = _all_planners(out, courses, _plain(args), names)
-    run = _SuiteRun(out, _plain(args), names, on_course)
+    run = _SuiteRun(out, _plain(args), names, on_course, batch if lockstep else 1)
     run.fly(courses, (loop, preset, checkpoints or {}, seed), workers, backend)
     return _write_suite(out, args, courses, excluded, figures)
 
@@ -366,8 +382,9 @@ class _SuiteRun:
     """The (course, planner) runs of one :func:`run_suite` call: which are flown, and the files
     written as they arrive (series and ``partial.json`` per run, ``results.json`` per course)."""
 
-    def __init__(self, out: Path, key: dict, names: list, on_course):
+    def __init__(self, out: Path, key: dict, names: list, on_course, batch: int = 1):
         self.out, self.key, self.names, self.on_course = out, key, names, on_course
+        self.batch = batch  # planners of a course per task (flown in lockstep)
         self.reports: dict[tuple, dict] = {}  # complete courses
         self.partial: dict[tuple, dict] = {}  # unfinished courses: {"base", "planners", "difficulty"}
 
@@ -395,21 +412,21 @@ class _SuiteRun:
                 continue
             noise_seed = course_noise_seed(seed, family, cseed)
             meta = {"suite_run": self.key}
+            todo = [n for n in self.names if n not in kept]
             jobs += [
-                (family, cseed, diff, n, loop, preset, checkpoints, noise_seed, meta)
-                for n in self.names
-                if n not in kept
+                (family, cseed, diff, g, loop, preset, checkpoints, noise_seed, meta) for g in groups(todo, self.batch)
             ]
         return jobs
 
     def arrived(self, res: tuple) -> None:
         """One run is in: its series and ``partial.json``, or the course's ``results.json`` if it was the last."""
-        family, cseed, name, report, series = res
+        family, cseed, names, report, series = res
         d = self.out / course_dir_name(family, cseed)
         d.mkdir(parents=True, exist_ok=True)
         part = self.partial[(family, cseed)]
-        save_series(d / f"series_{name}.npz", series)
-        part["planners"][name] = report["planners"][name]
+        for name in names:
+            save_series(d / f"series_{name}.npz", series[name])
+            part["planners"][name] = report["planners"][name]
         part["base"] = part["base"] or {k: v for k, v in report.items() if k != "planners"}
         if any(n not in part["planners"] for n in self.names):  # more to come: what is in so far
             files.write_json_atomic(
