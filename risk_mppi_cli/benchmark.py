@@ -99,6 +99,8 @@ def run(args) -> int:
             figures=not args.no_figures,
             on_course=on_course,
             backend=backend,
+            lockstep=args.lockstep,
+            batch=args.batch,
         )
     out = Path(args.out)
     if not doc["courses"] and doc.get("excluded"):  # nothing was flown: bad input, not an empty success

@@ -13,6 +13,7 @@ from .options import (
     MAX_LAPS,
     MAX_LATENCY_MS,
     MAX_WORKERS,
+    add_lockstep_arguments,
     add_ray_argument,
     float_in,
     laps,
@@ -91,6 +92,7 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--workers", type=workers, default=1, help=f"fly in parallel processes (<= {MAX_WORKERS})")
     add_ray_argument(p)
+    add_lockstep_arguments(p)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--checkpoint-mlp", default=None, help="risk checkpoint for 'risk' (default: shipped)")
@@ -225,6 +227,8 @@ def run(args, demo: bool = False) -> int:
                 # the demo after an upgrade: what the code sets (not the user) may differ, it flies afresh
                 afresh_if_only=DEMO_UPGRADE_FIELDS if demo else (),
                 on_run=(lambda name, r: bar.update(len(r.laps))) if remote else None,
+                lockstep=args.lockstep,
+                batch=args.batch,
             )
         finally:
             bar.close()

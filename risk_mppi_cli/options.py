@@ -22,6 +22,9 @@ __all__ = [
     "seed",
     "workers",
     "add_ray_argument",
+    "add_lockstep_arguments",
+    "on_off",
+    "MAX_BATCH",
     "RAY_HELP",
     "MAX_LAPS",
     "MAX_SEED",
@@ -72,6 +75,7 @@ MAX_LATENCY_MS = 60_000.0  # the library then checks it against the planner hori
 MAX_WORKERS = 256
 MAX_NOISE_SCALE = 100.0
 MAX_VEHICLE_RADIUS_M = 1.0
+MAX_BATCH = 1024  # sim.experiments.evaluate.MAX_BATCH
 laps = int_in(1, MAX_LAPS)
 seed = int_in(0, MAX_SEED)
 workers = int_in(1, MAX_WORKERS)
@@ -117,3 +121,33 @@ def add_ray_argument(parser) -> None:
     means ``auto``; :func:`sim.loop.backends.open_ray` opens it): the one spelling of the
     flag for ``collect``, ``evaluate`` and ``benchmark``."""
     parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS", help=RAY_HELP)
+
+
+def _on_off(s: str) -> bool:
+    word = s.strip().lower()
+    if word not in ("on", "off"):
+        raise ValueError(s)
+    return word == "on"
+
+
+on_off = arg_type(_on_off, lambda v: True, "on or off")
+
+
+def add_lockstep_arguments(parser) -> None:
+    """``--lockstep on|off`` and ``--batch N`` (``args.lockstep``: bool, ``args.batch``: int) for
+    ``evaluate``, ``demo`` and ``benchmark`` (:func:`sim.loop.lockstep.run_flights`)."""
+    parser.add_argument(
+        "--lockstep",
+        type=on_off,
+        default=True,
+        metavar="on|off",
+        help="fly a course's planners together in one simulator batch (default on; the same results bit for "
+        "bit), or one after the other (off)",
+    )
+    parser.add_argument(
+        "--batch",
+        type=int_in(1, MAX_BATCH),
+        default=16,
+        metavar="N",
+        help=f"at most N flights per lockstep batch (default 16, <= {MAX_BATCH}): bounds the memory",
+    )

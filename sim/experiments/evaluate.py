@@ -26,7 +26,7 @@ from torch_mppi.planner import PlannerConfig
 
 from ..courses import Course
 from ..loop.backends import fan_out
-from ..loop.closed_loop import ClosedLoopConfig, ClosedLoopResult, check_timing
+from ..loop.closed_loop import ClosedLoopConfig, ClosedLoopResult, check_timing, run_closed_loop
 from ..loop.lockstep import run_flights
 from ..loop.planners import make_planner, planner_names
 from ..loop.stats import with_paired_ratios
@@ -249,7 +249,7 @@ def _worker(spec: RunSpec, names: list, resume: list):
     ``(name, result, obstacle margin)`` per planner."""
     torch.set_num_threads(1)
     planners = [make_planner(n, spec.course, spec.planner_config, spec.checkpoints) for n in names]
-    results = run_flights(spec.course, planners, spec.loop, spec.seed, resume=resume)
+    results = run_flights(spec.course, planners, spec.loop, spec.seed, resume=resume, closed_loop=run_closed_loop)
     return [(n, r, p.config.obstacle_margin) for n, r, p in zip(names, results, planners)]
 
 
@@ -336,6 +336,7 @@ class _Evaluation:
             on_checkpoint=checkpoint if self.out is not None else None,
             resume=[self.states.get(n) for n in names],
             on_result=lambda i, r: self.done((names[i], r, planners[i].config.obstacle_margin)),
+            closed_loop=run_closed_loop,  # this module's name: what a caller (a test) may wrap
         )
 
     def fly(self, workers: int, backend, batch: int) -> None:

@@ -289,6 +289,7 @@ def run_flights(
     resume: Sequence[dict | None] | None = None,
     batch: int | None = None,
     on_result: Callable[[int, ClosedLoopResult], None] | None = None,
+    closed_loop: Callable[..., ClosedLoopResult] | None = None,
 ) -> list[ClosedLoopResult]:
     """Fly flight ``i`` = ``run_closed_loop(course, planners[i], config, seed=seeds[i])`` for
     every ``i``, in batches of at most ``batch`` flights (default: all in one; module doc);
@@ -297,7 +298,9 @@ def run_flights(
     as ``run_closed_loop``'s, with the flight's index; ``resume``: one flight state or ``None``
     per flight (a resumed flight flies alone); ``on_result(i, result)``: as each flight ends.
     ``lockstep=False`` (or one flight, or a config :func:`lockstep_refusal` refuses) flies them
-    one after the other (the callbacks called as there)."""
+    one after the other (the callbacks called as there). ``closed_loop``: what each flight calls
+    (default :func:`~sim.loop.closed_loop.run_closed_loop`; a wrapper of it, with its
+    arguments, e.g. to instrument the flights)."""
     config = ClosedLoopConfig() if config is None else config
     if not isinstance(config, ClosedLoopConfig):
         validate.fail("config", "a ClosedLoopConfig or None", type(config).__name__)
@@ -313,14 +316,17 @@ def run_flights(
     if len(resume) != F:
         validate.fail("resume", f"None or {F} flight states or None (one per planner)", len(resume))
     batch = F if batch is None else validate.integer(batch, "batch", min=1)
-    for name, fn in (("on_lap", on_lap), ("on_checkpoint", on_checkpoint), ("on_result", on_result)):
+    callbacks = (("on_lap", on_lap), ("on_checkpoint", on_checkpoint), ("on_result", on_result))
+    for name, fn in (*callbacks, ("closed_loop", closed_loop)):
         if fn is not None and not callable(fn):
             validate.fail(name, "callable or None", fn)
     lockstep = validate.boolean(lockstep, "lockstep")
     bind = lambda fn, i: None if fn is None else (lambda x: fn(i, x))  # noqa: E731
 
+    fly = run_closed_loop if closed_loop is None else closed_loop
+
     def flight(i: int, simulator=None) -> ClosedLoopResult:
-        r = run_closed_loop(
+        r = fly(
             course,
             planners[i],
             config,
