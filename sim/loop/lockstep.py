@@ -213,7 +213,7 @@ class _Fleet:
         with self.cond:
             self.turn = b
             self.cond.notify_all()
-            self.cond.wait_for(lambda: self.turn == _COORDINATOR)
+            self.cond.wait_for(lambda: self.turn in (_COORDINATOR, _ABORT))
 
     def step(self) -> bool:
         """Fly the batch the fewest steps a waiting flight asked for; False when none waits."""
@@ -240,11 +240,15 @@ class _Fleet:
                 if self.aborted:
                     raise _Aborted
                 results[b] = flights[b]()
-            except BaseException as e:  # handed to the caller below
+            except BaseException as e:  # handed to the caller below; a real error ends the others
                 errors[b] = e
             with self.cond:
                 self.status[b] = "done"
-                if not self.aborted:
+                if errors[b] is not None and not isinstance(errors[b], _Aborted):
+                    self.aborted = True
+                if self.aborted:
+                    self.turn = _ABORT
+                else:
                     self.turn = _COORDINATOR
                 self.cond.notify_all()
 
@@ -252,11 +256,11 @@ class _Fleet:
         for t in threads:
             t.start()
         try:
-            while True:
+            while not self.aborted:
                 for b, s in enumerate(self.status):
-                    if s in ("ready", "alone"):
+                    if s in ("ready", "alone") and not self.aborted:
                         self.give_turn(b)
-                if not self.step() and all(s == "done" for s in self.status):
+                if self.aborted or (not self.step() and all(s == "done" for s in self.status)):
                     break
         except BaseException:  # Ctrl-C here: the flight holding the baton finishes its turn, the rest end
             self.abort()
@@ -266,6 +270,8 @@ class _Fleet:
         for e in errors:
             if e is not None and not isinstance(e, _Aborted):
                 raise e
+        if self.aborted:  # pragma: no cover - an abort always has its error
+            raise RuntimeError("lockstep flights ended without a result")
         return results
 
     def abort(self) -> None:
@@ -273,7 +279,7 @@ class _Fleet:
         writing is written whole), then each raises :class:`_Aborted` where it waits."""
         with self.cond:
             self.aborted = True
-            self.cond.wait_for(lambda: self.turn == _COORDINATOR, timeout=60.0)
+            self.cond.wait_for(lambda: self.turn in (_COORDINATOR, _ABORT), timeout=60.0)
             self.turn = _ABORT
             self.cond.notify_all()
 
