@@ -62,7 +62,8 @@ def test_interrupted_evaluate_resumes_only_the_missing_planner(tmp_path, counted
 
     with pytest.raises(ev.EvaluationInterrupted, match=r"finished planner\(s\) no-risk.*1 of 2 planners"):
         ev.evaluate(course, 1, out=out, figures=False, on_run=stop_after_first, **KW)
-    assert built == ["no-risk", "risk"] and len(flown) == 1
+    # in lockstep (the default) both flights started together; the interrupt ended the second
+    assert built == ["no-risk", "risk"] and len(flown) == 2
     doc = _read(out)
     assert doc["complete"] is False and list(doc["planners"]) == ["no-risk"] and "run_key" in doc
     kept_bytes = (out / "series_no-risk.npz").read_bytes()
