@@ -6,6 +6,14 @@ the same noise seed (paired runs), N laps each, and returns / writes the per-pla
 ``risk-mppi render`` (``replay_<planner>.npz``, :mod:`sim.experiments.replay`) and the paper-like figures
 (:mod:`sim.experiments.plots`). :func:`evaluate_spec` does the same for a
 :class:`~sim.experiments.spec.RunSpec` built by the caller (the suites do).
+
+Flights in lockstep (``lockstep=True``, the default): the planners flown are flown together, at
+most ``batch`` at a time, in one simulator batch (:func:`sim.loop.lockstep.run_flights`: every
+result, saved flight state and file bit for bit what one at a time gives, timing fields aside; a
+planner resumed from a flight state flies alone). With ``workers > 1`` the planners are split into
+one lockstep group per task (``ceil(planners / workers)`` each, at most ``batch``: :func:`groups`),
+so every worker has work; with a backend (``--ray``) each planner is a task of its own.
+``lockstep=False``: one planner after the other (one per task).
 """
 
 from __future__ import annotations
@@ -178,17 +186,11 @@ def evaluate_spec(
     seeded); ``on_lap`` is then not called, ``on_run`` is called per finished planner in both cases;
     a task resumes from a saved flight state too, but saves none (it is resumed as a whole).
 
-    ``lockstep`` (default True): the planners flown are flown together, at most ``batch`` at a
-    time, in one simulator batch (:func:`sim.loop.lockstep.run_flights`: every result, saved
-    flight state and file bit for bit what one at a time gives, timing fields aside; a planner
-    resumed from a flight state flies alone). With ``workers > 1`` or a backend the planners are
-    split into one lockstep group per task (``ceil(planners / workers)`` each, at most ``batch``),
-    so every worker stays busy. ``lockstep=False``: one planner after the other (one per task).
+    ``lockstep``, ``batch``: flights in lockstep (module doc; ``False``: one after the other).
     """
     names = planner_names(planners)
     workers = validate.integer(workers, "workers", min=1)
-    lockstep = validate.boolean(lockstep, "lockstep")
-    batch = validate.integer(batch, "batch", min=1, max=MAX_BATCH)
+    lockstep, batch = validate.boolean(lockstep, "lockstep"), validate.integer(batch, "batch", min=1, max=MAX_BATCH)
     overwrite = validate.boolean(overwrite, "overwrite")
     out = check_output_dir(out) if out is not None else None
     key = run_key(spec)
