@@ -32,7 +32,7 @@ def flown(monkeypatch):
 
     def counting(spec, planners, **kw):
         g = spec.course.generator
-        calls.append(f"{g['family']}-{g['seed']}/{planners[0]}")
+        calls.extend(f"{g['family']}-{g['seed']}/{n}" for n in planners)  # a task's planners (lockstep)
         return real(spec, planners, **kw)
 
     monkeypatch.setattr(suite, "evaluate_spec", counting)
@@ -108,7 +108,8 @@ def test_restart_flies_only_the_missing_course(tmp_path, flown, one_esdf):
             return ((i, fn(*t)) for i, t in enumerate(tasks))
 
     suite.run_suite("dev", 2, out, families=["gates"], backend=InProcess(), **FAST)
-    assert [(t[0], t[1], t[3]) for t in InProcess.tasks] == [("gates", 0, "no-risk"), ("gates", 0, "risk")]
+    # in lockstep (the default) a task is a course's missing planners, flown together
+    assert [(t[0], t[1], t[3]) for t in InProcess.tasks] == [("gates", 0, ["no-risk", "risk"])]
     suite.run_suite("dev", 2, out, families=["gates"], **FAST)
     assert flown == _pairs("gates-0", "gates-1", "gates-1", "gates-0")
     # other arguments are never mixed in
@@ -309,7 +310,8 @@ def test_benchmark_adds_planners_to_a_finished_suite_and_says_so(tmp_path, flown
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(suite, "evaluate_spec", interrupted)
-        assert cli.main([*cmd, "--planners", "risk,inflate"]) not in (0, 2)
+        # one task per (course, planner) run (in lockstep both new planners would be one task)
+        assert cli.main([*cmd, "--planners", "risk,inflate", "--lockstep", "off"]) not in (0, 2)
     assert flown == ["gates-0/no-risk", "gates-0/risk"] and (out / "gates-0" / "partial.json").is_file()
     capsys.readouterr()
     assert cli.main([*cmd, "--planners", "risk,inflate"]) == 0
@@ -399,8 +401,8 @@ def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_pa
         KeyboardInterrupt,
         match=r"1 of 2 courses are complete in .*, plus 1 planner run\(s\) of "
         r"unfinished courses .* skips them",
-    ):
-        suite.run_suite("dev", 2, out, families=["gates"], **FAST)
+    ):  # one task per (course, planner) run; the restart below flies in lockstep (the default)
+        suite.run_suite("dev", 2, out, families=["gates"], lockstep=False, **FAST)
     assert not (out / "suite.json").exists() and (out / "gates-0" / "results.json").is_file()
     # the unfinished course: no results.json, its finished planner in partial.json with its series
     assert not (out / "gates-1" / "results.json").exists() and (out / "gates-1" / "series_no-risk.npz").is_file()
