@@ -109,3 +109,24 @@ def test_the_flags_are_checked(capsys):
     assert "--batch" in capsys.readouterr().err
     with pytest.raises(ValueError, match="batch"):
         ev.evaluate_spec(None, batch=0)
+
+
+@pytest.mark.slow
+def test_worker_processes_fly_lockstep_groups_to_the_same_results(tmp_path):
+    """Three planners on two worker processes: groups of two and one, each a lockstep batch in
+    its worker; results.json as one process flying them one after the other writes it."""
+    from sim.courses import load
+    from sim.loop.closed_loop import ClosedLoopConfig
+    from torch_mppi.planner import PlannerConfig
+
+    kw = dict(
+        planners=("no-risk", "vmax-linear", "inflate"),
+        seed=1,
+        config=PlannerConfig.paper(n_iter=5),
+        loop=ClosedLoopConfig(lap_timeout=1.5),
+        figures=False,
+    )
+    ev.evaluate(load(SMALL), 1, out=tmp_path / "serial", lockstep=False, **kw)
+    ev.evaluate(load(SMALL), 1, out=tmp_path / "pool", workers=2, **kw)
+    assert results(tmp_path / "pool") == results(tmp_path / "serial")
+    same_series(tmp_path / "pool", tmp_path / "serial", kw["planners"])
