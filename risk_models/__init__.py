@@ -11,7 +11,7 @@ knows at plan time, the estimated tracking error at takeover and the window leng
   executed segment (adaptive conformal inference, :mod:`.adaptive`).
 
 ``risk_models.load("checkpoints/crazyflie2_mlp")`` returns a calibrated estimator;
-training helpers live in :mod:`risk_models.fit`.
+training helpers live in :mod:`risk_models.fit`. Names load on first use (:mod:`torch_mppi.lazy`).
 
 What a bound has to cover to keep the vehicle out of obstacles: if every flown point of an
 executed window lies within ``d_hat`` of the commanded path (the directed distance,
@@ -28,22 +28,34 @@ trained on the paper's symmetric full-horizon Hausdorff label
 
 from __future__ import annotations
 
-from torch_mppi.estimator import DerivedBound, RiskEstimator  # the planner's contract
+from torch_mppi.lazy import lazy_exports
 
-from .adaptive import AdaptiveConformal
-from .checkpoint import FORMAT_VERSION, load, read_metadata, save
-from .conformal import Calibrated, conformal_offset, conformal_rank
-from .features import (
-    FeatureExtractor,
-    FeatureSpec,
-    PlanInputs,
-    dataset_features,
-    feature_names,
-    max_speed,
-    trajectory_features,
-)
-from .linear import VmaxLinear
-from .mlp import MLPRisk, QuantileNet
+# names load on first use (torch_mppi.lazy): ``import risk_models`` imports no submodule, so
+# ``python -m risk_models.checkpoint`` runs its module once (runpy warns about a module the
+# package imported before running it as ``__main__``)
+_EXPORTS = {
+    "RiskEstimator": "torch_mppi.estimator",  # the planner's contract
+    "DerivedBound": "torch_mppi.estimator",
+    "AdaptiveConformal": ".adaptive",
+    "FORMAT_VERSION": ".checkpoint",
+    "load": ".checkpoint",
+    "read_metadata": ".checkpoint",
+    "save": ".checkpoint",
+    "Calibrated": ".conformal",
+    "conformal_offset": ".conformal",
+    "conformal_rank": ".conformal",
+    "FeatureExtractor": ".features",
+    "FeatureSpec": ".features",
+    "PlanInputs": ".features",
+    "dataset_features": ".features",
+    "feature_names": ".features",
+    "max_speed": ".features",
+    "trajectory_features": ".features",
+    "VmaxLinear": ".linear",
+    "MLPRisk": ".mlp",
+    "QuantileNet": ".mlp",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 __all__ = [
     "RiskEstimator",

@@ -210,7 +210,30 @@ def test_upgrade_command_line(tmp_path, lin_ckpt):
         timeout=120,
     )
     assert r.returncode == 0 and "upgraded" in r.stdout, r.stderr
+    assert r.stderr == ""  # no runpy RuntimeWarning (the package imported the module before running it)
     assert read_metadata(lin_ckpt)["format_version"] == 2
+
+
+@pytest.mark.slow
+def test_upgrade_command_line_error_is_one_line_without_a_runpy_warning(tmp_path):
+    """Hostile pass #161-#163: every ``python -m risk_models.checkpoint`` began with runpy's
+    ``RuntimeWarning: 'risk_models.checkpoint' found in sys.modules after import of package``
+    (``risk_models/__init__`` imported it eagerly); the package's names now load on first use."""
+    missing = tmp_path / "nothing"
+    r = subprocess.run(
+        [sys.executable, "-W", "default", "-m", "risk_models.checkpoint", "upgrade", str(missing)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "RuntimeWarning" not in r.stderr, r.stderr
+    assert r.stderr.splitlines() == [
+        f"python -m risk_models.checkpoint: error: risk-model checkpoint metadata {missing}.json does not exist"
+    ]
+    probe = "import sys, risk_models; print(sorted(m for m in sys.modules if m.startswith('risk_models')))"
+    r = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip() == "['risk_models']", r.stdout + r.stderr  # no submodule until a name is used
 
 
 def test_shipped_checkpoints_load():
