@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import io
+import os
 from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
@@ -19,7 +20,8 @@ def add_arguments(parser) -> None:
     g.add_argument("--family", required=True, help=f"one of {', '.join(FAMILIES)}")
     g.add_argument("--seed", type=int, required=True, help="integer >= 0")
     g.add_argument("--difficulty", type=float, default=0.5, help="in [0, 1] (default 0.5)")
-    g.add_argument("--out", required=True, help="output course file (must end in .toml)")
+    g.add_argument("--out", required=True, help="output course file (must end in .toml; an existing one: --force)")
+    g.add_argument("--force", action="store_true", help="replace an existing --out course file")
     sub.add_parser("list", help="families and suite seed ranges")
     p = sub.add_parser("plot", help="draw a course top-down")
     p.add_argument("path", help="course name or .toml path")
@@ -44,11 +46,14 @@ def _check_suffix(out: str, suffixes: tuple, what: str, case: bool = False) -> s
 
 def run(args) -> int:
     """Run the ``courses`` sub-command in ``args``; ValueError (one line) on bad input."""
-    from sim.courses.generate import FAMILIES, FAMILY_DESCRIPTIONS, SUITES, generate, write_course
+    from sim.courses.generate import FAMILIES, FAMILY_DESCRIPTIONS, SUITES, check_request, generate, write_course
 
     cmd = args.courses_command
     if cmd == "generate":
         _check_suffix(args.out, (".toml",), "a course file", case=True)  # the loader reads *.toml
+        check_request(args.family, args.seed, args.difficulty)  # bad input first, then the file, then the work
+        if os.path.lexists(args.out) and not args.force:  # a course may be hand-edited: never replaced silently
+            raise ValueError(f"{args.out} exists; pass --force to replace it, or choose another --out")
         doc = generate(args.family, args.seed, args.difficulty)
         path = write_course(doc, args.out)
         print(

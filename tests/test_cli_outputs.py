@@ -228,6 +228,29 @@ def test_a_generated_course_is_plotted_under_any_image_suffix_case(tmp_path, cap
     assert (tmp_path / "c.PNG").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_courses_generate_refuses_an_existing_out_without_force(tmp_path, capsys, monkeypatch):
+    """Hostile pass #117: ``courses generate --out mine.toml`` replaced a hand-edited course
+    silently. It is refused (one line naming the file and --force, before the course is drawn)
+    unless ``--force``; a dangling link there counts as a file. Bad input still says what it is."""
+    import sim.courses.generate as gen
+
+    mine, link = tmp_path / "mine.toml", tmp_path / "link.toml"
+    mine.write_text("# my hand-edited course\n")
+    link.symlink_to(tmp_path / "gone.toml")
+    real, drawn = gen.generate, []
+    monkeypatch.setattr(gen, "generate", lambda *a, **k: drawn.append(a) or real(*a, **k))
+    args = ["courses", "generate", "--family", "gates", "--seed", "1", "--out"]
+    for out in (mine, link):
+        code, lines = run_main(capsys, *args, out)
+        assert code == 2 and lines == [f"risk-mppi: error: {out} exists; pass --force to replace it, "
+                                       "or choose another --out"], lines  # fmt: skip
+    assert drawn == [] and mine.read_text() == "# my hand-edited course\n" and link.is_symlink()
+    code, lines = run_main(capsys, *args, mine, "--difficulty", "2")  # the field first, not the file
+    assert code == 2 and len(lines) == 1 and "difficulty" in lines[0] and "exists" not in lines[0], lines
+    assert run_main(capsys, *args, mine, "--force")[0] == 0 and len(drawn) == 1
+    assert mine.read_text() == gen.to_toml(real("gates", 1, 0.5))
+
+
 # ---------------------------------------------------------------- 5: advice that can be followed
 def big_course(path: Path, world: str = "") -> Path:
     path.write_text(

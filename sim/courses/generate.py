@@ -86,6 +86,7 @@ __all__ = [
     "DIFFICULTY_LEVELS",
     "BUILDERS",
     "InvalidDraw",
+    "check_request",
     "generate",
     "write_course",
     "to_toml",
@@ -118,6 +119,14 @@ class InvalidDraw(Exception):
     and the course is re-drawn with the next attempt's rng (:func:`generate`)."""
 
 
+def check_request(family: str, seed: int, difficulty: float) -> tuple[int, float]:
+    """``(seed, difficulty)`` of a valid request for course ``(family, seed, difficulty)``;
+    ``ValueError`` naming the field otherwise (what :func:`generate` checks first, at no cost)."""
+    if family not in FAMILIES:
+        raise ValueError(f"family must be one of {', '.join(FAMILIES)}, got {family!r}")
+    return validate.integer(seed, "seed", min=0), validate.number(difficulty, "difficulty", min=0.0, max=1.0)
+
+
 def generate(
     family: str,
     seed: int,
@@ -136,10 +145,7 @@ def generate(
         ValueError: unknown family, difficulty outside [0, 1], negative seed, or no valid
             course within ``max_redraws`` re-draws (the message names family, seed and budget).
     """
-    if family not in FAMILIES:
-        raise ValueError(f"family must be one of {', '.join(FAMILIES)}, got {family!r}")
-    seed = validate.integer(seed, "seed", min=0)
-    difficulty = validate.number(difficulty, "difficulty", min=0.0, max=1.0)
+    seed, difficulty = check_request(family, seed, difficulty)
     vehicle_radius = validate.number(vehicle_radius, "vehicle_radius", nonneg=True)
     margin = validate.number(margin, "margin", nonneg=True)
     max_redraws = validate.integer(max_redraws, "max_redraws", min=0)
