@@ -108,11 +108,14 @@ def run(args) -> int:
             f"({len(doc['excluded'])}, listed in {out / 'suite.json'}; {e['dir']}: {e['reason']}); try a smaller radius"
         )
     print((out / "suite.md").read_text())
-    if doc.get("added_planners"):
+    this_run = doc["this_run"]  # what this run did (suite.json's added_planners is the suite's history)
+    if this_run["added"]:
         print(
-            f"added planner(s) {', '.join(doc['added_planners'])} to courses already complete in {out} "
+            f"added planner(s) {', '.join(this_run['added'])} to courses already complete in {out} "
             f"(the planners they held were kept, not flown again; suite.json: added_planners)"
         )
+    elif not this_run["flown"]:
+        print(f"nothing to fly: all runs are in {out} (the report was rebuilt from its files)")
     print(
         f"wrote {out / 'suite.json'}, {out / 'suite.md'}"
         + ("" if args.no_figures else " and figures")

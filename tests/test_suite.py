@@ -242,6 +242,7 @@ def _no_record(doc: dict) -> dict:
     """``doc`` (without timing) less what says which planners were added."""
     doc = without_timing(doc)
     doc.pop("added_planners", None)
+    doc.pop("this_run", None)
     for c in doc.get("courses", ()):
         c["results"].pop("added_planners", None)
     return doc
@@ -256,10 +257,11 @@ def test_planners_added_to_a_finished_suite_equal_one_run_with_all(tmp_path, flo
     are still refused, naming the field."""
     out = tmp_path / "s"
     first = suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["no-risk"]})
-    assert first["added_planners"] == []
+    assert first["added_planners"] == [] and first["this_run"] == {"flown": 1, "added": []}
     doc = suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["risk"]})
     assert flown == ["gates-0/no-risk", "gates-0/risk"] and doc["planners"] == ["no-risk", "risk"]
-    assert doc["added_planners"] == ["risk"]
+    assert doc["added_planners"] == ["risk"] and doc["this_run"] == {"flown": 1, "added": ["risk"]}
+    assert "this_run" not in json.loads((out / "suite.json").read_text())  # what one call did: not written
     ref_out = tmp_path / "ref"
     ref = suite.run_suite("dev", 1, ref_out, families=["gates"], **FAST)  # both at once
     assert flown[2:] == ["gates-0/no-risk", "gates-0/risk"] and ref["added_planners"] == []
@@ -278,6 +280,7 @@ def test_planners_added_to_a_finished_suite_equal_one_run_with_all(tmp_path, flo
     # a planner it holds: nothing flown, the suite keeps all of them (and the record)
     again = suite.run_suite("dev", 1, out, families=["gates"], **{**FAST, "planners": ["no-risk"]})
     assert len(flown) == 4 and again["planners"] == ["no-risk", "risk"] and again["added_planners"] == ["risk"]
+    assert again["this_run"] == {"flown": 0, "added": []}  # the record stays; this run added nothing
     # any other difference is refused before anything is flown, naming it (not the planners)
     with pytest.raises(ValueError, match=r"gates-0/results.json was made with other arguments \(differs in: seed\)"):
         suite.run_suite("dev", 1, out, families=["gates"], seed=1, **{**FAST, "planners": ["inflate"]})
@@ -321,6 +324,13 @@ def test_benchmark_adds_planners_to_a_finished_suite_and_says_so(tmp_path, flown
     assert doc["planners"] == ["no-risk", "risk", "inflate"] and doc["added_planners"] == ["risk", "inflate"]
     res = json.loads((out / "gates-0" / "results.json").read_text())
     assert list(res["planners"]) == ["no-risk", "risk", "inflate"] and res["added_planners"] == ["risk", "inflate"]
+    # hostile pass #146: a rerun with planners the suite holds said "added planner(s) risk, inflate"
+    # (suite.json's record of earlier runs); it says what it did: nothing
+    for planners in ("no-risk", "no-risk,risk,inflate"):
+        assert cli.main([*cmd, "--planners", planners]) == 0
+        cap = capsys.readouterr().out
+        assert "added planner" not in cap and f"nothing to fly: all runs are in {out}" in cap, cap
+    assert len(flown) == 3 and json.loads((out / "suite.json").read_text())["added_planners"] == ["risk", "inflate"]
 
 
 # ---------------------------------------------------------------- the CLI
@@ -382,25 +392,45 @@ def test_benchmark_bad_input_exits_2(tmp_path, capsys, args, needle):
     assert code == 2 and len(lines) == 1 and needle in lines[0], lines
 
 
+def part_key(d):
+    """The suite arguments of the ``partial.json`` in course folder ``d``."""
+    return json.loads((d / "partial.json").read_text())["suite_run"]
+
+
 @pytest.mark.slow
 def test_interrupted_suite_says_what_is_kept_and_resumes_the_missing_runs(tmp_path, monkeypatch, flown):
     real = suite.evaluate_spec  # (the counting one)
     calls = []
 
-    def fourth_interrupted(spec, planners, **kw):
-        calls.append(spec.seed)
-        if len(calls) == 4:  # the second planner of the second course
-            raise KeyboardInterrupt
-        return real(spec, planners, **kw)
+    def interrupted_at(k):
+        def nth_interrupted(spec, planners, **kw):
+            calls.append(spec.seed)
+            if len(calls) == k:  # what evaluate_spec says when Ctrl-C stops a flight without an out folder
+                raise KeyboardInterrupt("interrupted; nothing was written (no output folder)")
+            return real(spec, planners, **kw)
 
-    monkeypatch.setattr(suite, "evaluate_spec", fourth_interrupted)
+        return nth_interrupted
+
     out = tmp_path / "s"
-    with pytest.raises(
-        KeyboardInterrupt,
-        match=r"1 of 2 courses are complete in .*, plus 1 planner run\(s\) of "
-        r"unfinished courses .* skips them",
-    ):
+    monkeypatch.setattr(suite, "evaluate_spec", interrupted_at(1))  # the first run: nothing kept
+    with pytest.raises(KeyboardInterrupt) as e:
         suite.run_suite("dev", 2, out, families=["gates"], **FAST)
+    tail = " (a restart with the same arguments flies only the missing runs; suite.json was not written)"
+    assert str(e.value) == f"interrupted; 0 of 2 courses are complete in {out}{tail}"
+    # hostile pass #148: the second planner of the second course. The message said "last course:
+    # interrupted; nothing was written (no output folder)" (the flight's own words) beside a course
+    # folder holding a finished run; it is read back from the files
+    calls.clear()
+    monkeypatch.setattr(suite, "evaluate_spec", interrupted_at(4))
+    with pytest.raises(KeyboardInterrupt) as e:
+        suite.run_suite("dev", 2, out, families=["gates"], **FAST)
+    d = out / "gates-1"
+    assert str(e.value) == (
+        f"interrupted; 1 of 2 courses are complete in {out}; unfinished: gates-1, 1 of 2 planner runs kept in {d}{tail}"
+    )
+    assert suite.kept_on_disk(out, part_key(d), ["no-risk", "risk", "inflate"], [("gates", 1, 0.5)]) == (
+        f"0 of 1 courses are complete in {out}; unfinished: gates-1, 1 of 3 planner runs kept in {d}{tail}"
+    )
     assert not (out / "suite.json").exists() and (out / "gates-0" / "results.json").is_file()
     # the unfinished course: no results.json, its finished planner in partial.json with its series
     assert not (out / "gates-1" / "results.json").exists() and (out / "gates-1" / "series_no-risk.npz").is_file()

@@ -84,6 +84,7 @@ __all__ = [
     "write_vehicle_toml",
     "unplannable_goal",
     "reaggregate",
+    "kept_on_disk",
 ]
 
 SUITE_SCHEMA = 1
@@ -300,7 +301,10 @@ def run_suite(
     backend=None,
 ) -> dict:
     """Fly ``planners`` on every course of suite ``split`` (see the module doc); returns the
-    ``suite.json`` document. ``laps`` and ``replan_period`` (when not ``None``) replace the
+    ``suite.json`` document, plus ``"this_run"`` (not written: what this call did, where
+    ``added_planners`` is the suite's history): ``flown``, how many (course, planner) runs it flew,
+    and ``added``, the planners it put into courses that were complete without them. ``laps``
+    and ``replan_period`` (when not ``None``) replace the
     fields of ``loop`` of the same names (:func:`sim.experiments.spec.loop_config`); ``config``
     (default ``PlannerConfig()``) is the planner preset. ``on_course(family, seed, report,
     skipped)`` is called per course (``skipped``: it was already complete in ``out``), when the
@@ -349,7 +353,8 @@ def run_suite(
     names = args["planners"] = _all_planners(out, courses, _plain(args), names)
     run = _SuiteRun(out, _plain(args), names, on_course)
     run.fly(courses, (loop, preset, checkpoints or {}, seed), workers, backend)
-    return _write_suite(out, args, courses, excluded, figures)
+    doc = _write_suite(out, args, courses, excluded, figures)
+    return {**doc, "this_run": {"flown": run.flown, "added": run.added}}
 
 
 def _unplannable(courses: list[tuple], config: PlannerConfig | None, vehicle) -> list[dict]:
@@ -370,6 +375,8 @@ class _SuiteRun:
         self.out, self.key, self.names, self.on_course = out, key, names, on_course
         self.reports: dict[tuple, dict] = {}  # complete courses
         self.partial: dict[tuple, dict] = {}  # unfinished courses: {"base", "planners", "difficulty"}
+        self.added: list[str] = []  # the planners this run puts into courses that were complete
+        self.flown = 0  # the (course, planner) runs this run flew
 
     def jobs(self, courses: list[tuple], settings: tuple) -> list[tuple]:
         """The tasks for the runs not yet in ``out`` (``settings``: loop, preset, checkpoints,
@@ -389,6 +396,7 @@ class _SuiteRun:
                     continue
                 base, kept = {k: v for k, v in done.items() if k not in ("planners", "requested")}, {**kept, **have}
                 base["added_planners"] = _added(done, self.names)
+                self.added += [n for n in self.names if n not in have and n not in self.added]
             self.partial[(family, cseed)] = {"base": base, "planners": kept, "difficulty": diff}
             if all(n in kept for n in self.names):  # nothing to fly: only the course file to assemble
                 self.complete(family, cseed)
@@ -405,6 +413,7 @@ class _SuiteRun:
     def arrived(self, res: tuple) -> None:
         """One run is in: its series and ``partial.json``, or the course's ``results.json`` if it was the last."""
         family, cseed, name, report, series = res
+        self.flown += 1
         d = self.out / course_dir_name(family, cseed)
         d.mkdir(parents=True, exist_ok=True)
         part = self.partial[(family, cseed)]
@@ -434,15 +443,47 @@ class _SuiteRun:
         """Fly the missing runs (:meth:`jobs`); on Ctrl-C a ``KeyboardInterrupt`` saying what is kept."""
         try:
             fan_out(_fly_run, self.jobs(courses, settings), workers, self.arrived, backend=backend)
-        except KeyboardInterrupt as e:
-            finished = [c for c in courses if (c[0], c[1]) in self.reports]
-            runs = sum(len(p["planners"]) for k, p in self.partial.items() if k not in self.reports)
-            raise KeyboardInterrupt(
-                f"interrupted; {len(finished)} of {len(courses)} courses are complete in {self.out}"
-                + (f", plus {runs} planner run(s) of unfinished courses" if runs else "")
-                + " (a restart with the same arguments skips them; suite.json was not written)"
-                + (f"; last course: {e}" if str(e) else "")
-            ) from None
+        except KeyboardInterrupt:
+            # what a restart finds, read back from ``out`` (not what this process meant to write; the
+            # interrupted flight's own message is about a folder it never had)
+            raise KeyboardInterrupt(f"interrupted; {kept_on_disk(self.out, self.key, self.names, courses)}") from None
+
+
+def _runs_on_disk(d: Path, key: dict, names: list) -> tuple[bool, int]:
+    """``(complete, runs)`` of course folder ``d`` as a restart of the suite arguments ``key``
+    with planners ``names`` reads it: complete with every planner, and how many of its
+    (course, planner) runs it keeps (``results.json`` and ``partial.json`` together)."""
+    try:
+        done = _finished(d / "results.json", key)
+    except ValueError:  # unreadable, or of other arguments: nothing of it is kept
+        done = None
+    have = {} if done is None else finished_planners(d, done.get("planners"), names)
+    kept = {**_read_partial(d, key, names)[1], **have}
+    return (done is not None and len(have) == len(names)), len(kept)
+
+
+def kept_on_disk(out, key: dict, names: Sequence[str], courses: Sequence[tuple]) -> str:
+    """What a run into ``out`` of the suite arguments ``key`` (:func:`run_suite`'s ``suite_run``),
+    planners ``names``, keeps of ``courses`` (``(family, seed, difficulty)``), in words, read from
+    the files: the courses complete, then each course folder with only some of its runs
+    (``gates-0, 1 of 3 planner runs kept in OUT/gates-0``; the first three, then how many more)."""
+    out, names = Path(out), list(names)
+    complete, unfinished = 0, []
+    for family, cseed, _ in courses:
+        d = out / course_dir_name(family, cseed)
+        if not d.is_dir():
+            continue
+        whole, runs = _runs_on_disk(d, key, names)
+        complete += whole
+        if not whole:
+            unfinished.append(f"{d.name}, {runs} of {len(names)} planner runs kept in {d}")
+    more = f"; and {len(unfinished) - 3} more unfinished course(s)" if len(unfinished) > 3 else ""
+    return (
+        f"{complete} of {len(courses)} courses are complete in {out}"
+        + ("; unfinished: " + "; ".join(unfinished[:3]) if unfinished else "")
+        + more
+        + " (a restart with the same arguments flies only the missing runs; suite.json was not written)"
+    )
 
 
 def reaggregate(doc: dict) -> dict:
