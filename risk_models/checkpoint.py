@@ -47,7 +47,7 @@ from safetensors.torch import load_file, save_file
 from torch_mppi import validate
 
 from .conformal import Calibrated
-from .files import atomic_write, staged_files
+from .files import atomic_write, errors_named, staged_files
 from .linear import VmaxLinear
 from .mlp import MLPRisk
 from .tube import SpeedTube, TubeMLP
@@ -193,9 +193,11 @@ def save(path, model, metadata: dict | None = None) -> tuple[Path, Path]:
     tensors = {k: v.detach().cpu().contiguous() for k, v in est.tensors().items()}
     st_path, js_path = checkpoint_paths(path)
     with staged_files((st_path, js_path)) as (tmp_st, tmp_js):  # the pair is put in place together
-        save_file(tensors, str(tmp_st), metadata={"format": FORMAT})
+        with errors_named(st_path, tmp_st):  # no space left: the error names the checkpoint, not a temporary
+            save_file(tensors, str(tmp_st), metadata={"format": FORMAT})
         doc = _document(est, kind, offset, alpha, n_cal, scale, bins, tensors, _sha256(tmp_st), metadata)
-        tmp_js.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+        with errors_named(js_path, tmp_js):
+            tmp_js.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
     return st_path, js_path
 
 

@@ -21,6 +21,7 @@ import contextlib
 import errno
 import json
 import os
+import re
 import signal
 import tempfile
 import threading
@@ -47,6 +48,7 @@ __all__ = [
     "lock_output_file",
     "replace_together",
     "staged_files",
+    "errors_named",
 ]
 
 
@@ -188,8 +190,8 @@ def staged_files(paths: Sequence) -> Iterator[list[Path]]:
             os.close(fd)
             tmps.append(Path(tmp))
         yield list(tmps)
-        for tmp in tmps:
-            with open(tmp, "rb+") as f:
+        for tmp, p in zip(tmps, paths):
+            with errors_named(p, tmp), open(tmp, "rb+") as f:
                 os.fsync(f.fileno())
             os.chmod(tmp, FILE_MODE)
         replace_together(list(zip(tmps, paths)))
@@ -202,6 +204,32 @@ def staged_files(paths: Sequence) -> Iterator[list[Path]]:
         for tmp in tmps:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
+
+
+#: how a library written in Rust (safetensors) words an operating system's error
+_OS_ERROR_WORDS = re.compile(r"\(os error (\d+)\)")
+
+
+@contextlib.contextmanager
+def errors_named(path, *aliases) -> Iterator[None]:
+    """Errors of writing ``path`` name ``path``: an ``OSError`` of the block that names no file
+    (a ``write`` or ``fsync`` that found no space left names none) or one of ``aliases`` (the
+    temporary file that stands for ``path``) is raised again naming ``path``; so is an exception
+    of another type whose message carries an operating system's error number as Rust words it
+    (``... (os error 28)``: safetensors' ``SafetensorError``), as the ``OSError`` of that number."""
+    names = {None, *map(os.fspath, aliases)}
+    try:
+        yield
+    except OSError as e:
+        if e.errno is None or e.filename not in names:
+            raise
+        raise type(e)(e.errno, e.strerror, os.fspath(path)) from None
+    except Exception as e:  # noqa: BLE001 - only one worded as an OS error is translated
+        found = _OS_ERROR_WORDS.search(str(e))
+        if found is None:
+            raise
+        code = int(found.group(1))
+        raise OSError(code, os.strerror(code), os.fspath(path)) from None
 
 
 def write_bytes_atomic(path, data: bytes) -> Path:

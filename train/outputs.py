@@ -105,6 +105,17 @@ def _remove_stale(out: Path) -> None:
             shutil.rmtree(d, ignore_errors=True)
 
 
+def _in_out(filename, tmp: Path, out: Path) -> str:
+    """The file of ``out`` that ``filename`` (an error's: a file of the private folder ``tmp``, or
+    none) stands for; ``out`` itself when the error names no file."""
+    if filename is None:
+        return str(out)
+    p = Path(os.fsdecode(filename))
+    if p == tmp:
+        return str(out)
+    return str(out / p.name) if p.parent == tmp else str(p)
+
+
 def write_run(paths: dict, write: Callable[[dict], None]) -> None:
     """Call ``write(staged)`` with ``paths`` moved into a private folder of their ``--out``, then
     move every file it wrote into place together, the metrics JSON last (module doc); on any
@@ -124,6 +135,10 @@ def write_run(paths: dict, write: Callable[[dict], None]) -> None:
         if missing:  # pragma: no cover - a writer bug
             raise RuntimeError(f"train wrote no {', '.join(missing)}")
         replace_together(moves)
+    except OSError as e:  # named by the file of --out, never the private folder (removed below)
+        if e.errno is None:
+            raise
+        raise type(e)(e.errno, e.strerror, _in_out(e.filename, tmp, out)) from None
     finally:
         with contextlib.suppress(OSError):
             shutil.rmtree(tmp)
