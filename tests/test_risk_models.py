@@ -575,3 +575,47 @@ def test_wrong_version_missing_file_and_shape_mismatch(tmp_path, small_mlp):
         load(tmp_path / "nothere")
     with pytest.raises(ValueError, match="reserved"):
         save(tmp_path / "x", small_mlp, {"kind": "mlp"})
+
+
+def test_errors_named_names_the_destination_and_leaves_other_errors_alone(tmp_path):
+    """Hostile pass #134: a write that finds no space names no file (Python's ``write``) or words it
+    (safetensors, '(os error 28)'); :func:`risk_models.files.errors_named` names the destination.
+    An error naming another file, or not an OS error, goes through unchanged."""
+    import errno
+
+    from safetensors import SafetensorError
+
+    from risk_models.files import errors_named
+
+    dest, tmp = tmp_path / "a.json", tmp_path / ".a.json.x.tmp"
+    for raised in (OSError(errno.ENOSPC, "No space left on device"), OSError(errno.ENOSPC, "No space", str(tmp))):
+        with pytest.raises(OSError) as e, errors_named(dest, tmp):
+            raise raised
+        assert (e.value.errno, e.value.filename) == (errno.ENOSPC, str(dest))
+    with pytest.raises(OSError) as e, errors_named(dest, tmp):
+        raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+    assert (e.value.errno, e.value.strerror, e.value.filename) == (errno.ENOSPC, "No space left on device", str(dest))
+    with pytest.raises(FileNotFoundError) as e, errors_named(dest, tmp):
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory", "/elsewhere")
+    assert e.value.filename == "/elsewhere"
+    with pytest.raises(SafetensorError, match="header too large"), errors_named(dest):
+        raise SafetensorError("header too large")
+
+
+def test_save_on_a_full_disk_names_the_checkpoint_file(tmp_path, monkeypatch):
+    """checkpoint.save: no space left while the tensors are written names PATH.safetensors (not a
+    temporary file, and not safetensors' own exception type), and leaves no file behind."""
+    import errno
+
+    from safetensors import SafetensorError
+
+    import risk_models.checkpoint as ckpt
+
+    def save_file(*a, **k):
+        raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+
+    monkeypatch.setattr(ckpt, "save_file", save_file)
+    with pytest.raises(OSError) as e:
+        save(tmp_path / "m", Calibrated(VmaxLinear(0.004, 0.012), 0.001, 0.05, 100), {})
+    assert (e.value.errno, e.value.filename) == (errno.ENOSPC, str(tmp_path / "m.safetensors"))
+    assert list(tmp_path.iterdir()) == []

@@ -469,3 +469,54 @@ def test_a_killed_runs_private_folder_is_removed_by_the_next_run(small, tmp_path
         (d / "testcopter_mlp.json").write_text("{}")
     _quick(small, out)
     assert not dead.exists() and live.is_dir()
+
+
+# ------------------------------------------------------------------ issue 30, hostile pass 2: a full disk
+def _no_space(where: str, monkeypatch) -> str:
+    """Make the run's write of ``where`` find no space left as the machine reports it: safetensors
+    in words (its ``SafetensorError``), Python's ``write`` with no file name, ``savefig`` naming
+    its temporary file; returns the name of the file the error must name."""
+    import errno
+
+    import matplotlib.figure
+    from safetensors import SafetensorError
+
+    import risk_models.checkpoint as ckpt
+
+    if where == "safetensors":
+
+        def save_file(*a, **k):
+            raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+
+        monkeypatch.setattr(ckpt, "save_file", save_file)
+        return "testcopter_mlp.safetensors"
+    if where == "json":
+
+        def write_text(self, *a, **k):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(Path, "write_text", write_text)
+        return "testcopter_mlp.json"
+
+    def savefig(self, fname, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(fname))
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
+    return "testcopter_dh_vs_vmax.png"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("where", ["safetensors", "json", "figure"])
+def test_train_on_a_full_disk_names_the_file_of_out_that_failed(small, tmp_path, monkeypatch, capsys, where):
+    """Hostile pass #134: `risk-mppi train` on a full disk said only 'No space left on device'.
+    Now one line naming the file of --out that could not be written (never the temporary one nor
+    the run's private folder), exit 2, and --out left as it was (here: not made)."""
+    import risk_mppi_cli as cli
+
+    out = tmp_path / "ck"
+    name = _no_space(where, monkeypatch)
+    cmd = ["train", "--data", str(small), "--out", str(out), "--resplits", "0", "--max-epochs", "2"]
+    assert cli.main(cmd) == 2
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert lines == [f"risk-mppi: error: {out / name}: No space left on device"], lines
+    assert not out.exists() or list(out.iterdir()) == []
