@@ -62,6 +62,7 @@ from .options import (
     MAX_VEHICLE_RADIUS_M,
     MAX_WORKERS,
     arg_type,
+    os_error_text,
 )
 
 __all__ = [
@@ -297,9 +298,7 @@ def describe_error(e: BaseException) -> tuple[int, str]:
     if isinstance(e, OSError) and (
         e.filename is not None or isinstance(e, (FileNotFoundError, PermissionError)) or e.errno in WRITE_ERRNOS
     ):
-        if e.filename is None:
-            return EXIT_USAGE, f"risk-mppi: error: {e.strerror or msg}"
-        return EXIT_USAGE, f"risk-mppi: error: {e.filename}: {e.strerror or msg}"
+        return EXIT_USAGE, f"risk-mppi: error: {os_error_text(e)}"
     if isinstance(e, MemoryError):
         return EXIT_INTERNAL, (
             "risk-mppi: error: out of memory"

@@ -4,9 +4,10 @@ open loop (:func:`train.collect.collect`) or closed loop (:func:`train.closed_lo
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-from .options import add_ray_argument
+from .options import add_ray_argument, os_error_text
 
 __all__ = ["add_arguments", "run", "main"]
 
@@ -97,8 +98,11 @@ def run(args: argparse.Namespace) -> int:
                 force=bool(getattr(args, "force", False)),
                 backend=backend,
             )
-    except (ValueError, TypeError, OSError) as e:
+    except (ValueError, TypeError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a full disk, say: the file that failed, and what was kept
+        print(f"{PROG}: error: {os_error_text(e)}{_kept(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; finished shards are kept, rerun the same command to resume", file=sys.stderr)
@@ -138,6 +142,15 @@ def _run_closed_loop(args, noise) -> int:
         f"({meta['n_chain_segments']} chain, {meta['n_planner_segments']} planner)"
     )
     return 0
+
+
+def _kept(e: OSError) -> str:
+    """What a collection that failed writing a shard (``OUT.shards/shard_XXXXX.npz``) kept: its
+    finished shards, which the same command resumes from; nothing to say for another file."""
+    name = e.filename
+    if name is None or not os.path.dirname(os.fsdecode(name)).endswith(".shards"):
+        return ""
+    return " (the finished shards are kept: free some space and rerun the same command to resume)"
 
 
 class _OneLineParser(argparse.ArgumentParser):

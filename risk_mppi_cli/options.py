@@ -1,5 +1,6 @@
 """What the subcommands' flags share: argparse ``type`` checks with one-line messages, the upper
-bounds of the numeric flags, name lists checked against the library's choices, ``--ray``."""
+bounds of the numeric flags, name lists checked against the library's choices, ``--ray``; and
+how an ``OSError`` reads in their one-line errors (:func:`os_error_text`)."""
 
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ __all__ = [
     "seed",
     "workers",
     "add_ray_argument",
+    "os_error_text",
     "RAY_HELP",
     "MAX_LAPS",
     "MAX_SEED",
@@ -31,6 +33,14 @@ __all__ = [
     "MAX_NOISE_SCALE",
     "MAX_VEHICLE_RADIUS_M",
 ]
+
+
+def os_error_text(e: OSError) -> str:
+    """An ``OSError`` as the one-line errors of every subcommand write it: ``FILE: reason``
+    (``No space left on device``, not Python's ``[Errno 28] ...: 'FILE'``), the reason alone when
+    it names no file."""
+    reason = e.strerror or " ".join(str(e).split())
+    return reason if e.filename is None else f"{e.filename}: {reason}"
 
 
 def arg_type(convert, ok, expected: str):

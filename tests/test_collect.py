@@ -4,6 +4,7 @@ resume, validation, and the paper's speed dependence on a small sample."""
 import hashlib
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -245,3 +246,44 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert e.value.code == 2 and err.count("\n") == 1 and "--trajectories" in err
     assert collect_cli.main(["--out", str(tmp_path / "d.txt"), "--trajectories", "4", "--seed", "0"]) == 2
     assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_cli_a_full_disk_is_one_line_naming_the_shard_and_what_was_kept(tmp_path, monkeypatch, capsys):
+    """Hostile pass #135/#141: a shard write that found no space printed Python's raw
+    '[Errno 28] No space left on device: '...''; now the form of every command (FILE: reason),
+    saying that the finished shards are kept for a rerun; exit 2."""
+    import errno
+
+    from risk_models.files import atomic_write
+    from train.shards import shard_name
+
+    def no_space(tmp):
+        raise OSError(errno.ENOSPC, "No space left on device")  # as a write reports it: no file name
+
+    def fan_out(shards_dir, jobs, workers, on_done, fn, backend=None):
+        atomic_write(Path(shards_dir) / shard_name(0), no_space)
+
+    monkeypatch.setattr(tc, "fan_out_shards", fan_out)
+    out = tmp_path / "c.npz"
+    assert collect_cli.main(["--out", str(out), "--trajectories", "4", "--seed", "0", "--no-progress"]) == 2
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert lines == [
+        f"risk-mppi collect: error: {out}.shards/shard_00000.npz: No space left on device (the finished shards "
+        "are kept: free some space and rerun the same command to resume)"
+    ], lines
+
+
+def test_cli_an_os_error_outside_the_shards_names_its_file_without_a_resume_hint(tmp_path, monkeypatch, capsys):
+    """An OSError of another file (here the odometry noise table, unreadable) reads FILE: reason,
+    and promises no shards."""
+    import errno
+
+    from sim.sensors import OdometryNoise
+
+    def unreadable(name):
+        raise PermissionError(errno.EACCES, "Permission denied", "/etc/noise.toml")
+
+    monkeypatch.setattr(OdometryNoise, "from_toml", staticmethod(unreadable))
+    args = ["--out", str(tmp_path / "c.npz"), "--trajectories", "4", "--seed", "0", "--noise", "x"]
+    assert collect_cli.main(args) == 2
+    assert capsys.readouterr().err == "risk-mppi collect: error: /etc/noise.toml: Permission denied\n"
