@@ -520,3 +520,82 @@ def test_train_on_a_full_disk_names_the_file_of_out_that_failed(small, tmp_path,
     lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
     assert lines == [f"risk-mppi: error: {out / name}: No space left on device"], lines
     assert not out.exists() or list(out.iterdir()) == []
+
+
+# ------------------------------------------------------------------ issue 30, hostile pass 2: rescale
+def closed_loop_like(path, M: int, seed: int):
+    """A small closed-loop collection (schema 4, every segment a planner flight's, 3 segments a
+    flight) built from :func:`synthetic_dataset`'s trajectories: what `python -m train.rescale` reads."""
+    from train.closed_loop import CLOSED_LOOP_SCHEMA
+
+    z = dict(np.load(synthetic_dataset(path, M, seed)))
+    rng = np.random.default_rng(seed)
+    meta = {"vehicle": "testcopter", "seed": seed, "source": "closed_loop", "schema_version": CLOSED_LOOP_SCHEMA}
+    np.savez(
+        path,
+        coefficients=z["coefficients"],
+        T=z["T"],
+        d_window_directed=z["d_window_directed"],
+        group=np.arange(M) // 3,
+        plan_inputs=rng.normal(0, 0.01, (M, 7)),
+        source=np.ones(M, dtype=np.int64),
+        flown_t=np.tile(np.linspace(0, 1, 5), (M, 1)),
+        d_window_t=np.tile(z["d_window_directed"][:, None], (1, 5)),
+        metadata=np.array(json.dumps(meta)),
+    )
+    return path
+
+
+BASE = "checkpoints/crazyflie2_mlp_paper"
+
+
+def test_rescale_pools_its_data_files_as_train_does(tmp_path):
+    """Hostile pass #167: `python -m train.rescale --data` judged each file on its own ('a.npz: too
+    small dataset (M = 24 < 50)') where train pools them; now three files of 45 segments are one
+    set of 135 (flights kept apart), and the record names them all."""
+    from train.rescale import rescale
+
+    paths = [closed_loop_like(tmp_path / f"cl{i}.npz", 45, 10 + i) for i in range(3)]
+    rec = rescale(paths, BASE, tmp_path / "rs")
+    assert rec["dataset"] == ",".join(map(str, paths))
+    assert rec["n_calibration"] + rec["n_test"] >= 20 and rec["factor"] > 0
+    assert risk_models.load(tmp_path / "rs").scale == pytest.approx(rec["factor"])
+
+
+def test_rescale_judges_the_size_of_its_files_together_and_names_a_file_of_another_kind(dataset, tmp_path):
+    """Too small together: the message says so and how to add data; a file that is no closed-loop
+    collection is named itself (not the joined paths), and nothing is written."""
+    from train.rescale import rescale
+
+    a, b = (closed_loop_like(tmp_path / f"cl{i}.npz", 20, 20 + i) for i in range(2))
+    out = tmp_path / "r" / "rs"
+    with pytest.raises(ValueError, match=r"too small dataset \(M = 40 < 50 segments in the 2 files together; .*--data"):
+        rescale([a, b], BASE, out)
+    with pytest.raises(ValueError, match=r"datasets of different kinds"):
+        rescale([a, dataset], BASE, out)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(dataset))}: a dataset, not a closed-loop collection"):
+        rescale([dataset], BASE, out)
+    assert not out.parent.exists()
+
+
+def test_rescale_checks_its_arguments_before_reading_any_data(tmp_path, capsys):
+    """Hostile pass #169: `--alpha 2` was refused only after the data was read (and here, a missing
+    file, it was not reached at all); the flags, then --base, are checked first, each named."""
+    from risk_mppi_cli.rescale import main
+    from train.rescale import rescale
+
+    missing = str(tmp_path / "absent.npz")
+    for flags, named in (
+        (["--alpha", "2"], "--alpha must be in (0, 1), got 2.0"),
+        (["--alpha", "nan"], "--alpha"),
+        (["--seed", "-1"], "--seed must be an integer >= 0"),
+        (["--base", str(tmp_path / "nope")], str(tmp_path / "nope")),
+    ):
+        assert main(["--data", missing, "--out", str(tmp_path / "rs"), *flags]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and named in err and "absent.npz" not in err, err
+    with pytest.raises(ValueError, match=r"alpha must be in \(0, 1\)"):
+        rescale([missing], BASE, tmp_path / "rs", alpha=1.0)
+    assert main(["--data", missing, "--out", str(tmp_path / "rs")]) == 2
+    assert "absent.npz" in capsys.readouterr().err  # the data is read once the arguments are fine
+    assert not (tmp_path / "rs.json").exists()

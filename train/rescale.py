@@ -24,22 +24,21 @@ from risk_models.fit import dataset_hash, predict, split_by_group
 from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
-__all__ = ["rescale"]
+__all__ = ["rescale", "pooled", "checked_alpha"]
 
 
 def rescale(data_path, base, out, alpha: float = 0.05, seed: int = 0) -> dict:
     """Fit and write the rescaled checkpoint; returns its record (factor, coverage on the test
-    flights, mean bounds)."""
-    from train.risk import REQUIRED_CLOSED_LOOP, concatenate, load_dataset
+    flights, mean bounds). ``alpha``, ``seed`` and the base model are checked before any data is
+    read; the files of ``data_path`` are put together as ``risk-mppi train`` puts them
+    (:func:`pooled`)."""
+    from train.risk import REQUIRED_CLOSED_LOOP
 
-    paths = list(data_path) if isinstance(data_path, (list, tuple)) else [data_path]
-    data = concatenate([load_dataset(p) for p in paths], paths)
-    data_path = ",".join(str(p) for p in paths)
-    if data["metadata"].get("source") != "closed_loop":
-        raise ValueError(f"{data_path}: not a closed-loop collection (risk-mppi collect --closed-loop)")
-    alpha = validate.number(alpha, "alpha")
+    alpha = checked_alpha(alpha, "alpha")
+    seed = validate.integer(seed, "seed", min=0, max=2**32 - 1)
     model = risk_models.load(base)
     inner = model.estimator
+    data, data_path = pooled(data_path)
     _, cal, te = split_by_group(data["group"], (0.6, 0.2, 0.2), seed)
     planner = data["source"] == 1
     cal, te = cal[planner[cal]], te[planner[te]]
@@ -64,6 +63,44 @@ def rescale(data_path, base, out, alpha: float = 0.05, seed: int = 0) -> dict:
     }
     save(out, scaled, {"label": "window_directed", "rescaled": record})
     return record
+
+
+def checked_alpha(alpha, name: str = "alpha") -> float:
+    """The miscoverage level: a number in (0, 1) (ValueError naming ``name``, as train's)."""
+    if not 0 < validate.number(alpha, name) < 1:
+        validate.fail(name, "in (0, 1)", alpha)
+    return float(alpha)
+
+
+def pooled(data_path) -> tuple[dict, str]:
+    """The closed-loop collections of ``data_path`` (one path or several) as one training set,
+    exactly as ``risk-mppi train`` pools them (:func:`train.risk.concatenate`: a file given twice,
+    copies or files that share a flight are refused, :mod:`train.sources`), and the path(s) as one
+    string. Each file must be a closed-loop collection (its name in the error otherwise); the size
+    limit (:data:`train.limits.MIN_TRAJECTORIES` segments) is that of the files together."""
+    from train.limits import MIN_TRAJECTORIES
+    from train.risk import concatenate, load_dataset
+
+    paths = list(data_path) if isinstance(data_path, (list, tuple)) else [data_path]
+    datasets = [load_dataset(p, min_trajectories=1) for p in paths]  # the size: of the files together
+    data = concatenate(datasets, paths)
+    for d, p in zip(datasets, paths):
+        source = d["metadata"].get("source")
+        if source != "closed_loop":
+            kind = f"a {source!r} dataset" if isinstance(source, str) and source else "a dataset"
+            raise ValueError(
+                f"{p}: {kind}, not a closed-loop collection: the rescaled baseline is calibrated on the planner's "
+                f"flights of one (risk-mppi collect --closed-loop)"
+            )
+    name = ",".join(str(p) for p in paths)
+    M = len(data["group"])
+    if M < MIN_TRAJECTORIES:
+        together = f" in the {len(paths)} files together" if len(paths) > 1 else ""
+        raise ValueError(
+            f"{name}: too small dataset (M = {M} < {MIN_TRAJECTORIES} segments{together}; collect more flights, "
+            f"or add another collection: --data a.npz b.npz)"
+        )
+    return data, name
 
 
 if __name__ == "__main__":  # the command line lives in risk_mppi_cli
