@@ -46,6 +46,19 @@ def run(args) -> int:
 
 
 def _train(args) -> int:
+    """:func:`_checked_train`; a Ctrl-C (or SIGTERM) says what was kept (``--out`` as it was,
+    unless it came as the run's files were put in place: :class:`train.outputs.TrainInterrupted`)."""
+    from train.outputs import TrainInterrupted, interrupted_message
+
+    try:
+        return _checked_train(args)
+    except TrainInterrupted:
+        raise
+    except KeyboardInterrupt:
+        raise TrainInterrupted(interrupted_message(args.out)) from None
+
+
+def _checked_train(args) -> int:
     from torch_mppi import validate
     from train.risk import LABEL_CHOICES, train
 
@@ -84,3 +97,6 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as e:  # bad input: one line, exit 2 (as risk-mppi train)
         print(f"{ap.prog}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:  # Ctrl-C: what was kept (as risk-mppi train)
+        print(f"{ap.prog}: {e}", file=sys.stderr)
+        return 130

@@ -599,3 +599,83 @@ def test_rescale_checks_its_arguments_before_reading_any_data(tmp_path, capsys):
     assert main(["--data", missing, "--out", str(tmp_path / "rs")]) == 2
     assert "absent.npz" in capsys.readouterr().err  # the data is read once the arguments are fine
     assert not (tmp_path / "rs.json").exists()
+
+
+# ------------------------------------------------------------------ issue 30, hostile pass 2: SIGTERM, Ctrl-C
+def _train_cli(small, out) -> list[str]:
+    return ["train", "--data", str(small), "--out", str(out), "--resplits", "0", "--max-epochs", "2"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C"])
+def test_an_interrupted_train_says_nothing_was_written_and_leaves_out_as_it_was(
+    small, tmp_path, monkeypatch, capsys, how
+):
+    """Hostile pass #208: SIGTERM during train printed only 'risk-mppi: SIGTERM: interrupted'. Now,
+    as Ctrl-C, one line saying what was kept -- nothing: --out as it was, an earlier run's files
+    byte for byte -- exit 143 (SIGTERM) or 130 (Ctrl-C); the handler is restored."""
+    import os
+    import signal
+
+    import risk_mppi_cli as cli
+    import train.risk as risk
+
+    out = tmp_path / "ck"
+    _quick(small, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real = risk._fit
+
+    def interrupted(*a, **k):
+        if how == "SIGTERM":
+            os.kill(os.getpid(), signal.SIGTERM)  # the CLI's handler raises KeyboardInterrupt here
+        else:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(risk, "_fit", interrupted)
+    handler = signal.getsignal(signal.SIGTERM)
+    code = cli.main([*_train_cli(small, out), "--force", "--seed", "1"])
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    prefix = "risk-mppi: SIGTERM: " if how == "SIGTERM" else "risk-mppi: "
+    assert (code, lines) == (
+        143 if how == "SIGTERM" else 130,
+        [
+            f"{prefix}interrupted; nothing was written: --out {str(out)!r} is left as it was (an earlier run's "
+            "files too); rerun the same command to train again"
+        ],
+    )
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert signal.getsignal(signal.SIGTERM) == handler
+
+
+@pytest.mark.slow
+def test_a_sigterm_as_the_files_are_put_in_place_says_the_run_was_written(small, tmp_path, monkeypatch, capsys):
+    """A SIGTERM held back while the run's files are moved into place is delivered once the last
+    one is there: the message says the run is written (not 'nothing was written'), exit 143."""
+    import os
+    import signal
+
+    import risk_mppi_cli as cli
+    from risk_models import files
+
+    out = tmp_path / "ck"
+    real = files.os.replace
+    calls = []
+
+    def replace(a, b):
+        if Path(b).parent == out:  # the run's files, out of its private folder
+            calls.append(b)
+            if len(calls) == 1:
+                os.kill(os.getpid(), signal.SIGTERM)
+        real(a, b)
+
+    monkeypatch.setattr(files.os, "replace", replace)
+    code = cli.main(_train_cli(small, out))
+    assert len(calls) == 6  # the signal came after the first of them
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert code == 143 and lines == [
+        f"risk-mppi: SIGTERM: interrupted once the run was written: its files are all in place in {str(out)!r} "
+        "(testcopter_metrics.json last); nothing to rerun"
+    ], lines
+    m = json.loads((out / "testcopter_metrics.json").read_text())
+    assert risk_models.read_metadata(out / "testcopter_mlp")["train_run"]["id"] == m["run_id"]

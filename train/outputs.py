@@ -30,7 +30,16 @@ from risk_models.checkpoint import checkpoint_paths
 from risk_models.files import pid_alive, replace_together, to_json
 from train.tube import TUBE_MODELS
 
-__all__ = ["output_paths", "check_overwrite", "run_id", "command", "write_run", "STAGING"]
+__all__ = [
+    "output_paths",
+    "check_overwrite",
+    "run_id",
+    "command",
+    "write_run",
+    "STAGING",
+    "TrainInterrupted",
+    "interrupted_message",
+]
 
 #: the private folder of a run in ``--out``: ``.train-<pid>.<random>.tmp``
 STAGING = (".train-", ".tmp")
@@ -97,6 +106,18 @@ def command(paths_in: list, out, seed: int, label: str, **options) -> str:
     return shlex.join(parts)
 
 
+class TrainInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) during a ``train`` run; its message says truthfully what was kept."""
+
+
+def interrupted_message(out) -> str:
+    """What a run interrupted before its files were moved into place keeps: nothing (module doc)."""
+    return (
+        f"interrupted; nothing was written: --out {str(out)!r} is left as it was (an earlier run's files "
+        f"too); rerun the same command to train again"
+    )
+
+
 def _remove_stale(out: Path) -> None:
     """The private folders of runs into ``out`` whose process is gone (killed outright)."""
     for d in out.glob(f"{STAGING[0]}*{STAGING[1]}"):
@@ -134,7 +155,15 @@ def write_run(paths: dict, write: Callable[[dict], None]) -> None:
         missing = [src.name for src, _ in moves if not src.is_file()]
         if missing:  # pragma: no cover - a writer bug
             raise RuntimeError(f"train wrote no {', '.join(missing)}")
-        replace_together(moves)
+        try:
+            replace_together(moves)
+        except KeyboardInterrupt:  # held back until the set was in place (replace_together)
+            if any(src.exists() for src, _ in moves):
+                raise
+            raise TrainInterrupted(
+                f"interrupted once the run was written: its files are all in place in {str(out)!r} "
+                f"({paths['metrics'].name} last); nothing to rerun"
+            ) from None
     except OSError as e:  # named by the file of --out, never the private folder (removed below)
         if e.errno is None:
             raise
