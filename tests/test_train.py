@@ -616,6 +616,7 @@ def test_an_interrupted_train_says_nothing_was_written_and_leaves_out_as_it_was(
     byte for byte -- exit 143 (SIGTERM) or 130 (Ctrl-C); the handler is restored."""
     import os
     import signal
+    import time
 
     import risk_mppi_cli as cli
     import train.risk as risk
@@ -623,14 +624,12 @@ def test_an_interrupted_train_says_nothing_was_written_and_leaves_out_as_it_was(
     out = tmp_path / "ck"
     _quick(small, out)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    real = risk._fit
 
-    def interrupted(*a, **k):
+    def interrupted(*a, **k):  # in place of the fitting
         if how == "SIGTERM":
             os.kill(os.getpid(), signal.SIGTERM)  # the CLI's handler raises KeyboardInterrupt here
-        else:
-            raise KeyboardInterrupt
-        return real(*a, **k)
+            time.sleep(5)
+        raise KeyboardInterrupt
 
     monkeypatch.setattr(risk, "_fit", interrupted)
     handler = signal.getsignal(signal.SIGTERM)
