@@ -469,3 +469,212 @@ def test_a_killed_runs_private_folder_is_removed_by_the_next_run(small, tmp_path
         (d / "testcopter_mlp.json").write_text("{}")
     _quick(small, out)
     assert not dead.exists() and live.is_dir()
+
+
+# ------------------------------------------------------------------ issue 30, hostile pass 2: a full disk
+def _no_space(where: str, monkeypatch) -> str:
+    """Make the run's write of ``where`` find no space left as the machine reports it: safetensors
+    in words (its ``SafetensorError``), Python's ``write`` with no file name, ``savefig`` naming
+    its temporary file; returns the name of the file the error must name."""
+    import errno
+
+    import matplotlib.figure
+    from safetensors import SafetensorError
+
+    import risk_models.checkpoint as ckpt
+
+    if where == "safetensors":
+
+        def save_file(*a, **k):
+            raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+
+        monkeypatch.setattr(ckpt, "save_file", save_file)
+        return "testcopter_mlp.safetensors"
+    if where == "json":
+
+        def write_text(self, *a, **k):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(Path, "write_text", write_text)
+        return "testcopter_mlp.json"
+
+    def savefig(self, fname, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(fname))
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
+    return "testcopter_dh_vs_vmax.png"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("where", ["safetensors", "json", "figure"])
+def test_train_on_a_full_disk_names_the_file_of_out_that_failed(small, tmp_path, monkeypatch, capsys, where):
+    """Hostile pass #134: `risk-mppi train` on a full disk said only 'No space left on device'.
+    Now one line naming the file of --out that could not be written (never the temporary one nor
+    the run's private folder), exit 2, and --out left as it was (here: not made)."""
+    import risk_mppi_cli as cli
+
+    out = tmp_path / "ck"
+    name = _no_space(where, monkeypatch)
+    cmd = ["train", "--data", str(small), "--out", str(out), "--resplits", "0", "--max-epochs", "2"]
+    assert cli.main(cmd) == 2
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert lines == [f"risk-mppi: error: {out / name}: No space left on device"], lines
+    assert not out.exists() or list(out.iterdir()) == []
+
+
+# ------------------------------------------------------------------ issue 30, hostile pass 2: rescale
+def closed_loop_like(path, M: int, seed: int):
+    """A small closed-loop collection (schema 4, every segment a planner flight's, 3 segments a
+    flight) built from :func:`synthetic_dataset`'s trajectories: what `python -m train.rescale` reads."""
+    from train.closed_loop import CLOSED_LOOP_SCHEMA
+
+    z = dict(np.load(synthetic_dataset(path, M, seed)))
+    rng = np.random.default_rng(seed)
+    meta = {"vehicle": "testcopter", "seed": seed, "source": "closed_loop", "schema_version": CLOSED_LOOP_SCHEMA}
+    np.savez(
+        path,
+        coefficients=z["coefficients"],
+        T=z["T"],
+        d_window_directed=z["d_window_directed"],
+        group=np.arange(M) // 3,
+        plan_inputs=rng.normal(0, 0.01, (M, 7)),
+        source=np.ones(M, dtype=np.int64),
+        flown_t=np.tile(np.linspace(0, 1, 5), (M, 1)),
+        d_window_t=np.tile(z["d_window_directed"][:, None], (1, 5)),
+        metadata=np.array(json.dumps(meta)),
+    )
+    return path
+
+
+BASE = "checkpoints/crazyflie2_mlp_paper"
+
+
+def test_rescale_pools_its_data_files_as_train_does(tmp_path):
+    """Hostile pass #167: `python -m train.rescale --data` judged each file on its own ('a.npz: too
+    small dataset (M = 24 < 50)') where train pools them; now three files of 45 segments are one
+    set of 135 (flights kept apart), and the record names them all."""
+    from train.rescale import rescale
+
+    paths = [closed_loop_like(tmp_path / f"cl{i}.npz", 45, 10 + i) for i in range(3)]
+    rec = rescale(paths, BASE, tmp_path / "rs")
+    assert rec["dataset"] == ",".join(map(str, paths))
+    assert rec["n_calibration"] + rec["n_test"] >= 20 and rec["factor"] > 0
+    assert risk_models.load(tmp_path / "rs").scale == pytest.approx(rec["factor"])
+
+
+def test_rescale_judges_the_size_of_its_files_together_and_names_a_file_of_another_kind(dataset, tmp_path):
+    """Too small together: the message says so and how to add data; a file that is no closed-loop
+    collection is named itself (not the joined paths), and nothing is written."""
+    from train.rescale import rescale
+
+    a, b = (closed_loop_like(tmp_path / f"cl{i}.npz", 20, 20 + i) for i in range(2))
+    out = tmp_path / "r" / "rs"
+    with pytest.raises(ValueError, match=r"too small dataset \(M = 40 < 50 segments in the 2 files together; .*--data"):
+        rescale([a, b], BASE, out)
+    with pytest.raises(ValueError, match=r"datasets of different kinds"):
+        rescale([a, dataset], BASE, out)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(dataset))}: a dataset, not a closed-loop collection"):
+        rescale([dataset], BASE, out)
+    assert not out.parent.exists()
+
+
+def test_rescale_checks_its_arguments_before_reading_any_data(tmp_path, capsys):
+    """Hostile pass #169: `--alpha 2` was refused only after the data was read (and here, a missing
+    file, it was not reached at all); the flags, then --base, are checked first, each named."""
+    from risk_mppi_cli.rescale import main
+    from train.rescale import rescale
+
+    missing = str(tmp_path / "absent.npz")
+    for flags, named in (
+        (["--alpha", "2"], "--alpha must be in (0, 1), got 2.0"),
+        (["--alpha", "nan"], "--alpha"),
+        (["--seed", "-1"], "--seed must be an integer >= 0"),
+        (["--base", str(tmp_path / "nope")], str(tmp_path / "nope")),
+    ):
+        assert main(["--data", missing, "--out", str(tmp_path / "rs"), *flags]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and named in err and "absent.npz" not in err, err
+    with pytest.raises(ValueError, match=r"alpha must be in \(0, 1\)"):
+        rescale([missing], BASE, tmp_path / "rs", alpha=1.0)
+    assert main(["--data", missing, "--out", str(tmp_path / "rs")]) == 2
+    assert "absent.npz" in capsys.readouterr().err  # the data is read once the arguments are fine
+    assert not (tmp_path / "rs.json").exists()
+
+
+# ------------------------------------------------------------------ issue 30, hostile pass 2: SIGTERM, Ctrl-C
+def _train_cli(small, out) -> list[str]:
+    return ["train", "--data", str(small), "--out", str(out), "--resplits", "0", "--max-epochs", "2"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C"])
+def test_an_interrupted_train_says_nothing_was_written_and_leaves_out_as_it_was(
+    small, tmp_path, monkeypatch, capsys, how
+):
+    """Hostile pass #208: SIGTERM during train printed only 'risk-mppi: SIGTERM: interrupted'. Now,
+    as Ctrl-C, one line saying what was kept -- nothing: --out as it was, an earlier run's files
+    byte for byte -- exit 143 (SIGTERM) or 130 (Ctrl-C); the handler is restored."""
+    import os
+    import signal
+    import time
+
+    import risk_mppi_cli as cli
+    import train.risk as risk
+
+    out = tmp_path / "ck"
+    _quick(small, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def interrupted(*a, **k):  # in place of the fitting
+        if how == "SIGTERM":
+            os.kill(os.getpid(), signal.SIGTERM)  # the CLI's handler raises KeyboardInterrupt here
+            time.sleep(5)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(risk, "_fit", interrupted)
+    handler = signal.getsignal(signal.SIGTERM)
+    code = cli.main([*_train_cli(small, out), "--force", "--seed", "1"])
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    prefix = "risk-mppi: SIGTERM: " if how == "SIGTERM" else "risk-mppi: "
+    assert (code, lines) == (
+        143 if how == "SIGTERM" else 130,
+        [
+            f"{prefix}interrupted; nothing was written: --out {str(out)!r} is left as it was (an earlier run's "
+            "files too); rerun the same command to train again"
+        ],
+    )
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert signal.getsignal(signal.SIGTERM) == handler
+
+
+@pytest.mark.slow
+def test_a_sigterm_as_the_files_are_put_in_place_says_the_run_was_written(small, tmp_path, monkeypatch, capsys):
+    """A SIGTERM held back while the run's files are moved into place is delivered once the last
+    one is there: the message says the run is written (not 'nothing was written'), exit 143."""
+    import os
+    import signal
+
+    import risk_mppi_cli as cli
+    from risk_models import files
+
+    out = tmp_path / "ck"
+    real = files.os.replace
+    calls = []
+
+    def replace(a, b):
+        if Path(b).parent == out:  # the run's files, out of its private folder
+            calls.append(b)
+            if len(calls) == 1:
+                os.kill(os.getpid(), signal.SIGTERM)
+        real(a, b)
+
+    monkeypatch.setattr(files.os, "replace", replace)
+    code = cli.main(_train_cli(small, out))
+    assert len(calls) == 6  # the signal came after the first of them
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert code == 143 and lines == [
+        f"risk-mppi: SIGTERM: interrupted once the run was written: its files are all in place in {str(out)!r} "
+        "(testcopter_metrics.json last); nothing to rerun"
+    ], lines
+    m = json.loads((out / "testcopter_metrics.json").read_text())
+    assert risk_models.read_metadata(out / "testcopter_mlp")["train_run"]["id"] == m["run_id"]

@@ -30,7 +30,16 @@ from risk_models.checkpoint import checkpoint_paths
 from risk_models.files import pid_alive, replace_together, to_json
 from train.tube import TUBE_MODELS
 
-__all__ = ["output_paths", "check_overwrite", "run_id", "command", "write_run", "STAGING"]
+__all__ = [
+    "output_paths",
+    "check_overwrite",
+    "run_id",
+    "command",
+    "write_run",
+    "STAGING",
+    "TrainInterrupted",
+    "interrupted_message",
+]
 
 #: the private folder of a run in ``--out``: ``.train-<pid>.<random>.tmp``
 STAGING = (".train-", ".tmp")
@@ -97,12 +106,35 @@ def command(paths_in: list, out, seed: int, label: str, **options) -> str:
     return shlex.join(parts)
 
 
+class TrainInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) during a ``train`` run; its message says truthfully what was kept."""
+
+
+def interrupted_message(out) -> str:
+    """What a run interrupted before its files were moved into place keeps: nothing (module doc)."""
+    return (
+        f"interrupted; nothing was written: --out {str(out)!r} is left as it was (an earlier run's files "
+        f"too); rerun the same command to train again"
+    )
+
+
 def _remove_stale(out: Path) -> None:
     """The private folders of runs into ``out`` whose process is gone (killed outright)."""
     for d in out.glob(f"{STAGING[0]}*{STAGING[1]}"):
         pid = d.name[len(STAGING[0]) :].split(".", 1)[0]
         if d.is_dir() and pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(d, ignore_errors=True)
+
+
+def _in_out(filename, tmp: Path, out: Path) -> str:
+    """The file of ``out`` that ``filename`` (an error's: a file of the private folder ``tmp``, or
+    none) stands for; ``out`` itself when the error names no file."""
+    if filename is None:
+        return str(out)
+    p = Path(os.fsdecode(filename))
+    if p == tmp:
+        return str(out)
+    return str(out / p.name) if p.parent == tmp else str(p)
 
 
 def write_run(paths: dict, write: Callable[[dict], None]) -> None:
@@ -123,7 +155,19 @@ def write_run(paths: dict, write: Callable[[dict], None]) -> None:
         missing = [src.name for src, _ in moves if not src.is_file()]
         if missing:  # pragma: no cover - a writer bug
             raise RuntimeError(f"train wrote no {', '.join(missing)}")
-        replace_together(moves)
+        try:
+            replace_together(moves)
+        except KeyboardInterrupt:  # held back until the set was in place (replace_together)
+            if any(src.exists() for src, _ in moves):
+                raise
+            raise TrainInterrupted(
+                f"interrupted once the run was written: its files are all in place in {str(out)!r} "
+                f"({paths['metrics'].name} last); nothing to rerun"
+            ) from None
+    except OSError as e:  # named by the file of --out, never the private folder (removed below)
+        if e.errno is None:
+            raise
+        raise type(e)(e.errno, e.strerror, _in_out(e.filename, tmp, out)) from None
     finally:
         with contextlib.suppress(OSError):
             shutil.rmtree(tmp)

@@ -320,11 +320,12 @@ def run_suite(
     planner preset. ``on_course(family, seed, report, skipped)`` is called per course when it is
     complete (``skipped``: it was already complete in ``out``). Tasks are fanned out to ``workers``
     processes or a :mod:`sim.loop.backends` ``backend`` (:func:`~sim.loop.backends.fan_out`); the
-    workers return their results and this process writes every file: each run's series and ``partial.json`` as it arrives, the
-    course's ``results.json`` when its last planner is in. ``lockstep`` (default True): the
-    planners a course lacks go to a task together (at most ``batch`` per task) and fly there in
-    one simulator batch (:func:`sim.loop.lockstep.run_flights`; the same results and files as
-    ``lockstep=False``, one task per (course, planner) run, timing fields aside)."""
+    workers return their results and this process writes every file: each run's series and
+    ``partial.json`` as it arrives, the course's ``results.json`` when its last planner is in.
+    ``lockstep`` (default True): the planners a course lacks go to a task together (at most
+    ``batch`` per task) and fly there in one simulator batch (:func:`sim.loop.lockstep.run_flights`;
+    the same results and files as ``lockstep=False``, one task per (course, planner) run, timing
+    fields aside)."""
     names = planner_names(planners)
     lockstep = validate.boolean(lockstep, "lockstep")
     batch = validate.integer(batch, "batch", min=1, max=MAX_BATCH)
