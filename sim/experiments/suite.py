@@ -312,9 +312,8 @@ def run_suite(
     batch: int = DEFAULT_BATCH,
 ) -> dict:
     """Fly ``planners`` on every course of suite ``split`` (see the module doc); returns the
-    ``suite.json`` document, plus ``"this_run"`` (not written: what this call did, where
-    ``added_planners`` is the suite's history): ``flown``, how many (course, planner) runs it flew,
-    and ``added``, the planners it put into courses that were complete without them. ``laps`` and
+    ``suite.json`` document plus ``"this_run"`` (not written): ``flown``, the (course, planner) runs
+    this call flew, and ``added``, the planners it put into courses complete without them. ``laps`` and
     ``replan_period`` (when not ``None``) replace the fields of ``loop`` of the same names
     (:func:`sim.experiments.spec.loop_config`); ``config`` (default ``PlannerConfig()``) is the
     planner preset. ``on_course(family, seed, report, skipped)`` is called per course when it is
