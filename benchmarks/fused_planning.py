@@ -86,13 +86,14 @@ def compare(course, planner, F: int, draws: int) -> dict:
     fl = flights(course, planner, F, draws, seed0=100 * F)
     N = planner.config.N
     worst = {"bitwise": True, "max_abs": 0.0, "max_rel": 0.0, "n_diff": 0}
-    first_op = None
+    first_op, rows = None, set()
     for k in range(draws):
         W = torch.cat([w[k] for _, w in fl])
         for f, (cost, w) in enumerate(fl):
             alone = cost(w[k]).clone()
             fused = cost(W)[f * N : (f + 1) * N].clone()
             d = diff(fused, alone)
+            rows.update((fused != alone).nonzero().flatten().tolist())
             worst = {
                 "bitwise": worst["bitwise"] and d["bitwise"],
                 "max_abs": max(worst["max_abs"], d["max_abs"]),
@@ -105,7 +106,15 @@ def compare(course, planner, F: int, draws: int) -> dict:
                     if not diff(sf[name][f * N : (f + 1) * N], sa[name])["bitwise"]:
                         first_op = name
                         break
-    return {"planner": planner_name(planner), "F": F, "N": N, "draws": draws, **worst, "first_differing_op": first_op}
+    return {
+        "planner": planner_name(planner),
+        "F": F,
+        "N": N,
+        "draws": draws,
+        **worst,
+        "first_differing_op": first_op,
+        "differing_sample_indices": sorted(rows),
+    }
 
 
 def update_check(F: int, N: int, P: int, temperature: float, seed: int) -> dict:
@@ -120,6 +129,19 @@ def update_check(F: int, N: int, P: int, temperature: float, seed: int) -> dict:
     w_same = all(torch.equal(wf[f], torch.softmax(S[f] * inv_lam, dim=0)) for f in range(F))
     u_alone = torch.stack([torch.softmax(S[f] * inv_lam, dim=0) @ eps[f] for f in range(F)])
     return {"F": F, "softmax_bitwise": w_same, "update_bmm": diff(uf, u_alone)}
+
+
+def gemm_check(F: int, N: int, k: int, H: int, seed: int) -> dict:
+    """``addmm(b, A, B)`` of ``A (F*N, k)`` against each ``(N, k)`` block alone: the rows (index
+    within a block) whose results differ bitwise (the MLP's layers are such products)."""
+    g = torch.Generator().manual_seed(seed)
+    A, B, b = torch.randn(F * N, k, generator=g), torch.randn(k, H, generator=g), torch.randn(H, generator=g)
+    big = torch.addmm(b, A, B)
+    rows: set[int] = set()
+    for f in range(F):
+        alone = torch.addmm(b, A[f * N : (f + 1) * N], B)
+        rows.update((alone != big[f * N : (f + 1) * N]).any(1).nonzero().flatten().tolist())
+    return {"F": F, "N": N, "k": k, "H": H, "bitwise": not rows, "differing_rows": sorted(rows)}
 
 
 def timing(course, planner, Fs, reps: int) -> list[dict]:
@@ -178,7 +200,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     course = load(args.course)
     config = PlannerConfig.fast()
-    parity, times, updates = [], [], []
+    parity, times, updates, gemms = [], [], [], []
     with torch.inference_mode():
         for name in [p for p in args.planners.split(",") if p]:
             planner = make_planner(name, course, config)
@@ -190,6 +212,8 @@ def main(argv=None) -> int:
             print(times[-len(args.timing.split(",")) :], flush=True)
         for F in [int(f) for f in args.flights.split(",") if f]:
             updates.append(update_check(F, config.N, config.P, config.temperature, seed=F))
+            for k, H in ((121, 64), (64, 64), (64, 6), (64, 1), (64, 16)):
+                gemms.append(gemm_check(F, config.N, k, H, seed=F))
     doc = {
         "command": "PYTHONPATH=. python benchmarks/fused_planning.py " + " ".join(argv or []),
         "course": Path(args.course).name,
@@ -198,6 +222,7 @@ def main(argv=None) -> int:
         "load_average_at_end": list(os.getloadavg()),
         "parity": parity,
         "update": updates,
+        "gemm": gemms,
         "timing": times,
     }
     write_json_atomic(args.out, doc)
