@@ -144,6 +144,30 @@ def gemm_check(F: int, N: int, k: int, H: int, seed: int) -> dict:
     return {"F": F, "N": N, "k": k, "H": H, "bitwise": not rows, "differing_rows": sorted(rows)}
 
 
+def head_check(F: int, N: int, K: int, knots: int, seed: int) -> dict:
+    """The tube head's product ``basis (K, knots) @ values (knots, F*N)`` (the op that breaks bit
+    identity, module doc): fused, and fused but one product per flight's column block (a strided
+    view), each against the flight's own ``(knots, N)`` product: the columns that differ."""
+    g = torch.Generator().manual_seed(seed)
+    basis, X = torch.randn(K, knots, generator=g), torch.randn(knots, F * N, generator=g)
+    fused = torch.mm(basis, X)
+    cols_fused: set[int] = set()
+    cols_block: set[int] = set()
+    for f in range(F):
+        alone = torch.mm(basis, X[:, f * N : (f + 1) * N].contiguous())
+        block = torch.mm(basis, X[:, f * N : (f + 1) * N])
+        cols_fused.update((alone != fused[:, f * N : (f + 1) * N]).any(0).nonzero().flatten().tolist())
+        cols_block.update((alone != block).any(0).nonzero().flatten().tolist())
+    return {
+        "F": F,
+        "N": N,
+        "K": K,
+        "knots": knots,
+        "fused_differing_cols": sorted(cols_fused),
+        "per_block_differing_cols": sorted(cols_block),
+    }
+
+
 def timing(course, planner, Fs, reps: int) -> list[dict]:
     """Median time of F separate ``(N,)`` cost calls vs one ``(F*N,)`` call (interleaved)."""
     rows = []
@@ -200,7 +224,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     course = load(args.course)
     config = PlannerConfig.fast()
-    parity, times, updates, gemms = [], [], [], []
+    parity, times, updates, gemms, heads = [], [], [], [], []
     with torch.inference_mode():
         for name in [p for p in args.planners.split(",") if p]:
             planner = make_planner(name, course, config)
@@ -214,6 +238,7 @@ def main(argv=None) -> int:
             updates.append(update_check(F, config.N, config.P, config.temperature, seed=F))
             for k, H in ((121, 64), (64, 64), (64, 6), (64, 1), (64, 16)):
                 gemms.append(gemm_check(F, config.N, k, H, seed=F))
+            heads.append(head_check(F, config.N, config.K, 6, seed=F))
     doc = {
         "command": "PYTHONPATH=. python benchmarks/fused_planning.py " + " ".join(argv or []),
         "course": Path(args.course).name,
@@ -223,6 +248,7 @@ def main(argv=None) -> int:
         "parity": parity,
         "update": updates,
         "gemm": gemms,
+        "tube_head": heads,
         "timing": times,
     }
     write_json_atomic(args.out, doc)
