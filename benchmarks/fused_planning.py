@@ -145,16 +145,18 @@ def gemm_check(F: int, N: int, k: int, H: int, seed: int) -> dict:
 
 
 def head_check(F: int, N: int, K: int, knots: int, seed: int) -> dict:
-    """The tube head's product ``basis (K, knots) @ values (knots, F*N)`` (the op that breaks bit
-    identity, module doc): fused, and fused but one product per flight's column block (a strided
-    view), each against the flight's own ``(knots, N)`` product: the columns that differ."""
+    """The tube head's product ``basis (K, knots) @ out.t()``, ``out (F*N, knots)`` the last
+    layer's output (``risk_models/tube.py``; the op that breaks bit identity, module doc): fused,
+    and fused but one product per flight's column block, each against the flight's own
+    ``(N, knots)`` product: the columns (sample indices) that differ."""
     g = torch.Generator().manual_seed(seed)
-    basis, X = torch.randn(K, knots, generator=g), torch.randn(knots, F * N, generator=g)
+    basis, out = torch.randn(K, knots, generator=g), torch.rand(F * N, knots, generator=g)
+    X = out.t()  # (knots, F*N), column-major as in the planner
     fused = torch.mm(basis, X)
     cols_fused: set[int] = set()
     cols_block: set[int] = set()
     for f in range(F):
-        alone = torch.mm(basis, X[:, f * N : (f + 1) * N].contiguous())
+        alone = torch.mm(basis, out[f * N : (f + 1) * N].clone().t())
         block = torch.mm(basis, X[:, f * N : (f + 1) * N])
         cols_fused.update((alone != fused[:, f * N : (f + 1) * N]).any(0).nonzero().flatten().tolist())
         cols_block.update((alone != block).any(0).nonzero().flatten().tolist())
