@@ -144,30 +144,44 @@ def gemm_check(F: int, N: int, k: int, H: int, seed: int) -> dict:
     return {"F": F, "N": N, "k": k, "H": H, "bitwise": not rows, "differing_rows": sorted(rows)}
 
 
-def head_check(F: int, N: int, K: int, knots: int, seed: int) -> dict:
-    """The tube head's product ``basis (K, knots) @ out.t()``, ``out (F*N, knots)`` the last
-    layer's output (``risk_models/tube.py``; the op that breaks bit identity, module doc): fused,
-    and fused but one product per flight's column block, each against the flight's own
-    ``(N, knots)`` product: the columns (sample indices) that differ."""
-    g = torch.Generator().manual_seed(seed)
-    basis, out = torch.randn(K, knots, generator=g), torch.rand(F * N, knots, generator=g)
-    X = out.t()  # (knots, F*N), column-major as in the planner
-    fused = torch.mm(basis, X)
-    cols_fused: set[int] = set()
-    cols_block: set[int] = set()
-    for f in range(F):
-        alone = torch.mm(basis, out[f * N : (f + 1) * N].clone().t())
-        block = torch.mm(basis, X[:, f * N : (f + 1) * N])
-        cols_fused.update((alone != fused[:, f * N : (f + 1) * N]).any(0).nonzero().flatten().tolist())
-        cols_block.update((alone != block).any(0).nonzero().flatten().tolist())
-    return {
-        "F": F,
-        "N": N,
-        "K": K,
-        "knots": knots,
-        "fused_differing_cols": sorted(cols_fused),
-        "per_block_differing_cols": sorted(cols_block),
-    }
+def mm_calls(fn):
+    """``fn()`` with every ``torch.mm`` call recorded: ``[(a, b, result)]`` (copies)."""
+    calls, mm = [], torch.mm
+
+    def recording(a, b, *rest, **kw):
+        out = mm(a, b, *rest, **kw)
+        calls.append((a.clone(), b.clone(), out.clone()))
+        return out
+
+    torch.mm = recording
+    try:
+        fn()
+    finally:
+        torch.mm = mm
+    return calls
+
+
+def head_check(course, planner, F: int, seed0: int) -> dict:
+    """In situ, the risk integrand's ``torch.mm`` calls (the tube head ``W (K, knots) @ out.t()``
+    among them) on a flight's samples alone and inside the fused batch: for each call, the
+    sample columns whose results differ between the fused product (sliced) and the alone one,
+    and between one product per flight's column block of the fused operand and the alone one."""
+    fl = flights(course, planner, F, 1, seed0)
+    N = planner.config.N
+    W = torch.cat([w[0] for _, w in fl])
+    rows = []
+    for f, (cost, w) in enumerate(fl):
+        risk = [rep.prepare(cost.context) for rep, _ in cost.model.groups if rep.name == "risk"][0]
+        alone = mm_calls(lambda: risk(cost.samples(w[0])))
+        fused = mm_calls(lambda: risk(cost.samples(W)))
+        for i, ((a, b, r), (fa, fb, fr)) in enumerate(zip(alone, fused)):
+            if fb.shape[-1] == F * N:  # (.., F*N) columns: the head
+                block = torch.mm(fa, fb[:, f * N : (f + 1) * N])
+                cols = (fr[:, f * N : (f + 1) * N] != r).any(0).nonzero().flatten().tolist()
+                bcols = (block != r).any(0).nonzero().flatten().tolist()
+                rows.append({"flight": f, "call": i, "shape": [list(a.shape), list(b.shape)]})
+                rows[-1].update({"fused_differing_cols": cols, "per_block_differing_cols": bcols})
+    return {"F": F, "N": N, "calls": rows}
 
 
 def timing(course, planner, Fs, reps: int) -> list[dict]:
@@ -234,13 +248,14 @@ def main(argv=None) -> int:
             for F in [int(f) for f in args.flights.split(",") if f]:
                 parity.append(compare(course, planner, F, args.draws))
                 print(parity[-1], flush=True)
+            if name == "risk":
+                heads += [head_check(course, planner, F, seed0=100 * F) for F in (3, 8)]
             times += timing(course, planner, [int(f) for f in args.timing.split(",") if f], args.reps)
             print(times[-len(args.timing.split(",")) :], flush=True)
         for F in [int(f) for f in args.flights.split(",") if f]:
             updates.append(update_check(F, config.N, config.P, config.temperature, seed=F))
             for k, H in ((121, 64), (64, 64), (64, 6), (64, 1), (64, 16)):
                 gemms.append(gemm_check(F, config.N, k, H, seed=F))
-            heads.append(head_check(F, config.N, config.K, 6, seed=F))
     doc = {
         "command": "PYTHONPATH=. python benchmarks/fused_planning.py " + " ".join(argv or []),
         "course": Path(args.course).name,
