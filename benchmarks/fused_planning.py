@@ -144,8 +144,8 @@ def gemm_check(F: int, N: int, k: int, H: int, seed: int) -> dict:
     return {"F": F, "N": N, "k": k, "H": H, "bitwise": not rows, "differing_rows": sorted(rows)}
 
 
-def mm_calls(fn):
-    """``fn()`` with every ``torch.mm`` call recorded: ``[(a, b, result)]`` (copies)."""
+def mm_calls(fn, *args):
+    """``fn(*args)`` with every ``torch.mm`` call recorded: ``[(a, b, result)]`` (copies)."""
     calls, mm = [], torch.mm
 
     def recording(a, b, *rest, **kw):
@@ -155,7 +155,7 @@ def mm_calls(fn):
 
     torch.mm = recording
     try:
-        fn()
+        fn(*args)
     finally:
         torch.mm = mm
     return calls
@@ -172,8 +172,8 @@ def head_check(course, planner, F: int, seed0: int) -> dict:
     rows = []
     for f, (cost, w) in enumerate(fl):
         risk = [rep.prepare(cost.context) for rep, _ in cost.model.groups if rep.name == "risk"][0]
-        alone = mm_calls(lambda: risk(cost.samples(w[0])))
-        fused = mm_calls(lambda: risk(cost.samples(W)))
+        alone = mm_calls(risk, cost.samples(w[0]))
+        fused = mm_calls(risk, cost.samples(W))
         for i, ((a, b, r), (fa, fb, fr)) in enumerate(zip(alone, fused)):
             if fb.shape[-1] == F * N:  # (.., F*N) columns: the head
                 block = torch.mm(fa, fb[:, f * N : (f + 1) * N])
