@@ -144,43 +144,47 @@ def gemm_check(F: int, N: int, k: int, H: int, seed: int) -> dict:
     return {"F": F, "N": N, "k": k, "H": H, "bitwise": not rows, "differing_rows": sorted(rows)}
 
 
-def mm_calls(fn, *args):
-    """``fn(*args)`` with every ``torch.mm`` call recorded: ``[(a, b, result)]`` (copies)."""
-    calls, mm = [], torch.mm
+def softplus_calls(fn, *args):
+    """``fn(*args)`` with every ``torch.nn.functional.softplus`` call recorded: ``[(input, kwargs,
+    result)]`` (copies)."""
+    calls, softplus = [], torch.nn.functional.softplus
 
-    def recording(a, b, *rest, **kw):
-        out = mm(a, b, *rest, **kw)
-        calls.append((a.clone(), b.clone(), out.clone()))
+    def recording(x, **kw):
+        out = softplus(x, **kw)
+        calls.append((x.clone(), kw, out.clone()))
         return out
 
-    torch.mm = recording
+    torch.nn.functional.softplus = recording
     try:
         fn(*args)
     finally:
-        torch.mm = mm
+        torch.nn.functional.softplus = softplus
     return calls
 
 
-def head_check(course, planner, F: int, seed0: int) -> dict:
-    """In situ, the risk integrand's ``torch.mm`` calls (the tube head ``W (K, knots) @ out.t()``
-    among them) on a flight's samples alone and inside the fused batch: for each call, the
-    sample columns whose results differ between the fused product (sliced) and the alone one,
-    and between one product per flight's column block of the fused operand and the alone one."""
+def softplus_check(course, planner, F: int, seed0: int) -> dict:
+    """In situ, the MLP's output ``softplus`` (the op that breaks bit identity, module doc) on a
+    flight's samples alone and inside the fused batch (building the samples folds ``d_hat``: the
+    clearance's need reads it): whether its inputs agree, the sample rows whose outputs differ
+    fused (sliced), and with one call per flight's row block of the fused input."""
     fl = flights(course, planner, F, 1, seed0)
     N = planner.config.N
     W = torch.cat([w[0] for _, w in fl])
     rows = []
     for f, (cost, w) in enumerate(fl):
-        risk = [rep.prepare(cost.context) for rep, _ in cost.model.groups if rep.name == "risk"][0]
-        alone = mm_calls(risk, cost.samples(w[0]))
-        fused = mm_calls(risk, cost.samples(W))
-        for i, ((a, b, r), (fa, fb, fr)) in enumerate(zip(alone, fused)):
-            if fb.shape[-1] == F * N:  # (.., F*N) columns: the head
-                block = torch.mm(fa, fb[:, f * N : (f + 1) * N])
-                cols = (fr[:, f * N : (f + 1) * N] != r).any(0).nonzero().flatten().tolist()
-                bcols = (block != r).any(0).nonzero().flatten().tolist()
-                rows.append({"flight": f, "call": i, "shape": [list(a.shape), list(b.shape)]})
-                rows[-1].update({"fused_differing_cols": cols, "per_block_differing_cols": bcols})
+        alone, fused = softplus_calls(cost.samples, w[0]), softplus_calls(cost.samples, W)
+        for (x, kw, r), (fx, _, fr) in zip(alone, fused):
+            block = torch.nn.functional.softplus(fx[f * N : (f + 1) * N], **kw)
+            rows.append(
+                {
+                    "flight": f,
+                    "shape": list(x.shape),
+                    "inputs_equal": bool(torch.equal(x, fx[f * N : (f + 1) * N])),
+                    "fused_differing_rows": (fr[f * N : (f + 1) * N] != r).any(1).nonzero().flatten().tolist(),
+                    "per_block_differing_rows": (block != r).any(1).nonzero().flatten().tolist(),
+                    "max_rel": diff(fr[f * N : (f + 1) * N], r)["max_rel"],
+                }
+            )
     return {"F": F, "N": N, "calls": rows}
 
 
@@ -249,7 +253,7 @@ def main(argv=None) -> int:
                 parity.append(compare(course, planner, F, args.draws))
                 print(parity[-1], flush=True)
             if name == "risk":
-                heads += [head_check(course, planner, F, seed0=100 * F) for F in (3, 8)]
+                heads += [softplus_check(course, planner, F, seed0=100 * F) for F in (3, 8)]
             times += timing(course, planner, [int(f) for f in args.timing.split(",") if f], args.reps)
             print(times[-len(args.timing.split(",")) :], flush=True)
         for F in [int(f) for f in args.flights.split(",") if f]:
@@ -265,7 +269,7 @@ def main(argv=None) -> int:
         "parity": parity,
         "update": updates,
         "gemm": gemms,
-        "tube_head": heads,
+        "softplus": heads,
         "timing": times,
     }
     write_json_atomic(args.out, doc)
