@@ -13,6 +13,11 @@ fold), and draws each flight's ``N`` waypoint samples as :func:`torch_mppi.mppi.
   same ops on the same numbers; what this isolates is whether any op's result for a column
   depends on the batch's size or on the column's offset in it.
 
+Finding on this machine (docs/results/issue31/fused_planning.md): bitwise equal except with the
+``risk`` planner's MLP, whose output ``softplus`` (a transcendental: vectorised body, scalar
+tail) rounds a flight's last few samples differently when they sit inside the fused vector body;
+one ``softplus`` call per flight's row block restores bit identity.
+
 The per-sample costs are compared bitwise; where they differ the script compares the stages
 (the sample product, the clearance, each integrand group, the quadrature product) to name the
 first op that differs, and bounds the difference (max abs / rel). It also checks the MPPI update
