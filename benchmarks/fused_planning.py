@@ -35,6 +35,7 @@ import argparse
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -266,7 +267,9 @@ def main(argv=None) -> int:
             for k, H in ((121, 64), (64, 64), (64, 6), (64, 1), (64, 16)):
                 gemms.append(gemm_check(F, config.N, k, H, seed=F))
     doc = {
-        "command": "PYTHONPATH=. python benchmarks/fused_planning.py " + " ".join(argv or []),
+        "command": " ".join(
+            ["PYTHONPATH=. python benchmarks/fused_planning.py", *(sys.argv[1:] if argv is None else argv)]
+        ),
         "course": Path(args.course).name,
         "config": "PlannerConfig.fast()",
         "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": 1},
