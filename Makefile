@@ -11,6 +11,11 @@ TEST_EXTRAS := dev,ray,logs,render,view
 
 .PHONY: demo test test-fast setup bench clean
 
+# Python caches the bytecode it compiles (__pycache__/, ignored by git) even where the environment
+# sets PYTHONDONTWRITEBYTECODE: without the cache every process (each test worker, each CLI
+# subprocess a test starts) compiles torch, scipy and ours from source again, about 3 s apiece
+unexport PYTHONDONTWRITEBYTECODE
+
 # uv installs what torch leaves, in parallel and without compiling bytecode (Python compiles what it
 # imports): the set-up takes about a third of pip's time. pip installs torch and uv themselves.
 INSTALL := $(VENV)/bin/uv pip install -q --python $(PY)

@@ -285,6 +285,7 @@ def test_no_document_runs_an_alias():
     assert not offenders
 
 
+@pytest.mark.slow
 def test_the_library_imports_without_an_alias():
     # what the CLI and the experiments load pulls in no alias (and so raises no deprecation warning)
     code = (

@@ -156,6 +156,7 @@ def interval_tally():
     return tally("interval", SEEDS)
 
 
+@pytest.mark.slow
 def test_interval_cost_agrees_with_exact_check(interval_tally):
     t = interval_tally
     print("interval:", t)  # pytest -s shows the counts (docs/results/issue27/README.md)
@@ -181,6 +182,7 @@ def test_interval_cost_never_calls_a_colliding_sample_clear(seed, draw):
     assert not (clear & ~free).any()
 
 
+@pytest.mark.slow
 def test_interval_bound_is_a_lower_bound_of_the_distance_to_a_set():
     """The ball cover (module doc) never exceeds the true minimum over the chord, for a point
     set: random points, chords and their exact minimum distance."""

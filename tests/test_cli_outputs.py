@@ -90,6 +90,7 @@ def test_a_write_error_is_one_line_naming_the_file(tmp_path, capsys, monkeypatch
     assert list(tmp_path.iterdir()) == []  # no temporary file left
 
 
+@pytest.mark.slow
 def test_a_full_disk_under_evaluate_and_plot_is_one_line(folder, tmp_path, capsys, monkeypatch):
     fail_on_replace(monkeypatch, errno.ENOSPC, "results.json")
     out = tmp_path / "new"

@@ -292,6 +292,7 @@ def cli_subprocess(*argv, timeout=120, cwd=None):
 
 
 # ---------------------------------------------------------------- 20.1: an upper bound on every input
+@pytest.mark.slow
 def test_huge_latency_is_refused_at_once_and_writes_nothing(tmp_path):
     out = tmp_path / "o5x"
     code, lines = cli_subprocess(

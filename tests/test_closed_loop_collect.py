@@ -85,6 +85,7 @@ def chain_collection(tmp_path_factory):
     )
 
 
+@pytest.mark.slow
 def test_coverage_on_flights_held_out_lies_in_the_conformal_band(chain_collection):
     """Calibrated on whole flights, a bound covers held-out flights' windows at about 1 - alpha:
     the offset of a constant bound from the calibration flights covers the test flights within
@@ -105,6 +106,7 @@ def test_coverage_on_flights_held_out_lies_in_the_conformal_band(chain_collectio
     assert np.allclose(x[:, 6], z["replan_period"] + z["latency_s"])
 
 
+@pytest.mark.slow
 def test_train_on_closed_loop_data_reads_the_plan_inputs(chain_collection, tmp_path):
     """`risk-mppi train` on a closed-loop collection: the MLP's spec has the plan inputs, the label
     is the window's, the split is by flight; the paper's label is refused (a window is no
