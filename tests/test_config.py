@@ -137,3 +137,8 @@ def test_one_home_for_the_timing_rules():
         check_timing(1.0, 5.5, 0.002, 5.0)
     with pytest.raises(ValueError, match="--replan-period must be a multiple of the control period 0.002 s"):
         check_timing(0.1003, None, 0.002, 5.0, {"replan_period": "--replan-period"})
+    check_timing(0.002, None, 0.002, 5.0)  # one control period: the shortest
+    # (second hostile pass) 1e-308 passed as "a multiple" (0 periods) and the loop never flew on
+    for tiny in (1e-308, 0.0, 0.001, float("nan")):
+        with pytest.raises(ValueError, match="replan_period must be at least one control period 0.002 s"):
+            check_timing(tiny, None, 0.002, 5.0)

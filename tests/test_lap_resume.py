@@ -163,6 +163,12 @@ def test_a_cut_off_or_foreign_flight_state_is_refused_not_flown_over(tmp_path, m
     path.write_bytes(whole[: len(whole) - 7])  # cut off
     with pytest.raises(ValueError, match=r"flight_no-risk.safetensors: cannot be resumed .*--force"):
         evaluate(out)
+    # (second hostile pass) data damaged, header intact: zeros, then a NaN in place of a float
+    x_at = whole.rindex(np.arange(5.0).tobytes())
+    for patch in (bytes(16), np.array([np.nan]).tobytes()):
+        path.write_bytes(whole[:x_at] + patch + whole[x_at + len(patch) :])
+        with pytest.raises(ValueError, match=r"flight_no-risk.safetensors: cannot be resumed .*damaged.*--force"):
+            evaluate(out)
     path.write_bytes(whole[:5])  # not even a header
     with pytest.raises(ValueError, match=r"flight_no-risk.safetensors: cannot be resumed .*not a flight state"):
         evaluate(out)

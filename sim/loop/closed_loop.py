@@ -478,6 +478,10 @@ def check_timing(replan_period: float, latency_s: float | None, dt: float, horiz
     a whole number of control periods ``dt`` [s]. ``names``: how to call the two settings in the
     error (default ``replan_period`` and ``latency_s``; the CLI's flags for ``view``)."""
     names = {"replan_period": "replan_period", "latency_s": "latency_s", **(names or {})}
+    if not replan_period >= dt - 1e-12:  # (NaN too) a period of no control step would never fly on
+        raise ValueError(
+            f"{names['replan_period']} must be at least one control period {dt:g} s, got {replan_period!r}"
+        )
     if replan_period > horizon:
         raise ValueError(
             f"{names['replan_period']} must be <= the planner horizon {horizon:g} s (P * T: a plan must "

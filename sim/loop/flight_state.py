@@ -31,6 +31,7 @@ header's metadata, readable without loading the rest. Numpy generators are store
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
 import struct
@@ -193,8 +194,23 @@ def save(path, state: dict, meta: dict | None = None) -> Path:
     arrays: dict = {}
     doc = json.dumps(encode(state, arrays), allow_nan=False, separators=(",", ":")).encode()
     arrays[_DOC] = torch.from_numpy(np.frombuffer(doc, dtype=np.uint8).copy())
-    header = {"format": FORMAT, "meta": json.dumps(files.to_json(meta or {}), allow_nan=False)}
+    header = {
+        "format": FORMAT,
+        "meta": json.dumps(files.to_json(meta or {}), allow_nan=False),
+        "sha256": _digest(arrays),
+    }
     return files.write_bytes_atomic(path, save_tensors(arrays, metadata=header))
+
+
+def _digest(arrays: dict) -> str:
+    """SHA-256 over every tensor (name, dtype, shape, bytes) in name order: a file whose data was
+    damaged with its header intact is told apart from the one saved."""
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        t = arrays[k].contiguous()
+        h.update(f"{k}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()
 
 
 def _header(data: bytes, path) -> dict:
@@ -226,6 +242,10 @@ def load(path) -> tuple[dict, dict]:
     meta = _header(data, path)
     try:
         arrays = load_tensors(data)
+        (n,) = struct.unpack("<Q", data[:8])
+        saved = json.loads(data[8 : 8 + n].decode("utf-8"))["__metadata__"].get("sha256")
+        if saved != _digest(arrays):
+            raise ValueError("its data does not match the SHA-256 it was saved with: damaged")
         doc = json.loads(arrays.pop(_DOC).numpy().tobytes().decode("utf-8"))
         return meta, decode(doc, arrays)
     except (SafetensorError, KeyError, UnicodeDecodeError, ValueError, TypeError) as e:
