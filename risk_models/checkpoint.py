@@ -232,7 +232,7 @@ def _read_doc(path, allow_v1: bool = False) -> dict:
     _, js_path = checkpoint_paths(path)
     if not js_path.is_file():
         given = Path(os.fspath(path))
-        if given.is_file() and given.suffix not in (".json", ".safetensors"):  # e.g. a course file
+        if given.exists() and not given.is_dir() and given.suffix not in (".json", ".safetensors"):  # not a pair
             raise ValueError(
                 f"{given} is not a risk-model checkpoint: a checkpoint is a pair NAME.json + NAME.safetensors "
                 f"(give NAME or either file of the pair)"

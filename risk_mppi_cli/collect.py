@@ -4,6 +4,7 @@ open loop (:func:`train.collect.collect`) or closed loop (:func:`train.closed_lo
 from __future__ import annotations
 
 import argparse
+import glob
 import os
 import sys
 
@@ -150,7 +151,11 @@ def _kept(e: OSError) -> str:
     name = e.filename
     if name is None or not os.path.dirname(os.fsdecode(name)).endswith(".shards"):
         return ""
-    return " (the finished shards are kept: free some space and rerun the same command to resume)"
+    folder = os.path.dirname(os.fsdecode(name))
+    done = len(glob.glob(os.path.join(glob.escape(folder), "shard_*.npz")))  # (temp files end otherwise)
+    if done == 0:
+        return " (no shard was finished: free some space and rerun the same command)"
+    return f" ({done} finished shard(s) are kept: free some space and rerun the same command to resume)"
 
 
 class _OneLineParser(argparse.ArgumentParser):

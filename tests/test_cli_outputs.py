@@ -425,5 +425,7 @@ def test_a_course_that_is_no_regular_file_and_a_checkpoint_that_is_a_course_are_
     course.write_text("[world]\n")
     with pytest.raises(ValueError, match=rf"^{course} is not a risk-model checkpoint: a checkpoint is a pair"):
         risk_models.load(course)
+    with pytest.raises(ValueError, match=r"^/dev/null is not a risk-model checkpoint"):  # (second pass)
+        risk_models.load("/dev/null")
     with pytest.raises(ValueError, match="c_missing.json does not exist"):
         risk_models.load(tmp_path / "c_missing")

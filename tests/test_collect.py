@@ -260,15 +260,28 @@ def test_cli_a_full_disk_is_one_line_naming_the_shard_and_what_was_kept(tmp_path
     def no_space(tmp):
         raise OSError(errno.ENOSPC, "No space left on device")  # as a write reports it: no file name
 
+    finished = []  # the shards done before the disk fills
+
     def fan_out(shards_dir, jobs, workers, on_done, fn, backend=None):
-        atomic_write(Path(shards_dir) / shard_name(0), no_space)
+        for k in finished:
+            (Path(shards_dir) / shard_name(k)).write_bytes(b"done")
+        atomic_write(Path(shards_dir) / shard_name(len(finished)), no_space)
 
     monkeypatch.setattr(tc, "fan_out_shards", fan_out)
     out = tmp_path / "c.npz"
     assert collect_cli.main(["--out", str(out), "--trajectories", "4", "--seed", "0", "--no-progress"]) == 2
     lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    # (second hostile pass) none finished: it said "the finished shards are kept" all the same
     assert lines == [
-        f"risk-mppi collect: error: {out}.shards/shard_00000.npz: No space left on device (the finished shards "
+        f"risk-mppi collect: error: {out}.shards/shard_00000.npz: No space left on device (no shard was "
+        "finished: free some space and rerun the same command)"
+    ], lines
+    finished[:] = [0]
+    out = tmp_path / "d.npz"
+    assert collect_cli.main(["--out", str(out), "--trajectories", "4", "--seed", "0", "--no-progress"]) == 2
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert lines == [
+        f"risk-mppi collect: error: {out}.shards/shard_00001.npz: No space left on device (1 finished shard(s) "
         "are kept: free some space and rerun the same command to resume)"
     ], lines
 

@@ -578,6 +578,20 @@ def test_rescale_judges_the_size_of_its_files_together_and_names_a_file_of_anoth
     assert not out.parent.exists()
 
 
+def test_rescale_says_how_many_planner_flights_calibration_needs(tmp_path):
+    """Second hostile pass: "too few planner segments to calibrate on (18 / 0)" named neither the
+    numbers nor a way out; now the split, the need and the collect flag with a count."""
+    from train.rescale import rescale
+
+    paths = [closed_loop_like(tmp_path / f"cl{i}.npz", 30, 40 + i) for i in range(2)]  # 20 flights of 3
+    with pytest.raises(ValueError) as e:
+        rescale(paths, BASE, tmp_path / "rs")
+    msg = str(e.value)
+    assert "of the 60 planner segments (20 planner flights) in calibration" in msg, msg
+    assert "rescale needs >= 20 and >= 1" in msg and "--planner-flights N`, about 34 in all" in msg, msg
+    assert not (tmp_path / "rs.json").exists()
+
+
 def test_rescale_checks_its_arguments_before_reading_any_data(tmp_path, capsys):
     """Hostile pass #169: `--alpha 2` was refused only after the data was read (and here, a missing
     file, it was not reached at all); the flags, then --base, are checked first, each named."""

@@ -13,6 +13,7 @@ calibration part), so the two models are calibrated on the same windows for the 
 
 from __future__ import annotations
 
+import math
 import sys
 
 import numpy as np
@@ -43,7 +44,15 @@ def rescale(data_path, base, out, alpha: float = 0.05, seed: int = 0) -> dict:
     planner = data["source"] == 1
     cal, te = cal[planner[cal]], te[planner[te]]
     if len(cal) < 20 or len(te) < 1:
-        raise ValueError(f"{data_path}: too few planner segments to calibrate on ({len(cal)} / {len(te)})")
+        n_seg, n_flights = int(planner.sum()), len(np.unique(data["group"][planner]))
+        per_flight = max(n_seg / max(n_flights, 1), 1.0)
+        need = math.ceil(20 / 0.2 / per_flight)  # 20 calibration segments in the 20 % of flights
+        raise ValueError(
+            f"{data_path}: too few planner segments to calibrate on: the split by flight (60/20/20, "
+            f"--seed {seed}) puts {len(cal)} of the {n_seg} planner segments ({n_flights} planner flights) "
+            f"in calibration and {len(te)} in test; rescale needs >= 20 and >= 1: collect more planner "
+            f"flights (`risk-mppi collect --closed-loop --planner-flights N`, about {need} in all)"
+        )
     cfg = PlannerConfig.paper()
     t = torch.linspace(0.0, cfg.horizon, cfg.K)
     d = np.asarray(data["d_window_directed"], dtype=np.float64)
