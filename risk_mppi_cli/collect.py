@@ -8,7 +8,7 @@ import glob
 import os
 import sys
 
-from .options import add_ray_argument, os_error_text
+from .options import add_ray_argument, os_error_text, seed
 
 __all__ = ["add_arguments", "run", "main"]
 
@@ -23,7 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--trajectories", type=int, default=None, help="number of trajectories to fly (required without --closed-loop)"
     )
-    parser.add_argument("--seed", required=True, type=int, help="random seed (>= 0)")
+    parser.add_argument("--seed", required=True, type=seed, help="random seed, an integer >= 0")
     parser.add_argument(
         "--workers",
         type=int,

@@ -8,6 +8,8 @@ import io
 import os
 from pathlib import Path
 
+from .options import seed
+
 __all__ = ["add_arguments", "run"]
 
 
@@ -18,7 +20,7 @@ def add_arguments(parser) -> None:
     sub = parser.add_subparsers(dest="courses_command", required=True)
     g = sub.add_parser("generate", help="generate one course TOML")
     g.add_argument("--family", required=True, help=f"one of {', '.join(FAMILIES)}")
-    g.add_argument("--seed", type=int, required=True, help="integer >= 0")
+    g.add_argument("--seed", type=seed, required=True, help="integer >= 0")
     g.add_argument("--difficulty", type=float, default=0.5, help="in [0, 1] (default 0.5)")
     g.add_argument("--out", required=True, help="output course file (must end in .toml; an existing one: --force)")
     g.add_argument("--force", action="store_true", help="replace an existing --out course file")

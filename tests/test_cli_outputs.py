@@ -429,3 +429,24 @@ def test_a_course_that_is_no_regular_file_and_a_checkpoint_that_is_a_course_are_
         risk_models.load("/dev/null")
     with pytest.raises(ValueError, match="c_missing.json does not exist"):
         risk_models.load(tmp_path / "c_missing")
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["courses", "generate", "--family", "gates", "--out", "OUT.toml"],
+        ["collect", "--out", "OUT.npz", "--trajectories", "2"],
+        ["evaluate", "--course", str(Path(__file__).parent / "data" / "small_loop.toml"), "--out", "OUT"],
+    ],
+)
+def test_every_seed_flag_has_the_same_range(tmp_path, capsys, argv):
+    """Second hostile pass: `courses generate --seed 99999999999999999999` was accepted where
+    evaluate and benchmark take [0, 2^32 - 1]: one range, said the same way, before any work."""
+    import risk_mppi_cli
+
+    argv = [a.replace("OUT", str(tmp_path / "o")) for a in argv]
+    for bad in ("99999999999999999999", "-1"):
+        code = risk_mppi_cli.main([*argv, "--seed", bad])
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert code == 2 and err.endswith(f"--seed: expected an integer in [0, 4294967295], got '{bad}'"), err
+    assert not any(tmp_path.iterdir())

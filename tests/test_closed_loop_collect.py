@@ -198,3 +198,15 @@ def test_refly_rejects_records_without_kept_state():
         refly_windows(rows, "crazyflie2", None, seed=0)
     with pytest.raises(ValueError, match="at least one"):
         refly_windows([], "crazyflie2", None, seed=0)
+
+
+def test_a_chain_batch_that_does_not_divide_names_the_flags_and_a_value_that_works(tmp_path):
+    """Second hostile pass: the error named the library's settings only; it names the flags and a
+    batch that divides (the greatest common divisor), before anything is flown."""
+    with pytest.raises(
+        ValueError,
+        match=r"^chain_batch 32 must divide chain_flights 12 \(--chain-batch, "
+        r"--chain-flights: e\.g\. --chain-batch 4\)$",
+    ):
+        collect_closed_loop(tmp_path / "c.npz", 0, chain_flights=12, chain_batch=32, planner_flights=0)
+    assert not any(tmp_path.iterdir())

@@ -530,7 +530,10 @@ def collect_closed_loop(
     laps = validate.integer(laps, "laps", min=1, max=100)
     preset = validate.one_of(preset, "preset", ("fast", "default", "paper"))
     if chain_flights % chain_batch:
-        raise ValueError(f"chain_batch {chain_batch} must divide chain_flights {chain_flights}")
+        raise ValueError(
+            f"chain_batch {chain_batch} must divide chain_flights {chain_flights} "
+            f"(--chain-batch, --chain-flights: e.g. --chain-batch {math.gcd(chain_batch, chain_flights)})"
+        )
     if chain_flights + planner_flights == 0:
         raise ValueError("nothing to fly: chain_flights and planner_flights are both 0")
     noise = OdometryNoise() if noise is None else noise
