@@ -173,7 +173,7 @@ def test_courses_list_and_plot(tmp_path, capsys):
         (["--family", "warp", "--seed", "1"], "family must be one of forest, corridor, gates, city, got 'warp'"),
         (["--family", "gates", "--seed", "1", "--difficulty", "1.5"], "difficulty must be <= 1"),
         (["--family", "gates", "--seed", "1", "--difficulty", "-0.1"], "difficulty must be >= 0"),
-        (["--family", "gates", "--seed", "-2"], "seed must be an integer >= 0"),
+        (["--family", "gates", "--seed", "-2"], "--seed: expected an integer in [0, 4294967295]"),
         (["--family", "gates", "--seed", "x"], "--seed"),
     ],
 )

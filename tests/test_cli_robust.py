@@ -376,7 +376,7 @@ def test_bad_seed_names_the_flag_and_leaves_nothing_that_blocks_the_rerun(tmp_pa
     assert code == 0 and json.loads((out / "results.json").read_text())["seed"] == 3
     # likewise a replan period that is no multiple of the control period: refused before writing
     out = tmp_path / "p13"
-    code, lines = run_main(capsys, *evaluate_args(out, "--replan-period", "0.0013"))
+    code, lines = run_main(capsys, *evaluate_args(out, "--replan-period", "0.0053"))
     assert code == 2 and len(lines) == 1 and "--replan-period must be a multiple of the control period" in lines[0]
     assert not (out / "results.json").exists()
     assert run_main(capsys, *evaluate_args(out, "--replan-period", "0.5"))[0] == 0
