@@ -169,6 +169,11 @@ def test_a_cut_off_or_foreign_flight_state_is_refused_not_flown_over(tmp_path, m
         path.write_bytes(whole[:x_at] + patch + whole[x_at + len(patch) :])
         with pytest.raises(ValueError, match=r"flight_no-risk.safetensors: cannot be resumed .*damaged.*--force"):
             evaluate(out)
+    path.unlink()  # (third hostile pass) a link to a device was skipped and the planner flown again
+    path.symlink_to("/dev/zero")
+    with pytest.raises(ValueError, match=r"flight_no-risk.safetensors: cannot be resumed \(not a regular file\)"):
+        evaluate(out)
+    path.unlink()
     path.write_bytes(whole[:5])  # not even a header
     with pytest.raises(ValueError, match=r"flight_no-risk.safetensors: cannot be resumed .*not a flight state"):
         evaluate(out)

@@ -275,9 +275,11 @@ def flight_states(folder, key: dict, names) -> dict:
     out = {}
     for n in names:
         path = flight_state_path(folder, n)
-        if not path.is_file():
+        if not os.path.lexists(path):
             continue
         advice = "pass --force to start afresh, or use another output folder"
+        if not path.is_file():  # a folder, a device, a dangling link: never read, never flown over
+            raise ValueError(f"{path}: cannot be resumed (not a regular file); {advice}")
         try:
             meta, state = flight_state.load(path)
             if not isinstance(meta, dict):
