@@ -92,19 +92,19 @@ def check_distinct(datasets: list[dict], paths: list) -> None:
             if _same_file(paths[i], paths[j]):
                 raise ValueError(f"--data: {paths[i]} and {paths[j]} are the same file ({why}); give it once")
     sums = [str(d["checksum"]) if "checksum" in d else None for d in datasets]
-    if pair := _first_equal(sums):
-        i, j = pair
-        raise ValueError(
-            f"--data: {paths[i]} and {paths[j]} hold the same data (SHA-256 {sums[i][:16]}...: a copy; {why}); "
-            f"give one of them"
-        )
     logs = [_log_sha256(d) for d in datasets]
-    if pair := _first_equal(logs):
-        i, j = pair
-        raise ValueError(
-            f"--data: {paths[i]} and {paths[j]} are imported from one flight log (file_sha256 "
-            f"{logs[i][:16]}...): their segments cut the same flight, so {why}; give one of them"
-        )
+    same = (  # (hashes, what two equal ones mean): a byte copy, then two imports of one log
+        (sums, "hold the same data (SHA-256 {h}...: a copy; {why}); give one of them"),
+        (
+            logs,
+            "are imported from one flight log (file_sha256 {h}...): their segments cut the same "
+            "flight, so {why}; give one of them",
+        ),
+    )
+    for hashes, what in same:
+        if pair := _first_equal(hashes):
+            i, j = pair
+            raise ValueError(f"--data: {paths[i]} and {paths[j]} " + what.format(h=hashes[i][:16], why=why))
     digests = [flight_digests(d) for d in datasets]
     for j in range(len(paths)):
         for i in range(j):
