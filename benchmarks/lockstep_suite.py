@@ -7,13 +7,14 @@ the two ``suite.json`` files are identical apart from their timing fields
 (:func:`sim.experiments.report.without_timing`). Usage::
 
     PYTHONPATH=. python benchmarks/lockstep_suite.py [--families gates,forest] [--planners risk,no-risk]
-        [--laps 1] [--out docs/results/issue31/lockstep_suite.json]
+        [--laps 1] [--workers 1] [--out docs/results/issue31/lockstep_suite.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -40,6 +41,8 @@ def command(args, out: Path, mode: str) -> list[str]:
         args.planners,
         "--laps",
         str(args.laps),
+        "--workers",
+        str(args.workers),
         "--no-figures",
         "--no-progress",
         "--out",
@@ -57,6 +60,7 @@ def main() -> int:
     p.add_argument("--courses-per-family", type=int, default=1)
     p.add_argument("--planners", default="risk,no-risk,vmax-linear,inflate")
     p.add_argument("--laps", type=int, default=1)
+    p.add_argument("--workers", type=int, default=1, help="worker processes of each run (the same for both)")
     p.add_argument("--out", default=None, help="JSON file (default: print only)")
     args = p.parse_args()
     runs, docs = {}, {}
@@ -64,10 +68,11 @@ def main() -> int:
         for mode in ("off", "on"):
             out = Path(tmp) / mode
             cmd = command(args, out, mode)
+            load0 = os.getloadavg()[0]
             t0 = time.perf_counter()
             subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
             wall = time.perf_counter() - t0
-            runs[mode] = {"wall_s": round(wall, 2)}
+            runs[mode] = {"wall_s": round(wall, 2), "load_average_1min_before_after": [load0, os.getloadavg()[0]]}
             docs[mode] = without_timing(json.loads((out / "suite.json").read_text()))
             print(f"--lockstep {mode}: {wall:.1f} s", file=sys.stderr)
     doc = {
