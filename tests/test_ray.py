@@ -50,12 +50,12 @@ def test_local_backend_in_process_pool_and_retry(tmp_path):
     expected = {i: seeded(*t) for i, t in enumerate(tasks)}
     with backends.make_backend(1) as here:
         assert isinstance(here, backends.LocalBackend) and isinstance(here, backends.Backend)
-        assert "in this process" in here.describe()
+        assert "in this process" in here.describe() and here.slots() == 1
         assert list(here.imap_unordered(seeded, tasks)) == list(expected.items())  # in order
         closure = lambda k: k + len(tasks)  # in-process: closures are fine
         assert dict(here.imap_unordered(closure, [(1,)])) == {0: 5}
     with backends.LocalBackend(2) as pool:
-        assert "2 worker process(es)" in pool.describe()
+        assert "2 worker process(es)" in pool.describe() and pool.slots() == 2
         marker = tmp_path / "died"
         got = dict(pool.imap_unordered(die_once, [(str(marker), *t) for t in tasks], max_retries=1))
         assert marker.exists() and got == expected  # the pool broke once, all tasks reran alike
@@ -230,7 +230,7 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     course = load(ROOT / "tests" / "data" / "small_loop.toml")
     kw = dict(
         laps=1,
-        planners=("no-risk", "risk"),
+        planners=("no-risk", "risk", "inflate"),
         seed=2,
         config=PlannerConfig.paper(n_iter=5),
         loop=ClosedLoopConfig(lap_timeout=2.0),
@@ -238,12 +238,17 @@ def test_evaluate_on_ray_equals_local_except_timing(ray_instance, tmp_path):
     )
     evaluate(course, out=tmp_path / "local", workers=1, **kw)
     with backends.RayBackend("auto") as b:
+        assert b.slots() == 2  # the fixture's CPUs
+        sent, imap = [], b.imap_unordered
+        b.imap_unordered = lambda fn, tasks, **k: (sent.append([t[1] for t in tasks]), imap(fn, tasks, **k))[1]
         evaluate(course, out=tmp_path / "ray", backend=b, **kw)
+    # each Ray task is a lockstep group: 3 planners on 2 CPUs in 2 tasks
+    assert sent == [[["no-risk", "risk"], ["inflate"]]]
     docs = [json.loads((tmp_path / d / "results.json").read_text()) for d in ("local", "ray")]
-    assert docs[0]["complete"] and list(docs[0]["planners"]) == ["no-risk", "risk"]
+    assert docs[0]["complete"] and list(docs[0]["planners"]) == ["no-risk", "risk", "inflate"]
     assert docs[0]["planners"]["risk"]["plans"] > 0
     assert without_timing(docs[0]) == without_timing(docs[1])
-    for n in ("no-risk", "risk"):
+    for n in ("no-risk", "risk", "inflate"):
         assert _sha(tmp_path / "local" / f"series_{n}.npz") == _sha(tmp_path / "ray" / f"series_{n}.npz")
     # a restarted driver resumes from the files on disk: drop one planner's series, only it is flown again
     kept = _sha(tmp_path / "ray" / "series_no-risk.npz")

@@ -12,7 +12,8 @@ most ``batch`` at a time, in one simulator batch (:func:`sim.loop.lockstep.run_f
 result, saved flight state and file bit for bit what one at a time gives, timing fields aside; a
 planner resumed from a flight state flies alone). With ``workers > 1`` the planners are split into
 one lockstep group per task (``ceil(planners / workers)`` each, at most ``batch``: :func:`groups`),
-so every worker has work; with a backend (``--ray``) each planner is a task of its own.
+so every worker has work; with a backend (``--ray``) the same with its
+:meth:`~sim.loop.backends.Backend.slots` (a cluster's CPUs) for the workers.
 ``lockstep=False``: one planner after the other (one per task).
 """
 
@@ -347,7 +348,7 @@ class _Evaluation:
                 for group in groups(self.todo, batch):
                     self.fly_here(group)
             elif self.todo:  # each worker builds its own planners (cheaper than pickling the ESDF across)
-                tasks = groups(self.todo, batch, workers if backend is None else len(self.todo))
+                tasks = groups(self.todo, batch, workers if backend is None else backend.slots())
                 jobs = [(self.spec, g, [self.states.get(n) for n in g]) for g in tasks]
                 fan_out(_worker, jobs, workers, lambda rs: [self.done(r) for r in rs], backend=backend)
         except KeyboardInterrupt:

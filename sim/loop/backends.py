@@ -1,8 +1,9 @@
 """Execution backends: where independent, seeded tasks run -- local processes or a Ray cluster.
 
 Collection (:mod:`train.collect`, one task per shard) and the experiments
-(:mod:`sim.experiments.evaluate`, one task per planner run; :mod:`sim.experiments.suite`, one
-task per (course, planner) run, both through :func:`fan_out`) fan their work out through this
+(:mod:`sim.experiments.evaluate`, one task per lockstep group of planners, as many as the
+backend's :meth:`~Backend.slots`; :mod:`sim.experiments.suite`, one task per course's planners,
+both through :func:`fan_out`) fan their work out through this
 one small interface and never touch a process pool or Ray themselves::
 
     with make_backend(workers=2, ray=None) as backend:   # or ray="auto" / "host:6379" / "ray://host:10001"
@@ -76,6 +77,12 @@ class Backend(Protocol):
 
     def describe(self) -> str:
         """The resources this backend runs on, one line."""
+        ...
+
+    def slots(self) -> int:
+        """How many tasks it runs at once (>= 1): what a caller sizes its tasks by, e.g.
+        :func:`sim.experiments.evaluate.evaluate` cuts a course's planners into this many
+        lockstep groups."""
         ...
 
     def close(self) -> None:
@@ -193,6 +200,9 @@ class LocalBackend:
         if self.in_process:
             return f"local: in this process ({cpus} CPUs on this machine)"
         return f"local: {self.workers} worker process(es), one thread each ({cpus} CPUs on this machine)"
+
+    def slots(self) -> int:
+        return self.workers
 
     def _new_pool(self):
         import multiprocessing as mp
@@ -396,6 +406,10 @@ class RayBackend:
             f"{res.get('GPU', 0):g} GPUs, {gib:.1f} GiB memory"
         )
 
+    def slots(self) -> int:
+        """The cluster's CPUs now (one per task), at least 1."""
+        return max(1, int(self._ray.cluster_resources().get("CPU", 1)))
+
     def imap_unordered(self, fn: Callable, tasks: Sequence, *, max_retries: int = 2) -> Iterator[tuple[int, Any]]:
         tasks, max_retries = _check_tasks(tasks, max_retries)
         return self._iter(fn, tasks, max_retries)
@@ -467,8 +481,8 @@ def fan_out(
     """Call ``fn(*job)`` for every job and ``on_result(result)`` as each finishes.
 
     The one place where the experiments fan runs out (:func:`sim.experiments.evaluate.evaluate`:
-    one job per planner run; :func:`sim.experiments.suite.run_suite`: one per (course, planner)
-    run): ``backend`` if given (e.g. a :class:`RayBackend`; left open), else
+    one job per lockstep group of planners; :func:`sim.experiments.suite.run_suite`: one per
+    course's planners): ``backend`` if given (e.g. a :class:`RayBackend`; left open), else
     ``make_backend(workers)`` for ``workers > 1`` (spawned processes; ``fn`` and the jobs must
     pickle; results as they finish). Without a backend and with ``workers == 1``: in this
     process, in order (``fn`` may be a closure; torch's thread setting is left as the caller has
