@@ -37,7 +37,7 @@ import numpy as np
 from torch_mppi import validate
 
 from .controller import LeeKernel
-from .fly import QuadrotorBatch, Recording
+from .fly import QuadrotorBatch, Recording, ReferenceState
 from .mjbatch import MjBatch
 from .reference import SplineReference
 from .sensors import Odometry
@@ -269,6 +269,13 @@ class LaneBatch(QuadrotorBatch):
         :meth:`~sim.fly.QuadrotorBatch.set_reference` does for all)."""
         c = validate.array(coefficients, "coefficients", (1, None, 6, 3))
         self._ref.set_lane(b, c, validate.number(T, "T", positive=True), self.step_count)
+
+    def lane_reference(self, b: int) -> ReferenceState:
+        """Lane ``b``'s commanded state now, as the one-vehicle simulator's
+        :attr:`~sim.fly.QuadrotorBatch.reference` (that lane of :attr:`reference`, without
+        evaluating the other lanes' references: a flight reads it at every plan)."""
+        r = self._ref.lanes[b].at(self.step_count)  # (5, 3, 1)
+        return ReferenceState(*(np.ascontiguousarray(r[i].T) for i in range(5)), yaw=self.yaw[b : b + 1].copy())
 
     def lane_noise_state(self, b: int) -> dict:
         """Lane ``b``'s odometry noise as one vehicle's (:meth:`LaneOdometry.lane_noise_state`)."""

@@ -66,6 +66,11 @@ def test_each_lane_flies_as_a_simulator_of_one(course):
         assert np.array_equal(one.state.quat[0], lanes.state.quat[b])
         mine = [replace(e, vehicle=0) for e in lanes.events if e.vehicle == b]
         assert mine == one.events
+        # one lane's reference (what a flight reads at every plan) is the simulator of one's
+        ref, full = lanes.lane_reference(b), lanes.reference
+        for f in ("pos", "vel", "acc", "jerk", "snap", "yaw"):
+            assert np.array_equal(getattr(ref, f), getattr(one.reference, f)), (b, f)
+            assert np.array_equal(getattr(ref, f), getattr(full, f)[b : b + 1]), (b, f)
     assert any(lanes.events)  # the check saw a collision
 
 

@@ -107,11 +107,7 @@ class _Vehicle:
     def reference(self):
         if self.alone is not None:
             return self.alone.reference
-        r, b = self.fleet.sim.reference, self.b
-        cut = lambda a: a[b : b + 1]  # noqa: E731
-        return replace(
-            r, pos=cut(r.pos), vel=cut(r.vel), acc=cut(r.acc), jerk=cut(r.jerk), snap=cut(r.snap), yaw=cut(r.yaw)
-        )
+        return self.fleet.sim.lane_reference(self.b)
 
     @property
     def state(self) -> VehicleState:
