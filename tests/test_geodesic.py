@@ -478,3 +478,22 @@ def test_a_route_has_no_repeated_point_when_the_goal_is_a_grid_node():
     vals = c.distance(torch.tensor(r)).numpy()
     assert (np.diff(vals) < 0).all()
     np.testing.assert_allclose(r[-1], (7.5, 2.5, 1.0))
+
+
+@pytest.mark.parametrize("make", [forest_world, slab_world])
+def test_goals_of_one_world_share_the_search_grid_and_equal_fresh_fields(make):
+    """The second goal's field reuses the first's free nodes and edges (2-D and 3-D) and is, bit
+    for bit, the field built from scratch; a grid of other options is refused by name."""
+    w = make()
+    lo, hi = np.asarray(w.bounds[0], float), np.asarray(w.bounds[1], float)
+    goals = [tuple(lo + f * (hi - lo)) for f in (0.08, 0.9)]
+    first = w.cost_to_go(goals[0])
+    second = w.cost_to_go(goals[1])
+    assert second.search_grid is first.search_grid
+    fresh = CostToGo(make(), goals[1])
+    assert fresh.search_grid is not first.search_grid
+    for name in ("_values", "_reach", "_near", "_pred"):
+        np.testing.assert_array_equal(getattr(second, name), getattr(fresh, name), err_msg=name)
+    assert pickle.loads(pickle.dumps(second)).search_grid is None  # tens of MB stay behind
+    with pytest.raises(ValueError, match="grid"):
+        CostToGo(w, goals[1], resolution=first.resolution * 2, grid=first.search_grid)

@@ -71,7 +71,7 @@ from .grid import grid_values
 from .primitives import spans_height
 from .routes import CertifiedRoutes
 
-__all__ = ["CostToGo", "BLOCKED_COST", "MAX_NODES_2D", "MAX_NODES_3D", "cost_to_go_key", "goal_key"]
+__all__ = ["CostToGo", "SearchGrid", "BLOCKED_COST", "MAX_NODES_2D", "MAX_NODES_3D", "cost_to_go_key", "goal_key"]
 
 #: slope [m/m] of the graded continuation inside inflated obstacles and unreachable free space
 BLOCKED_COST = 10.0
@@ -103,6 +103,28 @@ def cost_to_go_key(
     )
 
 
+class SearchGrid:
+    """The goal-independent part of a :class:`CostToGo`: the free nodes of a world at one
+    ``(resolution, margin, radius)`` and the edges between them (the search graph's node rows in
+    CSR form). Every field of one world and options has the same; :meth:`World.cost_to_go
+    <torch_mppi.world.World.cost_to_go>` hands the first field's to the next goal's, so only the
+    goal's own edges and the search are built per goal. Read-only; not pickled with a field."""
+
+    def __init__(self, key: tuple, free: np.ndarray, indptr: np.ndarray, indices: np.ndarray, weights: np.ndarray):
+        self.key, self.free, self.indptr, self.indices, self.weights = key, free, indptr, indices, weights
+        for a in (free, indptr, indices, weights):
+            a.flags.writeable = False
+
+    def graph(self, corners: np.ndarray, to_goal: np.ndarray) -> csr_matrix:
+        """The search graph ``(N + 1, N + 1)``: these edges plus the goal node ``N`` joined to the
+        free ``corners`` of its cell at distances ``to_goal`` (one direction stored)."""
+        N = len(self.indptr) - 1
+        indptr = np.append(self.indptr, self.indptr[-1] + len(corners)).astype(self.indptr.dtype, copy=False)
+        indices = np.concatenate([self.indices, corners.astype(self.indices.dtype)])
+        weights = np.concatenate([self.weights, np.maximum(to_goal, 1e-12)])
+        return csr_matrix((weights, indices, indptr), shape=(N + 1, N + 1))
+
+
 class CostToGo(CertifiedRoutes):
     """Geodesic distance to ``goal`` over the free space of ``world`` inflated by
     ``radius + margin`` (see the module docstring). Immutable after construction; picklable.
@@ -130,6 +152,7 @@ class CostToGo(CertifiedRoutes):
         margin: float = FieldOptions.margin,
         radius: float = FieldOptions.radius,
         blocked_cost: float = BLOCKED_COST,
+        grid: SearchGrid | None = None,
     ):
         t0 = time.perf_counter()
         if not isinstance(world, ObstacleSet):
@@ -151,12 +174,19 @@ class CostToGo(CertifiedRoutes):
         self._gshape = gshape = tuple(reversed(self.shape))  # ([z,] y, x): grid_sample layout
         self._hmax = 2.0 * math.sqrt(max(rho * rho - radius * radius, 0.0)) * (1 - 1e-9)
 
-        free = self._free_nodes(world).reshape(gshape)
+        key = (resolution, margin, radius, self.dims, self.shape)
+        if grid is not None and not (isinstance(grid, SearchGrid) and grid.key == key):
+            validate.fail("grid", f"None or the SearchGrid of this world at {key}", getattr(grid, "key", grid))
+        if grid is None:
+            grid = _search_grid(key, self._free_nodes(world).reshape(gshape), resolution)
+        #: the free nodes and their edges, shared by every field of this world and options
+        self.search_grid = grid
+        free = grid.free
         N = int(np.prod(n))
         corners = self._cell_corners(g)
         corners = corners[free.reshape(-1)[corners]]
         to_goal = np.linalg.norm(self._coords(corners) - self._node_space(g), axis=1)
-        graph = _grid_graph(free, resolution, corners, to_goal)
+        graph = grid.graph(corners, to_goal)
         dist, pred = dijkstra(graph, directed=False, indices=N, return_predecessors=True)
         del graph
         D = dist[:N]
@@ -312,6 +342,7 @@ class CostToGo(CertifiedRoutes):
         state = self.__dict__.copy()
         state["_cast"] = {}
         state["_esdf"] = None  # a hint, not state: no grid travels with a pickled field
+        state["search_grid"] = None  # the shared construction graph (tens of MB), not needed to look up
         return state
 
     def __repr__(self) -> str:
@@ -352,11 +383,10 @@ def _node_counts(world: ObstacleSet, resolution: float, d: int) -> np.ndarray:
     return n
 
 
-def _grid_graph(free: np.ndarray, resolution: float, corners: np.ndarray, to_goal: np.ndarray) -> csr_matrix:
-    """The search graph ``(N + 1, N + 1)`` of the free nodes ``free ([D,] H, W)``: undirected
-    edges between free neighbours (one direction stored), weighted by their length, built row by
-    row straight into CSR form (a COO -> CSR conversion would dominate the build), plus the goal
-    node ``N`` joined to the free ``corners`` of its cell at distances ``to_goal``."""
+def _search_grid(key: tuple, free: np.ndarray, resolution: float) -> SearchGrid:
+    """The :class:`SearchGrid` of the free nodes ``free ([D,] H, W)``: undirected edges between
+    free neighbours (one direction stored), weighted by their length, built row by row straight
+    into CSR form (a COO -> CSR conversion would dominate the build)."""
     gshape, d = free.shape, free.ndim
     N = int(np.prod(gshape))
     itype = np.int32  # N <= MAX_NODES_*
@@ -371,10 +401,6 @@ def _grid_graph(free: np.ndarray, resolution: float, corners: np.ndarray, to_goa
     del index
     valid = nbr >= 0
     lengths = resolution * np.sqrt([sum(o * o for o in off) for off in offsets])
-    indptr = np.zeros(N + 2, dtype=itype)
-    np.cumsum(valid.sum(axis=1), out=indptr[1 : N + 1])
-    indptr[N + 1] = indptr[N] + len(corners)
-    indices = np.concatenate([nbr[valid], corners.astype(itype)])
-    weights = np.concatenate([np.broadcast_to(lengths, nbr.shape)[valid], np.maximum(to_goal, 1e-12)])
-    del nbr, valid
-    return csr_matrix((weights, indices, indptr), shape=(N + 1, N + 1))
+    indptr = np.zeros(N + 1, dtype=itype)
+    np.cumsum(valid.sum(axis=1), out=indptr[1:])
+    return SearchGrid(key, free, indptr, nbr[valid], np.broadcast_to(lengths, nbr.shape)[valid])

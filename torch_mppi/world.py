@@ -163,7 +163,8 @@ class World(ObstacleSet):
         The one cache of these fields: keyed by ``(goal, options, dtype)``, the same object for
         the same key. At most :attr:`COST_TO_GO_CACHE` goals are kept per options (dropping a
         goal drops its converted fields too) and at most :attr:`COST_TO_GO_OPTIONS` options,
-        least recently used dropped first.
+        least recently used dropped first. The free nodes and their edges are built once per
+        options and shared by its goals' fields (:class:`~torch_mppi.geodesic.SearchGrid`).
 
         Raises:
             ValueError: a bad argument (naming it), both ``options`` and a legacy keyword, or a
@@ -176,7 +177,9 @@ class World(ObstacleSet):
         fields = self._cost_to_go.get(options, {})
         variants = fields.pop(goal, None)
         if variants is None:
-            variants = {None: CostToGo(self, goal, options.resolution, options.margin, options.radius)}
+            # the free nodes and their edges are the same for every goal: built once per options
+            grid = next((v[None].search_grid for v in fields.values()), None)
+            variants = {None: CostToGo(self, goal, options.resolution, options.margin, options.radius, grid=grid)}
         fields[goal] = variants
         while len(fields) > self.COST_TO_GO_CACHE:
             fields.pop(next(iter(fields)))
