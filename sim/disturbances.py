@@ -46,6 +46,7 @@ disturbed vehicles; the controller always keeps the nominal parameters (that is 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
@@ -199,20 +200,29 @@ class Disturbance:
 # ---------------------------------------------------------------------------- processes
 class DrydenTurbulence:
     """First-order Dryden turbulence ``(3, B)`` [m/s] of B vehicles, exact discretisation at
-    step ``dt`` [s] (module doc). ``seed``: vehicle i draws from ``SeedSequence([seed, key, i])``.
+    step ``dt`` [s] (module doc). ``seed``: vehicle i draws from ``SeedSequence([seed, key, i])``;
+    ``streams`` (one seed per vehicle) instead: vehicle i draws what vehicle 0 of a batch seeded
+    ``streams[i]`` draws (:class:`sim.lanes.LaneBatch`: each lane its one-vehicle stream).
 
     :meth:`reset` draws a stationary state, :meth:`step` advances one ``dt``; ``velocity``
     (3, B) is the current value (component-major, read-only)."""
 
-    def __init__(self, scales: DrydenScales, B: int, dt: float, seed: int = 0, block: int = 256):
+    def __init__(
+        self, scales: DrydenScales, B: int, dt: float, seed: int = 0, block: int = 256, streams: Sequence | None = None
+    ):
         self.scales, self.B = scales, validate.integer(B, "B", min=1)
         dt = validate.number(dt, "dt", positive=True)
         seed = validate.integer(seed, "seed", min=0)
+        if streams is not None:
+            streams = [validate.integer(x, "streams", min=0) for x in streams]
+            if len(streams) != B:
+                validate.fail("streams", f"None or {B} seeds (one per vehicle)", len(streams))
         tau = np.asarray(scales.tau, dtype=float)
         self.sigma = np.asarray(scales.sigma, dtype=float)[:, None]
         self.a = np.exp(-dt / tau)[:, None]
         self.b = self.sigma * np.sqrt(-np.expm1(-2.0 * dt / tau))[:, None]
-        self._rngs = [np.random.default_rng(np.random.SeedSequence([seed, _SEED_KEY, i])) for i in range(B)]
+        keys = [(seed, i) for i in range(B)] if streams is None else [(x, 0) for x in streams]
+        self._rngs = [np.random.default_rng(np.random.SeedSequence([k, _SEED_KEY, i])) for k, i in keys]
         self._block = int(block)
         self._buf, self._i = None, 0
         self.velocity = np.zeros((3, B))
@@ -254,12 +264,14 @@ class DrydenTurbulence:
 
 class Wind:
     """Wind velocity ``(3, B)`` [m/s] (world frame) of a disturbance: mean plus turbulence, one
-    value per control step of length ``dt``."""
+    value per control step of length ``dt`` (``seed``, ``streams``: :class:`DrydenTurbulence`'s)."""
 
-    def __init__(self, disturbance: Disturbance, B: int, dt: float, seed: int = 0):
+    def __init__(self, disturbance: Disturbance, B: int, dt: float, seed: int = 0, streams: Sequence | None = None):
         self.mean = np.asarray(disturbance.wind_mean, dtype=float)[:, None]
         self.turbulence = (
-            DrydenTurbulence(disturbance.dryden(), B, dt, seed) if disturbance.turbulence != "none" else None
+            DrydenTurbulence(disturbance.dryden(), B, dt, seed, streams=streams)
+            if disturbance.turbulence != "none"
+            else None
         )
         self.B = B
         self.velocity_cm = np.repeat(self.mean, B, axis=1)

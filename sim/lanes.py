@@ -24,8 +24,11 @@ A lane's whole state is that of its one-vehicle simulator (:meth:`LaneBatch.lane
 be saved at any step and continued by a one-vehicle simulator (the lockstep runner's per-lap
 flight state, :mod:`sim.loop.flight_state`).
 
+Turbulence: a batch seeds vehicle i's stream from ``(seed, i)``; here lane b's is its one-vehicle
+stream, from ``(seeds[b], 0)`` (:class:`~sim.disturbances.DrydenTurbulence` ``streams``).
+
 Not covered (ValueError): real contacts (``physical=True``: MuJoCo solves every vehicle's contacts
-in one constraint problem) and turbulence (its streams are seeded per batch).
+in one constraint problem).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ import numpy as np
 from torch_mppi import validate
 
 from .controller import LeeKernel
+from .disturbances import Wind
 from .fly import QuadrotorBatch, Recording, ReferenceState
 from .mjbatch import MjBatch
 from .reference import SplineReference
@@ -248,12 +252,10 @@ class LaneBatch(QuadrotorBatch):
         if kwargs.pop("seed", None) is not None or kwargs.pop("B", None) is not None:
             raise TypeError("LaneBatch takes seeds (one per vehicle), not B or seed")
         super().__init__(len(seeds), seed=seeds[0], **kwargs)
-        if self.wind is not None and self.disturbance.turbulence != "none":
-            validate.fail(
-                "disturbance", "one without turbulence in lanes (its streams are per batch)", self.disturbance.name
-            )
         B, p = self.B, self.params
         dist = self.disturbance
+        if self.wind is not None:  # each lane's turbulence its one-vehicle stream (drawn again below)
+            self.wind = Wind(dist, B, self.dt, seeds[0], streams=seeds)
         motor_scale = dist.motor_scale if dist is not None and dist.has_motor_fault else None
         self._ref = LaneReference(B, self.dt)
         self.kernel = LaneKernel(p, self.gains, B)
@@ -302,7 +304,18 @@ class LaneBatch(QuadrotorBatch):
             "clock": lane_of(full["clock"], b),
         }
         if "wind" in full:
-            state["wind"] = lane_of(full["wind"], b)
+            state["wind"] = self.lane_wind_state(b)
+        return state
+
+    def lane_wind_state(self, b: int) -> dict | None:
+        """Lane ``b``'s wind (mean and turbulence) as one vehicle's
+        :meth:`~sim.disturbances.Wind.state_dict` (``None`` without wind)."""
+        if self.wind is None:
+            return None
+        full = self.wind.state_dict()
+        state = lane_of(full, b)
+        if full["turbulence"] is not None:
+            state["turbulence"]["rngs"] = [full["turbulence"]["rngs"][b]]
         return state
 
     def _lane_mujoco(self, b: int) -> dict:

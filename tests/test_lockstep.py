@@ -34,11 +34,13 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-def test_each_lane_flies_as_a_simulator_of_one(course):
-    """Noise on, lanes taking new references at different times, batch advances cut across the
-    lanes' chunks: every lane's recording, state, measurement and events are a one-vehicle
-    simulator's, bit for bit."""
-    seeds, kw = [5, 17, 99], dict(noise=OdometryNoise(), world=course.world, record_rate=50.0)
+@pytest.mark.parametrize("disturbance", [None, "wind-moderate"])
+def test_each_lane_flies_as_a_simulator_of_one(course, disturbance):
+    """Noise on (and turbulence: each lane its one-vehicle stream), lanes taking new references at
+    different times, batch advances cut across the lanes' chunks: every lane's recording, state,
+    measurement and events are a one-vehicle simulator's, bit for bit."""
+    seeds = [5, 17, 99]
+    kw = dict(noise=OdometryNoise(), world=course.world, record_rate=50.0, disturbance=disturbance)
     coef = random_min_jerk(6, 1.0, T=1.0, P=3, seed=1, start=course.start.position)
     start = np.asarray(course.start.position, float)
     lanes = LaneBatch(seeds, **kw)
@@ -140,12 +142,15 @@ def test_run_flights_checks_its_arguments(course):
         run_flights(course, [planner], ClosedLoopConfig(), on_lap=3)
 
 
-def test_turbulence_is_refused_by_the_batch_and_flown_serially(course):
-    """wind-light has turbulence (streams per batch): refused, so run_flights flies it serially."""
-    assert "turbulence" in lockstep_refusal(ClosedLoopConfig(disturbance="wind-light"))
-    with pytest.raises(ValueError, match="turbulence"):
-        LaneBatch([0, 1], world=course.world, disturbance="wind-light")
-    assert lockstep_refusal(ClosedLoopConfig(disturbance="payload")) is None
+@pytest.mark.slow
+def test_turbulent_flights_fly_in_the_batch_equal_to_serial_ones_through_resets(course):
+    """Moderate turbulence flies in lockstep (each lane its own stream), laps that time out: the
+    reset flight leaves the batch with its turbulence stream, the others fly on undisturbed."""
+    loop = ClosedLoopConfig(laps=2, lap_timeout=3.0, replan_period=0.5, disturbance="wind-moderate")
+    assert lockstep_refusal(loop) is None and lockstep_refusal(ClosedLoopConfig(disturbance="payload")) is None
+    serial, together = _flights(course, loop, [15, 20], [4, 5])
+    assert any(not r.laps[0].completed for r in serial)  # a failed first lap: a reset, then a lap alone
+    _same(serial, together)
 
 
 def _equal_trees(a, b, path="state"):
@@ -174,11 +179,13 @@ def _comparable(state: dict) -> dict:
     return {**state, "clock": {k: v for k, v in state["clock"].items() if k != "command_cm"}}
 
 
-def test_a_lane_state_is_its_one_vehicle_simulators_state(course):
-    """Mid-flight, after collisions, cut across the lanes' chunks: each lane's state is the
-    one-vehicle simulator's state_dict, and a one-vehicle simulator loaded with it flies on
-    exactly as the original."""
-    seeds, kw = [5, 17, 99], dict(noise=OdometryNoise(), world=course.world, record_rate=50.0)
+@pytest.mark.parametrize("disturbance", [None, "wind-moderate"])
+def test_a_lane_state_is_its_one_vehicle_simulators_state(course, disturbance):
+    """Mid-flight, after collisions, cut across the lanes' chunks (in turbulence too): each lane's
+    state is the one-vehicle simulator's state_dict, and a one-vehicle simulator loaded with it
+    flies on exactly as the original."""
+    seeds = [5, 17, 99]
+    kw = dict(noise=OdometryNoise(), world=course.world, record_rate=50.0, disturbance=disturbance)
     coef = random_min_jerk(3, 1.0, T=1.0, P=3, seed=1, start=course.start.position)
     start = np.asarray(course.start.position, float)
     lanes = LaneBatch(seeds, **kw)

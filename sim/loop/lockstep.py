@@ -29,7 +29,8 @@ alone (a one-vehicle simulator continuing it: the batch shares one clock, a resu
 own), the flights that start afresh share the batch.
 
 Not in lockstep (flown one after the other by :func:`run_flights`, same results): real contacts
-(``physical``) and turbulence (:class:`sim.lanes.LaneBatch`).
+(``physical``, :class:`sim.lanes.LaneBatch`). Wind and turbulence fly in the batch, each lane its
+one-vehicle stream.
 """
 
 from __future__ import annotations
@@ -62,9 +63,6 @@ def lockstep_refusal(config: ClosedLoopConfig) -> str | None:
     """Why flights of ``config`` cannot share a batch (None: they can)."""
     if config.physical:
         return "real contacts (physical) are solved for all vehicles of a batch at once"
-    d = config.disturbance
-    if d is not None and d.has_wind and d.turbulence != "none":
-        return "turbulence streams are seeded per batch"
     return None
 
 
@@ -129,7 +127,7 @@ class _Vehicle:
 
     def reset(self, position, yaw=None) -> None:
         """The loop's first reset (to the course start) is the batch's own; a later one (a failed
-        lap) moves the flight to a simulator of its own, its noise stream carried over."""
+        lap) moves the flight to a simulator of its own, its noise and turbulence streams carried over."""
         if not self.placed:
             self.placed = True
             start = np.asarray(self.course.start.position, float)[None]
@@ -138,6 +136,8 @@ class _Vehicle:
         if self.alone is None:
             self.alone = one_vehicle(self.course, self.config, self.seed)
             self.alone.odometry.load_noise_state(self.fleet.sim.lane_noise_state(self.b))
+            if self.alone.wind is not None:  # its turbulence stream goes on too
+                self.alone.wind.load_state_dict(self.fleet.sim.lane_wind_state(self.b))
             self.fleet.leave(self.b)
         self.alone.reset(position, yaw)
 
