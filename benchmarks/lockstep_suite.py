@@ -6,7 +6,7 @@ output folder (off first, then on), records each one's wall time, and checks tha
 the two ``suite.json`` files are identical apart from their timing fields
 (:func:`sim.experiments.report.without_timing`). Usage::
 
-    PYTHONPATH=. python benchmarks/lockstep_suite.py [--families gates,forest] [--planners risk,no-risk]
+    PYTHONPATH=. python benchmarks/lockstep_suite.py [--suite dev] [--families gates,forest] [--planners risk,no-risk]
         [--laps 1] [--workers 1] [--out docs/results/issue31/lockstep_suite.json]
 """
 
@@ -32,7 +32,7 @@ def command(args, out: Path, mode: str) -> list[str]:
         "risk_mppi_cli",
         "benchmark",
         "--suite",
-        "dev",
+        args.suite,
         "--courses-per-family",
         str(args.courses_per_family),
         "--families",
@@ -56,6 +56,7 @@ def main() -> int:
     from sim.experiments.report import without_timing
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--suite", default="dev", help="dev, or test for a measurement on held-out courses")
     p.add_argument("--families", default="gates,forest")
     p.add_argument("--courses-per-family", type=int, default=1)
     p.add_argument("--planners", default="risk,no-risk,vmax-linear,inflate")
