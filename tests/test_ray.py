@@ -85,6 +85,21 @@ def test_pool_workers_take_the_parents_allocator_setting(monkeypatch):
         assert set(dict(pool.imap_unordered(allocator_tuned, [(0,), (1,)])).values()) == {True}
 
 
+def test_evaluate_refuses_a_backend_without_slots_before_any_folder(tmp_path):
+    """A backend written before ``slots()`` joined the contract: one TypeError naming it."""
+    from sim.courses import load
+    from sim.experiments.evaluate import evaluate
+
+    class Old:
+        def imap_unordered(self, fn, tasks, *, max_retries=2):
+            return iter(())
+
+    course = load(ROOT / "tests" / "data" / "small_loop.toml")
+    with pytest.raises(TypeError, match=r"backend must be None or a Backend \(imap_unordered and slots\), got 'Old'"):
+        evaluate(course, out=tmp_path / "x", backend=Old(), planners=("no-risk",), laps=1, figures=False)
+    assert not (tmp_path / "x").exists()
+
+
 @pytest.mark.ray
 def test_ray_bad_input_is_one_line(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if the extra were not installed

@@ -193,6 +193,9 @@ def evaluate_spec(
     workers = validate.integer(workers, "workers", min=1)
     lockstep, batch = validate.boolean(lockstep, "lockstep"), validate.integer(batch, "batch", min=1, max=MAX_BATCH)
     overwrite = validate.boolean(overwrite, "overwrite")
+    if backend is not None and not all(callable(getattr(backend, m, None)) for m in ("imap_unordered", "slots")):
+        # checked before any folder or flight: a backend written before slots() joined the contract
+        validate.fail("backend", "None or a Backend (imap_unordered and slots)", type(backend).__name__, TypeError)
     out = check_output_dir(out) if out is not None else None
     key = run_key(spec)
     afresh_if_only = tuple(afresh_if_only)
