@@ -12,11 +12,13 @@ one process (in a shuffled order each round):
 
 * ``separate``: each flight's samples and clearance, as its planner computes them
   (:func:`torch_mppi.cost_model.build_samples` with the plan's need);
-* ``fused``: one batch of all flights' samples with per-column starts and needs, and one
-  clearance call;
-* ``fused + split``: the same plus each flight's block copied out contiguously (what each
-  flight's own cost terms would read: a strided view would change the bits of their
-  vectorised loops, ``fused_planning.md``);
+* ``fused``: what a fused cost call would do -- one product of all flights' samples with
+  per-column starts, each flight's block copied out contiguously (its own cost terms read it: a
+  strided view would change the bits of their vectorised loops, ``fused_planning.md``), each
+  flight's need computed on its block, one clearance call with per-column needs, each flight's
+  distances copied out;
+* ``fused, ideal``: the fused product and clearance alone, the needs given, nothing copied (a
+  lower bound of what fusing costs);
 * ``cost calls``: each flight's whole cost call (samples, clearance and its terms), for scale.
 
 It also checks that the fused distances equal each flight's own, column by column (bitwise, or
@@ -84,14 +86,10 @@ def _blocks(Ns):
         o += n
 
 
-def needs(costs, waypoints) -> torch.Tensor:
-    """Each flight's need on its own samples, as one ``(F*N,)`` tensor."""
-    out = []
-    for c, w in zip(costs, waypoints):
-        s = Samples.build(c._A, c.context.start, w, c.context.t, c.context.weights)
-        n = c._need(s) if c._need is not None else c._esdf.radius + c._esdf.refine_below
-        out.append(n if torch.is_tensor(n) else torch.full((w.shape[0],), float(n), dtype=w.dtype))
-    return torch.cat(out)
+def _need(cost, samples, n: int) -> torch.Tensor:
+    """A flight's need on its own samples as an ``(n,)`` tensor (what its clearance refines below)."""
+    need = cost._need(samples) if cost._need is not None else cost._esdf.radius + cost._esdf.refine_below
+    return need if torch.is_tensor(need) else torch.full((n,), float(need), dtype=samples.X.dtype)
 
 
 def main(argv=None) -> int:
@@ -124,13 +122,26 @@ def main(argv=None) -> int:
         ]
 
     def fused():
+        """What a fused cost call would do: one product, each flight's block copied out (its own
+        terms read it), its need on that block, one clearance, each flight's distances copied out."""
         s = Mixed.of(costs, W)
-        s.distance = costs[0]._esdf.time_major(s, needs(costs, W))
+        own = [
+            Samples(s.X[:, :, o : o + n].contiguous(), w, c.context.start, c._A, c.context.t, c.context.weights)
+            for (o, n), c, w in zip(_blocks(Ns), costs, W)
+        ]
+        need = torch.cat([_need(c, f, n) for c, f, n in zip(costs, own, Ns)])
+        s.distance = costs[0]._esdf.time_major(s, need)
+        for f, (o, n) in zip(own, _blocks(Ns)):
+            f.distance = s.distance[:, o : o + n].contiguous()
         return s
 
-    def fused_split():
-        s = fused()
-        return [(s.X[:, :, o : o + n].contiguous(), s.distance[:, o : o + n].contiguous()) for o, n in _blocks(Ns)]
+    given = {}  # the needs, computed once outside the clock (the ideal case below)
+
+    def fused_ideal():
+        """The fused product and clearance alone: needs given, nothing copied (a lower bound)."""
+        s = Mixed.of(costs, W)
+        s.distance = costs[0]._esdf.time_major(s, given["need"])
+        return s
 
     def cost_calls():
         return [c(w) for c, w in zip(costs, W)]
@@ -138,12 +149,18 @@ def main(argv=None) -> int:
     with torch.inference_mode():
         alone = [s.distance.clone() for s in separate()]
         together = fused().distance
+        given["need"] = torch.cat(
+            [
+                _need(c, Samples.build(c._A, c.context.start, w, c.context.t, c.context.weights), n)
+                for c, w, n in zip(costs, W, Ns)
+            ]
+        )
         worst, same = 0.0, True
         for d, (o, n) in zip(alone, _blocks(Ns)):
             part = together[:, o : o + n]
             same = same and torch.equal(part, d)
             worst = max(worst, float((part.double() - d.double()).abs().max()))
-        runs = {"separate": separate, "fused": fused, "fused + split": fused_split, "cost calls": cost_calls}
+        runs = {"separate": separate, "fused": fused, "fused, ideal": fused_ideal, "cost calls": cost_calls}
         times = {k: [] for k in runs}
         load0 = os.getloadavg()[0]
         order = random.Random(0)  # a shuffled order each round: no variant always follows another
@@ -165,7 +182,7 @@ def main(argv=None) -> int:
         "samples_per_flight": Ns[0],
         "median_ms": {k: round(v, 3) for k, v in med.items()},
         "speedup_fused_vs_separate": round(med["separate"] / med["fused"], 3),
-        "speedup_fused_split_vs_separate": round(med["separate"] / med["fused + split"], 3),
+        "speedup_fused_ideal_vs_separate": round(med["separate"] / med["fused, ideal"], 3),
         "share_of_cost_calls_in_samples_and_clearance": round(med["separate"] / med["cost calls"], 3),
         "fused_distances_bitwise_equal": bool(same),
         "fused_distances_max_abs_difference_m": worst,

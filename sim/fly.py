@@ -455,7 +455,7 @@ class QuadrotorBatch:
         self.record_div = int(round(ratio))
         if site_motors and B != 1:
             validate.fail("site_motors", f"False for B = {B} (site motors need B = 1)", site_motors)
-        seed = validate.integer(seed, "seed")
+        seed = validate.integer(seed, "seed", min=0)
         release = validate.number(release, "release", nonneg=True)
         self.world, self.physical, self.site_motors = world, bool(physical), bool(site_motors)
         self.dt = 1.0 / p.control_rate

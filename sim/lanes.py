@@ -244,7 +244,7 @@ class LaneBatch(QuadrotorBatch):
     one noise draw made)."""
 
     def __init__(self, seeds: Sequence[int], **kwargs):
-        seeds = [validate.integer(s, "seed") for s in seeds]
+        seeds = [validate.integer(s, "seed", min=0) for s in seeds]
         if not seeds:
             validate.fail("seeds", "at least one seed", seeds)
         if kwargs.get("physical"):

@@ -482,18 +482,26 @@ def test_a_route_has_no_repeated_point_when_the_goal_is_a_grid_node():
 
 @pytest.mark.parametrize("make", [forest_world, slab_world])
 def test_goals_of_one_world_share_the_search_grid_and_equal_fresh_fields(make):
-    """The second goal's field reuses the first's free nodes and edges (2-D and 3-D) and is, bit
-    for bit, the field built from scratch; a grid of other options is refused by name."""
-    w = make()
+    """The world keeps the first goal's free nodes and edges (2-D and 3-D) for its next goal, whose
+    field is, bit for bit, the field built from scratch; a field keeps no grid, a pickled world
+    none either; a grid of other options or of another world object is refused by name."""
+    new = lambda: World(make().obstacles, make().bounds)  # noqa: E731 - not the cached test world
+    w = new()
     lo, hi = np.asarray(w.bounds[0], float), np.asarray(w.bounds[1], float)
     goals = [tuple(lo + f * (hi - lo)) for f in (0.08, 0.9)]
     first = w.cost_to_go(goals[0])
+    (grid,) = w._search_grids.values()
     second = w.cost_to_go(goals[1])
-    assert second.search_grid is first.search_grid
-    fresh = CostToGo(make(), goals[1])
-    assert fresh.search_grid is not first.search_grid
+    assert list(w._search_grids.values()) == [grid]  # reused, not rebuilt
+    built = []
+    fresh = CostToGo(new(), goals[1], on_grid=built.append)
+    assert len(built) == 1 and built[0] is not grid
     for name in ("_values", "_reach", "_near", "_pred"):
         np.testing.assert_array_equal(getattr(second, name), getattr(fresh, name), err_msg=name)
-    assert pickle.loads(pickle.dumps(second)).search_grid is None  # tens of MB stay behind
+    assert not any(isinstance(v, type(grid)) for v in vars(second).values())  # the field keeps none
+    again = pickle.loads(pickle.dumps(w))
+    assert again._search_grids == {} and again.cost_to_go(goals[1]).n_reachable == second.n_reachable
     with pytest.raises(ValueError, match="grid"):
-        CostToGo(w, goals[1], resolution=first.resolution * 2, grid=first.search_grid)
+        CostToGo(w, goals[1], resolution=first.resolution * 2, grid=grid)
+    with pytest.raises(ValueError, match="this world object"):
+        CostToGo(again, goals[1], grid=grid)  # equal obstacles, but another world

@@ -134,6 +134,10 @@ def test_run_flights_checks_its_arguments(course):
     planner = MPPIPlanner(course.world, PlannerConfig.paper(n_iter=5, w_risk=0.0))
     with pytest.raises(ValueError, match="seeds"):
         run_flights(course, [planner, planner], ClosedLoopConfig(), [0, 1, 2])
+    with pytest.raises(ValueError, match="seed must be an integer >= 0, got -1"):
+        run_flights(course, [planner, planner], ClosedLoopConfig(disturbance="wind-moderate"), [2, -1])
+    with pytest.raises(ValueError, match="seed must be an integer >= 0, got -1"):
+        LaneBatch([2, -1], world=course.world, disturbance="wind-moderate")
     with pytest.raises(ValueError, match="planners"):
         run_flights(course, [], ClosedLoopConfig())
     with pytest.raises(ValueError, match="config"):

@@ -55,6 +55,8 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -108,12 +110,27 @@ class SearchGrid:
     ``(resolution, margin, radius)`` and the edges between them (the search graph's node rows in
     CSR form). Every field of one world and options has the same; :meth:`World.cost_to_go
     <torch_mppi.world.World.cost_to_go>` hands the first field's to the next goal's, so only the
-    goal's own edges and the search are built per goal. Read-only; not pickled with a field."""
+    goal's own edges and the search are built per goal. Read-only; it belongs to the world it was
+    built for (:meth:`fits`), which keeps it (a field does not: about 12 bytes per edge, 13 edges per
+    node in 3-D)."""
 
-    def __init__(self, key: tuple, free: np.ndarray, indptr: np.ndarray, indices: np.ndarray, weights: np.ndarray):
+    def __init__(
+        self,
+        key: tuple,
+        free: np.ndarray,
+        indptr: np.ndarray,
+        indices: np.ndarray,
+        weights: np.ndarray,
+        world: ObstacleSet,
+    ):
         self.key, self.free, self.indptr, self.indices, self.weights = key, free, indptr, indices, weights
+        self._world = weakref.ref(world)
         for a in (free, indptr, indices, weights):
             a.flags.writeable = False
+
+    def fits(self, world: ObstacleSet, key: tuple) -> bool:
+        """Whether this is the grid of ``world`` (the same object) at ``key``."""
+        return self._world() is world and self.key == key
 
     def graph(self, corners: np.ndarray, to_goal: np.ndarray) -> csr_matrix:
         """The search graph ``(N + 1, N + 1)``: these edges plus the goal node ``N`` joined to the
@@ -139,6 +156,9 @@ class CostToGo(CertifiedRoutes):
     3), ``shape`` (nodes per axis, x first), ``lo`` (first node), ``blocked_cost``,
     ``build_seconds``; ``grid`` is the ``(1, 1, [D,] H, W)`` table in the lookup dtype.
 
+    ``grid``: the :class:`SearchGrid` of this world object and options from an earlier field
+    (else it is built); ``on_grid``: called with the one built here (the field keeps none).
+
     Raises:
         ValueError: the goal lies inside an inflated obstacle (or outside the flight volume), or
             the grid would exceed :data:`MAX_NODES_2D` / :data:`MAX_NODES_3D` nodes.
@@ -153,6 +173,7 @@ class CostToGo(CertifiedRoutes):
         radius: float = FieldOptions.radius,
         blocked_cost: float = BLOCKED_COST,
         grid: SearchGrid | None = None,
+        on_grid: Callable[[SearchGrid], None] | None = None,
     ):
         t0 = time.perf_counter()
         if not isinstance(world, ObstacleSet):
@@ -175,12 +196,14 @@ class CostToGo(CertifiedRoutes):
         self._hmax = 2.0 * math.sqrt(max(rho * rho - radius * radius, 0.0)) * (1 - 1e-9)
 
         key = (resolution, margin, radius, self.dims, self.shape)
-        if grid is not None and not (isinstance(grid, SearchGrid) and grid.key == key):
-            validate.fail("grid", f"None or the SearchGrid of this world at {key}", getattr(grid, "key", grid))
+        if grid is not None and not (isinstance(grid, SearchGrid) and grid.fits(world, key)):
+            validate.fail("grid", f"None or the SearchGrid of this world object at {key}", getattr(grid, "key", grid))
+        if on_grid is not None and not callable(on_grid):
+            validate.fail("on_grid", "callable or None", on_grid)
         if grid is None:
-            grid = _search_grid(key, self._free_nodes(world).reshape(gshape), resolution)
-        #: the free nodes and their edges, shared by every field of this world and options
-        self.search_grid = grid
+            grid = _search_grid(key, self._free_nodes(world).reshape(gshape), resolution, world)
+            if on_grid is not None:  # e.g. the world keeping it for its next goal
+                on_grid(grid)
         free = grid.free
         N = int(np.prod(n))
         corners = self._cell_corners(g)
@@ -342,7 +365,6 @@ class CostToGo(CertifiedRoutes):
         state = self.__dict__.copy()
         state["_cast"] = {}
         state["_esdf"] = None  # a hint, not state: no grid travels with a pickled field
-        state["search_grid"] = None  # the shared construction graph (tens of MB), not needed to look up
         return state
 
     def __repr__(self) -> str:
@@ -383,7 +405,7 @@ def _node_counts(world: ObstacleSet, resolution: float, d: int) -> np.ndarray:
     return n
 
 
-def _search_grid(key: tuple, free: np.ndarray, resolution: float) -> SearchGrid:
+def _search_grid(key: tuple, free: np.ndarray, resolution: float, world: ObstacleSet) -> SearchGrid:
     """The :class:`SearchGrid` of the free nodes ``free ([D,] H, W)``: undirected edges between
     free neighbours (one direction stored), weighted by their length, built row by row straight
     into CSR form (a COO -> CSR conversion would dominate the build)."""
@@ -403,4 +425,4 @@ def _search_grid(key: tuple, free: np.ndarray, resolution: float) -> SearchGrid:
     lengths = resolution * np.sqrt([sum(o * o for o in off) for off in offsets])
     indptr = np.zeros(N + 1, dtype=itype)
     np.cumsum(valid.sum(axis=1), out=indptr[1:])
-    return SearchGrid(key, free, indptr, nbr[valid], np.broadcast_to(lengths, nbr.shape)[valid])
+    return SearchGrid(key, free, indptr, nbr[valid], np.broadcast_to(lengths, nbr.shape)[valid], world)

@@ -110,6 +110,13 @@ class World(ObstacleSet):
         self._fcl = FclChecker(self.obstacles, self.bounds)
         # cost_to_go() cache: options -> goal -> dtype (None: as built) -> field, most recently used last
         self._cost_to_go: dict = {}
+        # options -> the SearchGrid their fields share (dropped with the options; not pickled)
+        self._search_grids: dict = {}
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_search_grids"] = {}  # tens of MB each, rebuilt on the next goal
+        return state
 
     # ---------------------------------------------------------------- ESDF (hot path)
     @property
@@ -178,15 +185,29 @@ class World(ObstacleSet):
         variants = fields.pop(goal, None)
         if variants is None:
             # the free nodes and their edges are the same for every goal: built once per options
-            grid = next((v[None].search_grid for v in fields.values()), None)
-            variants = {None: CostToGo(self, goal, options.resolution, options.margin, options.radius, grid=grid)}
+
+            def keep(grid):
+                self._search_grids[options] = grid
+
+            field = CostToGo(
+                self,
+                goal,
+                options.resolution,
+                options.margin,
+                options.radius,
+                grid=self._search_grids.get(options),
+                on_grid=keep,
+            )
+            variants = {None: field}
         fields[goal] = variants
         while len(fields) > self.COST_TO_GO_CACHE:
             fields.pop(next(iter(fields)))
         self._cost_to_go.pop(options, None)
         self._cost_to_go[options] = fields
         while len(self._cost_to_go) > self.COST_TO_GO_OPTIONS:
-            self._cost_to_go.pop(next(iter(self._cost_to_go)))
+            dropped = next(iter(self._cost_to_go))
+            del self._cost_to_go[dropped]
+            self._search_grids.pop(dropped, None)
         field = variants.get(dtype)
         if field is None:
             field = variants[None].to(dtype=dtype)

@@ -151,33 +151,30 @@ def evaluate_spec(
     every other planner of the report, :func:`sim.loop.stats.with_paired_ratios`), plus the
     entries of ``meta``. With ``out`` (checked writable before anything is built or flown:
     :func:`~sim.experiments.outdir.check_output_dir`) it also writes ``results.json``,
-    ``series_<planner>.npz``, ``replay_<planner>.npz``, a copy of the course file
-    (``course.toml``) and the figures there.
-    ``results.json`` is replaced at once by one
-    with ``"complete": false`` and the ``requested`` planners (an older file never looks
-    current), rewritten after every lap (``"in_progress"``: the laps so far of the planner being
-    flown; in-process runs only) and every planner, and gets ``"complete": true`` at the end. On
-    Ctrl-C it is rewritten with what finished and :class:`EvaluationInterrupted` says what was kept.
+    ``series_<planner>.npz``, ``replay_<planner>.npz``, a copy of the course file (``course.toml``)
+    and the figures there. ``results.json`` is replaced at once by one with ``"complete": false``
+    and the ``requested`` planners (an older file never looks current), rewritten after every lap
+    (``"in_progress"``: the laps so far of the planner being flown; in-process runs only) and every
+    planner, and gets ``"complete": true`` at the end. On Ctrl-C it is rewritten with what finished
+    and :class:`EvaluationInterrupted` says what was kept.
 
-    Resuming: if ``out/results.json`` exists and was written with the same run key (course
-    content, seed, laps, replan period, loop settings, planner preset, checkpoints), every
-    requested planner it records as finished
-    (:func:`~sim.experiments.outdir.finished_planners`) is kept and not flown again; only the
-    others are flown, then the report is completed and the figures are drawn from all runs (the
-    kept ones from their saved series, :func:`sim.experiments.plots.load_runs`). Finished
-    planners that are not requested now are kept too (a rerun with another ``planners`` list
-    adds to the finished ones; ``requested`` says what this call asked for). An unfinished
+    Resuming: if ``out/results.json`` exists and was written with the same run key (course content,
+    seed, laps, replan period, loop settings, planner preset, checkpoints), every requested planner
+    it records as finished (:func:`~sim.experiments.outdir.finished_planners`) is kept and not flown
+    again; only the others are flown, then the report is completed and the figures are drawn from
+    all runs (the kept ones from their saved series, :func:`sim.experiments.plots.load_runs`).
+    Finished planners that are not requested now are kept too (a rerun with another ``planners``
+    list adds to the finished ones; ``requested`` says what this call asked for). An unfinished
     planner goes on from its last finished lap: flown in this process, its whole flight state is
     saved at every lap boundary (``flight_<planner>.safetensors``,
-    :func:`~sim.experiments.outdir.save_flight_state`; before the lap enters ``in_progress``),
-    and a rerun resumes it there, bit-identical to an uninterrupted run (timing aside) where the
-    loop is reproducible; the file is removed when the planner finishes. Such a file that is cut
-    off, corrupt, of another planner or saved with another run key is refused (``ValueError``
-    naming it), never flown over. A ``results.json`` written with another run key is refused
-    (``ValueError`` naming the file and the differing fields) unless ``overwrite=True``
-    (``--force``: start afresh, the saved flights removed); one without a ``run_key`` (an older
-    version) is replaced, and so
-    is one that differs only in fields of ``afresh_if_only`` (run-key fields such as
+    :func:`~sim.experiments.outdir.save_flight_state`; before the lap enters ``in_progress``), and a
+    rerun resumes it there, bit-identical to an uninterrupted run (timing aside) where the loop is
+    reproducible; the file is removed when the planner finishes. Such a file that is cut off,
+    corrupt, of another planner or saved with another run key is refused (``ValueError`` naming it),
+    never flown over. A ``results.json`` written with another run key is refused (``ValueError``
+    naming the file and the differing fields) unless ``overwrite=True`` (``--force``: start afresh,
+    the saved flights removed); one without a ``run_key`` (an older version) is replaced, and so is
+    one that differs only in fields of ``afresh_if_only`` (run-key fields such as
     ``"planner_config"`` or ``"course.sha256"``: the demo's, which a new version of the code
     changes, not its user).
     ``on_run`` / ``on_lap`` are called only for the planners flown.
@@ -193,9 +190,7 @@ def evaluate_spec(
     workers = validate.integer(workers, "workers", min=1)
     lockstep, batch = validate.boolean(lockstep, "lockstep"), validate.integer(batch, "batch", min=1, max=MAX_BATCH)
     overwrite = validate.boolean(overwrite, "overwrite")
-    if backend is not None and not all(callable(getattr(backend, m, None)) for m in ("imap_unordered", "slots")):
-        # checked before any folder or flight: a backend written before slots() joined the contract
-        validate.fail("backend", "None or a Backend (imap_unordered and slots)", type(backend).__name__, TypeError)
+    _check_backend(backend)  # before any folder or flight
     out = check_output_dir(out) if out is not None else None
     key = run_key(spec)
     afresh_if_only = tuple(afresh_if_only)
@@ -210,6 +205,13 @@ def evaluate_spec(
         _keep_course(out, spec.course)
     run.fly(workers, backend, batch if lockstep else 1)
     return run.finish(figures)
+
+
+def _check_backend(backend) -> None:
+    """TypeError unless ``backend`` is None or has the contract's ``imap_unordered`` and ``slots``
+    (a backend written before ``slots()`` joined it)."""
+    if backend is not None and not all(callable(getattr(backend, m, None)) for m in ("imap_unordered", "slots")):
+        validate.fail("backend", "None or a Backend (imap_unordered and slots)", type(backend).__name__, TypeError)
 
 
 def _keep_course(out: Path, course: Course) -> None:

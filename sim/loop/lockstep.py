@@ -313,7 +313,7 @@ def run_flights(
     seeds = [seeds] * F if isinstance(seeds, (int, np.integer)) else list(seeds)
     if len(seeds) != F:
         validate.fail("seeds", f"one seed or {F} (one per planner)", len(seeds))
-    seeds = [validate.integer(s, "seed") for s in seeds]
+    seeds = [validate.integer(s, "seed", min=0) for s in seeds]
     resume = [None] * F if resume is None else list(resume)
     if len(resume) != F:
         validate.fail("resume", f"None or {F} flight states or None (one per planner)", len(resume))
