@@ -108,11 +108,11 @@ def cost_to_go_key(
 class SearchGrid:
     """The goal-independent part of a :class:`CostToGo`: the free nodes of a world at one
     ``(resolution, margin, radius)`` and the edges between them (the search graph's node rows in
-    CSR form). Every field of one world and options has the same; :meth:`World.cost_to_go
-    <torch_mppi.world.World.cost_to_go>` hands the first field's to the next goal's, so only the
-    goal's own edges and the search are built per goal. Read-only; it belongs to the world it was
-    built for (:meth:`fits`), which keeps it (a field does not: about 12 bytes per edge, 13 edges per
-    node in 3-D)."""
+    CSR form). Every field of one world and options has the same: :meth:`World.cost_to_go
+    <torch_mppi.world.World.cost_to_go>` keeps the one its first goal built (per options) for its
+    next goals, so only a goal's own edges and the search are built per goal. Read-only; it fits
+    only the world object it was built for (:meth:`fits`). A field keeps none (about 12 bytes per
+    edge, 13 edges per node in 3-D)."""
 
     def __init__(
         self,

@@ -171,7 +171,7 @@ class World(ObstacleSet):
         the same key. At most :attr:`COST_TO_GO_CACHE` goals are kept per options (dropping a
         goal drops its converted fields too) and at most :attr:`COST_TO_GO_OPTIONS` options,
         least recently used dropped first. The free nodes and their edges are built once per
-        options and shared by its goals' fields (:class:`~torch_mppi.geodesic.SearchGrid`).
+        options and kept for its goals' fields (:class:`~torch_mppi.geodesic.SearchGrid`; not pickled).
 
         Raises:
             ValueError: a bad argument (naming it), both ``options`` and a legacy keyword, or a
