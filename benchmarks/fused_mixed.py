@@ -42,10 +42,9 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from torch_mppi.samples import Samples
 
-from torch_mppi.samples import Samples  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 class Mixed(Samples):
@@ -100,7 +99,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "issue31" / "fused_mixed.json"))
     args = ap.parse_args(argv)
 
-    from benchmarks.fused_planning import flights
+    from fused_planning import flights  # the sibling script (benchmarks/ is on sys.path)
+
     from risk_models.files import write_json_atomic
     from sim.courses import load
     from sim.loop.planners import make_planner
