@@ -33,6 +33,7 @@ in one constraint problem).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
@@ -278,6 +279,10 @@ class LaneBatch(QuadrotorBatch):
         evaluating the other lanes' references: a flight reads it at every plan)."""
         r = self._ref.lanes[b].at(self.step_count)  # (5, 3, 1)
         return ReferenceState(*(np.ascontiguousarray(r[i].T) for i in range(5)), yaw=self.yaw[b : b + 1].copy())
+
+    def lane_events(self, b: int) -> list:
+        """Lane ``b``'s collision events as the one-vehicle simulator's (vehicle 0)."""
+        return [dataclasses.replace(e, vehicle=0) for e in self.events if e.vehicle == b]
 
     def lane_noise_state(self, b: int) -> dict:
         """Lane ``b``'s odometry noise as one vehicle's (:meth:`LaneOdometry.lane_noise_state`)."""

@@ -34,20 +34,28 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-@pytest.mark.parametrize("disturbance", [None, "wind-moderate"])
-def test_each_lane_flies_as_a_simulator_of_one(course, disturbance):
-    """Noise on (and turbulence: each lane its one-vehicle stream), lanes taking new references at
-    different times, batch advances cut across the lanes' chunks: every lane's recording, state,
-    measurement and events are a one-vehicle simulator's, bit for bit."""
+def _three_lanes(course, disturbance, trajectories: int, window: int):
+    """Three lanes (seeds 5, 17, 99; noise on) at the course start, lane b commanded random
+    trajectory b from step 0 in a window of ``window`` steps: ``(seeds, simulator kwargs,
+    trajectories, start, lanes)``."""
     seeds = [5, 17, 99]
     kw = dict(noise=OdometryNoise(), world=course.world, record_rate=50.0, disturbance=disturbance)
-    coef = random_min_jerk(6, 1.0, T=1.0, P=3, seed=1, start=course.start.position)
+    coef = random_min_jerk(trajectories, 1.0, T=1.0, P=3, seed=1, start=course.start.position)
     start = np.asarray(course.start.position, float)
     lanes = LaneBatch(seeds, **kw)
     lanes.reset(np.tile(start, (3, 1)))
     for b in range(3):
         lanes.set_lane_reference(b, coef[b : b + 1], 1.0)
-        lanes.set_window(b, 0, 250)
+        lanes.set_window(b, 0, window)
+    return seeds, kw, coef, start, lanes
+
+
+@pytest.mark.parametrize("disturbance", [None, "wind-moderate"])
+def test_each_lane_flies_as_a_simulator_of_one(course, disturbance):
+    """Noise on (and turbulence: each lane its one-vehicle stream), lanes taking new references at
+    different times, batch advances cut across the lanes' chunks: every lane's recording, state,
+    measurement and events are a one-vehicle simulator's, bit for bit."""
+    seeds, kw, coef, start, lanes = _three_lanes(course, disturbance, trajectories=6, window=250)
     recs = [lanes.advance(0.3), lanes.advance(0.2)]
     lanes.set_lane_reference(1, coef[4:5], 1.0)  # lane 1 replans at 0.5 s, the others fly on
     for b in range(3):
@@ -188,15 +196,7 @@ def test_a_lane_state_is_its_one_vehicle_simulators_state(course, disturbance):
     """Mid-flight, after collisions, cut across the lanes' chunks (in turbulence too): each lane's
     state is the one-vehicle simulator's state_dict, and a one-vehicle simulator loaded with it
     flies on exactly as the original."""
-    seeds = [5, 17, 99]
-    kw = dict(noise=OdometryNoise(), world=course.world, record_rate=50.0, disturbance=disturbance)
-    coef = random_min_jerk(3, 1.0, T=1.0, P=3, seed=1, start=course.start.position)
-    start = np.asarray(course.start.position, float)
-    lanes = LaneBatch(seeds, **kw)
-    lanes.reset(np.tile(start, (3, 1)))
-    for b in range(3):
-        lanes.set_lane_reference(b, coef[b : b + 1], 1.0)
-        lanes.set_window(b, 0, 2650)
+    seeds, kw, coef, start, lanes = _three_lanes(course, disturbance, trajectories=3, window=2650)
     lanes.advance(0.3)
     lanes.advance(2.35)
     lanes.measurement  # noqa: B018 - the lazy measured attitude resolved, as one.measurement below

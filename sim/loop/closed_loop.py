@@ -92,6 +92,7 @@ __all__ = [
     "run_closed_loop",
     "plan_or_none",
     "one_vehicle",
+    "simulator_options",
     "check_timing",
     "lap_progress",
     "latency_stats",
@@ -498,18 +499,22 @@ def check_timing(replan_period: float, latency_s: float | None, dt: float, horiz
         )
 
 
-def one_vehicle(course: Course, config: ClosedLoopConfig, seed: int) -> QuadrotorBatch:
-    """The simulator a run flies: one vehicle in ``course``'s world, noise seeded by ``seed``."""
-    return QuadrotorBatch(
-        1,
+def simulator_options(course: Course, config: ClosedLoopConfig) -> dict:
+    """The simulator arguments every flight of ``course`` under ``config`` shares (vehicle, noise
+    model, world, record rate, disturbance): :func:`one_vehicle`'s and the lockstep batch's
+    (:mod:`sim.loop.lockstep`), so the two cannot drift apart."""
+    return dict(
         vehicle=config.vehicle,
         noise=config.noise,
-        seed=seed,
         world=course.world,
-        physical=config.physical,
         record_rate=config.record_rate,
         disturbance=config.disturbance,
     )
+
+
+def one_vehicle(course: Course, config: ClosedLoopConfig, seed: int) -> QuadrotorBatch:
+    """The simulator a run flies: one vehicle in ``course``'s world, noise seeded by ``seed``."""
+    return QuadrotorBatch(1, seed=seed, physical=config.physical, **simulator_options(course, config))
 
 
 def plan_or_none(

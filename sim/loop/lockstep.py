@@ -47,7 +47,14 @@ from torch_mppi.planner import MPPIPlanner
 from ..courses import Course
 from ..fly import Recording, VehicleState
 from ..lanes import LaneBatch, joined
-from .closed_loop import ClosedLoopConfig, ClosedLoopResult, LapMetrics, one_vehicle, run_closed_loop
+from .closed_loop import (
+    ClosedLoopConfig,
+    ClosedLoopResult,
+    LapMetrics,
+    one_vehicle,
+    run_closed_loop,
+    simulator_options,
+)
 
 __all__ = ["run_flights", "lockstep_refusal"]
 
@@ -123,7 +130,7 @@ class _Vehicle:
     def events(self) -> list:
         if self.alone is not None:
             return self.alone.events
-        return [replace(e, vehicle=0) for e in self.fleet.sim.events if e.vehicle == self.b]
+        return self.fleet.sim.lane_events(self.b)
 
     def reset(self, position, yaw=None) -> None:
         """The loop's first reset (to the course start) is the batch's own; a later one (a failed
@@ -169,14 +176,7 @@ class _Fleet:
 
     def __init__(self, course: Course, config: ClosedLoopConfig, seeds: Sequence[int]):
         F = len(seeds)
-        self.sim = LaneBatch(
-            seeds,
-            vehicle=config.vehicle,
-            noise=config.noise,
-            world=course.world,
-            record_rate=config.record_rate,
-            disturbance=config.disturbance,
-        )
+        self.sim = LaneBatch(seeds, **simulator_options(course, config))  # physical: refused before
         self.sim.reset(np.tile(np.asarray(course.start.position, float), (F, 1)), np.full(F, float(course.start.yaw)))
         self.cond = threading.Condition()
         self.turn = _COORDINATOR
@@ -201,7 +201,7 @@ class _Fleet:
                 raise _Aborted
         pieces, self.got[b] = self.got[b], []
         rec = pieces[0] if len(pieces) == 1 else joined(pieces, pieces[-1].events)
-        events = [replace(e, vehicle=0) for e in self.sim.events if e.vehicle == b][e0:]
+        events = self.sim.lane_events(b)[e0:]
         return replace(rec, events=tuple(events))
 
     def give_turn(self, b: int) -> None:
