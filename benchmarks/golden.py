@@ -4,7 +4,9 @@
 presets, the SHA-256 of the plan's waypoints and coefficients from a fixed start and seed, and
 for two planners one short closed-loop lap (its lap record and the SHA-256 of the flown series).
 ``python benchmarks/golden.py --compare golden.json`` recomputes and lists every difference (exit
-1 if any). Not a test: it takes about a minute and reads the shipped checkpoints.
+1 if any). ``--course PATH`` records on another course (default ``tests/data/small_loop.toml``),
+e.g. a generated gates course, whose ESDF has a 3-D layer and whose cost-to-go is 3-D. Not a
+test: it takes about a minute and reads the shipped checkpoints.
 """
 
 from __future__ import annotations
@@ -41,8 +43,7 @@ def _num(x):
     return None if x is None else float(x)
 
 
-def plans() -> dict:
-    course = load(COURSE)
+def plans(course) -> dict:
     start, goal = np.asarray(course.start.position), np.asarray(course.goals[0])
     out = {}
     for preset, make in PRESETS.items():
@@ -59,8 +60,7 @@ def plans() -> dict:
     return out
 
 
-def laps() -> dict:
-    course = load(COURSE)
+def laps(course) -> dict:
     out = {}
     for name in ("risk", "vmax-linear"):
         planner = make_planner(name, course, replace(PlannerConfig.fast(), n_iter=20), vehicle="crazyflie2")
@@ -79,9 +79,10 @@ def laps() -> dict:
     return out
 
 
-def record() -> dict:
+def record(path=COURSE) -> dict:
     torch.set_num_threads(1)
-    return {"plans": plans(), "laps": laps()}
+    course = load(path)
+    return {"plans": plans(course), "laps": laps(course)}
 
 
 def _diff(a, b, path=""):
@@ -100,8 +101,9 @@ def main(argv=None) -> int:
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--out", type=Path, help="write the golden record here")
     g.add_argument("--compare", type=Path, help="compare against this golden record")
+    ap.add_argument("--course", type=Path, default=COURSE, help="the course (default: %(default)s)")
     args = ap.parse_args(argv)
-    now = record()
+    now = record(args.course)
     if args.out:
         tmp = args.out.with_suffix(args.out.suffix + ".tmp")
         tmp.write_text(json.dumps(now, indent=1) + "\n")
