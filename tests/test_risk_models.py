@@ -476,31 +476,47 @@ def test_an_interrupted_save_over_a_checkpoint_leaves_the_old_pair(tmp_path, mon
     assert load(base).offset == 0.001
 
 
-def test_a_ctrl_c_while_files_are_moved_into_place_waits_for_the_last(tmp_path, monkeypatch):
+_HELD_CTRL_C = r"""
+import os, signal, sys
+from pathlib import Path
+from risk_models import files
+
+tmp = Path(sys.argv[1])
+srcs = [tmp / f"s{i}" for i in range(3)]
+for i, p in enumerate(srcs):
+    p.write_text(str(i))
+real, calls = os.replace, []
+
+def replace(a, b):
+    calls.append(b)
+    if len(calls) == 1:
+        signal.raise_signal(signal.SIGINT)  # Ctrl-C after the first of three
+    real(a, b)
+
+files.os.replace = replace
+try:
+    files.replace_together([(p, tmp / f"d{i}") for i, p in enumerate(srcs)])
+except KeyboardInterrupt:
+    print("interrupted after", len(calls), "moves")
+print([(tmp / f"d{i}").read_text() for i in range(3)])
+print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+"""
+
+
+def test_a_ctrl_c_while_files_are_moved_into_place_waits_for_the_last(tmp_path):
     """:func:`risk_models.files.replace_together` holds a Ctrl-C back until every file of the set is
-    in place, then delivers it (a KeyboardInterrupt as before)."""
-    import os
-    import signal
+    in place, then delivers it (a KeyboardInterrupt as before). In a fresh interpreter: its main
+    thread with Python's own SIGINT handler, whatever the test process's signal state."""
+    import subprocess
+    import sys
+    from pathlib import Path
 
-    from risk_models import files
-
-    srcs = [tmp_path / f"s{i}" for i in range(3)]
-    for i, p in enumerate(srcs):
-        p.write_text(str(i))
-    real = os.replace
-    calls = []
-
-    def replace(a, b):
-        calls.append(b)
-        if len(calls) == 1:
-            signal.raise_signal(signal.SIGINT)  # Ctrl-C after the first of three
-        real(a, b)
-
-    monkeypatch.setattr(files.os, "replace", replace)
-    with pytest.raises(KeyboardInterrupt):
-        files.replace_together([(p, tmp_path / f"d{i}") for i, p in enumerate(srcs)])
-    assert [(tmp_path / f"d{i}").read_text() for i in range(3)] == ["0", "1", "2"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, "-c", _HELD_CTRL_C, str(tmp_path)], cwd=root, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == ["interrupted after 3 moves", "['0', '1', '2']", "True"]
 
 
 def test_risk_models_load_is_exported(tmp_path, small_mlp):
