@@ -481,6 +481,7 @@ import os, signal, sys
 from pathlib import Path
 from risk_models import files
 
+signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job inherits SIGINT ignored
 tmp = Path(sys.argv[1])
 srcs = [tmp / f"s{i}" for i in range(3)]
 for i, p in enumerate(srcs):
@@ -505,8 +506,10 @@ print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)
 
 def test_a_ctrl_c_while_files_are_moved_into_place_waits_for_the_last(tmp_path):
     """:func:`risk_models.files.replace_together` holds a Ctrl-C back until every file of the set is
-    in place, then delivers it (a KeyboardInterrupt as before). In a fresh interpreter: its main
-    thread with Python's own SIGINT handler, whatever the test process's signal state."""
+    in place, then delivers it (a KeyboardInterrupt as before). In a fresh interpreter with
+    Python's own SIGINT handler, whatever the test process's signal state (a test run started
+    as a background job, ``make test &``, inherits SIGINT ignored: a Ctrl-C is then rightly never
+    delivered, which failed the in-process version of this test)."""
     import subprocess
     import sys
     from pathlib import Path
