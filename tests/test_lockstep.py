@@ -246,3 +246,37 @@ def test_lockstep_flight_states_resume_in_either_mode(course):
     mixed = run_flights(course, planners(), loop, 4, resume=[first[0], None], on_result=results.__setitem__)
     _same(serial, mixed)
     assert sorted(results) == [0, 1] and results[1] is mixed[1]
+
+
+def test_ctrl_c_ends_a_flight_that_left_the_batch_at_its_next_step(course):
+    """A flight whose lap failed flies on alone and never waits for the batch again: a Ctrl-C
+    while it flies ends it at its next step (it did fly on, for the abort's 60 s timeout, with the
+    caller gone), and no flight thread is left running."""
+    import signal
+    import threading
+    import time
+
+    loop = ClosedLoopConfig(laps=500, lap_timeout=0.3, replan_period=0.1)  # every lap times out
+    planners = [MPPIPlanner(course.world, PlannerConfig.paper(n_iter=2, w_risk=0.0)) for _ in range(2)]
+    laps, sent = [], []
+    main = threading.main_thread().ident
+
+    def on_lap(i, m):
+        laps.append((i, m.lap))
+        if m.lap == 2 and not sent:  # flight i flies alone since its first lap failed
+            sent.append(time.perf_counter())
+            signal.pthread_kill(main, signal.SIGINT)
+
+    running = set(threading.enumerate())
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # whatever the test run inherited
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_flights(course, planners, loop, [0, 1], on_lap=on_lap)
+    finally:
+        signal.signal(signal.SIGINT, before)
+    assert sent and time.perf_counter() - sent[0] < 5.0
+    after, flights = len(laps), [t for t in threading.enumerate() if t not in running]
+    for t in flights:
+        t.join(5.0)
+    assert not any(t.is_alive() for t in flights)
+    assert len(laps) == after < 10  # nothing flew on after the interrupt

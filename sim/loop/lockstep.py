@@ -156,6 +156,10 @@ class _Vehicle:
 
     def advance(self, duration: float) -> Recording:
         if self.alone is not None:
+            # a flight alone never waits for the batch, so it holds the baton to its end: on an
+            # interrupt it ends here, at the point where a flight in the batch would wait
+            if self.fleet.aborted:
+                raise _Aborted
             return self.alone.advance(duration)
         return self.fleet.fly(self.b, int(round(duration / self.dt)), len(self.events))
 
