@@ -154,6 +154,33 @@ def test_run_flights_checks_its_arguments(course):
         run_flights(course, [planner], ClosedLoopConfig(), on_lap=3)
 
 
+def test_run_flights_names_what_is_wrong_before_a_batch_is_built(course, monkeypatch):
+    """Not an iterable, a string, a float seed, a course name, a planner name: one line naming the
+    argument, never a TypeError or AttributeError from inside (and no batch built for them)."""
+    import sim.loop.lockstep as lockstep
+
+    built = []
+    monkeypatch.setattr(lockstep, "LaneBatch", lambda *a, **k: built.append(a))
+    planner = MPPIPlanner(course.world, PlannerConfig.paper(n_iter=5, w_risk=0.0))
+    two = [planner, planner]
+    for kwargs, message in [
+        (dict(planners=None), "planners must be a sequence of MPPIPlanner, got 'NoneType'"),
+        (dict(planners="risk"), "planners must be a sequence of MPPIPlanner, got 'str'"),
+        (dict(planners=[planner, "risk"]), r"planners\[1\] must be an MPPIPlanner, got 'str'"),
+        (dict(seeds=1.0), "seeds must be an integer >= 0 or 2 of them, got 1.0"),
+        (dict(seeds=None), "seeds must be an integer >= 0 or 2 of them, got None"),
+        (dict(seeds="01"), "seeds must be an integer >= 0 or 2 of them, got '01'"),
+        (dict(seeds=True), "seeds must be an integer >= 0 or 2 of them, got True"),
+        (dict(resume=3), r"resume must be None or 2 flight states or None \(one per planner\), got 'int'"),
+        (dict(resume={"laps": []}), "resume must be None or 2 .*, got 'dict'"),
+        (dict(course="small_loop"), "course must be a sim.courses.Course, got 'str'"),
+    ]:
+        call = {"course": course, "planners": two, "config": ClosedLoopConfig(laps=1), "seeds": [0, 1], **kwargs}
+        with pytest.raises(ValueError, match=message):
+            run_flights(**call)
+    assert built == []
+
+
 @pytest.mark.slow
 def test_turbulent_flights_fly_in_the_batch_equal_to_serial_ones_through_resets(course):
     """Moderate turbulence flies in lockstep (each lane its own stream), laps that time out: the

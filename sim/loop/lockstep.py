@@ -284,6 +284,17 @@ class _Fleet:
             self.cond.notify_all()
 
 
+def _items(x, name: str, what: str, shown) -> list:
+    """``x`` (a sequence, not a string or a mapping) as a list; ``ValueError`` naming ``name``
+    (and ``shown``: the value or its type) otherwise."""
+    if isinstance(x, (str, bytes, dict)):
+        validate.fail(name, what, shown)
+    try:
+        return list(x)
+    except TypeError:
+        validate.fail(name, what, shown)
+
+
 def run_flights(
     course: Course,
     planners: Sequence[MPPIPlanner],
@@ -307,18 +318,25 @@ def run_flights(
     one after the other (the callbacks called as there). ``closed_loop``: what each flight calls
     (default :func:`~sim.loop.closed_loop.run_closed_loop`; a wrapper of it, with its
     arguments, e.g. to instrument the flights)."""
+    if not isinstance(course, Course):  # before a batch is built in its world
+        validate.fail("course", "a sim.courses.Course", type(course).__name__)
     config = ClosedLoopConfig() if config is None else config
     if not isinstance(config, ClosedLoopConfig):
         validate.fail("config", "a ClosedLoopConfig or None", type(config).__name__)
-    planners = list(planners)
+    planners = _items(planners, "planners", "a sequence of MPPIPlanner", type(planners).__name__)
     if not planners:
         validate.fail("planners", "at least one planner", planners)
+    for i, p in enumerate(planners):
+        if not isinstance(p, MPPIPlanner):
+            validate.fail(f"planners[{i}]", "an MPPIPlanner", type(p).__name__)
     F = len(planners)
-    seeds = [seeds] * F if isinstance(seeds, (int, np.integer)) else list(seeds)
+    one_seed = isinstance(seeds, (int, np.integer)) and not isinstance(seeds, (bool, np.bool_))
+    seeds = [seeds] * F if one_seed else _items(seeds, "seeds", f"an integer >= 0 or {F} of them", seeds)
     if len(seeds) != F:
         validate.fail("seeds", f"one seed or {F} (one per planner)", len(seeds))
     seeds = [validate.integer(s, "seed", min=0) for s in seeds]
-    resume = [None] * F if resume is None else list(resume)
+    what = f"None or {F} flight states or None (one per planner)"
+    resume = [None] * F if resume is None else _items(resume, "resume", what, type(resume).__name__)
     if len(resume) != F:
         validate.fail("resume", f"None or {F} flight states or None (one per planner)", len(resume))
     batch = F if batch is None else validate.integer(batch, "batch", min=1)
