@@ -11,6 +11,7 @@ import pytest
 import risk_mppi_cli as cli
 import sim.experiments.evaluate as ev
 import sim.loop.lockstep as lockstep
+from sim.courses import load
 from sim.experiments import outdir
 from sim.experiments.evaluate import groups
 from sim.experiments.report import without_timing
@@ -100,6 +101,31 @@ def test_groups_keep_workers_busy_and_respect_the_batch():
     assert groups("abcde", 16, tasks=2) == [list("abc"), list("de")]
     assert groups("ab", 16, tasks=2) == [["a"], ["b"]]
     assert groups([], 4) == []
+
+
+@pytest.mark.parametrize("slots", [2.5, None, 0])
+def test_a_backend_whose_slots_break_the_contract_is_named(slots):
+    """``Backend.slots()`` must be an integer >= 1: a float (3 planners over 2.5 slots made a float
+    group size, a TypeError from inside ``groups``), None or 0 is refused naming it, nothing flown."""
+    from sim.loop.backends import LocalBackend
+    from sim.loop.planners import planner_preset
+
+    class Broken(LocalBackend):
+        def slots(self):
+            return slots
+
+        def imap_unordered(self, fn, tasks, *, max_retries=2):
+            raise AssertionError("flown")
+
+    with Broken(workers=1) as backend, pytest.raises(ValueError, match=r"backend\.slots\(\) must be an integer"):
+        ev.evaluate(
+            load(SMALL),
+            1,
+            ["no-risk", "inflate", "vmax-linear"],
+            config=planner_preset("fast"),
+            figures=False,
+            backend=backend,
+        )
 
 
 def test_the_flags_are_checked(capsys):

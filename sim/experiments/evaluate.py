@@ -353,7 +353,8 @@ class _Evaluation:
                 for group in groups(self.todo, batch):
                     self.fly_here(group)
             elif self.todo:  # each worker builds its own planners (cheaper than pickling the ESDF across)
-                tasks = groups(self.todo, batch, workers if backend is None else backend.slots())
+                slots = workers if backend is None else validate.integer(backend.slots(), "backend.slots()", min=1)
+                tasks = groups(self.todo, batch, slots)
                 jobs = [(self.spec, g, [self.states.get(n) for n in g]) for g in tasks]
                 fan_out(_worker, jobs, workers, lambda rs: [self.done(r) for r in rs], backend=backend)
         except KeyboardInterrupt:
