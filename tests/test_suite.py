@@ -481,3 +481,30 @@ def test_per_planner_tasks_equal_evaluate_on_the_course(tmp_path):
     assert list(res["planners"]) == list(ref["planners"]) == ["no-risk", "risk"]
     assert without_timing(res["planners"]) == without_timing(ref["planners"])
     assert doc["courses"][0]["results"]["seed"] == seed
+
+
+def test_fewer_courses_than_workers_split_a_course_across_them(tmp_path, one_esdf):
+    """In lockstep a task is a course's missing planners; with fewer courses to fly than the
+    backend's slots a course is cut into several tasks, so every worker gets work (one course
+    and two workers flew in one process while the other sat idle); a backend without slots()
+    still gets one task per course."""
+
+    class InProcess:
+        def __init__(self, slots=None):
+            self.tasks = []
+            if slots is not None:
+                self.slots = lambda: slots
+
+        def imap_unordered(self, fn, tasks, max_retries=2):
+            self.tasks += tasks
+            return ((i, fn(*t)) for i, t in enumerate(tasks))
+
+    two, old = InProcess(slots=2), InProcess()
+    doc = suite.run_suite("dev", 1, tmp_path / "two", families=["corridor"], backend=two, **FAST)
+    assert [t[3] for t in two.tasks] == [["no-risk"], ["risk"]] and doc["complete"] is True
+    suite.run_suite("dev", 1, tmp_path / "old", families=["corridor"], backend=old, **FAST)
+    assert [t[3] for t in old.tasks] == [["no-risk", "risk"]]
+    a, b = (json.loads((tmp_path / d / "corridor-0" / "results.json").read_text()) for d in ("two", "old"))
+    assert without_timing(a["planners"]) == without_timing(b["planners"])
+    with pytest.raises(ValueError, match=r"backend\.slots\(\) must be an integer >= 1, got 0"):
+        suite.run_suite("dev", 1, tmp_path / "zero", families=["corridor"], backend=InProcess(slots=0), **FAST)

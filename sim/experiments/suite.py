@@ -33,7 +33,8 @@ with the same noise seed (paired runs: :func:`sim.experiments.evaluate.evaluate_
   :func:`sim.experiments.plots.plot_suite`.
 
 The unit of work (a :mod:`sim.loop.backends` task) is a group of (course, planner) runs of one
-course (all the planners it lacks, at most ``batch``, flown in lockstep; one run with
+course (all the planners it lacks, at most ``batch``, flown in lockstep, cut into several groups
+when fewer courses are left to fly than the workers or the backend's ``slots()``; one run with
 ``lockstep=False``): every planner of a course flies with the course's noise seed
 ``SeedSequence([seed, family index, course seed])`` (one 32-bit word): paired across planners,
 independent across courses; the driver assembles each course's ``results.json`` from its
@@ -393,11 +394,13 @@ class _SuiteRun:
         self.added: list[str] = []  # the planners this run puts into courses that were complete
         self.flown = 0  # the (course, planner) runs this run flew
 
-    def jobs(self, courses: list[tuple], settings: tuple) -> list[tuple]:
+    def jobs(self, courses: list[tuple], settings: tuple, slots: int = 1) -> list[tuple]:
         """The tasks for the runs not yet in ``out`` (``settings``: loop, preset, checkpoints,
-        suite seed); complete courses are reported to ``on_course`` as skipped."""
+        suite seed); complete courses are reported to ``on_course`` as skipped. A course's
+        missing planners are cut into as many groups as it takes for ``slots`` workers to all
+        get work (fewer courses to fly than workers: several tasks per course; :func:`groups`)."""
         loop, preset, checkpoints, seed = settings
-        jobs = []
+        pending = []
         for family, cseed, diff in courses:
             d = self.out / course_dir_name(family, cseed)
             done = _finished(d / "results.json", self.key)
@@ -416,13 +419,15 @@ class _SuiteRun:
             if all(n in kept for n in self.names):  # nothing to fly: only the course file to assemble
                 self.complete(family, cseed)
                 continue
-            noise_seed = course_noise_seed(seed, family, cseed)
-            meta = {"suite_run": self.key}
             todo = [n for n in self.names if n not in kept]
-            jobs += [
-                (family, cseed, diff, g, loop, preset, checkpoints, noise_seed, meta) for g in groups(todo, self.batch)
-            ]
-        return jobs
+            pending.append((family, cseed, diff, todo, course_noise_seed(seed, family, cseed)))
+        per_course = -(-slots // max(1, len(pending)))
+        meta = {"suite_run": self.key}
+        return [
+            (family, cseed, diff, g, loop, preset, checkpoints, noise_seed, meta)
+            for family, cseed, diff, todo, noise_seed in pending
+            for g in groups(todo, self.batch, per_course)
+        ]
 
     def arrived(self, res: tuple) -> None:
         """One run is in: its series and ``partial.json``, or the course's ``results.json`` if it was the last."""
@@ -456,8 +461,11 @@ class _SuiteRun:
 
     def fly(self, courses: list[tuple], settings: tuple, workers: int, backend) -> None:
         """Fly the missing runs (:meth:`jobs`); on Ctrl-C a ``KeyboardInterrupt`` saying what is kept."""
+        slots = workers
+        if backend is not None:  # a backend without slots() (older than the contract's): one task per course
+            slots = validate.integer(backend.slots(), "backend.slots()", min=1) if hasattr(backend, "slots") else 1
         try:
-            fan_out(_fly_run, self.jobs(courses, settings), workers, self.arrived, backend=backend)
+            fan_out(_fly_run, self.jobs(courses, settings, slots), workers, self.arrived, backend=backend)
         except KeyboardInterrupt:
             # what a restart finds, read back from ``out`` (not what this process meant to write; the
             # interrupted flight's own message is about a folder it never had)
