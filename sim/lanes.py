@@ -245,6 +245,8 @@ class LaneBatch(QuadrotorBatch):
     one noise draw made)."""
 
     def __init__(self, seeds: Sequence[int], **kwargs):
+        if isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__iter__"):
+            validate.fail("seeds", "a sequence of integers >= 0 (one per vehicle)", seeds)
         seeds = [validate.integer(s, "seed", min=0) for s in seeds]
         if not seeds:
             validate.fail("seeds", "at least one seed", seeds)
@@ -267,9 +269,14 @@ class LaneBatch(QuadrotorBatch):
         self._inertial = dist.inertial(p) if dist is not None else None
         self.reset(np.zeros((B, 3)))
 
+    def _lane(self, b) -> int:
+        """A lane index in ``0 .. B - 1`` (a negative one is refused: it would name another lane)."""
+        return validate.integer(b, "lane", min=0, max=self.B - 1)
+
     def set_lane_reference(self, b: int, coefficients, T: float) -> None:
         """Command lane ``b`` a new trajectory ``coefficients (1, P, 6, 3)`` from now (as
         :meth:`~sim.fly.QuadrotorBatch.set_reference` does for all)."""
+        b = self._lane(b)
         c = validate.array(coefficients, "coefficients", (1, None, 6, 3))
         self._ref.set_lane(b, c, validate.number(T, "T", positive=True), self.step_count)
 
@@ -277,16 +284,18 @@ class LaneBatch(QuadrotorBatch):
         """Lane ``b``'s commanded state now, as the one-vehicle simulator's
         :attr:`~sim.fly.QuadrotorBatch.reference` (that lane of :attr:`reference`, without
         evaluating the other lanes' references: a flight reads it at every plan)."""
+        b = self._lane(b)
         r = self._ref.lanes[b].at(self.step_count)  # (5, 3, 1)
         return ReferenceState(*(np.ascontiguousarray(r[i].T) for i in range(5)), yaw=self.yaw[b : b + 1].copy())
 
     def lane_events(self, b: int) -> list:
         """Lane ``b``'s collision events as the one-vehicle simulator's (vehicle 0)."""
+        b = self._lane(b)
         return [dataclasses.replace(e, vehicle=0) for e in self.events if e.vehicle == b]
 
     def lane_noise_state(self, b: int) -> dict:
         """Lane ``b``'s odometry noise as one vehicle's (:meth:`LaneOdometry.lane_noise_state`)."""
-        return self.odometry.lane_noise_state(b)
+        return self.odometry.lane_noise_state(self._lane(b))
 
     def lane_state_dict(self, b: int) -> dict:
         """Lane ``b``'s whole state as the :meth:`~sim.fly.QuadrotorBatch.state_dict` of the
@@ -294,7 +303,7 @@ class LaneBatch(QuadrotorBatch):
         built with this batch's other arguments continues it bit for bit after
         :meth:`~sim.fly.QuadrotorBatch.load_state_dict` (a flight saved in lockstep resumes in
         either mode)."""
-        b = validate.integer(b, "lane", min=0, max=self.B - 1)
+        b = self._lane(b)
         full = self.state_dict()
         odometry = lane_of({k: v for k, v in full["odometry"].items() if k != "rng"}, b)
         odometry["rng"] = self.odometry.rngs[b].bit_generator.state
@@ -315,6 +324,7 @@ class LaneBatch(QuadrotorBatch):
     def lane_wind_state(self, b: int) -> dict | None:
         """Lane ``b``'s wind (mean and turbulence) as one vehicle's
         :meth:`~sim.disturbances.Wind.state_dict` (``None`` without wind)."""
+        b = self._lane(b)
         if self.wind is None:
             return None
         full = self.wind.state_dict()
@@ -349,7 +359,8 @@ class LaneBatch(QuadrotorBatch):
     def set_window(self, b: int, start: int, n: int) -> None:
         """Lane ``b`` flies a one-vehicle ``advance`` of ``n`` control steps from step ``start``
         (:class:`LaneReference`); batch advances may cut it anywhere."""
-        self._ref.set_window(b, int(start), int(n))
+        start, n = validate.integer(start, "start", min=0), validate.integer(n, "n", min=0)
+        self._ref.set_window(self._lane(b), start, n)
 
     def advance(self, duration: float) -> Recording:
         """:meth:`~sim.fly.QuadrotorBatch.advance`, flown in pieces that end at every lane's chunk

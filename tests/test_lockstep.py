@@ -93,6 +93,34 @@ def test_lanes_refuse_what_they_cannot_keep_apart(course):
     assert lockstep_refusal(ClosedLoopConfig()) is None
 
 
+def test_a_lane_is_named_by_an_index_in_range(course):
+    """A negative lane named another lane (``lane_reference(-1)``: the last lane's position with
+    an empty yaw; ``set_lane_reference(-1)`` commanded the last lane) and one past the end read no
+    events: every lane method refuses them, and seeds that are not a sequence are named."""
+    lanes = LaneBatch([0, 1], world=course.world, disturbance="wind-moderate")
+    coef = np.zeros((1, 3, 6, 3))
+    calls = {
+        "lane_reference": lambda b: lanes.lane_reference(b),
+        "lane_events": lambda b: lanes.lane_events(b),
+        "lane_noise_state": lambda b: lanes.lane_noise_state(b),
+        "lane_wind_state": lambda b: lanes.lane_wind_state(b),
+        "lane_state_dict": lambda b: lanes.lane_state_dict(b),
+        "set_lane_reference": lambda b: lanes.set_lane_reference(b, coef, 1.0),
+        "set_window": lambda b: lanes.set_window(b, 0, 10),
+    }
+    for call in calls.values():
+        for b, message in ((-1, "lane must be an integer >= 0, got -1"), (2, "lane must be an integer <= 1, got 2")):
+            with pytest.raises(ValueError, match=message):
+                call(b)
+        with pytest.raises(ValueError, match="lane must be an integer, got 1.0"):
+            call(1.0)
+    with pytest.raises(ValueError, match="n must be an integer >= 0, got -10"):
+        lanes.set_window(0, 0, -10)
+    for seeds in (5, "01"):
+        with pytest.raises(ValueError, match="seeds must be a sequence of integers >= 0"):
+            LaneBatch(seeds)
+
+
 def _same(serial, lockstep):
     """Every lap record, series, event and commanded plan identical (wall-clock fields aside)."""
     assert len(serial) == len(lockstep)
