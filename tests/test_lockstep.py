@@ -11,7 +11,7 @@ import torch
 from sim.courses import load
 from sim.fly import QuadrotorBatch, random_min_jerk
 from sim.lanes import LaneBatch
-from sim.loop.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.loop.closed_loop import MAX_RUN_SEED, ClosedLoopConfig, run_closed_loop
 from sim.loop.lockstep import lockstep_refusal, run_flights
 from sim.sensors import OdometryNoise
 from torch_mppi.planner import MPPIPlanner, PlannerConfig
@@ -202,11 +202,15 @@ def test_run_flights_names_what_is_wrong_before_a_batch_is_built(course, monkeyp
         (dict(resume=3), r"resume must be None or 2 flight states or None \(one per planner\), got 'int'"),
         (dict(resume={"laps": []}), "resume must be None or 2 .*, got 'dict'"),
         (dict(course="small_loop"), "course must be a sim.courses.Course, got 'str'"),
+        # plan i's planner seed, seed * 100003 + i, overflowed torch's 64-bit seeds at the first plan
+        (dict(seeds=[0, 2**70]), f"seed must be an integer <= {MAX_RUN_SEED}, got {2**70}"),
     ]:
         call = {"course": course, "planners": two, "config": ClosedLoopConfig(laps=1), "seeds": [0, 1], **kwargs}
         with pytest.raises(ValueError, match=message):
             run_flights(**call)
     assert built == []
+    with pytest.raises(ValueError, match=f"seed must be an integer <= {MAX_RUN_SEED}, got {MAX_RUN_SEED + 1}"):
+        run_closed_loop(course, planner, ClosedLoopConfig(laps=1), seed=MAX_RUN_SEED + 1)
 
 
 @pytest.mark.slow

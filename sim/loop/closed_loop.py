@@ -98,6 +98,7 @@ __all__ = [
     "latency_stats",
     "REPLAN_FROM",
     "CALIBRATIONS",
+    "MAX_RUN_SEED",
 ]
 
 #: [s] spacing of the plan's path in a segment's commanded path (:attr:`Segment.path`): the chord
@@ -108,6 +109,9 @@ PATH_DT = 0.01
 MAX_LAPS = 10_000
 MAX_LAP_TIMEOUT = 3600.0  # [s] of simulated time
 
+#: the largest noise seed of a run: plan ``i``'s planner seed ``seed * 100003 + i`` stays a seed
+#: torch's generators take (below 2**64; a larger one failed at the first plan, naming no argument)
+MAX_RUN_SEED = 2**63 // 100003
 #: where a replan starts (:attr:`ClosedLoopConfig.replan_from`; see the module doc)
 REPLAN_FROM = ("commanded", "measured")
 #: how the bound is calibrated in flight (:attr:`ClosedLoopConfig.calibration`; see the module doc)
@@ -883,7 +887,7 @@ def run_closed_loop(
         validate.fail("planner", "an MPPIPlanner", type(planner).__name__)
     if not isinstance(config, ClosedLoopConfig):
         validate.fail("config", "a ClosedLoopConfig or None", type(config).__name__)
-    seed = validate.integer(seed, "seed")
+    seed = validate.integer(seed, "seed", min=0, max=MAX_RUN_SEED)
     if on_lap is not None and not callable(on_lap):
         validate.fail("on_lap", "callable or None", on_lap)
     if on_period is not None and not callable(on_period):

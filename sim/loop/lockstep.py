@@ -48,6 +48,7 @@ from ..courses import Course
 from ..fly import Recording, VehicleState
 from ..lanes import LaneBatch, joined
 from .closed_loop import (
+    MAX_RUN_SEED,
     ClosedLoopConfig,
     ClosedLoopResult,
     LapMetrics,
@@ -334,7 +335,7 @@ def run_flights(
     seeds = [seeds] * F if one_seed else _items(seeds, "seeds", f"an integer >= 0 or {F} of them", seeds)
     if len(seeds) != F:
         validate.fail("seeds", f"one seed or {F} (one per planner)", len(seeds))
-    seeds = [validate.integer(s, "seed", min=0) for s in seeds]
+    seeds = [validate.integer(s, "seed", min=0, max=MAX_RUN_SEED) for s in seeds]
     what = f"None or {F} flight states or None (one per planner)"
     resume = [None] * F if resume is None else _items(resume, "resume", what, type(resume).__name__)
     if len(resume) != F:
