@@ -463,7 +463,8 @@ class _SuiteRun:
         """Fly the missing runs (:meth:`jobs`); on Ctrl-C a ``KeyboardInterrupt`` saying what is kept."""
         slots = workers
         if backend is not None:  # a backend without slots() (older than the contract's): one task per course
-            slots = validate.integer(backend.slots(), "backend.slots()", min=1) if hasattr(backend, "slots") else 1
+            has = callable(getattr(backend, "slots", None))
+            slots = validate.integer(backend.slots(), "backend.slots()", min=1) if has else 1
         try:
             fan_out(_fly_run, self.jobs(courses, settings, slots), workers, self.arrived, backend=backend)
         except KeyboardInterrupt:
