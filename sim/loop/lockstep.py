@@ -296,6 +296,28 @@ def _items(x, name: str, what: str, shown) -> list:
         validate.fail(name, what, shown)
 
 
+def _flights(planners, seeds, resume) -> tuple[list, list, list]:
+    """:func:`run_flights`' ``planners``, ``seeds`` and ``resume`` checked, as lists of one entry
+    per flight (``ValueError`` naming the argument)."""
+    planners = _items(planners, "planners", "a sequence of MPPIPlanner", type(planners).__name__)
+    if not planners:
+        validate.fail("planners", "at least one planner", planners)
+    for i, p in enumerate(planners):
+        if not isinstance(p, MPPIPlanner):
+            validate.fail(f"planners[{i}]", "an MPPIPlanner", type(p).__name__)
+    F = len(planners)
+    one_seed = isinstance(seeds, (int, np.integer)) and not isinstance(seeds, (bool, np.bool_))
+    seeds = [seeds] * F if one_seed else _items(seeds, "seeds", f"an integer >= 0 or {F} of them", seeds)
+    if len(seeds) != F:
+        validate.fail("seeds", f"one seed or {F} (one per planner)", len(seeds))
+    seeds = [validate.integer(s, "seed", min=0, max=MAX_RUN_SEED) for s in seeds]
+    what = f"None or {F} flight states or None (one per planner)"
+    resume = [None] * F if resume is None else _items(resume, "resume", what, type(resume).__name__)
+    if len(resume) != F:
+        validate.fail("resume", what, len(resume))
+    return planners, seeds, resume
+
+
 def run_flights(
     course: Course,
     planners: Sequence[MPPIPlanner],
@@ -324,22 +346,8 @@ def run_flights(
     config = ClosedLoopConfig() if config is None else config
     if not isinstance(config, ClosedLoopConfig):
         validate.fail("config", "a ClosedLoopConfig or None", type(config).__name__)
-    planners = _items(planners, "planners", "a sequence of MPPIPlanner", type(planners).__name__)
-    if not planners:
-        validate.fail("planners", "at least one planner", planners)
-    for i, p in enumerate(planners):
-        if not isinstance(p, MPPIPlanner):
-            validate.fail(f"planners[{i}]", "an MPPIPlanner", type(p).__name__)
+    planners, seeds, resume = _flights(planners, seeds, resume)
     F = len(planners)
-    one_seed = isinstance(seeds, (int, np.integer)) and not isinstance(seeds, (bool, np.bool_))
-    seeds = [seeds] * F if one_seed else _items(seeds, "seeds", f"an integer >= 0 or {F} of them", seeds)
-    if len(seeds) != F:
-        validate.fail("seeds", f"one seed or {F} (one per planner)", len(seeds))
-    seeds = [validate.integer(s, "seed", min=0, max=MAX_RUN_SEED) for s in seeds]
-    what = f"None or {F} flight states or None (one per planner)"
-    resume = [None] * F if resume is None else _items(resume, "resume", what, type(resume).__name__)
-    if len(resume) != F:
-        validate.fail("resume", f"None or {F} flight states or None (one per planner)", len(resume))
     batch = F if batch is None else validate.integer(batch, "batch", min=1)
     callbacks = (("on_lap", on_lap), ("on_checkpoint", on_checkpoint), ("on_result", on_result))
     for name, fn in (*callbacks, ("closed_loop", closed_loop)):
