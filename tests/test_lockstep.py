@@ -339,3 +339,36 @@ def test_ctrl_c_ends_a_flight_that_left_the_batch_at_its_next_step(course):
         t.join(5.0)
     assert not any(t.is_alive() for t in flights)
     assert len(laps) == after < 10  # nothing flew on after the interrupt
+
+
+def test_a_second_ctrl_c_while_the_flights_are_ended_still_ends_every_flight(course):
+    """The first Ctrl-C lets the flight holding the baton go on to its next request; a second one
+    during that wait used to leave every flight thread waiting forever (a notebook kept them and
+    their batch): now each ends, and the interrupt reaches the caller."""
+    import signal
+    import threading
+    import time
+
+    loop = ClosedLoopConfig(laps=50, lap_timeout=60.0, replan_period=0.5)
+    planners = [MPPIPlanner(course.world, PlannerConfig.paper(n_iter=2, w_risk=0.0)) for _ in range(3)]
+    main, sent = threading.main_thread().ident, []
+
+    def on_lap(i, m):
+        if not sent:  # the flight holds the baton here: the coordinator waits for it in its abort
+            sent.append(m.completed)  # a lap flown in the batch (a failed one would leave it)
+            signal.pthread_kill(main, signal.SIGINT)
+            time.sleep(0.5)
+            signal.pthread_kill(main, signal.SIGINT)
+            time.sleep(0.2)
+
+    running = set(threading.enumerate())
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # whatever the test run inherited
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_flights(course, planners, loop, [0, 1, 2], on_lap=on_lap)
+    finally:
+        signal.signal(signal.SIGINT, before)
+    flights = [t for t in threading.enumerate() if t not in running]
+    for t in flights:
+        t.join(5.0)
+    assert sent == [True] and not any(t.is_alive() for t in flights)

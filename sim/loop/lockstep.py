@@ -198,6 +198,8 @@ class _Fleet:
         until the batch has flown them, then gets its recording."""
         self.sim.set_window(b, self.sim.step_count, n)
         with self.cond:
+            if self.aborted:  # the run is ending: this request is the flight's last point
+                raise _Aborted
             self.want[b], self.status[b] = n, "waiting"
             self.turn = _COORDINATOR
             self.cond.notify_all()
@@ -280,9 +282,11 @@ class _Fleet:
         writing is written whole), then each raises :class:`_Aborted` where it waits."""
         with self.cond:
             self.aborted = True
-            self.cond.wait_for(lambda: self.turn in (_COORDINATOR, _ABORT), timeout=60.0)
-            self.turn = _ABORT
-            self.cond.notify_all()
+            try:
+                self.cond.wait_for(lambda: self.turn in (_COORDINATOR, _ABORT), timeout=60.0)
+            finally:  # a second Ctrl-C during the wait: every flight is still told to end
+                self.turn = _ABORT
+                self.cond.notify_all()
 
 
 def _items(x, name: str, what: str, shown) -> list:
