@@ -34,7 +34,7 @@ from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
 from ..courses import Course
-from ..loop.backends import fan_out
+from ..loop.backends import fan_out, task_slots
 from ..loop.closed_loop import ClosedLoopConfig, ClosedLoopResult, check_timing, run_closed_loop
 from ..loop.lockstep import run_flights
 from ..loop.planners import make_planner, planner_names
@@ -353,8 +353,7 @@ class _Evaluation:
                 for group in groups(self.todo, batch):
                     self.fly_here(group)
             elif self.todo:  # each worker builds its own planners (cheaper than pickling the ESDF across)
-                slots = workers if backend is None else validate.integer(backend.slots(), "backend.slots()", min=1)
-                tasks = groups(self.todo, batch, slots)
+                tasks = groups(self.todo, batch, task_slots(backend, workers))
                 jobs = [(self.spec, g, [self.states.get(n) for n in g]) for g in tasks]
                 fan_out(_worker, jobs, workers, lambda rs: [self.done(r) for r in rs], backend=backend)
         except KeyboardInterrupt:

@@ -59,7 +59,7 @@ from torch_mppi import validate
 from torch_mppi.planner import PlannerConfig
 
 from ..courses.generate import FAMILIES, generate, generate_course, suite_courses, write_course
-from ..loop.backends import fan_out
+from ..loop.backends import fan_out, task_slots
 from ..loop.closed_loop import ClosedLoopConfig
 from ..loop.planners import planner_names
 from ..loop.stats import aggregate, refreshed_summary, with_paired_ratios
@@ -461,10 +461,7 @@ class _SuiteRun:
 
     def fly(self, courses: list[tuple], settings: tuple, workers: int, backend) -> None:
         """Fly the missing runs (:meth:`jobs`); on Ctrl-C a ``KeyboardInterrupt`` saying what is kept."""
-        slots = workers
-        if backend is not None:  # a backend without slots() (older than the contract's): one task per course
-            has = callable(getattr(backend, "slots", None))
-            slots = validate.integer(backend.slots(), "backend.slots()", min=1) if has else 1
+        slots = task_slots(backend, workers)  # a backend without slots(): 1 (one task per course)
         try:
             fan_out(_fly_run, self.jobs(courses, settings, slots), workers, self.arrived, backend=backend)
         except KeyboardInterrupt:

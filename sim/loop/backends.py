@@ -58,6 +58,7 @@ __all__ = [
     "exit_with_parent",
     "open_ray",
     "fan_out",
+    "task_slots",
 ]
 
 #: how to get the optional dependency (the one line ``--ray`` prints without it)
@@ -473,6 +474,17 @@ def make_backend(workers: int = 1, ray: str | None = None, *, in_process: bool |
     if ray is None:
         return LocalBackend(workers, in_process=in_process)
     return RayBackend(ray)
+
+
+def task_slots(backend, workers: int) -> int:
+    """How many tasks run at once, what a caller sizes its tasks by: ``workers`` without a
+    backend, else the backend's :meth:`Backend.slots` (``ValueError`` naming it unless an integer
+    >= 1); 1 for a backend written before ``slots()`` joined the contract."""
+    if backend is None:
+        return workers
+    if not callable(getattr(backend, "slots", None)):
+        return 1
+    return validate.integer(backend.slots(), "backend.slots()", min=1)
 
 
 def fan_out(

@@ -213,15 +213,15 @@ def _digest(arrays: dict) -> str:
     return h.hexdigest()
 
 
-def _header(data: bytes, path) -> dict:
-    """The metadata of a safetensors file's bytes ``data`` (``ValueError`` naming ``path``)."""
+def _metadata(data: bytes, path) -> dict:
+    """The safetensors ``__metadata__`` of a flight-state file's bytes ``data``, its format
+    checked and its ``meta`` decoded (``ValueError`` naming ``path``)."""
     try:
         (n,) = struct.unpack("<Q", data[:8])
-        head = json.loads(data[8 : 8 + n].decode("utf-8"))
-        meta = head["__metadata__"]
-        if meta["format"] != FORMAT:
-            raise ValueError(f"format {meta['format']!r}, not {FORMAT!r}")
-        return json.loads(meta["meta"])
+        head = json.loads(data[8 : 8 + n].decode("utf-8"))["__metadata__"]
+        if head["format"] != FORMAT:
+            raise ValueError(f"format {head['format']!r}, not {FORMAT!r}")
+        return {**head, "meta": json.loads(head["meta"])}
     except (struct.error, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a flight state ({e})") from None
 
@@ -232,21 +232,19 @@ def read_meta(path) -> dict:
     with open(path, "rb") as f:
         start = f.read(8)
         n = struct.unpack("<Q", start)[0] if len(start) == 8 else 0
-        return _header(start + f.read(min(n, 100_000_000)), path)
+        return _metadata(start + f.read(min(n, 100_000_000)), path)["meta"]
 
 
 def load(path) -> tuple[dict, dict]:
     """``(meta, state)`` of a flight-state file (:func:`save`); ``ValueError`` naming the file if
     it is not a complete one."""
     data = Path(path).read_bytes()
-    meta = _header(data, path)
+    head = _metadata(data, path)
     try:
         arrays = load_tensors(data)
-        (n,) = struct.unpack("<Q", data[:8])
-        saved = json.loads(data[8 : 8 + n].decode("utf-8"))["__metadata__"].get("sha256")
-        if saved != _digest(arrays):
+        if head.get("sha256") != _digest(arrays):
             raise ValueError("its data does not match the SHA-256 it was saved with: damaged")
         doc = json.loads(arrays.pop(_DOC).numpy().tobytes().decode("utf-8"))
-        return meta, decode(doc, arrays)
+        return head["meta"], decode(doc, arrays)
     except (SafetensorError, KeyError, UnicodeDecodeError, ValueError, TypeError) as e:
         raise ValueError(f"{path}: not a complete flight state ({e})") from None
